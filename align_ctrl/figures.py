@@ -1,0 +1,220 @@
+"""Figures of the contact model: the paper's Fig. 3 and the full-turn double loop.
+
+Data and drawing are separate: :func:`torque_loops` computes the curves (also written as CSV),
+:func:`draw_torque_ellipses` draws them. matplotlib is used through its object API with the
+Agg canvas, so nothing here needs a display or touches pyplot's global state.
+"""
+
+from __future__ import annotations
+
+import csv
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from numpy.typing import NDArray
+
+from align_ctrl.model import ValveContact, theta_star_printed
+
+__all__ = [
+    "FIG3_N1",
+    "FIG3_N2_VALUES",
+    "FULL_TURN_N",
+    "TorqueLoop",
+    "draw_theta_star",
+    "draw_torque_ellipses",
+    "torque_loops",
+    "write_loops_csv",
+]
+
+# The paper varies n2 with n1 = 0 (Fig. 3) but does not print the values; these span the
+# small-misalignment range it discusses (±1.1° to ±3.4° of tilt).
+FIG3_N1 = 0.0
+FIG3_N2_VALUES = (-0.06, -0.04, -0.02, 0.02, 0.04, 0.06)
+# An oblique misalignment for the full-turn panel, so the double loop is not axis-aligned.
+FULL_TURN_N = (0.03, -0.04)
+
+
+CSV_COLUMNS = ("curve", "n1", "n2", "alpha", "theta_star", "tau_x", "tau_y", "tau_z")
+CSV_COLUMNS += ("f_x", "f_y", "f_z")
+
+
+@dataclass(frozen=True)
+class TorqueLoop:
+    """One curve τ_V(α) at the equilibrium θ*(α); arrays in {V}, rad, N·m, N."""
+
+    label: str
+    n1: float
+    n2: float
+    alpha: NDArray[np.float64]
+    theta_star: NDArray[np.float64]
+    tau_valve: NDArray[np.float64]
+    force_valve: NDArray[np.float64]
+
+
+def torque_loops(
+    model: ValveContact,
+    n_values: Sequence[tuple[float, float]],
+    alpha_range: tuple[float, float],
+    samples: int,
+    label_prefix: str = "e",
+) -> list[TorqueLoop]:
+    """Evaluate the model along ``alpha_range`` (rad) for each ``(n1, n2)``."""
+    if samples < 3:
+        raise ValueError(f"samples must be >= 3; got {samples}")
+    alpha = np.linspace(alpha_range[0], alpha_range[1], samples)
+    loops = []
+    for i, (n1, n2) in enumerate(n_values, start=1):
+        force, tau = model.wrench(alpha, n1, n2)
+        loops.append(
+            TorqueLoop(
+                label=f"{label_prefix}{i}",
+                n1=float(n1),
+                n2=float(n2),
+                alpha=alpha,
+                theta_star=model.theta_star(alpha, n1, n2),
+                tau_valve=tau,
+                force_valve=force,
+            )
+        )
+    return loops
+
+
+def write_loops_csv(loops: Sequence[TorqueLoop], path: str | Path) -> None:
+    """One row per sample: curve label, n, α, θ*, τ_V and f_V in {V} (rad, N·m, N)."""
+    with open(path, "w", newline="", encoding="utf-8") as handle:
+        writer = csv.writer(handle)
+        writer.writerow(CSV_COLUMNS)
+        for loop in loops:
+            for j in range(loop.alpha.size):
+                writer.writerow(
+                    [loop.label, repr(loop.n1), repr(loop.n2)]
+                    + [f"{loop.alpha[j]:.12g}", f"{loop.theta_star[j]:.12g}"]
+                    + [f"{x:.12g}" for x in loop.tau_valve[j]]
+                    + [f"{x:.12g}" for x in loop.force_valve[j]]
+                )
+
+
+def _new_figure(width_in: float, height_in: float):
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(width_in, height_in), layout="constrained")
+    FigureCanvasAgg(fig)
+    return fig
+
+
+def _draw_n_arrow(ax, n1: float, n2: float, scale: float, color, lw: float = 1.6) -> None:
+    tip = (scale * n1, scale * n2)
+    ax.annotate(
+        "", xy=tip, xytext=(0.0, 0.0), arrowprops={"arrowstyle": "-|>", "color": color, "lw": lw}
+    )
+    ax.plot([0.0, tip[0]], [0.0, tip[1]], alpha=0.0)  # annotations do not extend the limits
+
+
+def draw_torque_ellipses(
+    model: ValveContact,
+    half_turn: Sequence[TorqueLoop],
+    full_turn: TorqueLoop,
+    path: str | Path,
+) -> None:
+    """Draw Fig. 3 (half-turn loops e_i with their n vectors) and the full-turn double loop.
+
+    The n arrows are drawn at the origin, scaled by 2 k r_G r_V (N·m per unit of n): at that
+    scale an arrow is as long as its loop's first-order diameter.
+    """
+    scale = 2.0 * model.k * model.r_gripper * model.r_valve
+    fig = _new_figure(15.0, 4.8)
+    ax_fig3, ax_full, ax_time = fig.subplots(1, 3)
+
+    colors = [f"C{i % 10}" for i in range(len(half_turn))]
+    for loop, color in zip(half_turn, colors, strict=True):
+        tau = loop.tau_valve
+        ax_fig3.plot(tau[:, 0], tau[:, 1], color=color, lw=1.8)
+        far = int(np.argmax(np.hypot(tau[:, 0], tau[:, 1])))
+        outward = tau[far, :2] / np.hypot(tau[far, 0], tau[far, 1])
+        ax_fig3.annotate(
+            f"${loop.label[0]}_{{{loop.label[1:]}}}$",
+            xy=(tau[far, 0], tau[far, 1]),
+            xytext=(12 * outward[0] - 5, 12 * outward[1] + 3),
+            textcoords="offset points",
+            color=color,
+        )
+    # Longest arrows first so the shorter ones stay visible on top of them.
+    by_length = sorted(
+        zip(half_turn, colors, strict=True), key=lambda lc: -np.hypot(lc[0].n1, lc[0].n2)
+    )
+    for rank, (loop, color) in enumerate(by_length):
+        _draw_n_arrow(ax_fig3, loop.n1, loop.n2, scale, color, lw=1.2 + 0.4 * rank)
+    ax_fig3.set_title(
+        "Fig. 3: half turn α ∈ [−π/2, π/2], n1 = 0, n2 varied\narrows: (n1, n2) × 2k r_G r_V"
+    )
+    ax_fig3.set_xlabel("τ_x (N·m)")
+    ax_fig3.set_ylabel("τ_y (N·m)")
+    ax_fig3.axhline(0.0, color="0.8", lw=0.6, zorder=0)
+    ax_fig3.axvline(0.0, color="0.8", lw=0.6, zorder=0)
+    ax_fig3.set_aspect("equal", adjustable="datalim")
+    ax_fig3.legend(
+        [f"${lp.label[0]}_{{{lp.label[1:]}}}$: n2 = {lp.n2:+.3f}" for lp in half_turn],
+        fontsize=8,
+        loc="upper left",
+    )
+
+    # Full turn: the two half turns are drawn in different styles on top of each other.
+    alpha, tau = full_turn.alpha, full_turn.tau_valve
+    first = alpha < alpha[0] + np.pi
+    ax_full.plot(tau[first, 0], tau[first, 1], color="C0", lw=5, alpha=0.35, label="1st half turn")
+    ax_full.plot(tau[~first, 0], tau[~first, 1], "--", color="C3", lw=1.5, label="2nd half turn")
+    # Checkpoints a quarter of a half turn apart; α₀ and α₀ + π land on the same point.
+    marks = alpha[0] + np.array([0.0, 0.25, 0.5, 0.75]) * np.pi
+    _, tau_marks = model.wrench(marks, full_turn.n1, full_turn.n2)
+    for frac, point in zip(("(0, π)", "π/4", "π/2", "3π/4"), tau_marks, strict=True):
+        ax_full.plot(point[0], point[1], "ko", ms=4)
+        ax_full.annotate(f"α₀ + {frac}", xy=point[:2], xytext=(4, 4), textcoords="offset points")
+    _draw_n_arrow(ax_full, full_turn.n1, full_turn.n2, scale, "k")
+    ax_full.set_title(
+        f"full turn from α₀ = −π, n = ({full_turn.n1:+.3f}, {full_turn.n2:+.3f}): one loop per"
+        "\nhalf turn, the second retraces the first exactly (τ(α+π) = τ(α))"
+    )
+    ax_full.set_xlabel("τ_x (N·m)")
+    ax_full.set_ylabel("τ_y (N·m)")
+    ax_full.set_aspect("equal", adjustable="datalim")
+    ax_full.legend(fontsize=8, loc="best")
+
+    turns = (alpha - alpha[0]) / (2.0 * np.pi)
+    for i, name in enumerate(("τ_x", "τ_y", "τ_z")):
+        ax_time.plot(turns, tau[:, i], label=name)
+    ax_time.set_xlabel("valve rotation (turns)")
+    ax_time.set_ylabel("torque (N·m)")
+    ax_time.set_title("two torque periods per turn (frequency ratio 2);\nτ_z = −n·τ_xy is O(|n|²)")
+    ax_time.legend(fontsize=8)
+    ax_time.grid(alpha=0.3)
+    fig.savefig(path, dpi=110)
+
+
+def draw_theta_star(
+    model: ValveContact, n_values: Sequence[tuple[float, float]], samples: int, path: str | Path
+) -> None:
+    """θ*(α) − α over a full turn: this module's equilibrium versus the paper's printed form."""
+    alpha = np.linspace(-np.pi, np.pi, samples, endpoint=False)
+    fig = _new_figure(11.0, 4.2)
+    ax_ok, ax_err = fig.subplots(1, 2)
+    for i, (n1, n2) in enumerate(n_values):
+        th = model.theta_star(alpha, n1, n2)
+        printed = theta_star_printed(alpha, n1, n2)
+        err = np.arctan2(np.sin(printed - th), np.cos(printed - th))
+        label = f"n = ({n1:+.2f}, {n2:+.2f})"
+        ax_ok.plot(alpha, th - alpha, color=f"C{i}", label=label)
+        ax_err.plot(alpha, np.maximum(np.abs(err), 1e-17), color=f"C{i}", label=label)
+    ax_ok.set_title("equilibrium θ*(α) − α (minimiser of E)")
+    ax_ok.set_xlabel("α (rad)")
+    ax_ok.set_ylabel("rad")
+    ax_ok.legend(fontsize=8)
+    ax_err.set_yscale("log")
+    ax_err.set_ylim(1e-17, 10)
+    ax_err.set_title("|printed eq. − θ*|: wrong branch for |α| > π/2,\noff by O(n1 n2) inside")
+    ax_err.set_xlabel("α (rad)")
+    ax_err.set_ylabel("rad")
+    ax_err.legend(fontsize=8)
+    fig.savefig(path, dpi=110)

@@ -11,7 +11,7 @@ import tomllib
 from pathlib import Path
 from typing import Any
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
 from align_ctrl.model import ValveContact
 
@@ -35,6 +35,13 @@ class ContactConfig(_Strict):
     offset: tuple[float, float, float] = Field(
         (0.005, 0.005, 0.005), description="gripper centre p_G in the valve frame, m"
     )
+
+    @field_validator("offset", mode="before")
+    @classmethod
+    def _three_components(cls, value: Any) -> Any:
+        if isinstance(value, list | tuple) and len(value) != 3:
+            raise ValueError(f"needs exactly 3 values [d1, d2, d3] in m, not {len(value)}")
+        return value
 
     def to_model(self) -> ValveContact:
         """The :class:`ValveContact` these values describe."""

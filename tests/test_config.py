@@ -1,0 +1,74 @@
+"""Configuration files: the shipped defaults are the paper's, and bad files say what to fix."""
+
+import tomllib
+from pathlib import Path
+
+import pytest
+
+from align_ctrl.config import AlignConfig, ConfigError, load_config
+from align_ctrl.model import ValveContact
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def test_shipped_default_file_equals_the_embedded_defaults():
+    assert load_config(REPO / "config" / "default.toml") == AlignConfig()
+    assert load_config(None).contact.to_model() == ValveContact()
+
+
+def test_paper_values_are_the_defaults():
+    model = AlignConfig().contact.to_model()
+    assert (model.k, model.r_gripper, model.r_valve) == (1e4, 0.045, 0.043)
+    assert model.offset == (0.005, 0.005, 0.005)
+
+
+def _write(tmp_path, text):
+    path = tmp_path / "c.toml"
+    path.write_text(text, encoding="utf-8")
+    return path
+
+
+@pytest.mark.parametrize(
+    ("text", "field"),
+    [
+        ("[contact]\nk = -5.0\n", "contact.k"),
+        ("[contact]\nr_valve = 0\n", "contact.r_valve"),
+        ("[contact]\nk = nan\n", "contact.k"),
+        ("[contact]\nstiffness = 5.0\n", "contact.stiffness"),
+        ("[contact]\noffset = [0.0, 0.0]\n", "contact.offset"),
+        ("[contcat]\nk = 1.0\n", "contcat"),
+    ],
+)
+def test_bad_values_name_the_field_and_the_fix(tmp_path, text, field):
+    path = _write(tmp_path, text)
+    with pytest.raises(ConfigError) as info:
+        load_config(path)
+    message = str(info.value)
+    assert str(path) in message
+    assert f"  {field}:" in message
+    assert "Fix:" in message
+
+
+def test_syntax_error_names_the_file_and_line(tmp_path):
+    path = _write(tmp_path, "[contact]\nk = = 3\n")
+    with pytest.raises(ConfigError, match=r"c\.toml is not valid TOML.*line 2"):
+        load_config(path)
+
+
+def test_missing_file_says_so(tmp_path):
+    with pytest.raises(ConfigError, match="does not exist"):
+        load_config(tmp_path / "nope.toml")
+
+
+def test_partial_file_keeps_the_other_defaults(tmp_path):
+    config = load_config(_write(tmp_path, "[contact]\nk = 2.0e4\n"))
+    assert config.contact.k == 2e4
+    assert config.contact.r_valve == 0.043
+
+
+def test_default_file_is_plain_toml_with_units_in_comments():
+    text = (REPO / "config" / "default.toml").read_text(encoding="utf-8")
+    assert set(tomllib.loads(text)) == {"contact"}
+    for line in text.splitlines():
+        if "=" in line and not line.lstrip().startswith("#"):
+            assert "#" in line, f"value without a unit comment: {line!r}"

@@ -1,4 +1,8 @@
-"""Dependencies flow one way: align_ctrl never imports hw or sim; hw never imports sim."""
+"""Dependencies flow one way: align_ctrl never imports hw or sim; hw never imports sim.
+
+The one exception is ``align_ctrl/cli/``, the wiring layer that puts drivers, plant and
+controller together for the command line.
+"""
 
 import ast
 from pathlib import Path
@@ -21,7 +25,8 @@ def _imported_roots(path: Path) -> set[str]:
 
 @pytest.mark.parametrize("package", sorted(FORBIDDEN))
 def test_package_does_not_import_downstream_layers(package):
-    files = sorted((REPO / package).rglob("*.py"))
+    wiring = REPO / "align_ctrl" / "cli"
+    files = [p for p in sorted((REPO / package).rglob("*.py")) if wiring not in p.parents]
     assert files, f"{package}/ has no Python files"
     for path in files:
         bad = _imported_roots(path) & FORBIDDEN[package]

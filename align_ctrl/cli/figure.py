@@ -1,0 +1,85 @@
+"""``align-ctrl figure …``: figures of the contact model (paper Fig. 3, θ*(α))."""
+
+from __future__ import annotations
+
+import argparse
+
+from align_ctrl.cli.common import UsageError, output_path
+
+FIGURE_SUFFIXES = {".png", ".pdf", ".svg"}
+
+
+def add_parser(sub) -> None:
+    fig = sub.add_parser(
+        "figure",
+        help="draw a figure of the contact model",
+        description=(
+            "torque-ellipses: the paper's Fig. 3 (n1 = 0, n2 varied, half turn) plus a full "
+            "turn showing the double loop. theta-star: the equilibrium θ*(α) over a full turn "
+            "against the paper's printed equation."
+        ),
+    )
+    fig.add_argument("name", choices=["torque-ellipses", "theta-star"])
+    fig.add_argument("--out", required=True, help="image file (.png, .pdf or .svg)")
+    fig.add_argument("--csv", help="also write the curves as CSV (torque-ellipses only)")
+    fig.add_argument("--config", help="TOML configuration (default: embedded paper values)")
+    fig.add_argument("--n1", type=float, default=0.0, help="n1 for the Fig. 3 loops (default 0)")
+    fig.add_argument(
+        "--n2", type=float, nargs="+", help="n2 values for the Fig. 3 loops (default ±0.02..0.06)"
+    )
+    fig.add_argument(
+        "--full-turn-n",
+        type=float,
+        nargs=2,
+        metavar=("N1", "N2"),
+        default=None,
+        help="misalignment of the full-turn panel (default 0.03 -0.04)",
+    )
+    fig.add_argument("--samples", type=int, default=721, help="samples per half turn")
+    fig.set_defaults(handler=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from align_ctrl import figures
+    from align_ctrl.config import load_config
+
+    model = load_config(args.config).contact.to_model()
+    out = output_path(args.out, "--out", FIGURE_SUFFIXES)
+    csv_path = output_path(args.csv, "--csv", {".csv"}) if args.csv else None
+    if args.samples < 16:
+        raise UsageError(f"--samples {args.samples}: use at least 16 samples per curve")
+    if args.full_turn_n is None:
+        args.full_turn_n = list(figures.FULL_TURN_N)
+
+    if args.name == "torque-ellipses":
+        import numpy as np
+
+        n2_values = args.n2 if args.n2 else figures.FIG3_N2_VALUES
+        half = figures.torque_loops(
+            model, [(args.n1, n2) for n2 in n2_values], (-np.pi / 2, np.pi / 2), args.samples
+        )
+        full = figures.torque_loops(
+            model, [tuple(args.full_turn_n)], (-np.pi, np.pi), 2 * args.samples, "full"
+        )[0]
+        figures.draw_torque_ellipses(model, half, full, out)
+        if csv_path is not None:
+            figures.write_loops_csv([*half, full], csv_path)
+        print(f"wrote {out}" + (f" and {csv_path}" if csv_path else ""))
+        scale = 2.0 * model.k * model.r_gripper * model.r_valve
+        for loop in half:
+            diameter = float(np.max(np.hypot(loop.tau_valve[:, 0], loop.tau_valve[:, 1])))
+            print(
+                f"  {loop.label}: n = ({loop.n1:+.3f}, {loop.n2:+.3f})  loop diameter"
+                f" {diameter:.4f} N·m  = {diameter / (scale * np.hypot(loop.n1, loop.n2)):.5f}"
+                " × 2k r_G r_V |n|"
+            )
+        return 0
+
+    if args.name == "theta-star":
+        n_values = [(0.0, 0.2), (0.1, 0.2), (0.3, -0.3)]
+        figures.draw_theta_star(model, n_values, args.samples, out)
+        if csv_path is not None:
+            raise UsageError("--csv is only available for torque-ellipses")
+        print(f"wrote {out}")
+        return 0
+    raise UsageError(f"unknown figure {args.name!r}")  # argparse's choices prevent this

@@ -11,11 +11,22 @@ import tomllib
 from pathlib import Path
 from typing import Any
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
+from align_ctrl.gen3 import TOOL_OFFSET_2F85
+from align_ctrl.kinematics import N_JOINTS, N_ORIGINS, Gen3Kinematics, KinematicCalibration
 from align_ctrl.model import ValveContact
 
-__all__ = ["AlignConfig", "ConfigError", "ContactConfig", "load_config", "parse_config"]
+__all__ = [
+    "AlignConfig",
+    "ConfigError",
+    "ContactConfig",
+    "KinematicCalibrationConfig",
+    "RobotConfig",
+    "load_config",
+    "load_kinematic_calibration",
+    "parse_config",
+]
 
 
 class ConfigError(ValueError):
@@ -50,10 +61,71 @@ class ContactConfig(_Strict):
         )
 
 
+class KinematicCalibrationConfig(_Strict):
+    """δq and δl of paper eq. (17) / Table II (conventions in :mod:`align_ctrl.kinematics`)."""
+
+    dq: list[float] = Field(
+        default_factory=lambda: [0.0] * N_JOINTS,
+        description="rad, added to the readings of joints 1..7",
+    )
+    dl: list[list[float]] = Field(
+        default_factory=lambda: [[0.0, 0.0, 0.0] for _ in range(N_ORIGINS)],
+        description="m, added to the origins of joints 1..7 and the end effector, parent frame",
+    )
+
+    @field_validator("dq")
+    @classmethod
+    def _seven(cls, value: list[float]) -> list[float]:
+        if len(value) != N_JOINTS:
+            raise ValueError(f"needs {N_JOINTS} values (joints 1..7), not {len(value)}")
+        return value
+
+    @field_validator("dl")
+    @classmethod
+    def _eight_by_three(cls, value: list[list[float]]) -> list[list[float]]:
+        if len(value) != N_ORIGINS or any(len(row) != 3 for row in value):
+            shape = [len(row) for row in value]
+            raise ValueError(
+                f"needs {N_ORIGINS} rows [x, y, z] (joints 1..7, end effector); got rows of"
+                f" lengths {shape}"
+            )
+        return value
+
+    def to_calibration(self) -> KinematicCalibration:
+        return KinematicCalibration(dq=self.dq, dl=self.dl)
+
+
+class RobotConfig(_Strict):
+    """The arm: tool frame and kinematic calibration."""
+
+    tool_offset: tuple[float, float, float] = Field(
+        TOOL_OFFSET_2F85,
+        description="m, tool frame (centre between the fingers) in end_effector_link",
+    )
+    calibration: KinematicCalibrationConfig | None = Field(
+        None, description="inline δq/δl; leave out for the nominal model"
+    )
+    calibration_file: str | None = Field(
+        None, description="TOML file with a [robot.calibration] table, relative to this file"
+    )
+
+    @model_validator(mode="after")
+    def _one_source(self) -> RobotConfig:
+        if self.calibration is not None and self.calibration_file is not None:
+            raise ValueError("give either calibration or calibration_file, not both")
+        return self
+
+    def kinematics(self, calibrated: bool = True) -> Gen3Kinematics:
+        """The arm model: calibrated when a calibration is configured (and asked for)."""
+        use = self.calibration.to_calibration() if calibrated and self.calibration else None
+        return Gen3Kinematics(use, tool_offset=self.tool_offset)
+
+
 class AlignConfig(_Strict):
     """Top-level configuration. Sections are added as capabilities land."""
 
     contact: ContactConfig = ContactConfig()
+    robot: RobotConfig = RobotConfig()
 
 
 def _describe(error: ValidationError, source: str) -> str:
@@ -78,11 +150,7 @@ def parse_config(data: dict[str, Any], source: str = "<dict>") -> AlignConfig:
         raise ConfigError(_describe(error, source)) from None
 
 
-def load_config(path: str | Path | None = None) -> AlignConfig:
-    """Load and validate a TOML configuration file; ``None`` gives the embedded defaults."""
-    if path is None:
-        return AlignConfig()
-    path = Path(path)
+def _read_toml(path: Path) -> dict[str, Any]:
     try:
         text = path.read_text(encoding="utf-8")
     except FileNotFoundError:
@@ -96,4 +164,50 @@ def load_config(path: str | Path | None = None) -> AlignConfig:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as error:
         raise ConfigError(f"{path} is not valid TOML: {error}") from None
-    return parse_config(data, source=str(path))
+    return data
+
+
+def load_kinematic_calibration(path: str | Path) -> KinematicCalibration:
+    """Read the ``[robot.calibration]`` table of a TOML file (as ``calibrate`` writes it)."""
+    path = Path(path)
+    data = _read_toml(path)
+    table = data.get("robot", {}).get("calibration")
+    if table is None:
+        raise ConfigError(
+            f"{path} has no [robot.calibration] table. Fix: write it with"
+            " `align-ctrl calibrate kinematics` or copy config/calibration_table2.toml."
+        )
+    known = set(KinematicCalibrationConfig.model_fields)
+    core = {key: value for key, value in table.items() if key in known}
+    try:
+        return KinematicCalibrationConfig.model_validate(core).to_calibration()
+    except ValidationError as error:
+        raise ConfigError(_describe(error, f"{path} [robot.calibration]")) from None
+
+
+def load_config(path: str | Path | None = None) -> AlignConfig:
+    """Load and validate a TOML configuration file; ``None`` gives the embedded defaults.
+
+    A ``robot.calibration_file`` is resolved relative to the configuration file, read and
+    validated here, so a loaded configuration always carries its calibration inline.
+    """
+    if path is None:
+        return AlignConfig()
+    path = Path(path)
+    config = parse_config(_read_toml(path), source=str(path))
+    calib_file = config.robot.calibration_file
+    if calib_file is None:
+        return config
+    calib_path = Path(calib_file)
+    if not calib_path.is_absolute():
+        calib_path = path.parent / calib_path
+    calibration = load_kinematic_calibration(calib_path)
+    robot = config.robot.model_copy(
+        update={
+            "calibration_file": None,
+            "calibration": KinematicCalibrationConfig(
+                dq=calibration.dq.tolist(), dl=calibration.dl.tolist()
+            ),
+        }
+    )
+    return config.model_copy(update={"robot": robot})

@@ -6,6 +6,7 @@ from pathlib import Path
 import pytest
 
 from align_ctrl.config import AlignConfig, ConfigError, load_config
+from align_ctrl.kinematics import KinematicCalibration
 from align_ctrl.model import ValveContact
 
 REPO = Path(__file__).resolve().parents[1]
@@ -68,7 +69,49 @@ def test_partial_file_keeps_the_other_defaults(tmp_path):
 
 def test_default_file_is_plain_toml_with_units_in_comments():
     text = (REPO / "config" / "default.toml").read_text(encoding="utf-8")
-    assert set(tomllib.loads(text)) == {"contact"}
+    assert set(tomllib.loads(text)) == {"contact", "robot"}
     for line in text.splitlines():
         if "=" in line and not line.lstrip().startswith("#"):
             assert "#" in line, f"value without a unit comment: {line!r}"
+
+
+def test_table2_file_equals_the_embedded_paper_calibration():
+    from align_ctrl.config import load_kinematic_calibration
+    from align_ctrl.kinematics import PAPER_TABLE2
+
+    assert load_kinematic_calibration(REPO / "config" / "calibration_table2.toml") == PAPER_TABLE2
+
+
+def test_calibration_file_is_resolved_next_to_the_config(tmp_path):
+    import shutil
+
+    from align_ctrl.kinematics import PAPER_TABLE2
+
+    shutil.copy(REPO / "config" / "calibration_table2.toml", tmp_path / "cal.toml")
+    config = load_config(_write(tmp_path, '[robot]\ncalibration_file = "cal.toml"\n'))
+    assert config.robot.calibration is not None
+    assert config.robot.calibration.to_calibration() == PAPER_TABLE2
+    assert config.robot.kinematics().calibration == PAPER_TABLE2
+    assert config.robot.kinematics(calibrated=False).calibration == KinematicCalibration()
+
+
+@pytest.mark.parametrize(
+    ("text", "field"),
+    [
+        ("[robot.calibration]\ndq = [0.0, 0.0]\n", "robot.calibration.dq"),
+        ("[robot.calibration]\ndl = [[0.0, 0.0, 0.0]]\n", "robot.calibration.dl"),
+        ("[robot]\ntool_offset = [0.0, 0.12]\n", "robot.tool_offset"),
+        ('[robot]\ncalibration_file = "x.toml"\n[robot.calibration]\n', "robot"),
+    ],
+)
+def test_bad_robot_section_names_the_field(tmp_path, text, field):
+    with pytest.raises(ConfigError) as info:
+        load_config(_write(tmp_path, text))
+    assert f"  {field}" in str(info.value)
+
+
+def test_missing_calibration_table_says_how_to_make_one(tmp_path):
+    from align_ctrl.config import load_kinematic_calibration
+
+    with pytest.raises(ConfigError, match=r"no \[robot.calibration\] table"):
+        load_kinematic_calibration(_write(tmp_path, "[contact]\n"))

@@ -1,0 +1,243 @@
+"""Nominal and calibrated Gen3 kinematics in Pinocchio: tool pose, Jacobian, gripper axis.
+
+Calibration model (paper eq. 17, ``FK_{l+δl}(q + δq)``)
+------------------------------------------------------
+* ``δq`` (7 values, rad) is added to the joint readings: the model is evaluated at ``q + δq``.
+* ``δl`` (8 × 3 values, m) is added to the translation of the fixed origins of joints 1-7 and
+  of ``end_effector_link``. Each ``δl_i`` is expressed in the frame in which that origin's
+  ``xyz`` is written, i.e. the **parent link frame** of joint ``i`` (the base for joint 1,
+  ``bracelet_link`` = link 7 for the end effector), before the joint rotation. Orientations
+  of the origins are not changed.
+
+With this convention the component of ``δl_{i+1}`` along joint ``i``'s axis (z of link ``i``)
+does exactly what the component of ``δl_i`` along the same axis does (a translation along a
+rotation axis commutes with the rotation), so seven combinations are redundant;
+:mod:`align_ctrl.kinematic_calibration` finds and reports them from the data.
+
+Frames: ``base`` (``base_link``) is the world of the Pinocchio model; vectors returned here are
+in the base frame unless a name says otherwise.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import pinocchio as pin
+from numpy.typing import ArrayLike, NDArray
+
+from align_ctrl.gen3 import END_EFFECTOR, JOINTS, TOOL_OFFSET_2F85
+
+__all__ = [
+    "N_JOINTS",
+    "PAPER_TABLE2",
+    "PARAMETER_NAMES",
+    "Gen3Kinematics",
+    "KinematicCalibration",
+]
+
+N_JOINTS = len(JOINTS)
+N_ORIGINS = N_JOINTS + 1  # joints 1-7 and the end effector
+_ORIGIN_LABELS = [str(i) for i in range(1, N_JOINTS + 1)] + ["ee"]
+PARAMETER_NAMES: tuple[str, ...] = tuple(
+    [f"dq[{i}]" for i in range(1, N_JOINTS + 1)]
+    + [f"dl[{label}].{axis}" for label in _ORIGIN_LABELS for axis in "xyz"]
+)
+
+
+def _as_array(name: str, value: ArrayLike, shape: tuple[int, ...]) -> NDArray[np.float64]:
+    try:
+        arr = np.asarray(value, dtype=float)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be numbers with shape {shape}; got {value!r}") from None
+    if arr.shape != shape:
+        raise ValueError(f"{name} must have shape {shape}; got shape {arr.shape}")
+    if not np.all(np.isfinite(arr)):
+        raise ValueError(f"{name} must be finite; got {arr.tolist()}")
+    return arr
+
+
+@dataclass(frozen=True)
+class KinematicCalibration:
+    """Joint offsets δq (rad) and origin offsets δl (m) of paper Table II / eq. (17).
+
+    ``dq[i]`` belongs to joint ``i+1``; ``dl[i]`` to the origin of joint ``i+1`` for
+    ``i < 7`` and to the end effector for ``i = 7``, each in its parent link frame.
+    """
+
+    dq: NDArray[np.float64] = field(default_factory=lambda: np.zeros(N_JOINTS))
+    dl: NDArray[np.float64] = field(default_factory=lambda: np.zeros((N_ORIGINS, 3)))
+
+    def __post_init__(self) -> None:
+        dq = _as_array("KinematicCalibration.dq", self.dq, (N_JOINTS,))
+        dl = _as_array("KinematicCalibration.dl", self.dl, (N_ORIGINS, 3))
+        dq.setflags(write=False)
+        dl.setflags(write=False)
+        object.__setattr__(self, "dq", dq)
+        object.__setattr__(self, "dl", dl)
+
+    def __eq__(self, other: object) -> bool:
+        if not isinstance(other, KinematicCalibration):
+            return NotImplemented
+        return bool(np.array_equal(self.dq, other.dq) and np.array_equal(self.dl, other.dl))
+
+    __hash__ = None  # type: ignore[assignment]  # arrays inside: equal by value, not hashable
+
+    def to_vector(self) -> NDArray[np.float64]:
+        """Parameters in :data:`PARAMETER_NAMES` order: δq (7) then δl row by row (24)."""
+        return np.concatenate([self.dq, self.dl.ravel()])
+
+    @classmethod
+    def from_vector(cls, vector: ArrayLike) -> KinematicCalibration:
+        v = _as_array("calibration vector", vector, (len(PARAMETER_NAMES),))
+        return cls(dq=v[:N_JOINTS], dl=v[N_JOINTS:].reshape(N_ORIGINS, 3))
+
+
+# The paper's Table II, read in this module's convention (config/calibration_table2.toml holds
+# the same numbers as a file; a test keeps them equal). The "true" robot of the simulations.
+PAPER_TABLE2 = KinematicCalibration(
+    dq=[0.0081, 0.0006, -0.0013, 0.0060, -0.0058, -0.0008, 0.0123],
+    dl=[
+        [0.0009, 0.0015, 0.0008],
+        [-0.0007, -0.0029, 0.0],
+        [0.0013, 0.0, 0.0],
+        [0.0011, -0.0000, -0.0016],
+        [-0.0001, 0.0001, 0.0],
+        [-0.0005, -0.0037, 0.0],
+        [-0.0004, 0.0003, 0.0],
+        [0.0023, 0.0005, 0.0],
+    ],
+)
+
+
+def build_model(dl: ArrayLike, tool_offset: ArrayLike = TOOL_OFFSET_2F85) -> pin.Model:
+    """Pinocchio model of the arm with origin offsets ``dl`` (8 × 3, m) applied.
+
+    Frames: ``joint_1`` … ``joint_7``, ``end_effector_link`` and ``tool_frame`` (the point
+    between the fingers, ``tool_offset`` from ``end_effector_link`` along its axes, m).
+    Continuous joints get infinite position limits.
+    """
+    dl = _as_array("dl", dl, (N_ORIGINS, 3))
+    tool = _as_array("tool_offset", tool_offset, (3,))
+    model = pin.Model()
+    model.name = "kinova_gen3_7dof"
+    parent = 0
+    for spec, offset in zip(JOINTS, dl[:N_JOINTS], strict=True):
+        placement = pin.SE3(pin.rpy.rpyToMatrix(*spec.rpy), np.add(spec.xyz, offset))
+        parent = model.addJoint(
+            parent,
+            pin.JointModelRZ(),
+            placement,
+            spec.name,
+            np.array([spec.effort]),
+            np.array([spec.velocity]),
+            np.array([spec.lower]),
+            np.array([spec.upper]),
+        )
+        model.appendBodyToJoint(parent, pin.Inertia.Zero(), pin.SE3.Identity())
+        last_frame = model.addJointFrame(parent, -1)
+    ee_placement = pin.SE3(
+        pin.rpy.rpyToMatrix(*END_EFFECTOR.rpy), np.add(END_EFFECTOR.xyz, dl[N_JOINTS])
+    )
+    ee = model.addFrame(
+        pin.Frame(END_EFFECTOR.name, parent, last_frame, ee_placement, pin.FrameType.OP_FRAME)
+    )
+    tool_placement = ee_placement * pin.SE3(np.eye(3), tool)
+    model.addFrame(pin.Frame("tool_frame", parent, ee, tool_placement, pin.FrameType.OP_FRAME))
+    return model
+
+
+class Gen3Kinematics:
+    """Forward kinematics of the Gen3 tool frame, nominal or calibrated.
+
+    ``Gen3Kinematics()`` is the nominal model; ``Gen3Kinematics(calibration)`` is
+    ``FK_{l+δl}(q + δq)``. Joint positions ``q`` are the robot's readings in rad (7,).
+    Holds a Pinocchio ``Data`` workspace, so one instance must not be shared between threads.
+    """
+
+    def __init__(
+        self,
+        calibration: KinematicCalibration | None = None,
+        tool_offset: ArrayLike = TOOL_OFFSET_2F85,
+    ) -> None:
+        self.calibration = calibration if calibration is not None else KinematicCalibration()
+        self.tool_offset = _as_array("tool_offset", tool_offset, (3,))
+        self.model = build_model(self.calibration.dl, self.tool_offset)
+        self.data = self.model.createData()
+        self.tool_frame_id = self.model.getFrameId("tool_frame")
+        self.end_effector_frame_id = self.model.getFrameId(END_EFFECTOR.name)
+        self._dq = np.array(self.calibration.dq)
+
+    # -- limits ----------------------------------------------------------------------------
+
+    @property
+    def lower_limits(self) -> NDArray[np.float64]:
+        """Joint position lower limits, rad (−inf for continuous joints)."""
+        return np.array(self.model.lowerPositionLimit)
+
+    @property
+    def upper_limits(self) -> NDArray[np.float64]:
+        """Joint position upper limits, rad (+inf for continuous joints)."""
+        return np.array(self.model.upperPositionLimit)
+
+    @property
+    def velocity_limits(self) -> NDArray[np.float64]:
+        """Joint velocity limits, rad/s."""
+        return np.array(self.model.velocityLimit)
+
+    @property
+    def continuous(self) -> NDArray[np.bool_]:
+        """True for the joints without position limits (1, 3, 5, 7)."""
+        return np.array([spec.continuous for spec in JOINTS])
+
+    # -- kinematics ------------------------------------------------------------------------
+
+    def _q_model(self, q: ArrayLike) -> NDArray[np.float64]:
+        return _as_array("q", q, (N_JOINTS,)) + self._dq
+
+    def frame_pose(self, q: ArrayLike, frame: str = "tool_frame") -> pin.SE3:
+        """Pose ``T_base_frame`` of a named frame at joint readings ``q`` (rad)."""
+        fid = self.model.getFrameId(frame)
+        if fid >= self.model.nframes:
+            names = ", ".join(f.name for f in self.model.frames)
+            raise ValueError(f"unknown frame {frame!r}; frames are: {names}")
+        pin.framesForwardKinematics(self.model, self.data, self._q_model(q))
+        return pin.SE3(self.data.oMf[fid])
+
+    def tool_pose(self, q: ArrayLike) -> pin.SE3:
+        """Pose ``T_base_tool`` of the tool frame (between the fingers)."""
+        pin.forwardKinematics(self.model, self.data, self._q_model(q))
+        return pin.SE3(pin.updateFramePlacement(self.model, self.data, self.tool_frame_id))
+
+    def tool_jacobian(self, q: ArrayLike) -> NDArray[np.float64]:
+        """Jacobian (6, 7) of the tool frame: rows ``[v; ω]`` of the tool origin, base axes.
+
+        Pinocchio's LOCAL_WORLD_ALIGNED convention: linear velocity of the tool-frame origin
+        (m/s per rad/s) and angular velocity (rad/s per rad/s), both in base-frame axes.
+        """
+        return pin.computeFrameJacobian(
+            self.model,
+            self.data,
+            self._q_model(q),
+            self.tool_frame_id,
+            pin.ReferenceFrame.LOCAL_WORLD_ALIGNED,
+        )
+
+    def gripper_axis(self, q: ArrayLike) -> NDArray[np.float64]:
+        """``z_G`` in the base frame: the tool frame's z axis (unit vector)."""
+        return np.array(self.tool_pose(q).rotation[:, 2])
+
+    def joint_frames(self, q: ArrayLike) -> list[pin.SE3]:
+        """Poses ``T_base_joint_i`` of the joint frames after rotation (i = 1..7)."""
+        pin.forwardKinematics(self.model, self.data, self._q_model(q))
+        return [pin.SE3(self.data.oMi[j]) for j in range(1, N_JOINTS + 1)]
+
+
+def rotation_error(R_measured: NDArray, R_model: NDArray) -> NDArray[np.float64]:
+    """Rotation vector (rad, base frame) that takes ``R_model`` to ``R_measured``."""
+    return np.array(pin.log3(R_measured @ R_model.T))
+
+
+def fixed_axis_xyz_euler(R: NDArray) -> NDArray[np.float64]:
+    """Fixed-axis X-Y-Z Euler angles (rad) with ``R = Rz(c) · Ry(b) · Rx(a)``."""
+    return np.array(pin.rpy.matrixToRpy(np.asarray(R)))

@@ -1,6 +1,9 @@
-"""Simulated plant: the spring-model valve and arm behind the ``hw`` interfaces.
+"""Simulated plant and synthetic data, built on :mod:`align_ctrl`'s models.
 
-Planned (issues 3 and 5): a run-file writer driven by :class:`align_ctrl.model.ValveContact`,
-then the closed-loop plant (true kinematics, joint compliance, valve bearing, F/T sensor model).
-Nothing in here is implemented yet; ``align_ctrl`` never imports this package.
+* :mod:`sim.runfile` — a recorded valve turn (run-file format of :mod:`align_ctrl.runfile`)
+  from the contact model, with F/T noise and bias;
+* :mod:`sim.poses` — tool-pose measurements of a Gen3 with known calibration offsets.
+
+The closed-loop plant behind the ``hw`` interfaces comes with issue 5. ``align_ctrl`` never
+imports this package (only its CLI wiring layer does).
 """

@@ -1,0 +1,182 @@
+"""Simulated run files: a valve turn recorded from the two-spring contact model.
+
+The valve contact angle α advances at the gripper speed; the gripper reads the equilibrium
+θ = θ*(α) of :class:`align_ctrl.model.ValveContact`; the F/T sensor under the valve reads the
+model wrench plus bias and Gaussian noise; the robot reports the constant gripper axis z_G of
+eq. (2), optionally with small angular noise. The result is an
+:class:`align_ctrl.runfile.RunRecord`, written with :func:`align_ctrl.runfile.write_run`.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from align_ctrl.model import ValveContact, gripper_frame
+from align_ctrl.runfile import RunRecord
+
+__all__ = ["MAX_SAMPLES", "MINI40_SI_20_1_NOISE", "SensorNoise", "simulate_run"]
+
+MAX_SAMPLES = 5_000_000  # a guard against typos in turns / rate, not a physical limit
+
+
+@dataclass(frozen=True)
+class SensorNoise:
+    """Standard deviation of white Gaussian F/T noise per axis of {V}: N and N·m."""
+
+    force_std_N: tuple[float, float, float]
+    torque_std_Nm: tuple[float, float, float]
+
+    def __post_init__(self) -> None:
+        for name in ("force_std_N", "torque_std_Nm"):
+            values = tuple(float(v) for v in getattr(self, name))
+            if len(values) != 3 or not all(math.isfinite(v) and v >= 0.0 for v in values):
+                raise ValueError(f"SensorNoise.{name} must be three finite values >= 0")
+            object.__setattr__(self, name, values)
+
+    def scaled(self, factor: float) -> SensorNoise:
+        """The same noise with every standard deviation multiplied by ``factor`` (>= 0)."""
+        if not (math.isfinite(factor) and factor >= 0.0):
+            raise ValueError(f"noise scale must be a finite number >= 0; got {factor!r}")
+        return SensorNoise(
+            tuple(factor * v for v in self.force_std_N),
+            tuple(factor * v for v in self.torque_std_Nm),
+        )
+
+
+# Twice the rated SI-20-1 resolution (1/200 N Fx,Fy; 1/100 N Fz; 1/8000 N·m torques): the
+# top of the 1.2-2.2x the resolution that a Mini40 held still showed in a published noise test.
+MINI40_SI_20_1_NOISE = SensorNoise(
+    force_std_N=(2 / 200, 2 / 200, 2 / 100), torque_std_Nm=(2 / 8000, 2 / 8000, 2 / 8000)
+)
+
+
+def _three(name: str, value) -> NDArray[np.float64]:
+    arr = np.asarray(value, dtype=float)
+    if arr.shape != (3,) or not np.all(np.isfinite(arr)):
+        raise ValueError(f"{name} must be three finite numbers (x, y, z in {{V}}); got {value!r}")
+    return arr
+
+
+def _valve_angle(
+    t: NDArray[np.float64], speed: float, ripple: float, ripple_hz: float
+) -> NDArray[np.float64]:
+    """∫ speed (1 + ripple sin(2π f t)) dt from 0, rad."""
+    if ripple == 0.0:
+        return speed * t
+    omega = 2.0 * math.pi * ripple_hz
+    return speed * (t + ripple * (1.0 - np.cos(omega * t)) / omega)
+
+
+def _duration(angle: float, speed: float, ripple: float, ripple_hz: float) -> float:
+    """Time at which the valve has turned ``angle`` rad (bisection; the angle is monotonic)."""
+    lo, hi = 0.0, angle / (speed * (1.0 - ripple))
+    for _ in range(200):
+        mid = 0.5 * (lo + hi)
+        if _valve_angle(np.array(mid), speed, ripple, ripple_hz) < angle:
+            lo = mid
+        else:
+            hi = mid
+    return hi
+
+
+def simulate_run(
+    n1: float,
+    n2: float,
+    turns: float = 3.0,
+    speed_rad_s: float = 2.0 * math.pi / 10.0,
+    rate_hz: float = 500.0,
+    noise: SensorNoise | None = MINI40_SI_20_1_NOISE,
+    seed: int = 0,
+    model: ValveContact | None = None,
+    theta0: float = 0.0,
+    force_bias: tuple[float, float, float] = (0.0, 0.0, 0.0),
+    torque_bias: tuple[float, float, float] = (0.0, 0.0, 0.0),
+    z_noise_rad: float = 0.0,
+    speed_ripple: float = 0.0,
+    ripple_hz: float = 0.23,
+) -> RunRecord:
+    """A valve turn of the contact model, as the sensors would record it.
+
+    Args:
+        n1, n2: True misalignment (eq. 2), dimensionless.
+        turns: Valve turns; the sign sets the direction (θ increases for ``turns > 0``). The
+            gripper's turns differ by |θ* − α| / 2π at the ends, less than |n|²/(4π), and the
+            run ends at the sample nearest to the requested angle (within half a sample).
+        speed_rad_s: Mean valve speed |dα/dt|, rad/s (> 0). Paper: one turn per 10 s.
+        rate_hz: Sample rate, Hz.
+        noise: F/T noise per axis (``None``: noiseless). Default: Mini40 SI-20-1-like.
+        seed: Seed of the numpy Generator for every random draw.
+        model: Contact model (default: the paper's values).
+        theta0: Gripper reading θ at t = 0, rad (the valve starts where θ*(α0) = θ0).
+        force_bias, torque_bias: Constant sensor offsets in {V}, N and N·m.
+        z_noise_rad: Angular noise of the reported z_G, rad (std per tilt axis).
+        speed_ripple: Relative speed modulation a in [0, 1): dα/dt = ω (1 + a sin 2π f t).
+        ripple_hz: Modulation frequency f, Hz.
+    """
+    model = ValveContact() if model is None else model
+    for name, value in (("n1", n1), ("n2", n2), ("turns", turns), ("theta0", theta0)):
+        if not math.isfinite(value):
+            raise ValueError(f"{name} must be finite; got {value!r}")
+    if turns == 0.0:
+        raise ValueError("turns must be nonzero (its sign is the direction of rotation)")
+    for name, value in (("speed_rad_s", speed_rad_s), ("rate_hz", rate_hz)):
+        if not (math.isfinite(value) and value > 0.0):
+            raise ValueError(f"{name} must be a finite number > 0; got {value!r}")
+    if not (0.0 <= speed_ripple < 1.0) or not (math.isfinite(ripple_hz) and ripple_hz > 0.0):
+        raise ValueError("speed_ripple must be in [0, 1) and ripple_hz > 0")
+    if not (math.isfinite(z_noise_rad) and z_noise_rad >= 0.0):
+        raise ValueError(f"z_noise_rad must be a finite number >= 0; got {z_noise_rad!r}")
+    force_bias_v, torque_bias_v = (
+        _three("force_bias", force_bias),
+        _three("torque_bias", torque_bias),
+    )
+
+    direction = 1.0 if turns > 0 else -1.0
+    duration = _duration(abs(turns) * 2.0 * math.pi, speed_rad_s, speed_ripple, ripple_hz)
+    samples = round(duration * rate_hz) + 1
+    if samples > MAX_SAMPLES:
+        raise ValueError(
+            f"{samples} samples (turns {turns}, speed {speed_rad_s} rad/s, rate {rate_hz} Hz)"
+            f" exceed {MAX_SAMPLES}; lower the rate or the number of turns"
+        )
+    if samples < 8:
+        raise ValueError(f"only {samples} samples: raise rate_hz or turns")
+    t = np.arange(samples) / rate_hz
+
+    # Valve angle at t = 0 such that the gripper reads θ0; θ* − α is small and smooth, so the
+    # fixed-point iteration α ← α + (θ0 − θ*(α)) converges (contraction factor O(|n|²)).
+    alpha0 = theta0
+    for _ in range(50):
+        alpha0 += theta0 - float(model.theta_star(alpha0, n1, n2))
+    alpha = alpha0 + direction * _valve_angle(t, speed_rad_s, speed_ripple, ripple_hz)
+    theta = model.theta_star(alpha, n1, n2)
+    force, tau = model.wrench(alpha, n1, n2)
+
+    rng = np.random.default_rng(seed)
+    if noise is not None:
+        force = force + rng.normal(size=force.shape) * np.asarray(noise.force_std_N)
+        tau = tau + rng.normal(size=tau.shape) * np.asarray(noise.torque_std_Nm)
+    z = np.broadcast_to(gripper_frame(n1, n2)[:, 2], (samples, 3)).copy()
+    if z_noise_rad > 0.0:
+        z += z_noise_rad * rng.normal(size=z.shape)
+        z /= np.linalg.norm(z, axis=1, keepdims=True)
+
+    comments = (
+        "simulated by sim.runfile.simulate_run (two-spring contact model, paper Sec. II)",
+        f"truth: n1={float(n1)!r}, n2={float(n2)!r}, turns={float(turns)!r},"
+        f" speed_rad_s={float(speed_rad_s)!r}, rate_hz={float(rate_hz)!r}, seed={int(seed)}",
+        f"model: k={model.k!r}, r_gripper={model.r_gripper!r}, r_valve={model.r_valve!r},"
+        f" offset={list(model.offset)!r}",
+    )
+    return RunRecord(
+        t=t,
+        theta=theta,
+        force_valve=force + force_bias_v,
+        tau_valve=tau + torque_bias_v,
+        z_gripper_valve=z,
+        comments=comments,
+    )

@@ -1,0 +1,101 @@
+"""``align-ctrl calibrate ft …``: bias and gain of the F/T sensor from a recorded CSV (App. B).
+
+Registered under the ``calibrate`` umbrella command by :func:`add_subparser`; the data format
+and the method are described in ``docs/ft_calibration.md`` and
+:mod:`align_ctrl.ft_calibration`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+from align_ctrl.cli.common import UsageError, output_path
+
+if TYPE_CHECKING:
+    from align_ctrl.ft_calibration import FTCalibration
+
+
+def add_subparser(calibrate_sub) -> None:
+    """Add the ``ft`` parser to the ``calibrate`` command's subparsers."""
+    ft = calibrate_sub.add_parser(
+        "ft",
+        help="bias and gain of the F/T sensor from recorded readings",
+        description=(
+            "Identify the per-axis bias and gain of the F/T sensor (raw = gain * true + bias, "
+            "sensor frame) from a CSV of raw readings: static no-load rows (load = none), rows "
+            "with a known reference wrench (load = known) and rows where only the force "
+            "magnitude is known, e.g. a known mass in several orientations (load = magnitude). "
+            "Prints bias and gain ± standard error per axis and writes them as TOML. Format: "
+            "docs/ft_calibration.md."
+        ),
+    )
+    ft.add_argument(
+        "--data",
+        required=True,
+        help="CSV: fx,fy,fz (N), tx,ty,tz (N·m), load, and the reference columns it needs",
+    )
+    ft.add_argument("--out", required=True, help="calibration file to write (.toml)")
+    ft.set_defaults(handler=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from align_ctrl import ft_calibration
+
+    out = output_path(args.out, "--out", {".toml"})
+    data = Path(args.data)
+    if not data.is_file():
+        raise UsageError(f"--data {args.data!r}: no such file; give the recorded CSV")
+    try:
+        samples = ft_calibration.read_ft_csv(data)  # its errors start with the file name
+    except ft_calibration.FTCalibrationError as error:
+        raise UsageError(f"--data {error}") from None
+    try:
+        calibration = ft_calibration.fit_ft_calibration(samples)
+    except ft_calibration.FTCalibrationError as error:
+        raise UsageError(f"--data {data}: {error}") from None
+    try:
+        out.write_text(calibration.to_toml(), encoding="utf-8")
+    except OSError as error:
+        raise UsageError(f"--out {args.out!r}: cannot write: {error}") from None
+    print(f"F/T calibration from {data}")
+    for line in summary_lines(calibration):
+        print(f"  {line}")
+    print(f"wrote {out}")
+    return 0
+
+
+def _value(value: float, std: float, digits: int) -> str:
+    spread = "(not identifiable)" if math.isnan(std) else f"± {std:.{digits}f}"
+    return f"{value:+.{digits}f} {spread}"
+
+
+def summary_lines(calibration: FTCalibration) -> list[str]:
+    """Human-readable summary: rows used, bias and gain ± standard error per axis, residuals."""
+    c = calibration
+    lines = [
+        f"rows: {c.rows_none} no-load, {c.rows_known} known load, "
+        f"{c.rows_magnitude} known magnitude",
+        "model per axis, sensor frame: raw = gain * true + bias",
+    ]
+    halves = (
+        ("f", "N", c.bias_force, c.bias_force_std, c.gain_force, c.gain_force_std, 4),
+        ("t", "N·m", c.bias_torque, c.bias_torque_std, c.gain_torque, c.gain_torque_std, 6),
+    )
+    for prefix, unit, bias, bias_std, gain, gain_std, digits in halves:
+        for k, axis in enumerate("xyz"):
+            lines.append(
+                f"{prefix}{axis}: bias {_value(bias[k], bias_std[k], digits)} {unit}"
+                f"   gain {_value(gain[k], gain_std[k], 5)}"
+            )
+    lines.append(
+        f"residual rms: force {c.residual_rms_force:.4g} N, torque {c.residual_rms_torque:.4g} N·m"
+    )
+    if c.not_identifiable:
+        lines.append(
+            "not identifiable from these data (values not determined, treat as unknown): "
+            + ", ".join(c.not_identifiable)
+        )
+    return lines

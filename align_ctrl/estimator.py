@@ -1,0 +1,515 @@
+"""Online misalignment estimator from the reaction torque loop (the paper's future work).
+
+The paper observes that the τ_x-τ_y loop is tangent to n at the zero-torque point, that its
+size grows with |n| and that it repeats every half turn. With a sensor bias the origin of the
+loop is unknown, so this estimator fits the whole loop instead of one tangent: the loop's
+orientation gives the direction of n (the loop lies on the side of n rotated by −90°), its
+size gives K|n| with K = 2 k r_G r_V.
+
+How it stays O(1) per sample and still exact
+--------------------------------------------
+For a constant misalignment the torque is an exactly π-periodic function of the gripper angle
+θ (docs/model.md), so τ_x(θ), τ_y(θ) lie in the span of ``1, cos 2hθ, sin 2hθ`` (h ≤ H); the
+harmonics fall off like |n|^(2h) and H = 4 reaches the sensor noise for |n| up to 0.42. While
+the controller tilts the gripper the misalignment moves by a known Δn(t) (from the calibrated
+FK); its first-order effect ``K φ(θ) Δn`` adds six regressors. Each sample therefore updates
+the *sufficient statistics* of a linear least-squares problem — ``Λ = Σ h hᵀ``, ``η = Σ h y``,
+``Σ |y|²`` — in constant time, whatever the sample count or the turn coverage.
+
+The physical parameters ``p = (m1, m2, K, b_x, b_y)`` (``m = K n0`` the loop's first-order
+amplitude, b the untared torque bias) are then fitted by Gauss–Newton to those statistics: the sum of squared residuals of the raw data for any model
+inside the span is ``Σ|y|² − 2 cᵀη + cᵀΛc``, so the fit is the exact nonlinear least-squares
+fit of the contact model to every sample, at a cost that depends on H only. It runs every
+``solve_interval`` samples (and on demand), not every tick.
+
+K is informed only by the gripper's own tilt motion (the Δn regressors) and by its prior,
+never by the fine shape of the loop: the shape terms use the current K but do not vote on it,
+so a model-structure error in the loop shape cannot make a wrong magnitude look certain.
+Without tilt motion ``k_observable`` stays false and the magnitude carries the prior's
+uncertainty; the direction never depends on K.
+
+Friction in the valve bearing makes the valve lag the frictionless equilibrium by
+φ ≈ τ_friction / K. A lag shifts the phase of the 2θ harmonic exactly as a rotation of n by 2φ
+does, and with an untared bias nothing else in τ_x, τ_y tells them apart, so φ is not fitted:
+friction biases the direction by about 2 τ_friction / K (0.06° for 0.02 N·m with the paper's
+K = 38.7 N·m), which the tests bound.
+
+Frames: wrench and n in the sensor/valve frame {V}; ``z_gripper_base`` and the valve axis in
+the robot base frame; ``R_base_sensor`` is the nominal mounting of the sensor.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from align_ctrl.model import ValveContact
+
+__all__ = [
+    "EstimatorSettings",
+    "MisalignmentEstimate",
+    "TangencyEstimator",
+    "WrenchSample",
+]
+
+
+@dataclass(frozen=True)
+class EstimatorSettings:
+    """Tuning of :class:`TangencyEstimator`; SI units, defaults for the paper's set-up.
+
+    Attributes:
+        harmonics: H, highest harmonic of 2θ in the loop basis.
+        torque_noise_Nm: Prior guess of the torque noise std per axis, N·m; the estimate uses
+            the residual of the data once enough samples exist.
+        torque_scale_rel_std: Prior relative std of K = 2 k r_G r_V (0.5: k known to ±50 %).
+        bias_prior_std_Nm: Prior std of the untared torque bias per axis, N·m.
+        misalignment_prior_std: Prior std of n1, n2 (dimensionless).
+        solve_interval: Samples between two Gauss–Newton refits.
+        gauss_newton_iterations: Iterations per refit (warm-started).
+        ready_direction_std_rad: The direction must be known this well to be ready, rad.
+        ready_min_turns: ...and the data must span at least this fraction of a turn.
+        residual_window: Samples in the residual monitor's moving window.
+        residual_alarm_sigma: Alarm when the window's RMS residual exceeds this many noise
+            stds...
+        residual_floor_Nm: ...or this floor, whichever is larger, N·m (unmodelled effects).
+    """
+
+    harmonics: int = 4
+    torque_noise_Nm: float = 2.5e-4
+    torque_scale_rel_std: float = 0.5
+    bias_prior_std_Nm: float = 0.1
+    misalignment_prior_std: float = 0.3
+    solve_interval: int = 50
+    gauss_newton_iterations: int = 2
+    ready_direction_std_rad: float = math.radians(0.5)
+    ready_min_turns: float = 0.25
+    residual_window: int = 10
+    residual_alarm_sigma: float = 8.0
+    residual_floor_Nm: float = 0.02
+
+    def __post_init__(self) -> None:
+        positive = (
+            "torque_noise_Nm",
+            "torque_scale_rel_std",
+            "bias_prior_std_Nm",
+            "misalignment_prior_std",
+            "ready_direction_std_rad",
+            "residual_alarm_sigma",
+            "residual_floor_Nm",
+        )
+        for name in positive:
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0):
+                raise ValueError(f"EstimatorSettings.{name} must be a finite number > 0")
+        for name in ("harmonics", "solve_interval", "gauss_newton_iterations", "residual_window"):
+            if int(getattr(self, name)) < 1:
+                raise ValueError(f"EstimatorSettings.{name} must be an integer >= 1")
+        if not (math.isfinite(self.ready_min_turns) and self.ready_min_turns >= 0):
+            raise ValueError("EstimatorSettings.ready_min_turns must be >= 0")
+
+
+@dataclass(frozen=True)
+class WrenchSample:
+    """One input sample.
+
+    Attributes:
+        t: Time, s.
+        wrench_sensor: (fx, fy, fz, tx, ty, tz) in the sensor/valve frame, N and N·m.
+        theta: Gripper contact angle θ (eq. 4), rad, unwrapped.
+        z_gripper_base: Gripper axis from the calibrated FK, base frame (unit), or None when
+            the arm does not report it (then Δn = 0).
+    """
+
+    t: float
+    wrench_sensor: ArrayLike
+    theta: float
+    z_gripper_base: ArrayLike | None = None
+
+
+@dataclass(frozen=True)
+class MisalignmentEstimate:
+    """Output of :meth:`TangencyEstimator.estimate`.
+
+    ``n_valve`` is the current misalignment (n1, n2) in {V} (after the gripper's own tilt since
+    the reference), ``n_cov`` its 2 × 2 covariance; ``n_reference_valve`` the misalignment at
+    the first sample. ``torque_scale_Nm`` is K = 2 k r_G r_V with its std. ``valve_axis_base``
+    is the estimated valve axis in the base frame (None without z_G input).
+    """
+
+    t: float
+    samples: int
+    ready: bool
+    n_valve: NDArray[np.float64]
+    n_cov: NDArray[np.float64]
+    n_reference_valve: NDArray[np.float64]
+    direction_std_rad: float
+    magnitude_std: float
+    bias_torque_xy_Nm: NDArray[np.float64]
+    bias_torque_xy_std_Nm: NDArray[np.float64]
+    torque_scale_Nm: float
+    torque_scale_std_Nm: float
+    k_observable: bool
+    noise_std_Nm: float
+    turns_observed: float
+    valve_axis_base: NDArray[np.float64] | None
+    alarm: bool
+    alarm_reason: str
+
+    @property
+    def direction_rad(self) -> float:
+        return math.atan2(self.n_valve[1], self.n_valve[0])
+
+    @property
+    def magnitude(self) -> float:
+        return float(np.hypot(*self.n_valve))
+
+    @property
+    def tilt_rad(self) -> float:
+        """Angle between the gripper and valve axes, rad."""
+        return math.atan(self.magnitude)
+
+
+class TangencyEstimator:
+    """Streaming estimator of the gripper-valve misalignment.
+
+    ``update(sample)`` costs O(1); ``estimate()`` returns the latest fit (refitting first if
+    new samples arrived since). Faults never raise out of ``update``: an invalid sample or a
+    residual alarm sets ``alarm`` with a reason and freezes the statistics until ``reset()``.
+    """
+
+    def __init__(
+        self,
+        model: ValveContact | None = None,
+        settings: EstimatorSettings | None = None,
+        R_base_sensor: ArrayLike | None = None,
+    ) -> None:
+        self.model = model if model is not None else ValveContact()
+        self.settings = settings if settings is not None else EstimatorSettings()
+        R = np.eye(3) if R_base_sensor is None else np.asarray(R_base_sensor, dtype=float)
+        if R.shape != (3, 3) or not np.allclose(R.T @ R, np.eye(3), atol=1e-6):
+            raise ValueError("R_base_sensor must be a 3 × 3 rotation matrix")
+        self.R_base_sensor = R
+        self._H = int(self.settings.harmonics)
+        self._n_base = 2 * self._H + 1
+        self._n_basis = self._n_base + 6
+        self._K0 = 2.0 * self.model.k * self.model.r_gripper * self.model.r_valve
+        # Grid in θ over one period [0, π) for the model's Fourier coefficients (exact for
+        # harmonics below M/2; M = 4H + 4 leaves a margin against aliasing).
+        m = 4 * self._H + 4
+        self._grid = np.arange(m) * (math.pi / m)
+        basis = [np.ones(m)]
+        for h in range(1, self._H + 1):
+            basis += [np.cos(2 * h * self._grid), np.sin(2 * h * self._grid)]
+        self._grid_to_coeffs = np.linalg.pinv(np.stack(basis, axis=1))
+        self.reset()
+
+    # -- state -------------------------------------------------------------------------------
+
+    def reset(self) -> None:
+        """Forget all data (keeps settings, model and mounting)."""
+        b = self._n_basis
+        self._Lambda = np.zeros((b, b))
+        self._eta = np.zeros((b, 2))
+        self._yy = 0.0
+        self._count = 0
+        self._since_solve = 0
+        self._theta_min = math.inf
+        self._theta_max = -math.inf
+        self._t = math.nan
+        self._z_ref_sensor: NDArray | None = None
+        self._z_ref_base: NDArray | None = None
+        self._dn = (0.0, 0.0)
+        self._H_batch = np.zeros((32, b))
+        self._Y_batch = np.zeros((32, 2))
+        self._pending = 0
+        self._p = self._prior_mean()
+        self._P = np.diag(self._prior_std() ** 2)
+        self._coeffs = np.zeros((b, 2))
+        self._coeffs_list = [[0.0] * b, [0.0] * b]
+        self._noise = self.settings.torque_noise_Nm
+        self._alarm_limit = self._residual_limit()
+        self._ready = False
+        self._window = [0.0] * int(self.settings.residual_window)
+        self._window_sum = 0.0
+        self._window_filled = 0
+        self._alarm = False
+        self._alarm_reason = ""
+        self._dirty = False
+
+    def _residual_limit(self) -> float:
+        s = self.settings
+        return max(s.residual_alarm_sigma * self._noise, s.residual_floor_Nm)
+
+    def _prior_mean(self) -> NDArray[np.float64]:
+        return np.array([0.0, 0.0, self._K0, 0.0, 0.0])
+
+    def _prior_std(self) -> NDArray[np.float64]:
+        s = self.settings
+        m_std = s.misalignment_prior_std * self._K0
+        b_std = s.bias_prior_std_Nm
+        return np.array([m_std, m_std, s.torque_scale_rel_std * self._K0, b_std, b_std])
+
+    def _raise_alarm(self, reason: str) -> None:
+        if not self._alarm:
+            self._alarm = True
+            self._alarm_reason = reason
+
+    # -- per-sample work (O(1)) ------------------------------------------------------------
+
+    def _regressors(self, theta: float, dn1: float, dn2: float) -> list[float]:
+        """Basis at θ: 1, cos 2hθ, sin 2hθ (h = 1..H), then (1, cos 2θ, sin 2θ) × Δn1, × Δn2."""
+        c2, s2 = math.cos(2.0 * theta), math.sin(2.0 * theta)
+        h = [1.0]
+        c, s = c2, s2
+        for _ in range(self._H):
+            h.append(c)
+            h.append(s)
+            c, s = c * c2 - s * s2, s * c2 + c * s2
+        return h + [dn1, dn1 * c2, dn1 * s2, dn2, dn2 * c2, dn2 * s2]
+
+    def _misalignment_change(self, z_gripper_base) -> tuple[float, float]:
+        if z_gripper_base is None:
+            return 0.0, 0.0
+        z_base = np.asarray(z_gripper_base, dtype=float)
+        z_sensor = self.R_base_sensor.T @ z_base
+        if self._z_ref_sensor is None:
+            self._z_ref_sensor = z_sensor
+            self._z_ref_base = z_base
+        ref = self._z_ref_sensor
+        return (
+            float(z_sensor[0] / z_sensor[2] - ref[0] / ref[2]),
+            float(z_sensor[1] / z_sensor[2] - ref[1] / ref[2]),
+        )
+
+    def update(self, sample: WrenchSample) -> None:
+        """Add one sample. Never raises for bad data: it raises the alarm instead."""
+        if self._alarm:
+            return
+        try:
+            values = [float(v) for v in sample.wrench_sensor]
+            theta, t = float(sample.theta), float(sample.t)
+            z = sample.z_gripper_base
+            valid = len(values) == 6 and all(map(math.isfinite, values))
+            valid = valid and math.isfinite(theta) and math.isfinite(t)
+            if valid and z is not None:
+                z = [float(v) for v in z]
+                valid = len(z) == 3 and all(map(math.isfinite, z)) and z[2] != 0.0
+        except (TypeError, ValueError):
+            valid = False
+        if not valid:
+            self._raise_alarm(f"invalid sample at t = {sample.t!r}: non-finite or malformed")
+            return
+        dn1, dn2 = self._misalignment_change(z)
+        h = self._regressors(theta, dn1, dn2)
+        tx, ty = values[3], values[4]
+
+        if self._ready:
+            c = self._coeffs_list
+            rx = tx - sum(hi * ci for hi, ci in zip(h, c[0], strict=True))
+            ry = ty - sum(hi * ci for hi, ci in zip(h, c[1], strict=True))
+            window = self._window
+            slot = self._count % len(window)
+            self._window_sum += 0.5 * (rx * rx + ry * ry) - window[slot]
+            window[slot] = 0.5 * (rx * rx + ry * ry)
+            self._window_filled = min(self._window_filled + 1, len(window))
+            if self._window_filled == len(window):
+                rms = math.sqrt(max(self._window_sum, 0.0) / len(window))
+                if rms > self._alarm_limit:
+                    self._raise_alarm(
+                        f"model mismatch at t = {t:.4f} s: residual RMS {rms:.4f} N·m"
+                        f" over {len(window)} samples > {self._alarm_limit:.4f} N·m (slip,"
+                        " contact loss or sensor fault)"
+                    )
+                    return
+
+        row = self._pending
+        self._H_batch[row] = h
+        self._Y_batch[row] = (tx, ty)
+        self._pending = row + 1
+        if self._pending == len(self._H_batch):
+            self._flush()
+        self._yy += tx * tx + ty * ty
+        self._count += 1
+        self._t = t
+        self._dn = (dn1, dn2)
+        if theta < self._theta_min:
+            self._theta_min = theta
+        if theta > self._theta_max:
+            self._theta_max = theta
+        self._since_solve += 1
+        self._dirty = True
+        if self._since_solve >= self.settings.solve_interval:
+            self._solve()
+
+    def _flush(self) -> None:
+        """Fold the buffered rows into the sufficient statistics (one matrix product)."""
+        k = self._pending
+        if k:
+            H, Y = self._H_batch[:k], self._Y_batch[:k]
+            self._Lambda += H.T @ H
+            self._eta += H.T @ Y
+            self._pending = 0
+
+    # -- refit (cost depends on H only) -------------------------------------------------------
+
+    def _shape_coeffs(self, n1: float, n2: float) -> NDArray[np.float64]:
+        """Fourier coefficients ((2H+1) × 2) of τ_xy(θ) for K = 1 and misalignment n.
+
+        Written out from eqs. (2)-(11) for speed (the tests check it against
+        :class:`ValveContact`): θ*(α) as the projection of the valve contact onto the gripper
+        plane, α(θ) by fixed point, and τ = û × ĉ (the moment 2k u × v for 2 k r_G r_V = 1).
+        """
+        a = math.sqrt(1.0 + n2 * n2)
+        b = math.sqrt(1.0 + n1 * n1 + n2 * n2)
+        x0, x1, x2 = (1.0 + n2 * n2) / (a * b), -n1 * n2 / (a * b), -n1 / (a * b)
+        y1, y2 = 1.0 / a, -n2 / a
+        theta = self._grid
+        alpha = theta
+        for _ in range(5):  # θ = θ*(α); contraction factor O(|n|²)
+            ca, sa = np.cos(alpha), np.sin(alpha)
+            cp, sp = x0 * ca + x1 * sa, y1 * sa
+            offset = np.arctan2(sp * ca - cp * sa, cp * ca + sp * sa)  # θ*(α) − α
+            alpha = theta - offset
+        u_z = np.cos(theta) * x2 + np.sin(theta) * y2
+        tau = np.stack([-u_z * np.sin(alpha), u_z * np.cos(alpha)], axis=1)
+        return self._grid_to_coeffs @ tau
+
+    def _model(self, p: NDArray, shape_scale: float) -> tuple[NDArray, NDArray]:
+        """Model coefficients (basis × 2) at ``p`` and their Jacobian (basis × 2 × 5).
+
+        The loop shape is evaluated at ``n0 = m / shape_scale`` (K's current value): K enters
+        through the Δn regressors and its prior only (see the module docstring).
+        """
+        m1, m2, K = p[0], p[1], p[2]
+        coeffs = np.zeros((self._n_basis, 2))
+        jac = np.zeros((self._n_basis, 2, p.size))
+        shape = self._shape_coeffs(m1 / shape_scale, m2 / shape_scale)
+        coeffs[: self._n_base] = shape_scale * shape
+        for j, (d1, d2) in enumerate(((1.0, 0.0), (0.0, 1.0))):
+            step = 1e-6 * max(abs(p[j]), 1e-3 * shape_scale)
+            moved = self._shape_coeffs(
+                (m1 + step * d1) / shape_scale, (m2 + step * d2) / shape_scale
+            )
+            jac[: self._n_base, :, j] = shape_scale * (moved - shape) / step
+        coeffs[0] += p[3:5]
+        jac[0, 0, 3] = jac[0, 1, 4] = 1.0
+        # First-order effect of Δn (valve frame): τ_x = K (sc Δn1 + s² Δn2),
+        # τ_y = −K (c² Δn1 + sc Δn2), with sc = sin2θ/2, s² = (1 − cos2θ)/2, c² = (1 + cos2θ)/2.
+        i = self._n_base
+        pattern = np.zeros((6, 2))
+        pattern[0:3, 0] = (0.0, 0.0, 0.5)
+        pattern[3:6, 0] = (0.5, -0.5, 0.0)
+        pattern[0:3, 1] = (-0.5, -0.5, 0.0)
+        pattern[3:6, 1] = (0.0, 0.0, -0.5)
+        coeffs[i : i + 6] = K * pattern
+        jac[i : i + 6, :, 2] = pattern
+        return coeffs, jac
+
+    def _solve(self) -> None:
+        self._flush()
+        self._since_solve = 0
+        self._dirty = False
+        if self._count < 4:
+            return
+        lam, eta = self._Lambda, self._eta
+        # Model-free noise estimate: residual of the free fit in the span of the basis.
+        dof = 2 * self._count - 2 * self._n_basis
+        if dof > 20:
+            ridge = 1e-12 * max(float(np.trace(lam)), 1.0) * np.eye(self._n_basis)
+            free = np.linalg.solve(lam + ridge, eta)
+            ssr = max(self._yy - float(np.sum(free * eta)), 0.0)
+            self._noise = max(math.sqrt(ssr / dof), 1e-9)
+
+        # Whitened data: |L c − w|² = cᵀΛc − 2 cᵀη + const with Λ = Lᵀ L (an eigen-factor, so
+        # the rank-deficient Λ of a partial turn is fine).
+        evals, evecs = np.linalg.eigh(lam)
+        keep = evals > 1e-12 * max(float(evals.max()), 1e-300)
+        root = np.sqrt(evals[keep])
+        L = evecs[:, keep].T * root[:, None]
+        w = (evecs[:, keep].T @ eta) / root[:, None]
+
+        prior_mean, prior_std = self._prior_mean(), self._prior_std()
+        p = self._p.copy()
+        for _ in range(int(self.settings.gauss_newton_iterations)):
+            coeffs, jac = self._model(p, p[2])
+            r_data = (L @ coeffs - w).ravel() / self._noise
+            j_data = np.einsum("kb,bap->kap", L, jac).reshape(-1, p.size) / self._noise
+            r = np.concatenate([r_data, (p - prior_mean) / prior_std])
+            J = np.vstack([j_data, np.diag(1.0 / prior_std)])
+            normal = J.T @ J
+            p = p + np.linalg.solve(normal, -J.T @ r)
+        self._p = p
+        self._P = np.linalg.inv(normal)
+        self._coeffs = self._model(p, p[2])[0]
+        self._coeffs_list = [self._coeffs[:, 0].tolist(), self._coeffs[:, 1].tolist()]
+        self._alarm_limit = self._residual_limit()
+        self._ready = self._is_ready()
+
+    def _n_and_cov(self) -> tuple[NDArray, NDArray]:
+        m1, m2, K = self._p[:3]
+        n0 = np.array([m1 / K, m2 / K])
+        J = np.array([[1 / K, 0.0, -m1 / K**2], [0.0, 1 / K, -m2 / K**2]])
+        return n0, J @ self._P[:3, :3] @ J.T
+
+    def _is_ready(self) -> bool:
+        turns = (self._theta_max - self._theta_min) / (2 * math.pi) if self._count else 0.0
+        if turns < self.settings.ready_min_turns:
+            return False
+        n0, cov = self._n_and_cov()
+        norm = float(np.hypot(*n0))
+        if norm == 0.0:
+            return False
+        perp = np.array([-n0[1], n0[0]]) / norm
+        return math.sqrt(float(perp @ cov @ perp)) / norm < self.settings.ready_direction_std_rad
+
+    # -- output ------------------------------------------------------------------------------
+
+    def estimate(self) -> MisalignmentEstimate:
+        """The current estimate (refits first when samples arrived since the last fit)."""
+        if self._dirty and not self._alarm:
+            self._solve()
+        n0, cov = self._n_and_cov()
+        n_now = n0 + np.array(self._dn)
+        norm = float(np.hypot(*n_now))
+        if norm > 0:
+            u = n_now / norm
+            perp = np.array([-u[1], u[0]])
+            direction_std = math.sqrt(float(perp @ cov @ perp)) / norm
+            magnitude_std = math.sqrt(float(u @ cov @ u))
+        else:
+            direction_std, magnitude_std = math.pi, math.sqrt(float(np.trace(cov)))
+        k_std = math.sqrt(float(self._P[2, 2]))
+        prior_k_std = self.settings.torque_scale_rel_std * self._K0
+        turns = (self._theta_max - self._theta_min) / (2 * math.pi) if self._count else 0.0
+        return MisalignmentEstimate(
+            t=self._t,
+            samples=self._count,
+            ready=self._ready and not self._alarm,
+            n_valve=n_now,
+            n_cov=cov,
+            n_reference_valve=n0,
+            direction_std_rad=direction_std,
+            magnitude_std=magnitude_std,
+            bias_torque_xy_Nm=self._p[3:5].copy(),
+            bias_torque_xy_std_Nm=np.sqrt(np.diag(self._P)[3:5]),
+            torque_scale_Nm=float(self._p[2]),
+            torque_scale_std_Nm=k_std,
+            k_observable=k_std < 0.5 * prior_k_std,
+            noise_std_Nm=self._noise,
+            turns_observed=turns,
+            valve_axis_base=self._valve_axis_base(n0),
+            alarm=self._alarm,
+            alarm_reason=self._alarm_reason,
+        )
+
+    def _valve_axis_base(self, n0: NDArray) -> NDArray[np.float64] | None:
+        """z_V = b z_G − n1 x_V − n2 y_V at the reference sample (eq. 2 solved for z_V)."""
+        if self._z_ref_base is None:
+            return None
+        x_v, y_v = self.R_base_sensor[:, 0], self.R_base_sensor[:, 1]
+        b = math.sqrt(1.0 + float(n0 @ n0))
+        z_v = b * self._z_ref_base - n0[0] * x_v - n0[1] * y_v
+        return z_v / np.linalg.norm(z_v)

@@ -17,9 +17,10 @@ the *sufficient statistics* of a linear least-squares problem — ``Λ = Σ h h�
 ``Σ |y|²`` — in constant time, whatever the sample count or the turn coverage.
 
 The physical parameters ``p = (m1, m2, K, b_x, b_y)`` (``m = K n0`` the loop's first-order
-amplitude, b the untared torque bias) are then fitted by Gauss–Newton to those statistics: the sum of squared residuals of the raw data for any model
-inside the span is ``Σ|y|² − 2 cᵀη + cᵀΛc``, so the fit is the exact nonlinear least-squares
-fit of the contact model to every sample, at a cost that depends on H only. It runs every
+amplitude, b the untared torque bias) are then fitted by Gauss–Newton to those statistics:
+the sum of squared residuals of the raw data for any model inside the span is
+``Σ|y|² − 2 cᵀη + cᵀΛc``, so the fit is the exact nonlinear least-squares fit of the contact
+model to every sample, at a cost that depends on H only. It runs every
 ``solve_interval`` samples (and on demand), not every tick.
 
 K is informed only by the gripper's own tilt motion (the Δn regressors) and by its prior,
@@ -268,7 +269,7 @@ class TangencyEstimator:
             h.append(c)
             h.append(s)
             c, s = c * c2 - s * s2, s * c2 + c * s2
-        return h + [dn1, dn1 * c2, dn1 * s2, dn2, dn2 * c2, dn2 * s2]
+        return [*h, dn1, dn1 * c2, dn1 * s2, dn2, dn2 * c2, dn2 * s2]
 
     def _misalignment_change(self, z_gripper_base) -> tuple[float, float]:
         if z_gripper_base is None:

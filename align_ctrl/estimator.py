@@ -443,8 +443,19 @@ class TangencyEstimator:
             normal = J.T @ J
             p = p + np.linalg.solve(normal, -J.T @ r)
         self._p = p
-        self._P = np.linalg.inv(normal)
-        self._coeffs = self._model(p, p[2])[0]
+        covariance = np.linalg.inv(normal)
+        # The loop shape was evaluated at |n| = |m| / K with K uncertain: propagate that too.
+        # Implicit function theorem: dp/dK_shape = −(JᵀJ)⁻¹ Jᵀ ∂r/∂K_shape; the shape path is
+        # then perfectly correlated with K, so the full covariance is (I + g e_Kᵀ) P (…)ᵀ.
+        self._coeffs, jac = self._model(p, p[2])
+        dk = 1e-6 * p[2]
+        coeffs_k, _ = self._model(p, p[2] + dk)
+        dr = (L @ (coeffs_k - self._coeffs)).ravel() / (self._noise * dk)
+        j_data = np.einsum("kb,bap->kap", L, jac).reshape(-1, p.size) / self._noise
+        g = -covariance @ (j_data.T @ dr)
+        T = np.eye(p.size)
+        T[:, 2] += g
+        self._P = T @ covariance @ T.T
         self._coeffs_list = [self._coeffs[:, 0].tolist(), self._coeffs[:, 1].tolist()]
         self._alarm_limit = self._residual_limit()
         self._ready = self._is_ready()

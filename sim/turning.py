@@ -1,0 +1,92 @@
+"""Streams of a valve turn for the estimator: tilt motion, friction, slip and contact loss.
+
+The gripper turns at a constant speed; its axis may tilt at a constant rate (so the
+misalignment drifts by a known amount, as when the controller corrects it); the valve bearing
+may have Coulomb friction, which makes the gripper lead the frictionless equilibrium by
+φ = τ_f / K (K = 2 k r_G r_V, the torsional stiffness of the grasp about the axis); the fingers
+may slip on the valve by an angle at a given time; the contact may be lost. The valve frame is
+the robot base frame here (``R_base_sensor = I``), so the reported z_G is in both.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from align_ctrl.model import ValveContact, gripper_frame
+
+__all__ = ["TurnStream", "simulate_turn"]
+
+
+@dataclass(frozen=True)
+class TurnStream:
+    """Samples of a simulated turn. Arrays over time: t (s), theta (rad), wrench_sensor (N, 6)
+    in {V} (N, N·m), z_gripper_base (N, 3), n_true (N, 2) the true misalignment; and the
+    constant torque_bias_Nm (3,) that was added."""
+
+    t: NDArray[np.float64]
+    theta: NDArray[np.float64]
+    wrench_sensor: NDArray[np.float64]
+    z_gripper_base: NDArray[np.float64]
+    n_true: NDArray[np.float64]
+    torque_bias_Nm: NDArray[np.float64]
+
+
+def simulate_turn(
+    n_start: tuple[float, float],
+    turns: float = 0.5,
+    speed_rad_s: float = 2.0 * math.pi / 10.0,
+    rate_hz: float = 1000.0,
+    torque_noise_Nm: float = 2.5e-4,
+    force_noise_N: float = 0.01,
+    seed: int = 0,
+    model: ValveContact | None = None,
+    theta0: float = 0.0,
+    torque_bias_Nm: tuple[float, float, float] = (0.0, 0.0, 0.0),
+    tilt_rate_per_s: tuple[float, float] = (0.0, 0.0),
+    friction_Nm: float = 0.0,
+    slip_at_s: float | None = None,
+    slip_rad: float = 0.0,
+    contact_lost_at_s: float | None = None,
+) -> TurnStream:
+    """Simulate ``turns`` of the gripper from θ0 at ``speed_rad_s`` (sign sets direction)."""
+    model = ValveContact() if model is None else model
+    if not (math.isfinite(turns) and turns > 0 and speed_rad_s != 0 and rate_hz > 0):
+        raise ValueError("turns and rate_hz must be > 0 and speed_rad_s nonzero")
+    duration = turns * 2.0 * math.pi / abs(speed_rad_s)
+    t = np.arange(round(duration * rate_hz) + 1) / rate_hz
+    n = np.asarray(n_start, dtype=float) + np.outer(t, np.asarray(tilt_rate_per_s, dtype=float))
+    n1, n2 = n[:, 0], n[:, 1]
+
+    stiffness = 2.0 * model.k * model.r_gripper * model.r_valve
+    lead = math.copysign(friction_Nm / stiffness, speed_rad_s) if friction_Nm else 0.0
+    theta_cmd = theta0 + speed_rad_s * t
+    # Valve angle whose equilibrium the gripper leads by `lead`: θ = θ*(α) + lead.
+    alpha = theta_cmd - lead
+    for _ in range(8):
+        alpha = alpha + (theta_cmd - lead - model.theta_star(alpha, n1, n2))
+    slipped = np.zeros_like(t) if slip_at_s is None else np.where(t >= slip_at_s, slip_rad, 0.0)
+    alpha = alpha - slipped  # after a slip the fingers hold the valve Δ further back
+    force, tau = model.wrench_at(alpha, theta_cmd, n1, n2)
+
+    rng = np.random.default_rng(seed)
+    if contact_lost_at_s is not None:
+        lost = t >= contact_lost_at_s
+        force[lost] = 0.0
+        tau[lost] = 0.0
+    wrench = np.hstack([force, tau])
+    wrench[:, 3:] += np.asarray(torque_bias_Nm, dtype=float)
+    wrench[:, :3] += force_noise_N * rng.standard_normal((t.size, 3))
+    wrench[:, 3:] += torque_noise_Nm * rng.standard_normal((t.size, 3))
+    z = gripper_frame(n1, n2)[..., :, 2]
+    return TurnStream(
+        t=t,
+        theta=theta_cmd,
+        wrench_sensor=wrench,
+        z_gripper_base=z,
+        n_true=n,
+        torque_bias_Nm=np.asarray(torque_bias_Nm, dtype=float),
+    )

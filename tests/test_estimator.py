@@ -1,0 +1,190 @@
+"""The online tangency estimator on simulated turns, against the issue's acceptance figures.
+
+Scenario (unless a test says otherwise): |n| = 5° tilt, paper contact model, SI-20-1-like
+torque noise 2.5e-4 N·m, untared torque bias 0.05 N·m, 1 kHz, one turn per 10 s, starting
+mid-turn at a random θ0.
+"""
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from align_ctrl.estimator import EstimatorSettings, TangencyEstimator, WrenchSample
+from align_ctrl.model import ValveContact
+from sim.turning import simulate_turn
+
+TILT = math.radians(5.0)
+K_KNOWN = EstimatorSettings(torque_scale_rel_std=1e-6)
+CHI2_2DOF_95 = 5.991
+
+
+def scenario(beta, seed, **kwargs):
+    rng = np.random.default_rng(seed)
+    n = math.tan(TILT) * np.array([math.cos(beta), math.sin(beta)])
+    bias_dir = rng.uniform(0, 2 * math.pi)
+    options = {
+        "turns": 0.5,
+        "theta0": rng.uniform(-math.pi, math.pi),
+        "torque_bias_Nm": (0.05 * math.cos(bias_dir), 0.05 * math.sin(bias_dir), 0.02),
+        "seed": seed,
+    }
+    options.update(kwargs)
+    return n, simulate_turn(tuple(n), **options)
+
+
+def feed(estimator, stream, stop=None, use_z=True):
+    """Stream samples; return the turn fraction at which `ready` first held (or None)."""
+    ready_at = None
+    last = len(stream.t) if stop is None else stop
+    for i in range(last):
+        z = stream.z_gripper_base[i] if use_z else None
+        estimator.update(WrenchSample(stream.t[i], stream.wrench_sensor[i], stream.theta[i], z))
+        if ready_at is None and i % 25 == 0 and estimator.estimate().ready:
+            ready_at = abs(stream.theta[i] - stream.theta[0]) / (2 * math.pi)
+    return ready_at
+
+
+def direction_error_rad(estimate, n_true):
+    a = math.atan2(estimate.n_valve[1], estimate.n_valve[0]) - math.atan2(n_true[1], n_true[0])
+    return math.atan2(math.sin(a), math.cos(a))
+
+
+@settings(max_examples=12)
+@given(beta=st.floats(-math.pi, math.pi), seed=st.integers(0, 10_000))
+def test_half_turn_gives_direction_within_half_a_degree_and_magnitude_within_2_percent(beta, seed):
+    n, stream = scenario(beta, seed)
+    estimator = TangencyEstimator(settings=K_KNOWN)
+    ready_at = feed(estimator, stream)
+    e = estimator.estimate()
+    assert e.ready
+    assert not e.alarm
+    assert abs(direction_error_rad(e, n)) < math.radians(0.5)
+    assert abs(e.magnitude / np.hypot(*n) - 1.0) < 0.02
+    assert ready_at is not None
+    assert ready_at <= 0.3  # turns needed (ready_min_turns = 0.25)
+    # The untared bias is estimated, not mistaken for misalignment.
+    np.testing.assert_allclose(e.bias_torque_xy_Nm, stream.torque_bias_Nm[:2], atol=1e-4)
+
+
+@pytest.mark.parametrize("k_factor", [0.6, 1.4])
+def test_k_off_by_40_percent_keeps_direction_and_reports_the_magnitude_as_uncertain(k_factor):
+    """The estimator believes k = k_true / k_factor... (its model's k is off by 40 %)."""
+    n, stream = scenario(0.7, 3)
+    wrong = ValveContact(k=1e4 * k_factor)
+    estimator = TangencyEstimator(model=wrong)  # default prior: k known to ±50 %
+    feed(estimator, stream, use_z=False)
+    e = estimator.estimate()
+    assert abs(direction_error_rad(e, n)) < math.radians(0.5)
+    relative_error = e.magnitude / np.hypot(*n) - 1.0
+    relative_std = e.magnitude_std / e.magnitude
+    assert abs(relative_error) > 0.25  # the magnitude really is wrong by ~k_factor ...
+    assert relative_std > 0.3  # ... and the estimate says it is that uncertain
+    assert abs(relative_error) < 2.0 * relative_std
+    assert not e.k_observable  # no tilt motion: K cannot be learnt
+
+
+def test_reported_uncertainty_is_honest_over_200_runs():
+    """The true n lies inside the reported 95 % ellipse in 90–99 % of 200 seeded runs."""
+    inside = 0
+    rng = np.random.default_rng(2026)
+    for seed in range(200):
+        beta = rng.uniform(-math.pi, math.pi)
+        n, stream = scenario(beta, seed, rate_hz=200.0)
+        estimator = TangencyEstimator(
+            settings=EstimatorSettings(torque_scale_rel_std=1e-6, solve_interval=200)
+        )
+        feed(estimator, stream, use_z=False)
+        e = estimator.estimate()
+        d = e.n_valve - n
+        inside += float(d @ np.linalg.solve(e.n_cov, d)) < CHI2_2DOF_95
+    assert 0.90 <= inside / 200 <= 0.99, f"coverage {inside / 200:.3f}"
+
+
+def test_tilt_motion_makes_k_observable():
+    """While the gripper tilts (as the controller does), K is learnt from the known Δn."""
+    _n, stream = scenario(1.2, 5, turns=1.0, tilt_rate_per_s=(-0.004, 0.003))
+    wrong = ValveContact(k=1e4 * 1.4)
+    estimator = TangencyEstimator(model=wrong)
+    feed(estimator, stream)
+    e = estimator.estimate()
+    assert e.k_observable
+    true_k = 2 * 1e4 * 0.045 * 0.043
+    assert abs(e.torque_scale_Nm / true_k - 1.0) < 0.05
+    assert abs(e.magnitude / np.hypot(*stream.n_true[-1]) - 1.0) < 0.05
+    # The valve axis in the base frame is the constant the estimator really tracks.
+    truth_axis = np.array([0.0, 0.0, 1.0])
+    assert math.degrees(math.acos(min(1.0, e.valve_axis_base @ truth_axis))) < 0.3
+
+
+def test_friction_in_the_bearing_biases_the_direction_by_about_twice_the_lag():
+    n, stream = scenario(0.3, 8, friction_Nm=0.02)
+    estimator = TangencyEstimator(settings=K_KNOWN)
+    feed(estimator, stream)
+    e = estimator.estimate()
+    lag = 0.02 / (2 * 1e4 * 0.045 * 0.043)
+    assert abs(direction_error_rad(e, n)) < 3 * lag + 1e-4
+    assert abs(direction_error_rad(e, n)) < math.radians(0.5)
+
+
+@pytest.mark.parametrize("turns", [0.1, 0.25])
+def test_partial_turns_are_uncertain_but_not_wrong(turns):
+    n, stream = scenario(2.0, 11, turns=turns)
+    estimator = TangencyEstimator(settings=K_KNOWN)
+    feed(estimator, stream)
+    e = estimator.estimate()
+    assert abs(direction_error_rad(e, n)) < 4 * e.direction_std_rad + 1e-6
+
+
+def test_slip_raises_the_residual_alarm_within_50_ms():
+    _n, stream = scenario(0.4, 21, turns=0.6, slip_at_s=4.0, slip_rad=0.05)
+    estimator = TangencyEstimator(settings=K_KNOWN)
+    slip_index = int(np.searchsorted(stream.t, 4.0))
+    feed(estimator, stream, stop=slip_index)
+    assert estimator.estimate().ready
+    assert not estimator.estimate().alarm
+    for i in range(slip_index, len(stream.t)):
+        estimator.update(WrenchSample(stream.t[i], stream.wrench_sensor[i], stream.theta[i]))
+        if estimator.estimate().alarm:
+            break
+    e = estimator.estimate()
+    assert e.alarm
+    assert "model mismatch" in e.alarm_reason
+    assert stream.t[i] - 4.0 <= 0.050
+    assert not e.ready
+
+
+def test_contact_loss_and_bad_samples_raise_the_alarm_without_raising():
+    _n, stream = scenario(0.4, 22, turns=0.5, contact_lost_at_s=4.0)
+    estimator = TangencyEstimator(settings=K_KNOWN)
+    feed(estimator, stream)
+    assert estimator.estimate().alarm
+    fresh = TangencyEstimator()
+    fresh.update(WrenchSample(0.0, [0, 0, 0, math.nan, 0, 0], 0.0))
+    fresh.update(WrenchSample(0.001, [0, 0, 0], 0.0))  # malformed: ignored after the alarm
+    assert fresh.estimate().alarm
+    assert "invalid sample" in fresh.estimate().alarm_reason
+    fresh.reset()
+    assert not fresh.estimate().alarm
+
+
+def test_no_false_alarm_over_a_clean_turn_and_a_half():
+    _, stream = scenario(-2.5, 30, turns=1.5)
+    estimator = TangencyEstimator(settings=K_KNOWN)
+    feed(estimator, stream)
+    assert not estimator.estimate().alarm
+
+
+def test_internal_loop_model_matches_the_contact_model():
+    """The estimator's fast Fourier model of the loop equals ValveContact over a period."""
+    estimator = TangencyEstimator()
+    n = (0.06, -0.11)
+    coeffs = estimator._shape_coeffs(*n)
+    model = ValveContact(k=0.5, r_gripper=1.0, r_valve=1.0, offset=(0.0, 0.0, 0.0))
+    alpha = np.linspace(0, math.pi, 200)
+    theta = model.theta_star(alpha, *n)
+    tau = model.wrench(alpha, *n)[1][:, :2]
+    h = np.stack([estimator._regressors(t, 0.0, 0.0)[: 2 * estimator._H + 1] for t in theta])
+    np.testing.assert_allclose(h @ coeffs, tau, atol=1e-9)

@@ -41,6 +41,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from align_ctrl.estimator import EstimatorSettings, TangencyEstimator, WrenchSample
 from align_ctrl.model import ValveContact
 from align_ctrl.runfile import RunRecord
 
@@ -59,6 +60,7 @@ __all__ = [
     "n_tilde_from_z_gripper",
     "n_tilde_printed",
     "rotation_direction",
+    "torque_estimate",
     "torque_frequency_hz",
     "turns",
 ]
@@ -293,7 +295,57 @@ def _floats(values: ArrayLike) -> list[float]:
     return [float(v) for v in np.asarray(values, dtype=float).ravel()]
 
 
-def analyze_run(record: RunRecord, model: ValveContact | None = None) -> dict[str, Any]:
+def torque_estimate(
+    record: RunRecord,
+    model: ValveContact | None = None,
+    settings: EstimatorSettings | None = None,
+) -> dict[str, Any]:
+    """Run the online :class:`~align_ctrl.estimator.TangencyEstimator` over the record.
+
+    The run file's z_G is in the valve frame, so the valve frame stands in for the base frame
+    (``R_base_sensor = I``). ``turns_to_ready`` is the gripper rotation (turns) after which
+    the estimate first reported ``ready``, checked at every refit.
+    """
+    estimator = TangencyEstimator(model=model, settings=settings)
+    wrench = np.hstack([record.force_valve, record.tau_valve])
+    z = record.z_gripper_valve
+    every = estimator.settings.solve_interval
+    turns_to_ready = None
+    for i in range(record.samples):
+        estimator.update(
+            WrenchSample(record.t[i], wrench[i], record.theta[i], None if z is None else z[i])
+        )
+        if turns_to_ready is None and (i + 1) % every == 0 and estimator.estimate().ready:
+            turns_to_ready = abs(float(record.theta[i] - record.theta[0])) / (2.0 * math.pi)
+    e = estimator.estimate()
+    std = np.sqrt(np.diag(e.n_cov))
+    return {
+        "n_hat_torque": _floats(e.n_valve),
+        "n_hat_torque_std": _floats(std),
+        "n_hat_torque_cov": [_floats(row) for row in e.n_cov],
+        "misalignment_torque_deg": {
+            "magnitude": math.degrees(e.tilt_rad),
+            "direction": math.degrees(e.direction_rad),
+            "direction_std": math.degrees(e.direction_std_rad),
+        },
+        "torque_bias_Nm": _floats(e.bias_torque_xy_Nm),
+        "torque_bias_std_Nm": _floats(e.bias_torque_xy_std_Nm),
+        "torque_scale_Nm": e.torque_scale_Nm,
+        "torque_scale_std_Nm": e.torque_scale_std_Nm,
+        "k_observable": e.k_observable,
+        "torque_noise_std_Nm": e.noise_std_Nm,
+        "torque_estimate_ready": e.ready,
+        "turns_to_ready": turns_to_ready,
+        "residual_alarm": e.alarm,
+        "residual_alarm_reason": e.alarm_reason or None,
+    }
+
+
+def analyze_run(
+    record: RunRecord,
+    model: ValveContact | None = None,
+    settings: EstimatorSettings | None = None,
+) -> dict[str, Any]:
     """Analyse one valve turn; a JSON-serialisable dict (keys in docs/analysis.md).
 
     ``model`` (default: the paper's :class:`ValveContact`) supplies the torque scale for the
@@ -363,20 +415,12 @@ def analyze_run(record: RunRecord, model: ValveContact | None = None) -> dict[st
         "force_valve_mean_N": _floats(record.force_valve.mean(axis=0)),
         "tau_valve_mean_Nm": _floats(tau.mean(axis=0)),
         "checkpoints": checkpoints(record),
+        **torque_estimate(record, model, settings),
         "warnings": warnings,
     }
 
 
 # -- figure (paper Figs. 6-7) -------------------------------------------------------------------
-
-
-def _new_figure(width_in: float, height_in: float):
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-
-    fig = Figure(figsize=(width_in, height_in), layout="constrained")
-    FigureCanvasAgg(fig)
-    return fig
 
 
 def draw_analysis(
@@ -393,7 +437,9 @@ def draw_analysis(
     model = ValveContact() if model is None else model
     scale = 2.0 * model.k * model.r_gripper * model.r_valve
     tau = record.tau_valve
-    fig = _new_figure(12.0, 4.8)
+    from align_ctrl.figures import new_figure
+
+    fig = new_figure(12.0, 4.8)
     ax_loop, ax_time = fig.subplots(1, 2)
 
     ax_loop.plot(tau[:, 0], tau[:, 1], color="C0", lw=0.8, label="measured τ_xy")
@@ -421,6 +467,17 @@ def draw_analysis(
         )
         ax_loop.plot([0.0, tip[0]], [0.0, tip[1]], alpha=0.0)  # annotations set no limits
         ax_loop.plot([], [], color="C3", lw=2, label="n̂ × 2k r_G r_V (kinematic)")
+    n_torque = result.get("n_hat_torque")
+    if n_torque is not None:
+        tip = (scale * n_torque[0], scale * n_torque[1])
+        ax_loop.annotate(
+            "",
+            xy=tip,
+            xytext=(0.0, 0.0),
+            arrowprops={"arrowstyle": "-|>", "color": "C2", "lw": 1.2},
+        )
+        ax_loop.plot([0.0, tip[0]], [0.0, tip[1]], alpha=0.0)
+        ax_loop.plot([], [], color="C2", lw=1.2, label="n̂ × 2k r_G r_V (torque estimator)")
     ax_loop.axhline(0.0, color="0.8", lw=0.6, zorder=0)
     ax_loop.axvline(0.0, color="0.8", lw=0.6, zorder=0)
     ax_loop.set_aspect("equal", adjustable="datalim")

@@ -7,12 +7,14 @@ the package; a key that is not SI says so in its name (``*_deg``).
 
 from __future__ import annotations
 
+import math
 import tomllib
 from pathlib import Path
 from typing import Any
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
+from align_ctrl.estimator import EstimatorSettings
 from align_ctrl.gen3 import TOOL_OFFSET_2F85
 from align_ctrl.kinematics import N_JOINTS, N_ORIGINS, Gen3Kinematics, KinematicCalibration
 from align_ctrl.model import ValveContact
@@ -21,6 +23,7 @@ __all__ = [
     "AlignConfig",
     "ConfigError",
     "ContactConfig",
+    "EstimatorConfig",
     "KinematicCalibrationConfig",
     "RobotConfig",
     "load_config",
@@ -121,11 +124,41 @@ class RobotConfig(_Strict):
         return Gen3Kinematics(use, tool_offset=self.tool_offset)
 
 
+_EST = EstimatorSettings()
+
+
+class EstimatorConfig(_Strict):
+    """The online misalignment estimator (:mod:`align_ctrl.estimator`)."""
+
+    harmonics: int = Field(_EST.harmonics, ge=1, le=12, description="loop basis: harmonics of 2θ")
+    torque_noise_Nm: float = Field(_EST.torque_noise_Nm, gt=0, description="prior noise std")
+    torque_scale_rel_std: float = Field(
+        _EST.torque_scale_rel_std, gt=0, description="relative std of k (0.5: ±50 %)"
+    )
+    bias_prior_std_Nm: float = Field(_EST.bias_prior_std_Nm, gt=0, description="untared bias")
+    misalignment_prior_std: float = Field(_EST.misalignment_prior_std, gt=0, description="n")
+    solve_interval: int = Field(_EST.solve_interval, ge=1, description="samples between refits")
+    gauss_newton_iterations: int = Field(_EST.gauss_newton_iterations, ge=1, le=20)
+    ready_direction_std_deg: float = Field(
+        math.degrees(_EST.ready_direction_std_rad), gt=0, description="deg, ready threshold"
+    )
+    ready_min_turns: float = Field(_EST.ready_min_turns, ge=0, description="turns of data")
+    residual_window: int = Field(_EST.residual_window, ge=1, description="samples")
+    residual_alarm_sigma: float = Field(_EST.residual_alarm_sigma, gt=0)
+    residual_floor_Nm: float = Field(_EST.residual_floor_Nm, gt=0)
+
+    def to_settings(self) -> EstimatorSettings:
+        values = self.model_dump()
+        values["ready_direction_std_rad"] = math.radians(values.pop("ready_direction_std_deg"))
+        return EstimatorSettings(**values)
+
+
 class AlignConfig(_Strict):
     """Top-level configuration. Sections are added as capabilities land."""
 
     contact: ContactConfig = ContactConfig()
     robot: RobotConfig = RobotConfig()
+    estimator: EstimatorConfig = EstimatorConfig()
 
 
 def _describe(error: ValidationError, source: str) -> str:

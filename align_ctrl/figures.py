@@ -24,6 +24,7 @@ __all__ = [
     "TorqueLoop",
     "draw_theta_star",
     "draw_torque_ellipses",
+    "new_figure",
     "torque_loops",
     "write_loops_csv",
 ]
@@ -96,7 +97,8 @@ def write_loops_csv(loops: Sequence[TorqueLoop], path: str | Path) -> None:
                 )
 
 
-def _new_figure(width_in: float, height_in: float):
+def new_figure(width_in: float, height_in: float):
+    """A matplotlib Figure on an Agg canvas (no pyplot, no display), constrained layout."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
@@ -125,7 +127,7 @@ def draw_torque_ellipses(
     scale an arrow is as long as its loop's first-order diameter.
     """
     scale = 2.0 * model.k * model.r_gripper * model.r_valve
-    fig = _new_figure(15.0, 4.8)
+    fig = new_figure(15.0, 4.8)
     ax_fig3, ax_full, ax_time = fig.subplots(1, 3)
 
     colors = [f"C{i % 10}" for i in range(len(half_turn))]
@@ -198,7 +200,7 @@ def draw_theta_star(
 ) -> None:
     """θ*(α) − α over a full turn: this module's equilibrium versus the paper's printed form."""
     alpha = np.linspace(-np.pi, np.pi, samples, endpoint=False)
-    fig = _new_figure(11.0, 4.2)
+    fig = new_figure(11.0, 4.2)
     ax_ok, ax_err = fig.subplots(1, 2)
     for i, (n1, n2) in enumerate(n_values):
         th = model.theta_star(alpha, n1, n2)

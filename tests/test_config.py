@@ -69,7 +69,7 @@ def test_partial_file_keeps_the_other_defaults(tmp_path):
 
 def test_default_file_is_plain_toml_with_units_in_comments():
     text = (REPO / "config" / "default.toml").read_text(encoding="utf-8")
-    assert set(tomllib.loads(text)) == {"contact", "robot"}
+    assert set(tomllib.loads(text)) == {"contact", "robot", "estimator"}
     for line in text.splitlines():
         if "=" in line and not line.lstrip().startswith("#"):
             assert "#" in line, f"value without a unit comment: {line!r}"
@@ -115,3 +115,11 @@ def test_missing_calibration_table_says_how_to_make_one(tmp_path):
 
     with pytest.raises(ConfigError, match=r"no \[robot.calibration\] table"):
         load_kinematic_calibration(_write(tmp_path, "[contact]\n"))
+
+
+def test_estimator_section_converts_degrees_and_matches_the_code_defaults():
+    from align_ctrl.estimator import EstimatorSettings
+
+    assert load_config(REPO / "config" / "default.toml").estimator.to_settings() == (
+        EstimatorSettings()
+    )

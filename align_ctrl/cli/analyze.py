@@ -51,6 +51,22 @@ def summary(path: str, result: dict) -> str:
             f" ± {_vector(result['n_hat_kinematic_std'], '.2e')}"
             f" (tilt {deg['magnitude']:.3f}°, direction {deg['direction']:+.1f}°)"
         )
+    deg = result["misalignment_torque_deg"]
+    ready = result["turns_to_ready"]
+    lines.append(
+        f"  n_hat_torque      {_vector(result['n_hat_torque'])}"
+        f" ± {_vector(result['n_hat_torque_std'], '.2e')}"
+        f" (tilt {deg['magnitude']:.3f}°, direction {deg['direction']:+.3f}° ± "
+        f"{deg['direction_std']:.3f}°; "
+        + (f"ready after {ready:.3f} turns)" if ready is not None else "not ready)")
+    )
+    lines.append(
+        f"  torque bias       {_vector(result['torque_bias_Nm'], '+.4f')} N·m;"
+        f" K = {result['torque_scale_Nm']:.2f} ± {result['torque_scale_std_Nm']:.2f} N·m"
+        + ("" if result["k_observable"] else " (prior only: no tilt motion)")
+    )
+    if result["residual_alarm"]:
+        lines.append(f"  residual alarm    {result['residual_alarm_reason']}")
     predicted = result["tau_xy_max_predicted_Nm"]
     lines.append(
         f"  τ_xy rms / max    {result['tau_xy_rms_Nm']:.4f} / {result['tau_xy_max_Nm']:.4f} N·m"
@@ -74,11 +90,12 @@ def run(args: argparse.Namespace) -> int:
     from align_ctrl.config import load_config
     from align_ctrl.runfile import RunFileError, read_run
 
-    model = load_config(args.config).contact.to_model()
+    config = load_config(args.config)
+    model = config.contact.to_model()
     plot = output_path(args.plot, "--plot", PLOT_SUFFIXES) if args.plot else None
     try:
         record = read_run(args.file)
-        result = analyze_run(record, model)
+        result = analyze_run(record, model, config.estimator.to_settings())
     except (RunFileError, AnalysisError) as error:
         raise UsageError(
             str(error) if isinstance(error, RunFileError) else f"{args.file}: {error}"

@@ -137,6 +137,9 @@ class EstimatorConfig(_Strict):
     )
     bias_prior_std_Nm: float = Field(_EST.bias_prior_std_Nm, gt=0, description="untared bias")
     misalignment_prior_std: float = Field(_EST.misalignment_prior_std, gt=0, description="n")
+    tilt_noise_rad: float = Field(_EST.tilt_noise_rad, gt=0, description="rad, z_G noise")
+    k_learning_snr: float = Field(_EST.k_learning_snr, gt=0, description="tilt RMS / noise")
+    tilt_filter_s: float = Field(_EST.tilt_filter_s, gt=0, description="s, z_G low-pass")
     solve_interval: int = Field(_EST.solve_interval, ge=1, description="samples between refits")
     gauss_newton_iterations: int = Field(_EST.gauss_newton_iterations, ge=1, le=20)
     ready_direction_std_deg: float = Field(

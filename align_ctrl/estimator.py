@@ -25,9 +25,12 @@ model to every sample, at a cost that depends on H only. It runs every
 
 K is informed only by the gripper's own tilt motion (the Δn regressors) and by its prior,
 never by the fine shape of the loop: the shape terms use the current K but do not vote on it,
-so a model-structure error in the loop shape cannot make a wrong magnitude look certain.
-Without tilt motion ``k_observable`` stays false and the magnitude carries the prior's
-uncertainty; the direction never depends on K.
+so a model-structure error in the loop shape cannot make a wrong magnitude look certain. And
+only by tilt motion well above the noise of the reported z_G (``k_learning_snr``): noise in a
+regressor pulls its coefficient towards zero, so a still arm with a jittery z_G would otherwise
+"learn" K ≈ 0. Without tilt motion ``k_observable`` stays false and the magnitude carries the
+prior's uncertainty. The direction depends on K only through the θ reference (x_G of eq. 3
+depends on |n|), an O(|n|²) effect that is propagated into the reported covariance.
 
 Friction in the valve bearing makes the valve lag the frictionless equilibrium by
 φ ≈ τ_friction / K. A lag shifts the phase of the 2θ harmonic exactly as a rotation of n by 2φ
@@ -68,6 +71,11 @@ class EstimatorSettings:
         torque_scale_rel_std: Prior relative std of K = 2 k r_G r_V (0.5: k known to ±50 %).
         bias_prior_std_Nm: Prior std of the untared torque bias per axis, N·m.
         misalignment_prior_std: Prior std of n1, n2 (dimensionless).
+        tilt_noise_rad: Std of the reported gripper axis z_G (FK of the encoders), rad.
+        k_learning_snr: K is learnt from tilt motion only once the RMS tilt change exceeds
+            this many ``tilt_noise_rad``.
+        tilt_filter_s: Time constant of the low-pass on z_G before Δn is formed, s (the
+            controller tilts at well below 1 Hz; the filter keeps FK jitter out of Δn).
         solve_interval: Samples between two Gauss–Newton refits.
         gauss_newton_iterations: Iterations per refit (warm-started).
         ready_direction_std_rad: The direction must be known this well to be ready, rad.
@@ -83,6 +91,9 @@ class EstimatorSettings:
     torque_scale_rel_std: float = 0.5
     bias_prior_std_Nm: float = 0.1
     misalignment_prior_std: float = 0.3
+    tilt_noise_rad: float = 1e-4
+    k_learning_snr: float = 10.0
+    tilt_filter_s: float = 0.05
     solve_interval: int = 50
     gauss_newton_iterations: int = 2
     ready_direction_std_rad: float = math.radians(0.5)
@@ -97,6 +108,9 @@ class EstimatorSettings:
             "torque_scale_rel_std",
             "bias_prior_std_Nm",
             "misalignment_prior_std",
+            "tilt_noise_rad",
+            "k_learning_snr",
+            "tilt_filter_s",
             "ready_direction_std_rad",
             "residual_alarm_sigma",
             "residual_floor_Nm",
@@ -223,6 +237,8 @@ class TangencyEstimator:
         self._z_ref_sensor: NDArray | None = None
         self._z_ref_base: NDArray | None = None
         self._dn = (0.0, 0.0)
+        self._dn_square_sum = 0.0
+        self._learning_k = False
         self._H_batch = np.zeros((32, b))
         self._Y_batch = np.zeros((32, 2))
         self._pending = 0
@@ -271,14 +287,18 @@ class TangencyEstimator:
             c, s = c * c2 - s * s2, s * c2 + c * s2
         return [*h, dn1, dn1 * c2, dn1 * s2, dn2, dn2 * c2, dn2 * s2]
 
-    def _misalignment_change(self, z_gripper_base) -> tuple[float, float]:
+    def _misalignment_change(self, z_gripper_base, t: float) -> tuple[float, float]:
         if z_gripper_base is None:
             return 0.0, 0.0
         z_base = np.asarray(z_gripper_base, dtype=float)
-        z_sensor = self.R_base_sensor.T @ z_base
         if self._z_ref_sensor is None:
-            self._z_ref_sensor = z_sensor
+            self._z_filtered_base = z_base
             self._z_ref_base = z_base
+            self._z_ref_sensor = self.R_base_sensor.T @ z_base
+        else:  # first-order low-pass with the sample spacing as the step
+            step = min(max(t - self._t, 0.0) / self.settings.tilt_filter_s, 1.0)
+            self._z_filtered_base = self._z_filtered_base + step * (z_base - self._z_filtered_base)
+        z_sensor = self.R_base_sensor.T @ self._z_filtered_base
         ref = self._z_ref_sensor
         return (
             float(z_sensor[0] / z_sensor[2] - ref[0] / ref[2]),
@@ -303,7 +323,7 @@ class TangencyEstimator:
         if not valid:
             self._raise_alarm(f"invalid sample at t = {sample.t!r}: non-finite or malformed")
             return
-        dn1, dn2 = self._misalignment_change(z)
+        dn1, dn2 = self._misalignment_change(z, t)
         h = self._regressors(theta, dn1, dn2)
         tx, ty = values[3], values[4]
 
@@ -336,6 +356,7 @@ class TangencyEstimator:
         self._count += 1
         self._t = t
         self._dn = (dn1, dn2)
+        self._dn_square_sum += dn1 * dn1 + dn2 * dn2
         if theta < self._theta_min:
             self._theta_min = theta
         if theta > self._theta_max:
@@ -406,7 +427,8 @@ class TangencyEstimator:
         pattern[0:3, 1] = (-0.5, -0.5, 0.0)
         pattern[3:6, 1] = (0.0, 0.0, -0.5)
         coeffs[i : i + 6] = K * pattern
-        jac[i : i + 6, :, 2] = pattern
+        if self._learning_k:
+            jac[i : i + 6, :, 2] = pattern
         return coeffs, jac
 
     def _solve(self) -> None:
@@ -433,6 +455,8 @@ class TangencyEstimator:
         w = (evecs[:, keep].T @ eta) / root[:, None]
 
         prior_mean, prior_std = self._prior_mean(), self._prior_std()
+        tilt_rms = math.sqrt(self._dn_square_sum / self._count)
+        self._learning_k = tilt_rms > self.settings.k_learning_snr * self.settings.tilt_noise_rad
         p = self._p.copy()
         for _ in range(int(self.settings.gauss_newton_iterations)):
             coeffs, jac = self._model(p, p[2])
@@ -442,6 +466,8 @@ class TangencyEstimator:
             J = np.vstack([j_data, np.diag(1.0 / prior_std)])
             normal = J.T @ J
             p = p + np.linalg.solve(normal, -J.T @ r)
+            # K is a stiffness: keep it positive (a factor 10 below the prior at the least).
+            p[2] = max(p[2], 0.1 * self._K0)
         self._p = p
         covariance = np.linalg.inv(normal)
         # The loop shape was evaluated at |n| = |m| / K with K uncertain: propagate that too.
@@ -475,7 +501,8 @@ class TangencyEstimator:
         if norm == 0.0:
             return False
         perp = np.array([-n0[1], n0[0]]) / norm
-        return math.sqrt(float(perp @ cov @ perp)) / norm < self.settings.ready_direction_std_rad
+        variance = max(float(perp @ cov @ perp), 0.0)
+        return math.sqrt(variance) / norm < self.settings.ready_direction_std_rad
 
     # -- output ------------------------------------------------------------------------------
 
@@ -489,11 +516,11 @@ class TangencyEstimator:
         if norm > 0:
             u = n_now / norm
             perp = np.array([-u[1], u[0]])
-            direction_std = math.sqrt(float(perp @ cov @ perp)) / norm
-            magnitude_std = math.sqrt(float(u @ cov @ u))
+            direction_std = math.sqrt(max(float(perp @ cov @ perp), 0.0)) / norm
+            magnitude_std = math.sqrt(max(float(u @ cov @ u), 0.0))
         else:
-            direction_std, magnitude_std = math.pi, math.sqrt(float(np.trace(cov)))
-        k_std = math.sqrt(float(self._P[2, 2]))
+            direction_std, magnitude_std = math.pi, math.sqrt(max(float(np.trace(cov)), 0.0))
+        k_std = math.sqrt(max(float(self._P[2, 2]), 0.0))
         prior_k_std = self.settings.torque_scale_rel_std * self._K0
         turns = (self._theta_max - self._theta_min) / (2 * math.pi) if self._count else 0.0
         return MisalignmentEstimate(
@@ -509,7 +536,7 @@ class TangencyEstimator:
             bias_torque_xy_std_Nm=np.sqrt(np.diag(self._P)[3:5]),
             torque_scale_Nm=float(self._p[2]),
             torque_scale_std_Nm=k_std,
-            k_observable=k_std < 0.5 * prior_k_std,
+            k_observable=self._learning_k and k_std < 0.5 * prior_k_std,
             noise_std_Nm=self._noise,
             turns_observed=turns,
             valve_axis_base=self._valve_axis_base(n0),

@@ -4,7 +4,8 @@ The gripper turns at a constant speed; its axis may tilt at a constant rate (so 
 misalignment drifts by a known amount, as when the controller corrects it); the valve bearing
 may have Coulomb friction, which makes the gripper lead the frictionless equilibrium by
 φ = τ_f / K (K = 2 k r_G r_V, the torsional stiffness of the grasp about the axis); the fingers
-may slip on the valve by an angle at a given time; the contact may be lost. The valve frame is
+may slip on the valve by an angle at a given time; the contact may be lost; the reported
+gripper axis may carry white noise. The valve frame is
 the robot base frame here (``R_base_sensor = I``), so the reported z_G is in both.
 """
 
@@ -51,6 +52,7 @@ def simulate_turn(
     slip_at_s: float | None = None,
     slip_rad: float = 0.0,
     contact_lost_at_s: float | None = None,
+    z_noise_rad: float = 0.0,
 ) -> TurnStream:
     """Simulate ``turns`` of the gripper from θ0 at ``speed_rad_s`` (sign sets direction)."""
     model = ValveContact() if model is None else model
@@ -82,6 +84,9 @@ def simulate_turn(
     wrench[:, :3] += force_noise_N * rng.standard_normal((t.size, 3))
     wrench[:, 3:] += torque_noise_Nm * rng.standard_normal((t.size, 3))
     z = gripper_frame(n1, n2)[..., :, 2]
+    if z_noise_rad > 0.0:  # white noise of the reported axis (FK of noisy encoders)
+        z = z + z_noise_rad * rng.standard_normal(z.shape)
+        z /= np.linalg.norm(z, axis=1, keepdims=True)
     return TurnStream(
         t=t,
         theta=theta_cmd,

@@ -188,3 +188,17 @@ def test_internal_loop_model_matches_the_contact_model():
     tau = model.wrench(alpha, *n)[1][:, :2]
     h = np.stack([estimator._regressors(t, 0.0, 0.0)[: 2 * estimator._H + 1] for t in theta])
     np.testing.assert_allclose(h @ coeffs, tau, atol=1e-9)
+
+
+@pytest.mark.parametrize("z_noise_deg", [1e-4, 1e-3, 0.05])
+def test_noise_on_the_reported_gripper_axis_does_not_fake_tilt_motion(z_noise_deg):
+    """A still arm with a jittery z_G must neither learn K ≈ 0 nor raise the alarm."""
+    n, stream = scenario(0.9, 40, z_noise_rad=math.radians(z_noise_deg))
+    noise = math.radians(max(z_noise_deg, 1e-3))
+    estimator = TangencyEstimator(settings=EstimatorSettings(tilt_noise_rad=noise))
+    feed(estimator, stream)
+    e = estimator.estimate()
+    assert not e.alarm, e.alarm_reason
+    assert not e.k_observable
+    assert e.torque_scale_Nm == pytest.approx(2e4 * 0.045 * 0.043, rel=1e-3)
+    assert abs(direction_error_rad(e, n)) < math.radians(0.5)

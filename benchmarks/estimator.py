@@ -1,0 +1,901 @@
+"""Benchmark of the online misalignment estimator against simpler methods and the Cramér–Rao bound.
+
+Scenario (one *trial* = one seed × one direction)
+-------------------------------------------------
+The paper's contact model (:class:`~align_ctrl.model.ValveContact`, K = 2 k r_G r_V = 38.7 N·m),
+a true tilt of ``tilt_deg`` (|n| = tan 5°) in ``directions`` evenly spread directions (all
+rotated by a random offset per seed), a torque sensor with white noise ``torque_noise_Nm`` per
+axis (SI-20-1-like) and an untared bias of ``torque_bias_Nm`` in a random horizontal direction,
+1 kHz, one gripper turn per 10 s, starting at a random θ0 (mid-turn). No tilt motion, no
+friction. Each method is evaluated on the samples seen up to each fraction of a turn.
+
+Methods
+-------
+(a) :class:`~align_ctrl.estimator.TangencyEstimator` fed sample by sample, read with
+    ``estimate()`` at each checkpoint. Run three times per trial: with k known
+    (``torque_scale_rel_std = k_known_rel_std``), with the default settings (k known to ±50 %),
+    and with k known to ±1 % while the plant's true k is *drawn from that prior* (so the reported
+    std can be checked for honesty: the estimator's prior mean is otherwise exactly right). The
+    estimator gets the robot's reported z_G with the constant calibration error but without
+    white noise; the white-noise case is the separate z_G-noise sweep (it breaks the estimator,
+    see docs/benchmarks.md).
+(b) θ-blind geometric fit: Kåsa's algebraic circle fit to the τ_x–τ_y points, ignoring θ and the
+    bias; n = (centre rotated by +90°) · 2/K, since the first-order loop is a circle of diameter
+    K|n| through the origin centred on n rotated by −90° (docs/model.md).
+(c) The paper's offline kinematic estimate: the mean of ñ(z_G)
+    (:func:`~align_ctrl.analysis.n_tilde_from_z_gripper`) over the samples so far, where the
+    reported z_G is the true one rotated by a constant calibration error of
+    ``calibration_error_deg`` about a random horizontal axis, plus white noise of
+    ``z_noise_deg`` (an assumption: a residual well below the 0.71° by which the paper's own
+    Table II calibration moves z_G at the Home pose, i.e. a partly calibrated arm).
+(d) The Cramér–Rao bound on the direction std for the same data: Fisher information
+    J = Σ GᵢᵀGᵢ / σ² with Gᵢ = ∂τ_xy,i/∂(n1, n2, b_x, b_y) of the exact model at the sample
+    angles (central differences, K known), var ≥ u⊥ᵀ (J⁻¹)_nn u⊥ / |n|².
+
+Cost: every ``update()`` of (a) timed with ``time.perf_counter_ns`` over a long stream, one
+``estimate()`` refit, and one batch circle fit of a full turn of points.
+
+Everything is SI and radians inside; ``*_deg`` and ``*_pct`` keys are the only exceptions.
+"""
+
+from __future__ import annotations
+
+import csv
+import gc
+import json
+import math
+import os
+import platform
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass, replace
+from importlib import metadata
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from align_ctrl.analysis import n_tilde_from_z_gripper
+from align_ctrl.estimator import (
+    EstimatorSettings,
+    MisalignmentEstimate,
+    TangencyEstimator,
+    WrenchSample,
+)
+from align_ctrl.model import ValveContact, wrap_angle
+from sim.turning import simulate_turn
+
+__all__ = [
+    "BenchConfig",
+    "Trial",
+    "circle_fit_kasa",
+    "circle_fit_misalignment",
+    "crlb_direction_std",
+    "format_report",
+    "full_config",
+    "machine_info",
+    "make_trials",
+    "quick_config",
+    "reported_z_gripper",
+    "run_benchmark",
+    "tau_xy_at_theta",
+    "write_outputs",
+]
+
+OUTPUT_STEM = "estimator_benchmark"
+
+
+@dataclass(frozen=True)
+class BenchConfig:
+    """What the benchmark runs; SI units except the ``*_deg`` fields.
+
+    Attributes:
+        seeds: Random seeds; each gives ``directions`` trials.
+        directions: Directions of n per seed, evenly spread, offset at random per seed.
+        fractions: Fractions of a turn at which every method is evaluated (ascending).
+        tilt_deg: True tilt between gripper and valve axes, deg (|n| = tan of it).
+        torque_noise_Nm: White torque noise std per axis, N·m.
+        torque_bias_Nm: Magnitude of the untared torque bias (horizontal, random direction), N·m.
+        rate_hz: Sample rate, Hz.
+        turn_period_s: Time for one gripper turn, s.
+        k_known_rel_std: ``torque_scale_rel_std`` given to the estimator when k is "known".
+        calibration_error_deg: Constant rotation of the reported z_G about a random horizontal
+            axis, deg.
+        z_noise_deg: White noise on the reported z_G (per tangential axis), deg.
+        z_noise_sweep_deg: z_G noise levels fed to the estimator in the sensitivity sweep, deg.
+        z_noise_sweep_trials: Trials (the first ones) used by the sweep.
+        timing_samples: Length of the stream whose ``update()`` calls are timed.
+        refit_repeats: ``estimate()`` refits timed (one new sample before each).
+        circle_fit_repeats: Batch circle fits of one turn of points timed.
+        base_seed: Root of every random stream.
+    """
+
+    seeds: int = 8
+    directions: int = 8
+    fractions: tuple[float, ...] = (0.05, 0.1, 0.25, 0.5, 1.0)
+    tilt_deg: float = 5.0
+    torque_noise_Nm: float = 2.5e-4
+    torque_bias_Nm: float = 0.05
+    rate_hz: float = 1000.0
+    turn_period_s: float = 10.0
+    k_known_rel_std: float = 0.01
+    calibration_error_deg: float = 0.3
+    z_noise_deg: float = 0.05
+    z_noise_sweep_deg: tuple[float, ...] = (0.0, 1e-4, 1e-3, 0.05)
+    z_noise_sweep_trials: int = 8
+    timing_samples: int = 20_000
+    refit_repeats: int = 200
+    circle_fit_repeats: int = 50
+    base_seed: int = 20_261_212
+
+    def __post_init__(self) -> None:
+        for name in ("seeds", "directions", "timing_samples", "refit_repeats"):
+            if int(getattr(self, name)) < 1:
+                raise ValueError(f"BenchConfig.{name} must be >= 1")
+        if int(self.circle_fit_repeats) < 1 or int(self.z_noise_sweep_trials) < 0:
+            raise ValueError("BenchConfig: circle_fit_repeats >= 1, z_noise_sweep_trials >= 0")
+        fr = tuple(float(f) for f in self.fractions)
+        if not fr or any(not (0 < f <= 10) for f in fr) or list(fr) != sorted(set(fr)):
+            raise ValueError("BenchConfig.fractions must be ascending, distinct, in (0, 10]")
+        object.__setattr__(self, "fractions", fr)
+        if not (0 < self.tilt_deg < 60 and self.torque_noise_Nm > 0 and self.rate_hz > 0):
+            raise ValueError("BenchConfig: need 0 < tilt_deg < 60, torque_noise_Nm > 0, rate > 0")
+        if self.samples_per_turn * fr[0] < 20:
+            raise ValueError("BenchConfig: the first fraction must hold at least 20 samples")
+
+    @property
+    def samples_per_turn(self) -> int:
+        return round(self.rate_hz * self.turn_period_s)
+
+    @property
+    def checkpoint_indices(self) -> list[int]:
+        """Index of the last sample seen at each fraction (the sample count is index + 1)."""
+        return [round(f * self.samples_per_turn) for f in self.fractions]
+
+
+def full_config(seeds: int | None = None) -> BenchConfig:
+    """The configuration of the published table (docs/benchmarks.md)."""
+    return BenchConfig() if seeds is None else BenchConfig(seeds=seeds)
+
+
+def quick_config(seeds: int | None = None) -> BenchConfig:
+    """A smaller run (one seed, a shorter timing stream, a two-trial sweep): ~15 s."""
+    config = BenchConfig(seeds=1, z_noise_sweep_trials=2, timing_samples=10_000)
+    return config if seeds is None else replace(config, seeds=seeds)
+
+
+@dataclass(frozen=True)
+class Trial:
+    """One scenario: true n (valve frame), start angle, bias, calibration axis, seeds."""
+
+    index: int
+    seed: int
+    direction_rad: float
+    n_valve: tuple[float, float]
+    theta0_rad: float
+    torque_bias_Nm: tuple[float, float, float]
+    calibration_axis_base: tuple[float, float, float]
+    k_scale: float  # true k / paper k in the prior-consistent run (drawn from the k prior)
+    noise_seed: int
+
+
+def make_trials(config: BenchConfig) -> list[Trial]:
+    """All trials of ``config``, reproducible from ``config.base_seed``."""
+    magnitude = math.tan(math.radians(config.tilt_deg))
+    trials = []
+    for seed in range(config.seeds):
+        rng = np.random.default_rng([config.base_seed, seed])
+        offset = float(rng.uniform())
+        for j in range(config.directions):
+            beta = float(wrap_angle(2.0 * math.pi * (j + offset) / config.directions))
+            bias_dir, axis_dir = rng.uniform(0.0, 2.0 * math.pi, size=2)
+            trials.append(
+                Trial(
+                    index=len(trials),
+                    seed=seed,
+                    direction_rad=beta,
+                    n_valve=(magnitude * math.cos(beta), magnitude * math.sin(beta)),
+                    theta0_rad=float(rng.uniform(0.0, 2.0 * math.pi)),
+                    torque_bias_Nm=(
+                        config.torque_bias_Nm * math.cos(bias_dir),
+                        config.torque_bias_Nm * math.sin(bias_dir),
+                        0.0,
+                    ),
+                    calibration_axis_base=(math.cos(axis_dir), math.sin(axis_dir), 0.0),
+                    k_scale=1.0 + config.k_known_rel_std * float(rng.standard_normal()),
+                    noise_seed=int(rng.integers(2**31)),
+                )
+            )
+    return trials
+
+
+# -- methods (b), (c), (d) ---------------------------------------------------------------------
+
+
+def circle_fit_kasa(points_xy: ArrayLike) -> tuple[NDArray[np.float64], float]:
+    """Kåsa's algebraic circle fit: least squares of x² + y² = 2a x + 2b y + c.
+
+    ``points_xy`` (N, 2), N ≥ 3, in any unit; returns the centre (2,) and radius in that unit.
+    The points are centred and scaled first, so the normal equations stay well conditioned.
+    """
+    p = np.asarray(points_xy, dtype=float)
+    if p.ndim != 2 or p.shape[1] != 2 or p.shape[0] < 3:
+        raise ValueError(f"points_xy must have shape (N >= 3, 2); got {p.shape}")
+    mean = p.mean(axis=0)
+    d = p - mean
+    scale = math.sqrt(float(np.mean(np.sum(d * d, axis=1)))) or 1.0
+    u = d / scale
+    A = np.column_stack([u, np.ones(len(u))])
+    sol = np.linalg.lstsq(A, np.sum(u * u, axis=1), rcond=None)[0]
+    centre_u = 0.5 * sol[:2]
+    radius_u = math.sqrt(max(float(sol[2] + centre_u @ centre_u), 0.0))
+    return mean + scale * centre_u, scale * radius_u
+
+
+def circle_fit_misalignment(tau_xy_Nm: ArrayLike, torque_scale_Nm: float) -> NDArray[np.float64]:
+    """n from the circle through the τ_x–τ_y points (θ-blind, bias ignored), dimensionless.
+
+    First-order model: the loop is a circle of diameter K|n| through the origin centred on
+    (K/2)·(n rotated by −90°), so n = (2/K)·(centre rotated by +90°) = (2/K)(−c_y, c_x).
+    """
+    centre, _ = circle_fit_kasa(tau_xy_Nm)
+    return (2.0 / torque_scale_Nm) * np.array([-centre[1], centre[0]])
+
+
+def tau_xy_at_theta(
+    model: ValveContact, theta: ArrayLike, n1: float, n2: float
+) -> NDArray[np.float64]:
+    """τ_x, τ_y (N·m, {V}) of the exact model at the gripper angles ``theta`` (rad), shape (N, 2).
+
+    The valve angle is solved from θ = θ*(α) by the same fixed point as the simulator (the
+    contraction factor is O(|n|²)), so this is the noise-free sample stream of
+    :func:`sim.turning.simulate_turn` without friction.
+    """
+    th = np.asarray(theta, dtype=float)
+    alpha = th.copy()
+    for _ in range(8):
+        alpha = alpha + (th - model.theta_star(alpha, n1, n2))
+    return model.wrench_at(alpha, th, n1, n2)[1][..., :2]
+
+
+def crlb_direction_std(
+    model: ValveContact,
+    theta: ArrayLike,
+    n_valve: ArrayLike,
+    torque_noise_Nm: float,
+    indices: Sequence[int],
+) -> NDArray[np.float64]:
+    """Cramér–Rao bound on the std of the direction of n (rad) from samples 0..i, i in indices.
+
+    Parameters (n1, n2, b_x, b_y) with K known; white noise ``torque_noise_Nm`` per axis on
+    τ_x, τ_y; Gᵢ by central differences of :func:`tau_xy_at_theta` (step 1e-6 in n).
+    """
+    th = np.asarray(theta, dtype=float)
+    n = np.asarray(n_valve, dtype=float)
+    G = np.zeros((th.size, 2, 4))
+    step = 1e-6
+    for j in range(2):
+        d = np.zeros(2)
+        d[j] = step
+        plus = tau_xy_at_theta(model, th, *(n + d))
+        minus = tau_xy_at_theta(model, th, *(n - d))
+        G[:, :, j] = (plus - minus) / (2.0 * step)
+    G[:, 0, 2] = G[:, 1, 3] = 1.0
+    info = np.cumsum(np.einsum("nap,naq->npq", G, G), axis=0)[list(indices)]
+    info /= torque_noise_Nm**2
+    norm = float(np.hypot(*n))
+    perp = np.array([-n[1], n[0]]) / norm
+    out = []
+    for J in info:
+        cov_n = np.linalg.inv(J)[:2, :2]
+        out.append(math.sqrt(float(perp @ cov_n @ perp)) / norm)
+    return np.array(out)
+
+
+def _rotation(axis: ArrayLike, angle_rad: float) -> NDArray[np.float64]:
+    """Rotation matrix about the unit ``axis`` by ``angle_rad`` (Rodrigues)."""
+    a = np.asarray(axis, dtype=float)
+    a = a / np.linalg.norm(a)
+    skew = np.array([[0.0, -a[2], a[1]], [a[2], 0.0, -a[0]], [-a[1], a[0], 0.0]])
+    return np.eye(3) + math.sin(angle_rad) * skew + (1.0 - math.cos(angle_rad)) * skew @ skew
+
+
+def reported_z_gripper(
+    z_true_base: ArrayLike,
+    calibration_axis_base: ArrayLike,
+    calibration_error_rad: float,
+    noise_rad: float,
+    rng: np.random.Generator,
+) -> NDArray[np.float64]:
+    """The robot's reported z_G (unit, base frame): the true one rotated by a constant
+    calibration error about ``calibration_axis_base``, plus white noise of ``noise_rad`` per
+    tangential axis (isotropic Gaussian added, then normalised)."""
+    z = (
+        np.asarray(z_true_base, dtype=float)
+        @ _rotation(calibration_axis_base, calibration_error_rad).T
+    )
+    if noise_rad > 0:
+        z = z + noise_rad * rng.standard_normal(z.shape)
+    return z / np.linalg.norm(z, axis=-1, keepdims=True)
+
+
+# -- method (a) ----------------------------------------------------------------------------------
+
+
+def _feed(
+    stream: dict[str, list],
+    z_rows: Sequence | None,
+    settings: EstimatorSettings,
+    indices: Sequence[int],
+) -> list[MisalignmentEstimate]:
+    """Feed samples 0..indices[-1] one by one; ``estimate()`` at each index in ``indices``.
+
+    ``z_rows`` is None (no z_G), one row (a constant z_G) or one row per sample.
+    """
+    est = TangencyEstimator(settings=settings)
+    update = est.update
+    t, wrench, theta = stream["t"], stream["wrench"], stream["theta"]
+    constant = z_rows is None or not isinstance(z_rows[0], list | tuple)
+    out = []
+    start = 0
+    for stop in indices:
+        for i in range(start, stop + 1):
+            z = z_rows if constant else z_rows[i]
+            update(WrenchSample(t[i], wrench[i], theta[i], z))
+        out.append(est.estimate())
+        start = stop + 1
+    return out
+
+
+def _errors(estimates: Sequence[MisalignmentEstimate], trial: Trial) -> dict[str, list[float]]:
+    magnitude = math.hypot(*trial.n_valve)
+    return {
+        "dir_err_rad": [
+            float(wrap_angle(e.direction_rad - trial.direction_rad)) for e in estimates
+        ],
+        "dir_std_rad": [e.direction_std_rad for e in estimates],
+        "mag_err_rel": [e.magnitude / magnitude - 1.0 for e in estimates],
+        "mag_std_rel": [e.magnitude_std / magnitude for e in estimates],
+        "torque_scale_Nm": [e.torque_scale_Nm for e in estimates],
+        "ready": [bool(e.ready) for e in estimates],
+        "alarm": [bool(e.alarm) for e in estimates],
+    }
+
+
+def _vector_errors(n_hat: NDArray, trial: Trial) -> dict[str, list[float]]:
+    magnitude = math.hypot(*trial.n_valve)
+    return {
+        "dir_err_rad": [
+            float(wrap_angle(math.atan2(v[1], v[0]) - trial.direction_rad)) for v in n_hat
+        ],
+        "mag_err_rel": [float(np.hypot(*v)) / magnitude - 1.0 for v in n_hat],
+    }
+
+
+def _stream(config: BenchConfig, trial: Trial, model: ValveContact):
+    return simulate_turn(
+        trial.n_valve,
+        turns=config.fractions[-1],
+        speed_rad_s=2.0 * math.pi / config.turn_period_s,
+        rate_hz=config.rate_hz,
+        torque_noise_Nm=config.torque_noise_Nm,
+        seed=trial.noise_seed,
+        model=model,
+        theta0=trial.theta0_rad,
+        torque_bias_Nm=trial.torque_bias_Nm,
+    )
+
+
+def _as_lists(stream) -> dict[str, list]:
+    return {
+        "t": stream.t.tolist(),
+        "wrench": stream.wrench_sensor.tolist(),
+        "theta": stream.theta.tolist(),
+    }
+
+
+def _run_trial(config: BenchConfig, trial: Trial) -> dict[str, Any]:
+    """Every method on one trial; lists over ``config.fractions``."""
+    model = ValveContact()
+    K = 2.0 * model.k * model.r_gripper * model.r_valve
+    idx = config.checkpoint_indices
+    stream = _stream(config, trial, model)
+    lists = _as_lists(stream)
+    rng = np.random.default_rng([config.base_seed, trial.noise_seed, 1])
+    cal_rad = math.radians(config.calibration_error_deg)
+    z_calibrated = reported_z_gripper(
+        stream.z_gripper_base[0], trial.calibration_axis_base, cal_rad, 0.0, rng
+    ).tolist()
+
+    known = EstimatorSettings(torque_scale_rel_std=config.k_known_rel_std)
+    a_known = _errors(_feed(lists, z_calibrated, known, idx), trial)
+    a_default = _errors(_feed(lists, z_calibrated, EstimatorSettings(), idx), trial)
+    # Prior-consistent run: the plant's k drawn from the estimator's k prior.
+    drawn = ValveContact(k=model.k * trial.k_scale)
+    lists_drawn = _as_lists(_stream(config, trial, drawn))
+    a_drawn = _errors(_feed(lists_drawn, z_calibrated, known, idx), trial)
+
+    tau_xy = stream.wrench_sensor[:, 3:5]
+    b = _vector_errors(np.array([circle_fit_misalignment(tau_xy[: i + 1], K) for i in idx]), trial)
+
+    z_reported = reported_z_gripper(
+        stream.z_gripper_base,
+        trial.calibration_axis_base,
+        cal_rad,
+        math.radians(config.z_noise_deg),
+        rng,
+    )
+    n_tilde_sum = np.cumsum(n_tilde_from_z_gripper(z_reported), axis=0)
+    c = _vector_errors(np.array([n_tilde_sum[i] / (i + 1) for i in idx]), trial)
+
+    crlb = crlb_direction_std(model, stream.theta, trial.n_valve, config.torque_noise_Nm, idx)
+    return {
+        "trial": asdict(trial),
+        "a_k_known": a_known,
+        "a_k_default": a_default,
+        "a_k_drawn": a_drawn,
+        "b_circle": b,
+        "c_kinematic": c,
+        "crlb_dir_std_rad": crlb.tolist(),
+    }
+
+
+def _z_noise_sweep(config: BenchConfig, trials: Sequence[Trial]) -> list[dict[str, Any]]:
+    """(a) fed the reported z_G *with* white noise, at the last fraction, per noise level."""
+    model = ValveContact()
+    idx = config.checkpoint_indices[-1:]
+    cal_rad = math.radians(config.calibration_error_deg)
+    rows = []
+    for level_deg in config.z_noise_sweep_deg:
+        for name, settings in (
+            ("k_known", EstimatorSettings(torque_scale_rel_std=config.k_known_rel_std)),
+            ("k_default", EstimatorSettings()),
+        ):
+            errs, raised = [], []
+            for trial in trials:
+                stream = _stream(config, trial, model)
+                rng = np.random.default_rng([config.base_seed, trial.noise_seed, 2])
+                z = reported_z_gripper(
+                    stream.z_gripper_base,
+                    trial.calibration_axis_base,
+                    cal_rad,
+                    math.radians(level_deg),
+                    rng,
+                ).tolist()
+                try:
+                    errs.append(_errors(_feed(_as_lists(stream), z, settings, idx), trial))
+                except Exception as error:  # update() promises not to raise; record it if it does
+                    raised.append(f"{type(error).__name__}: {error}")
+            K = 2.0 * model.k * model.r_gripper * model.r_valve
+
+            def median(values: list[float]) -> float | None:
+                return float(np.median(values)) if values else None
+
+            rows.append(
+                {
+                    "z_noise_deg": level_deg,
+                    "settings": name,
+                    "trials": len(trials),
+                    "dir_err_median_deg": median(
+                        [math.degrees(abs(e["dir_err_rad"][0])) for e in errs]
+                    ),
+                    "mag_err_median_pct": median([100.0 * abs(e["mag_err_rel"][0]) for e in errs]),
+                    "torque_scale_ratio_median": median(
+                        [e["torque_scale_Nm"][0] / K for e in errs]
+                    ),
+                    "alarm_fraction": len([e for e in errs if e["alarm"][0]]) / len(trials),
+                    "raised_fraction": len(raised) / len(trials),
+                    "raised": sorted(set(raised)),
+                }
+            )
+    return rows
+
+
+# -- cost ---------------------------------------------------------------------------------------
+
+
+def _stats_us(durations_ns: NDArray) -> dict[str, float]:
+    us = np.asarray(durations_ns, dtype=float) / 1e3
+    p50, p90, p99 = np.percentile(us, [50, 90, 99])
+    return {
+        "calls": int(us.size),
+        "median_us": float(p50),
+        "p90_us": float(p90),
+        "p99_us": float(p99),
+        "max_us": float(us.max()),
+        "mean_us": float(us.mean()),
+    }
+
+
+def _time_costs(config: BenchConfig) -> dict[str, Any]:
+    """Wall time of ``update()`` (every call), of one ``estimate()`` refit, of a circle fit."""
+    model = ValveContact()
+    magnitude = math.tan(math.radians(config.tilt_deg))
+    total = max(config.timing_samples + config.refit_repeats, config.samples_per_turn + 1)
+    stream = simulate_turn(
+        (magnitude * math.cos(0.3), magnitude * math.sin(0.3)),
+        turns=total / config.samples_per_turn,
+        speed_rad_s=2.0 * math.pi / config.turn_period_s,
+        rate_hz=config.rate_hz,
+        torque_noise_Nm=config.torque_noise_Nm,
+        seed=config.base_seed,
+        model=model,
+        theta0=1.0,
+        torque_bias_Nm=(config.torque_bias_Nm, 0.0, 0.0),
+    )
+    samples = [
+        WrenchSample(t, w, th, z)
+        for t, w, th, z in zip(
+            stream.t.tolist(),
+            stream.wrench_sensor.tolist(),
+            stream.theta.tolist(),
+            stream.z_gripper_base.tolist(),
+            strict=True,
+        )
+    ]
+    settings = EstimatorSettings()
+    warm = TangencyEstimator(settings=settings)
+    for sample in samples[: min(1000, len(samples))]:
+        warm.update(sample)
+    warm.estimate()
+
+    est = TangencyEstimator(settings=settings)
+    update, clock = est.update, time.perf_counter_ns
+    durations = np.zeros(config.timing_samples, dtype=np.int64)
+    gc.collect()
+    for i in range(config.timing_samples):
+        sample = samples[i]
+        start = clock()
+        update(sample)
+        durations[i] = clock() - start
+    refit_tick = (np.arange(config.timing_samples) + 1) % settings.solve_interval == 0
+
+    refits = np.zeros(config.refit_repeats, dtype=np.int64)
+    estimate = est.estimate
+    for r in range(config.refit_repeats):
+        update(samples[config.timing_samples + r])
+        start = clock()
+        estimate()
+        refits[r] = clock() - start
+
+    tau_turn = stream.wrench_sensor[: config.samples_per_turn + 1, 3:5]
+    K = 2.0 * model.k * model.r_gripper * model.r_valve
+    fits = np.zeros(config.circle_fit_repeats, dtype=np.int64)
+    for r in range(config.circle_fit_repeats):
+        start = clock()
+        circle_fit_misalignment(tau_turn, K)
+        fits[r] = clock() - start
+    return {
+        "update_all": _stats_us(durations),
+        "update_without_refit": _stats_us(durations[~refit_tick]),
+        "update_with_refit": _stats_us(durations[refit_tick]) if refit_tick.any() else None,
+        "solve_interval": settings.solve_interval,
+        "estimate_refit": _stats_us(refits),
+        "circle_fit_batch": {**_stats_us(fits), "points": len(tau_turn)},
+        "gc_enabled": gc.isenabled(),
+        "input": "WrenchSample of Python floats with z_gripper_base, default settings",
+    }
+
+
+# -- summary ------------------------------------------------------------------------------------
+
+
+def machine_info() -> dict[str, Any]:
+    """Platform, CPU, Python and library versions (``None`` for what is not installed)."""
+    cpu = platform.processor() or None
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8") as handle:
+            for line in handle:
+                if line.startswith("model name"):
+                    cpu = line.split(":", 1)[1].strip()
+                    break
+    except OSError:
+        pass
+    versions: dict[str, str | None] = {}
+    for dist in ("align-ctrl", "numpy", "matplotlib", "pin"):
+        try:
+            versions[dist] = metadata.version(dist)
+        except metadata.PackageNotFoundError:
+            versions[dist] = None
+    try:
+        usable = len(os.sched_getaffinity(0))
+    except AttributeError:
+        usable = None
+    return {
+        "platform": platform.platform(),
+        "machine": platform.machine(),
+        "cpu": cpu,
+        "cpu_count": os.cpu_count(),
+        "cpu_usable": usable,
+        "python": f"{platform.python_implementation()} {platform.python_version()}",
+        "versions": versions,
+    }
+
+
+def _median_abs_deg(values_rad: Sequence[float]) -> float:
+    return math.degrees(float(np.median(np.abs(values_rad))))
+
+
+def _rms_deg(values_rad: Sequence[float]) -> float:
+    return math.degrees(math.sqrt(float(np.mean(np.square(values_rad)))))
+
+
+def _summarise(config: BenchConfig, per_trial: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
+    rows = []
+    for k, fraction in enumerate(config.fractions):
+
+        def column(method: str, key: str, k: int = k) -> NDArray:
+            return np.array([t[method][key][k] for t in per_trial], dtype=float)
+
+        crlb = np.array([t["crlb_dir_std_rad"][k] for t in per_trial])
+        a_err, a_std = column("a_k_known", "dir_err_rad"), column("a_k_known", "dir_std_rad")
+        d_err, d_std = column("a_k_drawn", "dir_err_rad"), column("a_k_drawn", "dir_std_rad")
+        rows.append(
+            {
+                "fraction_of_turn": fraction,
+                "samples": config.checkpoint_indices[k] + 1,
+                "a_dir_err_median_deg": _median_abs_deg(a_err),
+                "a_dir_err_rms_deg": _rms_deg(a_err),
+                "b_dir_err_median_deg": _median_abs_deg(column("b_circle", "dir_err_rad")),
+                "c_dir_err_median_deg": _median_abs_deg(column("c_kinematic", "dir_err_rad")),
+                "crlb_dir_std_rms_deg": _rms_deg(crlb),
+                "a_rms_over_crlb": float(np.sqrt(np.mean(a_err**2) / np.mean(crlb**2))),
+                "a_dir_std_reported_median_deg": math.degrees(float(np.median(a_std))),
+                "a_z_rms": float(np.sqrt(np.mean((a_err / a_std) ** 2))),
+                "a_mag_err_median_pct": 100.0
+                * float(np.median(np.abs(column("a_k_known", "mag_err_rel")))),
+                "a_mag_std_reported_median_pct": 100.0
+                * float(np.median(column("a_k_known", "mag_std_rel"))),
+                "a_default_dir_err_median_deg": _median_abs_deg(
+                    column("a_k_default", "dir_err_rad")
+                ),
+                "a_default_dir_std_reported_median_deg": math.degrees(
+                    float(np.median(column("a_k_default", "dir_std_rad")))
+                ),
+                "a_default_mag_err_median_pct": 100.0
+                * float(np.median(np.abs(column("a_k_default", "mag_err_rel")))),
+                "a_default_mag_std_reported_median_pct": 100.0
+                * float(np.median(column("a_k_default", "mag_std_rel"))),
+                "a_drawn_dir_err_rms_deg": _rms_deg(d_err),
+                "a_drawn_dir_std_reported_median_deg": math.degrees(float(np.median(d_std))),
+                "a_drawn_z_rms": float(np.sqrt(np.mean((d_err / d_std) ** 2))),
+                "a_drawn_z_within_2": float(np.mean(np.abs(d_err / d_std) <= 2.0)),
+                "a_drawn_mag_z_rms": float(
+                    np.sqrt(
+                        np.mean(
+                            (
+                                column("a_k_drawn", "mag_err_rel")
+                                / column("a_k_drawn", "mag_std_rel")
+                            )
+                            ** 2
+                        )
+                    )
+                ),
+                "b_mag_err_median_pct": 100.0
+                * float(np.median(np.abs(column("b_circle", "mag_err_rel")))),
+                "c_mag_err_median_pct": 100.0
+                * float(np.median(np.abs(column("c_kinematic", "mag_err_rel")))),
+                "a_ready_fraction": float(np.mean(column("a_k_known", "ready"))),
+                "a_alarms": int(
+                    sum(column(m, "alarm").sum() for m in ("a_k_known", "a_k_default", "a_k_drawn"))
+                ),
+            }
+        )
+    return rows
+
+
+def run_benchmark(
+    config: BenchConfig | None = None, progress: Callable[[str], None] | None = None
+) -> dict[str, Any]:
+    """Run every method on every trial, the z_G-noise sweep and the timing; a JSON-ready dict."""
+    config = full_config() if config is None else config
+    say = progress if progress is not None else (lambda _message: None)
+    started = time.perf_counter()
+    trials = make_trials(config)
+    per_trial = []
+    for trial in trials:
+        per_trial.append(_run_trial(config, trial))
+        if (trial.index + 1) % config.directions == 0:
+            say(f"  trials {trial.index + 1}/{len(trials)} ({time.perf_counter() - started:.1f} s)")
+    say("  z_G-noise sweep")
+    sweep = _z_noise_sweep(config, trials[: config.z_noise_sweep_trials])
+    say("  timing")
+    timing = _time_costs(config)
+    model = ValveContact()
+    return {
+        "benchmark": "estimator",
+        "config": asdict(config),
+        "torque_scale_Nm": 2.0 * model.k * model.r_gripper * model.r_valve,
+        "machine": machine_info(),
+        "trials": len(trials),
+        "summary": _summarise(config, per_trial),
+        "z_noise_sweep": sweep,
+        "timing": timing,
+        "per_trial": per_trial,
+        "wall_time_s": time.perf_counter() - started,
+    }
+
+
+# -- output ------------------------------------------------------------------------------------
+
+_TABLE = (
+    ("turn", "fraction_of_turn", "{:>5.2f}"),
+    ("(a) est", "a_dir_err_median_deg", "{:>9.2e}"),
+    ("(b) circle", "b_dir_err_median_deg", "{:>10.2e}"),
+    ("(c) kin ñ", "c_dir_err_median_deg", "{:>9.2e}"),
+    ("CRLB std", "crlb_dir_std_rms_deg", "{:>9.2e}"),
+    ("(a) rms", "a_dir_err_rms_deg", "{:>9.2e}"),
+    ("rms/CRLB", "a_rms_over_crlb", "{:>8.2f}"),
+    ("(a) rep std", "a_dir_std_reported_median_deg", "{:>11.2e}"),
+    ("(a) |mag| %", "a_mag_err_median_pct", "{:>11.2e}"),
+)
+_TABLE_2 = (
+    ("turn", "fraction_of_turn", "{:>5.2f}"),
+    ("rep mag std %", "a_mag_std_reported_median_pct", "{:>13.3g}"),
+    ("k? |mag| %", "a_default_mag_err_median_pct", "{:>10.2e}"),
+    ("k? mag std %", "a_default_mag_std_reported_median_pct", "{:>12.3g}"),
+    ("k? rep std", "a_default_dir_std_reported_median_deg", "{:>10.2e}"),
+    ("z rms", "a_z_rms", "{:>6.3f}"),
+    ("k~ rms", "a_drawn_dir_err_rms_deg", "{:>9.2e}"),
+    ("k~ rep std", "a_drawn_dir_std_reported_median_deg", "{:>10.2e}"),
+    ("k~ z rms", "a_drawn_z_rms", "{:>8.2f}"),
+    ("k~ |z|≤2", "a_drawn_z_within_2", "{:>8.2f}"),
+    ("(b) |mag| %", "b_mag_err_median_pct", "{:>11.3g}"),
+    ("(c) |mag| %", "c_mag_err_median_pct", "{:>11.3g}"),
+)
+
+
+def _table(rows: Sequence[dict[str, Any]], columns) -> list[str]:
+    widths = [max(len(title), len(fmt.format(0.0))) for title, _, fmt in columns]
+    lines = ["  ".join(title.rjust(w) for (title, _, _), w in zip(columns, widths, strict=True))]
+    for row in rows:
+        cells = [
+            fmt.format(row[key]).rjust(w) for (_, key, fmt), w in zip(columns, widths, strict=True)
+        ]
+        lines.append("  ".join(cells))
+    return lines
+
+
+def _timing_line(name: str, stats: dict[str, float] | None) -> str:
+    if stats is None:
+        return f"  {name}: (no calls)"
+    return (
+        f"  {name}: median {stats['median_us']:.1f} µs, p90 {stats['p90_us']:.1f} µs,"
+        f" p99 {stats['p99_us']:.1f} µs, max {stats['max_us']:.1f} µs ({stats['calls']} calls)"
+    )
+
+
+def format_report(result: dict[str, Any]) -> str:
+    """The human-readable report: machine, the two tables, the z_G sweep, the timing lines."""
+    cfg, m = result["config"], result["machine"]
+    versions = ", ".join(f"{k} {v}" for k, v in m["versions"].items() if v is not None)
+    lines = [
+        f"estimator benchmark: {result['trials']} trials ({cfg['seeds']} seeds ×"
+        f" {cfg['directions']} directions), |n| = tan {cfg['tilt_deg']:g}°,"
+        f" K = {result['torque_scale_Nm']:.2f} N·m, noise {cfg['torque_noise_Nm']:g} N·m,"
+        f" untared bias {cfg['torque_bias_Nm']:g} N·m, {cfg['rate_hz']:g} Hz,"
+        f" {cfg['turn_period_s']:g} s per turn",
+        f"machine: {m['platform']}, {m['cpu']}, {m['cpu_count']} CPUs"
+        f" ({m['cpu_usable']} usable), {m['python']}",
+        f"versions: {versions}",
+        "",
+        "direction error |Δβ| in deg (median over trials unless 'rms'); (a) with k known"
+        f" (torque_scale_rel_std = {cfg['k_known_rel_std']:g})",
+        *_table(result["summary"], _TABLE),
+        "",
+        "magnitude and honesty: 'k?' = default settings (k ±50 %), 'k~' = true k drawn from the"
+        " ±1 % prior; z = error / reported std",
+        *_table(result["summary"], _TABLE_2),
+    ]
+    if result["z_noise_sweep"]:
+        lines += [
+            "",
+            f"(a) fed z_G with white noise (plus the {cfg['calibration_error_deg']:g}° calibration"
+            f" error), at {cfg['fractions'][-1]:g} turn:",
+            "  z noise deg  settings   trials  |Δβ| median deg  |mag| median %  K̂/K median"
+            "  alarmed  raised",
+        ]
+        for row in result["z_noise_sweep"]:
+            cells = [
+                "—" if row[key] is None else f"{row[key]:{fmt}}"
+                for key, fmt in (
+                    ("dir_err_median_deg", ">15.3g"),
+                    ("mag_err_median_pct", ">14.3g"),
+                    ("torque_scale_ratio_median", ">11.3g"),
+                )
+            ]
+            lines.append(
+                f"  {row['z_noise_deg']:>11.1e}  {row['settings']:<9}  {row['trials']:>6d}"
+                f"  {cells[0]:>15}  {cells[1]:>14}  {cells[2]:>11}"
+                f"  {row['alarm_fraction']:>7.2f}  {row['raised_fraction']:>6.2f}"
+            )
+        raised = sorted({m for row in result["z_noise_sweep"] for m in row["raised"]})
+        lines += [f"  update() raised: {m}" for m in raised]
+    timing = result["timing"]
+    lines += [
+        "",
+        f"cost ({timing['input']}; gc enabled: {timing['gc_enabled']}):",
+        _timing_line("(a) update(), every call", timing["update_all"]),
+        _timing_line("(a) update() without refit", timing["update_without_refit"]),
+        _timing_line(
+            f"(a) update() with refit (every {timing['solve_interval']}th)",
+            timing["update_with_refit"],
+        ),
+        _timing_line("(a) estimate() refit", timing["estimate_refit"]),
+        _timing_line(
+            f"(b) circle fit of {timing['circle_fit_batch']['points']} points (batch)",
+            timing["circle_fit_batch"],
+        ),
+        f"benchmark wall time {result['wall_time_s']:.1f} s",
+    ]
+    return "\n".join(lines)
+
+
+def _new_figure(width_in: float, height_in: float):
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(width_in, height_in), layout="constrained")
+    FigureCanvasAgg(fig)
+    return fig
+
+
+def _draw(result: dict[str, Any], path: Path) -> None:
+    rows = result["summary"]
+    x = [r["fraction_of_turn"] for r in rows]
+    fig = _new_figure(11.0, 4.2)
+    ax_dir, ax_mag = fig.subplots(1, 2)
+    series = (
+        ("a_dir_err_rms_deg", "(a) estimator, rms error", "C0", "-o"),
+        ("a_dir_err_median_deg", "(a) estimator, median |error|", "C0", "--."),
+        ("a_dir_std_reported_median_deg", "(a) estimator, reported std", "C0", ":"),
+        ("b_dir_err_median_deg", "(b) circle fit (θ-blind)", "C1", "-s"),
+        ("c_dir_err_median_deg", "(c) mean ñ(z_G), kinematic", "C2", "-^"),
+        ("crlb_dir_std_rms_deg", "(d) Cramér–Rao bound (rms std)", "k", "--"),
+    )
+    for key, label, color, style in series:
+        ax_dir.plot(x, [r[key] for r in rows], style, color=color, label=label)
+    ax_dir.set_title("direction of n")
+    ax_dir.set_ylabel("direction error (deg)")
+    mag = (
+        ("a_mag_err_median_pct", "(a) k known, median |error|", "C0", "-o"),
+        ("a_mag_std_reported_median_pct", "(a) k known, reported std", "C0", ":"),
+        ("a_default_mag_std_reported_median_pct", "(a) default k prior, reported std", "C3", ":"),
+        ("b_mag_err_median_pct", "(b) circle fit", "C1", "-s"),
+        ("c_mag_err_median_pct", "(c) mean ñ(z_G)", "C2", "-^"),
+    )
+    for key, label, color, style in mag:
+        ax_mag.plot(x, [max(r[key], 1e-12) for r in rows], style, color=color, label=label)
+    ax_mag.set_title("magnitude |n|")
+    ax_mag.set_ylabel("relative magnitude error (%)")
+    for ax in (ax_dir, ax_mag):
+        ax.set_xscale("log")
+        ax.set_yscale("log")
+        ax.set_xticks(x, [f"{v:g}" for v in x])
+        ax.set_xlabel("fraction of a turn seen")
+        ax.grid(alpha=0.3, which="both")
+        ax.legend(fontsize=7, loc="best")
+    cfg = result["config"]
+    fig.suptitle(
+        f"estimator benchmark: {result['trials']} trials, |n| = tan {cfg['tilt_deg']:g}°,"
+        f" noise {cfg['torque_noise_Nm']:g} N·m, bias {cfg['torque_bias_Nm']:g} N·m"
+    )
+    fig.savefig(path, dpi=110)
+
+
+def write_outputs(result: dict[str, Any], out_dir: str | Path) -> list[Path]:
+    """Write ``estimator_benchmark.{json,csv,png}`` into ``out_dir`` (created); their paths."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    json_path = out / f"{OUTPUT_STEM}.json"
+    json_path.write_text(json.dumps(result, indent=2) + "\n", encoding="utf-8")
+    csv_path = out / f"{OUTPUT_STEM}.csv"
+    rows = result["summary"]
+    with open(csv_path, "w", newline="", encoding="utf-8") as handle:
+        writer = csv.DictWriter(handle, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows(rows)
+    png_path = out / f"{OUTPUT_STEM}.png"
+    _draw(result, png_path)
+    return [json_path, csv_path, png_path]

@@ -223,6 +223,15 @@ class Gen3Kinematics:
             pin.ReferenceFrame.LOCAL_WORLD_ALIGNED,
         )
 
+    def tool_pose_and_jacobian(self, q: ArrayLike) -> tuple[pin.SE3, NDArray[np.float64]]:
+        """:meth:`tool_pose` and :meth:`tool_jacobian` from one forward-kinematics pass."""
+        pin.computeJointJacobians(self.model, self.data, self._q_model(q))
+        pose = pin.SE3(pin.updateFramePlacement(self.model, self.data, self.tool_frame_id))
+        jac = pin.getFrameJacobian(
+            self.model, self.data, self.tool_frame_id, pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
+        )
+        return pose, jac
+
     def gripper_axis(self, q: ArrayLike) -> NDArray[np.float64]:
         """``z_G`` in the base frame: the tool frame's z axis (unit vector)."""
         return np.array(self.tool_pose(q).rotation[:, 2])

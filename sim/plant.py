@@ -1,0 +1,308 @@
+"""Spring-model plant: a compliant Gen3 grasping a valve, behind the ``hw`` interfaces.
+
+Physics (quasi-static, solved every tick):
+
+* **Arm.** The *true* kinematics are the nominal Gen3 plus the true calibration offsets
+  (default: the paper's Table II); the controller's model is close but not the same. Each
+  joint is a torsional spring of stiffness K_j about the commanded position (the Gen3's
+  low-compliance mode, K = 0.5 N·m/deg, paper Sec. III-A), so the joints settle where
+  ``K_j (q − q_cmd) = −∂E/∂q``.
+* **Contact.** The two finger pads, at ±r_G along the tool's x axis from the tool centre, are
+  joined to the valve contacts at ±r_V (angle α in the valve plane) by springs k (paper
+  Sec. II): ``E = ½ k Σ |c_G± − c_V±|²``.
+* **Valve.** Turns on its bearing about z_V; quasi-static with optional Coulomb friction
+  (up to ``coulomb_Nm`` of the spring torque about the axis is held by the bearing) and
+  viscous friction (implicit, ``viscous_Nms``).
+* **Sensor.** Under the valve, in the valve frame: the paper's reaction wrench
+  (``f± = k (c_V± − c_G±)``, moments about the valve centre), times a per-axis gain error,
+  plus bias and white noise, quantised to the counts of the Mini40 SI-20-1, delayed by the
+  latency.
+
+Unknowns q (7) and α are found together by Gauss–Newton, warm-started from the previous tick
+(one iteration per tick tracks the equilibrium to far below the sensor resolution because
+the commanded motion per tick is tiny; a test checks it against a fully converged solve).
+The controller sees only ``read()`` of the arm and the
+sensor; the truth is available to the evaluation through :meth:`SpringPlant.truth`.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from align_ctrl.gen3 import TOOL_OFFSET_2F85
+from align_ctrl.kinematics import PAPER_TABLE2, Gen3Kinematics, KinematicCalibration
+from align_ctrl.model import ValveContact, gripper_frame
+from align_ctrl.signals import JointCommand, JointState, WrenchReading
+from hw.interfaces import Arm, WrenchSensor, register_arm, register_wrench_sensor
+
+__all__ = [
+    "PlantSettings",
+    "PlantTruth",
+    "SensorSettings",
+    "SimArm",
+    "SimWrenchSensor",
+    "SpringPlant",
+]
+
+JOINT_STIFFNESS_LOW_COMPLIANCE = 0.5 * 180.0 / math.pi  # N·m/rad (0.5 N·m/deg, paper III-A)
+
+
+@dataclass(frozen=True)
+class SensorSettings:
+    """F/T sensor model (valve frame; N and N·m). Defaults: Mini40 SI-20-1."""
+
+    force_noise_N: float = 0.01
+    torque_noise_Nm: float = 2.5e-4
+    bias: tuple[float, ...] = (0.0,) * 6
+    gain: tuple[float, ...] = (1.0,) * 6
+    force_resolution_N: float = 1.0 / 200.0
+    torque_resolution_Nm: float = 1.0 / 8000.0
+    latency_s: float = 0.0
+
+
+@dataclass(frozen=True)
+class PlantSettings:
+    """Everything the plant needs; SI units. ``misalignment`` is (n1, n2) of the valve seen
+    from the gripper at the start pose; ``offset_m`` the gripper centre in the valve frame."""
+
+    dt: float = 0.001
+    q_start: tuple[float, ...] = tuple(
+        math.radians(d) for d in (0.0, 15.0, 180.0, -130.0, 0.0, 55.0, 90.0)
+    )
+    misalignment: tuple[float, float] = (math.tan(math.radians(5.0)), 0.0)
+    offset_m: tuple[float, float, float] = (0.005, 0.0, 0.0)
+    contact: ValveContact = field(default_factory=ValveContact)
+    joint_stiffness_Nm_per_rad: float = JOINT_STIFFNESS_LOW_COMPLIANCE
+    true_calibration: KinematicCalibration = PAPER_TABLE2
+    tool_offset: tuple[float, float, float] = TOOL_OFFSET_2F85
+    coulomb_Nm: float = 0.0
+    viscous_Nms: float = 0.0
+    sensor: SensorSettings = field(default_factory=SensorSettings)
+    newton_iterations: int = 1
+    seed: int = 0
+
+
+@dataclass(frozen=True)
+class PlantTruth:
+    """Ground truth for evaluation (never for the controller). Valve frame unless named."""
+
+    t: float
+    n: NDArray[np.float64]
+    tilt_rad: float
+    offset_m: NDArray[np.float64]
+    force_valve_N: NDArray[np.float64]
+    tau_valve_Nm: NDArray[np.float64]
+    alpha_rad: float
+    q: NDArray[np.float64]
+
+
+def _cross(a: NDArray, b: NDArray) -> NDArray:
+    """3-vector cross product (np.cross costs ~10 µs of axis handling per call)."""
+    return np.array(
+        [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]
+    )
+
+
+def _skew(v: NDArray) -> NDArray:
+    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+
+
+class SpringPlant:
+    """The simulated world: advance it with :meth:`tick`; read it through the drivers."""
+
+    def __init__(self, settings: PlantSettings | None = None) -> None:
+        self.settings = s = settings if settings is not None else PlantSettings()
+        self.robot = Gen3Kinematics(s.true_calibration, tool_offset=s.tool_offset)
+        self._k = s.contact.k
+        self._r_g = s.contact.r_gripper
+        self._r_v = s.contact.r_valve
+        self._kj = s.joint_stiffness_Nm_per_rad
+        self._rng = np.random.default_rng(s.seed)
+        self.t = 0.0
+        self.q_cmd = np.array(s.q_start, dtype=float)
+        self.q = self.q_cmd.copy()
+        self._q_prev = self.q.copy()
+        # Place the valve so that, at the start pose, the gripper sees the requested
+        # misalignment and offset: R_base_valve = R_base_tool · R_valve_gripperᵀ (θ0 = 0).
+        pose = self.robot.tool_pose(self.q)
+        n1, n2 = s.misalignment
+        R_valve_gripper = gripper_frame(n1, n2)
+        self.R_base_valve = pose.rotation @ R_valve_gripper.T
+        self.p_base_valve = pose.translation - self.R_base_valve @ np.asarray(s.offset_m)
+        self.alpha = 0.0  # θ*(0) = 0: the fingers start on the valve's x axis
+        self._alpha_prev = 0.0
+        latency_ticks = round(s.sensor.latency_s / s.dt)
+        self._pending: deque[tuple[float, NDArray]] = deque(maxlen=latency_ticks + 1)
+        self._sequence = 0
+        self._solve()
+        self._emit()
+
+    # -- physics -----------------------------------------------------------------------------
+
+    def _contacts(self, q: NDArray, alpha: float, pose=None):
+        pose = self.robot.tool_pose(q) if pose is None else pose
+        x_tool = pose.rotation[:, 0]
+        p_tool = pose.translation
+        x_v, y_v = self.R_base_valve[:, 0], self.R_base_valve[:, 1]
+        radial = math.cos(alpha) * x_v + math.sin(alpha) * y_v
+        tangent = -math.sin(alpha) * x_v + math.cos(alpha) * y_v
+        c_g = (p_tool + self._r_g * x_tool, p_tool - self._r_g * x_tool)
+        c_v = (self.p_base_valve + self._r_v * radial, self.p_base_valve - self._r_v * radial)
+        dc_v = (self._r_v * tangent, -self._r_v * tangent)
+        return pose, x_tool, c_g, c_v, dc_v
+
+    def _solve(self) -> None:
+        s = self.settings
+        q, alpha = self.q, self.alpha
+        for _ in range(s.newton_iterations):
+            pose, jac = self.robot.tool_pose_and_jacobian(q)
+            pose, x_tool, c_g, c_v, dc_v = self._contacts(q, alpha, pose)
+            j_v, j_w = jac[:3], jac[3:]
+            skew_x = _skew(x_tool) @ j_w
+            H = np.diag(np.full(7, self._kj))
+            g_q = self._kj * (q - self.q_cmd)
+            h_qa = np.zeros(7)
+            g_a = 0.0
+            for sign, cg, cv, dcv in zip((1.0, -1.0), c_g, c_v, dc_v, strict=True):
+                j_c = j_v - sign * self._r_g * skew_x
+                gap = cg - cv
+                H += self._k * j_c.T @ j_c
+                g_q += self._k * j_c.T @ gap
+                h_qa -= self._k * j_c.T @ dcv
+                g_a -= self._k * float(gap @ dcv)
+            h_aa = 2.0 * self._k * self._r_v**2 + s.viscous_Nms / s.dt
+            # Coulomb: the bearing holds up to coulomb_Nm of the spring torque about z_V.
+            r_a = g_a - max(-s.coulomb_Nm, min(s.coulomb_Nm, g_a))
+            r_a += s.viscous_Nms * (alpha - self._alpha_prev) / s.dt
+            A = np.zeros((8, 8))
+            A[:7, :7] = H
+            A[:7, 7] = A[7, :7] = h_qa
+            A[7, 7] = h_aa
+            step = np.linalg.solve(A, -np.concatenate([g_q, [r_a]]))
+            q = q + step[:7]
+            alpha = alpha + float(step[7])
+        self.q, self.alpha = q, alpha
+
+    def _true_wrench(self) -> tuple[NDArray, NDArray]:
+        """Paper sign: f± = k (c_V± − c_G±), moments about the valve centre; valve frame."""
+        _, _, c_g, c_v, _ = self._contacts(self.q, self.alpha)
+        force = np.zeros(3)
+        tau = np.zeros(3)
+        for cg, cv in zip(c_g, c_v, strict=True):
+            f = self._k * (cv - cg)
+            force += f
+            tau += _cross(cv - self.p_base_valve, f)
+        R = self.R_base_valve.T
+        return R @ force, R @ tau
+
+    def _emit(self) -> None:
+        sensor = self.settings.sensor
+        force, tau = self._true_wrench()
+        wrench = np.concatenate([force, tau]) * np.asarray(sensor.gain) + np.asarray(sensor.bias)
+        noise = np.array([sensor.force_noise_N] * 3 + [sensor.torque_noise_Nm] * 3)
+        wrench = wrench + noise * self._rng.standard_normal(6)
+        resolution = np.array([sensor.force_resolution_N] * 3 + [sensor.torque_resolution_Nm] * 3)
+        wrench = np.round(wrench / resolution) * resolution
+        self._pending.append((self.t, wrench))
+
+    def tick(self) -> None:
+        """Advance one ``dt``: settle the arm and valve under the latest command, sample."""
+        self._q_prev = self.q.copy()
+        self._alpha_prev = self.alpha
+        self.t += self.settings.dt
+        self._solve()
+        self._emit()
+        self._sequence += 1
+
+    # -- what the drivers see ----------------------------------------------------------------
+
+    def joint_state(self) -> JointState:
+        dq = (self.q - self._q_prev) / self.settings.dt
+        tau = self._kj * (self.q_cmd - self.q)
+        return JointState(t=self.t, q=self.q.copy(), dq=dq, tau=tau)
+
+    def wrench_sample(self) -> WrenchReading:
+        t, wrench = self._pending[0]  # the oldest kept sample is `latency` old
+        return WrenchReading(t=t, sequence=self._sequence, wrench_sensor=wrench.copy())
+
+    def command(self, q_ref: ArrayLike) -> None:
+        q_ref = np.asarray(q_ref, dtype=float)
+        if q_ref.shape != (7,) or not np.all(np.isfinite(q_ref)):
+            raise ValueError("the joint reference must be 7 finite positions (rad)")
+        self.q_cmd = q_ref
+
+    # -- truth (evaluation only) -------------------------------------------------------------
+
+    def truth(self) -> PlantTruth:
+        pose = self.robot.tool_pose(self.q)
+        z_valve = self.R_base_valve.T @ pose.rotation[:, 2]
+        n = z_valve[:2] / z_valve[2]
+        offset = self.R_base_valve.T @ (pose.translation - self.p_base_valve)
+        force, tau = self._true_wrench()
+        return PlantTruth(
+            t=self.t,
+            n=n,
+            tilt_rad=math.atan(float(np.hypot(*n))),
+            offset_m=offset,
+            force_valve_N=force,
+            tau_valve_Nm=tau,
+            alpha_rad=self.alpha,
+            q=self.q.copy(),
+        )
+
+    @property
+    def R_base_sensor(self) -> NDArray[np.float64]:
+        """True sensor (= valve) orientation in the base frame."""
+        return self.R_base_valve.copy()
+
+
+@register_arm("sim")
+class SimArm(Arm):
+    """The plant's arm through the :class:`hw.interfaces.Arm` interface."""
+
+    def __init__(self, plant: SpringPlant) -> None:
+        self.plant = plant
+        self.servoing = False
+
+    def start_servoing(self) -> None:
+        self.servoing = True
+
+    def stop_servoing(self) -> None:
+        self.servoing = False
+
+    def read(self) -> JointState:
+        return self.plant.joint_state()
+
+    def write(self, command: JointCommand) -> None:
+        if self.servoing:
+            self.plant.command(command.q)
+
+
+@register_wrench_sensor("sim")
+class SimWrenchSensor(WrenchSensor):
+    """The plant's F/T sensor through the :class:`hw.interfaces.WrenchSensor` interface."""
+
+    def __init__(self, plant: SpringPlant) -> None:
+        self.plant = plant
+        self.streaming = False
+        self._last_sequence = -1
+
+    def start(self) -> None:
+        self.streaming = True
+
+    def stop(self) -> None:
+        self.streaming = False
+
+    def read(self) -> WrenchReading | None:
+        if not self.streaming:
+            return None
+        sample = self.plant.wrench_sample()
+        if sample.sequence == self._last_sequence:
+            return None
+        self._last_sequence = sample.sequence
+        return sample

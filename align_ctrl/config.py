@@ -130,6 +130,8 @@ _EST = EstimatorSettings()
 class EstimatorConfig(_Strict):
     """The online misalignment estimator (:mod:`align_ctrl.estimator`)."""
 
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=True)
+
     harmonics: int = Field(_EST.harmonics, ge=1, le=12, description="loop basis: harmonics of 2θ")
     torque_noise_Nm: float = Field(_EST.torque_noise_Nm, gt=0, description="prior noise std")
     torque_scale_rel_std: float = Field(
@@ -140,6 +142,9 @@ class EstimatorConfig(_Strict):
     tilt_noise_rad: float = Field(_EST.tilt_noise_rad, gt=0, description="rad, z_G noise")
     k_learning_snr: float = Field(_EST.k_learning_snr, gt=0, description="tilt RMS / noise")
     tilt_filter_s: float = Field(_EST.tilt_filter_s, gt=0, description="s, z_G low-pass")
+    forgetting_time_s: float = Field(
+        _EST.forgetting_time_s, gt=0, description="s, forgetting of old data (inf: never)"
+    )
     solve_interval: int = Field(_EST.solve_interval, ge=1, description="samples between refits")
     gauss_newton_iterations: int = Field(_EST.gauss_newton_iterations, ge=1, le=20)
     ready_direction_std_deg: float = Field(
@@ -149,6 +154,13 @@ class EstimatorConfig(_Strict):
     residual_window: int = Field(_EST.residual_window, ge=1, description="samples")
     residual_alarm_sigma: float = Field(_EST.residual_alarm_sigma, gt=0)
     residual_floor_Nm: float = Field(_EST.residual_floor_Nm, gt=0)
+
+    @field_validator("*")
+    @classmethod
+    def _no_nan(cls, value: Any) -> Any:
+        if isinstance(value, float) and math.isnan(value):
+            raise ValueError("must be a number, not nan")
+        return value
 
     def to_settings(self) -> EstimatorSettings:
         values = self.model_dump()

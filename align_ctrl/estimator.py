@@ -76,6 +76,10 @@ class EstimatorSettings:
             this many ``tilt_noise_rad``.
         tilt_filter_s: Time constant of the low-pass on z_G before Δn is formed, s (the
             controller tilts at well below 1 Hz; the filter keeps FK jitter out of Δn).
+        forgetting_time_s: Time constant of an exponential forgetting of old data, s; ``inf``
+            keeps everything (a fixed set-up). In closed loop a finite value (about half a
+            turn) lets the estimate follow the *current* misalignment, so frame errors (sensor
+            yaw, calibration) only rotate the correction and cannot move its fixed point.
         solve_interval: Samples between two Gauss–Newton refits.
         gauss_newton_iterations: Iterations per refit (warm-started).
         ready_direction_std_rad: The direction must be known this well to be ready, rad.
@@ -94,6 +98,7 @@ class EstimatorSettings:
     tilt_noise_rad: float = 1e-4
     k_learning_snr: float = 10.0
     tilt_filter_s: float = 0.05
+    forgetting_time_s: float = math.inf
     solve_interval: int = 50
     gauss_newton_iterations: int = 2
     ready_direction_std_rad: float = math.radians(0.5)
@@ -122,6 +127,8 @@ class EstimatorSettings:
         for name in ("harmonics", "solve_interval", "gauss_newton_iterations", "residual_window"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"EstimatorSettings.{name} must be an integer >= 1")
+        if not (self.forgetting_time_s > 0):
+            raise ValueError("EstimatorSettings.forgetting_time_s must be > 0 (inf: never)")
         if not (math.isfinite(self.ready_min_turns) and self.ready_min_turns >= 0):
             raise ValueError("EstimatorSettings.ready_min_turns must be >= 0")
 
@@ -237,6 +244,11 @@ class TangencyEstimator:
         self._z_ref_sensor: NDArray | None = None
         self._z_ref_base: NDArray | None = None
         self._dn = (0.0, 0.0)
+        self._z_filtered_base: NDArray | None = None
+        self._z_origin_sensor: NDArray | None = None
+        self._yy_pending = 0.0
+        self._weight = 0.0
+        self._t_flush = math.nan
         self._dn_square_sum = 0.0
         self._learning_k = False
         self._H_batch = np.zeros((32, b))
@@ -295,6 +307,7 @@ class TangencyEstimator:
             self._z_filtered_base = z_base
             self._z_ref_base = z_base
             self._z_ref_sensor = self.R_base_sensor.T @ z_base
+            self._z_origin_sensor = self._z_ref_sensor
         else:  # first-order low-pass with the sample spacing as the step
             step = min(max(t - self._t, 0.0) / self.settings.tilt_filter_s, 1.0)
             self._z_filtered_base = self._z_filtered_base + step * (z_base - self._z_filtered_base)
@@ -304,6 +317,11 @@ class TangencyEstimator:
             float(z_sensor[0] / z_sensor[2] - ref[0] / ref[2]),
             float(z_sensor[1] / z_sensor[2] - ref[1] / ref[2]),
         )
+
+    def _tilt_from_origin(self) -> tuple[float, float]:
+        z = self.R_base_sensor.T @ self._z_filtered_base
+        o = self._z_origin_sensor
+        return z[0] / z[2] - o[0] / o[2], z[1] / z[2] - o[1] / o[2]
 
     def update(self, sample: WrenchSample) -> None:
         """Add one sample. Never raises for bad data: it raises the alarm instead."""
@@ -352,11 +370,13 @@ class TangencyEstimator:
         self._pending = row + 1
         if self._pending == len(self._H_batch):
             self._flush()
-        self._yy += tx * tx + ty * ty
+        self._yy_pending += tx * tx + ty * ty
         self._count += 1
         self._t = t
         self._dn = (dn1, dn2)
-        self._dn_square_sum += dn1 * dn1 + dn2 * dn2
+        if z is not None:  # tilt activity, measured from the very first sample's axis
+            a1, a2 = self._tilt_from_origin()
+            self._dn_square_sum += a1 * a1 + a2 * a2
         if theta < self._theta_min:
             self._theta_min = theta
         if theta > self._theta_max:
@@ -370,10 +390,45 @@ class TangencyEstimator:
         """Fold the buffered rows into the sufficient statistics (one matrix product)."""
         k = self._pending
         if k:
+            tau = self.settings.forgetting_time_s
+            if math.isfinite(tau) and math.isfinite(self._t_flush):
+                decay = math.exp(-(self._t - self._t_flush) / tau)
+                self._Lambda *= decay
+                self._eta *= decay
+                self._yy *= decay
+                self._weight *= decay
             H, Y = self._H_batch[:k], self._Y_batch[:k]
             self._Lambda += H.T @ H
             self._eta += H.T @ Y
+            self._yy += self._yy_pending
+            self._weight += k
+            self._yy_pending = 0.0
             self._pending = 0
+            self._t_flush = self._t
+
+    def _reanchor(self) -> None:
+        """Move the Δn reference to the current (filtered) gripper axis, exactly.
+
+        With Δn' = Δn − d the regressors transform linearly, h' = M h, so the statistics become
+        M Λ Mᵀ and M η, and the misalignment at the new reference is n0 + d (m += K d).
+        Keeps |Δn| — and the first-order error of the Δn terms — small while the arm tilts.
+        """
+        if self._z_ref_sensor is None or self._z_filtered_base is None:
+            return
+        d1, d2 = self._dn
+        if d1 == 0.0 and d2 == 0.0:
+            return
+        i = self._n_base
+        M = np.eye(self._n_basis)
+        M[i : i + 3, 0:3] -= d1 * np.eye(3)
+        M[i + 3 : i + 6, 0:3] -= d2 * np.eye(3)
+        self._Lambda = M @ self._Lambda @ M.T
+        self._eta = M @ self._eta
+        self._p[0] += self._p[2] * d1
+        self._p[1] += self._p[2] * d2
+        self._z_ref_base = self._z_filtered_base.copy()
+        self._z_ref_sensor = self.R_base_sensor.T @ self._z_ref_base
+        self._dn = (0.0, 0.0)
 
     # -- refit (cost depends on H only) -------------------------------------------------------
 
@@ -433,13 +488,14 @@ class TangencyEstimator:
 
     def _solve(self) -> None:
         self._flush()
+        self._reanchor()
         self._since_solve = 0
         self._dirty = False
         if self._count < 4:
             return
         lam, eta = self._Lambda, self._eta
         # Model-free noise estimate: residual of the free fit in the span of the basis.
-        dof = 2 * self._count - 2 * self._n_basis
+        dof = 2 * self._weight - 2 * self._n_basis
         if dof > 20:
             ridge = 1e-12 * max(float(np.trace(lam)), 1.0) * np.eye(self._n_basis)
             free = np.linalg.solve(lam + ridge, eta)

@@ -267,6 +267,9 @@ class TangencyEstimator:
         self._alarm = False
         self._alarm_reason = ""
         self._dirty = False
+        self._latest: MisalignmentEstimate | None = None
+        self._solves = 0
+        self._latest_stamp: tuple[int, bool] = (-1, False)
 
     def _residual_limit(self) -> float:
         s = self.settings
@@ -487,6 +490,7 @@ class TangencyEstimator:
         return coeffs, jac
 
     def _solve(self) -> None:
+        self._solves += 1
         self._flush()
         self._reanchor()
         self._since_solve = 0
@@ -566,6 +570,17 @@ class TangencyEstimator:
         """The current estimate (refits first when samples arrived since the last fit)."""
         if self._dirty and not self._alarm:
             self._solve()
+        return self._build_estimate()
+
+    def latest(self) -> MisalignmentEstimate:
+        """The estimate of the last periodic refit, without refitting: what a 1 kHz loop reads
+        every tick (the refit itself runs every ``solve_interval`` samples inside update)."""
+        if self._latest is None or self._latest_stamp != (self._solves, self._alarm):
+            self._latest = self._build_estimate()
+            self._latest_stamp = (self._solves, self._alarm)
+        return self._latest
+
+    def _build_estimate(self) -> MisalignmentEstimate:
         n0, cov = self._n_and_cov()
         n_now = n0 + np.array(self._dn)
         norm = float(np.hypot(*n_now))

@@ -1,0 +1,387 @@
+"""Closed-loop metrics of one valve-turning run, and the side-by-side summary plot.
+
+A run is a :class:`ClosedLoopRecord`: numpy arrays over the control ticks, built cheaply
+inside the loop by a :class:`ClosedLoopRecorder` (preallocated arrays that grow by doubling).
+:func:`closed_loop_metrics` reduces it to a JSON-ready dict (SI units, angles in ``*_deg``
+keys only) and :func:`draw_closed_loop` draws several controllers' runs in one figure.
+
+Definitions (α is the valve angle, unwrapped; |τ_xy| = hypot(τ_x, τ_y) under the valve):
+
+* misalignment = atan|n_true|; ``convergence_time_s`` is the first time after which the true
+  tilt stays below ``tilt_tolerance_rad`` (0.1°) to the end of the run, ``None`` if it never
+  does (or is above it at the end).
+* the first half turn is every tick before α first gets π away from its start; the last half
+  turn every tick after α was last π short of its end. Torque RMS over them is a mean over
+  ticks; ``None`` if the valve turned less than half a turn.
+* ``settled_torque_Nm`` is the RMS of |τ_xy| over the last ``settle_fraction`` (10 %) of the
+  run's duration.
+* ``joint_limit_violations`` counts ticks where any joint with finite limits is outside them;
+  continuous joints have limits ±inf and never count.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from align_ctrl.figures import new_figure
+
+__all__ = [
+    "SETTLE_FRACTION",
+    "TILT_TOLERANCE_RAD",
+    "ClosedLoopRecord",
+    "ClosedLoopRecorder",
+    "closed_loop_metrics",
+    "convergence_time",
+    "draw_closed_loop",
+]
+
+TILT_TOLERANCE_RAD = math.radians(0.1)  # "aligned": true tilt below this, rad
+SETTLE_FRACTION = 0.1  # share of the run's duration over which the settled torque is taken
+_PLOT_POINTS = 20_000  # most points drawn per curve (decimated by a stride above that)
+
+
+def _column(name: str, value: ArrayLike, n: int | None, tail: tuple[int, ...], dtype) -> NDArray:
+    arr = np.asarray(value, dtype=dtype)
+    if arr.ndim != 1 + len(tail) or arr.shape[1:] != tail or (n is not None and len(arr) != n):
+        dims = ["N" if n is None else str(n), *map(str, tail)]
+        want = f"({', '.join(dims)}{',' if len(dims) == 1 else ''})"
+        raise ValueError(f"ClosedLoopRecord.{name} must have shape {want}; got {arr.shape}")
+    return arr
+
+
+@dataclass(frozen=True)
+class ClosedLoopRecord:
+    """One closed-loop run, tick by tick (SI units, frames in the names).
+
+    Attributes:
+        t: Tick times, s, shape (N,), non-decreasing.
+        n_true: True misalignment (n1, n2) in the valve frame {V}, shape (N, 2).
+        tilt_true_rad: True angle between gripper and valve axes, rad, shape (N,).
+        lateral_force_N: Magnitude of the lateral contact force (measured or true), N, (N,).
+        tau_valve: Torque measured under the valve in {V}, N·m, shape (N, 3).
+        theta_valve: Valve angle α, rad, shape (N,) (unwrapped here if it was wrapped).
+        q: Joint positions, rad, shape (N, J).
+        q_lower, q_upper: Joint limits, rad, shape (J,); ±inf for continuous joints.
+        qp_ok: The QP gave a usable solution at that tick, bool, shape (N,).
+        supervisor_stops: Reasons of the supervisor's stops, in order.
+    """
+
+    t: NDArray[np.float64]
+    n_true: NDArray[np.float64]
+    tilt_true_rad: NDArray[np.float64]
+    lateral_force_N: NDArray[np.float64]
+    tau_valve: NDArray[np.float64]
+    theta_valve: NDArray[np.float64]
+    q: NDArray[np.float64]
+    q_lower: NDArray[np.float64]
+    q_upper: NDArray[np.float64]
+    qp_ok: NDArray[np.bool_]
+    supervisor_stops: tuple[str, ...] = ()
+
+    def __post_init__(self) -> None:
+        set_ = object.__setattr__
+        t = _column("t", self.t, None, (), float)
+        if t.size == 0:
+            raise ValueError("ClosedLoopRecord needs at least one tick")
+        if np.any(np.diff(t) < 0):
+            raise ValueError("ClosedLoopRecord.t must be non-decreasing")
+        n = t.size
+        set_(self, "t", t)
+        set_(self, "n_true", _column("n_true", self.n_true, n, (2,), float))
+        set_(self, "tilt_true_rad", _column("tilt_true_rad", self.tilt_true_rad, n, (), float))
+        set_(
+            self, "lateral_force_N", _column("lateral_force_N", self.lateral_force_N, n, (), float)
+        )
+        set_(self, "tau_valve", _column("tau_valve", self.tau_valve, n, (3,), float))
+        set_(self, "theta_valve", _column("theta_valve", self.theta_valve, n, (), float))
+        q = np.asarray(self.q, dtype=float)
+        if q.ndim != 2 or len(q) != n:
+            raise ValueError(f"ClosedLoopRecord.q must have shape ({n}, J); got {q.shape}")
+        set_(self, "q", q)
+        joints = q.shape[1]
+        lower = _column("q_lower", self.q_lower, joints, (), float)
+        upper = _column("q_upper", self.q_upper, joints, (), float)
+        if np.any(lower > upper) or np.any(np.isnan(lower) | np.isnan(upper)):
+            raise ValueError("joint limits must satisfy q_lower <= q_upper (±inf if continuous)")
+        set_(self, "q_lower", lower)
+        set_(self, "q_upper", upper)
+        set_(self, "qp_ok", _column("qp_ok", self.qp_ok, n, (), bool))
+        set_(self, "supervisor_stops", tuple(str(s) for s in self.supervisor_stops))
+
+    @property
+    def ticks(self) -> int:
+        return int(self.t.size)
+
+    @property
+    def torque_xy_Nm(self) -> NDArray[np.float64]:
+        """|τ_xy| = hypot(τ_x, τ_y) in {V}, N·m, shape (N,)."""
+        return np.hypot(self.tau_valve[:, 0], self.tau_valve[:, 1])
+
+    @property
+    def misalignment_deg(self) -> NDArray[np.float64]:
+        """atan|n_true| in degrees, shape (N,)."""
+        return np.degrees(np.arctan(np.hypot(self.n_true[:, 0], self.n_true[:, 1])))
+
+    def valve_progress_rad(self) -> NDArray[np.float64]:
+        """Valve rotation from the start, rad, positive in the net turning direction, (N,)."""
+        alpha = np.unwrap(self.theta_valve)
+        direction = 1.0 if alpha[-1] >= alpha[0] else -1.0
+        return direction * (alpha - alpha[0])
+
+
+class ClosedLoopRecorder:
+    """Collects a :class:`ClosedLoopRecord` tick by tick, cheaply (a few µs per tick).
+
+    Arrays are preallocated for ``capacity`` ticks and doubled when full; nothing is kept per
+    tick but numbers. ``append(**tick)`` takes a per-tick dict with the keyword names below.
+    """
+
+    def __init__(self, q_lower: ArrayLike, q_upper: ArrayLike, capacity: int = 4096) -> None:
+        self.q_lower = np.array(q_lower, dtype=float)
+        self.q_upper = np.array(q_upper, dtype=float)
+        if self.q_lower.ndim != 1 or self.q_lower.shape != self.q_upper.shape:
+            raise ValueError("q_lower and q_upper must be 1-D arrays of the same length")
+        joints = self.q_lower.size
+        capacity = max(int(capacity), 16)
+        self._n = 0
+        self._arrays: dict[str, NDArray] = {
+            "t": np.empty(capacity),
+            "n_true": np.empty((capacity, 2)),
+            "tilt_true_rad": np.empty(capacity),
+            "lateral_force_N": np.empty(capacity),
+            "tau_valve": np.empty((capacity, 3)),
+            "theta_valve": np.empty(capacity),
+            "q": np.empty((capacity, joints)),
+            "qp_ok": np.empty(capacity, dtype=bool),
+        }
+        self._stops: list[str] = []
+
+    def __len__(self) -> int:
+        return self._n
+
+    def _grow(self) -> None:
+        for name, old in self._arrays.items():
+            new = np.empty((2 * len(old), *old.shape[1:]), dtype=old.dtype)
+            new[: self._n] = old[: self._n]
+            self._arrays[name] = new
+
+    def append(
+        self,
+        *,
+        t: float,
+        n_true: ArrayLike,
+        lateral_force_N: float,
+        tau_valve: ArrayLike,
+        theta_valve: float,
+        q: ArrayLike,
+        qp_ok: bool = True,
+        tilt_true_rad: float | None = None,
+    ) -> None:
+        """Add one tick (units as in :class:`ClosedLoopRecord`); ``tilt_true_rad`` defaults
+        to atan|n_true|."""
+        i = self._n
+        arrays = self._arrays
+        if i == len(arrays["t"]):
+            self._grow()
+        arrays["t"][i] = t
+        arrays["n_true"][i] = n_true
+        if tilt_true_rad is None:
+            tilt_true_rad = math.atan(math.hypot(n_true[0], n_true[1]))
+        arrays["tilt_true_rad"][i] = tilt_true_rad
+        arrays["lateral_force_N"][i] = lateral_force_N
+        arrays["tau_valve"][i] = tau_valve
+        arrays["theta_valve"][i] = theta_valve
+        arrays["q"][i] = q
+        arrays["qp_ok"][i] = qp_ok
+        self._n = i + 1
+
+    def supervisor_stop(self, reason: str) -> None:
+        """Record that the supervisor stopped the run (or a phase of it), and why."""
+        self._stops.append(str(reason))
+
+    def finish(self) -> ClosedLoopRecord:
+        """The record so far (copies; the recorder can keep appending)."""
+        n = self._n
+        data = {name: arr[:n].copy() for name, arr in self._arrays.items()}
+        return ClosedLoopRecord(
+            **data,
+            q_lower=self.q_lower.copy(),
+            q_upper=self.q_upper.copy(),
+            supervisor_stops=tuple(self._stops),
+        )
+
+
+def _finite(value: float) -> float | None:
+    value = float(value)
+    return value if math.isfinite(value) else None
+
+
+def _rms(values: NDArray) -> float | None:
+    return _finite(np.sqrt(np.mean(np.square(values)))) if values.size else None
+
+
+def _half_turn_masks(progress: NDArray) -> tuple[NDArray, NDArray] | None:
+    """Ticks of the first and of the last half turn, or None below half a turn."""
+    end = progress[-1]
+    if not end >= math.pi:
+        return None
+    n = progress.size
+    first_reach = int(np.argmax(progress >= math.pi))  # exists: progress[-1] >= π
+    first = np.arange(n) < first_reach
+    short = np.flatnonzero(progress <= end - math.pi)  # contains index 0 (progress[0] = 0)
+    last = np.arange(n) > short[-1]
+    return first, last
+
+
+def convergence_time(
+    t: NDArray, tilt_rad: NDArray, tolerance_rad: float = TILT_TOLERANCE_RAD
+) -> float | None:
+    """First time (s from the start) after which ``tilt_rad`` stays below ``tolerance_rad``."""
+    above = ~(tilt_rad < tolerance_rad)  # NaN counts as not converged
+    if above[-1]:
+        return None
+    idx = int(np.flatnonzero(above)[-1]) + 1 if above.any() else 0
+    return float(t[idx] - t[0])
+
+
+def closed_loop_metrics(
+    record: ClosedLoopRecord,
+    controller_name: str,
+    wall_s: float | None = None,
+    *,
+    tilt_tolerance_rad: float = TILT_TOLERANCE_RAD,
+    settle_fraction: float = SETTLE_FRACTION,
+) -> dict[str, Any]:
+    """JSON-ready metrics of one run (definitions in the module docstring).
+
+    ``wall_s`` is the wall-clock time the run took, s, measured by the caller. Undefined
+    values (no convergence, less than half a turn) are ``None``, never NaN.
+    """
+    if not 0.0 < settle_fraction <= 1.0:
+        raise ValueError(f"settle_fraction must be in (0, 1]; got {settle_fraction}")
+    t = record.t
+    torque_xy = record.torque_xy_Nm
+    misalignment = record.misalignment_deg
+    progress = record.valve_progress_rad()
+    masks = _half_turn_masks(progress)
+    duration = float(t[-1] - t[0])
+    settled = t >= t[-1] - settle_fraction * duration
+    limited = np.isfinite(record.q_lower) | np.isfinite(record.q_upper)
+    q = record.q[:, limited]
+    outside = (q < record.q_lower[limited]) | (q > record.q_upper[limited])
+    wall = None if wall_s is None else _finite(wall_s)
+    return {
+        "controller": str(controller_name),
+        "ticks": record.ticks,
+        "duration_s": duration,
+        "wall_s": wall,
+        "real_time_factor": (duration / wall) if wall else None,
+        "turns": float(progress[-1] / (2.0 * math.pi)),
+        "misalignment_initial_deg": _finite(misalignment[0]),
+        "misalignment_final_deg": _finite(misalignment[-1]),
+        "convergence_time_s": convergence_time(t, record.tilt_true_rad, tilt_tolerance_rad),
+        "tilt_tolerance_deg": math.degrees(tilt_tolerance_rad),
+        "lateral_force_final_N": _finite(record.lateral_force_N[-1]),
+        "lateral_force_peak_N": _finite(np.nanmax(record.lateral_force_N)),
+        "peak_torque_Nm": _finite(np.nanmax(torque_xy)),
+        "torque_rms_first_half_turn_Nm": None if masks is None else _rms(torque_xy[masks[0]]),
+        "torque_rms_last_half_turn_Nm": None if masks is None else _rms(torque_xy[masks[1]]),
+        "settled_torque_Nm": _rms(torque_xy[settled]),
+        "joint_limit_violations": int(np.count_nonzero(outside.any(axis=1))),
+        "qp_failures": int(np.count_nonzero(~record.qp_ok)),
+        "supervisor_stops": len(record.supervisor_stops),
+    }
+
+
+def _stride(n: int) -> int:
+    return max(1, -(-n // _PLOT_POINTS))
+
+
+def _turn_slices(progress: NDArray) -> tuple[slice, slice | None]:
+    """Ticks of the first full turn and of the last one (None if under two turns)."""
+    n = progress.size
+    end = progress[-1]
+    first_end = int(np.argmax(progress >= 2.0 * math.pi)) if end >= 2.0 * math.pi else n
+    if end < 4.0 * math.pi:  # the two turns would overlap
+        return slice(0, first_end), None
+    start_last = int(np.flatnonzero(progress <= end - 2.0 * math.pi)[-1]) + 1
+    return slice(0, first_end), slice(start_last, n)
+
+
+def draw_closed_loop(
+    records: Mapping[str, ClosedLoopRecord] | Sequence[tuple[str, ClosedLoopRecord]],
+    path: str | Path,
+    *,
+    tilt_tolerance_rad: float = TILT_TOLERANCE_RAD,
+) -> None:
+    """Side-by-side summary of controllers: misalignment (deg, log) vs time, lateral force vs
+    time, |τ_xy| vs time, and the τ_x–τ_y loops of the first and the last turn."""
+    items = list(records.items()) if isinstance(records, Mapping) else list(records)
+    if not items:
+        raise ValueError("draw_closed_loop needs at least one record")
+    fig = new_figure(13.0, 9.0)
+    (ax_mis, ax_force), (ax_tau, ax_loop) = fig.subplots(2, 2)
+    for i, (name, rec) in enumerate(items):
+        color = f"C{i % 10}"
+        s = _stride(rec.ticks)
+        t = rec.t[::s] - rec.t[0]
+        ax_mis.plot(t, np.maximum(rec.misalignment_deg[::s], 1e-6), color=color, label=name)
+        ax_force.plot(t, rec.lateral_force_N[::s], color=color, label=name)
+        ax_tau.plot(t, rec.torque_xy_Nm[::s], color=color, lw=0.8, label=name)
+        first, last = _turn_slices(rec.valve_progress_rad())
+        tau = rec.tau_valve
+        label = "first turn" if last is not None else "whole run (< 2 turns)"
+        ss = _stride(first.stop - first.start)
+        ax_loop.plot(
+            tau[first, 0][::ss],
+            tau[first, 1][::ss],
+            color=color,
+            lw=0.9,
+            alpha=0.45,
+            label=f"{name}: {label}",
+        )
+        if last is not None:
+            ss = _stride(last.stop - last.start)
+            ax_loop.plot(
+                tau[last, 0][::ss],
+                tau[last, 1][::ss],
+                color=color,
+                lw=1.8,
+                label=f"{name}: last turn",
+            )
+    ax_mis.axhline(math.degrees(tilt_tolerance_rad), color="0.4", ls=":", lw=1.0)
+    ax_mis.annotate(
+        f"{math.degrees(tilt_tolerance_rad):g}° (converged)",
+        xy=(0.99, math.degrees(tilt_tolerance_rad)),
+        xycoords=("axes fraction", "data"),
+        ha="right",
+        va="bottom",
+        fontsize=8,
+        color="0.4",
+    )
+    ax_mis.set_yscale("log")
+    ax_mis.set_title("true misalignment atan|n|")
+    ax_mis.set_ylabel("misalignment (deg)")
+    ax_force.set_title("lateral contact force")
+    ax_force.set_ylabel("|f_lateral| (N)")
+    ax_tau.set_title("torque under the valve")
+    ax_tau.set_ylabel("|τ_xy| (N·m)")
+    for ax in (ax_mis, ax_force, ax_tau):
+        ax.set_xlabel("time (s)")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8, loc="best")
+    ax_loop.set_title("τ_x–τ_y loops: first turn (faint) vs last turn (bold)")
+    ax_loop.set_xlabel("τ_x (N·m)")
+    ax_loop.set_ylabel("τ_y (N·m)")
+    ax_loop.axhline(0.0, color="0.8", lw=0.6, zorder=0)
+    ax_loop.axvline(0.0, color="0.8", lw=0.6, zorder=0)
+    ax_loop.set_aspect("equal", adjustable="datalim")
+    ax_loop.legend(fontsize=7, loc="best")
+    fig.savefig(path, dpi=110)

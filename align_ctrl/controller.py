@@ -1,0 +1,917 @@
+"""QP admittance controller: turn the valve, tilt and shift the gripper to cancel misalignment.
+
+One tick maps the measured joints ``q`` (rad), the estimated valve axis and the measured contact
+force to a joint velocity command ``dq`` (rad/s) by solving a small QP in ``dq`` (7 variables):
+
+    minimise   Σ_tasks w ‖J_task dq − v_task‖² + w_p ‖N (dq − dq_posture)‖² + λ ‖dq‖²
+    subject to l ≤ A dq ≤ u
+
+Tasks (each a small class returning its ``(H, g)`` piece, Pink style; ``z_G`` = gripper axis,
+``J = [J_v; J_ω]`` the tool Jacobian in base axes, LOCAL_WORLD_ALIGNED):
+
+* :class:`TurnTask`        ``z_Gᵀ J_ω dq = turn_rate`` (rad/s, right-handed about z_G).
+* :class:`TiltTask`        ``P⊥ J_ω dq = ω_tilt`` with ``ω_tilt = k_tilt · γ · â``, γ the angle
+  from z_G to the valve axis z_V and ``â = z_G × z_V / |z_G × z_V|``; magnitude clipped to the
+  tilt-rate limit. Without a valve axis the target is zero: hold the tilt.
+* :class:`TranslationTask` ``J_v dq = v_lateral`` with ``v_lateral = k_f · P⊥ f_V`` (m/s),
+  magnitude clipped; zero along z_G (the grasp is held along the axis).
+* :class:`PostureTask`     ``dq_posture = k_p (q_start − q)`` projected onto the null space of
+  ``J`` (damped projector ``N``), so it never competes with the tasks above.
+* :class:`DampingTask`     Tikhonov ``λ ‖dq‖²``.
+
+Constraints (each a small class returning rows ``(C, l, u)``):
+
+* :class:`JointVelocityLimit`   ``max(−s v_max, (q_min − q)/T) ≤ dq ≤ min(s v_max, (q_max − q)/T)``
+  (position part only for joints 2, 4, 6), each bound clipped to include 0.
+* :class:`TiltRateLimit`        box ``|e_iᵀ J_ω dq| ≤ max_tilt_rate`` on the two components
+  perpendicular to z_G (``e_1`` along the demanded tilt axis).
+* :class:`TotalTiltLimit`       ``d/dt ∠(z_G, z_G,start) ≤ max(0, (max_total_tilt − ∠)/T)``.
+* :class:`TotalShiftLimit`      ``d/dt |p − p_start| ≤ max(0, (max_total_shift − |Δp|)/T)``.
+
+Every upper/lower bound includes ``dq = 0``, so the QP is always feasible. Sign of the lateral
+force, see :class:`ControllerInput` and docs/controller.md.
+
+The default backend is one persistent :class:`osqp.OSQP` workspace with a fixed sparsity
+pattern (dense upper-triangular P, fixed A), updated and warm-started each tick; the
+``"qpsolvers:<name>"`` backends solve the same QP with :func:`qpsolvers.solve_problem` for
+comparisons. :meth:`QPAdmittanceController.update` never raises on bad data or solver failure:
+it returns ``ok=False``, a zero velocity and the reason.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import gc
+import math
+import time
+import warnings
+from dataclasses import dataclass, field
+from typing import Any, NamedTuple
+
+import numpy as np
+import osqp
+import scipy.sparse as sp
+from numpy.typing import ArrayLike, NDArray
+
+from align_ctrl.kinematics import N_JOINTS, Gen3Kinematics
+
+__all__ = [
+    "ControllerDiagnostics",
+    "ControllerInput",
+    "ControllerOutput",
+    "ControllerSettings",
+    "DampingTask",
+    "JointVelocityLimit",
+    "PostureTask",
+    "QPAdmittanceController",
+    "TaskReferences",
+    "TiltRateLimit",
+    "TiltTask",
+    "ToolState",
+    "TotalShiftLimit",
+    "TotalTiltLimit",
+    "TranslationTask",
+    "TurnTask",
+    "tilt_rotation_vector",
+    "time_controller",
+]
+
+_NULLSPACE_DAMPING = 1e-8  # (m/s or rad/s)² per (rad/s)²: regularises N near singularities
+_MIN_AXIS_NORM = 1e-12  # below this a cross product has no direction
+
+
+# -- settings and signals ---------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class ControllerSettings:
+    """Tuning of :class:`QPAdmittanceController`; SI units, radians.
+
+    Attributes:
+        turn_rate_rad_s: Commanded tool angular velocity about z_G, rad/s (sign = direction;
+            default one turn per 10 s, right-handed about z_G).
+        tilt_gain_per_s: Tilt admittance, 1/s: desired ω_tilt = gain × misalignment rotation
+            vector (rad) → first-order decay of the tilt error with time constant 1/gain.
+        max_tilt_rate_rad_s: Bound on the tool angular velocity perpendicular to z_G, rad/s.
+        max_total_tilt_rad: Largest angle between z_G and its value at start, rad.
+        force_gain_m_per_Ns: Lateral force admittance, (m/s)/N.
+        max_lateral_speed_m_s: Bound on the commanded lateral speed of the grasp centre, m/s.
+        max_total_shift_m: Largest distance of the tool origin from its start position, m.
+        posture_gain_per_s: Null-space pull towards the start posture, 1/s.
+        posture_joints: Joints the posture task pulls (joint 7 is the turning joint: its axis
+            is z_G, so by default it is left free).
+        position_limit_horizon_s: Horizon T of the position-type bounds, s: a bound x ≤ x_max
+            becomes dx/dt ≤ (x_max − x)/T (joints 2, 4, 6, total tilt, total shift).
+        velocity_scale: Fraction of the Gen3 joint velocity limits the command may use. The
+            default 0.6 leaves joint 7 (1.22 rad/s × 0.6 = 0.73 rad/s) room above the default
+            turn rate 0.63 rad/s; 0.5 would saturate it (0.61 rad/s).
+        weight_turn: Task weight, 1/(rad/s)².
+        weight_tilt: Task weight, 1/(rad/s)² (per perpendicular component).
+        weight_translation: Task weight, 1/(m/s)² (10: 1 mm/s weighs as 3.2 mrad/s).
+        weight_posture: Null-space posture weight, 1/(rad/s)².
+        damping: Tikhonov weight λ on ‖dq‖², 1/(rad/s)².
+        backend: ``"osqp"`` (persistent workspace) or ``"qpsolvers:<solver name>"``.
+        solver_eps: OSQP absolute and relative tolerance (also passed to qpsolvers:osqp).
+        solver_max_iter: OSQP iteration cap (bounds the worst-case tick).
+        osqp_polishing: OSQP solution polishing (exact active-set refinement).
+    """
+
+    turn_rate_rad_s: float = 2.0 * math.pi / 10.0
+    tilt_gain_per_s: float = 2.0
+    max_tilt_rate_rad_s: float = math.radians(2.0)
+    max_total_tilt_rad: float = math.radians(10.0)
+    force_gain_m_per_Ns: float = 2.0e-4
+    max_lateral_speed_m_s: float = 5.0e-3
+    max_total_shift_m: float = 0.020
+    posture_gain_per_s: float = 0.5
+    posture_joints: tuple[bool, ...] = (True, True, True, True, True, True, False)
+    position_limit_horizon_s: float = 0.1
+    velocity_scale: float = 0.6
+    weight_turn: float = 1.0
+    weight_tilt: float = 1.0
+    weight_translation: float = 10.0
+    weight_posture: float = 0.1
+    damping: float = 1.0e-6
+    backend: str = "osqp"
+    solver_eps: float = 1.0e-6
+    solver_max_iter: int = 1000
+    osqp_polishing: bool = False
+
+    def __post_init__(self) -> None:
+        def check(name: str, ok: bool, rule: str) -> None:
+            value = getattr(self, name)
+            if not ok:
+                raise ValueError(f"ControllerSettings.{name} must be {rule}; got {value!r}")
+
+        def finite(name: str) -> float:
+            value = getattr(self, name)
+            try:
+                number = float(value)
+            except (TypeError, ValueError):
+                number = math.nan
+            check(name, math.isfinite(number), "a finite number")
+            return number
+
+        finite("turn_rate_rad_s")
+        for name in (
+            "max_tilt_rate_rad_s",
+            "max_total_tilt_rad",
+            "max_lateral_speed_m_s",
+            "max_total_shift_m",
+            "position_limit_horizon_s",
+            "weight_turn",
+            "weight_tilt",
+            "weight_translation",
+            "solver_eps",
+        ):
+            check(name, finite(name) > 0, "> 0")
+        for name in (
+            "tilt_gain_per_s",
+            "force_gain_m_per_Ns",
+            "posture_gain_per_s",
+            "weight_posture",
+            "damping",
+        ):
+            check(name, finite(name) >= 0, ">= 0")
+        check("max_total_tilt_rad", self.max_total_tilt_rad < math.pi / 2, "< π/2")
+        check("velocity_scale", 0 < finite("velocity_scale") <= 1, "in (0, 1]")
+        check(
+            "posture_joints",
+            len(self.posture_joints) == N_JOINTS
+            and all(isinstance(b, bool | np.bool_) for b in self.posture_joints),
+            f"{N_JOINTS} booleans (joints 1..7)",
+        )
+        check(
+            "solver_max_iter",
+            isinstance(self.solver_max_iter, int) and self.solver_max_iter >= 1,
+            "an integer >= 1",
+        )
+        check("osqp_polishing", isinstance(self.osqp_polishing, bool), "a bool")
+        backend = self.backend
+        check(
+            "backend",
+            isinstance(backend, str)
+            and (backend == "osqp" or (backend.startswith("qpsolvers:") and len(backend) > 10)),
+            '"osqp" or "qpsolvers:<solver name>" (e.g. "qpsolvers:osqp")',
+        )
+
+
+def _vector(name: str, value: ArrayLike | None, size: int) -> NDArray[np.float64] | None:
+    if value is None:
+        return None
+    try:
+        arr = np.array(value, dtype=float)
+    except (TypeError, ValueError):
+        raise ValueError(f"ControllerInput.{name} must be {size} numbers; got {value!r}") from None
+    if arr.shape != (size,):
+        raise ValueError(f"ControllerInput.{name} must have shape ({size},); got {arr.shape}")
+    arr.setflags(write=False)
+    return arr
+
+
+@dataclass(frozen=True)
+class ControllerInput:
+    """One tick of controller input. Shapes are checked here; values (NaN) in ``update``.
+
+    Attributes:
+        t: Time, s.
+        q: Measured joint positions, rad (7,).
+        valve_axis_base: Estimated valve axis z_V in base axes (3,), normalised by the
+            controller; same sense as z_G (a vector against z_G is read as the same line
+            flipped). ``None``: no tilt correction (the tilt is held).
+        force_valve_base: Contact force f_V in the paper's convention (3,), N, base axes:
+            ``f_V = Σ k (c_V − c_G) = −2 k p_G`` (docs/model.md §3-4), i.e. it points from the
+            gripper centre towards the valve centre. The grasp centre is moved along
+            ``+P⊥ f_V``, so ``d p_G/dt = −2 k k_f P⊥ p_G``: the lateral offset and force decay
+            at the rate 2 k k_f (4 1/s at the defaults). A sensor reading with the opposite
+            sign must be negated by the caller. ``None``: no lateral correction.
+        turn: Turn the valve (False: hold the rotation about z_G).
+    """
+
+    t: float
+    q: ArrayLike
+    valve_axis_base: ArrayLike | None = None
+    force_valve_base: ArrayLike | None = None
+    turn: bool = True
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "q", _vector("q", self.q, N_JOINTS))
+        object.__setattr__(
+            self, "valve_axis_base", _vector("valve_axis_base", self.valve_axis_base, 3)
+        )
+        object.__setattr__(
+            self, "force_valve_base", _vector("force_valve_base", self.force_valve_base, 3)
+        )
+
+
+@dataclass(frozen=True)
+class ControllerDiagnostics:
+    """What the controller computed this tick (NaN where it did not get that far).
+
+    Attributes:
+        tilt_error_rad: Angle between z_G and the valve axis, rad (NaN without an axis).
+        omega_tilt_base: Commanded (desired) tilt angular velocity, rad/s, base axes.
+        v_lateral_base: Commanded (desired) lateral velocity of the grasp centre, m/s.
+        total_tilt_rad: Angle between z_G and its start value, rad.
+        total_shift_m: Distance of the tool origin from its start position, m.
+        active_constraints: Names of the constraint rows at a bound in the solution.
+        iterations: Solver iterations (−1 when the backend does not report them).
+        solve_time_s: Solver time, s (backend-reported).
+    """
+
+    tilt_error_rad: float = math.nan
+    omega_tilt_base: NDArray[np.float64] = field(default_factory=lambda: np.full(3, np.nan))
+    v_lateral_base: NDArray[np.float64] = field(default_factory=lambda: np.full(3, np.nan))
+    total_tilt_rad: float = math.nan
+    total_shift_m: float = math.nan
+    active_constraints: tuple[str, ...] = ()
+    iterations: int = -1
+    solve_time_s: float = math.nan
+
+
+@dataclass(frozen=True)
+class ControllerOutput:
+    """One tick of output: joint velocity command ``dq`` (rad/s, (7,)) at time ``t`` (s).
+
+    ``ok`` False means ``dq`` is the safe zero command and ``status`` says why; otherwise
+    ``status == "solved"``.
+    """
+
+    t: float
+    dq: NDArray[np.float64]
+    ok: bool
+    status: str
+    diagnostics: ControllerDiagnostics
+
+
+# -- per-tick kinematics and references -------------------------------------------------------
+
+
+class ToolState(NamedTuple):
+    """Kinematic snapshot at ``q`` (rad): ``J`` (6, 7) rows [v; ω] of the tool origin in base
+    axes, ``R_base_tool`` (3, 3), ``p_base_tool`` (3,) m."""
+
+    q: NDArray[np.float64]
+    J: NDArray[np.float64]
+    R_base_tool: NDArray[np.float64]
+    p_base_tool: NDArray[np.float64]
+
+    @classmethod
+    def at(cls, kinematics: Gen3Kinematics, q: NDArray[np.float64]) -> ToolState:
+        pose = kinematics.tool_pose(q)
+        return cls(q, kinematics.tool_jacobian(q), pose.rotation, pose.translation)
+
+    @property
+    def J_v(self) -> NDArray[np.float64]:
+        """Linear rows (3, 7), m/s per rad/s."""
+        return self.J[:3]
+
+    @property
+    def J_omega(self) -> NDArray[np.float64]:
+        """Angular rows (3, 7), rad/s per rad/s."""
+        return self.J[3:]
+
+    @property
+    def z_gripper_base(self) -> NDArray[np.float64]:
+        return self.R_base_tool[:, 2]
+
+
+class TaskReferences(NamedTuple):
+    """Targets of one tick: turn rate (rad/s), ω_tilt (rad/s, base, ⊥ z_G), v_lateral (m/s,
+    base, ⊥ z_G), posture joint velocity (rad/s, (7,)), and the basis ``E_perp_base`` (3, 2)
+    of the plane ⊥ z_G (first column along ω_tilt when it is not zero); ``tilt_error_rad`` is
+    ∠(z_G, z_V) (NaN without a valve axis)."""
+
+    turn_rate_rad_s: float
+    omega_tilt_base: NDArray[np.float64]
+    v_lateral_base: NDArray[np.float64]
+    dq_posture: NDArray[np.float64]
+    E_perp_base: NDArray[np.float64]
+    tilt_error_rad: float = math.nan
+
+
+def tilt_rotation_vector(
+    z_gripper_base: NDArray[np.float64], z_valve_base: NDArray[np.float64]
+) -> NDArray[np.float64]:
+    """Rotation vector (rad, base axes) that takes z_G onto z_V: angle γ along z_G × z_V.
+
+    Both inputs are unit vectors. Rotating the tool with ω ∥ this vector moves z_G towards z_V
+    (``dz_G/dt = ω × z_G``).
+    """
+    axis = _cross(z_gripper_base, z_valve_base)
+    s = _norm(axis)
+    if s < _MIN_AXIS_NORM:
+        return np.zeros(3)
+    angle = math.atan2(s, float(z_gripper_base @ z_valve_base))
+    return axis * (angle / s)
+
+
+def _cross(a: NDArray[np.float64], b: NDArray[np.float64]) -> NDArray[np.float64]:
+    """a × b for 3-vectors (np.cross costs ~10× more at this size)."""
+    a0, a1, a2 = a
+    b0, b1, b2 = b
+    return np.array([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0])
+
+
+def _norm(v: NDArray[np.float64]) -> float:
+    return math.sqrt(float(v @ v))
+
+
+def _clip_norm(v: NDArray[np.float64], limit: float) -> NDArray[np.float64]:
+    n = _norm(v)
+    return v * (limit / n) if n > limit else v
+
+
+def _unit_or_none(v: NDArray[np.float64]) -> NDArray[np.float64] | None:
+    n = _norm(v)
+    return v / n if n > _MIN_AXIS_NORM else None
+
+
+# -- tasks: each returns its (H, g) contribution to ½ dqᵀ H dq + gᵀ dq -------------------------
+
+
+class _LeastSquaresTask:
+    """Base of the tasks ``w ‖J dq − v‖²``: subclasses give ``residual() -> (J, v)``.
+
+    The QP piece is ``H = w JᵀJ``, ``g = −w Jᵀ v`` (the objective is halved throughout, as OSQP
+    minimises ``½ xᵀ P x + qᵀ x``). The controller stacks the ``√w J`` rows of all tasks and
+    forms ``H`` with one product (same result, fewer NumPy calls); :meth:`qp_objective` is the
+    per-task piece for inspection and tests.
+    """
+
+    n_rows: int = 0
+
+    def __init__(self, weight: float) -> None:
+        self.weight = float(weight)
+
+    def residual(
+        self, state: ToolState, refs: TaskReferences
+    ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        raise NotImplementedError
+
+    def qp_objective(
+        self, state: ToolState, refs: TaskReferences
+    ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """``(H, g)`` of this task: ``w JᵀJ`` (7, 7) and ``−w Jᵀ v`` (7,)."""
+        J, v = self.residual(state, refs)
+        J = np.atleast_2d(J)
+        WJ = self.weight * J
+        return WJ.T @ J, -(WJ.T @ np.atleast_1d(v))
+
+
+class TurnTask(_LeastSquaresTask):
+    """``z_Gᵀ J_ω dq = turn_rate``: the tool turns about its own axis (rad/s)."""
+
+    n_rows = 1
+
+    def residual(self, state, refs):
+        return state.z_gripper_base @ state.J_omega, refs.turn_rate_rad_s
+
+
+class TiltTask(_LeastSquaresTask):
+    """``Eᵀ J_ω dq = Eᵀ ω_tilt``: the two components of ω perpendicular to z_G (rad/s)."""
+
+    n_rows = 2
+
+    def residual(self, state, refs):
+        E = refs.E_perp_base
+        return E.T @ state.J_omega, E.T @ refs.omega_tilt_base
+
+
+class TranslationTask(_LeastSquaresTask):
+    """``J_v dq = v_lateral``: lateral velocity of the tool origin, zero along z_G (m/s)."""
+
+    n_rows = 3
+
+    def residual(self, state, refs):
+        return state.J_v, refs.v_lateral_base
+
+
+class PostureTask(_LeastSquaresTask):
+    """``w ‖N (dq − dq_posture)‖²`` with ``N = I − Jᵀ (J Jᵀ + εI)⁻¹ J``, rad/s.
+
+    ``N`` projects onto the (damped) null space of the full tool Jacobian, so the posture only
+    uses motions that the turn, tilt and translation tasks do not see.
+    """
+
+    n_rows = N_JOINTS
+
+    def residual(self, state, refs):
+        J = state.J
+        N = np.eye(N_JOINTS) - J.T @ np.linalg.solve(J @ J.T + _NULLSPACE_DAMPING * np.eye(6), J)
+        return N, N @ refs.dq_posture
+
+
+class DampingTask(_LeastSquaresTask):
+    """Tikhonov regularisation ``λ ‖dq‖²`` (λ in 1/(rad/s)²)."""
+
+    n_rows = N_JOINTS
+    _I = np.eye(N_JOINTS)
+    _ZERO = np.zeros(N_JOINTS)
+
+    def residual(self, state, refs):
+        return self._I, self._ZERO
+
+
+# -- constraints: each returns rows (C, l, u) of l ≤ C dq ≤ u ---------------------------------
+
+
+class JointVelocityLimit:
+    """Joint velocity bounds with the position limits folded in over a horizon T (7 rows).
+
+    ``max(−s v_max, (q_min − q)/T) ≤ dq ≤ min(s v_max, (q_max − q)/T)`` for the limited joints
+    (2, 4, 6); ``±s v_max`` for the continuous ones. The position parts are clipped to include
+    zero, so a reading just past a limit forbids going further without making the QP infeasible.
+    """
+
+    n_rows = N_JOINTS
+
+    def __init__(self, kinematics: Gen3Kinematics, velocity_scale: float, horizon_s: float):
+        self.v_max = velocity_scale * kinematics.velocity_limits  # rad/s
+        self.q_min = kinematics.lower_limits  # rad, −inf for continuous joints
+        self.q_max = kinematics.upper_limits
+        self.horizon_s = horizon_s
+        self.C = np.eye(N_JOINTS)
+
+    def rows(self, state: ToolState, refs: TaskReferences):
+        q = state.q
+        upper = np.minimum(self.v_max, np.maximum((self.q_max - q) / self.horizon_s, 0.0))
+        lower = np.maximum(-self.v_max, np.minimum((self.q_min - q) / self.horizon_s, 0.0))
+        return self.C, lower, upper
+
+
+class TiltRateLimit:
+    """``|e_iᵀ J_ω dq| ≤ max_tilt_rate`` for the two axes ``e_i`` ⊥ z_G (2 rows, rad/s).
+
+    ``e_1`` is along the demanded ω_tilt, so the bound is exact in the demanded direction (and
+    at most √2 × max_tilt_rate diagonally).
+    """
+
+    n_rows = 2
+
+    def __init__(self, max_tilt_rate_rad_s: float) -> None:
+        self.bound = np.full(2, max_tilt_rate_rad_s)
+
+    def rows(self, state, refs):
+        return refs.E_perp_base.T @ state.J_omega, -self.bound, self.bound
+
+
+class TotalTiltLimit:
+    """``d/dt ∠(z_G, z_G,start) = âᵀ J_ω dq ≤ max(0, (max_total_tilt − ∠)/T)`` (1 row, rad/s).
+
+    ``â = z_G,start × z_G / |…|``; a rotation about ``â`` increases the angle. Inactive (zero
+    row, infinite bound) while z_G is at its start value.
+    """
+
+    n_rows = 1
+
+    def __init__(self, z_start_base: NDArray[np.float64], max_rad: float, horizon_s: float):
+        self.z_start_base = np.array(z_start_base)
+        self.max_rad = max_rad
+        self.horizon_s = horizon_s
+
+    def angle(self, state: ToolState) -> float:
+        """∠(z_G, z_G,start), rad."""
+        z = state.z_gripper_base
+        return math.atan2(_norm(_cross(self.z_start_base, z)), float(z @ self.z_start_base))
+
+    def rows(self, state, refs):
+        z = state.z_gripper_base
+        axis = _cross(self.z_start_base, z)
+        s = _norm(axis)
+        if s < _MIN_AXIS_NORM:
+            return np.zeros((1, N_JOINTS)), np.array([-np.inf]), np.array([np.inf])
+        angle = math.atan2(s, float(z @ self.z_start_base))
+        upper = max(0.0, (self.max_rad - angle) / self.horizon_s)
+        return (axis / s @ state.J_omega)[None, :], np.array([-np.inf]), np.array([upper])
+
+
+class TotalShiftLimit:
+    """``d/dt |p − p_start| = êᵀ J_v dq ≤ max(0, (max_total_shift − |Δp|)/T)`` (1 row, m/s)."""
+
+    n_rows = 1
+
+    def __init__(self, p_start_base: NDArray[np.float64], max_m: float, horizon_s: float):
+        self.p_start_base = np.array(p_start_base)
+        self.max_m = max_m
+        self.horizon_s = horizon_s
+
+    def distance(self, state: ToolState) -> float:
+        """|p − p_start|, m."""
+        return _norm(state.p_base_tool - self.p_start_base)
+
+    def rows(self, state, refs):
+        shift = state.p_base_tool - self.p_start_base
+        d = _norm(shift)
+        if d < _MIN_AXIS_NORM:
+            return np.zeros((1, N_JOINTS)), np.array([-np.inf]), np.array([np.inf])
+        e = shift / d
+        upper = max(0.0, (self.max_m - d) / self.horizon_s)
+        return (e @ state.J_v)[None, :], np.array([-np.inf]), np.array([upper])
+
+
+# -- the controller ---------------------------------------------------------------------------
+
+
+def _row_slices(items: list) -> list[tuple[Any, slice]]:
+    """Each task/constraint with its slice of rows in the stacked problem."""
+    out, start = [], 0
+    for item in items:
+        out.append((item, slice(start, start + item.n_rows)))
+        start += item.n_rows
+    return out
+
+
+def _dense_pattern_csc(mask: NDArray[np.bool_]) -> tuple[sp.csc_matrix, NDArray, NDArray]:
+    """CSC matrix with an explicit entry at every True of ``mask`` and its (row, col) map."""
+    rows, cols = np.nonzero(mask.T)[::-1]  # column-major order = CSC data order
+    matrix = sp.csc_matrix((np.ones(rows.size), (rows, cols)), shape=mask.shape)
+    matrix.sort_indices()
+    assert matrix.nnz == rows.size
+    return matrix, rows, cols
+
+
+class QPAdmittanceController:
+    """The admittance QP of the module docstring, one solve per :meth:`update`.
+
+    State beyond the solver workspace: the start pose (z_G and tool origin at ``q_start``, for
+    the total-correction limits; ``q_start`` for the posture) and :attr:`last_output`.
+    One instance per thread (it owns the kinematics workspace and the solver).
+    """
+
+    def __init__(
+        self,
+        kinematics: Gen3Kinematics,
+        settings: ControllerSettings | None = None,
+        q_start: ArrayLike | None = None,
+    ) -> None:
+        self.kinematics = kinematics
+        self.settings = s = settings if settings is not None else ControllerSettings()
+        try:
+            q0 = _vector("q", q_start, N_JOINTS)
+        except ValueError:
+            q0 = None
+        if q0 is None or not np.all(np.isfinite(q0)):
+            raise ValueError(f"q_start must be 7 finite joint positions (rad); got {q_start!r}")
+        self.q_start = q0
+        start = ToolState.at(kinematics, q0)
+        self.z_start_base = np.array(start.z_gripper_base)
+        self.p_start_base = np.array(start.p_base_tool)
+        self.tasks: list[_LeastSquaresTask] = [
+            TurnTask(s.weight_turn),
+            TiltTask(s.weight_tilt),
+            TranslationTask(s.weight_translation),
+            PostureTask(s.weight_posture),
+            DampingTask(s.damping),
+        ]
+        self.joint_limit = JointVelocityLimit(
+            kinematics, s.velocity_scale, s.position_limit_horizon_s
+        )
+        self.tilt_limit = TotalTiltLimit(
+            self.z_start_base, s.max_total_tilt_rad, s.position_limit_horizon_s
+        )
+        self.shift_limit = TotalShiftLimit(
+            self.p_start_base, s.max_total_shift_m, s.position_limit_horizon_s
+        )
+        self.constraints = [
+            self.joint_limit,
+            TiltRateLimit(s.max_tilt_rate_rad_s),
+            self.tilt_limit,
+            self.shift_limit,
+        ]
+        self._task_rows = _row_slices(self.tasks)
+        self._constraint_rows = _row_slices(self.constraints)
+        n_task_rows = sum(t.n_rows for t in self.tasks)
+        self._J_stack = np.zeros((n_task_rows, N_JOINTS))
+        self._v_stack = np.zeros(n_task_rows)
+        self._row_weights = np.concatenate([np.full(t.n_rows, t.weight) for t in self.tasks])
+        self._n_rows = sum(c.n_rows for c in self.constraints)
+        self._A = np.zeros((self._n_rows, N_JOINTS))
+        self._lower = np.zeros(self._n_rows)
+        self._upper = np.zeros(self._n_rows)
+        self._row_names = (
+            [f"joint_{i + 1}" for i in range(N_JOINTS)]
+            + ["tilt_rate"] * 2
+            + ["total_tilt", "total_shift"]
+        )
+        self._posture_mask = np.array(s.posture_joints, dtype=float)
+        self._continuous = kinematics.continuous
+        self.last_output: ControllerOutput | None = None
+        self._x_prev = np.zeros(N_JOINTS)
+
+        self._qpsolver: str | None = None
+        if s.backend.startswith("qpsolvers:"):
+            import qpsolvers
+
+            name = s.backend.split(":", 1)[1]
+            if name not in qpsolvers.available_solvers:
+                raise ValueError(
+                    f"ControllerSettings.backend: solver {name!r} is not installed; available: "
+                    f"{', '.join(qpsolvers.available_solvers)}"
+                )
+            self._qpsolver = name
+            return
+        # One persistent OSQP workspace with a fixed pattern: dense upper-triangular P and
+        # A = [I (joint rows, diagonal only); dense rows of the Cartesian constraints].
+        refs0 = self._references(start, None, None, turn=False)
+        H, g, A, lower, upper = self._assemble(start, refs0)
+        P_csc, self._P_rows, self._P_cols = _dense_pattern_csc(np.triu(np.ones((7, 7), bool)))
+        a_mask = np.zeros(A.shape, bool)
+        a_mask[:N_JOINTS] = np.eye(N_JOINTS, dtype=bool)
+        a_mask[N_JOINTS:] = True
+        A_csc, self._A_rows, self._A_cols = _dense_pattern_csc(a_mask)
+        P_csc.data[:] = H[self._P_rows, self._P_cols]
+        A_csc.data[:] = A[self._A_rows, self._A_cols]
+        self._osqp = osqp.OSQP()
+        self._osqp.setup(
+            P_csc,
+            g,
+            A_csc,
+            lower,
+            upper,
+            verbose=False,
+            eps_abs=s.solver_eps,
+            eps_rel=s.solver_eps,
+            max_iter=s.solver_max_iter,
+            polishing=s.osqp_polishing,
+            warm_starting=True,
+            check_termination=5,
+        )
+
+    # -- public --------------------------------------------------------------------------------
+
+    def update(self, inp: ControllerInput) -> ControllerOutput:
+        """One tick: joint velocity command for ``inp``. Never raises; O(1)."""
+        try:
+            out = self._update(inp)
+        except Exception as error:  # the 1 kHz loop must get a command whatever happens
+            out = self._fallback(inp, f"controller exception: {type(error).__name__}: {error}")
+        self.last_output = out
+        return out
+
+    # -- internals -----------------------------------------------------------------------------
+
+    def _fallback(
+        self, inp: ControllerInput, reason: str, diagnostics: ControllerDiagnostics | None = None
+    ) -> ControllerOutput:
+        if self._qpsolver is None:
+            with contextlib.suppress(Exception):  # a failed solve must not seed the next one
+                self._osqp.warm_start(x=np.zeros(N_JOINTS), y=np.zeros(self._n_rows))
+        self._x_prev = np.zeros(N_JOINTS)
+        t = float(inp.t) if isinstance(inp, ControllerInput) else math.nan
+        return ControllerOutput(
+            t=t,
+            dq=np.zeros(N_JOINTS),
+            ok=False,
+            status=reason,
+            diagnostics=diagnostics or ControllerDiagnostics(),
+        )
+
+    def _references(
+        self,
+        state: ToolState,
+        z_valve_base: NDArray[np.float64] | None,
+        force_valve_base: NDArray[np.float64] | None,
+        turn: bool,
+    ) -> TaskReferences:
+        s = self.settings
+        z = state.z_gripper_base
+        if z_valve_base is None:
+            omega_tilt = np.zeros(3)
+            tilt_error = math.nan
+        else:
+            rotation = tilt_rotation_vector(z, z_valve_base)
+            tilt_error = _norm(rotation)
+            omega_tilt = _clip_norm(s.tilt_gain_per_s * rotation, s.max_tilt_rate_rad_s)
+        if force_valve_base is None:
+            v_lateral = np.zeros(3)
+        else:
+            f_perp = force_valve_base - (force_valve_base @ z) * z
+            v_lateral = _clip_norm(s.force_gain_m_per_Ns * f_perp, s.max_lateral_speed_m_s)
+        e1 = _unit_or_none(omega_tilt)
+        if e1 is None:
+            e1 = state.R_base_tool[:, 0]
+        E = np.column_stack([e1, _cross(z, e1)])
+        error = self.q_start - state.q
+        wrapped = np.mod(error + np.pi, 2.0 * np.pi) - np.pi
+        error = np.where(self._continuous, wrapped, error)
+        return TaskReferences(
+            turn_rate_rad_s=s.turn_rate_rad_s if turn else 0.0,
+            omega_tilt_base=omega_tilt,
+            v_lateral_base=v_lateral,
+            dq_posture=s.posture_gain_per_s * self._posture_mask * error,
+            E_perp_base=E,
+            tilt_error_rad=tilt_error,
+        )
+
+    def _assemble(self, state: ToolState, refs: TaskReferences):
+        """``H, g`` of ½ dqᵀ H dq + gᵀ dq and ``A, l, u`` of l ≤ A dq ≤ u."""
+        J_stack, v_stack = self._J_stack, self._v_stack
+        for task, rows in self._task_rows:
+            J_stack[rows], v_stack[rows] = task.residual(state, refs)
+        WJ = self._row_weights[:, None] * J_stack
+        H = WJ.T @ J_stack
+        g = -(WJ.T @ v_stack)
+        A, lower, upper = self._A, self._lower, self._upper
+        for constraint, rows in self._constraint_rows:
+            A[rows], lower[rows], upper[rows] = constraint.rows(state, refs)
+        return H, g, A, lower, upper  # buffers: valid until the next call
+
+    def _update(self, inp: ControllerInput) -> ControllerOutput:
+        if not isinstance(inp, ControllerInput):
+            return self._fallback(inp, f"invalid input type {type(inp).__name__}")
+        for name in ("q", "valve_axis_base", "force_valve_base"):
+            value = getattr(inp, name)
+            if value is not None and not math.isfinite(float(value @ value)):
+                return self._fallback(inp, f"non-finite input: {name}")
+        if not math.isfinite(inp.t):
+            return self._fallback(inp, "non-finite input: t")
+        z_valve = None
+        if inp.valve_axis_base is not None:
+            z_valve = _unit_or_none(np.asarray(inp.valve_axis_base))
+            if z_valve is None:
+                return self._fallback(inp, "invalid input: valve_axis_base has zero length")
+        q = np.asarray(inp.q)
+        state = ToolState.at(self.kinematics, q)
+        if z_valve is not None and z_valve @ state.z_gripper_base < 0:
+            z_valve = -z_valve  # an axis is a line; take the sense of z_G
+        refs = self._references(state, z_valve, inp.force_valve_base, bool(inp.turn))
+        H, g, A, lower, upper = self._assemble(state, refs)
+        if self._qpsolver is None:
+            x, status, iterations, solve_time = self._solve_osqp(H, g, A, lower, upper)
+        else:
+            x, status, iterations, solve_time = self._solve_qpsolvers(H, g, A, lower, upper)
+
+        def diagnostics(active: tuple[str, ...] = ()) -> ControllerDiagnostics:
+            return ControllerDiagnostics(
+                tilt_error_rad=refs.tilt_error_rad,
+                omega_tilt_base=refs.omega_tilt_base,
+                v_lateral_base=refs.v_lateral_base,
+                total_tilt_rad=self.tilt_limit.angle(state),
+                total_shift_m=self.shift_limit.distance(state),
+                active_constraints=active,
+                iterations=iterations,
+                solve_time_s=solve_time,
+            )
+
+        if status != "solved":
+            return self._fallback(inp, status, diagnostics())
+        if x is None or not math.isfinite(float(x @ x)):
+            return self._fallback(inp, "solver returned a non-finite solution", diagnostics())
+        # Solver tolerance (~eps) may leave the joint box by a hair: clip onto it.
+        dq = np.clip(x, lower[:N_JOINTS], upper[:N_JOINTS])
+        self._x_prev = dq
+        Ax = A @ dq
+        tol = 10.0 * self.settings.solver_eps
+        at_upper = np.isfinite(upper) & (upper - Ax <= tol * (1.0 + np.abs(upper)))
+        at_lower = np.isfinite(lower) & (Ax - lower <= tol * (1.0 + np.abs(lower)))
+        active = tuple(
+            self._row_names[i] + (" upper" if at_upper[i] else " lower")
+            for i in np.flatnonzero(at_upper | at_lower)
+        )
+        return ControllerOutput(
+            t=float(inp.t),
+            dq=dq,
+            ok=True,
+            status="solved",
+            diagnostics=diagnostics(active),
+        )
+
+    def _solve_osqp(self, H, g, A, lower, upper):
+        try:
+            self._osqp.update(
+                Px=H[self._P_rows, self._P_cols],
+                Ax=A[self._A_rows, self._A_cols],
+                q=g,
+                l=lower,
+                u=upper,
+            )
+            result = self._osqp.solve(raise_error=False)
+        except Exception as error:
+            return None, f"QP solver exception: {type(error).__name__}: {error}", -1, math.nan
+        info = result.info
+        status = (
+            "solved" if info.status_val == osqp.SolverStatus.OSQP_SOLVED else f"QP {info.status}"
+        )
+        return np.array(result.x), status, int(info.iter), float(info.solve_time)
+
+    def _solve_qpsolvers(self, H, g, A, lower, upper):
+        import qpsolvers
+
+        C = A[N_JOINTS:]
+        cl, cu = lower[N_JOINTS:], upper[N_JOINTS:]
+        fin_u, fin_l = np.isfinite(cu), np.isfinite(cl)
+        G = np.vstack([C[fin_u], -C[fin_l]])
+        h = np.concatenate([cu[fin_u], -cl[fin_l]])
+        if self._qpsolver in qpsolvers.sparse_solvers:  # hand them CSC (no conversion warning)
+            H, G = sp.csc_matrix(H), sp.csc_matrix(G)
+        problem = qpsolvers.Problem(
+            H, g, G, h, lb=lower[:N_JOINTS].copy(), ub=upper[:N_JOINTS].copy()
+        )
+        kwargs: dict[str, Any] = {}
+        if self._qpsolver == "osqp":
+            kwargs = {
+                "eps_abs": self.settings.solver_eps,
+                "eps_rel": self.settings.solver_eps,
+                "max_iter": self.settings.solver_max_iter,
+                "polishing": self.settings.osqp_polishing,
+            }
+        try:
+            with warnings.catch_warnings():  # qpsolvers' OSQP wrapper: raise_error notice
+                warnings.simplefilter("ignore", PendingDeprecationWarning)
+                solution = qpsolvers.solve_problem(
+                    problem, solver=self._qpsolver, initvals=self._x_prev, **kwargs
+                )
+        except Exception as error:
+            return None, f"QP solver exception: {type(error).__name__}: {error}", -1, math.nan
+        status = "solved" if solution.found else f"QP not solved by {self._qpsolver}"
+        solve_time = solution.solve_time if solution.solve_time is not None else math.nan
+        return solution.x, status, -1, float(solve_time)
+
+
+# -- benchmark helper -------------------------------------------------------------------------
+
+
+def time_controller(n_ticks: int = 2000, backend: str = "osqp", warmup: int = 100) -> dict:
+    """Wall time of :meth:`QPAdmittanceController.update` in a closed kinematic loop.
+
+    Scene: nominal Gen3 at ``HOME_Q``, valve axis 3° from z_G, a 5 N lateral force, turning;
+    ``q += dq · 1 ms`` after every tick, so the QP changes as it would at 1 kHz. Returns
+    ``{"backend", "n_ticks", "median_us", "p90_us", "p99_us", "max_us", "failures"}`` (µs,
+    ``time.perf_counter_ns`` around ``update`` only; the garbage collector is paused).
+    """
+    from align_ctrl.gen3 import HOME_Q
+
+    kin = Gen3Kinematics()
+    q = np.array(HOME_Q)
+    ctrl = QPAdmittanceController(kin, ControllerSettings(backend=backend), q)
+    z = kin.gripper_axis(q)
+    R = kin.tool_pose(q).rotation
+    z_valve = math.cos(math.radians(3.0)) * z + math.sin(math.radians(3.0)) * R[:, 0]
+    force = 5.0 * R[:, 1]
+    times = np.empty(n_ticks)
+    failures = 0
+    gc_was_enabled = gc.isenabled()
+    gc.disable()
+    try:
+        for k in range(warmup + n_ticks):
+            inp = ControllerInput(t=k * 1e-3, q=q, valve_axis_base=z_valve, force_valve_base=force)
+            t0 = time.perf_counter_ns()
+            out = ctrl.update(inp)
+            elapsed = time.perf_counter_ns() - t0
+            if k >= warmup:
+                times[k - warmup] = elapsed * 1e-3
+                failures += not out.ok
+            q = q + out.dq * 1e-3
+    finally:
+        if gc_was_enabled:
+            gc.enable()
+    return {
+        "backend": backend,
+        "n_ticks": n_ticks,
+        "median_us": float(np.median(times)),
+        "p90_us": float(np.percentile(times, 90)),
+        "p99_us": float(np.percentile(times, 99)),
+        "max_us": float(np.max(times)),
+        "failures": failures,
+    }

@@ -1,0 +1,239 @@
+"""Jerk-limited joint references from the controller's velocity commands (Ruckig).
+
+The QP controller (:mod:`align_ctrl.controller`) outputs a joint velocity target every tick;
+the arm is only ever sent the output of :class:`RuckigSmoother`: a position, velocity and
+acceleration reference that tracks the target with bounded velocity, acceleration and jerk
+(Ruckig's velocity control interface, re-planned each tick from the current reference state).
+
+Defaults (rad, s; overridable, to come from the configuration):
+
+* velocity: the Gen3 joint limits × :data:`DEFAULT_VELOCITY_SCALE` (0.6, the controller's
+  default ``velocity_scale``: 0.84 rad/s for joints 1-4, 0.73 rad/s for joints 5-7),
+* acceleration: :data:`DEFAULT_MAX_ACCELERATION` = 1.5 rad/s²,
+* jerk: :data:`DEFAULT_MAX_JERK` = 15 rad/s³.
+
+From rest to full speed (0.84 rad/s) then takes ≈ 0.66 s; a full stop the same.
+
+Ruckig's velocity interface does not itself enforce ``max_velocity``, so targets are clipped
+to ±``max_velocity`` here (reported by :attr:`RuckigSmoother.target_clipped`). A non-finite
+target or a Ruckig error never raises from :meth:`~RuckigSmoother.step`: the smoother replans
+towards zero velocity (and, should that fail too, brakes with its own jerk-limited profile) and
+reports the reason in :attr:`~RuckigSmoother.status`.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+from ruckig import ControlInterface, InputParameter, OutputParameter, Result, Ruckig
+
+from align_ctrl.gen3 import JOINTS
+
+__all__ = [
+    "DEFAULT_MAX_ACCELERATION",
+    "DEFAULT_MAX_JERK",
+    "DEFAULT_VELOCITY_SCALE",
+    "RuckigSmoother",
+]
+
+DEFAULT_VELOCITY_SCALE = 0.6  # of the Gen3 joint velocity limits
+DEFAULT_MAX_ACCELERATION = 1.5  # rad/s², every joint
+DEFAULT_MAX_JERK = 15.0  # rad/s³, every joint
+_STOPPED_TOL = 1e-9  # rad/s and rad/s²
+
+
+def _limit(name: str, value: ArrayLike | None, default: ArrayLike, n_dof: int) -> NDArray:
+    raw = default if value is None else value
+    try:
+        arr = np.broadcast_to(np.asarray(raw, dtype=float), (n_dof,)).copy()
+    except (TypeError, ValueError):
+        raise ValueError(
+            f"RuckigSmoother.{name} must be a positive number or {n_dof} of them; got {raw!r}"
+        ) from None
+    if not np.all(np.isfinite(arr)) or np.any(arr <= 0):
+        raise ValueError(f"RuckigSmoother.{name} must be finite and > 0; got {arr.tolist()}")
+    return arr
+
+
+class RuckigSmoother:
+    """Velocity-target follower with velocity, acceleration and jerk limits, one ``dt`` a step.
+
+    Args:
+        n_dof: Number of joints.
+        dt: Control period, s.
+        max_velocity: rad/s, scalar or (n_dof,); default Gen3 limits × 0.6 (7 DoF only).
+        max_acceleration: rad/s², scalar or (n_dof,); default 1.5.
+        max_jerk: rad/s³, scalar or (n_dof,); default 15.
+
+    Call :meth:`reset` with the measured joints before the first :meth:`step`.
+    """
+
+    def __init__(
+        self,
+        n_dof: int = 7,
+        dt: float = 0.001,
+        max_velocity: ArrayLike | None = None,
+        max_acceleration: ArrayLike | None = None,
+        max_jerk: ArrayLike | None = None,
+    ) -> None:
+        if not isinstance(n_dof, int) or n_dof < 1:
+            raise ValueError(f"RuckigSmoother.n_dof must be an integer >= 1; got {n_dof!r}")
+        if not (isinstance(dt, int | float) and math.isfinite(dt) and dt > 0):
+            raise ValueError(f"RuckigSmoother.dt must be a finite number > 0 (s); got {dt!r}")
+        if max_velocity is None and n_dof != len(JOINTS):
+            raise ValueError(
+                f"RuckigSmoother.max_velocity has a default only for the {len(JOINTS)}-DoF Gen3; "
+                f"give it for n_dof={n_dof}"
+            )
+        gen3_velocity = [spec.velocity * DEFAULT_VELOCITY_SCALE for spec in JOINTS]
+        self.n_dof = n_dof
+        self.dt = float(dt)
+        self.max_velocity = _limit("max_velocity", max_velocity, gen3_velocity, n_dof)
+        self.max_acceleration = _limit(
+            "max_acceleration", max_acceleration, DEFAULT_MAX_ACCELERATION, n_dof
+        )
+        self.max_jerk = _limit("max_jerk", max_jerk, DEFAULT_MAX_JERK, n_dof)
+        self._otg = Ruckig(n_dof, self.dt)
+        self._inp = InputParameter(n_dof)
+        self._out = OutputParameter(n_dof)
+        self._inp.control_interface = ControlInterface.Velocity
+        self._inp.max_velocity = self.max_velocity.tolist()
+        self._inp.max_acceleration = self.max_acceleration.tolist()
+        self._inp.max_jerk = self.max_jerk.tolist()
+        self._inp.target_acceleration = [0.0] * n_dof
+        self._q: NDArray[np.float64] | None = None
+        self._dq = np.zeros(n_dof)
+        self._ddq = np.zeros(n_dof)
+        self.status = "not reset"
+        self.target_clipped = False
+        self.error_count = 0
+
+    # -- state -----------------------------------------------------------------------------
+
+    @property
+    def q(self) -> NDArray[np.float64]:
+        """Current position reference, rad."""
+        self._require_reset()
+        return self._q.copy()
+
+    @property
+    def dq(self) -> NDArray[np.float64]:
+        """Current velocity reference, rad/s."""
+        return self._dq.copy()
+
+    @property
+    def ddq(self) -> NDArray[np.float64]:
+        """Current acceleration reference, rad/s²."""
+        return self._ddq.copy()
+
+    @property
+    def is_stopped(self) -> bool:
+        """True when the reference is at rest (|dq| and |ddq| ≤ 1e-9)."""
+        return bool(
+            np.all(np.abs(self._dq) <= _STOPPED_TOL) and np.all(np.abs(self._ddq) <= _STOPPED_TOL)
+        )
+
+    def reset(self, q: ArrayLike, dq: ArrayLike | None = None) -> None:
+        """Start from measured positions ``q`` (rad) and velocities ``dq`` (rad/s, default 0),
+        at zero acceleration. Raises ValueError on non-finite or mis-shaped input."""
+        q_arr = np.array(q, dtype=float)
+        dq_arr = np.zeros(self.n_dof) if dq is None else np.array(dq, dtype=float)
+        for name, arr in (("q", q_arr), ("dq", dq_arr)):
+            if arr.shape != (self.n_dof,) or not np.all(np.isfinite(arr)):
+                raise ValueError(
+                    f"RuckigSmoother.reset: {name} must be {self.n_dof} finite numbers; got {arr}"
+                )
+        self._q, self._dq, self._ddq = q_arr, dq_arr, np.zeros(self.n_dof)
+        self._set_current()
+        self.status = "reset"
+        self.target_clipped = False
+
+    # -- stepping --------------------------------------------------------------------------
+
+    def step(self, dq_target: ArrayLike) -> tuple[NDArray, NDArray, NDArray]:
+        """Advance one ``dt`` towards the joint velocity target (rad/s).
+
+        Returns ``(q_ref, dq_ref, ddq_ref)`` (rad, rad/s, rad/s²), the only thing to send to
+        the arm. Never raises after :meth:`reset` (faults: see the module docstring).
+        """
+        self._require_reset()
+        try:
+            target = np.asarray(dq_target, dtype=float)
+            valid = target.shape == (self.n_dof,) and bool(np.all(np.isfinite(target)))
+        except (TypeError, ValueError):
+            valid = False
+        if not valid:
+            return self._brake(f"invalid target {dq_target!r}: stopping")
+        clipped = np.clip(target, -self.max_velocity, self.max_velocity)
+        self.target_clipped = bool(np.any(clipped != target))
+        error = self._ruckig_step(clipped)
+        if error is not None:
+            return self._brake(f"ruckig failed ({error}): stopping")
+        self.status = "ok (target clipped to max_velocity)" if self.target_clipped else "ok"
+        return self._state()
+
+    def stop_step(self) -> tuple[NDArray, NDArray, NDArray]:
+        """One ``dt`` of a smooth, limit-respecting stop (target velocity zero)."""
+        return self.step(np.zeros(self.n_dof))
+
+    # -- internals -------------------------------------------------------------------------
+
+    def _require_reset(self) -> None:
+        if self._q is None:
+            raise RuntimeError("RuckigSmoother: call reset(q) before step()")
+
+    def _set_current(self) -> None:
+        self._inp.current_position = self._q.tolist()
+        self._inp.current_velocity = self._dq.tolist()
+        self._inp.current_acceleration = self._ddq.tolist()
+
+    def _state(self) -> tuple[NDArray, NDArray, NDArray]:
+        return self._q.copy(), self._dq.copy(), self._ddq.copy()
+
+    def _ruckig_step(self, target: NDArray[np.float64]) -> str | None:
+        """Plan from the current reference to ``target`` and advance; an error text or None."""
+        self._inp.target_velocity = target.tolist()
+        try:
+            result = self._otg.update(self._inp, self._out)
+        except Exception as error:  # RuckigError on invalid input; never let it out
+            result, text = None, f"{type(error).__name__}: {error}".strip()
+        else:
+            text = f"result {result}"
+        if result not in (Result.Working, Result.Finished):
+            self.error_count += 1
+            self._set_current()  # the input may hold a half-updated state
+            return text
+        out = self._out
+        self._q = np.array(out.new_position)
+        self._dq = np.array(out.new_velocity)
+        self._ddq = np.array(out.new_acceleration)
+        out.pass_to_input(self._inp)
+        return None
+
+    def _brake(self, reason: str) -> tuple[NDArray, NDArray, NDArray]:
+        """Decelerate to rest: Ruckig towards zero velocity, else a local jerk-limited brake."""
+        self.status = reason
+        error = self._ruckig_step(np.zeros(self.n_dof))
+        if error is None:
+            return self._state()
+        self.status = f"{reason}; ruckig stop failed too ({error}): local brake"
+        dt, j, a_max = self.dt, self.max_jerk, self.max_acceleration
+        v, a = self._dq, self._ddq
+        # Jerk-limited velocity regulator towards 0: aim at the velocity reached if a ramped to
+        # zero (v + a|a|/2j'), follow the braking curve a² = 2 j' |v| with j' = j/4 so that the
+        # jerk-limited acceleration can track it in discrete time, snap to rest when within one
+        # step of it (|a| ≤ j dt: the snap respects the jerk limit).
+        j_curve = 0.25 * j
+        v_stop = v + a * np.abs(a) / (2.0 * j_curve)
+        a_goal = -np.sign(v_stop) * np.minimum(a_max, np.sqrt(2.0 * j_curve * np.abs(v_stop)))
+        a_new = np.clip(a + np.clip(a_goal - a, -j * dt, j * dt), -a_max, a_max)
+        v_new = v + 0.5 * (a + a_new) * dt
+        at_rest = (np.abs(v_new) <= 0.5 * j * dt * dt) & (np.abs(a_new) <= j * dt)
+        v_new = np.where(at_rest, 0.0, v_new)
+        a_new = np.where(at_rest, 0.0, a_new)
+        self._q = self._q + 0.5 * (v + v_new) * dt
+        self._dq, self._ddq = v_new, a_new
+        self._set_current()
+        return self._state()

@@ -83,7 +83,9 @@ class EstimatorSettings:
         solve_interval: Samples between two Gauss–Newton refits.
         gauss_newton_iterations: Iterations per refit (warm-started).
         ready_direction_std_rad: The direction must be known this well to be ready, rad.
-        ready_min_turns: ...and the data must span at least this fraction of a turn.
+        ready_min_turns: ...and the data must span at least this fraction of a turn. Once
+            reached, ``ready`` stays true (as the controller drives |n| → 0 the relative
+            direction std grows without the estimate getting worse) until an alarm/reset.
         residual_window: Samples in the residual monitor's moving window.
         residual_alarm_sigma: Alarm when the window's RMS residual exceeds this many noise
             stds...
@@ -544,7 +546,9 @@ class TangencyEstimator:
         self._P = T @ covariance @ T.T
         self._coeffs_list = [self._coeffs[:, 0].tolist(), self._coeffs[:, 1].tolist()]
         self._alarm_limit = self._residual_limit()
-        self._ready = self._is_ready()
+        # Latched: once the loop has been seen well enough the estimate stays usable as n → 0
+        # (a relative direction std must grow as |n| shrinks; the alarm or reset() unlatch it).
+        self._ready = self._ready or self._is_ready()
 
     def _n_and_cov(self) -> tuple[NDArray, NDArray]:
         m1, m2, K = self._p[:3]

@@ -34,7 +34,7 @@ __all__ = ["CONTROLLERS", "ClosedLoopRun", "Scenario", "run_closed_loop", "to_re
 
 CONTROLLERS = ("estimator", "admittance", "open-loop")
 CLOSED_LOOP_ESTIMATOR = EstimatorSettings(
-    forgetting_time_s=5.0, k_learning_snr=1e12, residual_floor_Nm=0.1
+    forgetting_time_s=5.0, k_learning_snr=1e12, residual_floor_Nm=0.3
 )
 
 

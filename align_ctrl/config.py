@@ -141,6 +141,9 @@ class EstimatorConfig(_Strict):
     misalignment_prior_std: float = Field(_EST.misalignment_prior_std, gt=0, description="n")
     tilt_noise_rad: float = Field(_EST.tilt_noise_rad, gt=0, description="rad, z_G noise")
     k_learning_snr: float = Field(_EST.k_learning_snr, gt=0, description="tilt RMS / noise")
+    k_learning_min_tilt_rad: float = Field(
+        _EST.k_learning_min_tilt_rad, ge=0, description="rad, RMS tilt needed to learn k"
+    )
     tilt_filter_s: float = Field(_EST.tilt_filter_s, gt=0, description="s, z_G low-pass")
     forgetting_time_s: float = Field(
         _EST.forgetting_time_s, gt=0, description="s, forgetting of old data (inf: never)"

@@ -74,6 +74,9 @@ class EstimatorSettings:
         tilt_noise_rad: Std of the reported gripper axis z_G (FK of the encoders), rad.
         k_learning_snr: K is learnt from tilt motion only once the RMS tilt change exceeds
             this many ``tilt_noise_rad``.
+        k_learning_min_tilt_rad: ...and exceeds this absolute RMS tilt, rad. The arm's own
+            compliance makes the gripper wobble at the loop's frequency; that motion is nearly
+            collinear with the loop harmonics and must not be mistaken for information on K.
         tilt_filter_s: Time constant of the low-pass on z_G before Δn is formed, s (the
             controller tilts at well below 1 Hz; the filter keeps FK jitter out of Δn).
         forgetting_time_s: Time constant of an exponential forgetting of old data, s; ``inf``
@@ -99,6 +102,7 @@ class EstimatorSettings:
     misalignment_prior_std: float = 0.3
     tilt_noise_rad: float = 1e-4
     k_learning_snr: float = 10.0
+    k_learning_min_tilt_rad: float = 0.0
     tilt_filter_s: float = 0.05
     forgetting_time_s: float = math.inf
     solve_interval: int = 50
@@ -129,6 +133,8 @@ class EstimatorSettings:
         for name in ("harmonics", "solve_interval", "gauss_newton_iterations", "residual_window"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"EstimatorSettings.{name} must be an integer >= 1")
+        if not (self.k_learning_min_tilt_rad >= 0):
+            raise ValueError("EstimatorSettings.k_learning_min_tilt_rad must be >= 0")
         if not (self.forgetting_time_s > 0):
             raise ValueError("EstimatorSettings.forgetting_time_s must be > 0 (inf: never)")
         if not (math.isfinite(self.ready_min_turns) and self.ready_min_turns >= 0):
@@ -518,7 +524,11 @@ class TangencyEstimator:
 
         prior_mean, prior_std = self._prior_mean(), self._prior_std()
         tilt_rms = math.sqrt(self._dn_square_sum / self._count)
-        self._learning_k = tilt_rms > self.settings.k_learning_snr * self.settings.tilt_noise_rad
+        gate = max(
+            self.settings.k_learning_snr * self.settings.tilt_noise_rad,
+            self.settings.k_learning_min_tilt_rad,
+        )
+        self._learning_k = tilt_rms > gate
         p = self._p.copy()
         for _ in range(int(self.settings.gauss_newton_iterations)):
             coeffs, jac = self._model(p, p[2])
@@ -527,7 +537,15 @@ class TangencyEstimator:
             r = np.concatenate([r_data, (p - prior_mean) / prior_std])
             J = np.vstack([j_data, np.diag(1.0 / prior_std)])
             normal = J.T @ J
-            p = p + np.linalg.solve(normal, -J.T @ r)
+            step = np.linalg.solve(normal, -J.T @ r)
+            # Trust region: at most 0.02 of misalignment and 20 % of K per iteration, so one
+            # refit on poorly informative data cannot throw the warm start far away.
+            shrink = max(
+                float(np.hypot(step[0], step[1])) / (0.02 * p[2]),
+                abs(step[2]) / (0.2 * p[2]),
+                1.0,
+            )
+            p = p + step / shrink
             # K is a stiffness: keep it positive (a factor 10 below the prior at the least).
             p[2] = max(p[2], 0.1 * self._K0)
         self._p = p

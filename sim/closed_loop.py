@@ -34,7 +34,7 @@ __all__ = ["CONTROLLERS", "ClosedLoopRun", "Scenario", "run_closed_loop", "to_re
 
 CONTROLLERS = ("estimator", "admittance", "open-loop")
 CLOSED_LOOP_ESTIMATOR = EstimatorSettings(
-    forgetting_time_s=5.0, k_learning_snr=1e12, residual_floor_Nm=0.3
+    forgetting_time_s=2.5, residual_floor_Nm=0.3, k_learning_min_tilt_rad=0.02
 )
 
 
@@ -176,9 +176,9 @@ def run_closed_loop(
     kinematics = Gen3Kinematics(calibration, tool_offset=plant.settings.tool_offset)
     R_base_sensor = plant.R_base_sensor @ _yaw(math.radians(sc.sensor_yaw_error_deg))
     belief = ValveContact(k=plant.settings.contact.k * sc.controller_k_factor)
-    # Closed loop: follow the current misalignment (forgetting), keep K at its prior (the
-    # arm's own compliance makes the tilt wobble at the loop's frequency, collinear with the
-    # loop harmonics, so it cannot tell K apart), and tolerate that wobble in the monitor.
+    # Closed loop: follow the current misalignment (forgetting; the controller's own tilt
+    # makes K observable and the gate learns it) and tolerate, in the residual monitor, the
+    # first-order error of the Δn terms while the arm tilts fast.
     est_settings = estimator_settings or CLOSED_LOOP_ESTIMATOR
     estimator = TangencyEstimator(belief, est_settings, R_base_sensor=R_base_sensor)
     ctrl_settings = controller_settings or ControllerSettings()

@@ -54,12 +54,19 @@ def test_estimator_beats_the_baselines_with_an_untared_bias():
 
 @pytest.mark.parametrize(
     "variation",
-    [{"latency_s": 0.002}, {"torque_bias_Nm": (0.05, 0.0, 0.0)}],
-    ids=["latency-2ms", "bias-0.05Nm"],
+    [
+        {"latency_s": 0.002},
+        {"torque_bias_Nm": (0.05, 0.0, 0.0)},
+        {"controller_k_factor": 1.4},
+        {"controller_k_factor": 0.6},
+        {"sensor_yaw_error_deg": 10.0},
+    ],
+    ids=["latency-2ms", "bias-0.05Nm", "k+40%", "k-40%", "sensor-yaw-10deg"],
 )
-def test_robust_to_sensor_latency_and_bias(variation):
-    m, _ = metrics(Scenario(direction_deg=200.0, **variation))
+def test_robust_to_sensor_and_model_errors(variation):
+    m, run = metrics(Scenario(direction_deg=200.0, **variation))
     assert m["misalignment_final_deg"] < 0.05
+    assert not run.events
 
 
 def test_kinematic_model_error_still_converges_toward_alignment():

@@ -136,6 +136,16 @@ class SpringPlant:
         self.p_base_valve = pose.translation - self.R_base_valve @ np.asarray(s.offset_m)
         self.alpha = 0.0  # θ*(0) = 0: the fingers start on the valve's x axis
         self._alpha_prev = 0.0
+        self._A = np.zeros((8, 8))
+        self._rhs = np.zeros(8)
+        self._kj_eye = self._kj * np.eye(7)
+        sensor = s.sensor
+        self._gain = np.asarray(sensor.gain, dtype=float)
+        self._bias = np.asarray(sensor.bias, dtype=float)
+        self._noise = np.array([sensor.force_noise_N] * 3 + [sensor.torque_noise_Nm] * 3)
+        self._resolution = np.array(
+            [sensor.force_resolution_N] * 3 + [sensor.torque_resolution_Nm] * 3
+        )
         latency_ticks = round(s.sensor.latency_s / s.dt)
         self._pending: deque[tuple[float, NDArray]] = deque(maxlen=latency_ticks + 1)
         self._sequence = 0
@@ -159,55 +169,56 @@ class SpringPlant:
     def _solve(self) -> None:
         s = self.settings
         q, alpha = self.q, self.alpha
+        k, r_g = self._k, self._r_g
+        A, rhs = self._A, self._rhs
         for _ in range(s.newton_iterations):
             pose, jac = self.robot.tool_pose_and_jacobian(q)
             pose, x_tool, c_g, c_v, dc_v = self._contacts(q, alpha, pose)
-            j_v, j_w = jac[:3], jac[3:]
-            skew_x = _skew(x_tool) @ j_w
-            H = np.diag(np.full(7, self._kj))
-            g_q = self._kj * (q - self.q_cmd)
-            h_qa = np.zeros(7)
-            g_a = 0.0
-            for sign, cg, cv, dcv in zip((1.0, -1.0), c_g, c_v, dc_v, strict=True):
-                j_c = j_v - sign * self._r_g * skew_x
-                gap = cg - cv
-                H += self._k * j_c.T @ j_c
-                g_q += self._k * j_c.T @ gap
-                h_qa -= self._k * j_c.T @ dcv
-                g_a -= self._k * float(gap @ dcv)
-            h_aa = 2.0 * self._k * self._r_v**2 + s.viscous_Nms / s.dt
+            j_v = jac[:3]
+            skew_x = _skew(x_tool) @ jac[3:]
+            # Contact Jacobians of the two finger pads: c_G± = p ± r_G x_tool.
+            j_plus, j_minus = j_v - r_g * skew_x, j_v + r_g * skew_x
+            gap_p, gap_m = c_g[0] - c_v[0], c_g[1] - c_v[1]
+            A[:7, :7] = k * (j_plus.T @ j_plus + j_minus.T @ j_minus)
+            A[:7, :7] += self._kj_eye
+            h_qa = -k * (j_plus.T @ dc_v[0] + j_minus.T @ dc_v[1])
+            A[:7, 7] = h_qa
+            A[7, :7] = h_qa
+            A[7, 7] = 2.0 * k * self._r_v**2 + s.viscous_Nms / s.dt
+            g_a = -k * (float(gap_p @ dc_v[0]) + float(gap_m @ dc_v[1]))
             # Coulomb: the bearing holds up to coulomb_Nm of the spring torque about z_V.
             r_a = g_a - max(-s.coulomb_Nm, min(s.coulomb_Nm, g_a))
             r_a += s.viscous_Nms * (alpha - self._alpha_prev) / s.dt
-            A = np.zeros((8, 8))
-            A[:7, :7] = H
-            A[:7, 7] = A[7, :7] = h_qa
-            A[7, 7] = h_aa
-            step = np.linalg.solve(A, -np.concatenate([g_q, [r_a]]))
-            q = q + step[:7]
-            alpha = alpha + float(step[7])
+            rhs[:7] = self._kj * (self.q_cmd - q) - k * (j_plus.T @ gap_p + j_minus.T @ gap_m)
+            rhs[7] = -r_a
+            step = np.linalg.solve(A, rhs)
+            dq, da = step[:7], float(step[7])
+            q = q + dq
+            alpha = alpha + da
+        # The contacts at the new state, to first order in the (tiny) Newton step: saves the
+        # forward-kinematics pass that the sensor sample would otherwise need.
+        self._c_g = (c_g[0] + j_plus @ dq, c_g[1] + j_minus @ dq)
+        self._c_v = (c_v[0] + dc_v[0] * da, c_v[1] + dc_v[1] * da)
         self.q, self.alpha = q, alpha
 
-    def _true_wrench(self) -> tuple[NDArray, NDArray]:
+    def _wrench_from(self, c_g, c_v) -> tuple[NDArray, NDArray]:
         """Paper sign: f± = k (c_V± − c_G±), moments about the valve centre; valve frame."""
-        _, _, c_g, c_v, _ = self._contacts(self.q, self.alpha)
-        force = np.zeros(3)
-        tau = np.zeros(3)
-        for cg, cv in zip(c_g, c_v, strict=True):
-            f = self._k * (cv - cg)
-            force += f
-            tau += _cross(cv - self.p_base_valve, f)
+        f_p = self._k * (c_v[0] - c_g[0])
+        f_m = self._k * (c_v[1] - c_g[1])
+        tau = _cross(c_v[0] - self.p_base_valve, f_p) + _cross(c_v[1] - self.p_base_valve, f_m)
         R = self.R_base_valve.T
-        return R @ force, R @ tau
+        return R @ (f_p + f_m), R @ tau
+
+    def _true_wrench(self) -> tuple[NDArray, NDArray]:
+        """The exact wrench at the current state (one forward-kinematics pass)."""
+        _, _, c_g, c_v, _ = self._contacts(self.q, self.alpha)
+        return self._wrench_from(c_g, c_v)
 
     def _emit(self) -> None:
-        sensor = self.settings.sensor
-        force, tau = self._true_wrench()
-        wrench = np.concatenate([force, tau]) * np.asarray(sensor.gain) + np.asarray(sensor.bias)
-        noise = np.array([sensor.force_noise_N] * 3 + [sensor.torque_noise_Nm] * 3)
-        wrench = wrench + noise * self._rng.standard_normal(6)
-        resolution = np.array([sensor.force_resolution_N] * 3 + [sensor.torque_resolution_Nm] * 3)
-        wrench = np.round(wrench / resolution) * resolution
+        force, tau = self._wrench_from(self._c_g, self._c_v)
+        wrench = np.concatenate([force, tau]) * self._gain + self._bias
+        wrench += self._noise * self._rng.standard_normal(6)
+        wrench = np.round(wrench / self._resolution) * self._resolution
         self._pending.append((self.t, wrench))
 
     def tick(self) -> None:

@@ -1,0 +1,58 @@
+"""`align-ctrl sim`, the main job, as a user runs it (short turns to keep the suite fast)."""
+
+import json
+
+import pytest
+
+from align_ctrl.cli import main
+from align_ctrl.runlog import read_run_log
+
+KEYS = (
+    "misalignment_initial_deg",
+    "misalignment_final_deg",
+    "lateral_force_final_N",
+    "torque_rms_first_half_turn_Nm",
+    "torque_rms_last_half_turn_Nm",
+    "peak_torque_Nm",
+    "joint_limit_violations",
+    "ticks",
+    "wall_s",
+)
+
+
+def test_sim_json_plot_and_log(tmp_path, capsys):
+    plot, log = tmp_path / "sim.png", tmp_path / "run.mcap"
+    argv = ["sim", "--turns", "0.6", "--json", "--plot", str(plot), "--log", str(log)]
+    assert main(argv) == 0
+    metrics = json.loads(capsys.readouterr().out)
+    for key in KEYS:
+        assert key in metrics
+    assert metrics["ticks"] == 6001
+    assert metrics["misalignment_final_deg"] < metrics["misalignment_initial_deg"] / 3
+    assert plot.read_bytes().startswith(b"\x89PNG")
+    recorded = read_run_log(log)
+    assert recorded.complete
+    assert len(recorded["/tick"]) == 6001
+    assert recorded.config["controller"] == "estimator"
+
+
+def test_sim_side_by_side_baselines(capsys):
+    assert main(["sim", "--turns", "0.3", "--controller", "all"]) == 0
+    out = capsys.readouterr().out
+    for name in ("estimator:", "admittance:", "open-loop:"):
+        assert name in out
+
+
+@pytest.mark.parametrize(
+    ("argv", "needle"),
+    [
+        (["sim", "--turns", "0"], "--turns 0.0"),
+        (["sim", "--misalignment-deg", "40"], "--misalignment-deg 40.0"),
+        (["sim", "--log", "x.txt"], "--log 'x.txt'"),
+        (["sim", "--k-factor", "-1"], "--k-factor -1.0"),
+    ],
+)
+def test_sim_rejects_bad_arguments_by_name(tmp_path, monkeypatch, capsys, argv, needle):
+    monkeypatch.chdir(tmp_path)
+    assert main(argv) == 2
+    assert needle in capsys.readouterr().err

@@ -32,10 +32,13 @@ Every upper/lower bound includes ``dq = 0``, so the QP is always feasible. Sign 
 force, see :class:`ControllerInput` and docs/controller.md.
 
 The default backend is one persistent :class:`osqp.OSQP` workspace with a fixed sparsity
-pattern (dense upper-triangular P, fixed A), updated and warm-started each tick; the
-``"qpsolvers:<name>"`` backends solve the same QP with :func:`qpsolvers.solve_problem` for
-comparisons. :meth:`QPAdmittanceController.update` never raises on bad data or solver failure:
-it returns ``ok=False``, a zero velocity and the reason.
+pattern (dense upper-triangular P, fixed A), updated and warm-started each tick. It assembles
+the QP on a fused path (float math, preallocated buffers, CSC data written directly; see
+"the fused OSQP path" below) that tests hold equal to the task and constraint classes, which
+stay the readable reference. The ``"qpsolvers:<name>"`` backends solve the same QP, built by
+the classes, with :func:`qpsolvers.solve_problem` for comparisons.
+:meth:`QPAdmittanceController.update` never raises on bad data or solver failure: it returns
+``ok=False``, a zero velocity and the reason.
 """
 
 from __future__ import annotations
@@ -50,8 +53,10 @@ from typing import Any, NamedTuple
 
 import numpy as np
 import osqp
+import pinocchio as pin
 import scipy.sparse as sp
 from numpy.typing import ArrayLike, NDArray
+from scipy.linalg.lapack import dgesv as _dgesv
 
 from align_ctrl.kinematics import N_JOINTS, Gen3Kinematics
 
@@ -298,8 +303,8 @@ class ToolState(NamedTuple):
 
     @classmethod
     def at(cls, kinematics: Gen3Kinematics, q: NDArray[np.float64]) -> ToolState:
-        pose = kinematics.tool_pose(q)
-        return cls(q, kinematics.tool_jacobian(q), pose.rotation, pose.translation)
+        pose, J = kinematics.tool_pose_and_jacobian(q)  # one forward-kinematics pass
+        return cls(q, J, pose.rotation, pose.translation)
 
     @property
     def J_v(self) -> NDArray[np.float64]:
@@ -640,6 +645,7 @@ class QPAdmittanceController:
         self._x_prev = np.zeros(N_JOINTS)
 
         self._qpsolver: str | None = None
+        self._fused = False  # the fused OSQP path (_update_fused); False: task classes
         if s.backend.startswith("qpsolvers:"):
             import qpsolvers
 
@@ -677,6 +683,7 @@ class QPAdmittanceController:
             warm_starting=True,
             check_termination=5,
         )
+        self._setup_fused()
 
     # -- public --------------------------------------------------------------------------------
 
@@ -760,62 +767,347 @@ class QPAdmittanceController:
     def _update(self, inp: ControllerInput) -> ControllerOutput:
         if not isinstance(inp, ControllerInput):
             return self._fallback(inp, f"invalid input type {type(inp).__name__}")
-        for name in ("q", "valve_axis_base", "force_valve_base"):
-            value = getattr(inp, name)
-            if value is not None and not math.isfinite(float(value @ value)):
-                return self._fallback(inp, f"non-finite input: {name}")
+        q, axis, force = inp.q, inp.valve_axis_base, inp.force_valve_base
+        if not math.isfinite(float(q @ q)):
+            return self._fallback(inp, "non-finite input: q")
+        if axis is not None:
+            axis_sq = float(axis @ axis)
+            if not math.isfinite(axis_sq):
+                return self._fallback(inp, "non-finite input: valve_axis_base")
+        if force is not None and not math.isfinite(float(force @ force)):
+            return self._fallback(inp, "non-finite input: force_valve_base")
         if not math.isfinite(inp.t):
             return self._fallback(inp, "non-finite input: t")
-        z_valve = None
-        if inp.valve_axis_base is not None:
-            z_valve = _unit_or_none(np.asarray(inp.valve_axis_base))
-            if z_valve is None:
+        axis_norm = 0.0
+        if axis is not None:
+            axis_norm = math.sqrt(axis_sq)  # = _norm(axis)
+            if not axis_norm > _MIN_AXIS_NORM:
                 return self._fallback(inp, "invalid input: valve_axis_base has zero length")
-        q = np.asarray(inp.q)
+        if self._fused:
+            return self._update_fused(inp, axis_norm)
+        z_valve = None if axis is None else axis / axis_norm
         state = ToolState.at(self.kinematics, q)
         if z_valve is not None and z_valve @ state.z_gripper_base < 0:
             z_valve = -z_valve  # an axis is a line; take the sense of z_G
-        refs = self._references(state, z_valve, inp.force_valve_base, bool(inp.turn))
+        refs = self._references(state, z_valve, force, bool(inp.turn))
         H, g, A, lower, upper = self._assemble(state, refs)
         if self._qpsolver is None:
             x, status, iterations, solve_time = self._solve_osqp(H, g, A, lower, upper)
         else:
             x, status, iterations, solve_time = self._solve_qpsolvers(H, g, A, lower, upper)
+        diagnostics = {
+            "tilt_error_rad": refs.tilt_error_rad,
+            "omega_tilt_base": refs.omega_tilt_base,
+            "v_lateral_base": refs.v_lateral_base,
+            "total_tilt_rad": self.tilt_limit.angle(state),
+            "total_shift_m": self.shift_limit.distance(state),
+            "iterations": iterations,
+            "solve_time_s": solve_time,
+        }
+        return self._output(inp, x, status, diagnostics, lower, upper, A[N_JOINTS:])
 
-        def diagnostics(active: tuple[str, ...] = ()) -> ControllerDiagnostics:
-            return ControllerDiagnostics(
-                tilt_error_rad=refs.tilt_error_rad,
-                omega_tilt_base=refs.omega_tilt_base,
-                v_lateral_base=refs.v_lateral_base,
-                total_tilt_rad=self.tilt_limit.angle(state),
-                total_shift_m=self.shift_limit.distance(state),
-                active_constraints=active,
-                iterations=iterations,
-                solve_time_s=solve_time,
-            )
-
+    def _output(
+        self,
+        inp: ControllerInput,
+        x: NDArray[np.float64] | None,
+        status: str,
+        diagnostics: dict[str, Any],
+        lower: NDArray[np.float64],
+        upper: NDArray[np.float64],
+        C: NDArray[np.float64],
+    ) -> ControllerOutput:
+        """The command from the solution ``x`` of ``l ≤ [I; C] dq ≤ u``, or the fallback;
+        ``diagnostics``: the :class:`ControllerDiagnostics` fields but the active rows."""
         if status != "solved":
-            return self._fallback(inp, status, diagnostics())
+            return self._fallback(inp, status, ControllerDiagnostics(**diagnostics))
         if x is None or not math.isfinite(float(x @ x)):
-            return self._fallback(inp, "solver returned a non-finite solution", diagnostics())
+            reason = "solver returned a non-finite solution"
+            return self._fallback(inp, reason, ControllerDiagnostics(**diagnostics))
         # Solver tolerance (~eps) may leave the joint box by a hair: clip onto it.
-        dq = np.clip(x, lower[:N_JOINTS], upper[:N_JOINTS])
+        dq = np.minimum(np.maximum(x, lower[:N_JOINTS]), upper[:N_JOINTS])  # = np.clip
         self._x_prev = dq
-        Ax = A @ dq
+        # Rows at a finite bound (within 10 × solver_eps): the identity rows' A dq is dq.
         tol = 10.0 * self.settings.solver_eps
-        at_upper = np.isfinite(upper) & (upper - Ax <= tol * (1.0 + np.abs(upper)))
-        at_lower = np.isfinite(lower) & (Ax - lower <= tol * (1.0 + np.abs(lower)))
-        active = tuple(
-            self._row_names[i] + (" upper" if at_upper[i] else " lower")
-            for i in np.flatnonzero(at_upper | at_lower)
-        )
+        isfinite = math.isfinite
+        active = []
+        for name, a, lo, hi in zip(
+            self._row_names,
+            dq.tolist() + (C @ dq).tolist(),
+            lower.tolist(),
+            upper.tolist(),
+            strict=True,
+        ):
+            if hi - a <= tol * (1.0 + abs(hi)) and isfinite(hi):  # rarely true: test it first
+                active.append(name + " upper")
+            elif a - lo <= tol * (1.0 + abs(lo)) and isfinite(lo):
+                active.append(name + " lower")
         return ControllerOutput(
             t=float(inp.t),
             dq=dq,
             ok=True,
             status="solved",
-            diagnostics=diagnostics(active),
+            diagnostics=ControllerDiagnostics(**diagnostics, active_constraints=tuple(active)),
         )
+
+    # -- the fused OSQP path -------------------------------------------------------------------
+    #
+    # The same QP as the task and constraint classes (:meth:`_references` + :meth:`_assemble`),
+    # assembled in one pass: float math on the 3-vectors, a dozen NumPy calls writing into
+    # preallocated buffers, and P, A handed to OSQP directly in its CSC data order. The classes
+    # stay the readable reference (and the qpsolvers backends use them); tests check that both
+    # paths give the same P, q, A, l, u and dq.
+    #
+    # Stacked rows K (22 × 8; column 7 holds −targets): rows 0-7 are S @ J with the selector
+    # S (8 × 6) holding
+    #   0 turn z_Gᵀ J_ω | 1-3 translation J_v | 4-5 tilt e_1ᵀ J_ω, e_2ᵀ J_ω |
+    #   6 total tilt âᵀ J_ω | 7 total shift êᵀ J_v,
+    # then rows 8-14 the posture projector N and 15-21 the damping identity. With row weights w
+    # (0 for the constraint-only rows 6-7), Kᵀ (w K[:, :7]) = [H; gᵀ]; rows 4-7 are the Cartesian
+    # rows of A, whose CSC data is [1, K[4, j], K[5, j], K[6, j], K[7, j]] for column j.
+
+    def _setup_fused(self) -> None:
+        s = self.settings
+        n = N_JOINTS
+        self._S = np.zeros((8, 6))
+        self._S[1:4, :3] = np.eye(3)
+        self._S_index = np.array(
+            [
+                6 * row + col + k
+                for row, col in ((0, 3), (4, 3), (5, 3), (6, 3), (7, 0))
+                for k in range(3)
+            ]
+        )
+        self._K = np.zeros((22, n + 1))
+        self._K[15:, :n] = np.eye(n)
+        self._K_rows = self._K[:8, :n]
+        self._K_posture = self._K[8:15, :n]
+        self._K_cartesian = self._K[4:8, :n]
+        self._K_cartesian_T = self._K_cartesian.T
+        self._K_weighted = self._K[:, :n]
+        self._neg_target = self._K[:, n]
+        self._w = np.array(
+            [s.weight_turn]
+            + [s.weight_translation] * 3
+            + [s.weight_tilt] * 2
+            + [0.0, 0.0]
+            + [s.weight_posture] * n
+            + [s.damping] * n
+        )[:, None]
+        self._WK = np.empty((22, n))
+        self._M = np.empty((6, 6))
+        self._JtX = np.empty((n, n))
+        self._eye = np.eye(n)
+        self._eps_eye6 = _NULLSPACE_DAMPING * np.eye(6)
+        self._HG = np.empty((n + 1, n))  # [H; gᵀ] (H is symmetric; g a contiguous row)
+        self._P_index = self._P_cols * n + self._P_rows  # flat index of H[row, col] in _HG
+        self._Px = np.empty(self._P_index.size)
+        self._g = self._HG[n]
+        if not np.array_equal(self._A_rows.reshape(n, 5), [[j, 7, 8, 9, 10] for j in range(n)]):
+            raise AssertionError("unexpected CSC order of A")  # the fixed pattern of __init__
+        self._Ax = np.ones(5 * n)
+        self._Ax_cartesian = self._Ax.reshape(n, 5)[:, 1:]  # view: its columns are K[4:8]
+        # Bounds: constant except the position-limited joints and the two total limits.
+        jl = self.joint_limit
+        # Infinite bounds are stored as ±OSQP_INFTY (what OSQP.update would clip them to); the
+        # active-row test treats both alike (|bound| ≫ 10 × solver_eps × (1 + |bound|) is false).
+        self._infinity = float(self._osqp.constant("OSQP_INFTY"))
+        big = self._infinity
+        self._lower_f = np.concatenate([-jl.v_max, [-s.max_tilt_rate_rad_s] * 2, [-big] * 2])
+        self._upper_f = np.concatenate([jl.v_max, [s.max_tilt_rate_rad_s] * 2, [big] * 2])
+        self._limited_joints = [
+            (i, float(jl.q_min[i]), float(jl.q_max[i]), float(jl.v_max[i]))
+            for i in range(n)
+            if math.isfinite(jl.q_min[i]) or math.isfinite(jl.q_max[i])
+        ]
+        neg_gain = -(s.posture_gain_per_s * self._posture_mask)  # as in _references
+        self._posture = list(
+            zip(self.q_start.tolist(), neg_gain.tolist(), self._continuous.tolist(), strict=True)
+        )
+        self._z_start = self.z_start_base.tolist()
+        self._p_start = self.p_start_base.tolist()
+        self._tool_kinematics = self._fast_tool_kinematics()
+        # OSQP.update minus its Python wrapper (np.maximum/minimum against OSQP_INFTY, looked
+        # up twice a call, and a cache for derivatives, unused here): ~6 µs a tick. The bounds
+        # are clipped already and every buffer is contiguous float64. Public update() if this
+        # osqp has no such extension object. (solve() stays public.)
+        ext = getattr(self._osqp, "_solver", None)
+        fast = all(callable(getattr(ext, f, None)) for f in ("update_data_vec", "update_data_mat"))
+        self._osqp_ext = ext if fast else None
+        self._fused = True
+
+    def _fast_tool_kinematics(self):
+        """``q -> (R_base_tool rows, p_base_tool, J)`` as lists, lists, (6, 7) array.
+
+        :meth:`Gen3Kinematics.tool_pose_and_jacobian` without re-validating ``q`` (``update``
+        has; ~5 µs a tick): the same Pinocchio calls on the kinematics' public ``model``,
+        ``data``, ``tool_frame_id`` and ``calibration.dq``. Checked here against the public
+        method (bit for bit, two postures); falls back to it if anything differs.
+        """
+        kin = self.kinematics
+
+        def public(q):
+            pose, J = kin.tool_pose_and_jacobian(q)
+            return pose.rotation.tolist(), pose.translation.tolist(), J
+
+        try:
+            model, data, frame = kin.model, kin.data, kin.tool_frame_id
+            offset = np.array(kin.calibration.dq, dtype=float)
+            axes = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
+
+            def fast(q):
+                pin.computeJointJacobians(model, data, q + offset)
+                pose = pin.updateFramePlacement(model, data, frame)
+                J = pin.getFrameJacobian(model, data, frame, axes)
+                return pose.rotation.tolist(), pose.translation.tolist(), J
+
+            for q in (self.q_start, self.q_start + 0.1):
+                (R_f, p_f, J_f), (R_p, p_p, J_p) = fast(q), public(q)
+                if R_f != R_p or p_f != p_p or not np.array_equal(J_f, J_p):
+                    return public
+        except Exception:
+            return public
+        return fast
+
+    def _update_fused(self, inp: ControllerInput, axis_norm: float) -> ControllerOutput:
+        """:meth:`_update` after validation; ``axis_norm`` = |valve_axis_base| (> 0 if any)."""
+        s = self.settings
+        q = inp.q.tolist()
+        R, (p0, p1, p2), J = self._tool_kinematics(inp.q)
+        (x0, _, z0), (x1, _, z1), (x2, _, z2) = R
+
+        # References (as _references).
+        axis = inp.valve_axis_base
+        if axis is None:
+            w0 = w1 = w2 = 0.0
+            tilt_error = math.nan
+        else:
+            v0, v1, v2 = axis.tolist()
+            v0, v1, v2 = v0 / axis_norm, v1 / axis_norm, v2 / axis_norm
+            if v0 * z0 + v1 * z1 + v2 * z2 < 0:
+                v0, v1, v2 = -v0, -v1, -v2  # an axis is a line; take the sense of z_G
+            a0, a1, a2 = z1 * v2 - z2 * v1, z2 * v0 - z0 * v2, z0 * v1 - z1 * v0
+            sin = math.sqrt(a0 * a0 + a1 * a1 + a2 * a2)
+            if sin < _MIN_AXIS_NORM:
+                w0 = w1 = w2 = 0.0
+            else:
+                k = math.atan2(sin, z0 * v0 + z1 * v1 + z2 * v2) / sin
+                w0, w1, w2 = a0 * k, a1 * k, a2 * k
+            tilt_error = math.sqrt(w0 * w0 + w1 * w1 + w2 * w2)
+            k = s.tilt_gain_per_s
+            w0, w1, w2 = k * w0, k * w1, k * w2
+            norm = math.sqrt(w0 * w0 + w1 * w1 + w2 * w2)
+            if norm > s.max_tilt_rate_rad_s:
+                k = s.max_tilt_rate_rad_s / norm
+                w0, w1, w2 = w0 * k, w1 * k, w2 * k
+        force = inp.force_valve_base
+        if force is None:
+            u0 = u1 = u2 = 0.0
+        else:
+            f0, f1, f2 = force.tolist()
+            fz = f0 * z0 + f1 * z1 + f2 * z2
+            k = s.force_gain_m_per_Ns
+            u0, u1, u2 = k * (f0 - fz * z0), k * (f1 - fz * z1), k * (f2 - fz * z2)
+            norm = math.sqrt(u0 * u0 + u1 * u1 + u2 * u2)
+            if norm > s.max_lateral_speed_m_s:
+                k = s.max_lateral_speed_m_s / norm
+                u0, u1, u2 = u0 * k, u1 * k, u2 * k
+        norm = math.sqrt(w0 * w0 + w1 * w1 + w2 * w2)
+        if norm > _MIN_AXIS_NORM:
+            e0, e1, e2 = w0 / norm, w1 / norm, w2 / norm
+        else:
+            e0, e1, e2 = x0, x1, x2
+        n0, n1, n2 = z1 * e2 - z2 * e1, z2 * e0 - z0 * e2, z0 * e1 - z1 * e0  # e_2 = z_G × e_1
+
+        # Total tilt and shift (as TotalTiltLimit and TotalShiftLimit).
+        horizon = s.position_limit_horizon_s
+        zs0, zs1, zs2 = self._z_start
+        a0, a1, a2 = zs1 * z2 - zs2 * z1, zs2 * z0 - zs0 * z2, zs0 * z1 - zs1 * z0
+        sin = math.sqrt(a0 * a0 + a1 * a1 + a2 * a2)
+        total_tilt = math.atan2(sin, z0 * zs0 + z1 * zs1 + z2 * zs2)
+        if sin < _MIN_AXIS_NORM:
+            a0 = a1 = a2 = 0.0
+            tilt_upper = self._infinity
+        else:
+            a0, a1, a2 = a0 / sin, a1 / sin, a2 / sin
+            tilt_upper = max(0.0, (s.max_total_tilt_rad - total_tilt) / horizon)
+        ps0, ps1, ps2 = self._p_start
+        d0, d1, d2 = p0 - ps0, p1 - ps1, p2 - ps2
+        total_shift = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
+        if total_shift < _MIN_AXIS_NORM:
+            d0 = d1 = d2 = 0.0
+            shift_upper = self._infinity
+        else:
+            d0, d1, d2 = d0 / total_shift, d1 / total_shift, d2 / total_shift
+            shift_upper = max(0.0, (s.max_total_shift_m - total_shift) / horizon)
+
+        # Posture target (as _references) and joint bounds (as JointVelocityLimit).
+        neg_dq_posture = []
+        for q_i, (q_start_i, neg_gain, continuous) in zip(q, self._posture, strict=True):
+            error = q_start_i - q_i
+            if continuous:
+                error = (error + math.pi) % (2.0 * math.pi) - math.pi  # = np.mod (floored)
+            neg_dq_posture.append(neg_gain * error)
+        lower, upper = self._lower_f, self._upper_f
+        for i, q_min, q_max, v_max in self._limited_joints:
+            upper[i] = min(v_max, max((q_max - q[i]) / horizon, 0.0))
+            lower[i] = max(-v_max, min((q_min - q[i]) / horizon, 0.0))
+        upper[9] = tilt_upper
+        upper[10] = shift_upper
+
+        # K rows and targets, then [H; gᵀ] and A's data.
+        K, M = self._K, self._M
+        np.put(self._S, self._S_index, (z0, z1, z2, e0, e1, e2, n0, n1, n2, a0, a1, a2, d0, d1, d2))
+        np.matmul(self._S, J, out=self._K_rows)
+        np.matmul(J, J.T, out=M)
+        np.add(M, self._eps_eye6, out=M)
+        _, _, X, info = _dgesv(M, J)  # = np.linalg.solve(M, J) (LAPACK gesv), less overhead
+        if info != 0:
+            X = np.linalg.solve(M, J)
+        np.matmul(J.T, X, out=self._JtX)
+        N = np.subtract(self._eye, self._JtX, out=self._K_posture)
+        neg_target = self._neg_target
+        neg_target[:6] = (
+            -s.turn_rate_rad_s if inp.turn else -0.0,
+            -u0,
+            -u1,
+            -u2,
+            -(e0 * w0 + e1 * w1 + e2 * w2),
+            -(n0 * w0 + n1 * w1 + n2 * w2),
+        )
+        np.matmul(N, neg_dq_posture, out=neg_target[8:15])
+        WK = np.multiply(self._w, self._K_weighted, out=self._WK)
+        np.matmul(K.T, WK, out=self._HG)
+        np.take(self._HG, self._P_index, out=self._Px)
+        np.copyto(self._Ax_cartesian, self._K_cartesian_T)
+
+        try:
+            ext = self._osqp_ext
+            if ext is None:
+                self._osqp.update(Px=self._Px, Ax=self._Ax, q=self._g, l=lower, u=upper)
+            else:  # what OSQP.update calls, in its order; nonzero = OSQP error code
+                code = ext.update_data_vec(q=self._g, l=lower, u=upper)
+                code = code or ext.update_data_mat(P_x=self._Px, P_i=None, A_x=self._Ax, A_i=None)
+                if code:
+                    raise RuntimeError(f"OSQP update failed with code {code}")
+            result = self._osqp.solve(raise_error=False)
+            info = result.info
+            iterations, solve_time = int(info.iter), float(info.solve_time)
+            solved = info.status_val == osqp.SolverStatus.OSQP_SOLVED
+            status = "solved" if solved else f"QP {info.status}"
+            x = result.x
+        except Exception as error:
+            status = f"QP solver exception: {type(error).__name__}: {error}"
+            iterations, solve_time, x = -1, math.nan, None
+        diagnostics = {
+            "tilt_error_rad": tilt_error,
+            "omega_tilt_base": np.array((w0, w1, w2)),
+            "v_lateral_base": np.array((u0, u1, u2)),
+            "total_tilt_rad": total_tilt,
+            "total_shift_m": total_shift,
+            "iterations": iterations,
+            "solve_time_s": solve_time,
+        }
+        return self._output(inp, x, status, diagnostics, lower, upper, self._K_cartesian)
 
     def _solve_osqp(self, H, g, A, lower, upper):
         try:

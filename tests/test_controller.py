@@ -335,3 +335,102 @@ def test_time_controller_reports_percentiles():
     result = time_controller(n_ticks=20, warmup=2)
     assert result["failures"] == 0
     assert 0 < result["median_us"] <= result["p99_us"] <= result["max_us"]
+
+
+def _random_inputs(rng, n, q_start):
+    """Varied ticks: at q_start (no total tilt/shift direction), axis none/aligned/flipped/
+    saturating, force none/clipped, q near and past limits, continuous joints a turn or more
+    away from the start (posture wrap), turn off."""
+    lo, hi = KIN.lower_limits, KIN.upper_limits
+    yield ControllerInput(0.0, q_start, _frame(q_start)[0][:, 2], [1.0, 2.0, 3.0])
+    yield ControllerInput(0.0, q_start, _axis_off(q_start, 0.01), None, turn=False)
+    for k in range(n):
+        q = Q_HOME + rng.uniform(-0.4, 0.4, 7)
+        if k % 5 == 1:
+            j = rng.choice([1, 3, 5])
+            q[j] = (lo[j], hi[j])[rng.integers(2)] + rng.uniform(-0.02, 0.02)
+        if k % 7 == 2:
+            q[rng.choice([0, 2, 4, 6])] += rng.choice([-1, 1]) * rng.uniform(3.0, 9.0)
+        R, _ = _frame(q)
+        kind = k % 6
+        if kind == 0:
+            axis = None
+        elif kind == 1:
+            axis = R[:, 2].copy()  # aligned: no tilt direction
+        else:
+            angle = math.radians(rng.uniform(0.0, 12.0))
+            axis = _axis_off(q, angle, rng.uniform(0.0, 2.0 * math.pi)) * rng.uniform(0.5, 3.0)
+            if kind == 3:
+                axis = -axis  # against z_G: the same line
+        force = None if k % 4 == 0 else rng.normal(0.0, 30.0, 3) * rng.choice([0.1, 1.0, 10.0])
+        yield ControllerInput(k * 1e-3, q, axis, force, turn=bool(k % 3))
+
+
+def test_fused_osqp_assembly_equals_the_task_classes():
+    """The fused OSQP path builds the same P, q, A, l, u as the task and constraint classes."""
+    rng = np.random.default_rng(7)
+    q_start = Q_HOME + rng.uniform(-0.05, 0.05, 7)
+    fused = _controller(q_start=q_start)
+    reference = _controller(q_start=q_start)
+    assert fused._fused
+    for inp in _random_inputs(rng, 300, q_start):
+        assert fused.update(inp).ok
+        state = ToolState.at(KIN, inp.q)
+        z_valve = inp.valve_axis_base
+        if z_valve is not None:
+            z_valve = z_valve / np.linalg.norm(z_valve)
+            z_valve = z_valve if z_valve @ state.z_gripper_base >= 0 else -z_valve
+        refs = reference._references(state, z_valve, inp.force_valve_base, inp.turn)
+        H, g, A, lower, upper = reference._assemble(state, refs)
+        big = 1e30  # OSQP_INFTY: OSQP clips infinite bounds to it
+        np.testing.assert_allclose(fused._Px, H[fused._P_rows, fused._P_cols], rtol=0, atol=1e-12)
+        np.testing.assert_allclose(fused._g, g, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(fused._Ax, A[fused._A_rows, fused._A_cols], rtol=0, atol=1e-12)
+        np.testing.assert_allclose(fused._lower_f, np.maximum(lower, -big), rtol=1e-12, atol=0)
+        np.testing.assert_allclose(fused._upper_f, np.minimum(upper, big), rtol=1e-12, atol=0)
+
+
+def test_fused_osqp_path_gives_the_reference_command():
+    """Fused path vs the task classes on the same OSQP workspace settings: same dq (1e-9)."""
+    rng = np.random.default_rng(11)
+    q_start = Q_HOME + rng.uniform(-0.05, 0.05, 7)
+    fused = _controller(q_start=q_start)
+    reference = _controller(q_start=q_start)
+    reference._fused = False  # _references + _assemble + _solve_osqp
+    for inp in _random_inputs(rng, 300, q_start):
+        a, b = fused.update(inp), reference.update(inp)
+        assert a.ok, a.status
+        assert b.ok, b.status
+        np.testing.assert_allclose(a.dq, b.dq, rtol=0, atol=1e-9)
+        da, db = a.diagnostics, b.diagnostics
+        assert da.active_constraints == db.active_constraints
+        assert da.iterations == db.iterations
+        np.testing.assert_allclose(
+            [da.tilt_error_rad, da.total_tilt_rad, da.total_shift_m],
+            [db.tilt_error_rad, db.total_tilt_rad, db.total_shift_m],
+            rtol=1e-12,
+            atol=1e-15,
+        )
+        np.testing.assert_allclose(da.omega_tilt_base, db.omega_tilt_base, rtol=0, atol=1e-15)
+        np.testing.assert_allclose(da.v_lateral_base, db.v_lateral_base, rtol=0, atol=1e-15)
+
+
+def test_fused_path_falls_back_to_the_public_kinematics_and_osqp_update():
+    """A kinematics model whose tool_pose_and_jacobian differs from the Pinocchio calls the
+    fused path would make (here: scaled J) is used as is; so is the public OSQP.update."""
+
+    class Scaled(Gen3Kinematics):
+        def tool_pose_and_jacobian(self, q):
+            pose, J = super().tool_pose_and_jacobian(q)
+            return pose, 1.1 * J
+
+    kin = Scaled()
+    fused = QPAdmittanceController(kin, SETTINGS, Q_HOME)
+    fused._osqp_ext = None
+    reference = QPAdmittanceController(kin, SETTINGS, Q_HOME)
+    reference._fused = False
+    rng = np.random.default_rng(3)
+    for inp in _random_inputs(rng, 30, Q_HOME):
+        a, b = fused.update(inp), reference.update(inp)
+        assert a.ok, a.status
+        np.testing.assert_allclose(a.dq, b.dq, rtol=0, atol=1e-9)

@@ -82,13 +82,18 @@ def _yaw(angle: float) -> NDArray[np.float64]:
 
 
 def _gripper_angle(R_base_sensor: NDArray, R_base_tool: NDArray) -> float:
-    """θ of eq. (4): the finger line x_tool measured from x_G of eq. (3), about z_G, rad."""
+    """θ of eq. (4): the finger line x_tool measured from x_G of eq. (3), about z_G, rad.
+
+    With y_G ∝ z_G × x_V = (0, z_z, −z_y) and x_G = y_G × z_G, written out in floats (this runs
+    every tick; numpy's cross and norm cost more than the arithmetic).
+    """
     R = R_base_sensor.T @ R_base_tool
-    z, x_tool = R[:, 2], R[:, 0]
-    y_g = np.array([0.0, z[2], -z[1]])  # z_G × x_V
-    y_g /= np.linalg.norm(y_g)
-    x_g = np.cross(y_g, z)
-    return math.atan2(float(x_tool @ y_g), float(x_tool @ x_g))
+    zx, zy, zz = float(R[0, 2]), float(R[1, 2]), float(R[2, 2])
+    tx, ty, tz = float(R[0, 0]), float(R[1, 0]), float(R[2, 0])
+    norm = math.hypot(zz, zy)
+    y1, y2 = zz / norm, -zy / norm  # y_G = (0, y1, y2)
+    x0, x1, x2 = y1 * zz - y2 * zy, y2 * zx, -y1 * zx  # x_G = y_G × z_G
+    return math.atan2(ty * y1 + tz * y2, tx * x0 + ty * x1 + tz * x2)
 
 
 def _rotate(v: NDArray, omega: NDArray) -> NDArray:

@@ -1,13 +1,17 @@
 """``align-ctrl bench …``: benchmarks (accuracy against bounds, cost per call).
 
 ``bench estimator`` runs the online estimator, a θ-blind circle fit, the paper's kinematic
-average and the Cramér–Rao bound side by side on simulated turns (docs/benchmarks.md).
+average and the Cramér–Rao bound side by side on simulated turns; ``bench controller`` times the
+pieces of the 1 kHz tick (estimator, QP controller, Ruckig) inside the closed loop on the spring
+plant, for every QP backend installed; ``bench sim`` measures the real-time factor of the whole
+closed-loop simulation (docs/benchmarks.md).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 from pathlib import Path
 
@@ -17,45 +21,114 @@ from align_ctrl.cli.common import UsageError
 def add_parser(sub) -> None:
     bench = sub.add_parser(
         "bench",
-        help="benchmark the estimator against simpler methods and the Cramér–Rao bound",
+        help="benchmarks: estimator accuracy vs the Cramér–Rao bound, controller tick cost, "
+        "simulation speed",
         description=(
-            "estimator: |n| = tan 5° in 8 directions per seed, paper contact model, 2.5e-4 N·m "
+            "estimator: accuracy of the online estimator against simpler methods and the "
+            "Cramér–Rao bound, and its cost per update. controller: cost of each piece of the "
+            "1 kHz tick inside the closed loop, per QP backend. sim: real-time factor of the "
+            "closed-loop simulation (see docs/benchmarks.md)."
+        ),
+    )
+    names = bench.add_subparsers(dest="name", metavar="NAME", required=True)
+
+    estimator = names.add_parser(
+        "estimator",
+        help="the estimator against a circle fit, the kinematic average and the CRLB",
+        description=(
+            "|n| = tan 5° in 8 directions per seed, paper contact model, 2.5e-4 N·m "
             "torque noise, 0.05 N·m untared bias, 1 kHz, 10 s per turn, random start angle. "
             "Prints the direction and magnitude errors at fractions of a turn for the online "
             "estimator, a θ-blind circle fit and the mean kinematic ñ(z_G), the Cramér–Rao "
             "bound, a z_G-noise sweep and the cost per update (see docs/benchmarks.md)."
         ),
     )
-    bench.add_argument("name", choices=["estimator"])
-    bench.add_argument(
+    estimator.add_argument(
         "--quick", action="store_true", help="one seed, shorter timing stream (~15 s)"
     )
-    bench.add_argument(
+    estimator.add_argument(
         "--out-dir",
         help="write estimator_benchmark.json, .csv and .png into this directory",
     )
-    bench.add_argument(
+    estimator.add_argument(
         "--seeds",
         type=int,
         default=None,
         help="random seeds, each with 8 directions (default 8, or 1 with --quick)",
     )
-    bench.add_argument(
+    estimator.add_argument(
         "--json",
         action="store_true",
         help="print the JSON result to stdout (the table then goes to stderr)",
     )
-    bench.set_defaults(handler=run)
+    estimator.set_defaults(handler=run)
+
+    controller = names.add_parser(
+        "controller",
+        help="cost of estimator, QP controller and Ruckig per 1 kHz tick, per QP backend",
+        description=(
+            "One closed loop per controller backend ('osqp' and every installed "
+            "'qpsolvers:<name>'), built as in `align-ctrl sim` (estimator controller, 5° tilt, "
+            "5 mm offset), run in lockstep on the spring plant. Each tick is timed piece by "
+            "piece with perf_counter_ns: estimator update, controller update, Ruckig step, "
+            "their sum (the tick), the glue (I/O, kinematics) and the plant's own tick; "
+            "median, p90, p99 and max in µs (see docs/benchmarks.md)."
+        ),
+    )
+    controller.add_argument(
+        "--ticks",
+        type=int,
+        default=10_000,
+        help="ticks counted per backend, after 200 warm-up ticks (default 10000 = 10 s)",
+    )
+    controller.add_argument(
+        "--out-dir",
+        help="write controller_benchmark.json (summary) and .csv (every tick) into this directory",
+    )
+    controller.add_argument(
+        "--json",
+        action="store_true",
+        help="print the JSON summary to stdout (the table then goes to stderr)",
+    )
+    controller.set_defaults(handler=run_controller)
+
+    sim = names.add_parser(
+        "sim",
+        help="real-time factor of the closed-loop simulation (with/without recording, MCAP log)",
+        description=(
+            "Runs the closed loop of `align-ctrl sim` (estimator controller, default scenario) "
+            "with truth recorded every tick, every 10th tick, and every tick plus an MCAP run "
+            "log to a temporary file; prints simulated seconds / wall seconds for each "
+            "(see docs/benchmarks.md)."
+        ),
+    )
+    sim.add_argument(
+        "--turns",
+        type=float,
+        default=1.0,
+        help="valve turns per variant, 10 simulated seconds each (default 1)",
+    )
+    sim.add_argument(
+        "--json",
+        action="store_true",
+        help="print the JSON result to stdout (the table then goes to stderr)",
+    )
+    sim.set_defaults(handler=run_sim)
+
+
+def _out_dir(value: str | None) -> Path | None:
+    if value is None:
+        return None
+    out_dir = Path(value)
+    if out_dir.exists() and not out_dir.is_dir():
+        raise UsageError(f"--out-dir {value!r} is a file; give a directory")
+    return out_dir
 
 
 def run(args: argparse.Namespace) -> int:
     if args.seeds is not None and args.seeds < 1:
         raise UsageError(f"--seeds {args.seeds}: use at least 1 seed")
-    out_dir = None
-    if args.out_dir is not None:
-        out_dir = Path(args.out_dir)
-        if out_dir.exists() and not out_dir.is_dir():
-            raise UsageError(f"--out-dir {args.out_dir!r} is a file; give a directory")
+    out_dir = _out_dir(args.out_dir)
 
     from benchmarks import estimator
 
@@ -71,6 +144,50 @@ def run(args: argparse.Namespace) -> int:
     if out_dir is not None:
         paths = estimator.write_outputs(result, out_dir)
         print("wrote " + ", ".join(str(p) for p in paths), file=report)
+    if args.json:
+        print(json.dumps(result, indent=2))
+    return 0
+
+
+def run_controller(args: argparse.Namespace) -> int:
+    if not (1 <= args.ticks <= 1_000_000):
+        raise UsageError(f"--ticks {args.ticks}: give 1 to 1000000 ticks")
+    out_dir = _out_dir(args.out_dir)
+
+    from benchmarks import closed_loop
+
+    config = closed_loop.ControllerBenchConfig(ticks=args.ticks)
+    report = sys.stderr if args.json else sys.stdout
+    print(
+        f"bench controller: {config.warmup_ticks} + {config.ticks} ticks per backend,"
+        f" backends {', '.join(config.backends)}",
+        file=sys.stderr,
+    )
+    result = closed_loop.run_controller_benchmark(
+        config, progress=lambda line: print(line, file=sys.stderr)
+    )
+    print(closed_loop.format_controller_report(result), file=report)
+    if out_dir is not None:
+        paths = closed_loop.write_controller_outputs(result, out_dir)
+        print("wrote " + ", ".join(str(p) for p in paths), file=report)
+    if args.json:
+        print(json.dumps({k: v for k, v in result.items() if k != "samples"}, indent=2))
+    return 0
+
+
+def run_sim(args: argparse.Namespace) -> int:
+    if not (math.isfinite(args.turns) and 0 < args.turns <= 20):
+        raise UsageError(f"--turns {args.turns}: give a number of turns in (0, 20]")
+
+    from benchmarks import closed_loop
+
+    config = closed_loop.SimBenchConfig(turns=args.turns)
+    report = sys.stderr if args.json else sys.stdout
+    print(f"bench sim: {config.turns:g} turn(s) per variant, 3 variants", file=sys.stderr)
+    result = closed_loop.run_sim_benchmark(
+        config, progress=lambda line: print(line, file=sys.stderr)
+    )
+    print(closed_loop.format_sim_report(result), file=report)
     if args.json:
         print(json.dumps(result, indent=2))
     return 0

@@ -1,0 +1,555 @@
+"""Cost of the 1 kHz control tick inside the closed loop, and real-time factor of the simulation.
+
+Controller benchmark (``align-ctrl bench controller``)
+-------------------------------------------------------
+One closed loop per controller backend, built exactly as :func:`sim.closed_loop.run_closed_loop`
+builds its ``"estimator"`` controller (same plant, sensor, estimator settings, controller and
+Ruckig limits, same scenario), so every piece sees the inputs it sees in a real turn. The loops
+run in lockstep, one tick of each in turn, so all backends share the same stretch of machine
+time. Each tick is cut into pieces timed with ``time.perf_counter_ns``:
+
+* ``estimator``: ``TangencyEstimator.update`` (and the refit every ``solve_interval`` samples
+  that runs inside it) plus ``latest()``, which the loop reads every tick;
+* ``controller``: building the ``ControllerInput`` and ``QPAdmittanceController.update``;
+* ``smoother``: ``RuckigSmoother.step``;
+* ``tick``: the sum of the three above, per tick (the issue's "tick cost");
+* ``glue``: reading the arm and the sensor, forward kinematics, the gripper angle θ, rotating
+  the wrench, writing the command (needed by a real loop too, but not part of the three);
+* ``plant``: ``SpringPlant.tick`` (the simulator's cost, never part of the controller);
+* ``qp solve``: the solve time the QP backend reports itself (inside ``controller``).
+
+The first ``warmup_ticks`` ticks are run but not counted. The garbage collector stays enabled
+(as in a real run), so p99 and max include collections and scheduler preemption.
+
+Simulation benchmark (``align-ctrl bench sim``)
+-----------------------------------------------
+Real-time factor (simulated seconds / wall seconds) of the whole :func:`run_closed_loop`
+(``"estimator"`` controller, default scenario): truth recorded every tick (``record_every=1``,
+what ``align-ctrl sim`` does), every 10th tick, and every tick plus an MCAP run log
+(:func:`align_ctrl.runlog.open_closed_loop_log` to a temporary file). "loop" uses the loop's
+own wall time (``ClosedLoopRun.wall_s``); "total" also counts building the loop and, with the
+log, opening and closing the file.
+"""
+
+from __future__ import annotations
+
+import csv
+import gc
+import json
+import math
+import tempfile
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass, field, replace
+from importlib import metadata
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from align_ctrl.controller import ControllerInput, ControllerSettings, QPAdmittanceController
+from align_ctrl.estimator import TangencyEstimator, WrenchSample
+from align_ctrl.kinematics import PAPER_TABLE2, Gen3Kinematics, KinematicCalibration
+from align_ctrl.model import ValveContact
+from align_ctrl.signals import JointCommand
+from align_ctrl.smoothing import RuckigSmoother
+from benchmarks.estimator import machine_info as _base_machine_info
+from sim.closed_loop import (
+    CLOSED_LOOP_ESTIMATOR,
+    Scenario,
+    _gripper_angle,
+    _yaw,
+    run_closed_loop,
+)
+from sim.plant import PlantSettings, SensorSettings, SimArm, SimWrenchSensor, SpringPlant
+
+__all__ = [
+    "PIECES",
+    "TARGET_SIM_REAL_TIME_FACTOR",
+    "TARGET_TICK_MEDIAN_US",
+    "ControllerBenchConfig",
+    "SimBenchConfig",
+    "available_backends",
+    "format_controller_report",
+    "format_sim_report",
+    "machine_info",
+    "run_controller_benchmark",
+    "run_sim_benchmark",
+    "write_controller_outputs",
+]
+
+OUTPUT_STEM = "controller_benchmark"
+TARGET_TICK_MEDIAN_US = 150.0  # the issue's target for the median tick cost
+TARGET_SIM_REAL_TIME_FACTOR = 5.0  # the issue's target for the full-stack simulation
+DEADLINE_US = 1000.0  # one 1 kHz period
+PIECES = ("estimator", "controller", "smoother", "tick", "glue", "plant", "qp_solve")
+_VERSIONED = (
+    "align-ctrl",
+    "numpy",
+    "scipy",
+    "osqp",
+    "qpsolvers",
+    "ruckig",
+    "pin",
+    "mcap",
+)
+
+
+def machine_info() -> dict[str, Any]:
+    """Platform, CPU and Python as in the estimator benchmark; versions of the loop's libraries
+    (``None`` for what is not installed) and the solvers qpsolvers can use here."""
+    info = _base_machine_info()
+    versions: dict[str, str | None] = {}
+    for dist in _VERSIONED:
+        try:
+            versions[dist] = metadata.version(dist)
+        except metadata.PackageNotFoundError:
+            versions[dist] = None
+    info["versions"] = versions
+    info["qpsolvers_available"] = [b.split(":", 1)[1] for b in available_backends()[1:]]
+    return info
+
+
+def available_backends() -> list[str]:
+    """``"osqp"`` (persistent workspace) and ``"qpsolvers:<name>"`` for every solver installed."""
+    try:
+        import qpsolvers
+    except ImportError:
+        return ["osqp"]
+    return ["osqp", *(f"qpsolvers:{name}" for name in qpsolvers.available_solvers)]
+
+
+# -- controller benchmark ------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class ControllerBenchConfig:
+    """What ``bench controller`` runs.
+
+    Attributes:
+        ticks: Ticks counted per backend (after the warm-up), 1 ms each.
+        warmup_ticks: Ticks run first and not counted (first solves, estimator start-up).
+        backends: Controller backends; empty: ``"osqp"`` and every importable qpsolvers one.
+        scenario: The world and the controller's beliefs (default: 5° tilt, 5 mm offset).
+    """
+
+    ticks: int = 10_000
+    warmup_ticks: int = 200
+    backends: tuple[str, ...] = ()
+    scenario: Scenario = field(default_factory=Scenario)  # its ``turns`` is not used
+
+    def __post_init__(self) -> None:
+        if int(self.ticks) < 1 or int(self.warmup_ticks) < 0:
+            raise ValueError("ControllerBenchConfig: ticks >= 1 and warmup_ticks >= 0")
+        object.__setattr__(self, "backends", tuple(self.backends) or tuple(available_backends()))
+
+
+class _Loop:
+    """One closed loop of :func:`run_closed_loop` (``"estimator"`` controller), tick by tick,
+    with each piece of the tick timed. Same construction as there; truth is read only at the
+    end (it is not part of the loop)."""
+
+    def __init__(self, scenario: Scenario, backend: str) -> None:
+        sc = scenario
+        n_abs = math.tan(math.radians(sc.misalignment_deg))
+        beta = math.radians(sc.direction_deg)
+        self.plant = plant = SpringPlant(
+            PlantSettings(
+                misalignment=(n_abs * math.cos(beta), n_abs * math.sin(beta)),
+                offset_m=sc.offset_m,
+                coulomb_Nm=sc.coulomb_Nm,
+                sensor=SensorSettings(
+                    bias=(0.0, 0.0, 0.0, *sc.torque_bias_Nm), latency_s=sc.latency_s
+                ),
+                seed=sc.seed,
+            )
+        )
+        self.arm, self.sensor = SimArm(plant), SimWrenchSensor(plant)
+        calibration = (
+            PAPER_TABLE2 if sc.controller_calibration == "exact" else KinematicCalibration()
+        )
+        self.kinematics = Gen3Kinematics(calibration, tool_offset=plant.settings.tool_offset)
+        self.R_base_sensor = plant.R_base_sensor @ _yaw(math.radians(sc.sensor_yaw_error_deg))
+        belief = ValveContact(k=plant.settings.contact.k * sc.controller_k_factor)
+        self.estimator = TangencyEstimator(
+            belief, CLOSED_LOOP_ESTIMATOR, R_base_sensor=self.R_base_sensor
+        )
+        q0 = self.arm.read().q
+        self.controller = QPAdmittanceController(
+            self.kinematics, ControllerSettings(backend=backend), q0
+        )
+        self.smoother = RuckigSmoother(
+            dt=plant.settings.dt,
+            max_velocity=0.5 * self.kinematics.velocity_limits,
+            max_acceleration=np.full(7, 2.0),
+            max_jerk=np.full(7, 20.0),
+        )
+        self.smoother.reset(q0)
+        self.arm.start_servoing()
+        self.sensor.start()
+        self.tilt_start_deg = math.degrees(plant.truth().tilt_rad)
+        self._theta_prev: float | None = None
+        self._theta = 0.0
+        self.qp_failures = 0
+        self.estimate_ready_tick: int | None = None
+        self.ticks = 0
+
+    def step(self) -> tuple[int, int, int, int, int, float, int]:
+        """One tick: ns of (estimator, controller, smoother, glue, plant), the backend-reported
+        QP solve time (s, NaN if none) and its iterations (−1 if not reported)."""
+        clock = time.perf_counter_ns
+        t0 = clock()
+        state = self.arm.read()
+        reading = self.sensor.read()
+        pose = self.kinematics.tool_pose(state.q)
+        theta = _gripper_angle(self.R_base_sensor, pose.rotation)
+        if self._theta_prev is None:
+            self._theta = theta
+        else:
+            self._theta += math.remainder(theta - self._theta_prev, 2 * math.pi)
+        self._theta_prev = theta
+        z_g = pose.rotation[:, 2]
+        force_base = wrench = None
+        if reading is not None and reading.valid:
+            wrench = reading.wrench_sensor
+            force_base = self.R_base_sensor @ wrench[:3]
+        t1 = clock()
+        if wrench is not None:
+            self.estimator.update(WrenchSample(reading.t, wrench, self._theta, z_g))
+        estimate = self.estimator.latest()
+        t2 = clock()
+        valve_axis = estimate.valve_axis_base if estimate.ready else None
+        out = self.controller.update(
+            ControllerInput(
+                t=self.plant.t, q=state.q, valve_axis_base=valve_axis, force_valve_base=force_base
+            )
+        )
+        t3 = clock()
+        q_ref, dq_ref, _ = self.smoother.step(out.dq)
+        t4 = clock()
+        self.arm.write(JointCommand(t=self.plant.t, q=q_ref, dq=dq_ref))
+        t5 = clock()
+        self.plant.tick()
+        t6 = clock()
+        if not out.ok:
+            self.qp_failures += 1
+        if estimate.ready and self.estimate_ready_tick is None:
+            self.estimate_ready_tick = self.ticks
+        self.ticks += 1
+        diag = out.diagnostics
+        return (
+            t2 - t1,
+            t3 - t2,
+            t4 - t3,
+            (t1 - t0) + (t5 - t4),
+            t6 - t5,
+            diag.solve_time_s,
+            diag.iterations,
+        )
+
+
+def _stats_us(values_us: np.ndarray) -> dict[str, float] | None:
+    us = np.asarray(values_us, dtype=float)
+    us = us[np.isfinite(us)]
+    if us.size == 0:
+        return None
+    p50, p90, p99 = np.percentile(us, [50, 90, 99])
+    return {
+        "calls": int(us.size),
+        "median_us": float(p50),
+        "p90_us": float(p90),
+        "p99_us": float(p99),
+        "max_us": float(us.max()),
+        "mean_us": float(us.mean()),
+    }
+
+
+def run_controller_benchmark(
+    config: ControllerBenchConfig | None = None, progress: Callable[[str], None] | None = None
+) -> dict[str, Any]:
+    """Run one closed loop per backend in lockstep; per-piece statistics, a JSON-ready dict.
+
+    ``result["samples"][backend][piece]`` holds the counted per-tick values in µs (``qp_solve``
+    NaN where the backend reports none, ``iterations`` −1 likewise).
+    """
+    config = ControllerBenchConfig() if config is None else config
+    say = progress if progress is not None else (lambda _message: None)
+    started = time.perf_counter()
+    loops = {backend: _Loop(config.scenario, backend) for backend in config.backends}
+    total = config.warmup_ticks + config.ticks
+    raw = {backend: np.zeros((total, 7)) for backend in loops}
+    report_every = max(total // 4, 1)
+    for k in range(total):
+        for backend, loop in loops.items():
+            raw[backend][k] = loop.step()
+        if (k + 1) % report_every == 0:
+            say(f"  ticks {k + 1}/{total} ({time.perf_counter() - started:.1f} s)")
+    per_backend, samples = {}, {}
+    for backend, loop in loops.items():
+        r = raw[backend][config.warmup_ticks :]
+        est, ctl, smo, glue, plant = (r[:, i] / 1e3 for i in range(5))
+        tick = est + ctl + smo
+        series = {
+            "estimator": est,
+            "controller": ctl,
+            "smoother": smo,
+            "tick": tick,
+            "glue": glue,
+            "plant": plant,
+            "qp_solve": r[:, 5] * 1e6,
+        }
+        iterations = r[:, 6]
+        reported = iterations[iterations >= 0]
+        truth = loop.plant.truth()
+        per_backend[backend] = {
+            "stats": {name: _stats_us(values) for name, values in series.items()},
+            "tick_over_deadline_fraction": float(np.mean(tick > DEADLINE_US)),
+            "tick_and_glue_over_deadline_fraction": float(np.mean(tick + glue > DEADLINE_US)),
+            "qp_iterations_median": float(np.median(reported)) if reported.size else None,
+            "qp_iterations_max": int(reported.max()) if reported.size else None,
+            "qp_failures": loop.qp_failures,
+            "estimate_ready_tick": loop.estimate_ready_tick,
+            "tilt_start_deg": loop.tilt_start_deg,
+            "tilt_end_deg": math.degrees(truth.tilt_rad),
+            "lateral_force_end_N": float(np.hypot(*truth.force_valve_N[:2])),
+            "meets_tick_target": bool(np.median(tick) < TARGET_TICK_MEDIAN_US),
+        }
+        samples[backend] = {name: values.tolist() for name, values in series.items()}
+        samples[backend]["iterations"] = iterations.astype(int).tolist()
+    return {
+        "benchmark": "controller",
+        "config": asdict(config),
+        "machine": machine_info(),
+        "gc_enabled": gc.isenabled(),
+        "deadline_us": DEADLINE_US,
+        "target_tick_median_us": TARGET_TICK_MEDIAN_US,
+        "backends": per_backend,
+        "samples": samples,
+        "wall_time_s": time.perf_counter() - started,
+    }
+
+
+# -- simulation benchmark ------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class SimBenchConfig:
+    """What ``bench sim`` runs: ``turns`` of the default scenario per variant (10 s each)."""
+
+    turns: float = 1.0
+    sparse_record_every: int = 10
+    scenario: Scenario = field(default_factory=Scenario)
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.turns) and self.turns > 0):
+            raise ValueError("SimBenchConfig.turns must be > 0")
+        if int(self.sparse_record_every) < 1:
+            raise ValueError("SimBenchConfig.sparse_record_every must be >= 1")
+
+
+def _sim_variant(
+    scenario: Scenario, name: str, record_every: int, with_log: bool, tmp: Path
+) -> dict[str, Any]:
+    from align_ctrl.runlog import open_closed_loop_log
+
+    log = None
+    log_path = tmp / f"{name}.mcap"
+    t0 = time.perf_counter()
+    if with_log:
+        log = open_closed_loop_log(
+            log_path, config={"scenario": asdict(scenario), "controller": "estimator"}
+        )
+    try:
+        run = run_closed_loop(scenario, "estimator", record_every=record_every, log=log)
+    finally:
+        if log is not None:
+            log.close()
+    total = time.perf_counter() - t0
+    # run_closed_loop runs ticks + 1 plant ticks of dt for this many ticks:
+    dt = PlantSettings().dt
+    ticks = round(abs(scenario.turns) * 2.0 * math.pi / ControllerSettings().turn_rate_rad_s / dt)
+    simulated = (ticks + 1) * dt
+    return {
+        "variant": name,
+        "record_every": record_every,
+        "mcap_log": with_log,
+        "ticks": ticks + 1,
+        "simulated_s": simulated,
+        "loop_wall_s": run.wall_s,
+        "total_wall_s": total,
+        "rtf_loop": simulated / run.wall_s,
+        "rtf_total": simulated / total,
+        "log_bytes": log_path.stat().st_size if with_log else None,
+        "qp_failures": int(np.sum(~run.qp_ok)),
+        "tilt_end_deg": math.degrees(float(run.tilt_true_rad[-1])),
+        "meets_rtf_target": bool(simulated / total >= TARGET_SIM_REAL_TIME_FACTOR),
+    }
+
+
+def run_sim_benchmark(
+    config: SimBenchConfig | None = None, progress: Callable[[str], None] | None = None
+) -> dict[str, Any]:
+    """Real-time factor of :func:`run_closed_loop` with dense, sparse and logged recording."""
+    config = SimBenchConfig() if config is None else config
+    say = progress if progress is not None else (lambda _message: None)
+    started = time.perf_counter()
+    scenario = replace(config.scenario, turns=config.turns)
+    variants = (
+        ("record_every=1", 1, False),
+        (f"record_every={config.sparse_record_every}", config.sparse_record_every, False),
+        ("record_every=1 + MCAP log", 1, True),
+    )
+    rows = []
+    with tempfile.TemporaryDirectory(prefix="align-ctrl-bench-") as tmp:
+        # Warm-up: first calls into pinocchio, OSQP, Ruckig and the MCAP writer.
+        _sim_variant(replace(scenario, turns=0.005), "warmup", 1, True, Path(tmp))
+        for index, (name, record_every, with_log) in enumerate(variants):
+            rows.append(_sim_variant(scenario, f"v{index}", record_every, with_log, Path(tmp)))
+            rows[-1]["variant"] = name
+            say(f"  {name}: {rows[-1]['total_wall_s']:.1f} s")
+    return {
+        "benchmark": "sim",
+        "config": asdict(config),
+        "machine": machine_info(),
+        "gc_enabled": gc.isenabled(),
+        "target_rtf": TARGET_SIM_REAL_TIME_FACTOR,
+        "variants": rows,
+        "wall_time_s": time.perf_counter() - started,
+    }
+
+
+# -- reports ------------------------------------------------------------------------------------
+
+
+def _header(title: str, m: dict[str, Any]) -> list[str]:
+    versions = ", ".join(f"{k} {v}" for k, v in m["versions"].items() if v is not None)
+    missing = [k for k, v in m["versions"].items() if v is None]
+    return [
+        title,
+        f"machine: {m['platform']}, {m['cpu']}, {m['cpu_count']} CPUs"
+        f" ({m['cpu_usable']} usable), {m['python']}",
+        f"versions: {versions}" + (f" (not installed: {', '.join(missing)})" if missing else ""),
+        f"qpsolvers solvers available: {', '.join(m['qpsolvers_available']) or 'none'}",
+    ]
+
+
+_PIECE_LABELS = {
+    "estimator": "estimator update+latest",
+    "controller": "controller.update",
+    "smoother": "smoother.step (Ruckig)",
+    "tick": "tick = sum of the three",
+    "glue": "glue (I/O, FK, θ)",
+    "plant": "plant tick (sim only)",
+    "qp_solve": "  of which QP solve",
+}
+
+
+def _met(ok: bool) -> str:
+    return "MET" if ok else "NOT MET"
+
+
+def format_controller_report(result: dict[str, Any]) -> str:
+    """Machine header, one block of per-piece statistics per backend, the target verdicts."""
+    cfg = result["config"]
+    sc = cfg["scenario"]
+    lines = _header(
+        f"controller benchmark: closed loop on the spring plant, 'estimator' controller,"
+        f" {sc['misalignment_deg']:g}° tilt, offset {tuple(v * 1e3 for v in sc['offset_m'])} mm;"
+        f" {cfg['ticks']} ticks counted per backend after {cfg['warmup_ticks']} warm-up ticks,"
+        f" backends run in lockstep",
+        result["machine"],
+    )
+    lines.append(f"times in µs (perf_counter_ns); gc enabled: {result['gc_enabled']}")
+    width = max(len(label) for label in _PIECE_LABELS.values())
+    for backend, b in result["backends"].items():
+        lines += ["", f"backend {backend}:"]
+        lines.append(
+            f"  {'piece':<{width}}  {'median':>8}  {'p90':>8}  {'p99':>8}  {'max':>9}  {'mean':>8}"
+        )
+        for piece in PIECES:
+            s = b["stats"][piece]
+            label = _PIECE_LABELS[piece]
+            if s is None:
+                lines.append(f"  {label:<{width}}  (not reported by this backend)")
+                continue
+            lines.append(
+                f"  {label:<{width}}  {s['median_us']:>8.1f}  {s['p90_us']:>8.1f}"
+                f"  {s['p99_us']:>8.1f}  {s['max_us']:>9.1f}  {s['mean_us']:>8.1f}"
+            )
+        iters = (
+            f"QP iterations median {b['qp_iterations_median']:g}, max {b['qp_iterations_max']}"
+            if b["qp_iterations_median"] is not None
+            else "QP iterations not reported"
+        )
+        over = 100 * b["tick_over_deadline_fraction"]
+        lines.append(
+            f"  ticks > {result['deadline_us']:g} µs: {over:.2f} %"
+            f" (with glue {100 * b['tick_and_glue_over_deadline_fraction']:.2f} %); {iters};"
+            f" QP failures {b['qp_failures']}"
+        )
+        lines.append(
+            f"  sanity: estimate ready at tick {b['estimate_ready_tick']}, true tilt"
+            f" {b['tilt_start_deg']:.2f}° → {b['tilt_end_deg']:.3f}°, lateral force at the end"
+            f" {b['lateral_force_end_N']:.3f} N"
+        )
+    lines.append("")
+    target = result["target_tick_median_us"]
+    for backend, b in result["backends"].items():
+        median = b["stats"]["tick"]["median_us"]
+        lines.append(
+            f"target tick median < {target:g} µs, {backend}: {median:.1f} µs"
+            f" → {_met(b['meets_tick_target'])}"
+        )
+    lines.append(f"benchmark wall time {result['wall_time_s']:.1f} s")
+    return "\n".join(lines)
+
+
+def format_sim_report(result: dict[str, Any]) -> str:
+    """Machine header, one row per variant (real-time factors), the target verdicts."""
+    cfg = result["config"]
+    lines = _header(
+        f"sim benchmark: run_closed_loop, 'estimator' controller, default scenario,"
+        f" {cfg['turns']:g} turn(s) per variant; RTF = simulated s / wall s",
+        result["machine"],
+    )
+    lines.append(f"gc enabled: {result['gc_enabled']}")
+    lines.append("")
+    width = max(len(r["variant"]) for r in result["variants"])
+    lines.append(
+        f"  {'variant':<{width}}  {'sim s':>6}  {'loop s':>7}  {'RTF loop':>8}"
+        f"  {'total s':>7}  {'RTF total':>9}  {'log MB':>6}"
+    )
+    for r in result["variants"]:
+        log_mb = f"{r['log_bytes'] / 1e6:.1f}" if r["log_bytes"] is not None else "-"
+        lines.append(
+            f"  {r['variant']:<{width}}  {r['simulated_s']:>6.2f}  {r['loop_wall_s']:>7.2f}"
+            f"  {r['rtf_loop']:>8.2f}  {r['total_wall_s']:>7.2f}  {r['rtf_total']:>9.2f}"
+            f"  {log_mb:>6}"
+        )
+    lines.append("")
+    for r in result["variants"]:
+        lines.append(
+            f"target full-stack sim ≥ {result['target_rtf']:g}× real time, {r['variant']}:"
+            f" {r['rtf_total']:.2f}× → {_met(r['meets_rtf_target'])}"
+        )
+    lines.append(f"benchmark wall time {result['wall_time_s']:.1f} s")
+    return "\n".join(lines)
+
+
+def write_controller_outputs(result: dict[str, Any], out_dir: str | Path) -> list[Path]:
+    """Write ``controller_benchmark.json`` (summary, no samples) and ``.csv`` (one row per
+    counted tick and backend, µs) into ``out_dir`` (created); their paths."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    json_path = out / f"{OUTPUT_STEM}.json"
+    summary = {k: v for k, v in result.items() if k != "samples"}
+    json_path.write_text(json.dumps(summary, indent=2) + "\n", encoding="utf-8")
+    csv_path = out / f"{OUTPUT_STEM}.csv"
+    columns: Sequence[str] = (*PIECES, "iterations")
+    with open(csv_path, "w", newline="", encoding="utf-8") as handle:
+        writer = csv.writer(handle)
+        writer.writerow(["backend", "tick", *(f"{c}_us" if c in PIECES else c for c in columns)])
+        for backend, series in result["samples"].items():
+            for i, row in enumerate(zip(*(series[c] for c in columns), strict=True)):
+                writer.writerow([backend, i, *row])
+    return [json_path, csv_path]

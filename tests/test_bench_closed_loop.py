@@ -1,0 +1,154 @@
+"""Smoke tests of ``align-ctrl bench controller`` and ``bench sim`` on tiny runs.
+
+Structure and sanity only (keys, shapes, sums, the loop matching ``run_closed_loop``), never
+timings: the numbers depend on the machine.
+"""
+
+import argparse
+import contextlib
+import csv
+import io
+import json
+import math
+
+import numpy as np
+import pytest
+
+from align_ctrl.cli import bench
+from align_ctrl.cli.common import UsageError
+from benchmarks import closed_loop as bc
+from sim.closed_loop import Scenario, run_closed_loop
+
+TICKS = 50
+
+
+def _parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="align-ctrl")
+    bench.add_parser(parser.add_subparsers(dest="command"))
+    return parser
+
+
+def _run(argv):
+    args = _parser().parse_args(argv)
+    stdout, stderr = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(stdout), contextlib.redirect_stderr(stderr):
+        code = args.handler(args)
+    return code, stdout.getvalue(), stderr.getvalue()
+
+
+@pytest.fixture(scope="module")
+def controller_run(tmp_path_factory):
+    out_dir = tmp_path_factory.mktemp("bench_controller")
+    code, stdout, stderr = _run(
+        ["bench", "controller", "--ticks", str(TICKS), "--json", "--out-dir", str(out_dir)]
+    )
+    return {"code": code, "result": json.loads(stdout), "stderr": stderr, "out_dir": out_dir}
+
+
+@pytest.fixture(scope="module")
+def sim_run():
+    code, stdout, stderr = _run(["bench", "sim", "--turns", "0.01", "--json"])
+    return {"code": code, "result": json.loads(stdout), "stderr": stderr}
+
+
+def test_controller_runs_osqp_and_every_qpsolvers_backend_side_by_side(controller_run):
+    assert controller_run["code"] == 0
+    result = controller_run["result"]
+    backends = list(result["backends"])
+    assert backends == bc.available_backends()
+    assert backends[0] == "osqp"
+    assert "qpsolvers:osqp" in backends
+    assert "samples" not in result  # the per-tick samples go to the CSV only
+    for backend, b in result["backends"].items():
+        assert b["qp_failures"] == 0, backend
+        for piece in ("estimator", "controller", "smoother", "tick", "glue", "plant"):
+            s = b["stats"][piece]
+            assert s["calls"] == TICKS
+            assert 0 < s["median_us"] <= s["p90_us"] <= s["p99_us"] <= s["max_us"]
+        tick, parts = b["stats"]["tick"], [b["stats"][p] for p in bc.PIECES[:3]]
+        assert tick["mean_us"] == pytest.approx(sum(p["mean_us"] for p in parts), rel=1e-9)
+        assert b["meets_tick_target"] == (tick["median_us"] < bc.TARGET_TICK_MEDIAN_US)
+        assert math.isfinite(b["tilt_end_deg"])
+    assert result["backends"]["osqp"]["qp_iterations_median"] >= 1
+
+
+def test_controller_report_names_machine_versions_pieces_and_verdicts(controller_run):
+    text = controller_run["stderr"]  # with --json the report goes to stderr
+    assert "machine: " in text
+    for dist in ("osqp", "qpsolvers", "ruckig", "pin", "mcap"):
+        assert f"{dist} " in text.split("versions: ", 1)[1].split("\n", 1)[0]
+    for label in ("estimator update+latest", "controller.update", "smoother.step", "plant tick"):
+        assert label in text
+    for backend in controller_run["result"]["backends"]:
+        assert f"backend {backend}:" in text
+        assert f"target tick median < 150 µs, {backend}:" in text
+
+
+def test_controller_csv_has_one_row_per_tick_and_backend_whose_tick_is_the_sum(controller_run):
+    out = controller_run["out_dir"]
+    saved = json.loads((out / "controller_benchmark.json").read_text(encoding="utf-8"))
+    assert saved["backends"] == controller_run["result"]["backends"]
+    with open(out / "controller_benchmark.csv", newline="", encoding="utf-8") as handle:
+        rows = list(csv.DictReader(handle))
+    assert len(rows) == TICKS * len(saved["backends"])
+    for row in rows:
+        parts = sum(float(row[f"{p}_us"]) for p in ("estimator", "controller", "smoother"))
+        assert float(row["tick_us"]) == pytest.approx(parts, rel=1e-9, abs=1e-9)
+
+
+def test_the_benchmarked_loop_is_the_closed_loop_of_run_closed_loop():
+    # Same construction, same seed: after N ticks the plant is where run_closed_loop's is.
+    scenario = Scenario(turns=0.01)  # 100 ticks + 1
+    reference = run_closed_loop(scenario, "estimator")
+    loop = bc._Loop(scenario, "osqp")
+    for _ in range(len(reference.t) - 1):
+        loop.step()
+    np.testing.assert_allclose(loop.plant.q, reference.q[-1], rtol=0, atol=1e-12)
+
+
+def test_sim_reports_three_variants_with_consistent_real_time_factors(sim_run):
+    assert sim_run["code"] == 0
+    rows = sim_run["result"]["variants"]
+    assert [r["variant"] for r in rows] == [
+        "record_every=1",
+        "record_every=10",
+        "record_every=1 + MCAP log",
+    ]
+    for r in rows:
+        assert r["ticks"] == 101
+        assert r["simulated_s"] == pytest.approx(0.101)
+        assert 0 < r["loop_wall_s"] <= r["total_wall_s"]
+        assert r["rtf_loop"] == pytest.approx(r["simulated_s"] / r["loop_wall_s"])
+        assert r["rtf_total"] == pytest.approx(r["simulated_s"] / r["total_wall_s"])
+        assert r["meets_rtf_target"] == (r["rtf_total"] >= bc.TARGET_SIM_REAL_TIME_FACTOR)
+        assert r["qp_failures"] == 0
+    assert [r["log_bytes"] is not None and r["log_bytes"] > 0 for r in rows] == [
+        False,
+        False,
+        True,
+    ]
+    text = sim_run["stderr"]
+    assert "mcap " in text.split("versions: ", 1)[1]
+    assert text.count("target full-stack sim ≥ 5× real time") == 3
+
+
+@pytest.mark.parametrize(
+    ("argv", "flag"),
+    [
+        (["bench", "controller", "--ticks", "0"], "--ticks"),
+        (["bench", "sim", "--turns", "0"], "--turns"),
+        (["bench", "sim", "--turns", "nan"], "--turns"),
+    ],
+)
+def test_bad_arguments_are_usage_errors(argv, flag):
+    args = _parser().parse_args(argv)
+    with pytest.raises(UsageError, match=flag):
+        args.handler(args)
+
+
+def test_bench_needs_a_benchmark_name_and_estimator_still_parses():
+    with contextlib.redirect_stderr(io.StringIO()), pytest.raises(SystemExit):
+        _parser().parse_args(["bench"])
+    args = _parser().parse_args(["bench", "estimator", "--quick", "--seeds", "2"])
+    assert args.handler is bench.run
+    assert (args.quick, args.seeds) == (True, 2)

@@ -28,7 +28,14 @@ from align_ctrl.kinematics import PAPER_TABLE2, Gen3Kinematics, KinematicCalibra
 from align_ctrl.model import ValveContact
 from align_ctrl.signals import JointCommand
 from align_ctrl.smoothing import RuckigSmoother
-from sim.plant import PlantSettings, SensorSettings, SimArm, SimWrenchSensor, SpringPlant
+from sim.plant import (
+    JOINT_STIFFNESS_LOW_COMPLIANCE,
+    PlantSettings,
+    SensorSettings,
+    SimArm,
+    SimWrenchSensor,
+    SpringPlant,
+)
 
 __all__ = ["CONTROLLERS", "ClosedLoopRun", "Scenario", "run_closed_loop", "to_record"]
 
@@ -53,6 +60,7 @@ class Scenario:
     controller_calibration: str = "exact"  # or "nominal": off by Table II's size
     latency_s: float = 0.0
     coulomb_Nm: float = 0.0
+    joint_stiffness_scale: float = 1.0  # × the Gen3 low-compliance 0.5 N·m/deg
 
 
 @dataclass
@@ -171,6 +179,7 @@ def run_closed_loop(
             misalignment=(n_abs * math.cos(beta), n_abs * math.sin(beta)),
             offset_m=sc.offset_m,
             coulomb_Nm=sc.coulomb_Nm,
+            joint_stiffness_Nm_per_rad=JOINT_STIFFNESS_LOW_COMPLIANCE * sc.joint_stiffness_scale,
             sensor=SensorSettings(bias=(0.0, 0.0, 0.0, *sc.torque_bias_Nm), latency_s=sc.latency_s),
             seed=sc.seed,
         )

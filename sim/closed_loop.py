@@ -41,7 +41,14 @@ __all__ = ["CONTROLLERS", "ClosedLoopRun", "Scenario", "run_closed_loop", "to_re
 
 CONTROLLERS = ("estimator", "admittance", "open-loop")
 CLOSED_LOOP_ESTIMATOR = EstimatorSettings(
-    forgetting_time_s=2.5, residual_floor_Nm=0.3, k_learning_min_tilt_rad=0.02
+    forgetting_time_s=2.5,
+    residual_floor_Nm=0.3,
+    k_learning_min_tilt_rad=0.02,
+    ready_min_turns=0.1,
+)
+# Tilt faster than the controller's generic defaults: the estimate is good after 0.1 turn.
+CLOSED_LOOP_CONTROLLER = ControllerSettings(
+    tilt_gain_per_s=3.0, max_tilt_rate_rad_s=math.radians(4.0)
 )
 
 
@@ -195,7 +202,7 @@ def run_closed_loop(
     # first-order error of the Δn terms while the arm tilts fast.
     est_settings = estimator_settings or CLOSED_LOOP_ESTIMATOR
     estimator = TangencyEstimator(belief, est_settings, R_base_sensor=R_base_sensor)
-    ctrl_settings = controller_settings or ControllerSettings()
+    ctrl_settings = controller_settings or CLOSED_LOOP_CONTROLLER
     state = arm.read()
     ctrl = QPAdmittanceController(kinematics, ctrl_settings, state.q)
     smoother = RuckigSmoother(

@@ -47,7 +47,7 @@ def test_estimator_beats_the_baselines_with_an_untared_bias():
         key=lambda m: m["misalignment_final_deg"],
     )
     assert estimator["misalignment_final_deg"] < 0.05
-    assert estimator["misalignment_final_deg"] * 5 < admittance["misalignment_final_deg"]
+    assert estimator["misalignment_final_deg"] * 20 < admittance["misalignment_final_deg"]
     assert estimator["misalignment_final_deg"] * 100 < open_loop["misalignment_final_deg"]
     assert estimator["peak_torque_Nm"] <= open_loop["peak_torque_Nm"] + 1e-9
 

@@ -165,7 +165,7 @@ def run_closed_loop(
     controller: str = "estimator",
     controller_settings: ControllerSettings | None = None,
     estimator_settings: EstimatorSettings | None = None,
-    admittance_gain: float = 0.05,
+    admittance_gain: float = 0.02,
     admittance_filter_s: float = 1.0,
     record_every: int = 1,
     log=None,

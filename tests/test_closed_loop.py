@@ -24,16 +24,16 @@ def metrics(scenario, controller="estimator", **kwargs):
 
 @pytest.mark.parametrize("direction_deg", range(0, 360, 45))
 def test_one_turn_removes_a_5_degree_misalignment_in_every_direction(direction_deg):
-    """5° geometric misalignment (the compliant arm settles to 3.7–4.9° on contact) and a
-    5 mm lateral offset: after one turn the tilt is below 0.05° with no limit violation."""
+    """5° geometric misalignment (the compliant arm settles to 3.7–5.0° on contact) and a
+    5 mm lateral offset: after one turn the tilt is below 0.05° and the lateral force below
+    0.1 N, with no limit violation."""
     m, run = metrics(Scenario(direction_deg=direction_deg))
     assert m["misalignment_initial_deg"] > 3.0
     assert m["misalignment_final_deg"] < 0.05
     assert m["joint_limit_violations"] == 0
     assert m["qp_failures"] == 0
     assert not run.events  # no estimator alarm, no QP fallback
-    # The lateral force falls from ≈ 5 N; the issue's 0.1 N is not met in every direction yet.
-    assert m["lateral_force_final_N"] < 0.15
+    assert m["lateral_force_final_N"] < 0.1  # from ≈ 5 N at the grasp
 
 
 def test_estimator_beats_the_baselines_with_an_untared_bias():

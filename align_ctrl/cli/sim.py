@@ -66,8 +66,8 @@ def add_parser(sub) -> None:
     p.add_argument(
         "--admittance-gain",
         type=float,
-        default=0.05,
-        help="baseline: tilt rate per filtered torque, rad/s per N·m",
+        default=0.02,
+        help="baseline: tilt rate per filtered torque, rad/s per N·m (0.02: best of a grid)",
     )
     p.add_argument("--config", help="TOML configuration (contact model; default: embedded)")
     p.add_argument("--json", action="store_true", help="print the metrics as JSON")

@@ -54,6 +54,7 @@ from align_ctrl.model import ValveContact
 from align_ctrl.signals import JointCommand
 from align_ctrl.smoothing import RuckigSmoother
 from benchmarks.estimator import machine_info as _base_machine_info
+from benchmarks.estimator import timing_stats
 from sim.closed_loop import (
     CLOSED_LOOP_ESTIMATOR,
     Scenario,
@@ -248,22 +249,6 @@ class _Loop:
         )
 
 
-def _stats_us(values_us: np.ndarray) -> dict[str, float] | None:
-    us = np.asarray(values_us, dtype=float)
-    us = us[np.isfinite(us)]
-    if us.size == 0:
-        return None
-    p50, p90, p99 = np.percentile(us, [50, 90, 99])
-    return {
-        "calls": int(us.size),
-        "median_us": float(p50),
-        "p90_us": float(p90),
-        "p99_us": float(p99),
-        "max_us": float(us.max()),
-        "mean_us": float(us.mean()),
-    }
-
-
 def run_controller_benchmark(
     config: ControllerBenchConfig | None = None, progress: Callable[[str], None] | None = None
 ) -> dict[str, Any]:
@@ -302,7 +287,7 @@ def run_controller_benchmark(
         reported = iterations[iterations >= 0]
         truth = loop.plant.truth()
         per_backend[backend] = {
-            "stats": {name: _stats_us(values) for name, values in series.items()},
+            "stats": {name: timing_stats(values) for name, values in series.items()},
             "tick_over_deadline_fraction": float(np.mean(tick > DEADLINE_US)),
             "tick_and_glue_over_deadline_fraction": float(np.mean(tick + glue > DEADLINE_US)),
             "qp_iterations_median": float(np.median(reported)) if reported.size else None,

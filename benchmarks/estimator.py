@@ -495,8 +495,12 @@ def _z_noise_sweep(config: BenchConfig, trials: Sequence[Trial]) -> list[dict[st
 # -- cost ---------------------------------------------------------------------------------------
 
 
-def _stats_us(durations_ns: NDArray) -> dict[str, float]:
-    us = np.asarray(durations_ns, dtype=float) / 1e3
+def timing_stats(values_us: NDArray) -> dict[str, float] | None:
+    """Median, p90, p99, max and mean of durations in µs (non-finite values dropped)."""
+    us = np.asarray(values_us, dtype=float)
+    us = us[np.isfinite(us)]
+    if us.size == 0:
+        return None
     p50, p90, p99 = np.percentile(us, [50, 90, 99])
     return {
         "calls": int(us.size),
@@ -567,12 +571,15 @@ def _time_costs(config: BenchConfig) -> dict[str, Any]:
         circle_fit_misalignment(tau_turn, K)
         fits[r] = clock() - start
     return {
-        "update_all": _stats_us(durations),
-        "update_without_refit": _stats_us(durations[~refit_tick]),
-        "update_with_refit": _stats_us(durations[refit_tick]) if refit_tick.any() else None,
+        "update_all": timing_stats(durations / 1e3),
+        "update_without_refit": timing_stats(durations[~refit_tick] / 1e3),
+        "update_with_refit": timing_stats(durations[refit_tick] / 1e3),
         "solve_interval": settings.solve_interval,
-        "estimate_refit": _stats_us(refits),
-        "circle_fit_batch": {**_stats_us(fits), "points": len(tau_turn)},
+        "estimate_refit": timing_stats(np.asarray(refits, dtype=float) / 1e3),
+        "circle_fit_batch": {
+            **timing_stats(np.asarray(fits, dtype=float) / 1e3),
+            "points": len(tau_turn),
+        },
         "gc_enabled": gc.isenabled(),
         "input": "WrenchSample of Python floats with z_gripper_base, default settings",
     }

@@ -68,6 +68,7 @@ class Scenario:
     latency_s: float = 0.0
     coulomb_Nm: float = 0.0
     joint_stiffness_scale: float = 1.0  # × the Gen3 low-compliance 0.5 N·m/deg
+    sensor_gain: tuple[float, ...] = (1.0,) * 6  # per-axis F/T gain error (fx … tz)
 
 
 @dataclass
@@ -187,7 +188,11 @@ def run_closed_loop(
             offset_m=sc.offset_m,
             coulomb_Nm=sc.coulomb_Nm,
             joint_stiffness_Nm_per_rad=JOINT_STIFFNESS_LOW_COMPLIANCE * sc.joint_stiffness_scale,
-            sensor=SensorSettings(bias=(0.0, 0.0, 0.0, *sc.torque_bias_Nm), latency_s=sc.latency_s),
+            sensor=SensorSettings(
+                bias=(0.0, 0.0, 0.0, *sc.torque_bias_Nm),
+                gain=sc.sensor_gain,
+                latency_s=sc.latency_s,
+            ),
             seed=sc.seed,
         )
     )

@@ -60,8 +60,18 @@ def test_estimator_beats_the_baselines_with_an_untared_bias():
         {"controller_k_factor": 1.4},
         {"controller_k_factor": 0.6},
         {"sensor_yaw_error_deg": 10.0},
+        {"coulomb_Nm": 0.02},
+        {"sensor_gain": (1.03, 0.97, 1.0, 1.02, 0.98, 1.0)},
     ],
-    ids=["latency-2ms", "bias-0.05Nm", "k+40%", "k-40%", "sensor-yaw-10deg"],
+    ids=[
+        "latency-2ms",
+        "bias-0.05Nm",
+        "k+40%",
+        "k-40%",
+        "sensor-yaw-10deg",
+        "bearing-friction",
+        "ft-gain-error",
+    ],
 )
 def test_robust_to_sensor_and_model_errors(variation):
     m, run = metrics(Scenario(direction_deg=200.0, **variation))

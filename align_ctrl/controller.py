@@ -1085,8 +1085,17 @@ class QPAdmittanceController:
             if ext is None:
                 self._osqp.update(Px=self._Px, Ax=self._Ax, q=self._g, l=lower, u=upper)
             else:  # what OSQP.update calls, in its order; nonzero = OSQP error code
-                code = ext.update_data_vec(q=self._g, l=lower, u=upper)
-                code = code or ext.update_data_mat(P_x=self._Px, P_i=None, A_x=self._Ax, A_i=None)
+                try:
+                    code = ext.update_data_vec(q=self._g, l=lower, u=upper)
+                    code = code or ext.update_data_mat(
+                        P_x=self._Px, P_i=None, A_x=self._Ax, A_i=None
+                    )
+                except (TypeError, AttributeError):
+                    # Another osqp release with other private signatures: use the public
+                    # update from now on (same data, a few µs slower).
+                    self._osqp_ext = None
+                    self._osqp.update(Px=self._Px, Ax=self._Ax, q=self._g, l=lower, u=upper)
+                    code = 0
                 if code:
                     raise RuntimeError(f"OSQP update failed with code {code}")
             result = self._osqp.solve(raise_error=False)

@@ -434,3 +434,25 @@ def test_fused_path_falls_back_to_the_public_kinematics_and_osqp_update():
         a, b = fused.update(inp), reference.update(inp)
         assert a.ok, a.status
         np.testing.assert_allclose(a.dq, b.dq, rtol=0, atol=1e-9)
+
+
+def test_private_osqp_update_with_another_signature_falls_back_to_the_public_one():
+    """A future osqp whose private extension takes other arguments must not stop the arm."""
+    from align_ctrl.controller import ControllerInput, QPAdmittanceController
+    from align_ctrl.gen3 import HOME_Q
+    from align_ctrl.kinematics import Gen3Kinematics
+
+    ctrl = QPAdmittanceController(Gen3Kinematics(), q_start=np.array(HOME_Q))
+    if ctrl._osqp_ext is None:
+        pytest.skip("this osqp has no private extension path")
+
+    class Renamed:
+        def update_data_vec(self, **_):
+            raise TypeError("unexpected keyword argument")
+
+        update_data_mat = update_data_vec
+
+    ctrl._osqp_ext = Renamed()
+    out = ctrl.update(ControllerInput(t=0.0, q=np.array(HOME_Q)))
+    assert out.ok, out.status
+    assert ctrl._osqp_ext is None

@@ -60,6 +60,14 @@ __all__ = [
 ]
 
 
+def _slope_change(z: NDArray, ref: NDArray) -> tuple[float, float]:
+    """Change of n = (z_x/z_z, z_y/z_z) (eq. 2) from axis ``ref`` to axis ``z``, same frame."""
+    return (
+        float(z[0] / z[2] - ref[0] / ref[2]),
+        float(z[1] / z[2] - ref[1] / ref[2]),
+    )
+
+
 @dataclass(frozen=True)
 class EstimatorSettings:
     """Tuning of :class:`TangencyEstimator`; SI units, defaults for the paper's set-up.
@@ -322,17 +330,11 @@ class TangencyEstimator:
         else:  # first-order low-pass with the sample spacing as the step
             step = min(max(t - self._t, 0.0) / self.settings.tilt_filter_s, 1.0)
             self._z_filtered_base = self._z_filtered_base + step * (z_base - self._z_filtered_base)
-        z_sensor = self.R_base_sensor.T @ self._z_filtered_base
-        ref = self._z_ref_sensor
-        return (
-            float(z_sensor[0] / z_sensor[2] - ref[0] / ref[2]),
-            float(z_sensor[1] / z_sensor[2] - ref[1] / ref[2]),
-        )
+        self._z_filtered_sensor = self.R_base_sensor.T @ self._z_filtered_base
+        return _slope_change(self._z_filtered_sensor, self._z_ref_sensor)
 
     def _tilt_from_origin(self) -> tuple[float, float]:
-        z = self.R_base_sensor.T @ self._z_filtered_base
-        o = self._z_origin_sensor
-        return z[0] / z[2] - o[0] / o[2], z[1] / z[2] - o[1] / o[2]
+        return _slope_change(self._z_filtered_sensor, self._z_origin_sensor)
 
     def update(self, sample: WrenchSample) -> None:
         """Add one sample. Never raises for bad data: it raises the alarm instead."""

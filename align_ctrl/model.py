@@ -199,6 +199,24 @@ class ValveContact:
         ca, sa = np.cos(a), np.sin(a)
         return a + np.arctan2(sin_part * ca - cos_part * sa, cos_part * ca + sin_part * sa)
 
+    def alpha_for_theta(
+        self, theta: ArrayLike, n1: ArrayLike, n2: ArrayLike, max_iterations: int = 50
+    ) -> NDArray[np.float64]:
+        """The valve angle α whose equilibrium is the gripper reading θ: θ*(α) = θ, rad.
+
+        The inverse of :meth:`theta_star`, by the fixed point α ← α + (θ − θ*(α)); θ* − α is
+        small and smooth, so the contraction factor is O(|n|²) and a few iterations reach
+        machine precision for the tilts of interest.
+        """
+        th = _finite("theta", theta)
+        alpha = th.copy()
+        for _ in range(max_iterations):
+            step = th - self.theta_star(alpha, n1, n2)
+            alpha = alpha + step
+            if np.max(np.abs(step)) <= 1e-15 * max(1.0, float(np.max(np.abs(th)))):
+                break
+        return alpha
+
     def alpha_star(self, theta: ArrayLike, n1: ArrayLike, n2: ArrayLike) -> NDArray[np.float64]:
         """Valve angle α*(θ) that minimises E over α (∂E/∂α = 0), rad.
 

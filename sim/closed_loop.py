@@ -20,6 +20,7 @@ import time
 from dataclasses import dataclass, field
 
 import numpy as np
+import pinocchio as pin
 from numpy.typing import NDArray
 
 from align_ctrl.controller import ControllerInput, ControllerSettings, QPAdmittanceController
@@ -110,17 +111,6 @@ def _gripper_angle(R_base_sensor: NDArray, R_base_tool: NDArray) -> float:
     y1, y2 = zz / norm, -zy / norm  # y_G = (0, y1, y2)
     x0, x1, x2 = y1 * zz - y2 * zy, y2 * zx, -y1 * zx  # x_G = y_G × z_G
     return math.atan2(ty * y1 + tz * y2, tx * x0 + ty * x1 + tz * x2)
-
-
-def _rotate(v: NDArray, omega: NDArray) -> NDArray:
-    """Rotate v by the rotation vector omega (Rodrigues)."""
-    angle = float(np.linalg.norm(omega))
-    if angle == 0.0:
-        return v
-    k = omega / angle
-    return (
-        v * math.cos(angle) + np.cross(k, v) * math.sin(angle) + k * (k @ v) * (1 - math.cos(angle))
-    )
 
 
 def _log_tick(log, plant, state, q_ref, dq_ref, out, reading, estimate) -> None:
@@ -271,7 +261,7 @@ def run_closed_loop(
             # Tilt rate ∝ filtered torque (the torque loop's mean is K|n|/2 along z_G × z_V):
             # express it as the valve axis the QP's tilt law would chase at that rate.
             omega = admittance_gain * (torque_lp - (torque_lp @ z_g) * z_g)
-            valve_axis = _rotate(z_g, omega / ctrl_settings.tilt_gain_per_s)
+            valve_axis = pin.exp3(omega / ctrl_settings.tilt_gain_per_s) @ z_g
         if controller == "open-loop":
             force_base = None
         out = ctrl.update(

@@ -147,11 +147,8 @@ def simulate_run(
         raise ValueError(f"only {samples} samples: raise rate_hz or turns")
     t = np.arange(samples) / rate_hz
 
-    # Valve angle at t = 0 such that the gripper reads θ0; θ* − α is small and smooth, so the
-    # fixed-point iteration α ← α + (θ0 − θ*(α)) converges (contraction factor O(|n|²)).
-    alpha0 = theta0
-    for _ in range(50):
-        alpha0 += theta0 - float(model.theta_star(alpha0, n1, n2))
+    # Valve angle at t = 0 such that the gripper reads θ0.
+    alpha0 = float(model.alpha_for_theta(theta0, n1, n2))
     alpha = alpha0 + direction * _valve_angle(t, speed_rad_s, speed_ripple, ripple_hz)
     theta = model.theta_star(alpha, n1, n2)
     force, tau = model.wrench(alpha, n1, n2)

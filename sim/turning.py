@@ -67,9 +67,7 @@ def simulate_turn(
     lead = math.copysign(friction_Nm / stiffness, speed_rad_s) if friction_Nm else 0.0
     theta_cmd = theta0 + speed_rad_s * t
     # Valve angle whose equilibrium the gripper leads by `lead`: θ = θ*(α) + lead.
-    alpha = theta_cmd - lead
-    for _ in range(8):
-        alpha = alpha + (theta_cmd - lead - model.theta_star(alpha, n1, n2))
+    alpha = model.alpha_for_theta(theta_cmd - lead, n1, n2)
     slipped = np.zeros_like(t) if slip_at_s is None else np.where(t >= slip_at_s, slip_rad, 0.0)
     alpha = alpha - slipped  # after a slip the fingers hold the valve Δ further back
     force, tau = model.wrench_at(alpha, theta_cmd, n1, n2)

@@ -37,11 +37,14 @@ class JointCommand:
 @dataclass(frozen=True)
 class WrenchReading:
     """One F/T sample: ``wrench_sensor`` = (fx, fy, fz, tx, ty, tz) in the sensor frame (N,
-    N·m) at time ``t`` (s), with the device's sequence number and status. ``valid`` is False
-    when the status word flags an error; such a sample must not be used."""
+    N·m) at time ``t`` (s, the host clock of the loop when the sample was received), with the
+    device's sequence number and raw status word. ``valid`` is False when the status word
+    flags an error (such a sample must not be used); ``saturated`` is True when the device
+    reports transducer saturation (then ``valid`` is False too: never clipped quietly)."""
 
     t: float
     sequence: int
     wrench_sensor: NDArray[np.float64]
     status: int = 0
     valid: bool = True
+    saturated: bool = False

@@ -10,12 +10,15 @@ from __future__ import annotations
 
 from abc import ABC, abstractmethod
 from collections.abc import Callable
+from dataclasses import dataclass
 from typing import Any, TypeVar
 
 from align_ctrl.signals import JointCommand, JointState, WrenchReading
 
 __all__ = [
     "Arm",
+    "DriverError",
+    "SensorStats",
     "WrenchSensor",
     "arm_drivers",
     "create_arm",
@@ -26,8 +29,41 @@ __all__ = [
 ]
 
 
+class DriverError(RuntimeError):
+    """A driver cannot talk to its device (missing package, no reply, refused mode...).
+
+    Raised only outside the control loop (connect, start, stop); inside it, ``read()``
+    reports trouble through its return value and the driver's counters instead."""
+
+
+@dataclass
+class SensorStats:
+    """Transport and device counters of a wrench-sensor driver since ``start()``.
+
+    ``received``: datagrams/frames parsed into samples; ``lost``: gaps in the device
+    sequence; ``duplicates`` and ``reordered``: samples older than or equal to the newest
+    seen (dropped); ``malformed``: packets that did not parse (wrong length, bad header);
+    ``invalid``: samples whose status word flags an error; ``timeouts``: reads that found
+    nothing new for longer than the driver's receive timeout; ``last_status``: the last
+    nonzero status word (latched for diagnostics)."""
+
+    received: int = 0
+    lost: int = 0
+    duplicates: int = 0
+    reordered: int = 0
+    malformed: int = 0
+    invalid: int = 0
+    timeouts: int = 0
+    last_status: int = 0
+
+
 class Arm(ABC):
-    """A 7-DoF arm streaming joint references at the control rate."""
+    """A 7-DoF arm streaming joint references at the control rate.
+
+    Joint order is the robot's (joint 1 first), units rad, rad/s, N·m. ``read()`` and
+    ``write()`` are called once per tick from the control loop and must not block longer
+    than a fraction of the tick; everything slow (connecting, mode changes) happens in
+    ``start_servoing()`` / ``stop_servoing()``."""
 
     @abstractmethod
     def start_servoing(self) -> None:
@@ -45,9 +81,26 @@ class Arm(ABC):
     def write(self, command: JointCommand) -> None:
         """Send joint position + velocity references for this tick."""
 
+    def close(self) -> None:  # noqa: B027 - optional, no-op by default
+        """Release the connection (after ``stop_servoing()``)."""
+
+    def __enter__(self) -> Arm:
+        return self
+
+    def __exit__(self, *exc_info: object) -> None:
+        self.close()
+
 
 class WrenchSensor(ABC):
-    """A six-axis force/torque sensor."""
+    """A six-axis force/torque sensor.
+
+    ``read()`` is called once per control tick and never blocks for long: it drains whatever
+    arrived and returns the newest sample, so lag never builds up. Readings are in SI units
+    in the sensor frame (``WrenchReading.wrench_sensor``), converted with the device's own
+    counts-per-unit, and stamped with the driver's clock (``clock`` option, default
+    :func:`time.monotonic`)."""
+
+    stats: SensorStats
 
     @abstractmethod
     def start(self) -> None:
@@ -63,6 +116,15 @@ class WrenchSensor(ABC):
 
     def bias(self) -> None:  # noqa: B027 - optional capability, no-op by default
         """Tare the sensor (devices that cannot leave this as a no-op)."""
+
+    def close(self) -> None:  # noqa: B027 - optional, no-op by default
+        """Stop streaming if needed and release sockets / buses."""
+
+    def __enter__(self) -> WrenchSensor:
+        return self
+
+    def __exit__(self, *exc_info: object) -> None:
+        self.close()
 
 
 _T = TypeVar("_T")

@@ -38,7 +38,7 @@ from align_ctrl.gen3 import TOOL_OFFSET_2F85
 from align_ctrl.kinematics import PAPER_TABLE2, Gen3Kinematics, KinematicCalibration
 from align_ctrl.model import ValveContact, gripper_frame
 from align_ctrl.signals import JointCommand, JointState, WrenchReading
-from hw.interfaces import Arm, WrenchSensor, register_arm, register_wrench_sensor
+from hw.interfaces import Arm, SensorStats, WrenchSensor, register_arm, register_wrench_sensor
 
 __all__ = [
     "PlantSettings",
@@ -302,6 +302,7 @@ class SimWrenchSensor(WrenchSensor):
         self.plant = plant
         self.streaming = False
         self._last_sequence = -1
+        self.stats = SensorStats()
 
     def start(self) -> None:
         self.streaming = True
@@ -316,4 +317,5 @@ class SimWrenchSensor(WrenchSensor):
         if sample.sequence == self._last_sequence:
             return None
         self._last_sequence = sample.sequence
+        self.stats.received += 1
         return sample

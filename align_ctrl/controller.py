@@ -83,6 +83,7 @@ __all__ = [
 
 _NULLSPACE_DAMPING = 1e-8  # (m/s or rad/s)² per (rad/s)²: regularises N near singularities
 _MIN_AXIS_NORM = 1e-12  # below this a cross product has no direction
+_OSQP_SOLVED = osqp.SolverStatus.OSQP_SOLVED
 
 
 # -- settings and signals ---------------------------------------------------------------------
@@ -231,6 +232,11 @@ class ControllerInput:
             at the rate 2 k k_f (4 1/s at the defaults). A sensor reading with the opposite
             sign must be negated by the caller. ``None``: no lateral correction.
         turn: Turn the valve (False: hold the rotation about z_G).
+        tool: ``(R_base_tool, p_base_tool, J_tool)`` already computed at ``q`` with the
+            controller's own kinematics (:meth:`Gen3Kinematics.tool_pose_and_jacobian`:
+            rotation (3, 3), position (3,) m, LOCAL_WORLD_ALIGNED Jacobian (6, 7)), so a loop
+            that needs the pose anyway does not pay for forward kinematics twice. ``None``:
+            the controller computes them. Not checked against ``q``: the caller's promise.
     """
 
     t: float
@@ -238,6 +244,7 @@ class ControllerInput:
     valve_axis_base: ArrayLike | None = None
     force_valve_base: ArrayLike | None = None
     turn: bool = True
+    tool: tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]] | None = None
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "q", _vector("q", self.q, N_JOINTS))
@@ -639,6 +646,7 @@ class QPAdmittanceController:
             + ["tilt_rate"] * 2
             + ["total_tilt", "total_shift"]
         )
+        self._Adq = np.zeros(self._n_rows)  # A dq of the solution (active-row test)
         self._posture_mask = np.array(s.posture_joints, dtype=float)
         self._continuous = kinematics.continuous
         self.last_output: ControllerOutput | None = None
@@ -827,20 +835,21 @@ class QPAdmittanceController:
         dq = np.minimum(np.maximum(x, lower[:N_JOINTS]), upper[:N_JOINTS])  # = np.clip
         self._x_prev = dq
         # Rows at a finite bound (within 10 × solver_eps): the identity rows' A dq is dq.
+        # (±OSQP_INFTY bounds never test active: the tolerance scales with |bound|.)
         tol = 10.0 * self.settings.solver_eps
-        isfinite = math.isfinite
-        active = []
-        for name, a, lo, hi in zip(
-            self._row_names,
-            dq.tolist() + (C @ dq).tolist(),
-            lower.tolist(),
-            upper.tolist(),
-            strict=True,
-        ):
-            if hi - a <= tol * (1.0 + abs(hi)) and isfinite(hi):  # rarely true: test it first
-                active.append(name + " upper")
-            elif a - lo <= tol * (1.0 + abs(lo)) and isfinite(lo):
-                active.append(name + " lower")
+        a = self._Adq
+        a[:N_JOINTS] = dq
+        np.matmul(C, dq, out=a[N_JOINTS:])
+        at_upper = (upper - a) <= tol * (1.0 + np.abs(upper))
+        at_lower = (a - lower) <= tol * (1.0 + np.abs(lower))
+        active = ()
+        if at_upper.any() or at_lower.any():  # rare: build the names only then
+            names = self._row_names
+            active = tuple(
+                names[i] + (" upper" if at_upper[i] else " lower")
+                for i in np.flatnonzero(at_upper | at_lower)
+                if math.isfinite(upper[i] if at_upper[i] else lower[i])
+            )
         return ControllerOutput(
             t=float(inp.t),
             dq=dq,
@@ -931,7 +940,9 @@ class QPAdmittanceController:
         # are clipped already and every buffer is contiguous float64. Public update() if this
         # osqp has no such extension object. (solve() stays public.)
         ext = getattr(self._osqp, "_solver", None)
-        fast = all(callable(getattr(ext, f, None)) for f in ("update_data_vec", "update_data_mat"))
+        fast = all(
+            callable(getattr(ext, f, None)) for f in ("update_data_vec", "update_data_mat", "solve")
+        )
         self._osqp_ext = ext if fast else None
         self._fused = True
 
@@ -972,7 +983,11 @@ class QPAdmittanceController:
         """:meth:`_update` after validation; ``axis_norm`` = |valve_axis_base| (> 0 if any)."""
         s = self.settings
         q = inp.q.tolist()
-        R, (p0, p1, p2), J = self._tool_kinematics(inp.q)
+        if inp.tool is None:
+            R, (p0, p1, p2), J = self._tool_kinematics(inp.q)
+        else:
+            R_given, p_given, J = inp.tool
+            R, (p0, p1, p2) = R_given.tolist(), p_given.tolist()
         (x0, _, z0), (x1, _, z1), (x2, _, z2) = R
 
         # References (as _references).
@@ -1098,12 +1113,18 @@ class QPAdmittanceController:
                     code = 0
                 if code:
                     raise RuntimeError(f"OSQP update failed with code {code}")
-            result = self._osqp.solve(raise_error=False)
-            info = result.info
+            ext = self._osqp_ext  # None if the update just fell back to the public one
+            if ext is None:
+                result = self._osqp.solve(raise_error=False)
+                info, x = result.info, result.x
+            else:
+                # What OSQP.solve does minus copying every info field into a namespace
+                # (~15 µs a tick); the solution and info objects are the extension's own.
+                ext.solve()
+                info, x = ext.info, ext.solution.x
             iterations, solve_time = int(info.iter), float(info.solve_time)
-            solved = info.status_val == osqp.SolverStatus.OSQP_SOLVED
+            solved = info.status_val == _OSQP_SOLVED
             status = "solved" if solved else f"QP {info.status}"
-            x = result.x
         except Exception as error:
             status = f"QP solver exception: {type(error).__name__}: {error}"
             iterations, solve_time, x = -1, math.nan, None

@@ -41,6 +41,7 @@ __all__ = [
 DEFAULT_VELOCITY_SCALE = 0.6  # of the Gen3 joint velocity limits
 DEFAULT_MAX_ACCELERATION = 1.5  # rad/s², every joint
 DEFAULT_MAX_JERK = 15.0  # rad/s³, every joint
+_RUCKIG_OK = (Result.Working, Result.Finished)
 _STOPPED_TOL = 1e-9  # rad/s and rad/s²
 
 
@@ -103,6 +104,7 @@ class RuckigSmoother:
         self._inp.max_acceleration = self.max_acceleration.tolist()
         self._inp.max_jerk = self.max_jerk.tolist()
         self._inp.target_acceleration = [0.0] * n_dof
+        self._v_max = self.max_velocity.tolist()
         self._q: NDArray[np.float64] | None = None
         self._dq = np.zeros(n_dof)
         self._ddq = np.zeros(n_dof)
@@ -159,20 +161,21 @@ class RuckigSmoother:
         the arm. Never raises after :meth:`reset` (faults: see the module docstring).
         """
         self._require_reset()
+        # Plain floats: this runs every tick, and NumPy's per-call cost dwarfs 7 comparisons.
         try:
             target = np.asarray(dq_target, dtype=float)
-            valid = target.shape == (self.n_dof,) and bool(np.all(np.isfinite(target)))
+            values = target.tolist() if target.shape == (self.n_dof,) else None
         except (TypeError, ValueError):
-            valid = False
-        if not valid:
+            values = None
+        if values is None or not all(map(math.isfinite, values)):
             return self._brake(f"invalid target {dq_target!r}: stopping")
-        clipped = np.clip(target, -self.max_velocity, self.max_velocity)
-        self.target_clipped = bool(np.any(clipped != target))
+        clipped = [max(-v_max, min(v, v_max)) for v, v_max in zip(values, self._v_max, strict=True)]
+        self.target_clipped = clipped != values
         error = self._ruckig_step(clipped)
         if error is not None:
             return self._brake(f"ruckig failed ({error}): stopping")
         self.status = "ok (target clipped to max_velocity)" if self.target_clipped else "ok"
-        return self._state()
+        return self._q, self._dq, self._ddq  # fresh arrays every step: safe to hand out
 
     def stop_step(self) -> tuple[NDArray, NDArray, NDArray]:
         """One ``dt`` of a smooth, limit-respecting stop (target velocity zero)."""
@@ -192,19 +195,19 @@ class RuckigSmoother:
     def _state(self) -> tuple[NDArray, NDArray, NDArray]:
         return self._q.copy(), self._dq.copy(), self._ddq.copy()
 
-    def _ruckig_step(self, target: NDArray[np.float64]) -> str | None:
+    def _ruckig_step(self, target: list[float] | NDArray[np.float64]) -> str | None:
         """Plan from the current reference to ``target`` and advance; an error text or None."""
-        self._inp.target_velocity = target.tolist()
+        self._inp.target_velocity = target if isinstance(target, list) else target.tolist()
         try:
             result = self._otg.update(self._inp, self._out)
         except Exception as error:  # RuckigError on invalid input; never let it out
             result, text = None, f"{type(error).__name__}: {error}".strip()
         else:
-            text = f"result {result}"
-        if result not in (Result.Working, Result.Finished):
+            text = None
+        if result not in _RUCKIG_OK:
             self.error_count += 1
             self._set_current()  # the input may hold a half-updated state
-            return text
+            return text or f"result {result}"
         out = self._out
         self._q = np.array(out.new_position)
         self._dq = np.array(out.new_velocity)

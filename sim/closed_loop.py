@@ -16,19 +16,21 @@ recorded next to it, for the evaluation only.
 from __future__ import annotations
 
 import math
-import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
-import pinocchio as pin
 from numpy.typing import NDArray
 
-from align_ctrl.controller import ControllerInput, ControllerSettings, QPAdmittanceController
-from align_ctrl.estimator import EstimatorSettings, TangencyEstimator, WrenchSample
+from align_ctrl.controller import ControllerSettings
+from align_ctrl.estimator import EstimatorSettings
 from align_ctrl.kinematics import PAPER_TABLE2, Gen3Kinematics, KinematicCalibration
 from align_ctrl.model import ValveContact
-from align_ctrl.signals import JointCommand
-from align_ctrl.smoothing import RuckigSmoother
+from align_ctrl.pipeline import MODES, AlignmentPipeline, PipelineSettings, gripper_angle
+from align_ctrl.supervisor import Supervisor, SupervisorSettings
+from hw.interfaces import WrenchSensor
+from hw.runner import RunnerSettings, run_control_loop
 from sim.plant import (
     JOINT_STIFFNESS_LOW_COMPLIANCE,
     PlantSettings,
@@ -38,9 +40,18 @@ from sim.plant import (
     SpringPlant,
 )
 
-__all__ = ["CONTROLLERS", "ClosedLoopRun", "Scenario", "run_closed_loop", "to_record"]
+__all__ = [
+    "CONTROLLERS",
+    "ClosedLoopRun",
+    "Scenario",
+    "build_pipeline",
+    "build_plant",
+    "in_process_sensor",
+    "run_closed_loop",
+    "to_record",
+]
 
-CONTROLLERS = ("estimator", "admittance", "open-loop")
+CONTROLLERS = MODES
 CLOSED_LOOP_ESTIMATOR = EstimatorSettings(
     forgetting_time_s=2.5,
     residual_floor_Nm=0.3,
@@ -91,6 +102,8 @@ class ClosedLoopRun:
     qp_ok: NDArray[np.bool_]
     wall_s: float
     events: list[str] = field(default_factory=list)
+    stop_reason: str | None = None  # the supervisor's, None when the turn completed
+    loop: Any = None  # hw.runner.LoopResult: timing, events
 
 
 def _yaw(angle: float) -> NDArray[np.float64]:
@@ -98,81 +111,15 @@ def _yaw(angle: float) -> NDArray[np.float64]:
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
-def _gripper_angle(R_base_sensor: NDArray, R_base_tool: NDArray) -> float:
-    """θ of eq. (4): the finger line x_tool measured from x_G of eq. (3), about z_G, rad.
-
-    With y_G ∝ z_G × x_V = (0, z_z, −z_y) and x_G = y_G × z_G, written out in floats (this runs
-    every tick; numpy's cross and norm cost more than the arithmetic).
-    """
-    R = R_base_sensor.T @ R_base_tool
-    zx, zy, zz = float(R[0, 2]), float(R[1, 2]), float(R[2, 2])
-    tx, ty, tz = float(R[0, 0]), float(R[1, 0]), float(R[2, 0])
-    norm = math.hypot(zz, zy)
-    y1, y2 = zz / norm, -zy / norm  # y_G = (0, y1, y2)
-    x0, x1, x2 = y1 * zz - y2 * zy, y2 * zx, -y1 * zx  # x_G = y_G × z_G
-    return math.atan2(ty * y1 + tz * y2, tx * x0 + ty * x1 + tz * x2)
+_gripper_angle = gripper_angle  # the name the benchmarks imported before it moved
 
 
-def _log_tick(log, plant, state, q_ref, dq_ref, out, reading, estimate) -> None:
-    t = plant.t
-    log.tick(t, state.q, state.dq, q_ref, dq_ref, out.ok, out.status, 0.0)
-    if reading is not None:
-        log.wrench(reading.t, reading.wrench_sensor, reading.sequence, reading.valid)
-    std = np.sqrt(np.clip(np.diag(estimate.n_cov), 0.0, None))
-    log.estimate(
-        t,
-        estimate.n_valve,
-        std,
-        estimate.ready,
-        estimate.alarm,
-        estimate.alarm_reason,
-        estimate.bias_torque_xy_Nm,
-        estimate.valve_axis_base,
-    )
-    truth = plant.truth()
-    log.truth(t, truth.n, truth.tilt_rad, truth.offset_m, truth.alpha_rad)
-
-
-def to_record(run: ClosedLoopRun, q_lower: NDArray, q_upper: NDArray):
-    """The run as an :class:`align_ctrl.metrics.ClosedLoopRecord` (for metrics and plots)."""
-    from align_ctrl.metrics import ClosedLoopRecord
-
-    return ClosedLoopRecord(
-        t=run.t,
-        n_true=run.n_true,
-        tilt_true_rad=run.tilt_true_rad,
-        lateral_force_N=run.lateral_force_N,
-        tau_valve=run.tau_valve,
-        theta_valve=run.alpha,
-        q=run.q,
-        q_lower=q_lower,
-        q_upper=q_upper,
-        qp_ok=run.qp_ok,
-    )
-
-
-def run_closed_loop(
-    scenario: Scenario,
-    controller: str = "estimator",
-    controller_settings: ControllerSettings | None = None,
-    estimator_settings: EstimatorSettings | None = None,
-    admittance_gain: float = 0.02,
-    admittance_filter_s: float = 1.0,
-    record_every: int = 1,
-    log=None,
-) -> ClosedLoopRun:
-    """Run one closed-loop turn; returns the recorded arrays (truth and signals).
-
-    ``admittance_gain`` (rad/s per N·m) and ``admittance_filter_s`` (low-pass time constant)
-    are the torque-admittance baseline's knobs. ``log``: an open
-    :class:`align_ctrl.runlog.ClosedLoopLogWriter` that receives every tick.
-    """
-    if controller not in CONTROLLERS:
-        raise ValueError(f"controller must be one of {', '.join(CONTROLLERS)}; got {controller!r}")
+def build_plant(scenario: Scenario) -> SpringPlant:
+    """The spring-model plant of ``scenario`` (the world, not the controller's belief)."""
     sc = scenario
     n_abs = math.tan(math.radians(sc.misalignment_deg))
     beta = math.radians(sc.direction_deg)
-    plant = SpringPlant(
+    return SpringPlant(
         PlantSettings(
             misalignment=(n_abs * math.cos(beta), n_abs * math.sin(beta)),
             offset_m=sc.offset_m,
@@ -186,8 +133,21 @@ def run_closed_loop(
             seed=sc.seed,
         )
     )
-    dt = plant.settings.dt
-    arm, sensor = SimArm(plant), SimWrenchSensor(plant)
+
+
+def build_pipeline(
+    scenario: Scenario,
+    plant: SpringPlant,
+    q_start: NDArray[np.float64],
+    controller: str = "estimator",
+    controller_settings: ControllerSettings | None = None,
+    estimator_settings: EstimatorSettings | None = None,
+    admittance_gain: float = 0.02,
+    admittance_filter_s: float = 1.0,
+) -> AlignmentPipeline:
+    """The controller as it would be configured for this set-up: its own (possibly wrong)
+    calibration, sensor mounting and contact stiffness; never the plant's truth."""
+    sc = scenario
     calibration = PAPER_TABLE2 if sc.controller_calibration == "exact" else KinematicCalibration()
     kinematics = Gen3Kinematics(calibration, tool_offset=plant.settings.tool_offset)
     R_base_sensor = plant.R_base_sensor @ _yaw(math.radians(sc.sensor_yaw_error_deg))
@@ -195,21 +155,77 @@ def run_closed_loop(
     # Closed loop: follow the current misalignment (forgetting; the controller's own tilt
     # makes K observable and the gate learns it) and tolerate, in the residual monitor, the
     # first-order error of the Δn terms while the arm tilts fast.
-    est_settings = estimator_settings or CLOSED_LOOP_ESTIMATOR
-    estimator = TangencyEstimator(belief, est_settings, R_base_sensor=R_base_sensor)
-    ctrl_settings = controller_settings or CLOSED_LOOP_CONTROLLER
-    state = arm.read()
-    ctrl = QPAdmittanceController(kinematics, ctrl_settings, state.q)
-    smoother = RuckigSmoother(
-        dt=dt,
-        max_velocity=0.5 * kinematics.velocity_limits,
-        max_acceleration=np.full(7, 2.0),
-        max_jerk=np.full(7, 20.0),
+    return AlignmentPipeline(
+        kinematics,
+        belief,
+        R_base_sensor,
+        q_start,
+        PipelineSettings(
+            mode=controller,
+            dt=plant.settings.dt,
+            admittance_gain=admittance_gain,
+            admittance_filter_s=admittance_filter_s,
+        ),
+        controller_settings or CLOSED_LOOP_CONTROLLER,
+        estimator_settings or CLOSED_LOOP_ESTIMATOR,
     )
-    smoother.reset(state.q)
-    arm.start_servoing()
-    sensor.start()
 
+
+SensorFactory = Callable[[SpringPlant], tuple[WrenchSensor, Callable[[], None]]]
+
+
+def in_process_sensor(plant: SpringPlant) -> tuple[WrenchSensor, Callable[[], None]]:
+    """The plant's sensor read directly (no protocol): the driver and its per-tick hook."""
+    return SimWrenchSensor(plant), lambda: None
+
+
+def run_closed_loop(
+    scenario: Scenario,
+    controller: str = "estimator",
+    controller_settings: ControllerSettings | None = None,
+    estimator_settings: EstimatorSettings | None = None,
+    admittance_gain: float = 0.02,
+    admittance_filter_s: float = 1.0,
+    record_every: int = 1,
+    log=None,
+    sensor_factory: SensorFactory = in_process_sensor,
+    supervisor_settings: SupervisorSettings | None = None,
+    runner_settings: RunnerSettings | None = None,
+) -> ClosedLoopRun:
+    """Run one closed-loop turn; returns the recorded arrays (truth and signals).
+
+    ``admittance_gain`` (rad/s per N·m) and ``admittance_filter_s`` (low-pass time constant)
+    are the torque-admittance baseline's knobs. ``log``: an open
+    :class:`align_ctrl.runlog.ClosedLoopLogWriter` that receives every tick.
+    ``sensor_factory(plant) -> (driver, hook)``: how the F/T samples reach the loop (default
+    in process; the device emulators put real sockets or a CAN bus in between); ``hook()``
+    runs after every plant tick. The loop is :func:`hw.runner.run_control_loop` in lockstep,
+    under the safety supervisor; after the turn it stops smoothly (not recorded: the arrays
+    hold the control ticks; the log holds everything).
+    """
+    if controller not in CONTROLLERS:
+        raise ValueError(f"controller must be one of {', '.join(CONTROLLERS)}; got {controller!r}")
+    sc = scenario
+    plant = build_plant(sc)
+    dt = plant.settings.dt
+    arm = SimArm(plant)
+    sensor, sensor_hook = sensor_factory(plant)
+    state = arm.read()
+    pipeline = build_pipeline(
+        sc,
+        plant,
+        state.q,
+        controller,
+        controller_settings,
+        estimator_settings,
+        admittance_gain,
+        admittance_filter_s,
+    )
+    kin = pipeline.kinematics
+    supervisor = Supervisor(
+        supervisor_settings, kin.lower_limits, kin.upper_limits, getattr(sensor, "describe", None)
+    )
+    ctrl_settings = pipeline.controller_settings
     ticks = round(abs(sc.turns) * 2.0 * math.pi / abs(ctrl_settings.turn_rate_rad_s) / dt)
     rows = ticks // record_every + 1
     rec = {
@@ -227,55 +243,23 @@ def run_closed_loop(
         "ok": np.zeros(rows, dtype=bool),
     }
     events: list[str] = []
-    theta_prev = None
-    theta_unwrapped = 0.0
-    torque_lp = np.zeros(3)
-    lp_step = dt / admittance_filter_s
     row = 0
     alarm_reported = False
-    wall0 = time.perf_counter()
-    for tick in range(ticks + 1):
-        state = arm.read()
-        reading = sensor.read()
-        pose = kinematics.tool_pose(state.q)
-        theta = _gripper_angle(R_base_sensor, pose.rotation)
-        if theta_prev is None:
-            theta_unwrapped = theta
-        else:
-            theta_unwrapped += math.remainder(theta - theta_prev, 2 * math.pi)
-        theta_prev = theta
-        valve_axis = force_base = None
-        if reading is not None and reading.valid:
-            wrench = reading.wrench_sensor
-            estimator.update(WrenchSample(reading.t, wrench, theta_unwrapped, pose.rotation[:, 2]))
-            torque_lp += lp_step * (R_base_sensor @ wrench[3:] - torque_lp)
-            force_base = R_base_sensor @ wrench[:3]
-        estimate = estimator.latest()
+
+    def record(k: int, state, reading, result) -> None:
+        nonlocal row, alarm_reported
+        if log is not None:
+            truth = plant.truth()
+            log.truth(truth.t, truth.n, truth.tilt_rad, truth.offset_m, truth.alpha_rad)
+        if result is None or row >= rows:
+            return
+        estimate, out = result.estimate, result.output
         if estimate.alarm and not alarm_reported:
             events.append(f"t = {plant.t:.3f} s: estimator alarm: {estimate.alarm_reason}")
             alarm_reported = True
-        z_g = pose.rotation[:, 2]
-        if controller == "estimator" and estimate.ready and estimate.valve_axis_base is not None:
-            valve_axis = estimate.valve_axis_base
-        elif controller == "admittance":
-            # Tilt rate ∝ filtered torque (the torque loop's mean is K|n|/2 along z_G × z_V):
-            # express it as the valve axis the QP's tilt law would chase at that rate.
-            omega = admittance_gain * (torque_lp - (torque_lp @ z_g) * z_g)
-            valve_axis = pin.exp3(omega / ctrl_settings.tilt_gain_per_s) @ z_g
-        if controller == "open-loop":
-            force_base = None
-        out = ctrl.update(
-            ControllerInput(
-                t=plant.t, q=state.q, valve_axis_base=valve_axis, force_valve_base=force_base
-            )
-        )
-        if not out.ok:
+        if not out.ok and len(events) < 50:
             events.append(f"t = {plant.t:.3f} s: QP fallback: {out.status}")
-        q_ref, dq_ref, _ = smoother.step(out.dq)
-        arm.write(JointCommand(t=plant.t, q=q_ref, dq=dq_ref))
-        if log is not None:
-            _log_tick(log, plant, state, q_ref, dq_ref, out, reading, estimate)
-        if tick % record_every == 0:
+        if k % record_every == 0:
             truth = plant.truth()
             rec["t"][row] = truth.t
             rec["n_true"][row] = truth.n
@@ -285,13 +269,34 @@ def run_closed_loop(
             rec["tau"][row] = truth.tau_valve_Nm
             rec["alpha"][row] = truth.alpha_rad
             rec["q"][row] = truth.q
-            rec["q_ref"][row] = q_ref
+            rec["q_ref"][row] = result.command.q
             rec["n_est"][row] = estimate.n_valve
             rec["ready"][row] = estimate.ready
             rec["ok"][row] = out.ok
             row += 1
+
+    def world_step() -> None:
         plant.tick()
-    wall = time.perf_counter() - wall0
+        sensor_hook()
+
+    arm.start_servoing()
+    sensor.start()
+    try:
+        loop = run_control_loop(
+            arm,
+            sensor,
+            pipeline,
+            supervisor,
+            duration_s=(ticks + 1) * dt,
+            settings=runner_settings or RunnerSettings(rate_hz=1.0 / dt, freeze_gc=False),
+            world_step=world_step,
+            on_tick=record,
+            log=log,
+        )
+    finally:
+        sensor.close()
+    if loop.stop_reason is not None:
+        events.append(f"t = {loop.t_end:.3f} s: supervisor stop: {loop.stop_reason}")
     cut = slice(0, row)
     return ClosedLoopRun(
         controller=controller,
@@ -307,6 +312,26 @@ def run_closed_loop(
         n_estimate=rec["n_est"][cut],
         estimate_ready=rec["ready"][cut],
         qp_ok=rec["ok"][cut],
-        wall_s=wall,
+        wall_s=float(np.sum(loop.compute_s)),
         events=events[:50],
+        stop_reason=loop.stop_reason,
+        loop=loop,
+    )
+
+
+def to_record(run: ClosedLoopRun, q_lower: NDArray, q_upper: NDArray):
+    """The run as an :class:`align_ctrl.metrics.ClosedLoopRecord` (for metrics and plots)."""
+    from align_ctrl.metrics import ClosedLoopRecord
+
+    return ClosedLoopRecord(
+        t=run.t,
+        n_true=run.n_true,
+        tilt_true_rad=run.tilt_true_rad,
+        lateral_force_N=run.lateral_force_N,
+        tau_valve=run.tau_valve,
+        theta_valve=run.alpha,
+        q=run.q,
+        q_lower=q_lower,
+        q_upper=q_upper,
+        qp_ok=run.qp_ok,
     )

@@ -287,11 +287,23 @@ def test_solver_failure_and_exception_give_a_safe_zero_command(monkeypatch):
     def boom(**_):
         raise RuntimeError("solver crashed")
 
+    class CrashingExtension:  # the private fast path calls the extension's solve()
+        def __init__(self, ext):
+            self._ext = ext
+
+        def __getattr__(self, name):
+            return boom if name == "solve" else getattr(self._ext, name)
+
     monkeypatch.setattr(ctrl._osqp, "solve", boom)
+    if ctrl._osqp_ext is not None:
+        monkeypatch.setattr(ctrl, "_osqp_ext", CrashingExtension(ctrl._osqp_ext))
     out = ctrl.update(ControllerInput(0.0, Q_HOME))
     assert not out.ok
     assert "solver crashed" in out.status
     np.testing.assert_array_equal(out.dq, np.zeros(7))
+    # ... and the next tick, with the solver healthy again, solves.
+    monkeypatch.undo()
+    assert ctrl.update(ControllerInput(0.001, Q_HOME)).ok
 
 
 def _qpsolvers_backends():

@@ -1,0 +1,229 @@
+"""One control tick, as a function of the measured state: sense → estimate → QP → Ruckig.
+
+:class:`AlignmentPipeline` is what every loop runs, whatever drives it (the in-process plant,
+the device emulators, the real arm and sensor): ``update(state, reading)`` takes the joint
+state and the newest F/T sample (or None) and returns the joint references to send. It holds
+the estimator, the QP admittance controller and the Ruckig smoother and nothing else; time
+comes from the inputs (``JointState.t``), so the same tick runs in simulated and wall time.
+
+Three modes, so baselines run in the same code:
+
+* ``estimator``: tilt toward the valve axis estimated by the tangency estimator, shift the
+  grasp to cancel the lateral force;
+* ``admittance``: tilt rate ∝ low-pass-filtered measured torque (the ros2
+  ``admittance_controller`` style), same force admittance;
+* ``open-loop``: the paper's experiment, turn only.
+
+Frames: ``R_base_sensor`` maps sensor-frame vectors to the base frame (the controller's
+belief of the mounting, which may be wrong); joint values rad, rad/s.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import pinocchio as pin
+from numpy.typing import NDArray
+
+from align_ctrl.controller import (
+    ControllerInput,
+    ControllerOutput,
+    ControllerSettings,
+    QPAdmittanceController,
+)
+from align_ctrl.estimator import (
+    EstimatorSettings,
+    MisalignmentEstimate,
+    TangencyEstimator,
+    WrenchSample,
+)
+from align_ctrl.kinematics import Gen3Kinematics
+from align_ctrl.model import ValveContact
+from align_ctrl.signals import JointCommand, JointState, WrenchReading
+from align_ctrl.smoothing import RuckigSmoother
+
+__all__ = ["MODES", "AlignmentPipeline", "PipelineSettings", "TickResult", "gripper_angle"]
+
+MODES = ("estimator", "admittance", "open-loop")
+
+
+@dataclass(frozen=True)
+class PipelineSettings:
+    """How the tick turns measurements into references.
+
+    Attributes:
+        mode: ``estimator``, ``admittance`` or ``open-loop`` (see the module docstring).
+        dt: Control period, s (Ruckig's step).
+        velocity_fraction: Ruckig velocity limit as a fraction of the joint velocity limits.
+        max_acceleration: Ruckig acceleration limit, rad/s² (all joints).
+        max_jerk: Ruckig jerk limit, rad/s³ (all joints).
+        admittance_gain: Torque-admittance baseline: tilt rate per filtered torque, rad/s/(N·m).
+        admittance_filter_s: Its low-pass time constant on the torque, s.
+    """
+
+    mode: str = "estimator"
+    dt: float = 0.001
+    velocity_fraction: float = 0.5
+    max_acceleration: float = 2.0
+    max_jerk: float = 20.0
+    admittance_gain: float = 0.02
+    admittance_filter_s: float = 1.0
+
+    def __post_init__(self) -> None:
+        if self.mode not in MODES:
+            raise ValueError(f"PipelineSettings.mode must be one of {', '.join(MODES)}")
+        for name in ("dt", "velocity_fraction", "max_acceleration", "max_jerk"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0):
+                raise ValueError(f"PipelineSettings.{name} must be finite and > 0; got {value}")
+        if not (math.isfinite(self.admittance_gain) and self.admittance_gain >= 0):
+            raise ValueError("PipelineSettings.admittance_gain must be finite and >= 0")
+        if not self.admittance_filter_s > 0:
+            raise ValueError("PipelineSettings.admittance_filter_s must be > 0 s")
+
+
+@dataclass(frozen=True)
+class TickResult:
+    """What one tick produced: the references sent, and what led to them."""
+
+    command: JointCommand
+    output: ControllerOutput
+    estimate: MisalignmentEstimate
+    theta_rad: float  # unwrapped gripper angle θ of eq. (4)
+
+
+def gripper_angle(R_base_sensor: NDArray, R_base_tool: NDArray) -> float:
+    """θ of eq. (4): the finger line x_tool measured from x_G of eq. (3), about z_G, rad.
+
+    With y_G ∝ z_G × x_V = (0, z_z, −z_y) and x_G = y_G × z_G, in sensor (= valve) axes,
+    written out in floats (this runs every tick; numpy's cross and norm cost more than the
+    arithmetic).
+    """
+    R = R_base_sensor.T @ R_base_tool
+    zx, zy, zz = float(R[0, 2]), float(R[1, 2]), float(R[2, 2])
+    tx, ty, tz = float(R[0, 0]), float(R[1, 0]), float(R[2, 0])
+    norm = math.hypot(zz, zy)
+    y1, y2 = zz / norm, -zy / norm  # y_G = (0, y1, y2)
+    x0, x1, x2 = y1 * zz - y2 * zy, y2 * zx, -y1 * zx  # x_G = y_G × z_G
+    return math.atan2(ty * y1 + tz * y2, tx * x0 + ty * x1 + tz * x2)
+
+
+class AlignmentPipeline:
+    """Estimator + QP admittance controller + Ruckig, one ``update()`` per control tick.
+
+    Args:
+        kinematics: The controller's (calibrated) model of the arm.
+        contact: The controller's belief of the contact (k, radii) for the estimator.
+        R_base_sensor: Believed sensor mounting (3, 3): sensor axes → base axes.
+        q_start: Measured joint positions at the start, rad (7,).
+        settings, controller_settings, estimator_settings: See their classes.
+    """
+
+    def __init__(
+        self,
+        kinematics: Gen3Kinematics,
+        contact: ValveContact,
+        R_base_sensor: NDArray[np.float64],
+        q_start: NDArray[np.float64],
+        settings: PipelineSettings | None = None,
+        controller_settings: ControllerSettings | None = None,
+        estimator_settings: EstimatorSettings | None = None,
+    ) -> None:
+        self.settings = s = settings or PipelineSettings()
+        self.kinematics = kinematics
+        self.R_base_sensor = np.array(R_base_sensor, dtype=float)
+        if self.R_base_sensor.shape != (3, 3):
+            raise ValueError("R_base_sensor must be a 3 × 3 rotation matrix")
+        self.estimator = TangencyEstimator(
+            contact, estimator_settings or EstimatorSettings(), R_base_sensor=self.R_base_sensor
+        )
+        self.controller_settings = controller_settings or ControllerSettings()
+        self.controller = QPAdmittanceController(kinematics, self.controller_settings, q_start)
+        self.smoother = RuckigSmoother(
+            dt=s.dt,
+            max_velocity=s.velocity_fraction * kinematics.velocity_limits,
+            max_acceleration=np.full(7, s.max_acceleration),
+            max_jerk=np.full(7, s.max_jerk),
+        )
+        self.smoother.reset(q_start)
+        self._theta_prev: float | None = None
+        self._theta = 0.0
+        self._torque_lp = np.zeros(3)  # admittance baseline: filtered torque, base axes, N·m
+        self._lp_step = s.dt / s.admittance_filter_s
+        self.last: TickResult | None = None
+
+    # -- the three stages of a tick (timed separately by the benchmarks) ----------------------
+
+    def sense(self, state: JointState, reading: WrenchReading | None):
+        """Forward kinematics, θ, and the estimator's update with a valid ``reading``.
+
+        Returns what :meth:`decide` needs: ``(tool, force_base, estimate)``."""
+        pose, J = self.kinematics.tool_pose_and_jacobian(state.q)
+        R = pose.rotation
+        theta = gripper_angle(self.R_base_sensor, R)
+        if self._theta_prev is None:
+            self._theta = theta
+        else:
+            self._theta += math.remainder(theta - self._theta_prev, 2.0 * math.pi)
+        self._theta_prev = theta
+        force_base = None
+        if reading is not None and reading.valid:
+            wrench = reading.wrench_sensor
+            z_g = R[:, 2]
+            self.estimator.update(WrenchSample(reading.t, wrench, self._theta, z_g))
+            if self.settings.mode == "admittance":
+                self._torque_lp += self._lp_step * (
+                    self.R_base_sensor @ wrench[3:] - self._torque_lp
+                )
+            force_base = self.R_base_sensor @ wrench[:3]
+        return (R, pose.translation, J), force_base, self.estimator.latest()
+
+    def decide(self, t: float, q: NDArray[np.float64], sensed) -> ControllerOutput:
+        """The QP's joint velocity command from what :meth:`sense` returned."""
+        tool, force_base, estimate = sensed
+        mode = self.settings.mode
+        valve_axis = None
+        if mode == "estimator":
+            if estimate.ready and estimate.valve_axis_base is not None:
+                valve_axis = estimate.valve_axis_base
+        elif mode == "admittance":
+            # Tilt rate ∝ filtered torque (the torque loop's mean is K|n|/2 along z_G × z_V),
+            # expressed as the valve axis the QP's tilt law would chase at that rate.
+            z_g = tool[0][:, 2]
+            lp = self._torque_lp
+            omega = self.settings.admittance_gain * (lp - (lp @ z_g) * z_g)
+            valve_axis = pin.exp3(omega / self.controller_settings.tilt_gain_per_s) @ z_g
+        else:
+            force_base = None
+        return self.controller.update(
+            ControllerInput(
+                t=t, q=q, valve_axis_base=valve_axis, force_valve_base=force_base, tool=tool
+            )
+        )
+
+    def smooth(self, t: float, output: ControllerOutput) -> JointCommand:
+        """Ruckig's jerk-limited references toward the QP's velocity (the only thing sent)."""
+        q_ref, dq_ref, _ = self.smoother.step(output.dq)
+        return JointCommand(t=t, q=q_ref, dq=dq_ref)
+
+    # -- the tick --------------------------------------------------------------------------
+
+    def update(self, state: JointState, reading: WrenchReading | None) -> TickResult:
+        """One control tick at ``state.t``: the references to write and what led to them."""
+        sensed = self.sense(state, reading)
+        output = self.decide(state.t, state.q, sensed)
+        self.last = TickResult(self.smooth(state.t, output), output, sensed[2], self._theta)
+        return self.last
+
+    def stop_step(self, t: float) -> JointCommand:
+        """One tick of a smooth stop: Ruckig from the current reference to zero velocity
+        within the acceleration and jerk limits (never a jump). Needs no measurement."""
+        q_ref, dq_ref, _ = self.smoother.stop_step()
+        return JointCommand(t=t, q=q_ref, dq=dq_ref)
+
+    @property
+    def stopped(self) -> bool:
+        """True once the references are at rest."""
+        return self.smoother.is_stopped

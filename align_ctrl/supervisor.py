@@ -1,0 +1,204 @@
+"""Safety supervisor: decides, every tick, whether the loop may go on or must stop smoothly.
+
+It sits between the controller and the arm. Each tick the loop hands it the measured state,
+the newest F/T reading (or None) and, when the controller ran, its tick result; it answers
+with ``None`` (go on) or the reason to stop. The loop then sends only
+:meth:`AlignmentPipeline.stop_step` references (Ruckig to zero velocity, never a jump) until
+the arm is at rest. Once tripped it stays tripped: the first reason is kept.
+
+Checks (thresholds in :class:`SupervisorSettings`, SI units):
+
+* sensor data stale (no valid sample for ``sensor_timeout_s``) or invalid (the device's status
+  word flags an error on ``invalid_samples_to_stop`` samples in a row), or saturated;
+* wrench above ``max_force_N`` / ``max_torque_Nm`` (norms in the sensor frame);
+* total tilt or shift beyond the allowed correction (plus a margin: the QP keeps them below
+  the limit, so reaching it means something else moved the arm);
+* estimator residual alarm (the model no longer explains the data);
+* QP failure on ``qp_failures_to_stop`` ticks in a row (each failure already commands zero
+  velocity through Ruckig);
+* a position-limited joint within ``joint_limit_margin_rad`` of its limit;
+* non-finite joint readings.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from align_ctrl.signals import JointState, WrenchReading
+
+__all__ = ["Supervisor", "SupervisorSettings"]
+
+
+@dataclass(frozen=True)
+class SupervisorSettings:
+    """Stop thresholds. Defaults suit the paper's set-up (k = 1e4 N/m, 5 mm offset → 100 N).
+
+    Attributes:
+        sensor_timeout_s: Longest time without a valid F/T sample, s.
+        invalid_samples_to_stop: Consecutive samples with an error status that stop the loop.
+        stop_on_saturation: Stop on the first saturated sample (its values are untrustworthy).
+        max_force_N: Largest allowed |f| (sensor frame), N.
+        max_torque_Nm: Largest allowed |τ| (sensor frame), N·m.
+        max_total_tilt_rad: Largest allowed tilt of z_G from its start, rad.
+        max_total_shift_m: Largest allowed shift of the tool origin from its start, m.
+        stop_on_estimator_alarm: Stop when the estimator raises its residual alarm.
+        qp_failures_to_stop: Consecutive QP failures that stop the loop.
+        joint_limit_margin_rad: Stop when a limited joint is this close to its limit, rad.
+        startup_grace_s: No staleness check before this much time after the first tick, s
+            (drivers need a moment to deliver the first sample).
+    """
+
+    sensor_timeout_s: float = 0.05
+    invalid_samples_to_stop: int = 5
+    stop_on_saturation: bool = True
+    max_force_N: float = 250.0
+    max_torque_Nm: float = 8.0
+    max_total_tilt_rad: float = math.radians(12.0)
+    max_total_shift_m: float = 0.03
+    stop_on_estimator_alarm: bool = True
+    qp_failures_to_stop: int = 3
+    joint_limit_margin_rad: float = math.radians(1.0)
+    startup_grace_s: float = 0.1
+
+    def __post_init__(self) -> None:
+        for name in (
+            "sensor_timeout_s",
+            "max_force_N",
+            "max_torque_Nm",
+            "max_total_tilt_rad",
+            "max_total_shift_m",
+            "joint_limit_margin_rad",
+            "startup_grace_s",
+        ):
+            value = getattr(self, name)
+            if not (value >= 0 and not math.isnan(value)):
+                raise ValueError(f"SupervisorSettings.{name} must be >= 0; got {value}")
+        for name in ("invalid_samples_to_stop", "qp_failures_to_stop"):
+            if int(getattr(self, name)) < 1:
+                raise ValueError(f"SupervisorSettings.{name} must be >= 1")
+
+
+class Supervisor:
+    """Per-tick safety checks; ``reason`` holds why it tripped (None while all is well).
+
+    Args:
+        settings: Thresholds.
+        q_lower, q_upper: Joint position limits, rad (7,) (±inf for continuous joints).
+        describe_status: Optional ``status word → text`` of the sensor driver, for reasons.
+    """
+
+    def __init__(
+        self,
+        settings: SupervisorSettings | None = None,
+        q_lower: np.ndarray | None = None,
+        q_upper: np.ndarray | None = None,
+        describe_status=None,
+    ) -> None:
+        self.settings = settings or SupervisorSettings()
+        self.q_lower = None if q_lower is None else np.asarray(q_lower, dtype=float)
+        self.q_upper = None if q_upper is None else np.asarray(q_upper, dtype=float)
+        self._describe = describe_status or (lambda status: f"status 0x{status:08x}")
+        self.reason: str | None = None
+        self.tripped_at: float | None = None
+        self._t_first: float | None = None
+        self._t_last_valid: float | None = None
+        self._invalid_run = 0
+        self._qp_fail_run = 0
+
+    @property
+    def tripped(self) -> bool:
+        return self.reason is not None
+
+    def trip(self, t: float, reason: str) -> str:
+        """Stop for ``reason`` at ``t`` (s); the first reason is kept. Returns the reason."""
+        if self.reason is None:
+            self.reason, self.tripped_at = reason, t
+        return self.reason
+
+    def check_inputs(self, state: JointState, reading: WrenchReading | None) -> str | None:
+        """Before the controller runs: joint readings and sensor data."""
+        if self.reason is not None:
+            return self.reason
+        s, t = self.settings, state.t
+        if self._t_first is None:
+            self._t_first = t
+        q = state.q
+        if not math.isfinite(t) or not math.isfinite(float(q @ q)):
+            return self.trip(t, "non-finite joint state from the arm")
+        if self.q_lower is not None and self.q_upper is not None:
+            margin = s.joint_limit_margin_rad
+            low = q < self.q_lower + margin
+            high = q > self.q_upper - margin
+            if low.any() or high.any():
+                joint = int(np.flatnonzero(low | high)[0]) + 1
+                return self.trip(
+                    t, f"joint {joint} within {math.degrees(margin):.1f}° of its limit"
+                )
+        if reading is not None:
+            if reading.saturated and s.stop_on_saturation:
+                return self.trip(t, f"F/T sensor saturated ({self._describe(reading.status)})")
+            if not reading.valid:
+                self._invalid_run += 1
+                if self._invalid_run >= s.invalid_samples_to_stop:
+                    return self.trip(
+                        t,
+                        f"F/T sensor reports errors on {self._invalid_run} samples in a row "
+                        f"({self._describe(reading.status)})",
+                    )
+            else:
+                self._invalid_run = 0
+                w = reading.wrench_sensor
+                force = math.sqrt(float(w[:3] @ w[:3]))
+                torque = math.sqrt(float(w[3:] @ w[3:]))
+                if not (math.isfinite(force) and math.isfinite(torque)):
+                    return self.trip(t, "F/T sample not finite")
+                if force > s.max_force_N:
+                    return self.trip(t, f"force {force:.1f} N above the limit {s.max_force_N} N")
+                if torque > s.max_torque_Nm:
+                    return self.trip(
+                        t, f"torque {torque:.2f} N·m above the limit {s.max_torque_Nm} N·m"
+                    )
+                self._t_last_valid = t
+        if t - self._t_first >= s.startup_grace_s:
+            last = self._t_first if self._t_last_valid is None else self._t_last_valid
+            if t - last > s.sensor_timeout_s:
+                return self.trip(
+                    t,
+                    f"F/T data stale: no valid sample for {1e3 * (t - last):.0f} ms "
+                    f"(limit {1e3 * s.sensor_timeout_s:.0f} ms)",
+                )
+        return None
+
+    def check_result(self, t: float, result) -> str | None:
+        """After the controller ran: QP health, estimator alarm, total correction."""
+        if self.reason is not None:
+            return self.reason
+        s = self.settings
+        output, estimate = result.output, result.estimate
+        if output.ok:
+            self._qp_fail_run = 0
+        else:
+            self._qp_fail_run += 1
+            if self._qp_fail_run >= s.qp_failures_to_stop:
+                return self.trip(
+                    t, f"QP failed on {self._qp_fail_run} ticks in a row: {output.status}"
+                )
+        if s.stop_on_estimator_alarm and estimate.alarm:
+            return self.trip(t, f"estimator alarm: {estimate.alarm_reason}")
+        diag = output.diagnostics
+        if diag.total_tilt_rad > s.max_total_tilt_rad:
+            return self.trip(
+                t,
+                f"tilt {math.degrees(diag.total_tilt_rad):.2f}° beyond the allowed "
+                f"{math.degrees(s.max_total_tilt_rad):.2f}°",
+            )
+        if diag.total_shift_m > s.max_total_shift_m:
+            return self.trip(
+                t,
+                f"shift {1e3 * diag.total_shift_m:.1f} mm beyond the allowed "
+                f"{1e3 * s.max_total_shift_m:.1f} mm",
+            )
+        return None

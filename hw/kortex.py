@@ -1,0 +1,640 @@
+"""Kinova Gen3 driver: Kortex API low-level servoing (BaseCyclic ``Refresh`` at 1 kHz over UDP).
+
+Registered as the ``kortex`` arm driver. ``kortex_api`` (Kinova's pure-Python wheel, not on
+PyPI) is an optional dependency, imported when a :class:`KortexArm` is constructed; without it
+the constructor raises :class:`~hw.interfaces.DriverError` with the install steps
+(:data:`INSTALL_HINT`, also in ``docs/kortex.md``).
+
+Inside the project everything is SI and radians, joint 1 first. Degrees exist only at the API
+boundary, in names ending ``_deg``: the API takes and reports actuator positions in degrees in
+[0, 360) and velocities in deg/s; torques are N·m on both sides. The unit, wrap and unwrap
+rules are the small pure functions at the top of this module, testable without the API.
+
+Written against Kinova's Python examples and API reference only; tested against a fake
+``kortex_api`` (``tests/test_kortex.py``), never on a real arm.
+"""
+
+from __future__ import annotations
+
+import ipaddress
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from align_ctrl.gen3 import JOINTS
+from align_ctrl.signals import JointCommand, JointState
+from hw.interfaces import Arm, DriverError, register_arm
+
+__all__ = [
+    "CONTINUOUS_JOINTS",
+    "INSTALL_HINT",
+    "KORTEX_WHEEL",
+    "KORTEX_WHEEL_URL",
+    "N_JOINTS",
+    "KortexArm",
+    "deg_to_rad",
+    "joint_positions_rad",
+    "next_sequence",
+    "rad_to_deg",
+    "unwrap_rad",
+    "wrap_deg_360",
+    "wrap_rad_pi",
+]
+
+N_JOINTS = len(JOINTS)
+"""Actuators of the Gen3 7-DoF; API index ``i`` (``Command.actuators[i]``,
+``Feedback.actuators[i]``) is joint ``i + 1``, the same order as :class:`JointState`."""
+
+CONTINUOUS_JOINTS: NDArray[np.bool_] = np.array([joint.continuous for joint in JOINTS])
+"""True for the joints without position limits (joints 1, 3, 5, 7), in joint order."""
+
+KORTEX_WHEEL = "kortex_api-2.6.0.post3-py3-none-any.whl"
+KORTEX_WHEEL_URL = (
+    "https://artifactory.kinovaapps.com/artifactory/generic-public/kortex/API/2.6.0/" + KORTEX_WHEEL
+)
+INSTALL_HINT = (
+    "kortex_api is not on PyPI: download Kinova's wheel "
+    f"{KORTEX_WHEEL} from {KORTEX_WHEEL_URL} and install it with "
+    "`pip install 'protobuf>=3.20,<3.21' 'deprecated==1.2.7'` followed by "
+    f"`pip install --no-deps {KORTEX_WHEEL}`. The wheel pins protobuf==3.5.1, which fails to "
+    "import on Python >= 3.10 (\"module 'collections' has no attribute 'MutableMapping'\"); "
+    "installing it with --no-deps next to protobuf 3.20 is Kinova's workaround (newer protobuf "
+    "releases do not load the wheel's generated code either). See docs/kortex.md."
+)
+
+SEQUENCE_MASK = 0xFFFF
+"""``frame_id`` and the sequence half (lower 16 bits) of ``command_id`` wrap at 65535 -> 0."""
+
+SERVO_ENABLE = 0x1
+"""``ActuatorCyclic.CommandFlags.SERVO_ENABLE``, the flag Kinova's low-level examples set."""
+
+_FULL_TURN_DEG = 360.0
+_TWO_PI = 2.0 * math.pi
+
+
+# --------------------------------------------------------------------------- pure unit logic
+
+
+def rad_to_deg(angle_rad: ArrayLike) -> NDArray[np.float64]:
+    """Radians (or rad/s) to degrees (or deg/s), elementwise."""
+    return np.rad2deg(np.asarray(angle_rad, dtype=np.float64))
+
+
+def deg_to_rad(angle_deg: ArrayLike) -> NDArray[np.float64]:
+    """Degrees (or deg/s) to radians (or rad/s), elementwise."""
+    return np.deg2rad(np.asarray(angle_deg, dtype=np.float64))
+
+
+def wrap_deg_360(angle_deg: ArrayLike) -> NDArray[np.float64]:
+    """Angle in degrees mapped into [0, 360), the range the Kortex API uses for positions.
+
+    ``np.mod`` of a tiny negative angle rounds to exactly 360.0; that value is mapped to 0 so
+    the result is strictly below 360."""
+    wrapped = np.mod(np.asarray(angle_deg, dtype=np.float64), _FULL_TURN_DEG)
+    return np.where(wrapped >= _FULL_TURN_DEG, 0.0, wrapped)
+
+
+def wrap_rad_pi(angle_rad: ArrayLike) -> NDArray[np.float64]:
+    """Angle in radians mapped into (-π, π]."""
+    wrapped = math.pi - np.mod(math.pi - np.asarray(angle_rad, dtype=np.float64), _TWO_PI)
+    return np.where(wrapped <= -math.pi, wrapped + _TWO_PI, wrapped)
+
+
+def unwrap_rad(measured_rad: ArrayLike, previous_rad: ArrayLike) -> NDArray[np.float64]:
+    """The angle equal to ``measured_rad`` modulo 2π that is nearest ``previous_rad`` (rad).
+
+    Continuous as long as the joint moved less than π (180°) between the two samples."""
+    previous = np.asarray(previous_rad, dtype=np.float64)
+    return previous + wrap_rad_pi(np.asarray(measured_rad, dtype=np.float64) - previous)
+
+
+def joint_positions_rad(
+    measured_deg: ArrayLike,
+    previous_rad: ArrayLike | None,
+    continuous: ArrayLike = CONTINUOUS_JOINTS,
+) -> NDArray[np.float64]:
+    """Joint positions (rad, joint order) from the API's positions ``measured_deg`` in [0, 360).
+
+    Limited joints (``continuous`` False: 2, 4, 6) map into (-π, π]. Continuous joints (1, 3, 5,
+    7) are unwrapped against ``previous_rad``, the previous result, so they may leave ±π and
+    stay continuous across the 0/360 seam; without a previous value (first sample) they map
+    into (-π, π] too."""
+    measured_rad = wrap_rad_pi(deg_to_rad(measured_deg))
+    if previous_rad is None:
+        return measured_rad
+    unwrapped = unwrap_rad(measured_rad, previous_rad)
+    return np.where(np.asarray(continuous, dtype=bool), unwrapped, measured_rad)
+
+
+def next_sequence(sequence: int) -> int:
+    """The next ``frame_id`` / ``command_id`` sequence number: +1, wrapping 65535 -> 0."""
+    return (sequence + 1) & SEQUENCE_MASK
+
+
+# --------------------------------------------------------------------------- the API, lazily
+
+
+@dataclass(frozen=True)
+class _KortexApi:
+    """The ``kortex_api`` names the driver uses, resolved once at construction."""
+
+    TCPTransport: Any
+    UDPTransport: Any
+    RouterClient: Any
+    RouterClientSendOptions: Any
+    SessionManager: Any
+    BaseClient: Any
+    BaseCyclicClient: Any
+    Base_pb2: Any
+    BaseCyclic_pb2: Any
+    Session_pb2: Any
+
+
+def _import_kortex_api() -> _KortexApi:
+    """Import ``kortex_api``; any failure (missing, protobuf mismatch...) -> DriverError."""
+    try:
+        from kortex_api.autogen.client_stubs.BaseClientRpc import BaseClient
+        from kortex_api.autogen.client_stubs.BaseCyclicClientRpc import BaseCyclicClient
+        from kortex_api.autogen.messages import Base_pb2, BaseCyclic_pb2, Session_pb2
+        from kortex_api.RouterClient import RouterClient, RouterClientSendOptions
+        from kortex_api.SessionManager import SessionManager
+        from kortex_api.TCPTransport import TCPTransport
+        from kortex_api.UDPTransport import UDPTransport
+    except Exception as exc:  # ImportError, AttributeError (collections), TypeError (protobuf)
+        raise DriverError(
+            f"the kortex driver cannot import kortex_api ({type(exc).__name__}: {exc}). "
+            + INSTALL_HINT
+        ) from exc
+    return _KortexApi(
+        TCPTransport=TCPTransport,
+        UDPTransport=UDPTransport,
+        RouterClient=RouterClient,
+        RouterClientSendOptions=RouterClientSendOptions,
+        SessionManager=SessionManager,
+        BaseClient=BaseClient,
+        BaseCyclicClient=BaseCyclicClient,
+        Base_pb2=Base_pb2,
+        BaseCyclic_pb2=BaseCyclic_pb2,
+        Session_pb2=Session_pb2,
+    )
+
+
+# --------------------------------------------------------------------------- option checks
+
+
+def _check_int(name: str, value: object, lo: int, hi: int, fix: str) -> int:
+    if isinstance(value, bool) or not isinstance(value, int) or not lo <= value <= hi:
+        raise ValueError(f"kortex option {name}={value!r} is invalid: {fix}")
+    return value
+
+
+def _check_ip(ip: object) -> str:
+    try:
+        if not isinstance(ip, str):
+            raise ValueError(ip)
+        ipaddress.ip_address(ip)
+    except ValueError:
+        raise ValueError(
+            f"kortex option ip={ip!r} is invalid: give the arm's IP address as a string, "
+            "e.g. '192.168.1.10' (the Gen3 default)"
+        ) from None
+    return str(ip)
+
+
+# --------------------------------------------------------------------------- the driver
+
+
+@register_arm("kortex")
+class KortexArm(Arm):
+    """Kinova Gen3 7-DoF in low-level servoing, one BaseCyclic ``Refresh`` per control tick.
+
+    Options (keyword only; each checked, ``ValueError`` names the option and the fix):
+
+    ``ip``
+        the arm's address (default ``"192.168.1.10"``).
+    ``username``, ``password``
+        session credentials (default ``"admin"`` / ``"admin"``).
+    ``tcp_port``, ``udp_port``
+        TCP port for the Base service (sessions, mode changes; default 10000) and UDP port for
+        BaseCyclic at 1 kHz (default 10001).
+    ``session_inactivity_timeout_ms``, ``connection_inactivity_timeout_ms``
+        session timeouts (ms) sent in ``CreateSessionInfo`` (defaults 10000 and 2000, as in
+        Kinova's Python examples).
+    ``refresh_timeout_ms``
+        timeout of one ``Refresh`` call (ms, ``RouterClientSendOptions.timeout_ms``; default 3,
+        as in Kinova's cyclic torque example). A reply taking longer by ``clock`` counts as late.
+    ``max_consecutive_timeouts``
+        watchdog: this many failed or late ``Refresh`` calls in a row latch :attr:`faulted`
+        (default 5).
+    ``torque_sign``
+        +1 (default) reports ``ActuatorFeedback.torque`` as the API gives it; -1 flips it (see
+        docs/kortex.md on the sign of the measured torque).
+    ``clock``
+        time source for :attr:`JointState.t` and the late-reply check (s, default
+        :func:`time.monotonic`).
+
+    Lifecycle: construction imports ``kortex_api`` (fast, no network); :meth:`connect` (called
+    by :meth:`start_servoing` if needed) opens the TCP and UDP sessions; :meth:`start_servoing`
+    enters LOW_LEVEL_SERVOING; then per tick :meth:`write` and :meth:`read`; :meth:`stop_servoing`
+    returns to SINGLE_LEVEL_SERVOING (the arm holds); :meth:`close` ends the sessions.
+
+    ``write()`` never raises for a communication problem: failures are counted and the loop's
+    supervisor polls :attr:`faulted` / :attr:`fault_reason`.
+    """
+
+    def __init__(
+        self,
+        *,
+        ip: str = "192.168.1.10",
+        username: str = "admin",
+        password: str = "admin",
+        tcp_port: int = 10000,
+        udp_port: int = 10001,
+        session_inactivity_timeout_ms: int = 10_000,
+        connection_inactivity_timeout_ms: int = 2_000,
+        refresh_timeout_ms: int = 3,
+        max_consecutive_timeouts: int = 5,
+        torque_sign: float = 1.0,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
+        self._ip = _check_ip(ip)
+        if not isinstance(username, str) or not username:
+            raise ValueError(
+                f"kortex option username={username!r} is invalid: give the arm's user name "
+                "as a non-empty string (factory default 'admin')"
+            )
+        if not isinstance(password, str):
+            raise ValueError("kortex option password is invalid: give it as a string")
+        self._session_username, self._session_password = username, password
+        ports = "an integer port in 1..65535"
+        self._tcp_port = _check_int("tcp_port", tcp_port, 1, 65535, f"{ports} (default 10000)")
+        self._udp_port = _check_int("udp_port", udp_port, 1, 65535, f"{ports} (default 10001)")
+        if self._tcp_port == self._udp_port:
+            raise ValueError(
+                f"kortex options tcp_port and udp_port are both {tcp_port}: the Gen3 serves "
+                "TCP on 10000 and UDP (BaseCyclic) on 10001"
+            )
+        ms = "a positive integer number of milliseconds"
+        self._session_timeout_ms = _check_int(
+            "session_inactivity_timeout_ms", session_inactivity_timeout_ms, 1, 2**31 - 1, ms
+        )
+        self._connection_timeout_ms = _check_int(
+            "connection_inactivity_timeout_ms", connection_inactivity_timeout_ms, 1, 2**31 - 1, ms
+        )
+        self._refresh_timeout_ms = _check_int(
+            "refresh_timeout_ms",
+            refresh_timeout_ms,
+            1,
+            1000,
+            f"{ms} up to 1000 (one Refresh per 1 ms tick; Kinova's example uses 3)",
+        )
+        self._max_consecutive = _check_int(
+            "max_consecutive_timeouts",
+            max_consecutive_timeouts,
+            1,
+            1_000_000,
+            "a positive integer count of failed Refresh calls in a row",
+        )
+        if torque_sign not in (1, -1):
+            raise ValueError(f"kortex option torque_sign={torque_sign!r} is invalid: use +1 or -1")
+        self._torque_sign = float(torque_sign)
+        if not callable(clock):
+            raise ValueError(
+                f"kortex option clock={clock!r} is invalid: give a callable returning seconds, "
+                "e.g. time.monotonic"
+            )
+        self._clock = clock
+        self._api = _import_kortex_api()
+
+        self._tcp: Any = None
+        self._udp: Any = None
+        self._tcp_session: Any = None
+        self._udp_session: Any = None
+        self._base: Any = None
+        self._base_cyclic: Any = None
+        self._send_options: Any = None
+        self._command: Any = None
+        self._connected = False
+        self._servoing = False
+        self._closed = False
+
+        self._frame_id = 0
+        self._q_rad: NDArray[np.float64] | None = None  # unwrapped positions, newest feedback
+        self._state: JointState | None = None
+        self._faulted = False
+        self._fault_reason = ""
+        self._consecutive_failures = 0
+        self._refresh_timeouts = 0
+        self._late_replies = 0
+        self._commands_sent = 0
+        self.router_errors: list[str] = []
+        """Errors the API's routers reported through their error callback (newest last)."""
+
+    # ------------------------------------------------------------------ status
+
+    @property
+    def faulted(self) -> bool:
+        """True once the watchdog tripped or a command was refused (latched until the next
+        :meth:`start_servoing`); the loop's supervisor must then stop."""
+        return self._faulted
+
+    @property
+    def fault_reason(self) -> str:
+        """Why :attr:`faulted` is set ("" while it is not)."""
+        return self._fault_reason
+
+    @property
+    def refresh_timeouts(self) -> int:
+        """``Refresh`` calls that raised (timeouts and any other API error) since start."""
+        return self._refresh_timeouts
+
+    @property
+    def late_replies(self) -> int:
+        """``Refresh`` calls that returned, but later than ``refresh_timeout_ms`` by ``clock``."""
+        return self._late_replies
+
+    @property
+    def commands_sent(self) -> int:
+        """``Refresh`` calls made since start (the first frame of :meth:`start_servoing`
+        included), whether or not they were answered."""
+        return self._commands_sent
+
+    @property
+    def consecutive_failures(self) -> int:
+        """Failed or late ``Refresh`` calls in a row right now (the watchdog's count)."""
+        return self._consecutive_failures
+
+    @property
+    def frame_id(self) -> int:
+        """``frame_id`` of the last command sent (16-bit sequence)."""
+        return self._frame_id
+
+    @property
+    def connected(self) -> bool:
+        return self._connected
+
+    @property
+    def servoing(self) -> bool:
+        """True between :meth:`start_servoing` and :meth:`stop_servoing`."""
+        return self._servoing
+
+    # ------------------------------------------------------------------ connection
+
+    def connect(self) -> None:
+        """Open the TCP (Base: sessions, servoing mode) and UDP (BaseCyclic) sessions.
+
+        Idempotent. Raises DriverError if the arm does not answer or refuses the session."""
+        if self._closed:
+            raise DriverError("this KortexArm was closed; create a new one to reconnect")
+        if self._connected:
+            return
+        api = self._api
+        try:
+            self._tcp = api.TCPTransport()
+            tcp_router = api.RouterClient(self._tcp, self._on_router_error)
+            self._tcp.connect(self._ip, self._tcp_port)
+            self._tcp_session = api.SessionManager(tcp_router)
+            self._tcp_session.CreateSession(self._session_info())
+
+            self._udp = api.UDPTransport()
+            udp_router = api.RouterClient(self._udp, self._on_router_error)
+            self._udp.connect(self._ip, self._udp_port)
+            self._udp_session = api.SessionManager(udp_router)
+            self._udp_session.CreateSession(self._session_info())
+
+            self._base = api.BaseClient(tcp_router)
+            self._base_cyclic = api.BaseCyclicClient(udp_router)
+            options = api.RouterClientSendOptions()
+            options.andForget = False
+            options.delay_ms = 0
+            options.timeout_ms = self._refresh_timeout_ms
+            self._send_options = options
+        except Exception as exc:
+            self._release()
+            raise DriverError(
+                f"cannot connect to the Gen3 at {self._ip} (TCP {self._tcp_port}, UDP "
+                f"{self._udp_port}) as {self._session_username!r}: "
+                f"{type(exc).__name__}: {exc}. Check the cable, that this host has a static "
+                "address on the arm's subnet (e.g. 192.168.1.11/24), and the credentials."
+            ) from exc
+        self._connected = True
+
+    def _session_info(self) -> Any:
+        info = self._api.Session_pb2.CreateSessionInfo()
+        info.username = self._session_username
+        info.password = self._session_password
+        info.session_inactivity_timeout = self._session_timeout_ms
+        info.connection_inactivity_timeout = self._connection_timeout_ms
+        return info
+
+    def _on_router_error(self, *error: object) -> None:
+        """RouterClient error callback: record, never raise (it runs in the API's thread)."""
+        self.router_errors.append(" ".join(str(e) for e in error))
+
+    # ------------------------------------------------------------------ servoing
+
+    def start_servoing(self) -> None:
+        """Connect if needed, pre-fill the command with the measured positions, enter
+        LOW_LEVEL_SERVOING and send that first frame.
+
+        Pre-filling means the first frame commands exactly where the arm is, so nothing jumps
+        and the following-error safety is armed from the first tick. Resets the counters and
+        the latched fault. Raises DriverError if the feedback cannot be read, does not have
+        7 actuators, or the mode change is refused."""
+        if self._servoing:
+            return
+        self.connect()
+        try:
+            feedback = self._base_cyclic.RefreshFeedback()
+        except Exception as exc:
+            raise DriverError(
+                f"cannot read the Gen3's cyclic feedback before servoing: {type(exc).__name__}: "
+                f"{exc}"
+            ) from exc
+        if len(feedback.actuators) != N_JOINTS:
+            raise DriverError(
+                f"the arm reports {len(feedback.actuators)} actuators, the kortex driver drives "
+                f"a {N_JOINTS}-DoF Gen3"
+            )
+
+        command = self._api.BaseCyclic_pb2.Command()
+        for measured in feedback.actuators:
+            actuator = command.actuators.add()
+            actuator.flags = SERVO_ENABLE
+            actuator.position = measured.position  # degrees, as measured: no jump
+            actuator.velocity = 0.0
+        command.frame_id = self._frame_id
+        self._command = command
+        self._faulted, self._fault_reason = False, ""
+        self._consecutive_failures = self._refresh_timeouts = 0
+        self._late_replies = self._commands_sent = 0
+        self._receive(feedback, self._clock())
+
+        self._set_servoing_mode("LOW_LEVEL_SERVOING")
+        self._servoing = True
+        self._refresh()
+
+    def stop_servoing(self) -> None:
+        """Back to SINGLE_LEVEL_SERVOING: the arm's own controller holds the position.
+
+        No-op if not servoing. Raises DriverError if the mode change is refused."""
+        if not self._servoing:
+            return
+        self._servoing = False
+        self._set_servoing_mode("SINGLE_LEVEL_SERVOING")
+
+    def _set_servoing_mode(self, mode: str) -> None:
+        info = self._api.Base_pb2.ServoingModeInformation()
+        info.servoing_mode = getattr(self._api.Base_pb2, mode)
+        try:
+            self._base.SetServoingMode(info)
+        except Exception as exc:
+            raise DriverError(
+                f"the Gen3 refused SetServoingMode({mode}): {type(exc).__name__}: {exc}"
+            ) from exc
+
+    # ------------------------------------------------------------------ per tick
+
+    def write(self, command: JointCommand) -> None:
+        """Send this tick's references: one BaseCyclic ``Refresh``.
+
+        ``command.q`` (rad, continuous, joint order) goes out as ``position`` in degrees wrapped
+        to [0, 360); ``command.dq`` (rad/s) as ``velocity`` in deg/s. ``frame_id`` and every
+        ``command_id`` take the next 16-bit sequence number. The reply is kept for
+        :meth:`read`. A timeout or API error is counted, never raised; so is a reply later than
+        ``refresh_timeout_ms``. A non-finite reference is not sent: the last positions are sent
+        again with zero velocity and the fault is latched.
+
+        Raises ValueError for arrays that are not (7,) and DriverError if not servoing."""
+        if not self._servoing:
+            raise DriverError("KortexArm.write() called before start_servoing()")
+        q_rad = np.asarray(command.q, dtype=np.float64)
+        dq_rad = np.asarray(command.dq, dtype=np.float64)
+        if q_rad.shape != (N_JOINTS,) or dq_rad.shape != (N_JOINTS,):
+            raise ValueError(
+                f"JointCommand q and dq must have shape ({N_JOINTS},), got {q_rad.shape} and "
+                f"{dq_rad.shape}"
+            )
+        actuators = self._command.actuators
+        if np.all(np.isfinite(q_rad)) and np.all(np.isfinite(dq_rad)):
+            position_deg = wrap_deg_360(rad_to_deg(q_rad))
+            velocity_deg = rad_to_deg(dq_rad)
+            for i in range(N_JOINTS):
+                actuators[i].position = float(position_deg[i])
+                actuators[i].velocity = float(velocity_deg[i])
+        else:
+            for actuator in actuators:
+                actuator.velocity = 0.0
+            self._latch_fault("non-finite joint reference; holding the last commanded position")
+        self._refresh()
+
+    def read(self) -> JointState:
+        """The state from the newest feedback: ``q`` (rad; continuous joints unwrapped since
+        start, limited ones in (-π, π]), ``dq`` (rad/s), ``tau`` (N·m, times ``torque_sign``),
+        ``t`` = ``clock()`` when that feedback arrived (so a stale state shows its age).
+
+        Raises DriverError before any feedback was received (before :meth:`start_servoing`)."""
+        if self._state is None:
+            raise DriverError("KortexArm.read() called before start_servoing(): no feedback yet")
+        return self._state
+
+    def _refresh(self) -> None:
+        """One ``Refresh`` with the current command; never raises."""
+        self._frame_id = next_sequence(self._frame_id)
+        command = self._command
+        command.frame_id = self._frame_id
+        for actuator in command.actuators:
+            actuator.command_id = self._frame_id  # device-id half 0, as in Kinova's examples
+        self._commands_sent += 1
+        sent_at = self._clock()
+        try:
+            feedback = self._base_cyclic.Refresh(command, 0, self._send_options)
+        except Exception as exc:  # the API raises on timeout; any other error is treated alike
+            self._refresh_timeouts += 1
+            self._count_failure(f"Refresh raised {type(exc).__name__}: {exc}")
+            return
+        received_at = self._clock()
+        if len(feedback.actuators) != N_JOINTS:
+            self._count_failure(f"Refresh returned {len(feedback.actuators)} actuators")
+            return
+        self._receive(feedback, received_at)
+        elapsed_ms = (received_at - sent_at) * 1e3
+        if elapsed_ms > self._refresh_timeout_ms:
+            self._late_replies += 1
+            self._count_failure(
+                f"Refresh answered after {elapsed_ms:.1f} ms > {self._refresh_timeout_ms} ms"
+            )
+        else:
+            self._consecutive_failures = 0
+
+    def _receive(self, feedback: Any, received_at: float) -> None:
+        actuators = feedback.actuators
+        position_deg = np.array([a.position for a in actuators], dtype=np.float64)
+        velocity_deg = np.array([a.velocity for a in actuators], dtype=np.float64)
+        torque_Nm = np.array([a.torque for a in actuators], dtype=np.float64)
+        q_rad = joint_positions_rad(position_deg, self._q_rad)
+        self._q_rad = q_rad.copy()
+        self._state = JointState(
+            t=received_at, q=q_rad, dq=deg_to_rad(velocity_deg), tau=self._torque_sign * torque_Nm
+        )
+
+    def _count_failure(self, what: str) -> None:
+        self._consecutive_failures += 1
+        if self._consecutive_failures >= self._max_consecutive:
+            self._latch_fault(
+                f"{self._consecutive_failures} failed or late BaseCyclic Refresh calls in a row "
+                f"(max_consecutive_timeouts={self._max_consecutive}); last: {what}"
+            )
+
+    def _latch_fault(self, reason: str) -> None:
+        if not self._faulted:
+            self._faulted, self._fault_reason = True, reason
+
+    # ------------------------------------------------------------------ teardown
+
+    def close(self) -> None:
+        """Leave low-level servoing if still in it, close both sessions, disconnect both
+        transports. Idempotent. Every step is tried; DriverError afterwards lists the ones that
+        failed."""
+        if self._closed:
+            return
+        self._closed = True
+        errors: list[str] = []
+        if self._servoing:
+            try:
+                self.stop_servoing()
+            except DriverError as exc:
+                errors.append(str(exc))
+        errors += self._release()
+        if errors:
+            raise DriverError("closing the Gen3 connection: " + "; ".join(errors))
+
+    def _release(self) -> list[str]:
+        """Close sessions and transports that exist; return what failed."""
+        errors: list[str] = []
+        for name in ("_udp_session", "_tcp_session"):
+            session = getattr(self, name)
+            if session is not None:
+                try:
+                    options = self._api.RouterClientSendOptions()
+                    options.timeout_ms = 1000
+                    session.CloseSession(options)
+                except Exception as exc:
+                    errors.append(f"{name[1:]}.CloseSession: {type(exc).__name__}: {exc}")
+                setattr(self, name, None)
+        for name in ("_udp", "_tcp"):
+            transport = getattr(self, name)
+            if transport is not None:
+                try:
+                    transport.disconnect()
+                except Exception as exc:
+                    errors.append(f"{name[1:]}.disconnect: {type(exc).__name__}: {exc}")
+                setattr(self, name, None)
+        self._base = self._base_cyclic = None
+        self._connected = False
+        return errors

@@ -14,10 +14,12 @@ from typing import Any
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
+from align_ctrl.controller import ControllerSettings
 from align_ctrl.estimator import EstimatorSettings
 from align_ctrl.gen3 import TOOL_OFFSET_2F85
 from align_ctrl.kinematics import N_JOINTS, N_ORIGINS, Gen3Kinematics, KinematicCalibration
 from align_ctrl.model import ValveContact
+from align_ctrl.supervisor import SupervisorSettings
 
 __all__ = [
     "AlignConfig",
@@ -150,6 +152,7 @@ class EstimatorConfig(_Strict):
     )
     solve_interval: int = Field(_EST.solve_interval, ge=1, description="samples between refits")
     gauss_newton_iterations: int = Field(_EST.gauss_newton_iterations, ge=1, le=20)
+    spread_refit: bool = Field(_EST.spread_refit, description="refit in pieces, one per sample")
     ready_direction_std_deg: float = Field(
         math.degrees(_EST.ready_direction_std_rad), gt=0, description="deg, ready threshold"
     )
@@ -171,12 +174,190 @@ class EstimatorConfig(_Strict):
         return EstimatorSettings(**values)
 
 
+# The closed loop's estimator: [estimator] with these changes (what `align-ctrl sim` uses):
+# follow the current misalignment (forgetting) while the controller tilts, learn k only from
+# tilts above the wobble, and tolerate the first-order error of the Δn terms in the residual
+# monitor while the arm tilts fast.
+CLOSED_LOOP_ESTIMATOR_OVERRIDES: dict[str, Any] = {
+    "forgetting_time_s": 2.5,
+    "residual_floor_Nm": 0.3,
+    "k_learning_min_tilt_rad": 0.02,
+    "ready_min_turns": 0.1,
+}
+
+
+class ClosedLoopConfig(_Strict):
+    """What changes in the estimator when it runs inside the loop (keys of [estimator])."""
+
+    estimator: dict[str, Any] = Field(
+        default_factory=lambda: dict(CLOSED_LOOP_ESTIMATOR_OVERRIDES),
+        description="overrides of [estimator] keys in closed loop",
+    )
+
+    @field_validator("estimator")
+    @classmethod
+    def _known_keys(cls, value: dict[str, Any]) -> dict[str, Any]:
+        unknown = sorted(set(value) - set(EstimatorConfig.model_fields))
+        if unknown:
+            raise ValueError(f"unknown [estimator] keys {unknown}")
+        EstimatorConfig(**value)  # each value valid on its own
+        return value
+
+
+_CTRL = ControllerSettings()
+
+
+class ControllerConfig(_Strict):
+    """The QP admittance controller (:mod:`align_ctrl.controller`); closed-loop tuning."""
+
+    turn_rate_rad_s: float = Field(
+        _CTRL.turn_rate_rad_s, description="rad/s about z_G (sign = direction; 2π/10: 10 s/turn)"
+    )
+    tilt_gain_per_s: float = Field(3.0, gt=0, description="1/s, tilt admittance")
+    max_tilt_rate_deg_s: float = Field(4.0, gt=0, description="deg/s, tilt rate bound")
+    max_total_tilt_deg: float = Field(
+        math.degrees(_CTRL.max_total_tilt_rad), gt=0, description="deg, from the start"
+    )
+    force_gain_m_per_Ns: float = Field(_CTRL.force_gain_m_per_Ns, ge=0, description="(m/s)/N")
+    max_lateral_speed_m_s: float = Field(_CTRL.max_lateral_speed_m_s, gt=0, description="m/s")
+    max_total_shift_m: float = Field(_CTRL.max_total_shift_m, gt=0, description="m")
+    posture_gain_per_s: float = Field(_CTRL.posture_gain_per_s, ge=0, description="1/s")
+    velocity_scale: float = Field(_CTRL.velocity_scale, gt=0, le=1, description="of v_max")
+    backend: str = Field(_CTRL.backend, description='"osqp" or "qpsolvers:<name>"')
+
+    @field_validator("turn_rate_rad_s")
+    @classmethod
+    def _nonzero(cls, value: float) -> float:
+        if value == 0 or not math.isfinite(value):
+            raise ValueError("must be finite and nonzero (rad/s)")
+        return value
+
+    def to_settings(self) -> ControllerSettings:
+        return ControllerSettings(
+            turn_rate_rad_s=self.turn_rate_rad_s,
+            tilt_gain_per_s=self.tilt_gain_per_s,
+            max_tilt_rate_rad_s=math.radians(self.max_tilt_rate_deg_s),
+            max_total_tilt_rad=math.radians(self.max_total_tilt_deg),
+            force_gain_m_per_Ns=self.force_gain_m_per_Ns,
+            max_lateral_speed_m_s=self.max_lateral_speed_m_s,
+            max_total_shift_m=self.max_total_shift_m,
+            posture_gain_per_s=self.posture_gain_per_s,
+            velocity_scale=self.velocity_scale,
+            backend=self.backend,
+        )
+
+
+class SmoothingConfig(_Strict):
+    """Ruckig limits on the joint references (:mod:`align_ctrl.smoothing`)."""
+
+    velocity_fraction: float = Field(0.5, gt=0, le=1, description="of the joint v_max")
+    max_acceleration_rad_s2: float = Field(2.0, gt=0, description="rad/s², all joints")
+    max_jerk_rad_s3: float = Field(20.0, gt=0, description="rad/s³, all joints")
+
+
+_SUP = SupervisorSettings()
+
+
+class SupervisorConfig(_Strict):
+    """Stop thresholds of the safety supervisor (:mod:`align_ctrl.supervisor`)."""
+
+    sensor_timeout_s: float = Field(_SUP.sensor_timeout_s, gt=0, description="s")
+    invalid_samples_to_stop: int = Field(_SUP.invalid_samples_to_stop, ge=1)
+    stop_on_saturation: bool = True
+    max_force_N: float = Field(_SUP.max_force_N, gt=0, description="N, |f| at the sensor")
+    max_torque_Nm: float = Field(_SUP.max_torque_Nm, gt=0, description="N·m, |τ| at the sensor")
+    max_total_tilt_deg: float = Field(12.0, gt=0, description="deg from the start pose")
+    max_total_shift_m: float = Field(_SUP.max_total_shift_m, gt=0, description="m")
+    stop_on_estimator_alarm: bool = True
+    qp_failures_to_stop: int = Field(_SUP.qp_failures_to_stop, ge=1)
+    joint_limit_margin_deg: float = Field(1.0, ge=0, description="deg from a joint limit")
+    startup_grace_s: float = Field(_SUP.startup_grace_s, ge=0, description="s")
+
+    def to_settings(self) -> SupervisorSettings:
+        values = self.model_dump()
+        values["max_total_tilt_rad"] = math.radians(values.pop("max_total_tilt_deg"))
+        values["joint_limit_margin_rad"] = math.radians(values.pop("joint_limit_margin_deg"))
+        return SupervisorSettings(**values)
+
+
+class RunnerConfig(_Strict):
+    """How `align-ctrl run` keeps time (hw/runner.py)."""
+
+    rate_hz: float = Field(1000.0, gt=0, le=4000, description="Hz, control rate")
+    turns: float = Field(1.0, gt=0, description="turns of the valve per run")
+    spin_s: float = Field(2.0e-4, ge=0, description="s, busy-wait before each deadline")
+    sched_fifo_priority: int | None = Field(80, ge=1, le=99, description="None: leave")
+    cpu: int | None = Field(None, ge=0, description="CPU to pin the loop to")
+    freeze_gc: bool = True
+    max_stop_s: float = Field(5.0, gt=0, description="s, longest smooth stop")
+
+
+SENSOR_DRIVERS = ("sim", "netft-udp", "netft-can")
+ARM_DRIVERS = ("sim", "kortex")
+
+
+class HardwareConfig(_Strict):
+    """Which drivers `align-ctrl run` talks to, and their options (passed through)."""
+
+    arm: str = Field("sim", description=f"arm driver: {', '.join(ARM_DRIVERS)}")
+    sensor: str = Field("sim", description=f"F/T driver: {', '.join(SENSOR_DRIVERS)}")
+    arm_options: dict[str, Any] = Field(default_factory=dict, description="driver keywords")
+    sensor_options: dict[str, Any] = Field(default_factory=dict, description="driver keywords")
+    emulate_sensor: bool = Field(
+        False, description="sim arm only: serve the plant's F/T through a device emulator"
+    )
+    sensor_rpy_deg: tuple[float, float, float] | None = Field(
+        None,
+        description="deg, sensor frame in the base frame (roll, pitch, yaw; fixed axes x-y-z);"
+        " required with a real sensor; None with the sim: the simulated valve's mounting",
+    )
+
+    @field_validator("arm")
+    @classmethod
+    def _arm(cls, value: str) -> str:
+        if value not in ARM_DRIVERS:
+            raise ValueError(f"unknown arm driver {value!r}; one of {', '.join(ARM_DRIVERS)}")
+        return value
+
+    @field_validator("sensor")
+    @classmethod
+    def _sensor(cls, value: str) -> str:
+        if value not in SENSOR_DRIVERS:
+            raise ValueError(f"unknown sensor driver {value!r}; one of {', '.join(SENSOR_DRIVERS)}")
+        return value
+
+    @model_validator(mode="after")
+    def _consistent(self) -> HardwareConfig:
+        if self.emulate_sensor and self.arm != "sim":
+            raise ValueError("emulate_sensor needs arm = 'sim' (the emulator is fed by the plant)")
+        if self.emulate_sensor and self.sensor == "sim":
+            raise ValueError("emulate_sensor needs a protocol driver (netft-udp or netft-can)")
+        real = self.arm != "sim" or (self.sensor != "sim" and not self.emulate_sensor)
+        if real and self.sensor_rpy_deg is None:
+            raise ValueError(
+                "sensor_rpy_deg is required with real devices: measure the F/T sensor's"
+                " mounting in the base frame (deg, roll pitch yaw)"
+            )
+        return self
+
+
 class AlignConfig(_Strict):
     """Top-level configuration. Sections are added as capabilities land."""
 
     contact: ContactConfig = ContactConfig()
     robot: RobotConfig = RobotConfig()
     estimator: EstimatorConfig = EstimatorConfig()
+    closed_loop: ClosedLoopConfig = ClosedLoopConfig()
+    controller: ControllerConfig = ControllerConfig()
+    smoothing: SmoothingConfig = SmoothingConfig()
+    supervisor: SupervisorConfig = SupervisorConfig()
+    runner: RunnerConfig = RunnerConfig()
+    hardware: HardwareConfig = HardwareConfig()
+
+    def loop_estimator_settings(self) -> EstimatorSettings:
+        """[estimator] with the [closed_loop.estimator] overrides, as the loop uses it."""
+        values = {**self.estimator.model_dump(), **self.closed_loop.estimator}
+        return EstimatorConfig(**values).to_settings()
 
 
 def _describe(error: ValidationError, source: str) -> str:

@@ -276,9 +276,28 @@ class ControllerDiagnostics:
     v_lateral_base: NDArray[np.float64] = field(default_factory=lambda: np.full(3, np.nan))
     total_tilt_rad: float = math.nan
     total_shift_m: float = math.nan
-    active_constraints: tuple[str, ...] = ()
     iterations: int = -1
     solve_time_s: float = math.nan
+    # (row names, A dq, lower, upper, tolerance) of the solved QP; the names of the active
+    # rows are worked out only when asked for (the 1 kHz loop rarely does).
+    activity: tuple | None = field(default=None, repr=False, compare=False)
+
+    @property
+    def active_constraints(self) -> tuple[str, ...]:
+        """Names of the constraint rows at a finite bound (within 10 × solver_eps),
+        ``"<row> upper"`` or ``"<row> lower"``."""
+        if self.activity is None:
+            return ()
+        names, a, lower, upper, tol = self.activity
+        active = []
+        for name, a_i, lo, hi in zip(
+            names, a.tolist(), lower.tolist(), upper.tolist(), strict=True
+        ):
+            if hi - a_i <= tol * (1.0 + abs(hi)) and math.isfinite(hi):
+                active.append(name + " upper")
+            elif a_i - lo <= tol * (1.0 + abs(lo)) and math.isfinite(lo):
+                active.append(name + " lower")
+        return tuple(active)
 
 
 @dataclass(frozen=True)
@@ -641,12 +660,11 @@ class QPAdmittanceController:
         self._A = np.zeros((self._n_rows, N_JOINTS))
         self._lower = np.zeros(self._n_rows)
         self._upper = np.zeros(self._n_rows)
-        self._row_names = (
+        self._row_names = tuple(
             [f"joint_{i + 1}" for i in range(N_JOINTS)]
             + ["tilt_rate"] * 2
             + ["total_tilt", "total_shift"]
         )
-        self._Adq = np.zeros(self._n_rows)  # A dq of the solution (active-row test)
         self._posture_mask = np.array(s.posture_joints, dtype=float)
         self._continuous = kinematics.continuous
         self.last_output: ControllerOutput | None = None
@@ -834,28 +852,15 @@ class QPAdmittanceController:
         # Solver tolerance (~eps) may leave the joint box by a hair: clip onto it.
         dq = np.minimum(np.maximum(x, lower[:N_JOINTS]), upper[:N_JOINTS])  # = np.clip
         self._x_prev = dq
-        # Rows at a finite bound (within 10 × solver_eps): the identity rows' A dq is dq.
-        # (±OSQP_INFTY bounds never test active: the tolerance scales with |bound|.)
-        tol = 10.0 * self.settings.solver_eps
-        a = self._Adq
-        a[:N_JOINTS] = dq
-        np.matmul(C, dq, out=a[N_JOINTS:])
-        at_upper = (upper - a) <= tol * (1.0 + np.abs(upper))
-        at_lower = (a - lower) <= tol * (1.0 + np.abs(lower))
-        active = ()
-        if at_upper.any() or at_lower.any():  # rare: build the names only then
-            names = self._row_names
-            active = tuple(
-                names[i] + (" upper" if at_upper[i] else " lower")
-                for i in np.flatnonzero(at_upper | at_lower)
-                if math.isfinite(upper[i] if at_upper[i] else lower[i])
-            )
+        # A dq (the identity rows' is dq) and the bounds, copied: the buffers are reused.
+        a = np.concatenate((dq, C @ dq))
+        activity = (self._row_names, a, lower.copy(), upper.copy(), 10.0 * self.settings.solver_eps)
         return ControllerOutput(
             t=float(inp.t),
             dq=dq,
             ok=True,
             status="solved",
-            diagnostics=ControllerDiagnostics(**diagnostics, active_constraints=tuple(active)),
+            diagnostics=ControllerDiagnostics(**diagnostics, activity=activity),
         )
 
     # -- the fused OSQP path -------------------------------------------------------------------

@@ -68,6 +68,9 @@ def _slope_change(z: NDArray, ref: NDArray) -> tuple[float, float]:
     )
 
 
+_DONE = object()  # sentinel: a spread refit has no more pieces
+
+
 @dataclass(frozen=True)
 class EstimatorSettings:
     """Tuning of :class:`TangencyEstimator`; SI units, defaults for the paper's set-up.
@@ -93,6 +96,10 @@ class EstimatorSettings:
             yaw, calibration) only rotate the correction and cannot move its fixed point.
         solve_interval: Samples between two Gauss–Newton refits.
         gauss_newton_iterations: Iterations per refit (warm-started).
+        spread_refit: Cut each refit into ~7 pieces of ≲ 0.15 ms, one per following sample,
+            instead of doing it all (~0.6-1 ms) inside one ``update``: a 1 kHz loop then never
+            spends a whole period on it. The refit uses the statistics as of its start, so
+            the result is the same; it is published ~7 samples later.
         ready_direction_std_rad: The direction must be known this well to be ready, rad.
         ready_min_turns: ...and the data must span at least this fraction of a turn. Once
             reached, ``ready`` stays true (as the controller drives |n| → 0 the relative
@@ -115,6 +122,7 @@ class EstimatorSettings:
     forgetting_time_s: float = math.inf
     solve_interval: int = 50
     gauss_newton_iterations: int = 2
+    spread_refit: bool = True
     ready_direction_std_rad: float = math.radians(0.5)
     ready_min_turns: float = 0.25
     residual_window: int = 10
@@ -285,6 +293,7 @@ class TangencyEstimator:
         self._dirty = False
         self._latest: MisalignmentEstimate | None = None
         self._solves = 0
+        self._refit = None  # a spread refit in progress (generator), see spread_refit
         self._latest_stamp: tuple[int, bool] = (-1, False)
 
     def _residual_limit(self) -> float:
@@ -396,8 +405,16 @@ class TangencyEstimator:
             self._theta_max = theta
         self._since_solve += 1
         self._dirty = True
+        if self._refit is not None:  # a spread refit in progress: its next piece
+            if next(self._refit, _DONE) is _DONE:
+                self._refit = None
         if self._since_solve >= self.settings.solve_interval:
-            self._solve()
+            if self.settings.spread_refit:
+                self._finish_refit()
+                self._refit = self._solve_steps()
+                next(self._refit, None)
+            else:
+                self._solve()
 
     def _flush(self) -> None:
         """Fold the buffered rows into the sufficient statistics (one matrix product)."""
@@ -439,6 +456,12 @@ class TangencyEstimator:
         self._eta = M @ self._eta
         self._p[0] += self._p[2] * d1
         self._p[1] += self._p[2] * d2
+        # The published coefficients follow (h'ᵀc' = hᵀc, c' = M⁻ᵀ c): the residual monitor
+        # stays consistent while a spread refit runs with the new reference.
+        c = self._coeffs.copy()
+        c[0:3] += d1 * c[i : i + 3] + d2 * c[i + 3 : i + 6]
+        self._coeffs = c
+        self._coeffs_list = [c[:, 0].tolist(), c[:, 1].tolist()]
         self._z_ref_base = self._z_filtered_base.copy()
         self._z_ref_sensor = self.R_base_sensor.T @ self._z_ref_base
         self._dn = (0.0, 0.0)
@@ -499,13 +522,31 @@ class TangencyEstimator:
             jac[i : i + 6, :, 2] = pattern
         return coeffs, jac
 
+    def _finish_refit(self) -> None:
+        """Run a spread refit in progress to its end (before a new one, or on demand)."""
+        if self._refit is not None:
+            for _ in self._refit:
+                pass
+            self._refit = None
+
     def _solve(self) -> None:
-        self._solves += 1
+        """One whole refit now."""
+        self._finish_refit()
+        for _ in self._solve_steps():
+            pass
+
+    def _solve_steps(self):
+        """The refit as a generator: each ``yield`` ends a piece of ≲ 0.15 ms (spread_refit).
+
+        The first piece reads the statistics; the later ones only what it derived from them
+        (L, w, p, priors), since flushes in between update Λ and η in place. The result is
+        published (``_p``, ``_P``, coefficients, ``_solves``) by the last piece only."""
         self._flush()
         self._reanchor()
         self._since_solve = 0
         self._dirty = False
         if self._count < 4:
+            self._solves += 1
             return
         lam, eta = self._Lambda, self._eta
         # Model-free noise estimate: residual of the free fit in the span of the basis.
@@ -532,8 +573,10 @@ class TangencyEstimator:
         )
         self._learning_k = tilt_rms > gate
         p = self._p.copy()
+        yield  # from here on only L, w, p and the priors are read
         for _ in range(int(self.settings.gauss_newton_iterations)):
             coeffs, jac = self._model(p, p[2])
+            yield
             r_data = (L @ coeffs - w).ravel() / self._noise
             j_data = np.einsum("kb,bap->kap", L, jac).reshape(-1, p.size) / self._noise
             r = np.concatenate([r_data, (p - prior_mean) / prior_std])
@@ -550,25 +593,30 @@ class TangencyEstimator:
             p = p + step / shrink
             # K is a stiffness: keep it positive (a factor 10 below the prior at the least).
             p[2] = max(p[2], 0.1 * self._K0)
-        self._p = p
         covariance = np.linalg.inv(normal)
+        yield
         # The loop shape was evaluated at |n| = |m| / K with K uncertain: propagate that too.
         # Implicit function theorem: dp/dK_shape = −(JᵀJ)⁻¹ Jᵀ ∂r/∂K_shape; the shape path is
         # then perfectly correlated with K, so the full covariance is (I + g e_Kᵀ) P (…)ᵀ.
-        self._coeffs, jac = self._model(p, p[2])
+        coeffs, jac = self._model(p, p[2])
+        yield
         dk = 1e-6 * p[2]
         coeffs_k, _ = self._model(p, p[2] + dk)
-        dr = (L @ (coeffs_k - self._coeffs)).ravel() / (self._noise * dk)
+        yield
+        dr = (L @ (coeffs_k - coeffs)).ravel() / (self._noise * dk)
         j_data = np.einsum("kb,bap->kap", L, jac).reshape(-1, p.size) / self._noise
         g = -covariance @ (j_data.T @ dr)
         T = np.eye(p.size)
         T[:, 2] += g
+        self._p = p
         self._P = T @ covariance @ T.T
+        self._coeffs = coeffs
         self._coeffs_list = [self._coeffs[:, 0].tolist(), self._coeffs[:, 1].tolist()]
         self._alarm_limit = self._residual_limit()
         # Latched: once the loop has been seen well enough the estimate stays usable as n → 0
         # (a relative direction std must grow as |n| shrinks; the alarm or reset() unlatch it).
         self._ready = self._ready or self._is_ready()
+        self._solves += 1  # published: latest() rebuilds its estimate
 
     def _n_and_cov(self) -> tuple[NDArray, NDArray]:
         m1, m2, K = self._p[:3]

@@ -56,7 +56,7 @@ class SupervisorSettings:
     stop_on_saturation: bool = True
     max_force_N: float = 250.0
     max_torque_Nm: float = 8.0
-    max_total_tilt_rad: float = math.radians(12.0)
+    max_total_tilt_rad: float = math.radians(12.0)  # config: max_total_tilt_deg = 12
     max_total_shift_m: float = 0.03
     stop_on_estimator_alarm: bool = True
     qp_failures_to_stop: int = 3

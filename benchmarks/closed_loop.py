@@ -8,13 +8,16 @@ Ruckig limits, same scenario), so every piece sees the inputs it sees in a real 
 run in lockstep, one tick of each in turn, so all backends share the same stretch of machine
 time. Each tick is cut into pieces timed with ``time.perf_counter_ns``:
 
-* ``estimator``: ``TangencyEstimator.update`` (and the refit every ``solve_interval`` samples
-  that runs inside it) plus ``latest()``, which the loop reads every tick;
-* ``controller``: building the ``ControllerInput`` and ``QPAdmittanceController.update``;
-* ``smoother``: ``RuckigSmoother.step``;
-* ``tick``: the sum of the three above, per tick (the issue's "tick cost");
-* ``glue``: reading the arm and the sensor, forward kinematics, the gripper angle θ, rotating
-  the wrench, writing the command (needed by a real loop too, but not part of the three);
+* ``estimator``: :meth:`AlignmentPipeline.sense` — forward kinematics and Jacobian (computed
+  once per tick and handed to the controller), the gripper angle θ, rotating the wrench, and
+  ``TangencyEstimator.update`` (with the refit every ``solve_interval`` samples that runs
+  inside it) plus ``latest()``;
+* ``controller``: :meth:`AlignmentPipeline.decide` — building the ``ControllerInput`` and
+  ``QPAdmittanceController.update``;
+* ``smoother``: :meth:`AlignmentPipeline.smooth` — ``RuckigSmoother.step``;
+* ``tick``: the sum of the three above, per tick (the issue's "tick cost": everything
+  :meth:`AlignmentPipeline.update` does);
+* ``glue``: reading the arm and the sensor and writing the command (the drivers' share);
 * ``plant``: ``SpringPlant.tick`` (the simulator's cost, never part of the controller);
 * ``qp solve``: the solve time the QP backend reports itself (inside ``controller``).
 
@@ -47,22 +50,16 @@ from typing import Any
 
 import numpy as np
 
-from align_ctrl.controller import ControllerInput, ControllerSettings, QPAdmittanceController
-from align_ctrl.estimator import TangencyEstimator, WrenchSample
-from align_ctrl.kinematics import PAPER_TABLE2, Gen3Kinematics, KinematicCalibration
-from align_ctrl.model import ValveContact
-from align_ctrl.signals import JointCommand
-from align_ctrl.smoothing import RuckigSmoother
 from benchmarks.estimator import machine_info as _base_machine_info
 from benchmarks.estimator import timing_stats
 from sim.closed_loop import (
-    CLOSED_LOOP_ESTIMATOR,
+    CLOSED_LOOP_CONTROLLER,
     Scenario,
-    _gripper_angle,
-    _yaw,
+    build_pipeline,
+    build_plant,
     run_closed_loop,
 )
-from sim.plant import PlantSettings, SensorSettings, SimArm, SimWrenchSensor, SpringPlant
+from sim.plant import PlantSettings, SimArm, SimWrenchSensor
 
 __all__ = [
     "PIECES",
@@ -151,90 +148,45 @@ class _Loop:
     end (it is not part of the loop)."""
 
     def __init__(self, scenario: Scenario, backend: str) -> None:
-        sc = scenario
-        n_abs = math.tan(math.radians(sc.misalignment_deg))
-        beta = math.radians(sc.direction_deg)
-        self.plant = plant = SpringPlant(
-            PlantSettings(
-                misalignment=(n_abs * math.cos(beta), n_abs * math.sin(beta)),
-                offset_m=sc.offset_m,
-                coulomb_Nm=sc.coulomb_Nm,
-                sensor=SensorSettings(
-                    bias=(0.0, 0.0, 0.0, *sc.torque_bias_Nm), latency_s=sc.latency_s
-                ),
-                seed=sc.seed,
-            )
-        )
+        self.plant = plant = build_plant(scenario)
         self.arm, self.sensor = SimArm(plant), SimWrenchSensor(plant)
-        calibration = (
-            PAPER_TABLE2 if sc.controller_calibration == "exact" else KinematicCalibration()
-        )
-        self.kinematics = Gen3Kinematics(calibration, tool_offset=plant.settings.tool_offset)
-        self.R_base_sensor = plant.R_base_sensor @ _yaw(math.radians(sc.sensor_yaw_error_deg))
-        belief = ValveContact(k=plant.settings.contact.k * sc.controller_k_factor)
-        self.estimator = TangencyEstimator(
-            belief, CLOSED_LOOP_ESTIMATOR, R_base_sensor=self.R_base_sensor
-        )
         q0 = self.arm.read().q
-        self.controller = QPAdmittanceController(
-            self.kinematics, ControllerSettings(backend=backend), q0
+        self.pipeline = build_pipeline(
+            scenario,
+            plant,
+            q0,
+            "estimator",
+            controller_settings=replace(CLOSED_LOOP_CONTROLLER, backend=backend),
         )
-        self.smoother = RuckigSmoother(
-            dt=plant.settings.dt,
-            max_velocity=0.5 * self.kinematics.velocity_limits,
-            max_acceleration=np.full(7, 2.0),
-            max_jerk=np.full(7, 20.0),
-        )
-        self.smoother.reset(q0)
         self.arm.start_servoing()
         self.sensor.start()
         self.tilt_start_deg = math.degrees(plant.truth().tilt_rad)
-        self._theta_prev: float | None = None
-        self._theta = 0.0
         self.qp_failures = 0
         self.estimate_ready_tick: int | None = None
         self.ticks = 0
 
     def step(self) -> tuple[int, int, int, int, int, float, int]:
-        """One tick: ns of (estimator, controller, smoother, glue, plant), the backend-reported
-        QP solve time (s, NaN if none) and its iterations (−1 if not reported)."""
+        """One tick: ns of (sense, decide, smooth, I/O, plant), the backend-reported QP solve
+        time (s, NaN if none) and its iterations (−1 if not reported)."""
         clock = time.perf_counter_ns
+        pipeline = self.pipeline
         t0 = clock()
         state = self.arm.read()
         reading = self.sensor.read()
-        pose = self.kinematics.tool_pose(state.q)
-        theta = _gripper_angle(self.R_base_sensor, pose.rotation)
-        if self._theta_prev is None:
-            self._theta = theta
-        else:
-            self._theta += math.remainder(theta - self._theta_prev, 2 * math.pi)
-        self._theta_prev = theta
-        z_g = pose.rotation[:, 2]
-        force_base = wrench = None
-        if reading is not None and reading.valid:
-            wrench = reading.wrench_sensor
-            force_base = self.R_base_sensor @ wrench[:3]
         t1 = clock()
-        if wrench is not None:
-            self.estimator.update(WrenchSample(reading.t, wrench, self._theta, z_g))
-        estimate = self.estimator.latest()
+        sensed = pipeline.sense(state, reading)
         t2 = clock()
-        valve_axis = estimate.valve_axis_base if estimate.ready else None
-        out = self.controller.update(
-            ControllerInput(
-                t=self.plant.t, q=state.q, valve_axis_base=valve_axis, force_valve_base=force_base
-            )
-        )
+        out = pipeline.decide(state.t, state.q, sensed)
         t3 = clock()
-        q_ref, dq_ref, _ = self.smoother.step(out.dq)
+        command = pipeline.smooth(state.t, out)
         t4 = clock()
-        self.arm.write(JointCommand(t=self.plant.t, q=q_ref, dq=dq_ref))
+        self.arm.write(command)
         t5 = clock()
         self.plant.tick()
         t6 = clock()
         if not out.ok:
             self.qp_failures += 1
-        if estimate.ready and self.estimate_ready_tick is None:
+        if sensed[2].ready and self.estimate_ready_tick is None:
             self.estimate_ready_tick = self.ticks
         self.ticks += 1
         diag = out.diagnostics
@@ -352,7 +304,7 @@ def _sim_variant(
     total = time.perf_counter() - t0
     # run_closed_loop runs ticks + 1 plant ticks of dt for this many ticks:
     dt = PlantSettings().dt
-    ticks = round(abs(scenario.turns) * 2.0 * math.pi / ControllerSettings().turn_rate_rad_s / dt)
+    ticks = round(abs(scenario.turns) * 2.0 * math.pi / CLOSED_LOOP_CONTROLLER.turn_rate_rad_s / dt)
     simulated = (ticks + 1) * dt
     return {
         "variant": name,
@@ -419,11 +371,11 @@ def _header(title: str, m: dict[str, Any]) -> list[str]:
 
 
 _PIECE_LABELS = {
-    "estimator": "estimator update+latest",
-    "controller": "controller.update",
-    "smoother": "smoother.step (Ruckig)",
+    "estimator": "sense: FK+J, θ, estimator",
+    "controller": "decide: QP controller",
+    "smoother": "smooth: Ruckig step",
     "tick": "tick = sum of the three",
-    "glue": "glue (I/O, FK, θ)",
+    "glue": "I/O: read + write",
     "plant": "plant tick (sim only)",
     "qp_solve": "  of which QP solve",
 }

@@ -202,15 +202,14 @@ def run_control_loop(
 ) -> LoopResult:
     """Run the loop for ``duration_s`` of loop time (then stop smoothly), or until the
     supervisor trips. ``arm`` and ``sensor`` must be started (servoing / streaming) by the
-    caller; this function leaves servoing at the end. ``world_step`` (lockstep only) advances
-    the simulated world one period after each write. ``on_tick(k, state, reading, result)``
+    caller; this function leaves servoing at the end. ``world_step`` advances the simulated
+    world one period after each write (lockstep: as fast as it goes; real time: a simulation
+    paced by the wall clock, as the runner benchmark uses). ``on_tick(k, state, reading, result)``
     is called after each write (``result`` None during the stop). ``log``: an open
     :class:`align_ctrl.runlog.ClosedLoopLogWriter`. ``move=False`` (dry run) streams, checks
     and logs but writes no command.
     """
     settings = settings or RunnerSettings()
-    if settings.realtime and world_step is not None:
-        raise ValueError("world_step is for lockstep runs (RunnerSettings.realtime=False)")
     dt = settings.dt
     n_control = max(round(duration_s / dt), 0)
     n_stop_max = max(round(settings.max_stop_s / dt), 1)

@@ -23,6 +23,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from align_ctrl.config import AlignConfig
 from align_ctrl.controller import ControllerSettings
 from align_ctrl.estimator import EstimatorSettings
 from align_ctrl.kinematics import PAPER_TABLE2, Gen3Kinematics, KinematicCalibration
@@ -52,16 +53,10 @@ __all__ = [
 ]
 
 CONTROLLERS = MODES
-CLOSED_LOOP_ESTIMATOR = EstimatorSettings(
-    forgetting_time_s=2.5,
-    residual_floor_Nm=0.3,
-    k_learning_min_tilt_rad=0.02,
-    ready_min_turns=0.1,
-)
-# Tilt faster than the controller's generic defaults: the estimate is good after 0.1 turn.
-CLOSED_LOOP_CONTROLLER = ControllerSettings(
-    tilt_gain_per_s=3.0, max_tilt_rate_rad_s=math.radians(4.0)
-)
+# The closed-loop tuning is the configuration's default (config/default.toml, [controller] and
+# [closed_loop.estimator]): one source for `align-ctrl sim` and `align-ctrl run`.
+CLOSED_LOOP_ESTIMATOR = AlignConfig().loop_estimator_settings()
+CLOSED_LOOP_CONTROLLER = AlignConfig().controller.to_settings()
 
 
 @dataclass(frozen=True)

@@ -77,7 +77,7 @@ def test_controller_report_names_machine_versions_pieces_and_verdicts(controller
     assert "machine: " in text
     for dist in ("osqp", "qpsolvers", "ruckig", "pin", "mcap"):
         assert f"{dist} " in text.split("versions: ", 1)[1].split("\n", 1)[0]
-    for label in ("estimator update+latest", "controller.update", "smoother.step", "plant tick"):
+    for label in ("sense: FK+J", "decide: QP", "smooth: Ruckig", "plant tick"):
         assert label in text
     for backend in controller_run["result"]["backends"]:
         assert f"backend {backend}:" in text

@@ -69,7 +69,7 @@ def test_partial_file_keeps_the_other_defaults(tmp_path):
 
 def test_default_file_is_plain_toml_with_units_in_comments():
     text = (REPO / "config" / "default.toml").read_text(encoding="utf-8")
-    assert set(tomllib.loads(text)) == {"contact", "robot", "estimator"}
+    assert set(tomllib.loads(text)) == set(AlignConfig.model_fields)  # every section spelled out
     for line in text.splitlines():
         if "=" in line and not line.lstrip().startswith("#"):
             assert "#" in line, f"value without a unit comment: {line!r}"

@@ -13,10 +13,10 @@ import sys
 from collections.abc import Sequence
 
 from align_ctrl import __version__
-from align_ctrl.cli import analyze, bench, calibrate, figure, sim, synth_poses, synth_run
+from align_ctrl.cli import analyze, bench, calibrate, figure, run, sim, synth_poses, synth_run
 from align_ctrl.cli.common import UsageError
 
-COMMANDS = (sim, figure, analyze, calibrate, bench, synth_run, synth_poses)
+COMMANDS = (sim, run, figure, analyze, calibrate, bench, synth_run, synth_poses)
 
 
 def build_parser() -> argparse.ArgumentParser:

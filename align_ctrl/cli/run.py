@@ -1,0 +1,168 @@
+"""``align-ctrl run --config FILE``: the closed loop on the drivers the configuration names.
+
+Real time (absolute 1 kHz deadlines, SCHED_FIFO when permitted) under the safety supervisor.
+``--dry-run`` starts the sensor stream and reads the arm, runs estimator and checks for a
+while, and writes no command (servoing is never entered): a hardware check before moving.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+
+import numpy as np
+
+from align_ctrl.cli.common import UsageError, output_path
+
+MODES = ("estimator", "admittance", "open-loop")
+
+
+def add_parser(sub) -> None:
+    p = sub.add_parser(
+        "run",
+        help="run the closed loop on the configured drivers (real time, supervised)",
+        description=(
+            "Run the self-aligning turn on the arm and F/T sensor named in [hardware] of the "
+            "configuration, at [runner].rate_hz on absolute deadlines, under the safety "
+            "supervisor ([supervisor]); every fault ends in a smooth Ruckig stop with its "
+            "reason. With the defaults (sim drivers) this is `align-ctrl sim` paced by the "
+            "wall clock."
+        ),
+    )
+    p.add_argument("--config", help="TOML configuration (default: embedded, sim drivers)")
+    p.add_argument("--dry-run", action="store_true", help="stream and check, never move")
+    p.add_argument("--dry-run-s", type=float, default=2.0, help="seconds of streaming in a dry run")
+    p.add_argument("--controller", choices=MODES, default="estimator")
+    p.add_argument("--lockstep", action="store_true", help="sim only: as fast as possible")
+    p.add_argument("--seed", type=int, default=None, help="sim only: noise seed")
+    p.add_argument("--log", help="write every tick to an MCAP file (flushed every 100 ms)")
+    p.add_argument("--json", action="store_true", help="print the summary as JSON")
+    p.set_defaults(handler=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from align_ctrl.cli.wiring import build_pipeline, build_supervisor, open_devices
+    from align_ctrl.config import load_config
+    from align_ctrl.runlog import open_closed_loop_log
+    from hw.runner import RunnerSettings, run_control_loop
+
+    config = load_config(args.config)
+    if args.dry_run and not (math.isfinite(args.dry_run_s) and 0 < args.dry_run_s <= 600):
+        raise UsageError(f"--dry-run-s {args.dry_run_s}: give seconds in (0, 600]")
+    if args.lockstep and config.hardware.arm != "sim":
+        raise UsageError("--lockstep: only with hardware.arm = 'sim' (a real arm keeps time)")
+    log_path = output_path(args.log, "--log", {".mcap"}) if args.log else None
+    devices = open_devices(config, seed=args.seed)
+    log = None
+    try:
+        arm, sensor = devices.arm, devices.sensor
+        sensor.start()
+        state = arm.read()
+        pipeline = build_pipeline(config, devices.R_base_sensor, state.q, args.controller)
+        supervisor = build_supervisor(config, pipeline, sensor)
+        rc = config.runner
+        if args.dry_run:
+            duration = args.dry_run_s
+        else:
+            duration = rc.turns * 2.0 * math.pi / abs(config.controller.turn_rate_rad_s)
+        settings = RunnerSettings(
+            rate_hz=rc.rate_hz,
+            realtime=not args.lockstep,
+            spin_s=rc.spin_s,
+            sched_fifo_priority=rc.sched_fifo_priority,
+            cpu=rc.cpu,
+            freeze_gc=rc.freeze_gc,
+            max_stop_s=rc.max_stop_s,
+        )
+        if log_path is not None:
+            log = open_closed_loop_log(
+                log_path,
+                config={"config": config.model_dump(mode="json"), "controller": args.controller},
+            )
+        if not args.dry_run:
+            arm.start_servoing()
+        result = run_control_loop(
+            arm,
+            sensor,
+            pipeline,
+            supervisor,
+            duration_s=duration,
+            settings=settings,
+            world_step=devices.world_step,
+            log=log,
+            move=not args.dry_run,
+        )
+    finally:
+        if log is not None:
+            log.close()
+        devices.close()
+    summary = _summary(config, args, result, pipeline, sensor, devices)
+    if args.json:
+        print(json.dumps(summary, allow_nan=False, default=str))
+    else:
+        _print(summary)
+    return 0 if summary["stop_reason"] is None else 3
+
+
+def _summary(config, args, result, pipeline, sensor, devices) -> dict:
+    timing = result.timing_summary()
+    estimate = pipeline.estimator.latest()
+    stats = getattr(sensor, "stats", None)
+    out = {
+        "mode": "dry-run" if args.dry_run else "run",
+        "arm": config.hardware.arm,
+        "sensor": config.hardware.sensor,
+        "sensor_emulated": config.hardware.emulate_sensor,
+        "stop_reason": result.stop_reason,
+        "ticks": result.ticks,
+        "control_ticks": result.control_ticks,
+        "stop_ticks": result.stop_ticks,
+        "deadline_misses": result.deadline_misses,
+        "lateness_us": timing["lateness"],
+        "compute_us": timing["compute"],
+        "realtime": result.realtime,
+        "estimate_ready": bool(estimate.ready),
+        "misalignment_estimate_deg": _finite(
+            math.degrees(math.atan(float(np.hypot(*estimate.n_valve))))
+        ),
+        "sensor_stats": vars(stats) if stats is not None else None,
+        "events": [f"t = {t:.3f} s [{level}] {text}" for t, level, text in result.events],
+    }
+    if devices.plant is not None:
+        truth = devices.plant.truth()
+        out["misalignment_final_deg"] = math.degrees(truth.tilt_rad)
+        out["lateral_force_final_N"] = float(np.hypot(*truth.force_valve_N[:2]))
+    return out
+
+
+def _finite(value: float) -> float | None:
+    return value if math.isfinite(value) else None
+
+
+def _print(s: dict) -> None:
+    emulated = " (device emulator)" if s["sensor_emulated"] else ""
+    print(f"{s['mode']}: arm {s['arm']}, sensor {s['sensor']}{emulated}")
+    print(
+        f"  {s['ticks']} ticks ({s['control_ticks']} control, {s['stop_ticks']} stopping),"
+        f" deadline misses {s['deadline_misses']}, lateness median/p99/max"
+        f" {s['lateness_us']['median_us']:.0f}/{s['lateness_us']['p99_us']:.0f}/"
+        f"{s['lateness_us']['max_us']:.0f} µs, compute median/p99"
+        f" {s['compute_us']['median_us']:.0f}/{s['compute_us']['p99_us']:.0f} µs"
+    )
+    granted = s["realtime"]
+    if granted:
+        print(f"  real time: SCHED_FIFO {'yes' if granted.get('sched_fifo') else 'no'}")
+    if "misalignment_final_deg" in s:
+        print(
+            f"  sim truth: misalignment {s['misalignment_final_deg']:.4f}°,"
+            f" lateral force {s['lateral_force_final_N']:.3f} N"
+        )
+    n_deg = s["misalignment_estimate_deg"]
+    shown = "n/a" if n_deg is None else f"{n_deg:.3f}°"
+    print(f"  estimate: ready {s['estimate_ready']}, |n| {shown}")
+    if s["sensor_stats"]:
+        print("  sensor: " + ", ".join(f"{k} {v}" for k, v in s["sensor_stats"].items()))
+    for event in s["events"]:
+        print(f"  {event}")
+    print(f"  stop reason: {s['stop_reason'] or 'none (completed)'}")

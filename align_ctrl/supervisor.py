@@ -34,7 +34,8 @@ __all__ = ["Supervisor", "SupervisorSettings"]
 
 @dataclass(frozen=True)
 class SupervisorSettings:
-    """Stop thresholds. Defaults suit the paper's set-up (k = 1e4 N/m, 5 mm offset → 100 N).
+    """Stop thresholds. Defaults suit the paper's set-up (k = 1e4 N/m; a 5 mm offset gives
+    ~4.5 N on the compliant Gen3, 2 k p_G = 100 N on a rigid arm; 5° of tilt ~2.5 N·m).
 
     Attributes:
         sensor_timeout_s: Longest time without a valid F/T sample, s.

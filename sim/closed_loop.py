@@ -166,7 +166,8 @@ def build_pipeline(
     )
 
 
-SensorFactory = Callable[[SpringPlant], tuple[WrenchSensor, Callable[[], None]]]
+# sensor_factory(plant) -> (driver, hook run after every plant tick[, close]); see sim.emulated.
+SensorFactory = Callable[[SpringPlant], tuple]
 
 
 def in_process_sensor(plant: SpringPlant) -> tuple[WrenchSensor, Callable[[], None]]:
@@ -192,11 +193,12 @@ def run_closed_loop(
     ``admittance_gain`` (rad/s per N·m) and ``admittance_filter_s`` (low-pass time constant)
     are the torque-admittance baseline's knobs. ``log``: an open
     :class:`align_ctrl.runlog.ClosedLoopLogWriter` that receives every tick.
-    ``sensor_factory(plant) -> (driver, hook)``: how the F/T samples reach the loop (default
-    in process; the device emulators put real sockets or a CAN bus in between); ``hook()``
-    runs after every plant tick. The loop is :func:`hw.runner.run_control_loop` in lockstep,
-    under the safety supervisor; after the turn it stops smoothly (not recorded: the arrays
-    hold the control ticks; the log holds everything).
+    ``sensor_factory(plant) -> (driver, hook[, close])``: how the F/T samples reach the loop
+    (default in process; :mod:`sim.emulated` puts the device emulators, real sockets or a CAN
+    bus, in between); ``hook()`` runs after every plant tick, ``close()`` at the end. The
+    loop is :func:`hw.runner.run_control_loop` in lockstep, under the safety supervisor;
+    after the turn it stops smoothly (not recorded: the arrays hold the control ticks; the
+    log holds everything).
     """
     if controller not in CONTROLLERS:
         raise ValueError(f"controller must be one of {', '.join(CONTROLLERS)}; got {controller!r}")
@@ -204,7 +206,7 @@ def run_closed_loop(
     plant = build_plant(sc)
     dt = plant.settings.dt
     arm = SimArm(plant)
-    sensor, sensor_hook = sensor_factory(plant)
+    sensor, sensor_hook, *closers = sensor_factory(plant)
     state = arm.read()
     pipeline = build_pipeline(
         sc,
@@ -290,6 +292,8 @@ def run_closed_loop(
         )
     finally:
         sensor.close()
+        for close in closers:
+            close()
     if loop.stop_reason is not None:
         events.append(f"t = {loop.t_end:.3f} s: supervisor stop: {loop.stop_reason}")
     cut = slice(0, row)

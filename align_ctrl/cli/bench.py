@@ -115,6 +115,26 @@ def add_parser(sub) -> None:
     )
     sim.set_defaults(handler=run_sim)
 
+    runner = names.add_parser(
+        "runner",
+        help="deadline misses and lateness of the real-time 1 kHz runner, alone and under load",
+        description=(
+            "Runs the closed loop with the sim drivers in real time (absolute deadlines, "
+            "gc.freeze, SCHED_FIFO if permitted) for --seconds, alone and with one busy "
+            "process per CPU; prints deadline misses and lateness / compute time median, p99 "
+            "and max (see docs/benchmarks.md)."
+        ),
+    )
+    runner.add_argument("--seconds", type=float, default=60.0, help="per condition (60)")
+    runner.add_argument(
+        "--condition",
+        choices=("alone", "cpu load", "both"),
+        default="both",
+        help="which conditions to run (default both)",
+    )
+    runner.add_argument("--json", action="store_true", help="JSON to stdout, table to stderr")
+    runner.set_defaults(handler=run_runner)
+
 
 def _out_dir(value: str | None) -> Path | None:
     if value is None:
@@ -190,4 +210,21 @@ def run_sim(args: argparse.Namespace) -> int:
     print(closed_loop.format_sim_report(result), file=report)
     if args.json:
         print(json.dumps(result, indent=2))
+    return 0
+
+
+def run_runner(args: argparse.Namespace) -> int:
+    if not (math.isfinite(args.seconds) and 0 < args.seconds <= 3600):
+        raise UsageError(f"--seconds {args.seconds}: give seconds in (0, 3600]")
+
+    from benchmarks import runner
+
+    conditions = ("alone", "cpu load") if args.condition == "both" else (args.condition,)
+    config = runner.RunnerBenchConfig(seconds=args.seconds, conditions=conditions)
+    report = sys.stderr if args.json else sys.stdout
+    print(f"bench runner: {', '.join(conditions)}; {config.seconds:g} s each", file=sys.stderr)
+    result = runner.run_runner_benchmark(config, progress=lambda line: print(line, file=sys.stderr))
+    print(runner.format_runner_report(result), file=report)
+    if args.json:
+        print(json.dumps(result, indent=2, default=str))
     return 0

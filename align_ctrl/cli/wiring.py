@@ -59,48 +59,11 @@ def _sim_scenario(options: dict[str, Any]):
 
 
 def _emulated_sensor(config: AlignConfig, plant, options: dict[str, Any]):
-    """(driver, per-tick hook, closers) with the plant's sensor behind a device emulator."""
-    from sim.plant import SimWrenchSensor
+    """(driver, per-tick hook, close) with the plant's sensor behind a device emulator."""
+    from sim.emulated import can_emulated_sensor, udp_emulated_sensor
 
-    source = SimWrenchSensor(plant)
-    source.start()
-    name = config.hardware.sensor
-
-    def clock() -> float:
-        return plant.t
-
-    if name == "netft-udp":
-        from sim.netft_udp_emulator import NetFTUDPEmulator
-
-        emulator = NetFTUDPEmulator(source=source.read)
-        emulator.start()
-        driver = create_wrench_sensor(
-            "netft-udp",
-            host="127.0.0.1",
-            rdt_port=emulator.rdt_port,
-            tcp_port=emulator.tcp_port,
-            clock=clock,
-            **options,
-        )
-        return driver, emulator.publish, [emulator.close]
-    if name == "netft-can":
-        import can
-
-        from sim.netft_can_emulator import NetFTCANEmulator
-
-        channel = f"align-ctrl-{id(plant):x}"
-        device_bus = can.Bus(interface="virtual", channel=channel)
-        emulator = NetFTCANEmulator(bus=device_bus, source=source.read, **_can_emulator_kw(options))
-        host_bus = can.Bus(interface="virtual", channel=channel)
-        driver = create_wrench_sensor("netft-can", bus=host_bus, clock=clock, **options)
-        return driver, emulator.service, [emulator.close, host_bus.shutdown, device_bus.shutdown]
-    raise DriverError(f"no emulator for sensor driver {name!r}")
-
-
-def _can_emulator_kw(options: dict[str, Any]) -> dict[str, Any]:
-    """The driver options the emulator must agree with (base id, counts per unit, mode)."""
-    keys = ("base_id", "counts_per_force", "counts_per_torque", "mode")
-    return {key: options[key] for key in keys if key in options}
+    factories = {"netft-udp": udp_emulated_sensor, "netft-can": can_emulated_sensor}
+    return factories[config.hardware.sensor](driver_options=options)(plant)
 
 
 def open_devices(config: AlignConfig, seed: int | None = None) -> Devices:
@@ -123,9 +86,9 @@ def open_devices(config: AlignConfig, seed: int | None = None) -> Devices:
         if hw.sensor == "sim":
             sensor: WrenchSensor = SimWrenchSensor(plant)
         elif hw.emulate_sensor:
-            sensor, hook, more = _emulated_sensor(config, plant, dict(hw.sensor_options))
+            sensor, hook, close = _emulated_sensor(config, plant, dict(hw.sensor_options))
             hooks.append(hook)
-            closers.extend(more)
+            closers.append(close)
         else:
             sensor = create_wrench_sensor(hw.sensor, **hw.sensor_options)
 

@@ -1,0 +1,149 @@
+"""How well the real-time runner keeps 1 kHz from Python (``align-ctrl bench runner``).
+
+The closed loop of ``align-ctrl sim`` (estimator controller, sim arm and sensor, default
+scenario, the configuration's defaults) run by :func:`hw.runner.run_control_loop` in *real
+time*: absolute deadlines on ``time.monotonic``, sleep then spin, ``gc.freeze()``, timer
+slack and SCHED_FIFO when permitted. The plant is stepped inside the tick (a real-time
+simulation), so the compute time includes the simulator's ~0.1 ms, which a real arm does not
+cost. Each condition runs for ``seconds``:
+
+* ``alone``: nothing else on purpose;
+* ``cpu load``: one busy process per CPU (pure-Python arithmetic) competing for the cores.
+
+Reported per condition: ticks, deadline misses (a tick starting more than one period after
+its deadline) and the deadlines skipped, lateness (start − deadline) and compute time
+(read → write) median / p99 / max in µs, and what the OS granted. Machine and library
+versions as in the other benchmarks.
+"""
+
+from __future__ import annotations
+
+import math
+import multiprocessing as mp
+import time
+from dataclasses import dataclass
+from typing import Any
+
+from benchmarks.closed_loop import machine_info
+
+__all__ = ["RunnerBenchConfig", "format_runner_report", "run_runner_benchmark"]
+
+
+@dataclass(frozen=True)
+class RunnerBenchConfig:
+    """``seconds`` of real-time loop per condition; ``conditions`` from ("alone", "cpu load")."""
+
+    seconds: float = 60.0
+    conditions: tuple[str, ...] = ("alone", "cpu load")
+    load_processes: int | None = None  # default: one per CPU
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.seconds) and 0 < self.seconds <= 3600):
+            raise ValueError("RunnerBenchConfig.seconds must be in (0, 3600]")
+        for c in self.conditions:
+            if c not in ("alone", "cpu load"):
+                raise ValueError(f"unknown condition {c!r}; use 'alone' or 'cpu load'")
+
+
+def _burn(stop_at: float) -> None:  # a competing CPU-bound process
+    x = 0
+    while time.monotonic() < stop_at:
+        for i in range(10_000):
+            x = (x + i * i) % 1_000_003
+
+
+def _one_run(seconds: float) -> dict[str, Any]:
+    from align_ctrl.cli.wiring import build_pipeline, build_supervisor, open_devices
+    from align_ctrl.config import AlignConfig
+    from hw.runner import RunnerSettings, run_control_loop
+
+    config = AlignConfig()
+    devices = open_devices(config)
+    try:
+        devices.sensor.start()
+        state = devices.arm.read()
+        pipeline = build_pipeline(config, devices.R_base_sensor, state.q, "estimator")
+        supervisor = build_supervisor(config, pipeline, devices.sensor)
+        devices.arm.start_servoing()
+        rc = config.runner
+        result = run_control_loop(
+            devices.arm,
+            devices.sensor,
+            pipeline,
+            supervisor,
+            duration_s=seconds,
+            settings=RunnerSettings(
+                rate_hz=rc.rate_hz,
+                realtime=True,
+                spin_s=rc.spin_s,
+                sched_fifo_priority=rc.sched_fifo_priority,
+                freeze_gc=rc.freeze_gc,
+            ),
+            world_step=devices.world_step,
+        )
+    finally:
+        devices.close()
+    summary = result.timing_summary()
+    summary["stop_reason"] = result.stop_reason
+    summary["realtime"] = result.realtime
+    summary["miss_fraction"] = result.deadline_misses / max(result.ticks, 1)
+    return summary
+
+
+def run_runner_benchmark(config: RunnerBenchConfig | None = None, progress=None) -> dict:
+    """Run each condition; a JSON-ready dict."""
+    config = config or RunnerBenchConfig()
+    say = progress or (lambda _line: None)
+    results: dict[str, Any] = {}
+    started = time.perf_counter()
+    for condition in config.conditions:
+        say(f"  {condition}: {config.seconds:g} s at 1 kHz ...")
+        burners: list[mp.Process] = []
+        if condition == "cpu load":
+            n = config.load_processes or mp.cpu_count()
+            stop_at = time.monotonic() + config.seconds + 10.0
+            ctx = mp.get_context("spawn")
+            burners = [ctx.Process(target=_burn, args=(stop_at,), daemon=True) for _ in range(n)]
+            for b in burners:
+                b.start()
+            time.sleep(0.5)  # let them get going
+        try:
+            results[condition] = _one_run(config.seconds)
+            results[condition]["load_processes"] = len(burners)
+        finally:
+            for b in burners:
+                b.terminate()
+            for b in burners:
+                b.join(timeout=5)
+    return {
+        "benchmark": "runner",
+        "seconds": config.seconds,
+        "machine": machine_info(),
+        "conditions": results,
+        "wall_time_s": time.perf_counter() - started,
+    }
+
+
+def format_runner_report(result: dict) -> str:
+    m = result["machine"]
+    versions = ", ".join(f"{k} {v}" for k, v in m["versions"].items() if v)
+    lines = [
+        f"runner benchmark: closed loop with sim drivers in real time, "
+        f"{result['seconds']:g} s per condition at 1 kHz",
+        f"machine: {m.get('platform')}, {m.get('cpu')}, {m.get('cpu_count')} CPUs, {m.get('python')}",
+        f"versions: {versions}",
+        "",
+        f"  {'condition':<10} {'ticks':>7} {'misses':>7} {'skipped':>8}  "
+        f"{'lateness med/p99/max µs':>24}  {'compute med/p99/max µs':>24}  SCHED_FIFO",
+    ]
+    for name, r in result["conditions"].items():
+        late, comp = r["lateness"], r["compute"]
+        fifo = "yes" if r["realtime"].get("sched_fifo") else "no (not permitted)"
+        lines.append(
+            f"  {name:<10} {r['ticks']:>7} {r['deadline_misses']:>7} {r['skipped_deadlines']:>8}  "
+            f"{late['median_us']:>7.0f}/{late['p99_us']:>6.0f}/{late['max_us']:>8.0f}  "
+            f"{comp['median_us']:>7.0f}/{comp['p99_us']:>6.0f}/{comp['max_us']:>8.0f}  {fifo}"
+        )
+        if r["stop_reason"]:
+            lines.append(f"  {'':<10} stopped early: {r['stop_reason']}")
+    return "\n".join(lines)

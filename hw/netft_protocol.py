@@ -1,0 +1,613 @@
+"""ATI Net F/T wire protocol: RDT (UDP) and TCP codecs, units, netftapi2.xml, status word.
+
+Pure functions and small value types shared by the Net F/T drivers and their emulators; no
+sockets here. Every multi-byte field on the wire is big-endian with no padding.
+
+* **RDT request** (UDP port 49152): ``>HHI`` = header 0x1234, command, sample_count (0 means
+  "until the next command"). The extended form (command | 0x8000, then IPv4 address and port,
+  14 bytes) sends the stream to another address, e.g. a multicast group.
+* **RDT record**: ``>III6i`` = rdt_sequence, ft_sequence, status, Fx..Tz counts (36 bytes).
+  A datagram carries one record in real-time mode and N records in buffered mode, so a
+  datagram is split into ``len // 36`` records and any other length is rejected.
+* **TCP READCALINFO** (port 49151): a 20-byte command (code 1, zeros) answered by 24 bytes
+  ``>HBBII6H`` = 0x1234, force unit code, torque unit code, counts per force, counts per
+  torque, six scale factors (those only matter for the 16-bit TCP READFT samples).
+* **Units**: TCP unit codes start at 1 (force 1 lbf, 2 N, 3 klbf, 4 kN, 5 kg(f), 6 g(f);
+  torque 1 lbf-in, 2 lbf-ft, 3 N-m, 4 N-mm, 5 kg(f)-cm, 6 kN-m). The 0-based codes of the
+  Serial/EtherCAT Axia are a different scheme and are deliberately not accepted here.
+  Conversion factors are exact from the definitions lbf = 4.4482216152605 N, in = 0.0254 m,
+  ft = 0.3048 m, g_n = 9.80665 m/s².
+* **Status word** (32 bits): bit meanings as decoded by netft-cpp's tests; ATI's own table was
+  not available, so treat the names of the lower bits as indicative. Classification follows
+  netft-cpp: 0 is healthy, exactly 0x80010000 (summary + latched monitor condition only) is a
+  warning, anything else is serious. Bit 17 is transducer saturation / A/D error.
+
+Inferred or unverified details: the status-bit names come from a third-party decoder, so
+they live in one table (:data:`STATUS_BITS`) that can be corrected in one place; the
+plausibility limit and window of :class:`SequenceTracker` (``max_jump``, ``window``) are
+constructor arguments. The rule "split into len/36 records, reject any other length" is
+inferred from the buffered format and deliberately not optional: a partial record means the
+framing is broken, so none of the datagram is trusted.
+"""
+
+from __future__ import annotations
+
+import enum
+import ipaddress
+import math
+import re
+import struct
+import xml.etree.ElementTree as ET
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+__all__ = [
+    "CALINFO_RESPONSE",
+    "FORCE_UNITS",
+    "RDT_HEADER",
+    "RDT_RECORD",
+    "RDT_RECORD_SIZE",
+    "RDT_REQUEST",
+    "SATURATION_BIT",
+    "SEQUENCE_MODULUS",
+    "STATUS_BITS",
+    "STATUS_WARNING_WORD",
+    "TCP_COMMAND_SIZE",
+    "TORQUE_UNITS",
+    "Arrival",
+    "CalInfo",
+    "Calibration",
+    "ProtocolError",
+    "RDTCommand",
+    "RDTRecord",
+    "RDTRequest",
+    "SequenceTracker",
+    "SequenceVerdict",
+    "StatusClass",
+    "TCPCommand",
+    "classify_status",
+    "decode_calinfo_response",
+    "decode_rdt_records",
+    "decode_rdt_request",
+    "decode_status",
+    "decode_tcp_command",
+    "encode_calinfo_response",
+    "encode_rdt_record",
+    "encode_rdt_request",
+    "encode_tcp_command",
+    "force_unit_code",
+    "force_unit_name",
+    "force_unit_to_newton",
+    "is_saturated",
+    "parse_netftapi2",
+    "sequence_difference",
+    "status_reason",
+    "torque_unit_code",
+    "torque_unit_name",
+    "torque_unit_to_newton_metre",
+]
+
+
+class ProtocolError(ValueError):
+    """Bytes that are not a valid message of this protocol (length, header, unit code...)."""
+
+
+# --- RDT (UDP) ---------------------------------------------------------------------------------
+
+RDT_HEADER = 0x1234
+RDT_REQUEST = struct.Struct(">HHI")
+RDT_EXTENDED_TAIL = struct.Struct(">4sH")  # IPv4 address, port
+RDT_RECORD = struct.Struct(">III6i")
+RDT_RECORD_SIZE = RDT_RECORD.size  # 36
+RDT_EXTENDED_FLAG = 0x8000
+SEQUENCE_MODULUS = 1 << 32
+_U32_MAX = SEQUENCE_MODULUS - 1
+_I32_MIN, _I32_MAX = -(1 << 31), (1 << 31) - 1
+
+
+class RDTCommand(enum.IntEnum):
+    """RDT command codes (Net F/T manual Table 10.1). Only the starts are answered."""
+
+    STOP = 0x0000
+    REALTIME = 0x0002
+    BUFFERED = 0x0003
+    MULTI_UNIT = 0x0004
+    RESET_LATCH = 0x0041
+    BIAS = 0x0042
+
+
+STREAM_COMMANDS = frozenset({RDTCommand.REALTIME, RDTCommand.BUFFERED, RDTCommand.MULTI_UNIT})
+
+
+class RDTRequest(NamedTuple):
+    """A decoded request; ``address``/``port`` are set only for the extended (14-byte) form."""
+
+    command: int
+    sample_count: int
+    address: str | None = None
+    port: int | None = None
+
+
+class RDTRecord(NamedTuple):
+    """One RDT sample: sequences and status as unsigned 32-bit, ``counts`` = Fx..Tz (i32)."""
+
+    rdt_sequence: int
+    ft_sequence: int
+    status: int
+    counts: tuple[int, int, int, int, int, int]
+
+
+def _check_u32(name: str, value: int) -> None:
+    if not 0 <= value <= _U32_MAX:
+        raise ValueError(f"{name} must fit in an unsigned 32-bit field; got {value}")
+
+
+def encode_rdt_request(
+    command: int, sample_count: int = 0, *, address: str | None = None, port: int | None = None
+) -> bytes:
+    """Encode an RDT request: 8 bytes, or 14 with ``address`` and ``port`` (extended form,
+    the 0x8000 flag is added here; the stream then goes to that IPv4 address and port)."""
+    if not 0 <= command <= 0x7FFF:
+        raise ValueError(
+            f"RDT command must be in 0..0x7FFF (0x8000 is the extended flag); got {command:#x}"
+        )
+    _check_u32("sample_count", sample_count)
+    if (address is None) != (port is None):
+        raise ValueError("an extended RDT request needs both address and port")
+    if address is None:
+        return RDT_REQUEST.pack(RDT_HEADER, command, sample_count)
+    if not 0 < port <= 0xFFFF:
+        raise ValueError(f"port must be in 1..65535; got {port}")
+    packed_ip = ipaddress.IPv4Address(address).packed
+    head = RDT_REQUEST.pack(RDT_HEADER, command | RDT_EXTENDED_FLAG, sample_count)
+    return head + RDT_EXTENDED_TAIL.pack(packed_ip, port)
+
+
+def decode_rdt_request(data: bytes) -> RDTRequest:
+    """Decode an 8- or 14-byte RDT request (what the device receives)."""
+    if len(data) not in (RDT_REQUEST.size, RDT_REQUEST.size + RDT_EXTENDED_TAIL.size):
+        raise ProtocolError(f"an RDT request is 8 or 14 bytes; got {len(data)}")
+    header, command, count = RDT_REQUEST.unpack_from(data)
+    if header != RDT_HEADER:
+        raise ProtocolError(f"RDT request header must be 0x1234; got {header:#06x}")
+    extended = bool(command & RDT_EXTENDED_FLAG)
+    if extended != (len(data) == 14):
+        raise ProtocolError("the 0x8000 flag and the 14-byte length must come together")
+    if not extended:
+        return RDTRequest(command, count)
+    packed_ip, port = RDT_EXTENDED_TAIL.unpack_from(data, RDT_REQUEST.size)
+    address = str(ipaddress.IPv4Address(packed_ip))
+    return RDTRequest(command & ~RDT_EXTENDED_FLAG, count, address, port)
+
+
+def encode_rdt_record(record: RDTRecord) -> bytes:
+    """Encode one 36-byte record; sequences/status wrap into u32, counts must fit i32."""
+    counts = tuple(int(c) for c in record.counts)
+    if len(counts) != 6 or not all(_I32_MIN <= c <= _I32_MAX for c in counts):
+        raise ValueError(f"a record needs 6 counts in the signed 32-bit range; got {counts}")
+    return RDT_RECORD.pack(
+        record.rdt_sequence % SEQUENCE_MODULUS,
+        record.ft_sequence % SEQUENCE_MODULUS,
+        record.status % SEQUENCE_MODULUS,
+        *counts,
+    )
+
+
+def decode_rdt_records(data: bytes | bytearray | memoryview) -> list[RDTRecord]:
+    """Split a datagram into its records (1 in real-time mode, N in buffered mode).
+
+    Raises :class:`ProtocolError` for an empty datagram or a length that is not a multiple
+    of 36 bytes: a partial record means framing was lost, so none of it is trusted."""
+    size = len(data)
+    if size == 0 or size % RDT_RECORD_SIZE:
+        raise ProtocolError(f"RDT datagram length must be a positive multiple of 36; got {size}")
+    records = []
+    for values in RDT_RECORD.iter_unpack(data):
+        records.append(RDTRecord(values[0], values[1], values[2], values[3:]))
+    return records
+
+
+# --- TCP interface (port 49151) ----------------------------------------------------------------
+
+TCP_COMMAND_SIZE = 20
+CALINFO_RESPONSE = struct.Struct(">HBBII6H")  # 24 bytes
+
+
+class TCPCommand(enum.IntEnum):
+    READFT = 0
+    READCALINFO = 1
+    WRITETRANSFORM = 2
+    WRITETHRESHOLD = 3
+
+
+class CalInfo(NamedTuple):
+    """READCALINFO answer: 1-based unit codes, counts per unit, six READFT scale factors."""
+
+    force_unit_code: int
+    torque_unit_code: int
+    counts_per_force: int
+    counts_per_torque: int
+    scale_factors: tuple[int, int, int, int, int, int] = (1,) * 6
+
+
+def encode_tcp_command(command: int = TCPCommand.READCALINFO) -> bytes:
+    """A 20-byte TCP command with no arguments (code in byte 0, the rest zero)."""
+    if not 0 <= command <= 0xFF:
+        raise ValueError(f"TCP command code must fit in one byte; got {command}")
+    return bytes([command]) + bytes(TCP_COMMAND_SIZE - 1)
+
+
+def decode_tcp_command(data: bytes) -> int:
+    """The command code of a 20-byte TCP command."""
+    if len(data) != TCP_COMMAND_SIZE:
+        raise ProtocolError(f"a TCP command is 20 bytes; got {len(data)}")
+    return data[0]
+
+
+def encode_calinfo_response(info: CalInfo) -> bytes:
+    return CALINFO_RESPONSE.pack(
+        RDT_HEADER,
+        info.force_unit_code,
+        info.torque_unit_code,
+        info.counts_per_force,
+        info.counts_per_torque,
+        *info.scale_factors,
+    )
+
+
+def decode_calinfo_response(data: bytes) -> CalInfo:
+    """Decode the 24-byte READCALINFO answer; checks header, unit codes and counts."""
+    if len(data) != CALINFO_RESPONSE.size:
+        raise ProtocolError(f"a READCALINFO response is 24 bytes; got {len(data)}")
+    header, fu, tu, cpf, cpt, *scale = CALINFO_RESPONSE.unpack(data)
+    if header != RDT_HEADER:
+        raise ProtocolError(f"READCALINFO response header must be 0x1234; got {header:#06x}")
+    force_unit_name(fu)  # validates the code
+    torque_unit_name(tu)
+    if cpf == 0 or cpt == 0:
+        raise ProtocolError(f"counts per unit must be positive; got cpf={cpf}, cpt={cpt}")
+    return CalInfo(fu, tu, cpf, cpt, tuple(scale))
+
+
+# --- Units -------------------------------------------------------------------------------------
+
+_LBF_N = 4.4482216152605
+_G_N = 9.80665
+
+# 1-based TCP code -> (canonical name, SI factor per unit).
+FORCE_UNITS: dict[int, tuple[str, float]] = {
+    1: ("lbf", _LBF_N),
+    2: ("N", 1.0),
+    3: ("klbf", 1000.0 * _LBF_N),
+    4: ("kN", 1000.0),
+    5: ("kgf", _G_N),
+    6: ("gf", _G_N / 1000.0),
+}
+TORQUE_UNITS: dict[int, tuple[str, float]] = {
+    1: ("lbf-in", _LBF_N * 0.0254),
+    2: ("lbf-ft", _LBF_N * 0.3048),
+    3: ("N-m", 1.0),
+    4: ("N-mm", 0.001),
+    5: ("kgf-cm", _G_N * 0.01),
+    6: ("kN-m", 1000.0),
+}
+# Spellings seen in netftapi2.xml and calibration files, after _normalise_unit.
+_FORCE_ALIASES = {"lbf": 1, "lb": 1, "n": 2, "klbf": 3, "kn": 4, "kgf": 5, "kg": 5, "g": 6, "gf": 6}
+_TORQUE_ALIASES = {
+    "lbf-in": 1,
+    "lbfin": 1,
+    "lb-in": 1,
+    "in-lb": 1,
+    "lbf-ft": 2,
+    "lbfft": 2,
+    "lb-ft": 2,
+    "ft-lb": 2,
+    "n-m": 3,
+    "nm": 3,
+    "n-mm": 4,
+    "nmm": 4,
+    "kg-cm": 5,
+    "kgf-cm": 5,
+    "kgcm": 5,
+    "kn-m": 6,
+    "knm": 6,
+}
+
+
+def _normalise_unit(name: str) -> str:
+    # Case and the separator vary between firmware versions (N-m, Nm, N·m, N m).
+    return re.sub(r"[\s·*.]+", "-", name.strip()).strip("-").lower()
+
+
+def _unit_code(name: str | int, aliases: dict[str, int], table: dict, kind: str) -> int:
+    if isinstance(name, int) and not isinstance(name, bool):
+        if name not in table:
+            raise ProtocolError(
+                f"unknown {kind} unit code {name}; 1-based codes are {sorted(table)}"
+            )
+        return name
+    key = _normalise_unit(str(name))
+    code = aliases.get(key, aliases.get(key.replace("-", "")))
+    if code is None:
+        known = ", ".join(n for n, _ in table.values())
+        raise ProtocolError(f"unknown {kind} unit {name!r}; known: {known}")
+    return code
+
+
+def force_unit_code(name: str | int) -> int:
+    """1-based TCP code of a force unit given its name (any known spelling) or code."""
+    return _unit_code(name, _FORCE_ALIASES, FORCE_UNITS, "force")
+
+
+def torque_unit_code(name: str | int) -> int:
+    """1-based TCP code of a torque unit given its name (any known spelling) or code."""
+    return _unit_code(name, _TORQUE_ALIASES, TORQUE_UNITS, "torque")
+
+
+def force_unit_name(unit: str | int) -> str:
+    return FORCE_UNITS[force_unit_code(unit)][0]
+
+
+def torque_unit_name(unit: str | int) -> str:
+    return TORQUE_UNITS[torque_unit_code(unit)][0]
+
+
+def force_unit_to_newton(unit: str | int) -> float:
+    """Newtons per one ``unit`` of force (e.g. 4.4482216152605 for lbf)."""
+    return FORCE_UNITS[force_unit_code(unit)][1]
+
+
+def torque_unit_to_newton_metre(unit: str | int) -> float:
+    """Newton-metres per one ``unit`` of torque (e.g. 0.112984829... for lbf-in)."""
+    return TORQUE_UNITS[torque_unit_code(unit)][1]
+
+
+@dataclass(frozen=True)
+class Calibration:
+    """How counts become SI: force [N] = counts / cpf × N-per-force-unit, likewise torque.
+
+    ``counts_per_force``/``counts_per_torque`` are counts per one *device* unit (the unit the
+    sensor is configured to report), which is why they must be read from the sensor."""
+
+    counts_per_force: float
+    counts_per_torque: float
+    force_unit: str = "N"
+    torque_unit: str = "N-m"
+    source: str = "manual"
+
+    def __post_init__(self) -> None:
+        for name in ("counts_per_force", "counts_per_torque"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0):
+                raise ValueError(f"{name} must be a positive finite number; got {value}")
+        # Canonical spelling, and an early error for an unknown unit.
+        object.__setattr__(self, "force_unit", force_unit_name(self.force_unit))
+        object.__setattr__(self, "torque_unit", torque_unit_name(self.torque_unit))
+
+    @property
+    def si_per_count(self) -> NDArray[np.float64]:
+        """(6,) multipliers: N per count for Fx..Fz, N·m per count for Tx..Tz."""
+        f = force_unit_to_newton(self.force_unit) / self.counts_per_force
+        t = torque_unit_to_newton_metre(self.torque_unit) / self.counts_per_torque
+        return np.array([f, f, f, t, t, t])
+
+    def to_si(self, counts: ArrayLike) -> NDArray[np.float64]:
+        """Counts (6,) → (fx, fy, fz [N], tx, ty, tz [N·m]) in the sensor frame."""
+        return np.asarray(counts, dtype=float) * self.si_per_count
+
+    @classmethod
+    def from_calinfo(cls, info: CalInfo) -> Calibration:
+        return cls(
+            info.counts_per_force,
+            info.counts_per_torque,
+            force_unit_name(info.force_unit_code),
+            torque_unit_name(info.torque_unit_code),
+            source="tcp",
+        )
+
+
+_NUMBER = re.compile(r"^[+-]?(\d+(\.\d*)?|\.\d+)([eE][+-]?\d+)?$")
+
+
+def _single_text(root: ET.Element, tag: str) -> str:
+    found = [e for e in root.iter() if e.tag == tag]
+    if len(found) != 1:
+        raise ProtocolError(f"netftapi2.xml must contain <{tag}> exactly once; found {len(found)}")
+    return (found[0].text or "").strip()
+
+
+def _positive_number(root: ET.Element, tag: str) -> float:
+    text = _single_text(root, tag)
+    if not _NUMBER.match(text) or not float(text) > 0 or not math.isfinite(float(text)):
+        raise ProtocolError(f"<{tag}> must be a positive number; got {text!r}")
+    return float(text)
+
+
+def parse_netftapi2(xml_text: str | bytes) -> Calibration:
+    """Counts per unit and units from the sensor's ``/netftapi2.xml`` page.
+
+    Requires ``cfgcpf``, ``cfgcpt``, ``scfgfu``, ``scfgtu`` exactly once each (anywhere in the
+    document); numbers may be decimal or exponent notation."""
+    try:
+        root = ET.fromstring(xml_text)
+    except ET.ParseError as exc:
+        raise ProtocolError(f"netftapi2.xml is not well-formed XML: {exc}") from None
+    return Calibration(
+        _positive_number(root, "cfgcpf"),
+        _positive_number(root, "cfgcpt"),
+        force_unit_name(_single_text(root, "scfgfu")),
+        torque_unit_name(_single_text(root, "scfgtu")),
+        source="http",
+    )
+
+
+# --- Status word -------------------------------------------------------------------------------
+
+# bit -> (short name, meaning). Upper half and bit meanings as decoded by netft-cpp's tests.
+STATUS_BITS: dict[int, tuple[str, str]] = {
+    31: ("error", "summary: some error present"),
+    30: ("cpu_ram", "CPU/RAM error"),
+    29: ("digital_board", "digital board error"),
+    28: ("analog_board", "analog board error"),
+    27: ("serial_link", "serial link communication error"),
+    26: ("program_memory", "program memory verification error"),
+    25: ("config_halt", "halted on configuration errors"),
+    24: ("settings_validation", "settings validation error"),
+    23: ("config_calibration", "configuration incompatible with calibration"),
+    22: ("network", "network communication failure"),
+    21: ("can", "CAN communication error"),
+    20: ("rdt", "RDT communication error"),
+    19: ("ethernet_ip", "EtherNet/IP failure"),
+    18: ("devicenet", "DeviceNet failure"),
+    17: ("saturation", "transducer saturation or A/D error"),
+    16: ("monitor_latched", "monitor condition (threshold) latched"),
+    14: ("watchdog", "watchdog timeout"),
+    13: ("stack_check", "stack check error"),
+    12: ("eeprom", "serial EEPROM (I2C) error"),
+    11: ("flash", "serial flash (SPI) error"),
+    10: ("analog_watchdog", "analog-board watchdog"),
+    9: ("excitation_high", "gage excitation current too high"),
+    8: ("excitation_low", "gage excitation current too low"),
+    7: ("analog_ground", "artificial analog ground out of range"),
+    6: ("analog_supply_high", "analog supply too high"),
+    5: ("analog_supply_low", "analog supply too low"),
+    4: ("serial_data", "serial link data unavailable"),
+    3: ("reference_voltage", "reference voltage / power monitor"),
+    2: ("temperature", "internal temperature"),
+    1: ("http", "HTTP failure"),
+}
+SATURATION_BIT = 1 << 17
+MONITOR_LATCHED_BIT = 1 << 16
+SUMMARY_ERROR_BIT = 1 << 31
+STATUS_WARNING_WORD = SUMMARY_ERROR_BIT | MONITOR_LATCHED_BIT  # 0x80010000
+
+
+class StatusClass(enum.Enum):
+    HEALTHY = "healthy"
+    WARNING = "warning"
+    SERIOUS = "serious"
+
+
+def decode_status(status: int) -> tuple[str, ...]:
+    """Short names of the set bits, most significant first (``bitN`` for undocumented ones)."""
+    status &= _U32_MAX
+    return tuple(
+        STATUS_BITS.get(bit, (f"bit{bit}", ""))[0] for bit in range(31, -1, -1) if status >> bit & 1
+    )
+
+
+def classify_status(status: int) -> StatusClass:
+    """0 healthy; exactly 0x80010000 (only the latched monitor condition) a warning; else
+    serious, including 0x00010000 alone (a latch bit without the summary bit is abnormal)."""
+    status &= _U32_MAX
+    if status == 0:
+        return StatusClass.HEALTHY
+    if status == STATUS_WARNING_WORD:
+        return StatusClass.WARNING
+    return StatusClass.SERIOUS
+
+
+def is_saturated(status: int) -> bool:
+    """Bit 17: transducer saturation or A/D error (the counts are not trustworthy)."""
+    return bool(status & SATURATION_BIT)
+
+
+def status_reason(status: int) -> str:
+    """One line for an operator, e.g. ``"serious (0x80020000): summary: some error present;
+    transducer saturation or A/D error"``."""
+    status &= _U32_MAX
+    kind = classify_status(status)
+    if kind is StatusClass.HEALTHY:
+        return "healthy (0x00000000)"
+    meanings = [
+        STATUS_BITS[bit][1] if bit in STATUS_BITS else f"undocumented bit {bit}"
+        for bit in range(31, -1, -1)
+        if status >> bit & 1
+    ]
+    return f"{kind.value} ({status:#010x}): " + "; ".join(meanings)
+
+
+# --- Sequence accounting -----------------------------------------------------------------------
+
+
+def sequence_difference(newer: int, older: int) -> int:
+    """``newer − older`` for 32-bit counters, in [−2^31, 2^31): positive when ``newer`` is
+    ahead, correct across the wrap 2^32−1 → 0 (never the ~4e9 of an unsigned difference)."""
+    return (newer - older + (1 << 31)) % SEQUENCE_MODULUS - (1 << 31)
+
+
+class Arrival(enum.Enum):
+    NEW = "new"  # ahead of everything seen: use it
+    DUPLICATE = "duplicate"  # this sequence number was already received
+    REORDERED = "reordered"  # older than the newest, not seen before (late)
+    IMPLAUSIBLE = "implausible"  # a jump no real stream makes: bad content
+
+
+class SequenceVerdict(NamedTuple):
+    """``gap``: records skipped before a NEW one; ``recovered``: a late REORDERED record that
+    fills a gap counted earlier (its loss should be un-counted); ``resynced``: the tracker
+    jumped to a new numbering after two consecutive records agreed on it."""
+
+    arrival: Arrival
+    gap: int = 0
+    recovered: bool = False
+    resynced: bool = False
+
+
+class SequenceTracker:
+    """Classifies rdt_sequence numbers of one stream as they arrive (loss, duplicates, order).
+
+    Remembers which of the last ``window`` sequence numbers arrived (a bit mask, as in an
+    anti-replay window), so a late record can be told from a duplicate. A difference larger
+    than ``max_jump`` in either direction is treated as bad content (random bytes that happen
+    to be 36 long), unless the next record continues from it, in which case the tracker
+    resynchronises (a genuine outage longer than ``max_jump`` records, ~150 s at 7 kHz by
+    default)."""
+
+    def __init__(self, *, last: int = 0, window: int = 1024, max_jump: int = 1 << 20) -> None:
+        if window < 1 or max_jump < window:
+            raise ValueError("need window >= 1 and max_jump >= window")
+        self.window = window
+        self.max_jump = max_jump
+        self.reset(last)
+
+    def reset(self, last: int = 0) -> None:
+        """Start a stream whose first record will be ``last + 1`` (RDT starts at 1)."""
+        self.newest = last % SEQUENCE_MODULUS
+        self._mask = 0  # bit k: sequence (newest - k) arrived
+        self._span = 0  # stream positions up to newest (bits beyond it are not in the stream)
+        self._candidate: int | None = None
+
+    def observe(self, sequence: int) -> SequenceVerdict:
+        d = sequence_difference(sequence, self.newest)
+        if abs(d) > self.max_jump:
+            return self._implausible(sequence)
+        self._candidate = None
+        if d > 0:
+            self._advance(d)
+            return SequenceVerdict(Arrival.NEW, gap=d - 1)
+        age = -d
+        if age < min(self._span, self.window):
+            if self._mask >> age & 1:
+                return SequenceVerdict(Arrival.DUPLICATE)
+            self._mask |= 1 << age
+            return SequenceVerdict(Arrival.REORDERED, recovered=True)
+        # Older than the window (or than the stream): cannot tell; it is dropped either way.
+        return SequenceVerdict(Arrival.REORDERED)
+
+    def _advance(self, d: int) -> None:
+        self._mask = ((self._mask << d) | 1) & ((1 << self.window) - 1) if d < self.window else 1
+        self._span = min(self._span + d, SEQUENCE_MODULUS)
+        self.newest = (self.newest + d) % SEQUENCE_MODULUS
+
+    def _implausible(self, sequence: int) -> SequenceVerdict:
+        candidate, self._candidate = self._candidate, sequence
+        if candidate is None or not 0 < sequence_difference(sequence, candidate) <= 16:
+            return SequenceVerdict(Arrival.IMPLAUSIBLE)
+        d = sequence_difference(sequence, self.newest)
+        self.reset(sequence - 1)
+        self._advance(1)
+        return SequenceVerdict(Arrival.NEW, gap=max(d - 1, 0), resynced=True)

@@ -1,0 +1,89 @@
+"""The plant's F/T sensor behind a device emulator: the real drivers, the real protocols.
+
+Each factory returns ``sensor_factory(plant) -> (driver, hook, close)`` for
+:func:`sim.closed_loop.run_closed_loop` (and the CLI's ``hardware.emulate_sensor``): the
+emulator is fed by the plant's sensor samples (:class:`sim.plant.SimWrenchSensor`), ``hook``
+runs once per plant tick (the emulator sends that tick's sample: a UDP datagram on loopback,
+or the CAN replies to the request pending on a python-can virtual bus), and the driver
+(:class:`hw.netft_udp.NetFTUDP` / :class:`hw.netft_can.NetFTCAN`) decodes it byte for byte
+with the loop's clock (plant time), exactly as it would the real box's.
+"""
+
+from __future__ import annotations
+
+import itertools
+from collections.abc import Callable
+from typing import Any
+
+from sim.faults import FaultSpec
+from sim.plant import SimWrenchSensor, SpringPlant
+
+__all__ = ["can_emulated_sensor", "udp_emulated_sensor"]
+
+_channels = itertools.count()
+
+
+def udp_emulated_sensor(
+    faults: FaultSpec | None = None,
+    driver_options: dict[str, Any] | None = None,
+    emulator_options: dict[str, Any] | None = None,
+) -> Callable[[SpringPlant], tuple[Any, Callable[[], None], Callable[[], None]]]:
+    """Net F/T over RDT/UDP on 127.0.0.1 (ephemeral ports), counts-per-unit read over TCP."""
+
+    def factory(plant: SpringPlant):
+        from hw.netft_udp import NetFTUDP
+        from sim.netft_udp_emulator import NetFTUDPEmulator
+
+        source = SimWrenchSensor(plant)
+        source.start()
+        emulator = NetFTUDPEmulator(source.read, faults=faults, **(emulator_options or {}))
+        driver = NetFTUDP(
+            host="127.0.0.1",
+            rdt_port=emulator.rdt_port,
+            tcp_port=emulator.tcp_port,
+            clock=lambda: plant.t,
+            **(driver_options or {}),
+        )
+        return driver, emulator.publish, emulator.close
+
+    return factory
+
+
+def can_emulated_sensor(
+    faults: FaultSpec | None = None,
+    driver_options: dict[str, Any] | None = None,
+    emulator_options: dict[str, Any] | None = None,
+) -> Callable[[SpringPlant], tuple[Any, Callable[[], None], Callable[[], None]]]:
+    """Net F/T over CAN on a python-can ``virtual`` bus (one unique channel per run).
+
+    The counts per unit, base id and mode are given to both sides (the CAN protocol does not
+    carry them; on the real box they come from its web page / TCP READCALINFO)."""
+
+    def factory(plant: SpringPlant):
+        import can
+
+        from hw.netft_can import NetFTCAN
+        from sim.netft_can_emulator import NetFTCANEmulator
+
+        shared = {"counts_per_force": 1_000_000.0, "counts_per_torque": 1_000_000.0}
+        options = {**shared, **(driver_options or {})}
+        channel = f"align-ctrl-netft-{next(_channels)}"
+        device_bus = can.Bus(interface="virtual", channel=channel)
+        host_bus = can.Bus(interface="virtual", channel=channel)
+        source = SimWrenchSensor(plant)
+        source.start()
+        keys = ("base_id", "counts_per_force", "counts_per_torque", "short_scale_factors")
+        mirrored = {key: options[key] for key in keys if key in options}
+        emulator = NetFTCANEmulator(
+            device_bus, source.read, faults=faults, **{**mirrored, **(emulator_options or {})}
+        )
+        driver = NetFTCAN(bus=host_bus, clock=lambda: plant.t, **options)
+
+        def close() -> None:
+            emulator.close()
+            host_bus.shutdown()
+            device_bus.shutdown()
+
+        return driver, emulator.service, close
+
+    return factory

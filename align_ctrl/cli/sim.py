@@ -69,7 +69,17 @@ def add_parser(sub) -> None:
         default=0.02,
         help="baseline: tilt rate per filtered torque, rad/s per N·m (0.02: best of a grid)",
     )
-    p.add_argument("--config", help="TOML configuration (contact model; default: embedded)")
+    p.add_argument(
+        "--config",
+        help="TOML configuration: controller, loop estimator, supervisor (default: embedded)",
+    )
+    p.add_argument(
+        "--sensor",
+        choices=("sim", "netft-udp", "netft-can"),
+        default="sim",
+        help="how the F/T samples reach the loop: in process, or through the Net F/T device "
+        "emulator and the real driver (loopback UDP / python-can virtual bus)",
+    )
     p.add_argument("--json", action="store_true", help="print the metrics as JSON")
     p.add_argument("--plot", help="write misalignment/force/torque plots (.png, .pdf, .svg)")
     p.add_argument("--log", help="write every tick to an MCAP file (opens in Foxglove)")
@@ -97,9 +107,11 @@ def run(args: argparse.Namespace) -> int:
     from align_ctrl.kinematics import Gen3Kinematics
     from align_ctrl.metrics import closed_loop_metrics, draw_closed_loop
     from align_ctrl.runlog import open_closed_loop_log
-    from sim.closed_loop import Scenario, run_closed_loop, to_record
+    from sim.closed_loop import Scenario, in_process_sensor, run_closed_loop, to_record
 
-    load_config(args.config)  # validates the file; the plant uses the paper's contact values
+    # The controller's tuning, the loop's estimator settings and the supervisor come from the
+    # configuration; the plant (the world) is the paper's set-up, changed by the flags below.
+    config = load_config(args.config)
     if not (math.isfinite(args.turns) and 0 < args.turns <= 20):
         raise UsageError(f"--turns {args.turns}: give a number of turns in (0, 20]")
     if not (0 <= args.misalignment_deg <= 15):
@@ -126,6 +138,13 @@ def run(args: argparse.Namespace) -> int:
     names = (
         ("estimator", "admittance", "open-loop") if args.controller == "all" else (args.controller,)
     )
+    if args.sensor == "sim":
+        sensor_factory = in_process_sensor
+    else:
+        from sim.emulated import can_emulated_sensor, udp_emulated_sensor
+
+        maker = udp_emulated_sensor if args.sensor == "netft-udp" else can_emulated_sensor
+        sensor_factory = maker()
     limits = Gen3Kinematics()
     results, records = {}, {}
     for name in names:
@@ -140,7 +159,16 @@ def run(args: argparse.Namespace) -> int:
                 path, config={"scenario": vars(scenario), "controller": name}
             )
         try:
-            outcome = run_closed_loop(scenario, name, admittance_gain=args.admittance_gain, log=log)
+            outcome = run_closed_loop(
+                scenario,
+                name,
+                controller_settings=config.controller.to_settings(),
+                estimator_settings=config.loop_estimator_settings(),
+                admittance_gain=args.admittance_gain,
+                log=log,
+                sensor_factory=sensor_factory,
+                supervisor_settings=config.supervisor.to_settings(),
+            )
         finally:
             if log is not None:
                 log.close()
@@ -156,7 +184,8 @@ def run(args: argparse.Namespace) -> int:
     else:
         print(
             f"closed-loop turn: {args.misalignment_deg}° at {args.misalignment_direction_deg}°,"
-            f" offset {tuple(args.offset_mm)} mm, {args.turns} turn(s), seed {args.seed}"
+            f" offset {tuple(args.offset_mm)} mm, {args.turns} turn(s), seed {args.seed},"
+            f" F/T via {args.sensor}"
         )
         for name in names:
             print(_summary(name, results[name]))

@@ -8,6 +8,7 @@ the same loop runs on the real devices and on the simulated plant (``sim``).
 
 from __future__ import annotations
 
+import importlib
 from abc import ABC, abstractmethod
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -130,6 +131,16 @@ class WrenchSensor(ABC):
 _T = TypeVar("_T")
 _ARMS: dict[str, type[Arm]] = {}
 _SENSORS: dict[str, type[WrenchSensor]] = {}
+# The real drivers of this package, imported on first use (so that importing hw stays cheap
+# and an optional dependency such as kortex_api is only needed by whoever asks for it).
+# Other packages register theirs by importing the module that defines them (sim does).
+_BUILTIN_MODULES = {"netft-udp": "hw.netft_udp", "netft-can": "hw.netft_can", "kortex": "hw.kortex"}
+
+
+def _load_builtin(name: str) -> None:
+    module = _BUILTIN_MODULES.get(name)
+    if module is not None:
+        importlib.import_module(module)
 
 
 def _register(table: dict[str, Any], name: str) -> Callable[[_T], _T]:
@@ -151,15 +162,19 @@ def register_wrench_sensor(name: str) -> Callable[[type[WrenchSensor]], type[Wre
 
 
 def arm_drivers() -> tuple[str, ...]:
-    return tuple(sorted(_ARMS))
+    """Names of the arm drivers available (registered, or built in and importable on use)."""
+    return tuple(sorted(set(_ARMS) | {"kortex"}))
 
 
 def wrench_sensor_drivers() -> tuple[str, ...]:
-    return tuple(sorted(_SENSORS))
+    """Names of the wrench-sensor drivers available (registered or built in)."""
+    return tuple(sorted(set(_SENSORS) | {"netft-udp", "netft-can"}))
 
 
 def create_arm(name: str, **options: Any) -> Arm:
     """Instantiate the arm driver registered as ``name``."""
+    if name not in _ARMS:
+        _load_builtin(name)
     if name not in _ARMS:
         known = ", ".join(arm_drivers()) or "none registered"
         raise ValueError(f"unknown arm driver {name!r}; known drivers: {known}")
@@ -168,6 +183,8 @@ def create_arm(name: str, **options: Any) -> Arm:
 
 def create_wrench_sensor(name: str, **options: Any) -> WrenchSensor:
     """Instantiate the wrench-sensor driver registered as ``name``."""
+    if name not in _SENSORS:
+        _load_builtin(name)
     if name not in _SENSORS:
         known = ", ".join(wrench_sensor_drivers()) or "none registered"
         raise ValueError(f"unknown wrench sensor driver {name!r}; known drivers: {known}")

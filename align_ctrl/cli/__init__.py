@@ -41,12 +41,16 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.print_help(sys.stderr)
         return 2
     from align_ctrl.config import ConfigError
+    from hw.interfaces import DriverError
 
     try:
         return args.handler(args)
     except (UsageError, ConfigError) as error:
         print(f"align-ctrl {args.command}: error: {error}", file=sys.stderr)
         return 2
+    except DriverError as error:  # a device that cannot be reached or set up (before moving)
+        print(f"align-ctrl {args.command}: device error: {error}", file=sys.stderr)
+        return 4
     except BrokenPipeError:  # e.g. `align-ctrl … | head`: the reader left, nothing is wrong
         sys.stderr.close()
         return 0

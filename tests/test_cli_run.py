@@ -1,0 +1,70 @@
+"""`align-ctrl run`: the configured drivers, real time or lockstep, dry run, clear errors."""
+
+import json
+
+import pytest
+
+from align_ctrl.cli import main
+
+
+def _config(tmp_path, text):
+    path = tmp_path / "c.toml"
+    path.write_text(text, encoding="utf-8")
+    return str(path)
+
+
+def test_run_lockstep_on_sim_drivers_converges_and_reports(capsys):
+    assert main(["run", "--lockstep", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["stop_reason"] is None
+    assert out["control_ticks"] == 10_000
+    # The default configuration has no calibration file: the controller's model is nominal
+    # while the simulated arm is off by Table II (the robustness case of docs/closed_loop.md).
+    assert out["misalignment_final_deg"] < 0.1
+    assert out["events"][-1].endswith("at rest; servoing stopped")
+
+
+def test_dry_run_streams_and_checks_without_moving(tmp_path, capsys):
+    cfg = _config(tmp_path, '[hardware]\nsensor = "netft-udp"\nemulate_sensor = true\n')
+    assert main(["run", "--config", cfg, "--dry-run", "--dry-run-s", "0.5", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["mode"] == "dry-run"
+    assert out["stop_reason"] is None
+    assert out["sensor"] == "netft-udp"
+    assert out["sensor_stats"]["received"] >= 450  # ~one datagram per 1 ms tick
+    assert out["sensor_stats"]["lost"] == 0
+    assert out["misalignment_final_deg"] == pytest.approx(3.69, abs=0.05)  # nothing moved
+
+
+def test_real_devices_need_the_sensor_mounting(tmp_path, capsys):
+    cfg = _config(tmp_path, '[hardware]\narm = "kortex"\nsensor = "netft-udp"\n')
+    assert main(["run", "--config", cfg]) == 2
+    err = capsys.readouterr().err
+    assert "hardware" in err
+    assert "sensor_rpy_deg is required" in err
+
+
+def test_unknown_driver_names_the_field(tmp_path, capsys):
+    cfg = _config(tmp_path, '[hardware]\nsensor = "netft-serial"\n')
+    assert main(["run", "--config", cfg]) == 2
+    err = capsys.readouterr().err
+    assert "hardware.sensor" in err
+    assert "netft-udp" in err
+
+
+def test_missing_kortex_api_is_a_device_error_with_the_install_hint(tmp_path, capsys):
+    cfg = _config(
+        tmp_path,
+        '[hardware]\narm = "kortex"\nsensor = "netft-udp"\nsensor_rpy_deg = [0.0, 0.0, 0.0]\n'
+        '[hardware.sensor_options]\nhost = "127.0.0.1"\n',
+    )
+    try:
+        import kortex_api  # noqa: F401
+    except ImportError:
+        pass
+    else:
+        pytest.skip("kortex_api is installed here")
+    assert main(["run", "--config", cfg]) == 4
+    err = capsys.readouterr().err
+    assert "device error" in err
+    assert "kortex_api" in err

@@ -20,6 +20,7 @@ in the base frame unless a name says otherwise.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -193,6 +194,16 @@ class Gen3Kinematics:
     # -- kinematics ------------------------------------------------------------------------
 
     def _q_model(self, q: ArrayLike) -> NDArray[np.float64]:
+        # Fast path for what the 1 kHz loop passes (a float64 (7,) array): one sum tests
+        # finiteness (a NaN or ±inf anywhere makes it non-finite; finite values of a joint's
+        # range cannot overflow). Anything else goes through the full check.
+        if (
+            type(q) is np.ndarray
+            and q.dtype == np.float64
+            and q.shape == (N_JOINTS,)
+            and math.isfinite(q.sum())
+        ):
+            return q + self._dq
         return _as_array("q", q, (N_JOINTS,)) + self._dq
 
     def frame_pose(self, q: ArrayLike, frame: str = "tool_frame") -> pin.SE3:

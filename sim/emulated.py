@@ -65,7 +65,14 @@ def can_emulated_sensor(
         from hw.netft_can import NetFTCAN
         from sim.netft_can_emulator import NetFTCANEmulator
 
-        shared = {"counts_per_force": 1_000_000.0, "counts_per_torque": 1_000_000.0}
+        # With 1e6 counts per unit, 16-bit short values need scale factors (value = counts ×
+        # scale / CPF): 2000 for forces (2 mN steps, ±65 N: covers the Mini40 SI-20-1's
+        # ±60 N Fz) and 125 for torques (1/8000 N·m steps, the sensor's resolution, ±4.1 N·m).
+        shared = {
+            "counts_per_force": 1_000_000.0,
+            "counts_per_torque": 1_000_000.0,
+            "short_scale_factors": (2000.0,) * 3 + (125.0,) * 3,
+        }
         options = {**shared, **(driver_options or {})}
         channel = f"align-ctrl-netft-{next(_channels)}"
         device_bus = can.Bus(interface="virtual", channel=channel)

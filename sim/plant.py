@@ -33,6 +33,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
+from scipy.linalg.lapack import dgesv as _dgesv
 
 from align_ctrl.gen3 import TOOL_OFFSET_2F85
 from align_ctrl.kinematics import PAPER_TABLE2, Gen3Kinematics, KinematicCalibration
@@ -191,7 +192,9 @@ class SpringPlant:
             r_a += s.viscous_Nms * (alpha - self._alpha_prev) / s.dt
             rhs[:7] = self._kj * (self.q_cmd - q) - k * (j_plus.T @ gap_p + j_minus.T @ gap_m)
             rhs[7] = -r_a
-            step = np.linalg.solve(A, rhs)
+            _, _, step, info = _dgesv(A, rhs)  # = np.linalg.solve(A, rhs), less overhead
+            if info != 0:
+                step = np.linalg.solve(A, rhs)  # raises LinAlgError with numpy's message
             dq, da = step[:7], float(step[7])
             q = q + dq
             alpha = alpha + da
@@ -209,9 +212,10 @@ class SpringPlant:
         R = self.R_base_valve.T
         return R @ (f_p + f_m), R @ tau
 
-    def _true_wrench(self) -> tuple[NDArray, NDArray]:
-        """The exact wrench at the current state (one forward-kinematics pass)."""
-        _, _, c_g, c_v, _ = self._contacts(self.q, self.alpha)
+    def _true_wrench(self, pose=None) -> tuple[NDArray, NDArray]:
+        """The exact wrench at the current state (one forward-kinematics pass, or none when
+        the tool ``pose`` at ``self.q`` is given)."""
+        _, _, c_g, c_v, _ = self._contacts(self.q, self.alpha, pose)
         return self._wrench_from(c_g, c_v)
 
     def _emit(self) -> None:
@@ -254,7 +258,7 @@ class SpringPlant:
         z_valve = self.R_base_valve.T @ pose.rotation[:, 2]
         n = z_valve[:2] / z_valve[2]
         offset = self.R_base_valve.T @ (pose.translation - self.p_base_valve)
-        force, tau = self._true_wrench()
+        force, tau = self._true_wrench(pose)
         return PlantTruth(
             t=self.t,
             n=n,

@@ -1,0 +1,679 @@
+"""ATI Net F/T over CAN bus (the box's basic, non-DeviceNet protocol), with python-can.
+
+Protocol (ATI Net F/T manual §15; facts restated in ``shared/reference/ati_ft.md`` §2):
+
+* Every message uses an 11-bit identifier relative to a base address set by the box's DIP
+  switches. The host sends one-byte commands to ``base``: REQUEST SHORT ``0x02``, BIAS
+  ``0x04`` (zeroes F/T at the current load), CLEAR THRESHOLD LATCH, REQUEST LONG.
+* REQUEST SHORT answers with two 8-byte frames: ``base+5`` = Fx, Tx, Fy, Ty and ``base+6`` =
+  Fz, Tz, status, sample number, each a 16-bit little-endian two's-complement integer.
+* REQUEST LONG answers with four 8-byte frames of 32-bit little-endian values.
+* A request makes the box copy its current sample into an output buffer and send it; a new
+  request that arrives during a transmission aborts that transmission.
+* Byte order is little-endian (the opposite of UDP RDT): ATI's example bytes
+  ``0F CF DA FD`` are ``0xFDDACF0F`` = −35991793.
+
+What is not documented, and therefore an option here (check on the hardware or a bus capture):
+
+* ``base_id`` — the factory base address is not documented [U]. This driver's default is
+  :data:`DEFAULT_BASE_ID` = ``0x000`` (our assumption that all DIP switches off give base 0);
+  always set it to match the switches.
+* REQUEST LONG [I]: the opcode (``long_opcode``, default ``0x01``) and the four reply ID
+  offsets (``long_reply_offsets``, default ``base+1..+4`` carrying (Fx, Tx), (Fy, Ty),
+  (Fz, Tz), (status, sample) as i32) are inferred, not read in the manual.
+* ``clear_latch_opcode`` — the byte was cut off in the source; ``0x08`` is a guess [U].
+* ``status_is_upper_half`` — the short reply's 16-bit status is one half of the 32-bit status
+  word; which half is not stated [U]. Default: the upper half (as the TCP interface sends).
+  The driver puts the 16 bits back in their place, so ``WrenchReading.status`` is always a
+  32-bit word with the other half zero. With the lower half the error-summary (bit 31) and
+  saturation (bit 17) bits are invisible, so saturation cannot be detected in short mode.
+* ``short_scale_factors`` — the 16-bit values probably need the six READCALINFO scale factors,
+  as TCP READFT does: value = counts × scale_factor / CPF (CPT) [I]. Default 1 each.
+* ``counts_per_force`` / ``counts_per_torque`` are required: the CAN protocol does not report
+  them. Read ``cfgcpf`` / ``cfgcpt`` from the box's ``/netftapi2.xml`` page, or TCP READCALINFO
+  (port 49151). They are counts per *configured* unit; this driver wants counts per N and per
+  N·m, so either configure the box for N and N·m or convert (e.g. counts/lbf ÷ 4.448222 =
+  counts/N; counts/(lbf·in) ÷ 0.1129848 = counts/(N·m)).
+
+Exchange design (one request outstanding at a time, pipelined over the control ticks):
+
+* :meth:`NetFTCAN.read` never blocks. It drains every frame already received, assembles the
+  reply frames of the outstanding request (in any order; a set is complete when each reply ID
+  has delivered one 8-byte frame), and turns a complete set into a :class:`WrenchReading`
+  stamped with ``clock()`` at receipt. Only then does it send the next request, whose answer
+  is read on the next tick: the reading lags the device by about one tick but ``read()``
+  never waits for the bus.
+* If the outstanding request has not been answered completely within ``reply_timeout_s``, it
+  is given up and a new request is sent (which aborts whatever the box was still sending).
+  A given-up request with no reply frames at all counts as ``lost``; one whose set was missing
+  a part counts as ``malformed``. Stale partial sets are dropped whenever a new request goes
+  out, and a second frame for an already filled reply ID drops the partial set it would have
+  completed. (In short mode only the second frame carries the sample number, so a set whose
+  two halves come from two different answers cannot be detected; it needs one lost frame in
+  each of two answers to the same request.)
+* Sequence: the device's sample number (16 bits in short mode, 32 in long) is unwrapped into
+  an unbounded ``WrenchReading.sequence`` (``sequence mod 2**bits`` is the wire value) with
+  the signed modular difference, so the wrap and reordering are both handled. A sample equal
+  to the newest seen counts as a duplicate, an older one as reordered; both are dropped.
+  Sample-number gaps are *not* counted as lost: the box numbers its internal samples, which
+  run at its own rate, not per request. After a receive timeout the count is re-anchored on
+  the next sample (the box may have rebooted, or moved on by more than half the range).
+* Status (classified by :mod:`hw.netft_protocol`): a sample is ``valid`` only when its 32-bit
+  status is 0 or exactly 0x80010000 (only the latched monitor condition, a warning); anything
+  else is serious and counts as ``invalid``. ``saturated`` is bit 17 (transducer saturation or
+  A/D error); saturated samples are never valid. Invalid samples are still returned, flagged
+  and never clipped; their wrench is NaN unless ``deliver_invalid=True`` (then the converted
+  counts, e.g. for logging), as in :mod:`hw.netft_udp`.
+* Transport trouble is counted, never raised from ``read()``: error frames and
+  ``can.CanError`` / ``OSError`` on send or receive increment :attr:`NetFTCAN.bus_errors`;
+  all counters live in :attr:`NetFTCAN.stats` (:class:`NetFTCANStats`). ``received`` counts
+  every complete reply set decoded, duplicates included. ``timeouts`` counts silence
+  *episodes* (as :mod:`hw.netft_udp` does): it goes up by one when nothing new has arrived for
+  longer than ``receive_timeout_s`` and not again until data flows (:attr:`NetFTCAN.silent`).
+* :meth:`NetFTCAN.start` opens the bus (unless one was passed in), drains old frames and
+  sends requests until one complete answer arrives, up to ``start_attempts`` tries within
+  ``start_timeout_s`` of real time (:func:`time.monotonic`, whatever ``clock`` is), else it
+  raises :class:`DriverError`. That answer proves the link and is kept: the first ``read()``
+  after ``start()`` returns it and sends the first streaming request.
+"""
+
+from __future__ import annotations
+
+import math
+import numbers
+import struct
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Any, NamedTuple
+
+import can
+import numpy as np
+from numpy.typing import NDArray
+
+from align_ctrl.signals import WrenchReading
+from hw.interfaces import DriverError, SensorStats, WrenchSensor, register_wrench_sensor
+from hw.netft_protocol import StatusClass, classify_status, is_saturated, status_reason
+
+__all__ = [
+    "DEFAULT_BASE_ID",
+    "LONG_REPLY_OFFSETS",
+    "OPCODE_BIAS",
+    "OPCODE_CLEAR_LATCH",
+    "OPCODE_REQUEST_LONG",
+    "OPCODE_REQUEST_SHORT",
+    "SHORT_REPLY_OFFSETS",
+    "NetFTCAN",
+    "NetFTCANStats",
+    "RawSample",
+    "SampleNumberUnwrapper",
+    "decode_long_reply",
+    "decode_short_reply",
+]
+
+MAX_STANDARD_ID = 0x7FF
+DEFAULT_BASE_ID = 0x000  # [U] not documented; our assumption: all DIP switches off
+OPCODE_REQUEST_SHORT = 0x02  # [V]
+OPCODE_BIAS = 0x04  # [V]
+OPCODE_REQUEST_LONG = 0x01  # [I]
+OPCODE_CLEAR_LATCH = 0x08  # [U] a guess
+SHORT_REPLY_OFFSETS = (5, 6)  # [V]
+LONG_REPLY_OFFSETS = (1, 2, 3, 4)  # [I]
+
+# A send must not stall the control tick; a full transmit queue is a bus error, not a wait.
+_SEND_TIMEOUT_S = 0.001
+# Bound on the frames one read() drains, so a babbling node cannot hold the loop forever.
+_MAX_FRAMES_PER_READ = 512
+_MODES = ("short", "long")
+
+
+@dataclass
+class NetFTCANStats(SensorStats):
+    """:class:`SensorStats` plus CAN specifics: ``saturated`` samples (status bit 17),
+    ``foreign`` frames (other nodes' traffic, ignored), ``bus_errors`` (error frames, failed
+    sends/receives) and ``requests`` sent."""
+
+    saturated: int = 0
+    foreign: int = 0
+    bus_errors: int = 0
+    requests: int = 0
+
+
+class RawSample(NamedTuple):
+    """One decoded reply set as on the wire: ``counts`` in (Fx, Fy, Fz, Tx, Ty, Tz) order,
+    ``status`` (16 bits in short mode, 32 in long) and the unsigned ``sample`` number."""
+
+    counts: tuple[int, int, int, int, int, int]
+    status: int
+    sample: int
+
+
+def decode_short_reply(frame1: bytes, frame2: bytes) -> RawSample:
+    """Decode a REQUEST SHORT answer: ``frame1`` (ID base+5) = Fx, Tx, Fy, Ty and ``frame2``
+    (ID base+6) = Fz, Tz, status, sample; each field a 16-bit little-endian integer (forces
+    and torques signed; status and sample number read as unsigned bit patterns)."""
+    fx, tx, fy, ty = struct.unpack("<4h", frame1)
+    fz, tz, status, sample = struct.unpack("<2h2H", frame2)
+    return RawSample((fx, fy, fz, tx, ty, tz), status, sample)
+
+
+def decode_long_reply(frames: Sequence[bytes]) -> RawSample:
+    """Decode a REQUEST LONG answer of four 8-byte frames [I]: (Fx, Tx), (Fy, Ty), (Fz, Tz) as
+    signed 32-bit little-endian, then (status, sample) as unsigned 32-bit little-endian."""
+    if len(frames) != 4:
+        raise ValueError(f"a long reply has 4 frames; got {len(frames)}")
+    fx, tx = struct.unpack("<2i", frames[0])
+    fy, ty = struct.unpack("<2i", frames[1])
+    fz, tz = struct.unpack("<2i", frames[2])
+    status, sample = struct.unpack("<2I", frames[3])
+    return RawSample((fx, fy, fz, tx, ty, tz), status, sample)
+
+
+class SampleNumberUnwrapper:
+    """Unwraps a device's ``bits``-bit sample number into an unbounded sequence.
+
+    The step from the newest number seen is the signed difference modulo ``2**bits``, so the
+    wrap (65535 → 0) is a step of +1 and a late older number is a negative step. This is
+    unambiguous while samples are never more than ``2**(bits-1) - 1`` numbers apart."""
+
+    NEW, DUPLICATE, OLDER = "new", "duplicate", "older"
+
+    def __init__(self, bits: int) -> None:
+        self._modulus = 1 << bits
+        self._half = 1 << (bits - 1)
+        self.newest: int | None = None
+
+    def reanchor(self) -> None:
+        """Forget the newest number: the next one is accepted as new, whatever it is."""
+        self.newest = None
+
+    def classify(self, raw: int) -> tuple[str, int]:
+        """``(kind, sequence)`` of wire number ``raw``; a ``NEW`` one becomes the newest."""
+        raw %= self._modulus
+        if self.newest is None:
+            self.newest = raw
+            return self.NEW, raw
+        step = (raw - self.newest) % self._modulus
+        if step >= self._half:
+            step -= self._modulus
+        sequence = self.newest + step
+        if step > 0:
+            self.newest = sequence
+            return self.NEW, sequence
+        return (self.DUPLICATE if step == 0 else self.OLDER), sequence
+
+
+def _check_opcode(name: str, value: Any) -> int:
+    if isinstance(value, bool) or not isinstance(value, int) or not 0 <= value <= 0xFF:
+        raise ValueError(f"{name} must be a one-byte opcode 0..255 (e.g. 0x04); got {value!r}")
+    return value
+
+
+def _check_positive(name: str, value: Any, unit: str, hint: str = "") -> float:
+    ok = isinstance(value, numbers.Real) and not isinstance(value, bool)
+    if not ok or not math.isfinite(value) or value <= 0:
+        raise ValueError(f"{name} must be a positive finite number ({unit}); got {value!r}{hint}")
+    return float(value)
+
+
+@register_wrench_sensor("netft-can")
+class NetFTCAN(WrenchSensor):
+    """ATI Net F/T over CAN (see the module docstring for the protocol and the exchange).
+
+    Readings: ``wrench_sensor`` = (Fx, Fy, Fz, Tx, Ty, Tz) in N and N·m in the sensor frame
+    (the box's tool transform applied, if one is configured on it); ``t`` in s of ``clock``
+    when the answer was drained; ``sequence`` the unwrapped device sample number; ``status``
+    the 32-bit status word.
+
+    Options (keyword only):
+        interface, channel, bitrate: open a python-can bus ``can.Bus(interface=..., channel=...,
+            bitrate=...)`` on ``start()`` (socketcan, pcan, kvaser, virtual, ...); bitrate in
+            bit/s, None to keep the interface's setting. Or
+        bus: an existing ``can.BusABC`` (shared, or a virtual bus in tests); it is never shut
+            down by this driver.
+        base_id: 11-bit base address (DIP switches); default :data:`DEFAULT_BASE_ID` [U].
+        mode: ``"short"`` (2 frames, 16-bit values) or ``"long"`` (4 frames, 32-bit values).
+        long_opcode, long_reply_offsets: REQUEST LONG opcode and its four reply ID offsets [I].
+        bias_opcode, clear_latch_opcode: the one-byte BIAS and CLEAR LATCH commands.
+        counts_per_force, counts_per_torque: counts per N and per N·m (required).
+        short_scale_factors: six factors for the 16-bit values (Fx..Tz order) [I].
+        status_is_upper_half: which half of the status word a short reply carries [U].
+        reply_timeout_s: how long (s of ``clock``) a request may stay unanswered before it is
+            given up and re-sent.
+        receive_timeout_s: how long (s) without a new sample before a timeout is counted.
+        deliver_invalid: keep the converted counts of invalid samples (default: NaN wrench).
+        start_timeout_s, start_attempts: the bounded link check of ``start()`` (real time).
+        clock: time source for stamps and timeouts (s), default :func:`time.monotonic`.
+    """
+
+    def __init__(
+        self,
+        *,
+        interface: str | None = None,
+        channel: Any = None,
+        bitrate: int | None = None,
+        bus: can.BusABC | None = None,
+        base_id: int = DEFAULT_BASE_ID,
+        mode: str = "short",
+        long_opcode: int = OPCODE_REQUEST_LONG,
+        long_reply_offsets: Sequence[int] = LONG_REPLY_OFFSETS,
+        bias_opcode: int = OPCODE_BIAS,
+        clear_latch_opcode: int = OPCODE_CLEAR_LATCH,
+        counts_per_force: float | None = None,
+        counts_per_torque: float | None = None,
+        short_scale_factors: Sequence[float] = (1.0,) * 6,
+        status_is_upper_half: bool = True,
+        reply_timeout_s: float = 0.005,
+        receive_timeout_s: float = 0.1,
+        start_timeout_s: float = 0.5,
+        start_attempts: int = 3,
+        deliver_invalid: bool = False,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
+        # -- where the frames go --------------------------------------------------------------
+        if bus is not None:
+            if not isinstance(bus, can.BusABC):
+                raise ValueError(f"bus must be a can.BusABC (e.g. can.Bus(...)); got {bus!r}")
+            if interface is not None or channel is not None or bitrate is not None:
+                raise ValueError(
+                    "bus was given, so interface, channel and bitrate must be left unset "
+                    "(configure the bus you pass in, or pass interface/channel instead)"
+                )
+        else:
+            if interface is None:
+                raise ValueError(
+                    "interface is required when no bus is given (a python-can interface "
+                    "name such as 'socketcan', 'pcan', 'kvaser' or 'virtual')"
+                )
+            if interface not in can.interfaces.VALID_INTERFACES:
+                known = ", ".join(sorted(can.interfaces.VALID_INTERFACES))
+                raise ValueError(
+                    f"interface {interface!r} is not a python-can interface; use one of: {known}"
+                )
+            if channel is None:
+                raise ValueError(
+                    "channel is required with interface=... (e.g. 'can0' for socketcan, "
+                    "'PCAN_USBBUS1' for pcan, any name for virtual)"
+                )
+            if bitrate is not None and (
+                isinstance(bitrate, bool)
+                or not isinstance(bitrate, int)
+                or not 0 < bitrate <= 1_000_000
+            ):
+                raise ValueError(
+                    f"bitrate must be None (keep the interface's setting) or an integer in "
+                    f"(0, 1_000_000] bit/s matching the box's DIP switches; got {bitrate!r}"
+                )
+        self._interface, self._channel, self._bitrate = interface, channel, bitrate
+        self._bus: can.BusABC | None = bus
+        self._owns_bus = bus is None
+
+        # -- protocol ---------------------------------------------------------------------------
+        if mode not in _MODES:
+            raise ValueError(f"mode must be 'short' or 'long'; got {mode!r}")
+        self.mode = mode
+        opcodes = {
+            "long_opcode": _check_opcode("long_opcode", long_opcode),
+            "bias_opcode": _check_opcode("bias_opcode", bias_opcode),
+            "clear_latch_opcode": _check_opcode("clear_latch_opcode", clear_latch_opcode),
+        }
+        if len(set(opcodes.values()) | {OPCODE_REQUEST_SHORT}) != len(opcodes) + 1:
+            raise ValueError(
+                f"long_opcode, bias_opcode and clear_latch_opcode must differ from each other "
+                f"and from REQUEST SHORT 0x02; got {opcodes}"
+            )
+        self._long_opcode = long_opcode
+        self._bias_opcode = bias_opcode
+        self._clear_latch_opcode = clear_latch_opcode
+        offsets = tuple(long_reply_offsets)
+        if (
+            len(offsets) != 4
+            or len(set(offsets)) != 4
+            or not all(isinstance(o, int) and 1 <= o <= MAX_STANDARD_ID for o in offsets)
+        ):
+            raise ValueError(
+                f"long_reply_offsets must be 4 distinct ID offsets in 1..0x7FF "
+                f"(default (1, 2, 3, 4)); got {long_reply_offsets!r}"
+            )
+        reply_offsets = SHORT_REPLY_OFFSETS if mode == "short" else offsets
+        if isinstance(base_id, bool) or not isinstance(base_id, int) or base_id < 0:
+            raise ValueError(f"base_id must be an 11-bit CAN ID (0..0x7FF); got {base_id!r}")
+        if base_id + max(reply_offsets) > MAX_STANDARD_ID:
+            raise ValueError(
+                f"base_id 0x{base_id:X} + reply offset {max(reply_offsets)} leaves the 11-bit "
+                f"ID range; use a base_id <= 0x{MAX_STANDARD_ID - max(reply_offsets):X} "
+                f"(set by the box's DIP switches)"
+            )
+        self.base_id = base_id
+        self.reply_ids = tuple(base_id + o for o in reply_offsets)
+        self._slot_of = {can_id: i for i, can_id in enumerate(self.reply_ids)}
+        self._request_opcode = OPCODE_REQUEST_SHORT if mode == "short" else long_opcode
+
+        # -- units ------------------------------------------------------------------------------
+        where = (
+            "; the CAN protocol does not report it: read cfgcpf/cfgcpt from the box's "
+            "/netftapi2.xml page or TCP READCALINFO (counts per N and per N·m)"
+        )
+        if counts_per_force is None or counts_per_torque is None:
+            missing = "counts_per_force" if counts_per_force is None else "counts_per_torque"
+            raise ValueError(f"{missing} is required{where}")
+        cpf = _check_positive("counts_per_force", counts_per_force, "counts/N", where)
+        cpt = _check_positive("counts_per_torque", counts_per_torque, "counts/(N·m)", where)
+        factors = tuple(short_scale_factors)
+        if len(factors) != 6:
+            raise ValueError(
+                f"short_scale_factors must be 6 numbers (READCALINFO scaleFactors, Fx..Tz); "
+                f"got {len(factors)}"
+            )
+        for i, f in enumerate(factors):
+            _check_positive(f"short_scale_factors[{i}]", f, "dimensionless")
+        if not isinstance(status_is_upper_half, bool):
+            raise ValueError(
+                f"status_is_upper_half must be True or False; got {status_is_upper_half!r}"
+            )
+        self.status_is_upper_half = status_is_upper_half
+        per_count = np.array([1.0 / cpf] * 3 + [1.0 / cpt] * 3)
+        if mode == "short":
+            # READFT-style: value = counts × scaleFactor / CPF (CPT).
+            per_count = per_count * np.asarray(factors, dtype=float)
+        self.si_per_count: NDArray[np.float64] = per_count
+        self.counts_per_force, self.counts_per_torque = cpf, cpt
+
+        # -- timing -----------------------------------------------------------------------------
+        self._reply_timeout_s = _check_positive("reply_timeout_s", reply_timeout_s, "s")
+        self._receive_timeout_s = _check_positive("receive_timeout_s", receive_timeout_s, "s")
+        self._start_timeout_s = _check_positive("start_timeout_s", start_timeout_s, "s")
+        if isinstance(start_attempts, bool) or not isinstance(start_attempts, int):
+            raise ValueError(f"start_attempts must be an integer >= 1; got {start_attempts!r}")
+        if start_attempts < 1:
+            raise ValueError(f"start_attempts must be an integer >= 1; got {start_attempts!r}")
+        self._start_attempts = start_attempts
+        if not isinstance(deliver_invalid, bool):
+            raise ValueError(f"deliver_invalid must be True or False; got {deliver_invalid!r}")
+        self.deliver_invalid = deliver_invalid
+        if not callable(clock):
+            raise ValueError(f"clock must be a callable returning seconds; got {clock!r}")
+        self._clock = clock
+
+        # -- state ------------------------------------------------------------------------------
+        self.stats = NetFTCANStats()
+        self._unwrapper = SampleNumberUnwrapper(16 if mode == "short" else 32)
+        self._streaming = False
+        self._first: WrenchReading | None = None  # the answer start() got, for read()
+        self._slots: list[bytes | None] = [None] * len(self.reply_ids)
+        self._request_sent_at: float | None = None  # clock() of the outstanding request
+        self._answered_badly = False  # a malformed frame already accounted for the request
+        self._last_new_at: float | None = None
+        self._silent = False
+
+    # -- public API ------------------------------------------------------------------------------
+
+    @property
+    def bus(self) -> can.BusABC | None:
+        """The python-can bus in use (None before ``start()`` or after ``close()`` when the
+        driver opened it itself)."""
+        return self._bus
+
+    @property
+    def streaming(self) -> bool:
+        return self._streaming
+
+    @property
+    def bus_errors(self) -> int:
+        """Error frames seen plus sends/receives the bus refused (same as stats.bus_errors)."""
+        return self.stats.bus_errors
+
+    @property
+    def silent(self) -> bool:
+        """True while a timeout episode is ongoing (nothing new for > receive_timeout_s)."""
+        return self._silent
+
+    @staticmethod
+    def describe(status: int) -> str:
+        """One line on a 32-bit status word, for operators and the supervisor's reasons."""
+        return status_reason(status)
+
+    def start(self) -> None:
+        """Open the bus if needed, check that the box answers, and enter streaming.
+
+        Raises :class:`DriverError` if the bus cannot be opened or no complete answer arrives
+        within ``start_timeout_s`` (after ``start_attempts`` requests)."""
+        if self._streaming:
+            return
+        self._open_bus()
+        self.stats = NetFTCANStats()
+        self._unwrapper.reanchor()
+        self._last_new_at = None
+        self._silent = False
+        self._drain_discard()
+        self._reset_exchange()
+        per_attempt = self._start_timeout_s / self._start_attempts
+        for _ in range(self._start_attempts):
+            attempt_end = time.monotonic() + per_attempt
+            if not self._send(self._request_opcode):
+                time.sleep(min(per_attempt, 0.01))  # bus refused the frame; do not spin
+                continue
+            while (remaining := attempt_end - time.monotonic()) > 0:
+                msg = self._recv(remaining)
+                if msg is None:
+                    break
+                raw = self._on_frame(msg)
+                if raw is not None:
+                    # The answer that proves the link is also the first sample: the first
+                    # read() returns it (unless a newer one has arrived by then), so a loop
+                    # has data on its first tick, as with any streaming sensor.
+                    self._first = self._accept(raw, self._clock())
+                    self._reset_exchange()
+                    self._streaming = True
+                    return
+            self._reset_exchange()
+        where = self._describe_bus()
+        self._release_bus()
+        raise DriverError(
+            f"the Net F/T did not answer on {where} (base_id 0x{self.base_id:03X}, {self.mode} "
+            f"mode, {self._start_attempts} requests in {self._start_timeout_s:g} s): check "
+            f"base_id and the bit rate against the DIP switches, that 'CAN Bus' is selected on "
+            f"the box's Communications web page, power on the Pwr/CAN connector, and the bus "
+            f"termination"
+        )
+
+    def stop(self) -> None:
+        """Stop requesting samples (the bus stays open; ``start()`` resumes)."""
+        self._streaming = False
+        self._first = None
+        self._reset_exchange()
+
+    def close(self) -> None:
+        """Stop, and shut the bus down if this driver opened it."""
+        self.stop()
+        self._release_bus()
+
+    def read(self) -> WrenchReading | None:
+        """The newest new sample since the last call, or None (never blocks, never raises for
+        bus trouble: see the module docstring)."""
+        if not self._streaming or self._bus is None:
+            return None
+        now = self._clock()
+        newest: WrenchReading | None = None
+        for _ in range(_MAX_FRAMES_PER_READ):
+            msg = self._recv(0.0)
+            if msg is None:
+                break
+            raw = self._on_frame(msg)
+            if raw is not None:
+                reading = self._accept(raw, now)
+                if reading is not None:
+                    newest = reading  # accepted samples only ever get newer
+        if self._request_sent_at is None:
+            self._send_request(now)
+        elif now - self._request_sent_at >= self._reply_timeout_s:
+            if not any(self._slots) and not self._answered_badly:
+                self.stats.lost += 1
+            self._send_request(now)  # drops (and counts) a partial set
+        first, self._first = self._first, None
+        if newest is None:
+            newest = first
+        if newest is not None:
+            self._silent = False
+        elif (
+            not self._silent
+            and self._last_new_at is not None
+            and now - self._last_new_at > self._receive_timeout_s
+        ):
+            self.stats.timeouts += 1
+            self._silent = True
+            self._unwrapper.reanchor()
+        return newest
+
+    def bias(self) -> None:
+        """Send BIAS: the box zeroes F/T at the current load. (If a reply is being sent it may
+        be aborted; the reply timeout then re-requests.) Raises DriverError when not open."""
+        self._command(self._bias_opcode, "bias")
+
+    def clear_latch(self) -> None:
+        """Send CLEAR THRESHOLD LATCH (opcode ``clear_latch_opcode``, a guess [U]): clears the
+        latched monitor condition (status bit 16)."""
+        self._command(self._clear_latch_opcode, "clear_latch")
+
+    reset_latch = clear_latch  # the name hw.netft_udp uses for the same command
+
+    # -- frames ------------------------------------------------------------------------------------
+
+    def _on_frame(self, msg: can.Message) -> RawSample | None:
+        """Account for one received frame; the decoded set when it completes one."""
+        if msg.is_error_frame:
+            self.stats.bus_errors += 1
+            return None
+        slot = self._slot_of.get(msg.arbitration_id)
+        if slot is None or msg.is_extended_id or msg.is_remote_frame:
+            self.stats.foreign += 1  # other traffic on a shared bus
+            return None
+        data = bytes(msg.data)
+        if len(data) != 8:
+            # Counted once here; the set in progress is broken by it and dropped uncounted.
+            self.stats.malformed += 1
+            self._answered_badly = True
+            self._slots = [None] * len(self._slots)
+            return None
+        if self._slots[slot] is not None:
+            # A second frame for a filled ID: the set in progress lost a part.
+            self.stats.malformed += 1
+            self._slots = [None] * len(self._slots)
+        self._slots[slot] = data
+        if any(part is None for part in self._slots):
+            return None
+        parts: list[bytes] = self._slots  # type: ignore[assignment]  # all filled
+        self._slots = [None] * len(self._slots)
+        self._request_sent_at = None
+        self._answered_badly = False
+        self.stats.received += 1
+        if self.mode == "short":
+            return decode_short_reply(parts[0], parts[1])
+        return decode_long_reply(parts)
+
+    def _accept(self, raw: RawSample, now: float) -> WrenchReading | None:
+        kind, sequence = self._unwrapper.classify(raw.sample)
+        if kind == SampleNumberUnwrapper.DUPLICATE:
+            self.stats.duplicates += 1
+            return None
+        if kind == SampleNumberUnwrapper.OLDER:
+            self.stats.reordered += 1
+            return None
+        status = raw.status
+        if self.mode == "short" and self.status_is_upper_half:
+            status <<= 16
+        if status:
+            self.stats.last_status = status
+        serious = classify_status(status) is StatusClass.SERIOUS
+        saturated = is_saturated(status)
+        if serious:
+            self.stats.invalid += 1
+        if saturated:
+            self.stats.saturated += 1
+        if serious and not self.deliver_invalid:
+            wrench = np.full(6, np.nan)  # flagged, and unusable by accident
+        else:
+            wrench = np.asarray(raw.counts, dtype=float) * self.si_per_count
+        self._last_new_at = now
+        return WrenchReading(
+            t=now,
+            sequence=sequence,
+            wrench_sensor=wrench,
+            status=status,
+            valid=not serious,
+            saturated=saturated,
+        )
+
+    def _send_request(self, now: float) -> None:
+        if any(self._slots):
+            self.stats.malformed += 1  # the new request aborts the rest of this set
+        self._reset_exchange()
+        if self._send(self._request_opcode):
+            self._request_sent_at = now
+
+    def _reset_exchange(self) -> None:
+        self._slots = [None] * len(self._slots)
+        self._request_sent_at = None
+        self._answered_badly = False
+
+    def _command(self, opcode: int, what: str) -> None:
+        if self._bus is None:
+            raise DriverError(f"{what}(): the CAN bus is not open; call start() first")
+        if not self._send(opcode):
+            raise DriverError(
+                f"{what}(): the CAN bus refused the frame (ID 0x{self.base_id:03X}, "
+                f"opcode 0x{opcode:02X}); see bus_errors and the bus state"
+            )
+
+    # -- bus ---------------------------------------------------------------------------------------
+
+    def _send(self, opcode: int) -> bool:
+        assert self._bus is not None
+        msg = can.Message(arbitration_id=self.base_id, is_extended_id=False, data=[opcode])
+        try:
+            self._bus.send(msg, timeout=_SEND_TIMEOUT_S)
+        except (can.CanError, OSError):
+            self.stats.bus_errors += 1
+            return False
+        if opcode == self._request_opcode:
+            self.stats.requests += 1
+        return True
+
+    def _recv(self, timeout: float) -> can.Message | None:
+        assert self._bus is not None
+        try:
+            return self._bus.recv(timeout=timeout)
+        except (can.CanError, OSError):
+            self.stats.bus_errors += 1
+            return None
+
+    def _drain_discard(self) -> None:
+        for _ in range(_MAX_FRAMES_PER_READ):
+            if self._recv(0.0) is None:
+                return
+
+    def _open_bus(self) -> None:
+        if self._bus is not None:
+            return
+        kwargs: dict[str, Any] = {"interface": self._interface, "channel": self._channel}
+        if self._bitrate is not None:
+            kwargs["bitrate"] = self._bitrate
+        try:
+            self._bus = can.Bus(**kwargs)
+        except (can.CanError, OSError, ValueError, ImportError) as exc:
+            raise DriverError(
+                f"cannot open the CAN bus {self._describe_bus()}: {exc} (is the interface "
+                f"present and up, and its python-can backend installed?)"
+            ) from exc
+
+    def _release_bus(self) -> None:
+        if self._owns_bus and self._bus is not None:
+            try:
+                self._bus.shutdown()
+            finally:
+                self._bus = None
+
+    def _describe_bus(self) -> str:
+        if self._owns_bus:
+            return f"interface={self._interface!r} channel={self._channel!r}"
+        return f"the given bus ({getattr(self._bus, 'channel_info', 'unknown channel')})"

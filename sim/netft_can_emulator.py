@@ -1,0 +1,395 @@
+"""A Net F/T box on a python-can bus: answers the CAN protocol of :mod:`hw.netft_can`.
+
+The emulator listens on its own bus object (e.g. ``can.Bus(interface="virtual",
+channel=<unique name>)``; every virtual bus on that channel in this process sees its frames)
+for one-byte commands on ``base_id`` and answers them the way the box does:
+
+* REQUEST SHORT (0x02): frames ``base+5`` (Fx, Tx, Fy, Ty) and ``base+6`` (Fz, Tz, status,
+  sample number), 16-bit little-endian, standard 11-bit IDs, DLC 8;
+* REQUEST LONG (``long_opcode``, [I] default 0x01): four frames on ``base + long_reply_offsets``
+  with (Fx, Tx), (Fy, Ty), (Fz, Tz) as i32 and (status, sample) as u32, little-endian;
+* BIAS (0x04): a software tare: the newest sample becomes the zero;
+* CLEAR LATCH (``clear_latch_opcode``, [U] default 0x08): clears the monitor-latch bit of the
+  persistent status word :attr:`NetFTCANEmulator.status`.
+
+The frames are packed here with :mod:`struct` on purpose, independently of the driver's
+decoder, so the tests compare two implementations of the byte layout.
+
+Samples come from ``source()`` (the newest SI sample since the last call, or None, e.g.
+``SimWrenchSensor(plant).read``): each non-None sample advances the sample number (16 bits on
+the wire in short mode, 32 in long) and is converted to counts with ``counts_per_force`` /
+``counts_per_torque`` (counts per N and per N·m; short values also divided by
+``short_scale_factors``). A value that does not fit its field is clamped to the field's limit
+and flagged as saturated (status bits 31 and 17), never wrapped.
+
+Two ways to run:
+
+* lockstep: :meth:`NetFTCANEmulator.service` pulls the newest sample and answers every request
+  waiting on the bus, now (deterministic; a closed-loop test calls it once per plant tick);
+* threaded: :meth:`NetFTCANEmulator.start` / :meth:`NetFTCANEmulator.stop` run a thread that
+  answers each request as it arrives, pulling the source first (free-running tests).
+
+The driver's ``start()`` blocks until one request is answered, before any ``service()`` call
+can happen. So that lockstep use needs no thread juggling, a *start-up responder* thread
+(``startup_responder=True``, the default) answers commands from construction until it has
+sent one complete reply set, and is stopped by the first ``service()`` / ``start()`` /
+``close()`` in any case. The driver's start-up check sends nothing after its answer, so the
+hand-over to lockstep is deterministic. Its answers are exempt from the random faults (not from
+silence): the fault draws then begin with the first lockstep request whatever the start-up
+timing, and a seeded run is reproducible.
+
+Faults (:class:`sim.faults.FaultSpec`, drawn per request answered): ``loss`` (no answer, or one
+frame of the set missing; see ``loss_mode``), ``reorder`` (the set is held back and sent, frame
+order reversed, after the next set), ``duplicate`` (the set is sent twice), ``stale`` (the
+sample ``stale_age`` samples back is sent with its old number), ``status_error`` (``status |=
+status_error_word``), ``saturation`` (bits 31 and 17 set, counts at the field limit),
+``garbage`` (1–2 frames of random bytes with a wrong DLC on the reply IDs instead of the set;
+a DLC-8 frame of random bytes would be indistinguishable from data, and CAN's CRC makes it
+unlikely on a real bus), ``bus_error`` (an error frame instead of the set), ``silence_*`` (every
+command ignored in that window of emulator time: by default the time of the newest sample,
+i.e. plant time when fed by the plant). :attr:`NetFTCANEmulator.injected` counts
+what was injected, so tests can compare it with the driver's counters.
+"""
+
+from __future__ import annotations
+
+import struct
+import threading
+from collections import Counter, deque
+from collections.abc import Callable, Sequence
+
+import can
+import numpy as np
+from numpy.typing import NDArray
+
+from align_ctrl.signals import WrenchReading
+from hw.netft_can import (
+    DEFAULT_BASE_ID,
+    LONG_REPLY_OFFSETS,
+    OPCODE_BIAS,
+    OPCODE_CLEAR_LATCH,
+    OPCODE_REQUEST_LONG,
+    OPCODE_REQUEST_SHORT,
+    SHORT_REPLY_OFFSETS,
+)
+from hw.netft_protocol import MONITOR_LATCHED_BIT, SATURATION_BIT, SUMMARY_ERROR_BIT
+from sim.faults import FaultInjector, FaultSpec
+
+__all__ = ["NetFTCANEmulator"]
+
+_I16 = (-(1 << 15), (1 << 15) - 1)
+_I32 = (-(1 << 31), (1 << 31) - 1)
+_LOSS_MODES = ("either", "set", "frame")
+
+
+class NetFTCANEmulator:
+    """Emulated Net F/T CAN interface on ``bus`` (see the module docstring).
+
+    Args:
+        bus: the emulator's own python-can bus (not shared with the driver's bus object).
+        source: newest SI sample (N, N·m, sensor frame) since the last call, or None.
+        base_id: 11-bit base address (the DIP switches).
+        counts_per_force, counts_per_torque: counts per N and per N·m (32-bit values).
+        short_scale_factors: the 16-bit values are 32-bit counts / these (Fx..Tz order).
+            Default 1, as the driver's, so that equal options on both sides agree; with
+            1e6 counts/N that leaves the 16-bit values only ±32.8 mN: pass real factors.
+        status_is_upper_half: which half of the 32-bit status a short reply carries.
+        long_opcode, long_reply_offsets, clear_latch_opcode, bias_opcode: as the driver.
+        faults: what to inject (default none); ``loss_mode`` picks what a loss is: the whole
+            set (``"set"``), one frame of it (``"frame"``) or either at random (``"either"``).
+        initial_sample_number: sample number before the first sample (to test the wrap).
+        clock: emulator time in s for the silence window (default: ``t`` of the newest sample
+            from ``source``, 0 before the first one).
+        startup_responder: answer from a thread until the first complete answer (see the
+            module docstring); False for tests that drive every frame by hand.
+    """
+
+    def __init__(
+        self,
+        bus: can.BusABC,
+        source: Callable[[], WrenchReading | None],
+        *,
+        base_id: int = DEFAULT_BASE_ID,
+        counts_per_force: float = 1_000_000.0,
+        counts_per_torque: float = 1_000_000.0,
+        short_scale_factors: Sequence[float] = (1.0,) * 6,
+        status_is_upper_half: bool = True,
+        long_opcode: int = OPCODE_REQUEST_LONG,
+        long_reply_offsets: Sequence[int] = LONG_REPLY_OFFSETS,
+        bias_opcode: int = OPCODE_BIAS,
+        clear_latch_opcode: int = OPCODE_CLEAR_LATCH,
+        faults: FaultSpec | None = None,
+        loss_mode: str = "either",
+        initial_sample_number: int = 0,
+        clock: Callable[[], float] | None = None,
+        startup_responder: bool = True,
+    ) -> None:
+        if loss_mode not in _LOSS_MODES:
+            raise ValueError(f"loss_mode must be one of {_LOSS_MODES}; got {loss_mode!r}")
+        if len(tuple(short_scale_factors)) != 6 or min(short_scale_factors) <= 0:
+            raise ValueError("short_scale_factors must be 6 positive numbers (Fx..Tz)")
+        if len(tuple(long_reply_offsets)) != 4:
+            raise ValueError("long_reply_offsets must be 4 ID offsets")
+        if not 0 <= base_id <= 0x7FF - max(*SHORT_REPLY_OFFSETS, *long_reply_offsets):
+            raise ValueError(f"base_id 0x{base_id:X} leaves no room for the reply IDs")
+        self.bus = bus
+        self.source = source
+        self.base_id = base_id
+        self.short_ids = tuple(base_id + o for o in SHORT_REPLY_OFFSETS)
+        self.long_ids = tuple(base_id + o for o in long_reply_offsets)
+        counts_per_unit = np.array([counts_per_force] * 3 + [counts_per_torque] * 3, float)
+        self._long_counts_per_si = counts_per_unit
+        self._short_counts_per_si = counts_per_unit / np.asarray(short_scale_factors, float)
+        self.status_is_upper_half = status_is_upper_half
+        self._long_opcode = long_opcode
+        self._bias_opcode = bias_opcode
+        self._clear_latch_opcode = clear_latch_opcode
+        self.loss_mode = loss_mode
+        self.injector = FaultInjector(faults)
+        self._no_faults = FaultInjector(None)
+        self._newest_t = 0.0
+        self._clock = clock if clock is not None else (lambda: self._newest_t)
+
+        #: Persistent 32-bit status word (faults add bits per reply on top of it).
+        self.status = 0
+        #: Tare subtracted from every sample (N, N·m), set by BIAS.
+        self.bias_si = np.zeros(6)
+        self.sample_number = initial_sample_number
+        self._newest: NDArray[np.float64] = np.zeros(6)
+        self._history: deque[tuple[int, NDArray[np.float64]]] = deque(
+            [(self.sample_number, self._newest)], maxlen=self.injector.spec.stale_age + 1
+        )
+        self._held: list[can.Message] | None = None
+        #: What was done: requests, sets sent, biases, latch clears, ignored frames...
+        self.counts: Counter[str] = Counter()
+        #: What was injected: loss_set, loss_frame, reorder, duplicate, stale, status_error,
+        #: saturation, garbage, garbage_frames, bus_error, silenced.
+        self.injected: Counter[str] = Counter()
+        self._lock = threading.Lock()
+        self._thread: threading.Thread | None = None
+        self._stop = threading.Event()
+        self._startup = False
+        if startup_responder:
+            self._spawn(startup=True)
+
+    # -- running ----------------------------------------------------------------------------------
+
+    def set_faults(self, faults: FaultSpec | None) -> None:
+        """Replace the fault spec (e.g. none, to let a test settle); reseeds the draws."""
+        with self._lock:
+            self.injector = FaultInjector(faults)
+            stale_age = self.injector.spec.stale_age
+            self._history = deque(self._history, maxlen=stale_age + 1)
+
+    def service(self) -> int:
+        """Lockstep: pull the newest sample, then answer every command waiting on the bus.
+        Returns the number of frames read. Not allowed while the threaded mode runs."""
+        if self.running and not self._startup:
+            raise RuntimeError("service() is for lockstep use; stop() the emulator thread first")
+        self.stop()  # the start-up responder, if still waiting
+        handled = 0
+        with self._lock:
+            self._pull()
+            while (msg := self.bus.recv(timeout=0.0)) is not None:
+                handled += 1
+                self._handle(msg)
+        return handled
+
+    @property
+    def running(self) -> bool:
+        return self._thread is not None and self._thread.is_alive()
+
+    def start(self) -> None:
+        """Threaded mode: answer each command as it arrives (pulling the source first)."""
+        if self.running and not self._startup:
+            return
+        self.stop()
+        self._spawn(startup=False)
+
+    def _spawn(self, startup: bool) -> None:
+        self._startup = startup
+        self._stop.clear()
+        self._thread = threading.Thread(
+            target=self._run, args=(startup,), name="netft-can-emulator", daemon=True
+        )
+        self._thread.start()
+
+    def stop(self) -> None:
+        """Stop the thread (frames not yet read stay queued for :meth:`service`)."""
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=2.0)
+            self._thread = None
+
+    def close(self) -> None:
+        """Stop the thread; the bus belongs to the caller and is not shut down."""
+        self.stop()
+
+    def __enter__(self) -> NetFTCANEmulator:
+        return self
+
+    def __exit__(self, *exc_info: object) -> None:
+        self.close()
+
+    def _run(self, startup: bool) -> None:
+        while not self._stop.is_set():
+            try:
+                # A short wait so stop() is noticed quickly; frames wake it at once.
+                msg = self.bus.recv(timeout=0.005)
+            except can.CanError:
+                return  # bus shut down under us
+            if msg is None:
+                continue
+            with self._lock:
+                self._pull()
+                answered = self._handle(msg, faults=not startup)
+            if startup and answered:
+                return  # the driver's start-up check is done: lockstep from here on
+
+    # -- device behaviour -------------------------------------------------------------------------
+
+    def _pull(self) -> None:
+        reading = self.source()
+        if reading is None:
+            return
+        self.sample_number += 1
+        self._newest = np.array(reading.wrench_sensor, dtype=float)
+        self._newest_t = float(reading.t)
+        self._history.append((self.sample_number, self._newest))
+
+    def _handle(self, msg: can.Message, faults: bool = True) -> bool:
+        """Act on one frame; True when it was a request answered with a whole reply set."""
+        if (
+            msg.is_error_frame
+            or msg.is_extended_id
+            or msg.is_remote_frame
+            or msg.arbitration_id != self.base_id
+            or len(msg.data) < 1
+        ):
+            self.counts["ignored"] += 1
+            return False
+        if self.injector.silent(self._clock()):
+            self.injected["silenced"] += 1
+            return False
+        opcode = msg.data[0]
+        inj = self.injector if faults else self._no_faults
+        if opcode == OPCODE_REQUEST_SHORT:
+            return self._answer("short", inj)
+        if opcode == self._long_opcode:
+            return self._answer("long", inj)
+        if opcode == self._bias_opcode:
+            self.bias_si = self._newest.copy()
+            self.counts["bias"] += 1
+        elif opcode == self._clear_latch_opcode:
+            self.status &= ~MONITOR_LATCHED_BIT
+            if self.status == SUMMARY_ERROR_BIT:
+                self.status = 0  # the latch was the only reason for the summary bit
+            self.counts["clear_latch"] += 1
+        else:
+            self.counts["ignored"] += 1
+        return False
+
+    def _answer(self, mode: str, inj: FaultInjector) -> bool:
+        """Send the reply set (with faults drawn from ``inj``); True if it went out whole."""
+        self.counts["requests"] += 1
+        ids = self.short_ids if mode == "short" else self.long_ids
+        if inj.happens("bus_error"):
+            self.injected["bus_error"] += 1
+            self._send([can.Message(is_error_frame=True, is_extended_id=False)])
+            return False
+        if inj.happens("garbage"):
+            self.injected["garbage"] += 1
+            frames = []
+            for _ in range(inj.randint(1, 3)):
+                frames.append(
+                    can.Message(
+                        arbitration_id=ids[inj.randint(0, len(ids))],
+                        is_extended_id=False,
+                        data=inj.random_bytes(inj.randint(0, 8)),  # DLC 0..7: never 8
+                    )
+                )
+            self.injected["garbage_frames"] += len(frames)
+            self._send(frames)
+            return False
+        number, wrench = self.sample_number, self._newest
+        if inj.happens("stale") and len(self._history) > inj.spec.stale_age:
+            self.injected["stale"] += 1
+            number, wrench = self._history[-1 - inj.spec.stale_age]
+        status = self.status
+        if inj.happens("status_error"):
+            self.injected["status_error"] += 1
+            status |= inj.spec.status_error_word
+        saturate = inj.happens("saturation")
+        if saturate:
+            self.injected["saturation"] += 1
+        frames = self._frames(mode, ids, wrench - self.bias_si, status, number, saturate)
+        whole = True
+        if inj.happens("loss"):
+            lose_set = self.loss_mode == "set" or (
+                self.loss_mode == "either" and inj.randint(0, 2) == 0
+            )
+            if lose_set:
+                self.injected["loss_set"] += 1
+                frames = []
+            else:
+                self.injected["loss_frame"] += 1
+                del frames[inj.randint(0, len(frames))]
+            whole = False
+        if frames and inj.happens("duplicate"):
+            self.injected["duplicate"] += 1
+            frames = frames + frames
+        if frames and inj.happens("reorder") and self._held is None:
+            self.injected["reorder"] += 1
+            self._held, frames = frames, []
+        elif frames and self._held is not None:
+            frames = frames + self._held[::-1]
+            self._held = None
+        if frames:
+            self.counts["sets"] += 1
+        self._send(frames)
+        return whole and bool(frames)
+
+    def _frames(
+        self,
+        mode: str,
+        ids: tuple[int, ...],
+        wrench: NDArray[np.float64],
+        status: int,
+        number: int,
+        saturate: bool,
+    ) -> list[can.Message]:
+        """The reply set for SI ``wrench`` (Fx..Tz), 32-bit ``status`` and sample ``number``."""
+        low, high = _I16 if mode == "short" else _I32
+        per_si = self._short_counts_per_si if mode == "short" else self._long_counts_per_si
+        exact = np.round(wrench * per_si)
+        if saturate:
+            # The transducer is at its range: counts pinned at the limit, with their sign.
+            exact = np.where(exact < 0, float(low), float(high))
+        counts = [int(c) for c in np.clip(exact, low, high)]
+        if saturate or np.any((exact < low) | (exact > high)):
+            status |= SUMMARY_ERROR_BIT | SATURATION_BIT
+        fx, fy, fz, tx, ty, tz = counts
+        if mode == "short":
+            half = (status >> 16) if self.status_is_upper_half else status
+            payloads = [
+                struct.pack("<4h", fx, tx, fy, ty),
+                struct.pack("<2h2H", fz, tz, half & 0xFFFF, number & 0xFFFF),
+            ]
+        else:
+            payloads = [
+                struct.pack("<2i", fx, tx),
+                struct.pack("<2i", fy, ty),
+                struct.pack("<2i", fz, tz),
+                struct.pack("<2I", status & 0xFFFFFFFF, number & 0xFFFFFFFF),
+            ]
+        return [
+            can.Message(arbitration_id=can_id, is_extended_id=False, data=payload)
+            for can_id, payload in zip(ids, payloads, strict=True)
+        ]
+
+    def _send(self, frames: list[can.Message]) -> None:
+        for msg in frames:
+            try:
+                self.bus.send(msg)
+            except can.CanError:
+                self.counts["send_errors"] += 1

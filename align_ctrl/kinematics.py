@@ -194,14 +194,14 @@ class Gen3Kinematics:
     # -- kinematics ------------------------------------------------------------------------
 
     def _q_model(self, q: ArrayLike) -> NDArray[np.float64]:
-        # Fast path for what the 1 kHz loop passes (a float64 (7,) array): one sum tests
-        # finiteness (a NaN or ±inf anywhere makes it non-finite; finite values of a joint's
-        # range cannot overflow). Anything else goes through the full check.
+        # Fast path for what the 1 kHz loop passes (a float64 (7,) array): one dot product
+        # tests finiteness (a NaN or ±inf anywhere makes it non-finite; joint angles cannot
+        # overflow it). Anything else goes through the full check.
         if (
             type(q) is np.ndarray
             and q.dtype == np.float64
             and q.shape == (N_JOINTS,)
-            and math.isfinite(q.sum())
+            and math.isfinite(q @ q)
         ):
             return q + self._dq
         return _as_array("q", q, (N_JOINTS,)) + self._dq

@@ -102,6 +102,9 @@ class Supervisor:
         self.q_lower = None if q_lower is None else np.asarray(q_lower, dtype=float)
         self.q_upper = None if q_upper is None else np.asarray(q_upper, dtype=float)
         self._describe = describe_status or (lambda status: f"status 0x{status:08x}")
+        margin = self.settings.joint_limit_margin_rad
+        self._q_low = None if self.q_lower is None else self.q_lower + margin
+        self._q_high = None if self.q_upper is None else self.q_upper - margin
         self.reason: str | None = None
         self.tripped_at: float | None = None
         self._t_first: float | None = None
@@ -129,15 +132,12 @@ class Supervisor:
         q = state.q
         if not math.isfinite(t) or not math.isfinite(float(q @ q)):
             return self.trip(t, "non-finite joint state from the arm")
-        if self.q_lower is not None and self.q_upper is not None:
-            margin = s.joint_limit_margin_rad
-            low = q < self.q_lower + margin
-            high = q > self.q_upper - margin
-            if low.any() or high.any():
-                joint = int(np.flatnonzero(low | high)[0]) + 1
-                return self.trip(
-                    t, f"joint {joint} within {math.degrees(margin):.1f}° of its limit"
-                )
+        if self._q_low is not None and self._q_high is not None:
+            outside = (q < self._q_low) | (q > self._q_high)
+            if outside.any():
+                joint = int(np.flatnonzero(outside)[0]) + 1
+                margin = math.degrees(s.joint_limit_margin_rad)
+                return self.trip(t, f"joint {joint} within {margin:.1f}° of its limit")
         if reading is not None:
             if reading.saturated and s.stop_on_saturation:
                 return self.trip(t, f"F/T sensor saturated ({self._describe(reading.status)})")

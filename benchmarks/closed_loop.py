@@ -5,8 +5,9 @@ Controller benchmark (``align-ctrl bench controller``)
 One closed loop per controller backend, built exactly as :func:`sim.closed_loop.run_closed_loop`
 builds its ``"estimator"`` controller (same plant, sensor, estimator settings, controller and
 Ruckig limits, same scenario), so every piece sees the inputs it sees in a real turn. The loops
-run in lockstep, one tick of each in turn, so all backends share the same stretch of machine
-time. Each tick is cut into pieces timed with ``time.perf_counter_ns``:
+take turns in blocks of 500 ticks, so all backends share the same stretch of machine time
+without polluting each other's caches every tick. Each tick is cut into pieces timed with
+``time.perf_counter_ns``:
 
 * ``estimator``: :meth:`AlignmentPipeline.sense` — forward kinematics and Jacobian (computed
   once per tick and handed to the controller), the gripper angle θ, rotating the wrench, and
@@ -80,6 +81,7 @@ OUTPUT_STEM = "controller_benchmark"
 TARGET_TICK_MEDIAN_US = 150.0  # the target for the median tick cost
 TARGET_SIM_REAL_TIME_FACTOR = 5.0  # the target for the full-stack simulation
 DEADLINE_US = 1000.0  # one 1 kHz period
+BLOCK_TICKS = 500  # backends alternate in blocks of this many ticks
 PIECES = ("estimator", "controller", "smoother", "tick", "glue", "plant", "qp_solve")
 _VERSIONED = (
     "align-ctrl",
@@ -216,11 +218,18 @@ def run_controller_benchmark(
     total = config.warmup_ticks + config.ticks
     raw = {backend: np.zeros((total, 7)) for backend in loops}
     report_every = max(total // 4, 1)
-    for k in range(total):
+    # Backends take turns in blocks of BLOCK_TICKS ticks: close enough in time to share the
+    # machine's state, far enough apart that one loop's working set does not evict the
+    # other's from the caches every tick (interleaving tick by tick doubled the cost of each).
+    done = 0
+    for first in range(0, total, BLOCK_TICKS):
+        block = range(first, min(first + BLOCK_TICKS, total))
         for backend, loop in loops.items():
-            raw[backend][k] = loop.step()
-        if (k + 1) % report_every == 0:
-            say(f"  ticks {k + 1}/{total} ({time.perf_counter() - started:.1f} s)")
+            for k in block:
+                raw[backend][k] = loop.step()
+        done += len(block)
+        if done % report_every < BLOCK_TICKS or done == total:
+            say(f"  ticks {done}/{total} ({time.perf_counter() - started:.1f} s)")
     per_backend, samples = {}, {}
     for backend, loop in loops.items():
         r = raw[backend][config.warmup_ticks :]

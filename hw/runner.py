@@ -103,6 +103,7 @@ class LoopResult:
     compute_s: np.ndarray
     deadline_misses: int
     skipped_deadlines: int
+    wall_s: float = math.nan  # the whole loop, world steps (the simulated plant) included
     realtime: dict[str, Any] = field(default_factory=dict)
     events: list[tuple[float, str, str]] = field(default_factory=list)
 
@@ -242,6 +243,7 @@ def run_control_loop(
     control_ticks = 0
     stop_started = False
     t_now = math.nan
+    wall_start = perf()
     try:
         while k < capacity:
             if clock is not None:
@@ -325,6 +327,7 @@ def run_control_loop(
             _restore_scheduler(granted)
         with contextlib.suppress(Exception):
             arm.stop_servoing()
+    wall_s = perf() - wall_start
     reason = supervisor.reason
     if pipeline.stopped:
         event(t_now, "info", "at rest; servoing stopped")
@@ -343,6 +346,7 @@ def run_control_loop(
         compute_s=compute[:k],
         deadline_misses=misses,
         skipped_deadlines=clock.skipped if clock is not None else 0,
+        wall_s=wall_s,
         realtime=granted,
         events=events,
     )

@@ -311,7 +311,7 @@ def run_closed_loop(
         n_estimate=rec["n_est"][cut],
         estimate_ready=rec["ready"][cut],
         qp_ok=rec["ok"][cut],
-        wall_s=float(np.sum(loop.compute_s)),
+        wall_s=loop.wall_s,
         events=events[:50],
         stop_reason=loop.stop_reason,
         loop=loop,

@@ -147,6 +147,7 @@ class SpringPlant:
         self._resolution = np.array(
             [sensor.force_resolution_N] * 3 + [sensor.torque_resolution_Nm] * 3
         )
+        self._wrench_buffer = np.zeros(6)
         latency_ticks = round(s.sensor.latency_s / s.dt)
         self._pending: deque[tuple[float, NDArray]] = deque(maxlen=latency_ticks + 1)
         self._sequence = 0
@@ -220,9 +221,12 @@ class SpringPlant:
 
     def _emit(self) -> None:
         force, tau = self._wrench_from(self._c_g, self._c_v)
-        wrench = np.concatenate([force, tau]) * self._gain + self._bias
+        wrench = self._wrench_buffer  # [f; τ] without a concatenate
+        wrench[:3], wrench[3:] = force, tau
+        wrench = wrench * self._gain + self._bias
         wrench += self._noise * self._rng.standard_normal(6)
-        wrench = np.round(wrench / self._resolution) * self._resolution
+        np.rint(wrench / self._resolution, out=wrench)  # = np.round: counts of the sensor
+        wrench *= self._resolution
         self._pending.append((self.t, wrench))
 
     def tick(self) -> None:
@@ -247,7 +251,7 @@ class SpringPlant:
 
     def command(self, q_ref: ArrayLike) -> None:
         q_ref = np.asarray(q_ref, dtype=float)
-        if q_ref.shape != (7,) or not np.all(np.isfinite(q_ref)):
+        if q_ref.shape != (7,) or not math.isfinite(float(q_ref @ q_ref)):
             raise ValueError("the joint reference must be 7 finite positions (rad)")
         self.q_cmd = q_ref
 
@@ -258,7 +262,9 @@ class SpringPlant:
         z_valve = self.R_base_valve.T @ pose.rotation[:, 2]
         n = z_valve[:2] / z_valve[2]
         offset = self.R_base_valve.T @ (pose.translation - self.p_base_valve)
-        force, tau = self._true_wrench(pose)
+        # The contact wrench at the settled state: the contacts of the last solve (exact to
+        # first order in its Newton step, < 1e-9 m here), as the sensor model uses them.
+        force, tau = self._wrench_from(self._c_g, self._c_v)
         return PlantTruth(
             t=self.t,
             n=n,

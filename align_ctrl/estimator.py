@@ -405,9 +405,9 @@ class TangencyEstimator:
             self._theta_max = theta
         self._since_solve += 1
         self._dirty = True
-        if self._refit is not None:  # a spread refit in progress: its next piece
-            if next(self._refit, _DONE) is _DONE:
-                self._refit = None
+        # A spread refit in progress: its next piece.
+        if self._refit is not None and next(self._refit, _DONE) is _DONE:
+            self._refit = None
         if self._since_solve >= self.settings.solve_interval:
             if self.settings.spread_refit:
                 self._finish_refit()

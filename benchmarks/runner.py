@@ -130,7 +130,8 @@ def format_runner_report(result: dict) -> str:
     lines = [
         f"runner benchmark: closed loop with sim drivers in real time, "
         f"{result['seconds']:g} s per condition at 1 kHz",
-        f"machine: {m.get('platform')}, {m.get('cpu')}, {m.get('cpu_count')} CPUs, {m.get('python')}",
+        f"machine: {m.get('platform')}, {m.get('cpu')}, {m.get('cpu_count')} CPUs, "
+        f"{m.get('python')}",
         f"versions: {versions}",
         "",
         f"  {'condition':<10} {'ticks':>7} {'misses':>7} {'skipped':>8}  "

@@ -11,7 +11,7 @@ from dataclasses import dataclass, fields
 
 import numpy as np
 
-__all__ = ["FaultSpec", "FaultInjector"]
+__all__ = ["FaultInjector", "FaultSpec"]
 
 
 @dataclass(frozen=True)

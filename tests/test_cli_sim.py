@@ -36,7 +36,8 @@ def test_sim_json_plot_and_log(tmp_path, capsys):
     ticks = recorded["/tick"]
     statuses = [message["qp_status"] for _, message in ticks]
     assert statuses[:6001].count("stopping") == 0
-    assert len(ticks) > 6001 and set(statuses[6001:]) == {"stopping"}
+    assert len(ticks) > 6001
+    assert set(statuses[6001:]) == {"stopping"}
     assert max(abs(v) for v in ticks[-1][1]["dq_ref"]) < 1e-6  # ended at rest
     texts = [message["text"] for _, message in recorded["/event"]]
     assert texts == ["stopping: completed", "at rest; servoing stopped"]

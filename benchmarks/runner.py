@@ -8,7 +8,11 @@ simulation), so the compute time includes the simulator's ~0.1 ms, which a real 
 cost. Each condition runs for ``seconds``:
 
 * ``alone``: nothing else on purpose;
-* ``cpu load``: one busy process per CPU (pure-Python arithmetic) competing for the cores.
+* ``cpu load``: one busy process per CPU (pure-Python arithmetic) competing for the cores;
+
+each with two waits before the deadline side by side: sleep then spin the last 0.2 ms, and
+spin the last 0.8 ms (on this VM a core that sleeps most of the period comes back slow: the
+tick's compute time doubles).
 
 Reported per condition: ticks, deadline misses (a tick starting more than one period after
 its deadline) and the deadlines skipped, lateness (start − deadline) and compute time
@@ -36,6 +40,7 @@ class RunnerBenchConfig:
     seconds: float = 60.0
     conditions: tuple[str, ...] = ("alone", "cpu load")
     load_processes: int | None = None  # default: one per CPU
+    spins_s: tuple[float, ...] = (2.0e-4, 8.0e-4)  # busy-wait before each deadline, s
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.seconds) and 0 < self.seconds <= 3600):
@@ -52,7 +57,7 @@ def _burn(stop_at: float) -> None:  # a competing CPU-bound process
             x = (x + i * i) % 1_000_003
 
 
-def _one_run(seconds: float) -> dict[str, Any]:
+def _one_run(seconds: float, spin_s: float) -> dict[str, Any]:
     from align_ctrl.cli.wiring import build_pipeline, build_supervisor, open_devices
     from align_ctrl.config import AlignConfig
     from hw.runner import RunnerSettings, run_control_loop
@@ -75,7 +80,7 @@ def _one_run(seconds: float) -> dict[str, Any]:
             settings=RunnerSettings(
                 rate_hz=rc.rate_hz,
                 realtime=True,
-                spin_s=rc.spin_s,
+                spin_s=spin_s,
                 sched_fifo_priority=rc.sched_fifo_priority,
                 freeze_gc=rc.freeze_gc,
             ),
@@ -97,24 +102,29 @@ def run_runner_benchmark(config: RunnerBenchConfig | None = None, progress=None)
     results: dict[str, Any] = {}
     started = time.perf_counter()
     for condition in config.conditions:
-        say(f"  {condition}: {config.seconds:g} s at 1 kHz ...")
-        burners: list[mp.Process] = []
-        if condition == "cpu load":
-            n = config.load_processes or mp.cpu_count()
-            stop_at = time.monotonic() + config.seconds + 10.0
-            ctx = mp.get_context("spawn")
-            burners = [ctx.Process(target=_burn, args=(stop_at,), daemon=True) for _ in range(n)]
-            for b in burners:
-                b.start()
-            time.sleep(0.5)  # let them get going
-        try:
-            results[condition] = _one_run(config.seconds)
-            results[condition]["load_processes"] = len(burners)
-        finally:
-            for b in burners:
-                b.terminate()
-            for b in burners:
-                b.join(timeout=5)
+        for spin in config.spins_s:
+            key = f"{condition}, spin {1e3 * spin:g} ms"
+            say(f"  {key}: {config.seconds:g} s at 1 kHz ...")
+            burners: list[mp.Process] = []
+            if condition == "cpu load":
+                n = config.load_processes or mp.cpu_count()
+                stop_at = time.monotonic() + config.seconds + 10.0
+                ctx = mp.get_context("spawn")
+                burners = [
+                    ctx.Process(target=_burn, args=(stop_at,), daemon=True) for _ in range(n)
+                ]
+                for b in burners:
+                    b.start()
+                time.sleep(0.5)  # let them get going
+            try:
+                results[key] = _one_run(config.seconds, spin)
+                results[key]["load_processes"] = len(burners)
+                results[key]["spin_s"] = spin
+            finally:
+                for b in burners:
+                    b.terminate()
+                for b in burners:
+                    b.join(timeout=5)
     return {
         "benchmark": "runner",
         "seconds": config.seconds,
@@ -134,17 +144,17 @@ def format_runner_report(result: dict) -> str:
         f"{m.get('python')}",
         f"versions: {versions}",
         "",
-        f"  {'condition':<10} {'ticks':>7} {'misses':>7} {'skipped':>8}  "
+        f"  {'condition':<24} {'ticks':>7} {'misses':>7} {'skipped':>8}  "
         f"{'lateness med/p99/max µs':>24}  {'compute med/p99/max µs':>24}  SCHED_FIFO",
     ]
     for name, r in result["conditions"].items():
         late, comp = r["lateness"], r["compute"]
         fifo = "yes" if r["realtime"].get("sched_fifo") else "no (not permitted)"
         lines.append(
-            f"  {name:<10} {r['ticks']:>7} {r['deadline_misses']:>7} {r['skipped_deadlines']:>8}  "
+            f"  {name:<24} {r['ticks']:>7} {r['deadline_misses']:>7} {r['skipped_deadlines']:>8}  "
             f"{late['median_us']:>7.0f}/{late['p99_us']:>6.0f}/{late['max_us']:>8.0f}  "
             f"{comp['median_us']:>7.0f}/{comp['p99_us']:>6.0f}/{comp['max_us']:>8.0f}  {fifo}"
         )
         if r["stop_reason"]:
-            lines.append(f"  {'':<10} stopped early: {r['stop_reason']}")
+            lines.append(f"  {'':<24} stopped early: {r['stop_reason']}")
     return "\n".join(lines)

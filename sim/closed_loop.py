@@ -139,6 +139,7 @@ def build_pipeline(
     estimator_settings: EstimatorSettings | None = None,
     admittance_gain: float = 0.02,
     admittance_filter_s: float = 1.0,
+    smoother_limits: tuple[float, float] = (2.0, 20.0),
 ) -> AlignmentPipeline:
     """The controller as it would be configured for this set-up: its own (possibly wrong)
     calibration, sensor mounting and contact stiffness; never the plant's truth."""
@@ -160,6 +161,8 @@ def build_pipeline(
             dt=plant.settings.dt,
             admittance_gain=admittance_gain,
             admittance_filter_s=admittance_filter_s,
+            max_acceleration=smoother_limits[0],
+            max_jerk=smoother_limits[1],
         ),
         controller_settings or CLOSED_LOOP_CONTROLLER,
         estimator_settings or CLOSED_LOOP_ESTIMATOR,
@@ -187,11 +190,13 @@ def run_closed_loop(
     sensor_factory: SensorFactory = in_process_sensor,
     supervisor_settings: SupervisorSettings | None = None,
     runner_settings: RunnerSettings | None = None,
+    smoother_limits: tuple[float, float] = (2.0, 20.0),
 ) -> ClosedLoopRun:
     """Run one closed-loop turn; returns the recorded arrays (truth and signals).
 
     ``admittance_gain`` (rad/s per N·m) and ``admittance_filter_s`` (low-pass time constant)
-    are the torque-admittance baseline's knobs. ``log``: an open
+    are the torque-admittance baseline's knobs; ``smoother_limits`` = Ruckig's (acceleration
+    rad/s², jerk rad/s³). ``log``: an open
     :class:`align_ctrl.runlog.ClosedLoopLogWriter` that receives every tick.
     ``sensor_factory(plant) -> (driver, hook[, close])``: how the F/T samples reach the loop
     (default in process; :mod:`sim.emulated` puts the device emulators, real sockets or a CAN
@@ -217,6 +222,7 @@ def run_closed_loop(
         estimator_settings,
         admittance_gain,
         admittance_filter_s,
+        smoother_limits,
     )
     kin = pipeline.kinematics
     supervisor = Supervisor(

@@ -285,7 +285,7 @@ class RunnerConfig(_Strict):
 
     rate_hz: float = Field(1000.0, gt=0, le=4000, description="Hz, control rate")
     turns: float = Field(1.0, gt=0, description="turns of the valve per run")
-    spin_s: float = Field(2.0e-4, ge=0, description="s, busy-wait before each deadline")
+    spin_s: float = Field(8.0e-4, ge=0, description="s, busy-wait before each deadline")
     sched_fifo_priority: int | None = Field(80, ge=1, le=99, description="None: leave")
     cpu: int | None = Field(None, ge=0, description="CPU to pin the loop to")
     freeze_gc: bool = True

@@ -63,7 +63,7 @@ class RunnerSettings:
 
     rate_hz: float = 1000.0
     realtime: bool = False
-    spin_s: float = 2.0e-4
+    spin_s: float = 8.0e-4  # on this VM a core that sleeps most of a period comes back slow
     sched_fifo_priority: int | None = 80
     cpu: int | None = None
     freeze_gc: bool = True

@@ -75,6 +75,7 @@ from hw.netft_protocol import (
     is_saturated,
     parse_netftapi2,
     sequence_difference,
+    status_reason,
 )
 
 __all__ = ["NetFTStats", "NetFTUDP"]
@@ -280,6 +281,11 @@ class NetFTUDP(WrenchSensor):
             self.stop()
         self._sock.close()
         self._sock = None
+
+    @staticmethod
+    def describe(status: int) -> str:
+        """One line on a 32-bit status word, for operators and the supervisor's reasons."""
+        return status_reason(status)
 
     def bias(self) -> None:
         """Software tare at the current load (0x0042), then restart the stream.

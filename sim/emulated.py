@@ -36,7 +36,10 @@ def udp_emulated_sensor(
 
         source = SimWrenchSensor(plant)
         source.start()
-        emulator = NetFTUDPEmulator(source.read, faults=faults, **(emulator_options or {}))
+        # Emulator time = plant time, so timed faults (silence) fall on the same simulated
+        # instant however fast the machine runs the lockstep loop.
+        options = {"clock": lambda: plant.t, **(emulator_options or {})}
+        emulator = NetFTUDPEmulator(source.read, faults=faults, **options)
         driver = NetFTUDP(
             host="127.0.0.1",
             rdt_port=emulator.rdt_port,

@@ -141,5 +141,5 @@ def build_supervisor(config: AlignConfig, pipeline: AlignmentPipeline, sensor) -
         config.supervisor.to_settings(),
         kin.lower_limits,
         kin.upper_limits,
-        getattr(sensor, "describe_status", None),
+        getattr(sensor, "describe", None),
     )

@@ -24,13 +24,14 @@ def test_run_lockstep_on_sim_drivers_converges_and_reports(capsys):
     assert out["events"][-1].endswith("at rest; servoing stopped")
 
 
-def test_dry_run_streams_and_checks_without_moving(tmp_path, capsys):
-    cfg = _config(tmp_path, '[hardware]\nsensor = "netft-udp"\nemulate_sensor = true\n')
+@pytest.mark.parametrize("sensor", ["netft-udp", "netft-can"])
+def test_dry_run_streams_and_checks_without_moving(tmp_path, capsys, sensor):
+    cfg = _config(tmp_path, f'[hardware]\nsensor = "{sensor}"\nemulate_sensor = true\n')
     assert main(["run", "--config", cfg, "--dry-run", "--dry-run-s", "0.5", "--json"]) == 0
     out = json.loads(capsys.readouterr().out)
     assert out["mode"] == "dry-run"
     assert out["stop_reason"] is None
-    assert out["sensor"] == "netft-udp"
+    assert out["sensor"] == sensor
     assert out["sensor_stats"]["received"] >= 450  # ~one datagram per 1 ms tick
     assert out["sensor_stats"]["lost"] == 0
     assert out["misalignment_final_deg"] == pytest.approx(3.69, abs=0.05)  # nothing moved

@@ -1,0 +1,117 @@
+"""Wall time of the reduced (vectorised) closed loop, sim/reduced.py, on many study points.
+
+:func:`bench_reduced` runs ``points`` one-turn study points (default 1000) on the reduced
+path, split into ``processes`` batches (default 2 × 500) run in parallel in ``spawn``-ed
+worker processes, and reports the wall time of each batch (median), the total wall time
+(including starting the workers and importing numpy and the package in them) and the machine
+(:func:`benchmarks.closed_loop.machine_info`). Workers run with one BLAS thread each. The
+acceptance of issue 7 is a total of at most
+60 s for 1000 points on the 2-core benchmark machine.
+
+Run: ``python -m benchmarks.reduced [points] [processes]``.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import multiprocessing
+import os
+import statistics
+import sys
+import time
+from concurrent.futures import ProcessPoolExecutor
+from typing import Any
+
+import numpy as np
+
+__all__ = ["bench_points", "bench_reduced"]
+
+_THREAD_VARIABLES = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
+
+
+def bench_points(count: int, seed: int = 0) -> list[dict[str, Any]]:
+    """``count`` seeded study points spread over a realistic gain × scenario grid."""
+    rng = np.random.default_rng(seed)
+    points = []
+    for i in range(count):
+        bias = rng.uniform(0.0, 0.05)
+        angle = rng.uniform(0.0, 2.0 * math.pi)
+        points.append(
+            {
+                "controller": "admittance" if i % 10 == 0 else "estimator",
+                "tilt_gain_per_s": float(rng.uniform(0.5, 5.0)),
+                "max_tilt_rate_deg_s": float(rng.uniform(1.0, 6.0)),
+                "force_gain_m_per_Ns": float(rng.uniform(1e-4, 4e-4)),
+                "misalignment_deg": float(rng.uniform(2.0, 8.0)),
+                "direction_deg": float(rng.uniform(0.0, 360.0)),
+                "k_factor": float(rng.uniform(0.7, 1.3)),
+                "torque_bias_x_Nm": float(bias * math.cos(angle)),
+                "torque_bias_y_Nm": float(bias * math.sin(angle)),
+                "seed": i,
+            }
+        )
+    return points
+
+
+def _run_batch(points: list[dict[str, Any]]) -> tuple[float, int]:
+    """Worker: (wall time of simulate_reduced on ``points``, s; number of results)."""
+    from sim.reduced import simulate_reduced
+
+    start = time.perf_counter()
+    metrics = simulate_reduced(points, turns=1.0)
+    return time.perf_counter() - start, len(metrics)
+
+
+def bench_reduced(points: int = 1000, processes: int = 2, seed: int = 0) -> dict[str, Any]:
+    """Time ``points`` one-turn points on the reduced path in ``processes`` equal batches
+    (spawned processes); prints and returns the result (times in s)."""
+    from benchmarks.closed_loop import machine_info
+
+    if points < 1 or processes < 1:
+        raise ValueError("points and processes must be >= 1")
+    work = bench_points(points, seed)
+    size = math.ceil(points / processes)
+    batches = [work[i : i + size] for i in range(0, points, size)]
+    # One BLAS thread per worker (the batched 5 × 5 and 9 × 9 solves gain nothing from more,
+    # and two workers on two cores would otherwise oversubscribe them); the spawned workers
+    # inherit the environment, the parent's is restored afterwards.
+    saved = {name: os.environ.get(name) for name in _THREAD_VARIABLES}
+    os.environ.update(dict.fromkeys(_THREAD_VARIABLES, "1"))
+    try:
+        start = time.perf_counter()
+        with ProcessPoolExecutor(
+            max_workers=processes, mp_context=multiprocessing.get_context("spawn")
+        ) as pool:
+            results = list(pool.map(_run_batch, batches))
+        total = time.perf_counter() - start
+    finally:
+        for name, value in saved.items():
+            if value is None:
+                os.environ.pop(name, None)
+            else:
+                os.environ[name] = value
+    batch_s = [wall for wall, _ in results]
+    result = {
+        "points": points,
+        "processes": processes,
+        "batch_points": [len(b) for b in batches],
+        "batch_wall_s": batch_s,
+        "median_batch_wall_s": statistics.median(batch_s),
+        "total_wall_s": total,
+        "per_point_ms": 1e3 * total / points,
+        "acceptance_total_s": 60.0,
+        "machine": machine_info(),
+    }
+    print(
+        f"reduced path: {points} one-turn points in {len(batches)} batches on {processes}"
+        f" processes: median batch {result['median_batch_wall_s']:.1f} s, total"
+        f" {total:.1f} s ({result['per_point_ms']:.1f} ms/point; acceptance <= 60 s)"
+    )
+    print(json.dumps(result["machine"], indent=1, default=str))
+    return result
+
+
+if __name__ == "__main__":
+    args = [int(a) for a in sys.argv[1:3]]
+    bench_reduced(*args)

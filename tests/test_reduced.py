@@ -1,0 +1,386 @@
+"""The reduced (vectorised, valve-frame) closed loop of sim/reduced.py.
+
+1. Physics of the reduced model against the full contact model (ValveContact) and basic
+   closed-loop properties; 2. results independent of batching; 3. acceptance: 20 seeded points
+   of a realistic gain × scenario grid agree with the full stack (full_point_metrics) on the
+   final misalignment within 20 % or 0.005°, whichever is larger; 4. a speed sanity print.
+"""
+
+from __future__ import annotations
+
+import math
+import multiprocessing
+import time
+from concurrent.futures import ProcessPoolExecutor
+
+import numpy as np
+import pytest
+
+from sim.reduced import (
+    CONTACT,
+    K_TORQUE_NM,
+    _alpha_star,
+    _contact_torque,
+    compliance_matrix,
+    loop_model_torque,
+    reduced_records,
+    simulate_reduced,
+    turn_angle,
+)
+from sim.study.params import full_point_metrics
+
+TIMING_KEYS = {"wall_s", "real_time_factor"}
+
+
+def _harmonics(theta, values):
+    """Least-squares coefficients of values(θ) on [1, cos2θ, sin2θ, cos4θ, sin4θ]."""
+    B = np.stack(
+        [np.ones_like(theta)] + [f(2 * h * theta) for h in (1, 2) for f in (np.cos, np.sin)],
+        axis=1,
+    )
+    return np.linalg.lstsq(B, values, rcond=None)[0]
+
+
+# -- 1. physics -------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    ("tilt_deg", "direction_deg"), [(1.0, 0.0), (3.0, 45.0), (5.0, 120.0), (8.0, 250.0)]
+)
+def test_contact_torque_matches_valve_contact(tilt_deg, direction_deg):
+    """The closed-form α*(θ) and τ = 2k u × v equal ValveContact's (all three axes)."""
+    n = math.tan(math.radians(tilt_deg)) * np.array(
+        [math.cos(math.radians(direction_deg)), math.sin(math.radians(direction_deg))]
+    )
+    theta = np.linspace(-math.pi, math.pi, 73)
+    alpha_ref = CONTACT.alpha_star(theta, n[0], n[1])
+    alpha = _alpha_star(theta, np.full_like(theta, n[0]), np.full_like(theta, n[1]))
+    np.testing.assert_allclose(alpha, alpha_ref, atol=1e-12)
+    _, tau_ref = CONTACT.wrench_at(alpha_ref, theta, n[0], n[1])
+    tau = np.stack(_contact_torque(theta, alpha, n[0], n[1]), axis=1)
+    np.testing.assert_allclose(tau, tau_ref, atol=1e-10)
+    assert math.isclose(
+        K_TORQUE_NM, 2 * CONTACT.k * CONTACT.r_gripper * CONTACT.r_valve, rel_tol=1e-15
+    )
+
+
+@pytest.mark.parametrize("k_factor", [0.7, 1.0, 1.3])
+@pytest.mark.parametrize(
+    ("tilt_deg", "direction_deg"), [(0.5, 10.0), (2.0, 90.0), (5.0, 200.0), (8.0, 315.0)]
+)
+def test_harmonic_to_n_mapping_against_valve_contact(tilt_deg, direction_deg, k_factor):
+    """The estimator's mapping: the 2θ harmonic of the exact loop (ValveContact) gives n
+    through the first-order model, with K = 2 k r_G r_V scaled by the belief k_factor.
+
+    Exact torque → Fourier coefficients (x_c, x_s, y_c, y_s) of τ_x, τ_y at 2θ; the model
+    says x_s − y_c = K n1, −x_c − y_s = K n2 (and x_s + y_c = 0 = x_c − y_s, to O(K|n|³)).
+    The magnitude
+    read with the true K is within 0.38 |n|² of |n| (0.7 % at 8°) and the direction within
+    |n|²/2 rad (0.56° at 8°; θ is measured from x_G of eq. (3), which depends on n): both
+    second order, and the closed loop drives n → 0. With a believed K = k_factor × K the
+    magnitude scales by 1/k_factor and the direction is unchanged.
+    """
+    beta = math.radians(direction_deg)
+    n_abs = math.tan(math.radians(tilt_deg))
+    n = n_abs * np.array([math.cos(beta), math.sin(beta)])
+    theta = np.linspace(0.0, math.pi, 256, endpoint=False)
+    alpha = CONTACT.alpha_star(theta, n[0], n[1])
+    _, tau = CONTACT.wrench_at(alpha, theta, n[0], n[1])
+    cx = _harmonics(theta, tau[:, 0])
+    cy = _harmonics(theta, tau[:, 1])
+    xc, xs, yc, ys = cx[1], cx[2], cy[1], cy[2]
+    K_belief = k_factor * K_TORQUE_NM
+    n_read = np.array([xs - yc, -xc - ys]) / K_belief
+    assert abs(xs + yc) < 0.15 * K_TORQUE_NM * n_abs**3  # second order: 0.1 K|n|³ here
+    assert abs(xc - ys) < 0.15 * K_TORQUE_NM * n_abs**3
+    magnitude = float(np.hypot(*n_read)) * k_factor
+    assert abs(magnitude / n_abs - 1.0) <= 0.38 * n_abs**2 + 1e-9
+    direction_error = math.remainder(math.atan2(n_read[1], n_read[0]) - beta, 2 * math.pi)
+    assert abs(direction_error) <= 0.5 * n_abs**2 + 1e-9
+    # The constant term: (K/2)(n2, −n1), the loop centred on n rotated by −90° (docs/model.md).
+    np.testing.assert_allclose(
+        [cx[0], cy[0]],
+        0.5 * K_TORQUE_NM * np.array([n[1], -n[0]]),
+        atol=0.5 * K_TORQUE_NM * n_abs**3,
+    )
+    # The reduced model's first-order loop has exactly these coefficients.
+    mx, my = loop_model_torque(theta, n[0], n[1])
+    np.testing.assert_allclose(
+        _harmonics(theta, mx)[:3],
+        [0.5 * K_TORQUE_NM * n[1], -0.5 * K_TORQUE_NM * n[1], 0.5 * K_TORQUE_NM * n[0]],
+        atol=1e-9,
+    )
+    np.testing.assert_allclose(
+        _harmonics(theta, my)[:3],
+        [-0.5 * K_TORQUE_NM * n[0], -0.5 * K_TORQUE_NM * n[0], -0.5 * K_TORQUE_NM * n[1]],
+        atol=1e-9,
+    )
+
+
+def test_first_order_loop_model_is_the_derivative_of_the_exact_torque():
+    """Finite differences of ValveContact's torque in n at n = 0 give loop_model_torque."""
+    theta = np.linspace(0.0, 2 * math.pi, 37)
+    h = 1e-6
+    for e in (np.array([1.0, 0.0]), np.array([0.0, 1.0])):
+        n_p, n_m = h * e, -h * e
+        tau_p = CONTACT.wrench_at(CONTACT.alpha_star(theta, *n_p), theta, *n_p)[1]
+        tau_m = CONTACT.wrench_at(CONTACT.alpha_star(theta, *n_m), theta, *n_m)[1]
+        derivative = (tau_p - tau_m)[:, :2] / (2 * h)
+        mx, my = loop_model_torque(theta, e[0], e[1])
+        np.testing.assert_allclose(derivative, np.stack([mx, my], axis=1), atol=1e-6)
+
+
+def test_contact_torque_is_isotropic():
+    """Rotating n and the valve angle α by φ rotates τ_xy by φ and keeps τ_z (the contact
+    has no preferred direction; θ, measured from x_G of eq. (3), is not rotation-covariant,
+    so the equilibrium is taken in α; the arm's compliance, calibrated separately, does have
+    preferred directions)."""
+    n = np.array([0.07, 0.03])
+    alpha = np.linspace(0.0, 2 * math.pi, 50)
+    for phi in (0.3, 1.0, 2.5):
+        c, s = math.cos(phi), math.sin(phi)
+        R = np.array([[c, -s], [s, c]])
+        n_rot = R @ n
+        th0 = CONTACT.theta_star(alpha, n[0], n[1])
+        th1 = CONTACT.theta_star(alpha + phi, n_rot[0], n_rot[1])
+        t0 = np.stack(_contact_torque(th0, alpha, n[0], n[1]), axis=1)
+        t1 = np.stack(_contact_torque(th1, alpha + phi, n_rot[0], n_rot[1]), axis=1)
+        np.testing.assert_allclose(t1[:, :2], t0[:, :2] @ R.T, atol=1e-10)
+        np.testing.assert_allclose(t1[:, 2], t0[:, 2], atol=1e-10)
+
+
+def test_compliance_matrix_is_physical():
+    """The contact springs resist the tilt across the finger line, not along it; a commanded
+    offset goes mostly into the arm (the joints are much softer than 2 k)."""
+    M0 = compliance_matrix(0.0)
+    M90 = compliance_matrix(math.pi / 2)
+    assert 0.75 < M0[0, 0] < 0.9  # n1 across the fingers (along x_V) at θ = 0: resisted
+    assert M0[1, 1] == pytest.approx(1.0, abs=0.03)  # n2 about the finger line: free
+    assert M90[0, 0] == pytest.approx(1.0, abs=0.03)
+    assert 0.7 < M90[1, 1] < 0.9
+    theta = np.linspace(0, 2 * math.pi, 64)
+    M = compliance_matrix(theta)
+    assert np.all((M[:, 2, 2] > 0) & (M[:, 2, 2] < 0.02) & (M[:, 3, 3] > 0) & (M[:, 3, 3] < 0.02))
+    eig = np.linalg.eigvals(M[:, :2, :2]).real
+    assert np.all((eig > 0.7) & (eig < 1.05))
+
+
+def test_turn_ramp():
+    """θ(t) is the jerk-limited ramp: continuous, monotone, then the constant rate."""
+    t = np.linspace(0.0, 3.0, 3001)
+    th = turn_angle(t, 0.6, 2.0, 20.0)
+    rate = np.gradient(th, t)
+    assert th[0] == 0.0
+    assert np.all(np.diff(th) >= 0)
+    assert np.all(rate <= 0.6 + 1e-6)
+    np.testing.assert_allclose(rate[t > 1.0], 0.6, rtol=1e-6)
+    accel = np.gradient(rate, t)
+    assert np.max(accel) <= 2.0 + 0.05
+
+
+def test_zero_misalignment_stays_zero():
+    """No misalignment, offset or bias: the tilt stays at the noise level and the lateral
+    force at zero (the only input is the sensor noise)."""
+    (m,) = simulate_reduced([{"misalignment_deg": 0.0, "offset_x_mm": 0.0}], turns=0.5)
+    assert m["misalignment_initial_deg"] == 0.0
+    assert m["misalignment_final_deg"] < 0.005
+    assert m["lateral_force_peak_N"] < 0.05
+    assert m["joint_limit_violations"] == 0
+    assert m["qp_failures"] == 0
+
+
+@pytest.mark.parametrize("gain", [0.5, 1.0])
+def test_convergence_rate_follows_the_tilt_gain(gain):
+    """Not rate-limited (2°, 6°/s), no offset: the true tilt decays exponentially at a rate
+    of tilt_gain × (true/commanded tilt ratio, 0.8-1.0) × (estimator lag), i.e. 0.55-1.0 g."""
+    (rec,) = reduced_records(
+        [
+            {
+                "tilt_gain_per_s": gain,
+                "max_tilt_rate_deg_s": 6.0,
+                "misalignment_deg": 2.0,
+                "offset_x_mm": 0.0,
+                "direction_deg": 90.0,
+            }
+        ]
+    )
+    sel = (rec.t > 2.0) & (rec.t < 5.0)
+    rate = -np.polyfit(rec.t[sel], np.log(rec.tilt_true_rad[sel]), 1)[0]
+    assert 0.55 * gain < rate < 1.0 * gain
+
+
+def test_rate_limited_phase_moves_at_the_tilt_rate_limit():
+    """Rate-limited (8°, gain 5 /s, 1°/s): the commanded tilt moves at 1°/s, so the true tilt
+    falls at about 1°/s × (true/commanded ratio, 0.8-1.0) once the estimate is ready, give
+    or take the compliance's wobble with the turn (M(θ) changes while the valve turns)."""
+    (rec,) = reduced_records(
+        [{"tilt_gain_per_s": 5.0, "max_tilt_rate_deg_s": 1.0, "misalignment_deg": 8.0}]
+    )
+    deg = np.degrees(rec.tilt_true_rad)
+    sel = (rec.t > 2.0) & (rec.t < 4.0)
+    slope = -np.polyfit(rec.t[sel], deg[sel], 1)[0]
+    assert 0.7 < slope < 1.2
+
+
+def test_estimator_direction_with_bias_admittance_does_not_cancel_it():
+    """An untared bias: the estimator controller still converges (the constant term absorbs
+    the bias), the torque admittance settles at ≈ bias / (K/2) (docs/closed_loop.md)."""
+    point = {"torque_bias_x_Nm": 0.05, "direction_deg": 30.0}
+    est, adm = simulate_reduced([point, {**point, "controller": "admittance"}])
+    assert est["misalignment_final_deg"] < 0.01
+    fixed_point_deg = math.degrees(0.05 / (0.5 * K_TORQUE_NM))
+    assert adm["misalignment_final_deg"] > 0.3 * fixed_point_deg
+
+
+# -- 2. batching ------------------------------------------------------------------------------
+
+
+def test_results_do_not_depend_on_the_batch():
+    rng = np.random.default_rng(7)
+    batch = [
+        {
+            "tilt_gain_per_s": float(rng.uniform(0.5, 5.0)),
+            "misalignment_deg": float(rng.uniform(2.0, 8.0)),
+            "direction_deg": float(rng.uniform(0.0, 360.0)),
+            "controller": "admittance" if i % 5 == 0 else "estimator",
+            "seed": i,
+        }
+        for i in range(50)
+    ]
+    index = 17
+    alone = simulate_reduced([batch[index]], turns=0.3)[0]
+    together = simulate_reduced(batch, turns=0.3)[index]
+    for key in alone:
+        if key not in TIMING_KEYS:
+            assert alone[key] == together[key], key
+    assert alone["path"] == "reduced"
+    assert alone["stop_reason"] is None
+
+
+def test_seed_changes_the_noise_only():
+    a, b = simulate_reduced([{"seed": 1}, {"seed": 2}], turns=0.3)
+    assert a["misalignment_final_deg"] != b["misalignment_final_deg"]
+    assert a["misalignment_initial_deg"] == b["misalignment_initial_deg"]
+
+
+def test_unknown_parameter_is_an_error():
+    with pytest.raises(ValueError, match="unknown study parameter"):
+        simulate_reduced([{"tilt_gain": 1.0}])
+
+
+# -- 3. acceptance against the full stack -----------------------------------------------------
+
+
+def acceptance_points(count: int = 20, seed: int = 2024) -> list[dict]:
+    """Seeded sample of a realistic gain × scenario grid (estimator controller)."""
+    rng = np.random.default_rng(seed)
+    points = []
+    for _ in range(count):
+        bias = rng.uniform(0.0, 0.05)
+        angle = rng.uniform(0.0, 2 * math.pi)
+        points.append(
+            {
+                "tilt_gain_per_s": float(rng.choice([0.5, 1.0, 2.0, 3.0, 5.0])),
+                "max_tilt_rate_deg_s": float(rng.choice([1.0, 2.0, 4.0, 6.0])),
+                "force_gain_m_per_Ns": float(rng.choice([1e-4, 2e-4, 4e-4])),
+                "misalignment_deg": float(rng.choice([2.0, 4.0, 5.0, 6.0, 8.0])),
+                "direction_deg": float(rng.choice(np.arange(0.0, 360.0, 45.0))),
+                "k_factor": float(rng.choice([0.7, 1.0, 1.3])),
+                "torque_bias_x_Nm": float(bias * math.cos(angle)),
+                "torque_bias_y_Nm": float(bias * math.sin(angle)),
+                "seed": int(rng.integers(0, 1000)),
+            }
+        )
+    return points
+
+
+@pytest.fixture(scope="module")
+def both_paths():
+    points = acceptance_points()
+    start = time.perf_counter()
+    with ProcessPoolExecutor(
+        max_workers=2, mp_context=multiprocessing.get_context("spawn")
+    ) as pool:
+        full = list(pool.map(full_point_metrics, points))
+    full_s = time.perf_counter() - start
+    start = time.perf_counter()
+    reduced = simulate_reduced(points)
+    reduced_s = time.perf_counter() - start
+    print(f"\nfull stack: {full_s:.1f} s (2 processes), reduced: {reduced_s:.2f} s (1 batch)")
+    return points, full, reduced
+
+
+def test_final_misalignment_agrees_with_the_full_stack(both_paths):
+    """Within 20 % or 0.005°, whichever is larger. Points the full stack's supervisor
+    stopped (e.g. an estimator residual alarm; the reduced path has no supervisor) are
+    reported and left out, and may be at most 2 of the 20."""
+    points, full, reduced = both_paths
+    stopped = [i for i, f in enumerate(full) if f["stop_reason"] is not None]
+    assert len(stopped) <= 2, [full[i]["stop_reason"] for i in stopped]
+    worst_rel = worst_abs = 0.0
+    failures = []
+    for i, (point, f, r) in enumerate(zip(points, full, reduced, strict=True)):
+        if i in stopped:
+            print(f"point {i} left out: full stack stopped: {f['stop_reason']}")
+            continue
+        a, b = r["misalignment_final_deg"], f["misalignment_final_deg"]
+        error = abs(a - b)
+        worst_abs = max(worst_abs, error)
+        worst_rel = max(worst_rel, error / b)
+        print(f"point {i}: final {a:.4f}° reduced / {b:.4f}° full; {point}")
+        if error > max(0.2 * abs(b), 0.005):
+            failures.append((i, a, b))
+    print(f"worst relative error {worst_rel:.2f}, worst absolute {worst_abs:.4f}°")
+    assert not failures
+
+
+def test_convergence_time_agrees_loosely(both_paths):
+    """When both converge (tilt below 0.1° to the end): within 25 % or 0.75 s."""
+    _, full, reduced = both_paths
+    compared = 0
+    for f, r in zip(full, reduced, strict=True):
+        if f["stop_reason"] is None and None not in (
+            f["convergence_time_s"],
+            r["convergence_time_s"],
+        ):
+            compared += 1
+            assert abs(r["convergence_time_s"] - f["convergence_time_s"]) <= max(
+                0.25 * f["convergence_time_s"], 0.75
+            )
+    assert compared >= 10
+
+
+def test_initial_state_agrees_with_the_full_stack(both_paths):
+    """The calibrated start (the plant's first solve): initial misalignment within 1.5 %."""
+    _, full, reduced = both_paths
+    for f, r in zip(full, reduced, strict=True):
+        assert r["misalignment_initial_deg"] == pytest.approx(
+            f["misalignment_initial_deg"], rel=0.015
+        )
+
+
+# -- 4. a batch of random points (the 1000-point timing is benchmarks/reduced.py) -----------
+
+
+def test_a_random_batch_gives_complete_finite_metrics():
+    rng = np.random.default_rng(3)
+    points = [
+        {
+            "tilt_gain_per_s": float(rng.uniform(0.5, 5.0)),
+            "max_tilt_rate_deg_s": float(rng.uniform(1.0, 6.0)),
+            "misalignment_deg": float(rng.uniform(2.0, 8.0)),
+            "direction_deg": float(rng.uniform(0.0, 360.0)),
+            "seed": i,
+        }
+        for i in range(100)
+    ]
+    start = time.perf_counter()
+    metrics = simulate_reduced(points)
+    print(f"\n100 one-turn points in one batch: {time.perf_counter() - start:.1f} s")
+    assert len(metrics) == 100
+    assert all(m["path"] == "reduced" for m in metrics)
+    finals = np.array([m["misalignment_final_deg"] for m in metrics])
+    assert np.all(np.isfinite(finals))
+    # Every one of these gains brings 2-8° below 0.2° within one turn (the slowest, 0.5 /s
+    # with 1°/s, needs ≈ 8 s of a 10 s turn); none diverges.
+    assert finals.max() < 0.2

@@ -13,10 +13,20 @@ import sys
 from collections.abc import Sequence
 
 from align_ctrl import __version__
-from align_ctrl.cli import analyze, bench, calibrate, figure, run, sim, synth_poses, synth_run
+from align_ctrl.cli import (
+    analyze,
+    bench,
+    calibrate,
+    figure,
+    run,
+    sim,
+    study,
+    synth_poses,
+    synth_run,
+)
 from align_ctrl.cli.common import UsageError
 
-COMMANDS = (sim, run, figure, analyze, calibrate, bench, synth_run, synth_poses)
+COMMANDS = (sim, run, figure, analyze, calibrate, bench, synth_run, synth_poses, study)
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -1,0 +1,140 @@
+"""``align-ctrl study``: a controller gain study (gains × scenarios), then its report.
+
+``align-ctrl study --config study.toml`` computes every point not yet in the output folder
+(resumable: rerun the same command after a kill) and writes the report;
+``align-ctrl study report DIR`` redraws the report of a results folder (also a partial one).
+"""
+
+from __future__ import annotations
+
+import argparse
+import re
+import sys
+from pathlib import Path
+
+from align_ctrl.cli.common import UsageError
+
+_ADDRESS = re.compile(r"[a-z][a-z0-9+]*://[^\s/]+:\d+")
+
+
+def add_parser(sub) -> None:
+    p = sub.add_parser(
+        "study",
+        help="controller gain study: many closed-loop episodes over gains × scenarios",
+        description=(
+            "Run a gain study from a TOML file ([study], [grid], [random], [scenarios]; "
+            "config/study.toml is the default 1,000-point study), streaming rows to "
+            "OUT/results.csv as chunks finish, then write the report (summary.md, best gains, "
+            "Pareto front, heatmaps, gain effects) next to it. Rerunning the same command "
+            "resumes: points already in results.csv are skipped. `align-ctrl study report DIR` "
+            "redraws the report. Exit codes: 0 done, 1 a point or the run failed (finished rows "
+            "are kept), 2 bad input."
+        ),
+    )
+    p.add_argument("--config", help="study TOML file (e.g. config/study.toml)")
+    p.add_argument("--out", help="output folder (default: studies/<study name>)")
+    p.add_argument(
+        "--workers",
+        type=int,
+        help="local worker processes (default: the CPU count; 0: run in this process)",
+    )
+    p.add_argument(
+        "--scheduler",
+        metavar="tcp://HOST:PORT",
+        help='run on a Dask cluster at this scheduler (needs pip install "align-ctrl[study]")',
+    )
+    p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
+    actions = p.add_subparsers(dest="study_action", metavar="ACTION")
+    report = actions.add_parser(
+        "report",
+        help="redraw the report of a results folder",
+        description="Write summary.md and the figures from RESULTS_DIR/results.csv.",
+    )
+    report.add_argument("results_dir", metavar="RESULTS_DIR", help="folder with results.csv")
+    p.set_defaults(handler=run, study_action=None)
+
+
+def _report(results_dir: str) -> int:
+    from sim.study.report import write_report
+
+    folder = Path(results_dir)
+    if folder.is_file() and folder.suffix == ".csv":  # the results.csv itself is fine too
+        folder, csv_path = folder.parent, folder
+    else:
+        csv_path = folder / "results.csv"
+    if not csv_path.is_file():
+        raise UsageError(
+            f"RESULTS_DIR {results_dir!r} has no results.csv; give the --out folder of a study"
+        )
+    written = write_report(csv_path, folder)
+    print(f"wrote {len(written)} report file(s) in {folder}: {', '.join(p.name for p in written)}")
+    return 0
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.study_action == "report":
+        return _report(args.results_dir)
+    from sim.study.runner import StudyError, StudyInputError, run_study
+    from sim.study.spec import load_spec
+
+    if not args.config:
+        raise UsageError(
+            "--config is required: a study TOML file (config/study.toml is the default"
+            " 1,000-point study); or redraw a report with `align-ctrl study report DIR`"
+        )
+    if args.workers is not None and args.workers < 0:
+        raise UsageError(f"--workers {args.workers}: give 0 (this process) or more")
+    if args.scheduler is not None:
+        if args.workers is not None:
+            raise UsageError(
+                "--workers and --scheduler exclude each other: the Dask cluster brings its own"
+                " workers; leave out --workers"
+            )
+        if not _ADDRESS.fullmatch(args.scheduler):
+            raise UsageError(
+                f"--scheduler {args.scheduler!r}: give the scheduler's address as tcp://HOST:PORT"
+            )
+    spec = load_spec(args.config)  # ConfigError: exit 2 with the field and the fix
+    out = Path(args.out) if args.out else Path("studies") / spec.study.name
+    if out.exists() and not out.is_dir():
+        raise UsageError(f"--out {str(out)!r} is a file; give a folder")
+
+    def echo(message: str) -> None:
+        print(message, file=sys.stderr, flush=True)
+
+    try:
+        result = run_study(
+            spec,
+            out,
+            workers=args.workers,
+            scheduler=args.scheduler,
+            progress=not args.no_progress,
+            echo=echo,
+        )
+    except StudyInputError as error:
+        raise UsageError(str(error)) from None
+    except StudyError as error:
+        print(f"align-ctrl study: error: {error}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print(
+            f"\nalign-ctrl study: interrupted; the finished rows are in {out / 'results.csv'}."
+            " Rerun the same command to resume.",
+            file=sys.stderr,
+        )
+        return 130
+    print(
+        f"study {spec.study.name}: {result.total} points in {result.results_csv}"
+        f" ({result.computed} computed, {result.skipped} already there, {result.failed} failed)"
+        f" in {result.wall_s:.1f} s on {result.executor}"
+    )
+    for failure in result.failures[:3]:
+        print(f"  failed: {failure}", file=sys.stderr)
+    if result.failed:
+        print(
+            f"  {result.failed} point(s) failed (error column of results.csv); rerun the same"
+            " command to retry them after fixing the cause",
+            file=sys.stderr,
+        )
+    _report(str(out))
+    return 1 if result.failed else 0

@@ -1,0 +1,444 @@
+"""The report of a gain study: best gains, Pareto front, heatmaps and gain effects.
+
+Everything is computed from ``results.csv`` alone (:func:`sim.study.runner.read_results`), so a
+report can be redrawn at any time, also from the partial results of a study still running.
+
+Definitions used throughout:
+
+* a *gain set* is one combination of the gain columns (``controller`` and
+  :data:`sim.study.params.GAINS`); its points are its scenarios;
+* a point is *good* when it has no ``error``, converged (``convergence_time_s`` is set: the
+  true tilt stayed below 0.1° to the end) and had no supervisor stop;
+* a gain set's value of a metric is the median over its good points; its *worst* is the
+  maximum over them;
+* gain sets are compared within the *robust tier*: those with the highest share of good points
+  (all of them, when any gain set converged in every scenario). A gain set that is fast in one
+  scenario but fails in the others never wins.
+"""
+
+from __future__ import annotations
+
+import csv
+import itertools
+import json
+import math
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from align_ctrl.figures import new_figure
+from sim.study.params import GAINS
+from sim.study.runner import STUDY_NAME, read_results
+from sim.study.spec import GAIN_NAMES, SCENARIO_NAMES
+
+__all__ = ["FRONTS", "OBJECTIVES", "GainSet", "gain_sets", "pareto_front", "write_report"]
+
+# (metric, label, file stem) of each Pareto front against the convergence time.
+FRONTS = (
+    ("peak_torque_Nm", "peak torque", "pareto_front"),
+    ("torque_rms_first_half_turn_Nm", "torque RMS over the first half turn", "pareto_front_rms"),
+)
+
+# (title, metric column, unit): each is minimised.
+OBJECTIVES: tuple[tuple[str, str, str], ...] = (
+    ("fastest convergence", "convergence_time_s", "s"),
+    ("lowest final misalignment", "misalignment_final_deg", "deg"),
+    ("lowest peak torque", "peak_torque_Nm", "N·m"),
+    ("lowest settled torque", "settled_torque_Nm", "N·m"),
+)
+_MAX_CATEGORIES = 15  # more distinct values than this are binned (random studies)
+_BINS = 8
+
+
+def _good(row: dict[str, Any]) -> bool:
+    return (
+        not row.get("error")
+        and row.get("convergence_time_s") is not None
+        and not row.get("supervisor_stops")
+        and not row.get("stop_reason")
+    )
+
+
+def _finite(values: Sequence[Any]) -> np.ndarray:
+    arr = np.array([v for v in values if v is not None], dtype=float)
+    return arr[np.isfinite(arr)]
+
+
+def _median(values: Sequence[Any]) -> float | None:
+    arr = _finite(values)
+    return float(np.median(arr)) if arr.size else None
+
+
+class GainSet:
+    """One gain combination and the summary of its points (see the module docstring)."""
+
+    def __init__(self, gains: dict[str, Any], rows: list[dict[str, Any]]) -> None:
+        self.gains = gains
+        self.rows = rows
+        self.good = [r for r in rows if _good(r)]
+        self.share_good = len(self.good) / len(rows)
+
+    def median(self, metric: str) -> float | None:
+        return _median([r.get(metric) for r in self.good])
+
+    def worst(self, metric: str) -> float | None:
+        arr = _finite([r.get(metric) for r in self.good])
+        return float(arr.max()) if arr.size else None
+
+
+def _sort_key(key: tuple) -> tuple:
+    return tuple((0, v, "") if isinstance(v, int | float) else (1, 0.0, str(v)) for v in key)
+
+
+def gain_sets(rows: list[dict[str, Any]]) -> list[GainSet]:
+    """Rows grouped by their gain columns, sorted by the gain values.
+
+    Sorted, so that the report (ties included: the first sorted gain set wins) does not
+    depend on the order in which rows reached the file.
+    """
+    groups: dict[tuple, list[dict[str, Any]]] = {}
+    for row in rows:
+        groups.setdefault(tuple(row.get(g) for g in GAIN_NAMES), []).append(row)
+    return [
+        GainSet(dict(zip(GAIN_NAMES, key, strict=True)), groups[key])
+        for key in sorted(groups, key=_sort_key)
+    ]
+
+
+def _robust_tier(sets: list[GainSet]) -> list[GainSet]:
+    best = max((s.share_good for s in sets), default=0.0)
+    return [s for s in sets if best > 0 and s.share_good == best]
+
+
+def pareto_front(points: Sequence[tuple[float, float]]) -> list[int]:
+    """Indices of the non-dominated points when both coordinates are minimised (by x).
+
+    Of several identical points only the first is kept.
+    """
+    order = sorted(range(len(points)), key=lambda i: (points[i][0], points[i][1], i))
+    front, best_y = [], math.inf
+    for i in order:
+        if points[i][1] < best_y:
+            front.append(i)
+            best_y = points[i][1]
+    return front
+
+
+def _varied(rows: list[dict[str, Any]], names: Sequence[str]) -> list[str]:
+    """Names with more than one value, most distinct values first (ties: column order)."""
+    counts = {n: len({r.get(n) for r in rows}) for n in names}
+    return sorted((n for n in names if counts[n] > 1), key=lambda n: -counts[n])
+
+
+def _fmt(value: Any, spec: str = ".4g") -> str:
+    if value is None:
+        return "n/a"
+    if isinstance(value, float):
+        return format(value, spec)
+    return str(value)
+
+
+def _levels(values: list[float]) -> tuple[np.ndarray, list[str], np.ndarray]:
+    """Levels of one numeric gain: (level index of each value, labels, level positions)."""
+    arr = np.asarray(values, dtype=float)
+    unique = np.unique(arr)
+    if unique.size <= _MAX_CATEGORIES:
+        index = np.searchsorted(unique, arr)
+        return index, [f"{u:.3g}" for u in unique], unique
+    edges = np.unique(np.quantile(arr, np.linspace(0.0, 1.0, _BINS + 1)))
+    index = np.clip(np.searchsorted(edges, arr, side="right") - 1, 0, edges.size - 2)
+    labels = [f"{a:.3g}–{b:.3g}" for a, b in itertools.pairwise(edges)]
+    members = [arr[index == k] for k in range(edges.size - 1)]
+    centres = np.array([np.median(m) if m.size else np.nan for m in members])
+    return index, labels, centres
+
+
+def _write_csv(path: Path, header: Sequence[str], rows: Sequence[Sequence[Any]]) -> None:
+    with open(path, "w", newline="", encoding="utf-8") as handle:
+        writer = csv.writer(handle, lineterminator="\n")
+        writer.writerow(header)
+        for row in rows:
+            writer.writerow(
+                ["" if v is None else (repr(v) if isinstance(v, float) else v) for v in row]
+            )
+
+
+def _gains_text(gains: dict[str, Any], names: Sequence[str]) -> str:
+    return ", ".join(f"{n} = {_fmt(gains[n])}" for n in names) or "(defaults)"
+
+
+def _draw_pareto(
+    coords: list[tuple[float, float]], front: list[int], path: Path, title: str, label: str
+) -> None:
+    fig = new_figure(7.5, 5.5)
+    ax = fig.subplots()
+    xs, ys = [c[0] for c in coords], [c[1] for c in coords]
+    ax.scatter(xs, ys, s=14, color="0.6", label="gain sets (median over scenarios)")
+    fx, fy = [xs[i] for i in front], [ys[i] for i in front]
+    ax.step(fx, fy, where="post", color="C3", lw=1.2)
+    ax.scatter(fx, fy, s=30, color="C3", zorder=3, label="Pareto front")
+    for k, (x, y) in enumerate(zip(fx, fy, strict=True), start=1):
+        ax.annotate(str(k), (x, y), xytext=(4, 4), textcoords="offset points", fontsize=8)
+    ax.set_xlabel("convergence time (s), median over scenarios")
+    ax.set_ylabel(f"{label} (N·m), median over scenarios")
+    ax.set_title(title)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.savefig(path, dpi=110)
+
+
+def _heatmap(
+    rows: list[dict[str, Any]], gx: str, gy: str, metric: str, good_only: bool, path: Path
+) -> None:
+    """Median of ``metric`` in each (gx, gy) cell, over the scenarios and the other gains."""
+    used = [r for r in rows if not r.get("error")]
+    ix, xlabels, _ = _levels([r[gx] for r in used])
+    iy, ylabels, _ = _levels([r[gy] for r in used])
+    value = np.full((len(ylabels), len(xlabels)), np.nan)
+    share = np.zeros_like(value)
+    for j in range(len(ylabels)):
+        for i in range(len(xlabels)):
+            cell = [r for r, a, b in zip(used, ix, iy, strict=True) if a == i and b == j]
+            if not cell:
+                continue
+            good = [r for r in cell if _good(r)]
+            share[j, i] = len(good) / len(cell)
+            m = _median([r.get(metric) for r in (good if good_only else cell)])
+            value[j, i] = np.nan if m is None else m
+    fig = new_figure(1.8 + 0.75 * len(xlabels), 1.6 + 0.45 * len(ylabels))
+    ax = fig.subplots()
+    import matplotlib
+
+    finite = value[np.isfinite(value)]
+    norm = None
+    if finite.size and finite.min() > 0 and finite.max() / finite.min() > 10:
+        from matplotlib.colors import LogNorm
+
+        norm = LogNorm(finite.min(), finite.max())  # misalignments span decades
+    cmap = matplotlib.colormaps["viridis"].with_extremes(bad="0.85")  # grey: no data
+    image = ax.imshow(
+        np.ma.masked_invalid(value), origin="lower", aspect="auto", cmap=cmap, norm=norm
+    )
+    fig.colorbar(image, ax=ax, label=metric)
+    if len(xlabels) * len(ylabels) <= 150:  # annotate: value and the share of good points
+        for j in range(len(ylabels)):
+            for i in range(len(xlabels)):
+                text = "–" if np.isnan(value[j, i]) else f"{value[j, i]:.3g}"
+                ax.text(
+                    i, j, f"{text}\n{100 * share[j, i]:.0f}%", ha="center", va="center", fontsize=6
+                )
+    ax.set_xticks(range(len(xlabels)), xlabels, rotation=45, ha="right", fontsize=7)
+    ax.set_yticks(range(len(ylabels)), ylabels, fontsize=7)
+    ax.set_xlabel(gx)
+    ax.set_ylabel(gy)
+    over = "good points" if good_only else "all points"
+    ax.set_title(
+        f"{metric}: median over scenarios and other gains ({over});\ncell: value, % good",
+        fontsize=9,
+    )
+    fig.savefig(path, dpi=110)
+
+
+def _draw_effects(rows: list[dict[str, Any]], gains: list[str], path: Path) -> None:
+    """One row per gain: median (and 25–75 % band) of each objective against its value."""
+    used = [r for r in rows if not r.get("error")]
+    fig = new_figure(3.4 * len(OBJECTIVES), 2.6 * len(gains))
+    axes = np.atleast_2d(fig.subplots(len(gains), len(OBJECTIVES), squeeze=False))
+    for row_axes, gain in zip(axes, gains, strict=True):
+        index, labels, centres = _levels([r[gain] for r in used])
+        positive = bool(np.all(centres > 0))
+        log_x = positive and centres.max() / centres.min() >= 10
+        for ax, (title, metric, unit) in zip(row_axes, OBJECTIVES, strict=True):
+            med, lo, hi, share = [], [], [], []
+            for k in range(len(labels)):
+                level = [r for r, i in zip(used, index, strict=True) if i == k]
+                good = [r for r in level if _good(r)]
+                share.append(len(good) / len(level) if level else np.nan)
+                pool = good if metric == "convergence_time_s" else level
+                arr = _finite([r.get(metric) for r in pool])
+                med.append(np.median(arr) if arr.size else np.nan)
+                lo.append(np.quantile(arr, 0.25) if arr.size else np.nan)
+                hi.append(np.quantile(arr, 0.75) if arr.size else np.nan)
+            ax.fill_between(centres, lo, hi, color="C0", alpha=0.2, lw=0)
+            ax.plot(centres, med, "o-", color="C0", ms=3)
+            if metric == "convergence_time_s":
+                twin = ax.twinx()
+                twin.plot(centres, np.array(share) * 100, "s--", color="C1", ms=3, lw=0.8)
+                twin.set_ylim(-5, 105)
+                twin.set_ylabel("good points (%)", color="C1", fontsize=7)
+                twin.tick_params(labelsize=7)
+            if log_x:
+                ax.set_xscale("log")
+                ax.minorticks_off()  # the log minor labels (2×10⁰ …) pile up on short ranges
+            ticks = np.isfinite(centres)
+            ax.set_xticks(centres[ticks], [f"{c:.3g}" for c in centres[ticks]])
+            if len(labels) > 5:
+                ax.tick_params(axis="x", labelrotation=45)
+            ax.set_xlabel(gain, fontsize=8)
+            ax.set_ylabel(f"{metric} ({unit})", fontsize=7)
+            ax.set_title(title, fontsize=8)
+            ax.tick_params(labelsize=7)
+            ax.grid(alpha=0.3)
+    fig.suptitle("effect of each gain: median over scenarios and the other gains (band: 25–75 %)")
+    fig.savefig(path, dpi=110)
+
+
+def write_report(results_csv: str | Path, out_dir: str | Path) -> list[Path]:
+    """Write the study report next to the results; returns the files written.
+
+    Files: ``summary.md`` (always), ``best_gains.csv``, ``pareto_front.csv`` and
+    ``pareto_front.png`` (when any point is good), ``heatmap_misalignment_final.png`` and
+    ``heatmap_convergence_time.png`` (when two or more numeric gains vary) and
+    ``gain_effects.png`` (when any numeric gain varies). ``summary.md`` says why a file is
+    missing.
+    """
+    results_csv, out_dir = Path(results_csv), Path(out_dir)
+    if not results_csv.is_file():
+        raise FileNotFoundError(f"{results_csv} does not exist; run the study first")
+    out_dir.mkdir(parents=True, exist_ok=True)
+    rows = read_results(results_csv)
+    study: dict[str, Any] = {}
+    if (results_csv.parent / STUDY_NAME).is_file():
+        study = json.loads((results_csv.parent / STUDY_NAME).read_text(encoding="utf-8"))
+    name = study.get("name", results_csv.parent.name)
+    written: list[Path] = []
+    md = [f"# Gain study `{name}`", ""]
+    if not rows:
+        md.append("results.csv has no rows yet.")
+        summary = out_dir / "summary.md"
+        summary.write_text("\n".join(md) + "\n", encoding="utf-8")
+        return [summary]
+
+    sets = gain_sets(rows)
+    varied_gains = _varied(rows, GAIN_NAMES)
+    varied_scen = _varied(rows, SCENARIO_NAMES)
+    numeric_varied = [g for g in varied_gains if g in GAINS]
+    good = [r for r in rows if _good(r)]
+    errors = sum(bool(r.get("error")) for r in rows)
+    stops = sum(bool(r.get("supervisor_stops") or r.get("stop_reason")) for r in rows)
+    never = sum(1 for r in rows if not r.get("error") and r.get("convergence_time_s") is None)
+    expected = study.get("points")
+    md += [
+        f"- points: {len(rows)}"
+        + (f" of {expected}" if expected else "")
+        + f" ({len(sets)} gain sets; varied gains: {', '.join(varied_gains) or 'none'};"
+        f" varied scenario parameters: {', '.join(varied_scen) or 'none'})",
+        f"- path: {', '.join(sorted({str(r.get('path')) for r in rows}))}"
+        + (f", {study['turns']} turn(s) per episode" if "turns" in study else ""),
+        f"- good (converged to 0.1°, no supervisor stop, no error): {len(good)}"
+        f" ({100 * len(good) / len(rows):.1f} %); never converged: {never};"
+        f" supervisor stops: {stops}; errors: {errors}",
+        "",
+    ]
+    tier = _robust_tier(sets)
+    shown = varied_gains or list(GAIN_NAMES)
+    if tier:
+        share = tier[0].share_good
+        md += [
+            "## Best gains per objective",
+            "",
+            f"Among the {len(tier)} gain set(s) with the highest share of good points"
+            f" ({100 * share:.0f} % of their scenarios); value = median over those scenarios,"
+            " worst = maximum.",
+            "",
+            "| objective | gains | median | worst | good / points |",
+            "| --- | --- | --- | --- | --- |",
+        ]
+        best_rows = []
+        for title, metric, unit in OBJECTIVES:
+            scored = [s for s in tier if s.median(metric) is not None]
+            if not scored:
+                md.append(f"| {title} | n/a | n/a | n/a | |")
+                continue
+            best = min(scored, key=lambda s: s.median(metric))
+            med, worst = best.median(metric), best.worst(metric)
+            md.append(
+                f"| {title} | {_gains_text(best.gains, shown)} | {_fmt(med)} {unit} |"
+                f" {_fmt(worst)} {unit} | {len(best.good)} / {len(best.rows)} |"
+            )
+            best_rows.append(
+                [title, metric, med, worst, len(best.good), len(best.rows)]
+                + [best.gains[g] for g in GAIN_NAMES]
+            )
+        path = out_dir / "best_gains.csv"
+        header = ["objective", "metric", "median", "worst", "good", "points", *GAIN_NAMES]
+        _write_csv(path, header, best_rows)
+        written.append(path)
+
+        # Fronts over the tier's gain sets that have both medians: convergence time against the
+        # peak torque (what the issue asks for; in the valve-turning set-up the peak is the
+        # grasp transient, before the controller acts, so it hardly depends on the gains) and
+        # against the torque RMS over the first half turn (the torque the correction lets the
+        # valve see while it converges: the trade-off the gains do move).
+        for metric, label, stem in FRONTS:
+            candidates = [
+                s
+                for s in tier
+                if s.median("convergence_time_s") is not None and s.median(metric) is not None
+            ]
+            coords = [(s.median("convergence_time_s"), s.median(metric)) for s in candidates]
+            front = pareto_front(coords)
+            path = out_dir / f"{stem}.csv"
+            _write_csv(
+                path,
+                ["rank", "convergence_time_s", metric, "good", "points", *GAIN_NAMES],
+                [
+                    [k, *coords[i], len(candidates[i].good), len(candidates[i].rows)]
+                    + [candidates[i].gains[g] for g in GAIN_NAMES]
+                    for k, i in enumerate(front, start=1)
+                ],
+            )
+            written.append(path)
+            path = out_dir / f"{stem}.png"
+            title = f"{name}: convergence time vs {label} ({len(front)} on the front)"
+            _draw_pareto(coords, front, path, title, label)
+            written.append(path)
+            md += [
+                "",
+                f"## Pareto front: convergence time vs {label}",
+                "",
+                "Gain sets of the same tier that no other is both faster and gentler than"
+                " (medians over scenarios), fastest first.",
+                "",
+                f"| # | convergence time (s) | {label} (N·m) | gains |",
+                "| --- | --- | --- | --- |",
+            ]
+            for k, i in enumerate(front, start=1):
+                c = candidates[i]
+                md.append(
+                    f"| {k} | {_fmt(c.median('convergence_time_s'))} |"
+                    f" {_fmt(c.median(metric))} | {_gains_text(c.gains, shown)} |"
+                )
+            md.append("")
+    else:
+        md += [
+            "No point converged without a supervisor stop: no best gains and no Pareto front"
+            " (best_gains.csv, pareto_front.* not written).",
+            "",
+        ]
+
+    if len(numeric_varied) >= 2:
+        gx, gy = numeric_varied[0], numeric_varied[1]
+        for metric, good_only, file in (
+            ("misalignment_final_deg", False, "heatmap_misalignment_final.png"),
+            ("convergence_time_s", True, "heatmap_convergence_time.png"),
+        ):
+            path = out_dir / file
+            _heatmap(rows, gx, gy, metric, good_only, path)
+            written.append(path)
+        md.append(f"Heatmaps over {gx} × {gy} (the two most-varied gains).")
+    else:
+        md.append("Heatmaps need two varied numeric gains; this study has fewer (not drawn).")
+    if numeric_varied:
+        path = out_dir / "gain_effects.png"
+        _draw_effects(rows, numeric_varied, path)
+        written.append(path)
+    else:
+        md.append("No numeric gain varies: gain_effects.png not drawn.")
+    md += ["", "## Files", "", *[f"- {p.name}" for p in written], "- summary.md", ""]
+    summary = out_dir / "summary.md"
+    summary.write_text("\n".join(md), encoding="utf-8")
+    written.append(summary)
+    return written

@@ -1,0 +1,429 @@
+"""What a gain study computes: a :class:`StudySpec` read from TOML, expanded into points.
+
+A study file has four tables (``config/study.toml`` is the commented template)::
+
+    [study]
+    name = "tilt-gains"     # names the default output folder, studies/<name>
+    path = "reduced"        # "reduced": sim/reduced.py, vectorised; "full": the full stack
+    turns = 1.0             # valve turns per episode (10 s each)
+    seed = 0                # seeds [random] sampling; the noise seed unless [scenarios] sets it
+    chunk_size = 100        # points per task (default: 100 reduced, 1 full)
+
+    [grid]                  # gains: cartesian product of the listed values
+    tilt_gain_per_s = [1.0, 3.0]
+    controller = ["estimator"]
+
+    [random]                # gains: n seeded samples, crossed with the [grid] product
+    n = 50
+    force_gain_m_per_Ns = {low = 5e-5, high = 8e-4, log = true}
+
+    [scenarios]             # the world: cartesian product, crossed with every gain set
+    misalignment_deg = [2.0, 8.0]
+
+Gains are the names of :data:`sim.study.params.GAINS` plus ``controller``; scenario parameters
+are :data:`sim.study.params.SCENARIO`. Parameters a study does not list keep their defaults.
+
+Every point is *complete* (all parameters, defaults filled in) and carries a ``point_id``: the
+first 16 hex digits of the SHA-256 of its parameters as canonical JSON (sorted names, floats
+by ``repr``). It depends on the values only — not on the order of the tables, on ``1`` vs
+``1.0``, on the machine or on the run — so a rerun recognises the points it already has.
+Changing a default in params.py changes the ids of the points that use it, which is right:
+they are different simulations.
+"""
+
+from __future__ import annotations
+
+import difflib
+import hashlib
+import itertools
+import json
+import math
+import re
+import tomllib
+from pathlib import Path
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+
+from align_ctrl.config import ConfigError
+from sim.study.params import CONTROLLER_MODES, GAINS, SCENARIO, complete_point
+
+__all__ = [
+    "GAIN_NAMES",
+    "MAX_POINTS",
+    "PARAMETER_NAMES",
+    "SCENARIO_NAMES",
+    "RandomSection",
+    "Range",
+    "StudySection",
+    "StudySpec",
+    "expand_points",
+    "load_spec",
+    "parse_spec",
+    "point_id",
+    "spec_hash",
+]
+
+GAIN_NAMES: tuple[str, ...] = ("controller", *GAINS)
+SCENARIO_NAMES: tuple[str, ...] = tuple(SCENARIO)
+# Column order of the parameters everywhere (CSV, reports): controller, gains, scenario.
+PARAMETER_NAMES: tuple[str, ...] = (*GAIN_NAMES, *SCENARIO_NAMES)
+MAX_POINTS = 1_000_000  # more than this is almost surely a typo in a grid
+DEFAULT_CHUNK_SIZE = {"reduced": 100, "full": 1}
+
+# Physical domains of the numeric parameters (those not listed are any finite number).
+_POSITIVE = {
+    "tilt_gain_per_s",
+    "max_tilt_rate_deg_s",
+    "forgetting_time_s",
+    "admittance_filter_s",
+    "max_acceleration_rad_s2",
+    "max_jerk_rad_s3",
+    "k_factor",
+}
+_NON_NEGATIVE = {
+    "force_gain_m_per_Ns",
+    "ready_min_turns",
+    "admittance_gain",
+    "misalignment_deg",
+    "coulomb_Nm",
+    "seed",
+}
+
+
+def _suggest(name: str, known: tuple[str, ...]) -> str:
+    close = difflib.get_close_matches(name, known, n=1)
+    return f" Did you mean {close[0]!r}?" if close else ""
+
+
+def _check_value(table: str, name: str, value: Any) -> Any:
+    """One value of parameter ``name`` under ``[table]``, normalised; ValueError says the fix."""
+    where = f"{table}.{name}"
+    if name == "controller":
+        if value not in CONTROLLER_MODES:
+            raise ValueError(
+                f"{where}: {value!r} is not a controller; use one of {CONTROLLER_MODES}"
+            )
+        return value
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        raise ValueError(f"{where}: {value!r} is not a number; write it without quotes")
+    if name == "seed":
+        if not isinstance(value, int) or value < 0:
+            raise ValueError(f"{where}: {value!r}: a noise seed is an integer >= 0")
+        return int(value)
+    if not math.isfinite(value):
+        raise ValueError(f"{where}: {value!r}: must be a finite number")
+    if name in _POSITIVE and not value > 0:
+        raise ValueError(f"{where}: {value!r}: must be > 0 ({_describe_parameter(name)})")
+    if name in _NON_NEGATIVE and value < 0:
+        raise ValueError(f"{where}: {value!r}: must be >= 0 ({_describe_parameter(name)})")
+    return float(value) + 0.0  # + 0.0: -0.0 → 0.0, so both hash alike
+
+
+def _describe_parameter(name: str) -> str:
+    return {**GAINS, **SCENARIO}[name][1]
+
+
+def _check_names(table: str, names: list[str], allowed: tuple[str, ...]) -> None:
+    for name in names:
+        if name in allowed:
+            continue
+        if table != "scenarios" and name in SCENARIO:
+            raise ValueError(f"{table}.{name} is a scenario parameter: move it to [scenarios]")
+        if table == "scenarios" and name in GAIN_NAMES:
+            raise ValueError(f"scenarios.{name} is a gain: move it to [grid] or [random]")
+        raise ValueError(
+            f"{table}.{name}: unknown parameter.{_suggest(name, allowed)} Known here:"
+            f" {', '.join(allowed)} (sim/study/params.py)"
+        )
+
+
+def _check_table(table: str, values: dict[str, Any], allowed: tuple[str, ...]) -> dict:
+    """A [grid] or [scenarios] table: name -> non-empty list of distinct, valid values."""
+    _check_names(table, list(values), allowed)
+    out = {}
+    for name, items in values.items():
+        if not isinstance(items, list):
+            raise ValueError(f"{table}.{name}: give a list of values, e.g. {name} = [{items!r}]")
+        if not items:
+            raise ValueError(f"{table}.{name}: the list is empty; give at least one value")
+        checked = [_check_value(table, name, item) for item in items]
+        seen = set()
+        for item in checked:
+            if item in seen:
+                raise ValueError(f"{table}.{name}: {item!r} is listed twice; list each value once")
+            seen.add(item)
+        out[name] = checked
+    return out
+
+
+class _Strict(BaseModel):
+    # strict: no str → number coercion (an int is still accepted where a float is expected)
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False, strict=True)
+
+
+class StudySection(_Strict):
+    """``[study]``: what runs, where it is simulated, and how it is split into tasks."""
+
+    name: str = Field(min_length=1, max_length=80, description="study name (folder-safe)")
+    path: Literal["reduced", "full"] = Field(
+        "reduced", description='"reduced": sim/reduced.py (vectorised); "full": sim/closed_loop.py'
+    )
+    turns: float = Field(1.0, gt=0, le=20, description="valve turns per episode (10 s each)")
+    seed: int = Field(0, ge=0, description="seeds [random]; the noise seed by default")
+    chunk_size: int | None = Field(
+        None, ge=1, le=100_000, description="points per task (None: 100 reduced, 1 full)"
+    )
+
+    @field_validator("name")
+    @classmethod
+    def _folder_safe(cls, value: str) -> str:
+        if not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9._-]*", value):
+            raise ValueError(
+                f"{value!r}: use letters, digits, '.', '_' and '-' only (it names a folder)"
+            )
+        return value
+
+    @property
+    def points_per_chunk(self) -> int:
+        return self.chunk_size or DEFAULT_CHUNK_SIZE[self.path]
+
+
+class Range(_Strict):
+    """One ``[random]`` parameter: uniform in [low, high), or log-uniform with ``log = true``."""
+
+    low: float
+    high: float
+    log: bool = False
+
+    @model_validator(mode="after")
+    def _ordered(self) -> Range:
+        if not self.low < self.high:
+            raise ValueError(f"low ({self.low}) must be below high ({self.high})")
+        if self.log and not self.low > 0:
+            raise ValueError(f"log = true needs low > 0 (got {self.low}); or set log = false")
+        return self
+
+
+class RandomSection(_Strict):
+    """``[random]``: ``n`` seeded samples over per-parameter ranges (gains only)."""
+
+    n: int = Field(ge=1, le=MAX_POINTS, description="number of samples")
+    ranges: dict[str, Range] = Field(description="gain -> {low, high, log}")
+
+    @model_validator(mode="before")
+    @classmethod
+    def _split(cls, data: Any) -> Any:
+        # In TOML the ranges sit next to n ([random] n = 50, tilt_gain_per_s = {...}).
+        if isinstance(data, dict) and "ranges" not in data:
+            data = dict(data)
+            n = data.pop("n", None)
+            return {"n": n, "ranges": data} if n is not None else {"ranges": data}
+        return data
+
+    @field_validator("ranges")
+    @classmethod
+    def _names(cls, value: dict[str, Range]) -> dict[str, Range]:
+        if not value:
+            raise ValueError("give at least one range, e.g. tilt_gain_per_s = {low = 1, high = 8}")
+        if "controller" in value:
+            raise ValueError("random.controller: a controller is not a range; list it in [grid]")
+        _check_names("random", list(value), tuple(GAINS))
+        for name, rng in value.items():
+            if name in _POSITIVE and not rng.low > 0:
+                raise ValueError(f"random.{name}.low: must be > 0 ({_describe_parameter(name)})")
+            if name in _NON_NEGATIVE and rng.low < 0:
+                raise ValueError(f"random.{name}.low: must be >= 0 ({_describe_parameter(name)})")
+        return value
+
+
+class StudySpec(_Strict):
+    """A whole study: ``[study]``, gain sets from ``[grid]`` × ``[random]``, × ``[scenarios]``."""
+
+    study: StudySection
+    grid: dict[str, list[Any]] = Field(default_factory=dict, description="gain -> values")
+    random: RandomSection | None = None
+    scenarios: dict[str, list[Any]] = Field(
+        default_factory=dict, description="scenario parameter -> values"
+    )
+
+    @field_validator("grid")
+    @classmethod
+    def _grid(cls, value: dict[str, list[Any]]) -> dict[str, list[Any]]:
+        return _check_table("grid", value, GAIN_NAMES)
+
+    @field_validator("scenarios")
+    @classmethod
+    def _scenarios(cls, value: dict[str, list[Any]]) -> dict[str, list[Any]]:
+        return _check_table("scenarios", value, SCENARIO_NAMES)
+
+    @model_validator(mode="after")
+    def _consistent(self) -> StudySpec:
+        if self.random is not None:
+            both = sorted(set(self.grid) & set(self.random.ranges))
+            if both:
+                raise ValueError(
+                    f"grid.{both[0]} is also in [random]; keep each gain in one of the two tables"
+                )
+        n = self.count_points()
+        if n > MAX_POINTS:
+            raise ValueError(
+                f"the study has {n:,} points (more than {MAX_POINTS:,}); shorten the lists in"
+                " [grid]/[scenarios] or lower random.n"
+            )
+        return self
+
+    def count_points(self) -> int:
+        """Number of points :func:`expand_points` will return."""
+        n = math.prod(len(v) for v in self.grid.values())
+        n *= self.random.n if self.random is not None else 1
+        return n * math.prod(len(v) for v in self.scenarios.values())
+
+
+def _describe(error: ValidationError, source: str) -> str:
+    lines = [f"invalid study specification in {source}:"]
+    for item in error.errors():
+        loc = [str(part) for part in item["loc"] if part != "ranges"]
+        where = ".".join(loc) or "(top level)"
+        message = item["msg"].removeprefix("Value error, ")
+        if item["type"] == "extra_forbidden":
+            fix = " Fix: remove it or check its spelling against config/study.toml."
+        elif item["type"] == "missing":
+            fix = " Fix: add it (see config/study.toml)."
+        elif item["type"] == "value_error":
+            fix = ""  # our own messages already say what to do
+        else:
+            fix = " Fix: see the commented value in config/study.toml."
+        got = f" (got {item['input']!r})" if item["type"] not in ("missing", "value_error") else ""
+        if message.startswith(("grid.", "random.", "scenarios.")):
+            lines.append(f"  {message}{got}.{fix}")  # the message names the field itself
+        else:
+            lines.append(f"  {where}: {message}{got}.{fix}")
+    return "\n".join(lines)
+
+
+def parse_spec(data: dict[str, Any], source: str = "<dict>") -> StudySpec:
+    """Validate a mapping (as read from TOML); :class:`ConfigError` names each bad field."""
+    try:
+        return StudySpec.model_validate(data)
+    except ValidationError as error:
+        raise ConfigError(_describe(error, source)) from None
+
+
+def load_spec(path: str | Path) -> StudySpec:
+    """Read and validate a study TOML file."""
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise ConfigError(
+            f"study file {path} does not exist. Fix: pass an existing TOML file"
+            " (config/study.toml is a template)."
+        ) from None
+    except OSError as error:
+        raise ConfigError(f"cannot read study file {path}: {error}") from None
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as error:
+        raise ConfigError(f"{path} is not valid TOML: {error}") from None
+    return parse_spec(data, str(path))
+
+
+def _canonical(point: dict[str, Any]) -> dict[str, Any]:
+    """``point`` completed with defaults and normalised (floats, int seed, str controller)."""
+    full = complete_point(point)
+    out: dict[str, Any] = {}
+    for name in PARAMETER_NAMES:
+        value = full[name]
+        if name == "controller":
+            out[name] = str(value)
+        elif name == "seed":
+            out[name] = int(value)
+        else:
+            out[name] = float(value) + 0.0
+    return out
+
+
+def point_id(point: dict[str, Any]) -> str:
+    """Stable id of a point: 16 hex digits of SHA-256 over its completed parameters.
+
+    A ``point_id`` key in ``point`` is ignored, so the id of an expanded point is its own.
+    """
+    params = _canonical({k: v for k, v in point.items() if k != "point_id"})
+    text = json.dumps(sorted(params.items()), separators=(",", ":"), allow_nan=False)
+    return hashlib.sha256(text.encode("utf-8")).hexdigest()[:16]
+
+
+def _uniform(seed: int, name: str, index: int) -> float:
+    """A number in [0, 1) fixed by (seed, name, index) alone.
+
+    Drawn from a hash rather than a numpy Generator, so the samples are the same on every
+    numpy version and machine, and a larger ``n`` keeps the first samples unchanged.
+    """
+    digest = hashlib.sha256(f"align-ctrl-study/{seed}/{name}/{index}".encode()).digest()
+    return int.from_bytes(digest[:7], "big") / float(1 << 56)
+
+
+def _random_sets(section: RandomSection, seed: int) -> list[dict[str, float]]:
+    sets = []
+    for i in range(section.n):
+        sample = {}
+        for name in sorted(section.ranges):
+            rng = section.ranges[name]
+            u = _uniform(seed, name, i)
+            if rng.log:
+                value = math.exp(math.log(rng.low) + u * (math.log(rng.high) - math.log(rng.low)))
+            else:
+                value = rng.low + u * (rng.high - rng.low)
+            sample[name] = float(f"{value:.10g}")  # 10 digits: readable CSV, exact round trip
+        sets.append(sample)
+    return sets
+
+
+def _product(table: dict[str, list[Any]]) -> list[dict[str, Any]]:
+    names = list(table)
+    return [dict(zip(names, combo, strict=True)) for combo in itertools.product(*table.values())]
+
+
+def expand_points(spec: StudySpec) -> list[dict[str, Any]]:
+    """All points of the study, gain sets outermost, each ``{"point_id", <every parameter>}``.
+
+    Gain sets are the [grid] product, each crossed with the [random] samples; each gain set is
+    crossed with the [scenarios] product. Without ``seed`` in [scenarios] every point gets
+    ``study.seed`` as its noise seed (common random numbers: gain sets are compared on the same
+    noise). Raises :class:`ConfigError` if two points coincide.
+    """
+    gain_sets = _product(spec.grid)
+    if spec.random is not None:
+        samples = _random_sets(spec.random, spec.study.seed)
+        gain_sets = [{**g, **s} for g in gain_sets for s in samples]
+    scenarios = _product(spec.scenarios)
+    points, seen = [], {}
+    for gains in gain_sets:
+        for scenario in scenarios:
+            params = _canonical({"seed": spec.study.seed, **gains, **scenario})
+            pid = point_id(params)
+            if pid in seen:
+                raise ConfigError(
+                    f"points {seen[pid]} and {len(points)} of the study are the same simulation"
+                    f" ({params}); remove the duplicate values"
+                )
+            seen[pid] = len(points)
+            points.append({"point_id": pid, **params})
+    return points
+
+
+def spec_hash(spec: StudySpec, points: list[dict[str, Any]] | None = None) -> str:
+    """What the results of a study depend on: its path, turns and set of point ids.
+
+    ``name`` and ``chunk_size`` do not change any result and are left out; reordering values
+    in a table does not change the set of points either.
+    """
+    points = expand_points(spec) if points is None else points
+    body = {
+        "path": spec.study.path,
+        "turns": float(spec.study.turns),
+        "point_ids": sorted(p["point_id"] for p in points),
+    }
+    text = json.dumps(body, separators=(",", ":"), sort_keys=True)
+    return hashlib.sha256(text.encode("utf-8")).hexdigest()

@@ -23,10 +23,11 @@ from align_ctrl.cli import (
     study,
     synth_poses,
     synth_run,
+    tune,
 )
 from align_ctrl.cli.common import UsageError
 
-COMMANDS = (sim, run, figure, analyze, calibrate, bench, synth_run, synth_poses, study)
+COMMANDS = (sim, run, figure, analyze, calibrate, bench, synth_run, synth_poses, study, tune)
 
 
 def build_parser() -> argparse.ArgumentParser:

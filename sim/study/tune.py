@@ -1,0 +1,142 @@
+"""Gain tuning with Optuna against one objective, on the study machinery (``align-ctrl tune``).
+
+The search space is the study file's ``[random]`` ranges (gains; ``log = true`` searches
+log-uniformly), the fixed gains its ``[grid]`` (one value each), the scenarios its
+``[scenarios]`` product. A *trial* is one gain set run on every scenario (one chunk, evaluated
+by the study's path: the vectorised reduced model or the full stack); its value is the median
+of ``objective`` over the scenarios, with a scenario that did not converge (or was stopped by
+the supervisor) scored as ``penalty`` — so "fast but fragile" gains lose. Trials run ``workers``
+at a time through the same executor as the studies (spawned local processes or a Dask
+cluster), with Optuna's ask/tell interface and a seeded TPE sampler, so a run is reproducible.
+``optuna`` is an optional dependency (``pip install "align-ctrl[tune]"``).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from sim.study.runner import StudyInputError, _executor, default_evaluate
+from sim.study.spec import StudySpec, _product
+
+__all__ = ["MINIMISED", "tune"]
+
+# Metrics a tuner may minimise, and what a failed scenario scores (None: 10 × the worst seen).
+MINIMISED = (
+    "convergence_time_s",
+    "misalignment_final_deg",
+    "torque_rms_first_half_turn_Nm",
+    "settled_torque_Nm",
+    "peak_torque_Nm",
+)
+
+
+def _failed(metrics: dict[str, Any]) -> bool:
+    return metrics.get("stop_reason") is not None or metrics.get("convergence_time_s") is None
+
+
+def trial_value(results: list[dict[str, Any]], objective: str, penalty: float) -> float:
+    """Median of ``objective`` over the scenarios; a failed scenario counts as ``penalty``."""
+    values = [
+        penalty if _failed(m) or m.get(objective) is None else float(m[objective]) for m in results
+    ]
+    return float(np.median(values))
+
+
+def _evaluate_trial(evaluate, points, turns):
+    return evaluate(points, turns)
+
+
+def tune(
+    spec: StudySpec,
+    objective: str,
+    trials: int,
+    out_dir: str | Path,
+    workers: int | None = None,
+    scheduler: Any = None,
+    penalty: float | None = None,
+    echo=print,
+) -> dict[str, Any]:
+    """Run ``trials`` Optuna trials; writes ``trials.csv`` and ``best.json`` in ``out_dir``."""
+    try:
+        import optuna
+    except ImportError:
+        raise StudyInputError(
+            'align-ctrl tune needs optuna: pip install "align-ctrl[tune]" (or pip install optuna)'
+        ) from None
+    if objective not in MINIMISED:
+        raise StudyInputError(f"objective {objective!r}: use one of {', '.join(MINIMISED)}")
+    if spec.random is None:
+        raise StudyInputError(
+            "tune searches the [random] ranges of the study file; add e.g. [random] n = 1 and"
+            " tilt_gain_per_s = {low = 0.5, high = 8, log = true}"
+        )
+    fixed = {}
+    for name, values in spec.grid.items():
+        if len(values) != 1:
+            raise StudyInputError(
+                f"grid.{name}: tune keeps [grid] gains fixed; give one value, or move it to"
+                " [random] as a range"
+            )
+        fixed[name] = values[0]
+    scenarios = _product(spec.scenarios) or [{}]
+    turns = float(spec.study.turns)
+    if penalty is None:
+        penalty = turns * 10.0 if objective == "convergence_time_s" else math.inf
+    evaluate = default_evaluate(spec.study.path)
+    sampler = optuna.samplers.TPESampler(seed=int(spec.study.seed))
+    optuna.logging.set_verbosity(optuna.logging.WARNING)
+    study = optuna.create_study(direction="minimize", sampler=sampler)
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    rows: list[dict[str, Any]] = []
+    with _executor(workers, scheduler, trials) as (executor, where):
+        width = max(1, workers or 2) if scheduler is None else 4
+        echo(
+            f"tune: {trials} trials × {len(scenarios)} scenarios on {where}, minimising {objective}"
+        )
+        done = 0
+        while done < trials:
+            batch = [study.ask() for _ in range(min(width, trials - done))]
+            futures = []
+            for trial in batch:
+                gains = {
+                    name: trial.suggest_float(name, r.low, r.high, log=r.log)
+                    for name, r in spec.random.ranges.items()
+                }
+                points = [
+                    {**fixed, **gains, **s, "seed": s.get("seed", spec.study.seed)}
+                    for s in scenarios
+                ]
+                futures.append(executor.submit(_evaluate_trial, evaluate, points, turns))
+            for trial, future in zip(batch, futures, strict=True):
+                results = future.result()
+                value = trial_value(results, objective, penalty)
+                study.tell(trial, value)
+                failed = sum(_failed(m) for m in results)
+                rows.append(
+                    {"trial": trial.number, "value": value, "failed": failed, **trial.params}
+                )
+                done += 1
+            best = study.best_trial
+            echo(
+                f"  {done}/{trials} trials; best {objective} {best.value:.4g} with "
+                + ", ".join(f"{k} = {v:.4g}" for k, v in best.params.items())
+            )
+    names = ["trial", "value", "failed", *spec.random.ranges]
+    lines = [",".join(names)] + [",".join(repr(r.get(n, "")) for n in names) for r in rows]
+    (out / "trials.csv").write_text("\n".join(lines) + "\n", encoding="utf-8")
+    best = {
+        "objective": objective,
+        "value": study.best_value,
+        "params": {**fixed, **study.best_params},
+        "trials": trials,
+        "scenarios": len(scenarios),
+        "path": spec.study.path,
+    }
+    (out / "best.json").write_text(json.dumps(best, indent=2) + "\n", encoding="utf-8")
+    return best

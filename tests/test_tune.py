@@ -1,0 +1,69 @@
+"""`align-ctrl tune`: Optuna over the study file's ranges, reproducible, on the study executor."""
+
+import csv
+import json
+
+import pytest
+
+from align_ctrl.cli import main
+
+pytest.importorskip("optuna")
+
+SPEC = """
+[study]
+name = "tune-test"
+path = "reduced"
+turns = 0.6
+seed = 3
+
+[grid]
+force_gain_m_per_Ns = [2.0e-4]
+
+[random]
+n = 1
+tilt_gain_per_s = {low = 0.5, high = 8.0, log = true}
+max_tilt_rate_deg_s = {low = 1.0, high = 8.0}
+
+[scenarios]
+misalignment_deg = [3.0, 6.0]
+"""
+
+
+def _tune(tmp_path, name):
+    cfg = tmp_path / "tune.toml"
+    cfg.write_text(SPEC, encoding="utf-8")
+    out = tmp_path / name
+    argv = ["tune", "--config", str(cfg), "--trials", "6", "--workers", "0", "--out", str(out)]
+    assert main(argv) == 0
+    best = json.loads((out / "best.json").read_text(encoding="utf-8"))
+    with (out / "trials.csv").open(encoding="utf-8") as f:
+        trials = list(csv.DictReader(f))
+    return best, trials
+
+
+def test_tune_finds_the_best_trial_within_the_ranges_and_is_reproducible(tmp_path, capsys):
+    best, trials = _tune(tmp_path, "a")
+    assert len(trials) == 6
+    values = [float(t["value"]) for t in trials]
+    assert best["value"] == min(values)
+    assert best["objective"] == "convergence_time_s"
+    params = best["params"]
+    assert 0.5 <= params["tilt_gain_per_s"] <= 8.0
+    assert 1.0 <= params["max_tilt_rate_deg_s"] <= 8.0
+    assert params["force_gain_m_per_Ns"] == 2.0e-4  # [grid] gains stay fixed
+    # A converged 0.6-turn episode is faster than the 6 s penalty of a failed one.
+    assert best["value"] < 6.0
+    again, _ = _tune(tmp_path, "b")  # seeded sampler, seeded noise: the same search
+    assert again == best
+
+
+def test_tune_needs_ranges_and_a_known_objective(tmp_path, capsys):
+    cfg = tmp_path / "no_ranges.toml"
+    cfg.write_text('[study]\nname = "x"\n[grid]\ntilt_gain_per_s = [1.0]\n', encoding="utf-8")
+    assert main(["tune", "--config", str(cfg), "--trials", "2", "--workers", "0"]) == 2
+    assert "[random]" in capsys.readouterr().err
+    cfg2 = tmp_path / "t.toml"
+    cfg2.write_text(SPEC, encoding="utf-8")
+    argv = ["tune", "--config", str(cfg2), "--objective", "wall_s", "--workers", "0"]
+    assert main(argv) == 2
+    assert "objective 'wall_s'" in capsys.readouterr().err

@@ -12,6 +12,7 @@ import math
 import multiprocessing
 import time
 from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -271,27 +272,16 @@ def test_unknown_parameter_is_an_error():
 # -- 3. acceptance against the full stack -----------------------------------------------------
 
 
-def acceptance_points(count: int = 20, seed: int = 2024) -> list[dict]:
-    """Seeded sample of a realistic gain × scenario grid (estimator controller)."""
-    rng = np.random.default_rng(seed)
-    points = []
-    for _ in range(count):
-        bias = rng.uniform(0.0, 0.05)
-        angle = rng.uniform(0.0, 2 * math.pi)
-        points.append(
-            {
-                "tilt_gain_per_s": float(rng.choice([0.5, 1.0, 2.0, 3.0, 5.0])),
-                "max_tilt_rate_deg_s": float(rng.choice([1.0, 2.0, 4.0, 6.0])),
-                "force_gain_m_per_Ns": float(rng.choice([1e-4, 2e-4, 4e-4])),
-                "misalignment_deg": float(rng.choice([2.0, 4.0, 5.0, 6.0, 8.0])),
-                "direction_deg": float(rng.choice(np.arange(0.0, 360.0, 45.0))),
-                "k_factor": float(rng.choice([0.7, 1.0, 1.3])),
-                "torque_bias_x_Nm": float(bias * math.cos(angle)),
-                "torque_bias_y_Nm": float(bias * math.sin(angle)),
-                "seed": int(rng.integers(0, 1000)),
-            }
-        )
-    return points
+def acceptance_points(count: int = 20, seed: int = 7) -> list[dict]:
+    """Seeded sample of ``count`` points of the default 1,000-point study (config/study.toml:
+    tilt gain 0.5-8 /s × rate bound 1-16 °/s × force gain 0-8e-4 × 2-8° × two directions ×
+    bias 0 / 0.05 N·m) — the issue's acceptance: the study's own points, on both paths."""
+    from sim.study.spec import expand_points, load_spec
+
+    spec = load_spec(Path(__file__).resolve().parents[1] / "config" / "study.toml")
+    points = expand_points(spec)
+    picks = np.random.default_rng(seed).choice(len(points), count, replace=False)
+    return [{k: v for k, v in points[i].items() if k != "point_id"} for i in picks]
 
 
 @pytest.fixture(scope="module")

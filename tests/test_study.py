@@ -438,6 +438,8 @@ def test_report_writes_its_files_and_picks_the_right_gains(tmp_path):
         "best_gains.csv",
         "pareto_front.csv",
         "pareto_front.png",
+        "pareto_front_rms.csv",
+        "pareto_front_rms.png",
         "heatmap_misalignment_final.png",
         "heatmap_convergence_time.png",
         "gain_effects.png",

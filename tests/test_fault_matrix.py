@@ -48,12 +48,18 @@ def _run(transport, spec, tmp_path):
     return run, read_run_log(path)
 
 
-@pytest.mark.parametrize("case", sorted(CASES))
-@pytest.mark.parametrize("transport", sorted(TRANSPORTS))
+# Every fault on both transports, but CAN error frames on UDP (there is no such thing).
+MATRIX = [
+    (transport, case)
+    for transport in sorted(TRANSPORTS)
+    for case in sorted(CASES)
+    if not (transport == "udp" and CASES[case][0].bus_error > 0)
+]
+
+
+@pytest.mark.parametrize(("transport", "case"), MATRIX)
 def test_fault_ends_in_control_or_a_smooth_stop_with_the_right_reason(transport, case, tmp_path):
     spec, expected = CASES[case]
-    if transport == "udp" and spec.bus_error > 0:
-        pytest.skip("bus errors are a CAN fault")
     run, recorded = _run(transport, spec, tmp_path)
     events = [m["text"] for _, m in recorded["/event"]]
     if expected is None:

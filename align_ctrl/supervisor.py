@@ -103,8 +103,11 @@ class Supervisor:
         self.q_upper = None if q_upper is None else np.asarray(q_upper, dtype=float)
         self._describe = describe_status or (lambda status: f"status 0x{status:08x}")
         margin = self.settings.joint_limit_margin_rad
-        self._q_low = None if self.q_lower is None else self.q_lower + margin
-        self._q_high = None if self.q_upper is None else self.q_upper - margin
+        self._limited: list[tuple[int, float, float]] = []  # (joint index, low, high), rad
+        if self.q_lower is not None and self.q_upper is not None:
+            for i, (low, high) in enumerate(zip(self.q_lower, self.q_upper, strict=True)):
+                if math.isfinite(low) or math.isfinite(high):
+                    self._limited.append((i, float(low) + margin, float(high) - margin))
         self.reason: str | None = None
         self.tripped_at: float | None = None
         self._t_first: float | None = None
@@ -132,12 +135,12 @@ class Supervisor:
         q = state.q
         if not math.isfinite(t) or not math.isfinite(float(q @ q)):
             return self.trip(t, "non-finite joint state from the arm")
-        if self._q_low is not None and self._q_high is not None:
-            outside = (q < self._q_low) | (q > self._q_high)
-            if outside.any():
-                joint = int(np.flatnonzero(outside)[0]) + 1
-                margin = math.degrees(s.joint_limit_margin_rad)
-                return self.trip(t, f"joint {joint} within {margin:.1f}° of its limit")
+        if self._limited:
+            values = q.tolist()  # floats: 3 comparisons are cheaper than 3 array operations
+            for i, low, high in self._limited:
+                if not low <= values[i] <= high:
+                    margin = math.degrees(s.joint_limit_margin_rad)
+                    return self.trip(t, f"joint {i + 1} within {margin:.1f}° of its limit")
         if reading is not None:
             if reading.saturated and s.stop_on_saturation:
                 return self.trip(t, f"F/T sensor saturated ({self._describe(reading.status)})")
@@ -151,9 +154,9 @@ class Supervisor:
                     )
             else:
                 self._invalid_run = 0
-                w = reading.wrench_sensor
-                force = math.sqrt(float(w[:3] @ w[:3]))
-                torque = math.sqrt(float(w[3:] @ w[3:]))
+                fx, fy, fz, tx, ty, tz = reading.wrench_sensor.tolist()
+                force = math.sqrt(fx * fx + fy * fy + fz * fz)
+                torque = math.sqrt(tx * tx + ty * ty + tz * tz)
                 if not (math.isfinite(force) and math.isfinite(torque)):
                     return self.trip(t, "F/T sample not finite")
                 if force > s.max_force_N:

@@ -137,6 +137,8 @@ class SpringPlant:
         self.p_base_valve = pose.translation - self.R_base_valve @ np.asarray(s.offset_m)
         self.alpha = 0.0  # θ*(0) = 0: the fingers start on the valve's x axis
         self._alpha_prev = 0.0
+        self._x_v = self.R_base_valve[:, 0].copy()  # valve axes in the base frame
+        self._y_v = self.R_base_valve[:, 1].copy()
         self._A = np.zeros((8, 8))
         self._rhs = np.zeros(8)
         self._kj_eye = self._kj * np.eye(7)
@@ -156,42 +158,44 @@ class SpringPlant:
 
     # -- physics -----------------------------------------------------------------------------
 
-    def _contacts(self, q: NDArray, alpha: float, pose=None):
-        pose = self.robot.tool_pose(q) if pose is None else pose
-        x_tool = pose.rotation[:, 0]
-        p_tool = pose.translation
-        x_v, y_v = self.R_base_valve[:, 0], self.R_base_valve[:, 1]
-        radial = math.cos(alpha) * x_v + math.sin(alpha) * y_v
-        tangent = -math.sin(alpha) * x_v + math.cos(alpha) * y_v
-        c_g = (p_tool + self._r_g * x_tool, p_tool - self._r_g * x_tool)
-        c_v = (self.p_base_valve + self._r_v * radial, self.p_base_valve - self._r_v * radial)
-        dc_v = (self._r_v * tangent, -self._r_v * tangent)
-        return pose, x_tool, c_g, c_v, dc_v
+    # The two finger pads sit at c_G± = p ± r_G x_tool and the valve contacts at
+    # c_V± = p_V ± r_V r̂(α) (base frame). With d = p − p_V and e = r_G x_tool − r_V r̂ the gaps
+    # are c_G± − c_V± = d ± e, so every sum over the two springs collapses: the ± cross terms
+    # cancel. Written that way the Newton step below needs half the array operations of the
+    # contact-by-contact form (tests/test_plant.py checks the resulting physics).
 
     def _solve(self) -> None:
+        """One quasi-static Newton step of E(q, α) = Σ ½k|c_G± − c_V±|² + ½K_j|q_cmd − q|²."""
         s = self.settings
         q, alpha = self.q, self.alpha
-        k, r_g = self._k, self._r_g
+        k, r_g, r_v = self._k, self._r_g, self._r_v
         A, rhs = self._A, self._rhs
         for _ in range(s.newton_iterations):
             pose, jac = self.robot.tool_pose_and_jacobian(q)
-            pose, x_tool, c_g, c_v, dc_v = self._contacts(q, alpha, pose)
+            R = pose.rotation
+            x_tool = R[:, 0]
+            ca, sa = math.cos(alpha), math.sin(alpha)
+            radial = ca * self._x_v + sa * self._y_v  # r̂(α), base frame
+            tangent = ca * self._y_v - sa * self._x_v  # dr̂/dα
+            d = pose.translation - self.p_base_valve
+            e = r_g * x_tool - r_v * radial
             j_v = jac[:3]
-            skew_x = _skew(x_tool) @ jac[3:]
-            # Contact Jacobians of the two finger pads: c_G± = p ± r_G x_tool.
-            j_plus, j_minus = j_v - r_g * skew_x, j_v + r_g * skew_x
-            gap_p, gap_m = c_g[0] - c_v[0], c_g[1] - c_v[1]
-            A[:7, :7] = k * (j_plus.T @ j_plus + j_minus.T @ j_minus)
+            S = _skew(x_tool) @ jac[3:]  # d(x_tool)/dq = −S: ω × x = −[x]× ω
+            # Hessian in q: Σ J±ᵀJ± with J± = J_v ∓ r_G S  →  2 (J_vᵀJ_v + r_G² SᵀS).
+            A[:7, :7] = (2.0 * k) * (j_v.T @ j_v + (r_g * r_g) * (S.T @ S))
             A[:7, :7] += self._kj_eye
-            h_qa = -k * (j_plus.T @ dc_v[0] + j_minus.T @ dc_v[1])
+            # ∂²E/∂q∂α = −k Σ J±ᵀ (± r_V t̂) = 2 k r_G r_V Sᵀ t̂.
+            h_qa = (2.0 * k * r_g * r_v) * (S.T @ tangent)
             A[:7, 7] = h_qa
             A[7, :7] = h_qa
-            A[7, 7] = 2.0 * k * self._r_v**2 + s.viscous_Nms / s.dt
-            g_a = -k * (float(gap_p @ dc_v[0]) + float(gap_m @ dc_v[1]))
+            A[7, 7] = 2.0 * k * r_v * r_v + s.viscous_Nms / s.dt
+            # ∂E/∂α = −k Σ (d ± e)·(± r_V t̂) = −2 k r_V e·t̂ (the spring torque about z_V).
+            g_a = -2.0 * k * r_v * float(e @ tangent)
             # Coulomb: the bearing holds up to coulomb_Nm of the spring torque about z_V.
             r_a = g_a - max(-s.coulomb_Nm, min(s.coulomb_Nm, g_a))
             r_a += s.viscous_Nms * (alpha - self._alpha_prev) / s.dt
-            rhs[:7] = self._kj * (self.q_cmd - q) - k * (j_plus.T @ gap_p + j_minus.T @ gap_m)
+            # −∂E/∂q = K_j (q_cmd − q) − k Σ J±ᵀ(d ± e) = K_j (q_cmd − q) − 2k (J_vᵀd − r_G Sᵀe).
+            rhs[:7] = self._kj * (self.q_cmd - q) - (2.0 * k) * (j_v.T @ d - r_g * (S.T @ e))
             rhs[7] = -r_a
             _, _, step, info = _dgesv(A, rhs)  # = np.linalg.solve(A, rhs), less overhead
             if info != 0:
@@ -199,28 +203,22 @@ class SpringPlant:
             dq, da = step[:7], float(step[7])
             q = q + dq
             alpha = alpha + da
-        # The contacts at the new state, to first order in the (tiny) Newton step: saves the
+        # d, e and r̂ at the new state, to first order in the (tiny) Newton step: saves the
         # forward-kinematics pass that the sensor sample would otherwise need.
-        self._c_g = (c_g[0] + j_plus @ dq, c_g[1] + j_minus @ dq)
-        self._c_v = (c_v[0] + dc_v[0] * da, c_v[1] + dc_v[1] * da)
+        self._d = d + j_v @ dq
+        self._e = e - r_g * (S @ dq) - (r_v * da) * tangent
+        self._radial = radial + da * tangent
         self.q, self.alpha = q, alpha
 
-    def _wrench_from(self, c_g, c_v) -> tuple[NDArray, NDArray]:
-        """Paper sign: f± = k (c_V± − c_G±), moments about the valve centre; valve frame."""
-        f_p = self._k * (c_v[0] - c_g[0])
-        f_m = self._k * (c_v[1] - c_g[1])
-        tau = _cross(c_v[0] - self.p_base_valve, f_p) + _cross(c_v[1] - self.p_base_valve, f_m)
+    def _wrench(self) -> tuple[NDArray, NDArray]:
+        """Paper sign: f± = k (c_V± − c_G±) = −k (d ± e); moments about the valve centre:
+        Σ f = −2k d, τ = r_V r̂ × (f+ − f−) = −2k r_V r̂ × e. Valve frame."""
+        k2 = -2.0 * self._k
         R = self.R_base_valve.T
-        return R @ (f_p + f_m), R @ tau
-
-    def _true_wrench(self, pose=None) -> tuple[NDArray, NDArray]:
-        """The exact wrench at the current state (one forward-kinematics pass, or none when
-        the tool ``pose`` at ``self.q`` is given)."""
-        _, _, c_g, c_v, _ = self._contacts(self.q, self.alpha, pose)
-        return self._wrench_from(c_g, c_v)
+        return R @ (k2 * self._d), R @ ((k2 * self._r_v) * _cross(self._radial, self._e))
 
     def _emit(self) -> None:
-        force, tau = self._wrench_from(self._c_g, self._c_v)
+        force, tau = self._wrench()
         wrench = self._wrench_buffer  # [f; τ] without a concatenate
         wrench[:3], wrench[3:] = force, tau
         wrench = wrench * self._gain + self._bias
@@ -264,7 +262,7 @@ class SpringPlant:
         offset = self.R_base_valve.T @ (pose.translation - self.p_base_valve)
         # The contact wrench at the settled state: the contacts of the last solve (exact to
         # first order in its Newton step, < 1e-9 m here), as the sensor model uses them.
-        force, tau = self._wrench_from(self._c_g, self._c_v)
+        force, tau = self._wrench()
         return PlantTruth(
             t=self.t,
             n=n,

@@ -304,7 +304,8 @@ def run_control_loop(
             k += 1
             if world_step is not None:
                 world_step()
-            if stop_started and (pipeline.stopped or stop_k >= n_stop_max):
+            # A dry run sent nothing, so there is nothing to bring to rest.
+            if stop_started and (not move or pipeline.stopped or stop_k >= n_stop_max):
                 break
     except KeyboardInterrupt:  # Ctrl-C between pieces: stop smoothly, then report
         supervisor.trip(t_now, "interrupted (Ctrl-C)")
@@ -329,7 +330,9 @@ def run_control_loop(
             arm.stop_servoing()
     wall_s = perf() - wall_start
     reason = supervisor.reason
-    if pipeline.stopped:
+    if not move:
+        event(t_now, "info", "dry run ended: no command was sent")
+    elif pipeline.stopped:
         event(t_now, "info", "at rest; servoing stopped")
     else:
         event(t_now, "error", "stop did not reach rest within max_stop_s; servoing stopped")

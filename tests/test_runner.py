@@ -185,3 +185,102 @@ def test_bad_runner_settings_name_the_field():
         RunnerSettings(rate_hz=0)
     with pytest.raises(ValueError, match="spin_s"):
         RunnerSettings(spin_s=0.01)
+
+
+def test_a_trip_after_the_controller_ran_does_not_step_ruckig_twice():
+    # The supervisor's post-controller checks (QP failures, tilt limit, estimator alarm) trip
+    # on a tick whose references Ruckig already produced: those go out, the stop starts next.
+    def trip_later(pipeline):
+        from align_ctrl.supervisor import Supervisor
+
+        original = Supervisor.check_result
+        calls = [0]
+
+        def check_result(self, t, result):
+            calls[0] += 1
+            if calls[0] == 600:
+                return self.trip(t, "QP failed on 3 ticks in a row (injected)")
+            return original(self, t, result)
+
+        Supervisor.check_result = check_result
+        pipeline._restore = lambda: setattr(Supervisor, "check_result", original)
+
+    holder = {}
+
+    def hook(pipeline):
+        trip_later(pipeline)
+        holder["p"] = pipeline
+
+    try:
+        result, arm, _ = _loop(pipeline_hook=hook)
+    finally:
+        holder["p"]._restore()
+    assert result.stop_reason == "QP failed on 3 ticks in a row (injected)"
+    _assert_smooth_to_rest(arm.sent)
+
+
+def test_a_broken_world_step_stops_smoothly_instead_of_escaping():
+    plant = build_plant(Scenario())
+    arm, sensor = RecordingArm(plant), SimWrenchSensor(plant)
+    pipeline = build_pipeline(Scenario(), plant, plant.joint_state().q)
+    from align_ctrl.supervisor import Supervisor
+
+    ticks = [0]
+
+    def world_step():
+        ticks[0] += 1
+        if ticks[0] == 400:
+            raise OSError("emulator socket closed")
+        plant.tick()
+
+    arm.start_servoing()
+    sensor.start()
+    result = run_control_loop(
+        arm, sensor, pipeline, Supervisor(), 1.0, RunnerSettings(freeze_gc=False), world_step
+    )
+    assert result.stop_reason == "world step failed: OSError: emulator socket closed"
+    _assert_smooth_to_rest(arm.sent)
+
+
+class FaultingArm(RecordingArm):
+    """A driver that loses its link at a given read: freezes its state and, if ``flags``,
+    says so through ``faulted`` / ``fault_reason`` (as hw.kortex does)."""
+
+    def __init__(self, plant, fault_at, flags):
+        super().__init__(plant)
+        self.fault_at, self.flags = fault_at, flags
+        self.faulted, self.fault_reason, self._frozen = False, "", None
+
+    def read(self):
+        state = super().read()  # counts the read
+        if self.reads < self.fault_at:
+            return state
+        if self.flags:
+            self.faulted, self.fault_reason = True, "5 Refresh timeouts in a row"
+        if self._frozen is None:
+            self._frozen = state
+        return self._frozen
+
+
+@pytest.mark.parametrize("flags_fault", [True, False])
+def test_an_arm_that_loses_its_link_is_stopped(flags_fault):
+    # With the fault flag: stop at once. Without it (a driver that only freezes its state):
+    # stop once the state has not moved for the sensor timeout, counted in loop ticks.
+    plant = build_plant(Scenario())
+    arm = FaultingArm(plant, fault_at=500, flags=flags_fault)
+    sensor = SimWrenchSensor(plant)
+    pipeline = build_pipeline(Scenario(), plant, plant.joint_state().q)
+    from align_ctrl.supervisor import Supervisor
+
+    arm.start_servoing()
+    sensor.start()
+    result = run_control_loop(
+        arm, sensor, pipeline, Supervisor(), 1.5, RunnerSettings(freeze_gc=False), plant.tick
+    )
+    if flags_fault:
+        assert result.stop_reason == "arm fault: 5 Refresh timeouts in a row"
+        assert result.control_ticks == 499
+    else:
+        assert result.stop_reason.startswith("arm feedback stale")
+        assert 540 <= result.control_ticks <= 560  # 50 ms of 1 ms ticks after the freeze
+    _assert_smooth_to_rest(arm.sent)

@@ -291,6 +291,15 @@ class RunnerConfig(_Strict):
     freeze_gc: bool = True
     max_stop_s: float = Field(5.0, gt=0, description="s, longest smooth stop")
 
+    @model_validator(mode="after")
+    def _spin_within_a_period(self) -> RunnerConfig:
+        if not self.spin_s < 1.0 / self.rate_hz:
+            raise ValueError(
+                f"spin_s = {self.spin_s} s must be shorter than one period (1/rate_hz ="
+                f" {1.0 / self.rate_hz:.6g} s): lower spin_s or rate_hz"
+            )
+        return self
+
 
 SENSOR_DRIVERS = ("sim", "netft-udp", "netft-can")
 ARM_DRIVERS = ("sim", "kortex")

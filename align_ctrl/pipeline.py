@@ -151,7 +151,7 @@ class AlignmentPipeline:
         self._theta_prev: float | None = None
         self._theta = 0.0
         self._torque_lp = np.zeros(3)  # admittance baseline: filtered torque, base axes, N·m
-        self._lp_step = s.dt / s.admittance_filter_s
+        self._t_lp: float | None = None  # time of the last sample the low-pass took, s
         self.last: TickResult | None = None
 
     # -- the three stages of a tick (timed separately by the benchmarks) ----------------------
@@ -174,9 +174,12 @@ class AlignmentPipeline:
             z_g = R[:, 2]
             self.estimator.update(WrenchSample(reading.t, wrench, self._theta, z_g))
             if self.settings.mode == "admittance":
-                self._torque_lp += self._lp_step * (
-                    self.R_base_sensor @ wrench[3:] - self._torque_lp
-                )
+                # First-order low-pass on the samples' own spacing (a sensor slower than the
+                # loop must not stretch the time constant); one period for the first sample.
+                gap = self.settings.dt if self._t_lp is None else reading.t - self._t_lp
+                self._t_lp = reading.t
+                step = min(max(gap, 0.0) / self.settings.admittance_filter_s, 1.0)
+                self._torque_lp += step * (self.R_base_sensor @ wrench[3:] - self._torque_lp)
             force_base = self.R_base_sensor @ wrench[:3]
         return (R, pose.translation, J), force_base, self.estimator.latest()
 

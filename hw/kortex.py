@@ -538,9 +538,22 @@ class KortexArm(Arm):
         start, limited ones in (-π, π]), ``dq`` (rad/s), ``tau`` (N·m, times ``torque_sign``),
         ``t`` = ``clock()`` when that feedback arrived (so a stale state shows its age).
 
-        Raises DriverError before any feedback was received (before :meth:`start_servoing`)."""
+        While not servoing (a dry run, or before :meth:`start_servoing`) each call reads the
+        feedback itself with ``RefreshFeedback`` (allowed in single-level servoing; it commands
+        nothing). Raises DriverError when that read fails (the loop turns it into a stop)."""
+        if not self._servoing:
+            self.connect()
+            try:
+                feedback = self._base_cyclic.RefreshFeedback()
+            except Exception as exc:
+                raise DriverError(
+                    f"cannot read the Gen3's cyclic feedback: {type(exc).__name__}: {exc}"
+                ) from exc
+            if len(feedback.actuators) != N_JOINTS:
+                raise DriverError(f"the arm reports {len(feedback.actuators)} actuators")
+            self._receive(feedback, self._clock())
         if self._state is None:
-            raise DriverError("KortexArm.read() called before start_servoing(): no feedback yet")
+            raise DriverError("KortexArm.read(): no feedback yet")
         return self._state
 
     def _refresh(self) -> None:

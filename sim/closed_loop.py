@@ -109,13 +109,15 @@ def _yaw(angle: float) -> NDArray[np.float64]:
 _gripper_angle = gripper_angle  # the name the benchmarks imported before it moved
 
 
-def build_plant(scenario: Scenario) -> SpringPlant:
-    """The spring-model plant of ``scenario`` (the world, not the controller's belief)."""
+def build_plant(scenario: Scenario, dt: float = 0.001) -> SpringPlant:
+    """The spring-model plant of ``scenario`` (the world, not the controller's belief),
+    stepped ``dt`` s per tick (the control period)."""
     sc = scenario
     n_abs = math.tan(math.radians(sc.misalignment_deg))
     beta = math.radians(sc.direction_deg)
     return SpringPlant(
         PlantSettings(
+            dt=dt,
             misalignment=(n_abs * math.cos(beta), n_abs * math.sin(beta)),
             offset_m=sc.offset_m,
             coulomb_Nm=sc.coulomb_Nm,
@@ -212,79 +214,80 @@ def run_closed_loop(
     dt = plant.settings.dt
     arm = SimArm(plant)
     sensor, sensor_hook, *closers = sensor_factory(plant)
-    state = arm.read()
-    pipeline = build_pipeline(
-        sc,
-        plant,
-        state.q,
-        controller,
-        controller_settings,
-        estimator_settings,
-        admittance_gain,
-        admittance_filter_s,
-        smoother_limits,
-    )
-    kin = pipeline.kinematics
-    supervisor = Supervisor(
-        supervisor_settings, kin.lower_limits, kin.upper_limits, getattr(sensor, "describe", None)
-    )
-    ctrl_settings = pipeline.controller_settings
-    ticks = round(abs(sc.turns) * 2.0 * math.pi / abs(ctrl_settings.turn_rate_rad_s) / dt)
-    rows = ticks // record_every + 1
-    rec = {
-        "t": np.zeros(rows),
-        "n_true": np.zeros((rows, 2)),
-        "tilt": np.zeros(rows),
-        "lat": np.zeros(rows),
-        "offset": np.zeros((rows, 3)),
-        "tau": np.zeros((rows, 3)),
-        "alpha": np.zeros(rows),
-        "q": np.zeros((rows, 7)),
-        "q_ref": np.zeros((rows, 7)),
-        "n_est": np.zeros((rows, 2)),
-        "ready": np.zeros(rows, dtype=bool),
-        "ok": np.zeros(rows, dtype=bool),
-    }
-    events: list[str] = []
-    row = 0
-    alarm_reported = False
-
-    def record(k: int, state, reading, result) -> None:
-        nonlocal row, alarm_reported
-        if log is not None:
-            truth = plant.truth()
-            log.truth(truth.t, truth.n, truth.tilt_rad, truth.offset_m, truth.alpha_rad)
-        if result is None or row >= rows:
-            return
-        estimate, out = result.estimate, result.output
-        if estimate.alarm and not alarm_reported:
-            events.append(f"t = {plant.t:.3f} s: estimator alarm: {estimate.alarm_reason}")
-            alarm_reported = True
-        if not out.ok and len(events) < 50:
-            events.append(f"t = {plant.t:.3f} s: QP fallback: {out.status}")
-        if k % record_every == 0:
-            truth = plant.truth()
-            rec["t"][row] = truth.t
-            rec["n_true"][row] = truth.n
-            rec["tilt"][row] = truth.tilt_rad
-            rec["lat"][row] = float(np.hypot(*truth.force_valve_N[:2]))
-            rec["offset"][row] = truth.offset_m
-            rec["tau"][row] = truth.tau_valve_Nm
-            rec["alpha"][row] = truth.alpha_rad
-            rec["q"][row] = truth.q
-            rec["q_ref"][row] = result.command.q
-            rec["n_est"][row] = estimate.n_valve
-            rec["ready"][row] = estimate.ready
-            rec["ok"][row] = out.ok
-            row += 1
-
-    def world_step() -> None:
-        plant.tick()
-        sensor_hook()
-
-    arm.start_servoing()
-    sensor.start()
+    # Everything after the sensor exists runs under the finally: an error while building the
+    # controller must not leak the emulator's sockets or buses.
     try:
+        state = arm.read()
+        pipeline = build_pipeline(
+            sc,
+            plant,
+            state.q,
+            controller,
+            controller_settings,
+            estimator_settings,
+            admittance_gain,
+            admittance_filter_s,
+            smoother_limits,
+        )
+        kin = pipeline.kinematics
+        describe = getattr(sensor, "describe", None)
+        supervisor = Supervisor(supervisor_settings, kin.lower_limits, kin.upper_limits, describe)
+        ctrl_settings = pipeline.controller_settings
+        ticks = round(abs(sc.turns) * 2.0 * math.pi / abs(ctrl_settings.turn_rate_rad_s) / dt)
+        rows = ticks // record_every + 1
+        rec = {
+            "t": np.zeros(rows),
+            "n_true": np.zeros((rows, 2)),
+            "tilt": np.zeros(rows),
+            "lat": np.zeros(rows),
+            "offset": np.zeros((rows, 3)),
+            "tau": np.zeros((rows, 3)),
+            "alpha": np.zeros(rows),
+            "q": np.zeros((rows, 7)),
+            "q_ref": np.zeros((rows, 7)),
+            "n_est": np.zeros((rows, 2)),
+            "ready": np.zeros(rows, dtype=bool),
+            "ok": np.zeros(rows, dtype=bool),
+        }
+        events: list[str] = []
+        row = 0
+        alarm_reported = False
+
+        def record(k: int, state, reading, result) -> None:
+            nonlocal row, alarm_reported
+            if log is not None:
+                truth = plant.truth()
+                log.truth(truth.t, truth.n, truth.tilt_rad, truth.offset_m, truth.alpha_rad)
+            if result is None or row >= rows:
+                return
+            estimate, out = result.estimate, result.output
+            if estimate.alarm and not alarm_reported:
+                events.append(f"t = {plant.t:.3f} s: estimator alarm: {estimate.alarm_reason}")
+                alarm_reported = True
+            if not out.ok and len(events) < 50:
+                events.append(f"t = {plant.t:.3f} s: QP fallback: {out.status}")
+            if k % record_every == 0:
+                truth = plant.truth()
+                rec["t"][row] = truth.t
+                rec["n_true"][row] = truth.n
+                rec["tilt"][row] = truth.tilt_rad
+                rec["lat"][row] = float(np.hypot(*truth.force_valve_N[:2]))
+                rec["offset"][row] = truth.offset_m
+                rec["tau"][row] = truth.tau_valve_Nm
+                rec["alpha"][row] = truth.alpha_rad
+                rec["q"][row] = truth.q
+                rec["q_ref"][row] = result.command.q
+                rec["n_est"][row] = estimate.n_valve
+                rec["ready"][row] = estimate.ready
+                rec["ok"][row] = out.ok
+                row += 1
+
+        def world_step() -> None:
+            plant.tick()
+            sensor_hook()
+
+        arm.start_servoing()
+        sensor.start()
         loop = run_control_loop(
             arm,
             sensor,

@@ -40,13 +40,17 @@ def udp_emulated_sensor(
         # instant however fast the machine runs the lockstep loop.
         options = {"clock": lambda: plant.t, **(emulator_options or {})}
         emulator = NetFTUDPEmulator(source.read, faults=faults, **options)
-        driver = NetFTUDP(
-            host="127.0.0.1",
-            rdt_port=emulator.rdt_port,
-            tcp_port=emulator.tcp_port,
-            clock=lambda: plant.t,
-            **(driver_options or {}),
-        )
+        try:
+            driver = NetFTUDP(
+                host="127.0.0.1",
+                rdt_port=emulator.rdt_port,
+                tcp_port=emulator.tcp_port,
+                clock=lambda: plant.t,
+                **(driver_options or {}),
+            )
+        except BaseException:  # a rejected option: do not leak the emulator's sockets
+            emulator.close()
+            raise
         return driver, emulator.publish, emulator.close
 
     return factory
@@ -80,19 +84,26 @@ def can_emulated_sensor(
         channel = f"align-ctrl-netft-{next(_channels)}"
         device_bus = can.Bus(interface="virtual", channel=channel)
         host_bus = can.Bus(interface="virtual", channel=channel)
-        source = SimWrenchSensor(plant)
-        source.start()
-        keys = ("base_id", "counts_per_force", "counts_per_torque", "short_scale_factors")
-        mirrored = {key: options[key] for key in keys if key in options}
-        emulator = NetFTCANEmulator(
-            device_bus, source.read, faults=faults, **{**mirrored, **(emulator_options or {})}
-        )
-        driver = NetFTCAN(bus=host_bus, clock=lambda: plant.t, **options)
+        emulator = None
 
         def close() -> None:
-            emulator.close()
+            if emulator is not None:
+                emulator.close()
             host_bus.shutdown()
             device_bus.shutdown()
+
+        try:
+            source = SimWrenchSensor(plant)
+            source.start()
+            keys = ("base_id", "counts_per_force", "counts_per_torque", "short_scale_factors")
+            mirrored = {key: options[key] for key in keys if key in options}
+            emulator = NetFTCANEmulator(
+                device_bus, source.read, faults=faults, **{**mirrored, **(emulator_options or {})}
+            )
+            driver = NetFTCAN(bus=host_bus, clock=lambda: plant.t, **options)
+        except BaseException:  # a rejected option: do not leak the buses or the threads
+            close()
+            raise
 
         return driver, emulator.service, close
 

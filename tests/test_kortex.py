@@ -526,9 +526,13 @@ def test_mode_change_refused_is_a_driver_error(arm, device):
     assert not arm.servoing
 
 
-def test_read_and_write_before_start_are_driver_errors(arm):
-    with pytest.raises(DriverError, match="start_servoing"):
-        arm.read()
+def test_read_before_start_reads_feedback_only_and_write_is_a_driver_error(arm, device):
+    # A dry run reads the arm without servoing: RefreshFeedback, no mode change, no command.
+    state = arm.read()
+    assert state.q.shape == (7,)
+    assert np.all(np.isfinite(state.q))
+    assert not any(e[0] == "SetServoingMode" for e in device.events)
+    assert arm.commands_sent == 0
     with pytest.raises(DriverError, match="start_servoing"):
         arm.write(command(np.zeros(7)))
 

@@ -80,7 +80,7 @@ def open_devices(config: AlignConfig, seed: int | None = None) -> Devices:
         scenario = _sim_scenario(hw.arm_options)
         if seed is not None:
             scenario = type(scenario)(**{**vars(scenario), "seed": seed})
-        plant = build_plant(scenario)
+        plant = build_plant(scenario, dt=1.0 / config.runner.rate_hz)  # one plant step a tick
         arm: Arm = SimArm(plant)
         hooks: list[Callable[[], None]] = [plant.tick]
         if hw.sensor == "sim":

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 from pathlib import Path
 from typing import Any
 
@@ -94,8 +95,18 @@ def tune(
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     rows: list[dict[str, Any]] = []
+    names = ["trial", "value", "failed", *spec.random.ranges]
+    trials_csv = out / "trials.csv"
+    # Each trial's row is appended (and flushed) as it finishes: an interrupted tuning keeps
+    # every trial already run.
+    trials_csv.write_text(",".join(names) + "\n", encoding="utf-8")
     with _executor(workers, scheduler, trials) as (executor, where):
-        width = max(1, workers or 2) if scheduler is None else 4
+        # As many trials in flight as the executor has workers (TPE then proposes each batch
+        # from all the trials told so far).
+        if scheduler is not None:
+            width = 4
+        else:
+            width = max(1, os.cpu_count() or 1) if workers is None else max(1, workers)
         echo(
             f"tune: {trials} trials × {len(scenarios)} scenarios on {where}, minimising {objective}"
         )
@@ -118,18 +129,17 @@ def tune(
                 value = trial_value(results, objective, penalty)
                 study.tell(trial, value)
                 failed = sum(_failed(m) for m in results)
-                rows.append(
-                    {"trial": trial.number, "value": value, "failed": failed, **trial.params}
-                )
+                row = {"trial": trial.number, "value": value, "failed": failed, **trial.params}
+                rows.append(row)
+                with trials_csv.open("a", encoding="utf-8") as f:
+                    f.write(",".join(repr(row.get(n, "")) for n in names) + "\n")
+                    f.flush()
                 done += 1
             best = study.best_trial
             echo(
                 f"  {done}/{trials} trials; best {objective} {best.value:.4g} with "
                 + ", ".join(f"{k} = {v:.4g}" for k, v in best.params.items())
             )
-    names = ["trial", "value", "failed", *spec.random.ranges]
-    lines = [",".join(names)] + [",".join(repr(r.get(n, "")) for n in names) for r in rows]
-    (out / "trials.csv").write_text("\n".join(lines) + "\n", encoding="utf-8")
     best = {
         "objective": objective,
         "value": study.best_value,

@@ -25,14 +25,21 @@ CASES = {
     "loss 5 %": (FaultSpec(loss=0.05, seed=1), None),
     "loss 30 %": (FaultSpec(loss=0.3, seed=1), None),
     "reorder 5 %": (FaultSpec(reorder=0.05, seed=2), None),
+    "reorder 30 %": (FaultSpec(reorder=0.3, seed=2), None),
     "duplicate 5 %": (FaultSpec(duplicate=0.05, seed=3), None),
+    "duplicate 30 %": (FaultSpec(duplicate=0.3, seed=3), None),
     "stale 2 %": (FaultSpec(stale=0.02, seed=4), None),
+    "stale 10 %": (FaultSpec(stale=0.1, seed=4), None),
     "garbage 5 %": (FaultSpec(garbage=0.05, seed=5), None),
+    "garbage 30 %": (FaultSpec(garbage=0.3, seed=5), None),
     "status error 0.5 %": (FaultSpec(status_error=0.005, seed=6), None),
     "status error 60 %": (FaultSpec(status_error=0.6, seed=6), "errors on 5 samples in a row"),
     "saturation 0.1 %": (FaultSpec(saturation=0.001, seed=7), "saturated"),
+    "saturation 1 %": (FaultSpec(saturation=0.01, seed=7), "saturated"),
     "silence after 1.5 s": (FaultSpec(silence_after_s=1.5, silence_for_s=10.0), "stale"),
+    "silence after 0.5 s": (FaultSpec(silence_after_s=0.5, silence_for_s=10.0), "stale"),
     "bus error 5 %": (FaultSpec(bus_error=0.05, seed=8), None),
+    "bus error 30 %": (FaultSpec(bus_error=0.3, seed=8), None),
 }
 
 

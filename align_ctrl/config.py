@@ -31,6 +31,7 @@ __all__ = [
     "load_config",
     "load_kinematic_calibration",
     "parse_config",
+    "read_toml",
 ]
 
 
@@ -391,16 +392,21 @@ def parse_config(data: dict[str, Any], source: str = "<dict>") -> AlignConfig:
         raise ConfigError(_describe(error, source)) from None
 
 
-def _read_toml(path: Path) -> dict[str, Any]:
+def read_toml(
+    path: Path, kind: str = "configuration file", template: str = "config/default.toml"
+) -> dict[str, Any]:
+    """The table of a TOML file; a :class:`ConfigError` that says what to fix if it is
+    missing, unreadable or not TOML (``kind`` and ``template`` name the file in the messages).
+    """
     try:
         text = path.read_text(encoding="utf-8")
     except FileNotFoundError:
         raise ConfigError(
-            f"configuration file {path} does not exist. Fix: pass an existing TOML file "
-            "(config/default.toml is a template)."
+            f"{kind} {path} does not exist. Fix: pass an existing TOML file "
+            f"({template} is a template)."
         ) from None
     except OSError as error:
-        raise ConfigError(f"cannot read configuration file {path}: {error}") from None
+        raise ConfigError(f"cannot read {kind} {path}: {error}") from None
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as error:
@@ -411,7 +417,7 @@ def _read_toml(path: Path) -> dict[str, Any]:
 def load_kinematic_calibration(path: str | Path) -> KinematicCalibration:
     """Read the ``[robot.calibration]`` table of a TOML file (as ``calibrate`` writes it)."""
     path = Path(path)
-    data = _read_toml(path)
+    data = read_toml(path)
     table = data.get("robot", {}).get("calibration")
     if table is None:
         raise ConfigError(
@@ -435,7 +441,7 @@ def load_config(path: str | Path | None = None) -> AlignConfig:
     if path is None:
         return AlignConfig()
     path = Path(path)
-    config = parse_config(_read_toml(path), source=str(path))
+    config = parse_config(read_toml(path), source=str(path))
     calib_file = config.robot.calibration_file
     if calib_file is None:
         return config

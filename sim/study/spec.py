@@ -39,13 +39,12 @@ import itertools
 import json
 import math
 import re
-import tomllib
 from pathlib import Path
 from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
-from align_ctrl.config import ConfigError
+from align_ctrl.config import ConfigError, read_toml
 from sim.study.params import CONTROLLER_MODES, GAINS, SCENARIO, complete_point
 
 __all__ = [
@@ -313,19 +312,7 @@ def parse_spec(data: dict[str, Any], source: str = "<dict>") -> StudySpec:
 def load_spec(path: str | Path) -> StudySpec:
     """Read and validate a study TOML file."""
     path = Path(path)
-    try:
-        text = path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise ConfigError(
-            f"study file {path} does not exist. Fix: pass an existing TOML file"
-            " (config/study.toml is a template)."
-        ) from None
-    except OSError as error:
-        raise ConfigError(f"cannot read study file {path}: {error}") from None
-    try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as error:
-        raise ConfigError(f"{path} is not valid TOML: {error}") from None
+    data = read_toml(path, kind="study file", template="config/study.toml")
     return parse_spec(data, str(path))
 
 

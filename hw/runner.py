@@ -247,132 +247,98 @@ def run_control_loop(
     frozen_ticks = 0  # ticks in a row whose arm state carried the same time stamp
     t_state_prev = math.nan
     stale_ticks = max(1, math.ceil(supervisor.settings.sensor_timeout_s / dt))
-    interrupts = 0
     try:
         while k < capacity:
-            if clock is not None:
-                late, missed = clock.wait()
-                lateness[k] = late
-                misses += missed
-            start = perf()
-            reading = None
-            result = None
-            command = None  # what this tick sends: set once, never a second Ruckig step
+            # Ctrl-C anywhere in a tick trips the supervisor; the following ticks then run the
+            # stop like any other (timed, logged, counted). Further Ctrl-Cs change nothing: the
+            # first reason is kept and the stop goes on to rest.
             try:
-                try:
-                    state = arm.read()
-                except Exception as error:
-                    t_err = t_now if state is None else state.t
-                    supervisor.trip(t_err, f"arm read failed: {type(error).__name__}: {error}")
-                if state is not None:
-                    t_now = state.t
-                    # A driver that lost its link keeps returning its last state (it never
-                    # raises from read/write); its stamp stops moving. Count on the loop's
-                    # own ticks, since every time check of the supervisor uses that stamp.
-                    frozen_ticks = frozen_ticks + 1 if t_now == t_state_prev else 0
-                    t_state_prev = t_now
-                    if frozen_ticks >= stale_ticks:
-                        supervisor.trip(
-                            t_now, f"arm feedback stale: the same state for {frozen_ticks} ticks"
-                        )
-                if getattr(arm, "faulted", False):
-                    reason = getattr(arm, "fault_reason", "") or "unknown"
-                    supervisor.trip(t_now, f"arm fault: {reason}")
-                try:
-                    reading = sensor.read()
-                except Exception as error:
-                    supervisor.trip(t_now, f"sensor read failed: {type(error).__name__}: {error}")
-                if not supervisor.tripped and k >= n_control:
-                    supervisor.trip(t_now, "completed")  # the normal end: stop smoothly too
-                if not supervisor.tripped and state is not None:
-                    supervisor.check_inputs(state, reading)
-                if not supervisor.tripped and state is not None:
-                    result = pipeline.update(state, reading)
-                    command = result.command  # Ruckig-limited: sent even if a check trips now
-                    control_ticks += 1
-                    supervisor.check_result(t_now, result)
-                if supervisor.tripped:
-                    if not stop_started:
-                        stop_started = True
-                        level = "info" if supervisor.reason == "completed" else "error"
-                        event(t_now, level, f"stopping: {supervisor.reason}")
-                    if command is None:  # the stop starts on a tick Ruckig has not stepped yet
-                        command = pipeline.stop_step(t_now)
-                        stop_k += 1
-                if move:
-                    arm.write(command)
-            except KeyboardInterrupt:
-                raise
-            except Exception as error:  # a bug in a piece: the stop path must still run
-                supervisor.trip(t_now, f"loop exception: {type(error).__name__}: {error}")
-                with contextlib.suppress(Exception):
-                    if command is None:
-                        command = pipeline.stop_step(t_now)
-                        stop_k += 1
-                    if move:
-                        arm.write(command)  # resend this tick's reference, never step twice
-                if not stop_started:
-                    stop_started = True
-                    event(t_now, "error", f"stopping: {supervisor.reason}")
-            if log is not None and state is not None:
-                try:
-                    _log_tick(log, state, reading, result, pipeline, 1e6 * (perf() - start))
-                except Exception as error:  # disk full, closed file...: stop, keep the rest
-                    log = None
-                    supervisor.trip(t_now, f"log write failed: {type(error).__name__}: {error}")
-            if on_tick is not None and state is not None:
-                try:
-                    on_tick(k, state, reading, result)
-                except Exception as error:
-                    supervisor.trip(t_now, f"on_tick failed: {type(error).__name__}: {error}")
-            compute[k] = perf() - start
-            k += 1
-            if world_step is not None:
-                try:
-                    world_step()
-                except Exception as error:  # the simulated world or an emulator broke
-                    supervisor.trip(t_now, f"world step failed: {type(error).__name__}: {error}")
-            # A dry run sent nothing, so there is nothing to bring to rest.
-            if stop_started and (not move or pipeline.stopped or stop_k >= n_stop_max):
-                break
-    except KeyboardInterrupt:
-        # Ctrl-C: trip, then run the stop through the same loop as any other stop (timed,
-        # logged, counted). A second Ctrl-C during that stop falls back to bare stop steps.
-        interrupts += 1
-        supervisor.trip(t_now, "interrupted (Ctrl-C)")
-        event(t_now, "warning", "interrupted: smooth stop")
-        try:
-            while k < capacity:
                 if clock is not None:
                     late, missed = clock.wait()
                     lateness[k] = late
                     misses += missed
                 start = perf()
-                with contextlib.suppress(Exception):
-                    state = arm.read()
-                    t_now = state.t
-                command = pipeline.stop_step(t_now)
-                stop_k += 1
-                if move:
-                    with contextlib.suppress(Exception):
+                reading = None
+                result = None
+                command = None  # what this tick sends: set once, never a second Ruckig step
+                try:
+                    try:
+                        state = arm.read()
+                    except Exception as error:
+                        t_err = t_now if state is None else state.t
+                        supervisor.trip(t_err, f"arm read failed: {_what(error)}")
+                    if state is not None:
+                        t_now = state.t
+                        # A driver that lost its link keeps returning its last state (it never
+                        # raises from read/write); its stamp stops moving. Count on the loop's
+                        # own ticks, since every time check of the supervisor uses that stamp.
+                        frozen_ticks = frozen_ticks + 1 if t_now == t_state_prev else 0
+                        t_state_prev = t_now
+                        if frozen_ticks >= stale_ticks:
+                            stale = f"arm feedback stale: the same state for {frozen_ticks} ticks"
+                            supervisor.trip(t_now, stale)
+                    if getattr(arm, "faulted", False):
+                        reason = getattr(arm, "fault_reason", "") or "unknown"
+                        supervisor.trip(t_now, f"arm fault: {reason}")
+                    try:
+                        reading = sensor.read()
+                    except Exception as error:
+                        supervisor.trip(t_now, f"sensor read failed: {_what(error)}")
+                    if not supervisor.tripped and k >= n_control:
+                        supervisor.trip(t_now, "completed")  # the normal end: stop smoothly too
+                    if not supervisor.tripped and state is not None:
+                        supervisor.check_inputs(state, reading)
+                    if not supervisor.tripped and state is not None:
+                        result = pipeline.update(state, reading)
+                        command = result.command  # Ruckig-limited: sent even if a check trips now
+                        control_ticks += 1
+                        supervisor.check_result(t_now, result)
+                    if supervisor.tripped:
+                        if not stop_started:
+                            stop_started = True
+                            level = "info" if supervisor.reason == "completed" else "error"
+                            event(t_now, level, f"stopping: {supervisor.reason}")
+                        if command is None:  # the stop starts on a tick Ruckig has not stepped yet
+                            command = pipeline.stop_step(t_now)
+                            stop_k += 1
+                    if move:
                         arm.write(command)
-                if log is not None and state is not None:
+                except Exception as error:  # a bug in a piece: the stop path must still run
+                    supervisor.trip(t_now, f"loop exception: {_what(error)}")
                     with contextlib.suppress(Exception):
-                        _log_tick(log, state, None, None, pipeline, 1e6 * (perf() - start))
+                        if command is None:
+                            command = pipeline.stop_step(t_now)
+                            stop_k += 1
+                        if move:
+                            arm.write(command)  # resend this tick's reference, never step twice
+                    if not stop_started:
+                        stop_started = True
+                        event(t_now, "error", f"stopping: {supervisor.reason}")
+                if log is not None and state is not None:
+                    try:
+                        _log_tick(log, state, reading, result, pipeline, 1e6 * (perf() - start))
+                    except Exception as error:  # disk full, closed file...: stop, keep the rest
+                        log = None
+                        supervisor.trip(t_now, f"log write failed: {_what(error)}")
+                if on_tick is not None and state is not None:
+                    try:
+                        on_tick(k, state, reading, result)
+                    except Exception as error:
+                        supervisor.trip(t_now, f"on_tick failed: {_what(error)}")
                 compute[k] = perf() - start
                 k += 1
                 if world_step is not None:
-                    with contextlib.suppress(Exception):
+                    try:
                         world_step()
-                if not move or pipeline.stopped or stop_k >= n_stop_max:
+                    except Exception as error:  # the simulated world or an emulator broke
+                        supervisor.trip(t_now, f"world step failed: {_what(error)}")
+                # A dry run sent nothing, so there is nothing to bring to rest.
+                if stop_started and (not move or pipeline.stopped or stop_k >= n_stop_max):
                     break
-        except KeyboardInterrupt:  # a second Ctrl-C: the bare stop, then out
-            for _ in range(n_stop_max):
-                if move:
-                    with contextlib.suppress(Exception):
-                        arm.write(pipeline.stop_step(t_now))
-                if pipeline.stopped:
-                    break
+            except KeyboardInterrupt:
+                if not stop_started:
+                    supervisor.trip(t_now, "interrupted (Ctrl-C)")
+                    event(t_now, "warning", "interrupted: smooth stop")
     finally:
         if frozen:
             gc.enable()
@@ -406,6 +372,10 @@ def run_control_loop(
         realtime=granted,
         events=events,
     )
+
+
+def _what(error: BaseException) -> str:
+    return f"{type(error).__name__}: {error}"
 
 
 def _log_tick(log, state, reading, result, pipeline, cost_us) -> None:

@@ -28,7 +28,7 @@ from align_ctrl.controller import ControllerSettings
 from align_ctrl.estimator import EstimatorSettings
 from align_ctrl.kinematics import PAPER_TABLE2, Gen3Kinematics, KinematicCalibration
 from align_ctrl.model import ValveContact
-from align_ctrl.pipeline import MODES, AlignmentPipeline, PipelineSettings, gripper_angle
+from align_ctrl.pipeline import MODES, AlignmentPipeline, PipelineSettings
 from align_ctrl.supervisor import Supervisor, SupervisorSettings
 from hw.interfaces import WrenchSensor
 from hw.runner import RunnerSettings, run_control_loop
@@ -104,9 +104,6 @@ class ClosedLoopRun:
 def _yaw(angle: float) -> NDArray[np.float64]:
     c, s = math.cos(angle), math.sin(angle)
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-
-
-_gripper_angle = gripper_angle  # the name the benchmarks imported before it moved
 
 
 def build_plant(scenario: Scenario, dt: float = 0.001) -> SpringPlant:

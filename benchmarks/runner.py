@@ -58,32 +58,22 @@ def _burn(stop_at: float) -> None:  # a competing CPU-bound process
 
 
 def _one_run(seconds: float, spin_s: float) -> dict[str, Any]:
-    from align_ctrl.cli.wiring import build_pipeline, build_supervisor, open_devices
+    from align_ctrl.cli.wiring import open_devices, prepare_loop, runner_settings
     from align_ctrl.config import AlignConfig
-    from hw.runner import RunnerSettings, run_control_loop
+    from hw.runner import run_control_loop
 
     config = AlignConfig()
     devices = open_devices(config)
     try:
-        devices.sensor.start()
-        state = devices.arm.read()
-        pipeline = build_pipeline(config, devices.R_base_sensor, state.q, "estimator")
-        supervisor = build_supervisor(config, pipeline, devices.sensor)
+        pipeline, supervisor = prepare_loop(config, devices)
         devices.arm.start_servoing()
-        rc = config.runner
         result = run_control_loop(
             devices.arm,
             devices.sensor,
             pipeline,
             supervisor,
             duration_s=seconds,
-            settings=RunnerSettings(
-                rate_hz=rc.rate_hz,
-                realtime=True,
-                spin_s=spin_s,
-                sched_fifo_priority=rc.sched_fifo_priority,
-                freeze_gc=rc.freeze_gc,
-            ),
+            settings=runner_settings(config, spin_s=spin_s),
             world_step=devices.world_step,
         )
     finally:

@@ -23,16 +23,14 @@ REPO = Path(__file__).resolve().parents[1]
 _CHILD = textwrap.dedent(
     """
     import sys
-    from align_ctrl.cli.wiring import build_pipeline, build_supervisor, open_devices
+    from align_ctrl.cli.wiring import open_devices, prepare_loop
     from align_ctrl.config import AlignConfig
     from align_ctrl.runlog import open_closed_loop_log
     from hw.runner import RunnerSettings, run_control_loop
 
     config = AlignConfig()
     devices = open_devices(config)
-    devices.sensor.start()
-    pipeline = build_pipeline(config, devices.R_base_sensor, devices.arm.read().q, "estimator")
-    supervisor = build_supervisor(config, pipeline, devices.sensor)
+    pipeline, supervisor = prepare_loop(config, devices)
     log = open_closed_loop_log(sys.argv[1], config={"child": True})
     devices.arm.start_servoing()
 

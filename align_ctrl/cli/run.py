@@ -42,10 +42,10 @@ def add_parser(sub) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from align_ctrl.cli.wiring import build_pipeline, build_supervisor, open_devices
+    from align_ctrl.cli.wiring import open_devices, prepare_loop, runner_settings
     from align_ctrl.config import load_config
     from align_ctrl.runlog import open_closed_loop_log
-    from hw.runner import RunnerSettings, run_control_loop
+    from hw.runner import run_control_loop
 
     config = load_config(args.config)
     if args.dry_run and not (math.isfinite(args.dry_run_s) and 0 < args.dry_run_s <= 600):
@@ -57,24 +57,12 @@ def run(args: argparse.Namespace) -> int:
     log = None
     try:
         arm, sensor = devices.arm, devices.sensor
-        sensor.start()
-        state = arm.read()
-        pipeline = build_pipeline(config, devices.R_base_sensor, state.q, args.controller)
-        supervisor = build_supervisor(config, pipeline, sensor)
-        rc = config.runner
+        pipeline, supervisor = prepare_loop(config, devices, args.controller)
         if args.dry_run:
             duration = args.dry_run_s
         else:
-            duration = rc.turns * 2.0 * math.pi / abs(config.controller.turn_rate_rad_s)
-        settings = RunnerSettings(
-            rate_hz=rc.rate_hz,
-            realtime=not args.lockstep,
-            spin_s=rc.spin_s,
-            sched_fifo_priority=rc.sched_fifo_priority,
-            cpu=rc.cpu,
-            freeze_gc=rc.freeze_gc,
-            max_stop_s=rc.max_stop_s,
-        )
+            duration = config.runner.turns * 2.0 * math.pi / abs(config.controller.turn_rate_rad_s)
+        settings = runner_settings(config, realtime=not args.lockstep)
         if log_path is not None:
             log = open_closed_loop_log(
                 log_path,

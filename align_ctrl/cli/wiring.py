@@ -135,6 +135,34 @@ def build_pipeline(
     )
 
 
+def runner_settings(config: AlignConfig, realtime: bool = True, **overrides: Any):
+    """:class:`hw.runner.RunnerSettings` from ``[runner]`` (``overrides``: fields to replace)."""
+    from hw.runner import RunnerSettings
+
+    rc = config.runner
+    values = {
+        "rate_hz": rc.rate_hz,
+        "realtime": realtime,
+        "spin_s": rc.spin_s,
+        "sched_fifo_priority": rc.sched_fifo_priority,
+        "cpu": rc.cpu,
+        "freeze_gc": rc.freeze_gc,
+        "max_stop_s": rc.max_stop_s,
+    }
+    return RunnerSettings(**{**values, **overrides})
+
+
+def prepare_loop(
+    config: AlignConfig, devices: Devices, mode: str = "estimator"
+) -> tuple[AlignmentPipeline, Supervisor]:
+    """Start the sensor stream and build the controller and its supervisor from the arm's
+    current joints (nothing moves: servoing is the caller's next step)."""
+    devices.sensor.start()
+    q_start = devices.arm.read().q
+    pipeline = build_pipeline(config, devices.R_base_sensor, q_start, mode)
+    return pipeline, build_supervisor(config, pipeline, devices.sensor)
+
+
 def build_supervisor(config: AlignConfig, pipeline: AlignmentPipeline, sensor) -> Supervisor:
     kin = pipeline.kinematics
     return Supervisor(

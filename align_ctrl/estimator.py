@@ -45,6 +45,7 @@ the robot base frame; ``R_base_sensor`` is the nominal mounting of the sensor.
 from __future__ import annotations
 
 import math
+import operator
 from dataclasses import dataclass
 
 import numpy as np
@@ -58,6 +59,13 @@ __all__ = [
     "TangencyEstimator",
     "WrenchSample",
 ]
+
+
+def _floats(values) -> list[float]:
+    """``values`` as a list of Python floats (an ndarray's ``tolist`` is the fast case)."""
+    if type(values) is np.ndarray and values.dtype == np.float64:
+        return values.tolist()
+    return [float(v) for v in values]
 
 
 def _slope_change(z: NDArray, ref: NDArray) -> tuple[float, float]:
@@ -238,6 +246,7 @@ class TangencyEstimator:
         if R.shape != (3, 3) or not np.allclose(R.T @ R, np.eye(3), atol=1e-6):
             raise ValueError("R_base_sensor must be a 3 × 3 rotation matrix")
         self.R_base_sensor = R
+        self._R_sensor_base_rows = R.T.tolist()  # for the per-sample float arithmetic
         self._H = int(self.settings.harmonics)
         self._n_base = 2 * self._H + 1
         self._n_basis = self._n_base + 6
@@ -250,6 +259,13 @@ class TangencyEstimator:
         for h in range(1, self._H + 1):
             basis += [np.cos(2 * h * self._grid), np.sin(2 * h * self._grid)]
         self._grid_to_coeffs = np.linalg.pinv(np.stack(basis, axis=1))
+        self._grid_cos, self._grid_sin = np.cos(self._grid), np.sin(self._grid)
+        pattern = np.zeros((6, 2))  # the Δn rows' coefficients per unit K (see _model)
+        pattern[0:3, 0] = (0.0, 0.0, 0.5)
+        pattern[3:6, 0] = (0.5, -0.5, 0.0)
+        pattern[0:3, 1] = (-0.5, -0.5, 0.0)
+        pattern[3:6, 1] = (0.0, 0.0, -0.5)
+        self._dn_pattern = pattern
         self.reset()
 
     # -- state -------------------------------------------------------------------------------
@@ -268,7 +284,7 @@ class TangencyEstimator:
         self._z_ref_sensor: NDArray | None = None
         self._z_ref_base: NDArray | None = None
         self._dn = (0.0, 0.0)
-        self._z_filtered_base: NDArray | None = None
+        self._z_filtered: tuple[float, float, float] | None = None  # low-passed z_G, base
         self._z_origin_sensor: NDArray | None = None
         self._yy_pending = 0.0
         self._weight = 0.0
@@ -328,18 +344,27 @@ class TangencyEstimator:
         return [*h, dn1, dn1 * c2, dn1 * s2, dn2, dn2 * c2, dn2 * s2]
 
     def _misalignment_change(self, z_gripper_base, t: float) -> tuple[float, float]:
+        # Float arithmetic on the 3-vectors (each NumPy call on a 3-vector costs ~1 µs); the
+        # low-pass is the same operation per component as the array form.
         if z_gripper_base is None:
             return 0.0, 0.0
-        z_base = np.asarray(z_gripper_base, dtype=float)
+        z0, z1, z2 = z_gripper_base
         if self._z_ref_sensor is None:
-            self._z_filtered_base = z_base
-            self._z_ref_base = z_base
-            self._z_ref_sensor = self.R_base_sensor.T @ z_base
+            self._z_ref_base = np.array((z0, z1, z2), dtype=float)
+            self._z_ref_sensor = tuple((self.R_base_sensor.T @ self._z_ref_base).tolist())
             self._z_origin_sensor = self._z_ref_sensor
+            f0, f1, f2 = self._z_ref_base.tolist()
         else:  # first-order low-pass with the sample spacing as the step
             step = min(max(t - self._t, 0.0) / self.settings.tilt_filter_s, 1.0)
-            self._z_filtered_base = self._z_filtered_base + step * (z_base - self._z_filtered_base)
-        self._z_filtered_sensor = self.R_base_sensor.T @ self._z_filtered_base
+            f0, f1, f2 = self._z_filtered
+            f0, f1, f2 = f0 + step * (z0 - f0), f1 + step * (z1 - f1), f2 + step * (z2 - f2)
+        self._z_filtered = (f0, f1, f2)
+        (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = self._R_sensor_base_rows
+        self._z_filtered_sensor = (
+            r00 * f0 + r01 * f1 + r02 * f2,
+            r10 * f0 + r11 * f1 + r12 * f2,
+            r20 * f0 + r21 * f1 + r22 * f2,
+        )
         return _slope_change(self._z_filtered_sensor, self._z_ref_sensor)
 
     def _tilt_from_origin(self) -> tuple[float, float]:
@@ -350,13 +375,13 @@ class TangencyEstimator:
         if self._alarm:
             return
         try:
-            values = [float(v) for v in sample.wrench_sensor]
+            values = _floats(sample.wrench_sensor)
             theta, t = float(sample.theta), float(sample.t)
             z = sample.z_gripper_base
             valid = len(values) == 6 and all(map(math.isfinite, values))
             valid = valid and math.isfinite(theta) and math.isfinite(t)
             if valid and z is not None:
-                z = [float(v) for v in z]
+                z = _floats(z)
                 valid = len(z) == 3 and all(map(math.isfinite, z)) and z[2] != 0.0
         except (TypeError, ValueError):
             valid = False
@@ -369,8 +394,8 @@ class TangencyEstimator:
 
         if self._ready:
             c = self._coeffs_list
-            rx = tx - sum(hi * ci for hi, ci in zip(h, c[0], strict=True))
-            ry = ty - sum(hi * ci for hi, ci in zip(h, c[1], strict=True))
+            rx = tx - sum(map(operator.mul, h, c[0]))  # len(h) == len(c[i]) by construction
+            ry = ty - sum(map(operator.mul, h, c[1]))
             window = self._window
             slot = self._count % len(window)
             self._window_sum += 0.5 * (rx * rx + ry * ry) - window[slot]
@@ -443,7 +468,7 @@ class TangencyEstimator:
         M Λ Mᵀ and M η, and the misalignment at the new reference is n0 + d (m += K d).
         Keeps |Δn| — and the first-order error of the Δn terms — small while the arm tilts.
         """
-        if self._z_ref_sensor is None or self._z_filtered_base is None:
+        if self._z_ref_sensor is None:
             return
         d1, d2 = self._dn
         if d1 == 0.0 and d2 == 0.0:
@@ -462,36 +487,47 @@ class TangencyEstimator:
         c[0:3] += d1 * c[i : i + 3] + d2 * c[i + 3 : i + 6]
         self._coeffs = c
         self._coeffs_list = [c[:, 0].tolist(), c[:, 1].tolist()]
-        self._z_ref_base = self._z_filtered_base.copy()
-        self._z_ref_sensor = self.R_base_sensor.T @ self._z_ref_base
+        self._z_ref_base = np.array(self._z_filtered)
+        self._z_ref_sensor = tuple((self.R_base_sensor.T @ self._z_ref_base).tolist())
         self._dn = (0.0, 0.0)
 
     # -- refit (cost depends on H only) -------------------------------------------------------
 
     def _shape_coeffs(self, n1: float, n2: float) -> NDArray[np.float64]:
-        """Fourier coefficients ((2H+1) × 2) of τ_xy(θ) for K = 1 and misalignment n.
+        """Fourier coefficients ((2H+1) × 2) of τ_xy(θ) for K = 1 and misalignment n."""
+        return self._shape_coeffs_many(np.array([[n1, n2]]))[0]
+
+    def _shape_coeffs_many(self, n: NDArray[np.float64]) -> NDArray[np.float64]:
+        """:meth:`_shape_coeffs` for each row of ``n`` (k × 2) at once: (k, 2H+1, 2).
 
         Written out from eqs. (2)-(11) for speed (the tests check it against
         :class:`ValveContact`): θ*(α) as the projection of the valve contact onto the gripper
         plane, α(θ) by fixed point, and τ = û × ĉ (the moment 2k u × v for 2 k r_G r_V = 1).
+        The rows share every array operation: a refit's model and its finite-difference
+        Jacobian cost about one evaluation instead of three.
         """
-        a = math.sqrt(1.0 + n2 * n2)
-        b = math.sqrt(1.0 + n1 * n1 + n2 * n2)
-        x0, x1, x2 = (1.0 + n2 * n2) / (a * b), -n1 * n2 / (a * b), -n1 / (a * b)
+        n1, n2 = n[:, 0:1], n[:, 1:2]
+        a = np.sqrt(1.0 + n2 * n2)
+        b = np.sqrt(1.0 + n1 * n1 + n2 * n2)
+        ab = a * b
+        x0, x1, x2 = (1.0 + n2 * n2) / ab, -n1 * n2 / ab, -n1 / ab
         y1, y2 = 1.0 / a, -n2 / a
         theta = self._grid
-        alpha = theta
+        alpha = np.broadcast_to(theta, (n.shape[0], theta.size))
         for _ in range(5):  # θ = θ*(α); contraction factor O(|n|²)
             ca, sa = np.cos(alpha), np.sin(alpha)
             cp, sp = x0 * ca + x1 * sa, y1 * sa
             offset = np.arctan2(sp * ca - cp * sa, cp * ca + sp * sa)  # θ*(α) − α
             alpha = theta - offset
-        u_z = np.cos(theta) * x2 + np.sin(theta) * y2
-        tau = np.stack([-u_z * np.sin(alpha), u_z * np.cos(alpha)], axis=1)
+        u_z = self._grid_cos * x2 + self._grid_sin * y2
+        tau = np.stack([-u_z * np.sin(alpha), u_z * np.cos(alpha)], axis=2)
         return self._grid_to_coeffs @ tau
 
-    def _model(self, p: NDArray, shape_scale: float) -> tuple[NDArray, NDArray]:
-        """Model coefficients (basis × 2) at ``p`` and their Jacobian (basis × 2 × 5).
+    def _model(
+        self, p: NDArray, shape_scale: float, dk: float | None = None
+    ) -> tuple[NDArray, NDArray, NDArray | None]:
+        """Model coefficients (basis × 2) at ``p``, their Jacobian (basis × 2 × 5) and, with
+        ``dk``, the coefficients with the shape evaluated at K + dk (else None).
 
         The loop shape is evaluated at ``n0 = m / shape_scale`` (K's current value): K enters
         through the Δn regressors and its prior only (see the module docstring).
@@ -499,28 +535,33 @@ class TangencyEstimator:
         m1, m2, K = p[0], p[1], p[2]
         coeffs = np.zeros((self._n_basis, 2))
         jac = np.zeros((self._n_basis, 2, p.size))
-        shape = self._shape_coeffs(m1 / shape_scale, m2 / shape_scale)
-        coeffs[: self._n_base] = shape_scale * shape
-        for j, (d1, d2) in enumerate(((1.0, 0.0), (0.0, 1.0))):
-            step = 1e-6 * max(abs(p[j]), 1e-3 * shape_scale)
-            moved = self._shape_coeffs(
-                (m1 + step * d1) / shape_scale, (m2 + step * d2) / shape_scale
-            )
-            jac[: self._n_base, :, j] = shape_scale * (moved - shape) / step
+        steps = [1e-6 * max(abs(p[j]), 1e-3 * shape_scale) for j in (0, 1)]
+        points = [(m1, m2), (m1 + steps[0], m2), (m1, m2 + steps[1])]
+        scales = [shape_scale] * 3
+        if dk is not None:
+            points.append((m1, m2))
+            scales.append(shape_scale + dk)
+        scales = np.array(scales)[:, None]
+        shapes = self._shape_coeffs_many(np.array(points) / scales)
+        shape = shapes[0]
+        base = self._n_base
+        coeffs[:base] = shape_scale * shape
+        for j in (0, 1):
+            jac[:base, :, j] = shape_scale * (shapes[1 + j] - shape) / steps[j]
         coeffs[0] += p[3:5]
         jac[0, 0, 3] = jac[0, 1, 4] = 1.0
         # First-order effect of Δn (valve frame): τ_x = K (sc Δn1 + s² Δn2),
         # τ_y = −K (c² Δn1 + sc Δn2), with sc = sin2θ/2, s² = (1 − cos2θ)/2, c² = (1 + cos2θ)/2.
         i = self._n_base
-        pattern = np.zeros((6, 2))
-        pattern[0:3, 0] = (0.0, 0.0, 0.5)
-        pattern[3:6, 0] = (0.5, -0.5, 0.0)
-        pattern[0:3, 1] = (-0.5, -0.5, 0.0)
-        pattern[3:6, 1] = (0.0, 0.0, -0.5)
-        coeffs[i : i + 6] = K * pattern
+        coeffs[i : i + 6] = K * self._dn_pattern
         if self._learning_k:
-            jac[i : i + 6, :, 2] = pattern
-        return coeffs, jac
+            jac[i : i + 6, :, 2] = self._dn_pattern
+        coeffs_k = None
+        if dk is not None:
+            coeffs_k = coeffs.copy()
+            coeffs_k[:base] = (shape_scale + dk) * shapes[3]
+            coeffs_k[0] += p[3:5]
+        return coeffs, jac, coeffs_k
 
     def _finish_refit(self) -> None:
         """Run a spread refit in progress to its end (before a new one, or on demand)."""
@@ -575,7 +616,7 @@ class TangencyEstimator:
         p = self._p.copy()
         yield  # from here on only L, w, p and the priors are read
         for _ in range(int(self.settings.gauss_newton_iterations)):
-            coeffs, jac = self._model(p, p[2])
+            coeffs, jac, _ = self._model(p, p[2])
             yield
             r_data = (L @ coeffs - w).ravel() / self._noise
             j_data = np.einsum("kb,bap->kap", L, jac).reshape(-1, p.size) / self._noise
@@ -598,10 +639,8 @@ class TangencyEstimator:
         # The loop shape was evaluated at |n| = |m| / K with K uncertain: propagate that too.
         # Implicit function theorem: dp/dK_shape = −(JᵀJ)⁻¹ Jᵀ ∂r/∂K_shape; the shape path is
         # then perfectly correlated with K, so the full covariance is (I + g e_Kᵀ) P (…)ᵀ.
-        coeffs, jac = self._model(p, p[2])
-        yield
         dk = 1e-6 * p[2]
-        coeffs_k, _ = self._model(p, p[2] + dk)
+        coeffs, jac, coeffs_k = self._model(p, p[2], dk)
         yield
         dr = (L @ (coeffs_k - coeffs)).ravel() / (self._noise * dk)
         j_data = np.einsum("kb,bap->kap", L, jac).reshape(-1, p.size) / self._noise

@@ -33,7 +33,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-from scipy.linalg.lapack import dgesv as _dgesv
+from scipy.linalg.lapack import dgetrf as _dgetrf
+from scipy.linalg.lapack import dgetrs as _dgetrs
 
 from align_ctrl.gen3 import TOOL_OFFSET_2F85
 from align_ctrl.kinematics import PAPER_TABLE2, Gen3Kinematics, KinematicCalibration
@@ -141,6 +142,9 @@ class SpringPlant:
         self._y_v = self.R_base_valve[:, 1].copy()
         self._A = np.zeros((8, 8))
         self._rhs = np.zeros(8)
+        self._W = np.zeros((6, 9))  # [G | [d; −e] | [0; t̂]], see _linearise
+        self._fk: tuple | None = None  # (q, R, p, J) of the last forward kinematics
+        self._contact_wrench: tuple[NDArray, NDArray] | None = None  # of the current state
         self._kj_eye = self._kj * np.eye(7)
         sensor = s.sensor
         self._gain = np.asarray(sensor.gain, dtype=float)
@@ -153,7 +157,9 @@ class SpringPlant:
         latency_ticks = round(s.sensor.latency_s / s.dt)
         self._pending: deque[tuple[float, NDArray]] = deque(maxlen=latency_ticks + 1)
         self._sequence = 0
-        self._solve()
+        self._lin: tuple | None = None  # the linearised Newton system between the halves
+        self._linearise(self.q, self.alpha)
+        self._settle()
         self._emit()
 
     # -- physics -----------------------------------------------------------------------------
@@ -164,58 +170,103 @@ class SpringPlant:
     # cancel. Written that way the Newton step below needs half the array operations of the
     # contact-by-contact form (tests/test_plant.py checks the resulting physics).
 
-    def _solve(self) -> None:
-        """One quasi-static Newton step of E(q, α) = Σ ½k|c_G± − c_V±|² + ½K_j|q_cmd − q|²."""
+    def _pose_and_jacobian(self, q: NDArray) -> tuple[NDArray, NDArray, NDArray]:
+        """``(R_base_tool, p_base_tool, J_tool)`` of the true arm at ``q``, computed once per
+        state: :meth:`truth` between two ticks and the next tick's Newton step share it."""
+        cached = self._fk
+        if cached is not None and cached[0] is q:
+            return cached[1], cached[2], cached[3]
+        pose, jac = self.robot.tool_pose_and_jacobian(q)
+        R, p = pose.rotation, pose.translation
+        self._fk = (q, R, p, jac)
+        return R, p, jac
+
+    # One quasi-static Newton step of E(q, α) = Σ ½k|c_G± − c_V±|² + ½K_j|q_cmd − q|² per
+    # tick, in two halves: _linearise (everything but the command: forward kinematics, the
+    # Hessian and its LU factors) and _settle (the command term of the gradient, the solve).
+    # In process they run back to back (tick); a plant in its own process linearises while
+    # the controller computes the command (sim/plant_process.py), with the same arithmetic.
+    #
+    # With G = [J_v; r_G S] (6 × 7, S = d(x_tool)/dq up to sign) every q-block of the Hessian
+    # and gradient is one product Gᵀ [G | b_grad | b_α]: Hess_qq = 2k GᵀG + K_j I,
+    # ∇_q E = 2k Gᵀ [d; −e] − K_j (q_cmd − q) and Hess_qα = 2k r_V Gᵀ [0; t̂].
+
+    def _linearise(self, q: NDArray, alpha: float) -> None:
+        """The Newton system at ``(q, α)`` without its command term (stored in ``_lin``)."""
         s = self.settings
-        q, alpha = self.q, self.alpha
         k, r_g, r_v = self._k, self._r_g, self._r_v
-        A, rhs = self._A, self._rhs
-        for _ in range(s.newton_iterations):
-            pose, jac = self.robot.tool_pose_and_jacobian(q)
-            R = pose.rotation
-            x_tool = R[:, 0]
-            ca, sa = math.cos(alpha), math.sin(alpha)
-            radial = ca * self._x_v + sa * self._y_v  # r̂(α), base frame
-            tangent = ca * self._y_v - sa * self._x_v  # dr̂/dα
-            d = pose.translation - self.p_base_valve
-            e = r_g * x_tool - r_v * radial
-            j_v = jac[:3]
-            S = _skew(x_tool) @ jac[3:]  # d(x_tool)/dq = −S: ω × x = −[x]× ω
-            # Hessian in q: Σ J±ᵀJ± with J± = J_v ∓ r_G S  →  2 (J_vᵀJ_v + r_G² SᵀS).
-            A[:7, :7] = (2.0 * k) * (j_v.T @ j_v + (r_g * r_g) * (S.T @ S))
-            A[:7, :7] += self._kj_eye
-            # ∂²E/∂q∂α = −k Σ J±ᵀ (± r_V t̂) = 2 k r_G r_V Sᵀ t̂.
-            h_qa = (2.0 * k * r_g * r_v) * (S.T @ tangent)
-            A[:7, 7] = h_qa
-            A[7, :7] = h_qa
-            A[7, 7] = 2.0 * k * r_v * r_v + s.viscous_Nms / s.dt
-            # ∂E/∂α = −k Σ (d ± e)·(± r_V t̂) = −2 k r_V e·t̂ (the spring torque about z_V).
-            g_a = -2.0 * k * r_v * float(e @ tangent)
-            # Coulomb: the bearing holds up to coulomb_Nm of the spring torque about z_V.
-            r_a = g_a - max(-s.coulomb_Nm, min(s.coulomb_Nm, g_a))
-            r_a += s.viscous_Nms * (alpha - self._alpha_prev) / s.dt
-            # −∂E/∂q = K_j (q_cmd − q) − k Σ J±ᵀ(d ± e) = K_j (q_cmd − q) − 2k (J_vᵀd − r_G Sᵀe).
-            rhs[:7] = self._kj * (self.q_cmd - q) - (2.0 * k) * (j_v.T @ d - r_g * (S.T @ e))
+        A, W = self._A, self._W
+        G = W[:, :7]
+        R, p, jac = self._pose_and_jacobian(q)
+        x_tool = R[:, 0]
+        ca, sa = math.cos(alpha), math.sin(alpha)
+        radial = ca * self._x_v + sa * self._y_v  # r̂(α), base frame
+        tangent = ca * self._y_v - sa * self._x_v  # dr̂/dα
+        d = p - self.p_base_valve
+        e = r_g * x_tool - r_v * radial
+        # d(x_tool)/dq = −S with S = [x]× J_ω (ω × x = −[x]× ω); G's lower half is r_G S.
+        np.matmul(_skew(r_g * x_tool), jac[3:], out=W[3:, :7])
+        W[:3, :7] = jac[:3]
+        W[:3, 7] = d
+        W[3:, 7] = -e
+        W[3:, 8] = tangent  # W[:3, 8] stays 0
+        Q = G.T @ W  # (7, 9): GᵀG | Gᵀ[d; −e] | Gᵀ[0; t̂]
+        np.multiply(2.0 * k, Q[:, :7], out=A[:7, :7])
+        A[:7, :7] += self._kj_eye
+        # ∂²E/∂q∂α = −k Σ J±ᵀ (± r_V t̂) = 2 k r_G r_V Sᵀ t̂.
+        h_qa = (2.0 * k * r_v) * Q[:, 8]
+        A[:7, 7] = h_qa
+        A[7, :7] = h_qa
+        A[7, 7] = 2.0 * k * r_v * r_v + s.viscous_Nms / s.dt
+        # ∂E/∂α = −k Σ (d ± e)·(± r_V t̂) = −2 k r_V e·t̂ (the spring torque about z_V).
+        g_a = -2.0 * k * r_v * float(e @ tangent)
+        # Coulomb: the bearing holds up to coulomb_Nm of the spring torque about z_V.
+        r_a = g_a - max(-s.coulomb_Nm, min(s.coulomb_Nm, g_a))
+        r_a += s.viscous_Nms * (alpha - self._alpha_prev) / s.dt
+        lu, piv, info = _dgetrf(A)  # LU of the Hessian (what np.linalg.solve factors)
+        # −∂E/∂q = K_j (q_cmd − q) − 2k (J_vᵀd − r_G Sᵀe): the second term is command-free.
+        spring_gradient = (2.0 * k) * Q[:, 7]
+        self._lin = (q, alpha, d, e, radial, tangent, lu, piv, info, spring_gradient, r_a)
+
+    def _settle(self) -> None:
+        """Finish the Newton step(s) of this tick with the current command ``q_cmd``."""
+        rhs, G, r_v = self._rhs, self._W[:, :7], self._r_v
+        q, alpha = self._lin[0], self._lin[1]
+        for iteration in range(self.settings.newton_iterations):
+            if iteration:  # a further Newton step: linearise at the state it reached
+                self._linearise(q, alpha)
+            _, _, d, e, radial, tangent, lu, piv, info, spring_gradient, r_a = self._lin
+            rhs[:7] = self._kj * (self.q_cmd - q) - spring_gradient
             rhs[7] = -r_a
-            _, _, step, info = _dgesv(A, rhs)  # = np.linalg.solve(A, rhs), less overhead
+            if info == 0:
+                step, info = _dgetrs(lu, piv, rhs)
             if info != 0:
-                step = np.linalg.solve(A, rhs)  # raises LinAlgError with numpy's message
+                step = np.linalg.solve(self._A, rhs)  # raises LinAlgError with numpy's message
             dq, da = step[:7], float(step[7])
             q = q + dq
             alpha = alpha + da
+        self._lin = None
         # d, e and r̂ at the new state, to first order in the (tiny) Newton step: saves the
-        # forward-kinematics pass that the sensor sample would otherwise need.
-        self._d = d + j_v @ dq
-        self._e = e - r_g * (S @ dq) - (r_v * da) * tangent
+        # forward-kinematics pass that the sensor sample would otherwise need. (G dq stacks
+        # J_v dq and r_G S dq.)
+        Gdq = G @ dq
+        self._d = d + Gdq[:3]
+        self._e = e - Gdq[3:] - (r_v * da) * tangent
         self._radial = radial + da * tangent
         self.q, self.alpha = q, alpha
 
     def _wrench(self) -> tuple[NDArray, NDArray]:
         """Paper sign: f± = k (c_V± − c_G±) = −k (d ± e); moments about the valve centre:
-        Σ f = −2k d, τ = r_V r̂ × (f+ − f−) = −2k r_V r̂ × e. Valve frame."""
-        k2 = -2.0 * self._k
-        R = self.R_base_valve.T
-        return R @ (k2 * self._d), R @ ((k2 * self._r_v) * _cross(self._radial, self._e))
+        Σ f = −2k d, τ = r_V r̂ × (f+ − f−) = −2k r_V r̂ × e. Valve frame. Computed once per
+        tick (the sensor sample and the truth share it)."""
+        if self._contact_wrench is None:
+            k2 = -2.0 * self._k
+            R = self.R_base_valve.T
+            self._contact_wrench = (
+                R @ (k2 * self._d),
+                R @ ((k2 * self._r_v) * _cross(self._radial, self._e)),
+            )
+        return self._contact_wrench
 
     def _emit(self) -> None:
         force, tau = self._wrench()
@@ -229,10 +280,25 @@ class SpringPlant:
 
     def tick(self) -> None:
         """Advance one ``dt``: settle the arm and valve under the latest command, sample."""
+        self.begin_tick()
+        self.finish_tick()
+
+    def begin_tick(self) -> None:
+        """The first half of :meth:`tick`, which needs no command: the Newton system at the
+        current state. Call :meth:`command` (if any) and then :meth:`finish_tick`."""
+        if self._lin is not None:
+            raise RuntimeError("SpringPlant.begin_tick twice: call finish_tick in between")
         self._q_prev = self.q.copy()
         self._alpha_prev = self.alpha
         self.t += self.settings.dt
-        self._solve()
+        self._linearise(self.q, self.alpha)
+
+    def finish_tick(self) -> None:
+        """The second half of :meth:`tick`: settle under ``q_cmd`` and sample the sensor."""
+        if self._lin is None:
+            raise RuntimeError("SpringPlant.finish_tick without begin_tick")
+        self._settle()
+        self._contact_wrench = None
         self._emit()
         self._sequence += 1
 
@@ -256,10 +322,10 @@ class SpringPlant:
     # -- truth (evaluation only) -------------------------------------------------------------
 
     def truth(self) -> PlantTruth:
-        pose = self.robot.tool_pose(self.q)
-        z_valve = self.R_base_valve.T @ pose.rotation[:, 2]
+        R, p, _ = self._pose_and_jacobian(self.q)  # the next tick's Newton step reuses it
+        z_valve = self.R_base_valve.T @ R[:, 2]
         n = z_valve[:2] / z_valve[2]
-        offset = self.R_base_valve.T @ (pose.translation - self.p_base_valve)
+        offset = self.R_base_valve.T @ (p - self.p_base_valve)
         # The contact wrench at the settled state: the contacts of the last solve (exact to
         # first order in its Newton step, < 1e-9 m here), as the sensor model uses them.
         force, tau = self._wrench()

@@ -154,6 +154,12 @@ class EstimatorConfig(_Strict):
     solve_interval: int = Field(_EST.solve_interval, ge=1, description="samples between refits")
     gauss_newton_iterations: int = Field(_EST.gauss_newton_iterations, ge=1, le=20)
     spread_refit: bool = Field(_EST.spread_refit, description="refit in pieces, one per sample")
+    refit_worker: bool = Field(
+        _EST.refit_worker, description="solve refits in a worker process (same results)"
+    )
+    refit_publish_samples: int = Field(
+        _EST.refit_publish_samples, ge=0, description="samples from a refit's start to its use"
+    )
     ready_direction_std_deg: float = Field(
         math.degrees(_EST.ready_direction_std_rad), gt=0, description="deg, ready threshold"
     )
@@ -168,6 +174,14 @@ class EstimatorConfig(_Strict):
         if isinstance(value, float) and math.isnan(value):
             raise ValueError("must be a number, not nan")
         return value
+
+    @model_validator(mode="after")
+    def _consistent(self) -> EstimatorConfig:
+        try:  # the settings check the keys together (e.g. refit_worker needs spread_refit)
+            self.to_settings()
+        except ValueError as error:
+            raise ValueError(str(error).replace("EstimatorSettings.", "")) from None
+        return self
 
     def to_settings(self) -> EstimatorSettings:
         values = self.model_dump()
@@ -184,6 +198,8 @@ CLOSED_LOOP_ESTIMATOR_OVERRIDES: dict[str, Any] = {
     "residual_floor_Nm": 0.3,
     "k_learning_min_tilt_rad": 0.02,
     "ready_min_turns": 0.1,
+    "refit_worker": True,
+    "refit_publish_samples": 20,
 }
 
 
@@ -363,6 +379,15 @@ class AlignConfig(_Strict):
     supervisor: SupervisorConfig = SupervisorConfig()
     runner: RunnerConfig = RunnerConfig()
     hardware: HardwareConfig = HardwareConfig()
+
+    @model_validator(mode="after")
+    def _loop_estimator_consistent(self) -> AlignConfig:
+        try:
+            self.loop_estimator_settings()
+        except ValidationError as error:
+            problems = "; ".join(item["msg"] for item in error.errors())
+            raise ValueError(f"[estimator] with the [closed_loop.estimator] overrides: {problems}")
+        return self
 
     def loop_estimator_settings(self) -> EstimatorSettings:
         """[estimator] with the [closed_loop.estimator] overrides, as the loop uses it."""

@@ -44,8 +44,16 @@ the robot base frame; ``R_base_sensor`` is the nominal mounting of the sensor.
 
 from __future__ import annotations
 
+import contextlib
 import math
+import mmap
 import operator
+import os
+import platform
+import signal
+import time
+import warnings
+import weakref
 from dataclasses import dataclass
 
 import numpy as np
@@ -58,6 +66,7 @@ __all__ = [
     "MisalignmentEstimate",
     "TangencyEstimator",
     "WrenchSample",
+    "refit_worker_available",
 ]
 
 
@@ -108,6 +117,18 @@ class EstimatorSettings:
             instead of doing it all (~0.6-1 ms) inside one ``update``: a 1 kHz loop then never
             spends a whole period on it. The refit uses the statistics as of its start, so
             the result is the same; it is published ~7 samples later.
+        refit_worker: Solve each spread refit in a worker process (forked, on another core)
+            instead of in pieces in ``update``: the same code on the same data, published at
+            the same sample (waiting for the worker if it is late), so the estimates are the
+            same bit for bit while the loop keeps only the first piece (~0.1 ms every
+            ``solve_interval`` samples). Where ``fork``, x86-64 or a second CPU is missing, the
+            refit is spread in process instead (whatever
+            ``spread_refit`` says: the same publication sample, so the same results;
+            :attr:`TangencyEstimator.refit_in_worker` tells which).
+        refit_publish_samples: Publish a spread refit this many samples after its start (0,
+            or fewer than its pieces: as soon as it is solved, ``gauss_newton_iterations``
+            + 3 samples). A worker needs slack to wake up and solve (~1 ms of wall time): with
+            20 the loop never waits for it, at the price of 20 samples of extra latency.
         ready_direction_std_rad: The direction must be known this well to be ready, rad.
         ready_min_turns: ...and the data must span at least this fraction of a turn. Once
             reached, ``ready`` stays true (as the controller drives |n| → 0 the relative
@@ -131,6 +152,8 @@ class EstimatorSettings:
     solve_interval: int = 50
     gauss_newton_iterations: int = 2
     spread_refit: bool = True
+    refit_worker: bool = False
+    refit_publish_samples: int = 0
     ready_direction_std_rad: float = math.radians(0.5)
     ready_min_turns: float = 0.25
     residual_window: int = 10
@@ -154,6 +177,13 @@ class EstimatorSettings:
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0):
                 raise ValueError(f"EstimatorSettings.{name} must be a finite number > 0")
+        if int(self.refit_publish_samples) < 0:
+            raise ValueError("EstimatorSettings.refit_publish_samples must be an integer >= 0")
+        if int(self.refit_publish_samples) >= int(self.solve_interval):
+            raise ValueError(
+                "EstimatorSettings.refit_publish_samples must be below solve_interval (a refit "
+                "is published before the next one starts)"
+            )
         for name in ("harmonics", "solve_interval", "gauss_newton_iterations", "residual_window"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"EstimatorSettings.{name} must be an integer >= 1")
@@ -266,7 +296,24 @@ class TangencyEstimator:
         pattern[0:3, 1] = (-0.5, -0.5, 0.0)
         pattern[3:6, 1] = (0.0, 0.0, -0.5)
         self._dn_pattern = pattern
+        self._worker: _RefitWorker | None = None
+        self.refits_in_worker = 0  # refits the worker solved (the others ran in process)
         self.reset()
+        if self.settings.refit_worker and _RefitWorker.available():
+            # Forked now, not at the first refit: the fork costs milliseconds, which a 1 kHz
+            # loop must not pay mid-run. The child holds this estimator's constants.
+            self._worker = _RefitWorker(self._fit, self._n_basis)
+            weakref.finalize(self, self._worker.close)
+
+    @property
+    def refit_in_worker(self) -> bool:
+        """True when refits are solved in the worker process (``refit_worker``)."""
+        return self._worker is not None and self._worker.alive
+
+    def close(self) -> None:
+        """Stop the refit worker, if any (idempotent; later refits run in process)."""
+        if self._worker is not None:
+            self._worker.close()
 
     # -- state -------------------------------------------------------------------------------
 
@@ -434,7 +481,7 @@ class TangencyEstimator:
         if self._refit is not None and next(self._refit, _DONE) is _DONE:
             self._refit = None
         if self._since_solve >= self.settings.solve_interval:
-            if self.settings.spread_refit:
+            if self.settings.spread_refit or self.settings.refit_worker:
                 self._finish_refit()
                 self._refit = self._solve_steps()
                 next(self._refit, None)
@@ -524,7 +571,11 @@ class TangencyEstimator:
         return self._grid_to_coeffs @ tau
 
     def _model(
-        self, p: NDArray, shape_scale: float, dk: float | None = None
+        self,
+        p: NDArray,
+        shape_scale: float,
+        dk: float | None = None,
+        learning_k: bool | None = None,
     ) -> tuple[NDArray, NDArray, NDArray | None]:
         """Model coefficients (basis × 2) at ``p``, their Jacobian (basis × 2 × 5) and, with
         ``dk``, the coefficients with the shape evaluated at K + dk (else None).
@@ -554,7 +605,7 @@ class TangencyEstimator:
         # τ_y = −K (c² Δn1 + sc Δn2), with sc = sin2θ/2, s² = (1 − cos2θ)/2, c² = (1 + cos2θ)/2.
         i = self._n_base
         coeffs[i : i + 6] = K * self._dn_pattern
-        if self._learning_k:
+        if self._learning_k if learning_k is None else learning_k:
             jac[i : i + 6, :, 2] = self._dn_pattern
         coeffs_k = None
         if dk is not None:
@@ -579,9 +630,12 @@ class TangencyEstimator:
     def _solve_steps(self):
         """The refit as a generator: each ``yield`` ends a piece of ≲ 0.15 ms (spread_refit).
 
-        The first piece reads the statistics; the later ones only what it derived from them
-        (L, w, p, priors), since flushes in between update Λ and η in place. The result is
-        published (``_p``, ``_P``, coefficients, ``_solves``) by the last piece only."""
+        The first piece folds the statistics in, re-anchors Δn and states the fit's problem
+        (whitened data L, w, the warm start and the priors: read now, since flushes in between
+        update Λ and η in place); :meth:`_fit` solves it in the later pieces, here or in the
+        refit worker (``refit_worker``: the same code, so the same result, published at the
+        same sample). Only the last piece publishes (``_p``, ``_P``, coefficients, ``_solves``).
+        """
         self._flush()
         self._reanchor()
         self._since_solve = 0
@@ -589,15 +643,61 @@ class TangencyEstimator:
         if self._count < 4:
             self._solves += 1
             return
-        lam, eta = self._Lambda, self._eta
+        problem = self._problem()
+        pieces = self._fit_pieces()
+        samples = max(int(self.settings.refit_publish_samples), pieces)
+        if self._worker is None or not self._worker.alive:
+            fit = yield from self._fit(problem)
+        else:
+            ticket = self._worker.submit(problem)
+            for _ in range(pieces):
+                yield
+            fit = None
+        for _ in range(samples - pieces):  # the publication waits for its sample
+            yield
+        if self._worker is not None and fit is None:
+            fit = self._worker.result(ticket)
+            if fit is None:  # the worker failed or is gone: solve here (the same result)
+                fit = _run_to_end(self._fit(problem))
+            else:
+                self.refits_in_worker += 1
+        self._publish(fit)
+
+    def _problem(self) -> tuple:
+        """What :meth:`_fit` needs, as of now: ``(Λ, η, Σy², weight, p, noise, learning_k)``
+        (sets the k-learning gate, which the estimate reports)."""
+        tilt_rms = math.sqrt(self._dn_square_sum / self._count)
+        gate = max(
+            self.settings.k_learning_snr * self.settings.tilt_noise_rad,
+            self.settings.k_learning_min_tilt_rad,
+        )
+        self._learning_k = tilt_rms > gate
+        return (
+            self._Lambda,
+            self._eta,
+            self._yy,
+            self._weight,
+            self._p.copy(),
+            self._noise,
+            self._learning_k,
+        )
+
+    def _fit_pieces(self) -> int:
+        """The number of ``yield`` in :meth:`_fit` (a worker's refit publishes as late)."""
+        return int(self.settings.gauss_newton_iterations) + 3
+
+    def _fit(self, problem: tuple):
+        """The noise estimate, Gauss–Newton from the warm start on the whitened data, then the
+        covariance; a generator (``yield`` between pieces) that returns ``(p, P, coefficients,
+        noise)``. Reads only ``problem`` and constants, never the live statistics."""
+        lam, eta, yy, weight, p, noise, learning_k = problem
         # Model-free noise estimate: residual of the free fit in the span of the basis.
-        dof = 2 * self._weight - 2 * self._n_basis
+        dof = 2 * weight - 2 * self._n_basis
         if dof > 20:
             ridge = 1e-12 * max(float(np.trace(lam)), 1.0) * np.eye(self._n_basis)
             free = np.linalg.solve(lam + ridge, eta)
-            ssr = max(self._yy - float(np.sum(free * eta)), 0.0)
-            self._noise = max(math.sqrt(ssr / dof), 1e-9)
-
+            ssr = max(yy - float(np.sum(free * eta)), 0.0)
+            noise = max(math.sqrt(ssr / dof), 1e-9)
         # Whitened data: |L c − w|² = cᵀΛc − 2 cᵀη + const with Λ = Lᵀ L (an eigen-factor, so
         # the rank-deficient Λ of a partial turn is fine).
         evals, evecs = np.linalg.eigh(lam)
@@ -605,21 +705,13 @@ class TangencyEstimator:
         root = np.sqrt(evals[keep])
         L = evecs[:, keep].T * root[:, None]
         w = (evecs[:, keep].T @ eta) / root[:, None]
-
         prior_mean, prior_std = self._prior_mean(), self._prior_std()
-        tilt_rms = math.sqrt(self._dn_square_sum / self._count)
-        gate = max(
-            self.settings.k_learning_snr * self.settings.tilt_noise_rad,
-            self.settings.k_learning_min_tilt_rad,
-        )
-        self._learning_k = tilt_rms > gate
-        p = self._p.copy()
         yield  # from here on only L, w, p and the priors are read
         for _ in range(int(self.settings.gauss_newton_iterations)):
-            coeffs, jac, _ = self._model(p, p[2])
+            coeffs, jac, _ = self._model(p, p[2], learning_k=learning_k)
             yield
-            r_data = (L @ coeffs - w).ravel() / self._noise
-            j_data = np.einsum("kb,bap->kap", L, jac).reshape(-1, p.size) / self._noise
+            r_data = (L @ coeffs - w).ravel() / noise
+            j_data = np.einsum("kb,bap->kap", L, jac).reshape(-1, p.size) / noise
             r = np.concatenate([r_data, (p - prior_mean) / prior_std])
             J = np.vstack([j_data, np.diag(1.0 / prior_std)])
             normal = J.T @ J
@@ -640,16 +732,17 @@ class TangencyEstimator:
         # Implicit function theorem: dp/dK_shape = −(JᵀJ)⁻¹ Jᵀ ∂r/∂K_shape; the shape path is
         # then perfectly correlated with K, so the full covariance is (I + g e_Kᵀ) P (…)ᵀ.
         dk = 1e-6 * p[2]
-        coeffs, jac, coeffs_k = self._model(p, p[2], dk)
+        coeffs, jac, coeffs_k = self._model(p, p[2], dk, learning_k=learning_k)
         yield
-        dr = (L @ (coeffs_k - coeffs)).ravel() / (self._noise * dk)
-        j_data = np.einsum("kb,bap->kap", L, jac).reshape(-1, p.size) / self._noise
+        dr = (L @ (coeffs_k - coeffs)).ravel() / (noise * dk)
+        j_data = np.einsum("kb,bap->kap", L, jac).reshape(-1, p.size) / noise
         g = -covariance @ (j_data.T @ dr)
         T = np.eye(p.size)
         T[:, 2] += g
-        self._p = p
-        self._P = T @ covariance @ T.T
-        self._coeffs = coeffs
+        return p, T @ covariance @ T.T, coeffs, noise
+
+    def _publish(self, fit: tuple) -> None:
+        self._p, self._P, self._coeffs, self._noise = fit
         self._coeffs_list = [self._coeffs[:, 0].tolist(), self._coeffs[:, 1].tolist()]
         self._alarm_limit = self._residual_limit()
         # Latched: once the loop has been seen well enough the estimate stays usable as n → 0
@@ -734,3 +827,193 @@ class TangencyEstimator:
         b = math.sqrt(1.0 + float(n0 @ n0))
         z_v = b * self._z_ref_base - n0[0] * x_v - n0[1] * y_v
         return z_v / np.linalg.norm(z_v)
+
+
+def refit_worker_available() -> bool:
+    """True where ``refit_worker`` gets a worker: ``fork``, x86-64 and two CPUs."""
+    return _RefitWorker.available()
+
+
+def _run_to_end(generator):
+    """Drive a piece-wise generator to its end; its return value."""
+    try:
+        while True:
+            next(generator)
+    except StopIteration as stop:
+        return stop.value
+
+
+# The refit worker's shared block (float64): a stop flag, the problem (number, Λ, η, Σy²,
+# weight, p, noise, k-learning flag) and the result (number, ok, p, P, coefficients, noise),
+# each number written
+# after its data. The reader waits for the number, then reads: an order x86-64 keeps (total
+# store order); elsewhere the worker is not offered (_RefitWorker.available).
+_STOP, _PROBLEM_SEQ, _PROBLEM = 0, 1, 2
+_N_PARAMETERS = 5
+
+
+def _layout(n_basis: int) -> tuple[int, int, int]:
+    """(result number index, result start: ok flag then p, P, coefficients, block size)."""
+    problem = n_basis * n_basis + 2 * n_basis + _N_PARAMETERS + 4
+    result_seq = _PROBLEM + problem
+    size = result_seq + 3 + _N_PARAMETERS + _N_PARAMETERS**2 + 2 * n_basis
+    return result_seq, result_seq + 1, size
+
+
+def _refit_server(shared, n_basis: int, fit, wake_fd: int) -> None:
+    """The worker's loop: sleep until woken, solve the newest problem, publish the result."""
+    buf = np.frombuffer(shared, dtype=np.float64)
+    view = memoryview(shared).cast("B").cast("d")
+    b, n = n_basis, _N_PARAMETERS
+    result_seq, result, _ = _layout(b)
+    done = 0.0
+    while True:
+        ticket = view[_PROBLEM_SEQ]
+        if ticket == done:
+            # Sleep in read(): a spinning neighbour slows the loop's core by 5-15 % on a
+            # VM, and a refit has samples of slack for the wake-up. EOF: the parent is gone.
+            if view[_STOP] != 0.0 or not os.read(wake_fd, 4096):
+                return
+            continue
+        data = buf[_PROBLEM : _PROBLEM + b * b + 2 * b + n + 4].copy()
+        if view[_PROBLEM_SEQ] != ticket:
+            continue  # a newer problem arrived while copying: take that one
+        lam = data[: b * b].reshape(b, b)
+        eta = data[b * b : b * b + 2 * b].reshape(b, 2)
+        yy, weight = float(data[b * b + 2 * b]), float(data[b * b + 2 * b + 1])
+        p = data[b * b + 2 * b + 2 : b * b + 2 * b + 2 + n]
+        noise, learning_k = float(data[-2]), bool(data[-1])
+        try:
+            p_fit, P_fit, coeffs, noise_fit = _run_to_end(
+                fit((lam, eta, yy, weight, p, noise, learning_k))
+            )
+            out = buf[result + 1 : result + 2 + n + n * n + 2 * b]
+            out[:n] = p_fit
+            out[n : n + n * n] = P_fit.ravel()
+            out[n + n * n : n + n * n + 2 * b] = coeffs.ravel()
+            out[-1] = noise_fit
+            buf[result] = 1.0
+        except Exception:  # the estimator solves it in process (and meets the error there)
+            buf[result] = 0.0
+        view[result_seq] = ticket
+        done = ticket
+
+
+class _RefitWorker:
+    """A forked process that solves refit problems (:meth:`TangencyEstimator._fit`) on its
+    own core, handed over through shared memory (a pipe's pickling and wake-ups cost more
+    than the fit on a busy 1 kHz loop).
+
+    A bare ``os.fork``: the child runs only :func:`_refit_server` and ``os._exit``s, never
+    the parent's code (no ``multiprocessing`` start-up, which flushes files whose locks
+    another thread might hold at the fork; the server takes no Python lock).
+    """
+
+    @staticmethod
+    def available() -> bool:
+        cpus = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else 1
+        x86 = platform.machine().lower() in ("x86_64", "amd64")
+        return x86 and hasattr(os, "fork") and cpus >= 2
+
+    def __init__(self, fit, n_basis: int, timeout_s: float = 5.0) -> None:
+        self._n_basis = n_basis
+        self._result_seq, self._result, size = _layout(n_basis)
+        self._shared = mmap.mmap(-1, 8 * size)  # anonymous, shared with the child; zeros
+        self._buf = np.frombuffer(self._shared, dtype=np.float64)
+        self._view = memoryview(self._shared).cast("d")
+        self._timeout_s = timeout_s
+        wake_read, self._wake = os.pipe()
+        with warnings.catch_warnings():
+            # Python ≥ 3.12 warns about forking a threaded process; the child runs no code
+            # that could meet a lock held by another thread (see the class docstring).
+            warnings.simplefilter("ignore", DeprecationWarning)
+            pid = os.fork()
+        if pid == 0:  # the child
+            code = 0
+            try:
+                signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the loop's to handle
+                os.close(self._wake)
+                _refit_server(self._shared, n_basis, fit, wake_read)
+            except BaseException:
+                code = 1
+            finally:
+                os._exit(code)
+        os.close(wake_read)  # the child's copy stays open; ours would hide its EOF
+        self._pid = pid
+        self._ticket = 0
+        self.alive = True
+        self._closed = False
+
+    def _exited(self) -> bool:
+        try:
+            pid, _ = os.waitpid(self._pid, os.WNOHANG)
+        except ChildProcessError:
+            return True
+        return pid != 0
+
+    def submit(self, problem: tuple) -> int:
+        """Hand over a problem; its ticket (a newer ticket supersedes an unfinished one)."""
+        lam, eta, yy, weight, p, noise, learning_k = problem
+        b = self._n_basis
+        data = self._buf[_PROBLEM : _PROBLEM + b * b + 2 * b + _N_PARAMETERS + 4]
+        data[: b * b] = lam.ravel()
+        data[b * b : b * b + 2 * b] = eta.ravel()
+        data[b * b + 2 * b], data[b * b + 2 * b + 1] = yy, weight
+        data[b * b + 2 * b + 2 : -2] = p
+        data[-2], data[-1] = noise, float(learning_k)
+        self._ticket += 1
+        self._view[_PROBLEM_SEQ] = float(self._ticket)
+        if self.alive:
+            try:
+                os.write(self._wake, b"!")
+            except OSError:
+                self.alive = False
+        return self._ticket
+
+    def result(self, ticket: int) -> tuple | None:
+        """The fit of ``ticket`` (waits for it); None if it failed or the worker is gone."""
+        view, target, spins = self._view, float(ticket), 0
+        deadline = None
+        while self.alive and view[self._result_seq] != target:
+            spins += 1
+            if spins % 1024 == 0:
+                deadline = deadline or time.monotonic() + self._timeout_s
+                if self._exited() or time.monotonic() > deadline:
+                    self.alive = False  # from now on the refits run in process
+                    return None
+        if not self.alive:
+            return None
+        b, n, r = self._n_basis, _N_PARAMETERS, self._result
+        data = self._buf[r : r + 2 + n + n * n + 2 * b].copy()
+        if data[0] != 1.0:
+            return None
+        return (
+            data[1 : 1 + n],
+            data[1 + n : 1 + n + n * n].reshape(n, n),
+            data[1 + n + n * n : 1 + n + n * n + 2 * b].reshape(b, 2),
+            float(data[-1]),
+        )
+
+    def kill(self) -> None:
+        """Kill the child at once (tests: a worker that dies mid-run)."""
+        with contextlib.suppress(OSError):
+            os.kill(self._pid, signal.SIGKILL)
+
+    def close(self) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        self.alive = False
+        self._view[_STOP] = 1.0
+        with contextlib.suppress(OSError):
+            os.write(self._wake, b"!")
+        with contextlib.suppress(OSError):
+            os.close(self._wake)
+        deadline = time.monotonic() + 2.0
+        while not self._exited():
+            if time.monotonic() > deadline:
+                self.kill()
+                with contextlib.suppress(ChildProcessError):
+                    os.waitpid(self._pid, 0)
+                break
+            time.sleep(0.001)

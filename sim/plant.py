@@ -157,7 +157,7 @@ class SpringPlant:
         latency_ticks = round(s.sensor.latency_s / s.dt)
         self._pending: deque[tuple[float, NDArray]] = deque(maxlen=latency_ticks + 1)
         self._sequence = 0
-        self._lin: tuple | None = None  # the linearised Newton system between the halves
+        self._lin: tuple | None = None  # the Newton system from _linearise, for _settle
         self._linearise(self.q, self.alpha)
         self._settle()
         self._emit()
@@ -182,10 +182,9 @@ class SpringPlant:
         return R, p, jac
 
     # One quasi-static Newton step of E(q, α) = Σ ½k|c_G± − c_V±|² + ½K_j|q_cmd − q|² per
-    # tick, in two halves: _linearise (everything but the command: forward kinematics, the
-    # Hessian and its LU factors) and _settle (the command term of the gradient, the solve).
-    # In process they run back to back (tick); a plant in its own process linearises while
-    # the controller computes the command (sim/plant_process.py), with the same arithmetic.
+    # tick, in two halves: _linearise (everything that does not need the command: forward
+    # kinematics, the Hessian and its LU factors) and _settle (the command term of the
+    # gradient, the triangular solves, the contact update).
     #
     # With G = [J_v; r_G S] (6 × 7, S = d(x_tool)/dq up to sign) every q-block of the Hessian
     # and gradient is one product Gᵀ [G | b_grad | b_α]: Hess_qq = 2k GᵀG + K_j I,
@@ -280,23 +279,10 @@ class SpringPlant:
 
     def tick(self) -> None:
         """Advance one ``dt``: settle the arm and valve under the latest command, sample."""
-        self.begin_tick()
-        self.finish_tick()
-
-    def begin_tick(self) -> None:
-        """The first half of :meth:`tick`, which needs no command: the Newton system at the
-        current state. Call :meth:`command` (if any) and then :meth:`finish_tick`."""
-        if self._lin is not None:
-            raise RuntimeError("SpringPlant.begin_tick twice: call finish_tick in between")
         self._q_prev = self.q.copy()
         self._alpha_prev = self.alpha
         self.t += self.settings.dt
         self._linearise(self.q, self.alpha)
-
-    def finish_tick(self) -> None:
-        """The second half of :meth:`tick`: settle under ``q_cmd`` and sample the sensor."""
-        if self._lin is None:
-            raise RuntimeError("SpringPlant.finish_tick without begin_tick")
         self._settle()
         self._contact_wrench = None
         self._emit()

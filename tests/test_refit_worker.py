@@ -1,0 +1,120 @@
+"""The estimator's refit worker: the same estimates bit for bit, a fallback that keeps them.
+
+The worker solves each refit in a forked process and the estimator publishes the result at
+a fixed sample (``refit_publish_samples``), so where and how fast the refit ran must not
+change a single bit of any estimate, nor of a closed-loop run built on them.
+"""
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+
+from align_ctrl.config import ConfigError, parse_config
+from align_ctrl.estimator import (
+    EstimatorSettings,
+    TangencyEstimator,
+    WrenchSample,
+    refit_worker_available,
+)
+from sim import closed_loop as cl
+from sim.turning import simulate_turn
+
+SETTINGS = EstimatorSettings(refit_publish_samples=20, torque_scale_rel_std=0.3)
+needs_worker = pytest.mark.skipif(
+    not refit_worker_available(), reason="the refit worker needs fork, x86-64 and two CPUs"
+)
+
+
+def stream(samples=3000):
+    n = math.tan(math.radians(4.0)) * np.array([math.cos(0.7), math.sin(0.7)])
+    return simulate_turn(tuple(n), turns=samples / 10_000, seed=3, torque_bias_Nm=(0.03, -0.02, 0))
+
+
+def estimates(estimator, data, every=25, kill_at=None):
+    """The estimator's published state every ``every`` samples (n, covariance, ready)."""
+    out = []
+    for i in range(len(data.t)):
+        if i == kill_at:
+            estimator._worker.kill()
+        sample = WrenchSample(
+            data.t[i], data.wrench_sensor[i], data.theta[i], data.z_gripper_base[i]
+        )
+        estimator.update(sample)
+        if i % every == 0:
+            e = estimator.latest()
+            out.append((e.n_valve.copy(), e.n_cov.copy(), e.ready, e.noise_std_Nm))
+    return out
+
+
+def assert_same(a, b):
+    assert len(a) == len(b)
+    for (n_a, cov_a, ready_a, noise_a), (n_b, cov_b, ready_b, noise_b) in zip(a, b, strict=True):
+        np.testing.assert_array_equal(n_a, n_b)
+        np.testing.assert_array_equal(cov_a, cov_b)
+        assert ready_a == ready_b
+        assert noise_a == noise_b
+
+
+@needs_worker
+def test_the_worker_gives_the_in_process_estimates_bit_for_bit():
+    data = stream()
+    worker = TangencyEstimator(settings=dataclasses.replace(SETTINGS, refit_worker=True))
+    local = TangencyEstimator(settings=SETTINGS)
+    try:
+        assert worker.refit_in_worker
+        assert not local.refit_in_worker
+        assert_same(estimates(worker, data), estimates(local, data))
+        # It really was the worker: every refit but the first few (< 4 samples) came from it.
+        assert worker.refits_in_worker >= worker._solves - 1 > 40
+        assert local.refits_in_worker == 0
+    finally:
+        worker.close()
+
+
+@needs_worker
+def test_a_killed_worker_leaves_the_estimates_unchanged():
+    data = stream()
+    worker = TangencyEstimator(settings=dataclasses.replace(SETTINGS, refit_worker=True))
+    local = TangencyEstimator(settings=SETTINGS)
+    try:
+        assert_same(estimates(worker, data, kill_at=1234), estimates(local, data))
+        assert not worker.refit_in_worker  # noticed, and solved in process from then on
+        assert 10 < worker.refits_in_worker < worker._solves
+    finally:
+        worker.close()
+
+
+def test_without_a_worker_the_publication_sample_still_holds():
+    """spread_refit = false with a (missing) worker publishes where the worker would: the
+    in-process fallback spreads the refit too, so results never depend on the machine."""
+    data = stream(1500)
+    settings = dataclasses.replace(SETTINGS, refit_worker=True, spread_refit=False)
+    a = TangencyEstimator(settings=settings)
+    a.close()  # as if the machine had no second core
+    b = TangencyEstimator(settings=SETTINGS)
+    assert_same(estimates(a, data), estimates(b, data))
+
+
+@needs_worker
+def test_a_closed_loop_run_is_the_same_with_and_without_the_worker():
+    scenario = cl.Scenario(turns=0.25, direction_deg=135.0)
+    loop = cl.CLOSED_LOOP_ESTIMATOR
+    assert loop.refit_worker
+    assert loop.refit_publish_samples == 20
+    with_worker = cl.run_closed_loop(scenario, "estimator", estimator_settings=loop)
+    without = cl.run_closed_loop(
+        scenario, "estimator", estimator_settings=dataclasses.replace(loop, refit_worker=False)
+    )
+    for name in ("n_true", "tau_valve", "q", "q_ref", "n_estimate", "estimate_ready"):
+        np.testing.assert_array_equal(getattr(with_worker, name), getattr(without, name))
+
+
+def test_publication_must_come_before_the_next_refit():
+    with pytest.raises(ValueError, match="refit_publish_samples must be below solve_interval"):
+        EstimatorSettings(refit_publish_samples=50, solve_interval=50)
+    with pytest.raises(ConfigError, match="refit_publish_samples"):
+        parse_config({"closed_loop": {"estimator": {"refit_publish_samples": 80}}})
+    with pytest.raises(ConfigError, match="refit_publish_samples"):
+        parse_config({"estimator": {"refit_publish_samples": -1}})

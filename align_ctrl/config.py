@@ -386,7 +386,8 @@ class AlignConfig(_Strict):
             self.loop_estimator_settings()
         except ValidationError as error:
             problems = "; ".join(item["msg"] for item in error.errors())
-            raise ValueError(f"[estimator] with the [closed_loop.estimator] overrides: {problems}")
+            message = f"[estimator] with the [closed_loop.estimator] overrides: {problems}"
+            raise ValueError(message) from None
         return self
 
     def loop_estimator_settings(self) -> EstimatorSettings:

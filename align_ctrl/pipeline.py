@@ -230,3 +230,8 @@ class AlignmentPipeline:
     def stopped(self) -> bool:
         """True once the references are at rest."""
         return self.smoother.is_stopped
+
+    def close(self) -> None:
+        """Release what the pipeline holds outside this process (the estimator's refit
+        worker); idempotent, and the pipeline's state stays readable."""
+        self.estimator.close()

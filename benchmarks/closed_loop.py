@@ -28,11 +28,13 @@ The first ``warmup_ticks`` ticks are run but not counted. The garbage collector 
 Simulation benchmark (``align-ctrl bench sim``)
 -----------------------------------------------
 Real-time factor (simulated seconds / wall seconds) of the whole :func:`run_closed_loop`
-(``"estimator"`` controller, default scenario): truth recorded every tick (``record_every=1``,
-what ``align-ctrl sim`` does), every 10th tick, and every tick plus an MCAP run log
-(:func:`align_ctrl.runlog.open_closed_loop_log` to a temporary file). "loop" uses the loop's
-own wall time (``ClosedLoopRun.wall_s``); "total" also counts building the loop and, with the
-log, opening and closing the file.
+(``"estimator"`` controller, default scenario) as ``align-ctrl sim`` runs it (truth recorded
+every tick, the estimator's refits solved by its worker process), and with one thing changed
+at a time: the refit in process (the same run bit for bit), truth recorded every 10th tick,
+an MCAP run log (:func:`align_ctrl.runlog.open_closed_loop_log` to a temporary file). Every
+variant runs ``repeats`` times, round robin, and the medians are reported. "loop" uses the
+loop's own wall time (``ClosedLoopRun.wall_s``); "total" also counts building the loop (and
+forking the refit worker) and, with the log, opening and closing the file.
 """
 
 from __future__ import annotations
@@ -51,10 +53,12 @@ from typing import Any
 
 import numpy as np
 
+from align_ctrl.estimator import refit_worker_available
 from benchmarks.estimator import machine_info as _base_machine_info
 from benchmarks.estimator import timing_stats
 from sim.closed_loop import (
     CLOSED_LOOP_CONTROLLER,
+    CLOSED_LOOP_ESTIMATOR,
     Scenario,
     build_pipeline,
     build_plant,
@@ -280,10 +284,13 @@ def run_controller_benchmark(
 
 @dataclass(frozen=True)
 class SimBenchConfig:
-    """What ``bench sim`` runs: ``turns`` of the default scenario per variant (10 s each)."""
+    """What ``bench sim`` runs: ``turns`` of the default scenario per variant (10 s each),
+    every variant ``repeats`` times, round robin (this VM's speed drifts by ±30 % over
+    minutes: each variant sees the same stretches of it; the medians are compared)."""
 
     turns: float = 1.0
     sparse_record_every: int = 10
+    repeats: int = 3
     scenario: Scenario = field(default_factory=Scenario)
 
     def __post_init__(self) -> None:
@@ -291,73 +298,117 @@ class SimBenchConfig:
             raise ValueError("SimBenchConfig.turns must be > 0")
         if int(self.sparse_record_every) < 1:
             raise ValueError("SimBenchConfig.sparse_record_every must be >= 1")
+        if int(self.repeats) < 1:
+            raise ValueError("SimBenchConfig.repeats must be >= 1")
 
 
-def _sim_variant(
-    scenario: Scenario, name: str, record_every: int, with_log: bool, tmp: Path
-) -> dict[str, Any]:
+@dataclass(frozen=True)
+class _SimVariant:
+    name: str
+    record_every: int
+    with_log: bool
+    refit_worker: bool  # the shipped closed loop solves the estimator's refits in a worker
+
+
+def _sim_variants(config: SimBenchConfig) -> tuple[_SimVariant, ...]:
+    every = config.sparse_record_every
+    return (
+        _SimVariant("shipped (align-ctrl sim)", 1, False, True),
+        _SimVariant("  refit in process", 1, False, False),
+        _SimVariant(f"  record every {every}th tick", every, False, True),
+        _SimVariant("  + MCAP log", 1, True, True),
+    )
+
+
+def _sim_run(scenario: Scenario, variant: _SimVariant, tmp: Path) -> dict[str, Any]:
     from align_ctrl.runlog import open_closed_loop_log
 
     log = None
-    log_path = tmp / f"{name}.mcap"
+    log_path = tmp / "run.mcap"
+    estimator = replace(CLOSED_LOOP_ESTIMATOR, refit_worker=variant.refit_worker)
     t0 = time.perf_counter()
-    if with_log:
+    if variant.with_log:
         log = open_closed_loop_log(
             log_path, config={"scenario": asdict(scenario), "controller": "estimator"}
         )
     try:
-        run = run_closed_loop(scenario, "estimator", record_every=record_every, log=log)
+        run = run_closed_loop(
+            scenario,
+            "estimator",
+            record_every=variant.record_every,
+            log=log,
+            estimator_settings=estimator,
+        )
     finally:
         if log is not None:
             log.close()
     total = time.perf_counter() - t0
-    # run_closed_loop runs ticks + 1 plant ticks of dt for this many ticks:
-    dt = PlantSettings().dt
-    ticks = round(abs(scenario.turns) * 2.0 * math.pi / CLOSED_LOOP_CONTROLLER.turn_rate_rad_s / dt)
-    simulated = (ticks + 1) * dt
     return {
-        "variant": name,
-        "record_every": record_every,
-        "mcap_log": with_log,
-        "ticks": ticks + 1,
-        "simulated_s": simulated,
         "loop_wall_s": run.wall_s,
         "total_wall_s": total,
-        "rtf_loop": simulated / run.wall_s,
-        "rtf_total": simulated / total,
-        "log_bytes": log_path.stat().st_size if with_log else None,
+        "log_bytes": log_path.stat().st_size if variant.with_log else None,
         "qp_failures": int(np.sum(~run.qp_ok)),
         "tilt_end_deg": math.degrees(float(run.tilt_true_rad[-1])),
-        "meets_rtf_target": bool(simulated / total >= TARGET_SIM_REAL_TIME_FACTOR),
+        "refits_in_worker": run.refits_in_worker,
     }
 
 
 def run_sim_benchmark(
     config: SimBenchConfig | None = None, progress: Callable[[str], None] | None = None
 ) -> dict[str, Any]:
-    """Real-time factor of :func:`run_closed_loop` with dense, sparse and logged recording."""
+    """Real-time factor of :func:`run_closed_loop` as shipped, and with one thing changed at
+    a time (the refit in process, sparse recording, an MCAP log); medians over repeats."""
     config = SimBenchConfig() if config is None else config
     say = progress if progress is not None else (lambda _message: None)
     started = time.perf_counter()
     scenario = replace(config.scenario, turns=config.turns)
-    variants = (
-        ("record_every=1", 1, False),
-        (f"record_every={config.sparse_record_every}", config.sparse_record_every, False),
-        ("record_every=1 + MCAP log", 1, True),
-    )
-    rows = []
+    variants = _sim_variants(config)
+    # run_closed_loop runs ticks + 1 plant ticks of dt for this many ticks:
+    dt = PlantSettings().dt
+    ticks = round(abs(scenario.turns) * 2.0 * math.pi / CLOSED_LOOP_CONTROLLER.turn_rate_rad_s / dt)
+    simulated = (ticks + 1) * dt
+    runs: list[list[dict[str, Any]]] = [[] for _ in variants]
     with tempfile.TemporaryDirectory(prefix="align-ctrl-bench-") as tmp:
         # Warm-up: first calls into pinocchio, OSQP, Ruckig and the MCAP writer.
-        _sim_variant(replace(scenario, turns=0.005), "warmup", 1, True, Path(tmp))
-        for index, (name, record_every, with_log) in enumerate(variants):
-            rows.append(_sim_variant(scenario, f"v{index}", record_every, with_log, Path(tmp)))
-            rows[-1]["variant"] = name
-            say(f"  {name}: {rows[-1]['total_wall_s']:.1f} s")
+        _sim_run(replace(scenario, turns=0.005), variants[-1], Path(tmp))
+        for repeat in range(int(config.repeats)):
+            for variant, done in zip(variants, runs, strict=True):
+                done.append(_sim_run(scenario, variant, Path(tmp)))
+                rtf = simulated / done[-1]["total_wall_s"]
+                say(f"  round {repeat + 1}: {variant.name.strip()}: {rtf:.2f}× real time")
+    rows = []
+    for variant, done in zip(variants, runs, strict=True):
+        loop = float(np.median([r["loop_wall_s"] for r in done]))
+        total = float(np.median([r["total_wall_s"] for r in done]))
+        rtfs = [simulated / r["total_wall_s"] for r in done]
+        rows.append(
+            {
+                "variant": variant.name.strip(),
+                "record_every": variant.record_every,
+                "mcap_log": variant.with_log,
+                "refit_worker": variant.refit_worker,
+                "refits_in_worker": done[-1]["refits_in_worker"],
+                "ticks": ticks + 1,
+                "simulated_s": simulated,
+                "repeats": len(done),
+                "loop_wall_s": loop,
+                "total_wall_s": total,
+                "rtf_loop": simulated / loop,
+                "rtf_total": simulated / total,
+                "rtf_total_min": min(rtfs),
+                "rtf_total_max": max(rtfs),
+                "log_bytes": done[-1]["log_bytes"],
+                "qp_failures": done[-1]["qp_failures"],
+                "tilt_end_deg": done[-1]["tilt_end_deg"],
+                "meets_rtf_target": bool(simulated / total >= TARGET_SIM_REAL_TIME_FACTOR),
+            }
+        )
     return {
         "benchmark": "sim",
         "config": asdict(config),
         "machine": machine_info(),
         "gc_enabled": gc.isenabled(),
+        "refit_worker_available": refit_worker_available(),
         "target_rtf": TARGET_SIM_REAL_TIME_FACTOR,
         "variants": rows,
         "wall_time_s": time.perf_counter() - started,
@@ -451,26 +502,34 @@ def format_controller_report(result: dict[str, Any]) -> str:
 
 
 def format_sim_report(result: dict[str, Any]) -> str:
-    """Machine header, one row per variant (real-time factors), the target verdicts."""
+    """Machine header, one row per variant (median real-time factors), the target verdict."""
     cfg = result["config"]
     lines = _header(
         f"sim benchmark: run_closed_loop, 'estimator' controller, default scenario,"
-        f" {cfg['turns']:g} turn(s) per variant; RTF = simulated s / wall s",
+        f" {cfg['turns']:g} turn(s) per run, {cfg['repeats']} round(s);"
+        f" RTF = simulated s / wall s (median; min-max over the rounds)",
         result["machine"],
     )
-    lines.append(f"gc enabled: {result['gc_enabled']}")
+    lines.append(
+        f"gc enabled: {result['gc_enabled']}; refit worker available:"
+        f" {result['refit_worker_available']}"
+    )
     lines.append("")
-    width = max(len(r["variant"]) for r in result["variants"])
+    names = [r["variant"] for r in result["variants"]]
+    labels = [("  " if i else "") + n for i, n in enumerate(names)]
+    width = max(len(label) for label in labels)
     lines.append(
         f"  {'variant':<{width}}  {'sim s':>6}  {'loop s':>7}  {'RTF loop':>8}"
-        f"  {'total s':>7}  {'RTF total':>9}  {'log MB':>6}"
+        f"  {'total s':>7}  {'RTF total':>9}  {'min-max':>11}  {'log MB':>6}"
+        f"  {'refits in worker':>16}"
     )
-    for r in result["variants"]:
+    for label, r in zip(labels, result["variants"], strict=True):
         log_mb = f"{r['log_bytes'] / 1e6:.1f}" if r["log_bytes"] is not None else "-"
+        spread = f"{r['rtf_total_min']:.2f}-{r['rtf_total_max']:.2f}"
         lines.append(
-            f"  {r['variant']:<{width}}  {r['simulated_s']:>6.2f}  {r['loop_wall_s']:>7.2f}"
+            f"  {label:<{width}}  {r['simulated_s']:>6.2f}  {r['loop_wall_s']:>7.2f}"
             f"  {r['rtf_loop']:>8.2f}  {r['total_wall_s']:>7.2f}  {r['rtf_total']:>9.2f}"
-            f"  {log_mb:>6}"
+            f"  {spread:>11}  {log_mb:>6}  {r['refits_in_worker']:>16}"
         )
     lines.append("")
     for r in result["variants"]:

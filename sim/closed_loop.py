@@ -99,6 +99,7 @@ class ClosedLoopRun:
     events: list[str] = field(default_factory=list)
     stop_reason: str | None = None  # the supervisor's, None when the turn completed
     loop: Any = None  # hw.runner.LoopResult: timing, events
+    refits_in_worker: int = 0  # estimator refits solved by its worker process (speed only)
 
 
 def _yaw(angle: float) -> NDArray[np.float64]:
@@ -226,6 +227,7 @@ def run_closed_loop(
             admittance_filter_s,
             smoother_limits,
         )
+        closers.append(pipeline.close)
         kin = pipeline.kinematics
         describe = getattr(sensor, "describe", None)
         supervisor = Supervisor(supervisor_settings, kin.lower_limits, kin.upper_limits, describe)
@@ -321,6 +323,7 @@ def run_closed_loop(
         events=events[:50],
         stop_reason=loop.stop_reason,
         loop=loop,
+        refits_in_worker=pipeline.estimator.refits_in_worker,
     )
 
 

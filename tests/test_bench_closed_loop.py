@@ -47,7 +47,7 @@ def controller_run(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def sim_run():
-    code, stdout, stderr = _run(["bench", "sim", "--turns", "0.01", "--json"])
+    code, stdout, stderr = _run(["bench", "sim", "--turns", "0.01", "--repeats", "2", "--json"])
     return {"code": code, "result": json.loads(stdout), "stderr": stderr}
 
 
@@ -106,30 +106,40 @@ def test_the_benchmarked_loop_is_the_closed_loop_of_run_closed_loop():
     np.testing.assert_allclose(loop.plant.q, reference.q[-1], rtol=0, atol=1e-12)
 
 
-def test_sim_reports_three_variants_with_consistent_real_time_factors(sim_run):
+def test_sim_reports_the_shipped_run_and_one_change_at_a_time(sim_run):
     assert sim_run["code"] == 0
-    rows = sim_run["result"]["variants"]
+    result = sim_run["result"]
+    rows = result["variants"]
     assert [r["variant"] for r in rows] == [
-        "record_every=1",
-        "record_every=10",
-        "record_every=1 + MCAP log",
+        "shipped (align-ctrl sim)",
+        "refit in process",
+        "record every 10th tick",
+        "+ MCAP log",
     ]
+    assert [r["refit_worker"] for r in rows] == [True, False, True, True]
     for r in rows:
         assert r["ticks"] == 101
+        assert r["repeats"] == 2
         assert r["simulated_s"] == pytest.approx(0.101)
         assert 0 < r["loop_wall_s"] <= r["total_wall_s"]
         assert r["rtf_loop"] == pytest.approx(r["simulated_s"] / r["loop_wall_s"])
         assert r["rtf_total"] == pytest.approx(r["simulated_s"] / r["total_wall_s"])
+        assert r["rtf_total_min"] <= r["rtf_total"] <= r["rtf_total_max"]
         assert r["meets_rtf_target"] == (r["rtf_total"] >= bc.TARGET_SIM_REAL_TIME_FACTOR)
         assert r["qp_failures"] == 0
+        if not r["refit_worker"] or not result["refit_worker_available"]:
+            assert r["refits_in_worker"] == 0
+    # The worker changes the speed, never the run.
+    assert rows[0]["tilt_end_deg"] == rows[1]["tilt_end_deg"]
     assert [r["log_bytes"] is not None and r["log_bytes"] > 0 for r in rows] == [
+        False,
         False,
         False,
         True,
     ]
     text = sim_run["stderr"]
     assert "mcap " in text.split("versions: ", 1)[1]
-    assert text.count("target full-stack sim ≥ 5× real time") == 3
+    assert text.count("target full-stack sim ≥ 5× real time") == 4
 
 
 @pytest.mark.parametrize(
@@ -138,6 +148,7 @@ def test_sim_reports_three_variants_with_consistent_real_time_factors(sim_run):
         (["bench", "controller", "--ticks", "0"], "--ticks"),
         (["bench", "sim", "--turns", "0"], "--turns"),
         (["bench", "sim", "--turns", "nan"], "--turns"),
+        (["bench", "sim", "--repeats", "0"], "--repeats"),
     ],
 )
 def test_bad_arguments_are_usage_errors(argv, flag):

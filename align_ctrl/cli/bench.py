@@ -97,9 +97,9 @@ def add_parser(sub) -> None:
         help="real-time factor of the closed-loop simulation (with/without recording, MCAP log)",
         description=(
             "Runs the closed loop of `align-ctrl sim` (estimator controller, default scenario) "
-            "with truth recorded every tick, every 10th tick, and every tick plus an MCAP run "
-            "log to a temporary file; prints simulated seconds / wall seconds for each "
-            "(see docs/benchmarks.md)."
+            "as shipped, then with the estimator's refit in process, truth recorded every 10th "
+            "tick, and an MCAP run log to a temporary file, round robin; prints the median "
+            "simulated seconds / wall seconds for each (see docs/benchmarks.md)."
         ),
     )
     sim.add_argument(
@@ -107,6 +107,12 @@ def add_parser(sub) -> None:
         type=float,
         default=1.0,
         help="valve turns per variant, 10 simulated seconds each (default 1)",
+    )
+    sim.add_argument(
+        "--repeats",
+        type=int,
+        default=3,
+        help="rounds over all variants; the report gives medians (default 3)",
     )
     sim.add_argument(
         "--json",
@@ -199,11 +205,18 @@ def run_sim(args: argparse.Namespace) -> int:
     if not (math.isfinite(args.turns) and 0 < args.turns <= 20):
         raise UsageError(f"--turns {args.turns}: give a number of turns in (0, 20]")
 
+    if not 1 <= args.repeats <= 50:
+        raise UsageError(f"--repeats {args.repeats}: give a number of rounds in [1, 50]")
+
     from benchmarks import closed_loop
 
-    config = closed_loop.SimBenchConfig(turns=args.turns)
+    config = closed_loop.SimBenchConfig(turns=args.turns, repeats=args.repeats)
     report = sys.stderr if args.json else sys.stdout
-    print(f"bench sim: {config.turns:g} turn(s) per variant, 3 variants", file=sys.stderr)
+    count = len(closed_loop._sim_variants(config))
+    print(
+        f"bench sim: {config.turns:g} turn(s) per run, {count} variants, {config.repeats} rounds",
+        file=sys.stderr,
+    )
     result = closed_loop.run_sim_benchmark(
         config, progress=lambda line: print(line, file=sys.stderr)
     )

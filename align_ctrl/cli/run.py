@@ -55,6 +55,7 @@ def run(args: argparse.Namespace) -> int:
     log_path = output_path(args.log, "--log", {".mcap"}) if args.log else None
     devices = open_devices(config, seed=args.seed)
     log = None
+    pipeline = None
     try:
         arm, sensor = devices.arm, devices.sensor
         pipeline, supervisor = prepare_loop(config, devices, args.controller)
@@ -84,6 +85,8 @@ def run(args: argparse.Namespace) -> int:
     finally:
         if log is not None:
             log.close()
+        if pipeline is not None:
+            pipeline.close()
         devices.close()
     summary = _summary(config, args, result, pipeline, sensor, devices)
     if args.json:

@@ -278,8 +278,8 @@ class ControllerDiagnostics:
     total_shift_m: float = math.nan
     iterations: int = -1
     solve_time_s: float = math.nan
-    # (row names, A dq, lower, upper, tolerance) of the solved QP; the names of the active
-    # rows are worked out only when asked for (the 1 kHz loop rarely does).
+    # (row names, (dq, C dq), lower, upper, tolerance) of the solved QP, A = [I; C]; the names
+    # of the active rows are worked out only when asked for (the 1 kHz loop rarely does).
     activity: tuple | None = field(default=None, repr=False, compare=False)
 
     @property
@@ -288,11 +288,10 @@ class ControllerDiagnostics:
         ``"<row> upper"`` or ``"<row> lower"``."""
         if self.activity is None:
             return ()
-        names, a, lower, upper, tol = self.activity
+        names, (dq, c_dq), lower, upper, tol = self.activity
+        a = [*dq.tolist(), *c_dq.tolist()]
         active = []
-        for name, a_i, lo, hi in zip(
-            names, a.tolist(), lower.tolist(), upper.tolist(), strict=True
-        ):
+        for name, a_i, lo, hi in zip(names, a, lower.tolist(), upper.tolist(), strict=True):
             if hi - a_i <= tol * (1.0 + abs(hi)) and math.isfinite(hi):
                 active.append(name + " upper")
             elif a_i - lo <= tol * (1.0 + abs(lo)) and math.isfinite(lo):
@@ -850,11 +849,17 @@ class QPAdmittanceController:
             reason = "solver returned a non-finite solution"
             return self._fallback(inp, reason, ControllerDiagnostics(**diagnostics))
         # Solver tolerance (~eps) may leave the joint box by a hair: clip onto it.
-        dq = np.minimum(np.maximum(x, lower[:N_JOINTS]), upper[:N_JOINTS])  # = np.clip
+        dq = np.maximum(x, lower[:N_JOINTS])
+        np.minimum(dq, upper[:N_JOINTS], out=dq)  # = np.clip
         self._x_prev = dq
         # A dq (the identity rows' is dq) and the bounds, copied: the buffers are reused.
-        a = np.concatenate((dq, C @ dq))
-        activity = (self._row_names, a, lower.copy(), upper.copy(), 10.0 * self.settings.solver_eps)
+        activity = (
+            self._row_names,
+            (dq, C @ dq),
+            lower.copy(),
+            upper.copy(),
+            10.0 * self.settings.solver_eps,
+        )
         return ControllerOutput(
             t=float(inp.t),
             dq=dq,

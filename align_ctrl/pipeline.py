@@ -101,9 +101,8 @@ def gripper_angle(R_base_sensor: NDArray, R_base_tool: NDArray) -> float:
     written out in floats (this runs every tick; numpy's cross and norm cost more than the
     arithmetic).
     """
-    R = R_base_sensor.T @ R_base_tool
-    zx, zy, zz = float(R[0, 2]), float(R[1, 2]), float(R[2, 2])
-    tx, ty, tz = float(R[0, 0]), float(R[1, 0]), float(R[2, 0])
+    # x_tool and z_tool in sensor axes: one product, then Python floats.
+    (tx, zx), (ty, zy), (tz, zz) = (R_base_sensor.T @ R_base_tool[:, ::2]).tolist()
     norm = math.hypot(zz, zy)
     y1, y2 = zz / norm, -zy / norm  # y_G = (0, y1, y2)
     x0, x1, x2 = y1 * zz - y2 * zy, y2 * zx, -y1 * zx  # x_G = y_G × z_G

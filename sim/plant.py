@@ -104,10 +104,10 @@ class PlantTruth:
 
 
 def _cross(a: NDArray, b: NDArray) -> NDArray:
-    """3-vector cross product (np.cross costs ~10 µs of axis handling per call)."""
-    return np.array(
-        [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]
-    )
+    """3-vector cross product in floats (np.cross costs ~10 µs of axis handling per call,
+    indexing NumPy scalars ~1 µs more than this)."""
+    (a0, a1, a2), (b0, b1, b2) = a.tolist(), b.tolist()
+    return np.array((a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0))
 
 
 def _skew(v: NDArray) -> NDArray:
@@ -318,7 +318,7 @@ class SpringPlant:
         return PlantTruth(
             t=self.t,
             n=n,
-            tilt_rad=math.atan(float(np.hypot(*n))),
+            tilt_rad=math.atan(math.hypot(*n.tolist())),
             offset_m=offset,
             force_valve_N=force,
             tau_valve_Nm=tau,

@@ -657,7 +657,7 @@ class TangencyEstimator:
             yield
         if self._worker is not None and fit is None:
             fit = self._worker.result(ticket)
-            if fit is None:  # the worker failed or is gone: solve here (the same result)
+            if fit is None:  # late, failed or gone: solve here (the same result)
                 fit = _run_to_end(self._fit(problem))
             else:
                 self.refits_in_worker += 1
@@ -915,13 +915,12 @@ class _RefitWorker:
         x86 = platform.machine().lower() in ("x86_64", "amd64")
         return x86 and hasattr(os, "fork") and cpus >= 2
 
-    def __init__(self, fit, n_basis: int, timeout_s: float = 5.0) -> None:
+    def __init__(self, fit, n_basis: int) -> None:
         self._n_basis = n_basis
         self._result_seq, self._result, size = _layout(n_basis)
         self._shared = mmap.mmap(-1, 8 * size)  # anonymous, shared with the child; zeros
         self._buf = np.frombuffer(self._shared, dtype=np.float64)
         self._view = memoryview(self._shared).cast("d")
-        self._timeout_s = timeout_s
         wake_read, self._wake = os.pipe()
         with warnings.catch_warnings():
             # Python ≥ 3.12 warns about forking a threaded process; the child runs no code
@@ -970,16 +969,20 @@ class _RefitWorker:
                 self.alive = False
         return self._ticket
 
-    def result(self, ticket: int) -> tuple | None:
-        """The fit of ``ticket`` (waits for it); None if it failed or the worker is gone."""
+    def result(self, ticket: int, patience_s: float = 1e-3) -> tuple | None:
+        """The fit of ``ticket``, waiting up to ``patience_s`` for it; None if it is late,
+        failed, or the worker is gone (then the caller solves it: about as long as the wait
+        it saves — a late worker is one whose core the hypervisor took away for tens of ms)."""
         view, target, spins = self._view, float(ticket), 0
-        deadline = None
+        deadline = time.perf_counter() + patience_s
         while self.alive and view[self._result_seq] != target:
             spins += 1
-            if spins % 1024 == 0:
-                deadline = deadline or time.monotonic() + self._timeout_s
-                if self._exited() or time.monotonic() > deadline:
+            if spins % 64 == 0:
+                late = time.perf_counter() > deadline
+                if (late or spins % 4096 == 0) and self._exited():
                     self.alive = False  # from now on the refits run in process
+                    return None
+                if late:
                     return None
         if not self.alive:
             return None
@@ -1009,6 +1012,8 @@ class _RefitWorker:
             os.write(self._wake, b"!")
         with contextlib.suppress(OSError):
             os.close(self._wake)
+        # The child exits within a wake-up (or a fit) of the flag; yield rather than sleep, a
+        # 1 ms sleep lasts ~8 ms on this VM.
         deadline = time.monotonic() + 2.0
         while not self._exited():
             if time.monotonic() > deadline:
@@ -1016,4 +1021,4 @@ class _RefitWorker:
                 with contextlib.suppress(ChildProcessError):
                     os.waitpid(self._pid, 0)
                 break
-            time.sleep(0.001)
+            os.sched_yield()

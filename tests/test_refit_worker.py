@@ -16,6 +16,7 @@ from align_ctrl.estimator import (
     EstimatorSettings,
     TangencyEstimator,
     WrenchSample,
+    _RefitWorker,
     refit_worker_available,
 )
 from sim import closed_loop as cl
@@ -57,8 +58,15 @@ def assert_same(a, b):
         assert noise_a == noise_b
 
 
+@pytest.fixture
+def patient(monkeypatch):
+    """The loop gives a late worker 1 ms, then solves the refit itself; here (samples fed
+    as fast as they come, a busy CI machine) wait for it, to see that the worker did it."""
+    monkeypatch.setattr(_RefitWorker.result, "__defaults__", (5.0,))
+
+
 @needs_worker
-def test_the_worker_gives_the_in_process_estimates_bit_for_bit():
+def test_the_worker_gives_the_in_process_estimates_bit_for_bit(patient):
     data = stream()
     worker = TangencyEstimator(settings=dataclasses.replace(SETTINGS, refit_worker=True))
     local = TangencyEstimator(settings=SETTINGS)
@@ -74,7 +82,7 @@ def test_the_worker_gives_the_in_process_estimates_bit_for_bit():
 
 
 @needs_worker
-def test_a_killed_worker_leaves_the_estimates_unchanged():
+def test_a_killed_worker_leaves_the_estimates_unchanged(patient):
     data = stream()
     worker = TangencyEstimator(settings=dataclasses.replace(SETTINGS, refit_worker=True))
     local = TangencyEstimator(settings=SETTINGS)
@@ -82,6 +90,21 @@ def test_a_killed_worker_leaves_the_estimates_unchanged():
         assert_same(estimates(worker, data, kill_at=1234), estimates(local, data))
         assert not worker.refit_in_worker  # noticed, and solved in process from then on
         assert 10 < worker.refits_in_worker < worker._solves
+    finally:
+        worker.close()
+
+
+@needs_worker
+def test_a_late_worker_is_not_waited_for():
+    """Impatient (the loop's default, 1 ms): refits come from wherever they are ready first,
+    and the estimates are still the same."""
+    data = stream(2000)
+    settings = dataclasses.replace(SETTINGS, refit_publish_samples=4)  # no slack at all
+    worker = TangencyEstimator(settings=dataclasses.replace(settings, refit_worker=True))
+    local = TangencyEstimator(settings=settings)
+    try:
+        assert_same(estimates(worker, data), estimates(local, data))
+        assert worker.refit_in_worker  # late is not dead
     finally:
         worker.close()
 

@@ -270,7 +270,8 @@ def run_closed_loop(
                 rec["t"][row] = truth.t
                 rec["n_true"][row] = truth.n
                 rec["tilt"][row] = truth.tilt_rad
-                rec["lat"][row] = float(np.hypot(*truth.force_valve_N[:2]))
+                fx, fy, _ = truth.force_valve_N.tolist()
+                rec["lat"][row] = math.hypot(fx, fy)
                 rec["offset"][row] = truth.offset_m
                 rec["tau"][row] = truth.tau_valve_Nm
                 rec["alpha"][row] = truth.alpha_rad

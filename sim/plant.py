@@ -52,6 +52,7 @@ __all__ = [
 ]
 
 JOINT_STIFFNESS_LOW_COMPLIANCE = 0.5 * 180.0 / math.pi  # N·m/rad (0.5 N·m/deg, paper III-A)
+_NOISE_BLOCK = 1024  # sensor samples of noise drawn at once
 
 
 @dataclass(frozen=True)
@@ -154,6 +155,11 @@ class SpringPlant:
             [sensor.force_resolution_N] * 3 + [sensor.torque_resolution_Nm] * 3
         )
         self._wrench_buffer = np.zeros(6)
+        self._gain_per_count = self._gain / self._resolution
+        self._noise_row = _NOISE_BLOCK  # draw at the first sample
+        # Contact wrench in valve axes from d and r̂ × e (see _wrench): constant maps.
+        self._force_map = (-2.0 * self._k) * self.R_base_valve.T
+        self._torque_map = (-2.0 * self._k * self._r_v) * self.R_base_valve.T
         latency_ticks = round(s.sensor.latency_s / s.dt)
         self._pending: deque[tuple[float, NDArray]] = deque(maxlen=latency_ticks + 1)
         self._sequence = 0
@@ -259,23 +265,28 @@ class SpringPlant:
         Σ f = −2k d, τ = r_V r̂ × (f+ − f−) = −2k r_V r̂ × e. Valve frame. Computed once per
         tick (the sensor sample and the truth share it)."""
         if self._contact_wrench is None:
-            k2 = -2.0 * self._k
-            R = self.R_base_valve.T
             self._contact_wrench = (
-                R @ (k2 * self._d),
-                R @ ((k2 * self._r_v) * _cross(self._radial, self._e)),
+                self._force_map @ self._d,
+                self._torque_map @ _cross(self._radial, self._e),
             )
         return self._contact_wrench
 
     def _emit(self) -> None:
+        """The sensor's sample: counts = round((gain · wrench + bias + noise) / resolution)."""
         force, tau = self._wrench()
-        wrench = self._wrench_buffer  # [f; τ] without a concatenate
-        wrench[:3], wrench[3:] = force, tau
-        wrench = wrench * self._gain + self._bias
-        wrench += self._noise * self._rng.standard_normal(6)
-        np.rint(wrench / self._resolution, out=wrench)  # = np.round: counts of the sensor
-        wrench *= self._resolution
-        self._pending.append((self.t, wrench))
+        if self._noise_row == _NOISE_BLOCK:
+            # Noise for the next ticks in one draw (the same stream as one draw per tick),
+            # with the bias, in counts.
+            draw = self._rng.standard_normal((_NOISE_BLOCK, 6))
+            self._offset_counts = (draw * self._noise + self._bias) / self._resolution
+            self._noise_row = 0
+        counts = self._wrench_buffer  # [f; τ] without a concatenate
+        counts[:3], counts[3:] = force, tau
+        np.multiply(counts, self._gain_per_count, out=counts)
+        counts += self._offset_counts[self._noise_row]
+        self._noise_row += 1
+        np.rint(counts, out=counts)  # = np.round: counts of the sensor
+        self._pending.append((self.t, counts * self._resolution))
 
     def tick(self) -> None:
         """Advance one ``dt``: settle the arm and valve under the latest command, sample."""

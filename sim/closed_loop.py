@@ -102,6 +102,24 @@ class ClosedLoopRun:
     refits_in_worker: int = 0  # estimator refits solved by its worker process (speed only)
 
 
+# The recorded row: scalars first, then the vectors, in the order record() writes them.
+_RECORD: dict[str, int | slice] = {
+    "t": 0,
+    "tilt": 1,
+    "lat": 2,
+    "alpha": 3,
+    "ready": 4,
+    "ok": 5,
+    "n_true": slice(6, 8),
+    "offset": slice(8, 11),
+    "tau": slice(11, 14),
+    "q": slice(14, 21),
+    "q_ref": slice(21, 28),
+    "n_est": slice(28, 30),
+}
+_RECORD_WIDTH = 30
+
+
 def _yaw(angle: float) -> NDArray[np.float64]:
     c, s = math.cos(angle), math.sin(angle)
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
@@ -234,20 +252,9 @@ def run_closed_loop(
         ctrl_settings = pipeline.controller_settings
         ticks = round(abs(sc.turns) * 2.0 * math.pi / abs(ctrl_settings.turn_rate_rad_s) / dt)
         rows = ticks // record_every + 1
-        rec = {
-            "t": np.zeros(rows),
-            "n_true": np.zeros((rows, 2)),
-            "tilt": np.zeros(rows),
-            "lat": np.zeros(rows),
-            "offset": np.zeros((rows, 3)),
-            "tau": np.zeros((rows, 3)),
-            "alpha": np.zeros(rows),
-            "q": np.zeros((rows, 7)),
-            "q_ref": np.zeros((rows, 7)),
-            "n_est": np.zeros((rows, 2)),
-            "ready": np.zeros(rows, dtype=bool),
-            "ok": np.zeros(rows, dtype=bool),
-        }
+        # One float row per recorded tick (one write per tick instead of twelve): columns of
+        # _RECORD, booleans as 0.0 / 1.0.
+        table = np.zeros((rows, _RECORD_WIDTH))
         events: list[str] = []
         row = 0
         alarm_reported = False
@@ -267,19 +274,26 @@ def run_closed_loop(
                 events.append(f"t = {plant.t:.3f} s: QP fallback: {out.status}")
             if k % record_every == 0:
                 truth = plant.truth()
-                rec["t"][row] = truth.t
-                rec["n_true"][row] = truth.n
-                rec["tilt"][row] = truth.tilt_rad
                 fx, fy, _ = truth.force_valve_N.tolist()
-                rec["lat"][row] = math.hypot(fx, fy)
-                rec["offset"][row] = truth.offset_m
-                rec["tau"][row] = truth.tau_valve_Nm
-                rec["alpha"][row] = truth.alpha_rad
-                rec["q"][row] = truth.q
-                rec["q_ref"][row] = result.command.q
-                rec["n_est"][row] = estimate.n_valve
-                rec["ready"][row] = estimate.ready
-                rec["ok"][row] = out.ok
+                scalars = (
+                    truth.t,
+                    truth.tilt_rad,
+                    math.hypot(fx, fy),
+                    truth.alpha_rad,
+                    float(estimate.ready),
+                    float(out.ok),
+                )
+                table[row] = np.concatenate(
+                    (
+                        scalars,
+                        truth.n,
+                        truth.offset_m,
+                        truth.tau_valve_Nm,
+                        truth.q,
+                        result.command.q,
+                        estimate.n_valve,
+                    )
+                )
                 row += 1
 
         def world_step() -> None:
@@ -305,21 +319,21 @@ def run_closed_loop(
             close()
     if loop.stop_reason is not None:
         events.append(f"t = {loop.t_end:.3f} s: supervisor stop: {loop.stop_reason}")
-    cut = slice(0, row)
+    column = {name: table[:row, cols] for name, cols in _RECORD.items()}
     return ClosedLoopRun(
         controller=controller,
-        t=rec["t"][cut],
-        n_true=rec["n_true"][cut],
-        tilt_true_rad=rec["tilt"][cut],
-        lateral_force_N=rec["lat"][cut],
-        offset_m=rec["offset"][cut],
-        tau_valve=rec["tau"][cut],
-        alpha=rec["alpha"][cut],
-        q=rec["q"][cut],
-        q_ref=rec["q_ref"][cut],
-        n_estimate=rec["n_est"][cut],
-        estimate_ready=rec["ready"][cut],
-        qp_ok=rec["ok"][cut],
+        t=column["t"].copy(),
+        n_true=column["n_true"].copy(),
+        tilt_true_rad=column["tilt"].copy(),
+        lateral_force_N=column["lat"].copy(),
+        offset_m=column["offset"].copy(),
+        tau_valve=column["tau"].copy(),
+        alpha=column["alpha"].copy(),
+        q=column["q"].copy(),
+        q_ref=column["q_ref"].copy(),
+        n_estimate=column["n_est"].copy(),
+        estimate_ready=column["ready"] != 0.0,
+        qp_ok=column["ok"] != 0.0,
         wall_s=loop.wall_s,
         events=events[:50],
         stop_reason=loop.stop_reason,

@@ -11,8 +11,9 @@ without polluting each other's caches every tick. Each tick is cut into pieces t
 
 * ``estimator``: :meth:`AlignmentPipeline.sense` — forward kinematics and Jacobian (computed
   once per tick and handed to the controller), the gripper angle θ, rotating the wrench, and
-  ``TangencyEstimator.update`` (with the refit every ``solve_interval`` samples that runs
-  inside it) plus ``latest()``;
+  ``TangencyEstimator.update`` (with the first piece of the refit every ``solve_interval``
+  samples; the rest runs in the estimator's worker process, as in the shipped closed loop)
+  plus ``latest()``;
 * ``controller``: :meth:`AlignmentPipeline.decide` — building the ``ControllerInput`` and
   ``QPAdmittanceController.update``;
 * ``smoother``: :meth:`AlignmentPipeline.smooth` — ``RuckigSmoother.step``;

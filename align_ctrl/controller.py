@@ -205,6 +205,10 @@ class ControllerSettings:
 def _vector(name: str, value: ArrayLike | None, size: int) -> NDArray[np.float64] | None:
     if value is None:
         return None
+    if type(value) is np.ndarray and value.dtype == np.float64 and value.shape == (size,):
+        arr = value.copy()  # the 1 kHz loop's case: a float64 vector already
+        arr.flags.writeable = False
+        return arr
     try:
         arr = np.array(value, dtype=float)
     except (TypeError, ValueError):

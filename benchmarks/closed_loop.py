@@ -327,7 +327,7 @@ def _sim_run(scenario: Scenario, variant: _SimVariant, tmp: Path) -> dict[str, A
     log = None
     log_path = tmp / "run.mcap"
     estimator = replace(CLOSED_LOOP_ESTIMATOR, refit_worker=variant.refit_worker)
-    t0 = time.perf_counter()
+    t0, cpu0 = time.perf_counter(), time.process_time()
     if variant.with_log:
         log = open_closed_loop_log(
             log_path, config={"scenario": asdict(scenario), "controller": "estimator"}
@@ -343,10 +343,11 @@ def _sim_run(scenario: Scenario, variant: _SimVariant, tmp: Path) -> dict[str, A
     finally:
         if log is not None:
             log.close()
-    total = time.perf_counter() - t0
+    total, cpu = time.perf_counter() - t0, time.process_time() - cpu0
     return {
         "loop_wall_s": run.wall_s,
         "total_wall_s": total,
+        "total_cpu_s": cpu,
         "log_bytes": log_path.stat().st_size if variant.with_log else None,
         "qp_failures": int(np.sum(~run.qp_ok)),
         "tilt_end_deg": math.degrees(float(run.tilt_true_rad[-1])),
@@ -382,6 +383,7 @@ def run_sim_benchmark(
         loop = float(np.median([r["loop_wall_s"] for r in done]))
         total = float(np.median([r["total_wall_s"] for r in done]))
         rtfs = [simulated / r["total_wall_s"] for r in done]
+        cpu = float(np.median([r["total_cpu_s"] for r in done]))
         rows.append(
             {
                 "variant": variant.name.strip(),
@@ -398,6 +400,8 @@ def run_sim_benchmark(
                 "rtf_total": simulated / total,
                 "rtf_total_min": min(rtfs),
                 "rtf_total_max": max(rtfs),
+                "total_cpu_s": cpu,
+                "rtf_cpu": simulated / cpu,
                 "log_bytes": done[-1]["log_bytes"],
                 "qp_failures": done[-1]["qp_failures"],
                 "tilt_end_deg": done[-1]["tilt_end_deg"],
@@ -513,7 +517,8 @@ def format_sim_report(result: dict[str, Any]) -> str:
     )
     lines.append(
         f"gc enabled: {result['gc_enabled']}; refit worker available:"
-        f" {result['refit_worker_available']}"
+        f" {result['refit_worker_available']}; RTF cpu = simulated s / CPU s of this process"
+        " (leaves out the time the VM's vCPU was taken away, and the worker's CPU)"
     )
     lines.append("")
     names = [r["variant"] for r in result["variants"]]
@@ -521,7 +526,7 @@ def format_sim_report(result: dict[str, Any]) -> str:
     width = max(len(label) for label in labels)
     lines.append(
         f"  {'variant':<{width}}  {'sim s':>6}  {'loop s':>7}  {'RTF loop':>8}"
-        f"  {'total s':>7}  {'RTF total':>9}  {'min-max':>11}  {'log MB':>6}"
+        f"  {'total s':>7}  {'RTF total':>9}  {'min-max':>11}  {'RTF cpu':>7}  {'log MB':>6}"
         f"  {'refits in worker':>16}"
     )
     for label, r in zip(labels, result["variants"], strict=True):
@@ -530,7 +535,7 @@ def format_sim_report(result: dict[str, Any]) -> str:
         lines.append(
             f"  {label:<{width}}  {r['simulated_s']:>6.2f}  {r['loop_wall_s']:>7.2f}"
             f"  {r['rtf_loop']:>8.2f}  {r['total_wall_s']:>7.2f}  {r['rtf_total']:>9.2f}"
-            f"  {spread:>11}  {log_mb:>6}  {r['refits_in_worker']:>16}"
+            f"  {spread:>11}  {r['rtf_cpu']:>7.2f}  {log_mb:>6}  {r['refits_in_worker']:>16}"
         )
     lines.append("")
     for r in result["variants"]:

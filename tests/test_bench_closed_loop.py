@@ -125,6 +125,8 @@ def test_sim_reports_the_shipped_run_and_one_change_at_a_time(sim_run):
         assert r["rtf_loop"] == pytest.approx(r["simulated_s"] / r["loop_wall_s"])
         assert r["rtf_total"] == pytest.approx(r["simulated_s"] / r["total_wall_s"])
         assert r["rtf_total_min"] <= r["rtf_total"] <= r["rtf_total_max"]
+        assert r["rtf_cpu"] == pytest.approx(r["simulated_s"] / r["total_cpu_s"])
+        assert r["total_cpu_s"] > 0
         assert r["meets_rtf_target"] == (r["rtf_total"] >= bc.TARGET_SIM_REAL_TIME_FACTOR)
         assert r["qp_failures"] == 0
         if not r["refit_worker"] or not result["refit_worker_available"]:

@@ -5,6 +5,7 @@ a fixed sample (``refit_publish_samples``), so where and how fast the refit ran 
 change a single bit of any estimate, nor of a closed-loop run built on them.
 """
 
+import contextlib
 import dataclasses
 import math
 
@@ -65,33 +66,36 @@ def patient(monkeypatch):
     monkeypatch.setattr(_RefitWorker.result, "__defaults__", (5.0,))
 
 
+@contextlib.contextmanager
+def worker_and_local(settings=SETTINGS):
+    """The same estimator twice: refits in the worker, and in process."""
+    worker = TangencyEstimator(settings=dataclasses.replace(settings, refit_worker=True))
+    local = TangencyEstimator(settings=settings)
+    try:
+        yield worker, local
+    finally:
+        worker.close()
+
+
 @needs_worker
 def test_the_worker_gives_the_in_process_estimates_bit_for_bit(patient):
     data = stream()
-    worker = TangencyEstimator(settings=dataclasses.replace(SETTINGS, refit_worker=True))
-    local = TangencyEstimator(settings=SETTINGS)
-    try:
+    with worker_and_local() as (worker, local):
         assert worker.refit_in_worker
         assert not local.refit_in_worker
         assert_same(estimates(worker, data), estimates(local, data))
         # It really was the worker: every refit but the first few (< 4 samples) came from it.
         assert worker.refits_in_worker >= worker._solves - 1 > 40
         assert local.refits_in_worker == 0
-    finally:
-        worker.close()
 
 
 @needs_worker
 def test_a_killed_worker_leaves_the_estimates_unchanged(patient):
     data = stream()
-    worker = TangencyEstimator(settings=dataclasses.replace(SETTINGS, refit_worker=True))
-    local = TangencyEstimator(settings=SETTINGS)
-    try:
+    with worker_and_local() as (worker, local):
         assert_same(estimates(worker, data, kill_at=1234), estimates(local, data))
         assert not worker.refit_in_worker  # noticed, and solved in process from then on
         assert 10 < worker.refits_in_worker < worker._solves
-    finally:
-        worker.close()
 
 
 @needs_worker
@@ -100,13 +104,9 @@ def test_a_late_worker_is_not_waited_for():
     and the estimates are still the same."""
     data = stream(2000)
     settings = dataclasses.replace(SETTINGS, refit_publish_samples=4)  # no slack at all
-    worker = TangencyEstimator(settings=dataclasses.replace(settings, refit_worker=True))
-    local = TangencyEstimator(settings=settings)
-    try:
+    with worker_and_local(settings) as (worker, local):
         assert_same(estimates(worker, data), estimates(local, data))
         assert worker.refit_in_worker  # late is not dead
-    finally:
-        worker.close()
 
 
 def test_without_a_worker_the_publication_sample_still_holds():

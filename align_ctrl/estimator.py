@@ -631,10 +631,10 @@ class TangencyEstimator:
         """The refit as a generator: each ``yield`` ends a piece of ≲ 0.15 ms (spread_refit).
 
         The first piece folds the statistics in, re-anchors Δn and states the fit's problem
-        (whitened data L, w, the warm start and the priors: read now, since flushes in between
-        update Λ and η in place); :meth:`_fit` solves it in the later pieces, here or in the
-        refit worker (``refit_worker``: the same code, so the same result, published at the
-        same sample). Only the last piece publishes (``_p``, ``_P``, coefficients, ``_solves``).
+        (a copy of Λ, η and the warm start as of now, since flushes in between update Λ and η
+        in place); :meth:`_fit` solves it in the later pieces, here or in the refit worker
+        (``refit_worker``: the same code, so the same result, published at the same sample).
+        Only the last piece publishes (``_p``, ``_P``, coefficients, ``_solves``).
         """
         self._flush()
         self._reanchor()
@@ -672,9 +672,9 @@ class TangencyEstimator:
             self.settings.k_learning_min_tilt_rad,
         )
         self._learning_k = tilt_rms > gate
-        return (
-            self._Lambda,
-            self._eta,
+        return (  # copies: flushes before the fit runs (late, in process) update Λ, η in place
+            self._Lambda.copy(),
+            self._eta.copy(),
             self._yy,
             self._weight,
             self._p.copy(),

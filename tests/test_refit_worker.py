@@ -109,6 +109,21 @@ def test_a_late_worker_is_not_waited_for():
         assert worker.refit_in_worker  # late is not dead
 
 
+@needs_worker
+def test_a_refit_solved_late_in_process_uses_the_statistics_of_its_start(monkeypatch):
+    """Zero patience: every refit is solved in process at its publication sample, 40 samples
+    (and a flush of 32 new samples into Λ, η) after it started; it must still use the
+    statistics of its start, as the worker and the spread refit do."""
+    monkeypatch.setattr(_RefitWorker.result, "__defaults__", (0.0,))
+    data = stream(2500)
+    with worker_and_local(dataclasses.replace(SETTINGS, refit_publish_samples=40)) as (
+        worker,
+        local,
+    ):
+        assert_same(estimates(worker, data), estimates(local, data))
+        assert worker.refit_in_worker
+
+
 def test_without_a_worker_the_publication_sample_still_holds():
     """spread_refit = false with a (missing) worker publishes where the worker would: the
     in-process fallback spreads the refit too, so results never depend on the machine."""

@@ -845,9 +845,10 @@ def _run_to_end(generator):
 
 # The refit worker's shared block (float64): a stop flag, the problem (number, Λ, η, Σy²,
 # weight, p, noise, k-learning flag) and the result (number, ok, p, P, coefficients, noise),
-# each number written
-# after its data. The reader waits for the number, then reads: an order x86-64 keeps (total
-# store order); elsewhere the worker is not offered (_RefitWorker.available).
+# each number written after its data. The reader waits for the number, then reads: an order
+# x86-64 keeps (total store order); elsewhere the worker is not offered (available()). The
+# loop hands over a problem only after it has read the previous result, and waits only for
+# the newest ticket, so a result torn by a newer problem is never read.
 _STOP, _PROBLEM_SEQ, _PROBLEM = 0, 1, 2
 _N_PARAMETERS = 5
 
@@ -930,7 +931,8 @@ class _RefitWorker:
         if pid == 0:  # the child
             code = 0
             try:
-                signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the loop's to handle
+                with contextlib.suppress(ValueError):  # Ctrl-C is the loop's to handle
+                    signal.signal(signal.SIGINT, signal.SIG_IGN)
                 os.close(self._wake)
                 _refit_server(self._shared, n_basis, fit, wake_read)
             except BaseException:

@@ -315,9 +315,9 @@ def _sim_variants(config: SimBenchConfig) -> tuple[_SimVariant, ...]:
     every = config.sparse_record_every
     return (
         _SimVariant("shipped (align-ctrl sim)", 1, False, True),
-        _SimVariant("  refit in process", 1, False, False),
-        _SimVariant(f"  record every {every}th tick", every, False, True),
-        _SimVariant("  + MCAP log", 1, True, True),
+        _SimVariant("refit in process", 1, False, False),
+        _SimVariant(f"record every {every}th tick", every, False, True),
+        _SimVariant("+ MCAP log", 1, True, True),
     )
 
 
@@ -377,7 +377,7 @@ def run_sim_benchmark(
             for variant, done in zip(variants, runs, strict=True):
                 done.append(_sim_run(scenario, variant, Path(tmp)))
                 rtf = simulated / done[-1]["total_wall_s"]
-                say(f"  round {repeat + 1}: {variant.name.strip()}: {rtf:.2f}× real time")
+                say(f"  round {repeat + 1}: {variant.name}: {rtf:.2f}× real time")
     rows = []
     for variant, done in zip(variants, runs, strict=True):
         loop = float(np.median([r["loop_wall_s"] for r in done]))
@@ -386,7 +386,7 @@ def run_sim_benchmark(
         cpu = float(np.median([r["total_cpu_s"] for r in done]))
         rows.append(
             {
-                "variant": variant.name.strip(),
+                "variant": variant.name,
                 "record_every": variant.record_every,
                 "mcap_log": variant.with_log,
                 "refit_worker": variant.refit_worker,

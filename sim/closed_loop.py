@@ -319,19 +319,19 @@ def run_closed_loop(
             close()
     if loop.stop_reason is not None:
         events.append(f"t = {loop.t_end:.3f} s: supervisor stop: {loop.stop_reason}")
-    column = {name: table[:row, cols] for name, cols in _RECORD.items()}
+    column = {name: table[:row, cols].copy() for name, cols in _RECORD.items()}
     return ClosedLoopRun(
         controller=controller,
-        t=column["t"].copy(),
-        n_true=column["n_true"].copy(),
-        tilt_true_rad=column["tilt"].copy(),
-        lateral_force_N=column["lat"].copy(),
-        offset_m=column["offset"].copy(),
-        tau_valve=column["tau"].copy(),
-        alpha=column["alpha"].copy(),
-        q=column["q"].copy(),
-        q_ref=column["q_ref"].copy(),
-        n_estimate=column["n_est"].copy(),
+        t=column["t"],
+        n_true=column["n_true"],
+        tilt_true_rad=column["tilt"],
+        lateral_force_N=column["lat"],
+        offset_m=column["offset"],
+        tau_valve=column["tau"],
+        alpha=column["alpha"],
+        q=column["q"],
+        q_ref=column["q_ref"],
+        n_estimate=column["n_est"],
         estimate_ready=column["ready"] != 0.0,
         qp_ok=column["ok"] != 0.0,
         wall_s=loop.wall_s,

@@ -21,7 +21,8 @@ amplitude, b the untared torque bias) are then fitted by Gauss–Newton to those
 the sum of squared residuals of the raw data for any model inside the span is
 ``Σ|y|² − 2 cᵀη + cᵀΛc``, so the fit is the exact nonlinear least-squares fit of the contact
 model to every sample, at a cost that depends on H only. It runs every
-``solve_interval`` samples (and on demand), not every tick.
+``solve_interval`` samples (and on demand), not every tick; :mod:`align_ctrl.refit_worker`
+decides where (in pieces here, or in a worker process) without changing a bit of it.
 
 K is informed only by the gripper's own tilt motion (the Δn regressors) and by its prior,
 never by the fine shape of the loop: the shape terms use the current K but do not vote on it,
@@ -44,26 +45,27 @@ the robot base frame; ``R_base_sensor`` is the nominal mounting of the sensor.
 
 from __future__ import annotations
 
-import contextlib
 import math
-import mmap
 import operator
-import os
-import platform
-import signal
-import time
-import warnings
-import weakref
+from collections.abc import Generator
 from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from align_ctrl.model import ValveContact
+from align_ctrl.refit_worker import (
+    RefitProblem,
+    RefitResult,
+    RefitScheduler,
+    refit_worker_available,
+)
 
 __all__ = [
     "EstimatorSettings",
     "MisalignmentEstimate",
+    "RefitProblem",
+    "RefitResult",
     "TangencyEstimator",
     "WrenchSample",
     "refit_worker_available",
@@ -113,18 +115,19 @@ class EstimatorSettings:
             yaw, calibration) only rotate the correction and cannot move its fixed point.
         solve_interval: Samples between two Gauss–Newton refits.
         gauss_newton_iterations: Iterations per refit (warm-started).
-        spread_refit: Cut each refit into ~7 pieces of ≲ 0.15 ms, one per following sample,
-            instead of doing it all (~0.6-1 ms) inside one ``update``: a 1 kHz loop then never
-            spends a whole period on it. The refit uses the statistics as of its start, so
-            the result is the same; it is published ~7 samples later.
+        spread_refit: Cut each refit into ``gauss_newton_iterations`` + 3 pieces of
+            ≲ 0.15 ms, one per following sample, instead of doing it all (~0.6-1 ms) inside
+            one ``update``: a 1 kHz loop then never spends a whole period on it. The refit
+            uses the statistics as of its start, so the result is the same; it is published
+            that many samples later (or ``refit_publish_samples``).
         refit_worker: Solve each spread refit in a worker process (forked, on another core)
             instead of in pieces in ``update``: the same code on the same data, published at
-            the same sample (waiting for the worker if it is late), so the estimates are the
-            same bit for bit while the loop keeps only the first piece (~0.1 ms every
-            ``solve_interval`` samples). Where ``fork``, x86-64 or a second CPU is missing, the
-            refit is spread in process instead (whatever
-            ``spread_refit`` says: the same publication sample, so the same results;
-            :attr:`TangencyEstimator.refit_in_worker` tells which).
+            the same sample (a worker late by more than 1 ms there is not waited for: the
+            loop solves the refit itself), so the estimates are the same bit for bit while
+            the loop keeps only the first piece (~0.1 ms every ``solve_interval`` samples).
+            Where ``fork``, x86-64 or a second CPU is missing, the refit is spread in process
+            instead (whatever ``spread_refit`` says: the same publication sample, so the same
+            results; :attr:`TangencyEstimator.refit_in_worker` tells which).
         refit_publish_samples: Publish a spread refit this many samples after its start (0,
             or fewer than its pieces: as soon as it is solved, ``gauss_newton_iterations``
             + 3 samples). A worker needs slack to wake up and solve (~1 ms of wall time): with
@@ -277,43 +280,32 @@ class TangencyEstimator:
             raise ValueError("R_base_sensor must be a 3 × 3 rotation matrix")
         self.R_base_sensor = R
         self._R_sensor_base_rows = R.T.tolist()  # for the per-sample float arithmetic
-        self._H = int(self.settings.harmonics)
-        self._n_base = 2 * self._H + 1
-        self._n_basis = self._n_base + 6
-        self._K0 = 2.0 * self.model.k * self.model.r_gripper * self.model.r_valve
-        # Grid in θ over one period [0, π) for the model's Fourier coefficients (exact for
-        # harmonics below M/2; M = 4H + 4 leaves a margin against aliasing).
-        m = 4 * self._H + 4
-        self._grid = np.arange(m) * (math.pi / m)
-        basis = [np.ones(m)]
-        for h in range(1, self._H + 1):
-            basis += [np.cos(2 * h * self._grid), np.sin(2 * h * self._grid)]
-        self._grid_to_coeffs = np.linalg.pinv(np.stack(basis, axis=1))
-        self._grid_cos, self._grid_sin = np.cos(self._grid), np.sin(self._grid)
-        pattern = np.zeros((6, 2))  # the Δn rows' coefficients per unit K (see _model)
-        pattern[0:3, 0] = (0.0, 0.0, 0.5)
-        pattern[3:6, 0] = (0.5, -0.5, 0.0)
-        pattern[0:3, 1] = (-0.5, -0.5, 0.0)
-        pattern[3:6, 1] = (0.0, 0.0, -0.5)
-        self._dn_pattern = pattern
-        self._worker: _RefitWorker | None = None
-        self.refits_in_worker = 0  # refits the worker solved (the others ran in process)
+        self._loop_fit = loop = _LoopFit(self.model, self.settings)
+        self._H, self._n_base, self._n_basis, self._K0 = loop.H, loop.n_base, loop.n_basis, loop.K0
         self.reset()
-        if self.settings.refit_worker and _RefitWorker.available():
-            # Forked now, not at the first refit: the fork costs milliseconds, which a 1 kHz
-            # loop must not pay mid-run. The child holds this estimator's constants.
-            self._worker = _RefitWorker(self._fit, self._n_basis)
-            weakref.finalize(self, self._worker.close)
+        # Forked now (with the fit's constants), not at the first refit: see RefitScheduler.
+        self._scheduler = RefitScheduler(
+            loop.fit,
+            self._n_basis,
+            loop.n_parameters,
+            pieces=loop.pieces,
+            publish_samples=int(self.settings.refit_publish_samples),
+            use_worker=bool(self.settings.refit_worker),
+        )
 
     @property
     def refit_in_worker(self) -> bool:
         """True when refits are solved in the worker process (``refit_worker``)."""
-        return self._worker is not None and self._worker.alive
+        return self._scheduler.in_worker
+
+    @property
+    def refits_in_worker(self) -> int:
+        """How many refits the worker solved (the others ran in process)."""
+        return self._scheduler.refits_in_worker
 
     def close(self) -> None:
         """Stop the refit worker, if any (idempotent; later refits run in process)."""
-        if self._worker is not None:
-            self._worker.close()
+        self._scheduler.close()
 
     # -- state -------------------------------------------------------------------------------
 
@@ -341,8 +333,8 @@ class TangencyEstimator:
         self._H_batch = np.zeros((32, b))
         self._Y_batch = np.zeros((32, 2))
         self._pending = 0
-        self._p = self._prior_mean()
-        self._P = np.diag(self._prior_std() ** 2)
+        self._p = self._loop_fit.prior_mean()
+        self._P = np.diag(self._loop_fit.prior_std() ** 2)
         self._coeffs = np.zeros((b, 2))
         self._coeffs_list = [[0.0] * b, [0.0] * b]
         self._noise = self.settings.torque_noise_Nm
@@ -362,15 +354,6 @@ class TangencyEstimator:
     def _residual_limit(self) -> float:
         s = self.settings
         return max(s.residual_alarm_sigma * self._noise, s.residual_floor_Nm)
-
-    def _prior_mean(self) -> NDArray[np.float64]:
-        return np.array([0.0, 0.0, self._K0, 0.0, 0.0])
-
-    def _prior_std(self) -> NDArray[np.float64]:
-        s = self.settings
-        m_std = s.misalignment_prior_std * self._K0
-        b_std = s.bias_prior_std_Nm
-        return np.array([m_std, m_std, s.torque_scale_rel_std * self._K0, b_std, b_std])
 
     def _raise_alarm(self, reason: str) -> None:
         if not self._alarm:
@@ -540,80 +523,6 @@ class TangencyEstimator:
 
     # -- refit (cost depends on H only) -------------------------------------------------------
 
-    def _shape_coeffs(self, n1: float, n2: float) -> NDArray[np.float64]:
-        """Fourier coefficients ((2H+1) × 2) of τ_xy(θ) for K = 1 and misalignment n."""
-        return self._shape_coeffs_many(np.array([[n1, n2]]))[0]
-
-    def _shape_coeffs_many(self, n: NDArray[np.float64]) -> NDArray[np.float64]:
-        """:meth:`_shape_coeffs` for each row of ``n`` (k × 2) at once: (k, 2H+1, 2).
-
-        Written out from eqs. (2)-(11) for speed (the tests check it against
-        :class:`ValveContact`): θ*(α) as the projection of the valve contact onto the gripper
-        plane, α(θ) by fixed point, and τ = û × ĉ (the moment 2k u × v for 2 k r_G r_V = 1).
-        The rows share every array operation: a refit's model and its finite-difference
-        Jacobian cost about one evaluation instead of three.
-        """
-        n1, n2 = n[:, 0:1], n[:, 1:2]
-        a = np.sqrt(1.0 + n2 * n2)
-        b = np.sqrt(1.0 + n1 * n1 + n2 * n2)
-        ab = a * b
-        x0, x1, x2 = (1.0 + n2 * n2) / ab, -n1 * n2 / ab, -n1 / ab
-        y1, y2 = 1.0 / a, -n2 / a
-        theta = self._grid
-        alpha = np.broadcast_to(theta, (n.shape[0], theta.size))
-        for _ in range(5):  # θ = θ*(α); contraction factor O(|n|²)
-            ca, sa = np.cos(alpha), np.sin(alpha)
-            cp, sp = x0 * ca + x1 * sa, y1 * sa
-            offset = np.arctan2(sp * ca - cp * sa, cp * ca + sp * sa)  # θ*(α) − α
-            alpha = theta - offset
-        u_z = self._grid_cos * x2 + self._grid_sin * y2
-        tau = np.stack([-u_z * np.sin(alpha), u_z * np.cos(alpha)], axis=2)
-        return self._grid_to_coeffs @ tau
-
-    def _model(
-        self,
-        p: NDArray,
-        shape_scale: float,
-        dk: float | None = None,
-        learning_k: bool | None = None,
-    ) -> tuple[NDArray, NDArray, NDArray | None]:
-        """Model coefficients (basis × 2) at ``p``, their Jacobian (basis × 2 × 5) and, with
-        ``dk``, the coefficients with the shape evaluated at K + dk (else None).
-
-        The loop shape is evaluated at ``n0 = m / shape_scale`` (K's current value): K enters
-        through the Δn regressors and its prior only (see the module docstring).
-        """
-        m1, m2, K = p[0], p[1], p[2]
-        coeffs = np.zeros((self._n_basis, 2))
-        jac = np.zeros((self._n_basis, 2, p.size))
-        steps = [1e-6 * max(abs(p[j]), 1e-3 * shape_scale) for j in (0, 1)]
-        points = [(m1, m2), (m1 + steps[0], m2), (m1, m2 + steps[1])]
-        scales = [shape_scale] * 3
-        if dk is not None:
-            points.append((m1, m2))
-            scales.append(shape_scale + dk)
-        scales = np.array(scales)[:, None]
-        shapes = self._shape_coeffs_many(np.array(points) / scales)
-        shape = shapes[0]
-        base = self._n_base
-        coeffs[:base] = shape_scale * shape
-        for j in (0, 1):
-            jac[:base, :, j] = shape_scale * (shapes[1 + j] - shape) / steps[j]
-        coeffs[0] += p[3:5]
-        jac[0, 0, 3] = jac[0, 1, 4] = 1.0
-        # First-order effect of Δn (valve frame): τ_x = K (sc Δn1 + s² Δn2),
-        # τ_y = −K (c² Δn1 + sc Δn2), with sc = sin2θ/2, s² = (1 − cos2θ)/2, c² = (1 + cos2θ)/2.
-        i = self._n_base
-        coeffs[i : i + 6] = K * self._dn_pattern
-        if self._learning_k if learning_k is None else learning_k:
-            jac[i : i + 6, :, 2] = self._dn_pattern
-        coeffs_k = None
-        if dk is not None:
-            coeffs_k = coeffs.copy()
-            coeffs_k[:base] = (shape_scale + dk) * shapes[3]
-            coeffs_k[0] += p[3:5]
-        return coeffs, jac, coeffs_k
-
     def _finish_refit(self) -> None:
         """Run a spread refit in progress to its end (before a new one, or on demand)."""
         if self._refit is not None:
@@ -627,14 +536,13 @@ class TangencyEstimator:
         for _ in self._solve_steps():
             pass
 
-    def _solve_steps(self):
+    def _solve_steps(self) -> Generator[None, None, None]:
         """The refit as a generator: each ``yield`` ends a piece of ≲ 0.15 ms (spread_refit).
 
-        The first piece folds the statistics in, re-anchors Δn and states the fit's problem
-        (a copy of Λ, η and the warm start as of now, since flushes in between update Λ and η
-        in place); :meth:`_fit` solves it in the later pieces, here or in the refit worker
-        (``refit_worker``: the same code, so the same result, published at the same sample).
-        Only the last piece publishes (``_p``, ``_P``, coefficients, ``_solves``).
+        The first piece folds the statistics in, re-anchors Δn and states the
+        :class:`RefitProblem` as of now; the scheduler solves it (in the later pieces, or in
+        the refit worker) and hands the result back at the publication sample, whatever ran
+        it. Only the last piece publishes (``_p``, ``_P``, coefficients, ``_solves``).
         """
         self._flush()
         self._reanchor()
@@ -643,106 +551,33 @@ class TangencyEstimator:
         if self._count < 4:
             self._solves += 1
             return
-        problem = self._problem()
-        pieces = self._fit_pieces()
-        samples = max(int(self.settings.refit_publish_samples), pieces)
-        if self._worker is None or not self._worker.alive:
-            fit = yield from self._fit(problem)
-        else:
-            ticket = self._worker.submit(problem)
-            for _ in range(pieces):
-                yield
-            fit = None
-        for _ in range(samples - pieces):  # the publication waits for its sample
-            yield
-        if self._worker is not None and fit is None:
-            fit = self._worker.result(ticket)
-            if fit is None:  # late, failed or gone: solve here (the same result)
-                fit = _run_to_end(self._fit(problem))
-            else:
-                self.refits_in_worker += 1
-        self._publish(fit)
+        result = yield from self._scheduler.solve(self._problem())
+        self._publish(result)
 
-    def _problem(self) -> tuple:
-        """What :meth:`_fit` needs, as of now: ``(Λ, η, Σy², weight, p, noise, learning_k)``
-        (sets the k-learning gate, which the estimate reports)."""
+    def _problem(self) -> RefitProblem:
+        """The refit's problem as of now (and the k-learning gate, which the estimate
+        reports). The problem copies Λ and η: flushes update them in place while it runs."""
         tilt_rms = math.sqrt(self._dn_square_sum / self._count)
         gate = max(
             self.settings.k_learning_snr * self.settings.tilt_noise_rad,
             self.settings.k_learning_min_tilt_rad,
         )
         self._learning_k = tilt_rms > gate
-        return (  # copies: flushes before the fit runs (late, in process) update Λ, η in place
-            self._Lambda.copy(),
-            self._eta.copy(),
-            self._yy,
-            self._weight,
-            self._p.copy(),
-            self._noise,
-            self._learning_k,
+        return RefitProblem(
+            gram=self._Lambda,
+            moments=self._eta,
+            sum_squares=self._yy,
+            weight=self._weight,
+            start=self._p,
+            noise_Nm=self._noise,
+            learning_k=self._learning_k,
         )
 
-    def _fit_pieces(self) -> int:
-        """The number of ``yield`` in :meth:`_fit` (a worker's refit publishes as late)."""
-        return int(self.settings.gauss_newton_iterations) + 3
-
-    def _fit(self, problem: tuple):
-        """The noise estimate, Gauss–Newton from the warm start on the whitened data, then the
-        covariance; a generator (``yield`` between pieces) that returns ``(p, P, coefficients,
-        noise)``. Reads only ``problem`` and constants, never the live statistics."""
-        lam, eta, yy, weight, p, noise, learning_k = problem
-        # Model-free noise estimate: residual of the free fit in the span of the basis.
-        dof = 2 * weight - 2 * self._n_basis
-        if dof > 20:
-            ridge = 1e-12 * max(float(np.trace(lam)), 1.0) * np.eye(self._n_basis)
-            free = np.linalg.solve(lam + ridge, eta)
-            ssr = max(yy - float(np.sum(free * eta)), 0.0)
-            noise = max(math.sqrt(ssr / dof), 1e-9)
-        # Whitened data: |L c − w|² = cᵀΛc − 2 cᵀη + const with Λ = Lᵀ L (an eigen-factor, so
-        # the rank-deficient Λ of a partial turn is fine).
-        evals, evecs = np.linalg.eigh(lam)
-        keep = evals > 1e-12 * max(float(evals.max()), 1e-300)
-        root = np.sqrt(evals[keep])
-        L = evecs[:, keep].T * root[:, None]
-        w = (evecs[:, keep].T @ eta) / root[:, None]
-        prior_mean, prior_std = self._prior_mean(), self._prior_std()
-        yield  # from here on only L, w, p and the priors are read
-        for _ in range(int(self.settings.gauss_newton_iterations)):
-            coeffs, jac, _ = self._model(p, p[2], learning_k=learning_k)
-            yield
-            r_data = (L @ coeffs - w).ravel() / noise
-            j_data = np.einsum("kb,bap->kap", L, jac).reshape(-1, p.size) / noise
-            r = np.concatenate([r_data, (p - prior_mean) / prior_std])
-            J = np.vstack([j_data, np.diag(1.0 / prior_std)])
-            normal = J.T @ J
-            step = np.linalg.solve(normal, -J.T @ r)
-            # Trust region: at most 0.02 of misalignment and 20 % of K per iteration, so one
-            # refit on poorly informative data cannot throw the warm start far away.
-            shrink = max(
-                float(np.hypot(step[0], step[1])) / (0.02 * p[2]),
-                abs(step[2]) / (0.2 * p[2]),
-                1.0,
-            )
-            p = p + step / shrink
-            # K is a stiffness: keep it positive (a factor 10 below the prior at the least).
-            p[2] = max(p[2], 0.1 * self._K0)
-        covariance = np.linalg.inv(normal)
-        yield
-        # The loop shape was evaluated at |n| = |m| / K with K uncertain: propagate that too.
-        # Implicit function theorem: dp/dK_shape = −(JᵀJ)⁻¹ Jᵀ ∂r/∂K_shape; the shape path is
-        # then perfectly correlated with K, so the full covariance is (I + g e_Kᵀ) P (…)ᵀ.
-        dk = 1e-6 * p[2]
-        coeffs, jac, coeffs_k = self._model(p, p[2], dk, learning_k=learning_k)
-        yield
-        dr = (L @ (coeffs_k - coeffs)).ravel() / (noise * dk)
-        j_data = np.einsum("kb,bap->kap", L, jac).reshape(-1, p.size) / noise
-        g = -covariance @ (j_data.T @ dr)
-        T = np.eye(p.size)
-        T[:, 2] += g
-        return p, T @ covariance @ T.T, coeffs, noise
-
-    def _publish(self, fit: tuple) -> None:
-        self._p, self._P, self._coeffs, self._noise = fit
+    def _publish(self, result: RefitResult) -> None:
+        self._p = result.parameters.copy()  # writable: _reanchor moves m in place
+        self._P = result.covariance
+        self._coeffs = result.coefficients
+        self._noise = result.noise_Nm
         self._coeffs_list = [self._coeffs[:, 0].tolist(), self._coeffs[:, 1].tolist()]
         self._alarm_limit = self._residual_limit()
         # Latched: once the loop has been seen well enough the estimate stays usable as n → 0
@@ -829,198 +664,180 @@ class TangencyEstimator:
         return z_v / np.linalg.norm(z_v)
 
 
-def refit_worker_available() -> bool:
-    """True where ``refit_worker`` gets a worker: ``fork``, x86-64 and two CPUs."""
-    return _RefitWorker.available()
-
-
-def _run_to_end(generator):
-    """Drive a piece-wise generator to its end; its return value."""
-    try:
-        while True:
-            next(generator)
-    except StopIteration as stop:
-        return stop.value
-
-
-# The refit worker's shared block (float64): a stop flag, the problem (number, Λ, η, Σy²,
-# weight, p, noise, k-learning flag) and the result (number, ok, p, P, coefficients, noise),
-# each number written after its data. The reader waits for the number, then reads: an order
-# x86-64 keeps (total store order); elsewhere the worker is not offered (available()). The
-# loop hands over a problem only after it has read the previous result, and waits only for
-# the newest ticket, so a result torn by a newer problem is never read.
-_STOP, _PROBLEM_SEQ, _PROBLEM = 0, 1, 2
-_N_PARAMETERS = 5
-
-
-def _layout(n_basis: int) -> tuple[int, int, int]:
-    """(result number index, result start: ok flag then p, P, coefficients, block size)."""
-    problem = n_basis * n_basis + 2 * n_basis + _N_PARAMETERS + 4
-    result_seq = _PROBLEM + problem
-    size = result_seq + 3 + _N_PARAMETERS + _N_PARAMETERS**2 + 2 * n_basis
-    return result_seq, result_seq + 1, size
-
-
-def _refit_server(shared, n_basis: int, fit, wake_fd: int) -> None:
-    """The worker's loop: sleep until woken, solve the newest problem, publish the result."""
-    buf = np.frombuffer(shared, dtype=np.float64)
-    view = memoryview(shared).cast("B").cast("d")
-    b, n = n_basis, _N_PARAMETERS
-    result_seq, result, _ = _layout(b)
-    done = 0.0
-    while True:
-        ticket = view[_PROBLEM_SEQ]
-        if ticket == done:
-            # Sleep in read(): a spinning neighbour slows the loop's core by 5-15 % on a
-            # VM, and a refit has samples of slack for the wake-up. EOF: the parent is gone.
-            if view[_STOP] != 0.0 or not os.read(wake_fd, 4096):
-                return
-            continue
-        data = buf[_PROBLEM : _PROBLEM + b * b + 2 * b + n + 4].copy()
-        if view[_PROBLEM_SEQ] != ticket:
-            continue  # a newer problem arrived while copying: take that one
-        lam = data[: b * b].reshape(b, b)
-        eta = data[b * b : b * b + 2 * b].reshape(b, 2)
-        yy, weight = float(data[b * b + 2 * b]), float(data[b * b + 2 * b + 1])
-        p = data[b * b + 2 * b + 2 : b * b + 2 * b + 2 + n]
-        noise, learning_k = float(data[-2]), bool(data[-1])
-        try:
-            p_fit, P_fit, coeffs, noise_fit = _run_to_end(
-                fit((lam, eta, yy, weight, p, noise, learning_k))
-            )
-            out = buf[result + 1 : result + 2 + n + n * n + 2 * b]
-            out[:n] = p_fit
-            out[n : n + n * n] = P_fit.ravel()
-            out[n + n * n : n + n * n + 2 * b] = coeffs.ravel()
-            out[-1] = noise_fit
-            buf[result] = 1.0
-        except Exception:  # the estimator solves it in process (and meets the error there)
-            buf[result] = 0.0
-        view[result_seq] = ticket
-        done = ticket
-
-
-class _RefitWorker:
-    """A forked process that solves refit problems (:meth:`TangencyEstimator._fit`) on its
-    own core, handed over through shared memory (a pipe's pickling and wake-ups cost more
-    than the fit on a busy 1 kHz loop).
-
-    A bare ``os.fork``: the child runs only :func:`_refit_server` and ``os._exit``s, never
-    the parent's code (no ``multiprocessing`` start-up, which flushes files whose locks
-    another thread might hold at the fork; the server takes no Python lock).
+class _LoopFit:
+    """The refit's math: the exact loop-shape model and the Gauss–Newton fit of a
+    :class:`RefitProblem`, from constants fixed at construction only, so that the refit
+    worker (a copy forked with these constants) and the loop solve a problem the same way.
     """
 
-    @staticmethod
-    def available() -> bool:
-        cpus = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else 1
-        x86 = platform.machine().lower() in ("x86_64", "amd64")
-        return x86 and hasattr(os, "fork") and cpus >= 2
+    n_parameters = 5  # p = (m1, m2, K, b_x, b_y)
 
-    def __init__(self, fit, n_basis: int) -> None:
-        self._n_basis = n_basis
-        self._result_seq, self._result, size = _layout(n_basis)
-        self._shared = mmap.mmap(-1, 8 * size)  # anonymous, shared with the child; zeros
-        self._buf = np.frombuffer(self._shared, dtype=np.float64)
-        self._view = memoryview(self._shared).cast("d")
-        wake_read, self._wake = os.pipe()
-        with warnings.catch_warnings():
-            # Python ≥ 3.12 warns about forking a threaded process; the child runs no code
-            # that could meet a lock held by another thread (see the class docstring).
-            warnings.simplefilter("ignore", DeprecationWarning)
-            pid = os.fork()
-        if pid == 0:  # the child
-            code = 0
-            try:
-                with contextlib.suppress(ValueError):  # Ctrl-C is the loop's to handle
-                    signal.signal(signal.SIGINT, signal.SIG_IGN)
-                os.close(self._wake)
-                _refit_server(self._shared, n_basis, fit, wake_read)
-            except BaseException:
-                code = 1
-            finally:
-                os._exit(code)
-        os.close(wake_read)  # the child's copy stays open; ours would hide its EOF
-        self._pid = pid
-        self._ticket = 0
-        self.alive = True
-        self._closed = False
+    def __init__(self, model: ValveContact, settings: EstimatorSettings) -> None:
+        self.H = int(settings.harmonics)
+        self.n_base = 2 * self.H + 1  # 1, cos 2hθ, sin 2hθ
+        self.n_basis = self.n_base + 6  # then (1, cos 2θ, sin 2θ) × Δn1, × Δn2
+        self.K0 = 2.0 * model.k * model.r_gripper * model.r_valve
+        self._iterations = int(settings.gauss_newton_iterations)
+        m_std = settings.misalignment_prior_std * self.K0
+        b_std = settings.bias_prior_std_Nm
+        k_std = settings.torque_scale_rel_std * self.K0
+        self._prior_std = (m_std, m_std, k_std, b_std, b_std)
+        # Grid in θ over one period [0, π) for the model's Fourier coefficients (exact for
+        # harmonics below M/2; M = 4H + 4 leaves a margin against aliasing).
+        m = 4 * self.H + 4
+        self._grid = np.arange(m) * (math.pi / m)
+        basis = [np.ones(m)]
+        for h in range(1, self.H + 1):
+            basis += [np.cos(2 * h * self._grid), np.sin(2 * h * self._grid)]
+        self._grid_to_coeffs = np.linalg.pinv(np.stack(basis, axis=1))
+        self._grid_cos, self._grid_sin = np.cos(self._grid), np.sin(self._grid)
+        pattern = np.zeros((6, 2))  # the Δn rows' coefficients per unit K (see model)
+        pattern[0:3, 0] = (0.0, 0.0, 0.5)
+        pattern[3:6, 0] = (0.5, -0.5, 0.0)
+        pattern[0:3, 1] = (-0.5, -0.5, 0.0)
+        pattern[3:6, 1] = (0.0, 0.0, -0.5)
+        self._dn_pattern = pattern
 
-    def _exited(self) -> bool:
-        try:
-            pid, _ = os.waitpid(self._pid, os.WNOHANG)
-        except ChildProcessError:
-            return True
-        return pid != 0
+    @property
+    def pieces(self) -> int:
+        """The number of ``yield`` in :meth:`fit`."""
+        return self._iterations + 3
 
-    def submit(self, problem: tuple) -> int:
-        """Hand over a problem; its ticket (a newer ticket supersedes an unfinished one)."""
-        lam, eta, yy, weight, p, noise, learning_k = problem
-        b = self._n_basis
-        data = self._buf[_PROBLEM : _PROBLEM + b * b + 2 * b + _N_PARAMETERS + 4]
-        data[: b * b] = lam.ravel()
-        data[b * b : b * b + 2 * b] = eta.ravel()
-        data[b * b + 2 * b], data[b * b + 2 * b + 1] = yy, weight
-        data[b * b + 2 * b + 2 : -2] = p
-        data[-2], data[-1] = noise, float(learning_k)
-        self._ticket += 1
-        self._view[_PROBLEM_SEQ] = float(self._ticket)
-        if self.alive:
-            try:
-                os.write(self._wake, b"!")
-            except OSError:
-                self.alive = False
-        return self._ticket
+    def prior_mean(self) -> NDArray[np.float64]:
+        """The prior mean of p, a new array: no misalignment or bias, K = 2 k r_G r_V."""
+        return np.array([0.0, 0.0, self.K0, 0.0, 0.0])
 
-    def result(self, ticket: int, patience_s: float = 1e-3) -> tuple | None:
-        """The fit of ``ticket``, waiting up to ``patience_s`` for it; None if it is late,
-        failed, or the worker is gone (then the caller solves it: about as long as the wait
-        it saves — a late worker is one whose core the hypervisor took away for tens of ms)."""
-        view, target, spins = self._view, float(ticket), 0
-        deadline = time.perf_counter() + patience_s
-        while self.alive and view[self._result_seq] != target:
-            spins += 1
-            if spins % 64 == 0:
-                late = time.perf_counter() > deadline
-                if (late or spins % 4096 == 0) and self._exited():
-                    self.alive = False  # from now on the refits run in process
-                    return None
-                if late:
-                    return None
-        if not self.alive:
-            return None
-        b, n, r = self._n_basis, _N_PARAMETERS, self._result
-        data = self._buf[r : r + 2 + n + n * n + 2 * b].copy()
-        if data[0] != 1.0:
-            return None
-        return (
-            data[1 : 1 + n],
-            data[1 + n : 1 + n + n * n].reshape(n, n),
-            data[1 + n + n * n : 1 + n + n * n + 2 * b].reshape(b, 2),
-            float(data[-1]),
-        )
+    def prior_std(self) -> NDArray[np.float64]:
+        """The prior std of p, a new array (N·m)."""
+        return np.array(self._prior_std)
 
-    def kill(self) -> None:
-        """Kill the child at once (tests: a worker that dies mid-run)."""
-        with contextlib.suppress(OSError):
-            os.kill(self._pid, signal.SIGKILL)
+    def shape_coeffs(self, n1: float, n2: float) -> NDArray[np.float64]:
+        """Fourier coefficients ((2H+1) × 2) of τ_xy(θ) for K = 1 and misalignment n."""
+        return self.shape_coeffs_many(np.array([[n1, n2]]))[0]
 
-    def close(self) -> None:
-        if self._closed:
-            return
-        self._closed = True
-        self.alive = False
-        self._view[_STOP] = 1.0
-        with contextlib.suppress(OSError):
-            os.write(self._wake, b"!")
-        with contextlib.suppress(OSError):
-            os.close(self._wake)
-        # The child exits within a wake-up (or a fit) of the flag; yield rather than sleep, a
-        # 1 ms sleep lasts ~8 ms on this VM.
-        deadline = time.monotonic() + 2.0
-        while not self._exited():
-            if time.monotonic() > deadline:
-                self.kill()
-                with contextlib.suppress(ChildProcessError):
-                    os.waitpid(self._pid, 0)
-                break
-            os.sched_yield()
+    def shape_coeffs_many(self, n: NDArray[np.float64]) -> NDArray[np.float64]:
+        """:meth:`shape_coeffs` for each row of ``n`` (k × 2) at once: (k, 2H+1, 2).
+
+        Written out from eqs. (2)-(11) for speed (the tests check it against
+        :class:`ValveContact`): θ*(α) as the projection of the valve contact onto the gripper
+        plane, α(θ) by fixed point, and τ = û × ĉ (the moment 2k u × v for 2 k r_G r_V = 1).
+        The rows share every array operation: a refit's model and its finite-difference
+        Jacobian cost about one evaluation instead of three.
+        """
+        n1, n2 = n[:, 0:1], n[:, 1:2]
+        a = np.sqrt(1.0 + n2 * n2)
+        b = np.sqrt(1.0 + n1 * n1 + n2 * n2)
+        ab = a * b
+        x0, x1, x2 = (1.0 + n2 * n2) / ab, -n1 * n2 / ab, -n1 / ab
+        y1, y2 = 1.0 / a, -n2 / a
+        theta = self._grid
+        alpha = np.broadcast_to(theta, (n.shape[0], theta.size))
+        for _ in range(5):  # θ = θ*(α); contraction factor O(|n|²)
+            ca, sa = np.cos(alpha), np.sin(alpha)
+            cp, sp = x0 * ca + x1 * sa, y1 * sa
+            offset = np.arctan2(sp * ca - cp * sa, cp * ca + sp * sa)  # θ*(α) − α
+            alpha = theta - offset
+        u_z = self._grid_cos * x2 + self._grid_sin * y2
+        tau = np.stack([-u_z * np.sin(alpha), u_z * np.cos(alpha)], axis=2)
+        return self._grid_to_coeffs @ tau
+
+    def model(
+        self,
+        p: NDArray,
+        shape_scale: float,
+        learning_k: bool,
+        dk: float | None = None,
+    ) -> tuple[NDArray, NDArray, NDArray | None]:
+        """Model coefficients (basis × 2) at ``p``, their Jacobian (basis × 2 × 5) and, with
+        ``dk``, the coefficients with the shape evaluated at K + dk (else None).
+
+        The loop shape is evaluated at ``n0 = m / shape_scale`` (K's current value): K enters
+        through the Δn regressors (only when ``learning_k``) and its prior (see the module
+        docstring).
+        """
+        m1, m2, K = p[0], p[1], p[2]
+        coeffs = np.zeros((self.n_basis, 2))
+        jac = np.zeros((self.n_basis, 2, p.size))
+        steps = [1e-6 * max(abs(p[j]), 1e-3 * shape_scale) for j in (0, 1)]
+        points = [(m1, m2), (m1 + steps[0], m2), (m1, m2 + steps[1])]
+        scales = [shape_scale] * 3
+        if dk is not None:
+            points.append((m1, m2))
+            scales.append(shape_scale + dk)
+        scales = np.array(scales)[:, None]
+        shapes = self.shape_coeffs_many(np.array(points) / scales)
+        shape = shapes[0]
+        base = self.n_base
+        coeffs[:base] = shape_scale * shape
+        for j in (0, 1):
+            jac[:base, :, j] = shape_scale * (shapes[1 + j] - shape) / steps[j]
+        coeffs[0] += p[3:5]
+        jac[0, 0, 3] = jac[0, 1, 4] = 1.0
+        # First-order effect of Δn (valve frame): τ_x = K (sc Δn1 + s² Δn2),
+        # τ_y = −K (c² Δn1 + sc Δn2), with sc = sin2θ/2, s² = (1 − cos2θ)/2, c² = (1 + cos2θ)/2.
+        i = self.n_base
+        coeffs[i : i + 6] = K * self._dn_pattern
+        if learning_k:
+            jac[i : i + 6, :, 2] = self._dn_pattern
+        coeffs_k = None
+        if dk is not None:
+            coeffs_k = coeffs.copy()
+            coeffs_k[:base] = (shape_scale + dk) * shapes[3]
+            coeffs_k[0] += p[3:5]
+        return coeffs, jac, coeffs_k
+
+    def fit(self, problem: RefitProblem) -> Generator[None, None, RefitResult]:
+        """The noise estimate, Gauss–Newton from the warm start on the whitened data, then the
+        covariance; a generator with :attr:`pieces` ``yield`` (one between two pieces).
+        Reads only ``problem`` and this object's constants."""
+        lam, eta, yy, weight = problem.gram, problem.moments, problem.sum_squares, problem.weight
+        p, noise, learning_k = problem.start, problem.noise_Nm, problem.learning_k
+        # Model-free noise estimate: residual of the free fit in the span of the basis.
+        dof = 2 * weight - 2 * self.n_basis
+        if dof > 20:
+            ridge = 1e-12 * max(float(np.trace(lam)), 1.0) * np.eye(self.n_basis)
+            free = np.linalg.solve(lam + ridge, eta)
+            ssr = max(yy - float(np.sum(free * eta)), 0.0)
+            noise = max(math.sqrt(ssr / dof), 1e-9)
+        # Whitened data: |L c − w|² = cᵀΛc − 2 cᵀη + const with Λ = Lᵀ L (an eigen-factor, so
+        # the rank-deficient Λ of a partial turn is fine).
+        evals, evecs = np.linalg.eigh(lam)
+        keep = evals > 1e-12 * max(float(evals.max()), 1e-300)
+        root = np.sqrt(evals[keep])
+        L = evecs[:, keep].T * root[:, None]
+        w = (evecs[:, keep].T @ eta) / root[:, None]
+        prior_mean, prior_std = self.prior_mean(), self.prior_std()
+        yield  # from here on only L, w, p and the priors are read
+        for _ in range(self._iterations):
+            coeffs, jac, _ = self.model(p, p[2], learning_k)
+            yield
+            r_data = (L @ coeffs - w).ravel() / noise
+            j_data = np.einsum("kb,bap->kap", L, jac).reshape(-1, p.size) / noise
+            r = np.concatenate([r_data, (p - prior_mean) / prior_std])
+            J = np.vstack([j_data, np.diag(1.0 / prior_std)])
+            normal = J.T @ J
+            step = np.linalg.solve(normal, -J.T @ r)
+            # Trust region: at most 0.02 of misalignment and 20 % of K per iteration, so one
+            # refit on poorly informative data cannot throw the warm start far away.
+            shrink = max(
+                float(np.hypot(step[0], step[1])) / (0.02 * p[2]),
+                abs(step[2]) / (0.2 * p[2]),
+                1.0,
+            )
+            p = p + step / shrink
+            # K is a stiffness: keep it positive (a factor 10 below the prior at the least).
+            p[2] = max(p[2], 0.1 * self.K0)
+        covariance = np.linalg.inv(normal)
+        yield
+        # The loop shape was evaluated at |n| = |m| / K with K uncertain: propagate that too.
+        # Implicit function theorem: dp/dK_shape = −(JᵀJ)⁻¹ Jᵀ ∂r/∂K_shape; the shape path is
+        # then perfectly correlated with K, so the full covariance is (I + g e_Kᵀ) P (…)ᵀ.
+        dk = 1e-6 * p[2]
+        coeffs, jac, coeffs_k = self.model(p, p[2], learning_k, dk)
+        yield
+        dr = (L @ (coeffs_k - coeffs)).ravel() / (noise * dk)
+        j_data = np.einsum("kb,bap->kap", L, jac).reshape(-1, p.size) / noise
+        g = -covariance @ (j_data.T @ dr)
+        T = np.eye(p.size)
+        T[:, 2] += g
+        return RefitResult(p, T @ covariance @ T.T, coeffs, noise)

@@ -51,7 +51,8 @@ MODES = ("estimator", "admittance", "open-loop")
 
 @dataclass(frozen=True)
 class PipelineSettings:
-    """How the tick turns measurements into references.
+    """How the tick turns measurements into references (built from the configuration by
+    :func:`align_ctrl.build.build_pipeline`; no defaults here).
 
     Attributes:
         mode: ``estimator``, ``admittance`` or ``open-loop`` (see the module docstring).
@@ -63,13 +64,13 @@ class PipelineSettings:
         admittance_filter_s: Its low-pass time constant on the torque, s.
     """
 
-    mode: str = "estimator"
-    dt: float = 0.001
-    velocity_fraction: float = 0.5
-    max_acceleration: float = 2.0
-    max_jerk: float = 20.0
-    admittance_gain: float = 0.02
-    admittance_filter_s: float = 1.0
+    mode: str
+    dt: float
+    velocity_fraction: float
+    max_acceleration: float
+    max_jerk: float
+    admittance_gain: float
+    admittance_filter_s: float
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:
@@ -118,6 +119,8 @@ class AlignmentPipeline:
         R_base_sensor: Believed sensor mounting (3, 3): sensor axes → base axes.
         q_start: Measured joint positions at the start, rad (7,).
         settings, controller_settings, estimator_settings: See their classes.
+
+    :func:`align_ctrl.build.build_pipeline` makes one from the configuration.
     """
 
     def __init__(
@@ -126,19 +129,19 @@ class AlignmentPipeline:
         contact: ValveContact,
         R_base_sensor: NDArray[np.float64],
         q_start: NDArray[np.float64],
-        settings: PipelineSettings | None = None,
-        controller_settings: ControllerSettings | None = None,
-        estimator_settings: EstimatorSettings | None = None,
+        settings: PipelineSettings,
+        controller_settings: ControllerSettings,
+        estimator_settings: EstimatorSettings,
     ) -> None:
-        self.settings = s = settings or PipelineSettings()
+        self.settings = s = settings
         self.kinematics = kinematics
         self.R_base_sensor = np.array(R_base_sensor, dtype=float)
         if self.R_base_sensor.shape != (3, 3):
             raise ValueError("R_base_sensor must be a 3 × 3 rotation matrix")
         self.estimator = TangencyEstimator(
-            contact, estimator_settings or EstimatorSettings(), R_base_sensor=self.R_base_sensor
+            contact, estimator_settings, R_base_sensor=self.R_base_sensor
         )
-        self.controller_settings = controller_settings or ControllerSettings()
+        self.controller_settings = controller_settings
         self.controller = QPAdmittanceController(kinematics, self.controller_settings, q_start)
         self.smoother = RuckigSmoother(
             dt=s.dt,

@@ -34,8 +34,8 @@ __all__ = ["Supervisor", "SupervisorSettings"]
 
 @dataclass(frozen=True)
 class SupervisorSettings:
-    """Stop thresholds. Defaults suit the paper's set-up (k = 1e4 N/m; a 5 mm offset gives
-    ~4.5 N on the compliant Gen3, 2 k p_G = 100 N on a rigid arm; 5° of tilt ~2.5 N·m).
+    """Stop thresholds, built from ``[supervisor]`` (its defaults suit the paper's set-up:
+    k = 1e4 N/m; a 5 mm offset gives ~4.5 N on the compliant Gen3, 5° of tilt ~2.5 N·m).
 
     Attributes:
         sensor_timeout_s: Longest time without a valid F/T sample, s.
@@ -52,17 +52,17 @@ class SupervisorSettings:
             (drivers need a moment to deliver the first sample).
     """
 
-    sensor_timeout_s: float = 0.05
-    invalid_samples_to_stop: int = 5
-    stop_on_saturation: bool = True
-    max_force_N: float = 250.0
-    max_torque_Nm: float = 8.0
-    max_total_tilt_rad: float = math.radians(12.0)  # config: max_total_tilt_deg = 12
-    max_total_shift_m: float = 0.03
-    stop_on_estimator_alarm: bool = True
-    qp_failures_to_stop: int = 3
-    joint_limit_margin_rad: float = math.radians(1.0)
-    startup_grace_s: float = 0.1
+    sensor_timeout_s: float
+    invalid_samples_to_stop: int
+    stop_on_saturation: bool
+    max_force_N: float
+    max_torque_Nm: float
+    max_total_tilt_rad: float
+    max_total_shift_m: float
+    stop_on_estimator_alarm: bool
+    qp_failures_to_stop: int
+    joint_limit_margin_rad: float
+    startup_grace_s: float
 
     def __post_init__(self) -> None:
         for name in (
@@ -93,12 +93,12 @@ class Supervisor:
 
     def __init__(
         self,
-        settings: SupervisorSettings | None = None,
+        settings: SupervisorSettings,
         q_lower: np.ndarray | None = None,
         q_upper: np.ndarray | None = None,
         describe_status=None,
     ) -> None:
-        self.settings = settings or SupervisorSettings()
+        self.settings = settings
         self.q_lower = None if q_lower is None else np.asarray(q_lower, dtype=float)
         self.q_upper = None if q_upper is None else np.asarray(q_upper, dtype=float)
         self._describe = describe_status or (lambda status: f"status 0x{status:08x}")

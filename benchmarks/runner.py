@@ -1,7 +1,7 @@
 """How well the real-time runner keeps 1 kHz from Python (``align-ctrl bench runner``).
 
 The closed loop of ``align-ctrl sim`` (estimator controller, sim arm and sensor, default
-scenario, the configuration's defaults) run by :func:`hw.runner.run_control_loop` in *real
+scenario, the configuration's defaults) run by :func:`align_ctrl.loop.run_control_loop` in *real
 time*: absolute deadlines on ``time.monotonic``, sleep then spin, ``gc.freeze()``, timer
 slack and SCHED_FIFO when permitted. The plant is stepped inside the tick (a real-time
 simulation), so the compute time includes the simulator's ~0.1 ms, which a real arm does not
@@ -60,7 +60,7 @@ def _burn(stop_at: float) -> None:  # a competing CPU-bound process
 def _one_run(seconds: float, spin_s: float) -> dict[str, Any]:
     from align_ctrl.cli.wiring import open_devices, prepare_loop, runner_settings
     from align_ctrl.config import AlignConfig
-    from hw.runner import run_control_loop
+    from align_ctrl.loop import run_control_loop
 
     config = AlignConfig()
     devices = open_devices(config)

@@ -1,6 +1,7 @@
-"""The closed loop on the spring-model plant: read → estimate → QP → Ruckig → write → tick.
+"""The closed loop on the simulated world: read → estimate → QP → Ruckig → write → step.
 
-One run = one scenario (misalignment, offset, frame and model errors) and one controller:
+One run = one configuration: the world (``[world]``: misalignment, offset, valve, sensor
+errors) and the controller (``[controller] mode``, its beliefs and tuning). Modes:
 
 * ``estimator``: the QP admittance controller tilts toward the valve axis estimated by the
   tangency estimator and shifts the grasp to cancel the lateral force;
@@ -9,73 +10,25 @@ One run = one scenario (misalignment, offset, frame and model errors) and one co
 * ``open-loop``: the paper's experiment — turn only.
 
 The controller sees what a real one would: joint readings, the F/T samples, its own
-(calibrated, possibly wrong) model and the nominal sensor mounting. The plant's truth is
+(calibrated, possibly wrong) model and the nominal sensor mounting. The world's truth is
 recorded next to it, for the evaluation only.
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
+from align_ctrl.build import belief_R_base_sensor, build_pipeline, build_supervisor
 from align_ctrl.config import AlignConfig
-from align_ctrl.controller import ControllerSettings
-from align_ctrl.estimator import EstimatorSettings
-from align_ctrl.kinematics import PAPER_TABLE2, Gen3Kinematics, KinematicCalibration
-from align_ctrl.model import ValveContact
-from align_ctrl.pipeline import MODES, AlignmentPipeline, PipelineSettings
-from align_ctrl.supervisor import Supervisor, SupervisorSettings
-from hw.interfaces import WrenchSensor
-from hw.runner import RunnerSettings, run_control_loop
-from sim.plant import (
-    JOINT_STIFFNESS_LOW_COMPLIANCE,
-    PlantSettings,
-    SensorSettings,
-    SimArm,
-    SimWrenchSensor,
-    SpringPlant,
-)
+from align_ctrl.loop import RunnerSettings, run_control_loop, runner_settings
+from sim.world import build_world
 
-__all__ = [
-    "CONTROLLERS",
-    "ClosedLoopRun",
-    "Scenario",
-    "build_pipeline",
-    "build_plant",
-    "in_process_sensor",
-    "run_closed_loop",
-    "to_record",
-]
-
-CONTROLLERS = MODES
-# The closed-loop tuning is the configuration's default (config/default.toml, [controller] and
-# [closed_loop.estimator]): one source for `align-ctrl sim` and `align-ctrl run`.
-CLOSED_LOOP_ESTIMATOR = AlignConfig().loop_estimator_settings()
-CLOSED_LOOP_CONTROLLER = AlignConfig().controller.to_settings()
-
-
-@dataclass(frozen=True)
-class Scenario:
-    """What the world is like and what the controller believes (SI, degrees only in *_deg)."""
-
-    misalignment_deg: float = 5.0
-    direction_deg: float = 0.0
-    offset_m: tuple[float, float, float] = (0.005, 0.0, 0.0)
-    turns: float = 1.0
-    seed: int = 0
-    torque_bias_Nm: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    sensor_yaw_error_deg: float = 0.0
-    controller_k_factor: float = 1.0
-    controller_calibration: str = "exact"  # or "nominal": off by Table II's size
-    latency_s: float = 0.0
-    coulomb_Nm: float = 0.0
-    joint_stiffness_scale: float = 1.0  # × the Gen3 low-compliance 0.5 N·m/deg
-    sensor_gain: tuple[float, ...] = (1.0,) * 6  # per-axis F/T gain error (fx … tz)
+__all__ = ["ClosedLoopRun", "run_closed_loop", "to_record", "turn_ticks"]
 
 
 @dataclass
@@ -98,7 +51,7 @@ class ClosedLoopRun:
     wall_s: float
     events: list[str] = field(default_factory=list)
     stop_reason: str | None = None  # the supervisor's, None when the turn completed
-    loop: Any = None  # hw.runner.LoopResult: timing, events
+    loop: Any = None  # align_ctrl.loop.LoopResult: timing, events
     refits_in_worker: int = 0  # estimator refits solved by its worker process (speed only)
 
 
@@ -120,137 +73,46 @@ _RECORD: dict[str, int | slice] = {
 _RECORD_WIDTH = 30
 
 
-def _yaw(angle: float) -> NDArray[np.float64]:
-    c, s = math.cos(angle), math.sin(angle)
-    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-
-
-def build_plant(scenario: Scenario, dt: float = 0.001) -> SpringPlant:
-    """The spring-model plant of ``scenario`` (the world, not the controller's belief),
-    stepped ``dt`` s per tick (the control period)."""
-    sc = scenario
-    n_abs = math.tan(math.radians(sc.misalignment_deg))
-    beta = math.radians(sc.direction_deg)
-    return SpringPlant(
-        PlantSettings(
-            dt=dt,
-            misalignment=(n_abs * math.cos(beta), n_abs * math.sin(beta)),
-            offset_m=sc.offset_m,
-            coulomb_Nm=sc.coulomb_Nm,
-            joint_stiffness_Nm_per_rad=JOINT_STIFFNESS_LOW_COMPLIANCE * sc.joint_stiffness_scale,
-            sensor=SensorSettings(
-                bias=(0.0, 0.0, 0.0, *sc.torque_bias_Nm),
-                gain=sc.sensor_gain,
-                latency_s=sc.latency_s,
-            ),
-            seed=sc.seed,
-        )
-    )
-
-
-def build_pipeline(
-    scenario: Scenario,
-    plant: SpringPlant,
-    q_start: NDArray[np.float64],
-    controller: str = "estimator",
-    controller_settings: ControllerSettings | None = None,
-    estimator_settings: EstimatorSettings | None = None,
-    admittance_gain: float = 0.02,
-    admittance_filter_s: float = 1.0,
-    smoother_limits: tuple[float, float] = (2.0, 20.0),
-) -> AlignmentPipeline:
-    """The controller as it would be configured for this set-up: its own (possibly wrong)
-    calibration, sensor mounting and contact stiffness; never the plant's truth."""
-    sc = scenario
-    calibration = PAPER_TABLE2 if sc.controller_calibration == "exact" else KinematicCalibration()
-    kinematics = Gen3Kinematics(calibration, tool_offset=plant.settings.tool_offset)
-    R_base_sensor = plant.R_base_sensor @ _yaw(math.radians(sc.sensor_yaw_error_deg))
-    belief = ValveContact(k=plant.settings.contact.k * sc.controller_k_factor)
-    # Closed loop: follow the current misalignment (forgetting; the controller's own tilt
-    # makes K observable and the gate learns it) and tolerate, in the residual monitor, the
-    # first-order error of the Δn terms while the arm tilts fast.
-    return AlignmentPipeline(
-        kinematics,
-        belief,
-        R_base_sensor,
-        q_start,
-        PipelineSettings(
-            mode=controller,
-            dt=plant.settings.dt,
-            admittance_gain=admittance_gain,
-            admittance_filter_s=admittance_filter_s,
-            max_acceleration=smoother_limits[0],
-            max_jerk=smoother_limits[1],
-        ),
-        controller_settings or CLOSED_LOOP_CONTROLLER,
-        estimator_settings or CLOSED_LOOP_ESTIMATOR,
-    )
-
-
-# sensor_factory(plant) -> (driver, hook run after every plant tick[, close]); see sim.emulated.
-SensorFactory = Callable[[SpringPlant], tuple]
-
-
-def in_process_sensor(plant: SpringPlant) -> tuple[WrenchSensor, Callable[[], None]]:
-    """The plant's sensor read directly (no protocol): the driver and its per-tick hook."""
-    return SimWrenchSensor(plant), lambda: None
+def turn_ticks(config: AlignConfig) -> int:
+    """Control ticks of ``[runner] turns`` at ``[controller] turn_rate_rad_s``."""
+    turn = abs(config.runner.turns) * 2.0 * math.pi / abs(config.controller.turn_rate_rad_s)
+    return round(turn / config.runner.dt)
 
 
 def run_closed_loop(
-    scenario: Scenario,
-    controller: str = "estimator",
-    controller_settings: ControllerSettings | None = None,
-    estimator_settings: EstimatorSettings | None = None,
-    admittance_gain: float = 0.02,
-    admittance_filter_s: float = 1.0,
+    config: AlignConfig,
+    *,
+    transport: str = "sim",
+    faults: Any = None,
     record_every: int = 1,
     log=None,
-    sensor_factory: SensorFactory = in_process_sensor,
-    supervisor_settings: SupervisorSettings | None = None,
-    runner_settings: RunnerSettings | None = None,
-    smoother_limits: tuple[float, float] = (2.0, 20.0),
+    loop_settings: RunnerSettings | None = None,
 ) -> ClosedLoopRun:
-    """Run one closed-loop turn; returns the recorded arrays (truth and signals).
+    """Run one closed-loop turn of ``config``; returns the recorded arrays (truth, signals).
 
-    ``admittance_gain`` (rad/s per N·m) and ``admittance_filter_s`` (low-pass time constant)
-    are the torque-admittance baseline's knobs; ``smoother_limits`` = Ruckig's (acceleration
-    rad/s², jerk rad/s³). ``log``: an open
-    :class:`align_ctrl.runlog.ClosedLoopLogWriter` that receives every tick.
-    ``sensor_factory(plant) -> (driver, hook[, close])``: how the F/T samples reach the loop
-    (default in process; :mod:`sim.emulated` puts the device emulators, real sockets or a CAN
-    bus, in between); ``hook()`` runs after every plant tick, ``close()`` at the end. The
-    loop is :func:`hw.runner.run_control_loop` in lockstep, under the safety supervisor;
+    ``transport``: how the F/T samples reach the loop (``sim``: in process; ``netft-udp`` /
+    ``netft-can``: through the device emulator and the real driver, with optional
+    :class:`sim.faults.FaultSpec` ``faults``). ``log``: an open
+    :class:`align_ctrl.runlog.ClosedLoopLogWriter` that receives every tick. The loop is
+    :func:`align_ctrl.loop.run_control_loop` in lockstep with the world (``loop_settings``
+    replaces the one of ``[runner]``, e.g. for the benchmarks), under the safety supervisor;
     after the turn it stops smoothly (not recorded: the arrays hold the control ticks; the
     log holds everything).
     """
-    if controller not in CONTROLLERS:
-        raise ValueError(f"controller must be one of {', '.join(CONTROLLERS)}; got {controller!r}")
-    sc = scenario
-    plant = build_plant(sc)
-    dt = plant.settings.dt
-    arm = SimArm(plant)
-    sensor, sensor_hook, *closers = sensor_factory(plant)
-    # Everything after the sensor exists runs under the finally: an error while building the
-    # controller must not leak the emulator's sockets or buses.
+    controller = config.controller.mode
+    world = build_world(config)
+    plant = world.plant
+    dt = world.dt
+    arm = world.arm
+    sensor, close_sensor = world.sensor(transport, faults=faults)
+    closers = [close_sensor]
     try:
         state = arm.read()
-        pipeline = build_pipeline(
-            sc,
-            plant,
-            state.q,
-            controller,
-            controller_settings,
-            estimator_settings,
-            admittance_gain,
-            admittance_filter_s,
-            smoother_limits,
-        )
+        R_base_sensor = belief_R_base_sensor(config, world.R_base_sensor_nominal)
+        pipeline = build_pipeline(config, R_base_sensor, state.q)
         closers.append(pipeline.close)
-        kin = pipeline.kinematics
-        describe = getattr(sensor, "describe", None)
-        supervisor = Supervisor(supervisor_settings, kin.lower_limits, kin.upper_limits, describe)
-        ctrl_settings = pipeline.controller_settings
-        ticks = round(abs(sc.turns) * 2.0 * math.pi / abs(ctrl_settings.turn_rate_rad_s) / dt)
+        supervisor = build_supervisor(config, pipeline, getattr(sensor, "describe", None))
+        ticks = turn_ticks(config)
         rows = ticks // record_every + 1
         # One float row per recorded tick (one write per tick instead of twelve): columns of
         # _RECORD, booleans as 0.0 / 1.0.
@@ -296,10 +158,6 @@ def run_closed_loop(
                 )
                 row += 1
 
-        def world_step() -> None:
-            plant.tick()
-            sensor_hook()
-
         arm.start_servoing()
         sensor.start()
         loop = run_control_loop(
@@ -308,8 +166,8 @@ def run_closed_loop(
             pipeline,
             supervisor,
             duration_s=(ticks + 1) * dt,
-            settings=runner_settings or RunnerSettings(rate_hz=1.0 / dt, freeze_gc=False),
-            world_step=world_step,
+            settings=loop_settings or runner_settings(config, realtime=False),
+            world_step=world.step,
             on_tick=record,
             log=log,
         )

@@ -29,15 +29,14 @@ from __future__ import annotations
 
 import math
 from collections import deque
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.linalg.lapack import dgetrf as _dgetrf
 from scipy.linalg.lapack import dgetrs as _dgetrs
 
-from align_ctrl.gen3 import TOOL_OFFSET_2F85
-from align_ctrl.kinematics import PAPER_TABLE2, Gen3Kinematics, KinematicCalibration
+from align_ctrl.kinematics import Gen3Kinematics, KinematicCalibration
 from align_ctrl.model import ValveContact, gripper_frame
 from align_ctrl.signals import JointCommand, JointState, WrenchReading
 from hw.interfaces import Arm, SensorStats, WrenchSensor, register_arm, register_wrench_sensor
@@ -51,43 +50,46 @@ __all__ = [
     "SpringPlant",
 ]
 
-JOINT_STIFFNESS_LOW_COMPLIANCE = 0.5 * 180.0 / math.pi  # N·m/rad (0.5 N·m/deg, paper III-A)
 _NOISE_BLOCK = 1024  # sensor samples of noise drawn at once
 
 
 @dataclass(frozen=True)
 class SensorSettings:
-    """F/T sensor model (valve frame; N and N·m). Defaults: Mini40 SI-20-1."""
+    """F/T sensor model (N and N·m); built from ``[world.sensor]`` (no defaults here).
 
-    force_noise_N: float = 0.01
-    torque_noise_Nm: float = 2.5e-4
-    bias: tuple[float, ...] = (0.0,) * 6
-    gain: tuple[float, ...] = (1.0,) * 6
-    force_resolution_N: float = 1.0 / 200.0
-    torque_resolution_Nm: float = 1.0 / 8000.0
-    latency_s: float = 0.0
+    ``R_valve_sensor`` is the sensor frame in the valve frame (the mounting); samples are in
+    sensor axes: ``wrench_sensor = R_valve_sensorᵀ · wrench_valve`` per force/torque triple.
+    """
+
+    force_noise_N: float
+    torque_noise_Nm: float
+    bias: tuple[float, ...]
+    gain: tuple[float, ...]
+    force_resolution_N: float
+    torque_resolution_Nm: float
+    latency_s: float
+    R_valve_sensor: tuple[tuple[float, float, float], ...]
 
 
 @dataclass(frozen=True)
 class PlantSettings:
-    """Everything the plant needs; SI units. ``misalignment`` is (n1, n2) of the valve seen
-    from the gripper at the start pose; ``offset_m`` the gripper centre in the valve frame."""
+    """Everything the plant needs; SI units; built from ``[world]`` (no defaults here).
+    ``misalignment`` is (n1, n2) of the valve seen from the gripper at the start pose;
+    ``offset_m`` the gripper centre in the valve frame; ``dt`` the control period."""
 
-    dt: float = 0.001
-    q_start: tuple[float, ...] = tuple(
-        math.radians(d) for d in (0.0, 15.0, 180.0, -130.0, 0.0, 55.0, 90.0)
-    )
-    misalignment: tuple[float, float] = (math.tan(math.radians(5.0)), 0.0)
-    offset_m: tuple[float, float, float] = (0.005, 0.0, 0.0)
-    contact: ValveContact = field(default_factory=ValveContact)
-    joint_stiffness_Nm_per_rad: float = JOINT_STIFFNESS_LOW_COMPLIANCE
-    true_calibration: KinematicCalibration = PAPER_TABLE2
-    tool_offset: tuple[float, float, float] = TOOL_OFFSET_2F85
-    coulomb_Nm: float = 0.0
-    viscous_Nms: float = 0.0
-    sensor: SensorSettings = field(default_factory=SensorSettings)
-    newton_iterations: int = 1
-    seed: int = 0
+    dt: float
+    q_start: tuple[float, ...]
+    misalignment: tuple[float, float]
+    offset_m: tuple[float, float, float]
+    contact: ValveContact
+    joint_stiffness_Nm_per_rad: float
+    true_calibration: KinematicCalibration
+    tool_offset: tuple[float, float, float]
+    coulomb_Nm: float
+    viscous_Nms: float
+    sensor: SensorSettings
+    newton_iterations: int
+    seed: int
 
 
 @dataclass(frozen=True)
@@ -118,8 +120,8 @@ def _skew(v: NDArray) -> NDArray:
 class SpringPlant:
     """The simulated world: advance it with :meth:`tick`; read it through the drivers."""
 
-    def __init__(self, settings: PlantSettings | None = None) -> None:
-        self.settings = s = settings if settings is not None else PlantSettings()
+    def __init__(self, settings: PlantSettings) -> None:
+        self.settings = s = settings
         self.robot = Gen3Kinematics(s.true_calibration, tool_offset=s.tool_offset)
         self._k = s.contact.k
         self._r_g = s.contact.r_gripper
@@ -155,6 +157,12 @@ class SpringPlant:
             [sensor.force_resolution_N] * 3 + [sensor.torque_resolution_Nm] * 3
         )
         self._wrench_buffer = np.zeros(6)
+        R_valve_sensor = np.array(sensor.R_valve_sensor, dtype=float)
+        # The usual mounting (sensor axes = valve axes) skips the rotation: same samples.
+        self._R_sensor_valve = (
+            None if np.array_equal(R_valve_sensor, np.eye(3)) else R_valve_sensor.T
+        )
+        self.R_base_sensor_true = self.R_base_valve @ R_valve_sensor
         self._gain_per_count = self._gain / self._resolution
         self._noise_row = _NOISE_BLOCK  # draw at the first sample
         # Contact wrench in valve axes from d and r̂ × e (see _wrench): constant maps.
@@ -281,6 +289,8 @@ class SpringPlant:
             self._offset_counts = (draw * self._noise + self._bias) / self._resolution
             self._noise_row = 0
         counts = self._wrench_buffer  # [f; τ] without a concatenate
+        if self._R_sensor_valve is not None:
+            force, tau = self._R_sensor_valve @ force, self._R_sensor_valve @ tau
         counts[:3], counts[3:] = force, tau
         np.multiply(counts, self._gain_per_count, out=counts)
         counts += self._offset_counts[self._noise_row]
@@ -339,7 +349,9 @@ class SpringPlant:
 
     @property
     def R_base_sensor(self) -> NDArray[np.float64]:
-        """True sensor (= valve) orientation in the base frame."""
+        """The sensor's nominal orientation in the base frame: the valve frame, as the set-up
+        is designed (what a controller is told; the true mounting is
+        ``R_base_sensor_true``)."""
         return self.R_base_valve.copy()
 
 

@@ -17,9 +17,9 @@ from align_ctrl.estimator import (
     EstimatorSettings,
     TangencyEstimator,
     WrenchSample,
-    _RefitWorker,
     refit_worker_available,
 )
+from align_ctrl.refit_worker import RefitScheduler
 from sim import closed_loop as cl
 from sim.turning import simulate_turn
 
@@ -39,7 +39,7 @@ def estimates(estimator, data, every=25, kill_at=None):
     out = []
     for i in range(len(data.t)):
         if i == kill_at:
-            estimator._worker.kill()
+            estimator._scheduler.kill_worker()
         sample = WrenchSample(
             data.t[i], data.wrench_sensor[i], data.theta[i], data.z_gripper_base[i]
         )
@@ -63,7 +63,7 @@ def assert_same(a, b):
 def patient(monkeypatch):
     """The loop gives a late worker 1 ms, then solves the refit itself; here (samples fed
     as fast as they come, a busy CI machine) wait for it, to see that the worker did it."""
-    monkeypatch.setattr(_RefitWorker.result, "__defaults__", (5.0,))
+    monkeypatch.setattr(RefitScheduler, "patience_s", 5.0)
 
 
 @contextlib.contextmanager
@@ -114,7 +114,7 @@ def test_a_refit_solved_late_in_process_uses_the_statistics_of_its_start(monkeyp
     """Zero patience: every refit is solved in process at its publication sample, 40 samples
     (and a flush of 32 new samples into Λ, η) after it started; it must still use the
     statistics of its start, as the worker and the spread refit do."""
-    monkeypatch.setattr(_RefitWorker.result, "__defaults__", (0.0,))
+    monkeypatch.setattr(RefitScheduler, "patience_s", 0.0)
     data = stream(2500)
     with worker_and_local(dataclasses.replace(SETTINGS, refit_publish_samples=40)) as (
         worker,

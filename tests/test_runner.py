@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from align_ctrl.supervisor import SupervisorSettings
-from hw.runner import RunnerSettings, run_control_loop
+from align_ctrl.loop import RunnerSettings, run_control_loop
 from sim.closed_loop import Scenario, build_pipeline, build_plant
 from sim.plant import SimArm, SimWrenchSensor
 

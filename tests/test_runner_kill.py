@@ -26,7 +26,7 @@ _CHILD = textwrap.dedent(
     from align_ctrl.cli.wiring import open_devices, prepare_loop
     from align_ctrl.config import AlignConfig
     from align_ctrl.runlog import open_closed_loop_log
-    from hw.runner import RunnerSettings, run_control_loop
+    from align_ctrl.loop import RunnerSettings, run_control_loop
 
     config = AlignConfig()
     devices = open_devices(config)

@@ -17,6 +17,7 @@ from align_ctrl.cli import (
     analyze,
     bench,
     calibrate,
+    config_cmd,
     figure,
     run,
     sim,
@@ -27,7 +28,19 @@ from align_ctrl.cli import (
 )
 from align_ctrl.cli.common import UsageError
 
-COMMANDS = (sim, run, figure, analyze, calibrate, bench, synth_run, synth_poses, study, tune)
+COMMANDS = (
+    sim,
+    run,
+    config_cmd,
+    figure,
+    analyze,
+    calibrate,
+    bench,
+    synth_run,
+    synth_poses,
+    study,
+    tune,
+)
 
 
 def build_parser() -> argparse.ArgumentParser:

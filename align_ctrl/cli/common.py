@@ -19,3 +19,52 @@ def output_path(value: str, flag: str, suffixes: set[str]) -> Path:
         raise UsageError(f"{flag} {value!r} is a directory; give a file name")
     path.parent.mkdir(parents=True, exist_ok=True)
     return path
+
+
+def add_config_arguments(parser, what: str = "the configuration") -> None:
+    """``--config FILE`` and ``--set KEY=VALUE`` (repeatable): every command reads the one
+    configuration the same way (embedded defaults ← file ← ``--set`` / the command's flags)."""
+    parser.add_argument("--config", help=f"TOML file with {what} (default: the embedded one)")
+    parser.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        dest="overrides",
+        help="override one key, e.g. --set world.contact.k=3000 (repeatable; TOML values)",
+    )
+
+
+def set_overrides(args) -> dict:
+    """The ``--set`` overrides of ``args`` as {dotted key: value}."""
+    from align_ctrl.config import parse_override
+
+    return dict(parse_override(text) for text in getattr(args, "overrides", []) or [])
+
+
+class Effective:
+    """The configuration a command runs, with the keys its flags changed (to say so)."""
+
+    def __init__(self, config, flags: dict[str, tuple[str, object]]) -> None:
+        self.config = config
+        self.flags = flags  # dotted key -> (flag, value)
+
+    def describe_flags(self) -> list[str]:
+        return [f"{flag} sets {key} = {value!r}" for key, (flag, value) in self.flags.items()]
+
+
+def load_effective(args, flag_overrides=None) -> Effective:
+    """Load ``--config`` with ``--set`` and the command's own flags on top.
+
+    ``flag_overrides(base_config) -> {dotted key: (flag, value)}`` turns the flags that were
+    given (and only those: their argparse default is None) into keys; it sees the
+    configuration without them, so a flag can be relative to it (``--k-factor``)."""
+    from align_ctrl.config import load_config
+
+    sets = set_overrides(args)
+    base = load_config(args.config, sets)
+    flags = flag_overrides(base) if flag_overrides is not None else {}
+    if not flags:
+        return Effective(base, {})
+    values = {**sets, **{key: value for key, (_, value) in flags.items()}}
+    return Effective(load_config(args.config, values), flags)

@@ -13,9 +13,8 @@ import math
 
 import numpy as np
 
-from align_ctrl.cli.common import UsageError, output_path
-
-MODES = ("estimator", "admittance", "open-loop")
+from align_ctrl.cli.common import UsageError, add_config_arguments, load_effective, output_path
+from align_ctrl.config import MODES
 
 
 def add_parser(sub) -> None:
@@ -30,35 +29,43 @@ def add_parser(sub) -> None:
             "wall clock."
         ),
     )
-    p.add_argument("--config", help="TOML configuration (default: embedded, sim drivers)")
+    add_config_arguments(p, "the drivers, the controller (and the world, with sim drivers)")
     p.add_argument("--dry-run", action="store_true", help="stream and check, never move")
     p.add_argument("--dry-run-s", type=float, default=2.0, help="seconds of streaming in a dry run")
-    p.add_argument("--controller", choices=MODES, default="estimator")
+    p.add_argument("--controller", choices=MODES, help="controller.mode (default: the config's)")
     p.add_argument("--lockstep", action="store_true", help="sim only: as fast as possible")
-    p.add_argument("--seed", type=int, default=None, help="sim only: noise seed")
+    p.add_argument("--seed", type=int, help="world.seed: sim only, noise seed")
     p.add_argument("--log", help="write every tick to an MCAP file (flushed every 100 ms)")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     p.set_defaults(handler=run)
 
 
 def run(args: argparse.Namespace) -> int:
-    from align_ctrl.cli.wiring import open_devices, prepare_loop, runner_settings
-    from align_ctrl.config import load_config
+    from align_ctrl.cli.wiring import open_devices, prepare_loop
+    from align_ctrl.loop import run_control_loop, runner_settings
     from align_ctrl.runlog import open_closed_loop_log
-    from hw.runner import run_control_loop
 
-    config = load_config(args.config)
+    def flag_keys(base) -> dict:
+        keys = {}
+        if args.controller is not None:
+            keys["controller.mode"] = ("--controller", args.controller)
+        if args.seed is not None:
+            keys["world.seed"] = ("--seed", args.seed)
+        return keys
+
+    effective = load_effective(args, flag_keys)
+    config = effective.config
     if args.dry_run and not (math.isfinite(args.dry_run_s) and 0 < args.dry_run_s <= 600):
         raise UsageError(f"--dry-run-s {args.dry_run_s}: give seconds in (0, 600]")
     if args.lockstep and config.hardware.arm != "sim":
         raise UsageError("--lockstep: only with hardware.arm = 'sim' (a real arm keeps time)")
     log_path = output_path(args.log, "--log", {".mcap"}) if args.log else None
-    devices = open_devices(config, seed=args.seed)
+    devices = open_devices(config)
     log = None
     pipeline = None
     try:
         arm, sensor = devices.arm, devices.sensor
-        pipeline, supervisor = prepare_loop(config, devices, args.controller)
+        pipeline, supervisor = prepare_loop(config, devices)
         if args.dry_run:
             duration = args.dry_run_s
         else:
@@ -67,7 +74,10 @@ def run(args: argparse.Namespace) -> int:
         if log_path is not None:
             log = open_closed_loop_log(
                 log_path,
-                config={"config": config.model_dump(mode="json"), "controller": args.controller},
+                config={
+                    "config": config.model_dump(mode="json"),
+                    "controller": config.controller.mode,
+                },
             )
         if not args.dry_run:
             arm.start_servoing()
@@ -88,7 +98,7 @@ def run(args: argparse.Namespace) -> int:
         if pipeline is not None:
             pipeline.close()
         devices.close()
-    summary = _summary(config, args, result, pipeline, sensor, devices)
+    summary = _summary(config, args, result, pipeline, sensor, devices, effective)
     if args.json:
         print(json.dumps(summary, allow_nan=False, default=str))
     else:
@@ -96,7 +106,7 @@ def run(args: argparse.Namespace) -> int:
     return 0 if summary["stop_reason"] is None else 3
 
 
-def _summary(config, args, result, pipeline, sensor, devices) -> dict:
+def _summary(config, args, result, pipeline, sensor, devices, effective) -> dict:
     timing = result.timing_summary()
     estimate = pipeline.estimator.latest()
     stats = getattr(sensor, "stats", None)
@@ -105,6 +115,7 @@ def _summary(config, args, result, pipeline, sensor, devices) -> dict:
         "arm": config.hardware.arm,
         "sensor": config.hardware.sensor,
         "sensor_emulated": config.hardware.emulate_sensor,
+        "overrides": effective.describe_flags(),
         "stop_reason": result.stop_reason,
         "ticks": result.ticks,
         "control_ticks": result.control_ticks,
@@ -120,8 +131,8 @@ def _summary(config, args, result, pipeline, sensor, devices) -> dict:
         "sensor_stats": vars(stats) if stats is not None else None,
         "events": [f"t = {t:.3f} s [{level}] {text}" for t, level, text in result.events],
     }
-    if devices.plant is not None:
-        truth = devices.plant.truth()
+    if devices.world is not None:
+        truth = devices.world.truth()
         out["misalignment_final_deg"] = math.degrees(truth.tilt_rad)
         out["lateral_force_final_N"] = float(np.hypot(*truth.force_valve_N[:2]))
     return out

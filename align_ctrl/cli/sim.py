@@ -6,9 +6,10 @@ import argparse
 import json
 import math
 
-from align_ctrl.cli.common import UsageError, output_path
+from align_ctrl.cli.common import UsageError, add_config_arguments, load_effective, output_path
+from align_ctrl.config import MODES
 
-CHOICES = ("estimator", "admittance", "open-loop", "all")
+CHOICES = (*MODES, "all")
 
 
 def add_parser(sub) -> None:
@@ -23,62 +24,66 @@ def add_parser(sub) -> None:
             "open-loop and torque-admittance baselines in the same run."
         ),
     )
-    p.add_argument("--misalignment-deg", type=float, default=5.0, help="initial tilt, deg")
-    p.add_argument("--misalignment-direction-deg", type=float, default=0.0, help="deg")
+    add_config_arguments(p, "the world and the controller")
+    # Each flag below sets one key of the configuration (default: the configuration's value).
+    p.add_argument(
+        "--misalignment-deg", type=float, help="world.misalignment_deg: initial tilt, deg"
+    )
+    p.add_argument(
+        "--misalignment-direction-deg",
+        type=float,
+        help="world.misalignment_direction_deg: its direction in the valve frame, deg",
+    )
     p.add_argument(
         "--offset-mm",
         type=float,
         nargs=3,
-        default=(5.0, 0.0, 0.0),
         metavar=("X", "Y", "Z"),
-        help="gripper centre in the valve frame, mm",
+        help="world.offset: gripper centre in the valve frame, mm",
     )
-    p.add_argument("--turns", type=float, default=1.0, help="valve turns (10 s each)")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--controller", choices=CHOICES, default="estimator")
+    p.add_argument("--turns", type=float, help="runner.turns: valve turns")
+    p.add_argument("--seed", type=int, help="world.seed: sensor noise seed")
+    p.add_argument(
+        "--controller",
+        choices=CHOICES,
+        help="controller.mode (all: estimator, admittance and open-loop in one run)",
+    )
     p.add_argument(
         "--torque-bias-nm",
         type=float,
         nargs=3,
-        default=(0.0, 0.0, 0.0),
         metavar=("X", "Y", "Z"),
-        help="untared sensor torque bias, N·m",
+        help="world.sensor.bias (torque part): untared sensor torque bias, N·m",
     )
     p.add_argument(
         "--sensor-yaw-error-deg",
         type=float,
-        default=0.0,
-        help="error of the assumed sensor mounting about the valve axis, deg",
+        help="world.sensor.mount_rpy_deg = (0, 0, -E): the controller's belief of the sensor"
+        " mounting is E deg off about the valve axis",
     )
     p.add_argument(
         "--k-factor",
         type=float,
-        default=1.0,
-        help="controller's belief of the contact stiffness / truth",
+        help="contact.k = this × world.contact.k: the controller's belief of the stiffness",
     )
     p.add_argument(
         "--calibration",
         choices=("exact", "nominal"),
-        default="exact",
-        help="controller's kinematic model: the true calibration or nominal",
+        help="robot.calibration: the world's true calibration (exact) or all zeros (nominal)",
     )
-    p.add_argument("--latency-ms", type=float, default=0.0, help="F/T sensor latency, ms")
+    p.add_argument(
+        "--latency-ms", type=float, help="world.sensor.latency_s: F/T sensor latency, ms"
+    )
     p.add_argument(
         "--admittance-gain",
         type=float,
-        default=0.02,
-        help="baseline: tilt rate per filtered torque, rad/s per N·m (0.02: best of a grid)",
-    )
-    p.add_argument(
-        "--config",
-        help="TOML configuration: controller, loop estimator, supervisor (default: embedded)",
+        help="controller.admittance_gain: baseline tilt rate per filtered torque, rad/s/(N·m)",
     )
     p.add_argument(
         "--sensor",
         choices=("sim", "netft-udp", "netft-can"),
-        default="sim",
-        help="how the F/T samples reach the loop: in process, or through the Net F/T device "
-        "emulator and the real driver (loopback UDP / python-can virtual bus)",
+        help="hardware.sensor (+ emulate_sensor): how the F/T samples reach the loop: in"
+        " process, or through the Net F/T device emulator and the real driver",
     )
     p.add_argument("--json", action="store_true", help="print the metrics as JSON")
     p.add_argument("--plot", help="write misalignment/force/torque plots (.png, .pdf, .svg)")
@@ -102,50 +107,81 @@ def _summary(name: str, m: dict) -> str:
     )
 
 
+def _flag_keys(args: argparse.Namespace, base) -> dict[str, tuple[str, object]]:
+    """The keys the given flags set, computed against the configuration without them."""
+    w = base.world
+    keys: dict[str, tuple[str, object]] = {}
+
+    def put(key: str, flag: str, value: object) -> None:
+        keys[key] = (flag, value)
+
+    if args.misalignment_deg is not None:
+        if not (0 <= args.misalignment_deg <= 15):
+            raise UsageError(f"--misalignment-deg {args.misalignment_deg}: use 0 to 15 degrees")
+        put("world.misalignment_deg", "--misalignment-deg", args.misalignment_deg)
+    if args.misalignment_direction_deg is not None:
+        put(
+            "world.misalignment_direction_deg",
+            "--misalignment-direction-deg",
+            args.misalignment_direction_deg,
+        )
+    if args.offset_mm is not None:
+        put("world.offset", "--offset-mm", [v * 1e-3 for v in args.offset_mm])
+    if args.turns is not None:
+        if not (math.isfinite(args.turns) and 0 < args.turns <= 20):
+            raise UsageError(f"--turns {args.turns}: give a number of turns in (0, 20]")
+        put("runner.turns", "--turns", args.turns)
+    if args.seed is not None:
+        put("world.seed", "--seed", args.seed)
+    if args.controller not in (None, "all"):
+        put("controller.mode", "--controller", args.controller)
+    if args.torque_bias_nm is not None:
+        put("world.sensor.bias", "--torque-bias-nm", [*w.sensor.bias[:3], *args.torque_bias_nm])
+    if args.sensor_yaw_error_deg is not None:
+        roll, pitch, _ = w.sensor.mount_rpy_deg
+        rpy = [roll, pitch, -args.sensor_yaw_error_deg]
+        put("world.sensor.mount_rpy_deg", "--sensor-yaw-error-deg", rpy)
+    if args.k_factor is not None:
+        if not (math.isfinite(args.k_factor) and args.k_factor > 0):
+            raise UsageError(f"--k-factor {args.k_factor}: must be a number > 0")
+        put("contact.k", "--k-factor", args.k_factor * w.contact.k)
+    if args.calibration == "exact":
+        put("robot.calibration", "--calibration", w.calibration.model_dump())
+    elif args.calibration == "nominal":
+        put("robot.calibration", "--calibration", {"dq": [0.0] * 7, "dl": [[0.0] * 3] * 8})
+    if args.latency_ms is not None:
+        if not (math.isfinite(args.latency_ms) and args.latency_ms >= 0):
+            raise UsageError(f"--latency-ms {args.latency_ms}: must be >= 0")
+        put("world.sensor.latency_s", "--latency-ms", args.latency_ms * 1e-3)
+    if args.admittance_gain is not None:
+        put("controller.admittance_gain", "--admittance-gain", args.admittance_gain)
+    if args.sensor is not None:
+        put("hardware.sensor", "--sensor", args.sensor)
+        put("hardware.emulate_sensor", "--sensor", args.sensor != "sim")
+    return keys
+
+
 def run(args: argparse.Namespace) -> int:
-    from align_ctrl.config import load_config
-    from align_ctrl.kinematics import Gen3Kinematics
     from align_ctrl.metrics import closed_loop_metrics, draw_closed_loop
     from align_ctrl.runlog import open_closed_loop_log
-    from sim.closed_loop import Scenario, in_process_sensor, run_closed_loop, to_record
+    from sim.closed_loop import run_closed_loop, to_record
 
-    # The controller's tuning, the loop's estimator settings and the supervisor come from the
-    # configuration; the plant (the world) is the paper's set-up, changed by the flags below.
-    config = load_config(args.config)
-    if not (math.isfinite(args.turns) and 0 < args.turns <= 20):
-        raise UsageError(f"--turns {args.turns}: give a number of turns in (0, 20]")
-    if not (0 <= args.misalignment_deg <= 15):
-        raise UsageError(f"--misalignment-deg {args.misalignment_deg}: use 0 to 15 degrees")
-    if not (args.k_factor > 0):
-        raise UsageError(f"--k-factor {args.k_factor}: must be > 0")
-    if args.latency_ms < 0:
-        raise UsageError(f"--latency-ms {args.latency_ms}: must be >= 0")
+    # The world and the controller both come from the one configuration; each flag sets one
+    # of its keys (and the run says so).
+    effective = load_effective(args, lambda base: _flag_keys(args, base))
+    config = effective.config
+    hw = config.hardware
+    if hw.arm != "sim" or (hw.sensor != "sim" and not hw.emulate_sensor):
+        raise UsageError(
+            f"sim runs the simulated world; the configuration names hardware.arm = {hw.arm!r},"
+            f" sensor = {hw.sensor!r}. Fix: use `align-ctrl run` for real devices, or set"
+            " hardware.emulate_sensor = true to route the world's F/T through the emulator."
+        )
+    transport = hw.sensor
     plot = output_path(args.plot, "--plot", {".png", ".pdf", ".svg"}) if args.plot else None
     log_path = output_path(args.log, "--log", {".mcap"}) if args.log else None
-
-    scenario = Scenario(
-        misalignment_deg=args.misalignment_deg,
-        direction_deg=args.misalignment_direction_deg,
-        offset_m=tuple(v * 1e-3 for v in args.offset_mm),
-        turns=args.turns,
-        seed=args.seed,
-        torque_bias_Nm=tuple(args.torque_bias_nm),
-        sensor_yaw_error_deg=args.sensor_yaw_error_deg,
-        controller_k_factor=args.k_factor,
-        controller_calibration=args.calibration,
-        latency_s=args.latency_ms * 1e-3,
-    )
-    names = (
-        ("estimator", "admittance", "open-loop") if args.controller == "all" else (args.controller,)
-    )
-    if args.sensor == "sim":
-        sensor_factory = in_process_sensor
-    else:
-        from sim.emulated import can_emulated_sensor, udp_emulated_sensor
-
-        maker = udp_emulated_sensor if args.sensor == "netft-udp" else can_emulated_sensor
-        sensor_factory = maker()
-    limits = Gen3Kinematics()
+    names = MODES if args.controller == "all" else (config.controller.mode,)
+    limits = config.robot.kinematics()  # joint limits are the same on every model
     results, records = {}, {}
     for name in names:
         log = None
@@ -156,18 +192,11 @@ def run(args: argparse.Namespace) -> int:
                 else log_path.with_name(f"{log_path.stem}-{name}{log_path.suffix}")
             )
             log = open_closed_loop_log(
-                path, config={"scenario": vars(scenario), "controller": name}
+                path, config={"config": config.model_dump(mode="json"), "controller": name}
             )
         try:
             outcome = run_closed_loop(
-                scenario,
-                name,
-                controller_settings=config.controller.to_settings(),
-                estimator_settings=config.loop_estimator_settings(),
-                admittance_gain=args.admittance_gain,
-                log=log,
-                sensor_factory=sensor_factory,
-                supervisor_settings=config.supervisor.to_settings(),
+                config.overlay({"controller.mode": name}), transport=transport, log=log
             )
         finally:
             if log is not None:
@@ -175,6 +204,7 @@ def run(args: argparse.Namespace) -> int:
         record = to_record(outcome, limits.lower_limits, limits.upper_limits)
         metrics = closed_loop_metrics(record, name, wall_s=outcome.wall_s)
         metrics["events"] = outcome.events
+        metrics["overrides"] = effective.describe_flags()
         results[name], records[name] = metrics, record
     if plot is not None:
         draw_closed_loop(records, plot)
@@ -182,11 +212,16 @@ def run(args: argparse.Namespace) -> int:
         body = results[names[0]] if len(names) == 1 else results
         print(json.dumps(body, allow_nan=False))
     else:
+        w = config.world
+        offset_mm = tuple(round(v * 1e3, 6) for v in w.offset)
+        source = args.config or "embedded defaults"
         print(
-            f"closed-loop turn: {args.misalignment_deg}° at {args.misalignment_direction_deg}°,"
-            f" offset {tuple(args.offset_mm)} mm, {args.turns} turn(s), seed {args.seed},"
-            f" F/T via {args.sensor}"
+            f"closed-loop turn ({source}): {w.misalignment_deg}° at"
+            f" {w.misalignment_direction_deg}°, offset {offset_mm} mm, {config.runner.turns}"
+            f" turn(s), seed {w.seed}, F/T via {transport}"
         )
+        for line in effective.describe_flags():
+            print(f"  {line}")
         for name in names:
             print(_summary(name, results[name]))
             for event in results[name]["events"][:3]:

@@ -1,7 +1,7 @@
 """The control loop: read → supervise → update → write, at 1 kHz from Python.
 
 :func:`run_control_loop` drives any :class:`hw.interfaces.Arm` and
-:class:`hw.interfaces.WrenchSensor` with an :class:`align_ctrl.pipeline.AlignmentPipeline`
+:class:`hw.interfaces.WrenchSensor` (it needs only their methods, so it imports neither) with an :class:`align_ctrl.pipeline.AlignmentPipeline`
 under an :class:`align_ctrl.supervisor.Supervisor`. Two clocks:
 
 * **real time** (``RunnerSettings.realtime=True``): ticks on absolute deadlines
@@ -39,16 +39,21 @@ import numpy as np
 from align_ctrl.pipeline import AlignmentPipeline, TickResult
 from align_ctrl.signals import JointCommand, JointState, WrenchReading
 from align_ctrl.supervisor import Supervisor
-from hw.interfaces import Arm, WrenchSensor
 
-__all__ = ["LoopResult", "RunnerSettings", "realtime_setup", "run_control_loop"]
+__all__ = [
+    "LoopResult",
+    "RunnerSettings",
+    "realtime_setup",
+    "run_control_loop",
+    "runner_settings",
+]
 
 _PR_SET_TIMERSLACK = 29  # linux/prctl.h
 
 
 @dataclass(frozen=True)
 class RunnerSettings:
-    """How the loop keeps time.
+    """How the loop keeps time (built from ``[runner]`` by :func:`runner_settings`).
 
     Attributes:
         rate_hz: Control rate, Hz.
@@ -61,14 +66,14 @@ class RunnerSettings:
         max_stop_s: Longest smooth stop before servoing is left anyway, s.
     """
 
-    rate_hz: float = 1000.0
-    realtime: bool = False
-    spin_s: float = 8.0e-4  # on this VM a core that sleeps most of a period comes back slow
-    sched_fifo_priority: int | None = 80
-    cpu: int | None = None
-    freeze_gc: bool = True
-    timer_slack_ns: int = 1000
-    max_stop_s: float = 5.0
+    rate_hz: float
+    realtime: bool
+    spin_s: float
+    sched_fifo_priority: int | None
+    cpu: int | None
+    freeze_gc: bool
+    timer_slack_ns: int
+    max_stop_s: float
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.rate_hz) and self.rate_hz > 0):
@@ -188,13 +193,30 @@ class _DeadlineClock:
         return lateness, missed
 
 
+def runner_settings(config, realtime: bool) -> RunnerSettings:
+    """The loop's clock from ``[runner]`` of an :class:`align_ctrl.config.AlignConfig`;
+    ``realtime`` is the command's choice (``run``: wall clock; ``sim``, ``--lockstep``: the
+    world's steps)."""
+    rc = config.runner
+    return RunnerSettings(
+        rate_hz=rc.rate_hz,
+        realtime=realtime,
+        spin_s=rc.spin_s,
+        sched_fifo_priority=rc.sched_fifo_priority,
+        cpu=rc.cpu,
+        freeze_gc=rc.freeze_gc,
+        timer_slack_ns=rc.timer_slack_ns,
+        max_stop_s=rc.max_stop_s,
+    )
+
+
 def run_control_loop(
-    arm: Arm,
-    sensor: WrenchSensor,
+    arm,
+    sensor,
     pipeline: AlignmentPipeline,
     supervisor: Supervisor,
     duration_s: float,
-    settings: RunnerSettings | None = None,
+    settings: RunnerSettings,
     world_step: Callable[[], None] | None = None,
     on_tick: Callable[[int, JointState, WrenchReading | None, TickResult | None], None]
     | None = None,
@@ -210,7 +232,6 @@ def run_control_loop(
     :class:`align_ctrl.runlog.ClosedLoopLogWriter`. ``move=False`` (dry run) streams, checks
     and logs but writes no command.
     """
-    settings = settings or RunnerSettings()
     dt = settings.dt
     n_control = max(round(duration_s / dt), 0)
     n_stop_max = max(round(settings.max_stop_s / dt), 1)

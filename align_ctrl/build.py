@@ -1,0 +1,81 @@
+"""One way to build each part of the loop from the configuration.
+
+Every command (``sim``, ``run``, ``study``, ``tune``, ``bench``) and every test builds the
+controller through these functions, so a key of the configuration means the same thing
+everywhere and no part carries a default of its own.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+
+import numpy as np
+import pinocchio as pin
+from numpy.typing import NDArray
+
+from align_ctrl.config import AlignConfig
+from align_ctrl.pipeline import AlignmentPipeline, PipelineSettings
+from align_ctrl.supervisor import Supervisor
+
+__all__ = ["belief_R_base_sensor", "build_pipeline", "build_supervisor", "pipeline_settings"]
+
+
+def pipeline_settings(config: AlignConfig) -> PipelineSettings:
+    """The tick's settings: ``[controller] mode`` and baseline knobs, ``[smoothing]``, the
+    period of ``[runner] rate_hz``."""
+    c, sm = config.controller, config.smoothing
+    return PipelineSettings(
+        mode=c.mode,
+        dt=config.runner.dt,
+        velocity_fraction=sm.velocity_fraction,
+        max_acceleration=sm.max_acceleration_rad_s2,
+        max_jerk=sm.max_jerk_rad_s3,
+        admittance_gain=c.admittance_gain,
+        admittance_filter_s=c.admittance_filter_s,
+    )
+
+
+def belief_R_base_sensor(
+    config: AlignConfig, nominal: NDArray[np.float64] | None = None
+) -> NDArray[np.float64]:
+    """The sensor mounting the controller believes (sensor axes → base axes):
+    ``[hardware] sensor_rpy_deg`` when given, else the simulated set-up's ``nominal`` one."""
+    rpy = config.hardware.sensor_rpy_deg
+    if rpy is not None:
+        return np.array(pin.rpy.rpyToMatrix(*(math.radians(v) for v in rpy)))
+    if nominal is None:
+        raise ValueError(
+            "hardware.sensor_rpy_deg is not set and the devices report no nominal mounting."
+            " Fix: measure the F/T sensor's mounting in the base frame and set sensor_rpy_deg."
+        )
+    return np.array(nominal, dtype=float)
+
+
+def build_pipeline(
+    config: AlignConfig, R_base_sensor: NDArray[np.float64], q_start: NDArray[np.float64]
+) -> AlignmentPipeline:
+    """The controller the configuration describes (its beliefs: ``[contact]``, ``[robot]``;
+    its tuning: ``[estimator]`` + ``[closed_loop.estimator]``, ``[controller]``,
+    ``[smoothing]``), starting at the measured joints ``q_start`` (rad)."""
+    return AlignmentPipeline(
+        config.robot.kinematics(),
+        config.contact.to_model(),
+        R_base_sensor,
+        q_start,
+        pipeline_settings(config),
+        config.controller.to_settings(),
+        config.loop_estimator_settings(),
+    )
+
+
+def build_supervisor(
+    config: AlignConfig,
+    pipeline: AlignmentPipeline,
+    describe_sensor: Callable[[int], str] | None = None,
+) -> Supervisor:
+    """The safety supervisor of ``[supervisor]`` for ``pipeline``'s arm model."""
+    kin = pipeline.kinematics
+    return Supervisor(
+        config.supervisor.to_settings(), kin.lower_limits, kin.upper_limits, describe_sensor
+    )

@@ -1,0 +1,68 @@
+"""``align-ctrl config show|check``: the effective configuration and where each value came from."""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+from align_ctrl.cli.common import add_config_arguments, set_overrides
+
+
+def add_parser(sub) -> None:
+    p = sub.add_parser(
+        "config",
+        help="show the effective configuration (with each value's origin) or check a file",
+        description=(
+            "`config show` prints every key of the effective configuration (embedded defaults"
+            " ← --config FILE ← --set KEY=VALUE) and where its value came from: default, file"
+            " or flag. `config check FILE` validates a file without running anything."
+        ),
+    )
+    actions = p.add_subparsers(dest="action", metavar="ACTION", required=True)
+    show = actions.add_parser("show", help="the effective configuration, key by key")
+    add_config_arguments(show)
+    show.add_argument("--json", action="store_true", help="print as JSON")
+    show.add_argument(
+        "--toml",
+        action="store_true",
+        help="print as a commented TOML file (the embedded defaults: config/default.toml)",
+    )
+    show.set_defaults(handler=_show)
+    check = actions.add_parser("check", help="validate a configuration file, run nothing")
+    check.add_argument("file", help="TOML configuration file")
+    check.set_defaults(handler=_check)
+
+
+def _show(args: argparse.Namespace) -> int:
+    from align_ctrl.config import config_sources, load_config, to_toml
+
+    overrides = set_overrides(args)
+    if args.toml:
+        print(to_toml(load_config(args.config, overrides)), end="")
+        return 0
+    rows = config_sources(args.config, overrides)
+    if args.json:
+        body = [{"key": k, "value": v, "source": s} for k, v, s in rows]
+        print(json.dumps(body, default=str))
+        return 0
+    width = max(len(key) for key, _, _ in rows)
+    for key, value, source in rows:
+        print(f"{key:<{width}}  {_format(value):<28}  {source}")
+    return 0
+
+
+def _format(value) -> str:
+    if isinstance(value, float):
+        return repr(value)
+    if isinstance(value, tuple | list) and len(str(value)) > 28:
+        return str(value)[:25] + "..."
+    return str(value)
+
+
+def _check(args: argparse.Namespace) -> int:
+    from align_ctrl.config import config_sources
+
+    rows = config_sources(args.file)
+    changed = [key for key, _, source in rows if source == "file"]
+    print(f"{args.file}: valid; {len(changed)} of {len(rows)} keys set by the file")
+    return 0

@@ -1,0 +1,137 @@
+"""The simulated world the configuration's ``[world]`` describes, behind the ``hw`` interfaces.
+
+:func:`build_world` is the one way to make it (``sim``, ``run`` with the sim drivers, studies,
+tunes, benchmarks and tests all call it). The world is the truth: the controller's beliefs
+(``[contact]``, ``[robot]``, ``[hardware] sensor_rpy_deg``) never enter it, and it never reads
+them, so a belief that differs from the world is always an explicit difference between two
+sections of one file.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+import pinocchio as pin
+from numpy.typing import NDArray
+
+from align_ctrl.config import AlignConfig
+from hw.interfaces import WrenchSensor
+from sim.plant import (
+    PlantSettings,
+    PlantTruth,
+    SensorSettings,
+    SimArm,
+    SimWrenchSensor,
+    SpringPlant,
+)
+
+__all__ = ["PaperWorld", "build_world", "plant_settings"]
+
+
+def _rpy_deg(rpy_deg) -> NDArray[np.float64]:
+    return pin.rpy.rpyToMatrix(*(math.radians(v) for v in rpy_deg))
+
+
+def plant_settings(config: AlignConfig) -> PlantSettings:
+    """The spring-model plant of ``[world]``, stepped once per control period."""
+    w = config.world
+    ws = w.sensor
+    return PlantSettings(
+        dt=config.runner.dt,
+        q_start=tuple(math.radians(v) for v in w.q_start_deg),
+        misalignment=w.misalignment,
+        offset_m=tuple(w.offset),
+        contact=w.contact.to_model(),
+        joint_stiffness_Nm_per_rad=math.degrees(w.joint_stiffness_Nm_per_deg),
+        true_calibration=w.calibration.to_calibration(),
+        tool_offset=tuple(w.tool_offset),
+        coulomb_Nm=w.valve.coulomb_Nm,
+        viscous_Nms=w.valve.viscous_Nms,
+        sensor=SensorSettings(
+            force_noise_N=ws.force_noise_N,
+            torque_noise_Nm=ws.torque_noise_Nm,
+            bias=tuple(ws.bias),
+            gain=tuple(ws.gain),
+            force_resolution_N=ws.force_resolution_N,
+            torque_resolution_Nm=ws.torque_resolution_Nm,
+            latency_s=ws.latency_s,
+            R_valve_sensor=tuple(map(tuple, _rpy_deg(ws.mount_rpy_deg).tolist())),
+        ),
+        newton_iterations=w.newton_iterations,
+        seed=w.seed,
+    )
+
+
+# A sensor transport: world -> (driver, hook run after every world step, close).
+SensorTransport = Callable[
+    ["PaperWorld"], tuple[WrenchSensor, Callable[[], None], Callable[[], None]]
+]
+
+
+class PaperWorld:
+    """The paper's quasi-static world: a compliant Gen3 holding the valve through two springs.
+
+    ``arm`` is its :class:`hw.interfaces.Arm`; :meth:`sensor` gives its F/T sensor, in process
+    or through a device emulator; :meth:`step` advances it one control period (and runs the
+    sensor transports' hooks); :meth:`truth` is for evaluation only.
+    """
+
+    name = "paper"
+
+    def __init__(self, config: AlignConfig) -> None:
+        self.config = config
+        self.plant = SpringPlant(plant_settings(config))
+        self.arm = SimArm(self.plant)
+        self._hooks: list[Callable[[], None]] = []
+
+    @property
+    def dt(self) -> float:
+        return self.plant.settings.dt
+
+    @property
+    def R_base_sensor_nominal(self) -> NDArray[np.float64]:
+        """The sensor mounting as the set-up is designed (the valve frame): what the
+        controller is told when ``[hardware] sensor_rpy_deg`` is not given."""
+        return self.plant.R_base_sensor
+
+    def sensor(
+        self, transport: str = "sim", faults: Any = None, driver_options: dict | None = None
+    ) -> tuple[WrenchSensor, Callable[[], None]]:
+        """The world's F/T sensor: ``sim`` (read in process) or ``netft-udp`` / ``netft-can``
+        (the plant's samples through the device emulator and the real driver, with optional
+        :class:`sim.faults.FaultSpec` ``faults``). Returns (driver, close); the emulator's
+        per-step hook is registered with :meth:`step`."""
+        if transport == "sim":
+            if faults is not None:
+                raise ValueError("fault injection needs a protocol transport (netft-udp/can)")
+            return SimWrenchSensor(self.plant), lambda: None
+        from sim.emulated import can_emulated_sensor, udp_emulated_sensor
+
+        makers = {"netft-udp": udp_emulated_sensor, "netft-can": can_emulated_sensor}
+        if transport not in makers:
+            raise ValueError(
+                f"unknown sensor transport {transport!r}; one of sim, {', '.join(makers)}"
+            )
+        driver, hook, close = makers[transport](faults=faults, driver_options=driver_options)(
+            self.plant
+        )
+        self._hooks.append(hook)
+        return driver, close
+
+    def step(self) -> None:
+        """Advance one control period (the plant settles under the newest command)."""
+        self.plant.tick()
+        for hook in self._hooks:
+            hook()
+
+    def truth(self) -> PlantTruth:
+        return self.plant.truth()
+
+
+def build_world(config: AlignConfig) -> PaperWorld:
+    """The world of ``config.world`` (its ``engine`` names the physics)."""
+    engines = {"paper": PaperWorld}
+    return engines[config.world.engine](config)

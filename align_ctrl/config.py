@@ -703,7 +703,11 @@ def read_toml(
 def load_kinematic_calibration(path: str | Path) -> KinematicCalibration:
     """Read the ``[robot.calibration]`` table of a TOML file (as ``calibrate`` writes it)."""
     path = Path(path)
-    data = read_toml(path)
+    data = read_toml(
+        path,
+        kind="calibration file (robot.calibration_file)",
+        template="config/calibration_table2.toml",
+    )
     table = data.get("robot", {}).get("calibration")
     if table is None:
         raise ConfigError(
@@ -769,16 +773,16 @@ def _file_data(path: Path) -> dict[str, Any]:
     calib_file = robot.get("calibration_file") if isinstance(robot, dict) else None
     if isinstance(calib_file, str):
         # A calibration file is read here, so a loaded configuration carries it inline.
+        if "calibration" in robot:
+            raise ConfigError(
+                f"invalid configuration in {path}:\n  robot: give either calibration or"
+                " calibration_file, not both. Fix: remove one of them."
+            )
         calib_path = Path(calib_file)
         if not calib_path.is_absolute():
             calib_path = path.parent / calib_path
         calibration = load_kinematic_calibration(calib_path)
         robot = {k: v for k, v in robot.items() if k != "calibration_file"}
-        if "calibration" in robot:
-            raise ConfigError(
-                f"invalid configuration in {path}:\n  robot: give either calibration or"
-                " calibration_file, not both."
-            )
         robot["calibration"] = {"dq": calibration.dq.tolist(), "dl": calibration.dl.tolist()}
         data = {**data, "robot": robot}
     return data
@@ -879,8 +883,8 @@ def _toml_line(key: str, value: Any, comment: str) -> str:
         return f"# {key} = ...".ljust(32) + f"  # {comment} (not set)"
     text = f"{key} = {_toml_value(value)}"
     first, *rest = text.split("\n")
-    if rest:  # a multi-line array: the comment goes above it
-        return f"# {comment}\n" + text
+    if rest:  # a multi-line array: the comment goes after its opening bracket
+        return "\n".join([first.ljust(32) + f"  # {comment}", *rest])
     return text.ljust(32) + f"  # {comment}"
 
 
@@ -900,7 +904,14 @@ def _toml_section(model: BaseModel, name: str, lines: list[str]) -> None:
             _toml_section(value, f"{name}.{key}", lines)
         else:
             lines += ["", f"[{name}.{key}]", f"# {comment}"]
-            lines += [f"{sub} = {_toml_value(item)}" for sub, item in value.items()]
+            keys_of = _TABLE_KEYS.get(f"{name}.{key}")
+            for sub, item in value.items():
+                doc = keys_of.model_fields[sub].description if keys_of else "-, driver option"
+                lines.append(_toml_line(sub, item, doc))
+
+
+# Tables of free keys whose keys are those of a model (their comments come from it).
+_TABLE_KEYS: dict[str, type[BaseModel]] = {"closed_loop.estimator": EstimatorConfig}
 
 
 def to_toml(config: AlignConfig) -> str:

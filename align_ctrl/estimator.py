@@ -92,7 +92,12 @@ _DONE = object()  # sentinel: a spread refit has no more pieces
 
 @dataclass(frozen=True)
 class EstimatorSettings:
-    """Tuning of :class:`TangencyEstimator`; SI units, defaults for the paper's set-up.
+    """Tuning of :class:`TangencyEstimator`; SI units.
+
+    Every field is required: the defaults (the paper's set-up) live only in the
+    configuration schema, :class:`align_ctrl.config.EstimatorConfig`. Start from
+    ``AlignConfig().estimator.to_settings()`` (or a loaded file's) and change fields with
+    :func:`dataclasses.replace`.
 
     Attributes:
         harmonics: H, highest harmonic of 2θ in the loop basis.
@@ -142,26 +147,26 @@ class EstimatorSettings:
         residual_floor_Nm: ...or this floor, whichever is larger, N·m (unmodelled effects).
     """
 
-    harmonics: int = 4
-    torque_noise_Nm: float = 2.5e-4
-    torque_scale_rel_std: float = 0.5
-    bias_prior_std_Nm: float = 0.1
-    misalignment_prior_std: float = 0.3
-    tilt_noise_rad: float = 1e-4
-    k_learning_snr: float = 10.0
-    k_learning_min_tilt_rad: float = 0.0
-    tilt_filter_s: float = 0.05
-    forgetting_time_s: float = math.inf
-    solve_interval: int = 50
-    gauss_newton_iterations: int = 2
-    spread_refit: bool = True
-    refit_worker: bool = False
-    refit_publish_samples: int = 0
-    ready_direction_std_rad: float = math.radians(0.5)
-    ready_min_turns: float = 0.25
-    residual_window: int = 10
-    residual_alarm_sigma: float = 8.0
-    residual_floor_Nm: float = 0.02
+    harmonics: int
+    torque_noise_Nm: float
+    torque_scale_rel_std: float
+    bias_prior_std_Nm: float
+    misalignment_prior_std: float
+    tilt_noise_rad: float
+    k_learning_snr: float
+    k_learning_min_tilt_rad: float
+    tilt_filter_s: float
+    forgetting_time_s: float
+    solve_interval: int
+    gauss_newton_iterations: int
+    spread_refit: bool
+    refit_worker: bool
+    refit_publish_samples: int
+    ready_direction_std_rad: float
+    ready_min_turns: float
+    residual_window: int
+    residual_alarm_sigma: float
+    residual_floor_Nm: float
 
     def __post_init__(self) -> None:
         positive = (
@@ -265,6 +270,7 @@ class TangencyEstimator:
     ``update(sample)`` costs O(1); ``estimate()`` returns the latest fit (refitting first if
     new samples arrived since). Faults never raise out of ``update``: an invalid sample or a
     residual alarm sets ``alarm`` with a reason and freezes the statistics until ``reset()``.
+    Without ``settings`` it uses the configuration's defaults (``[estimator]``).
     """
 
     def __init__(
@@ -273,8 +279,14 @@ class TangencyEstimator:
         settings: EstimatorSettings | None = None,
         R_base_sensor: ArrayLike | None = None,
     ) -> None:
+        if settings is None:
+            # The defaults live in the configuration schema only (imported here: the
+            # configuration module imports this one).
+            from align_ctrl.config import EstimatorConfig
+
+            settings = EstimatorConfig().to_settings()
         self.model = model if model is not None else ValveContact()
-        self.settings = settings if settings is not None else EstimatorSettings()
+        self.settings = settings
         R = np.eye(3) if R_base_sensor is None else np.asarray(R_base_sensor, dtype=float)
         if R.shape != (3, 3) or not np.allclose(R.T @ R, np.eye(3), atol=1e-6):
             raise ValueError("R_base_sensor must be a 3 × 3 rotation matrix")

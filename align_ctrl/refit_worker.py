@@ -33,7 +33,7 @@ import warnings
 import weakref
 from collections.abc import Callable, Generator
 from dataclasses import dataclass, fields
-from typing import NamedTuple, TypeVar
+from typing import TypeVar
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -160,67 +160,58 @@ def refit_worker_available() -> bool:
 _STOP, _PROBLEM_SEQ, _PROBLEM = 0, 1, 2
 
 
-def _shapes(cls: type, n_basis: int, n_parameters: int) -> dict[str, tuple[int, ...]]:
-    """The shape of each field of a :class:`RefitProblem` or :class:`RefitResult`."""
-    b, n = n_basis, n_parameters
-    if cls is RefitProblem:
-        return {"gram": (b, b), "moments": (b, 2), "start": (n,)}
-    return {"parameters": (n,), "covariance": (n, n), "coefficients": (b, 2)}
+class _Codec:
+    """float64 slots for one of the dataclasses above, its arrays of fixed shapes (fields in
+    declaration order, scalars in one slot each)."""
+
+    def __init__(self, cls: type, shapes: dict[str, tuple[int, ...]]) -> None:
+        self._cls = cls
+        self._slots: list[tuple[str, int, int, tuple[int, ...] | None]] = []
+        start = 0
+        for field in fields(cls):
+            shape = shapes.get(field.name)
+            stop = start + (math.prod(shape) if shape else 1)
+            self._slots.append((field.name, start, stop, shape))
+            start = stop
+        self.size = start
+
+    def write(self, out: NDArray[np.float64], item: RefitProblem | RefitResult) -> None:
+        for name, start, stop, shape in self._slots:
+            value = getattr(item, name)
+            if shape is None:
+                out[start] = value
+            else:
+                out[start:stop] = value.ravel()
+
+    def read(self, data: NDArray[np.float64]) -> RefitProblem | RefitResult:
+        """The item in ``data`` (the dataclass copies the arrays, converts the scalars)."""
+        values = {
+            name: data[start] if shape is None else data[start:stop].reshape(shape)
+            for name, start, stop, shape in self._slots
+        }
+        return self._cls(**values)
 
 
-def _size(cls: type, n_basis: int, n_parameters: int) -> int:
-    shapes = _shapes(cls, n_basis, n_parameters)
-    return sum(math.prod(shapes.get(f.name, ())) for f in fields(cls))
+class _Layout:
+    """The shared block for one problem size: offsets (float64 slots) and codecs."""
 
-
-def _write(out: NDArray[np.float64], item: RefitProblem | RefitResult, shapes: dict) -> None:
-    """Serialise ``item`` into ``out`` (float64 slots, fields in declaration order)."""
-    i = 0
-    for field in fields(item):
-        size = math.prod(shapes.get(field.name, ()))
-        out[i : i + size] = np.ravel(getattr(item, field.name))
-        i += size
-
-
-def _read(cls: type[_T], data: NDArray[np.float64], shapes: dict) -> _T:
-    """The inverse of :func:`_write` (the dataclass converts the scalars back)."""
-    values, i = {}, 0
-    for field in fields(cls):
-        shape = shapes.get(field.name, ())
-        size = math.prod(shape)
-        values[field.name] = data[i : i + size].reshape(shape) if shape else data[i]
-        i += size
-    return cls(**values)
-
-
-class _Layout(NamedTuple):
-    """Offsets (float64 slots) in the shared block for one basis size."""
-
-    problem_shapes: dict
-    result_shapes: dict
-    problem_end: int
-    result_seq: int  # then the ok flag, then the result
-    result_end: int
-
-
-def _layout(n_basis: int, n_parameters: int) -> _Layout:
-    problem_end = _PROBLEM + _size(RefitProblem, n_basis, n_parameters)
-    result_seq = problem_end
-    result_end = result_seq + 2 + _size(RefitResult, n_basis, n_parameters)
-    return _Layout(
-        _shapes(RefitProblem, n_basis, n_parameters),
-        _shapes(RefitResult, n_basis, n_parameters),
-        problem_end,
-        result_seq,
-        result_end,
-    )
+    def __init__(self, n_basis: int, n_parameters: int) -> None:
+        b, n = n_basis, n_parameters
+        self.problem = _Codec(RefitProblem, {"gram": (b, b), "moments": (b, 2), "start": (n,)})
+        self.result = _Codec(
+            RefitResult, {"parameters": (n,), "covariance": (n, n), "coefficients": (b, 2)}
+        )
+        self.problem_end = _PROBLEM + self.problem.size
+        self.result_seq = self.problem_end  # then the ok flag, then the result
+        self.result_ok = self.result_seq + 1
+        self.result_end = self.result_ok + 1 + self.result.size
 
 
 def _refit_server(shared: mmap.mmap, layout: _Layout, fit: FitFunction, wake_fd: int) -> None:
     """The worker's loop: sleep until woken, solve the newest problem, publish the result."""
     buf = np.frombuffer(shared, dtype=np.float64)
     view = memoryview(shared).cast("B").cast("d")
-    result_ok = layout.result_seq + 1
+    result_ok = layout.result_ok
     done = 0.0
     while True:
         ticket = view[_PROBLEM_SEQ]
@@ -234,8 +225,8 @@ def _refit_server(shared: mmap.mmap, layout: _Layout, fit: FitFunction, wake_fd:
         if view[_PROBLEM_SEQ] != ticket:
             continue  # a newer problem arrived while copying: take that one
         try:
-            result = run_to_end(fit(_read(RefitProblem, data, layout.problem_shapes)))
-            _write(buf[result_ok + 1 : layout.result_end], result, layout.result_shapes)
+            result = run_to_end(fit(layout.problem.read(data)))
+            layout.result.write(buf[result_ok + 1 : layout.result_end], result)
             buf[result_ok] = 1.0
         except Exception:  # the loop solves it in process (and meets the error there)
             buf[result_ok] = 0.0
@@ -254,7 +245,7 @@ class _RefitWorker:
     """
 
     def __init__(self, fit: FitFunction, n_basis: int, n_parameters: int) -> None:
-        self._layout = layout = _layout(n_basis, n_parameters)
+        self._layout = layout = _Layout(n_basis, n_parameters)
         self._shared = mmap.mmap(-1, 8 * layout.result_end)  # anonymous, shared; zeros
         self._buf = np.frombuffer(self._shared, dtype=np.float64)
         self._view = memoryview(self._shared).cast("d")
@@ -291,7 +282,7 @@ class _RefitWorker:
     def submit(self, problem: RefitProblem) -> int:
         """Hand over a problem; its ticket (a newer ticket supersedes an unfinished one)."""
         layout = self._layout
-        _write(self._buf[_PROBLEM : layout.problem_end], problem, layout.problem_shapes)
+        layout.problem.write(self._buf[_PROBLEM : layout.problem_end], problem)
         self._ticket += 1
         self._view[_PROBLEM_SEQ] = float(self._ticket)
         if self.alive:
@@ -318,10 +309,11 @@ class _RefitWorker:
                     return None
         if not self.alive:
             return None
-        data = self._buf[result_seq + 1 : self._layout.result_end].copy()
+        layout = self._layout
+        data = self._buf[layout.result_ok : layout.result_end].copy()
         if data[0] != 1.0:
             return None
-        return _read(RefitResult, data[1:], self._layout.result_shapes)
+        return layout.result.read(data[1:])
 
     def kill(self) -> None:
         """Kill the child at once (tests: a worker that dies mid-run)."""

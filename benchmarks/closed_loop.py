@@ -47,25 +47,20 @@ import math
 import tempfile
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import dataclass, field, fields
 from importlib import metadata
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from align_ctrl.build import belief_R_base_sensor, build_pipeline
+from align_ctrl.config import AlignConfig
 from align_ctrl.estimator import refit_worker_available
 from benchmarks.estimator import machine_info as _base_machine_info
 from benchmarks.estimator import timing_stats
-from sim.closed_loop import (
-    CLOSED_LOOP_CONTROLLER,
-    CLOSED_LOOP_ESTIMATOR,
-    Scenario,
-    build_pipeline,
-    build_plant,
-    run_closed_loop,
-)
-from sim.plant import PlantSettings, SimArm, SimWrenchSensor
+from sim.closed_loop import run_closed_loop, turn_ticks
+from sim.world import build_world
 
 __all__ = [
     "PIECES",
@@ -124,6 +119,13 @@ def available_backends() -> list[str]:
     return ["osqp", *(f"qpsolvers:{name}" for name in qpsolvers.available_solvers)]
 
 
+def _bench_config(config) -> dict[str, Any]:
+    """A bench configuration as JSON-ready data (the AlignConfig as its model dump)."""
+    out = {f.name: getattr(config, f.name) for f in fields(config) if f.name != "config"}
+    out["config"] = config.config.model_dump(mode="json")
+    return out
+
+
 # -- controller benchmark ------------------------------------------------------------------------
 
 
@@ -135,13 +137,14 @@ class ControllerBenchConfig:
         ticks: Ticks counted per backend (after the warm-up), 1 ms each.
         warmup_ticks: Ticks run first and not counted (first solves, estimator start-up).
         backends: Controller backends; empty: ``"osqp"`` and every importable qpsolvers one.
-        scenario: The world and the controller's beliefs (default: 5° tilt, 5 mm offset).
+        config: The world and the controller (``[controller] mode`` is forced to
+            ``estimator``, ``backend`` to each of ``backends``).
     """
 
     ticks: int = 10_000
     warmup_ticks: int = 200
     backends: tuple[str, ...] = ()
-    scenario: Scenario = field(default_factory=Scenario)  # its ``turns`` is not used
+    config: AlignConfig = field(default_factory=AlignConfig)
 
     def __post_init__(self) -> None:
         if int(self.ticks) < 1 or int(self.warmup_ticks) < 0:
@@ -154,17 +157,15 @@ class _Loop:
     with each piece of the tick timed. Same construction as there; truth is read only at the
     end (it is not part of the loop)."""
 
-    def __init__(self, scenario: Scenario, backend: str) -> None:
-        self.plant = plant = build_plant(scenario)
-        self.arm, self.sensor = SimArm(plant), SimWrenchSensor(plant)
+    def __init__(self, config: AlignConfig, backend: str) -> None:
+        config = config.overlay({"controller.mode": "estimator", "controller.backend": backend})
+        self.world = world = build_world(config)
+        self.plant = plant = world.plant
+        self.arm = world.arm
+        self.sensor, _ = world.sensor("sim")
         q0 = self.arm.read().q
-        self.pipeline = build_pipeline(
-            scenario,
-            plant,
-            q0,
-            "estimator",
-            controller_settings=replace(CLOSED_LOOP_CONTROLLER, backend=backend),
-        )
+        R_base_sensor = belief_R_base_sensor(config, world.R_base_sensor_nominal)
+        self.pipeline = build_pipeline(config, R_base_sensor, q0)
         self.arm.start_servoing()
         self.sensor.start()
         self.tilt_start_deg = math.degrees(plant.truth().tilt_rad)
@@ -189,7 +190,7 @@ class _Loop:
         t4 = clock()
         self.arm.write(command)
         t5 = clock()
-        self.plant.tick()
+        self.world.step()
         t6 = clock()
         if not out.ok:
             self.qp_failures += 1
@@ -219,7 +220,7 @@ def run_controller_benchmark(
     config = ControllerBenchConfig() if config is None else config
     say = progress if progress is not None else (lambda _message: None)
     started = time.perf_counter()
-    loops = {backend: _Loop(config.scenario, backend) for backend in config.backends}
+    loops = {backend: _Loop(config.config, backend) for backend in config.backends}
     total = config.warmup_ticks + config.ticks
     raw = {backend: np.zeros((total, 7)) for backend in loops}
     report_every = max(total // 4, 1)
@@ -269,7 +270,7 @@ def run_controller_benchmark(
         samples[backend]["iterations"] = iterations.astype(int).tolist()
     return {
         "benchmark": "controller",
-        "config": asdict(config),
+        "config": _bench_config(config),
         "machine": machine_info(),
         "gc_enabled": gc.isenabled(),
         "deadline_us": DEADLINE_US,
@@ -292,7 +293,7 @@ class SimBenchConfig:
     turns: float = 1.0
     sparse_record_every: int = 10
     repeats: int = 3
-    scenario: Scenario = field(default_factory=Scenario)
+    config: AlignConfig = field(default_factory=AlignConfig)
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.turns) and self.turns > 0):
@@ -321,25 +322,24 @@ def _sim_variants(config: SimBenchConfig) -> tuple[_SimVariant, ...]:
     )
 
 
-def _sim_run(scenario: Scenario, variant: _SimVariant, tmp: Path) -> dict[str, Any]:
+def _sim_run(config: AlignConfig, variant: _SimVariant, tmp: Path) -> dict[str, Any]:
     from align_ctrl.runlog import open_closed_loop_log
 
     log = None
     log_path = tmp / "run.mcap"
-    estimator = replace(CLOSED_LOOP_ESTIMATOR, refit_worker=variant.refit_worker)
+    config = config.overlay(
+        {
+            "controller.mode": "estimator",
+            "closed_loop.estimator.refit_worker": variant.refit_worker,
+        }
+    )
     t0, cpu0 = time.perf_counter(), time.process_time()
     if variant.with_log:
         log = open_closed_loop_log(
-            log_path, config={"scenario": asdict(scenario), "controller": "estimator"}
+            log_path, config={"config": config.model_dump(mode="json"), "controller": "estimator"}
         )
     try:
-        run = run_closed_loop(
-            scenario,
-            "estimator",
-            record_every=variant.record_every,
-            log=log,
-            estimator_settings=estimator,
-        )
+        run = run_closed_loop(config, record_every=variant.record_every, log=log)
     finally:
         if log is not None:
             log.close()
@@ -363,16 +363,16 @@ def run_sim_benchmark(
     config = SimBenchConfig() if config is None else config
     say = progress if progress is not None else (lambda _message: None)
     started = time.perf_counter()
-    scenario = replace(config.scenario, turns=config.turns)
+    scenario = config.config.overlay({"runner.turns": config.turns})
     variants = _sim_variants(config)
-    # run_closed_loop runs ticks + 1 plant ticks of dt for this many ticks:
-    dt = PlantSettings().dt
-    ticks = round(abs(scenario.turns) * 2.0 * math.pi / CLOSED_LOOP_CONTROLLER.turn_rate_rad_s / dt)
+    # run_closed_loop runs ticks + 1 world steps of dt for this many ticks:
+    dt = scenario.runner.dt
+    ticks = turn_ticks(scenario)
     simulated = (ticks + 1) * dt
     runs: list[list[dict[str, Any]]] = [[] for _ in variants]
     with tempfile.TemporaryDirectory(prefix="align-ctrl-bench-") as tmp:
         # Warm-up: first calls into pinocchio, OSQP, Ruckig and the MCAP writer.
-        _sim_run(replace(scenario, turns=0.005), variants[-1], Path(tmp))
+        _sim_run(scenario.overlay({"runner.turns": 0.005}), variants[-1], Path(tmp))
         for repeat in range(int(config.repeats)):
             for variant, done in zip(variants, runs, strict=True):
                 done.append(_sim_run(scenario, variant, Path(tmp)))
@@ -410,7 +410,7 @@ def run_sim_benchmark(
         )
     return {
         "benchmark": "sim",
-        "config": asdict(config),
+        "config": _bench_config(config),
         "machine": machine_info(),
         "gc_enabled": gc.isenabled(),
         "refit_worker_available": refit_worker_available(),
@@ -453,10 +453,10 @@ def _met(ok: bool) -> str:
 def format_controller_report(result: dict[str, Any]) -> str:
     """Machine header, one block of per-piece statistics per backend, the target verdicts."""
     cfg = result["config"]
-    sc = cfg["scenario"]
+    sc = cfg["config"]["world"]
     lines = _header(
         f"controller benchmark: closed loop on the spring plant, 'estimator' controller,"
-        f" {sc['misalignment_deg']:g}° tilt, offset {tuple(v * 1e3 for v in sc['offset_m'])} mm;"
+        f" {sc['misalignment_deg']:g}° tilt, offset {tuple(v * 1e3 for v in sc['offset'])} mm;"
         f" {cfg['ticks']} ticks counted per backend after {cfg['warmup_ticks']} warm-up ticks,"
         f" backends run in lockstep",
         result["machine"],

@@ -57,6 +57,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from align_ctrl.analysis import n_tilde_from_z_gripper
+from align_ctrl.config import AlignConfig
 from align_ctrl.estimator import (
     EstimatorSettings,
     MisalignmentEstimate,
@@ -408,9 +409,13 @@ def _run_trial(config: BenchConfig, trial: Trial) -> dict[str, Any]:
         stream.z_gripper_base[0], trial.calibration_axis_base, cal_rad, 0.0, rng
     ).tolist()
 
-    known = EstimatorSettings(torque_scale_rel_std=config.k_known_rel_std)
+    known = replace(
+        AlignConfig().estimator.to_settings(), torque_scale_rel_std=config.k_known_rel_std
+    )
     a_known = _errors(_feed(lists, z_calibrated, known, idx), trial)
-    a_default = _errors(_feed(lists, z_calibrated, EstimatorSettings(), idx), trial)
+    a_default = _errors(
+        _feed(lists, z_calibrated, AlignConfig().estimator.to_settings(), idx), trial
+    )
     # Prior-consistent run: the plant's k drawn from the estimator's k prior.
     drawn = ValveContact(k=model.k * trial.k_scale)
     lists_drawn = _as_lists(_stream(config, trial, drawn))
@@ -449,8 +454,14 @@ def _z_noise_sweep(config: BenchConfig, trials: Sequence[Trial]) -> list[dict[st
     rows = []
     for level_deg in config.z_noise_sweep_deg:
         for name, settings in (
-            ("k_known", EstimatorSettings(torque_scale_rel_std=config.k_known_rel_std)),
-            ("k_default", EstimatorSettings()),
+            (
+                "k_known",
+                replace(
+                    AlignConfig().estimator.to_settings(),
+                    torque_scale_rel_std=config.k_known_rel_std,
+                ),
+            ),
+            ("k_default", AlignConfig().estimator.to_settings()),
         ):
             errs, raised = [], []
             for trial in trials:
@@ -538,7 +549,7 @@ def _time_costs(config: BenchConfig) -> dict[str, Any]:
             strict=True,
         )
     ]
-    settings = EstimatorSettings()
+    settings = AlignConfig().estimator.to_settings()
     warm = TangencyEstimator(settings=settings)
     for sample in samples[: min(1000, len(samples))]:
         warm.update(sample)

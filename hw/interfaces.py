@@ -1,24 +1,31 @@
 """Hardware interfaces: what every arm and every wrench sensor driver implements.
 
 In the spirit of ros2_control, reading and writing are separate calls that the loop makes
-once per tick (``read()`` → controller update → ``write()``); in the spirit of python-can's
+once per tick (``read()`` → controller update → ``write()``), and every driver goes through
+the same checked lifecycle (:class:`LifecycleState`: configure → activate → deactivate →
+cleanup, an error state, close) with its fault flag and status-word text in the interface
+(:attr:`Driver.faulted`, :meth:`Driver.describe`); in the spirit of python-can's
 ``BusABC``, drivers are classes registered under a name and created from configuration, so
 the same loop runs on the real devices and on the simulated plant (``sim``).
 """
 
 from __future__ import annotations
 
+import contextlib
 import importlib
 from abc import ABC, abstractmethod
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, TypeVar
+from enum import StrEnum
+from typing import Any, Self, TypeVar
 
 from align_ctrl.signals import JointCommand, JointState, WrenchReading
 
 __all__ = [
     "Arm",
+    "Driver",
     "DriverError",
+    "LifecycleState",
     "SensorStats",
     "WrenchSensor",
     "arm_drivers",
@@ -33,13 +40,14 @@ __all__ = [
 class DriverError(RuntimeError):
     """A driver cannot talk to its device (missing package, no reply, refused mode...).
 
-    Raised only outside the control loop (connect, start, stop); inside it, ``read()``
-    reports trouble through its return value and the driver's counters instead."""
+    Raised only outside the control loop (the lifecycle transitions, and an illegal one);
+    inside it, ``read()`` reports trouble through its return value and the driver's counters,
+    and a driver that finds a fault while running latches :attr:`Driver.faulted` instead."""
 
 
 @dataclass
 class SensorStats:
-    """Transport and device counters of a wrench-sensor driver since ``start()``.
+    """Transport and device counters of a wrench-sensor driver since ``activate()``.
 
     ``received``: datagrams/frames parsed into samples; ``lost``: gaps in the device
     sequence; ``duplicates`` and ``reordered``: samples older than or equal to the newest
@@ -58,21 +66,231 @@ class SensorStats:
     last_status: int = 0
 
 
-class Arm(ABC):
+class LifecycleState(StrEnum):
+    """Where a driver is in its lifecycle (ros2_control's hardware-component states).
+
+    ``unconfigured``: created, nothing opened; ``inactive``: connected and ready (sockets,
+    sessions, calibration), the device does nothing on our behalf; ``active``: streaming /
+    servoing, ``read()`` and ``write()`` are live; ``error``: a transition failed in a way
+    that leaves the device in an unknown mode; ``finalized``: closed for good."""
+
+    UNCONFIGURED = "unconfigured"
+    INACTIVE = "inactive"
+    ACTIVE = "active"
+    ERROR = "error"
+    FINALIZED = "finalized"
+
+
+_U, _I, _A, _E, _F = LifecycleState
+# transition -> (the one state it starts from, the state it leads to)
+_TRANSITIONS: dict[str, tuple[LifecycleState, LifecycleState]] = {
+    "configure": (_U, _I),
+    "activate": (_I, _A),
+    "deactivate": (_A, _I),
+    "cleanup": (_I, _U),
+    "recover": (_E, _U),
+}
+# What to call first, for a transition asked for in a state it does not start from.
+_FIX: dict[tuple[str, LifecycleState], str] = {
+    ("activate", _U): "call configure() first (or start() / start_servoing(), which do both)",
+    ("configure", _A): "call deactivate() and cleanup() first to configure it again",
+    ("cleanup", _A): "call deactivate() first",
+    ("recover", _I): "recover() only leaves the error state; use cleanup() to unconfigure",
+    ("recover", _A): "recover() only leaves the error state; use deactivate(), then cleanup()",
+}
+
+
+def _what(error: BaseException) -> str:
+    return f"{type(error).__name__}: {error}"
+
+
+class Driver(ABC):
+    """What every device driver shares: the lifecycle, the fault flag, status words.
+
+    Lifecycle, checked (an illegal request raises :class:`DriverError` naming the state and
+    what to call first; asking for the state a driver is already in does nothing)::
+
+        unconfigured --configure()--> inactive --activate()--> active
+        active --deactivate()--> inactive --cleanup()--> unconfigured
+        error --recover()--> unconfigured           any --close()--> finalized
+
+    Drivers implement the ``on_*`` callbacks; the public methods do the checking. A
+    callback that raises :class:`DriverError` means the device refused and the driver is
+    where it was (e.g. no data after the start request: still ``inactive``, try again),
+    except for ``deactivate`` and ``cleanup``, whose failure leaves the device's mode
+    unknown: ``error``.
+    Any other exception from a callback is a fault of unknown extent: ``error``, re-raised
+    as :class:`DriverError`. ``deactivate()`` is allowed in every state (a no-op unless
+    active) because stopping is the safe direction and clean-up paths must be able to ask
+    for it unconditionally.
+
+    Faults found while running (a watchdog, a refused command) do not change the state, so
+    that the control loop can still send its smooth stop; the driver latches them
+    (:meth:`_latch_fault`) and the loop polls :attr:`faulted` every tick.
+    """
+
+    # Class-level defaults: a subclass that does not call super().__init__() still works.
+    _lifecycle: LifecycleState = LifecycleState.UNCONFIGURED
+    _fault: str | None = None
+
+    # -- state -------------------------------------------------------------------------------
+
+    @property
+    def state(self) -> LifecycleState:
+        return self._lifecycle
+
+    @property
+    def faulted(self) -> bool:
+        """True while a fault is latched (cleared by the next ``activate()``) or the driver is
+        in the error state; :attr:`fault_reason` says why. Cheap: polled every tick."""
+        return self._fault is not None or self._lifecycle is LifecycleState.ERROR
+
+    @property
+    def fault_reason(self) -> str:
+        """Why :attr:`faulted` is set ("" while it is not)."""
+        return self._fault or ""
+
+    def _latch_fault(self, reason: str) -> None:
+        """Flag a fault found while running; the first reason is kept until ``activate()``."""
+        if self._fault is None:
+            self._fault = reason or "unknown"
+
+    def describe(self, status: int) -> str:
+        """One line on a device status word, for operators and the supervisor's reasons.
+        Devices with documented bits say what they mean; the default shows the word."""
+        return f"status 0x{status:08x}"
+
+    # -- transitions -------------------------------------------------------------------------
+
+    def configure(self) -> None:
+        """unconfigured → inactive: connect, open sockets or buses, read calibration."""
+        self._transition("configure", self.on_configure)
+
+    def activate(self) -> None:
+        """inactive → active: enter streaming / servoing. Clears a latched fault."""
+        if self._lifecycle is LifecycleState.INACTIVE:
+            self._fault = None  # before the callback: a fault it latches must stay
+        self._transition("activate", self.on_activate)
+
+    def deactivate(self) -> None:
+        """active → inactive: leave streaming / servoing (a no-op in every other state)."""
+        if self._lifecycle is LifecycleState.ACTIVE:
+            self._transition("deactivate", self.on_deactivate)
+
+    def cleanup(self) -> None:
+        """inactive → unconfigured: release what ``configure()`` opened."""
+        self._transition("cleanup", self.on_cleanup)
+
+    def recover(self) -> None:
+        """error → unconfigured: release everything (best effort); then ``configure()``."""
+        self._transition("recover", self.on_cleanup)
+        self._fault = None
+
+    def close(self) -> None:
+        """Any state → finalized: deactivate if active, release, and stay closed. Every step
+        is tried; a :class:`DriverError` afterwards lists the ones that failed. Idempotent."""
+        state = self._lifecycle
+        if state is LifecycleState.FINALIZED:
+            return
+        errors = []
+        steps = []
+        if state is LifecycleState.ACTIVE:
+            steps.append(self.on_deactivate)
+        if state is not LifecycleState.UNCONFIGURED:
+            steps.append(self.on_cleanup)
+        for step in steps:
+            try:
+                step()
+            except Exception as error:  # go on releasing: report everything at the end
+                errors.append(str(error) if isinstance(error, DriverError) else _what(error))
+        self._lifecycle = LifecycleState.FINALIZED
+        if errors:
+            raise DriverError(f"closing {type(self).__name__}: " + "; ".join(errors))
+
+    def _transition(self, name: str, callback: Callable[[], None]) -> None:
+        source, target = _TRANSITIONS[name]
+        state = self._lifecycle
+        if state is target:
+            return  # already there: asking twice is harmless
+        if state is not source:
+            raise DriverError(self._illegal(name, state))
+        try:
+            callback()
+        except DriverError as error:
+            # A refused start leaves the driver where it was; a failed stop or release leaves
+            # the device streaming / servoing / half open: its state is unknown.
+            if name in ("deactivate", "cleanup"):
+                self._enter_error(f"{name}() failed: {error}")
+            raise
+        except Exception as error:
+            self._enter_error(f"{name}() failed: {_what(error)}")
+            raise DriverError(
+                f"{type(self).__name__}.{name}() failed ({_what(error)}); the driver is now in "
+                "state error: call recover() and configure() again, or close()"
+            ) from error
+        self._lifecycle = target
+
+    def _enter_error(self, reason: str) -> None:
+        self._lifecycle = LifecycleState.ERROR
+        self._fault = reason
+
+    def _illegal(self, name: str, state: LifecycleState) -> str:
+        where = f"{type(self).__name__}.{name}() is not allowed in state {state.value}"
+        if state is LifecycleState.FINALIZED:
+            return f"{where} (the driver was closed): create a new driver to use the device"
+        if state is LifecycleState.ERROR:
+            return f"{where} ({self.fault_reason}): call recover(), then configure(); or close()"
+        return f"{where}: {_FIX[(name, state)]}"
+
+    # -- callbacks (drivers override) --------------------------------------------------------
+
+    def on_configure(self) -> None:  # noqa: B027 - optional, no-op by default
+        """Connect / open / read calibration. Raise DriverError saying what to check."""
+
+    @abstractmethod
+    def on_activate(self) -> None:
+        """Enter the mode in which the device streams (sensor) or follows ``write()`` (arm)."""
+
+    @abstractmethod
+    def on_deactivate(self) -> None:
+        """Leave it; an arm holds its position under its own controller."""
+
+    def on_cleanup(self) -> None:  # noqa: B027 - optional, no-op by default
+        """Release what ``on_configure`` opened. Also used to recover from the error state,
+        so it must be safe on a half-open driver."""
+
+    # -- the pre-lifecycle names ---------------------------------------------------------------
+
+    def _bring_up(self) -> None:
+        """configure() if needed, then activate(); all or nothing: if this call configured
+        and the activation fails, it cleans up again (as the old one-shot start calls did)."""
+        configured_here = self._lifecycle is LifecycleState.UNCONFIGURED
+        if configured_here:
+            self.configure()
+        try:
+            self.activate()
+        except DriverError:
+            if configured_here and self._lifecycle is LifecycleState.INACTIVE:
+                with contextlib.suppress(DriverError):
+                    self.cleanup()
+            raise
+
+    def __enter__(self) -> Self:
+        return self
+
+    def __exit__(self, *exc_info: object) -> None:
+        self.close()
+
+
+class Arm(Driver):
     """A 7-DoF arm streaming joint references at the control rate.
 
     Joint order is the robot's (joint 1 first), units rad, rad/s, N·m. ``read()`` and
     ``write()`` are called once per tick from the control loop and must not block longer
-    than a fraction of the tick; everything slow (connecting, mode changes) happens in
-    ``start_servoing()`` / ``stop_servoing()``."""
-
-    @abstractmethod
-    def start_servoing(self) -> None:
-        """Enter the mode in which ``write()`` commands move the arm (e.g. low-level)."""
-
-    @abstractmethod
-    def stop_servoing(self) -> None:
-        """Leave it; the arm holds its position under its own controller."""
+    than a fraction of the tick; everything slow (connecting, mode changes) happens in the
+    lifecycle transitions: ``configure()`` connects, ``activate()`` enters the mode in which
+    ``write()`` moves the arm, ``deactivate()`` leaves it (the arm holds). ``read()`` works
+    whenever the driver is configured (a dry run reads without activating)."""
 
     @abstractmethod
     def read(self) -> JointState:
@@ -82,50 +300,43 @@ class Arm(ABC):
     def write(self, command: JointCommand) -> None:
         """Send joint position + velocity references for this tick."""
 
-    def close(self) -> None:  # noqa: B027 - optional, no-op by default
-        """Release the connection (after ``stop_servoing()``)."""
+    def start_servoing(self) -> None:
+        """Thin alias of the pre-lifecycle interface: ``configure()`` if needed, then
+        ``activate()`` (all or nothing)."""
+        self._bring_up()
 
-    def __enter__(self) -> Arm:
-        return self
-
-    def __exit__(self, *exc_info: object) -> None:
-        self.close()
+    def stop_servoing(self) -> None:
+        """Thin alias of the pre-lifecycle interface: ``deactivate()``."""
+        self.deactivate()
 
 
-class WrenchSensor(ABC):
+class WrenchSensor(Driver):
     """A six-axis force/torque sensor.
 
     ``read()`` is called once per control tick and never blocks for long: it drains whatever
     arrived and returns the newest sample, so lag never builds up. Readings are in SI units
     in the sensor frame (``WrenchReading.wrench_sensor``), converted with the device's own
     counts-per-unit, and stamped with the driver's clock (``clock`` option, default
-    :func:`time.monotonic`)."""
+    :func:`time.monotonic`). ``activate()`` starts the stream, ``deactivate()`` stops it;
+    :meth:`describe` explains the device's status words."""
 
     stats: SensorStats
-
-    @abstractmethod
-    def start(self) -> None:
-        """Start streaming."""
-
-    @abstractmethod
-    def stop(self) -> None:
-        """Stop streaming."""
 
     @abstractmethod
     def read(self) -> WrenchReading | None:
         """The newest sample since the last call (older ones are dropped), or None if none."""
 
-    def bias(self) -> None:  # noqa: B027 - optional capability, no-op by default
+    def bias(self) -> None:  # optional capability: a no-op by default
         """Tare the sensor (devices that cannot leave this as a no-op)."""
 
-    def close(self) -> None:  # noqa: B027 - optional, no-op by default
-        """Stop streaming if needed and release sockets / buses."""
+    def start(self) -> None:
+        """Thin alias of the pre-lifecycle interface: ``configure()`` if needed, then
+        ``activate()`` (all or nothing)."""
+        self._bring_up()
 
-    def __enter__(self) -> WrenchSensor:
-        return self
-
-    def __exit__(self, *exc_info: object) -> None:
-        self.close()
+    def stop(self) -> None:
+        """Thin alias of the pre-lifecycle interface: ``deactivate()``."""
+        self.deactivate()
 
 
 _T = TypeVar("_T")

@@ -28,7 +28,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from align_ctrl.gen3 import JOINTS
 from align_ctrl.signals import JointCommand, JointState
-from hw.interfaces import Arm, DriverError, register_arm
+from hw.interfaces import Arm, DriverError, LifecycleState, register_arm
 
 __all__ = [
     "CONTINUOUS_JOINTS",
@@ -238,13 +238,15 @@ class KortexArm(Arm):
         time source for :attr:`JointState.t` and the late-reply check (s, default
         :func:`time.monotonic`).
 
-    Lifecycle: construction imports ``kortex_api`` (fast, no network); :meth:`connect` (called
-    by :meth:`start_servoing` if needed) opens the TCP and UDP sessions; :meth:`start_servoing`
-    enters LOW_LEVEL_SERVOING; then per tick :meth:`write` and :meth:`read`; :meth:`stop_servoing`
-    returns to SINGLE_LEVEL_SERVOING (the arm holds); :meth:`close` ends the sessions.
+    Lifecycle (:class:`hw.interfaces.Driver`): construction imports ``kortex_api`` (fast, no
+    network); ``configure()`` (:meth:`connect`; also done by the first :meth:`read`) opens the
+    TCP and UDP sessions; ``activate()`` enters LOW_LEVEL_SERVOING; then per tick
+    :meth:`write` and :meth:`read`; ``deactivate()`` returns to SINGLE_LEVEL_SERVOING (the arm
+    holds); ``cleanup()`` / ``close()`` end the sessions. ``start_servoing()`` /
+    ``stop_servoing()`` are the base class's aliases.
 
-    ``write()`` never raises for a communication problem: failures are counted and the loop's
-    supervisor polls :attr:`faulted` / :attr:`fault_reason`.
+    ``write()`` never raises for a communication problem: failures are counted, the watchdog
+    latches :attr:`faulted` / :attr:`fault_reason`, and the loop polls them every tick.
     """
 
     def __init__(
@@ -320,14 +322,11 @@ class KortexArm(Arm):
         self._send_options: Any = None
         self._command: Any = None
         self._connected = False
-        self._servoing = False
-        self._closed = False
+        self._servoing = False  # the active state as a flag: write() and read() test it per tick
 
         self._frame_id = 0
         self._q_rad: NDArray[np.float64] | None = None  # unwrapped positions, newest feedback
         self._state: JointState | None = None
-        self._faulted = False
-        self._fault_reason = ""
         self._consecutive_failures = 0
         self._refresh_timeouts = 0
         self._late_replies = 0
@@ -336,17 +335,8 @@ class KortexArm(Arm):
         """Errors the API's routers reported through their error callback (newest last)."""
 
     # ------------------------------------------------------------------ status
-
-    @property
-    def faulted(self) -> bool:
-        """True once the watchdog tripped or a command was refused (latched until the next
-        :meth:`start_servoing`); the loop's supervisor must then stop."""
-        return self._faulted
-
-    @property
-    def fault_reason(self) -> str:
-        """Why :attr:`faulted` is set ("" while it is not)."""
-        return self._fault_reason
+    # faulted / fault_reason (the base class's): the watchdog or a refused reference latches
+    # them until the next activate(); the loop's supervisor then stops.
 
     @property
     def refresh_timeouts(self) -> int:
@@ -360,8 +350,8 @@ class KortexArm(Arm):
 
     @property
     def commands_sent(self) -> int:
-        """``Refresh`` calls made since start (the first frame of :meth:`start_servoing`
-        included), whether or not they were answered."""
+        """``Refresh`` calls made since activation (its first frame included), whether or not
+        they were answered."""
         return self._commands_sent
 
     @property
@@ -380,19 +370,19 @@ class KortexArm(Arm):
 
     @property
     def servoing(self) -> bool:
-        """True between :meth:`start_servoing` and :meth:`stop_servoing`."""
+        """True while active (between ``activate()`` and ``deactivate()``)."""
         return self._servoing
 
     # ------------------------------------------------------------------ connection
 
     def connect(self) -> None:
-        """Open the TCP (Base: sessions, servoing mode) and UDP (BaseCyclic) sessions.
+        """``configure()`` unless already configured (idempotent; also while servoing).
+        Raises DriverError if the arm does not answer or refuses the session, or was closed."""
+        if self.state not in (LifecycleState.INACTIVE, LifecycleState.ACTIVE):
+            self.configure()
 
-        Idempotent. Raises DriverError if the arm does not answer or refuses the session."""
-        if self._closed:
-            raise DriverError("this KortexArm was closed; create a new one to reconnect")
-        if self._connected:
-            return
+    def on_configure(self) -> None:
+        """Open the TCP (Base: sessions, servoing mode) and UDP (BaseCyclic) sessions."""
         api = self._api
         try:
             self._tcp = api.TCPTransport()
@@ -438,17 +428,14 @@ class KortexArm(Arm):
 
     # ------------------------------------------------------------------ servoing
 
-    def start_servoing(self) -> None:
-        """Connect if needed, pre-fill the command with the measured positions, enter
-        LOW_LEVEL_SERVOING and send that first frame.
+    def on_activate(self) -> None:
+        """Pre-fill the command with the measured positions, enter LOW_LEVEL_SERVOING and
+        send that first frame.
 
         Pre-filling means the first frame commands exactly where the arm is, so nothing jumps
-        and the following-error safety is armed from the first tick. Resets the counters and
-        the latched fault. Raises DriverError if the feedback cannot be read, does not have
-        7 actuators, or the mode change is refused."""
-        if self._servoing:
-            return
-        self.connect()
+        and the following-error safety is armed from the first tick. Resets the counters (the
+        base class clears the latched fault). Raises DriverError if the feedback cannot be
+        read, does not have 7 actuators, or the mode change is refused."""
         try:
             feedback = self._base_cyclic.RefreshFeedback()
         except Exception as exc:
@@ -470,7 +457,6 @@ class KortexArm(Arm):
             actuator.velocity = 0.0
         command.frame_id = self._frame_id
         self._command = command
-        self._faulted, self._fault_reason = False, ""
         self._consecutive_failures = self._refresh_timeouts = 0
         self._late_replies = self._commands_sent = 0
         self._receive(feedback, self._clock())
@@ -479,13 +465,12 @@ class KortexArm(Arm):
         self._servoing = True
         self._refresh()
 
-    def stop_servoing(self) -> None:
+    def on_deactivate(self) -> None:
         """Back to SINGLE_LEVEL_SERVOING: the arm's own controller holds the position.
 
-        No-op if not servoing. Raises DriverError if the mode change is refused."""
-        if not self._servoing:
-            return
-        self._servoing = False
+        Raises DriverError if the mode change is refused (the driver is then in the error
+        state: the arm may still be in low-level servoing)."""
+        self._servoing = False  # no write() goes out from here on, whatever the arm answers
         self._set_servoing_mode("SINGLE_LEVEL_SERVOING")
 
     def _set_servoing_mode(self, mode: str) -> None:
@@ -510,9 +495,12 @@ class KortexArm(Arm):
         ``refresh_timeout_ms``. A non-finite reference is not sent: the last positions are sent
         again with zero velocity and the fault is latched.
 
-        Raises ValueError for arrays that are not (7,) and DriverError if not servoing."""
+        Raises ValueError for arrays that are not (7,) and DriverError if not active."""
         if not self._servoing:
-            raise DriverError("KortexArm.write() called before start_servoing()")
+            raise DriverError(
+                f"KortexArm.write() in state {self.state.value}: call activate() (or "
+                "start_servoing()) first; writes are only sent while servoing"
+            )
         q_rad = np.asarray(command.q, dtype=np.float64)
         dq_rad = np.asarray(command.dq, dtype=np.float64)
         if q_rad.shape != (N_JOINTS,) or dq_rad.shape != (N_JOINTS,):
@@ -538,9 +526,10 @@ class KortexArm(Arm):
         start, limited ones in (-π, π]), ``dq`` (rad/s), ``tau`` (N·m, times ``torque_sign``),
         ``t`` = ``clock()`` when that feedback arrived (so a stale state shows its age).
 
-        While not servoing (a dry run, or before :meth:`start_servoing`) each call reads the
-        feedback itself with ``RefreshFeedback`` (allowed in single-level servoing; it commands
-        nothing). Raises DriverError when that read fails (the loop turns it into a stop)."""
+        While not active (a dry run, or before ``activate()``) each call connects if needed and
+        reads the feedback itself with ``RefreshFeedback`` (allowed in single-level servoing;
+        it commands nothing). Raises DriverError when that read fails (the loop turns it into
+        a stop)."""
         if not self._servoing:
             self.connect()
             try:
@@ -604,28 +593,16 @@ class KortexArm(Arm):
                 f"(max_consecutive_timeouts={self._max_consecutive}); last: {what}"
             )
 
-    def _latch_fault(self, reason: str) -> None:
-        if not self._faulted:
-            self._faulted, self._fault_reason = True, reason
-
     # ------------------------------------------------------------------ teardown
+    # close() (the base class's): leave low-level servoing if still in it, then on_cleanup;
+    # every step is tried and a DriverError afterwards lists the ones that failed.
 
-    def close(self) -> None:
-        """Leave low-level servoing if still in it, close both sessions, disconnect both
-        transports. Idempotent. Every step is tried; DriverError afterwards lists the ones that
-        failed."""
-        if self._closed:
-            return
-        self._closed = True
-        errors: list[str] = []
-        if self._servoing:
-            try:
-                self.stop_servoing()
-            except DriverError as exc:
-                errors.append(str(exc))
-        errors += self._release()
+    def on_cleanup(self) -> None:
+        """Close both sessions and disconnect both transports (those that exist); every step
+        is tried, DriverError afterwards lists the ones that failed."""
+        errors = self._release()
         if errors:
-            raise DriverError("closing the Gen3 connection: " + "; ".join(errors))
+            raise DriverError("releasing the Gen3 connection: " + "; ".join(errors))
 
     def _release(self) -> list[str]:
         """Close sessions and transports that exist; return what failed."""

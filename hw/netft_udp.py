@@ -1,13 +1,14 @@
 """ATI Net F/T (and Ethernet Axia) driver over UDP Raw Data Transfer (RDT).
 
-Start-up (:meth:`NetFTUDP.start`, blocking, outside the control loop):
+Start-up (blocking, outside the control loop; ``start()`` does both steps):
 
-1. Counts per unit are read from the sensor, never assumed: TCP READCALINFO (port 49151,
-   default), HTTP ``GET /netftapi2.xml`` (port 80), or given by hand
+1. ``configure()``: counts per unit are read from the sensor, never assumed: TCP READCALINFO
+   (port 49151, default), HTTP ``GET /netftapi2.xml`` (port 80), or given by hand
    (``calibration_source="manual"``).
-2. A fresh UDP socket sends the start request (0x0002 real-time, or 0x0003 buffered, sample
-   count 0 = until the next command) and waits for the first datagram; the request is re-sent
-   ``start_retries`` times, ``start_retry_interval_s`` apart, because UDP may lose it.
+2. ``activate()``: a fresh UDP socket sends the start request (0x0002 real-time, or 0x0003
+   buffered, sample count 0 = until the next command) and waits for the first datagram; the
+   request is re-sent ``start_retries`` times, ``start_retry_interval_s`` apart, because UDP
+   may lose it. ``deactivate()`` sends stop; ``cleanup()`` / ``close()`` release the socket.
 
 In the loop, :meth:`NetFTUDP.read` never blocks: it drains every pending datagram, splits each
 into 36-byte records (buffered mode packs several), accounts for the rdt_sequence of each
@@ -26,7 +27,7 @@ than ``receive_timeout_s``, ``stats.timeouts`` goes up by one and stays until da
 (:attr:`NetFTUDP.silent` tells whether an episode is ongoing). That counts dropouts rather
 than control ticks.
 
-Every (re)start — :meth:`start`, :meth:`bias`, :meth:`reset_latch` — uses a new UDP socket.
+Every (re)start — ``activate()``, :meth:`bias`, :meth:`reset_latch` — uses a new UDP socket.
 The device streams to the address and port that sent the latest command, so records of the
 previous stream still in flight go to the old, closed port and cannot be mistaken for the
 new stream, whose rdt_sequence starts again at 1.
@@ -43,7 +44,6 @@ Axia manual lists 0x0001).
 
 from __future__ import annotations
 
-import contextlib
 import math
 import select
 import socket
@@ -57,7 +57,13 @@ from typing import Literal
 import numpy as np
 
 from align_ctrl.signals import WrenchReading
-from hw.interfaces import DriverError, SensorStats, WrenchSensor, register_wrench_sensor
+from hw.interfaces import (
+    DriverError,
+    LifecycleState,
+    SensorStats,
+    WrenchSensor,
+    register_wrench_sensor,
+)
 from hw.netft_protocol import (
     Arrival,
     Calibration,
@@ -252,35 +258,37 @@ class NetFTUDP(WrenchSensor):
         except (TypeError, ValueError) as exc:
             raise ValueError(f"manual calibration: {exc}") from None
 
-    # -- lifecycle -----------------------------------------------------------------------------
+    # -- lifecycle (hw.interfaces.Driver) -------------------------------------------------------
 
-    def start(self) -> None:
-        """Read the calibration, start streaming, wait for the first datagram.
+    def on_configure(self) -> None:
+        """Resolve the host and read the calibration (counts per unit).
 
-        Raises :class:`DriverError` if the sensor does not answer the calibration request or
-        no RDT data arrives after all start attempts."""
-        self.stats = NetFTStats()
+        Raises :class:`DriverError` if the host does not resolve or the sensor does not
+        answer the calibration request."""
         self._ip = self._resolve()
         self.calibration = self._read_calibration()
         self._scale = self.calibration.si_per_count
+
+    def on_activate(self) -> None:
+        """Start streaming on a new socket and wait for the first datagram (fresh counters).
+
+        Raises :class:`DriverError` if no RDT data arrives after all start attempts."""
+        self.stats = NetFTStats()
         self._start_stream()
 
-    def stop(self) -> None:
+    def on_deactivate(self) -> None:
         """Send stop (0x0000); the device does not acknowledge it. Raises DriverError if the
         datagram cannot be sent (network down)."""
+        self._streaming = False  # read() returns nothing from here on, whatever the network
         if self._sock is not None:
             self._send(RDTCommand.STOP)
-        self._streaming = False
 
-    def close(self) -> None:
-        """Stop the stream (best effort) and release the socket. Safe to call twice."""
-        if self._sock is None:
-            return
-        # The network may already be gone; closing must still release the socket.
-        with contextlib.suppress(DriverError):
-            self.stop()
-        self._sock.close()
-        self._sock = None
+    def on_cleanup(self) -> None:
+        """Release the socket (the calibration read stays readable)."""
+        if self._sock is not None:
+            self._sock.close()
+            self._sock = None
+        self._streaming = False
 
     @staticmethod
     def describe(status: int) -> str:
@@ -291,7 +299,7 @@ class NetFTUDP(WrenchSensor):
         """Software tare at the current load (0x0042), then restart the stream.
 
         The device has no acknowledgement; the bias shows in the samples that follow. Blocks
-        until the restarted stream delivers (as :meth:`start`). Do not use it to hide drift,
+        until the restarted stream delivers (as ``activate()``). Do not use it to hide drift,
         saturation or a wrong calibration."""
         self._command_then_restart(RDTCommand.BIAS)
 
@@ -300,9 +308,17 @@ class NetFTUDP(WrenchSensor):
         self._command_then_restart(RDTCommand.RESET_LATCH)
 
     def _command_then_restart(self, command: RDTCommand) -> None:
-        if self.calibration is None:
-            raise DriverError(f"call start() before sending {command.name} to the sensor")
-        self._start_stream(before=command)
+        # Only while active: the restart streams again, which an inactive driver must not do.
+        if self.state is not LifecycleState.ACTIVE:
+            raise DriverError(
+                f"NetFTUDP is {self.state.value}: call activate() (or start()) before sending "
+                f"{command.name} to the sensor"
+            )
+        try:
+            self._start_stream(before=command)
+        except DriverError as error:  # active without a stream: say so to whoever polls
+            self._latch_fault(f"the stream did not restart after {command.name}: {error}")
+            raise
 
     @property
     def silent(self) -> bool:

@@ -28,7 +28,15 @@ from align_ctrl.config import AlignConfig
 from align_ctrl.loop import RunnerSettings, run_control_loop, runner_settings
 from sim.world import build_world
 
-__all__ = ["ClosedLoopRun", "run_closed_loop", "to_record", "turn_ticks"]
+__all__ = [
+    "ClosedLoopParts",
+    "ClosedLoopRun",
+    "prepare_closed_loop",
+    "run_closed_loop",
+    "sensor_transport",
+    "to_record",
+    "turn_ticks",
+]
 
 
 @dataclass
@@ -79,6 +87,64 @@ def turn_ticks(config: AlignConfig) -> int:
     return round(turn / config.runner.dt)
 
 
+@dataclass
+class ClosedLoopParts:
+    """Everything one closed-loop run is made of, built from the configuration (nothing
+    runs yet): the world, its sensor as the loop reads it, the controller, its supervisor,
+    the loop's clock, the number of control ticks, and what to close afterwards."""
+
+    world: Any
+    sensor: Any
+    pipeline: Any
+    supervisor: Any
+    loop_settings: RunnerSettings
+    ticks: int
+    closers: list
+
+    def close(self) -> None:
+        self.sensor.close()
+        for close in self.closers:
+            close()
+
+
+def sensor_transport(config: AlignConfig) -> str:
+    """How the simulated world's F/T samples reach the loop, from ``[hardware]``: in process
+    (``sensor = "sim"``) or through the device emulator of ``sensor`` (``emulate_sensor``)."""
+    hw = config.hardware
+    if hw.arm != "sim" or (hw.sensor != "sim" and not hw.emulate_sensor):
+        raise ValueError(
+            f"the simulated world needs hardware.arm = 'sim' and a simulated or emulated sensor;"
+            f" the configuration names arm = {hw.arm!r}, sensor = {hw.sensor!r}. Fix: use"
+            " `align-ctrl run` for real devices, or set hardware.emulate_sensor = true."
+        )
+    return hw.sensor
+
+
+def prepare_closed_loop(
+    config: AlignConfig, *, transport: str = "sim", faults: Any = None
+) -> ClosedLoopParts:
+    """Build the world, the sensor path, the controller and the supervisor of ``config`` —
+    the one construction `align-ctrl sim`, the studies and the benchmarks share."""
+    world = build_world(config)
+    sensor, close_sensor = world.sensor(transport, faults=faults)
+    closers = [close_sensor]
+    try:
+        state = world.arm.read()
+        R_base_sensor = belief_R_base_sensor(config, world.R_base_sensor_nominal)
+        pipeline = build_pipeline(config, R_base_sensor, state.q)
+        closers.append(pipeline.close)
+        supervisor = build_supervisor(config, pipeline, getattr(sensor, "describe", None))
+    except BaseException:  # do not leak the emulator's sockets or the refit worker
+        sensor.close()
+        for close in closers:
+            close()
+        raise
+    loop_settings = runner_settings(config, realtime=False)
+    return ClosedLoopParts(
+        world, sensor, pipeline, supervisor, loop_settings, turn_ticks(config), closers
+    )
+
+
 def run_closed_loop(
     config: AlignConfig,
     *,
@@ -100,19 +166,12 @@ def run_closed_loop(
     log holds everything).
     """
     controller = config.controller.mode
-    world = build_world(config)
-    plant = world.plant
-    dt = world.dt
-    arm = world.arm
-    sensor, close_sensor = world.sensor(transport, faults=faults)
-    closers = [close_sensor]
+    parts = prepare_closed_loop(config, transport=transport, faults=faults)
+    world, sensor = parts.world, parts.sensor
+    pipeline, supervisor = parts.pipeline, parts.supervisor
+    plant, dt, arm = world.plant, world.dt, world.arm
     try:
-        state = arm.read()
-        R_base_sensor = belief_R_base_sensor(config, world.R_base_sensor_nominal)
-        pipeline = build_pipeline(config, R_base_sensor, state.q)
-        closers.append(pipeline.close)
-        supervisor = build_supervisor(config, pipeline, getattr(sensor, "describe", None))
-        ticks = turn_ticks(config)
+        ticks = parts.ticks
         rows = ticks // record_every + 1
         # One float row per recorded tick (one write per tick instead of twelve): columns of
         # _RECORD, booleans as 0.0 / 1.0.
@@ -166,15 +225,13 @@ def run_closed_loop(
             pipeline,
             supervisor,
             duration_s=(ticks + 1) * dt,
-            settings=loop_settings or runner_settings(config, realtime=False),
+            settings=loop_settings or parts.loop_settings,
             world_step=world.step,
             on_tick=record,
             log=log,
         )
     finally:
-        sensor.close()
-        for close in closers:
-            close()
+        parts.close()
     if loop.stop_reason is not None:
         events.append(f"t = {loop.t_end:.3f} s: supervisor stop: {loop.stop_reason}")
     column = {name: table[:row, cols].copy() for name, cols in _RECORD.items()}

@@ -357,16 +357,20 @@ class SpringPlant:
 
 @register_arm("sim")
 class SimArm(Arm):
-    """The plant's arm through the :class:`hw.interfaces.Arm` interface."""
+    """The plant's arm through the :class:`hw.interfaces.Arm` interface.
+
+    Nothing to connect (configuring does nothing); ``write()`` moves the plant only while
+    active; ``read()`` works in every state. ``servoing`` mirrors the active state as a
+    plain flag because ``write()`` tests it every tick."""
 
     def __init__(self, plant: SpringPlant) -> None:
         self.plant = plant
         self.servoing = False
 
-    def start_servoing(self) -> None:
+    def on_activate(self) -> None:
         self.servoing = True
 
-    def stop_servoing(self) -> None:
+    def on_deactivate(self) -> None:
         self.servoing = False
 
     def read(self) -> JointState:
@@ -379,7 +383,10 @@ class SimArm(Arm):
 
 @register_wrench_sensor("sim")
 class SimWrenchSensor(WrenchSensor):
-    """The plant's F/T sensor through the :class:`hw.interfaces.WrenchSensor` interface."""
+    """The plant's F/T sensor through the :class:`hw.interfaces.WrenchSensor` interface.
+
+    Streams (``read()`` returns samples) only while active; its status words are plain
+    (the base class's ``describe``). ``streaming`` mirrors the active state as a flag."""
 
     def __init__(self, plant: SpringPlant) -> None:
         self.plant = plant
@@ -387,10 +394,10 @@ class SimWrenchSensor(WrenchSensor):
         self._last_sequence = -1
         self.stats = SensorStats()
 
-    def start(self) -> None:
+    def on_activate(self) -> None:
         self.streaming = True
 
-    def stop(self) -> None:
+    def on_deactivate(self) -> None:
         self.streaming = False
 
     def read(self) -> WrenchReading | None:

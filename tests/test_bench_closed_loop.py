@@ -17,7 +17,8 @@ import pytest
 from align_ctrl.cli import bench
 from align_ctrl.cli.common import UsageError
 from benchmarks import closed_loop as bc
-from sim.closed_loop import Scenario, run_closed_loop
+from align_ctrl.config import AlignConfig
+from sim.closed_loop import run_closed_loop
 
 TICKS = 50
 
@@ -98,9 +99,9 @@ def test_controller_csv_has_one_row_per_tick_and_backend_whose_tick_is_the_sum(c
 
 def test_the_benchmarked_loop_is_the_closed_loop_of_run_closed_loop():
     # Same construction, same seed: after N ticks the plant is where run_closed_loop's is.
-    scenario = Scenario(turns=0.01)  # 100 ticks + 1
-    reference = run_closed_loop(scenario, "estimator")
-    loop = bc._Loop(scenario, "osqp")
+    config = AlignConfig().overlay({"runner.turns": 0.01})  # 100 ticks + 1
+    reference = run_closed_loop(config)
+    loop = bc._Loop(config, "osqp")
     for _ in range(len(reference.t) - 1):
         loop.step()
     np.testing.assert_allclose(loop.plant.q, reference.q[-1], rtol=0, atol=1e-12)

@@ -1,11 +1,14 @@
 """Configuration files: the shipped defaults are the paper's, and bad files say what to fix."""
 
+import re
 import tomllib
 from pathlib import Path
 
 import pytest
 
-from align_ctrl.config import AlignConfig, ConfigError, load_config
+from pydantic import BaseModel
+
+from align_ctrl.config import AlignConfig, ConfigError, load_config, to_toml
 from align_ctrl.kinematics import KinematicCalibration
 from align_ctrl.model import ValveContact
 
@@ -67,12 +70,35 @@ def test_partial_file_keeps_the_other_defaults(tmp_path):
     assert config.contact.r_valve == 0.043
 
 
-def test_default_file_is_plain_toml_with_units_in_comments():
+def test_default_file_is_generated_from_the_schema():
+    """config/default.toml is exactly what the schema writes (one source of every default):
+    regenerate it with `align-ctrl config show --toml > config/default.toml`."""
     text = (REPO / "config" / "default.toml").read_text(encoding="utf-8")
+    assert text == to_toml(AlignConfig()), "regenerate: align-ctrl config show --toml"
     assert set(tomllib.loads(text)) == set(AlignConfig.model_fields)  # every section spelled out
     for line in text.splitlines():
         if "=" in line and not line.lstrip().startswith("#"):
             assert "#" in line, f"value without a unit comment: {line!r}"
+
+
+# What a description may start with: the key's unit ("-": none).
+UNIT = re.compile(r"^(-|[A-Za-z·/()²³μ\d ]+(\*|))(,| and N·m,) ")
+
+
+def _fields(model, prefix=""):
+    for name, info in model.model_fields.items():
+        annotation = info.annotation
+        if isinstance(annotation, type) and issubclass(annotation, BaseModel):
+            yield from _fields(annotation, f"{prefix}{name}.")
+        yield f"{prefix}{name}", info
+
+
+@pytest.mark.parametrize(("key", "info"), list(_fields(AlignConfig)), ids=lambda v: str(v)[:40])
+def test_every_key_is_documented_with_its_unit(key, info):
+    if key in AlignConfig.model_fields:
+        return  # a section
+    assert info.description, f"{key} has no description"
+    assert UNIT.match(info.description), f"{key}: {info.description!r} does not start with a unit"
 
 
 def test_table2_file_equals_the_embedded_paper_calibration():
@@ -92,7 +118,16 @@ def test_calibration_file_is_resolved_next_to_the_config(tmp_path):
     assert config.robot.calibration is not None
     assert config.robot.calibration.to_calibration() == PAPER_TABLE2
     assert config.robot.kinematics().calibration == PAPER_TABLE2
-    assert config.robot.kinematics(calibrated=False).calibration == KinematicCalibration()
+
+
+def test_the_controller_believes_the_paper_calibration_unless_told_otherwise(tmp_path):
+    assert (
+        AlignConfig().robot.kinematics().calibration
+        == AlignConfig().world.calibration.to_calibration()
+    )
+    zeros = "[robot.calibration]\ndq = [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]\n"
+    nominal = load_config(_write(tmp_path, zeros))
+    assert nominal.robot.kinematics().calibration == KinematicCalibration()
 
 
 @pytest.mark.parametrize(
@@ -118,8 +153,6 @@ def test_missing_calibration_table_says_how_to_make_one(tmp_path):
 
 
 def test_estimator_section_converts_degrees_and_matches_the_code_defaults():
-    from align_ctrl.estimator import EstimatorSettings
-
     assert load_config(REPO / "config" / "default.toml").estimator.to_settings() == (
-        EstimatorSettings()
+        AlignConfig().estimator.to_settings()
     )

@@ -11,23 +11,25 @@ import math
 
 import pytest
 
-from sim.closed_loop import Scenario, run_closed_loop
-from sim.emulated import can_emulated_sensor, udp_emulated_sensor
+from align_ctrl.config import AlignConfig
+from sim.closed_loop import run_closed_loop
 
-TRANSPORTS = {"udp": udp_emulated_sensor, "can": can_emulated_sensor}
+TRANSPORTS = {"udp": "netft-udp", "can": "netft-can"}
+
+
+def world(direction_deg: float) -> AlignConfig:
+    return AlignConfig().overlay({"world.misalignment_direction_deg": direction_deg})
 
 
 @pytest.fixture(scope="module")
 def in_process():
-    return {d: run_closed_loop(Scenario(direction_deg=d)) for d in (0.0, 225.0)}
+    return {d: run_closed_loop(world(d)) for d in (0.0, 225.0)}
 
 
 @pytest.mark.parametrize("direction_deg", [0.0, 225.0])
 @pytest.mark.parametrize("transport", sorted(TRANSPORTS))
 def test_turn_through_the_emulator_matches_in_process(in_process, transport, direction_deg):
-    run = run_closed_loop(
-        Scenario(direction_deg=direction_deg), sensor_factory=TRANSPORTS[transport]()
-    )
+    run = run_closed_loop(world(direction_deg), transport=TRANSPORTS[transport])
     reference = in_process[direction_deg]
     assert run.stop_reason is None
     final = math.degrees(run.tilt_true_rad[-1])

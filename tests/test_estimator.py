@@ -5,6 +5,7 @@ torque noise 2.5e-4 N·m, untared torque bias 0.05 N·m, 1 kHz, one turn per 10 
 mid-turn at a random θ0.
 """
 
+import dataclasses
 import math
 
 import numpy as np
@@ -12,12 +13,14 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from align_ctrl.estimator import EstimatorSettings, TangencyEstimator, WrenchSample
+from align_ctrl.config import AlignConfig
+from align_ctrl.estimator import TangencyEstimator, WrenchSample
 from align_ctrl.model import ValveContact
 from sim.turning import simulate_turn
 
 TILT = math.radians(5.0)
-K_KNOWN = EstimatorSettings(torque_scale_rel_std=1e-6)
+DEFAULTS = AlignConfig().estimator.to_settings()
+K_KNOWN = dataclasses.replace(DEFAULTS, torque_scale_rel_std=1e-6)
 CHI2_2DOF_95 = 5.991
 
 
@@ -93,9 +96,7 @@ def test_reported_uncertainty_is_honest_over_200_runs():
     for seed in range(200):
         beta = rng.uniform(-math.pi, math.pi)
         n, stream = scenario(beta, seed, rate_hz=200.0)
-        estimator = TangencyEstimator(
-            settings=EstimatorSettings(torque_scale_rel_std=1e-6, solve_interval=200)
-        )
+        estimator = TangencyEstimator(settings=dataclasses.replace(K_KNOWN, solve_interval=200))
         feed(estimator, stream, use_z=False)
         e = estimator.estimate()
         d = e.n_valve - n
@@ -195,7 +196,7 @@ def test_noise_on_the_reported_gripper_axis_does_not_fake_tilt_motion(z_noise_de
     """A still arm with a jittery z_G must neither learn K ≈ 0 nor raise the alarm."""
     n, stream = scenario(0.9, 40, z_noise_rad=math.radians(z_noise_deg))
     noise = math.radians(max(z_noise_deg, 1e-3))
-    estimator = TangencyEstimator(settings=EstimatorSettings(tilt_noise_rad=noise))
+    estimator = TangencyEstimator(settings=dataclasses.replace(DEFAULTS, tilt_noise_rad=noise))
     feed(estimator, stream)
     e = estimator.estimate()
     assert not e.alarm, e.alarm_reason

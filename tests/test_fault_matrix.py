@@ -13,12 +13,13 @@ import numpy as np
 import pytest
 
 from align_ctrl.runlog import open_closed_loop_log, read_run_log
-from sim.closed_loop import Scenario, run_closed_loop
-from sim.emulated import can_emulated_sensor, udp_emulated_sensor
+from align_ctrl.config import AlignConfig
+from sim.closed_loop import run_closed_loop
 from sim.faults import FaultSpec
 
 TURNS = 0.3  # 3 s: the estimate is ready after 0.1 turn, the tilt well under way
-TRANSPORTS = {"udp": udp_emulated_sensor, "can": can_emulated_sensor}
+TRANSPORTS = {"udp": "netft-udp", "can": "netft-can"}
+CONFIG = AlignConfig().overlay({"runner.turns": TURNS})
 
 # (fault spec, expected outcome: None = control continues, else a substring of the reason)
 CASES = {
@@ -47,9 +48,7 @@ def _run(transport, spec, tmp_path):
     path = tmp_path / "run.mcap"
     log = open_closed_loop_log(path, config={"fault": repr(spec)})
     try:
-        run = run_closed_loop(
-            Scenario(turns=TURNS), sensor_factory=TRANSPORTS[transport](faults=spec), log=log
-        )
+        run = run_closed_loop(CONFIG, transport=TRANSPORTS[transport], faults=spec, log=log)
     finally:
         log.close()
     return run, read_run_log(path)

@@ -5,15 +5,24 @@ import math
 import numpy as np
 import pytest
 
-from align_ctrl.kinematics import KinematicCalibration
+from align_ctrl.config import AlignConfig
 from align_ctrl.model import ValveContact
 from align_ctrl.signals import JointCommand
 from hw.interfaces import create_arm, create_wrench_sensor
-from sim.plant import PlantSettings, SensorSettings, SpringPlant
+from sim.world import build_world
 
-QUIET = SensorSettings(
-    force_noise_N=0.0, torque_noise_Nm=0.0, force_resolution_N=1e-12, torque_resolution_Nm=1e-12
-)
+QUIET = {
+    "world.sensor.force_noise_N": 0.0,
+    "world.sensor.torque_noise_Nm": 0.0,
+    "world.sensor.force_resolution_N": 1e-12,
+    "world.sensor.torque_resolution_Nm": 1e-12,
+}
+NOMINAL = {"dq": [0.0] * 7, "dl": [[0.0] * 3] * 8}
+
+
+def make_plant(**keys):
+    """The plant of the default world with dotted configuration ``keys`` changed."""
+    return build_world(AlignConfig().overlay(keys)).plant
 
 
 def turn(plant, seconds, rate=2 * math.pi / 10):
@@ -31,15 +40,17 @@ def test_rigid_arm_reproduces_the_contact_model_with_a_free_valve():
     n = (0.03, -0.05)
     offset = (0.004, -0.002, 0.003)
     # Nominal kinematics: the tool centre sits on joint 7's axis (Table II's δl would move it).
-    plant = SpringPlant(
-        PlantSettings(
-            misalignment=n,
-            offset_m=offset,
-            sensor=QUIET,
-            joint_stiffness_Nm_per_rad=1e9,
-            newton_iterations=3,
-            true_calibration=KinematicCalibration(),
-        )
+    n_abs = math.hypot(*n)
+    plant = make_plant(
+        **QUIET,
+        **{
+            "world.misalignment_deg": math.degrees(math.atan(n_abs)),
+            "world.misalignment_direction_deg": math.degrees(math.atan2(n[1], n[0])),
+            "world.offset": list(offset),
+            "world.joint_stiffness_Nm_per_deg": 1e9,
+            "world.newton_iterations": 3,
+            "world.calibration": NOMINAL,
+        },
     )
     model = ValveContact(offset=offset)
     for _ in range(4):
@@ -57,7 +68,7 @@ def test_rigid_arm_reproduces_the_contact_model_with_a_free_valve():
 
 def test_compliant_arm_gives_way_to_the_contact():
     """Low-compliance joints (0.5 N·m/deg) absorb most of a 5 mm offset and part of the tilt."""
-    plant = SpringPlant(PlantSettings(sensor=QUIET))
+    plant = make_plant(**QUIET)
     truth = plant.truth()
     assert np.hypot(*truth.offset_m[:2]) < 1e-3  # the grasp centre moved to the valve
     assert math.degrees(truth.tilt_rad) < 5.0
@@ -70,8 +81,8 @@ def test_compliant_arm_gives_way_to_the_contact():
 
 
 def test_one_newton_iteration_tracks_the_converged_equilibrium():
-    fast = SpringPlant(PlantSettings(sensor=QUIET, newton_iterations=1))
-    exact = SpringPlant(PlantSettings(sensor=QUIET, newton_iterations=6))
+    fast = make_plant(**QUIET, **{"world.newton_iterations": 1})
+    exact = make_plant(**QUIET, **{"world.newton_iterations": 6})
     turn(fast, 3.0)
     turn(exact, 3.0)
     a, b = fast.truth(), exact.truth()
@@ -81,20 +92,22 @@ def test_one_newton_iteration_tracks_the_converged_equilibrium():
 
 
 def test_bearing_friction_shows_as_axial_torque_while_turning():
-    plant = SpringPlant(PlantSettings(sensor=QUIET, coulomb_Nm=0.05, newton_iterations=4))
+    plant = make_plant(**QUIET, **{"world.valve.coulomb_Nm": 0.05, "world.newton_iterations": 4})
     turn(plant, 1.0)
     assert abs(plant.truth().tau_valve_Nm[2]) == pytest.approx(0.05, rel=0.05)
 
 
 def test_sensor_model_bias_gain_quantisation_and_latency():
-    settings = SensorSettings(
-        force_noise_N=0.0,
-        torque_noise_Nm=0.0,
-        bias=(0.1, 0, 0, 0.05, 0, 0),
-        gain=(1.02, 1, 1, 0.98, 1, 1),
-        latency_s=0.002,
+    plant = make_plant(
+        **{
+            "world.sensor.force_noise_N": 0.0,
+            "world.sensor.torque_noise_Nm": 0.0,
+            "world.sensor.bias": [0.1, 0, 0, 0.05, 0, 0],
+            "world.sensor.gain": [1.02, 1, 1, 0.98, 1, 1],
+            "world.sensor.latency_s": 0.002,
+        }
     )
-    plant = SpringPlant(PlantSettings(sensor=settings))
+    settings = plant.settings.sensor
     sensor = create_wrench_sensor("sim", plant=plant)
     sensor.start()
     history = []
@@ -112,8 +125,26 @@ def test_sensor_model_bias_gain_quantisation_and_latency():
     assert sensor.read() is None  # nothing new until the next tick
 
 
+def test_sensor_mounting_rotates_the_measured_wrench():
+    """A sensor mounted 30° about z_V (and rolled 180°: upside down) reports the valve-frame
+    wrench in its own axes, w_sensor = R_valve_sensorᵀ w_valve: +30° of yaw turns a torque along
+    x_V into (cos 30°, −sin 30°) of the sensor's x, y; the roll flips y and z."""
+    mounted = make_plant(**QUIET, **{"world.sensor.mount_rpy_deg": [180.0, 0.0, 30.0]})
+    plain = make_plant(**QUIET)
+    for plant in (mounted, plain):
+        turn(plant, 0.3)
+    tau_valve = plain.truth().tau_valve_Nm
+    np.testing.assert_allclose(mounted.truth().tau_valve_Nm, tau_valve, atol=1e-12)
+    c, s = math.cos(math.radians(30.0)), math.sin(math.radians(30.0))
+    R_valve_sensor = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]) @ np.diag([1, -1, -1])
+    reading = mounted.wrench_sample().wrench_sensor
+    np.testing.assert_allclose(reading[3:], R_valve_sensor.T @ tau_valve, atol=1e-9)
+    assert reading[3] == pytest.approx(c * tau_valve[0] + s * tau_valve[1], abs=1e-9)
+    np.testing.assert_allclose(mounted.R_base_sensor_true, mounted.R_base_valve @ R_valve_sensor)
+
+
 def test_drivers_by_name_and_servoing_gate():
-    plant = SpringPlant()
+    plant = make_plant()
     arm = create_arm("sim", plant=plant)
     q0 = plant.q_cmd.copy()
     arm.write(JointCommand(t=0.0, q=q0 + 0.01, dq=np.zeros(7)))

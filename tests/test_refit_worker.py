@@ -12,9 +12,8 @@ import math
 import numpy as np
 import pytest
 
-from align_ctrl.config import ConfigError, parse_config
+from align_ctrl.config import AlignConfig, ConfigError, parse_config
 from align_ctrl.estimator import (
-    EstimatorSettings,
     TangencyEstimator,
     WrenchSample,
     refit_worker_available,
@@ -23,7 +22,9 @@ from align_ctrl.refit_worker import RefitScheduler
 from sim import closed_loop as cl
 from sim.turning import simulate_turn
 
-SETTINGS = EstimatorSettings(refit_publish_samples=20, torque_scale_rel_std=0.3)
+SETTINGS = dataclasses.replace(
+    AlignConfig().estimator.to_settings(), refit_publish_samples=20, torque_scale_rel_std=0.3
+)
 needs_worker = pytest.mark.skipif(
     not refit_worker_available(), reason="the refit worker needs fork, x86-64 and two CPUs"
 )
@@ -137,21 +138,22 @@ def test_without_a_worker_the_publication_sample_still_holds():
 
 @needs_worker
 def test_a_closed_loop_run_is_the_same_with_and_without_the_worker():
-    scenario = cl.Scenario(turns=0.25, direction_deg=135.0)
-    loop = cl.CLOSED_LOOP_ESTIMATOR
+    config = AlignConfig().overlay(
+        {"runner.turns": 0.25, "world.misalignment_direction_deg": 135.0}
+    )
+    loop = config.loop_estimator_settings()
     assert loop.refit_worker
     assert loop.refit_publish_samples == 20
-    with_worker = cl.run_closed_loop(scenario, "estimator", estimator_settings=loop)
-    without = cl.run_closed_loop(
-        scenario, "estimator", estimator_settings=dataclasses.replace(loop, refit_worker=False)
-    )
+    with_worker = cl.run_closed_loop(config)
+    without = cl.run_closed_loop(config.overlay({"closed_loop.estimator.refit_worker": False}))
+    assert not without.refits_in_worker
     for name in ("n_true", "tau_valve", "q", "q_ref", "n_estimate", "estimate_ready"):
         np.testing.assert_array_equal(getattr(with_worker, name), getattr(without, name))
 
 
 def test_publication_must_come_before_the_next_refit():
     with pytest.raises(ValueError, match="refit_publish_samples must be below solve_interval"):
-        EstimatorSettings(refit_publish_samples=50, solve_interval=50)
+        dataclasses.replace(SETTINGS, refit_publish_samples=50, solve_interval=50)
     with pytest.raises(ConfigError, match="refit_publish_samples"):
         parse_config({"closed_loop": {"estimator": {"refit_publish_samples": 80}}})
     with pytest.raises(ConfigError, match="refit_publish_samples"):

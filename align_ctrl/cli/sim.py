@@ -164,20 +164,16 @@ def _flag_keys(args: argparse.Namespace, base) -> dict[str, tuple[str, object]]:
 def run(args: argparse.Namespace) -> int:
     from align_ctrl.metrics import closed_loop_metrics, draw_closed_loop
     from align_ctrl.runlog import open_closed_loop_log
-    from sim.closed_loop import run_closed_loop, to_record
+    from sim.closed_loop import run_closed_loop, sensor_transport, to_record
 
     # The world and the controller both come from the one configuration; each flag sets one
     # of its keys (and the run says so).
     effective = load_effective(args, lambda base: _flag_keys(args, base))
     config = effective.config
-    hw = config.hardware
-    if hw.arm != "sim" or (hw.sensor != "sim" and not hw.emulate_sensor):
-        raise UsageError(
-            f"sim runs the simulated world; the configuration names hardware.arm = {hw.arm!r},"
-            f" sensor = {hw.sensor!r}. Fix: use `align-ctrl run` for real devices, or set"
-            " hardware.emulate_sensor = true to route the world's F/T through the emulator."
-        )
-    transport = hw.sensor
+    try:
+        transport = sensor_transport(config)
+    except ValueError as error:
+        raise UsageError(str(error)) from None
     plot = output_path(args.plot, "--plot", {".png", ".pdf", ".svg"}) if args.plot else None
     log_path = output_path(args.log, "--log", {".mcap"}) if args.log else None
     names = MODES if args.controller == "all" else (config.controller.mode,)

@@ -1,0 +1,283 @@
+"""Solving the controller's QP: one interface, OSQP's private fast path only where verified.
+
+:class:`align_ctrl.controller.QPAdmittanceController` composes one dense QP per tick
+(:class:`QPData`) from its tasks and limits and hands it to the backend :func:`make_backend`
+built for it. Every per-tick speed trick of the solver side lives here:
+
+* ``"osqp"`` — :class:`OsqpBackend`: one persistent :class:`osqp.OSQP` workspace with a fixed
+  sparsity pattern (P's dense upper triangle, A's structural entries), warm-started. Each tick
+  P's and A's values are gathered into preallocated CSC data arrays through index maps
+  precomputed at construction and the bounds are clipped to ±OSQP_INFTY into preallocated
+  buffers. On the osqp releases in :data:`VERIFIED_OSQP_VERSIONS` the workspace's extension
+  object (``OSQP._solver``) is called directly: ``update_data_vec``, ``update_data_mat`` and
+  ``solve`` are what the public ``OSQP.update`` / ``OSQP.solve`` call, minus their Python
+  wrappers (the bound clipping done here already, a derivative cache this controller never
+  uses, a namespace copy of every info field): ~20 µs a tick on the 2-vCPU dev VM. On any
+  other release, or if a private call fails with a signature error, the public
+  ``OSQP.update`` / ``OSQP.solve`` are used: the same data, the same iterations, slower.
+* ``"qpsolvers:<name>"`` — :class:`QpsolversBackend`: :func:`qpsolvers.solve_problem` on the
+  same data (the box rows as ``lb``/``ub``, the others as ``G x ≤ h``), a new problem every
+  tick; for side-by-side checks, not for 1 kHz.
+"""
+
+from __future__ import annotations
+
+import inspect
+import math
+import warnings
+from typing import Any, NamedTuple
+
+import numpy as np
+import osqp
+import scipy.sparse as sp
+from numpy.typing import NDArray
+
+__all__ = [
+    "VERIFIED_OSQP_VERSIONS",
+    "OsqpBackend",
+    "QPData",
+    "QPSolution",
+    "QpsolversBackend",
+    "make_backend",
+    "osqp_fast_path_verified",
+]
+
+# Releases whose private extension calls were checked against the public API (same P, q, A,
+# l, u handed over, same solutions bit for bit: tests/test_controller.py). Add a release only
+# after running those tests on it.
+VERIFIED_OSQP_VERSIONS = frozenset({"1.1.3"})
+_OSQP_SOLVED = 1  # status_val of "solved" in every OSQP release (SolverStatus.OSQP_SOLVED)
+_OSQP_INFTY_DEFAULT = 1e30  # OSQP's "infinite" bound, if the release does not export it
+
+
+class QPData(NamedTuple):
+    """``minimise ½ xᵀ H x + gᵀ x  subject to  lower ≤ A x ≤ upper``.
+
+    ``H`` (n, n) symmetric (only its upper triangle is read), ``g`` (n,), ``A`` (m, n) whose
+    first n rows are the identity (a box on x), ``lower``/``upper`` (m,), ±inf for no bound.
+    Backends read the arrays during :meth:`solve` only (the controller reuses its buffers).
+    """
+
+    H: NDArray[np.float64]
+    g: NDArray[np.float64]
+    A: NDArray[np.float64]
+    lower: NDArray[np.float64]
+    upper: NDArray[np.float64]
+
+
+class QPSolution(NamedTuple):
+    """``x`` (None if the solver gave none), ``status`` ``"solved"`` or the reason it is not,
+    ``iterations`` (−1 if not reported), ``solve_time_s`` (NaN if not reported)."""
+
+    x: NDArray[np.float64] | None
+    status: str
+    iterations: int
+    solve_time_s: float
+
+
+def osqp_fast_path_verified(version: str) -> bool:
+    """Whether the private extension calls were verified on this osqp release."""
+    return version in VERIFIED_OSQP_VERSIONS
+
+
+def _csc_pattern(mask: NDArray[np.bool_]) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
+    """CSC ``(indices, indptr)`` of the entries of ``mask`` and, in CSC data order, the flat
+    (row-major) index of each entry in a dense C-contiguous matrix of ``mask``'s shape."""
+    cols, rows = np.nonzero(mask.T)  # column-major order = CSC data order
+    indptr = np.concatenate([[0], np.cumsum(mask.sum(axis=0))])
+    return rows, indptr, rows * mask.shape[1] + cols
+
+
+def _sparse(values: NDArray[np.float64], rows, indptr, shape) -> sp.csc_matrix:
+    # Built from (data, indices, indptr): entries that are 0 now stay in the pattern.
+    return sp.csc_matrix((values, rows, indptr), shape=shape)
+
+
+class OsqpBackend:
+    """One persistent OSQP workspace for QPs of a fixed shape and pattern (module docstring).
+
+    Args:
+        qp: The first QP (sets up the workspace; its zeros inside ``A_pattern`` stay entries).
+        A_pattern: Structural nonzeros of ``A`` (m, n), bool: entries outside it must stay 0.
+        eps: Absolute and relative tolerance.
+        max_iter: Iteration cap (bounds the worst-case tick).
+        polishing: OSQP's solution polishing.
+        osqp_version: The release to decide the fast path on (default ``osqp.__version__``;
+            tests pass others).
+    """
+
+    def __init__(
+        self,
+        qp: QPData,
+        A_pattern: NDArray[np.bool_],
+        *,
+        eps: float,
+        max_iter: int,
+        polishing: bool,
+        osqp_version: str | None = None,
+    ) -> None:
+        n, m = qp.H.shape[0], qp.A.shape[0]
+        self.n, self.m = n, m
+        P_rows, P_ptr, self._P_index = _csc_pattern(np.triu(np.ones((n, n), dtype=bool)))
+        A_rows, A_ptr, self._A_index = _csc_pattern(np.asarray(A_pattern, dtype=bool))
+        self._Px = np.take(qp.H, self._P_index)
+        self._Ax = np.take(qp.A, self._A_index)
+        self._osqp = osqp.OSQP()
+        self._osqp.setup(
+            _sparse(self._Px.copy(), P_rows, P_ptr, (n, n)),
+            np.array(qp.g, dtype=float),
+            _sparse(self._Ax.copy(), A_rows, A_ptr, (m, n)),
+            np.array(qp.lower, dtype=float),
+            np.array(qp.upper, dtype=float),
+            verbose=False,
+            eps_abs=eps,
+            eps_rel=eps,
+            max_iter=max_iter,
+            polishing=polishing,
+            warm_starting=True,
+            check_termination=5,
+        )
+        try:
+            self.infinity = float(self._osqp.constant("OSQP_INFTY"))
+        except Exception:
+            self.infinity = _OSQP_INFTY_DEFAULT
+        self._lower = np.empty(m)  # bounds clipped to ±infinity, as OSQP.update would
+        self._upper = np.empty(m)
+        self.osqp_version = osqp.__version__ if osqp_version is None else osqp_version
+        ext = getattr(self._osqp, "_solver", None)
+        private = ("update_data_vec", "update_data_mat", "solve")
+        usable = ext is not None and all(callable(getattr(ext, f, None)) for f in private)
+        self._ext = ext if usable and osqp_fast_path_verified(self.osqp_version) else None
+        # Older public solve() has no raise_error; the 1.x one warns when it is not given.
+        self._solve_kwargs = (
+            {"raise_error": False}
+            if "raise_error" in inspect.signature(self._osqp.solve).parameters
+            else {}
+        )
+
+    @property
+    def fast_path(self) -> bool:
+        """True while the private extension calls are in use."""
+        return self._ext is not None
+
+    def solve(self, qp: QPData) -> QPSolution:
+        """Update the workspace with ``qp`` (same shape and pattern) and solve, warm-started.
+        Never raises: a solver error is a status."""
+        try:
+            np.take(qp.H, self._P_index, out=self._Px)
+            np.take(qp.A, self._A_index, out=self._Ax)
+            lower = np.maximum(qp.lower, -self.infinity, out=self._lower)
+            upper = np.minimum(qp.upper, self.infinity, out=self._upper)
+            if self._ext is not None:
+                info, x = self._solve_private(qp.g, lower, upper)
+            if self._ext is None:  # not verified, or the private update just failed
+                info, x = self._solve_public(qp.g, lower, upper)
+        except Exception as error:
+            return QPSolution(None, f"QP solver exception: {type(error).__name__}: {error}", -1, math.nan)
+        solved = info.status_val == _OSQP_SOLVED
+        return QPSolution(
+            x, "solved" if solved else f"QP {info.status}", int(info.iter), float(info.solve_time)
+        )
+
+    def _solve_private(self, g, lower, upper) -> tuple[Any, Any]:
+        ext = self._ext
+        try:
+            # What OSQP.update calls, in its order (the vectors, then the matrices' values);
+            # a nonzero return is an OSQP error code.
+            code = ext.update_data_vec(q=g, l=lower, u=upper)
+            code = code or ext.update_data_mat(P_x=self._Px, P_i=None, A_x=self._Ax, A_i=None)
+        except (TypeError, AttributeError):
+            # Private signatures other than the verified ones: the public API from now on.
+            self._ext = None
+            return None, None
+        if code:
+            raise RuntimeError(f"OSQP update failed with code {code}")
+        ext.solve()  # the solution and info objects are the extension's own (no copies)
+        return ext.info, ext.solution.x
+
+    def _solve_public(self, g, lower, upper) -> tuple[Any, Any]:
+        self._osqp.update(Px=self._Px, Ax=self._Ax, q=g, l=lower, u=upper)
+        result = self._osqp.solve(**self._solve_kwargs)
+        return result.info, result.x
+
+    def reset_warm_start(self) -> None:
+        """Start the next solve from zero (a failed solve must not seed the next one)."""
+        self._osqp.warm_start(x=np.zeros(self.n), y=np.zeros(self.m))
+
+
+class QpsolversBackend:
+    """:func:`qpsolvers.solve_problem` with ``solver``, warm-started from the last solution.
+
+    Raises ValueError at construction if ``solver`` is not installed.
+    """
+
+    def __init__(self, solver: str, *, eps: float, max_iter: int, polishing: bool) -> None:
+        import qpsolvers
+
+        if solver not in qpsolvers.available_solvers:
+            raise ValueError(
+                f"ControllerSettings.backend: solver {solver!r} is not installed; available: "
+                f"{', '.join(qpsolvers.available_solvers)}"
+            )
+        self.solver = solver
+        self._sparse = solver in qpsolvers.sparse_solvers  # hand them CSC (no conversion warning)
+        self._kwargs: dict[str, Any] = {}
+        if solver == "osqp":
+            self._kwargs = {
+                "eps_abs": eps,
+                "eps_rel": eps,
+                "max_iter": max_iter,
+                "polishing": polishing,
+            }
+        self._x_prev: NDArray[np.float64] | None = None
+
+    def solve(self, qp: QPData) -> QPSolution:
+        """Solve ``qp``; never raises (a solver error is a status)."""
+        import qpsolvers
+
+        n = qp.H.shape[0]
+        C, cl, cu = qp.A[n:], qp.lower[n:], qp.upper[n:]
+        fin_u, fin_l = np.isfinite(cu), np.isfinite(cl)
+        H, G = qp.H.copy(), np.vstack([C[fin_u], -C[fin_l]])
+        h = np.concatenate([cu[fin_u], -cl[fin_l]])
+        if self._sparse:
+            H, G = sp.csc_matrix(H), sp.csc_matrix(G)
+        problem = qpsolvers.Problem(
+            H, qp.g.copy(), G, h, lb=qp.lower[:n].copy(), ub=qp.upper[:n].copy()
+        )
+        initvals = self._x_prev if self._x_prev is not None else np.zeros(n)
+        try:
+            with warnings.catch_warnings():  # qpsolvers' OSQP wrapper: raise_error notice
+                warnings.simplefilter("ignore", PendingDeprecationWarning)
+                solution = qpsolvers.solve_problem(
+                    problem, solver=self.solver, initvals=initvals, **self._kwargs
+                )
+        except Exception as error:
+            return QPSolution(None, f"QP solver exception: {type(error).__name__}: {error}", -1, math.nan)
+        if not solution.found:
+            return QPSolution(None, f"QP not solved by {self.solver}", -1, math.nan)
+        self._x_prev = np.array(solution.x)
+        solve_time = solution.solve_time if solution.solve_time is not None else math.nan
+        return QPSolution(self._x_prev, "solved", -1, float(solve_time))
+
+    def reset_warm_start(self) -> None:
+        """Start the next solve from zero."""
+        self._x_prev = None
+
+
+def make_backend(
+    name: str,
+    qp: QPData,
+    A_pattern: NDArray[np.bool_],
+    *,
+    eps: float,
+    max_iter: int,
+    polishing: bool,
+) -> OsqpBackend | QpsolversBackend:
+    """The backend ``name`` (``"osqp"`` or ``"qpsolvers:<solver>"``) for QPs shaped like ``qp``."""
+    if name == "osqp":
+        return OsqpBackend(qp, A_pattern, eps=eps, max_iter=max_iter, polishing=polishing)
+    if name.startswith("qpsolvers:"):
+        solver = name.split(":", 1)[1]
+        return QpsolversBackend(solver, eps=eps, max_iter=max_iter, polishing=polishing)
+    raise ValueError(f'unknown QP backend {name!r}: "osqp" or "qpsolvers:<solver name>"')

@@ -1,0 +1,199 @@
+"""No key of the configuration is dead: changing any key changes what the commands build.
+
+For every key of the schema, the test changes its value (to another valid one) and builds
+what `align-ctrl sim` and `align-ctrl run` build from the configuration — the world, the sensor
+path, the controller (estimator, QP, Ruckig), the supervisor and the loop's clock — through the
+same functions the commands call, and what the offline commands (`analyze`, `figure`,
+`synth-run`) build. A key whose change leaves every built object as it was is
+dead: a command silently ignores it (as `sim` once ignored `[contact]`, `[robot]` and
+`[smoothing]`). Keys that only document, or that other commands read, are listed below with
+the reason.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+
+from align_ctrl.cli.wiring import open_devices, prepare_loop
+from align_ctrl.config import AlignConfig, ConfigError, _leaves
+from align_ctrl.loop import runner_settings
+from sim.closed_loop import prepare_closed_loop, sensor_transport
+
+DEFAULT = AlignConfig()
+
+# Keys no built object carries, and why.
+DOCUMENTATION_ONLY = {
+    "robot.calibration_file": "read into robot.calibration when the file is loaded",
+}
+
+# Changed values for keys where "a bit more" is not valid or not enough.
+CHANGED = {
+    "controller.mode": "admittance",
+    "controller.backend": "qpsolvers:osqp",
+    "controller.posture_joints": [True] * 7,
+    "robot.calibration.dq": [0.001] * 7,
+    "world.calibration.dq": [0.001] * 7,
+    "world.engine": None,  # one engine so far: nothing else to change it to
+    "hardware.arm": "kortex",
+    "hardware.sensor": "netft-udp",
+    "hardware.emulate_sensor": True,
+    "hardware.arm_options": {"host": "192.0.2.1"},
+    "hardware.sensor_options": {"receive_timeout_s": 0.5},
+    "hardware.sensor_rpy_deg": [0.0, 0.0, 5.0],
+    "runner.cpu": 0,
+    "runner.spin_s": 5.0e-4,
+    "runner.rate_hz": 500.0,
+    "world.misalignment_deg": 7.0,
+    "estimator.harmonics": 5,
+}
+# Keys that only make sense together with others (a key alone would not validate).
+WITH = {
+    "hardware.arm": {"hardware.sensor": "netft-udp", "hardware.sensor_rpy_deg": [0.0, 0.0, 0.0]},
+    "hardware.sensor": {"hardware.emulate_sensor": True},
+    "hardware.emulate_sensor": {"hardware.sensor": "netft-udp"},
+    "hardware.sensor_options": {"hardware.sensor": "netft-udp", "hardware.emulate_sensor": True},
+}
+
+
+def _changed(key: str, value):
+    if key in CHANGED:
+        return CHANGED[key]
+    if isinstance(value, bool):
+        return not value
+    if isinstance(value, int):
+        return value + 1
+    if isinstance(value, float):
+        if math.isinf(value):
+            return 10.0
+        return value * 0.9 if value > 0 else value + 0.01
+    if isinstance(value, tuple | list):
+        items = list(value)
+        if items and isinstance(items[0], list):  # a calibration table
+            items[0] = [v + 0.001 for v in items[0]]
+        else:
+            items[0] = _changed(key, items[0]) if items[0] != 0 else 0.01
+        return items
+    if value is None:
+        return CHANGED[key]
+    raise AssertionError(f"no changed value for {key} = {value!r}")
+
+
+def _describe(obj, depth: int = 0):
+    """A comparable picture of a built object: settings, arrays, models, recursively."""
+    if depth > 6:
+        return repr(type(obj))
+    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
+        return {f.name: _describe(getattr(obj, f.name), depth + 1) for f in dataclasses.fields(obj)}
+    if isinstance(obj, np.ndarray):
+        return obj.round(12).tolist()
+    if isinstance(obj, dict):
+        return {k: _describe(v, depth + 1) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [_describe(v, depth + 1) for v in obj]
+    if isinstance(obj, float | int | str | bool) or obj is None:
+        return obj
+    return repr(type(obj).__name__)
+
+
+def _pipeline_picture(pipeline) -> dict:
+    kin, est, smoother = pipeline.kinematics, pipeline.estimator, pipeline.smoother
+    return {
+        "settings": _describe(pipeline.settings),
+        "controller": _describe(pipeline.controller_settings),
+        "estimator": _describe(est.settings),
+        "contact": (est.model.k, est.model.r_gripper, est.model.r_valve),
+        "calibration": _describe(kin.calibration),
+        "tool_offset": _describe(np.asarray(kin.tool_offset)),
+        "R_base_sensor": _describe(pipeline.R_base_sensor),
+        "ruckig": _describe(
+            [smoother.max_velocity, smoother.max_acceleration, smoother.max_jerk, smoother.dt]
+        ),
+    }
+
+
+def _sim_picture(config: AlignConfig) -> dict:
+    """What `align-ctrl sim` builds (sim/closed_loop.py: prepare_closed_loop)."""
+    try:
+        parts = prepare_closed_loop(config, transport=sensor_transport(config))
+    except (ValueError, ConfigError) as error:
+        return {"error": str(error)}
+    try:
+        return {
+            "world": _describe(parts.world.plant.settings),
+            "world_engine": parts.world.name,
+            "sensor": type(parts.sensor).__name__,
+            "pipeline": _pipeline_picture(parts.pipeline),
+            "supervisor": _describe(parts.supervisor.settings),
+            "loop": _describe(parts.loop_settings),
+            "ticks": parts.ticks,
+        }
+    finally:
+        parts.close()
+
+
+def _run_picture(config: AlignConfig) -> dict:
+    """What `align-ctrl run` builds (align_ctrl/cli/wiring.py) before it moves."""
+    try:
+        devices = open_devices(config)
+    except Exception as error:  # a driver that cannot be created: its message is the picture
+        return {"error": f"{type(error).__name__}: {error}"}
+    pipeline = None
+    try:
+        pipeline, supervisor = prepare_loop(config, devices)
+        sensor = devices.sensor
+        return {
+            "arm": type(devices.arm).__name__,
+            "sensor": type(sensor).__name__,
+            "sensor_options": _describe(vars(sensor).get("_options", None)),
+            "timeout": getattr(sensor, "receive_timeout_s", None),
+            "world": None if devices.world is None else _describe(devices.world.plant.settings),
+            "pipeline": _pipeline_picture(pipeline),
+            "supervisor": _describe(supervisor.settings),
+            "loop": _describe(runner_settings(config, realtime=True)),
+            "turns": config.runner.turns,
+        }
+    finally:
+        if pipeline is not None:
+            pipeline.close()
+        devices.close()
+
+
+def _offline_picture(config: AlignConfig) -> dict:
+    """What the offline commands build: `analyze` (the [estimator] section as it is, without
+    the loop's [closed_loop.estimator] changes, and the contact model), `figure` and
+    `synth-run` (the contact model with its grasp offset)."""
+    model = config.contact.to_model()
+    return {
+        "analyze_estimator": _describe(config.estimator.to_settings()),
+        "model": (model.k, model.r_gripper, model.r_valve, model.offset),
+    }
+
+
+def _pictures(config: AlignConfig) -> tuple[dict, dict, dict]:
+    return _sim_picture(config), _run_picture(config), _offline_picture(config)
+
+
+@pytest.fixture(scope="module")
+def reference():
+    return _pictures(DEFAULT)
+
+
+KEYS = [key for key, _ in _leaves(DEFAULT)]
+
+
+def test_every_documentation_only_key_exists():
+    assert set(DOCUMENTATION_ONLY) <= set(KEYS)
+
+
+@pytest.mark.parametrize("key", [k for k in KEYS if k not in DOCUMENTATION_ONLY])
+def test_changing_the_key_changes_what_the_commands_build(key, reference):
+    value = dict(_leaves(DEFAULT))[key]
+    new = _changed(key, value)
+    if new is None:
+        pytest.skip(f"{key}: only one valid value so far")
+    config = DEFAULT.overlay({key: new, **WITH.get(key, {})})
+    assert _pictures(config) != reference, f"{key} = {new!r} changes nothing a command builds"

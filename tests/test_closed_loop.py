@@ -50,7 +50,10 @@ def test_estimator_beats_the_baselines_with_an_untared_bias():
     estimator, _ = metrics(scenario, "estimator")
     open_loop, _ = metrics(scenario, "open-loop")
     admittance = min(
-        (metrics(scenario, "admittance", **{"controller.admittance_gain": g})[0] for g in (0.01, 0.02, 0.05)),
+        (
+            metrics(scenario, "admittance", **{"controller.admittance_gain": g})[0]
+            for g in (0.01, 0.02, 0.05)
+        ),
         key=lambda m: m["misalignment_final_deg"],
     )
     assert estimator["misalignment_final_deg"] < 0.05

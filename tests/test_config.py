@@ -5,7 +5,6 @@ import tomllib
 from pathlib import Path
 
 import pytest
-
 from pydantic import BaseModel
 
 from align_ctrl.config import AlignConfig, ConfigError, load_config, to_toml

@@ -3,40 +3,41 @@
 One tick maps the measured joints ``q`` (rad), the estimated valve axis and the measured contact
 force to a joint velocity command ``dq`` (rad/s) by solving a small QP in ``dq`` (7 variables):
 
-    minimise   Σ_tasks w ‖J_task dq − v_task‖² + w_p ‖N (dq − dq_posture)‖² + λ ‖dq‖²
-    subject to l ≤ A dq ≤ u
+    minimise   Σ_tasks w ‖C_task dq − v_task‖²    (C = S J for the tool-twist tasks)
+    subject to l ≤ A dq ≤ u,   A = [I; C_limits]
 
-Tasks (each a small class returning its ``(H, g)`` piece, Pink style; ``z_G`` = gripper axis,
-``J = [J_v; J_ω]`` the tool Jacobian in base axes, LOCAL_WORLD_ALIGNED):
+Each task and limit is a small class that writes its own piece of that QP (Pink style), and
+:meth:`QPComposer.compose` is the one place that puts the pieces together; the 1 kHz path, the
+tests and every backend use that same composition. ``z_G`` = gripper axis, ``J = [J_v; J_ω]``
+the tool Jacobian in base axes (LOCAL_WORLD_ALIGNED), ``[v; ω] = J dq`` the tool twist.
 
-* :class:`TurnTask`        ``z_Gᵀ J_ω dq = turn_rate`` (rad/s, right-handed about z_G).
-* :class:`TiltTask`        ``P⊥ J_ω dq = ω_tilt`` with ``ω_tilt = k_tilt · γ · â``, γ the angle
-  from z_G to the valve axis z_V and ``â = z_G × z_V / |z_G × z_V|``; magnitude clipped to the
-  tilt-rate limit. Without a valve axis the target is zero: hold the tilt.
-* :class:`TranslationTask` ``J_v dq = v_lateral`` with ``v_lateral = k_f · P⊥ f_V`` (m/s),
+Tasks (cost terms ``w ‖C dq − v‖²``: ``H += w CᵀC``, ``g −= w Cᵀv``):
+
+* :class:`TurnTask`        ``z_Gᵀ ω = turn_rate`` (rad/s, right-handed about z_G).
+* :class:`TiltTask`        ``e_iᵀ ω = e_iᵀ ω_tilt`` for the two axes e_i ⊥ z_G, with the tilt
+  law :func:`tilt_rate`: ``ω_tilt = clip(k_tilt · γ â, max_tilt_rate)``, γ â the rotation
+  vector from z_G to the valve axis z_V (:func:`tilt_rotation_vector`); or a demanded tilt
+  rate (``ControllerInput.tilt_rate_base``); zero without either: the tilt is held.
+* :class:`TranslationTask` ``v = v_lateral`` with ``v_lateral = k_f · P⊥ f_V`` (m/s),
   magnitude clipped; zero along z_G (the grasp is held along the axis).
-* :class:`PostureTask`     ``dq_posture = k_p (q_start − q)`` projected onto the null space of
-  ``J`` (damped projector ``N``), so it never competes with the tasks above.
+* :class:`PostureTask`     ``N dq = N k_p (q_start − q)`` with the damped null-space projector
+  ``N`` of ``J``, so it never competes with the tasks above.
 * :class:`DampingTask`     Tikhonov ``λ ‖dq‖²``.
 
-Constraints (each a small class returning rows ``(C, l, u)``):
+Limits (rows ``l ≤ C dq ≤ u``):
 
 * :class:`JointVelocityLimit`   ``max(−s v_max, (q_min − q)/T) ≤ dq ≤ min(s v_max, (q_max − q)/T)``
-  (position part only for joints 2, 4, 6), each bound clipped to include 0.
-* :class:`TiltRateLimit`        box ``|e_iᵀ J_ω dq| ≤ max_tilt_rate`` on the two components
-  perpendicular to z_G (``e_1`` along the demanded tilt axis).
+  (position part only for joints 2, 4, 6), each bound clipped to include 0: the box rows.
+* :class:`TiltRateLimit`        ``|e_iᵀ ω| ≤ max_tilt_rate`` (``e_1`` along the demanded tilt).
 * :class:`TotalTiltLimit`       ``d/dt ∠(z_G, z_G,start) ≤ max(0, (max_total_tilt − ∠)/T)``.
 * :class:`TotalShiftLimit`      ``d/dt |p − p_start| ≤ max(0, (max_total_shift − |Δp|)/T)``.
 
 Every upper/lower bound includes ``dq = 0``, so the QP is always feasible. Sign of the lateral
 force, see :class:`ControllerInput` and docs/controller.md.
 
-The default backend is one persistent :class:`osqp.OSQP` workspace with a fixed sparsity
-pattern (dense upper-triangular P, fixed A), updated and warm-started each tick. It assembles
-the QP on a fused path (float math, preallocated buffers, CSC data written directly; see
-"the fused OSQP path" below) that tests hold equal to the task and constraint classes, which
-stay the readable reference. The ``"qpsolvers:<name>"`` backends solve the same QP, built by
-the classes, with :func:`qpsolvers.solve_problem` for comparisons.
+Solving is :mod:`align_ctrl.qp_backend`'s job: ``"osqp"`` (one persistent, warm-started
+workspace; the solver-side speed tricks and the osqp version check live there) or
+``"qpsolvers:<name>"`` for comparisons, both on the composed QP.
 :meth:`QPAdmittanceController.update` never raises on bad data or solver failure: it returns
 ``ok=False``, a zero velocity and the reason.
 """
@@ -47,18 +48,16 @@ import contextlib
 import gc
 import math
 import time
-import warnings
 from dataclasses import dataclass, field
 from typing import Any, NamedTuple
 
 import numpy as np
-import osqp
 import pinocchio as pin
-import scipy.sparse as sp
 from numpy.typing import ArrayLike, NDArray
 from scipy.linalg.lapack import dgesv as _dgesv
 
 from align_ctrl.kinematics import N_JOINTS, Gen3Kinematics
+from align_ctrl.qp_backend import QPData, QPSolution, make_backend
 
 __all__ = [
     "ControllerDiagnostics",
@@ -69,6 +68,7 @@ __all__ = [
     "JointVelocityLimit",
     "PostureTask",
     "QPAdmittanceController",
+    "QPComposer",
     "TaskReferences",
     "TiltRateLimit",
     "TiltTask",
@@ -77,13 +77,14 @@ __all__ = [
     "TotalTiltLimit",
     "TranslationTask",
     "TurnTask",
+    "tilt_rate",
     "tilt_rotation_vector",
     "time_controller",
 ]
 
 _NULLSPACE_DAMPING = 1e-8  # (m/s or rad/s)² per (rad/s)²: regularises N near singularities
 _MIN_AXIS_NORM = 1e-12  # below this a cross product has no direction
-_OSQP_SOLVED = osqp.SolverStatus.OSQP_SOLVED
+_TINY = 1e-300  # guards a division by a norm that may be 0 (the numerator is then 0 too)
 
 
 # -- settings and signals ---------------------------------------------------------------------
@@ -241,6 +242,10 @@ class ControllerInput:
             rotation (3, 3), position (3,) m, LOCAL_WORLD_ALIGNED Jacobian (6, 7)), so a loop
             that needs the pose anyway does not pay for forward kinematics twice. ``None``:
             the controller computes them. Not checked against ``q``: the caller's promise.
+        tilt_rate_base: A demanded tilt angular velocity (3,), rad/s, base axes, instead of a
+            valve axis: the tilt task's target is its component ⊥ z_G, norm-clipped to
+            ``max_tilt_rate_rad_s`` (a baseline that computes its own tilt rate, e.g. the
+            torque admittance of :mod:`align_ctrl.pipeline`). Not with ``valve_axis_base``.
     """
 
     t: float
@@ -249,6 +254,7 @@ class ControllerInput:
     force_valve_base: ArrayLike | None = None
     turn: bool = True
     tool: tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]] | None = None
+    tilt_rate_base: ArrayLike | None = None
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "q", _vector("q", self.q, N_JOINTS))
@@ -258,6 +264,14 @@ class ControllerInput:
         object.__setattr__(
             self, "force_valve_base", _vector("force_valve_base", self.force_valve_base, 3)
         )
+        object.__setattr__(
+            self, "tilt_rate_base", _vector("tilt_rate_base", self.tilt_rate_base, 3)
+        )
+        if self.valve_axis_base is not None and self.tilt_rate_base is not None:
+            raise ValueError(
+                "ControllerInput: give valve_axis_base (the tilt law chases it) or "
+                "tilt_rate_base (a demanded tilt rate), not both"
+            )
 
 
 @dataclass(frozen=True)

@@ -70,11 +70,15 @@ Exchange design (one request outstanding at a time, pipelined over the control t
   every complete reply set decoded, duplicates included. ``timeouts`` counts silence
   *episodes* (as :mod:`hw.netft_udp` does): it goes up by one when nothing new has arrived for
   longer than ``receive_timeout_s`` and not again until data flows (:attr:`NetFTCAN.silent`).
-* :meth:`NetFTCAN.start` opens the bus (unless one was passed in), drains old frames and
-  sends requests until one complete answer arrives, up to ``start_attempts`` tries within
+* Lifecycle (:class:`hw.interfaces.Driver`; ``start()`` does the first two): ``configure()``
+  opens the bus (unless one was passed in); ``activate()`` drains old frames and sends
+  requests until one complete answer arrives, up to ``start_attempts`` tries within
   ``start_timeout_s`` of real time (:func:`time.monotonic`, whatever ``clock`` is), else it
-  raises :class:`DriverError`. That answer proves the link and is kept: the first ``read()``
-  after ``start()`` returns it and sends the first streaming request.
+  raises :class:`DriverError` (the bus stays open: try again, or ``cleanup()``; ``start()``
+  releases a bus it opened itself). That answer proves the link and is kept: the first
+  ``read()`` after activation returns it and sends the first streaming request.
+  ``deactivate()`` stops requesting; ``cleanup()`` / ``close()`` shut down a bus the driver
+  opened.
 """
 
 from __future__ import annotations
@@ -410,8 +414,8 @@ class NetFTCAN(WrenchSensor):
 
     @property
     def bus(self) -> can.BusABC | None:
-        """The python-can bus in use (None before ``start()`` or after ``close()`` when the
-        driver opened it itself)."""
+        """The python-can bus in use (None before ``configure()`` or after ``cleanup()`` /
+        ``close()`` when the driver opened it itself)."""
         return self._bus
 
     @property
@@ -433,14 +437,17 @@ class NetFTCAN(WrenchSensor):
         """One line on a 32-bit status word, for operators and the supervisor's reasons."""
         return status_reason(status)
 
-    def start(self) -> None:
-        """Open the bus if needed, check that the box answers, and enter streaming.
+    # -- lifecycle (hw.interfaces.Driver) ---------------------------------------------------------
 
-        Raises :class:`DriverError` if the bus cannot be opened or no complete answer arrives
-        within ``start_timeout_s`` (after ``start_attempts`` requests)."""
-        if self._streaming:
-            return
+    def on_configure(self) -> None:
+        """Open the bus unless one was given. Raises :class:`DriverError` if it cannot."""
         self._open_bus()
+
+    def on_activate(self) -> None:
+        """Check that the box answers, and enter streaming (fresh counters).
+
+        Raises :class:`DriverError` if no complete answer arrives within ``start_timeout_s``
+        (after ``start_attempts`` requests); the bus stays open."""
         self.stats = NetFTCANStats()
         self._unwrapper.reanchor()
         self._last_new_at = None
@@ -468,7 +475,6 @@ class NetFTCAN(WrenchSensor):
                     return
             self._reset_exchange()
         where = self._describe_bus()
-        self._release_bus()
         raise DriverError(
             f"the Net F/T did not answer on {where} (base_id 0x{self.base_id:03X}, {self.mode} "
             f"mode, {self._start_attempts} requests in {self._start_timeout_s:g} s): check "
@@ -477,15 +483,16 @@ class NetFTCAN(WrenchSensor):
             f"termination"
         )
 
-    def stop(self) -> None:
-        """Stop requesting samples (the bus stays open; ``start()`` resumes)."""
+    def on_deactivate(self) -> None:
+        """Stop requesting samples (the bus stays open; ``activate()`` resumes)."""
         self._streaming = False
         self._first = None
         self._reset_exchange()
 
-    def close(self) -> None:
-        """Stop, and shut the bus down if this driver opened it."""
-        self.stop()
+    def on_cleanup(self) -> None:
+        """Shut the bus down if this driver opened it (a given bus is left open)."""
+        self._streaming = False
+        self._first = None
         self._release_bus()
 
     def read(self) -> WrenchReading | None:
@@ -618,7 +625,10 @@ class NetFTCAN(WrenchSensor):
 
     def _command(self, opcode: int, what: str) -> None:
         if self._bus is None:
-            raise DriverError(f"{what}(): the CAN bus is not open; call start() first")
+            raise DriverError(
+                f"{what}(): the CAN bus is not open (NetFTCAN is {self.state.value}); call "
+                "configure() (or start()) first"
+            )
         if not self._send(opcode):
             raise DriverError(
                 f"{what}(): the CAN bus refused the frame (ID 0x{self.base_id:03X}, "

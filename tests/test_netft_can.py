@@ -18,6 +18,7 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
+from align_ctrl.config import AlignConfig
 from align_ctrl.signals import WrenchReading
 from hw.interfaces import DriverError, create_wrench_sensor, wrench_sensor_drivers
 from hw.netft_can import (
@@ -29,13 +30,19 @@ from hw.netft_can import (
 )
 from sim.faults import FaultSpec
 from sim.netft_can_emulator import NetFTCANEmulator
-from sim.plant import SimWrenchSensor, SpringPlant
+from sim.plant import SimWrenchSensor
+from sim.world import build_world
 
 CPF = CPT = 1_000_000.0
 # 16-bit steps of 1 mN and 0.125 mN·m: the plant's Mini40 resolution (5 mN, 0.125 mN·m) fits.
 SHORT_SF = (1000.0, 1000.0, 1000.0, 125.0, 125.0, 125.0)
 DT = 0.001
 _channel_ids = itertools.count()
+
+
+def _plant():
+    """The default world's spring-model plant (stepped once per control period)."""
+    return build_world(AlignConfig()).plant
 
 
 class FakeClock:
@@ -318,7 +325,7 @@ def test_sample_number_wrap_through_driver(buses):
 
 @pytest.mark.parametrize("mode", ["short", "long"])
 def test_lockstep_readings_equal_plant_samples_one_tick_later(buses, mode):
-    plant = SpringPlant()
+    plant = _plant()
     sim_sensor = SimWrenchSensor(plant)
     sim_sensor.start()
     drv, emu, clock = make_pair(buses, sim_sensor.read, mode=mode)
@@ -390,7 +397,7 @@ def test_free_running_threaded_emulator(buses):
 
 
 def _plant_pair(buses, **kw):
-    plant = SpringPlant()
+    plant = _plant()
     sim_sensor = SimWrenchSensor(plant)
     sim_sensor.start()
     drv, emu, clock = make_pair(buses, sim_sensor.read, **kw)
@@ -448,7 +455,7 @@ def test_duplicates_are_dropped_and_counted(buses):
 
 def test_faults_given_at_construction_spare_the_start_up_check(buses):
     # As sim.emulated wires it: faults from the start, no thread handling by the caller.
-    plant = SpringPlant()
+    plant = _plant()
     sim_sensor = SimWrenchSensor(plant)
     sim_sensor.start()
     drv, emu, clock = make_pair(

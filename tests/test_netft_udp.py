@@ -17,6 +17,7 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
+from align_ctrl.config import AlignConfig
 from align_ctrl.signals import WrenchReading
 from hw.interfaces import DriverError, create_wrench_sensor, wrench_sensor_drivers
 from hw.netft_protocol import (
@@ -50,11 +51,17 @@ from hw.netft_protocol import (
 from hw.netft_udp import NetFTUDP
 from sim.faults import FaultInjector, FaultSpec
 from sim.netft_udp_emulator import NetFTUDPEmulator
-from sim.plant import SimWrenchSensor, SpringPlant
+from sim.plant import SimWrenchSensor
+from sim.world import build_world
 
 LBF_N = 4.4482216152605
 LBF_IN_NM = 0.112984829  # ATI / NIST: 1 lbf·in = 0.112 984 829 N·m (9 digits)
 WRENCH = np.array([1.5, -2.25, 30.0, 0.125, -0.5, 0.0625])  # N, N·m
+
+
+def _plant():
+    """The default world's spring-model plant (stepped once per control period)."""
+    return build_world(AlignConfig()).plant
 
 
 # --- codec: bytes ------------------------------------------------------------------------------
@@ -747,7 +754,7 @@ def test_datagrams_from_another_host_are_ignored(make):
 
 
 def test_readings_follow_the_spring_plant_to_one_count(make):
-    plant = SpringPlant()
+    plant = _plant()
     sim_sensor = SimWrenchSensor(plant)
     sim_sensor.start()
     emu, drv = make(

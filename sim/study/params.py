@@ -1,116 +1,210 @@
-"""The parameters a gain study varies, and one study point on the full-stack simulation.
+"""The parameters a gain study varies: names over keys of the configuration, both ways.
 
-A *point* is a flat dict ``{name: value}`` over the names below (missing names take the
-default). Gains are the controller's knobs; scenario names describe the world and the
-controller's beliefs. Units are in the names (SI, degrees only in ``*_deg``).
+A *point* is a flat dict ``{name: value}`` over the names below, in the study's units (in the
+names: SI, degrees only in ``*_deg``, millimetres in ``*_mm``). Each name is a key of the one
+configuration (:class:`align_ctrl.config.AlignConfig`) with its conversion, so a point is an
+*overlay* on a base configuration: :func:`point_config` is the configuration a point
+simulates, :func:`complete_point` fills the names a point leaves out from the base. No
+default lives here: a name a study does not set takes the base configuration's value, and the
+base is the embedded defaults unless the study names another (``[study] config``, ``--set``).
+
+Gains are the controller's knobs; scenario names describe the simulated world (``[world]``)
+and the controller's beliefs about it (``k_factor``).
 """
 
 from __future__ import annotations
 
-import math
-from dataclasses import replace
+from dataclasses import dataclass
 from typing import Any
+
+from align_ctrl.config import AlignConfig
 
 __all__ = [
     "CONTROLLER_MODES",
     "GAINS",
+    "PARAMETERS",
     "SCENARIO",
+    "Parameter",
+    "base_point",
     "complete_point",
     "full_point_metrics",
+    "point_config",
+    "point_overrides",
 ]
 
 CONTROLLER_MODES = ("estimator", "admittance")
+_LOOP_ESTIMATOR = "closed_loop.estimator."
 
-# name: (default, description)
-GAINS: dict[str, tuple[float, str]] = {
-    "tilt_gain_per_s": (3.0, "tilt admittance: tilt rate per rad of estimated misalignment, 1/s"),
-    "max_tilt_rate_deg_s": (4.0, "bound on the tilt rate, deg/s"),
-    "force_gain_m_per_Ns": (2.0e-4, "lateral force admittance, (m/s)/N"),
-    "forgetting_time_s": (2.5, "estimator forgetting time constant, s"),
-    "ready_min_turns": (0.1, "turns of data before the estimate drives the tilt"),
-    "admittance_gain": (0.02, "torque-admittance baseline: tilt rate per filtered N·m, rad/s"),
-    "admittance_filter_s": (1.0, "torque-admittance baseline: low-pass time constant, s"),
-    "max_acceleration_rad_s2": (2.0, "Ruckig joint acceleration limit, rad/s² (full path)"),
-    "max_jerk_rad_s3": (20.0, "Ruckig joint jerk limit, rad/s³ (full path)"),
+
+def _get(config: AlignConfig, key: str) -> Any:
+    """The value of dotted ``key`` in ``config``; a ``closed_loop.estimator.*`` key is the
+    estimator value the loop runs with ([estimator] with the [closed_loop.estimator]
+    overrides), whether or not the override table holds it."""
+    if key.startswith(_LOOP_ESTIMATOR):
+        return getattr(config.loop_estimator_settings(), key.removeprefix(_LOOP_ESTIMATOR))
+    node: Any = config
+    for part in key.split("."):
+        node = getattr(node, part)
+    return node
+
+
+@dataclass(frozen=True)
+class Parameter:
+    """One study parameter: ``value = scale × config[key][index] / config[relative_to]``."""
+
+    key: str  # dotted configuration key
+    description: str  # what it is, unit last
+    index: int | None = None  # the component of a vector key
+    scale: float = 1.0  # study unit per configuration unit (1e3: mm for m)
+    relative_to: str | None = None  # a ratio: the key it is relative to
+
+    def read(self, config: AlignConfig) -> Any:
+        """This parameter's value in ``config``, in the study's unit."""
+        value = _get(config, self.key)
+        if self.index is not None:
+            value = value[self.index]
+        if self.relative_to is not None:
+            value = value / _get(config, self.relative_to)
+        return value * self.scale if self.scale != 1.0 else value
+
+    def write(self, value: Any, base: AlignConfig, overrides: dict[str, Any]) -> None:
+        """Add the override that gives this parameter ``value`` on top of ``base``; none when
+        ``base`` already has it (a round trip through the conversion would perturb the base's
+        exact value in its last bit)."""
+        if value == self.read(base):
+            return
+        if self.scale != 1.0:
+            value = value / self.scale
+        if self.relative_to is not None:
+            value = value * _get(base, self.relative_to)
+        if self.index is None:
+            overrides[self.key] = value
+        else:  # one component: the rest of the vector stays the base's
+            vector = overrides.setdefault(self.key, list(_get(base, self.key)))
+            vector[self.index] = value
+
+
+GAINS: dict[str, Parameter] = {
+    "tilt_gain_per_s": Parameter(
+        "controller.tilt_gain_per_s",
+        "tilt admittance: tilt rate per rad of estimated misalignment, 1/s",
+    ),
+    "max_tilt_rate_deg_s": Parameter(
+        "controller.max_tilt_rate_deg_s", "bound on the tilt rate, deg/s"
+    ),
+    "force_gain_m_per_Ns": Parameter(
+        "controller.force_gain_m_per_Ns", "lateral force admittance, (m/s)/N"
+    ),
+    "forgetting_time_s": Parameter(
+        "closed_loop.estimator.forgetting_time_s", "estimator forgetting time constant, s"
+    ),
+    "ready_min_turns": Parameter(
+        "closed_loop.estimator.ready_min_turns",
+        "turns of data before the estimate drives the tilt",
+    ),
+    "admittance_gain": Parameter(
+        "controller.admittance_gain",
+        "torque-admittance baseline: tilt rate per filtered N·m, rad/s",
+    ),
+    "admittance_filter_s": Parameter(
+        "controller.admittance_filter_s", "torque-admittance baseline: low-pass time constant, s"
+    ),
+    "max_acceleration_rad_s2": Parameter(
+        "smoothing.max_acceleration_rad_s2", "Ruckig joint acceleration limit, rad/s²"
+    ),
+    "max_jerk_rad_s3": Parameter("smoothing.max_jerk_rad_s3", "Ruckig joint jerk limit, rad/s³"),
 }
 
-SCENARIO: dict[str, tuple[float, str]] = {
-    "misalignment_deg": (5.0, "geometric tilt between gripper and valve axes, deg"),
-    "direction_deg": (0.0, "direction of the tilt in the valve frame, deg"),
-    "offset_x_mm": (5.0, "gripper centre offset in the valve frame, x, mm"),
-    "offset_y_mm": (0.0, "gripper centre offset in the valve frame, y, mm"),
-    "k_factor": (1.0, "controller's belief of the contact stiffness / truth"),
-    "torque_bias_x_Nm": (0.0, "untared F/T torque bias, x, N·m"),
-    "torque_bias_y_Nm": (0.0, "untared F/T torque bias, y, N·m"),
-    "coulomb_Nm": (0.0, "valve bearing Coulomb friction, N·m"),
-    "seed": (0, "noise seed"),
+SCENARIO: dict[str, Parameter] = {
+    "misalignment_deg": Parameter(
+        "world.misalignment_deg", "geometric tilt between gripper and valve axes, deg"
+    ),
+    "direction_deg": Parameter(
+        "world.misalignment_direction_deg", "direction of the tilt in the valve frame, deg"
+    ),
+    "offset_x_mm": Parameter(
+        "world.offset", "gripper centre offset in the valve frame, x, mm", index=0, scale=1e3
+    ),
+    "offset_y_mm": Parameter(
+        "world.offset", "gripper centre offset in the valve frame, y, mm", index=1, scale=1e3
+    ),
+    "k_factor": Parameter(
+        "contact.k",
+        "controller's belief of the contact stiffness / the world's",
+        relative_to="world.contact.k",
+    ),
+    "torque_bias_x_Nm": Parameter("world.sensor.bias", "untared F/T torque bias, x, N·m", index=3),
+    "torque_bias_y_Nm": Parameter("world.sensor.bias", "untared F/T torque bias, y, N·m", index=4),
+    "coulomb_Nm": Parameter("world.valve.coulomb_Nm", "valve bearing Coulomb friction, N·m"),
+    "seed": Parameter("world.seed", "noise seed"),
+}
+
+# Every parameter, in the column order of results (controller, gains, scenario).
+PARAMETERS: dict[str, Parameter] = {
+    "controller": Parameter("controller.mode", f"controller: {' or '.join(CONTROLLER_MODES)}"),
+    **GAINS,
+    **SCENARIO,
 }
 
 
-def complete_point(point: dict[str, Any]) -> dict[str, Any]:
-    """``point`` with every missing parameter at its default; unknown names are an error."""
-    unknown = sorted(set(point) - set(GAINS) - set(SCENARIO) - {"controller"})
+def base_point(base: AlignConfig) -> dict[str, Any]:
+    """Every parameter's value in ``base``: the values of a point that sets none."""
+    return {name: parameter.read(base) for name, parameter in PARAMETERS.items()}
+
+
+def _completed(point: dict[str, Any], defaults: dict[str, Any]) -> dict[str, Any]:
+    unknown = sorted(set(point) - set(PARAMETERS))
     if unknown:
-        known = ", ".join(sorted([*GAINS, *SCENARIO, "controller"]))
-        raise ValueError(f"unknown study parameter(s) {unknown}; known: {known}")
-    full = {name: default for name, (default, _) in {**GAINS, **SCENARIO}.items()}
-    full["controller"] = "estimator"
-    full.update(point)
+        raise ValueError(f"unknown study parameter(s) {unknown}; known: {', '.join(PARAMETERS)}")
+    full = {**defaults, **point}
     if full["controller"] not in CONTROLLER_MODES:
+        origin = "" if "controller" in point else " (the base configuration's controller.mode)"
         raise ValueError(
-            f"controller must be one of {CONTROLLER_MODES}; got {full['controller']!r}"
+            f"controller must be one of {CONTROLLER_MODES}; got {full['controller']!r}{origin}"
         )
     full["seed"] = int(full["seed"])
     return full
 
 
-def full_point_metrics(point: dict[str, Any], turns: float = 1.0) -> dict[str, Any]:
-    """Run ``point`` on the full-stack closed loop (sim/closed_loop.py) for ``turns``; the
-    metrics of :func:`align_ctrl.metrics.closed_loop_metrics` plus ``stop_reason``."""
-    from align_ctrl.kinematics import Gen3Kinematics
-    from align_ctrl.metrics import closed_loop_metrics
-    from sim.closed_loop import (
-        CLOSED_LOOP_CONTROLLER,
-        CLOSED_LOOP_ESTIMATOR,
-        Scenario,
-        run_closed_loop,
-        to_record,
-    )
+def complete_point(
+    point: dict[str, Any], base: AlignConfig, defaults: dict[str, Any] | None = None
+) -> dict[str, Any]:
+    """``point`` with every missing parameter at its value in ``base``; unknown names are an
+    error. ``defaults``: :func:`base_point` of ``base``, when the caller has it already (it
+    completes many points against one base)."""
+    return _completed(point, base_point(base) if defaults is None else defaults)
 
-    p = complete_point(point)
-    scenario = Scenario(
-        misalignment_deg=float(p["misalignment_deg"]),
-        direction_deg=float(p["direction_deg"]),
-        offset_m=(1e-3 * p["offset_x_mm"], 1e-3 * p["offset_y_mm"], 0.0),
-        turns=float(turns),
-        seed=p["seed"],
-        torque_bias_Nm=(float(p["torque_bias_x_Nm"]), float(p["torque_bias_y_Nm"]), 0.0),
-        controller_k_factor=float(p["k_factor"]),
-        coulomb_Nm=float(p["coulomb_Nm"]),
-    )
-    controller = replace(
-        CLOSED_LOOP_CONTROLLER,
-        tilt_gain_per_s=float(p["tilt_gain_per_s"]),
-        max_tilt_rate_rad_s=math.radians(float(p["max_tilt_rate_deg_s"])),
-        force_gain_m_per_Ns=float(p["force_gain_m_per_Ns"]),
-    )
-    estimator = replace(
-        CLOSED_LOOP_ESTIMATOR,
-        forgetting_time_s=float(p["forgetting_time_s"]),
-        ready_min_turns=float(p["ready_min_turns"]),
-    )
-    run = run_closed_loop(
-        scenario,
-        p["controller"],
-        controller_settings=controller,
-        estimator_settings=estimator,
-        admittance_gain=float(p["admittance_gain"]),
-        admittance_filter_s=float(p["admittance_filter_s"]),
-        smoother_limits=(float(p["max_acceleration_rad_s2"]), float(p["max_jerk_rad_s3"])),
-    )
-    limits = Gen3Kinematics()
-    metrics = closed_loop_metrics(
-        to_record(run, limits.lower_limits, limits.upper_limits), p["controller"], run.wall_s
-    )
+
+def point_overrides(point: dict[str, Any], base: AlignConfig) -> dict[str, Any]:
+    """The dotted configuration keys ``point`` changes in ``base``, with their values."""
+    overrides: dict[str, Any] = {}
+    for name, value in point.items():
+        if name == "point_id":
+            continue
+        if name not in PARAMETERS:
+            complete_point(point, base)  # raises, naming the unknown parameter
+        PARAMETERS[name].write(value, base, overrides)
+    return overrides
+
+
+def point_config(point: dict[str, Any], base: AlignConfig) -> AlignConfig:
+    """The configuration ``point`` simulates: ``base`` with the point's parameters on top
+    (validated as a whole: a :class:`align_ctrl.config.ConfigError` names a bad key)."""
+    complete_point({k: v for k, v in point.items() if k != "point_id"}, base)  # checks names
+    return base.overlay(point_overrides(point, base))
+
+
+def full_point_metrics(point: dict[str, Any], turns: float, base: AlignConfig) -> dict[str, Any]:
+    """Run ``point`` on ``base`` on the full-stack closed loop (sim/closed_loop.py) for
+    ``turns``; the metrics of :func:`align_ctrl.metrics.closed_loop_metrics` plus
+    ``stop_reason``."""
+    from align_ctrl.metrics import closed_loop_metrics
+    from sim.closed_loop import run_closed_loop, to_record
+
+    config = point_config(point, base).overlay({"runner.turns": float(turns)})
+    run = run_closed_loop(config)
+    limits = config.robot.kinematics()  # joint limits are the same on every model
+    record = to_record(run, limits.lower_limits, limits.upper_limits)
+    metrics = closed_loop_metrics(record, config.controller.mode, run.wall_s)
     metrics["stop_reason"] = run.stop_reason
     return metrics

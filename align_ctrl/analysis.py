@@ -41,6 +41,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from align_ctrl.config import AlignConfig
 from align_ctrl.estimator import EstimatorSettings, TangencyEstimator, WrenchSample
 from align_ctrl.model import ValveContact
 from align_ctrl.runfile import RunRecord
@@ -306,7 +307,9 @@ def torque_estimate(
     (``R_base_sensor = I``). ``turns_to_ready`` is the gripper rotation (turns) after which
     the estimate first reported ``ready``, checked at every refit.
     """
-    estimator = TangencyEstimator(model=model, settings=settings)
+    if settings is None:  # the configuration's defaults (the only place they live)
+        settings = AlignConfig().estimator.to_settings()
+    estimator = TangencyEstimator(settings, model=model)
     wrench = np.hstack([record.force_valve, record.tau_valve])
     z = record.z_gripper_valve
     every = estimator.settings.solve_interval

@@ -230,7 +230,7 @@ class EstimatorConfig(_Strict):
         2, ge=1, le=20, description="-, iterations per refit (warm-started)"
     )
     spread_refit: bool = Field(
-        True, description="-, refit in ~7 pieces of <= 0.15 ms, one per sample (1 kHz loop)"
+        True, description="-, refit in gauss_newton_iterations + 3 pieces, one per sample (1 kHz)"
     )
     refit_worker: bool = Field(
         False, description="-, solve refits in a worker process instead (same results)"

@@ -364,259 +364,487 @@ class ToolState(NamedTuple):
         return self.R_base_tool[:, 2]
 
 
+Vec3 = tuple[float, float, float]
+
+
 class TaskReferences(NamedTuple):
-    """Targets of one tick: turn rate (rad/s), ω_tilt (rad/s, base, ⊥ z_G), v_lateral (m/s,
-    base, ⊥ z_G), posture joint velocity (rad/s, (7,)), and the basis ``E_perp_base`` (3, 2)
-    of the plane ⊥ z_G (first column along ω_tilt when it is not zero); ``tilt_error_rad`` is
-    ∠(z_G, z_V) (NaN without a valve axis)."""
+    """Targets of one tick as float triples in base axes (the pieces write them into the QP).
+
+    ``turn_rate_rad_s`` (rad/s), ``omega_tilt_base`` ω_tilt (rad/s, ⊥ z_G),
+    ``v_lateral_base`` (m/s, ⊥ z_G), ``dq_posture`` (rad/s, 7 floats), ``z_gripper_base``,
+    ``e_perp_base`` = (e_1, e_2): orthonormal basis of the plane ⊥ z_G (e_1 along ω_tilt when
+    it is not zero, else the tool's x axis; e_2 = z_G × e_1), ``tilt_error_rad`` = ∠(z_G, z_V)
+    (NaN without a valve axis).
+    """
 
     turn_rate_rad_s: float
-    omega_tilt_base: NDArray[np.float64]
-    v_lateral_base: NDArray[np.float64]
-    dq_posture: NDArray[np.float64]
-    E_perp_base: NDArray[np.float64]
+    omega_tilt_base: Vec3
+    v_lateral_base: Vec3
+    dq_posture: list[float]
+    z_gripper_base: Vec3
+    e_perp_base: tuple[Vec3, Vec3]
     tilt_error_rad: float = math.nan
 
 
-def tilt_rotation_vector(
-    z_gripper_base: NDArray[np.float64], z_valve_base: NDArray[np.float64]
-) -> NDArray[np.float64]:
+# Float arithmetic on 3-tuples: the references are a few dozen operations on 3-vectors, where
+# each NumPy call would cost ~1 µs (np.cross ~10 µs) against ~0.1 µs for the arithmetic.
+
+
+def _dot(a: Vec3, b: Vec3) -> float:
+    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+
+
+def _cross(a: Vec3, b: Vec3) -> Vec3:
+    a0, a1, a2 = a
+    b0, b1, b2 = b
+    return (a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0)
+
+
+def _minus(a: Vec3, b: Vec3) -> Vec3:
+    return (a[0] - b[0], a[1] - b[1], a[2] - b[2])
+
+
+def _scaled(a: Vec3, k: float) -> Vec3:
+    return (a[0] * k, a[1] * k, a[2] * k)
+
+
+def _norm(a: Vec3) -> float:
+    return math.sqrt(_dot(a, a))
+
+
+def _rotation_vector(z: Vec3, v: Vec3) -> Vec3:
+    """Rotation vector taking unit ``z`` onto unit ``v``: angle ∠(z, v) along z × v (rad)."""
+    axis = _cross(z, v)
+    s = _norm(axis)
+    if s < _MIN_AXIS_NORM:
+        return (0.0, 0.0, 0.0)
+    return _scaled(axis, math.atan2(s, _dot(z, v)) / s)
+
+
+def tilt_rotation_vector(z_gripper_base: ArrayLike, z_valve_base: ArrayLike) -> NDArray[np.float64]:
     """Rotation vector (rad, base axes) that takes z_G onto z_V: angle γ along z_G × z_V.
 
     Both inputs are unit vectors. Rotating the tool with ω ∥ this vector moves z_G towards z_V
     (``dz_G/dt = ω × z_G``).
     """
-    axis = _cross(z_gripper_base, z_valve_base)
-    s = _norm(axis)
-    if s < _MIN_AXIS_NORM:
-        return np.zeros(3)
-    angle = math.atan2(s, float(z_gripper_base @ z_valve_base))
-    return axis * (angle / s)
+    z = tuple(np.asarray(z_gripper_base, dtype=float).tolist())
+    v = tuple(np.asarray(z_valve_base, dtype=float).tolist())
+    return np.array(_rotation_vector(z, v))
 
 
-def _cross(a: NDArray[np.float64], b: NDArray[np.float64]) -> NDArray[np.float64]:
-    """a × b for 3-vectors (np.cross costs ~10× more at this size)."""
-    a0, a1, a2 = a
-    b0, b1, b2 = b
-    return np.array([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0])
+def tilt_rate(
+    rotation_error: ArrayLike, gain: ArrayLike, max_rate: ArrayLike
+) -> NDArray[np.float64]:
+    """The tilt law: angular velocity ``ω = gain · error``, its norm clipped to ``max_rate``.
 
-
-def _norm(v: NDArray[np.float64]) -> float:
-    return math.sqrt(float(v @ v))
-
-
-def _clip_norm(v: NDArray[np.float64], limit: float) -> NDArray[np.float64]:
-    n = _norm(v)
-    return v * (limit / n) if n > limit else v
-
-
-def _unit_or_none(v: NDArray[np.float64]) -> NDArray[np.float64] | None:
-    n = _norm(v)
-    return v / n if n > _MIN_AXIS_NORM else None
-
-
-# -- tasks: each returns its (H, g) contribution to ½ dqᵀ H dq + gᵀ dq -------------------------
-
-
-class _LeastSquaresTask:
-    """Base of the tasks ``w ‖J dq − v‖²``: subclasses give ``residual() -> (J, v)``.
-
-    The QP piece is ``H = w JᵀJ``, ``g = −w Jᵀ v`` (the objective is halved throughout, as OSQP
-    minimises ``½ xᵀ P x + qᵀ x``). The controller stacks the ``√w J`` rows of all tasks and
-    forms ``H`` with one product (same result, fewer NumPy calls); :meth:`qp_objective` is the
-    per-task piece for inspection and tests.
+    ``error`` is what the tilt should cancel, (..., d) with d = 2 or 3: the rotation vector
+    from z_G to the valve axis (rad, :func:`tilt_rotation_vector`; ``gain`` in 1/s, so the
+    error decays as ``exp(−gain t)`` until the clip binds and at ``max_rate`` before), or for
+    the torque-admittance baseline the torque ⊥ z_G (N·m; ``gain`` in rad/(s·N·m)).
+    ``gain`` and ``max_rate`` (rad/s, > 0) are scalars or arrays of the leading shape (...),
+    so batches of points ((N, 3) or (N, 2)) go through in one call. Returns ω, (..., d), rad/s.
     """
+    error = np.asarray(rotation_error, dtype=float)
+    if error.ndim == 1 and isinstance(gain, float | int) and isinstance(max_rate, float | int):
+        # One vector (the 1 kHz tick): the same law with a third of the NumPy calls.
+        demand = gain * error
+        norm = math.sqrt(float(demand @ demand))
+        return demand * (max_rate / norm) if norm > max_rate else demand
+    gain = np.asarray(gain, dtype=float)[..., None]
+    max_rate = np.asarray(max_rate, dtype=float)[..., None]
+    demand = gain * error
+    norm = np.sqrt(np.sum(demand * demand, axis=-1, keepdims=True))
+    return demand * np.minimum(1.0, max_rate / np.maximum(norm, _TINY))
 
-    n_rows: int = 0
+
+# -- the pieces of the QP: tasks write cost rows, limits write constraint rows ----------------
+#
+# A piece acts either on the tool twist [v; ω] = J dq (``space = "twist"``: it writes rows S
+# of width 6, the QP's rows are S J) or on dq directly (``space = "joint"``, width 7). It
+# writes into views of the composer's workspace: ``prepare`` once (the parts that never
+# change: identity rows, constant bounds), ``fill`` every tick (the rest), so a tick allocates
+# almost nothing. ``residual`` / ``qp_objective`` / ``rows`` give the same piece as fresh
+# arrays in joint space, for inspection and tests.
+
+
+class _Piece:
+    space = "twist"
+    n_rows = 0
+
+    def _fresh(self) -> NDArray[np.float64]:
+        return np.zeros((self.n_rows, 6 if self.space == "twist" else N_JOINTS))
+
+    def prepare(self, rows: NDArray[np.float64], *values: NDArray[np.float64]) -> None:
+        """Write the parts of the rows and of the targets or bounds that never change (the
+        composer calls it once, on zeroed buffers; ``fill`` leaves those parts alone)."""
+
+    def _in_joint_space(self, state: ToolState, rows: NDArray[np.float64]) -> NDArray[np.float64]:
+        return rows @ state.J if self.space == "twist" else rows
+
+
+class _LeastSquaresTask(_Piece):
+    """A cost term ``w ‖C dq − v‖²``; subclasses write ``C`` (or its twist rows S, C = S J)
+    and ``v`` in :meth:`fill`. Its QP piece is ``H = w CᵀC``, ``g = −w Cᵀ v`` (the objective is
+    halved throughout, as OSQP minimises ``½ xᵀ P x + qᵀ x``)."""
 
     def __init__(self, weight: float) -> None:
         self.weight = float(weight)
 
+    def fill(
+        self,
+        state: ToolState,
+        refs: TaskReferences,
+        rows: NDArray[np.float64],
+        target: NDArray[np.float64],
+    ) -> None:
+        """Write this tick's rows (n_rows × 6 or 7) and targets (n_rows,) in place."""
+        raise NotImplementedError
+
     def residual(
         self, state: ToolState, refs: TaskReferences
     ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-        raise NotImplementedError
+        """``(C, v)``: rows (n_rows, 7) in joint space and targets (n_rows,)."""
+        rows, target = self._fresh(), np.zeros(self.n_rows)
+        self.prepare(rows, target)
+        self.fill(state, refs, rows, target)
+        return self._in_joint_space(state, rows), target
 
     def qp_objective(
         self, state: ToolState, refs: TaskReferences
     ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-        """``(H, g)`` of this task: ``w JᵀJ`` (7, 7) and ``−w Jᵀ v`` (7,)."""
-        J, v = self.residual(state, refs)
-        J = np.atleast_2d(J)
-        WJ = self.weight * J
-        return WJ.T @ J, -(WJ.T @ np.atleast_1d(v))
+        """``(H, g)`` of this task: ``w CᵀC`` (7, 7) and ``−w Cᵀ v`` (7,)."""
+        C, v = self.residual(state, refs)
+        WC = self.weight * C
+        return WC.T @ C, -(WC.T @ v)
 
 
 class TurnTask(_LeastSquaresTask):
-    """``z_Gᵀ J_ω dq = turn_rate``: the tool turns about its own axis (rad/s)."""
+    """``z_Gᵀ ω = turn_rate``: the tool turns about its own axis (rad/s)."""
 
     n_rows = 1
 
-    def residual(self, state, refs):
-        return state.z_gripper_base @ state.J_omega, refs.turn_rate_rad_s
+    def fill(self, state, refs, rows, target):
+        rows[0, 3:] = refs.z_gripper_base
+        target[0] = refs.turn_rate_rad_s
 
 
 class TiltTask(_LeastSquaresTask):
-    """``Eᵀ J_ω dq = Eᵀ ω_tilt``: the two components of ω perpendicular to z_G (rad/s)."""
+    """``e_iᵀ ω = e_iᵀ ω_tilt``: the two components of ω perpendicular to z_G (rad/s)."""
 
     n_rows = 2
 
-    def residual(self, state, refs):
-        E = refs.E_perp_base
-        return E.T @ state.J_omega, E.T @ refs.omega_tilt_base
+    def fill(self, state, refs, rows, target):
+        e1, e2 = refs.e_perp_base
+        rows[0, 3:] = e1
+        rows[1, 3:] = e2
+        target[0] = _dot(e1, refs.omega_tilt_base)
+        target[1] = _dot(e2, refs.omega_tilt_base)
 
 
 class TranslationTask(_LeastSquaresTask):
-    """``J_v dq = v_lateral``: lateral velocity of the tool origin, zero along z_G (m/s)."""
+    """``v = v_lateral``: lateral velocity of the tool origin, zero along z_G (m/s)."""
 
     n_rows = 3
 
-    def residual(self, state, refs):
-        return state.J_v, refs.v_lateral_base
+    def prepare(self, rows, target):
+        rows[:, :3] = np.eye(3)
+
+    def fill(self, state, refs, rows, target):
+        target[:] = refs.v_lateral_base
 
 
 class PostureTask(_LeastSquaresTask):
     """``w ‖N (dq − dq_posture)‖²`` with ``N = I − Jᵀ (J Jᵀ + εI)⁻¹ J``, rad/s.
 
     ``N`` projects onto the (damped) null space of the full tool Jacobian, so the posture only
-    uses motions that the turn, tilt and translation tasks do not see.
+    uses motions that the turn, tilt and translation tasks do not see (N is symmetric and
+    idempotent up to ε, so ``‖N (dq − dq_p)‖ = ‖N dq − N dq_p‖``).
     """
 
+    space = "joint"
     n_rows = N_JOINTS
 
-    def residual(self, state, refs):
+    def __init__(self, weight: float) -> None:
+        super().__init__(weight)
+        self._I = np.eye(N_JOINTS)
+        self._eps_I6 = _NULLSPACE_DAMPING * np.eye(6)
+        self._M = np.empty((6, 6))
+        self._JtX = np.empty((N_JOINTS, N_JOINTS))
+
+    def fill(self, state, refs, rows, target):
         J = state.J
-        N = np.eye(N_JOINTS) - J.T @ np.linalg.solve(J @ J.T + _NULLSPACE_DAMPING * np.eye(6), J)
-        return N, N @ refs.dq_posture
+        M = np.matmul(J, J.T, out=self._M)
+        np.add(M, self._eps_I6, out=M)
+        _, _, X, info = _dgesv(M, J)  # = np.linalg.solve(M, J) (LAPACK gesv), ~3.5 µs less
+        if info != 0:
+            X = np.linalg.solve(M, J)
+        np.subtract(self._I, np.matmul(J.T, X, out=self._JtX), out=rows)
+        np.matmul(rows, refs.dq_posture, out=target)
 
 
 class DampingTask(_LeastSquaresTask):
     """Tikhonov regularisation ``λ ‖dq‖²`` (λ in 1/(rad/s)²)."""
 
+    space = "joint"
     n_rows = N_JOINTS
-    _I = np.eye(N_JOINTS)
-    _ZERO = np.zeros(N_JOINTS)
 
-    def residual(self, state, refs):
-        return self._I, self._ZERO
+    def prepare(self, rows, target):
+        rows[:] = np.eye(N_JOINTS)  # target 0
 
-
-# -- constraints: each returns rows (C, l, u) of l ≤ C dq ≤ u ---------------------------------
+    def fill(self, state, refs, rows, target):
+        pass  # constant
 
 
-class JointVelocityLimit:
+class _Limit(_Piece):
+    """Constraint rows ``lower ≤ C dq ≤ upper`` (±inf: no bound); subclasses write them in
+    :meth:`fill`; ``names`` label the rows in :attr:`ControllerDiagnostics.active_constraints`."""
+
+    names: tuple[str, ...] = ()
+
+    def fill(
+        self,
+        state: ToolState,
+        refs: TaskReferences,
+        rows: NDArray[np.float64],
+        lower: NDArray[np.float64],
+        upper: NDArray[np.float64],
+    ) -> None:
+        """Write this tick's rows (n_rows × 6 or 7) and bounds (n_rows,) in place."""
+        raise NotImplementedError
+
+    def rows(
+        self, state: ToolState, refs: TaskReferences
+    ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+        """``(C, lower, upper)``: rows (n_rows, 7) in joint space and their bounds."""
+        rows, lower, upper = self._fresh(), np.zeros(self.n_rows), np.zeros(self.n_rows)
+        self.prepare(rows, lower, upper)
+        self.fill(state, refs, rows, lower, upper)
+        return self._in_joint_space(state, rows), lower, upper
+
+
+class JointVelocityLimit(_Limit):
     """Joint velocity bounds with the position limits folded in over a horizon T (7 rows).
 
     ``max(−s v_max, (q_min − q)/T) ≤ dq ≤ min(s v_max, (q_max − q)/T)`` for the limited joints
     (2, 4, 6); ``±s v_max`` for the continuous ones. The position parts are clipped to include
     zero, so a reading just past a limit forbids going further without making the QP infeasible.
+    Its rows are the identity: the QP's box on dq.
     """
 
+    space = "joint"
     n_rows = N_JOINTS
+    names = tuple(f"joint_{i + 1}" for i in range(N_JOINTS))
 
     def __init__(self, kinematics: Gen3Kinematics, velocity_scale: float, horizon_s: float):
         self.v_max = velocity_scale * kinematics.velocity_limits  # rad/s
         self.q_min = kinematics.lower_limits  # rad, −inf for continuous joints
         self.q_max = kinematics.upper_limits
         self.horizon_s = horizon_s
-        self.C = np.eye(N_JOINTS)
+        self._position_limited = [
+            (i, float(self.q_min[i]), float(self.q_max[i]), float(self.v_max[i]))
+            for i in range(N_JOINTS)
+            if math.isfinite(self.q_min[i]) or math.isfinite(self.q_max[i])
+        ]
 
-    def rows(self, state: ToolState, refs: TaskReferences):
-        q = state.q
-        upper = np.minimum(self.v_max, np.maximum((self.q_max - q) / self.horizon_s, 0.0))
-        lower = np.maximum(-self.v_max, np.minimum((self.q_min - q) / self.horizon_s, 0.0))
-        return self.C, lower, upper
+    def prepare(self, rows, lower, upper):
+        rows[:] = np.eye(N_JOINTS)
+        lower[:] = -self.v_max  # the continuous joints' bounds stay these
+        upper[:] = self.v_max
+
+    def fill(self, state, refs, rows, lower, upper):
+        q, T = state.q.tolist(), self.horizon_s
+        for i, q_min, q_max, v_max in self._position_limited:  # 3 joints: floats beat arrays
+            upper[i] = min(v_max, max((q_max - q[i]) / T, 0.0))
+            lower[i] = max(-v_max, min((q_min - q[i]) / T, 0.0))
 
 
-class TiltRateLimit:
-    """``|e_iᵀ J_ω dq| ≤ max_tilt_rate`` for the two axes ``e_i`` ⊥ z_G (2 rows, rad/s).
+class TiltRateLimit(_Limit):
+    """``|e_iᵀ ω| ≤ max_tilt_rate`` for the two axes ``e_i`` ⊥ z_G (2 rows, rad/s).
 
     ``e_1`` is along the demanded ω_tilt, so the bound is exact in the demanded direction (and
     at most √2 × max_tilt_rate diagonally).
     """
 
     n_rows = 2
+    names = ("tilt_rate", "tilt_rate")
 
     def __init__(self, max_tilt_rate_rad_s: float) -> None:
-        self.bound = np.full(2, max_tilt_rate_rad_s)
+        self.bound = float(max_tilt_rate_rad_s)
 
-    def rows(self, state, refs):
-        return refs.E_perp_base.T @ state.J_omega, -self.bound, self.bound
+    def prepare(self, rows, lower, upper):
+        lower[:] = -self.bound
+        upper[:] = self.bound
+
+    def fill(self, state, refs, rows, lower, upper):
+        e1, e2 = refs.e_perp_base
+        rows[0, 3:] = e1
+        rows[1, 3:] = e2
 
 
-class TotalTiltLimit:
-    """``d/dt ∠(z_G, z_G,start) = âᵀ J_ω dq ≤ max(0, (max_total_tilt − ∠)/T)`` (1 row, rad/s).
+class TotalTiltLimit(_Limit):
+    """``d/dt ∠(z_G, z_G,start) = âᵀ ω ≤ max(0, (max_total_tilt − ∠)/T)`` (1 row, rad/s).
 
     ``â = z_G,start × z_G / |…|``; a rotation about ``â`` increases the angle. Inactive (zero
     row, infinite bound) while z_G is at its start value.
     """
 
     n_rows = 1
+    names = ("total_tilt",)
 
     def __init__(self, z_start_base: NDArray[np.float64], max_rad: float, horizon_s: float):
         self.z_start_base = np.array(z_start_base)
+        self._z_start = tuple(self.z_start_base.tolist())
         self.max_rad = max_rad
         self.horizon_s = horizon_s
+        self.angle_rad = math.nan  # ∠ at the last fill (the controller's diagnostics)
 
     def angle(self, state: ToolState) -> float:
         """∠(z_G, z_G,start), rad."""
-        z = state.z_gripper_base
-        return math.atan2(_norm(_cross(self.z_start_base, z)), float(z @ self.z_start_base))
+        z = tuple(state.z_gripper_base.tolist())
+        return math.atan2(_norm(_cross(self._z_start, z)), _dot(z, self._z_start))
 
-    def rows(self, state, refs):
-        z = state.z_gripper_base
-        axis = _cross(self.z_start_base, z)
+    def prepare(self, rows, lower, upper):
+        lower[:] = -math.inf
+
+    def fill(self, state, refs, rows, lower, upper):
+        z = refs.z_gripper_base
+        axis = _cross(self._z_start, z)
         s = _norm(axis)
+        self.angle_rad = angle = math.atan2(s, _dot(z, self._z_start))
         if s < _MIN_AXIS_NORM:
-            return np.zeros((1, N_JOINTS)), np.array([-np.inf]), np.array([np.inf])
-        angle = math.atan2(s, float(z @ self.z_start_base))
-        upper = max(0.0, (self.max_rad - angle) / self.horizon_s)
-        return (axis / s @ state.J_omega)[None, :], np.array([-np.inf]), np.array([upper])
+            rows[0, 3:] = 0.0
+            upper[0] = math.inf
+        else:
+            rows[0, 3:] = _scaled(axis, 1.0 / s)
+            upper[0] = max(0.0, (self.max_rad - angle) / self.horizon_s)
 
 
-class TotalShiftLimit:
-    """``d/dt |p − p_start| = êᵀ J_v dq ≤ max(0, (max_total_shift − |Δp|)/T)`` (1 row, m/s)."""
+class TotalShiftLimit(_Limit):
+    """``d/dt |p − p_start| = êᵀ v ≤ max(0, (max_total_shift − |Δp|)/T)`` (1 row, m/s)."""
 
     n_rows = 1
+    names = ("total_shift",)
 
     def __init__(self, p_start_base: NDArray[np.float64], max_m: float, horizon_s: float):
         self.p_start_base = np.array(p_start_base)
         self.max_m = max_m
         self.horizon_s = horizon_s
+        self.distance_m = math.nan  # |Δp| at the last fill (the controller's diagnostics)
+
+    def _shift(self, state: ToolState) -> Vec3:
+        return tuple((state.p_base_tool - self.p_start_base).tolist())
 
     def distance(self, state: ToolState) -> float:
         """|p − p_start|, m."""
-        return _norm(state.p_base_tool - self.p_start_base)
+        return _norm(self._shift(state))
 
-    def rows(self, state, refs):
-        shift = state.p_base_tool - self.p_start_base
-        d = _norm(shift)
+    def prepare(self, rows, lower, upper):
+        lower[:] = -math.inf
+
+    def fill(self, state, refs, rows, lower, upper):
+        shift = self._shift(state)
+        self.distance_m = d = _norm(shift)
         if d < _MIN_AXIS_NORM:
-            return np.zeros((1, N_JOINTS)), np.array([-np.inf]), np.array([np.inf])
-        e = shift / d
-        upper = max(0.0, (self.max_m - d) / self.horizon_s)
-        return (e @ state.J_v)[None, :], np.array([-np.inf]), np.array([upper])
+            rows[0, :3] = 0.0
+            upper[0] = math.inf
+        else:
+            rows[0, :3] = _scaled(shift, 1.0 / d)
+            upper[0] = max(0.0, (self.max_m - d) / self.horizon_s)
+
+
+# -- composing the QP -------------------------------------------------------------------------
+
+
+class QPComposer:
+    """The QP of the module docstring from its pieces: the one place they are put together.
+
+    Args:
+        tasks: The cost terms (any order, twist or joint space).
+        box: The joint-space limit whose rows are the identity (the box on dq): A's first rows.
+        limits: The other limits, all in twist space: A's remaining rows, in this order.
+
+    One workspace ``K`` ((rows) × 8) holds every row of the problem, column 7 = −target:
+    the twist-space tasks' and limits' rows first, written as twist rows ``S`` and turned into
+    joint space with one product ``S J``, then the joint-space tasks' rows. With the row
+    weights ``w`` (0 on the limit rows), ``Kᵀ (w K[:, :7]) = [H; gᵀ]`` is Σ_tasks (H, g) of
+    :meth:`_LeastSquaresTask.qp_objective` in one product. ``A = [I; limit rows of K]``.
+    """
+
+    def __init__(self, tasks: list[_LeastSquaresTask], box: _Limit, limits: list[_Limit]):
+        if box.space != "joint" or box.n_rows != N_JOINTS:
+            raise ValueError("QPComposer: box must be a joint-space limit with 7 rows")
+        if any(limit.space != "twist" for limit in limits):
+            raise ValueError("QPComposer: the limits other than the box act on the tool twist")
+        n = N_JOINTS
+        twist_tasks = [t for t in tasks if t.space == "twist"]
+        joint_tasks = [t for t in tasks if t.space == "joint"]
+        n_twist_tasks = sum(t.n_rows for t in twist_tasks)
+        n_twist = n_twist_tasks + sum(limit.n_rows for limit in limits)
+        n_rows = n_twist + sum(t.n_rows for t in joint_tasks)
+        m = n + n_twist - n_twist_tasks
+        self.tasks, self.box, self.limits = tasks, box, limits
+        self._S = np.zeros((n_twist, 6))
+        self._K = np.zeros((n_rows, n + 1))
+        self._target = np.zeros(n_rows)
+        weights = np.zeros(n_rows)
+        self._WK = np.empty((n_rows, n))
+        self._HG = np.empty((n + 1, n))  # [H; gᵀ]: H symmetric, g a contiguous row
+        self._A = np.zeros((m, n))
+        self._lower = np.zeros(m)
+        self._upper = np.zeros(m)
+
+        self._task_slots = []
+        row = 0
+        for task in twist_tasks:
+            rows = slice(row, row + task.n_rows)
+            self._task_slots.append((task, self._S[rows], self._target[rows]))
+            weights[rows] = task.weight
+            row += task.n_rows
+        self._limit_slots = [(box, self._A[:n], self._lower[:n], self._upper[:n])]
+        bound = n  # the limits' rows of A, l, u follow the box's
+        for limit in limits:
+            rows, bounds = slice(row, row + limit.n_rows), slice(bound, bound + limit.n_rows)
+            slot = (limit, self._S[rows], self._lower[bounds], self._upper[bounds])
+            self._limit_slots.append(slot)
+            row += limit.n_rows
+            bound += limit.n_rows
+        for task in joint_tasks:
+            rows = slice(row, row + task.n_rows)
+            self._task_slots.append((task, self._K[rows, :n], self._target[rows]))
+            weights[rows] = task.weight
+            row += task.n_rows
+        self._w = weights[:, None]
+        self._twist_rows = self._K[:n_twist, :n]
+        self._limit_rows = self._K[n_twist_tasks:n_twist, :n]
+        self._A_limits = self._A[n:]
+        self._neg_target = self._K[:, n]
+        self._weighted = self._K[:, :n]
+
+        for task, rows, target in self._task_slots:
+            task.prepare(rows, target)
+        for limit, rows, lower, upper in self._limit_slots:
+            limit.prepare(rows, lower, upper)
+
+        self.A_pattern = np.ones((m, n), dtype=bool)  # structural nonzeros of A
+        self.A_pattern[:n] = np.eye(n, dtype=bool)
+        self.row_names = box.names + tuple(name for limit in limits for name in limit.names)
+        self.qp = QPData(self._HG[:n], self._HG[n], self._A, self._lower, self._upper)
+
+    def compose(self, state: ToolState, refs: TaskReferences) -> QPData:
+        """This tick's QP. The arrays are the composer's buffers: valid until the next call."""
+        for task, rows, target in self._task_slots:
+            task.fill(state, refs, rows, target)
+        for limit, rows, lower, upper in self._limit_slots:
+            limit.fill(state, refs, rows, lower, upper)
+        np.matmul(self._S, state.J, out=self._twist_rows)
+        np.negative(self._target, out=self._neg_target)
+        np.multiply(self._w, self._weighted, out=self._WK)
+        np.matmul(self._K.T, self._WK, out=self._HG)
+        np.copyto(self._A_limits, self._limit_rows)
+        return self.qp
 
 
 # -- the controller ---------------------------------------------------------------------------
-
-
-def _row_slices(items: list) -> list[tuple[Any, slice]]:
-    """Each task/constraint with its slice of rows in the stacked problem."""
-    out, start = [], 0
-    for item in items:
-        out.append((item, slice(start, start + item.n_rows)))
-        start += item.n_rows
-    return out
-
-
-def _dense_pattern_csc(mask: NDArray[np.bool_]) -> tuple[sp.csc_matrix, NDArray, NDArray]:
-    """CSC matrix with an explicit entry at every True of ``mask`` and its (row, col) map."""
-    rows, cols = np.nonzero(mask.T)[::-1]  # column-major order = CSC data order
-    matrix = sp.csc_matrix((np.ones(rows.size), (rows, cols)), shape=mask.shape)
-    matrix.sort_indices()
-    assert matrix.nnz == rows.size
-    return matrix, rows, cols
 
 
 class QPAdmittanceController:
@@ -661,72 +889,32 @@ class QPAdmittanceController:
         self.shift_limit = TotalShiftLimit(
             self.p_start_base, s.max_total_shift_m, s.position_limit_horizon_s
         )
-        self.constraints = [
-            self.joint_limit,
+        self.limits: list[_Limit] = [
             TiltRateLimit(s.max_tilt_rate_rad_s),
             self.tilt_limit,
             self.shift_limit,
         ]
-        self._task_rows = _row_slices(self.tasks)
-        self._constraint_rows = _row_slices(self.constraints)
-        n_task_rows = sum(t.n_rows for t in self.tasks)
-        self._J_stack = np.zeros((n_task_rows, N_JOINTS))
-        self._v_stack = np.zeros(n_task_rows)
-        self._row_weights = np.concatenate([np.full(t.n_rows, t.weight) for t in self.tasks])
-        self._n_rows = sum(c.n_rows for c in self.constraints)
-        self._A = np.zeros((self._n_rows, N_JOINTS))
-        self._lower = np.zeros(self._n_rows)
-        self._upper = np.zeros(self._n_rows)
-        self._row_names = tuple(
-            [f"joint_{i + 1}" for i in range(N_JOINTS)]
-            + ["tilt_rate"] * 2
-            + ["total_tilt", "total_shift"]
+        self.composer = QPComposer(self.tasks, self.joint_limit, self.limits)
+        posture_gain = s.posture_gain_per_s * np.array(s.posture_joints, dtype=float)
+        self._posture = list(
+            zip(
+                q0.tolist(),
+                posture_gain.tolist(),
+                kinematics.continuous.tolist(),
+                strict=True,
+            )
         )
-        self._posture_mask = np.array(s.posture_joints, dtype=float)
-        self._continuous = kinematics.continuous
+        self._tool_kinematics = self._fast_tool_kinematics()
         self.last_output: ControllerOutput | None = None
-        self._x_prev = np.zeros(N_JOINTS)
-
-        self._qpsolver: str | None = None
-        self._fused = False  # the fused OSQP path (_update_fused); False: task classes
-        if s.backend.startswith("qpsolvers:"):
-            import qpsolvers
-
-            name = s.backend.split(":", 1)[1]
-            if name not in qpsolvers.available_solvers:
-                raise ValueError(
-                    f"ControllerSettings.backend: solver {name!r} is not installed; available: "
-                    f"{', '.join(qpsolvers.available_solvers)}"
-                )
-            self._qpsolver = name
-            return
-        # One persistent OSQP workspace with a fixed pattern: dense upper-triangular P and
-        # A = [I (joint rows, diagonal only); dense rows of the Cartesian constraints].
-        refs0 = self._references(start, None, None, turn=False)
-        H, g, A, lower, upper = self._assemble(start, refs0)
-        P_csc, self._P_rows, self._P_cols = _dense_pattern_csc(np.triu(np.ones((7, 7), bool)))
-        a_mask = np.zeros(A.shape, bool)
-        a_mask[:N_JOINTS] = np.eye(N_JOINTS, dtype=bool)
-        a_mask[N_JOINTS:] = True
-        A_csc, self._A_rows, self._A_cols = _dense_pattern_csc(a_mask)
-        P_csc.data[:] = H[self._P_rows, self._P_cols]
-        A_csc.data[:] = A[self._A_rows, self._A_cols]
-        self._osqp = osqp.OSQP()
-        self._osqp.setup(
-            P_csc,
-            g,
-            A_csc,
-            lower,
-            upper,
-            verbose=False,
-            eps_abs=s.solver_eps,
-            eps_rel=s.solver_eps,
+        qp = self.composer.compose(start, self.references(start, turn=False))
+        self.backend = make_backend(
+            s.backend,
+            qp,
+            self.composer.A_pattern,
+            eps=s.solver_eps,
             max_iter=s.solver_max_iter,
             polishing=s.osqp_polishing,
-            warm_starting=True,
-            check_termination=5,
         )
-        self._setup_fused()
 
     # -- public --------------------------------------------------------------------------------
 
@@ -739,15 +927,82 @@ class QPAdmittanceController:
         self.last_output = out
         return out
 
+    def tool_state(self, inp: ControllerInput) -> ToolState:
+        """The kinematic snapshot of ``inp``: its ``tool`` if given, else computed at ``q``."""
+        if inp.tool is None:
+            return ToolState(inp.q, *self._tool_kinematics(inp.q))
+        R, p, J = inp.tool
+        return ToolState(inp.q, J, R, p)
+
+    def references(
+        self,
+        state: ToolState,
+        valve_axis_base: NDArray[np.float64] | None = None,
+        force_valve_base: NDArray[np.float64] | None = None,
+        tilt_rate_base: NDArray[np.float64] | None = None,
+        turn: bool = True,
+    ) -> TaskReferences:
+        """The tasks' targets at ``state`` (the fields of :class:`ControllerInput`; a valve
+        axis of any nonzero length, either sense)."""
+        s = self.settings
+        (x0, _, z0), (x1, _, z1), (x2, _, z2) = state.R_base_tool.tolist()
+        z = (z0, z1, z2)
+        tilt_error = math.nan
+        if tilt_rate_base is not None:  # a demanded rate: its part ⊥ z_G, clipped
+            w = tuple(tilt_rate_base.tolist())
+            omega = tilt_rate(_minus(w, _scaled(z, _dot(w, z))), 1.0, s.max_tilt_rate_rad_s)
+        elif valve_axis_base is not None:
+            v = tuple(valve_axis_base.tolist())
+            k = 1.0 / _norm(v)
+            v = _scaled(v, k if _dot(v, z) >= 0 else -k)  # an axis is a line: z_G's sense
+            rotation = _rotation_vector(z, v)
+            tilt_error = _norm(rotation)
+            omega = tilt_rate(rotation, s.tilt_gain_per_s, s.max_tilt_rate_rad_s)
+        else:
+            omega = None
+        omega_tilt = (0.0, 0.0, 0.0) if omega is None else tuple(omega.tolist())
+        norm = _norm(omega_tilt)
+        e1 = _scaled(omega_tilt, 1.0 / norm) if norm > _MIN_AXIS_NORM else (x0, x1, x2)
+        return TaskReferences(
+            turn_rate_rad_s=s.turn_rate_rad_s if turn else 0.0,
+            omega_tilt_base=omega_tilt,
+            v_lateral_base=self._lateral_velocity(z, force_valve_base),
+            dq_posture=self._posture_velocity(state.q),
+            z_gripper_base=z,
+            e_perp_base=(e1, _cross(z, e1)),
+            tilt_error_rad=tilt_error,
+        )
+
     # -- internals -----------------------------------------------------------------------------
+
+    def _lateral_velocity(self, z: Vec3, force_valve_base: NDArray[np.float64] | None) -> Vec3:
+        """``clip(k_f P⊥ f_V, max_lateral_speed)``, m/s (zero without a force)."""
+        if force_valve_base is None:
+            return (0.0, 0.0, 0.0)
+        s = self.settings
+        f = tuple(force_valve_base.tolist())
+        v = _scaled(_minus(f, _scaled(z, _dot(f, z))), s.force_gain_m_per_Ns)  # k_f P⊥ f_V
+        speed = _norm(v)
+        if speed > s.max_lateral_speed_m_s:
+            v = _scaled(v, s.max_lateral_speed_m_s / speed)
+        return v
+
+    def _posture_velocity(self, q: NDArray[np.float64]) -> list[float]:
+        """``k_p (q_start − q)`` per joint (0 for the joints not pulled), rad/s; continuous
+        joints' errors wrapped to [−π, π)."""
+        out = []
+        for q_i, (q_start_i, gain, continuous) in zip(q.tolist(), self._posture, strict=True):
+            error = q_start_i - q_i
+            if continuous:
+                error = (error + math.pi) % (2.0 * math.pi) - math.pi  # = np.mod (floored)
+            out.append(gain * error)
+        return out
 
     def _fallback(
         self, inp: ControllerInput, reason: str, diagnostics: ControllerDiagnostics | None = None
     ) -> ControllerOutput:
-        if self._qpsolver is None:
-            with contextlib.suppress(Exception):  # a failed solve must not seed the next one
-                self._osqp.warm_start(x=np.zeros(N_JOINTS), y=np.zeros(self._n_rows))
-        self._x_prev = np.zeros(N_JOINTS)
+        with contextlib.suppress(Exception):  # a failed solve must not seed the next one
+            self.backend.reset_warm_start()
         t = float(inp.t) if isinstance(inp, ControllerInput) else math.nan
         return ControllerOutput(
             t=t,
@@ -757,123 +1012,78 @@ class QPAdmittanceController:
             diagnostics=diagnostics or ControllerDiagnostics(),
         )
 
-    def _references(
-        self,
-        state: ToolState,
-        z_valve_base: NDArray[np.float64] | None,
-        force_valve_base: NDArray[np.float64] | None,
-        turn: bool,
-    ) -> TaskReferences:
-        s = self.settings
-        z = state.z_gripper_base
-        if z_valve_base is None:
-            omega_tilt = np.zeros(3)
-            tilt_error = math.nan
-        else:
-            rotation = tilt_rotation_vector(z, z_valve_base)
-            tilt_error = _norm(rotation)
-            omega_tilt = _clip_norm(s.tilt_gain_per_s * rotation, s.max_tilt_rate_rad_s)
-        if force_valve_base is None:
-            v_lateral = np.zeros(3)
-        else:
-            f_perp = force_valve_base - (force_valve_base @ z) * z
-            v_lateral = _clip_norm(s.force_gain_m_per_Ns * f_perp, s.max_lateral_speed_m_s)
-        e1 = _unit_or_none(omega_tilt)
-        if e1 is None:
-            e1 = state.R_base_tool[:, 0]
-        E = np.column_stack([e1, _cross(z, e1)])
-        error = self.q_start - state.q
-        wrapped = np.mod(error + np.pi, 2.0 * np.pi) - np.pi
-        error = np.where(self._continuous, wrapped, error)
-        return TaskReferences(
-            turn_rate_rad_s=s.turn_rate_rad_s if turn else 0.0,
-            omega_tilt_base=omega_tilt,
-            v_lateral_base=v_lateral,
-            dq_posture=s.posture_gain_per_s * self._posture_mask * error,
-            E_perp_base=E,
-            tilt_error_rad=tilt_error,
+    @staticmethod
+    def _invalid(inp: ControllerInput) -> str | None:
+        """Why ``inp``'s values cannot be used (None if they can). A NaN or ±inf anywhere in
+        a vector makes its squared norm non-finite: one dot product per vector."""
+        q, axis, force, demand = (
+            inp.q,
+            inp.valve_axis_base,
+            inp.force_valve_base,
+            inp.tilt_rate_base,
         )
-
-    def _assemble(self, state: ToolState, refs: TaskReferences):
-        """``H, g`` of ½ dqᵀ H dq + gᵀ dq and ``A, l, u`` of l ≤ A dq ≤ u."""
-        J_stack, v_stack = self._J_stack, self._v_stack
-        for task, rows in self._task_rows:
-            J_stack[rows], v_stack[rows] = task.residual(state, refs)
-        WJ = self._row_weights[:, None] * J_stack
-        H = WJ.T @ J_stack
-        g = -(WJ.T @ v_stack)
-        A, lower, upper = self._A, self._lower, self._upper
-        for constraint, rows in self._constraint_rows:
-            A[rows], lower[rows], upper[rows] = constraint.rows(state, refs)
-        return H, g, A, lower, upper  # buffers: valid until the next call
+        if not math.isfinite(q @ q):
+            return "non-finite input: q"
+        if axis is not None:
+            axis_sq = axis @ axis
+            if not math.isfinite(axis_sq):
+                return "non-finite input: valve_axis_base"
+            if not math.sqrt(axis_sq) > _MIN_AXIS_NORM:
+                return "invalid input: valve_axis_base has zero length"
+        if force is not None and not math.isfinite(force @ force):
+            return "non-finite input: force_valve_base"
+        if demand is not None and not math.isfinite(demand @ demand):
+            return "non-finite input: tilt_rate_base"
+        if not math.isfinite(inp.t):
+            return "non-finite input: t"
+        return None
 
     def _update(self, inp: ControllerInput) -> ControllerOutput:
         if not isinstance(inp, ControllerInput):
             return self._fallback(inp, f"invalid input type {type(inp).__name__}")
-        q, axis, force = inp.q, inp.valve_axis_base, inp.force_valve_base
-        if not math.isfinite(float(q @ q)):
-            return self._fallback(inp, "non-finite input: q")
-        if axis is not None:
-            axis_sq = float(axis @ axis)
-            if not math.isfinite(axis_sq):
-                return self._fallback(inp, "non-finite input: valve_axis_base")
-        if force is not None and not math.isfinite(float(force @ force)):
-            return self._fallback(inp, "non-finite input: force_valve_base")
-        if not math.isfinite(inp.t):
-            return self._fallback(inp, "non-finite input: t")
-        axis_norm = 0.0
-        if axis is not None:
-            axis_norm = math.sqrt(axis_sq)  # = _norm(axis)
-            if not axis_norm > _MIN_AXIS_NORM:
-                return self._fallback(inp, "invalid input: valve_axis_base has zero length")
-        if self._fused:
-            return self._update_fused(inp, axis_norm)
-        z_valve = None if axis is None else axis / axis_norm
-        state = ToolState.at(self.kinematics, q)
-        if z_valve is not None and z_valve @ state.z_gripper_base < 0:
-            z_valve = -z_valve  # an axis is a line; take the sense of z_G
-        refs = self._references(state, z_valve, force, bool(inp.turn))
-        H, g, A, lower, upper = self._assemble(state, refs)
-        if self._qpsolver is None:
-            x, status, iterations, solve_time = self._solve_osqp(H, g, A, lower, upper)
-        else:
-            x, status, iterations, solve_time = self._solve_qpsolvers(H, g, A, lower, upper)
+        reason = self._invalid(inp)
+        if reason is not None:
+            return self._fallback(inp, reason)
+        state = self.tool_state(inp)
+        refs = self.references(
+            state, inp.valve_axis_base, inp.force_valve_base, inp.tilt_rate_base, bool(inp.turn)
+        )
+        qp = self.composer.compose(state, refs)
+        solution = self.backend.solve(qp)
         diagnostics = {
             "tilt_error_rad": refs.tilt_error_rad,
-            "omega_tilt_base": refs.omega_tilt_base,
-            "v_lateral_base": refs.v_lateral_base,
-            "total_tilt_rad": self.tilt_limit.angle(state),
-            "total_shift_m": self.shift_limit.distance(state),
-            "iterations": iterations,
-            "solve_time_s": solve_time,
+            "omega_tilt_base": np.array(refs.omega_tilt_base),
+            "v_lateral_base": np.array(refs.v_lateral_base),
+            "total_tilt_rad": self.tilt_limit.angle_rad,  # as measured by compose
+            "total_shift_m": self.shift_limit.distance_m,
+            "iterations": solution.iterations,
+            "solve_time_s": solution.solve_time_s,
         }
-        return self._output(inp, x, status, diagnostics, lower, upper, A[N_JOINTS:])
+        return self._output(inp, solution, diagnostics, qp)
 
     def _output(
         self,
         inp: ControllerInput,
-        x: NDArray[np.float64] | None,
-        status: str,
+        solution: QPSolution,
         diagnostics: dict[str, Any],
-        lower: NDArray[np.float64],
-        upper: NDArray[np.float64],
-        C: NDArray[np.float64],
+        qp: QPData,
     ) -> ControllerOutput:
-        """The command from the solution ``x`` of ``l ≤ [I; C] dq ≤ u``, or the fallback;
+        """The command from ``solution`` of ``qp`` (``l ≤ [I; C] dq ≤ u``), or the fallback;
         ``diagnostics``: the :class:`ControllerDiagnostics` fields but the active rows."""
-        if status != "solved":
-            return self._fallback(inp, status, ControllerDiagnostics(**diagnostics))
+        x = solution.x
+        if solution.status != "solved":
+            return self._fallback(inp, solution.status, ControllerDiagnostics(**diagnostics))
         if x is None or not math.isfinite(float(x @ x)):
             reason = "solver returned a non-finite solution"
             return self._fallback(inp, reason, ControllerDiagnostics(**diagnostics))
+        lower, upper = qp.lower, qp.upper
         # Solver tolerance (~eps) may leave the joint box by a hair: clip onto it.
         dq = np.maximum(x, lower[:N_JOINTS])
         np.minimum(dq, upper[:N_JOINTS], out=dq)  # = np.clip
-        self._x_prev = dq
         # A dq (the identity rows' is dq) and the bounds, copied: the buffers are reused.
         activity = (
-            self._row_names,
-            (dq, C @ dq),
+            self.composer.row_names,
+            (dq, qp.A[N_JOINTS:] @ dq),
             lower.copy(),
             upper.copy(),
             10.0 * self.settings.solver_eps,
@@ -886,107 +1096,19 @@ class QPAdmittanceController:
             diagnostics=ControllerDiagnostics(**diagnostics, activity=activity),
         )
 
-    # -- the fused OSQP path -------------------------------------------------------------------
-    #
-    # The same QP as the task and constraint classes (:meth:`_references` + :meth:`_assemble`),
-    # assembled in one pass: float math on the 3-vectors, a dozen NumPy calls writing into
-    # preallocated buffers, and P, A handed to OSQP directly in its CSC data order. The classes
-    # stay the readable reference (and the qpsolvers backends use them); tests check that both
-    # paths give the same P, q, A, l, u and dq.
-    #
-    # Stacked rows K (22 × 8; column 7 holds −targets): rows 0-7 are S @ J with the selector
-    # S (8 × 6) holding
-    #   0 turn z_Gᵀ J_ω | 1-3 translation J_v | 4-5 tilt e_1ᵀ J_ω, e_2ᵀ J_ω |
-    #   6 total tilt âᵀ J_ω | 7 total shift êᵀ J_v,
-    # then rows 8-14 the posture projector N and 15-21 the damping identity. With row weights w
-    # (0 for the constraint-only rows 6-7), Kᵀ (w K[:, :7]) = [H; gᵀ]; rows 4-7 are the Cartesian
-    # rows of A, whose CSC data is [1, K[4, j], K[5, j], K[6, j], K[7, j]] for column j.
-
-    def _setup_fused(self) -> None:
-        s = self.settings
-        n = N_JOINTS
-        self._S = np.zeros((8, 6))
-        self._S[1:4, :3] = np.eye(3)
-        self._S_index = np.array(
-            [
-                6 * row + col + k
-                for row, col in ((0, 3), (4, 3), (5, 3), (6, 3), (7, 0))
-                for k in range(3)
-            ]
-        )
-        self._K = np.zeros((22, n + 1))
-        self._K[15:, :n] = np.eye(n)
-        self._K_rows = self._K[:8, :n]
-        self._K_posture = self._K[8:15, :n]
-        self._K_cartesian = self._K[4:8, :n]
-        self._K_cartesian_T = self._K_cartesian.T
-        self._K_weighted = self._K[:, :n]
-        self._neg_target = self._K[:, n]
-        self._w = np.array(
-            [s.weight_turn]
-            + [s.weight_translation] * 3
-            + [s.weight_tilt] * 2
-            + [0.0, 0.0]
-            + [s.weight_posture] * n
-            + [s.damping] * n
-        )[:, None]
-        self._WK = np.empty((22, n))
-        self._M = np.empty((6, 6))
-        self._JtX = np.empty((n, n))
-        self._eye = np.eye(n)
-        self._eps_eye6 = _NULLSPACE_DAMPING * np.eye(6)
-        self._HG = np.empty((n + 1, n))  # [H; gᵀ] (H is symmetric; g a contiguous row)
-        self._P_index = self._P_cols * n + self._P_rows  # flat index of H[row, col] in _HG
-        self._Px = np.empty(self._P_index.size)
-        self._g = self._HG[n]
-        if not np.array_equal(self._A_rows.reshape(n, 5), [[j, 7, 8, 9, 10] for j in range(n)]):
-            raise AssertionError("unexpected CSC order of A")  # the fixed pattern of __init__
-        self._Ax = np.ones(5 * n)
-        self._Ax_cartesian = self._Ax.reshape(n, 5)[:, 1:]  # view: its columns are K[4:8]
-        # Bounds: constant except the position-limited joints and the two total limits.
-        jl = self.joint_limit
-        # Infinite bounds are stored as ±OSQP_INFTY (what OSQP.update would clip them to); the
-        # active-row test treats both alike (|bound| ≫ 10 × solver_eps × (1 + |bound|) is false).
-        self._infinity = float(self._osqp.constant("OSQP_INFTY"))
-        big = self._infinity
-        self._lower_f = np.concatenate([-jl.v_max, [-s.max_tilt_rate_rad_s] * 2, [-big] * 2])
-        self._upper_f = np.concatenate([jl.v_max, [s.max_tilt_rate_rad_s] * 2, [big] * 2])
-        self._limited_joints = [
-            (i, float(jl.q_min[i]), float(jl.q_max[i]), float(jl.v_max[i]))
-            for i in range(n)
-            if math.isfinite(jl.q_min[i]) or math.isfinite(jl.q_max[i])
-        ]
-        neg_gain = -(s.posture_gain_per_s * self._posture_mask)  # as in _references
-        self._posture = list(
-            zip(self.q_start.tolist(), neg_gain.tolist(), self._continuous.tolist(), strict=True)
-        )
-        self._z_start = self.z_start_base.tolist()
-        self._p_start = self.p_start_base.tolist()
-        self._tool_kinematics = self._fast_tool_kinematics()
-        # OSQP.update minus its Python wrapper (np.maximum/minimum against OSQP_INFTY, looked
-        # up twice a call, and a cache for derivatives, unused here): ~6 µs a tick. The bounds
-        # are clipped already and every buffer is contiguous float64. Public update() if this
-        # osqp has no such extension object. (solve() stays public.)
-        ext = getattr(self._osqp, "_solver", None)
-        fast = all(
-            callable(getattr(ext, f, None)) for f in ("update_data_vec", "update_data_mat", "solve")
-        )
-        self._osqp_ext = ext if fast else None
-        self._fused = True
-
     def _fast_tool_kinematics(self):
-        """``q -> (R_base_tool rows, p_base_tool, J)`` as lists, lists, (6, 7) array.
+        """``q -> (J, R_base_tool, p_base_tool)`` at the measured ``q``.
 
         :meth:`Gen3Kinematics.tool_pose_and_jacobian` without re-validating ``q`` (``update``
-        has; ~5 µs a tick): the same Pinocchio calls on the kinematics' public ``model``,
-        ``data``, ``tool_frame_id`` and ``calibration.dq``. Checked here against the public
-        method (bit for bit, two postures); falls back to it if anything differs.
+        has) and without copying the pose: the same Pinocchio calls on the kinematics' public
+        ``model``, ``data``, ``tool_frame_id`` and ``calibration.dq``. Checked here against the
+        public method (bit for bit, two postures); falls back to it if anything differs.
         """
         kin = self.kinematics
 
         def public(q):
             pose, J = kin.tool_pose_and_jacobian(q)
-            return pose.rotation.tolist(), pose.translation.tolist(), J
+            return J, pose.rotation, pose.translation
 
         try:
             model, data, frame = kin.model, kin.data, kin.tool_frame_id
@@ -996,227 +1118,20 @@ class QPAdmittanceController:
             def fast(q):
                 pin.computeJointJacobians(model, data, q + offset)
                 pose = pin.updateFramePlacement(model, data, frame)
-                J = pin.getFrameJacobian(model, data, frame, axes)
-                return pose.rotation.tolist(), pose.translation.tolist(), J
+                return (
+                    pin.getFrameJacobian(model, data, frame, axes),
+                    pose.rotation,
+                    pose.translation,
+                )
 
             for q in (self.q_start, self.q_start + 0.1):
-                (R_f, p_f, J_f), (R_p, p_p, J_p) = fast(q), public(q)
-                if R_f != R_p or p_f != p_p or not np.array_equal(J_f, J_p):
+                (J_f, R_f, p_f), (J_p, R_p, p_p) = fast(q), public(q)
+                same = np.array_equal(J_f, J_p) and np.array_equal(R_f, R_p)
+                if not (same and np.array_equal(p_f, p_p)):
                     return public
         except Exception:
             return public
         return fast
-
-    def _update_fused(self, inp: ControllerInput, axis_norm: float) -> ControllerOutput:
-        """:meth:`_update` after validation; ``axis_norm`` = |valve_axis_base| (> 0 if any)."""
-        s = self.settings
-        q = inp.q.tolist()
-        if inp.tool is None:
-            R, (p0, p1, p2), J = self._tool_kinematics(inp.q)
-        else:
-            R_given, p_given, J = inp.tool
-            R, (p0, p1, p2) = R_given.tolist(), p_given.tolist()
-        (x0, _, z0), (x1, _, z1), (x2, _, z2) = R
-
-        # References (as _references).
-        axis = inp.valve_axis_base
-        if axis is None:
-            w0 = w1 = w2 = 0.0
-            tilt_error = math.nan
-        else:
-            v0, v1, v2 = axis.tolist()
-            v0, v1, v2 = v0 / axis_norm, v1 / axis_norm, v2 / axis_norm
-            if v0 * z0 + v1 * z1 + v2 * z2 < 0:
-                v0, v1, v2 = -v0, -v1, -v2  # an axis is a line; take the sense of z_G
-            a0, a1, a2 = z1 * v2 - z2 * v1, z2 * v0 - z0 * v2, z0 * v1 - z1 * v0
-            sin = math.sqrt(a0 * a0 + a1 * a1 + a2 * a2)
-            if sin < _MIN_AXIS_NORM:
-                w0 = w1 = w2 = 0.0
-            else:
-                k = math.atan2(sin, z0 * v0 + z1 * v1 + z2 * v2) / sin
-                w0, w1, w2 = a0 * k, a1 * k, a2 * k
-            tilt_error = math.sqrt(w0 * w0 + w1 * w1 + w2 * w2)
-            k = s.tilt_gain_per_s
-            w0, w1, w2 = k * w0, k * w1, k * w2
-            norm = math.sqrt(w0 * w0 + w1 * w1 + w2 * w2)
-            if norm > s.max_tilt_rate_rad_s:
-                k = s.max_tilt_rate_rad_s / norm
-                w0, w1, w2 = w0 * k, w1 * k, w2 * k
-        force = inp.force_valve_base
-        if force is None:
-            u0 = u1 = u2 = 0.0
-        else:
-            f0, f1, f2 = force.tolist()
-            fz = f0 * z0 + f1 * z1 + f2 * z2
-            k = s.force_gain_m_per_Ns
-            u0, u1, u2 = k * (f0 - fz * z0), k * (f1 - fz * z1), k * (f2 - fz * z2)
-            norm = math.sqrt(u0 * u0 + u1 * u1 + u2 * u2)
-            if norm > s.max_lateral_speed_m_s:
-                k = s.max_lateral_speed_m_s / norm
-                u0, u1, u2 = u0 * k, u1 * k, u2 * k
-        norm = math.sqrt(w0 * w0 + w1 * w1 + w2 * w2)
-        if norm > _MIN_AXIS_NORM:
-            e0, e1, e2 = w0 / norm, w1 / norm, w2 / norm
-        else:
-            e0, e1, e2 = x0, x1, x2
-        n0, n1, n2 = z1 * e2 - z2 * e1, z2 * e0 - z0 * e2, z0 * e1 - z1 * e0  # e_2 = z_G × e_1
-
-        # Total tilt and shift (as TotalTiltLimit and TotalShiftLimit).
-        horizon = s.position_limit_horizon_s
-        zs0, zs1, zs2 = self._z_start
-        a0, a1, a2 = zs1 * z2 - zs2 * z1, zs2 * z0 - zs0 * z2, zs0 * z1 - zs1 * z0
-        sin = math.sqrt(a0 * a0 + a1 * a1 + a2 * a2)
-        total_tilt = math.atan2(sin, z0 * zs0 + z1 * zs1 + z2 * zs2)
-        if sin < _MIN_AXIS_NORM:
-            a0 = a1 = a2 = 0.0
-            tilt_upper = self._infinity
-        else:
-            a0, a1, a2 = a0 / sin, a1 / sin, a2 / sin
-            tilt_upper = max(0.0, (s.max_total_tilt_rad - total_tilt) / horizon)
-        ps0, ps1, ps2 = self._p_start
-        d0, d1, d2 = p0 - ps0, p1 - ps1, p2 - ps2
-        total_shift = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
-        if total_shift < _MIN_AXIS_NORM:
-            d0 = d1 = d2 = 0.0
-            shift_upper = self._infinity
-        else:
-            d0, d1, d2 = d0 / total_shift, d1 / total_shift, d2 / total_shift
-            shift_upper = max(0.0, (s.max_total_shift_m - total_shift) / horizon)
-
-        # Posture target (as _references) and joint bounds (as JointVelocityLimit).
-        neg_dq_posture = []
-        for q_i, (q_start_i, neg_gain, continuous) in zip(q, self._posture, strict=True):
-            error = q_start_i - q_i
-            if continuous:
-                error = (error + math.pi) % (2.0 * math.pi) - math.pi  # = np.mod (floored)
-            neg_dq_posture.append(neg_gain * error)
-        lower, upper = self._lower_f, self._upper_f
-        for i, q_min, q_max, v_max in self._limited_joints:
-            upper[i] = min(v_max, max((q_max - q[i]) / horizon, 0.0))
-            lower[i] = max(-v_max, min((q_min - q[i]) / horizon, 0.0))
-        upper[9] = tilt_upper
-        upper[10] = shift_upper
-
-        # K rows and targets, then [H; gᵀ] and A's data.
-        K, M = self._K, self._M
-        np.put(self._S, self._S_index, (z0, z1, z2, e0, e1, e2, n0, n1, n2, a0, a1, a2, d0, d1, d2))
-        np.matmul(self._S, J, out=self._K_rows)
-        np.matmul(J, J.T, out=M)
-        np.add(M, self._eps_eye6, out=M)
-        _, _, X, info = _dgesv(M, J)  # = np.linalg.solve(M, J) (LAPACK gesv), less overhead
-        if info != 0:
-            X = np.linalg.solve(M, J)
-        np.matmul(J.T, X, out=self._JtX)
-        N = np.subtract(self._eye, self._JtX, out=self._K_posture)
-        neg_target = self._neg_target
-        neg_target[:6] = (
-            -s.turn_rate_rad_s if inp.turn else -0.0,
-            -u0,
-            -u1,
-            -u2,
-            -(e0 * w0 + e1 * w1 + e2 * w2),
-            -(n0 * w0 + n1 * w1 + n2 * w2),
-        )
-        np.matmul(N, neg_dq_posture, out=neg_target[8:15])
-        WK = np.multiply(self._w, self._K_weighted, out=self._WK)
-        np.matmul(K.T, WK, out=self._HG)
-        np.take(self._HG, self._P_index, out=self._Px)
-        np.copyto(self._Ax_cartesian, self._K_cartesian_T)
-
-        try:
-            ext = self._osqp_ext
-            if ext is None:
-                self._osqp.update(Px=self._Px, Ax=self._Ax, q=self._g, l=lower, u=upper)
-            else:  # what OSQP.update calls, in its order; nonzero = OSQP error code
-                try:
-                    code = ext.update_data_vec(q=self._g, l=lower, u=upper)
-                    code = code or ext.update_data_mat(
-                        P_x=self._Px, P_i=None, A_x=self._Ax, A_i=None
-                    )
-                except (TypeError, AttributeError):
-                    # Another osqp release with other private signatures: use the public
-                    # update from now on (same data, a few µs slower).
-                    self._osqp_ext = None
-                    self._osqp.update(Px=self._Px, Ax=self._Ax, q=self._g, l=lower, u=upper)
-                    code = 0
-                if code:
-                    raise RuntimeError(f"OSQP update failed with code {code}")
-            ext = self._osqp_ext  # None if the update just fell back to the public one
-            if ext is None:
-                result = self._osqp.solve(raise_error=False)
-                info, x = result.info, result.x
-            else:
-                # What OSQP.solve does minus copying every info field into a namespace
-                # (~15 µs a tick); the solution and info objects are the extension's own.
-                ext.solve()
-                info, x = ext.info, ext.solution.x
-            iterations, solve_time = int(info.iter), float(info.solve_time)
-            solved = info.status_val == _OSQP_SOLVED
-            status = "solved" if solved else f"QP {info.status}"
-        except Exception as error:
-            status = f"QP solver exception: {type(error).__name__}: {error}"
-            iterations, solve_time, x = -1, math.nan, None
-        diagnostics = {
-            "tilt_error_rad": tilt_error,
-            "omega_tilt_base": np.array((w0, w1, w2)),
-            "v_lateral_base": np.array((u0, u1, u2)),
-            "total_tilt_rad": total_tilt,
-            "total_shift_m": total_shift,
-            "iterations": iterations,
-            "solve_time_s": solve_time,
-        }
-        return self._output(inp, x, status, diagnostics, lower, upper, self._K_cartesian)
-
-    def _solve_osqp(self, H, g, A, lower, upper):
-        try:
-            self._osqp.update(
-                Px=H[self._P_rows, self._P_cols],
-                Ax=A[self._A_rows, self._A_cols],
-                q=g,
-                l=lower,
-                u=upper,
-            )
-            result = self._osqp.solve(raise_error=False)
-        except Exception as error:
-            return None, f"QP solver exception: {type(error).__name__}: {error}", -1, math.nan
-        info = result.info
-        status = (
-            "solved" if info.status_val == osqp.SolverStatus.OSQP_SOLVED else f"QP {info.status}"
-        )
-        return np.array(result.x), status, int(info.iter), float(info.solve_time)
-
-    def _solve_qpsolvers(self, H, g, A, lower, upper):
-        import qpsolvers
-
-        C = A[N_JOINTS:]
-        cl, cu = lower[N_JOINTS:], upper[N_JOINTS:]
-        fin_u, fin_l = np.isfinite(cu), np.isfinite(cl)
-        G = np.vstack([C[fin_u], -C[fin_l]])
-        h = np.concatenate([cu[fin_u], -cl[fin_l]])
-        if self._qpsolver in qpsolvers.sparse_solvers:  # hand them CSC (no conversion warning)
-            H, G = sp.csc_matrix(H), sp.csc_matrix(G)
-        problem = qpsolvers.Problem(
-            H, g, G, h, lb=lower[:N_JOINTS].copy(), ub=upper[:N_JOINTS].copy()
-        )
-        kwargs: dict[str, Any] = {}
-        if self._qpsolver == "osqp":
-            kwargs = {
-                "eps_abs": self.settings.solver_eps,
-                "eps_rel": self.settings.solver_eps,
-                "max_iter": self.settings.solver_max_iter,
-                "polishing": self.settings.osqp_polishing,
-            }
-        try:
-            with warnings.catch_warnings():  # qpsolvers' OSQP wrapper: raise_error notice
-                warnings.simplefilter("ignore", PendingDeprecationWarning)
-                solution = qpsolvers.solve_problem(
-                    problem, solver=self._qpsolver, initvals=self._x_prev, **kwargs
-                )
-        except Exception as error:
-            return None, f"QP solver exception: {type(error).__name__}: {error}", -1, math.nan
-        status = "solved" if solution.found else f"QP not solved by {self._qpsolver}"
-        solve_time = solution.solve_time if solution.solve_time is not None else math.nan
-        return solution.x, status, -1, float(solve_time)
 
 
 # -- benchmark helper -------------------------------------------------------------------------

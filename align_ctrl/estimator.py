@@ -270,21 +270,21 @@ class TangencyEstimator:
     ``update(sample)`` costs O(1); ``estimate()`` returns the latest fit (refitting first if
     new samples arrived since). Faults never raise out of ``update``: an invalid sample or a
     residual alarm sets ``alarm`` with a reason and freezes the statistics until ``reset()``.
-    Without ``settings`` it uses the configuration's defaults (``[estimator]``).
+    ``settings`` has no default here (``AlignConfig().estimator.to_settings()`` has them).
     """
 
     def __init__(
         self,
+        settings: EstimatorSettings,
+        *,
         model: ValveContact | None = None,
-        settings: EstimatorSettings | None = None,
         R_base_sensor: ArrayLike | None = None,
     ) -> None:
-        if settings is None:
-            # The defaults live in the configuration schema only (imported here: the
-            # configuration module imports this one).
-            from align_ctrl.config import EstimatorConfig
-
-            settings = EstimatorConfig().to_settings()
+        if not isinstance(settings, EstimatorSettings):
+            raise TypeError(
+                f"TangencyEstimator(settings) needs EstimatorSettings, got {type(settings)}"
+                " (e.g. AlignConfig().estimator.to_settings())"
+            )
         self.model = model if model is not None else ValveContact()
         self.settings = settings
         R = np.eye(3) if R_base_sensor is None else np.asarray(R_base_sensor, dtype=float)

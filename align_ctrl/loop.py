@@ -1,8 +1,22 @@
-"""The control loop: read → supervise → update → write, at 1 kHz from Python.
+"""The control loop: read → update → write, at 1 kHz from Python — on the robot, in the
+simulation and in the benchmarks alike.
 
-:func:`run_control_loop` drives any :class:`hw.interfaces.Arm` and
-:class:`hw.interfaces.WrenchSensor` (it needs only their methods, so it imports neither) with an :class:`align_ctrl.pipeline.AlignmentPipeline`
-under an :class:`align_ctrl.supervisor.Supervisor`. Two clocks:
+:func:`run_control_loop` drives any arm and wrench sensor that have what :class:`LoopArm` and
+:class:`LoopSensor` state (the :class:`hw.interfaces.Arm` / :class:`hw.interfaces.WrenchSensor`
+drivers; this package never imports ``hw``) with an
+:class:`align_ctrl.pipeline.AlignmentPipeline` under an :class:`align_ctrl.supervisor.Supervisor`.
+Each tick has explicit phases:
+
+1. **read**: the arm's joint state and the newest F/T sample (failed reads, a frozen state
+   and the drivers' ``faulted`` flags trip the supervisor);
+2. **update**: the supervisor's checks and :meth:`AlignmentPipeline.update` — or, once
+   tripped, :meth:`AlignmentPipeline.stop_step`;
+3. **write**: ``arm.write`` of this tick's references;
+4. **observe**: each :class:`LoopObserver` gets the :class:`TickRecord` — the MCAP run log
+   (:class:`RunLogObserver`), a caller's recording (``sim.closed_loop``), the timing
+   (:class:`TimingObserver`, built in, last);
+
+then, in lockstep, ``world_step``. Two clocks:
 
 * **real time** (``RunnerSettings.realtime=True``): ticks on absolute deadlines
   ``t0 + k·dt`` of ``time.monotonic`` — sleep until shortly before the deadline, then spin —
@@ -11,14 +25,15 @@ under an :class:`align_ctrl.supervisor.Supervisor`. Two clocks:
   bursting. Set-up asks for what the OS permits and falls back quietly: ``gc.freeze()`` after
   set-up (and the collector off during the loop, collected once afterwards), timer slack
   1 µs (``prctl``), ``SCHED_FIFO`` priority, CPU affinity. What was granted is reported.
-* **lockstep** (``realtime=False``): no sleeping; after each write the caller's
-  ``world_step`` advances the world (the simulated plant, the device emulators) by one
-  period. Deterministic, and as fast as the machine goes (CI, gain studies).
+* **lockstep** (``realtime=False``): no sleeping; after each write and the observers the
+  caller's ``world_step`` advances the world (the simulated plant, the device emulators) by
+  one period. Deterministic, and as fast as the machine goes (CI, gain studies).
 
-Faults never raise out of the loop: a driver or controller exception, a supervisor trip, a
-failed log write or Ctrl-C all switch the loop to the smooth stop (Ruckig to zero velocity,
-:meth:`AlignmentPipeline.stop_step`), which runs until the references are at rest; then
-servoing ends and the reason is returned, logged and flushed.
+Faults never raise out of the loop: a driver or controller exception, a driver's fault flag,
+a supervisor trip, a failing world step, a failing observer (e.g. a log write) or Ctrl-C all
+switch the loop to the smooth stop (Ruckig to zero velocity), which runs until the
+references are at rest; then the arm is deactivated and the reason is returned, given to
+the observers (``on_event``, ``on_end``: the log is flushed).
 """
 
 from __future__ import annotations
@@ -30,9 +45,9 @@ import math
 import os
 import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
@@ -41,8 +56,14 @@ from align_ctrl.signals import JointCommand, JointState, WrenchReading
 from align_ctrl.supervisor import Supervisor
 
 __all__ = [
+    "LoopArm",
+    "LoopObserver",
     "LoopResult",
+    "LoopSensor",
+    "RunLogObserver",
     "RunnerSettings",
+    "TickRecord",
+    "TimingObserver",
     "realtime_setup",
     "run_control_loop",
     "runner_settings",
@@ -134,6 +155,138 @@ class LoopResult:
         }
 
 
+# -- what the loop needs from its devices -------------------------------------------------------
+# align_ctrl never imports hw (hw implements these; tests/test_interfaces.py checks that every
+# registered driver satisfies them), so the loop states its needs as protocols.
+
+
+@runtime_checkable
+class LoopArm(Protocol):
+    """What :func:`run_control_loop` calls on an arm (:class:`hw.interfaces.Arm` has it)."""
+
+    @property
+    def faulted(self) -> bool:
+        """A fault latched by the driver (watchdog, refused command): stop."""
+        ...
+
+    @property
+    def fault_reason(self) -> str: ...
+
+    def read(self) -> JointState: ...
+
+    def write(self, command: JointCommand) -> None: ...
+
+    def deactivate(self) -> None:
+        """Leave servoing; the loop calls it once, at the end."""
+        ...
+
+
+@runtime_checkable
+class LoopSensor(Protocol):
+    """What :func:`run_control_loop` calls on a wrench sensor
+    (:class:`hw.interfaces.WrenchSensor` has it)."""
+
+    @property
+    def faulted(self) -> bool: ...
+
+    @property
+    def fault_reason(self) -> str: ...
+
+    def read(self) -> WrenchReading | None: ...
+
+
+# -- observers ------------------------------------------------------------------------------------
+
+
+@dataclass(slots=True)
+class TickRecord:
+    """One tick as the observers see it, after the write phase (read it, do not change it).
+
+    ``k``: tick index from 0; ``t``: loop time, s (the arm state's stamp; NaN before the
+    first state); ``state``: the arm's joint state (None only while the arm never delivered
+    one); ``reading``: the newest F/T sample (None: nothing new); ``result``: the controller's
+    tick (None while stopping, or when it did not run); ``command``: this tick's references
+    (None if none could be made); ``stopping``: the smooth stop is under way;
+    ``lateness_s``: start − deadline (0 in lockstep); ``started_s``:
+    :func:`time.perf_counter` at the start of the read phase (an observer's
+    ``perf_counter() − started_s`` is the tick's cost so far, itself included).
+    """
+
+    k: int
+    t: float
+    state: JointState | None
+    reading: WrenchReading | None
+    result: TickResult | None
+    command: JointCommand | None
+    stopping: bool
+    lateness_s: float
+    started_s: float
+
+
+class LoopObserver:
+    """Watches :func:`run_control_loop`; override what you need (every method is a no-op).
+
+    ``on_tick`` runs once per tick after the write, in the order the observers were given,
+    inside the tick (its time counts as compute time: keep it short); ``on_event`` for each
+    event of the run (``level`` info / warning / error; e.g. ``"stopping: <reason>"``);
+    ``on_end`` once with the result, after servoing ended. An observer whose ``on_tick``
+    raises is detached and the loop stops smoothly with ``"<name> failed: <error>"``;
+    exceptions from ``on_event`` and ``on_end`` are ignored (the run is over or stopping).
+    """
+
+    name = "observer"  # how a failure of this observer reads in the stop reason
+
+    def on_tick(self, record: TickRecord) -> None:
+        """One tick happened (see :class:`TickRecord`)."""
+
+    def on_event(self, t: float, level: str, text: str) -> None:
+        """Something happened at loop time ``t`` (s)."""
+
+    def on_end(self, result: LoopResult) -> None:
+        """The run ended (servoing has stopped)."""
+
+
+class TimingObserver(LoopObserver):
+    """Per tick lateness and compute time (s), preallocated for ``capacity`` ticks.
+
+    The loop always runs one, last, so that ``compute`` covers read → write and every other
+    observer (logging, recording) — what a tick costs the control period."""
+
+    name = "timing"
+
+    def __init__(self, capacity: int) -> None:
+        self.lateness_s = np.zeros(capacity)
+        self.compute_s = np.zeros(capacity)
+
+    def on_tick(self, record: TickRecord) -> None:
+        self.compute_s[record.k] = time.perf_counter() - record.started_s
+        self.lateness_s[record.k] = record.lateness_s
+
+
+class RunLogObserver(LoopObserver):
+    """Writes every tick and event to an open :class:`align_ctrl.runlog.ClosedLoopLogWriter`
+    (``/tick``, ``/wrench``, ``/estimate``, ``/event``) and flushes it at the end.
+
+    ``pipeline``: the loop's, for the references and estimate of the stop ticks. A failed
+    write stops the loop smoothly (``"log write failed: ..."``); what was written stays."""
+
+    name = "log write"
+
+    def __init__(self, log, pipeline: AlignmentPipeline) -> None:
+        self.log, self.pipeline = log, pipeline
+
+    def on_tick(self, record: TickRecord) -> None:
+        if record.state is not None:
+            cost_us = 1e6 * (time.perf_counter() - record.started_s)
+            _log_tick(self.log, record.state, record.reading, record.result, self.pipeline, cost_us)
+
+    def on_event(self, t: float, level: str, text: str) -> None:
+        self.log.event(t, level, text)
+
+    def on_end(self, result: LoopResult) -> None:
+        self.log.flush()
+
+
 def realtime_setup(settings: RunnerSettings) -> dict[str, Any]:
     """Ask the OS for what a 1 kHz loop wants; never raise. Returns what was granted."""
     granted: dict[str, Any] = {"sched_fifo": False, "timer_slack_ns": None, "cpu": None}
@@ -173,10 +326,11 @@ class _DeadlineClock:
         self.dt, self.spin_s = dt, spin_s
         self.t0 = time.monotonic()
         self.k = 0
+        self.misses = 0  # ticks started more than one period late
         self.skipped = 0
 
-    def wait(self) -> tuple[float, bool]:
-        """Wait for the next deadline; returns (lateness s, missed)."""
+    def wait(self) -> float:
+        """Wait for the next deadline; returns the lateness, s."""
         deadline = self.t0 + self.k * self.dt
         now = time.monotonic()
         if deadline - now > self.spin_s:
@@ -184,13 +338,13 @@ class _DeadlineClock:
         while (now := time.monotonic()) < deadline:
             pass
         lateness = now - deadline
-        missed = lateness > self.dt
-        if missed:  # skip the deadlines already gone instead of bursting to catch up
+        if lateness > self.dt:  # skip the deadlines already gone instead of bursting to catch up
             behind = int(lateness / self.dt)
             self.k += behind
             self.skipped += behind
+            self.misses += 1
         self.k += 1
-        return lateness, missed
+        return lateness
 
 
 def runner_settings(config, realtime: bool) -> RunnerSettings:
@@ -211,188 +365,256 @@ def runner_settings(config, realtime: bool) -> RunnerSettings:
 
 
 def run_control_loop(
-    arm,
-    sensor,
+    arm: LoopArm,
+    sensor: LoopSensor,
     pipeline: AlignmentPipeline,
     supervisor: Supervisor,
     duration_s: float,
     settings: RunnerSettings,
     world_step: Callable[[], None] | None = None,
-    on_tick: Callable[[int, JointState, WrenchReading | None, TickResult | None], None]
-    | None = None,
+    *,
+    observers: Sequence[LoopObserver] = (),
     log=None,
     move: bool = True,
 ) -> LoopResult:
     """Run the loop for ``duration_s`` of loop time (then stop smoothly), or until the
-    supervisor trips. ``arm`` and ``sensor`` must be started (servoing / streaming) by the
-    caller; this function leaves servoing at the end. ``world_step`` advances the simulated
-    world one period after each write (lockstep: as fast as it goes; real time: a simulation
-    paced by the wall clock, as the runner benchmark uses). ``on_tick(k, state, reading, result)``
-    is called after each write (``result`` None during the stop). ``log``: an open
-    :class:`align_ctrl.runlog.ClosedLoopLogWriter`. ``move=False`` (dry run) streams, checks
-    and logs but writes no command.
+    supervisor trips. ``arm`` and ``sensor`` must be active (servoing / streaming) when
+    called; this function deactivates the arm at the end. Each tick: **read** (arm state,
+    newest F/T sample), **update** (supervisor checks, :meth:`AlignmentPipeline.update`, or
+    the stop step), **write** (``arm.write``), then the ``observers`` (:class:`LoopObserver`:
+    logging, recording; timing is built in), then ``world_step`` (lockstep: as fast as it
+    goes; real time: a simulation paced by the wall clock, as the runner benchmark uses).
+
+    ``log``: shorthand for a first observer ``RunLogObserver(log, pipeline)`` (an open
+    :class:`align_ctrl.runlog.ClosedLoopLogWriter`). ``move=False`` (dry run) streams, checks
+    and observes but writes no command.
     """
-    dt = settings.dt
-    n_control = max(round(duration_s / dt), 0)
-    n_stop_max = max(round(settings.max_stop_s / dt), 1)
-    capacity = n_control + n_stop_max + 1
-    lateness = np.zeros(capacity)
-    compute = np.zeros(capacity)
-    events: list[tuple[float, str, str]] = []
-
-    def event(t: float, level: str, text: str) -> None:
-        events.append((t, level, text))
-        if log is not None:
-            with contextlib.suppress(Exception):
-                log.event(t, level, text)
-
-    granted: dict[str, Any] = {}
-    frozen = False
-    if settings.realtime:
-        granted = realtime_setup(settings)
-    if settings.freeze_gc:
-        gc.collect()
-        gc.freeze()
-        gc.disable()
-        frozen = True
-    clock = _DeadlineClock(dt, settings.spin_s) if settings.realtime else None
-    perf = time.perf_counter
-    state: JointState | None = None
-    misses = 0
-    k = 0
-    stop_k = 0
-    control_ticks = 0
-    stop_started = False
-    t_now = math.nan
-    wall_start = perf()
-    frozen_ticks = 0  # ticks in a row whose arm state carried the same time stamp
-    t_state_prev = math.nan
-    stale_ticks = max(1, math.ceil(supervisor.settings.sensor_timeout_s / dt))
-    try:
-        while k < capacity:
-            # Ctrl-C anywhere in a tick trips the supervisor; the following ticks then run the
-            # stop like any other (timed, logged, counted). Further Ctrl-Cs change nothing: the
-            # first reason is kept and the stop goes on to rest.
-            try:
-                if clock is not None:
-                    late, missed = clock.wait()
-                    lateness[k] = late
-                    misses += missed
-                start = perf()
-                reading = None
-                result = None
-                command = None  # what this tick sends: set once, never a second Ruckig step
-                try:
-                    try:
-                        state = arm.read()
-                    except Exception as error:
-                        t_err = t_now if state is None else state.t
-                        supervisor.trip(t_err, f"arm read failed: {_what(error)}")
-                    if state is not None:
-                        t_now = state.t
-                        # A driver that lost its link keeps returning its last state (it never
-                        # raises from read/write); its stamp stops moving. Count on the loop's
-                        # own ticks, since every time check of the supervisor uses that stamp.
-                        frozen_ticks = frozen_ticks + 1 if t_now == t_state_prev else 0
-                        t_state_prev = t_now
-                        if frozen_ticks >= stale_ticks:
-                            stale = f"arm feedback stale: the same state for {frozen_ticks} ticks"
-                            supervisor.trip(t_now, stale)
-                    if getattr(arm, "faulted", False):
-                        reason = getattr(arm, "fault_reason", "") or "unknown"
-                        supervisor.trip(t_now, f"arm fault: {reason}")
-                    try:
-                        reading = sensor.read()
-                    except Exception as error:
-                        supervisor.trip(t_now, f"sensor read failed: {_what(error)}")
-                    if not supervisor.tripped and k >= n_control:
-                        supervisor.trip(t_now, "completed")  # the normal end: stop smoothly too
-                    if not supervisor.tripped and state is not None:
-                        supervisor.check_inputs(state, reading)
-                    if not supervisor.tripped and state is not None:
-                        result = pipeline.update(state, reading)
-                        command = result.command  # Ruckig-limited: sent even if a check trips now
-                        control_ticks += 1
-                        supervisor.check_result(t_now, result)
-                    if supervisor.tripped:
-                        if not stop_started:
-                            stop_started = True
-                            level = "info" if supervisor.reason == "completed" else "error"
-                            event(t_now, level, f"stopping: {supervisor.reason}")
-                        if command is None:  # the stop starts on a tick Ruckig has not stepped yet
-                            command = pipeline.stop_step(t_now)
-                            stop_k += 1
-                    if move:
-                        arm.write(command)
-                except Exception as error:  # a bug in a piece: the stop path must still run
-                    supervisor.trip(t_now, f"loop exception: {_what(error)}")
-                    with contextlib.suppress(Exception):
-                        if command is None:
-                            command = pipeline.stop_step(t_now)
-                            stop_k += 1
-                        if move:
-                            arm.write(command)  # resend this tick's reference, never step twice
-                    if not stop_started:
-                        stop_started = True
-                        event(t_now, "error", f"stopping: {supervisor.reason}")
-                if log is not None and state is not None:
-                    try:
-                        _log_tick(log, state, reading, result, pipeline, 1e6 * (perf() - start))
-                    except Exception as error:  # disk full, closed file...: stop, keep the rest
-                        log = None
-                        supervisor.trip(t_now, f"log write failed: {_what(error)}")
-                if on_tick is not None and state is not None:
-                    try:
-                        on_tick(k, state, reading, result)
-                    except Exception as error:
-                        supervisor.trip(t_now, f"on_tick failed: {_what(error)}")
-                compute[k] = perf() - start
-                k += 1
-                if world_step is not None:
-                    try:
-                        world_step()
-                    except Exception as error:  # the simulated world or an emulator broke
-                        supervisor.trip(t_now, f"world step failed: {_what(error)}")
-                # A dry run sent nothing, so there is nothing to bring to rest.
-                if stop_started and (not move or pipeline.stopped or stop_k >= n_stop_max):
-                    break
-            except KeyboardInterrupt:
-                if not stop_started:
-                    supervisor.trip(t_now, "interrupted (Ctrl-C)")
-                    event(t_now, "warning", "interrupted: smooth stop")
-    finally:
-        if frozen:
-            gc.enable()
-            gc.unfreeze()
-        if settings.realtime:
-            _restore_scheduler(granted)
-        with contextlib.suppress(Exception):
-            arm.stop_servoing()
-    wall_s = perf() - wall_start
-    reason = supervisor.reason
-    if not move:
-        event(t_now, "info", "dry run ended: no command was sent")
-    elif pipeline.stopped:
-        event(t_now, "info", "at rest; servoing stopped")
-    else:
-        event(t_now, "error", "stop did not reach rest within max_stop_s; servoing stopped")
     if log is not None:
+        observers = (RunLogObserver(log, pipeline), *observers)
+    loop = _ControlLoop(arm, sensor, pipeline, supervisor, duration_s, settings, world_step, move)
+    return loop.run(observers)
+
+
+class _ControlLoop:
+    """One run of :func:`run_control_loop`: the phases of a tick and what they share."""
+
+    def __init__(
+        self, arm, sensor, pipeline, supervisor, duration_s, settings, world_step, move
+    ) -> None:
+        dt = settings.dt
+        self.arm, self.sensor, self.pipeline, self.supervisor = arm, sensor, pipeline, supervisor
+        self.settings, self.world_step, self.move = settings, world_step, move
+        self.n_control = max(round(duration_s / dt), 0)
+        self.n_stop_max = max(round(settings.max_stop_s / dt), 1)
+        self.capacity = self.n_control + self.n_stop_max + 1
+        # A driver that lost its link keeps returning its last state (it never raises from
+        # read/write); its stamp stops moving. Counted on the loop's own ticks, since every
+        # time check of the supervisor uses that stamp.
+        self.stale_ticks = max(1, math.ceil(supervisor.settings.sensor_timeout_s / dt))
+        self.frozen_ticks = 0  # ticks in a row whose arm state carried the same time stamp
+        self.t_state_prev = math.nan
+        self.state: JointState | None = None  # the newest the arm delivered (kept on failure)
+        self.t_now = math.nan
+        self.control_ticks = 0
+        self.stop_k = 0
+        self.stop_started = False
+        self.events: list[tuple[float, str, str]] = []
+        self.observers: tuple[LoopObserver, ...] = ()
+        # This tick's working values, reset at its start.
+        self.reading: WrenchReading | None = None
+        self.result: TickResult | None = None
+        self.command: JointCommand | None = None  # set once per tick: never a second Ruckig step
+
+    # -- the run ----------------------------------------------------------------------------------
+
+    def run(self, observers: Sequence[LoopObserver]) -> LoopResult:
+        settings = self.settings
+        timing = TimingObserver(self.capacity)
+        self.observers = (*observers, timing)
+        granted: dict[str, Any] = realtime_setup(settings) if settings.realtime else {}
+        if settings.freeze_gc:
+            gc.collect()
+            gc.freeze()
+            gc.disable()
+        clock = _DeadlineClock(settings.dt, settings.spin_s) if settings.realtime else None
+        wall_start = time.perf_counter()
+        k = 0
+        try:
+            while k < self.capacity:
+                # Ctrl-C anywhere in a tick trips the supervisor; the following ticks then run
+                # the stop like any other (timed, logged, counted). Further Ctrl-Cs change
+                # nothing: the first reason is kept and the stop goes on to rest.
+                try:
+                    lateness = clock.wait() if clock is not None else 0.0
+                    self._tick(k, lateness)
+                    k += 1
+                    self._step_world()
+                    if self._finished():
+                        break
+                except KeyboardInterrupt:
+                    if not self.stop_started:
+                        self.supervisor.trip(self.t_now, "interrupted (Ctrl-C)")
+                        self._event("warning", "interrupted: smooth stop")
+        finally:
+            if settings.freeze_gc:
+                gc.enable()
+                gc.unfreeze()
+            if settings.realtime:
+                _restore_scheduler(granted)
+            with contextlib.suppress(Exception):
+                self.arm.deactivate()
+        wall_s = time.perf_counter() - wall_start
+        self._final_event()
+        result = LoopResult(
+            ticks=k,
+            control_ticks=self.control_ticks,
+            stop_ticks=self.stop_k,
+            stop_reason=None if self.supervisor.reason == "completed" else self.supervisor.reason,
+            t_end=self.t_now,
+            lateness_s=timing.lateness_s[:k],
+            compute_s=timing.compute_s[:k],
+            deadline_misses=clock.misses if clock is not None else 0,
+            skipped_deadlines=clock.skipped if clock is not None else 0,
+            wall_s=wall_s,
+            realtime=granted,
+            events=self.events,
+        )
+        for observer in self.observers:
+            with contextlib.suppress(Exception):
+                observer.on_end(result)
+        return result
+
+    def _tick(self, k: int, lateness: float) -> None:
+        started = time.perf_counter()
+        self.reading = self.result = self.command = None
+        try:
+            self._read()
+            self._update(k)
+            self._write()
+        except Exception as error:  # a bug in a piece: the stop path must still run
+            self._stop_after(error)
+        self._observe(
+            TickRecord(
+                k,
+                self.t_now,
+                self.state,
+                self.reading,
+                self.result,
+                self.command,
+                self.stop_started,
+                lateness,
+                started,
+            )
+        )
+
+    def _finished(self) -> bool:
+        # A dry run sent nothing, so there is nothing to bring to rest.
+        return self.stop_started and (
+            not self.move or self.pipeline.stopped or self.stop_k >= self.n_stop_max
+        )
+
+    # -- the phases of a tick ---------------------------------------------------------------------
+
+    def _read(self) -> None:
+        """The arm's state and the newest F/T sample; what cannot be trusted trips the
+        supervisor (a failed read, a frozen state, a driver's fault flag)."""
+        arm, supervisor = self.arm, self.supervisor
+        try:
+            self.state = arm.read()
+        except Exception as error:
+            t_error = self.t_now if self.state is None else self.state.t
+            supervisor.trip(t_error, f"arm read failed: {_what(error)}")
+        if self.state is not None:
+            self._watch_stamp(self.state.t)
+        if arm.faulted:
+            supervisor.trip(self.t_now, f"arm fault: {arm.fault_reason or 'unknown'}")
+        sensor = self.sensor
+        try:
+            self.reading = sensor.read()
+        except Exception as error:
+            supervisor.trip(self.t_now, f"sensor read failed: {_what(error)}")
+        if sensor.faulted:
+            supervisor.trip(self.t_now, f"sensor fault: {sensor.fault_reason or 'unknown'}")
+
+    def _watch_stamp(self, t: float) -> None:
+        self.t_now = t
+        self.frozen_ticks = self.frozen_ticks + 1 if t == self.t_state_prev else 0
+        self.t_state_prev = t
+        if self.frozen_ticks >= self.stale_ticks:
+            stale = f"arm feedback stale: the same state for {self.frozen_ticks} ticks"
+            self.supervisor.trip(t, stale)
+
+    def _update(self, k: int) -> None:
+        """Supervisor checks and the controller's tick, or the stop step once tripped."""
+        supervisor, state = self.supervisor, self.state
+        if not supervisor.tripped and k >= self.n_control:
+            supervisor.trip(self.t_now, "completed")  # the normal end: stop smoothly too
+        if not supervisor.tripped and state is not None:
+            supervisor.check_inputs(state, self.reading)
+        if not supervisor.tripped and state is not None:
+            self.result = self.pipeline.update(state, self.reading)
+            self.command = self.result.command  # Ruckig-limited: sent even if a check trips now
+            self.control_ticks += 1
+            supervisor.check_result(self.t_now, self.result)
+        if supervisor.tripped:
+            if not self.stop_started:
+                self.stop_started = True
+                level = "info" if supervisor.reason == "completed" else "error"
+                self._event(level, f"stopping: {supervisor.reason}")
+            if self.command is None:  # the stop starts on a tick Ruckig has not stepped yet
+                self._stop_step()
+
+    def _write(self) -> None:
+        if self.move:
+            self.arm.write(self.command)
+
+    def _stop_after(self, error: Exception) -> None:
+        """An exception in a phase: trip, and still send this tick's reference."""
+        self.supervisor.trip(self.t_now, f"loop exception: {_what(error)}")
         with contextlib.suppress(Exception):
-            log.flush()
-    return LoopResult(
-        ticks=k,
-        control_ticks=control_ticks,
-        stop_ticks=stop_k,
-        stop_reason=None if reason == "completed" else reason,
-        t_end=t_now,
-        lateness_s=lateness[:k],
-        compute_s=compute[:k],
-        deadline_misses=misses,
-        skipped_deadlines=clock.skipped if clock is not None else 0,
-        wall_s=wall_s,
-        realtime=granted,
-        events=events,
-    )
+            if self.command is None:
+                self._stop_step()
+            if self.move:
+                self.arm.write(self.command)  # resend this tick's reference, never step twice
+        if not self.stop_started:
+            self.stop_started = True
+            self._event("error", f"stopping: {self.supervisor.reason}")
+
+    def _stop_step(self) -> None:
+        self.command = self.pipeline.stop_step(self.t_now)
+        self.stop_k += 1
+
+    def _observe(self, record: TickRecord) -> None:
+        for observer in self.observers:
+            try:
+                observer.on_tick(record)
+            except Exception as error:  # disk full, closed file...: stop, keep the rest
+                self.observers = tuple(o for o in self.observers if o is not observer)
+                self.supervisor.trip(self.t_now, f"{observer.name} failed: {_what(error)}")
+
+    def _step_world(self) -> None:
+        if self.world_step is not None:
+            try:
+                self.world_step()
+            except Exception as error:  # the simulated world or an emulator broke
+                self.supervisor.trip(self.t_now, f"world step failed: {_what(error)}")
+
+    # -- events -----------------------------------------------------------------------------------
+
+    def _event(self, level: str, text: str) -> None:
+        t = self.t_now
+        self.events.append((t, level, text))
+        for observer in self.observers:
+            with contextlib.suppress(Exception):
+                observer.on_event(t, level, text)
+
+    def _final_event(self) -> None:
+        if not self.move:
+            self._event("info", "dry run ended: no command was sent")
+        elif self.pipeline.stopped:
+            self._event("info", "at rest; servoing stopped")
+        else:
+            self._event("error", "stop did not reach rest within max_stop_s; servoing stopped")
 
 
 def _what(error: BaseException) -> str:

@@ -139,7 +139,7 @@ class AlignmentPipeline:
         if self.R_base_sensor.shape != (3, 3):
             raise ValueError("R_base_sensor must be a 3 × 3 rotation matrix")
         self.estimator = TangencyEstimator(
-            contact, estimator_settings, R_base_sensor=self.R_base_sensor
+            estimator_settings, model=contact, R_base_sensor=self.R_base_sensor
         )
         self.controller_settings = controller_settings
         self.controller = QPAdmittanceController(kinematics, self.controller_settings, q_start)

@@ -80,7 +80,7 @@ def osqp_fast_path_verified(version: str) -> bool:
     return version in VERIFIED_OSQP_VERSIONS
 
 
-def _csc_pattern(mask: NDArray[np.bool_]) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
+def _csc_pattern(mask: NDArray[np.bool_]) -> tuple[NDArray, NDArray, NDArray]:
     """CSC ``(indices, indptr)`` of the entries of ``mask`` and, in CSC data order, the flat
     (row-major) index of each entry in a dense C-contiguous matrix of ``mask``'s shape."""
     cols, rows = np.nonzero(mask.T)  # column-major order = CSC data order
@@ -173,7 +173,9 @@ class OsqpBackend:
             if self._ext is None:  # not verified, or the private update just failed
                 info, x = self._solve_public(qp.g, lower, upper)
         except Exception as error:
-            return QPSolution(None, f"QP solver exception: {type(error).__name__}: {error}", -1, math.nan)
+            return QPSolution(
+                None, f"QP solver exception: {type(error).__name__}: {error}", -1, math.nan
+            )
         solved = info.status_val == _OSQP_SOLVED
         return QPSolution(
             x, "solved" if solved else f"QP {info.status}", int(info.iter), float(info.solve_time)
@@ -253,7 +255,9 @@ class QpsolversBackend:
                     problem, solver=self.solver, initvals=initvals, **self._kwargs
                 )
         except Exception as error:
-            return QPSolution(None, f"QP solver exception: {type(error).__name__}: {error}", -1, math.nan)
+            return QPSolution(
+                None, f"QP solver exception: {type(error).__name__}: {error}", -1, math.nan
+            )
         if not solution.found:
             return QPSolution(None, f"QP not solved by {self.solver}", -1, math.nan)
         self._x_prev = np.array(solution.x)

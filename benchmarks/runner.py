@@ -1,11 +1,13 @@
 """How well the real-time runner keeps 1 kHz from Python (``align-ctrl bench runner``).
 
-The closed loop of ``align-ctrl sim`` (estimator controller, sim arm and sensor, default
-scenario, the configuration's defaults) run by :func:`align_ctrl.loop.run_control_loop` in *real
-time*: absolute deadlines on ``time.monotonic``, sleep then spin, ``gc.freeze()``, timer
-slack and SCHED_FIFO when permitted. The plant is stepped inside the tick (a real-time
-simulation), so the compute time includes the simulator's ~0.1 ms, which a real arm does not
-cost. Each condition runs for ``seconds``:
+The closed loop of ``align-ctrl sim`` (built by :func:`sim.closed_loop.prepare_closed_loop`
+from the configuration's defaults: estimator controller, sim arm and sensor) run by the same
+:func:`align_ctrl.loop.run_control_loop` as the robot and the simulation, in *real time*:
+absolute deadlines on ``time.monotonic``, sleep then spin, ``gc.freeze()``, timer slack and
+SCHED_FIFO when permitted; the times are the loop's own timing observer. The plant is stepped
+after each tick's write, inside the period (a real-time simulation): its ~0.1 ms is not in the
+compute time, but it is taken from the time left before the next deadline, which a real arm
+does not cost. Each condition runs for ``seconds``:
 
 * ``alone``: nothing else on purpose;
 * ``cpu load``: one busy process per CPU (pure-Python arithmetic) competing for the cores;
@@ -25,7 +27,7 @@ from __future__ import annotations
 import math
 import multiprocessing as mp
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 from benchmarks.closed_loop import machine_info
@@ -58,26 +60,29 @@ def _burn(stop_at: float) -> None:  # a competing CPU-bound process
 
 
 def _one_run(seconds: float, spin_s: float) -> dict[str, Any]:
-    from align_ctrl.cli.wiring import open_devices, prepare_loop, runner_settings
     from align_ctrl.config import AlignConfig
-    from align_ctrl.loop import run_control_loop
+    from align_ctrl.loop import run_control_loop, runner_settings
+    from sim.closed_loop import prepare_closed_loop
 
     config = AlignConfig()
-    devices = open_devices(config)
+    parts = prepare_closed_loop(config)
     try:
-        pipeline, supervisor = prepare_loop(config, devices)
-        devices.arm.start_servoing()
+        arm, sensor = parts.world.arm, parts.sensor
+        for driver in (arm, sensor):
+            driver.configure()
+            driver.activate()
         result = run_control_loop(
-            devices.arm,
-            devices.sensor,
-            pipeline,
-            supervisor,
+            arm,
+            sensor,
+            parts.pipeline,
+            parts.supervisor,
             duration_s=seconds,
-            settings=runner_settings(config, spin_s=spin_s),
-            world_step=devices.world_step,
+            settings=replace(runner_settings(config, realtime=True), spin_s=spin_s),
+            world_step=parts.world.step,
         )
     finally:
-        devices.close()
+        parts.close()
+        parts.world.arm.close()
     summary = result.timing_summary()
     summary["stop_reason"] = result.stop_reason
     summary["realtime"] = result.realtime

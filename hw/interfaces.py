@@ -143,7 +143,7 @@ class Driver(ABC):
     def faulted(self) -> bool:
         """True while a fault is latched (cleared by the next ``activate()``) or the driver is
         in the error state; :attr:`fault_reason` says why. Cheap: polled every tick."""
-        return self._fault is not None or self._lifecycle is LifecycleState.ERROR
+        return self._fault is not None  # the error state always carries its reason here
 
     @property
     def fault_reason(self) -> str:

@@ -25,7 +25,14 @@ from numpy.typing import NDArray
 
 from align_ctrl.build import belief_R_base_sensor, build_pipeline, build_supervisor
 from align_ctrl.config import AlignConfig
-from align_ctrl.loop import RunnerSettings, run_control_loop, runner_settings
+from align_ctrl.loop import (
+    LoopObserver,
+    RunLogObserver,
+    RunnerSettings,
+    TickRecord,
+    run_control_loop,
+    runner_settings,
+)
 from sim.world import build_world
 
 __all__ = [
@@ -133,7 +140,7 @@ def prepare_closed_loop(
         R_base_sensor = belief_R_base_sensor(config, world.R_base_sensor_nominal)
         pipeline = build_pipeline(config, R_base_sensor, state.q)
         closers.append(pipeline.close)
-        supervisor = build_supervisor(config, pipeline, getattr(sensor, "describe", None))
+        supervisor = build_supervisor(config, pipeline, sensor.describe)
     except BaseException:  # do not leak the emulator's sockets or the refit worker
         sensor.close()
         for close in closers:
@@ -143,6 +150,68 @@ def prepare_closed_loop(
     return ClosedLoopParts(
         world, sensor, pipeline, supervisor, loop_settings, turn_ticks(config), closers
     )
+
+
+class TurnRecorder(LoopObserver):
+    """The loop's recording observer: the control ticks of a turn, the world's truth next to
+    the controller's signals, as rows of ``_RECORD`` every ``record_every`` ticks (``rows``
+    at most), and the notable events; with ``log`` (an open run log), also the truth of
+    every tick, the stop included (``/truth``)."""
+
+    name = "recording"
+
+    def __init__(self, plant, rows: int, record_every: int, log=None) -> None:
+        self.plant, self.rows, self.record_every, self.log = plant, rows, record_every, log
+        # One float row per recorded tick (one write per tick instead of twelve): columns of
+        # _RECORD, booleans as 0.0 / 1.0.
+        self.table = np.zeros((rows, _RECORD_WIDTH))
+        self.row = 0
+        self.events: list[str] = []
+        self._alarm_reported = False
+
+    def on_tick(self, record: TickRecord) -> None:
+        if record.state is None:  # the arm never answered: nothing to put next to the truth
+            return
+        plant = self.plant
+        if self.log is not None:
+            truth = plant.truth()
+            self.log.truth(truth.t, truth.n, truth.tilt_rad, truth.offset_m, truth.alpha_rad)
+        result = record.result
+        if result is None or self.row >= self.rows:
+            return
+        estimate, out = result.estimate, result.output
+        if estimate.alarm and not self._alarm_reported:
+            self.events.append(f"t = {plant.t:.3f} s: estimator alarm: {estimate.alarm_reason}")
+            self._alarm_reported = True
+        if not out.ok and len(self.events) < 50:
+            self.events.append(f"t = {plant.t:.3f} s: QP fallback: {out.status}")
+        if record.k % self.record_every == 0:
+            truth = plant.truth()
+            fx, fy, _ = truth.force_valve_N.tolist()
+            scalars = (
+                truth.t,
+                truth.tilt_rad,
+                math.hypot(fx, fy),
+                truth.alpha_rad,
+                float(estimate.ready),
+                float(out.ok),
+            )
+            self.table[self.row] = np.concatenate(
+                (
+                    scalars,
+                    truth.n,
+                    truth.offset_m,
+                    truth.tau_valve_Nm,
+                    truth.q,
+                    result.command.q,
+                    estimate.n_valve,
+                )
+            )
+            self.row += 1
+
+    def columns(self) -> dict[str, NDArray[np.float64]]:
+        """The recorded rows, one array per name of ``_RECORD``."""
+        return {name: self.table[: self.row, cols].copy() for name, cols in _RECORD.items()}
 
 
 def run_closed_loop(
@@ -172,53 +241,11 @@ def run_closed_loop(
     plant, dt, arm = world.plant, world.dt, world.arm
     try:
         ticks = parts.ticks
-        rows = ticks // record_every + 1
-        # One float row per recorded tick (one write per tick instead of twelve): columns of
-        # _RECORD, booleans as 0.0 / 1.0.
-        table = np.zeros((rows, _RECORD_WIDTH))
-        events: list[str] = []
-        row = 0
-        alarm_reported = False
-
-        def record(k: int, state, reading, result) -> None:
-            nonlocal row, alarm_reported
-            if log is not None:
-                truth = plant.truth()
-                log.truth(truth.t, truth.n, truth.tilt_rad, truth.offset_m, truth.alpha_rad)
-            if result is None or row >= rows:
-                return
-            estimate, out = result.estimate, result.output
-            if estimate.alarm and not alarm_reported:
-                events.append(f"t = {plant.t:.3f} s: estimator alarm: {estimate.alarm_reason}")
-                alarm_reported = True
-            if not out.ok and len(events) < 50:
-                events.append(f"t = {plant.t:.3f} s: QP fallback: {out.status}")
-            if k % record_every == 0:
-                truth = plant.truth()
-                fx, fy, _ = truth.force_valve_N.tolist()
-                scalars = (
-                    truth.t,
-                    truth.tilt_rad,
-                    math.hypot(fx, fy),
-                    truth.alpha_rad,
-                    float(estimate.ready),
-                    float(out.ok),
-                )
-                table[row] = np.concatenate(
-                    (
-                        scalars,
-                        truth.n,
-                        truth.offset_m,
-                        truth.tau_valve_Nm,
-                        truth.q,
-                        result.command.q,
-                        estimate.n_valve,
-                    )
-                )
-                row += 1
-
-        arm.start_servoing()
-        sensor.start()
+        recorder = TurnRecorder(plant, ticks // record_every + 1, record_every, log)
+        observers = [recorder] if log is None else [RunLogObserver(log, pipeline), recorder]
+        for driver in (arm, sensor):
+            driver.configure()
+            driver.activate()
         loop = run_control_loop(
             arm,
             sensor,
@@ -227,14 +254,14 @@ def run_closed_loop(
             duration_s=(ticks + 1) * dt,
             settings=loop_settings or parts.loop_settings,
             world_step=world.step,
-            on_tick=record,
-            log=log,
+            observers=observers,
         )
     finally:
         parts.close()
+    events = recorder.events
     if loop.stop_reason is not None:
         events.append(f"t = {loop.t_end:.3f} s: supervisor stop: {loop.stop_reason}")
-    column = {name: table[:row, cols].copy() for name, cols in _RECORD.items()}
+    column = recorder.columns()
     return ClosedLoopRun(
         controller=controller,
         t=column["t"],

@@ -1,8 +1,15 @@
 """Reduced closed loop: many study points at once, in the valve frame, in numpy.
 
 :func:`simulate_reduced` runs a batch of study points (dicts over the names of
-:mod:`sim.study.params`) tick by tick: the Python loop runs over the ticks, every operation
-inside it over all points at once. No Pinocchio, OSQP or Ruckig per point.
+:mod:`sim.study.params`) on one base configuration tick by tick: the Python loop runs over the
+ticks, every operation inside it over all points at once. No Pinocchio, OSQP or Ruckig per
+point. Each point is the configuration :func:`sim.study.params.point_config` makes of it, as
+on the full path; everything this module uses is read from those configurations: the world's
+contact springs, sensor and valve (``[world]``), the controller's beliefs (``[contact]``) and
+tuning (``[controller]``, ``[smoothing]``, the loop's estimator settings), the control period
+(``[runner]``). The only data of its own is the arm's compliance, calibrated for the world of
+the embedded defaults (below); :func:`check_reduced_config` refuses a configuration it does not
+hold for, or whose physics this module leaves out.
 
 What is modelled (per point, all vectors in the valve frame {V}, SI units)
 --------------------------------------------------------------------------
@@ -27,15 +34,16 @@ on a rigid arm, ``d_cmd`` the commanded lateral offset (x, y) of the grasp centr
   the full stack records first, e.g. 3.69° for 5° at 0°); from the first tick on the true pose
   is ``M(θ) x_cmd`` (3.07° for that point).
 * **Turn.** θ(t) follows a jerk-limited ramp (``max_acceleration_rad_s2``, ``max_jerk_rad_s3``,
-  what Ruckig does to the turning joint) up to the controller's turn rate (one turn per 10 s).
+  what Ruckig does to the turning joint) up to the controller's ``turn_rate_rad_s``.
   The valve is free on its bearing: α = α*(θ) (∂E/∂α = 0, :meth:`ValveContact.alpha_star`),
   minus a Coulomb lag ``min(coulomb_Nm / K, α*)`` (the bearing holds up to ``coulomb_Nm``
   of the spring torque, whose stiffness about z_V is K = 2 k r_G r_V).
-* **Sensor.** τ = 2 k u × v (docs/model.md §4; u the finger radial vector of the true pose at
-  θ, v = c_V+(α)), + torque bias + white noise 2.5e-4 N·m, quantised to 1/8000 N·m; force
-  ``f = −2 k p_true`` + 0.01 N noise, quantised to 1/200 N. Noise is drawn per point from
-  ``numpy.random.default_rng(seed)`` in fixed chunks of ticks, so a point's run does not depend
-  on the batch it is in.
+* **Sensor** (``[world.sensor]``). τ = 2 k u × v (docs/model.md §4; u the finger radial vector
+  of the true pose at θ, v = c_V+(α)), times the per-axis gain, + bias + white noise
+  (``torque_noise_Nm``), quantised to ``torque_resolution_Nm``; force ``f = −2 k p_true`` (x, y)
+  likewise with ``force_noise_N`` and ``force_resolution_N``, as the plant's sensor does. Noise
+  is drawn per point from ``numpy.random.default_rng(seed)`` in fixed chunks of ticks, so a
+  point's run does not depend on the batch it is in.
 * **Estimator** (the tangency estimator, linearised): per tick, O(1) sufficient statistics
   ``Λ = Σ h hᵀ``, ``η = Σ h τ_xyᵀ`` of the basis ``h = [1, cos2θ, sin2θ] ⊗ [1, Δn1, Δn2]``
   (Δn = low-passed (``tilt_filter_s``) gripper slope minus the slope at the last refit),
@@ -49,7 +57,8 @@ on a rigid arm, ``d_cmd`` the commanded lateral offset (x, y) of the grasp centr
       τ_x = b_x + (K/2) (n2 − n2 cos2θ + n1 sin2θ),  τ_y = b_y − (K/2) (n1 + n1 cos2θ + n2 sin2θ)
 
   with n = m/K + Δn: the 2θ harmonic gives n (its four coefficients are over-determined), the
-  constant absorbs the bias. K starts at the controller's belief ``k_factor`` × 2 k r_G r_V and
+  constant absorbs the bias. K starts at the controller's belief 2 k r_G r_V (``[contact]``;
+  ``k_factor`` × the world's k) and
   is fitted only once the RMS tilt since the start exceeds ``k_learning_min_tilt_rad`` (the
   full estimator's gate). Ready (latched) when the data span ``ready_min_turns`` and the
   direction std is below ``ready_direction_std_rad``.
@@ -58,14 +67,18 @@ on a rigid arm, ``d_cmd`` the commanded lateral offset (x, y) of the grasp centr
   the rotation from the measured gripper axis to the estimated valve axis the QP's tilt task
   chases. ``admittance``: the measured torque is low-passed (``admittance_filter_s``);
   ``ω = admittance_gain · (τ_lp − (τ_lp·z_G) z_G)``, norm-clipped to ``max_tilt_rate``, and
-  ``dn_cmd/dt = (ω_y, −ω_x)``. Both: ``dd_cmd/dt = clip(force_gain · f_xy, 5 mm/s)`` (the QP's
-  lateral force admittance; f = −2 k p, so the offset decays).
+  ``dn_cmd/dt = (ω_y, −ω_x)``. Both: ``dd_cmd/dt = clip(force_gain · f_xy,
+  max_lateral_speed_m_s)`` (the QP's lateral force admittance; f = −2 k p, so the offset
+  decays).
 
 What is not modelled
 --------------------
-No joint space: no QP (no joint, total-tilt or total-shift limits, no posture task, no
-solver failures), no Ruckig on the tilt and shift (only on the turn), no supervisor, no
-estimator residual alarm, no sensor yaw, gain or calibration errors, no latency. Hence
+No joint space: no QP (no joint, total-tilt or total-shift limits, no posture task beyond its
+share in the calibrated compliance, no solver failures), no Ruckig on the tilt and shift (only
+on the turn), no supervisor, no estimator residual alarm. The controller knows the arm's
+kinematics and the sensor's mounting exactly, the sensor has no latency and the valve no
+viscous friction: :func:`check_reduced_config` refuses a configuration that says otherwise
+(``path = "full"`` simulates it). Hence
 ``joint_limit_violations``, ``qp_failures`` and ``supervisor_stops`` are 0 by construction and
 ``q`` is an (N, 0) array. Tilt kinematics are first order in the slopes (dn/dt = rotation
 rate). The loop shape is first order in |n|: read from the exact loop it gives |n| within
@@ -77,11 +90,19 @@ slope at 5° and 5 mm).
 
 Calibration of the compliance (how the constants below were obtained)
 --------------------------------------------------------------------
-:func:`calibrate_compliance` (run once; ~10 s) drives the full-stack plant
-(:class:`sim.plant.SpringPlant`, Gen3 with Table II, 0.5 N·m/deg joints) without a controller
-through one turn at the controller's turn rate, the joint references following a rigid-arm
-differential IK that keeps the commanded tool origin and axis fixed, for the 8 geometric
-set-ups ±tan 5° on n1, n2 and ±5 mm on d1, d2. Central differences give the columns of
+``_M_FOURIER`` and ``_M_START`` are calibrated data of one world: that of the embedded
+defaults (Gen3 with the paper's Table II, 0.5 N·m/deg joints, contact k = 1e4 N/m, r_G = 45 mm,
+r_V = 43 mm, the default grasp posture, tool frame and one Gauss–Newton iteration per tick),
+driven at the default turn rate with the default posture task. They hold for no other: the
+keys they depend on (:data:`COMPLIANCE_KEYS`) are fingerprinted in ``_CALIBRATED_FOR``, and
+:func:`check_reduced_config` refuses a configuration whose values differ (measured: a posture
+gain of 0 instead of 0.5 1/s moves the tilt ratios by 0.065, a turn in the other direction by
+0.01, three Gauss–Newton iterations the start by 0.013). :func:`calibrate_compliance` (run
+once; ~25 s) builds the world of a configuration (:func:`sim.world.build_world`) and drives it
+without a controller through one turn at the controller's turn rate, the joint references
+following a rigid-arm differential IK that keeps the commanded tool origin and axis fixed
+(plus the posture task of ``[controller]``), for the 8 geometric set-ups ±tan 5° on n1, n2
+and ±5 mm on d1, d2. Central differences give the columns of
 ``M(θ)`` (every 10th tick, after 0.1 s of settling), fitted by least squares with harmonics
 of θ up to 4 (``_M_FOURIER``, shape (9, 4, 4): constant, cos θ, sin θ, … cos 4θ, sin 4θ);
 ``_M_START`` is the same difference at the plant's first solve. Checked against the full
@@ -103,6 +124,8 @@ Cost: ~12 s per 500 one-turn points in one process; 1000 points in ~20-25 s on 2
 
 from __future__ import annotations
 
+import hashlib
+import json
 import math
 import time
 from collections.abc import Sequence
@@ -111,34 +134,40 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from align_ctrl.config import AlignConfig
+from align_ctrl.config import AlignConfig, SpringsConfig
 from align_ctrl.metrics import ClosedLoopRecord, closed_loop_metrics
-from align_ctrl.model import ValveContact
-from sim.study.params import complete_point
+from sim.study.params import point_config
 
 __all__ = [
-    "CONTACT",
-    "K_TORQUE_NM",
+    "COMPLIANCE_KEYS",
     "calibrate_compliance",
+    "check_reduced_config",
+    "compliance_fingerprint",
     "compliance_matrix",
     "loop_model_torque",
+    "loop_stiffness_Nm",
     "reduced_records",
     "simulate_reduced",
     "turn_angle",
 ]
 
-CONTACT = ValveContact()  # the plant's true contact (k = 1e4 N/m, r_G = 45 mm, r_V = 43 mm)
-K_TORQUE_NM = 2.0 * CONTACT.k * CONTACT.r_gripper * CONTACT.r_valve  # K = 2 k r_G r_V, N·m
-_LOOP_ESTIMATOR = AlignConfig().loop_estimator_settings()
-_CONTROLLER = AlignConfig().controller.to_settings()
-TURN_RATE_RAD_S = _CONTROLLER.turn_rate_rad_s
-MAX_LATERAL_SPEED_M_S = _CONTROLLER.max_lateral_speed_m_s
-TORQUE_NOISE_NM = 2.5e-4
-TORQUE_RESOLUTION_NM = 1.0 / 8000.0
-FORCE_NOISE_N = 0.01
-FORCE_RESOLUTION_N = 1.0 / 200.0
 _HARMONICS = 4  # of θ in M(θ)
 _NOISE_CHUNK = 1000  # ticks of noise drawn at once per point (fixed: batching-independent)
+
+# The configuration keys the calibrated compliance depends on: the arm and contact it was
+# measured on, and how calibrate_compliance drove them (turn rate, posture task).
+COMPLIANCE_KEYS: tuple[str, ...] = (
+    "world.engine",
+    "world.contact",
+    "world.joint_stiffness_Nm_per_deg",
+    "world.calibration",
+    "world.q_start_deg",
+    "world.tool_offset",
+    "world.newton_iterations",
+    "controller.turn_rate_rad_s",
+    "controller.posture_gain_per_s",
+    "controller.posture_joints",
+)
 
 # fmt: off
 # M(θ) = Σ_h _M_FOURIER[h] · basis_h(θ), basis = (1, cos θ, sin θ, …, cos 4θ, sin 4θ); rows and
@@ -188,6 +217,89 @@ _M_START = np.array(
      [3.71672e-06, 0.0, -2.60066e-05, 0.0023111]]
 )
 # fmt: on
+# compliance_fingerprint() of the configuration _M_FOURIER and _M_START were calibrated on (the
+# embedded defaults): key -> digest of its value. Recalibrate and replace both together.
+_CALIBRATED_FOR: dict[str, str] = {}
+
+
+def loop_stiffness_Nm(springs: SpringsConfig) -> float:
+    """K = 2 k r_G r_V, N·m: the torque per unit slope of the contact's loop (docs/model.md §4)."""
+    return 2.0 * springs.k * springs.r_gripper * springs.r_valve
+
+
+def _value_at(data: dict[str, Any], key: str) -> Any:
+    for part in key.split("."):
+        data = data[part]
+    return data
+
+
+def _digest(value: Any) -> str:
+    text = json.dumps(value, sort_keys=True, separators=(",", ":"))
+    return hashlib.sha256(text.encode("utf-8")).hexdigest()[:16]
+
+
+def compliance_fingerprint(config: AlignConfig) -> dict[str, str]:
+    """Digest of each of :data:`COMPLIANCE_KEYS` in ``config``: equal to ``_CALIBRATED_FOR``
+    when the calibrated compliance holds for its world."""
+    data = config.model_dump(mode="json")
+    return {key: _digest(_value_at(data, key)) for key in COMPLIANCE_KEYS}
+
+
+def _uncalibrated(config: AlignConfig) -> list[str]:
+    """The compliance keys in which ``config`` is not the calibrated world, each with its
+    value and (when the embedded defaults are still that world) the calibrated one."""
+    from align_ctrl.config import load_config
+
+    mine, defaults = compliance_fingerprint(config), load_config()
+    default_ok = compliance_fingerprint(defaults) == _CALIBRATED_FOR
+    data, default_data = config.model_dump(mode="json"), defaults.model_dump(mode="json")
+    out = []
+    for key in COMPLIANCE_KEYS:
+        if mine[key] != _CALIBRATED_FOR.get(key):
+            was = f" (calibrated: {_value_at(default_data, key)!r})" if default_ok else ""
+            out.append(f"{key} = {_value_at(data, key)!r}{was}")
+    return out
+
+
+def _unmodelled(config: AlignConfig) -> list[str]:
+    """What ``config`` asks of the physics that this module leaves out (it assumes none)."""
+    w, out = config.world, []
+    if any(w.sensor.mount_rpy_deg):
+        out.append(f"world.sensor.mount_rpy_deg = {list(w.sensor.mount_rpy_deg)} (a tilted sensor)")
+    if w.sensor.latency_s != 0.0:
+        out.append(f"world.sensor.latency_s = {w.sensor.latency_s} (sensor latency)")
+    if w.valve.viscous_Nms != 0.0:
+        out.append(f"world.valve.viscous_Nms = {w.valve.viscous_Nms} (viscous friction)")
+    if w.offset[2] != 0.0:
+        out.append(f"world.offset[2] = {w.offset[2]} (an offset along the valve axis)")
+    if config.robot.calibration != w.calibration or config.robot.tool_offset != w.tool_offset:
+        out.append("robot.calibration/tool_offset differ from the world's (a kinematic model error)")
+    if config.hardware.sensor_rpy_deg is not None:
+        out.append("hardware.sensor_rpy_deg is set (a believed sensor mounting)")
+    return out
+
+
+def check_reduced_config(config: AlignConfig) -> None:
+    """Raise ValueError, naming the keys and the fix, when the reduced loop cannot stand for
+    the full stack on ``config``: a world other than the one its compliance was calibrated
+    on, or physics it leaves out (the module docstring)."""
+    problems = []
+    uncalibrated = _uncalibrated(config)
+    if uncalibrated:
+        problems.append(
+            "its arm compliance M(θ) is calibrated for another world and drive: "
+            + "; ".join(uncalibrated)
+        )
+    unmodelled = _unmodelled(config)
+    if unmodelled:
+        problems.append("it does not model " + "; ".join(unmodelled))
+    if problems:
+        raise ValueError(
+            "the reduced path (sim/reduced.py) cannot simulate this configuration: "
+            + ". Also, ".join(problems)
+            + '. Fix: set path = "full" in [study] (the full stack simulates every key), or'
+            " keep those keys at their calibrated values."
+        )
 
 
 def _basis(theta: NDArray[np.float64], harmonics: int = _HARMONICS) -> NDArray[np.float64]:
@@ -255,18 +367,19 @@ def _alpha_star(theta: NDArray, n1: NDArray, n2: NDArray) -> NDArray:
     return theta + np.arctan2(uy * ct - ux * st, ux * ct + uy * st)
 
 
-def _contact_torque(theta: NDArray, alpha: NDArray, n1: NDArray, n2: NDArray):
-    """τ_V = 2 k u × v (N·m, {V}) for gripper angle θ, valve angle α, slopes n."""
+def _contact_torque(theta: NDArray, alpha: NDArray, n1: NDArray, n2: NDArray, K: float):
+    """τ_V = 2 k u × v (N·m, {V}) for gripper angle θ, valve angle α, slopes n, with
+    K = 2 k r_G r_V of the contact (:func:`loop_stiffness_Nm`)."""
     (x0, x1, x2), (y1, y2), _ = _gripper_axes(n1, n2)
     ct, st = np.cos(theta), np.sin(theta)
     u = (ct * x0, ct * x1 + st * y1, ct * x2 + st * y2)
     va, vb = np.cos(alpha), np.sin(alpha)
-    scale = 2.0 * CONTACT.k * CONTACT.r_gripper * CONTACT.r_valve
-    return scale * (-u[2] * vb), scale * (u[2] * va), scale * (u[0] * vb - u[1] * va)
+    return K * (-u[2] * vb), K * (u[2] * va), K * (u[0] * vb - u[1] * va)
 
 
-def loop_model_torque(theta: NDArray, n1: NDArray, n2: NDArray, K: float = K_TORQUE_NM):
-    """First-order loop (τ_x, τ_y) of the estimator's model, no bias: see the module docstring."""
+def loop_model_torque(theta: NDArray, n1: NDArray, n2: NDArray, K: float):
+    """First-order loop (τ_x, τ_y) of the estimator's model for K = 2 k r_G r_V (N·m), no
+    bias: see the module docstring."""
     c2, s2 = np.cos(2.0 * theta), np.sin(2.0 * theta)
     return 0.5 * K * (n2 - n2 * c2 + n1 * s2), -0.5 * K * (n1 + n1 * c2 + n2 * s2)
 
@@ -583,22 +696,37 @@ def _refit(p, lam, eta, yy, weight, count, dn_square_sum, prior_mean, prior_std,
     return p, cov_n
 
 
-def calibrate_compliance(harmonics: int = _HARMONICS, every: int = 10):
-    """Re-derive ``(_M_FOURIER, _M_START)`` from the full-stack plant (see the module
-    docstring); ~10 s. Returns arrays of shapes (2H+1, 4, 4) and (4, 4)."""
-    from sim.plant import PlantSettings, SpringPlant
+def calibrate_compliance(config: AlignConfig, harmonics: int = _HARMONICS, every: int = 10):
+    """Re-derive ``(_M_FOURIER, _M_START)`` for the world of ``config`` (see the module
+    docstring; the module's arrays are those of the embedded defaults); ~10 s. Returns arrays
+    of shapes (2H+1, 4, 4) and (4, 4). After recalibrating for a new default world, paste
+    them and :func:`compliance_fingerprint` of the configuration into this module."""
+    from sim.world import build_world
 
     a = math.tan(math.radians(5.0))
     b = 0.005
-    ticks = round(2.0 * math.pi / TURN_RATE_RAD_S / 0.001)
+    c = config.controller
+    dt = config.runner.dt
+    ticks = round(2.0 * math.pi / abs(c.turn_rate_rad_s) / dt)
+    # The QP's posture task: the joints it pulls, to the start posture, at its gain.
+    posture = c.posture_gain_per_s * np.array(c.posture_joints, dtype=float)
 
     def run(x: tuple[float, float, float, float]) -> tuple[NDArray, NDArray]:
-        plant = SpringPlant(PlantSettings(misalignment=(x[0], x[1]), offset_m=(x[2], x[3], 0.0)))
+        n_deg = math.degrees(math.atan(math.hypot(x[0], x[1])))
+        direction_deg = math.degrees(math.atan2(x[1], x[0]))
+        offset = [x[2], x[3], config.world.offset[2]]
+        world = build_world(
+            config.overlay(
+                {
+                    "world.misalignment_deg": n_deg,
+                    "world.misalignment_direction_deg": direction_deg,
+                    "world.offset": offset,
+                }
+            )
+        )
+        plant = world.plant
         q_start = np.array(plant.settings.q_start)
         q = q_start.copy()
-        dt = plant.settings.dt
-        # The QP's posture task: joints 1-6 pulled to the start at 0.5 1/s, joint 7 free.
-        posture = 0.5 * np.array([1.0] * 6 + [0.0])
         out, times = [], []
         for k in range(ticks + 1):
             if k % every == 0:
@@ -606,12 +734,12 @@ def calibrate_compliance(harmonics: int = _HARMONICS, every: int = 10):
                 out.append([*tr.n, *tr.offset_m[:2]])
                 times.append(k * dt)
             pose, J = plant.robot.tool_pose_and_jacobian(q)
-            twist = np.concatenate([np.zeros(3), TURN_RATE_RAD_S * pose.rotation[:, 2]])
+            twist = np.concatenate([np.zeros(3), c.turn_rate_rad_s * pose.rotation[:, 2]])
             J_pinv = np.linalg.pinv(J)
             null = np.eye(7) - J_pinv @ J
             q = q + dt * (J_pinv @ twist + null @ (posture * (q_start - q)))
             plant.command(q)
-            plant.tick()
+            world.step()
         return np.array(times), np.array(out)
 
     columns = []
@@ -622,7 +750,7 @@ def calibrate_compliance(harmonics: int = _HARMONICS, every: int = 10):
         _, minus = run(tuple(-e))
         columns.append((plus - minus) / (2.0 * step))
     M = np.stack(columns, axis=-1)  # (T, 4, 4)
-    theta = TURN_RATE_RAD_S * t
+    theta = c.turn_rate_rad_s * t
     keep = t >= 0.1
     B = _basis(theta[keep], harmonics)
     coeffs, *_ = np.linalg.lstsq(B, M[keep].reshape(int(keep.sum()), 16), rcond=None)

@@ -77,7 +77,7 @@ def test_k_off_by_40_percent_keeps_direction_and_reports_the_magnitude_as_uncert
     """The estimator believes k = k_true / k_factor... (its model's k is off by 40 %)."""
     n, stream = scenario(0.7, 3)
     wrong = ValveContact(k=1e4 * k_factor)
-    estimator = TangencyEstimator(model=wrong)  # default prior: k known to ±50 %
+    estimator = TangencyEstimator(DEFAULTS, model=wrong)  # default prior: k known to ±50 %
     feed(estimator, stream, use_z=False)
     e = estimator.estimate()
     assert abs(direction_error_rad(e, n)) < math.radians(0.5)
@@ -108,7 +108,7 @@ def test_tilt_motion_makes_k_observable():
     """While the gripper tilts (as the controller does), K is learnt from the known Δn."""
     _n, stream = scenario(1.2, 5, turns=1.0, tilt_rate_per_s=(-0.004, 0.003))
     wrong = ValveContact(k=1e4 * 1.4)
-    estimator = TangencyEstimator(model=wrong)
+    estimator = TangencyEstimator(DEFAULTS, model=wrong)
     feed(estimator, stream)
     e = estimator.estimate()
     assert e.k_observable
@@ -162,7 +162,7 @@ def test_contact_loss_and_bad_samples_raise_the_alarm_without_raising():
     estimator = TangencyEstimator(settings=K_KNOWN)
     feed(estimator, stream)
     assert estimator.estimate().alarm
-    fresh = TangencyEstimator()
+    fresh = TangencyEstimator(DEFAULTS)
     fresh.update(WrenchSample(0.0, [0, 0, 0, math.nan, 0, 0], 0.0))
     fresh.update(WrenchSample(0.001, [0, 0, 0], 0.0))  # malformed: ignored after the alarm
     assert fresh.estimate().alarm
@@ -180,7 +180,7 @@ def test_no_false_alarm_over_a_clean_turn_and_a_half():
 
 def test_internal_loop_model_matches_the_contact_model():
     """The estimator's fast Fourier model of the loop equals ValveContact over a period."""
-    estimator = TangencyEstimator()
+    estimator = TangencyEstimator(DEFAULTS)
     n = (0.06, -0.11)
     coeffs = estimator._loop_fit.shape_coeffs(*n)
     model = ValveContact(k=0.5, r_gripper=1.0, r_valve=1.0, offset=(0.0, 0.0, 0.0))

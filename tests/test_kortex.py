@@ -21,7 +21,7 @@ from hypothesis import strategies as st
 
 from align_ctrl.gen3 import JOINTS
 from align_ctrl.signals import JointCommand
-from hw.interfaces import DriverError, arm_drivers, create_arm
+from hw.interfaces import DriverError, LifecycleState, arm_drivers, create_arm
 from hw.kortex import (
     CONTINUOUS_JOINTS,
     KORTEX_WHEEL,
@@ -564,6 +564,51 @@ def test_close_is_idempotent_and_leaves_low_level_first(arm, device):
     assert not arm.connected
     with pytest.raises(DriverError, match="closed"):
         arm.start_servoing()
+
+
+def test_the_lifecycle_maps_onto_sessions_and_servoing_modes(arm, device):
+    with pytest.raises(DriverError, match=r"unconfigured: call configure\(\) first"):
+        arm.activate()
+    assert device.events == []
+    arm.configure()  # sessions only: no mode change, no command
+    assert arm.state is LifecycleState.INACTIVE
+    assert arm.connected
+    assert not any(e[0] == "SetServoingMode" for e in device.events)
+    arm.activate()
+    assert arm.state is LifecycleState.ACTIVE
+    assert device.mode == LOW_LEVEL
+    arm.deactivate()
+    assert arm.state is LifecycleState.INACTIVE
+    assert device.mode == SINGLE_LEVEL
+    arm.cleanup()
+    assert arm.state is LifecycleState.UNCONFIGURED
+    assert not arm.connected
+    assert device.events[-1] == ("tcp.disconnect",)
+
+
+def test_a_refused_return_to_single_level_is_the_error_state(arm, device):
+    arm.configure()
+    arm.activate()
+    device.fail_mode_change = True
+    with pytest.raises(DriverError, match="SINGLE_LEVEL_SERVOING"):
+        arm.deactivate()
+    assert arm.state is LifecycleState.ERROR  # the arm may still be in low-level servoing
+    assert arm.faulted
+    assert "SINGLE_LEVEL_SERVOING" in arm.fault_reason
+    with pytest.raises(DriverError):
+        arm.write(command(arm.read().q))  # nothing goes out any more
+    with pytest.raises(DriverError, match=r"state error .*recover\(\)"):
+        arm.activate()
+    arm.close()  # releases the sessions all the same
+    assert arm.state is LifecycleState.FINALIZED
+    assert ("tcp.disconnect",) in device.events
+
+
+def test_a_dry_run_read_configures_and_never_activates(arm, device):
+    arm.read()
+    assert arm.state is LifecycleState.INACTIVE
+    arm.stop_servoing()  # what the loop's end does: nothing to leave
+    assert not any(e[0] == "SetServoingMode" for e in device.events)
 
 
 def test_close_without_connecting_does_nothing(arm, device):

@@ -20,7 +20,12 @@ from hypothesis import strategies as st
 
 from align_ctrl.config import AlignConfig
 from align_ctrl.signals import WrenchReading
-from hw.interfaces import DriverError, create_wrench_sensor, wrench_sensor_drivers
+from hw.interfaces import (
+    DriverError,
+    LifecycleState,
+    create_wrench_sensor,
+    wrench_sensor_drivers,
+)
 from hw.netft_can import (
     DEFAULT_BASE_ID,
     NetFTCAN,
@@ -671,6 +676,40 @@ def test_start_raises_when_the_device_is_silent(buses, channel):
         emu.stop()
     assert drv.bus is None  # the bus it opened was released again
     assert emu.injected["silenced"] >= 1
+
+
+def test_a_failed_activation_keeps_the_bus_open_until_cleanup(buses, channel):
+    # configure() opens the bus, activate() checks the link: refused, the driver stays
+    # inactive with its bus (try again, or release it); start() is what releases it itself.
+    emu = NetFTCANEmulator(
+        buses(), constant_source([0.0] * 6), faults=FaultSpec(silence_after_s=0.0)
+    )
+    drv = NetFTCAN(
+        interface="virtual",
+        channel=channel,
+        counts_per_force=CPF,
+        counts_per_torque=CPT,
+        start_timeout_s=0.05,
+    )
+    drv.configure()
+    assert drv.state is LifecycleState.INACTIVE
+    assert drv.bus is not None
+    emu.start()
+    try:
+        with pytest.raises(DriverError, match="did not answer"):
+            drv.activate()
+    finally:
+        emu.stop()
+    assert drv.state is LifecycleState.INACTIVE
+    assert drv.bus is not None
+    assert not drv.faulted
+    drv.cleanup()
+    assert drv.state is LifecycleState.UNCONFIGURED
+    assert drv.bus is None
+    drv.close()
+    assert drv.state is LifecycleState.FINALIZED
+    with pytest.raises(DriverError, match="finalized"):
+        drv.start()
 
 
 def test_owned_bus_is_shut_down_by_close_and_given_bus_is_not(buses, channel):

@@ -19,7 +19,12 @@ from hypothesis import strategies as st
 
 from align_ctrl.config import AlignConfig
 from align_ctrl.signals import WrenchReading
-from hw.interfaces import DriverError, create_wrench_sensor, wrench_sensor_drivers
+from hw.interfaces import (
+    DriverError,
+    LifecycleState,
+    create_wrench_sensor,
+    wrench_sensor_drivers,
+)
 from hw.netft_protocol import (
     SEQUENCE_MODULUS,
     Arrival,
@@ -634,6 +639,40 @@ def test_bias_tares_the_current_load_and_restarts_the_stream(make):
 def test_bias_before_start_is_an_error():
     with pytest.raises(DriverError, match="start"):
         NetFTUDP(host="192.0.2.1").bias()
+
+
+def test_configure_reads_the_calibration_and_only_activate_streams(make):
+    emu, drv = make()
+    drv.configure()
+    assert drv.state is LifecycleState.INACTIVE
+    assert drv.calibration is not None  # read over TCP
+    emu.publish()
+    assert not emu.streaming  # nothing was asked for yet
+    assert drv.read() is None
+    with pytest.raises(DriverError, match=r"NetFTUDP is inactive: call activate\(\)"):
+        drv.bias()  # a bias restarts the stream: only while active
+    drv.activate()
+    assert drv.state is LifecycleState.ACTIVE
+    emu.publish()
+    assert drv.read() is not None
+    drv.deactivate()
+    emu.publish()
+    assert not emu.streaming
+    assert drv.read() is None
+    drv.activate()  # no new calibration read: still configured
+    emu.publish()
+    assert drv.read() is not None
+
+
+def test_a_bias_whose_stream_does_not_come_back_latches_a_fault(make):
+    emu, drv = make(start_retries=1, start_retry_interval_s=0.02)
+    drv.start()
+    emu.close()  # the box goes away
+    with pytest.raises(DriverError, match="no RDT data"):
+        drv.bias()
+    assert drv.state is LifecycleState.ACTIVE
+    assert drv.faulted
+    assert drv.fault_reason.startswith("the stream did not restart after BIAS")
 
 
 def test_timeout_is_counted_once_per_silence_episode(make):

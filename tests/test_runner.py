@@ -1,4 +1,5 @@
-"""The control loop: faults end in a smooth stop with their reason; nothing escapes the loop.
+"""The control loop: faults end in a smooth stop with their reason; nothing escapes the loop;
+observers see every tick, every event and the end.
 
 Each run is the sim closed loop in lockstep (deterministic), with one piece made to fail at
 a known tick. "Smooth" is checked on what the arm was sent: per tick the reference velocity
@@ -7,14 +8,25 @@ positions never jump, and the stop ends at rest.
 """
 
 import math
+import time
+from dataclasses import replace
 
 import numpy as np
 import pytest
 
-from align_ctrl.supervisor import SupervisorSettings
-from align_ctrl.loop import RunnerSettings, run_control_loop
-from sim.closed_loop import Scenario, build_pipeline, build_plant
+from align_ctrl.build import belief_R_base_sensor, build_pipeline, build_supervisor
+from align_ctrl.config import AlignConfig
+from align_ctrl.loop import (
+    LoopObserver,
+    RunLogObserver,
+    TickRecord,
+    run_control_loop,
+    runner_settings,
+)
+from align_ctrl.runlog import open_closed_loop_log, read_run_log
+from align_ctrl.supervisor import Supervisor
 from sim.plant import SimArm, SimWrenchSensor
+from sim.world import build_world
 
 A_MAX, J_MAX, DT = 2.0, 20.0, 0.001
 
@@ -38,12 +50,13 @@ class RecordingArm(SimArm):
 
 
 class FaultySensor(SimWrenchSensor):
-    """The plant's sensor, silent or raising from a given read on."""
+    """The plant's sensor, silent, raising or flagging a fault from a given read on."""
 
-    def __init__(self, plant, silent_from=None, raise_from=None, interrupt_at=None):
+    def __init__(self, plant, silent_from=None, raise_from=None, interrupt_at=None, fault_at=None):
         super().__init__(plant)
         self.reads = 0
         self.silent_from, self.raise_from, self.interrupt_at = silent_from, raise_from, interrupt_at
+        self.fault_at = fault_at
 
     def read(self):
         self.reads += 1
@@ -51,33 +64,71 @@ class FaultySensor(SimWrenchSensor):
             raise KeyboardInterrupt
         if self.raise_from is not None and self.reads >= self.raise_from:
             raise OSError("socket closed")
+        if self.fault_at is not None and self.reads >= self.fault_at:
+            self._latch_fault("stream did not restart after BIAS")
         if self.silent_from is not None and self.reads >= self.silent_from:
             return None
         return super().read()
 
 
-def _loop(seconds=1.5, arm_kw=None, sensor_kw=None, pipeline_hook=None, supervisor=None):
-    plant = build_plant(Scenario())
-    arm = RecordingArm(plant, **(arm_kw or {}))
-    sensor = FaultySensor(plant, **(sensor_kw or {}))
-    pipeline = build_pipeline(Scenario(), plant, plant.joint_state().q)
+@pytest.fixture
+def pipelines():
+    """Closes every pipeline a test builds (each has a refit worker process)."""
+    built = []
+    yield built
+    for pipeline in built:
+        pipeline.close()
+
+
+def _controller(config, world, sensor, pipelines):
+    """The controller and supervisor of ``config``, from the world's current joints."""
+    R_base_sensor = belief_R_base_sensor(config, world.R_base_sensor_nominal)
+    pipeline = build_pipeline(config, R_base_sensor, world.arm.read().q)
+    pipelines.append(pipeline)
+    return pipeline, build_supervisor(config, pipeline, sensor.describe)
+
+
+def _activate(*drivers):
+    for driver in drivers:
+        driver.configure()
+        driver.activate()
+
+
+def _lockstep(config):
+    return replace(runner_settings(config, realtime=False), freeze_gc=False)
+
+
+def _loop(
+    pipelines,
+    seconds=1.5,
+    arm_kw=None,
+    sensor_kw=None,
+    pipeline_hook=None,
+    overrides=None,
+    observers=(),
+    arm_class=None,
+    move=True,
+):
+    config = AlignConfig().overlay(overrides or {})
+    world = build_world(config)
+    arm = (arm_class or RecordingArm)(world.plant, **(arm_kw or {}))
+    sensor = FaultySensor(world.plant, **(sensor_kw or {}))
+    pipeline, supervisor = _controller(config, world, sensor, pipelines)
     if pipeline_hook is not None:
         pipeline_hook(pipeline)
-    from align_ctrl.supervisor import Supervisor
-
-    sup = Supervisor(supervisor, pipeline.kinematics.lower_limits, pipeline.kinematics.upper_limits)
-    arm.start_servoing()
-    sensor.start()
+    _activate(arm, sensor)
     result = run_control_loop(
         arm,
         sensor,
         pipeline,
-        sup,
+        supervisor,
         duration_s=seconds,
-        settings=RunnerSettings(freeze_gc=False),
-        world_step=plant.tick,
+        settings=_lockstep(config),
+        world_step=world.step,
+        observers=observers,
+        move=move,
     )
-    return result, arm, plant
+    return result, arm, world
 
 
 def _assert_smooth_to_rest(sent):
@@ -95,12 +146,12 @@ def _assert_smooth_to_rest(sent):
     assert np.max(np.abs(dq[-1])) < 1e-6  # ended at rest
 
 
-def test_completed_run_stops_smoothly_with_no_reason():
-    result, arm, _ = _loop(seconds=1.0)
+def test_completed_run_stops_smoothly_with_no_reason(pipelines):
+    result, arm, _ = _loop(pipelines, seconds=1.0)
     assert result.stop_reason is None
     assert result.control_ticks == 1000
     assert result.stop_ticks > 100  # it was turning at 0.63 rad/s: the stop takes a while
-    assert not arm.servoing
+    assert not arm.servoing  # the loop deactivated it
     _assert_smooth_to_rest(arm.sent)
 
 
@@ -109,18 +160,21 @@ def test_completed_run_stops_smoothly_with_no_reason():
     [
         ({"sensor_kw": {"silent_from": 700}}, "F/T data stale", 750),
         ({"sensor_kw": {"raise_from": 700}}, "sensor read failed: OSError: socket closed", 699),
+        ({"sensor_kw": {"fault_at": 700}}, "sensor fault: stream did not restart", 699),
         ({"arm_kw": {"fail_read_at": 700}}, "arm read failed: ConnectionError", 699),
     ],
 )
-def test_driver_faults_end_in_a_smooth_stop_with_their_reason(kwargs, needle, fault_tick):
-    result, arm, _ = _loop(**kwargs)
+def test_driver_faults_end_in_a_smooth_stop_with_their_reason(
+    pipelines, kwargs, needle, fault_tick
+):
+    result, arm, _ = _loop(pipelines, **kwargs)
     assert result.stop_reason.startswith(needle)
     assert abs(result.control_ticks - fault_tick) <= 2
     _assert_smooth_to_rest(arm.sent)
     assert not arm.servoing
 
 
-def test_a_controller_exception_is_caught_and_stops_smoothly():
+def test_a_controller_exception_is_caught_and_stops_smoothly(pipelines):
     def break_it(pipeline):
         original, calls = pipeline.decide, [0]
 
@@ -132,42 +186,40 @@ def test_a_controller_exception_is_caught_and_stops_smoothly():
 
         pipeline.decide = decide
 
-    result, arm, _ = _loop(pipeline_hook=break_it)
+    result, arm, _ = _loop(pipelines, pipeline_hook=break_it)
     assert result.stop_reason == "loop exception: ZeroDivisionError: bug in a task"
     _assert_smooth_to_rest(arm.sent)
 
 
-def test_ctrl_c_stops_smoothly():
-    result, arm, _ = _loop(sensor_kw={"interrupt_at": 600})
+def test_ctrl_c_stops_smoothly(pipelines):
+    watcher = Watcher()
+    result, arm, _ = _loop(pipelines, sensor_kw={"interrupt_at": 600}, observers=[watcher])
     assert result.stop_reason == "interrupted (Ctrl-C)"
     _assert_smooth_to_rest(arm.sent)
+    assert ("warning", "interrupted: smooth stop") in watcher.events
+    # The interrupted tick wrote nothing and is run again: every index once, in order.
+    assert [r.k for r in watcher.records] == list(range(result.ticks))
 
 
-def test_supervisor_limit_stops_the_real_loop():
+def test_supervisor_limit_stops_the_real_loop(pipelines):
     # A force limit below the ~4.5 N of the 5 mm offset (the compliant arm yields; rigid it
     # would be 2 k p_G = 100 N): stops on the first valid sample.
-    result, arm, _ = _loop(supervisor=SupervisorSettings(max_force_N=3.0))
+    result, arm, _ = _loop(pipelines, overrides={"supervisor.max_force_N": 3.0})
     assert result.stop_reason.startswith("force ")
     assert result.control_ticks <= 2
     _assert_smooth_to_rest(arm.sent)
 
 
-def test_real_time_mode_keeps_absolute_deadlines_and_reports_timing():
-    result, arm, _ = _loop(seconds=0.3)
-    plant = build_plant(Scenario())
-    arm = SimArm(plant)
-    sensor = SimWrenchSensor(plant)
-    pipeline = build_pipeline(Scenario(), plant, plant.joint_state().q)
-    from align_ctrl.supervisor import Supervisor
-
-    arm.start_servoing()
-    sensor.start()
-    settings = RunnerSettings(realtime=True, sched_fifo_priority=None)
-    import time
-
+def test_real_time_mode_keeps_absolute_deadlines_and_reports_timing(pipelines):
+    config = AlignConfig()
+    world = build_world(config)
+    sensor = SimWrenchSensor(world.plant)
+    pipeline, supervisor = _controller(config, world, sensor, pipelines)
+    _activate(world.arm, sensor)
+    settings = replace(runner_settings(config, realtime=True), sched_fifo_priority=None)
     t0 = time.monotonic()
     result = run_control_loop(
-        arm, sensor, pipeline, Supervisor(), 0.2, settings, world_step=plant.tick
+        world.arm, sensor, pipeline, supervisor, 0.2, settings, world_step=world.step
     )
     wall = time.monotonic() - t0
     assert result.stop_reason is None
@@ -181,101 +233,76 @@ def test_real_time_mode_keeps_absolute_deadlines_and_reports_timing():
 
 
 def test_bad_runner_settings_name_the_field():
+    settings = runner_settings(AlignConfig(), realtime=False)
     with pytest.raises(ValueError, match="rate_hz"):
-        RunnerSettings(rate_hz=0)
+        replace(settings, rate_hz=0)
     with pytest.raises(ValueError, match="spin_s"):
-        RunnerSettings(spin_s=0.01)
+        replace(settings, spin_s=0.01)
 
 
-def test_a_trip_after_the_controller_ran_does_not_step_ruckig_twice():
+def test_a_trip_after_the_controller_ran_does_not_step_ruckig_twice(pipelines, monkeypatch):
     # The supervisor's post-controller checks (QP failures, tilt limit, estimator alarm) trip
     # on a tick whose references Ruckig already produced: those go out, the stop starts next.
-    def trip_later(pipeline):
-        from align_ctrl.supervisor import Supervisor
+    original, calls = Supervisor.check_result, [0]
 
-        original = Supervisor.check_result
-        calls = [0]
+    def check_result(self, t, result):
+        calls[0] += 1
+        if calls[0] == 600:
+            return self.trip(t, "QP failed on 3 ticks in a row (injected)")
+        return original(self, t, result)
 
-        def check_result(self, t, result):
-            calls[0] += 1
-            if calls[0] == 600:
-                return self.trip(t, "QP failed on 3 ticks in a row (injected)")
-            return original(self, t, result)
-
-        Supervisor.check_result = check_result
-        pipeline._restore = lambda: setattr(Supervisor, "check_result", original)
-
-    holder = {}
-
-    def hook(pipeline):
-        trip_later(pipeline)
-        holder["p"] = pipeline
-
-    try:
-        result, arm, _ = _loop(pipeline_hook=hook)
-    finally:
-        holder["p"]._restore()
+    monkeypatch.setattr(Supervisor, "check_result", check_result)
+    result, arm, _ = _loop(pipelines)
     assert result.stop_reason == "QP failed on 3 ticks in a row (injected)"
     _assert_smooth_to_rest(arm.sent)
 
 
-def test_a_broken_world_step_stops_smoothly_instead_of_escaping():
-    plant = build_plant(Scenario())
-    arm, sensor = RecordingArm(plant), SimWrenchSensor(plant)
-    pipeline = build_pipeline(Scenario(), plant, plant.joint_state().q)
-    from align_ctrl.supervisor import Supervisor
-
+def test_a_broken_world_step_stops_smoothly_instead_of_escaping(pipelines):
+    config = AlignConfig()
+    world = build_world(config)
+    arm, sensor = RecordingArm(world.plant), SimWrenchSensor(world.plant)
+    pipeline, supervisor = _controller(config, world, sensor, pipelines)
     ticks = [0]
 
     def world_step():
         ticks[0] += 1
         if ticks[0] == 400:
             raise OSError("emulator socket closed")
-        plant.tick()
+        world.step()
 
-    arm.start_servoing()
-    sensor.start()
-    result = run_control_loop(
-        arm, sensor, pipeline, Supervisor(), 1.0, RunnerSettings(freeze_gc=False), world_step
-    )
+    _activate(arm, sensor)
+    result = run_control_loop(arm, sensor, pipeline, supervisor, 1.0, _lockstep(config), world_step)
     assert result.stop_reason == "world step failed: OSError: emulator socket closed"
     _assert_smooth_to_rest(arm.sent)
 
 
 class FaultingArm(RecordingArm):
     """A driver that loses its link at a given read: freezes its state and, if ``flags``,
-    says so through ``faulted`` / ``fault_reason`` (as hw.kortex does)."""
+    latches a fault through the interface (as hw.kortex's watchdog does)."""
 
     def __init__(self, plant, fault_at, flags):
         super().__init__(plant)
-        self.fault_at, self.flags = fault_at, flags
-        self.faulted, self.fault_reason, self._frozen = False, "", None
+        self.fault_at, self.flags, self._frozen = fault_at, flags, None
 
     def read(self):
         state = super().read()  # counts the read
         if self.reads < self.fault_at:
             return state
         if self.flags:
-            self.faulted, self.fault_reason = True, "5 Refresh timeouts in a row"
+            self._latch_fault("5 Refresh timeouts in a row")
         if self._frozen is None:
             self._frozen = state
         return self._frozen
 
 
 @pytest.mark.parametrize("flags_fault", [True, False])
-def test_an_arm_that_loses_its_link_is_stopped(flags_fault):
+def test_an_arm_that_loses_its_link_is_stopped(pipelines, flags_fault):
     # With the fault flag: stop at once. Without it (a driver that only freezes its state):
     # stop once the state has not moved for the sensor timeout, counted in loop ticks.
-    plant = build_plant(Scenario())
-    arm = FaultingArm(plant, fault_at=500, flags=flags_fault)
-    sensor = SimWrenchSensor(plant)
-    pipeline = build_pipeline(Scenario(), plant, plant.joint_state().q)
-    from align_ctrl.supervisor import Supervisor
-
-    arm.start_servoing()
-    sensor.start()
-    result = run_control_loop(
-        arm, sensor, pipeline, Supervisor(), 1.5, RunnerSettings(freeze_gc=False), plant.tick
+    result, arm, _ = _loop(
+        pipelines,
+        arm_class=FaultingArm,
+        arm_kw={"fault_at": 500, "flags": flags_fault},
     )
     if flags_fault:
         assert result.stop_reason == "arm fault: 5 Refresh timeouts in a row"
@@ -284,3 +311,164 @@ def test_an_arm_that_loses_its_link_is_stopped(flags_fault):
         assert result.stop_reason.startswith("arm feedback stale")
         assert 540 <= result.control_ticks <= 560  # 50 ms of 1 ms ticks after the freeze
     _assert_smooth_to_rest(arm.sent)
+
+
+# -- observers -------------------------------------------------------------------------------
+
+
+class Watcher(LoopObserver):
+    """Keeps everything it is shown."""
+
+    name = "watcher"
+
+    def __init__(self):
+        self.records: list[TickRecord] = []
+        self.events: list[tuple[str, str]] = []
+        self.ends = []
+
+    def on_tick(self, record):
+        self.records.append(record)
+
+    def on_event(self, t, level, text):
+        self.events.append((level, text))
+
+    def on_end(self, result):
+        self.ends.append(result)
+
+
+def test_an_observer_sees_every_tick_the_stop_event_and_the_end(pipelines):
+    watcher = Watcher()
+    result, arm, _ = _loop(pipelines, seconds=0.3, observers=[watcher])
+    records = watcher.records
+    assert [r.k for r in records] == list(range(result.ticks))
+    assert watcher.ends == [result]
+    assert watcher.events == [(level, text) for _, level, text in result.events]
+    assert ("info", "stopping: completed") in watcher.events
+    assert watcher.events[-1] == ("info", "at rest; servoing stopped")
+    # Control ticks carry the controller's tick; the stop ticks only the stop's references.
+    control = [r for r in records if not r.stopping]
+    stopping = [r for r in records if r.stopping]
+    assert len(control) == result.control_ticks == 300
+    assert len(stopping) == result.stop_ticks
+    assert all(r.result is not None and r.command is r.result.command for r in control)
+    assert all(r.result is None and r.command is not None for r in stopping)
+    # What the observers saw is what was sent.
+    sent = np.array([q for q, _ in arm.sent])
+    np.testing.assert_array_equal(np.array([r.command.q for r in records]), sent)
+    assert [r.t for r in records] == [r.state.t for r in records]
+
+
+def test_an_observer_sees_the_fault_that_stops_the_loop(pipelines):
+    watcher = Watcher()
+    result, _, _ = _loop(pipelines, sensor_kw={"raise_from": 100}, observers=[watcher])
+    stop = ("error", f"stopping: {result.stop_reason}")
+    assert result.stop_reason.startswith("sensor read failed")
+    assert watcher.events.index(stop) < len(watcher.events) - 1  # then: at rest
+    assert watcher.ends == [result]
+
+
+class FailingObserver(LoopObserver):
+    name = "plotter"
+
+    def __init__(self, fail_at):
+        self.fail_at, self.calls = fail_at, 0
+
+    def on_tick(self, record):
+        self.calls += 1
+        if record.k == self.fail_at:
+            raise RuntimeError("window closed")
+
+
+def test_a_failing_observer_is_detached_and_stops_the_loop_smoothly(pipelines):
+    failing, watcher = FailingObserver(fail_at=200), Watcher()
+    result, arm, _ = _loop(pipelines, observers=[failing, watcher])
+    assert result.stop_reason == "plotter failed: RuntimeError: window closed"
+    assert failing.calls == 201  # never called again
+    assert len(watcher.records) == result.ticks  # the others go on to the end
+    assert result.control_ticks == 201
+    _assert_smooth_to_rest(arm.sent)
+
+
+class SlowObserver(LoopObserver):
+    def on_tick(self, record):
+        time.sleep(2e-3)
+
+
+def test_timing_counts_the_observers_in_the_compute_time(pipelines):
+    result, _, _ = _loop(pipelines, seconds=0.02, observers=[SlowObserver()])
+    assert np.all(result.compute_s >= 2e-3)
+    assert result.compute_s.shape == result.lateness_s.shape == (result.ticks,)
+
+
+def test_the_run_log_observer_writes_every_tick_and_event(pipelines, tmp_path):
+    path = tmp_path / "run.mcap"
+    config = AlignConfig()
+    world = build_world(config)
+    sensor = SimWrenchSensor(world.plant)
+    pipeline, supervisor = _controller(config, world, sensor, pipelines)
+    _activate(world.arm, sensor)
+    with open_closed_loop_log(path, config={"test": True}) as log:
+        result = run_control_loop(
+            world.arm,
+            sensor,
+            pipeline,
+            supervisor,
+            0.1,
+            _lockstep(config),
+            world.step,
+            observers=[RunLogObserver(log, pipeline)],
+        )
+    run = read_run_log(path)
+    assert len(run.times("/tick")) == result.ticks
+    assert len(run.times("/estimate")) == result.control_ticks
+    assert [m["text"] for _, m in run["/event"]] == [text for _, _, text in result.events]
+
+
+class BrokenLog:
+    """A run log whose disk fills up at the ``fail_at``-th tick."""
+
+    def __init__(self, fail_at):
+        self.fail_at, self.ticks, self.events, self.flushed = fail_at, 0, [], False
+
+    def tick(self, *args):
+        self.ticks += 1
+        if self.ticks == self.fail_at:
+            raise OSError(28, "No space left on device")
+
+    def wrench(self, *args):
+        pass
+
+    def estimate(self, *args):
+        pass
+
+    def event(self, t, level, text):
+        self.events.append(text)
+
+    def flush(self):
+        self.flushed = True
+
+
+def test_a_failing_log_write_stops_smoothly_and_the_log_is_left_alone(pipelines):
+    config = AlignConfig()
+    world = build_world(config)
+    arm, sensor = RecordingArm(world.plant), SimWrenchSensor(world.plant)
+    pipeline, supervisor = _controller(config, world, sensor, pipelines)
+    _activate(arm, sensor)
+    log = BrokenLog(fail_at=300)
+    result = run_control_loop(
+        arm, sensor, pipeline, supervisor, 1.0, _lockstep(config), world.step, log=log
+    )
+    assert result.stop_reason.startswith("log write failed: OSError")
+    assert log.ticks == 300  # detached: nothing more is written, nor flushed
+    assert log.events == []
+    assert not log.flushed
+    _assert_smooth_to_rest(arm.sent)
+
+
+def test_a_dry_run_writes_nothing_and_says_so(pipelines):
+    watcher = Watcher()
+    result, arm, _ = _loop(pipelines, seconds=0.05, observers=[watcher], move=False)
+    assert arm.sent == []
+    assert result.stop_reason is None
+    assert watcher.events[-1] == ("info", "dry run ended: no command was sent")
+    assert len(watcher.records) == result.ticks == result.control_ticks + 1

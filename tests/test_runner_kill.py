@@ -1,10 +1,11 @@
 """SIGKILL mid-run: the real-time runner's MCAP log keeps all but the last 100 ms.
 
 A child process runs the closed loop with the sim drivers in real time (what `align-ctrl run`
-does on the default configuration), logging every tick, and reports its loop time on stdout
-every 10 ms. The parent kills it with SIGKILL after ~1.2 s of loop time; the last time it
-heard is a lower bound of how far the loop got. The recovered log must reach that time minus
-the flush interval (100 ms of log time) minus one tick.
+does on the default configuration), logging every tick (the run-log observer), and reports
+its loop time on stdout every 10 ms (a second observer). The parent kills it with SIGKILL
+after ~1.2 s of loop time; the last time it heard is a lower bound of how far the loop got.
+The recovered log must reach that time minus the flush interval (100 ms of log time) minus
+one tick.
 """
 
 import os
@@ -23,25 +24,30 @@ REPO = Path(__file__).resolve().parents[1]
 _CHILD = textwrap.dedent(
     """
     import sys
-    from align_ctrl.cli.wiring import open_devices, prepare_loop
+    from dataclasses import replace
+
     from align_ctrl.config import AlignConfig
+    from align_ctrl.loop import LoopObserver, RunLogObserver, run_control_loop, runner_settings
     from align_ctrl.runlog import open_closed_loop_log
-    from align_ctrl.loop import RunnerSettings, run_control_loop
+    from sim.closed_loop import prepare_closed_loop
+
+    class Report(LoopObserver):
+        def on_tick(self, record):
+            if record.k % 10 == 0:
+                print(f"{record.t:.6f}", flush=True)
 
     config = AlignConfig()
-    devices = open_devices(config)
-    pipeline, supervisor = prepare_loop(config, devices)
+    parts = prepare_closed_loop(config)
+    arm, sensor = parts.world.arm, parts.sensor
     log = open_closed_loop_log(sys.argv[1], config={"child": True})
-    devices.arm.start_servoing()
-
-    def report(k, state, reading, result):
-        if k % 10 == 0:
-            print(f"{state.t:.6f}", flush=True)
-
+    for driver in (arm, sensor):
+        driver.configure()
+        driver.activate()
     run_control_loop(
-        devices.arm, devices.sensor, pipeline, supervisor, duration_s=30.0,
-        settings=RunnerSettings(realtime=True, sched_fifo_priority=None),
-        world_step=devices.world_step, on_tick=report, log=log,
+        arm, sensor, parts.pipeline, parts.supervisor, duration_s=30.0,
+        settings=replace(runner_settings(config, realtime=True), sched_fifo_priority=None),
+        world_step=parts.world.step,
+        observers=[RunLogObserver(log, parts.pipeline), Report()],
     )
     """
 )

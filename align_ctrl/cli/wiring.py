@@ -85,4 +85,4 @@ def prepare_loop(config: AlignConfig, devices: Devices) -> tuple[AlignmentPipeli
     devices.sensor.start()
     q_start = devices.arm.read().q
     pipeline = build_pipeline(config, devices.R_base_sensor, q_start)
-    return pipeline, build_supervisor(config, pipeline, getattr(devices.sensor, "describe", None))
+    return pipeline, build_supervisor(config, pipeline, devices.sensor.describe)

@@ -2,9 +2,13 @@
 
 Output folder (``out_dir``):
 
-* ``study.json`` — the study's name, its :func:`~sim.study.spec.spec_hash` (path, turns and
-  the set of point ids) and the validated spec. A rerun into the same folder checks the hash and
-  refuses results of a different study.
+* ``study.json`` — the study's name, its :func:`~sim.study.spec.spec_hash` (path, turns, the
+  base configuration's digest and the set of point ids), the validated spec and the keys in
+  which the base configuration differs from the embedded defaults. A rerun into the same
+  folder checks the hash and refuses results of a different study — also of the same study
+  file on another base configuration (another ``[study] config`` or ``--set``).
+* ``base_config.toml`` — the whole base configuration the points are overlays on, as a
+  configuration file (``align-ctrl config show --config OUT/base_config.toml``).
 * ``results.csv`` — one row per finished point, columns :data:`COLUMNS`: ``point_id``, every
   parameter (:data:`~sim.study.spec.PARAMETER_NAMES`), the metrics (:data:`METRIC_COLUMNS`;
   ``None`` is an empty cell), ``path``, ``wall_s`` (s of wall clock spent on the point: its
@@ -16,7 +20,9 @@ can at worst leave one torn last line, which the next run drops (it is a chunk t
 been recorded). Rows already in the file are never rewritten.
 
 Resume: a rerun skips the points that already have a row without ``error``; points that raised
-are retried (their new row follows the old one and :func:`read_results` keeps the last).
+are retried (their new row follows the old one and :func:`read_results` keeps the last). A
+row is only ever reused for the same simulation: point ids fold in the base configuration's
+digest, and the spec hash refuses a folder written on another base.
 
 Reproducibility: every point is seeded by its own parameters (``seed`` is one of them) and
 chunks are cut from the whole study in a fixed order (``chunk_size`` points each, whatever is
@@ -32,6 +38,7 @@ import contextlib
 import csv
 import io
 import json
+import math
 import multiprocessing
 import numbers
 import os
@@ -45,7 +52,15 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any, TextIO
 
-from sim.study.spec import PARAMETER_NAMES, StudySpec, expand_points, spec_hash
+from align_ctrl.config import AlignConfig, flatten, to_toml
+from sim.study.spec import (
+    PARAMETER_NAMES,
+    StudySpec,
+    base_config,
+    config_digest,
+    expand_points,
+    spec_hash,
+)
 
 __all__ = [
     "COLUMNS",
@@ -98,11 +113,13 @@ _INT_COLUMNS = {"seed", "ticks", "joint_limit_violations", "qp_failures", "super
 
 RESULTS_NAME = "results.csv"
 STUDY_NAME = "study.json"
+BASE_CONFIG_NAME = "base_config.toml"
 LOCK_NAME = ".lock"
 
-# evaluate(points, turns) -> one metrics dict per point, in order. points are complete
-# parameter dicts (no point_id); turns is the number of valve turns per episode.
-Evaluate = Callable[[Sequence[dict[str, Any]], float], list[dict[str, Any]]]
+# evaluate(points, turns, base) -> one metrics dict per point, in order. points are complete
+# parameter dicts (no point_id); turns is the number of valve turns per episode; base is the
+# configuration the points are overlays on (sim.study.params.point_config).
+Evaluate = Callable[[Sequence[dict[str, Any]], float, AlignConfig], list[dict[str, Any]]]
 
 
 class StudyError(RuntimeError):
@@ -132,34 +149,44 @@ class StudyRun:
 # --------------------------------------------------------------------------- evaluation
 
 
-def evaluate_full(points: Sequence[dict[str, Any]], turns: float) -> list[dict[str, Any]]:
+def evaluate_full(
+    points: Sequence[dict[str, Any]], turns: float, base: AlignConfig
+) -> list[dict[str, Any]]:
     """Each point on the full-stack simulation (sim/closed_loop.py), one after the other."""
     from sim.study.params import full_point_metrics
 
-    return [{**full_point_metrics(p, turns), "path": "full"} for p in points]
+    return [{**full_point_metrics(p, turns, base), "path": "full"} for p in points]
 
 
-def evaluate_reduced(points: Sequence[dict[str, Any]], turns: float) -> list[dict[str, Any]]:
+def evaluate_reduced(
+    points: Sequence[dict[str, Any]], turns: float, base: AlignConfig
+) -> list[dict[str, Any]]:
     """All points at once on the vectorised reduced model (sim/reduced.py)."""
     from sim.reduced import simulate_reduced  # lazy: only this path needs it
 
-    return simulate_reduced(points, turns=turns)
+    return simulate_reduced(points, base.overlay({"runner.turns": float(turns)}))
 
 
-def default_evaluate(path: str) -> Evaluate:
-    """The evaluation function of ``path``; checks here, in the parent, that it imports."""
+def default_evaluate(path: str, base: AlignConfig | None = None) -> Evaluate:
+    """The evaluation function of ``path``; checks here, in the parent, that it imports and
+    (reduced path) that it models ``base``, so a study it cannot run fails before it starts."""
     if path == "full":
         return evaluate_full
     if path != "reduced":
         raise StudyInputError(f"unknown path {path!r}; use 'reduced' or 'full'")
     try:
-        from sim.reduced import simulate_reduced  # noqa: F401
+        from sim.reduced import check_reduced_config
     except ImportError as error:
         raise StudyInputError(
-            f"path = 'reduced' needs sim/reduced.py with simulate_reduced(points, turns), which"
+            f"path = 'reduced' needs sim/reduced.py with simulate_reduced(points, base), which"
             f" cannot be imported here ({error}). Fix: install/finish sim/reduced.py, or set"
             ' path = "full" in [study] (the full stack, about 2-3 s per point per turn).'
         ) from None
+    if base is not None:
+        try:
+            check_reduced_config(base)
+        except ValueError as error:
+            raise StudyInputError(str(error)) from None
     return evaluate_reduced
 
 
@@ -189,7 +216,7 @@ def _check_result(result: Any, n: int) -> list[dict[str, Any]]:
 
 
 def _run_chunk(
-    evaluate: Evaluate, turns: float, chunk: Sequence[dict[str, Any]]
+    evaluate: Evaluate, turns: float, base: AlignConfig, chunk: Sequence[dict[str, Any]]
 ) -> list[tuple[str, dict[str, Any] | None, str, float]]:
     """Evaluate one chunk (in a worker): ``(point_id, metrics or None, error, wall_s)`` each.
 
@@ -200,7 +227,7 @@ def _run_chunk(
     ids = [p["point_id"] for p in chunk]
     start = time.perf_counter()
     try:
-        results = evaluate(params, turns)
+        results = evaluate(params, turns, base)
     except Exception as error:
         if len(chunk) == 1:
             return [(ids[0], None, _one_line(error), time.perf_counter() - start)]
@@ -212,7 +239,7 @@ def _run_chunk(
     for pid, p in zip(ids, params, strict=True):
         start = time.perf_counter()
         try:
-            metrics = _check_result(evaluate([p], turns), 1)[0]
+            metrics = _check_result(evaluate([p], turns, base), 1)[0]
         except StudyError:
             raise
         except Exception as error:
@@ -552,7 +579,42 @@ def _locked(out_dir: Path) -> Iterator[None]:
             fcntl.flock(handle, fcntl.LOCK_UN)
 
 
-def _check_study_json(out_dir: Path, spec: StudySpec, digest: str, total: int) -> None:
+def _json_safe(value: Any) -> Any:
+    """``value`` with non-finite floats as strings ("inf"): study.json stays standard JSON."""
+    if isinstance(value, float) and not math.isfinite(value):
+        return repr(value)
+    if isinstance(value, list | tuple):
+        return [_json_safe(item) for item in value]
+    return value
+
+
+def base_changes(base: AlignConfig) -> dict[str, Any]:
+    """The keys (dotted) in which ``base`` differs from the embedded defaults, with their
+    values: how a study's base configuration is recorded and reported."""
+    from align_ctrl.config import load_config
+
+    defaults = dict(flatten(load_config().model_dump(mode="json")))
+    return {
+        key: _json_safe(value)
+        for key, value in flatten(base.model_dump(mode="json"))
+        if key not in defaults or defaults[key] != value
+    }
+
+
+def _base_difference(recorded: dict[str, Any], base: AlignConfig) -> str:
+    """Why a recorded study's base configuration is not ``base``, or "" if it is the same."""
+    old = recorded.get("base_config")
+    if not isinstance(old, dict) or old.get("digest") == config_digest(base):
+        return ""
+    before, now = old.get("changes", {}), base_changes(base)
+    keys = sorted(k for k in set(before) | set(now) if before.get(k) != now.get(k))
+    listed = ", ".join(keys[:6]) + (", …" if len(keys) > 6 else "")
+    return f" Its base configuration differs in {listed or 'the embedded defaults'}."
+
+
+def _check_study_json(
+    out_dir: Path, spec: StudySpec, base: AlignConfig, digest: str, total: int
+) -> None:
     study_json, results = out_dir / STUDY_NAME, out_dir / RESULTS_NAME
     if study_json.exists():
         try:
@@ -567,7 +629,8 @@ def _check_study_json(out_dir: Path, spec: StudySpec, digest: str, total: int) -
             raise StudyInputError(
                 f"{out_dir} holds results of a different study ({recorded.get('name')!r},"
                 f" spec hash {old[:12]}; this one is {spec.study.name!r}, {digest[:12]}):"
-                " other points, path or turns. Fix: give another --out folder, or delete"
+                " other points, path, turns or base configuration."
+                f"{_base_difference(recorded, base)} Fix: give another --out folder, or delete"
                 f" {out_dir} to start this study over."
             )
         return
@@ -578,8 +641,10 @@ def _check_study_json(out_dir: Path, spec: StudySpec, digest: str, total: int) -
         )
     from align_ctrl import __version__
 
+    # The base configuration first: a folder with study.json always has its base beside it.
+    _write_atomic(out_dir / BASE_CONFIG_NAME, to_toml(base).encode("utf-8"))
     body = {
-        "format": 1,
+        "format": 2,
         "name": spec.study.name,
         "spec_hash": digest,
         "path": spec.study.path,
@@ -588,6 +653,11 @@ def _check_study_json(out_dir: Path, spec: StudySpec, digest: str, total: int) -
         "created": datetime.now(UTC).isoformat(timespec="seconds"),
         "align_ctrl_version": __version__,
         "spec": spec.model_dump(mode="json"),
+        "base_config": {
+            "digest": config_digest(base),
+            "file": BASE_CONFIG_NAME,
+            "changes": base_changes(base),  # from the embedded defaults
+        },
     }
     _write_atomic(study_json, (json.dumps(body, indent=2) + "\n").encode("utf-8"))
 
@@ -604,6 +674,7 @@ def run_study(
     progress: bool = True,
     evaluate: Evaluate | None = None,
     *,
+    base: AlignConfig | None = None,
     echo: Callable[[str], None] | None = None,
     stream: TextIO | None = None,
 ) -> StudyRun:
@@ -617,9 +688,14 @@ def run_study(
         scheduler: ``"tcp://HOST:PORT"`` of a Dask scheduler, or a ``distributed.Client`` or
             cluster object (e.g. a ``LocalCluster``); needs the optional ``distributed``.
         progress: Draw a progress bar on ``stream`` (stderr) when it is a terminal.
-        evaluate: ``evaluate(points, turns) -> [metrics]``, replacing the path's evaluation
-            (:func:`default_evaluate`): the hook for test doubles and other models. It must
-            be a module-level function to reach worker processes (pickled by reference).
+        evaluate: ``evaluate(points, turns, base) -> [metrics]``, replacing the path's
+            evaluation (:func:`default_evaluate`): the hook for test doubles and other models.
+            It must be a module-level function to reach worker processes (pickled by
+            reference).
+        base: The configuration the points are overlays on (every key a point does not set;
+            see :mod:`sim.study.params`). Default: :func:`sim.study.spec.base_config` of
+            ``spec`` — its ``[study] config`` relative to the current directory, or the
+            embedded defaults. The CLI passes the one of the study file with ``--set``.
         echo: Called with one-line status messages (start, dropped torn line); default none.
         stream: Where the progress bar goes (default ``sys.stderr``).
 
@@ -632,17 +708,21 @@ def run_study(
 
     Raises:
         StudyInputError: another study's results in ``out_dir``, another run writing to it,
-            missing ``distributed`` or ``sim.reduced``, an unreachable scheduler, an
-            ``evaluate`` that cannot reach the workers. Nothing is computed.
+            missing ``distributed`` or ``sim.reduced``, a base configuration the reduced path
+            does not model, an unreachable scheduler, an ``evaluate`` that cannot reach the
+            workers. Nothing is computed.
+        ConfigError: a base configuration file that cannot be read, or a study value that
+            is outside its configuration key's range. Nothing is computed.
         StudyError: a worker that died, or an ``evaluate`` that broke its contract; the
             finished rows are kept: rerun to resume.
     """
     say = echo or (lambda _message: None)
     started = time.monotonic()
     out_dir = Path(out_dir)
-    points = expand_points(spec)
-    digest = spec_hash(spec, points)
-    evaluate = evaluate or default_evaluate(spec.study.path)
+    base = base_config(spec) if base is None else base
+    points = expand_points(spec, base)
+    digest = spec_hash(spec, base, points)
+    evaluate = evaluate or default_evaluate(spec.study.path, base)
     if scheduler is None and workers != 0:
         try:
             pickle.dumps(evaluate)
@@ -653,7 +733,7 @@ def run_study(
             ) from None
     out_dir.mkdir(parents=True, exist_ok=True)  # only once the study can run at all
     with _locked(out_dir):
-        _check_study_json(out_dir, spec, digest, len(points))
+        _check_study_json(out_dir, spec, base, digest, len(points))
         results = _ResultsFile(out_dir / RESULTS_NAME, say)
         try:
             todo = [p for p in points if p["point_id"] not in results.done]
@@ -684,7 +764,7 @@ def run_study(
                         spec.study.name, len(points), skipped, progress, stream or sys.stderr
                     )
                     futures = [
-                        executor.submit(_run_chunk, evaluate, spec.study.turns, chunk)
+                        executor.submit(_run_chunk, evaluate, spec.study.turns, base, chunk)
                         for chunk in chunks
                     ]
                     try:

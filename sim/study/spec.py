@@ -8,6 +8,7 @@ A study file has four tables (``config/study.toml`` is the commented template)::
     turns = 1.0             # valve turns per episode (10 s each)
     seed = 0                # seeds [random] sampling; the noise seed unless [scenarios] sets it
     chunk_size = 100        # points per task (default: 100 reduced, 1 full)
+    config = "lab.toml"     # the base configuration, relative to this file (default: embedded)
 
     [grid]                  # gains: cartesian product of the listed values
     tilt_gain_per_s = [1.0, 3.0]
@@ -21,14 +22,21 @@ A study file has four tables (``config/study.toml`` is the commented template)::
     misalignment_deg = [2.0, 8.0]
 
 Gains are the names of :data:`sim.study.params.GAINS` plus ``controller``; scenario parameters
-are :data:`sim.study.params.SCENARIO`. Parameters a study does not list keep their defaults.
+are :data:`sim.study.params.SCENARIO`; each is a key of the configuration. A point is an
+overlay on the study's *base configuration* (:func:`base_config`: ``[study] config`` and the
+command line's ``--set`` on top of the embedded defaults): parameters a study does not list
+keep the base configuration's values, and every key that is no study parameter (the
+controller's posture gain, the sensor noise, …) is the base's.
 
-Every point is *complete* (all parameters, defaults filled in) and carries a ``point_id``: the
-first 16 hex digits of the SHA-256 of its parameters as canonical JSON (sorted names, floats
-by ``repr``). It depends on the values only — not on the order of the tables, on ``1`` vs
-``1.0``, on the machine or on the run — so a rerun recognises the points it already has.
-Changing a default in params.py changes the ids of the points that use it, which is right:
-they are different simulations.
+Every point is *complete* (all parameters, the base's values filled in) and carries a
+``point_id``: the first 16 hex digits of the SHA-256 of its parameters as canonical JSON
+(sorted names, floats by ``repr``) together with the digest of the whole base configuration
+(:func:`config_digest`). It depends on the values only — not on the order of the tables, on
+``1`` vs ``1.0``, on the machine or on the run — so a rerun recognises the points it already
+has. Any change of the base configuration (a ``--set``, another ``[study] config``, or a new
+embedded default) changes every id, which is right: they are different simulations. The
+spec hash that guards a results folder (:func:`spec_hash`) holds the base digest too, so a
+rerun with another base configuration into the same folder is refused, not resumed.
 """
 
 from __future__ import annotations
@@ -44,8 +52,16 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
-from align_ctrl.config import ConfigError, read_toml
-from sim.study.params import CONTROLLER_MODES, GAINS, SCENARIO, complete_point
+from align_ctrl.config import AlignConfig, ConfigError, load_config, read_toml
+from sim.study.params import (
+    CONTROLLER_MODES,
+    GAINS,
+    PARAMETERS,
+    SCENARIO,
+    base_point,
+    complete_point,
+    point_config,
+)
 
 __all__ = [
     "GAIN_NAMES",
@@ -56,11 +72,14 @@ __all__ = [
     "Range",
     "StudySection",
     "StudySpec",
+    "base_config",
+    "config_digest",
     "expand_points",
     "load_spec",
     "parse_spec",
     "point_id",
     "spec_hash",
+    "study_seed",
 ]
 
 GAIN_NAMES: tuple[str, ...] = ("controller", *GAINS)
@@ -120,7 +139,7 @@ def _check_value(table: str, name: str, value: Any) -> Any:
 
 
 def _describe_parameter(name: str) -> str:
-    return {**GAINS, **SCENARIO}[name][1]
+    return PARAMETERS[name].description
 
 
 def _check_names(table: str, names: list[str], allowed: tuple[str, ...]) -> None:
@@ -169,9 +188,20 @@ class StudySection(_Strict):
         "reduced", description='"reduced": sim/reduced.py (vectorised); "full": sim/closed_loop.py'
     )
     turns: float = Field(1.0, gt=0, le=20, description="valve turns per episode (10 s each)")
-    seed: int = Field(0, ge=0, description="seeds [random]; the noise seed by default")
+    seed: int | None = Field(
+        None,
+        ge=0,
+        description="seeds [random]; the noise seed of every point unless [scenarios] sets"
+        " seed (None: the base configuration's world.seed, for both)",
+    )
     chunk_size: int | None = Field(
         None, ge=1, le=100_000, description="points per task (None: 100 reduced, 1 full)"
+    )
+    config: str | None = Field(
+        None,
+        min_length=1,
+        description="base configuration TOML file, relative to the study file (None: the"
+        " embedded defaults)",
     )
 
     @field_validator("name")
@@ -316,9 +346,46 @@ def load_spec(path: str | Path) -> StudySpec:
     return parse_spec(data, str(path))
 
 
-def _canonical(point: dict[str, Any]) -> dict[str, Any]:
-    """``point`` completed with defaults and normalised (floats, int seed, str controller)."""
-    full = complete_point(point)
+def base_config(
+    spec: StudySpec,
+    study_file: str | Path | None = None,
+    overrides: dict[str, Any] | None = None,
+) -> AlignConfig:
+    """The base configuration of a study: ``[study] config`` (relative to the folder of
+    ``study_file``; without one, to the current directory) or the embedded defaults, with
+    ``overrides`` (dotted keys, e.g. from ``--set``) on top. A :class:`ConfigError` names the
+    file or key and the fix."""
+    path: Path | None = None
+    if spec.study.config is not None:
+        path = Path(spec.study.config)
+        if not path.is_absolute() and study_file is not None:
+            path = Path(study_file).parent / path
+    try:
+        return load_config(path, overrides)
+    except ConfigError as error:
+        if path is None:
+            raise
+        where = f"study.config = {spec.study.config!r}"
+        raise ConfigError(f"{where} (the base configuration, {path}): {error}") from None
+
+
+def config_digest(config: AlignConfig) -> str:
+    """SHA-256 (hex) of the whole configuration as canonical JSON (sorted keys; inf as
+    ``Infinity``): what point ids and the spec hash fold in."""
+    text = json.dumps(config.model_dump(mode="json"), sort_keys=True, separators=(",", ":"))
+    return hashlib.sha256(text.encode("utf-8")).hexdigest()
+
+
+def study_seed(spec: StudySpec, base: AlignConfig) -> int:
+    """The seed of ``[random]`` and the noise seed of the points that do not list one:
+    ``[study] seed``, or else the base configuration's ``world.seed``."""
+    return spec.study.seed if spec.study.seed is not None else base.world.seed
+
+
+def _canonical(point: dict[str, Any], base: AlignConfig, defaults: dict[str, Any]) -> dict:
+    """``point`` completed from ``base`` (whose :func:`~sim.study.params.base_point` is
+    ``defaults``) and normalised (floats, int seed, str controller)."""
+    full = complete_point(point, base, defaults)
     out: dict[str, Any] = {}
     for name in PARAMETER_NAMES:
         value = full[name]
@@ -331,14 +398,21 @@ def _canonical(point: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
-def point_id(point: dict[str, Any]) -> str:
-    """Stable id of a point: 16 hex digits of SHA-256 over its completed parameters.
+def _hash_point(params: dict[str, Any], base_digest: str) -> str:
+    body = [base_digest, sorted(params.items())]
+    text = json.dumps(body, separators=(",", ":"), allow_nan=False)
+    return hashlib.sha256(text.encode("utf-8")).hexdigest()[:16]
+
+
+def point_id(point: dict[str, Any], base: AlignConfig) -> str:
+    """Stable id of a point on ``base``: 16 hex digits of SHA-256 over its completed
+    parameters and :func:`config_digest` of ``base`` (so another base configuration gives
+    other ids: other simulations).
 
     A ``point_id`` key in ``point`` is ignored, so the id of an expanded point is its own.
     """
-    params = _canonical({k: v for k, v in point.items() if k != "point_id"})
-    text = json.dumps(sorted(params.items()), separators=(",", ":"), allow_nan=False)
-    return hashlib.sha256(text.encode("utf-8")).hexdigest()[:16]
+    params = _canonical({k: v for k, v in point.items() if k != "point_id"}, base, base_point(base))
+    return _hash_point(params, config_digest(base))
 
 
 def _uniform(seed: int, name: str, index: int) -> float:
@@ -372,24 +446,54 @@ def _product(table: dict[str, list[Any]]) -> list[dict[str, Any]]:
     return [dict(zip(names, combo, strict=True)) for combo in itertools.product(*table.values())]
 
 
-def expand_points(spec: StudySpec) -> list[dict[str, Any]]:
-    """All points of the study, gain sets outermost, each ``{"point_id", <every parameter>}``.
+def _check_in_schema(where: str, point: dict[str, Any], base: AlignConfig) -> None:
+    """``point`` on ``base`` must be a valid configuration (e.g. misalignment_deg <= 15)."""
+    try:
+        point_config(point, base)
+    except ConfigError as error:
+        detail = " ".join(line.strip() for line in str(error).splitlines()[1:])
+        raise ConfigError(
+            f"invalid study specification: {where} gives an invalid configuration: {detail}"
+        ) from None
+
+
+def _check_values(spec: StudySpec, base: AlignConfig) -> None:
+    """Every listed value (and every [random] bound) against the configuration schema, once:
+    a value out of its key's range is a bad study file, not a failed point."""
+    for table, values in (("grid", spec.grid), ("scenarios", spec.scenarios)):
+        for name, items in values.items():
+            for item in items:
+                _check_in_schema(f"{table}.{name} = {item!r}", {name: item}, base)
+    if spec.random is not None:
+        for name, rng in spec.random.ranges.items():
+            for bound, value in (("low", rng.low), ("high", rng.high)):
+                _check_in_schema(f"random.{name}.{bound} = {value!r}", {name: value}, base)
+
+
+def expand_points(spec: StudySpec, base: AlignConfig) -> list[dict[str, Any]]:
+    """All points of the study on ``base``, gain sets outermost, each ``{"point_id", <every
+    parameter>}``.
 
     Gain sets are the [grid] product, each crossed with the [random] samples; each gain set is
     crossed with the [scenarios] product. Without ``seed`` in [scenarios] every point gets
-    ``study.seed`` as its noise seed (common random numbers: gain sets are compared on the same
-    noise). Raises :class:`ConfigError` if two points coincide.
+    :func:`study_seed` as its noise seed (common random numbers: gain sets are compared on the
+    same noise). Parameters the study does not list take ``base``'s values. Raises
+    :class:`ConfigError` if a value is outside its configuration key's range or two points
+    coincide.
     """
+    _check_values(spec, base)
+    seed = study_seed(spec, base)
+    defaults, digest = base_point(base), config_digest(base)
     gain_sets = _product(spec.grid)
     if spec.random is not None:
-        samples = _random_sets(spec.random, spec.study.seed)
+        samples = _random_sets(spec.random, seed)
         gain_sets = [{**g, **s} for g in gain_sets for s in samples]
     scenarios = _product(spec.scenarios)
     points, seen = [], {}
     for gains in gain_sets:
         for scenario in scenarios:
-            params = _canonical({"seed": spec.study.seed, **gains, **scenario})
-            pid = point_id(params)
+            params = _canonical({"seed": seed, **gains, **scenario}, base, defaults)
+            pid = _hash_point(params, digest)
             if pid in seen:
                 raise ConfigError(
                     f"points {seen[pid]} and {len(points)} of the study are the same simulation"
@@ -400,16 +504,22 @@ def expand_points(spec: StudySpec) -> list[dict[str, Any]]:
     return points
 
 
-def spec_hash(spec: StudySpec, points: list[dict[str, Any]] | None = None) -> str:
-    """What the results of a study depend on: its path, turns and set of point ids.
+def spec_hash(
+    spec: StudySpec, base: AlignConfig, points: list[dict[str, Any]] | None = None
+) -> str:
+    """What the results of a study depend on: its path, turns, base configuration
+    (:func:`config_digest`) and set of point ids (``points``: those of
+    :func:`expand_points`, when the caller has them).
 
-    ``name`` and ``chunk_size`` do not change any result and are left out; reordering values
-    in a table does not change the set of points either.
+    ``name``, ``chunk_size`` and the spelling of the base (which file, which ``--set``) do not
+    change any result and are left out; reordering values in a table does not change the set
+    of points either.
     """
-    points = expand_points(spec) if points is None else points
+    points = expand_points(spec, base) if points is None else points
     body = {
         "path": spec.study.path,
         "turns": float(spec.study.turns),
+        "base_config": config_digest(base),
         "point_ids": sorted(p["point_id"] for p in points),
     }
     text = json.dumps(body, separators=(",", ":"), sort_keys=True)

@@ -41,7 +41,6 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from align_ctrl.config import AlignConfig
 from align_ctrl.estimator import EstimatorSettings, TangencyEstimator, WrenchSample
 from align_ctrl.model import ValveContact
 from align_ctrl.runfile import RunRecord
@@ -297,18 +296,16 @@ def _floats(values: ArrayLike) -> list[float]:
 
 
 def torque_estimate(
-    record: RunRecord,
-    model: ValveContact | None = None,
-    settings: EstimatorSettings | None = None,
+    record: RunRecord, model: ValveContact, settings: EstimatorSettings
 ) -> dict[str, Any]:
     """Run the online :class:`~align_ctrl.estimator.TangencyEstimator` over the record.
 
+    ``model`` and ``settings`` are the controller's beliefs and the estimator's tuning
+    (``config.contact.to_model()``, ``config.estimator.to_settings()``; no defaults here).
     The run file's z_G is in the valve frame, so the valve frame stands in for the base frame
     (``R_base_sensor = I``). ``turns_to_ready`` is the gripper rotation (turns) after which
     the estimate first reported ``ready``, checked at every refit.
     """
-    if settings is None:  # the configuration's defaults (the only place they live)
-        settings = AlignConfig().estimator.to_settings()
     estimator = TangencyEstimator(settings, model=model)
     wrench = np.hstack([record.force_valve, record.tau_valve])
     z = record.z_gripper_valve
@@ -345,18 +342,16 @@ def torque_estimate(
 
 
 def analyze_run(
-    record: RunRecord,
-    model: ValveContact | None = None,
-    settings: EstimatorSettings | None = None,
+    record: RunRecord, model: ValveContact, settings: EstimatorSettings
 ) -> dict[str, Any]:
     """Analyse one valve turn; a JSON-serialisable dict (keys in docs/analysis.md).
 
-    ``model`` (default: the paper's :class:`ValveContact`) supplies the torque scale for the
-    predicted loop size. Keys that cannot be computed are ``None`` and a line in ``warnings``
-    says why. Raises :class:`AnalysisError` for fewer than 8 samples, a ``t`` that does not
-    increase or a θ that is not strictly monotonic.
+    ``model`` (``config.contact.to_model()``) supplies the torque scale for the predicted loop
+    size and the estimator's model; ``settings`` (``config.estimator.to_settings()``) tune the
+    torque estimate. Neither has a default here. Keys that cannot be computed are ``None``
+    and a line in ``warnings`` says why. Raises :class:`AnalysisError` for fewer than 8
+    samples, a ``t`` that does not increase or a θ that is not strictly monotonic.
     """
-    model = ValveContact() if model is None else model
     t, theta, tau = record.t, record.theta, record.tau_valve
     if record.samples < 8:
         raise AnalysisError(f"a run needs at least 8 samples; this one has {record.samples}")
@@ -430,14 +425,14 @@ def draw_analysis(
     record: RunRecord,
     result: dict[str, Any],
     path: str | Path,
-    model: ValveContact | None = None,
+    model: ValveContact,
 ) -> None:
     """Two panels: the τ_x–τ_y loops with n̂ at the origin (Fig. 6), τ and θ vs t (Fig. 7).
 
     The n̂ arrow is scaled by 2 k r_G r_V of ``model`` (N·m per unit of n), so that it is as
-    long as the first-order loop diameter. Checkpoints come from ``result``.
+    long as the first-order loop diameter (``config.contact.to_model()``; no default here).
+    Checkpoints come from ``result``.
     """
-    model = ValveContact() if model is None else model
     scale = 2.0 * model.k * model.r_gripper * model.r_valve
     tau = record.tau_valve
     from align_ctrl.figures import new_figure

@@ -92,7 +92,7 @@ class SpringsConfig(_Strict):
     r_gripper: float = Field(0.045, gt=0, description="m, radius r_G of the finger contacts")
     r_valve: float = Field(0.043, gt=0, description="m, radius r_V of the valve at the contacts")
 
-    def to_model(self, offset: tuple[float, float, float] = (0.0, 0.0, 0.0)) -> ValveContact:
+    def to_model(self, offset: tuple[float, float, float]) -> ValveContact:
         """The :class:`ValveContact` of these springs, gripper centre at ``offset`` (m)."""
         return ValveContact(k=self.k, r_gripper=self.r_gripper, r_valve=self.r_valve, offset=offset)
 
@@ -112,6 +112,8 @@ class ContactConfig(SpringsConfig):
         return _three(value, "m")
 
     def to_model(self, offset: tuple[float, float, float] | None = None) -> ValveContact:
+        """The :class:`ValveContact` of these springs at ``offset`` (m; ``None``: this
+        section's ``offset`` key)."""
         return super().to_model(self.offset if offset is None else offset)
 
 

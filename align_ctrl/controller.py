@@ -457,57 +457,43 @@ def tilt_rate(
     return demand * np.minimum(1.0, max_rate / np.maximum(norm, _TINY))
 
 
-# -- the pieces of the QP: tasks write cost rows, limits write constraint rows ----------------
+# -- the pieces of the QP: tasks give cost rows, limits give constraint rows ------------------
 #
-# A piece acts either on the tool twist [v; ω] = J dq (``space = "twist"``: it writes rows S
-# of width 6, the QP's rows are S J) or on dq directly (``space = "joint"``, width 7). It
-# writes into views of the composer's workspace: ``prepare`` once (the parts that never
-# change: identity rows, constant bounds), ``fill`` every tick (the rest), so a tick allocates
-# almost nothing. ``residual`` / ``qp_objective`` / ``rows`` give the same piece as fresh
-# arrays in joint space, for inspection and tests.
+# Twist pieces (turn, tilt, translation; tilt rate, total tilt, total shift) act on the tool
+# twist [v; ω] = J dq. Each gives its rows as directions d (3 floats) of either the linear part
+# (``part = "linear"``: rows dᵀ v = dᵀ J_v dq) or the angular part (``"angular"``: dᵀ ω), with
+# its targets or bounds: a few floats, no arrays, so the composer turns them all into rows of
+# the QP with one product (S J). Joint pieces (posture, damping; the joint box) act on dq and
+# write their rows (7 columns) and targets or bounds into views of the composer's workspace:
+# ``prepare`` once (the parts that never change), ``fill`` every tick (the rest).
+# ``residual`` / ``qp_objective`` / ``rows`` give any piece as fresh arrays in joint space, for
+# inspection and tests.
+
+_ANGULAR, _LINEAR = "angular", "linear"
+_E_XYZ = ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0))
 
 
-class _Piece:
-    space = "twist"
+def _twist_rows(state: ToolState, part: str, directions) -> NDArray[np.float64]:
+    """Rows (k, 7) ``dᵀ J_v`` or ``dᵀ J_ω`` of the directions (k × 3 floats)."""
+    return np.array(directions, dtype=float).reshape(-1, 3) @ (
+        state.J_v if part == _LINEAR else state.J_omega
+    )
+
+
+class _CostTerm:
+    """A cost term ``w ‖C dq − v‖²``; its QP piece is ``H = w CᵀC``, ``g = −w Cᵀ v`` (the
+    objective is halved throughout, as OSQP minimises ``½ xᵀ P x + qᵀ x``)."""
+
     n_rows = 0
-
-    def _fresh(self) -> NDArray[np.float64]:
-        return np.zeros((self.n_rows, 6 if self.space == "twist" else N_JOINTS))
-
-    def prepare(self, rows: NDArray[np.float64], *values: NDArray[np.float64]) -> None:
-        """Write the parts of the rows and of the targets or bounds that never change (the
-        composer calls it once, on zeroed buffers; ``fill`` leaves those parts alone)."""
-
-    def _in_joint_space(self, state: ToolState, rows: NDArray[np.float64]) -> NDArray[np.float64]:
-        return rows @ state.J if self.space == "twist" else rows
-
-
-class _LeastSquaresTask(_Piece):
-    """A cost term ``w ‖C dq − v‖²``; subclasses write ``C`` (or its twist rows S, C = S J)
-    and ``v`` in :meth:`fill`. Its QP piece is ``H = w CᵀC``, ``g = −w Cᵀ v`` (the objective is
-    halved throughout, as OSQP minimises ``½ xᵀ P x + qᵀ x``)."""
 
     def __init__(self, weight: float) -> None:
         self.weight = float(weight)
 
-    def fill(
-        self,
-        state: ToolState,
-        refs: TaskReferences,
-        rows: NDArray[np.float64],
-        target: NDArray[np.float64],
-    ) -> None:
-        """Write this tick's rows (n_rows × 6 or 7) and targets (n_rows,) in place."""
-        raise NotImplementedError
-
     def residual(
         self, state: ToolState, refs: TaskReferences
     ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-        """``(C, v)``: rows (n_rows, 7) in joint space and targets (n_rows,)."""
-        rows, target = self._fresh(), np.zeros(self.n_rows)
-        self.prepare(rows, target)
-        self.fill(state, refs, rows, target)
-        return self._in_joint_space(state, rows), target
+        """``(C, v)``: rows (n_rows, 7) and targets (n_rows,)."""
+        raise NotImplementedError
 
     def qp_objective(
         self, state: ToolState, refs: TaskReferences
@@ -518,50 +504,83 @@ class _LeastSquaresTask(_Piece):
         return WC.T @ C, -(WC.T @ v)
 
 
-class TurnTask(_LeastSquaresTask):
+class _TwistTask(_CostTerm):
+    """``w Σ_i (d_iᵀ v_part − target_i)²`` over the directions of :meth:`directions`."""
+
+    part = _ANGULAR
+
+    def directions(
+        self, state: ToolState, refs: TaskReferences
+    ) -> tuple[tuple[Vec3, ...], tuple[float, ...]]:
+        """This tick's directions d_i (n_rows of them) and targets (rad/s or m/s)."""
+        raise NotImplementedError
+
+    def residual(self, state, refs):
+        directions, targets = self.directions(state, refs)
+        return _twist_rows(state, self.part, directions), np.array(targets, dtype=float)
+
+
+class _JointTask(_CostTerm):
+    """A cost term on dq whose rows (n_rows × 7) and targets are written in place."""
+
+    def prepare(self, rows: NDArray[np.float64], target: NDArray[np.float64]) -> None:
+        """Write the parts that never change (called once, on zeroed buffers)."""
+
+    def fill(
+        self,
+        state: ToolState,
+        refs: TaskReferences,
+        rows: NDArray[np.float64],
+        target: NDArray[np.float64],
+    ) -> None:
+        """Write this tick's rows and targets (leaving :meth:`prepare`'s parts alone)."""
+        raise NotImplementedError
+
+    def residual(self, state, refs):
+        rows, target = np.zeros((self.n_rows, N_JOINTS)), np.zeros(self.n_rows)
+        self.prepare(rows, target)
+        self.fill(state, refs, rows, target)
+        return rows, target
+
+
+class TurnTask(_TwistTask):
     """``z_Gᵀ ω = turn_rate``: the tool turns about its own axis (rad/s)."""
 
     n_rows = 1
 
-    def fill(self, state, refs, rows, target):
-        rows[0, 3:] = refs.z_gripper_base
-        target[0] = refs.turn_rate_rad_s
+    def directions(self, state, refs):
+        return (refs.z_gripper_base,), (refs.turn_rate_rad_s,)
 
 
-class TiltTask(_LeastSquaresTask):
+class TiltTask(_TwistTask):
     """``e_iᵀ ω = e_iᵀ ω_tilt``: the two components of ω perpendicular to z_G (rad/s)."""
 
     n_rows = 2
 
-    def fill(self, state, refs, rows, target):
+    def directions(self, state, refs):
         e1, e2 = refs.e_perp_base
-        rows[0, 3:] = e1
-        rows[1, 3:] = e2
-        target[0] = _dot(e1, refs.omega_tilt_base)
-        target[1] = _dot(e2, refs.omega_tilt_base)
+        w = refs.omega_tilt_base
+        return (e1, e2), (_dot(e1, w), _dot(e2, w))
 
 
-class TranslationTask(_LeastSquaresTask):
+class TranslationTask(_TwistTask):
     """``v = v_lateral``: lateral velocity of the tool origin, zero along z_G (m/s)."""
 
+    part = _LINEAR
     n_rows = 3
 
-    def prepare(self, rows, target):
-        rows[:, :3] = np.eye(3)
-
-    def fill(self, state, refs, rows, target):
-        target[:] = refs.v_lateral_base
+    def directions(self, state, refs):
+        return _E_XYZ, refs.v_lateral_base
 
 
-class PostureTask(_LeastSquaresTask):
+class PostureTask(_JointTask):
     """``w ‖N (dq − dq_posture)‖²`` with ``N = I − Jᵀ (J Jᵀ + εI)⁻¹ J``, rad/s.
 
     ``N`` projects onto the (damped) null space of the full tool Jacobian, so the posture only
-    uses motions that the turn, tilt and translation tasks do not see (N is symmetric and
-    idempotent up to ε, so ``‖N (dq − dq_p)‖ = ‖N dq − N dq_p‖``).
+    uses motions that the turn, tilt and translation tasks do not see (rows N, targets
+    N dq_posture).
     """
 
-    space = "joint"
     n_rows = N_JOINTS
 
     def __init__(self, weight: float) -> None:
@@ -582,47 +601,41 @@ class PostureTask(_LeastSquaresTask):
         np.matmul(rows, refs.dq_posture, out=target)
 
 
-class DampingTask(_LeastSquaresTask):
-    """Tikhonov regularisation ``λ ‖dq‖²`` (λ in 1/(rad/s)²)."""
+class DampingTask(_JointTask):
+    """Tikhonov regularisation ``λ ‖dq‖²`` (λ in 1/(rad/s)²): rows I, targets 0."""
 
-    space = "joint"
     n_rows = N_JOINTS
 
     def prepare(self, rows, target):
-        rows[:] = np.eye(N_JOINTS)  # target 0
+        rows[:] = np.eye(N_JOINTS)
 
     def fill(self, state, refs, rows, target):
         pass  # constant
 
 
-class _Limit(_Piece):
-    """Constraint rows ``lower ≤ C dq ≤ upper`` (±inf: no bound); subclasses write them in
-    :meth:`fill`; ``names`` label the rows in :attr:`ControllerDiagnostics.active_constraints`."""
+class _TwistLimit:
+    """Rows ``lower_i ≤ d_iᵀ v_part ≤ upper_i`` (±inf: no bound); ``names`` label them in
+    :attr:`ControllerDiagnostics.active_constraints`."""
 
+    part = _ANGULAR
+    n_rows = 0
     names: tuple[str, ...] = ()
 
-    def fill(
-        self,
-        state: ToolState,
-        refs: TaskReferences,
-        rows: NDArray[np.float64],
-        lower: NDArray[np.float64],
-        upper: NDArray[np.float64],
-    ) -> None:
-        """Write this tick's rows (n_rows × 6 or 7) and bounds (n_rows,) in place."""
+    def directions(
+        self, state: ToolState, refs: TaskReferences
+    ) -> tuple[tuple[Vec3, ...], tuple[float, ...], tuple[float, ...]]:
+        """This tick's directions d_i and bounds (lower, upper)."""
         raise NotImplementedError
 
     def rows(
         self, state: ToolState, refs: TaskReferences
     ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
         """``(C, lower, upper)``: rows (n_rows, 7) in joint space and their bounds."""
-        rows, lower, upper = self._fresh(), np.zeros(self.n_rows), np.zeros(self.n_rows)
-        self.prepare(rows, lower, upper)
-        self.fill(state, refs, rows, lower, upper)
-        return self._in_joint_space(state, rows), lower, upper
+        directions, lower, upper = self.directions(state, refs)
+        return _twist_rows(state, self.part, directions), np.array(lower), np.array(upper)
 
 
-class JointVelocityLimit(_Limit):
+class JointVelocityLimit:
     """Joint velocity bounds with the position limits folded in over a horizon T (7 rows).
 
     ``max(−s v_max, (q_min − q)/T) ≤ dq ≤ min(s v_max, (q_max − q)/T)`` for the limited joints
@@ -631,7 +644,6 @@ class JointVelocityLimit(_Limit):
     Its rows are the identity: the QP's box on dq.
     """
 
-    space = "joint"
     n_rows = N_JOINTS
     names = tuple(f"joint_{i + 1}" for i in range(N_JOINTS))
 
@@ -646,19 +658,28 @@ class JointVelocityLimit(_Limit):
             if math.isfinite(self.q_min[i]) or math.isfinite(self.q_max[i])
         ]
 
-    def prepare(self, rows, lower, upper):
+    def prepare(self, rows, lower, upper) -> None:
+        """The identity rows and the continuous joints' bounds (called once)."""
         rows[:] = np.eye(N_JOINTS)
-        lower[:] = -self.v_max  # the continuous joints' bounds stay these
+        lower[:] = -self.v_max
         upper[:] = self.v_max
 
-    def fill(self, state, refs, rows, lower, upper):
+    def fill(self, state: ToolState, refs: TaskReferences, rows, lower, upper) -> None:
+        """The position-limited joints' bounds at ``state.q``."""
         q, T = state.q.tolist(), self.horizon_s
         for i, q_min, q_max, v_max in self._position_limited:  # 3 joints: floats beat arrays
             upper[i] = min(v_max, max((q_max - q[i]) / T, 0.0))
             lower[i] = max(-v_max, min((q_min - q[i]) / T, 0.0))
 
+    def rows(self, state, refs):
+        """``(I, lower, upper)`` as fresh arrays."""
+        rows, lower, upper = np.zeros((N_JOINTS, N_JOINTS)), np.zeros(7), np.zeros(7)
+        self.prepare(rows, lower, upper)
+        self.fill(state, refs, rows, lower, upper)
+        return rows, lower, upper
 
-class TiltRateLimit(_Limit):
+
+class TiltRateLimit(_TwistLimit):
     """``|e_iᵀ ω| ≤ max_tilt_rate`` for the two axes ``e_i`` ⊥ z_G (2 rows, rad/s).
 
     ``e_1`` is along the demanded ω_tilt, so the bound is exact in the demanded direction (and
@@ -670,18 +691,13 @@ class TiltRateLimit(_Limit):
 
     def __init__(self, max_tilt_rate_rad_s: float) -> None:
         self.bound = float(max_tilt_rate_rad_s)
+        self._lower, self._upper = (-self.bound,) * 2, (self.bound,) * 2
 
-    def prepare(self, rows, lower, upper):
-        lower[:] = -self.bound
-        upper[:] = self.bound
-
-    def fill(self, state, refs, rows, lower, upper):
-        e1, e2 = refs.e_perp_base
-        rows[0, 3:] = e1
-        rows[1, 3:] = e2
+    def directions(self, state, refs):
+        return refs.e_perp_base, self._lower, self._upper
 
 
-class TotalTiltLimit(_Limit):
+class TotalTiltLimit(_TwistLimit):
     """``d/dt ∠(z_G, z_G,start) = âᵀ ω ≤ max(0, (max_total_tilt − ∠)/T)`` (1 row, rad/s).
 
     ``â = z_G,start × z_G / |…|``; a rotation about ``â`` increases the angle. Inactive (zero
@@ -696,60 +712,49 @@ class TotalTiltLimit(_Limit):
         self._z_start = tuple(self.z_start_base.tolist())
         self.max_rad = max_rad
         self.horizon_s = horizon_s
-        self.angle_rad = math.nan  # ∠ at the last fill (the controller's diagnostics)
+        self.angle_rad = math.nan  # ∠ at the last call (the controller's diagnostics)
 
     def angle(self, state: ToolState) -> float:
         """∠(z_G, z_G,start), rad."""
         z = tuple(state.z_gripper_base.tolist())
         return math.atan2(_norm(_cross(self._z_start, z)), _dot(z, self._z_start))
 
-    def prepare(self, rows, lower, upper):
-        lower[:] = -math.inf
-
-    def fill(self, state, refs, rows, lower, upper):
+    def directions(self, state, refs):
         z = refs.z_gripper_base
         axis = _cross(self._z_start, z)
         s = _norm(axis)
         self.angle_rad = angle = math.atan2(s, _dot(z, self._z_start))
         if s < _MIN_AXIS_NORM:
-            rows[0, 3:] = 0.0
-            upper[0] = math.inf
-        else:
-            rows[0, 3:] = _scaled(axis, 1.0 / s)
-            upper[0] = max(0.0, (self.max_rad - angle) / self.horizon_s)
+            return ((0.0, 0.0, 0.0),), (-math.inf,), (math.inf,)
+        upper = max(0.0, (self.max_rad - angle) / self.horizon_s)
+        return (_scaled(axis, 1.0 / s),), (-math.inf,), (upper,)
 
 
-class TotalShiftLimit(_Limit):
+class TotalShiftLimit(_TwistLimit):
     """``d/dt |p − p_start| = êᵀ v ≤ max(0, (max_total_shift − |Δp|)/T)`` (1 row, m/s)."""
 
+    part = _LINEAR
     n_rows = 1
     names = ("total_shift",)
 
     def __init__(self, p_start_base: NDArray[np.float64], max_m: float, horizon_s: float):
         self.p_start_base = np.array(p_start_base)
+        self._p_start = tuple(self.p_start_base.tolist())
         self.max_m = max_m
         self.horizon_s = horizon_s
-        self.distance_m = math.nan  # |Δp| at the last fill (the controller's diagnostics)
-
-    def _shift(self, state: ToolState) -> Vec3:
-        return tuple((state.p_base_tool - self.p_start_base).tolist())
+        self.distance_m = math.nan  # |Δp| at the last call (the controller's diagnostics)
 
     def distance(self, state: ToolState) -> float:
         """|p − p_start|, m."""
-        return _norm(self._shift(state))
+        return _norm(_minus(tuple(state.p_base_tool.tolist()), self._p_start))
 
-    def prepare(self, rows, lower, upper):
-        lower[:] = -math.inf
-
-    def fill(self, state, refs, rows, lower, upper):
-        shift = self._shift(state)
+    def directions(self, state, refs):
+        shift = _minus(tuple(state.p_base_tool.tolist()), self._p_start)
         self.distance_m = d = _norm(shift)
         if d < _MIN_AXIS_NORM:
-            rows[0, :3] = 0.0
-            upper[0] = math.inf
-        else:
-            rows[0, :3] = _scaled(shift, 1.0 / d)
-            upper[0] = max(0.0, (self.max_m - d) / self.horizon_s)
+            return ((0.0, 0.0, 0.0),), (-math.inf,), (math.inf,)
+        upper = max(0.0, (self.max_m - d) / self.horizon_s)
+        return (_scaled(shift, 1.0 / d),), (-math.inf,), (upper,)
 
 
 # -- composing the QP -------------------------------------------------------------------------
@@ -759,87 +764,97 @@ class QPComposer:
     """The QP of the module docstring from its pieces: the one place they are put together.
 
     Args:
-        tasks: The cost terms (any order, twist or joint space).
-        box: The joint-space limit whose rows are the identity (the box on dq): A's first rows.
-        limits: The other limits, all in twist space: A's remaining rows, in this order.
+        tasks: The cost terms (twist and joint tasks, any order).
+        box: The joint box (:class:`JointVelocityLimit`): A's first 7 rows.
+        limits: The twist limits: A's remaining rows, in this order.
 
-    One workspace ``K`` ((rows) × 8) holds every row of the problem, column 7 = −target:
-    the twist-space tasks' and limits' rows first, written as twist rows ``S`` and turned into
-    joint space with one product ``S J``, then the joint-space tasks' rows. With the row
-    weights ``w`` (0 on the limit rows), ``Kᵀ (w K[:, :7]) = [H; gᵀ]`` is Σ_tasks (H, g) of
-    :meth:`_LeastSquaresTask.qp_objective` in one product. ``A = [I; limit rows of K]``.
+    One workspace ``K`` (rows × 8) holds every row of the problem, column 7 the target: the
+    twist pieces' rows first (twist tasks, then limits), all from one product ``S J`` with
+    ``S`` holding their directions in its linear or angular half, then the joint tasks' rows.
+    With the row weights ``w`` (0 on the limit rows), ``Kᵀ (w K[:, :7])`` = ``[H; −gᵀ]`` is
+    Σ_tasks (H, g) of :meth:`_CostTerm.qp_objective` in one product. ``A = [I; limit rows]``.
     """
 
-    def __init__(self, tasks: list[_LeastSquaresTask], box: _Limit, limits: list[_Limit]):
-        if box.space != "joint" or box.n_rows != N_JOINTS:
-            raise ValueError("QPComposer: box must be a joint-space limit with 7 rows")
-        if any(limit.space != "twist" for limit in limits):
-            raise ValueError("QPComposer: the limits other than the box act on the tool twist")
+    def __init__(self, tasks: list[_CostTerm], box: JointVelocityLimit, limits: list[_TwistLimit]):
         n = N_JOINTS
-        twist_tasks = [t for t in tasks if t.space == "twist"]
-        joint_tasks = [t for t in tasks if t.space == "joint"]
-        n_twist_tasks = sum(t.n_rows for t in twist_tasks)
-        n_twist = n_twist_tasks + sum(limit.n_rows for limit in limits)
-        n_rows = n_twist + sum(t.n_rows for t in joint_tasks)
-        m = n + n_twist - n_twist_tasks
         self.tasks, self.box, self.limits = tasks, box, limits
+        twist = [t for t in tasks if isinstance(t, _TwistTask)]
+        joint = [t for t in tasks if isinstance(t, _JointTask)]
+        if len(twist) + len(joint) != len(tasks):
+            raise TypeError("QPComposer: a task is neither a twist nor a joint task")
+        self._twist_tasks, self._twist_limits = twist, limits
+        n_targets = sum(t.n_rows for t in twist)
+        n_twist = n_targets + sum(limit.n_rows for limit in limits)
+        n_rows = n_twist + sum(t.n_rows for t in joint)
+        m = n + n_twist - n_targets
         self._S = np.zeros((n_twist, 6))
+        # Flat index in S of every direction's 3 entries, in the order the pieces give them.
+        parts = [p.part for p in [*twist, *limits] for _ in range(p.n_rows)]
+        self._S_index = np.array(
+            [6 * row + (0 if part == _LINEAR else 3) + k for row, part in enumerate(parts)
+             for k in range(3)]
+        )
         self._K = np.zeros((n_rows, n + 1))
         self._target = np.zeros(n_rows)
-        weights = np.zeros(n_rows)
         self._WK = np.empty((n_rows, n))
-        self._HG = np.empty((n + 1, n))  # [H; gᵀ]: H symmetric, g a contiguous row
+        self._HG = np.empty((n + 1, n))  # [H; −gᵀ]: H symmetric, −g a contiguous row
+        self._g = np.empty(n)
         self._A = np.zeros((m, n))
         self._lower = np.zeros(m)
         self._upper = np.zeros(m)
-
-        self._task_slots = []
-        row = 0
-        for task in twist_tasks:
+        weights = np.zeros(n_rows)
+        weights[:n_targets] = [t.weight for t in twist for _ in range(t.n_rows)]
+        self._joint_slots = []
+        row = n_twist
+        for task in joint:
             rows = slice(row, row + task.n_rows)
-            self._task_slots.append((task, self._S[rows], self._target[rows]))
+            self._joint_slots.append((task, self._K[rows, :n], self._target[rows]))
             weights[rows] = task.weight
+            task.prepare(*self._joint_slots[-1][1:])
             row += task.n_rows
-        self._limit_slots = [(box, self._A[:n], self._lower[:n], self._upper[:n])]
-        bound = n  # the limits' rows of A, l, u follow the box's
-        for limit in limits:
-            rows, bounds = slice(row, row + limit.n_rows), slice(bound, bound + limit.n_rows)
-            slot = (limit, self._S[rows], self._lower[bounds], self._upper[bounds])
-            self._limit_slots.append(slot)
-            row += limit.n_rows
-            bound += limit.n_rows
-        for task in joint_tasks:
-            rows = slice(row, row + task.n_rows)
-            self._task_slots.append((task, self._K[rows, :n], self._target[rows]))
-            weights[rows] = task.weight
-            row += task.n_rows
+        self._box_slot = (self._A[:n], self._lower[:n], self._upper[:n])
+        box.prepare(*self._box_slot)
         self._w = weights[:, None]
+        self._twist_targets = self._target[:n_targets]
+        self._limit_lower, self._limit_upper = self._lower[n:], self._upper[n:]
         self._twist_rows = self._K[:n_twist, :n]
-        self._limit_rows = self._K[n_twist_tasks:n_twist, :n]
+        self._limit_rows = self._K[n_targets:n_twist, :n]
         self._A_limits = self._A[n:]
-        self._neg_target = self._K[:, n]
+        self._target_column = self._K[:, n]
         self._weighted = self._K[:, :n]
-
-        for task, rows, target in self._task_slots:
-            task.prepare(rows, target)
-        for limit, rows, lower, upper in self._limit_slots:
-            limit.prepare(rows, lower, upper)
 
         self.A_pattern = np.ones((m, n), dtype=bool)  # structural nonzeros of A
         self.A_pattern[:n] = np.eye(n, dtype=bool)
         self.row_names = box.names + tuple(name for limit in limits for name in limit.names)
-        self.qp = QPData(self._HG[:n], self._HG[n], self._A, self._lower, self._upper)
+        self.qp = QPData(self._HG[:n], self._g, self._A, self._lower, self._upper)
 
     def compose(self, state: ToolState, refs: TaskReferences) -> QPData:
         """This tick's QP. The arrays are the composer's buffers: valid until the next call."""
-        for task, rows, target in self._task_slots:
+        directions: list[Vec3] = []
+        targets: list[float] = []
+        lower: list[float] = []
+        upper: list[float] = []
+        for task in self._twist_tasks:
+            d, t = task.directions(state, refs)
+            directions += d
+            targets += t
+        for limit in self._twist_limits:
+            d, lo, up = limit.directions(state, refs)
+            directions += d
+            lower += lo
+            upper += up
+        np.put(self._S, self._S_index, [x for d in directions for x in d])
+        self._twist_targets[:] = targets
+        self._limit_lower[:] = lower
+        self._limit_upper[:] = upper
+        for task, rows, target in self._joint_slots:
             task.fill(state, refs, rows, target)
-        for limit, rows, lower, upper in self._limit_slots:
-            limit.fill(state, refs, rows, lower, upper)
+        self.box.fill(state, refs, *self._box_slot)
         np.matmul(self._S, state.J, out=self._twist_rows)
-        np.negative(self._target, out=self._neg_target)
+        np.copyto(self._target_column, self._target)
         np.multiply(self._w, self._weighted, out=self._WK)
         np.matmul(self._K.T, self._WK, out=self._HG)
+        np.negative(self._HG[N_JOINTS], out=self._g)
         np.copyto(self._A_limits, self._limit_rows)
         return self.qp
 

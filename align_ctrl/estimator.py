@@ -270,14 +270,15 @@ class TangencyEstimator:
     ``update(sample)`` costs O(1); ``estimate()`` returns the latest fit (refitting first if
     new samples arrived since). Faults never raise out of ``update``: an invalid sample or a
     residual alarm sets ``alarm`` with a reason and freezes the statistics until ``reset()``.
-    ``settings`` has no default here (``AlignConfig().estimator.to_settings()`` has them).
+    ``settings`` and ``model`` have no default here (``AlignConfig().estimator.to_settings()``
+    and ``AlignConfig().contact.to_model()`` have them).
     """
 
     def __init__(
         self,
         settings: EstimatorSettings,
         *,
-        model: ValveContact | None = None,
+        model: ValveContact,
         R_base_sensor: ArrayLike | None = None,
     ) -> None:
         if not isinstance(settings, EstimatorSettings):
@@ -285,7 +286,12 @@ class TangencyEstimator:
                 f"TangencyEstimator(settings) needs EstimatorSettings, got {type(settings)}"
                 " (e.g. AlignConfig().estimator.to_settings())"
             )
-        self.model = model if model is not None else ValveContact()
+        if not isinstance(model, ValveContact):
+            raise TypeError(
+                f"TangencyEstimator(model=) needs a ValveContact, got {type(model)}"
+                " (e.g. AlignConfig().contact.to_model())"
+            )
+        self.model = model
         self.settings = settings
         R = np.eye(3) if R_base_sensor is None else np.asarray(R_base_sensor, dtype=float)
         if R.shape != (3, 3) or not np.allclose(R.T @ R, np.eye(3), atol=1e-6):

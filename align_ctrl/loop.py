@@ -115,7 +115,8 @@ class LoopResult:
 
     ``stop_reason``: None when the run completed its duration, else the supervisor's reason.
     ``lateness_s``: per tick, start time minus deadline (real time; zeros in lockstep).
-    ``compute_s``: per tick, wall time from read to the end of write (and logging).
+    ``compute_s``: per tick, wall time from read to the end of the observers (write, logging,
+    recording; not the world step).
     ``deadline_misses``: ticks started more than one period late (skipped deadlines count
     once each). ``realtime``: what :func:`realtime_setup` obtained.
     """

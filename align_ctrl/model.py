@@ -107,17 +107,20 @@ def theta_star_printed(alpha: ArrayLike, n1: ArrayLike, n2: ArrayLike) -> NDArra
 class ValveContact:
     """Two linear springs between the finger pads and a circular valve (paper Sec. II).
 
+    Every field is required: the paper's values (its Fig. 3) are defaults of the configuration
+    only, ``AlignConfig().contact.to_model()`` (:mod:`align_ctrl.config`, ``[contact]``).
+
     Attributes:
-        k: Stiffness of each contact spring, N/m (paper: 1e4).
-        r_gripper: Radius r_G of the finger contact circle about the gripper axis, m (45 mm).
-        r_valve: Radius r_V of the valve at the contacts, m (≈43 mm).
-        offset: Gripper centre p_G = (d1, d2, d3) in the valve frame {V}, m (5 mm each).
+        k: Stiffness of each contact spring, N/m.
+        r_gripper: Radius r_G of the finger contact circle about the gripper axis, m.
+        r_valve: Radius r_V of the valve at the contacts, m.
+        offset: Gripper centre p_G = (d1, d2, d3) in the valve frame {V}, m.
     """
 
-    k: float = 1.0e4
-    r_gripper: float = 0.045
-    r_valve: float = 0.043
-    offset: tuple[float, float, float] = (0.005, 0.005, 0.005)
+    k: float
+    r_gripper: float
+    r_valve: float
+    offset: tuple[float, float, float]
 
     def __post_init__(self) -> None:
         for name in ("k", "r_gripper", "r_valve"):

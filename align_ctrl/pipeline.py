@@ -24,7 +24,6 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-import pinocchio as pin
 from numpy.typing import NDArray
 
 from align_ctrl.controller import (
@@ -32,6 +31,7 @@ from align_ctrl.controller import (
     ControllerOutput,
     ControllerSettings,
     QPAdmittanceController,
+    tilt_rate,
 )
 from align_ctrl.estimator import (
     EstimatorSettings,
@@ -194,12 +194,21 @@ class AlignmentPipeline:
             if estimate.ready and estimate.valve_axis_base is not None:
                 valve_axis = estimate.valve_axis_base
         elif mode == "admittance":
-            # Tilt rate ∝ filtered torque (the torque loop's mean is K|n|/2 along z_G × z_V),
-            # expressed as the valve axis the QP's tilt law would chase at that rate.
+            # Tilt rate ∝ filtered torque ⊥ z_G (the torque loop's mean is K|n|/2 along
+            # z_G × z_V) through the controller's tilt law, handed to the QP as the demanded
+            # tilt rate (no valve axis).
             z_g = tool[0][:, 2]
             lp = self._torque_lp
-            omega = self.settings.admittance_gain * (lp - (lp @ z_g) * z_g)
-            valve_axis = pin.exp3(omega / self.controller_settings.tilt_gain_per_s) @ z_g
+            omega = tilt_rate(
+                lp - (lp @ z_g) * z_g,
+                self.settings.admittance_gain,
+                self.controller_settings.max_tilt_rate_rad_s,
+            )
+            return self.controller.update(
+                ControllerInput(
+                    t=t, q=q, force_valve_base=force_base, tool=tool, tilt_rate_base=omega
+                )
+            )
         else:
             force_base = None
         return self.controller.update(

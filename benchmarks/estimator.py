@@ -2,7 +2,8 @@
 
 Scenario (one *trial* = one seed × one direction)
 -------------------------------------------------
-The paper's contact model (:class:`~align_ctrl.model.ValveContact`, K = 2 k r_G r_V = 38.7 N·m),
+The paper's contact model (the configuration's ``[contact]`` defaults,
+``AlignConfig().contact.to_model()``, K = 2 k r_G r_V = 38.7 N·m),
 a true tilt of ``tilt_deg`` (|n| = tan 5°) in ``directions`` evenly spread directions (all
 rotated by a random offset per seed), a torque sensor with white noise ``torque_noise_Nm`` per
 axis (SI-20-1-like) and an untared bias of ``torque_bias_Nm`` in a random horizontal direction,
@@ -85,6 +86,11 @@ __all__ = [
 ]
 
 OUTPUT_STEM = "estimator_benchmark"
+
+
+def _paper_contact() -> ValveContact:
+    """The paper's contact model: the configuration's ``[contact]`` defaults (Fig. 3)."""
+    return AlignConfig().contact.to_model()
 
 
 @dataclass(frozen=True)
@@ -329,12 +335,14 @@ def _feed(
     z_rows: Sequence | None,
     settings: EstimatorSettings,
     indices: Sequence[int],
+    model: ValveContact,
 ) -> list[MisalignmentEstimate]:
     """Feed samples 0..indices[-1] one by one; ``estimate()`` at each index in ``indices``.
 
-    ``z_rows`` is None (no z_G), one row (a constant z_G) or one row per sample.
+    ``z_rows`` is None (no z_G), one row (a constant z_G) or one row per sample; ``model`` is
+    the contact model the estimator believes.
     """
-    est = TangencyEstimator(settings=settings)
+    est = TangencyEstimator(settings=settings, model=model)
     update = est.update
     t, wrench, theta = stream["t"], stream["wrench"], stream["theta"]
     constant = z_rows is None or not isinstance(z_rows[0], list | tuple)
@@ -398,7 +406,7 @@ def _as_lists(stream) -> dict[str, list]:
 
 def _run_trial(config: BenchConfig, trial: Trial) -> dict[str, Any]:
     """Every method on one trial; lists over ``config.fractions``."""
-    model = ValveContact()
+    model = _paper_contact()
     K = 2.0 * model.k * model.r_gripper * model.r_valve
     idx = config.checkpoint_indices
     stream = _stream(config, trial, model)
@@ -412,14 +420,15 @@ def _run_trial(config: BenchConfig, trial: Trial) -> dict[str, Any]:
     known = replace(
         AlignConfig().estimator.to_settings(), torque_scale_rel_std=config.k_known_rel_std
     )
-    a_known = _errors(_feed(lists, z_calibrated, known, idx), trial)
+    a_known = _errors(_feed(lists, z_calibrated, known, idx, model), trial)
     a_default = _errors(
-        _feed(lists, z_calibrated, AlignConfig().estimator.to_settings(), idx), trial
+        _feed(lists, z_calibrated, AlignConfig().estimator.to_settings(), idx, model), trial
     )
-    # Prior-consistent run: the plant's k drawn from the estimator's k prior.
-    drawn = ValveContact(k=model.k * trial.k_scale)
+    # Prior-consistent run: the plant's k drawn from the estimator's k prior (which believes
+    # the paper's k).
+    drawn = replace(model, k=model.k * trial.k_scale)
     lists_drawn = _as_lists(_stream(config, trial, drawn))
-    a_drawn = _errors(_feed(lists_drawn, z_calibrated, known, idx), trial)
+    a_drawn = _errors(_feed(lists_drawn, z_calibrated, known, idx, model), trial)
 
     tau_xy = stream.wrench_sensor[:, 3:5]
     b = _vector_errors(np.array([circle_fit_misalignment(tau_xy[: i + 1], K) for i in idx]), trial)
@@ -448,7 +457,7 @@ def _run_trial(config: BenchConfig, trial: Trial) -> dict[str, Any]:
 
 def _z_noise_sweep(config: BenchConfig, trials: Sequence[Trial]) -> list[dict[str, Any]]:
     """(a) fed the reported z_G *with* white noise, at the last fraction, per noise level."""
-    model = ValveContact()
+    model = _paper_contact()
     idx = config.checkpoint_indices[-1:]
     cal_rad = math.radians(config.calibration_error_deg)
     rows = []
@@ -475,7 +484,7 @@ def _z_noise_sweep(config: BenchConfig, trials: Sequence[Trial]) -> list[dict[st
                     rng,
                 ).tolist()
                 try:
-                    errs.append(_errors(_feed(_as_lists(stream), z, settings, idx), trial))
+                    errs.append(_errors(_feed(_as_lists(stream), z, settings, idx, model), trial))
                 except Exception as error:  # update() promises not to raise; record it if it does
                     raised.append(f"{type(error).__name__}: {error}")
             K = 2.0 * model.k * model.r_gripper * model.r_valve
@@ -525,7 +534,7 @@ def timing_stats(values_us: NDArray) -> dict[str, float] | None:
 
 def _time_costs(config: BenchConfig) -> dict[str, Any]:
     """Wall time of ``update()`` (every call), of one ``estimate()`` refit, of a circle fit."""
-    model = ValveContact()
+    model = _paper_contact()
     magnitude = math.tan(math.radians(config.tilt_deg))
     total = max(config.timing_samples + config.refit_repeats, config.samples_per_turn + 1)
     stream = simulate_turn(
@@ -550,12 +559,12 @@ def _time_costs(config: BenchConfig) -> dict[str, Any]:
         )
     ]
     settings = AlignConfig().estimator.to_settings()
-    warm = TangencyEstimator(settings=settings)
+    warm = TangencyEstimator(settings=settings, model=model)
     for sample in samples[: min(1000, len(samples))]:
         warm.update(sample)
     warm.estimate()
 
-    est = TangencyEstimator(settings=settings)
+    est = TangencyEstimator(settings=settings, model=model)
     update, clock = est.update, time.perf_counter_ns
     durations = np.zeros(config.timing_samples, dtype=np.int64)
     gc.collect()
@@ -720,7 +729,7 @@ def run_benchmark(
     sweep = _z_noise_sweep(config, trials[: config.z_noise_sweep_trials])
     say("  timing")
     timing = _time_costs(config)
-    model = ValveContact()
+    model = _paper_contact()
     return {
         "benchmark": "estimator",
         "config": asdict(config),

@@ -1,7 +1,18 @@
 """Hardware abstraction: arm and wrench-sensor interfaces and the real drivers.
 
-Planned (issue 6): an arm interface and a wrench-sensor interface split into ``read()`` /
-``write()``, drivers chosen by name (``netft-udp``, ``netft-can``, ``kortex``), and the device
-emulators that test them byte for byte. Nothing in here is implemented yet; ``align_ctrl``
-never imports this package.
+* :mod:`hw.interfaces` — :class:`~hw.interfaces.Arm` and :class:`~hw.interfaces.WrenchSensor`
+  (``read()`` / ``write()`` split, one checked lifecycle, fault flag and status words) and the
+  drivers by name (``register_arm`` / ``register_wrench_sensor``, ``create_arm`` /
+  ``create_wrench_sensor``);
+* :mod:`hw.netft_udp` — ATI Net F/T over UDP RDT (``netft-udp``; calibration read over TCP or
+  HTTP);
+* :mod:`hw.netft_can` — ATI Net F/T over CAN bus with python-can (``netft-can``);
+* :mod:`hw.netft_protocol` — the Net F/T wire protocol: RDT/TCP codecs, units, netftapi2.xml,
+  status word (shared with the emulators in :mod:`sim`);
+* :mod:`hw.kortex` — the Kinova Gen3 over the Kortex API, 1 kHz low-level servoing
+  (``kortex``; ``kortex_api`` is an optional dependency).
+
+The drivers are tested against the device emulators of :mod:`sim` (byte for byte) and a fake
+``kortex_api``, not yet on real devices. ``align_ctrl`` never imports this package (only its
+CLI wiring layer does).
 """

@@ -136,6 +136,7 @@ from numpy.typing import NDArray
 
 from align_ctrl.config import AlignConfig, SpringsConfig
 from align_ctrl.metrics import ClosedLoopRecord, closed_loop_metrics
+from sim.closed_loop import turn_ticks
 from sim.study.params import point_config
 
 __all__ = [
@@ -219,7 +220,18 @@ _M_START = np.array(
 # fmt: on
 # compliance_fingerprint() of the configuration _M_FOURIER and _M_START were calibrated on (the
 # embedded defaults): key -> digest of its value. Recalibrate and replace both together.
-_CALIBRATED_FOR: dict[str, str] = {}
+_CALIBRATED_FOR: dict[str, str] = {
+    "world.engine": "9d53f79e7113d46c",
+    "world.contact": "a53b97401b8bb496",
+    "world.joint_stiffness_Nm_per_deg": "d2cbad71ff333de6",
+    "world.calibration": "ddc33420d9f4bd2a",
+    "world.q_start_deg": "2fd32e64d92f57d5",
+    "world.tool_offset": "fd545ecd5464142d",
+    "world.newton_iterations": "6b86b273ff34fce1",
+    "controller.turn_rate_rad_s": "5e86a90eda5a4b2d",
+    "controller.posture_gain_per_s": "d2cbad71ff333de6",
+    "controller.posture_joints": "61362f7bc7c10e93",
+}
 
 
 def loop_stiffness_Nm(springs: SpringsConfig) -> float:
@@ -273,7 +285,9 @@ def _unmodelled(config: AlignConfig) -> list[str]:
     if w.offset[2] != 0.0:
         out.append(f"world.offset[2] = {w.offset[2]} (an offset along the valve axis)")
     if config.robot.calibration != w.calibration or config.robot.tool_offset != w.tool_offset:
-        out.append("robot.calibration/tool_offset differ from the world's (a kinematic model error)")
+        out.append(
+            "robot.calibration/tool_offset differ from the world's (a kinematic model error)"
+        )
     if config.hardware.sensor_rpy_deg is not None:
         out.append("hardware.sensor_rpy_deg is set (a believed sensor mounting)")
     return out
@@ -398,80 +412,115 @@ _A[8, 1, 2] = -0.5  # Δn2 sin2θ → τ_y
 _A_FLAT = _A.transpose(1, 0, 2).reshape(18, 5)  # (axis, basis) × p
 
 
-def _point_arrays(points: Sequence[dict]) -> dict[str, NDArray]:
-    full = [complete_point(p) for p in points]
-    names = [k for k in full[0] if k not in ("controller", "seed")]
-    arrays = {k: np.array([float(p[k]) for p in full]) for k in names}
-    arrays["admittance"] = np.array([p["controller"] == "admittance" for p in full])
-    arrays["seed"] = [int(p["seed"]) for p in full]
-    arrays["controller"] = [p["controller"] for p in full]
-    return arrays
+def _point_arrays(points: Sequence[dict], base: AlignConfig) -> dict[str, Any]:
+    """What differs between the points, one array entry per point, read from the
+    configuration each point simulates (:func:`sim.study.params.point_config`)."""
+    configs = [point_config(p, base) for p in points]
+    loop_estimators = [c.loop_estimator_settings() for c in configs]
+
+    def column(values) -> NDArray[np.float64]:
+        return np.array(list(values), dtype=float)
+
+    return {
+        "tilt_gain_per_s": column(c.controller.tilt_gain_per_s for c in configs),
+        "max_tilt_rate_deg_s": column(c.controller.max_tilt_rate_deg_s for c in configs),
+        "force_gain_m_per_Ns": column(c.controller.force_gain_m_per_Ns for c in configs),
+        "admittance_gain": column(c.controller.admittance_gain for c in configs),
+        "admittance_filter_s": column(c.controller.admittance_filter_s for c in configs),
+        "max_acceleration_rad_s2": column(c.smoothing.max_acceleration_rad_s2 for c in configs),
+        "max_jerk_rad_s3": column(c.smoothing.max_jerk_rad_s3 for c in configs),
+        "forgetting_time_s": column(s.forgetting_time_s for s in loop_estimators),
+        "ready_min_turns": column(s.ready_min_turns for s in loop_estimators),
+        "misalignment": column(c.world.misalignment for c in configs),  # (P, 2) slopes
+        "offset_m": column(c.world.offset[:2] for c in configs),  # (P, 2)
+        "belief_K_Nm": column(loop_stiffness_Nm(c.contact) for c in configs),
+        "bias": column(c.world.sensor.bias for c in configs),  # (P, 6)
+        "coulomb_Nm": column(c.world.valve.coulomb_Nm for c in configs),
+        "admittance": np.array([c.controller.mode == "admittance" for c in configs]),
+        "seed": [c.world.seed for c in configs],
+        "controller": [c.controller.mode for c in configs],
+    }
 
 
 def simulate_reduced(
-    points: Sequence[dict[str, Any]],
-    turns: float = 1.0,
-    dt: float = 0.001,
-    record_every: int = 10,
+    points: Sequence[dict[str, Any]], base: AlignConfig, record_every: int = 10
 ) -> list[dict[str, Any]]:
-    """Run ``points`` (dicts over :mod:`sim.study.params`) on the reduced closed loop.
+    """Run ``points`` (dicts over :mod:`sim.study.params`, overlays on ``base``) on the
+    reduced closed loop for ``base``'s ``runner.turns``.
 
     Returns one dict per point: the keys of :func:`align_ctrl.metrics.closed_loop_metrics`
     (from records decimated by ``record_every``; ``wall_s`` is the batch's wall time divided
     equally among its points), plus ``"stop_reason": None`` and ``"path": "reduced"``.
     Deterministic per point: the same point gives the same metrics (timing keys aside)
-    whatever batch it is run in.
+    whatever batch it is run in. Raises ValueError when ``base`` is a configuration this path
+    cannot simulate (:func:`check_reduced_config`) or a point is not a valid one.
     """
     if not points:
         return []
     start_wall = time.perf_counter()
-    records = reduced_records(points, turns, dt, record_every)
+    a = _point_arrays(points, base)
+    records = reduced_records(points, base, record_every, arrays=a)
     wall = time.perf_counter() - start_wall
     out = []
-    for point, record in zip(points, records, strict=True):
-        metrics = closed_loop_metrics(
-            record, complete_point(point)["controller"], wall / len(points)
-        )
+    for controller, record in zip(a["controller"], records, strict=True):
+        metrics = closed_loop_metrics(record, controller, wall / len(points))
         metrics["stop_reason"] = None
         metrics["path"] = "reduced"
         out.append(metrics)
     return out
 
 
+def _measure(
+    tau: NDArray, p_true: NDArray, w: NDArray, bias: NDArray, k_true: float, base: AlignConfig
+) -> tuple[NDArray, NDArray]:
+    """The sensor's (τ, f_xy) of true torque ``tau`` (P, 3) and grasp offset ``p_true``
+    (P, 2; the springs of stiffness ``k_true`` push back with f = −2 k p) with
+    standard-normal draws ``w`` (P, 5) and per-point ``bias`` (P, 6): the counts of
+    gain · wrench + bias + noise, as the plant's sensor (``[world.sensor]``)."""
+    s = base.world.sensor
+    gain = np.asarray(s.gain, dtype=float)
+    tau_meas = gain[3:] * tau + bias[:, 3:] + s.torque_noise_Nm * w[:, :3]
+    tau_meas = s.torque_resolution_Nm * np.rint(tau_meas / s.torque_resolution_Nm)
+    force = gain[:2] * (-2.0 * k_true * p_true)
+    f_meas = force + bias[:, :2] + s.force_noise_N * w[:, 3:]
+    f_meas = s.force_resolution_N * np.rint(f_meas / s.force_resolution_N)
+    return tau_meas, f_meas
+
+
 def reduced_records(
     points: Sequence[dict[str, Any]],
-    turns: float = 1.0,
-    dt: float = 0.001,
+    base: AlignConfig,
     record_every: int = 10,
+    *,
+    arrays: dict[str, Any] | None = None,
 ) -> list[ClosedLoopRecord]:
-    """The per-point :class:`ClosedLoopRecord` of the reduced loop (truth every
-    ``record_every`` ticks; ``q`` is (N, 0): no joints), as :func:`simulate_reduced` uses."""
+    """The per-point :class:`ClosedLoopRecord` of the reduced loop on ``base`` (truth every
+    ``record_every`` ticks; ``q`` is (N, 0): no joints), as :func:`simulate_reduced` uses
+    (``arrays``: its :func:`_point_arrays`, when it has them)."""
     if not points:
         return []
     if record_every < 1:
         raise ValueError("record_every must be >= 1")
-    a = _point_arrays(points)
+    check_reduced_config(base)
+    a = _point_arrays(points, base) if arrays is None else arrays
     P = len(points)
-    es = _LOOP_ESTIMATOR
-    ticks = round(abs(turns) * 2.0 * math.pi / abs(TURN_RATE_RAD_S) / dt)
+    es = base.loop_estimator_settings()
+    dt = base.runner.dt
+    turn_rate = base.controller.turn_rate_rad_s
+    max_lateral_speed = base.controller.max_lateral_speed_m_s
+    k_true = base.world.contact.k
+    K_true = loop_stiffness_Nm(base.world.contact)
+    ticks = turn_ticks(base)
     rows = ticks // record_every + 1
 
     # -- initial state --------------------------------------------------------------------
-    beta = np.radians(a["direction_deg"])
-    n_abs = np.tan(np.radians(a["misalignment_deg"]))
-    x_geo = np.stack(
-        [
-            n_abs * np.cos(beta),
-            n_abs * np.sin(beta),
-            1e-3 * a["offset_x_mm"],
-            1e-3 * a["offset_y_mm"],
-        ],
-        axis=1,
-    )
+    x_geo = np.concatenate([a["misalignment"], a["offset_m"]], axis=1)
     x_cmd = x_geo @ _M_START.T
-    bias = np.stack([a["torque_bias_x_Nm"], a["torque_bias_y_Nm"]], axis=1)
-    coulomb_lag = a["coulomb_Nm"] / K_TORQUE_NM  # rad
+    bias = a["bias"]
+    coulomb_lag = a["coulomb_Nm"] / K_true  # rad
     gain, max_rate = a["tilt_gain_per_s"], np.radians(a["max_tilt_rate_deg_s"])
+    from align_ctrl.controller import tilt_rate  # the QP controller's tilt law, batched
+
     k_f = a["force_gain_m_per_Ns"]
     adm = a["admittance"]
     adm_gain, adm_step = a["admittance_gain"], dt / a["admittance_filter_s"]
@@ -479,7 +528,7 @@ def reduced_records(
     noise = np.zeros((P, 0, 5))
 
     # -- estimator state ------------------------------------------------------------------
-    K0 = a["k_factor"] * K_TORQUE_NM
+    K0 = a["belief_K_Nm"]  # the controller's belief, 2 k r_G r_V of [contact]
     prior_mean = np.stack([np.zeros(P), np.zeros(P), K0, np.zeros(P), np.zeros(P)], axis=1)
     prior_std = np.stack(
         [
@@ -519,7 +568,7 @@ def reduced_records(
     row = 0
     for k in range(ticks + 1):
         t = k * dt
-        theta = turn_angle(t, TURN_RATE_RAD_S, accel, jerk)
+        theta = turn_angle(t, turn_rate, accel, jerk)
         if k == 0:
             x_true = x_cmd.copy()  # the full stack's first record: the plant's first solve
         else:
@@ -528,7 +577,7 @@ def reduced_records(
         n1, n2 = x_true[:, 0], x_true[:, 1]
         alpha_free = _alpha_star(theta, n1, n2)
         alpha = alpha_free - np.minimum(coulomb_lag, np.maximum(alpha_free, 0.0))
-        tau = np.stack(_contact_torque(theta, alpha, n1, n2), axis=1)  # (P, 3) true
+        tau = np.stack(_contact_torque(theta, alpha, n1, n2, K_true), axis=1)  # (P, 3) true
         if k % record_every == 0 and row < rows:
             rec_t[row] = t
             rec_n[row] = x_true[:, :2]
@@ -542,13 +591,7 @@ def reduced_records(
         j = k % _NOISE_CHUNK
         if j == 0:
             noise = np.stack([rng.standard_normal((_NOISE_CHUNK, 5)) for rng in rngs])
-        w = noise[:, j]
-        tau_meas = tau.copy()
-        tau_meas[:, :2] += bias
-        tau_meas += TORQUE_NOISE_NM * w[:, :3]
-        tau_meas = TORQUE_RESOLUTION_NM * np.rint(tau_meas / TORQUE_RESOLUTION_NM)
-        f_meas = -2.0 * CONTACT.k * x_true[:, 2:] + FORCE_NOISE_N * w[:, 3:]
-        f_meas = FORCE_RESOLUTION_N * np.rint(f_meas / FORCE_RESOLUTION_N)
+        tau_meas, f_meas = _measure(tau, x_true[:, 2:], noise[:, j], bias, k_true, base)
 
         # -- estimator update (O(1)) ---------------------------------------------------------
         n_true = x_true[:, :2]
@@ -560,8 +603,8 @@ def reduced_records(
             n_filt = n_filt + filter_step * (n_true - n_filt)
         dn = n_filt - n_ref
         c2, s2 = np.cos(2.0 * theta), np.sin(2.0 * theta)
-        base = np.stack([np.ones(P), c2, s2], axis=1)
-        h = np.concatenate([base, base * dn[:, :1], base * dn[:, 1:]], axis=1)  # (P, 9)
+        basis = np.stack([np.ones(P), c2, s2], axis=1)
+        h = np.concatenate([basis, basis * dn[:, :1], basis * dn[:, 1:]], axis=1)  # (P, 9)
         y = tau_meas[:, :2]
         lam *= decay[:, None, None]
         lam += h[:, :, None] * h[:, None, :]
@@ -585,7 +628,7 @@ def reduced_records(
             p[:, 1] += p[:, 2] * dn[:, 1]
             n_ref = n_filt.copy()
             p, cov_n = _refit(
-                p, lam, eta, yy, weight, count, dn_square_sum, prior_mean, prior_std, gate, K0
+                p, lam, eta, yy, weight, count, dn_square_sum, prior_mean, prior_std, gate, K0, es
             )
             n0 = p[:, :2] / p[:, 2:3]
             turns_seen = (theta_max - theta_min) / (2.0 * math.pi)
@@ -600,26 +643,25 @@ def reduced_records(
         # -- controller ----------------------------------------------------------------------
         n_hat = n_true + n_hat_ref
         mag = np.hypot(n_hat[:, 0], n_hat[:, 1])
-        rate = gain * np.arctan(mag)
-        scale = np.where(mag > 0, np.minimum(rate, max_rate) / np.maximum(mag, 1e-300), 0.0)
-        dn_est = -(scale * ready)[:, None] * n_hat
-        # Torque admittance: ω = gain · (τ_lp ⊥ z_G), dn/dt = (ω_y, −ω_x).
+        # The tilt to cancel, in slope space: angle atan|n̂| along n̂.
+        tilt_error = (np.arctan(mag) / np.maximum(mag, 1e-300))[:, None] * n_hat
+        dn_est = -(ready[:, None] * tilt_rate(tilt_error, gain, max_rate))
+        # Torque admittance: ω = tilt law on τ_lp ⊥ z_G (gain admittance_gain), dn/dt = (ω_y, −ω_x).
         torque_lp += adm_step[:, None] * (tau_meas - torque_lp)
         zb = np.sqrt(1.0 + n1 * n1 + n2 * n2)
         z = np.stack([n1 / zb, n2 / zb, 1.0 / zb], axis=1)
-        omega = adm_gain[:, None] * (torque_lp - np.sum(torque_lp * z, axis=1)[:, None] * z)
-        om = np.linalg.norm(omega, axis=1)
-        omega *= np.where(om > max_rate, max_rate / np.maximum(om, 1e-300), 1.0)[:, None]
+        torque_perp = torque_lp - np.sum(torque_lp * z, axis=1)[:, None] * z
+        omega = tilt_rate(torque_perp, adm_gain, max_rate)
         dn_adm = np.stack([omega[:, 1], -omega[:, 0]], axis=1)
         dn_cmd = np.where(adm[:, None], dn_adm, dn_est)
         v = k_f[:, None] * f_meas
         vm = np.hypot(v[:, 0], v[:, 1])
-        v *= np.where(
-            vm > MAX_LATERAL_SPEED_M_S, MAX_LATERAL_SPEED_M_S / np.maximum(vm, 1e-300), 1.0
-        )[:, None]
+        v *= np.where(vm > max_lateral_speed, max_lateral_speed / np.maximum(vm, 1e-300), 1.0)[
+            :, None
+        ]
         x_cmd = x_cmd + dt * np.concatenate([dn_cmd, v], axis=1)
 
-    lateral = 2.0 * CONTACT.k * np.hypot(rec_p[..., 0], rec_p[..., 1])
+    lateral = 2.0 * k_true * np.hypot(rec_p[..., 0], rec_p[..., 1])
     records = []
     for i in range(P):
         n_i = rec_n[:row, i]
@@ -640,11 +682,10 @@ def reduced_records(
     return records
 
 
-def _refit(p, lam, eta, yy, weight, count, dn_square_sum, prior_mean, prior_std, gate, K0):
-    """One batched refit of p = (m1, m2, K, b_x, b_y) to the statistics; returns p and the
-    2 × 2 covariance of n0 = m/K per point."""
+def _refit(p, lam, eta, yy, weight, count, dn_square_sum, prior_mean, prior_std, gate, K0, es):
+    """One batched refit of p = (m1, m2, K, b_x, b_y) to the statistics with the loop's
+    estimator settings ``es``; returns p and the 2 × 2 covariance of n0 = m/K per point."""
     P = p.shape[0]
-    es = _LOOP_ESTIMATOR
     nb = 9
     # Noise from the free fit (model-free), as the full estimator.
     dof = 2.0 * weight - 2.0 * nb

@@ -91,7 +91,8 @@ def simulate_run(
     rate_hz: float = 500.0,
     noise: SensorNoise | None = MINI40_SI_20_1_NOISE,
     seed: int = 0,
-    model: ValveContact | None = None,
+    *,
+    model: ValveContact,
     theta0: float = 0.0,
     force_bias: tuple[float, float, float] = (0.0, 0.0, 0.0),
     torque_bias: tuple[float, float, float] = (0.0, 0.0, 0.0),
@@ -110,14 +111,16 @@ def simulate_run(
         rate_hz: Sample rate, Hz.
         noise: F/T noise per axis (``None``: noiseless). Default: Mini40 SI-20-1-like.
         seed: Seed of the numpy Generator for every random draw.
-        model: Contact model (default: the paper's values).
+        model: Contact model, the simulated truth (the paper's values:
+            ``AlignConfig().contact.to_model()``); required, keyword only.
         theta0: Gripper reading θ at t = 0, rad (the valve starts where θ*(α0) = θ0).
         force_bias, torque_bias: Constant sensor offsets in {V}, N and N·m.
         z_noise_rad: Angular noise of the reported z_G, rad (std per tilt axis).
         speed_ripple: Relative speed modulation a in [0, 1): dα/dt = ω (1 + a sin 2π f t).
         ripple_hz: Modulation frequency f, Hz.
     """
-    model = ValveContact() if model is None else model
+    if not isinstance(model, ValveContact):
+        raise TypeError(f"model must be a ValveContact; got {type(model).__name__}")
     for name, value in (("n1", n1), ("n2", n2), ("turns", turns), ("theta0", theta0)):
         if not math.isfinite(value):
             raise ValueError(f"{name} must be finite; got {value!r}")

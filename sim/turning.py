@@ -44,7 +44,8 @@ def simulate_turn(
     torque_noise_Nm: float = 2.5e-4,
     force_noise_N: float = 0.01,
     seed: int = 0,
-    model: ValveContact | None = None,
+    *,
+    model: ValveContact,
     theta0: float = 0.0,
     torque_bias_Nm: tuple[float, float, float] = (0.0, 0.0, 0.0),
     tilt_rate_per_s: tuple[float, float] = (0.0, 0.0),
@@ -54,8 +55,13 @@ def simulate_turn(
     contact_lost_at_s: float | None = None,
     z_noise_rad: float = 0.0,
 ) -> TurnStream:
-    """Simulate ``turns`` of the gripper from θ0 at ``speed_rad_s`` (sign sets direction)."""
-    model = ValveContact() if model is None else model
+    """Simulate ``turns`` of the gripper from θ0 at ``speed_rad_s`` (sign sets direction).
+
+    ``model`` is the contact model, the simulated truth (required, keyword only; the paper's
+    values are ``AlignConfig().contact.to_model()``).
+    """
+    if not isinstance(model, ValveContact):
+        raise TypeError(f"model must be a ValveContact; got {type(model).__name__}")
     if not (math.isfinite(turns) and turns > 0 and speed_rad_s != 0 and rate_hz > 0):
         raise ValueError("turns and rate_hz must be > 0 and speed_rad_s nonzero")
     duration = turns * 2.0 * math.pi / abs(speed_rad_s)

@@ -44,7 +44,7 @@ def plant_settings(config: AlignConfig) -> PlantSettings:
         q_start=tuple(math.radians(v) for v in w.q_start_deg),
         misalignment=w.misalignment,
         offset_m=tuple(w.offset),
-        contact=w.contact.to_model(),
+        contact=w.contact.to_model(tuple(w.offset)),  # the plant reads k, r_G, r_V of it
         joint_stiffness_Nm_per_rad=math.degrees(w.joint_stiffness_Nm_per_deg),
         true_calibration=w.calibration.to_calibration(),
         tool_offset=tuple(w.tool_offset),

@@ -7,9 +7,10 @@ winding, convexity, tangent directions. Points are arrays of shape (N, 2) in N·
 import numpy as np
 from hypothesis import strategies as st
 
+from align_ctrl.config import AlignConfig
 from align_ctrl.model import ValveContact
 
-PAPER = ValveContact()
+PAPER = AlignConfig().contact.to_model()  # the paper's Fig. 3 values: the [contact] defaults
 
 
 def torque_scale(model: ValveContact) -> float:

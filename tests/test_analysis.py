@@ -11,15 +11,17 @@ from hypothesis import strategies as st
 
 from align_ctrl import analysis
 from align_ctrl.analysis import AnalysisError, analyze_run
-from align_ctrl.cli import COMMANDS, analyze, main, synth_run
+from align_ctrl.cli import analyze, main, synth_run
 from align_ctrl.cli.common import UsageError
-from align_ctrl.model import ValveContact
+from align_ctrl.config import AlignConfig
 from align_ctrl.runfile import RunRecord, read_run, write_run
 from sim.runfile import MINI40_SI_20_1_NOISE, simulate_run
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
-MODEL = ValveContact()
-K_RR = MODEL.k * MODEL.r_gripper * MODEL.r_valve  # N·m per unit of n (half the loop scale)
+CONFIG = AlignConfig()
+PAPER = CONFIG.contact.to_model()  # the paper's Fig. 3 values: the [contact] defaults
+SETTINGS = CONFIG.estimator.to_settings()
+K_RR = PAPER.k * PAPER.r_gripper * PAPER.r_valve  # N·m per unit of n (half the loop scale)
 TRUTH = (0.012, -0.021)
 REQUIRED_KEYS = {
     "n_hat_kinematic",
@@ -52,10 +54,10 @@ def _cli(argv: list[str]) -> int:
 @pytest.fixture(scope="module")
 def three_turns(tmp_path_factory):
     """A 3-turn run at the paper's speed, z_G with 2 mrad of noise, written and read back."""
-    record = simulate_run(*TRUTH, turns=3.0, z_noise_rad=2e-3, seed=1)
+    record = simulate_run(*TRUTH, turns=3.0, z_noise_rad=2e-3, seed=1, model=PAPER)
     path = tmp_path_factory.mktemp("runs") / "three.csv"
     write_run(path, record)
-    return read_run(path), analyze_run(read_run(path))
+    return read_run(path), analyze_run(read_run(path), PAPER, SETTINGS)
 
 
 def test_acceptance_three_turns_from_a_file(three_turns):
@@ -131,9 +133,16 @@ def test_order_two_for_any_turns_speed_profile_and_start(turns, n1, n2, speed, t
     if math.hypot(n1, n2) < 0.005:  # below the noise floor nothing oscillates
         n1 = 0.005
     record = simulate_run(
-        n1, n2, turns=turns, speed_rad_s=speed, rate_hz=100.0, theta0=theta0, speed_ripple=ripple
+        n1,
+        n2,
+        turns=turns,
+        speed_rad_s=speed,
+        rate_hz=100.0,
+        theta0=theta0,
+        speed_ripple=ripple,
+        model=PAPER,
     )
-    result = analyze_run(record)
+    result = analyze_run(record, PAPER, SETTINGS)
     assert abs(result["frequency_ratio"] - 2.0) < 0.01
     # Gripper turns = valve turns up to the end offsets |θ* − α| <= |n|²/2 (docs/model.md)
     # and half a sample at the end (the recorder runs at a fixed rate).
@@ -164,30 +173,32 @@ def test_order_analysis_finds_non_integer_orders_under_varying_speed():
 
 
 def test_time_domain_figures_differ_from_the_order_when_the_speed_varies():
-    record = simulate_run(0.0, 0.03, turns=3.0, rate_hz=100.0, speed_ripple=0.5)
-    result = analyze_run(record)
+    record = simulate_run(0.0, 0.03, turns=3.0, rate_hz=100.0, speed_ripple=0.5, model=PAPER)
+    result = analyze_run(record, PAPER, SETTINGS)
     assert abs(result["frequency_ratio"] - 2.0) < 0.005
     assert result["rotation_frequency_hz"] == pytest.approx(abs(result["turns"]) / 30.0, rel=0.3)
 
 
 def test_decreasing_theta_gives_negative_turns():
-    result = analyze_run(simulate_run(0.02, 0.01, turns=-2.0, rate_hz=100.0))
+    result = analyze_run(
+        simulate_run(0.02, 0.01, turns=-2.0, rate_hz=100.0, model=PAPER), PAPER, SETTINGS
+    )
     assert result["turns"] == pytest.approx(-2.0, abs=1e-4)
     assert abs(result["frequency_ratio"] - 2.0) < 0.01
     assert result["rotation_frequency_hz"] > 0
 
 
 def test_non_monotonic_theta_is_named_by_row_and_column():
-    record = simulate_run(0.02, 0.01, turns=1.2, rate_hz=50.0, noise=None)
+    record = simulate_run(0.02, 0.01, turns=1.2, rate_hz=50.0, noise=None, model=PAPER)
     theta = record.theta.copy()
     theta[40] = theta[38]
     broken = RunRecord(record.t, theta, record.force_valve, record.tau_valve)
     with pytest.raises(AnalysisError, match=r"data row 41 \(sample 40.*column 'theta'"):
-        analyze_run(broken)
+        analyze_run(broken, PAPER, SETTINGS)
 
 
 def test_cli_names_the_file_row_and_column_of_a_theta_that_turns_back(tmp_path):
-    record = simulate_run(0.02, 0.01, turns=1.2, rate_hz=50.0)
+    record = simulate_run(0.02, 0.01, turns=1.2, rate_hz=50.0, model=PAPER)
     theta = record.theta.copy()
     theta[100] = theta[98]
     path = tmp_path / "back.csv"
@@ -198,7 +209,6 @@ def test_cli_names_the_file_row_and_column_of_a_theta_that_turns_back(tmp_path):
     assert "column 'theta'" in str(caught.value)
 
 
-@pytest.mark.skipif(analyze not in COMMANDS, reason="analyze not registered in align_ctrl.cli yet")
 def test_installed_cli_prints_one_line_and_exits_2(tmp_path, capsys):
     path = tmp_path / "bad.csv"
     path.write_text("t,theta,fx,fy,fz,tx,ty\n", encoding="utf-8")
@@ -223,13 +233,13 @@ def test_z_and_minus_z_are_the_same_axis_line():
 
 def test_flipped_z_column_still_puts_the_loop_on_the_right_side():
     """The loop's centroid is k r_G r_V (n2, −n1) (docs/model.md); n̂ must agree for ±z_G."""
-    record = simulate_run(0.03, -0.04, turns=2.0, rate_hz=100.0)
+    record = simulate_run(0.03, -0.04, turns=2.0, rate_hz=100.0, model=PAPER)
     flipped = RunRecord(
         record.t, record.theta, record.force_valve, record.tau_valve, -record.z_gripper_valve
     )
     centroid = record.tau_valve[:, :2].mean(axis=0)
     for rec in (record, flipped):
-        n = np.array(analyze_run(rec)["n_hat_kinematic"])
+        n = np.array(analyze_run(rec, PAPER, SETTINGS)["n_hat_kinematic"])
         np.testing.assert_allclose(n, [0.03, -0.04], atol=1e-12)
         np.testing.assert_allclose(centroid, K_RR * np.array([n[1], -n[0]]), rtol=2 * 0.05**2)
     printed = analysis.n_tilde_printed(flipped.z_gripper_valve).mean(axis=0)
@@ -249,20 +259,22 @@ def test_loop_size_bias_and_force(three_turns):
     assert result["tau_xy_rms_Nm"] == pytest.approx(math.sqrt(2) * K_RR * n, rel=n**2)
     assert result["tau_xy_max_Nm"] == pytest.approx(result["tau_xy_max_predicted_Nm"], abs=2e-3)
     np.testing.assert_allclose(
-        result["force_valve_mean_N"], -2 * MODEL.k * np.array(MODEL.offset), atol=2e-3
+        result["force_valve_mean_N"], -2 * PAPER.k * np.array(PAPER.offset), atol=2e-3
     )
-    biased = simulate_run(*TRUTH, turns=1.0, rate_hz=100.0, force_bias=(1.0, -2.0, 3.0))
+    biased = simulate_run(
+        *TRUTH, turns=1.0, rate_hz=100.0, force_bias=(1.0, -2.0, 3.0), model=PAPER
+    )
     np.testing.assert_allclose(
-        analyze_run(biased)["force_valve_mean_N"],
-        -2 * MODEL.k * np.array(MODEL.offset) + [1.0, -2.0, 3.0],
+        analyze_run(biased, PAPER, SETTINGS)["force_valve_mean_N"],
+        -2 * PAPER.k * np.array(PAPER.offset) + [1.0, -2.0, 3.0],
         atol=5e-3,
     )
 
 
 def test_without_kinematics_and_short_runs_keys_are_null():
-    record = simulate_run(0.02, 0.0, turns=0.6, rate_hz=100.0)
+    record = simulate_run(0.02, 0.0, turns=0.6, rate_hz=100.0, model=PAPER)
     bare = RunRecord(record.t, record.theta, record.force_valve, record.tau_valve)
-    result = analyze_run(bare)
+    result = analyze_run(bare, PAPER, SETTINGS)
     assert result["n_hat_kinematic"] is None
     assert result["misalignment_kinematic_deg"] is None
     assert result["frequency_ratio"] is None
@@ -272,18 +284,18 @@ def test_without_kinematics_and_short_runs_keys_are_null():
 
 
 def test_checkpoints_not_reached_are_null():
-    record = simulate_run(0.02, 0.0, turns=0.3, rate_hz=100.0)
-    marks = analyze_run(record)["checkpoints"]
+    record = simulate_run(0.02, 0.0, turns=0.3, rate_hz=100.0, model=PAPER)
+    marks = analyze_run(record, PAPER, SETTINGS)["checkpoints"]
     assert [m["index"] is None for m in marks] == [False, False, False, True, True]  # 0.6π
 
 
 def test_plot_writes_a_png(tmp_path, three_turns):
     record, result = three_turns
     path = tmp_path / "analysis.png"
-    analysis.draw_analysis(record, result, path, MODEL)
+    analysis.draw_analysis(record, result, path, PAPER)
     data = path.read_bytes()
     assert data.startswith(PNG_SIGNATURE)
     assert len(data) > 30_000  # two panels of curves, not an empty canvas
     bare = RunRecord(record.t, record.theta, record.force_valve, record.tau_valve)
-    analysis.draw_analysis(bare, analyze_run(bare), tmp_path / "bare.svg")
+    analysis.draw_analysis(bare, analyze_run(bare, PAPER, SETTINGS), tmp_path / "bare.svg", PAPER)
     assert (tmp_path / "bare.svg").read_text(encoding="utf-8").lstrip().startswith("<?xml")

@@ -7,13 +7,20 @@ import numpy as np
 
 from align_ctrl.analysis import analyze_run
 from align_ctrl.cli import main
+from align_ctrl.config import AlignConfig
 from sim.runfile import simulate_run
+
+CONFIG = AlignConfig()
+PAPER = CONFIG.contact.to_model()  # the paper's Fig. 3 values: the [contact] defaults
+SETTINGS = CONFIG.estimator.to_settings()
 
 
 def test_torque_estimate_agrees_with_the_truth_despite_an_untared_bias():
     n = (0.04, -0.07)
-    record = simulate_run(*n, turns=1.0, theta0=0.8, torque_bias=(0.05, -0.02, 0.01), seed=4)
-    result = analyze_run(record)
+    record = simulate_run(
+        *n, turns=1.0, seed=4, model=PAPER, theta0=0.8, torque_bias=(0.05, -0.02, 0.01)
+    )
+    result = analyze_run(record, PAPER, SETTINGS)
     estimate = np.array(result["n_hat_torque"])
     direction_error = math.atan2(estimate[1], estimate[0]) - math.atan2(n[1], n[0])
     assert abs(math.degrees(direction_error)) < 0.5

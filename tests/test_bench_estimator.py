@@ -17,7 +17,7 @@ import pytest
 
 from align_ctrl.cli import bench
 from align_ctrl.cli.common import UsageError
-from align_ctrl.model import ValveContact
+from align_ctrl.config import AlignConfig
 from benchmarks import estimator as be
 from sim.turning import simulate_turn
 
@@ -32,8 +32,8 @@ TINY = be.BenchConfig(
     refit_repeats=10,
     circle_fit_repeats=5,
 )
-MODEL = ValveContact()
-K = 2.0 * MODEL.k * MODEL.r_gripper * MODEL.r_valve
+PAPER = AlignConfig().contact.to_model()  # the paper's Fig. 3 values: the [contact] defaults
+K = 2.0 * PAPER.k * PAPER.r_gripper * PAPER.r_valve
 MAGNITUDE = math.tan(math.radians(TINY.tilt_deg))
 
 
@@ -132,7 +132,7 @@ def test_circle_fit_is_exact_in_direction_without_bias_and_shifted_with_it():
     theta = np.linspace(0.0, 2.0 * math.pi, 2000, endpoint=False)  # a symmetric full turn
     beta = 0.4
     n = MAGNITUDE * np.array([math.cos(beta), math.sin(beta)])
-    tau = be.tau_xy_at_theta(MODEL, theta, *n)
+    tau = be.tau_xy_at_theta(PAPER, theta, *n)
     clean = be.circle_fit_misalignment(tau, K)
     assert abs(math.atan2(clean[1], clean[0]) - beta) < 1e-9
     assert abs(np.hypot(*clean) / MAGNITUDE - 1.0) < 0.01  # not exactly a circle: O(|n|²)
@@ -166,8 +166,10 @@ def test_magnitude_with_k_known_is_well_within_one_percent(run):
 
 def test_tau_xy_at_theta_is_the_simulator_without_noise():
     n = (0.05, -0.06)
-    stream = simulate_turn(n, turns=0.3, torque_noise_Nm=0.0, force_noise_N=0.0, theta0=0.7)
-    tau = be.tau_xy_at_theta(MODEL, stream.theta, *n)
+    stream = simulate_turn(
+        n, turns=0.3, torque_noise_Nm=0.0, force_noise_N=0.0, model=PAPER, theta0=0.7
+    )
+    tau = be.tau_xy_at_theta(PAPER, stream.theta, *n)
     assert np.max(np.abs(tau - stream.wrench_sensor[:, 3:5])) < 1e-12
 
 
@@ -175,7 +177,7 @@ def test_crlb_of_a_full_turn_matches_the_first_order_circle():
     # Loop of radius R traced twice; bias free: std ≈ σ / (R √N) for N samples.
     theta = np.linspace(0.0, 2.0 * math.pi, 4001)
     n = MAGNITUDE * np.array([math.cos(1.0), math.sin(1.0)])
-    std = be.crlb_direction_std(MODEL, theta, n, 2.5e-4, [theta.size - 1])[0]
+    std = be.crlb_direction_std(PAPER, theta, n, 2.5e-4, [theta.size - 1])[0]
     assert std == pytest.approx(2.5e-4 / (0.5 * K * MAGNITUDE * math.sqrt(theta.size)), rel=0.02)
 
 

@@ -16,7 +16,8 @@ REPO = Path(__file__).resolve().parents[1]
 
 def test_shipped_default_file_equals_the_embedded_defaults():
     assert load_config(REPO / "config" / "default.toml") == AlignConfig()
-    assert load_config(None).contact.to_model() == ValveContact()
+    paper = ValveContact(k=1.0e4, r_gripper=0.045, r_valve=0.043, offset=(0.005, 0.005, 0.005))
+    assert load_config(None).contact.to_model() == paper
 
 
 def test_paper_values_are_the_defaults():

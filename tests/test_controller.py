@@ -4,16 +4,22 @@ Tolerances: the OSQP tolerance is 1e-5, so velocities are compared to ~1e-5 (rad
 1e-6 m/s); closed-loop rates to a few per cent (Euler integration at 2 ms).
 """
 
+import functools
 import math
+from dataclasses import replace
 
 import numpy as np
+import osqp
+import pinocchio as pin
 import pytest
 
+from align_ctrl import qp_backend
 from align_ctrl.controller import (
     ControllerInput,
     ControllerSettings,
     QPAdmittanceController,
     ToolState,
+    tilt_rate,
     tilt_rotation_vector,
     time_controller,
 )
@@ -43,8 +49,8 @@ def _tool_velocity(q, dq):
     return J[:3] @ dq, J[3:] @ dq
 
 
-def _controller(q_start=Q_HOME, **changes):
-    return QPAdmittanceController(KIN, ControllerSettings(**changes), q_start)
+def _controller(q_start=Q_HOME, kinematics=KIN, **changes):
+    return QPAdmittanceController(kinematics, replace(SETTINGS, **changes), q_start)
 
 
 def test_tasks_are_realised_when_nothing_saturates():
@@ -240,17 +246,22 @@ def test_posture_acts_in_the_null_space_only():
     assert with_posture.dq @ (q_start - q) > 0  # towards the start posture
 
 
-def test_task_pieces_add_up_to_the_qp():
-    """Each task's (H, g) piece (Pink style) sums to the QP the controller solves."""
+def test_task_and_limit_pieces_add_up_to_the_composed_qp():
+    """Each task's (H, g) piece (Pink style) sums to the composed H, g; each limit's rows are
+    A's rows, in order after the joint box."""
     ctrl = _controller()
     q = Q_HOME + 0.01
     state = ToolState.at(KIN, q)
     R, _ = _frame(q)
-    refs = ctrl._references(state, _axis_off(q, 0.02), 8.0 * R[:, 0], True)
-    H, g, *_ = ctrl._assemble(state, refs)
+    refs = ctrl.references(state, _axis_off(q, 0.02), 8.0 * R[:, 0])
+    qp = ctrl.composer.compose(state, refs)
     pieces = [task.qp_objective(state, refs) for task in ctrl.tasks]
-    np.testing.assert_allclose(H, sum(p[0] for p in pieces), atol=1e-12)
-    np.testing.assert_allclose(g, sum(p[1] for p in pieces), atol=1e-12)
+    np.testing.assert_allclose(qp.H, sum(p[0] for p in pieces), rtol=0, atol=1e-12)
+    np.testing.assert_allclose(qp.g, sum(p[1] for p in pieces), rtol=0, atol=1e-12)
+    rows = [ctrl.joint_limit.rows(state, refs)] + [lim.rows(state, refs) for lim in ctrl.limits]
+    np.testing.assert_allclose(qp.A, np.vstack([r[0] for r in rows]), rtol=0, atol=1e-12)
+    np.testing.assert_array_equal(qp.lower, np.concatenate([r[1] for r in rows]))
+    np.testing.assert_array_equal(qp.upper, np.concatenate([r[2] for r in rows]))
 
 
 @pytest.mark.parametrize(
@@ -261,6 +272,7 @@ def test_task_pieces_add_up_to_the_qp():
         ({"force_valve_base": [np.inf, 0.0, 0.0]}, "force_valve_base"),
         ({"t": math.nan}, "t"),
         ({"valve_axis_base": [0.0, 0.0, 0.0]}, "valve_axis_base"),
+        ({"tilt_rate_base": [0.0, np.nan, 0.0]}, "tilt_rate_base"),
     ],
 )
 def test_bad_input_gives_a_safe_zero_command(changes, reason):
@@ -294,9 +306,9 @@ def test_solver_failure_and_exception_give_a_safe_zero_command(monkeypatch):
         def __getattr__(self, name):
             return boom if name == "solve" else getattr(self._ext, name)
 
-    monkeypatch.setattr(ctrl._osqp, "solve", boom)
-    if ctrl._osqp_ext is not None:
-        monkeypatch.setattr(ctrl, "_osqp_ext", CrashingExtension(ctrl._osqp_ext))
+    monkeypatch.setattr(ctrl.backend._osqp, "solve", boom)
+    if ctrl.backend.fast_path:
+        monkeypatch.setattr(ctrl.backend, "_ext", CrashingExtension(ctrl.backend._ext))
     out = ctrl.update(ControllerInput(0.0, Q_HOME))
     assert not out.ok
     assert "solver crashed" in out.status
@@ -341,6 +353,8 @@ def test_settings_are_validated():
         _controller(backend="qpsolvers:no_such_solver")
     with pytest.raises(ValueError, match="shape"):
         ControllerInput(0.0, np.zeros(6))
+    with pytest.raises(ValueError, match="not both"):
+        ControllerInput(0.0, Q_HOME, valve_axis_base=[0, 0, 1], tilt_rate_base=[0.01, 0, 0])
 
 
 def test_time_controller_reports_percentiles():
@@ -349,10 +363,87 @@ def test_time_controller_reports_percentiles():
     assert 0 < result["median_us"] <= result["p99_us"] <= result["max_us"]
 
 
+def _reference_qp(ctrl, inp):
+    """The QP of docs/controller.md derived again with plain NumPy (np.cross, np.linalg) from
+    the public kinematics: ``(H, g, A, lower, upper)`` and the references."""
+    s = ctrl.settings
+    q = inp.q
+    J = KIN.tool_jacobian(q)
+    J_v, J_w = J[:3], J[3:]
+    R, p = _frame(q)
+    z = R[:, 2]
+
+    def clip(v, limit):
+        n = np.linalg.norm(v)
+        return v * (limit / n) if n > limit else v
+
+    tilt_error = math.nan
+    if inp.tilt_rate_base is not None:
+        w = np.asarray(inp.tilt_rate_base)
+        omega = clip(w - (w @ z) * z, s.max_tilt_rate_rad_s)
+    elif inp.valve_axis_base is not None:
+        z_v = inp.valve_axis_base / np.linalg.norm(inp.valve_axis_base)
+        z_v = z_v if z_v @ z >= 0 else -z_v
+        axis = np.cross(z, z_v)
+        sin = np.linalg.norm(axis)
+        rotation = axis / sin * math.atan2(sin, z @ z_v) if sin > 1e-12 else np.zeros(3)
+        tilt_error = np.linalg.norm(rotation)
+        omega = clip(s.tilt_gain_per_s * rotation, s.max_tilt_rate_rad_s)
+    else:
+        omega = np.zeros(3)
+    e1 = omega / np.linalg.norm(omega) if np.linalg.norm(omega) > 1e-12 else R[:, 0]
+    e2 = np.cross(z, e1)
+    E_w = np.stack([e1 @ J_w, e2 @ J_w])
+    f = inp.force_valve_base
+    v_lat = np.zeros(3) if f is None else clip(s.force_gain_m_per_Ns * (f - (f @ z) * z), 5e-3)
+    error = ctrl.q_start - q
+    error = np.where(KIN.continuous, np.mod(error + np.pi, 2 * np.pi) - np.pi, error)
+    dq_posture = s.posture_gain_per_s * np.array(s.posture_joints, dtype=float) * error
+    N = np.eye(7) - J.T @ np.linalg.solve(J @ J.T + 1e-8 * np.eye(6), J)
+    turn = s.turn_rate_rad_s if inp.turn else 0.0
+    terms = [
+        (s.weight_turn, (z @ J_w)[None], np.array([turn])),
+        (s.weight_tilt, E_w, np.array([e1 @ omega, e2 @ omega])),
+        (s.weight_translation, J_v, v_lat),
+        (s.weight_posture, N, N @ dq_posture),
+        (s.damping, np.eye(7), np.zeros(7)),
+    ]
+    H = sum(w * C.T @ C for w, C, _ in terms)
+    g = -sum(w * C.T @ v for w, C, v in terms)
+
+    T = s.position_limit_horizon_s
+    v_max = s.velocity_scale * KIN.velocity_limits
+    upper_q = np.minimum(v_max, np.maximum((KIN.upper_limits - q) / T, 0.0))
+    lower_q = np.maximum(-v_max, np.minimum((KIN.lower_limits - q) / T, 0.0))
+    rows, lower, upper = [np.eye(7), E_w], [lower_q], [upper_q]
+    lower.append(np.full(2, -s.max_tilt_rate_rad_s))
+    upper.append(np.full(2, s.max_tilt_rate_rad_s))
+    axis = np.cross(ctrl.z_start_base, z)
+    total_tilt = math.atan2(np.linalg.norm(axis), z @ ctrl.z_start_base)
+    shift = p - ctrl.p_start_base
+    for direction, J_part, value, limit in (
+        (axis, J_w, total_tilt, s.max_total_tilt_rad),
+        (shift, J_v, np.linalg.norm(shift), s.max_total_shift_m),
+    ):
+        n = np.linalg.norm(direction)
+        rows.append((direction / n @ J_part)[None] if n > 1e-12 else np.zeros((1, 7)))
+        lower.append([-np.inf])
+        upper.append([max(0.0, (limit - value) / T) if n > 1e-12 else np.inf])
+    refs = {
+        "tilt_error_rad": tilt_error,
+        "omega_tilt_base": omega,
+        "v_lateral_base": v_lat,
+        "total_tilt_rad": total_tilt,
+        "total_shift_m": np.linalg.norm(shift),
+    }
+    return (H, g, np.vstack(rows), np.concatenate(lower), np.concatenate(upper)), refs
+
+
 def _random_inputs(rng, n, q_start):
     """Varied ticks: at q_start (no total tilt/shift direction), axis none/aligned/flipped/
-    saturating, force none/clipped, q near and past limits, continuous joints a turn or more
-    away from the start (posture wrap), turn off."""
+    saturating, a demanded tilt rate (with a part along z_G, some clipped), force none/
+    clipped, q near and past limits, continuous joints a turn or more away from the start
+    (posture wrap), turn off."""
     lo, hi = KIN.lower_limits, KIN.upper_limits
     yield ControllerInput(0.0, q_start, _frame(q_start)[0][:, 2], [1.0, 2.0, 3.0])
     yield ControllerInput(0.0, q_start, _axis_off(q_start, 0.01), None, turn=False)
@@ -364,99 +455,114 @@ def _random_inputs(rng, n, q_start):
         if k % 7 == 2:
             q[rng.choice([0, 2, 4, 6])] += rng.choice([-1, 1]) * rng.uniform(3.0, 9.0)
         R, _ = _frame(q)
-        kind = k % 6
-        if kind == 0:
-            axis = None
-        elif kind == 1:
+        kind = k % 7
+        axis = demand = None
+        if kind == 1:
             axis = R[:, 2].copy()  # aligned: no tilt direction
-        else:
+        elif kind == 6:
+            demand = rng.normal(0.0, 0.03, 3)
+        elif kind != 0:
             angle = math.radians(rng.uniform(0.0, 12.0))
             axis = _axis_off(q, angle, rng.uniform(0.0, 2.0 * math.pi)) * rng.uniform(0.5, 3.0)
             if kind == 3:
                 axis = -axis  # against z_G: the same line
         force = None if k % 4 == 0 else rng.normal(0.0, 30.0, 3) * rng.choice([0.1, 1.0, 10.0])
-        yield ControllerInput(k * 1e-3, q, axis, force, turn=bool(k % 3))
+        yield ControllerInput(k * 1e-3, q, axis, force, turn=bool(k % 3), tilt_rate_base=demand)
 
 
-def test_fused_osqp_assembly_equals_the_task_classes():
-    """The fused OSQP path builds the same P, q, A, l, u as the task and constraint classes."""
+def test_composed_qp_is_the_documented_qp():
+    """The QP the controller composes (and solves) equals the one derived again from the
+    formulas of docs/controller.md with plain NumPy, on a few hundred varied ticks."""
     rng = np.random.default_rng(7)
     q_start = Q_HOME + rng.uniform(-0.05, 0.05, 7)
-    fused = _controller(q_start=q_start)
-    reference = _controller(q_start=q_start)
-    assert fused._fused
+    ctrl = _controller(q_start=q_start)
     for inp in _random_inputs(rng, 300, q_start):
-        assert fused.update(inp).ok
-        state = ToolState.at(KIN, inp.q)
-        z_valve = inp.valve_axis_base
-        if z_valve is not None:
-            z_valve = z_valve / np.linalg.norm(z_valve)
-            z_valve = z_valve if z_valve @ state.z_gripper_base >= 0 else -z_valve
-        refs = reference._references(state, z_valve, inp.force_valve_base, inp.turn)
-        H, g, A, lower, upper = reference._assemble(state, refs)
-        big = 1e30  # OSQP_INFTY: OSQP clips infinite bounds to it
-        np.testing.assert_allclose(fused._Px, H[fused._P_rows, fused._P_cols], rtol=0, atol=1e-12)
-        np.testing.assert_allclose(fused._g, g, rtol=0, atol=1e-12)
-        np.testing.assert_allclose(fused._Ax, A[fused._A_rows, fused._A_cols], rtol=0, atol=1e-12)
-        np.testing.assert_allclose(fused._lower_f, np.maximum(lower, -big), rtol=1e-12, atol=0)
-        np.testing.assert_allclose(fused._upper_f, np.minimum(upper, big), rtol=1e-12, atol=0)
+        (H, g, A, lower, upper), refs = _reference_qp(ctrl, inp)
+        state = ctrl.tool_state(inp)
+        qp = ctrl.composer.compose(
+            state,
+            ctrl.references(
+                state, inp.valve_axis_base, inp.force_valve_base, inp.tilt_rate_base, inp.turn
+            ),
+        )
+        np.testing.assert_allclose(np.triu(qp.H), np.triu(H), rtol=1e-10, atol=1e-12)
+        np.testing.assert_allclose(qp.g, g, rtol=1e-10, atol=1e-12)
+        np.testing.assert_allclose(qp.A, A, rtol=1e-10, atol=1e-12)
+        np.testing.assert_allclose(qp.lower, lower, rtol=1e-12, atol=0)
+        np.testing.assert_allclose(qp.upper, upper, rtol=1e-12, atol=0)
+        out = ctrl.update(inp)
+        assert out.ok, out.status
+        for name, value in refs.items():
+            np.testing.assert_allclose(
+                getattr(out.diagnostics, name), value, rtol=1e-10, atol=1e-15, err_msg=name
+            )
 
 
-def test_fused_osqp_path_gives_the_reference_command():
-    """Fused path vs the task classes on the same OSQP workspace settings: same dq (1e-9)."""
+def _public_api_controller(monkeypatch, **changes):
+    """A controller built while osqp reports a release the fast path was not verified on."""
+    with monkeypatch.context() as patch:
+        patch.setattr(osqp, "__version__", "99.0.0")
+        return _controller(**changes)
+
+
+def test_fast_path_and_public_osqp_api_give_the_same_command(monkeypatch):
+    """The 1 kHz path (private OSQP calls) and the public OSQP.update / solve on the same
+    composed QPs: the same dq (1e-9), iterations and active rows, tick after tick."""
     rng = np.random.default_rng(11)
     q_start = Q_HOME + rng.uniform(-0.05, 0.05, 7)
-    fused = _controller(q_start=q_start)
-    reference = _controller(q_start=q_start)
-    reference._fused = False  # _references + _assemble + _solve_osqp
+    fast = _controller(q_start=q_start)
+    if not fast.backend.fast_path:
+        pytest.skip(f"osqp {osqp.__version__}: the private fast path is not verified here")
+    public = _public_api_controller(monkeypatch, q_start=q_start)
+    assert not public.backend.fast_path
     for inp in _random_inputs(rng, 300, q_start):
-        a, b = fused.update(inp), reference.update(inp)
+        a, b = fast.update(inp), public.update(inp)
         assert a.ok, a.status
         assert b.ok, b.status
         np.testing.assert_allclose(a.dq, b.dq, rtol=0, atol=1e-9)
-        da, db = a.diagnostics, b.diagnostics
-        assert da.active_constraints == db.active_constraints
-        assert da.iterations == db.iterations
-        np.testing.assert_allclose(
-            [da.tilt_error_rad, da.total_tilt_rad, da.total_shift_m],
-            [db.tilt_error_rad, db.total_tilt_rad, db.total_shift_m],
-            rtol=1e-12,
-            atol=1e-15,
-        )
-        np.testing.assert_allclose(da.omega_tilt_base, db.omega_tilt_base, rtol=0, atol=1e-15)
-        np.testing.assert_allclose(da.v_lateral_base, db.v_lateral_base, rtol=0, atol=1e-15)
+        assert a.diagnostics.iterations == b.diagnostics.iterations
+        assert a.diagnostics.active_constraints == b.diagnostics.active_constraints
 
 
-def test_fused_path_falls_back_to_the_public_kinematics_and_osqp_update():
-    """A kinematics model whose tool_pose_and_jacobian differs from the Pinocchio calls the
-    fused path would make (here: scaled J) is used as is; so is the public OSQP.update."""
+def test_unknown_osqp_version_falls_back_to_the_public_api(monkeypatch):
+    """The private calls are used only on a verified osqp release; any other gets the public
+    OSQP.update / OSQP.solve every tick, and solves."""
+    calls = {"update": 0, "solve": 0}
 
-    class Scaled(Gen3Kinematics):
-        def tool_pose_and_jacobian(self, q):
-            pose, J = super().tool_pose_and_jacobian(q)
-            return pose, 1.1 * J
+    def counted(name):
+        method = getattr(osqp.OSQP, name)
 
-    kin = Scaled()
-    fused = QPAdmittanceController(kin, SETTINGS, Q_HOME)
-    fused._osqp_ext = None
-    reference = QPAdmittanceController(kin, SETTINGS, Q_HOME)
-    reference._fused = False
-    rng = np.random.default_rng(3)
-    for inp in _random_inputs(rng, 30, Q_HOME):
-        a, b = fused.update(inp), reference.update(inp)
-        assert a.ok, a.status
-        np.testing.assert_allclose(a.dq, b.dq, rtol=0, atol=1e-9)
+        @functools.wraps(method)  # keeps the signature the backend inspects
+        def wrapper(self, *args, **kwargs):
+            calls[name] += 1
+            return method(self, *args, **kwargs)
+
+        return wrapper
+
+    monkeypatch.setattr(osqp.OSQP, "update", counted("update"))
+    monkeypatch.setattr(osqp.OSQP, "solve", counted("solve"))
+    assert not qp_backend.osqp_fast_path_verified("99.0.0")
+    ctrl = _public_api_controller(monkeypatch)
+    assert not ctrl.backend.fast_path
+    assert ctrl.backend.osqp_version == "99.0.0"
+    for k in range(5):
+        out = ctrl.update(ControllerInput(k * 1e-3, Q_HOME, _axis_off(Q_HOME, 0.02)))
+        assert out.ok, out.status
+    assert calls == {"update": 5, "solve": 5}
+    if qp_backend.osqp_fast_path_verified(osqp.__version__):
+        calls.update(update=0, solve=0)
+        fast = _controller()
+        assert fast.backend.fast_path
+        assert fast.update(ControllerInput(0.0, Q_HOME, _axis_off(Q_HOME, 0.02))).ok
+        assert calls == {"update": 0, "solve": 0}
 
 
 def test_private_osqp_update_with_another_signature_falls_back_to_the_public_one():
-    """A future osqp whose private extension takes other arguments must not stop the arm."""
-    from align_ctrl.controller import ControllerInput, QPAdmittanceController
-    from align_ctrl.gen3 import HOME_Q
-    from align_ctrl.kinematics import Gen3Kinematics
-
-    ctrl = QPAdmittanceController(Gen3Kinematics(), q_start=np.array(HOME_Q))
-    if ctrl._osqp_ext is None:
-        pytest.skip("this osqp has no private extension path")
+    """A verified release whose private extension takes other arguments after all (a patched
+    build) must not stop the arm: that tick and the next use the public API."""
+    ctrl = _controller()
+    if not ctrl.backend.fast_path:
+        pytest.skip("this osqp has no verified private extension path")
 
     class Renamed:
         def update_data_vec(self, **_):
@@ -464,7 +570,83 @@ def test_private_osqp_update_with_another_signature_falls_back_to_the_public_one
 
         update_data_mat = update_data_vec
 
-    ctrl._osqp_ext = Renamed()
-    out = ctrl.update(ControllerInput(t=0.0, q=np.array(HOME_Q)))
+    ctrl.backend._ext = Renamed()
+    out = ctrl.update(ControllerInput(t=0.0, q=Q_HOME))
     assert out.ok, out.status
-    assert ctrl._osqp_ext is None
+    assert not ctrl.backend.fast_path
+    assert ctrl.update(ControllerInput(t=0.001, q=Q_HOME)).ok
+
+
+def test_kinematics_that_differ_from_the_pinocchio_shortcut_are_used_as_they_are():
+    """A kinematics model whose tool_pose_and_jacobian differs from the Pinocchio calls of the
+    shortcut (here: J scaled by 1.1) is called as it is: the command equals the one from
+    its own pose and Jacobian handed in as ``tool``, and differs from the unscaled one."""
+
+    class Scaled(Gen3Kinematics):
+        def tool_pose_and_jacobian(self, q):
+            pose, J = super().tool_pose_and_jacobian(q)
+            return pose, 1.1 * J
+
+    kin = Scaled()
+    computed, given, plain = (_controller(kinematics=k) for k in (kin, kin, KIN))
+    rng = np.random.default_rng(3)
+    differs = 0
+    for inp in _random_inputs(rng, 30, Q_HOME):
+        pose, J = kin.tool_pose_and_jacobian(inp.q)
+        a = computed.update(inp)
+        b = given.update(replace(inp, tool=(pose.rotation, pose.translation, J)))
+        assert a.ok, a.status
+        np.testing.assert_array_equal(a.dq, b.dq)
+        differs += not np.allclose(a.dq, plain.update(inp).dq, atol=1e-6)
+    assert differs > 10
+
+
+def test_tilt_rate_is_the_gain_times_the_error_clipped_to_the_max_rate():
+    error = np.array([0.01, -0.02, 0.005])  # rad
+    np.testing.assert_allclose(tilt_rate(error, 2.0, 1.0), 2.0 * error, rtol=1e-15)
+    clipped = tilt_rate(error, 2.0, 0.01)
+    assert np.linalg.norm(clipped) == pytest.approx(0.01, rel=1e-14)
+    np.testing.assert_allclose(clipped / 0.01, error / np.linalg.norm(error), rtol=1e-14)
+    np.testing.assert_array_equal(tilt_rate(np.zeros(3), 2.0, 0.01), np.zeros(3))
+    np.testing.assert_array_equal(tilt_rate(error, 0.0, 0.01), np.zeros(3))
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_tilt_rate_on_a_batch_is_one_call_per_point(dim):
+    """Per-point gains and limits broadcast over the leading axis (the reduced loop's use);
+    clipped, unclipped and zero points alike."""
+    rng = np.random.default_rng(dim)
+    errors = rng.normal(0.0, 0.05, (60, dim))
+    errors[::7] = 0.0
+    gains, limits = rng.uniform(0.0, 5.0, 60), rng.uniform(0.01, 0.1, 60)
+    batch = tilt_rate(errors, gains, limits)
+    each = np.array(
+        [tilt_rate(e, float(k), float(m)) for e, k, m in zip(errors, gains, limits, strict=True)]
+    )
+    np.testing.assert_allclose(batch, each, rtol=1e-14, atol=1e-300)
+    clipped = np.linalg.norm(gains[:, None] * errors, axis=1) > limits
+    assert 10 < clipped.sum() < 50  # both cases exercised
+    scalar = tilt_rate(errors, 2.0, 0.05)
+    np.testing.assert_allclose(scalar, tilt_rate(errors, np.full(60, 2.0), 0.05), rtol=1e-15)
+
+
+def test_a_demanded_tilt_rate_commands_what_the_equivalent_valve_axis_does():
+    """``tilt_rate_base = ω`` (⊥ z_G) gives the command of the valve axis exp(ω/k_tilt) z_G
+    the tilt law would chase at ω (how the admittance baseline used to drive the QP), below and
+    above the rate clip; a component along z_G is ignored; no tilt error is reported."""
+    R, _ = _frame(Q_HOME)
+    z = R[:, 2]
+    for omega in (0.01 * (0.6 * R[:, 0] + 0.8 * R[:, 1]), 0.2 * R[:, 1]):
+        axis = pin.exp3(omega / SETTINGS.tilt_gain_per_s) @ z
+        a = _controller().update(ControllerInput(0.0, Q_HOME, tilt_rate_base=omega + 0.3 * z))
+        b = _controller().update(ControllerInput(0.0, Q_HOME, valve_axis_base=axis))
+        assert a.ok, a.status
+        assert b.ok, b.status
+        np.testing.assert_allclose(a.dq, b.dq, rtol=0, atol=1e-9)
+        np.testing.assert_allclose(
+            a.diagnostics.omega_tilt_base, b.diagnostics.omega_tilt_base, rtol=0, atol=1e-15
+        )
+        assert np.linalg.norm(a.diagnostics.omega_tilt_base) <= SETTINGS.max_tilt_rate_rad_s * (
+            1 + 1e-12
+        )
+        assert math.isnan(a.diagnostics.tilt_error_rad)

@@ -7,6 +7,7 @@ full rotation α ∈ [−π, π) and the box |n1|, |n2| <= 0.3.
 """
 
 import itertools
+from dataclasses import replace
 
 import mpmath as mp
 import numpy as np
@@ -15,8 +16,10 @@ from hypothesis import given
 from hypothesis import strategies as st
 from loop_metrics import alphas, box, offsets, radii
 
+from align_ctrl.config import AlignConfig
 from align_ctrl.model import ValveContact, theta_star_printed, wrap_angle
 
+PAPER = AlignConfig().contact.to_model()  # the paper's Fig. 3 values: the [contact] defaults
 TOL_RAD = 1e-8
 
 
@@ -83,7 +86,7 @@ ALPHA_GRID = np.concatenate(
 @pytest.mark.parametrize(("n1", "n2"), N_GRID)
 def test_theta_star_is_the_energy_minimiser_over_the_full_turn(n1, n2):
     """θ* equals the global minimiser of E to 1e-8 rad for α over the whole circle."""
-    model = ValveContact()
+    model = PAPER
     theta = model.theta_star(ALPHA_GRID, n1, n2)
     reference = np.array([argmin_reference(a, n1, n2, model) for a in ALPHA_GRID])
     error = np.abs(wrap_angle(theta - reference))
@@ -93,7 +96,7 @@ def test_theta_star_is_the_energy_minimiser_over_the_full_turn(n1, n2):
 @given(alpha=alphas, n1=box, n2=box, offset=offsets, r_g=radii, r_v=radii)
 def test_theta_star_matches_minimiser_for_random_geometry(alpha, n1, n2, offset, r_g, r_v):
     """Same check with random offsets and radii (θ* must not depend on them)."""
-    model = ValveContact(r_gripper=r_g, r_valve=r_v, offset=offset)
+    model = replace(PAPER, r_gripper=r_g, r_valve=r_v, offset=offset)
     theta = float(model.theta_star(alpha, n1, n2))
     assert abs(wrap_angle(theta - argmin_reference(alpha, n1, n2, model))) < TOL_RAD
 
@@ -101,7 +104,7 @@ def test_theta_star_matches_minimiser_for_random_geometry(alpha, n1, n2, offset,
 @given(n1=box, n2=box)
 def test_theta_star_is_continuous_and_advances_by_pi_per_half_turn(n1, n2):
     """θ* is unwrapped: it stays within |n|²/2 of α and θ*(α + π) = θ*(α) + π exactly."""
-    model = ValveContact()
+    model = PAPER
     alpha = np.linspace(-np.pi, np.pi, 2001)
     theta = model.theta_star(alpha, n1, n2)
     assert np.max(np.abs(theta - alpha)) <= 0.5 * (n1**2 + n2**2) + 1e-12
@@ -112,13 +115,13 @@ def test_theta_star_is_continuous_and_advances_by_pi_per_half_turn(n1, n2):
 
 def test_theta_star_is_alpha_without_misalignment():
     alpha = np.linspace(-np.pi, np.pi, 101, endpoint=False)
-    np.testing.assert_allclose(ValveContact().theta_star(alpha, 0.0, 0.0), alpha, atol=1e-15)
+    np.testing.assert_allclose(PAPER.theta_star(alpha, 0.0, 0.0), alpha, atol=1e-15)
 
 
 @given(theta=alphas, n1=box, n2=box)
 def test_alpha_star_minimises_energy_over_the_valve_angle(theta, n1, n2):
     """The valve-free reading: α* is the global minimiser of E over α (grid + refinement)."""
-    model = ValveContact()
+    model = PAPER
     alpha = float(model.alpha_star(theta, n1, n2))
     grid = np.linspace(-np.pi, np.pi, 4096, endpoint=False)
     e_grid = model.energy(grid, theta, n1, n2)
@@ -138,14 +141,14 @@ def test_alpha_star_minimises_energy_over_the_valve_angle(theta, n1, n2):
 def test_printed_formula_holds_on_half_turn_when_one_component_is_zero(alpha, n, on_n1_axis):
     """With n1 n2 = 0 (the paper's Fig. 3 has n1 = 0) and |α| < π/2 the printed θ* is right."""
     n1, n2 = (n, 0.0) if on_n1_axis else (0.0, n)
-    model = ValveContact()
+    model = PAPER
     printed = float(theta_star_printed(alpha, n1, n2))
     assert abs(printed - argmin_reference(alpha, n1, n2, model)) < TOL_RAD
 
 
 def test_printed_formula_is_wrong_when_n1_n2_nonzero():
     """Inside the half turn the printed form is off by O(n1 n2): 19 mrad at α = 0, n = (.1, .2)."""
-    model = ValveContact()
+    model = PAPER
     alpha, n1, n2 = 0.0, 0.1, 0.2
     truth = argmin_reference(alpha, n1, n2, model)
     printed = float(theta_star_printed(alpha, n1, n2))
@@ -162,7 +165,7 @@ def test_printed_formula_is_wrong_when_n1_n2_nonzero():
 def test_printed_formula_picks_the_energy_maximum_beyond_half_turn(alpha, sign, n2):
     """For |α| > π/2 the printed form lands on θ* + π, where E is at its maximum."""
     alpha = sign * alpha
-    model = ValveContact()
+    model = PAPER
     printed = float(theta_star_printed(alpha, 0.0, n2))
     truth = argmin_reference(alpha, 0.0, n2, model)
     assert abs(wrap_angle(printed - truth - np.pi)) < TOL_RAD

@@ -18,6 +18,7 @@ from align_ctrl.estimator import TangencyEstimator, WrenchSample
 from align_ctrl.model import ValveContact
 from sim.turning import simulate_turn
 
+PAPER = AlignConfig().contact.to_model()  # the paper's Fig. 3 values: the [contact] defaults
 TILT = math.radians(5.0)
 DEFAULTS = AlignConfig().estimator.to_settings()
 K_KNOWN = dataclasses.replace(DEFAULTS, torque_scale_rel_std=1e-6)
@@ -33,6 +34,7 @@ def scenario(beta, seed, **kwargs):
         "theta0": rng.uniform(-math.pi, math.pi),
         "torque_bias_Nm": (0.05 * math.cos(bias_dir), 0.05 * math.sin(bias_dir), 0.02),
         "seed": seed,
+        "model": PAPER,
     }
     options.update(kwargs)
     return n, simulate_turn(tuple(n), **options)
@@ -59,7 +61,7 @@ def direction_error_rad(estimate, n_true):
 @given(beta=st.floats(-math.pi, math.pi), seed=st.integers(0, 10_000))
 def test_half_turn_gives_direction_within_half_a_degree_and_magnitude_within_2_percent(beta, seed):
     n, stream = scenario(beta, seed)
-    estimator = TangencyEstimator(settings=K_KNOWN)
+    estimator = TangencyEstimator(settings=K_KNOWN, model=PAPER)
     ready_at = feed(estimator, stream)
     e = estimator.estimate()
     assert e.ready
@@ -76,7 +78,7 @@ def test_half_turn_gives_direction_within_half_a_degree_and_magnitude_within_2_p
 def test_k_off_by_40_percent_keeps_direction_and_reports_the_magnitude_as_uncertain(k_factor):
     """The estimator believes k = k_true / k_factor... (its model's k is off by 40 %)."""
     n, stream = scenario(0.7, 3)
-    wrong = ValveContact(k=1e4 * k_factor)
+    wrong = dataclasses.replace(PAPER, k=PAPER.k * k_factor)
     estimator = TangencyEstimator(DEFAULTS, model=wrong)  # default prior: k known to ±50 %
     feed(estimator, stream, use_z=False)
     e = estimator.estimate()
@@ -96,7 +98,9 @@ def test_reported_uncertainty_is_honest_over_200_runs():
     for seed in range(200):
         beta = rng.uniform(-math.pi, math.pi)
         n, stream = scenario(beta, seed, rate_hz=200.0)
-        estimator = TangencyEstimator(settings=dataclasses.replace(K_KNOWN, solve_interval=200))
+        estimator = TangencyEstimator(
+            settings=dataclasses.replace(K_KNOWN, solve_interval=200), model=PAPER
+        )
         feed(estimator, stream, use_z=False)
         e = estimator.estimate()
         d = e.n_valve - n
@@ -107,7 +111,7 @@ def test_reported_uncertainty_is_honest_over_200_runs():
 def test_tilt_motion_makes_k_observable():
     """While the gripper tilts (as the controller does), K is learnt from the known Δn."""
     _n, stream = scenario(1.2, 5, turns=1.0, tilt_rate_per_s=(-0.004, 0.003))
-    wrong = ValveContact(k=1e4 * 1.4)
+    wrong = dataclasses.replace(PAPER, k=PAPER.k * 1.4)
     estimator = TangencyEstimator(DEFAULTS, model=wrong)
     feed(estimator, stream)
     e = estimator.estimate()
@@ -122,7 +126,7 @@ def test_tilt_motion_makes_k_observable():
 
 def test_friction_in_the_bearing_biases_the_direction_by_about_twice_the_lag():
     n, stream = scenario(0.3, 8, friction_Nm=0.02)
-    estimator = TangencyEstimator(settings=K_KNOWN)
+    estimator = TangencyEstimator(settings=K_KNOWN, model=PAPER)
     feed(estimator, stream)
     e = estimator.estimate()
     lag = 0.02 / (2 * 1e4 * 0.045 * 0.043)
@@ -133,7 +137,7 @@ def test_friction_in_the_bearing_biases_the_direction_by_about_twice_the_lag():
 @pytest.mark.parametrize("turns", [0.1, 0.25])
 def test_partial_turns_are_uncertain_but_not_wrong(turns):
     n, stream = scenario(2.0, 11, turns=turns)
-    estimator = TangencyEstimator(settings=K_KNOWN)
+    estimator = TangencyEstimator(settings=K_KNOWN, model=PAPER)
     feed(estimator, stream)
     e = estimator.estimate()
     assert abs(direction_error_rad(e, n)) < 4 * e.direction_std_rad + 1e-6
@@ -141,7 +145,7 @@ def test_partial_turns_are_uncertain_but_not_wrong(turns):
 
 def test_slip_raises_the_residual_alarm_within_50_ms():
     _n, stream = scenario(0.4, 21, turns=0.6, slip_at_s=4.0, slip_rad=0.05)
-    estimator = TangencyEstimator(settings=K_KNOWN)
+    estimator = TangencyEstimator(settings=K_KNOWN, model=PAPER)
     slip_index = int(np.searchsorted(stream.t, 4.0))
     feed(estimator, stream, stop=slip_index)
     assert estimator.estimate().ready
@@ -159,10 +163,10 @@ def test_slip_raises_the_residual_alarm_within_50_ms():
 
 def test_contact_loss_and_bad_samples_raise_the_alarm_without_raising():
     _n, stream = scenario(0.4, 22, turns=0.5, contact_lost_at_s=4.0)
-    estimator = TangencyEstimator(settings=K_KNOWN)
+    estimator = TangencyEstimator(settings=K_KNOWN, model=PAPER)
     feed(estimator, stream)
     assert estimator.estimate().alarm
-    fresh = TangencyEstimator(DEFAULTS)
+    fresh = TangencyEstimator(DEFAULTS, model=PAPER)
     fresh.update(WrenchSample(0.0, [0, 0, 0, math.nan, 0, 0], 0.0))
     fresh.update(WrenchSample(0.001, [0, 0, 0], 0.0))  # malformed: ignored after the alarm
     assert fresh.estimate().alarm
@@ -173,14 +177,14 @@ def test_contact_loss_and_bad_samples_raise_the_alarm_without_raising():
 
 def test_no_false_alarm_over_a_clean_turn_and_a_half():
     _, stream = scenario(-2.5, 30, turns=1.5)
-    estimator = TangencyEstimator(settings=K_KNOWN)
+    estimator = TangencyEstimator(settings=K_KNOWN, model=PAPER)
     feed(estimator, stream)
     assert not estimator.estimate().alarm
 
 
 def test_internal_loop_model_matches_the_contact_model():
     """The estimator's fast Fourier model of the loop equals ValveContact over a period."""
-    estimator = TangencyEstimator(DEFAULTS)
+    estimator = TangencyEstimator(DEFAULTS, model=PAPER)
     n = (0.06, -0.11)
     coeffs = estimator._loop_fit.shape_coeffs(*n)
     model = ValveContact(k=0.5, r_gripper=1.0, r_valve=1.0, offset=(0.0, 0.0, 0.0))
@@ -196,7 +200,9 @@ def test_noise_on_the_reported_gripper_axis_does_not_fake_tilt_motion(z_noise_de
     """A still arm with a jittery z_G must neither learn K ≈ 0 nor raise the alarm."""
     n, stream = scenario(0.9, 40, z_noise_rad=math.radians(z_noise_deg))
     noise = math.radians(max(z_noise_deg, 1e-3))
-    estimator = TangencyEstimator(settings=dataclasses.replace(DEFAULTS, tilt_noise_rad=noise))
+    estimator = TangencyEstimator(
+        settings=dataclasses.replace(DEFAULTS, tilt_noise_rad=noise), model=PAPER
+    )
     feed(estimator, stream)
     e = estimator.estimate()
     assert not e.alarm, e.alarm_reason

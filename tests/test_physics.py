@@ -9,6 +9,8 @@ Derived by hand from eqs. (1)-(11), independently of the code:
 * τ_V and f_V are the generalised forces of E for rigid motions of the valve.
 """
 
+from dataclasses import replace
+
 import numpy as np
 from hypothesis import given
 from hypothesis import strategies as st
@@ -48,7 +50,7 @@ def _energy_with_valve_moved(model, alpha, n1, n2, rotation, translation):
 @given(alpha=alphas, n1=box, n2=box, offset=offsets)
 def test_wrench_is_the_generalised_force_of_the_strain_energy(alpha, n1, n2, offset):
     """∂E/∂(valve rotation about e_i) = τ_i and ∂E/∂(valve translation along e_i) = f_i."""
-    model = ValveContact(offset=offset)
+    model = replace(PAPER, offset=offset)
     force, tau = model.wrench(alpha, n1, n2)
     h = 1e-6
     for i, axis in enumerate(np.eye(3)):
@@ -76,7 +78,7 @@ def test_energy_is_stationary_and_minimal_in_theta_at_theta_star(alpha, n1, n2):
 
 @given(alpha=st.lists(alphas, min_size=1, max_size=8), mis=misalignments(), offset=offsets)
 def test_net_force_is_minus_2k_offset_whatever_the_turn_or_misalignment(alpha, mis, offset):
-    model = ValveContact(offset=offset)
+    model = replace(PAPER, offset=offset)
     force, _ = model.wrench(np.array(alpha), mis[0], mis[1])
     expected = -2.0 * model.k * np.array(offset)
     np.testing.assert_allclose(force, np.broadcast_to(expected, force.shape), atol=1e-9)
@@ -85,8 +87,8 @@ def test_net_force_is_minus_2k_offset_whatever_the_turn_or_misalignment(alpha, m
 @given(mis=misalignments(), offset=offsets)
 def test_offset_changes_neither_the_torque_nor_the_equilibrium(mis, offset):
     alpha = np.linspace(-np.pi, np.pi, 97)
-    centred = ValveContact(offset=(0.0, 0.0, 0.0))
-    shifted = ValveContact(offset=offset)
+    centred = replace(PAPER, offset=(0.0, 0.0, 0.0))
+    shifted = replace(PAPER, offset=offset)
     np.testing.assert_array_equal(
         centred.theta_star(alpha, mis[0], mis[1]), shifted.theta_star(alpha, mis[0], mis[1])
     )

@@ -1,12 +1,12 @@
 """The spring-model plant: its equilibrium, its limits and its sensor, checked by physics."""
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
 
 from align_ctrl.config import AlignConfig
-from align_ctrl.model import ValveContact
 from align_ctrl.signals import JointCommand
 from hw.interfaces import create_arm, create_wrench_sensor
 from sim.world import build_world
@@ -18,6 +18,7 @@ QUIET = {
     "world.sensor.torque_resolution_Nm": 1e-12,
 }
 NOMINAL = {"dq": [0.0] * 7, "dl": [[0.0] * 3] * 8}
+PAPER = AlignConfig().contact.to_model()  # the paper's Fig. 3 values: the [contact] defaults
 
 
 def make_plant(**keys):
@@ -52,7 +53,7 @@ def test_rigid_arm_reproduces_the_contact_model_with_a_free_valve():
             "world.calibration": NOMINAL,
         },
     )
-    model = ValveContact(offset=offset)
+    model = replace(PAPER, offset=offset)
     for _ in range(4):
         turn(plant, 0.7)
         truth = plant.truth()

@@ -22,6 +22,7 @@ from align_ctrl.refit_worker import RefitScheduler
 from sim import closed_loop as cl
 from sim.turning import simulate_turn
 
+PAPER = AlignConfig().contact.to_model()  # the paper's Fig. 3 values: the [contact] defaults
 SETTINGS = dataclasses.replace(
     AlignConfig().estimator.to_settings(), refit_publish_samples=20, torque_scale_rel_std=0.3
 )
@@ -32,7 +33,9 @@ needs_worker = pytest.mark.skipif(
 
 def stream(samples=3000):
     n = math.tan(math.radians(4.0)) * np.array([math.cos(0.7), math.sin(0.7)])
-    return simulate_turn(tuple(n), turns=samples / 10_000, seed=3, torque_bias_Nm=(0.03, -0.02, 0))
+    return simulate_turn(
+        tuple(n), turns=samples / 10_000, seed=3, model=PAPER, torque_bias_Nm=(0.03, -0.02, 0)
+    )
 
 
 def estimates(estimator, data, every=25, kill_at=None):
@@ -70,8 +73,10 @@ def patient(monkeypatch):
 @contextlib.contextmanager
 def worker_and_local(settings=SETTINGS):
     """The same estimator twice: refits in the worker, and in process."""
-    worker = TangencyEstimator(settings=dataclasses.replace(settings, refit_worker=True))
-    local = TangencyEstimator(settings=settings)
+    worker = TangencyEstimator(
+        settings=dataclasses.replace(settings, refit_worker=True), model=PAPER
+    )
+    local = TangencyEstimator(settings=settings, model=PAPER)
     try:
         yield worker, local
     finally:
@@ -130,9 +135,9 @@ def test_without_a_worker_the_publication_sample_still_holds():
     in-process fallback spreads the refit too, so results never depend on the machine."""
     data = stream(1500)
     settings = dataclasses.replace(SETTINGS, refit_worker=True, spread_refit=False)
-    a = TangencyEstimator(settings=settings)
+    a = TangencyEstimator(settings=settings, model=PAPER)
     a.close()  # as if the machine had no second core
-    b = TangencyEstimator(settings=SETTINGS)
+    b = TangencyEstimator(settings=SETTINGS, model=PAPER)
     assert_same(estimates(a, data), estimates(b, data))
 
 

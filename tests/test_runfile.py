@@ -11,11 +11,13 @@ from hypothesis import strategies as st
 
 from align_ctrl.cli import analyze
 from align_ctrl.cli.common import UsageError
+from align_ctrl.config import AlignConfig
 from align_ctrl.runfile import MIN_ROWS, RunFileError, RunRecord, read_run, write_run
 from sim.runfile import simulate_run
 
 HEADER = "t,theta,fx,fy,fz,tx,ty,tz,zgx,zgy,zgz"
 PREAMBLE = "# a comment line, so that file lines and data rows differ by 2"
+PAPER = AlignConfig().contact.to_model()  # the paper's Fig. 3 values: the [contact] defaults
 
 
 def _good_lines(rows: int = 10) -> list[str]:
@@ -68,7 +70,9 @@ def test_column_order_extra_columns_and_spaces_do_not_matter(tmp_path):
 
 
 def test_simulated_run_round_trips_exactly(tmp_path):
-    record = simulate_run(0.013, -0.027, turns=1.1, rate_hz=50.0, z_noise_rad=1e-3, seed=4)
+    record = simulate_run(
+        0.013, -0.027, turns=1.1, rate_hz=50.0, seed=4, model=PAPER, z_noise_rad=1e-3
+    )
     path = tmp_path / "sim.csv"
     write_run(path, record)
     back = read_run(path)

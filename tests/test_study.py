@@ -1,14 +1,17 @@
 """Gain studies (issue 7): spec validation, point ids, kill-and-resume, Dask, the report, CLI.
 
 The infrastructure runs on the full-stack path with tiny episodes (turns = 0.02, ~0.1 s per
-point). The kill test runs a small driver in a subprocess whose evaluate function records each
-point it starts (the documented ``evaluate`` hook around the real full-path evaluation), so
-the test can tell which points each run computed.
+point). Points are overlays on a base configuration (the embedded defaults unless a study
+names another); tests at the end check that the base reaches the points, their ids and the
+guard of a results folder. The kill test runs a small driver in a subprocess whose evaluate
+function records each point it starts (the documented ``evaluate`` hook around the real
+full-path evaluation), so the test can tell which points each run computed.
 """
 
 from __future__ import annotations
 
 import io
+import json
 import os
 import signal
 import subprocess
@@ -19,9 +22,10 @@ from pathlib import Path
 import pytest
 
 from align_ctrl.cli import main
-from align_ctrl.config import ConfigError
+from align_ctrl.config import ConfigError, load_config
 from align_ctrl.metrics import closed_loop_metrics
 from sim.study import runner
+from sim.study.params import base_point, complete_point, point_config, point_overrides
 from sim.study.report import pareto_front, write_report
 from sim.study.runner import (
     COLUMNS,
@@ -35,6 +39,8 @@ from sim.study.runner import (
 )
 from sim.study.spec import (
     PARAMETER_NAMES,
+    base_config,
+    config_digest,
     expand_points,
     load_spec,
     parse_spec,
@@ -44,6 +50,7 @@ from sim.study.spec import (
 
 REPO = Path(__file__).resolve().parents[1]
 TESTS = Path(__file__).resolve().parent
+BASE = load_config()  # the embedded defaults: the base of a study that names none
 
 # 2 × 2 gain sets × 3 scenarios = 12 points on the full stack, 0.02 turns (0.2 s) each.
 SMALL = {
@@ -171,24 +178,49 @@ def test_load_spec_reports_missing_files_and_bad_toml(tmp_path):
 
 def test_the_default_study_is_1000_one_turn_points_on_the_reduced_path():
     spec = load_spec(REPO / "config" / "study.toml")
-    points = expand_points(spec)
+    points = expand_points(spec, BASE)
     assert len(points) == spec.count_points() == 1000
     assert len({p["point_id"] for p in points}) == 1000
     assert (spec.study.path, spec.study.turns) == ("reduced", 1.0)
     assert {p["seed"] for p in points} == {spec.study.seed}  # common random numbers
+    assert spec.study.config is None  # on the embedded defaults
 
 
 def test_point_ids_are_stable_and_depend_on_the_values_only():
-    # A golden value: the id of the all-defaults point must not change between versions,
-    # machines or runs, or resuming would recompute everything.
-    assert point_id({}) == point_id({"controller": "estimator"}) == "254868b938d04e5c"
-    a = point_id({"tilt_gain_per_s": 2, "misalignment_deg": 5.0, "seed": 0})
-    b = point_id({"seed": 0, "misalignment_deg": 5, "tilt_gain_per_s": 2.0, "point_id": "x"})
+    assert point_id({}, BASE) == point_id({"controller": "estimator"}, BASE)
+    # A parameter at the base's value is the same simulation as leaving it out.
+    assert point_id(base_point(BASE), BASE) == point_id({}, BASE)
+    a = point_id({"tilt_gain_per_s": 2, "misalignment_deg": 5.0, "seed": 0}, BASE)
+    b = point_id({"seed": 0, "misalignment_deg": 5, "tilt_gain_per_s": 2.0, "point_id": "x"}, BASE)
     assert a == b
-    assert point_id({"tilt_gain_per_s": 2.0000001}) != point_id({"tilt_gain_per_s": 2.0})
-    assert point_id({"direction_deg": -0.0}) == point_id({"direction_deg": 0.0})
+    nudged = point_id({"tilt_gain_per_s": 2.0000001}, BASE)
+    assert nudged != point_id({"tilt_gain_per_s": 2.0}, BASE)
+    assert point_id({"direction_deg": -0.0}, BASE) == point_id({"direction_deg": 0.0}, BASE)
     with pytest.raises(ValueError, match="unknown study parameter"):
-        point_id({"tilt_gain": 1.0})
+        point_id({"tilt_gain": 1.0}, BASE)
+    # Not the machine's or the run's: another interpreter, another hash seed, the same id (a
+    # rerun that recomputed ids differently would recompute everything).
+    code = (
+        "from align_ctrl.config import load_config; from sim.study.spec import point_id;"
+        " print(point_id({'misalignment_deg': 5, 'tilt_gain_per_s': 2, 'seed': 0}, load_config()))"
+    )
+    env = {**os.environ, "PYTHONHASHSEED": "12345"}
+    other = subprocess.run(
+        [sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True
+    )
+    assert other.stdout.strip() == a
+
+
+def test_ids_and_the_spec_hash_change_with_the_base_configuration():
+    """Another base is another simulation for every point: other ids, another spec hash
+    (so a folder of the study on one base is never resumed on another)."""
+    spec = parse_spec(SMALL)
+    other = BASE.overlay({"controller.posture_gain_per_s": 0.3})
+    ids = {p["point_id"] for p in expand_points(spec, BASE)}
+    assert ids.isdisjoint(p["point_id"] for p in expand_points(spec, other))
+    assert spec_hash(spec, other) != spec_hash(spec, BASE)
+    assert config_digest(other) != config_digest(BASE)
+    assert config_digest(BASE.overlay({})) == config_digest(BASE)
 
 
 def test_expansion_counts_and_seeded_random_samples():
@@ -203,28 +235,27 @@ def test_expansion_counts_and_seeded_random_samples():
         "scenarios": {"misalignment_deg": [2.0, 8.0], "seed": [0, 1]},
     }
     spec = parse_spec(data)
-    points = expand_points(spec)
+    points = expand_points(spec, BASE)
     assert len(points) == spec.count_points() == 2 * 5 * 2 * 2
-    assert [p["point_id"] for p in points] == [p["point_id"] for p in expand_points(spec)]
+    assert [p["point_id"] for p in points] == [p["point_id"] for p in expand_points(spec, BASE)]
     for p in points:
         assert 0.5 <= p["tilt_gain_per_s"] < 8.0
         assert 0.0 <= p["ready_min_turns"] < 0.3
-        assert p["point_id"] == point_id(p)
+        assert p["point_id"] == point_id(p, BASE)
     gains = [p["tilt_gain_per_s"] for p in points[:: 2 * 2]][:5]  # the 5 samples, first grid set
     assert len(set(gains)) == 5
     # Log-uniform: the samples are spread over decades, not bunched at the top.
     assert min(gains) < 4.0
     # A larger n keeps the first samples; another seed draws others.
-    more = expand_points(parse_spec({**data, "random": {**data["random"], "n": 9}}))
+    more = expand_points(parse_spec({**data, "random": {**data["random"], "n": 9}}), BASE)
     assert [p["tilt_gain_per_s"] for p in more[: 9 * 4 : 4]][:5] == gains
-    other = expand_points(parse_spec({**data, "study": {"name": "r", "seed": 8}}))
+    other = expand_points(parse_spec({**data, "study": {"name": "r", "seed": 8}}), BASE)
     assert [p["tilt_gain_per_s"] for p in other[::4]][:5] != gains
     # The hash covers the points, path and turns; not the name or the chunking.
     renamed = parse_spec({**data, "study": {"name": "other", "seed": 7, "chunk_size": 3}})
-    assert spec_hash(renamed) == spec_hash(spec)
-    assert spec_hash(parse_spec({**data, "study": {"name": "r", "seed": 7, "turns": 2}})) != (
-        spec_hash(spec)
-    )
+    assert spec_hash(renamed, BASE) == spec_hash(spec, BASE)
+    longer = parse_spec({**data, "study": {"name": "r", "seed": 7, "turns": 2}})
+    assert spec_hash(longer, BASE) != spec_hash(spec, BASE)
 
 
 def test_metric_columns_are_the_closed_loop_metrics(clean_run):
@@ -235,7 +266,7 @@ def test_metric_columns_are_the_closed_loop_metrics(clean_run):
     for key in METRIC_COLUMNS:
         assert key == "stop_reason" or f'"{key}"' in source
     row = next(iter(clean_run.values()))
-    metrics = evaluate_full([{k: row[k] for k in PARAMETER_NAMES}], 0.02)[0]
+    metrics = evaluate_full([{k: row[k] for k in PARAMETER_NAMES}], 0.02, BASE)[0]
     assert set(metrics) - {"controller", "wall_s", "path"} == set(METRIC_COLUMNS)
     assert set(row) == set(COLUMNS) - set(TIMING_COLUMNS)
 
@@ -243,7 +274,7 @@ def test_metric_columns_are_the_closed_loop_metrics(clean_run):
 # --------------------------------------------------------------------------- runner
 
 
-def recording_evaluate(points, turns):
+def recording_evaluate(points, turns, base):
     """Test double for the kill test: the real full path, but each point is logged as it
     starts (to $STUDY_PROBE_LOG) and takes $STUDY_PROBE_DELAY_S longer, so a kill lands
     while chunks are in flight."""
@@ -252,9 +283,9 @@ def recording_evaluate(points, turns):
     out = []
     for p in points:
         with open(log, "a", encoding="utf-8") as handle:
-            handle.write(point_id(p) + "\n")
+            handle.write(point_id(p, base) + "\n")
         time.sleep(delay)
-        out.extend(evaluate_full([p], turns))
+        out.extend(evaluate_full([p], turns, base))
     return out
 
 
@@ -391,7 +422,7 @@ def test_missing_reduced_path_is_a_clear_error(tmp_path, monkeypatch):
     assert not (tmp_path / "results.csv").exists()
 
 
-def _synthetic(points, turns):
+def _synthetic(points, turns, base):
     """Test double for the report: metrics as closed forms of the gains (s, deg, N·m).
 
     convergence = 2/tilt + m/rate; peak torque = 0.2 tilt + 0.05 m; (tilt 4, rate 4) never
@@ -500,10 +531,10 @@ def test_pareto_front_keeps_exactly_the_non_dominated_points():
 def test_points_that_raise_get_an_error_row_and_are_retried(tmp_path):
     spec = parse_spec(REPORT_SPEC)
 
-    def flaky(points, turns):
+    def flaky(points, turns, base):
         if any(p["tilt_gain_per_s"] == 2.0 and p["misalignment_deg"] == 5.0 for p in points):
             raise RuntimeError("solver blew up\non two lines")
-        return _synthetic(points, turns)
+        return _synthetic(points, turns, base)
 
     first = run_study(spec, tmp_path, workers=0, progress=False, evaluate=flaky)
     assert (first.computed, first.failed) == (36, 6)
@@ -519,11 +550,11 @@ def test_points_that_raise_get_an_error_row_and_are_retried(tmp_path):
 def test_an_evaluate_that_breaks_its_contract_stops_the_study(tmp_path):
     with pytest.raises(StudyError, match="list of 5 metrics dicts"):
         run_study(
-            parse_spec(REPORT_SPEC), tmp_path, workers=0, progress=False, evaluate=lambda p, t: []
+            parse_spec(REPORT_SPEC), tmp_path, workers=0, progress=False, evaluate=lambda *a: []
         )
     with pytest.raises(StudyInputError, match="module-level function"):
         run_study(
-            parse_spec(REPORT_SPEC), tmp_path, workers=2, progress=False, evaluate=lambda p, t: []
+            parse_spec(REPORT_SPEC), tmp_path, workers=2, progress=False, evaluate=lambda *a: []
         )
 
 
@@ -623,3 +654,144 @@ def test_every_study_parameter_is_a_csv_column():
     assert len(set(COLUMNS)) == len(COLUMNS)
     assert COLUMNS[1 : 1 + len(PARAMETER_NAMES)] == PARAMETER_NAMES
     assert len(PARAMETER_NAMES) == 19  # controller, 9 gains, 9 scenario parameters
+
+
+# --------------------------------------------------------------------------- base configuration
+
+
+def test_every_parameter_is_a_configuration_key_both_ways():
+    """A point is an overlay: each name writes its key (with its unit conversion), and the
+    configuration it makes reads back as the point; names a point leaves out are the base's."""
+    base = BASE.overlay({"controller.tilt_gain_per_s": 1.5, "world.seed": 4})
+    point = {
+        "controller": "admittance",
+        "max_tilt_rate_deg_s": 6.0,
+        "forgetting_time_s": 4.0,
+        "ready_min_turns": 0.2,
+        "max_jerk_rad_s3": 15.0,
+        "direction_deg": 30.0,
+        "offset_x_mm": 3.0,
+        "offset_y_mm": -2.0,
+        "k_factor": 1.3,
+        "torque_bias_y_Nm": 0.05,
+        "coulomb_Nm": 0.1,
+    }
+    config = point_config(point, base)
+    assert config.controller.mode == "admittance"
+    assert config.controller.max_tilt_rate_deg_s == 6.0
+    assert config.loop_estimator_settings().forgetting_time_s == 4.0
+    assert config.closed_loop.estimator["ready_min_turns"] == 0.2
+    assert config.smoothing.max_jerk_rad_s3 == 15.0
+    assert config.world.misalignment_direction_deg == 30.0
+    assert config.world.offset == pytest.approx((0.003, -0.002, base.world.offset[2]))
+    assert config.contact.k == pytest.approx(1.3 * base.world.contact.k)
+    assert config.world.contact == base.world.contact  # the truth stays; the belief moves
+    assert config.world.sensor.bias[4] == 0.05
+    assert config.world.valve.coulomb_Nm == 0.1
+    full = complete_point(point, base)
+    assert (full["tilt_gain_per_s"], full["seed"]) == (1.5, 4)  # from the base
+    converted = {"offset_x_mm", "offset_y_mm", "k_factor"}  # to m and a ratio, and back
+    assert base_point(config) == {
+        name: pytest.approx(value) if name in converted else value for name, value in full.items()
+    }
+    # A point at the base's values changes nothing: the base stays exact.
+    assert point_overrides(base_point(base), base) == {}
+
+
+def test_the_noise_seed_is_the_base_configuration_s_unless_the_study_sets_one():
+    spec = parse_spec({"study": {"name": "s"}, "scenarios": {"misalignment_deg": [2.0, 4.0]}})
+    seeded = BASE.overlay({"world.seed": 9})
+    assert {p["seed"] for p in expand_points(spec, seeded)} == {9}
+    assert {p["seed"] for p in expand_points(parse_spec(SMALL), seeded)} == {3}  # [study] seed
+
+
+def test_a_value_outside_its_configuration_key_s_range_names_the_study_field():
+    spec = parse_spec({"study": {"name": "s"}, "scenarios": {"misalignment_deg": [2.0, 20.0]}})
+    with pytest.raises(ConfigError, match=r"scenarios\.misalignment_deg = 20\.0.*world\.misalign"):
+        expand_points(spec, BASE)
+    base = BASE.overlay({"controller.mode": "open-loop"})
+    with pytest.raises(ValueError, match=r"base configuration's controller\.mode"):
+        expand_points(parse_spec({"study": {"name": "s"}}), base)
+
+
+def _study_with_base(
+    folder: Path, base_lines: str, path: str = "full", turns: float = 0.02
+) -> Path:
+    """A two-point study file beside a base configuration file of ``base_lines``."""
+    (folder / "configs").mkdir(exist_ok=True)
+    (folder / "configs" / "base.toml").write_text(base_lines, encoding="utf-8")
+    study = folder / "study.toml"
+    study.write_text(
+        f'[study]\nname = "based"\npath = "{path}"\nturns = {turns}\nconfig = "configs/base.toml"\n'
+        "[scenarios]\nmisalignment_deg = [3.0, 6.0]\n",
+        encoding="utf-8",
+    )
+    return study
+
+
+def test_a_study_s_base_config_reaches_the_points_on_the_full_path(tmp_path):
+    """[study] config names a configuration (relative to the study file): its keys that no
+    study parameter covers (here the QP's posture gain) reach every point's simulation, and
+    its ids, which differ from the same study on the embedded defaults."""
+    study = _study_with_base(tmp_path, "[controller]\nposture_gain_per_s = 0.05\n")
+    spec = load_spec(study)
+    base = base_config(spec, study)
+    assert base.controller.posture_gain_per_s == 0.05
+    on_base = run_study(spec, tmp_path / "a", workers=0, progress=False, base=base)
+    on_defaults = run_study(spec, tmp_path / "b", workers=0, progress=False, base=BASE)
+    a = {r["misalignment_deg"]: r for r in read_results(on_base.results_csv)}
+    b = {r["misalignment_deg"]: r for r in read_results(on_defaults.results_csv)}
+    assert set(a) == set(b) == {3.0, 6.0}
+    for m in (3.0, 6.0):
+        assert a[m]["point_id"] != b[m]["point_id"]
+        assert a[m]["misalignment_final_deg"] != b[m]["misalignment_final_deg"]
+    # The folder records the base: study.json its changes, base_config.toml all of it.
+    recorded = json.loads((tmp_path / "a" / "study.json").read_text(encoding="utf-8"))
+    assert recorded["base_config"]["changes"] == {"controller.posture_gain_per_s": 0.05}
+    assert load_config(tmp_path / "a" / "base_config.toml") == base
+
+
+def test_a_study_s_base_config_reaches_the_points_on_the_reduced_path(tmp_path):
+    # Half a turn: the estimate is ready and the noise moves the tilt it drives.
+    noise = "[world.sensor]\ntorque_noise_Nm = 2.5e-3\n"
+    study = _study_with_base(tmp_path, noise, "reduced", turns=0.5)
+    spec = load_spec(study)
+    base = base_config(spec, study)
+    noisy = run_study(spec, tmp_path / "a", workers=0, progress=False, base=base)
+    quiet = run_study(spec, tmp_path / "b", workers=0, progress=False, base=BASE)
+    a, b = read_results(noisy.results_csv), read_results(quiet.results_csv)
+    assert {r["point_id"] for r in a}.isdisjoint(r["point_id"] for r in b)
+    for ra, rb in zip(a, b, strict=True):
+        assert ra["misalignment_initial_deg"] == rb["misalignment_initial_deg"]
+        assert ra["misalignment_final_deg"] != rb["misalignment_final_deg"]
+
+
+def test_the_reduced_path_refuses_a_world_it_is_not_calibrated_for(tmp_path):
+    study = _study_with_base(tmp_path, "[world]\njoint_stiffness_Nm_per_deg = 0.3\n", "reduced")
+    spec = load_spec(study)
+    base = base_config(spec, study)
+    with pytest.raises(StudyInputError, match=r'joint_stiffness_Nm_per_deg = 0\.3.*path = "full"'):
+        run_study(spec, tmp_path / "out", workers=0, progress=False, base=base)
+    assert not (tmp_path / "out" / "results.csv").exists()
+
+
+def test_cli_set_changes_the_base_and_a_folder_on_another_base_is_refused(tmp_path, capsys):
+    study = _toml(tmp_path / "s.toml", [3.0])
+    out = tmp_path / "out"
+    argv = ["study", "--config", str(study), "--out", str(out), "--workers", "0"]
+    assert main([*argv, "--set", "world.sensor.torque_noise_Nm=1e-3", "--no-progress"]) == 0
+    captured = capsys.readouterr()
+    assert "differs from the embedded defaults in world.sensor.torque_noise_Nm" in captured.err
+    assert "world.sensor.torque_noise_Nm = 0.001" in (out / "summary.md").read_text("utf-8")
+    assert main([*argv, "--set", "world.sensor.torque_noise_Nm=1e-3"]) == 0  # the same: resume
+    assert "0 computed, 2 already there" in capsys.readouterr().out
+    assert main(argv) == 2  # the same study file on the embedded defaults: another study
+    err = capsys.readouterr().err
+    assert "different study" in err
+    assert "base configuration differs in world.sensor.torque_noise_Nm" in err
+    assert main([*argv, "--set", "world.sensor.torque_noise=1"]) == 2
+    assert "world.sensor.torque_noise" in capsys.readouterr().err
+    bad_base = tmp_path / "b.toml"
+    bad_base.write_text('[study]\nname = "x"\nconfig = "nope.toml"\n', encoding="utf-8")
+    assert main(["study", "--config", str(bad_base), "--out", str(tmp_path / "x")]) == 2
+    assert "study.config = 'nope.toml'" in capsys.readouterr().err

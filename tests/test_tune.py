@@ -67,3 +67,25 @@ def test_tune_needs_ranges_and_a_known_objective(tmp_path, capsys):
     argv = ["tune", "--config", str(cfg2), "--objective", "wall_s", "--workers", "0"]
     assert main(argv) == 2
     assert "objective 'wall_s'" in capsys.readouterr().err
+
+
+def test_trials_are_overlays_on_the_base_configuration(tmp_path, capsys):
+    """--set reaches every trial (a noisier sensor: other values) and is recorded; a base the
+    reduced path cannot simulate is refused before any trial runs."""
+    cfg = tmp_path / "tune.toml"
+    cfg.write_text(SPEC, encoding="utf-8")
+    argv = ["tune", "--config", str(cfg), "--trials", "2", "--workers", "0"]
+    assert main([*argv, "--out", str(tmp_path / "a")]) == 0
+    noisy = [*argv, "--out", str(tmp_path / "b"), "--set", "world.sensor.torque_noise_Nm=2.5e-3"]
+    assert main(noisy) == 0
+    a = json.loads((tmp_path / "a" / "best.json").read_text(encoding="utf-8"))
+    b = json.loads((tmp_path / "b" / "best.json").read_text(encoding="utf-8"))
+    assert a["base_config"]["changes"] == {}
+    assert b["base_config"]["changes"] == {"world.sensor.torque_noise_Nm": 2.5e-3}
+    assert a["base_config"]["digest"] != b["base_config"]["digest"]
+    assert a["value"] != b["value"]
+    capsys.readouterr()
+    stiff = [*argv, "--out", str(tmp_path / "c"), "--set", "world.contact.k=5000"]
+    assert main(stiff) == 2
+    assert "world.contact = " in capsys.readouterr().err
+    assert not (tmp_path / "c" / "trials.csv").exists()

@@ -1,11 +1,23 @@
 """Bad parameters and bad inputs fail loudly, naming the field."""
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
 
+from align_ctrl.config import AlignConfig
 from align_ctrl.model import ValveContact
+
+PAPER = AlignConfig().contact.to_model()  # the paper's Fig. 3 values: the [contact] defaults
+
+
+def test_every_parameter_is_required():
+    """The paper's values live in the configuration only: the model has no defaults."""
+    with pytest.raises(TypeError):
+        ValveContact()  # type: ignore[call-arg]
+    with pytest.raises(TypeError):
+        ValveContact(k=1e4, r_gripper=0.045, r_valve=0.043)  # type: ignore[call-arg]
 
 
 @pytest.mark.parametrize(
@@ -26,7 +38,7 @@ from align_ctrl.model import ValveContact
 )
 def test_invalid_scalar_parameter_names_the_field(field, value):
     with pytest.raises(ValueError, match=rf"ValveContact\.{field}\b"):
-        ValveContact(**{field: value})
+        replace(PAPER, **{field: value})
 
 
 @pytest.mark.parametrize(
@@ -34,7 +46,7 @@ def test_invalid_scalar_parameter_names_the_field(field, value):
 )
 def test_invalid_offset_names_the_field(offset):
     with pytest.raises(ValueError, match=r"ValveContact\.offset"):
-        ValveContact(offset=offset)
+        replace(PAPER, offset=offset)
 
 
 def test_valid_parameters_are_stored_as_floats_and_the_object_is_frozen():
@@ -53,11 +65,11 @@ def test_non_finite_inputs_name_the_argument(name):
     bad = np.array([0.0, np.nan]) if name == "alpha" else np.nan
     args[name] = bad
     with pytest.raises(ValueError, match=rf"^{name} must be finite"):
-        ValveContact().wrench(**args)
+        PAPER.wrench(**args)
 
 
 def test_shapes_broadcast_over_alpha_and_misalignment():
-    model = ValveContact()
+    model = PAPER
     alpha = np.linspace(-np.pi, np.pi, 7)
     force, tau = model.wrench(alpha, 0.0, 0.05)
     assert force.shape == (7, 3)

@@ -3,6 +3,8 @@
 ``align-ctrl study --config study.toml`` computes every point not yet in the output folder
 (resumable: rerun the same command after a kill) and writes the report;
 ``align-ctrl study report DIR`` redraws the report of a results folder (also a partial one).
+The points are overlays on the study's base configuration (``[study] config`` in the study
+file, ``--set KEY=VALUE`` on top); ``--config`` is the study file, not a configuration.
 """
 
 from __future__ import annotations
@@ -12,9 +14,42 @@ import re
 import sys
 from pathlib import Path
 
-from align_ctrl.cli.common import UsageError
+from align_ctrl.cli.common import UsageError, set_overrides
 
 _ADDRESS = re.compile(r"[a-z][a-z0-9+]*://[^\s/]+:\d+")
+
+
+def add_base_set_argument(parser) -> None:
+    """``--set KEY=VALUE`` on the base configuration of a study file (``--config`` of study and
+    tune names the study file, so only the overrides are taken from add_config_arguments)."""
+    parser.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        dest="overrides",
+        help="override one key of the base configuration the points are overlays on, e.g."
+        " --set controller.posture_gain_per_s=0.3 (repeatable; TOML values; study parameters"
+        " the study lists still take the study's values)",
+    )
+
+
+def _describe_base(spec, args: argparse.Namespace, changed: dict) -> str:
+    source = spec.study.config or "the embedded defaults"
+    if args.overrides:
+        source += f" with {len(args.overrides)} --set"
+    keys = sorted(changed)
+    listed = ", ".join(keys[:8]) + (", …" if len(keys) > 8 else "")
+    differs = f"; differs from the embedded defaults in {listed}" if keys else ""
+    return f"base configuration: {source}{differs}"
+
+
+def load_study(args: argparse.Namespace):
+    """(spec, base configuration) of ``--config`` with ``--set``; ConfigError says the fix."""
+    from sim.study.spec import base_config, load_spec
+
+    spec = load_spec(args.config)  # ConfigError: exit 2 with the field and the fix
+    return spec, base_config(spec, args.config, set_overrides(args))
 
 
 def add_parser(sub) -> None:
@@ -32,6 +67,7 @@ def add_parser(sub) -> None:
         ),
     )
     p.add_argument("--config", help="study TOML file (e.g. config/study.toml)")
+    add_base_set_argument(p)
     p.add_argument("--out", help="output folder (default: studies/<study name>)")
     p.add_argument(
         "--workers",
@@ -74,8 +110,7 @@ def _report(results_dir: str) -> int:
 def run(args: argparse.Namespace) -> int:
     if args.study_action == "report":
         return _report(args.results_dir)
-    from sim.study.runner import StudyError, StudyInputError, run_study
-    from sim.study.spec import load_spec
+    from sim.study.runner import StudyError, StudyInputError, base_changes, run_study
 
     if not args.config:
         raise UsageError(
@@ -94,7 +129,7 @@ def run(args: argparse.Namespace) -> int:
             raise UsageError(
                 f"--scheduler {args.scheduler!r}: give the scheduler's address as tcp://HOST:PORT"
             )
-    spec = load_spec(args.config)  # ConfigError: exit 2 with the field and the fix
+    spec, base = load_study(args)
     out = Path(args.out) if args.out else Path("studies") / spec.study.name
     if out.exists() and not out.is_dir():
         raise UsageError(f"--out {str(out)!r} is a file; give a folder")
@@ -102,6 +137,7 @@ def run(args: argparse.Namespace) -> int:
     def echo(message: str) -> None:
         print(message, file=sys.stderr, flush=True)
 
+    echo(_describe_base(spec, args, base_changes(base)))
     try:
         result = run_study(
             spec,
@@ -109,6 +145,7 @@ def run(args: argparse.Namespace) -> int:
             workers=args.workers,
             scheduler=args.scheduler,
             progress=not args.no_progress,
+            base=base,
             echo=echo,
         )
     except StudyInputError as error:

@@ -8,6 +8,7 @@ import sys
 from pathlib import Path
 
 from align_ctrl.cli.common import UsageError
+from align_ctrl.cli.study import add_base_set_argument, load_study
 
 
 def add_parser(sub) -> None:
@@ -18,11 +19,13 @@ def add_parser(sub) -> None:
             "Search the [random] ranges of a study file with Optuna's seeded TPE sampler; each "
             "trial runs one gain set on every [scenarios] scenario (the study's path) and scores "
             "the median of --objective over them, a non-converged or stopped scenario counting "
-            "as the penalty. Trials run --workers at a time on the study executor. Writes "
+            "as the penalty. Trials run --workers at a time on the study executor. Each trial "
+            "is an overlay on the study's base configuration ([study] config, --set). Writes "
             "trials.csv and best.json to --out."
         ),
     )
     p.add_argument("--config", required=True, help="study TOML file with [random] ranges")
+    add_base_set_argument(p)
     p.add_argument("--trials", type=int, default=40, help="number of trials (default 40)")
     p.add_argument(
         "--objective",
@@ -38,14 +41,13 @@ def add_parser(sub) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from sim.study.runner import StudyInputError
-    from sim.study.spec import load_spec
     from sim.study.tune import tune
 
     if not 1 <= args.trials <= 100_000:
         raise UsageError(f"--trials {args.trials}: give 1 to 100000")
     if args.workers is not None and args.workers < 0:
         raise UsageError(f"--workers {args.workers}: give 0 (this process) or more")
-    spec = load_spec(args.config)
+    spec, base = load_study(args)
     out = Path(args.out) if args.out else Path("studies") / f"{spec.study.name}-tune"
     try:
         best = tune(
@@ -56,6 +58,7 @@ def run(args: argparse.Namespace) -> int:
             workers=args.workers,
             scheduler=args.scheduler,
             echo=lambda line: print(line, file=sys.stderr, flush=True),
+            base=base,
         )
     except StudyInputError as error:
         raise UsageError(str(error)) from None

@@ -165,6 +165,19 @@ def _write_csv(path: Path, header: Sequence[str], rows: Sequence[Sequence[Any]])
             )
 
 
+def _base_line(study: dict[str, Any]) -> str:
+    """The summary's line on the base configuration the points are overlays on."""
+    base = study.get("base_config")
+    if not isinstance(base, dict):
+        return "- base configuration: not recorded (a study.json of an older version)"
+    changes = base.get("changes") or {}
+    shown = "; ".join(f"`{key} = {value!r}`" for key, value in sorted(changes.items()))
+    where = f" ({base['file']})" if base.get("file") else ""
+    if not changes:
+        return f"- base configuration{where}: the embedded defaults"
+    return f"- base configuration{where}: the embedded defaults but {shown}"
+
+
 def _gains_text(gains: dict[str, Any], names: Sequence[str]) -> str:
     return ", ".join(f"{n} = {_fmt(gains[n])}" for n in names) or "(defaults)"
 
@@ -327,6 +340,7 @@ def write_report(results_csv: str | Path, out_dir: str | Path) -> list[Path]:
         f" varied scenario parameters: {', '.join(varied_scen) or 'none'})",
         f"- path: {', '.join(sorted({str(r.get('path')) for r in rows}))}"
         + (f", {study['turns']} turn(s) per episode" if "turns" in study else ""),
+        _base_line(study),
         f"- good (converged to 0.1°, no supervisor stop, no error): {len(good)}"
         f" ({100 * len(good) / len(rows):.1f} %); never converged: {never};"
         f" supervisor stops: {stops}; errors: {errors}",

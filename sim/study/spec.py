@@ -73,6 +73,7 @@ __all__ = [
     "StudySection",
     "StudySpec",
     "base_config",
+    "check_values",
     "config_digest",
     "expand_points",
     "load_spec",
@@ -457,7 +458,7 @@ def _check_in_schema(where: str, point: dict[str, Any], base: AlignConfig) -> No
         ) from None
 
 
-def _check_values(spec: StudySpec, base: AlignConfig) -> None:
+def check_values(spec: StudySpec, base: AlignConfig) -> None:
     """Every listed value (and every [random] bound) against the configuration schema, once:
     a value out of its key's range is a bad study file, not a failed point."""
     for table, values in (("grid", spec.grid), ("scenarios", spec.scenarios)):
@@ -481,7 +482,7 @@ def expand_points(spec: StudySpec, base: AlignConfig) -> list[dict[str, Any]]:
     :class:`ConfigError` if a value is outside its configuration key's range or two points
     coincide.
     """
-    _check_values(spec, base)
+    check_values(spec, base)
     seed = study_seed(spec, base)
     defaults, digest = base_point(base), config_digest(base)
     gain_sets = _product(spec.grid)

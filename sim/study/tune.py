@@ -9,6 +9,10 @@ the supervisor) scored as ``penalty`` — so "fast but fragile" gains lose. Tria
 at a time through the same executor as the studies (spawned local processes or a Dask
 cluster), with Optuna's ask/tell interface and a seeded TPE sampler, so a run is reproducible.
 ``optuna`` is an optional dependency (``pip install "align-ctrl[tune]"``).
+
+Like a study point, a trial is an overlay on a base configuration (``base``: the study file's
+``[study] config`` and ``--set``; see :mod:`sim.study.params`): the gains it samples, the
+fixed ones and the scenario's parameters replace their keys, every other key is the base's.
 """
 
 from __future__ import annotations
@@ -21,12 +25,20 @@ from typing import Any
 
 import numpy as np
 
-from sim.study.runner import StudyInputError, _executor, default_evaluate
-from sim.study.spec import StudySpec, _product
+from align_ctrl.config import AlignConfig
+from sim.study.runner import StudyInputError, _executor, base_changes, default_evaluate
+from sim.study.spec import (
+    StudySpec,
+    _product,
+    base_config,
+    check_values,
+    config_digest,
+    study_seed,
+)
 
 __all__ = ["MINIMISED", "tune"]
 
-# Metrics a tuner may minimise, and what a failed scenario scores (None: 10 × the worst seen).
+# Metrics a tuner may minimise (a failed scenario scores ``penalty``: see tune()).
 MINIMISED = (
     "convergence_time_s",
     "misalignment_final_deg",
@@ -48,8 +60,8 @@ def trial_value(results: list[dict[str, Any]], objective: str, penalty: float) -
     return float(np.median(values))
 
 
-def _evaluate_trial(evaluate, points, turns):
-    return evaluate(points, turns)
+def _evaluate_trial(evaluate, points, turns, base):
+    return evaluate(points, turns, base)
 
 
 def tune(
@@ -61,8 +73,15 @@ def tune(
     scheduler: Any = None,
     penalty: float | None = None,
     echo=print,
+    *,
+    base: AlignConfig | None = None,
 ) -> dict[str, Any]:
-    """Run ``trials`` Optuna trials; writes ``trials.csv`` and ``best.json`` in ``out_dir``."""
+    """Run ``trials`` Optuna trials on ``base`` (default: :func:`sim.study.spec.base_config`
+    of ``spec``); writes ``trials.csv`` and ``best.json`` in ``out_dir``.
+
+    ``penalty``: what a failed scenario scores (default: the episode's duration for
+    ``convergence_time_s``, infinity for the other objectives).
+    """
     try:
         import optuna
     except ImportError:
@@ -84,12 +103,18 @@ def tune(
                 " [random] as a range"
             )
         fixed[name] = values[0]
+    base = base_config(spec) if base is None else base
+    check_values(spec, base)
+    seed = study_seed(spec, base)
     scenarios = _product(spec.scenarios) or [{}]
     turns = float(spec.study.turns)
     if penalty is None:
-        penalty = turns * 10.0 if objective == "convergence_time_s" else math.inf
-    evaluate = default_evaluate(spec.study.path)
-    sampler = optuna.samplers.TPESampler(seed=int(spec.study.seed))
+        # A failed scenario scores as if it had taken the whole episode: turns at the base's
+        # turn rate.
+        turn_s = 2.0 * math.pi / abs(base.controller.turn_rate_rad_s)
+        penalty = turns * turn_s if objective == "convergence_time_s" else math.inf
+    evaluate = default_evaluate(spec.study.path, base)
+    sampler = optuna.samplers.TPESampler(seed=int(seed))
     optuna.logging.set_verbosity(optuna.logging.WARNING)
     study = optuna.create_study(direction="minimize", sampler=sampler)
     out = Path(out_dir)
@@ -119,11 +144,8 @@ def tune(
                     name: trial.suggest_float(name, r.low, r.high, log=r.log)
                     for name, r in spec.random.ranges.items()
                 }
-                points = [
-                    {**fixed, **gains, **s, "seed": s.get("seed", spec.study.seed)}
-                    for s in scenarios
-                ]
-                futures.append(executor.submit(_evaluate_trial, evaluate, points, turns))
+                points = [{**fixed, **gains, **s, "seed": s.get("seed", seed)} for s in scenarios]
+                futures.append(executor.submit(_evaluate_trial, evaluate, points, turns, base))
             for trial, future in zip(batch, futures, strict=True):
                 results = future.result()
                 value = trial_value(results, objective, penalty)
@@ -147,6 +169,7 @@ def tune(
         "trials": trials,
         "scenarios": len(scenarios),
         "path": spec.study.path,
+        "base_config": {"digest": config_digest(base), "changes": base_changes(base)},
     }
     (out / "best.json").write_text(json.dumps(best, indent=2) + "\n", encoding="utf-8")
     return best

@@ -897,7 +897,7 @@ def _toml_section(model: BaseModel, name: str, lines: list[str]) -> None:
     for key, info in type(model).model_fields.items():
         value = getattr(model, key)
         comment = info.description or ""
-        if isinstance(value, BaseModel) or isinstance(value, dict):
+        if isinstance(value, BaseModel | dict):
             later.append((key, value, comment))
         else:
             lines.append(_toml_line(key, value, comment))

@@ -446,10 +446,12 @@ def tilt_rate(
     """
     error = np.asarray(rotation_error, dtype=float)
     if error.ndim == 1 and isinstance(gain, float | int) and isinstance(max_rate, float | int):
-        # One vector (the 1 kHz tick): the same law with a third of the NumPy calls.
-        demand = gain * error
-        norm = math.sqrt(float(demand @ demand))
-        return demand * (max_rate / norm) if norm > max_rate else demand
+        # One vector (the 1 kHz tick): the same law in float arithmetic (a NumPy call costs
+        # ~1 µs at this size, the arithmetic ~0.1 µs).
+        demand = [gain * e for e in error.tolist()]
+        norm = math.hypot(*demand)
+        scale = max_rate / norm if norm > max_rate else 1.0
+        return np.array([d * scale for d in demand])
     gain = np.asarray(gain, dtype=float)[..., None]
     max_rate = np.asarray(max_rate, dtype=float)[..., None]
     demand = gain * error
@@ -768,10 +770,10 @@ class QPComposer:
         box: The joint box (:class:`JointVelocityLimit`): A's first 7 rows.
         limits: The twist limits: A's remaining rows, in this order.
 
-    One workspace ``K`` (rows × 8) holds every row of the problem, column 7 the target: the
+    One workspace ``K`` (rows × 8) holds every row of the problem, column 7 = −target: the
     twist pieces' rows first (twist tasks, then limits), all from one product ``S J`` with
     ``S`` holding their directions in its linear or angular half, then the joint tasks' rows.
-    With the row weights ``w`` (0 on the limit rows), ``Kᵀ (w K[:, :7])`` = ``[H; −gᵀ]`` is
+    With the row weights ``w`` (0 on the limit rows), ``Kᵀ (w K[:, :7])`` = ``[H; gᵀ]`` is
     Σ_tasks (H, g) of :meth:`_CostTerm.qp_objective` in one product. ``A = [I; limit rows]``.
     """
 
@@ -791,14 +793,16 @@ class QPComposer:
         # Flat index in S of every direction's 3 entries, in the order the pieces give them.
         parts = [p.part for p in [*twist, *limits] for _ in range(p.n_rows)]
         self._S_index = np.array(
-            [6 * row + (0 if part == _LINEAR else 3) + k for row, part in enumerate(parts)
-             for k in range(3)]
+            [
+                6 * row + (0 if part == _LINEAR else 3) + k
+                for row, part in enumerate(parts)
+                for k in range(3)
+            ]
         )
         self._K = np.zeros((n_rows, n + 1))
         self._target = np.zeros(n_rows)
         self._WK = np.empty((n_rows, n))
-        self._HG = np.empty((n + 1, n))  # [H; −gᵀ]: H symmetric, −g a contiguous row
-        self._g = np.empty(n)
+        self._HG = np.empty((n + 1, n))  # [H; gᵀ]: H symmetric, g a contiguous row
         self._A = np.zeros((m, n))
         self._lower = np.zeros(m)
         self._upper = np.zeros(m)
@@ -820,13 +824,13 @@ class QPComposer:
         self._twist_rows = self._K[:n_twist, :n]
         self._limit_rows = self._K[n_targets:n_twist, :n]
         self._A_limits = self._A[n:]
-        self._target_column = self._K[:, n]
+        self._neg_target = self._K[:, n]
         self._weighted = self._K[:, :n]
 
         self.A_pattern = np.ones((m, n), dtype=bool)  # structural nonzeros of A
         self.A_pattern[:n] = np.eye(n, dtype=bool)
         self.row_names = box.names + tuple(name for limit in limits for name in limit.names)
-        self.qp = QPData(self._HG[:n], self._g, self._A, self._lower, self._upper)
+        self.qp = QPData(self._HG[:n], self._HG[n], self._A, self._lower, self._upper)
 
     def compose(self, state: ToolState, refs: TaskReferences) -> QPData:
         """This tick's QP. The arrays are the composer's buffers: valid until the next call."""
@@ -851,10 +855,9 @@ class QPComposer:
             task.fill(state, refs, rows, target)
         self.box.fill(state, refs, *self._box_slot)
         np.matmul(self._S, state.J, out=self._twist_rows)
-        np.copyto(self._target_column, self._target)
+        np.negative(self._target, out=self._neg_target)
         np.multiply(self._w, self._weighted, out=self._WK)
         np.matmul(self._K.T, self._WK, out=self._HG)
-        np.negative(self._HG[N_JOINTS], out=self._g)
         np.copyto(self._A_limits, self._limit_rows)
         return self.qp
 
@@ -888,7 +891,7 @@ class QPAdmittanceController:
         start = ToolState.at(kinematics, q0)
         self.z_start_base = np.array(start.z_gripper_base)
         self.p_start_base = np.array(start.p_base_tool)
-        self.tasks: list[_LeastSquaresTask] = [
+        self.tasks: list[_CostTerm] = [
             TurnTask(s.weight_turn),
             TiltTask(s.weight_tilt),
             TranslationTask(s.weight_translation),
@@ -904,7 +907,7 @@ class QPAdmittanceController:
         self.shift_limit = TotalShiftLimit(
             self.p_start_base, s.max_total_shift_m, s.position_limit_horizon_s
         )
-        self.limits: list[_Limit] = [
+        self.limits: list[_TwistLimit] = [
             TiltRateLimit(s.max_tilt_rate_rad_s),
             self.tilt_limit,
             self.shift_limit,

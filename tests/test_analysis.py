@@ -11,10 +11,11 @@ from hypothesis import strategies as st
 
 from align_ctrl import analysis
 from align_ctrl.analysis import AnalysisError, analyze_run
-from align_ctrl.cli import analyze, main, synth_run
+from align_ctrl.cli import analyze, main
 from align_ctrl.cli.common import UsageError
 from align_ctrl.config import AlignConfig
 from align_ctrl.runfile import RunRecord, read_run, write_run
+from sim.commands import synth_run
 from sim.runfile import MINI40_SI_20_1_NOISE, simulate_run
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"

@@ -3,11 +3,14 @@
 1. Physics of the reduced model against the full contact model (ValveContact) and basic
    closed-loop properties; 2. results independent of batching; 3. acceptance: 20 seeded points
    of a realistic gain × scenario grid agree with the full stack (full_point_metrics) on the
-   final misalignment within 20 % or 0.005°, whichever is larger; 4. a speed sanity print.
+   final misalignment within 20 % or 0.005°, whichever is larger; 4. a speed sanity print;
+5. the base configuration: what it sets reaches the reduced loop, and a world the compliance
+   was not calibrated for (or physics the path leaves out) is refused.
 """
 
 from __future__ import annotations
 
+import functools
 import math
 import multiprocessing
 import time
@@ -17,13 +20,16 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from align_ctrl.config import load_config
 from sim.reduced import (
-    CONTACT,
-    K_TORQUE_NM,
+    _CALIBRATED_FOR,
     _alpha_star,
     _contact_torque,
+    check_reduced_config,
+    compliance_fingerprint,
     compliance_matrix,
     loop_model_torque,
+    loop_stiffness_Nm,
     reduced_records,
     simulate_reduced,
     turn_angle,
@@ -31,6 +37,14 @@ from sim.reduced import (
 from sim.study.params import full_point_metrics
 
 TIMING_KEYS = {"wall_s", "real_time_factor"}
+BASE = load_config()  # the embedded defaults: the world the compliance is calibrated for
+CONTACT = BASE.world.contact.to_model(BASE.world.offset)  # the world's contact springs
+K_TORQUE_NM = loop_stiffness_Nm(BASE.world.contact)  # K = 2 k r_G r_V, N·m
+
+
+def _turns(turns: float):
+    """The embedded defaults for ``turns`` valve turns per episode."""
+    return BASE.overlay({"runner.turns": turns})
 
 
 def _harmonics(theta, values):
@@ -58,7 +72,7 @@ def test_contact_torque_matches_valve_contact(tilt_deg, direction_deg):
     alpha = _alpha_star(theta, np.full_like(theta, n[0]), np.full_like(theta, n[1]))
     np.testing.assert_allclose(alpha, alpha_ref, atol=1e-12)
     _, tau_ref = CONTACT.wrench_at(alpha_ref, theta, n[0], n[1])
-    tau = np.stack(_contact_torque(theta, alpha, n[0], n[1]), axis=1)
+    tau = np.stack(_contact_torque(theta, alpha, n[0], n[1], K_TORQUE_NM), axis=1)
     np.testing.assert_allclose(tau, tau_ref, atol=1e-10)
     assert math.isclose(
         K_TORQUE_NM, 2 * CONTACT.k * CONTACT.r_gripper * CONTACT.r_valve, rel_tol=1e-15
@@ -105,7 +119,7 @@ def test_harmonic_to_n_mapping_against_valve_contact(tilt_deg, direction_deg, k_
         atol=0.5 * K_TORQUE_NM * n_abs**3,
     )
     # The reduced model's first-order loop has exactly these coefficients.
-    mx, my = loop_model_torque(theta, n[0], n[1])
+    mx, my = loop_model_torque(theta, n[0], n[1], K_TORQUE_NM)
     np.testing.assert_allclose(
         _harmonics(theta, mx)[:3],
         [0.5 * K_TORQUE_NM * n[1], -0.5 * K_TORQUE_NM * n[1], 0.5 * K_TORQUE_NM * n[0]],
@@ -127,7 +141,7 @@ def test_first_order_loop_model_is_the_derivative_of_the_exact_torque():
         tau_p = CONTACT.wrench_at(CONTACT.alpha_star(theta, *n_p), theta, *n_p)[1]
         tau_m = CONTACT.wrench_at(CONTACT.alpha_star(theta, *n_m), theta, *n_m)[1]
         derivative = (tau_p - tau_m)[:, :2] / (2 * h)
-        mx, my = loop_model_torque(theta, e[0], e[1])
+        mx, my = loop_model_torque(theta, e[0], e[1], K_TORQUE_NM)
         np.testing.assert_allclose(derivative, np.stack([mx, my], axis=1), atol=1e-6)
 
 
@@ -144,8 +158,8 @@ def test_contact_torque_is_isotropic():
         n_rot = R @ n
         th0 = CONTACT.theta_star(alpha, n[0], n[1])
         th1 = CONTACT.theta_star(alpha + phi, n_rot[0], n_rot[1])
-        t0 = np.stack(_contact_torque(th0, alpha, n[0], n[1]), axis=1)
-        t1 = np.stack(_contact_torque(th1, alpha + phi, n_rot[0], n_rot[1]), axis=1)
+        t0 = np.stack(_contact_torque(th0, alpha, n[0], n[1], K_TORQUE_NM), axis=1)
+        t1 = np.stack(_contact_torque(th1, alpha + phi, n_rot[0], n_rot[1], K_TORQUE_NM), axis=1)
         np.testing.assert_allclose(t1[:, :2], t0[:, :2] @ R.T, atol=1e-10)
         np.testing.assert_allclose(t1[:, 2], t0[:, 2], atol=1e-10)
 
@@ -182,7 +196,7 @@ def test_turn_ramp():
 def test_zero_misalignment_stays_zero():
     """No misalignment, offset or bias: the tilt stays at the noise level and the lateral
     force at zero (the only input is the sensor noise)."""
-    (m,) = simulate_reduced([{"misalignment_deg": 0.0, "offset_x_mm": 0.0}], turns=0.5)
+    (m,) = simulate_reduced([{"misalignment_deg": 0.0, "offset_x_mm": 0.0}], _turns(0.5))
     assert m["misalignment_initial_deg"] == 0.0
     assert m["misalignment_final_deg"] < 0.005
     assert m["lateral_force_peak_N"] < 0.05
@@ -203,7 +217,8 @@ def test_convergence_rate_follows_the_tilt_gain(gain):
                 "offset_x_mm": 0.0,
                 "direction_deg": 90.0,
             }
-        ]
+        ],
+        BASE,
     )
     sel = (rec.t > 2.0) & (rec.t < 5.0)
     rate = -np.polyfit(rec.t[sel], np.log(rec.tilt_true_rad[sel]), 1)[0]
@@ -215,7 +230,7 @@ def test_rate_limited_phase_moves_at_the_tilt_rate_limit():
     falls at about 1°/s × (true/commanded ratio, 0.8-1.0) once the estimate is ready, give
     or take the compliance's wobble with the turn (M(θ) changes while the valve turns)."""
     (rec,) = reduced_records(
-        [{"tilt_gain_per_s": 5.0, "max_tilt_rate_deg_s": 1.0, "misalignment_deg": 8.0}]
+        [{"tilt_gain_per_s": 5.0, "max_tilt_rate_deg_s": 1.0, "misalignment_deg": 8.0}], BASE
     )
     deg = np.degrees(rec.tilt_true_rad)
     sel = (rec.t > 2.0) & (rec.t < 4.0)
@@ -227,7 +242,7 @@ def test_estimator_direction_with_bias_admittance_does_not_cancel_it():
     """An untared bias: the estimator controller still converges (the constant term absorbs
     the bias), the torque admittance settles at ≈ bias / (K/2) (docs/closed_loop.md)."""
     point = {"torque_bias_x_Nm": 0.05, "direction_deg": 30.0}
-    est, adm = simulate_reduced([point, {**point, "controller": "admittance"}])
+    est, adm = simulate_reduced([point, {**point, "controller": "admittance"}], BASE)
     assert est["misalignment_final_deg"] < 0.01
     fixed_point_deg = math.degrees(0.05 / (0.5 * K_TORQUE_NM))
     assert adm["misalignment_final_deg"] > 0.3 * fixed_point_deg
@@ -249,8 +264,8 @@ def test_results_do_not_depend_on_the_batch():
         for i in range(50)
     ]
     index = 17
-    alone = simulate_reduced([batch[index]], turns=0.3)[0]
-    together = simulate_reduced(batch, turns=0.3)[index]
+    alone = simulate_reduced([batch[index]], _turns(0.3))[0]
+    together = simulate_reduced(batch, _turns(0.3))[index]
     for key in alone:
         if key not in TIMING_KEYS:
             assert alone[key] == together[key], key
@@ -259,14 +274,14 @@ def test_results_do_not_depend_on_the_batch():
 
 
 def test_seed_changes_the_noise_only():
-    a, b = simulate_reduced([{"seed": 1}, {"seed": 2}], turns=0.3)
+    a, b = simulate_reduced([{"seed": 1}, {"seed": 2}], _turns(0.3))
     assert a["misalignment_final_deg"] != b["misalignment_final_deg"]
     assert a["misalignment_initial_deg"] == b["misalignment_initial_deg"]
 
 
 def test_unknown_parameter_is_an_error():
     with pytest.raises(ValueError, match="unknown study parameter"):
-        simulate_reduced([{"tilt_gain": 1.0}])
+        simulate_reduced([{"tilt_gain": 1.0}], BASE)
 
 
 # -- 3. acceptance against the full stack -----------------------------------------------------
@@ -279,7 +294,7 @@ def acceptance_points(count: int = 20, seed: int = 7) -> list[dict]:
     from sim.study.spec import expand_points, load_spec
 
     spec = load_spec(Path(__file__).resolve().parents[1] / "config" / "study.toml")
-    points = expand_points(spec)
+    points = expand_points(spec, BASE)
     picks = np.random.default_rng(seed).choice(len(points), count, replace=False)
     return [{k: v for k, v in points[i].items() if k != "point_id"} for i in picks]
 
@@ -291,10 +306,10 @@ def both_paths():
     with ProcessPoolExecutor(
         max_workers=2, mp_context=multiprocessing.get_context("spawn")
     ) as pool:
-        full = list(pool.map(full_point_metrics, points))
+        full = list(pool.map(functools.partial(full_point_metrics, turns=1.0, base=BASE), points))
     full_s = time.perf_counter() - start
     start = time.perf_counter()
-    reduced = simulate_reduced(points)
+    reduced = simulate_reduced(points, BASE)
     reduced_s = time.perf_counter() - start
     print(f"\nfull stack: {full_s:.1f} s (2 processes), reduced: {reduced_s:.2f} s (1 batch)")
     return points, full, reduced
@@ -365,7 +380,7 @@ def test_a_random_batch_gives_complete_finite_metrics():
         for i in range(100)
     ]
     start = time.perf_counter()
-    metrics = simulate_reduced(points)
+    metrics = simulate_reduced(points, BASE)
     print(f"\n100 one-turn points in one batch: {time.perf_counter() - start:.1f} s")
     assert len(metrics) == 100
     assert all(m["path"] == "reduced" for m in metrics)
@@ -374,3 +389,79 @@ def test_a_random_batch_gives_complete_finite_metrics():
     # Every one of these gains brings 2-8° below 0.2° within one turn (the slowest, 0.5 /s
     # with 1°/s, needs ≈ 8 s of a 10 s turn); none diverges.
     assert finals.max() < 0.2
+
+
+# -- 5. the base configuration -----------------------------------------------------------------
+
+
+def test_the_embedded_defaults_are_the_calibrated_world():
+    """_M_FOURIER / _M_START were measured on the embedded defaults' world: a change of one of
+    the defaults they depend on must come with a new calibration (calibrate_compliance)."""
+    assert compliance_fingerprint(BASE) == _CALIBRATED_FOR
+    check_reduced_config(BASE)
+
+
+@pytest.mark.parametrize(
+    ("key", "value"),
+    [
+        ("world.joint_stiffness_Nm_per_deg", 0.3),
+        ("world.contact.k", 5000.0),
+        ("world.contact.r_valve", 0.05),
+        ("world.calibration.dq", [0.0] * 7),
+        ("world.q_start_deg", [0.0, 20.0, 180.0, -130.0, 0.0, 55.0, 90.0]),
+        ("world.tool_offset", [0.0, 0.0, 0.15]),
+        ("world.newton_iterations", 3),
+        ("controller.posture_gain_per_s", 0.0),
+        ("controller.turn_rate_rad_s", -0.6283185307179586),
+    ],
+)
+def test_an_uncalibrated_world_is_refused_naming_the_key_and_the_fix(key, value):
+    """The compliance holds for the world it was calibrated on (and the drive: turn rate,
+    posture task), not for another: the path refuses rather than answer for the wrong arm."""
+    overrides = {key: value}
+    if key == "world.calibration.dq":  # the controller knows the arm: its model moves too
+        overrides["robot.calibration.dq"] = value
+    if key == "world.tool_offset":
+        overrides["robot.tool_offset"] = value
+    config = BASE.overlay(overrides)
+    section = key.rsplit(".", 1)[0] if key.startswith("world.c") else key
+    with pytest.raises(ValueError, match=r"calibrated for another world") as caught:
+        simulate_reduced([{}], config)
+    assert section in str(caught.value)
+    assert 'path = "full"' in str(caught.value)
+
+
+@pytest.mark.parametrize(
+    ("overrides", "named"),
+    [
+        ({"world.sensor.latency_s": 0.002}, "world.sensor.latency_s"),
+        ({"world.sensor.mount_rpy_deg": [0.0, 0.0, 10.0]}, "world.sensor.mount_rpy_deg"),
+        ({"world.valve.viscous_Nms": 0.1}, "world.valve.viscous_Nms"),
+        ({"robot.calibration.dq": [0.0] * 7}, "robot.calibration"),
+        ({"hardware.sensor_rpy_deg": [0.0, 0.0, 0.0]}, "hardware.sensor_rpy_deg"),
+    ],
+)
+def test_physics_the_reduced_path_leaves_out_is_refused(overrides, named):
+    with pytest.raises(ValueError, match="does not model") as caught:
+        check_reduced_config(BASE.overlay(overrides))
+    assert named in str(caught.value)
+
+
+def test_the_base_configuration_reaches_the_reduced_loop():
+    """Sensor noise, gain and bias, the controller's lateral speed bound and the control rate
+    come from the configuration (the same point, other results); the start does not move."""
+    point = [{"misalignment_deg": 4.0, "direction_deg": 60.0, "seed": 5}]
+    base = _turns(0.5)
+    (ref,) = simulate_reduced(point, base)
+    for overrides in (
+        {"world.sensor.torque_noise_Nm": 2.5e-3},
+        {"world.sensor.gain": [1.0, 1.0, 1.0, 1.2, 1.2, 1.0]},
+        {"world.sensor.bias": [0.2, 0.0, 0.0, 0.0, 0.0, 0.0]},
+        {"controller.max_lateral_speed_m_s": 5.0e-4},
+        {"runner.rate_hz": 500.0},
+    ):
+        (other,) = simulate_reduced(point, base.overlay(overrides))
+        assert other["misalignment_initial_deg"] == ref["misalignment_initial_deg"]
+        assert other["misalignment_final_deg"] != ref["misalignment_final_deg"], overrides
+    (fast,) = simulate_reduced(point, base.overlay({"runner.rate_hz": 500.0}))
+    assert fast["ticks"] == (ref["ticks"] - 1) // 2 + 1  # 500 Hz: half the ticks

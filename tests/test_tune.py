@@ -75,6 +75,7 @@ def test_trials_are_overlays_on_the_base_configuration(tmp_path, capsys):
     cfg = tmp_path / "tune.toml"
     cfg.write_text(SPEC, encoding="utf-8")
     argv = ["tune", "--config", str(cfg), "--trials", "2", "--workers", "0"]
+    argv += ["--objective", "misalignment_final_deg"]  # continuous: the noise shows in it
     assert main([*argv, "--out", str(tmp_path / "a")]) == 0
     noisy = [*argv, "--out", str(tmp_path / "b"), "--set", "world.sensor.torque_noise_Nm=2.5e-3"]
     assert main(noisy) == 0

@@ -1,9 +1,12 @@
 """Command-line interface: ``align-ctrl <command> ...``.
 
-This package is the wiring layer: the only part of ``align_ctrl`` allowed to import the
-hardware drivers (``hw``) and the simulated plant (``sim``). Each command lives in its own
-module with ``add_parser(subparsers)`` and a ``run(args) -> int`` handler. Errors in user
-input end with a one-line message naming the bad argument and exit code 2.
+Each command lives in its own module with ``add_parser(subparsers)`` and a ``run(args) ->
+int`` handler. The commands of this package need only ``align_ctrl``; those that need the
+simulated world (``sim``, ``study``, ``tune``, ``bench``, ``synth-run``, ``synth-poses``) live
+in ``sim/commands`` and are found by name through the entry-point group
+``align_ctrl.commands`` (:mod:`align_ctrl.registry`), so this package imports neither ``hw``
+nor ``sim``. Errors in user input end with a one-line message naming the bad argument and exit
+code 2.
 """
 
 from __future__ import annotations
@@ -12,35 +15,13 @@ import argparse
 import sys
 from collections.abc import Sequence
 
-from align_ctrl import __version__
-from align_ctrl.cli import (
-    analyze,
-    bench,
-    calibrate,
-    config_cmd,
-    figure,
-    run,
-    sim,
-    study,
-    synth_poses,
-    synth_run,
-    tune,
-)
+from align_ctrl import __version__, registry
+from align_ctrl.cli import analyze, bench, calibrate, config_cmd, figure, run, study, tune
 from align_ctrl.cli.common import UsageError
 
-COMMANDS = (
-    sim,
-    run,
-    config_cmd,
-    figure,
-    analyze,
-    calibrate,
-    bench,
-    synth_run,
-    synth_poses,
-    study,
-    tune,
-)
+COMMANDS = (run, config_cmd, figure, analyze, calibrate, bench, study, tune)
+# Plugged-in commands listed first in this order (the main job first); others after, by name.
+_FIRST = ("sim", "run", "config", "study", "tune", "bench")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -53,9 +34,18 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--version", action="version", version=f"align-ctrl {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
-    for command in COMMANDS:
-        command.add_parser(sub)
+    modules = {_name(module): module for module in COMMANDS}
+    for name in registry.names("command"):
+        modules.setdefault(name, registry.load("command", name))
+    order = sorted(modules, key=lambda n: (_FIRST.index(n) if n in _FIRST else len(_FIRST), n))
+    for name in order:
+        modules[name].add_parser(sub)
     return parser
+
+
+def _name(module) -> str:
+    """The command a built-in module adds (``config_cmd`` adds ``config``)."""
+    return module.__name__.rpartition(".")[2].removesuffix("_cmd").replace("_", "-")
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -660,14 +660,19 @@ class JointVelocityLimit:
             if math.isfinite(self.q_min[i]) or math.isfinite(self.q_max[i])
         ]
 
-    def prepare(self, rows, lower, upper) -> None:
-        """The identity rows and the continuous joints' bounds (called once)."""
-        rows[:] = np.eye(N_JOINTS)
+    def prepare(self, lower: NDArray[np.float64], upper: NDArray[np.float64]) -> None:
+        """The continuous joints' bounds, which never change (called once)."""
         lower[:] = -self.v_max
         upper[:] = self.v_max
 
-    def fill(self, state: ToolState, refs: TaskReferences, rows, lower, upper) -> None:
-        """The position-limited joints' bounds at ``state.q``."""
+    def fill(
+        self,
+        state: ToolState,
+        refs: TaskReferences,
+        lower: NDArray[np.float64],
+        upper: NDArray[np.float64],
+    ) -> None:
+        """The position-limited joints' bounds at ``state.q``, in place."""
         q, T = state.q.tolist(), self.horizon_s
         for i, q_min, q_max, v_max in self._position_limited:  # 3 joints: floats beat arrays
             upper[i] = min(v_max, max((q_max - q[i]) / T, 0.0))
@@ -675,10 +680,10 @@ class JointVelocityLimit:
 
     def rows(self, state, refs):
         """``(I, lower, upper)`` as fresh arrays."""
-        rows, lower, upper = np.zeros((N_JOINTS, N_JOINTS)), np.zeros(7), np.zeros(7)
-        self.prepare(rows, lower, upper)
-        self.fill(state, refs, rows, lower, upper)
-        return rows, lower, upper
+        lower, upper = np.zeros(N_JOINTS), np.zeros(N_JOINTS)
+        self.prepare(lower, upper)
+        self.fill(state, refs, lower, upper)
+        return np.eye(N_JOINTS), lower, upper
 
 
 class TiltRateLimit(_TwistLimit):
@@ -774,7 +779,8 @@ class QPComposer:
     twist pieces' rows first (twist tasks, then limits), all from one product ``S J`` with
     ``S`` holding their directions in its linear or angular half, then the joint tasks' rows.
     With the row weights ``w`` (0 on the limit rows), ``Kᵀ (w K[:, :7])`` = ``[H; gᵀ]`` is
-    Σ_tasks (H, g) of :meth:`_CostTerm.qp_objective` in one product. ``A = [I; limit rows]``.
+    Σ_tasks (H, g) of :meth:`_CostTerm.qp_objective` in one product; ``C`` (A = [I; C]) is
+    the limits' block of K.
     """
 
     def __init__(self, tasks: list[_CostTerm], box: JointVelocityLimit, limits: list[_TwistLimit]):
@@ -803,7 +809,6 @@ class QPComposer:
         self._target = np.zeros(n_rows)
         self._WK = np.empty((n_rows, n))
         self._HG = np.empty((n + 1, n))  # [H; gᵀ]: H symmetric, g a contiguous row
-        self._A = np.zeros((m, n))
         self._lower = np.zeros(m)
         self._upper = np.zeros(m)
         weights = np.zeros(n_rows)
@@ -816,21 +821,18 @@ class QPComposer:
             weights[rows] = task.weight
             task.prepare(*self._joint_slots[-1][1:])
             row += task.n_rows
-        self._box_slot = (self._A[:n], self._lower[:n], self._upper[:n])
-        box.prepare(*self._box_slot)
+        self._box_bounds = (self._lower[:n], self._upper[:n])
+        box.prepare(*self._box_bounds)
         self._w = weights[:, None]
         self._twist_targets = self._target[:n_targets]
         self._limit_lower, self._limit_upper = self._lower[n:], self._upper[n:]
         self._twist_rows = self._K[:n_twist, :n]
-        self._limit_rows = self._K[n_targets:n_twist, :n]
-        self._A_limits = self._A[n:]
         self._neg_target = self._K[:, n]
         self._weighted = self._K[:, :n]
 
-        self.A_pattern = np.ones((m, n), dtype=bool)  # structural nonzeros of A
-        self.A_pattern[:n] = np.eye(n, dtype=bool)
         self.row_names = box.names + tuple(name for limit in limits for name in limit.names)
-        self.qp = QPData(self._HG[:n], self._HG[n], self._A, self._lower, self._upper)
+        C = self._K[n_targets:n_twist, :n]  # the limits' rows: A = [I; C]
+        self.qp = QPData(self._HG[:n], self._HG[n], C, self._lower, self._upper)
 
     def compose(self, state: ToolState, refs: TaskReferences) -> QPData:
         """This tick's QP. The arrays are the composer's buffers: valid until the next call."""
@@ -853,12 +855,11 @@ class QPComposer:
         self._limit_upper[:] = upper
         for task, rows, target in self._joint_slots:
             task.fill(state, refs, rows, target)
-        self.box.fill(state, refs, *self._box_slot)
+        self.box.fill(state, refs, *self._box_bounds)
         np.matmul(self._S, state.J, out=self._twist_rows)
         np.negative(self._target, out=self._neg_target)
         np.multiply(self._w, self._weighted, out=self._WK)
         np.matmul(self._K.T, self._WK, out=self._HG)
-        np.copyto(self._A_limits, self._limit_rows)
         return self.qp
 
 
@@ -928,7 +929,6 @@ class QPAdmittanceController:
         self.backend = make_backend(
             s.backend,
             qp,
-            self.composer.A_pattern,
             eps=s.solver_eps,
             max_iter=s.solver_max_iter,
             polishing=s.osqp_polishing,
@@ -1101,7 +1101,7 @@ class QPAdmittanceController:
         # A dq (the identity rows' is dq) and the bounds, copied: the buffers are reused.
         activity = (
             self.composer.row_names,
-            (dq, qp.A[N_JOINTS:] @ dq),
+            (dq, qp.C @ dq),
             lower.copy(),
             upper.copy(),
             10.0 * self.settings.solver_eps,

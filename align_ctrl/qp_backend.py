@@ -5,11 +5,12 @@
 built for it. Every per-tick speed trick of the solver side lives here:
 
 * ``"osqp"`` — :class:`OsqpBackend`: one persistent :class:`osqp.OSQP` workspace with a fixed
-  sparsity pattern (P's dense upper triangle, A's structural entries), warm-started. Each tick
-  P's and A's values are gathered into preallocated CSC data arrays through index maps
-  precomputed at construction and the bounds are clipped to ±OSQP_INFTY into preallocated
-  buffers. On the osqp releases in :data:`VERIFIED_OSQP_VERSIONS` the workspace's extension
-  object (``OSQP._solver``) is called directly: ``update_data_vec``, ``update_data_mat`` and
+  sparsity pattern (P's dense upper triangle; A = [I; C] with C dense), warm-started. Each
+  tick P's values are gathered into a preallocated CSC data array through an index map
+  precomputed at construction, C's are copied into A's (column j of A holds [1, C[:, j]] in
+  CSC order) and the bounds are clipped to ±OSQP_INFTY into preallocated buffers. On the
+  osqp releases in :data:`VERIFIED_OSQP_VERSIONS` the workspace's extension object
+  (``OSQP._solver``) is called directly: ``update_data_vec``, ``update_data_mat`` and
   ``solve`` are what the public ``OSQP.update`` / ``OSQP.solve`` call, minus their Python
   wrappers (the bound clipping done here already, a derivative cache this controller never
   uses, a namespace copy of every info field): ~20 µs a tick on the 2-vCPU dev VM. On any
@@ -51,18 +52,24 @@ _OSQP_INFTY_DEFAULT = 1e30  # OSQP's "infinite" bound, if the release does not e
 
 
 class QPData(NamedTuple):
-    """``minimise ½ xᵀ H x + gᵀ x  subject to  lower ≤ A x ≤ upper``.
+    """``minimise ½ xᵀ H x + gᵀ x  subject to  lower ≤ A x ≤ upper,  A = [I; C]``.
 
-    ``H`` (n, n) symmetric (only its upper triangle is read), ``g`` (n,), ``A`` (m, n) whose
-    first n rows are the identity (a box on x), ``lower``/``upper`` (m,), ±inf for no bound.
-    Backends read the arrays during :meth:`solve` only (the controller reuses its buffers).
+    ``H`` (n, n) symmetric (only its upper triangle is read), ``g`` (n,), ``C`` (k, n) the
+    general rows (dense) under the box rows ``I`` on x, ``lower``/``upper`` (n + k,): the box's
+    bounds first; ±inf for no bound. Backends read the arrays during ``solve`` only (the
+    controller reuses its buffers).
     """
 
     H: NDArray[np.float64]
     g: NDArray[np.float64]
-    A: NDArray[np.float64]
+    C: NDArray[np.float64]
     lower: NDArray[np.float64]
     upper: NDArray[np.float64]
+
+    @property
+    def A(self) -> NDArray[np.float64]:
+        """``[I; C]`` as a new dense array (for inspection; backends use C)."""
+        return np.vstack([np.eye(self.H.shape[0]), self.C])
 
 
 class QPSolution(NamedTuple):
@@ -97,8 +104,8 @@ class OsqpBackend:
     """One persistent OSQP workspace for QPs of a fixed shape and pattern (module docstring).
 
     Args:
-        qp: The first QP (sets up the workspace; its zeros inside ``A_pattern`` stay entries).
-        A_pattern: Structural nonzeros of ``A`` (m, n), bool: entries outside it must stay 0.
+        qp: The first QP (sets up the workspace; every entry of P's upper triangle and of C
+            is in the pattern, zeros included).
         eps: Absolute and relative tolerance.
         max_iter: Iteration cap (bounds the worst-case tick).
         polishing: OSQP's solution polishing.
@@ -109,19 +116,25 @@ class OsqpBackend:
     def __init__(
         self,
         qp: QPData,
-        A_pattern: NDArray[np.bool_],
         *,
         eps: float,
         max_iter: int,
         polishing: bool,
         osqp_version: str | None = None,
     ) -> None:
-        n, m = qp.H.shape[0], qp.A.shape[0]
+        n, m = qp.H.shape[0], qp.H.shape[0] + qp.C.shape[0]
         self.n, self.m = n, m
         P_rows, P_ptr, self._P_index = _csc_pattern(np.triu(np.ones((n, n), dtype=bool)))
-        A_rows, A_ptr, self._A_index = _csc_pattern(np.asarray(A_pattern, dtype=bool))
+        A = qp.A
+        A_pattern = np.ones(A.shape, dtype=bool)
+        A_pattern[:n] = np.eye(n, dtype=bool)
+        A_rows, A_ptr, A_index = _csc_pattern(A_pattern)
         self._Px = np.take(qp.H, self._P_index)
-        self._Ax = np.take(qp.A, self._A_index)
+        self._Ax = np.take(A, A_index)
+        # Column j of A in CSC order is [1 (row j), C[:, j]]: C's values are this view's.
+        self._Ax_C = self._Ax.reshape(n, m - n + 1)[:, 1:]
+        if not np.array_equal(self._Ax_C, qp.C.T):
+            raise AssertionError("OsqpBackend: unexpected CSC order of A = [I; C]")
         self._osqp = osqp.OSQP()
         self._osqp.setup(
             _sparse(self._Px.copy(), P_rows, P_ptr, (n, n)),
@@ -165,7 +178,7 @@ class OsqpBackend:
         Never raises: a solver error is a status."""
         try:
             np.take(qp.H, self._P_index, out=self._Px)
-            np.take(qp.A, self._A_index, out=self._Ax)
+            np.copyto(self._Ax_C, qp.C.T)
             lower = np.maximum(qp.lower, -self.infinity, out=self._lower)
             upper = np.minimum(qp.upper, self.infinity, out=self._upper)
             if self._ext is not None:
@@ -238,7 +251,7 @@ class QpsolversBackend:
         import qpsolvers
 
         n = qp.H.shape[0]
-        C, cl, cu = qp.A[n:], qp.lower[n:], qp.upper[n:]
+        C, cl, cu = qp.C, qp.lower[n:], qp.upper[n:]
         fin_u, fin_l = np.isfinite(cu), np.isfinite(cl)
         H, G = qp.H.copy(), np.vstack([C[fin_u], -C[fin_l]])
         h = np.concatenate([cu[fin_u], -cl[fin_l]])
@@ -272,7 +285,6 @@ class QpsolversBackend:
 def make_backend(
     name: str,
     qp: QPData,
-    A_pattern: NDArray[np.bool_],
     *,
     eps: float,
     max_iter: int,
@@ -280,7 +292,7 @@ def make_backend(
 ) -> OsqpBackend | QpsolversBackend:
     """The backend ``name`` (``"osqp"`` or ``"qpsolvers:<solver>"``) for QPs shaped like ``qp``."""
     if name == "osqp":
-        return OsqpBackend(qp, A_pattern, eps=eps, max_iter=max_iter, polishing=polishing)
+        return OsqpBackend(qp, eps=eps, max_iter=max_iter, polishing=polishing)
     if name.startswith("qpsolvers:"):
         solver = name.split(":", 1)[1]
         return QpsolversBackend(solver, eps=eps, max_iter=max_iter, polishing=polishing)

@@ -137,7 +137,7 @@ from numpy.typing import NDArray
 from align_ctrl.config import AlignConfig, SpringsConfig
 from align_ctrl.metrics import ClosedLoopRecord, closed_loop_metrics
 from sim.closed_loop import turn_ticks
-from sim.study.params import point_config
+from sim.study.params import base_point, point_config
 
 __all__ = [
     "COMPLIANCE_KEYS",
@@ -415,7 +415,8 @@ _A_FLAT = _A.transpose(1, 0, 2).reshape(18, 5)  # (axis, basis) × p
 def _point_arrays(points: Sequence[dict], base: AlignConfig) -> dict[str, Any]:
     """What differs between the points, one array entry per point, read from the
     configuration each point simulates (:func:`sim.study.params.point_config`)."""
-    configs = [point_config(p, base) for p in points]
+    defaults = base_point(base)
+    configs = [point_config(p, base, defaults) for p in points]
     loop_estimators = [c.loop_estimator_settings() for c in configs]
 
     def column(values) -> NDArray[np.float64]:
@@ -457,6 +458,7 @@ def simulate_reduced(
     """
     if not points:
         return []
+    check_reduced_config(base)  # before building the points: the clearer error first
     start_wall = time.perf_counter()
     a = _point_arrays(points, base)
     records = reduced_records(points, base, record_every, arrays=a)
@@ -656,9 +658,8 @@ def reduced_records(
         dn_cmd = np.where(adm[:, None], dn_adm, dn_est)
         v = k_f[:, None] * f_meas
         vm = np.hypot(v[:, 0], v[:, 1])
-        v *= np.where(vm > max_lateral_speed, max_lateral_speed / np.maximum(vm, 1e-300), 1.0)[
-            :, None
-        ]
+        limit = np.where(vm > max_lateral_speed, max_lateral_speed / np.maximum(vm, 1e-300), 1.0)
+        v *= limit[:, None]
         x_cmd = x_cmd + dt * np.concatenate([dn_cmd, v], axis=1)
 
     lateral = 2.0 * k_true * np.hypot(rec_p[..., 0], rec_p[..., 1])

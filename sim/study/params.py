@@ -67,11 +67,14 @@ class Parameter:
             value = value / _get(config, self.relative_to)
         return value * self.scale if self.scale != 1.0 else value
 
-    def write(self, value: Any, base: AlignConfig, overrides: dict[str, Any]) -> None:
-        """Add the override that gives this parameter ``value`` on top of ``base``; none when
-        ``base`` already has it (a round trip through the conversion would perturb the base's
-        exact value in its last bit)."""
-        if value == self.read(base):
+    def write(
+        self, value: Any, base: AlignConfig, overrides: dict[str, Any], current: Any = None
+    ) -> None:
+        """Add the override that gives this parameter ``value`` on top of ``base`` (whose own
+        value is ``current``, when the caller has read it); none when ``base`` already has it
+        (a round trip through the conversion would perturb the base's exact value in its last
+        bit)."""
+        if value == (self.read(base) if current is None else current):
             return
         if self.scale != 1.0:
             value = value / self.scale
@@ -175,23 +178,27 @@ def complete_point(
     return _completed(point, base_point(base) if defaults is None else defaults)
 
 
-def point_overrides(point: dict[str, Any], base: AlignConfig) -> dict[str, Any]:
-    """The dotted configuration keys ``point`` changes in ``base``, with their values."""
+def point_overrides(
+    point: dict[str, Any], base: AlignConfig, defaults: dict[str, Any] | None = None
+) -> dict[str, Any]:
+    """The dotted configuration keys ``point`` changes in ``base``, with their values
+    (``defaults``: :func:`base_point` of ``base``, when the caller has it)."""
+    params = {k: v for k, v in point.items() if k != "point_id"}
+    defaults = base_point(base) if defaults is None else defaults
+    _completed(params, defaults)  # unknown names, a controller of no study: errors
     overrides: dict[str, Any] = {}
-    for name, value in point.items():
-        if name == "point_id":
-            continue
-        if name not in PARAMETERS:
-            complete_point(point, base)  # raises, naming the unknown parameter
-        PARAMETERS[name].write(value, base, overrides)
+    for name, value in params.items():
+        PARAMETERS[name].write(value, base, overrides, current=defaults[name])
     return overrides
 
 
-def point_config(point: dict[str, Any], base: AlignConfig) -> AlignConfig:
+def point_config(
+    point: dict[str, Any], base: AlignConfig, defaults: dict[str, Any] | None = None
+) -> AlignConfig:
     """The configuration ``point`` simulates: ``base`` with the point's parameters on top
-    (validated as a whole: a :class:`align_ctrl.config.ConfigError` names a bad key)."""
-    complete_point({k: v for k, v in point.items() if k != "point_id"}, base)  # checks names
-    return base.overlay(point_overrides(point, base))
+    (validated as a whole: a :class:`align_ctrl.config.ConfigError` names a bad key;
+    ``defaults``: :func:`base_point` of ``base``, when the caller has it)."""
+    return base.overlay(point_overrides(point, base, defaults))
 
 
 def full_point_metrics(point: dict[str, Any], turns: float, base: AlignConfig) -> dict[str, Any]:

@@ -27,7 +27,9 @@ from pathlib import Path
 from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic_core import PydanticCustomError
 
+from align_ctrl import registry
 from align_ctrl.controller import ControllerSettings
 from align_ctrl.estimator import EstimatorSettings
 from align_ctrl.gen3 import TOOL_OFFSET_2F85
@@ -469,15 +471,19 @@ class RunnerConfig(_Strict):
         return 1.0 / self.rate_hz
 
 
-SENSOR_DRIVERS = ("sim", "netft-udp", "netft-can")
-ARM_DRIVERS = ("sim", "kortex")
-
-
 class HardwareConfig(_Strict):
-    """Which drivers the loop talks to, and their options (passed through)."""
+    """Which drivers the loop talks to, and their options (passed through).
 
-    arm: str = Field("sim", description=f"-, arm driver: {', '.join(ARM_DRIVERS)}")
-    sensor: str = Field("sim", description=f"-, F/T driver: {', '.join(SENSOR_DRIVERS)}")
+    A driver is a name registered under the entry-point group ``align_ctrl.arms`` or
+    ``align_ctrl.sensors`` (:mod:`align_ctrl.registry`; the descriptions below name the
+    built-in ones). Its options are checked here, against the driver's ``Options`` model, so
+    a misspelt or mistyped option is an error of the file, not of the device. Whether a
+    driver is simulated (``simulated`` on its class) decides what needs what: a simulated
+    sensor measures a simulated world, an emulated one is fed by it."""
+
+    # Documentation only: the names accepted are those registered (registry.names).
+    arm: str = Field("sim", description="-, arm driver: sim, kortex")
+    sensor: str = Field("sim", description="-, F/T driver: sim, netft-udp, netft-can")
     arm_options: dict[str, Any] = Field(default_factory=dict, description="-, driver keywords")
     sensor_options: dict[str, Any] = Field(default_factory=dict, description="-, driver keywords")
     emulate_sensor: bool = Field(
@@ -493,35 +499,81 @@ class HardwareConfig(_Strict):
     @field_validator("arm")
     @classmethod
     def _arm(cls, value: str) -> str:
-        if value not in ARM_DRIVERS:
-            raise ValueError(f"unknown arm driver {value!r}; one of {', '.join(ARM_DRIVERS)}")
-        return value
+        return registry.check("arm", value)  # a RegistryError (ValueError) lists the names
 
     @field_validator("sensor")
     @classmethod
     def _sensor(cls, value: str) -> str:
-        if value not in SENSOR_DRIVERS:
-            raise ValueError(f"unknown sensor driver {value!r}; one of {', '.join(SENSOR_DRIVERS)}")
-        return value
+        return registry.check("sensor", value)
 
     @model_validator(mode="after")
     def _consistent(self) -> HardwareConfig:
-        if self.emulate_sensor and self.arm != "sim":
-            raise ValueError("emulate_sensor needs arm = 'sim' (the emulator is fed by the world)")
-        if self.emulate_sensor and self.sensor == "sim":
-            raise ValueError("emulate_sensor needs a protocol driver (netft-udp or netft-can)")
-        if self.sensor == "sim" and self.arm != "sim":
-            raise ValueError(
-                "sensor = 'sim' needs arm = 'sim' (the simulated sensor measures the simulated"
-                " valve). Fix: name the real sensor's driver."
+        # One error with every problem: the options of both drivers and how they fit.
+        problems = self._option_problems("arm") + self._option_problems("sensor")
+        reason = self._inconsistency()
+        if reason:
+            problems.append(self._problem((), "value_error", reason, self.model_dump()))
+        if problems:
+            raise ValidationError.from_exception_data(type(self).__name__, problems)
+        return self
+
+    def _inconsistency(self) -> str | None:
+        arm_simulated = registry.simulated("arm", self.arm)
+        sensor_simulated = registry.simulated("sensor", self.sensor)
+        if self.emulate_sensor and not arm_simulated:
+            return "emulate_sensor needs arm = 'sim' (the emulator is fed by the world)"
+        if self.emulate_sensor and sensor_simulated:
+            return "emulate_sensor needs a protocol driver (netft-udp or netft-can)"
+        if sensor_simulated and not arm_simulated:
+            return (
+                f"sensor = {self.sensor!r} needs arm = 'sim' (the simulated sensor measures the"
+                " simulated valve). Fix: name the real sensor's driver."
             )
-        real = self.arm != "sim" or (self.sensor != "sim" and not self.emulate_sensor)
+        real = not arm_simulated or not (sensor_simulated or self.emulate_sensor)
         if real and self.sensor_rpy_deg is None:
-            raise ValueError(
+            return (
                 "sensor_rpy_deg is required with real devices: measure the F/T sensor's"
                 " mounting in the base frame (deg, roll pitch yaw)"
             )
-        return self
+        return None
+
+    def _option_problems(self, kind: Literal["arm", "sensor"]) -> list[dict[str, Any]]:
+        """``{kind}_options`` checked against the driver's ``Options`` model, as errors at
+        ``hardware.{kind}_options.KEY``. Behind a device emulator the world gives the
+        connection (host, ports, bus), so options it would give may be missing here."""
+        name, options = getattr(self, kind), getattr(self, f"{kind}_options")
+        driver = registry.load(kind, name)
+        try:
+            driver.Options.model_validate(options)
+        except ValidationError as error:
+            partial = kind == "sensor" and self.emulate_sensor
+            items = [e for e in error.errors() if not (partial and e["type"] == "missing")]
+            return [self._option_problem(kind, name, driver, item) for item in items]
+        return []
+
+    @staticmethod
+    def _option_problem(kind: str, name: str, driver: Any, item: Any) -> dict[str, Any]:
+        message = item["msg"]
+        fields = driver.Options.model_fields
+        if item["type"] == "missing" and item["loc"][0] in fields:
+            what = fields[item["loc"][0]].description or "no default"
+            message = f"required by the {kind} driver {name!r} ({what})"
+        if item["type"] == "extra_forbidden":
+            known = ", ".join(driver.Options.model_fields)
+            message = f"not an option of the {kind} driver {name!r}; its options: {known}"
+            if not known:
+                where = " (the simulated world is configured in [world])"
+                message = f"the {kind} driver {name!r} takes no options" + (
+                    where if getattr(driver, "simulated", False) else ""
+                )
+        loc = (f"{kind}_options", *item["loc"])
+        return HardwareConfig._problem(loc, item["type"], message, item["input"])
+
+    @staticmethod
+    def _problem(loc: tuple, kind: str, message: str, value: Any) -> dict[str, Any]:
+        """One error for :meth:`ValidationError.from_exception_data` (the message as given)."""
+        error = PydanticCustomError(kind, "{message}", {"message": message})
+        return {"type": error, "loc": loc, "input": value}
 
 
 # -- the simulated world ------------------------------------------------------------------------

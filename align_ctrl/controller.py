@@ -264,10 +264,12 @@ class ControllerInput:
         object.__setattr__(
             self, "force_valve_base", _vector("force_valve_base", self.force_valve_base, 3)
         )
+        if self.tilt_rate_base is None:
+            return
         object.__setattr__(
             self, "tilt_rate_base", _vector("tilt_rate_base", self.tilt_rate_base, 3)
         )
-        if self.valve_axis_base is not None and self.tilt_rate_base is not None:
+        if self.valve_axis_base is not None:
             raise ValueError(
                 "ControllerInput: give valve_axis_base (the tilt law chases it) or "
                 "tilt_rate_base (a demanded tilt rate), not both"
@@ -404,21 +406,22 @@ def _minus(a: Vec3, b: Vec3) -> Vec3:
     return (a[0] - b[0], a[1] - b[1], a[2] - b[2])
 
 
-def _scaled(a: Vec3, k: float) -> Vec3:
-    return (a[0] * k, a[1] * k, a[2] * k)
-
-
-def _norm(a: Vec3) -> float:
-    return math.sqrt(_dot(a, a))
+def _perp(a: Vec3, z: Vec3) -> Vec3:
+    """``a − (a·z) z``: the part of ``a`` perpendicular to the unit vector ``z``."""
+    a0, a1, a2 = a
+    z0, z1, z2 = z
+    k = a0 * z0 + a1 * z1 + a2 * z2
+    return (a0 - k * z0, a1 - k * z1, a2 - k * z2)
 
 
 def _rotation_vector(z: Vec3, v: Vec3) -> Vec3:
     """Rotation vector taking unit ``z`` onto unit ``v``: angle ∠(z, v) along z × v (rad)."""
-    axis = _cross(z, v)
-    s = _norm(axis)
+    a0, a1, a2 = _cross(z, v)
+    s = math.hypot(a0, a1, a2)
     if s < _MIN_AXIS_NORM:
         return (0.0, 0.0, 0.0)
-    return _scaled(axis, math.atan2(s, _dot(z, v)) / s)
+    k = math.atan2(s, _dot(z, v)) / s
+    return (a0 * k, a1 * k, a2 * k)
 
 
 def tilt_rotation_vector(z_gripper_base: ArrayLike, z_valve_base: ArrayLike) -> NDArray[np.float64]:
@@ -444,14 +447,17 @@ def tilt_rate(
     ``gain`` and ``max_rate`` (rad/s, > 0) are scalars or arrays of the leading shape (...),
     so batches of points ((N, 3) or (N, 2)) go through in one call. Returns ω, (..., d), rad/s.
     """
+    if isinstance(gain, (int, float)) and isinstance(max_rate, (int, float)):
+        error = rotation_error if isinstance(rotation_error, tuple) else np.asarray(rotation_error)
+        if isinstance(error, tuple) or error.ndim == 1:
+            # One vector (the 1 kHz tick): the same law in float arithmetic (a NumPy call
+            # costs ~1 µs at this size, the arithmetic ~0.1 µs).
+            values = error if isinstance(error, tuple) else error.tolist()
+            demand = [gain * float(e) for e in values]
+            norm = math.hypot(*demand)
+            scale = max_rate / norm if norm > max_rate else 1.0
+            return np.array([d * scale for d in demand])
     error = np.asarray(rotation_error, dtype=float)
-    if error.ndim == 1 and isinstance(gain, float | int) and isinstance(max_rate, float | int):
-        # One vector (the 1 kHz tick): the same law in float arithmetic (a NumPy call costs
-        # ~1 µs at this size, the arithmetic ~0.1 µs).
-        demand = [gain * e for e in error.tolist()]
-        norm = math.hypot(*demand)
-        scale = max_rate / norm if norm > max_rate else 1.0
-        return np.array([d * scale for d in demand])
     gain = np.asarray(gain, dtype=float)[..., None]
     max_rate = np.asarray(max_rate, dtype=float)[..., None]
     demand = gain * error
@@ -561,8 +567,9 @@ class TiltTask(_TwistTask):
 
     def directions(self, state, refs):
         e1, e2 = refs.e_perp_base
-        w = refs.omega_tilt_base
-        return (e1, e2), (_dot(e1, w), _dot(e2, w))
+        w0, w1, w2 = refs.omega_tilt_base
+        targets = (e1[0] * w0 + e1[1] * w1 + e1[2] * w2, e2[0] * w0 + e2[1] * w1 + e2[2] * w2)
+        return (e1, e2), targets
 
 
 class TranslationTask(_TwistTask):
@@ -724,17 +731,17 @@ class TotalTiltLimit(_TwistLimit):
     def angle(self, state: ToolState) -> float:
         """∠(z_G, z_G,start), rad."""
         z = tuple(state.z_gripper_base.tolist())
-        return math.atan2(_norm(_cross(self._z_start, z)), _dot(z, self._z_start))
+        return math.atan2(math.hypot(*_cross(self._z_start, z)), _dot(z, self._z_start))
 
     def directions(self, state, refs):
         z = refs.z_gripper_base
-        axis = _cross(self._z_start, z)
-        s = _norm(axis)
+        a0, a1, a2 = _cross(self._z_start, z)
+        s = math.hypot(a0, a1, a2)
         self.angle_rad = angle = math.atan2(s, _dot(z, self._z_start))
         if s < _MIN_AXIS_NORM:
             return ((0.0, 0.0, 0.0),), (-math.inf,), (math.inf,)
         upper = max(0.0, (self.max_rad - angle) / self.horizon_s)
-        return (_scaled(axis, 1.0 / s),), (-math.inf,), (upper,)
+        return ((a0 / s, a1 / s, a2 / s),), (-math.inf,), (upper,)
 
 
 class TotalShiftLimit(_TwistLimit):
@@ -753,15 +760,15 @@ class TotalShiftLimit(_TwistLimit):
 
     def distance(self, state: ToolState) -> float:
         """|p − p_start|, m."""
-        return _norm(_minus(tuple(state.p_base_tool.tolist()), self._p_start))
+        return math.hypot(*_minus(state.p_base_tool.tolist(), self._p_start))
 
     def directions(self, state, refs):
-        shift = _minus(tuple(state.p_base_tool.tolist()), self._p_start)
-        self.distance_m = d = _norm(shift)
+        d0, d1, d2 = _minus(state.p_base_tool.tolist(), self._p_start)
+        self.distance_m = d = math.hypot(d0, d1, d2)
         if d < _MIN_AXIS_NORM:
             return ((0.0, 0.0, 0.0),), (-math.inf,), (math.inf,)
         upper = max(0.0, (self.max_m - d) / self.horizon_s)
-        return (_scaled(shift, 1.0 / d),), (-math.inf,), (upper,)
+        return ((d0 / d, d1 / d, d2 / d),), (-math.inf,), (upper,)
 
 
 # -- composing the QP -------------------------------------------------------------------------
@@ -780,7 +787,8 @@ class QPComposer:
     ``S`` holding their directions in its linear or angular half, then the joint tasks' rows.
     With the row weights ``w`` (0 on the limit rows), ``Kᵀ (w K[:, :7])`` = ``[H; gᵀ]`` is
     Σ_tasks (H, g) of :meth:`_CostTerm.qp_objective` in one product; ``C`` (A = [I; C]) is
-    the limits' block of K.
+    the limits' block of K. S, the targets and the bounds are views of one flat buffer, so
+    the floats the twist pieces give land in it with one ``np.put``.
     """
 
     def __init__(self, tasks: list[_CostTerm], box: JointVelocityLimit, limits: list[_TwistLimit]):
@@ -795,22 +803,35 @@ class QPComposer:
         n_twist = n_targets + sum(limit.n_rows for limit in limits)
         n_rows = n_twist + sum(t.n_rows for t in joint)
         m = n + n_twist - n_targets
-        self._S = np.zeros((n_twist, 6))
-        # Flat index in S of every direction's 3 entries, in the order the pieces give them.
+        # The flat buffer: [S (n_twist × 6) | targets (n_rows) | lower (m) | upper (m)].
+        offsets = np.cumsum([0, 6 * n_twist, n_rows, m, m])
+        self._data = np.zeros(offsets[-1])
+        self._S = self._data[: offsets[1]].reshape(n_twist, 6)
+        self._target = self._data[offsets[1] : offsets[2]]
+        self._lower = self._data[offsets[2] : offsets[3]]
+        self._upper = self._data[offsets[3] : offsets[4]]
+        self._bounds = self._data[offsets[2] :]  # lower and upper, one copy for diagnostics
+        # Where the twist pieces' floats go, in the order compose() lists them: the
+        # directions (3 entries of S's linear or angular half each), the tasks' targets, the
+        # limits' lower bounds, their upper bounds.
         parts = [p.part for p in [*twist, *limits] for _ in range(p.n_rows)]
-        self._S_index = np.array(
+        in_S = [
+            6 * row + (0 if part == _LINEAR else 3) + k
+            for row, part in enumerate(parts)
+            for k in range(3)
+        ]
+        bounds = range(n, m)
+        self._put_index = np.concatenate(
             [
-                6 * row + (0 if part == _LINEAR else 3) + k
-                for row, part in enumerate(parts)
-                for k in range(3)
+                in_S,
+                offsets[1] + np.arange(n_targets),
+                offsets[2] + np.array(bounds, dtype=int),
+                offsets[3] + np.array(bounds, dtype=int),
             ]
         )
         self._K = np.zeros((n_rows, n + 1))
-        self._target = np.zeros(n_rows)
         self._WK = np.empty((n_rows, n))
         self._HG = np.empty((n + 1, n))  # [H; gᵀ]: H symmetric, g a contiguous row
-        self._lower = np.zeros(m)
-        self._upper = np.zeros(m)
         weights = np.zeros(n_rows)
         weights[:n_targets] = [t.weight for t in twist for _ in range(t.n_rows)]
         self._joint_slots = []
@@ -824,8 +845,6 @@ class QPComposer:
         self._box_bounds = (self._lower[:n], self._upper[:n])
         box.prepare(*self._box_bounds)
         self._w = weights[:, None]
-        self._twist_targets = self._target[:n_targets]
-        self._limit_lower, self._limit_upper = self._lower[n:], self._upper[n:]
         self._twist_rows = self._K[:n_twist, :n]
         self._neg_target = self._K[:, n]
         self._weighted = self._K[:, :n]
@@ -833,6 +852,12 @@ class QPComposer:
         self.row_names = box.names + tuple(name for limit in limits for name in limit.names)
         C = self._K[n_targets:n_twist, :n]  # the limits' rows: A = [I; C]
         self.qp = QPData(self._HG[:n], self._HG[n], C, self._lower, self._upper)
+
+    def bounds_copy(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """Copies of the last composed QP's (lower, upper), with one copy."""
+        bounds = self._bounds.copy()
+        m = bounds.size // 2
+        return bounds[:m], bounds[m:]
 
     def compose(self, state: ToolState, refs: TaskReferences) -> QPData:
         """This tick's QP. The arrays are the composer's buffers: valid until the next call."""
@@ -849,10 +874,11 @@ class QPComposer:
             directions += d
             lower += lo
             upper += up
-        np.put(self._S, self._S_index, [x for d in directions for x in d])
-        self._twist_targets[:] = targets
-        self._limit_lower[:] = lower
-        self._limit_upper[:] = upper
+        floats = [x for d in directions for x in d]
+        floats += targets
+        floats += lower
+        floats += upper
+        np.put(self._data, self._put_index, floats)
         for task, rows, target in self._joint_slots:
             task.fill(state, refs, rows, target)
         self.box.fill(state, refs, *self._box_bounds)
@@ -967,28 +993,31 @@ class QPAdmittanceController:
         z = (z0, z1, z2)
         tilt_error = math.nan
         if tilt_rate_base is not None:  # a demanded rate: its part ⊥ z_G, clipped
-            w = tuple(tilt_rate_base.tolist())
-            omega = tilt_rate(_minus(w, _scaled(z, _dot(w, z))), 1.0, s.max_tilt_rate_rad_s)
+            omega = tilt_rate(_perp(tilt_rate_base.tolist(), z), 1.0, s.max_tilt_rate_rad_s)
         elif valve_axis_base is not None:
-            v = tuple(valve_axis_base.tolist())
-            k = 1.0 / _norm(v)
-            v = _scaled(v, k if _dot(v, z) >= 0 else -k)  # an axis is a line: z_G's sense
-            rotation = _rotation_vector(z, v)
-            tilt_error = _norm(rotation)
+            v0, v1, v2 = valve_axis_base.tolist()
+            k = 1.0 / math.hypot(v0, v1, v2)
+            if v0 * z0 + v1 * z1 + v2 * z2 < 0:
+                k = -k  # an axis is a line: take z_G's sense
+            rotation = _rotation_vector(z, (v0 * k, v1 * k, v2 * k))
+            tilt_error = math.hypot(*rotation)
             omega = tilt_rate(rotation, s.tilt_gain_per_s, s.max_tilt_rate_rad_s)
         else:
             omega = None
-        omega_tilt = (0.0, 0.0, 0.0) if omega is None else tuple(omega.tolist())
-        norm = _norm(omega_tilt)
-        e1 = _scaled(omega_tilt, 1.0 / norm) if norm > _MIN_AXIS_NORM else (x0, x1, x2)
+        if omega is None:
+            omega_tilt, e1 = (0.0, 0.0, 0.0), (x0, x1, x2)
+        else:
+            w0, w1, w2 = omega_tilt = tuple(omega.tolist())
+            norm = math.hypot(w0, w1, w2)
+            e1 = (w0 / norm, w1 / norm, w2 / norm) if norm > _MIN_AXIS_NORM else (x0, x1, x2)
         return TaskReferences(
-            turn_rate_rad_s=s.turn_rate_rad_s if turn else 0.0,
-            omega_tilt_base=omega_tilt,
-            v_lateral_base=self._lateral_velocity(z, force_valve_base),
-            dq_posture=self._posture_velocity(state.q),
-            z_gripper_base=z,
-            e_perp_base=(e1, _cross(z, e1)),
-            tilt_error_rad=tilt_error,
+            s.turn_rate_rad_s if turn else 0.0,
+            omega_tilt,
+            self._lateral_velocity(z, force_valve_base),
+            self._posture_velocity(state.q),
+            z,
+            (e1, _cross(z, e1)),
+            tilt_error,
         )
 
     # -- internals -----------------------------------------------------------------------------
@@ -998,12 +1027,12 @@ class QPAdmittanceController:
         if force_valve_base is None:
             return (0.0, 0.0, 0.0)
         s = self.settings
-        f = tuple(force_valve_base.tolist())
-        v = _scaled(_minus(f, _scaled(z, _dot(f, z))), s.force_gain_m_per_Ns)  # k_f P⊥ f_V
-        speed = _norm(v)
+        f0, f1, f2 = _perp(force_valve_base.tolist(), z)
+        k = s.force_gain_m_per_Ns
+        speed = k * math.hypot(f0, f1, f2)
         if speed > s.max_lateral_speed_m_s:
-            v = _scaled(v, s.max_lateral_speed_m_s / speed)
-        return v
+            k *= s.max_lateral_speed_m_s / speed
+        return (k * f0, k * f1, k * f2)
 
     def _posture_velocity(self, q: NDArray[np.float64]) -> list[float]:
         """``k_p (q_start − q)`` per joint (0 for the joints not pulled), rad/s; continuous
@@ -1094,16 +1123,16 @@ class QPAdmittanceController:
         if x is None or not math.isfinite(float(x @ x)):
             reason = "solver returned a non-finite solution"
             return self._fallback(inp, reason, ControllerDiagnostics(**diagnostics))
-        lower, upper = qp.lower, qp.upper
         # Solver tolerance (~eps) may leave the joint box by a hair: clip onto it.
-        dq = np.maximum(x, lower[:N_JOINTS])
-        np.minimum(dq, upper[:N_JOINTS], out=dq)  # = np.clip
+        dq = np.maximum(x, qp.lower[:N_JOINTS])
+        np.minimum(dq, qp.upper[:N_JOINTS], out=dq)  # = np.clip
         # A dq (the identity rows' is dq) and the bounds, copied: the buffers are reused.
+        lower, upper = self.composer.bounds_copy()
         activity = (
             self.composer.row_names,
             (dq, qp.C @ dq),
-            lower.copy(),
-            upper.copy(),
+            lower,
+            upper,
             10.0 * self.settings.solver_eps,
         )
         return ControllerOutput(

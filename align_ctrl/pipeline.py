@@ -144,6 +144,7 @@ class AlignmentPipeline:
         self.controller_settings = controller_settings
         self.controller = QPAdmittanceController(kinematics, self.controller_settings, q_start)
         self.smoother = RuckigSmoother(
+            n_dof=7,
             dt=s.dt,
             max_velocity=s.velocity_fraction * kinematics.velocity_limits,
             max_acceleration=np.full(7, s.max_acceleration),

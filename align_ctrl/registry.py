@@ -15,6 +15,12 @@ kind               entry-point group                                       the o
 ``command``        ``align_ctrl.commands``                                 a module with
                                                                            ``add_parser(sub)``
 =================  ======================================================  =====================
+
+A driver class also says what the configuration may give it and whether it is simulated:
+``Options``, a pydantic model of the keyword options it takes from ``[hardware] arm_options``
+/ ``sensor_options`` (checked when the configuration is loaded, :func:`options_model`), and
+``simulated``: true for a driver that lives in a simulated world (``World(config).arm`` and
+``World(config).sensor(...)`` make it, :func:`simulated`).
 """
 
 from __future__ import annotations
@@ -24,7 +30,7 @@ from functools import cache
 from importlib.metadata import EntryPoint, entry_points
 from typing import Any
 
-__all__ = ["GROUPS", "RegistryError", "load", "names"]
+__all__ = ["GROUPS", "RegistryError", "check", "load", "names", "simulated"]
 
 GROUPS = {
     "arm": "align_ctrl.arms",
@@ -32,10 +38,15 @@ GROUPS = {
     "world": "align_ctrl.worlds",
     "command": "align_ctrl.commands",
 }
+# What the messages call an entry of each kind.
+_NOUNS = {"arm": "arm driver", "sensor": "sensor driver", "world": "world", "command": "command"}
 
 
-class RegistryError(LookupError):
-    """No entry of that kind has that name; the message lists the known ones and the fix."""
+class RegistryError(LookupError, ValueError):
+    """No entry of that kind has that name; the message lists the known ones and the fix.
+
+    Also a ValueError: the name is a bad value of the configuration or the command line, and
+    pydantic reports a ValueError raised in a validator as that field's error."""
 
 
 @cache
@@ -50,16 +61,29 @@ def names(kind: str) -> tuple[str, ...]:
     return tuple(sorted(_entries(kind)))
 
 
-@cache
-def load(kind: str, name: str) -> Any:
-    """The object registered as ``name`` for ``kind`` (imported on first use)."""
+def check(kind: str, name: str) -> str:
+    """``name`` if it is registered for ``kind`` (nothing is imported), else a
+    :class:`RegistryError` listing the registered names."""
     entries = _entries(kind)
     if name not in entries:
-        known = ", ".join(sorted(entries)) or "none registered"
+        # No entry at all: the groups come from installed metadata, so nothing is installed.
+        known = ", ".join(sorted(entries)) or "none registered (is align-ctrl installed?)"
         close = difflib.get_close_matches(name, list(entries), n=1)
         hint = f" Did you mean {close[0]!r}?" if close else ""
         raise RegistryError(
-            f"unknown {kind} {name!r}; known: {known}.{hint} A new one is declared under the"
-            f" entry-point group {GROUPS[kind]!r} of its package (then reinstall it)."
+            f"unknown {_NOUNS[kind]} {name!r}; known: {known}.{hint} A new one is declared"
+            f" under the entry-point group {GROUPS[kind]!r} of its package (then reinstall it)."
         )
-    return entries[name].load()
+    return name
+
+
+@cache
+def load(kind: str, name: str) -> Any:
+    """The object registered as ``name`` for ``kind`` (imported on first use)."""
+    return _entries(kind)[check(kind, name)].load()
+
+
+def simulated(kind: str, name: str) -> bool:
+    """True when the driver registered as ``name`` lives in a simulated world (its class says
+    ``simulated = True``): the world is built first, and it makes the driver."""
+    return bool(getattr(load(kind, name), "simulated", False))

@@ -5,14 +5,10 @@ the arm is only ever sent the output of :class:`RuckigSmoother`: a position, vel
 acceleration reference that tracks the target with bounded velocity, acceleration and jerk
 (Ruckig's velocity control interface, re-planned each tick from the current reference state).
 
-Defaults (rad, s; overridable, to come from the configuration):
-
-* velocity: the Gen3 joint limits × :data:`DEFAULT_VELOCITY_SCALE` (0.6, the controller's
-  default ``velocity_scale``: 0.84 rad/s for joints 1-4, 0.73 rad/s for joints 5-7),
-* acceleration: :data:`DEFAULT_MAX_ACCELERATION` = 1.5 rad/s²,
-* jerk: :data:`DEFAULT_MAX_JERK` = 15 rad/s³.
-
-From rest to full speed (0.84 rad/s) then takes ≈ 0.66 s; a full stop the same.
+The limits (rad, s) come from ``[smoothing]`` of the configuration, through
+:func:`align_ctrl.build.build_pipeline`: velocity = ``velocity_fraction`` × the Gen3 joint
+limits, ``max_acceleration_rad_s2``, ``max_jerk_rad_s3`` (defaults 0.5, 2 rad/s², 20 rad/s³:
+from rest to 0.7 rad/s in ≈ 0.45 s, a full stop the same).
 
 Ruckig's velocity interface does not itself enforce ``max_velocity``, so targets are clipped
 to ±``max_velocity`` here (reported by :attr:`RuckigSmoother.target_clipped`). A non-finite
@@ -29,24 +25,13 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from ruckig import ControlInterface, InputParameter, OutputParameter, Result, Ruckig
 
-from align_ctrl.gen3 import JOINTS
+__all__ = ["RuckigSmoother"]
 
-__all__ = [
-    "DEFAULT_MAX_ACCELERATION",
-    "DEFAULT_MAX_JERK",
-    "DEFAULT_VELOCITY_SCALE",
-    "RuckigSmoother",
-]
-
-DEFAULT_VELOCITY_SCALE = 0.6  # of the Gen3 joint velocity limits
-DEFAULT_MAX_ACCELERATION = 1.5  # rad/s², every joint
-DEFAULT_MAX_JERK = 15.0  # rad/s³, every joint
 _RUCKIG_OK = (Result.Working, Result.Finished)
 _STOPPED_TOL = 1e-9  # rad/s and rad/s²
 
 
-def _limit(name: str, value: ArrayLike | None, default: ArrayLike, n_dof: int) -> NDArray:
-    raw = default if value is None else value
+def _limit(name: str, raw: ArrayLike, n_dof: int) -> NDArray:
     try:
         arr = np.broadcast_to(np.asarray(raw, dtype=float), (n_dof,)).copy()
     except (TypeError, ValueError):
@@ -64,38 +49,30 @@ class RuckigSmoother:
     Args:
         n_dof: Number of joints.
         dt: Control period, s.
-        max_velocity: rad/s, scalar or (n_dof,); default Gen3 limits × 0.6 (7 DoF only).
-        max_acceleration: rad/s², scalar or (n_dof,); default 1.5.
-        max_jerk: rad/s³, scalar or (n_dof,); default 15.
+        max_velocity: rad/s, scalar or (n_dof,).
+        max_acceleration: rad/s², scalar or (n_dof,).
+        max_jerk: rad/s³, scalar or (n_dof,).
 
     Call :meth:`reset` with the measured joints before the first :meth:`step`.
     """
 
     def __init__(
         self,
-        n_dof: int = 7,
-        dt: float = 0.001,
-        max_velocity: ArrayLike | None = None,
-        max_acceleration: ArrayLike | None = None,
-        max_jerk: ArrayLike | None = None,
+        n_dof: int,
+        dt: float,
+        max_velocity: ArrayLike,
+        max_acceleration: ArrayLike,
+        max_jerk: ArrayLike,
     ) -> None:
         if not isinstance(n_dof, int) or n_dof < 1:
             raise ValueError(f"RuckigSmoother.n_dof must be an integer >= 1; got {n_dof!r}")
         if not (isinstance(dt, int | float) and math.isfinite(dt) and dt > 0):
             raise ValueError(f"RuckigSmoother.dt must be a finite number > 0 (s); got {dt!r}")
-        if max_velocity is None and n_dof != len(JOINTS):
-            raise ValueError(
-                f"RuckigSmoother.max_velocity has a default only for the {len(JOINTS)}-DoF Gen3; "
-                f"give it for n_dof={n_dof}"
-            )
-        gen3_velocity = [spec.velocity * DEFAULT_VELOCITY_SCALE for spec in JOINTS]
         self.n_dof = n_dof
         self.dt = float(dt)
-        self.max_velocity = _limit("max_velocity", max_velocity, gen3_velocity, n_dof)
-        self.max_acceleration = _limit(
-            "max_acceleration", max_acceleration, DEFAULT_MAX_ACCELERATION, n_dof
-        )
-        self.max_jerk = _limit("max_jerk", max_jerk, DEFAULT_MAX_JERK, n_dof)
+        self.max_velocity = _limit("max_velocity", max_velocity, n_dof)
+        self.max_acceleration = _limit("max_acceleration", max_acceleration, n_dof)
+        self.max_jerk = _limit("max_jerk", max_jerk, n_dof)
         self._otg = Ruckig(n_dof, self.dt)
         self._inp = InputParameter(n_dof)
         self._out = OutputParameter(n_dof)

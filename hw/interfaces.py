@@ -5,44 +5,57 @@ once per tick (``read()`` → controller update → ``write()``), and every driv
 the same checked lifecycle (:class:`LifecycleState`: configure → activate → deactivate →
 cleanup, an error state, close) with its fault flag and status-word text in the interface
 (:attr:`Driver.faulted`, :meth:`Driver.describe`); in the spirit of python-can's
-``BusABC``, drivers are classes registered under a name and created from configuration, so
-the same loop runs on the real devices and on the simulated plant (``sim``).
+``BusABC``, drivers are classes found by name (the entry-point groups ``align_ctrl.arms`` and
+``align_ctrl.sensors``, :mod:`align_ctrl.registry`) and created from configuration, each
+declaring the options it takes (:class:`DriverOptions`), so the same loop runs on the real
+devices and on the simulated plant (``sim``).
 """
 
 from __future__ import annotations
 
 import contextlib
-import importlib
 from abc import ABC, abstractmethod
 from collections.abc import Callable
 from dataclasses import dataclass
 from enum import StrEnum
-from typing import Any, Self, TypeVar
+from typing import Any, ClassVar, Self
 
+from pydantic import BaseModel, ConfigDict
+
+from align_ctrl import registry
+from align_ctrl.errors import DriverError
 from align_ctrl.signals import JointCommand, JointState, WrenchReading
 
 __all__ = [
     "Arm",
     "Driver",
     "DriverError",
+    "DriverOptions",
     "LifecycleState",
     "SensorStats",
     "WrenchSensor",
     "arm_drivers",
     "create_arm",
     "create_wrench_sensor",
-    "register_arm",
-    "register_wrench_sensor",
     "wrench_sensor_drivers",
 ]
 
 
-class DriverError(RuntimeError):
-    """A driver cannot talk to its device (missing package, no reply, refused mode...).
+class DriverOptions(BaseModel):
+    """The keyword options a driver takes from configuration, with their defaults and checks.
 
-    Raised only outside the control loop (the lifecycle transitions, and an illegal one);
-    inside it, ``read()`` reports trouble through its return value and the driver's counters,
-    and a driver that finds a fault while running latches :attr:`Driver.faulted` instead."""
+    A driver subclasses it as its ``Options`` (this empty base: it takes none). The
+    configuration validates ``[hardware] arm_options`` / ``sensor_options`` against the named
+    driver's model when it is loaded, and the driver validates its keywords with the same
+    model when it is created, so each option has one default and one check. Arguments that do
+    not come from configuration (a clock, an injected bus, the simulated plant) stay plain
+    constructor keywords.
+
+    Strict: a value of the wrong type (``rdt_port = "49152"``, ``buffered = 1``) is an error,
+    not converted, because a driver that silently reads a quoted number or a 1 as true hides
+    a typo in a file that talks to a device. Integers are accepted where a float belongs."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True, strict=True)
 
 
 @dataclass
@@ -128,6 +141,11 @@ class Driver(ABC):
     that the control loop can still send its smooth stop; the driver latches them
     (:meth:`_latch_fault`) and the loop polls :attr:`faulted` every tick.
     """
+
+    Options: ClassVar[type[DriverOptions]] = DriverOptions
+    """The options this driver takes from configuration (the empty base: none)."""
+    simulated: ClassVar[bool] = False
+    """True for a driver of a simulated world: the world of ``[world] engine`` makes it."""
 
     # Class-level defaults: a subclass that does not call super().__init__() still works.
     _lifecycle: LifecycleState = LifecycleState.UNCONFIGURED
@@ -339,64 +357,26 @@ class WrenchSensor(Driver):
         self.deactivate()
 
 
-_T = TypeVar("_T")
-_ARMS: dict[str, type[Arm]] = {}
-_SENSORS: dict[str, type[WrenchSensor]] = {}
-# The real drivers of this package, imported on first use (so that importing hw stays cheap
-# and an optional dependency such as kortex_api is only needed by whoever asks for it).
-# Other packages register theirs by importing the module that defines them (sim does).
-_BUILTIN_MODULES = {"netft-udp": "hw.netft_udp", "netft-can": "hw.netft_can", "kortex": "hw.kortex"}
-
-
-def _load_builtin(name: str) -> None:
-    module = _BUILTIN_MODULES.get(name)
-    if module is not None:
-        importlib.import_module(module)
-
-
-def _register(table: dict[str, Any], name: str) -> Callable[[_T], _T]:
-    def decorate(cls: _T) -> _T:
-        table[name] = cls
-        return cls
-
-    return decorate
-
-
-def register_arm(name: str) -> Callable[[type[Arm]], type[Arm]]:
-    """Class decorator: make an :class:`Arm` driver available under ``name``."""
-    return _register(_ARMS, name)
-
-
-def register_wrench_sensor(name: str) -> Callable[[type[WrenchSensor]], type[WrenchSensor]]:
-    """Class decorator: make a :class:`WrenchSensor` driver available under ``name``."""
-    return _register(_SENSORS, name)
+# Drivers by name: thin wrappers over align_ctrl.registry (the entry-point groups
+# align_ctrl.arms / align_ctrl.sensors), kept for scripts and the docs' examples.
 
 
 def arm_drivers() -> tuple[str, ...]:
-    """Names of the arm drivers available (registered, or built in and importable on use)."""
-    return tuple(sorted(set(_ARMS) | {"kortex"}))
+    """Names of the arm drivers registered (nothing is imported)."""
+    return registry.names("arm")
 
 
 def wrench_sensor_drivers() -> tuple[str, ...]:
-    """Names of the wrench-sensor drivers available (registered or built in)."""
-    return tuple(sorted(set(_SENSORS) | {"netft-udp", "netft-can"}))
+    """Names of the wrench-sensor drivers registered (nothing is imported)."""
+    return registry.names("sensor")
 
 
 def create_arm(name: str, **options: Any) -> Arm:
-    """Instantiate the arm driver registered as ``name``."""
-    if name not in _ARMS:
-        _load_builtin(name)
-    if name not in _ARMS:
-        known = ", ".join(arm_drivers()) or "none registered"
-        raise ValueError(f"unknown arm driver {name!r}; known drivers: {known}")
-    return _ARMS[name](**options)
+    """Instantiate the arm driver registered as ``name`` (a :class:`~align_ctrl.registry.
+    RegistryError`, also a ValueError, lists the registered ones)."""
+    return registry.load("arm", name)(**options)
 
 
 def create_wrench_sensor(name: str, **options: Any) -> WrenchSensor:
     """Instantiate the wrench-sensor driver registered as ``name``."""
-    if name not in _SENSORS:
-        _load_builtin(name)
-    if name not in _SENSORS:
-        known = ", ".join(wrench_sensor_drivers()) or "none registered"
-        raise ValueError(f"unknown wrench sensor driver {name!r}; known drivers: {known}")
-    return _SENSORS[name](**options)
+    return registry.load("sensor", name)(**options)

@@ -25,10 +25,11 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
+from pydantic import ConfigDict, Field, ValidationInfo, field_validator, model_validator
 
 from align_ctrl.gen3 import JOINTS
 from align_ctrl.signals import JointCommand, JointState
-from hw.interfaces import Arm, DriverError, LifecycleState, register_arm
+from hw.interfaces import Arm, DriverError, DriverOptions, LifecycleState
 
 __all__ = [
     "CONTINUOUS_JOINTS",
@@ -37,6 +38,7 @@ __all__ = [
     "KORTEX_WHEEL_URL",
     "N_JOINTS",
     "KortexArm",
+    "KortexOptions",
     "deg_to_rad",
     "joint_positions_rad",
     "next_sequence",
@@ -206,37 +208,117 @@ def _check_ip(ip: object) -> str:
     return str(ip)
 
 
+_PORTS = "an integer port in 1..65535"
+_MS = "a positive integer number of milliseconds"
+# option -> (lowest, highest, what to give): the integer options and their fixes.
+_INT_RANGES = {
+    "tcp_port": (1, 65535, f"{_PORTS} (default 10000)"),
+    "udp_port": (1, 65535, f"{_PORTS} (default 10001)"),
+    "session_inactivity_timeout_ms": (1, 2**31 - 1, _MS),
+    "connection_inactivity_timeout_ms": (1, 2**31 - 1, _MS),
+    "refresh_timeout_ms": (
+        1,
+        1000,
+        f"{_MS} up to 1000 (one Refresh per 1 ms tick; Kinova's example uses 3)",
+    ),
+    "max_consecutive_timeouts": (
+        1,
+        1_000_000,
+        "a positive integer count of failed Refresh calls in a row",
+    ),
+}
+
+
+class KortexOptions(DriverOptions):
+    """The options of :class:`KortexArm` (``[hardware] arm_options`` with ``kortex``)."""
+
+    model_config = ConfigDict(title="kortex options")
+
+    ip: str = Field("192.168.1.10", description="-, the arm's IP address (Gen3 default)")
+    username: str = Field("admin", description="-, session user (factory default)")
+    password: str = Field("admin", description="-, session password (factory default)")
+    tcp_port: int = Field(10000, description="-, TCP port of the Base service")
+    udp_port: int = Field(10001, description="-, UDP port of BaseCyclic (1 kHz)")
+    session_inactivity_timeout_ms: int = Field(10_000, description="ms, CreateSessionInfo")
+    connection_inactivity_timeout_ms: int = Field(2_000, description="ms, CreateSessionInfo")
+    refresh_timeout_ms: int = Field(3, description="ms, one Refresh call; longer is late")
+    max_consecutive_timeouts: int = Field(5, description="-, failed Refresh in a row: fault")
+    torque_sign: float = Field(1.0, description="-, +1 or -1 on ActuatorFeedback.torque")
+
+    @field_validator("ip", mode="before")
+    @classmethod
+    def _ip(cls, value: object) -> str:
+        return _check_ip(value)
+
+    @field_validator("username", mode="before")
+    @classmethod
+    def _username(cls, value: object) -> str:
+        if not isinstance(value, str) or not value:
+            raise ValueError(
+                f"kortex option username={value!r} is invalid: give the arm's user name "
+                "as a non-empty string (factory default 'admin')"
+            )
+        return value
+
+    @field_validator("password", mode="before")
+    @classmethod
+    def _password(cls, value: object) -> str:
+        if not isinstance(value, str):
+            raise ValueError("kortex option password is invalid: give it as a string")
+        return value
+
+    @field_validator(*_INT_RANGES, mode="before")
+    @classmethod
+    def _in_range(cls, value: object, info: ValidationInfo) -> int:
+        return _check_int(info.field_name, value, *_INT_RANGES[info.field_name])
+
+    @field_validator("torque_sign", mode="before")
+    @classmethod
+    def _torque_sign(cls, value: object) -> float:
+        if isinstance(value, bool) or value not in (1, -1):
+            raise ValueError(f"kortex option torque_sign={value!r} is invalid: use +1 or -1")
+        return float(value)
+
+    @model_validator(mode="after")
+    def _distinct_ports(self) -> KortexOptions:
+        if self.tcp_port == self.udp_port:
+            raise ValueError(
+                f"kortex options tcp_port and udp_port are both {self.tcp_port}: the Gen3 "
+                "serves TCP on 10000 and UDP (BaseCyclic) on 10001"
+            )
+        return self
+
+
 # --------------------------------------------------------------------------- the driver
 
 
-@register_arm("kortex")
 class KortexArm(Arm):
     """Kinova Gen3 7-DoF in low-level servoing, one BaseCyclic ``Refresh`` per control tick.
 
-    Options (keyword only; each checked, ``ValueError`` names the option and the fix):
+    Options (keyword only; :class:`KortexOptions` holds their defaults and checks, and a
+    ``ValueError`` names the option and the fix):
 
     ``ip``
-        the arm's address (default ``"192.168.1.10"``).
+        the arm's address (the Gen3 default ``"192.168.1.10"``).
     ``username``, ``password``
-        session credentials (default ``"admin"`` / ``"admin"``).
+        session credentials (factory default ``"admin"`` / ``"admin"``).
     ``tcp_port``, ``udp_port``
-        TCP port for the Base service (sessions, mode changes; default 10000) and UDP port for
-        BaseCyclic at 1 kHz (default 10001).
+        TCP port for the Base service (sessions, mode changes) and UDP port for BaseCyclic at
+        1 kHz (the Gen3 serves them on 10000 and 10001).
     ``session_inactivity_timeout_ms``, ``connection_inactivity_timeout_ms``
-        session timeouts (ms) sent in ``CreateSessionInfo`` (defaults 10000 and 2000, as in
-        Kinova's Python examples).
+        session timeouts (ms) sent in ``CreateSessionInfo`` (defaults as in Kinova's Python
+        examples).
     ``refresh_timeout_ms``
-        timeout of one ``Refresh`` call (ms, ``RouterClientSendOptions.timeout_ms``; default 3,
+        timeout of one ``Refresh`` call (ms, ``RouterClientSendOptions.timeout_ms``; default
         as in Kinova's cyclic torque example). A reply taking longer by ``clock`` counts as late.
     ``max_consecutive_timeouts``
-        watchdog: this many failed or late ``Refresh`` calls in a row latch :attr:`faulted`
-        (default 5).
+        watchdog: this many failed or late ``Refresh`` calls in a row latch :attr:`faulted`.
     ``torque_sign``
         +1 (default) reports ``ActuatorFeedback.torque`` as the API gives it; -1 flips it (see
         docs/kortex.md on the sign of the measured torque).
-    ``clock``
-        time source for :attr:`JointState.t` and the late-reply check (s, default
-        :func:`time.monotonic`).
+
+    Not from configuration: ``clock``, the time source for :attr:`JointState.t` and the
+    late-reply check (s, default :func:`time.monotonic`).
 
     Lifecycle (:class:`hw.interfaces.Driver`): construction imports ``kortex_api`` (fast, no
     network); ``configure()`` (:meth:`connect`; also done by the first :meth:`read`) opens the
@@ -249,62 +331,18 @@ class KortexArm(Arm):
     latches :attr:`faulted` / :attr:`fault_reason`, and the loop polls them every tick.
     """
 
-    def __init__(
-        self,
-        *,
-        ip: str = "192.168.1.10",
-        username: str = "admin",
-        password: str = "admin",
-        tcp_port: int = 10000,
-        udp_port: int = 10001,
-        session_inactivity_timeout_ms: int = 10_000,
-        connection_inactivity_timeout_ms: int = 2_000,
-        refresh_timeout_ms: int = 3,
-        max_consecutive_timeouts: int = 5,
-        torque_sign: float = 1.0,
-        clock: Callable[[], float] = time.monotonic,
-    ) -> None:
-        self._ip = _check_ip(ip)
-        if not isinstance(username, str) or not username:
-            raise ValueError(
-                f"kortex option username={username!r} is invalid: give the arm's user name "
-                "as a non-empty string (factory default 'admin')"
-            )
-        if not isinstance(password, str):
-            raise ValueError("kortex option password is invalid: give it as a string")
-        self._session_username, self._session_password = username, password
-        ports = "an integer port in 1..65535"
-        self._tcp_port = _check_int("tcp_port", tcp_port, 1, 65535, f"{ports} (default 10000)")
-        self._udp_port = _check_int("udp_port", udp_port, 1, 65535, f"{ports} (default 10001)")
-        if self._tcp_port == self._udp_port:
-            raise ValueError(
-                f"kortex options tcp_port and udp_port are both {tcp_port}: the Gen3 serves "
-                "TCP on 10000 and UDP (BaseCyclic) on 10001"
-            )
-        ms = "a positive integer number of milliseconds"
-        self._session_timeout_ms = _check_int(
-            "session_inactivity_timeout_ms", session_inactivity_timeout_ms, 1, 2**31 - 1, ms
-        )
-        self._connection_timeout_ms = _check_int(
-            "connection_inactivity_timeout_ms", connection_inactivity_timeout_ms, 1, 2**31 - 1, ms
-        )
-        self._refresh_timeout_ms = _check_int(
-            "refresh_timeout_ms",
-            refresh_timeout_ms,
-            1,
-            1000,
-            f"{ms} up to 1000 (one Refresh per 1 ms tick; Kinova's example uses 3)",
-        )
-        self._max_consecutive = _check_int(
-            "max_consecutive_timeouts",
-            max_consecutive_timeouts,
-            1,
-            1_000_000,
-            "a positive integer count of failed Refresh calls in a row",
-        )
-        if torque_sign not in (1, -1):
-            raise ValueError(f"kortex option torque_sign={torque_sign!r} is invalid: use +1 or -1")
-        self._torque_sign = float(torque_sign)
+    Options = KortexOptions
+
+    def __init__(self, *, clock: Callable[[], float] = time.monotonic, **options: Any) -> None:
+        o = self._options = KortexOptions(**options)
+        self._ip = o.ip
+        self._session_username, self._session_password = o.username, o.password
+        self._tcp_port, self._udp_port = o.tcp_port, o.udp_port
+        self._session_timeout_ms = o.session_inactivity_timeout_ms
+        self._connection_timeout_ms = o.connection_inactivity_timeout_ms
+        self._refresh_timeout_ms = o.refresh_timeout_ms
+        self._max_consecutive = o.max_consecutive_timeouts
+        self._torque_sign = o.torque_sign
         if not callable(clock):
             raise ValueError(
                 f"kortex option clock={clock!r} is invalid: give a callable returning seconds, "

@@ -89,14 +89,15 @@ import struct
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Any, NamedTuple
+from typing import Any, Literal, NamedTuple
 
 import can
 import numpy as np
 from numpy.typing import NDArray
+from pydantic import ConfigDict, Field, ValidationInfo, field_validator, model_validator
 
 from align_ctrl.signals import WrenchReading
-from hw.interfaces import DriverError, SensorStats, WrenchSensor, register_wrench_sensor
+from hw.interfaces import DriverError, DriverOptions, SensorStats, WrenchSensor
 from hw.netft_protocol import StatusClass, classify_status, is_saturated, status_reason
 
 __all__ = [
@@ -108,6 +109,7 @@ __all__ = [
     "OPCODE_REQUEST_SHORT",
     "SHORT_REPLY_OFFSETS",
     "NetFTCAN",
+    "NetFTCANOptions",
     "NetFTCANStats",
     "RawSample",
     "SampleNumberUnwrapper",
@@ -128,7 +130,6 @@ LONG_REPLY_OFFSETS = (1, 2, 3, 4)  # [I]
 _SEND_TIMEOUT_S = 0.001
 # Bound on the frames one read() drains, so a babbling node cannot hold the loop forever.
 _MAX_FRAMES_PER_READ = 512
-_MODES = ("short", "long")
 
 
 @dataclass
@@ -220,7 +221,180 @@ def _check_positive(name: str, value: Any, unit: str, hint: str = "") -> float:
     return float(value)
 
 
-@register_wrench_sensor("netft-can")
+def _check_flag(name: str, value: Any) -> bool:
+    if not isinstance(value, bool):
+        raise ValueError(f"{name} must be True or False; got {value!r}")
+    return value
+
+
+def _check_interface(interface: Any) -> str | None:
+    if interface is not None and interface not in can.interfaces.VALID_INTERFACES:
+        known = ", ".join(sorted(can.interfaces.VALID_INTERFACES))
+        raise ValueError(
+            f"interface {interface!r} is not a python-can interface; use one of: {known}"
+        )
+    return interface
+
+
+def _check_bitrate(bitrate: Any) -> int | None:
+    if bitrate is not None and (
+        isinstance(bitrate, bool) or not isinstance(bitrate, int) or not 0 < bitrate <= 1_000_000
+    ):
+        raise ValueError(
+            f"bitrate must be None (keep the interface's setting) or an integer in "
+            f"(0, 1_000_000] bit/s matching the box's DIP switches; got {bitrate!r}"
+        )
+    return bitrate
+
+
+def _check_reply_offsets(value: Any) -> tuple[int, ...]:
+    offsets = tuple(value) if isinstance(value, list | tuple) else ()
+    if (
+        len(offsets) != 4
+        or len(set(offsets)) != 4
+        or not all(isinstance(o, int) and 1 <= o <= MAX_STANDARD_ID for o in offsets)
+    ):
+        raise ValueError(
+            f"long_reply_offsets must be 4 distinct ID offsets in 1..0x7FF "
+            f"(default (1, 2, 3, 4)); got {value!r}"
+        )
+    return offsets
+
+
+def _check_scale_factors(value: Any) -> tuple[float, ...]:
+    factors = tuple(value) if isinstance(value, list | tuple) else (value,)
+    if len(factors) != 6:
+        raise ValueError(
+            f"short_scale_factors must be 6 numbers (READCALINFO scaleFactors, Fx..Tz); "
+            f"got {len(factors)}"
+        )
+    return tuple(
+        _check_positive(f"short_scale_factors[{i}]", f, "dimensionless")
+        for i, f in enumerate(factors)
+    )
+
+
+# Where the counts per unit are, for the messages: the CAN protocol does not carry them.
+_CPF_WHERE = (
+    "; the CAN protocol does not report it: read cfgcpf/cfgcpt from the box's "
+    "/netftapi2.xml page or TCP READCALINFO (counts per N and per N·m)"
+)
+
+
+class NetFTCANOptions(DriverOptions):
+    """The options of :class:`NetFTCAN` (``[hardware] sensor_options`` with ``netft-can``).
+
+    ``interface`` and ``channel`` (required unless a bus is given to the driver) and the
+    counts per unit (always required) have no default here: a simulated world's emulator
+    gives its own bus and counts, so they are checked when the driver is made."""
+
+    model_config = ConfigDict(title="netft-can options")
+
+    interface: str | None = Field(None, description="-, python-can interface (socketcan...)")
+    channel: str | int | None = Field(None, description="-, python-can channel (can0...)")
+    bitrate: int | None = Field(None, description="bit/s, none: the interface's setting")
+    base_id: int = Field(DEFAULT_BASE_ID, description="-, 11-bit base ID (DIP switches) [U]")
+    mode: Literal["short", "long"] = Field("short", description="-, 16- or 32-bit replies")
+    long_opcode: int = Field(OPCODE_REQUEST_LONG, description="-, REQUEST LONG opcode [I]")
+    long_reply_offsets: tuple[int, ...] = Field(
+        LONG_REPLY_OFFSETS, description="-, the 4 REQUEST LONG reply ID offsets [I]"
+    )
+    bias_opcode: int = Field(OPCODE_BIAS, description="-, BIAS opcode")
+    clear_latch_opcode: int = Field(OPCODE_CLEAR_LATCH, description="-, CLEAR LATCH opcode [U]")
+    counts_per_force: float | None = Field(None, description="counts/N (required)")
+    counts_per_torque: float | None = Field(None, description="counts/(N·m) (required)")
+    short_scale_factors: tuple[float, ...] = Field(
+        (1.0,) * 6, description="-, six factors of the 16-bit values, Fx..Tz [I]"
+    )
+    status_is_upper_half: bool = Field(True, description="-, short status half [U]")
+    reply_timeout_s: float = Field(0.005, description="s, a request's answer, then re-sent")
+    receive_timeout_s: float = Field(0.1, description="s, silence that counts as a timeout")
+    start_timeout_s: float = Field(0.5, description="s, real time of the link check")
+    start_attempts: int = Field(3, description="-, requests of the link check")
+    deliver_invalid: bool = Field(False, description="-, keep the counts of invalid samples")
+
+    @field_validator("interface", mode="before")
+    @classmethod
+    def _interface(cls, value: Any) -> str | None:
+        return _check_interface(value)
+
+    @field_validator("bitrate", mode="before")
+    @classmethod
+    def _bitrate(cls, value: Any) -> int | None:
+        return _check_bitrate(value)
+
+    @field_validator("base_id", mode="before")
+    @classmethod
+    def _base_id(cls, value: Any) -> int:
+        if isinstance(value, bool) or not isinstance(value, int) or value < 0:
+            raise ValueError(f"base_id must be an 11-bit CAN ID (0..0x7FF); got {value!r}")
+        return value
+
+    @field_validator("long_opcode", "bias_opcode", "clear_latch_opcode", mode="before")
+    @classmethod
+    def _opcode(cls, value: Any, info: ValidationInfo) -> int:
+        return _check_opcode(info.field_name, value)
+
+    @field_validator("long_reply_offsets", mode="before")
+    @classmethod
+    def _offsets(cls, value: Any) -> tuple[int, ...]:
+        return _check_reply_offsets(value)
+
+    @field_validator("counts_per_force", "counts_per_torque", mode="before")
+    @classmethod
+    def _counts(cls, value: Any, info: ValidationInfo) -> float | None:
+        unit = "counts/N" if info.field_name == "counts_per_force" else "counts/(N·m)"
+        return None if value is None else _check_positive(info.field_name, value, unit, _CPF_WHERE)
+
+    @field_validator("short_scale_factors", mode="before")
+    @classmethod
+    def _scale_factors(cls, value: Any) -> tuple[float, ...]:
+        return _check_scale_factors(value)
+
+    @field_validator("status_is_upper_half", "deliver_invalid", mode="before")
+    @classmethod
+    def _flag(cls, value: Any, info: ValidationInfo) -> bool:
+        return _check_flag(info.field_name, value)
+
+    @field_validator("reply_timeout_s", "receive_timeout_s", "start_timeout_s", mode="before")
+    @classmethod
+    def _seconds(cls, value: Any, info: ValidationInfo) -> float:
+        return _check_positive(info.field_name, value, "s")
+
+    @field_validator("start_attempts", mode="before")
+    @classmethod
+    def _attempts(cls, value: Any) -> int:
+        if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+            raise ValueError(f"start_attempts must be an integer >= 1; got {value!r}")
+        return value
+
+    @model_validator(mode="after")
+    def _together(self) -> NetFTCANOptions:
+        opcodes = {
+            "long_opcode": self.long_opcode,
+            "bias_opcode": self.bias_opcode,
+            "clear_latch_opcode": self.clear_latch_opcode,
+        }
+        if len(set(opcodes.values()) | {OPCODE_REQUEST_SHORT}) != len(opcodes) + 1:
+            raise ValueError(
+                f"long_opcode, bias_opcode and clear_latch_opcode must differ from each other "
+                f"and from REQUEST SHORT 0x02; got {opcodes}"
+            )
+        highest = max(self.reply_offsets)
+        if self.base_id + highest > MAX_STANDARD_ID:
+            raise ValueError(
+                f"base_id 0x{self.base_id:X} + reply offset {highest} leaves the 11-bit "
+                f"ID range; use a base_id <= 0x{MAX_STANDARD_ID - highest:X} "
+                f"(set by the box's DIP switches)"
+            )
+        return self
+
+    @property
+    def reply_offsets(self) -> tuple[int, ...]:
+        """The reply ID offsets of this mode's request."""
+        return SHORT_REPLY_OFFSETS if self.mode == "short" else self.long_reply_offsets
+
+
 class NetFTCAN(WrenchSensor):
     """ATI Net F/T over CAN (see the module docstring for the protocol and the exchange).
 
@@ -229,12 +403,10 @@ class NetFTCAN(WrenchSensor):
     when the answer was drained; ``sequence`` the unwrapped device sample number; ``status``
     the 32-bit status word.
 
-    Options (keyword only):
+    Options (keyword only; :class:`NetFTCANOptions` holds their defaults and checks):
         interface, channel, bitrate: open a python-can bus ``can.Bus(interface=..., channel=...,
             bitrate=...)`` on ``start()`` (socketcan, pcan, kvaser, virtual, ...); bitrate in
-            bit/s, None to keep the interface's setting. Or
-        bus: an existing ``can.BusABC`` (shared, or a virtual bus in tests); it is never shut
-            down by this driver.
+            bit/s, None to keep the interface's setting.
         base_id: 11-bit base address (DIP switches); default :data:`DEFAULT_BASE_ID` [U].
         mode: ``"short"`` (2 frames, 16-bit values) or ``"long"`` (4 frames, 32-bit values).
         long_opcode, long_reply_offsets: REQUEST LONG opcode and its four reply ID offsets [I].
@@ -247,161 +419,64 @@ class NetFTCAN(WrenchSensor):
         receive_timeout_s: how long (s) without a new sample before a timeout is counted.
         deliver_invalid: keep the converted counts of invalid samples (default: NaN wrench).
         start_timeout_s, start_attempts: the bounded link check of ``start()`` (real time).
+
+    Not from configuration:
+        bus: an existing ``can.BusABC`` instead of interface/channel/bitrate (shared, or a
+            virtual bus in tests); it is never shut down by this driver.
         clock: time source for stamps and timeouts (s), default :func:`time.monotonic`.
     """
+
+    Options = NetFTCANOptions
 
     def __init__(
         self,
         *,
-        interface: str | None = None,
-        channel: Any = None,
-        bitrate: int | None = None,
         bus: can.BusABC | None = None,
-        base_id: int = DEFAULT_BASE_ID,
-        mode: str = "short",
-        long_opcode: int = OPCODE_REQUEST_LONG,
-        long_reply_offsets: Sequence[int] = LONG_REPLY_OFFSETS,
-        bias_opcode: int = OPCODE_BIAS,
-        clear_latch_opcode: int = OPCODE_CLEAR_LATCH,
-        counts_per_force: float | None = None,
-        counts_per_torque: float | None = None,
-        short_scale_factors: Sequence[float] = (1.0,) * 6,
-        status_is_upper_half: bool = True,
-        reply_timeout_s: float = 0.005,
-        receive_timeout_s: float = 0.1,
-        start_timeout_s: float = 0.5,
-        start_attempts: int = 3,
-        deliver_invalid: bool = False,
         clock: Callable[[], float] = time.monotonic,
+        **options: Any,
     ) -> None:
-        # -- where the frames go --------------------------------------------------------------
-        if bus is not None:
-            if not isinstance(bus, can.BusABC):
-                raise ValueError(f"bus must be a can.BusABC (e.g. can.Bus(...)); got {bus!r}")
-            if interface is not None or channel is not None or bitrate is not None:
-                raise ValueError(
-                    "bus was given, so interface, channel and bitrate must be left unset "
-                    "(configure the bus you pass in, or pass interface/channel instead)"
-                )
-        else:
-            if interface is None:
-                raise ValueError(
-                    "interface is required when no bus is given (a python-can interface "
-                    "name such as 'socketcan', 'pcan', 'kvaser' or 'virtual')"
-                )
-            if interface not in can.interfaces.VALID_INTERFACES:
-                known = ", ".join(sorted(can.interfaces.VALID_INTERFACES))
-                raise ValueError(
-                    f"interface {interface!r} is not a python-can interface; use one of: {known}"
-                )
-            if channel is None:
-                raise ValueError(
-                    "channel is required with interface=... (e.g. 'can0' for socketcan, "
-                    "'PCAN_USBBUS1' for pcan, any name for virtual)"
-                )
-            if bitrate is not None and (
-                isinstance(bitrate, bool)
-                or not isinstance(bitrate, int)
-                or not 0 < bitrate <= 1_000_000
-            ):
-                raise ValueError(
-                    f"bitrate must be None (keep the interface's setting) or an integer in "
-                    f"(0, 1_000_000] bit/s matching the box's DIP switches; got {bitrate!r}"
-                )
-        self._interface, self._channel, self._bitrate = interface, channel, bitrate
+        o = self._options = NetFTCANOptions(**options)
+        self._check_transport(bus, o)
+        self._interface, self._channel, self._bitrate = o.interface, o.channel, o.bitrate
         self._bus: can.BusABC | None = bus
         self._owns_bus = bus is None
 
         # -- protocol ---------------------------------------------------------------------------
-        if mode not in _MODES:
-            raise ValueError(f"mode must be 'short' or 'long'; got {mode!r}")
-        self.mode = mode
-        opcodes = {
-            "long_opcode": _check_opcode("long_opcode", long_opcode),
-            "bias_opcode": _check_opcode("bias_opcode", bias_opcode),
-            "clear_latch_opcode": _check_opcode("clear_latch_opcode", clear_latch_opcode),
-        }
-        if len(set(opcodes.values()) | {OPCODE_REQUEST_SHORT}) != len(opcodes) + 1:
-            raise ValueError(
-                f"long_opcode, bias_opcode and clear_latch_opcode must differ from each other "
-                f"and from REQUEST SHORT 0x02; got {opcodes}"
-            )
-        self._long_opcode = long_opcode
-        self._bias_opcode = bias_opcode
-        self._clear_latch_opcode = clear_latch_opcode
-        offsets = tuple(long_reply_offsets)
-        if (
-            len(offsets) != 4
-            or len(set(offsets)) != 4
-            or not all(isinstance(o, int) and 1 <= o <= MAX_STANDARD_ID for o in offsets)
-        ):
-            raise ValueError(
-                f"long_reply_offsets must be 4 distinct ID offsets in 1..0x7FF "
-                f"(default (1, 2, 3, 4)); got {long_reply_offsets!r}"
-            )
-        reply_offsets = SHORT_REPLY_OFFSETS if mode == "short" else offsets
-        if isinstance(base_id, bool) or not isinstance(base_id, int) or base_id < 0:
-            raise ValueError(f"base_id must be an 11-bit CAN ID (0..0x7FF); got {base_id!r}")
-        if base_id + max(reply_offsets) > MAX_STANDARD_ID:
-            raise ValueError(
-                f"base_id 0x{base_id:X} + reply offset {max(reply_offsets)} leaves the 11-bit "
-                f"ID range; use a base_id <= 0x{MAX_STANDARD_ID - max(reply_offsets):X} "
-                f"(set by the box's DIP switches)"
-            )
-        self.base_id = base_id
-        self.reply_ids = tuple(base_id + o for o in reply_offsets)
+        self.mode = o.mode
+        self._long_opcode = o.long_opcode
+        self._bias_opcode = o.bias_opcode
+        self._clear_latch_opcode = o.clear_latch_opcode
+        self.base_id = o.base_id
+        self.reply_ids = tuple(o.base_id + offset for offset in o.reply_offsets)
         self._slot_of = {can_id: i for i, can_id in enumerate(self.reply_ids)}
-        self._request_opcode = OPCODE_REQUEST_SHORT if mode == "short" else long_opcode
+        self._request_opcode = OPCODE_REQUEST_SHORT if o.mode == "short" else o.long_opcode
 
         # -- units ------------------------------------------------------------------------------
-        where = (
-            "; the CAN protocol does not report it: read cfgcpf/cfgcpt from the box's "
-            "/netftapi2.xml page or TCP READCALINFO (counts per N and per N·m)"
-        )
-        if counts_per_force is None or counts_per_torque is None:
-            missing = "counts_per_force" if counts_per_force is None else "counts_per_torque"
-            raise ValueError(f"{missing} is required{where}")
-        cpf = _check_positive("counts_per_force", counts_per_force, "counts/N", where)
-        cpt = _check_positive("counts_per_torque", counts_per_torque, "counts/(N·m)", where)
-        factors = tuple(short_scale_factors)
-        if len(factors) != 6:
-            raise ValueError(
-                f"short_scale_factors must be 6 numbers (READCALINFO scaleFactors, Fx..Tz); "
-                f"got {len(factors)}"
-            )
-        for i, f in enumerate(factors):
-            _check_positive(f"short_scale_factors[{i}]", f, "dimensionless")
-        if not isinstance(status_is_upper_half, bool):
-            raise ValueError(
-                f"status_is_upper_half must be True or False; got {status_is_upper_half!r}"
-            )
-        self.status_is_upper_half = status_is_upper_half
+        if o.counts_per_force is None or o.counts_per_torque is None:
+            missing = "counts_per_force" if o.counts_per_force is None else "counts_per_torque"
+            raise ValueError(f"{missing} is required{_CPF_WHERE}")
+        cpf, cpt = o.counts_per_force, o.counts_per_torque
+        self.status_is_upper_half = o.status_is_upper_half
         per_count = np.array([1.0 / cpf] * 3 + [1.0 / cpt] * 3)
-        if mode == "short":
+        if o.mode == "short":
             # READFT-style: value = counts × scaleFactor / CPF (CPT).
-            per_count = per_count * np.asarray(factors, dtype=float)
+            per_count = per_count * np.asarray(o.short_scale_factors, dtype=float)
         self.si_per_count: NDArray[np.float64] = per_count
         self.counts_per_force, self.counts_per_torque = cpf, cpt
 
         # -- timing -----------------------------------------------------------------------------
-        self._reply_timeout_s = _check_positive("reply_timeout_s", reply_timeout_s, "s")
-        self._receive_timeout_s = _check_positive("receive_timeout_s", receive_timeout_s, "s")
-        self._start_timeout_s = _check_positive("start_timeout_s", start_timeout_s, "s")
-        if isinstance(start_attempts, bool) or not isinstance(start_attempts, int):
-            raise ValueError(f"start_attempts must be an integer >= 1; got {start_attempts!r}")
-        if start_attempts < 1:
-            raise ValueError(f"start_attempts must be an integer >= 1; got {start_attempts!r}")
-        self._start_attempts = start_attempts
-        if not isinstance(deliver_invalid, bool):
-            raise ValueError(f"deliver_invalid must be True or False; got {deliver_invalid!r}")
-        self.deliver_invalid = deliver_invalid
+        self._reply_timeout_s = o.reply_timeout_s
+        self._receive_timeout_s = o.receive_timeout_s
+        self._start_timeout_s = o.start_timeout_s
+        self._start_attempts = o.start_attempts
+        self.deliver_invalid = o.deliver_invalid
         if not callable(clock):
             raise ValueError(f"clock must be a callable returning seconds; got {clock!r}")
         self._clock = clock
 
         # -- state ------------------------------------------------------------------------------
         self.stats = NetFTCANStats()
-        self._unwrapper = SampleNumberUnwrapper(16 if mode == "short" else 32)
+        self._unwrapper = SampleNumberUnwrapper(16 if o.mode == "short" else 32)
         self._streaming = False
         self._first: WrenchReading | None = None  # the answer start() got, for read()
         self._slots: list[bytes | None] = [None] * len(self.reply_ids)
@@ -409,6 +484,29 @@ class NetFTCAN(WrenchSensor):
         self._answered_badly = False  # a malformed frame already accounted for the request
         self._last_new_at: float | None = None
         self._silent = False
+
+    @staticmethod
+    def _check_transport(bus: Any, options: NetFTCANOptions) -> None:
+        """A given bus, or the interface and channel to open one (never both)."""
+        if bus is not None:
+            if not isinstance(bus, can.BusABC):
+                raise ValueError(f"bus must be a can.BusABC (e.g. can.Bus(...)); got {bus!r}")
+            if (options.interface, options.channel, options.bitrate) != (None, None, None):
+                raise ValueError(
+                    "bus was given, so interface, channel and bitrate must be left unset "
+                    "(configure the bus you pass in, or pass interface/channel instead)"
+                )
+            return
+        if options.interface is None:
+            raise ValueError(
+                "interface is required when no bus is given (a python-can interface "
+                "name such as 'socketcan', 'pcan', 'kvaser' or 'virtual')"
+            )
+        if options.channel is None:
+            raise ValueError(
+                "channel is required with interface=... (e.g. 'can0' for socketcan, "
+                "'PCAN_USBBUS1' for pcan, any name for virtual)"
+            )
 
     # -- public API ------------------------------------------------------------------------------
 

@@ -52,17 +52,18 @@ import urllib.error
 import urllib.request
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
+from pydantic import ConfigDict, Field, ValidationInfo, field_validator, model_validator
 
 from align_ctrl.signals import WrenchReading
 from hw.interfaces import (
     DriverError,
+    DriverOptions,
     LifecycleState,
     SensorStats,
     WrenchSensor,
-    register_wrench_sensor,
 )
 from hw.netft_protocol import (
     Arrival,
@@ -84,9 +85,8 @@ from hw.netft_protocol import (
     status_reason,
 )
 
-__all__ = ["NetFTStats", "NetFTUDP"]
+__all__ = ["NetFTStats", "NetFTUDP", "NetFTUDPOptions"]
 
-_CALIBRATION_SOURCES = ("tcp", "http", "manual")
 _MAX_DATAGRAMS_PER_READ = 10_000  # bounds one read() under a flood; the rest waits
 _RECV_BUFFER = 65_536  # larger than any UDP payload, so no datagram is ever truncated
 
@@ -124,86 +124,174 @@ def _require_positive(name: str, value: object, unit: str) -> float:
     return float(value)
 
 
-@register_wrench_sensor("netft-udp")
+def _require_flag(name: str, value: object) -> bool:
+    if not isinstance(value, bool):
+        raise ValueError(f"{name} must be True or False; got {value!r}")
+    return value
+
+
+def _require_retries(value: object) -> int:
+    if isinstance(value, bool) or not isinstance(value, int):
+        raise ValueError(f"start_retries must be an int >= 0; got {value!r}")
+    if value < 0:
+        raise ValueError(f"start_retries must be >= 0 (0 = send start once); got {value}")
+    return value
+
+
+def _require_start_code(code: object) -> int | None:
+    """The ``start_command`` option alone: None (the mode's own code) or a start code."""
+    if code is None:
+        return None
+    not_a_start = {RDTCommand.STOP, RDTCommand.RESET_LATCH, RDTCommand.BIAS}
+    if isinstance(code, bool) or not isinstance(code, int) or not 0 < code < 0x8000:
+        raise ValueError(f"start_command must be an RDT command code, e.g. 0x0002; got {code!r}")
+    if code in not_a_start:
+        raise ValueError(
+            f"start_command {code:#06x} does not start a stream; use 0x0002 (real-time) or "
+            "0x0003 (buffered), or 0x0001 for an Axia documented that way"
+        )
+    return int(code)
+
+
+def _manual_calibration(options: NetFTUDPOptions) -> Calibration | None:
+    """The hand-given counts per unit (``calibration_source="manual"``), else None; raises
+    ValueError when the calibration options do not fit the source."""
+    source = options.calibration_source
+    given = {"counts_per_force": options.counts_per_force}
+    given |= {"counts_per_torque": options.counts_per_torque}
+    given |= {"force_unit": options.force_unit, "torque_unit": options.torque_unit}
+    if source != "manual":
+        extra = [k for k, v in given.items() if v is not None]
+        if extra:
+            raise ValueError(
+                f"{', '.join(extra)} only apply with calibration_source='manual'; with "
+                f"{source!r} they are read from the sensor (remove them or switch to manual)"
+            )
+        return None
+    missing = [k for k, v in given.items() if v is None]
+    if missing:
+        raise ValueError(
+            f"calibration_source='manual' needs {', '.join(missing)} (counts per force and "
+            "torque unit, and those units, e.g. force_unit='N', torque_unit='N-m')"
+        )
+    try:
+        return Calibration(**given, source="manual")
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"manual calibration: {exc}") from None
+
+
+def _sequence_tracker(window: int, max_jump: int) -> SequenceTracker:
+    try:
+        return SequenceTracker(window=window, max_jump=max_jump)
+    except (TypeError, ValueError):
+        raise ValueError(
+            "sequence_window must be an int >= 1 and max_sequence_jump an int >= it; got "
+            f"{window!r}, {max_jump!r}"
+        ) from None
+
+
+class NetFTUDPOptions(DriverOptions):
+    """The options of :class:`NetFTUDP` (``[hardware] sensor_options`` with ``netft-udp``)."""
+
+    model_config = ConfigDict(title="netft-udp options")
+
+    host: str = Field(description="-, the sensor's IP address or name")
+    rdt_port: int = Field(49152, description="-, UDP port of RDT")
+    tcp_port: int = Field(49151, description="-, TCP port of READCALINFO")
+    http_port: int = Field(80, description="-, HTTP port of /netftapi2.xml")
+    calibration_source: Literal["tcp", "http", "manual"] = Field(
+        "tcp", description="-, where the counts per unit come from"
+    )
+    counts_per_force: float | None = Field(None, description="counts per force_unit (manual)")
+    counts_per_torque: float | None = Field(None, description="counts per torque_unit (manual)")
+    force_unit: str | None = Field(None, description="-, e.g. N or lbf (manual)")
+    torque_unit: str | None = Field(None, description="-, e.g. N-m or lbf-in (manual)")
+    calibration_timeout_s: float = Field(1.0, description="s, wait for the TCP/HTTP answer")
+    receive_timeout_s: float = Field(0.1, description="s, silence that counts as a timeout")
+    start_retries: int = Field(10, description="-, start requests re-sent if no data")
+    start_retry_interval_s: float = Field(0.1, description="s, wait for data after each")
+    deliver_invalid: bool = Field(False, description="-, keep the counts of invalid samples")
+    buffered: bool = Field(False, description="-, buffered stream (0x0003) for 0x0002")
+    start_command: int | None = Field(None, description="-, start code (none: the mode's)")
+    sequence_window: int = Field(1024, description="records, window for late records")
+    max_sequence_jump: int = Field(1 << 20, description="records, plausible sequence jump")
+
+    @field_validator("host", mode="before")
+    @classmethod
+    def _host(cls, value: object) -> str:
+        if not isinstance(value, str) or not value.strip():
+            raise ValueError(f"host must be the sensor's IP address or name; got {value!r}")
+        return value.strip()
+
+    @field_validator("rdt_port", "tcp_port", "http_port", mode="before")
+    @classmethod
+    def _port(cls, value: object, info: ValidationInfo) -> int:
+        return _require_port(info.field_name, value)
+
+    @field_validator(
+        "calibration_timeout_s", "receive_timeout_s", "start_retry_interval_s", mode="before"
+    )
+    @classmethod
+    def _seconds(cls, value: object, info: ValidationInfo) -> float:
+        return _require_positive(info.field_name, value, "seconds")
+
+    @field_validator("deliver_invalid", "buffered", mode="before")
+    @classmethod
+    def _flag(cls, value: object, info: ValidationInfo) -> bool:
+        return _require_flag(info.field_name, value)
+
+    @field_validator("start_retries", mode="before")
+    @classmethod
+    def _retries(cls, value: object) -> int:
+        return _require_retries(value)
+
+    @field_validator("start_command", mode="before")
+    @classmethod
+    def _start_code(cls, value: object) -> int | None:
+        return _require_start_code(value)
+
+    @model_validator(mode="after")
+    def _together(self) -> NetFTUDPOptions:
+        _manual_calibration(self)
+        _sequence_tracker(self.sequence_window, self.max_sequence_jump)
+        return self
+
+
 class NetFTUDP(WrenchSensor):
     """Net F/T over UDP RDT; readings in N and N·m in the sensor frame.
 
-    Options (keyword-only): ``host`` (sensor IP or name); ``rdt_port`` (UDP, 49152);
-    ``tcp_port`` (READCALINFO, 49151); ``http_port`` (80); ``calibration_source`` ("tcp",
-    "http" or "manual", the latter with ``counts_per_force``, ``counts_per_torque`` per
-    ``force_unit`` / ``torque_unit``); ``calibration_timeout_s`` (TCP/HTTP answer, s);
-    ``receive_timeout_s`` (silence that counts as a timeout, s); ``start_retries`` and
-    ``start_retry_interval_s`` (start is sent 1 + retries times, waiting that long for data
-    after each); ``clock`` (time source for ``WrenchReading.t``, s); ``deliver_invalid``
-    (keep the counts of samples with a serious status instead of NaN); ``buffered`` (0x0003
-    instead of 0x0002); ``start_command`` (override the start code, e.g. 0x0001 for an Axia
-    whose manual lists it; default 0x0002 / 0x0003); ``sequence_window`` and
-    ``max_sequence_jump`` (records)."""
+    Options (keyword-only; :class:`NetFTUDPOptions` holds their defaults and checks):
+    ``host`` (sensor IP or name); ``rdt_port`` (UDP); ``tcp_port`` (READCALINFO);
+    ``http_port``; ``calibration_source`` ("tcp", "http" or "manual", the latter with
+    ``counts_per_force``, ``counts_per_torque`` per ``force_unit`` / ``torque_unit``);
+    ``calibration_timeout_s`` (TCP/HTTP answer, s); ``receive_timeout_s`` (silence that counts
+    as a timeout, s); ``start_retries`` and ``start_retry_interval_s`` (start is sent 1 +
+    retries times, waiting that long for data after each); ``deliver_invalid`` (keep the
+    counts of samples with a serious status instead of NaN); ``buffered`` (0x0003 instead of
+    0x0002); ``start_command`` (override the start code, e.g. 0x0001 for an Axia whose manual
+    lists it; default 0x0002 / 0x0003); ``sequence_window`` and ``max_sequence_jump``
+    (records). Not from configuration: ``clock`` (time source for ``WrenchReading.t``, s)."""
 
-    def __init__(
-        self,
-        *,
-        host: str,
-        rdt_port: int = 49152,
-        tcp_port: int = 49151,
-        http_port: int = 80,
-        calibration_source: Literal["tcp", "http", "manual"] = "tcp",
-        counts_per_force: float | None = None,
-        counts_per_torque: float | None = None,
-        force_unit: str | None = None,
-        torque_unit: str | None = None,
-        calibration_timeout_s: float = 1.0,
-        receive_timeout_s: float = 0.1,
-        start_retries: int = 10,
-        start_retry_interval_s: float = 0.1,
-        clock: Callable[[], float] = time.monotonic,
-        deliver_invalid: bool = False,
-        buffered: bool = False,
-        start_command: int | None = None,
-        sequence_window: int = 1024,
-        max_sequence_jump: int = 1 << 20,
-    ) -> None:
-        if not isinstance(host, str) or not host.strip():
-            raise ValueError(f"host must be the sensor's IP address or name; got {host!r}")
-        self.host = host.strip()
-        self.rdt_port = _require_port("rdt_port", rdt_port)
-        self.tcp_port = _require_port("tcp_port", tcp_port)
-        self.http_port = _require_port("http_port", http_port)
-        self.calibration_source = calibration_source
-        self._manual = self._check_calibration_options(
-            calibration_source, counts_per_force, counts_per_torque, force_unit, torque_unit
-        )
-        self.calibration_timeout_s = _require_positive(
-            "calibration_timeout_s", calibration_timeout_s, "seconds"
-        )
-        self.receive_timeout_s = _require_positive("receive_timeout_s", receive_timeout_s, "s")
-        if isinstance(start_retries, bool) or not isinstance(start_retries, int):
-            raise ValueError(f"start_retries must be an int >= 0; got {start_retries!r}")
-        if start_retries < 0:
-            raise ValueError(
-                f"start_retries must be >= 0 (0 = send start once); got {start_retries}"
-            )
-        self.start_retries = start_retries
-        self.start_retry_interval_s = _require_positive(
-            "start_retry_interval_s", start_retry_interval_s, "seconds"
-        )
+    Options = NetFTUDPOptions
+
+    def __init__(self, *, clock: Callable[[], float] = time.monotonic, **options: Any) -> None:
+        o = self._options = NetFTUDPOptions(**options)
+        self.host = o.host
+        self.rdt_port, self.tcp_port, self.http_port = o.rdt_port, o.tcp_port, o.http_port
+        self.calibration_source = o.calibration_source
+        self._manual = _manual_calibration(o)
+        self.calibration_timeout_s = o.calibration_timeout_s
+        self.receive_timeout_s = o.receive_timeout_s
+        self.start_retries = o.start_retries
+        self.start_retry_interval_s = o.start_retry_interval_s
         if not callable(clock):
             raise ValueError("clock must be a callable returning seconds, e.g. time.monotonic")
         self.clock = clock
-        for name, flag in (("deliver_invalid", deliver_invalid), ("buffered", buffered)):
-            if not isinstance(flag, bool):
-                raise ValueError(f"{name} must be True or False; got {flag!r}")
-        self.deliver_invalid = deliver_invalid
-        self.buffered = buffered
-        self.start_command = self._check_start_command(start_command, buffered)
-        # Validates window and jump together (raises ValueError naming them).
-        try:
-            self._tracker = SequenceTracker(window=sequence_window, max_jump=max_sequence_jump)
-        except (TypeError, ValueError):
-            raise ValueError(
-                "sequence_window must be an int >= 1 and max_sequence_jump an int >= it; got "
-                f"{sequence_window!r}, {max_sequence_jump!r}"
-            ) from None
+        self.deliver_invalid = o.deliver_invalid
+        self.buffered = o.buffered
+        default_start = RDTCommand.BUFFERED if o.buffered else RDTCommand.REALTIME
+        self.start_command = default_start if o.start_command is None else o.start_command
+        self._tracker = _sequence_tracker(o.sequence_window, o.max_sequence_jump)
         self.stats = NetFTStats()
         self.calibration: Calibration | None = None
         self._sock: socket.socket | None = None
@@ -214,49 +302,6 @@ class NetFTUDP(WrenchSensor):
         self._last_ft: int | None = None
         self._last_new_t = 0.0
         self._silent = False
-
-    @staticmethod
-    def _check_start_command(code: int | None, buffered: bool) -> int:
-        if code is None:
-            return RDTCommand.BUFFERED if buffered else RDTCommand.REALTIME
-        not_a_start = {RDTCommand.STOP, RDTCommand.RESET_LATCH, RDTCommand.BIAS}
-        if isinstance(code, bool) or not isinstance(code, int) or not 0 < code < 0x8000:
-            raise ValueError(
-                f"start_command must be an RDT command code, e.g. 0x0002; got {code!r}"
-            )
-        if code in not_a_start:
-            raise ValueError(
-                f"start_command {code:#06x} does not start a stream; use 0x0002 (real-time) or "
-                "0x0003 (buffered), or 0x0001 for an Axia documented that way"
-            )
-        return code
-
-    @staticmethod
-    def _check_calibration_options(source, cpf, cpt, fu, tu) -> Calibration | None:
-        if source not in _CALIBRATION_SOURCES:
-            raise ValueError(
-                f"calibration_source must be one of {_CALIBRATION_SOURCES}; got {source!r}"
-            )
-        given = {"counts_per_force": cpf, "counts_per_torque": cpt}
-        given |= {"force_unit": fu, "torque_unit": tu}
-        if source != "manual":
-            extra = [k for k, v in given.items() if v is not None]
-            if extra:
-                raise ValueError(
-                    f"{', '.join(extra)} only apply with calibration_source='manual'; with "
-                    f"{source!r} they are read from the sensor (remove them or switch to manual)"
-                )
-            return None
-        missing = [k for k, v in given.items() if v is None]
-        if missing:
-            raise ValueError(
-                f"calibration_source='manual' needs {', '.join(missing)} (counts per force and "
-                "torque unit, and those units, e.g. force_unit='N', torque_unit='N-m')"
-            )
-        try:
-            return Calibration(float(cpf), float(cpt), fu, tu, source="manual")
-        except (TypeError, ValueError) as exc:
-            raise ValueError(f"manual calibration: {exc}") from None
 
     # -- lifecycle (hw.interfaces.Driver) -------------------------------------------------------
 

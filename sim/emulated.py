@@ -21,6 +21,22 @@ from sim.plant import SimWrenchSensor, SpringPlant
 __all__ = ["can_emulated_sensor", "udp_emulated_sensor"]
 
 _channels = itertools.count()
+# Options that say where a real sensor is: behind an emulator the emulator says it.
+_UDP_CONNECTION = ("host", "rdt_port", "tcp_port")
+
+
+def _emulator_connects(driver_options: dict[str, Any] | None) -> dict[str, Any]:
+    """``driver_options`` without a connection of their own (a clear error if they name one,
+    rather than the driver's duplicate keyword)."""
+    options = dict(driver_options or {})
+    clash = sorted(set(options) & set(_UDP_CONNECTION))
+    if clash:
+        raise ValueError(
+            f"hardware.sensor_options {', '.join(clash)}: with emulate_sensor the driver talks"
+            " to the device emulator on 127.0.0.1 (its own ports). Fix: remove them, or set"
+            " emulate_sensor = false to reach a real sensor."
+        )
+    return options
 
 
 def udp_emulated_sensor(
@@ -34,6 +50,7 @@ def udp_emulated_sensor(
         from hw.netft_udp import NetFTUDP
         from sim.netft_udp_emulator import NetFTUDPEmulator
 
+        own_options = _emulator_connects(driver_options)  # before any socket is opened
         source = SimWrenchSensor(plant)
         source.start()
         # Emulator time = plant time, so timed faults (silence) fall on the same simulated
@@ -46,7 +63,7 @@ def udp_emulated_sensor(
                 rdt_port=emulator.rdt_port,
                 tcp_port=emulator.tcp_port,
                 clock=lambda: plant.t,
-                **(driver_options or {}),
+                **own_options,
             )
         except BaseException:  # a rejected option: do not leak the emulator's sockets
             emulator.close()

@@ -39,7 +39,7 @@ from scipy.linalg.lapack import dgetrs as _dgetrs
 from align_ctrl.kinematics import Gen3Kinematics, KinematicCalibration
 from align_ctrl.model import ValveContact, gripper_frame
 from align_ctrl.signals import JointCommand, JointState, WrenchReading
-from hw.interfaces import Arm, SensorStats, WrenchSensor, register_arm, register_wrench_sensor
+from hw.interfaces import Arm, SensorStats, WrenchSensor
 
 __all__ = [
     "PlantSettings",
@@ -355,13 +355,16 @@ class SpringPlant:
         return self.R_base_valve.copy()
 
 
-@register_arm("sim")
 class SimArm(Arm):
-    """The plant's arm through the :class:`hw.interfaces.Arm` interface.
+    """The plant's arm through the :class:`hw.interfaces.Arm` interface (``sim``).
 
     Nothing to connect (configuring does nothing); ``write()`` moves the plant only while
     active; ``read()`` works in every state. ``servoing`` mirrors the active state as a
-    plain flag because ``write()`` tests it every tick."""
+    plain flag because ``write()`` tests it every tick. Simulated: the world of ``[world]``
+    makes it around its plant (``world.arm``), and it takes no options (the world is
+    configured in ``[world]``)."""
+
+    simulated = True
 
     def __init__(self, plant: SpringPlant) -> None:
         self.plant = plant
@@ -381,12 +384,14 @@ class SimArm(Arm):
             self.plant.command(command.q)
 
 
-@register_wrench_sensor("sim")
 class SimWrenchSensor(WrenchSensor):
     """The plant's F/T sensor through the :class:`hw.interfaces.WrenchSensor` interface.
 
     Streams (``read()`` returns samples) only while active; its status words are plain
-    (the base class's ``describe``). ``streaming`` mirrors the active state as a flag."""
+    (the base class's ``describe``). ``streaming`` mirrors the active state as a flag.
+    Simulated: the world makes it (``world.sensor("sim")``); no options."""
+
+    simulated = True
 
     def __init__(self, plant: SpringPlant) -> None:
         self.plant = plant

@@ -1,10 +1,11 @@
 """The simulated world the configuration's ``[world]`` describes, behind the ``hw`` interfaces.
 
-:func:`build_world` is the one way to make it (``sim``, ``run`` with the sim drivers, studies,
-tunes, benchmarks and tests all call it). The world is the truth: the controller's beliefs
-(``[contact]``, ``[robot]``, ``[hardware] sensor_rpy_deg``) never enter it, and it never reads
-them, so a belief that differs from the world is always an explicit difference between two
-sections of one file.
+:func:`build_world` is the one way to make it (``sim``, studies, tunes, benchmarks and tests
+call it; ``run`` with the sim drivers finds the same class by name, the ``align_ctrl.worlds``
+entry point named by ``[world] engine``, and calls ``World(config)``). The world is the
+truth: the controller's beliefs (``[contact]``, ``[robot]``, ``[hardware] sensor_rpy_deg``)
+never enter it, and it never reads them, so a belief that differs from the world is always an
+explicit difference between two sections of one file.
 """
 
 from __future__ import annotations
@@ -17,6 +18,7 @@ import numpy as np
 import pinocchio as pin
 from numpy.typing import NDArray
 
+from align_ctrl import registry
 from align_ctrl.config import AlignConfig
 from hw.interfaces import WrenchSensor
 from sim.plant import (
@@ -74,9 +76,12 @@ SensorTransport = Callable[
 class PaperWorld:
     """The paper's quasi-static world: a compliant Gen3 holding the valve through two springs.
 
-    ``arm`` is its :class:`hw.interfaces.Arm`; :meth:`sensor` gives its F/T sensor, in process
-    or through a device emulator; :meth:`step` advances it one control period (and runs the
-    sensor transports' hooks); :meth:`truth` is for evaluation only.
+    Registered as the world ``paper`` (what a world gives the wiring, ``align_ctrl/cli/
+    wiring.py``): ``arm`` is its :class:`hw.interfaces.Arm` (the ``sim`` arm driver);
+    :meth:`sensor` gives its F/T sensor, in process or through a device emulator;
+    :meth:`step` advances it one control period (and runs the sensor transports' hooks);
+    :attr:`R_base_sensor_nominal` is the mounting the controller is told by default;
+    :meth:`truth` is for evaluation only.
     """
 
     name = "paper"
@@ -132,6 +137,6 @@ class PaperWorld:
 
 
 def build_world(config: AlignConfig) -> PaperWorld:
-    """The world of ``config.world`` (its ``engine`` names the physics)."""
-    engines = {"paper": PaperWorld}
-    return engines[config.world.engine](config)
+    """The world of ``config.world``: its ``engine`` names the physics, an entry of the
+    ``align_ctrl.worlds`` group (one table for the commands and the wiring)."""
+    return registry.load("world", config.world.engine)(config)

@@ -1,13 +1,17 @@
 """Safety supervisor: each check trips with its reason, at its threshold and not before."""
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
 
+from align_ctrl.config import AlignConfig
 from align_ctrl.controller import ControllerDiagnostics, ControllerOutput
 from align_ctrl.signals import JointState, WrenchReading
-from align_ctrl.supervisor import Supervisor, SupervisorSettings
+from align_ctrl.supervisor import Supervisor
+
+DEFAULTS = AlignConfig().supervisor.to_settings()
 
 Q = np.array([0.0, 0.26, 3.14, -2.27, 0.0, 0.96, 1.57])
 LOWER = np.array([-np.inf, -2.41, -np.inf, -2.66, -np.inf, -2.23, -np.inf])
@@ -52,14 +56,14 @@ def _run(sup, ticks, reading_at, dt=0.001):
 
 
 def test_healthy_stream_never_trips():
-    sup = Supervisor(SupervisorSettings(), LOWER, UPPER)
+    sup = Supervisor(DEFAULTS, LOWER, UPPER)
     assert _run(sup, 2000, lambda k: _reading(k * 0.001)) is None
     assert sup.check_result(2.0, _Result()) is None
     assert not sup.tripped
 
 
 def test_stale_data_trips_just_after_the_timeout_once_the_grace_is_over():
-    s = SupervisorSettings(sensor_timeout_s=0.05, startup_grace_s=0.1)
+    s = replace(DEFAULTS, sensor_timeout_s=0.05, startup_grace_s=0.1)
     sup = Supervisor(s, LOWER, UPPER)
     # Valid samples until t = 0.5 s, then silence: trips at 0.5 + 0.05 s (+ one tick).
     k = _run(sup, 2000, lambda k: _reading(k * 0.001) if k <= 500 else None)
@@ -69,13 +73,13 @@ def test_stale_data_trips_just_after_the_timeout_once_the_grace_is_over():
 
 
 def test_no_data_at_all_trips_after_grace_plus_timeout():
-    sup = Supervisor(SupervisorSettings(sensor_timeout_s=0.05, startup_grace_s=0.1))
+    sup = Supervisor(replace(DEFAULTS, sensor_timeout_s=0.05, startup_grace_s=0.1))
     assert _run(sup, 1000, lambda k: None) == 100  # the check starts at the grace end
     assert "stale" in sup.reason
 
 
 def test_isolated_invalid_samples_are_tolerated_a_run_of_them_is_not():
-    s = SupervisorSettings(invalid_samples_to_stop=5)
+    s = replace(DEFAULTS, invalid_samples_to_stop=5)
     sup = Supervisor(s, LOWER, UPPER, describe_status=lambda w: f"analog board error 0x{w:x}")
     # Every 4th sample invalid: never 5 in a row.
     assert _run(sup, 1000, lambda k: _reading(k * 1e-3, valid=k % 4 != 0, status=1)) is None
@@ -87,7 +91,7 @@ def test_isolated_invalid_samples_are_tolerated_a_run_of_them_is_not():
 
 
 def test_saturation_trips_at_once():
-    sup = Supervisor(SupervisorSettings(), LOWER, UPPER)
+    sup = Supervisor(DEFAULTS, LOWER, UPPER)
     k = _run(sup, 100, lambda k: _reading(k * 1e-3, valid=k != 42, saturated=k == 42))
     assert k == 42
     assert "saturated" in sup.reason
@@ -98,14 +102,14 @@ def test_saturation_trips_at_once():
     [((0, 0, 251.0, 0, 0, 0), "force 251.0 N"), ((0, 0, 0, 0, 8.5, 0), "torque 8.50 N·m")],
 )
 def test_wrench_above_limits_trips_below_does_not(wrench, needle):
-    sup = Supervisor(SupervisorSettings(max_force_N=250.0, max_torque_Nm=8.0))
+    sup = Supervisor(replace(DEFAULTS, max_force_N=250.0, max_torque_Nm=8.0))
     assert _run(sup, 10, lambda k: _reading(k * 1e-3, wrench=np.asarray(wrench) * 0.9)) is None
     assert _run(sup, 10, lambda k: _reading(k * 1e-3, wrench=wrench)) == 0
     assert needle in sup.reason
 
 
 def test_joint_limit_margin():
-    s = SupervisorSettings(joint_limit_margin_rad=math.radians(1.0))
+    s = replace(DEFAULTS, joint_limit_margin_rad=math.radians(1.0))
     q = Q.copy()
     q[3] = LOWER[3] + math.radians(1.5)
     sup = Supervisor(s, LOWER, UPPER)
@@ -117,12 +121,12 @@ def test_joint_limit_margin():
 def test_non_finite_joint_state_trips():
     q = Q.copy()
     q[0] = np.nan
-    sup = Supervisor()
+    sup = Supervisor(DEFAULTS)
     assert "non-finite" in sup.check_inputs(_state(0.0, q), _reading(0.0))
 
 
 def test_qp_failures_in_a_row_estimator_alarm_and_correction_limits():
-    s = SupervisorSettings(qp_failures_to_stop=3)
+    s = replace(DEFAULTS, qp_failures_to_stop=3)
     sup = Supervisor(s)
     fail = _Result(ok=False, status="QP maximum iterations reached")
     assert sup.check_result(0.0, fail) is None
@@ -133,18 +137,18 @@ def test_qp_failures_in_a_row_estimator_alarm_and_correction_limits():
 
     sup = Supervisor(s)
     assert "estimator alarm: residual" in sup.check_result(0.0, _Result(alarm=True))
-    sup = Supervisor(SupervisorSettings(stop_on_estimator_alarm=False))
+    sup = Supervisor(replace(DEFAULTS, stop_on_estimator_alarm=False))
     assert sup.check_result(0.0, _Result(alarm=True)) is None
 
-    sup = Supervisor(SupervisorSettings(max_total_tilt_rad=math.radians(12)))
+    sup = Supervisor(replace(DEFAULTS, max_total_tilt_rad=math.radians(12)))
     assert sup.check_result(0.0, _Result(tilt=math.radians(11.9))) is None
     assert "tilt 12.10°" in sup.check_result(0.0, _Result(tilt=math.radians(12.1)))
-    sup = Supervisor(SupervisorSettings(max_total_shift_m=0.03))
+    sup = Supervisor(replace(DEFAULTS, max_total_shift_m=0.03))
     assert "shift 31.0 mm" in sup.check_result(0.0, _Result(shift=0.031))
 
 
 def test_the_first_reason_is_kept():
-    sup = Supervisor()
+    sup = Supervisor(DEFAULTS)
     sup.trip(1.0, "first")
     sup.trip(2.0, "second")
     assert sup.reason == "first"
@@ -154,6 +158,6 @@ def test_the_first_reason_is_kept():
 
 def test_bad_settings_name_the_field():
     with pytest.raises(ValueError, match="sensor_timeout_s"):
-        SupervisorSettings(sensor_timeout_s=-1.0)
+        replace(DEFAULTS, sensor_timeout_s=-1.0)
     with pytest.raises(ValueError, match="qp_failures_to_stop"):
-        SupervisorSettings(qp_failures_to_stop=0)
+        replace(DEFAULTS, qp_failures_to_stop=0)

@@ -1,36 +1,62 @@
-"""Put drivers, plant and controller together from an :class:`AlignConfig` (wiring only).
+"""Put drivers, world and controller together from an :class:`AlignConfig` (wiring only).
 
-The one place that knows every driver: the sim arm/sensor on the spring-model plant, the
-Net F/T drivers (with their device emulators when ``hardware.emulate_sensor`` is set: the
-plant's F/T samples then travel over loopback UDP or a python-can virtual bus, byte for
-byte as from the real box) and the Kortex arm.
+Drivers and worlds are found by name (:mod:`align_ctrl.registry`: the entry-point groups
+``align_ctrl.arms``, ``align_ctrl.sensors`` and ``align_ctrl.worlds``), so this module imports
+neither ``hw`` nor ``sim``. An arm whose class says ``simulated = True`` lives in the world of
+``[world] engine``: the world is built first and gives the arm and the sensor path, in process
+or, with ``hardware.emulate_sensor``, through the device emulator of a protocol driver (the
+plant's F/T samples then travel over loopback UDP or a python-can virtual bus, byte for byte
+as from the real box). Other drivers are created from their ``[hardware]`` options.
 """
 
 from __future__ import annotations
 
 import contextlib
-from collections.abc import Callable
+from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 
+from align_ctrl import registry
 from align_ctrl.build import belief_R_base_sensor, build_pipeline, build_supervisor
-from align_ctrl.config import AlignConfig
+from align_ctrl.config import AlignConfig, ConfigError
+from align_ctrl.loop import LoopArm, LoopSensor
 from align_ctrl.pipeline import AlignmentPipeline
 from align_ctrl.supervisor import Supervisor
-from hw.interfaces import Arm, DriverError, WrenchSensor, create_arm, create_wrench_sensor
+
+
+class World(Protocol):
+    """What the wiring asks of a simulated world, ``registry.load("world", engine)(config)``
+    (:class:`sim.world.PaperWorld` is the ``paper`` one)."""
+
+    arm: Any  # its simulated Arm driver
+    R_base_sensor_nominal: np.ndarray  # the mounting the controller is told by default
+
+    def sensor(
+        self, transport: str, faults: Any = None, driver_options: dict | None = None
+    ) -> tuple[Any, Callable[[], None]]:
+        """Its F/T sensor through ``transport`` (a sensor driver's name) and how to close it."""
+        ...
+
+    def step(self) -> None:
+        """Advance one control period."""
+        ...
+
+    def truth(self) -> Any:
+        """What really happened (tilt_rad, force_valve_N, ...), for the summary only."""
+        ...
 
 
 @dataclass
 class Devices:
     """The drivers of one run, the simulated world (if any) and how to release them."""
 
-    arm: Arm
-    sensor: WrenchSensor
+    arm: LoopArm  # an hw.interfaces.Arm (with its lifecycle), found by name
+    sensor: LoopSensor  # an hw.interfaces.WrenchSensor
     R_base_sensor: np.ndarray
     world_step: Callable[[], None] | None = None
-    world: Any = None  # the simulated world (sim.world.build_world) when the arm is simulated
+    world: World | None = None  # the simulated world, when the arm is simulated
     closers: list[Callable[[], None]] = field(default_factory=list)
 
     def close(self) -> None:
@@ -40,43 +66,66 @@ class Devices:
         self.closers.clear()
 
 
-def _sim_devices(config: AlignConfig) -> Devices:
-    """The simulated world of ``[world]``: its arm, its sensor (in process, through a device
-    emulator, or a real sensor driver), stepped once per tick."""
-    from sim.world import build_world
-
-    hw = config.hardware
-    if hw.arm_options:
-        raise DriverError(
-            f"hardware.arm_options {sorted(hw.arm_options)}: the sim arm takes no options; the"
-            " simulated world is configured in [world]. Fix: move them there."
-        )
-    world = build_world(config)
-    closers: list[Callable[[], None]] = []
-    if hw.sensor == "sim" or hw.emulate_sensor:
-        sensor, close = world.sensor(hw.sensor, driver_options=dict(hw.sensor_options) or None)
-        closers.append(close)
-    else:
-        sensor = create_wrench_sensor(hw.sensor, **hw.sensor_options)
-    closers += [sensor.close, world.arm.close]
-    R_base_sensor = belief_R_base_sensor(config, world.R_base_sensor_nominal)
-    return Devices(world.arm, sensor, R_base_sensor, world.step, world, closers)
+def simulated_arm(config: AlignConfig) -> bool:
+    """True when ``hardware.arm`` lives in a simulated world (which then keeps the time)."""
+    return registry.simulated("arm", config.hardware.arm)
 
 
 def open_devices(config: AlignConfig) -> Devices:
-    """Create the configured drivers (nothing is started). Raises DriverError/ValueError
-    with the field to fix when a driver cannot be created."""
+    """Create the configured drivers (nothing is started), in their world when the arm is
+    simulated. Raises DriverError, or ConfigError naming the options a driver rejects (the
+    checks that need all of them, or the bus: the configuration checked each one)."""
+    if simulated_arm(config):
+        return _world_devices(config)
     hw = config.hardware
-    if hw.arm == "sim":
-        return _sim_devices(config)
-    arm = create_arm(hw.arm, **hw.arm_options)
+    arm = _driver("arm", hw.arm, hw.arm_options)
     try:
-        sensor = create_wrench_sensor(hw.sensor, **hw.sensor_options)
+        sensor = _driver("sensor", hw.sensor, hw.sensor_options)
     except BaseException:
         arm.close()
         raise
     R_base_sensor = belief_R_base_sensor(config)
     return Devices(arm, sensor, R_base_sensor, None, None, [sensor.close, arm.close])
+
+
+def _world_devices(config: AlignConfig) -> Devices:
+    """The world of ``[world] engine``: its arm, its sensor (in process, through a device
+    emulator, or a real sensor driver), stepped once per tick."""
+    hw = config.hardware
+    world: World = registry.load("world", config.world.engine)(config)
+    try:
+        closers: list[Callable[[], None]] = []
+        if registry.simulated("sensor", hw.sensor) or hw.emulate_sensor:
+            with _options_of("sensor", hw.sensor):
+                options = dict(hw.sensor_options) or None
+                sensor, close = world.sensor(hw.sensor, driver_options=options)
+            closers.append(close)
+        else:
+            sensor = _driver("sensor", hw.sensor, hw.sensor_options)
+    except BaseException:
+        world.arm.close()
+        raise
+    closers += [sensor.close, world.arm.close]
+    R_base_sensor = belief_R_base_sensor(config, world.R_base_sensor_nominal)
+    return Devices(world.arm, sensor, R_base_sensor, world.step, world, closers)
+
+
+def _driver(kind: str, name: str, options: Mapping[str, Any]) -> Any:
+    with _options_of(kind, name):
+        return registry.load(kind, name)(**options)
+
+
+@contextlib.contextmanager
+def _options_of(kind: str, name: str) -> Iterator[None]:
+    """A driver that rejects its options (ValueError) is an error of the configuration."""
+    try:
+        yield
+    except ConfigError:
+        raise
+    except ValueError as error:
+        raise ConfigError(
+            f"hardware.{kind}_options: the {kind} driver {name!r} rejects them: {error}"
+        ) from None
 
 
 def prepare_loop(config: AlignConfig, devices: Devices) -> tuple[AlignmentPipeline, Supervisor]:

@@ -1,9 +1,10 @@
 """Hardware abstraction: arm and wrench-sensor interfaces and the real drivers.
 
 * :mod:`hw.interfaces` — :class:`~hw.interfaces.Arm` and :class:`~hw.interfaces.WrenchSensor`
-  (``read()`` / ``write()`` split, one checked lifecycle, fault flag and status words) and the
-  drivers by name (``register_arm`` / ``register_wrench_sensor``, ``create_arm`` /
-  ``create_wrench_sensor``);
+  (``read()`` / ``write()`` split, one checked lifecycle, fault flag and status words), the
+  options base :class:`~hw.interfaces.DriverOptions` and the drivers by name (``create_arm``
+  / ``create_wrench_sensor``, over :mod:`align_ctrl.registry`: each driver is an entry point
+  of ``align_ctrl.arms`` / ``align_ctrl.sensors`` in ``pyproject.toml``);
 * :mod:`hw.netft_udp` — ATI Net F/T over UDP RDT (``netft-udp``; calibration read over TCP or
   HTTP);
 * :mod:`hw.netft_can` — ATI Net F/T over CAN bus with python-can (``netft-can``);
@@ -13,6 +14,6 @@
   (``kortex``; ``kortex_api`` is an optional dependency).
 
 The drivers are tested against the device emulators of :mod:`sim` (byte for byte) and a fake
-``kortex_api``, not yet on real devices. ``align_ctrl`` never imports this package (only its
-CLI wiring layer does).
+``kortex_api``, not yet on real devices. ``align_ctrl`` never imports this package: its CLI
+finds the drivers by name, through the registry.
 """

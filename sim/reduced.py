@@ -110,15 +110,16 @@ stack's open-loop run (run_closed_loop, "open-loop", 0° and 135°, the full sta
 angle as θ): the predicted true tilt is within 2 % of the full stack's over the whole turn,
 the lateral force within 3 %.
 
-Agreement with the full stack (tests/test_reduced.py, 20 seeded points of the gain ×
-scenario grid, estimator controller, one turn): final misalignment within 0.006° (worst
-0.0625° vs 0.0684°, 9 %) on the 18 points the full stack completed; 2 were stopped by its
-supervisor (estimator residual alarm while tilting fast at 8°, k_factor 1.3), which this
-path does not model. Once converged the reduced loop settles somewhat lower (0.001-0.004°
-vs 0.002-0.009°). The turn is 1-2 % faster than the full stack's (whose QP does not quite
-keep the commanded rate), so ``turns`` reads 0.979 vs 0.94-0.97. The torque-admittance
-baseline agrees less well in its slow tail (3-45 % on three points): there the slow lateral
-mode (rate 2 k k_f M_dd ≈ 0.04 1/s) and its coupling into the tilt matter.
+Agreement with the full stack (tests/test_reduced.py, 20 seeded points of the default study,
+one turn, the embedded defaults): final misalignment within 0.0046° on the 16 points that
+converged and within 14 % (worst 0.1236° vs 0.1087°) on the 4 slow ones that did not; the full
+stack completed all 20 (its supervisor, e.g. the estimator's residual alarm while tilting fast
+at 8° with k believed 30 % too high, is not modelled here). Once converged the reduced loop
+settles lower on 14 of the 16 (e.g. 0.0005° vs 0.0018°). The turn is 1-2 % faster than the
+full stack's (whose QP does not quite keep the commanded rate), so ``turns`` reads 0.979 vs
+0.93-0.97. The torque-admittance baseline agreed less well in its slow tail (3-45 % on three
+points, earlier measurement): there the slow lateral mode (rate 2 k k_f M_dd ≈ 0.04 1/s) and
+its coupling into the tilt matter.
 Cost: ~12 s per 500 one-turn points in one process; 1000 points in ~20-25 s on 2 processes.
 """
 

@@ -69,3 +69,65 @@ def test_missing_kortex_api_is_a_device_error_with_the_install_hint(tmp_path, ca
     err = capsys.readouterr().err
     assert "device error" in err
     assert "kortex_api" in err
+
+
+def test_a_misspelt_driver_option_names_the_key_and_the_known_options(tmp_path, capsys):
+    cfg = _config(
+        tmp_path,
+        '[hardware]\nsensor = "netft-udp"\nsensor_rpy_deg = [0.0, 0.0, 0.0]\n'
+        '[hardware.sensor_options]\nhots = "192.0.2.1"\n',
+    )
+    assert main(["run", "--config", cfg, "--dry-run"]) == 2
+    err = capsys.readouterr().err
+    assert "hardware.sensor_options.hots: not an option of the sensor driver 'netft-udp'" in err
+    assert "host, rdt_port, tcp_port" in err
+    assert "hardware.sensor_options.host: required" in err
+
+
+def test_an_emulated_sensor_takes_no_address_of_its_own(tmp_path, capsys):
+    cfg = _config(
+        tmp_path,
+        '[hardware]\nsensor = "netft-udp"\nemulate_sensor = true\n'
+        '[hardware.sensor_options]\nhost = "192.0.2.1"\n',
+    )
+    assert main(["run", "--config", cfg, "--dry-run"]) == 2
+    err = capsys.readouterr().err
+    assert "hardware.sensor_options" in err
+    assert "with emulate_sensor the driver talks to the device emulator" in err
+
+
+def test_lockstep_needs_a_simulated_arm(tmp_path, capsys):
+    cfg = _config(
+        tmp_path,
+        '[hardware]\narm = "kortex"\nsensor = "netft-udp"\nsensor_rpy_deg = [0.0, 0.0, 0.0]\n'
+        '[hardware.sensor_options]\nhost = "192.0.2.1"\n',
+    )
+    assert main(["run", "--config", cfg, "--lockstep"]) == 2
+    assert "--lockstep: only with a simulated arm" in capsys.readouterr().err
+
+
+def test_a_simulated_arm_comes_from_the_world_the_engine_names(monkeypatch):
+    """The wiring finds the world by name (no `if arm == "sim"`, no import of sim): the arm is
+    the world's, the sensor the world's in-process one, and the world steps the loop."""
+    from align_ctrl import registry
+    from align_ctrl.cli.wiring import open_devices
+    from align_ctrl.config import AlignConfig
+
+    asked = []
+    load = registry.load
+
+    def recording(kind, name):
+        asked.append((kind, name))
+        return load(kind, name)
+
+    monkeypatch.setattr(registry, "load", recording)
+    devices = open_devices(AlignConfig())
+    try:
+        assert ("world", "paper") in asked
+        assert devices.world is not None
+        assert type(devices.world) is load("world", "paper")
+        assert devices.arm is devices.world.arm
+        assert type(devices.sensor) is load("sensor", "sim")
+        assert devices.world_step == devices.world.step
+    finally:
+        devices.close()

@@ -14,6 +14,7 @@ import pinocchio as pin
 import pytest
 
 from align_ctrl import qp_backend
+from align_ctrl.config import AlignConfig
 from align_ctrl.controller import (
     ControllerInput,
     ControllerSettings,
@@ -28,7 +29,7 @@ from align_ctrl.kinematics import Gen3Kinematics
 
 KIN = Gen3Kinematics()
 Q_HOME = np.array(HOME_Q)
-SETTINGS = ControllerSettings()
+SETTINGS = AlignConfig().controller.to_settings()  # the configured defaults
 K_CONTACT = 1.0e4  # N/m, paper value: f_V = −2 k p_G
 
 
@@ -109,7 +110,8 @@ def test_lateral_force_decays_in_closed_loop():
 def test_tilt_rate_bound_when_gain_demands_more():
     ctrl = _controller()
     z = _frame(Q_HOME)[0][:, 2]
-    z_valve = _axis_off(Q_HOME, math.radians(5.0), phi_rad=2.0)  # gain × 5° = 10°/s > 2°/s
+    z_valve = _axis_off(Q_HOME, math.radians(5.0), phi_rad=2.0)  # gain × 5° ≫ the rate bound
+    assert SETTINGS.tilt_gain_per_s * math.radians(5.0) > 2 * SETTINGS.max_tilt_rate_rad_s
     out = ctrl.update(ControllerInput(0.0, Q_HOME, z_valve))
     assert out.ok, out.status
     _, w = _tool_velocity(Q_HOME, out.dq)
@@ -206,7 +208,8 @@ def test_total_shift_limit():
 
 
 def test_tilt_error_decays_while_turning():
-    """Valve axis fixed 3° from z_G: rate-limited at 2°/s, then exponential at the gain."""
+    """Valve axis fixed 3° from z_G: rate-limited at max_tilt_rate, then exponential at the
+    gain."""
     ctrl = _controller()
     q0 = Q_HOME.copy()
     R0 = _frame(q0)[0]
@@ -340,19 +343,21 @@ def test_osqp_persistent_and_qpsolvers_agree(backend):
 
 def test_settings_are_validated():
     with pytest.raises(ValueError, match="tilt_gain_per_s"):
-        ControllerSettings(tilt_gain_per_s=-1.0)
+        replace(SETTINGS, tilt_gain_per_s=-1.0)
     with pytest.raises(ValueError, match="velocity_scale"):
-        ControllerSettings(velocity_scale=1.5)
+        replace(SETTINGS, velocity_scale=1.5)
     with pytest.raises(ValueError, match="max_total_tilt_rad"):
-        ControllerSettings(max_total_tilt_rad=math.nan)
+        replace(SETTINGS, max_total_tilt_rad=math.nan)
     with pytest.raises(ValueError, match="backend"):
-        ControllerSettings(backend="cvxpy")
+        replace(SETTINGS, backend="cvxpy")
     with pytest.raises(ValueError, match="posture_joints"):
-        ControllerSettings(posture_joints=(True, False))
+        replace(SETTINGS, posture_joints=(True, False))
     with pytest.raises(ValueError, match="not installed"):
         _controller(backend="qpsolvers:no_such_solver")
     with pytest.raises(ValueError, match="shape"):
         ControllerInput(0.0, np.zeros(6))
+    with pytest.raises(TypeError, match="missing"):  # no defaults: the configuration has them
+        ControllerSettings()
     with pytest.raises(ValueError, match="not both"):
         ControllerInput(0.0, Q_HOME, valve_axis_base=[0, 0, 1], tilt_rate_base=[0.01, 0, 0])
 

@@ -1,16 +1,31 @@
 """The driver interfaces: the checked lifecycle, the fault flag, status words, the old names,
-and that every driver has what the control loop calls (align_ctrl.loop's protocols)."""
+that every driver has what the control loop calls (align_ctrl.loop's protocols), and the
+drivers by name: the registry's entry points and each driver's options model."""
 
 import inspect
+import subprocess
+import sys
 
 import pytest
 
+import align_ctrl.errors
 import hw.kortex
 import hw.netft_can
 import hw.netft_udp
 import sim.plant
+import sim.world
+from align_ctrl import registry
+from align_ctrl.config import AlignConfig, ConfigError
 from align_ctrl.loop import LoopArm, LoopSensor
-from hw.interfaces import Arm, DriverError, LifecycleState, WrenchSensor
+from hw.interfaces import (
+    Arm,
+    DriverError,
+    DriverOptions,
+    LifecycleState,
+    WrenchSensor,
+    create_arm,
+    create_wrench_sensor,
+)
 from hw.netft_protocol import status_reason
 
 UNCONF, INACTIVE, ACTIVE, ERROR, FINAL = (
@@ -294,3 +309,134 @@ def test_driver_instances_are_the_loop_protocols():
     assert isinstance(can_sensor, LoopSensor)
     assert isinstance(ProbeArm(), LoopArm)
     assert not isinstance(ProbeSensor(), LoopArm)  # no write(): not an arm for the loop
+
+
+# -- drivers and worlds by name (align_ctrl.registry, entry points in pyproject.toml) --------------
+
+BUILT_IN = {
+    "arm": {"kortex": hw.kortex.KortexArm, "sim": sim.plant.SimArm},
+    "sensor": {
+        "netft-udp": hw.netft_udp.NetFTUDP,
+        "netft-can": hw.netft_can.NetFTCAN,
+        "sim": sim.plant.SimWrenchSensor,
+    },
+}
+SIMULATED = {sim.plant.SimArm, sim.plant.SimWrenchSensor}
+
+
+@pytest.mark.parametrize("kind", sorted(BUILT_IN))
+def test_the_registry_finds_every_built_in_driver(kind):
+    base = Arm if kind == "arm" else WrenchSensor
+    assert set(BUILT_IN[kind]) <= set(registry.names(kind))
+    for name, cls in BUILT_IN[kind].items():
+        driver = registry.load(kind, name)
+        assert driver is cls
+        assert issubclass(driver, base)
+        assert issubclass(driver.Options, DriverOptions)
+        assert registry.simulated(kind, name) is (cls in SIMULATED)
+
+
+def test_the_registry_finds_the_paper_world():
+    assert "paper" in registry.names("world")
+    assert registry.load("world", "paper") is sim.world.PaperWorld
+    world = sim.world.build_world(AlignConfig())  # the same table
+    assert isinstance(world, sim.world.PaperWorld)
+    assert isinstance(world.arm, sim.plant.SimArm)
+
+
+@pytest.mark.parametrize(
+    ("make", "kind", "known"),
+    [(create_arm, "arm", "kortex, sim"), (create_wrench_sensor, "sensor", "netft-can, netft-udp")],
+)
+def test_an_unknown_driver_name_lists_the_registered_ones(make, kind, known):
+    with pytest.raises(ValueError, match=rf"unknown {kind} driver 'nosuch'; known: .*{known}"):
+        make("nosuch")
+
+
+def test_an_unknown_driver_in_the_configuration_names_the_key_and_the_drivers():
+    with pytest.raises(ConfigError) as info:
+        AlignConfig().overlay({"hardware.arm": "kortexx"})
+    message = str(info.value)
+    assert "hardware.arm: " in message
+    assert "known: kortex, sim" in message
+    assert "Did you mean 'kortex'?" in message
+    assert "align_ctrl.arms" in message  # where a new one is declared
+
+
+def _real_udp(options: dict) -> dict:
+    return {
+        "hardware.sensor": "netft-udp",
+        "hardware.sensor_rpy_deg": [0.0, 0.0, 0.0],
+        "hardware.sensor_options": options,
+    }
+
+
+@pytest.mark.parametrize(
+    ("overrides", "key", "says"),
+    [
+        (_real_udp({"hots": "192.0.2.1"}), "hardware.sensor_options.hots", "its options: host,"),
+        (_real_udp({}), "hardware.sensor_options.host", "required by the sensor driver"),
+        (
+            _real_udp({"host": "192.0.2.1", "rdt_port": "49152"}),
+            "hardware.sensor_options.rdt_port",
+            "must be a port number",
+        ),
+        (
+            _real_udp({"host": "192.0.2.1", "buffered": 1}),  # strict: 1 is not true
+            "hardware.sensor_options.buffered",
+            "True or False",
+        ),
+        (
+            {"hardware.sensor": "netft-can", "hardware.emulate_sensor": True}
+            | {"hardware.sensor_options": {"mode": "medium"}},
+            "hardware.sensor_options.mode",
+            "'short' or 'long'",
+        ),
+        ({"hardware.arm_options": {"ip": "192.0.2.1"}}, "hardware.arm_options.ip", "takes no"),
+        (
+            {"hardware.arm": "kortex", "hardware.arm_options": {"ip": "192.0.2"}}
+            | _real_udp({"host": "192.0.2.1"}),
+            "hardware.arm_options.ip",
+            "give the arm's IP address",
+        ),
+    ],
+)
+def test_a_bad_option_is_a_config_error_naming_the_key(overrides, key, says):
+    with pytest.raises(ConfigError) as info:
+        AlignConfig().overlay(overrides)
+    line = next(line for line in str(info.value).splitlines() if key + ":" in line)
+    assert says in line
+
+
+def test_options_a_device_emulator_gives_may_be_left_out():
+    config = AlignConfig().overlay(
+        {"hardware.sensor": "netft-udp", "hardware.emulate_sensor": True}
+        | {"hardware.sensor_options": {"receive_timeout_s": 0.5}}
+    )
+    assert config.hardware.sensor_options == {"receive_timeout_s": 0.5}  # as written
+
+
+@pytest.mark.parametrize("kind", sorted(BUILT_IN))
+def test_each_option_has_one_default_in_the_options_model(kind):
+    """The constructor takes the configuration's options as **options (the model fills the
+    defaults); its own keywords are the arguments configuration cannot give (clock, bus)."""
+    for name in BUILT_IN[kind]:
+        driver = registry.load(kind, name)
+        parameters = inspect.signature(driver.__init__).parameters.values()
+        own = {p.name for p in parameters if p.kind is p.KEYWORD_ONLY}
+        assert not own & set(driver.Options.model_fields), name
+        assert own <= {"clock", "bus"}, name
+    udp = hw.netft_udp.NetFTUDP(host="192.0.2.1")
+    assert udp.rdt_port == hw.netft_udp.NetFTUDPOptions.model_fields["rdt_port"].default
+
+
+def test_loading_the_kortex_options_does_not_import_kortex_api():
+    code = (
+        "import sys; from align_ctrl import registry; registry.load('arm', 'kortex').Options;"
+        " assert 'kortex_api' not in sys.modules"
+    )
+    subprocess.run([sys.executable, "-c", code], check=True, timeout=120)
+
+
+def test_driver_error_lives_in_align_ctrl_and_hw_re_exports_it():
+    assert DriverError is align_ctrl.errors.DriverError

@@ -447,6 +447,29 @@ def test_registered_under_kortex(api):
     assert isinstance(create_arm("kortex", ip="10.0.0.7"), KortexArm)
 
 
+def test_the_configured_arm_options_reach_the_driver(api, device):
+    from align_ctrl.cli.wiring import open_devices
+    from align_ctrl.config import AlignConfig
+
+    config = AlignConfig().overlay(
+        {
+            "hardware.arm": "kortex",
+            "hardware.arm_options": {"ip": "10.1.2.3", "udp_port": 11001},
+            "hardware.sensor": "netft-udp",
+            "hardware.sensor_options": {"host": "192.0.2.1"},
+            "hardware.sensor_rpy_deg": [0.0, 0.0, 0.0],
+        }
+    )
+    devices = open_devices(config)
+    try:
+        assert isinstance(devices.arm, KortexArm)
+        assert devices.world is None  # a real arm: no world is built
+        devices.arm.connect()
+        assert ("udp.connect", "10.1.2.3", 11001) in device.events
+    finally:
+        devices.close()
+
+
 # --------------------------------------------------------------------------- connection & modes
 
 

@@ -41,7 +41,7 @@ CHANGED = {
     "hardware.arm": "kortex",
     "hardware.sensor": "netft-udp",
     "hardware.emulate_sensor": True,
-    "hardware.arm_options": {"host": "192.0.2.1"},
+    "hardware.arm_options": {"ip": "192.0.2.1"},  # the sim arm takes none: kortex's
     "hardware.sensor_options": {"receive_timeout_s": 0.5},
     "hardware.sensor_rpy_deg": [0.0, 0.0, 5.0],
     "runner.cpu": 0,
@@ -50,9 +50,19 @@ CHANGED = {
     "world.misalignment_deg": 7.0,
     "estimator.harmonics": 5,
 }
+# A real sensor's options (checked when the configuration is loaded: netft-udp needs a host).
+REAL_SENSOR = {
+    "hardware.sensor_options": {"host": "192.0.2.1"},
+    "hardware.sensor_rpy_deg": [0.0, 0.0, 0.0],
+}
 # Keys that only make sense together with others (a key alone would not validate).
 WITH = {
-    "hardware.arm": {"hardware.sensor": "netft-udp", "hardware.sensor_rpy_deg": [0.0, 0.0, 0.0]},
+    "hardware.arm": {"hardware.sensor": "netft-udp", **REAL_SENSOR},
+    "hardware.arm_options": {
+        "hardware.arm": "kortex",
+        "hardware.sensor": "netft-udp",
+        **REAL_SENSOR,
+    },
     "hardware.sensor": {"hardware.emulate_sensor": True},
     "hardware.emulate_sensor": {"hardware.sensor": "netft-udp"},
     "hardware.sensor_options": {"hardware.sensor": "netft-udp", "hardware.emulate_sensor": True},

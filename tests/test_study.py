@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import io
 import json
+import math
 import os
 import signal
 import subprocess
@@ -221,6 +222,8 @@ def test_ids_and_the_spec_hash_change_with_the_base_configuration():
     assert spec_hash(spec, other) != spec_hash(spec, BASE)
     assert config_digest(other) != config_digest(BASE)
     assert config_digest(BASE.overlay({})) == config_digest(BASE)
+    never = BASE.overlay({"closed_loop.estimator.forgetting_time_s": math.inf})
+    assert point_id({}, never) != point_id({"forgetting_time_s": 2.5}, never)
 
 
 def test_expansion_counts_and_seeded_random_samples():

@@ -55,7 +55,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.print_help(sys.stderr)
         return 2
     from align_ctrl.config import ConfigError
-    from hw.interfaces import DriverError
+    from align_ctrl.errors import DriverError
 
     try:
         return args.handler(args)

@@ -41,7 +41,7 @@ def add_parser(sub) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from align_ctrl.cli.wiring import open_devices, prepare_loop
+    from align_ctrl.cli.wiring import open_devices, prepare_loop, simulated_arm
     from align_ctrl.loop import run_control_loop, runner_settings
     from align_ctrl.runlog import open_closed_loop_log
 
@@ -57,8 +57,11 @@ def run(args: argparse.Namespace) -> int:
     config = effective.config
     if args.dry_run and not (math.isfinite(args.dry_run_s) and 0 < args.dry_run_s <= 600):
         raise UsageError(f"--dry-run-s {args.dry_run_s}: give seconds in (0, 600]")
-    if args.lockstep and config.hardware.arm != "sim":
-        raise UsageError("--lockstep: only with hardware.arm = 'sim' (a real arm keeps time)")
+    if args.lockstep and not simulated_arm(config):
+        raise UsageError(
+            f"--lockstep: only with a simulated arm such as hardware.arm = 'sim' (a real arm,"
+            f" here {config.hardware.arm!r}, keeps time)"
+        )
     log_path = output_path(args.log, "--log", {".mcap"}) if args.log else None
     devices = open_devices(config)
     log = None

@@ -401,7 +401,8 @@ def _canonical(point: dict[str, Any], base: AlignConfig, defaults: dict[str, Any
 
 def _hash_point(params: dict[str, Any], base_digest: str) -> str:
     body = [base_digest, sorted(params.items())]
-    text = json.dumps(body, separators=(",", ":"), allow_nan=False)
+    # allow_nan: a base may never forget (forgetting_time_s = inf, written "Infinity").
+    text = json.dumps(body, separators=(",", ":"))
     return hashlib.sha256(text.encode("utf-8")).hexdigest()[:16]
 
 

@@ -56,10 +56,12 @@ def bench_points(count: int, seed: int = 0) -> list[dict[str, Any]]:
 
 def _run_batch(points: list[dict[str, Any]]) -> tuple[float, int]:
     """Worker: (wall time of simulate_reduced on ``points``, s; number of results)."""
+    from align_ctrl.config import AlignConfig
     from sim.reduced import simulate_reduced
 
+    base = AlignConfig().overlay({"runner.turns": 1.0})
     start = time.perf_counter()
-    metrics = simulate_reduced(points, turns=1.0)
+    metrics = simulate_reduced(points, base)
     return time.perf_counter() - start, len(metrics)
 
 

@@ -16,10 +16,10 @@ import sys
 from collections.abc import Sequence
 
 from align_ctrl import __version__, registry
-from align_ctrl.cli import analyze, bench, calibrate, config_cmd, figure, run, study, tune
+from align_ctrl.cli import analyze, bench, calibrate, config_cmd, figure, run
 from align_ctrl.cli.common import UsageError
 
-COMMANDS = (run, config_cmd, figure, analyze, calibrate, bench, study, tune)
+COMMANDS = (run, config_cmd, figure, analyze, calibrate, bench)
 # Plugged-in commands listed first in this order (the main job first); others after, by name.
 _FIRST = ("sim", "run", "config", "study", "tune", "bench")
 
@@ -36,11 +36,37 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     modules = {_name(module): module for module in COMMANDS}
     for name in registry.names("command"):
-        modules.setdefault(name, registry.load("command", name))
+        if name not in modules:
+            modules[name] = _plugin(name)
     order = sorted(modules, key=lambda n: (_FIRST.index(n) if n in _FIRST else len(_FIRST), n))
     for name in order:
         modules[name].add_parser(sub)
     return parser
+
+
+def _plugin(name: str):
+    """A plugged-in command module; one that cannot be imported becomes a command that says
+    why (the other commands keep working)."""
+    try:
+        return registry.load("command", name)
+    except Exception as error:  # a broken plugin must not take the whole CLI down
+        return _Broken(name, f"{type(error).__name__}: {error}")
+
+
+class _Broken:
+    def __init__(self, name: str, reason: str) -> None:
+        self.name, self.reason = name, reason
+
+    def add_parser(self, sub) -> None:
+        p = sub.add_parser(self.name, help=f"(unavailable: {self.reason})", add_help=False)
+        p.add_argument("rest", nargs=argparse.REMAINDER)
+        p.set_defaults(handler=self._fail)
+
+    def _fail(self, _args) -> int:
+        raise UsageError(
+            f"the command {self.name!r} cannot be loaded ({self.reason}). Fix: reinstall"
+            " align-ctrl (python3 -m pip install -e .) or the package that provides it."
+        )
 
 
 def _name(module) -> str:

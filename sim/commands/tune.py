@@ -8,7 +8,7 @@ import sys
 from pathlib import Path
 
 from align_ctrl.cli.common import UsageError
-from align_ctrl.cli.study import add_base_set_argument, load_study
+from sim.commands.study import add_base_set_argument, load_study
 
 
 def add_parser(sub) -> None:

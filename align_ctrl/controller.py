@@ -48,7 +48,7 @@ import contextlib
 import gc
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any, NamedTuple
 
 import numpy as np
@@ -94,9 +94,13 @@ _TINY = 1e-300  # guards a division by a norm that may be 0 (the numerator is th
 class ControllerSettings:
     """Tuning of :class:`QPAdmittanceController`; SI units, radians.
 
+    Every field is required: the defaults live in the configuration only (``[controller]`` of
+    :mod:`align_ctrl.config`, listed with units in config/default.toml), so build these with
+    ``AlignConfig().controller.to_settings()`` and change fields with ``dataclasses.replace``.
+
     Attributes:
-        turn_rate_rad_s: Commanded tool angular velocity about z_G, rad/s (sign = direction;
-            default one turn per 10 s, right-handed about z_G).
+        turn_rate_rad_s: Commanded tool angular velocity about z_G, rad/s (sign = direction,
+            right-handed about z_G).
         tilt_gain_per_s: Tilt admittance, 1/s: desired ω_tilt = gain × misalignment rotation
             vector (rad) → first-order decay of the tilt error with time constant 1/gain.
         max_tilt_rate_rad_s: Bound on the tool angular velocity perpendicular to z_G, rad/s.
@@ -105,13 +109,13 @@ class ControllerSettings:
         max_lateral_speed_m_s: Bound on the commanded lateral speed of the grasp centre, m/s.
         max_total_shift_m: Largest distance of the tool origin from its start position, m.
         posture_gain_per_s: Null-space pull towards the start posture, 1/s.
-        posture_joints: Joints the posture task pulls (joint 7 is the turning joint: its axis
-            is z_G, so by default it is left free).
+        posture_joints: Joints the posture task pulls, 7 booleans (joint 7 is the turning
+            joint: its axis is z_G, so pulling it would fight the turn).
         position_limit_horizon_s: Horizon T of the position-type bounds, s: a bound x ≤ x_max
             becomes dx/dt ≤ (x_max − x)/T (joints 2, 4, 6, total tilt, total shift).
-        velocity_scale: Fraction of the Gen3 joint velocity limits the command may use. The
-            default 0.6 leaves joint 7 (1.22 rad/s × 0.6 = 0.73 rad/s) room above the default
-            turn rate 0.63 rad/s; 0.5 would saturate it (0.61 rad/s).
+        velocity_scale: Fraction of the Gen3 joint velocity limits the command may use (0.6
+            leaves joint 7, 1.22 rad/s × 0.6 = 0.73 rad/s, room above a turn at 0.63 rad/s;
+            0.5 would saturate it at 0.61 rad/s).
         weight_turn: Task weight, 1/(rad/s)².
         weight_tilt: Task weight, 1/(rad/s)² (per perpendicular component).
         weight_translation: Task weight, 1/(m/s)² (10: 1 mm/s weighs as 3.2 mrad/s).
@@ -123,26 +127,26 @@ class ControllerSettings:
         osqp_polishing: OSQP solution polishing (exact active-set refinement).
     """
 
-    turn_rate_rad_s: float = 2.0 * math.pi / 10.0
-    tilt_gain_per_s: float = 2.0
-    max_tilt_rate_rad_s: float = math.radians(2.0)
-    max_total_tilt_rad: float = math.radians(10.0)
-    force_gain_m_per_Ns: float = 2.0e-4
-    max_lateral_speed_m_s: float = 5.0e-3
-    max_total_shift_m: float = 0.020
-    posture_gain_per_s: float = 0.5
-    posture_joints: tuple[bool, ...] = (True, True, True, True, True, True, False)
-    position_limit_horizon_s: float = 0.1
-    velocity_scale: float = 0.6
-    weight_turn: float = 1.0
-    weight_tilt: float = 1.0
-    weight_translation: float = 10.0
-    weight_posture: float = 0.1
-    damping: float = 1.0e-6
-    backend: str = "osqp"
-    solver_eps: float = 1.0e-6
-    solver_max_iter: int = 1000
-    osqp_polishing: bool = False
+    turn_rate_rad_s: float
+    tilt_gain_per_s: float
+    max_tilt_rate_rad_s: float
+    max_total_tilt_rad: float
+    force_gain_m_per_Ns: float
+    max_lateral_speed_m_s: float
+    max_total_shift_m: float
+    posture_gain_per_s: float
+    posture_joints: tuple[bool, ...]
+    position_limit_horizon_s: float
+    velocity_scale: float
+    weight_turn: float
+    weight_tilt: float
+    weight_translation: float
+    weight_posture: float
+    damping: float
+    backend: str
+    solver_eps: float
+    solver_max_iter: int
+    osqp_polishing: bool
 
     def __post_init__(self) -> None:
         def check(name: str, ok: bool, rule: str) -> None:
@@ -416,11 +420,13 @@ def _perp(a: Vec3, z: Vec3) -> Vec3:
 
 def _rotation_vector(z: Vec3, v: Vec3) -> Vec3:
     """Rotation vector taking unit ``z`` onto unit ``v``: angle ∠(z, v) along z × v (rad)."""
-    a0, a1, a2 = _cross(z, v)
-    s = math.hypot(a0, a1, a2)
+    z0, z1, z2 = z
+    v0, v1, v2 = v
+    a0, a1, a2 = z1 * v2 - z2 * v1, z2 * v0 - z0 * v2, z0 * v1 - z1 * v0  # z × v
+    s = math.sqrt(a0 * a0 + a1 * a1 + a2 * a2)
     if s < _MIN_AXIS_NORM:
         return (0.0, 0.0, 0.0)
-    k = math.atan2(s, _dot(z, v)) / s
+    k = math.atan2(s, z0 * v0 + z1 * v1 + z2 * v2) / s
     return (a0 * k, a1 * k, a2 * k)
 
 
@@ -453,10 +459,8 @@ def tilt_rate(
             # One vector (the 1 kHz tick): the same law in float arithmetic (a NumPy call
             # costs ~1 µs at this size, the arithmetic ~0.1 µs).
             values = error if isinstance(error, tuple) else error.tolist()
-            demand = [gain * float(e) for e in values]
-            norm = math.hypot(*demand)
-            scale = max_rate / norm if norm > max_rate else 1.0
-            return np.array([d * scale for d in demand])
+            norm = gain * math.hypot(*values)  # |gain · error|, gain >= 0
+            return np.multiply(values, gain * max_rate / norm if norm > max_rate else gain)
     error = np.asarray(rotation_error, dtype=float)
     gain = np.asarray(gain, dtype=float)[..., None]
     max_rate = np.asarray(max_rate, dtype=float)[..., None]
@@ -468,21 +472,22 @@ def tilt_rate(
 # -- the pieces of the QP: tasks give cost rows, limits give constraint rows ------------------
 #
 # Twist pieces (turn, tilt, translation; tilt rate, total tilt, total shift) act on the tool
-# twist [v; ω] = J dq. Each gives its rows as directions d (3 floats) of either the linear part
-# (``part = "linear"``: rows dᵀ v = dᵀ J_v dq) or the angular part (``"angular"``: dᵀ ω), with
-# its targets or bounds: a few floats, no arrays, so the composer turns them all into rows of
-# the QP with one product (S J). Joint pieces (posture, damping; the joint box) act on dq and
-# write their rows (7 columns) and targets or bounds into views of the composer's workspace:
+# twist [v; ω] = J dq. Each gives its rows as directions d of either the linear part
+# (``part = "linear"``: rows dᵀ v = dᵀ J_v dq) or the angular part (``"angular"``: dᵀ ω), as
+# one flat tuple (3 floats per row), with its targets or bounds: a few floats, no arrays, so
+# the composer turns them all into rows of the QP with one product (S J). Joint pieces
+# (posture, damping; the joint box) act on dq and write their rows (7 columns) and targets or
+# bounds into views of the composer's workspace:
 # ``prepare`` once (the parts that never change), ``fill`` every tick (the rest).
 # ``residual`` / ``qp_objective`` / ``rows`` give any piece as fresh arrays in joint space, for
 # inspection and tests.
 
 _ANGULAR, _LINEAR = "angular", "linear"
-_E_XYZ = ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0))
+_E_XYZ = (1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0)  # the x, y, z directions, flat
 
 
 def _twist_rows(state: ToolState, part: str, directions) -> NDArray[np.float64]:
-    """Rows (k, 7) ``dᵀ J_v`` or ``dᵀ J_ω`` of the directions (k × 3 floats)."""
+    """Rows (k, 7) ``dᵀ J_v`` or ``dᵀ J_ω`` of k directions (3 k floats, flat)."""
     return np.array(directions, dtype=float).reshape(-1, 3) @ (
         state.J_v if part == _LINEAR else state.J_omega
     )
@@ -519,8 +524,8 @@ class _TwistTask(_CostTerm):
 
     def directions(
         self, state: ToolState, refs: TaskReferences
-    ) -> tuple[tuple[Vec3, ...], tuple[float, ...]]:
-        """This tick's directions d_i (n_rows of them) and targets (rad/s or m/s)."""
+    ) -> tuple[tuple[float, ...], tuple[float, ...]]:
+        """This tick's directions d_i (n_rows of them, flat) and targets (rad/s or m/s)."""
         raise NotImplementedError
 
     def residual(self, state, refs):
@@ -557,7 +562,7 @@ class TurnTask(_TwistTask):
     n_rows = 1
 
     def directions(self, state, refs):
-        return (refs.z_gripper_base,), (refs.turn_rate_rad_s,)
+        return refs.z_gripper_base, (refs.turn_rate_rad_s,)
 
 
 class TiltTask(_TwistTask):
@@ -569,7 +574,7 @@ class TiltTask(_TwistTask):
         e1, e2 = refs.e_perp_base
         w0, w1, w2 = refs.omega_tilt_base
         targets = (e1[0] * w0 + e1[1] * w1 + e1[2] * w2, e2[0] * w0 + e2[1] * w1 + e2[2] * w2)
-        return (e1, e2), targets
+        return e1 + e2, targets
 
 
 class TranslationTask(_TwistTask):
@@ -632,8 +637,8 @@ class _TwistLimit:
 
     def directions(
         self, state: ToolState, refs: TaskReferences
-    ) -> tuple[tuple[Vec3, ...], tuple[float, ...], tuple[float, ...]]:
-        """This tick's directions d_i and bounds (lower, upper)."""
+    ) -> tuple[tuple[float, ...], tuple[float, ...], tuple[float, ...]]:
+        """This tick's directions d_i (flat) and bounds (lower, upper)."""
         raise NotImplementedError
 
     def rows(
@@ -708,7 +713,8 @@ class TiltRateLimit(_TwistLimit):
         self._lower, self._upper = (-self.bound,) * 2, (self.bound,) * 2
 
     def directions(self, state, refs):
-        return refs.e_perp_base, self._lower, self._upper
+        e1, e2 = refs.e_perp_base
+        return e1 + e2, self._lower, self._upper
 
 
 class TotalTiltLimit(_TwistLimit):
@@ -736,12 +742,12 @@ class TotalTiltLimit(_TwistLimit):
     def directions(self, state, refs):
         z = refs.z_gripper_base
         a0, a1, a2 = _cross(self._z_start, z)
-        s = math.hypot(a0, a1, a2)
+        s = math.sqrt(a0 * a0 + a1 * a1 + a2 * a2)
         self.angle_rad = angle = math.atan2(s, _dot(z, self._z_start))
         if s < _MIN_AXIS_NORM:
-            return ((0.0, 0.0, 0.0),), (-math.inf,), (math.inf,)
+            return (0.0, 0.0, 0.0), (-math.inf,), (math.inf,)
         upper = max(0.0, (self.max_rad - angle) / self.horizon_s)
-        return ((a0 / s, a1 / s, a2 / s),), (-math.inf,), (upper,)
+        return (a0 / s, a1 / s, a2 / s), (-math.inf,), (upper,)
 
 
 class TotalShiftLimit(_TwistLimit):
@@ -763,12 +769,13 @@ class TotalShiftLimit(_TwistLimit):
         return math.hypot(*_minus(state.p_base_tool.tolist(), self._p_start))
 
     def directions(self, state, refs):
-        d0, d1, d2 = _minus(state.p_base_tool.tolist(), self._p_start)
-        self.distance_m = d = math.hypot(d0, d1, d2)
+        (p0, p1, p2), (s0, s1, s2) = state.p_base_tool.tolist(), self._p_start
+        d0, d1, d2 = p0 - s0, p1 - s1, p2 - s2
+        self.distance_m = d = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
         if d < _MIN_AXIS_NORM:
-            return ((0.0, 0.0, 0.0),), (-math.inf,), (math.inf,)
+            return (0.0, 0.0, 0.0), (-math.inf,), (math.inf,)
         upper = max(0.0, (self.max_m - d) / self.horizon_s)
-        return ((d0 / d, d1 / d, d2 / d),), (-math.inf,), (upper,)
+        return (d0 / d, d1 / d, d2 / d), (-math.inf,), (upper,)
 
 
 # -- composing the QP -------------------------------------------------------------------------
@@ -811,6 +818,7 @@ class QPComposer:
         self._lower = self._data[offsets[2] : offsets[3]]
         self._upper = self._data[offsets[3] : offsets[4]]
         self._bounds = self._data[offsets[2] :]  # lower and upper, one copy for diagnostics
+        self._m = m
         # Where the twist pieces' floats go, in the order compose() lists them: the
         # directions (3 entries of S's linear or angular half each), the tasks' targets, the
         # limits' lower bounds, their upper bounds.
@@ -856,25 +864,23 @@ class QPComposer:
     def bounds_copy(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         """Copies of the last composed QP's (lower, upper), with one copy."""
         bounds = self._bounds.copy()
-        m = bounds.size // 2
-        return bounds[:m], bounds[m:]
+        return bounds[: self._m], bounds[self._m :]
 
     def compose(self, state: ToolState, refs: TaskReferences) -> QPData:
         """This tick's QP. The arrays are the composer's buffers: valid until the next call."""
-        directions: list[Vec3] = []
+        floats: list[float] = []  # the directions' entries, then targets, lower, upper
         targets: list[float] = []
         lower: list[float] = []
         upper: list[float] = []
         for task in self._twist_tasks:
-            d, t = task.directions(state, refs)
-            directions += d
+            directions, t = task.directions(state, refs)
+            floats += directions
             targets += t
         for limit in self._twist_limits:
-            d, lo, up = limit.directions(state, refs)
-            directions += d
+            directions, lo, up = limit.directions(state, refs)
+            floats += directions
             lower += lo
             upper += up
-        floats = [x for d in directions for x in d]
         floats += targets
         floats += lower
         floats += upper
@@ -901,13 +907,15 @@ class QPAdmittanceController:
     """
 
     def __init__(
-        self,
-        kinematics: Gen3Kinematics,
-        settings: ControllerSettings | None = None,
-        q_start: ArrayLike | None = None,
+        self, kinematics: Gen3Kinematics, settings: ControllerSettings, q_start: ArrayLike
     ) -> None:
+        if not isinstance(settings, ControllerSettings):
+            raise TypeError(
+                "QPAdmittanceController needs ControllerSettings, e.g. "
+                f"AlignConfig().controller.to_settings(); got {type(settings).__name__}"
+            )
         self.kinematics = kinematics
-        self.settings = s = settings if settings is not None else ControllerSettings()
+        self.settings = s = settings
         try:
             q0 = _vector("q", q_start, N_JOINTS)
         except ValueError:
@@ -941,14 +949,13 @@ class QPAdmittanceController:
         ]
         self.composer = QPComposer(self.tasks, self.joint_limit, self.limits)
         posture_gain = s.posture_gain_per_s * np.array(s.posture_joints, dtype=float)
-        self._posture = list(
-            zip(
-                q0.tolist(),
-                posture_gain.tolist(),
-                kinematics.continuous.tolist(),
-                strict=True,
+        self._posture = [  # (joint, q_start, gain, continuous) of the joints pulled
+            (i, q_start_i, gain, continuous)
+            for i, (q_start_i, gain, continuous) in enumerate(
+                zip(q0.tolist(), posture_gain.tolist(), kinematics.continuous.tolist(), strict=True)
             )
-        )
+            if gain != 0.0
+        ]
         self._tool_kinematics = self._fast_tool_kinematics()
         self.last_output: ControllerOutput | None = None
         qp = self.composer.compose(start, self.references(start, turn=False))
@@ -996,27 +1003,30 @@ class QPAdmittanceController:
             omega = tilt_rate(_perp(tilt_rate_base.tolist(), z), 1.0, s.max_tilt_rate_rad_s)
         elif valve_axis_base is not None:
             v0, v1, v2 = valve_axis_base.tolist()
-            k = 1.0 / math.hypot(v0, v1, v2)
+            k = 1.0 / math.sqrt(v0 * v0 + v1 * v1 + v2 * v2)
             if v0 * z0 + v1 * z1 + v2 * z2 < 0:
                 k = -k  # an axis is a line: take z_G's sense
-            rotation = _rotation_vector(z, (v0 * k, v1 * k, v2 * k))
-            tilt_error = math.hypot(*rotation)
+            r0, r1, r2 = rotation = _rotation_vector(z, (v0 * k, v1 * k, v2 * k))
+            tilt_error = math.sqrt(r0 * r0 + r1 * r1 + r2 * r2)
             omega = tilt_rate(rotation, s.tilt_gain_per_s, s.max_tilt_rate_rad_s)
         else:
             omega = None
+        e0, e1, e2 = x0, x1, x2  # e_1: along ω_tilt, else the tool's x axis
         if omega is None:
-            omega_tilt, e1 = (0.0, 0.0, 0.0), (x0, x1, x2)
+            omega_tilt = (0.0, 0.0, 0.0)
         else:
             w0, w1, w2 = omega_tilt = tuple(omega.tolist())
-            norm = math.hypot(w0, w1, w2)
-            e1 = (w0 / norm, w1 / norm, w2 / norm) if norm > _MIN_AXIS_NORM else (x0, x1, x2)
+            norm = math.sqrt(w0 * w0 + w1 * w1 + w2 * w2)
+            if norm > _MIN_AXIS_NORM:
+                e0, e1, e2 = w0 / norm, w1 / norm, w2 / norm
+        e_perp = ((e0, e1, e2), (z1 * e2 - z2 * e1, z2 * e0 - z0 * e2, z0 * e1 - z1 * e0))
         return TaskReferences(
             s.turn_rate_rad_s if turn else 0.0,
             omega_tilt,
             self._lateral_velocity(z, force_valve_base),
             self._posture_velocity(state.q),
             z,
-            (e1, _cross(z, e1)),
+            e_perp,
             tilt_error,
         )
 
@@ -1029,7 +1039,7 @@ class QPAdmittanceController:
         s = self.settings
         f0, f1, f2 = _perp(force_valve_base.tolist(), z)
         k = s.force_gain_m_per_Ns
-        speed = k * math.hypot(f0, f1, f2)
+        speed = k * math.sqrt(f0 * f0 + f1 * f1 + f2 * f2)
         if speed > s.max_lateral_speed_m_s:
             k *= s.max_lateral_speed_m_s / speed
         return (k * f0, k * f1, k * f2)
@@ -1037,12 +1047,13 @@ class QPAdmittanceController:
     def _posture_velocity(self, q: NDArray[np.float64]) -> list[float]:
         """``k_p (q_start − q)`` per joint (0 for the joints not pulled), rad/s; continuous
         joints' errors wrapped to [−π, π)."""
-        out = []
-        for q_i, (q_start_i, gain, continuous) in zip(q.tolist(), self._posture, strict=True):
-            error = q_start_i - q_i
+        q = q.tolist()
+        out = [0.0] * N_JOINTS
+        for i, q_start_i, gain, continuous in self._posture:  # the joints pulled
+            error = q_start_i - q[i]
             if continuous:
                 error = (error + math.pi) % (2.0 * math.pi) - math.pi  # = np.mod (floored)
-            out.append(gain * error)
+            out[i] = gain * error
         return out
 
     def _fallback(
@@ -1187,16 +1198,19 @@ class QPAdmittanceController:
 def time_controller(n_ticks: int = 2000, backend: str = "osqp", warmup: int = 100) -> dict:
     """Wall time of :meth:`QPAdmittanceController.update` in a closed kinematic loop.
 
-    Scene: nominal Gen3 at ``HOME_Q``, valve axis 3° from z_G, a 5 N lateral force, turning;
+    Scene: nominal Gen3 at ``HOME_Q``, valve axis 3° from z_G, a 5 N lateral force, turning,
+    with the configuration's default ``[controller]`` settings (``backend`` replaced);
     ``q += dq · 1 ms`` after every tick, so the QP changes as it would at 1 kHz. Returns
     ``{"backend", "n_ticks", "median_us", "p90_us", "p99_us", "max_us", "failures"}`` (µs,
     ``time.perf_counter_ns`` around ``update`` only; the garbage collector is paused).
     """
+    from align_ctrl.config import AlignConfig  # here: align_ctrl.config imports this module
     from align_ctrl.gen3 import HOME_Q
 
     kin = Gen3Kinematics()
     q = np.array(HOME_Q)
-    ctrl = QPAdmittanceController(kin, ControllerSettings(backend=backend), q)
+    settings = replace(AlignConfig().controller.to_settings(), backend=backend)
+    ctrl = QPAdmittanceController(kin, settings, q)
     z = kin.gripper_axis(q)
     R = kin.tool_pose(q).rotation
     z_valve = math.cos(math.radians(3.0)) * z + math.sin(math.radians(3.0)) * R[:, 0]

@@ -181,10 +181,28 @@ class OsqpBackend:
             np.copyto(self._Ax_C, qp.C.T)
             lower = np.maximum(qp.lower, -self.infinity, out=self._lower)
             upper = np.minimum(qp.upper, self.infinity, out=self._upper)
-            if self._ext is not None:
-                info, x = self._solve_private(qp.g, lower, upper)
-            if self._ext is None:  # not verified, or the private update just failed
-                info, x = self._solve_public(qp.g, lower, upper)
+            ext = self._ext
+            if ext is not None:
+                try:
+                    # What OSQP.update calls, in its order (the vectors, then the matrices'
+                    # values); a nonzero return is an OSQP error code.
+                    code = ext.update_data_vec(q=qp.g, l=lower, u=upper)
+                    code = code or ext.update_data_mat(
+                        P_x=self._Px, P_i=None, A_x=self._Ax, A_i=None
+                    )
+                except (TypeError, AttributeError):
+                    # Private signatures other than the verified ones: the public API from
+                    # now on (this tick included).
+                    self._ext = ext = None
+                else:
+                    if code:
+                        raise RuntimeError(f"OSQP update failed with code {code}")
+                    ext.solve()  # its solution and info objects are its own (no copies)
+                    info, x = ext.info, ext.solution.x
+            if ext is None:  # not verified, or the private update just failed
+                self._osqp.update(Px=self._Px, Ax=self._Ax, q=qp.g, l=lower, u=upper)
+                result = self._osqp.solve(**self._solve_kwargs)
+                info, x = result.info, result.x
         except Exception as error:
             return QPSolution(
                 None, f"QP solver exception: {type(error).__name__}: {error}", -1, math.nan
@@ -193,27 +211,6 @@ class OsqpBackend:
         return QPSolution(
             x, "solved" if solved else f"QP {info.status}", int(info.iter), float(info.solve_time)
         )
-
-    def _solve_private(self, g, lower, upper) -> tuple[Any, Any]:
-        ext = self._ext
-        try:
-            # What OSQP.update calls, in its order (the vectors, then the matrices' values);
-            # a nonzero return is an OSQP error code.
-            code = ext.update_data_vec(q=g, l=lower, u=upper)
-            code = code or ext.update_data_mat(P_x=self._Px, P_i=None, A_x=self._Ax, A_i=None)
-        except (TypeError, AttributeError):
-            # Private signatures other than the verified ones: the public API from now on.
-            self._ext = None
-            return None, None
-        if code:
-            raise RuntimeError(f"OSQP update failed with code {code}")
-        ext.solve()  # the solution and info objects are the extension's own (no copies)
-        return ext.info, ext.solution.x
-
-    def _solve_public(self, g, lower, upper) -> tuple[Any, Any]:
-        self._osqp.update(Px=self._Px, Ax=self._Ax, q=g, l=lower, u=upper)
-        result = self._osqp.solve(**self._solve_kwargs)
-        return result.info, result.x
 
     def reset_warm_start(self) -> None:
         """Start the next solve from zero (a failed solve must not seed the next one)."""

@@ -671,18 +671,22 @@ class WorldConfig(_Strict):
 
 
 class AlignConfig(_Strict):
-    """The whole configuration: the controller's beliefs and tuning, and the simulated world."""
+    """The whole configuration: the controller's beliefs and tuning, and the simulated world.
 
-    contact: ContactConfig = ContactConfig()
-    robot: RobotConfig = RobotConfig()
-    estimator: EstimatorConfig = EstimatorConfig()
-    closed_loop: ClosedLoopConfig = ClosedLoopConfig()
-    controller: ControllerConfig = ControllerConfig()
-    smoothing: SmoothingConfig = SmoothingConfig()
-    supervisor: SupervisorConfig = SupervisorConfig()
-    runner: RunnerConfig = RunnerConfig()
-    hardware: HardwareConfig = HardwareConfig()
-    world: WorldConfig = WorldConfig()
+    Sections are built on first use (``default_factory``), not when this module is imported:
+    checking ``[hardware]`` asks the registry about the named drivers.
+    """
+
+    contact: ContactConfig = Field(default_factory=ContactConfig)
+    robot: RobotConfig = Field(default_factory=RobotConfig)
+    estimator: EstimatorConfig = Field(default_factory=EstimatorConfig)
+    closed_loop: ClosedLoopConfig = Field(default_factory=ClosedLoopConfig)
+    controller: ControllerConfig = Field(default_factory=ControllerConfig)
+    smoothing: SmoothingConfig = Field(default_factory=SmoothingConfig)
+    supervisor: SupervisorConfig = Field(default_factory=SupervisorConfig)
+    runner: RunnerConfig = Field(default_factory=RunnerConfig)
+    hardware: HardwareConfig = Field(default_factory=HardwareConfig)
+    world: WorldConfig = Field(default_factory=WorldConfig)
 
     @model_validator(mode="after")
     def _loop_estimator_consistent(self) -> AlignConfig:

@@ -23,6 +23,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from align_ctrl import registry
 from align_ctrl.build import belief_R_base_sensor, build_pipeline, build_supervisor
 from align_ctrl.config import AlignConfig
 from align_ctrl.loop import (
@@ -118,7 +119,8 @@ def sensor_transport(config: AlignConfig) -> str:
     """How the simulated world's F/T samples reach the loop, from ``[hardware]``: in process
     (``sensor = "sim"``) or through the device emulator of ``sensor`` (``emulate_sensor``)."""
     hw = config.hardware
-    if hw.arm != "sim" or (hw.sensor != "sim" and not hw.emulate_sensor):
+    simulated_sensor = registry.simulated("sensor", hw.sensor)
+    if not registry.simulated("arm", hw.arm) or not (simulated_sensor or hw.emulate_sensor):
         raise ValueError(
             f"the simulated world needs hardware.arm = 'sim' and a simulated or emulated sensor;"
             f" the configuration names arm = {hw.arm!r}, sensor = {hw.sensor!r}. Fix: use"

@@ -25,13 +25,16 @@ def add_config_arguments(parser, what: str = "the configuration") -> None:
     """``--config FILE`` and ``--set KEY=VALUE`` (repeatable): every command reads the one
     configuration the same way (embedded defaults ← file ← ``--set`` / the command's flags)."""
     parser.add_argument("--config", help=f"TOML file with {what} (default: the embedded one)")
+    add_set_argument(parser)
+
+
+def add_set_argument(
+    parser,
+    help_text: str = "override one key, e.g. --set world.contact.k=3000 (repeatable; TOML values)",
+) -> None:
+    """``--set KEY=VALUE`` (repeatable), read by :func:`set_overrides`."""
     parser.add_argument(
-        "--set",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        dest="overrides",
-        help="override one key, e.g. --set world.contact.k=3000 (repeatable; TOML values)",
+        "--set", action="append", default=[], metavar="KEY=VALUE", dest="overrides", help=help_text
     )
 
 

@@ -14,21 +14,17 @@ import re
 import sys
 from pathlib import Path
 
-from align_ctrl.cli.common import UsageError, set_overrides
+from align_ctrl.cli.common import UsageError, add_set_argument, set_overrides
 
 _ADDRESS = re.compile(r"[a-z][a-z0-9+]*://[^\s/]+:\d+")
 
 
 def add_base_set_argument(parser) -> None:
     """``--set KEY=VALUE`` on the base configuration of a study file (``--config`` of study and
-    tune names the study file, so only the overrides are taken from add_config_arguments)."""
-    parser.add_argument(
-        "--set",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        dest="overrides",
-        help="override one key of the base configuration the points are overlays on, e.g."
+    tune names the study file, so only the overrides are taken from the common arguments)."""
+    add_set_argument(
+        parser,
+        "override one key of the base configuration the points are overlays on, e.g."
         " --set controller.posture_gain_per_s=0.3 (repeatable; TOML values; study parameters"
         " the study lists still take the study's values)",
     )

@@ -64,3 +64,30 @@ def test_sim_rejects_bad_arguments_by_name(tmp_path, monkeypatch, capsys, argv, 
     monkeypatch.chdir(tmp_path)
     assert main(argv) == 2
     assert needle in capsys.readouterr().err
+
+
+def _sim_json(capsys, *argv):
+    assert main(["sim", "--turns", "0.3", "--json", *argv]) == 0
+    return json.loads(capsys.readouterr().out)
+
+
+def test_the_world_of_the_file_is_the_world_simulated(tmp_path, capsys):
+    """[world] reaches the simulated plant (a softer, smaller valve: the torque loop shrinks
+    with K = 2 k r_G r_V), while the controller's belief stays what [contact] says."""
+    world = tmp_path / "world.toml"
+    world.write_text("[world.contact]\nk = 3000.0\nr_valve = 0.04\n", encoding="utf-8")
+    default = _sim_json(capsys)
+    changed = _sim_json(capsys, "--config", str(world))
+    ratio = changed["peak_torque_Nm"] / default["peak_torque_Nm"]
+    # 3000·0.04 / (1e4·0.043) = 0.28 on a rigid arm; the compliant arm tilts more under the
+    # softer springs, so somewhat more.
+    assert 0.28 < ratio < 0.4
+    assert changed["misalignment_initial_deg"] != default["misalignment_initial_deg"]
+
+
+def test_flags_set_keys_and_say_so(capsys):
+    metrics = _sim_json(capsys, "--k-factor", "1.4", "--seed", "3")
+    assert "--k-factor sets contact.k = 14000.0" in metrics["overrides"]
+    assert "--seed sets world.seed = 3" in metrics["overrides"]
+    same = _sim_json(capsys, "--set", "contact.k=14000.0", "--set", "world.seed=3")
+    assert same["misalignment_final_deg"] == metrics["misalignment_final_deg"]

@@ -14,11 +14,11 @@ import math
 import numpy as np
 import pytest
 
-from align_ctrl.cli import bench
 from align_ctrl.cli.common import UsageError
-from benchmarks import closed_loop as bc
 from align_ctrl.config import AlignConfig
+from sim.bench import closed_loop as bc
 from sim.closed_loop import run_closed_loop
+from sim.commands import bench
 
 TICKS = 50
 

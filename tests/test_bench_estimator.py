@@ -15,10 +15,10 @@ import math
 import numpy as np
 import pytest
 
-from align_ctrl.cli import bench
 from align_ctrl.cli.common import UsageError
 from align_ctrl.config import AlignConfig
-from benchmarks import estimator as be
+from sim.bench import estimator as be
+from sim.commands import bench
 from sim.turning import simulate_turn
 
 TINY = be.BenchConfig(

@@ -12,8 +12,8 @@ import math
 import numpy as np
 import pytest
 
-from align_ctrl.runlog import open_closed_loop_log, read_run_log
 from align_ctrl.config import AlignConfig
+from align_ctrl.runlog import open_closed_loop_log, read_run_log
 from sim.closed_loop import run_closed_loop
 from sim.faults import FaultSpec
 

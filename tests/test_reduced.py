@@ -364,7 +364,7 @@ def test_initial_state_agrees_with_the_full_stack(both_paths):
         )
 
 
-# -- 4. a batch of random points (the 1000-point timing is benchmarks/reduced.py) -----------
+# -- 4. a batch of random points (the 1000-point timing is sim/bench/reduced.py) -----------
 
 
 def test_a_random_batch_gives_complete_finite_metrics():

@@ -16,10 +16,10 @@ import sys
 from collections.abc import Sequence
 
 from align_ctrl import __version__, registry
-from align_ctrl.cli import analyze, bench, calibrate, config_cmd, figure, run
+from align_ctrl.cli import analyze, calibrate, config_cmd, figure, run
 from align_ctrl.cli.common import UsageError
 
-COMMANDS = (run, config_cmd, figure, analyze, calibrate, bench)
+COMMANDS = (run, config_cmd, figure, analyze, calibrate)
 # Plugged-in commands listed first in this order (the main job first); others after, by name.
 _FIRST = ("sim", "run", "config", "study", "tune", "bench")
 

@@ -57,8 +57,8 @@ import numpy as np
 from align_ctrl.build import belief_R_base_sensor, build_pipeline
 from align_ctrl.config import AlignConfig
 from align_ctrl.estimator import refit_worker_available
-from benchmarks.estimator import machine_info as _base_machine_info
-from benchmarks.estimator import timing_stats
+from sim.bench.estimator import machine_info as _base_machine_info
+from sim.bench.estimator import timing_stats
 from sim.closed_loop import run_closed_loop, turn_ticks
 from sim.world import build_world
 

@@ -4,11 +4,11 @@
 path, split into ``processes`` batches (default 2 × 500) run in parallel in ``spawn``-ed
 worker processes, and reports the wall time of each batch (median), the total wall time
 (including starting the workers and importing numpy and the package in them) and the machine
-(:func:`benchmarks.closed_loop.machine_info`). Workers run with one BLAS thread each. The
+(:func:`sim.bench.closed_loop.machine_info`). Workers run with one BLAS thread each. The
 acceptance of issue 7 is a total of at most
 60 s for 1000 points on the 2-core benchmark machine.
 
-Run: ``python -m benchmarks.reduced [points] [processes]``.
+Run: ``python -m sim.bench.reduced [points] [processes]``.
 """
 
 from __future__ import annotations
@@ -68,7 +68,7 @@ def _run_batch(points: list[dict[str, Any]]) -> tuple[float, int]:
 def bench_reduced(points: int = 1000, processes: int = 2, seed: int = 0) -> dict[str, Any]:
     """Time ``points`` one-turn points on the reduced path in ``processes`` equal batches
     (spawned processes); prints and returns the result (times in s)."""
-    from benchmarks.closed_loop import machine_info
+    from sim.bench.closed_loop import machine_info
 
     if points < 1 or processes < 1:
         raise ValueError("points and processes must be >= 1")

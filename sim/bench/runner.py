@@ -30,7 +30,7 @@ import time
 from dataclasses import dataclass, replace
 from typing import Any
 
-from benchmarks.closed_loop import machine_info
+from sim.bench.closed_loop import machine_info
 
 __all__ = ["RunnerBenchConfig", "format_runner_report", "run_runner_benchmark"]
 

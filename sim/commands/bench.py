@@ -156,7 +156,7 @@ def run(args: argparse.Namespace) -> int:
         raise UsageError(f"--seeds {args.seeds}: use at least 1 seed")
     out_dir = _out_dir(args.out_dir)
 
-    from benchmarks import estimator
+    from sim.bench import estimator
 
     config = estimator.quick_config(args.seeds) if args.quick else estimator.full_config(args.seeds)
     report = sys.stderr if args.json else sys.stdout
@@ -180,7 +180,7 @@ def run_controller(args: argparse.Namespace) -> int:
         raise UsageError(f"--ticks {args.ticks}: give 1 to 1000000 ticks")
     out_dir = _out_dir(args.out_dir)
 
-    from benchmarks import closed_loop
+    from sim.bench import closed_loop
 
     config = closed_loop.ControllerBenchConfig(ticks=args.ticks)
     report = sys.stderr if args.json else sys.stdout
@@ -208,7 +208,7 @@ def run_sim(args: argparse.Namespace) -> int:
     if not 1 <= args.repeats <= 50:
         raise UsageError(f"--repeats {args.repeats}: give a number of rounds in [1, 50]")
 
-    from benchmarks import closed_loop
+    from sim.bench import closed_loop
 
     config = closed_loop.SimBenchConfig(turns=args.turns, repeats=args.repeats)
     report = sys.stderr if args.json else sys.stdout
@@ -230,7 +230,7 @@ def run_runner(args: argparse.Namespace) -> int:
     if not (math.isfinite(args.seconds) and 0 < args.seconds <= 3600):
         raise UsageError(f"--seconds {args.seconds}: give seconds in (0, 3600]")
 
-    from benchmarks import runner
+    from sim.bench import runner
 
     conditions = ("alone", "cpu load") if args.condition == "both" else (args.condition,)
     config = runner.RunnerBenchConfig(seconds=args.seconds, conditions=conditions)

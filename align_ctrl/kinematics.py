@@ -253,11 +253,6 @@ class Gen3Kinematics:
         return [pin.SE3(self.data.oMi[j]) for j in range(1, N_JOINTS + 1)]
 
 
-def rotation_error(R_measured: NDArray, R_model: NDArray) -> NDArray[np.float64]:
-    """Rotation vector (rad, base frame) that takes ``R_model`` to ``R_measured``."""
-    return np.array(pin.log3(R_measured @ R_model.T))
-
-
 def fixed_axis_xyz_euler(R: NDArray) -> NDArray[np.float64]:
     """Fixed-axis X-Y-Z Euler angles (rad) with ``R = Rz(c) · Ry(b) · Rx(a)``."""
     return np.array(pin.rpy.matrixToRpy(np.asarray(R)))

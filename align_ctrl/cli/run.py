@@ -148,6 +148,8 @@ def _finite(value: float) -> float | None:
 def _print(s: dict) -> None:
     emulated = " (device emulator)" if s["sensor_emulated"] else ""
     print(f"{s['mode']}: arm {s['arm']}, sensor {s['sensor']}{emulated}")
+    for line in s["overrides"]:
+        print(f"  {line}")
     print(
         f"  {s['ticks']} ticks ({s['control_ticks']} control, {s['stop_ticks']} stopping),"
         f" deadline misses {s['deadline_misses']}, lateness median/p99/max"

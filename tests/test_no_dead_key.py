@@ -4,10 +4,10 @@ For every key of the schema, the test changes its value (to another valid one) a
 what `align-ctrl sim` and `align-ctrl run` build from the configuration — the world, the sensor
 path, the controller (estimator, QP, Ruckig), the supervisor and the loop's clock — through the
 same functions the commands call, and what the offline commands (`analyze`, `figure`,
-`synth-run`) build. A key whose change leaves every built object as it was is
-dead: a command silently ignores it (as `sim` once ignored `[contact]`, `[robot]` and
-`[smoothing]`). Keys that only document, or that other commands read, are listed below with
-the reason.
+`synth-run`) build. A key the loop reads must change what `sim` builds AND what `run`
+builds: if one of them leaves its objects as they were, that command silently ignores the key
+(as `sim` once ignored `[contact]`, `[robot]` and `[smoothing]`). Keys that only document, or
+that only the offline commands read, are listed below with the reason.
 """
 
 from __future__ import annotations
@@ -199,11 +199,30 @@ def test_every_documentation_only_key_exists():
     assert set(DOCUMENTATION_ONLY) <= set(KEYS)
 
 
+# Keys only the offline commands read, and why the loop does not.
+OFFLINE_ONLY = {
+    "contact.offset": "the grasp of `figure` and `synth-run`; the loop's grasp is the world's",
+    **{
+        f"estimator.{key}": "the loop uses closed_loop.estimator's value instead"
+        for key in DEFAULT.closed_loop.estimator
+    },
+}
+PICTURES = ("sim", "run", "offline")
+
+
 @pytest.mark.parametrize("key", [k for k in KEYS if k not in DOCUMENTATION_ONLY])
 def test_changing_the_key_changes_what_the_commands_build(key, reference):
+    """Every key the loop reads changes what BOTH `sim` and `run` build (a command that
+    ignores it fails here); a key only the offline commands read changes what they build."""
     value = dict(_leaves(DEFAULT))[key]
     new = _changed(key, value)
     if new is None:
         pytest.skip(f"{key}: only one valid value so far")
     config = DEFAULT.overlay({key: new, **WITH.get(key, {})})
-    assert _pictures(config) != reference, f"{key} = {new!r} changes nothing a command builds"
+    changed = {
+        name: picture != before
+        for name, picture, before in zip(PICTURES, _pictures(config), reference, strict=True)
+    }
+    wanted = ("offline",) if key in OFFLINE_ONLY else ("sim", "run")
+    missed = [name for name in wanted if not changed[name]]
+    assert not missed, f"{key} = {new!r} changes nothing that {' or '.join(missed)} builds"

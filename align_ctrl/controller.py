@@ -48,8 +48,8 @@ import contextlib
 import gc
 import math
 import time
-from dataclasses import dataclass, field, replace
-from typing import Any, NamedTuple
+from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import numpy as np
 import pinocchio as pin
@@ -450,17 +450,17 @@ def tilt_rate(
     from z_G to the valve axis (rad, :func:`tilt_rotation_vector`; ``gain`` in 1/s, so the
     error decays as ``exp(−gain t)`` until the clip binds and at ``max_rate`` before), or for
     the torque-admittance baseline the torque ⊥ z_G (N·m; ``gain`` in rad/(s·N·m)).
-    ``gain`` and ``max_rate`` (rad/s, > 0) are scalars or arrays of the leading shape (...),
+    ``gain`` (>= 0) and ``max_rate`` (rad/s, > 0) are scalars or arrays of the leading shape,
     so batches of points ((N, 3) or (N, 2)) go through in one call. Returns ω, (..., d), rad/s.
     """
-    if isinstance(gain, (int, float)) and isinstance(max_rate, (int, float)):
-        error = rotation_error if isinstance(rotation_error, tuple) else np.asarray(rotation_error)
-        if isinstance(error, tuple) or error.ndim == 1:
-            # One vector (the 1 kHz tick): the same law in float arithmetic (a NumPy call
-            # costs ~1 µs at this size, the arithmetic ~0.1 µs).
-            values = error if isinstance(error, tuple) else error.tolist()
-            norm = gain * math.hypot(*values)  # |gain · error|, gain >= 0
-            return np.multiply(values, gain * max_rate / norm if norm > max_rate else gain)
+    single = type(rotation_error) is tuple or np.ndim(rotation_error) == 1
+    if single and type(gain) is float and type(max_rate) is float:
+        # One vector (the 1 kHz tick): the same law in float arithmetic (a NumPy call costs
+        # ~1 µs at this size, the arithmetic ~0.1 µs).
+        values = tuple(rotation_error)
+        norm = abs(gain) * math.hypot(*values)  # |gain · error|
+        k = gain * max_rate / norm if norm > max_rate else gain
+        return np.array([e * k for e in values])
     error = np.asarray(rotation_error, dtype=float)
     gain = np.asarray(gain, dtype=float)[..., None]
     max_rate = np.asarray(max_rate, dtype=float)[..., None]
@@ -740,10 +740,10 @@ class TotalTiltLimit(_TwistLimit):
         return math.atan2(math.hypot(*_cross(self._z_start, z)), _dot(z, self._z_start))
 
     def directions(self, state, refs):
-        z = refs.z_gripper_base
-        a0, a1, a2 = _cross(self._z_start, z)
+        (z0, z1, z2), (s0, s1, s2) = refs.z_gripper_base, self._z_start
+        a0, a1, a2 = s1 * z2 - s2 * z1, s2 * z0 - s0 * z2, s0 * z1 - s1 * z0  # z_start × z_G
         s = math.sqrt(a0 * a0 + a1 * a1 + a2 * a2)
-        self.angle_rad = angle = math.atan2(s, _dot(z, self._z_start))
+        self.angle_rad = angle = math.atan2(s, z0 * s0 + z1 * s1 + z2 * s2)
         if s < _MIN_AXIS_NORM:
             return (0.0, 0.0, 0.0), (-math.inf,), (math.inf,)
         upper = max(0.0, (self.max_rad - angle) / self.horizon_s)
@@ -795,7 +795,7 @@ class QPComposer:
     With the row weights ``w`` (0 on the limit rows), ``Kᵀ (w K[:, :7])`` = ``[H; gᵀ]`` is
     Σ_tasks (H, g) of :meth:`_CostTerm.qp_objective` in one product; ``C`` (A = [I; C]) is
     the limits' block of K. S, the targets and the bounds are views of one flat buffer, so
-    the floats the twist pieces give land in it with one ``np.put``.
+    the floats the twist pieces give land in it with one ``put``.
     """
 
     def __init__(self, tasks: list[_CostTerm], box: JointVelocityLimit, limits: list[_TwistLimit]):
@@ -850,8 +850,8 @@ class QPComposer:
             weights[rows] = task.weight
             task.prepare(*self._joint_slots[-1][1:])
             row += task.n_rows
-        self._box_bounds = (self._lower[:n], self._upper[:n])
-        box.prepare(*self._box_bounds)
+        self.box_bounds = (self._lower[:n], self._upper[:n])  # views: the joint box's bounds
+        box.prepare(*self.box_bounds)
         self._w = weights[:, None]
         self._twist_rows = self._K[:n_twist, :n]
         self._neg_target = self._K[:, n]
@@ -884,10 +884,10 @@ class QPComposer:
         floats += targets
         floats += lower
         floats += upper
-        np.put(self._data, self._put_index, floats)
+        self._data.put(self._put_index, floats)  # the method: no np.put wrapper (~1 µs)
         for task, rows, target in self._joint_slots:
             task.fill(state, refs, rows, target)
-        self.box.fill(state, refs, *self._box_bounds)
+        self.box.fill(state, refs, *self.box_bounds)
         np.matmul(self._S, state.J, out=self._twist_rows)
         np.negative(self._target, out=self._neg_target)
         np.multiply(self._w, self._weighted, out=self._WK)
@@ -978,13 +978,6 @@ class QPAdmittanceController:
         self.last_output = out
         return out
 
-    def tool_state(self, inp: ControllerInput) -> ToolState:
-        """The kinematic snapshot of ``inp``: its ``tool`` if given, else computed at ``q``."""
-        if inp.tool is None:
-            return ToolState(inp.q, *self._tool_kinematics(inp.q))
-        R, p, J = inp.tool
-        return ToolState(inp.q, J, R, p)
-
     def references(
         self,
         state: ToolState,
@@ -1037,7 +1030,9 @@ class QPAdmittanceController:
         if force_valve_base is None:
             return (0.0, 0.0, 0.0)
         s = self.settings
-        f0, f1, f2 = _perp(force_valve_base.tolist(), z)
+        (f0, f1, f2), (z0, z1, z2) = force_valve_base.tolist(), z
+        fz = f0 * z0 + f1 * z1 + f2 * z2
+        f0, f1, f2 = f0 - fz * z0, f1 - fz * z1, f2 - fz * z2  # P⊥ f_V
         k = s.force_gain_m_per_Ns
         speed = k * math.sqrt(f0 * f0 + f1 * f1 + f2 * f2)
         if speed > s.max_lateral_speed_m_s:
@@ -1070,73 +1065,69 @@ class QPAdmittanceController:
             diagnostics=diagnostics or ControllerDiagnostics(),
         )
 
-    @staticmethod
-    def _invalid(inp: ControllerInput) -> str | None:
-        """Why ``inp``'s values cannot be used (None if they can). A NaN or ±inf anywhere in
-        a vector makes its squared norm non-finite: one dot product per vector."""
+    def _update(self, inp: ControllerInput) -> ControllerOutput:
+        if not isinstance(inp, ControllerInput):
+            return self._fallback(inp, f"invalid input type {type(inp).__name__}")
         q, axis, force, demand = (
             inp.q,
             inp.valve_axis_base,
             inp.force_valve_base,
             inp.tilt_rate_base,
         )
+        # A NaN or ±inf anywhere in a vector makes its squared norm non-finite: one dot product
+        # per vector.
         if not math.isfinite(q @ q):
-            return "non-finite input: q"
+            return self._fallback(inp, "non-finite input: q")
         if axis is not None:
             axis_sq = axis @ axis
             if not math.isfinite(axis_sq):
-                return "non-finite input: valve_axis_base"
+                return self._fallback(inp, "non-finite input: valve_axis_base")
             if not math.sqrt(axis_sq) > _MIN_AXIS_NORM:
-                return "invalid input: valve_axis_base has zero length"
+                return self._fallback(inp, "invalid input: valve_axis_base has zero length")
         if force is not None and not math.isfinite(force @ force):
-            return "non-finite input: force_valve_base"
+            return self._fallback(inp, "non-finite input: force_valve_base")
         if demand is not None and not math.isfinite(demand @ demand):
-            return "non-finite input: tilt_rate_base"
+            return self._fallback(inp, "non-finite input: tilt_rate_base")
         if not math.isfinite(inp.t):
-            return "non-finite input: t"
-        return None
-
-    def _update(self, inp: ControllerInput) -> ControllerOutput:
-        if not isinstance(inp, ControllerInput):
-            return self._fallback(inp, f"invalid input type {type(inp).__name__}")
-        reason = self._invalid(inp)
-        if reason is not None:
-            return self._fallback(inp, reason)
-        state = self.tool_state(inp)
-        refs = self.references(
-            state, inp.valve_axis_base, inp.force_valve_base, inp.tilt_rate_base, bool(inp.turn)
-        )
+            return self._fallback(inp, "non-finite input: t")
+        if inp.tool is None:
+            state = ToolState(q, *self._tool_kinematics(q))
+        else:
+            R, p, J = inp.tool
+            state = ToolState(q, J, R, p)
+        refs = self.references(state, axis, force, demand, bool(inp.turn))
         qp = self.composer.compose(state, refs)
-        solution = self.backend.solve(qp)
-        diagnostics = {
-            "tilt_error_rad": refs.tilt_error_rad,
-            "omega_tilt_base": np.array(refs.omega_tilt_base),
-            "v_lateral_base": np.array(refs.v_lateral_base),
-            "total_tilt_rad": self.tilt_limit.angle_rad,  # as measured by compose
-            "total_shift_m": self.shift_limit.distance_m,
-            "iterations": solution.iterations,
-            "solve_time_s": solution.solve_time_s,
-        }
-        return self._output(inp, solution, diagnostics, qp)
+        return self._output(inp, self.backend.solve(qp), refs, qp)
+
+    def _diagnostics(
+        self, refs: TaskReferences, solution: QPSolution, activity: tuple | None = None
+    ) -> ControllerDiagnostics:
+        # Positional, in field order: this runs every tick.
+        return ControllerDiagnostics(
+            refs.tilt_error_rad,
+            np.array(refs.omega_tilt_base),
+            np.array(refs.v_lateral_base),
+            self.tilt_limit.angle_rad,  # as measured by compose
+            self.shift_limit.distance_m,
+            solution.iterations,
+            solution.solve_time_s,
+            activity,
+        )
 
     def _output(
-        self,
-        inp: ControllerInput,
-        solution: QPSolution,
-        diagnostics: dict[str, Any],
-        qp: QPData,
+        self, inp: ControllerInput, solution: QPSolution, refs: TaskReferences, qp: QPData
     ) -> ControllerOutput:
-        """The command from ``solution`` of ``qp`` (``l ≤ [I; C] dq ≤ u``), or the fallback;
-        ``diagnostics``: the :class:`ControllerDiagnostics` fields but the active rows."""
+        """The command from ``solution`` of ``qp`` (``l ≤ [I; C] dq ≤ u``), or the fallback."""
         x = solution.x
         if solution.status != "solved":
-            return self._fallback(inp, solution.status, ControllerDiagnostics(**diagnostics))
+            return self._fallback(inp, solution.status, self._diagnostics(refs, solution))
         if x is None or not math.isfinite(float(x @ x)):
             reason = "solver returned a non-finite solution"
-            return self._fallback(inp, reason, ControllerDiagnostics(**diagnostics))
+            return self._fallback(inp, reason, self._diagnostics(refs, solution))
         # Solver tolerance (~eps) may leave the joint box by a hair: clip onto it.
-        dq = np.maximum(x, qp.lower[:N_JOINTS])
-        np.minimum(dq, qp.upper[:N_JOINTS], out=dq)  # = np.clip
+        box_lower, box_upper = self.composer.box_bounds
+        dq = np.maximum(x, box_lower)
+        np.minimum(dq, box_upper, out=dq)  # = np.clip
         # A dq (the identity rows' is dq) and the bounds, copied: the buffers are reused.
         lower, upper = self.composer.bounds_copy()
         activity = (
@@ -1147,11 +1138,7 @@ class QPAdmittanceController:
             10.0 * self.settings.solver_eps,
         )
         return ControllerOutput(
-            t=float(inp.t),
-            dq=dq,
-            ok=True,
-            status="solved",
-            diagnostics=ControllerDiagnostics(**diagnostics, activity=activity),
+            float(inp.t), dq, True, "solved", self._diagnostics(refs, solution, activity)
         )
 
     def _fast_tool_kinematics(self):
@@ -1195,21 +1182,20 @@ class QPAdmittanceController:
 # -- benchmark helper -------------------------------------------------------------------------
 
 
-def time_controller(n_ticks: int = 2000, backend: str = "osqp", warmup: int = 100) -> dict:
+def time_controller(settings: ControllerSettings, n_ticks: int = 2000, warmup: int = 100) -> dict:
     """Wall time of :meth:`QPAdmittanceController.update` in a closed kinematic loop.
 
-    Scene: nominal Gen3 at ``HOME_Q``, valve axis 3° from z_G, a 5 N lateral force, turning,
-    with the configuration's default ``[controller]`` settings (``backend`` replaced);
+    ``settings``: from the configuration, e.g. ``AlignConfig().controller.to_settings()``
+    (this module cannot build them itself: align_ctrl.config imports it). Scene: nominal
+    Gen3 at ``HOME_Q``, valve axis 3° from z_G, a 5 N lateral force, turning;
     ``q += dq · 1 ms`` after every tick, so the QP changes as it would at 1 kHz. Returns
     ``{"backend", "n_ticks", "median_us", "p90_us", "p99_us", "max_us", "failures"}`` (µs,
     ``time.perf_counter_ns`` around ``update`` only; the garbage collector is paused).
     """
-    from align_ctrl.config import AlignConfig  # here: align_ctrl.config imports this module
     from align_ctrl.gen3 import HOME_Q
 
     kin = Gen3Kinematics()
     q = np.array(HOME_Q)
-    settings = replace(AlignConfig().controller.to_settings(), backend=backend)
     ctrl = QPAdmittanceController(kin, settings, q)
     z = kin.gripper_axis(q)
     R = kin.tool_pose(q).rotation
@@ -1233,7 +1219,7 @@ def time_controller(n_ticks: int = 2000, backend: str = "osqp", warmup: int = 10
         if gc_was_enabled:
             gc.enable()
     return {
-        "backend": backend,
+        "backend": settings.backend,
         "n_ticks": n_ticks,
         "median_us": float(np.median(times)),
         "p90_us": float(np.percentile(times, 90)),

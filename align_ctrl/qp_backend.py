@@ -156,6 +156,10 @@ class OsqpBackend:
             self.infinity = _OSQP_INFTY_DEFAULT
         self._lower = np.empty(m)  # bounds clipped to ±infinity, as OSQP.update would
         self._upper = np.empty(m)
+        # The clip limits as arrays: a ufunc call with an array is ~2× cheaper than with a
+        # Python float it must convert first.
+        self._neg_infinity = np.full(m, -self.infinity)
+        self._infinity = np.full(m, self.infinity)
         self.osqp_version = osqp.__version__ if osqp_version is None else osqp_version
         ext = getattr(self._osqp, "_solver", None)
         private = ("update_data_vec", "update_data_mat", "solve")
@@ -177,19 +181,18 @@ class OsqpBackend:
         """Update the workspace with ``qp`` (same shape and pattern) and solve, warm-started.
         Never raises: a solver error is a status."""
         try:
-            np.take(qp.H, self._P_index, out=self._Px)
-            np.copyto(self._Ax_C, qp.C.T)
-            lower = np.maximum(qp.lower, -self.infinity, out=self._lower)
-            upper = np.minimum(qp.upper, self.infinity, out=self._upper)
+            qp.H.take(self._P_index, out=self._Px)  # the method: no np.take wrapper (~1 µs)
+            self._Ax_C[...] = qp.C.T
+            lower = np.maximum(qp.lower, self._neg_infinity, out=self._lower)
+            upper = np.minimum(qp.upper, self._infinity, out=self._upper)
             ext = self._ext
             if ext is not None:
                 try:
                     # What OSQP.update calls, in its order (the vectors, then the matrices'
-                    # values); a nonzero return is an OSQP error code.
-                    code = ext.update_data_vec(q=qp.g, l=lower, u=upper)
-                    code = code or ext.update_data_mat(
-                        P_x=self._Px, P_i=None, A_x=self._Ax, A_i=None
-                    )
+                    # values), positionally in the verified signatures (q, l, u) and (P_x,
+                    # P_i, A_x, A_i) (keywords cost ~1 µs); nonzero = an OSQP error code.
+                    code = ext.update_data_vec(qp.g, lower, upper)
+                    code = code or ext.update_data_mat(self._Px, None, self._Ax, None)
                 except (TypeError, AttributeError):
                     # Private signatures other than the verified ones: the public API from
                     # now on (this tick included).

@@ -363,7 +363,7 @@ def test_settings_are_validated():
 
 
 def test_time_controller_reports_percentiles():
-    result = time_controller(n_ticks=20, warmup=2)
+    result = time_controller(SETTINGS, n_ticks=20, warmup=2)
     assert result["failures"] == 0
     assert 0 < result["median_us"] <= result["p99_us"] <= result["max_us"]
 
@@ -483,7 +483,7 @@ def test_composed_qp_is_the_documented_qp():
     ctrl = _controller(q_start=q_start)
     for inp in _random_inputs(rng, 300, q_start):
         (H, g, A, lower, upper), refs = _reference_qp(ctrl, inp)
-        state = ctrl.tool_state(inp)
+        state = ToolState.at(KIN, inp.q)
         qp = ctrl.composer.compose(
             state,
             ctrl.references(

@@ -190,7 +190,7 @@ class AlignmentPipeline:
         """The QP's joint velocity command from what :meth:`sense` returned."""
         tool, force_base, estimate = sensed
         mode = self.settings.mode
-        valve_axis = None
+        valve_axis = tilt_rate_base = None
         if mode == "estimator":
             if estimate.ready and estimate.valve_axis_base is not None:
                 valve_axis = estimate.valve_axis_base
@@ -200,21 +200,21 @@ class AlignmentPipeline:
             # tilt rate (no valve axis).
             z_g = tool[0][:, 2]
             lp = self._torque_lp
-            omega = tilt_rate(
+            tilt_rate_base = tilt_rate(
                 lp - (lp @ z_g) * z_g,
                 self.settings.admittance_gain,
                 self.controller_settings.max_tilt_rate_rad_s,
-            )
-            return self.controller.update(
-                ControllerInput(
-                    t=t, q=q, force_valve_base=force_base, tool=tool, tilt_rate_base=omega
-                )
             )
         else:
             force_base = None
         return self.controller.update(
             ControllerInput(
-                t=t, q=q, valve_axis_base=valve_axis, force_valve_base=force_base, tool=tool
+                t=t,
+                q=q,
+                valve_axis_base=valve_axis,
+                force_valve_base=force_base,
+                tool=tool,
+                tilt_rate_base=tilt_rate_base,
             )
         )
 

@@ -136,6 +136,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from align_ctrl.config import AlignConfig, SpringsConfig
+from align_ctrl.controller import tilt_rate  # the QP controller's tilt law, batched
 from align_ctrl.metrics import ClosedLoopRecord, closed_loop_metrics
 from sim.closed_loop import turn_ticks
 from sim.study.params import base_point, point_config
@@ -522,7 +523,6 @@ def reduced_records(
     bias = a["bias"]
     coulomb_lag = a["coulomb_Nm"] / K_true  # rad
     gain, max_rate = a["tilt_gain_per_s"], np.radians(a["max_tilt_rate_deg_s"])
-    from align_ctrl.controller import tilt_rate  # the QP controller's tilt law, batched
 
     k_f = a["force_gain_m_per_Ns"]
     adm = a["admittance"]

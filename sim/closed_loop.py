@@ -130,10 +130,13 @@ def sensor_transport(config: AlignConfig) -> str:
 
 
 def prepare_closed_loop(
-    config: AlignConfig, *, transport: str = "sim", faults: Any = None
+    config: AlignConfig, *, transport: str | None = None, faults: Any = None
 ) -> ClosedLoopParts:
     """Build the world, the sensor path, the controller and the supervisor of ``config`` —
-    the one construction `align-ctrl sim`, the studies and the benchmarks share."""
+    the one construction `align-ctrl sim`, the studies and the benchmarks share.
+    ``transport`` (default: the one ``[hardware]`` names, :func:`sensor_transport`)."""
+    if transport is None:
+        transport = sensor_transport(config)
     world = build_world(config)
     sensor, close_sensor = world.sensor(transport, faults=faults)
     closers = [close_sensor]
@@ -219,7 +222,7 @@ class TurnRecorder(LoopObserver):
 def run_closed_loop(
     config: AlignConfig,
     *,
-    transport: str = "sim",
+    transport: str | None = None,
     faults: Any = None,
     record_every: int = 1,
     log=None,
@@ -227,7 +230,8 @@ def run_closed_loop(
 ) -> ClosedLoopRun:
     """Run one closed-loop turn of ``config``; returns the recorded arrays (truth, signals).
 
-    ``transport``: how the F/T samples reach the loop (``sim``: in process; ``netft-udp`` /
+    ``transport``: how the F/T samples reach the loop (default: what ``[hardware]`` says, see
+    :func:`sensor_transport`; ``sim``: in process; ``netft-udp`` /
     ``netft-can``: through the device emulator and the real driver, with optional
     :class:`sim.faults.FaultSpec` ``faults``). ``log``: an open
     :class:`align_ctrl.runlog.ClosedLoopLogWriter` that receives every tick. The loop is

@@ -21,7 +21,7 @@ import pytest
 from align_ctrl.cli.wiring import open_devices, prepare_loop
 from align_ctrl.config import AlignConfig, ConfigError, _leaves
 from align_ctrl.loop import runner_settings
-from sim.closed_loop import prepare_closed_loop, sensor_transport
+from sim.closed_loop import prepare_closed_loop
 
 DEFAULT = AlignConfig()
 
@@ -128,7 +128,7 @@ def _pipeline_picture(pipeline) -> dict:
 def _sim_picture(config: AlignConfig) -> dict:
     """What `align-ctrl sim` builds (sim/closed_loop.py: prepare_closed_loop)."""
     try:
-        parts = prepare_closed_loop(config, transport=sensor_transport(config))
+        parts = prepare_closed_loop(config)  # the transport [hardware] names, as `sim` uses
     except (ValueError, ConfigError) as error:
         return {"error": str(error)}
     try:

@@ -191,9 +191,7 @@ def run(args: argparse.Namespace) -> int:
                 path, config={"config": config.model_dump(mode="json"), "controller": name}
             )
         try:
-            outcome = run_closed_loop(
-                config.overlay({"controller.mode": name}), transport=transport, log=log
-            )
+            outcome = run_closed_loop(config.overlay({"controller.mode": name}), log=log)
         finally:
             if log is not None:
                 log.close()

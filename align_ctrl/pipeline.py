@@ -31,7 +31,6 @@ from align_ctrl.controller import (
     ControllerOutput,
     ControllerSettings,
     QPAdmittanceController,
-    tilt_rate,
 )
 from align_ctrl.estimator import (
     EstimatorSettings,
@@ -195,16 +194,10 @@ class AlignmentPipeline:
             if estimate.ready and estimate.valve_axis_base is not None:
                 valve_axis = estimate.valve_axis_base
         elif mode == "admittance":
-            # Tilt rate ∝ filtered torque ⊥ z_G (the torque loop's mean is K|n|/2 along
-            # z_G × z_V) through the controller's tilt law, handed to the QP as the demanded
-            # tilt rate (no valve axis).
-            z_g = tool[0][:, 2]
-            lp = self._torque_lp
-            tilt_rate_base = tilt_rate(
-                lp - (lp @ z_g) * z_g,
-                self.settings.admittance_gain,
-                self.controller_settings.max_tilt_rate_rad_s,
-            )
+            # Tilt rate ∝ filtered torque (the torque loop's mean is K|n|/2 along z_G × z_V),
+            # handed to the QP as the demanded tilt rate: the controller keeps its part ⊥ z_G
+            # and clips it to max_tilt_rate (its tilt law, with gain 1).
+            tilt_rate_base = self.settings.admittance_gain * self._torque_lp
         else:
             force_base = None
         return self.controller.update(

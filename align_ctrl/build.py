@@ -18,7 +18,17 @@ from align_ctrl.config import AlignConfig
 from align_ctrl.pipeline import AlignmentPipeline, PipelineSettings
 from align_ctrl.supervisor import Supervisor
 
-__all__ = ["belief_R_base_sensor", "build_pipeline", "build_supervisor", "pipeline_settings"]
+__all__ = [
+    "ESTIMATE_MODES",
+    "belief_R_base_sensor",
+    "build_pipeline",
+    "build_supervisor",
+    "pipeline_settings",
+]
+
+# The ``[controller] mode``s whose commands depend on the estimator's estimate (the others run
+# the estimator alongside, for the record, and never act on it).
+ESTIMATE_MODES = frozenset({"estimator"})
 
 
 def pipeline_settings(config: AlignConfig) -> PipelineSettings:
@@ -64,7 +74,7 @@ def build_pipeline(
         R_base_sensor,
         q_start,
         pipeline_settings(config),
-        config.controller.to_settings(),
+        config.controller_settings(),
         config.loop_estimator_settings(),
     )
 
@@ -74,8 +84,14 @@ def build_supervisor(
     pipeline: AlignmentPipeline,
     describe_sensor: Callable[[int], str] | None = None,
 ) -> Supervisor:
-    """The safety supervisor of ``[supervisor]`` for ``pipeline``'s arm model."""
+    """The safety supervisor of ``[supervisor]`` for ``pipeline``'s arm model and mode: the
+    estimator's alarm can stop only a controller that uses the estimate (mode ``estimator``;
+    the open-loop and admittance baselines are stopped by the checks that concern them)."""
     kin = pipeline.kinematics
     return Supervisor(
-        config.supervisor.to_settings(), kin.lower_limits, kin.upper_limits, describe_sensor
+        config.supervisor.to_settings(),
+        kin.lower_limits,
+        kin.upper_limits,
+        describe_sensor,
+        estimate_in_use=pipeline.settings.mode in ESTIMATE_MODES,
     )

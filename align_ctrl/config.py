@@ -176,6 +176,12 @@ class RobotConfig(_Strict):
     calibration_file: str | None = Field(
         None, description="-, TOML file with a [robot.calibration] table, relative to this file"
     )
+    joint_stiffness_Nm_per_deg: float = Field(
+        0.5,
+        gt=0,
+        description="N·m/deg, the stiffness of every joint the controller believes (Gen3"
+        " low-compliance mode, paper III-A; inf: a rigid arm); scales the lateral force law",
+    )
 
     @field_validator("tool_offset", mode="before")
     @classmethod
@@ -223,6 +229,11 @@ class EstimatorConfig(_Strict):
     k_learning_min_tilt_rad: float = Field(
         0.0, ge=0, description="rad, ... and > this RMS tilt (closed loop: above the wobble)"
     )
+    k_learning_after_ready: bool = Field(
+        False,
+        description="-, count tilt for learning k only once the estimate is ready (closed"
+        " loop: nothing tilts the gripper before, so earlier tilt is the arm's compliance)",
+    )
     tilt_filter_s: float = Field(
         0.05, gt=0, description="s, low-pass time constant on z_G before forming Δn"
     )
@@ -253,7 +264,13 @@ class EstimatorConfig(_Strict):
         8.0, gt=0, description="-, alarm at this many noise stds of window RMS residual ..."
     )
     residual_floor_Nm: float = Field(
-        0.02, gt=0, description="N·m, ... or this floor, whichever is larger"
+        0.02, gt=0, description="N·m, ... or this floor, whichever is larger ..."
+    )
+    residual_loop_fraction: float = Field(
+        0.05,
+        ge=0,
+        description="-, ... or this fraction of the loop's recent peak |τ_xy| (model error"
+        " grows with the loop: ~1.5 % of it at 15° in closed loop)",
     )
 
     @field_validator("*")
@@ -278,13 +295,16 @@ class EstimatorConfig(_Strict):
 
 
 def _closed_loop_overrides() -> dict[str, Any]:
-    # Follow the current misalignment (forgetting) while the controller tilts, learn k only
-    # from tilts above the wobble, tolerate the first-order error of the Δn terms in the
-    # residual monitor while the arm tilts fast, refit on the second core.
+    # Follow the current misalignment (forgetting) while the controller tilts; learn k only
+    # from the controller's own tilts (after ready, above the wobble); form Δn from a z_G
+    # low-pass short against the tilt rate (its lag times K is a residual: 0.27 N·m at
+    # 8°/s with 50 ms); refit on the second core.
     return {
-        "forgetting_time_s": 2.5,
-        "residual_floor_Nm": 0.3,
-        "k_learning_min_tilt_rad": 0.02,
+        "forgetting_time_s": 1.0,
+        "residual_floor_Nm": 0.05,
+        "k_learning_min_tilt_rad": 0.003,
+        "k_learning_after_ready": True,
+        "tilt_filter_s": 0.002,
         "ready_min_turns": 0.1,
         "refit_worker": True,
         "refit_publish_samples": 20,
@@ -322,10 +342,12 @@ class ControllerConfig(_Strict):
         description="rad/s, about the gripper axis (sign = direction; 2π/10: 10 s per turn)",
     )
     tilt_gain_per_s: float = Field(
-        3.0, gt=0, description="1/s, tilt rate per rad of estimated misalignment"
+        12.0, gt=0, description="1/s, tilt rate per rad of estimated misalignment"
     )
-    max_tilt_rate_deg_s: float = Field(4.0, gt=0, description="deg/s, bound on the tilt rate")
-    max_total_tilt_deg: float = Field(10.0, gt=0, description="deg, largest tilt from the start")
+    max_tilt_rate_deg_s: float = Field(8.0, gt=0, description="deg/s, bound on the tilt rate")
+    max_total_tilt_deg: float = Field(
+        17.0, gt=0, description="deg, largest tilt from the start (the envelope is 0-15°)"
+    )
     force_gain_m_per_Ns: float = Field(
         2.0e-4, ge=0, description="(m/s)/N, lateral force admittance"
     )
@@ -373,13 +395,19 @@ class ControllerConfig(_Strict):
             raise ValueError("must be finite and nonzero (rad/s)")
         return value
 
-    def to_settings(self) -> ControllerSettings:
+    def to_settings(
+        self, *, joint_stiffness_Nm_per_deg: float, contact_k_N_per_m: float
+    ) -> ControllerSettings:
+        """The controller's settings, with the beliefs it needs from ``[robot]`` and
+        ``[contact]`` (:meth:`AlignConfig.controller_settings` passes them)."""
         return ControllerSettings(
             turn_rate_rad_s=self.turn_rate_rad_s,
             tilt_gain_per_s=self.tilt_gain_per_s,
             max_tilt_rate_rad_s=math.radians(self.max_tilt_rate_deg_s),
             max_total_tilt_rad=math.radians(self.max_total_tilt_deg),
             force_gain_m_per_Ns=self.force_gain_m_per_Ns,
+            arm_joint_compliance_rad_per_Nm=math.radians(1.0) / joint_stiffness_Nm_per_deg,
+            contact_lateral_stiffness_N_per_m=2.0 * contact_k_N_per_m,
             max_lateral_speed_m_s=self.max_lateral_speed_m_s,
             max_total_shift_m=self.max_total_shift_m,
             posture_gain_per_s=self.posture_gain_per_s,
@@ -419,7 +447,7 @@ class SupervisorConfig(_Strict):
     )
     max_torque_Nm: float = Field(8.0, gt=0, description="N·m, |τ| at the sensor")
     max_total_tilt_deg: float = Field(
-        12.0, gt=0, description="deg, from the start pose (the QP keeps [controller]'s)"
+        20.0, gt=0, description="deg, from the start pose (the QP keeps [controller]'s)"
     )
     max_total_shift_m: float = Field(
         0.03, gt=0, description="m, from the start pose (the QP keeps [controller]'s)"
@@ -697,6 +725,13 @@ class AlignConfig(_Strict):
             message = f"[estimator] with the [closed_loop.estimator] overrides: {problems}"
             raise ValueError(message) from None
         return self
+
+    def controller_settings(self) -> ControllerSettings:
+        """[controller] with the beliefs it uses from [robot] (joint stiffness) and [contact]."""
+        return self.controller.to_settings(
+            joint_stiffness_Nm_per_deg=self.robot.joint_stiffness_Nm_per_deg,
+            contact_k_N_per_m=self.contact.k,
+        )
 
     def loop_estimator_settings(self) -> EstimatorSettings:
         """[estimator] with the [closed_loop.estimator] overrides, as the loop uses it."""

@@ -96,7 +96,7 @@ class ControllerSettings:
 
     Every field is required: the defaults live in the configuration only (``[controller]`` of
     :mod:`align_ctrl.config`, listed with units in config/default.toml), so build these with
-    ``AlignConfig().controller.to_settings()`` and change fields with ``dataclasses.replace``.
+    ``AlignConfig().controller_settings()`` and change fields with ``dataclasses.replace``.
 
     Attributes:
         turn_rate_rad_s: Commanded tool angular velocity about z_G, rad/s (sign = direction,
@@ -105,7 +105,15 @@ class ControllerSettings:
             vector (rad) → first-order decay of the tilt error with time constant 1/gain.
         max_tilt_rate_rad_s: Bound on the tool angular velocity perpendicular to z_G, rad/s.
         max_total_tilt_rad: Largest angle between z_G and its value at start, rad.
-        force_gain_m_per_Ns: Lateral force admittance, (m/s)/N.
+        force_gain_m_per_Ns: Lateral force admittance on a rigid arm, (m/s)/N: the lateral
+            force then decays at ``contact_lateral_stiffness_N_per_m × force_gain`` (1/s).
+        arm_joint_compliance_rad_per_Nm: The controller's belief of each joint's compliance
+            1/K_j, rad/(N·m) (0: a rigid arm). A compliant arm absorbs most of a commanded
+            shift in its joints (Gen3 low-compliance mode: ~0.01 m/N at the tool against the
+            grasp's 5e-5 m/N), so the lateral law scales the command by the series
+            compliance: ``v = k_f (I + K_c J_v K_j⁻¹ J_vᵀ) P⊥ f``, which keeps the decay rate
+            of the force at ``K_c k_f`` whatever the arm's stiffness.
+        contact_lateral_stiffness_N_per_m: K_c = 2 k, the grasp's lateral stiffness, N/m.
         max_lateral_speed_m_s: Bound on the commanded lateral speed of the grasp centre, m/s.
         max_total_shift_m: Largest distance of the tool origin from its start position, m.
         posture_gain_per_s: Null-space pull towards the start posture, 1/s.
@@ -132,6 +140,8 @@ class ControllerSettings:
     max_tilt_rate_rad_s: float
     max_total_tilt_rad: float
     force_gain_m_per_Ns: float
+    arm_joint_compliance_rad_per_Nm: float
+    contact_lateral_stiffness_N_per_m: float
     max_lateral_speed_m_s: float
     max_total_shift_m: float
     posture_gain_per_s: float
@@ -174,11 +184,13 @@ class ControllerSettings:
             "weight_tilt",
             "weight_translation",
             "solver_eps",
+            "contact_lateral_stiffness_N_per_m",
         ):
             check(name, finite(name) > 0, "> 0")
         for name in (
             "tilt_gain_per_s",
             "force_gain_m_per_Ns",
+            "arm_joint_compliance_rad_per_Nm",
             "posture_gain_per_s",
             "weight_posture",
             "damping",
@@ -912,7 +924,7 @@ class QPAdmittanceController:
         if not isinstance(settings, ControllerSettings):
             raise TypeError(
                 "QPAdmittanceController needs ControllerSettings, e.g. "
-                f"AlignConfig().controller.to_settings(); got {type(settings).__name__}"
+                f"AlignConfig().controller_settings(); got {type(settings).__name__}"
             )
         self.kinematics = kinematics
         self.settings = s = settings
@@ -1016,7 +1028,7 @@ class QPAdmittanceController:
         return TaskReferences(
             s.turn_rate_rad_s if turn else 0.0,
             omega_tilt,
-            self._lateral_velocity(z, force_valve_base),
+            self._lateral_velocity(z, force_valve_base, state.J),
             self._posture_velocity(state.q),
             z,
             e_perp,
@@ -1025,14 +1037,25 @@ class QPAdmittanceController:
 
     # -- internals -----------------------------------------------------------------------------
 
-    def _lateral_velocity(self, z: Vec3, force_valve_base: NDArray[np.float64] | None) -> Vec3:
-        """``clip(k_f P⊥ f_V, max_lateral_speed)``, m/s (zero without a force)."""
+    def _lateral_velocity(
+        self, z: Vec3, force_valve_base: NDArray[np.float64] | None, J: NDArray[np.float64]
+    ) -> Vec3:
+        """``clip(k_f P⊥ (I + K_c C_arm) P⊥ f_V, max_lateral_speed)``, m/s (zero without a
+        force); ``C_arm = J_v K_j⁻¹ J_vᵀ`` the arm's translational compliance at the tool."""
         if force_valve_base is None:
             return (0.0, 0.0, 0.0)
         s = self.settings
         (f0, f1, f2), (z0, z1, z2) = force_valve_base.tolist(), z
         fz = f0 * z0 + f1 * z1 + f2 * z2
         f0, f1, f2 = f0 - fz * z0, f1 - fz * z1, f2 - fz * z2  # P⊥ f_V
+        if s.arm_joint_compliance_rad_per_Nm > 0.0:
+            # The series compliance: the arm's share of a commanded shift must be made up.
+            Jv = J[:3]
+            scale = s.contact_lateral_stiffness_N_per_m * s.arm_joint_compliance_rad_per_Nm
+            g0, g1, g2 = (Jv @ (Jv.T @ np.array((f0, f1, f2)))).tolist()
+            f0, f1, f2 = f0 + scale * g0, f1 + scale * g1, f2 + scale * g2
+            fz = f0 * z0 + f1 * z1 + f2 * z2
+            f0, f1, f2 = f0 - fz * z0, f1 - fz * z1, f2 - fz * z2
         k = s.force_gain_m_per_Ns
         speed = k * math.sqrt(f0 * f0 + f1 * f1 + f2 * f2)
         if speed > s.max_lateral_speed_m_s:
@@ -1185,7 +1208,7 @@ class QPAdmittanceController:
 def time_controller(settings: ControllerSettings, n_ticks: int = 2000, warmup: int = 100) -> dict:
     """Wall time of :meth:`QPAdmittanceController.update` in a closed kinematic loop.
 
-    ``settings``: from the configuration, e.g. ``AlignConfig().controller.to_settings()``
+    ``settings``: from the configuration, e.g. ``AlignConfig().controller_settings()``
     (this module cannot build them itself: align_ctrl.config imports it). Scene: nominal
     Gen3 at ``HOME_Q``, valve axis 3° from z_G, a 5 N lateral force, turning;
     ``q += dq · 1 ms`` after every tick, so the QP changes as it would at 1 kHz. Returns

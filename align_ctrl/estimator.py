@@ -144,7 +144,15 @@ class EstimatorSettings:
         residual_window: Samples in the residual monitor's moving window.
         residual_alarm_sigma: Alarm when the window's RMS residual exceeds this many noise
             stds...
-        residual_floor_Nm: ...or this floor, whichever is larger, N·m (unmodelled effects).
+        residual_floor_Nm: ...or this floor, whichever is larger, N·m (unmodelled effects)...
+        residual_loop_fraction: ...or this fraction of the loop's recent peak |τ_xy − b|
+            (a peak hold that decays with ``forgetting_time_s``): the model's error grows with
+            the loop (first-order Δn, compliance), a slip's or contact loss's with it too.
+        k_learning_after_ready: Count tilt activity for K only from the moment the estimate
+            is ready. In closed loop nothing tilts the gripper before that, so any earlier
+            tilt is the arm's compliance answering the loop torque — motion proportional to
+            the torque, which cannot tell K from the loop shape (learning K from it ran K
+            down to a tenth at 10°).
     """
 
     harmonics: int
@@ -167,6 +175,8 @@ class EstimatorSettings:
     residual_window: int
     residual_alarm_sigma: float
     residual_floor_Nm: float
+    residual_loop_fraction: float
+    k_learning_after_ready: bool
 
     def __post_init__(self) -> None:
         positive = (
@@ -195,6 +205,8 @@ class EstimatorSettings:
         for name in ("harmonics", "solve_interval", "gauss_newton_iterations", "residual_window"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"EstimatorSettings.{name} must be an integer >= 1")
+        if not (math.isfinite(self.residual_loop_fraction) and self.residual_loop_fraction >= 0):
+            raise ValueError("EstimatorSettings.residual_loop_fraction must be a number >= 0")
         if not (self.k_learning_min_tilt_rad >= 0):
             raise ValueError("EstimatorSettings.k_learning_min_tilt_rad must be >= 0")
         if not (self.forgetting_time_s > 0):
@@ -347,6 +359,9 @@ class TangencyEstimator:
         self._weight = 0.0
         self._t_flush = math.nan
         self._dn_square_sum = 0.0
+        self._tilt_samples = 0
+        self._tilt_moments = (0.0, 0.0, 0.0)  # forgetting means of a1, a2, |a|²
+        self._k_std = self._loop_fit.prior_std()[2]
         self._learning_k = False
         self._H_batch = np.zeros((32, b))
         self._Y_batch = np.zeros((32, 2))
@@ -361,6 +376,11 @@ class TangencyEstimator:
         self._window = [0.0] * int(self.settings.residual_window)
         self._window_sum = 0.0
         self._window_filled = 0
+        self._window_samples = [(0.0, 0.0, 0.0, 0.0, 0.0)] * int(self.settings.residual_window)
+        self._window_tz_sum = 0.0
+        self._held_limit, self._held_until = 0.0, 0
+        self._loop_peak = 0.0  # N·m, decaying peak of |τ_xy − b|
+        self._tz_block_mean = math.nan  # N·m, τ_z's mean over the last complete window
         self._alarm = False
         self._alarm_reason = ""
         self._dirty = False
@@ -373,6 +393,71 @@ class TangencyEstimator:
         s = self.settings
         return max(s.residual_alarm_sigma * self._noise, s.residual_floor_Nm)
 
+    def _tilt_weight_step(self, t_prev: float, t: float) -> float:
+        """Weight of a new sample in the tilt moments: the fit's forgetting (or a mean)."""
+        tau = self.settings.forgetting_time_s
+        if math.isfinite(tau) and math.isfinite(t_prev):
+            return min(max(t - t_prev, 0.0) / tau, 1.0)
+        return 1.0 / max(self._tilt_samples, 1)
+
+    def _current_limit(self) -> float:
+        """The residual monitor's limit now, N·m: the noise, the floor or a fraction of the
+        loop, plus what K's uncertainty allows. A K off by δK mispredicts the torque of a
+        tilt Δn by δK |∂S/∂n| |Δn| (|∂S/∂n| ≤ 0.5 at n = 0): over data whose tilt spreads
+        by σ_Δn the fit can be bent by about that, so 3 σ_K × 0.5 σ_Δn is allowed. Once K
+        is learnt from the tilt, σ_K — and this term — shrink."""
+        m1, m2, mm = self._tilt_moments
+        spread = math.sqrt(max(mm - m1 * m1 - m2 * m2, 0.0))
+        limit = (
+            max(self._alarm_limit, self.settings.residual_loop_fraction * self._loop_peak)
+            + 1.5 * self._k_std * spread
+        )
+        if self._count < self._held_until:  # the window still holds the previous model's
+            limit = max(limit, self._held_limit)
+        return limit
+
+    def _diagnose(self, t: float, rms: float, limit: float, tz_step: float) -> str:
+        """The alarm's reason from what the window measured, with the numbers that decided it:
+        a step about the valve axis (the fingers slipped), the loop torque gone (contact
+        loss), a steady offset in τ_xy (a jump of the sensor's bias) or a scatter."""
+        n = len(self._window_samples)
+        head = (
+            f"model mismatch at t = {t:.4f} s: residual RMS {rms:.4f} N·m over {n} samples"
+            f" (limit {limit:.4f} N·m)"
+        )
+        if abs(tz_step) > limit:
+            return (
+                f"{head}; finger slip: the torque about the valve axis τ_z stepped by"
+                f" {tz_step:+.4f} N·m within {n} samples"
+            )
+        # The samples that carry the mismatch (all of the window when none stands out).
+        outliers = [s for s in self._window_samples if math.hypot(s[0], s[1]) > limit]
+        outliers = outliers or self._window_samples
+        k = len(outliers)
+        measured = math.sqrt(
+            sum((px + rx) ** 2 + (py + ry) ** 2 for rx, ry, px, py, _ in outliers) / k
+        )
+        model = math.sqrt(sum(px * px + py * py for _, _, px, py, _ in outliers) / k)
+        if model > 2.0 * limit and measured < 0.25 * model:
+            return (
+                f"{head}; contact loss: the loop torque |τ_xy − b| fell to {measured:.4f} N·m"
+                f" RMS where the model expects {model:.4f} N·m ({k} samples)"
+            )
+        mean_rx = sum(s[0] for s in outliers) / k
+        mean_ry = sum(s[1] for s in outliers) / k
+        steady = math.hypot(mean_rx, mean_ry)
+        spread = math.sqrt(max(sum(s[0] ** 2 + s[1] ** 2 for s in outliers) / k - steady**2, 0.0))
+        if steady > 2.0 * spread:
+            return (
+                f"{head}; a steady offset ({mean_rx:+.4f}, {mean_ry:+.4f}) N·m in τ_xy over {k}"
+                " samples that the loop does not explain (a jump of the sensor's bias, or a"
+                " slip without a step in τ_z)"
+            )
+        return (
+            f"{head}; scatter about the model (mean {steady:.4f} N·m, spread {spread:.4f} N·m"
+            f" over {k} samples): vibration or noise above the estimate's, or a sensor fault"
+        )
+
     def _raise_alarm(self, reason: str) -> None:
         if not self._alarm:
             self._alarm = True
@@ -381,7 +466,7 @@ class TangencyEstimator:
     # -- per-sample work (O(1)) ------------------------------------------------------------
 
     def _regressors(self, theta: float, dn1: float, dn2: float) -> list[float]:
-        """Basis at θ: 1, cos 2hθ, sin 2hθ (h = 1..H), then (1, cos 2θ, sin 2θ) × Δn1, × Δn2."""
+        """Basis at θ: h = (1, cos 2hθ, sin 2hθ; h = 1..H), then h × Δn1, h × Δn2."""
         c2, s2 = math.cos(2.0 * theta), math.sin(2.0 * theta)
         h = [1.0]
         c, s = c2, s2
@@ -389,7 +474,7 @@ class TangencyEstimator:
             h.append(c)
             h.append(s)
             c, s = c * c2 - s * s2, s * c2 + c * s2
-        return [*h, dn1, dn1 * c2, dn1 * s2, dn2, dn2 * c2, dn2 * s2]
+        return [*h, *[dn1 * v for v in h], *[dn2 * v for v in h]]
 
     def _misalignment_change(self, z_gripper_base, t: float) -> tuple[float, float]:
         # Float arithmetic on the 3-vectors (each NumPy call on a 3-vector costs ~1 µs); the
@@ -439,24 +524,40 @@ class TangencyEstimator:
         dn1, dn2 = self._misalignment_change(z, t)
         h = self._regressors(theta, dn1, dn2)
         tx, ty = values[3], values[4]
+        # Peak hold of the loop's size |τ_xy − b|, decaying with the forgetting time: the
+        # data the fit is made of (the alarm limit scales with it).
+        bx, by = self._p[3], self._p[4]
+        size = math.hypot(tx - bx, ty - by)
+        tau = self.settings.forgetting_time_s
+        if math.isfinite(tau) and math.isfinite(self._t):
+            self._loop_peak *= math.exp(-max(t - self._t, 0.0) / tau)
+        if size > self._loop_peak:
+            self._loop_peak = size
 
         if self._ready:
             c = self._coeffs_list
-            rx = tx - sum(map(operator.mul, h, c[0]))  # len(h) == len(c[i]) by construction
-            ry = ty - sum(map(operator.mul, h, c[1]))
+            px = sum(map(operator.mul, h, c[0]))  # len(h) == len(c[i]) by construction
+            py = sum(map(operator.mul, h, c[1]))
+            rx, ry = tx - px, ty - py
             window = self._window
             slot = self._count % len(window)
             self._window_sum += 0.5 * (rx * rx + ry * ry) - window[slot]
             window[slot] = 0.5 * (rx * rx + ry * ry)
+            if slot == 0 and self._window_filled == len(window):  # a block of τ_z is done
+                self._tz_block_mean = self._window_tz_sum / len(window)
+            self._window_tz_sum += values[5] - self._window_samples[slot][4]
+            self._window_samples[slot] = (rx, ry, px - bx, py - by, values[5])
             self._window_filled = min(self._window_filled + 1, len(window))
             if self._window_filled == len(window):
                 rms = math.sqrt(max(self._window_sum, 0.0) / len(window))
-                if rms > self._alarm_limit:
-                    self._raise_alarm(
-                        f"model mismatch at t = {t:.4f} s: residual RMS {rms:.4f} N·m"
-                        f" over {len(window)} samples > {self._alarm_limit:.4f} N·m (slip,"
-                        " contact loss or sensor fault)"
-                    )
+                limit = self._current_limit()
+                # A slip of the fingers shows first about the valve axis: the springs then
+                # hold K × the slip angle (1.9 N·m for 0.05 rad) where τ_xy moves by ~3 %.
+                # (Against the previous block of samples: τ_z itself follows the loop with
+                # O(K |n|²), slowly — 0.004 N·m per 10 ms at 5° — a slip is a step.)
+                tz_step = self._window_tz_sum / len(window) - self._tz_block_mean
+                if rms > limit or abs(tz_step) > limit:
+                    self._raise_alarm(self._diagnose(t, rms, limit, tz_step))
                     return
 
         row = self._pending
@@ -467,11 +568,21 @@ class TangencyEstimator:
             self._flush()
         self._yy_pending += tx * tx + ty * ty
         self._count += 1
-        self._t = t
+        t_prev, self._t = self._t, t
         self._dn = (dn1, dn2)
-        if z is not None:  # tilt activity, measured from the very first sample's axis
+        if z is not None and (self._ready or not self.settings.k_learning_after_ready):
             a1, a2 = self._tilt_from_origin()
             self._dn_square_sum += a1 * a1 + a2 * a2
+            self._tilt_samples += 1
+            # The spread of the tilt over the data the fit weighs (same forgetting): how far
+            # an error in K can bend the fit (see _current_limit).
+            w = self._tilt_weight_step(t_prev, t)
+            m1, m2, mm = self._tilt_moments
+            self._tilt_moments = (
+                m1 + w * (a1 - m1),
+                m2 + w * (a2 - m2),
+                mm + w * (a1 * a1 + a2 * a2 - mm),
+            )
         if theta < self._theta_min:
             self._theta_min = theta
         if theta > self._theta_max:
@@ -521,10 +632,10 @@ class TangencyEstimator:
         d1, d2 = self._dn
         if d1 == 0.0 and d2 == 0.0:
             return
-        i = self._n_base
+        i = b = self._n_base
         M = np.eye(self._n_basis)
-        M[i : i + 3, 0:3] -= d1 * np.eye(3)
-        M[i + 3 : i + 6, 0:3] -= d2 * np.eye(3)
+        M[i : i + b, 0:b] -= d1 * np.eye(b)
+        M[i + b : i + 2 * b, 0:b] -= d2 * np.eye(b)
         self._Lambda = M @ self._Lambda @ M.T
         self._eta = M @ self._eta
         self._p[0] += self._p[2] * d1
@@ -532,7 +643,7 @@ class TangencyEstimator:
         # The published coefficients follow (h'ᵀc' = hᵀc, c' = M⁻ᵀ c): the residual monitor
         # stays consistent while a spread refit runs with the new reference.
         c = self._coeffs.copy()
-        c[0:3] += d1 * c[i : i + 3] + d2 * c[i + 3 : i + 6]
+        c[0:b] += d1 * c[i : i + b] + d2 * c[i + b : i + 2 * b]
         self._coeffs = c
         self._coeffs_list = [c[:, 0].tolist(), c[:, 1].tolist()]
         self._z_ref_base = np.array(self._z_filtered)
@@ -575,7 +686,7 @@ class TangencyEstimator:
     def _problem(self) -> RefitProblem:
         """The refit's problem as of now (and the k-learning gate, which the estimate
         reports). The problem copies Λ and η: flushes update them in place while it runs."""
-        tilt_rms = math.sqrt(self._dn_square_sum / self._count)
+        tilt_rms = math.sqrt(self._dn_square_sum / max(self._tilt_samples, 1))
         gate = max(
             self.settings.k_learning_snr * self.settings.tilt_noise_rad,
             self.settings.k_learning_min_tilt_rad,
@@ -592,15 +703,31 @@ class TangencyEstimator:
         )
 
     def _publish(self, result: RefitResult) -> None:
+        if self._ready and self._window_filled:
+            # The residual window was filled against the model being replaced: its limit
+            # holds until the window has turned over (a refit that learns K shrinks σ_K —
+            # and the limit — at once, while the window still shows the old K's misfit).
+            self._held_limit = self._current_limit()
+            self._held_until = self._count + len(self._window)
         self._p = result.parameters.copy()  # writable: _reanchor moves m in place
         self._P = result.covariance
         self._coeffs = result.coefficients
         self._noise = result.noise_Nm
         self._coeffs_list = [self._coeffs[:, 0].tolist(), self._coeffs[:, 1].tolist()]
         self._alarm_limit = self._residual_limit()
+        self._k_std = math.sqrt(max(float(self._P[2, 2]), 0.0))
         # Latched: once the loop has been seen well enough the estimate stays usable as n → 0
         # (a relative direction std must grow as |n| shrinks; the alarm or reset() unlatch it).
-        self._ready = self._ready or self._is_ready()
+        if not self._ready and self._is_ready():
+            self._ready = True
+            # Tilt activity counts from here: before the estimate is ready nothing acts on it,
+            # so any tilt so far is the arm's own compliance answering the loop torque — a
+            # motion proportional to the torque, which cannot tell K apart from the loop shape
+            # (fitting K on it ran K down to a tenth of its value at 10° in closed loop).
+            if self.settings.k_learning_after_ready and self._z_ref_sensor is not None:
+                self._z_origin_sensor = self._z_filtered_sensor
+                self._dn_square_sum, self._tilt_samples = 0.0, 0
+                self._tilt_moments = (0.0, 0.0, 0.0)
         self._solves += 1  # published: latest() rebuilds its estimate
 
     def _n_and_cov(self) -> tuple[NDArray, NDArray]:
@@ -693,7 +820,7 @@ class _LoopFit:
     def __init__(self, model: ValveContact, settings: EstimatorSettings) -> None:
         self.H = int(settings.harmonics)
         self.n_base = 2 * self.H + 1  # 1, cos 2hθ, sin 2hθ
-        self.n_basis = self.n_base + 6  # then (1, cos 2θ, sin 2θ) × Δn1, × Δn2
+        self.n_basis = 3 * self.n_base  # then the same basis × Δn1, × Δn2
         self.K0 = 2.0 * model.k * model.r_gripper * model.r_valve
         self._iterations = int(settings.gauss_newton_iterations)
         m_std = settings.misalignment_prior_std * self.K0
@@ -709,12 +836,6 @@ class _LoopFit:
             basis += [np.cos(2 * h * self._grid), np.sin(2 * h * self._grid)]
         self._grid_to_coeffs = np.linalg.pinv(np.stack(basis, axis=1))
         self._grid_cos, self._grid_sin = np.cos(self._grid), np.sin(self._grid)
-        pattern = np.zeros((6, 2))  # the Δn rows' coefficients per unit K (see model)
-        pattern[0:3, 0] = (0.0, 0.0, 0.5)
-        pattern[3:6, 0] = (0.5, -0.5, 0.0)
-        pattern[0:3, 1] = (-0.5, -0.5, 0.0)
-        pattern[3:6, 1] = (0.0, 0.0, -0.5)
-        self._dn_pattern = pattern
 
     @property
     def pieces(self) -> int:
@@ -791,12 +912,18 @@ class _LoopFit:
             jac[:base, :, j] = shape_scale * (shapes[1 + j] - shape) / steps[j]
         coeffs[0] += p[3:5]
         jac[0, 0, 3] = jac[0, 1, 4] = 1.0
-        # First-order effect of Δn (valve frame): τ_x = K (sc Δn1 + s² Δn2),
-        # τ_y = −K (c² Δn1 + sc Δn2), with sc = sin2θ/2, s² = (1 − cos2θ)/2, c² = (1 + cos2θ)/2.
-        i = self.n_base
-        coeffs[i : i + 6] = K * self._dn_pattern
-        if learning_k:
-            jac[i : i + 6, :, 2] = self._dn_pattern
+        # First-order effect of Δn (valve frame) about the reference n0, all harmonics: the
+        # loop's sensitivity K ∂S/∂n at n0 (= ∂coeffs/∂m, the shape's Jacobian above). At
+        # n0 = 0 it is τ_x = K (sc Δn1 + s² Δn2), τ_y = −K (c² Δn1 + sc Δn2) (sc = sin2θ/2,
+        # s² = (1 − cos2θ)/2, c² = (1 + cos2θ)/2); at |n0| = 0.27 (15°) the n = 0 sensitivity
+        # misses ~K |n0| |Δn| of 4θ terms, which the compliant arm's 2θ wobble excites.
+        # Only K votes through these rows (learning_k); the second derivatives (Δn · S'') are
+        # left out of the Jacobian, not of the model, so the fixed point stays exact.
+        for j in (0, 1):
+            rows = slice(base * (1 + j), base * (2 + j))
+            coeffs[rows] = K * jac[:base, :, j]
+            if learning_k:
+                jac[rows, :, 2] = jac[:base, :, j]
         coeffs_k = None
         if dk is not None:
             coeffs_k = coeffs.copy()

@@ -17,6 +17,9 @@ Definitions (α is the valve angle, unwrapped; |τ_xy| = hypot(τ_x, τ_y) under
   run's duration.
 * ``joint_limit_violations`` counts ticks where any joint with finite limits is outside them;
   continuous joints have limits ±inf and never count.
+* ``supervisor_stops`` counts the record's ``supervisor_stops`` (the run's supervisor stop,
+  if any). The record of a stopped run ends at the stop: its "final" figures are the ones at
+  the stop, not after the planned turn (the caller reports which; ``align-ctrl sim`` does).
 """
 
 from __future__ import annotations
@@ -322,7 +325,9 @@ def draw_closed_loop(
     tilt_tolerance_rad: float = TILT_TOLERANCE_RAD,
 ) -> None:
     """Side-by-side summary of controllers: misalignment (deg, log) vs time, lateral force vs
-    time, |τ_xy| vs time, and the τ_x–τ_y loops of the first and the last turn."""
+    time, |τ_xy| vs time, and the τ_x–τ_y loops of the first and the last turn. A record with
+    a supervisor stop ends in a cross, labelled with the stop's time and reason (a run
+    stopped at its first tick is that cross alone)."""
     items = list(records.items()) if isinstance(records, Mapping) else list(records)
     if not items:
         raise ValueError("draw_closed_loop needs at least one record")
@@ -356,6 +361,16 @@ def draw_closed_loop(
                 lw=1.8,
                 label=f"{name}: last turn",
             )
+        if rec.supervisor_stops:
+            reason = rec.supervisor_stops[0]
+            reason = reason if len(reason) <= 60 else reason[:57] + "..."
+            t_stop = float(rec.t[-1] - rec.t[0])
+            stop = {"color": color, "marker": "X", "ms": 9, "ls": "none"}
+            label = f"{name} stopped at t = {t_stop:.3f} s: {reason}"
+            ax_mis.plot(t_stop, max(rec.misalignment_deg[-1], 1e-6), label=label, **stop)
+            ax_force.plot(t_stop, rec.lateral_force_N[-1], **stop)
+            ax_tau.plot(t_stop, rec.torque_xy_Nm[-1], **stop)
+            ax_loop.plot(tau[-1, 0], tau[-1, 1], **stop)
     ax_mis.axhline(math.degrees(tilt_tolerance_rad), color="0.4", ls=":", lw=1.0)
     ax_mis.annotate(
         f"{math.degrees(tilt_tolerance_rad):g}° (converged)",

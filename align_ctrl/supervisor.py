@@ -13,7 +13,10 @@ Checks (thresholds in :class:`SupervisorSettings`, SI units):
 * wrench above ``max_force_N`` / ``max_torque_Nm`` (norms in the sensor frame);
 * total tilt or shift beyond the allowed correction (plus a margin: the QP keeps them below
   the limit, so reaching it means something else moved the arm);
-* estimator residual alarm (the model no longer explains the data);
+* estimator residual alarm (the model no longer explains the data) — only when the
+  controller uses the estimate (``estimate_in_use``: ``[controller] mode = "estimator"``); for
+  the baselines, which run the estimator alongside but never act on it, the first alarm is
+  kept in :attr:`Supervisor.notices` instead (it is worth knowing, not a reason to stop);
 * QP failure on ``qp_failures_to_stop`` ticks in a row (each failure already commands zero
   velocity through Ruckig);
 * a position-limited joint within ``joint_limit_margin_rad`` of its limit;
@@ -45,7 +48,8 @@ class SupervisorSettings:
         max_torque_Nm: Largest allowed |τ| (sensor frame), N·m.
         max_total_tilt_rad: Largest allowed tilt of z_G from its start, rad.
         max_total_shift_m: Largest allowed shift of the tool origin from its start, m.
-        stop_on_estimator_alarm: Stop when the estimator raises its residual alarm.
+        stop_on_estimator_alarm: Stop when the estimator raises its residual alarm (and the
+            controller uses the estimate: see :class:`Supervisor`).
         qp_failures_to_stop: Consecutive QP failures that stop the loop.
         joint_limit_margin_rad: Stop when a limited joint is this close to its limit, rad.
         startup_grace_s: No staleness check before this much time after the first tick, s
@@ -89,6 +93,12 @@ class Supervisor:
         settings: Thresholds.
         q_lower, q_upper: Joint position limits, rad (7,) (±inf for continuous joints).
         describe_status: Optional ``status word → text`` of the sensor driver, for reasons.
+        estimate_in_use: The controller acts on the estimator's estimate (mode
+            ``estimator``). When False (the open-loop and admittance baselines) the
+            estimator's alarm never stops the run; it is noted in ``notices``.
+
+    ``notices``: ``(t, text)`` of what was seen and did not stop the run (the first estimator
+    alarm that did not stop it), in time order.
     """
 
     def __init__(
@@ -97,8 +107,20 @@ class Supervisor:
         q_lower: np.ndarray | None = None,
         q_upper: np.ndarray | None = None,
         describe_status=None,
+        *,
+        estimate_in_use: bool = True,
     ) -> None:
         self.settings = settings
+        self.estimate_in_use = bool(estimate_in_use)
+        # Whether an estimator alarm stops the run, and if not, why (for the notice).
+        self.stops_on_estimator_alarm = settings.stop_on_estimator_alarm and self.estimate_in_use
+        self._alarm_ignored_because = (
+            "the controller does not use the estimate"
+            if not self.estimate_in_use
+            else "supervisor.stop_on_estimator_alarm is off"
+        )
+        self.notices: list[tuple[float, str]] = []
+        self._alarm_noted = False
         self.q_lower = None if q_lower is None else np.asarray(q_lower, dtype=float)
         self.q_upper = None if q_upper is None else np.asarray(q_upper, dtype=float)
         self._describe = describe_status or (lambda status: f"status 0x{status:08x}")
@@ -190,8 +212,18 @@ class Supervisor:
                 return self.trip(
                     t, f"QP failed on {self._qp_fail_run} ticks in a row: {output.status}"
                 )
-        if s.stop_on_estimator_alarm and estimate.alarm:
-            return self.trip(t, f"estimator alarm: {estimate.alarm_reason}")
+        if estimate.alarm:
+            if self.stops_on_estimator_alarm:
+                return self.trip(t, f"estimator alarm: {estimate.alarm_reason}")
+            if not self._alarm_noted:
+                self._alarm_noted = True
+                self.notices.append(
+                    (
+                        t,
+                        f"estimator alarm, not a stop ({self._alarm_ignored_because}):"
+                        f" {estimate.alarm_reason}",
+                    )
+                )
         diag = output.diagnostics
         if diag.total_tilt_rad > s.max_total_tilt_rad:
             return self.trip(

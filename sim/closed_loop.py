@@ -49,7 +49,14 @@ __all__ = [
 
 @dataclass
 class ClosedLoopRun:
-    """Per-tick arrays of one run plus its wall time (s)."""
+    """Per-tick arrays of one run plus its wall time (s).
+
+    The arrays hold the control ticks; a run the supervisor stopped before its first control
+    tick holds the one tick it stopped at instead (the truth then, the stop's reference, the
+    estimate as it was; ``qp_ok`` True: no QP ran, none failed), so that every run has its
+    figures. ``stop_reason`` / ``stop_time_s``: the supervisor's reason and the loop time (s)
+    it tripped at, both None when the turn completed.
+    """
 
     controller: str
     t: NDArray[np.float64]
@@ -67,6 +74,7 @@ class ClosedLoopRun:
     wall_s: float
     events: list[str] = field(default_factory=list)
     stop_reason: str | None = None  # the supervisor's, None when the turn completed
+    stop_time_s: float | None = None  # when the supervisor tripped, s; None when completed
     loop: Any = None  # align_ctrl.loop.LoopResult: timing, events
     refits_in_worker: int = 0  # estimator refits solved by its worker process (speed only)
 
@@ -161,12 +169,20 @@ class TurnRecorder(LoopObserver):
     """The loop's recording observer: the control ticks of a turn, the world's truth next to
     the controller's signals, as rows of ``_RECORD`` every ``record_every`` ticks (``rows``
     at most), and the notable events; with ``log`` (an open run log), also the truth of
-    every tick, the stop included (``/truth``)."""
+    every tick, the stop included (``/truth``). A stop before the first control tick is
+    recorded as one row, the tick it stopped at (see :class:`ClosedLoopRun`).
+
+    ``supervisor``: the loop's, for its notices (what did not stop the run, e.g. an estimator
+    alarm in a baseline run); ``pipeline``: the loop's, for the estimate at such a stop."""
 
     name = "recording"
 
-    def __init__(self, plant, rows: int, record_every: int, log=None) -> None:
+    def __init__(
+        self, plant, rows: int, record_every: int, log=None, *, supervisor=None, pipeline=None
+    ) -> None:
         self.plant, self.rows, self.record_every, self.log = plant, rows, record_every, log
+        self.supervisor, self.pipeline = supervisor, pipeline
+        self._notices_seen = 0
         # One float row per recorded tick (one write per tick instead of twelve): columns of
         # _RECORD, booleans as 0.0 / 1.0.
         self.table = np.zeros((rows, _RECORD_WIDTH))
@@ -181,38 +197,54 @@ class TurnRecorder(LoopObserver):
         if self.log is not None:
             truth = plant.truth()
             self.log.truth(truth.t, truth.n, truth.tilt_rad, truth.offset_m, truth.alpha_rad)
+        supervisor = self.supervisor
+        if supervisor is not None and len(supervisor.notices) > self._notices_seen:
+            for t, text in supervisor.notices[self._notices_seen :]:
+                self.events.append(f"t = {t:.3f} s: {text}")
+            self._notices_seen = len(supervisor.notices)
         result = record.result
-        if result is None or self.row >= self.rows:
+        if result is None:
+            if self.row == 0 and record.stopping and self.rows > 0:
+                self._stop_row(record)  # stopped before any control tick: keep that tick
+            return
+        if self.row >= self.rows:
             return
         estimate, out = result.estimate, result.output
         if estimate.alarm and not self._alarm_reported:
-            self.events.append(f"t = {plant.t:.3f} s: estimator alarm: {estimate.alarm_reason}")
+            # A baseline's alarm that does not stop it arrives as the supervisor's notice.
+            if supervisor is None or supervisor.stops_on_estimator_alarm:
+                self.events.append(f"t = {plant.t:.3f} s: estimator alarm: {estimate.alarm_reason}")
             self._alarm_reported = True
         if not out.ok and len(self.events) < 50:
             self.events.append(f"t = {plant.t:.3f} s: QP fallback: {out.status}")
         if record.k % self.record_every == 0:
-            truth = plant.truth()
-            fx, fy, _ = truth.force_valve_N.tolist()
-            scalars = (
-                truth.t,
-                truth.tilt_rad,
-                math.hypot(fx, fy),
-                truth.alpha_rad,
-                float(estimate.ready),
-                float(out.ok),
-            )
-            self.table[self.row] = np.concatenate(
-                (
-                    scalars,
-                    truth.n,
-                    truth.offset_m,
-                    truth.tau_valve_Nm,
-                    truth.q,
-                    result.command.q,
-                    estimate.n_valve,
-                )
-            )
-            self.row += 1
+            self._write_row(estimate.ready, out.ok, result.command.q, estimate.n_valve)
+
+    def _write_row(self, ready: bool, ok: bool, q_ref, n_estimate) -> None:
+        truth = self.plant.truth()
+        fx, fy, _ = truth.force_valve_N.tolist()
+        scalars = (
+            truth.t,
+            truth.tilt_rad,
+            math.hypot(fx, fy),
+            truth.alpha_rad,
+            float(ready),
+            float(ok),
+        )
+        self.table[self.row] = np.concatenate(
+            (scalars, truth.n, truth.offset_m, truth.tau_valve_Nm, truth.q, q_ref, n_estimate)
+        )
+        self.row += 1
+
+    def _stop_row(self, record: TickRecord) -> None:
+        """The tick a run stopped at before its first control tick (no controller result)."""
+        truth_q = self.plant.truth().q
+        q_ref = truth_q if record.command is None else record.command.q
+        estimate = None if self.pipeline is None else self.pipeline.estimator.latest()
+        if estimate is None:
+            self._write_row(False, True, q_ref, np.full(2, np.nan))
+        else:
+            self._write_row(estimate.ready, True, q_ref, estimate.n_valve)
 
     def columns(self) -> dict[str, NDArray[np.float64]]:
         """The recorded rows, one array per name of ``_RECORD``."""
@@ -247,7 +279,14 @@ def run_closed_loop(
     plant, dt, arm = world.plant, world.dt, world.arm
     try:
         ticks = parts.ticks
-        recorder = TurnRecorder(plant, ticks // record_every + 1, record_every, log)
+        recorder = TurnRecorder(
+            plant,
+            ticks // record_every + 1,
+            record_every,
+            log,
+            supervisor=supervisor,
+            pipeline=pipeline,
+        )
         observers = [recorder] if log is None else [RunLogObserver(log, pipeline), recorder]
         for driver in (arm, sensor):
             driver.configure()
@@ -264,9 +303,14 @@ def run_closed_loop(
         )
     finally:
         parts.close()
-    events = recorder.events
+    events = recorder.events[:50]  # then the stop, always kept
+    stop_time_s = None
     if loop.stop_reason is not None:
-        events.append(f"t = {loop.t_end:.3f} s: supervisor stop: {loop.stop_reason}")
+        stop_time_s = supervisor.tripped_at
+        if stop_time_s is None or not math.isfinite(stop_time_s):
+            stop_time_s = loop.t_end
+        stop_time_s = float(stop_time_s)
+        events.append(f"t = {stop_time_s:.3f} s: supervisor stop: {loop.stop_reason}")
     column = recorder.columns()
     return ClosedLoopRun(
         controller=controller,
@@ -283,15 +327,17 @@ def run_closed_loop(
         estimate_ready=column["ready"] != 0.0,
         qp_ok=column["ok"] != 0.0,
         wall_s=loop.wall_s,
-        events=events[:50],
+        events=events,
         stop_reason=loop.stop_reason,
+        stop_time_s=stop_time_s,
         loop=loop,
         refits_in_worker=pipeline.estimator.refits_in_worker,
     )
 
 
 def to_record(run: ClosedLoopRun, q_lower: NDArray, q_upper: NDArray):
-    """The run as an :class:`align_ctrl.metrics.ClosedLoopRecord` (for metrics and plots)."""
+    """The run as an :class:`align_ctrl.metrics.ClosedLoopRecord` (for metrics and plots;
+    a supervisor stop is its ``supervisor_stops``)."""
     from align_ctrl.metrics import ClosedLoopRecord
 
     return ClosedLoopRecord(
@@ -305,4 +351,5 @@ def to_record(run: ClosedLoopRun, q_lower: NDArray, q_upper: NDArray):
         q_lower=q_lower,
         q_upper=q_upper,
         qp_ok=run.qp_ok,
+        supervisor_stops=() if run.stop_reason is None else (run.stop_reason,),
     )

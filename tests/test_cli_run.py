@@ -1,10 +1,12 @@
 """`align-ctrl run`: the configured drivers, real time or lockstep, dry run, clear errors."""
 
 import json
+from dataclasses import replace
 
 import pytest
 
 from align_ctrl.cli import main
+from align_ctrl.cli.common import EXIT_STOPPED
 
 
 def _config(tmp_path, text):
@@ -17,11 +19,64 @@ def test_run_lockstep_on_sim_drivers_converges_and_reports(capsys):
     assert main(["run", "--lockstep", "--json"]) == 0
     out = json.loads(capsys.readouterr().out)
     assert out["stop_reason"] is None
+    assert out["stopped"] is False
+    assert out["stop_time_s"] is None
+    assert out["turn_completed"] is True
     assert out["control_ticks"] == 10_000
     # The default configuration has no calibration file: the controller's model is nominal
     # while the simulated arm is off by Table II (the robustness case of docs/closed_loop.md).
     assert out["misalignment_final_deg"] < 0.1
     assert out["events"][-1].endswith("at rest; servoing stopped")
+
+
+def test_a_supervisor_stop_is_exit_code_3_as_in_sim(capsys):
+    """The default world's |τ| at the grasp (2.49 N·m) is above this limit: the supervisor
+    stops at the first tick; the run says when and why, and exits with 3 like `sim`."""
+    argv = ["run", "--lockstep", "--json", "--set", "supervisor.max_torque_Nm=0.5"]
+    assert main(argv) == EXIT_STOPPED == 3
+    captured = capsys.readouterr()
+    out = json.loads(captured.out)
+    assert out["stopped"] is True
+    assert out["turn_completed"] is False
+    assert out["stop_reason"] == "torque 2.49 N·m above the limit 0.5 N·m"
+    assert out["stop_time_s"] == 0.0
+    assert out["control_ticks"] == 0
+    assert out["events"][0] == f"t = 0.000 s [error] stopping: {out['stop_reason']}"
+    assert "the supervisor stopped the run at t = 0.000 s: torque 2.49 N·m" in captured.err
+    assert main(argv[:2] + argv[3:]) == EXIT_STOPPED  # the text summary says it too
+    text = capsys.readouterr().out
+    assert "stopped by the supervisor at t = 0.000 s: torque 2.49 N·m above the limit" in text
+    assert "(at rest after the stop, not after the full turn)" in text
+
+
+def test_a_baseline_notes_the_estimator_alarm_and_completes(monkeypatch, capsys):
+    """As in `sim`: the estimator's alarm (injected from the 1000th estimate the loop reads,
+    t = 1 s, whatever the estimator's thresholds) is an event of a baseline's run, not a stop."""
+    from align_ctrl.estimator import TangencyEstimator
+
+    latest, calls = TangencyEstimator.latest, {}
+
+    def alarmed(self):
+        estimate = latest(self)
+        calls[id(self)] = calls.get(id(self), 0) + 1
+        if calls[id(self)] <= 1000:
+            return estimate
+        return replace(estimate, alarm=True, alarm_reason="injected")
+
+    monkeypatch.setattr(TangencyEstimator, "latest", alarmed)
+    argv = ["run", "--lockstep", "--json", "--controller", "open-loop", "--set", "runner.turns=0.3"]
+    assert main(argv) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["stopped"] is False
+    assert out["control_ticks"] == 3000
+    notes = [e for e in out["events"] if "[warning] estimator alarm, not a stop" in e]
+    assert notes == [
+        "t = 1.000 s [warning] estimator alarm, not a stop (the controller does not use the"
+        " estimate): injected"
+    ], out["events"]
+    assert out["events"].index(notes[0]) < out["events"].index(
+        "t = 3.000 s [info] stopping: completed"
+    )
 
 
 @pytest.mark.parametrize("sensor", ["netft-udp", "netft-can"])

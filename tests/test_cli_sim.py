@@ -1,10 +1,16 @@
-"""`align-ctrl sim`, the main job, as a user runs it (short turns to keep the suite fast)."""
+"""`align-ctrl sim`, the main job, as a user runs it (short turns to keep the suite fast, one
+full turn for the documented results); every supervisor stop is reported, with exit code 3."""
 
 import json
+import subprocess
+import sys
+from dataclasses import replace
+from pathlib import Path
 
 import pytest
 
 from align_ctrl.cli import main
+from align_ctrl.cli.common import EXIT_STOPPED
 from align_ctrl.runlog import read_run_log
 
 KEYS = (
@@ -17,7 +23,66 @@ KEYS = (
     "joint_limit_violations",
     "ticks",
     "wall_s",
+    "stopped",
+    "stop_reason",
+    "stop_time_s",
+    "turn_completed",
+    "turns_planned",
+    "turns_completed",
+    "supervisor_stops",
 )
+ALARM_TICK = 1000  # the injected estimator alarm is raised from this control tick on (1 s)
+# The default world's |τ| at the grasp is 2.49 N·m: the supervisor stops at the first tick.
+STOP_AT_0 = ["--set", "supervisor.max_torque_Nm=0.5"]
+
+
+def inject_estimator_alarm(monkeypatch, from_tick: int = ALARM_TICK) -> None:
+    """Every estimator raises its alarm from its ``from_tick``-th estimate on (the loop reads
+    one per control tick): a stand-in for a slip or a sensor fault that does not depend on
+    the estimator's thresholds. Only the estimate the loop reads changes."""
+    from align_ctrl.estimator import TangencyEstimator
+
+    latest, calls = TangencyEstimator.latest, {}
+
+    def alarmed(self):
+        estimate = latest(self)
+        calls[id(self)] = calls.get(id(self), 0) + 1
+        if calls[id(self)] <= from_tick:
+            return estimate
+        return replace(estimate, alarm=True, alarm_reason="injected model mismatch")
+
+    monkeypatch.setattr(TangencyEstimator, "latest", alarmed)
+
+
+def _completed(metrics, turns):
+    assert metrics["stopped"] is False
+    assert metrics["stop_reason"] is None
+    assert metrics["stop_time_s"] is None
+    assert metrics["turn_completed"] is True
+    assert metrics["supervisor_stops"] == 0
+    assert metrics["turns_planned"] == turns
+    # The valve lags the gripper's turn by the grasp's compliance (0.02-0.035 turn).
+    assert turns - 0.04 < metrics["turns_completed"] <= turns
+
+
+def test_the_documented_turn(capsys):
+    """One default turn gives what README.md and docs/closed_loop.md say: 3.693° → 0.0032°,
+    lateral force 0.035 N, converged (0.1°) at 3.43 s, last half turn 0.0042 N·m. The margins
+    fail the torque admittance (→ 0.071°, 0.116 N, 6.66 s, 0.134 N·m), let alone a controller
+    that ignores the estimate."""
+    assert main(["sim", "--json"]) == 0
+    m = json.loads(capsys.readouterr().out)
+    _completed(m, 1.0)
+    assert m["ticks"] == 10_001
+    assert m["misalignment_initial_deg"] == pytest.approx(3.693, abs=0.005)
+    assert m["misalignment_final_deg"] < 0.006
+    assert m["lateral_force_final_N"] < 0.06
+    assert m["convergence_time_s"] < 3.9  # None (never converged) fails too
+    assert m["torque_rms_first_half_turn_Nm"] < 1.1  # open loop: 1.475
+    assert m["torque_rms_last_half_turn_Nm"] < 0.01
+    assert m["joint_limit_violations"] == 0
+    assert m["qp_failures"] == 0
+    assert m["events"] == []
 
 
 def test_sim_json_plot_and_log(tmp_path, capsys):
@@ -28,7 +93,12 @@ def test_sim_json_plot_and_log(tmp_path, capsys):
     for key in KEYS:
         assert key in metrics
     assert metrics["ticks"] == 6001
-    assert metrics["misalignment_final_deg"] < metrics["misalignment_initial_deg"] / 3
+    _completed(metrics, 0.6)
+    # Converged at 3.43 s as in the full turn; at 0.6 turn 0.0084°, 0.031 N (admittance: 0.21°).
+    assert metrics["misalignment_initial_deg"] == pytest.approx(3.693, abs=0.005)
+    assert metrics["misalignment_final_deg"] < 0.02
+    assert metrics["lateral_force_final_N"] < 0.06
+    assert metrics["convergence_time_s"] < 3.9
     assert plot.read_bytes().startswith(b"\x89PNG")
     recorded = read_run_log(log)
     assert recorded.complete
@@ -49,6 +119,106 @@ def test_sim_side_by_side_baselines(capsys):
     out = capsys.readouterr().out
     for name in ("estimator:", "admittance:", "open-loop:"):
         assert name in out
+    assert "stopped" not in out
+
+
+def test_baselines_are_not_stopped_by_the_estimator_alarm(monkeypatch, capsys):
+    """The estimator runs alongside every controller, but only the one that acts on its
+    estimate is stopped by its alarm; the baselines note it and finish their turn."""
+    inject_estimator_alarm(monkeypatch)
+    assert main(["sim", "--turns", "0.3", "--controller", "all", "--json"]) == EXIT_STOPPED
+    captured = capsys.readouterr()
+    runs = json.loads(captured.out)
+    assert set(runs) == {"estimator", "admittance", "open-loop"}
+    for name in ("admittance", "open-loop"):
+        m = runs[name]
+        _completed(m, 0.3)
+        assert m["ticks"] == 3001
+        notes = [e for e in m["events"] if "estimator alarm, not a stop" in e]
+        assert len(notes) == 1, m["events"]
+        assert notes[0].startswith("t = 1.000 s: estimator alarm, not a stop (the controller")
+        assert notes[0].endswith("does not use the estimate): injected model mismatch")
+        assert not any("supervisor stop" in e for e in m["events"])
+    m = runs["estimator"]
+    assert m["stopped"] is True
+    assert m["turn_completed"] is False
+    assert m["stop_reason"] == "estimator alarm: injected model mismatch"
+    assert m["supervisor_stops"] == 1
+    assert m["stop_time_s"] == pytest.approx(1.0)
+    assert m["ticks"] == ALARM_TICK + 1  # the one that raised it is recorded
+    assert m["duration_s"] == pytest.approx(m["stop_time_s"])
+    assert 0.07 < m["turns_completed"] < 0.1
+    assert m["turns_completed"] == m["turns"]
+    assert m["events"][-1].endswith(f"supervisor stop: {m['stop_reason']}")
+    assert "the supervisor stopped the estimator run at t = " in captured.err
+    assert "admittance run" not in captured.err
+    assert "open-loop run" not in captured.err
+
+
+def test_a_stop_mid_turn_is_said_in_the_text_summary(monkeypatch, capsys):
+    inject_estimator_alarm(monkeypatch)
+    assert main(["sim", "--turns", "0.3"]) == EXIT_STOPPED
+    out = capsys.readouterr().out
+    lines = [line.strip() for line in out.splitlines()]
+    stop = [line for line in lines if line.startswith("stopped at t = ")]
+    assert len(stop) == 1, out
+    assert stop[0].startswith("stopped at t = 1.000 s after 0.0")
+    assert stop[0].endswith(
+        " turn (of 0.3): estimator alarm: injected model mismatch; final figures are at the"
+        " stop, not after the full turn"
+    )
+
+
+def test_a_stop_at_the_first_tick_writes_json_plot_and_log(tmp_path, capsys):
+    """A run the supervisor stops before its first control tick still has its figures (those
+    of the tick it stopped at), its plot and its log, and says so; exit code 3."""
+    plot, log = tmp_path / "stop.png", tmp_path / "stop.mcap"
+    argv = ["sim", "--json", "--plot", str(plot), "--log", str(log), *STOP_AT_0]
+    assert main(argv) == EXIT_STOPPED
+    captured = capsys.readouterr()
+    m = json.loads(captured.out)
+    assert m["stopped"] is True
+    assert m["turn_completed"] is False
+    assert m["stop_reason"] == "torque 2.49 N·m above the limit 0.5 N·m"
+    assert m["stop_time_s"] == 0.0
+    assert m["supervisor_stops"] == 1
+    assert m["ticks"] == 1
+    assert m["turns_completed"] == 0.0
+    assert m["turns_planned"] == 1.0
+    assert m["misalignment_initial_deg"] == pytest.approx(3.693, abs=0.005)
+    assert m["misalignment_final_deg"] == m["misalignment_initial_deg"]
+    assert m["qp_failures"] == 0
+    assert m["events"] == [f"t = 0.000 s: supervisor stop: {m['stop_reason']}"]
+    assert "the supervisor stopped the estimator run at t = 0.000 s: torque" in captured.err
+    assert plot.read_bytes().startswith(b"\x89PNG")
+    recorded = read_run_log(log)
+    assert recorded.complete
+    texts = [message["text"] for _, message in recorded["/event"]]
+    assert texts[0] == f"stopping: {m['stop_reason']}"
+
+
+def test_a_stop_at_the_first_tick_is_not_a_traceback(tmp_path):
+    """As a user runs it: the reason on stdout, no traceback, exit code 3."""
+    plot = tmp_path / "stop.png"
+    argv = [sys.executable, "-m", "align_ctrl.cli", "sim", "--plot", str(plot), *STOP_AT_0]
+    done = subprocess.run(argv, capture_output=True, text=True, timeout=120, check=False)
+    assert done.returncode == EXIT_STOPPED == 3, done.stderr
+    assert "Traceback" not in done.stderr
+    assert (
+        "stopped at t = 0.000 s after 0.00 turn (of 1): torque 2.49 N·m above the limit"
+        " 0.5 N·m; final figures are at the stop, not after the full turn"
+    ) in done.stdout
+    assert plot.read_bytes().startswith(b"\x89PNG")
+
+
+def test_the_exit_codes_are_documented(capsys):
+    with pytest.raises(SystemExit):
+        main(["sim", "--help"])
+    help_text = " ".join(capsys.readouterr().out.split())
+    assert "3 the safety supervisor stopped a run before its turn completed" in help_text
+    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text(encoding="utf-8")
+    for code in ("| 0 |", "| 1 |", "| 2 |", "| 3 |", "| 4 |"):
+        assert code in readme
 
 
 @pytest.mark.parametrize(
@@ -75,13 +245,15 @@ def test_the_world_of_the_file_is_the_world_simulated(tmp_path, capsys):
     """[world] reaches the simulated plant (a softer, smaller valve: the torque loop shrinks
     with K = 2 k r_G r_V), while the controller's belief stays what [contact] says."""
     world = tmp_path / "world.toml"
-    world.write_text("[world.contact]\nk = 3000.0\nr_valve = 0.04\n", encoding="utf-8")
+    # (k 30 % below the belief: inside the envelope the controller is specified for, ±40 %)
+    world.write_text("[world.contact]\nk = 7000.0\nr_valve = 0.04\n", encoding="utf-8")
     default = _sim_json(capsys)
     changed = _sim_json(capsys, "--config", str(world))
     ratio = changed["peak_torque_Nm"] / default["peak_torque_Nm"]
-    # 3000·0.04 / (1e4·0.043) = 0.28 on a rigid arm; the compliant arm tilts more under the
-    # softer springs, so somewhat more.
-    assert 0.28 < ratio < 0.4
+    # 7000·0.04 / (1e4·0.043) = 0.651 on a rigid arm; the compliant arm tilts less under the
+    # softer springs, so the loop shrinks somewhat less (0.69 measured).
+    assert 0.651 < ratio < 0.75
+    assert not changed["stopped"]
     assert changed["misalignment_initial_deg"] != default["misalignment_initial_deg"]
 
 

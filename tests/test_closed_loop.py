@@ -2,11 +2,13 @@
 
 Each run simulates one valve turn (10 s, 10 000 ticks of estimator + QP + Ruckig + plant), so
 these are the slowest tests of the suite (≈ 5 s per run).
+
+Limits: about twice what the runs give (measured for issue 13: the values in each docstring),
+never looser than docs/closed_loop.md and the README: final tilt, lateral force (0.1 N),
+convergence (tilt below 0.1° for good; 3.43 s at 0° in the README), the torque
+over the last half turn (from ≈ 1 N·m over the first), a completed turn, no alarm or stop.
 """
 
-import math
-
-import numpy as np
 import pytest
 
 from align_ctrl.config import AlignConfig
@@ -32,20 +34,34 @@ def metrics(config: AlignConfig, controller: str = "estimator", **keys):
 @pytest.mark.parametrize("direction_deg", range(0, 360, 45))
 def test_one_turn_removes_a_5_degree_misalignment_in_every_direction(direction_deg):
     """5° geometric misalignment (the compliant arm settles to 3.7–5.0° on contact) and a
-    5 mm lateral offset: after one turn the tilt is below 0.05° and the lateral force below
-    0.1 N, with no limit violation."""
+    5 mm lateral offset: after one turn the tilt is below 0.01° and the lateral force below
+    0.1 N, with no limit violation.
+
+    Measured over the 8 directions: final 0.0007–0.0051°, converged at 3.09–4.32 s, lateral
+    force 0.007–0.081 N, |τ_xy| RMS over the last half turn 0.004–0.012 N·m, the valve turned
+    0.947–0.966 turn; with the controller of 09:11: 0.0009–0.0015°, 1.84–2.38 s,
+    0.001–0.002 N, 0.0004–0.0005 N·m, 0.948–0.965 turn."""
     m, run = metrics(world(direction_deg))
     assert m["misalignment_initial_deg"] > 3.0
-    assert m["misalignment_final_deg"] < 0.05
+    assert m["misalignment_final_deg"] < 0.01
+    assert m["convergence_time_s"] is not None
+    assert m["convergence_time_s"] < 6.0
+    assert m["lateral_force_final_N"] < 0.1  # from ≈ 5 N at the grasp
+    assert m["torque_rms_last_half_turn_Nm"] < 0.025
+    assert m["turns"] > 0.9
     assert m["joint_limit_violations"] == 0
     assert m["qp_failures"] == 0
+    assert run.stop_reason is None
     assert not run.events  # no estimator alarm, no QP fallback
-    assert m["lateral_force_final_N"] < 0.1  # from ≈ 5 N at the grasp
 
 
 def test_estimator_beats_the_baselines_with_an_untared_bias():
     """Same scenario, same code: open loop (the paper's experiment), the torque-admittance
-    baseline at its best gain of a small grid, and the estimator controller."""
+    baseline at its best gain of a small grid, and the estimator controller.
+
+    Measured: estimator 0.0046° (lateral 0.050 N, converged at 4.15 s), best admittance
+    (0.02) 0.1546° (33.6×), open loop 3.83° (831×); with the controller of 09:11:
+    estimator 0.0012° (2.12 s), best admittance 0.0492° (41×), open loop 3.83°."""
     scenario = world(30.0, **{"world.sensor.bias": [0.0, 0.0, 0.0, 0.05, -0.03, 0.0]})
     estimator, _ = metrics(scenario, "estimator")
     open_loop, _ = metrics(scenario, "open-loop")
@@ -56,43 +72,75 @@ def test_estimator_beats_the_baselines_with_an_untared_bias():
         ),
         key=lambda m: m["misalignment_final_deg"],
     )
-    assert estimator["misalignment_final_deg"] < 0.05
+    assert estimator["misalignment_final_deg"] < 0.01
+    assert estimator["lateral_force_final_N"] < 0.1
+    assert estimator["convergence_time_s"] is not None
+    assert estimator["convergence_time_s"] < 6.0
     assert estimator["misalignment_final_deg"] * 20 < admittance["misalignment_final_deg"]
-    assert estimator["misalignment_final_deg"] * 100 < open_loop["misalignment_final_deg"]
+    assert estimator["misalignment_final_deg"] * 400 < open_loop["misalignment_final_deg"]
     assert estimator["peak_torque_Nm"] <= open_loop["peak_torque_Nm"] + 1e-9
+    assert open_loop["misalignment_final_deg"] > 0.9 * open_loop["misalignment_initial_deg"]
 
 
-@pytest.mark.parametrize(
-    "variation",
-    [
-        {"world.sensor.latency_s": 0.002},
-        {"world.sensor.bias": [0.0, 0.0, 0.0, 0.05, 0.0, 0.0]},
-        {"contact.k": 1.4e4},  # the controller's belief, the world keeps 1e4 N/m
-        {"contact.k": 0.6e4},
-        {"world.sensor.mount_rpy_deg": [0.0, 0.0, -10.0]},  # believed at 0°
-        {"world.valve.coulomb_Nm": 0.02},
+# variation, then limits: final tilt (deg), convergence (s), |τ_xy| RMS over the last half turn
+# (N·m). Measured: final 0.0013, 0.0017, 0.0012, 0.0017, 0.0265, 0.0018, 0.0031°; converged
+# at 4.09–4.33 s (yaw error: 7.51 s); last half turn 0.003–0.012 N·m (yaw error: 0.086);
+# lateral force 0.063–0.089 N; the valve turned 0.952 turn. With the controller of 09:11: final
+# 0.0011, 0.0011, (k+40 %: alarm and stop at 1.67 s, the estimator being changed), 0.0005,
+# 0.0062, 0.0012, 0.0012°; converged at 2.02–2.94 s (yaw error: 6.10 s); last half turn
+# 0.0004–0.0020 N·m (yaw error: 0.045); lateral force ≤ 0.003 N.
+ROBUSTNESS = {
+    "latency-2ms": ({"world.sensor.latency_s": 0.002}, 0.003, 6.0, 0.025),
+    "bias-0.05Nm": ({"world.sensor.bias": [0.0, 0.0, 0.0, 0.05, 0.0, 0.0]}, 0.004, 6.0, 0.025),
+    # the controller's belief, the world keeps 1e4 N/m
+    "k+40%": ({"contact.k": 1.4e4}, 0.003, 6.0, 0.025),
+    "k-40%": ({"contact.k": 0.6e4}, 0.004, 6.0, 0.025),
+    # believed at 0°; 0.05° is the documented limit (2× the measured 0.0265°: 0.053°)
+    "sensor-yaw-10deg": ({"world.sensor.mount_rpy_deg": [0.0, 0.0, -10.0]}, 0.05, 9.0, 0.17),
+    "bearing-friction": ({"world.valve.coulomb_Nm": 0.02}, 0.004, 6.0, 0.025),
+    "ft-gain-error": (
         {"world.sensor.gain": [1.03, 0.97, 1.0, 1.02, 0.98, 1.0]},
-    ],
-    ids=[
-        "latency-2ms",
-        "bias-0.05Nm",
-        "k+40%",
-        "k-40%",
-        "sensor-yaw-10deg",
-        "bearing-friction",
-        "ft-gain-error",
-    ],
-)
-def test_robust_to_sensor_and_model_errors(variation):
+        0.007,
+        6.0,
+        0.025,
+    ),
+}
+
+
+@pytest.mark.parametrize("case", list(ROBUSTNESS))
+def test_robust_to_sensor_and_model_errors(case):
+    variation, max_final_deg, max_convergence_s, max_torque_Nm = ROBUSTNESS[case]
     m, run = metrics(world(200.0, **variation))
-    assert m["misalignment_final_deg"] < 0.05
+    assert m["misalignment_final_deg"] < max_final_deg
+    assert m["convergence_time_s"] is not None
+    assert m["convergence_time_s"] < max_convergence_s
+    assert m["lateral_force_final_N"] < 0.1
+    assert m["torque_rms_last_half_turn_Nm"] < max_torque_Nm
+    assert m["turns"] > 0.9
+    assert m["joint_limit_violations"] == 0
+    assert m["qp_failures"] == 0
+    assert run.stop_reason is None
     assert not run.events
+    assert run.estimate_ready[-1]
 
 
 def test_kinematic_model_error_still_converges_toward_alignment():
-    """Controller on the nominal model while the arm is Table II: slower, still 40× better."""
+    """Controller on the nominal model while the arm is Table II: slower, still 80× better.
+
+    Measured: 4.031° → 0.0482° (a steady fixed point of the kinematic error; the README says
+    below 0.05°: only 4 % of margin), converged at 4.58 s, lateral force 0.059 N (0.124 N at
+    most over the last 2 s), |τ_xy| RMS over the last half turn 0.019 N·m. With the controller
+    of 09:11: 0.0025°, 2.19 s, 0.015 N, 0.0017 N·m."""
     nominal = {"dq": [0.0] * 7, "dl": [[0.0] * 3] * 8}
-    m, _ = metrics(world(30.0, **{"robot.calibration": nominal}))
+    m, run = metrics(world(30.0, **{"robot.calibration": nominal}))
+    assert m["misalignment_final_deg"] < 0.05  # README
     assert m["misalignment_final_deg"] < m["misalignment_initial_deg"] / 40
-    assert math.isfinite(m["lateral_force_final_N"])
-    assert np.isfinite(m["torque_rms_last_half_turn_Nm"])
+    assert m["convergence_time_s"] is not None
+    assert m["convergence_time_s"] < 7.0
+    assert m["lateral_force_final_N"] < 0.1
+    assert m["torque_rms_last_half_turn_Nm"] < 0.04
+    assert m["turns"] > 0.9
+    assert m["joint_limit_violations"] == 0
+    assert m["qp_failures"] == 0
+    assert run.stop_reason is None
+    assert not run.events

@@ -29,7 +29,9 @@ from align_ctrl.kinematics import Gen3Kinematics
 
 KIN = Gen3Kinematics()
 Q_HOME = np.array(HOME_Q)
-SETTINGS = AlignConfig().controller.to_settings()  # the configured defaults
+# The configured defaults, on a rigid arm: these tests move the joints kinematically
+# (q += dq dt), so the commanded shift is the tool's (the compliant law has its own test).
+SETTINGS = replace(AlignConfig().controller_settings(), arm_joint_compliance_rad_per_Nm=0.0)
 K_CONTACT = 1.0e4  # N/m, paper value: f_V = −2 k p_G
 
 
@@ -105,6 +107,38 @@ def test_lateral_force_decays_in_closed_loop():
     assert np.all(np.diff(forces) < 0)
     rate = 2.0 * K_CONTACT * SETTINGS.force_gain_m_per_Ns  # 4 1/s
     assert forces[-1] / forces[0] == pytest.approx(math.exp(-rate * n * dt), rel=0.05)
+
+
+def test_lateral_force_decays_at_the_same_rate_on_a_compliant_arm():
+    """Series springs: the arm's joints (K_j) and the grasp (K_c = 2k). The tool sits at
+    p = p_cmd + C_arm f with C_arm = J_v K_j⁻¹ J_vᵀ, and f = K_c (c − p); without the
+    compliance term in the law the force would decay ~(1 + K_c C_arm) times slower."""
+    compliance = AlignConfig().controller_settings().arm_joint_compliance_rad_per_Nm
+    assert compliance == pytest.approx(math.radians(1.0) / 0.5)  # the paper's 0.5 N·m/deg
+    rates = {}
+    for law_compliance in (compliance, 0.0):
+        ctrl = _controller(arm_joint_compliance_rad_per_Nm=law_compliance)
+        q = Q_HOME.copy()
+        R, p = _frame(q)
+        valve_centre = p + 1.0e-3 * (0.6 * R[:, 0] - 0.8 * R[:, 1])
+        dt, n = 0.002, 250
+        forces = []
+        for k in range(n + 1):
+            _, p_cmd = _frame(q)
+            Jv = KIN.tool_jacobian(q)[:3]
+            C = compliance * Jv @ Jv.T
+            # f = K_c (c − p_cmd − C f)  ⇒  (I + K_c C) f = K_c (c − p_cmd)
+            force = np.linalg.solve(
+                np.eye(3) + 2.0 * K_CONTACT * C, 2.0 * K_CONTACT * (valve_centre - p_cmd)
+            )
+            forces.append(np.linalg.norm(force - (force @ R[:, 2]) * R[:, 2]))
+            out = ctrl.update(ControllerInput(k * dt, q, force_valve_base=force))
+            assert out.ok, out.status
+            q = q + out.dq * dt
+        rates[law_compliance] = -math.log(forces[-1] / forces[0]) / (n * dt)
+    expected = 2.0 * K_CONTACT * SETTINGS.force_gain_m_per_Ns  # 4 1/s
+    assert rates[compliance] == pytest.approx(expected, rel=0.05)
+    assert rates[0.0] < 0.1 * expected  # the rigid-arm law on this arm: an order slower
 
 
 def test_tilt_rate_bound_when_gain_demands_more():
@@ -209,19 +243,22 @@ def test_total_shift_limit():
 
 def test_tilt_error_decays_while_turning():
     """Valve axis fixed 3° from z_G: rate-limited at max_tilt_rate, then exponential at the
-    gain."""
-    ctrl = _controller()
+    gain. (At 4°/s: at the default 8°/s the turn plus the tilt need more than joint 7's
+    velocity bound at HOME_Q, and the QP tilts at ~7°/s — a limit, not the tilt law.)"""
+    rate = math.radians(4.0)
+    ctrl = _controller(max_tilt_rate_rad_s=rate)
     q0 = Q_HOME.copy()
     R0 = _frame(q0)[0]
     z_valve = _axis_off(q0, math.radians(3.0))
     log, q_end = _closed_loop(ctrl, q0, z_valve, 2.0)
     t = np.array([e[0] for e in log])
     err = np.array([e[1] for e in log])
-    gain, rate = SETTINGS.tilt_gain_per_s, SETTINGS.max_tilt_rate_rad_s
+    gain = SETTINGS.tilt_gain_per_s
     saturated = err > 1.1 * rate / gain
     slope = np.polyfit(t[saturated], err[saturated], 1)[0]
     assert slope == pytest.approx(-rate, rel=0.02)
-    late = (err < 0.9 * rate / gain) & (t > t[saturated][-1] + 0.05)
+    # (above the solver's floor, ~1e-7 rad: at 12/s the error gets there within 1.5 s)
+    late = (err < 0.9 * rate / gain) & (t > t[saturated][-1] + 0.05) & (err > 1e-6)
     log_slope = np.polyfit(t[late], np.log(err[late]), 1)[0]
     assert log_slope == pytest.approx(-gain, rel=0.05)
     # ... while turning at the commanded rate the whole time.

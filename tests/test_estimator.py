@@ -3,6 +3,11 @@
 Scenario (unless a test says otherwise): |n| = 5° tilt, paper contact model, SI-20-1-like
 torque noise 2.5e-4 N·m, untared torque bias 0.05 N·m, 1 kHz, one turn per 10 s, starting
 mid-turn at a random θ0.
+
+Tolerances are set from what the estimator achieves in each scenario (worst case over the
+examples, measured; see each test) with a margin of 2-5×, never looser than the figures in
+docs/estimator.md and docs/benchmarks.md. Reference: the Cramér-Rao bound on the direction std
+of benchmarks.md (1.2e-4° after half a turn, 2.2e-4° after a quarter, 7.6e-4° after 0.1 turn).
 """
 
 import dataclasses
@@ -23,6 +28,7 @@ TILT = math.radians(5.0)
 DEFAULTS = AlignConfig().estimator.to_settings()
 K_KNOWN = dataclasses.replace(DEFAULTS, torque_scale_rel_std=1e-6)
 CHI2_2DOF_95 = 5.991
+TRUE_K = 2 * 1e4 * 0.045 * 0.043  # K = 2 k r_G r_V of the paper's values, N·m
 
 
 def scenario(beta, seed, **kwargs):
@@ -59,41 +65,61 @@ def direction_error_rad(estimate, n_true):
 
 @settings(max_examples=12)
 @given(beta=st.floats(-math.pi, math.pi), seed=st.integers(0, 10_000))
-def test_half_turn_gives_direction_within_half_a_degree_and_magnitude_within_2_percent(beta, seed):
+def test_half_turn_gives_direction_and_magnitude_at_the_noise_floor(beta, seed):
+    """Measured over these 12 examples and 40 more random ones: direction error ≤ 2.9e-4°
+    (≤ 2.4 reported std), reported std 1.18-1.24e-4° (the CRLB), magnitude error ≤ 3.8e-6,
+    bias error ≤ 1.5e-5 N·m, ready at 0.250 turn."""
     n, stream = scenario(beta, seed)
     estimator = TangencyEstimator(settings=K_KNOWN, model=PAPER)
     ready_at = feed(estimator, stream)
     e = estimator.estimate()
     assert e.ready
     assert not e.alarm
-    assert abs(direction_error_rad(e, n)) < math.radians(0.5)
-    assert abs(e.magnitude / np.hypot(*n) - 1.0) < 0.02
+    error = abs(direction_error_rad(e, n))
+    assert error < math.radians(1e-3)  # docs: ~1e-4°
+    assert error < 5 * e.direction_std_rad
+    # The reported std is the Cramér-Rao bound of a half turn (1.2e-4°), neither inflated
+    # nor overconfident.
+    assert math.radians(1.0e-4) < e.direction_std_rad < math.radians(1.5e-4)
+    assert abs(e.magnitude / np.hypot(*n) - 1.0) < 1e-4  # docs: < 1e-4 relative, k known
     assert ready_at is not None
-    assert ready_at <= 0.3  # turns needed (ready_min_turns = 0.25)
+    assert 0.25 - 1e-9 <= ready_at <= 0.26  # turns needed (ready_min_turns = 0.25)
     # The untared bias is estimated, not mistaken for misalignment.
-    np.testing.assert_allclose(e.bias_torque_xy_Nm, stream.torque_bias_Nm[:2], atol=1e-4)
+    np.testing.assert_allclose(e.bias_torque_xy_Nm, stream.torque_bias_Nm[:2], atol=4e-5)
 
 
 @pytest.mark.parametrize("k_factor", [0.6, 1.4])
 def test_k_off_by_40_percent_keeps_direction_and_reports_the_magnitude_as_uncertain(k_factor):
-    """The estimator believes k = k_true / k_factor... (its model's k is off by 40 %)."""
+    """The estimator believes k = k_true · k_factor (its model's k is off by 40 %).
+
+    Measured: direction error 0.388° (k_factor 0.6) and 0.105° (1.4), 0.63 and 0.96 of the
+    reported std; magnitude off by 0.681 and -0.287 (1/k_factor - 1 = 0.667, -0.286);
+    reported relative magnitude std 0.514 and 0.502 (the ±50 % prior)."""
     n, stream = scenario(0.7, 3)
     wrong = dataclasses.replace(PAPER, k=PAPER.k * k_factor)
     estimator = TangencyEstimator(DEFAULTS, model=wrong)  # default prior: k known to ±50 %
     feed(estimator, stream, use_z=False)
     e = estimator.estimate()
-    assert abs(direction_error_rad(e, n)) < math.radians(0.5)
+    error = abs(direction_error_rad(e, n))
+    assert error < math.radians({0.6: 0.8, 1.4: 0.25}[k_factor])
+    assert error < 2 * e.direction_std_rad  # the θ-reference effect of K is in the std
     relative_error = e.magnitude / np.hypot(*n) - 1.0
     relative_std = e.magnitude_std / e.magnitude
-    assert abs(relative_error) > 0.25  # the magnitude really is wrong by ~k_factor ...
-    assert relative_std > 0.3  # ... and the estimate says it is that uncertain
+    # The magnitude is wrong by exactly the k error (|n| ∝ 1/K) ...
+    assert abs(relative_error - (1.0 / k_factor - 1.0)) < 0.03
+    # ... and the estimate says it is that uncertain: the prior's ±50 %.
+    assert relative_std == pytest.approx(0.5, abs=0.03)
     assert abs(relative_error) < 2.0 * relative_std
+    assert e.torque_scale_Nm == pytest.approx(2 * wrong.k * wrong.r_gripper * wrong.r_valve)
     assert not e.k_observable  # no tilt motion: K cannot be learnt
 
 
 def test_reported_uncertainty_is_honest_over_200_runs():
-    """The true n lies inside the reported 95 % ellipse in 90–99 % of 200 seeded runs."""
+    """The true n lies inside the reported 95 % ellipse in 90–99 % of 200 seeded runs, and the
+    mean of the squared Mahalanobis error is 2 (its expectation for 2 dof) within ±3 standard
+    errors (2/√200 = 0.14). Measured: coverage 0.930, mean 2.11."""
     inside = 0
+    squared = []
     rng = np.random.default_rng(2026)
     for seed in range(200):
         beta = rng.uniform(-math.pi, math.pi)
@@ -104,43 +130,61 @@ def test_reported_uncertainty_is_honest_over_200_runs():
         feed(estimator, stream, use_z=False)
         e = estimator.estimate()
         d = e.n_valve - n
-        inside += float(d @ np.linalg.solve(e.n_cov, d)) < CHI2_2DOF_95
+        squared.append(float(d @ np.linalg.solve(e.n_cov, d)))
+        inside += squared[-1] < CHI2_2DOF_95
     assert 0.90 <= inside / 200 <= 0.99, f"coverage {inside / 200:.3f}"
+    assert 1.6 < np.mean(squared) < 2.4, f"mean squared Mahalanobis error {np.mean(squared):.3f}"
 
 
 def test_tilt_motion_makes_k_observable():
-    """While the gripper tilts (as the controller does), K is learnt from the known Δn."""
+    """While the gripper tilts (as the controller does), K is learnt from the known Δn.
+
+    Measured (estimator of 09:24, K learnt from the tilt after ready): K +0.58 %, magnitude
+    -0.54 %, direction 2.3e-4°, valve axis 0.027° (before that change: -0.98 %, +1.1 %,
+    0.038°, 0.082°). The K, magnitude and axis limits are the documented 5 % and 0.3°
+    (docs/estimator.md)."""
     _n, stream = scenario(1.2, 5, turns=1.0, tilt_rate_per_s=(-0.004, 0.003))
     wrong = dataclasses.replace(PAPER, k=PAPER.k * 1.4)
     estimator = TangencyEstimator(DEFAULTS, model=wrong)
     feed(estimator, stream)
     e = estimator.estimate()
+    assert not e.alarm, e.alarm_reason
     assert e.k_observable
-    true_k = 2 * 1e4 * 0.045 * 0.043
-    assert abs(e.torque_scale_Nm / true_k - 1.0) < 0.05
+    assert abs(e.torque_scale_Nm / TRUE_K - 1.0) < 0.05  # the believed K was 40 % high
     assert abs(e.magnitude / np.hypot(*stream.n_true[-1]) - 1.0) < 0.05
+    assert abs(direction_error_rad(e, stream.n_true[-1])) < math.radians(1e-3)
     # The valve axis in the base frame is the constant the estimator really tracks.
     truth_axis = np.array([0.0, 0.0, 1.0])
     assert math.degrees(math.acos(min(1.0, e.valve_axis_base @ truth_axis))) < 0.3
 
 
-def test_friction_in_the_bearing_biases_the_direction_by_about_twice_the_lag():
-    n, stream = scenario(0.3, 8, friction_Nm=0.02)
+@pytest.mark.parametrize("speed_sign", [1.0, -1.0])
+def test_friction_in_the_bearing_biases_the_direction_by_the_lag(speed_sign):
+    """The gripper leads the valve by φ = τ_f / K; the direction comes out rotated by φ in the
+    sense of rotation. Measured over 4 directions × 2 senses × 0.02/0.05 N·m: 0.988-1.011 φ
+    (φ = 0.0296° here; the reported std is 0.004 φ). docs/estimator.md says ≈ 2φ: it is φ."""
+    n, stream = scenario(0.3, 8, friction_Nm=0.02, speed_rad_s=speed_sign * 2 * math.pi / 10)
     estimator = TangencyEstimator(settings=K_KNOWN, model=PAPER)
     feed(estimator, stream)
     e = estimator.estimate()
-    lag = 0.02 / (2 * 1e4 * 0.045 * 0.043)
-    assert abs(direction_error_rad(e, n)) < 3 * lag + 1e-4
-    assert abs(direction_error_rad(e, n)) < math.radians(0.5)
+    assert not e.alarm
+    lag = 0.02 / TRUE_K
+    assert speed_sign * direction_error_rad(e, n) / lag == pytest.approx(1.0, abs=0.05)
 
 
-@pytest.mark.parametrize("turns", [0.1, 0.25])
-def test_partial_turns_are_uncertain_but_not_wrong(turns):
+@pytest.mark.parametrize(("turns", "crlb_deg"), [(0.1, 7.6e-4), (0.25, 2.2e-4)])
+def test_partial_turns_are_uncertain_but_not_wrong(turns, crlb_deg):
+    """Measured: error 0.33 and 0.40 of the reported std, which is 7.6e-4° and 2.19e-4°: the
+    CRLB of benchmarks.md for that fraction of a turn. Ready only from 0.25 turn on."""
     n, stream = scenario(2.0, 11, turns=turns)
     estimator = TangencyEstimator(settings=K_KNOWN, model=PAPER)
     feed(estimator, stream)
     e = estimator.estimate()
-    assert abs(direction_error_rad(e, n)) < 4 * e.direction_std_rad + 1e-6
+    assert math.degrees(e.direction_std_rad) == pytest.approx(crlb_deg, rel=0.25)
+    assert abs(direction_error_rad(e, n)) < 3 * e.direction_std_rad
+    assert abs(e.magnitude / np.hypot(*n) - 1.0) < 5 * e.magnitude_std / e.magnitude
+    assert e.ready == (turns >= 0.25)  # ready_min_turns
+    assert not e.alarm
 
 
 def test_slip_raises_the_residual_alarm_within_50_ms():
@@ -162,10 +206,19 @@ def test_slip_raises_the_residual_alarm_within_50_ms():
 
 
 def test_contact_loss_and_bad_samples_raise_the_alarm_without_raising():
+    """Measured: the alarm comes with the first sample after the contact is lost."""
     _n, stream = scenario(0.4, 22, turns=0.5, contact_lost_at_s=4.0)
     estimator = TangencyEstimator(settings=K_KNOWN, model=PAPER)
-    feed(estimator, stream)
+    lost = int(np.searchsorted(stream.t, 4.0))
+    feed(estimator, stream, stop=lost)
+    assert estimator.estimate().ready
+    assert not estimator.estimate().alarm
+    for i in range(lost, len(stream.t)):
+        estimator.update(WrenchSample(stream.t[i], stream.wrench_sensor[i], stream.theta[i]))
+        if estimator.estimate().alarm:
+            break
     assert estimator.estimate().alarm
+    assert stream.t[i] - 4.0 <= 0.010
     fresh = TangencyEstimator(DEFAULTS, model=PAPER)
     fresh.update(WrenchSample(0.0, [0, 0, 0, math.nan, 0, 0], 0.0))
     fresh.update(WrenchSample(0.001, [0, 0, 0], 0.0))  # malformed: ignored after the alarm
@@ -176,10 +229,13 @@ def test_contact_loss_and_bad_samples_raise_the_alarm_without_raising():
 
 
 def test_no_false_alarm_over_a_clean_turn_and_a_half():
-    _, stream = scenario(-2.5, 30, turns=1.5)
+    n, stream = scenario(-2.5, 30, turns=1.5)
     estimator = TangencyEstimator(settings=K_KNOWN, model=PAPER)
     feed(estimator, stream)
-    assert not estimator.estimate().alarm
+    e = estimator.estimate()
+    assert not e.alarm, e.alarm_reason
+    assert e.ready
+    assert abs(direction_error_rad(e, n)) < math.radians(1e-3)
 
 
 def test_internal_loop_model_matches_the_contact_model():
@@ -192,12 +248,18 @@ def test_internal_loop_model_matches_the_contact_model():
     theta = model.theta_star(alpha, *n)
     tau = model.wrench(alpha, *n)[1][:, :2]
     h = np.stack([estimator._regressors(t, 0.0, 0.0)[: 2 * estimator._H + 1] for t in theta])
-    np.testing.assert_allclose(h @ coeffs, tau, atol=1e-9)
+    # Measured: 3.9e-12 (the H = 4 truncation) on torques of up to 0.12.
+    np.testing.assert_allclose(h @ coeffs, tau, rtol=0, atol=1e-11)
 
 
-@pytest.mark.parametrize("z_noise_deg", [1e-4, 1e-3, 0.05])
-def test_noise_on_the_reported_gripper_axis_does_not_fake_tilt_motion(z_noise_deg):
-    """A still arm with a jittery z_G must neither learn K ≈ 0 nor raise the alarm."""
+@pytest.mark.parametrize(
+    ("z_noise_deg", "max_error_deg"), [(1e-4, 3e-4), (1e-3, 2e-3), (0.05, 0.25)]
+)
+def test_noise_on_the_reported_gripper_axis_does_not_fake_tilt_motion(z_noise_deg, max_error_deg):
+    """A still arm with a jittery z_G must neither learn K ≈ 0 nor raise the alarm.
+
+    Measured direction errors 6.2e-5°, 6.8e-4°, 0.041° (benchmarks.md, z_G sweep medians:
+    8.6e-5°, 4.3e-4°, 0.084°); the limits are 3× the larger; K stays at its prior exactly."""
     n, stream = scenario(0.9, 40, z_noise_rad=math.radians(z_noise_deg))
     noise = math.radians(max(z_noise_deg, 1e-3))
     estimator = TangencyEstimator(
@@ -207,5 +269,5 @@ def test_noise_on_the_reported_gripper_axis_does_not_fake_tilt_motion(z_noise_de
     e = estimator.estimate()
     assert not e.alarm, e.alarm_reason
     assert not e.k_observable
-    assert e.torque_scale_Nm == pytest.approx(2e4 * 0.045 * 0.043, rel=1e-3)
-    assert abs(direction_error_rad(e, n)) < math.radians(0.5)
+    assert e.torque_scale_Nm == pytest.approx(TRUE_K, rel=1e-9)
+    assert abs(direction_error_rad(e, n)) < math.radians(max_error_deg)

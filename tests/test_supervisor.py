@@ -161,3 +161,53 @@ def test_bad_settings_name_the_field():
         replace(DEFAULTS, sensor_timeout_s=-1.0)
     with pytest.raises(ValueError, match="qp_failures_to_stop"):
         replace(DEFAULTS, qp_failures_to_stop=0)
+
+
+def test_the_estimator_alarm_stops_only_a_controller_that_uses_the_estimate():
+    """The baselines run the estimator alongside but never act on it: its alarm is noted
+    (once), not a stop; every check that concerns them still stops them."""
+    sup = Supervisor(
+        replace(DEFAULTS, max_total_tilt_rad=math.radians(12)), LOWER, UPPER, estimate_in_use=False
+    )
+    assert not sup.stops_on_estimator_alarm
+    assert sup.check_result(0.5, _Result(alarm=True)) is None
+    assert sup.check_result(0.501, _Result(alarm=True)) is None
+    assert not sup.tripped
+    assert sup.notices == [
+        (
+            0.5,
+            "estimator alarm, not a stop (the controller does not use the estimate): "
+            "residual too large",
+        )
+    ]
+    assert "tilt 12.10°" in sup.check_result(0.6, _Result(alarm=True, tilt=math.radians(12.1)))
+    sup = Supervisor(replace(DEFAULTS, qp_failures_to_stop=1), estimate_in_use=False)
+    assert "QP failed" in sup.check_result(0.0, _Result(ok=False, status="x", alarm=True))
+    sup = Supervisor(replace(DEFAULTS, max_torque_Nm=8.0), estimate_in_use=False)
+    assert _run(sup, 10, lambda k: _reading(k * 1e-3, wrench=(0, 0, 0, 0, 8.5, 0))) == 0
+
+    # The controller that uses it: a stop, and nothing noted; with the stop turned off, noted.
+    sup = Supervisor(DEFAULTS, estimate_in_use=True)
+    assert "estimator alarm: residual" in sup.check_result(0.0, _Result(alarm=True))
+    assert sup.notices == []
+    sup = Supervisor(replace(DEFAULTS, stop_on_estimator_alarm=False))
+    assert sup.check_result(0.0, _Result(alarm=True)) is None
+    assert "stop_on_estimator_alarm is off" in sup.notices[0][1]
+
+
+@pytest.mark.parametrize(
+    ("mode", "uses_estimate"), [("estimator", True), ("admittance", False), ("open-loop", False)]
+)
+def test_the_builder_gives_the_mode_its_estimator_alarm_check(mode, uses_estimate):
+    from align_ctrl.build import build_pipeline, build_supervisor
+
+    config = AlignConfig().overlay({"controller.mode": mode})
+    pipeline = build_pipeline(config, np.eye(3), Q)
+    try:
+        sup = build_supervisor(config, pipeline)
+    finally:
+        pipeline.close()
+    assert sup.estimate_in_use is uses_estimate
+    assert sup.stops_on_estimator_alarm is uses_estimate
+    tripped = sup.check_result(0.0, _Result(alarm=True))
+    assert (tripped is not None) is uses_estimate

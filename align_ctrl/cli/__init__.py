@@ -6,7 +6,7 @@ simulated world (``sim``, ``study``, ``tune``, ``bench``, ``synth-run``, ``synth
 in ``sim/commands`` and are found by name through the entry-point group
 ``align_ctrl.commands`` (:mod:`align_ctrl.registry`), so this package imports neither ``hw``
 nor ``sim``. Errors in user input end with a one-line message naming the bad argument and exit
-code 2.
+code 2; the exit codes are those of :mod:`align_ctrl.cli.common` (``EXIT_*``; README.md).
 """
 
 from __future__ import annotations
@@ -17,7 +17,7 @@ from collections.abc import Sequence
 
 from align_ctrl import __version__, registry
 from align_ctrl.cli import analyze, calibrate, config_cmd, figure, run
-from align_ctrl.cli.common import UsageError
+from align_ctrl.cli.common import EXIT_CODES_HELP, EXIT_DEVICE, EXIT_OK, EXIT_USAGE, UsageError
 
 COMMANDS = (run, config_cmd, figure, analyze, calibrate)
 # Plugged-in commands listed first in this order (the main job first); others after, by name.
@@ -31,6 +31,7 @@ def build_parser() -> argparse.ArgumentParser:
             "Self-aligning valve turning: misalignment from reaction torques "
             "(quasi-static two-spring model, estimator, QP admittance control)."
         ),
+        epilog=EXIT_CODES_HELP,
     )
     parser.add_argument("--version", action="version", version=f"align-ctrl {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
@@ -79,7 +80,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if args.command is None:
         parser.print_help(sys.stderr)
-        return 2
+        return EXIT_USAGE
     from align_ctrl.config import ConfigError
     from align_ctrl.errors import DriverError
 
@@ -87,10 +88,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         return args.handler(args)
     except (UsageError, ConfigError) as error:
         print(f"align-ctrl {args.command}: error: {error}", file=sys.stderr)
-        return 2
+        return EXIT_USAGE
     except DriverError as error:  # a device that cannot be reached or set up (before moving)
         print(f"align-ctrl {args.command}: device error: {error}", file=sys.stderr)
-        return 4
+        return EXIT_DEVICE
     except BrokenPipeError:  # e.g. `align-ctrl … | head`: the reader left, nothing is wrong
         sys.stderr.close()
-        return 0
+        return EXIT_OK

@@ -1,8 +1,23 @@
-"""Helpers shared by the command modules: user-input errors and output paths."""
+"""Helpers shared by the command modules: exit codes, user-input errors and output paths."""
 
 from __future__ import annotations
 
 from pathlib import Path
+
+# Exit codes of `align-ctrl` (README.md, "Exit codes"; every command keeps to them).
+EXIT_OK = 0  # done: the command did what was asked (sim/run: every turn completed)
+EXIT_FAILED = 1  # failed: study points failed, or an unexpected error (with its traceback)
+EXIT_USAGE = 2  # bad command line or configuration; the message names the argument or key
+EXIT_STOPPED = 3  # sim, run: the safety supervisor stopped a run before its turn completed
+EXIT_DEVICE = 4  # run: a device could not be reached or set up (before anything moved)
+EXIT_INTERRUPTED = 130  # study: Ctrl-C (the finished rows are kept; rerun to resume)
+
+EXIT_CODES_HELP = (
+    "exit status: 0 done (sim, run: every turn completed); 1 failed (study points failed, or"
+    " an unexpected error); 2 bad arguments or configuration; 3 the safety supervisor stopped"
+    " a run before its turn completed (sim, run; with --controller all: any run); 4 device"
+    " error (run); 130 interrupted (study)."
+)
 
 
 class UsageError(Exception):

@@ -3,6 +3,7 @@
 Real time (absolute 1 kHz deadlines, SCHED_FIFO when permitted) under the safety supervisor.
 ``--dry-run`` starts the sensor stream and reads the arm, runs estimator and checks for a
 while, and writes no command (servoing is never entered): a hardware check before moving.
+Exit code 3 (``EXIT_STOPPED``) when the supervisor stopped the run, 0 when it completed.
 """
 
 from __future__ import annotations
@@ -10,10 +11,19 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import sys
 
 import numpy as np
 
-from align_ctrl.cli.common import UsageError, add_config_arguments, load_effective, output_path
+from align_ctrl.cli.common import (
+    EXIT_CODES_HELP,
+    EXIT_OK,
+    EXIT_STOPPED,
+    UsageError,
+    add_config_arguments,
+    load_effective,
+    output_path,
+)
 from align_ctrl.config import MODES
 
 
@@ -28,6 +38,7 @@ def add_parser(sub) -> None:
             "reason. With the defaults (sim drivers) this is `align-ctrl sim` paced by the "
             "wall clock."
         ),
+        epilog=EXIT_CODES_HELP,
     )
     add_config_arguments(p, "the drivers, the controller (and the world, with sim drivers)")
     p.add_argument("--dry-run", action="store_true", help="stream and check, never move")
@@ -101,25 +112,44 @@ def run(args: argparse.Namespace) -> int:
         if pipeline is not None:
             pipeline.close()
         devices.close()
-    summary = _summary(config, args, result, pipeline, sensor, devices, effective)
+    summary = _summary(config, args, result, pipeline, supervisor, sensor, devices, effective)
     if args.json:
         print(json.dumps(summary, allow_nan=False, default=str))
+        if summary["stopped"]:
+            print(
+                f"align-ctrl run: the supervisor stopped the run at {_at(summary)}:"
+                f" {summary['stop_reason']}",
+                file=sys.stderr,
+            )
     else:
         _print(summary)
-    return 0 if summary["stop_reason"] is None else 3
+    return EXIT_OK if not summary["stopped"] else EXIT_STOPPED
 
 
-def _summary(config, args, result, pipeline, sensor, devices, effective) -> dict:
+def _summary(config, args, result, pipeline, supervisor, sensor, devices, effective) -> dict:
     timing = result.timing_summary()
     estimate = pipeline.estimator.latest()
     stats = getattr(sensor, "stats", None)
+    stopped = result.stop_reason is not None
+    stop_time = supervisor.tripped_at if stopped else None
+    if stopped and (stop_time is None or not math.isfinite(stop_time)):
+        stop_time = result.t_end
+    # The loop's events and what the supervisor noted without stopping (e.g. an estimator
+    # alarm in a baseline run), in time order.
+    notices = [(t, "warning", text) for t, text in supervisor.notices]
+    events = result.events
+    if notices:
+        events = sorted([*events, *notices], key=lambda e: e[0] if math.isfinite(e[0]) else -1e300)
     out = {
         "mode": "dry-run" if args.dry_run else "run",
         "arm": config.hardware.arm,
         "sensor": config.hardware.sensor,
         "sensor_emulated": config.hardware.emulate_sensor,
         "overrides": effective.describe_flags(),
+        "stopped": stopped,
         "stop_reason": result.stop_reason,
+        "stop_time_s": _finite(stop_time) if stop_time is not None else None,
+        "turn_completed": None if args.dry_run else not stopped,
         "ticks": result.ticks,
         "control_ticks": result.control_ticks,
         "stop_ticks": result.stop_ticks,
@@ -132,7 +162,7 @@ def _summary(config, args, result, pipeline, sensor, devices, effective) -> dict
             math.degrees(math.atan(float(np.hypot(*estimate.n_valve))))
         ),
         "sensor_stats": vars(stats) if stats is not None else None,
-        "events": [f"t = {t:.3f} s [{level}] {text}" for t, level, text in result.events],
+        "events": [f"t = {t:.3f} s [{level}] {text}" for t, level, text in events],
     }
     if devices.world is not None:
         truth = devices.world.truth()
@@ -143,6 +173,11 @@ def _summary(config, args, result, pipeline, sensor, devices, effective) -> dict
 
 def _finite(value: float) -> float | None:
     return value if math.isfinite(value) else None
+
+
+def _at(s: dict) -> str:
+    """When the supervisor stopped, for the messages."""
+    return "an unknown time" if s["stop_time_s"] is None else f"t = {s['stop_time_s']:.3f} s"
 
 
 def _print(s: dict) -> None:
@@ -161,9 +196,10 @@ def _print(s: dict) -> None:
     if granted:
         print(f"  real time: SCHED_FIFO {'yes' if granted.get('sched_fifo') else 'no'}")
     if "misalignment_final_deg" in s:
+        at_stop = " (at rest after the stop, not after the full turn)" if s["stopped"] else ""
         print(
             f"  sim truth: misalignment {s['misalignment_final_deg']:.4f}°,"
-            f" lateral force {s['lateral_force_final_N']:.3f} N"
+            f" lateral force {s['lateral_force_final_N']:.3f} N{at_stop}"
         )
     n_deg = s["misalignment_estimate_deg"]
     shown = "n/a" if n_deg is None else f"{n_deg:.3f}°"
@@ -172,4 +208,7 @@ def _print(s: dict) -> None:
         print("  sensor: " + ", ".join(f"{k} {v}" for k, v in s["sensor_stats"].items()))
     for event in s["events"]:
         print(f"  {event}")
-    print(f"  stop reason: {s['stop_reason'] or 'none (completed)'}")
+    if s["stopped"]:
+        print(f"  stopped by the supervisor at {_at(s)}: {s['stop_reason']}")
+    else:
+        print("  stop reason: none (completed)")

@@ -4,7 +4,9 @@
 average and the Cramér–Rao bound side by side on simulated turns; ``bench controller`` times the
 pieces of the 1 kHz tick (estimator, QP controller, Ruckig) inside the closed loop on the spring
 plant, for every QP backend installed; ``bench sim`` measures the real-time factor of the whole
-closed-loop simulation (docs/benchmarks.md).
+closed-loop simulation; ``bench envelope`` runs the estimator controller against the best-tuned
+torque admittance over misalignment × direction × grasp offset × k belief (issue 13's table)
+(docs/benchmarks.md).
 """
 
 from __future__ import annotations
@@ -15,19 +17,21 @@ import math
 import sys
 from pathlib import Path
 
-from align_ctrl.cli.common import UsageError
+from align_ctrl.cli.common import UsageError, add_config_arguments, load_effective
 
 
 def add_parser(sub) -> None:
     bench = sub.add_parser(
         "bench",
         help="benchmarks: estimator accuracy vs the Cramér–Rao bound, controller tick cost, "
-        "simulation speed",
+        "simulation speed, the closed loop's envelope",
         description=(
             "estimator: accuracy of the online estimator against simpler methods and the "
             "Cramér–Rao bound, and its cost per update. controller: cost of each piece of the "
             "1 kHz tick inside the closed loop, per QP backend. sim: real-time factor of the "
-            "closed-loop simulation (see docs/benchmarks.md)."
+            "closed-loop simulation. envelope: the estimator controller against the best-tuned "
+            "torque admittance over misalignment, direction, grasp offset and k belief "
+            "(see docs/benchmarks.md)."
         ),
     )
     names = bench.add_subparsers(dest="name", metavar="NAME", required=True)
@@ -141,6 +145,71 @@ def add_parser(sub) -> None:
     runner.add_argument("--json", action="store_true", help="JSON to stdout, table to stderr")
     runner.set_defaults(handler=run_runner)
 
+    envelope = names.add_parser(
+        "envelope",
+        help="estimator vs best-tuned admittance over misalignment × direction × offset × k",
+        description=(
+            "Issue 13's table: every misalignment × direction × grasp offset × k factor, one "
+            "turn of the estimator controller and one of the torque admittance with its best "
+            "gain (tuned per misalignment at the first direction and offset: smallest final "
+            "misalignment among the runs that completed). Per row: final misalignment, final "
+            "lateral force, convergence time (0.1°), stopped/refused and why, and the verdicts "
+            "(final ≤ 0.005°, lateral ≤ 0.05 N, not worse than the admittance, ≥ 2× faster, "
+            "completed). Runs on a process pool; the exit code is 0 whatever the verdicts "
+            "(see docs/benchmarks.md)."
+        ),
+    )
+    add_config_arguments(envelope, "the base configuration every point is an overlay on")
+    envelope.add_argument(
+        "--misalignments-deg",
+        help="comma-separated initial tilts, deg (default 0,0.3,2,5,7.5,10,12,15)",
+    )
+    envelope.add_argument(
+        "--directions-deg",
+        help="comma-separated tilt directions in the valve frame, deg (default 10,100,190,280)",
+    )
+    envelope.add_argument(
+        "--offsets-mm",
+        help="grasp offsets, mm: X,Y,Z triples separated by ';', 'config' for the"
+        " configuration's world.offset (default 'config;-4,3,-1.5'); a value that starts"
+        " with '-' needs --offsets-mm=...",
+    )
+    envelope.add_argument(
+        "--k-factors",
+        help="comma-separated beliefs contact.k = factor × world.contact.k (default 1; the"
+        " issue's ±40 %%: 0.6,1,1.4)",
+    )
+    envelope.add_argument(
+        "--admittance-gains",
+        help="comma-separated admittance gains to tune over, rad/s per N·m"
+        " (default 0.005,0.01,0.02,0.04,0.08)",
+    )
+    envelope.add_argument(
+        "--quick",
+        action="store_true",
+        help="smoke test: 5° and 12° × 1 direction × the offset (-4, 3, -1.5) mm, gains"
+        " 0.01,0.04 (6 runs); the options above still override it",
+    )
+    envelope.add_argument(
+        "--workers",
+        type=int,
+        default=None,
+        help="processes running points at a time (default: one per usable CPU, never more;"
+        " 0: in this process)",
+    )
+    envelope.add_argument(
+        "--out-dir", help="write envelope_benchmark.json and .csv into this directory"
+    )
+    envelope.add_argument(
+        "--force", action="store_true", help="overwrite existing files in --out-dir"
+    )
+    envelope.add_argument(
+        "--json",
+        action="store_true",
+        help="print the JSON result to stdout (the table then goes to stderr)",
+    )
+    envelope.set_defaults(handler=run_envelope)
+
 
 def _out_dir(value: str | None) -> Path | None:
     if value is None:
@@ -240,4 +309,101 @@ def run_runner(args: argparse.Namespace) -> int:
     print(runner.format_runner_report(result), file=report)
     if args.json:
         print(json.dumps(result, indent=2, default=str))
+    return 0
+
+
+def _floats(value: str | None, flag: str) -> tuple[float, ...] | None:
+    if value is None:
+        return None
+    try:
+        out = tuple(float(v) for v in value.replace(" ", "").split(",") if v)
+    except ValueError:
+        raise UsageError(f"{flag} {value!r}: give comma-separated numbers, e.g. 0,2.5,5") from None
+    if not out or not all(math.isfinite(v) for v in out):
+        raise UsageError(f"{flag} {value!r}: give at least one finite number")
+    return out
+
+
+def _offsets(value: str | None, base) -> tuple[tuple[float, float, float], ...] | None:
+    if value is None:
+        return None
+    out = []
+    for item in (v.strip() for v in value.split(";")):
+        if not item:
+            continue
+        if item == "config":
+            out.append(tuple(float(v) for v in base.world.offset))
+            continue
+        mm = _floats(item, "--offsets-mm")
+        if len(mm) != 3:
+            raise UsageError(
+                f"--offsets-mm {value!r}: each offset is X,Y,Z in mm (or 'config'); got {item!r}"
+            )
+        out.append(tuple(v * 1e-3 for v in mm))
+    if not out:
+        raise UsageError(f"--offsets-mm {value!r}: give at least one offset")
+    return tuple(out)
+
+
+def run_envelope(args: argparse.Namespace) -> int:
+    from sim.bench import envelope
+    from sim.closed_loop import sensor_transport
+
+    if args.workers is not None and args.workers < 0:
+        raise UsageError(f"--workers {args.workers}: give 0 (this process) or more")
+    base = load_effective(args).config
+    try:
+        sensor_transport(base)
+    except ValueError as error:
+        raise UsageError(str(error)) from None
+    grid = envelope.quick_grid() if args.quick else {}
+    for name, flag in (
+        ("misalignments_deg", "--misalignments-deg"),
+        ("directions_deg", "--directions-deg"),
+        ("k_factors", "--k-factors"),
+        ("admittance_gains", "--admittance-gains"),
+    ):
+        values = _floats(getattr(args, name), flag)
+        if values is not None:
+            grid[name] = values
+    offsets = _offsets(args.offsets_mm, base)
+    if offsets is not None:
+        grid["offsets_m"] = offsets
+    if any(not 0 <= m <= 15 for m in grid.get("misalignments_deg", ())):
+        raise UsageError(f"--misalignments-deg {args.misalignments_deg}: use 0 to 15 degrees")
+    if any(k <= 0 for k in grid.get("k_factors", ())):
+        raise UsageError(f"--k-factors {args.k_factors}: each factor must be > 0")
+    if any(g < 0 for g in grid.get("admittance_gains", ())):
+        raise UsageError(f"--admittance-gains {args.admittance_gains}: each gain must be >= 0")
+    out_dir = _out_dir(args.out_dir)
+    if out_dir is not None and not args.force:
+        existing = [p for p in envelope.output_paths(out_dir) if p.exists()]
+        if existing:
+            raise UsageError(
+                f"--out-dir {args.out_dir!r}: {', '.join(map(str, existing))} exist(s);"
+                " give another directory or --force"
+            )
+    workers = args.workers
+    cpus = envelope.usable_cpus()
+    if workers is not None and workers > cpus:
+        print(
+            f"bench envelope: --workers {workers} > {cpus} usable CPUs; using {cpus}",
+            file=sys.stderr,
+        )
+        workers = cpus
+    config = envelope.EnvelopeConfig(base=base, workers=workers, **grid)
+    report = sys.stderr if args.json else sys.stdout
+    if not math.isclose(base.contact.k, base.world.contact.k):
+        print(
+            f"bench envelope: note: the base's contact.k = {base.contact.k:g} is replaced by"
+            f" factor × world.contact.k = {base.world.contact.k:g} × {config.k_factors}",
+            file=sys.stderr,
+        )
+    result = envelope.run_envelope(config, progress=lambda line: print(line, file=sys.stderr))
+    print(envelope.format_report(result), file=report)
+    if out_dir is not None:
+        paths = envelope.write_outputs(result, out_dir, force=args.force)
+        print("wrote " + ", ".join(str(p) for p in paths), file=report)
+    if args.json:
+        print(json.dumps(result, indent=2, allow_nan=False))
     return 0

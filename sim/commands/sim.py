@@ -1,12 +1,28 @@
-"""``align-ctrl sim``: the main job — a closed-loop self-aligning turn on the spring-model plant."""
+"""``align-ctrl sim``: the main job — a closed-loop self-aligning turn on the spring-model plant.
+
+Every run says whether it completed its turn: the JSON of a run carries ``stopped``,
+``stop_reason``, ``stop_time_s``, ``turn_completed``, ``turns_planned`` and
+``turns_completed`` next to the metrics, whose "final" figures are those at the stop when the
+supervisor stopped the run. Exit code 3 (``EXIT_STOPPED``) when the supervisor stopped any
+run, 0 when every run completed its turn.
+"""
 
 from __future__ import annotations
 
 import argparse
 import json
 import math
+import sys
 
-from align_ctrl.cli.common import UsageError, add_config_arguments, load_effective, output_path
+from align_ctrl.cli.common import (
+    EXIT_CODES_HELP,
+    EXIT_OK,
+    EXIT_STOPPED,
+    UsageError,
+    add_config_arguments,
+    load_effective,
+    output_path,
+)
 from align_ctrl.config import MODES
 
 CHOICES = (*MODES, "all")
@@ -23,6 +39,7 @@ def add_parser(sub) -> None:
             "springs, valve bearing, Mini40-like F/T sensor. `--controller all` runs the "
             "open-loop and torque-admittance baselines in the same run."
         ),
+        epilog=EXIT_CODES_HELP,
     )
     add_config_arguments(p, "the world and the controller")
     # Each flag below sets one key of the configuration (default: the configuration's value).
@@ -91,10 +108,34 @@ def add_parser(sub) -> None:
     p.set_defaults(handler=run)
 
 
-def _summary(name: str, m: dict) -> str:
-    def fmt(value, spec):
-        return "n/a" if value is None else format(value, spec)
+def _fmt(value, spec) -> str:
+    return "n/a" if value is None else format(value, spec)
 
+
+def _stop_fields(outcome, metrics: dict, turns_planned: float) -> dict:
+    """Whether the run completed its turn, and if not, when and why the supervisor stopped
+    it (turns: of the valve, measured, up to the stop)."""
+    stopped = outcome.stop_reason is not None
+    return {
+        "stopped": stopped,
+        "stop_reason": outcome.stop_reason,
+        "stop_time_s": outcome.stop_time_s,
+        "turn_completed": not stopped,
+        "turns_planned": float(turns_planned),
+        "turns_completed": metrics["turns"],
+    }
+
+
+def _stop_line(m: dict) -> str:
+    return (
+        f"{'':>12}stopped at t = {_fmt(m['stop_time_s'], '.3f')} s after"
+        f" {m['turns_completed']:.2f} turn (of {m['turns_planned']:g}): {m['stop_reason']};"
+        " final figures are at the stop, not after the full turn"
+    )
+
+
+def _summary(name: str, m: dict) -> str:
+    fmt = _fmt
     return (
         f"{name:>10}: misalignment {fmt(m['misalignment_initial_deg'], '.3f')}° →"
         f" {fmt(m['misalignment_final_deg'], '.4f')}°, lateral force"
@@ -197,14 +238,27 @@ def run(args: argparse.Namespace) -> int:
                 log.close()
         record = to_record(outcome, limits.lower_limits, limits.upper_limits)
         metrics = closed_loop_metrics(record, name, wall_s=outcome.wall_s)
+        metrics = {
+            "controller": metrics.pop("controller"),
+            **_stop_fields(outcome, metrics, config.runner.turns),
+            **metrics,
+        }
         metrics["events"] = outcome.events
         metrics["overrides"] = effective.describe_flags()
         results[name], records[name] = metrics, record
+    stopped = [name for name in names if results[name]["stopped"]]
     if plot is not None:
         draw_closed_loop(records, plot)
     if args.json:
         body = results[names[0]] if len(names) == 1 else results
         print(json.dumps(body, allow_nan=False))
+        for name in stopped:  # stdout is the JSON; say it where a person reads it too
+            m = results[name]
+            print(
+                f"align-ctrl sim: the supervisor stopped the {name} run at t ="
+                f" {_fmt(m['stop_time_s'], '.3f')} s: {m['stop_reason']}",
+                file=sys.stderr,
+            )
     else:
         w = config.world
         offset_mm = tuple(round(v * 1e3, 6) for v in w.offset)
@@ -217,11 +271,17 @@ def run(args: argparse.Namespace) -> int:
         for line in effective.describe_flags():
             print(f"  {line}")
         for name in names:
-            print(_summary(name, results[name]))
-            for event in results[name]["events"][:3]:
+            m = results[name]
+            print(_summary(name, m))
+            events = m["events"][:-1] if m["stopped"] else m["events"]  # the stop: below
+            for event in events[:3]:
                 print(f"{'':>12}{event}")
+            if len(events) > 3:
+                print(f"{'':>12}… {len(events) - 3} more event(s) in --json")
+            if m["stopped"]:
+                print(_stop_line(m))
         if plot is not None:
             print(f"wrote {plot}")
         if log_path is not None:
             print(f"wrote run log(s) next to {log_path}")
-    return 0
+    return EXIT_STOPPED if stopped else EXIT_OK

@@ -180,7 +180,7 @@ class RobotConfig(_Strict):
         0.5,
         gt=0,
         description="N·m/deg, the stiffness of every joint the controller believes (Gen3"
-        " low-compliance mode, paper III-A; inf: a rigid arm); scales the lateral force law",
+        " low-compliance mode, paper III-A; 1e9: a rigid arm); scales the lateral force law",
     )
 
     @field_validator("tool_offset", mode="before")
@@ -386,6 +386,18 @@ class ControllerConfig(_Strict):
     )
     admittance_filter_s: float = Field(
         1.0, gt=0, description="s, admittance baseline: torque low-pass time constant"
+    )
+    turn_torque_limit_Nm: float = Field(
+        3.4,
+        gt=0,
+        description="N·m, the turn stops while a sensor torque axis reads above this (inside"
+        " the sensor's range: 4 N·m for a Mini40 SI-80-4) ...",
+    )
+    turn_torque_band_Nm: float = Field(
+        0.8,
+        gt=0,
+        description="N·m, ... and slows linearly over this band below it; before the estimate"
+        " is ready the estimator mode then tilts by the torque admittance (coarse correction)",
     )
 
     @field_validator("turn_rate_rad_s")
@@ -617,29 +629,43 @@ class ValveBearingConfig(_Strict):
 
 
 class WorldSensorConfig(_Strict):
-    """The simulated F/T sensor under the valve (defaults: ATI Mini40 SI-20-1)."""
+    """The simulated F/T sensor under the valve (defaults: ATI Mini40 SI-80-4, the Mini40
+    calibration whose 4 N·m covers the paper's loop at 5°; its noise ~1.5 counts, as
+    measured for an SI-40-2 at 1.2-2.2 × its resolution, docs/reference: ati_ft.md)."""
 
     mount_rpy_deg: tuple[float, float, float] = Field(
         (0.0, 0.0, 0.0),
         description="deg, the sensor frame in the valve frame (roll, pitch, yaw; fixed axes"
         " x-y-z); the controller believes the nominal mounting (0, 0, 0)",
     )
-    force_noise_N: float = Field(0.01, ge=0, description="N, white noise std per axis")
-    torque_noise_Nm: float = Field(2.5e-4, ge=0, description="N·m, white noise std per axis")
+    force_noise_N: float = Field(0.03, ge=0, description="N, white noise std per axis")
+    torque_noise_Nm: float = Field(7.5e-4, ge=0, description="N·m, white noise std per axis")
     bias: tuple[float, float, float, float, float, float] = Field(
         (0.0,) * 6, description="N and N·m, untared bias [fx, fy, fz, tx, ty, tz]"
     )
     gain: tuple[float, float, float, float, float, float] = Field(
         (1.0,) * 6, description="-, per-axis gain error [fx, fy, fz, tx, ty, tz]"
     )
-    force_resolution_N: float = Field(1.0 / 200.0, gt=0, description="N, one count")
-    torque_resolution_Nm: float = Field(1.0 / 8000.0, gt=0, description="N·m, one count")
+    force_resolution_N: float = Field(1.0 / 50.0, gt=0, description="N, one count")
+    torque_resolution_Nm: float = Field(1.0 / 2000.0, gt=0, description="N·m, one count")
     latency_s: float = Field(0.0, ge=0, description="s, from the contact to the sample")
+    range: tuple[float, float, float, float, float, float] = Field(
+        (80.0, 80.0, 240.0, 4.0, 4.0, 4.0),
+        description="N and N·m, calibrated range per axis [fx, fy, fz, tx, ty, tz] (SI-20-1:"
+        " 20, 20, 60, 1, 1, 1; SI-40-2: 40, 40, 120, 2, 2, 2); beyond it a sample saturates",
+    )
 
-    @field_validator("bias", "gain", mode="before")
+    @field_validator("bias", "gain", "range", mode="before")
     @classmethod
     def _six_components(cls, value: Any) -> Any:
         return _six(value)
+
+    @field_validator("range")
+    @classmethod
+    def _positive_range(cls, value: tuple[float, ...]) -> tuple[float, ...]:
+        if not all(math.isfinite(v) and v > 0 for v in value):
+            raise ValueError("every axis's range must be a finite number > 0 (N, N·m)")
+        return value
 
 
 class WorldConfig(_Strict):

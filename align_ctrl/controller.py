@@ -262,6 +262,8 @@ class ControllerInput:
             valve axis: the tilt task's target is its component ⊥ z_G, norm-clipped to
             ``max_tilt_rate_rad_s`` (a baseline that computes its own tilt rate, e.g. the
             torque admittance of :mod:`align_ctrl.pipeline`). Not with ``valve_axis_base``.
+        turn_rate_scale: Fraction of ``turn_rate_rad_s`` to turn at, in [0, 1] (the
+            pipeline's torque governor slows the turn while the sensor nears its range).
     """
 
     t: float
@@ -271,8 +273,13 @@ class ControllerInput:
     turn: bool = True
     tool: tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]] | None = None
     tilt_rate_base: ArrayLike | None = None
+    turn_rate_scale: float = 1.0
 
     def __post_init__(self) -> None:
+        if not (0.0 <= self.turn_rate_scale <= 1.0):
+            raise ValueError(
+                f"ControllerInput.turn_rate_scale must be in [0, 1]; got {self.turn_rate_scale!r}"
+            )
         object.__setattr__(self, "q", _vector("q", self.q, N_JOINTS))
         object.__setattr__(
             self, "valve_axis_base", _vector("valve_axis_base", self.valve_axis_base, 3)
@@ -997,6 +1004,7 @@ class QPAdmittanceController:
         force_valve_base: NDArray[np.float64] | None = None,
         tilt_rate_base: NDArray[np.float64] | None = None,
         turn: bool = True,
+        turn_rate_scale: float = 1.0,
     ) -> TaskReferences:
         """The tasks' targets at ``state`` (the fields of :class:`ControllerInput`; a valve
         axis of any nonzero length, either sense)."""
@@ -1026,7 +1034,7 @@ class QPAdmittanceController:
                 e0, e1, e2 = w0 / norm, w1 / norm, w2 / norm
         e_perp = ((e0, e1, e2), (z1 * e2 - z2 * e1, z2 * e0 - z0 * e2, z0 * e1 - z1 * e0))
         return TaskReferences(
-            s.turn_rate_rad_s if turn else 0.0,
+            s.turn_rate_rad_s * turn_rate_scale if turn else 0.0,
             omega_tilt,
             self._lateral_velocity(z, force_valve_base, state.J),
             self._posture_velocity(state.q),
@@ -1118,7 +1126,7 @@ class QPAdmittanceController:
         else:
             R, p, J = inp.tool
             state = ToolState(q, J, R, p)
-        refs = self.references(state, axis, force, demand, bool(inp.turn))
+        refs = self.references(state, axis, force, demand, bool(inp.turn), inp.turn_rate_scale)
         qp = self.composer.compose(state, refs)
         return self._output(inp, self.backend.solve(qp), refs, qp)
 

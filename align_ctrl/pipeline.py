@@ -61,6 +61,12 @@ class PipelineSettings:
         max_jerk: Ruckig jerk limit, rad/s³ (all joints).
         admittance_gain: Torque-admittance baseline: tilt rate per filtered torque, rad/s/(N·m).
         admittance_filter_s: Its low-pass time constant on the torque, s.
+        turn_torque_limit_Nm: The torque governor: the turn stops while a torque axis of the
+            sensor reads above this, N·m ...
+        turn_torque_band_Nm: ... and slows linearly over this band below it, N·m. While it
+            slows the turn and the estimate is not ready yet, the estimator mode tilts by the
+            torque admittance (a coarse first correction: the measured torque is the part of
+            the misalignment the grasp sees now), so the torque comes back into range.
     """
 
     mode: str
@@ -70,6 +76,8 @@ class PipelineSettings:
     max_jerk: float
     admittance_gain: float
     admittance_filter_s: float
+    turn_torque_limit_Nm: float
+    turn_torque_band_Nm: float
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:
@@ -82,6 +90,10 @@ class PipelineSettings:
             raise ValueError("PipelineSettings.admittance_gain must be finite and >= 0")
         if not self.admittance_filter_s > 0:
             raise ValueError("PipelineSettings.admittance_filter_s must be > 0 s")
+        if not (0 < self.turn_torque_band_Nm <= self.turn_torque_limit_Nm < math.inf):
+            raise ValueError(
+                "PipelineSettings: need 0 < turn_torque_band_Nm <= turn_torque_limit_Nm < inf"
+            )
 
 
 @dataclass(frozen=True)
@@ -153,6 +165,8 @@ class AlignmentPipeline:
         self._theta_prev: float | None = None
         self._theta = 0.0
         self._torque_lp = np.zeros(3)  # admittance baseline: filtered torque, base axes, N·m
+        self._turn_scale = 1.0  # the torque governor's fraction of the turn rate
+        self._torque_now = np.zeros(3)  # the last valid sample's torque, base axes, N·m
         self._t_lp: float | None = None  # time of the last sample the low-pass took, s
         self.last: TickResult | None = None
 
@@ -175,13 +189,20 @@ class AlignmentPipeline:
             wrench = reading.wrench_sensor
             z_g = R[:, 2]
             self.estimator.update(WrenchSample(reading.t, wrench, self._theta, z_g))
-            if self.settings.mode == "admittance":
+            s = self.settings
+            if s.mode != "open-loop":  # (the paper's experiment turns regardless)
+                _, _, _, tx, ty, tz = wrench.tolist()
+                peak = max(abs(tx), abs(ty), abs(tz))
+                self._turn_scale = min(
+                    max((s.turn_torque_limit_Nm - peak) / s.turn_torque_band_Nm, 0.0), 1.0
+                )
                 # First-order low-pass on the samples' own spacing (a sensor slower than the
                 # loop must not stretch the time constant); one period for the first sample.
                 gap = self.settings.dt if self._t_lp is None else reading.t - self._t_lp
                 self._t_lp = reading.t
                 step = min(max(gap, 0.0) / self.settings.admittance_filter_s, 1.0)
-                self._torque_lp += step * (self.R_base_sensor @ wrench[3:] - self._torque_lp)
+                self._torque_now = self.R_base_sensor @ wrench[3:]
+                self._torque_lp += step * (self._torque_now - self._torque_lp)
             force_base = self.R_base_sensor @ wrench[:3]
         return (R, pose.translation, J), force_base, self.estimator.latest()
 
@@ -193,6 +214,10 @@ class AlignmentPipeline:
         if mode == "estimator":
             if estimate.ready and estimate.valve_axis_base is not None:
                 valve_axis = estimate.valve_axis_base
+            elif self._turn_scale < 1.0:  # governed before ready: the coarse correction
+                # (on the torque now, not the baseline's 1 s low-pass: it must act while the
+                # turn waits)
+                tilt_rate_base = self.settings.admittance_gain * self._torque_now
         elif mode == "admittance":
             # Tilt rate ∝ filtered torque (the torque loop's mean is K|n|/2 along z_G × z_V),
             # handed to the QP as the demanded tilt rate: the controller keeps its part ⊥ z_G
@@ -208,6 +233,7 @@ class AlignmentPipeline:
                 force_valve_base=force_base,
                 tool=tool,
                 tilt_rate_base=tilt_rate_base,
+                turn_rate_scale=self._turn_scale,
             )
         )
 

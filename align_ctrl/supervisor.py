@@ -134,6 +134,7 @@ class Supervisor:
         self.tripped_at: float | None = None
         self._t_first: float | None = None
         self._t_last_valid: float | None = None
+        self._t_valid_seen = False  # a valid sample passed the checks
         self._invalid_run = 0
         self._qp_fail_run = 0
 
@@ -146,6 +147,20 @@ class Supervisor:
         if self.reason is None:
             self.reason, self.tripped_at = reason, t
         return self.reason
+
+    def _trip_wrench(self, t: float, reason: str) -> str:
+        """A wrench check's stop; on the first sample, before any motion was commanded, it is
+        a refusal to start, with the fix (the grasp, not the controller, is out of range)."""
+        if self._t_valid_seen or self._t_first is None or t > self._t_first:
+            return self.trip(t, reason)
+        return self.trip(
+            t,
+            f"refused before servoing: {reason} at the first sample, with the grasp as it is."
+            " The reaction torque grows with the misalignment (~K tan(tilt), K = 2 k r_G r_V):"
+            " fix: re-grasp with the gripper closer to the valve axis, or use a sensor"
+            " calibration with a larger range (Mini40 SI-80-4: 4 N·m) and raise the"
+            " supervisor's limit within it",
+        )
 
     def check_inputs(self, state: JointState, reading: WrenchReading | None) -> str | None:
         """Before the controller runs: joint readings and sensor data."""
@@ -165,7 +180,9 @@ class Supervisor:
                     return self.trip(t, f"joint {i + 1} within {margin:.1f}° of its limit")
         if reading is not None:
             if reading.saturated and s.stop_on_saturation:
-                return self.trip(t, f"F/T sensor saturated ({self._describe(reading.status)})")
+                return self._trip_wrench(
+                    t, f"F/T sensor saturated ({self._describe(reading.status)})"
+                )
             if not reading.valid:
                 self._invalid_run += 1
                 if self._invalid_run >= s.invalid_samples_to_stop:
@@ -182,12 +199,15 @@ class Supervisor:
                 if not (math.isfinite(force) and math.isfinite(torque)):
                     return self.trip(t, "F/T sample not finite")
                 if force > s.max_force_N:
-                    return self.trip(t, f"force {force:.1f} N above the limit {s.max_force_N} N")
+                    return self._trip_wrench(
+                        t, f"force {force:.1f} N above the limit {s.max_force_N} N"
+                    )
                 if torque > s.max_torque_Nm:
-                    return self.trip(
+                    return self._trip_wrench(
                         t, f"torque {torque:.2f} N·m above the limit {s.max_torque_Nm} N·m"
                     )
                 self._t_last_valid = t
+                self._t_valid_seen = True
         if t - self._t_first >= s.startup_grace_s:
             last = self._t_first if self._t_last_valid is None else self._t_last_valid
             if t - last > s.sensor_timeout_s:

@@ -156,6 +156,7 @@ class NetFTCANEmulator:
         self.bias_si = np.zeros(6)
         self.sample_number = initial_sample_number
         self._newest: NDArray[np.float64] = np.zeros(6)
+        self._newest_saturated = False  # the source's flag: the transducer beyond its range
         self._history: deque[tuple[int, NDArray[np.float64]]] = deque(
             [(self.sample_number, self._newest)], maxlen=self.injector.spec.stale_age + 1
         )
@@ -255,6 +256,7 @@ class NetFTCANEmulator:
         self.sample_number += 1
         self._newest = np.array(reading.wrench_sensor, dtype=float)
         self._newest_t = float(reading.t)
+        self._newest_saturated = bool(reading.saturated)
         self._history.append((self.sample_number, self._newest))
 
     def _handle(self, msg: can.Message, faults: bool = True) -> bool:
@@ -322,6 +324,7 @@ class NetFTCANEmulator:
         saturate = inj.happens("saturation")
         if saturate:
             self.injected["saturation"] += 1
+        saturate = saturate or self._newest_saturated
         frames = self._frames(mode, ids, wrench - self.bias_si, status, number, saturate)
         whole = True
         if inj.happens("loss"):

@@ -152,6 +152,7 @@ class NetFTUDPEmulator:
         self._lock = threading.RLock()
         self._t0 = clock()
         self._raw: np.ndarray | None = None  # current load in counts, before bias
+        self._transducer_saturated = False  # the source's flag on the current load
         self._bias = np.zeros(6, dtype=np.int64)
         self._latched = False
         self._ft = initial_ft_sequence
@@ -322,6 +323,7 @@ class NetFTUDPEmulator:
         if reading is not None:
             wrench = np.asarray(reading.wrench_sensor, dtype=float)
             self._raw = np.rint(wrench * self._counts_per_si).astype(np.int64)
+            self._transducer_saturated = bool(reading.saturated)
         if self._raw is None:
             return False
         self._ft += self.ft_sequence_step
@@ -405,7 +407,9 @@ class NetFTUDPEmulator:
     def _record(self) -> bytes:
         raw, limit = self._raw, self._limit
         status = self._status_base()
-        saturated = bool(np.any(np.abs(raw) > limit))
+        # Out of range: beyond the configured range, or the transducer says so (the source's
+        # saturated flag, e.g. the simulated sensor beyond its calibrated range).
+        saturated = bool(np.any(np.abs(raw) > limit)) or self._transducer_saturated
         counts = np.clip(raw, -limit, limit)
         if self.faults.happens("saturation"):
             self.injected["saturation"] += 1

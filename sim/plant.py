@@ -69,6 +69,7 @@ class SensorSettings:
     torque_resolution_Nm: float
     latency_s: float
     R_valve_sensor: tuple[tuple[float, float, float], ...]
+    range: tuple[float, ...]  # per axis [fx..tz], N and N·m: beyond it a sample saturates
 
 
 @dataclass(frozen=True)
@@ -164,6 +165,7 @@ class SpringPlant:
         )
         self.R_base_sensor_true = self.R_base_valve @ R_valve_sensor
         self._gain_per_count = self._gain / self._resolution
+        self._range = np.array(sensor.range, dtype=float)
         self._noise_row = _NOISE_BLOCK  # draw at the first sample
         # Contact wrench in valve axes from d and r̂ × e (see _wrench): constant maps.
         self._force_map = (-2.0 * self._k) * self.R_base_valve.T
@@ -317,7 +319,19 @@ class SpringPlant:
         return JointState(t=self.t, q=self.q.copy(), dq=dq, tau=tau)
 
     def wrench_sample(self) -> WrenchReading:
-        t, wrench = self._pending[0]  # the oldest kept sample is `latency` old
+        """The oldest kept sample (it is ``latency`` old). Beyond the calibrated range on
+        any axis it is saturated: clipped to the range, flagged, not valid (as a Net F/T
+        reports its transducer out of range)."""
+        t, wrench = self._pending[0]
+        over = np.abs(wrench) > self._range
+        if over.any():
+            return WrenchReading(
+                t=t,
+                sequence=self._sequence,
+                wrench_sensor=np.clip(wrench, -self._range, self._range),
+                valid=False,
+                saturated=True,
+            )
         return WrenchReading(t=t, sequence=self._sequence, wrench_sensor=wrench.copy())
 
     def command(self, q_ref: ArrayLike) -> None:

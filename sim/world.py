@@ -61,6 +61,7 @@ def plant_settings(config: AlignConfig) -> PlantSettings:
             torque_resolution_Nm=ws.torque_resolution_Nm,
             latency_s=ws.latency_s,
             R_valve_sensor=tuple(map(tuple, _rpy_deg(ws.mount_rpy_deg).tolist())),
+            range=tuple(ws.range),
         ),
         newton_iterations=w.newton_iterations,
         seed=w.seed,

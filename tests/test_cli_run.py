@@ -29,8 +29,11 @@ def test_run_lockstep_on_sim_drivers_converges_and_reports(capsys):
     assert out["events"][-1].endswith("at rest; servoing stopped")
 
 
+REFUSED = "refused before servoing: "
+
+
 def test_a_supervisor_stop_is_exit_code_3_as_in_sim(capsys):
-    """The default world's |τ| at the grasp (2.49 N·m) is above this limit: the supervisor
+    """The default world's |τ| at the grasp (2.50 N·m) is above this limit: the supervisor
     stops at the first tick; the run says when and why, and exits with 3 like `sim`."""
     argv = ["run", "--lockstep", "--json", "--set", "supervisor.max_torque_Nm=0.5"]
     assert main(argv) == EXIT_STOPPED == 3
@@ -38,14 +41,16 @@ def test_a_supervisor_stop_is_exit_code_3_as_in_sim(capsys):
     out = json.loads(captured.out)
     assert out["stopped"] is True
     assert out["turn_completed"] is False
-    assert out["stop_reason"] == "torque 2.49 N·m above the limit 0.5 N·m"
+    # the first sample, before any motion: a refusal, with the fix
+    assert out["stop_reason"].startswith(f"{REFUSED}torque 2.50 N·m above the limit 0.5 N·m")
+    assert "fix: re-grasp" in out["stop_reason"]
     assert out["stop_time_s"] == 0.0
     assert out["control_ticks"] == 0
     assert out["events"][0] == f"t = 0.000 s [error] stopping: {out['stop_reason']}"
-    assert "the supervisor stopped the run at t = 0.000 s: torque 2.49 N·m" in captured.err
+    assert "the supervisor stopped the run at t = 0.000 s: refused before servoing" in captured.err
     assert main(argv[:2] + argv[3:]) == EXIT_STOPPED  # the text summary says it too
     text = capsys.readouterr().out
-    assert "stopped by the supervisor at t = 0.000 s: torque 2.49 N·m above the limit" in text
+    assert "stopped by the supervisor at t = 0.000 s: refused before servoing: torque 2.50" in text
     assert "(at rest after the stop, not after the full turn)" in text
 
 

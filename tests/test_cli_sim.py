@@ -179,7 +179,9 @@ def test_a_stop_at_the_first_tick_writes_json_plot_and_log(tmp_path, capsys):
     m = json.loads(captured.out)
     assert m["stopped"] is True
     assert m["turn_completed"] is False
-    assert m["stop_reason"] == "torque 2.49 N·m above the limit 0.5 N·m"
+    assert m["stop_reason"].startswith(
+        "refused before servoing: torque 2.50 N·m above the limit 0.5 N·m at the first sample"
+    )
     assert m["stop_time_s"] == 0.0
     assert m["supervisor_stops"] == 1
     assert m["ticks"] == 1
@@ -189,7 +191,7 @@ def test_a_stop_at_the_first_tick_writes_json_plot_and_log(tmp_path, capsys):
     assert m["misalignment_final_deg"] == m["misalignment_initial_deg"]
     assert m["qp_failures"] == 0
     assert m["events"] == [f"t = 0.000 s: supervisor stop: {m['stop_reason']}"]
-    assert "the supervisor stopped the estimator run at t = 0.000 s: torque" in captured.err
+    assert "the supervisor stopped the estimator run at t = 0.000 s: refused before" in captured.err
     assert plot.read_bytes().startswith(b"\x89PNG")
     recorded = read_run_log(log)
     assert recorded.complete
@@ -205,9 +207,10 @@ def test_a_stop_at_the_first_tick_is_not_a_traceback(tmp_path):
     assert done.returncode == EXIT_STOPPED == 3, done.stderr
     assert "Traceback" not in done.stderr
     assert (
-        "stopped at t = 0.000 s after 0.00 turn (of 1): torque 2.49 N·m above the limit"
-        " 0.5 N·m; final figures are at the stop, not after the full turn"
+        "stopped at t = 0.000 s after 0.00 turn (of 1): refused before servoing: torque 2.50"
+        " N·m above the limit 0.5 N·m at the first sample"
     ) in done.stdout
+    assert "final figures are at the stop, not after the full turn" in done.stdout
     assert plot.read_bytes().startswith(b"\x89PNG")
 
 

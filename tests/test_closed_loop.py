@@ -55,6 +55,16 @@ def test_one_turn_removes_a_5_degree_misalignment_in_every_direction(direction_d
     assert not run.events  # no estimator alarm, no QP fallback
 
 
+def test_the_grasp_shift_removes_the_lateral_force():
+    """The same turn with the grasp shift switched off (force gain ≈ 0) for comparison: the
+    0.1 N limit alone cannot tell, since the tilt alone leaves 0.06–0.12 N. Measured
+    (controller of 10:06): 0.0047 N with the shift against 0.118 N without; with the tilt gain
+    halved, 0.0046 N against 0.013 N."""
+    with_shift, _ = metrics(world(0.0))
+    without, _ = metrics(world(0.0, **{"controller.force_gain_m_per_Ns": 1e-9}))
+    assert with_shift["lateral_force_final_N"] < 0.5 * without["lateral_force_final_N"]
+
+
 def test_estimator_beats_the_baselines_with_an_untared_bias():
     """Same scenario, same code: open loop (the paper's experiment), the torque-admittance
     baseline at its best gain of a small grid, and the estimator controller.

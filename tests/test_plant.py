@@ -118,9 +118,11 @@ def test_sensor_model_bias_gain_quantisation_and_latency():
         reading = sensor.read()
     truth_then = history[-3]  # two ticks of latency
     expected = truth_then * np.array(settings.gain) + np.array(settings.bias)
-    np.testing.assert_allclose(reading.wrench_sensor[3:], expected[3:], atol=1 / 8000)
-    np.testing.assert_allclose(reading.wrench_sensor[:3], expected[:3], atol=1 / 200)
-    counts = reading.wrench_sensor[3:] / (1 / 8000)
+    # within half a count (the configured resolutions: SI-80-4 by default)
+    half_torque, half_force = settings.torque_resolution_Nm / 2, settings.force_resolution_N / 2
+    np.testing.assert_allclose(reading.wrench_sensor[3:], expected[3:], atol=half_torque + 1e-12)
+    np.testing.assert_allclose(reading.wrench_sensor[:3], expected[:3], atol=half_force + 1e-12)
+    counts = reading.wrench_sensor[3:] / settings.torque_resolution_Nm
     np.testing.assert_allclose(counts, np.round(counts), atol=1e-6)
     assert reading.t == pytest.approx(plant.t - 0.002)
     assert sensor.read() is None  # nothing new until the next tick

@@ -37,7 +37,9 @@ from sim.reduced import (
 from sim.study.params import full_point_metrics
 
 TIMING_KEYS = {"wall_s", "real_time_factor"}
-BASE = load_config()  # the embedded defaults: the world the compliance is calibrated for
+# The gain study's base (config/study_base.toml): the embedded world, the controller keys the
+# reduced loop models (rigid-arm lateral law, governor and saturation out of reach).
+BASE = load_config(Path(__file__).resolve().parents[1] / "config" / "study_base.toml")
 CONTACT = BASE.world.contact.to_model(BASE.world.offset)  # the world's contact springs
 K_TORQUE_NM = loop_stiffness_Nm(BASE.world.contact)  # K = 2 k r_G r_V, N·m
 

@@ -205,7 +205,7 @@ def test_supervisor_limit_stops_the_real_loop(pipelines):
     # A force limit below the ~4.5 N of the 5 mm offset (the compliant arm yields; rigid it
     # would be 2 k p_G = 100 N): stops on the first valid sample.
     result, arm, _ = _loop(pipelines, overrides={"supervisor.max_force_N": 3.0})
-    assert result.stop_reason.startswith("force ")
+    assert result.stop_reason.startswith("refused before servoing: force ")
     assert result.control_ticks <= 2
     _assert_smooth_to_rest(arm.sent)
 

@@ -158,8 +158,8 @@ class Supervisor:
             f"refused before servoing: {reason} at the first sample, with the grasp as it is."
             " The reaction torque grows with the misalignment (~K tan(tilt), K = 2 k r_G r_V):"
             " fix: re-grasp with the gripper closer to the valve axis, or use a sensor"
-            " calibration with a larger range (Mini40 SI-80-4: 4 N·m) and raise the"
-            " supervisor's limit within it",
+            " with a larger range (the Mini40's largest calibration, SI-80-4, has 4 N·m; an"
+            " Axia80-M20 has 20 N·m) and set the supervisor's limits within it",
         )
 
     def check_inputs(self, state: JointState, reading: WrenchReading | None) -> str | None:

@@ -39,8 +39,8 @@ def test_one_turn_removes_a_5_degree_misalignment_in_every_direction(direction_d
 
     Measured over the 8 directions: final 0.0007–0.0051°, converged at 3.09–4.32 s, lateral
     force 0.007–0.081 N, |τ_xy| RMS over the last half turn 0.004–0.012 N·m, the valve turned
-    0.947–0.966 turn; with the controller of 09:11: 0.0009–0.0015°, 1.84–2.38 s,
-    0.001–0.002 N, 0.0004–0.0005 N·m, 0.948–0.965 turn."""
+    0.947–0.966 turn; with the code of 10:50: 0.0015–0.0035°, 1.84–2.37 s, 0.004–0.005 N,
+    0.0011–0.0013 N·m, 0.948–0.965 turn."""
     m, run = metrics(world(direction_deg))
     assert m["misalignment_initial_deg"] > 3.0
     assert m["misalignment_final_deg"] < 0.01
@@ -58,7 +58,7 @@ def test_one_turn_removes_a_5_degree_misalignment_in_every_direction(direction_d
 def test_the_grasp_shift_removes_the_lateral_force():
     """The same turn with the grasp shift switched off (force gain ≈ 0) for comparison: the
     0.1 N limit alone cannot tell, since the tilt alone leaves 0.06–0.12 N. Measured
-    (controller of 10:06): 0.0047 N with the shift against 0.118 N without; with the tilt gain
+    (code of 10:50): 0.005 N with the shift against 0.118 N without; with the tilt gain
     halved, 0.0046 N against 0.013 N."""
     with_shift, _ = metrics(world(0.0))
     without, _ = metrics(world(0.0, **{"controller.force_gain_m_per_Ns": 1e-9}))
@@ -70,8 +70,9 @@ def test_estimator_beats_the_baselines_with_an_untared_bias():
     baseline at its best gain of a small grid, and the estimator controller.
 
     Measured: estimator 0.0046° (lateral 0.050 N, converged at 4.15 s), best admittance
-    (0.02) 0.1546° (33.6×), open loop 3.83° (831×); with the controller of 09:11:
-    estimator 0.0012° (2.12 s), best admittance 0.0492° (41×), open loop 3.83°."""
+    (0.02) 0.1546° (33.6×), open loop 3.83° (831×); with the code of 10:50: estimator
+    0.0024° (2.08 s, 0.005 N), best admittance 0.0521° (21.7×: 8 % above the limit of 20×),
+    open loop 3.83° (1590×)."""
     scenario = world(30.0, **{"world.sensor.bias": [0.0, 0.0, 0.0, 0.05, -0.03, 0.0]})
     estimator, _ = metrics(scenario, "estimator")
     open_loop, _ = metrics(scenario, "open-loop")
@@ -93,21 +94,22 @@ def test_estimator_beats_the_baselines_with_an_untared_bias():
 
 
 # variation, then limits: final tilt (deg), convergence (s), |τ_xy| RMS over the last half turn
-# (N·m). Measured: final 0.0013, 0.0017, 0.0012, 0.0017, 0.0265, 0.0018, 0.0031°; converged
-# at 4.09–4.33 s (yaw error: 7.51 s); last half turn 0.003–0.012 N·m (yaw error: 0.086);
-# lateral force 0.063–0.089 N; the valve turned 0.952 turn. With the controller of 09:11: final
-# 0.0011, 0.0011, (k+40 %: alarm and stop at 1.67 s, the estimator being changed), 0.0005,
-# 0.0062, 0.0012, 0.0012°; converged at 2.02–2.94 s (yaw error: 6.10 s); last half turn
-# 0.0004–0.0020 N·m (yaw error: 0.045); lateral force ≤ 0.003 N.
+# (N·m), each about 2× the worse of two states of the code. Measured at the start of issue 13:
+# final 0.0013, 0.0017, 0.0012, 0.0017, 0.0265, 0.0018, 0.0031°; converged at 4.09–4.33 s (yaw
+# error: 7.51 s); last half turn 0.003–0.012 N·m (yaw error: 0.086); lateral force
+# 0.063–0.089 N; the valve turned 0.952 turn. With the controller, estimator and sensor
+# resolution of 10:50: final 0.0025, 0.0018, 0.0024, 0.0020, 0.0044, 0.0026, 0.0019°;
+# converged at 2.02–2.67 s (yaw error: 6.09 s); last half turn 0.0006–0.0022 N·m (yaw error:
+# 0.045); lateral force 0.004–0.006 N.
 ROBUSTNESS = {
-    "latency-2ms": ({"world.sensor.latency_s": 0.002}, 0.003, 6.0, 0.025),
+    "latency-2ms": ({"world.sensor.latency_s": 0.002}, 0.005, 6.0, 0.025),
     "bias-0.05Nm": ({"world.sensor.bias": [0.0, 0.0, 0.0, 0.05, 0.0, 0.0]}, 0.004, 6.0, 0.025),
     # the controller's belief, the world keeps 1e4 N/m
-    "k+40%": ({"contact.k": 1.4e4}, 0.003, 6.0, 0.025),
+    "k+40%": ({"contact.k": 1.4e4}, 0.005, 6.0, 0.025),
     "k-40%": ({"contact.k": 0.6e4}, 0.004, 6.0, 0.025),
     # believed at 0°; 0.05° is the documented limit (2× the measured 0.0265°: 0.053°)
     "sensor-yaw-10deg": ({"world.sensor.mount_rpy_deg": [0.0, 0.0, -10.0]}, 0.05, 9.0, 0.17),
-    "bearing-friction": ({"world.valve.coulomb_Nm": 0.02}, 0.004, 6.0, 0.025),
+    "bearing-friction": ({"world.valve.coulomb_Nm": 0.02}, 0.006, 6.0, 0.025),
     "ft-gain-error": (
         {"world.sensor.gain": [1.03, 0.97, 1.0, 1.02, 0.98, 1.0]},
         0.007,
@@ -135,12 +137,12 @@ def test_robust_to_sensor_and_model_errors(case):
 
 
 def test_kinematic_model_error_still_converges_toward_alignment():
-    """Controller on the nominal model while the arm is Table II: slower, still 80× better.
+    """Controller on the nominal model while the arm is Table II: still below 0.05° (README).
 
     Measured: 4.031° → 0.0482° (a steady fixed point of the kinematic error; the README says
     below 0.05°: only 4 % of margin), converged at 4.58 s, lateral force 0.059 N (0.124 N at
     most over the last 2 s), |τ_xy| RMS over the last half turn 0.019 N·m. With the controller
-    of 09:11: 0.0025°, 2.19 s, 0.015 N, 0.0017 N·m."""
+    of 10:50: 0.0023°, 2.17 s, 0.017 N, 0.0021 N·m."""
     nominal = {"dq": [0.0] * 7, "dl": [[0.0] * 3] * 8}
     m, run = metrics(world(30.0, **{"robot.calibration": nominal}))
     assert m["misalignment_final_deg"] < 0.05  # README

@@ -187,9 +187,19 @@ def test_partial_turns_are_uncertain_but_not_wrong(turns, crlb_deg):
     assert not e.alarm
 
 
-def test_slip_raises_the_residual_alarm_within_50_ms():
-    _n, stream = scenario(0.4, 21, turns=0.6, slip_at_s=4.0, slip_rad=0.05)
-    estimator = TangencyEstimator(settings=K_KNOWN, model=PAPER)
+LOOP_K_KNOWN = dataclasses.replace(
+    AlignConfig().loop_estimator_settings(), torque_scale_rel_std=1e-6, refit_worker=False
+)
+
+
+@pytest.mark.parametrize("settings", [K_KNOWN, LOOP_K_KNOWN], ids=["estimator", "closed-loop"])
+@pytest.mark.parametrize("slip_rad", [0.05, 0.01])
+def test_slip_raises_the_alarm_within_10_ms_and_says_finger_slip(settings, slip_rad):
+    """Issue 4's slip, with the open-loop and the closed-loop settings (whose limit grows with
+    the loop): the springs then hold K × the slip about the valve axis (0.39 N·m for 0.01 rad)
+    while τ_xy moves by ~3 % of the loop; the τ_z step trips the alarm, and its reason says so."""
+    _n, stream = scenario(0.4, 21, turns=0.6, slip_at_s=4.0, slip_rad=slip_rad)
+    estimator = TangencyEstimator(settings=settings, model=PAPER)
     slip_index = int(np.searchsorted(stream.t, 4.0))
     feed(estimator, stream, stop=slip_index)
     assert estimator.estimate().ready
@@ -201,8 +211,27 @@ def test_slip_raises_the_residual_alarm_within_50_ms():
     e = estimator.estimate()
     assert e.alarm
     assert "model mismatch" in e.alarm_reason
-    assert stream.t[i] - 4.0 <= 0.050
+    assert "finger slip" in e.alarm_reason
+    assert stream.t[i] - 4.0 <= 0.010
     assert not e.ready
+    estimator.close()
+
+
+def test_a_bias_jump_is_named_a_steady_offset():
+    """A 0.3 N·m step of the sensor's τ_x bias (no τ_z step): a steady offset, named."""
+    _n, stream = scenario(0.4, 21, turns=0.6)
+    wrench = stream.wrench_sensor.copy()
+    jump = int(np.searchsorted(stream.t, 4.0))
+    wrench[jump:, 3] += 0.3
+    estimator = TangencyEstimator(settings=K_KNOWN, model=PAPER)
+    for i in range(len(stream.t)):
+        estimator.update(WrenchSample(stream.t[i], wrench[i], stream.theta[i]))
+        if estimator.estimate().alarm:
+            break
+    e = estimator.estimate()
+    assert e.alarm
+    assert stream.t[i] - 4.0 <= 0.010
+    assert "a steady offset (+0.29" in e.alarm_reason  # τ_x: +0.3 N·m, to the noise
 
 
 def test_contact_loss_and_bad_samples_raise_the_alarm_without_raising():

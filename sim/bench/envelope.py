@@ -301,6 +301,11 @@ _KEPT = (
 )
 
 
+# How the supervisor words a wrench stop on the first sample, before any motion was commanded
+# (align_ctrl.supervisor): a refusal to start, not a stopped run.
+REFUSED_PREFIX = "refused before servoing"
+
+
 def run_point(base: AlignConfig, overrides: dict[str, Any]) -> dict[str, Any]:
     """One run of ``base`` with ``overrides``; never raises an ``Exception``: the outcome is
     ``{"status", "reason", "metrics" (the kept keys of closed_loop_metrics, or None),
@@ -318,6 +323,8 @@ def run_point(base: AlignConfig, overrides: dict[str, Any]) -> dict[str, Any]:
         out["wall_s"] = time.perf_counter() - start
         return out
     out["status"] = "completed" if run.stop_reason is None else "stopped"
+    if run.stop_reason is not None and run.stop_reason.startswith(REFUSED_PREFIX):
+        out["status"] = "refused"  # the supervisor's first-sample stop: before any motion
     out["reason"] = run.stop_reason
     out["events"] = list(run.events)
     if len(run.t):  # a stop at t = 0 records no tick: no metrics

@@ -166,7 +166,7 @@ class AlignmentPipeline:
         self._theta = 0.0
         self._torque_lp = np.zeros(3)  # admittance baseline: filtered torque, base axes, N·m
         self._turn_scale = 1.0  # the torque governor's fraction of the turn rate
-        self._torque_now = np.zeros(3)  # the last valid sample's torque, base axes, N·m
+        self._torque_sensor = (0.0, 0.0, 0.0)  # the last valid sample's torque, sensor axes
         self._t_lp: float | None = None  # time of the last sample the low-pass took, s
         self.last: TickResult | None = None
 
@@ -196,13 +196,14 @@ class AlignmentPipeline:
                 self._turn_scale = min(
                     max((s.turn_torque_limit_Nm - peak) / s.turn_torque_band_Nm, 0.0), 1.0
                 )
+                self._torque_sensor = (tx, ty, tz)  # rotated only when the correction acts
+            if s.mode == "admittance":
                 # First-order low-pass on the samples' own spacing (a sensor slower than the
                 # loop must not stretch the time constant); one period for the first sample.
-                gap = self.settings.dt if self._t_lp is None else reading.t - self._t_lp
+                gap = s.dt if self._t_lp is None else reading.t - self._t_lp
                 self._t_lp = reading.t
-                step = min(max(gap, 0.0) / self.settings.admittance_filter_s, 1.0)
-                self._torque_now = self.R_base_sensor @ wrench[3:]
-                self._torque_lp += step * (self._torque_now - self._torque_lp)
+                step = min(max(gap, 0.0) / s.admittance_filter_s, 1.0)
+                self._torque_lp += step * (self.R_base_sensor @ wrench[3:] - self._torque_lp)
             force_base = self.R_base_sensor @ wrench[:3]
         return (R, pose.translation, J), force_base, self.estimator.latest()
 
@@ -217,7 +218,8 @@ class AlignmentPipeline:
             elif self._turn_scale < 1.0:  # governed before ready: the coarse correction
                 # (on the torque now, not the baseline's 1 s low-pass: it must act while the
                 # turn waits)
-                tilt_rate_base = self.settings.admittance_gain * self._torque_now
+                torque_base = self.R_base_sensor @ np.array(self._torque_sensor)
+                tilt_rate_base = self.settings.admittance_gain * torque_base
         elif mode == "admittance":
             # Tilt rate ∝ filtered torque (the torque loop's mean is K|n|/2 along z_G × z_V),
             # handed to the QP as the demanded tilt rate: the controller keeps its part ⊥ z_G

@@ -19,11 +19,11 @@ then runs at every point of that misalignment.
 Outcome of a run (``status``):
 
 * ``completed``: the turn ran to its end (no supervisor stop);
-* ``stopped``: the supervisor stopped it (``reason``; a stop at t = 0 leaves no tick and no
-  metrics);
+* ``stopped``: the supervisor stopped it (``reason``; the figures are those at the stop);
 * ``refused``: the configuration or the construction of the loop raised a ``ValueError`` or
-  an ``align_ctrl.errors`` error before the control loop started (a range check: the run is
-  refused before servoing, with the message);
+  an ``align_ctrl.errors`` error before the control loop started, or the supervisor's wrench
+  check stopped it on the first sample, before any motion (``refused before servoing``: the
+  start is beyond the sensor's range, with the fix);
 * ``error``: any other exception (or one raised inside the loop): reported in its row.
 
 Runs go to a process pool (:func:`sim.study.runner._executor`, spawned processes, as the
@@ -327,7 +327,7 @@ def run_point(base: AlignConfig, overrides: dict[str, Any]) -> dict[str, Any]:
         out["status"] = "refused"  # the supervisor's first-sample stop: before any motion
     out["reason"] = run.stop_reason
     out["events"] = list(run.events)
-    if len(run.t):  # a stop at t = 0 records no tick: no metrics
+    if len(run.t):  # (a run records at least the tick it stopped at)
         try:
             limits = config.robot.kinematics()
             record = to_record(run, limits.lower_limits, limits.upper_limits)

@@ -48,9 +48,16 @@ from align_ctrl.runfile import RunRecord
 __all__ = [
     "CHECKPOINT_LABELS",
     "CHECKPOINT_OFFSETS_RAD",
+    "GAP_FACTOR",
+    "MAX_DURATION_S",
+    "MAX_SAMPLE_SPACING_S",
+    "MAX_THETA_RAD",
     "MAX_TILT_RAD",
+    "MAX_WRENCH",
     "MIN_TURNS_FOR_FREQUENCY",
+    "REDUCED_SAMPLES",
     "AnalysisError",
+    "TurnAnalysis",
     "analyze_run",
     "checkpoints",
     "dominant_frequency",
@@ -72,6 +79,18 @@ CHECKPOINT_LABELS = ("θ0", "θ0 + π/4", "θ0 + π/2", "θ0 + 3π/4", "θ0 + π
 MAX_TILT_RAD = math.radians(60.0)
 # Below 3/4 turn (1.5 torque periods) a dominant frequency is not meaningful.
 MIN_TURNS_FOR_FREQUENCY = 0.75
+# The frequency analysis and the figure use at most 2x this many samples (block means of a
+# longer run): the order in θ needs a few samples per torque cycle, not every sample.
+REDUCED_SAMPLES = 2**15
+# Unit checks: a median sample spacing above this is not seconds (no F/T logger is this slow),
+# and a step this many times the median is a pause or two joined runs.
+MAX_SAMPLE_SPACING_S = 1.0
+GAP_FACTOR = 100.0
+# Values no valve turn has (errors, before they overflow the arithmetic): 1e9 N or N·m is six
+# orders of magnitude beyond any F/T sensor, 1e9 rad 160 million turns, 1e9 s 31 years.
+MAX_WRENCH = 1e9
+MAX_THETA_RAD = 1e9
+MAX_DURATION_S = 1e9
 _ZERO_PAD = 8  # spectrum length / samples for the coarse peak search
 _GOLDEN_STEPS = 60
 
@@ -103,6 +122,11 @@ def n_tilde_from_z_gripper(z_gripper_valve: ArrayLike) -> NDArray[np.float64]:
         AnalysisError: a sample is tilted more than :data:`MAX_TILT_RAD` from z_V, which
             means z_G is not expressed in the valve frame.
     """
+    return _n_tilde(z_gripper_valve, 0)
+
+
+def _n_tilde(z_gripper_valve: ArrayLike, start: int) -> NDArray[np.float64]:
+    """:func:`n_tilde_from_z_gripper`; errors name the sample as ``start`` + its index."""
     z = _z_array(z_gripper_valve)
     norm = np.linalg.norm(z, axis=-1)
     cos_tilt = np.abs(z[..., 2]) / np.where(norm > 0.0, norm, 1.0)
@@ -111,7 +135,7 @@ def n_tilde_from_z_gripper(z_gripper_valve: ArrayLike) -> NDArray[np.float64]:
         k = int(np.flatnonzero(bad.ravel())[0])
         tilt = math.degrees(math.acos(min(1.0, float(cos_tilt.ravel()[k]))))
         raise AnalysisError(
-            f"z_G at sample {k} is {tilt:.1f}° from the valve axis (limit"
+            f"z_G at sample {start + k} is {tilt:.1f}° from the valve axis (limit"
             f" {math.degrees(MAX_TILT_RAD):.0f}°): z_G must be the gripper axis in {{V}}"
         )
     return z[..., :2] / z[..., 2:3]
@@ -241,8 +265,12 @@ def frequency_ratio(theta: ArrayLike, tau_xy_valve: ArrayLike) -> float:
     th = np.asarray(theta, dtype=float)
     tau = np.asarray(tau_xy_valve, dtype=float)
     direction = rotation_direction(th)
-    progress = direction * (th - th[0])  # increasing, rad
-    grid = np.linspace(0.0, progress[-1], th.size)
+    return _order_in_theta(direction * (th - th[0]), tau)
+
+
+def _order_in_theta(progress: NDArray, tau: NDArray) -> float:
+    """:func:`frequency_ratio` of a non-decreasing ``progress`` |θ − θ0| (rad)."""
+    grid = np.linspace(0.0, progress[-1], progress.size)
     resampled = np.stack([np.interp(grid, progress, tau[:, i]) for i in range(tau.shape[1])], 1)
     return dominant_frequency(grid / (2.0 * math.pi), resampled)
 
@@ -306,39 +334,505 @@ def torque_estimate(
     (``R_base_sensor = I``). ``turns_to_ready`` is the gripper rotation (turns) after which
     the estimate first reported ``ready``, checked at every refit.
     """
-    estimator = TangencyEstimator(settings, model=model)
-    wrench = np.hstack([record.force_valve, record.tau_valve])
-    z = record.z_gripper_valve
-    every = estimator.settings.solve_interval
-    turns_to_ready = None
-    for i in range(record.samples):
-        estimator.update(
-            WrenchSample(record.t[i], wrench[i], record.theta[i], None if z is None else z[i])
+    feed = _TorqueFeed(model, settings)
+    feed.add(
+        0, record.t, record.theta, record.force_valve, record.tau_valve, record.z_gripper_valve
+    )
+    return feed.result()
+
+
+class _TorqueFeed:
+    """The estimator fed sample by sample, chunk after chunk (O(1) memory)."""
+
+    def __init__(self, model: ValveContact, settings: EstimatorSettings) -> None:
+        self.estimator = TangencyEstimator(settings, model=model)
+        self.every = self.estimator.settings.solve_interval
+        self.turns_to_ready: float | None = None
+        self.theta0: float | None = None
+
+    def add(self, start, t, theta, force, tau, z) -> None:
+        estimator, every = self.estimator, self.every
+        if self.theta0 is None and len(theta):
+            self.theta0 = float(theta[0])
+        wrench = np.hstack([force, tau]).tolist()
+        times, thetas = t.tolist(), theta.tolist()
+        zs = [None] * len(times) if z is None else z.tolist()
+        for i, (ti, wi, thi, zi) in enumerate(zip(times, wrench, thetas, zs, strict=True)):
+            estimator.update(WrenchSample(ti, wi, thi, zi))
+            if (
+                self.turns_to_ready is None
+                and (start + i + 1) % every == 0
+                and estimator.estimate().ready
+            ):
+                self.turns_to_ready = abs(thi - self.theta0) / (2.0 * math.pi)
+
+    def result(self) -> dict[str, Any]:
+        e = self.estimator.estimate()
+        std = np.sqrt(np.diag(e.n_cov))
+        return {
+            "n_hat_torque": _floats(e.n_valve),
+            "n_hat_torque_std": _floats(std),
+            "n_hat_torque_cov": [_floats(row) for row in e.n_cov],
+            "misalignment_torque_deg": {
+                "magnitude": math.degrees(e.tilt_rad),
+                "direction": math.degrees(e.direction_rad),
+                "direction_std": math.degrees(e.direction_std_rad),
+            },
+            "torque_bias_Nm": _floats(e.bias_torque_xy_Nm),
+            "torque_bias_std_Nm": _floats(e.bias_torque_xy_std_Nm),
+            "torque_scale_Nm": e.torque_scale_Nm,
+            "torque_scale_std_Nm": e.torque_scale_std_Nm,
+            "k_observable": e.k_observable,
+            "torque_noise_std_Nm": e.noise_std_Nm,
+            "torque_estimate_ready": e.ready,
+            "turns_to_ready": self.turns_to_ready,
+            "residual_alarm": e.alarm,
+            "residual_alarm_reason": e.alarm_reason or None,
+        }
+
+
+class _BlockMeans:
+    """Means of consecutive blocks of rows, at most ``2 cap`` of them: when full, adjacent
+    pairs merge and the block doubles. Up to ``2 cap`` rows are kept exactly."""
+
+    def __init__(self, width: int, cap: int) -> None:
+        self.cap, self.block = cap, 1
+        self.kept = np.empty((2 * cap, width))
+        self.count = 0
+        self.partial = np.zeros(width)
+        self.partial_n = 0
+
+    def _make_room(self) -> None:
+        if self.count == 2 * self.cap:
+            self.kept[: self.cap] = 0.5 * (self.kept[0::2] + self.kept[1::2])
+            self.count, self.block = self.cap, 2 * self.block
+
+    def add(self, rows: NDArray) -> None:
+        i, m = 0, rows.shape[0]
+        while i < m:
+            self._make_room()
+            if self.partial_n or m - i < self.block:
+                take = min(self.block - self.partial_n, m - i)
+                self.partial += rows[i : i + take].sum(axis=0)
+                self.partial_n += take
+                i += take
+                if self.partial_n == self.block:
+                    self.kept[self.count] = self.partial / self.block
+                    self.count += 1
+                    self.partial[:] = 0.0
+                    self.partial_n = 0
+                continue
+            blocks = min((m - i) // self.block, 2 * self.cap - self.count)
+            piece = rows[i : i + blocks * self.block]
+            if self.block > 1:
+                piece = piece.reshape(blocks, self.block, -1).mean(axis=1)
+            self.kept[self.count : self.count + blocks] = piece
+            self.count += blocks
+            i += blocks * self.block
+
+    def values(self) -> NDArray:
+        out = self.kept[: self.count]
+        if self.partial_n:
+            out = np.vstack([out, self.partial[None, :] / self.partial_n])
+        return out.copy()
+
+
+def _where_sample(k: int, t: float | None = None, line: int | None = None) -> str:
+    when = "" if t is None else f", t = {t:.6g} s"
+    return (
+        f"data row {k + 1} (sample {k}{when}"
+        + ("" if line is None else f", file line {line}")
+        + ")"
+    )
+
+
+class TurnAnalysis:
+    """:func:`analyze_run` chunk by chunk: memory bounded by the analysis, not the run.
+
+    Feed consecutive samples with :meth:`add` (a :class:`~align_ctrl.runfile.RunChunk` or
+    arrays), then call :meth:`result`. Sums, checkpoints and the torque estimator see every
+    sample; the frequency analysis and the figure (:meth:`reduced_record`) use at most
+    ``2 × REDUCED_SAMPLES`` block means (every sample when the run has no more than that).
+    """
+
+    def __init__(self, model: ValveContact, settings: EstimatorSettings) -> None:
+        self.model, self.settings = model, settings
+        self.samples = 0
+        self._feed = _TorqueFeed(model, settings)
+        self._reduced = _BlockMeans(8, REDUCED_SAMPLES)
+        self._direction: int | None = None
+        self._first: tuple[float, float] | None = None  # t0, θ0
+        self._last: tuple[float, float, float, float] | None = None  # t, θ, τx, τy
+        self._last_n: NDArray | None = None
+        self._has_z: bool | None = None
+        self._n_weighted = np.zeros(2)
+        self._n_shift: NDArray | None = None
+        self._n_sum = np.zeros(2)
+        self._n_square = np.zeros(2)
+        self._tau_square = 0.0
+        self._tau_max = -math.inf
+        self._tau_max_at: tuple[int, int | None] = (0, None)
+        self._force_sum = np.zeros(3)
+        self._tau_sum = np.zeros(3)
+        self._spacing: list[tuple[float, int]] = []  # (median Δt of a chunk, its steps)
+        self._gap = (-math.inf, 0, None)  # largest Δt, its sample, file line
+        self._marks: list[dict[str, Any] | None] = [None] * len(CHECKPOINT_OFFSETS_RAD)
+
+    def add(
+        self,
+        chunk: Any = None,
+        *,
+        t: ArrayLike | None = None,
+        theta: ArrayLike | None = None,
+        force_valve: ArrayLike | None = None,
+        tau_valve: ArrayLike | None = None,
+        z_gripper_valve: ArrayLike | None = None,
+        lines: ArrayLike | None = None,
+    ) -> None:
+        """Add the next samples: a chunk (``RunChunk`` or ``RunRecord``) or the arrays."""
+        if chunk is not None:
+            t, theta = chunk.t, chunk.theta
+            force_valve, tau_valve = chunk.force_valve, chunk.tau_valve
+            z_gripper_valve, lines = chunk.z_gripper_valve, getattr(chunk, "lines", None)
+        t = np.asarray(t, dtype=float)
+        theta = np.asarray(theta, dtype=float)
+        force = np.asarray(force_valve, dtype=float).reshape(-1, 3)
+        tau = np.asarray(tau_valve, dtype=float).reshape(-1, 3)
+        z = None if z_gripper_valve is None else np.asarray(z_gripper_valve, dtype=float)
+        m, start = t.size, self.samples
+        if m == 0:
+            return
+        if self._has_z is None:
+            self._has_z = z is not None
+        elif self._has_z != (z is not None):
+            raise AnalysisError(f"sample {start}: z_G appears or disappears within the run")
+
+        def line_of(k: int) -> int | None:
+            return None if lines is None else int(lines[k - start])
+
+        self._check_magnitudes(start, t, theta, force, tau, line_of)
+
+        # t strictly increasing, θ strictly monotonic (the first step sets the sense)
+        t_all = t if self._last is None else np.concatenate([[self._last[0]], t])
+        th_all = theta if self._last is None else np.concatenate([[self._last[1]], theta])
+        base = start - (0 if self._last is None else 1)
+        dt = np.diff(t_all)
+        back = np.flatnonzero(~(dt > 0.0))
+        if back.size:
+            k = base + int(back[0]) + 1
+            raise AnalysisError(
+                f"{_where_sample(k, line=line_of(k))}, column 't': t must be strictly increasing"
+            )
+        steps = np.diff(th_all)
+        if self._direction is None and steps.size:
+            self._direction = 1 if steps[0] >= 0.0 else -1
+        if steps.size:
+            bad = np.flatnonzero(~(self._direction * steps > 0.0))
+            if bad.size:
+                j = int(bad[0])
+                k = base + j + 1
+                raise AnalysisError(
+                    f"{_where_sample(k, float(t_all[j + 1]), line_of(k))}, column 'theta': θ is"
+                    " not strictly monotonic, it"
+                    f" {'goes back' if self._direction * steps[j] < 0 else 'stands still'}"
+                    f" (Δθ = {steps[j]:.3g} rad) during a turn of the other sense; trim the"
+                    " file to one direction of rotation"
+                )
+        if self._first is None:
+            self._first = (float(t[0]), float(theta[0]))
+        if dt.size:
+            self._spacing.append((float(np.median(dt)), int(dt.size)))
+            j = int(np.argmax(dt))
+            if dt[j] > self._gap[0]:
+                k = base + j + 1
+                self._gap = (float(dt[j]), k, line_of(k))
+
+        # kinematic misalignment: trapezoidal time average and spread of ñ
+        if z is not None:
+            n_tilde = _n_tilde(z, start).reshape(-1, 2)
+            if self._n_shift is None:
+                self._n_shift = n_tilde[0].copy()
+            shifted = n_tilde - self._n_shift
+            self._n_sum += shifted.sum(axis=0)
+            self._n_square += (shifted**2).sum(axis=0)
+            n_all = n_tilde if self._last_n is None else np.vstack([self._last_n, n_tilde])
+            if n_all.shape[0] > 1:
+                self._n_weighted += 0.5 * (dt[:, None] * (n_all[:-1] + n_all[1:])).sum(axis=0)
+            self._last_n = n_tilde[-1:].copy()
+
+        # wrench sums
+        norm = np.hypot(tau[:, 0], tau[:, 1])
+        with np.errstate(over="ignore", invalid="ignore"):
+            self._tau_square += float(np.sum(norm**2))
+            self._force_sum += force.sum(axis=0)
+            self._tau_sum += tau.sum(axis=0)
+        j = int(np.argmax(norm))
+        if norm[j] > self._tau_max:
+            self._tau_max, self._tau_max_at = float(norm[j]), (start + j, line_of(start + j))
+
+        # checkpoints (Fig. 7), interpolated between the samples that bracket each target
+        if self._direction is not None:
+            progress = self._direction * (th_all - self._first[1])
+            tx_all = (
+                tau[:, 0] if self._last is None else np.concatenate([[self._last[2]], tau[:, 0]])
+            )
+            ty_all = (
+                tau[:, 1] if self._last is None else np.concatenate([[self._last[3]], tau[:, 1]])
+            )
+            for i, offset in enumerate(CHECKPOINT_OFFSETS_RAD):
+                if self._marks[i] is not None or not offset <= progress[-1]:
+                    continue
+                j = int(np.searchsorted(progress, offset, side="left"))
+                around = slice(max(j - 1, 0), j + 1)
+                self._marks[i] = {
+                    "index": base + j,
+                    "t_s": float(np.interp(offset, progress[around], t_all[around])),
+                    "tau_xy_Nm": [
+                        float(np.interp(offset, progress[around], values[around]))
+                        for values in (tx_all, ty_all)
+                    ],
+                }
+        self._last = (float(t[-1]), float(theta[-1]), float(tau[-1, 0]), float(tau[-1, 1]))
+        self._reduced.add(np.column_stack([t, theta, force, tau]))
+        self._feed.add(start, t, theta, force, tau, z)
+        self.samples += m
+
+    def _check_magnitudes(self, start, t, theta, force, tau, line_of) -> None:
+        """Values no valve turn can have, before they overflow the arithmetic."""
+        t0 = self._first[0] if self._first is not None else float(t[0])
+        span = np.abs(t - t0)
+        far = np.flatnonzero(~(span <= MAX_DURATION_S))
+        if far.size:
+            k = start + int(far[0])
+            steps = np.diff(t[: int(far[0]) + 1])
+            spacing = float(np.median(steps)) if steps.size else math.nan
+            guess = next(
+                (
+                    f"; it looks like {name}: convert t to s (× {factor:g})"
+                    for name, factor in (("ms", 1e-3), ("µs", 1e-6), ("ns", 1e-9))
+                    if spacing * factor <= MAX_SAMPLE_SPACING_S / 10.0
+                    and span[int(far[0])] * factor <= MAX_DURATION_S
+                ),
+                f"; convert t to seconds (samples are {spacing:.3g} apart: scaled by"
+                f" ~{spacing / 1e-3:.0e} if sampled at 1 kHz)",
+            )
+            raise AnalysisError(
+                f"{_where_sample(k, line=line_of(k))}, column 't': t = {float(t[k - start]):.6g}"
+                f" is {float(span[k - start]):.3g} after the first sample, more than"
+                f" {MAX_DURATION_S:g} s: t is not in seconds (or the sample is corrupt){guess}"
+            )
+        for name, values, bound, unit in (
+            ("theta", theta[:, None], MAX_THETA_RAD, "rad"),
+            ("fx", force, MAX_WRENCH, "N"),
+            ("tx", tau, MAX_WRENCH, "N·m"),
+        ):
+            bad = np.flatnonzero(~(np.abs(values) <= bound).all(axis=1))
+            if bad.size:
+                j = int(bad[0])
+                col = int(np.flatnonzero(~(np.abs(values[j]) <= bound))[0])
+                column = {"fx": "fxyz", "tx": "txyz"}.get(name, name)
+                column = name if column == name else column[0] + column[1 + col]
+                k = start + j
+                raise AnalysisError(
+                    f"{_where_sample(k, line=line_of(k))}, column {column!r}:"
+                    f" {float(values[j, col]):.6g} {unit} is not a physical value (beyond"
+                    f" ±{bound:g} {unit}): a corrupt sample or a unit mistake; repair or remove it"
+                )
+
+    def reduced_record(self) -> RunRecord:
+        """The run as at most ``2 × REDUCED_SAMPLES`` block means (for the figure)."""
+        rows = self._reduced.values()
+        return RunRecord(
+            t=rows[:, 0], theta=rows[:, 1], force_valve=rows[:, 2:5], tau_valve=rows[:, 5:8]
         )
-        if turns_to_ready is None and (i + 1) % every == 0 and estimator.estimate().ready:
-            turns_to_ready = abs(float(record.theta[i] - record.theta[0])) / (2.0 * math.pi)
-    e = estimator.estimate()
-    std = np.sqrt(np.diag(e.n_cov))
-    return {
-        "n_hat_torque": _floats(e.n_valve),
-        "n_hat_torque_std": _floats(std),
-        "n_hat_torque_cov": [_floats(row) for row in e.n_cov],
-        "misalignment_torque_deg": {
-            "magnitude": math.degrees(e.tilt_rad),
-            "direction": math.degrees(e.direction_rad),
-            "direction_std": math.degrees(e.direction_std_rad),
-        },
-        "torque_bias_Nm": _floats(e.bias_torque_xy_Nm),
-        "torque_bias_std_Nm": _floats(e.bias_torque_xy_std_Nm),
-        "torque_scale_Nm": e.torque_scale_Nm,
-        "torque_scale_std_Nm": e.torque_scale_std_Nm,
-        "k_observable": e.k_observable,
-        "torque_noise_std_Nm": e.noise_std_Nm,
-        "torque_estimate_ready": e.ready,
-        "turns_to_ready": turns_to_ready,
-        "residual_alarm": e.alarm,
-        "residual_alarm_reason": e.alarm_reason or None,
-    }
+
+    def result(self) -> dict[str, Any]:
+        """The analysis of everything added (keys in docs/analysis.md)."""
+        n = self.samples
+        if n < 8:
+            raise AnalysisError(f"a run needs at least 8 samples; this one has {n}")
+        warnings: list[str] = []
+        t0, theta0 = self._first
+        duration = self._last[0] - t0
+        n_turns = (self._last[1] - theta0) / (2.0 * math.pi)
+        rotation_hz = abs(n_turns) / duration
+        rows = self._reduced.values()
+        ratio = torque_hz = None
+        if abs(n_turns) >= MIN_TURNS_FOR_FREQUENCY:
+            progress = self._direction * (rows[:, 1] - rows[0, 1])
+            ratio = _order_in_theta(progress, rows[:, 5:7])
+            torque_hz = torque_frequency_hz(rows[:, 0], rows[:, 5:7])
+        else:
+            warnings.append(
+                f"only {abs(n_turns):.3f} turns: frequency_ratio and torque_frequency_hz need at"
+                f" least {MIN_TURNS_FOR_FREQUENCY:g}"
+            )
+        n_hat = n_std = misalignment = predicted_max = None
+        if self._has_z:
+            n_vec = self._n_weighted / duration
+            mean_shifted = self._n_sum / n
+            variance = np.maximum(self._n_square / n - mean_shifted**2, 0.0)
+            n_hat, n_std = _floats(n_vec), _floats(np.sqrt(variance))
+            misalignment = {
+                "magnitude": math.degrees(math.atan(math.hypot(*n_hat))),
+                "direction": math.degrees(math.atan2(n_hat[1], n_hat[0])),
+            }
+            alpha = np.linspace(0.0, math.pi, 721)
+            _, tau_model = self.model.wrench(alpha, n_hat[0], n_hat[1])
+            predicted_max = float(np.max(np.hypot(tau_model[:, 0], tau_model[:, 1])))
+        else:
+            warnings.append("no z_G columns (zgx, zgy, zgz): no kinematic misalignment")
+        marks = []
+        for label, offset, mark in zip(
+            CHECKPOINT_LABELS, CHECKPOINT_OFFSETS_RAD, self._marks, strict=True
+        ):
+            entry: dict[str, Any] = {
+                "label": label,
+                "offset_rad": offset,
+                "theta_rad": float(theta0 + self._direction * offset),
+                "index": None,
+                "t_s": None,
+                "tau_xy_Nm": None,
+            }
+            marks.append({**entry, **(mark or {})})
+        with np.errstate(over="ignore", invalid="ignore"):
+            rms = math.sqrt(self._tau_square / n)
+            force_mean, tau_mean = self._force_sum / n, self._tau_sum / n
+        result = {
+            "samples": n,
+            "duration_s": duration,
+            "theta_start_rad": theta0,
+            "theta_end_rad": self._last[1],
+            "turns": n_turns,
+            "rotation_frequency_hz": rotation_hz,
+            "torque_frequency_hz": torque_hz,
+            "frequency_ratio": ratio,
+            "frequency_ratio_time": None if torque_hz is None else torque_hz / rotation_hz,
+            "n_hat_kinematic": n_hat,
+            "n_hat_kinematic_std": n_std,
+            "misalignment_kinematic_deg": misalignment,
+            "tau_xy_rms_Nm": rms,
+            "tau_xy_max_Nm": self._tau_max,
+            "tau_xy_max_predicted_Nm": predicted_max,
+            "force_valve_mean_N": _floats(force_mean),
+            "tau_valve_mean_Nm": _floats(tau_mean),
+            "checkpoints": marks,
+            **self._feed.result(),
+            "warnings": warnings,
+        }
+        probe = ratio
+        if probe is None and rows.shape[0] >= 8:  # θ in turns spans < 1/(2π) of the turns
+            try:
+                progress = self._direction * (rows[:, 1] - rows[0, 1])
+                probe = _order_in_theta(progress, rows[:, 5:7])
+            except AnalysisError:
+                probe = None
+        data_warnings = self._unit_checks(result, probe)
+        nonfinite = _replace_nonfinite(result)
+        if nonfinite:
+            data_warnings.append(
+                f"{', '.join(nonfinite)} not finite (null in the result): the run has values"
+                " too large to compute with (e.g. 1e308); check the columns for corrupt samples"
+            )
+        result["data_warnings"] = data_warnings
+        return result
+
+    def _spacing_median(self) -> float:
+        medians = sorted(self._spacing)
+        total, half = sum(c for _, c in medians), 0
+        for value, count in medians:
+            half += count
+            if 2 * half >= total:
+                return value
+        return math.nan
+
+    def _unit_checks(self, result: dict[str, Any], ratio: float | None) -> list[str]:
+        """Likely unit mistakes and joined recordings, from what was measured (``ratio``: the
+        torque's order in θ, also for runs too short for ``frequency_ratio``)."""
+        found = []
+        dt = self._spacing_median()
+        if dt > MAX_SAMPLE_SPACING_S:
+            unit = next(
+                (
+                    (name, factor)
+                    for name, factor in (("ms", 1e-3), ("µs", 1e-6), ("ns", 1e-9))
+                    if dt * factor <= MAX_SAMPLE_SPACING_S / 10.0
+                ),
+                None,
+            )
+            fix = (
+                f"it looks like {unit[0]}: convert t to s (× {unit[1]:g})"
+                if unit is not None
+                else f"it looks scaled by ~{dt / 1e-3:.0e} (at 1 kHz): convert t to s"
+            )
+            found.append(
+                f"column 't' does not look like seconds: samples are {dt:.3g} s apart (median),"
+                f" {1.0 / dt:.3g} Hz, slower than any F/T recording; {fix}"
+            )
+        gap, k, line = self._gap
+        if gap > max(GAP_FACTOR * dt, MAX_SAMPLE_SPACING_S):
+            where = f"data rows {k} and {k + 1}" + ("" if line is None else f" (file line {line})")
+            found.append(
+                f"column 't': a gap of {gap:.6g} s between {where}, {gap / dt:.3g} × the median"
+                f" sample spacing {dt:.3g} s: the recording paused or two runs were joined;"
+                " analyse one contact phase (split the file at the gap)"
+            )
+        if ratio is not None and ratio > 0.0:
+            period = 2.0 * math.pi / ratio  # units of theta per torque cycle
+            for unit, half_turn, fix in (
+                ("degrees", 180.0, "× π/180"),
+                ("turns (revolutions)", 0.5, "× 2π"),
+                ("gradians", 200.0, "× π/200"),
+            ):
+                if abs(period / half_turn - 1.0) < 0.1:
+                    found.append(
+                        f"column 'theta' looks like {unit}, not rad: the torque repeats every"
+                        f" {period:.4g} units of theta (the contact model: every π rad, 2 cycles"
+                        f" per turn), which makes the run {abs(result['turns']):.4g} turns and"
+                        f" the torque {ratio:.4g} cycles per turn; convert theta to rad ({fix})"
+                    )
+                    break
+        ceiling = 2.0 * self.model.k * self.model.r_gripper * self.model.r_valve
+        peak, predicted = self._tau_max, result["tau_xy_max_predicted_Nm"]
+        k, line = self._tau_max_at
+        where = f" at data row {k + 1}" + ("" if line is None else f" (file line {line})")
+        nmm = f"columns 'tx', 'ty', 'tz' look like N·mm, not N·m: |τ_xy| reaches {peak:.4g}{where}"
+        if peak > ceiling and peak / 1000.0 <= ceiling:
+            found.append(
+                f"{nmm}, beyond the {ceiling:.3g} N·m the contact model can produce at any"
+                " tilt; convert the torques to N·m (÷ 1000)"
+            )
+        elif peak > ceiling:
+            found.append(
+                f"columns 'tx', 'ty': |τ_xy| reaches {peak:.4g} N·m{where}, beyond the"
+                f" {ceiling:.3g} N·m the contact model can produce at any tilt, and beyond any"
+                " F/T sensor a gripper carries: a corrupt sample or a unit mistake; repair it"
+            )
+        elif (
+            predicted is not None
+            and predicted > 10.0 * self.settings.torque_noise_Nm
+            and 300.0 <= peak / predicted <= 3000.0
+        ):
+            found.append(
+                f"{nmm}, but the contact model predicts {predicted:.4g} N·m at the kinematic n̂;"
+                " convert the torques to N·m (÷ 1000)"
+            )
+        return found
+
+
+def _replace_nonfinite(value: Any, where: str = "") -> list[str]:
+    """Set every non-finite float in the dict/list ``value`` to None; return their keys."""
+    found: list[str] = []
+    items = value.items() if isinstance(value, dict) else enumerate(value)
+    for key, item in list(items):
+        name = f"{where}.{key}" if where and isinstance(value, dict) else where or str(key)
+        if isinstance(item, float) and not math.isfinite(item):
+            value[key] = None
+            if name not in found:
+                found.append(name)
+        elif isinstance(item, dict | list):
+            found += [f for f in _replace_nonfinite(item, name) if f not in found]
+    return found
 
 
 def analyze_run(
@@ -349,73 +843,15 @@ def analyze_run(
     ``model`` (``config.contact.to_model()``) supplies the torque scale for the predicted loop
     size and the estimator's model; ``settings`` (``config.estimator.to_settings()``) tune the
     torque estimate. Neither has a default here. Keys that cannot be computed are ``None``
-    and a line in ``warnings`` says why. Raises :class:`AnalysisError` for fewer than 8
-    samples, a ``t`` that does not increase or a θ that is not strictly monotonic.
+    and a line in ``warnings`` says why; likely unit mistakes are in ``data_warnings``.
+    Raises :class:`AnalysisError` for fewer than 8 samples, a ``t`` that does not increase or
+    a θ that is not strictly monotonic. For files of any size see :class:`TurnAnalysis`.
     """
-    t, theta, tau = record.t, record.theta, record.tau_valve
     if record.samples < 8:
         raise AnalysisError(f"a run needs at least 8 samples; this one has {record.samples}")
-    back = np.flatnonzero(np.diff(t) <= 0.0)
-    if back.size:
-        k = int(back[0]) + 1
-        raise AnalysisError(
-            f"data row {k + 1} (sample {k}), column 't': t must be strictly increasing"
-        )
-    rotation_direction(theta, t)
-    warnings: list[str] = []
-    duration = float(t[-1] - t[0])
-    n_turns = turns(theta)
-    rotation_hz = abs(n_turns) / duration
-    tau_xy = tau[:, :2]
-
-    ratio = torque_hz = None
-    if abs(n_turns) >= MIN_TURNS_FOR_FREQUENCY:
-        ratio = frequency_ratio(theta, tau_xy)
-        torque_hz = torque_frequency_hz(t, tau_xy)
-    else:
-        warnings.append(
-            f"only {abs(n_turns):.3f} turns: frequency_ratio and torque_frequency_hz need at"
-            f" least {MIN_TURNS_FOR_FREQUENCY:g}"
-        )
-
-    n_hat = n_std = misalignment = predicted_max = None
-    if record.z_gripper_valve is not None:
-        n_tilde = n_tilde_from_z_gripper(record.z_gripper_valve)
-        n_vec = n_hat_kinematic(record.z_gripper_valve, t)
-        n_hat, n_std = _floats(n_vec), _floats(n_tilde.std(axis=0))
-        misalignment = {
-            "magnitude": math.degrees(math.atan(math.hypot(*n_hat))),
-            "direction": math.degrees(math.atan2(n_hat[1], n_hat[0])),
-        }
-        alpha = np.linspace(0.0, math.pi, 721)
-        _, tau_model = model.wrench(alpha, n_hat[0], n_hat[1])
-        predicted_max = float(np.max(np.hypot(tau_model[:, 0], tau_model[:, 1])))
-    else:
-        warnings.append("no z_G columns (zgx, zgy, zgz): no kinematic misalignment")
-
-    tau_xy_norm = np.hypot(tau_xy[:, 0], tau_xy[:, 1])
-    return {
-        "samples": record.samples,
-        "duration_s": duration,
-        "theta_start_rad": float(theta[0]),
-        "theta_end_rad": float(theta[-1]),
-        "turns": n_turns,
-        "rotation_frequency_hz": rotation_hz,
-        "torque_frequency_hz": torque_hz,
-        "frequency_ratio": ratio,
-        "frequency_ratio_time": None if torque_hz is None else torque_hz / rotation_hz,
-        "n_hat_kinematic": n_hat,
-        "n_hat_kinematic_std": n_std,
-        "misalignment_kinematic_deg": misalignment,
-        "tau_xy_rms_Nm": float(np.sqrt(np.mean(tau_xy_norm**2))),
-        "tau_xy_max_Nm": float(np.max(tau_xy_norm)),
-        "tau_xy_max_predicted_Nm": predicted_max,
-        "force_valve_mean_N": _floats(record.force_valve.mean(axis=0)),
-        "tau_valve_mean_Nm": _floats(tau.mean(axis=0)),
-        "checkpoints": checkpoints(record),
-        **torque_estimate(record, model, settings),
-        "warnings": warnings,
-    }
+    analysis = TurnAnalysis(model, settings)
+    analysis.add(record)
+    return analysis.result()
 
 
 # -- figure (paper Figs. 6-7) -------------------------------------------------------------------

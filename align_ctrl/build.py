@@ -43,6 +43,7 @@ def pipeline_settings(config: AlignConfig) -> PipelineSettings:
         max_jerk=sm.max_jerk_rad_s3,
         admittance_gain=c.admittance_gain,
         admittance_filter_s=c.admittance_filter_s,
+        force_filter_s=c.force_filter_s,
         turn_torque_limit_Nm=c.turn_torque_limit_Nm,
         turn_torque_band_Nm=c.turn_torque_band_Nm,
     )

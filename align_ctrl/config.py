@@ -20,13 +20,27 @@ defaults of their own: they are built from these models by ``to_settings()`` and
 from __future__ import annotations
 
 import math
+import os
+import re
+import stat
 import textwrap
 import tomllib
+import types
+import typing
 from collections.abc import Iterator, Mapping
 from pathlib import Path
 from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+import annotated_types
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    ValidationError,
+    ValidationInfo,
+    field_validator,
+    model_validator,
+)
 from pydantic_core import PydanticCustomError
 
 from align_ctrl import registry
@@ -63,13 +77,77 @@ __all__ = [
 
 MODES = ("estimator", "admittance", "open-loop")
 
+# Physical bounds that are not one key's (docs/configuration.md, "Physical bounds").
+RADIUS_RATIO_MAX = 1.5  # r_G and r_V of a grasp are within this factor of each other
+TURN_RATE_MAX_RAD_S = math.radians(70.0)  # |turn rate|: joint 7's hard limit (Gen3, 70°/s)
+OFFSET_MAX_M = 0.02  # |component| of a grasp offset p_G: inside the smallest valve's rim
+MAX_FILE_BYTES = 1 << 20  # a configuration file is at most 1 MiB (default.toml: ~20 kB)
+MAX_NESTING = 8  # tables and arrays nested at most this deep (the schema needs 5)
+
 
 class ConfigError(ValueError):
     """A configuration file or value is invalid; the message names the field and the fix."""
 
 
+def _type_problem(annotation: Any, value: Any) -> str | None:
+    """Why ``value`` is not of the key's type, read strictly (``None``: it is): a boolean or
+    a string is not a number (pydantic's lax mode made ``k = true`` 1.0 N/m), a fraction is
+    not a count; an int is a float. Vectors are checked item by item."""
+    if annotation is bool:
+        return None if isinstance(value, bool) else f"must be true or false, not {value!r}"
+    if annotation in (float, int):
+        if isinstance(value, bool):
+            return f"must be a number, not the boolean {str(value).lower()}"
+        if isinstance(value, str | bytes):
+            return f"must be a number, not the string {value!r}: write it without quotes"
+        if annotation is int and isinstance(value, float):
+            return f"must be a whole number (an integer such as 4), not {value!r}"
+        return None
+    origin, args = typing.get_origin(annotation), typing.get_args(annotation)
+    if origin in (typing.Union, types.UnionType):
+        if value is None:
+            return None
+        options = [arg for arg in args if arg is not type(None)]
+        return _type_problem(options[0], value) if len(options) == 1 else None
+    if origin in (tuple, list) and isinstance(value, list | tuple):
+        repeated = origin is list or (len(args) == 2 and args[1] is Ellipsis)
+        for index, item in enumerate(value):
+            if not repeated and index >= len(args):
+                break
+            problem = _type_problem(args[0] if repeated else args[index], item)
+            if problem:
+                return f"item {index + 1}: {problem}"
+    return None
+
+
 class _Strict(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
+
+    # Inclusive bounds on every component of a vector key (Field's ge/le bound scalars only):
+    # {field name: (low, high)}, in the key's unit; read by physical_bounds too.
+    _component_bounds: typing.ClassVar[dict[str, tuple[float, float]]] = {}
+
+    @field_validator("*", mode="before")
+    @classmethod
+    def _strict_types(cls, value: Any, info: ValidationInfo) -> Any:
+        problem = _type_problem(cls.model_fields[info.field_name].annotation, value)
+        if problem:
+            raise ValueError(problem)
+        return value
+
+    @field_validator("*")
+    @classmethod
+    def _components_within_bounds(cls, value: Any, info: ValidationInfo) -> Any:
+        bounds = cls._component_bounds.get(info.field_name)
+        if bounds is not None and isinstance(value, tuple | list):
+            low, high = bounds
+            outside = [v for v in value if not low <= v <= high]
+            if outside:
+                raise ValueError(
+                    f"every component must be within [{low:g}, {high:g}] (the key's unit);"
+                    f" {outside[0]!r} is not"
+                )
+        return value
 
 
 def _three(value: Any, unit: str) -> Any:
@@ -90,9 +168,30 @@ def _six(value: Any) -> Any:
 class SpringsConfig(_Strict):
     """The two contact springs of paper Sec. II (values of its Fig. 3)."""
 
-    k: float = Field(1.0e4, gt=0, description="N/m, stiffness of each finger-pad spring")
-    r_gripper: float = Field(0.045, gt=0, description="m, radius r_G of the finger contacts")
-    r_valve: float = Field(0.043, gt=0, description="m, radius r_V of the valve at the contacts")
+    k: float = Field(
+        1.0e4, ge=1.0e2, le=1.0e7, description="N/m, stiffness of each finger-pad spring"
+    )
+    r_gripper: float = Field(
+        0.045, ge=0.005, le=0.2, description="m, radius r_G of the finger contacts"
+    )
+    r_valve: float = Field(
+        0.043, ge=0.005, le=0.2, description="m, radius r_V of the valve at the contacts"
+    )
+
+    @model_validator(mode="after")
+    def _a_grasp(self) -> SpringsConfig:
+        # The springs have zero rest length: at the grasp each is stretched radially by
+        # |r_G - r_V| (the pads' compression, 2 mm in the paper). Radii apart by more than a
+        # factor RADIUS_RATIO_MAX are no grasp of that valve (fingers closing on air or
+        # unable to close around the rim), and the model's torques mean nothing.
+        ratio = max(self.r_gripper, self.r_valve) / min(self.r_gripper, self.r_valve)
+        if ratio > RADIUS_RATIO_MAX:
+            raise ValueError(
+                f"r_gripper = {self.r_gripper} m and r_valve = {self.r_valve} m are a factor"
+                f" {ratio:.3g} apart; a grasp has them within a factor {RADIUS_RATIO_MAX} of"
+                " each other (the paper: 45 and 43 mm). Fix: measure both radii, in metres"
+            )
+        return self
 
     def to_model(self, offset: tuple[float, float, float]) -> ValveContact:
         """The :class:`ValveContact` of these springs, gripper centre at ``offset`` (m)."""
@@ -107,16 +206,47 @@ class ContactConfig(SpringsConfig):
         (0.005, 0.005, 0.005),
         description="m, gripper centre p_G in the valve frame (figure, synth-run)",
     )
+    _component_bounds = {"offset": (-OFFSET_MAX_M, OFFSET_MAX_M)}
 
     @field_validator("offset", mode="before")
     @classmethod
     def _three_components(cls, value: Any) -> Any:
         return _three(value, "m")
 
+    @model_validator(mode="after")
+    def _offset_on_the_valve(self) -> ContactConfig:
+        _check_offset_on_the_valve("offset", self.offset, self)
+        return self
+
     def to_model(self, offset: tuple[float, float, float] | None = None) -> ValveContact:
         """The :class:`ValveContact` of these springs at ``offset`` (m; ``None``: this
         section's ``offset`` key)."""
         return super().to_model(self.offset if offset is None else offset)
+
+
+def _cpu_list(cpus: list[int]) -> str:
+    """``[0, 1, 2, 5]`` → ``"CPUs 0-2, 5"``."""
+    runs: list[list[int]] = []
+    for cpu in cpus:
+        if runs and cpu == runs[-1][-1] + 1:
+            runs[-1].append(cpu)
+        else:
+            runs.append([cpu])
+    parts = [str(r[0]) if len(r) == 1 else f"{r[0]}-{r[-1]}" for r in runs]
+    return ("CPU " if len(cpus) == 1 else "CPUs ") + ", ".join(parts)
+
+
+def _check_offset_on_the_valve(key: str, offset: Any, springs: SpringsConfig) -> None:
+    """A grasp whose gripper centre is off the axis by more than the smaller radius has a
+    finger off the valve's rim: not a grasp the model describes."""
+    lateral = math.hypot(offset[0], offset[1])
+    radius = min(springs.r_gripper, springs.r_valve)
+    if lateral >= radius:
+        raise ValueError(
+            f"{key} is {1e3 * lateral:.3g} mm off the valve axis, not less than the radius"
+            f" {1e3 * radius:.3g} mm (min of r_gripper, r_valve): a finger is off the rim."
+            " Fix: give the offset in metres"
+        )
 
 
 class KinematicCalibrationConfig(_Strict):
@@ -148,6 +278,16 @@ class KinematicCalibrationConfig(_Strict):
                 f" lengths {shape}"
             )
         return value
+
+    @model_validator(mode="after")
+    def _plausible(self) -> KinematicCalibrationConfig:
+        # |δq| <= 5°, |δl| <= 20 mm: align_ctrl.kinematics.MAX_ABS_* (docs/kinematics.md)
+        from align_ctrl.kinematics import calibration_bound_problem
+
+        problem = calibration_bound_problem(self.dq, self.dl)
+        if problem is not None:
+            raise PydanticCustomError("implausible_calibration", "{problem}", {"problem": problem})
+        return self
 
     def to_calibration(self) -> KinematicCalibration:
         return KinematicCalibration(dq=self.dq, dl=self.dl)
@@ -240,7 +380,9 @@ class EstimatorConfig(_Strict):
     forgetting_time_s: float = Field(
         math.inf, gt=0, description="s, forget old data with this time constant (inf: never)"
     )
-    solve_interval: int = Field(50, ge=1, description="-, samples between Gauss-Newton refits")
+    solve_interval: int = Field(
+        50, ge=1, le=100_000, description="-, samples between Gauss-Newton refits"
+    )
     gauss_newton_iterations: int = Field(
         2, ge=1, le=20, description="-, iterations per refit (warm-started)"
     )
@@ -259,7 +401,9 @@ class EstimatorConfig(_Strict):
     ready_min_turns: float = Field(
         0.25, ge=0, description="turns, ... once the data span this much rotation"
     )
-    residual_window: int = Field(10, ge=1, description="-, samples in the residual monitor")
+    residual_window: int = Field(
+        10, ge=1, le=100_000, description="-, samples in the residual monitor"
+    )
     residual_alarm_sigma: float = Field(
         8.0, gt=0, description="-, alarm at this many noise stds of window RMS residual ..."
     )
@@ -275,9 +419,14 @@ class EstimatorConfig(_Strict):
 
     @field_validator("*")
     @classmethod
-    def _no_nan(cls, value: Any) -> Any:
+    def _no_nan(cls, value: Any, info: ValidationInfo) -> Any:
         if isinstance(value, float) and math.isnan(value):
             raise ValueError("must be a number, not nan")
+        # inf means "never" for the forgetting time only; elsewhere it switches a check off
+        # (residual_alarm_sigma = inf: an alarm that never fires) or breaks the maths.
+        infinite = isinstance(value, float) and math.isinf(value)
+        if infinite and info.field_name != "forgetting_time_s":
+            raise ValueError("must be a finite number (inf is allowed for forgetting_time_s only)")
         return value
 
     @model_validator(mode="after")
@@ -344,19 +493,55 @@ class ControllerConfig(_Strict):
     tilt_gain_per_s: float = Field(
         12.0, gt=0, description="1/s, tilt rate per rad of estimated misalignment"
     )
-    max_tilt_rate_deg_s: float = Field(8.0, gt=0, description="deg/s, bound on the tilt rate")
+    tilt_integral_gain_per_s2: float = Field(
+        0.0,
+        ge=0,
+        le=400.0,
+        description="1/s², integral action of the tilt law (0: proportional only); it removes"
+        " the steady tilt a compliant arm's lateral motion leaves, but overshoots when that"
+        " motion ends (24: 15° ends at 0.010° instead of 0.004°) and with the estimate's lag"
+        " 60 is unstable at 5°: off (docs/controller.md)",
+    )
+    tilt_integral_zone_deg: float = Field(
+        0.5,
+        ge=0,
+        le=5.0,
+        description="deg, the integral runs only while the tilt error is below this (no"
+        " wind-up in the first correction)",
+    )
+    max_tilt_rate_deg_s: float = Field(
+        8.0, gt=0, le=100.0, description="deg/s, bound on the tilt rate (Gen3 limit: 100)"
+    )
     max_total_tilt_deg: float = Field(
-        17.0, gt=0, description="deg, largest tilt from the start (the envelope is 0-15°)"
+        17.0,
+        gt=0,
+        le=30.0,
+        description="deg, largest tilt from the start (the envelope is 0-15°; at most 30)",
     )
     force_gain_m_per_Ns: float = Field(
         2.0e-4, ge=0, description="(m/s)/N, lateral force admittance"
     )
-    max_lateral_speed_m_s: float = Field(
-        5.0e-3, gt=0, description="m/s, bound on the lateral correction speed"
+    force_filter_s: float = Field(
+        0.02,
+        ge=0,
+        le=0.5,
+        description="s, low-pass on the force the lateral law acts on (the compliant arm's"
+        " compensation raises the law's gain ~100×; unfiltered, the sensor's force noise"
+        " tilts the gripper by ~0.005°)",
     )
-    max_total_shift_m: float = Field(0.02, gt=0, description="m, largest shift from the start")
+    max_lateral_speed_m_s: float = Field(
+        5.0e-3, gt=0, le=0.5, description="m/s, bound on the lateral correction speed (Gen3: 0.5)"
+    )
+    max_total_shift_m: float = Field(
+        0.02, gt=0, le=0.05, description="m, largest shift from the start (at most 0.05)"
+    )
     posture_gain_per_s: float = Field(
-        0.5, ge=0, description="1/s, null-space pull to the start posture"
+        0.01,
+        ge=0,
+        le=5.0,
+        description="1/s, null-space pull to the start posture (on the compliant arm its"
+        " self-motion leaks into the tilt: at 15° the final tilt grows ~0.1°/(1/s) with it,"
+        " docs/controller.md)",
     )
     posture_joints: tuple[bool, bool, bool, bool, bool, bool, bool] = Field(
         (True, True, True, True, True, True, False),
@@ -405,6 +590,34 @@ class ControllerConfig(_Strict):
     def _nonzero(cls, value: float) -> float:
         if value == 0 or not math.isfinite(value):
             raise ValueError("must be finite and nonzero (rad/s)")
+        if abs(value) > TURN_RATE_MAX_RAD_S:
+            raise ValueError(
+                f"|{value}| rad/s is beyond joint 7's hard limit of 70°/s"
+                f" ({TURN_RATE_MAX_RAD_S:.4g} rad/s), which turns the valve. Fix: give rad/s,"
+                " e.g. 0.628 for 10 s a turn"
+            )
+        return value
+
+    @field_validator("backend")
+    @classmethod
+    def _installed_backend(cls, value: str) -> str:
+        if value == "osqp":
+            return value
+        prefix, sep, solver = value.partition(":")
+        if prefix != "qpsolvers" or not sep or not solver:
+            raise ValueError('must be "osqp" or "qpsolvers:<solver name>"')
+        try:
+            import qpsolvers
+        except ImportError:
+            raise ValueError(
+                'qpsolvers is not installed. Fix: python3 -m pip install qpsolvers, or use "osqp"'
+            ) from None
+        if solver not in qpsolvers.available_solvers:
+            installed = ", ".join(f'"qpsolvers:{name}"' for name in qpsolvers.available_solvers)
+            raise ValueError(
+                f"the solver {solver!r} is not installed; installed: {installed or 'none'}"
+                ' (or "osqp")'
+            )
         return value
 
     def to_settings(
@@ -415,6 +628,8 @@ class ControllerConfig(_Strict):
         return ControllerSettings(
             turn_rate_rad_s=self.turn_rate_rad_s,
             tilt_gain_per_s=self.tilt_gain_per_s,
+            tilt_integral_gain_per_s2=self.tilt_integral_gain_per_s2,
+            tilt_integral_zone_rad=math.radians(self.tilt_integral_zone_deg),
             max_tilt_rate_rad_s=math.radians(self.max_tilt_rate_deg_s),
             max_total_tilt_rad=math.radians(self.max_total_tilt_deg),
             force_gain_m_per_Ns=self.force_gain_m_per_Ns,
@@ -449,29 +664,49 @@ class SmoothingConfig(_Strict):
 class SupervisorConfig(_Strict):
     """Stop thresholds of the safety supervisor (:mod:`align_ctrl.supervisor`)."""
 
-    sensor_timeout_s: float = Field(0.05, gt=0, description="s, without a valid F/T sample")
+    # Upper bounds: a limit beyond them switches its check off (docs/configuration.md,
+    # "Physical bounds").
+    sensor_timeout_s: float = Field(
+        0.05, gt=0, le=0.2, description="s, without a valid F/T sample (at most 0.2)"
+    )
     invalid_samples_to_stop: int = Field(
-        5, ge=1, description="-, F/T samples with an error status in a row"
+        5, ge=1, le=200, description="-, F/T samples with an error status in a row"
     )
-    stop_on_saturation: bool = Field(True, description="-, stop on the first saturated F/T sample")
+    stop_on_saturation: bool = Field(
+        True, description="-, stop on the first saturated F/T sample (off: simulated arm only)"
+    )
     max_force_N: float = Field(
-        250.0, gt=0, description="N, |f| at the sensor (5 mm offset: ~4.5 N on the Gen3)"
+        250.0,
+        gt=0,
+        le=1000.0,
+        description="N, |f| at the sensor (5 mm offset: ~4.5 N on the Gen3; at most 1000:"
+        " Axia80 Fz 900 N)",
     )
-    max_torque_Nm: float = Field(8.0, gt=0, description="N·m, |τ| at the sensor")
+    max_torque_Nm: float = Field(
+        8.0, gt=0, le=40.0, description="N·m, |τ| at the sensor (at most 40: Axia80, 20 per axis)"
+    )
     max_total_tilt_deg: float = Field(
-        20.0, gt=0, description="deg, from the start pose (the QP keeps [controller]'s)"
+        20.0,
+        gt=0,
+        le=30.0,
+        description="deg, from the start pose (the QP keeps [controller]'s; at most 30)",
     )
     max_total_shift_m: float = Field(
-        0.03, gt=0, description="m, from the start pose (the QP keeps [controller]'s)"
+        0.03,
+        gt=0,
+        le=0.05,
+        description="m, from the start pose (the QP keeps [controller]'s; at most 0.05)",
     )
     stop_on_estimator_alarm: bool = Field(
         True, description="-, stop when the estimator's residual alarm fires"
     )
-    qp_failures_to_stop: int = Field(3, ge=1, description="-, QP failures in a row")
+    qp_failures_to_stop: int = Field(3, ge=1, le=100, description="-, QP failures in a row")
     joint_limit_margin_deg: float = Field(
         1.0, ge=0, description="deg, stop this close to a joint limit"
     )
-    startup_grace_s: float = Field(0.1, ge=0, description="s, before the staleness check starts")
+    startup_grace_s: float = Field(
+        0.1, ge=0, le=1.0, description="s, before the staleness check starts (at most 1)"
+    )
 
     def to_settings(self) -> SupervisorSettings:
         values = self.model_dump()
@@ -491,10 +726,35 @@ class RunnerConfig(_Strict):
     sched_fifo_priority: int | None = Field(
         80, ge=1, le=99, description="-, SCHED_FIFO priority if permitted (none: leave)"
     )
-    cpu: int | None = Field(None, ge=0, description="-, CPU to pin the loop to (none: leave)")
+    cpu: int | None = Field(
+        None, ge=0, description="-, CPU to pin the loop to, one this process may use (none: leave)"
+    )
     freeze_gc: bool = Field(True, description="-, gc.freeze() after set-up, no collection")
-    timer_slack_ns: int = Field(1000, ge=1, description="ns, timer slack asked of prctl")
-    max_stop_s: float = Field(5.0, gt=0, description="s, longest smooth stop")
+    timer_slack_ns: int = Field(
+        1000, ge=1, le=1_000_000, description="ns, timer slack asked of prctl"
+    )
+    max_stop_s: float = Field(5.0, gt=0, le=60.0, description="s, longest smooth stop")
+    max_turn_time_factor: float = Field(
+        2.0,
+        ge=1.0,
+        le=10.0,
+        description="-, longest a turn may take, × its nominal time (turns / turn rate); the"
+        " torque governor slows a turn near the sensor's range, and a turn not done by then"
+        " is a 'time limit' stop",
+    )
+
+    @field_validator("cpu")
+    @classmethod
+    def _cpu_of_this_machine(cls, value: int | None) -> int | None:
+        if value is None or not hasattr(os, "sched_getaffinity"):
+            return value
+        allowed = sorted(os.sched_getaffinity(0))
+        if value not in allowed:
+            raise ValueError(
+                f"CPU {value} is not one this process may run on ({_cpu_list(allowed)});"
+                " pinning to it would silently not apply. Fix: one of those, or leave it out"
+            )
+        return value
 
     @model_validator(mode="after")
     def _spin_within_a_period(self) -> RunnerConfig:
@@ -583,13 +843,26 @@ class HardwareConfig(_Strict):
         connection (host, ports, bus), so options it would give may be missing here."""
         name, options = getattr(self, kind), getattr(self, f"{kind}_options")
         driver = registry.load(kind, name)
+        model = registry.options_model(kind, name)  # none: a RegistryError names the driver
+        items: list[Any] = []
+        if model.model_config.get("extra") != "forbid":  # unknown options are errors anyway
+            fields = model.model_fields.values()
+            known = set(model.model_fields) | {f.alias for f in fields if f.alias}
+            items += [
+                {"type": "extra_forbidden", "loc": (key,), "msg": "", "input": value}
+                for key, value in options.items()
+                if key not in known
+            ]
         try:
-            driver.Options.model_validate(options)
+            model.model_validate(options)
         except ValidationError as error:
             partial = kind == "sensor" and self.emulate_sensor
-            items = [e for e in error.errors() if not (partial and e["type"] == "missing")]
-            return [self._option_problem(kind, name, driver, item) for item in items]
-        return []
+            items += [e for e in error.errors() if not (partial and e["type"] == "missing")]
+        except Exception as error:  # a driver's own check that raised, say, a TypeError
+            reason = f"{type(error).__name__}: {error}"
+            message = f"the {kind} driver {name!r} could not check its options ({reason})"
+            return [self._problem((f"{kind}_options",), "value_error", message, options)]
+        return [self._option_problem(kind, name, driver, item) for item in items]
 
     @staticmethod
     def _option_problem(kind: str, name: str, driver: Any, item: Any) -> dict[str, Any]:
@@ -648,7 +921,9 @@ class WorldSensorConfig(_Strict):
     )
     force_resolution_N: float = Field(1.0 / 50.0, gt=0, description="N, one count")
     torque_resolution_Nm: float = Field(1.0 / 2000.0, gt=0, description="N·m, one count")
-    latency_s: float = Field(0.0, ge=0, description="s, from the contact to the sample")
+    latency_s: float = Field(
+        0.0, ge=0, le=0.1, description="s, from the contact to the sample (at most 0.1)"
+    )
     range: tuple[float, float, float, float, float, float] = Field(
         (80.0, 80.0, 240.0, 4.0, 4.0, 4.0),
         description="N and N·m, calibrated range per axis [fx, fy, fz, tx, ty, tz] (SI-20-1:"
@@ -667,6 +942,21 @@ class WorldSensorConfig(_Strict):
             raise ValueError("every axis's range must be a finite number > 0 (N, N·m)")
         return value
 
+    _component_bounds = {"gain": (0.5, 2.0)}  # a calibrated sensor is off by a few %
+
+    @model_validator(mode="after")
+    def _bias_within_range(self) -> WorldSensorConfig:
+        pairs = enumerate(zip(self.bias, self.range, strict=True))
+        beyond = [i for i, (bias, range_) in pairs if abs(bias) > range_]
+        if beyond:
+            axis = ("fx", "fy", "fz", "tx", "ty", "tz")[beyond[0]]
+            raise ValueError(
+                f"bias {axis} = {self.bias[beyond[0]]} is beyond that axis's range"
+                f" {self.range[beyond[0]]} (N, N·m): the axis would read saturated. Fix: a bias"
+                " within the range"
+            )
+        return self
+
 
 class WorldConfig(_Strict):
     """What the simulator simulates: the truth the controller must find, never reads."""
@@ -679,11 +969,12 @@ class WorldConfig(_Strict):
         5.0, ge=0, le=15, description="deg, tilt between gripper and valve axes at the start"
     )
     misalignment_direction_deg: float = Field(
-        0.0, description="deg, direction of that tilt in the valve frame"
+        0.0, ge=-360, le=360, description="deg, direction of that tilt in the valve frame"
     )
     offset: tuple[float, float, float] = Field(
         (0.005, 0.0, 0.0), description="m, gripper centre in the valve frame at the start"
     )
+    _component_bounds = {"offset": (-OFFSET_MAX_M, OFFSET_MAX_M), "q_start_deg": (-360, 360)}
     q_start_deg: tuple[float, float, float, float, float, float, float] = Field(
         (0.0, 15.0, 180.0, -130.0, 0.0, 55.0, 90.0),
         description="deg, joint positions of the grasp (joints 1..7)",
@@ -715,6 +1006,11 @@ class WorldConfig(_Strict):
     @classmethod
     def _three_components(cls, value: Any) -> Any:
         return _three(value, "m")
+
+    @model_validator(mode="after")
+    def _offset_on_the_valve(self) -> WorldConfig:
+        _check_offset_on_the_valve("offset", self.offset, self.contact)
+        return self
 
     @property
     def misalignment(self) -> tuple[float, float]:
@@ -752,6 +1048,21 @@ class AlignConfig(_Strict):
             raise ValueError(message) from None
         return self
 
+    @model_validator(mode="after")
+    def _saturation_stop_on_real_arms(self) -> AlignConfig:
+        # The wrench limits may be looser than the sensor's range (the configuration cannot
+        # know a real sensor's): the saturation stop covers the rest, so it stays on with a
+        # real arm (docs/configuration.md, "Physical bounds").
+        if not self.supervisor.stop_on_saturation and not registry.simulated(
+            "arm", self.hardware.arm
+        ):
+            raise ValueError(
+                f"supervisor.stop_on_saturation = false with the real arm {self.hardware.arm!r}"
+                " switches off the stop on saturated F/T samples (their values are garbage)."
+                " Fix: remove it (it may be off in simulation only)"
+            )
+        return self
+
     def controller_settings(self) -> ControllerSettings:
         """[controller] with the beliefs it uses from [robot] (joint stiffness) and [contact]."""
         return self.controller.to_settings(
@@ -780,13 +1091,128 @@ def _describe(error: ValidationError, source: str) -> str:
     lines = [f"invalid configuration in {source}:"]
     for item in error.errors():
         loc = ".".join(str(part) for part in item["loc"]) or "(top level)"
-        got = item.get("input")
+        message = item["msg"].removeprefix("Value error, ")
+        got = _short_repr(item.get("input"))
         if item["type"] == "extra_forbidden":
             hint = " Fix: remove it or check its spelling against config/default.toml."
+        elif item["type"] in _BOUND_ERRORS:
+            interval = _interval(loc) if _is_key(loc) else "its bounds"
+            hint = (
+                f" Fix: a value in {interval}; docs/configuration.md, 'Physical bounds', says why."
+            )
+        elif "Fix:" in message:
+            hint = ""
         else:
             hint = " Fix: see the commented value in config/default.toml."
-        lines.append(f"  {loc}: {item['msg']} (got {got!r}).{hint}")
+        lines.append(f"  {loc}: {message} (got {got}).{hint}")
     return "\n".join(lines)
+
+
+_BOUND_ERRORS = {"greater_than", "greater_than_equal", "less_than", "less_than_equal"}
+
+
+def _short_repr(value: Any, limit: int = 80) -> str:
+    """``repr(value)``, cut to ``limit`` characters (a 100,000-item array is not echoed)."""
+    try:
+        text = repr(value)
+    except RecursionError:
+        text = f"<a {type(value).__name__} nested too deeply to show>"
+    return text if len(text) <= limit else text[: limit - 5] + " ...]"
+
+
+def _is_key(key: str) -> bool:
+    try:
+        _field_of(key)
+    except KeyError:
+        return False
+    return True
+
+
+def _field_of(key: str) -> tuple[type[BaseModel], str]:
+    """The model and field name of a dotted key (``closed_loop.estimator.X``: [estimator]'s);
+    a ``KeyError`` names a key the schema does not have."""
+    model: type[BaseModel] = AlignConfig
+    parts = key.split(".")
+    if parts[:2] == ["closed_loop", "estimator"] and len(parts) == 3:
+        model, parts = EstimatorConfig, parts[2:]
+    for index, part in enumerate(parts):
+        info = model.model_fields.get(part)
+        if info is None:
+            raise KeyError(key)
+        if index == len(parts) - 1:
+            return model, part
+        annotation = info.annotation
+        if not (isinstance(annotation, type) and issubclass(annotation, BaseModel)):
+            raise KeyError(key)
+        model = annotation
+    raise KeyError(key)
+
+
+# Bounds a validator keeps (not a Field's ge/le): dotted key -> (low, high).
+_VALIDATOR_BOUNDS = {
+    "controller.turn_rate_rad_s": (-TURN_RATE_MAX_RAD_S, TURN_RATE_MAX_RAD_S),
+}
+
+
+def physical_bounds(key: str) -> tuple[float, float]:
+    """``(low, high)`` of a numeric key (dotted, e.g. ``"world.misalignment_deg"``; each
+    component of a vector key), in the key's unit, read from the schema's own bounds
+    (``-inf``/``inf``: none on that side; whether a bound is inclusive: :func:`bound_problem`).
+    A ``KeyError`` names a key the schema does not have. Checks that involve two keys
+    (r_G/r_V, the offset inside the rim, a bias inside the sensor's range) are the model's:
+    validate a whole configuration for those (``AlignConfig.overlay``)."""
+    model, name = _field_of(key)
+    if key in _VALIDATOR_BOUNDS:
+        return _VALIDATOR_BOUNDS[key]
+    components = getattr(model, "_component_bounds", {})
+    if name in components:
+        low, high = components[name]
+        return (float(low), float(high))
+    low, high = -math.inf, math.inf
+    for item in model.model_fields[name].metadata:
+        if isinstance(item, annotated_types.Ge | annotated_types.Gt):
+            low = float(item.ge if isinstance(item, annotated_types.Ge) else item.gt)
+        elif isinstance(item, annotated_types.Le | annotated_types.Lt):
+            high = float(item.le if isinstance(item, annotated_types.Le) else item.lt)
+    return (low, high)
+
+
+def bound_problem(key: str, value: float) -> str | None:
+    """Why ``value`` is outside the schema's bounds of ``key`` (``None``: it is inside, or
+    ``key`` has none): for callers that vary a key over a range (study and tune ranges) and
+    want to refuse a range before running it. Exclusive bounds (``gt``/``lt``) are honoured."""
+    exclusive_low, exclusive_high = _exclusive(key)
+    low, high = physical_bounds(key)
+    if isinstance(value, bool) or not isinstance(value, int | float) or math.isnan(value):
+        return f"{key} must be a number, not {value!r}"
+    below = value <= low if exclusive_low else value < low
+    above = value >= high if exclusive_high else value > high
+    if below or above:
+        return (
+            f"{key} = {value!r} is outside its physical bounds {_interval(key)}"
+            " (docs/configuration.md, 'Physical bounds')"
+        )
+    return None
+
+
+def _exclusive(key: str) -> tuple[bool, bool]:
+    """Whether the low and high bounds of ``key`` exclude the bound itself (gt, lt)."""
+    model, name = _field_of(key)
+    if key in _VALIDATOR_BOUNDS or name in getattr(model, "_component_bounds", {}):
+        return (False, False)
+    metadata = model.model_fields[name].metadata
+    return (
+        any(isinstance(item, annotated_types.Gt) for item in metadata),
+        any(isinstance(item, annotated_types.Lt) for item in metadata),
+    )
+
+
+def _interval(key: str) -> str:
+    """``"(0, 0.2]"``: the bounds of ``key`` as an interval."""
+    low, high = physical_bounds(key)
+    exclusive_low, exclusive_high = _exclusive(key)
+    left, right = "(" if exclusive_low else "[", ")" if exclusive_high else "]"
+    return f"{left}{low:g}, {high:g}{right}"
 
 
 def parse_config(data: dict[str, Any], source: str = "<dict>") -> AlignConfig:
@@ -802,21 +1228,89 @@ def read_toml(
 ) -> dict[str, Any]:
     """The table of a TOML file; a :class:`ConfigError` that says what to fix if it is
     missing, unreadable or not TOML (``kind`` and ``template`` name the file in the messages).
+
+    Whatever the file is, this ends: at most :data:`MAX_FILE_BYTES` are read (``/dev/zero``
+    is "larger than 1 MiB", not 2.4 GB of memory), the text must be UTF-8 (a BOM is
+    accepted), and tables and arrays nest at most :data:`MAX_NESTING` deep.
     """
+    path = Path(path)
+    fix = f"Fix: pass a TOML file ({template} is a template)."
     try:
-        text = path.read_text(encoding="utf-8")
+        with open(path, "rb") as file:
+            if stat.S_ISDIR(os.fstat(file.fileno()).st_mode):
+                raise IsADirectoryError(path)
+            raw = file.read(MAX_FILE_BYTES + 1)
     except FileNotFoundError:
         raise ConfigError(
             f"{kind} {path} does not exist. Fix: pass an existing TOML file "
             f"({template} is a template)."
         ) from None
-    except (OSError, UnicodeDecodeError) as error:
-        raise ConfigError(f"cannot read {kind} {path}: {error}") from None
+    except IsADirectoryError:
+        raise ConfigError(f"{kind} {path} is a directory, not a file. {fix}") from None
+    except OSError as error:
+        reason = error.strerror or str(error)
+        raise ConfigError(f"cannot read {kind} {path}: {reason}. {fix}") from None
+    if len(raw) > MAX_FILE_BYTES:
+        raise ConfigError(
+            f"{kind} {path} is larger than {MAX_FILE_BYTES >> 20} MiB: not a configuration"
+            f" (config/default.toml is ~20 kB). {fix}"
+        )
+    try:
+        text = raw.decode("utf-8-sig")
+    except UnicodeDecodeError as error:
+        raise ConfigError(
+            f"{kind} {path} is not UTF-8 text (byte 0x{raw[error.start]:02x} at offset"
+            f" {error.start}; a binary file?). Fix: save it as UTF-8 TOML."
+        ) from None
+    if not text.strip():
+        raise ConfigError(
+            f"{kind} {path} is empty. Fix: write the keys to change (copy them from {template}),"
+            " or leave the file out"
+        )
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as error:
-        raise ConfigError(f"{path} is not valid TOML: {error}") from None
+        raise ConfigError(f"{path} is not valid TOML: {error}{_at_line(text, error)}") from None
+    except RecursionError:
+        raise ConfigError(
+            f"{path}: tables or arrays nested too deeply to read (at most {MAX_NESTING}"
+            " levels; no key of the schema nests more than 5). Fix: flatten them."
+        ) from None
+    where = _too_deep(data)
+    if where is not None:
+        raise ConfigError(
+            f"{path}: {where} is nested deeper than {MAX_NESTING} levels; no key of the schema"
+            " is. Fix: remove it or check it against config/default.toml."
+        )
     return data
+
+
+def _at_line(text: str, error: tomllib.TOMLDecodeError) -> str:
+    """``"; line 3 reads 'k = 2.0'"``: the line a TOML error points at (a duplicate key's
+    message names no key)."""
+    found = re.search(r"at line (\d+)", str(error))
+    lines = text.splitlines()
+    if found is None or not 1 <= int(found.group(1)) <= len(lines):
+        return ""
+    line = lines[int(found.group(1)) - 1].strip()
+    line = line if len(line) <= 60 else line[:57] + "..."
+    return f"; line {found.group(1)} reads {line!r}"
+
+
+def _too_deep(data: Any) -> str | None:
+    """The dotted path of the first value nested deeper than :data:`MAX_NESTING` (tables
+    and arrays both count), walked without recursion; ``None`` if there is none."""
+    stack: list[tuple[Any, str, int]] = [(data, "", 0)]
+    while stack:
+        node, where, depth = stack.pop()
+        if depth > MAX_NESTING:
+            return where or "(top level)"
+        if isinstance(node, dict):
+            prefix = f"{where}." if where else ""
+            stack.extend((v, f"{prefix}{k}", depth + 1) for k, v in node.items())
+        elif isinstance(node, list):
+            stack.extend((v, f"{where}[{i}]", depth + 1) for i, v in enumerate(node))
+    return None
 
 
 def load_kinematic_calibration(path: str | Path) -> KinematicCalibration:
@@ -848,10 +1342,22 @@ def parse_override(text: str) -> tuple[str, Any]:
     key = key.strip()
     if not sep or not key:
         raise ConfigError(f"--set {text!r}: write KEY=VALUE, e.g. controller.tilt_gain_per_s=2.5")
+    if not all(part.strip() for part in key.split(".")):
+        raise ConfigError(
+            f"--set {text!r}: the key {key!r} has an empty part. Fix: SECTION.KEY=VALUE, e.g."
+            " controller.tilt_gain_per_s=2.5"
+        )
     try:
         value = tomllib.loads(f"v = {raw.strip()}")["v"]
     except tomllib.TOMLDecodeError:
         value = raw.strip()
+    except RecursionError:
+        value = None
+    if value is None or _too_deep(value) is not None:
+        raise ConfigError(
+            f"--set {key}=...: the value is nested deeper than {MAX_NESTING} levels. Fix: give"
+            " a number, a boolean, a quoted string or a flat array"
+        )
     return key, value
 
 

@@ -103,6 +103,13 @@ class ControllerSettings:
             right-handed about z_G).
         tilt_gain_per_s: Tilt admittance, 1/s: desired ω_tilt = gain × misalignment rotation
             vector (rad) → first-order decay of the tilt error with time constant 1/gain.
+        tilt_integral_gain_per_s2: Integral action of the tilt law, 1/s²: ω_tilt gains
+            ``k_i ∫ γ â dt`` (base axes), so a steady disturbance of the tilt (on a compliant arm
+            the lateral correction and the null-space posture motion both rotate the gripper a
+            little) leaves no steady error; 0: a proportional law.
+        tilt_integral_zone_rad: The integral runs only while the tilt error is below this, rad
+            (it is reset when the error leaves the zone or no valve axis is given: no wind-up
+            during the large first correction, which the proportional part does alone).
         max_tilt_rate_rad_s: Bound on the tool angular velocity perpendicular to z_G, rad/s.
         max_total_tilt_rad: Largest angle between z_G and its value at start, rad.
         force_gain_m_per_Ns: Lateral force admittance on a rigid arm, (m/s)/N: the lateral
@@ -137,6 +144,8 @@ class ControllerSettings:
 
     turn_rate_rad_s: float
     tilt_gain_per_s: float
+    tilt_integral_gain_per_s2: float
+    tilt_integral_zone_rad: float
     max_tilt_rate_rad_s: float
     max_total_tilt_rad: float
     force_gain_m_per_Ns: float
@@ -189,6 +198,8 @@ class ControllerSettings:
             check(name, finite(name) > 0, "> 0")
         for name in (
             "tilt_gain_per_s",
+            "tilt_integral_gain_per_s2",
+            "tilt_integral_zone_rad",
             "force_gain_m_per_Ns",
             "arm_joint_compliance_rad_per_Nm",
             "posture_gain_per_s",
@@ -977,6 +988,11 @@ class QPAdmittanceController:
         ]
         self._tool_kinematics = self._fast_tool_kinematics()
         self.last_output: ControllerOutput | None = None
+        # The tilt law's integral k_i ∫ γ â dt, base axes, rad/s (None: not running), the time
+        # of the tick that last added to it, and this tick's rotation vector γ â (rad).
+        self._tilt_integral: tuple[float, float, float] | None = None
+        self._t_integral = math.nan
+        self._rotation: tuple[float, float, float] | None = None
         qp = self.composer.compose(start, self.references(start, turn=False))
         self.backend = make_backend(
             s.backend,
@@ -1021,9 +1037,18 @@ class QPAdmittanceController:
                 k = -k  # an axis is a line: take z_G's sense
             r0, r1, r2 = rotation = _rotation_vector(z, (v0 * k, v1 * k, v2 * k))
             tilt_error = math.sqrt(r0 * r0 + r1 * r1 + r2 * r2)
-            omega = tilt_rate(rotation, s.tilt_gain_per_s, s.max_tilt_rate_rad_s)
+            self._rotation = rotation if tilt_error < s.tilt_integral_zone_rad else None
+            integral = self._tilt_integral
+            if integral is None or self._rotation is None:
+                omega = tilt_rate(rotation, s.tilt_gain_per_s, s.max_tilt_rate_rad_s)
+            else:  # PI: k_p γ â + k_i ∫ γ â dt (its part ⊥ z_G), then the clip
+                g = s.tilt_gain_per_s
+                i0, i1, i2 = _perp(integral, z)
+                demand = (g * r0 + i0, g * r1 + i1, g * r2 + i2)
+                omega = tilt_rate(demand, 1.0, s.max_tilt_rate_rad_s)
         else:
             omega = None
+            self._rotation = None
         e0, e1, e2 = x0, x1, x2  # e_1: along ω_tilt, else the tool's x axis
         if omega is None:
             omega_tilt = (0.0, 0.0, 0.0)
@@ -1069,6 +1094,24 @@ class QPAdmittanceController:
         if speed > s.max_lateral_speed_m_s:
             k *= s.max_lateral_speed_m_s / speed
         return (k * f0, k * f1, k * f2)
+
+    def _integrate_tilt(self, t: float, chasing_axis: bool) -> None:
+        """Add the previous tick's rotation vector to the tilt law's integral (rectangle rule
+        over the time since), or reset it: outside the zone, or without a valve axis."""
+        s = self.settings
+        rotation = self._rotation
+        if not chasing_axis or rotation is None or s.tilt_integral_gain_per_s2 == 0.0:
+            self._tilt_integral, self._t_integral = None, t
+            return
+        integral = self._tilt_integral or (0.0, 0.0, 0.0)
+        dt = t - self._t_integral if math.isfinite(self._t_integral) else 0.0
+        dt = min(max(dt, 0.0), 0.1)  # a stalled or restarted clock adds nothing wild
+        ki_dt = s.tilt_integral_gain_per_s2 * dt
+        i0, i1, i2 = (a + ki_dt * r for a, r in zip(integral, rotation, strict=True))
+        norm = math.sqrt(i0 * i0 + i1 * i1 + i2 * i2)
+        if norm > s.max_tilt_rate_rad_s:  # never more than the clip lets through
+            i0, i1, i2 = (c * s.max_tilt_rate_rad_s / norm for c in (i0, i1, i2))
+        self._tilt_integral, self._t_integral = (i0, i1, i2), t
 
     def _posture_velocity(self, q: NDArray[np.float64]) -> list[float]:
         """``k_p (q_start − q)`` per joint (0 for the joints not pulled), rad/s; continuous
@@ -1126,6 +1169,7 @@ class QPAdmittanceController:
         else:
             R, p, J = inp.tool
             state = ToolState(q, J, R, p)
+        self._integrate_tilt(inp.t, axis is not None and demand is None)
         refs = self.references(state, axis, force, demand, bool(inp.turn), inp.turn_rate_scale)
         qp = self.composer.compose(state, refs)
         return self._output(inp, self.backend.solve(qp), refs, qp)

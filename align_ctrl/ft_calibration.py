@@ -66,7 +66,9 @@ from __future__ import annotations
 
 import csv
 import math
+import time
 import tomllib
+from array import array as typed_array
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -84,6 +86,7 @@ __all__ = [
     "FTCalibration",
     "FTCalibrationError",
     "FTSamples",
+    "check_physical",
     "fit_ft_calibration",
     "load_ft_calibration",
     "read_ft_csv",
@@ -100,6 +103,11 @@ NOISE_FACTOR = 3.0  # identifiability threshold, in residual rms per row (see mo
 _PRIOR_DEVIATION = 0.1  # plausible |deviation| from nominal, scaled units (10 % load, gain 0.1)
 _MIN_GROUP_ROWS = 5  # smaller residual groups use the pooled noise level
 _MAX_ITERATIONS = 100
+# Bounds on hostile input (docs/ft_calibration.md, "What is refused"), physical constants:
+OVERLOAD_FACTOR = 10.0  # a Mini40 breaks at about 10× its calibrated range (ati_ft.md §4)
+MAX_FILE_BYTES = 64 * 2**20  # ~600,000 rows: 10 min at 1 kHz; average or decimate longer ones
+MAX_FIT_SECONDS = 60.0  # every fit ends by then (a 600,000-row fit takes ~10 s here)
+_NUMERIC_LIMIT = 1e9  # N, N·m: no F/T sensor reads this (the largest ATI models: ~1e4 N)
 
 
 class FTCalibrationError(ValueError):
@@ -220,19 +228,43 @@ def read_ft_csv(path: str | Path) -> FTSamples:
     (``none`` | ``known`` | ``magnitude``) are required; ``t`` (s) is optional; reference columns
     ``fx_ref … tz_ref`` (N, N·m) are needed when a row is ``known`` and ``f_ref_norm`` (N) when
     a row is ``magnitude``. Cells that do not apply to a row's label stay empty. Errors name the
-    file, the 1-based data row and the column.
+    file, the 1-based data row and the column. Files over :data:`MAX_FILE_BYTES` are refused
+    before reading; rows are parsed as they are read (8 bytes per number in memory).
     """
     path = Path(path)
     try:
+        if path.is_dir():
+            raise FTCalibrationError(f"{path} is a directory. Fix: pass the recorded CSV")
+        if path.exists() and not path.is_file():
+            raise FTCalibrationError(
+                f"{path} is not a regular file (a device or pipe). Fix: pass the recorded CSV"
+            )
+        size = path.stat().st_size
+        if size > MAX_FILE_BYTES:
+            raise FTCalibrationError(
+                f"{path} has {size / 2**20:.0f} MiB, more than the {MAX_FILE_BYTES // 2**20} MiB"
+                " (~600,000 rows, 10 min at 1 kHz) a calibration needs. Fix: average or"
+                " decimate the recording"
+            )
         with open(path, newline="", encoding="utf-8-sig") as handle:
-            records = list(csv.reader(handle))
+            return _parse_ft_csv(path, csv.reader(handle))
     except FileNotFoundError:
         raise FTCalibrationError(f"{path} does not exist. Fix: pass the recorded CSV") from None
-    except (OSError, UnicodeDecodeError, csv.Error) as error:
-        raise FTCalibrationError(f"cannot read {path}: {error}") from None
-    if not records:
+    except UnicodeDecodeError as error:
+        raise FTCalibrationError(
+            f"cannot read {path}: not UTF-8 text (byte {error.start}). Fix: pass the recorded CSV"
+        ) from None
+    except csv.Error as error:
+        raise FTCalibrationError(f"cannot read {path}: not a CSV file ({error})") from None
+    except OSError as error:
+        raise FTCalibrationError(f"cannot read {path}: {error.strerror or error}") from None
+
+
+def _parse_ft_csv(path: Path, reader: Any) -> FTSamples:
+    header_record = next(reader, None)
+    if header_record is None:
         raise FTCalibrationError(f"{path} is empty; it needs a header row and data rows")
-    header = [name.strip().lower() for name in records[0]]
+    header = [name.strip().lower() for name in header_record]
     for name in header:
         if name not in CSV_COLUMNS:
             raise FTCalibrationError(
@@ -246,15 +278,12 @@ def read_ft_csv(path: str | Path) -> FTSamples:
             raise FTCalibrationError(
                 f"{path}: required column {name!r} is missing (required: {', '.join(AXES)}, load)"
             )
-    body = records[1:]
-    if not body:
-        raise FTCalibrationError(f"{path} has a header but no data rows")
 
     index = {name: k for k, name in enumerate(header)}
-    n = len(body)
-    values = {name: np.full(n, np.nan) for name in header if name != "load"}
+    columns = {name: typed_array("d") for name in header if name != "load"}
     load: list[str] = []
-    for i, record in enumerate(body):
+    labels_seen: dict[str, str] = {}  # interned labels: one string per distinct label
+    for i, record in enumerate(reader):
         row = i + 1
         if len(record) != len(header):
             what = "is empty" if not record else f"has {len(record)} cells"
@@ -262,23 +291,30 @@ def read_ft_csv(path: str | Path) -> FTSamples:
                 f"{path}: row {row} (line {row + 1}) {what}; the header has "
                 f"{len(header)} columns. Fix: one cell per column, empty where not applicable"
             )
-        load.append(record[index["load"]])
-        for name, column in values.items():
+        label = record[index["load"]]
+        load.append(labels_seen.setdefault(label, label))
+        for name, column in columns.items():
             text = record[index[name]].strip()
-            if text:
-                try:
-                    column[i] = float(text)
-                except ValueError:
-                    raise FTCalibrationError(
-                        f"{path}: row {row}, column {name}: {text!r} is not a number"
-                    ) from None
+            if not text:
+                column.append(math.nan)
+                continue
+            try:
+                column.append(float(text))
+            except ValueError:
+                raise FTCalibrationError(
+                    f"{path}: row {row}, column {name}: {text!r} is not a number"
+                ) from None
+    if not load:
+        raise FTCalibrationError(f"{path} has a header but no data rows")
+    n = len(load)
+    values = {name: np.frombuffer(column, dtype=float).copy() for name, column in columns.items()}
 
     labels = [label.strip().lower() for label in load]
     needs = {"known": REF_COLUMNS, "magnitude": ("f_ref_norm",)}
-    for kind, columns in needs.items():
+    for kind, needed in needs.items():
         if kind in labels:
             first = labels.index(kind) + 1
-            for name in columns:
+            for name in needed:
                 if name not in values:
                     raise FTCalibrationError(
                         f"{path}: row {first}, column {name}: the column is missing, and "
@@ -297,6 +333,44 @@ def read_ft_csv(path: str | Path) -> FTSamples:
         )
     except FTCalibrationError as error:
         raise FTCalibrationError(f"{path}: {error}") from None
+
+
+def check_physical(
+    samples: FTSamples, sensor_range: ArrayLike, factor: float = OVERLOAD_FACTOR
+) -> None:
+    """Refuse readings no sensor of ``sensor_range`` can give (before fitting).
+
+    ``sensor_range`` (6,): the calibrated range per axis ``fx … tz`` (N, N·m; the
+    configuration's ``[world.sensor] range``). A raw reading or a reference wrench beyond
+    ``factor`` times the range of its axis, or an ``f_ref_norm`` beyond ``factor`` times the
+    largest force range, is not physical (the transducer breaks first: a unit error, a
+    corrupt file). Errors name the 1-based row and the column.
+    """
+    span = np.asarray(sensor_range, dtype=float)
+    if span.shape != (6,) or not np.all(np.isfinite(span) & (span > 0)):
+        raise FTCalibrationError(f"sensor range {sensor_range!r}: needs 6 finite values > 0")
+    limits = ", ".join(f"{a} {v:g}" for a, v in zip(AXES, factor * span, strict=True))
+    _check_limits(
+        samples,
+        factor * span,
+        f"beyond {factor:g}× the sensor's range ([world.sensor] range = {span.tolist()}; limits"
+        f" {limits} N, N·m): not a physical reading (a Mini40 breaks at about 10× its range)."
+        " Fix: check the units (N, N·m) and the file, or set the sensor's range",
+    )
+
+
+def _check_limits(samples: FTSamples, limit: NDArray[np.float64], problem: str) -> None:
+    """Raise for the first raw / reference cell beyond ``limit`` (6,), or an ``f_ref_norm``
+    beyond the largest force limit, naming its row and column."""
+    with np.errstate(invalid="ignore"):
+        _first_bad(np.abs(samples.wrench_raw) > limit, AXES, samples.wrench_raw, problem)
+        _first_bad(np.abs(samples.wrench_ref) > limit, REF_COLUMNS, samples.wrench_ref, problem)
+        _first_bad(
+            (samples.f_ref_norm > float(np.max(limit[:3])))[:, None],
+            ("f_ref_norm",),
+            samples.f_ref_norm[:, None],
+            problem,
+        )
 
 
 # --------------------------------------------------------------------------------------------
@@ -585,17 +659,33 @@ def _determined(problem: _Problem, J: NDArray[np.float64], threshold: float) -> 
 
 
 def _gauss_newton(
-    problem: _Problem, p: NDArray[np.float64], w: NDArray[np.float64], threshold: float | None
+    problem: _Problem,
+    p: NDArray[np.float64],
+    w: NDArray[np.float64],
+    threshold: float | None,
+    deadline: float,
 ) -> tuple[NDArray[np.float64], bool]:
     """Minimise ``Σ w r²`` by Gauss–Newton with backtracking; returns (p, converged).
 
     With a ``threshold``, every step stays in the span of the directions the data determine
     at the current point (:func:`_determined`), so undetermined directions never absorb noise.
+    Bounded: :data:`_MAX_ITERATIONS` steps of at most 40 halvings, and ``deadline``
+    (``time.monotonic()``); residuals that overflow are an error, never handed to LAPACK.
     """
     sw = np.sqrt(w)
     r, J = problem.model(p)
     cost = _cost(r, w)
+    if not (math.isfinite(cost) and np.all(np.isfinite(J))):
+        raise FTCalibrationError(
+            f"{problem.label}: the residuals overflow at the start of the fit. Fix: check the"
+            " units (N, N·m) and the readings"
+        )
     for _ in range(_MAX_ITERATIONS):
+        if time.monotonic() > deadline:
+            raise FTCalibrationError(
+                f"{problem.label}: the fit did not finish in {MAX_FIT_SECONDS:g} s. Fix: average"
+                " or decimate the recording"
+            )
         A = J * problem.scale * sw[:, None]
         if threshold is None:
             step = np.linalg.lstsq(A, -sw * r, rcond=1e-12)[0]
@@ -664,7 +754,7 @@ def _noise(
     return w, largest
 
 
-def _solve(problem: _Problem, noise_factor: float) -> _Solution:
+def _solve(problem: _Problem, noise_factor: float, deadline: float) -> _Solution:
     """Fit in the determined subspace; standard errors from the residuals (module docstring).
 
     1. Unconstrained fits from every start, used only for the noise level of each residual
@@ -679,11 +769,15 @@ def _solve(problem: _Problem, noise_factor: float) -> _Solution:
     """
     n_par = len(problem.names)
     ones = np.ones(problem.groups.size)
-    loose = [_gauss_newton(problem, start.copy(), ones, None)[0] for start in problem.starts]
+    loose = [
+        _gauss_newton(problem, start.copy(), ones, None, deadline)[0] for start in problem.starts
+    ]
     best = min(loose, key=lambda p: _cost(problem.model(p)[0], ones))
     w, noise = _noise(problem.model(best)[0], problem.groups, n_par, problem.apart)
     threshold = (noise_factor * noise) ** 2
-    fits = [_gauss_newton(problem, start.copy(), w, threshold) for start in problem.starts]
+    fits = [
+        _gauss_newton(problem, start.copy(), w, threshold, deadline) for start in problem.starts
+    ]
     costs = [_cost(problem.model(p)[0], w) for p, _ in fits]
     # weighted costs are χ² when the noise is known; noise-free data leave no tolerance
     worst = min(costs) * (1.0 + 1e-9) + (noise_factor**2 if noise > 0.0 else 0.0)
@@ -803,8 +897,12 @@ def _ellipsoid_start(
     ``a_j = 1/gain_j²`` and ``c_j = −2 bias_j/gain_j²``; None when it gives no ellipsoid."""
     if raw.shape[0] < 7:
         return None
-    design = np.column_stack([raw**2, raw, np.ones(raw.shape[0])])
-    coef = np.linalg.lstsq(design, f_norm**2, rcond=1e-12)[0]
+    with np.errstate(over="ignore"):
+        design = np.column_stack([raw**2, raw, np.ones(raw.shape[0])])
+        target = f_norm**2
+    if not (np.all(np.isfinite(design)) and np.all(np.isfinite(target))):
+        return None  # never hand LAPACK an overflow (it may not return)
+    coef = np.linalg.lstsq(design, target, rcond=1e-12)[0]
     a, c = coef[:3], coef[3:6]
     if not np.all(np.isfinite(coef)) or np.any(a <= 0.0):
         return None
@@ -823,6 +921,12 @@ def fit_ft_calibration(samples: FTSamples, *, noise_factor: float = NOISE_FACTOR
     """
     if not (math.isfinite(noise_factor) and noise_factor >= 0.0):
         raise FTCalibrationError(f"noise_factor = {noise_factor}: must be finite and >= 0")
+    _check_limits(  # so that no square overflows: LAPACK may never return from one
+        samples,
+        np.full(6, _NUMERIC_LIMIT),
+        f"beyond {_NUMERIC_LIMIT:g} (N, N·m), more than any F/T sensor reads. Fix: check the"
+        " units and the file",
+    )
     none, known, magnitude = (samples.rows(kind) for kind in LOAD_KINDS)
     linear = none | known
     raw, ref = samples.wrench_raw, np.where(known[:, None], samples.wrench_ref, 0.0)
@@ -862,8 +966,15 @@ def fit_ft_calibration(samples: FTSamples, *, noise_factor: float = NOISE_FACTOR
         scale = force_scale if half == "force" else torque_scale
         problems.append((half, _linear_axis(axis, raw[linear, j], ref[linear, j], kind, scale)))
 
+    deadline = time.monotonic() + MAX_FIT_SECONDS
     for half, problem in problems:
-        solution = _solve(problem, noise_factor)
+        try:
+            solution = _solve(problem, noise_factor, deadline)
+        except np.linalg.LinAlgError as error:
+            raise FTCalibrationError(
+                f"{problem.label}: the least-squares solve failed ({error}). Fix: check the"
+                " units (N, N·m) and the readings"
+            ) from None
         for name, value, error in zip(problem.names, solution.p, solution.std, strict=True):
             k = PARAMETER_NAMES.index(name)
             p[k], std[k] = value, error

@@ -14,6 +14,16 @@ reported as not identifiable, scanning from the tool back to the base so that th
 is the one closest to the base. For the Gen3 with full pose data this finds the seven exact
 redundancies of the δl convention (an offset along a joint axis can sit on either side of the
 joint); with poorly exciting data it also finds the directions the data cannot see.
+
+Plausibility (docs/kinematics.md, "What is refused"): :func:`check_pose_data` refuses, before
+fitting, data that cannot be a Gen3's (too few or identical poses, joint readings beyond the
+limits, positions beyond the arm's reach, e.g. in mm, orientations further from the nominal
+model than seven 5° joint offsets can turn, e.g. quaternions in w-x-y-z order);
+:func:`check_calibration_result` refuses, after fitting, a fit that did not converge, a rank
+below the Gen3's 24 identifiable parameters, residuals beyond :data:`MAX_RESIDUAL_RMS_POSITION_M`
+/ :data:`MAX_RESIDUAL_RMS_ROTATION_RAD` and an estimate beyond the plausible |δq| / |δl|
+(:func:`align_ctrl.kinematics.calibration_bound_problem`). Both raise
+:class:`CalibrationRejected` with what is wrong and the fix.
 """
 
 from __future__ import annotations
@@ -28,20 +38,31 @@ import numpy as np
 import pinocchio as pin
 from numpy.typing import ArrayLike, NDArray
 
-from align_ctrl.gen3 import TOOL_OFFSET_2F85
+from align_ctrl.gen3 import END_EFFECTOR, JOINTS, TOOL_OFFSET_2F85
 from align_ctrl.kinematics import (
+    MAX_ABS_DL_M,
+    MAX_ABS_DQ_RAD,
     N_JOINTS,
     N_ORIGINS,
     PARAMETER_NAMES,
     Gen3Kinematics,
     KinematicCalibration,
+    calibration_bound_problem,
 )
 
 __all__ = [
+    "IDENTIFIABLE_PARAMETERS",
+    "MAX_POSE_FILE_BYTES",
+    "MAX_RESIDUAL_RMS_POSITION_M",
+    "MAX_RESIDUAL_RMS_ROTATION_RAD",
+    "MIN_POSES",
     "POSE_CSV_COLUMNS",
+    "CalibrationRejected",
     "CalibrationResult",
     "PoseData",
     "PoseFileError",
+    "check_calibration_result",
+    "check_pose_data",
     "identification_jacobian",
     "identify_calibration",
     "read_pose_csv",
@@ -52,9 +73,27 @@ POSE_CSV_COLUMNS = (*(f"q{i}" for i in range(1, N_JOINTS + 1)), "px", "py", "pz"
 POSE_CSV_COLUMNS += ("qx", "qy", "qz", "qw")
 N_PARAMETERS = len(PARAMETER_NAMES)
 
+# What a Gen3 calibration can be (docs/kinematics.md, "What is refused"); physical constants of
+# the arm and of the method, not tunables.
+IDENTIFIABLE_PARAMETERS = N_PARAMETERS - N_JOINTS  # 24: 31 less the seven axis redundancies
+MIN_POSES = -(-2 * IDENTIFIABLE_PARAMETERS // 6)  # 8: twice as many residuals as parameters
+# A fitted model whose residuals exceed these does not describe the data: a Gen3 is repeatable
+# to ~0.1 mm and a tracker or motion capture measures to 0.1-0.5 mm, 0.05-0.2°; ten times the
+# worst of those leaves room for compliance under gravity, not for a unit or convention error.
+MAX_RESIDUAL_RMS_POSITION_M = 0.002
+MAX_RESIDUAL_RMS_ROTATION_RAD = math.radians(0.5)
+MAX_POSE_FILE_BYTES = 64 * 2**20  # ~250,000 poses; a calibration records tens to hundreds
+_JOINT_LIMIT_MARGIN_RAD = 0.1  # readings this far past a limit are not a Gen3's
+_CONTINUOUS_LIMIT_RAD = 4 * math.pi  # two turns either way (Kortex reports 0-360°)
+_SAME_Q_RAD = 1e-9  # joint readings closer than this count as the same configuration
+
 
 class PoseFileError(ValueError):
     """A pose CSV is malformed; the message names the row and column."""
+
+
+class CalibrationRejected(ValueError):
+    """Pose data or a fit that cannot be a Gen3's calibration; the message says why and the fix."""
 
 
 @dataclass(frozen=True)
@@ -83,28 +122,65 @@ class PoseData:
 def read_pose_csv(path: str | Path) -> PoseData:
     """Read a pose file: columns ``q1..q7`` (rad), ``px, py, pz`` (m, tool position in the
     base frame), ``qx, qy, qz, qw`` (unit quaternion of R_base_tool, scalar last). Other
-    columns are ignored. Errors name the 1-based data row and the column."""
+    columns are ignored. Errors name the file, the 1-based data row and the column."""
     path = Path(path)
     try:
-        text = path.read_text(encoding="utf-8")
+        if path.is_dir():
+            raise PoseFileError(f"pose file {path} is a directory; give the pose CSV")
+        if path.exists() and not path.is_file():
+            raise PoseFileError(
+                f"pose file {path} is not a regular file (a device or pipe); give the pose CSV"
+            )
+        size = path.stat().st_size
+        if size > MAX_POSE_FILE_BYTES:
+            raise PoseFileError(
+                f"pose file {path} has {size / 2**20:.0f} MiB, more than the"
+                f" {MAX_POSE_FILE_BYTES // 2**20} MiB a pose file can need (~250,000 poses)."
+                " Fix: give the pose CSV (a calibration records tens to hundreds of poses)"
+            )
+        text = path.read_text(encoding="utf-8-sig")
+    except FileNotFoundError:
+        raise PoseFileError(f"pose file {path} does not exist; give the pose CSV") from None
+    except UnicodeDecodeError as error:
+        raise PoseFileError(
+            f"pose file {path} is not UTF-8 text (byte {error.start}); give the pose CSV"
+        ) from None
     except OSError as error:
-        raise PoseFileError(f"cannot open pose file {path}: {error}") from None
-    reader = csv.DictReader(io.StringIO(text, newline=""))
-    header = reader.fieldnames or []
+        raise PoseFileError(f"cannot read pose file {path}: {error.strerror or error}") from None
+    try:
+        records = list(csv.reader(io.StringIO(text, newline="")))
+    except csv.Error as error:
+        raise PoseFileError(f"{path}: not a CSV file ({error}); give the pose CSV") from None
+    if not records:
+        raise PoseFileError(
+            f"{path} is empty; it needs a header ({', '.join(POSE_CSV_COLUMNS)}) and one row"
+            " per pose"
+        )
+    header = [name.strip() for name in records[0]]
     missing = [c for c in POSE_CSV_COLUMNS if c not in header]
     if missing:
         raise PoseFileError(
             f"{path}: missing column(s) {', '.join(missing)}; the header needs "
             f"{', '.join(POSE_CSV_COLUMNS)}"
         )
+    doubled = [c for c in POSE_CSV_COLUMNS if header.count(c) > 1]
+    if doubled:
+        raise PoseFileError(f"{path}: column {doubled[0]} appears more than once in the header")
+    columns = [header.index(c) for c in POSE_CSV_COLUMNS]
     rows = []
-    for index, row in enumerate(reader, start=1):
+    for index, record in enumerate(records[1:], start=1):
+        if len(record) != len(header):
+            what = "is empty" if not record else f"has {len(record)} cells"
+            raise PoseFileError(
+                f"{path}: data row {index} (line {index + 1}) {what}; the header has"
+                f" {len(header)} columns. Fix: one value per column"
+            )
         values = []
-        for column in POSE_CSV_COLUMNS:
-            cell = row.get(column)
+        for column, k in zip(POSE_CSV_COLUMNS, columns, strict=True):
+            cell = record[k].strip()
             try:
-                value = float(cell)  # type: ignore[arg-type]
-            except (TypeError, ValueError):
+                value = float(cell)
+            except ValueError:
                 value = math.nan
             if not math.isfinite(value):
                 raise PoseFileError(
@@ -114,12 +190,14 @@ def read_pose_csv(path: str | Path) -> PoseData:
             values.append(value)
         quat = np.array(values[10:14])
         norm = float(np.linalg.norm(quat))
-        if abs(norm - 1.0) > 1e-3:
+        if not abs(norm - 1.0) <= 1e-3:
             raise PoseFileError(
                 f"{path}: data row {index} (line {index + 1}), columns qx..qw: quaternion"
-                f" norm {norm:.6f} is not 1 (tolerance 1e-3)"
+                f" norm {norm:.6g} is not 1 (tolerance 1e-3)"
             )
         rows.append(values[:10] + list(quat / norm))
+    if not rows:
+        raise PoseFileError(f"{path} has a header but no data rows; record one row per pose")
     if len(rows) < 2:
         raise PoseFileError(f"{path}: needs at least 2 data rows, found {len(rows)}")
     data = np.array(rows)
@@ -127,16 +205,24 @@ def read_pose_csv(path: str | Path) -> PoseData:
     return PoseData(q=data[:, :7], p_base_tool=data[:, 7:10], R_base_tool=rotations)
 
 
-def write_pose_csv(path: str | Path, data: PoseData) -> None:
-    """Write :class:`PoseData` in the format :func:`read_pose_csv` reads."""
+def write_pose_csv(path: str | Path | io.TextIOBase, data: PoseData) -> None:
+    """Write :class:`PoseData` in the format :func:`read_pose_csv` reads (to a path or an
+    open text stream)."""
+    if isinstance(path, io.TextIOBase):
+        _write_pose_rows(path, data)
+        return
     with open(path, "w", newline="", encoding="utf-8") as handle:
-        writer = csv.writer(handle)
-        writer.writerow(POSE_CSV_COLUMNS)
-        for q, p, R in zip(data.q, data.p_base_tool, data.R_base_tool, strict=True):
-            quat = pin.Quaternion(np.asarray(R))
-            quat.normalize()
-            coeffs = quat.coeffs()  # x, y, z, w
-            writer.writerow([repr(float(v)) for v in (*q, *p, *coeffs)])
+        _write_pose_rows(handle, data)
+
+
+def _write_pose_rows(handle, data: PoseData) -> None:
+    writer = csv.writer(handle)
+    writer.writerow(POSE_CSV_COLUMNS)
+    for q, p, R in zip(data.q, data.p_base_tool, data.R_base_tool, strict=True):
+        quat = pin.Quaternion(np.asarray(R))
+        quat.normalize()
+        coeffs = quat.coeffs()  # x, y, z, w
+        writer.writerow([repr(float(v)) for v in (*q, *p, *coeffs)])
 
 
 def identification_jacobian(kinematics: Gen3Kinematics, q: ArrayLike) -> NDArray[np.float64]:
@@ -268,14 +354,18 @@ def identify_calibration(
         gradient = jk.T @ residual
         improved = False
         for _ in range(20):
-            step = np.linalg.solve(normal + damping * np.diag(np.diag(normal)), -gradient)
+            try:
+                step = np.linalg.solve(normal + damping * np.diag(np.diag(normal)), -gradient)
+            except np.linalg.LinAlgError:
+                damping *= 10.0
+                continue
             trial = x.copy()
             trial[keep] += step
             r_trial, j_trial = _residuals_and_jacobian(
                 trial, data, tool, sigma_position_m, sigma_rotation_rad
             )
             c_trial = float(r_trial @ r_trial)
-            if c_trial <= cost:
+            if math.isfinite(c_trial) and c_trial <= cost:
                 improved = True
                 break
             damping *= 10.0
@@ -292,7 +382,7 @@ def identify_calibration(
     jk = jac[:, keep]
     dof = residual.size - int(keep.sum())
     variance_factor = cost / dof
-    covariance = np.linalg.inv(jk.T @ jk) * variance_factor
+    covariance = np.linalg.pinv(jk.T @ jk) * variance_factor
     std = np.full(N_PARAMETERS, np.nan)
     std[keep] = np.sqrt(np.diag(covariance))
     res = residual.reshape(-1, 6)
@@ -308,3 +398,184 @@ def identify_calibration(
         iterations=iterations,
         converged=converged,
     )
+
+
+# --------------------------------------------------------------------------------------------
+# Plausibility: what cannot be a Gen3's calibration (docs/kinematics.md, "What is refused")
+
+
+def reach_bound_m(tool_offset: ArrayLike = TOOL_OFFSET_2F85) -> float:
+    """Upper bound on |p_base_tool| (m) for any joint readings of a Gen3 whose origins are off
+    by at most :data:`~align_ctrl.kinematics.MAX_ABS_DL_M` each: the sum of the link lengths,
+    the tool offset and the offsets (triangle inequality)."""
+    links = sum(math.hypot(*spec.xyz) for spec in (*JOINTS, END_EFFECTOR))
+    tool = float(np.linalg.norm(np.asarray(tool_offset, dtype=float)))
+    return links + tool + N_ORIGINS * math.sqrt(3.0) * MAX_ABS_DL_M
+
+
+def _row_list(rows: NDArray[np.int64], limit: int = 5) -> str:
+    shown = ", ".join(str(int(r) + 1) for r in rows[:limit])
+    return shown + (f" and {len(rows) - limit} more" if len(rows) > limit else "")
+
+
+def _joint_spread_note(q: NDArray[np.float64], threshold_rad: float = math.radians(10.0)) -> str:
+    spread = q.max(axis=0) - q.min(axis=0)
+    still = [str(j + 1) for j in range(q.shape[1]) if spread[j] < threshold_rad]
+    if not still:
+        return ""
+    return (
+        f"; joint(s) {', '.join(still)} move by less than {math.degrees(threshold_rad):g}° over"
+        " the poses"
+    )
+
+
+def check_pose_data(data: PoseData, tool_offset: ArrayLike = TOOL_OFFSET_2F85) -> None:
+    """Refuse pose data that cannot identify a Gen3's calibration (before fitting).
+
+    Raises :class:`CalibrationRejected`: fewer than :data:`MIN_POSES` poses or distinct joint
+    configurations; joint readings beyond a joint's limit (continuous joints: two turns), e.g.
+    in degrees; tool positions beyond :func:`reach_bound_m`, e.g. in mm; orientations further
+    from the nominal model than 7 × 5° (all |δq| at their bound), e.g. quaternions in w-x-y-z
+    order. Rows in messages are 1-based data rows.
+    """
+    n = len(data.q)
+    if n < MIN_POSES:
+        raise CalibrationRejected(
+            f"too few poses: {n} poses give {6 * n} residuals for the {IDENTIFIABLE_PARAMETERS}"
+            f" identifiable parameters of a Gen3 ({N_PARAMETERS} less the {N_JOINTS} axis"
+            f" redundancies). Fix: record at least {MIN_POSES} poses (twice as many residuals as"
+            " parameters); 30 or more spread over the workspace identify them well"
+        )
+    with np.errstate(over="ignore", invalid="ignore"):
+        distinct = len(np.unique(np.round(data.q / _SAME_Q_RAD), axis=0))
+    if distinct < MIN_POSES:
+        what = (
+            "all the same joint readings"
+            if distinct == 1
+            else (f"only {distinct} different joint configurations")
+        )
+        raise CalibrationRejected(
+            f"degenerate poses: the {n} poses have {what}; the fit needs at"
+            f" least {MIN_POSES} different ones to identify the {IDENTIFIABLE_PARAMETERS}"
+            " parameters (the identification Jacobian of repeated poses has the rank of one"
+            " pose). Fix: move every joint between poses, over as much of its range as is safe"
+        )
+
+    kin = Gen3Kinematics(tool_offset=tool_offset)
+    lower = np.where(np.isfinite(kin.lower_limits), kin.lower_limits, -_CONTINUOUS_LIMIT_RAD)
+    upper = np.where(np.isfinite(kin.upper_limits), kin.upper_limits, _CONTINUOUS_LIMIT_RAD)
+    bad = (data.q < lower - _JOINT_LIMIT_MARGIN_RAD) | (data.q > upper + _JOINT_LIMIT_MARGIN_RAD)
+    if bad.any():
+        row, joint = divmod(int(np.argmax(bad.ravel())), N_JOINTS)
+        value = float(data.q[row, joint])
+        degrees = bool(np.all(np.abs(np.radians(data.q)) <= upper + _JOINT_LIMIT_MARGIN_RAD))
+        hint = (
+            "joint readings look like degrees: convert q1..q7 to rad"
+            if degrees
+            else ("q1..q7 are the joint readings in rad")
+        )
+        raise CalibrationRejected(
+            f"data row {row + 1}, column q{joint + 1}: {value:.6g} rad is beyond joint"
+            f" {joint + 1}'s range (±{upper[joint]:.3g} rad, {_JOINT_LIMIT_MARGIN_RAD} rad"
+            f" margin). Fix: {hint}"
+        )
+
+    reach = reach_bound_m(tool_offset)
+    with np.errstate(over="ignore"):
+        distance = np.linalg.norm(data.p_base_tool, axis=1)
+    far = np.flatnonzero(distance > reach)
+    if far.size:
+        row = int(far[0])
+        for factor, unit in ((1e3, "mm"), (1e2, "cm")):
+            if np.all(distance / factor <= reach) and np.median(distance) / factor > 0.05:
+                raise CalibrationRejected(
+                    f"positions look like {unit}: |p| is up to {distance.max():.4g} (median"
+                    f" {np.median(distance):.4g}), and a Gen3 with this tool reaches at most"
+                    f" {reach:.2f} m from its base. Fix: write px, py, pz in m (divide by"
+                    f" {factor:g})"
+                )
+        raise CalibrationRejected(
+            f"data row {row + 1}, columns px, py, pz: the tool is {distance[row]:.4g} m from the"
+            f" base, beyond a Gen3's reach with this tool ({reach:.2f} m; {far.size} of {n}"
+            " rows). Fix: positions in m, in the robot base frame (register the tracker to"
+            " the base)"
+        )
+
+    def rotation_gap(rotations: NDArray[np.float64]) -> float:
+        gaps = [
+            np.linalg.norm(pin.log3(R @ kin.tool_pose(q).rotation.T))
+            for q, R in zip(data.q, rotations, strict=True)
+        ]
+        return float(np.median(gaps))
+
+    bound = N_JOINTS * MAX_ABS_DQ_RAD  # the most seven bounded joint offsets can turn the tool
+    gap = rotation_gap(data.R_base_tool)
+    if gap > bound:
+        # The file's qx, qy, qz, qw columns read as w, x, y, z (Quaternion takes w, x, y, z).
+        coeffs = np.array([pin.Quaternion(R).coeffs() for R in data.R_base_tool])
+        swapped = np.array([pin.Quaternion(*c).normalized().matrix() for c in coeffs])
+        if rotation_gap(swapped) <= bound:
+            raise CalibrationRejected(
+                f"orientations: the quaternions look like w, x, y, z order (read as qx, qy, qz,"
+                f" qw they are a median {math.degrees(gap):.1f}° from the nominal model; read"
+                " as w, x, y, z they fit). Fix: reorder the columns to qx, qy, qz, qw (scalar"
+                " last) or rename the header to match"
+            )
+        raise CalibrationRejected(
+            f"orientations: the measured tool orientations are a median {math.degrees(gap):.1f}°"
+            f" from the nominal model, more than the {math.degrees(bound):.0f}° that seven"
+            f" joint offsets of at most {math.degrees(MAX_ABS_DQ_RAD):g}° can turn. Fix: check"
+            " the quaternion convention (qx, qy, qz, qw; scalar last; R_base_tool, not its"
+            " inverse) and that the tracker is registered to the robot base"
+        )
+
+
+def check_calibration_result(result: CalibrationResult, data: PoseData) -> None:
+    """Refuse a fit that is not a calibration (after :func:`identify_calibration`).
+
+    Raises :class:`CalibrationRejected` when the fit did not converge, the identification
+    Jacobian's rank is below :data:`IDENTIFIABLE_PARAMETERS` (degenerate poses), the residual
+    rms exceeds :data:`MAX_RESIDUAL_RMS_POSITION_M` or :data:`MAX_RESIDUAL_RMS_ROTATION_RAD`,
+    or the estimate is beyond the plausible |δq| / |δl| of
+    :func:`~align_ctrl.kinematics.calibration_bound_problem`.
+    """
+    if result.rank < IDENTIFIABLE_PARAMETERS:
+        raise CalibrationRejected(
+            f"degenerate poses: the rank of the identification Jacobian is {result.rank}, so"
+            f" the {len(data.q)} poses identify only {result.rank} of the Gen3's"
+            f" {IDENTIFIABLE_PARAMETERS} identifiable parameters"
+            f"{_joint_spread_note(data.q)}. Fix: vary every joint between poses, over as much"
+            " of its range as is safe"
+        )
+    if not result.converged:
+        raise CalibrationRejected(
+            f"the fit did not converge in {result.iterations} iterations (residual rms"
+            f" {result.residual_rms_position_m * 1e3:.4g} mm,"
+            f" {math.degrees(result.residual_rms_rotation_rad):.4g}°). Fix: check the units"
+            " (q in rad, p in m) and the quaternion order (qx, qy, qz, qw)"
+        )
+    for name, value, bound, unit, scale in (
+        ("position", result.residual_rms_position_m, MAX_RESIDUAL_RMS_POSITION_M, "mm", 1e3),
+        (
+            "rotation",
+            result.residual_rms_rotation_rad,
+            MAX_RESIDUAL_RMS_ROTATION_RAD,
+            "°",
+            180.0 / math.pi,
+        ),
+    ):
+        if not value <= bound:
+            raise CalibrationRejected(
+                f"the calibrated model does not describe the data: {name} residual rms"
+                f" {value * scale:.4g} {unit} is beyond the plausible"
+                f" {bound * scale:g} {unit} (MAX_RESIDUAL_RMS_{name.upper()}: a Gen3 with a"
+                " tracker leaves ~0.1 mm, 0.05°). Fix: check the units, the quaternion order"
+                " (qx, qy, qz, qw), the tool offset ([robot] tool_offset) and that the tracker"
+                " is registered to the robot base"
+            )
+    problem = calibration_bound_problem(result.calibration.dq, result.calibration.dl)
+    if problem is not None:
+        raise CalibrationRejected(
+            f"implausible estimate: {problem.split('. Fix:')[0]}. Fix:"
+            " check the units and the tool offset, and record more poses"
+        )

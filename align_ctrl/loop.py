@@ -377,14 +377,19 @@ def run_control_loop(
     observers: Sequence[LoopObserver] = (),
     log=None,
     move: bool = True,
+    turn_rad: float | None = None,
 ) -> LoopResult:
-    """Run the loop for ``duration_s`` of loop time (then stop smoothly), or until the
-    supervisor trips. ``arm`` and ``sensor`` must be active (servoing / streaming) when
-    called; this function deactivates the arm at the end. Each tick: **read** (arm state,
-    newest F/T sample), **update** (supervisor checks, :meth:`AlignmentPipeline.update`, or
-    the stop step), **write** (``arm.write``), then the ``observers`` (:class:`LoopObserver`:
-    logging, recording; timing is built in), then ``world_step`` (lockstep: as fast as it
-    goes; real time: a simulation paced by the wall clock, as the runner benchmark uses).
+    """Run the loop for ``duration_s`` of loop time (then stop smoothly), or until the supervisor
+    trips. With ``turn_rad`` the run is a turn: it ends (``completed``) once the gripper angle θ of
+    the controller's ticks has moved ``turn_rad`` from its first value, and ``duration_s`` is then
+    the longest the turn may take — reaching it first trips the supervisor with a ``time limit``
+    stop that says how far the turn got (the torque governor may slow a turn; a turn cut short is
+    never reported as completed). ``arm`` and ``sensor`` must be active (servoing / streaming) when
+    called; this function deactivates the arm at the end. Each tick: **read** (arm state, newest F/T
+    sample), **update** (supervisor checks, :meth:`AlignmentPipeline.update`, or the stop step),
+    **write** (``arm.write``), then the ``observers`` (:class:`LoopObserver`: logging, recording;
+    timing is built in), then ``world_step`` (lockstep: as fast as it goes; real time: a simulation
+    paced by the wall clock, as the runner benchmark uses).
 
     ``log``: shorthand for a first observer ``RunLogObserver(log, pipeline)`` (an open
     :class:`align_ctrl.runlog.ClosedLoopLogWriter`). ``move=False`` (dry run) streams, checks
@@ -393,6 +398,7 @@ def run_control_loop(
     if log is not None:
         observers = (RunLogObserver(log, pipeline), *observers)
     loop = _ControlLoop(arm, sensor, pipeline, supervisor, duration_s, settings, world_step, move)
+    loop.turn_rad = turn_rad
     return loop.run(observers)
 
 
@@ -417,6 +423,9 @@ class _ControlLoop:
         self.state: JointState | None = None  # the newest the arm delivered (kept on failure)
         self.t_now = math.nan
         self.control_ticks = 0
+        self.turn_rad: float | None = None  # the turn that ends the run (None: the duration)
+        self.theta_start: float | None = None  # θ of the first controller tick, rad
+        self.turned_rad = 0.0  # |θ − θ_start| of the newest controller tick
         self.stop_k = 0
         self.stop_started = False
         self.events: list[tuple[float, str, str]] = []
@@ -548,14 +557,15 @@ class _ControlLoop:
     def _update(self, k: int) -> None:
         """Supervisor checks and the controller's tick, or the stop step once tripped."""
         supervisor, state = self.supervisor, self.state
-        if not supervisor.tripped and k >= self.n_control:
-            supervisor.trip(self.t_now, "completed")  # the normal end: stop smoothly too
+        if not supervisor.tripped:
+            self._check_end(k)
         if not supervisor.tripped and state is not None:
             supervisor.check_inputs(state, self.reading)
         if not supervisor.tripped and state is not None:
             self.result = self.pipeline.update(state, self.reading)
             self.command = self.result.command  # Ruckig-limited: sent even if a check trips now
             self.control_ticks += 1
+            self._measure_turn(self.result.theta_rad)
             supervisor.check_result(self.t_now, self.result)
         if supervisor.tripped:
             if not self.stop_started:
@@ -564,6 +574,31 @@ class _ControlLoop:
                 self._event(level, f"stopping: {supervisor.reason}")
             if self.command is None:  # the stop starts on a tick Ruckig has not stepped yet
                 self._stop_step()
+
+    def _check_end(self, k: int) -> None:
+        """The normal end (stop smoothly too): the turn done, or the duration over."""
+        turn = self.turn_rad
+        if turn is not None and self.turned_rad >= turn:
+            self.supervisor.trip(self.t_now, "completed")
+        elif k >= self.n_control:
+            if turn is None:
+                self.supervisor.trip(self.t_now, "completed")
+            else:
+                done, planned = self.turned_rad / (2 * math.pi), turn / (2 * math.pi)
+                self.supervisor.trip(
+                    self.t_now,
+                    f"time limit: the turn reached {done:.3f} of {planned:g} turn in"
+                    f" {self.n_control * self.settings.dt:.3g} s, the longest a turn may take"
+                    " ([runner] max_turn_time_factor × its nominal time); the torque governor"
+                    " slowed it near the sensor's range: fix: reduce the misalignment before"
+                    " the run, or raise [controller] turn_torque_limit_Nm with a sensor of a"
+                    " larger range",
+                )
+
+    def _measure_turn(self, theta_rad: float) -> None:
+        if self.theta_start is None:
+            self.theta_start = theta_rad
+        self.turned_rad = abs(theta_rad - self.theta_start)
 
     def _write(self) -> None:
         if self.move:

@@ -61,6 +61,9 @@ class PipelineSettings:
         max_jerk: Ruckig jerk limit, rad/s³ (all joints).
         admittance_gain: Torque-admittance baseline: tilt rate per filtered torque, rad/s/(N·m).
         admittance_filter_s: Its low-pass time constant on the torque, s.
+        force_filter_s: Low-pass time constant on the force the lateral law acts on, s (on a
+            compliant arm the law's gain is raised by the arm's compliance, so the sensor's
+            white force noise would be fed to the joints and, through them, tilt the gripper).
         turn_torque_limit_Nm: The torque governor: the turn stops while a torque axis of the
             sensor reads above this, N·m ...
         turn_torque_band_Nm: ... and slows linearly over this band below it, N·m. While it
@@ -76,6 +79,7 @@ class PipelineSettings:
     max_jerk: float
     admittance_gain: float
     admittance_filter_s: float
+    force_filter_s: float
     turn_torque_limit_Nm: float
     turn_torque_band_Nm: float
 
@@ -90,6 +94,8 @@ class PipelineSettings:
             raise ValueError("PipelineSettings.admittance_gain must be finite and >= 0")
         if not self.admittance_filter_s > 0:
             raise ValueError("PipelineSettings.admittance_filter_s must be > 0 s")
+        if not (math.isfinite(self.force_filter_s) and self.force_filter_s >= 0):
+            raise ValueError("PipelineSettings.force_filter_s must be finite and >= 0 s")
         if not (0 < self.turn_torque_band_Nm <= self.turn_torque_limit_Nm < math.inf):
             raise ValueError(
                 "PipelineSettings: need 0 < turn_torque_band_Nm <= turn_torque_limit_Nm < inf"
@@ -168,6 +174,8 @@ class AlignmentPipeline:
         self._turn_scale = 1.0  # the torque governor's fraction of the turn rate
         self._torque_sensor = (0.0, 0.0, 0.0)  # the last valid sample's torque, sensor axes
         self._t_lp: float | None = None  # time of the last sample the low-pass took, s
+        self._force_lp: NDArray[np.float64] | None = None  # lateral law's force, base axes, N
+        self._t_force: float | None = None  # time of the last sample the force low-pass took
         self.last: TickResult | None = None
 
     # -- the three stages of a tick (timed separately by the benchmarks) ----------------------
@@ -204,8 +212,20 @@ class AlignmentPipeline:
                 self._t_lp = reading.t
                 step = min(max(gap, 0.0) / s.admittance_filter_s, 1.0)
                 self._torque_lp += step * (self.R_base_sensor @ wrench[3:] - self._torque_lp)
-            force_base = self.R_base_sensor @ wrench[:3]
+            force_base = self._filter_force(reading.t, self.R_base_sensor @ wrench[:3])
         return (R, pose.translation, J), force_base, self.estimator.latest()
+
+    def _filter_force(self, t: float, force_base: NDArray[np.float64]) -> NDArray[np.float64]:
+        """First-order low-pass of the force on the samples' own spacing (the first sample
+        passes as it is; a time constant of 0 passes every sample)."""
+        tau = self.settings.force_filter_s
+        if self._force_lp is None or tau == 0.0:
+            self._force_lp = force_base
+        else:
+            gap = max(t - self._t_force, 0.0)
+            self._force_lp = self._force_lp + min(gap / tau, 1.0) * (force_base - self._force_lp)
+        self._t_force = t
+        return self._force_lp
 
     def decide(self, t: float, q: NDArray[np.float64], sensed) -> ControllerOutput:
         """The QP's joint velocity command from what :meth:`sense` returned."""

@@ -28,9 +28,12 @@ from __future__ import annotations
 import difflib
 from functools import cache
 from importlib.metadata import EntryPoint, entry_points
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-__all__ = ["GROUPS", "RegistryError", "check", "load", "names", "simulated"]
+if TYPE_CHECKING:  # pydantic is imported when asked (the CLI starts without it)
+    from pydantic import BaseModel
+
+__all__ = ["GROUPS", "RegistryError", "check", "load", "names", "options_model", "simulated"]
 
 GROUPS = {
     "arm": "align_ctrl.arms",
@@ -79,8 +82,34 @@ def check(kind: str, name: str) -> str:
 
 @cache
 def load(kind: str, name: str) -> Any:
-    """The object registered as ``name`` for ``kind`` (imported on first use)."""
-    return _entries(kind)[check(kind, name)].load()
+    """The object registered as ``name`` for ``kind`` (imported on first use); one that
+    cannot be imported is a :class:`RegistryError` that says so (not a traceback)."""
+    entry = _entries(kind)[check(kind, name)]
+    try:
+        return entry.load()
+    except Exception as error:  # a broken or half-installed package: say which, and the fix
+        raise RegistryError(
+            f"the {_NOUNS[kind]} {name!r} ({entry.value}) cannot be imported:"
+            f" {type(error).__name__}: {error}. Fix: reinstall the package that provides it"
+            " (python3 -m pip install -e . for the built-in ones)."
+        ) from None
+
+
+def options_model(kind: str, name: str) -> type[BaseModel]:
+    """The pydantic model of the options the driver registered as ``name`` takes (its class
+    attribute ``Options``); a :class:`RegistryError` if it has none, so that its options are
+    checked when the configuration is loaded, never as a ``TypeError`` when it is built."""
+    from pydantic import BaseModel
+
+    driver = load(kind, name)
+    model = getattr(driver, "Options", None)
+    if not (isinstance(model, type) and issubclass(model, BaseModel)):
+        raise RegistryError(
+            f"the {_NOUNS[kind]} {name!r} declares no Options model (a pydantic model of the"
+            " keyword options it takes), so its options cannot be checked. Fix: give its class"
+            " an Options model (hw.interfaces.DriverOptions)."
+        )
+    return model
 
 
 def simulated(kind: str, name: str) -> bool:

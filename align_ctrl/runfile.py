@@ -27,6 +27,9 @@ from __future__ import annotations
 
 import csv
 import math
+import os
+import stat
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -34,12 +37,18 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 __all__ = [
+    "CHUNK_ROWS",
+    "MAX_FILE_BYTES",
+    "MAX_LINE_BYTES",
+    "MAX_SAMPLES",
     "MIN_ROWS",
     "OPTIONAL_COLUMNS",
     "REQUIRED_COLUMNS",
     "UNIT_NORM_TOLERANCE",
+    "RunChunk",
     "RunFileError",
     "RunRecord",
+    "RunStream",
     "read_run",
     "write_run",
 ]
@@ -48,6 +57,16 @@ REQUIRED_COLUMNS = ("t", "theta", "fx", "fy", "fz", "tx", "ty", "tz")
 OPTIONAL_COLUMNS = ("zgx", "zgy", "zgz")
 MIN_ROWS = 8  # fewer samples than this cannot describe a turn
 UNIT_NORM_TOLERANCE = 1e-3  # allowed | |z_G| − 1 |
+# Guards against what cannot be one contact phase (not physical limits): 1e8 samples are 28 h
+# at 1 kHz; 16 GiB is ~90 million rows of 11 columns.
+MAX_SAMPLES = 100_000_000
+MAX_FILE_BYTES = 16 * 2**30
+MAX_LINE_BYTES = 2**20  # a longer line is binary data, not a CSV row
+MAX_COMMENT_LINES = 100_000
+CHUNK_ROWS = 65_536  # samples per RunChunk (RunStream)
+_BLOCK_BYTES = 4 * 2**20
+_BOM = b"\xef\xbb\xbf"  # UTF-8 byte order mark (Excel writes one)
+_MCAP_MAGIC = b"\x89MCAP"
 
 
 class RunFileError(ValueError):
@@ -162,124 +181,395 @@ def _parse_cell(path: Path, text: str, row: int, line: int, column: str) -> floa
     return value
 
 
+@dataclass(frozen=True, eq=False)
+class RunChunk:
+    """Consecutive samples of a run file, as :class:`RunStream` yields them (SI units).
+
+    ``start`` is the 0-based index of the first sample in the file; ``lines`` the 1-based
+    file line of every sample; the other arrays are those of :class:`RunRecord`.
+    """
+
+    start: int
+    t: NDArray[np.float64]
+    theta: NDArray[np.float64]
+    force_valve: NDArray[np.float64]
+    tau_valve: NDArray[np.float64]
+    z_gripper_valve: NDArray[np.float64] | None
+    lines: NDArray[np.int64]
+
+    @property
+    def samples(self) -> int:
+        return int(self.t.shape[0])
+
+
+def _describe_mcap(head: bytes) -> str:
+    """What an MCAP file is, from its header record (library string), for the error."""
+    # magic (8), opcode 0x01, record length (8), profile (uint32 length + bytes), library (same)
+    try:
+        at = 8 + 1 + 8
+        size = int.from_bytes(head[at : at + 4], "little")
+        at += 4 + size
+        size = int.from_bytes(head[at : at + 4], "little")
+        library = head[at + 4 : at + 4 + size].decode("utf-8")
+    except (IndexError, UnicodeDecodeError):
+        library = ""
+    if library.startswith("align-ctrl runlog"):
+        return (
+            "is a closed-loop run log (MCAP, from `--log`), not a run file: it has no θ column"
+            " and its wrench is in the sensor frame"
+        )
+    return "is an MCAP file, not a run file"
+
+
+class RunStream:
+    """A run file read chunk by chunk, in memory bounded by the chunk (format: module
+    docstring). The header is read and checked on construction; iterating yields
+    :class:`RunChunk` objects of at most ``chunk_rows`` samples, with every check of
+    :func:`read_run` (also across chunks). ``progress(bytes_read, size_bytes)`` is called
+    after every block read. Use as a context manager (or call :meth:`close`).
+
+    Raises:
+        RunFileError: on construction for a missing, unreadable, oversized, binary or
+            header-less file; while iterating for a bad row (named by row, line and column),
+            more than :data:`MAX_SAMPLES` samples, or fewer than :data:`MIN_ROWS`.
+    """
+
+    def __init__(
+        self,
+        path: str | Path,
+        chunk_rows: int = CHUNK_ROWS,
+        progress: Callable[[int, int], None] | None = None,
+    ) -> None:
+        self.path = path = Path(path)
+        self.chunk_rows = max(1, int(chunk_rows))
+        self.progress = progress
+        try:
+            self._handle = open(path, "rb")  # noqa: SIM115 - closed by close()
+        except FileNotFoundError:
+            raise RunFileError(f"run file {path} does not exist") from None
+        except IsADirectoryError:
+            raise RunFileError(f"run file {path} is a directory; give a run file (.csv)") from None
+        except OSError as error:
+            raise RunFileError(f"cannot read run file {path}: {error.strerror or error}") from None
+        try:
+            info = os.fstat(self._handle.fileno())
+            if stat.S_ISDIR(info.st_mode):
+                raise RunFileError(f"run file {path} is a directory; give a run file (.csv)")
+            self.size_bytes = int(info.st_size) if stat.S_ISREG(info.st_mode) else 0
+            if self.size_bytes > MAX_FILE_BYTES:
+                raise RunFileError(
+                    f"run file {path} has {self.size_bytes / 2**30:.1f} GiB, more than the"
+                    f" {MAX_FILE_BYTES / 2**30:.0f} GiB one contact phase can take; split it"
+                    " into contact phases (one per turn direction)"
+                )
+            self.bytes_read = 0
+            self._carry = b""
+            self._next_line = 1  # 1-based file line of the next line handed out
+            self._eof = False
+            self._first_block = True
+            self._samples = 0
+            self._last_t: float | None = None
+            self._last_line = 0
+            self._done = False
+            self._read_header()
+        except BaseException:
+            self.close()
+            raise
+
+    # -- context manager -----------------------------------------------------------------
+    def __enter__(self) -> RunStream:
+        return self
+
+    def __exit__(self, *exc_info: object) -> None:
+        self.close()
+
+    def close(self) -> None:
+        self._handle.close()
+
+    @property
+    def samples(self) -> int:
+        """Samples yielded so far (all of them once the iteration ended)."""
+        return self._samples
+
+    # -- blocks of lines -----------------------------------------------------------------
+    def _read_block(self) -> tuple[int, list[str]] | None:
+        """The next whole lines (first file line, decoded lines), or None at the end."""
+        while True:
+            if self._eof:
+                if not self._carry:
+                    return None
+                data, self._carry = self._carry, b""
+            else:
+                try:
+                    more = self._handle.read(_BLOCK_BYTES)
+                except OSError as error:
+                    raise RunFileError(
+                        f"cannot read run file {self.path}: {error.strerror or error}"
+                    ) from None
+                self.bytes_read += len(more)
+                if self.progress is not None and more:
+                    self.progress(self.bytes_read, self.size_bytes)
+                if self._first_block:
+                    self._first_block = False
+                    if more.startswith(_MCAP_MAGIC):
+                        raise RunFileError(
+                            f"run file {self.path} {_describe_mcap(more)}; analyze reads CSV"
+                            " run files (columns t, theta, fx, fy, fz, tx, ty, tz; see"
+                            " docs/analysis.md)"
+                        )
+                    if more.startswith(_BOM):
+                        more = more[len(_BOM) :]
+                if not more:
+                    self._eof = True
+                    continue
+                data = self._carry + more
+                cut = data.rfind(b"\n")
+                if cut < 0:
+                    cut = data.rfind(b"\r")
+                if cut < 0:
+                    self._carry = data
+                    if len(data) > MAX_LINE_BYTES:
+                        raise RunFileError(
+                            f"{self.path}: file line {self._next_line} is longer than"
+                            f" {MAX_LINE_BYTES // 2**20} MiB: not a run file (binary data?)",
+                            line=self._next_line,
+                        )
+                    continue
+                data, self._carry = data[: cut + 1], data[cut + 1 :]
+            try:
+                text = data.decode("utf-8")
+            except UnicodeDecodeError as error:
+                line = self._next_line + data.count(b"\n", 0, error.start)
+                raise RunFileError(
+                    f"{self.path}: file line {line} is not UTF-8 text (byte"
+                    f" 0x{data[error.start]:02x}); a run file is UTF-8 CSV: save it as UTF-8",
+                    line=line,
+                ) from None
+            lines = text.splitlines()
+            first = self._next_line
+            self._next_line += len(lines)
+            return first, lines
+
+    def _read_header(self) -> None:
+        path = self.path
+        comments: list[str] = []
+        while True:
+            block = self._read_block()
+            if block is None:
+                raise RunFileError(
+                    f"run file {path} is empty: expected a header line "
+                    f"{','.join(REQUIRED_COLUMNS)}[,{','.join(OPTIONAL_COLUMNS)}] and data rows"
+                )
+            first, lines = block
+            k = 0
+            while k < len(lines) and (not lines[k].strip() or lines[k].lstrip().startswith("#")):
+                body = lines[k].lstrip()
+                if body:
+                    body = body[1:]
+                    comments.append(body[1:] if body.startswith(" ") else body)
+                    if len(comments) > MAX_COMMENT_LINES:
+                        raise RunFileError(
+                            f"{path}: more than {MAX_COMMENT_LINES} comment lines before the"
+                            " header: not a run file",
+                            line=first + k,
+                        )
+                k += 1
+            if k < len(lines):
+                break
+        self.comments = tuple(comments)
+        header_line = first + k
+        header = [c.strip() for c in next(csv.reader([lines[k]]))]
+        duplicates = sorted({c for c in header if header.count(c) > 1})
+        if duplicates:
+            raise RunFileError(
+                f"{path}: header (file line {header_line}) repeats column(s) {duplicates}",
+                line=header_line,
+                column=duplicates[0],
+            )
+        missing = [c for c in REQUIRED_COLUMNS if c not in header]
+        if missing:
+            shown = ",".join(header)
+            shown = shown if len(shown) <= 80 and shown.isprintable() else repr(shown[:80])
+            raise RunFileError(
+                f"{path}: header (file line {header_line}) lacks column(s) {missing}; required:"
+                f" {', '.join(REQUIRED_COLUMNS)} (optional: {', '.join(OPTIONAL_COLUMNS)});"
+                f" the header reads {shown}",
+                line=header_line,
+                column=missing[0],
+            )
+        present_z = [c for c in OPTIONAL_COLUMNS if c in header]
+        if present_z and len(present_z) != len(OPTIONAL_COLUMNS):
+            absent = [c for c in OPTIONAL_COLUMNS if c not in header]
+            raise RunFileError(
+                f"{path}: header (file line {header_line}) has {present_z} but lacks {absent};"
+                " give all three z_G columns or none",
+                line=header_line,
+                column=absent[0],
+            )
+        self.header = header
+        self.has_z = bool(present_z)
+        self.columns = tuple(REQUIRED_COLUMNS) + tuple(present_z)
+        self._index = [header.index(c) for c in self.columns]
+        self._pending: tuple[int, list[str]] | None = (header_line + 1, lines[k + 1 :])
+
+    # -- rows ----------------------------------------------------------------------------
+    def _parse_slow(self, first: int, lines: list[str]) -> tuple[list[list[float]], list[int]]:
+        """Cell by cell, to name the first bad one exactly (the fast path's fallback)."""
+        values: list[list[float]] = []
+        numbers: list[int] = []
+        reader = csv.reader(lines)
+        width = len(self.header)
+        for cells in reader:
+            if not cells or all(not c.strip() for c in cells):
+                continue
+            row, line = self._samples + len(values) + 1, first + reader.line_num - 1
+            if len(cells) != width:
+                raise RunFileError(
+                    f"{_where(self.path, row, line)}: {len(cells)} cells but the header has"
+                    f" {width} columns",
+                    row=row,
+                    line=line,
+                )
+            values.append(
+                [
+                    _parse_cell(self.path, cells[i], row, line, c)
+                    for i, c in zip(self._index, self.columns, strict=True)
+                ]
+            )
+            numbers.append(line)
+        return values, numbers
+
+    def _parse(self, first: int, lines: list[str]) -> tuple[NDArray, NDArray]:
+        """(values (m, columns), file lines (m,)) of the data rows among ``lines``."""
+        keep = [i for i, text in enumerate(lines) if text and not text.isspace()]
+        width = len(self.header)
+        try:
+            cells = [lines[i].split(",") for i in keep]
+            if any(len(c) != width for c in cells):
+                raise ValueError("ragged rows")
+            table = np.array(cells, dtype=float).reshape(len(keep), width)[:, self._index]
+            if not np.isfinite(table).all():
+                raise ValueError("non-finite cells")
+            numbers = first + np.asarray(keep, dtype=np.int64)
+        except ValueError:
+            values, kept = self._parse_slow(first, lines)
+            table = np.array(values, dtype=float).reshape(len(values), len(self.columns))
+            numbers = np.asarray(kept, dtype=np.int64)
+        return table, numbers
+
+    def _check(self, table: NDArray, numbers: NDArray) -> None:
+        path = self.path
+        t = table[:, 0]
+        last = -math.inf if self._last_t is None else self._last_t
+        previous = np.concatenate([[last], t[:-1]])
+        bad = np.flatnonzero(~(t > previous))
+        if bad.size:
+            k = int(bad[0])
+            row, line = self._samples + k + 1, int(numbers[k])
+            raise RunFileError(
+                f"{_where(path, row, line)}, column 't': t = {float(t[k])!r} s is not greater"
+                f" than the previous row's {float(previous[k])!r} s; t must be strictly"
+                " increasing",
+                row=row,
+                line=line,
+                column="t",
+            )
+        if self.has_z:
+            z = table[:, 8:11]
+            norm_error = np.abs(np.linalg.norm(z, axis=1) - 1.0)
+            bad = np.flatnonzero(~(norm_error <= UNIT_NORM_TOLERANCE))
+            if bad.size:
+                k = int(bad[0])
+                row, line = self._samples + k + 1, int(numbers[k])
+                raise RunFileError(
+                    f"{_where(path, row, line)}, columns 'zgx', 'zgy', 'zgz': |z_G| ="
+                    f" {np.linalg.norm(z[k]):.6g}, but z_G must be a unit vector in {{V}}"
+                    f" (within {UNIT_NORM_TOLERANCE:g})",
+                    row=row,
+                    line=line,
+                    column="zgx",
+                )
+
+    def _chunk(self, table: NDArray, numbers: NDArray) -> RunChunk:
+        self._check(table, numbers)
+        if self._samples + table.shape[0] > MAX_SAMPLES:
+            raise RunFileError(
+                f"{self.path}: more than {MAX_SAMPLES:,} samples (file line"
+                f" {int(numbers[-1])}): not one contact phase; split the file into runs"
+                " of one turn direction each",
+                line=int(numbers[-1]),
+            )
+        chunk = RunChunk(
+            start=self._samples,
+            t=table[:, 0],
+            theta=table[:, 1],
+            force_valve=table[:, 2:5],
+            tau_valve=table[:, 5:8],
+            z_gripper_valve=table[:, 8:11] if self.has_z else None,
+            lines=numbers,
+        )
+        self._samples += table.shape[0]
+        self._last_t = float(table[-1, 0])
+        self._last_line = int(numbers[-1])
+        return chunk
+
+    def __iter__(self) -> Iterator[RunChunk]:
+        if self._done:
+            raise RuntimeError(f"{self.path} was already read; open a new RunStream")
+        self._done = True
+        tables: list[NDArray] = []
+        numbers: list[NDArray] = []
+        held = 0
+        while True:
+            block = self._pending if self._pending is not None else self._read_block()
+            self._pending = None
+            if block is None:
+                break
+            table, lines = self._parse(*block)
+            tables.append(table)
+            numbers.append(lines)
+            held += table.shape[0]
+            while held >= self.chunk_rows:
+                table, lines = np.concatenate(tables), np.concatenate(numbers)
+                n = self.chunk_rows
+                yield self._chunk(table[:n], lines[:n])
+                tables, numbers, held = [table[n:]], [lines[n:]], table.shape[0] - n
+        if held:
+            yield self._chunk(np.concatenate(tables), np.concatenate(numbers))
+        if self._samples < MIN_ROWS:
+            raise RunFileError(
+                f"{self.path}: only {self._samples} data row(s) after the header; a run needs at"
+                f" least {MIN_ROWS} samples",
+                row=self._samples or None,
+            )
+
+
 def read_run(path: str | Path) -> RunRecord:
-    """Read and validate a run file (format in the module docstring).
+    """Read and validate a whole run file (format in the module docstring) into memory.
+
+    Built on :class:`RunStream`; for files of any size, iterate a :class:`RunStream` instead.
 
     Raises:
         RunFileError: the file is missing, empty, lacks a column, has a non-numeric or
             non-finite cell, a non-increasing ``t``, a z_G that is not a unit vector (within
             :data:`UNIT_NORM_TOLERANCE`), or fewer than :data:`MIN_ROWS` data rows.
     """
-    path = Path(path)
-    try:
-        text = path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise RunFileError(f"run file {path} does not exist") from None
-    except (OSError, UnicodeDecodeError) as error:
-        raise RunFileError(f"cannot read run file {path}: {error}") from None
-    lines_all = text.splitlines()
-    comments: list[str] = []
-    first = 0  # 0-based index of the header line
-    while first < len(lines_all) and (
-        not lines_all[first].strip() or lines_all[first].lstrip().startswith("#")
-    ):
-        body = lines_all[first].lstrip()
-        if body:
-            body = body[1:]
-            comments.append(body[1:] if body.startswith(" ") else body)
-        first += 1
-    if first == len(lines_all):
-        raise RunFileError(
-            f"run file {path} is empty: expected a header line "
-            f"{','.join(REQUIRED_COLUMNS)}[,{','.join(OPTIONAL_COLUMNS)}] and data rows"
-        )
-    reader = csv.reader(lines_all[first:])
-    header = [c.strip() for c in next(reader)]
-    header_line = first + 1
-    duplicates = sorted({c for c in header if header.count(c) > 1})
-    if duplicates:
-        raise RunFileError(
-            f"{path}: header (file line {header_line}) repeats column(s) {duplicates}",
-            line=header_line,
-            column=duplicates[0],
-        )
-    missing = [c for c in REQUIRED_COLUMNS if c not in header]
-    if missing:
-        raise RunFileError(
-            f"{path}: header (file line {header_line}) lacks column(s) {missing}; required:"
-            f" {', '.join(REQUIRED_COLUMNS)} (optional: {', '.join(OPTIONAL_COLUMNS)})",
-            line=header_line,
-            column=missing[0],
-        )
-    present_z = [c for c in OPTIONAL_COLUMNS if c in header]
-    if present_z and len(present_z) != len(OPTIONAL_COLUMNS):
-        absent = [c for c in OPTIONAL_COLUMNS if c not in header]
-        raise RunFileError(
-            f"{path}: header (file line {header_line}) has {present_z} but lacks {absent};"
-            " give all three z_G columns or none",
-            line=header_line,
-            column=absent[0],
-        )
-    wanted = list(REQUIRED_COLUMNS) + present_z
-    index = [header.index(c) for c in wanted]
+    with RunStream(path) as stream:
+        chunks = list(stream)
+        comments = stream.comments
 
-    values: list[list[float]] = []
-    lines: list[int] = []
-    for cells in reader:
-        if not cells or all(not c.strip() for c in cells):
-            continue
-        row, line = len(values) + 1, first + reader.line_num
-        if len(cells) != len(header):
-            raise RunFileError(
-                f"{_where(path, row, line)}: {len(cells)} cells but the header has"
-                f" {len(header)} columns",
-                row=row,
-                line=line,
-            )
-        values.append(
-            [_parse_cell(path, cells[i], row, line, c) for i, c in zip(index, wanted, strict=True)]
-        )
-        lines.append(line)
+    def joined(name: str) -> NDArray:
+        return np.concatenate([getattr(c, name) for c in chunks])
 
-    if len(values) < MIN_ROWS:
-        raise RunFileError(
-            f"{path}: only {len(values)} data row(s) after the header; a run needs at least"
-            f" {MIN_ROWS} samples",
-            row=len(values) or None,
-        )
-    data = np.array(values)
-    t = data[:, 0]
-    steps = np.diff(t)
-    if np.any(steps <= 0.0):
-        k = int(np.flatnonzero(steps <= 0.0)[0]) + 1  # 0-based index of the offending sample
-        raise RunFileError(
-            f"{_where(path, k + 1, lines[k])}, column 't': t = {float(t[k])!r} s is not greater"
-            f" than the previous row's {float(t[k - 1])!r} s; t must be strictly increasing",
-            row=k + 1,
-            line=lines[k],
-            column="t",
-        )
-    z = None
-    if present_z:
-        z = data[:, 8:11]
-        norm_error = np.abs(np.linalg.norm(z, axis=1) - 1.0)
-        if np.any(norm_error > UNIT_NORM_TOLERANCE):
-            k = int(np.flatnonzero(norm_error > UNIT_NORM_TOLERANCE)[0])
-            raise RunFileError(
-                f"{_where(path, k + 1, lines[k])}, columns 'zgx', 'zgy', 'zgz': |z_G| ="
-                f" {np.linalg.norm(z[k]):.6g}, but z_G must be a unit vector in {{V}} (within"
-                f" {UNIT_NORM_TOLERANCE:g})",
-                row=k + 1,
-                line=lines[k],
-                column="zgx",
-            )
     return RunRecord(
-        t=t,
-        theta=data[:, 1],
-        force_valve=data[:, 2:5],
-        tau_valve=data[:, 5:8],
-        z_gripper_valve=z,
-        comments=tuple(comments),
+        t=joined("t"),
+        theta=joined("theta"),
+        force_valve=joined("force_valve"),
+        tau_valve=joined("tau_valve"),
+        z_gripper_valve=joined("z_gripper_valve")
+        if chunks[0].z_gripper_valve is not None
+        else None,
+        comments=comments,
     )
 
 

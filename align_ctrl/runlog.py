@@ -47,14 +47,19 @@ __all__ = [
     "DEFAULT_FLUSH_INTERVAL_S",
     "ESTIMATE_SCHEMA",
     "EVENT_LEVELS",
+    "EVENT_NAME",
     "EVENT_SCHEMA",
+    "EVENT_SCHEMA_NAME",
+    "LOG_LEVELS",
     "TICK_SCHEMA",
     "TRUTH_SCHEMA",
     "WRENCH_SCHEMA",
     "ClosedLoopLogWriter",
+    "LogEvent",
     "RunLog",
     "RunLogWriter",
     "encode_message",
+    "log_message",
     "open_closed_loop_log",
     "read_run_log",
     "repair_run_log",
@@ -152,16 +157,83 @@ TRUTH_SCHEMA = _object(
         "alpha_rad": _number("valve angle α, unwrapped, rad"),
     },
 )
-EVENT_LEVELS = ("debug", "info", "warning", "error")
-EVENT_SCHEMA = _object(
-    "align_ctrl.Event",
-    "Supervisor decisions, stop reasons and other discrete events.",
-    {
-        "t": _T,
-        "level": {"type": "string", "enum": list(EVENT_LEVELS), "description": "severity"},
-        "text": {"type": "string", "description": "human-readable event or stop reason"},
+# Events are Foxglove's foxglove.Log messages (docs.foxglove.dev, "Log" message schema), so
+# Foxglove's Log panel shows them: the schema name must be exactly "foxglove.Log".
+EVENT_SCHEMA_NAME = "foxglove.Log"
+LOG_LEVELS = {"unknown": 0, "debug": 1, "info": 2, "warning": 3, "error": 4, "fatal": 5}
+EVENT_LEVELS = ("debug", "info", "warning", "error", "fatal")  # what event() accepts
+EVENT_NAME = "align-ctrl"  # the Log's process or node name
+EVENT_SCHEMA = {
+    "$schema": "https://json-schema.org/draft/2020-12/schema",
+    "title": EVENT_SCHEMA_NAME,
+    "description": "Supervisor decisions, stop reasons and other discrete events (Foxglove Log).",
+    "type": "object",
+    "properties": {
+        "timestamp": {
+            "type": "object",
+            "title": "time",
+            "description": "time of the event: whole seconds and nanoseconds (the log time)",
+            "properties": {
+                "sec": {"type": "integer", "minimum": 0, "description": "s"},
+                "nsec": {
+                    "type": "integer",
+                    "minimum": 0,
+                    "maximum": 999_999_999,
+                    "description": "ns, below one second",
+                },
+            },
+            "required": ["sec", "nsec"],
+        },
+        "level": {
+            "type": "integer",
+            "title": "foxglove.LogLevel",
+            "description": "severity: "
+            + ", ".join(f"{v} {k.upper()}" for k, v in LOG_LEVELS.items()),
+            "oneOf": [{"title": k.upper(), "const": v} for k, v in LOG_LEVELS.items()],
+        },
+        "message": {"type": "string", "description": "human-readable event or stop reason"},
+        "name": {"type": "string", "description": "process or node name"},
+        "file": {"type": "string", "description": "source file ('' when not known)"},
+        "line": {"type": "integer", "minimum": 0, "description": "line in the file (0: not known)"},
     },
-)
+    "required": ["timestamp", "level", "message", "name", "file", "line"],
+    "additionalProperties": True,
+}
+
+
+def log_message(t_s: float, level: str, text: str) -> dict[str, Any]:
+    """The ``foxglove.Log`` message of an event at ``t_s`` (s, >= 0) of ``level`` (a name of
+    :data:`LOG_LEVELS`)."""
+    if level not in LOG_LEVELS:
+        raise ValueError(f"event level must be one of {tuple(LOG_LEVELS)}; got {level!r}")
+    sec, nsec = divmod(round(t_s * _NS_PER_S), _NS_PER_S)
+    return {
+        "timestamp": {"sec": sec, "nsec": nsec},
+        "level": LOG_LEVELS[level],
+        "message": str(text),
+        "name": EVENT_NAME,
+        "file": "",
+        "line": 0,
+    }
+
+
+class LogEvent(dict):
+    """A ``foxglove.Log`` message as read back: the file's fields, plus read-only aliases
+    for readers of the former ``align_ctrl.Event`` (``m["t"]`` in s, ``m["text"]``, and
+    ``m["level_name"]``) that are not stored (nor written back by :func:`repair_run_log`)."""
+
+    def __missing__(self, key: str) -> Any:
+        if key == "t":
+            stamp = self["timestamp"]
+            return stamp["sec"] + stamp["nsec"] / _NS_PER_S
+        if key == "text":
+            return self["message"]
+        if key == "level_name":
+            names = {v: k for k, v in LOG_LEVELS.items()}
+            return names.get(self.get("level"), "unknown")
+        raise KeyError(key)
+
+
 CONFIG_TOPIC = "/config"
 CONFIG_SCHEMA = {
     "$schema": "https://json-schema.org/draft/2020-12/schema",
@@ -493,10 +565,11 @@ class ClosedLoopLogWriter(RunLogWriter):
         )
 
     def event(self, t_s: float, level: str, text: str) -> None:
-        """``/event``: a supervisor decision or stop reason; ``level`` in :data:`EVENT_LEVELS`."""
+        """``/event``: a supervisor decision or stop reason, as a ``foxglove.Log`` message;
+        ``level`` in :data:`EVENT_LEVELS`."""
         if level not in EVENT_LEVELS:
             raise ValueError(f"event level must be one of {EVENT_LEVELS}; got {level!r}")
-        self.write("/event", t_s, {"t": t_s, "level": level, "text": str(text)})
+        self.write("/event", t_s, log_message(t_s, level, text))
 
 
 def open_closed_loop_log(
@@ -552,7 +625,10 @@ class RunLog(dict[str, list[tuple[float, Any]]]):
         self.schema_names[topic] = schema.name
 
     def _add(self, topic: str, log_time_ns: int, data: bytes) -> None:
-        self.setdefault(topic, []).append((log_time_ns / _NS_PER_S, json.loads(data)))
+        message = json.loads(data)
+        if self.schema_names.get(topic) == EVENT_SCHEMA_NAME and isinstance(message, dict):
+            message = LogEvent(message)
+        self.setdefault(topic, []).append((log_time_ns / _NS_PER_S, message))
 
 
 def _has_footer_magic(handle: Any, size: int) -> bool:
@@ -642,8 +718,11 @@ def repair_run_log(source: str | Path, destination: str | Path, **kwargs: Any) -
             out.write(topic, t_s, message)
         if not log.complete:
             if "/event" not in out.topics:
-                out.register("/event", EVENT_SCHEMA["title"], EVENT_SCHEMA)
+                out.register("/event", EVENT_SCHEMA_NAME, EVENT_SCHEMA)
             last = merged[-1][0] if merged else 0.0
             text = f"run log repaired by align_ctrl.runlog: {log.stop_reason}"
-            out.write("/event", last, {"t": last, "level": "warning", "text": text})
+            if log.schema_names.get("/event", EVENT_SCHEMA_NAME) == EVENT_SCHEMA_NAME:
+                out.write("/event", last, log_message(last, "warning", text))
+            else:  # a log written before events were foxglove.Log: keep its format
+                out.write("/event", last, {"t": last, "level": "warning", "text": text})
     return log

@@ -78,7 +78,9 @@ Exchange design (one request outstanding at a time, pipelined over the control t
   releases a bus it opened itself). That answer proves the link and is kept: the first
   ``read()`` after activation returns it and sends the first streaming request.
   ``deactivate()`` stops requesting; ``cleanup()`` / ``close()`` shut down a bus the driver
-  opened.
+  opened. Every start-up wait is bounded by the options' checks (``start_timeout_s`` <= 30 s,
+  ``start_attempts`` <= 100, ``reply_timeout_s`` <= 1 s) and Ctrl-C during one ends the start
+  with :class:`hw.netft_protocol.StartInterrupted` (a DriverError and a KeyboardInterrupt).
 """
 
 from __future__ import annotations
@@ -95,10 +97,17 @@ import can
 import numpy as np
 from numpy.typing import NDArray
 from pydantic import ConfigDict, Field, ValidationInfo, field_validator, model_validator
+from pydantic_core import PydanticCustomError
 
 from align_ctrl.signals import WrenchReading
 from hw.interfaces import DriverError, DriverOptions, SensorStats, WrenchSensor
-from hw.netft_protocol import StatusClass, classify_status, is_saturated, status_reason
+from hw.netft_protocol import (
+    StartInterrupted,
+    StatusClass,
+    classify_status,
+    is_saturated,
+    status_reason,
+)
 
 __all__ = [
     "DEFAULT_BASE_ID",
@@ -281,17 +290,35 @@ _CPF_WHERE = (
 )
 
 
+# Physical bounds of the timing options (not defaults: those are in NetFTCANOptions alone).
+_MAX_REPLY_S = 1.0  # a reply set takes well under a millisecond on the wire, even at 125 kbit/s
+_MAX_WAIT_S = 30.0  # any other timeout or start-up wait
+_MAX_ATTEMPTS = 100
+
+
+def _missing(message: str) -> PydanticCustomError:
+    """A required option that is not there (the configuration names its key)."""
+    return PydanticCustomError("missing", "{message}", {"message": message})
+
+
 class NetFTCANOptions(DriverOptions):
     """The options of :class:`NetFTCAN` (``[hardware] sensor_options`` with ``netft-can``).
 
-    ``interface`` and ``channel`` (required unless a bus is given to the driver) and the
-    counts per unit (always required) have no default here: a simulated world's emulator
-    gives its own bus and counts, so they are checked when the driver is made."""
+    ``interface`` and ``channel`` (required unless a bus is given to the driver: validate with
+    ``context={"bus": True}`` then) and the counts per unit (always required) have no default:
+    a simulated world's emulator gives its own bus and counts, so behind one the
+    configuration lets them be left out."""
 
     model_config = ConfigDict(title="netft-can options")
 
-    interface: str | None = Field(None, description="-, python-can interface (socketcan...)")
-    channel: str | int | None = Field(None, description="-, python-can channel (can0...)")
+    interface: str | None = Field(
+        None,
+        validate_default=True,
+        description="-, python-can interface: socketcan, pcan, kvaser, virtual... (required)",
+    )
+    channel: str | int | None = Field(
+        None, validate_default=True, description="-, python-can channel: can0... (required)"
+    )
     bitrate: int | None = Field(None, description="bit/s, none: the interface's setting")
     base_id: int = Field(DEFAULT_BASE_ID, description="-, 11-bit base ID (DIP switches) [U]")
     mode: Literal["short", "long"] = Field("short", description="-, 16- or 32-bit replies")
@@ -301,17 +328,49 @@ class NetFTCANOptions(DriverOptions):
     )
     bias_opcode: int = Field(OPCODE_BIAS, description="-, BIAS opcode")
     clear_latch_opcode: int = Field(OPCODE_CLEAR_LATCH, description="-, CLEAR LATCH opcode [U]")
-    counts_per_force: float | None = Field(None, description="counts/N (required)")
-    counts_per_torque: float | None = Field(None, description="counts/(N·m) (required)")
+    counts_per_force: float | None = Field(
+        None,
+        validate_default=True,
+        description="counts/N, required: cfgcpf of the box's /netftapi2.xml or TCP READCALINFO",
+    )
+    counts_per_torque: float | None = Field(
+        None,
+        validate_default=True,
+        description="counts/(N·m), required: cfgcpt of /netftapi2.xml or TCP READCALINFO",
+    )
     short_scale_factors: tuple[float, ...] = Field(
         (1.0,) * 6, description="-, six factors of the 16-bit values, Fx..Tz [I]"
     )
     status_is_upper_half: bool = Field(True, description="-, short status half [U]")
-    reply_timeout_s: float = Field(0.005, description="s, a request's answer, then re-sent")
-    receive_timeout_s: float = Field(0.1, description="s, silence that counts as a timeout")
-    start_timeout_s: float = Field(0.5, description="s, real time of the link check")
-    start_attempts: int = Field(3, description="-, requests of the link check")
+    reply_timeout_s: float = Field(
+        0.005, description="s, a request's answer, then re-sent (at most 1)"
+    )
+    receive_timeout_s: float = Field(
+        0.1, description="s, silence that counts as a timeout (at most 30)"
+    )
+    start_timeout_s: float = Field(0.5, description="s, real time of the link check (at most 30)")
+    start_attempts: int = Field(3, description="-, requests of the link check (1..100)")
     deliver_invalid: bool = Field(False, description="-, keep the counts of invalid samples")
+
+    @field_validator("interface", mode="after")
+    @classmethod
+    def _interface_given(cls, value: str | None, info: ValidationInfo) -> str | None:
+        if value is None and not (info.context or {}).get("bus"):
+            raise _missing(
+                "interface is required when no bus is given (a python-can interface name such "
+                "as 'socketcan', 'pcan', 'kvaser' or 'virtual')"
+            )
+        return value
+
+    @field_validator("channel", mode="after")
+    @classmethod
+    def _channel_given(cls, value: str | int | None, info: ValidationInfo) -> str | int | None:
+        if value is None and not (info.context or {}).get("bus"):
+            raise _missing(
+                "channel is required with interface=... (e.g. 'can0' for socketcan, "
+                "'PCAN_USBBUS1' for pcan, any name for virtual)"
+            )
+        return value
 
     @field_validator("interface", mode="before")
     @classmethod
@@ -342,9 +401,11 @@ class NetFTCANOptions(DriverOptions):
 
     @field_validator("counts_per_force", "counts_per_torque", mode="before")
     @classmethod
-    def _counts(cls, value: Any, info: ValidationInfo) -> float | None:
+    def _counts(cls, value: Any, info: ValidationInfo) -> float:
+        if value is None:
+            raise _missing(f"{info.field_name} is required{_CPF_WHERE}")
         unit = "counts/N" if info.field_name == "counts_per_force" else "counts/(N·m)"
-        return None if value is None else _check_positive(info.field_name, value, unit, _CPF_WHERE)
+        return _check_positive(info.field_name, value, unit, _CPF_WHERE)
 
     @field_validator("short_scale_factors", mode="before")
     @classmethod
@@ -359,13 +420,22 @@ class NetFTCANOptions(DriverOptions):
     @field_validator("reply_timeout_s", "receive_timeout_s", "start_timeout_s", mode="before")
     @classmethod
     def _seconds(cls, value: Any, info: ValidationInfo) -> float:
-        return _check_positive(info.field_name, value, "s")
+        seconds = _check_positive(info.field_name, value, "s")
+        upper = _MAX_REPLY_S if info.field_name == "reply_timeout_s" else _MAX_WAIT_S
+        if seconds > upper:
+            raise ValueError(
+                f"{info.field_name} = {value!r} s is longer than any answer or start-up needs "
+                f"(at most {upper:g} s); a longer one only delays the error: give at most that"
+            )
+        return seconds
 
     @field_validator("start_attempts", mode="before")
     @classmethod
     def _attempts(cls, value: Any) -> int:
-        if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-            raise ValueError(f"start_attempts must be an integer >= 1; got {value!r}")
+        if isinstance(value, bool) or not isinstance(value, int) or not 1 <= value <= _MAX_ATTEMPTS:
+            raise ValueError(
+                f"start_attempts must be an integer in 1..{_MAX_ATTEMPTS}; got {value!r}"
+            )
         return value
 
     @model_validator(mode="after")
@@ -435,7 +505,8 @@ class NetFTCAN(WrenchSensor):
         clock: Callable[[], float] = time.monotonic,
         **options: Any,
     ) -> None:
-        o = self._options = NetFTCANOptions(**options)
+        given = {"bus": bus is not None}  # a given bus needs no interface and channel
+        o = self._options = NetFTCANOptions.model_validate(options, context=given)
         self._check_transport(bus, o)
         self._interface, self._channel, self._bitrate = o.interface, o.channel, o.bitrate
         self._bus: can.BusABC | None = bus
@@ -451,10 +522,7 @@ class NetFTCAN(WrenchSensor):
         self._slot_of = {can_id: i for i, can_id in enumerate(self.reply_ids)}
         self._request_opcode = OPCODE_REQUEST_SHORT if o.mode == "short" else o.long_opcode
 
-        # -- units ------------------------------------------------------------------------------
-        if o.counts_per_force is None or o.counts_per_torque is None:
-            missing = "counts_per_force" if o.counts_per_force is None else "counts_per_torque"
-            raise ValueError(f"{missing} is required{_CPF_WHERE}")
+        # -- units (required by the options model) -------------------------------------------
         cpf, cpt = o.counts_per_force, o.counts_per_torque
         self.status_is_upper_half = o.status_is_upper_half
         per_count = np.array([1.0 / cpf] * 3 + [1.0 / cpt] * 3)
@@ -487,25 +555,16 @@ class NetFTCAN(WrenchSensor):
 
     @staticmethod
     def _check_transport(bus: Any, options: NetFTCANOptions) -> None:
-        """A given bus, or the interface and channel to open one (never both)."""
-        if bus is not None:
-            if not isinstance(bus, can.BusABC):
-                raise ValueError(f"bus must be a can.BusABC (e.g. can.Bus(...)); got {bus!r}")
-            if (options.interface, options.channel, options.bitrate) != (None, None, None):
-                raise ValueError(
-                    "bus was given, so interface, channel and bitrate must be left unset "
-                    "(configure the bus you pass in, or pass interface/channel instead)"
-                )
+        """A given bus, or the interface and channel to open one (never both; the options
+        model requires interface and channel when no bus is given)."""
+        if bus is None:
             return
-        if options.interface is None:
+        if not isinstance(bus, can.BusABC):
+            raise ValueError(f"bus must be a can.BusABC (e.g. can.Bus(...)); got {bus!r}")
+        if (options.interface, options.channel, options.bitrate) != (None, None, None):
             raise ValueError(
-                "interface is required when no bus is given (a python-can interface "
-                "name such as 'socketcan', 'pcan', 'kvaser' or 'virtual')"
-            )
-        if options.channel is None:
-            raise ValueError(
-                "channel is required with interface=... (e.g. 'can0' for socketcan, "
-                "'PCAN_USBBUS1' for pcan, any name for virtual)"
+                "bus was given, so interface, channel and bitrate must be left unset "
+                "(configure the bus you pass in, or pass interface/channel instead)"
             )
 
     # -- public API ------------------------------------------------------------------------------
@@ -539,7 +598,12 @@ class NetFTCAN(WrenchSensor):
 
     def on_configure(self) -> None:
         """Open the bus unless one was given. Raises :class:`DriverError` if it cannot."""
-        self._open_bus()
+        try:
+            self._open_bus()
+        except KeyboardInterrupt:
+            raise StartInterrupted(
+                f"interrupted (Ctrl-C) while opening the CAN bus {self._describe_bus()}"
+            ) from None
 
     def on_activate(self) -> None:
         """Check that the box answers, and enter streaming (fresh counters).
@@ -550,6 +614,16 @@ class NetFTCAN(WrenchSensor):
         self._unwrapper.reanchor()
         self._last_new_at = None
         self._silent = False
+        try:
+            self._link_check()
+        except KeyboardInterrupt:
+            self._reset_exchange()
+            raise StartInterrupted(
+                f"interrupted (Ctrl-C) during the link check of the Net F/T on "
+                f"{self._describe_bus()}; nothing was started"
+            ) from None
+
+    def _link_check(self) -> None:
         self._drain_discard()
         self._reset_exchange()
         per_attempt = self._start_timeout_s / self._start_attempts

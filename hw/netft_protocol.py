@@ -17,10 +17,14 @@ sockets here. Every multi-byte field on the wire is big-endian with no padding.
   Serial/EtherCAT Axia are a different scheme and are deliberately not accepted here.
   Conversion factors are exact from the definitions lbf = 4.4482216152605 N, in = 0.0254 m,
   ft = 0.3048 m, g_n = 9.80665 m/s².
-* **Status word** (32 bits): bit meanings as decoded by netft-cpp's tests; ATI's own table was
-  not available, so treat the names of the lower bits as indicative. Classification follows
-  netft-cpp: 0 is healthy, exactly 0x80010000 (summary + latched monitor condition only) is a
-  warning, anything else is serious. Bit 17 is transducer saturation / A/D error.
+* **Status word** (32 bits): two tables. The Net F/T's (``device="netft"``), as decoded by
+  netft-cpp's tests (ATI's own table was not available, so treat the names of the lower bits
+  as indicative): bit 17 is transducer saturation / A/D error. The Ethernet Axia's
+  (``device="axia"``, its manual's status table): bit 30 is "F/T out of range" (a combined
+  usage beyond 105 % of the calibrated range, held for 32 samples) and bit 27 "gage out of
+  range", both saturation; on a Net F/T bit 30 is a CPU/RAM error. Classification follows
+  netft-cpp for both: 0 is healthy, exactly 0x80010000 (summary + latched monitor condition
+  only) is a warning, anything else is serious.
 
 Inferred or unverified details: the status-bit names come from a third-party decoder, so
 they live in one table (:data:`STATUS_BITS`) that can be corrected in one place; the
@@ -44,8 +48,13 @@ from typing import NamedTuple
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from align_ctrl.errors import DriverError
+
 __all__ = [
+    "AXIA_SATURATION_BITS",
+    "AXIA_STATUS_BITS",
     "CALINFO_RESPONSE",
+    "DEVICES",
     "FORCE_UNITS",
     "RDT_HEADER",
     "RDT_RECORD",
@@ -66,6 +75,7 @@ __all__ = [
     "RDTRequest",
     "SequenceTracker",
     "SequenceVerdict",
+    "StartInterrupted",
     "StatusClass",
     "TCPCommand",
     "classify_status",
@@ -93,6 +103,12 @@ __all__ = [
 
 class ProtocolError(ValueError):
     """Bytes that are not a valid message of this protocol (length, header, unit code...)."""
+
+
+class StartInterrupted(DriverError, KeyboardInterrupt):
+    """Ctrl-C during a Net F/T driver's start-up wait (calibration, start requests, link
+    check). A :class:`DriverError`, so that the command line reports it in one line, and a
+    :class:`KeyboardInterrupt`, so that a script's Ctrl-C handling still sees it."""
 
 
 # --- RDT (UDP) ---------------------------------------------------------------------------------
@@ -479,10 +495,40 @@ STATUS_BITS: dict[int, tuple[str, str]] = {
     2: ("temperature", "internal temperature"),
     1: ("http", "HTTP failure"),
 }
+# bit -> (short name, meaning): the Ethernet Axia's own table (its manual, status word).
+AXIA_STATUS_BITS: dict[int, tuple[str, str]] = {
+    31: ("error", "summary: some error present"),
+    30: ("ft_out_of_range", "F/T out of range (saturated)"),
+    29: ("calibration_checksum", "calibration checksum error"),
+    28: ("simulated_error", "simulated error (for testing error handling)"),
+    27: ("gage_out_of_range", "gage out of range (saturated)"),
+    26: ("gage_warning", "gage in its warning range"),
+    16: ("monitor_latched", "monitor condition (threshold) latched"),
+    7: ("calibration_access", "calibration not accessible"),
+    5: ("hardware", "other / hardware error"),
+    3: ("busy", "busy (NVM commit, filter, calibration or ADC-rate change, ISR overrun)"),
+    2: ("broken_gage", "broken gage"),
+    1: ("supply", "supply voltage out of range"),
+    0: ("temperature", "temperature out of range"),
+}
 SATURATION_BIT = 1 << 17
+AXIA_SATURATION_BITS = (1 << 30) | (1 << 27)  # F/T out of range, gage out of range
 MONITOR_LATCHED_BIT = 1 << 16
 SUMMARY_ERROR_BIT = 1 << 31
 STATUS_WARNING_WORD = SUMMARY_ERROR_BIT | MONITOR_LATCHED_BIT  # 0x80010000
+
+#: device -> (its status table, the bits that mean saturation).
+DEVICES: dict[str, tuple[dict[int, tuple[str, str]], int]] = {
+    "netft": (STATUS_BITS, SATURATION_BIT),
+    "axia": (AXIA_STATUS_BITS, AXIA_SATURATION_BITS),
+}
+
+
+def _table(device: str) -> tuple[dict[int, tuple[str, str]], int]:
+    try:
+        return DEVICES[device]
+    except KeyError:
+        raise ValueError(f"device must be one of {', '.join(DEVICES)}; got {device!r}") from None
 
 
 class StatusClass(enum.Enum):
@@ -491,11 +537,13 @@ class StatusClass(enum.Enum):
     SERIOUS = "serious"
 
 
-def decode_status(status: int) -> tuple[str, ...]:
-    """Short names of the set bits, most significant first (``bitN`` for undocumented ones)."""
+def decode_status(status: int, device: str = "netft") -> tuple[str, ...]:
+    """Short names of the set bits, most significant first (``bitN`` for undocumented ones),
+    in ``device``'s table ("netft" or "axia")."""
+    table, _ = _table(device)
     status &= _U32_MAX
     return tuple(
-        STATUS_BITS.get(bit, (f"bit{bit}", ""))[0] for bit in range(31, -1, -1) if status >> bit & 1
+        table.get(bit, (f"bit{bit}", ""))[0] for bit in range(31, -1, -1) if status >> bit & 1
     )
 
 
@@ -510,20 +558,23 @@ def classify_status(status: int) -> StatusClass:
     return StatusClass.SERIOUS
 
 
-def is_saturated(status: int) -> bool:
-    """Bit 17: transducer saturation or A/D error (the counts are not trustworthy)."""
-    return bool(status & SATURATION_BIT)
+def is_saturated(status: int, device: str = "netft") -> bool:
+    """The counts are beyond the transducer's range, so not trustworthy: bit 17 on a Net F/T
+    (saturation or A/D error), bit 30 (F/T out of range) or 27 (gage out of range) on an
+    Ethernet Axia."""
+    return bool(status & _table(device)[1])
 
 
-def status_reason(status: int) -> str:
+def status_reason(status: int, device: str = "netft") -> str:
     """One line for an operator, e.g. ``"serious (0x80020000): summary: some error present;
     transducer saturation or A/D error"``."""
+    table, _ = _table(device)
     status &= _U32_MAX
     kind = classify_status(status)
     if kind is StatusClass.HEALTHY:
         return "healthy (0x00000000)"
     meanings = [
-        STATUS_BITS[bit][1] if bit in STATUS_BITS else f"undocumented bit {bit}"
+        table[bit][1] if bit in table else f"undocumented bit {bit}"
         for bit in range(31, -1, -1)
         if status >> bit & 1
     ]
@@ -549,7 +600,7 @@ class Arrival(enum.Enum):
 class SequenceVerdict(NamedTuple):
     """``gap``: records skipped before a NEW one; ``recovered``: a late REORDERED record that
     fills a gap counted earlier (its loss should be un-counted); ``resynced``: the tracker
-    jumped to a new numbering after two consecutive records agreed on it."""
+    jumped to a new numbering after ``resync_records`` consecutive records agreed on it."""
 
     arrival: Arrival
     gap: int = 0
@@ -561,17 +612,28 @@ class SequenceTracker:
     """Classifies rdt_sequence numbers of one stream as they arrive (loss, duplicates, order).
 
     Remembers which of the last ``window`` sequence numbers arrived (a bit mask, as in an
-    anti-replay window), so a late record can be told from a duplicate. A difference larger
-    than ``max_jump`` in either direction is treated as bad content (random bytes that happen
-    to be 36 long), unless the next record continues from it, in which case the tracker
-    resynchronises (a genuine outage longer than ``max_jump`` records, ~150 s at 7 kHz by
-    default)."""
+    anti-replay window), so a late record can be told from a duplicate. A jump ahead beyond
+    what the caller says is plausible (``observe(sequence, max_ahead)``: the records the
+    sensor can have produced in the time elapsed) or beyond ``max_jump`` either way is
+    IMPLAUSIBLE: forged, or random bytes that happen to be 36 long. It changes nothing, so the
+    genuine records after it are still taken. Only ``resync_records`` consecutive implausible
+    records that continue each other (steps of 1..``resync_step``, no plausible record in
+    between) make the tracker jump to their numbering (the stream really moved on)."""
 
-    def __init__(self, *, last: int = 0, window: int = 1024, max_jump: int = 1 << 20) -> None:
-        if window < 1 or max_jump < window:
-            raise ValueError("need window >= 1 and max_jump >= window")
+    def __init__(
+        self, *, last: int = 0, window: int, max_jump: int, resync_records: int, resync_step: int
+    ) -> None:
+        ints = (window, max_jump, resync_records, resync_step)
+        if not all(isinstance(v, int) and not isinstance(v, bool) for v in ints):
+            raise TypeError("window, max_jump, resync_records and resync_step must be ints")
+        if window < 1 or max_jump < window or resync_records < 2 or resync_step < 1:
+            raise ValueError(
+                "need window >= 1, max_jump >= window, resync_records >= 2, resync_step >= 1"
+            )
         self.window = window
         self.max_jump = max_jump
+        self.resync_records = resync_records
+        self.resync_step = resync_step
         self.reset(last)
 
     def reset(self, last: int = 0) -> None:
@@ -579,13 +641,17 @@ class SequenceTracker:
         self.newest = last % SEQUENCE_MODULUS
         self._mask = 0  # bit k: sequence (newest - k) arrived
         self._span = 0  # stream positions up to newest (bits beyond it are not in the stream)
-        self._candidate: int | None = None
+        self._run_last: int | None = None  # the latest implausible record of a run
+        self._run_length = 0
 
-    def observe(self, sequence: int) -> SequenceVerdict:
+    def observe(self, sequence: int, max_ahead: int | None = None) -> SequenceVerdict:
+        """The verdict on ``sequence``; ``max_ahead``: the largest jump ahead that is plausible
+        now (None: ``max_jump``)."""
         d = sequence_difference(sequence, self.newest)
-        if abs(d) > self.max_jump:
+        ahead = self.max_jump if max_ahead is None else min(max(max_ahead, 1), self.max_jump)
+        if d > ahead or -d > self.max_jump:
             return self._implausible(sequence)
-        self._candidate = None
+        self._run_last, self._run_length = None, 0
         if d > 0:
             self._advance(d)
             return SequenceVerdict(Arrival.NEW, gap=d - 1)
@@ -604,8 +670,12 @@ class SequenceTracker:
         self.newest = (self.newest + d) % SEQUENCE_MODULUS
 
     def _implausible(self, sequence: int) -> SequenceVerdict:
-        candidate, self._candidate = self._candidate, sequence
-        if candidate is None or not 0 < sequence_difference(sequence, candidate) <= 16:
+        previous, self._run_last = self._run_last, sequence
+        continues = previous is not None and (
+            0 < sequence_difference(sequence, previous) <= self.resync_step
+        )
+        self._run_length = self._run_length + 1 if continues else 1
+        if self._run_length < self.resync_records:
             return SequenceVerdict(Arrival.IMPLAUSIBLE)
         d = sequence_difference(sequence, self.newest)
         self.reset(sequence - 1)

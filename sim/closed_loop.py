@@ -25,7 +25,7 @@ from numpy.typing import NDArray
 
 from align_ctrl import registry
 from align_ctrl.build import belief_R_base_sensor, build_pipeline, build_supervisor
-from align_ctrl.config import AlignConfig
+from align_ctrl.config import AlignConfig, ConfigError
 from align_ctrl.loop import (
     LoopObserver,
     RunLogObserver,
@@ -43,6 +43,8 @@ __all__ = [
     "run_closed_loop",
     "sensor_transport",
     "to_record",
+    "turn_limit_ticks",
+    "turn_rad",
     "turn_ticks",
 ]
 
@@ -103,11 +105,23 @@ def turn_ticks(config: AlignConfig) -> int:
     return round(turn / config.runner.dt)
 
 
+def turn_limit_ticks(config: AlignConfig) -> int:
+    """The most control ticks a turn may take: ``[runner] max_turn_time_factor`` × its
+    nominal :func:`turn_ticks` (the torque governor slows a turn near the sensor's range)."""
+    return math.ceil(config.runner.max_turn_time_factor * turn_ticks(config))
+
+
+def turn_rad(config: AlignConfig) -> float:
+    """The gripper rotation that completes ``[runner] turns``, rad."""
+    return abs(config.runner.turns) * 2.0 * math.pi
+
+
 @dataclass
 class ClosedLoopParts:
     """Everything one closed-loop run is made of, built from the configuration (nothing
     runs yet): the world, its sensor as the loop reads it, the controller, its supervisor,
-    the loop's clock, the number of control ticks, and what to close afterwards."""
+    the loop's clock, the most control ticks the turn may take, the rotation that completes
+    it, and what to close afterwards."""
 
     world: Any
     sensor: Any
@@ -115,6 +129,7 @@ class ClosedLoopParts:
     supervisor: Any
     loop_settings: RunnerSettings
     ticks: int
+    turn_rad: float
     closers: list
 
     def close(self) -> None:
@@ -146,7 +161,15 @@ def prepare_closed_loop(
     if transport is None:
         transport = sensor_transport(config)
     world = build_world(config)
-    sensor, close_sensor = world.sensor(transport, faults=faults)
+    # Through a device emulator the real driver runs, with the options of [hardware]
+    # (bind address, timeouts, ...: validated against its Options model at load).
+    options = None if transport == "sim" else dict(config.hardware.sensor_options) or None
+    try:
+        sensor, close_sensor = world.sensor(transport, faults=faults, driver_options=options)
+    except ValueError as error:
+        raise ConfigError(
+            f"hardware.sensor_options: the {transport} driver rejects them: {error}"
+        ) from None
     closers = [close_sensor]
     try:
         state = world.arm.read()
@@ -161,7 +184,14 @@ def prepare_closed_loop(
         raise
     loop_settings = runner_settings(config, realtime=False)
     return ClosedLoopParts(
-        world, sensor, pipeline, supervisor, loop_settings, turn_ticks(config), closers
+        world,
+        sensor,
+        pipeline,
+        supervisor,
+        loop_settings,
+        turn_limit_ticks(config),
+        turn_rad(config),
+        closers,
     )
 
 
@@ -298,6 +328,7 @@ def run_closed_loop(
             supervisor,
             duration_s=(ticks + 1) * dt,
             settings=loop_settings or parts.loop_settings,
+            turn_rad=parts.turn_rad,
             world_step=world.step,
             observers=observers,
         )

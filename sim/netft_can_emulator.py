@@ -63,19 +63,26 @@ import numpy as np
 from numpy.typing import NDArray
 
 from align_ctrl.signals import WrenchReading
-from hw.netft_can import (
-    DEFAULT_BASE_ID,
-    LONG_REPLY_OFFSETS,
-    OPCODE_BIAS,
-    OPCODE_CLEAR_LATCH,
-    OPCODE_REQUEST_LONG,
-    OPCODE_REQUEST_SHORT,
-    SHORT_REPLY_OFFSETS,
-)
-from hw.netft_protocol import MONITOR_LATCHED_BIT, SATURATION_BIT, SUMMARY_ERROR_BIT
 from sim.faults import FaultInjector, FaultSpec
 
 __all__ = ["NetFTCANEmulator"]
+
+# The box's CAN protocol as the Net F/T manual (§15, restated in shared/reference/ati_ft.md
+# §2) gives it, written here and not imported from the driver (hw/netft_can.py): the tests
+# compare two readings of the manual, so a wrong guess on either side shows. [V] read in the
+# manual, [I] inferred (Table 15.1 was not retrieved), [U] a guess.
+OPCODE_REQUEST_SHORT = 0x02  # [V] Table 15.2: one byte to ID base
+OPCODE_BIAS = 0x04  # [V] zeros F/T at the current load
+OPCODE_REQUEST_LONG = 0x01  # [I]
+OPCODE_CLEAR_LATCH = 0x08  # [U] the opcode byte was cut off in the source
+SHORT_REPLY_OFFSETS = (5, 6)  # [V] base+5: Fx Tx Fy Ty; base+6: Fz Tz status sample
+LONG_REPLY_OFFSETS = (1, 2, 3, 4)  # [I] base+1..+4: (Fx,Tx) (Fy,Ty) (Fz,Tz) (status,sample)
+BASE_ID = 0x000  # the manual does not give the factory base address: the emulator's own choice
+MAX_STANDARD_ID = 0x7FF  # 11-bit identifiers
+# Status word bits (ati_ft.md §5): summary, saturation, latched monitor condition.
+SUMMARY_ERROR_BIT = 1 << 31
+SATURATION_BIT = 1 << 17
+MONITOR_LATCHED_BIT = 1 << 16
 
 _I16 = (-(1 << 15), (1 << 15) - 1)
 _I32 = (-(1 << 31), (1 << 31) - 1)
@@ -109,7 +116,7 @@ class NetFTCANEmulator:
         bus: can.BusABC,
         source: Callable[[], WrenchReading | None],
         *,
-        base_id: int = DEFAULT_BASE_ID,
+        base_id: int = BASE_ID,
         counts_per_force: float = 1_000_000.0,
         counts_per_torque: float = 1_000_000.0,
         short_scale_factors: Sequence[float] = (1.0,) * 6,
@@ -130,7 +137,7 @@ class NetFTCANEmulator:
             raise ValueError("short_scale_factors must be 6 positive numbers (Fx..Tz)")
         if len(tuple(long_reply_offsets)) != 4:
             raise ValueError("long_reply_offsets must be 4 ID offsets")
-        if not 0 <= base_id <= 0x7FF - max(*SHORT_REPLY_OFFSETS, *long_reply_offsets):
+        if not 0 <= base_id <= MAX_STANDARD_ID - max(*SHORT_REPLY_OFFSETS, *long_reply_offsets):
             raise ValueError(f"base_id 0x{base_id:X} leaves no room for the reply IDs")
         self.bus = bus
         self.source = source

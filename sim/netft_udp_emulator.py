@@ -32,11 +32,12 @@ always handled before the next sample: lockstep runs are deterministic.
 Faults (:class:`sim.faults.FaultSpec`, per record; transport faults per datagram): loss,
 reorder (held back and sent after the next one), duplicate, stale (the datagram sent
 ``stale_age`` datagrams earlier is re-sent instead of the current one, whose sequence number
-is thereby lost), status_error (``status_error_word`` OR-ed in), saturation (status bit 17 +
-summary bit, counts at the range limit), garbage (an extra datagram: random bytes of a length
-that is not a multiple of 36, or 36 bytes whose rdt_sequence is half the number space away),
-silence (records are produced, and their sequence numbers used, but nothing is sent: a pulled
-cable). ``bus_error`` does not apply to UDP. ``injected`` counts what was done.
+is thereby lost), status_error (``status_error_word`` OR-ed in), saturation (status bit 17,
+or 30 on an Axia, + summary bit, counts at the range limit), garbage (an extra datagram:
+random bytes of a length that is not a multiple of 36, or 36 bytes whose rdt_sequence is half
+the number space away), silence (records are produced, and their sequence numbers used, but
+nothing is sent: a pulled cable). ``bus_error`` does not apply to UDP. ``injected`` counts
+what was done.
 
 Inferred protocol details are options: ``command_ends_stream`` (a bias or latch reset ends the
 stream, as the manual's "a new command supersedes the earlier ones" suggests, default True) and
@@ -59,9 +60,7 @@ import numpy as np
 from align_ctrl.signals import WrenchReading
 from hw.netft_protocol import (
     RDT_RECORD_SIZE,
-    SATURATION_BIT,
     SEQUENCE_MODULUS,
-    STATUS_WARNING_WORD,
     STREAM_COMMANDS,
     CalInfo,
     ProtocolError,
@@ -85,7 +84,13 @@ from sim.faults import FaultInjector, FaultSpec
 __all__ = ["NetFTUDPEmulator"]
 
 _I32_MAX = (1 << 31) - 1
+# Status bits, from the manuals (shared/reference/ati_ft.md §5), not from the driver's tables:
 _SUMMARY_BIT = 1 << 31
+_MONITOR_LATCHED_BIT = 1 << 16
+_WARNING_WORD = _SUMMARY_BIT | _MONITOR_LATCHED_BIT  # 0x80010000: only the latch
+# What an out-of-range load sets: bit 17 on a Net F/T; bit 30 "F/T out of range" on an
+# Ethernet Axia (its example word for it: 0xC0000000).
+_SATURATION_BITS = {"netft": 1 << 17, "axia": 1 << 30}
 _LISTEN_POLL_S = 0.02  # how quickly the listener thread notices close()
 _HISTORY = 4096  # datagrams kept for the stale fault (a larger stale_age never fires)
 
@@ -96,8 +101,9 @@ class NetFTUDPEmulator:
 
     ``counts_per_force`` / ``counts_per_torque``: counts per one ``force_unit`` /
     ``torque_unit`` (integers, as READCALINFO carries them). ``range_si``: per-axis
-    saturation limits (N, N·m; default: only the 32-bit count range). ``clock``: emulator time
-    (s) for the silence window, measured from construction."""
+    saturation limits (N, N·m; default: only the 32-bit count range). ``device``: "netft"
+    (saturation sets status bit 17) or "axia" (an Ethernet Axia: bit 30, "F/T out of range").
+    ``clock``: emulator time (s) for the silence window, measured from construction."""
 
     def __init__(
         self,
@@ -118,6 +124,7 @@ class NetFTUDPEmulator:
         buffer_size: int = 1,
         command_ends_stream: bool = True,
         lose_first_commands: int = 0,
+        device: str = "netft",
         clock: Callable[[], float] = time.monotonic,
     ) -> None:
         for name, value in (
@@ -126,6 +133,10 @@ class NetFTUDPEmulator:
         ):
             if not isinstance(value, int) or not 0 < value < SEQUENCE_MODULUS:
                 raise ValueError(f"{name} must be an integer in 1..2^32-1; got {value!r}")
+        if device not in _SATURATION_BITS:
+            raise ValueError(f"device must be one of {sorted(_SATURATION_BITS)}; got {device!r}")
+        self.device = device
+        self._saturation_bit = _SATURATION_BITS[device]
         if not 1 <= buffer_size <= 40:
             raise ValueError(f"buffer_size is 1..40 records per datagram; got {buffer_size}")
         self.source = source
@@ -388,7 +399,7 @@ class NetFTUDPEmulator:
         self._held = None
 
     def _status_base(self) -> int:
-        return STATUS_WARNING_WORD if self._latched else 0
+        return _WARNING_WORD if self._latched else 0
 
     def _produce(self) -> int:
         """One record from the current load (with per-record faults) into the outgoing batch."""
@@ -416,7 +427,7 @@ class NetFTUDPEmulator:
             counts = np.where(raw < 0, -limit, limit)
             saturated = True
         if saturated:
-            status |= _SUMMARY_BIT | SATURATION_BIT
+            status |= _SUMMARY_BIT | self._saturation_bit
         if self.faults.happens("status_error"):
             self.injected["status_error"] += 1
             status |= self.faults.spec.status_error_word

@@ -73,7 +73,7 @@ def test_the_documented_turn(capsys):
     assert main(["sim", "--json"]) == 0
     m = json.loads(capsys.readouterr().out)
     _completed(m, 1.0)
-    assert m["ticks"] == 10_001
+    assert 10_001 < m["ticks"] < 10_001 + 300  # ends on the gripper's turn: + Ruckig's ramp-up
     assert m["misalignment_initial_deg"] == pytest.approx(3.693, abs=0.005)
     assert m["misalignment_final_deg"] < 0.006
     assert m["lateral_force_final_N"] < 0.06
@@ -92,7 +92,10 @@ def test_sim_json_plot_and_log(tmp_path, capsys):
     metrics = json.loads(capsys.readouterr().out)
     for key in KEYS:
         assert key in metrics
-    assert metrics["ticks"] == 6001
+    # The run ends when the gripper has turned 0.6 turn (not at a clock): 6000 ticks at the
+    # turn rate plus Ruckig's ramp-up (~0.2 s).
+    ticks_turn = metrics["ticks"]
+    assert 6001 < ticks_turn < 6001 + 300
     _completed(metrics, 0.6)
     # Converged at 3.43 s as in the full turn; at 0.6 turn 0.0084°, 0.031 N (admittance: 0.21°).
     assert metrics["misalignment_initial_deg"] == pytest.approx(3.693, abs=0.005)
@@ -105,9 +108,9 @@ def test_sim_json_plot_and_log(tmp_path, capsys):
     # Every control tick, then the smooth stop until the references are at rest.
     ticks = recorded["/tick"]
     statuses = [message["qp_status"] for _, message in ticks]
-    assert statuses[:6001].count("stopping") == 0
-    assert len(ticks) > 6001
-    assert set(statuses[6001:]) == {"stopping"}
+    assert statuses[:ticks_turn].count("stopping") == 0
+    assert len(ticks) > ticks_turn
+    assert set(statuses[ticks_turn:]) == {"stopping"}
     assert max(abs(v) for v in ticks[-1][1]["dq_ref"]) < 1e-6  # ended at rest
     texts = [message["text"] for _, message in recorded["/event"]]
     assert texts == ["stopping: completed", "at rest; servoing stopped"]
@@ -133,7 +136,7 @@ def test_baselines_are_not_stopped_by_the_estimator_alarm(monkeypatch, capsys):
     for name in ("admittance", "open-loop"):
         m = runs[name]
         _completed(m, 0.3)
-        assert m["ticks"] == 3001
+        assert 3001 < m["ticks"] < 3001 + 300  # the turn's ticks and Ruckig's ramp-up
         notes = [e for e in m["events"] if "estimator alarm, not a stop" in e]
         assert len(notes) == 1, m["events"]
         assert notes[0].startswith("t = 1.000 s: estimator alarm, not a stop (the controller")

@@ -691,3 +691,29 @@ def test_a_demanded_tilt_rate_commands_what_the_equivalent_valve_axis_does():
             1 + 1e-12
         )
         assert math.isnan(a.diagnostics.tilt_error_rad)
+
+
+def test_the_tilt_integral_adds_ki_times_the_error_time_integral_inside_its_zone_only():
+    """PI tilt law: at a fixed error γ â (inside the zone) the demanded ω_tilt after n ticks of
+    dt is (k_p + k_i (n − 1) dt) γ â (rectangle rule, the first tick starts the integral); an
+    error outside the zone resets it to the proportional law; k_i = 0 is the P law."""
+    ki, dt = 30.0, 0.001
+    ctrl = _controller(tilt_integral_gain_per_s2=ki, tilt_integral_zone_rad=math.radians(0.1))
+    z_valve = _axis_off(Q_HOME, math.radians(0.05), phi_rad=0.3)
+    R, _ = _frame(Q_HOME)
+    error = tilt_rotation_vector(R[:, 2], z_valve)
+    for n in range(1, 101):
+        out = ctrl.update(ControllerInput((n - 1) * dt, Q_HOME, z_valve, turn=False))
+    expected = (SETTINGS.tilt_gain_per_s + ki * 99 * dt) * error
+    np.testing.assert_allclose(out.diagnostics.omega_tilt_base, expected, rtol=1e-9, atol=1e-15)
+    far = _axis_off(Q_HOME, math.radians(0.3), phi_rad=0.3)  # outside the zone: reset
+    ctrl.update(ControllerInput(0.1, Q_HOME, far, turn=False))
+    out = ctrl.update(ControllerInput(0.101, Q_HOME, far, turn=False))
+    proportional = SETTINGS.tilt_gain_per_s * tilt_rotation_vector(R[:, 2], far)
+    np.testing.assert_allclose(out.diagnostics.omega_tilt_base, proportional, rtol=1e-9)
+    p_only = _controller(tilt_integral_gain_per_s2=0.0)
+    for n in range(5):
+        out = p_only.update(ControllerInput(n * dt, Q_HOME, z_valve, turn=False))
+    np.testing.assert_allclose(
+        out.diagnostics.omega_tilt_base, SETTINGS.tilt_gain_per_s * error, rtol=1e-9
+    )

@@ -835,3 +835,95 @@ def test_bus_and_interface_are_exclusive(buses):
 def test_cpf_error_says_where_to_find_it():
     with pytest.raises(ValueError, match="READCALINFO"):
         NetFTCAN(interface="virtual", channel="x", counts_per_torque=CPT)
+
+
+# -- issue 14: bounds, required options at load time, Ctrl-C, the emulator's own constants --------
+
+
+@pytest.mark.parametrize(
+    ("options", "match"),
+    [
+        ({"reply_timeout_s": 1.5}, "at most 1 s"),
+        ({"receive_timeout_s": 31.0}, "at most 30 s"),
+        ({"start_timeout_s": 1e9}, "at most 30 s"),
+        ({"start_attempts": 101}, r"1\.\.100"),
+        ({"start_attempts": True}, "start_attempts"),
+    ],
+    ids=["reply-timeout-1.5s", "receive-timeout-31s", "start-timeout-1e9", "attempts-101", "bool"],
+)
+def test_start_up_waits_have_upper_bounds(options, match):
+    with pytest.raises(ValueError, match=match):
+        NetFTCAN(**{**GOOD, "interface": "virtual", "channel": "x", **options})
+
+
+def test_the_options_model_requires_the_connection_and_counts_unless_a_bus_is_given():
+    """What the configuration checks at load time: without a bus, interface, channel and the
+    counts per unit are required ("missing", so the file names each key); with a bus (the
+    emulator's, or a script's) only the counts."""
+    from pydantic import ValidationError
+
+    from hw.netft_can import NetFTCANOptions
+
+    with pytest.raises(ValidationError) as error:
+        NetFTCANOptions.model_validate({})
+    missing = {e["loc"][0] for e in error.value.errors() if e["type"] == "missing"}
+    assert missing == {"interface", "channel", "counts_per_force", "counts_per_torque"}
+    with pytest.raises(ValidationError) as error:
+        NetFTCANOptions.model_validate({}, context={"bus": True})
+    missing = {e["loc"][0] for e in error.value.errors() if e["type"] == "missing"}
+    assert missing == {"counts_per_force", "counts_per_torque"}
+    assert NetFTCANOptions.model_validate(GOOD, context={"bus": True}).interface is None
+
+
+def test_ctrl_c_during_the_link_check_is_a_start_interrupted(buses):
+    import _thread
+    import threading
+
+    from hw.netft_protocol import StartInterrupted
+
+    drv = NetFTCAN(bus=buses(), **GOOD, start_timeout_s=6.0, start_attempts=3)
+    timer = threading.Timer(0.3, _thread.interrupt_main)
+    timer.start()
+    started = time.monotonic()
+    try:
+        with pytest.raises(StartInterrupted, match=r"interrupted \(Ctrl-C\)") as error:
+            drv.start()
+    finally:
+        timer.cancel()
+    assert time.monotonic() - started < 5.0  # a per-attempt wait at most, not the 6 s
+    assert isinstance(error.value, DriverError)
+    assert not drv.streaming
+
+
+def test_the_emulator_takes_its_opcodes_and_reply_ids_from_the_manual_not_the_driver():
+    """Two readings of the manual: the emulator defines its own constants (importing the
+    driver's would make a wrong guess agree with itself); the emulated tests then show that
+    both readings agree on the wire."""
+    import ast
+    import inspect
+
+    import hw.netft_can as driver
+    import sim.netft_can_emulator as emulator
+
+    tree = ast.parse(inspect.getsource(emulator))
+    imported = {
+        node.module for node in ast.walk(tree) if isinstance(node, ast.ImportFrom) and node.module
+    }
+    imported |= {
+        alias.name
+        for node in ast.walk(tree)
+        if isinstance(node, ast.Import)
+        for alias in node.names
+    }
+    assert not {m for m in imported if m == "hw" or m.startswith("hw.")}, imported
+    for name in (
+        "OPCODE_REQUEST_SHORT",
+        "OPCODE_BIAS",
+        "OPCODE_REQUEST_LONG",
+        "OPCODE_CLEAR_LATCH",
+        "SHORT_REPLY_OFFSETS",
+        "LONG_REPLY_OFFSETS",
+    ):
+        assert getattr(emulator, name) == getattr(driver, name), name
+    assert (emulator.OPCODE_REQUEST_SHORT, emulator.OPCODE_BIAS) == (0x02, 0x04)  # [V]
+    assert emulator.SHORT_REPLY_OFFSETS == (5, 6)  # [V]

@@ -59,6 +59,7 @@ from sim.netft_udp_emulator import NetFTUDPEmulator
 from sim.plant import SimWrenchSensor
 from sim.world import build_world
 
+TRACKER = {"window": 1024, "max_jump": 1 << 20, "resync_records": 8, "resync_step": 64}
 LBF_N = 4.4482216152605
 LBF_IN_NM = 0.112984829  # ATI / NIST: 1 lbf·in = 0.112 984 829 N·m (9 digits)
 WRENCH = np.array([1.5, -2.25, 30.0, 0.125, -0.5, 0.0625])  # N, N·m
@@ -285,7 +286,7 @@ def arrivals(draw):
 
 @given(st.integers(SEQUENCE_MODULUS - 300, SEQUENCE_MODULUS - 1) | st.just(0), arrivals())
 def test_tracker_accounts_loss_duplicates_and_order_across_the_wrap(origin, order):
-    tracker = SequenceTracker(last=origin)
+    tracker = SequenceTracker(last=origin, **TRACKER)
     counts = {a: 0 for a in Arrival}
     lost = 0
     for index in order:
@@ -304,17 +305,49 @@ def test_tracker_accounts_loss_duplicates_and_order_across_the_wrap(origin, orde
 
 
 def test_tracker_rejects_implausible_jumps_and_resynchronises():
-    tracker = SequenceTracker(last=0, max_jump=1000, window=64)
+    tracker = SequenceTracker(last=0, max_jump=1000, window=64, resync_records=3, resync_step=16)
     assert tracker.observe(1).arrival is Arrival.NEW
     assert tracker.observe(2**31 + 7).arrival is Arrival.IMPLAUSIBLE  # random content
     assert tracker.observe(3) == (Arrival.NEW, 1, False, False)  # stream carries on
-    # A genuine jump (long outage) is followed by records that continue from it.
+    # A genuine jump (long outage) is followed by records that continue from it: the tracker
+    # follows only on the third consistent one.
     assert tracker.observe(50_000).arrival is Arrival.IMPLAUSIBLE
-    verdict = tracker.observe(50_001)
+    assert tracker.observe(50_001).arrival is Arrival.IMPLAUSIBLE
+    verdict = tracker.observe(50_002)
     assert verdict.arrival is Arrival.NEW
     assert verdict.resynced
-    assert verdict.gap == 49_997
-    assert tracker.observe(50_002).gap == 0
+    assert verdict.gap == 49_998
+    assert tracker.observe(50_003).gap == 0
+
+
+def test_tracker_takes_only_plausible_jumps_and_a_forged_one_changes_nothing():
+    tracker = SequenceTracker(last=0, **TRACKER)
+    assert tracker.observe(1, max_ahead=10).arrival is Arrival.NEW
+    # Ahead by more than the sensor can have produced: rejected, and the stream goes on.
+    assert tracker.observe(100_001, max_ahead=10).arrival is Arrival.IMPLAUSIBLE
+    assert tracker.observe(2, max_ahead=10) == (Arrival.NEW, 0, False, False)
+    assert tracker.observe(12, max_ahead=10) == (Arrival.NEW, 9, False, False)
+    assert tracker.observe(23, max_ahead=10).arrival is Arrival.IMPLAUSIBLE
+    # Genuine records between forged ones break the run: no resynchronisation, ever.
+    for k in range(50):
+        assert tracker.observe(500_000 + k, max_ahead=10).arrival is Arrival.IMPLAUSIBLE
+        assert tracker.observe(13 + k, max_ahead=10).arrival is Arrival.NEW
+    assert tracker.newest == 62
+
+
+@pytest.mark.parametrize(
+    "kwargs",
+    [
+        {"window": 0, "max_jump": 10, "resync_records": 2, "resync_step": 1},
+        {"window": 10, "max_jump": 5, "resync_records": 2, "resync_step": 1},
+        {"window": 10, "max_jump": 10, "resync_records": 1, "resync_step": 1},
+        {"window": 10, "max_jump": 10, "resync_records": 2, "resync_step": 0},
+    ],
+    ids=["window-0", "jump-below-window", "resync-1", "step-0"],
+)
+def test_tracker_rejects_inconsistent_limits(kwargs):
+    with pytest.raises(ValueError, match="need window"):
+        SequenceTracker(**kwargs)
 
 
 # --- driver ↔ emulator -------------------------------------------------------------------------
@@ -544,7 +577,13 @@ def run_with_faults(make, spec, ticks=300, **driver_options):
         ("reorder", lambda s, n: (s.lost, s.duplicates, s.reordered) == (0, 0, n)),
         # The old datagram is re-sent instead of the current one: a duplicate and a loss.
         ("stale", lambda s, n: (s.lost, s.duplicates, s.reordered) == (n, n, 0)),
-        ("garbage", lambda s, n: (s.malformed, s.lost, s.reordered, s.duplicates) == (n, 0, 0, 0)),
+        # Wrong lengths are malformed, 36 random bytes an implausible sequence jump.
+        (
+            "garbage",
+            lambda s, n: (
+                (s.malformed + s.implausible, s.lost, s.reordered, s.duplicates) == (n, 0, 0, 0)
+            ),
+        ),
     ],
 )
 def test_transport_faults_land_in_the_right_counter(make, fault, expect):
@@ -772,10 +811,12 @@ def test_ft_sequence_stall_is_detected(make):
     assert drv.stats.ft_sequence_stalls == 3
 
 
-def test_datagrams_from_another_host_are_ignored(make):
+def test_datagrams_from_another_host_never_reach_the_driver(make):
+    """The socket is connected to the sensor: the kernel drops another host's datagrams."""
     emu, drv = make()
     drv.start()
     drv.read()
+    assert drv._sock.getpeername() == ("127.0.0.1", emu.rdt_port)
     intruder = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     try:
         intruder.bind(("127.0.0.2", 0))
@@ -787,7 +828,7 @@ def test_datagrams_from_another_host_are_ignored(make):
         intruder.sendto(encode_rdt_record(RDTRecord(2, 2, 0, (9,) * 6)), target)
         emu.publish()
         reading = drv.read()
-    assert drv.stats.foreign == 1
+    assert drv.stats.foreign == 0  # never reached the socket
     assert reading.sequence == 2
     np.testing.assert_allclose(reading.wrench_sensor, WRENCH, atol=1e-6)
 
@@ -815,3 +856,132 @@ def test_readings_follow_the_spring_plant_to_one_count(make):
         assert np.all(np.abs(reading.wrench_sensor - expected) <= one), tick
     assert drv.stats.received == 301
     assert (drv.stats.lost, drv.stats.malformed, drv.stats.timeouts) == (0, 0, 0)
+
+
+# --- Ethernet Axia status table (issue 14, item 8) ----------------------------------------------
+
+
+def test_axia_bit_30_is_ft_out_of_range_and_saturated():
+    """On an Ethernet Axia bit 30 is "F/T out of range" (its manual; 0xC0000000 its example):
+    saturated, so the supervisor's immediate saturation stop fires; on a Net F/T it stays a
+    CPU/RAM error (serious, not saturation)."""
+    word = 0xC0000000
+    assert is_saturated(word, "axia")
+    assert is_saturated(0x88000000, "axia")  # bit 27: gage out of range
+    assert not is_saturated(0x80020000, "axia")  # bit 17 means nothing on an Axia
+    assert "F/T out of range" in status_reason(word, "axia")
+    assert decode_status(word, "axia") == ("error", "ft_out_of_range")
+    assert not is_saturated(word)  # Net F/T table: CPU/RAM error
+    assert "CPU/RAM error" in status_reason(word)
+    with pytest.raises(ValueError, match="device must be one of"):
+        is_saturated(word, "gamma")
+
+
+def test_an_axia_reading_with_bit_30_comes_out_saturated(make):
+    limits = (20.0, 20.0, 60.0, 1.0, 1.0, 1.0)
+    _, drv = make(
+        Constant([0, 0, 100.0, 0, 0, 0]),  # beyond Fz's range: the Axia sets bit 30
+        emulator={"range_si": limits, "device": "axia"},
+        device="axia",
+    )
+    drv.start()
+    reading = drv.read()
+    assert reading.status == 0xC0000000
+    assert reading.saturated
+    assert not reading.valid
+    assert drv.stats.saturated == 1
+    assert "F/T out of range" in drv.describe(reading.status)
+    assert NetFTUDP.describe(reading.status) == status_reason(reading.status)  # class: Net F/T
+
+
+def test_the_supervisor_stops_at_once_on_an_axia_out_of_range_sample():
+    from align_ctrl.signals import JointState
+    from align_ctrl.supervisor import Supervisor
+
+    drv = NetFTUDP(host="192.0.2.1", device="axia")
+    supervisor = Supervisor(AlignConfig().supervisor.to_settings(), describe_status=drv.describe)
+    reading = WrenchReading(
+        t=0.2,
+        sequence=1,
+        wrench_sensor=np.zeros(6),
+        status=0xC0000000,
+        valid=False,
+        saturated=is_saturated(0xC0000000, drv.device),
+    )
+    state = JointState(t=0.2, q=np.zeros(7), dq=np.zeros(7), tau=np.zeros(7))
+    reason = supervisor.check_inputs(state, reading)  # the first such sample
+    assert reason is not None
+    assert "saturated" in reason
+    assert "F/T out of range" in reason
+
+
+# --- option bounds (issue 14, items 4, 5) -------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    ("options", "named"),
+    [
+        ({"calibration_timeout_s": 31.0}, "at most 30 s"),
+        ({"receive_timeout_s": 1e9}, "receive_timeout_s"),
+        ({"start_retry_interval_s": 1e6}, "start_retry_interval_s"),
+        ({"start_retries": 101}, "0..100"),
+        ({"start_retries": 100, "start_retry_interval_s": 1.0}, "at most 60 s"),
+        ({"bind_address": "0.0.0.0"}, "every interface"),
+        ({"bind_address": "eth0"}, "not an IPv4 address"),
+        ({"host": "bad host"}, "neither an IPv4 address nor a host name"),
+        ({"host": "10.0.0.256"}, "not a valid IPv4 address"),
+        ({"max_rate_hz": 0}, "max_rate_hz"),
+        ({"max_rate_hz": True}, "max_rate_hz"),
+        ({"sequence_slack": 0}, "sequence_slack"),
+        ({"sequence_window": 10**9}, "sequence_window"),
+        ({"sequence_window": 2048, "max_sequence_jump": 1000}, "max_sequence_jump"),
+        ({"max_sequence_jump": 1 << 31}, "max_sequence_jump"),
+        ({"resync_records": 1}, "resync_records"),
+        ({"device": "gamma"}, "device"),
+    ],
+    ids=lambda v: "-".join(f"{k}={v[k]}" for k in v) if isinstance(v, dict) else None,
+)
+def test_start_up_waits_and_plausibility_limits_have_bounds(options, named):
+    with pytest.raises(ValueError, match=named):
+        NetFTUDP(**({"host": "192.0.2.1"} | options))
+
+
+def test_the_calibration_error_names_the_port_configured():
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        port = probe.getsockname()[1]  # closed once the block ends
+    drv = NetFTUDP(host="127.0.0.1", tcp_port=port, calibration_timeout_s=0.1)
+    with pytest.raises(DriverError, match=rf"TCP port {port} \(tcp_port\)") as error:
+        drv.start()
+    assert "49151" not in str(error.value)
+
+
+def test_ctrl_c_during_the_start_wait_is_a_start_interrupted(make):
+    """Ctrl-C (a KeyboardInterrupt) in the wait for the first data: StartInterrupted, which is
+    both a DriverError (one line on the command line) and a KeyboardInterrupt."""
+    import threading
+
+    from hw.netft_protocol import StartInterrupted
+
+    emu, drv = make(
+        emulator={"lose_first_commands": 1000}, start_retries=100, start_retry_interval_s=0.5
+    )
+    timer = threading.Timer(0.3, _interrupt_main)
+    timer.start()
+    started = time.monotonic()
+    try:
+        with pytest.raises(StartInterrupted, match=r"interrupted \(Ctrl-C\)") as error:
+            drv.start()
+    finally:
+        timer.cancel()
+    assert time.monotonic() - started < 5.0  # not the 50 s the retries would take
+    assert isinstance(error.value, DriverError)
+    assert isinstance(error.value, KeyboardInterrupt)
+    assert f"rdt_port {emu.rdt_port}" in str(error.value)
+    assert drv.state is LifecycleState.UNCONFIGURED  # start() cleaned up what it opened
+
+
+def _interrupt_main() -> None:
+    import _thread
+
+    _thread.interrupt_main()

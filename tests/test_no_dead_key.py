@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
 
 import numpy as np
 import pytest
@@ -44,7 +45,7 @@ CHANGED = {
     "hardware.arm_options": {"ip": "192.0.2.1"},  # the sim arm takes none: kortex's
     "hardware.sensor_options": {"receive_timeout_s": 0.5},
     "hardware.sensor_rpy_deg": [0.0, 0.0, 5.0],
-    "runner.cpu": 0,
+    "runner.cpu": min(os.sched_getaffinity(0)),  # a CPU this process may use
     "runner.spin_s": 5.0e-4,
     "runner.rate_hz": 500.0,
     "world.misalignment_deg": 7.0,
@@ -165,6 +166,12 @@ def _run_picture(config: AlignConfig) -> dict:
             "supervisor": _describe(supervisor.settings),
             "loop": _describe(runner_settings(config, realtime=True)),
             "turns": config.runner.turns,
+            # run's time limit of a turn (align_ctrl/cli/run.py computes it the same way)
+            "duration_s": config.runner.max_turn_time_factor
+            * config.runner.turns
+            * 2.0
+            * math.pi
+            / abs(config.controller.turn_rate_rad_s),
         }
     finally:
         if pipeline is not None:

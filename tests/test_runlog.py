@@ -16,6 +16,7 @@ from align_ctrl.runlog import (
     CLOSED_LOOP_TOPICS,
     CONFIG_SCHEMA,
     CONFIG_TOPIC,
+    EVENT_SCHEMA,
     RunLogWriter,
     open_closed_loop_log,
     read_run_log,
@@ -79,8 +80,12 @@ def test_predefined_schemas_are_json_schema_objects(topic):
     schema = CLOSED_LOOP_TOPICS[topic]
     json.dumps(schema, allow_nan=False)  # serialisable as is
     assert schema["type"] == "object"
-    assert schema["title"].startswith("align_ctrl.")
     assert isinstance(schema["properties"], dict)
+    assert set(schema["required"]) <= set(schema["properties"])
+    if topic == "/event":  # Foxglove's Log schema, tested below
+        assert schema["title"] == "foxglove.Log"
+        return
+    assert schema["title"].startswith("align_ctrl.")
     assert "t" in schema["properties"]
     assert set(schema["required"]) <= set(schema["properties"])
     for name, prop in schema["properties"].items():
@@ -266,8 +271,10 @@ def test_repair_rewrites_a_truncated_file_as_a_finished_one(tmp_path):
     for topic in ("/tick", "/wrench", CONFIG_TOPIC):
         assert again[topic] == cut[topic]
     ((_, event),) = again["/event"]
-    assert event["level"] == "warning"
-    assert "repaired" in event["text"]
+    assert event["level"] == 3  # foxglove.Log WARNING
+    assert "repaired" in event["message"]
+    assert event["text"] == event["message"]  # the former field name still reads
+    assert set(event) == {"timestamp", "level", "message", "name", "file", "line"}
     with pytest.raises(ValueError, match="different destination"):
         repair_run_log(repaired, repaired)
 
@@ -350,3 +357,64 @@ def test_killed_writer_loses_at_most_one_flush_interval(tmp_path, mode, n_ticks)
             assert 0.0 <= lost_s < FLUSH_S, (topic, lost_s)
     sequences = [m["sequence"] for _, m in run["/wrench"]]
     assert sequences == list(range(len(sequences)))
+
+
+# ---------------------------------------------------------------------------------------------
+# Events in Foxglove's Log schema (docs.foxglove.dev: message schemas, "Log"), so that the Log
+# panel lists them: schema name foxglove.Log; timestamp {sec, nsec}; level UNKNOWN 0, DEBUG 1,
+# INFO 2, WARNING 3, ERROR 4, FATAL 5; message, name, file (strings); line (uint32).
+
+FOXGLOVE_LOG_FIELDS = {"timestamp", "level", "message", "name", "file", "line"}
+FOXGLOVE_LEVELS = {"UNKNOWN": 0, "DEBUG": 1, "INFO": 2, "WARNING": 3, "ERROR": 4, "FATAL": 5}
+
+
+def test_event_schema_is_foxglove_log():
+    assert EVENT_SCHEMA["title"] == "foxglove.Log"
+    assert set(EVENT_SCHEMA["properties"]) == FOXGLOVE_LOG_FIELDS
+    assert set(EVENT_SCHEMA["required"]) == FOXGLOVE_LOG_FIELDS
+    stamp = EVENT_SCHEMA["properties"]["timestamp"]
+    assert stamp["type"] == "object"
+    assert set(stamp["properties"]) == {"sec", "nsec"}
+    assert {p["type"] for p in stamp["properties"].values()} == {"integer"}
+    level = EVENT_SCHEMA["properties"]["level"]
+    assert level["type"] == "integer"
+    assert {c["title"]: c["const"] for c in level["oneOf"]} == FOXGLOVE_LEVELS
+    for name in ("message", "name", "file"):
+        assert EVENT_SCHEMA["properties"][name]["type"] == "string"
+    assert EVENT_SCHEMA["properties"]["line"]["type"] == "integer"
+
+
+@pytest.mark.parametrize(
+    ("level", "number"),
+    [("debug", 1), ("info", 2), ("warning", 3), ("error", 4), ("fatal", 5)],
+    ids=["debug", "info", "warning", "error", "fatal"],
+)
+def test_events_are_written_as_foxglove_log_messages(tmp_path, level, number):
+    path = tmp_path / "run.mcap"
+    with open_closed_loop_log(path) as log:
+        log.event(12.000000345, level, "supervisor: torque limit")
+    run = read_run_log(path)
+    assert run.schema_names["/event"] == "foxglove.Log"
+    ((t_s, message),) = run["/event"]
+    assert t_s == pytest.approx(12.000000345, abs=1e-9)
+    assert json.loads(json.dumps(message)) == {
+        "timestamp": {"sec": 12, "nsec": 345},
+        "level": number,
+        "message": "supervisor: torque limit",
+        "name": "align-ctrl",
+        "file": "",
+        "line": 0,
+    }
+    assert schema_errors(EVENT_SCHEMA, message) == []
+    # readers of the former align_ctrl.Event keep working
+    assert message["text"] == "supervisor: torque limit"
+    assert message["t"] == pytest.approx(12.000000345, abs=1e-9)
+    assert message["level_name"] == level
+
+
+def test_unknown_event_level_is_refused(tmp_path):
+    with (
+        open_closed_loop_log(tmp_path / "run.mcap") as log,
+        pytest.raises(ValueError, match="level"),
+    ):
+        log.event(0.0, "loud", "x")

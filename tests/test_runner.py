@@ -108,6 +108,7 @@ def _loop(
     observers=(),
     arm_class=None,
     move=True,
+    turn_rad=None,
 ):
     config = AlignConfig().overlay(overrides or {})
     world = build_world(config)
@@ -127,6 +128,7 @@ def _loop(
         world_step=world.step,
         observers=observers,
         move=move,
+        turn_rad=turn_rad,
     )
     return result, arm, world
 
@@ -152,6 +154,30 @@ def test_completed_run_stops_smoothly_with_no_reason(pipelines):
     assert result.control_ticks == 1000
     assert result.stop_ticks > 100  # it was turning at 0.63 rad/s: the stop takes a while
     assert not arm.servoing  # the loop deactivated it
+    _assert_smooth_to_rest(arm.sent)
+
+
+def test_a_turn_ends_when_the_gripper_has_turned_not_at_a_clock(pipelines):
+    """With turn_rad the run ends on the measured θ: 0.2 rad at 0.63 rad/s ≈ 318 ticks plus
+    Ruckig's ramp-up (2 rad/s², 20 rad/s³: ~0.2 s of lag), well before the 1.5 s allowed."""
+    turn = 0.2
+    result, arm, _ = _loop(pipelines, seconds=1.5, turn_rad=turn)
+    assert result.stop_reason is None
+    rate = AlignConfig().controller.turn_rate_rad_s
+    assert turn / rate * 1000 + 100 < result.control_ticks < turn / rate * 1000 + 250
+    _assert_smooth_to_rest(arm.sent)
+
+
+def test_a_turn_not_done_in_its_time_is_a_time_limit_stop_that_says_how_far(pipelines):
+    """A turn that needs longer than the duration (here 1 rad in 1 s at 0.63 rad/s) is never
+    reported as completed: a stop naming the fraction reached and the fix."""
+    result, arm, _ = _loop(pipelines, seconds=1.0, turn_rad=1.0)
+    assert result.stop_reason is not None
+    assert result.stop_reason.startswith("time limit")
+    # 1000 ticks at 0.63 rad/s, less Ruckig's ramp-up: ~0.6 of 1/(2π) turn reached
+    reached = float(result.stop_reason.split("reached ")[1].split(" of")[0])
+    assert 0.08 < reached < 0.1  # (0.58 rad of 1 rad) / 2π
+    assert "max_turn_time_factor" in result.stop_reason
     _assert_smooth_to_rest(arm.sent)
 
 

@@ -17,7 +17,14 @@ from collections.abc import Sequence
 
 from align_ctrl import __version__, registry
 from align_ctrl.cli import analyze, calibrate, config_cmd, figure, run
-from align_ctrl.cli.common import EXIT_CODES_HELP, EXIT_DEVICE, EXIT_OK, EXIT_USAGE, UsageError
+from align_ctrl.cli.common import (
+    EXIT_CODES_HELP,
+    EXIT_DEVICE,
+    EXIT_INTERRUPTED,
+    EXIT_OK,
+    EXIT_USAGE,
+    UsageError,
+)
 
 COMMANDS = (run, config_cmd, figure, analyze, calibrate)
 # Plugged-in commands listed first in this order (the main job first); others after, by name.
@@ -95,3 +102,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     except BrokenPipeError:  # e.g. `align-ctrl … | head`: the reader left, nothing is wrong
         sys.stderr.close()
         return EXIT_OK
+    except KeyboardInterrupt:  # Ctrl-C outside a command's own handling: one line, no trace
+        print(
+            f"align-ctrl {args.command}: interrupted (Ctrl-C); what was written before is kept",
+            file=sys.stderr,
+        )
+        return EXIT_INTERRUPTED

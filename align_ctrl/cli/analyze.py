@@ -4,10 +4,13 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
+import sys
 
-from align_ctrl.cli.common import UsageError, output_path
+from align_ctrl.cli.common import EXIT_OK, EXIT_USAGE, UsageError, output_path
 
 PLOT_SUFFIXES = {".png", ".pdf", ".svg"}
+PROGRESS_MIN_BYTES = 20_000_000  # files this large show their progress on stderr
 
 
 def add_parser(sub) -> None:
@@ -18,7 +21,11 @@ def add_parser(sub) -> None:
             "Read a run file (CSV: t, theta, fx, fy, fz, tx, ty, tz [, zgx, zgy, zgz]; see"
             " docs/analysis.md) and report the kinematic misalignment n̂ (paper eqs. 12-15),"
             " the frequency ratio of the reaction torque to the rotation (order analysis in"
-            " θ) and the Fig. 7 checkpoints."
+            " θ) and the Fig. 7 checkpoints. Files of any size are read in chunks. Exit"
+            " status 2 when the file cannot be analysed (nothing on stdout), and also when"
+            " the data look wrong: a likely unit mistake (θ in degrees, torques in N·mm, t not"
+            " in seconds) or a gap in t; then the analysis is still printed, and each warning"
+            " goes to stderr naming the column and the fix."
         ),
     )
     cmd.add_argument("file", metavar="FILE", help="run file (.csv)")
@@ -28,84 +35,131 @@ def add_parser(sub) -> None:
     cmd.set_defaults(handler=run)
 
 
+def _f(value, fmt: str) -> str:
+    """``format(value, fmt)``; ``n/a`` for a value the analysis could not compute (None)."""
+    return "n/a" if value is None else format(value, fmt)
+
+
 def _vector(values, fmt: str = "+.6f") -> str:
-    return "(" + ", ".join(format(v, fmt) for v in values) + ")"
+    if values is None:
+        return "n/a"
+    return "(" + ", ".join(_f(v, fmt) for v in values) + ")"
 
 
 def summary(path: str, result: dict) -> str:
     """The human-readable report of one analysis ``result`` (see ``analyze_run``)."""
+    r = result
     lines = [
-        f"{path}: {result['samples']} samples over {result['duration_s']:.3f} s,"
-        f" {result['turns']:+.4f} turns ({result['rotation_frequency_hz']:.4f} Hz rotation)"
+        f"{path}: {r['samples']} samples over {_f(r['duration_s'], '.3f')} s,"
+        f" {_f(r['turns'], '+.4f')} turns ({_f(r['rotation_frequency_hz'], '.4f')} Hz rotation)"
     ]
-    if result["frequency_ratio"] is not None:
+    if r["frequency_ratio"] is not None:
         lines.append(
-            f"  frequency ratio   {result['frequency_ratio']:.4f} torque cycles per turn"
-            f" (order in θ); in time {result['torque_frequency_hz']:.4f} Hz"
-            f" = {result['frequency_ratio_time']:.4f} × rotation"
+            f"  frequency ratio   {_f(r['frequency_ratio'], '.4f')} torque cycles per turn"
+            f" (order in θ); in time {_f(r['torque_frequency_hz'], '.4f')} Hz"
+            f" = {_f(r['frequency_ratio_time'], '.4f')} × rotation"
         )
-    if result["n_hat_kinematic"] is not None:
-        deg = result["misalignment_kinematic_deg"]
+    if r["n_hat_kinematic"] is not None:
+        deg = r["misalignment_kinematic_deg"] or {}
         lines.append(
-            f"  n_hat_kinematic   {_vector(result['n_hat_kinematic'])}"
-            f" ± {_vector(result['n_hat_kinematic_std'], '.2e')}"
-            f" (tilt {deg['magnitude']:.3f}°, direction {deg['direction']:+.1f}°)"
+            f"  n_hat_kinematic   {_vector(r['n_hat_kinematic'])}"
+            f" ± {_vector(r['n_hat_kinematic_std'], '.2e')}"
+            f" (tilt {_f(deg.get('magnitude'), '.3f')}°,"
+            f" direction {_f(deg.get('direction'), '+.1f')}°)"
         )
-    deg = result["misalignment_torque_deg"]
-    ready = result["turns_to_ready"]
+    deg = r["misalignment_torque_deg"] or {}
+    ready = r["turns_to_ready"]
     lines.append(
-        f"  n_hat_torque      {_vector(result['n_hat_torque'])}"
-        f" ± {_vector(result['n_hat_torque_std'], '.2e')}"
-        f" (tilt {deg['magnitude']:.3f}°, direction {deg['direction']:+.3f}° ± "
-        f"{deg['direction_std']:.3f}°; "
+        f"  n_hat_torque      {_vector(r['n_hat_torque'])}"
+        f" ± {_vector(r['n_hat_torque_std'], '.2e')}"
+        f" (tilt {_f(deg.get('magnitude'), '.3f')}°, direction"
+        f" {_f(deg.get('direction'), '+.3f')}° ± {_f(deg.get('direction_std'), '.3f')}°; "
         + (f"ready after {ready:.3f} turns)" if ready is not None else "not ready)")
     )
     lines.append(
-        f"  torque bias       {_vector(result['torque_bias_Nm'], '+.4f')} N·m;"
-        f" K = {result['torque_scale_Nm']:.2f} ± {result['torque_scale_std_Nm']:.2f} N·m"
-        + ("" if result["k_observable"] else " (prior only: no tilt motion)")
+        f"  torque bias       {_vector(r['torque_bias_Nm'], '+.4f')} N·m;"
+        f" K = {_f(r['torque_scale_Nm'], '.2f')} ± {_f(r['torque_scale_std_Nm'], '.2f')} N·m"
+        + ("" if r["k_observable"] else " (prior only: no tilt motion)")
     )
-    if result["residual_alarm"]:
-        lines.append(f"  residual alarm    {result['residual_alarm_reason']}")
-    predicted = result["tau_xy_max_predicted_Nm"]
+    if r["residual_alarm"]:
+        lines.append(f"  residual alarm    {r['residual_alarm_reason']}")
+    predicted = r["tau_xy_max_predicted_Nm"]
     lines.append(
-        f"  τ_xy rms / max    {result['tau_xy_rms_Nm']:.4f} / {result['tau_xy_max_Nm']:.4f} N·m"
-        + (f" (model at n_hat: max {predicted:.4f} N·m)" if predicted is not None else "")
+        f"  τ_xy rms / max    {_f(r['tau_xy_rms_Nm'], '.4f')} / {_f(r['tau_xy_max_Nm'], '.4f')}"
+        " N·m" + (f" (model at n_hat: max {predicted:.4f} N·m)" if predicted is not None else "")
     )
-    lines.append(f"  mean force f_V    {_vector(result['force_valve_mean_N'], '+.3f')} N")
-    for mark in result["checkpoints"]:
+    lines.append(f"  mean force f_V    {_vector(r['force_valve_mean_N'], '+.3f')} N")
+    for mark in r["checkpoints"]:
         if mark["index"] is None:
             lines.append(f"  {mark['label']:<10}        not reached")
             continue
         lines.append(
-            f"  {mark['label']:<10}        sample {mark['index']:>7}, t = {mark['t_s']:8.3f} s,"
-            f" τ_xy = {_vector(mark['tau_xy_Nm'], '+.4f')} N·m"
+            f"  {mark['label']:<10}        sample {mark['index']:>7},"
+            f" t = {_f(mark['t_s'], '8.3f')} s, τ_xy = {_vector(mark['tau_xy_Nm'], '+.4f')} N·m"
         )
-    lines.extend(f"  warning: {w}" for w in result["warnings"])
+    lines.extend(f"  warning: {w}" for w in r["warnings"])
+    lines.extend(f"  data warning: {w}" for w in r.get("data_warnings", ()))
     return "\n".join(lines)
 
 
+class _Progress:
+    """``analyze: read 40 of 200 MB (20 %)`` on stderr, for files of PROGRESS_MIN_BYTES
+    or more: in place on a terminal, every 10 % otherwise."""
+
+    def __init__(self, path: str, size: int) -> None:
+        self.path, self.size = path, size
+        self.tty = sys.stderr.isatty()
+        self.next_share = 0.1
+        self.active = size >= PROGRESS_MIN_BYTES
+
+    def __call__(self, done: int, size: int) -> None:
+        if not self.active:
+            return
+        share = done / size if size else 0.0
+        if not self.tty and share < self.next_share and done < size:
+            return
+        self.next_share = math.floor(share * 10.0 + 1.0) / 10.0
+        text = f"analyze: read {done / 1e6:.0f} of {size / 1e6:.0f} MB ({100 * share:.0f} %)"
+        print(("\r" + text) if self.tty else text, end="" if self.tty else "\n", file=sys.stderr)
+        sys.stderr.flush()
+
+    def end(self) -> None:
+        if self.active and self.tty:
+            print(file=sys.stderr)
+
+
 def run(args: argparse.Namespace) -> int:
-    from align_ctrl.analysis import AnalysisError, analyze_run, draw_analysis
+    from align_ctrl.analysis import AnalysisError, TurnAnalysis, draw_analysis
     from align_ctrl.config import load_config
-    from align_ctrl.runfile import RunFileError, read_run
+    from align_ctrl.runfile import RunFileError, RunStream
 
     config = load_config(args.config)
     model = config.contact.to_model()
     plot = output_path(args.plot, "--plot", PLOT_SUFFIXES) if args.plot else None
+    progress = None
     try:
-        record = read_run(args.file)
-        result = analyze_run(record, model, config.estimator.to_settings())
+        with RunStream(args.file) as stream:
+            progress = _Progress(str(args.file), stream.size_bytes)
+            stream.progress = progress
+            analysis = TurnAnalysis(model, config.estimator.to_settings())
+            for chunk in stream:
+                analysis.add(chunk)
+        result = analysis.result()
     except (RunFileError, AnalysisError) as error:
+        if progress is not None:
+            progress.end()
         raise UsageError(
             str(error) if isinstance(error, RunFileError) else f"{args.file}: {error}"
         ) from None
+    progress.end()
     if plot is not None:
-        draw_analysis(record, result, plot, model)
+        draw_analysis(analysis.reduced_record(), result, plot, model)
     if args.json:
         print(json.dumps({"file": str(args.file), **result}, allow_nan=False))
     else:
         print(summary(args.file, result))
         if plot is not None:
             print(f"wrote {plot}")
-    return 0
+    for warning in result["data_warnings"]:
+        print(f"align-ctrl analyze: warning: {args.file}: {warning}", file=sys.stderr)
+    return EXIT_USAGE if result["data_warnings"] else EXIT_OK

@@ -1,4 +1,12 @@
-"""``align-ctrl calibrate {kinematics,ft} …``: identify calibrations from recorded data."""
+"""``align-ctrl calibrate {kinematics,ft} …``: identify calibrations from recorded data.
+
+Outputs are never lost (issue 14): ``--out`` may not be one of the command's inputs, an
+existing ``--out`` is kept unless ``--force`` is given, and the file is written to a new
+temporary file in the same folder (created exclusively: a symlink is never followed) that is
+renamed over ``--out`` only once the calibration passed every check (:class:`_Output`). An
+unwritable ``--out`` is refused before the fit runs; Ctrl-C ends the command with exit 130
+and writes nothing.
+"""
 
 from __future__ import annotations
 
@@ -7,7 +15,8 @@ import math
 from datetime import UTC, datetime
 from pathlib import Path
 
-from align_ctrl.cli.common import UsageError, output_path
+from align_ctrl.cli.common import UsageError
+from align_ctrl.cli.outputs import _config_inputs, _interruptible, _Output
 
 
 def add_parser(sub) -> None:
@@ -27,7 +36,8 @@ def add_parser(sub) -> None:
         ),
     )
     kin.add_argument("--data", required=True, help="pose CSV (see docs/kinematics.md)")
-    kin.add_argument("--out", required=True, help="calibration TOML to write")
+    kin.add_argument("--out", required=True, help="calibration TOML to write (never an input)")
+    kin.add_argument("--force", action="store_true", help="replace --out if it exists")
     kin.add_argument("--config", help="TOML configuration (tool offset)")
     kin.add_argument("--sigma-position-mm", type=float, default=0.1, help="pose noise, mm")
     kin.add_argument("--sigma-rotation-deg", type=float, default=0.05, help="pose noise, deg")
@@ -42,19 +52,25 @@ def add_parser(sub) -> None:
 
 
 def run_kinematics(args: argparse.Namespace) -> int:
+    with _interruptible("calibrate kinematics") as state:
+        return _run_kinematics(args)
+    return state["code"]
+
+
+def _run_kinematics(args: argparse.Namespace) -> int:
     import numpy as np
     import tomli_w
 
     from align_ctrl.config import load_config
     from align_ctrl.kinematic_calibration import (
         PoseFileError,
+        check_calibration_result,
+        check_pose_data,
         identify_calibration,
         read_pose_csv,
     )
     from align_ctrl.kinematics import PARAMETER_NAMES
 
-    config = load_config(args.config)
-    out = output_path(args.out, "--out", {".toml"})
     for flag, value in (
         ("--sigma-position-mm", args.sigma_position_mm),
         ("--sigma-rotation-deg", args.sigma_rotation_deg),
@@ -62,65 +78,80 @@ def run_kinematics(args: argparse.Namespace) -> int:
     ):
         if not (math.isfinite(value) and value > 0):
             raise UsageError(f"{flag} {value}: must be a positive number")
+    if not args.rank_tol < 1:
+        raise UsageError(f"--rank-tol {args.rank_tol}: must be below 1 (a relative threshold)")
+    config = load_config(args.config)
+    out = _Output(
+        args.out,
+        "--out",
+        {".toml"},
+        args.force,
+        {"--data": args.data, **_config_inputs(args.config)},
+    )
     try:
-        data = read_pose_csv(args.data)
-        result = identify_calibration(
-            data,
-            tool_offset=config.robot.tool_offset,
-            sigma_position_m=args.sigma_position_mm * 1e-3,
-            sigma_rotation_rad=math.radians(args.sigma_rotation_deg),
-            rank_tol=args.rank_tol,
+        try:
+            data = read_pose_csv(args.data)
+            check_pose_data(data, tool_offset=config.robot.tool_offset)
+            result = identify_calibration(
+                data,
+                tool_offset=config.robot.tool_offset,
+                sigma_position_m=args.sigma_position_mm * 1e-3,
+                sigma_rotation_rad=math.radians(args.sigma_rotation_deg),
+                rank_tol=args.rank_tol,
+            )
+            check_calibration_result(result, data)
+        except (PoseFileError, ValueError, np.linalg.LinAlgError) as error:
+            raise UsageError(f"--data {args.data}: {error}; nothing written") from None
+
+        estimate = result.calibration.to_vector()
+        print(
+            f"{len(data.q)} poses, rank {result.rank} of {len(PARAMETER_NAMES)},"
+            f" {result.iterations} iterations (converged)"
         )
-    except (PoseFileError, ValueError) as error:
-        raise UsageError(str(error)) from None
+        print(
+            f"residual rms: {result.residual_rms_position_m * 1e3:.4f} mm,"
+            f" {math.degrees(result.residual_rms_rotation_rad):.4f} deg;"
+            f" variance factor {result.variance_factor:.3f}"
+        )
+        for name, value, std, ok in zip(
+            PARAMETER_NAMES, estimate, result.std, result.identifiable, strict=True
+        ):
+            unit = "rad" if name.startswith("dq") else "m"
+            if ok:
+                print(f"  {name:9s} {value:+.6f} ± {std:.6f} {unit}")
+            else:
+                print(f"  {name:9s}  not identifiable from these data (left at 0)")
 
-    estimate = result.calibration.to_vector()
-    print(
-        f"{len(data.q)} poses, rank {result.rank} of {len(PARAMETER_NAMES)},"
-        f" {result.iterations} iterations ({'converged' if result.converged else 'NOT converged'})"
-    )
-    print(
-        f"residual rms: {result.residual_rms_position_m * 1e3:.4f} mm,"
-        f" {math.degrees(result.residual_rms_rotation_rad):.4f} deg;"
-        f" variance factor {result.variance_factor:.3f}"
-    )
-    for name, value, std, ok in zip(
-        PARAMETER_NAMES, estimate, result.std, result.identifiable, strict=True
-    ):
-        unit = "rad" if name.startswith("dq") else "m"
-        if ok:
-            print(f"  {name:9s} {value:+.6f} ± {std:.6f} {unit}")
-        else:
-            print(f"  {name:9s}  not identifiable from these data (left at 0)")
-
-    std = np.where(np.isnan(result.std), 0.0, result.std)
-    document = {
-        "robot": {
-            "calibration": {
-                "dq": result.calibration.dq.tolist(),
-                "dl": result.calibration.dl.tolist(),
-            }
-        },
-        "calibration_report": {
-            "written": datetime.now(UTC).isoformat(timespec="seconds"),
-            "data": str(Path(args.data)),
-            "poses": len(data.q),
-            "rank": result.rank,
-            "unidentifiable": list(result.unidentifiable),
-            "dq_std": std[:7].tolist(),
-            "dl_std": std[7:].reshape(8, 3).tolist(),
-            "residual_rms_position_m": result.residual_rms_position_m,
-            "residual_rms_rotation_deg": math.degrees(result.residual_rms_rotation_rad),
-            "variance_factor": result.variance_factor,
-            "converged": result.converged,
-            "note": "std 0.0 marks a parameter that is not identifiable (left at 0)",
-        },
-    }
-    header = (
-        "# Kinematic calibration written by `align-ctrl calibrate kinematics`.\n"
-        "# dq: rad, added to joint readings 1..7; dl: m, added to the origins of joints 1..7\n"
-        "# and the end effector, each in its parent link frame (docs/kinematics.md).\n"
-    )
-    out.write_text(header + tomli_w.dumps(document), encoding="utf-8")
-    print(f"wrote {out}")
+        std = np.where(np.isnan(result.std), 0.0, result.std)
+        document = {
+            "robot": {
+                "calibration": {
+                    "dq": result.calibration.dq.tolist(),
+                    "dl": result.calibration.dl.tolist(),
+                }
+            },
+            "calibration_report": {
+                "written": datetime.now(UTC).isoformat(timespec="seconds"),
+                "data": str(Path(args.data)),
+                "poses": len(data.q),
+                "rank": result.rank,
+                "unidentifiable": list(result.unidentifiable),
+                "dq_std": std[:7].tolist(),
+                "dl_std": std[7:].reshape(8, 3).tolist(),
+                "residual_rms_position_m": result.residual_rms_position_m,
+                "residual_rms_rotation_deg": math.degrees(result.residual_rms_rotation_rad),
+                "variance_factor": result.variance_factor,
+                "converged": result.converged,
+                "note": "std 0.0 marks a parameter that is not identifiable (left at 0)",
+            },
+        }
+        header = (
+            "# Kinematic calibration written by `align-ctrl calibrate kinematics`.\n"
+            "# dq: rad, added to joint readings 1..7; dl: m, added to the origins of joints 1..7\n"
+            "# and the end effector, each in its parent link frame (docs/kinematics.md).\n"
+        )
+        out.commit(header + tomli_w.dumps(document))
+    finally:
+        out.discard()
+    print(f"wrote {out.path}")
     return 0

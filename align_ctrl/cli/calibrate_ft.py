@@ -12,7 +12,7 @@ import math
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from align_ctrl.cli.common import UsageError, output_path
+from align_ctrl.cli.common import UsageError, add_config_arguments, set_overrides
 
 if TYPE_CHECKING:
     from align_ctrl.ft_calibration import FTCalibration
@@ -37,33 +37,55 @@ def add_subparser(calibrate_sub) -> None:
         required=True,
         help="CSV: fx,fy,fz (N), tx,ty,tz (N·m), load, and the reference columns it needs",
     )
-    ft.add_argument("--out", required=True, help="calibration file to write (.toml)")
+    ft.add_argument(
+        "--out", required=True, help="calibration file to write (.toml; never the input)"
+    )
+    ft.add_argument("--force", action="store_true", help="replace --out if it exists")
+    add_config_arguments(parser=ft, what="the sensor's range ([world.sensor] range)")
     ft.set_defaults(handler=run)
 
 
 def run(args: argparse.Namespace) -> int:
-    from align_ctrl import ft_calibration
+    from align_ctrl.cli.outputs import _interruptible
 
-    out = output_path(args.out, "--out", {".toml"})
+    with _interruptible("calibrate ft") as state:
+        return _run(args)
+    return state["code"]
+
+
+def _run(args: argparse.Namespace) -> int:
+    from align_ctrl import ft_calibration
+    from align_ctrl.cli.outputs import _config_inputs, _Output
+    from align_ctrl.config import load_config
+
+    config = load_config(args.config, set_overrides(args))
     data = Path(args.data)
-    if not data.is_file():
+    if not data.exists():
         raise UsageError(f"--data {args.data!r}: no such file; give the recorded CSV")
+    out = _Output(
+        args.out,
+        "--out",
+        {".toml"},
+        args.force,
+        {"--data": args.data, **_config_inputs(args.config)},
+    )
     try:
-        samples = ft_calibration.read_ft_csv(data)  # its errors start with the file name
-    except ft_calibration.FTCalibrationError as error:
-        raise UsageError(f"--data {error}") from None
-    try:
-        calibration = ft_calibration.fit_ft_calibration(samples)
-    except ft_calibration.FTCalibrationError as error:
-        raise UsageError(f"--data {data}: {error}") from None
-    try:
-        out.write_text(calibration.to_toml(), encoding="utf-8")
-    except OSError as error:
-        raise UsageError(f"--out {args.out!r}: cannot write: {error}") from None
+        try:
+            samples = ft_calibration.read_ft_csv(data)  # its errors start with the file name
+        except ft_calibration.FTCalibrationError as error:
+            raise UsageError(f"--data {error}; nothing written") from None
+        try:
+            ft_calibration.check_physical(samples, config.world.sensor.range)
+            calibration = ft_calibration.fit_ft_calibration(samples)
+        except ft_calibration.FTCalibrationError as error:
+            raise UsageError(f"--data {data}: {error}; nothing written") from None
+        out.commit(calibration.to_toml())
+    finally:
+        out.discard()
     print(f"F/T calibration from {data}")
     for line in summary_lines(calibration):
         print(f"  {line}")
-    print(f"wrote {out}")
+    print(f"wrote {out.path}")
     return 0
 
 

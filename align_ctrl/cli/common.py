@@ -2,6 +2,12 @@
 
 from __future__ import annotations
 
+import contextlib
+import math
+import os
+import secrets
+import tempfile
+from collections.abc import Iterable, Iterator
 from pathlib import Path
 
 # Exit codes of `align-ctrl` (README.md, "Exit codes"; every command keeps to them).
@@ -24,16 +30,269 @@ class UsageError(Exception):
     """Bad command-line input; the message says which argument and how to fix it."""
 
 
-def output_path(value: str, flag: str, suffixes: set[str]) -> Path:
-    """Validate an output file name (suffix, not a directory) and create its parent folder."""
+def add_force_argument(parser, what: str = "the output file(s)") -> None:
+    """``--force``: the one way to let a command replace an output that already exists."""
+    parser.add_argument(
+        "--force", action="store_true", help=f"overwrite {what} if they exist (default: refuse)"
+    )
+
+
+def _same_file(a: Path, b: Path) -> bool:
+    try:
+        return a.exists() and b.exists() and os.path.samefile(a, b)
+    except OSError:
+        return False
+
+
+def _probe_folder(folder: Path, flag: str, value: str) -> None:
+    """Create ``folder`` (and its parents) and check that a file can be made in it, now, before
+    any work starts; a UsageError naming ``flag`` otherwise."""
+    for parent in (folder, *folder.parents):
+        if parent.exists() or parent.is_symlink():
+            if not parent.is_dir():
+                raise UsageError(
+                    f"{flag} {value!r}: {str(parent)!r} is a file, not a folder; give a path in"
+                    " a folder"
+                )
+            break
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        fd, probe = tempfile.mkstemp(prefix=".align-ctrl-", suffix=".probe", dir=folder)
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as error:
+        reason = error.strerror or type(error).__name__
+        raise UsageError(
+            f"{flag} {value!r}: cannot write in {str(folder)!r} ({reason}); give a path in a"
+            " folder you can write to"
+        ) from None
+
+
+def output_path(
+    value: str,
+    flag: str,
+    suffixes: set[str],
+    *,
+    force: bool | None = None,
+    inputs: Iterable[tuple[str, str | os.PathLike | None]] = (),
+) -> Path:
+    """Check an output file name before any work starts; returns it as a Path.
+
+    The name must end in one of ``suffixes`` and must not be a directory; its folder is created
+    and a file is made and removed in it (so an output under /proc, in a read-only folder or
+    below a regular file fails now, naming ``flag``, not after a simulation). ``inputs``
+    (``(flag, path)`` pairs, e.g. ``("--config", args.config)``) may not be the same file: an
+    output never replaces an input, even with ``--force``. ``force``: the command's ``--force``;
+    False refuses an existing output (a symlink too, even a dangling one: it is never written
+    through). ``None`` is for commands without ``--force`` yet (no check of existence). Write
+    the output with :func:`atomic_path` or :func:`write_atomic`.
+    """
+    if not value or not str(value).strip():
+        raise UsageError(f"{flag}: the file name is empty; give a file name")
     path = Path(value)
     if path.suffix.lower() not in suffixes:
         wanted = ", ".join(sorted(suffixes))
         raise UsageError(f"{flag} {value!r}: the file name must end in one of {wanted}")
-    if path.exists() and path.is_dir():
+    for input_flag, input_path in inputs:
+        if input_path is not None and _same_file(path, Path(input_path)):
+            raise UsageError(
+                f"{flag} {value!r} is the same file as {input_flag} {str(input_path)!r}: an"
+                " output never replaces an input; give another file name"
+            )
+    if path.is_dir() and not path.is_symlink():
         raise UsageError(f"{flag} {value!r} is a directory; give a file name")
-    path.parent.mkdir(parents=True, exist_ok=True)
+    if path.exists() or path.is_symlink():
+        if path.is_symlink() and force is not None:
+            if not force:
+                raise UsageError(
+                    f"{flag} {value!r} exists (a symbolic link); it is never written through."
+                    " Give another file name, or add --force to replace the link itself"
+                )
+        elif not path.is_file():
+            raise UsageError(f"{flag} {value!r} exists and is not a regular file; give a file name")
+        elif force is False:
+            raise UsageError(
+                f"{flag} {value!r} exists; add --force to overwrite it, or give another file name"
+            )
+    _probe_folder(path.parent, flag, value)
     return path
+
+
+def output_folder(value: str, flag: str) -> Path:
+    """Check an output folder before any work starts (not a file, below no file, writable;
+    created if missing): a UsageError naming ``flag`` otherwise."""
+    if not value or not str(value).strip():
+        raise UsageError(f"{flag}: the folder name is empty; give a folder")
+    path = Path(value)
+    if path.exists() and not path.is_dir():
+        raise UsageError(f"{flag} {value!r} is a file; give a folder")
+    _probe_folder(path, flag, value)
+    return path
+
+
+def _reserve(folder: Path, stem: str, suffix: str) -> Path:
+    """A new, empty file in ``folder`` created with O_EXCL and O_NOFOLLOW (never an existing
+    file, never through a symbolic link)."""
+    flags = os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_NOFOLLOW", 0)
+    flags |= getattr(os, "O_CLOEXEC", 0)
+    for _ in range(100):
+        candidate = folder / f".{stem}.{secrets.token_hex(4)}.tmp{suffix}"
+        try:
+            fd = os.open(candidate, flags, 0o666)
+        except FileExistsError:
+            continue
+        os.close(fd)
+        return candidate
+    raise FileExistsError(f"cannot make a temporary file in {folder}")
+
+
+def _fsync_folder(folder: Path) -> None:
+    with contextlib.suppress(OSError):  # not every filesystem lets a folder be fsynced
+        fd = os.open(folder, os.O_RDONLY)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+
+
+class _Appeared(UsageError):
+    """The output appeared while the command ran; the new one was kept under another name."""
+
+    def __init__(self, path: Path, tmp: Path) -> None:
+        super().__init__(
+            f"{str(path)!r} appeared while this command ran; the new output is kept in"
+            f" {str(tmp)!r}. Rename it, or rerun with --force"
+        )
+
+
+def _commit(tmp: Path, path: Path, force: bool) -> None:
+    """Move the finished ``tmp`` onto ``path``: atomically; without ``force`` never over a
+    file that appeared meanwhile (a hard link fails on an existing name)."""
+    with contextlib.suppress(OSError), open(tmp, "rb+") as handle:
+        os.fsync(handle.fileno())
+    if force:
+        os.replace(tmp, path)
+    else:
+        try:
+            os.link(tmp, path, follow_symlinks=False)
+        except FileExistsError:
+            raise _Appeared(path, tmp) from None
+        except OSError:  # no hard links on this filesystem: the plain rename
+            if path.exists() or path.is_symlink():
+                raise _Appeared(path, tmp) from None
+            os.replace(tmp, path)
+        else:
+            os.unlink(tmp)
+    _fsync_folder(path.parent)
+
+
+@contextlib.contextmanager
+def atomic_path(
+    path: str | os.PathLike, *, force: bool = True, in_place_if_new: bool = False
+) -> Iterator[Path]:
+    """A path to write an output to; on success it becomes ``path`` in one step.
+
+    The writer writes a new temporary file in the same folder (created with O_EXCL and
+    O_NOFOLLOW, keeping the suffix so that e.g. matplotlib picks the format), which is then
+    renamed onto ``path``: an existing output stays whole until the new one is complete, and
+    a failure leaves it untouched (the temporary file is removed). ``force=False`` never
+    replaces a file that appeared meanwhile. ``in_place_if_new``: when ``path`` does not exist
+    it is itself created (O_EXCL, O_NOFOLLOW) and written in place, so a run log flushed as it
+    goes survives a kill; it is kept on failure too (it holds what was recorded)."""
+    path = Path(path)
+    if in_place_if_new and not (path.exists() or path.is_symlink()):
+        flags = os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_NOFOLLOW", 0)
+        try:
+            os.close(os.open(path, flags, 0o666))
+        except FileExistsError:
+            pass  # appeared meanwhile: the temporary file below
+        else:
+            yield path
+            return
+    tmp = _reserve(path.parent, path.stem, path.suffix)
+    try:
+        yield tmp
+        _commit(tmp, path, force)
+    except _Appeared:
+        raise  # the new output is kept in tmp (the message says where)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            tmp.unlink()
+        raise
+
+
+def write_atomic(path: str | os.PathLike, data: bytes | str, *, force: bool = True) -> None:
+    """Write ``data`` (str: UTF-8) to ``path`` through :func:`atomic_path`."""
+    body = data.encode("utf-8") if isinstance(data, str) else data
+    with atomic_path(path, force=force) as tmp, open(tmp, "wb") as handle:
+        handle.write(body)
+        handle.flush()
+        os.fsync(handle.fileno())
+
+
+def finite(
+    value: float,
+    flag: str,
+    *,
+    low: float | None = None,
+    high: float | None = None,
+    what: str = "a number",
+) -> float:
+    """``value`` of ``flag`` if finite and within [low, high]; a UsageError naming the flag."""
+    ok = isinstance(value, int | float) and math.isfinite(value)
+    if ok and low is not None and value < low:
+        ok = False
+    if ok and high is not None and value > high:
+        ok = False
+    if not ok:
+        span = ""
+        if low is not None and high is not None:
+            span = f" in [{low:g}, {high:g}]"
+        elif low is not None:
+            span = f" >= {low:g}"
+        elif high is not None:
+            span = f" <= {high:g}"
+        raise UsageError(f"{flag} {value!r}: give {what}, finite{span}")
+    return value
+
+
+# Noise seeds: numpy's generators take 0 <= seed; 2**63 bounds what a TOML integer can carry.
+MAX_SEED = 2**63 - 1
+
+
+def check_seed(value: int | None, flag: str = "--seed") -> int | None:
+    """A noise seed given on the command line: an integer in [0, 2**63)."""
+    if value is not None and not 0 <= value <= MAX_SEED:
+        raise UsageError(f"{flag} {value}: a seed is an integer from 0 to {MAX_SEED}")
+    return value
+
+
+def usable_cpus() -> int:
+    """The CPUs this process may run on (its affinity), at least 1."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except (AttributeError, OSError):
+        return max(1, os.cpu_count() or 1)
+
+
+# More worker processes than this many per usable CPU only thrash (each holds numpy, pinocchio
+# and OSQP, ~150 MB): a limit of the command line, not a parameter of the controller.
+WORKERS_PER_CPU = 4
+
+
+def check_workers(value: int | None, flag: str = "--workers") -> int | None:
+    """``--workers``: 0 (this process) up to :data:`WORKERS_PER_CPU` × the usable CPUs."""
+    if value is None:
+        return None
+    cap = WORKERS_PER_CPU * usable_cpus()
+    if value < 0:
+        raise UsageError(f"{flag} {value}: give 0 (this process) or more")
+    if value > cap:
+        raise UsageError(
+            f"{flag} {value}: this machine has {usable_cpus()} usable CPU(s); give at most"
+            f" {cap} ({WORKERS_PER_CPU} per CPU), or leave {flag} out for one per CPU"
+        )
+    return value
 
 
 def add_config_arguments(parser, what: str = "the configuration") -> None:

@@ -3,10 +3,24 @@
 from __future__ import annotations
 
 import argparse
+import math
 
-from align_ctrl.cli.common import UsageError, output_path
+from align_ctrl.cli.common import (
+    UsageError,
+    add_force_argument,
+    atomic_path,
+    finite,
+    output_path,
+)
 
 FIGURE_SUFFIXES = {".png", ".pdf", ".svg"}
+# Limits of the command line, not parameters of the model: a figure's curve needs no more
+# than this many samples per half turn (the default is 721; 1e9 took 18.7 GB before it was
+# refused), and a figure holds at most this many loops.
+MAX_SAMPLES = 100_000
+MAX_LOOPS = 50
+# |n| below tan 60°: the contact model's small-angle regime is left far behind already.
+MAX_N = math.sqrt(3.0)
 
 
 def add_parser(sub) -> None:
@@ -35,19 +49,44 @@ def add_parser(sub) -> None:
         default=None,
         help="misalignment of the full-turn panel (default 0.03 -0.04)",
     )
-    fig.add_argument("--samples", type=int, default=721, help="samples per half turn")
+    fig.add_argument(
+        "--samples", type=int, default=721, help=f"samples per half turn (16 to {MAX_SAMPLES})"
+    )
+    add_force_argument(fig)
     fig.set_defaults(handler=run)
+
+
+def _check_numbers(args: argparse.Namespace) -> None:
+    """Every number of the command line: finite, |n| < tan 60°, sizes within their limits."""
+    if not 16 <= args.samples <= MAX_SAMPLES:
+        raise UsageError(
+            f"--samples {args.samples}: use 16 to {MAX_SAMPLES} samples per half turn"
+            " (the default 721 draws smooth curves)"
+        )
+    finite(args.n1, "--n1", low=-MAX_N, high=MAX_N, what="a misalignment component")
+    for value in args.n2 or ():
+        finite(value, "--n2", low=-MAX_N, high=MAX_N, what="misalignment components")
+    if args.n2 is not None and len(args.n2) > MAX_LOOPS:
+        raise UsageError(f"--n2: {len(args.n2)} values; give at most {MAX_LOOPS} loops")
+    for value in args.full_turn_n or ():
+        finite(value, "--full-turn-n", low=-MAX_N, high=MAX_N, what="a misalignment")
 
 
 def run(args: argparse.Namespace) -> int:
     from align_ctrl import figures
     from align_ctrl.config import load_config
 
+    _check_numbers(args)
+    if args.csv and args.name != "torque-ellipses":
+        raise UsageError("--csv is only available for torque-ellipses")
+    inputs = [("--config", args.config)]
+    out = output_path(args.out, "--out", FIGURE_SUFFIXES, force=args.force, inputs=inputs)
+    csv_path = (
+        output_path(args.csv, "--csv", {".csv"}, force=args.force, inputs=inputs)
+        if args.csv
+        else None
+    )
     model = load_config(args.config).contact.to_model()
-    out = output_path(args.out, "--out", FIGURE_SUFFIXES)
-    csv_path = output_path(args.csv, "--csv", {".csv"}) if args.csv else None
-    if args.samples < 16:
-        raise UsageError(f"--samples {args.samples}: use at least 16 samples per curve")
     if args.full_turn_n is None:
         args.full_turn_n = list(figures.FULL_TURN_N)
 
@@ -61,9 +100,11 @@ def run(args: argparse.Namespace) -> int:
         full = figures.torque_loops(
             model, [tuple(args.full_turn_n)], (-np.pi, np.pi), 2 * args.samples, "full"
         )[0]
-        figures.draw_torque_ellipses(model, half, full, out)
+        with atomic_path(out, force=args.force) as tmp:
+            figures.draw_torque_ellipses(model, half, full, tmp)
         if csv_path is not None:
-            figures.write_loops_csv([*half, full], csv_path)
+            with atomic_path(csv_path, force=args.force) as tmp:
+                figures.write_loops_csv([*half, full], tmp)
         print(f"wrote {out}" + (f" and {csv_path}" if csv_path else ""))
         scale = 2.0 * model.k * model.r_gripper * model.r_valve
         for loop in half:
@@ -77,9 +118,8 @@ def run(args: argparse.Namespace) -> int:
 
     if args.name == "theta-star":
         n_values = [(0.0, 0.2), (0.1, 0.2), (0.3, -0.3)]
-        figures.draw_theta_star(model, n_values, args.samples, out)
-        if csv_path is not None:
-            raise UsageError("--csv is only available for torque-ellipses")
+        with atomic_path(out, force=args.force) as tmp:
+            figures.draw_theta_star(model, n_values, args.samples, tmp)
         print(f"wrote {out}")
         return 0
     raise UsageError(f"unknown figure {args.name!r}")  # argparse's choices prevent this

@@ -9,6 +9,7 @@ Exit code 3 (``EXIT_STOPPED``) when the supervisor stopped the run, 0 when it co
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import math
 import sys
@@ -21,6 +22,8 @@ from align_ctrl.cli.common import (
     EXIT_STOPPED,
     UsageError,
     add_config_arguments,
+    add_force_argument,
+    atomic_path,
     load_effective,
     output_path,
 )
@@ -48,6 +51,7 @@ def add_parser(sub) -> None:
     p.add_argument("--seed", type=int, help="world.seed: sim only, noise seed")
     p.add_argument("--log", help="write every tick to an MCAP file (flushed every 100 ms)")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
+    add_force_argument(p, "the --log file")
     p.set_defaults(handler=run)
 
 
@@ -64,6 +68,15 @@ def run(args: argparse.Namespace) -> int:
             keys["world.seed"] = ("--seed", args.seed)
         return keys
 
+    # --log before anything else: exists without --force, the --config file itself, or an
+    # unwritable folder is a clean error before the configuration's devices are touched.
+    log_path = (
+        output_path(
+            args.log, "--log", {".mcap"}, force=args.force, inputs=[("--config", args.config)]
+        )
+        if args.log
+        else None
+    )
     effective = load_effective(args, flag_keys)
     config = effective.config
     if args.dry_run and not (math.isfinite(args.dry_run_s) and 0 < args.dry_run_s <= 600):
@@ -73,21 +86,29 @@ def run(args: argparse.Namespace) -> int:
             f"--lockstep: only with a simulated arm such as hardware.arm = 'sim' (a real arm,"
             f" here {config.hardware.arm!r}, keeps time)"
         )
-    log_path = output_path(args.log, "--log", {".mcap"}) if args.log else None
     devices = open_devices(config)
     log = None
     pipeline = None
+    outputs = contextlib.ExitStack()
     try:
         arm, sensor = devices.arm, devices.sensor
         pipeline, supervisor = prepare_loop(config, devices)
+        turn = None
         if args.dry_run:
             duration = args.dry_run_s
-        else:
-            duration = config.runner.turns * 2.0 * math.pi / abs(config.controller.turn_rate_rad_s)
+        else:  # a turn: it ends when done, or at the time limit (a stop that says so)
+            turn = config.runner.turns * 2.0 * math.pi
+            nominal = turn / abs(config.controller.turn_rate_rad_s)
+            duration = config.runner.max_turn_time_factor * nominal
         settings = runner_settings(config, realtime=not args.lockstep)
         if log_path is not None:
+            # A new log is written in place, flushed as it goes (a crash keeps it); one that
+            # replaces an old file (--force) is renamed over it once complete.
+            tmp = outputs.enter_context(
+                atomic_path(log_path, force=args.force, in_place_if_new=True)
+            )
             log = open_closed_loop_log(
-                log_path,
+                tmp,
                 config={
                     "config": config.model_dump(mode="json"),
                     "controller": config.controller.mode,
@@ -105,13 +126,17 @@ def run(args: argparse.Namespace) -> int:
             world_step=devices.world_step,
             log=log,
             move=not args.dry_run,
+            turn_rad=turn,
         )
     finally:
-        if log is not None:
-            log.close()
-        if pipeline is not None:
-            pipeline.close()
-        devices.close()
+        try:
+            if log is not None:
+                log.close()
+        finally:
+            outputs.close()  # the log in its place (also after a stop or an error)
+            if pipeline is not None:
+                pipeline.close()
+            devices.close()
     summary = _summary(config, args, result, pipeline, supervisor, sensor, devices, effective)
     if args.json:
         print(json.dumps(summary, allow_nan=False, default=str))

@@ -17,7 +17,13 @@ import math
 import sys
 from pathlib import Path
 
-from align_ctrl.cli.common import UsageError, add_config_arguments, load_effective
+from align_ctrl.cli.common import (
+    UsageError,
+    add_config_arguments,
+    add_force_argument,
+    load_effective,
+    output_folder,
+)
 
 
 def add_parser(sub) -> None:
@@ -65,6 +71,7 @@ def add_parser(sub) -> None:
         action="store_true",
         help="print the JSON result to stdout (the table then goes to stderr)",
     )
+    add_force_argument(estimator, "the files in --out-dir")
     estimator.set_defaults(handler=run)
 
     controller = names.add_parser(
@@ -94,6 +101,7 @@ def add_parser(sub) -> None:
         action="store_true",
         help="print the JSON summary to stdout (the table then goes to stderr)",
     )
+    add_force_argument(controller, "the files in --out-dir")
     controller.set_defaults(handler=run_controller)
 
     sim = names.add_parser(
@@ -211,21 +219,29 @@ def add_parser(sub) -> None:
     envelope.set_defaults(handler=run_envelope)
 
 
-def _out_dir(value: str | None) -> Path | None:
+def _out_dir(
+    value: str | None, stem: str | None = None, force: bool = False, suffixes: tuple = ()
+) -> Path | None:
+    """--out-dir checked before the benchmark runs: a folder that can be written (created),
+    without the benchmark's files ``stem`` + ``suffixes`` unless ``force``."""
     if value is None:
         return None
-    out_dir = Path(value)
-    if out_dir.exists() and not out_dir.is_dir():
-        raise UsageError(f"--out-dir {value!r} is a file; give a directory")
+    out_dir = output_folder(value, "--out-dir")
+    existing = [out_dir / f"{stem}{s}" for s in suffixes if (out_dir / f"{stem}{s}").exists()]
+    if existing and not force:
+        raise UsageError(
+            f"--out-dir {value!r}: {', '.join(map(str, existing))} exist(s); give another"
+            " directory or --force"
+        )
     return out_dir
 
 
 def run(args: argparse.Namespace) -> int:
     if args.seeds is not None and args.seeds < 1:
         raise UsageError(f"--seeds {args.seeds}: use at least 1 seed")
-    out_dir = _out_dir(args.out_dir)
-
     from sim.bench import estimator
+
+    out_dir = _out_dir(args.out_dir, estimator.OUTPUT_STEM, args.force, (".json", ".csv", ".png"))
 
     config = estimator.quick_config(args.seeds) if args.quick else estimator.full_config(args.seeds)
     report = sys.stderr if args.json else sys.stdout
@@ -247,9 +263,9 @@ def run(args: argparse.Namespace) -> int:
 def run_controller(args: argparse.Namespace) -> int:
     if not (1 <= args.ticks <= 1_000_000):
         raise UsageError(f"--ticks {args.ticks}: give 1 to 1000000 ticks")
-    out_dir = _out_dir(args.out_dir)
-
     from sim.bench import closed_loop
+
+    out_dir = _out_dir(args.out_dir, closed_loop.OUTPUT_STEM, args.force, (".json", ".csv"))
 
     config = closed_loop.ControllerBenchConfig(ticks=args.ticks)
     report = sys.stderr if args.json else sys.stdout

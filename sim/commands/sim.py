@@ -10,9 +10,11 @@ run, 0 when every run completed its turn.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import math
 import sys
+from pathlib import Path
 
 from align_ctrl.cli.common import (
     EXIT_CODES_HELP,
@@ -20,6 +22,10 @@ from align_ctrl.cli.common import (
     EXIT_STOPPED,
     UsageError,
     add_config_arguments,
+    add_force_argument,
+    atomic_path,
+    check_seed,
+    finite,
     load_effective,
     output_path,
 )
@@ -104,8 +110,63 @@ def add_parser(sub) -> None:
     )
     p.add_argument("--json", action="store_true", help="print the metrics as JSON")
     p.add_argument("--plot", help="write misalignment/force/torque plots (.png, .pdf, .svg)")
-    p.add_argument("--log", help="write every tick to an MCAP file (opens in Foxglove)")
+    p.add_argument(
+        "--log",
+        help="write every tick to an MCAP file (opens in Foxglove; with --controller all one"
+        " file per controller, NAME-<controller>.mcap)",
+    )
+    add_force_argument(p, "the --plot and --log files")
     p.set_defaults(handler=run)
+
+
+PLOT_SUFFIXES = {".png", ".pdf", ".svg"}
+# Flags that take plain numbers: each must be finite (NaN or inf would reach the simulation).
+_FLOAT_FLAGS = (
+    "misalignment_deg",
+    "misalignment_direction_deg",
+    "offset_mm",
+    "turns",
+    "torque_bias_nm",
+    "sensor_yaw_error_deg",
+    "k_factor",
+    "latency_ms",
+    "admittance_gain",
+)
+
+
+def _check_numbers(args: argparse.Namespace) -> None:
+    for name in _FLOAT_FLAGS:
+        value = getattr(args, name)
+        flag = "--" + name.replace("_", "-")
+        for item in value if isinstance(value, list) else [value]:
+            if item is not None:
+                finite(item, flag)
+    check_seed(args.seed)
+
+
+def _log_paths(log_path: Path, names: tuple[str, ...]) -> list[Path]:
+    """The run log of each controller: the --log file itself, or NAME-<controller>.mcap."""
+    if len(names) == 1:
+        return [log_path]
+    return [log_path.with_name(f"{log_path.stem}-{name}{log_path.suffix}") for name in names]
+
+
+def _outputs(args: argparse.Namespace) -> tuple[Path | None, Path | None]:
+    """--plot and --log, checked before anything runs (exists without --force, same file as
+    --config, unwritable folder: a clean error naming the flag)."""
+    inputs = [("--config", args.config)]
+    plot = (
+        output_path(args.plot, "--plot", PLOT_SUFFIXES, force=args.force, inputs=inputs)
+        if args.plot
+        else None
+    )
+    log_path = None
+    if args.log:
+        log_path = output_path(args.log, "--log", {".mcap"}, force=args.force, inputs=inputs)
+        if args.controller == "all":
+            for path in _log_paths(log_path, MODES):
+                output_path(str(path), "--log", {".mcap"}, force=args.force, inputs=inputs)
+    return plot, log_path
 
 
 def _fmt(value, spec) -> str:
@@ -207,6 +268,8 @@ def run(args: argparse.Namespace) -> int:
     from align_ctrl.runlog import open_closed_loop_log
     from sim.closed_loop import run_closed_loop, sensor_transport, to_record
 
+    _check_numbers(args)
+    plot, log_path = _outputs(args)
     # The world and the controller both come from the one configuration; each flag sets one
     # of its keys (and the run says so).
     effective = load_effective(args, lambda base: _flag_keys(args, base))
@@ -215,27 +278,22 @@ def run(args: argparse.Namespace) -> int:
         transport = sensor_transport(config)
     except ValueError as error:
         raise UsageError(str(error)) from None
-    plot = output_path(args.plot, "--plot", {".png", ".pdf", ".svg"}) if args.plot else None
-    log_path = output_path(args.log, "--log", {".mcap"}) if args.log else None
     names = MODES if args.controller == "all" else (config.controller.mode,)
     limits = config.robot.kinematics()  # joint limits are the same on every model
     results, records = {}, {}
-    for name in names:
-        log = None
-        if log_path is not None:
-            path = (
-                log_path
-                if len(names) == 1
-                else log_path.with_name(f"{log_path.stem}-{name}{log_path.suffix}")
-            )
-            log = open_closed_loop_log(
-                path, config={"config": config.model_dump(mode="json"), "controller": name}
-            )
-        try:
+    log_paths = _log_paths(log_path, names) if log_path is not None else [None] * len(names)
+    for name, path in zip(names, log_paths, strict=True):
+        with contextlib.ExitStack() as stack:
+            log = None
+            if path is not None:
+                # A new log is written in place (flushed as it goes, a kill keeps it); one that
+                # replaces an old file (--force) is renamed over it once complete.
+                tmp = stack.enter_context(atomic_path(path, force=args.force, in_place_if_new=True))
+                log = open_closed_loop_log(
+                    tmp, config={"config": config.model_dump(mode="json"), "controller": name}
+                )
+                stack.callback(log.close)
             outcome = run_closed_loop(config.overlay({"controller.mode": name}), log=log)
-        finally:
-            if log is not None:
-                log.close()
         record = to_record(outcome, limits.lower_limits, limits.upper_limits)
         metrics = closed_loop_metrics(record, name, wall_s=outcome.wall_s)
         metrics = {
@@ -248,7 +306,8 @@ def run(args: argparse.Namespace) -> int:
         results[name], records[name] = metrics, record
     stopped = [name for name in names if results[name]["stopped"]]
     if plot is not None:
-        draw_closed_loop(records, plot)
+        with atomic_path(plot, force=args.force) as tmp:
+            draw_closed_loop(records, tmp)
     if args.json:
         body = results[names[0]] if len(names) == 1 else results
         print(json.dumps(body, allow_nan=False))

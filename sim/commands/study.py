@@ -14,9 +14,87 @@ import re
 import sys
 from pathlib import Path
 
-from align_ctrl.cli.common import UsageError, add_set_argument, set_overrides
+from align_ctrl.cli.common import (
+    UsageError,
+    add_set_argument,
+    check_workers,
+    output_folder,
+    set_overrides,
+)
 
-_ADDRESS = re.compile(r"[a-z][a-z0-9+]*://[^\s/]+:\d+")
+_ADDRESS = re.compile(r"(tcp|tls)://[^\s/]+:\d+")
+
+
+def add_scheduler_arguments(parser) -> None:
+    """``--scheduler`` and the TLS files of a ``tls://`` scheduler (study and tune)."""
+    parser.add_argument(
+        "--scheduler",
+        metavar="tcp://HOST:PORT",
+        help="run on a Dask cluster at this scheduler (needs pip install"
+        ' "align-ctrl[study]"). Dask runs pickled code: tcp:// only on a trusted network;'
+        " otherwise tls://HOST:PORT with --tls-ca-file, --tls-cert and --tls-key",
+    )
+    parser.add_argument(
+        "--tls-ca-file", metavar="FILE", help="tls:// scheduler: the CA certificate (PEM)"
+    )
+    parser.add_argument(
+        "--tls-cert", metavar="FILE", help="tls:// scheduler: this client's certificate (PEM)"
+    )
+    parser.add_argument(
+        "--tls-key", metavar="FILE", help="tls:// scheduler: this client's private key (PEM)"
+    )
+
+
+def scheduler_arguments(args: argparse.Namespace) -> tuple[str | None, object]:
+    """(--scheduler, its distributed Security or None), checked: tcp:// or tls://, the TLS
+    files with tls:// only and all three of them, each readable; --workers excluded."""
+    from sim.study.runner import StudyInputError, dask_security
+
+    tls_given = [
+        flag
+        for flag, value in (
+            ("--tls-ca-file", args.tls_ca_file),
+            ("--tls-cert", args.tls_cert),
+            ("--tls-key", args.tls_key),
+        )
+        if value is not None
+    ]
+    if args.scheduler is None:
+        if tls_given:
+            raise UsageError(
+                f"{tls_given[0]}: the TLS files are for a tls:// scheduler; add --scheduler"
+                " tls://HOST:PORT, or leave them out"
+            )
+        return None, None
+    if args.workers is not None:
+        raise UsageError(
+            "--workers and --scheduler exclude each other: the Dask cluster brings its own"
+            " workers; leave out --workers"
+        )
+    if not _ADDRESS.fullmatch(args.scheduler):
+        raise UsageError(
+            f"--scheduler {args.scheduler!r}: give the scheduler's address as tcp://HOST:PORT"
+            " (trusted network) or tls://HOST:PORT"
+        )
+    if not args.scheduler.startswith("tls://"):
+        if tls_given:
+            raise UsageError(
+                f"{tls_given[0]} is for a tls:// scheduler; --scheduler {args.scheduler!r} is"
+                " plain TCP: write tls://HOST:PORT, or leave out the --tls-* flags"
+            )
+        return args.scheduler, None
+    try:
+        security = dask_security(args.tls_ca_file, args.tls_cert, args.tls_key)
+    except StudyInputError as error:
+        raise UsageError(f"--scheduler {args.scheduler}: {error}") from None
+    return args.scheduler, security
+
+
+def study_folder(value: str | None, default: Path) -> Path:
+    """``--out`` (or ``default``): a folder that can be written, checked before any work."""
+    if value is None:
+        return output_folder(str(default), f"--out (default {str(default)!r})")
+    return output_folder(value, "--out")
 
 
 def add_base_set_argument(parser) -> None:
@@ -68,13 +146,10 @@ def add_parser(sub) -> None:
     p.add_argument(
         "--workers",
         type=int,
-        help="local worker processes (default: the CPU count; 0: run in this process)",
+        help="local worker processes (default: the CPU count; 0: run in this process; at most"
+        " 4 per usable CPU)",
     )
-    p.add_argument(
-        "--scheduler",
-        metavar="tcp://HOST:PORT",
-        help='run on a Dask cluster at this scheduler (needs pip install "align-ctrl[study]")',
-    )
+    add_scheduler_arguments(p)
     p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
     actions = p.add_subparsers(dest="study_action", metavar="ACTION")
     report = actions.add_parser(
@@ -88,17 +163,26 @@ def add_parser(sub) -> None:
 
 def _report(results_dir: str) -> int:
     from sim.study.report import write_report
+    from sim.study.runner import StudyInputError
 
     folder = Path(results_dir)
     if folder.is_file() and folder.suffix == ".csv":  # the results.csv itself is fine too
         folder, csv_path = folder.parent, folder
     else:
         csv_path = folder / "results.csv"
-    if not csv_path.is_file():
+    if not csv_path.exists():
         raise UsageError(
             f"RESULTS_DIR {results_dir!r} has no results.csv; give the --out folder of a study"
         )
-    written = write_report(csv_path, folder)
+    try:
+        written = write_report(csv_path, folder)
+    except StudyInputError as error:
+        raise UsageError(str(error)) from None
+    except OSError as error:
+        raise UsageError(
+            f"RESULTS_DIR {results_dir!r}: the report cannot be written"
+            f" ({error.strerror or error}: {error.filename}); give a folder you can write to"
+        ) from None
     print(f"wrote {len(written)} report file(s) in {folder}: {', '.join(p.name for p in written)}")
     return 0
 
@@ -113,22 +197,10 @@ def run(args: argparse.Namespace) -> int:
             "--config is required: a study TOML file (config/study.toml is the default"
             " 1,000-point study); or redraw a report with `align-ctrl study report DIR`"
         )
-    if args.workers is not None and args.workers < 0:
-        raise UsageError(f"--workers {args.workers}: give 0 (this process) or more")
-    if args.scheduler is not None:
-        if args.workers is not None:
-            raise UsageError(
-                "--workers and --scheduler exclude each other: the Dask cluster brings its own"
-                " workers; leave out --workers"
-            )
-        if not _ADDRESS.fullmatch(args.scheduler):
-            raise UsageError(
-                f"--scheduler {args.scheduler!r}: give the scheduler's address as tcp://HOST:PORT"
-            )
+    check_workers(args.workers)
+    scheduler, security = scheduler_arguments(args)
     spec, base = load_study(args)
-    out = Path(args.out) if args.out else Path("studies") / spec.study.name
-    if out.exists() and not out.is_dir():
-        raise UsageError(f"--out {str(out)!r} is a file; give a folder")
+    out = study_folder(args.out, Path("studies") / spec.study.name)
 
     def echo(message: str) -> None:
         print(message, file=sys.stderr, flush=True)
@@ -139,10 +211,11 @@ def run(args: argparse.Namespace) -> int:
             spec,
             out,
             workers=args.workers,
-            scheduler=args.scheduler,
+            scheduler=scheduler,
             progress=not args.no_progress,
             base=base,
             echo=echo,
+            security=security,
         )
     except StudyInputError as error:
         raise UsageError(str(error)) from None

@@ -3,9 +3,12 @@
 from __future__ import annotations
 
 import argparse
+import io
 import math
 
-from align_ctrl.cli.common import UsageError, output_path
+from align_ctrl.cli.common import UsageError
+
+MAX_POSES = 100_000  # a calibration records tens to hundreds; more cannot be meant
 
 
 def add_parser(sub) -> None:
@@ -14,12 +17,15 @@ def add_parser(sub) -> None:
         help="write a pose CSV measured on a simulated Gen3 with known calibration offsets",
     )
     p.add_argument("--out", required=True, help="pose CSV to write")
+    p.add_argument("--force", action="store_true", help="replace --out if it exists")
     p.add_argument(
         "--truth",
         help="TOML with the true [robot.calibration] (default config/calibration_table2.toml"
         " values: the paper's Table II)",
     )
-    p.add_argument("--poses", type=int, default=60, help="number of configurations")
+    p.add_argument(
+        "--poses", type=int, default=60, help=f"number of configurations (5 to {MAX_POSES})"
+    )
     p.add_argument("--sigma-position-mm", type=float, default=0.1, help="measurement noise, mm")
     p.add_argument("--sigma-rotation-deg", type=float, default=0.05, help="noise, deg")
     p.add_argument("--seed", type=int, default=0)
@@ -28,26 +34,39 @@ def add_parser(sub) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from align_ctrl.cli.outputs import _Output
     from align_ctrl.config import load_config, load_kinematic_calibration
     from align_ctrl.kinematic_calibration import write_pose_csv
     from align_ctrl.kinematics import PAPER_TABLE2
     from sim.poses import simulate_pose_measurements
 
-    if args.poses < 5:
-        raise UsageError(f"--poses {args.poses}: use at least 5 poses")
-    if args.sigma_position_mm < 0 or args.sigma_rotation_deg < 0:
-        raise UsageError("--sigma-position-mm and --sigma-rotation-deg must be >= 0")
+    if not 5 <= args.poses <= MAX_POSES:
+        raise UsageError(f"--poses {args.poses}: use 5 to {MAX_POSES} poses")
+    for flag, value in (
+        ("--sigma-position-mm", args.sigma_position_mm),
+        ("--sigma-rotation-deg", args.sigma_rotation_deg),
+    ):
+        if not (math.isfinite(value) and value >= 0):
+            raise UsageError(f"{flag} {value}: must be a finite number >= 0")
+    if args.seed < 0:
+        raise UsageError(f"--seed {args.seed}: must be >= 0")
     config = load_config(args.config)
     truth = load_kinematic_calibration(args.truth) if args.truth else PAPER_TABLE2
-    out = output_path(args.out, "--out", {".csv"})
-    data = simulate_pose_measurements(
-        truth,
-        n_poses=args.poses,
-        sigma_position_m=args.sigma_position_mm * 1e-3,
-        sigma_rotation_rad=math.radians(args.sigma_rotation_deg),
-        seed=args.seed,
-        tool_offset=config.robot.tool_offset,
-    )
-    write_pose_csv(out, data)
-    print(f"wrote {out}: {args.poses} poses")
+    inputs = {"--config": args.config, "--truth": args.truth}
+    out = _Output(args.out, "--out", {".csv"}, args.force, inputs)
+    try:
+        data = simulate_pose_measurements(
+            truth,
+            n_poses=args.poses,
+            sigma_position_m=args.sigma_position_mm * 1e-3,
+            sigma_rotation_rad=math.radians(args.sigma_rotation_deg),
+            seed=args.seed,
+            tool_offset=config.robot.tool_offset,
+        )
+        text = io.StringIO()
+        write_pose_csv(text, data)
+        out.commit(text.getvalue())
+    finally:
+        out.discard()
+    print(f"wrote {out.path}: {args.poses} poses")
     return 0

@@ -5,9 +5,21 @@ from __future__ import annotations
 import argparse
 import math
 
-from align_ctrl.cli.common import UsageError, output_path
+from align_ctrl.cli.common import (
+    UsageError,
+    add_force_argument,
+    atomic_path,
+    check_seed,
+    output_path,
+)
 
 DEFAULT_MISALIGNMENT = (0.0, 0.02)  # n2 varied as in the paper; 1.15° of tilt
+# Limits of the command line (not parameters of the model): a run file of more samples than
+# this (about 1 GB of text) or more turns cannot be meant; the sample rate of a real F/T
+# stream is at most a few kHz (Net F/T: 7 kHz).
+MAX_SAMPLES = 5_000_000
+MAX_TURNS = 10_000
+MAX_RATE_HZ = 100_000.0
 
 
 def add_parser(sub) -> None:
@@ -54,6 +66,7 @@ def add_parser(sub) -> None:
         "--theta0-deg", type=float, default=0.0, help="gripper angle θ at t = 0, degrees"
     )
     cmd.add_argument("--config", help="TOML configuration (default: embedded paper values)")
+    add_force_argument(cmd, "the --out file")
     cmd.set_defaults(handler=run)
 
 
@@ -82,19 +95,32 @@ def run(args: argparse.Namespace) -> int:
     from align_ctrl.runfile import write_run
     from sim.runfile import MINI40_SI_20_1_NOISE, simulate_run
 
-    model = load_config(args.config).contact.to_model()
-    out = output_path(args.out, "--out", {".csv"})
     n1, n2 = _misalignment(args)
     checks = (
-        ("--turns", args.turns, math.isfinite(args.turns) and args.turns != 0.0, "≠ 0"),
+        ("--turns", args.turns, args.turns != 0.0 and abs(args.turns) <= MAX_TURNS, "≠ 0"),
         ("--speed-rad-s", args.speed_rad_s, args.speed_rad_s > 0.0, "> 0"),
-        ("--rate-hz", args.rate_hz, args.rate_hz > 0.0, "> 0"),
+        ("--rate-hz", args.rate_hz, 0.0 < args.rate_hz <= MAX_RATE_HZ, "> 0"),
         ("--noise-scale", args.noise_scale, args.noise_scale >= 0.0, ">= 0"),
         ("--theta0-deg", args.theta0_deg, True, "finite"),
     )
+    limits = {"--turns": f", |turns| <= {MAX_TURNS}", "--rate-hz": f", <= {MAX_RATE_HZ:g}"}
     for flag, value, ok, wanted in checks:
         if not (ok and math.isfinite(value)):
-            raise UsageError(f"{flag} {value:g}: must be a finite number {wanted}")
+            raise UsageError(
+                f"{flag} {value:g}: must be a finite number {wanted}{limits.get(flag, '')}"
+            )
+    check_seed(args.seed)
+    samples = abs(args.turns) * 2.0 * math.pi / args.speed_rad_s * args.rate_hz
+    if samples > MAX_SAMPLES:
+        raise UsageError(
+            f"--turns {args.turns:g} at --speed-rad-s {args.speed_rad_s:g} and --rate-hz"
+            f" {args.rate_hz:g} is {samples:.3g} samples (more than {MAX_SAMPLES:,}); give"
+            " fewer turns, a higher speed or a lower rate"
+        )
+    out = output_path(
+        args.out, "--out", {".csv"}, force=args.force, inputs=[("--config", args.config)]
+    )
+    model = load_config(args.config).contact.to_model()
     try:
         record = simulate_run(
             n1,
@@ -109,7 +135,8 @@ def run(args: argparse.Namespace) -> int:
         )
     except ValueError as error:
         raise UsageError(str(error)) from None
-    write_run(out, record)
+    with atomic_path(out, force=args.force) as tmp:
+        write_run(tmp, record)
     print(
         f"wrote {out}: {record.samples} samples, {args.turns:g} turns at {args.speed_rad_s:g}"
         f" rad/s, n = ({n1:+.6f}, {n2:+.6f})"

@@ -7,8 +7,14 @@ import json
 import sys
 from pathlib import Path
 
-from align_ctrl.cli.common import UsageError
-from sim.commands.study import add_base_set_argument, load_study
+from align_ctrl.cli.common import EXIT_INTERRUPTED, UsageError, check_workers
+from sim.commands.study import (
+    add_base_set_argument,
+    add_scheduler_arguments,
+    load_study,
+    scheduler_arguments,
+    study_folder,
+)
 
 
 def add_parser(sub) -> None:
@@ -21,7 +27,8 @@ def add_parser(sub) -> None:
             "the median of --objective over them, a non-converged or stopped scenario counting "
             "as the penalty. Trials run --workers at a time on the study executor. Each trial "
             "is an overlay on the study's base configuration ([study] config, --set). Writes "
-            "trials.csv and best.json to --out."
+            "trials.csv and best.json to --out, the trials in Optuna's journal there"
+            " (optuna.journal): rerunning the same command resumes (--trials is the total)."
         ),
     )
     p.add_argument("--config", required=True, help="study TOML file with [random] ranges")
@@ -33,8 +40,13 @@ def add_parser(sub) -> None:
         help="metric to minimise: convergence_time_s (default), misalignment_final_deg, "
         "torque_rms_first_half_turn_Nm, settled_torque_Nm, peak_torque_Nm",
     )
-    p.add_argument("--workers", type=int, default=None, help="local processes (0: in process)")
-    p.add_argument("--scheduler", metavar="tcp://HOST:PORT", help="a Dask scheduler")
+    p.add_argument(
+        "--workers",
+        type=int,
+        default=None,
+        help="local processes (0: in process; at most 4 per usable CPU)",
+    )
+    add_scheduler_arguments(p)
     p.add_argument("--out", help="output folder (default: studies/<name>-tune)")
     p.set_defaults(handler=run)
 
@@ -45,10 +57,10 @@ def run(args: argparse.Namespace) -> int:
 
     if not 1 <= args.trials <= 100_000:
         raise UsageError(f"--trials {args.trials}: give 1 to 100000")
-    if args.workers is not None and args.workers < 0:
-        raise UsageError(f"--workers {args.workers}: give 0 (this process) or more")
+    check_workers(args.workers)
+    scheduler, security = scheduler_arguments(args)
     spec, base = load_study(args)
-    out = Path(args.out) if args.out else Path("studies") / f"{spec.study.name}-tune"
+    out = study_folder(args.out, Path("studies") / f"{spec.study.name}-tune")
     try:
         best = tune(
             spec,
@@ -56,11 +68,19 @@ def run(args: argparse.Namespace) -> int:
             args.trials,
             out,
             workers=args.workers,
-            scheduler=args.scheduler,
+            scheduler=scheduler,
             echo=lambda line: print(line, file=sys.stderr, flush=True),
             base=base,
+            security=security,
         )
     except StudyInputError as error:
         raise UsageError(str(error)) from None
+    except KeyboardInterrupt:
+        print(
+            f"\nalign-ctrl tune: interrupted; the finished trials are in {out}. Rerun the same"
+            " command to resume.",
+            file=sys.stderr,
+        )
+        return EXIT_INTERRUPTED
     print(json.dumps(best, indent=2))
     return 0

@@ -19,8 +19,8 @@ Definitions used throughout:
 from __future__ import annotations
 
 import csv
+import io
 import itertools
-import json
 import math
 from collections.abc import Sequence
 from pathlib import Path
@@ -28,9 +28,10 @@ from typing import Any
 
 import numpy as np
 
+from align_ctrl.cli.common import write_atomic
 from align_ctrl.figures import new_figure
 from sim.study.params import GAINS
-from sim.study.runner import STUDY_NAME, read_results
+from sim.study.runner import STUDY_NAME, read_manifest, read_results
 from sim.study.spec import GAIN_NAMES, SCENARIO_NAMES
 
 __all__ = ["FRONTS", "OBJECTIVES", "GainSet", "gain_sets", "pareto_front", "write_report"]
@@ -156,13 +157,14 @@ def _levels(values: list[float]) -> tuple[np.ndarray, list[str], np.ndarray]:
 
 
 def _write_csv(path: Path, header: Sequence[str], rows: Sequence[Sequence[Any]]) -> None:
-    with open(path, "w", newline="", encoding="utf-8") as handle:
-        writer = csv.writer(handle, lineterminator="\n")
-        writer.writerow(header)
-        for row in rows:
-            writer.writerow(
-                ["" if v is None else (repr(v) if isinstance(v, float) else v) for v in row]
-            )
+    buffer = io.StringIO()
+    writer = csv.writer(buffer, lineterminator="\n")
+    writer.writerow(header)
+    for row in rows:
+        writer.writerow(
+            ["" if v is None else (repr(v) if isinstance(v, float) else v) for v in row]
+        )
+    write_atomic(path, buffer.getvalue())
 
 
 def _base_line(study: dict[str, Any]) -> str:
@@ -308,20 +310,21 @@ def write_report(results_csv: str | Path, out_dir: str | Path) -> list[Path]:
     missing.
     """
     results_csv, out_dir = Path(results_csv), Path(out_dir)
-    if not results_csv.is_file():
+    if not (results_csv.exists() or results_csv.is_symlink()):
         raise FileNotFoundError(f"{results_csv} does not exist; run the study first")
     out_dir.mkdir(parents=True, exist_ok=True)
     rows = read_results(results_csv)
     study: dict[str, Any] = {}
-    if (results_csv.parent / STUDY_NAME).is_file():
-        study = json.loads((results_csv.parent / STUDY_NAME).read_text(encoding="utf-8"))
+    manifest = results_csv.parent / STUDY_NAME
+    if manifest.exists() or manifest.is_symlink():
+        study = read_manifest(manifest)  # StudyInputError naming the file if it is damaged
     name = study.get("name", results_csv.parent.name)
     written: list[Path] = []
     md = [f"# Gain study `{name}`", ""]
     if not rows:
         md.append("results.csv has no rows yet.")
         summary = out_dir / "summary.md"
-        summary.write_text("\n".join(md) + "\n", encoding="utf-8")
+        write_atomic(summary, "\n".join(md) + "\n")
         return [summary]
 
     sets = gain_sets(rows)
@@ -453,6 +456,6 @@ def write_report(results_csv: str | Path, out_dir: str | Path) -> list[Path]:
         md.append("No numeric gain varies: gain_effects.png not drawn.")
     md += ["", "## Files", "", *[f"- {p.name}" for p in written], "- summary.md", ""]
     summary = out_dir / "summary.md"
-    summary.write_text("\n".join(md), encoding="utf-8")
+    write_atomic(summary, "\n".join(md))
     written.append(summary)
     return written

@@ -70,9 +70,11 @@ __all__ = [
     "StudyError",
     "StudyInputError",
     "StudyRun",
+    "dask_security",
     "default_evaluate",
     "evaluate_full",
     "evaluate_reduced",
+    "read_manifest",
     "read_results",
     "run_study",
 ]
@@ -268,13 +270,16 @@ def _cell(value: Any) -> str:
 
 
 def _parse(name: str, text: str) -> Any:
+    """One cell of column ``name``; ValueError when it is not of the column's type."""
     if text == "":
         return None
     if name in _STR_COLUMNS:
         return text
     if name in _INT_COLUMNS:
         return int(text)
-    try:
+    if name in COLUMNS:
+        return float(text)
+    try:  # a column this version does not write: kept as it is when it is not a number
         return float(text)
     except ValueError:
         return text
@@ -286,58 +291,126 @@ def _split_complete(data: bytes) -> tuple[bytes, bytes]:
     return data[:cut], data[cut:]
 
 
-def _parse_csv(data: bytes, source: Path) -> tuple[list[str], list[dict[str, Any]]]:
-    text = data.decode("utf-8")
-    reader = csv.reader(io.StringIO(text, newline=""))
+_FIX_LINE = (
+    " Fix: delete that line (its point is then recomputed on the next run), or give another"
+    " --out folder."
+)
+
+
+def _decode(data: bytes, source: Path) -> str:
     try:
-        header = next(reader)
-    except StopIteration:
-        return [], []
-    rows = []
-    for line_no, cells in enumerate(reader, start=2):
-        if len(cells) != len(header):
+        return data.decode("utf-8")
+    except UnicodeDecodeError as error:
+        line_no = data.count(b"\n", 0, error.start) + 1
+        raise StudyInputError(
+            f"{source}, line {line_no}: not UTF-8 text (byte {data[error.start]:#04x}); the"
+            f" file was damaged or written by another program.{_FIX_LINE}"
+        ) from None
+
+
+def _typed_row(header: list[str], cells: list[str], source: Path, line_no: int) -> dict:
+    if len(cells) != len(header):
+        raise StudyInputError(
+            f"{source}, line {line_no}: {len(cells)} fields where the header has"
+            f" {len(header)}; the file was edited or written by another program.{_FIX_LINE}"
+        )
+    row = {}
+    for name, cell in zip(header, cells, strict=True):
+        try:
+            row[name] = _parse(name, cell)
+        except ValueError:
+            kind = "an integer" if name in _INT_COLUMNS else "a number"
             raise StudyInputError(
-                f"{source}, line {line_no}: {len(cells)} fields where the header has"
-                f" {len(header)}; the file was edited or written by another program. Fix:"
-                " delete that line (its point is then recomputed on the next run)."
-            )
-        rows.append({name: _parse(name, cell) for name, cell in zip(header, cells, strict=True)})
+                f"{source}, line {line_no}, column {name}: {cell[:40]!r} is not {kind}; the"
+                f" file was edited or written by another program.{_FIX_LINE}"
+            ) from None
+    return row
+
+
+def _parse_csv(data: bytes, source: Path) -> tuple[list[str], list[dict[str, Any]]]:
+    text = _decode(data, source)
+    reader = csv.reader(io.StringIO(text, newline=""), strict=True)
+    rows: list[dict[str, Any]] = []
+    try:
+        header = next(reader, [])
+        for cells in reader:
+            rows.append(_typed_row(header, cells, source, reader.line_num))
+    except csv.Error as error:
+        raise StudyInputError(
+            f"{source}, line {reader.line_num}: not a CSV row ({error}).{_FIX_LINE}"
+        ) from None
     return header, rows
+
+
+def _header(complete: bytes, source: Path) -> list[str]:
+    """The header row of a results file's complete lines ([] if there is none)."""
+    first = complete.split(b"\n", 1)[0]
+    try:
+        return next(csv.reader([_decode(first, source)], strict=True), [])
+    except csv.Error:
+        return []
+
+
+def _whole_row(tail: bytes, header: list[str], source: Path) -> bool:
+    """Whether ``tail`` (the file's last line, without its newline) is a whole row: all its
+    fields, each of its column's type (a write cut short has fewer, or a cut number)."""
+    if not header:
+        return False
+    try:
+        rows = list(csv.reader(io.StringIO(tail.decode("utf-8"), newline=""), strict=True))
+        if len(rows) != 1:
+            return False
+        _typed_row(header, rows[0], source, 0)
+    except (UnicodeDecodeError, csv.Error, StudyInputError):
+        return False
+    return True
+
+
+def _results_file(path: Path) -> None:
+    """``path`` must be a regular file (a folder or a device named results.csv is refused)."""
+    if path.is_symlink() or (path.exists() and not path.is_file()):
+        raise StudyInputError(
+            f"{path} is not a regular file (a folder, a link or a device); a study writes its"
+            f" rows there. Fix: move it away, or give another --out folder."
+        )
 
 
 def read_results(results_csv: str | Path) -> list[dict[str, Any]]:
     """The rows of a results.csv as typed dicts (None for empty cells), one per point.
 
-    A torn last line (a write cut off by a kill) is ignored; when a point has several rows
-    (it failed, then was retried) the last one is kept.
+    A torn last line (a write cut off by a kill) is ignored, unless it is a whole row that
+    only lacks its newline; when a point has several rows (it failed, then was retried) the
+    last one is kept. A damaged file (a line of other fields, a cell not of its column's type,
+    bytes that are not UTF-8) raises :class:`StudyInputError` naming the file and the line.
     """
     path = Path(results_csv)
-    complete, _torn = _split_complete(path.read_bytes())
-    _, rows = _parse_csv(complete, path)
+    _results_file(path)
+    try:
+        data = path.read_bytes()
+    except OSError as error:
+        raise StudyInputError(f"{path}: cannot be read ({error.strerror or error})") from None
+    complete, torn = _split_complete(data)
+    if torn and _whole_row(torn, _header(complete, path), path):
+        complete += torn + b"\n"
+    header, rows = _parse_csv(complete, path)
+    if header and "point_id" not in header:
+        raise StudyInputError(
+            f"{path} is not the results of a study: its columns ({', '.join(header[:4])}"
+            f"{', …' if len(header) > 4 else ''}) lack point_id. Fix: give the --out folder of"
+            " a study."
+        )
     latest: dict[str, dict[str, Any]] = {}
     for row in rows:
-        latest.pop(row["point_id"], None)  # re-insert: the order is that of the last rows
-        latest[row["point_id"]] = row
+        latest.pop(row.get("point_id"), None)  # re-insert: the order is that of the last rows
+        latest[row.get("point_id")] = row
     return list(latest.values())
 
 
-def _fsync_dir(path: Path) -> None:
-    with contextlib.suppress(OSError):  # not every filesystem lets a directory be fsynced
-        fd = os.open(path, os.O_RDONLY)
-        try:
-            os.fsync(fd)
-        finally:
-            os.close(fd)
-
-
 def _write_atomic(path: Path, data: bytes) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "wb") as handle:
-        handle.write(data)
-        handle.flush()
-        os.fsync(handle.fileno())
-    os.replace(tmp, path)
-    _fsync_dir(path.parent)
+    """A new temporary file (O_EXCL, never through a link) renamed onto ``path``."""
+    from align_ctrl.cli.common import write_atomic
+
+    write_atomic(path, data)
 
 
 class _ResultsFile:
@@ -346,10 +419,20 @@ class _ResultsFile:
     def __init__(self, path: Path, echo: Callable[[str], None]) -> None:
         self.path = path
         header_line = _rows_to_bytes([list(COLUMNS)])
+        _results_file(path)
         if not path.exists() or path.stat().st_size == 0:
             _write_atomic(path, header_line)  # atomic: the header is never half there
         data = path.read_bytes()
         complete, torn = _split_complete(data)
+        if torn and _whole_row(torn, _header(complete, path), path):
+            # A whole row that only lacks its newline (the file was cut just before it, or
+            # edited by hand): it is kept, and its newline added before anything is appended.
+            with open(path, "ab") as handle:
+                handle.write(b"\n")
+                handle.flush()
+                os.fsync(handle.fileno())
+            complete, torn = complete + torn + b"\n", b""
+            echo(f"added the missing newline at the end of {path} (its last row is kept)")
         if torn:
             # The last chunk's write was cut off by a kill: those points were not recorded
             # (the chunk is recomputed); everything before the tail is whole rows.
@@ -497,8 +580,55 @@ def _completed(futures: list[Future], executor: Executor) -> Iterator[Future]:
         yield from as_completed(futures)
 
 
+# The TLS files of a Dask scheduler, as the command line names them.
+TLS_FLAGS = {"ca_file": "--tls-ca-file", "cert": "--tls-cert", "key": "--tls-key"}
+
+
+def dask_security(
+    ca_file: str | os.PathLike | None, cert: str | os.PathLike | None, key: str | os.PathLike | None
+) -> Any:
+    """A ``distributed.security.Security`` for a ``tls://`` scheduler, from the user's files:
+    the CA certificate that signed the scheduler's, this client's certificate and its private
+    key (PEM). Encryption is required (no fall-back to plain TCP). StudyInputError names the
+    flag of a missing or unreadable file."""
+    files = {"ca_file": ca_file, "cert": cert, "key": key}
+    missing = [TLS_FLAGS[name] for name, value in files.items() if not value]
+    if missing:
+        raise StudyInputError(
+            f"a tls:// scheduler needs {', '.join(missing)}: give the CA certificate"
+            " (--tls-ca-file), this client's certificate (--tls-cert) and its key (--tls-key),"
+            " PEM files (docs/study.md, 'Dask: a trusted network, or TLS')"
+        )
+    for name, value in files.items():
+        path = Path(value)
+        try:
+            with open(path, "rb") as handle:
+                handle.read(1)
+        except OSError as error:
+            raise StudyInputError(
+                f"{TLS_FLAGS[name]} {str(value)!r}: cannot be read ({error.strerror or error});"
+                " give the PEM file"
+            ) from None
+    try:
+        from distributed.security import Security
+    except ImportError:
+        raise StudyInputError(
+            "a Dask scheduler needs the optional 'distributed' package. Fix:"
+            ' pip install "align-ctrl[study]" (or run on local processes: leave out --scheduler)'
+        ) from None
+    return Security(
+        tls_ca_file=str(ca_file),
+        tls_client_cert=str(cert),
+        tls_client_key=str(key),
+        require_encryption=True,
+    )
+
+
 @contextlib.contextmanager
-def _dask_executor(scheduler: Any) -> Iterator[tuple[Executor, str]]:
+def _dask_executor(scheduler: Any, security: Any = None) -> Iterator[tuple[Executor, str]]:
+    """A Dask executor on ``scheduler``. Dask sends pickled code to its workers, so a
+    scheduler must be on a trusted network, or reached over ``tls://`` with ``security``
+    (:func:`dask_security`), which is then required."""
     try:
         import distributed
     except ImportError:
@@ -508,22 +638,34 @@ def _dask_executor(scheduler: Any) -> Iterator[tuple[Executor, str]]:
         ) from None
     own_client = True
     if isinstance(scheduler, str):
+        tls = scheduler.startswith("tls://")
+        if tls and security is None:
+            raise StudyInputError(
+                f"the scheduler {scheduler} is tls:// but no TLS files were given: add"
+                " --tls-ca-file, --tls-cert and --tls-key (docs/study.md)"
+            )
+        if security is not None and not tls:
+            raise StudyInputError(
+                f"TLS files were given but the scheduler {scheduler} is not tls://; write its"
+                " address as tls://HOST:PORT (or leave out the --tls-* flags)"
+            )
+        kwargs = {"security": security} if security is not None else {}
         try:
-            client = distributed.Client(scheduler, timeout="20s")
-        except (OSError, TimeoutError) as error:
+            client = distributed.Client(scheduler, timeout="20s", **kwargs)
+        except (OSError, TimeoutError, ValueError) as error:
             raise StudyInputError(
                 f"cannot reach the Dask scheduler at {scheduler} ({error}). Fix: start it with"
                 " `dask scheduler` and its workers with `dask worker ADDRESS` (align-ctrl"
-                " installed on each), or check the address."
+                " installed on each), or check the address (and, for tls://, the certificates)."
             ) from None
     elif isinstance(scheduler, distributed.Client):
         client, own_client = scheduler, False
     elif hasattr(scheduler, "scheduler_address"):  # a LocalCluster or another cluster object
-        client = distributed.Client(scheduler)
+        client = distributed.Client(scheduler, **({"security": security} if security else {}))
     else:
         raise StudyInputError(
-            f"scheduler must be 'tcp://HOST:PORT', a distributed.Client or a cluster; got"
-            f" {type(scheduler).__name__}"
+            f"scheduler must be 'tcp://HOST:PORT', 'tls://HOST:PORT', a distributed.Client or a"
+            f" cluster; got {type(scheduler).__name__}"
         )
     try:
         # pure=False: two chunks with equal arguments are still two tasks (Dask would merge
@@ -535,9 +677,11 @@ def _dask_executor(scheduler: Any) -> Iterator[tuple[Executor, str]]:
 
 
 @contextlib.contextmanager
-def _executor(workers: int | None, scheduler: Any, chunks: int) -> Iterator[tuple[Executor, str]]:
+def _executor(
+    workers: int | None, scheduler: Any, chunks: int, security: Any = None
+) -> Iterator[tuple[Executor, str]]:
     if scheduler is not None:
-        with _dask_executor(scheduler) as pair:
+        with _dask_executor(scheduler, security) as pair:
             yield pair
         return
     if workers == 0:
@@ -565,7 +709,14 @@ def _locked(out_dir: Path) -> Iterator[None]:
     except ImportError:  # not POSIX: no lock (documented limitation)
         yield
         return
-    with open(out_dir / LOCK_NAME, "a+") as handle:
+    try:
+        handle = open(out_dir / LOCK_NAME, "a+")  # noqa: SIM115 (closed below)
+    except OSError as error:
+        raise StudyInputError(
+            f"{out_dir / LOCK_NAME} cannot be opened ({error.strerror or error}); the folder"
+            " was changed by another program. Fix: give another --out folder."
+        ) from None
+    with handle:
         try:
             fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
@@ -612,19 +763,54 @@ def _base_difference(recorded: dict[str, Any], base: AlignConfig) -> str:
     return f" Its base configuration differs in {listed or 'the embedded defaults'}."
 
 
+def read_manifest(study_json: Path) -> dict[str, Any]:
+    """The study.json of a results folder; StudyInputError naming the file when it is not one
+    (a folder, not UTF-8, not JSON, no spec hash)."""
+    fix = " Fix: give another --out folder, or restore the file."
+    if study_json.is_symlink() or not study_json.is_file():
+        raise StudyInputError(f"{study_json} is not a regular file (a folder or a link).{fix}")
+    try:
+        recorded = json.loads(study_json.read_bytes().decode("utf-8"))
+    except (OSError, ValueError) as error:  # UnicodeDecodeError, JSONDecodeError
+        reason = error.strerror if isinstance(error, OSError) else str(error)[:120]
+        raise StudyInputError(
+            f"{study_json} is unreadable ({reason}); it was edited or cut short.{fix}"
+        ) from None
+    if not isinstance(recorded, dict) or not isinstance(recorded.get("spec_hash"), str):
+        raise StudyInputError(
+            f"{study_json} is not the manifest of a study (no spec_hash); it was edited or"
+            f" written by another program.{fix}"
+        )
+    return recorded
+
+
+# What a study leaves in its folder before study.json exists (a run killed while starting).
+_STARTING = {LOCK_NAME, BASE_CONFIG_NAME}
+
+
+def _foreign_entries(out_dir: Path, base_toml: bytes) -> list[str]:
+    """Entries of a folder without study.json that this study would not have written, sorted
+    (a base_config.toml counts as its own only with exactly this base's text)."""
+    names = []
+    for entry in out_dir.iterdir():
+        name = entry.name
+        if name == LOCK_NAME or (name.startswith(".") and ".tmp" in name):
+            continue  # the lock, or a temporary file of an interrupted atomic write
+        if name == BASE_CONFIG_NAME and entry.is_file() and not entry.is_symlink():
+            with contextlib.suppress(OSError):
+                if entry.read_bytes() == base_toml:
+                    continue
+        names.append(name)
+    return sorted(names)
+
+
 def _check_study_json(
     out_dir: Path, spec: StudySpec, base: AlignConfig, digest: str, total: int
 ) -> None:
     study_json, results = out_dir / STUDY_NAME, out_dir / RESULTS_NAME
-    if study_json.exists():
-        try:
-            recorded = json.loads(study_json.read_text(encoding="utf-8"))
-            old = recorded["spec_hash"]
-        except (ValueError, KeyError, TypeError) as error:
-            raise StudyInputError(
-                f"{study_json} is unreadable ({error}); it was edited or cut short. Fix: give"
-                " another --out folder, or restore the file."
-            ) from None
+    if study_json.exists() or study_json.is_symlink():
+        recorded = read_manifest(study_json)
+        old = recorded["spec_hash"]
         if old != digest:
             raise StudyInputError(
                 f"{out_dir} holds results of a different study ({recorded.get('name')!r},"
@@ -634,15 +820,24 @@ def _check_study_json(
                 f" {out_dir} to start this study over."
             )
         return
-    if results.exists():
+    if results.exists() or results.is_symlink():
         raise StudyInputError(
             f"{results} exists without {STUDY_NAME}, so it cannot be checked against this"
             " study. Fix: give another --out folder."
         )
+    base_toml = to_toml(base).encode("utf-8")
+    foreign = _foreign_entries(out_dir, base_toml)
+    if foreign:
+        listed = ", ".join(foreign[:4]) + (", …" if len(foreign) > 4 else "")
+        raise StudyInputError(
+            f"--out {str(out_dir)!r} is not a study folder (no {STUDY_NAME}) and holds other"
+            f" files ({listed}); a study writes summary.md, results.csv and more there and"
+            " would replace them. Fix: give a new or empty --out folder."
+        )
     from align_ctrl import __version__
 
     # The base configuration first: a folder with study.json always has its base beside it.
-    _write_atomic(out_dir / BASE_CONFIG_NAME, to_toml(base).encode("utf-8"))
+    _write_atomic(out_dir / BASE_CONFIG_NAME, base_toml)
     body = {
         "format": 2,
         "name": spec.study.name,
@@ -677,6 +872,7 @@ def run_study(
     base: AlignConfig | None = None,
     echo: Callable[[str], None] | None = None,
     stream: TextIO | None = None,
+    security: Any = None,
 ) -> StudyRun:
     """Compute every point of ``spec`` not yet in ``out_dir/results.csv``; resumable.
 
@@ -685,8 +881,10 @@ def run_study(
         out_dir: Output folder; created if missing. Rerun with the same spec to resume.
         workers: Local worker processes (default: the CPU count, at most one per chunk);
             0 runs the chunks in this process. Ignored with ``scheduler``.
-        scheduler: ``"tcp://HOST:PORT"`` of a Dask scheduler, or a ``distributed.Client`` or
-            cluster object (e.g. a ``LocalCluster``); needs the optional ``distributed``.
+        scheduler: ``"tcp://HOST:PORT"`` or ``"tls://HOST:PORT"`` of a Dask scheduler, or a
+            ``distributed.Client`` or cluster object (e.g. a ``LocalCluster``); needs the
+            optional ``distributed``. Dask runs pickled code: a ``tcp://`` scheduler must be on
+            a trusted network.
         progress: Draw a progress bar on ``stream`` (stderr) when it is a terminal.
         evaluate: ``evaluate(points, turns, base) -> [metrics]``, replacing the path's
             evaluation (:func:`default_evaluate`): the hook for test doubles and other models.
@@ -698,6 +896,8 @@ def run_study(
             embedded defaults. The CLI passes the one of the study file with ``--set``.
         echo: Called with one-line status messages (start, dropped torn line); default none.
         stream: Where the progress bar goes (default ``sys.stderr``).
+        security: For a ``tls://`` scheduler (required there): a
+            ``distributed.security.Security``, e.g. :func:`dask_security`.
 
     Local workers are *spawned*: a script that calls this must do so under
     ``if __name__ == "__main__":`` (each worker imports the script's main module).
@@ -753,7 +953,10 @@ def run_study(
             computed = 0
             executor_name = "none (nothing to do)"
             if chunks:
-                with _executor(workers, scheduler, len(chunks)) as (executor, executor_name):
+                with _executor(workers, scheduler, len(chunks), security) as (
+                    executor,
+                    executor_name,
+                ):
                     note = f", retrying {retried} that failed before" if retried else ""
                     say(
                         f"study {spec.study.name}: {len(points)} points, {skipped} already in"

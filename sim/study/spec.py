@@ -66,6 +66,7 @@ from sim.study.params import (
 __all__ = [
     "GAIN_NAMES",
     "MAX_POINTS",
+    "MAX_POINT_TURNS",
     "PARAMETER_NAMES",
     "SCENARIO_NAMES",
     "RandomSection",
@@ -88,6 +89,10 @@ SCENARIO_NAMES: tuple[str, ...] = tuple(SCENARIO)
 # Column order of the parameters everywhere (CSV, reports): controller, gains, scenario.
 PARAMETER_NAMES: tuple[str, ...] = (*GAIN_NAMES, *SCENARIO_NAMES)
 MAX_POINTS = 1_000_000  # more than this is almost surely a typo in a grid
+# Simulated valve turns of a whole study (points × turns per episode): 1e6 one-turn points is
+# about 6 h on the reduced path of a 2-core machine (and months on the full path); more is
+# a typo, not a study.
+MAX_POINT_TURNS = 1_000_000
 DEFAULT_CHUNK_SIZE = {"reduced": 100, "full": 1}
 
 # Physical domains of the numeric parameters (those not listed are any finite number).
@@ -300,6 +305,12 @@ class StudySpec(_Strict):
             raise ValueError(
                 f"the study has {n:,} points (more than {MAX_POINTS:,}); shorten the lists in"
                 " [grid]/[scenarios] or lower random.n"
+            )
+        if n * self.study.turns > MAX_POINT_TURNS:
+            raise ValueError(
+                f"the study has {n:,} points of study.turns = {self.study.turns:g}:"
+                f" {n * self.study.turns:,.0f} simulated turns (more than {MAX_POINT_TURNS:,});"
+                " shorten the lists in [grid]/[scenarios], lower random.n or study.turns"
             )
         return self
 

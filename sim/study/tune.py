@@ -10,6 +10,16 @@ at a time through the same executor as the studies (spawned local processes or a
 cluster), with Optuna's ask/tell interface and a seeded TPE sampler, so a run is reproducible.
 ``optuna`` is an optional dependency (``pip install "align-ctrl[tune]"``).
 
+Resumable: the trials live in Optuna's own storage, a journal file in the output folder
+(``optuna.journal``, opened with ``load_if_exists=True``), and ``trials.csv`` is rewritten
+(atomically) from it after each batch, so a rerun of the same command continues where the
+last one stopped (``--trials`` is the total) instead of starting over; trials that were
+running when it was killed are marked failed and run again as new ones. The storage records
+what it tunes (a key over the search space, the scenarios, the objective and the base), and
+a folder of another tuning, or one that holds other files and no journal, is refused. The
+sampler of a resumed run is seeded with the study seed plus the number of trials already
+done: a resumed tuning is reproducible, but not the same search as one run without a break.
+
 Like a study point, a trial is an overlay on a base configuration (``base``: the study file's
 ``[study] config`` and ``--set``; see :mod:`sim.study.params`): the gains it samples, the
 fixed ones and the scenario's parameters replace their keys, every other key is the base's.
@@ -17,6 +27,7 @@ fixed ones and the scenario's parameters replace their keys, every other key is 
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 import os
@@ -25,8 +36,16 @@ from typing import Any
 
 import numpy as np
 
+from align_ctrl.cli.common import write_atomic
 from align_ctrl.config import AlignConfig
-from sim.study.runner import StudyInputError, _executor, base_changes, default_evaluate
+from sim.study.runner import (
+    LOCK_NAME,
+    StudyInputError,
+    _executor,
+    _locked,
+    base_changes,
+    default_evaluate,
+)
 from sim.study.spec import (
     StudySpec,
     _product,
@@ -36,7 +55,12 @@ from sim.study.spec import (
     study_seed,
 )
 
-__all__ = ["MINIMISED", "tune"]
+__all__ = ["JOURNAL_NAME", "MINIMISED", "TRIALS_NAME", "tune"]
+
+JOURNAL_NAME = "optuna.journal"  # Optuna's storage: every trial, the source of trials.csv
+TRIALS_NAME = "trials.csv"
+BEST_NAME = "best.json"
+_STUDY_NAME = "align-ctrl-tune"
 
 # Metrics a tuner may minimise (a failed scenario scores ``penalty``: see tune()).
 MINIMISED = (
@@ -64,6 +88,61 @@ def _evaluate_trial(evaluate, points, turns, base):
     return evaluate(points, turns, base)
 
 
+def _tuning_key(spec: StudySpec, objective: str, penalty: float, fixed: dict, base) -> str:
+    """What a tuning's trials depend on: search space, fixed gains, scenarios, path, turns,
+    objective, penalty, base configuration and seed."""
+    body = {
+        "ranges": {k: v.model_dump() for k, v in sorted(spec.random.ranges.items())},
+        "fixed": fixed,
+        "scenarios": spec.scenarios,
+        "path": spec.study.path,
+        "turns": float(spec.study.turns),
+        "objective": objective,
+        "penalty": repr(float(penalty)),
+        "base": config_digest(base),
+        "seed": study_seed(spec, base),
+    }
+    text = json.dumps(body, sort_keys=True, separators=(",", ":"), default=repr)
+    return hashlib.sha256(text.encode("utf-8")).hexdigest()
+
+
+def _check_folder(out: Path) -> None:
+    """A tuning folder: new, empty, or one with the journal (nothing else is overwritten)."""
+    if (out / JOURNAL_NAME).exists() or (out / JOURNAL_NAME).is_symlink():
+        journal = out / JOURNAL_NAME
+        if journal.is_symlink() or not journal.is_file():
+            raise StudyInputError(
+                f"{journal} is not a regular file (a folder or a link). Fix: give another --out"
+                " folder."
+            )
+        return
+    foreign = sorted(
+        e.name for e in out.iterdir() if e.name != LOCK_NAME and not e.name.startswith(".")
+    )
+    if foreign:
+        listed = ", ".join(foreign[:4]) + (", …" if len(foreign) > 4 else "")
+        raise StudyInputError(
+            f"--out {str(out)!r} is not a tuning folder (no {JOURNAL_NAME}) and holds other"
+            f" files ({listed}); tune would replace {TRIALS_NAME} and {BEST_NAME}. Fix: give a"
+            " new or empty --out folder."
+        )
+
+
+def _write_trials(path: Path, study, names: list[str]) -> None:
+    """trials.csv from the storage: one row per completed trial, by number."""
+    import optuna
+
+    lines = [",".join(names)]
+    for t in sorted(
+        study.get_trials(deepcopy=False, states=(optuna.trial.TrialState.COMPLETE,)),
+        key=lambda t: t.number,
+    ):
+        row = {"trial": t.number, "value": t.value, "failed": t.user_attrs.get("failed", 0)}
+        row.update(t.params)
+        lines.append(",".join(repr(row.get(n, "")) for n in names))
+    write_atomic(path, "\n".join(lines) + "\n")
+
+
 def tune(
     spec: StudySpec,
     objective: str,
@@ -75,9 +154,13 @@ def tune(
     echo=print,
     *,
     base: AlignConfig | None = None,
+    security: Any = None,
 ) -> dict[str, Any]:
     """Run ``trials`` Optuna trials on ``base`` (default: :func:`sim.study.spec.base_config`
     of ``spec``); writes ``trials.csv`` and ``best.json`` in ``out_dir``.
+
+    Resumes the tuning in ``out_dir`` (module docstring); ``trials`` is the total.
+    ``security``: for a ``tls://`` scheduler (:func:`sim.study.runner.dask_security`).
 
     ``penalty``: what a failed scenario scores (default: the episode's duration for
     ``convergence_time_s``, infinity for the other objectives).
@@ -114,62 +197,108 @@ def tune(
         turn_s = 2.0 * math.pi / abs(base.controller.turn_rate_rad_s)
         penalty = turns * turn_s if objective == "convergence_time_s" else math.inf
     evaluate = default_evaluate(spec.study.path, base)
-    sampler = optuna.samplers.TPESampler(seed=int(seed))
     optuna.logging.set_verbosity(optuna.logging.WARNING)
-    study = optuna.create_study(direction="minimize", sampler=sampler)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    rows: list[dict[str, Any]] = []
     names = ["trial", "value", "failed", *spec.random.ranges]
-    trials_csv = out / "trials.csv"
-    # Each trial's row is appended (and flushed) as it finishes: an interrupted tuning keeps
-    # every trial already run.
-    trials_csv.write_text(",".join(names) + "\n", encoding="utf-8")
-    with _executor(workers, scheduler, trials) as (executor, where):
-        # As many trials in flight as the executor has workers (TPE then proposes each batch
-        # from all the trials told so far).
-        if scheduler is not None:
-            width = 4
-        else:
-            width = max(1, os.cpu_count() or 1) if workers is None else max(1, workers)
-        echo(
-            f"tune: {trials} trials × {len(scenarios)} scenarios on {where}, minimising {objective}"
-        )
-        done = 0
-        while done < trials:
-            batch = [study.ask() for _ in range(min(width, trials - done))]
-            futures = []
-            for trial in batch:
-                gains = {
-                    name: trial.suggest_float(name, r.low, r.high, log=r.log)
-                    for name, r in spec.random.ranges.items()
-                }
-                points = [{**fixed, **gains, **s, "seed": s.get("seed", seed)} for s in scenarios]
-                futures.append(executor.submit(_evaluate_trial, evaluate, points, turns, base))
-            for trial, future in zip(batch, futures, strict=True):
-                results = future.result()
-                value = trial_value(results, objective, penalty)
-                study.tell(trial, value)
-                failed = sum(_failed(m) for m in results)
-                row = {"trial": trial.number, "value": value, "failed": failed, **trial.params}
-                rows.append(row)
-                with trials_csv.open("a", encoding="utf-8") as f:
-                    f.write(",".join(repr(row.get(n, "")) for n in names) + "\n")
-                    f.flush()
-                done += 1
-            best = study.best_trial
+    trials_csv = out / TRIALS_NAME
+    key = _tuning_key(spec, objective, penalty, fixed, base)
+    with _locked(out):
+        _check_folder(out)
+        study, done = _open_study(optuna, out / JOURNAL_NAME, key, int(seed))
+        if done:
+            echo(f"tune: resuming {out / JOURNAL_NAME}: {done} trial(s) already done")
+        _write_trials(trials_csv, study, names)
+        with _executor(workers, scheduler, max(1, trials - done), security) as (executor, where):
+            # As many trials in flight as the executor has workers (TPE then proposes each
+            # batch from all the trials told so far).
+            if scheduler is not None:
+                width = 4
+            else:
+                width = max(1, os.cpu_count() or 1) if workers is None else max(1, workers)
             echo(
-                f"  {done}/{trials} trials; best {objective} {best.value:.4g} with "
-                + ", ".join(f"{k} = {v:.4g}" for k, v in best.params.items())
+                f"tune: {trials} trials × {len(scenarios)} scenarios on {where}, minimising"
+                f" {objective}"
             )
+            while done < trials:
+                batch = [study.ask() for _ in range(min(width, trials - done))]
+                futures = []
+                for trial in batch:
+                    gains = {
+                        name: trial.suggest_float(name, r.low, r.high, log=r.log)
+                        for name, r in spec.random.ranges.items()
+                    }
+                    points = [
+                        {**fixed, **gains, **s, "seed": s.get("seed", seed)} for s in scenarios
+                    ]
+                    futures.append(executor.submit(_evaluate_trial, evaluate, points, turns, base))
+                for trial, future in zip(batch, futures, strict=True):
+                    results = future.result()
+                    value = trial_value(results, objective, penalty)
+                    trial.set_user_attr("failed", sum(_failed(m) for m in results))
+                    study.tell(trial, value)
+                    done += 1
+                # Every finished trial is in the journal; trials.csv is its readable copy.
+                _write_trials(trials_csv, study, names)
+                best = study.best_trial
+                echo(
+                    f"  {done}/{trials} trials; best {objective} {best.value:.4g} with "
+                    + ", ".join(f"{k} = {v:.4g}" for k, v in best.params.items())
+                )
     best = {
         "objective": objective,
         "value": study.best_value,
         "params": {**fixed, **study.best_params},
         "trials": trials,
+        "trials_done": done,
         "scenarios": len(scenarios),
         "path": spec.study.path,
         "base_config": {"digest": config_digest(base), "changes": base_changes(base)},
     }
-    (out / "best.json").write_text(json.dumps(best, indent=2) + "\n", encoding="utf-8")
+    write_atomic(out / BEST_NAME, json.dumps(best, indent=2) + "\n")
     return best
+
+
+def _open_study(optuna, journal: Path, key: str, seed: int):
+    """(Optuna study in the journal at ``journal``, trials completed), created if new; trials
+    left running by a killed run are marked failed; another tuning's journal is refused."""
+    from optuna.storages import JournalStorage
+    from optuna.storages.journal import JournalFileBackend
+
+    state = optuna.trial.TrialState
+    try:
+        storage = JournalStorage(JournalFileBackend(str(journal)))
+        try:
+            study_id = storage.get_study_id_from_name(_STUDY_NAME)
+        except KeyError:  # a new journal (or one cut short before its study was created)
+            study_id = None
+        trials = storage.get_all_trials(study_id, deepcopy=False) if study_id is not None else []
+        recorded = (
+            storage.get_study_user_attrs(study_id).get("key") if study_id is not None else None
+        )
+    except Exception as error:  # a damaged journal: Optuna's own errors vary by version
+        raise StudyInputError(
+            f"{journal} cannot be read as an Optuna journal ({type(error).__name__}:"
+            f" {str(error)[:200]}); it was damaged or written by another program. Fix: give"
+            " another --out folder, or restore the file."
+        ) from None
+    if recorded != key and (recorded is not None or trials):
+        raise StudyInputError(
+            f"{journal.parent} holds another tuning (other ranges, scenarios, objective, path,"
+            " turns or base configuration). Fix: give another --out folder, or delete"
+            f" {journal.parent} to start this tuning over."
+        )
+    for trial in trials:
+        if trial.state == state.RUNNING:  # its run was killed: it never reported
+            storage.set_trial_state_values(trial._trial_id, state=state.FAIL)
+    done = sum(t.state == state.COMPLETE for t in trials)
+    study = optuna.create_study(
+        study_name=_STUDY_NAME,
+        storage=storage,
+        sampler=optuna.samplers.TPESampler(seed=seed + done),
+        direction="minimize",
+        load_if_exists=True,
+    )
+    if recorded is None:
+        study.set_user_attr("key", key)
+    return study, done

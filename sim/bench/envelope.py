@@ -552,10 +552,12 @@ def _summary(rows: list[dict[str, Any]]) -> dict[str, Any]:
         }
 
     def worst(key: str) -> dict[str, Any] | None:
+        # Over the runs that servoed: a start refused before servoing keeps its initial
+        # figures, which say nothing of the controller.
         judged = [
             (r["estimator"]["metrics"][key], r)
             for r in rows
-            if _final(r["estimator"], key) is not None
+            if r["estimator"]["status"] != "refused" and _final(r["estimator"], key) is not None
         ]
         if not judged:
             return None
@@ -727,8 +729,8 @@ def format_report(result: dict[str, Any]) -> str:
         na = f" ({c['not_applicable']} n/a)" if c["not_applicable"] else ""
         lines.append(f"  {label}: {c['passed']}/{s['rows'] - c['not_applicable']} pass{na}")
     for key, label, spec, unit in (
-        ("worst_final_deg", "worst estimator final misalignment", ".5f", "°"),
-        ("worst_lateral_N", "worst estimator final lateral force", ".4f", " N"),
+        ("worst_final_deg", "worst estimator final misalignment (runs that servoed)", ".5f", "°"),
+        ("worst_lateral_N", "worst estimator final lateral force (runs that servoed)", ".4f", " N"),
     ):
         w = s[key]
         text = "n/a" if w is None else f"{format(w['value'], spec)}{unit} ({_where(w['at'])})"

@@ -337,6 +337,20 @@ def compliance_matrix(theta: NDArray[np.float64] | float) -> NDArray[np.float64]
     return np.einsum("...h,hij->...ij", _basis(np.asarray(theta, dtype=float)), _M_FOURIER)
 
 
+def _turn_end_ticks(base: AlignConfig, accel: NDArray, jerk: NDArray) -> NDArray[np.int64]:
+    """Per point, the first tick at which :func:`turn_angle` reaches ``[runner] turns`` (the
+    full stack's loop ends there: :func:`align_ctrl.loop.run_control_loop` with ``turn_rad``)."""
+    target = abs(base.runner.turns) * 2.0 * math.pi
+    rate, dt = abs(base.controller.turn_rate_rad_s), base.runner.dt
+    nominal = turn_ticks(base)
+    k = np.arange(nominal, 2 * nominal + 1)  # the ramp costs far less than a turn
+    theta = turn_angle(k[:, None] * dt, rate, accel, jerk)  # (K, P)
+    reached = theta >= target - 1e-12
+    if not reached[-1].all():
+        raise ValueError("the turn's ramp takes longer than a turn: check the Ruckig limits")
+    return k[np.argmax(reached, axis=0)]
+
+
 def turn_angle(
     t: NDArray[np.float64] | float, rate: float, accel: NDArray | float, jerk: NDArray | float
 ) -> NDArray[np.float64]:
@@ -520,8 +534,14 @@ def reduced_records(
     max_lateral_speed = base.controller.max_lateral_speed_m_s
     k_true = base.world.contact.k
     K_true = loop_stiffness_Nm(base.world.contact)
-    ticks = turn_ticks(base)
+    # As the full stack, a point's run ends when its gripper has turned [runner] turns (the
+    # ramp of turn_angle delays that by ~0.2 s); the loop runs to the latest end, and each
+    # point's record stops at its own (what happens after it is not recorded for it).
+    accel, jerk = a["max_acceleration_rad_s2"], a["max_jerk_rad_s3"]
+    end_ticks = _turn_end_ticks(base, accel, jerk)
+    ticks = int(end_ticks.max())
     rows = ticks // record_every + 1
+    end_rows = end_ticks // record_every + 1
 
     # -- initial state --------------------------------------------------------------------
     x_geo = np.concatenate([a["misalignment"], a["offset_m"]], axis=1)
@@ -573,7 +593,6 @@ def reduced_records(
     rec_tau = np.zeros((rows, P, 3))
     rec_alpha = np.zeros((rows, P))
 
-    accel, jerk = a["max_acceleration_rad_s2"], a["max_jerk_rad_s3"]
     row = 0
     for k in range(ticks + 1):
         t = k * dt
@@ -672,19 +691,20 @@ def reduced_records(
     lateral = 2.0 * k_true * np.hypot(rec_p[..., 0], rec_p[..., 1])
     records = []
     for i in range(P):
-        n_i = rec_n[:row, i]
+        end = min(int(end_rows[i]), row)
+        n_i = rec_n[:end, i]
         records.append(
             ClosedLoopRecord(
-                t=rec_t[:row],
+                t=rec_t[:end],
                 n_true=n_i,
                 tilt_true_rad=np.arctan(np.hypot(n_i[:, 0], n_i[:, 1])),
-                lateral_force_N=lateral[:row, i],
-                tau_valve=rec_tau[:row, i],
-                theta_valve=rec_alpha[:row, i],
-                q=np.zeros((row, 0)),
+                lateral_force_N=lateral[:end, i],
+                tau_valve=rec_tau[:end, i],
+                theta_valve=rec_alpha[:end, i],
+                q=np.zeros((end, 0)),
                 q_lower=np.zeros(0),
                 q_upper=np.zeros(0),
-                qp_ok=np.ones(row, dtype=bool),
+                qp_ok=np.ones(end, dtype=bool),
             )
         )
     return records

@@ -536,12 +536,13 @@ class ControllerConfig(_Strict):
         0.02, gt=0, le=0.05, description="m, largest shift from the start (at most 0.05)"
     )
     posture_gain_per_s: float = Field(
-        0.01,
+        0.5,
         ge=0,
         le=5.0,
-        description="1/s, null-space pull to the start posture (on the compliant arm its"
-        " self-motion leaks into the tilt: at 15° the final tilt grows ~0.1°/(1/s) with it,"
-        " docs/controller.md)",
+        description="1/s, null-space pull to the start posture (it holds the redundancy"
+        " against kinematic model errors: at 0.01 a controller on the nominal kinematics"
+        " drifts to 0.18°; on the compliant arm its self-motion also leaks into the tilt,"
+        " 0.045° at 15°: docs/controller.md)",
     )
     posture_joints: tuple[bool, bool, bool, bool, bool, bool, bool] = Field(
         (True, True, True, True, True, True, False),

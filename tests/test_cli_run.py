@@ -22,7 +22,8 @@ def test_run_lockstep_on_sim_drivers_converges_and_reports(capsys):
     assert out["stopped"] is False
     assert out["stop_time_s"] is None
     assert out["turn_completed"] is True
-    assert out["control_ticks"] == 10_000
+    # The turn ends on the gripper's angle: 10000 ticks at the turn rate + Ruckig's ramp-up.
+    assert 10_000 < out["control_ticks"] < 10_000 + 600
     # The default configuration has no calibration file: the controller's model is nominal
     # while the simulated arm is off by Table II (the robustness case of docs/closed_loop.md).
     assert out["misalignment_final_deg"] < 0.1
@@ -73,7 +74,7 @@ def test_a_baseline_notes_the_estimator_alarm_and_completes(monkeypatch, capsys)
     assert main(argv) == 0
     out = json.loads(capsys.readouterr().out)
     assert out["stopped"] is False
-    assert out["control_ticks"] == 3000
+    assert 3000 < out["control_ticks"] < 3000 + 600  # the turn's ticks + Ruckig's ramp-up
     notes = [e for e in out["events"] if "[warning] estimator alarm, not a stop" in e]
     assert notes == [
         "t = 1.000 s [warning] estimator alarm, not a stop (the controller does not use the"

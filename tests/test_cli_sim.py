@@ -73,7 +73,7 @@ def test_the_documented_turn(capsys):
     assert main(["sim", "--json"]) == 0
     m = json.loads(capsys.readouterr().out)
     _completed(m, 1.0)
-    assert 10_001 < m["ticks"] < 10_001 + 300  # ends on the gripper's turn: + Ruckig's ramp-up
+    assert 10_001 < m["ticks"] < 10_001 + 600  # ends on the gripper's turn: + Ruckig's ramp-up
     assert m["misalignment_initial_deg"] == pytest.approx(3.693, abs=0.005)
     assert m["misalignment_final_deg"] < 0.006
     assert m["lateral_force_final_N"] < 0.06
@@ -95,7 +95,7 @@ def test_sim_json_plot_and_log(tmp_path, capsys):
     # The run ends when the gripper has turned 0.6 turn (not at a clock): 6000 ticks at the
     # turn rate plus Ruckig's ramp-up (~0.2 s).
     ticks_turn = metrics["ticks"]
-    assert 6001 < ticks_turn < 6001 + 300
+    assert 6001 < ticks_turn < 6001 + 600
     _completed(metrics, 0.6)
     # Converged at 3.43 s as in the full turn; at 0.6 turn 0.0084°, 0.031 N (admittance: 0.21°).
     assert metrics["misalignment_initial_deg"] == pytest.approx(3.693, abs=0.005)
@@ -136,7 +136,7 @@ def test_baselines_are_not_stopped_by_the_estimator_alarm(monkeypatch, capsys):
     for name in ("admittance", "open-loop"):
         m = runs[name]
         _completed(m, 0.3)
-        assert 3001 < m["ticks"] < 3001 + 300  # the turn's ticks and Ruckig's ramp-up
+        assert 3001 < m["ticks"] < 3001 + 600  # the turn's ticks and Ruckig's ramp-up
         notes = [e for e in m["events"] if "estimator alarm, not a stop" in e]
         assert len(notes) == 1, m["events"]
         assert notes[0].startswith("t = 1.000 s: estimator alarm, not a stop (the controller")

@@ -90,9 +90,7 @@ def test_estimator_beats_the_baselines_with_an_untared_bias():
     assert estimator["misalignment_final_deg"] * 20 < admittance["misalignment_final_deg"]
     assert estimator["misalignment_final_deg"] * 400 < open_loop["misalignment_final_deg"]
     assert estimator["peak_torque_Nm"] <= open_loop["peak_torque_Nm"] + 1e-9
-    # The open loop corrects nothing; the compliant arm yields a little to the grasp by itself
-    # (posture gain 0.01/s no longer pulls it back: 4.03° → 3.42° after the turn).
-    assert open_loop["misalignment_final_deg"] > 0.8 * open_loop["misalignment_initial_deg"]
+    assert open_loop["misalignment_final_deg"] > 0.9 * open_loop["misalignment_initial_deg"]
 
 
 # variation, then limits: final tilt (deg), convergence (s), |τ_xy| RMS over the last half turn

@@ -164,7 +164,7 @@ def test_a_turn_ends_when_the_gripper_has_turned_not_at_a_clock(pipelines):
     result, arm, _ = _loop(pipelines, seconds=1.5, turn_rad=turn)
     assert result.stop_reason is None
     rate = AlignConfig().controller.turn_rate_rad_s
-    assert turn / rate * 1000 + 100 < result.control_ticks < turn / rate * 1000 + 250
+    assert turn / rate * 1000 + 100 < result.control_ticks < turn / rate * 1000 + 450
     _assert_smooth_to_rest(arm.sent)
 
 

@@ -319,6 +319,7 @@ class RobotConfig(_Strict):
     joint_stiffness_Nm_per_deg: float = Field(
         0.5,
         gt=0,
+        le=1e9,
         description="N·m/deg, the stiffness of every joint the controller believes (Gen3"
         " low-compliance mode, paper III-A; 1e9: a rigid arm); scales the lateral force law",
     )
@@ -491,7 +492,7 @@ class ControllerConfig(_Strict):
         description="rad/s, about the gripper axis (sign = direction; 2π/10: 10 s per turn)",
     )
     tilt_gain_per_s: float = Field(
-        12.0, gt=0, description="1/s, tilt rate per rad of estimated misalignment"
+        12.0, gt=0, le=200.0, description="1/s, tilt rate per rad of estimated misalignment"
     )
     tilt_integral_gain_per_s2: float = Field(
         0.0,
@@ -563,11 +564,14 @@ class ControllerConfig(_Strict):
         "osqp", description='-, QP solver: "osqp" (persistent) or "qpsolvers:<solver>"'
     )
     solver_eps: float = Field(1.0e-6, gt=0, description="-, OSQP absolute/relative tolerance")
-    solver_max_iter: int = Field(1000, ge=1, description="-, OSQP iteration cap")
+    solver_max_iter: int = Field(
+        1000, ge=1, le=100_000, description="-, OSQP iteration cap (bounds the worst tick)"
+    )
     osqp_polishing: bool = Field(False, description="-, OSQP solution polishing")
     admittance_gain: float = Field(
         0.02,
         ge=0,
+        le=10.0,
         description="rad/s per N·m, admittance baseline: tilt rate per filtered torque",
     )
     admittance_filter_s: float = Field(
@@ -658,8 +662,12 @@ class SmoothingConfig(_Strict):
     """Ruckig limits on the joint references (:mod:`align_ctrl.smoothing`)."""
 
     velocity_fraction: float = Field(0.5, gt=0, le=1, description="-, of the joint v_max")
-    max_acceleration_rad_s2: float = Field(2.0, gt=0, description="rad/s², all joints")
-    max_jerk_rad_s3: float = Field(20.0, gt=0, description="rad/s³, all joints")
+    max_acceleration_rad_s2: float = Field(
+        2.0, gt=0, le=50.0, description="rad/s², all joints (a limit, not a switch: at most 50)"
+    )
+    max_jerk_rad_s3: float = Field(
+        20.0, gt=0, le=5000.0, description="rad/s³, all joints (at most 5000)"
+    )
 
 
 class SupervisorConfig(_Strict):
@@ -703,7 +711,7 @@ class SupervisorConfig(_Strict):
     )
     qp_failures_to_stop: int = Field(3, ge=1, le=100, description="-, QP failures in a row")
     joint_limit_margin_deg: float = Field(
-        1.0, ge=0, description="deg, stop this close to a joint limit"
+        1.0, ge=0, le=30.0, description="deg, stop this close to a joint limit"
     )
     startup_grace_s: float = Field(
         0.1, ge=0, le=1.0, description="s, before the staleness check starts (at most 1)"
@@ -719,7 +727,9 @@ class SupervisorConfig(_Strict):
 class RunnerConfig(_Strict):
     """How the control loop keeps time (:mod:`align_ctrl.loop`)."""
 
-    rate_hz: float = Field(1000.0, gt=0, le=4000, description="Hz, control rate")
+    rate_hz: float = Field(
+        1000.0, ge=100, le=4000, description="Hz, control rate (100 Hz-4 kHz; Gen3: 1 kHz)"
+    )
     turns: float = Field(1.0, gt=0, le=20, description="turns, of the valve per run")
     spin_s: float = Field(
         8.0e-4, ge=0, description="s, busy-wait before each deadline (after sleeping)"
@@ -981,7 +991,10 @@ class WorldConfig(_Strict):
         description="deg, joint positions of the grasp (joints 1..7)",
     )
     joint_stiffness_Nm_per_deg: float = Field(
-        0.5, gt=0, description="N·m/deg, every joint (Gen3 low-compliance mode, paper III-A)"
+        0.5,
+        gt=0,
+        le=1e9,
+        description="N·m/deg, every joint (Gen3 low-compliance mode, paper III-A)",
     )
     tool_offset: tuple[float, float, float] = Field(
         TOOL_OFFSET_2F85, description="m, true tool frame in end_effector_link"

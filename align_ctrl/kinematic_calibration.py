@@ -429,6 +429,9 @@ def _joint_spread_note(q: NDArray[np.float64], threshold_rad: float = math.radia
     )
 
 
+MAX_POSES = 5000  # more cannot be meant: ~1 s per LM step at 5000 poses on the 2-core VM
+
+
 def check_pose_data(data: PoseData, tool_offset: ArrayLike = TOOL_OFFSET_2F85) -> None:
     """Refuse pose data that cannot identify a Gen3's calibration (before fitting).
 
@@ -439,6 +442,12 @@ def check_pose_data(data: PoseData, tool_offset: ArrayLike = TOOL_OFFSET_2F85) -
     order. Rows in messages are 1-based data rows.
     """
     n = len(data.q)
+    if n > MAX_POSES:
+        raise CalibrationRejected(
+            f"too many poses: {n} (at most {MAX_POSES}: the fit's Jacobian is 6 × poses × 31 and"
+            " each Levenberg-Marquardt step factorises it; a calibration needs tens to hundreds)."
+            " Fix: use a subset spread over the workspace"
+        )
     if n < MIN_POSES:
         raise CalibrationRejected(
             f"too few poses: {n} poses give {6 * n} residuals for the {IDENTIFIABLE_PARAMETERS}"

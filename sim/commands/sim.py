@@ -18,6 +18,7 @@ from pathlib import Path
 
 from align_ctrl.cli.common import (
     EXIT_CODES_HELP,
+    EXIT_INTERRUPTED,
     EXIT_OK,
     EXIT_STOPPED,
     UsageError,
@@ -157,11 +158,11 @@ def _outputs(args: argparse.Namespace) -> tuple[Path | None, Path | None]:
     inputs = [("--config", args.config)]
     plot = (
         output_path(args.plot, "--plot", PLOT_SUFFIXES, force=args.force, inputs=inputs)
-        if args.plot
+        if args.plot is not None
         else None
     )
     log_path = None
-    if args.log:
+    if args.log is not None:
         log_path = output_path(args.log, "--log", {".mcap"}, force=args.force, inputs=inputs)
         if args.controller == "all":
             for path in _log_paths(log_path, MODES):
@@ -304,6 +305,13 @@ def run(args: argparse.Namespace) -> int:
         metrics["events"] = outcome.events
         metrics["overrides"] = effective.describe_flags()
         results[name], records[name] = metrics, record
+        if (outcome.stop_reason or "").startswith("interrupted"):
+            # Ctrl-C ends the command, not just this controller's run: report what ran.
+            names = names[: names.index(name) + 1]
+            interrupted = True
+            break
+    else:
+        interrupted = False
     stopped = [name for name in names if results[name]["stopped"]]
     if plot is not None:
         with atomic_path(plot, force=args.force) as tmp:
@@ -343,4 +351,10 @@ def run(args: argparse.Namespace) -> int:
             print(f"wrote {plot}")
         if log_path is not None:
             print(f"wrote run log(s) next to {log_path}")
+    if interrupted:
+        print(
+            "align-ctrl sim: interrupted (Ctrl-C); the runs not started were skipped",
+            file=sys.stderr,
+        )
+        return EXIT_INTERRUPTED
     return EXIT_STOPPED if stopped else EXIT_OK

@@ -8,8 +8,6 @@ import math
 
 from align_ctrl.cli.common import UsageError
 
-MAX_POSES = 100_000  # a calibration records tens to hundreds; more cannot be meant
-
 
 def add_parser(sub) -> None:
     p = sub.add_parser(
@@ -24,7 +22,7 @@ def add_parser(sub) -> None:
         " values: the paper's Table II)",
     )
     p.add_argument(
-        "--poses", type=int, default=60, help=f"number of configurations (5 to {MAX_POSES})"
+        "--poses", type=int, default=60, help="configurations (5 to calibrate's maximum, 5000)"
     )
     p.add_argument("--sigma-position-mm", type=float, default=0.1, help="measurement noise, mm")
     p.add_argument("--sigma-rotation-deg", type=float, default=0.05, help="noise, deg")
@@ -36,7 +34,10 @@ def add_parser(sub) -> None:
 def run(args: argparse.Namespace) -> int:
     from align_ctrl.cli.outputs import _Output
     from align_ctrl.config import load_config, load_kinematic_calibration
-    from align_ctrl.kinematic_calibration import write_pose_csv
+    from align_ctrl.kinematic_calibration import (
+        MAX_POSES,  # what calibrate kinematics takes
+        write_pose_csv,
+    )
     from align_ctrl.kinematics import PAPER_TABLE2
     from sim.poses import simulate_pose_measurements
 

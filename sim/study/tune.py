@@ -115,6 +115,8 @@ def _check_folder(out: Path) -> None:
                 f"{journal} is not a regular file (a folder or a link). Fix: give another --out"
                 " folder."
             )
+        _check_outputs(out)
+        _check_journal(journal)
         return
     foreign = sorted(
         e.name for e in out.iterdir() if e.name != LOCK_NAME and not e.name.startswith(".")
@@ -257,6 +259,40 @@ def tune(
     }
     write_atomic(out / BEST_NAME, json.dumps(best, indent=2) + "\n")
     return best
+
+
+def _check_outputs(out: Path) -> None:
+    """The files tune rewrites must be files (a folder named trials.csv would fail after the
+    trials ran)."""
+    for name in (TRIALS_NAME, BEST_NAME):
+        path = out / name
+        if (path.exists() or path.is_symlink()) and (path.is_symlink() or not path.is_file()):
+            raise StudyInputError(
+                f"{path} is not a regular file (a folder or a link); tune rewrites it. Fix:"
+                " remove it, or give another --out folder."
+            )
+
+
+def _check_journal(journal: Path) -> None:
+    """Every line of Optuna's journal is one JSON record; a damaged line is refused before
+    Optuna reads (it raises mid-run) or appends to it (nothing is added to a damaged file)."""
+    with open(journal, "rb") as handle:
+        for number, line in enumerate(handle, start=1):
+            if not line.strip():
+                continue
+            try:
+                record = json.loads(line)
+            except ValueError:
+                raise StudyInputError(
+                    f"{journal}, line {number}: not a journal record (damaged, cut short or"
+                    " written by another program). Fix: restore the file, or give another --out"
+                    " folder; nothing was added to it."
+                ) from None
+            if not isinstance(record, dict):
+                raise StudyInputError(
+                    f"{journal}, line {number}: not a journal record. Fix: restore the file, or"
+                    " give another --out folder; nothing was added to it."
+                )
 
 
 def _open_study(optuna, journal: Path, key: str, seed: int):

@@ -95,3 +95,21 @@ def test_a_folder_where_tune_writes_a_file_is_refused_before_the_trials(tmp_path
     (tmp_path / name).mkdir()
     with pytest.raises(StudyInputError, match=rf"{name} is not a regular file"):
         _check_outputs(tmp_path)
+
+
+BENCH_LISTS = {
+    "duplicate-direction": (("envelope", "--directions-deg", "1,1,2"), "--directions-deg"),
+    "empty-item": (("envelope", "--directions-deg", "1,,2"), "--directions-deg"),
+    "too-many-values": (
+        ("envelope", "--misalignments-deg", ",".join(str(v) for v in range(65))),
+        "--misalignments-deg",
+    ),
+    "a-billion-seeds": (("estimator", "--quick", "--seeds", "1000000000"), "--seeds"),
+}
+
+
+@pytest.mark.parametrize(("argv", "flag"), BENCH_LISTS.values(), ids=BENCH_LISTS)
+def test_a_benchmark_grid_that_cannot_be_meant_is_refused_before_it_runs(tmp_path, argv, flag):
+    before = snapshot(tmp_path)
+    result = run_cli("bench", *argv, cwd=tmp_path, timeout=60)
+    assert_clean_error(result, code=EXIT_USAGE, names=[flag], unchanged=before)

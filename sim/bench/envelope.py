@@ -322,6 +322,10 @@ def run_point(base: AlignConfig, overrides: dict[str, Any]) -> dict[str, Any]:
             out["traceback"] = traceback.format_exc(limit=-8)
         out["wall_s"] = time.perf_counter() - start
         return out
+    if (run.stop_reason or "").startswith("interrupted"):
+        # Ctrl-C stopped this run smoothly; it ends the benchmark too (a run cut short must
+        # not be judged, nor pick the admittance's gain).
+        raise KeyboardInterrupt
     out["status"] = "completed" if run.stop_reason is None else "stopped"
     if run.stop_reason is not None and run.stop_reason.startswith(REFUSED_PREFIX):
         out["status"] = "refused"  # the supervisor's first-sample stop: before any motion

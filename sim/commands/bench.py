@@ -25,6 +25,11 @@ from align_ctrl.cli.common import (
     output_folder,
 )
 
+# Limits of the command line, not parameters of a benchmark: no grid axis of the envelope has
+# a reason for more than 64 values, and 10,000 seeds (80,000 trials) is a day on this VM.
+MAX_LIST = 64
+MAX_SEEDS = 10_000
+
 
 def add_parser(sub) -> None:
     bench = sub.add_parser(
@@ -237,8 +242,8 @@ def _out_dir(
 
 
 def run(args: argparse.Namespace) -> int:
-    if args.seeds is not None and args.seeds < 1:
-        raise UsageError(f"--seeds {args.seeds}: use at least 1 seed")
+    if args.seeds is not None and not 1 <= args.seeds <= MAX_SEEDS:
+        raise UsageError(f"--seeds {args.seeds}: use 1 to {MAX_SEEDS} seeds")
     from sim.bench import estimator
 
     out_dir = _out_dir(args.out_dir, estimator.OUTPUT_STEM, args.force, (".json", ".csv", ".png"))
@@ -328,15 +333,24 @@ def run_runner(args: argparse.Namespace) -> int:
     return 0
 
 
-def _floats(value: str | None, flag: str) -> tuple[float, ...] | None:
+def _floats(value: str | None, flag: str, unique: bool = True) -> tuple[float, ...] | None:
     if value is None:
         return None
+    items = value.replace(" ", "").split(",")
+    if any(not v for v in items):
+        raise UsageError(
+            f"{flag} {value!r}: an empty item; give comma-separated numbers, e.g. 0,2.5,5"
+        )
     try:
-        out = tuple(float(v) for v in value.replace(" ", "").split(",") if v)
+        out = tuple(float(v) for v in items)
     except ValueError:
         raise UsageError(f"{flag} {value!r}: give comma-separated numbers, e.g. 0,2.5,5") from None
     if not out or not all(math.isfinite(v) for v in out):
         raise UsageError(f"{flag} {value!r}: give at least one finite number")
+    if unique and len(set(out)) != len(out):
+        raise UsageError(f"{flag} {value!r}: a value is given twice; give each once")
+    if len(out) > MAX_LIST:
+        raise UsageError(f"{flag}: {len(out)} values; give at most {MAX_LIST}")
     return out
 
 
@@ -350,7 +364,7 @@ def _offsets(value: str | None, base) -> tuple[tuple[float, float, float], ...] 
         if item == "config":
             out.append(tuple(float(v) for v in base.world.offset))
             continue
-        mm = _floats(item, "--offsets-mm")
+        mm = _floats(item, "--offsets-mm", unique=False)
         if len(mm) != 3:
             raise UsageError(
                 f"--offsets-mm {value!r}: each offset is X,Y,Z in mm (or 'config'); got {item!r}"

@@ -80,9 +80,10 @@ def test_a_baseline_notes_the_estimator_alarm_and_completes(monkeypatch, capsys)
         "t = 1.000 s [warning] estimator alarm, not a stop (the controller does not use the"
         " estimate): injected"
     ], out["events"]
-    assert out["events"].index(notes[0]) < out["events"].index(
-        "t = 3.000 s [info] stopping: completed"
-    )
+    # The turn ends on the gripper's angle (after 3.0 s: the ramp-up and the arm's lag).
+    ends = [i for i, e in enumerate(out["events"]) if e.endswith("[info] stopping: completed")]
+    assert len(ends) == 1, out["events"]
+    assert out["events"].index(notes[0]) < ends[0]
 
 
 @pytest.mark.parametrize("sensor", ["netft-udp", "netft-can"])

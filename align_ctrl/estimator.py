@@ -403,14 +403,22 @@ class TangencyEstimator:
     def _current_limit(self) -> float:
         """The residual monitor's limit now, N·m: the noise, the floor or a fraction of the
         loop, plus what K's uncertainty allows. A K off by δK mispredicts the torque of a
-        tilt Δn by δK |∂S/∂n| |Δn| (|∂S/∂n| ≤ 0.5 at n = 0): over data whose tilt spreads
-        by σ_Δn the fit can be bent by about that, so 3 σ_K × 0.5 σ_Δn is allowed. Once K
-        is learnt from the tilt, σ_K — and this term — shrink."""
+        tilt Δn by δK |∂S/∂n| |Δn| (|∂S/∂n| ≤ 0.5 at n = 0). The fit absorbs that error over
+        the tilts it was made of, but not for a tilt away from them: the allowance is
+        3 σ_K × 0.5 × the RMS distance of the current tilt from the fit's tilts (their
+        spread, plus how far the tilt has moved from their mean — large right after
+        readiness, when the controller starts to tilt). Once K is learnt from the tilt, σ_K
+        — and this term — shrink."""
         m1, m2, mm = self._tilt_moments
-        spread = math.sqrt(max(mm - m1 * m1 - m2 * m2, 0.0))
+        if self._z_origin_sensor is not None:  # set with the first filtered tilt
+            a1, a2 = self._tilt_from_origin()
+        else:
+            a1, a2 = m1, m2
+        # E|a_now − a_data|² = spread² + |a_now − mean|², from the same moments.
+        distance = math.sqrt(max(mm - 2.0 * (a1 * m1 + a2 * m2) + a1 * a1 + a2 * a2, 0.0))
         limit = (
             max(self._alarm_limit, self.settings.residual_loop_fraction * self._loop_peak)
-            + 1.5 * self._k_std * spread
+            + 1.5 * self._k_std * distance
         )
         if self._count < self._held_until:  # the window still holds the previous model's
             limit = max(limit, self._held_limit)

@@ -136,6 +136,22 @@ def test_robust_to_sensor_and_model_errors(case):
     assert run.estimate_ready[-1]
 
 
+def test_a_wrong_k_belief_right_after_readiness_raises_no_false_alarm():
+    """Issue 13's k ± 40 % envelope, the one row that stopped (session 7): 0.3° at 280°, grasp
+    offset (5, 0, 0) mm, k believed at 0.6×. The controller starts to tilt at readiness; the
+    wrong K mispredicts the torque of that tilt by a steady 0.1 N·m, and the alarm's K
+    allowance, sized on the tilt spread of the fit's data (near zero then), let it trip
+    0.19 s later (residual 0.0732 N·m, limit 0.0726). The allowance now measures the tilt's
+    distance from the fit's data. Measured after the fix: 0.0004°, 0.001 N, no alarm."""
+    config = world(280.0, **{"world.misalignment_deg": 0.3, "world.offset": [0.005, 0.0, 0.0]})
+    m, run = metrics(config, **{"contact.k": 0.6 * DEFAULT.world.contact.k})
+    assert run.stop_reason is None
+    assert not run.events
+    assert m["misalignment_final_deg"] < 0.002
+    assert m["lateral_force_final_N"] < 0.01
+    assert m["turns"] > 0.9
+
+
 def test_kinematic_model_error_still_converges_toward_alignment():
     """Controller on the nominal model while the arm is Table II: still below 0.05° (README).
 

@@ -369,6 +369,10 @@ class MujocoPlant:
         self._finger_sites = np.array([model.site(f"finger_{n}").id for n in names])
         self._rim_sites = np.array([model.site(f"rim_{n}").id for n in names])
         self._tendons = np.array([model.tendon(f"spring_{n}").id for n in names])
+        self._spring_sites = np.concatenate([self._rim_sites, self._finger_sites])
+        # The springs' constants, read once from the compiled model (contact_wrench's floats).
+        self._tendon_stiffness = model.tendon_stiffness[self._tendons].copy()
+        self._tendon_damping = model.tendon_damping[self._tendons].copy()
         self.q_cmd = np.radians(w.q_start_deg)
         data.qpos[self._arm_qpos] = self.q_cmd
         self.dq_cmd = np.zeros(7)
@@ -481,24 +485,29 @@ class MujocoPlant:
 
     def contact_wrench(self) -> tuple[NDArray, NDArray]:
         """The springs' wrench on the gripper (paper sign: f = Σ forces on the gripper), moments
-        of those forces at the rim points about the valve centre; valve frame; N, N·m."""
-        d = self.data
-        c_g = d.site_xpos[self._finger_sites]
-        c_v = d.site_xpos[self._rim_sites]
-        gap = c_v - c_g
-        length = np.linalg.norm(gap, axis=1)
-        model = self.model
+        of those forces at the rim points about the valve centre; valve frame; N, N·m.
+
+        In Python floats over the springs (np.cross, np.linalg.norm and the column operations
+        on the springs × 3 arrays cost 35-50 µs of array handling here, more than the physics
+        step; this runs on every recorded tick)."""
+        d, tendons = self.data, self._tendons
+        sites = d.site_xpos[self._spring_sites].tolist()  # rims, then fingers
+        n = len(tendons)
         tension = (
-            model.tendon_stiffness[self._tendons] * d.ten_length[self._tendons]
-            + model.tendon_damping[self._tendons] * d.ten_velocity[self._tendons]
-        )
-        unit = gap / np.maximum(length, 1e-300)[:, None]
-        forces = tension[:, None] * unit  # on the gripper, towards the rim
-        R = self.R_base_valve
-        arms = c_v - self.p_base_valve
-        force = R.T @ forces.sum(axis=0)
-        tau = R.T @ np.cross(arms, forces).sum(axis=0)
-        return force, tau
+            self._tendon_stiffness * d.ten_length[tendons]
+            + self._tendon_damping * d.ten_velocity[tendons]
+        ).tolist()
+        p0, p1, p2 = self.p_base_valve.tolist()
+        f0 = f1 = f2 = m0 = m1 = m2 = 0.0
+        for (v0, v1, v2), (g0, g1, g2), t in zip(sites[:n], sites[n:], tension, strict=True):
+            g0, g1, g2 = v0 - g0, v1 - g1, v2 - g2  # finger → rim
+            scale = t / max(math.sqrt(g0 * g0 + g1 * g1 + g2 * g2), 1e-300)
+            g0, g1, g2 = g0 * scale, g1 * scale, g2 * scale  # on the gripper, towards the rim
+            a0, a1, a2 = v0 - p0, v1 - p1, v2 - p2
+            f0, f1, f2 = f0 + g0, f1 + g1, f2 + g2
+            m0, m1, m2 = m0 + a1 * g2 - a2 * g1, m1 + a2 * g0 - a0 * g2, m2 + a0 * g1 - a1 * g0
+        R_T = self.R_base_valve.T
+        return R_T @ np.array((f0, f1, f2)), R_T @ np.array((m0, m1, m2))
 
     def truth(self) -> PlantTruth:
         d, tool = self.data, self._tool

@@ -168,6 +168,35 @@ def _springs_on_gripper(plant: MujocoPlant):
     return c_g, tension[:, None] * gap / np.linalg.norm(gap, axis=1)[:, None]
 
 
+@pytest.mark.parametrize("contact_model", ["springs", "pads"])
+def test_true_contact_wrench_is_the_springs_and_what_the_valve_sensor_reads(contact_model):
+    """The truth's contact wrench (``contact_wrench``, Python floats for speed) against array
+    arithmetic on the same springs (valve frame, moments about the valve centre), and, at rest,
+    against the tared F/T under the valve: the hinge passes τ_z to the valve alone, so only
+    f and τ_xy must agree there."""
+    plant = MujocoPlant(
+        BASE.overlay(
+            {"world.mujoco.contact_model": contact_model, "world.mujoco.settle_s": 1.5}
+        )
+    )
+    c_g, f = _springs_on_gripper(plant)
+    d, m = plant.data, plant.model
+    c_v = d.site_xpos[plant._rim_sites]
+    f = f + (m.tendon_damping[plant._tendons] * d.ten_velocity[plant._tendons])[:, None] * (
+        (c_v - c_g) / np.linalg.norm(c_v - c_g, axis=1)[:, None]
+    )
+    R = plant.R_base_valve
+    force_ref = R.T @ f.sum(axis=0)
+    tau_ref = R.T @ np.cross(c_v - plant.p_base_valve, f).sum(axis=0)
+    force, tau = plant.contact_wrench()
+    np.testing.assert_allclose(force, force_ref, rtol=0, atol=1e-12 * np.linalg.norm(force_ref))
+    np.testing.assert_allclose(tau, tau_ref, rtol=0, atol=1e-12 * np.linalg.norm(tau_ref))
+    f_sensor, tau_sensor = plant.valve_wrench()
+    np.testing.assert_allclose(force, f_sensor, rtol=0, atol=1e-6 * np.linalg.norm(force))
+    np.testing.assert_allclose(tau[:2], tau_sensor[:2], rtol=0, atol=1e-6 * np.linalg.norm(tau))
+    assert np.linalg.norm(tau[:2]) > 1.0  # the 5° loop torque is in it
+
+
 def test_wrist_sensor_reads_the_contact_and_the_tools_weight():
     """Static equilibrium of the gripper: the force the bracelet exerts on it (the wrist F/T,
     gripper frame, moments about the flange) balances the springs and its weight:

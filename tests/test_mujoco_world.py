@@ -175,9 +175,7 @@ def test_true_contact_wrench_is_the_springs_and_what_the_valve_sensor_reads(cont
     against the tared F/T under the valve: the hinge passes τ_z to the valve alone, so only
     f and τ_xy must agree there."""
     plant = MujocoPlant(
-        BASE.overlay(
-            {"world.mujoco.contact_model": contact_model, "world.mujoco.settle_s": 1.5}
-        )
+        BASE.overlay({"world.mujoco.contact_model": contact_model, "world.mujoco.settle_s": 1.5})
     )
     c_g, f = _springs_on_gripper(plant)
     d, m = plant.data, plant.model

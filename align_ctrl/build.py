@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 import pinocchio as pin
@@ -16,12 +17,14 @@ from numpy.typing import NDArray
 
 from align_ctrl.config import AlignConfig
 from align_ctrl.pipeline import AlignmentPipeline, PipelineSettings
+from align_ctrl.sensing import ArmStateTap, ToolLoad, WristContactSensor
 from align_ctrl.supervisor import Supervisor
 
 __all__ = [
     "ESTIMATE_MODES",
     "belief_R_base_sensor",
     "build_pipeline",
+    "build_sensing",
     "build_supervisor",
     "pipeline_settings",
 ]
@@ -63,6 +66,27 @@ def belief_R_base_sensor(
             " Fix: measure the F/T sensor's mounting in the base frame and set sensor_rpy_deg."
         )
     return np.array(nominal, dtype=float)
+
+
+def build_sensing(
+    config: AlignConfig, arm: Any, sensor: Any, R_base_sensor_nominal: NDArray[np.float64] | None
+) -> tuple[Any, Any, NDArray[np.float64]]:
+    """The loop's arm, the loop's sensor and the sensing frame for ``[sensing] source``
+    (:mod:`align_ctrl.sensing`), from the drivers that measure: ``sensor`` is the valve F/T's
+    driver (``valve``) or the wrist F/T's (``wrist``). ``valve``: the drivers as they are, the
+    frame of :func:`belief_R_base_sensor`; ``wrist``: the arm tapped for its pose, the sensor
+    turned into the contact wrench, the frame the tool frame at the arm's current joints
+    (read here, before anything moves)."""
+    sensing = config.sensing
+    if sensing.source == "valve":
+        return arm, sensor, belief_R_base_sensor(config, R_base_sensor_nominal)
+    kinematics = config.robot.kinematics()
+    tap = ArmStateTap(arm)
+    R_base_sensor = kinematics.tool_pose(arm.read().q).rotation.copy()
+    load = ToolLoad(sensing.tool_mass_kg, tuple(sensing.tool_com_m), tuple(sensing.gravity_m_s2))
+    R_ee_wrist = np.array(pin.rpy.rpyToMatrix(*np.radians(sensing.wrist_sensor_rpy_deg)))
+    contact = WristContactSensor(sensor, tap, kinematics, load, R_ee_wrist, R_base_sensor)
+    return tap, contact, R_base_sensor
 
 
 def build_pipeline(

@@ -76,6 +76,7 @@ __all__ = [
 ]
 
 MODES = ("estimator", "admittance", "open-loop")
+SENSING_SOURCES = ("valve", "wrist")  # [sensing] source (align_ctrl/sensing.py)
 
 # Physical bounds that are not one key's (docs/configuration.md, "Physical bounds").
 RADIUS_RATIO_MAX = 1.5  # r_G and r_V of a grasp are within this factor of each other
@@ -665,6 +666,45 @@ class ControllerConfig(_Strict):
         )
 
 
+class SensingConfig(_Strict):
+    """Where the controller measures the reaction wrench (docs/sensing.md), and what it
+    believes of the tool between that sensor and the contact. ``valve``: the F/T under the
+    valve (the paper's set-up); ``wrist``: an F/T between bracelet and gripper, the tool's
+    weight removed and the wrench taken to the grasp."""
+
+    source: Literal[SENSING_SOURCES] = Field(  # type: ignore[valid-type]
+        "valve",
+        description="-, valve: the F/T under the valve; wrist: the F/T between bracelet and"
+        " gripper (the tool's weight removed: tool_mass_kg, tool_com_m)",
+    )
+    tool_mass_kg: float = Field(
+        0.925,
+        gt=0,
+        le=20,
+        description="kg, mass hanging on the wrist sensor: the gripper (Robotiq 2F-85"
+        " datasheet: 925 g)",
+    )
+    tool_com_m: tuple[float, float, float] = Field(
+        (0.0, 0.0, 0.055),
+        description="m, its centre of mass in end_effector_link (assumed on the axis, about"
+        " half the 2F-85's 0.12 m: no published figure found)",
+    )
+    gravity_m_s2: tuple[float, float, float] = Field(
+        (0.0, 0.0, -9.81), description="m/s², gravity in the robot's base frame (upright base)"
+    )
+    wrist_sensor_rpy_deg: tuple[float, float, float] = Field(
+        (0.0, 0.0, 0.0),
+        description="deg, the wrist sensor frame in end_effector_link (roll, pitch, yaw; fixed"
+        " axes x-y-z)",
+    )
+    _component_bounds = {"tool_com_m": (-0.5, 0.5), "gravity_m_s2": (-20.0, 20.0)}
+
+    @field_validator("tool_com_m", "gravity_m_s2", mode="before")
+    @classmethod
+    def _three_components(cls, value: Any) -> Any:
+        return _three(value, "m or m/s²")
+
+
 class SmoothingConfig(_Strict):
     """Ruckig limits on the joint references (:mod:`align_ctrl.smoothing`)."""
 
@@ -919,16 +959,9 @@ class ValveBearingConfig(_Strict):
     viscous_Nms: float = Field(0.0, ge=0, description="N·m·s, viscous friction")
 
 
-class WorldSensorConfig(_Strict):
-    """The simulated F/T sensor under the valve (defaults: ATI Mini40 SI-80-4, the Mini40
-    calibration whose 4 N·m covers the paper's loop at 5°; its noise ~1.5 counts, as
-    measured for an SI-40-2 at 1.2-2.2 × its resolution, docs/reference: ati_ft.md)."""
+class _TransducerConfig(_Strict):
+    """A simulated six-axis F/T transducer: noise, bias, gain, counts, latency and range."""
 
-    mount_rpy_deg: tuple[float, float, float] = Field(
-        (0.0, 0.0, 0.0),
-        description="deg, the sensor frame in the valve frame (roll, pitch, yaw; fixed axes"
-        " x-y-z); the controller believes the nominal mounting (0, 0, 0)",
-    )
     force_noise_N: float = Field(0.03, ge=0, description="N, white noise std per axis")
     torque_noise_Nm: float = Field(7.5e-4, ge=0, description="N·m, white noise std per axis")
     bias: tuple[float, float, float, float, float, float] = Field(
@@ -963,7 +996,7 @@ class WorldSensorConfig(_Strict):
     _component_bounds = {"gain": (0.5, 2.0)}  # a calibrated sensor is off by a few %
 
     @model_validator(mode="after")
-    def _bias_within_range(self) -> WorldSensorConfig:
+    def _bias_within_range(self) -> _TransducerConfig:
         pairs = enumerate(zip(self.bias, self.range, strict=True))
         beyond = [i for i, (bias, range_) in pairs if abs(bias) > range_]
         if beyond:
@@ -974,6 +1007,32 @@ class WorldSensorConfig(_Strict):
                 " within the range"
             )
         return self
+
+
+class WorldSensorConfig(_TransducerConfig):
+    """The simulated F/T sensor under the valve (defaults: ATI Mini40 SI-80-4, the Mini40
+    calibration whose 4 N·m covers the paper's loop at 5°; its noise ~1.5 counts, as
+    measured for an SI-40-2 at 1.2-2.2 × its resolution, docs/reference: ati_ft.md)."""
+
+    mount_rpy_deg: tuple[float, float, float] = Field(
+        (0.0, 0.0, 0.0),
+        description="deg, the sensor frame in the valve frame (roll, pitch, yaw; fixed axes"
+        " x-y-z); the controller believes the nominal mounting (0, 0, 0)",
+    )
+
+
+class WorldWristSensorConfig(_TransducerConfig):
+    """The simulated F/T sensor between the Gen3's bracelet and the gripper (MuJoCo world):
+    it reads the force and moment the bracelet exerts on the gripper, about the flange
+    (end_effector_link's origin), untared: the contact and the gripper's weight. Defaults:
+    the same Mini40 SI-80-4 as under the valve (an assumption: moved to the wrist, its 4 N·m
+    holds the loop at 5° plus the gripper's ~0.5 N·m; docs/sensing.md)."""
+
+    mount_rpy_deg: tuple[float, float, float] = Field(
+        (0.0, 0.0, 0.0),
+        description="deg, the sensor frame in end_effector_link (roll, pitch, yaw; fixed axes"
+        " x-y-z); the controller believes [sensing] wrist_sensor_rpy_deg",
+    )
 
 
 class MujocoWorldConfig(_Strict):
@@ -1081,6 +1140,10 @@ class WorldConfig(_Strict):
     sensor: WorldSensorConfig = Field(
         default_factory=WorldSensorConfig, description="-, the F/T sensor under the valve"
     )
+    wrist_sensor: WorldWristSensorConfig = Field(
+        default_factory=WorldWristSensorConfig,
+        description="-, the F/T sensor at the wrist (MuJoCo world)",
+    )
     newton_iterations: int = Field(
         1, ge=1, le=20, description="-, Gauss-Newton iterations per tick of the quasi-static solve"
     )
@@ -1120,6 +1183,7 @@ class AlignConfig(_Strict):
     closed_loop: ClosedLoopConfig = Field(default_factory=ClosedLoopConfig)
     controller: ControllerConfig = Field(default_factory=ControllerConfig)
     smoothing: SmoothingConfig = Field(default_factory=SmoothingConfig)
+    sensing: SensingConfig = Field(default_factory=SensingConfig)
     supervisor: SupervisorConfig = Field(default_factory=SupervisorConfig)
     runner: RunnerConfig = Field(default_factory=RunnerConfig)
     hardware: HardwareConfig = Field(default_factory=HardwareConfig)

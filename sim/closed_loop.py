@@ -25,7 +25,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from align_ctrl import registry
-from align_ctrl.build import belief_R_base_sensor, build_pipeline, build_supervisor
+from align_ctrl.build import build_pipeline, build_sensing, build_supervisor
 from align_ctrl.config import AlignConfig, ConfigError
 from align_ctrl.loop import (
     LoopObserver,
@@ -125,6 +125,7 @@ class ClosedLoopParts:
     it, and what to close afterwards."""
 
     world: Any
+    arm: Any  # the world's arm as the loop drives it (tapped for its pose by wrist sensing)
     sensor: Any
     pipeline: Any
     supervisor: Any
@@ -162,19 +163,30 @@ def prepare_closed_loop(
     if transport is None:
         transport = sensor_transport(config)
     world = build_world(config)
+    if config.sensing.source not in world.sensor_locations:
+        world.arm.close()
+        raise ConfigError(
+            f"sensing.source = {config.sensing.source!r}: the {world.name} world has no such"
+            f" sensor (it has: {', '.join(world.sensor_locations)}). Fix: world.engine ="
+            ' "mujoco" (it has a wrist F/T), or sensing.source = "valve"'
+        )
     # Through a device emulator the real driver runs, with the options of [hardware]
     # (bind address, timeouts, ...: validated against its Options model at load).
     options = None if transport == "sim" else dict(config.hardware.sensor_options) or None
     try:
-        sensor, close_sensor = world.sensor(transport, faults=faults, driver_options=options)
+        sensor, close_sensor = world.sensor(
+            transport, faults=faults, driver_options=options, location=config.sensing.source
+        )
     except ValueError as error:
         raise ConfigError(
             f"hardware.sensor_options: the {transport} driver rejects them: {error}"
         ) from None
     closers = [close_sensor]
     try:
-        state = world.arm.read()
-        R_base_sensor = belief_R_base_sensor(config, world.R_base_sensor_nominal)
+        arm, sensor, R_base_sensor = build_sensing(
+            config, world.arm, sensor, world.R_base_sensor_nominal
+        )
+        state = arm.read()
         pipeline = build_pipeline(config, R_base_sensor, state.q)
         closers.append(pipeline.close)
         supervisor = build_supervisor(config, pipeline, sensor.describe)
@@ -186,6 +198,7 @@ def prepare_closed_loop(
     loop_settings = runner_settings(config, realtime=False)
     return ClosedLoopParts(
         world,
+        arm,
         sensor,
         pipeline,
         supervisor,
@@ -316,7 +329,7 @@ def run_closed_loop(
     parts = prepare_closed_loop(config, transport=transport, faults=faults)
     world, sensor = parts.world, parts.sensor
     pipeline, supervisor = parts.pipeline, parts.supervisor
-    plant, dt, arm = world.plant, world.dt, world.arm
+    plant, dt, arm = world.plant, world.dt, parts.arm
     try:
         ticks = parts.ticks
         recorder = TurnRecorder(

@@ -1,8 +1,9 @@
 """The plant's F/T sensor behind a device emulator: the real drivers, the real protocols.
 
-Each factory returns ``sensor_factory(plant) -> (driver, hook, close)`` for
+Each factory returns ``sensor_factory(plant, sample=None) -> (driver, hook, close)`` for
 :func:`sim.closed_loop.run_closed_loop` (and the CLI's ``hardware.emulate_sensor``): the
-emulator is fed by the plant's sensor samples (:class:`sim.plant.SimWrenchSensor`), ``hook``
+emulator is fed by the plant's sensor samples (:class:`sim.plant.SimWrenchSensor`; ``sample``:
+which of the plant's sensors, default the one under the valve), ``hook``
 runs once per plant tick (the emulator sends that tick's sample: a UDP datagram on loopback,
 or the CAN replies to the request pending on a python-can virtual bus), and the driver
 (:class:`hw.netft_udp.NetFTUDP` / :class:`hw.netft_can.NetFTCAN`) decodes it byte for byte
@@ -15,6 +16,7 @@ import itertools
 from collections.abc import Callable
 from typing import Any
 
+from align_ctrl.signals import WrenchReading
 from sim.faults import FaultSpec
 from sim.plant import SimWrenchSensor, SpringPlant
 
@@ -43,15 +45,15 @@ def udp_emulated_sensor(
     faults: FaultSpec | None = None,
     driver_options: dict[str, Any] | None = None,
     emulator_options: dict[str, Any] | None = None,
-) -> Callable[[SpringPlant], tuple[Any, Callable[[], None], Callable[[], None]]]:
+) -> Callable[..., tuple[Any, Callable[[], None], Callable[[], None]]]:
     """Net F/T over RDT/UDP on 127.0.0.1 (ephemeral ports), counts-per-unit read over TCP."""
 
-    def factory(plant: SpringPlant):
+    def factory(plant: SpringPlant, sample: Callable[[], WrenchReading] | None = None):
         from hw.netft_udp import NetFTUDP
         from sim.netft_udp_emulator import NetFTUDPEmulator
 
         own_options = _emulator_connects(driver_options)  # before any socket is opened
-        source = SimWrenchSensor(plant)
+        source = SimWrenchSensor(plant, sample)
         source.start()
         # Emulator time = plant time, so timed faults (silence) fall on the same simulated
         # instant however fast the machine runs the lockstep loop.
@@ -77,13 +79,13 @@ def can_emulated_sensor(
     faults: FaultSpec | None = None,
     driver_options: dict[str, Any] | None = None,
     emulator_options: dict[str, Any] | None = None,
-) -> Callable[[SpringPlant], tuple[Any, Callable[[], None], Callable[[], None]]]:
+) -> Callable[..., tuple[Any, Callable[[], None], Callable[[], None]]]:
     """Net F/T over CAN on a python-can ``virtual`` bus (one unique channel per run).
 
     The counts per unit, base id and mode are given to both sides (the CAN protocol does not
     carry them; on the real box they come from its web page / TCP READCALINFO)."""
 
-    def factory(plant: SpringPlant):
+    def factory(plant: SpringPlant, sample: Callable[[], WrenchReading] | None = None):
         import can
 
         from hw.netft_can import NetFTCAN
@@ -110,7 +112,7 @@ def can_emulated_sensor(
             device_bus.shutdown()
 
         try:
-            source = SimWrenchSensor(plant)
+            source = SimWrenchSensor(plant, sample)
             source.start()
             keys = ("base_id", "counts_per_force", "counts_per_torque", "short_scale_factors")
             mirrored = {key: options[key] for key in keys if key in options}

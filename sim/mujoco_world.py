@@ -394,6 +394,7 @@ class MujocoPlant:
         self.sensor_model = SensorModel(sensor, self.dt, self._rng)
         self.R_base_sensor_true = self.R_base_valve @ self.sensor_model.R_valve_sensor
         self._sequence = 0
+        self.wrist_sensor_model: SensorModel | None = None  # started by start_wrist_sensor()
         self.settings = MujocoSettings(
             self.dt,
             self.mjcf,
@@ -456,6 +457,23 @@ class MujocoPlant:
 
     def _emit(self) -> None:
         self.sensor_model.emit(self.t, *self.valve_wrench())
+        if self.wrist_sensor_model is not None:
+            self.wrist_sensor_model.emit(self.t, *self.wrist_wrench())
+
+    def start_wrist_sensor(self) -> None:
+        """Sample the wrist F/T of ``[world.wrist_sensor]`` from now on (its own noise stream,
+        seeded from ``world.seed``; a world nobody reads it in does not pay for it)."""
+        if self.wrist_sensor_model is None:
+            rng = np.random.default_rng([self.config.world.seed, 1])
+            settings = sensor_settings(self.config, "wrist")
+            self.wrist_sensor_model = SensorModel(settings, self.dt, rng)
+            self.wrist_sensor_model.emit(self.t, *self.wrist_wrench())
+
+    def wrist_sample(self) -> WrenchReading:
+        """The wrist sensor's oldest kept sample (:meth:`start_wrist_sensor` first)."""
+        if self.wrist_sensor_model is None:
+            raise RuntimeError("the wrist F/T is not started: call start_wrist_sensor()")
+        return self.wrist_sensor_model.sample(self._sequence)
 
     # -- what the drivers see ----------------------------------------------------------------
 

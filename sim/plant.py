@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import math
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -465,8 +466,9 @@ class SimWrenchSensor(WrenchSensor):
 
     simulated = True
 
-    def __init__(self, plant: SpringPlant) -> None:
+    def __init__(self, plant: SpringPlant, sample: Callable[[], WrenchReading] | None = None):
         self.plant = plant
+        self._sample = plant.wrench_sample if sample is None else sample  # which sensor
         self.streaming = False
         self._last_sequence = -1
         self.stats = SensorStats()
@@ -480,7 +482,7 @@ class SimWrenchSensor(WrenchSensor):
     def read(self) -> WrenchReading | None:
         if not self.streaming:
             return None
-        sample = self.plant.wrench_sample()
+        sample = self._sample()
         if sample.sequence == self._last_sequence:
             return None
         self._last_sequence = sample.sequence

@@ -20,6 +20,7 @@ from numpy.typing import NDArray
 
 from align_ctrl import registry
 from align_ctrl.config import AlignConfig
+from align_ctrl.signals import WrenchReading
 from hw.interfaces import WrenchSensor
 from sim.plant import (
     PlantSettings,
@@ -37,9 +38,11 @@ def _rpy_deg(rpy_deg) -> NDArray[np.float64]:
     return pin.rpy.rpyToMatrix(*(math.radians(v) for v in rpy_deg))
 
 
-def sensor_settings(config: AlignConfig) -> SensorSettings:
-    """The F/T sensor under the valve of ``[world.sensor]`` (every world's)."""
-    ws = config.world.sensor
+def sensor_settings(config: AlignConfig, location: str = "valve") -> SensorSettings:
+    """The F/T sensor of ``[world.sensor]`` (under the valve, every world's; mounting in the
+    valve frame) or, ``location = "wrist"``, of ``[world.wrist_sensor]`` (between bracelet and
+    gripper; mounting in end_effector_link)."""
+    ws = {"valve": config.world.sensor, "wrist": config.world.wrist_sensor}[location]
     return SensorSettings(
         force_noise_N=ws.force_noise_N,
         torque_noise_Nm=ws.torque_noise_Nm,
@@ -111,16 +114,22 @@ class PlantWorld:
         return self.plant.R_base_sensor
 
     def sensor(
-        self, transport: str = "sim", faults: Any = None, driver_options: dict | None = None
+        self,
+        transport: str = "sim",
+        faults: Any = None,
+        driver_options: dict | None = None,
+        location: str = "valve",
     ) -> tuple[WrenchSensor, Callable[[], None]]:
-        """The world's F/T sensor: ``sim`` (read in process) or ``netft-udp`` / ``netft-can``
-        (the plant's samples through the device emulator and the real driver, with optional
-        :class:`sim.faults.FaultSpec` ``faults``). Returns (driver, close); the emulator's
-        per-step hook is registered with :meth:`step`."""
+        """The world's F/T sensor at ``location`` (``valve``: under the valve; ``wrist``:
+        between bracelet and gripper, in worlds that have one): ``sim`` (read in process) or
+        ``netft-udp`` / ``netft-can`` (the plant's samples through the device emulator and the
+        real driver, with optional :class:`sim.faults.FaultSpec` ``faults``). Returns (driver,
+        close); the emulator's per-step hook is registered with :meth:`step`."""
+        sample = self._sample_function(location)
         if transport == "sim":
             if faults is not None:
                 raise ValueError("fault injection needs a protocol transport (netft-udp/can)")
-            return SimWrenchSensor(self.plant), lambda: None
+            return SimWrenchSensor(self.plant, sample), lambda: None
         from sim.emulated import can_emulated_sensor, udp_emulated_sensor
 
         makers = {"netft-udp": udp_emulated_sensor, "netft-can": can_emulated_sensor}
@@ -129,10 +138,26 @@ class PlantWorld:
                 f"unknown sensor transport {transport!r}; one of sim, {', '.join(makers)}"
             )
         driver, hook, close = makers[transport](faults=faults, driver_options=driver_options)(
-            self.plant
+            self.plant, sample
         )
         self._hooks.append(hook)
         return driver, close
+
+    @property
+    def sensor_locations(self) -> tuple[str, ...]:
+        """Where this world has F/T sensors: ``valve``, and ``wrist`` where its plant has one."""
+        return ("valve", "wrist") if hasattr(self.plant, "start_wrist_sensor") else ("valve",)
+
+    def _sample_function(self, location: str) -> Callable[[], WrenchReading]:
+        if location not in self.sensor_locations:
+            raise ValueError(
+                f"the {self.name} world has no {location} F/T sensor; it has:"
+                f" {', '.join(self.sensor_locations)}"
+            )
+        if location == "wrist":
+            self.plant.start_wrist_sensor()
+            return self.plant.wrist_sample
+        return self.plant.wrench_sample
 
     def step(self) -> None:
         """Advance one control period (the plant settles under the newest command)."""

@@ -67,7 +67,7 @@ def _one_run(seconds: float, spin_s: float) -> dict[str, Any]:
     config = AlignConfig()
     parts = prepare_closed_loop(config)
     try:
-        arm, sensor = parts.world.arm, parts.sensor
+        arm, sensor = parts.arm, parts.sensor
         for driver in (arm, sensor):
             driver.configure()
             driver.activate()

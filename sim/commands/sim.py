@@ -36,7 +36,7 @@ from align_ctrl.cli.common import (
     load_effective,
     output_path,
 )
-from align_ctrl.config import MODES
+from align_ctrl.config import MODES, SENSING_SOURCES
 
 CHOICES = (*MODES, "all")
 VIEW_SYNC_EVERY_TICKS = 20  # --view: the viewer follows the simulation every 20 ms (1 kHz)
@@ -80,6 +80,13 @@ def add_parser(sub) -> None:
         choices=registry.names("world"),
         help="world.engine: the simulated world's physics: paper (the quasi-static two-spring"
         " model, the estimator's own) or mujoco (rigid bodies with gravity and dynamics)",
+    )
+    p.add_argument(
+        "--sensing",
+        choices=SENSING_SOURCES,
+        help="sensing.source: where the reaction wrench is measured: valve (the F/T under the"
+        " valve, the paper's set-up) or wrist (an F/T between bracelet and gripper, the"
+        " gripper's weight removed; needs --world mujoco)",
     )
     p.add_argument("--seed", type=int, help="world.seed: sensor noise seed")
     p.add_argument(
@@ -355,6 +362,8 @@ def _flag_keys(args: argparse.Namespace, base) -> dict[str, tuple[str, object]]:
         put("contact.k", "--k-factor", args.k_factor * w.contact.k)
     if args.world is not None:
         put("world.engine", "--world", args.world)
+    if args.sensing is not None:
+        put("sensing.source", "--sensing", args.sensing)
     if args.calibration == "exact":
         put("robot.calibration", "--calibration", w.calibration.model_dump())
     elif args.calibration == "nominal":
@@ -460,7 +469,8 @@ def run(args: argparse.Namespace) -> int:
         print(
             f"closed-loop turn ({source}): {w.misalignment_deg}° at"
             f" {w.misalignment_direction_deg}°, offset {offset_mm} mm, {config.runner.turns}"
-            f" turn(s), seed {w.seed}, F/T via {transport}"
+            f" turn(s), seed {w.seed}, {config.world.engine} world,"
+            f" {config.sensing.source} F/T via {transport}"
         )
         for line in effective.describe_flags():
             print(f"  {line}")

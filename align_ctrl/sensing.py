@@ -1,0 +1,156 @@
+"""Where the reaction wrench comes from: the F/T under the valve, or the F/T at the wrist.
+
+The estimator and the controller work on one quantity, whatever measures it: the *contact
+wrench* on the gripper in the paper's sign (``f = Σ`` spring forces on the gripper, moments of
+those forces about the valve centre), in a frame fixed to the base whose z axis is believed to
+be the valve axis — the *sensing frame*, ``R_base_sensor`` of the pipeline.
+
+* ``valve`` (the paper's lab set-up): the F/T under the valve measures it directly; the
+  sensing frame is the sensor's (believed) mounting.
+* ``wrist``: an F/T between the Gen3's bracelet and the gripper measures the wrench the
+  bracelet exerts on the gripper, about the flange. :func:`contact_from_wrist` removes the
+  gripper's weight (the tool load the controller believes: mass and centre of mass) and moves
+  the wrench to the grasp; the sensing frame is the tool frame at the start of the turn (the
+  gripper was closed on the valve as aligned as the operator could: its z is the best prior of
+  the valve axis there is, the same prior the valve sensor's nominal mounting carries).
+
+Moments about the valve centre from a sensor away from it (docs/sensing.md): with ``p_G`` the
+grasp centre (tool origin) in the valve frame, the moment about the valve centre is the one
+about the tool origin plus ``p_G × f``. In the paper's model the two springs pull
+``f = Σ k (c_V − c_G) = −2 k p_G`` (the rim points and the finger points are symmetric about
+their centres), so ``p_G × f = 0`` for every grasp: the moment about the tool origin *is* the
+moment about the valve centre, and the unknown ``p_G`` does not enter. Where the contact is
+not the model's (pads), the error is ``δp × f`` with ``δp`` the part of the offset not along
+``f``; the lateral law drives ``f`` to zero, and the error with it.
+
+Each adapter here is a loop sensor (``read()`` → :class:`WrenchReading`) around the driver that
+measures, so the pipeline, the supervisor and the recorder see the contact wrench as they see
+the valve sensor's; the driver's lifecycle, status words and statistics pass through.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from align_ctrl.kinematics import Gen3Kinematics
+from align_ctrl.signals import JointState, WrenchReading
+
+__all__ = [
+    "ArmStateTap",
+    "ToolLoad",
+    "WristContactSensor",
+    "contact_from_wrist",
+]
+
+
+@dataclass(frozen=True)
+class ToolLoad:
+    """What hangs on the wrist sensor besides the contact, as the controller believes it.
+
+    Attributes:
+        mass_kg: The tool's mass, kg.
+        com_ee_m: Its centre of mass in end_effector_link, m (3,).
+        gravity_base_m_s2: Gravity in the base frame, m/s² (3,).
+    """
+
+    mass_kg: float
+    com_ee_m: tuple[float, float, float]
+    gravity_base_m_s2: tuple[float, float, float]
+
+
+def contact_from_wrist(
+    wrench_wrist: NDArray[np.float64],
+    R_base_ee: NDArray[np.float64],
+    R_ee_wrist: NDArray[np.float64],
+    p_ee_tool: NDArray[np.float64],
+    load: ToolLoad,
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """The contact's wrench on the gripper from a wrist F/T sample, base axes:
+    ``(f_base, m_tool_base)`` (N; N·m about the tool origin).
+
+    ``wrench_wrist``: (fx, fy, fz, tx, ty, tz), the force and moment the bracelet exerts on
+    the gripper, sensor axes (``R_ee_wrist``: sensor axes → end_effector_link axes), moments
+    about the flange (end_effector_link's origin). Static equilibrium of the gripper, in
+    end_effector_link axes, with its weight ``W = m R_base_eeᵀ g`` at ``c``::
+
+        F_b + W + f = 0                      ⇒  f = −F_b − W
+        M_b + c × W + m_tool + p_tool × f = 0  ⇒  m_tool = −M_b − c × W − p_tool × f
+
+    (its inertia is left out: the turn is slow, ~0.01 m/s² at the grasp).
+    """
+    F_b = R_ee_wrist @ wrench_wrist[:3]
+    M_b = R_ee_wrist @ wrench_wrist[3:]
+    weight = load.mass_kg * (R_base_ee.T @ np.asarray(load.gravity_base_m_s2, dtype=float))
+    f = -F_b - weight
+    m_tool = (
+        -M_b - np.cross(np.asarray(load.com_ee_m, dtype=float), weight) - np.cross(p_ee_tool, f)
+    )
+    return R_base_ee @ f, R_base_ee @ m_tool
+
+
+class ArmStateTap:
+    """An arm driver that keeps the last :class:`JointState` it read (``last_state``), for the
+    adapters that need the pose of the tick they convert; everything else is the driver's."""
+
+    def __init__(self, arm: Any) -> None:
+        self._arm = arm
+        self.last_state: JointState | None = None
+
+    def read(self) -> JointState:
+        state = self._arm.read()
+        self.last_state = state
+        return state
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._arm, name)
+
+
+class WristContactSensor:
+    """The wrist F/T driver's samples as contact wrenches in the sensing frame.
+
+    Args:
+        driver: The wrist sensor's driver (an ``hw.interfaces.WrenchSensor``).
+        arm: The loop's arm, tapped (its state of this tick gives the gripper's pose).
+        kinematics: The controller's (calibrated) arm model; its tool frame is
+            end_effector_link translated by ``tool_offset`` (no rotation).
+        load: The tool load the controller believes.
+        R_ee_wrist: The believed wrist sensor mounting: sensor axes → end_effector_link axes.
+        R_base_sensor: The sensing frame: its axes → base axes.
+
+    A sample that arrives before the arm was read, or with a flag (invalid, saturated), keeps
+    its flags; its wrench is converted all the same (the supervisor reads the flags first).
+    """
+
+    def __init__(
+        self,
+        driver: Any,
+        arm: ArmStateTap,
+        kinematics: Gen3Kinematics,
+        load: ToolLoad,
+        R_ee_wrist: NDArray[np.float64],
+        R_base_sensor: NDArray[np.float64],
+    ) -> None:
+        self._driver, self._arm, self._kinematics = driver, arm, kinematics
+        self._load = load
+        self._R_ee_wrist = np.array(R_ee_wrist, dtype=float)
+        self._R_sensor_base = np.array(R_base_sensor, dtype=float).T
+        self._p_ee_tool = np.array(kinematics.tool_offset, dtype=float)
+
+    def read(self) -> WrenchReading | None:
+        reading = self._driver.read()
+        state = self._arm.last_state
+        if reading is None or state is None:
+            return None
+        R_base_ee = self._kinematics.tool_pose(state.q).rotation
+        f, m = contact_from_wrist(
+            reading.wrench_sensor, R_base_ee, self._R_ee_wrist, self._p_ee_tool, self._load
+        )
+        R = self._R_sensor_base
+        return replace(reading, wrench_sensor=np.concatenate((R @ f, R @ m)))
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._driver, name)

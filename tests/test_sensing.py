@@ -1,0 +1,154 @@
+"""Sensing away from the valve (align_ctrl/sensing.py): the wrist F/T.
+
+* the moment about the grasp centre is the moment about the valve centre in the paper's model
+  (``p_G × f = 0`` because ``f = −2 k p_G``), checked on the two springs written out here, and
+  not for a contact whose springs differ (so the check can fail);
+* :func:`contact_from_wrist` on the MuJoCo world at rest gives the springs' wrench on the
+  gripper from the wrist sensor's reading (the gripper's weight removed), and misses it by the
+  weight's wrench when the tool load is wrong (so the weight is really removed);
+* the closed loop on the MuJoCo world with the wrist sensor and a wrong tool load (5 % mass,
+  5 mm centre of mass: issue 16's acceptance) ends within 0.01° in 8 directions, no alarm;
+* a world without a wrist sensor refuses ``sensing.source = "wrist"`` with the key and the fix.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from align_ctrl.config import AlignConfig, ConfigError
+from align_ctrl.model import gripper_frame
+from align_ctrl.sensing import ToolLoad, contact_from_wrist
+
+mujoco = pytest.importorskip("mujoco")
+
+from sim.mujoco_world import MujocoPlant  # noqa: E402
+
+BASE = AlignConfig().overlay({"world.engine": "mujoco"})
+
+
+def _spring_wrench(n1, n2, theta, alpha, p_G, k=(1e4, 1e4), r_g=0.045, r_v=0.043):
+    """Forces on the gripper of two zero-length springs (stiffness k[i]) from finger i to rim
+    point i, valve frame: (f, moment about the valve centre, moment about the grasp centre)."""
+    R = gripper_frame(n1, n2) @ np.array(
+        [[math.cos(theta), -math.sin(theta), 0], [math.sin(theta), math.cos(theta), 0], [0, 0, 1]]
+    )
+    f, m_valve, m_grasp = np.zeros(3), np.zeros(3), np.zeros(3)
+    for sign, k_i in zip((1.0, -1.0), k, strict=True):
+        c_v = sign * r_v * np.array([math.cos(alpha), math.sin(alpha), 0.0])
+        c_g = p_G + R @ (sign * r_g * np.array([1.0, 0.0, 0.0]))
+        f_i = k_i * (c_v - c_g)
+        f += f_i
+        m_valve += np.cross(c_v, f_i)
+        m_grasp += np.cross(c_g - p_G, f_i)
+    return f, m_valve, m_grasp
+
+
+def test_the_moment_about_the_grasp_is_the_moment_about_the_valve_centre_in_the_model():
+    rng = np.random.default_rng(7)
+    for _ in range(20):
+        n1, n2 = rng.uniform(-0.25, 0.25, 2)
+        theta, alpha = rng.uniform(-math.pi, math.pi, 2)
+        p_G = rng.uniform(-0.005, 0.005, 3)
+        f, m_valve, m_grasp = _spring_wrench(n1, n2, theta, alpha, p_G)
+        np.testing.assert_allclose(f, -2.0e4 * p_G, rtol=0, atol=1e-12)  # f = −2 k p_G
+        scale = np.linalg.norm(m_valve)
+        np.testing.assert_allclose(m_grasp, m_valve, rtol=0, atol=1e-12 * max(scale, 1.0))
+    # Springs of different stiffness (not the model): the two moments differ by p_G × f.
+    p_G = np.array([0.004, -0.003, 0.002])
+    f, m_valve, m_grasp = _spring_wrench(0.05, -0.08, 0.3, 0.25, p_G, k=(1.2e4, 0.8e4))
+    assert np.linalg.norm(m_grasp - m_valve) > 1e-3
+
+
+def _held_still(config: AlignConfig) -> MujocoPlant:
+    plant = MujocoPlant(config.overlay({"world.mujoco.settle_s": 1.5}))
+    assert np.abs(plant.data.qvel).max() < 1e-4  # at rest: the statics below hold
+    return plant
+
+
+def _springs_on_gripper_base(plant: MujocoPlant):
+    """(force, moment about the tool origin) of the springs on the gripper, base axes."""
+    d, m = plant.data, plant.model
+    c_g = d.site_xpos[plant._finger_sites]
+    gap = d.site_xpos[plant._rim_sites] - c_g
+    tension = m.tendon_stiffness[plant._tendons] * d.ten_length[plant._tendons] + (
+        m.tendon_damping[plant._tendons] * d.ten_velocity[plant._tendons]
+    )
+    forces = tension[:, None] * gap / np.linalg.norm(gap, axis=1)[:, None]
+    p_tool = d.site_xpos[plant._tool]
+    return forces.sum(axis=0), np.cross(c_g - p_tool, forces).sum(axis=0)
+
+
+@pytest.mark.parametrize("contact_model", ["springs", "pads"])
+def test_contact_from_wrist_is_the_springs_wrench_once_the_weight_is_removed(contact_model):
+    config = BASE.overlay({"world.mujoco.contact_model": contact_model})
+    plant = _held_still(config)
+    mj = config.world.mujoco
+    body = plant.model.body("gripper").id
+    R_base_ee = plant.data.xmat[body].reshape(3, 3).copy()
+    p_ee_tool = np.array(config.world.tool_offset)
+    wrench = np.concatenate(plant.wrist_wrench())
+    true_load = ToolLoad(mj.gripper_mass_kg, tuple(mj.gripper_com_m), tuple(mj.gravity_m_s2))
+    f, m = contact_from_wrist(wrench, R_base_ee, np.eye(3), p_ee_tool, true_load)
+    f_ref, m_ref = _springs_on_gripper_base(plant)
+    assert np.linalg.norm(m_ref) > 1.0  # the 5° loop is in it
+    np.testing.assert_allclose(f, f_ref, rtol=0, atol=1e-6 * np.linalg.norm(f_ref))
+    np.testing.assert_allclose(m, m_ref, rtol=0, atol=1e-6 * np.linalg.norm(m_ref))
+    # A tool load 10 % heavier than the gripper misses by that 10 % of its weight (~0.9 N).
+    heavy = ToolLoad(1.1 * mj.gripper_mass_kg, true_load.com_ee_m, true_load.gravity_base_m_s2)
+    f_heavy, _ = contact_from_wrist(wrench, R_base_ee, np.eye(3), p_ee_tool, heavy)
+    np.testing.assert_allclose(
+        f_heavy - f, -0.1 * mj.gripper_mass_kg * np.asarray(mj.gravity_m_s2), atol=1e-9
+    )
+
+
+def test_a_world_without_a_wrist_sensor_refuses_wrist_sensing():
+    from sim.closed_loop import prepare_closed_loop
+
+    with pytest.raises(ConfigError, match=r"sensing\.source = 'wrist'.*Fix: world\.engine"):
+        prepare_closed_loop(AlignConfig().overlay({"sensing.source": "wrist"}))
+
+
+# -- the closed loop from the wrist ----------------------------------------------------------
+
+# Issue 16: a tool mass 5 % off and its centre of mass 5 mm off, in turn along each axis.
+_LOAD_ERRORS = [
+    (1.05, (0.005, 0.0, 0.055)),
+    (0.95, (0.0, 0.005, 0.060)),
+    (1.05, (-0.005, 0.0, 0.050)),
+    (0.95, (0.0, -0.005, 0.055)),
+]
+
+
+@pytest.mark.parametrize("direction_deg", range(0, 360, 45))
+def test_wrist_sensing_aligns_within_0_01_deg_with_a_wrong_tool_load(direction_deg):
+    """README scenario on the MuJoCo world (gravity on, the gripper hanging on the wrist
+    sensor), the controller's tool load wrong. Measured (session 8): 0.0018–0.0052° final,
+    converged at 1.9–2.3 s; the lateral force ends at ~0.45 N, the mass error's weight (the
+    lateral law zeroes the force it believes)."""
+    from align_ctrl.metrics import closed_loop_metrics
+    from sim.closed_loop import run_closed_loop, to_record
+
+    mass_factor, com = _LOAD_ERRORS[(direction_deg // 45) % len(_LOAD_ERRORS)]
+    config = BASE.overlay(
+        {
+            "sensing.source": "wrist",
+            "sensing.tool_mass_kg": mass_factor * BASE.world.mujoco.gripper_mass_kg,
+            "sensing.tool_com_m": list(com),
+            "world.misalignment_direction_deg": direction_deg,
+        }
+    )
+    run = run_closed_loop(config, record_every=10)
+    kin = config.robot.kinematics()
+    m = closed_loop_metrics(to_record(run, kin.lower_limits, kin.upper_limits), "estimator")
+    assert run.stop_reason is None, run.stop_reason
+    assert not any("alarm" in event for event in run.events), run.events
+    assert m["misalignment_initial_deg"] > 3.5
+    assert m["misalignment_final_deg"] < 0.01
+    assert m["convergence_time_s"] is not None
+    assert m["convergence_time_s"] < 3.0
+    assert m["turns"] > 0.99
+    weight_error = abs(mass_factor - 1.0) * BASE.world.mujoco.gripper_mass_kg * 9.81
+    assert m["lateral_force_final_N"] < weight_error + 0.05

@@ -140,6 +140,14 @@ class WristContactSensor:
         self._R_sensor_base = np.array(R_base_sensor, dtype=float).T
         self._p_ee_tool = np.array(kinematics.tool_offset, dtype=float)
 
+    @property
+    def load(self) -> ToolLoad:
+        return self._load
+
+    @property
+    def R_ee_wrist(self) -> NDArray[np.float64]:
+        return self._R_ee_wrist.copy()
+
     def read(self) -> WrenchReading | None:
         reading = self._driver.read()
         state = self._arm.last_state

@@ -395,6 +395,7 @@ class MujocoPlant:
         self.R_base_sensor_true = self.R_base_valve @ self.sensor_model.R_valve_sensor
         self._sequence = 0
         self.wrist_sensor_model: SensorModel | None = None  # started by start_wrist_sensor()
+        self.wrist_sensor_settings: SensorSettings | None = None
         self.settings = MujocoSettings(
             self.dt,
             self.mjcf,
@@ -465,7 +466,7 @@ class MujocoPlant:
         seeded from ``world.seed``; a world nobody reads it in does not pay for it)."""
         if self.wrist_sensor_model is None:
             rng = np.random.default_rng([self.config.world.seed, 1])
-            settings = sensor_settings(self.config, "wrist")
+            self.wrist_sensor_settings = settings = sensor_settings(self.config, "wrist")
             self.wrist_sensor_model = SensorModel(settings, self.dt, rng)
             self.wrist_sensor_model.emit(self.t, *self.wrist_wrench())
 

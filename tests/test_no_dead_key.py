@@ -51,6 +51,7 @@ CHANGED = {
     "runner.rate_hz": 500.0,
     "world.misalignment_deg": 7.0,
     "estimator.harmonics": 5,
+    "sensing.source": "wrist",
 }
 # A real sensor's options (checked when the configuration is loaded: netft-udp needs a host).
 REAL_SENSOR = {
@@ -127,6 +128,15 @@ def _pipeline_picture(pipeline) -> dict:
     }
 
 
+def _sensing_picture(sensor, plant) -> dict:
+    """What [sensing] and the wrist sensor make of the loop's sensor (align_ctrl/sensing.py)."""
+    return {
+        "load": _describe(getattr(sensor, "load", None)),
+        "R_ee_wrist": _describe(getattr(sensor, "R_ee_wrist", None)),
+        "wrist_sensor": _describe(getattr(plant, "wrist_sensor_settings", None)),
+    }
+
+
 def _sim_picture(config: AlignConfig) -> dict:
     """What `align-ctrl sim` builds (sim/closed_loop.py: prepare_closed_loop)."""
     try:
@@ -138,6 +148,7 @@ def _sim_picture(config: AlignConfig) -> dict:
             "world": _describe(parts.world.plant.settings),
             "world_engine": parts.world.name,
             "sensor": type(parts.sensor).__name__,
+            "sensing": _sensing_picture(parts.sensor, parts.world.plant),
             "pipeline": _pipeline_picture(parts.pipeline),
             "supervisor": _describe(parts.supervisor.settings),
             "loop": _describe(parts.loop_settings),
@@ -163,6 +174,9 @@ def _run_picture(config: AlignConfig) -> dict:
             "sensor_options": _describe(vars(sensor).get("_options", None)),
             "timeout": getattr(sensor, "receive_timeout_s", None),
             "world": None if devices.world is None else _describe(devices.world.plant.settings),
+            "sensing": _sensing_picture(
+                sensor, None if devices.world is None else devices.world.plant
+            ),
             "pipeline": _pipeline_picture(pipeline),
             "supervisor": _describe(supervisor.settings),
             "loop": _describe(runner_settings(config, realtime=True)),
@@ -201,12 +215,17 @@ BASES = {
     "default": DEFAULT,
     "mujoco": DEFAULT.overlay({"world.engine": "mujoco"}),
     "pads": DEFAULT.overlay({"world.engine": "mujoco", "world.mujoco.contact_model": "pads"}),
+    "wrist": DEFAULT.overlay({"world.engine": "mujoco", "sensing.source": "wrist"}),
 }
 
 
 def _base(key: str) -> str:
     if key.startswith("world.mujoco.pad_"):
         return "pads"
+    if key == "sensing.source":
+        return "mujoco"  # valve -> wrist on the world that has a wrist sensor
+    if key.startswith(("sensing.", "world.wrist_sensor.")):
+        return "wrist"
     return "mujoco" if key.startswith("world.mujoco.") else "default"
 
 

@@ -91,8 +91,8 @@ def run(args: argparse.Namespace) -> int:
     pipeline = None
     outputs = contextlib.ExitStack()
     try:
-        arm, sensor = devices.arm, devices.sensor
         pipeline, supervisor = prepare_loop(config, devices)
+        arm, sensor = devices.arm, devices.sensor  # as [sensing] source makes them
         turn = None
         if args.dry_run:
             duration = args.dry_run_s

@@ -19,7 +19,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from align_ctrl import registry
-from align_ctrl.build import belief_R_base_sensor, build_pipeline, build_supervisor
+from align_ctrl.build import build_pipeline, build_sensing, build_supervisor
 from align_ctrl.config import AlignConfig, ConfigError
 from align_ctrl.loop import LoopArm, LoopSensor
 from align_ctrl.pipeline import AlignmentPipeline
@@ -54,7 +54,7 @@ class Devices:
 
     arm: LoopArm  # an hw.interfaces.Arm (with its lifecycle), found by name
     sensor: LoopSensor  # an hw.interfaces.WrenchSensor
-    R_base_sensor: np.ndarray
+    R_base_sensor_nominal: np.ndarray | None  # the world's nominal valve-sensor mounting
     world_step: Callable[[], None] | None = None
     world: World | None = None  # the simulated world, when the arm is simulated
     closers: list[Callable[[], None]] = field(default_factory=list)
@@ -84,8 +84,7 @@ def open_devices(config: AlignConfig) -> Devices:
     except BaseException:
         arm.close()
         raise
-    R_base_sensor = belief_R_base_sensor(config)
-    return Devices(arm, sensor, R_base_sensor, None, None, [sensor.close, arm.close])
+    return Devices(arm, sensor, None, None, None, [sensor.close, arm.close])
 
 
 def _world_devices(config: AlignConfig) -> Devices:
@@ -98,7 +97,8 @@ def _world_devices(config: AlignConfig) -> Devices:
         if registry.simulated("sensor", hw.sensor) or hw.emulate_sensor:
             with _options_of("sensor", hw.sensor):
                 options = dict(hw.sensor_options) or None
-                sensor, close = world.sensor(hw.sensor, driver_options=options)
+                location = config.sensing.source
+                sensor, close = world.sensor(hw.sensor, driver_options=options, location=location)
             closers.append(close)
         else:
             sensor = _driver("sensor", hw.sensor, hw.sensor_options)
@@ -106,8 +106,7 @@ def _world_devices(config: AlignConfig) -> Devices:
         world.arm.close()
         raise
     closers += [sensor.close, world.arm.close]
-    R_base_sensor = belief_R_base_sensor(config, world.R_base_sensor_nominal)
-    return Devices(world.arm, sensor, R_base_sensor, world.step, world, closers)
+    return Devices(world.arm, sensor, world.R_base_sensor_nominal, world.step, world, closers)
 
 
 def _driver(kind: str, name: str, options: Mapping[str, Any]) -> Any:
@@ -130,8 +129,13 @@ def _options_of(kind: str, name: str) -> Iterator[None]:
 
 def prepare_loop(config: AlignConfig, devices: Devices) -> tuple[AlignmentPipeline, Supervisor]:
     """Start the sensor stream and build the controller and its supervisor from the arm's
-    current joints (nothing moves: servoing is the caller's next step)."""
+    current joints (nothing moves: servoing is the caller's next step). The devices' arm and
+    sensor become the ones the loop drives for ``[sensing] source`` (:func:`build_sensing`:
+    the wrist F/T's samples turned into the contact wrench at the grasp)."""
     devices.sensor.start()
+    devices.arm, devices.sensor, R_base_sensor = build_sensing(
+        config, devices.arm, devices.sensor, devices.R_base_sensor_nominal
+    )
     q_start = devices.arm.read().q
-    pipeline = build_pipeline(config, devices.R_base_sensor, q_start)
+    pipeline = build_pipeline(config, R_base_sensor, q_start)
     return pipeline, build_supervisor(config, pipeline, devices.sensor.describe)

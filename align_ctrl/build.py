@@ -17,7 +17,13 @@ from numpy.typing import NDArray
 
 from align_ctrl.config import AlignConfig
 from align_ctrl.pipeline import AlignmentPipeline, PipelineSettings
-from align_ctrl.sensing import ArmStateTap, ToolLoad, WristContactSensor
+from align_ctrl.sensing import (
+    ArmStateTap,
+    JointGravity,
+    JointTorqueSensor,
+    ToolLoad,
+    WristContactSensor,
+)
 from align_ctrl.supervisor import Supervisor
 
 __all__ = [
@@ -73,10 +79,11 @@ def build_sensing(
 ) -> tuple[Any, Any, NDArray[np.float64]]:
     """The loop's arm, the loop's sensor and the sensing frame for ``[sensing] source``
     (:mod:`align_ctrl.sensing`), from the drivers that measure: ``sensor`` is the valve F/T's
-    driver (``valve``) or the wrist F/T's (``wrist``). ``valve``: the drivers as they are, the
-    frame of :func:`belief_R_base_sensor`; ``wrist``: the arm tapped for its pose, the sensor
-    turned into the contact wrench, the frame the tool frame at the arm's current joints
-    (read here, before anything moves)."""
+    driver (``valve``), the wrist F/T's (``wrist``) or None (``joints``: the torques come with
+    the arm's state). ``valve``: the drivers as they are, the frame of
+    :func:`belief_R_base_sensor`; ``wrist`` / ``joints``: the arm tapped for its state, the
+    measurement turned into the contact wrench at the grasp, the frame the tool frame at the
+    arm's current joints (read here, before anything moves)."""
     sensing = config.sensing
     if sensing.source == "valve":
         return arm, sensor, belief_R_base_sensor(config, R_base_sensor_nominal)
@@ -84,6 +91,9 @@ def build_sensing(
     tap = ArmStateTap(arm)
     R_base_sensor = kinematics.tool_pose(arm.read().q).rotation.copy()
     load = ToolLoad(sensing.tool_mass_kg, tuple(sensing.tool_com_m), tuple(sensing.gravity_m_s2))
+    if sensing.source == "joints":
+        gravity = JointGravity(kinematics, load)
+        return tap, JointTorqueSensor(tap, kinematics, gravity, R_base_sensor), R_base_sensor
     R_ee_wrist = np.array(pin.rpy.rpyToMatrix(*np.radians(sensing.wrist_sensor_rpy_deg)))
     contact = WristContactSensor(sensor, tap, kinematics, load, R_ee_wrist, R_base_sensor)
     return tap, contact, R_base_sensor

@@ -76,7 +76,7 @@ __all__ = [
 ]
 
 MODES = ("estimator", "admittance", "open-loop")
-SENSING_SOURCES = ("valve", "wrist")  # [sensing] source (align_ctrl/sensing.py)
+SENSING_SOURCES = ("valve", "wrist", "joints")  # [sensing] source (align_ctrl/sensing.py)
 
 # Physical bounds that are not one key's (docs/configuration.md, "Physical bounds").
 RADIUS_RATIO_MAX = 1.5  # r_G and r_V of a grasp are within this factor of each other
@@ -670,12 +670,14 @@ class SensingConfig(_Strict):
     """Where the controller measures the reaction wrench (docs/sensing.md), and what it
     believes of the tool between that sensor and the contact. ``valve``: the F/T under the
     valve (the paper's set-up); ``wrist``: an F/T between bracelet and gripper, the tool's
-    weight removed and the wrench taken to the grasp."""
+    weight removed and the wrench taken to the grasp; ``joints``: the seven joint torques,
+    the arm's and the tool's gravity removed and the wrench at the grasp fitted to the rest."""
 
     source: Literal[SENSING_SOURCES] = Field(  # type: ignore[valid-type]
         "valve",
         description="-, valve: the F/T under the valve; wrist: the F/T between bracelet and"
-        " gripper (the tool's weight removed: tool_mass_kg, tool_com_m)",
+        " gripper (the tool's weight removed: tool_mass_kg, tool_com_m); joints: the Gen3's"
+        " joint torques (gravity of the published inertials and the tool load removed)",
     )
     tool_mass_kg: float = Field(
         0.925,
@@ -1035,6 +1037,35 @@ class WorldWristSensorConfig(_TransducerConfig):
     )
 
 
+class WorldJointTorqueConfig(_Strict):
+    """The Gen3's joint torque sensors in the simulated world (MuJoCo world): each joint reports
+    gain × (its actuator torque) + offset + drift × t + white noise, delayed by the latency.
+    Kinova publishes no noise or drift figure: the defaults are assumptions no better than
+    issue 16's (σ 0.05 N·m per joint at 1 kHz; offsets of ±0.5 N·m that drift over minutes;
+    users report drifting external-wrench estimates, docs/reference: kinova_gen3.md §4-5)."""
+
+    noise_Nm: float = Field(0.05, ge=0, le=5, description="N·m, white noise std per joint")
+    offset_Nm: tuple[float, float, float, float, float, float, float] = Field(
+        (0.3, -0.5, 0.4, -0.2, 0.5, -0.3, 0.2),
+        description="N·m, offset of each joint's reading at t = 0 (assumed, within ±0.5)",
+    )
+    drift_Nm_per_s: tuple[float, float, float, float, float, float, float] = Field(
+        (0.002, -0.0015, 0.001, -0.002, 0.0015, -0.001, 0.002),
+        description="N·m/s, linear drift of each offset (assumed: ~0.5 N·m in 5 minutes)",
+    )
+    gain: tuple[float, float, float, float, float, float, float] = Field(
+        (1.0,) * 7, description="-, per-joint gain error of the readings"
+    )
+    latency_s: float = Field(
+        0.0, ge=0, le=0.1, description="s, from the joint to the reading (at most 0.1)"
+    )
+    _component_bounds = {
+        "offset_Nm": (-10.0, 10.0),
+        "drift_Nm_per_s": (-0.1, 0.1),
+        "gain": (0.5, 2.0),
+    }
+
+
 class MujocoWorldConfig(_Strict):
     """The MuJoCo world (``[world] engine = "mujoco"``): what it adds to the shared ``[world]``
     (arm, calibration, joint stiffness, contact springs, valve bearing, sensor)."""
@@ -1143,6 +1174,10 @@ class WorldConfig(_Strict):
     wrist_sensor: WorldWristSensorConfig = Field(
         default_factory=WorldWristSensorConfig,
         description="-, the F/T sensor at the wrist (MuJoCo world)",
+    )
+    joint_torque: WorldJointTorqueConfig = Field(
+        default_factory=WorldJointTorqueConfig,
+        description="-, the joint torque sensors (MuJoCo world)",
     )
     newton_iterations: int = Field(
         1, ge=1, le=20, description="-, Gauss-Newton iterations per tick of the quasi-static solve"

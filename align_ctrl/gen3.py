@@ -17,6 +17,7 @@ from dataclasses import dataclass
 
 __all__ = [
     "END_EFFECTOR",
+    "GEN3_INERTIALS",
     "HOME_Q",
     "JOINTS",
     "RETRACT_Q",
@@ -118,3 +119,49 @@ TOOL_OFFSET_2F140 = (0.0, 0.0, 0.200)
 # Named poses (rad), from the MoveIt SRDF: Home = (0, 15, 180, -130, 0, 55, 90) deg.
 HOME_Q = tuple(math.radians(d) for d in (0.0, 15.0, 180.0, -130.0, 0.0, 55.0, 90.0))
 RETRACT_Q = tuple(math.radians(d) for d in (0.0, -20.0, 180.0, -146.0, 0.0, -50.0, 90.0))
+
+# Kinova's published inertials of the Gen3 7-DoF links (ros2_kortex gen3_macro.xacro, in
+# ../shared/reference/kinova_gen3.md §1): mass kg, centre of mass in the link frame (m), inertia
+# about it (ixx, iyy, izz, ixy, ixz, iyz; kg·m²). The bracelet is the vision module's.
+GEN3_INERTIALS: dict[str, tuple[float, tuple, tuple]] = {
+    "base_link": (
+        1.697,
+        (-0.000648, -0.000166, 0.084487),
+        (0.004622, 0.004495, 0.002079, 9e-6, 6e-5, 9e-6),
+    ),
+    "shoulder_link": (
+        1.3773,
+        (-2.3e-5, -0.010364, -0.07336),
+        (0.00457, 0.004831, 0.001409, 1e-6, 2e-6, 0.000448),
+    ),
+    "half_arm_1_link": (
+        1.1636,
+        (-4.4e-5, -0.09958, -0.013278),
+        (0.011088, 0.001072, 0.011255, 5e-6, 0.0, -0.000691),
+    ),
+    "half_arm_2_link": (
+        1.1636,
+        (-4.4e-5, -0.006641, -0.117892),
+        (0.010932, 0.011127, 0.001043, 0.0, -7e-6, 0.000606),
+    ),
+    "forearm_link": (
+        0.9302,
+        (-1.8e-5, -0.075478, -0.015006),
+        (0.008147, 0.000631, 0.008316, -1e-6, 0.0, -0.0005),
+    ),
+    "spherical_wrist_1_link": (
+        0.6781,
+        (1e-6, -0.009432, -0.063883),
+        (0.001596, 0.001607, 0.000399, 0.0, 0.0, 0.000256),
+    ),
+    "spherical_wrist_2_link": (
+        0.6781,
+        (1e-6, -0.045483, -0.00965),
+        (0.001641, 0.00041, 0.001641, 0.0, 0.0, -0.000278),
+    ),
+    "bracelet_link": (
+        0.5,
+        (0.000281, 0.011402, -0.029798),
+        (0.000587, 0.000369, 0.000609, 3e-6, 3e-6, -0.000118),
+    ),
+}

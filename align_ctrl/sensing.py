@@ -7,6 +7,13 @@ be the valve axis — the *sensing frame*, ``R_base_sensor`` of the pipeline.
 
 * ``valve`` (the paper's lab set-up): the F/T under the valve measures it directly; the
   sensing frame is the sensor's (believed) mounting.
+* ``joints``: the Gen3's seven joint torques (Kortex ``ActuatorFeedback.torque`` in low-level
+  servoing: the actuators' torques, gravity included). :class:`JointGravity` is the arm's
+  gravity torque from Kinova's published inertials plus the tool load (Pinocchio), and
+  :func:`contact_from_joint_torques` the contact wrench at the tool whose ``Jᵀ`` explains what
+  is left (least squares over the 7 joints: at rest ``τ = g(q) − Jᵀ w``). Joint torque offsets
+  that are constant over the turn reach the wrench as a constant bias, which the estimator
+  fits; the sensing frame is the start tool frame, as for the wrist.
 * ``wrist``: an F/T between the Gen3's bracelet and the gripper measures the wrench the
   bracelet exerts on the gripper, about the flange. :func:`contact_from_wrist` removes the
   gripper's weight (the tool load the controller believes: mass and centre of mass) and moves
@@ -34,15 +41,20 @@ from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
+import pinocchio as pin
 from numpy.typing import NDArray
 
+from align_ctrl.gen3 import GEN3_INERTIALS
 from align_ctrl.kinematics import Gen3Kinematics
 from align_ctrl.signals import JointState, WrenchReading
 
 __all__ = [
     "ArmStateTap",
+    "JointGravity",
+    "JointTorqueSensor",
     "ToolLoad",
     "WristContactSensor",
+    "contact_from_joint_torques",
     "contact_from_wrist",
 ]
 
@@ -162,3 +174,115 @@ class WristContactSensor:
 
     def __getattr__(self, name: str) -> Any:
         return getattr(self._driver, name)
+
+
+class JointGravity:
+    """The arm's generalized gravity torque ``g(q)`` (N·m, joints 1..7) as the controller
+    believes it: its calibrated kinematics, Kinova's published link inertials
+    (:data:`align_ctrl.gen3.GEN3_INERTIALS`) and the tool load on end_effector_link."""
+
+    def __init__(self, kinematics: Gen3Kinematics, load: ToolLoad) -> None:
+        model = kinematics.model.copy()
+        links = tuple(GEN3_INERTIALS)[1:]  # the child link of joint_1 … joint_7
+        for j, link in enumerate(links, start=1):
+            mass, com, (ixx, iyy, izz, ixy, ixz, iyz) = GEN3_INERTIALS[link]
+            inertia = np.array([[ixx, ixy, ixz], [ixy, iyy, iyz], [ixz, iyz, izz]])
+            model.inertias[j] = pin.Inertia(mass, np.array(com), inertia)
+        ee = model.frames[model.getFrameId("end_effector_link")].placement  # in joint 7's frame
+        # Gravity needs the tool's mass and centre of mass only (its inertia: a point mass).
+        tool = pin.Inertia(load.mass_kg, np.asarray(load.com_ee_m, dtype=float), np.zeros((3, 3)))
+        model.inertias[7] = model.inertias[7] + ee.act(tool)
+        model.gravity.linear = np.asarray(load.gravity_base_m_s2, dtype=float)
+        self._model, self._data = model, model.createData()
+        self._dq = np.asarray(kinematics.calibration.dq, dtype=float)
+
+    def torques(self, q: NDArray[np.float64]) -> NDArray[np.float64]:
+        """``g(q)`` at the measured joints ``q`` (rad; the calibration's offsets added)."""
+        return pin.computeGeneralizedGravity(self._model, self._data, q + self._dq).copy()
+
+
+def contact_from_joint_torques(
+    tau: NDArray[np.float64], gravity: NDArray[np.float64], J_tool: NDArray[np.float64]
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """The contact's wrench on the gripper from the joint torques, base axes: ``(f, m_tool)``.
+
+    ``tau``: the actuators' torques (N·m), which at rest hold gravity and the contact,
+    ``τ = g(q) − J_toolᵀ w`` with ``w = (f, m_tool)`` the contact's wrench on the gripper at
+    the tool origin (``J_tool``: the tool Jacobian, base axes, 6 × 7). The 7 equations in 6
+    unknowns are solved in the least-squares sense, ``w = (J Jᵀ)⁻¹ J (g − τ)`` (the
+    redundant direction is the null space of ``Jᵀ``'s left inverse: torque that no wrench at
+    the tool explains, offsets and noise, is dropped there).
+    """
+    w = np.linalg.solve(J_tool @ J_tool.T, J_tool @ (gravity - tau))
+    return w[:3], w[3:]
+
+
+@dataclass
+class JointTorqueStats:
+    """Counters of :class:`JointTorqueSensor`: ``received``, the arm states converted."""
+
+    received: int = 0
+
+
+class JointTorqueSensor:
+    """The arm's joint torques as contact wrenches in the sensing frame: a loop sensor that
+    reads nothing itself, it converts the state the loop just read from the arm (one sample
+    per new arm state; ``None`` until the arm was read, or when its state did not change).
+
+    Args:
+        arm: The loop's arm, tapped.
+        kinematics: The controller's (calibrated) arm model.
+        gravity: The gravity model of :class:`JointGravity`.
+        R_base_sensor: The sensing frame: its axes → base axes.
+
+    Its lifecycle is the arm's (the torques come with the arm's feedback): the loop's
+    configure / activate / deactivate calls on it do nothing.
+    """
+
+    simulated = False
+
+    def __init__(
+        self,
+        arm: ArmStateTap,
+        kinematics: Gen3Kinematics,
+        gravity: JointGravity,
+        R_base_sensor: NDArray[np.float64],
+    ) -> None:
+        self._arm, self._kinematics, self._gravity = arm, kinematics, gravity
+        self._R_sensor_base = np.array(R_base_sensor, dtype=float).T
+        self._last_t: float | None = None
+        self._sequence = 0
+        self.stats = JointTorqueStats()
+
+    @property
+    def faulted(self) -> bool:
+        return bool(self._arm.faulted)
+
+    @property
+    def fault_reason(self) -> str:
+        return str(self._arm.fault_reason or "")
+
+    def describe(self, status: int) -> str:
+        return f"joint-torque sample status 0x{status:08x}"
+
+    def configure(self) -> None: ...
+
+    def activate(self) -> None: ...
+
+    def deactivate(self) -> None: ...
+
+    def start(self) -> None: ...
+
+    def close(self) -> None: ...
+
+    def read(self) -> WrenchReading | None:
+        state = self._arm.last_state
+        if state is None or state.t == self._last_t:
+            return None
+        self._last_t = state.t
+        _, J = self._kinematics.tool_pose_and_jacobian(state.q)
+        f, m = contact_from_joint_torques(state.tau, self._gravity.torques(state.q), J)
+        R = self._R_sensor_base
+        self._sequence += 1
+        self.stats.received += 1
+        return WrenchReading(state.t, self._sequence, np.concatenate((R @ f, R @ m)))

@@ -140,6 +140,10 @@ class ClosedLoopParts:
             close()
 
 
+def _nothing() -> None:
+    """Nothing to close."""
+
+
 def sensor_transport(config: AlignConfig) -> str:
     """How the simulated world's F/T samples reach the loop, from ``[hardware]``: in process
     (``sensor = "sim"``) or through the device emulator of ``sensor`` (``emulate_sensor``)."""
@@ -174,9 +178,12 @@ def prepare_closed_loop(
     # (bind address, timeouts, ...: validated against its Options model at load).
     options = None if transport == "sim" else dict(config.hardware.sensor_options) or None
     try:
-        sensor, close_sensor = world.sensor(
-            transport, faults=faults, driver_options=options, location=config.sensing.source
-        )
+        if config.sensing.source == "joints":  # no F/T: the torques come with the arm
+            sensor, close_sensor = None, _nothing
+        else:
+            sensor, close_sensor = world.sensor(
+                transport, faults=faults, driver_options=options, location=config.sensing.source
+            )
     except ValueError as error:
         raise ConfigError(
             f"hardware.sensor_options: the {transport} driver rejects them: {error}"
@@ -191,7 +198,8 @@ def prepare_closed_loop(
         closers.append(pipeline.close)
         supervisor = build_supervisor(config, pipeline, sensor.describe)
     except BaseException:  # do not leak the emulator's sockets or the refit worker
-        sensor.close()
+        if sensor is not None:
+            sensor.close()
         for close in closers:
             close()
         raise

@@ -43,14 +43,21 @@ import pinocchio as pin
 from numpy.typing import ArrayLike, NDArray
 
 from align_ctrl.config import AlignConfig
-from align_ctrl.gen3 import END_EFFECTOR, JOINTS
+from align_ctrl.gen3 import END_EFFECTOR, GEN3_INERTIALS, JOINTS
 from align_ctrl.kinematics import Gen3Kinematics
 from align_ctrl.signals import JointState, WrenchReading
-from sim.plant import PlantTruth, SensorModel, SensorSettings, place_valve, truth_at
+from sim.plant import (
+    JointTorqueModel,
+    JointTorqueSettings,
+    PlantTruth,
+    SensorModel,
+    SensorSettings,
+    place_valve,
+    truth_at,
+)
 from sim.world import PlantWorld, sensor_settings
 
 __all__ = [
-    "GEN3_INERTIALS",
     "MujocoPlant",
     "MujocoSettings",
     "MujocoWorld",
@@ -59,51 +66,6 @@ __all__ = [
     "valve_pose",
 ]
 
-# Kinova's published inertials of the Gen3 7-DoF links (ros2_kortex gen3_macro.xacro, in
-# ../shared/reference/kinova_gen3.md §1): mass kg, centre of mass in the link frame (m), inertia
-# about it (ixx, iyy, izz, ixy, ixz, iyz; kg·m²). The bracelet is the vision module's.
-GEN3_INERTIALS: dict[str, tuple[float, tuple, tuple]] = {
-    "base_link": (
-        1.697,
-        (-0.000648, -0.000166, 0.084487),
-        (0.004622, 0.004495, 0.002079, 9e-6, 6e-5, 9e-6),
-    ),
-    "shoulder_link": (
-        1.3773,
-        (-2.3e-5, -0.010364, -0.07336),
-        (0.00457, 0.004831, 0.001409, 1e-6, 2e-6, 0.000448),
-    ),
-    "half_arm_1_link": (
-        1.1636,
-        (-4.4e-5, -0.09958, -0.013278),
-        (0.011088, 0.001072, 0.011255, 5e-6, 0.0, -0.000691),
-    ),
-    "half_arm_2_link": (
-        1.1636,
-        (-4.4e-5, -0.006641, -0.117892),
-        (0.010932, 0.011127, 0.001043, 0.0, -7e-6, 0.000606),
-    ),
-    "forearm_link": (
-        0.9302,
-        (-1.8e-5, -0.075478, -0.015006),
-        (0.008147, 0.000631, 0.008316, -1e-6, 0.0, -0.0005),
-    ),
-    "spherical_wrist_1_link": (
-        0.6781,
-        (1e-6, -0.009432, -0.063883),
-        (0.001596, 0.001607, 0.000399, 0.0, 0.0, 0.000256),
-    ),
-    "spherical_wrist_2_link": (
-        0.6781,
-        (1e-6, -0.045483, -0.00965),
-        (0.001641, 0.00041, 0.001641, 0.0, 0.0, -0.000278),
-    ),
-    "bracelet_link": (
-        0.5,
-        (0.000281, 0.011402, -0.029798),
-        (0.000587, 0.000369, 0.000609, 3e-6, 3e-6, -0.000118),
-    ),
-}
 _LINKS = tuple(GEN3_INERTIALS)[1:]  # the child link of joint_1 … joint_7
 
 
@@ -394,6 +356,18 @@ class MujocoPlant:
         self.sensor_model = SensorModel(sensor, self.dt, self._rng)
         self.R_base_sensor_true = self.R_base_valve @ self.sensor_model.R_valve_sensor
         self._sequence = 0
+        jt = w.joint_torque
+        self.joint_torque_model = JointTorqueModel(
+            JointTorqueSettings(
+                jt.noise_Nm,
+                tuple(jt.offset_Nm),
+                tuple(jt.drift_Nm_per_s),
+                tuple(jt.gain),
+                jt.latency_s,
+            ),
+            self.dt,
+            np.random.default_rng([w.seed, 2]),
+        )
         self.wrist_sensor_model: SensorModel | None = None  # started by start_wrist_sensor()
         self.wrist_sensor_settings: SensorSettings | None = None
         self.settings = MujocoSettings(
@@ -458,6 +432,7 @@ class MujocoPlant:
 
     def _emit(self) -> None:
         self.sensor_model.emit(self.t, *self.valve_wrench())
+        self.joint_torque_model.emit(self.t, self.data.sensordata[self._joint_tau])
         if self.wrist_sensor_model is not None:
             self.wrist_sensor_model.emit(self.t, *self.wrist_wrench())
 
@@ -479,13 +454,19 @@ class MujocoPlant:
     # -- what the drivers see ----------------------------------------------------------------
 
     def joint_state(self) -> JointState:
+        """What the arm reports: positions, velocities and the joint torque sensors' readings
+        (``[world.joint_torque]``: gain, offset, drift, noise, latency on the actuator torque)."""
         d = self.data
         return JointState(
             t=self.t,
             q=d.qpos[self._arm_qpos].copy(),
             dq=d.qvel[self._arm_dof].copy(),
-            tau=d.sensordata[self._joint_tau].copy(),
+            tau=self.joint_torque_model.sample(),
         )
+
+    def joint_torques_true(self) -> NDArray:
+        """The actuator torques themselves (N·m; the servo's, the gravity it holds included)."""
+        return self.data.sensordata[self._joint_tau].copy()
 
     def wrench_sample(self) -> WrenchReading:
         return self.sensor_model.sample(self._sequence)

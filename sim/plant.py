@@ -228,6 +228,45 @@ class SensorModel:
         return WrenchReading(t=t, sequence=sequence, wrench_sensor=wrench.copy())
 
 
+@dataclass(frozen=True)
+class JointTorqueSettings:
+    """Joint torque sensors (N·m per joint); built from ``[world.joint_torque]`` (no defaults
+    here)."""
+
+    noise_Nm: float
+    offset_Nm: tuple[float, ...]
+    drift_Nm_per_s: tuple[float, ...]
+    gain: tuple[float, ...]
+    latency_s: float
+
+
+class JointTorqueModel:
+    """The joint torque readings of :class:`JointTorqueSettings` from the true actuator
+    torques: gain · τ + offset + drift · t + white noise, delayed by the latency."""
+
+    def __init__(self, settings: JointTorqueSettings, dt: float, rng: np.random.Generator):
+        self._rng = rng
+        self._noise = settings.noise_Nm
+        self._gain = np.asarray(settings.gain, dtype=float)
+        self._offset = np.asarray(settings.offset_Nm, dtype=float)
+        self._drift = np.asarray(settings.drift_Nm_per_s, dtype=float)
+        self._noise_row = _NOISE_BLOCK  # draw at the first reading
+        self._pending: deque[NDArray] = deque(maxlen=round(settings.latency_s / dt) + 1)
+
+    def emit(self, t: float, tau: NDArray) -> None:
+        """Take the reading of time ``t`` (s) from the true actuator torques (N·m)."""
+        if self._noise_row == _NOISE_BLOCK:  # noise for the next ticks in one draw
+            self._draws = self._rng.standard_normal((_NOISE_BLOCK, len(self._gain)))
+            self._noise_row = 0
+        noise = self._draws[self._noise_row] * self._noise
+        self._noise_row += 1
+        self._pending.append(self._gain * tau + self._offset + self._drift * t + noise)
+
+    def sample(self) -> NDArray:
+        """The oldest kept reading (it is ``latency`` old), N·m."""
+        return self._pending[0].copy()
+
+
 class SpringPlant:
     """The simulated world: advance it with :meth:`tick`; read it through the drivers."""
 

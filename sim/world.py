@@ -145,11 +145,14 @@ class PlantWorld:
 
     @property
     def sensor_locations(self) -> tuple[str, ...]:
-        """Where this world has F/T sensors: ``valve``, and ``wrist`` where its plant has one."""
-        return ("valve", "wrist") if hasattr(self.plant, "start_wrist_sensor") else ("valve",)
+        """What this world can sense with (``[sensing] source``): the F/T under the valve, and
+        where its plant has them the wrist F/T and joint torques with gravity in them."""
+        if hasattr(self.plant, "start_wrist_sensor"):
+            return ("valve", "wrist", "joints")
+        return ("valve",)
 
     def _sample_function(self, location: str) -> Callable[[], WrenchReading]:
-        if location not in self.sensor_locations:
+        if location not in ("valve", "wrist") or location not in self.sensor_locations:
             raise ValueError(
                 f"the {self.name} world has no {location} F/T sensor; it has:"
                 f" {', '.join(self.sensor_locations)}"

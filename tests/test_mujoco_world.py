@@ -221,7 +221,8 @@ def test_joint_torques_are_gravity_plus_the_contact_through_the_jacobian():
     origin), on the true kinematics."""
     import pinocchio as pin
 
-    from sim.mujoco_world import _LINKS, GEN3_INERTIALS
+    from align_ctrl.gen3 import GEN3_INERTIALS
+    from sim.mujoco_world import _LINKS
 
     plant = _held_still()
     w = BASE.world
@@ -250,6 +251,6 @@ def test_joint_torques_are_gravity_plus_the_contact_through_the_jacobian():
     p_tool = data.oMf[tool].translation
     wrench = np.concatenate([f.sum(axis=0), np.cross(c_g - p_tool, f).sum(axis=0)])
     expected = gravity - J.T @ wrench
-    measured = plant.joint_state().tau
+    measured = plant.joint_torques_true()
     np.testing.assert_allclose(measured, expected, atol=2e-4 * np.abs(expected).max())
     assert np.abs(gravity).max() > 5.0  # gravity is really in it

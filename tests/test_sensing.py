@@ -1,4 +1,4 @@
-"""Sensing away from the valve (align_ctrl/sensing.py): the wrist F/T.
+"""Sensing away from the valve (align_ctrl/sensing.py): the wrist F/T and the joint torques.
 
 * the moment about the grasp centre is the moment about the valve centre in the paper's model
   (``p_G × f = 0`` because ``f = −2 k p_G``), checked on the two springs written out here, and
@@ -8,6 +8,12 @@
   weight's wrench when the tool load is wrong (so the weight is really removed);
 * the closed loop on the MuJoCo world with the wrist sensor and a wrong tool load (5 % mass,
   5 mm centre of mass: issue 16's acceptance) ends within 0.01° in 8 directions, no alarm;
+* the joint torques of the MuJoCo world at rest (MuJoCo's own dynamics) minus
+  :class:`JointGravity` (Pinocchio, the published inertials and the tool load the controller
+  believes) give the springs' wrench at the tool through Jᵀ, and miss it by the gripper's
+  weight when the tool load is left out;
+* the closed loop from the joint torques (noise 0.05 N·m, offsets and drift of
+  ``[world.joint_torque]``) ends within 0.05° after two turns;
 * a world without a wrist sensor refuses ``sensing.source = "wrist"`` with the key and the fix.
 """
 
@@ -20,7 +26,12 @@ import pytest
 
 from align_ctrl.config import AlignConfig, ConfigError
 from align_ctrl.model import gripper_frame
-from align_ctrl.sensing import ToolLoad, contact_from_wrist
+from align_ctrl.sensing import (
+    JointGravity,
+    ToolLoad,
+    contact_from_joint_torques,
+    contact_from_wrist,
+)
 
 mujoco = pytest.importorskip("mujoco")
 
@@ -104,6 +115,24 @@ def test_contact_from_wrist_is_the_springs_wrench_once_the_weight_is_removed(con
     )
 
 
+def test_joint_torques_minus_gravity_are_the_springs_wrench_through_the_jacobian():
+    plant = _held_still(BASE)
+    kin, s = BASE.robot.kinematics(), BASE.sensing
+    q = plant.joint_state().q
+    _, J = kin.tool_pose_and_jacobian(q)
+    tau = plant.joint_torques_true()  # the world's readings without noise, offset, drift
+    f_ref, m_ref = _springs_on_gripper_base(plant)
+    load = ToolLoad(s.tool_mass_kg, tuple(s.tool_com_m), tuple(s.gravity_m_s2))
+    f, m = contact_from_joint_torques(tau, JointGravity(kin, load).torques(q), J)
+    # Measured: 1.3e-5 N and 4e-6 N·m off (4.6 N, 2.5 N·m).
+    np.testing.assert_allclose(f, f_ref, rtol=0, atol=1e-4 * np.linalg.norm(f_ref))
+    np.testing.assert_allclose(m, m_ref, rtol=0, atol=1e-4 * np.linalg.norm(m_ref))
+    no_tool = ToolLoad(1e-9, load.com_ee_m, load.gravity_base_m_s2)
+    f_bare, _ = contact_from_joint_torques(tau, JointGravity(kin, no_tool).torques(q), J)
+    weight = s.tool_mass_kg * np.asarray(s.gravity_m_s2)
+    np.testing.assert_allclose(f_bare - f, weight, atol=1e-3 * np.linalg.norm(weight))
+
+
 def test_a_world_without_a_wrist_sensor_refuses_wrist_sensing():
     from sim.closed_loop import prepare_closed_loop
 
@@ -152,3 +181,30 @@ def test_wrist_sensing_aligns_within_0_01_deg_with_a_wrong_tool_load(direction_d
     assert m["turns"] > 0.99
     weight_error = abs(mass_factor - 1.0) * BASE.world.mujoco.gripper_mass_kg * 9.81
     assert m["lateral_force_final_N"] < weight_error + 0.05
+
+
+@pytest.mark.parametrize("direction_deg", [0, 90, 180, 270])
+def test_joint_torque_sensing_aligns_within_0_05_deg_in_two_turns(direction_deg):
+    """README scenario on the MuJoCo world, the contact wrench from the seven joint torques
+    with the world's default noise (0.05 N·m), offsets (±0.5 N·m) and drift. Measured
+    (session 8, 0°): 0.0146° after two turns, converged at 4.69 s; the lateral force ends at
+    ~4 N: the offsets' force at the tool, which the lateral law takes for the contact's."""
+    from align_ctrl.metrics import closed_loop_metrics
+    from sim.closed_loop import run_closed_loop, to_record
+
+    config = BASE.overlay(
+        {
+            "sensing.source": "joints",
+            "runner.turns": 2.0,
+            "world.misalignment_direction_deg": direction_deg,
+        }
+    )
+    run = run_closed_loop(config, record_every=10)
+    kin = config.robot.kinematics()
+    m = closed_loop_metrics(to_record(run, kin.lower_limits, kin.upper_limits), "estimator")
+    assert run.stop_reason is None, run.stop_reason
+    assert not any("alarm" in event for event in run.events), run.events
+    assert m["turns"] > 1.99
+    assert m["misalignment_final_deg"] < 0.05
+    assert m["convergence_time_s"] is not None
+    assert m["convergence_time_s"] < 8.0

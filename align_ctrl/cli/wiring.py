@@ -32,11 +32,17 @@ class World(Protocol):
 
     arm: Any  # its simulated Arm driver
     R_base_sensor_nominal: np.ndarray  # the mounting the controller is told by default
+    sensor_locations: tuple[str, ...]  # the [sensing] sources it can serve
 
     def sensor(
-        self, transport: str, faults: Any = None, driver_options: dict | None = None
+        self,
+        transport: str,
+        faults: Any = None,
+        driver_options: dict | None = None,
+        location: str = "valve",
     ) -> tuple[Any, Callable[[], None]]:
-        """Its F/T sensor through ``transport`` (a sensor driver's name) and how to close it."""
+        """Its F/T sensor at ``location`` through ``transport`` (a sensor driver's name) and how
+        to close it."""
         ...
 
     def step(self) -> None:
@@ -53,7 +59,8 @@ class Devices:
     """The drivers of one run, the simulated world (if any) and how to release them."""
 
     arm: LoopArm  # an hw.interfaces.Arm (with its lifecycle), found by name
-    sensor: LoopSensor  # an hw.interfaces.WrenchSensor
+    sensor: LoopSensor  # an hw.interfaces.WrenchSensor (None for joint-torque sensing, until
+    # prepare_loop makes the loop's sensor)
     R_base_sensor_nominal: np.ndarray | None  # the world's nominal valve-sensor mounting
     world_step: Callable[[], None] | None = None
     world: World | None = None  # the simulated world, when the arm is simulated
@@ -79,6 +86,8 @@ def open_devices(config: AlignConfig) -> Devices:
         return _world_devices(config)
     hw = config.hardware
     arm = _driver("arm", hw.arm, hw.arm_options)
+    if config.sensing.source == "joints":  # the torques come with the arm's feedback
+        return Devices(arm, None, None, None, None, [arm.close])
     try:
         sensor = _driver("sensor", hw.sensor, hw.sensor_options)
     except BaseException:
@@ -94,6 +103,14 @@ def _world_devices(config: AlignConfig) -> Devices:
     world: World = registry.load("world", config.world.engine)(config)
     try:
         closers: list[Callable[[], None]] = []
+        if config.sensing.source == "joints":  # the torques come with the arm's feedback
+            return Devices(world.arm, None, None, world.step, world, [world.arm.close])
+        if config.sensing.source not in world.sensor_locations:
+            raise ConfigError(
+                f"sensing.source = {config.sensing.source!r}: the {config.world.engine} world"
+                f" has no such sensor (it has: {', '.join(world.sensor_locations)}). Fix:"
+                ' world.engine = "mujoco", or sensing.source = "valve"'
+            )
         if registry.simulated("sensor", hw.sensor) or hw.emulate_sensor:
             with _options_of("sensor", hw.sensor):
                 options = dict(hw.sensor_options) or None
@@ -132,7 +149,8 @@ def prepare_loop(config: AlignConfig, devices: Devices) -> tuple[AlignmentPipeli
     current joints (nothing moves: servoing is the caller's next step). The devices' arm and
     sensor become the ones the loop drives for ``[sensing] source`` (:func:`build_sensing`:
     the wrist F/T's samples turned into the contact wrench at the grasp)."""
-    devices.sensor.start()
+    if devices.sensor is not None:
+        devices.sensor.start()
     devices.arm, devices.sensor, R_base_sensor = build_sensing(
         config, devices.arm, devices.sensor, devices.R_base_sensor_nominal
     )

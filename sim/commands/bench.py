@@ -6,7 +6,9 @@ pieces of the 1 kHz tick (estimator, QP controller, Ruckig) inside the closed lo
 plant, for every QP backend installed; ``bench sim`` measures the real-time factor of the whole
 closed-loop simulation and the world step, on both worlds (paper, mujoco) side by side;
 ``bench envelope`` runs the estimator controller against the best-tuned torque admittance
-over misalignment × direction × grasp offset × k belief (issue 13's table) (docs/benchmarks.md).
+over misalignment × direction × grasp offset × k belief (issue 13's table); ``bench sensing``
+runs the closed loop from each sensing source on the MuJoCo world and sweeps the joint-torque
+noise (issue 16's tables) (docs/benchmarks.md, docs/sensing.md).
 """
 
 from __future__ import annotations
@@ -232,6 +234,45 @@ def add_parser(sub) -> None:
         help="print the JSON result to stdout (the table then goes to stderr)",
     )
     envelope.set_defaults(handler=run_envelope)
+
+    sensing = names.add_parser(
+        "sensing",
+        help="the closed loop from the valve F/T, the wrist F/T and the joint torques (MuJoCo)",
+        description=(
+            "Issue 16's tables on the MuJoCo world: the configuration's scenario in every"
+            " direction for each [sensing] source (valve: 1 turn; wrist: 1 turn with the tool"
+            " load believed 5 %% heavier and its centre of mass 5 mm off; joints: 2 turns with"
+            " [world.joint_torque]'s noise, offsets and drift), then the joints source's final"
+            " misalignment over joint-torque noise × drift. Runs on a process pool; the exit"
+            " code is 0 whatever the figures (see docs/sensing.md)."
+        ),
+    )
+    add_config_arguments(sensing, "the base configuration every run is an overlay on")
+    sensing.add_argument(
+        "--directions-deg",
+        help="comma-separated tilt directions in the valve frame, deg (default every 45°)",
+    )
+    sensing.add_argument(
+        "--noises-nm",
+        help="comma-separated joint-torque noise stds to sweep, N·m (default"
+        " 0.01,0.03,0.05,0.1,0.3)",
+    )
+    sensing.add_argument(
+        "--drift-factors",
+        help="comma-separated factors on [world.joint_torque] drift_Nm_per_s (default 0,1,5)",
+    )
+    sensing.add_argument(
+        "--workers",
+        type=int,
+        default=None,
+        help="processes running at a time (default: one per usable CPU; 0: in this process)",
+    )
+    sensing.add_argument(
+        "--json",
+        action="store_true",
+        help="print the JSON result to stdout (the table then goes to stderr)",
+    )
+    sensing.set_defaults(handler=run_sensing)
 
 
 def _out_dir(
@@ -481,4 +522,32 @@ def run_envelope(args: argparse.Namespace) -> int:
         print("wrote " + ", ".join(str(p) for p in paths), file=report)
     if args.json:
         print(json.dumps(result, indent=2, allow_nan=False))
+    return 0
+
+
+def run_sensing(args: argparse.Namespace) -> int:
+    from sim.bench import sensing
+
+    if args.workers is not None and args.workers < 0:
+        raise UsageError(f"--workers {args.workers}: give 0 (this process) or more")
+    base = load_effective(args).config
+    grid = {}
+    for name, flag, key in (
+        ("directions_deg", "--directions-deg", "directions_deg"),
+        ("noises_nm", "--noises-nm", "noises_Nm"),
+        ("drift_factors", "--drift-factors", "drift_factors"),
+    ):
+        values = _floats(getattr(args, name), flag)
+        if values is not None:
+            grid[key] = values
+    if any(not 0 <= v <= 5 for v in grid.get("noises_Nm", ())):
+        raise UsageError(f"--noises-nm {args.noises_nm}: each std in 0 to 5 N·m")
+    if any(not 0 <= v <= 50 for v in grid.get("drift_factors", ())):
+        raise UsageError(f"--drift-factors {args.drift_factors}: each factor in 0 to 50")
+    config = sensing.SensingBenchConfig(base=base, workers=args.workers, **grid)
+    report = sys.stderr if args.json else sys.stdout
+    result = sensing.run_sensing_benchmark(config, lambda text: print(text, file=sys.stderr))
+    print(sensing.format_report(result), file=report)
+    if args.json:
+        print(json.dumps(result, indent=2, default=str))
     return 0

@@ -1,0 +1,170 @@
+"""The tool load on a wrist F/T sensor, identified from static poses (docs/sensing.md).
+
+With nothing touching the tool, a wrist sensor held still in pose ``i`` reads the tool's
+weight and its own offsets. With ``u_i = R_base_sensor,iᵀ g`` gravity in sensor axes (known
+from the arm's kinematics), the tool's mass ``m`` and centre of mass ``c`` (sensor frame, m;
+the sensor origin at the flange), the bracelet holds the tool against its weight ``m u_i``::
+
+    F_i = −m u_i + f_0                         (N)
+    M_i = −c × (m u_i) + τ_0 = [u_i]× (m c) + τ_0    (N·m, about the sensor origin)
+
+Both are linear in ``x = (m, f_0, m c, τ_0)`` (10 unknowns): the standard tool-load
+identification, solved here by least squares with the force and the moment rows weighted by
+their own residual noise (a first unweighted fit estimates it). ``[u]×`` has rank 2, so the
+moments need gravity in at least two directions of the sensor frame, and the offsets a third
+pose; :func:`fit_tool_load` refuses poses that leave a parameter undetermined, and reports
+each parameter's standard error from the residuals.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+__all__ = ["ToolLoadError", "ToolLoadFit", "fit_tool_load"]
+
+# The design must resolve every parameter: the smallest singular value of the scaled design
+# over the largest, below this, is a degenerate set of poses.
+_MIN_CONDITION = 1e-3
+# Gravity directions closer than this (rad) count as the same pose for the count of distinct
+# orientations (three needed).
+_SAME_DIRECTION_RAD = math.radians(5.0)
+
+
+class ToolLoadError(ValueError):
+    """Poses or readings that cannot identify the tool load; the message names the fix."""
+
+
+@dataclass(frozen=True)
+class ToolLoadFit:
+    """The identified tool load, sensor frame; standard errors from the residuals.
+
+    Attributes:
+        mass_kg, mass_std_kg: The tool's mass.
+        com_m, com_std_m: Its centre of mass, sensor frame, m (3,).
+        force_offset_N, torque_offset_Nm: The sensor's offsets f_0, τ_0 (3,) each.
+        force_residual_N, torque_residual_Nm: RMS residual per axis of the force and the moment
+            rows (the readings' noise, and any contact or model error).
+        poses: Number of poses used.
+    """
+
+    mass_kg: float
+    mass_std_kg: float
+    com_m: tuple[float, float, float]
+    com_std_m: tuple[float, float, float]
+    force_offset_N: tuple[float, float, float]
+    torque_offset_Nm: tuple[float, float, float]
+    force_residual_N: float
+    torque_residual_Nm: float
+    poses: int
+
+
+def _cross_matrix(u: NDArray[np.float64]) -> NDArray[np.float64]:
+    return np.array([[0.0, -u[2], u[1]], [u[2], 0.0, -u[0]], [-u[1], u[0], 0.0]])
+
+
+def fit_tool_load(
+    R_base_sensor: ArrayLike, wrench_sensor: ArrayLike, gravity_base: ArrayLike
+) -> ToolLoadFit:
+    """The tool load from ``N`` static poses without contact.
+
+    Args:
+        R_base_sensor: (N, 3, 3): the sensor's orientation in each pose (sensor axes → base).
+        wrench_sensor: (N, 6): the readings (fx, fy, fz, tx, ty, tz), N and N·m, sensor axes.
+        gravity_base: (3,): gravity in the base frame, m/s².
+
+    Raises:
+        ToolLoadError: shapes, non-finite values, fewer than 3 distinct gravity directions in
+            the sensor frame, or a design that leaves a parameter undetermined.
+    """
+    R = np.asarray(R_base_sensor, dtype=float)
+    W = np.asarray(wrench_sensor, dtype=float)
+    g = np.asarray(gravity_base, dtype=float)
+    if R.ndim != 3 or R.shape[1:] != (3, 3) or W.shape != (R.shape[0], 6) or g.shape != (3,):
+        raise ToolLoadError(
+            "fit_tool_load needs R_base_sensor (N, 3, 3), wrench_sensor (N, 6) and gravity (3,);"
+            f" got {R.shape}, {W.shape}, {g.shape}"
+        )
+    if not (np.all(np.isfinite(R)) and np.all(np.isfinite(W)) and np.all(np.isfinite(g))):
+        raise ToolLoadError("a pose, a reading or gravity is not finite: fix or drop that row")
+    g_norm = float(np.linalg.norm(g))
+    if not g_norm > 0:
+        raise ToolLoadError("gravity is zero: a tool load cannot be weighed without it")
+    u = np.einsum("nji,j->ni", R, g)  # gravity in sensor axes, per pose
+    if _distinct_directions(u / g_norm) < 3:
+        raise ToolLoadError(
+            f"{len(u)} poses give fewer than 3 distinct directions of gravity in the sensor"
+            f" frame (at least {math.degrees(_SAME_DIRECTION_RAD):.0f}° apart): the centre of"
+            " mass along gravity and the torque offsets cannot be told apart. Fix: add poses"
+            " with the wrist tilted and turned (e.g. joint 6 by ±30° and joint 7 by 90°)"
+        )
+    n = len(u)
+    A = np.zeros((6 * n, 10))
+    for i in range(n):
+        A[6 * i : 6 * i + 3, 0] = -u[i]
+        A[6 * i : 6 * i + 3, 1:4] = np.eye(3)
+        A[6 * i + 3 : 6 * i + 6, 4:7] = _cross_matrix(u[i])
+        A[6 * i + 3 : 6 * i + 6, 7:10] = np.eye(3)
+    y = W.reshape(-1)
+    force_rows = np.tile([True] * 3 + [False] * 3, n)
+    # Columns in comparable units (mass × g is a force; m c × g a moment).
+    scale = np.array([g_norm] + [1.0] * 3 + [g_norm] * 3 + [1.0] * 3)
+    As = A * scale
+    singular = np.linalg.svd(As, compute_uv=False)
+    if singular[-1] < _MIN_CONDITION * singular[0]:
+        raise ToolLoadError(
+            "the poses leave a parameter of the tool load undetermined (the design's condition"
+            f" {singular[-1] / singular[0]:.1e} < {_MIN_CONDITION:g}). Fix: add poses that turn"
+            " gravity through the sensor frame in more directions"
+        )
+    weights = np.ones(6 * n)
+    for _ in range(2):  # unweighted, then weighted by each half's residual noise
+        xs, *_ = np.linalg.lstsq(As * weights[:, None], y * weights, rcond=None)
+        r = y - As @ xs
+        sigma_f = _rms(r[force_rows], n * 3, 4)
+        sigma_t = _rms(r[~force_rows], n * 3, 6)
+        weights = np.where(force_rows, 1.0 / max(sigma_f, 1e-12), 1.0 / max(sigma_t, 1e-12))
+    Aw = As * weights[:, None]
+    covariance = np.linalg.inv(Aw.T @ Aw)  # residuals already in units of their noise
+    x = xs * scale
+    cov = covariance * np.outer(scale, scale)
+    mass = float(x[0])
+    if not mass > 0:
+        raise ToolLoadError(
+            f"the fit gives a tool mass of {mass:.4g} kg: the readings do not carry a weight"
+            " (no tool, contact during the poses, or a sign error in the sensor frame). Fix:"
+            " check the sensor's mounting and that nothing touches the tool"
+        )
+    mc = x[4:7]
+    com = mc / mass
+    # Standard error of c = (m c)/m, first order: J = [−c/m, I/m] over (m, m c).
+    J = np.hstack([-com[:, None] / mass, np.eye(3) / mass])
+    idx = [0, 4, 5, 6]
+    com_cov = J @ cov[np.ix_(idx, idx)] @ J.T
+    return ToolLoadFit(
+        mass_kg=mass,
+        mass_std_kg=float(math.sqrt(max(cov[0, 0], 0.0))),
+        com_m=tuple(com.tolist()),
+        com_std_m=tuple(np.sqrt(np.clip(np.diag(com_cov), 0.0, None)).tolist()),
+        force_offset_N=tuple(x[1:4].tolist()),
+        torque_offset_Nm=tuple(x[7:10].tolist()),
+        force_residual_N=_rms(r[force_rows], n * 3, 0),
+        torque_residual_Nm=_rms(r[~force_rows], n * 3, 0),
+        poses=n,
+    )
+
+
+def _rms(values: NDArray[np.float64], rows: int, parameters: int) -> float:
+    dof = max(rows - parameters, 1)
+    return float(math.sqrt(float(values @ values) / dof))
+
+
+def _distinct_directions(directions: NDArray[np.float64]) -> int:
+    kept: list[NDArray[np.float64]] = []
+    for d in directions:
+        if all(math.acos(min(1.0, float(d @ k))) > _SAME_DIRECTION_RAD for k in kept):
+            kept.append(d)
+    return len(kept)

@@ -242,7 +242,8 @@ def add_parser(sub) -> None:
             "Issue 16's tables on the MuJoCo world: the configuration's scenario in every"
             " direction for each [sensing] source (valve: 1 turn; wrist: 1 turn with the tool"
             " load believed 5 %% heavier and its centre of mass 5 mm off; joints: 2 turns with"
-            " [world.joint_torque]'s noise, offsets and drift), then the joints source's final"
+            " [world.joint_torque]'s noise, offsets and drift), the torque admittance from the"
+            " wrist with its best gain beside the estimator, then the joints source's final"
             " misalignment over joint-torque noise × drift. Runs on a process pool; the exit"
             " code is 0 whatever the figures (see docs/sensing.md)."
         ),

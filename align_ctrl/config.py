@@ -376,6 +376,13 @@ class EstimatorConfig(_Strict):
         description="-, count tilt for learning k only once the estimate is ready (closed"
         " loop: nothing tilts the gripper before, so earlier tilt is the arm's compliance)",
     )
+    turn_harmonic: Literal["auto", "on", "off"] = Field(
+        "auto",
+        description="-, fit the first harmonic of the turn angle as a nuisance (what turns with"
+        " the gripper: a tool-load error seen by a wrist sensor); auto: on with [sensing]"
+        " source = wrist, off otherwise (the valve sensor does not turn; with the joints' noise"
+        " the 4 extra parameters keep the estimate from ever being ready) and offline",
+    )
     tilt_filter_s: float = Field(
         0.05, gt=0, description="s, low-pass time constant on z_G before forming Δn"
     )
@@ -439,9 +446,13 @@ class EstimatorConfig(_Strict):
             raise ValueError(str(error).replace("EstimatorSettings.", "")) from None
         return self
 
-    def to_settings(self) -> EstimatorSettings:
+    def to_settings(self, sensing_source: str | None = None) -> EstimatorSettings:
+        """The estimator's settings; ``sensing_source`` (``[sensing] source``) decides
+        ``turn_harmonic = "auto"`` (None: offline, a recording from the valve sensor)."""
         values = self.model_dump()
         values["ready_direction_std_rad"] = math.radians(values.pop("ready_direction_std_deg"))
+        mode = values.pop("turn_harmonic")
+        values["turn_harmonic"] = mode == "on" or (mode == "auto" and sensing_source == "wrist")
         return EstimatorSettings(**values)
 
 
@@ -1259,7 +1270,7 @@ class AlignConfig(_Strict):
     def loop_estimator_settings(self) -> EstimatorSettings:
         """[estimator] with the [closed_loop.estimator] overrides, as the loop uses it."""
         values = {**self.estimator.model_dump(), **self.closed_loop.estimator}
-        return EstimatorConfig(**values).to_settings()
+        return EstimatorConfig(**values).to_settings(self.sensing.source)
 
     def overlay(self, overrides: Mapping[str, Any]) -> AlignConfig:
         """This configuration with dotted keys replaced (``{"controller.tilt_gain_per_s": 2}``),

@@ -148,6 +148,10 @@ class EstimatorSettings:
         residual_loop_fraction: ...or this fraction of the loop's recent peak |τ_xy − b|
             (a peak hold that decays with ``forgetting_time_s``): the model's error grows with
             the loop (first-order Δn, compliance), a slip's or contact loss's with it too.
+        turn_harmonic: Fit the first harmonic of the turn angle, ``a cos θ + b sin θ`` per
+            torque axis, as a nuisance term beside the bias (4 more parameters with the bias's
+            prior std): what turns with the gripper — a tool-load or gravity-model error seen
+            from a wrist sensor or the joints — instead of the loop's 2θ harmonics.
         k_learning_after_ready: Count tilt activity for K only from the moment the estimate
             is ready. In closed loop nothing tilts the gripper before that, so any earlier
             tilt is the arm's compliance answering the loop torque — motion proportional to
@@ -177,6 +181,7 @@ class EstimatorSettings:
     residual_floor_Nm: float
     residual_loop_fraction: float
     k_learning_after_ready: bool
+    turn_harmonic: bool
 
     def __post_init__(self) -> None:
         positive = (
@@ -312,6 +317,7 @@ class TangencyEstimator:
         self._R_sensor_base_rows = R.T.tolist()  # for the per-sample float arithmetic
         self._loop_fit = loop = _LoopFit(self.model, self.settings)
         self._H, self._n_base, self._n_basis, self._K0 = loop.H, loop.n_base, loop.n_basis, loop.K0
+        self._turn_harmonic = loop.turn_harmonic
         self.reset()
         # Forked now (with the fit's constants), not at the first refit: see RefitScheduler.
         self._scheduler = RefitScheduler(
@@ -482,6 +488,14 @@ class TangencyEstimator:
             h.append(c)
             h.append(s)
             c, s = c * c2 - s * s2, s * c2 + c * s2
+        if self._turn_harmonic:
+            return [
+                *h,
+                *[dn1 * v for v in h],
+                *[dn2 * v for v in h],
+                math.cos(theta),
+                math.sin(theta),
+            ]
         return [*h, *[dn1 * v for v in h], *[dn2 * v for v in h]]
 
     def _misalignment_change(self, z_gripper_base, t: float) -> tuple[float, float]:
@@ -823,18 +837,23 @@ class _LoopFit:
     worker (a copy forked with these constants) and the loop solve a problem the same way.
     """
 
-    n_parameters = 5  # p = (m1, m2, K, b_x, b_y)
-
     def __init__(self, model: ValveContact, settings: EstimatorSettings) -> None:
         self.H = int(settings.harmonics)
         self.n_base = 2 * self.H + 1  # 1, cos 2hθ, sin 2hθ
-        self.n_basis = 3 * self.n_base  # then the same basis × Δn1, × Δn2
+        # Then the same basis × Δn1, × Δn2; with the turn harmonic, cos θ and sin θ last.
+        self.turn_harmonic = bool(settings.turn_harmonic)
+        self.n_basis = 3 * self.n_base + (2 if self.turn_harmonic else 0)
+        # p = (m1, m2, K, b_x, b_y) and, with the turn harmonic, (c_x, c_y, s_x, s_y): the
+        # cos θ and sin θ coefficients of τ_x, τ_y.
+        self.n_parameters = 9 if self.turn_harmonic else 5
         self.K0 = 2.0 * model.k * model.r_gripper * model.r_valve
         self._iterations = int(settings.gauss_newton_iterations)
         m_std = settings.misalignment_prior_std * self.K0
         b_std = settings.bias_prior_std_Nm
         k_std = settings.torque_scale_rel_std * self.K0
-        self._prior_std = (m_std, m_std, k_std, b_std, b_std)
+        self._prior_std = (m_std, m_std, k_std, b_std, b_std) + (
+            (b_std,) * 4 if self.turn_harmonic else ()
+        )
         # Grid in θ over one period [0, π) for the model's Fourier coefficients (exact for
         # harmonics below M/2; M = 4H + 4 leaves a margin against aliasing).
         m = 4 * self.H + 4
@@ -852,7 +871,7 @@ class _LoopFit:
 
     def prior_mean(self) -> NDArray[np.float64]:
         """The prior mean of p, a new array: no misalignment or bias, K = 2 k r_G r_V."""
-        return np.array([0.0, 0.0, self.K0, 0.0, 0.0])
+        return np.array([0.0, 0.0, self.K0] + [0.0] * (self.n_parameters - 3))
 
     def prior_std(self) -> NDArray[np.float64]:
         """The prior std of p, a new array (N·m)."""
@@ -920,6 +939,10 @@ class _LoopFit:
             jac[:base, :, j] = shape_scale * (shapes[1 + j] - shape) / steps[j]
         coeffs[0] += p[3:5]
         jac[0, 0, 3] = jac[0, 1, 4] = 1.0
+        if self.turn_harmonic:  # the nuisance harmonic: linear, its own rows
+            coeffs[-2] = p[5:7]
+            coeffs[-1] = p[7:9]
+            jac[-2, 0, 5] = jac[-2, 1, 6] = jac[-1, 0, 7] = jac[-1, 1, 8] = 1.0
         # First-order effect of Δn (valve frame) about the reference n0, all harmonics: the
         # loop's sensitivity K ∂S/∂n at n0 (= ∂coeffs/∂m, the shape's Jacobian above). At
         # n0 = 0 it is τ_x = K (sc Δn1 + s² Δn2), τ_y = −K (c² Δn1 + sc Δn2) (sc = sin2θ/2,
@@ -937,6 +960,9 @@ class _LoopFit:
             coeffs_k = coeffs.copy()
             coeffs_k[:base] = (shape_scale + dk) * shapes[3]
             coeffs_k[0] += p[3:5]
+            if self.turn_harmonic:
+                coeffs_k[-2] = p[5:7]
+                coeffs_k[-1] = p[7:9]
         return coeffs, jac, coeffs_k
 
     def fit(self, problem: RefitProblem) -> Generator[None, None, RefitResult]:

@@ -357,14 +357,15 @@ class MujocoPlant:
         self.R_base_sensor_true = self.R_base_valve @ self.sensor_model.R_valve_sensor
         self._sequence = 0
         jt = w.joint_torque
+        self.joint_torque_settings = JointTorqueSettings(
+            jt.noise_Nm,
+            tuple(jt.offset_Nm),
+            tuple(jt.drift_Nm_per_s),
+            tuple(jt.gain),
+            jt.latency_s,
+        )
         self.joint_torque_model = JointTorqueModel(
-            JointTorqueSettings(
-                jt.noise_Nm,
-                tuple(jt.offset_Nm),
-                tuple(jt.drift_Nm_per_s),
-                tuple(jt.gain),
-                jt.latency_s,
-            ),
+            self.joint_torque_settings,
             self.dt,
             np.random.default_rng([w.seed, 2]),
         )

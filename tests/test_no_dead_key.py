@@ -52,6 +52,7 @@ CHANGED = {
     "world.misalignment_deg": 7.0,
     "estimator.harmonics": 5,
     "sensing.source": "wrist",
+    "estimator.turn_harmonic": "on",
 }
 # A real sensor's options (checked when the configuration is loaded: netft-udp needs a host).
 REAL_SENSOR = {
@@ -134,6 +135,7 @@ def _sensing_picture(sensor, plant) -> dict:
         "load": _describe(getattr(sensor, "load", None)),
         "R_ee_wrist": _describe(getattr(sensor, "R_ee_wrist", None)),
         "wrist_sensor": _describe(getattr(plant, "wrist_sensor_settings", None)),
+        "joint_torque": _describe(getattr(plant, "joint_torque_settings", None)),
     }
 
 
@@ -226,7 +228,7 @@ def _base(key: str) -> str:
         return "mujoco"  # valve -> wrist on the world that has a wrist sensor
     if key.startswith(("sensing.", "world.wrist_sensor.")):
         return "wrist"
-    return "mujoco" if key.startswith("world.mujoco.") else "default"
+    return "mujoco" if key.startswith(("world.mujoco.", "world.joint_torque.")) else "default"
 
 
 @pytest.fixture(scope="module")

@@ -154,9 +154,10 @@ _LOAD_ERRORS = [
 @pytest.mark.parametrize("direction_deg", range(0, 360, 45))
 def test_wrist_sensing_aligns_within_0_01_deg_with_a_wrong_tool_load(direction_deg):
     """README scenario on the MuJoCo world (gravity on, the gripper hanging on the wrist
-    sensor), the controller's tool load wrong. Measured (session 8): 0.0018–0.0052° final,
-    converged at 1.9–2.3 s; the lateral force ends at ~0.45 N, the mass error's weight (the
-    lateral law zeroes the force it believes)."""
+    sensor), the controller's tool load wrong. Measured (session 8, the turn harmonic fitted:
+    ``estimator.turn_harmonic = "auto"``): 0.00036–0.00114° final, converged at 2.8–3.9 s
+    (without the harmonic: 0.0018–0.0055°, 1.9–2.3 s); the lateral force ends at ~0.45 N, the
+    mass error's weight (the lateral law zeroes the force it believes)."""
     from align_ctrl.metrics import closed_loop_metrics
     from sim.closed_loop import run_closed_loop, to_record
 
@@ -175,9 +176,9 @@ def test_wrist_sensing_aligns_within_0_01_deg_with_a_wrong_tool_load(direction_d
     assert run.stop_reason is None, run.stop_reason
     assert not any("alarm" in event for event in run.events), run.events
     assert m["misalignment_initial_deg"] > 3.5
-    assert m["misalignment_final_deg"] < 0.01
+    assert m["misalignment_final_deg"] < 0.003
     assert m["convergence_time_s"] is not None
-    assert m["convergence_time_s"] < 3.0
+    assert m["convergence_time_s"] < 5.0
     assert m["turns"] > 0.99
     weight_error = abs(mass_factor - 1.0) * BASE.world.mujoco.gripper_mass_kg * 9.81
     assert m["lateral_force_final_N"] < weight_error + 0.05
@@ -208,3 +209,30 @@ def test_joint_torque_sensing_aligns_within_0_05_deg_in_two_turns(direction_deg)
     assert m["misalignment_final_deg"] < 0.05
     assert m["convergence_time_s"] is not None
     assert m["convergence_time_s"] < 8.0
+
+
+def test_the_turn_harmonic_takes_out_what_turns_with_the_gripper():
+    """A centre of mass believed 5 mm off leaves a moment that turns with the gripper (the first
+    harmonic of θ). Fitted as a nuisance it no longer leaks into the loop's estimate: measured
+    at 225° with the tool 5 % heavier and 5 mm off along x, 0.00078° with it, 0.00657° without."""
+    from align_ctrl.metrics import closed_loop_metrics
+    from sim.closed_loop import run_closed_loop, to_record
+
+    finals = {}
+    for mode in ("on", "off"):
+        config = BASE.overlay(
+            {
+                "sensing.source": "wrist",
+                "sensing.tool_mass_kg": 1.05 * BASE.world.mujoco.gripper_mass_kg,
+                "sensing.tool_com_m": [0.005, 0.0, 0.055],
+                "world.misalignment_direction_deg": 225.0,
+                "estimator.turn_harmonic": mode,
+            }
+        )
+        run = run_closed_loop(config, record_every=10)
+        kin = config.robot.kinematics()
+        m = closed_loop_metrics(to_record(run, kin.lower_limits, kin.upper_limits), "estimator")
+        assert run.stop_reason is None, run.stop_reason
+        finals[mode] = m["misalignment_final_deg"]
+    assert finals["on"] < 0.002
+    assert finals["off"] > 2.0 * finals["on"]

@@ -142,6 +142,18 @@ def test_a_world_without_a_wrist_sensor_refuses_wrist_sensing():
 
 # -- the closed loop from the wrist ----------------------------------------------------------
 
+
+def _turn(config: AlignConfig):
+    """One closed-loop run of ``config`` (truth every 10th tick): (run, its metrics)."""
+    from align_ctrl.metrics import closed_loop_metrics
+    from sim.closed_loop import run_closed_loop, to_record
+
+    run = run_closed_loop(config, record_every=10)
+    kin = config.robot.kinematics()
+    record = to_record(run, kin.lower_limits, kin.upper_limits)
+    return run, closed_loop_metrics(record, "estimator")
+
+
 # Issue 16: a tool mass 5 % off and its centre of mass 5 mm off, in turn along each axis.
 _LOAD_ERRORS = [
     (1.05, (0.005, 0.0, 0.055)),
@@ -158,9 +170,6 @@ def test_wrist_sensing_aligns_within_0_01_deg_with_a_wrong_tool_load(direction_d
     ``estimator.turn_harmonic = "auto"``): 0.00036–0.00114° final, converged at 2.8–3.9 s
     (without the harmonic: 0.0018–0.0055°, 1.9–2.3 s); the lateral force ends at ~0.45 N, the
     mass error's weight (the lateral law zeroes the force it believes)."""
-    from align_ctrl.metrics import closed_loop_metrics
-    from sim.closed_loop import run_closed_loop, to_record
-
     mass_factor, com = _LOAD_ERRORS[(direction_deg // 45) % len(_LOAD_ERRORS)]
     config = BASE.overlay(
         {
@@ -170,9 +179,7 @@ def test_wrist_sensing_aligns_within_0_01_deg_with_a_wrong_tool_load(direction_d
             "world.misalignment_direction_deg": direction_deg,
         }
     )
-    run = run_closed_loop(config, record_every=10)
-    kin = config.robot.kinematics()
-    m = closed_loop_metrics(to_record(run, kin.lower_limits, kin.upper_limits), "estimator")
+    run, m = _turn(config)
     assert run.stop_reason is None, run.stop_reason
     assert not any("alarm" in event for event in run.events), run.events
     assert m["misalignment_initial_deg"] > 3.5
@@ -190,9 +197,6 @@ def test_joint_torque_sensing_aligns_within_0_05_deg_in_two_turns(direction_deg)
     with the world's default noise (0.05 N·m), offsets (±0.5 N·m) and drift. Measured
     (session 8, 0°): 0.0146° after two turns, converged at 4.69 s; the lateral force ends at
     ~4 N: the offsets' force at the tool, which the lateral law takes for the contact's."""
-    from align_ctrl.metrics import closed_loop_metrics
-    from sim.closed_loop import run_closed_loop, to_record
-
     config = BASE.overlay(
         {
             "sensing.source": "joints",
@@ -200,9 +204,7 @@ def test_joint_torque_sensing_aligns_within_0_05_deg_in_two_turns(direction_deg)
             "world.misalignment_direction_deg": direction_deg,
         }
     )
-    run = run_closed_loop(config, record_every=10)
-    kin = config.robot.kinematics()
-    m = closed_loop_metrics(to_record(run, kin.lower_limits, kin.upper_limits), "estimator")
+    run, m = _turn(config)
     assert run.stop_reason is None, run.stop_reason
     assert not any("alarm" in event for event in run.events), run.events
     assert m["turns"] > 1.99
@@ -215,9 +217,6 @@ def test_the_turn_harmonic_takes_out_what_turns_with_the_gripper():
     """A centre of mass believed 5 mm off leaves a moment that turns with the gripper (the first
     harmonic of θ). Fitted as a nuisance it no longer leaks into the loop's estimate: measured
     at 225° with the tool 5 % heavier and 5 mm off along x, 0.00078° with it, 0.00657° without."""
-    from align_ctrl.metrics import closed_loop_metrics
-    from sim.closed_loop import run_closed_loop, to_record
-
     finals = {}
     for mode in ("on", "off"):
         config = BASE.overlay(
@@ -229,9 +228,7 @@ def test_the_turn_harmonic_takes_out_what_turns_with_the_gripper():
                 "estimator.turn_harmonic": mode,
             }
         )
-        run = run_closed_loop(config, record_every=10)
-        kin = config.robot.kinematics()
-        m = closed_loop_metrics(to_record(run, kin.lower_limits, kin.upper_limits), "estimator")
+        run, m = _turn(config)
         assert run.stop_reason is None, run.stop_reason
         finals[mode] = m["misalignment_final_deg"]
     assert finals["on"] < 0.002

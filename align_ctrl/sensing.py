@@ -133,8 +133,9 @@ class WristContactSensor:
         R_ee_wrist: The believed wrist sensor mounting: sensor axes → end_effector_link axes.
         R_base_sensor: The sensing frame: its axes → base axes.
 
-    A sample that arrives before the arm was read, or with a flag (invalid, saturated), keeps
-    its flags; its wrench is converted all the same (the supervisor reads the flags first).
+    Before the arm's first read there is no pose: ``read()`` returns None. A sample with a
+    flag (invalid, saturated) keeps its flags; its wrench is converted all the same (the
+    supervisor reads the flags first).
     """
 
     def __init__(

@@ -8,14 +8,14 @@ everywhere and no part carries a default of its own.
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import numpy as np
 import pinocchio as pin
 from numpy.typing import NDArray
 
-from align_ctrl.config import AlignConfig
+from align_ctrl.config import AlignConfig, ConfigError
 from align_ctrl.pipeline import AlignmentPipeline, PipelineSettings
 from align_ctrl.sensing import (
     ArmStateTap,
@@ -32,6 +32,7 @@ __all__ = [
     "build_pipeline",
     "build_sensing",
     "build_supervisor",
+    "check_sensing_source",
     "pipeline_settings",
 ]
 
@@ -72,6 +73,18 @@ def belief_R_base_sensor(
             " Fix: measure the F/T sensor's mounting in the base frame and set sensor_rpy_deg."
         )
     return np.array(nominal, dtype=float)
+
+
+def check_sensing_source(config: AlignConfig, world_name: str, locations: Sequence[str]) -> None:
+    """Refuse ``[sensing] source`` on a simulated world that cannot serve it (``locations``:
+    the world's ``sensor_locations``), with the key and the fix."""
+    source = config.sensing.source
+    if source not in locations:
+        raise ConfigError(
+            f"sensing.source = {source!r}: the {world_name} world has no such sensor (it has:"
+            f' {", ".join(locations)}). Fix: world.engine = "mujoco" (it has a wrist F/T and'
+            ' joint torques with gravity), or sensing.source = "valve"'
+        )
 
 
 def build_sensing(

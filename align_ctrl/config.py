@@ -694,8 +694,8 @@ class SensingConfig(_Strict):
         0.925,
         gt=0,
         le=20,
-        description="kg, mass hanging on the wrist sensor: the gripper (Robotiq 2F-85"
-        " datasheet: 925 g)",
+        description="kg, the tool's mass (the wrist sensor's load; part of the joints' gravity):"
+        " the gripper (Robotiq 2F-85 datasheet: 925 g)",
     )
     tool_com_m: tuple[float, float, float] = Field(
         (0.0, 0.0, 0.055),

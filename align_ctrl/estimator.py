@@ -150,8 +150,8 @@ class EstimatorSettings:
             the loop (first-order Δn, compliance), a slip's or contact loss's with it too.
         turn_harmonic: Fit the first harmonic of the turn angle, ``a cos θ + b sin θ`` per
             torque axis, as a nuisance term beside the bias (4 more parameters with the bias's
-            prior std): what turns with the gripper — a tool-load or gravity-model error seen
-            from a wrist sensor or the joints — instead of the loop's 2θ harmonics.
+            prior std): what turns with the gripper — a tool-load error seen from a wrist
+            sensor — instead of the loop's 2θ harmonics.
         k_learning_after_ready: Count tilt activity for K only from the moment the estimate
             is ready. In closed loop nothing tilts the gripper before that, so any earlier
             tilt is the arm's compliance answering the loop torque — motion proportional to

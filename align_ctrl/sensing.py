@@ -240,8 +240,6 @@ class JointTorqueSensor:
     configure / activate / deactivate calls on it do nothing.
     """
 
-    simulated = False
-
     def __init__(
         self,
         arm: ArmStateTap,

@@ -25,7 +25,12 @@ import numpy as np
 from numpy.typing import NDArray
 
 from align_ctrl import registry
-from align_ctrl.build import build_pipeline, build_sensing, build_supervisor
+from align_ctrl.build import (
+    build_pipeline,
+    build_sensing,
+    build_supervisor,
+    check_sensing_source,
+)
 from align_ctrl.config import AlignConfig, ConfigError
 from align_ctrl.loop import (
     LoopObserver,
@@ -167,13 +172,11 @@ def prepare_closed_loop(
     if transport is None:
         transport = sensor_transport(config)
     world = build_world(config)
-    if config.sensing.source not in world.sensor_locations:
+    try:
+        check_sensing_source(config, world.name, world.sensor_locations)
+    except ConfigError:
         world.arm.close()
-        raise ConfigError(
-            f"sensing.source = {config.sensing.source!r}: the {world.name} world has no such"
-            f" sensor (it has: {', '.join(world.sensor_locations)}). Fix: world.engine ="
-            ' "mujoco" (it has a wrist F/T), or sensing.source = "valve"'
-        )
+        raise
     # Through a device emulator the real driver runs, with the options of [hardware]
     # (bind address, timeouts, ...: validated against its Options model at load).
     options = None if transport == "sim" else dict(config.hardware.sensor_options) or None

@@ -19,6 +19,8 @@ import pytest
 
 mujoco = pytest.importorskip("mujoco")
 
+from mujoco_springs import held_still, springs_on_gripper  # noqa: E402
+
 from align_ctrl.config import AlignConfig  # noqa: E402
 from align_ctrl.kinematics import Gen3Kinematics  # noqa: E402
 from align_ctrl.model import gripper_frame  # noqa: E402
@@ -152,22 +154,6 @@ def test_closed_loop_on_the_mujoco_world_converges(contact_model, direction_deg)
 # -- the robot's own sensors (recorded on /sensing for sensing away from the valve) ----------
 
 
-def _held_still(seconds: float = 1.5) -> MujocoPlant:
-    """The default MuJoCo world held at its start command until it is at rest."""
-    plant = MujocoPlant(BASE.overlay({"world.mujoco.settle_s": seconds}))
-    assert np.abs(plant.data.qvel).max() < 1e-4  # at rest: static equilibrium below holds
-    return plant
-
-
-def _springs_on_gripper(plant: MujocoPlant):
-    """(points c_G, forces on the gripper) of the contact springs, base frame."""
-    d, m = plant.data, plant.model
-    c_g = d.site_xpos[plant._finger_sites]
-    gap = d.site_xpos[plant._rim_sites] - c_g
-    tension = m.tendon_stiffness[plant._tendons] * d.ten_length[plant._tendons]
-    return c_g, tension[:, None] * gap / np.linalg.norm(gap, axis=1)[:, None]
-
-
 @pytest.mark.parametrize("contact_model", ["springs", "pads"])
 def test_true_contact_wrench_is_the_springs_and_what_the_valve_sensor_reads(contact_model):
     """The truth's contact wrench (``contact_wrench``, Python floats for speed) against array
@@ -177,12 +163,7 @@ def test_true_contact_wrench_is_the_springs_and_what_the_valve_sensor_reads(cont
     plant = MujocoPlant(
         BASE.overlay({"world.mujoco.contact_model": contact_model, "world.mujoco.settle_s": 1.5})
     )
-    c_g, f = _springs_on_gripper(plant)
-    d, m = plant.data, plant.model
-    c_v = d.site_xpos[plant._rim_sites]
-    f = f + (m.tendon_damping[plant._tendons] * d.ten_velocity[plant._tendons])[:, None] * (
-        (c_v - c_g) / np.linalg.norm(c_v - c_g, axis=1)[:, None]
-    )
+    _, c_v, f = springs_on_gripper(plant)
     R = plant.R_base_valve
     force_ref = R.T @ f.sum(axis=0)
     tau_ref = R.T @ np.cross(c_v - plant.p_base_valve, f).sum(axis=0)
@@ -199,11 +180,11 @@ def test_wrist_sensor_reads_the_contact_and_the_tools_weight():
     """Static equilibrium of the gripper: the force the bracelet exerts on it (the wrist F/T,
     gripper frame, moments about the flange) balances the springs and its weight:
     F = −Σ f_i − m g, τ = −Σ (c_i − p) × f_i − (c_m − p) × m g."""
-    plant = _held_still()
+    plant = held_still(BASE)
     d, m = plant.data, plant.model
     body = m.body("gripper").id
     R, p = d.xmat[body].reshape(3, 3), d.xpos[body]
-    c_g, f = _springs_on_gripper(plant)
+    c_g, _, f = springs_on_gripper(plant)
     weight = m.body_mass[body] * np.asarray(BASE.world.mujoco.gravity_m_s2)
     com = d.xipos[body]
     force = -f.sum(axis=0) - weight
@@ -224,7 +205,7 @@ def test_joint_torques_are_gravity_plus_the_contact_through_the_jacobian():
     from align_ctrl.gen3 import GEN3_INERTIALS
     from sim.mujoco_world import _LINKS
 
-    plant = _held_still()
+    plant = held_still(BASE)
     w = BASE.world
     robot = Gen3Kinematics(w.calibration.to_calibration(), tool_offset=tuple(w.tool_offset))
     model = robot.model.copy()
@@ -247,7 +228,7 @@ def test_joint_torques_are_gravity_plus_the_contact_through_the_jacobian():
     tool = model.getFrameId("tool_frame")
     pin.updateFramePlacement(model, data, tool)
     J = pin.getFrameJacobian(model, data, tool, pin.ReferenceFrame.LOCAL_WORLD_ALIGNED)
-    c_g, f = _springs_on_gripper(plant)
+    c_g, _, f = springs_on_gripper(plant)
     p_tool = data.oMf[tool].translation
     wrench = np.concatenate([f.sum(axis=0), np.cross(c_g - p_tool, f).sum(axis=0)])
     expected = gravity - J.T @ wrench

@@ -36,7 +36,7 @@ from align_ctrl.sensing import (
 
 mujoco = pytest.importorskip("mujoco")
 
-from sim.mujoco_world import MujocoPlant  # noqa: E402
+from mujoco_springs import held_still, springs_on_gripper  # noqa: E402
 
 BASE = AlignConfig().overlay({"world.engine": "mujoco"})
 
@@ -74,29 +74,17 @@ def test_the_moment_about_the_grasp_is_the_moment_about_the_valve_centre_in_the_
     assert np.linalg.norm(m_grasp - m_valve) > 1e-3
 
 
-def _held_still(config: AlignConfig) -> MujocoPlant:
-    plant = MujocoPlant(config.overlay({"world.mujoco.settle_s": 1.5}))
-    assert np.abs(plant.data.qvel).max() < 1e-4  # at rest: the statics below hold
-    return plant
-
-
-def _springs_on_gripper_base(plant: MujocoPlant):
+def _springs_on_gripper_base(plant):
     """(force, moment about the tool origin) of the springs on the gripper, base axes."""
-    d, m = plant.data, plant.model
-    c_g = d.site_xpos[plant._finger_sites]
-    gap = d.site_xpos[plant._rim_sites] - c_g
-    tension = m.tendon_stiffness[plant._tendons] * d.ten_length[plant._tendons] + (
-        m.tendon_damping[plant._tendons] * d.ten_velocity[plant._tendons]
-    )
-    forces = tension[:, None] * gap / np.linalg.norm(gap, axis=1)[:, None]
-    p_tool = d.site_xpos[plant._tool]
+    c_g, _, forces = springs_on_gripper(plant)
+    p_tool = plant.data.site_xpos[plant._tool]
     return forces.sum(axis=0), np.cross(c_g - p_tool, forces).sum(axis=0)
 
 
 @pytest.mark.parametrize("contact_model", ["springs", "pads"])
 def test_contact_from_wrist_is_the_springs_wrench_once_the_weight_is_removed(contact_model):
     config = BASE.overlay({"world.mujoco.contact_model": contact_model})
-    plant = _held_still(config)
+    plant = held_still(config)
     mj = config.world.mujoco
     body = plant.model.body("gripper").id
     R_base_ee = plant.data.xmat[body].reshape(3, 3).copy()
@@ -117,7 +105,7 @@ def test_contact_from_wrist_is_the_springs_wrench_once_the_weight_is_removed(con
 
 
 def test_joint_torques_minus_gravity_are_the_springs_wrench_through_the_jacobian():
-    plant = _held_still(BASE)
+    plant = held_still(BASE)
     kin, s = BASE.robot.kinematics(), BASE.sensing
     q = plant.joint_state().q
     _, J = kin.tool_pose_and_jacobian(q)

@@ -19,7 +19,12 @@ from typing import Any, Protocol
 import numpy as np
 
 from align_ctrl import registry
-from align_ctrl.build import build_pipeline, build_sensing, build_supervisor
+from align_ctrl.build import (
+    build_pipeline,
+    build_sensing,
+    build_supervisor,
+    check_sensing_source,
+)
 from align_ctrl.config import AlignConfig, ConfigError
 from align_ctrl.loop import LoopArm, LoopSensor
 from align_ctrl.pipeline import AlignmentPipeline
@@ -105,12 +110,7 @@ def _world_devices(config: AlignConfig) -> Devices:
         closers: list[Callable[[], None]] = []
         if config.sensing.source == "joints":  # the torques come with the arm's feedback
             return Devices(world.arm, None, None, world.step, world, [world.arm.close])
-        if config.sensing.source not in world.sensor_locations:
-            raise ConfigError(
-                f"sensing.source = {config.sensing.source!r}: the {config.world.engine} world"
-                f" has no such sensor (it has: {', '.join(world.sensor_locations)}). Fix:"
-                ' world.engine = "mujoco", or sensing.source = "valve"'
-            )
+        check_sensing_source(config, config.world.engine, world.sensor_locations)
         if registry.simulated("sensor", hw.sensor) or hw.emulate_sensor:
             with _options_of("sensor", hw.sensor):
                 options = dict(hw.sensor_options) or None

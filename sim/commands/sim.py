@@ -85,8 +85,9 @@ def add_parser(sub) -> None:
         "--sensing",
         choices=SENSING_SOURCES,
         help="sensing.source: where the reaction wrench is measured: valve (the F/T under the"
-        " valve, the paper's set-up) or wrist (an F/T between bracelet and gripper, the"
-        " gripper's weight removed; needs --world mujoco)",
+        " valve, the paper's set-up), wrist (an F/T between bracelet and gripper, the"
+        " gripper's weight removed) or joints (the seven joint torques, gravity removed);"
+        " wrist and joints need --world mujoco",
     )
     p.add_argument("--seed", type=int, help="world.seed: sensor noise seed")
     p.add_argument(

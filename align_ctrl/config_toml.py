@@ -16,7 +16,7 @@ __all__ = ["to_toml"]
 
 _HEADER = """\
 # align-ctrl configuration: the embedded defaults, spelled out (generated from the schema in
-# align_ctrl/config.py by `align-ctrl config show --toml`; a test keeps them equal).
+# align_ctrl/config_*.py by `align-ctrl config show --toml`; a test keeps them equal).
 # Copy this file, edit what you need and pass it with --config FILE; `align-ctrl config show
 # --config FILE` tells where each value comes from. Each comment starts with the key's unit
 # (- for none). Units are SI (m, N, N·m, rad, s) unless a key ends in _deg.

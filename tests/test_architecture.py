@@ -66,9 +66,9 @@ def _imports(path: Path, name: str, known: set[str]) -> set[str]:
     return found
 
 
-# The schema is a leaf: what align_ctrl/config.py may import of the package (pure constants,
-# the Gen3's published numbers, the entry-point registry); align_ctrl.configure builds the
-# runtime objects from it.
+# The schema is a leaf: what align_ctrl/config.py and its config_*.py modules may import of the
+# package besides each other (pure constants, the Gen3's published numbers, the entry-point
+# registry); align_ctrl.configure builds the runtime objects from it.
 CONFIG_MAY_IMPORT = {"align_ctrl", "align_ctrl.constants", "align_ctrl.gen3", "align_ctrl.registry"}
 
 
@@ -81,11 +81,18 @@ def _graph() -> dict[str, set[str]]:
 
 
 def test_config_is_a_leaf():
-    """The schema imports no runtime module of align_ctrl, at module level or in a function."""
-    imported = {t for t in _graph()["align_ctrl.config"] if t.split(".")[0] == "align_ctrl"}
-    assert imported <= CONFIG_MAY_IMPORT, f"config imports {sorted(imported - CONFIG_MAY_IMPORT)}"
+    """No module of the schema imports a runtime module of align_ctrl, at module level or in
+    a function; nor do the modules it may import."""
+    graph = _graph()
+    schema = {m for m in graph if m == "align_ctrl.config" or m.startswith("align_ctrl.config_")}
+    assert len(schema) > 2, "the schema's modules are not named align_ctrl/config_*.py"
+    for module in sorted(schema):
+        imported = {t for t in graph[module] if t.split(".")[0] == "align_ctrl"} - schema
+        assert imported <= CONFIG_MAY_IMPORT, (
+            f"{module} imports {sorted(imported - CONFIG_MAY_IMPORT)}"
+        )
     for allowed in CONFIG_MAY_IMPORT - {"align_ctrl", "align_ctrl.registry"}:
-        others = _graph()[allowed]
+        others = graph[allowed]
         assert others <= CONFIG_MAY_IMPORT, f"{allowed} imports {sorted(others)}"
 
 
@@ -220,7 +227,6 @@ MAX_FUNCTION_LINES = 60
 # Not yet split, each named with its size when listed: the list may only shrink (a listed module
 # that fits, or one that grew, fails too).
 OVERSIZED_MODULES: dict[str, int] = {
-    "align_ctrl/config.py": 1811,
     "sim/study/runner.py": 1023,
     "align_ctrl/ft_calibration.py": 1003,
     "align_ctrl/commissioning.py": 965,

@@ -20,7 +20,7 @@ import numpy as np
 import pytest
 
 from align_ctrl.assembly import assemble, open_devices
-from align_ctrl.config import AlignConfig, ConfigError, _leaves
+from align_ctrl.config import AlignConfig, ConfigError, flatten
 from align_ctrl.configure import estimator_settings, probe_settings, valve_contact
 from align_ctrl.deadlines import runner_settings
 from sim.closed_loop import prepare_closed_loop
@@ -268,7 +268,7 @@ def reference():
     return {name: _pictures(config) for name, config in BASES.items()}
 
 
-KEYS = [key for key, _ in _leaves(DEFAULT)]
+KEYS = [key for key, _ in flatten(DEFAULT.model_dump())]
 
 
 def test_every_documentation_only_key_exists():
@@ -292,7 +292,7 @@ PICTURES = ("sim", "run", "offline", "commission")
 def test_changing_the_key_changes_what_the_commands_build(key, reference):
     """Every key the loop reads changes what BOTH `sim` and `run` build (a command that
     ignores it fails here); a key only the offline commands read changes what they build."""
-    value = dict(_leaves(DEFAULT))[key]
+    value = dict(flatten(DEFAULT.model_dump()))[key]
     new = _changed(key, value)
     if new is None:
         pytest.skip(f"{key}: only one valid value so far")

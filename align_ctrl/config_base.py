@@ -1,0 +1,129 @@
+"""What every section of the schema shares: strict types, vector shapes and component bounds,
+the error type, and the physical bounds that are not one key's."""
+
+from __future__ import annotations
+
+import math
+import types
+import typing
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, field_validator
+
+from align_ctrl.constants import SENSOR_REPORTS
+
+__all__ = [
+    "MODES",
+    "OFFSET_MAX_M",
+    "RADIUS_RATIO_MAX",
+    "SENSING_SOURCES",
+    "TURN_RATE_MAX_RAD_S",
+    "ConfigError",
+    "Reports",
+    "Strict",
+    "reports_field",
+]
+
+MODES = ("estimator", "admittance", "adaptive", "open-loop")  # [controller] mode
+SENSING_SOURCES = ("valve", "wrist", "joints")  # [sensing] source (align_ctrl/sensing.py)
+
+# Physical bounds that are not one key's (docs/configuration.md, "Physical bounds").
+RADIUS_RATIO_MAX = 1.5  # r_G and r_V of a grasp are within this factor of each other
+TURN_RATE_MAX_RAD_S = math.radians(70.0)  # |turn rate|: joint 7's hard limit (Gen3, 70°/s)
+OFFSET_MAX_M = 0.02  # |component| of a grasp offset p_G: inside the smallest valve's rim
+
+Reports = Literal[SENSOR_REPORTS]  # type: ignore[valid-type]
+
+# What the components of a fixed-length vector are, by length (a name with "rpy": angles).
+_COMPONENTS = {3: " [x, y, z]", 6: " [fx, fy, fz, tx, ty, tz]", 7: " (joints 1..7)"}
+
+
+def reports_field(whose: str) -> Any:
+    """The key of how ``whose`` signs its samples (:data:`align_ctrl.sensing.SENSOR_REPORTS`):
+    ATI's documented convention by default."""
+    return Field(
+        SENSOR_REPORTS[0],
+        description=f"-, how {whose} signs its samples: applied_to_tool_side (ATI's documented"
+        " convention, the Net F/T's: the load applied to the tool side) or exerted_by_tool_side"
+        " (its negative)",
+    )
+
+
+class ConfigError(ValueError):
+    """A configuration file or value is invalid; the message names the field and the fix."""
+
+
+def _type_problem(annotation: Any, value: Any, shape: str) -> str | None:
+    """Why ``value`` is not of the key's type, read strictly (``None``: it is): a boolean or
+    a string is not a number (pydantic's lax mode made ``k = true`` 1.0 N/m), a fraction is
+    not a count; an int is a float. Vectors are checked for their length (``shape`` names
+    their components and unit), then item by item."""
+    if annotation is bool:
+        return None if isinstance(value, bool) else f"must be true or false, not {value!r}"
+    if annotation in (float, int):
+        if isinstance(value, bool):
+            return f"must be a number, not the boolean {str(value).lower()}"
+        if isinstance(value, str | bytes):
+            return f"must be a number, not the string {value!r}: write it without quotes"
+        if annotation is int and isinstance(value, float):
+            return f"must be a whole number (an integer such as 4), not {value!r}"
+        return None
+    origin, args = typing.get_origin(annotation), typing.get_args(annotation)
+    if origin in (typing.Union, types.UnionType):
+        if value is None:
+            return None
+        options = [arg for arg in args if arg is not type(None)]
+        return _type_problem(options[0], value, shape) if len(options) == 1 else None
+    if origin in (tuple, list) and isinstance(value, list | tuple):
+        repeated = origin is list or (len(args) == 2 and args[1] is Ellipsis)
+        if not repeated and len(value) != len(args):
+            return f"needs exactly {len(args)} values{shape}, not {len(value)}"
+        for index, item in enumerate(value):
+            problem = _type_problem(args[0] if repeated else args[index], item, "")
+            if problem:
+                return f"item {index + 1}: {problem}"
+    return None
+
+
+def _shape(name: str, annotation: Any, description: str | None) -> str:
+    """``" [x, y, z] in m"``: the components and unit of a vector key, for its messages."""
+    args = [a for a in typing.get_args(annotation) if a is not type(None)]
+    if len(args) == 1:  # an optional vector
+        args = list(typing.get_args(args[0]))
+    unit = (description or "-").split(",")[0]
+    what = " [roll, pitch, yaw]" if "rpy" in name else _COMPONENTS.get(len(args), "")
+    return what + ("" if unit == "-" else f" in {unit}")
+
+
+class Strict(BaseModel):
+    """A section: unknown keys refused, frozen, numbers finite, types read strictly."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
+
+    # Inclusive bounds on every component of a vector key (Field's ge/le bound scalars only):
+    # {field name: (low, high)}, in the key's unit; read by physical_bounds too.
+    component_bounds: typing.ClassVar[dict[str, tuple[float, float]]] = {}
+
+    @field_validator("*", mode="before")
+    @classmethod
+    def _strict_types(cls, value: Any, info: ValidationInfo) -> Any:
+        field = cls.model_fields[info.field_name]
+        shape = _shape(info.field_name, field.annotation, field.description)
+        problem = _type_problem(field.annotation, value, shape)
+        if problem:
+            raise ValueError(problem)
+        return value
+
+    @field_validator("*")
+    @classmethod
+    def _components_within_bounds(cls, value: Any, info: ValidationInfo) -> Any:
+        bounds = cls.component_bounds.get(info.field_name)
+        if bounds is not None and isinstance(value, tuple | list):
+            low, high = bounds
+            outside = [v for v in value if not low <= v <= high]
+            if outside:
+                raise ValueError(
+                    f"every component must be within [{low:g}, {high:g}] (the key's unit);"
+                    f" {outside[0]!r} is not"
+                )
+        return value

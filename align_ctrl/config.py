@@ -1,29 +1,36 @@
-"""Validated configuration: pydantic models over TOML — the one place every default lives.
+"""Validated configuration: pydantic models over TOML, the one place every default, bound,
+unit and meaning is written (each once, in a ``Field``).
 
-Two kinds of section, kept apart on purpose:
+The sections say what the controller believes (``config_beliefs``: ``[contact]``,
+``[robot]``, ``[sensing]``), how it is tuned (``config_tuning``), how a turn is run on a
+machine (``config_operation``: ``[commissioning]``, ``[runner]``, ``[hardware]``) and what the
+simulator simulates (``config_world``: ``[world]``, which the real robot ignores). Each
+description starts with the key's unit (``-``: none); units are SI unless the name says
+(``*_deg``). ``config/default.toml`` is generated from the schema (``align-ctrl config show
+--toml``; a test keeps them equal).
 
-* **What the controller believes** (``[contact]``, ``[robot]``, ``[sensing]``, ``[hardware]
-  sensor_rpy_deg``) and **how it is tuned** (``[estimator]``, ``[closed_loop]``,
-  ``[controller]``, ``[smoothing]``, ``[supervisor]``, ``[commissioning]``, ``[runner]``,
-  ``[hardware]``);
-* **What the simulator simulates** (``[world]``): the valve, the grasp, the arm's compliance
-  and true calibration, the sensor's placement and errors. The real robot ignores it.
-
-Every default, bound, unit and meaning is written once, in a ``Field`` of these models;
-``config/default.toml`` is generated from them (``align-ctrl config show --toml``, a test keeps
-the file equal to the output). Each field's description starts with its unit (``-`` for
-none), then says what it is. Units are SI; a key that is not SI says so in its name
-(``*_deg``).
-
-This module gathers the schema's public names. Its modules: ``config_base`` (strict types,
-the error), ``config_beliefs``, ``config_tuning``, ``config_operation`` (the loop's machine),
-``config_world``, ``config_schema`` (the whole, its errors and bounds) and ``config_reading``
-(files, overrides). They are leaves: besides pydantic and the standard library they import
-the shared constants, the Gen3's published numbers and the driver registry, no runtime module;
-:mod:`align_ctrl.configure` builds the runtime modules' Settings from these models.
+This module holds the whole (:class:`AlignConfig`), its errors and bounds, and the reading of
+files and overrides. These modules are leaves: they import the shared constants, the Gen3's
+published numbers and the driver registry, no runtime module (:mod:`align_ctrl.configure`
+builds the runtime Settings from them).
 """
 
-from align_ctrl.config_base import MODES, SENSING_SOURCES, ConfigError
+from __future__ import annotations
+
+import math
+import os
+import re
+import stat
+import tomllib
+from collections.abc import Iterator, Mapping
+from pathlib import Path
+from typing import Any
+
+import annotated_types
+from pydantic import BaseModel, Field, ValidationError, model_validator
+
+from align_ctrl import registry
+from align_ctrl.config_base import MODES, SENSING_SOURCES, TURN_RATE_MAX_RAD_S, ConfigError, Strict
 from align_ctrl.config_beliefs import (
     ContactConfig,
     KinematicCalibrationConfig,
@@ -32,16 +39,6 @@ from align_ctrl.config_beliefs import (
     SpringsConfig,
 )
 from align_ctrl.config_operation import CommissioningConfig, HardwareConfig, RunnerConfig
-from align_ctrl.config_reading import (
-    MAX_FILE_BYTES,
-    config_sources,
-    flatten,
-    load_config,
-    parse_override,
-    read_kinematic_calibration,
-    read_toml,
-)
-from align_ctrl.config_schema import AlignConfig, bound_problem, parse_config, physical_bounds
 from align_ctrl.config_tuning import (
     ClosedLoopConfig,
     ControllerConfig,
@@ -56,20 +53,10 @@ __all__ = [
     "MODES",
     "SENSING_SOURCES",
     "AlignConfig",
-    "ClosedLoopConfig",
-    "CommissioningConfig",
     "ConfigError",
-    "ContactConfig",
-    "ControllerConfig",
     "EstimatorConfig",
-    "HardwareConfig",
     "KinematicCalibrationConfig",
-    "RobotConfig",
-    "RunnerConfig",
-    "SensingConfig",
-    "SmoothingConfig",
     "SpringsConfig",
-    "SupervisorConfig",
     "WorldConfig",
     "bound_problem",
     "config_sources",
@@ -81,3 +68,423 @@ __all__ = [
     "read_kinematic_calibration",
     "read_toml",
 ]
+
+
+class AlignConfig(Strict):
+    """The whole configuration: the controller's beliefs and tuning, and the simulated world.
+
+    Sections are built on first use (``default_factory``), not when this module is imported:
+    checking ``[hardware]`` asks the registry about the named drivers.
+    """
+
+    contact: ContactConfig = Field(default_factory=ContactConfig)
+    robot: RobotConfig = Field(default_factory=RobotConfig)
+    estimator: EstimatorConfig = Field(default_factory=EstimatorConfig)
+    closed_loop: ClosedLoopConfig = Field(default_factory=ClosedLoopConfig)
+    controller: ControllerConfig = Field(default_factory=ControllerConfig)
+    smoothing: SmoothingConfig = Field(default_factory=SmoothingConfig)
+    sensing: SensingConfig = Field(default_factory=SensingConfig)
+    commissioning: CommissioningConfig = Field(default_factory=CommissioningConfig)
+    supervisor: SupervisorConfig = Field(default_factory=SupervisorConfig)
+    runner: RunnerConfig = Field(default_factory=RunnerConfig)
+    hardware: HardwareConfig = Field(default_factory=HardwareConfig)
+    world: WorldConfig = Field(default_factory=WorldConfig)
+
+    @model_validator(mode="after")
+    def _loop_estimator_consistent(self) -> AlignConfig:
+        try:
+            self.loop_estimator()
+        except ValidationError as error:
+            problems = "; ".join(item["msg"] for item in error.errors())
+            message = f"[estimator] with the [closed_loop.estimator] overrides: {problems}"
+            raise ValueError(message) from None
+        return self
+
+    @model_validator(mode="after")
+    def _saturation_stop_on_real_arms(self) -> AlignConfig:
+        # The wrench limits may be looser than the sensor's range (the configuration cannot
+        # know a real sensor's): the saturation stop covers the rest, so it stays on with a
+        # real arm (docs/configuration.md, "Physical bounds").
+        if not self.supervisor.stop_on_saturation and not registry.simulated(
+            "arm", self.hardware.arm
+        ):
+            raise ValueError(
+                f"supervisor.stop_on_saturation = false with the real arm {self.hardware.arm!r}"
+                " switches off the stop on saturated F/T samples (their values are garbage)."
+                " Fix: remove it (it may be off in simulation only)"
+            )
+        return self
+
+    def loop_estimator(self) -> EstimatorConfig:
+        """[estimator] with the [closed_loop.estimator] overrides: the loop's estimator."""
+        return EstimatorConfig(**{**self.estimator.model_dump(), **self.closed_loop.estimator})
+
+    def overlay(self, overrides: Mapping[str, Any]) -> AlignConfig:
+        """This configuration with dotted keys replaced (``{"controller.tilt_gain_per_s": 2}``),
+        validated as a whole (a :class:`ConfigError` names a bad key)."""
+        data = self.model_dump()
+        for key, value in overrides.items():
+            _set_dotted(data, key, value)
+        return parse_config(data, source="overrides")
+
+
+def parse_config(data: dict[str, Any], source: str = "<dict>") -> AlignConfig:
+    """Validate a mapping (as read from TOML) into an :class:`AlignConfig`."""
+    try:
+        return AlignConfig.model_validate(data)
+    except ValidationError as error:
+        raise ConfigError(_describe(error, source)) from None
+
+
+def _set_dotted(data: dict[str, Any], key: str, value: Any) -> None:
+    """Set ``data[a][b][c] = value`` for the dotted ``key`` "a.b.c", making the tables."""
+    parts = key.split(".")
+    node = data
+    for part in parts[:-1]:
+        child = node.setdefault(part, {})
+        if not isinstance(child, dict):
+            raise ConfigError(f"override {key}: {part} is a value, not a section")
+        node = child
+    node[parts[-1]] = value
+
+
+def _describe(error: ValidationError, source: str) -> str:
+    """A validation error as lines ``  key: what is wrong (got value). Fix: ...``."""
+    lines = [f"invalid configuration in {source}:"]
+    for item in error.errors():
+        loc = ".".join(str(part) for part in item["loc"]) or "(top level)"
+        message = item["msg"].removeprefix("Value error, ")
+        got = _short_repr(item.get("input"))
+        if item["type"] == "extra_forbidden":
+            hint = " Fix: remove it or check its spelling against config/default.toml."
+        elif item["type"] in _BOUND_ERRORS:
+            try:
+                interval = _interval(loc)
+            except KeyError:  # a driver option's bound
+                interval = "its bounds"
+            hint = (
+                f" Fix: a value in {interval}; docs/configuration.md, 'Physical bounds', says why."
+            )
+        elif "Fix:" in message:
+            hint = ""
+        else:
+            hint = " Fix: see the commented value in config/default.toml."
+        lines.append(f"  {loc}: {message} (got {got}).{hint}")
+    return "\n".join(lines)
+
+
+_BOUND_ERRORS = {"greater_than", "greater_than_equal", "less_than", "less_than_equal"}
+
+
+def _short_repr(value: Any, limit: int = 80) -> str:
+    """``repr(value)``, cut to ``limit`` characters (a 100,000-item array is not echoed)."""
+    try:
+        text = repr(value)
+    except RecursionError:
+        text = f"<a {type(value).__name__} nested too deeply to show>"
+    return text if len(text) <= limit else text[: limit - 5] + " ...]"
+
+
+def _field_of(key: str) -> tuple[type[BaseModel], str]:
+    """The model and field name of a dotted key (``closed_loop.estimator.X``: [estimator]'s);
+    a ``KeyError`` names a key the schema does not have."""
+    model: type[BaseModel] = AlignConfig
+    parts = key.split(".")
+    if parts[:2] == ["closed_loop", "estimator"] and len(parts) == 3:
+        model, parts = EstimatorConfig, parts[2:]
+    for index, part in enumerate(parts):
+        info = model.model_fields.get(part)
+        if info is None:
+            raise KeyError(key)
+        if index == len(parts) - 1:
+            return model, part
+        annotation = info.annotation
+        if not (isinstance(annotation, type) and issubclass(annotation, BaseModel)):
+            raise KeyError(key)
+        model = annotation
+    raise KeyError(key)
+
+
+# Bounds a validator keeps (not a Field's ge/le): dotted key -> (low, high).
+_VALIDATOR_BOUNDS = {
+    "controller.turn_rate_rad_s": (-TURN_RATE_MAX_RAD_S, TURN_RATE_MAX_RAD_S),
+}
+
+
+def _bounds(key: str) -> tuple[float, float, bool, bool]:
+    """(low, high, low excluded, high excluded) of ``key``, from the schema."""
+    model, name = _field_of(key)
+    if key in _VALIDATOR_BOUNDS:
+        return (*_VALIDATOR_BOUNDS[key], False, False)
+    components = getattr(model, "component_bounds", {})
+    if name in components:
+        low, high = components[name]
+        return (float(low), float(high), False, False)
+    low, high, exclusive_low, exclusive_high = -math.inf, math.inf, False, False
+    for item in model.model_fields[name].metadata:
+        if isinstance(item, annotated_types.Ge | annotated_types.Gt):
+            exclusive_low = isinstance(item, annotated_types.Gt)
+            low = float(item.gt if exclusive_low else item.ge)
+        elif isinstance(item, annotated_types.Le | annotated_types.Lt):
+            exclusive_high = isinstance(item, annotated_types.Lt)
+            high = float(item.lt if exclusive_high else item.le)
+    return (low, high, exclusive_low, exclusive_high)
+
+
+def physical_bounds(key: str) -> tuple[float, float]:
+    """``(low, high)`` of a numeric key (dotted, e.g. ``"world.misalignment_deg"``; each
+    component of a vector key), in the key's unit, read from the schema's own bounds
+    (``-inf``/``inf``: none on that side; whether a bound is inclusive: :func:`bound_problem`).
+    A ``KeyError`` names a key the schema does not have. Checks that involve two keys
+    (r_G/r_V, the offset inside the rim, a bias inside the sensor's range) are the model's:
+    validate a whole configuration for those (``AlignConfig.overlay``)."""
+    return _bounds(key)[:2]
+
+
+def bound_problem(key: str, value: float) -> str | None:
+    """Why ``value`` is outside the schema's bounds of ``key`` (``None``: it is inside, or
+    ``key`` has none): for callers that vary a key over a range (study and tune ranges) and
+    want to refuse a range before running it. Exclusive bounds (``gt``/``lt``) are honoured."""
+    low, high, exclusive_low, exclusive_high = _bounds(key)
+    if isinstance(value, bool) or not isinstance(value, int | float) or math.isnan(value):
+        return f"{key} must be a number, not {value!r}"
+    below = value <= low if exclusive_low else value < low
+    above = value >= high if exclusive_high else value > high
+    if below or above:
+        return (
+            f"{key} = {value!r} is outside its physical bounds {_interval(key)}"
+            " (docs/configuration.md, 'Physical bounds')"
+        )
+    return None
+
+
+def _interval(key: str) -> str:
+    """``"(0, 0.2]"``: the bounds of ``key`` as an interval."""
+    low, high, exclusive_low, exclusive_high = _bounds(key)
+    left, right = "(" if exclusive_low else "[", ")" if exclusive_high else "]"
+    return f"{left}{low:g}, {high:g}{right}"
+
+
+# -- reading, overriding, telling where a value came from ---------------------------------------
+
+MAX_FILE_BYTES = 1 << 20  # a configuration file is at most 1 MiB (default.toml: ~20 kB)
+MAX_NESTING = 8  # tables and arrays nested at most this deep (the schema needs 5)
+
+
+def read_toml(
+    path: Path, kind: str = "configuration file", template: str = "config/default.toml"
+) -> dict[str, Any]:
+    """The table of a TOML file; a :class:`ConfigError` that says what to fix if it is
+    missing, unreadable or not TOML (``kind`` and ``template`` name the file in the messages).
+
+    Whatever the file is, this ends: at most :data:`MAX_FILE_BYTES` are read (``/dev/zero``
+    is "larger than 1 MiB", not 2.4 GB of memory), the text must be UTF-8 (a BOM is
+    accepted), and tables and arrays nest at most :data:`MAX_NESTING` deep.
+    """
+    path = Path(path)
+    fix = f"Fix: pass a TOML file ({template} is a template)."
+    try:
+        with open(path, "rb") as file:
+            if stat.S_ISDIR(os.fstat(file.fileno()).st_mode):
+                raise IsADirectoryError(path)
+            raw = file.read(MAX_FILE_BYTES + 1)
+    except FileNotFoundError:
+        raise ConfigError(
+            f"{kind} {path} does not exist. Fix: pass an existing TOML file "
+            f"({template} is a template)."
+        ) from None
+    except IsADirectoryError:
+        raise ConfigError(f"{kind} {path} is a directory, not a file. {fix}") from None
+    except OSError as error:
+        reason = error.strerror or str(error)
+        raise ConfigError(f"cannot read {kind} {path}: {reason}. {fix}") from None
+    if len(raw) > MAX_FILE_BYTES:
+        raise ConfigError(
+            f"{kind} {path} is larger than {MAX_FILE_BYTES >> 20} MiB: not a configuration"
+            f" (config/default.toml is ~20 kB). {fix}"
+        )
+    try:
+        text = raw.decode("utf-8-sig")
+    except UnicodeDecodeError as error:
+        raise ConfigError(
+            f"{kind} {path} is not UTF-8 text (byte 0x{raw[error.start]:02x} at offset"
+            f" {error.start}; a binary file?). Fix: save it as UTF-8 TOML."
+        ) from None
+    if not text.strip():
+        raise ConfigError(
+            f"{kind} {path} is empty. Fix: write the keys to change (copy them from {template}),"
+            " or leave the file out"
+        )
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as error:
+        raise ConfigError(f"{path} is not valid TOML: {error}{_at_line(text, error)}") from None
+    except RecursionError:
+        raise ConfigError(
+            f"{path}: tables or arrays nested too deeply to read (at most {MAX_NESTING}"
+            " levels; no key of the schema nests more than 5). Fix: flatten them."
+        ) from None
+    where = _too_deep(data)
+    if where is not None:
+        raise ConfigError(
+            f"{path}: {where} is nested deeper than {MAX_NESTING} levels; no key of the schema"
+            " is. Fix: remove it or check it against config/default.toml."
+        )
+    return data
+
+
+def _at_line(text: str, error: tomllib.TOMLDecodeError) -> str:
+    """``"; line 3 reads 'k = 2.0'"``: the line a TOML error points at (a duplicate key's
+    message names no key)."""
+    found = re.search(r"at line (\d+)", str(error))
+    lines = text.splitlines()
+    if found is None or not 1 <= int(found.group(1)) <= len(lines):
+        return ""
+    line = lines[int(found.group(1)) - 1].strip()
+    line = line if len(line) <= 60 else line[:57] + "..."
+    return f"; line {found.group(1)} reads {line!r}"
+
+
+def _too_deep(data: Any) -> str | None:
+    """The dotted path of the first value nested deeper than :data:`MAX_NESTING` (tables
+    and arrays both count), walked without recursion; ``None`` if there is none."""
+    stack: list[tuple[Any, str, int]] = [(data, "", 0)]
+    while stack:
+        node, where, depth = stack.pop()
+        if depth > MAX_NESTING:
+            return where or "(top level)"
+        if isinstance(node, dict):
+            prefix = f"{where}." if where else ""
+            stack.extend((v, f"{prefix}{k}", depth + 1) for k, v in node.items())
+        elif isinstance(node, list):
+            stack.extend((v, f"{where}[{i}]", depth + 1) for i, v in enumerate(node))
+    return None
+
+
+def read_kinematic_calibration(path: str | Path) -> KinematicCalibrationConfig:
+    """The ``[robot.calibration]`` table of a TOML file (as ``calibrate`` writes it),
+    validated (:func:`align_ctrl.configure.load_kinematic_calibration` gives its
+    ``KinematicCalibration``)."""
+    path = Path(path)
+    data = read_toml(
+        path,
+        kind="calibration file (robot.calibration_file)",
+        template="config/calibration_table2.toml",
+    )
+    table = data.get("robot", {}).get("calibration")
+    if table is None:
+        raise ConfigError(
+            f"{path} has no [robot.calibration] table. Fix: write it with"
+            " `align-ctrl calibrate kinematics` or copy config/calibration_table2.toml."
+        )
+    known = set(KinematicCalibrationConfig.model_fields)
+    core = {key: value for key, value in table.items() if key in known}
+    try:
+        return KinematicCalibrationConfig.model_validate(core)
+    except ValidationError as error:
+        raise ConfigError(_describe(error, f"{path} [robot.calibration]")) from None
+
+
+def parse_override(text: str) -> tuple[str, Any]:
+    """``"section.key=value"`` → (dotted key, value); the value is read as TOML (numbers,
+    booleans, arrays, quoted strings), a bare word as a string."""
+    key, sep, raw = text.partition("=")
+    key = key.strip()
+    if not sep or not key:
+        raise ConfigError(f"--set {text!r}: write KEY=VALUE, e.g. controller.tilt_gain_per_s=2.5")
+    if not all(part.strip() for part in key.split(".")):
+        raise ConfigError(
+            f"--set {text!r}: the key {key!r} has an empty part. Fix: SECTION.KEY=VALUE, e.g."
+            " controller.tilt_gain_per_s=2.5"
+        )
+    try:
+        value = tomllib.loads(f"v = {raw.strip()}")["v"]
+    except tomllib.TOMLDecodeError:
+        value = raw.strip()
+    except RecursionError:
+        value = None
+    if value is None or _too_deep(value) is not None:
+        raise ConfigError(
+            f"--set {key}=...: the value is nested deeper than {MAX_NESTING} levels. Fix: give"
+            " a number, a boolean, a quoted string or a flat array"
+        )
+    return key, value
+
+
+def _merge(base: dict[str, Any], top: Mapping[str, Any]) -> dict[str, Any]:
+    out = dict(base)
+    for key, value in top.items():
+        if isinstance(value, Mapping) and isinstance(out.get(key), dict):
+            out[key] = _merge(out[key], value)
+        else:
+            out[key] = value
+    return out
+
+
+def flatten(data: Mapping[str, Any], prefix: str = "") -> Iterator[tuple[str, Any]]:
+    """(dotted key, value) of every leaf of a nested mapping."""
+    for key, value in data.items():
+        name = f"{prefix}{key}"
+        if isinstance(value, Mapping) and value:
+            yield from flatten(value, f"{name}.")
+        else:
+            yield name, value
+
+
+def _file_data(path: Path) -> dict[str, Any]:
+    data = read_toml(path)
+    robot = data.get("robot")
+    calib_file = robot.get("calibration_file") if isinstance(robot, dict) else None
+    # A calibration file is read here, so a loaded configuration carries it inline (with a
+    # calibration table too, RobotConfig refuses the two).
+    if isinstance(calib_file, str) and "calibration" not in robot:
+        calib_path = Path(calib_file)
+        if not calib_path.is_absolute():
+            calib_path = path.parent / calib_path
+        calibration = read_kinematic_calibration(calib_path)
+        robot = {k: v for k, v in robot.items() if k != "calibration_file"}
+        robot["calibration"] = calibration.model_dump()
+        data = {**data, "robot": robot}
+    return data
+
+
+def load_config(
+    path: str | Path | None = None, overrides: Mapping[str, Any] | None = None
+) -> AlignConfig:
+    """The configuration of a TOML file (``None``: the embedded defaults) with ``overrides``
+    (dotted keys → values, from the command line) on top; validated as a whole.
+
+    A ``robot.calibration_file`` is resolved relative to the configuration file, read and
+    validated here, so a loaded configuration always carries its calibration inline.
+    """
+    data: dict[str, Any] = {} if path is None else _file_data(Path(path))
+    source = "the embedded defaults" if path is None else str(path)
+    if overrides:
+        flags: dict[str, Any] = {}
+        for key, value in overrides.items():
+            _set_dotted(flags, key, value)
+        data = _merge(data, flags)
+        source += " with the command-line overrides"
+    return parse_config(data, source=source)
+
+
+def config_sources(
+    path: str | Path | None = None, overrides: Mapping[str, Any] | None = None
+) -> list[tuple[str, Any, str]]:
+    """(dotted key, effective value, where it came from: ``default``, ``file`` or ``flag``)
+    for every key of the effective configuration, in schema order."""
+    config = load_config(path, overrides)
+    file_keys = set() if path is None else {key for key, _ in flatten(_file_data(Path(path)))}
+    flag_keys = set(overrides or {})
+
+    def origin(key: str) -> str:
+        def covered(keys: set[str]) -> bool:
+            return any(key == k or key.startswith(k + ".") or k.startswith(key + ".") for k in keys)
+
+        if covered(flag_keys):
+            return "flag"
+        if covered(file_keys):
+            return "file"
+        return "default"
+
+    return [(key, value, origin(key)) for key, value in flatten(config.model_dump())]

@@ -12,18 +12,6 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, field_validat
 
 from align_ctrl.constants import SENSOR_REPORTS
 
-__all__ = [
-    "MODES",
-    "OFFSET_MAX_M",
-    "RADIUS_RATIO_MAX",
-    "SENSING_SOURCES",
-    "TURN_RATE_MAX_RAD_S",
-    "ConfigError",
-    "Reports",
-    "Strict",
-    "reports_field",
-]
-
 MODES = ("estimator", "admittance", "adaptive", "open-loop")  # [controller] mode
 SENSING_SOURCES = ("valve", "wrist", "joints")  # [sensing] source (align_ctrl/sensing.py)
 

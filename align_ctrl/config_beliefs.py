@@ -25,16 +25,6 @@ from align_ctrl.constants import (
 )
 from align_ctrl.gen3 import TOOL_OFFSET_2F85
 
-__all__ = [
-    "ContactConfig",
-    "KinematicCalibrationConfig",
-    "RobotConfig",
-    "SensingConfig",
-    "SpringsConfig",
-    "check_offset_on_the_valve",
-    "paper_table2",
-]
-
 
 class SpringsConfig(Strict):
     """The two contact springs of paper Sec. II (values of its Fig. 3)."""

@@ -12,8 +12,6 @@ from pydantic_core import PydanticCustomError
 from align_ctrl import registry
 from align_ctrl.config_base import Reports, Strict, reports_field
 
-__all__ = ["CommissioningConfig", "HardwareConfig", "RunnerConfig"]
-
 
 class CommissioningConfig(Strict):
     """The probe before the turn (``align-ctrl commission``, :mod:`align_ctrl.commissioning`,

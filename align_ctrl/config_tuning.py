@@ -10,14 +10,6 @@ from pydantic import Field, field_validator, model_validator
 
 from align_ctrl.config_base import MODES, TURN_RATE_MAX_RAD_S, Strict
 
-__all__ = [
-    "ClosedLoopConfig",
-    "ControllerConfig",
-    "EstimatorConfig",
-    "SmoothingConfig",
-    "SupervisorConfig",
-]
-
 
 class EstimatorConfig(Strict):
     """The online misalignment estimator (:mod:`align_ctrl.estimator`, docs/estimator.md)."""

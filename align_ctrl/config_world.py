@@ -17,15 +17,6 @@ from align_ctrl.config_beliefs import (
 )
 from align_ctrl.gen3 import TOOL_OFFSET_2F85
 
-__all__ = [
-    "MujocoWorldConfig",
-    "ValveBearingConfig",
-    "WorldConfig",
-    "WorldJointTorqueConfig",
-    "WorldSensorConfig",
-    "WorldWristSensorConfig",
-]
-
 
 class ValveBearingConfig(Strict):
     """The valve's bearing in the simulated world."""

@@ -7,6 +7,7 @@ no runtime module; each conversion from it to a runtime object is written here, 
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from pathlib import Path
 
@@ -94,34 +95,19 @@ def loop_estimator_settings(config: AlignConfig) -> EstimatorSettings:
 
 
 def controller_settings(config: AlignConfig) -> ControllerSettings:
-    """``[controller]`` with the beliefs it uses from ``[robot]`` (joint stiffness, for the
-    arm's compliance) and ``[contact]`` (k, for the lateral stiffness 2k)."""
+    """``[controller]`` (its keys of the same name, angles in radians) with the beliefs it uses
+    from ``[robot]`` (joint stiffness, for the arm's compliance) and ``[contact]`` (k, for the
+    lateral stiffness 2k)."""
     c = config.controller
+    names = {f.name for f in dataclasses.fields(ControllerSettings)}
+    same = {key: value for key, value in c.model_dump().items() if key in names}
     return ControllerSettings(
-        turn_rate_rad_s=c.turn_rate_rad_s,
-        tilt_gain_per_s=c.tilt_gain_per_s,
-        tilt_integral_gain_per_s2=c.tilt_integral_gain_per_s2,
+        **same,
         tilt_integral_zone_rad=math.radians(c.tilt_integral_zone_deg),
         max_tilt_rate_rad_s=math.radians(c.max_tilt_rate_deg_s),
         max_total_tilt_rad=math.radians(c.max_total_tilt_deg),
-        force_gain_m_per_Ns=c.force_gain_m_per_Ns,
         arm_joint_compliance_rad_per_Nm=math.radians(1.0) / config.robot.joint_stiffness_Nm_per_deg,
         contact_lateral_stiffness_N_per_m=valve_contact(config.contact).lateral_stiffness,
-        max_lateral_speed_m_s=c.max_lateral_speed_m_s,
-        max_total_shift_m=c.max_total_shift_m,
-        posture_gain_per_s=c.posture_gain_per_s,
-        posture_joints=tuple(c.posture_joints),
-        position_limit_horizon_s=c.position_limit_horizon_s,
-        velocity_scale=c.velocity_scale,
-        weight_turn=c.weight_turn,
-        weight_tilt=c.weight_tilt,
-        weight_translation=c.weight_translation,
-        weight_posture=c.weight_posture,
-        damping=c.damping,
-        backend=c.backend,
-        solver_eps=c.solver_eps,
-        solver_max_iter=c.solver_max_iter,
-        osqp_polishing=c.osqp_polishing,
     )
 
 

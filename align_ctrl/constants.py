@@ -29,10 +29,8 @@ N_ORIGINS = N_JOINTS + 1  # joints 1-7 and the end effector
 ORIGIN_LABELS = (*(str(i) for i in range(1, N_JOINTS + 1)), "ee")
 
 SENSOR_REPORTS = ("applied_to_tool_side", "exerted_by_tool_side")
-"""How an F/T sensor's samples are signed: ``applied_to_tool_side`` (ATI's documented
-convention: the load that what is bolted to the tool side applies to the sensor) or
-``exerted_by_tool_side`` (its negative: the wrench the sensor's tool side exerts on that body,
-e.g. a driver or a simulator that reports the reaction)."""
+"""How an F/T sensor's samples are signed: ATI's convention (the load applied to its tool side)
+or its negative (the reaction, as some drivers and simulators report it)."""
 
 # The paper's Table II (δq rad, δl m), read in align_ctrl.kinematics' convention
 # (config/calibration_table2.toml holds the same numbers as a file; a test keeps them equal).

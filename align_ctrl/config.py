@@ -289,10 +289,7 @@ def read_toml(
                 raise IsADirectoryError(path)
             raw = file.read(MAX_FILE_BYTES + 1)
     except FileNotFoundError:
-        raise ConfigError(
-            f"{kind} {path} does not exist. Fix: pass an existing TOML file "
-            f"({template} is a template)."
-        ) from None
+        raise ConfigError(f"{kind} {path} does not exist. {fix}") from None
     except IsADirectoryError:
         raise ConfigError(f"{kind} {path} is a directory, not a file. {fix}") from None
     except OSError as error:

@@ -21,6 +21,9 @@ TURN_RATE_MAX_RAD_S = math.radians(70.0)  # |turn rate|: joint 7's hard limit (G
 OFFSET_MAX_M = 0.02  # |component| of a grasp offset p_G: inside the smallest valve's rim
 
 Reports = Literal[SENSOR_REPORTS]  # type: ignore[valid-type]
+Vector3 = tuple[float, float, float]
+Wrench = tuple[float, float, float, float, float, float]  # [fx, fy, fz, tx, ty, tz]
+PerJoint = tuple[float, float, float, float, float, float, float]  # joints 1..7
 
 # What the components of a fixed-length vector are, by length (a name with "rpy": angles).
 _COMPONENTS = {3: " [x, y, z]", 6: " [fx, fy, fz, tx, ty, tz]", 7: " (joints 1..7)"}
@@ -84,9 +87,19 @@ def _shape(name: str, annotation: Any, description: str | None) -> str:
 
 
 class Strict(BaseModel):
-    """A section: unknown keys refused, frozen, numbers finite, types read strictly."""
+    """A section: unknown keys refused, frozen, numbers finite, types read strictly; each key
+    described by its attribute docstring (its unit first, ``-`` for none)."""
 
-    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
+    model_config = ConfigDict(
+        extra="forbid", frozen=True, allow_inf_nan=False, use_attribute_docstrings=True
+    )
+
+    @classmethod
+    def __pydantic_init_subclass__(cls, **kwargs: Any) -> None:
+        # A key's description is its attribute docstring, on one line (default.toml's comment).
+        for field in cls.model_fields.values():
+            if field.description:
+                field.description = " ".join(field.description.split())
 
     # Inclusive bounds on every component of a vector key (Field's ge/le bound scalars only):
     # {field name: (low, high)}, in the key's unit; read by physical_bounds too.

@@ -12,8 +12,10 @@ from align_ctrl.config_base import (
     OFFSET_MAX_M,
     RADIUS_RATIO_MAX,
     SENSING_SOURCES,
+    PerJoint,
     Reports,
     Strict,
+    Vector3,
     reports_field,
 )
 from align_ctrl.constants import (
@@ -29,15 +31,12 @@ from align_ctrl.gen3 import TOOL_OFFSET_2F85
 class SpringsConfig(Strict):
     """The two contact springs of paper Sec. II (values of its Fig. 3)."""
 
-    k: float = Field(
-        1.0e4, ge=1.0e2, le=1.0e7, description="N/m, stiffness of each finger-pad spring"
-    )
-    r_gripper: float = Field(
-        0.045, ge=0.005, le=0.2, description="m, radius r_G of the finger contacts"
-    )
-    r_valve: float = Field(
-        0.043, ge=0.005, le=0.2, description="m, radius r_V of the valve at the contacts"
-    )
+    k: float = Field(1.0e4, ge=1.0e2, le=1.0e7)
+    """N/m, stiffness of each finger-pad spring"""
+    r_gripper: float = Field(0.045, ge=0.005, le=0.2)
+    """m, radius r_G of the finger contacts"""
+    r_valve: float = Field(0.043, ge=0.005, le=0.2)
+    """m, radius r_V of the valve at the contacts"""
 
     @model_validator(mode="after")
     def _a_grasp(self) -> SpringsConfig:
@@ -59,10 +58,8 @@ class ContactConfig(SpringsConfig):
     """What the controller believes of the contact (the estimator uses K = 2 k r_G r_V);
     ``offset`` is the grasp of the model figures and synthetic recorded turns."""
 
-    offset: tuple[float, float, float] = Field(
-        (0.005, 0.005, 0.005),
-        description="m, gripper centre p_G in the valve frame (figure, synth-run)",
-    )
+    offset: Vector3 = (0.005, 0.005, 0.005)
+    """m, gripper centre p_G in the valve frame (figure, synth-run)"""
     component_bounds: ClassVar = {"offset": (-OFFSET_MAX_M, OFFSET_MAX_M)}
 
     @model_validator(mode="after")
@@ -87,14 +84,12 @@ def check_offset_on_the_valve(key: str, offset: Any, springs: SpringsConfig) -> 
 class KinematicCalibrationConfig(Strict):
     """δq and δl of paper eq. (17) / Table II (conventions in :mod:`align_ctrl.kinematics`)."""
 
-    dq: list[float] = Field(
-        default_factory=lambda: [0.0] * N_JOINTS,
-        description="rad, added to the readings of joints 1..7",
-    )
+    dq: list[float] = Field(default_factory=lambda: [0.0] * N_JOINTS)
+    """rad, added to the readings of joints 1..7"""
     dl: list[list[float]] = Field(
-        default_factory=lambda: [[0.0, 0.0, 0.0] for _ in range(N_ORIGINS)],
-        description="m, added to the origins of joints 1..7 and the end effector, parent frame",
+        default_factory=lambda: [[0.0, 0.0, 0.0] for _ in range(N_ORIGINS)]
     )
+    """m, added to the origins of joints 1..7 and the end effector, parent frame"""
 
     @field_validator("dq")
     @classmethod
@@ -133,25 +128,16 @@ def paper_table2() -> KinematicCalibrationConfig:
 class RobotConfig(Strict):
     """The controller's model of the arm: tool frame and kinematic calibration."""
 
-    tool_offset: tuple[float, float, float] = Field(
-        TOOL_OFFSET_2F85,
-        description="m, tool frame (centre between the fingers) in end_effector_link (2F-85)",
-    )
-    calibration: KinematicCalibrationConfig = Field(
-        default_factory=paper_table2,
-        description="-, δq/δl the controller believes (default: the paper's Table II; all"
-        " zeros: the nominal model; your robot: `align-ctrl calibrate kinematics`)",
-    )
-    calibration_file: str | None = Field(
-        None, description="-, TOML file with a [robot.calibration] table, relative to this file"
-    )
-    joint_stiffness_Nm_per_deg: float = Field(
-        0.5,
-        gt=0,
-        le=1e9,
-        description="N·m/deg, the stiffness of every joint the controller believes (Gen3"
-        " low-compliance mode, paper III-A; 1e9: a rigid arm); scales the lateral force law",
-    )
+    tool_offset: Vector3 = TOOL_OFFSET_2F85
+    """m, tool frame (centre between the fingers) in end_effector_link (2F-85)"""
+    calibration: KinematicCalibrationConfig = Field(default_factory=paper_table2)
+    """-, δq/δl the controller believes (default: the paper's Table II; all zeros: the nominal
+    model; your robot: `align-ctrl calibrate kinematics`)"""
+    calibration_file: str | None = None
+    """-, TOML file with a [robot.calibration] table, relative to this file"""
+    joint_stiffness_Nm_per_deg: float = Field(0.5, gt=0, le=1e9)
+    """N·m/deg, the stiffness of every joint the controller believes (Gen3 low-compliance mode,
+    paper III-A; 1e9: a rigid arm); scales the lateral force law"""
 
     @model_validator(mode="after")
     def _one_source(self) -> RobotConfig:
@@ -169,43 +155,27 @@ class SensingConfig(Strict):
     weight removed and the wrench taken to the grasp; ``joints``: the seven joint torques,
     the arm's and the tool's gravity removed and the wrench at the grasp fitted to the rest."""
 
-    source: Literal[SENSING_SOURCES] = Field(  # type: ignore[valid-type]
-        "valve",
-        description="-, valve: the F/T under the valve; wrist: the F/T between bracelet and"
-        " gripper (the tool's weight removed: tool_mass_kg, tool_com_m); joints: the Gen3's"
-        " joint torques (gravity of the published inertials and the tool load removed)",
-    )
-    tool_mass_kg: float = Field(
-        0.925,
-        gt=0,
-        le=20,
-        description="kg, the tool's mass (the wrist sensor's load; part of the joints' gravity):"
-        " the gripper (Robotiq 2F-85 datasheet: 925 g)",
-    )
-    tool_com_m: tuple[float, float, float] = Field(
-        (0.0, 0.0, 0.055),
-        description="m, its centre of mass in end_effector_link (assumed on the axis, about"
-        " half the 2F-85's 0.12 m: no published figure found)",
-    )
-    gravity_m_s2: tuple[float, float, float] = Field(
-        (0.0, 0.0, -9.81), description="m/s², gravity in the robot's base frame (upright base)"
-    )
-    wrist_sensor_rpy_deg: tuple[float, float, float] = Field(
-        (0.0, 0.0, 0.0),
-        description="deg, the wrist sensor frame in end_effector_link (roll, pitch, yaw; fixed"
-        " axes x-y-z)",
-    )
+    source: Literal[SENSING_SOURCES] = "valve"
+    """-, valve: the F/T under the valve; wrist: the F/T between bracelet and gripper (the
+    tool's weight removed: tool_mass_kg, tool_com_m); joints: the Gen3's joint torques (gravity
+    of the published inertials and the tool load removed)"""
+    tool_mass_kg: float = Field(0.925, gt=0, le=20)
+    """kg, the tool's mass (the wrist sensor's load; part of the joints' gravity): the gripper
+    (Robotiq 2F-85 datasheet: 925 g)"""
+    tool_com_m: Vector3 = (0.0, 0.0, 0.055)
+    """m, its centre of mass in end_effector_link (assumed on the axis, about half the 2F-85's
+    0.12 m: no published figure found)"""
+    gravity_m_s2: Vector3 = (0.0, 0.0, -9.81)
+    """m/s², gravity in the robot's base frame (upright base)"""
+    wrist_sensor_rpy_deg: Vector3 = (0.0, 0.0, 0.0)
+    """deg, the wrist sensor frame in end_effector_link (roll, pitch, yaw; fixed axes x-y-z)"""
     wrist_sensor_reports: Reports = reports_field("the wrist F/T")
-    wrist_sensor_tool_side: Literal["gripper", "bracelet"] = Field(
-        "gripper",
-        description="-, which way the wrist F/T's tool side faces: gripper (the normal"
-        " mounting: mounting side on the bracelet) or bracelet (upside down)",
-    )
-    joint_torque_offsets_Nm: tuple[float, float, float, float, float, float, float] = Field(
-        (0.0,) * 7,
-        description="N·m, the joint torque sensors' offsets the controller removes (joints"
-        " 1..7; measured by `align-ctrl commission`; zeros: none known)",
-    )
+    wrist_sensor_tool_side: Literal["gripper", "bracelet"] = "gripper"
+    """-, which way the wrist F/T's tool side faces: gripper (the normal mounting: mounting side
+    on the bracelet) or bracelet (upside down)"""
+    joint_torque_offsets_Nm: PerJoint = (0.0,) * 7
+    """N·m, the joint torque sensors' offsets the controller removes (joints 1..7; measured by
+    `align-ctrl commission`; zeros: none known)"""
     component_bounds: ClassVar = {
         "tool_com_m": (-0.5, 0.5),
         "gravity_m_s2": (-20.0, 20.0),

@@ -6,105 +6,67 @@ from __future__ import annotations
 import os
 from typing import Any, Literal
 
-from pydantic import Field, ValidationError, ValidationInfo, field_validator, model_validator
+from pydantic import (
+    ConfigDict,
+    Field,
+    ValidationError,
+    ValidationInfo,
+    field_validator,
+    model_validator,
+)
 from pydantic_core import PydanticCustomError
 
 from align_ctrl import registry
-from align_ctrl.config_base import Reports, Strict, reports_field
+from align_ctrl.config_base import Reports, Strict, Vector3, reports_field
 
 
 class CommissioningConfig(Strict):
     """The probe before the turn (``align-ctrl commission``, :mod:`align_ctrl.commissioning`,
     docs/commissioning.md) and how far ``run`` lets a configuration be from its record."""
 
-    file: str | None = Field(
-        None,
-        description="-, the commissioning record `run` checks the configuration against"
-        " (written by `align-ctrl commission --out`); required with a real arm; none: no"
-        " check (simulation)",
-    )
-    shift_m: float = Field(
-        0.002,
-        gt=0,
-        le=0.005,
-        description="m, each probe shift of the reference along the sensing frame's x, y, z"
-        " (the compliant arm yields to the springs, so the tool moves far less than this"
-        " and the force changes clearly but little; at most 5 mm)",
-    )
-    tilt_deg: float = Field(
-        0.5,
-        gt=0,
-        le=2.0,
-        description="deg, each probe tilt about its x and y (a torque well above the noise;"
-        " at most 2: the SI-80-4's 4 N·m holds the 5° loop plus 1°)",
-    )
-    move_s: float = Field(0.3, ge=0.05, le=5.0, description="s, each move between probe poses")
-    settle_s: float = Field(
-        0.3, ge=0, le=5.0, description="s, still before averaging (the arm rings out)"
-    )
-    hold_s: float = Field(0.5, ge=0.01, le=10.0, description="s, averaging at each probe pose")
-    preflight_settle_s: float = Field(
-        0.2,
-        ge=0.05,
-        le=5.0,
-        description="s, still before averaging at each pose of run's pre-flight probe (the"
-        " reduced grasp probe before every turn; its moves take move_s)",
-    )
-    preflight_hold_s: float = Field(
-        0.2, ge=0.05, le=10.0, description="s, averaging at each pose of the pre-flight probe"
-    )
-    free_tilt_deg: float = Field(
-        4.0,
-        gt=0,
-        le=45.0,
-        description="deg, the free probe's ±steps of joint 6 (with joint 7's, the tool's weight"
-        " through three directions of the sensor; the tool's swing on joint 6's lever stays"
-        " within [supervisor] max_total_shift_m; at most 45)",
-    )
-    free_turn_deg: float = Field(
-        90.0, gt=0, le=180.0, description="deg, the free probe's ±steps of joint 7 (at most 180)"
-    )
-    free_move_s: float = Field(
-        2.0,
-        ge=0.5,
-        le=20.0,
-        description="s, each move between free poses (90° of joint 7 in 2 s: 1.5 rad/s peak)",
-    )
-    frame_tolerance_deg: float = Field(
-        2.0,
-        gt=0,
-        le=10.0,
-        description="deg, how far the believed sensor frame may be from the one found (at"
-        " most 10: the estimator's direction error grows with it)",
-    )
-    stiffness_tolerance: float = Field(
-        0.1,
-        gt=0,
-        le=0.4,
-        description="-, how far the believed K may be from the one found, a fraction (at most"
-        " 0.4: the envelope the estimator was shown to hold, docs/benchmarks.md)",
-    )
-    tool_mass_tolerance: float = Field(
-        0.05,
-        gt=0,
-        le=0.2,
-        description="-, how far [sensing] tool_mass_kg may be from the mass found, a fraction"
-        " (5 %: the wrist's acceptance case; at most 0.2)",
-    )
-    tool_com_tolerance_m: float = Field(
-        0.005,
-        gt=0,
-        le=0.02,
-        description="m, how far [sensing] tool_com_m may be from the centre of mass found (at"
-        " most 0.02)",
-    )
-    joint_offset_tolerance_Nm: float = Field(
-        0.1,
-        gt=0,
-        le=0.5,
-        description="N·m, how far each of [sensing] joint_torque_offsets_Nm may be from the"
-        " offsets found (at most 0.5: the offsets' own size)",
-    )
+    file: str | None = None
+    """-, the commissioning record `run` checks the configuration against (written by
+    `align-ctrl commission --out`); required with a real arm; none: no check (simulation)"""
+    shift_m: float = Field(0.002, gt=0, le=0.005)
+    """m, each probe shift of the reference along the sensing frame's x, y, z (the compliant arm
+    yields to the springs, so the tool moves far less than this and the force changes clearly
+    but little; at most 5 mm)"""
+    tilt_deg: float = Field(0.5, gt=0, le=2.0)
+    """deg, each probe tilt about its x and y (a torque well above the noise; at most 2: the
+    SI-80-4's 4 N·m holds the 5° loop plus 1°)"""
+    move_s: float = Field(0.3, ge=0.05, le=5.0)
+    """s, each move between probe poses"""
+    settle_s: float = Field(0.3, ge=0, le=5.0)
+    """s, still before averaging (the arm rings out)"""
+    hold_s: float = Field(0.5, ge=0.01, le=10.0)
+    """s, averaging at each probe pose"""
+    preflight_settle_s: float = Field(0.2, ge=0.05, le=5.0)
+    """s, still before averaging at each pose of run's pre-flight probe (the reduced grasp probe
+    before every turn; its moves take move_s)"""
+    preflight_hold_s: float = Field(0.2, ge=0.05, le=10.0)
+    """s, averaging at each pose of the pre-flight probe"""
+    free_tilt_deg: float = Field(4.0, gt=0, le=45.0)
+    """deg, the free probe's ±steps of joint 6 (with joint 7's, the tool's weight through three
+    directions of the sensor; the tool's swing on joint 6's lever stays within [supervisor]
+    max_total_shift_m; at most 45)"""
+    free_turn_deg: float = Field(90.0, gt=0, le=180.0)
+    """deg, the free probe's ±steps of joint 7 (at most 180)"""
+    free_move_s: float = Field(2.0, ge=0.5, le=20.0)
+    """s, each move between free poses (90° of joint 7 in 2 s: 1.5 rad/s peak)"""
+    frame_tolerance_deg: float = Field(2.0, gt=0, le=10.0)
+    """deg, how far the believed sensor frame may be from the one found (at most 10: the
+    estimator's direction error grows with it)"""
+    stiffness_tolerance: float = Field(0.1, gt=0, le=0.4)
+    """-, how far the believed K may be from the one found, a fraction (at most 0.4: the
+    envelope the estimator was shown to hold, docs/benchmarks.md)"""
+    tool_mass_tolerance: float = Field(0.05, gt=0, le=0.2)
+    """-, how far [sensing] tool_mass_kg may be from the mass found, a fraction (5 %: the
+    wrist's acceptance case; at most 0.2)"""
+    tool_com_tolerance_m: float = Field(0.005, gt=0, le=0.02)
+    """m, how far [sensing] tool_com_m may be from the centre of mass found (at most 0.02)"""
+    joint_offset_tolerance_Nm: float = Field(0.1, gt=0, le=0.5)
+    """N·m, how far each of [sensing] joint_torque_offsets_Nm may be from the offsets found (at
+    most 0.5: the offsets' own size)"""
 
 
 def _cpu_list(cpus: list[int]) -> str:
@@ -122,69 +84,45 @@ def _cpu_list(cpus: list[int]) -> str:
 class RunnerConfig(Strict):
     """How the control loop keeps time (:mod:`align_ctrl.loop`)."""
 
-    rate_hz: float = Field(
-        1000.0, ge=100, le=4000, description="Hz, control rate (100 Hz-4 kHz; Gen3: 1 kHz)"
-    )
-    turns: float = Field(1.0, gt=0, le=20, description="turns, of the valve per run")
-    spin_s: float = Field(
-        8.0e-4, ge=0, description="s, busy-wait before each deadline (after sleeping)"
-    )
-    sched_fifo_priority: int | None = Field(
-        80, ge=1, le=99, description="-, SCHED_FIFO priority if permitted (none: leave)"
-    )
-    cpu: int | None = Field(
-        None, ge=0, description="-, CPU to pin the loop to, one this process may use (none: leave)"
-    )
-    freeze_gc: bool = Field(True, description="-, gc.freeze() after set-up, no collection")
-    timer_slack_ns: int = Field(
-        1000, ge=1, le=1_000_000, description="ns, timer slack asked of prctl"
-    )
-    max_stop_s: float = Field(5.0, gt=0, le=60.0, description="s, longest smooth stop")
-    max_turn_time_factor: float = Field(
-        2.0,
-        ge=1.0,
-        le=10.0,
-        description="-, longest a turn may take, × its nominal time (turns / turn rate); the"
-        " torque governor slows a turn near the sensor's range, and a turn not done by then"
-        " is a 'time limit' stop",
-    )
+    rate_hz: float = Field(1000.0, ge=100, le=4000)
+    """Hz, control rate (100 Hz-4 kHz; Gen3: 1 kHz)"""
+    turns: float = Field(1.0, gt=0, le=20)
+    """turns, of the valve per run"""
+    spin_s: float = Field(8.0e-4, ge=0)
+    """s, busy-wait before each deadline (after sleeping)"""
+    sched_fifo_priority: int | None = Field(80, ge=1, le=99)
+    """-, SCHED_FIFO priority if permitted (none: leave)"""
+    cpu: int | None = Field(None, ge=0)
+    """-, CPU to pin the loop to, one this process may use (none: leave)"""
+    freeze_gc: bool = True
+    """-, gc.freeze() after set-up, no collection"""
+    timer_slack_ns: int = Field(1000, ge=1, le=1_000_000)
+    """ns, timer slack asked of prctl"""
+    max_stop_s: float = Field(5.0, gt=0, le=60.0)
+    """s, longest smooth stop"""
+    max_turn_time_factor: float = Field(2.0, ge=1.0, le=10.0)
+    """-, longest a turn may take, × its nominal time (turns / turn rate); the torque governor
+    slows a turn near the sensor's range, and a turn not done by then is a 'time limit' stop"""
     # Deadlines (real time only; docs/hardware.md, "Deadlines and the watchdog"). A deadline is
     # missed when no tick starts within one period of it: the arm gets no new command then.
     # The Gen3 facts: ../shared/reference/kinova_gen3.md sections 3 and 5.
-    max_consecutive_misses: int = Field(
-        3,
-        ge=1,
-        le=10,
-        description="-, deadlines missed in a row that stop the turn smoothly (fewer warn): the"
-        " Gen3 wants a command every 1 ms in low-level servoing and Kinova's cyclic example"
-        " gives a Refresh 3 ms, so 2 in a row (a command 3 ms old) are tolerated (at most 10)",
-    )
-    max_miss_fraction: float = Field(
-        0.2,
-        gt=0,
-        le=0.5,
-        description="-, more than this share of the deadlines of the last miss_window_s missed"
-        " stops the turn smoothly: Kinova's maintainer finds a command rate of 800 Hz"
-        " noticeable and 500 Hz audible, so 0.2 (800 commands/s) is tolerated and 0.5 is the"
-        " most that may be set",
-    )
-    miss_window_s: float = Field(
-        0.5,
-        ge=0.01,
-        le=1.0,
-        description="s, the window of max_miss_fraction: 500 deadlines at 1 kHz, long enough to"
-        " measure a command rate (the first cold ticks of a start are not one), short enough to"
-        " stop a low one within half a second (at most 1 s: a longer one hides a burst)",
-    )
-    watchdog_s: float = Field(
-        0.02,
-        ge=0.005,
-        le=0.2,
-        description="s, no tick completed for this long: a watchdog thread takes the arm out of"
-        " servoing (deactivate) from outside the loop and the run stops saying so; past the"
-        " deadline rule a running loop applies, and past 5 Refresh calls over Kinova's 3 ms"
-        " timeout (the kortex driver's own fault) (at most 0.2)",
-    )
+    max_consecutive_misses: int = Field(3, ge=1, le=10)
+    """-, deadlines missed in a row that stop the turn smoothly (fewer warn): the Gen3 wants a
+    command every 1 ms in low-level servoing and Kinova's cyclic example gives a Refresh 3 ms,
+    so 2 in a row (a command 3 ms old) are tolerated (at most 10)"""
+    max_miss_fraction: float = Field(0.2, gt=0, le=0.5)
+    """-, more than this share of the deadlines of the last miss_window_s missed stops the turn
+    smoothly: Kinova's maintainer finds a command rate of 800 Hz noticeable and 500 Hz audible,
+    so 0.2 (800 commands/s) is tolerated and 0.5 is the most that may be set"""
+    miss_window_s: float = Field(0.5, ge=0.01, le=1.0)
+    """s, the window of max_miss_fraction: 500 deadlines at 1 kHz, long enough to measure a
+    command rate (the first cold ticks of a start are not one), short enough to stop a low one
+    within half a second (at most 1 s: a longer one hides a burst)"""
+    watchdog_s: float = Field(0.02, ge=0.005, le=0.2)
+    """s, no tick completed for this long: a watchdog thread takes the arm out of servoing
+    (deactivate) from outside the loop and the run stops saying so; past the deadline rule a
+    running loop applies, and past 5 Refresh calls over Kinova's 3 ms timeout (the kortex
+    driver's own fault) (at most 0.2)"""
 
     @field_validator("cpu")
     @classmethod
@@ -239,26 +177,25 @@ class HardwareConfig(Strict):
     sensor measures a simulated world, an emulated one is fed by it."""
 
     # Documentation only: the names accepted are those registered (registry.names).
-    arm: str = Field("sim", description="-, arm driver: sim, kortex")
-    sensor: str = Field("sim", description="-, F/T driver: sim, netft-udp, netft-can")
-    arm_options: dict[str, Any] = Field(default_factory=dict, description="-, driver keywords")
-    sensor_options: dict[str, Any] = Field(default_factory=dict, description="-, driver keywords")
-    emulate_sensor: bool = Field(
-        False, description="-, sim arm only: serve the world's F/T through a device emulator"
-    )
-    sensor_rpy_deg: tuple[float, float, float] | None = Field(
-        None,
-        description="deg, the controller's belief of the sensor frame in the base frame (roll,"
-        " pitch, yaw; fixed axes x-y-z); required with a real sensor; none with the sim: the"
-        " simulated set-up's nominal mounting (the valve frame)",
-    )
+    arm: str = "sim"
+    """-, arm driver: sim, kortex"""
+    sensor: str = "sim"
+    """-, F/T driver: sim, netft-udp, netft-can"""
+    arm_options: dict[str, Any] = Field(default_factory=dict)
+    """-, driver keywords"""
+    sensor_options: dict[str, Any] = Field(default_factory=dict)
+    """-, driver keywords"""
+    emulate_sensor: bool = False
+    """-, sim arm only: serve the world's F/T through a device emulator"""
+    sensor_rpy_deg: Vector3 | None = None
+    """deg, the controller's belief of the sensor frame in the base frame (roll, pitch, yaw;
+    fixed axes x-y-z); required with a real sensor; none with the sim: the simulated set-up's
+    nominal mounting (the valve frame)"""
     sensor_reports: Reports = reports_field("the F/T under the valve")
-    sensor_tool_side: Literal["valve", "ground"] = Field(
-        "valve",
-        description="-, which way the valve F/T's tool side (ATI: the tool adapter plate)"
-        " faces: valve (the normal mounting: mounting side on the fixture) or ground (upside"
-        " down; its frame in sensor_rpy_deg is then the upturned one)",
-    )
+    sensor_tool_side: Literal["valve", "ground"] = "valve"
+    """-, which way the valve F/T's tool side (ATI: the tool adapter plate) faces: valve (the
+    normal mounting: mounting side on the fixture) or ground (upside down; its frame in
+    sensor_rpy_deg is then the upturned one)"""
 
     @field_validator("arm", "sensor")
     @classmethod
@@ -297,46 +234,39 @@ class HardwareConfig(Strict):
         return None
 
     def _option_problems(self, kind: Literal["arm", "sensor"]) -> list[dict[str, Any]]:
-        """``{kind}_options`` checked against the driver's ``Options`` model, as errors at
+        """``{kind}_options`` checked against the driver's ``Options`` model (unknown options
+        refused even where the model would ignore them), as errors at
         ``hardware.{kind}_options.KEY``. Behind a device emulator the world gives the
         connection (host, ports, bus), so options it would give may be missing here."""
         name, options = getattr(self, kind), getattr(self, f"{kind}_options")
-        driver = registry.load(kind, name)
         model = registry.options_model(kind, name)  # none: a RegistryError names the driver
-        items: list[Any] = []
-        if model.model_config.get("extra") != "forbid":  # unknown options are errors anyway
-            fields = model.model_fields.values()
-            known = set(model.model_fields) | {f.alias for f in fields if f.alias}
-            items += [
-                {"type": "extra_forbidden", "loc": (key,), "msg": "", "input": value}
-                for key, value in options.items()
-                if key not in known
-            ]
+        strict = type(model.__name__, (model,), {"model_config": ConfigDict(extra="forbid")})
         try:
-            model.model_validate(options)
+            strict.model_validate(options)
         except ValidationError as error:
             partial = kind == "sensor" and self.emulate_sensor
-            items += [e for e in error.errors() if not (partial and e["type"] == "missing")]
+            items = [e for e in error.errors() if not (partial and e["type"] == "missing")]
+            return [self._option_problem(kind, name, model, item) for item in items]
         except Exception as error:  # a driver's own check that raised, say, a TypeError
             reason = f"{type(error).__name__}: {error}"
             message = f"the {kind} driver {name!r} could not check its options ({reason})"
             return [self._problem((f"{kind}_options",), "value_error", message, options)]
-        return [self._option_problem(kind, name, driver, item) for item in items]
+        return []
 
     @staticmethod
-    def _option_problem(kind: str, name: str, driver: Any, item: Any) -> dict[str, Any]:
-        message = item["msg"]
-        fields = driver.Options.model_fields
+    def _option_problem(kind: str, name: str, model: Any, item: Any) -> dict[str, Any]:
+        message, fields = item["msg"], model.model_fields
         if item["type"] == "missing" and item["loc"][0] in fields:
             what = fields[item["loc"][0]].description or "no default"
             message = f"required by the {kind} driver {name!r} ({what})"
         if item["type"] == "extra_forbidden":
-            known = ", ".join(driver.Options.model_fields)
-            message = f"not an option of the {kind} driver {name!r}; its options: {known}"
-            if not known:
+            message = (
+                f"not an option of the {kind} driver {name!r}; its options: {', '.join(fields)}"
+            )
+            if not fields:
                 where = " (the simulated world is configured in [world])"
                 message = f"the {kind} driver {name!r} takes no options" + (
-                    where if getattr(driver, "simulated", False) else ""
+                    where if registry.simulated(kind, name) else ""
                 )
         loc = (f"{kind}_options", *item["loc"])
         return HardwareConfig._problem(loc, item["type"], message, item["input"])

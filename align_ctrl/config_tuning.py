@@ -14,86 +14,57 @@ from align_ctrl.config_base import MODES, TURN_RATE_MAX_RAD_S, Strict
 class EstimatorConfig(Strict):
     """The online misalignment estimator (:mod:`align_ctrl.estimator`, docs/estimator.md)."""
 
-    harmonics: int = Field(
-        4, ge=1, le=12, description="-, harmonics of 2θ in the loop basis (enough to |n| = 0.42)"
-    )
-    torque_noise_Nm: float = Field(
-        2.5e-4, gt=0, description="N·m, prior torque noise std (Mini40 SI-20-1); data take over"
-    )
-    torque_scale_rel_std: float = Field(
-        0.5, gt=0, description="-, relative std of k (0.5: k known to ±50 %)"
-    )
-    bias_prior_std_Nm: float = Field(
-        0.1, gt=0, description="N·m, prior std of the untared torque bias"
-    )
-    misalignment_prior_std: float = Field(0.3, gt=0, description="-, prior std of n1, n2")
-    tilt_noise_rad: float = Field(
-        1e-4, gt=0, description="rad, std of the reported gripper axis z_G (FK of the encoders)"
-    )
-    k_learning_snr: float = Field(
-        10.0, gt=0, description="-, learn k from tilt only once RMS tilt > this × tilt noise"
-    )
-    k_learning_min_tilt_rad: float = Field(
-        0.0, ge=0, description="rad, ... and > this RMS tilt (closed loop: above the wobble)"
-    )
-    k_learning_after_ready: bool = Field(
-        False,
-        description="-, count tilt for learning k only once the estimate is ready (closed"
-        " loop: nothing tilts the gripper before, so earlier tilt is the arm's compliance)",
-    )
-    turn_harmonic: Literal["auto", "on", "off"] = Field(
-        "auto",
-        description="-, fit the first harmonic of the turn angle as a nuisance (what turns with"
-        " the gripper: a tool-load error seen by a wrist sensor); auto: on with [sensing]"
-        " source = wrist (in the loop, and offline for a wrist recording), off otherwise (the"
-        " valve sensor does not turn; with the joints' noise the 4 extra parameters keep the"
-        " estimate from ever being ready)",
-    )
-    tilt_filter_s: float = Field(
-        0.05, gt=0, description="s, low-pass time constant on z_G before forming Δn"
-    )
-    forgetting_time_s: float = Field(
-        math.inf,
-        gt=0,
-        allow_inf_nan=True,
-        description="s, forget old data with this time constant (inf: never)",
-    )
-    solve_interval: int = Field(
-        50, ge=1, le=100_000, description="-, samples between Gauss-Newton refits"
-    )
-    gauss_newton_iterations: int = Field(
-        2, ge=1, le=20, description="-, iterations per refit (warm-started)"
-    )
-    spread_refit: bool = Field(
-        True, description="-, refit in gauss_newton_iterations + 3 pieces, one per sample (1 kHz)"
-    )
-    refit_worker: bool = Field(
-        False, description="-, solve refits in a worker process instead (same results)"
-    )
-    refit_publish_samples: int = Field(
-        0, ge=0, description="-, samples from a refit's start to its use (0: when solved)"
-    )
-    ready_direction_std_deg: float = Field(
-        0.5, gt=0, description="deg, direction std below which the estimate is ready ..."
-    )
-    ready_min_turns: float = Field(
-        0.25, ge=0, description="turns, ... once the data span this much rotation"
-    )
-    residual_window: int = Field(
-        10, ge=1, le=100_000, description="-, samples in the residual monitor"
-    )
-    residual_alarm_sigma: float = Field(
-        8.0, gt=0, description="-, alarm at this many noise stds of window RMS residual ..."
-    )
-    residual_floor_Nm: float = Field(
-        0.02, gt=0, description="N·m, ... or this floor, whichever is larger ..."
-    )
-    residual_loop_fraction: float = Field(
-        0.05,
-        ge=0,
-        description="-, ... or this fraction of the loop's recent peak |τ_xy| (the model's"
-        " error grows with the loop)",
-    )
+    harmonics: int = Field(4, ge=1, le=12)
+    """-, harmonics of 2θ in the loop basis (enough to |n| = 0.42)"""
+    torque_noise_Nm: float = Field(2.5e-4, gt=0)
+    """N·m, prior torque noise std (Mini40 SI-20-1); data take over"""
+    torque_scale_rel_std: float = Field(0.5, gt=0)
+    """-, relative std of k (0.5: k known to ±50 %)"""
+    bias_prior_std_Nm: float = Field(0.1, gt=0)
+    """N·m, prior std of the untared torque bias"""
+    misalignment_prior_std: float = Field(0.3, gt=0)
+    """-, prior std of n1, n2"""
+    tilt_noise_rad: float = Field(1e-4, gt=0)
+    """rad, std of the reported gripper axis z_G (FK of the encoders)"""
+    k_learning_snr: float = Field(10.0, gt=0)
+    """-, learn k from tilt only once RMS tilt > this × tilt noise"""
+    k_learning_min_tilt_rad: float = Field(0.0, ge=0)
+    """rad, ... and > this RMS tilt (closed loop: above the wobble)"""
+    k_learning_after_ready: bool = False
+    """-, count tilt for learning k only once the estimate is ready (closed loop: nothing tilts
+    the gripper before, so earlier tilt is the arm's compliance)"""
+    turn_harmonic: Literal["auto", "on", "off"] = "auto"
+    """-, fit the first harmonic of the turn angle as a nuisance (what turns with the gripper: a
+    tool-load error seen by a wrist sensor); auto: on with [sensing] source = wrist (in the
+    loop, and offline for a wrist recording), off otherwise (the valve sensor does not turn;
+    with the joints' noise the 4 extra parameters keep the estimate from ever being ready)"""
+    tilt_filter_s: float = Field(0.05, gt=0)
+    """s, low-pass time constant on z_G before forming Δn"""
+    forgetting_time_s: float = Field(math.inf, gt=0, allow_inf_nan=True)
+    """s, forget old data with this time constant (inf: never)"""
+    solve_interval: int = Field(50, ge=1, le=100_000)
+    """-, samples between Gauss-Newton refits"""
+    gauss_newton_iterations: int = Field(2, ge=1, le=20)
+    """-, iterations per refit (warm-started)"""
+    spread_refit: bool = True
+    """-, refit in gauss_newton_iterations + 3 pieces, one per sample (1 kHz)"""
+    refit_worker: bool = False
+    """-, solve refits in a worker process instead (same results)"""
+    refit_publish_samples: int = Field(0, ge=0)
+    """-, samples from a refit's start to its use (0: when solved)"""
+    ready_direction_std_deg: float = Field(0.5, gt=0)
+    """deg, direction std below which the estimate is ready ..."""
+    ready_min_turns: float = Field(0.25, ge=0)
+    """turns, ... once the data span this much rotation"""
+    residual_window: int = Field(10, ge=1, le=100_000)
+    """-, samples in the residual monitor"""
+    residual_alarm_sigma: float = Field(8.0, gt=0)
+    """-, alarm at this many noise stds of window RMS residual ..."""
+    residual_floor_Nm: float = Field(0.02, gt=0)
+    """N·m, ... or this floor, whichever is larger ..."""
+    residual_loop_fraction: float = Field(0.05, ge=0)
+    """-, ... or this fraction of the loop's recent peak |τ_xy| (the model's error grows with
+    the loop)"""
 
     @model_validator(mode="after")
     def _consistent(self) -> EstimatorConfig:
@@ -126,10 +97,8 @@ def _closed_loop_overrides() -> dict[str, Any]:
 class ClosedLoopConfig(Strict):
     """What changes in the estimator when it runs inside the loop (keys of [estimator])."""
 
-    estimator: dict[str, Any] = Field(
-        default_factory=_closed_loop_overrides,
-        description="-, overrides of [estimator] keys while the loop runs",
-    )
+    estimator: dict[str, Any] = Field(default_factory=_closed_loop_overrides)
+    """-, overrides of [estimator] keys while the loop runs"""
 
     @field_validator("estimator")
     @classmethod
@@ -144,143 +113,87 @@ class ClosedLoopConfig(Strict):
 class ControllerConfig(Strict):
     """The QP admittance controller (:mod:`align_ctrl.controller`, docs/controller.md)."""
 
-    mode: Literal[MODES] = Field(  # type: ignore[valid-type]
-        "estimator",
-        description="-, estimator: tilt to the estimated axis; admittance: tilt rate ∝"
-        " filtered torque (baseline); adaptive: the adaptive axis estimate of Karayiannidis et"
-        " al. 2016 (baseline, adaptive_*); open-loop: turn only (the paper's experiment)",
-    )
-    turn_rate_rad_s: float = Field(
-        2.0 * math.pi / 10.0,
-        description="rad/s, about the gripper axis (sign = direction; 2π/10: 10 s per turn)",
-    )
-    tilt_gain_per_s: float = Field(
-        12.0, gt=0, le=200.0, description="1/s, tilt rate per rad of estimated misalignment"
-    )
-    tilt_integral_gain_per_s2: float = Field(
-        0.0,
-        ge=0,
-        le=400.0,
-        description="1/s², integral action of the tilt law (0: proportional only); it removes"
-        " the steady tilt a compliant arm's lateral motion leaves, but overshoots when that"
-        " motion ends and, with the estimate's lag, destabilises the loop: off by default"
-        " (docs/controller.md)",
-    )
-    tilt_integral_zone_deg: float = Field(
-        0.5,
-        ge=0,
-        le=5.0,
-        description="deg, the integral runs only while the tilt error is below this (no"
-        " wind-up in the first correction)",
-    )
-    max_tilt_rate_deg_s: float = Field(
-        8.0, gt=0, le=100.0, description="deg/s, bound on the tilt rate (Gen3 limit: 100)"
-    )
-    max_total_tilt_deg: float = Field(
-        17.0,
-        gt=0,
-        le=30.0,
-        description="deg, largest tilt from the start (the envelope is 0-15°; at most 30)",
-    )
-    force_gain_m_per_Ns: float = Field(
-        2.0e-4, ge=0, description="(m/s)/N, lateral force admittance"
-    )
-    force_filter_s: float = Field(
-        0.02,
-        ge=0,
-        le=0.5,
-        description="s, low-pass on the force the lateral law acts on (the compliant arm's"
-        " compensation raises the law's gain, so unfiltered the sensor's force noise would"
-        " tilt the gripper)",
-    )
-    max_lateral_speed_m_s: float = Field(
-        0.015,
-        gt=0,
-        le=0.5,
-        description="m/s, bound on the commanded lateral correction speed (Gen3: 0.5); the"
-        " compliant arm absorbs most of it in its joints, so a lower bound lets the correction"
-        " outlast the turn and a higher one tilts the gripper with its motion: the default"
-        " lies between (docs/controller.md)",
-    )
-    max_total_shift_m: float = Field(
-        0.02, gt=0, le=0.05, description="m, largest shift from the start (at most 0.05)"
-    )
-    posture_gain_per_s: float = Field(
-        0.5,
-        ge=0,
-        le=5.0,
-        description="1/s, null-space pull to the start posture (it holds the redundancy"
-        " against kinematic model errors; too weak, the arm's self-motion drifts into the"
-        " tilt: docs/controller.md)",
-    )
+    mode: Literal[MODES] = "estimator"
+    """-, estimator: tilt to the estimated axis; admittance: tilt rate ∝ filtered torque
+    (baseline); adaptive: the adaptive axis estimate of Karayiannidis et al. 2016 (baseline,
+    adaptive_*); open-loop: turn only (the paper's experiment)"""
+    turn_rate_rad_s: float = 2.0 * math.pi / 10.0
+    """rad/s, about the gripper axis (sign = direction; 2π/10: 10 s per turn)"""
+    tilt_gain_per_s: float = Field(12.0, gt=0, le=200.0)
+    """1/s, tilt rate per rad of estimated misalignment"""
+    tilt_integral_gain_per_s2: float = Field(0.0, ge=0, le=400.0)
+    """1/s², integral action of the tilt law (0: proportional only); it removes the steady tilt
+    a compliant arm's lateral motion leaves, but overshoots when that motion ends and, with the
+    estimate's lag, destabilises the loop: off by default (docs/controller.md)"""
+    tilt_integral_zone_deg: float = Field(0.5, ge=0, le=5.0)
+    """deg, the integral runs only while the tilt error is below this (no wind-up in the first
+    correction)"""
+    max_tilt_rate_deg_s: float = Field(8.0, gt=0, le=100.0)
+    """deg/s, bound on the tilt rate (Gen3 limit: 100)"""
+    max_total_tilt_deg: float = Field(17.0, gt=0, le=30.0)
+    """deg, largest tilt from the start (the envelope is 0-15°; at most 30)"""
+    force_gain_m_per_Ns: float = Field(2.0e-4, ge=0)
+    """(m/s)/N, lateral force admittance"""
+    force_filter_s: float = Field(0.02, ge=0, le=0.5)
+    """s, low-pass on the force the lateral law acts on (the compliant arm's compensation raises
+    the law's gain, so unfiltered the sensor's force noise would tilt the gripper)"""
+    max_lateral_speed_m_s: float = Field(0.015, gt=0, le=0.5)
+    """m/s, bound on the commanded lateral correction speed (Gen3: 0.5); the compliant arm
+    absorbs most of it in its joints, so a lower bound lets the correction outlast the turn and
+    a higher one tilts the gripper with its motion: the default lies between
+    (docs/controller.md)"""
+    max_total_shift_m: float = Field(0.02, gt=0, le=0.05)
+    """m, largest shift from the start (at most 0.05)"""
+    posture_gain_per_s: float = Field(0.5, ge=0, le=5.0)
+    """1/s, null-space pull to the start posture (it holds the redundancy against kinematic
+    model errors; too weak, the arm's self-motion drifts into the tilt: docs/controller.md)"""
     posture_joints: tuple[bool, bool, bool, bool, bool, bool, bool] = Field(
-        (True, True, True, True, True, True, False),
-        description="-, joints the posture task pulls (joint 7 turns the valve: left free)",
+        (True, True, True, True, True, True, False)
     )
-    position_limit_horizon_s: float = Field(
-        0.1, gt=0, description="s, horizon T of position bounds: dx/dt <= (x_max - x)/T"
-    )
-    velocity_scale: float = Field(
-        0.6, gt=0, le=1, description="-, fraction of the joint velocity limits the QP may use"
-    )
-    weight_turn: float = Field(1.0, gt=0, description="1/(rad/s)², turn task weight")
-    weight_tilt: float = Field(1.0, gt=0, description="1/(rad/s)², tilt task weight")
-    weight_translation: float = Field(10.0, gt=0, description="1/(m/s)², translation task weight")
-    weight_posture: float = Field(0.1, ge=0, description="1/(rad/s)², posture task weight")
-    damping: float = Field(1.0e-6, gt=0, description="1/(rad/s)², Tikhonov weight on |dq|²")
-    backend: str = Field(
-        "osqp", description='-, QP solver: "osqp" (persistent) or "qpsolvers:<solver>"'
-    )
-    solver_eps: float = Field(1.0e-6, gt=0, description="-, OSQP absolute/relative tolerance")
-    solver_max_iter: int = Field(
-        1000, ge=1, le=100_000, description="-, OSQP iteration cap (bounds the worst tick)"
-    )
-    osqp_polishing: bool = Field(False, description="-, OSQP solution polishing")
-    admittance_gain: float = Field(
-        0.02,
-        ge=0,
-        le=10.0,
-        description="rad/s per N·m, admittance baseline: tilt rate per filtered torque",
-    )
-    admittance_filter_s: float = Field(
-        1.0, gt=0, description="s, admittance baseline: torque low-pass time constant"
-    )
-    adaptive_torque_gain: float = Field(
-        2.0,
-        ge=0,
-        le=10.0,
-        description="rad/s per N·m, adaptive baseline (Karayiannidis et al. 2016): α, the"
-        " compliance's tilt rate per measured torque ⊥ the axis estimate (default: the best"
-        " of a grid over α and γ on the bench's sensing, docs/controller.md)",
-    )
-    adaptive_torque_integral_gain: float = Field(
-        0.0,
-        ge=0,
-        le=100.0,
-        description="rad/s per N·m·s, adaptive baseline: β, the compliance's rate per time"
-        " integral of that torque (0: off, the integral ended the turn farther from the"
-        " axis; docs/controller.md)",
-    )
-    adaptive_axis_gain: float = Field(
-        2.0,
-        ge=0,
-        le=1000.0,
-        description="s/rad², adaptive baseline: γ of the adaptive law dẑ/dt = γ ω_d P(ẑ) ω"
-        " (the estimate nears a constrained rotation axis at the rate γ ω_d²; default: the"
-        " best with α, see adaptive_torque_gain)",
-    )
-    turn_torque_limit_Nm: float = Field(
-        3.4,
-        gt=0,
-        description="N·m, the turn stops while a sensor torque axis reads above this (inside"
-        " the sensor's range: 4 N·m for a Mini40 SI-80-4) ...",
-    )
-    turn_torque_band_Nm: float = Field(
-        0.8,
-        gt=0,
-        description="N·m, ... and slows linearly over this band below it; before the estimate"
-        " is ready the estimator mode then tilts by the torque admittance (coarse correction)",
-    )
+    """-, joints the posture task pulls (joint 7 turns the valve: left free)"""
+    position_limit_horizon_s: float = Field(0.1, gt=0)
+    """s, horizon T of position bounds: dx/dt <= (x_max - x)/T"""
+    velocity_scale: float = Field(0.6, gt=0, le=1)
+    """-, fraction of the joint velocity limits the QP may use"""
+    weight_turn: float = Field(1.0, gt=0)
+    """1/(rad/s)², turn task weight"""
+    weight_tilt: float = Field(1.0, gt=0)
+    """1/(rad/s)², tilt task weight"""
+    weight_translation: float = Field(10.0, gt=0)
+    """1/(m/s)², translation task weight"""
+    weight_posture: float = Field(0.1, ge=0)
+    """1/(rad/s)², posture task weight"""
+    damping: float = Field(1.0e-6, gt=0)
+    """1/(rad/s)², Tikhonov weight on |dq|²"""
+    backend: str = "osqp"
+    """-, QP solver: "osqp" (persistent) or "qpsolvers:<solver>" """
+    solver_eps: float = Field(1.0e-6, gt=0)
+    """-, OSQP absolute/relative tolerance"""
+    solver_max_iter: int = Field(1000, ge=1, le=100_000)
+    """-, OSQP iteration cap (bounds the worst tick)"""
+    osqp_polishing: bool = False
+    """-, OSQP solution polishing"""
+    admittance_gain: float = Field(0.02, ge=0, le=10.0)
+    """rad/s per N·m, admittance baseline: tilt rate per filtered torque"""
+    admittance_filter_s: float = Field(1.0, gt=0)
+    """s, admittance baseline: torque low-pass time constant"""
+    adaptive_torque_gain: float = Field(2.0, ge=0, le=10.0)
+    """rad/s per N·m, adaptive baseline (Karayiannidis et al. 2016): α, the compliance's tilt
+    rate per measured torque ⊥ the axis estimate (default: the best of a grid over α and γ on
+    the bench's sensing, docs/controller.md)"""
+    adaptive_torque_integral_gain: float = Field(0.0, ge=0, le=100.0)
+    """rad/s per N·m·s, adaptive baseline: β, the compliance's rate per time integral of that
+    torque (0: off, the integral ended the turn farther from the axis; docs/controller.md)"""
+    adaptive_axis_gain: float = Field(2.0, ge=0, le=1000.0)
+    """s/rad², adaptive baseline: γ of the adaptive law dẑ/dt = γ ω_d P(ẑ) ω (the estimate nears
+    a constrained rotation axis at the rate γ ω_d²; default: the best with α, see
+    adaptive_torque_gain)"""
+    turn_torque_limit_Nm: float = Field(3.4, gt=0)
+    """N·m, the turn stops while a sensor torque axis reads above this (inside the sensor's
+    range: 4 N·m for a Mini40 SI-80-4) ..."""
+    turn_torque_band_Nm: float = Field(0.8, gt=0)
+    """N·m, ... and slows linearly over this band below it; before the estimate is ready the
+    estimator mode then tilts by the torque admittance (coarse correction)"""
 
     @field_validator("turn_rate_rad_s")
     @classmethod
@@ -321,13 +234,12 @@ class ControllerConfig(Strict):
 class SmoothingConfig(Strict):
     """Ruckig limits on the joint references (:mod:`align_ctrl.smoothing`)."""
 
-    velocity_fraction: float = Field(0.5, gt=0, le=1, description="-, of the joint v_max")
-    max_acceleration_rad_s2: float = Field(
-        2.0, gt=0, le=50.0, description="rad/s², all joints (a limit, not a switch: at most 50)"
-    )
-    max_jerk_rad_s3: float = Field(
-        20.0, gt=0, le=5000.0, description="rad/s³, all joints (at most 5000)"
-    )
+    velocity_fraction: float = Field(0.5, gt=0, le=1)
+    """-, of the joint v_max"""
+    max_acceleration_rad_s2: float = Field(2.0, gt=0, le=50.0)
+    """rad/s², all joints (a limit, not a switch: at most 50)"""
+    max_jerk_rad_s3: float = Field(20.0, gt=0, le=5000.0)
+    """rad/s³, all joints (at most 5000)"""
 
 
 class SupervisorConfig(Strict):
@@ -335,44 +247,26 @@ class SupervisorConfig(Strict):
 
     # Upper bounds: a limit beyond them switches its check off (docs/configuration.md,
     # "Physical bounds").
-    sensor_timeout_s: float = Field(
-        0.05, gt=0, le=0.2, description="s, without a valid F/T sample (at most 0.2)"
-    )
-    invalid_samples_to_stop: int = Field(
-        5, ge=1, le=200, description="-, F/T samples with an error status in a row"
-    )
-    stop_on_saturation: bool = Field(
-        True, description="-, stop on the first saturated F/T sample (off: simulated arm only)"
-    )
-    max_force_N: float = Field(
-        250.0,
-        gt=0,
-        le=1000.0,
-        description="N, |f| at the sensor (far above a grasp's forces on the compliant Gen3;"
-        " at most 1000: Axia80 Fz 900 N)",
-    )
-    max_torque_Nm: float = Field(
-        8.0, gt=0, le=40.0, description="N·m, |τ| at the sensor (at most 40: Axia80, 20 per axis)"
-    )
-    max_total_tilt_deg: float = Field(
-        20.0,
-        gt=0,
-        le=30.0,
-        description="deg, from the start pose (the QP keeps [controller]'s; at most 30)",
-    )
-    max_total_shift_m: float = Field(
-        0.03,
-        gt=0,
-        le=0.05,
-        description="m, from the start pose (the QP keeps [controller]'s; at most 0.05)",
-    )
-    stop_on_estimator_alarm: bool = Field(
-        True, description="-, stop when the estimator's residual alarm fires"
-    )
-    qp_failures_to_stop: int = Field(3, ge=1, le=100, description="-, QP failures in a row")
-    joint_limit_margin_deg: float = Field(
-        1.0, ge=0, le=30.0, description="deg, stop this close to a joint limit"
-    )
-    startup_grace_s: float = Field(
-        0.1, ge=0, le=1.0, description="s, before the staleness check starts (at most 1)"
-    )
+    sensor_timeout_s: float = Field(0.05, gt=0, le=0.2)
+    """s, without a valid F/T sample (at most 0.2)"""
+    invalid_samples_to_stop: int = Field(5, ge=1, le=200)
+    """-, F/T samples with an error status in a row"""
+    stop_on_saturation: bool = True
+    """-, stop on the first saturated F/T sample (off: simulated arm only)"""
+    max_force_N: float = Field(250.0, gt=0, le=1000.0)
+    """N, |f| at the sensor (far above a grasp's forces on the compliant Gen3; at most 1000:
+    Axia80 Fz 900 N)"""
+    max_torque_Nm: float = Field(8.0, gt=0, le=40.0)
+    """N·m, |τ| at the sensor (at most 40: Axia80, 20 per axis)"""
+    max_total_tilt_deg: float = Field(20.0, gt=0, le=30.0)
+    """deg, from the start pose (the QP keeps [controller]'s; at most 30)"""
+    max_total_shift_m: float = Field(0.03, gt=0, le=0.05)
+    """m, from the start pose (the QP keeps [controller]'s; at most 0.05)"""
+    stop_on_estimator_alarm: bool = True
+    """-, stop when the estimator's residual alarm fires"""
+    qp_failures_to_stop: int = Field(3, ge=1, le=100)
+    """-, QP failures in a row"""
+    joint_limit_margin_deg: float = Field(1.0, ge=0, le=30.0)
+    """deg, stop this close to a joint limit"""
+    startup_grace_s: float = Field(0.1, ge=0, le=1.0)
+    """s, before the staleness check starts (at most 1)"""

@@ -8,7 +8,15 @@ from typing import ClassVar, Literal
 
 from pydantic import Field, field_validator, model_validator
 
-from align_ctrl.config_base import OFFSET_MAX_M, Reports, Strict, reports_field
+from align_ctrl.config_base import (
+    OFFSET_MAX_M,
+    PerJoint,
+    Reports,
+    Strict,
+    Vector3,
+    Wrench,
+    reports_field,
+)
 from align_ctrl.config_beliefs import (
     KinematicCalibrationConfig,
     SpringsConfig,
@@ -21,41 +29,37 @@ from align_ctrl.gen3 import TOOL_OFFSET_2F85
 class ValveBearingConfig(Strict):
     """The valve's bearing in the simulated world."""
 
-    coulomb_Nm: float = Field(
-        0.0, ge=0, description="N·m, Coulomb friction (torque the bearing holds)"
-    )
-    viscous_Nms: float = Field(0.0, ge=0, description="N·m·s, viscous friction")
+    coulomb_Nm: float = Field(0.0, ge=0)
+    """N·m, Coulomb friction (torque the bearing holds)"""
+    viscous_Nms: float = Field(0.0, ge=0)
+    """N·m·s, viscous friction"""
 
 
 class _TransducerConfig(Strict):
     """A simulated six-axis F/T transducer: noise, bias, gain, counts, latency and range."""
 
-    force_noise_N: float = Field(0.03, ge=0, description="N, white noise std per axis")
-    torque_noise_Nm: float = Field(7.5e-4, ge=0, description="N·m, white noise std per axis")
-    bias: tuple[float, float, float, float, float, float] = Field(
-        (0.0,) * 6, description="N and N·m, untared bias [fx, fy, fz, tx, ty, tz]"
-    )
-    gain: tuple[float, float, float, float, float, float] = Field(
-        (1.0,) * 6, description="-, per-axis gain error [fx, fy, fz, tx, ty, tz]"
-    )
-    force_resolution_N: float = Field(1.0 / 50.0, gt=0, description="N, one count")
-    torque_resolution_Nm: float = Field(1.0 / 2000.0, gt=0, description="N·m, one count")
-    latency_s: float = Field(
-        0.0, ge=0, le=0.1, description="s, from the contact to the sample (at most 0.1)"
-    )
+    force_noise_N: float = Field(0.03, ge=0)
+    """N, white noise std per axis"""
+    torque_noise_Nm: float = Field(7.5e-4, ge=0)
+    """N·m, white noise std per axis"""
+    bias: Wrench = (0.0,) * 6
+    """N and N·m, untared bias [fx, fy, fz, tx, ty, tz]"""
+    gain: Wrench = (1.0,) * 6
+    """-, per-axis gain error [fx, fy, fz, tx, ty, tz]"""
+    force_resolution_N: float = Field(1.0 / 50.0, gt=0)
+    """N, one count"""
+    torque_resolution_Nm: float = Field(1.0 / 2000.0, gt=0)
+    """N·m, one count"""
+    latency_s: float = Field(0.0, ge=0, le=0.1)
+    """s, from the contact to the sample (at most 0.1)"""
     reports: Reports = reports_field("the simulated sensor")
-    flipped: bool = Field(
-        False,
-        description="-, mounted upside down (tool side away from the load): its frame is"
-        " turned half a turn about x and the load reaches its tool side with the opposite"
-        " sign; a controller that believes the normal mounting sees a mirror (commissioning"
-        " must catch it)",
-    )
-    range: tuple[float, float, float, float, float, float] = Field(
-        (80.0, 80.0, 240.0, 4.0, 4.0, 4.0),
-        description="N and N·m, calibrated range per axis [fx, fy, fz, tx, ty, tz] (SI-20-1:"
-        " 20, 20, 60, 1, 1, 1; SI-40-2: 40, 40, 120, 2, 2, 2); beyond it a sample saturates",
-    )
+    flipped: bool = False
+    """-, mounted upside down (tool side away from the load): its frame is turned half a turn
+    about x and the load reaches its tool side with the opposite sign; a controller that
+    believes the normal mounting sees a mirror (commissioning must catch it)"""
+    range: Wrench = (80.0, 80.0, 240.0, 4.0, 4.0, 4.0)
+    """N and N·m, calibrated range per axis [fx, fy, fz, tx, ty, tz] (SI-20-1: 20, 20, 60, 1, 1,
+    1; SI-40-2: 40, 40, 120, 2, 2, 2); beyond it a sample saturates"""
 
     @field_validator("range")
     @classmethod
@@ -85,11 +89,9 @@ class WorldSensorConfig(_TransducerConfig):
     calibration whose 4 N·m covers the paper's loop at 5°; its noise ~1.5 counts,
     docs/reference: ati_ft.md)."""
 
-    mount_rpy_deg: tuple[float, float, float] = Field(
-        (0.0, 0.0, 0.0),
-        description="deg, the sensor frame in the valve frame (roll, pitch, yaw; fixed axes"
-        " x-y-z); the controller believes the nominal mounting (0, 0, 0)",
-    )
+    mount_rpy_deg: Vector3 = (0.0, 0.0, 0.0)
+    """deg, the sensor frame in the valve frame (roll, pitch, yaw; fixed axes x-y-z); the
+    controller believes the nominal mounting (0, 0, 0)"""
 
 
 class WorldWristSensorConfig(_TransducerConfig):
@@ -99,11 +101,9 @@ class WorldWristSensorConfig(_TransducerConfig):
     the same Mini40 SI-80-4 as under the valve (an assumption: moved to the wrist, its 4 N·m
     holds the loop at 5° plus the gripper's ~0.5 N·m; docs/sensing.md)."""
 
-    mount_rpy_deg: tuple[float, float, float] = Field(
-        (0.0, 0.0, 0.0),
-        description="deg, the sensor frame in end_effector_link (roll, pitch, yaw; fixed axes"
-        " x-y-z); the controller believes [sensing] wrist_sensor_rpy_deg",
-    )
+    mount_rpy_deg: Vector3 = (0.0, 0.0, 0.0)
+    """deg, the sensor frame in end_effector_link (roll, pitch, yaw; fixed axes x-y-z); the
+    controller believes [sensing] wrist_sensor_rpy_deg"""
 
 
 class WorldJointTorqueConfig(Strict):
@@ -113,21 +113,16 @@ class WorldJointTorqueConfig(Strict):
     drift over minutes, as users report of the external-wrench estimates; docs/reference:
     kinova_gen3.md §4-5)."""
 
-    noise_Nm: float = Field(0.05, ge=0, le=5, description="N·m, white noise std per joint")
-    offset_Nm: tuple[float, float, float, float, float, float, float] = Field(
-        (0.3, -0.5, 0.4, -0.2, 0.5, -0.3, 0.2),
-        description="N·m, offset of each joint's reading at t = 0 (assumed, within ±0.5)",
-    )
-    drift_Nm_per_s: tuple[float, float, float, float, float, float, float] = Field(
-        (0.002, -0.0015, 0.001, -0.002, 0.0015, -0.001, 0.002),
-        description="N·m/s, linear drift of each offset (assumed: ~0.5 N·m in 5 minutes)",
-    )
-    gain: tuple[float, float, float, float, float, float, float] = Field(
-        (1.0,) * 7, description="-, per-joint gain error of the readings"
-    )
-    latency_s: float = Field(
-        0.0, ge=0, le=0.1, description="s, from the joint to the reading (at most 0.1)"
-    )
+    noise_Nm: float = Field(0.05, ge=0, le=5)
+    """N·m, white noise std per joint"""
+    offset_Nm: PerJoint = (0.3, -0.5, 0.4, -0.2, 0.5, -0.3, 0.2)
+    """N·m, offset of each joint's reading at t = 0 (assumed, within ±0.5)"""
+    drift_Nm_per_s: PerJoint = (0.002, -0.0015, 0.001, -0.002, 0.0015, -0.001, 0.002)
+    """N·m/s, linear drift of each offset (assumed: ~0.5 N·m in 5 minutes)"""
+    gain: PerJoint = (1.0,) * 7
+    """-, per-joint gain error of the readings"""
+    latency_s: float = Field(0.0, ge=0, le=0.1)
+    """s, from the joint to the reading (at most 0.1)"""
     component_bounds: ClassVar = {
         "offset_Nm": (-10.0, 10.0),
         "drift_Nm_per_s": (-0.1, 0.1),
@@ -139,125 +134,84 @@ class MujocoWorldConfig(Strict):
     """The MuJoCo world (``[world] engine = "mujoco"``): what it adds to the shared ``[world]``
     (arm, calibration, joint stiffness, contact springs, valve bearing, sensor)."""
 
-    timestep_s: float = Field(
-        1.0e-3,
-        gt=0,
-        le=1.0e-3,
-        description="s, MuJoCo's step; a whole number of steps make one control period"
-        " (runner.dt); the stiff contact's fastest mode (the valve on its springs, r_V √(2k/I))"
-        " needs ≤ 1 ms",
-    )
-    contact_model: Literal["springs", "pads"] = Field(
-        "springs",
-        description="-, springs: the paper's two zero-length springs (tendons); pads: each"
-        " finger a pad of pad_points × pad_points springs over its width and depth, the same"
-        " total stiffness (a contact the estimator does not assume)",
-    )
-    pad_width_m: float = Field(
-        0.02, gt=0, le=0.05, description="m, pad extent across the finger (tool y axis)"
-    )
-    pad_depth_m: float = Field(
-        0.01, gt=0, le=0.05, description="m, pad extent along the gripper axis (tool z axis)"
-    )
-    pad_points: int = Field(3, ge=2, le=7, description="-, springs per pad side (a square grid)")
-    contact_damping_Ns_per_m: float = Field(
-        20.0, ge=0, le=1.0e4, description="N·s/m, damping of each contact spring (in parallel)"
-    )
-    joint_damping_ratio: float = Field(
-        1.0,
-        gt=0,
-        le=10.0,
-        description="-, each joint servo's damping as a fraction of critical for its stiffness"
-        " (world.joint_stiffness_Nm_per_deg) and the arm's inertia about it at the start"
-        " posture: c_i = 2 ζ √(K_j M_ii)",
-    )
-    gravity_m_s2: tuple[float, float, float] = Field(
-        (0.0, 0.0, -9.81), description="m/s², gravity in the base frame"
-    )
-    valve_mass_kg: float = Field(0.5, gt=0, le=50, description="kg, the valve's turning part")
-    valve_inertia_kgm2: float = Field(
-        2.0e-3, gt=0, le=10, description="kg·m², the turning part about its axis"
-    )
-    gripper_mass_kg: float = Field(
-        0.925, gt=0, le=5, description="kg, Robotiq 2F-85 (its datasheet: 925 g)"
-    )
-    gripper_com_m: tuple[float, float, float] = Field(
-        (0.0, 0.0, 0.055),
-        description="m, gripper centre of mass in end_effector_link (assumed on the axis,"
-        " about half its 0.12 m length: no published figure found)",
-    )
-    gripper_inertia_kgm2: tuple[float, float, float] = Field(
-        (1.2e-3, 1.2e-3, 6e-4),
-        description="kg·m², gripper principal inertias about its centre of mass, axes of"
-        " end_effector_link (assumed: a 0.925 kg body about 0.09 × 0.08 × 0.12 m)",
-    )
-    settle_s: float = Field(
-        0.3, ge=0, le=5, description="s, the arm settles in the grasp before the clock starts"
-    )
+    timestep_s: float = Field(1.0e-3, gt=0, le=1.0e-3)
+    """s, MuJoCo's step; a whole number of steps make one control period (runner.dt); the stiff
+    contact's fastest mode (the valve on its springs, r_V √(2k/I)) needs ≤ 1 ms"""
+    contact_model: Literal["springs", "pads"] = "springs"
+    """-, springs: the paper's two zero-length springs (tendons); pads: each finger a pad of
+    pad_points × pad_points springs over its width and depth, the same total stiffness (a
+    contact the estimator does not assume)"""
+    pad_width_m: float = Field(0.02, gt=0, le=0.05)
+    """m, pad extent across the finger (tool y axis)"""
+    pad_depth_m: float = Field(0.01, gt=0, le=0.05)
+    """m, pad extent along the gripper axis (tool z axis)"""
+    pad_points: int = Field(3, ge=2, le=7)
+    """-, springs per pad side (a square grid)"""
+    contact_damping_Ns_per_m: float = Field(20.0, ge=0, le=1.0e4)
+    """N·s/m, damping of each contact spring (in parallel)"""
+    joint_damping_ratio: float = Field(1.0, gt=0, le=10.0)
+    """-, each joint servo's damping as a fraction of critical for its stiffness
+    (world.joint_stiffness_Nm_per_deg) and the arm's inertia about it at the start posture: c_i
+    = 2 ζ √(K_j M_ii)"""
+    gravity_m_s2: Vector3 = (0.0, 0.0, -9.81)
+    """m/s², gravity in the base frame"""
+    valve_mass_kg: float = Field(0.5, gt=0, le=50)
+    """kg, the valve's turning part"""
+    valve_inertia_kgm2: float = Field(2.0e-3, gt=0, le=10)
+    """kg·m², the turning part about its axis"""
+    gripper_mass_kg: float = Field(0.925, gt=0, le=5)
+    """kg, Robotiq 2F-85 (its datasheet: 925 g)"""
+    gripper_com_m: Vector3 = (0.0, 0.0, 0.055)
+    """m, gripper centre of mass in end_effector_link (assumed on the axis, about half its 0.12
+    m length: no published figure found)"""
+    gripper_inertia_kgm2: Vector3 = (1.2e-3, 1.2e-3, 6e-4)
+    """kg·m², gripper principal inertias about its centre of mass, axes of end_effector_link
+    (assumed: a 0.925 kg body about 0.09 × 0.08 × 0.12 m)"""
+    settle_s: float = Field(0.3, ge=0, le=5)
+    """s, the arm settles in the grasp before the clock starts"""
 
 
 class WorldConfig(Strict):
     """What the simulator simulates: the truth the controller must find, never reads."""
 
-    engine: Literal["paper", "mujoco"] = Field(
-        "paper",
-        description="-, the physics: paper (quasi-static compliant Gen3 + two springs, no"
-        " gravity; the estimator's own model) or mujoco (the same arm and grasp as rigid bodies"
-        " with gravity and dynamics in MuJoCo, springs or pad contact: [world.mujoco])",
-    )
-    misalignment_deg: float = Field(
-        5.0, ge=0, le=15, description="deg, tilt between gripper and valve axes at the start"
-    )
-    misalignment_direction_deg: float = Field(
-        0.0, ge=-360, le=360, description="deg, direction of that tilt in the valve frame"
-    )
-    offset: tuple[float, float, float] = Field(
-        (0.005, 0.0, 0.0), description="m, gripper centre in the valve frame at the start"
-    )
+    engine: Literal["paper", "mujoco"] = "paper"
+    """-, the physics: paper (quasi-static compliant Gen3 + two springs, no gravity; the
+    estimator's own model) or mujoco (the same arm and grasp as rigid bodies with gravity and
+    dynamics in MuJoCo, springs or pad contact: [world.mujoco])"""
+    misalignment_deg: float = Field(5.0, ge=0, le=15)
+    """deg, tilt between gripper and valve axes at the start"""
+    misalignment_direction_deg: float = Field(0.0, ge=-360, le=360)
+    """deg, direction of that tilt in the valve frame"""
+    offset: Vector3 = (0.005, 0.0, 0.0)
+    """m, gripper centre in the valve frame at the start"""
     component_bounds: ClassVar = {
         "offset": (-OFFSET_MAX_M, OFFSET_MAX_M),
         "q_start_deg": (-360, 360),
     }
-    q_start_deg: tuple[float, float, float, float, float, float, float] = Field(
-        (0.0, 15.0, 180.0, -130.0, 0.0, 55.0, 90.0),
-        description="deg, joint positions of the grasp (joints 1..7)",
-    )
-    joint_stiffness_Nm_per_deg: float = Field(
-        0.5,
-        gt=0,
-        le=1e9,
-        description="N·m/deg, every joint (Gen3 low-compliance mode, paper III-A)",
-    )
-    tool_offset: tuple[float, float, float] = Field(
-        TOOL_OFFSET_2F85, description="m, true tool frame in end_effector_link"
-    )
-    calibration: KinematicCalibrationConfig = Field(
-        default_factory=paper_table2, description="-, the arm's true δq/δl (the paper's Table II)"
-    )
-    contact: SpringsConfig = Field(
-        default_factory=SpringsConfig, description="-, the true contact springs"
-    )
-    valve: ValveBearingConfig = Field(
-        default_factory=ValveBearingConfig, description="-, the valve's bearing"
-    )
-    sensor: WorldSensorConfig = Field(
-        default_factory=WorldSensorConfig, description="-, the F/T sensor under the valve"
-    )
-    wrist_sensor: WorldWristSensorConfig = Field(
-        default_factory=WorldWristSensorConfig,
-        description="-, the F/T sensor at the wrist (MuJoCo world)",
-    )
-    joint_torque: WorldJointTorqueConfig = Field(
-        default_factory=WorldJointTorqueConfig,
-        description="-, the joint torque sensors (MuJoCo world)",
-    )
-    newton_iterations: int = Field(
-        1, ge=1, le=20, description="-, Gauss-Newton iterations per tick of the quasi-static solve"
-    )
-    mujoco: MujocoWorldConfig = Field(
-        default_factory=MujocoWorldConfig, description="-, the MuJoCo world (engine = mujoco)"
-    )
-    seed: int = Field(0, ge=0, description="-, seed of the sensor noise")
+    q_start_deg: PerJoint = (0.0, 15.0, 180.0, -130.0, 0.0, 55.0, 90.0)
+    """deg, joint positions of the grasp (joints 1..7)"""
+    joint_stiffness_Nm_per_deg: float = Field(0.5, gt=0, le=1e9)
+    """N·m/deg, every joint (Gen3 low-compliance mode, paper III-A)"""
+    tool_offset: Vector3 = TOOL_OFFSET_2F85
+    """m, true tool frame in end_effector_link"""
+    calibration: KinematicCalibrationConfig = Field(default_factory=paper_table2)
+    """-, the arm's true δq/δl (the paper's Table II)"""
+    contact: SpringsConfig = Field(default_factory=SpringsConfig)
+    """-, the true contact springs"""
+    valve: ValveBearingConfig = Field(default_factory=ValveBearingConfig)
+    """-, the valve's bearing"""
+    sensor: WorldSensorConfig = Field(default_factory=WorldSensorConfig)
+    """-, the F/T sensor under the valve"""
+    wrist_sensor: WorldWristSensorConfig = Field(default_factory=WorldWristSensorConfig)
+    """-, the F/T sensor at the wrist (MuJoCo world)"""
+    joint_torque: WorldJointTorqueConfig = Field(default_factory=WorldJointTorqueConfig)
+    """-, the joint torque sensors (MuJoCo world)"""
+    newton_iterations: int = Field(1, ge=1, le=20)
+    """-, Gauss-Newton iterations per tick of the quasi-static solve"""
+    mujoco: MujocoWorldConfig = Field(default_factory=MujocoWorldConfig)
+    """-, the MuJoCo world (engine = mujoco)"""
+    seed: int = Field(0, ge=0)
+    """-, seed of the sensor noise"""
 
     @model_validator(mode="after")
     def _offset_on_the_valve(self) -> WorldConfig:

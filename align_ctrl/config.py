@@ -1,11 +1,12 @@
 """Validated configuration: pydantic models over TOML, the one place every default, bound,
-unit and meaning is written (each once, in a ``Field``).
+unit and meaning is written, each once: a key's line holds its default and bounds, its
+attribute docstring (the key's pydantic description) its unit and meaning.
 
 The sections say what the controller believes (``config_beliefs``: ``[contact]``,
 ``[robot]``, ``[sensing]``), how it is tuned (``config_tuning``), how a turn is run on a
 machine (``config_operation``: ``[commissioning]``, ``[runner]``, ``[hardware]``) and what the
 simulator simulates (``config_world``: ``[world]``, which the real robot ignores). Each
-description starts with the key's unit (``-``: none); units are SI unless the name says
+docstring starts with the key's unit (``-``: none); units are SI unless the name says
 (``*_deg``). ``config/default.toml`` is generated from the schema (``align-ctrl config show
 --toml``; a test keeps them equal).
 

@@ -155,7 +155,7 @@ class SensingConfig(Strict):
     weight removed and the wrench taken to the grasp; ``joints``: the seven joint torques,
     the arm's and the tool's gravity removed and the wrench at the grasp fitted to the rest."""
 
-    source: Literal[SENSING_SOURCES] = "valve"
+    source: Literal[SENSING_SOURCES] = "valve"  # type: ignore[valid-type]
     """-, valve: the F/T under the valve; wrist: the F/T between bracelet and gripper (the
     tool's weight removed: tool_mass_kg, tool_com_m); joints: the Gen3's joint torques (gravity
     of the published inertials and the tool load removed)"""

@@ -40,6 +40,7 @@ class EstimatorConfig(Strict):
     with the joints' noise the 4 extra parameters keep the estimate from ever being ready)"""
     tilt_filter_s: float = Field(0.05, gt=0)
     """s, low-pass time constant on z_G before forming Δn"""
+    # inf ("never") only here: elsewhere it would switch a check off or break the maths.
     forgetting_time_s: float = Field(math.inf, gt=0, allow_inf_nan=True)
     """s, forget old data with this time constant (inf: never)"""
     solve_interval: int = Field(50, ge=1, le=100_000)
@@ -113,7 +114,7 @@ class ClosedLoopConfig(Strict):
 class ControllerConfig(Strict):
     """The QP admittance controller (:mod:`align_ctrl.controller`, docs/controller.md)."""
 
-    mode: Literal[MODES] = "estimator"
+    mode: Literal[MODES] = "estimator"  # type: ignore[valid-type]
     """-, estimator: tilt to the estimated axis; admittance: tilt rate ∝ filtered torque
     (baseline); adaptive: the adaptive axis estimate of Karayiannidis et al. 2016 (baseline,
     adaptive_*); open-loop: turn only (the paper's experiment)"""

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import math
 import os
+import re
 from pathlib import Path
 
 import pytest
@@ -442,11 +443,30 @@ def test_physical_bounds_of_an_unknown_key():
             "stop_on_saturation",
             id="saturation-off-real",
         ),
+        pytest.param(
+            {"estimator.forgetting_time_s": math.nan},
+            "estimator.forgetting_time_s",
+            id="forgetting-nan",
+        ),
     ],
 )
 def test_overlay_refuses(overrides, field):
     with pytest.raises(ConfigError, match=field.replace(".", r"\.")):
         AlignConfig().overlay(overrides)
+
+
+@pytest.mark.parametrize(
+    ("key", "value", "says"),
+    [
+        ("world.sensor.bias", [0.0] * 5, "6 values [fx, fy, fz, tx, ty, tz] in N and N·m, not 5"),
+        ("sensing.joint_torque_offsets_Nm", [0.0] * 6, "7 values (joints 1..7) in N·m, not 6"),
+        ("hardware.sensor_rpy_deg", [0.0, 0.0], "3 values [roll, pitch, yaw] in deg, not 2"),
+        ("sensing.gravity_m_s2", [0.0] * 4, "3 values [x, y, z] in m/s², not 4"),
+    ],
+)
+def test_a_vector_of_the_wrong_length_names_its_components_and_unit(key, value, says):
+    with pytest.raises(ConfigError, match=re.escape(f"{key}: needs exactly {says}")):
+        AlignConfig().overlay({key: value})
 
 
 def test_ints_are_floats_and_saturation_may_be_off_in_simulation():

@@ -18,6 +18,7 @@ from align_ctrl import cli
 from align_ctrl.cli.common import EXIT_USAGE, UsageError
 from align_ctrl.config import AlignConfig
 from sim.bench import closed_loop as bc
+from sim.bench import sim_speed as bs
 from sim.closed_loop import run_closed_loop
 from sim.commands import bench
 
@@ -119,7 +120,7 @@ def test_the_benchmarked_loop_is_the_closed_loop_of_run_closed_loop():
     # Same construction, same seed: after N ticks the plant is where run_closed_loop's is.
     config = AlignConfig().overlay({"runner.turns": 0.01})  # 100 ticks + 1
     reference = run_closed_loop(config)
-    loop = bc._Loop(config, "osqp")
+    loop = bc.TimedLoop(config, "osqp")
     for _ in range(len(reference.t) - 1):
         loop.step()
     np.testing.assert_allclose(loop.plant.q, reference.q[-1], rtol=0, atol=1e-12)
@@ -145,7 +146,7 @@ def test_sim_reports_the_shipped_run_and_one_change_at_a_time(sim_run):
             assert r["rtf_total_min"] <= r["rtf_total"] <= r["rtf_total_max"]
             assert r["rtf_cpu"] == pytest.approx(r["simulated_s"] / r["total_cpu_s"])
             assert r["total_cpu_s"] > 0
-            assert r["meets_rtf_target"] == (r["rtf_total"] >= bc.TARGET_SIM_REAL_TIME_FACTOR)
+            assert r["meets_rtf_target"] == (r["rtf_total"] >= bs.TARGET_SIM_REAL_TIME_FACTOR)
             assert r["qp_failures"] == 0
             assert 0 < r["compute_median_us"] <= r["compute_p99_us"]
             if not r["refit_worker"] or not result["refit_worker_available"]:
@@ -181,8 +182,8 @@ def test_sim_times_the_world_step_and_the_controller_tick_per_world(sim_run):
     steps = [result["worlds"][w]["timing"]["world_step"] for w in ("mujoco", "paper")]
     assert ratio["median"] == pytest.approx(steps[0]["median_us"] / steps[1]["median_us"])
     assert ratio["p99"] == pytest.approx(steps[0]["p99_us"] / steps[1]["p99_us"])
-    assert ratio["target"] == bc.TARGET_WORLD_STEP_RATIO
-    assert ratio["meets_target"] == (ratio["median"] <= bc.TARGET_WORLD_STEP_RATIO)
+    assert ratio["target"] == bs.TARGET_WORLD_STEP_RATIO
+    assert ratio["meets_target"] == (ratio["median"] <= bs.TARGET_WORLD_STEP_RATIO)
     for before_after in ("load_average_before", "load_average_after"):
         assert result[before_after] is None or len(result[before_after]) == 3
 

@@ -1,12 +1,15 @@
 """``align-ctrl bench envelope`` on a tiny grid: the table's rows and columns, the files, and
-that a refused, failing or stopped run is a row, never a crash. Structure only: the figures
-of 0.2-turn runs say nothing about the controller."""
+that a refused, failing or stopped run is a row, never a crash (the figures of 0.2-turn runs
+say nothing about the controller); and the hardest rows of the documented table, in full, held
+to the figures docs/benchmarks.md gives."""
 
 import argparse
 import contextlib
 import csv
 import io
 import json
+import multiprocessing
+from concurrent.futures import ProcessPoolExecutor
 from types import SimpleNamespace
 
 import numpy as np
@@ -176,3 +179,29 @@ def test_refusals_are_value_errors_and_align_ctrl_errors():
 def test_bad_grid_values_are_usage_errors(flag, value, message):
     with pytest.raises(UsageError, match=message):
         _run(["bench", "envelope", f"{flag}={value}", "--workers", "0"])
+
+
+# The envelope's claim (docs/benchmarks.md, "The envelope, session 8"): at k×1, ×0.6 and ×1.4
+# every row that servoed ends ≤ 0.00068° and ≤ 0.0039 N. The rows held here are the hardest
+# of that table: the worst final misalignment (15° at 280°) and the worst lateral force
+# (15° at 100°), both at the issue's offset with k believed 1.4×.
+DOCUMENTED_WORST_FINAL_DEG = 0.00068
+DOCUMENTED_WORST_LATERAL_N = 0.0039
+HARDEST_ROWS = [
+    envelope.Point(15.0, 280.0, envelope.SECOND_OFFSET_M, 1.4),
+    envelope.Point(15.0, 100.0, envelope.SECOND_OFFSET_M, 1.4),
+]
+
+
+def test_the_hardest_envelope_rows_end_within_twice_the_documented_figures():
+    base = AlignConfig()
+    runs = [(base, envelope.point_overrides(p, base, "estimator")) for p in HARDEST_ROWS]
+    context = multiprocessing.get_context("spawn")
+    with ProcessPoolExecutor(max_workers=len(runs), mp_context=context) as pool:
+        outcomes = list(pool.map(envelope.run_point, *zip(*runs, strict=True)))
+    for point, outcome in zip(HARDEST_ROWS, outcomes, strict=True):
+        assert outcome["status"] == "completed", (point.label(), outcome["reason"])
+        m = outcome["metrics"]
+        assert m["turns"] > 0.99, point.label()
+        assert m["misalignment_final_deg"] <= 2 * DOCUMENTED_WORST_FINAL_DEG, point.label()
+        assert m["lateral_force_final_N"] <= 2 * DOCUMENTED_WORST_LATERAL_N, point.label()

@@ -19,6 +19,7 @@ from align_ctrl.cli.common import UsageError
 from align_ctrl.config import AlignConfig
 from align_ctrl.configure import valve_contact
 from sim.bench import estimator as be
+from sim.bench import reference_methods as rm
 from sim.commands import bench
 from sim.turning import simulate_turn
 
@@ -133,12 +134,12 @@ def test_circle_fit_is_exact_in_direction_without_bias_and_shifted_with_it():
     theta = np.linspace(0.0, 2.0 * math.pi, 2000, endpoint=False)  # a symmetric full turn
     beta = 0.4
     n = MAGNITUDE * np.array([math.cos(beta), math.sin(beta)])
-    tau = be.tau_xy_at_theta(PAPER, theta, *n)
-    clean = be.circle_fit_misalignment(tau, K)
+    tau = rm.tau_xy_at_theta(PAPER, theta, *n)
+    clean = rm.circle_fit_misalignment(tau, K)
     assert abs(math.atan2(clean[1], clean[0]) - beta) < 1e-9
     assert abs(np.hypot(*clean) / MAGNITUDE - 1.0) < 0.01  # not exactly a circle: O(|n|²)
     # A bias along n shifts the fitted centre sideways: the direction turns by atan(b / R).
-    biased = be.circle_fit_misalignment(tau + 0.05 * np.array([math.cos(beta), math.sin(beta)]), K)
+    biased = rm.circle_fit_misalignment(tau + 0.05 * np.array([math.cos(beta), math.sin(beta)]), K)
     shift = math.atan2(biased[1], biased[0]) - beta
     assert shift == pytest.approx(math.atan(0.05 / (0.5 * K * np.hypot(*clean))), rel=1e-3)
 
@@ -170,7 +171,7 @@ def test_tau_xy_at_theta_is_the_simulator_without_noise():
     stream = simulate_turn(
         n, turns=0.3, torque_noise_Nm=0.0, force_noise_N=0.0, model=PAPER, theta0=0.7
     )
-    tau = be.tau_xy_at_theta(PAPER, stream.theta, *n)
+    tau = rm.tau_xy_at_theta(PAPER, stream.theta, *n)
     assert np.max(np.abs(tau - stream.wrench_sensor[:, 3:5])) < 1e-12
 
 
@@ -178,7 +179,7 @@ def test_crlb_of_a_full_turn_matches_the_first_order_circle():
     # Loop of radius R traced twice; bias free: std ≈ σ / (R √N) for N samples.
     theta = np.linspace(0.0, 2.0 * math.pi, 4001)
     n = MAGNITUDE * np.array([math.cos(1.0), math.sin(1.0)])
-    std = be.crlb_direction_std(PAPER, theta, n, 2.5e-4, [theta.size - 1])[0]
+    std = rm.crlb_direction_std(PAPER, theta, n, 2.5e-4, [theta.size - 1])[0]
     assert std == pytest.approx(2.5e-4 / (0.5 * K * MAGNITUDE * math.sqrt(theta.size)), rel=0.02)
 
 

@@ -32,21 +32,18 @@ studies), ``workers`` at a time (0: in this process).
 
 from __future__ import annotations
 
-import csv
-import json
 import math
-import os
 import time
 import traceback
 from collections.abc import Callable, Sequence
 from concurrent.futures import FIRST_COMPLETED, Executor, Future, wait
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any
 
 from align_ctrl.config import AlignConfig
 from align_ctrl.configure import robot_kinematics
 from align_ctrl.metrics import TILT_TOLERANCE_RAD, closed_loop_metrics
+from sim.bench.report import machine_info, usable_cpus
 from sim.closed_loop import run_closed_loop, to_record
 
 __all__ = [
@@ -54,7 +51,6 @@ __all__ = [
     "DEFAULT_DIRECTIONS_DEG",
     "DEFAULT_K_FACTORS",
     "DEFAULT_MISALIGNMENTS_DEG",
-    "OUTPUT_STEM",
     "SECOND_OFFSET_M",
     "TARGET_FINAL_DEG",
     "TARGET_LATERAL_N",
@@ -63,14 +59,13 @@ __all__ = [
     "EnvelopeConfig",
     "Point",
     "default_offsets",
-    "format_report",
-    "output_paths",
+    "figure",
     "point_overrides",
+    "point_text",
     "quick_grid",
     "run_envelope",
     "run_point",
     "usable_cpus",
-    "write_outputs",
 ]
 
 DEFAULT_MISALIGNMENTS_DEG = (0.0, 0.3, 2.0, 5.0, 7.5, 10.0, 12.0, 15.0)
@@ -93,16 +88,7 @@ VERDICTS = {
     "faster": f"converged (0.1°) ≥ {TARGET_SPEEDUP:g}× faster",
     "completed": "completed (or refused before servoing)",
 }
-OUTPUT_STEM = "envelope_benchmark"
 _REFUSAL_MODULE = "align_ctrl.errors"
-
-
-def usable_cpus() -> int:
-    """CPUs this process may run on."""
-    try:
-        return max(1, len(os.sched_getaffinity(0)))
-    except AttributeError:  # not Linux
-        return max(1, os.cpu_count() or 1)
 
 
 def default_offsets(base: AlignConfig) -> tuple[tuple[float, float, float], ...]:
@@ -229,18 +215,20 @@ class Point:
         }
 
     def label(self) -> str:
-        return (
-            f"{self.misalignment_deg:g}° at {self.direction_deg:g}°, offset"
-            f" {_mm_text(self.offset_m)} mm, k×{self.k_factor:g}"
-        )
+        return point_text(self.describe())
 
 
 def _mm(offset_m: Sequence[float]) -> list[float]:
     return [round(v * 1e3, 6) for v in offset_m]
 
 
-def _mm_text(offset_m: Sequence[float]) -> str:
-    return "(" + ", ".join(f"{v:g}" for v in _mm(offset_m)) + ")"
+def point_text(at: dict[str, Any]) -> str:
+    """A point as the reports name it: "15° at 280°, offset (-4, 3, -1.5) mm, k×1.4"."""
+    offset = "(" + ", ".join(f"{v:g}" for v in at["offset_mm"]) + ")"
+    return (
+        f"{at['misalignment_deg']:g}° at {at['direction_deg']:g}°, offset {offset} mm,"
+        f" k×{at['k_factor']:g}"
+    )
 
 
 def point_overrides(
@@ -359,7 +347,7 @@ class _NowExecutor(Executor):
         return future
 
 
-def _final(outcome: dict[str, Any] | None, key: str = "misalignment_final_deg") -> float | None:
+def figure(outcome: dict[str, Any] | None, key: str = "misalignment_final_deg") -> float | None:
     if outcome is None or outcome.get("metrics") is None:
         return None
     return outcome["metrics"][key]
@@ -369,11 +357,11 @@ def _choose_gain(
     runs: list[tuple[float, dict[str, Any]]], fallback: float
 ) -> tuple[float, str, dict[str, Any] | None]:
     """(gain, why, its outcome at the tuning point or None)."""
-    completed = [(g, o) for g, o in runs if o["status"] == "completed" and _final(o) is not None]
+    completed = [(g, o) for g, o in runs if o["status"] == "completed" and figure(o) is not None]
     if completed:
         g, o = min(completed, key=lambda pair: pair[1]["metrics"]["misalignment_final_deg"])
         return g, "smallest final misalignment among completed runs", o
-    ran = [(g, o) for g, o in runs if _final(o) is not None]
+    ran = [(g, o) for g, o in runs if figure(o) is not None]
     if ran:
         g, o = min(ran, key=lambda pair: pair[1]["metrics"]["misalignment_final_deg"])
         return g, "no gain completed the turn: smallest final misalignment of those that ran", o
@@ -385,13 +373,13 @@ def _verdicts(est: dict[str, Any], adm: dict[str, Any]) -> dict[str, bool | None
     convergence to beat)."""
     if est["status"] == "refused":
         return {key: (True if key == "completed" else None) for key in VERDICTS}
-    final, lateral = _final(est), _final(est, "lateral_force_final_N")
+    final, lateral = figure(est), figure(est, "lateral_force_final_N")
     completed = est["status"] == "completed"
-    adm_final = _final(adm) if adm["status"] == "completed" else None
+    adm_final = figure(adm) if adm["status"] == "completed" else None
     # The estimator must complete; it is not worse than an admittance that did not.
     not_worse = completed and final is not None and (adm_final is None or final <= adm_final)
-    t_est = _final(est, "convergence_time_s")
-    t_adm = _final(adm, "convergence_time_s") if adm["status"] == "completed" else None
+    t_est = figure(est, "convergence_time_s")
+    t_adm = figure(adm, "convergence_time_s") if adm["status"] == "completed" else None
     if t_est is None or not completed:
         faster = False
     elif t_adm is None:
@@ -413,18 +401,16 @@ def _progress_text(kind: str, point: Point, gain: float | None, o: dict[str, Any
     what = "estimator" if kind == "est" else f"admittance {gain:g}"
     if kind == "tune":
         what = f"tuning: admittance {gain:g}"
-    final = _final(o)
-    figure = f", final {final:.5f}°" if final is not None else ""
+    final = figure(o)
+    text = f", final {final:.5f}°" if final is not None else ""
     reason = f" ({o['reason']})" if o.get("reason") else ""
-    return f"{what}, {point.label()}: {o['status']}{reason}{figure}, {o['wall_s']:.1f} s"
+    return f"{what}, {point.label()}: {o['status']}{reason}{text}, {o['wall_s']:.1f} s"
 
 
 def run_envelope(
     config: EnvelopeConfig, progress: Callable[[str], None] | None = None
 ) -> dict[str, Any]:
     """Run the grid; the JSON-ready result (rows, tuning, summary, machine)."""
-    from sim.bench.closed_loop import machine_info
-
     say = progress or (lambda line: None)
     start = time.perf_counter()
     base = config.base
@@ -526,7 +512,7 @@ def run_envelope(
                         "gain": g,
                         "status": tune_runs[m][g]["status"],
                         "reason": tune_runs[m][g]["reason"],
-                        "final_deg": _final(tune_runs[m][g]),
+                        "final_deg": figure(tune_runs[m][g]),
                     }
                     for g in gains
                 ],
@@ -562,7 +548,7 @@ def _summary(rows: list[dict[str, Any]]) -> dict[str, Any]:
         judged = [
             (r["estimator"]["metrics"][key], r)
             for r in rows
-            if r["estimator"]["status"] != "refused" and _final(r["estimator"], key) is not None
+            if r["estimator"]["status"] != "refused" and figure(r["estimator"], key) is not None
         ]
         if not judged:
             return None
@@ -583,225 +569,3 @@ def _summary(rows: list[dict[str, Any]]) -> dict[str, Any]:
         "worst_final_deg": worst("misalignment_final_deg"),
         "worst_lateral_N": worst("lateral_force_final_N"),
     }
-
-
-# -- report ------------------------------------------------------------------------------------
-
-
-def _num(value: float | None, spec: str) -> str:
-    return "n/a" if value is None else format(value, spec)
-
-
-def _short(text: str | None, width: int) -> str:
-    text = text or ""
-    return text if len(text) <= width else text[: width - 1] + "…"
-
-
-def _stop_cell(o: dict[str, Any], width: int) -> str:
-    status = o["status"]
-    if status == "completed":
-        return "no"
-    prefix = {"stopped": "yes: ", "refused": "refused: ", "error": "error: "}.get(status, "")
-    return _short(prefix + (o.get("reason") or status), width)
-
-
-def _mark(value: bool | None) -> str:
-    return "n/a" if value is None else ("ok" if value else "FAIL")
-
-
-_STOP_WIDTH = 30
-
-
-def _run_cells(o: dict[str, Any]) -> str:
-    return (
-        f"{_num(_final(o), '.5f'):>9} {_num(_final(o, 'lateral_force_final_N'), '.4f'):>7}"
-        f" {_num(_final(o, 'convergence_time_s'), '.2f'):>6}"
-        f"  {_stop_cell(o, _STOP_WIDTH):<{_STOP_WIDTH}}"
-    )
-
-
-def _where(at: dict[str, Any]) -> str:
-    offset = "(" + ", ".join(f"{v:g}" for v in at["offset_mm"]) + ")"
-    return (
-        f"{at['misalignment_deg']:g}° at {at['direction_deg']:g}°, offset {offset} mm,"
-        f" k×{at['k_factor']:g}"
-    )
-
-
-def format_report(result: dict[str, Any]) -> str:
-    """Header (scenario, machine, versions), the gain tuning, the table, FAIL lines, summary."""
-    from sim.bench.closed_loop import report_header
-
-    cfg = result["config"]
-    rows = result["rows"]
-    n = (len(cfg["misalignments_deg"]), len(cfg["directions_deg"]), len(cfg["offsets_mm"]))
-    changes = cfg["base_changes"]
-    changed = ", ".join(f"{k} = {v!r}" for k, v in changes.items()) if changes else "none"
-    lines = report_header(
-        f"envelope benchmark: {n[0]} misalignment(s) × {n[1]} direction(s) ×"
-        f" {n[2]} offset(s) × {len(cfg['k_factors'])} k factor(s) = {len(rows)} points;"
-        f" estimator vs best admittance (gain tuned per misalignment over"
-        f" {len(cfg['admittance_gains'])} gains); {cfg['turns']:g} turn(s) per run,"
-        f" seed {cfg['seed']}",
-        result["machine"],
-    )
-    lines.append(f"base configuration: changes from the embedded defaults: {changed}")
-    lines.append(
-        f"k factor: contact.k = factor × world.contact.k ({cfg['world_contact_k']:g} N/m);"
-        f" {result['runs']} runs on {result['executor']}"
-    )
-    lines += ["", "admittance gain per misalignment (rad/s per N·m), final misalignment per gain"]
-    for t in result["tuning"]:
-        runs = ", ".join(
-            f"{r['gain']:g}: "
-            + (
-                _num(r["final_deg"], ".5f") + "°"
-                if r["status"] == "completed"
-                else f"{r['status']} {_num(r['final_deg'], '.5f')}°"
-            )
-            for r in t["runs"]
-        )
-        lines.append(
-            f"  {t['misalignment_deg']:>5g}° (at {_where(t['point'])}): {runs}"
-            f" → {t['chosen_gain']:g} ({t['why']})"
-        )
-    lines.append("")
-    run_head = f"{'final°':>9} {'lat N':>7} {'t0.1 s':>6}  {'stopped':<{_STOP_WIDTH}}"
-    width = len(run_head)
-    checks = ("≤0.005°", "≤0.05N", "≤adm", "2×fast", "done")
-    lines.append(
-        f"{'':<35} | {'estimator':<{width}} | {'admittance (best gain)':<{width + 7}} |"
-        " verdicts (estimator row)"
-    )
-    lines.append(
-        f"{'mis°':>5} {'dir°':>5} {'offset mm':<18} {'k×':>4} | {run_head} |"
-        f" {'gain':>6} {run_head} | " + " ".join(f"{c:>7}" for c in checks)
-    )
-    for r in rows:
-        offset = "(" + ", ".join(f"{v:g}" for v in r["offset_mm"]) + ")"
-        v = r["verdicts"]
-        marks = " ".join(f"{_mark(v[key]):>7}" for key in VERDICTS)
-        lines.append(
-            f"{r['misalignment_deg']:>5g} {r['direction_deg']:>5g} {offset:<18}"
-            f" {r['k_factor']:>4g} | {_run_cells(r['estimator'])} |"
-            f" {r['admittance']['gain']:>6g} {_run_cells(r['admittance'])} | {marks}"
-        )
-    fails = []
-    for r in rows:
-        v, e, a = r["verdicts"], r["estimator"], r["admittance"]
-        why = []
-        if v["completed"] is False:
-            why.append(f"estimator did not complete ({e['status']}: {e.get('reason')})")
-        if v["final"] is False:
-            why.append(f"final {_num(_final(e), '.5f')}° > {TARGET_FINAL_DEG:g}°")
-        if v["lateral"] is False:
-            lat = _final(e, "lateral_force_final_N")
-            why.append(f"lateral {_num(lat, '.4f')} N > {TARGET_LATERAL_N:g} N")
-        completed = e["status"] == "completed"
-        if v["not_worse"] is False and completed:
-            why.append(
-                f"final {_num(_final(e), '.5f')}° worse than admittance"
-                f" {_num(_final(a), '.5f')}° ({a['status']})"
-            )
-        t_est = _final(e, "convergence_time_s")
-        t_adm = _num(_final(a, "convergence_time_s"), ".2f")
-        if v["faster"] is False and completed and t_est is None:
-            why.append(f"did not converge (0.1°); admittance {t_adm} s ({a['status']})")
-        elif v["faster"] is False and completed:
-            why.append(
-                f"converged at {t_est:.2f} s, admittance {t_adm} s ({a['status']}): not"
-                f" {TARGET_SPEEDUP:g}× faster"
-            )
-        if not completed and e["status"] != "refused":
-            why.append("not compared with the admittance (the estimator did not complete)")
-        if why:
-            fails.append(f"FAIL {_where(r)}: " + "; ".join(why))
-    notes = [
-        f"note {_where(r)}: {mode} {o['status']}: {o.get('reason')}"
-        for r in rows
-        for mode, o in (("estimator", r["estimator"]), ("admittance", r["admittance"]))
-        if o["status"] in ("refused", "error")
-    ]
-    if fails or notes:
-        lines.append("")
-        lines += fails + notes
-    s = result["summary"]
-    lines.append("")
-    statuses = ", ".join(f"{k} {v}" for k, v in sorted(s["estimator_status"].items()))
-    lines.append(f"summary: {s['rows']} estimator rows ({statuses})")
-    for key, label in VERDICTS.items():
-        c = s["counts"][key]
-        na = f" ({c['not_applicable']} n/a)" if c["not_applicable"] else ""
-        lines.append(f"  {label}: {c['passed']}/{s['rows'] - c['not_applicable']} pass{na}")
-    for key, label, spec, unit in (
-        ("worst_final_deg", "worst estimator final misalignment (runs that servoed)", ".5f", "°"),
-        ("worst_lateral_N", "worst estimator final lateral force (runs that servoed)", ".4f", " N"),
-    ):
-        w = s[key]
-        text = "n/a" if w is None else f"{format(w['value'], spec)}{unit} ({_where(w['at'])})"
-        lines.append(f"  {label}: {text}")
-    verdict = "every row passes" if s["all_passed"] else "FAIL: not every row passes"
-    lines.append(f"  {verdict}")
-    lines.append(f"benchmark wall time {result['wall_time_s']:.1f} s")
-    return "\n".join(lines)
-
-
-# -- files -------------------------------------------------------------------------------------
-
-CSV_RUN_KEYS = (
-    "status",
-    "reason",
-    "misalignment_initial_deg",
-    "misalignment_final_deg",
-    "lateral_force_final_N",
-    "convergence_time_s",
-    "turns",
-    "peak_torque_Nm",
-    "joint_limit_violations",
-    "qp_failures",
-    "wall_s",
-)
-
-
-def output_paths(out_dir: str | Path) -> list[Path]:
-    """The files :func:`write_outputs` writes into ``out_dir``."""
-    out = Path(out_dir)
-    return [out / f"{OUTPUT_STEM}.json", out / f"{OUTPUT_STEM}.csv"]
-
-
-def _csv_row(r: dict[str, Any]) -> dict[str, Any]:
-    row: dict[str, Any] = {
-        "misalignment_deg": r["misalignment_deg"],
-        "direction_deg": r["direction_deg"],
-        "offset_x_mm": r["offset_mm"][0],
-        "offset_y_mm": r["offset_mm"][1],
-        "offset_z_mm": r["offset_mm"][2],
-        "k_factor": r["k_factor"],
-        "admittance_gain": r["admittance"]["gain"],
-    }
-    for prefix, o in (("est", r["estimator"]), ("adm", r["admittance"])):
-        metrics = o.get("metrics") or {}
-        for key in CSV_RUN_KEYS:
-            row[f"{prefix}_{key}"] = o.get(key) if key in o else metrics.get(key)
-    for key, value in r["verdicts"].items():
-        row[f"ok_{key}"] = "" if value is None else value
-    return row
-
-
-def write_outputs(result: dict[str, Any], out_dir: str | Path, force: bool = False) -> list[Path]:
-    """Write ``envelope_benchmark.json`` (the whole result) and ``.csv`` (one row per point)
-    into ``out_dir`` (created); refuses to overwrite an existing file unless ``force``."""
-    paths = output_paths(out_dir)
-    existing = [p for p in paths if p.exists()]
-    if existing and not force:
-        raise FileExistsError(
-            f"{', '.join(map(str, existing))} exist(s); give another directory or --force"
-        )
-    paths[0].parent.mkdir(parents=True, exist_ok=True)
-    paths[0].write_text(json.dumps(result, indent=2, allow_nan=False) + "\n", encoding="utf-8")
-    rows = [_csv_row(r) for r in result["rows"]]
-    with open(paths[1], "w", newline="", encoding="utf-8") as handle:
-        writer = csv.DictWriter(handle, fieldnames=list(rows[0]))
-        writer.writeheader()
-        writer.writerows(rows)
-    return paths

@@ -41,21 +41,15 @@ Everything is SI and radians inside; ``*_deg`` and ``*_pct`` keys are the only e
 
 from __future__ import annotations
 
-import csv
 import gc
-import json
 import math
-import os
-import platform
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, replace
-from importlib import metadata
-from pathlib import Path
 from typing import Any
 
 import numpy as np
-from numpy.typing import ArrayLike, NDArray
+from numpy.typing import NDArray
 
 from align_ctrl.analysis import n_tilde_from_z_gripper
 from align_ctrl.config import AlignConfig
@@ -67,26 +61,15 @@ from align_ctrl.estimator import (
     WrenchSample,
 )
 from align_ctrl.model import ValveContact, wrap_angle
+from sim.bench.reference_methods import (
+    circle_fit_misalignment,
+    crlb_direction_std,
+    reported_z_gripper,
+)
+from sim.bench.report import machine_info, timing_stats
 from sim.turning import simulate_turn
 
-__all__ = [
-    "BenchConfig",
-    "Trial",
-    "circle_fit_kasa",
-    "circle_fit_misalignment",
-    "crlb_direction_std",
-    "format_report",
-    "full_config",
-    "machine_info",
-    "make_trials",
-    "quick_config",
-    "reported_z_gripper",
-    "run_benchmark",
-    "tau_xy_at_theta",
-    "write_outputs",
-]
-
-OUTPUT_STEM = "estimator_benchmark"
+__all__ = ["BenchConfig", "Trial", "full_config", "make_trials", "quick_config", "run_benchmark"]
 
 
 def _paper_contact() -> ValveContact:
@@ -216,116 +199,6 @@ def make_trials(config: BenchConfig) -> list[Trial]:
                 )
             )
     return trials
-
-
-# -- methods (b), (c), (d) ---------------------------------------------------------------------
-
-
-def circle_fit_kasa(points_xy: ArrayLike) -> tuple[NDArray[np.float64], float]:
-    """Kåsa's algebraic circle fit: least squares of x² + y² = 2a x + 2b y + c.
-
-    ``points_xy`` (N, 2), N ≥ 3, in any unit; returns the centre (2,) and radius in that unit.
-    The points are centred and scaled first, so the normal equations stay well conditioned.
-    """
-    p = np.asarray(points_xy, dtype=float)
-    if p.ndim != 2 or p.shape[1] != 2 or p.shape[0] < 3:
-        raise ValueError(f"points_xy must have shape (N >= 3, 2); got {p.shape}")
-    mean = p.mean(axis=0)
-    d = p - mean
-    scale = math.sqrt(float(np.mean(np.sum(d * d, axis=1)))) or 1.0
-    u = d / scale
-    A = np.column_stack([u, np.ones(len(u))])
-    sol = np.linalg.lstsq(A, np.sum(u * u, axis=1), rcond=None)[0]
-    centre_u = 0.5 * sol[:2]
-    radius_u = math.sqrt(max(float(sol[2] + centre_u @ centre_u), 0.0))
-    return mean + scale * centre_u, scale * radius_u
-
-
-def circle_fit_misalignment(tau_xy_Nm: ArrayLike, torque_scale_Nm: float) -> NDArray[np.float64]:
-    """n from the circle through the τ_x–τ_y points (θ-blind, bias ignored), dimensionless.
-
-    First-order model: the loop is a circle of diameter K|n| through the origin centred on
-    (K/2)·(n rotated by −90°), so n = (2/K)·(centre rotated by +90°) = (2/K)(−c_y, c_x).
-    """
-    centre, _ = circle_fit_kasa(tau_xy_Nm)
-    return (2.0 / torque_scale_Nm) * np.array([-centre[1], centre[0]])
-
-
-def tau_xy_at_theta(
-    model: ValveContact, theta: ArrayLike, n1: float, n2: float
-) -> NDArray[np.float64]:
-    """τ_x, τ_y (N·m, {V}) of the exact model at the gripper angles ``theta`` (rad), shape (N, 2).
-
-    The valve angle is solved from θ = θ*(α) by the same fixed point as the simulator (the
-    contraction factor is O(|n|²)), so this is the noise-free sample stream of
-    :func:`sim.turning.simulate_turn` without friction.
-    """
-    th = np.asarray(theta, dtype=float)
-    alpha = th.copy()
-    for _ in range(8):
-        alpha = alpha + (th - model.theta_star(alpha, n1, n2))
-    return model.wrench_at(alpha, th, n1, n2)[1][..., :2]
-
-
-def crlb_direction_std(
-    model: ValveContact,
-    theta: ArrayLike,
-    n_valve: ArrayLike,
-    torque_noise_Nm: float,
-    indices: Sequence[int],
-) -> NDArray[np.float64]:
-    """Cramér–Rao bound on the std of the direction of n (rad) from samples 0..i, i in indices.
-
-    Parameters (n1, n2, b_x, b_y) with K known; white noise ``torque_noise_Nm`` per axis on
-    τ_x, τ_y; Gᵢ by central differences of :func:`tau_xy_at_theta` (step 1e-6 in n).
-    """
-    th = np.asarray(theta, dtype=float)
-    n = np.asarray(n_valve, dtype=float)
-    G = np.zeros((th.size, 2, 4))
-    step = 1e-6
-    for j in range(2):
-        d = np.zeros(2)
-        d[j] = step
-        plus = tau_xy_at_theta(model, th, *(n + d))
-        minus = tau_xy_at_theta(model, th, *(n - d))
-        G[:, :, j] = (plus - minus) / (2.0 * step)
-    G[:, 0, 2] = G[:, 1, 3] = 1.0
-    info = np.cumsum(np.einsum("nap,naq->npq", G, G), axis=0)[list(indices)]
-    info /= torque_noise_Nm**2
-    norm = float(np.hypot(*n))
-    perp = np.array([-n[1], n[0]]) / norm
-    out = []
-    for J in info:
-        cov_n = np.linalg.inv(J)[:2, :2]
-        out.append(math.sqrt(float(perp @ cov_n @ perp)) / norm)
-    return np.array(out)
-
-
-def _rotation(axis: ArrayLike, angle_rad: float) -> NDArray[np.float64]:
-    """Rotation matrix about the unit ``axis`` by ``angle_rad`` (Rodrigues)."""
-    a = np.asarray(axis, dtype=float)
-    a = a / np.linalg.norm(a)
-    skew = np.array([[0.0, -a[2], a[1]], [a[2], 0.0, -a[0]], [-a[1], a[0], 0.0]])
-    return np.eye(3) + math.sin(angle_rad) * skew + (1.0 - math.cos(angle_rad)) * skew @ skew
-
-
-def reported_z_gripper(
-    z_true_base: ArrayLike,
-    calibration_axis_base: ArrayLike,
-    calibration_error_rad: float,
-    noise_rad: float,
-    rng: np.random.Generator,
-) -> NDArray[np.float64]:
-    """The robot's reported z_G (unit, base frame): the true one rotated by a constant
-    calibration error about ``calibration_axis_base``, plus white noise of ``noise_rad`` per
-    tangential axis (isotropic Gaussian added, then normalised)."""
-    z = (
-        np.asarray(z_true_base, dtype=float)
-        @ _rotation(calibration_axis_base, calibration_error_rad).T
-    )
-    if noise_rad > 0:
-        z = z + noise_rad * rng.standard_normal(z.shape)
-    return z / np.linalg.norm(z, axis=-1, keepdims=True)
 
 
 # -- method (a) ----------------------------------------------------------------------------------
@@ -511,24 +384,7 @@ def _z_noise_sweep(config: BenchConfig, trials: Sequence[Trial]) -> list[dict[st
     return rows
 
 
-# -- cost ---------------------------------------------------------------------------------------
-
-
-def timing_stats(values_us: NDArray) -> dict[str, float] | None:
-    """Median, p90, p99, max and mean of durations in µs (non-finite values dropped)."""
-    us = np.asarray(values_us, dtype=float)
-    us = us[np.isfinite(us)]
-    if us.size == 0:
-        return None
-    p50, p90, p99 = np.percentile(us, [50, 90, 99])
-    return {
-        "calls": int(us.size),
-        "median_us": float(p50),
-        "p90_us": float(p90),
-        "p99_us": float(p99),
-        "max_us": float(us.max()),
-        "mean_us": float(us.mean()),
-    }
+# -- cost -------------------------------------------------------------------------------------
 
 
 def _time_costs(config: BenchConfig) -> dict[str, Any]:
@@ -604,108 +460,69 @@ def _time_costs(config: BenchConfig) -> dict[str, Any]:
     }
 
 
-# -- summary ------------------------------------------------------------------------------------
+# -- summary ----------------------------------------------------------------------------------
 
 
-def machine_info() -> dict[str, Any]:
-    """Platform, CPU, Python and library versions (``None`` for what is not installed)."""
-    cpu = platform.processor() or None
-    try:
-        with open("/proc/cpuinfo", encoding="utf-8") as handle:
-            for line in handle:
-                if line.startswith("model name"):
-                    cpu = line.split(":", 1)[1].strip()
-                    break
-    except OSError:
-        pass
-    versions: dict[str, str | None] = {}
-    for dist in ("align-ctrl", "numpy", "matplotlib", "pin"):
-        try:
-            versions[dist] = metadata.version(dist)
-        except metadata.PackageNotFoundError:
-            versions[dist] = None
-    try:
-        usable = len(os.sched_getaffinity(0))
-    except AttributeError:
-        usable = None
-    return {
-        "platform": platform.platform(),
-        "machine": platform.machine(),
-        "cpu": cpu,
-        "cpu_count": os.cpu_count(),
-        "cpu_usable": usable,
-        "python": f"{platform.python_implementation()} {platform.python_version()}",
-        "versions": versions,
-    }
-
-
-def _median_abs_deg(values_rad: Sequence[float]) -> float:
+def _median_abs_deg(values_rad: NDArray) -> float:
     return math.degrees(float(np.median(np.abs(values_rad))))
 
 
-def _rms_deg(values_rad: Sequence[float]) -> float:
-    return math.degrees(math.sqrt(float(np.mean(np.square(values_rad)))))
+def _median_deg(values_rad: NDArray) -> float:
+    return math.degrees(float(np.median(values_rad)))
+
+
+def _median_abs_pct(values: NDArray) -> float:
+    return 100.0 * float(np.median(np.abs(values)))
+
+
+def _rms(values: NDArray) -> float:
+    return float(np.sqrt(np.mean(np.square(values))))
 
 
 def _summarise(config: BenchConfig, per_trial: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
+    """One row per fraction of a turn: the medians and RMS over the trials."""
     rows = []
     for k, fraction in enumerate(config.fractions):
 
-        def column(method: str, key: str, k: int = k) -> NDArray:
+        def col(method: str, key: str, k: int = k) -> NDArray:
             return np.array([t[method][key][k] for t in per_trial], dtype=float)
 
         crlb = np.array([t["crlb_dir_std_rad"][k] for t in per_trial])
-        a_err, a_std = column("a_k_known", "dir_err_rad"), column("a_k_known", "dir_std_rad")
-        d_err, d_std = column("a_k_drawn", "dir_err_rad"), column("a_k_drawn", "dir_std_rad")
+        a_err, a_std = col("a_k_known", "dir_err_rad"), col("a_k_known", "dir_std_rad")
+        d_err, d_std = col("a_k_drawn", "dir_err_rad"), col("a_k_drawn", "dir_std_rad")
+        d_mag_z = col("a_k_drawn", "mag_err_rel") / col("a_k_drawn", "mag_std_rel")
+        alarms = sum(col(m, "alarm").sum() for m in ("a_k_known", "a_k_default", "a_k_drawn"))
         rows.append(
             {
                 "fraction_of_turn": fraction,
                 "samples": config.checkpoint_indices[k] + 1,
                 "a_dir_err_median_deg": _median_abs_deg(a_err),
-                "a_dir_err_rms_deg": _rms_deg(a_err),
-                "b_dir_err_median_deg": _median_abs_deg(column("b_circle", "dir_err_rad")),
-                "c_dir_err_median_deg": _median_abs_deg(column("c_kinematic", "dir_err_rad")),
-                "crlb_dir_std_rms_deg": _rms_deg(crlb),
-                "a_rms_over_crlb": float(np.sqrt(np.mean(a_err**2) / np.mean(crlb**2))),
-                "a_dir_std_reported_median_deg": math.degrees(float(np.median(a_std))),
-                "a_z_rms": float(np.sqrt(np.mean((a_err / a_std) ** 2))),
-                "a_mag_err_median_pct": 100.0
-                * float(np.median(np.abs(column("a_k_known", "mag_err_rel")))),
-                "a_mag_std_reported_median_pct": 100.0
-                * float(np.median(column("a_k_known", "mag_std_rel"))),
-                "a_default_dir_err_median_deg": _median_abs_deg(
-                    column("a_k_default", "dir_err_rad")
+                "a_dir_err_rms_deg": math.degrees(_rms(a_err)),
+                "b_dir_err_median_deg": _median_abs_deg(col("b_circle", "dir_err_rad")),
+                "c_dir_err_median_deg": _median_abs_deg(col("c_kinematic", "dir_err_rad")),
+                "crlb_dir_std_rms_deg": math.degrees(_rms(crlb)),
+                "a_rms_over_crlb": _rms(a_err) / _rms(crlb),
+                "a_dir_std_reported_median_deg": _median_deg(a_std),
+                "a_z_rms": _rms(a_err / a_std),
+                "a_mag_err_median_pct": _median_abs_pct(col("a_k_known", "mag_err_rel")),
+                "a_mag_std_reported_median_pct": _median_abs_pct(col("a_k_known", "mag_std_rel")),
+                "a_default_dir_err_median_deg": _median_abs_deg(col("a_k_default", "dir_err_rad")),
+                "a_default_dir_std_reported_median_deg": _median_deg(
+                    col("a_k_default", "dir_std_rad")
                 ),
-                "a_default_dir_std_reported_median_deg": math.degrees(
-                    float(np.median(column("a_k_default", "dir_std_rad")))
+                "a_default_mag_err_median_pct": _median_abs_pct(col("a_k_default", "mag_err_rel")),
+                "a_default_mag_std_reported_median_pct": _median_abs_pct(
+                    col("a_k_default", "mag_std_rel")
                 ),
-                "a_default_mag_err_median_pct": 100.0
-                * float(np.median(np.abs(column("a_k_default", "mag_err_rel")))),
-                "a_default_mag_std_reported_median_pct": 100.0
-                * float(np.median(column("a_k_default", "mag_std_rel"))),
-                "a_drawn_dir_err_rms_deg": _rms_deg(d_err),
-                "a_drawn_dir_std_reported_median_deg": math.degrees(float(np.median(d_std))),
-                "a_drawn_z_rms": float(np.sqrt(np.mean((d_err / d_std) ** 2))),
+                "a_drawn_dir_err_rms_deg": math.degrees(_rms(d_err)),
+                "a_drawn_dir_std_reported_median_deg": _median_deg(d_std),
+                "a_drawn_z_rms": _rms(d_err / d_std),
                 "a_drawn_z_within_2": float(np.mean(np.abs(d_err / d_std) <= 2.0)),
-                "a_drawn_mag_z_rms": float(
-                    np.sqrt(
-                        np.mean(
-                            (
-                                column("a_k_drawn", "mag_err_rel")
-                                / column("a_k_drawn", "mag_std_rel")
-                            )
-                            ** 2
-                        )
-                    )
-                ),
-                "b_mag_err_median_pct": 100.0
-                * float(np.median(np.abs(column("b_circle", "mag_err_rel")))),
-                "c_mag_err_median_pct": 100.0
-                * float(np.median(np.abs(column("c_kinematic", "mag_err_rel")))),
-                "a_ready_fraction": float(np.mean(column("a_k_known", "ready"))),
-                "a_alarms": int(
-                    sum(column(m, "alarm").sum() for m in ("a_k_known", "a_k_default", "a_k_drawn"))
-                ),
+                "a_drawn_mag_z_rms": _rms(d_mag_z),
+                "b_mag_err_median_pct": _median_abs_pct(col("b_circle", "mag_err_rel")),
+                "c_mag_err_median_pct": _median_abs_pct(col("c_kinematic", "mag_err_rel")),
+                "a_ready_fraction": float(np.mean(col("a_k_known", "ready"))),
+                "a_alarms": int(alarms),
             }
         )
     return rows
@@ -741,187 +558,3 @@ def run_benchmark(
         "per_trial": per_trial,
         "wall_time_s": time.perf_counter() - started,
     }
-
-
-# -- output ------------------------------------------------------------------------------------
-
-_TABLE = (
-    ("turn", "fraction_of_turn", "{:>5.2f}"),
-    ("(a) est", "a_dir_err_median_deg", "{:>9.2e}"),
-    ("(b) circle", "b_dir_err_median_deg", "{:>10.2e}"),
-    ("(c) kin ñ", "c_dir_err_median_deg", "{:>9.2e}"),
-    ("CRLB std", "crlb_dir_std_rms_deg", "{:>9.2e}"),
-    ("(a) rms", "a_dir_err_rms_deg", "{:>9.2e}"),
-    ("rms/CRLB", "a_rms_over_crlb", "{:>8.2f}"),
-    ("(a) rep std", "a_dir_std_reported_median_deg", "{:>11.2e}"),
-    ("(a) |mag| %", "a_mag_err_median_pct", "{:>11.2e}"),
-)
-_TABLE_2 = (
-    ("turn", "fraction_of_turn", "{:>5.2f}"),
-    ("rep mag std %", "a_mag_std_reported_median_pct", "{:>13.3g}"),
-    ("k? |mag| %", "a_default_mag_err_median_pct", "{:>10.2e}"),
-    ("k? mag std %", "a_default_mag_std_reported_median_pct", "{:>12.3g}"),
-    ("k? rep std", "a_default_dir_std_reported_median_deg", "{:>10.2e}"),
-    ("z rms", "a_z_rms", "{:>6.3f}"),
-    ("k~ rms", "a_drawn_dir_err_rms_deg", "{:>9.2e}"),
-    ("k~ rep std", "a_drawn_dir_std_reported_median_deg", "{:>10.2e}"),
-    ("k~ z rms", "a_drawn_z_rms", "{:>8.2f}"),
-    ("k~ |z|≤2", "a_drawn_z_within_2", "{:>8.2f}"),
-    ("(b) |mag| %", "b_mag_err_median_pct", "{:>11.3g}"),
-    ("(c) |mag| %", "c_mag_err_median_pct", "{:>11.3g}"),
-)
-
-
-def _table(rows: Sequence[dict[str, Any]], columns) -> list[str]:
-    widths = [max(len(title), len(fmt.format(0.0))) for title, _, fmt in columns]
-    lines = ["  ".join(title.rjust(w) for (title, _, _), w in zip(columns, widths, strict=True))]
-    for row in rows:
-        cells = [
-            fmt.format(row[key]).rjust(w) for (_, key, fmt), w in zip(columns, widths, strict=True)
-        ]
-        lines.append("  ".join(cells))
-    return lines
-
-
-def _timing_line(name: str, stats: dict[str, float] | None) -> str:
-    if stats is None:
-        return f"  {name}: (no calls)"
-    return (
-        f"  {name}: median {stats['median_us']:.1f} µs, p90 {stats['p90_us']:.1f} µs,"
-        f" p99 {stats['p99_us']:.1f} µs, max {stats['max_us']:.1f} µs ({stats['calls']} calls)"
-    )
-
-
-def format_report(result: dict[str, Any]) -> str:
-    """The human-readable report: machine, the two tables, the z_G sweep, the timing lines."""
-    cfg, m = result["config"], result["machine"]
-    versions = ", ".join(f"{k} {v}" for k, v in m["versions"].items() if v is not None)
-    lines = [
-        f"estimator benchmark: {result['trials']} trials ({cfg['seeds']} seeds ×"
-        f" {cfg['directions']} directions), |n| = tan {cfg['tilt_deg']:g}°,"
-        f" K = {result['torque_scale_Nm']:.2f} N·m, noise {cfg['torque_noise_Nm']:g} N·m,"
-        f" untared bias {cfg['torque_bias_Nm']:g} N·m, {cfg['rate_hz']:g} Hz,"
-        f" {cfg['turn_period_s']:g} s per turn",
-        f"machine: {m['platform']}, {m['cpu']}, {m['cpu_count']} CPUs"
-        f" ({m['cpu_usable']} usable), {m['python']}",
-        f"versions: {versions}",
-        "",
-        "direction error |Δβ| in deg (median over trials unless 'rms'); (a) with k known"
-        f" (torque_scale_rel_std = {cfg['k_known_rel_std']:g})",
-        *_table(result["summary"], _TABLE),
-        "",
-        "magnitude and honesty: 'k?' = default settings (k ±50 %), 'k~' = true k drawn from the"
-        " ±1 % prior; z = error / reported std",
-        *_table(result["summary"], _TABLE_2),
-    ]
-    if result["z_noise_sweep"]:
-        lines += [
-            "",
-            f"(a) fed z_G with white noise (plus the {cfg['calibration_error_deg']:g}° calibration"
-            f" error), at {cfg['fractions'][-1]:g} turn:",
-            "  z noise deg  settings   trials  |Δβ| median deg  |mag| median %  K̂/K median"
-            "  alarmed  raised",
-        ]
-        for row in result["z_noise_sweep"]:
-            cells = [
-                "—" if row[key] is None else f"{row[key]:{fmt}}"
-                for key, fmt in (
-                    ("dir_err_median_deg", ">15.3g"),
-                    ("mag_err_median_pct", ">14.3g"),
-                    ("torque_scale_ratio_median", ">11.3g"),
-                )
-            ]
-            lines.append(
-                f"  {row['z_noise_deg']:>11.1e}  {row['settings']:<9}  {row['trials']:>6d}"
-                f"  {cells[0]:>15}  {cells[1]:>14}  {cells[2]:>11}"
-                f"  {row['alarm_fraction']:>7.2f}  {row['raised_fraction']:>6.2f}"
-            )
-        raised = sorted({m for row in result["z_noise_sweep"] for m in row["raised"]})
-        lines += [f"  update() raised: {m}" for m in raised]
-    timing = result["timing"]
-    lines += [
-        "",
-        f"cost ({timing['input']}; gc enabled: {timing['gc_enabled']}):",
-        _timing_line("(a) update(), every call", timing["update_all"]),
-        _timing_line("(a) update() without refit", timing["update_without_refit"]),
-        _timing_line(
-            f"(a) update() with refit (every {timing['solve_interval']}th)",
-            timing["update_with_refit"],
-        ),
-        _timing_line("(a) estimate() refit", timing["estimate_refit"]),
-        _timing_line(
-            f"(b) circle fit of {timing['circle_fit_batch']['points']} points (batch)",
-            timing["circle_fit_batch"],
-        ),
-        f"benchmark wall time {result['wall_time_s']:.1f} s",
-    ]
-    return "\n".join(lines)
-
-
-def _new_figure(width_in: float, height_in: float):
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-
-    fig = Figure(figsize=(width_in, height_in), layout="constrained")
-    FigureCanvasAgg(fig)
-    return fig
-
-
-def _draw(result: dict[str, Any], path: Path) -> None:
-    rows = result["summary"]
-    x = [r["fraction_of_turn"] for r in rows]
-    fig = _new_figure(11.0, 4.2)
-    ax_dir, ax_mag = fig.subplots(1, 2)
-    series = (
-        ("a_dir_err_rms_deg", "(a) estimator, rms error", "C0", "-o"),
-        ("a_dir_err_median_deg", "(a) estimator, median |error|", "C0", "--."),
-        ("a_dir_std_reported_median_deg", "(a) estimator, reported std", "C0", ":"),
-        ("b_dir_err_median_deg", "(b) circle fit (θ-blind)", "C1", "-s"),
-        ("c_dir_err_median_deg", "(c) mean ñ(z_G), kinematic", "C2", "-^"),
-        ("crlb_dir_std_rms_deg", "(d) Cramér–Rao bound (rms std)", "k", "--"),
-    )
-    for key, label, color, style in series:
-        ax_dir.plot(x, [r[key] for r in rows], style, color=color, label=label)
-    ax_dir.set_title("direction of n")
-    ax_dir.set_ylabel("direction error (deg)")
-    mag = (
-        ("a_mag_err_median_pct", "(a) k known, median |error|", "C0", "-o"),
-        ("a_mag_std_reported_median_pct", "(a) k known, reported std", "C0", ":"),
-        ("a_default_mag_std_reported_median_pct", "(a) default k prior, reported std", "C3", ":"),
-        ("b_mag_err_median_pct", "(b) circle fit", "C1", "-s"),
-        ("c_mag_err_median_pct", "(c) mean ñ(z_G)", "C2", "-^"),
-    )
-    for key, label, color, style in mag:
-        ax_mag.plot(x, [max(r[key], 1e-12) for r in rows], style, color=color, label=label)
-    ax_mag.set_title("magnitude |n|")
-    ax_mag.set_ylabel("relative magnitude error (%)")
-    for ax in (ax_dir, ax_mag):
-        ax.set_xscale("log")
-        ax.set_yscale("log")
-        ax.set_xticks(x, [f"{v:g}" for v in x])
-        ax.set_xlabel("fraction of a turn seen")
-        ax.grid(alpha=0.3, which="both")
-        ax.legend(fontsize=7, loc="best")
-    cfg = result["config"]
-    fig.suptitle(
-        f"estimator benchmark: {result['trials']} trials, |n| = tan {cfg['tilt_deg']:g}°,"
-        f" noise {cfg['torque_noise_Nm']:g} N·m, bias {cfg['torque_bias_Nm']:g} N·m"
-    )
-    fig.savefig(path, dpi=110)
-
-
-def write_outputs(result: dict[str, Any], out_dir: str | Path) -> list[Path]:
-    """Write ``estimator_benchmark.{json,csv,png}`` into ``out_dir`` (created); their paths."""
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    json_path = out / f"{OUTPUT_STEM}.json"
-    json_path.write_text(json.dumps(result, indent=2) + "\n", encoding="utf-8")
-    csv_path = out / f"{OUTPUT_STEM}.csv"
-    rows = result["summary"]
-    with open(csv_path, "w", newline="", encoding="utf-8") as handle:
-        writer = csv.DictWriter(handle, fieldnames=list(rows[0]))
-        writer.writeheader()
-        writer.writerows(rows)
-    png_path = out / f"{OUTPUT_STEM}.png"
-    _draw(result, png_path)
-    return [json_path, csv_path, png_path]

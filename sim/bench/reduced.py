@@ -4,7 +4,7 @@
 path, split into ``processes`` batches (default 2 × 500) run in parallel in ``spawn``-ed
 worker processes, and reports the wall time of each batch (median), the total wall time
 (including starting the workers and importing numpy and the package in them) and the machine
-(:func:`sim.bench.closed_loop.machine_info`). Workers run with one BLAS thread each. Its
+(:func:`sim.bench.report.machine_info`). Workers run with one BLAS thread each. Its
 target: at most 60 s for 1000 points on a 2-core machine.
 
 Run: ``python -m sim.bench.reduced [points] [processes]``.
@@ -23,6 +23,8 @@ from concurrent.futures import ProcessPoolExecutor
 from typing import Any
 
 import numpy as np
+
+from sim.bench.report import machine_info
 
 __all__ = ["bench_points", "bench_reduced"]
 
@@ -67,8 +69,6 @@ def _run_batch(points: list[dict[str, Any]]) -> tuple[float, int]:
 def bench_reduced(points: int = 1000, processes: int = 2, seed: int = 0) -> dict[str, Any]:
     """Time ``points`` one-turn points on the reduced path in ``processes`` equal batches
     (spawned processes); prints and returns the result (times in s)."""
-    from sim.bench.closed_loop import machine_info
-
     if points < 1 or processes < 1:
         raise ValueError("points and processes must be >= 1")
     work = bench_points(points, seed)

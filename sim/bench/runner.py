@@ -30,7 +30,7 @@ import time
 from dataclasses import dataclass, replace
 from typing import Any
 
-from sim.bench.closed_loop import machine_info
+from sim.bench.report import machine_info, report_header
 
 __all__ = ["RunnerBenchConfig", "format_runner_report", "run_runner_benchmark"]
 
@@ -122,14 +122,12 @@ def run_runner_benchmark(config: RunnerBenchConfig | None = None, progress=None)
 
 
 def format_runner_report(result: dict) -> str:
-    m = result["machine"]
-    versions = ", ".join(f"{k} {v}" for k, v in m["versions"].items() if v)
     lines = [
-        f"runner benchmark: closed loop with sim drivers in real time, "
-        f"{result['seconds']:g} s per condition at 1 kHz",
-        f"machine: {m.get('platform')}, {m.get('cpu')}, {m.get('cpu_count')} CPUs, "
-        f"{m.get('python')}",
-        f"versions: {versions}",
+        *report_header(
+            f"runner benchmark: closed loop with sim drivers in real time, "
+            f"{result['seconds']:g} s per condition at 1 kHz",
+            result["machine"],
+        ),
         "",
         f"  {'condition':<24} {'ticks':>7} {'misses':>7} {'late':>8}  "
         f"{'lateness med/p99/max µs':>24}  {'compute med/p99/max µs':>24}  SCHED_FIFO",

@@ -14,6 +14,7 @@ noise (docs/benchmarks.md, docs/sensing.md).
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import math
 import sys
@@ -31,6 +32,19 @@ from align_ctrl.cli.common import (
 # a reason for more than 64 values, and 10,000 seeds (80,000 trials) is a day on this VM.
 MAX_LIST = 64
 MAX_SEEDS = 10_000
+
+
+def _add_json(parser) -> None:
+    parser.add_argument(
+        "--json",
+        action="store_true",
+        help="print the JSON result to stdout (the table then goes to stderr)",
+    )
+
+
+def _add_out_dir(parser, files: str) -> None:
+    parser.add_argument("--out-dir", help=f"write {files} into this directory")
+    add_force_argument(parser, "the files in --out-dir")
 
 
 def add_parser(sub) -> None:
@@ -63,22 +77,14 @@ def add_parser(sub) -> None:
     estimator.add_argument(
         "--quick", action="store_true", help="one seed, shorter timing stream (~15 s)"
     )
-    estimator.add_argument(
-        "--out-dir",
-        help="write estimator_benchmark.json, .csv and .png into this directory",
-    )
+    _add_out_dir(estimator, "estimator_benchmark.json, .csv and .png")
     estimator.add_argument(
         "--seeds",
         type=int,
         default=None,
         help="random seeds, each with 8 directions (default 8, or 1 with --quick)",
     )
-    estimator.add_argument(
-        "--json",
-        action="store_true",
-        help="print the JSON result to stdout (the table then goes to stderr)",
-    )
-    add_force_argument(estimator, "the files in --out-dir")
+    _add_json(estimator)
     estimator.set_defaults(handler=run)
 
     controller = names.add_parser(
@@ -99,16 +105,8 @@ def add_parser(sub) -> None:
         default=10_000,
         help="ticks counted per backend, after 200 warm-up ticks (default 10000 = 10 s)",
     )
-    controller.add_argument(
-        "--out-dir",
-        help="write controller_benchmark.json (summary) and .csv (every tick) into this directory",
-    )
-    controller.add_argument(
-        "--json",
-        action="store_true",
-        help="print the JSON summary to stdout (the table then goes to stderr)",
-    )
-    add_force_argument(controller, "the files in --out-dir")
+    _add_out_dir(controller, "controller_benchmark.json (summary) and .csv (every tick)")
+    _add_json(controller)
     controller.set_defaults(handler=run_controller)
 
     sim = names.add_parser(
@@ -143,11 +141,7 @@ def add_parser(sub) -> None:
         default=3,
         help="rounds over all variants; the report gives medians (default 3)",
     )
-    sim.add_argument(
-        "--json",
-        action="store_true",
-        help="print the JSON result to stdout (the table then goes to stderr)",
-    )
+    _add_json(sim)
     sim.set_defaults(handler=run_sim)
 
     runner = names.add_parser(
@@ -167,7 +161,7 @@ def add_parser(sub) -> None:
         default="both",
         help="which conditions to run (default both)",
     )
-    runner.add_argument("--json", action="store_true", help="JSON to stdout, table to stderr")
+    _add_json(runner)
     runner.set_defaults(handler=run_runner)
 
     envelope = names.add_parser(
@@ -222,17 +216,8 @@ def add_parser(sub) -> None:
         help="processes running points at a time (default: one per usable CPU, never more;"
         " 0: in this process)",
     )
-    envelope.add_argument(
-        "--out-dir", help="write envelope_benchmark.json and .csv into this directory"
-    )
-    envelope.add_argument(
-        "--force", action="store_true", help="overwrite existing files in --out-dir"
-    )
-    envelope.add_argument(
-        "--json",
-        action="store_true",
-        help="print the JSON result to stdout (the table then goes to stderr)",
-    )
+    _add_out_dir(envelope, "envelope_benchmark.json and .csv")
+    _add_json(envelope)
     envelope.set_defaults(handler=run_envelope)
 
     sensing = names.add_parser(
@@ -268,53 +253,60 @@ def add_parser(sub) -> None:
         default=None,
         help="processes running at a time (default: one per usable CPU; 0: in this process)",
     )
-    sensing.add_argument(
-        "--json",
-        action="store_true",
-        help="print the JSON result to stdout (the table then goes to stderr)",
-    )
+    _add_json(sensing)
     sensing.set_defaults(handler=run_sensing)
 
 
-def _out_dir(
-    value: str | None, stem: str | None = None, force: bool = False, suffixes: tuple = ()
-) -> Path | None:
+def _progress(line: str) -> None:
+    print(line, file=sys.stderr)
+
+
+def _out_dir(args: argparse.Namespace, paths) -> Path | None:
     """--out-dir checked before the benchmark runs: a folder that can be written (created),
-    without the benchmark's files ``stem`` + ``suffixes`` unless ``force``."""
-    if value is None:
+    without the benchmark's files ``paths(folder)`` unless --force."""
+    if args.out_dir is None:
         return None
-    out_dir = output_folder(value, "--out-dir")
-    existing = [out_dir / f"{stem}{s}" for s in suffixes if (out_dir / f"{stem}{s}").exists()]
-    if existing and not force:
+    out_dir = output_folder(args.out_dir, "--out-dir")
+    existing = [p for p in paths(out_dir) if p.exists()]
+    if existing and not args.force:
         raise UsageError(
-            f"--out-dir {value!r}: {', '.join(map(str, existing))} exist(s); give another"
+            f"--out-dir {args.out_dir!r}: {', '.join(map(str, existing))} exist(s); give another"
             " directory or --force"
         )
     return out_dir
 
 
+def _files(stem: str, suffixes: tuple[str, ...]):
+    return lambda folder: [folder / f"{stem}{s}" for s in suffixes]
+
+
+def _finish(args, text: str, result: dict, out_dir=None, write=None, **dumps) -> int:
+    """The report on stdout (on stderr with --json, which puts the JSON result on stdout),
+    the files ``write(result, out_dir)`` wrote; exit code 0."""
+    report = sys.stderr if args.json else sys.stdout
+    print(text, file=report)
+    if out_dir is not None:
+        print("wrote " + ", ".join(str(p) for p in write(result, out_dir)), file=report)
+    if args.json:
+        print(json.dumps(result, indent=2, **dumps))
+    return 0
+
+
 def run(args: argparse.Namespace) -> int:
     if args.seeds is not None and not 1 <= args.seeds <= MAX_SEEDS:
         raise UsageError(f"--seeds {args.seeds}: use 1 to {MAX_SEEDS} seeds")
-    from sim.bench import estimator
+    from sim.bench import estimator, estimator_report
 
-    out_dir = _out_dir(args.out_dir, estimator.OUTPUT_STEM, args.force, (".json", ".csv", ".png"))
-
+    files = _files(estimator_report.OUTPUT_STEM, estimator_report.OUTPUT_SUFFIXES)
+    out_dir = _out_dir(args, files)
     config = estimator.quick_config(args.seeds) if args.quick else estimator.full_config(args.seeds)
-    report = sys.stderr if args.json else sys.stdout
-    print(
+    _progress(
         f"bench estimator: {config.seeds * config.directions} trials"
-        f" ({'quick' if args.quick else 'full'} mode)",
-        file=sys.stderr,
+        f" ({'quick' if args.quick else 'full'} mode)"
     )
-    result = estimator.run_benchmark(config, progress=lambda line: print(line, file=sys.stderr))
-    print(estimator.format_report(result), file=report)
-    if out_dir is not None:
-        paths = estimator.write_outputs(result, out_dir)
-        print("wrote " + ", ".join(str(p) for p in paths), file=report)
-    if args.json:
-        print(json.dumps(result, indent=2))
-    return 0
+    result = estimator.run_benchmark(config, progress=_progress)
+    text = estimator_report.format_report(result)
+    return _finish(args, text, result, out_dir, estimator_report.write_outputs)
 
 
 def run_controller(args: argparse.Namespace) -> int:
@@ -322,53 +314,35 @@ def run_controller(args: argparse.Namespace) -> int:
         raise UsageError(f"--ticks {args.ticks}: give 1 to 1000000 ticks")
     from sim.bench import closed_loop
 
-    out_dir = _out_dir(args.out_dir, closed_loop.OUTPUT_STEM, args.force, (".json", ".csv"))
-
+    out_dir = _out_dir(args, _files(closed_loop.OUTPUT_STEM, closed_loop.OUTPUT_SUFFIXES))
     config = closed_loop.ControllerBenchConfig(ticks=args.ticks)
-    report = sys.stderr if args.json else sys.stdout
-    print(
+    _progress(
         f"bench controller: {config.warmup_ticks} + {config.ticks} ticks per backend,"
-        f" backends {', '.join(config.backends)}",
-        file=sys.stderr,
+        f" backends {', '.join(config.backends)}"
     )
-    result = closed_loop.run_controller_benchmark(
-        config, progress=lambda line: print(line, file=sys.stderr)
+    result = closed_loop.run_controller_benchmark(config, progress=_progress)
+    summary = {k: v for k, v in result.items() if k != "samples"}
+    text = closed_loop.format_controller_report(result)
+    return _finish(
+        args, text, summary, out_dir, lambda _, d: closed_loop.write_controller_outputs(result, d)
     )
-    print(closed_loop.format_controller_report(result), file=report)
-    if out_dir is not None:
-        paths = closed_loop.write_controller_outputs(result, out_dir)
-        print("wrote " + ", ".join(str(p) for p in paths), file=report)
-    if args.json:
-        print(json.dumps({k: v for k, v in result.items() if k != "samples"}, indent=2))
-    return 0
 
 
 def run_sim(args: argparse.Namespace) -> int:
     if not (math.isfinite(args.turns) and 0 < args.turns <= 20):
         raise UsageError(f"--turns {args.turns}: give a number of turns in (0, 20]")
-
     if not 1 <= args.repeats <= 50:
         raise UsageError(f"--repeats {args.repeats}: give a number of rounds in [1, 50]")
-
     worlds = _worlds(args.worlds)
+    from sim.bench import sim_speed
 
-    from sim.bench import closed_loop
-
-    config = closed_loop.SimBenchConfig(turns=args.turns, repeats=args.repeats, worlds=worlds)
-    report = sys.stderr if args.json else sys.stdout
-    count = len(closed_loop.sim_variants(config))
-    print(
-        f"bench sim: {config.turns:g} turn(s) per run, {count} variants × worlds"
-        f" {', '.join(config.worlds)}, {config.repeats} rounds",
-        file=sys.stderr,
+    config = sim_speed.SimBenchConfig(turns=args.turns, repeats=args.repeats, worlds=worlds)
+    _progress(
+        f"bench sim: {config.turns:g} turn(s) per run, {len(sim_speed.sim_variants(config))}"
+        f" variants × worlds {', '.join(config.worlds)}, {config.repeats} rounds"
     )
-    result = closed_loop.run_sim_benchmark(
-        config, progress=lambda line: print(line, file=sys.stderr)
-    )
-    print(closed_loop.format_sim_report(result), file=report)
-    if args.json:
-        print(json.dumps(result, indent=2))
-    return 0
+    result = sim_speed.run_sim_benchmark(config, progress=_progress)
+    return _finish(args, sim_speed.format_sim_report(result), result)
 
 
 def _worlds(value: str) -> tuple[str, ...]:
@@ -406,18 +380,13 @@ def _worlds(value: str) -> tuple[str, ...]:
 def run_runner(args: argparse.Namespace) -> int:
     if not (math.isfinite(args.seconds) and 0 < args.seconds <= 3600):
         raise UsageError(f"--seconds {args.seconds}: give seconds in (0, 3600]")
-
     from sim.bench import runner
 
     conditions = ("alone", "cpu load") if args.condition == "both" else (args.condition,)
     config = runner.RunnerBenchConfig(seconds=args.seconds, conditions=conditions)
-    report = sys.stderr if args.json else sys.stdout
-    print(f"bench runner: {', '.join(conditions)}; {config.seconds:g} s each", file=sys.stderr)
-    result = runner.run_runner_benchmark(config, progress=lambda line: print(line, file=sys.stderr))
-    print(runner.format_runner_report(result), file=report)
-    if args.json:
-        print(json.dumps(result, indent=2, default=str))
-    return 0
+    _progress(f"bench runner: {', '.join(conditions)}; {config.seconds:g} s each")
+    result = runner.run_runner_benchmark(config, progress=_progress)
+    return _finish(args, runner.format_runner_report(result), result, default=str)
 
 
 def _floats(value: str | None, flag: str, unique: bool = True) -> tuple[float, ...] | None:
@@ -462,27 +431,34 @@ def _offsets(value: str | None, base) -> tuple[tuple[float, float, float], ...] 
     return tuple(out)
 
 
-def run_envelope(args: argparse.Namespace) -> int:
-    from sim.bench import envelope
-    from sim.closed_loop import sensor_transport
-
+def _workers(args: argparse.Namespace) -> None:
     if args.workers is not None and args.workers < 0:
         raise UsageError(f"--workers {args.workers}: give 0 (this process) or more")
+
+
+def _grid(args: argparse.Namespace, names: tuple[tuple[str, str, str], ...]) -> dict:
+    """The list options given, parsed: {key: values} for each (attribute, flag, key)."""
+    grid = {}
+    for name, flag, key in names:
+        values = _floats(getattr(args, name), flag)
+        if values is not None:
+            grid[key] = values
+    return grid
+
+
+def run_envelope(args: argparse.Namespace) -> int:
+    from sim.bench import envelope, envelope_report
+    from sim.closed_loop import sensor_transport
+
+    _workers(args)
     base = load_effective(args).config
     try:
         sensor_transport(base)
     except ValueError as error:
         raise UsageError(str(error)) from None
     grid = envelope.quick_grid() if args.quick else {}
-    for name, flag in (
-        ("misalignments_deg", "--misalignments-deg"),
-        ("directions_deg", "--directions-deg"),
-        ("k_factors", "--k-factors"),
-        ("admittance_gains", "--admittance-gains"),
-    ):
-        values = _floats(getattr(args, name), flag)
-        if values is not None:
-            grid[name] = values
+    names = ("misalignments_deg", "directions_deg", "k_factors", "admittance_gains")
+    grid |= _grid(args, tuple((n, "--" + n.replace("_", "-"), n) for n in names))
     offsets = _offsets(args.offsets_mm, base)
     if offsets is not None:
         grid["offsets_m"] = offsets
@@ -492,63 +468,41 @@ def run_envelope(args: argparse.Namespace) -> int:
         raise UsageError(f"--k-factors {args.k_factors}: each factor must be > 0")
     if any(g < 0 for g in grid.get("admittance_gains", ())):
         raise UsageError(f"--admittance-gains {args.admittance_gains}: each gain must be >= 0")
-    out_dir = _out_dir(args.out_dir)
-    if out_dir is not None and not args.force:
-        existing = [p for p in envelope.output_paths(out_dir) if p.exists()]
-        if existing:
-            raise UsageError(
-                f"--out-dir {args.out_dir!r}: {', '.join(map(str, existing))} exist(s);"
-                " give another directory or --force"
-            )
+    out_dir = _out_dir(args, envelope_report.output_paths)
     workers = args.workers
     cpus = envelope.usable_cpus()
     if workers is not None and workers > cpus:
-        print(
-            f"bench envelope: --workers {workers} > {cpus} usable CPUs; using {cpus}",
-            file=sys.stderr,
-        )
+        _progress(f"bench envelope: --workers {workers} > {cpus} usable CPUs; using {cpus}")
         workers = cpus
     config = envelope.EnvelopeConfig(base=base, workers=workers, **grid)
-    report = sys.stderr if args.json else sys.stdout
     if not math.isclose(base.contact.k, base.world.contact.k):
-        print(
+        _progress(
             f"bench envelope: note: the base's contact.k = {base.contact.k:g} is replaced by"
-            f" factor × world.contact.k = {base.world.contact.k:g} × {config.k_factors}",
-            file=sys.stderr,
+            f" factor × world.contact.k = {base.world.contact.k:g} × {config.k_factors}"
         )
-    result = envelope.run_envelope(config, progress=lambda line: print(line, file=sys.stderr))
-    print(envelope.format_report(result), file=report)
-    if out_dir is not None:
-        paths = envelope.write_outputs(result, out_dir, force=args.force)
-        print("wrote " + ", ".join(str(p) for p in paths), file=report)
-    if args.json:
-        print(json.dumps(result, indent=2, allow_nan=False))
-    return 0
+    result = envelope.run_envelope(config, progress=_progress)
+    write = functools.partial(envelope_report.write_outputs, force=args.force)
+    text = envelope_report.format_report(result)
+    return _finish(args, text, result, out_dir, write, allow_nan=False)
 
 
 def run_sensing(args: argparse.Namespace) -> int:
     from sim.bench import sensing
 
-    if args.workers is not None and args.workers < 0:
-        raise UsageError(f"--workers {args.workers}: give 0 (this process) or more")
+    _workers(args)
     base = load_effective(args).config
-    grid = {}
-    for name, flag, key in (
-        ("directions_deg", "--directions-deg", "directions_deg"),
-        ("noises_nm", "--noises-nm", "noises_Nm"),
-        ("drift_factors", "--drift-factors", "drift_factors"),
-    ):
-        values = _floats(getattr(args, name), flag)
-        if values is not None:
-            grid[key] = values
+    grid = _grid(
+        args,
+        (
+            ("directions_deg", "--directions-deg", "directions_deg"),
+            ("noises_nm", "--noises-nm", "noises_Nm"),
+            ("drift_factors", "--drift-factors", "drift_factors"),
+        ),
+    )
     if any(not 0 <= v <= 5 for v in grid.get("noises_Nm", ())):
         raise UsageError(f"--noises-nm {args.noises_nm}: each std in 0 to 5 N·m")
     if any(not 0 <= v <= 50 for v in grid.get("drift_factors", ())):
         raise UsageError(f"--drift-factors {args.drift_factors}: each factor in 0 to 50")
     config = sensing.SensingBenchConfig(base=base, workers=args.workers, **grid)
-    report = sys.stderr if args.json else sys.stdout
-    result = sensing.run_sensing_benchmark(config, lambda text: print(text, file=sys.stderr))
-    print(sensing.format_report(result), file=report)
-    if args.json:
-        print(json.dumps(result, indent=2, default=str))
-    return 0
+    result = sensing.run_sensing_benchmark(config, _progress)
+    return _finish(args, sensing.format_report(result), result, default=str)

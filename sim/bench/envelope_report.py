@@ -1,0 +1,225 @@
+"""The envelope benchmark's report: the gain tuning, the table, the FAIL lines, the summary, and
+its files (``envelope_benchmark.json``, the whole result; ``.csv``, one row per point)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+from sim.bench.envelope import (
+    TARGET_FINAL_DEG,
+    TARGET_LATERAL_N,
+    TARGET_SPEEDUP,
+    VERDICTS,
+    figure,
+    point_text,
+)
+from sim.bench.report import report_header, write_csv, write_json
+
+__all__ = ["CSV_RUN_KEYS", "OUTPUT_STEM", "format_report", "output_paths", "write_outputs"]
+
+OUTPUT_STEM = "envelope_benchmark"
+
+
+def _num(value: float | None, spec: str) -> str:
+    return "n/a" if value is None else format(value, spec)
+
+
+def _short(text: str | None, width: int) -> str:
+    text = text or ""
+    return text if len(text) <= width else text[: width - 1] + "…"
+
+
+def _stop_cell(o: dict[str, Any], width: int) -> str:
+    status = o["status"]
+    if status == "completed":
+        return "no"
+    prefix = {"stopped": "yes: ", "refused": "refused: ", "error": "error: "}.get(status, "")
+    return _short(prefix + (o.get("reason") or status), width)
+
+
+def _mark(value: bool | None) -> str:
+    return "n/a" if value is None else ("ok" if value else "FAIL")
+
+
+_STOP_WIDTH = 30
+
+
+def _run_cells(o: dict[str, Any]) -> str:
+    return (
+        f"{_num(figure(o), '.5f'):>9} {_num(figure(o, 'lateral_force_final_N'), '.4f'):>7}"
+        f" {_num(figure(o, 'convergence_time_s'), '.2f'):>6}"
+        f"  {_stop_cell(o, _STOP_WIDTH):<{_STOP_WIDTH}}"
+    )
+
+
+def format_report(result: dict[str, Any]) -> str:
+    """Header (scenario, machine, versions), the gain tuning, the table, FAIL lines, summary."""
+    cfg = result["config"]
+    rows = result["rows"]
+    n = (len(cfg["misalignments_deg"]), len(cfg["directions_deg"]), len(cfg["offsets_mm"]))
+    changes = cfg["base_changes"]
+    changed = ", ".join(f"{k} = {v!r}" for k, v in changes.items()) if changes else "none"
+    lines = report_header(
+        f"envelope benchmark: {n[0]} misalignment(s) × {n[1]} direction(s) ×"
+        f" {n[2]} offset(s) × {len(cfg['k_factors'])} k factor(s) = {len(rows)} points;"
+        f" estimator vs best admittance (gain tuned per misalignment over"
+        f" {len(cfg['admittance_gains'])} gains); {cfg['turns']:g} turn(s) per run,"
+        f" seed {cfg['seed']}",
+        result["machine"],
+    )
+    lines.append(f"base configuration: changes from the embedded defaults: {changed}")
+    lines.append(
+        f"k factor: contact.k = factor × world.contact.k ({cfg['world_contact_k']:g} N/m);"
+        f" {result['runs']} runs on {result['executor']}"
+    )
+    lines += ["", "admittance gain per misalignment (rad/s per N·m), final misalignment per gain"]
+    for t in result["tuning"]:
+        runs = ", ".join(
+            f"{r['gain']:g}: "
+            + (
+                _num(r["final_deg"], ".5f") + "°"
+                if r["status"] == "completed"
+                else f"{r['status']} {_num(r['final_deg'], '.5f')}°"
+            )
+            for r in t["runs"]
+        )
+        lines.append(
+            f"  {t['misalignment_deg']:>5g}° (at {point_text(t['point'])}): {runs}"
+            f" → {t['chosen_gain']:g} ({t['why']})"
+        )
+    lines.append("")
+    run_head = f"{'final°':>9} {'lat N':>7} {'t0.1 s':>6}  {'stopped':<{_STOP_WIDTH}}"
+    width = len(run_head)
+    checks = ("≤0.005°", "≤0.05N", "≤adm", "2×fast", "done")
+    lines.append(
+        f"{'':<35} | {'estimator':<{width}} | {'admittance (best gain)':<{width + 7}} |"
+        " verdicts (estimator row)"
+    )
+    lines.append(
+        f"{'mis°':>5} {'dir°':>5} {'offset mm':<18} {'k×':>4} | {run_head} |"
+        f" {'gain':>6} {run_head} | " + " ".join(f"{c:>7}" for c in checks)
+    )
+    for r in rows:
+        offset = "(" + ", ".join(f"{v:g}" for v in r["offset_mm"]) + ")"
+        v = r["verdicts"]
+        marks = " ".join(f"{_mark(v[key]):>7}" for key in VERDICTS)
+        lines.append(
+            f"{r['misalignment_deg']:>5g} {r['direction_deg']:>5g} {offset:<18}"
+            f" {r['k_factor']:>4g} | {_run_cells(r['estimator'])} |"
+            f" {r['admittance']['gain']:>6g} {_run_cells(r['admittance'])} | {marks}"
+        )
+    fails = []
+    for r in rows:
+        v, e, a = r["verdicts"], r["estimator"], r["admittance"]
+        why = []
+        if v["completed"] is False:
+            why.append(f"estimator did not complete ({e['status']}: {e.get('reason')})")
+        if v["final"] is False:
+            why.append(f"final {_num(figure(e), '.5f')}° > {TARGET_FINAL_DEG:g}°")
+        if v["lateral"] is False:
+            lat = figure(e, "lateral_force_final_N")
+            why.append(f"lateral {_num(lat, '.4f')} N > {TARGET_LATERAL_N:g} N")
+        completed = e["status"] == "completed"
+        if v["not_worse"] is False and completed:
+            why.append(
+                f"final {_num(figure(e), '.5f')}° worse than admittance"
+                f" {_num(figure(a), '.5f')}° ({a['status']})"
+            )
+        t_est = figure(e, "convergence_time_s")
+        t_adm = _num(figure(a, "convergence_time_s"), ".2f")
+        if v["faster"] is False and completed and t_est is None:
+            why.append(f"did not converge (0.1°); admittance {t_adm} s ({a['status']})")
+        elif v["faster"] is False and completed:
+            why.append(
+                f"converged at {t_est:.2f} s, admittance {t_adm} s ({a['status']}): not"
+                f" {TARGET_SPEEDUP:g}× faster"
+            )
+        if not completed and e["status"] != "refused":
+            why.append("not compared with the admittance (the estimator did not complete)")
+        if why:
+            fails.append(f"FAIL {point_text(r)}: " + "; ".join(why))
+    notes = [
+        f"note {point_text(r)}: {mode} {o['status']}: {o.get('reason')}"
+        for r in rows
+        for mode, o in (("estimator", r["estimator"]), ("admittance", r["admittance"]))
+        if o["status"] in ("refused", "error")
+    ]
+    if fails or notes:
+        lines.append("")
+        lines += fails + notes
+    s = result["summary"]
+    lines.append("")
+    statuses = ", ".join(f"{k} {v}" for k, v in sorted(s["estimator_status"].items()))
+    lines.append(f"summary: {s['rows']} estimator rows ({statuses})")
+    for key, label in VERDICTS.items():
+        c = s["counts"][key]
+        na = f" ({c['not_applicable']} n/a)" if c["not_applicable"] else ""
+        lines.append(f"  {label}: {c['passed']}/{s['rows'] - c['not_applicable']} pass{na}")
+    for key, label, spec, unit in (
+        ("worst_final_deg", "worst estimator final misalignment (runs that servoed)", ".5f", "°"),
+        ("worst_lateral_N", "worst estimator final lateral force (runs that servoed)", ".4f", " N"),
+    ):
+        w = s[key]
+        text = "n/a" if w is None else f"{format(w['value'], spec)}{unit} ({point_text(w['at'])})"
+        lines.append(f"  {label}: {text}")
+    verdict = "every row passes" if s["all_passed"] else "FAIL: not every row passes"
+    lines.append(f"  {verdict}")
+    lines.append(f"benchmark wall time {result['wall_time_s']:.1f} s")
+    return "\n".join(lines)
+
+
+# -- files -------------------------------------------------------------------------------------
+
+CSV_RUN_KEYS = (
+    "status",
+    "reason",
+    "misalignment_initial_deg",
+    "misalignment_final_deg",
+    "lateral_force_final_N",
+    "convergence_time_s",
+    "turns",
+    "peak_torque_Nm",
+    "joint_limit_violations",
+    "qp_failures",
+    "wall_s",
+)
+
+
+def output_paths(out_dir: str | Path) -> list[Path]:
+    """The files :func:`write_outputs` writes into ``out_dir``."""
+    out = Path(out_dir)
+    return [out / f"{OUTPUT_STEM}.json", out / f"{OUTPUT_STEM}.csv"]
+
+
+def _csv_row(r: dict[str, Any]) -> dict[str, Any]:
+    row: dict[str, Any] = {
+        "misalignment_deg": r["misalignment_deg"],
+        "direction_deg": r["direction_deg"],
+        "offset_x_mm": r["offset_mm"][0],
+        "offset_y_mm": r["offset_mm"][1],
+        "offset_z_mm": r["offset_mm"][2],
+        "k_factor": r["k_factor"],
+        "admittance_gain": r["admittance"]["gain"],
+    }
+    for prefix, o in (("est", r["estimator"]), ("adm", r["admittance"])):
+        metrics = o.get("metrics") or {}
+        for key in CSV_RUN_KEYS:
+            row[f"{prefix}_{key}"] = o.get(key) if key in o else metrics.get(key)
+    for key, value in r["verdicts"].items():
+        row[f"ok_{key}"] = "" if value is None else value
+    return row
+
+
+def write_outputs(result: dict[str, Any], out_dir: str | Path, force: bool = False) -> list[Path]:
+    """Write ``envelope_benchmark.json`` (the whole result) and ``.csv`` (one row per point)
+    into ``out_dir`` (created); refuses to overwrite an existing file unless ``force``."""
+    paths = output_paths(out_dir)
+    existing = [p for p in paths if p.exists()]
+    if existing and not force:
+        raise FileExistsError(
+            f"{', '.join(map(str, existing))} exist(s); give another directory or --force"
+        )
+    write_json(paths[0], result, allow_nan=False)
+    write_csv(paths[1], (_csv_row(r) for r in result["rows"]))
+    return paths

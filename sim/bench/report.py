@@ -1,0 +1,149 @@
+"""What every benchmark reports the same way: the machine, timing statistics, the header lines
+of a report and the JSON / CSV files."""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import platform
+from collections.abc import Iterable
+from importlib import metadata
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike
+
+__all__ = [
+    "LIBRARIES",
+    "machine_info",
+    "met",
+    "report_header",
+    "timing_stats",
+    "usable_cpus",
+    "write_csv",
+    "write_json",
+]
+
+# The distributions whose versions a result records (None where not installed).
+LIBRARIES = (
+    "align-ctrl",
+    "numpy",
+    "scipy",
+    "matplotlib",
+    "osqp",
+    "qpsolvers",
+    "ruckig",
+    "pin",
+    "mcap",
+)
+
+
+def usable_cpus() -> int:
+    """CPUs this process may run on."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # not Linux
+        return max(1, os.cpu_count() or 1)
+
+
+def _cpu_name() -> str | None:
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8") as handle:
+            for line in handle:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or None
+
+
+def machine_info(mujoco: bool = False) -> dict[str, Any]:
+    """Platform, CPU, Python, the versions of :data:`LIBRARIES` and the solvers qpsolvers can
+    use here. ``mujoco``: also ``mujoco.__version__`` (what a run on the MuJoCo world depends
+    on; ``None`` if it cannot be imported)."""
+    versions: dict[str, str | None] = {}
+    for dist in LIBRARIES:
+        try:
+            versions[dist] = metadata.version(dist)
+        except metadata.PackageNotFoundError:
+            versions[dist] = None
+    if mujoco:
+        try:
+            import mujoco as engine
+
+            versions["mujoco"] = str(engine.__version__)
+        except ImportError:
+            versions["mujoco"] = None
+    try:
+        import qpsolvers
+
+        solvers = list(qpsolvers.available_solvers)
+    except ImportError:
+        solvers = []
+    return {
+        "platform": platform.platform(),
+        "machine": platform.machine(),
+        "cpu": _cpu_name(),
+        "cpu_count": os.cpu_count(),
+        "cpu_usable": usable_cpus(),
+        "python": f"{platform.python_implementation()} {platform.python_version()}",
+        "versions": versions,
+        "qpsolvers_available": solvers,
+    }
+
+
+def report_header(title: str, machine: dict[str, Any]) -> list[str]:
+    """The first lines of every report: the title, the machine, the versions, the solvers."""
+    m = machine
+    versions = ", ".join(f"{k} {v}" for k, v in m["versions"].items() if v is not None)
+    missing = [k for k, v in m["versions"].items() if v is None]
+    return [
+        title,
+        f"machine: {m['platform']}, {m['cpu']}, {m['cpu_count']} CPUs"
+        f" ({m['cpu_usable']} usable), {m['python']}",
+        f"versions: {versions}" + (f" (not installed: {', '.join(missing)})" if missing else ""),
+        f"qpsolvers solvers available: {', '.join(m['qpsolvers_available']) or 'none'}",
+    ]
+
+
+def met(ok: bool) -> str:
+    """A target's verdict, as the reports print it."""
+    return "MET" if ok else "NOT MET"
+
+
+def timing_stats(values_us: ArrayLike) -> dict[str, float] | None:
+    """Calls, median, p90, p99, max and mean of durations in µs (non-finite values dropped;
+    ``None`` when none is left)."""
+    us = np.asarray(values_us, dtype=float)
+    us = us[np.isfinite(us)]
+    if us.size == 0:
+        return None
+    p50, p90, p99 = np.percentile(us, [50, 90, 99])
+    return {
+        "calls": int(us.size),
+        "median_us": float(p50),
+        "p90_us": float(p90),
+        "p99_us": float(p99),
+        "max_us": float(us.max()),
+        "mean_us": float(us.mean()),
+    }
+
+
+def write_json(path: Path, data: Any, allow_nan: bool = True) -> Path:
+    """``data`` as indented JSON (``allow_nan=False``: strict JSON, a NaN raises); ``path``."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(data, indent=2, allow_nan=allow_nan) + "\n", encoding="utf-8")
+    return path
+
+
+def write_csv(path: Path, rows: Iterable[dict[str, Any]]) -> Path:
+    """One CSV row per dict (the first one's keys are the header); ``path``."""
+    rows = list(rows)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "w", newline="", encoding="utf-8") as handle:
+        writer = csv.DictWriter(handle, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows(rows)
+    return path

@@ -18,7 +18,7 @@ import pytest
 from align_ctrl.cli.common import UsageError
 from align_ctrl.config import AlignConfig
 from align_ctrl.errors import DriverError
-from sim.bench import envelope
+from sim.bench import envelope, envelope_report
 from sim.commands import bench
 
 TINY = [
@@ -142,7 +142,7 @@ def test_refused_and_failing_runs_are_rows_not_crashes(monkeypatch):
     assert result["runs"] == 4
     assert row["verdicts"]["completed"] is True  # refused before servoing is allowed
     assert row["verdicts"]["final"] is None  # nothing to judge
-    text = envelope.format_report(result)
+    text = envelope_report.format_report(result)
     assert "refused: sensor range" in text
     assert "error: RuntimeError" in text
     assert "(1 n/a)" in text

@@ -2,7 +2,7 @@
 
 ``python3 -m sim.bench.acceptance``: the 8 directions, the baselines under an untared bias,
 the robustness cases and the nominal-calibration case, each one turn of the default
-configuration with the keys the test changes; about 25 one-turn runs (≈ 2 min here). The
+configuration with the keys the test changes; about 25 one-turn runs. The
 tests assert the bounds; this prints the figures the docs quote.
 """
 

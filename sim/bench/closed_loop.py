@@ -1,28 +1,11 @@
 """Cost of the 1 kHz control tick inside the closed loop (``align-ctrl bench controller``).
 
-One closed loop per controller backend, built exactly as :func:`sim.closed_loop.run_closed_loop`
-builds its ``"estimator"`` controller (same plant, sensor, estimator settings, controller and
-Ruckig limits, same scenario), so every piece sees the inputs it sees in a real turn. The loops
-take turns in blocks of 500 ticks, so all backends share the same stretch of machine time
-without polluting each other's caches every tick. Each tick is cut into pieces timed with
-``time.perf_counter_ns``:
-
-* ``estimator``: :meth:`AlignmentPipeline.sense` — forward kinematics and Jacobian (computed
-  once per tick and handed to the controller), the gripper angle θ, rotating the wrench, and
-  ``TangencyEstimator.update`` (with the first piece of the refit every ``solve_interval``
-  samples; the rest runs in the estimator's worker process, as in the shipped closed loop)
-  plus ``latest()``;
-* ``controller``: :meth:`AlignmentPipeline.decide` — building the ``ControllerInput`` and
-  ``QPAdmittanceController.update``;
-* ``smoother``: :meth:`AlignmentPipeline.smooth` — ``RuckigSmoother.step``;
-* ``tick``: the sum of the three above, per tick (the issue's "tick cost": everything
-  :meth:`AlignmentPipeline.update` does);
-* ``glue``: reading the arm and the sensor and writing the command (the drivers' share);
-* ``plant``: ``SpringPlant.tick`` (the simulator's cost, never part of the controller);
-* ``qp solve``: the solve time the QP backend reports itself (inside ``controller``).
-
-The first ``warmup_ticks`` ticks are run but not counted. The garbage collector stays enabled
-(as in a real run), so p99 and max include collections and scheduler preemption.
+One :class:`TimedLoop` per controller backend, built as :func:`sim.closed_loop.run_closed_loop`
+builds its ``"estimator"`` controller, so every piece sees the inputs of a real turn. The loops
+take turns in blocks of ticks; each tick is cut into pieces timed with ``perf_counter_ns``
+(:data:`PIECES`: sense, decide, smooth, their sum the tick, the drivers' I/O, the plant, the QP
+solve its backend reports). Warm-up ticks are not counted; the garbage collector stays enabled,
+as in a real run (docs/benchmarks.md).
 """
 
 from __future__ import annotations
@@ -186,7 +169,7 @@ def run_controller_benchmark(
     report_every = max(total // 4, 1)
     # Backends take turns in blocks of BLOCK_TICKS ticks: close enough in time to share the
     # machine's state, far enough apart that one loop's working set does not evict the
-    # other's from the caches every tick (interleaving tick by tick doubled the cost of each).
+    # other's from the caches every tick.
     done = 0
     for first in range(0, total, BLOCK_TICKS):
         block = range(first, min(first + BLOCK_TICKS, total))

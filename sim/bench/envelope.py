@@ -1,33 +1,14 @@
-"""The envelope benchmark: the estimator controller against the best-tuned torque
-admittance over misalignment × direction × grasp offset × k belief.
+"""The envelope benchmark (``align-ctrl bench envelope``): the estimator controller against the
+best-tuned torque admittance over misalignment × direction × grasp offset × k belief.
 
-Every run is one configuration: the base configuration (``--config``/``--set``) with the
-point's keys on top (:func:`point_overrides`): ``world.misalignment_deg``,
-``world.misalignment_direction_deg``, ``world.offset``, ``contact.k`` = k factor ×
-``world.contact.k`` (the controller's belief), ``controller.mode`` and, for the admittance,
-``controller.admittance_gain``. A run is :func:`sim.closed_loop.run_closed_loop` (truth
-recorded every tick, as in ``align-ctrl sim``) reduced by
-:func:`align_ctrl.metrics.closed_loop_metrics`: final misalignment, final lateral force,
-convergence time to 0.1° (the first time after which the true tilt stays below it).
-
-"Best admittance": for each misalignment, every gain of the grid runs at the tuning point
-(the first direction and offset, k factor 1 when it is in the grid, else the first); the gain
-with the smallest final misalignment among the runs that completed the turn is chosen (among
-those that ran at all when none completed; the configuration's own gain when none ran) and
-then runs at every point of that misalignment.
-
-Outcome of a run (``status``):
-
-* ``completed``: the turn ran to its end (no supervisor stop);
-* ``stopped``: the supervisor stopped it (``reason``; the figures are those at the stop);
-* ``refused``: the configuration or the construction of the loop raised a ``ValueError`` or
-  an ``align_ctrl.errors`` error before the control loop started, or the supervisor's wrench
-  check stopped it on the first sample, before any motion (``refused before servoing``: the
-  start is beyond the sensor's range, with the fix);
-* ``error``: any other exception (or one raised inside the loop): reported in its row.
-
-Runs go to a process pool (:func:`sim.study.runner._executor`, spawned processes, as the
-studies), ``workers`` at a time (0: in this process).
+A run is the base configuration with a point's keys on top (:func:`point_overrides`), one
+:func:`sim.closed_loop.run_closed_loop` reduced by :func:`align_ctrl.metrics.closed_loop_metrics`
+(:func:`run_point`). The admittance's gain is tuned per misalignment at the tuning point (first
+direction and offset): the smallest final misalignment among the runs that completed. A run is
+``completed``, ``stopped`` (by the supervisor), ``refused`` (a ``ValueError`` or an
+``align_ctrl.errors`` error before the loop started, or the supervisor's first-sample wrench
+stop) or ``error`` (anything else): a row, never a crash. Runs go to the studies' process pool,
+``workers`` at a time (0: in this process). Grid, verdicts and results: docs/benchmarks.md.
 """
 
 from __future__ import annotations

@@ -1,42 +1,13 @@
-"""Benchmark of the online misalignment estimator against simpler methods and the Cramér–Rao bound.
+"""The online misalignment estimator against simpler methods and the Cramér–Rao bound
+(``align-ctrl bench estimator``; scenario, methods and columns: docs/benchmarks.md).
 
-Scenario (one *trial* = one seed × one direction)
--------------------------------------------------
-The paper's contact model (the configuration's ``[contact]`` defaults,
-``valve_contact(AlignConfig().contact)``, K = 2 k r_G r_V = 38.7 N·m),
-a true tilt of ``tilt_deg`` (|n| = tan 5°) in ``directions`` evenly spread directions (all
-rotated by a random offset per seed), a torque sensor with white noise ``torque_noise_Nm`` per
-axis (SI-20-1-like) and an untared bias of ``torque_bias_Nm`` in a random horizontal direction,
-1 kHz, one gripper turn per 10 s, starting at a random θ0 (mid-turn). No tilt motion, no
-friction. Each method is evaluated on the samples seen up to each fraction of a turn.
-
-Methods
--------
-(a) :class:`~align_ctrl.estimator.TangencyEstimator` fed sample by sample, read with
-    ``estimate()`` at each checkpoint. Run three times per trial: with k known
-    (``torque_scale_rel_std = k_known_rel_std``), with the default settings (k known to ±50 %),
-    and with k known to ±1 % while the plant's true k is *drawn from that prior* (so the reported
-    std can be checked for honesty: the estimator's prior mean is otherwise exactly right). The
-    estimator gets the robot's reported z_G with the constant calibration error but without
-    white noise; the white-noise case is the separate z_G-noise sweep (it breaks the estimator,
-    see docs/benchmarks.md).
-(b) θ-blind geometric fit: Kåsa's algebraic circle fit to the τ_x–τ_y points, ignoring θ and the
-    bias; n = (centre rotated by +90°) · 2/K, since the first-order loop is a circle of diameter
-    K|n| through the origin centred on n rotated by −90° (docs/model.md).
-(c) The paper's offline kinematic estimate: the mean of ñ(z_G)
-    (:func:`~align_ctrl.analysis.n_tilde_from_z_gripper`) over the samples so far, where the
-    reported z_G is the true one rotated by a constant calibration error of
-    ``calibration_error_deg`` about a random horizontal axis, plus white noise of
-    ``z_noise_deg`` (an assumption: a residual well below the 0.71° by which the paper's own
-    Table II calibration moves z_G at the Home pose, i.e. a partly calibrated arm).
-(d) The Cramér–Rao bound on the direction std for the same data: Fisher information
-    J = Σ GᵢᵀGᵢ / σ² with Gᵢ = ∂τ_xy,i/∂(n1, n2, b_x, b_y) of the exact model at the sample
-    angles (central differences, K known), var ≥ u⊥ᵀ (J⁻¹)_nn u⊥ / |n|².
-
-Cost: every ``update()`` of (a) timed with ``time.perf_counter_ns`` over a long stream, one
-``estimate()`` refit, and one batch circle fit of a full turn of points.
-
-Everything is SI and radians inside; ``*_deg`` and ``*_pct`` keys are the only exceptions.
+One *trial* is one seed × one direction of n on the paper's contact model, with torque noise,
+an untared bias and a random start angle. Each method sees the samples up to each fraction of
+a turn: (a) :class:`~align_ctrl.estimator.TangencyEstimator` (k known, k at its default prior,
+and the plant's k drawn from the prior, so the reported std can be checked for honesty), and
+the references of :mod:`sim.bench.reference_methods`: (b) a θ-blind circle fit, (c) the mean
+kinematic ñ(z_G), (d) the Cramér–Rao bound. Then a z_G-noise sweep and the cost per call.
+SI and radians inside; ``*_deg`` and ``*_pct`` keys are the only exceptions.
 """
 
 from __future__ import annotations
@@ -278,6 +249,12 @@ def _as_lists(stream) -> dict[str, list]:
     }
 
 
+def _settings(config: BenchConfig) -> tuple[EstimatorSettings, EstimatorSettings]:
+    """The estimator's settings with k known (``k_known_rel_std``) and the default ones."""
+    default = estimator_settings(AlignConfig())
+    return replace(default, torque_scale_rel_std=config.k_known_rel_std), default
+
+
 def _run_trial(config: BenchConfig, trial: Trial) -> dict[str, Any]:
     """Every method on one trial; lists over ``config.fractions``."""
     model = _paper_contact()
@@ -291,11 +268,9 @@ def _run_trial(config: BenchConfig, trial: Trial) -> dict[str, Any]:
         stream.z_gripper_base[0], trial.calibration_axis_base, cal_rad, 0.0, rng
     ).tolist()
 
-    known = replace(estimator_settings(AlignConfig()), torque_scale_rel_std=config.k_known_rel_std)
+    known, default = _settings(config)
     a_known = _errors(_feed(lists, z_calibrated, known, idx, model), trial)
-    a_default = _errors(
-        _feed(lists, z_calibrated, estimator_settings(AlignConfig()), idx, model), trial
-    )
+    a_default = _errors(_feed(lists, z_calibrated, default, idx, model), trial)
     # Prior-consistent run: the plant's k drawn from the estimator's k prior (which believes
     # the paper's k).
     drawn = replace(model, k=model.k * trial.k_scale)
@@ -334,16 +309,7 @@ def _z_noise_sweep(config: BenchConfig, trials: Sequence[Trial]) -> list[dict[st
     cal_rad = math.radians(config.calibration_error_deg)
     rows = []
     for level_deg in config.z_noise_sweep_deg:
-        for name, settings in (
-            (
-                "k_known",
-                replace(
-                    estimator_settings(AlignConfig()),
-                    torque_scale_rel_std=config.k_known_rel_std,
-                ),
-            ),
-            ("k_default", estimator_settings(AlignConfig())),
-        ):
+        for name, settings in zip(("k_known", "k_default"), _settings(config), strict=True):
             errs, raised = [], []
             for trial in trials:
                 stream = _stream(config, trial, model)

@@ -1,12 +1,8 @@
 """Wall time of the reduced (vectorised) closed loop, sim/study/reduced.py, on many study points.
 
-:func:`bench_reduced` runs ``points`` one-turn study points (default 1000) on the reduced
-path, split into ``processes`` batches (default 2 × 500) run in parallel in ``spawn``-ed
-worker processes, and reports the wall time of each batch (median), the total wall time
-(including starting the workers and importing numpy and the package in them) and the machine
-(:func:`sim.bench.report.machine_info`). Workers run with one BLAS thread each. Its
-target: at most 60 s for 1000 points on a 2-core machine.
-
+:func:`bench_reduced` runs ``points`` seeded one-turn points in ``processes`` equal batches on
+spawned workers (one BLAS thread each) and reports each batch's wall time, the total (worker
+start-up included) and the machine. Target: 1000 points in at most 60 s on 2 cores.
 Run: ``python -m sim.bench.reduced [points] [processes]``.
 """
 

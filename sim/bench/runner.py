@@ -1,25 +1,11 @@
 """How well the real-time runner keeps 1 kHz from Python (``align-ctrl bench runner``).
 
-The closed loop of ``align-ctrl sim`` (built by :func:`sim.closed_loop.prepare_closed_loop`
-from the configuration's defaults: estimator controller, sim arm and sensor) run by the same
-:func:`align_ctrl.loop.run_control_loop` as the robot and the simulation, in *real time*:
-absolute deadlines on ``time.monotonic``, sleep then spin, ``gc.freeze()``, timer slack and
-SCHED_FIFO when permitted; the times are the loop's own timing observer. The plant is stepped
-after each tick's write, inside the period (a real-time simulation): its ~0.1 ms is not in the
-compute time, but it is taken from the time left before the next deadline, which a real arm
-does not cost. Each condition runs for ``seconds``:
-
-* ``alone``: nothing else on purpose;
-* ``cpu load``: one busy process per CPU (pure-Python arithmetic) competing for the cores;
-
-each with two waits before the deadline side by side: sleep then spin the last 0.2 ms, and
-spin the last 0.8 ms (on this VM a core that sleeps most of the period comes back slow: the
-tick's compute time doubles).
-
-Reported per condition: ticks, deadline misses (deadlines no tick started within one period
-of) and the late ticks (each after a run of misses), lateness (start − deadline) and compute time
-(read → write) median / p99 / max in µs, and what the OS granted. Machine and library
-versions as in the other benchmarks.
+The closed loop of ``align-ctrl sim`` (:func:`sim.closed_loop.prepare_closed_loop`) run by
+:func:`align_ctrl.loop.run_control_loop` in *real time* (absolute deadlines, sleep then spin,
+``gc.freeze()``, SCHED_FIFO when permitted), alone and with one busy process per CPU, each with
+two spins before the deadline side by side. The plant steps inside the period, after each
+tick's write. Reported per condition: deadline misses, late ticks, lateness and compute time
+(median / p99 / max, µs) and what the OS granted (docs/benchmarks.md).
 """
 
 from __future__ import annotations

@@ -1,28 +1,13 @@
 """Real-time factor of the closed-loop simulation (``align-ctrl bench sim``).
 
-Real-time factor (simulated seconds / wall seconds) of the whole :func:`run_closed_loop`
-(``"estimator"`` controller, default scenario) as ``align-ctrl sim`` runs it (truth recorded
-every tick, the estimator's refits solved by its worker process), and with one thing changed
-at a time: the refit in process (the same run bit for bit), truth recorded every 10th tick,
-an MCAP run log (:func:`align_ctrl.runlog.open_closed_loop_log` to a temporary file). Every
-variant runs once per world of ``worlds`` (``[world] engine``: ``paper``, the quasi-static
-:class:`sim.plant.SpringPlant`; ``mujoco``, :class:`sim.mujoco_world.MujocoPlant`) and
-``repeats`` times, round robin over variants × worlds, so both worlds see the same stretches
-of machine time; the medians are reported. "loop" uses the loop's own wall time
-(``ClosedLoopRun.wall_s``); "total" also counts building the loop (the MuJoCo world compiles
-its model and lets the arm settle in the grasp; the refit worker is forked) and, with the
-log, opening and closing the file.
-
-A full-stack run cannot say what its world step costs: the loop times read → write
-(``LoopResult.compute_s``), not ``world_step``. So every round also runs, per world, the
-controller benchmark's :class:`TimedLoop` (the same closed loop, tick by tick, each piece timed
-with ``time.perf_counter_ns``; ``tests/test_bench_closed_loop.py`` checks it ends where
-:func:`run_closed_loop` ends) for as many ticks as one run, after ``timing_warmup_ticks``:
-the world step (``world.step()``: the plant's tick and the transport hooks) and the controller
-tick (sense + decide + smooth, the controller benchmark's "tick"), median and p99 over the
-rounds' pooled ticks, and the ratio of the MuJoCo world step to the quasi-static plant tick
-(the issue's target: ≤ ¼). The load average before and after, and the spread of the rounds,
-say how noisy the machine was.
+:func:`run_closed_loop` as ``align-ctrl sim`` runs it, and with one thing changed at a time (the
+refit in process, sparse truth recording, an MCAP log), on each world of ``worlds``, round robin
+so every variant and world sees the same stretches of machine time; medians over the rounds.
+"loop" is the loop's own wall time, "total" also counts building the loop (and the log's file).
+The full-stack loop does not time its world step, so each round also steps a
+:class:`~sim.bench.closed_loop.TimedLoop` per world for as many ticks: the world step, the
+controller tick, and the ratio of the MuJoCo step to the quasi-static plant tick. The load
+average before and after says how noisy the machine was (docs/benchmarks.md).
 """
 
 from __future__ import annotations
@@ -67,7 +52,7 @@ SIM_WORLDS = ("paper", "mujoco")  # bench sim's default: both worlds, side by si
 class SimBenchConfig:
     """What ``bench sim`` runs: ``turns`` of the default scenario per variant and world (10 s
     each), every variant on every world of ``worlds`` (``[world] engine`` names), ``repeats``
-    times, round robin (this VM's speed drifts by ±30 % over minutes: each variant and world
+    times, round robin (a shared machine's speed drifts over minutes: each variant and world
     sees the same stretches of it; the medians are compared). Each round also times the
     world step and the controller tick tick by tick, per world, after
     ``timing_warmup_ticks`` uncounted ticks."""

@@ -1,14 +1,6 @@
-"""``align-ctrl bench …``: benchmarks (accuracy against bounds, cost per call).
-
-``bench estimator`` runs the online estimator, a θ-blind circle fit, the paper's kinematic
-average and the Cramér–Rao bound side by side on simulated turns; ``bench controller`` times the
-pieces of the 1 kHz tick (estimator, QP controller, Ruckig) inside the closed loop on the spring
-plant, for every QP backend installed; ``bench sim`` measures the real-time factor of the whole
-closed-loop simulation and the world step, on both worlds (paper, mujoco) side by side;
-``bench envelope`` runs the estimator controller against the best-tuned torque admittance
-over misalignment × direction × grasp offset × k belief; ``bench sensing``
-runs the closed loop from each sensing source on the MuJoCo world and sweeps the joint-torque
-noise (docs/benchmarks.md, docs/sensing.md).
+"""``align-ctrl bench …``: the benchmarks of :mod:`sim.bench` (estimator, controller, sim,
+runner, envelope, sensing), each its options checked before it runs, its report on stdout (on
+stderr with ``--json``) and its files in ``--out-dir`` (docs/benchmarks.md, docs/sensing.md).
 """
 
 from __future__ import annotations
@@ -29,7 +21,7 @@ from align_ctrl.cli.common import (
 )
 
 # Limits of the command line, not parameters of a benchmark: no grid axis of the envelope has
-# a reason for more than 64 values, and 10,000 seeds (80,000 trials) is a day on this VM.
+# a reason for more than 64 values, and 10,000 seeds (80,000 trials) take about a day.
 MAX_LIST = 64
 MAX_SEEDS = 10_000
 
@@ -52,14 +44,7 @@ def add_parser(sub) -> None:
         "bench",
         help="benchmarks: estimator accuracy vs the Cramér–Rao bound, controller tick cost, "
         "simulation speed, the closed loop's envelope",
-        description=(
-            "estimator: accuracy of the online estimator against simpler methods and the "
-            "Cramér–Rao bound, and its cost per update. controller: cost of each piece of the "
-            "1 kHz tick inside the closed loop, per QP backend. sim: real-time factor of the "
-            "closed-loop simulation. envelope: the estimator controller against the best-tuned "
-            "torque admittance over misalignment, direction, grasp offset and k belief "
-            "(see docs/benchmarks.md)."
-        ),
+        description="the benchmarks, each against its bounds or targets (docs/benchmarks.md)",
     )
     names = bench.add_subparsers(dest="name", metavar="NAME", required=True)
 
@@ -67,11 +52,9 @@ def add_parser(sub) -> None:
         "estimator",
         help="the estimator against a circle fit, the kinematic average and the CRLB",
         description=(
-            "|n| = tan 5° in 8 directions per seed, paper contact model, 2.5e-4 N·m "
-            "torque noise, 0.05 N·m untared bias, 1 kHz, 10 s per turn, random start angle. "
-            "Prints the direction and magnitude errors at fractions of a turn for the online "
-            "estimator, a θ-blind circle fit and the mean kinematic ñ(z_G), the Cramér–Rao "
-            "bound, a z_G-noise sweep and the cost per update (see docs/benchmarks.md)."
+            "the online estimator against a θ-blind circle fit, the mean kinematic ñ(z_G) and"
+            " the Cramér–Rao bound on simulated turns, a z_G-noise sweep and the cost per"
+            " update (docs/benchmarks.md)"
         ),
     )
     estimator.add_argument(
@@ -91,12 +74,8 @@ def add_parser(sub) -> None:
         "controller",
         help="cost of estimator, QP controller and Ruckig per 1 kHz tick, per QP backend",
         description=(
-            "One closed loop per controller backend ('osqp' and every installed "
-            "'qpsolvers:<name>'), built as in `align-ctrl sim` (estimator controller, 5° tilt, "
-            "5 mm offset), run in lockstep on the spring plant. Each tick is timed piece by "
-            "piece with perf_counter_ns: estimator update, controller update, Ruckig step, "
-            "their sum (the tick), the glue (I/O, kinematics) and the plant's own tick; "
-            "median, p90, p99 and max in µs (see docs/benchmarks.md)."
+            "one closed loop of `align-ctrl sim` per QP backend, in lockstep on the spring plant;"
+            " each piece of the tick timed: median, p90, p99, max in µs (docs/benchmarks.md)"
         ),
     )
     controller.add_argument(
@@ -114,13 +93,9 @@ def add_parser(sub) -> None:
         help="real-time factor of the closed-loop simulation per world (with/without recording,"
         " MCAP log), world-step and controller-tick cost",
         description=(
-            "Runs the closed loop of `align-ctrl sim` (estimator controller, default scenario) "
-            "as shipped, then with the estimator's refit in process, truth recorded every 10th "
-            "tick, and an MCAP run log to a temporary file, on each world of --worlds, round "
-            "robin; prints the median simulated seconds / wall seconds for each, and per world "
-            "the world step and the controller tick (median, p99, µs) timed tick by tick, with "
-            "the ratio of the MuJoCo world step to the quasi-static plant tick "
-            "(see docs/benchmarks.md)."
+            "the real-time factor of `align-ctrl sim` as shipped and with one change at a time,"
+            " on each world of --worlds, and the world step and controller tick per world"
+            " (docs/benchmarks.md)"
         ),
     )
     sim.add_argument(
@@ -148,10 +123,8 @@ def add_parser(sub) -> None:
         "runner",
         help="deadline misses and lateness of the real-time 1 kHz runner, alone and under load",
         description=(
-            "Runs the closed loop with the sim drivers in real time (absolute deadlines, "
-            "gc.freeze, SCHED_FIFO if permitted) for --seconds, alone and with one busy "
-            "process per CPU; prints deadline misses and lateness / compute time median, p99 "
-            "and max (see docs/benchmarks.md)."
+            "the closed loop with the sim drivers in real time for --seconds, alone and under"
+            " load: deadline misses, lateness and compute time (docs/benchmarks.md)"
         ),
     )
     runner.add_argument("--seconds", type=float, default=60.0, help="per condition (60)")
@@ -168,14 +141,9 @@ def add_parser(sub) -> None:
         "envelope",
         help="estimator vs best-tuned admittance over misalignment × direction × offset × k",
         description=(
-            "Issue 13's table: every misalignment × direction × grasp offset × k factor, one "
-            "turn of the estimator controller and one of the torque admittance with its best "
-            "gain (tuned per misalignment at the first direction and offset: smallest final "
-            "misalignment among the runs that completed). Per row: final misalignment, final "
-            "lateral force, convergence time (0.1°), stopped/refused and why, and the verdicts "
-            "(final ≤ 0.005°, lateral ≤ 0.05 N, not worse than the admittance, ≥ 2× faster, "
-            "completed). Runs on a process pool; the exit code is 0 whatever the verdicts "
-            "(see docs/benchmarks.md)."
+            "one turn of the estimator controller and one of the best-tuned torque admittance at"
+            " every point of the grid, with the verdicts per row; the exit code is 0 whatever"
+            " the verdicts (docs/benchmarks.md)"
         ),
     )
     add_config_arguments(envelope, "the base configuration every point is an overlay on")
@@ -195,8 +163,8 @@ def add_parser(sub) -> None:
     )
     envelope.add_argument(
         "--k-factors",
-        help="comma-separated beliefs contact.k = factor × world.contact.k (default 1; the"
-        " issue's ±40 %%: 0.6,1,1.4)",
+        help="comma-separated beliefs contact.k = factor × world.contact.k (default 1;"
+        " ±40 %%: 0.6,1,1.4)",
     )
     envelope.add_argument(
         "--admittance-gains",
@@ -224,13 +192,9 @@ def add_parser(sub) -> None:
         "sensing",
         help="the closed loop from the valve F/T, the wrist F/T and the joint torques (MuJoCo)",
         description=(
-            "Issue 16's tables on the MuJoCo world: the configuration's scenario in every"
-            " direction for each [sensing] source (valve: 1 turn; wrist: 1 turn with the tool"
-            " load believed 5 %% heavier and its centre of mass 5 mm off; joints: 2 turns with"
-            " [world.joint_torque]'s noise, offsets and drift), the torque admittance from the"
-            " wrist with its best gain beside the estimator, then the joints source's final"
-            " misalignment over joint-torque noise × drift. Runs on a process pool; the exit"
-            " code is 0 whatever the figures (see docs/sensing.md)."
+            "the closed loop on the MuJoCo world from each [sensing] source, the wrist's"
+            " baselines beside it, and the joints source over joint-torque noise × drift; the"
+            " exit code is 0 whatever the figures (docs/sensing.md)"
         ),
     )
     add_config_arguments(sensing, "the base configuration every run is an overlay on")

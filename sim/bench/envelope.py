@@ -32,6 +32,7 @@ __all__ = [
     "DEFAULT_DIRECTIONS_DEG",
     "DEFAULT_K_FACTORS",
     "DEFAULT_MISALIGNMENTS_DEG",
+    "KEPT_METRICS",
     "SECOND_OFFSET_M",
     "TARGET_FINAL_DEG",
     "TARGET_LATERAL_N",
@@ -91,14 +92,6 @@ def quick_grid() -> dict[str, tuple]:
     }
 
 
-def _unique(values: Sequence) -> tuple:
-    out: list = []
-    for value in values:
-        if value not in out:
-            out.append(value)
-    return tuple(out)
-
-
 @dataclass(frozen=True)
 class EnvelopeConfig:
     """What the benchmark runs: the base configuration and the grid (SI: offsets in m)."""
@@ -112,20 +105,14 @@ class EnvelopeConfig:
     workers: int | None = None  # None: one per usable CPU; 0: in this process
 
     def __post_init__(self) -> None:
-        set_ = object.__setattr__
         offsets = default_offsets(self.base) if self.offsets_m is None else self.offsets_m
-        set_(self, "offsets_m", _unique(tuple(tuple(float(v) for v in o) for o in offsets)))
+        grid = {"offsets_m": tuple(tuple(float(v) for v in o) for o in offsets)}
         for name in ("misalignments_deg", "directions_deg", "k_factors", "admittance_gains"):
-            set_(self, name, _unique(tuple(float(v) for v in getattr(self, name))))
-        for name in (
-            "misalignments_deg",
-            "directions_deg",
-            "offsets_m",
-            "k_factors",
-            "admittance_gains",
-        ):
-            if not getattr(self, name):
+            grid[name] = tuple(float(v) for v in getattr(self, name))
+        for name, values in grid.items():
+            if not values:
                 raise ValueError(f"EnvelopeConfig.{name} needs at least one value")
+            object.__setattr__(self, name, tuple(dict.fromkeys(values)))  # each value once
         values = [v for o in self.offsets_m for v in o]
         for v in (*self.misalignments_deg, *self.directions_deg, *values, *self.k_factors):
             if not math.isfinite(v):
@@ -257,7 +244,8 @@ def _is_refusal(error: BaseException) -> bool:
     return refusal and not _raised_in_loop(error)
 
 
-_KEPT = (
+# The figures of closed_loop_metrics a row keeps.
+KEPT_METRICS = (
     "misalignment_initial_deg",
     "misalignment_final_deg",
     "lateral_force_final_N",
@@ -306,7 +294,7 @@ def run_point(base: AlignConfig, overrides: dict[str, Any]) -> dict[str, Any]:
             limits = robot_kinematics(config)
             record = to_record(run, limits.lower_limits, limits.upper_limits)
             metrics = closed_loop_metrics(record, config.controller.mode, wall_s=run.wall_s)
-            out["metrics"] = {key: metrics[key] for key in _KEPT}
+            out["metrics"] = {key: metrics[key] for key in KEPT_METRICS}
         except Exception as error:
             out["status"], out["reason"] = "error", f"metrics: {_one_line(error)}"
     out["wall_s"] = time.perf_counter() - start
@@ -329,6 +317,7 @@ class _NowExecutor(Executor):
 
 
 def figure(outcome: dict[str, Any] | None, key: str = "misalignment_final_deg") -> float | None:
+    """One kept metric of a run's outcome; None when the run left none."""
     if outcome is None or outcome.get("metrics") is None:
         return None
     return outcome["metrics"][key]
@@ -339,13 +328,14 @@ def _choose_gain(
 ) -> tuple[float, str, dict[str, Any] | None]:
     """(gain, why, its outcome at the tuning point or None)."""
     completed = [(g, o) for g, o in runs if o["status"] == "completed" and figure(o) is not None]
-    if completed:
-        g, o = min(completed, key=lambda pair: pair[1]["metrics"]["misalignment_final_deg"])
-        return g, "smallest final misalignment among completed runs", o
     ran = [(g, o) for g, o in runs if figure(o) is not None]
-    if ran:
-        g, o = min(ran, key=lambda pair: pair[1]["metrics"]["misalignment_final_deg"])
-        return g, "no gain completed the turn: smallest final misalignment of those that ran", o
+    for pool, why in (
+        (completed, "smallest final misalignment among completed runs"),
+        (ran, "no gain completed the turn: smallest final misalignment of those that ran"),
+    ):
+        if pool:
+            g, o = min(pool, key=lambda pair: figure(pair[1]))
+            return g, why, o
     return fallback, "no gain ran at the tuning point: the configuration's gain", None
 
 

@@ -7,6 +7,7 @@ from pathlib import Path
 from typing import Any
 
 from sim.bench.envelope import (
+    KEPT_METRICS,
     TARGET_FINAL_DEG,
     TARGET_LATERAL_N,
     TARGET_SPEEDUP,
@@ -73,8 +74,24 @@ def format_report(result: dict[str, Any]) -> str:
         f"k factor: contact.k = factor × world.contact.k ({cfg['world_contact_k']:g} N/m);"
         f" {result['runs']} runs on {result['executor']}"
     )
-    lines += ["", "admittance gain per misalignment (rad/s per N·m), final misalignment per gain"]
-    for t in result["tuning"]:
+    lines += ["", *_tuning_lines(result["tuning"]), "", *_table_lines(rows)]
+    fails = _fail_lines(rows)
+    notes = [
+        f"note {point_text(r)}: {mode} {o['status']}: {o.get('reason')}"
+        for r in rows
+        for mode, o in (("estimator", r["estimator"]), ("admittance", r["admittance"]))
+        if o["status"] in ("refused", "error")
+    ]
+    if fails or notes:
+        lines += ["", *fails, *notes]
+    lines += ["", *_summary_lines(result["summary"])]
+    lines.append(f"benchmark wall time {result['wall_time_s']:.1f} s")
+    return "\n".join(lines)
+
+
+def _tuning_lines(tuning: list[dict[str, Any]]) -> list[str]:
+    lines = ["admittance gain per misalignment (rad/s per N·m), final misalignment per gain"]
+    for t in tuning:
         runs = ", ".join(
             f"{r['gain']:g}: "
             + (
@@ -88,18 +105,25 @@ def format_report(result: dict[str, Any]) -> str:
             f"  {t['misalignment_deg']:>5g}° (at {point_text(t['point'])}): {runs}"
             f" → {t['chosen_gain']:g} ({t['why']})"
         )
-    lines.append("")
+    return lines
+
+
+def _table_lines(rows: list[dict[str, Any]]) -> list[str]:
     run_head = f"{'final°':>9} {'lat N':>7} {'t0.1 s':>6}  {'stopped':<{_STOP_WIDTH}}"
     width = len(run_head)
-    checks = ("≤0.005°", "≤0.05N", "≤adm", "2×fast", "done")
-    lines.append(
+    checks = (
+        f"≤{TARGET_FINAL_DEG:g}°",
+        f"≤{TARGET_LATERAL_N:g}N",
+        "≤adm",
+        f"{TARGET_SPEEDUP:g}×fast",
+        "done",
+    )
+    lines = [
         f"{'':<35} | {'estimator':<{width}} | {'admittance (best gain)':<{width + 7}} |"
-        " verdicts (estimator row)"
-    )
-    lines.append(
+        " verdicts (estimator row)",
         f"{'mis°':>5} {'dir°':>5} {'offset mm':<18} {'k×':>4} | {run_head} |"
-        f" {'gain':>6} {run_head} | " + " ".join(f"{c:>7}" for c in checks)
-    )
+        f" {'gain':>6} {run_head} | " + " ".join(f"{c:>7}" for c in checks),
+    ]
     for r in rows:
         offset = "(" + ", ".join(f"{v:g}" for v in r["offset_mm"]) + ")"
         v = r["verdicts"]
@@ -109,6 +133,11 @@ def format_report(result: dict[str, Any]) -> str:
             f" {r['k_factor']:>4g} | {_run_cells(r['estimator'])} |"
             f" {r['admittance']['gain']:>6g} {_run_cells(r['admittance'])} | {marks}"
         )
+    return lines
+
+
+def _fail_lines(rows: list[dict[str, Any]]) -> list[str]:
+    """One line per row that fails a verdict, with the reasons."""
     fails = []
     for r in rows:
         v, e, a = r["verdicts"], r["estimator"], r["admittance"]
@@ -139,19 +168,12 @@ def format_report(result: dict[str, Any]) -> str:
             why.append("not compared with the admittance (the estimator did not complete)")
         if why:
             fails.append(f"FAIL {point_text(r)}: " + "; ".join(why))
-    notes = [
-        f"note {point_text(r)}: {mode} {o['status']}: {o.get('reason')}"
-        for r in rows
-        for mode, o in (("estimator", r["estimator"]), ("admittance", r["admittance"]))
-        if o["status"] in ("refused", "error")
-    ]
-    if fails or notes:
-        lines.append("")
-        lines += fails + notes
-    s = result["summary"]
-    lines.append("")
+    return fails
+
+
+def _summary_lines(s: dict[str, Any]) -> list[str]:
     statuses = ", ".join(f"{k} {v}" for k, v in sorted(s["estimator_status"].items()))
-    lines.append(f"summary: {s['rows']} estimator rows ({statuses})")
+    lines = [f"summary: {s['rows']} estimator rows ({statuses})"]
     for key, label in VERDICTS.items():
         c = s["counts"][key]
         na = f" ({c['not_applicable']} n/a)" if c["not_applicable"] else ""
@@ -163,27 +185,13 @@ def format_report(result: dict[str, Any]) -> str:
         w = s[key]
         text = "n/a" if w is None else f"{format(w['value'], spec)}{unit} ({point_text(w['at'])})"
         lines.append(f"  {label}: {text}")
-    verdict = "every row passes" if s["all_passed"] else "FAIL: not every row passes"
-    lines.append(f"  {verdict}")
-    lines.append(f"benchmark wall time {result['wall_time_s']:.1f} s")
-    return "\n".join(lines)
+    lines.append("  every row passes" if s["all_passed"] else "  FAIL: not every row passes")
+    return lines
 
 
 # -- files -------------------------------------------------------------------------------------
 
-CSV_RUN_KEYS = (
-    "status",
-    "reason",
-    "misalignment_initial_deg",
-    "misalignment_final_deg",
-    "lateral_force_final_N",
-    "convergence_time_s",
-    "turns",
-    "peak_torque_Nm",
-    "joint_limit_violations",
-    "qp_failures",
-    "wall_s",
-)
+CSV_RUN_KEYS = ("status", "reason", *KEPT_METRICS, "wall_s")  # per run, "est_" / "adm_"
 
 
 def output_paths(out_dir: str | Path) -> list[Path]:

@@ -342,12 +342,13 @@ def _worlds(value: str) -> tuple[str, ...]:
 
 
 def run_runner(args: argparse.Namespace) -> int:
-    if not (math.isfinite(args.seconds) and 0 < args.seconds <= 3600):
-        raise UsageError(f"--seconds {args.seconds}: give seconds in (0, 3600]")
     from sim.bench import runner
 
     conditions = ("alone", "cpu load") if args.condition == "both" else (args.condition,)
-    config = runner.RunnerBenchConfig(seconds=args.seconds, conditions=conditions)
+    try:
+        config = runner.RunnerBenchConfig(seconds=args.seconds, conditions=conditions)
+    except ValueError as error:
+        raise UsageError(f"--seconds {args.seconds}: {error}") from None
     _progress(f"bench runner: {', '.join(conditions)}; {config.seconds:g} s each")
     result = runner.run_runner_benchmark(config, progress=_progress)
     return _finish(args, runner.format_runner_report(result), result, default=str)
@@ -426,19 +427,16 @@ def run_envelope(args: argparse.Namespace) -> int:
     offsets = _offsets(args.offsets_mm, base)
     if offsets is not None:
         grid["offsets_m"] = offsets
-    if any(not 0 <= m <= 15 for m in grid.get("misalignments_deg", ())):
-        raise UsageError(f"--misalignments-deg {args.misalignments_deg}: use 0 to 15 degrees")
-    if any(k <= 0 for k in grid.get("k_factors", ())):
-        raise UsageError(f"--k-factors {args.k_factors}: each factor must be > 0")
-    if any(g < 0 for g in grid.get("admittance_gains", ())):
-        raise UsageError(f"--admittance-gains {args.admittance_gains}: each gain must be >= 0")
-    out_dir = _out_dir(args, envelope_report.output_paths)
     workers = args.workers
     cpus = envelope.usable_cpus()
     if workers is not None and workers > cpus:
         _progress(f"bench envelope: --workers {workers} > {cpus} usable CPUs; using {cpus}")
         workers = cpus
-    config = envelope.EnvelopeConfig(base=base, workers=workers, **grid)
+    try:
+        config = envelope.EnvelopeConfig(base=base, workers=workers, **grid)
+    except ValueError as error:  # a grid value out of its bounds
+        raise UsageError(str(error)) from None
+    out_dir = _out_dir(args, envelope_report.output_paths)
     if not math.isclose(base.contact.k, base.world.contact.k):
         _progress(
             f"bench envelope: note: the base's contact.k = {base.contact.k:g} is replaced by"

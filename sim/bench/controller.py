@@ -11,6 +11,7 @@ import numpy as np
 from align_ctrl.controller import ControllerInput, ControllerSettings, QPAdmittanceController
 from align_ctrl.gen3 import HOME_Q
 from align_ctrl.kinematics import Gen3Kinematics
+from sim.bench.report import timing_stats
 
 __all__ = ["time_controller"]
 
@@ -21,7 +22,7 @@ def time_controller(settings: ControllerSettings, n_ticks: int = 2000, warmup: i
     ``settings``: from the configuration, e.g. ``align_ctrl.configure.controller_settings(config)``.
     Scene: nominal Gen3 at ``HOME_Q``, valve axis 3° from z_G, a 5 N lateral force, turning;
     ``q += dq · 1 ms`` after every tick, so the QP changes as it would at 1 kHz. Returns
-    ``{"backend", "n_ticks", "median_us", "p90_us", "p99_us", "max_us", "failures"}`` (µs,
+    ``{"backend", "n_ticks", "failures"}`` and :func:`~sim.bench.report.timing_stats` (µs,
     ``time.perf_counter_ns`` around ``update`` only; the garbage collector is paused).
     """
     kin = Gen3Kinematics()
@@ -51,9 +52,6 @@ def time_controller(settings: ControllerSettings, n_ticks: int = 2000, warmup: i
     return {
         "backend": settings.backend,
         "n_ticks": n_ticks,
-        "median_us": float(np.median(times)),
-        "p90_us": float(np.percentile(times, 90)),
-        "p99_us": float(np.percentile(times, 99)),
-        "max_us": float(np.max(times)),
+        **timing_stats(times),
         "failures": failures,
     }

@@ -264,31 +264,38 @@ KEPT_METRICS = (
 REFUSED_PREFIX = "refused before servoing"
 
 
+def _error_outcome(error: BaseException, wall_s: float) -> dict[str, Any]:
+    return {
+        "status": "error",
+        "reason": _one_line(error),
+        "metrics": None,
+        "events": [],
+        "wall_s": wall_s,
+    }
+
+
 def run_point(base: AlignConfig, overrides: dict[str, Any]) -> dict[str, Any]:
     """One run of ``base`` with ``overrides``; never raises an ``Exception``: the outcome is
     ``{"status", "reason", "metrics" (the kept keys of closed_loop_metrics, or None),
     "events", "wall_s"}``."""
     start = time.perf_counter()
-    out: dict[str, Any] = {"status": "error", "reason": None, "metrics": None, "events": []}
     try:
         config = base.overlay(overrides)
         run = run_closed_loop(config)
     except Exception as error:
-        out["status"] = "refused" if _is_refusal(error) else "error"
-        out["reason"] = _one_line(error) if out["status"] == "error" else str(error)
-        if out["status"] == "error":
-            out["traceback"] = traceback.format_exc(limit=-8)
-        out["wall_s"] = time.perf_counter() - start
-        return out
-    if (run.stop_reason or "").startswith("interrupted"):
+        wall_s = time.perf_counter() - start
+        if _is_refusal(error):
+            return {**_error_outcome(error, wall_s), "status": "refused", "reason": str(error)}
+        return {**_error_outcome(error, wall_s), "traceback": traceback.format_exc(limit=-8)}
+    reason = run.stop_reason
+    if (reason or "").startswith("interrupted"):
         # Ctrl-C stopped this run smoothly; it ends the benchmark too (a run cut short must
         # not be judged, nor pick the admittance's gain).
         raise KeyboardInterrupt
-    out["status"] = "completed" if run.stop_reason is None else "stopped"
-    if run.stop_reason is not None and run.stop_reason.startswith(REFUSED_PREFIX):
-        out["status"] = "refused"  # the supervisor's first-sample stop: before any motion
-    out["reason"] = run.stop_reason
-    out["events"] = list(run.events)
+    status = "completed" if reason is None else "stopped"
+    if reason is not None and reason.startswith(REFUSED_PREFIX):
+        status = "refused"  # the supervisor's first-sample stop: before any motion
+    out = {"status": status, "reason": reason, "metrics": None, "events": list(run.events)}
     if len(run.t):  # (a run records at least the tick it stopped at)
         try:
             limits = robot_kinematics(config)
@@ -437,13 +444,7 @@ def run_envelope(
                 try:
                     outcome = future.result()
                 except Exception as error:  # the worker died (BrokenProcessPool, ...)
-                    outcome = {
-                        "status": "error",
-                        "reason": _one_line(error),
-                        "metrics": None,
-                        "events": [],
-                        "wall_s": 0.0,
-                    }
+                    outcome = _error_outcome(error, 0.0)
                 done += 1
                 if kind == "tune":
                     point = tuning_points[index]
@@ -471,26 +472,19 @@ def run_envelope(
     for i, p in enumerate(points):
         e, a = est[i], adm[i]
         rows.append({**p.describe(), "estimator": e, "admittance": a, "verdicts": _verdicts(e, a)})
-    tuning = []
-    for m in misalignments:
-        gain, why, _ = chosen[m]
-        tuning.append(
-            {
-                "misalignment_deg": m,
-                "point": tuning_points[m].describe(),
-                "runs": [
-                    {
-                        "gain": g,
-                        "status": tune_runs[m][g]["status"],
-                        "reason": tune_runs[m][g]["reason"],
-                        "final_deg": figure(tune_runs[m][g]),
-                    }
-                    for g in gains
-                ],
-                "chosen_gain": gain,
-                "why": why,
-            }
-        )
+    tuning = [
+        {
+            "misalignment_deg": m,
+            "point": tuning_points[m].describe(),
+            "runs": [
+                {"gain": g, "status": o["status"], "reason": o["reason"], "final_deg": figure(o)}
+                for g, o in ((g, tune_runs[m][g]) for g in gains)
+            ],
+            "chosen_gain": chosen[m][0],
+            "why": chosen[m][1],
+        }
+        for m in misalignments
+    ]
     return {
         "config": config.describe(),
         "machine": machine_info(),

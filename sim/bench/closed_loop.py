@@ -152,6 +152,41 @@ class TimedLoop:
         self.loop.close()
 
 
+def _backend_result(loop: TimedLoop, r: np.ndarray) -> tuple[dict[str, Any], dict[str, list]]:
+    """One backend's statistics and its per-tick samples (µs) from the counted rows of
+    :meth:`TimedLoop.step`."""
+    est, ctl, smo, glue, plant = (r[:, i] / 1e3 for i in range(5))
+    tick = est + ctl + smo
+    series = {
+        "estimator": est,
+        "controller": ctl,
+        "smoother": smo,
+        "tick": tick,
+        "glue": glue,
+        "plant": plant,
+        "qp_solve": r[:, 5] * 1e6,
+    }
+    iterations = r[:, 6]
+    reported = iterations[iterations >= 0]
+    truth = loop.plant.truth()
+    stats = {
+        "stats": {name: timing_stats(values) for name, values in series.items()},
+        "tick_over_deadline_fraction": float(np.mean(tick > DEADLINE_US)),
+        "tick_and_glue_over_deadline_fraction": float(np.mean(tick + glue > DEADLINE_US)),
+        "qp_iterations_median": float(np.median(reported)) if reported.size else None,
+        "qp_iterations_max": int(reported.max()) if reported.size else None,
+        "qp_failures": loop.qp_failures,
+        "estimate_ready_tick": loop.estimate_ready_tick,
+        "tilt_start_deg": loop.tilt_start_deg,
+        "tilt_end_deg": math.degrees(truth.tilt_rad),
+        "lateral_force_end_N": float(np.hypot(*truth.force_valve_N[:2])),
+        "meets_tick_target": bool(np.median(tick) < TARGET_TICK_MEDIAN_US),
+    }
+    per_tick = {name: values.tolist() for name, values in series.items()}
+    per_tick["iterations"] = iterations.astype(int).tolist()
+    return stats, per_tick
+
+
 def run_controller_benchmark(
     config: ControllerBenchConfig | None = None, progress: Callable[[str], None] | None = None
 ) -> dict[str, Any]:
@@ -181,36 +216,9 @@ def run_controller_benchmark(
             say(f"  ticks {done}/{total} ({time.perf_counter() - started:.1f} s)")
     per_backend, samples = {}, {}
     for backend, loop in loops.items():
-        r = raw[backend][config.warmup_ticks :]
-        est, ctl, smo, glue, plant = (r[:, i] / 1e3 for i in range(5))
-        tick = est + ctl + smo
-        series = {
-            "estimator": est,
-            "controller": ctl,
-            "smoother": smo,
-            "tick": tick,
-            "glue": glue,
-            "plant": plant,
-            "qp_solve": r[:, 5] * 1e6,
-        }
-        iterations = r[:, 6]
-        reported = iterations[iterations >= 0]
-        truth = loop.plant.truth()
-        per_backend[backend] = {
-            "stats": {name: timing_stats(values) for name, values in series.items()},
-            "tick_over_deadline_fraction": float(np.mean(tick > DEADLINE_US)),
-            "tick_and_glue_over_deadline_fraction": float(np.mean(tick + glue > DEADLINE_US)),
-            "qp_iterations_median": float(np.median(reported)) if reported.size else None,
-            "qp_iterations_max": int(reported.max()) if reported.size else None,
-            "qp_failures": loop.qp_failures,
-            "estimate_ready_tick": loop.estimate_ready_tick,
-            "tilt_start_deg": loop.tilt_start_deg,
-            "tilt_end_deg": math.degrees(truth.tilt_rad),
-            "lateral_force_end_N": float(np.hypot(*truth.force_valve_N[:2])),
-            "meets_tick_target": bool(np.median(tick) < TARGET_TICK_MEDIAN_US),
-        }
-        samples[backend] = {name: values.tolist() for name, values in series.items()}
-        samples[backend]["iterations"] = iterations.astype(int).tolist()
+        per_backend[backend], samples[backend] = _backend_result(
+            loop, raw[backend][config.warmup_ticks :]
+        )
     return {
         "benchmark": "controller",
         "config": bench_config(config),

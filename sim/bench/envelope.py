@@ -385,6 +385,32 @@ def _progress_text(kind: str, point: Point, gain: float | None, o: dict[str, Any
     return f"{what}, {point.label()}: {o['status']}{reason}{text}, {o['wall_s']:.1f} s"
 
 
+def _executor(workers: int, total: int):
+    """(executor, where) as a context: the studies' process pool, or this process for 0."""
+    if workers == 0:
+        from contextlib import nullcontext
+
+        return nullcontext((_NowExecutor(), "this process"))
+    from sim.study.runner import open_executor
+
+    return open_executor(workers, None, total)
+
+
+def _tuning_entry(point: Point, runs: dict[float, dict[str, Any]], chosen: tuple) -> dict:
+    """The record of one misalignment's gain tuning: every gain's outcome (``runs`` in the
+    grid's order) and the choice."""
+    return {
+        "misalignment_deg": point.misalignment_deg,
+        "point": point.describe(),
+        "runs": [
+            {"gain": g, "status": o["status"], "reason": o["reason"], "final_deg": figure(o)}
+            for g, o in runs.items()
+        ],
+        "chosen_gain": chosen[0],
+        "why": chosen[1],
+    }
+
+
 def run_envelope(
     config: EnvelopeConfig, progress: Callable[[str], None] | None = None
 ) -> dict[str, Any]:
@@ -424,15 +450,7 @@ def run_envelope(
                 continue
             yield ("adm", i, gain), point_overrides(p, base, "admittance", gain)
 
-    if workers == 0:
-        from contextlib import nullcontext
-
-        context = nullcontext((_NowExecutor(), "this process"))
-    else:
-        from sim.study.runner import open_executor
-
-        context = open_executor(workers, None, total)
-    with context as (executor, where):
+    with _executor(workers, total) as (executor, where):
         say(f"bench envelope: {total} runs on {where}")
         pending: dict[Future, tuple] = {}
         for key, overrides in tasks():
@@ -473,16 +491,7 @@ def run_envelope(
         e, a = est[i], adm[i]
         rows.append({**p.describe(), "estimator": e, "admittance": a, "verdicts": _verdicts(e, a)})
     tuning = [
-        {
-            "misalignment_deg": m,
-            "point": tuning_points[m].describe(),
-            "runs": [
-                {"gain": g, "status": o["status"], "reason": o["reason"], "final_deg": figure(o)}
-                for g, o in ((g, tune_runs[m][g]) for g in gains)
-            ],
-            "chosen_gain": chosen[m][0],
-            "why": chosen[m][1],
-        }
+        _tuning_entry(tuning_points[m], {g: tune_runs[m][g] for g in gains}, chosen[m])
         for m in misalignments
     ]
     return {

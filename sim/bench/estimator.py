@@ -353,9 +353,9 @@ def _z_noise_sweep(config: BenchConfig, trials: Sequence[Trial]) -> list[dict[st
 # -- cost -------------------------------------------------------------------------------------
 
 
-def _time_costs(config: BenchConfig) -> dict[str, Any]:
-    """Wall time of ``update()`` (every call), of one ``estimate()`` refit, of a circle fit."""
-    model = _paper_contact()
+def _timing_stream(config: BenchConfig, model: ValveContact):
+    """A stream long enough for the timed calls and one turn; its samples as the estimator
+    takes them."""
     magnitude = math.tan(math.radians(config.tilt_deg))
     total = max(config.timing_samples + config.refit_repeats, config.samples_per_turn + 1)
     stream = simulate_turn(
@@ -379,6 +379,13 @@ def _time_costs(config: BenchConfig) -> dict[str, Any]:
             strict=True,
         )
     ]
+    return stream, samples
+
+
+def _time_costs(config: BenchConfig) -> dict[str, Any]:
+    """Wall time of ``update()`` (every call), of one ``estimate()`` refit, of a circle fit."""
+    model = _paper_contact()
+    stream, samples = _timing_stream(config, model)
     settings = estimator_settings(AlignConfig())
     warm = TangencyEstimator(settings=settings, model=model)
     for sample in samples[: min(1000, len(samples))]:

@@ -323,51 +323,8 @@ def format_sim_report(result: dict[str, Any]) -> str:
         f" {_loads(result['load_average_after'])} after, on {m['cpu_usable']} usable CPUs"
         " (the min-max columns are the rounds' spread)"
     )
-    lines.append("")
-    first = next(iter(worlds.values()))["variants"]
-    labels = [("  " if i else "") + r["variant"] for i, r in enumerate(first)]
-    width = max(len(label) for label in labels)
     wname = max(len("world"), *(len(w) for w in worlds))
-    lines.append(
-        f"  {'variant':<{width}}  {'world':<{wname}}  {'sim s':>6}  {'loop s':>7}"
-        f"  {'RTF loop':>8}  {'total s':>7}  {'RTF total':>9}  {'min-max':>11}  {'RTF cpu':>7}"
-        f"  {'log MB':>6}  {'refits in worker':>16}"
-    )
-    for i, label in enumerate(labels):
-        for j, (world, w) in enumerate(worlds.items()):
-            r = w["variants"][i]
-            log_mb = f"{r['log_bytes'] / 1e6:.1f}" if r["log_bytes"] is not None else "-"
-            spread = f"{r['rtf_total_min']:.2f}-{r['rtf_total_max']:.2f}"
-            name = label if j == 0 else ""
-            lines.append(
-                f"  {name:<{width}}  {world:<{wname}}  {r['simulated_s']:>6.2f}"
-                f"  {r['loop_wall_s']:>7.2f}  {r['rtf_loop']:>8.2f}  {r['total_wall_s']:>7.2f}"
-                f"  {r['rtf_total']:>9.2f}  {spread:>11}  {r['rtf_cpu']:>7.2f}  {log_mb:>6}"
-                f"  {r['refits_in_worker']:>16}"
-            )
-    timing = next(iter(worlds.values()))["timing"]
-    lines += [
-        "",
-        f"per control tick, µs (the same closed loop stepped tick by tick, perf_counter_ns;"
-        f" {timing['ticks_per_round']} ticks per round × {timing['rounds']} round(s) pooled,"
-        f" after {timing['warmup_ticks']} warm-up ticks each): world step = world.step()"
-        " (the plant's tick), controller tick = sense + decide + smooth; in the shipped"
-        " full-stack run: the loop's compute per control tick (read → write → recording) and the"
-        " rest of its wall time per tick (world step + loop), mean",
-        f"  {'world':<{wname}}  {'world step':>10}  {'p99':>7}  {'rounds':>13}"
-        f"  {'ctrl tick':>9}  {'p99':>7}  {'rounds':>13}  {'run tick':>8}  {'p99':>7}"
-        f"  {'run rest':>8}",
-    ]
-    for world, w in worlds.items():
-        t, shipped = w["timing"], w["variants"][0]
-        step, tick = t["world_step"], t["controller_tick"]
-        lines.append(
-            f"  {world:<{wname}}  {step['median_us']:>10.1f}  {step['p99_us']:>7.1f}"
-            f"  {_spread(t['world_step_round_medians_us']):>13}  {tick['median_us']:>9.1f}"
-            f"  {tick['p99_us']:>7.1f}  {_spread(t['controller_tick_round_medians_us']):>13}"
-            f"  {shipped['compute_median_us']:>8.1f}  {shipped['compute_p99_us']:>7.1f}"
-            f"  {shipped['outside_compute_mean_us']:>8.1f}"
-        )
+    lines += ["", *_rtf_lines(worlds, wname), "", *_tick_lines(worlds, wname)]
     ratio = result["world_step_ratio"]
     if ratio is not None:
         lines.append(
@@ -388,3 +345,55 @@ def format_sim_report(result: dict[str, Any]) -> str:
         )
     lines.append(f"benchmark wall time {result['wall_time_s']:.1f} s")
     return "\n".join(lines)
+
+
+def _rtf_lines(worlds: dict[str, Any], wname: int) -> list[str]:
+    """One row per variant and world, the worlds of a variant next to each other."""
+    first = next(iter(worlds.values()))["variants"]
+    labels = [("  " if i else "") + r["variant"] for i, r in enumerate(first)]
+    width = max(len(label) for label in labels)
+    lines = [
+        f"  {'variant':<{width}}  {'world':<{wname}}  {'sim s':>6}  {'loop s':>7}"
+        f"  {'RTF loop':>8}  {'total s':>7}  {'RTF total':>9}  {'min-max':>11}  {'RTF cpu':>7}"
+        f"  {'log MB':>6}  {'refits in worker':>16}"
+    ]
+    for i, label in enumerate(labels):
+        for j, (world, w) in enumerate(worlds.items()):
+            r = w["variants"][i]
+            log_mb = f"{r['log_bytes'] / 1e6:.1f}" if r["log_bytes"] is not None else "-"
+            spread = f"{r['rtf_total_min']:.2f}-{r['rtf_total_max']:.2f}"
+            name = label if j == 0 else ""
+            lines.append(
+                f"  {name:<{width}}  {world:<{wname}}  {r['simulated_s']:>6.2f}"
+                f"  {r['loop_wall_s']:>7.2f}  {r['rtf_loop']:>8.2f}  {r['total_wall_s']:>7.2f}"
+                f"  {r['rtf_total']:>9.2f}  {spread:>11}  {r['rtf_cpu']:>7.2f}  {log_mb:>6}"
+                f"  {r['refits_in_worker']:>16}"
+            )
+    return lines
+
+
+def _tick_lines(worlds: dict[str, Any], wname: int) -> list[str]:
+    """The per-tick costs per world: the timed loop's and the shipped run's."""
+    timing = next(iter(worlds.values()))["timing"]
+    lines = [
+        f"per control tick, µs (the same closed loop stepped tick by tick, perf_counter_ns;"
+        f" {timing['ticks_per_round']} ticks per round × {timing['rounds']} round(s) pooled,"
+        f" after {timing['warmup_ticks']} warm-up ticks each): world step = world.step()"
+        " (the plant's tick), controller tick = sense + decide + smooth; in the shipped"
+        " full-stack run: the loop's compute per control tick (read → write → recording) and the"
+        " rest of its wall time per tick (world step + loop), mean",
+        f"  {'world':<{wname}}  {'world step':>10}  {'p99':>7}  {'rounds':>13}"
+        f"  {'ctrl tick':>9}  {'p99':>7}  {'rounds':>13}  {'run tick':>8}  {'p99':>7}"
+        f"  {'run rest':>8}",
+    ]
+    for world, w in worlds.items():
+        t, shipped = w["timing"], w["variants"][0]
+        step, tick = t["world_step"], t["controller_tick"]
+        lines.append(
+            f"  {world:<{wname}}  {step['median_us']:>10.1f}  {step['p99_us']:>7.1f}"
+            f"  {_spread(t['world_step_round_medians_us']):>13}  {tick['median_us']:>9.1f}"
+            f"  {tick['p99_us']:>7.1f}  {_spread(t['controller_tick_round_medians_us']):>13}"
+            f"  {shipped['compute_median_us']:>8.1f}  {shipped['compute_p99_us']:>7.1f}"
+            f"  {shipped['outside_compute_mean_us']:>8.1f}"
+        )
+    return lines

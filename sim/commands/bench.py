@@ -47,7 +47,15 @@ def add_parser(sub) -> None:
         description="the benchmarks, each against its bounds or targets (docs/benchmarks.md)",
     )
     names = bench.add_subparsers(dest="name", metavar="NAME", required=True)
+    _add_estimator(names)
+    _add_controller(names)
+    _add_sim(names)
+    _add_runner(names)
+    _add_envelope(names)
+    _add_sensing(names)
 
+
+def _add_estimator(names) -> None:
     estimator = names.add_parser(
         "estimator",
         help="the estimator against a circle fit, the kinematic average and the CRLB",
@@ -70,6 +78,8 @@ def add_parser(sub) -> None:
     _add_json(estimator)
     estimator.set_defaults(handler=run)
 
+
+def _add_controller(names) -> None:
     controller = names.add_parser(
         "controller",
         help="cost of estimator, QP controller and Ruckig per 1 kHz tick, per QP backend",
@@ -88,6 +98,8 @@ def add_parser(sub) -> None:
     _add_json(controller)
     controller.set_defaults(handler=run_controller)
 
+
+def _add_sim(names) -> None:
     sim = names.add_parser(
         "sim",
         help="real-time factor of the closed-loop simulation per world (with/without recording,"
@@ -119,6 +131,8 @@ def add_parser(sub) -> None:
     _add_json(sim)
     sim.set_defaults(handler=run_sim)
 
+
+def _add_runner(names) -> None:
     runner = names.add_parser(
         "runner",
         help="deadline misses and lateness of the real-time 1 kHz runner, alone and under load",
@@ -137,6 +151,8 @@ def add_parser(sub) -> None:
     _add_json(runner)
     runner.set_defaults(handler=run_runner)
 
+
+def _add_envelope(names) -> None:
     envelope = names.add_parser(
         "envelope",
         help="estimator vs best-tuned admittance over misalignment × direction × offset × k",
@@ -188,6 +204,8 @@ def add_parser(sub) -> None:
     _add_json(envelope)
     envelope.set_defaults(handler=run_envelope)
 
+
+def _add_sensing(names) -> None:
     sensing = names.add_parser(
         "sensing",
         help="the closed loop from the valve F/T, the wrist F/T and the joint torques (MuJoCo)",

@@ -39,12 +39,12 @@ __all__ = [
     "available_backends",
     "bench_config",
     "format_controller_report",
+    "output_paths",
     "run_controller_benchmark",
     "write_controller_outputs",
 ]
 
 OUTPUT_STEM = "controller_benchmark"
-OUTPUT_SUFFIXES = (".json", ".csv")
 TARGET_TICK_MEDIAN_US = 150.0  # the issue's target for the median tick cost
 DEADLINE_US = 1000.0  # one 1 kHz period
 BLOCK_TICKS = 500  # backends alternate in blocks of this many ticks
@@ -299,10 +299,15 @@ def format_controller_report(result: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
+def output_paths(out_dir: str | Path) -> list[Path]:
+    """The files :func:`write_controller_outputs` writes into ``out_dir``."""
+    return [Path(out_dir) / f"{OUTPUT_STEM}{suffix}" for suffix in (".json", ".csv")]
+
+
 def write_controller_outputs(result: dict[str, Any], out_dir: str | Path) -> list[Path]:
     """Write ``controller_benchmark.json`` (summary, no samples) and ``.csv`` (one row per
     counted tick and backend, µs) into ``out_dir`` (created); their paths."""
-    json_path, csv_path = (Path(out_dir) / f"{OUTPUT_STEM}{s}" for s in OUTPUT_SUFFIXES)
+    json_path, csv_path = output_paths(out_dir)
     write_json(json_path, {k: v for k, v in result.items() if k != "samples"})
     columns = (*PIECES, "iterations")
     rows = (

@@ -196,8 +196,7 @@ CSV_RUN_KEYS = ("status", "reason", *KEPT_METRICS, "wall_s")  # per run, "est_" 
 
 def output_paths(out_dir: str | Path) -> list[Path]:
     """The files :func:`write_outputs` writes into ``out_dir``."""
-    out = Path(out_dir)
-    return [out / f"{OUTPUT_STEM}.json", out / f"{OUTPUT_STEM}.csv"]
+    return [Path(out_dir) / f"{OUTPUT_STEM}{suffix}" for suffix in (".json", ".csv")]
 
 
 def _csv_row(r: dict[str, Any]) -> dict[str, Any]:

@@ -8,10 +8,9 @@ from typing import Any
 
 from sim.bench.report import report_header, write_csv, write_json
 
-__all__ = ["OUTPUT_STEM", "OUTPUT_SUFFIXES", "format_report", "write_outputs"]
+__all__ = ["OUTPUT_STEM", "format_report", "output_paths", "write_outputs"]
 
 OUTPUT_STEM = "estimator_benchmark"
-OUTPUT_SUFFIXES = (".json", ".csv", ".png")
 
 _TABLE = (
     ("turn", "fraction_of_turn", "{:>5.2f}"),
@@ -177,9 +176,14 @@ def _draw(result: dict[str, Any], path: Path) -> None:
     fig.savefig(path, dpi=110)
 
 
+def output_paths(out_dir: str | Path) -> list[Path]:
+    """The files :func:`write_outputs` writes into ``out_dir``."""
+    return [Path(out_dir) / f"{OUTPUT_STEM}{suffix}" for suffix in (".json", ".csv", ".png")]
+
+
 def write_outputs(result: dict[str, Any], out_dir: str | Path) -> list[Path]:
     """Write ``estimator_benchmark.{json,csv,png}`` into ``out_dir`` (created); their paths."""
-    json_path, csv_path, png_path = (Path(out_dir) / f"{OUTPUT_STEM}{s}" for s in OUTPUT_SUFFIXES)
+    json_path, csv_path, png_path = output_paths(out_dir)
     write_json(json_path, result)
     write_csv(csv_path, result["summary"])
     _draw(result, png_path)

@@ -258,10 +258,6 @@ def _out_dir(args: argparse.Namespace, paths) -> Path | None:
     return out_dir
 
 
-def _files(stem: str, suffixes: tuple[str, ...]):
-    return lambda folder: [folder / f"{stem}{s}" for s in suffixes]
-
-
 def _finish(args, text: str, result: dict, out_dir=None, write=None, **dumps) -> int:
     """The report on stdout (on stderr with --json, which puts the JSON result on stdout),
     the files ``write(result, out_dir)`` wrote; exit code 0."""
@@ -279,8 +275,7 @@ def run(args: argparse.Namespace) -> int:
         raise UsageError(f"--seeds {args.seeds}: use 1 to {MAX_SEEDS} seeds")
     from sim.bench import estimator, estimator_report
 
-    files = _files(estimator_report.OUTPUT_STEM, estimator_report.OUTPUT_SUFFIXES)
-    out_dir = _out_dir(args, files)
+    out_dir = _out_dir(args, estimator_report.output_paths)
     config = estimator.quick_config(args.seeds) if args.quick else estimator.full_config(args.seeds)
     _progress(
         f"bench estimator: {config.seeds * config.directions} trials"
@@ -296,7 +291,7 @@ def run_controller(args: argparse.Namespace) -> int:
         raise UsageError(f"--ticks {args.ticks}: give 1 to 1000000 ticks")
     from sim.bench import closed_loop
 
-    out_dir = _out_dir(args, _files(closed_loop.OUTPUT_STEM, closed_loop.OUTPUT_SUFFIXES))
+    out_dir = _out_dir(args, closed_loop.output_paths)
     config = closed_loop.ControllerBenchConfig(ticks=args.ticks)
     _progress(
         f"bench controller: {config.warmup_ticks} + {config.ticks} ticks per backend,"

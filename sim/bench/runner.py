@@ -1,25 +1,11 @@
 """How well the real-time runner keeps 1 kHz from Python (``align-ctrl bench runner``).
 
-The closed loop of ``align-ctrl sim`` (built by :func:`sim.closed_loop.prepare_closed_loop`
-from the configuration's defaults: estimator controller, sim arm and sensor) run by the same
-:func:`align_ctrl.loop.run_control_loop` as the robot and the simulation, in *real time*:
-absolute deadlines on ``time.monotonic``, sleep then spin, ``gc.freeze()``, timer slack and
-SCHED_FIFO when permitted; the times are the loop's own timing observer. The plant is stepped
-after each tick's write, inside the period (a real-time simulation): its ~0.1 ms is not in the
-compute time, but it is taken from the time left before the next deadline, which a real arm
-does not cost. Each condition runs for ``seconds``:
-
-* ``alone``: nothing else on purpose;
-* ``cpu load``: one busy process per CPU (pure-Python arithmetic) competing for the cores;
-
-each with two waits before the deadline side by side: sleep then spin the last 0.2 ms, and
-spin the last 0.8 ms (on this VM a core that sleeps most of the period comes back slow: the
-tick's compute time doubles).
-
-Reported per condition: ticks, deadline misses (deadlines no tick started within one period
-of) and the late ticks (each after a run of misses), lateness (start − deadline) and compute time
-(read → write) median / p99 / max in µs, and what the OS granted. Machine and library
-versions as in the other benchmarks.
+The closed loop of ``align-ctrl sim`` (:func:`sim.closed_loop.prepare_closed_loop`) run by
+:func:`align_ctrl.loop.run_control_loop` in *real time* (absolute deadlines, sleep then spin,
+``gc.freeze()``, SCHED_FIFO when permitted), alone and with one busy process per CPU, each with
+two spins before the deadline side by side. The plant steps inside the period, after each
+tick's write. Reported per condition: deadline misses, late ticks, lateness and compute time
+(median / p99 / max, µs) and what the OS granted (docs/benchmarks.md).
 """
 
 from __future__ import annotations
@@ -30,7 +16,7 @@ import time
 from dataclasses import dataclass, replace
 from typing import Any
 
-from sim.bench.closed_loop import machine_info
+from sim.bench.report import machine_info, report_header
 
 __all__ = ["RunnerBenchConfig", "format_runner_report", "run_runner_benchmark"]
 
@@ -122,14 +108,12 @@ def run_runner_benchmark(config: RunnerBenchConfig | None = None, progress=None)
 
 
 def format_runner_report(result: dict) -> str:
-    m = result["machine"]
-    versions = ", ".join(f"{k} {v}" for k, v in m["versions"].items() if v)
     lines = [
-        f"runner benchmark: closed loop with sim drivers in real time, "
-        f"{result['seconds']:g} s per condition at 1 kHz",
-        f"machine: {m.get('platform')}, {m.get('cpu')}, {m.get('cpu_count')} CPUs, "
-        f"{m.get('python')}",
-        f"versions: {versions}",
+        *report_header(
+            f"runner benchmark: closed loop with sim drivers in real time, "
+            f"{result['seconds']:g} s per condition at 1 kHz",
+            result["machine"],
+        ),
         "",
         f"  {'condition':<24} {'ticks':>7} {'misses':>7} {'late':>8}  "
         f"{'lateness med/p99/max µs':>24}  {'compute med/p99/max µs':>24}  SCHED_FIFO",

@@ -1,19 +1,12 @@
-"""``align-ctrl bench …``: benchmarks (accuracy against bounds, cost per call).
-
-``bench estimator`` runs the online estimator, a θ-blind circle fit, the paper's kinematic
-average and the Cramér–Rao bound side by side on simulated turns; ``bench controller`` times the
-pieces of the 1 kHz tick (estimator, QP controller, Ruckig) inside the closed loop on the spring
-plant, for every QP backend installed; ``bench sim`` measures the real-time factor of the whole
-closed-loop simulation and the world step, on both worlds (paper, mujoco) side by side;
-``bench envelope`` runs the estimator controller against the best-tuned torque admittance
-over misalignment × direction × grasp offset × k belief; ``bench sensing``
-runs the closed loop from each sensing source on the MuJoCo world and sweeps the joint-torque
-noise (docs/benchmarks.md, docs/sensing.md).
+"""``align-ctrl bench …``: the benchmarks of :mod:`sim.bench` (estimator, controller, sim,
+runner, envelope, sensing), each its options checked before it runs, its report on stdout (on
+stderr with ``--json``) and its files in ``--out-dir`` (docs/benchmarks.md, docs/sensing.md).
 """
 
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import math
 import sys
@@ -28,9 +21,22 @@ from align_ctrl.cli.common import (
 )
 
 # Limits of the command line, not parameters of a benchmark: no grid axis of the envelope has
-# a reason for more than 64 values, and 10,000 seeds (80,000 trials) is a day on this VM.
+# a reason for more than 64 values, and 10,000 seeds (80,000 trials) take about a day.
 MAX_LIST = 64
 MAX_SEEDS = 10_000
+
+
+def _add_json(parser) -> None:
+    parser.add_argument(
+        "--json",
+        action="store_true",
+        help="print the JSON result to stdout (the table then goes to stderr)",
+    )
+
+
+def _add_out_dir(parser, files: str) -> None:
+    parser.add_argument("--out-dir", help=f"write {files} into this directory")
+    add_force_argument(parser, "the files in --out-dir")
 
 
 def add_parser(sub) -> None:
@@ -38,59 +44,48 @@ def add_parser(sub) -> None:
         "bench",
         help="benchmarks: estimator accuracy vs the Cramér–Rao bound, controller tick cost, "
         "simulation speed, the closed loop's envelope",
-        description=(
-            "estimator: accuracy of the online estimator against simpler methods and the "
-            "Cramér–Rao bound, and its cost per update. controller: cost of each piece of the "
-            "1 kHz tick inside the closed loop, per QP backend. sim: real-time factor of the "
-            "closed-loop simulation. envelope: the estimator controller against the best-tuned "
-            "torque admittance over misalignment, direction, grasp offset and k belief "
-            "(see docs/benchmarks.md)."
-        ),
+        description="the benchmarks, each against its bounds or targets (docs/benchmarks.md)",
     )
     names = bench.add_subparsers(dest="name", metavar="NAME", required=True)
+    _add_estimator(names)
+    _add_controller(names)
+    _add_sim(names)
+    _add_runner(names)
+    _add_envelope(names)
+    _add_sensing(names)
 
+
+def _add_estimator(names) -> None:
     estimator = names.add_parser(
         "estimator",
         help="the estimator against a circle fit, the kinematic average and the CRLB",
         description=(
-            "|n| = tan 5° in 8 directions per seed, paper contact model, 2.5e-4 N·m "
-            "torque noise, 0.05 N·m untared bias, 1 kHz, 10 s per turn, random start angle. "
-            "Prints the direction and magnitude errors at fractions of a turn for the online "
-            "estimator, a θ-blind circle fit and the mean kinematic ñ(z_G), the Cramér–Rao "
-            "bound, a z_G-noise sweep and the cost per update (see docs/benchmarks.md)."
+            "the online estimator against a θ-blind circle fit, the mean kinematic ñ(z_G) and"
+            " the Cramér–Rao bound on simulated turns, a z_G-noise sweep and the cost per"
+            " update (docs/benchmarks.md)"
         ),
     )
     estimator.add_argument(
         "--quick", action="store_true", help="one seed, shorter timing stream (~15 s)"
     )
-    estimator.add_argument(
-        "--out-dir",
-        help="write estimator_benchmark.json, .csv and .png into this directory",
-    )
+    _add_out_dir(estimator, "estimator_benchmark.json, .csv and .png")
     estimator.add_argument(
         "--seeds",
         type=int,
         default=None,
         help="random seeds, each with 8 directions (default 8, or 1 with --quick)",
     )
-    estimator.add_argument(
-        "--json",
-        action="store_true",
-        help="print the JSON result to stdout (the table then goes to stderr)",
-    )
-    add_force_argument(estimator, "the files in --out-dir")
+    _add_json(estimator)
     estimator.set_defaults(handler=run)
 
+
+def _add_controller(names) -> None:
     controller = names.add_parser(
         "controller",
         help="cost of estimator, QP controller and Ruckig per 1 kHz tick, per QP backend",
         description=(
-            "One closed loop per controller backend ('osqp' and every installed "
-            "'qpsolvers:<name>'), built as in `align-ctrl sim` (estimator controller, 5° tilt, "
-            "5 mm offset), run in lockstep on the spring plant. Each tick is timed piece by "
-            "piece with perf_counter_ns: estimator update, controller update, Ruckig step, "
-            "their sum (the tick), the glue (I/O, kinematics) and the plant's own tick; "
-            "median, p90, p99 and max in µs (see docs/benchmarks.md)."
+            "one closed loop of `align-ctrl sim` per QP backend, in lockstep on the spring plant;"
+            " each piece of the tick timed: median, p90, p99, max in µs (docs/benchmarks.md)"
         ),
     )
     controller.add_argument(
@@ -99,30 +94,20 @@ def add_parser(sub) -> None:
         default=10_000,
         help="ticks counted per backend, after 200 warm-up ticks (default 10000 = 10 s)",
     )
-    controller.add_argument(
-        "--out-dir",
-        help="write controller_benchmark.json (summary) and .csv (every tick) into this directory",
-    )
-    controller.add_argument(
-        "--json",
-        action="store_true",
-        help="print the JSON summary to stdout (the table then goes to stderr)",
-    )
-    add_force_argument(controller, "the files in --out-dir")
+    _add_out_dir(controller, "controller_benchmark.json (summary) and .csv (every tick)")
+    _add_json(controller)
     controller.set_defaults(handler=run_controller)
 
+
+def _add_sim(names) -> None:
     sim = names.add_parser(
         "sim",
         help="real-time factor of the closed-loop simulation per world (with/without recording,"
         " MCAP log), world-step and controller-tick cost",
         description=(
-            "Runs the closed loop of `align-ctrl sim` (estimator controller, default scenario) "
-            "as shipped, then with the estimator's refit in process, truth recorded every 10th "
-            "tick, and an MCAP run log to a temporary file, on each world of --worlds, round "
-            "robin; prints the median simulated seconds / wall seconds for each, and per world "
-            "the world step and the controller tick (median, p99, µs) timed tick by tick, with "
-            "the ratio of the MuJoCo world step to the quasi-static plant tick "
-            "(see docs/benchmarks.md)."
+            "the real-time factor of `align-ctrl sim` as shipped and with one change at a time,"
+            " on each world of --worlds, and the world step and controller tick per world"
+            " (docs/benchmarks.md)"
         ),
     )
     sim.add_argument(
@@ -143,21 +128,17 @@ def add_parser(sub) -> None:
         default=3,
         help="rounds over all variants; the report gives medians (default 3)",
     )
-    sim.add_argument(
-        "--json",
-        action="store_true",
-        help="print the JSON result to stdout (the table then goes to stderr)",
-    )
+    _add_json(sim)
     sim.set_defaults(handler=run_sim)
 
+
+def _add_runner(names) -> None:
     runner = names.add_parser(
         "runner",
         help="deadline misses and lateness of the real-time 1 kHz runner, alone and under load",
         description=(
-            "Runs the closed loop with the sim drivers in real time (absolute deadlines, "
-            "gc.freeze, SCHED_FIFO if permitted) for --seconds, alone and with one busy "
-            "process per CPU; prints deadline misses and lateness / compute time median, p99 "
-            "and max (see docs/benchmarks.md)."
+            "the closed loop with the sim drivers in real time for --seconds, alone and under"
+            " load: deadline misses, lateness and compute time (docs/benchmarks.md)"
         ),
     )
     runner.add_argument("--seconds", type=float, default=60.0, help="per condition (60)")
@@ -167,21 +148,18 @@ def add_parser(sub) -> None:
         default="both",
         help="which conditions to run (default both)",
     )
-    runner.add_argument("--json", action="store_true", help="JSON to stdout, table to stderr")
+    _add_json(runner)
     runner.set_defaults(handler=run_runner)
 
+
+def _add_envelope(names) -> None:
     envelope = names.add_parser(
         "envelope",
         help="estimator vs best-tuned admittance over misalignment × direction × offset × k",
         description=(
-            "Issue 13's table: every misalignment × direction × grasp offset × k factor, one "
-            "turn of the estimator controller and one of the torque admittance with its best "
-            "gain (tuned per misalignment at the first direction and offset: smallest final "
-            "misalignment among the runs that completed). Per row: final misalignment, final "
-            "lateral force, convergence time (0.1°), stopped/refused and why, and the verdicts "
-            "(final ≤ 0.005°, lateral ≤ 0.05 N, not worse than the admittance, ≥ 2× faster, "
-            "completed). Runs on a process pool; the exit code is 0 whatever the verdicts "
-            "(see docs/benchmarks.md)."
+            "one turn of the estimator controller and one of the best-tuned torque admittance at"
+            " every point of the grid, with the verdicts per row; the exit code is 0 whatever"
+            " the verdicts (docs/benchmarks.md)"
         ),
     )
     add_config_arguments(envelope, "the base configuration every point is an overlay on")
@@ -201,8 +179,8 @@ def add_parser(sub) -> None:
     )
     envelope.add_argument(
         "--k-factors",
-        help="comma-separated beliefs contact.k = factor × world.contact.k (default 1; the"
-        " issue's ±40 %%: 0.6,1,1.4)",
+        help="comma-separated beliefs contact.k = factor × world.contact.k (default 1;"
+        " ±40 %%: 0.6,1,1.4)",
     )
     envelope.add_argument(
         "--admittance-gains",
@@ -222,30 +200,19 @@ def add_parser(sub) -> None:
         help="processes running points at a time (default: one per usable CPU, never more;"
         " 0: in this process)",
     )
-    envelope.add_argument(
-        "--out-dir", help="write envelope_benchmark.json and .csv into this directory"
-    )
-    envelope.add_argument(
-        "--force", action="store_true", help="overwrite existing files in --out-dir"
-    )
-    envelope.add_argument(
-        "--json",
-        action="store_true",
-        help="print the JSON result to stdout (the table then goes to stderr)",
-    )
+    _add_out_dir(envelope, "envelope_benchmark.json and .csv")
+    _add_json(envelope)
     envelope.set_defaults(handler=run_envelope)
 
+
+def _add_sensing(names) -> None:
     sensing = names.add_parser(
         "sensing",
         help="the closed loop from the valve F/T, the wrist F/T and the joint torques (MuJoCo)",
         description=(
-            "Issue 16's tables on the MuJoCo world: the configuration's scenario in every"
-            " direction for each [sensing] source (valve: 1 turn; wrist: 1 turn with the tool"
-            " load believed 5 %% heavier and its centre of mass 5 mm off; joints: 2 turns with"
-            " [world.joint_torque]'s noise, offsets and drift), the torque admittance from the"
-            " wrist with its best gain beside the estimator, then the joints source's final"
-            " misalignment over joint-torque noise × drift. Runs on a process pool; the exit"
-            " code is 0 whatever the figures (see docs/sensing.md)."
+            "the closed loop on the MuJoCo world from each [sensing] source, the wrist's"
+            " baselines beside it, and the joints source over joint-torque noise × drift; the"
+            " exit code is 0 whatever the figures (docs/sensing.md)"
         ),
     )
     add_config_arguments(sensing, "the base configuration every run is an overlay on")
@@ -268,53 +235,55 @@ def add_parser(sub) -> None:
         default=None,
         help="processes running at a time (default: one per usable CPU; 0: in this process)",
     )
-    sensing.add_argument(
-        "--json",
-        action="store_true",
-        help="print the JSON result to stdout (the table then goes to stderr)",
-    )
+    _add_json(sensing)
     sensing.set_defaults(handler=run_sensing)
 
 
-def _out_dir(
-    value: str | None, stem: str | None = None, force: bool = False, suffixes: tuple = ()
-) -> Path | None:
+def _progress(line: str) -> None:
+    print(line, file=sys.stderr)
+
+
+def _out_dir(args: argparse.Namespace, paths) -> Path | None:
     """--out-dir checked before the benchmark runs: a folder that can be written (created),
-    without the benchmark's files ``stem`` + ``suffixes`` unless ``force``."""
-    if value is None:
+    without the benchmark's files ``paths(folder)`` unless --force."""
+    if args.out_dir is None:
         return None
-    out_dir = output_folder(value, "--out-dir")
-    existing = [out_dir / f"{stem}{s}" for s in suffixes if (out_dir / f"{stem}{s}").exists()]
-    if existing and not force:
+    out_dir = output_folder(args.out_dir, "--out-dir")
+    existing = [p for p in paths(out_dir) if p.exists()]
+    if existing and not args.force:
         raise UsageError(
-            f"--out-dir {value!r}: {', '.join(map(str, existing))} exist(s); give another"
+            f"--out-dir {args.out_dir!r}: {', '.join(map(str, existing))} exist(s); give another"
             " directory or --force"
         )
     return out_dir
 
 
+def _finish(args, text: str, result: dict, out_dir=None, write=None, **dumps) -> int:
+    """The report on stdout (on stderr with --json, which puts the JSON result on stdout),
+    the files ``write(result, out_dir)`` wrote; exit code 0."""
+    report = sys.stderr if args.json else sys.stdout
+    print(text, file=report)
+    if out_dir is not None:
+        print("wrote " + ", ".join(str(p) for p in write(result, out_dir)), file=report)
+    if args.json:
+        print(json.dumps(result, indent=2, **dumps))
+    return 0
+
+
 def run(args: argparse.Namespace) -> int:
     if args.seeds is not None and not 1 <= args.seeds <= MAX_SEEDS:
         raise UsageError(f"--seeds {args.seeds}: use 1 to {MAX_SEEDS} seeds")
-    from sim.bench import estimator
+    from sim.bench import estimator, estimator_report
 
-    out_dir = _out_dir(args.out_dir, estimator.OUTPUT_STEM, args.force, (".json", ".csv", ".png"))
-
+    out_dir = _out_dir(args, estimator_report.output_paths)
     config = estimator.quick_config(args.seeds) if args.quick else estimator.full_config(args.seeds)
-    report = sys.stderr if args.json else sys.stdout
-    print(
+    _progress(
         f"bench estimator: {config.seeds * config.directions} trials"
-        f" ({'quick' if args.quick else 'full'} mode)",
-        file=sys.stderr,
+        f" ({'quick' if args.quick else 'full'} mode)"
     )
-    result = estimator.run_benchmark(config, progress=lambda line: print(line, file=sys.stderr))
-    print(estimator.format_report(result), file=report)
-    if out_dir is not None:
-        paths = estimator.write_outputs(result, out_dir)
-        print("wrote " + ", ".join(str(p) for p in paths), file=report)
-    if args.json:
-        print(json.dumps(result, indent=2))
-    return 0
+    result = estimator.run_benchmark(config, progress=_progress)
+    text = estimator_report.format_report(result)
+    return _finish(args, text, result, out_dir, estimator_report.write_outputs)
 
 
 def run_controller(args: argparse.Namespace) -> int:
@@ -322,53 +291,35 @@ def run_controller(args: argparse.Namespace) -> int:
         raise UsageError(f"--ticks {args.ticks}: give 1 to 1000000 ticks")
     from sim.bench import closed_loop
 
-    out_dir = _out_dir(args.out_dir, closed_loop.OUTPUT_STEM, args.force, (".json", ".csv"))
-
+    out_dir = _out_dir(args, closed_loop.output_paths)
     config = closed_loop.ControllerBenchConfig(ticks=args.ticks)
-    report = sys.stderr if args.json else sys.stdout
-    print(
+    _progress(
         f"bench controller: {config.warmup_ticks} + {config.ticks} ticks per backend,"
-        f" backends {', '.join(config.backends)}",
-        file=sys.stderr,
+        f" backends {', '.join(config.backends)}"
     )
-    result = closed_loop.run_controller_benchmark(
-        config, progress=lambda line: print(line, file=sys.stderr)
+    result = closed_loop.run_controller_benchmark(config, progress=_progress)
+    summary = {k: v for k, v in result.items() if k != "samples"}
+    text = closed_loop.format_controller_report(result)
+    return _finish(
+        args, text, summary, out_dir, lambda _, d: closed_loop.write_controller_outputs(result, d)
     )
-    print(closed_loop.format_controller_report(result), file=report)
-    if out_dir is not None:
-        paths = closed_loop.write_controller_outputs(result, out_dir)
-        print("wrote " + ", ".join(str(p) for p in paths), file=report)
-    if args.json:
-        print(json.dumps({k: v for k, v in result.items() if k != "samples"}, indent=2))
-    return 0
 
 
 def run_sim(args: argparse.Namespace) -> int:
     if not (math.isfinite(args.turns) and 0 < args.turns <= 20):
         raise UsageError(f"--turns {args.turns}: give a number of turns in (0, 20]")
-
     if not 1 <= args.repeats <= 50:
         raise UsageError(f"--repeats {args.repeats}: give a number of rounds in [1, 50]")
-
     worlds = _worlds(args.worlds)
+    from sim.bench import sim_speed
 
-    from sim.bench import closed_loop
-
-    config = closed_loop.SimBenchConfig(turns=args.turns, repeats=args.repeats, worlds=worlds)
-    report = sys.stderr if args.json else sys.stdout
-    count = len(closed_loop.sim_variants(config))
-    print(
-        f"bench sim: {config.turns:g} turn(s) per run, {count} variants × worlds"
-        f" {', '.join(config.worlds)}, {config.repeats} rounds",
-        file=sys.stderr,
+    config = sim_speed.SimBenchConfig(turns=args.turns, repeats=args.repeats, worlds=worlds)
+    _progress(
+        f"bench sim: {config.turns:g} turn(s) per run, {len(sim_speed.sim_variants(config))}"
+        f" variants × worlds {', '.join(config.worlds)}, {config.repeats} rounds"
     )
-    result = closed_loop.run_sim_benchmark(
-        config, progress=lambda line: print(line, file=sys.stderr)
-    )
-    print(closed_loop.format_sim_report(result), file=report)
-    if args.json:
-        print(json.dumps(result, indent=2))
-    return 0
+    result = sim_speed.run_sim_benchmark(config, progress=_progress)
+    return _finish(args, sim_speed.format_sim_report(result), result)
 
 
 def _worlds(value: str) -> tuple[str, ...]:
@@ -404,20 +355,16 @@ def _worlds(value: str) -> tuple[str, ...]:
 
 
 def run_runner(args: argparse.Namespace) -> int:
-    if not (math.isfinite(args.seconds) and 0 < args.seconds <= 3600):
-        raise UsageError(f"--seconds {args.seconds}: give seconds in (0, 3600]")
-
     from sim.bench import runner
 
     conditions = ("alone", "cpu load") if args.condition == "both" else (args.condition,)
-    config = runner.RunnerBenchConfig(seconds=args.seconds, conditions=conditions)
-    report = sys.stderr if args.json else sys.stdout
-    print(f"bench runner: {', '.join(conditions)}; {config.seconds:g} s each", file=sys.stderr)
-    result = runner.run_runner_benchmark(config, progress=lambda line: print(line, file=sys.stderr))
-    print(runner.format_runner_report(result), file=report)
-    if args.json:
-        print(json.dumps(result, indent=2, default=str))
-    return 0
+    try:
+        config = runner.RunnerBenchConfig(seconds=args.seconds, conditions=conditions)
+    except ValueError as error:
+        raise UsageError(f"--seconds {args.seconds}: {error}") from None
+    _progress(f"bench runner: {', '.join(conditions)}; {config.seconds:g} s each")
+    result = runner.run_runner_benchmark(config, progress=_progress)
+    return _finish(args, runner.format_runner_report(result), result, default=str)
 
 
 def _floats(value: str | None, flag: str, unique: bool = True) -> tuple[float, ...] | None:
@@ -462,93 +409,75 @@ def _offsets(value: str | None, base) -> tuple[tuple[float, float, float], ...] 
     return tuple(out)
 
 
-def run_envelope(args: argparse.Namespace) -> int:
-    from sim.bench import envelope
-    from sim.closed_loop import sensor_transport
-
+def _workers(args: argparse.Namespace) -> None:
     if args.workers is not None and args.workers < 0:
         raise UsageError(f"--workers {args.workers}: give 0 (this process) or more")
+
+
+def _grid(args: argparse.Namespace, names: tuple[tuple[str, str, str], ...]) -> dict:
+    """The list options given, parsed: {key: values} for each (attribute, flag, key)."""
+    grid = {}
+    for name, flag, key in names:
+        values = _floats(getattr(args, name), flag)
+        if values is not None:
+            grid[key] = values
+    return grid
+
+
+def run_envelope(args: argparse.Namespace) -> int:
+    from sim.bench import envelope, envelope_report
+    from sim.closed_loop import sensor_transport
+
+    _workers(args)
     base = load_effective(args).config
     try:
         sensor_transport(base)
     except ValueError as error:
         raise UsageError(str(error)) from None
     grid = envelope.quick_grid() if args.quick else {}
-    for name, flag in (
-        ("misalignments_deg", "--misalignments-deg"),
-        ("directions_deg", "--directions-deg"),
-        ("k_factors", "--k-factors"),
-        ("admittance_gains", "--admittance-gains"),
-    ):
-        values = _floats(getattr(args, name), flag)
-        if values is not None:
-            grid[name] = values
+    names = ("misalignments_deg", "directions_deg", "k_factors", "admittance_gains")
+    grid |= _grid(args, tuple((n, "--" + n.replace("_", "-"), n) for n in names))
     offsets = _offsets(args.offsets_mm, base)
     if offsets is not None:
         grid["offsets_m"] = offsets
-    if any(not 0 <= m <= 15 for m in grid.get("misalignments_deg", ())):
-        raise UsageError(f"--misalignments-deg {args.misalignments_deg}: use 0 to 15 degrees")
-    if any(k <= 0 for k in grid.get("k_factors", ())):
-        raise UsageError(f"--k-factors {args.k_factors}: each factor must be > 0")
-    if any(g < 0 for g in grid.get("admittance_gains", ())):
-        raise UsageError(f"--admittance-gains {args.admittance_gains}: each gain must be >= 0")
-    out_dir = _out_dir(args.out_dir)
-    if out_dir is not None and not args.force:
-        existing = [p for p in envelope.output_paths(out_dir) if p.exists()]
-        if existing:
-            raise UsageError(
-                f"--out-dir {args.out_dir!r}: {', '.join(map(str, existing))} exist(s);"
-                " give another directory or --force"
-            )
     workers = args.workers
     cpus = envelope.usable_cpus()
     if workers is not None and workers > cpus:
-        print(
-            f"bench envelope: --workers {workers} > {cpus} usable CPUs; using {cpus}",
-            file=sys.stderr,
-        )
+        _progress(f"bench envelope: --workers {workers} > {cpus} usable CPUs; using {cpus}")
         workers = cpus
-    config = envelope.EnvelopeConfig(base=base, workers=workers, **grid)
-    report = sys.stderr if args.json else sys.stdout
+    try:
+        config = envelope.EnvelopeConfig(base=base, workers=workers, **grid)
+    except ValueError as error:  # a grid value out of its bounds
+        raise UsageError(str(error)) from None
+    out_dir = _out_dir(args, envelope_report.output_paths)
     if not math.isclose(base.contact.k, base.world.contact.k):
-        print(
+        _progress(
             f"bench envelope: note: the base's contact.k = {base.contact.k:g} is replaced by"
-            f" factor × world.contact.k = {base.world.contact.k:g} × {config.k_factors}",
-            file=sys.stderr,
+            f" factor × world.contact.k = {base.world.contact.k:g} × {config.k_factors}"
         )
-    result = envelope.run_envelope(config, progress=lambda line: print(line, file=sys.stderr))
-    print(envelope.format_report(result), file=report)
-    if out_dir is not None:
-        paths = envelope.write_outputs(result, out_dir, force=args.force)
-        print("wrote " + ", ".join(str(p) for p in paths), file=report)
-    if args.json:
-        print(json.dumps(result, indent=2, allow_nan=False))
-    return 0
+    result = envelope.run_envelope(config, progress=_progress)
+    write = functools.partial(envelope_report.write_outputs, force=args.force)
+    text = envelope_report.format_report(result)
+    return _finish(args, text, result, out_dir, write, allow_nan=False)
 
 
 def run_sensing(args: argparse.Namespace) -> int:
     from sim.bench import sensing
 
-    if args.workers is not None and args.workers < 0:
-        raise UsageError(f"--workers {args.workers}: give 0 (this process) or more")
+    _workers(args)
     base = load_effective(args).config
-    grid = {}
-    for name, flag, key in (
-        ("directions_deg", "--directions-deg", "directions_deg"),
-        ("noises_nm", "--noises-nm", "noises_Nm"),
-        ("drift_factors", "--drift-factors", "drift_factors"),
-    ):
-        values = _floats(getattr(args, name), flag)
-        if values is not None:
-            grid[key] = values
+    grid = _grid(
+        args,
+        (
+            ("directions_deg", "--directions-deg", "directions_deg"),
+            ("noises_nm", "--noises-nm", "noises_Nm"),
+            ("drift_factors", "--drift-factors", "drift_factors"),
+        ),
+    )
     if any(not 0 <= v <= 5 for v in grid.get("noises_Nm", ())):
         raise UsageError(f"--noises-nm {args.noises_nm}: each std in 0 to 5 N·m")
     if any(not 0 <= v <= 50 for v in grid.get("drift_factors", ())):
         raise UsageError(f"--drift-factors {args.drift_factors}: each factor in 0 to 50")
     config = sensing.SensingBenchConfig(base=base, workers=args.workers, **grid)
-    report = sys.stderr if args.json else sys.stdout
-    result = sensing.run_sensing_benchmark(config, lambda text: print(text, file=sys.stderr))
-    print(sensing.format_report(result), file=report)
-    if args.json:
-        print(json.dumps(result, indent=2, default=str))
-    return 0
+    result = sensing.run_sensing_benchmark(config, _progress)
+    return _finish(args, sensing.format_report(result), result, default=str)

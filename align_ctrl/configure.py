@@ -10,7 +10,6 @@ from __future__ import annotations
 import math
 from pathlib import Path
 
-from align_ctrl.commissioning import ProbeSettings
 from align_ctrl.config import (
     AlignConfig,
     EstimatorConfig,
@@ -23,6 +22,7 @@ from align_ctrl.controller import ControllerSettings
 from align_ctrl.estimator import EstimatorSettings
 from align_ctrl.kinematics import Gen3Kinematics, KinematicCalibration
 from align_ctrl.model import ValveContact
+from align_ctrl.probe import ProbeSettings
 from align_ctrl.supervisor import SupervisorSettings
 
 __all__ = [

@@ -46,31 +46,20 @@ from align_ctrl.kinematics import (
     KinematicCalibration,
     calibration_bound_problem,
 )
-from align_ctrl.pose_file import (
-    MAX_POSE_FILE_BYTES,
-    POSE_CSV_COLUMNS,
-    PoseData,
-    PoseFileError,
-    read_pose_csv,
-    write_pose_csv,
-)
+from align_ctrl.pose_file import PoseData, write_pose_csv
 
 __all__ = [
     "IDENTIFIABLE_PARAMETERS",
-    "MAX_POSE_FILE_BYTES",
     "MAX_RESIDUAL_RMS_POSITION_M",
     "MAX_RESIDUAL_RMS_ROTATION_RAD",
     "MIN_POSES",
-    "POSE_CSV_COLUMNS",
     "CalibrationRejected",
     "CalibrationResult",
     "PoseData",
-    "PoseFileError",
     "check_calibration_result",
     "check_pose_data",
     "identification_jacobian",
     "identify_calibration",
-    "read_pose_csv",
     "write_pose_csv",
 ]
 

@@ -17,6 +17,7 @@ import numpy as np
 import pinocchio as pin
 from numpy.typing import NDArray
 
+from align_ctrl.data_file import DataFile
 from align_ctrl.kinematics import N_JOINTS
 
 __all__ = [
@@ -35,6 +36,18 @@ MAX_POSE_FILE_BYTES = 64 * 2**20  # ~250,000 poses; a calibration records tens t
 
 class PoseFileError(ValueError):
     """A pose CSV is malformed; the message names the row and column."""
+
+
+POSE_FILE = DataFile(
+    PoseFileError,
+    label="pose file ",
+    fix="; give the pose CSV",
+    max_bytes=MAX_POSE_FILE_BYTES,
+    too_big="a pose file can need (~250,000 poses). Fix: give the pose CSV (a calibration"
+    " records tens to hundreds of poses)",
+    row="data row",
+    row_fix="one value per column",
+)
 
 
 @dataclass(frozen=True)
@@ -65,11 +78,8 @@ def read_pose_csv(path: str | Path) -> PoseData:
     base frame), ``qx, qy, qz, qw`` (unit quaternion of R_base_tool, scalar last). Other
     columns are ignored. Errors name the file, the 1-based data row and the column."""
     path = Path(path)
-    text = _read_pose_text(path)
-    try:
-        records = list(csv.reader(io.StringIO(text, newline="")))
-    except csv.Error as error:
-        raise PoseFileError(f"{path}: not a CSV file ({error}); give the pose CSV") from None
+    with POSE_FILE.reader(path) as reader:
+        records = list(reader)
     header, columns = _pose_header(path, records)
     rows = [
         _pose_row(path, index, record, header, columns)
@@ -82,34 +92,6 @@ def read_pose_csv(path: str | Path) -> PoseData:
     data = np.array(rows)
     rotations = np.array([pin.Quaternion(r[13], r[10], r[11], r[12]).matrix() for r in data])
     return PoseData(q=data[:, :7], p_base_tool=data[:, 7:10], R_base_tool=rotations)
-
-
-def _read_pose_text(path: Path) -> str:
-    """The file's text; a :class:`PoseFileError` for what is not a readable UTF-8 file of a
-    pose file's size."""
-    try:
-        if path.is_dir():
-            raise PoseFileError(f"pose file {path} is a directory; give the pose CSV")
-        if path.exists() and not path.is_file():
-            raise PoseFileError(
-                f"pose file {path} is not a regular file (a device or pipe); give the pose CSV"
-            )
-        size = path.stat().st_size
-        if size > MAX_POSE_FILE_BYTES:
-            raise PoseFileError(
-                f"pose file {path} has {size / 2**20:.0f} MiB, more than the"
-                f" {MAX_POSE_FILE_BYTES // 2**20} MiB a pose file can need (~250,000 poses)."
-                " Fix: give the pose CSV (a calibration records tens to hundreds of poses)"
-            )
-        return path.read_text(encoding="utf-8-sig")
-    except FileNotFoundError:
-        raise PoseFileError(f"pose file {path} does not exist; give the pose CSV") from None
-    except UnicodeDecodeError as error:
-        raise PoseFileError(
-            f"pose file {path} is not UTF-8 text (byte {error.start}); give the pose CSV"
-        ) from None
-    except OSError as error:
-        raise PoseFileError(f"cannot read pose file {path}: {error.strerror or error}") from None
 
 
 def _pose_header(path: Path, records: list[list[str]]) -> tuple[list[str], list[int]]:
@@ -136,12 +118,7 @@ def _pose_row(
     path: Path, index: int, record: list[str], header: list[str], columns: list[int]
 ) -> list[float]:
     """Data row ``index`` as q1..q7, px..pz and the normalised quaternion qx..qw."""
-    if len(record) != len(header):
-        what = "is empty" if not record else f"has {len(record)} cells"
-        raise PoseFileError(
-            f"{path}: data row {index} (line {index + 1}) {what}; the header has"
-            f" {len(header)} columns. Fix: one value per column"
-        )
+    POSE_FILE.check_row(path, index, record, len(header))
     values = []
     for column, k in zip(POSE_CSV_COLUMNS, columns, strict=True):
         cell = record[k].strip()

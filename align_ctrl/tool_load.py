@@ -80,54 +80,19 @@ def fit_tool_load(
         ToolLoadError: shapes, non-finite values, fewer than 3 distinct gravity directions in
             the sensor frame, or a design that leaves a parameter undetermined.
     """
-    R = np.asarray(R_base_sensor, dtype=float)
-    W = np.asarray(wrench_sensor, dtype=float)
-    g = np.asarray(gravity_base, dtype=float)
-    if R.ndim != 3 or R.shape[1:] != (3, 3) or W.shape != (R.shape[0], 6) or g.shape != (3,):
-        raise ToolLoadError(
-            "fit_tool_load needs R_base_sensor (N, 3, 3), wrench_sensor (N, 6) and gravity (3,);"
-            f" got {R.shape}, {W.shape}, {g.shape}"
-        )
-    if not (np.all(np.isfinite(R)) and np.all(np.isfinite(W)) and np.all(np.isfinite(g))):
-        raise ToolLoadError("a pose, a reading or gravity is not finite: fix or drop that row")
-    g_norm = float(np.linalg.norm(g))
-    if not g_norm > 0:
-        raise ToolLoadError("gravity is zero: a tool load cannot be weighed without it")
-    u = np.einsum("nji,j->ni", R, g)  # gravity in sensor axes, per pose
-    if _distinct_directions(u / g_norm) < 3:
-        raise ToolLoadError(
-            f"{len(u)} poses give fewer than 3 distinct directions of gravity in the sensor"
-            f" frame (at least {math.degrees(_SAME_DIRECTION_RAD):.0f}° apart): the centre of"
-            " mass along gravity and the torque offsets cannot be told apart. Fix: add poses"
-            " with the wrist tilted and turned (e.g. joint 6 by ±30° and joint 7 by 90°)"
-        )
+    u, W, g_norm = _gravity_in_sensor(R_base_sensor, wrench_sensor, gravity_base)
     n = len(u)
-    A = np.zeros((6 * n, 10))
-    for i in range(n):
-        A[6 * i : 6 * i + 3, 0] = -u[i]
-        A[6 * i : 6 * i + 3, 1:4] = np.eye(3)
-        A[6 * i + 3 : 6 * i + 6, 4:7] = _cross_matrix(u[i])
-        A[6 * i + 3 : 6 * i + 6, 7:10] = np.eye(3)
+    A, scale = _design(u, g_norm)
     y = W.reshape(-1)
     force_rows = np.tile([True] * 3 + [False] * 3, n)
-    # Columns in comparable units (mass × g is a force; m c × g a moment).
-    scale = np.array([g_norm] + [1.0] * 3 + [g_norm] * 3 + [1.0] * 3)
-    As = A * scale
-    singular = np.linalg.svd(As, compute_uv=False)
-    if singular[-1] < _MIN_CONDITION * singular[0]:
-        raise ToolLoadError(
-            "the poses leave a parameter of the tool load undetermined (the design's condition"
-            f" {singular[-1] / singular[0]:.1e} < {_MIN_CONDITION:g}). Fix: add poses that turn"
-            " gravity through the sensor frame in more directions"
-        )
     weights = np.ones(6 * n)
     for _ in range(2):  # unweighted, then weighted by each half's residual noise
-        xs, *_ = np.linalg.lstsq(As * weights[:, None], y * weights, rcond=None)
-        r = y - As @ xs
+        xs, *_ = np.linalg.lstsq(A * weights[:, None], y * weights, rcond=None)
+        r = y - A @ xs
         sigma_f = _rms(r[force_rows], n * 3, 4)
         sigma_t = _rms(r[~force_rows], n * 3, 6)
         weights = np.where(force_rows, 1.0 / max(sigma_f, 1e-12), 1.0 / max(sigma_t, 1e-12))
-    Aw = As * weights[:, None]
+    Aw = A * weights[:, None]
     covariance = np.linalg.inv(Aw.T @ Aw)  # residuals already in units of their noise
     x = xs * scale
     cov = covariance * np.outer(scale, scale)
@@ -138,8 +103,7 @@ def fit_tool_load(
             " (no tool, contact during the poses, or a sign error in the sensor frame). Fix:"
             " check the sensor's mounting and that nothing touches the tool"
         )
-    mc = x[4:7]
-    com = mc / mass
+    com = x[4:7] / mass
     # Standard error of c = (m c)/m, first order: J = [−c/m, I/m] over (m, m c).
     J = np.hstack([-com[:, None] / mass, np.eye(3) / mass])
     idx = [0, 4, 5, 6]
@@ -155,6 +119,55 @@ def fit_tool_load(
         torque_residual_Nm=_rms(r[~force_rows], n * 3, 0),
         poses=n,
     )
+
+
+def _gravity_in_sensor(
+    R_base_sensor: ArrayLike, wrench_sensor: ArrayLike, gravity_base: ArrayLike
+) -> tuple[NDArray[np.float64], NDArray[np.float64], float]:
+    """Gravity in sensor axes per pose (N, 3), the readings (N, 6) and ``|g|``, checked."""
+    R = np.asarray(R_base_sensor, dtype=float)
+    W = np.asarray(wrench_sensor, dtype=float)
+    g = np.asarray(gravity_base, dtype=float)
+    if R.ndim != 3 or R.shape[1:] != (3, 3) or W.shape != (R.shape[0], 6) or g.shape != (3,):
+        raise ToolLoadError(
+            "fit_tool_load needs R_base_sensor (N, 3, 3), wrench_sensor (N, 6) and gravity (3,);"
+            f" got {R.shape}, {W.shape}, {g.shape}"
+        )
+    if not (np.all(np.isfinite(R)) and np.all(np.isfinite(W)) and np.all(np.isfinite(g))):
+        raise ToolLoadError("a pose, a reading or gravity is not finite: fix or drop that row")
+    g_norm = float(np.linalg.norm(g))
+    if not g_norm > 0:
+        raise ToolLoadError("gravity is zero: a tool load cannot be weighed without it")
+    u = np.einsum("nji,j->ni", R, g)
+    if _distinct_directions(u / g_norm) < 3:
+        raise ToolLoadError(
+            f"{len(u)} poses give fewer than 3 distinct directions of gravity in the sensor"
+            f" frame (at least {math.degrees(_SAME_DIRECTION_RAD):.0f}° apart): the centre of"
+            " mass along gravity and the torque offsets cannot be told apart. Fix: add poses"
+            " with the wrist tilted and turned (e.g. joint 6 by ±30° and joint 7 by 90°)"
+        )
+    return u, W, g_norm
+
+
+def _design(u: NDArray[np.float64], g_norm: float) -> tuple[NDArray, NDArray]:
+    """The design of ``x = (m, f_0, m c, τ_0)`` in comparable units (mass × g is a force,
+    m c × g a moment), and those units; refused when it leaves a parameter undetermined."""
+    n = len(u)
+    A = np.zeros((6 * n, 10))
+    for i in range(n):
+        A[6 * i : 6 * i + 3, 0] = -u[i]
+        A[6 * i : 6 * i + 3, 1:4] = np.eye(3)
+        A[6 * i + 3 : 6 * i + 6, 4:7] = _cross_matrix(u[i])
+        A[6 * i + 3 : 6 * i + 6, 7:10] = np.eye(3)
+    scale = np.array([g_norm] + [1.0] * 3 + [g_norm] * 3 + [1.0] * 3)
+    singular = np.linalg.svd(A * scale, compute_uv=False)
+    if singular[-1] < _MIN_CONDITION * singular[0]:
+        raise ToolLoadError(
+            "the poses leave a parameter of the tool load undetermined (the design's condition"
+            f" {singular[-1] / singular[0]:.1e} < {_MIN_CONDITION:g}). Fix: add poses that turn"
+            " gravity through the sensor frame in more directions"
+        )
+    return A * scale, scale
 
 
 def _rms(values: NDArray[np.float64], rows: int, parameters: int) -> float:

@@ -222,8 +222,6 @@ MAX_FUNCTION_LINES = 60
 OVERSIZED_MODULES: dict[str, int] = {
     "align_ctrl/config.py": 1811,
     "sim/study/runner.py": 1023,
-    "align_ctrl/ft_calibration.py": 1003,
-    "align_ctrl/commissioning.py": 965,
     "sim/bench/estimator.py": 927,
     "sim/study/reduced.py": 827,
     "sim/bench/envelope.py": 807,
@@ -234,17 +232,9 @@ OVERSIZED_MODULES: dict[str, int] = {
 }
 LONG_FUNCTIONS: dict[str, int] = {
     "align_ctrl/cli/run.py::_run": 109,
-    "align_ctrl/cli/calibrate.py::_run_kinematics": 98,
-    "align_ctrl/ft_calibration.py::fit_ft_calibration": 89,
-    "align_ctrl/tool_load.py::fit_tool_load": 89,
     "align_ctrl/runfile.py::RunStream._read_header": 86,
-    "align_ctrl/commissioning.py::identify": 84,
     "align_ctrl/metrics.py::draw_closed_loop": 82,
     "align_ctrl/figures.py::draw_torque_ellipses": 78,
-    "align_ctrl/ft_calibration.py::_parse_ft_csv": 73,
-    "align_ctrl/commissioning.py::load_record": 70,
-    "align_ctrl/commissioning.py::check_against_record": 69,
-    "align_ctrl/ft_calibration.py::FTSamples.__post_init__": 64,
 }
 
 

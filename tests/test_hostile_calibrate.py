@@ -551,9 +551,9 @@ def test_a_1e308_reading_fails_fast_in_the_library_too():
 
 
 def test_every_fit_is_bounded_in_time(monkeypatch):
-    import align_ctrl.ft_calibration as fc
+    import align_ctrl.ft_least_squares as lsq
 
-    monkeypatch.setattr(fc, "MAX_FIT_SECONDS", -1.0)
+    monkeypatch.setattr(lsq, "MAX_FIT_SECONDS", -1.0)
     rng = np.random.default_rng(5)
     bias, gain = random_truth(rng)
     with pytest.raises(FTCalibrationError, match="did not finish"):

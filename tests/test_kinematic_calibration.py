@@ -9,14 +9,9 @@ import pytest
 
 from align_ctrl.configure import load_kinematic_calibration
 from align_ctrl.gen3 import JOINTS
-from align_ctrl.kinematic_calibration import (
-    PoseFileError,
-    identification_jacobian,
-    identify_calibration,
-    read_pose_csv,
-    write_pose_csv,
-)
+from align_ctrl.kinematic_calibration import identification_jacobian, identify_calibration
 from align_ctrl.kinematics import PARAMETER_NAMES, Gen3Kinematics, KinematicCalibration
+from align_ctrl.pose_file import PoseFileError, read_pose_csv, write_pose_csv
 from sim.poses import random_configurations, simulate_pose_measurements
 
 REPO = Path(__file__).resolve().parents[1]

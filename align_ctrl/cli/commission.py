@@ -103,8 +103,8 @@ class _Probe:
         :class:`ProbeRun` with its measurements; a stop raises :class:`_ProbeStopped`."""
         from align_ctrl.assembly import Loop
         from align_ctrl.build import build_supervisor, pipeline_settings
-        from align_ctrl.commissioning import ProbeRun
         from align_ctrl.pipeline import ruckig_smoother
+        from align_ctrl.probe import ProbeRun
 
         config, kin, c = self.config, self.kinematics, self.config.commissioning
         smoother = ruckig_smoother(kin, pipeline_settings(config))
@@ -129,12 +129,13 @@ class _ProbeStopped(Exception):
 
 def preflight(config, devices) -> tuple[int, str] | None:
     """``run``'s check before every turn on a commissioned configuration: the reduced grasp
-    probe (:func:`align_ctrl.commissioning.preflight_poses`, a few seconds) compared with the
+    probe (:func:`align_ctrl.probe.preflight_poses`, a few seconds) compared with the
     record of ``[commissioning] file``. None when nothing changed, else ``(exit code,
     message)``: EXIT_FAILED naming what changed and the fix (the valve has not turned), or
     EXIT_STOPPED when the supervisor stopped the probe. The arm is left out of servoing."""
-    from align_ctrl.commissioning import CommissioningError, load_record, preflight_problems
+    from align_ctrl.commissioning_record import load_record, preflight_problems
     from align_ctrl.configure import probe_settings, robot_kinematics
+    from align_ctrl.probe import CommissioningError
 
     path = config.commissioning.file
     if path is None:
@@ -165,9 +166,10 @@ def preflight(config, devices) -> tuple[int, str] | None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from align_ctrl.assembly import open_devices, simulated_arm
-    from align_ctrl.commissioning import CommissioningError, build_record
+    from align_ctrl.assembly import open_devices
+    from align_ctrl.commissioning_record import build_record
     from align_ctrl.configure import probe_settings, robot_kinematics
+    from align_ctrl.probe import CommissioningError
 
     effective = load_effective(args)
     config = effective.config
@@ -176,27 +178,11 @@ def run(args: argparse.Namespace) -> int:
         raise UsageError("--out: give the record's file (.json), or set commissioning.file")
     flag = "--out" if args.out else "commissioning.file"
     out = output_path(target, flag, {".json"}, force=args.force, inputs=[("--config", args.config)])
-    source = config.sensing.source
-    free_wanted = args.phase in ("all", "free") and source != "valve"
-    if args.phase == "free" and source == "valve":
-        raise UsageError(
-            "--phase free: the valve sensor carries no tool, there is nothing to identify free"
-            " (the free phase is for sensing.source = 'wrist' or 'joints')"
-        )
-    if args.phase == "all" and free_wanted and not simulated_arm(config):
-        raise UsageError(
-            "--phase all: on a robot the gripper cannot be opened for you. Fix: --phase free"
-            " with the gripper open and clear of everything, then --phase grasp in the grasp"
-        )
+    phases = _phases(args.phase, config)
     settings = probe_settings(config)
     kinematics = robot_kinematics(config)
     devices = open_devices(config)
     free = grasp = None
-    # The order: the joints' offsets first (the grasp phase then measures the contact without
-    # them); the wrist's frame first (the free phase's tool-load fit turns gravity into the
-    # sensor's axes by that frame: a 10° error costs 1.5 % of the mass).
-    order = ["free", "grasp"] if source == "joints" else ["grasp", "free"]
-    phases = [p for p in order if args.phase in ("all", p) and (p == "grasp" or free_wanted)]
     try:
         devices.start_sensor()
         probes = _Probe(config, devices, kinematics)
@@ -216,7 +202,7 @@ def run(args: argparse.Namespace) -> int:
         return _failed(error)
     finally:
         devices.close()
-    record = build_record(source, grasp, free, settings, config.sensing)
+    record = build_record(config.sensing.source, grasp, free, settings, config.sensing)
     with atomic_path(out, force=args.force) as tmp:
         tmp.write_text(json.dumps(record, indent=2, allow_nan=False) + "\n", encoding="utf-8")
     if args.json:
@@ -226,10 +212,34 @@ def run(args: argparse.Namespace) -> int:
     return EXIT_OK if not record["findings"] else EXIT_FAILED
 
 
+def _phases(phase: str, config) -> list[str]:
+    """The phases ``--phase`` asks for, in the order they run; one that cannot run is refused."""
+    from align_ctrl.assembly import simulated_arm
+
+    source = config.sensing.source
+    free_wanted = phase in ("all", "free") and source != "valve"
+    if phase == "free" and source == "valve":
+        raise UsageError(
+            "--phase free: the valve sensor carries no tool, there is nothing to identify free"
+            " (the free phase is for sensing.source = 'wrist' or 'joints')"
+        )
+    if phase == "all" and free_wanted and not simulated_arm(config):
+        raise UsageError(
+            "--phase all: on a robot the gripper cannot be opened for you. Fix: --phase free"
+            " with the gripper open and clear of everything, then --phase grasp in the grasp"
+        )
+    # The joints' offsets first (the grasp phase then measures the contact without them); the
+    # wrist's frame first (the free phase's tool-load fit turns gravity into the sensor's axes
+    # by that frame, so a frame error scales the mass found by its cosine).
+    order = ["free", "grasp"] if source == "joints" else ["grasp", "free"]
+    return [p for p in order if phase in ("all", p) and (p == "grasp" or free_wanted)]
+
+
 def _free_phase(args, config, devices, kinematics, probes, settings, q0):
     """The free probe (the world opens its gripper for it): a FreeResult."""
     from align_ctrl.build import belief_R_ee_wrist, build_sensing, convention_sensor
-    from align_ctrl.commissioning import CommissioningError, free_targets, identify_free
+    from align_ctrl.commissioning import identify_free
+    from align_ctrl.probe import CommissioningError, free_targets
     from align_ctrl.sensing import ToolLoad
 
     source, s = config.sensing.source, config.sensing
@@ -262,15 +272,11 @@ def _free_phase(args, config, devices, kinematics, probes, settings, q0):
 def _grasp_phase(current, config, devices, kinematics, probes, settings, q0, preflight=False):
     """The grasp probe through ``current`` (the configuration with what the free phase found),
     its frame judged against ``config``'s beliefs: a CommissioningResult. ``preflight``: the
-    reduced probe of ``run`` (:func:`align_ctrl.commissioning.preflight_poses`, its timing)."""
+    reduced probe of ``run`` (:func:`align_ctrl.probe.preflight_poses`, its timing)."""
     from align_ctrl.build import build_sensing, sensor_convention
-    from align_ctrl.commissioning import (
-        CommissioningError,
-        grasp_targets,
-        identify,
-        preflight_poses,
-    )
+    from align_ctrl.commissioning import identify
     from align_ctrl.configure import valve_contact
+    from align_ctrl.probe import CommissioningError, grasp_targets, preflight_poses
 
     mount, key, R_base_ee = _believed_mount(config, devices, kinematics, q0)
     arm, sensor, R_sensing = build_sensing(

@@ -5,9 +5,10 @@ from __future__ import annotations
 
 from align_ctrl.assembly import Devices, simulated_arm
 from align_ctrl.build import belief_R_base_sensor, belief_R_ee_wrist, sensor_convention
-from align_ctrl.commissioning import CommissioningError, check_against_record, load_record
+from align_ctrl.commissioning_record import check_against_record, load_record
 from align_ctrl.config import AlignConfig, ConfigError
 from align_ctrl.configure import valve_contact
+from align_ctrl.probe import CommissioningError
 
 
 def check_commissioning(config: AlignConfig, devices: Devices) -> None:

@@ -1,0 +1,453 @@
+"""The commissioning record (JSON) and what ``run`` checks against it.
+
+What the record holds is physical (the sensor's mounting as found, K, k, the tool load or the
+joint offsets), not the beliefs it was measured with: :func:`check_against_record` compares a
+configuration with it, and :func:`preflight_problems` a pre-flight probe, each naming the key,
+the value found and the fix.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import json
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pinocchio as pin
+from numpy.typing import NDArray
+
+from align_ctrl.model import ValveContact
+from align_ctrl.probe import CommissioningError, ProbeSettings
+
+__all__ = [
+    "RECORD_SCHEMA",
+    "CommissioningResult",
+    "FreeResult",
+    "build_record",
+    "check_against_record",
+    "load_record",
+    "preflight_problems",
+]
+
+RECORD_SCHEMA = "align-ctrl/commissioning/2"
+# The configuration key of each sensor's mounting (the joint torques have none).
+MOUNT_KEYS = {"valve": "hardware.sensor_rpy_deg", "wrist": "sensing.wrist_sensor_rpy_deg"}
+
+
+@dataclass(frozen=True)
+class CommissioningResult:
+    """What the grasp probe found (physical, base axes unless named): ``T_base`` the map from
+    the predicted to the measured wrench change, its angle (of the rotation part, rad) and
+    whether it mirrors (det −1); the found sensor mounting (``None`` for the joint torques and
+    for a mirror); ``k`` (N/m) and ``K`` (N·m/rad) as measured, with the beliefs beside them;
+    the residual of the fit relative to the predicted columns."""
+
+    source: str
+    T_base: NDArray[np.float64]
+    angle_rad: float
+    mirrored: bool
+    mount_rpy_deg: tuple[float, float, float] | None
+    mount_key: str | None
+    k_found_N_per_m: float
+    K_found_Nm_per_rad: float
+    k_believed_N_per_m: float
+    K_believed_Nm_per_rad: float
+    fit_residual: float
+    poses: list[dict[str, Any]]
+    convention: dict[str, Any] | None = None  # how the sensor was believed to report
+
+    def verdict(self, settings: ProbeSettings) -> list[str]:
+        """The findings that disagree with the beliefs the probe ran with (empty: all agree)."""
+        problems = []
+        if self.mirrored:
+            problems.append(_mirror_message(self.source, self.convention))
+        elif self.angle_rad > settings.frame_tolerance_rad and self.mount_key is not None:
+            problems.append(self._frame_message())
+        ratio = self.K_found_Nm_per_rad / self.K_believed_Nm_per_rad
+        if abs(ratio - 1.0) > settings.stiffness_tolerance:
+            problems.append(
+                f"K = {self.K_found_Nm_per_rad:.4g} N·m/rad measured, {ratio:.3f} × the"
+                f" {self.K_believed_Nm_per_rad:.4g} N·m/rad believed (contact.k ="
+                f" {self.k_believed_N_per_m:.6g} N/m). Fix: contact.k ="
+                f" {self.k_believed_N_per_m * ratio:.6g}"
+            )
+        return problems
+
+    def notes(self, settings: ProbeSettings) -> list[str]:
+        """What the probe measured that no key of the configuration sets: the joint torques'
+        wrench turned from the kinematics' prediction (a diagnosis, not a mismatch)."""
+        if self.mount_key is not None or self.mirrored:
+            return []
+        if self.angle_rad <= settings.frame_tolerance_rad:
+            return []
+        return [
+            f"the joint torques' wrench is turned {math.degrees(self.angle_rad):.2f}° from the"
+            " kinematics' prediction: the joint offsets or the tool load are off (commission"
+            " with the free phase), or the arm model or the torques' order or sign is wrong."
+            " Check [sensing], [robot] and the arm driver's torque sign"
+        ]
+
+    def _frame_message(self) -> str:
+        angle = math.degrees(self.angle_rad)
+        rpy = ", ".join(f"{v:.3f}" for v in self.mount_rpy_deg)
+        return (
+            f"the sensor's frame is {angle:.2f}° from the believed {self.mount_key}. Fix:"
+            f" {self.mount_key} = [{rpy}]"
+        )
+
+    def section(self) -> dict[str, Any]:
+        """The record's ``grasp`` section (units in the names)."""
+        return {
+            "mirrored": self.mirrored,
+            "frame_angle_deg": math.degrees(self.angle_rad),
+            "mount_key": self.mount_key,
+            "mount_rpy_deg": None if self.mount_rpy_deg is None else list(self.mount_rpy_deg),
+            "T_base": self.T_base.tolist(),
+            "k_N_per_m": self.k_found_N_per_m,
+            "K_Nm_per_rad": self.K_found_Nm_per_rad,
+            "believed": {
+                "k_N_per_m": self.k_believed_N_per_m,
+                "K_Nm_per_rad": self.K_believed_Nm_per_rad,
+            },
+            "fit_residual": self.fit_residual,
+            "convention": _convention_section(self.convention),
+            "poses": _pose_rows(self.poses),
+        }
+
+
+def _convention_section(convention: dict[str, Any] | None) -> dict[str, str] | None:
+    if convention is None:
+        return None
+    return {key: convention[key] for key in ("reports", "tool_side")}
+
+
+def _pose_rows(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    return [
+        {
+            "pose": row["pose"].name,
+            "samples": row["samples"],
+            "wrench_sensing": row["wrench_sensing"].tolist(),
+            "wrench_std_error": row["wrench_std_error"].tolist(),
+            "q_rad": row["q"].tolist(),
+            "tau_Nm": row["tau"].tolist(),
+        }
+        for row in rows
+    ]
+
+
+@dataclass(frozen=True)
+class FreeResult:
+    """What the free probe found: the tool load (mass kg, centre of mass in end_effector_link,
+    m, with standard errors; from the wrist F/T, ``source`` wrist) or the joint torque sensors'
+    offsets (N·m, joints 1..7, with standard errors; ``source`` joints); None where not
+    measured. ``residual``: the wrist fit's force residual (N), or the joints' largest spread
+    over the poses (N·m)."""
+
+    source: str
+    tool_mass_kg: float | None
+    tool_mass_std_kg: float | None
+    tool_com_m: tuple[float, float, float] | None
+    tool_com_std_m: tuple[float, float, float] | None
+    joint_offsets_Nm: tuple[float, ...] | None
+    joint_offsets_std_Nm: tuple[float, ...] | None
+    residual: float
+    poses: list[dict[str, Any]]
+
+    def verdict(self, settings: ProbeSettings, sensing: Any) -> list[str]:
+        """The findings against the ``[sensing]`` beliefs the probe ran with."""
+        return _free_problems(self.section(), sensing, settings, "")
+
+    def section(self) -> dict[str, Any]:
+        """The record's ``free`` section."""
+        return {
+            "from": self.source,
+            "tool_mass_kg": self.tool_mass_kg,
+            "tool_mass_std_kg": self.tool_mass_std_kg,
+            "tool_com_m": None if self.tool_com_m is None else list(self.tool_com_m),
+            "tool_com_std_m": None if self.tool_com_std_m is None else list(self.tool_com_std_m),
+            "joint_offsets_Nm": None
+            if self.joint_offsets_Nm is None
+            else list(self.joint_offsets_Nm),
+            "joint_offsets_std_Nm": (
+                None if self.joint_offsets_std_Nm is None else list(self.joint_offsets_std_Nm)
+            ),
+            "residual": self.residual,
+            "poses": _pose_rows(self.poses),
+        }
+
+
+def _free_problems(free: dict[str, Any], sensing: Any, settings: Any, head: str) -> list[str]:
+    """``[sensing]``'s tool load and joint offsets against a record's ``free`` section.
+    ``settings``: anything with the tolerances (ProbeSettings, or ``[commissioning]``)."""
+    problems = []
+    prefix = f"{head} found: " if head else ""
+    mass = free["tool_mass_kg"]
+    if mass is not None and abs(sensing.tool_mass_kg - mass) > settings.tool_mass_tolerance * mass:
+        problems.append(
+            f"{prefix}sensing.tool_mass_kg = {sensing.tool_mass_kg:g} kg, the tool weighs"
+            f" {mass:.4f} kg (tolerance ±{100 * settings.tool_mass_tolerance:g} %). Fix:"
+            f" sensing.tool_mass_kg = {mass:.4f}"
+        )
+    com = np.asarray(free["tool_com_m"] or np.nan, dtype=float)
+    apart = float(np.linalg.norm(np.asarray(sensing.tool_com_m, dtype=float) - com))
+    if free["tool_com_m"] is not None and apart > settings.tool_com_tolerance_m:
+        shown = ", ".join(f"{v:.4f}" for v in com)
+        problems.append(
+            f"{prefix}sensing.tool_com_m is {1e3 * apart:.1f} mm from the tool's centre of mass"
+            f" (tolerance {1e3 * settings.tool_com_tolerance_m:g} mm). Fix: sensing.tool_com_m ="
+            f" [{shown}]"
+        )
+    offsets = free.get("joint_offsets_Nm")
+    if offsets is not None:
+        believed = np.asarray(sensing.joint_torque_offsets_Nm, dtype=float)
+        worst = float(np.max(np.abs(believed - np.asarray(offsets, dtype=float))))
+        if worst > settings.joint_offset_tolerance_Nm:
+            shown = ", ".join(f"{v:.3f}" for v in offsets)
+            problems.append(
+                f"{prefix}sensing.joint_torque_offsets_Nm is up to {worst:.3f} N·m from the"
+                f" offsets measured (tolerance {settings.joint_offset_tolerance_Nm:g} N·m). Fix:"
+                f" sensing.joint_torque_offsets_Nm = [{shown}]"
+            )
+    return problems
+
+
+def _mirror_message(source: str, convention: dict[str, Any] | None) -> str:
+    """A reading of the opposite sign: what the configuration says, and each way out."""
+    if convention is None:  # the joint torques: no sensor to turn over
+        return (
+            "the contact wrench is mirrored (det T = −1): a joint's torque sign or order is"
+            " wrong. Fix: the arm driver's torque sign (docs/kortex.md), then commission again"
+        )
+    c = convention
+    other_side = {"valve": "ground", "ground": "valve", "gripper": "bracelet"}
+    other_side["bracelet"] = "gripper"
+    other_reports = {
+        "applied_to_tool_side": "exerted_by_tool_side",
+        "exerted_by_tool_side": "applied_to_tool_side",
+    }
+    return (
+        "the sensor's samples have the opposite sign of the convention configured for it"
+        f" ({c['reports_key']} = {c['reports']!r}, {c['tool_side_key']} = {c['tool_side']!r};"
+        " det T = −1), which no mounting rotation can express: the estimator would tilt the"
+        " wrong way. Fix, whichever is true: the sensor is mounted the other way up from"
+        f" what {c['tool_side_key']} says — its tool side (ATI: the tool adapter plate) faces"
+        f" the {other_side[c['tool_side']]}: turn it over, or set {c['tool_side_key']} ="
+        f" {other_side[c['tool_side']]!r} with its upturned frame in"
+        f" {MOUNT_KEYS.get(source, 'its mounting key')}; or its driver does not report ATI's"
+        f" convention: set {c['reports_key']} = {other_reports[c['reports']]!r}; or one axis's"
+        " sign is swapped in its calibration. Then commission again"
+    )
+
+
+def preflight_problems(
+    result: CommissioningResult, record: dict[str, Any], tolerances: Any, path: str
+) -> list[str]:
+    """What the pre-flight probe (``result``, of :func:`preflight_poses`) found changed since
+    the commissioning ``record``: a mirror, the sensor frame beyond ``frame_tolerance_deg`` of
+    the recorded mounting, K beyond ``stiffness_tolerance`` of the recorded K (``tolerances``:
+    the ``[commissioning]`` section). Each names what changed and the fix (empty: unchanged)."""
+    when = record.get("created_utc", "?")
+    head = f"since the commissioning of {when} ({path})"
+    fix = "Fix: commission again (align-ctrl commission --config FILE --out RECORD)"
+    grasp = record.get("grasp") or {}
+    problems = []
+    if result.mirrored:
+        problems.append(
+            f"the sensor reads mirrored now, {head}: "
+            + _mirror_message(result.source, result.convention)
+        )
+    recorded = grasp.get("mount_rpy_deg")
+    if not result.mirrored and recorded is not None and result.mount_rpy_deg is not None:
+        R_found = np.array(pin.rpy.rpyToMatrix(*np.radians(result.mount_rpy_deg)))
+        R_recorded = np.array(pin.rpy.rpyToMatrix(*np.radians(recorded)))
+        apart = math.degrees(_angle_between(R_found, R_recorded))
+        if apart > tolerances.frame_tolerance_deg:
+            now = ", ".join(f"{v:.3f}" for v in result.mount_rpy_deg)
+            then = ", ".join(f"{v:.3f}" for v in recorded)
+            problems.append(
+                f"the sensor frame moved {apart:.2f}° {head} (tolerance"
+                f" {tolerances.frame_tolerance_deg:g}°): {result.mount_key} is now [{now}],"
+                f" recorded [{then}]; the sensor was remounted or turned. {fix}"
+            )
+    K_recorded = grasp.get("K_Nm_per_rad")
+    if K_recorded:
+        ratio = result.K_found_Nm_per_rad / K_recorded
+        if abs(ratio - 1.0) > tolerances.stiffness_tolerance:
+            problems.append(
+                f"K = {result.K_found_Nm_per_rad:.4g} N·m/rad now, {ratio:.3f} × the"
+                f" {K_recorded:.4g} N·m/rad recorded {head} (tolerance"
+                f" ±{100 * tolerances.stiffness_tolerance:g} %): the grasp or the sensor's scale"
+                f" changed. Fix: re-grasp the valve, or {fix[5:]}"
+            )
+    return problems
+
+
+def build_record(
+    source: str,
+    grasp: CommissioningResult | None,
+    free: FreeResult | None,
+    settings: ProbeSettings,
+    sensing: Any,
+) -> dict[str, Any]:
+    """The JSON record ``run`` checks: the phases measured and the findings against the
+    beliefs they ran with (``sensing``: the ``[sensing]`` section)."""
+    findings = []
+    if free is not None:
+        findings += free.verdict(settings, sensing)
+    if grasp is not None:
+        findings += grasp.verdict(settings)
+    return {
+        "schema": RECORD_SCHEMA,
+        "created_utc": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),
+        "source": source,
+        "free": None if free is None else free.section(),
+        "grasp": None if grasp is None else grasp.section(),
+        "findings": findings,
+        "notes": [] if grasp is None else grasp.notes(settings),
+    }
+
+
+def load_record(path: str | Path) -> dict[str, Any]:
+    """Read a commissioning record; a missing, unreadable or foreign file is a
+    CommissioningError naming the file and the fix."""
+    path = Path(path)
+    name = f"commissioning.file {str(path)!r}"
+    fix = f"Fix: align-ctrl commission --config FILE --out {path}"
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise CommissioningError(f"{name} does not exist. {fix}") from None
+    except (OSError, UnicodeDecodeError) as error:
+        raise CommissioningError(f"{name} cannot be read ({error}). {fix}") from None
+    try:
+        record = json.loads(text)
+    except json.JSONDecodeError as error:
+        raise CommissioningError(f"{name} is not JSON (line {error.lineno}). {fix}") from None
+    if not isinstance(record, dict) or record.get("schema") != RECORD_SCHEMA:
+        raise CommissioningError(f"{name} is not a commissioning record ({RECORD_SCHEMA}). {fix}")
+    bad = _invalid_field(record)
+    if bad is not None:
+        raise CommissioningError(f"{name}: field {bad!r} is missing or not valid. {fix}")
+    return record
+
+
+def _invalid_field(record: dict[str, Any]) -> str | None:
+    """The first field the checks read that is missing or not valid (None: all are valid)."""
+    if not isinstance(record.get("source"), str):
+        return "source"
+    grasp, free = record.get("grasp"), record.get("free")
+    if grasp is None and free is None:
+        return "grasp"
+    if grasp is not None:
+        if not isinstance(grasp, dict) or not isinstance(grasp.get("mirrored"), bool):
+            return "grasp.mirrored"
+        if not _finite_number(grasp.get("K_Nm_per_rad")) or grasp["K_Nm_per_rad"] <= 0:
+            return "grasp.K_Nm_per_rad"
+        convention = grasp.get("convention")
+        if convention is not None and not (
+            isinstance(convention, dict)
+            and all(isinstance(convention.get(k), str) for k in ("reports", "tool_side"))
+        ):
+            return "grasp.convention"
+        rpy = grasp.get("mount_rpy_deg")
+        if rpy is not None and not _numbers(rpy, 3):
+            return "grasp.mount_rpy_deg"
+    if free is not None:
+        if not isinstance(free, dict):
+            return "free"
+        mass, com = free.get("tool_mass_kg"), free.get("tool_com_m")
+        if mass is not None and not (_finite_number(mass) and mass > 0):
+            return "free.tool_mass_kg"
+        if (com is None) != (mass is None) or (com is not None and not _numbers(com, 3)):
+            return "free.tool_com_m"
+        offsets = free.get("joint_offsets_Nm")
+        if offsets is not None and not _numbers(offsets, 7):
+            return "free.joint_offsets_Nm"
+    return None
+
+
+def _numbers(value: Any, n: int) -> bool:
+    return isinstance(value, list) and len(value) == n and all(map(_finite_number, value))
+
+
+def _finite_number(value: Any) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+
+
+def _angle_between(R_a: NDArray, R_b: NDArray) -> float:
+    return float(np.linalg.norm(pin.log3(R_a.T @ R_b)))
+
+
+def _convention_problems(
+    recorded: dict[str, str] | None, convention: dict[str, Any] | None, head: str
+) -> list[str]:
+    """The sensor's sign convention as configured against the one the record was made with."""
+    if convention is None or recorded is None:
+        return []
+    return [
+        f"{convention[f'{key}_key']} = {convention[key]!r}, but {head} was made with"
+        f" {recorded[key]!r} (the sign of every sample depends on it). Fix:"
+        f" {convention[f'{key}_key']} = {recorded[key]!r}, or commission again"
+        for key in ("reports", "tool_side")
+        if recorded[key] != convention[key]
+    ]
+
+
+def check_against_record(
+    config: Any,
+    contact: ValveContact,
+    record: dict[str, Any],
+    R_mount_believed: NDArray | None,
+    path: str,
+    convention: dict[str, Any] | None = None,
+) -> list[str]:
+    """The ways ``config`` (an AlignConfig) and its believed ``contact`` contradict the
+    commissioning ``record``: each a message naming the key, the value found and the fix
+    (empty: it agrees).
+
+    ``R_mount_believed``: the sensor mounting the configuration gives, as the record's mounting
+    is expressed: the valve sensor's in the base frame (:func:`align_ctrl.build.
+    belief_R_base_sensor`, the world's nominal when ``hardware.sensor_rpy_deg`` is unset), the
+    wrist sensor's in end_effector_link (:func:`align_ctrl.build.belief_R_ee_wrist`); None for
+    the joint torques. ``convention``: how the configuration says the sensor reports
+    (:func:`align_ctrl.build.sensor_convention`; None for the joint torques)."""
+    c = config.commissioning
+    head = f"the commissioning of {record.get('created_utc', '?')} ({path})"
+    source = config.sensing.source
+    if record["source"] != source:
+        return [
+            f"sensing.source = {source!r}, but {head} probed {record['source']!r}. Fix: align-ctrl"
+            " commission with this configuration"
+        ]
+    problems = []
+    if record.get("free") is not None:
+        problems += _free_problems(record["free"], config.sensing, c, head)
+    grasp = record.get("grasp")
+    if grasp is None:
+        return problems
+    problems += _convention_problems(grasp.get("convention"), convention, head)
+    if grasp["mirrored"]:
+        problems.append(f"{head} found: " + _mirror_message(source, convention))
+    key = MOUNT_KEYS.get(source)
+    rpy = grasp.get("mount_rpy_deg")
+    if not grasp["mirrored"] and rpy is not None and R_mount_believed is not None and key:
+        found = np.array(pin.rpy.rpyToMatrix(*np.radians(rpy)))
+        apart = math.degrees(_angle_between(found, R_mount_believed))
+        if apart > c.frame_tolerance_deg:
+            shown = ", ".join(f"{v:.3f}" for v in rpy)
+            problems.append(
+                f"{key} is {apart:.2f}° from the mounting {head} found. Fix: {key} ="
+                f" [{shown}], or commission again"
+            )
+    ratio = contact.K / grasp["K_Nm_per_rad"]
+    if abs(ratio - 1.0) > c.stiffness_tolerance:
+        problems.append(
+            f"contact.k = {contact.k:g} N/m gives K = {contact.K:.4g} N·m/rad, {ratio:.3f} × the"
+            f" {grasp['K_Nm_per_rad']:.4g} N·m/rad {head} measured (tolerance"
+            f" ±{100 * c.stiffness_tolerance:g} %). Fix: contact.k = {contact.k / ratio:.6g},"
+            " or commission again"  # K is proportional to k
+        )
+    return problems

@@ -1,0 +1,294 @@
+"""The data of an F/T calibration: raw readings and what is known about the load, per row.
+
+:class:`FTSamples` holds them, validated; :func:`read_ft_csv` reads them from a recording and
+:func:`check_physical` refuses readings no sensor of the configured range can give. The model
+and the fit are :mod:`align_ctrl.ft_calibration`'s.
+"""
+
+from __future__ import annotations
+
+import math
+from array import array as typed_array
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from align_ctrl.data_file import DataFile
+
+__all__ = [
+    "AXES",
+    "CSV_COLUMNS",
+    "LOAD_KINDS",
+    "FTCalibrationError",
+    "FTSamples",
+    "check_limits",
+    "check_physical",
+    "read_ft_csv",
+]
+
+FORCE_AXES = ("fx", "fy", "fz")
+TORQUE_AXES = ("tx", "ty", "tz")
+AXES = FORCE_AXES + TORQUE_AXES
+REF_COLUMNS = tuple(f"{axis}_ref" for axis in AXES)
+LOAD_KINDS = ("none", "known", "magnitude")
+CSV_COLUMNS = ("t", *AXES, "load", *REF_COLUMNS, "f_ref_norm")
+# Bounds on hostile input (docs/ft_calibration.md, "What is refused"), physical constants:
+OVERLOAD_FACTOR = 10.0  # a Mini40 breaks at about 10× its calibrated range (ati_ft.md §4)
+MAX_FILE_BYTES = 64 * 2**20  # ~600,000 rows: 10 min at 1 kHz; average or decimate longer ones
+
+
+class FTCalibrationError(ValueError):
+    """Bad calibration data or file; the message names the row/column or field and the fix."""
+
+
+FT_FILE = DataFile(
+    FTCalibrationError,
+    label="",
+    fix=". Fix: pass the recorded CSV",
+    max_bytes=MAX_FILE_BYTES,
+    too_big="(~600,000 rows, 10 min at 1 kHz) a calibration needs. Fix: average or decimate"
+    " the recording",
+    row="row",
+    row_fix="one cell per column, empty where not applicable",
+)
+
+
+def _cell(row: int, column: str, problem: str) -> FTCalibrationError:
+    return FTCalibrationError(f"row {row}, column {column}: {problem}")
+
+
+def first_bad(
+    bad: NDArray[np.bool_], columns: Sequence[str], values: NDArray[np.float64], problem: str
+) -> None:
+    """Raise for the first True cell of ``bad`` (n, k), in reading order, naming row and column."""
+    if bad.any():
+        i, j = divmod(int(np.argmax(bad.ravel())), bad.shape[1])
+        raise _cell(i + 1, columns[j], f"{problem} (got {values[i, j]})")
+
+
+@dataclass(frozen=True)
+class FTSamples:
+    """Raw F/T readings with what is known about the load, one row per sample.
+
+    ``wrench_raw`` (n, 6): raw readings ``fx, fy, fz`` (N), ``tx, ty, tz`` (N·m), sensor frame.
+    ``load`` (n,): ``"none"``, ``"known"`` or ``"magnitude"`` per row.
+    ``wrench_ref`` (n, 6): the true wrench (N, N·m, sensor frame) on ``known`` rows, NaN
+    elsewhere; may be omitted when there are no ``known`` rows.
+    ``f_ref_norm`` (n,): the true force magnitude (N) on ``magnitude`` rows, NaN elsewhere.
+    ``t`` (n,): optional sample times (s); kept for the record, not used by the fit.
+
+    Validated on construction; errors name the 1-based row and the column.
+    """
+
+    wrench_raw: NDArray[np.float64]
+    load: tuple[str, ...]
+    wrench_ref: NDArray[np.float64] | None = None
+    f_ref_norm: NDArray[np.float64] | None = None
+    t: NDArray[np.float64] | None = None
+
+    def __post_init__(self) -> None:
+        raw, load, ref, norm, t = self._arrays()
+        _check_cells(raw, self.load, np.array(load), ref, norm, t)
+        for array in (raw, ref, norm, t):
+            if array is not None:
+                array.flags.writeable = False
+        object.__setattr__(self, "wrench_raw", raw)
+        object.__setattr__(self, "load", load)
+        object.__setattr__(self, "wrench_ref", ref)
+        object.__setattr__(self, "f_ref_norm", norm)
+        object.__setattr__(self, "t", t)
+
+    def _arrays(self) -> tuple:
+        """The fields as float arrays of the right shapes (raw, load, ref, norm, t)."""
+        raw = np.array(self.wrench_raw, dtype=float)
+        if raw.ndim != 2 or raw.shape[1] != 6:
+            raise FTCalibrationError(
+                f"wrench_raw must have shape (n, 6), columns {', '.join(AXES)}; got {raw.shape}"
+            )
+        n = raw.shape[0]
+        if n == 0:
+            raise FTCalibrationError("no data rows. Fix: record at least a static no-load range")
+        load = tuple(str(label).strip().lower() for label in self.load)
+        if len(load) != n:
+            raise FTCalibrationError(f"load has {len(load)} labels for {n} rows of wrench_raw")
+        ref = np.full((n, 6), np.nan) if self.wrench_ref is None else np.array(self.wrench_ref)
+        norm = np.full(n, np.nan) if self.f_ref_norm is None else np.array(self.f_ref_norm)
+        ref, norm = ref.astype(float), norm.astype(float)
+        if ref.shape != (n, 6):
+            raise FTCalibrationError(f"wrench_ref must have shape ({n}, 6); got {ref.shape}")
+        if norm.shape != (n,):
+            raise FTCalibrationError(f"f_ref_norm must have shape ({n},); got {norm.shape}")
+        t = None if self.t is None else np.array(self.t, dtype=float)
+        if t is not None and t.shape != (n,):
+            raise FTCalibrationError(f"t must have shape ({n},); got {t.shape}")
+        return raw, load, ref, norm, t
+
+    def rows(self, kind: str) -> NDArray[np.bool_]:
+        """Mask of the rows with load label ``kind``."""
+        return np.array([label == kind for label in self.load], dtype=bool)
+
+
+def _check_cells(raw, labels, kind, ref, norm, t) -> None:
+    """Every cell as its row's label needs it: finite readings, a known label, the references
+    the label needs and no others (``labels`` as given, ``kind`` normalised)."""
+    known, magnitude = kind == "known", kind == "magnitude"
+    first_bad(~np.isfinite(raw), AXES, raw, "raw reading is empty or not finite")
+    if t is not None:
+        first_bad(~np.isfinite(t)[:, None], ("t",), t[:, None], "time is not finite")
+    valid = np.isin(kind, LOAD_KINDS)
+    if not valid.all():
+        i = int(np.argmin(valid))
+        raise _cell(i + 1, "load", f"unknown label {labels[i]!r}; use none, known or magnitude")
+    first_bad(
+        known[:, None] & ~np.isfinite(ref),
+        REF_COLUMNS,
+        ref,
+        "needed for load = known, but empty or not finite",
+    )
+    first_bad(
+        ~known[:, None] & ~np.isnan(ref), REF_COLUMNS, ref, "must be empty unless load = known"
+    )
+    first_bad(
+        (magnitude & ~(np.isfinite(norm) & (norm > 0.0)))[:, None],
+        ("f_ref_norm",),
+        norm[:, None],
+        "needed for load = magnitude: a finite force magnitude > 0 N",
+    )
+    first_bad(
+        (~magnitude & ~np.isnan(norm))[:, None],
+        ("f_ref_norm",),
+        norm[:, None],
+        "must be empty unless load = magnitude",
+    )
+
+
+def read_ft_csv(path: str | Path) -> FTSamples:
+    """Read :class:`FTSamples` from a CSV with a header row: ``fx … tz`` and ``load`` required,
+    ``t`` optional, ``fx_ref … tz_ref`` for ``known`` rows and ``f_ref_norm`` for ``magnitude``
+    rows (cells that do not apply stay empty). Errors name the file, the 1-based data row and
+    the column; a file over :data:`MAX_FILE_BYTES` is refused before reading."""
+    path = Path(path)
+    with FT_FILE.reader(path) as reader:
+        header = _read_header(path, reader)
+        values, load = _read_columns(path, reader, header)
+    return _samples(path, values, load)
+
+
+def _read_header(path: Path, reader: Iterator[list[str]]) -> list[str]:
+    """The header's column names (lower case), each known, once, and the required ones there."""
+    header_record = next(reader, None)
+    if header_record is None:
+        raise FTCalibrationError(f"{path} is empty; it needs a header row and data rows")
+    header = [name.strip().lower() for name in header_record]
+    for name in header:
+        if name not in CSV_COLUMNS:
+            raise FTCalibrationError(
+                f"{path}: unknown column {name!r}. Fix: remove it or rename it to one of "
+                f"{', '.join(CSV_COLUMNS)}"
+            )
+        if header.count(name) > 1:
+            raise FTCalibrationError(f"{path}: column {name!r} appears more than once")
+    for name in (*AXES, "load"):
+        if name not in header:
+            raise FTCalibrationError(
+                f"{path}: required column {name!r} is missing (required: {', '.join(AXES)}, load)"
+            )
+    return header
+
+
+def _read_columns(
+    path: Path, reader: Iterator[list[str]], header: list[str]
+) -> tuple[dict[str, NDArray[np.float64]], list[str]]:
+    """The numeric columns (NaN for an empty cell) and the load labels, parsed as they are read
+    (8 bytes per number in memory)."""
+    index = {name: k for k, name in enumerate(header)}
+    columns = {name: typed_array("d") for name in header if name != "load"}
+    load: list[str] = []
+    labels_seen: dict[str, str] = {}  # interned labels: one string per distinct label
+    for row, record in enumerate(reader, start=1):
+        FT_FILE.check_row(path, row, record, len(header))
+        label = record[index["load"]]
+        load.append(labels_seen.setdefault(label, label))
+        for name, column in columns.items():
+            text = record[index[name]].strip()
+            if not text:
+                column.append(math.nan)
+                continue
+            try:
+                column.append(float(text))
+            except ValueError:
+                raise FTCalibrationError(
+                    f"{path}: row {row}, column {name}: {text!r} is not a number"
+                ) from None
+    values = {name: np.frombuffer(column, dtype=float).copy() for name, column in columns.items()}
+    return values, load
+
+
+def _samples(path: Path, values: dict[str, NDArray[np.float64]], load: list[str]) -> FTSamples:
+    """The samples of the columns read; a label's missing reference column is named."""
+    if not load:
+        raise FTCalibrationError(f"{path} has a header but no data rows")
+    labels = [label.strip().lower() for label in load]
+    needs = {"known": REF_COLUMNS, "magnitude": ("f_ref_norm",)}
+    for kind, needed in needs.items():
+        for name in needed:
+            if kind in labels and name not in values:
+                raise FTCalibrationError(
+                    f"{path}: row {labels.index(kind) + 1}, column {name}: the column is missing,"
+                    f" and load = {kind} rows need it. Fix: add the column"
+                )
+    ref = None
+    if any(name in values for name in REF_COLUMNS):
+        n = len(load)
+        ref = np.column_stack([values.get(name, np.full(n, np.nan)) for name in REF_COLUMNS])
+    try:
+        return FTSamples(
+            wrench_raw=np.column_stack([values[axis] for axis in AXES]),
+            load=tuple(load),
+            wrench_ref=ref,
+            f_ref_norm=values.get("f_ref_norm"),
+            t=values.get("t"),
+        )
+    except FTCalibrationError as error:
+        raise FTCalibrationError(f"{path}: {error}") from None
+
+
+def check_physical(
+    samples: FTSamples, sensor_range: ArrayLike, factor: float = OVERLOAD_FACTOR
+) -> None:
+    """Refuse readings no sensor of ``sensor_range`` can give (before fitting).
+
+    ``sensor_range`` (6,): the calibrated range per axis ``fx … tz`` (N, N·m; the
+    configuration's ``[world.sensor] range``). A raw reading or a reference wrench beyond
+    ``factor`` times the range of its axis, or an ``f_ref_norm`` beyond ``factor`` times the
+    largest force range, is not physical (the transducer breaks first: a unit error, a
+    corrupt file). Errors name the 1-based row and the column.
+    """
+    span = np.asarray(sensor_range, dtype=float)
+    if span.shape != (6,) or not np.all(np.isfinite(span) & (span > 0)):
+        raise FTCalibrationError(f"sensor range {sensor_range!r}: needs 6 finite values > 0")
+    limits = ", ".join(f"{a} {v:g}" for a, v in zip(AXES, factor * span, strict=True))
+    check_limits(
+        samples,
+        factor * span,
+        f"beyond {factor:g}× the sensor's range ([world.sensor] range = {span.tolist()}; limits"
+        f" {limits} N, N·m): not a physical reading (a Mini40 breaks at about 10× its range)."
+        " Fix: check the units (N, N·m) and the file, or set the sensor's range",
+    )
+
+
+def check_limits(samples: FTSamples, limit: NDArray[np.float64], problem: str) -> None:
+    """Raise for the first raw / reference cell beyond ``limit`` (6,), or an ``f_ref_norm``
+    beyond the largest force limit, naming its row and column."""
+    with np.errstate(invalid="ignore"):
+        first_bad(np.abs(samples.wrench_raw) > limit, AXES, samples.wrench_raw, problem)
+        first_bad(np.abs(samples.wrench_ref) > limit, REF_COLUMNS, samples.wrench_ref, problem)
+        first_bad(
+            (samples.f_ref_norm > float(np.max(limit[:3])))[:, None],
+            ("f_ref_norm",),
+            samples.f_ref_norm[:, None],
+            problem,
+        )

@@ -1,0 +1,329 @@
+"""The commissioning probe: its poses, their joint targets, and the run that holds and measures.
+
+A probe (:func:`probe_poses`, :func:`preflight_poses`, :func:`free_poses`) is a list of small
+deliberate moves from the start pose; :class:`ProbeRun` runs them as the control loop's tick and
+averages what the loop's sensor, the joints and their torques report at each. What the
+measurements mean is :mod:`align_ctrl.commissioning`'s.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import pinocchio as pin
+from numpy.typing import NDArray
+
+from align_ctrl.kinematics import Gen3Kinematics
+from align_ctrl.pipeline import TickHealth
+from align_ctrl.signals import JointCommand, JointState, WrenchReading
+from align_ctrl.smoothing import RuckigSmoother
+
+__all__ = [
+    "CommissioningError",
+    "ProbePose",
+    "ProbeRun",
+    "ProbeSettings",
+    "ProbeTick",
+    "free_poses",
+    "free_targets",
+    "grasp_targets",
+    "preflight_poses",
+    "probe_poses",
+    "solve_ik",
+]
+
+AXES = ("x", "y", "z")
+
+
+class CommissioningError(ValueError):
+    """The probe's data cannot commission the sensing (the message names what and the fix)."""
+
+
+@dataclass(frozen=True)
+class ProbeSettings:
+    """The probe: ``[commissioning]`` of the schema (:mod:`align_ctrl.config`), angles in
+    radians."""
+
+    shift_m: float
+    tilt_rad: float
+    move_s: float
+    settle_s: float
+    hold_s: float
+    preflight_settle_s: float
+    preflight_hold_s: float
+    free_tilt_rad: float
+    free_turn_rad: float
+    free_move_s: float
+    frame_tolerance_rad: float
+    stiffness_tolerance: float
+    tool_mass_tolerance: float
+    tool_com_tolerance_m: float
+    joint_offset_tolerance_Nm: float
+
+
+@dataclass(frozen=True)
+class ProbePose:
+    """One pose of a probe: ``kind`` "shift" or "tilt" (``axis`` 0..2 of the sensing frame),
+    "joint" (``axis`` the joint's index 0..6), or "rest" (the start pose); ``sign`` ±1."""
+
+    kind: str
+    axis: int
+    sign: int
+
+    @property
+    def name(self) -> str:
+        if self.kind == "rest":
+            return "rest"
+        sign = "+" if self.sign > 0 else "-"
+        if self.kind == "joint":
+            return f"joint {self.axis + 1} {sign}"
+        return f"{self.kind} {sign}{AXES[self.axis]}"
+
+
+def probe_poses() -> list[ProbePose]:
+    """The sequence: ± shifts along x, y, z, ± tilts about x, y, then back at rest. Each pair
+    is differenced (+ minus −), which cancels the wrench at rest, the sensor's bias and, to
+    first order, a drift."""
+    poses = [ProbePose("shift", a, s) for a in range(3) for s in (1, -1)]
+    poses += [ProbePose("tilt", a, s) for a in range(2) for s in (1, -1)]
+    return [*poses, ProbePose("rest", 0, 0)]
+
+
+def preflight_poses(finger_line_sensing: NDArray) -> list[ProbePose]:
+    """``run``'s pre-flight before every turn, the grasp probe reduced to what a remounted or
+    moved sensor changes: ± shifts along x, y, z (the frame, a mirror, k) and ± a tilt about
+    the one of x, y farther from the finger line (``finger_line_sensing``, the tool's x axis in
+    the sensing frame: a tilt about it moves no spring), for K; then back at rest."""
+    d = np.asarray(finger_line_sensing, dtype=float)
+    axis = 0 if abs(d[0]) < abs(d[1]) else 1
+    poses = [ProbePose("shift", a, s) for a in range(3) for s in (1, -1)]
+    poses += [ProbePose("tilt", axis, s) for s in (1, -1)]
+    return [*poses, ProbePose("rest", 0, 0)]
+
+
+def _target(
+    pose: ProbePose, settings: ProbeSettings, R0: NDArray, p0: NDArray, R_base_sensing: NDArray
+) -> tuple[NDArray, NDArray]:
+    """The tool pose ``(R_base_tool, p_base_tool)`` of a probe pose."""
+    if pose.kind == "rest":
+        return R0, p0
+    axis = R_base_sensing[:, pose.axis]
+    if pose.kind == "shift":
+        return R0, p0 + pose.sign * settings.shift_m * axis
+    return pin.exp3(pose.sign * settings.tilt_rad * axis) @ R0, p0
+
+
+def solve_ik(
+    kinematics: Gen3Kinematics,
+    q_start: NDArray,
+    R_target: NDArray,
+    p_target: NDArray,
+    iterations: int = 30,
+) -> NDArray[np.float64]:
+    """Joint positions (rad) that put the tool at ``(R_target, p_target)`` (base), from
+    ``q_start`` by Gauss–Newton on the calibrated kinematics (minimum joint motion in the
+    redundancy). Raises CommissioningError when it does not reach 1e-9 m / 1e-9 rad."""
+    q = np.array(q_start, dtype=float)
+    for _ in range(iterations):
+        pose, J = kinematics.tool_pose_and_jacobian(q)
+        error = np.concatenate([p_target - pose.translation, pin.log3(R_target @ pose.rotation.T)])
+        if float(np.max(np.abs(error))) < 1e-9:
+            return q
+        q = q + np.linalg.lstsq(J, error, rcond=None)[0]
+    raise CommissioningError(
+        "the probe's pose cannot be reached from the start joints (inverse kinematics did not"
+        " converge). Fix: start the commissioning from a posture away from joint singularities"
+    )
+
+
+def grasp_targets(
+    kinematics: Gen3Kinematics,
+    q_start: NDArray,
+    R_base_sensing: NDArray,
+    settings: ProbeSettings,
+    poses: list[ProbePose] | None = None,
+) -> list[tuple[ProbePose, NDArray]]:
+    """The grasp probe's joint targets (``poses``, default :func:`probe_poses`, by inverse
+    kinematics)."""
+    start = kinematics.tool_pose(q_start)
+    R0, p0 = start.rotation.copy(), start.translation.copy()
+    targets, q = [], np.array(q_start, dtype=float)
+    for pose in probe_poses() if poses is None else poses:
+        R, p = _target(pose, settings, R0, p0, np.asarray(R_base_sensing, dtype=float))
+        q = solve_ik(kinematics, q, R, p)
+        targets.append((pose, q))
+    return targets
+
+
+def free_poses() -> list[ProbePose]:
+    """The free-tool probe: the start, joint 6 by ±``free_tilt`` and joint 7 by ±``free_turn``,
+    and the start again: gravity through three directions of the tool. Joint 7 turns the tool
+    about its own axis (its origin stays); joint 6 swings it on a ~0.29 m lever, so its step
+    stays small (the supervisor's total shift)."""
+    poses = [ProbePose("rest", 0, 0)]
+    poses += [ProbePose("joint", j, s) for j in (5, 6) for s in (1, -1)]
+    return [*poses, ProbePose("rest", 0, 0)]
+
+
+def free_targets(
+    kinematics: Gen3Kinematics, q_start: NDArray, settings: ProbeSettings
+) -> list[tuple[ProbePose, NDArray]]:
+    """The free probe's joint targets; a target beyond a joint limit is a CommissioningError."""
+    targets = []
+    for pose in free_poses():
+        q = np.array(q_start, dtype=float)
+        if pose.kind == "joint":
+            step = settings.free_turn_rad if pose.axis == 6 else settings.free_tilt_rad
+            q[pose.axis] += pose.sign * step
+        low, high = kinematics.lower_limits, kinematics.upper_limits
+        if np.any(q < low) or np.any(q > high):
+            raise CommissioningError(
+                f"the free probe's pose {pose.name!r} is beyond joint {pose.axis + 1}'s limit."
+                " Fix: start from a posture with room on joints 5-7, or lower [commissioning]"
+                " free_tilt_deg / free_turn_deg"
+            )
+        targets.append((pose, q))
+    return targets
+
+
+@dataclass
+class _Hold:
+    pose: ProbePose
+    q_target: NDArray
+    wrench_sum: NDArray = field(default_factory=lambda: np.zeros(6))
+    wrench_sq: NDArray = field(default_factory=lambda: np.zeros(6))
+    q_sum: NDArray = field(default_factory=lambda: np.zeros(7))
+    tau_sum: NDArray = field(default_factory=lambda: np.zeros(7))
+    samples: int = 0
+    states: int = 0
+
+
+@dataclass(frozen=True)
+class ProbeTick:
+    """What one probe tick produced, as the control loop reads a tick's result: the
+    references, the supervisor's :class:`TickHealth` (no QP, no estimator) and no turn."""
+
+    command: JointCommand
+    health: TickHealth
+    theta_rad: float = 0.0
+
+
+class ProbeRun:
+    """A probe as the control loop's tick (``update`` / ``stop_step`` / ``stopped`` /
+    ``close``, like :class:`align_ctrl.pipeline.AlignmentPipeline`), so it runs under the same
+    supervisor, clock and smooth stop as a turn: it moves through ``targets`` (joint positions,
+    a quintic from rest to rest over ``move_s``), waits ``settle_s`` at each and averages what
+    it measures over ``hold_s`` (the loop's sensor reading, the joints and their torques).
+
+    Args:
+        kinematics: The controller's (calibrated) arm model.
+        q_start: Measured joints at the start, rad.
+        R_base_sensing: The sensing frame the loop's sensor reports in (sensor axes → base).
+        targets: ``(ProbePose, q_target)`` in order (:func:`grasp_targets`, :func:`free_targets`).
+        move_s, settle_s, hold_s: The timing, s.
+        smoother: A Ruckig smoother for the smooth stop (reset here to the probe's references).
+    """
+
+    def __init__(
+        self,
+        kinematics: Gen3Kinematics,
+        q_start: NDArray,
+        R_base_sensing: NDArray,
+        targets: list[tuple[ProbePose, NDArray]],
+        move_s: float,
+        settle_s: float,
+        hold_s: float,
+        smoother: RuckigSmoother,
+    ) -> None:
+        self.kinematics = kinematics
+        self.move_s, self.settle_s, self.hold_s = move_s, settle_s, hold_s
+        self.R_base_sensing = np.array(R_base_sensing, dtype=float)
+        self.q_start = np.array(q_start, dtype=float)
+        start = kinematics.tool_pose(self.q_start)
+        self.R0, self.p0 = start.rotation.copy(), start.translation.copy()
+        self.holds = [_Hold(pose, np.array(q, dtype=float)) for pose, q in targets]
+        self.segment_s = move_s + settle_s + hold_s
+        self.duration_s = len(self.holds) * self.segment_s
+        self._t0: float | None = None
+        self._q_ref = self.q_start.copy()
+        self._dq_ref = np.zeros(7)
+        self._smoother = smoother
+        self._stopping = False
+
+    # -- the loop's side ---------------------------------------------------------------------
+    uses_estimate = False  # a probe runs no estimator: no estimator alarm can stop it
+
+    def update(self, state: JointState, reading: WrenchReading | None) -> ProbeTick:
+        """The references of this tick; a sample taken in a hold window is averaged."""
+        if self._t0 is None:
+            self._t0 = state.t
+        t = state.t - self._t0
+        index = min(int(t / self.segment_s), len(self.holds) - 1)
+        hold = self.holds[index]
+        q_from = self.q_start if index == 0 else self.holds[index - 1].q_target
+        local = t - index * self.segment_s
+        u = min(max(local / self.move_s, 0.0), 1.0)
+        blend = u**3 * (10.0 - 15.0 * u + 6.0 * u * u)  # quintic: rest to rest
+        rate = 30.0 * u * u * (1.0 - u) ** 2 / self.move_s
+        self._q_ref = q_from + blend * (hold.q_target - q_from)
+        self._dq_ref = rate * (hold.q_target - q_from)
+        if local >= self.move_s + self.settle_s:
+            hold.q_sum += state.q
+            hold.tau_sum += state.tau
+            hold.states += 1
+            if reading is not None and reading.valid:
+                hold.wrench_sum += reading.wrench_sensor
+                hold.wrench_sq += reading.wrench_sensor**2
+                hold.samples += 1
+        pose = self.kinematics.tool_pose(state.q)
+        # As the QP's diagnostics count them: the tilt of the gripper axis (a turn about it is
+        # no tilt) and the shift of the tool origin, both from the start.
+        cos_tilt = float(pose.rotation[:, 2] @ self.R0[:, 2])
+        tilt = math.acos(min(max(cos_tilt, -1.0), 1.0))
+        shift = float(np.linalg.norm(pose.translation - self.p0))
+        command = JointCommand(t=state.t, q=self._q_ref.copy(), dq=self._dq_ref.copy())
+        return ProbeTick(command, TickHealth(True, "probe", False, "", tilt, shift))
+
+    def stop_step(self, t: float) -> JointCommand:
+        """A smooth stop from the probe's reference (Ruckig, jerk-limited)."""
+        if not self._stopping:
+            self._stopping = True
+            self._smoother.reset(self._q_ref, self._dq_ref)
+        q_ref, dq_ref, _ = self._smoother.stop_step()
+        return JointCommand(t=t, q=q_ref, dq=dq_ref)
+
+    @property
+    def stopped(self) -> bool:
+        return self._smoother.is_stopped if self._stopping else not np.any(self._dq_ref)
+
+    def close(self) -> None:
+        """Nothing outside this process (the loop's interface)."""
+
+    # -- what it measured ---------------------------------------------------------------------
+
+    def measurements(self) -> list[dict[str, Any]]:
+        """Per pose: the mean wrench (sensing frame), its standard error, the mean joints."""
+        rows = []
+        for hold in self.holds:
+            if hold.samples < 2 or hold.states < 1:
+                raise CommissioningError(
+                    f"the probe's pose {hold.pose.name!r} got {hold.samples} valid samples in"
+                    " its hold window. Fix: check the sensor's stream, or raise"
+                    " [commissioning] hold_s"
+                )
+            mean = hold.wrench_sum / hold.samples
+            var = np.maximum(hold.wrench_sq / hold.samples - mean**2, 0.0)
+            rows.append(
+                {
+                    "pose": hold.pose,
+                    "wrench_sensing": mean,
+                    "wrench_std_error": np.sqrt(var / hold.samples),
+                    "q": hold.q_sum / hold.states,
+                    "tau": hold.tau_sum / hold.states,
+                    "samples": hold.samples,
+                }
+            )
+        return rows

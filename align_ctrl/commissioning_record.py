@@ -113,15 +113,11 @@ class CommissioningResult:
                 "K_Nm_per_rad": self.K_believed_Nm_per_rad,
             },
             "fit_residual": self.fit_residual,
-            "convention": _convention_section(self.convention),
+            "convention": None
+            if self.convention is None
+            else {key: self.convention[key] for key in ("reports", "tool_side")},
             "poses": _pose_rows(self.poses),
         }
-
-
-def _convention_section(convention: dict[str, Any] | None) -> dict[str, str] | None:
-    if convention is None:
-        return None
-    return {key: convention[key] for key in ("reports", "tool_side")}
 
 
 def _pose_rows(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
@@ -162,21 +158,13 @@ class FreeResult:
 
     def section(self) -> dict[str, Any]:
         """The record's ``free`` section."""
-        return {
-            "from": self.source,
-            "tool_mass_kg": self.tool_mass_kg,
-            "tool_mass_std_kg": self.tool_mass_std_kg,
-            "tool_com_m": None if self.tool_com_m is None else list(self.tool_com_m),
-            "tool_com_std_m": None if self.tool_com_std_m is None else list(self.tool_com_std_m),
-            "joint_offsets_Nm": None
-            if self.joint_offsets_Nm is None
-            else list(self.joint_offsets_Nm),
-            "joint_offsets_std_Nm": (
-                None if self.joint_offsets_std_Nm is None else list(self.joint_offsets_std_Nm)
-            ),
-            "residual": self.residual,
-            "poses": _pose_rows(self.poses),
-        }
+        section: dict[str, Any] = {"from": self.source}
+        names = ("tool_mass_kg", "tool_mass_std_kg", "tool_com_m", "tool_com_std_m")
+        names += ("joint_offsets_Nm", "joint_offsets_std_Nm")
+        for name in names:  # the tuples as JSON lists
+            value = getattr(self, name)
+            section[name] = list(value) if isinstance(value, tuple) else value
+        return section | {"residual": self.residual, "poses": _pose_rows(self.poses)}
 
 
 def _free_problems(free: dict[str, Any], sensing: Any, settings: Any, head: str) -> list[str]:

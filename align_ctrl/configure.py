@@ -11,7 +11,6 @@ import dataclasses
 import math
 from pathlib import Path
 
-from align_ctrl.commissioning import ProbeSettings
 from align_ctrl.config import (
     AlignConfig,
     EstimatorConfig,
@@ -24,6 +23,7 @@ from align_ctrl.controller import ControllerSettings
 from align_ctrl.estimator import EstimatorSettings
 from align_ctrl.kinematics import Gen3Kinematics, KinematicCalibration
 from align_ctrl.model import ValveContact
+from align_ctrl.probe import ProbeSettings
 from align_ctrl.supervisor import SupervisorSettings
 
 __all__ = [

@@ -1,29 +1,12 @@
-"""Per-tick run log of the closed loop, in MCAP with JSON-Schema channels (docs/runlog.md).
+"""Per-tick run log of the closed loop: MCAP with JSON-Schema channels (docs/runlog.md).
 
-One file per run. Each topic is an MCAP channel whose messages are UTF-8 JSON objects
-described by a JSON Schema; the MCAP log time of a message is its simulated (or robot) time
-``t_s`` in integer nanoseconds. Foxglove and the ``mcap`` CLI open the files directly.
-
-Values
-------
-Messages are plain dicts; numpy arrays and numpy scalars are converted to lists and Python
-numbers. JSON has no NaN or infinity, so **every non-finite float is written as ``null``**
-(the writer counts the affected messages per topic in :attr:`RunLogWriter.nonfinite_messages`).
-Readers turn ``null`` back into NaN with ``np.asarray(values, dtype=float)`` (see
-:meth:`RunLog.column`). The schemas declare those fields ``"number"``, not
-``["number", "null"]``, because Foxglove's JSON-Schema reader accepts one type per field.
-
-Crash safety
-------------
-The MCAP writer keeps the open chunk in memory. :class:`RunLogWriter` closes the chunk and
-flushes the file to the operating system every ``flush_interval_s`` of *log time* (and after
-the first message), so a process that dies at any moment (SIGKILL, ``os._exit``, a segfault)
-leaves a file whose completed chunks hold every message up to the last flush: the messages
-lost are those logged less than ``flush_interval_s`` plus one message period before the last
-message written. The file then has no summary or footer; :func:`read_run_log` reads it by a
-linear scan and reports ``complete=False``. The data reaches the disk itself only when the
-kernel writes its page cache back; ``fsync=True`` forces that at every flush (power loss,
-kernel crash) at the cost of a disk round trip.
+One file per run; each topic is a channel of UTF-8 JSON objects described by a JSON Schema,
+logged at its time ``t_s`` (s since the run's first tick) in integer nanoseconds, so Foxglove
+and the ``mcap`` CLI open the files directly. JSON has no NaN or infinity: every non-finite
+float is written as ``null`` (the schemas still say ``"number"``: Foxglove accepts one type per
+field), and :meth:`RunLog.column` turns it back into NaN. The writer flushes every
+``flush_interval_s`` of log time, so a killed process leaves a file readable up to its last
+flush; :func:`read_run_log` reads such a file by a linear scan (``complete=False``).
 """
 
 from __future__ import annotations
@@ -32,6 +15,7 @@ import json
 import math
 import os
 from collections.abc import Mapping
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -39,28 +23,26 @@ import numpy as np
 from mcap.reader import NonSeekingReader, SeekingReader
 from mcap.writer import CompressionType, Writer
 
+from align_ctrl.runlog_schemas import (
+    CLOSED_LOOP_TOPICS,
+    CONFIG_SCHEMA,
+    CONFIG_TOPIC,
+    EVENT_LEVELS,
+    EVENT_SCHEMA,
+    EVENT_SCHEMA_NAME,
+    NS_PER_S,
+    LogEvent,
+    log_message,
+)
+
 __all__ = [
-    "CLOSED_LOOP_TOPICS",
-    "CONFIG_SCHEMA",
-    "CONFIG_TOPIC",
     "DEFAULT_CHUNK_SIZE",
     "DEFAULT_FLUSH_INTERVAL_S",
-    "ESTIMATE_SCHEMA",
-    "EVENT_LEVELS",
-    "EVENT_NAME",
-    "EVENT_SCHEMA",
-    "EVENT_SCHEMA_NAME",
-    "LOG_LEVELS",
-    "SENSING_SCHEMA",
-    "TICK_SCHEMA",
-    "TRUTH_SCHEMA",
-    "WRENCH_SCHEMA",
+    "LIBRARY",
     "ClosedLoopLogWriter",
-    "LogEvent",
     "RunLog",
     "RunLogWriter",
     "encode_message",
-    "log_message",
     "open_closed_loop_log",
     "read_run_log",
     "repair_run_log",
@@ -68,203 +50,10 @@ __all__ = [
 
 DEFAULT_CHUNK_SIZE = 64 * 1024  # bytes of uncompressed messages before a chunk is closed
 DEFAULT_FLUSH_INTERVAL_S = 0.1  # s of log time between forced flushes
-_NS_PER_S = 1_000_000_000
-_LIBRARY = "align-ctrl runlog"
+LIBRARY = "align-ctrl runlog"  # the MCAP header's library: what wrote the file
 _MAGIC = b"\x89MCAP0\r\n"  # first and last 8 bytes of every finished MCAP file
 _COMPRESSION = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4}
 _COMPRESSION["none"] = CompressionType.NONE
-
-
-# --------------------------------------------------------------------------------------------
-# Schemas of the closed loop
-
-
-def _number(description: str) -> dict[str, Any]:
-    return {"type": "number", "description": description}
-
-
-def _vector(size: int, description: str) -> dict[str, Any]:
-    return {
-        "type": "array",
-        "items": {"type": "number"},
-        "minItems": size,
-        "maxItems": size,
-        "description": description,
-    }
-
-
-def _object(title: str, description: str, properties: dict[str, Any]) -> dict[str, Any]:
-    """A Foxglove-compatible JSON Schema object; every listed property is required."""
-    return {
-        "$schema": "https://json-schema.org/draft/2020-12/schema",
-        "title": title,
-        "description": description,
-        "type": "object",
-        "properties": properties,
-        "required": list(properties),
-        "additionalProperties": True,
-    }
-
-
-_T = _number("time, s (the message's log time in seconds)")
-_NULL = " null where the value was NaN or infinite."
-
-TICK_SCHEMA = _object(
-    "align_ctrl.Tick",
-    "One control tick: joint state, joint reference and the QP's outcome." + _NULL,
-    {
-        "t": _T,
-        "q": _vector(7, "measured joint positions q1..q7, rad"),
-        "dq": _vector(7, "measured joint velocities, rad/s"),
-        "q_ref": _vector(7, "joint position reference sent to the arm, rad"),
-        "dq_ref": _vector(7, "joint velocity reference sent to the arm, rad/s"),
-        "qp_ok": {"type": "boolean", "description": "the QP returned a usable solution"},
-        "qp_status": {"type": "string", "description": "solver status text (e.g. 'solved')"},
-        "tick_cost_us": _number("compute time of this tick, µs (wall clock)"),
-    },
-)
-WRENCH_SCHEMA = _object(
-    "align_ctrl.Wrench",
-    "One force/torque sensor sample under the valve, in the sensor frame {S}." + _NULL,
-    {
-        "t": _T,
-        "wrench_sensor": _vector(6, "(f_x, f_y, f_z) in N, then (τ_x, τ_y, τ_z) in N·m, {S}"),
-        "sequence": {"type": "integer", "description": "sensor's sample counter (≥ 0)"},
-        "valid": {"type": "boolean", "description": "the sample passed the driver's checks"},
-    },
-)
-ESTIMATE_SCHEMA = _object(
-    "align_ctrl.Estimate",
-    "Output of the online misalignment estimator." + _NULL,
-    {
-        "t": _T,
-        "n_valve": _vector(2, "estimated misalignment (n1, n2) in the valve frame {V}, 1"),
-        "n_std": _vector(2, "standard deviation of n1 and n2, 1"),
-        "ready": {"type": "boolean", "description": "estimate accurate enough to act on"},
-        "alarm": {"type": "boolean", "description": "residual monitor or input check tripped"},
-        "alarm_reason": {"type": "string", "description": "why the alarm is raised, or ''"},
-        "torque_bias": _vector(2, "estimated untared sensor torque bias (τ_x, τ_y), N·m"),
-        "valve_axis_base": _vector(3, "estimated valve axis, unit vector in the base frame"),
-    },
-)
-TRUTH_SCHEMA = _object(
-    "align_ctrl.Truth",
-    "Plant truth of the simulation, for evaluation only (never fed to the controller)." + _NULL,
-    {
-        "t": _T,
-        "n_true": _vector(2, "true misalignment (n1, n2) in the valve frame {V}, 1"),
-        "tilt_true_rad": _number("true angle between gripper and valve axes, atan|n|, rad"),
-        "lateral_offset_m": _vector(3, "true gripper centre p_G in the valve frame {V}, m"),
-        "alpha_rad": _number("valve angle α, unwrapped, rad"),
-    },
-)
-SENSING_SCHEMA = _object(
-    "align_ctrl.Sensing",
-    "What the robot itself senses, recorded for sensing away from the valve: the joint"
-    " torques the arm reports and, where the world has one, the F/T between bracelet and"
-    " gripper (untared)." + _NULL,
-    {
-        "t": _T,
-        "tau_joints_Nm": _vector(7, "joint torques as the arm reports them, joints 1-7, N·m"),
-        "wrist_wrench_gripper": _vector(
-            6, "wrist F/T: f (N) then τ (N·m) about the gripper flange, gripper frame"
-        ),
-    },
-)
-# Events are Foxglove's foxglove.Log messages (docs.foxglove.dev, "Log" message schema), so
-# Foxglove's Log panel shows them: the schema name must be exactly "foxglove.Log".
-EVENT_SCHEMA_NAME = "foxglove.Log"
-LOG_LEVELS = {"unknown": 0, "debug": 1, "info": 2, "warning": 3, "error": 4, "fatal": 5}
-EVENT_LEVELS = ("debug", "info", "warning", "error", "fatal")  # what event() accepts
-EVENT_NAME = "align-ctrl"  # the Log's process or node name
-EVENT_SCHEMA = {
-    "$schema": "https://json-schema.org/draft/2020-12/schema",
-    "title": EVENT_SCHEMA_NAME,
-    "description": "Supervisor decisions, stop reasons and other discrete events (Foxglove Log).",
-    "type": "object",
-    "properties": {
-        "timestamp": {
-            "type": "object",
-            "title": "time",
-            "description": "time of the event: whole seconds and nanoseconds (the log time)",
-            "properties": {
-                "sec": {"type": "integer", "minimum": 0, "description": "s"},
-                "nsec": {
-                    "type": "integer",
-                    "minimum": 0,
-                    "maximum": 999_999_999,
-                    "description": "ns, below one second",
-                },
-            },
-            "required": ["sec", "nsec"],
-        },
-        "level": {
-            "type": "integer",
-            "title": "foxglove.LogLevel",
-            "description": "severity: "
-            + ", ".join(f"{v} {k.upper()}" for k, v in LOG_LEVELS.items()),
-            "oneOf": [{"title": k.upper(), "const": v} for k, v in LOG_LEVELS.items()],
-        },
-        "message": {"type": "string", "description": "human-readable event or stop reason"},
-        "name": {"type": "string", "description": "process or node name"},
-        "file": {"type": "string", "description": "source file ('' when not known)"},
-        "line": {"type": "integer", "minimum": 0, "description": "line in the file (0: not known)"},
-    },
-    "required": ["timestamp", "level", "message", "name", "file", "line"],
-    "additionalProperties": True,
-}
-
-
-def log_message(t_s: float, level: str, text: str) -> dict[str, Any]:
-    """The ``foxglove.Log`` message of an event at ``t_s`` (s, >= 0) of ``level`` (a name of
-    :data:`LOG_LEVELS`)."""
-    if level not in LOG_LEVELS:
-        raise ValueError(f"event level must be one of {tuple(LOG_LEVELS)}; got {level!r}")
-    sec, nsec = divmod(round(t_s * _NS_PER_S), _NS_PER_S)
-    return {
-        "timestamp": {"sec": sec, "nsec": nsec},
-        "level": LOG_LEVELS[level],
-        "message": str(text),
-        "name": EVENT_NAME,
-        "file": "",
-        "line": 0,
-    }
-
-
-class LogEvent(dict):
-    """A ``foxglove.Log`` message as read back: the file's fields, plus read-only aliases
-    for readers of the former ``align_ctrl.Event`` (``m["t"]`` in s, ``m["text"]``, and
-    ``m["level_name"]``) that are not stored (nor written back by :func:`repair_run_log`)."""
-
-    def __missing__(self, key: str) -> Any:
-        if key == "t":
-            stamp = self["timestamp"]
-            return stamp["sec"] + stamp["nsec"] / _NS_PER_S
-        if key == "text":
-            return self["message"]
-        if key == "level_name":
-            names = {v: k for k, v in LOG_LEVELS.items()}
-            return names.get(self.get("level"), "unknown")
-        raise KeyError(key)
-
-
-CONFIG_TOPIC = "/config"
-CONFIG_SCHEMA = {
-    "$schema": "https://json-schema.org/draft/2020-12/schema",
-    "title": "align_ctrl.Config",
-    "description": "The run configuration, written once (any JSON object; SI units inside).",
-    "type": "object",
-    "properties": {},
-    "additionalProperties": True,
-}
-CLOSED_LOOP_TOPICS: dict[str, dict[str, Any]] = {
-    "/tick": TICK_SCHEMA,
-    "/wrench": WRENCH_SCHEMA,
-    "/estimate": ESTIMATE_SCHEMA,
-    "/truth": TRUTH_SCHEMA,
-    "/sensing": SENSING_SCHEMA,
-    "/event": EVENT_SCHEMA,
-}
 
 
 # --------------------------------------------------------------------------------------------
@@ -313,13 +102,11 @@ def encode_message(message: Mapping[str, Any]) -> tuple[bytes, bool]:
 # Writer
 
 
+@dataclass(slots=True)
 class _Channel:
-    __slots__ = ("id", "nonfinite", "sequence")
-
-    def __init__(self, channel_id: int) -> None:
-        self.id = channel_id
-        self.sequence = 0
-        self.nonfinite = 0
+    id: int
+    sequence: int = 0
+    nonfinite: int = 0
 
 
 class RunLogWriter:
@@ -350,8 +137,6 @@ class RunLogWriter:
             raise ValueError(f"chunk_size must be >= 1 byte; got {chunk_size}")
         if not flush_interval_s >= 0.0:
             raise ValueError(f"flush_interval_s must be >= 0 s; got {flush_interval_s}")
-        if not hasattr(Writer, "flush"):  # added in mcap 1.5.0
-            raise ImportError("align_ctrl.runlog needs mcap >= 1.5 (Writer.flush)")
         if compression not in _COMPRESSION:
             raise ValueError(
                 f"compression must be one of {sorted(_COMPRESSION)}; got {compression!r}"
@@ -363,7 +148,7 @@ class RunLogWriter:
         self._mcap: Writer | None = Writer(
             self._file, chunk_size=chunk_size, compression=_COMPRESSION[compression]
         )
-        self._mcap.start(profile="", library=_LIBRARY)
+        self._mcap.start(profile="", library=LIBRARY)
         self._channels: dict[str, _Channel] = {}
         self._schemas: dict[str, tuple[int, bytes]] = {}
         self._last_flush_t = -math.inf
@@ -377,10 +162,6 @@ class RunLogWriter:
 
     def __exit__(self, *exc_info: object) -> None:
         self.close()
-
-    @property
-    def closed(self) -> bool:
-        return self._mcap is None
 
     @property
     def topics(self) -> tuple[str, ...]:
@@ -430,18 +211,16 @@ class RunLogWriter:
         numpy arrays/scalars are converted; NaN and ±inf become ``null``. Flushes the file
         when ``flush_interval_s`` of log time has passed since the last flush.
         """
-        channel = self._channels.get(topic)
+        writer, channel = self._writer(), self._channels.get(topic)
         if channel is None:
             raise KeyError(f"topic {topic!r} is not registered; call register() first")
-        log_time = round(t_s * _NS_PER_S)  # ValueError/OverflowError for NaN/inf
+        log_time = round(t_s * NS_PER_S)  # ValueError/OverflowError for NaN/inf
         if log_time < 0:
             raise ValueError(f"log time must be >= 0 s; got t_s = {t_s}")
         data, replaced = encode_message(message)
         if replaced:
             channel.nonfinite += 1
-        if self._mcap is None:
-            raise ValueError(f"run log {self.path} is closed")
-        self._mcap.add_message(channel.id, log_time, data, log_time, channel.sequence)
+        writer.add_message(channel.id, log_time, data, log_time, channel.sequence)
         channel.sequence += 1
         self.message_count += 1
         self._last_t = t_s
@@ -483,114 +262,55 @@ class RunLogWriter:
 # The closed loop's log
 
 
-def _vec(value: Any, size: int) -> Any:
-    """``value`` as logged; ``None`` (unknown) becomes ``size`` NaNs, hence ``null``s."""
-    return [math.nan] * size if value is None else value
+def _coercion(prop: Mapping[str, Any]) -> Any:
+    """How a field of the schema ``prop`` is logged: booleans, strings and integers as such, a
+    vector given as ``None`` (unknown) as NaNs, hence ``null``s; a number as given."""
+    if prop["type"] == "array":
+        size = prop["maxItems"]
+        return lambda value: [math.nan] * size if value is None else value
+    return {"boolean": bool, "string": str, "integer": int}.get(prop["type"])
 
 
 class ClosedLoopLogWriter(RunLogWriter):
-    """A :class:`RunLogWriter` with the closed loop's topics registered and one typed method
-    per topic (keyword names = schema fields, units as in the schemas)."""
+    """A :class:`RunLogWriter` with :data:`CLOSED_LOOP_TOPICS` registered and one method per
+    topic: its arguments are the schema's fields in order (units: the schema's descriptions)."""
 
     def __init__(self, path: str | Path, **kwargs: Any) -> None:
         super().__init__(path, **kwargs)
+        self._fields: dict[str, list[tuple[str, Any]]] = {}
         for topic, schema in CLOSED_LOOP_TOPICS.items():
             self.register(topic, schema["title"], schema)
+            fields = list(schema["properties"].items())[1:]  # after "t"
+            self._fields[topic] = [(name, _coercion(prop)) for name, prop in fields]
 
-    def tick(
-        self,
-        t_s: float,
-        q: Any,
-        dq: Any,
-        q_ref: Any,
-        dq_ref: Any,
-        qp_ok: bool,
-        qp_status: str | int,
-        tick_cost_us: float,
-    ) -> None:
-        """``/tick``: joint state and reference (rad, rad/s, 7 each), QP outcome, cost in µs."""
-        self.write(
-            "/tick",
-            t_s,
-            {
-                "t": t_s,
-                "q": q,
-                "dq": dq,
-                "q_ref": q_ref,
-                "dq_ref": dq_ref,
-                "qp_ok": bool(qp_ok),
-                "qp_status": str(qp_status),
-                "tick_cost_us": tick_cost_us,
-            },
-        )
+    def _put(self, topic: str, t_s: float, *values: Any) -> None:
+        message = {"t": t_s}
+        for (name, coerce), value in zip(self._fields[topic], values, strict=True):
+            message[name] = value if coerce is None else coerce(value)
+        self.write(topic, t_s, message)
 
-    def wrench(self, t_s: float, wrench_sensor: Any, sequence: int, valid: bool) -> None:
-        """``/wrench``: (f in N, τ in N·m) in the sensor frame, the sensor's counter."""
-        message = {"t": t_s, "wrench_sensor": wrench_sensor, "sequence": int(sequence)}
-        message["valid"] = bool(valid)
-        self.write("/wrench", t_s, message)
+    def tick(self, t_s, q, dq, q_ref, dq_ref, qp_ok, qp_status, tick_cost_us) -> None:
+        """``/tick``: joint state and reference, the QP's outcome, the tick's cost."""
+        self._put("/tick", t_s, q, dq, q_ref, dq_ref, qp_ok, qp_status, tick_cost_us)
+
+    def wrench(self, t_s, wrench_sensor, sequence, valid) -> None:
+        """``/wrench``: one F/T sample in the sensor frame."""
+        self._put("/wrench", t_s, wrench_sensor, sequence, valid)
 
     def estimate(
-        self,
-        t_s: float,
-        n_valve: Any,
-        n_std: Any,
-        ready: bool,
-        alarm: bool,
-        alarm_reason: str,
-        torque_bias: Any,
-        valve_axis_base: Any,
+        self, t_s, n_valve, n_std, ready, alarm, alarm_reason, torque_bias, valve_axis_base
     ) -> None:
-        """``/estimate``: n and its std in {V}, flags, bias (N·m), valve axis in the base frame
-        (``None`` for an unknown vector is logged as ``null``s)."""
-        self.write(
-            "/estimate",
-            t_s,
-            {
-                "t": t_s,
-                "n_valve": _vec(n_valve, 2),
-                "n_std": _vec(n_std, 2),
-                "ready": bool(ready),
-                "alarm": bool(alarm),
-                "alarm_reason": str(alarm_reason),
-                "torque_bias": _vec(torque_bias, 2),
-                "valve_axis_base": _vec(valve_axis_base, 3),
-            },
-        )
+        """``/estimate``: the estimator's output."""
+        fields = (n_valve, n_std, ready, alarm, alarm_reason, torque_bias, valve_axis_base)
+        self._put("/estimate", t_s, *fields)
 
-    def truth(
-        self,
-        t_s: float,
-        n_true: Any,
-        tilt_true_rad: float,
-        lateral_offset_m: Any,
-        alpha_rad: float,
-    ) -> None:
-        """``/truth``: the plant's true n in {V}, tilt (rad), p_G in {V} (m), valve angle."""
-        self.write(
-            "/truth",
-            t_s,
-            {
-                "t": t_s,
-                "n_true": n_true,
-                "tilt_true_rad": tilt_true_rad,
-                "lateral_offset_m": lateral_offset_m,
-                "alpha_rad": alpha_rad,
-            },
-        )
+    def truth(self, t_s, n_true, tilt_true_rad, lateral_offset_m, alpha_rad) -> None:
+        """``/truth``: the simulated plant's truth."""
+        self._put("/truth", t_s, n_true, tilt_true_rad, lateral_offset_m, alpha_rad)
 
-    def sensing(self, t_s: float, tau_joints_Nm: Any, wrist_wrench_gripper: Any) -> None:
-        """``/sensing``: the arm's joint torques (N·m, 7) and the wrist F/T (6: N, N·m, gripper
-        frame; ``None`` where the world has no wrist sensor: logged as ``null``s)."""
-        self.write(
-            "/sensing",
-            t_s,
-            {
-                "t": t_s,
-                "tau_joints_Nm": _vec(tau_joints_Nm, 7),
-                "wrist_wrench_gripper": _vec(wrist_wrench_gripper, 6),
-            },
-        )
+    def sensing(self, t_s, tau_joints_Nm, wrist_wrench_gripper) -> None:
+        """``/sensing``: the arm's joint torques and the wrist F/T (``None`` without one)."""
+        self._put("/sensing", t_s, tau_joints_Nm, wrist_wrench_gripper)
 
     def event(self, t_s: float, level: str, text: str) -> None:
         """``/event``: a supervisor decision or stop reason, as a ``foxglove.Log`` message;
@@ -603,9 +323,9 @@ class ClosedLoopLogWriter(RunLogWriter):
 def open_closed_loop_log(
     path: str | Path, config: Mapping[str, Any] | None = None, **kwargs: Any
 ) -> ClosedLoopLogWriter:
-    """A run log with ``/tick``, ``/wrench``, ``/estimate``, ``/truth`` and ``/event``
-    registered; ``config`` (any JSON-able dict, e.g. ``AlignConfig.model_dump(mode="json")``)
-    is written once on ``/config`` at t = 0. ``kwargs`` go to :class:`RunLogWriter`."""
+    """A run log with the closed loop's topics registered; ``config`` (any JSON-able dict,
+    e.g. ``AlignConfig.model_dump(mode="json")``) is written once on ``/config`` at t = 0.
+    ``kwargs`` go to :class:`RunLogWriter`."""
     log = ClosedLoopLogWriter(path, **kwargs)
     if config is not None:
         log.write_config(config)
@@ -656,7 +376,7 @@ class RunLog(dict[str, list[tuple[float, Any]]]):
         message = json.loads(data)
         if self.schema_names.get(topic) == EVENT_SCHEMA_NAME and isinstance(message, dict):
             message = LogEvent(message)
-        self.setdefault(topic, []).append((log_time_ns / _NS_PER_S, message))
+        self.setdefault(topic, []).append((log_time_ns / NS_PER_S, message))
 
 
 def _has_footer_magic(handle: Any, size: int) -> bool:

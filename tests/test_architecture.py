@@ -228,7 +228,6 @@ OVERSIZED_MODULES: dict[str, int] = {
     "sim/study/reduced.py": 827,
     "sim/bench/envelope.py": 807,
     "sim/bench/closed_loop.py": 764,
-    "align_ctrl/runlog.py": 768,
     "align_ctrl/runfile.py": 719,
     "sim/commands/sim.py": 604,
 }

@@ -13,16 +13,8 @@ import numpy as np
 import pytest
 from mcap.reader import make_reader
 
-from align_ctrl.runlog import (
-    CLOSED_LOOP_TOPICS,
-    CONFIG_SCHEMA,
-    CONFIG_TOPIC,
-    EVENT_SCHEMA,
-    RunLogWriter,
-    open_closed_loop_log,
-    read_run_log,
-    repair_run_log,
-)
+from align_ctrl.runlog import RunLogWriter, open_closed_loop_log, read_run_log, repair_run_log
+from align_ctrl.runlog_schemas import CLOSED_LOOP_TOPICS, CONFIG_SCHEMA, CONFIG_TOPIC, EVENT_SCHEMA
 
 REPO = Path(__file__).resolve().parents[1]
 PERIOD_S = 1e-3  # the closed loop's tick

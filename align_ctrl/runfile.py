@@ -1,40 +1,11 @@
-"""Run files: one recorded (or simulated) valve turn as CSV.
+"""Run files: one recorded (or simulated) valve turn as CSV (docs/analysis.md, "Run file").
 
-Format
-------
-Optional comment lines starting with ``#`` (only before the header), then a header row, then
-one row per sample, columns in any order. ``t`` (s, strictly increasing) always, and the
-columns of at least one sensing source (``[sensing] source``, docs/analysis.md):
-
-==========================  ====  ===============================================================
-column                      unit  meaning
-==========================  ====  ===============================================================
-t                           s     sample time, strictly increasing
-*valve* (the paper's)
-theta                       rad   gripper contact parameter θ of eq. (4): rotation of the gripper
-                                  about its own axis, unwrapped (no 2π jumps)
-fx fy fz                    N     force f_V measured under the valve, in the valve/sensor frame {V}
-tx ty tz                    N·m   torque τ_V about the valve centre p_V, in {V}
-zgx zgy zgz (optional)      –     the gripper axis z_G in {V} (unit vector), all three or none
-*wrist*
-q1 … q7                     rad   the arm's measured joint positions (joint 1 first)
-wfx wfy wfz                 N     the wrist F/T's force: what the bracelet exerts on the gripper,
-                                  wrist-sensor axes, untared (the gripper's weight in it)
-wtx wty wtz                 N·m   its moment about the flange (end_effector_link's origin), same
-                                  axes
-*joints*
-q1 … q7                     rad   as above
-tau1 … tau7                 N·m   the joint torques as the arm reports them (gravity included)
-==========================  ====  ===============================================================
-
-Each group is all or none (``q1`` … ``q7``, ``tau1`` … ``tau7``, ``wfx`` … ``wtz``,
-``fx`` … ``tz``, ``zgx`` … ``zgz``). A file may hold several sources' columns (the simulator
-writes all three); the reader of a source uses its columns and ignores the rest. Any other
-column is ignored.
-
-:func:`read_run` checks everything above and raises :class:`RunFileError`, whose message names
-the data row (1-based, header excluded), the file line and the column. :func:`write_run` writes
-the same format with every float in its shortest exact (``repr``) form, so a round trip is exact.
+``#`` comment lines, a header row, then one row per sample, columns in any order: ``t`` (s,
+strictly increasing) and the columns of at least one sensing source (:data:`SOURCE_COLUMNS`),
+each group of columns all or none; any other column is ignored. :class:`RunStream` (and
+:func:`read_run`) checks everything and raises :class:`RunFileError`, whose message names the
+data row (1-based, header excluded), the file line and the column. :func:`write_run` writes
+every float in its shortest exact (``repr``) form, so a round trip is exact.
 """
 
 from __future__ import annotations
@@ -44,53 +15,33 @@ import math
 import os
 import stat
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-from numpy.typing import ArrayLike, NDArray
+from numpy.typing import NDArray
+
+from align_ctrl.runfile_format import (
+    GROUPS,
+    OPTIONAL_COLUMNS,
+    REQUIRED_COLUMNS,
+    SOURCE_COLUMNS,
+    RunChunk,
+    RunFileError,
+    RunRecord,
+)
 
 __all__ = [
     "CHUNK_ROWS",
-    "JOINT_POSITION_COLUMNS",
-    "JOINT_TORQUE_COLUMNS",
     "MAX_FILE_BYTES",
     "MAX_LINE_BYTES",
     "MAX_SAMPLES",
     "MIN_ROWS",
-    "OPTIONAL_COLUMNS",
-    "REQUIRED_COLUMNS",
-    "SOURCE_COLUMNS",
     "UNIT_NORM_TOLERANCE",
-    "WRIST_WRENCH_COLUMNS",
-    "RunChunk",
-    "RunFileError",
-    "RunRecord",
     "RunStream",
     "read_run",
     "write_run",
 ]
 
-REQUIRED_COLUMNS = ("t", "theta", "fx", "fy", "fz", "tx", "ty", "tz")  # a valve recording's
-OPTIONAL_COLUMNS = ("zgx", "zgy", "zgz")
-JOINT_POSITION_COLUMNS = tuple(f"q{i}" for i in range(1, 8))
-JOINT_TORQUE_COLUMNS = tuple(f"tau{i}" for i in range(1, 8))
-WRIST_WRENCH_COLUMNS = ("wfx", "wfy", "wfz", "wtx", "wty", "wtz")
-# What each sensing source ([sensing] source) reads, ``t`` aside.
-SOURCE_COLUMNS = {
-    "valve": REQUIRED_COLUMNS[1:],
-    "wrist": JOINT_POSITION_COLUMNS + WRIST_WRENCH_COLUMNS,
-    "joints": JOINT_POSITION_COLUMNS + JOINT_TORQUE_COLUMNS,
-}
-# Column groups that are all or none, in the order a row is parsed (after t, theta).
-_GROUPS = {
-    "force_valve": ("fx", "fy", "fz"),
-    "tau_valve": ("tx", "ty", "tz"),
-    "z_gripper_valve": OPTIONAL_COLUMNS,
-    "q_joints": JOINT_POSITION_COLUMNS,
-    "tau_joints": JOINT_TORQUE_COLUMNS,
-    "wrench_wrist": WRIST_WRENCH_COLUMNS,
-}
 _GROUP_WHAT = {
     "force_valve": "the valve F/T columns",
     "tau_valve": "the valve F/T columns",
@@ -111,98 +62,6 @@ CHUNK_ROWS = 65_536  # samples per RunChunk (RunStream)
 _BLOCK_BYTES = 4 * 2**20
 _BOM = b"\xef\xbb\xbf"  # UTF-8 byte order mark (Excel writes one)
 _MCAP_MAGIC = b"\x89MCAP"
-
-
-class RunFileError(ValueError):
-    """A run file (or record) is malformed; the message names the row, line and column.
-
-    Attributes ``row`` (1-based data row), ``line`` (1-based file line) and ``column`` are
-    ``None`` when the problem is not tied to one of them (e.g. an empty file).
-    """
-
-    def __init__(
-        self,
-        message: str,
-        row: int | None = None,
-        line: int | None = None,
-        column: str | None = None,
-    ) -> None:
-        super().__init__(message)
-        self.row = row
-        self.line = line
-        self.column = column
-
-
-def _frozen_array(name: str, value: ArrayLike, shape_tail: tuple[int, ...]) -> NDArray:
-    arr = np.array(value, dtype=float)  # a copy: the record owns its data
-    if arr.ndim != 1 + len(shape_tail) or arr.shape[1:] != shape_tail:
-        wanted = "(N,)" if not shape_tail else f"(N, {shape_tail[0]})"
-        raise RunFileError(f"RunRecord.{name} must have shape {wanted}; got {arr.shape}")
-    if not np.all(np.isfinite(arr)):
-        index = int(np.flatnonzero(~np.isfinite(arr).reshape(arr.shape[0], -1).all(axis=1))[0])
-        raise RunFileError(
-            f"RunRecord.{name} has a non-finite value at sample {index}; repair or drop it",
-            row=index + 1,
-        )
-    arr.setflags(write=False)
-    return arr
-
-
-@dataclass(frozen=True, eq=False)
-class RunRecord:
-    """One valve turn, sample by sample (read-only arrays, SI units, frames in the names).
-
-    Attributes:
-        t: Sample times, s, shape (N,), strictly increasing.
-        theta: Gripper contact parameter θ (eq. 4), rad, unwrapped, shape (N,).
-        force_valve: Force f_V in {V}, N, shape (N, 3).
-        tau_valve: Torque τ_V about p_V in {V}, N·m, shape (N, 3).
-        z_gripper_valve: Gripper axis z_G in {V} (unit vectors), shape (N, 3), or ``None``
-            when the recording has no kinematics.
-        comments: Free-text lines kept from (and written to) the file's ``#`` preamble.
-        q_joints: The arm's joint positions, rad, shape (N, 7), or ``None``.
-        tau_joints: The joint torques as the arm reports them, N·m, shape (N, 7), or ``None``.
-        wrench_wrist: The wrist F/T sample (f N, then τ N·m about the flange; wrist-sensor
-            axes; untared), shape (N, 6), or ``None``.
-    """
-
-    t: NDArray[np.float64]
-    theta: NDArray[np.float64]
-    force_valve: NDArray[np.float64]
-    tau_valve: NDArray[np.float64]
-    z_gripper_valve: NDArray[np.float64] | None = None
-    comments: tuple[str, ...] = field(default=())
-    q_joints: NDArray[np.float64] | None = None
-    tau_joints: NDArray[np.float64] | None = None
-    wrench_wrist: NDArray[np.float64] | None = None
-
-    def __post_init__(self) -> None:
-        set_ = object.__setattr__
-        set_(self, "t", _frozen_array("t", self.t, ()))
-        n = self.t.shape[0]
-        for name, tail in (("theta", ()), ("force_valve", (3,)), ("tau_valve", (3,))):
-            set_(self, name, _frozen_array(name, getattr(self, name), tail))
-        optional = (("z_gripper_valve", 3), ("q_joints", 7), ("tau_joints", 7), ("wrench_wrist", 6))
-        for name, width in optional:
-            if getattr(self, name) is not None:
-                set_(self, name, _frozen_array(name, getattr(self, name), (width,)))
-        for name in ("theta", "force_valve", "tau_valve", *(name for name, _ in optional)):
-            value = getattr(self, name)
-            if value is not None and value.shape[0] != n:
-                raise RunFileError(
-                    f"RunRecord.{name} has {value.shape[0]} samples but t has {n}; "
-                    "all arrays must have one row per sample"
-                )
-        comments = tuple(str(c) for c in self.comments)
-        for c in comments:
-            if c.splitlines() not in ([], [c]):  # also \x85, \u2028, … end a line
-                raise RunFileError(f"RunRecord.comments: one line per entry; got {c!r}")
-        set_(self, "comments", comments)
-
-    @property
-    def samples(self) -> int:
-        """Number of samples N."""
-        return int(self.t.shape[0])
 
 
 def _sources_help() -> str:
@@ -238,34 +97,10 @@ def _parse_cell(path: Path, text: str, row: int, line: int, column: str) -> floa
     return value
 
 
-@dataclass(frozen=True, eq=False)
-class RunChunk:
-    """Consecutive samples of a run file, as :class:`RunStream` yields them (SI units).
-
-    ``start`` is the 0-based index of the first sample in the file; ``lines`` the 1-based
-    file line of every sample; the other arrays are those of :class:`RunRecord`, ``None``
-    for the columns the file does not have (``theta``, ``force_valve``, ``tau_valve`` too:
-    a wrist or joint-torque recording need not have them).
-    """
-
-    start: int
-    t: NDArray[np.float64]
-    theta: NDArray[np.float64] | None
-    force_valve: NDArray[np.float64] | None
-    tau_valve: NDArray[np.float64] | None
-    z_gripper_valve: NDArray[np.float64] | None
-    lines: NDArray[np.int64]
-    q_joints: NDArray[np.float64] | None = None
-    tau_joints: NDArray[np.float64] | None = None
-    wrench_wrist: NDArray[np.float64] | None = None
-
-    @property
-    def samples(self) -> int:
-        return int(self.t.shape[0])
-
-
 def _describe_mcap(head: bytes) -> str:
     """What an MCAP file is, from its header record (library string), for the error."""
+    from align_ctrl.runlog import LIBRARY
+
     # magic (8), opcode 0x01, record length (8), profile (uint32 length + bytes), library (same)
     try:
         at = 8 + 1 + 8
@@ -275,7 +110,7 @@ def _describe_mcap(head: bytes) -> str:
         library = head[at + 4 : at + 4 + size].decode("utf-8")
     except (IndexError, UnicodeDecodeError):
         library = ""
-    if library.startswith("align-ctrl runlog"):
+    if library.startswith(LIBRARY):
         return (
             "is a closed-loop run log (MCAP, from `--log`), not a run file: it has no θ column"
             " and its wrench is in the sensor frame"
@@ -336,7 +171,6 @@ class RunStream:
             self._first_block = True
             self._samples = 0
             self._last_t: float | None = None
-            self._last_line = 0
             self._done = False
             self._read_header(source)
         except BaseException:
@@ -451,58 +285,15 @@ class RunStream:
             return first, lines
 
     def _read_header(self, source: str | None) -> None:
-        path = self.path
-        comments: list[str] = []
-        while True:
-            block = self._read_block()
-            if block is None:
-                raise RunFileError(
-                    f"run file {path} is empty: expected a header line "
-                    f"{','.join(REQUIRED_COLUMNS)}[,{','.join(OPTIONAL_COLUMNS)}] and data rows"
-                )
-            first, lines = block
-            k = 0
-            while k < len(lines) and (not lines[k].strip() or lines[k].lstrip().startswith("#")):
-                body = lines[k].lstrip()
-                if body:
-                    body = body[1:]
-                    comments.append(body[1:] if body.startswith(" ") else body)
-                    if len(comments) > MAX_COMMENT_LINES:
-                        raise RunFileError(
-                            f"{path}: more than {MAX_COMMENT_LINES} comment lines before the"
-                            " header: not a run file",
-                            line=first + k,
-                        )
-                k += 1
-            if k < len(lines):
-                break
-        self.comments = tuple(comments)
-        header_line = first + k
-        header = [c.strip() for c in next(csv.reader([lines[k]]))]
-        duplicates = sorted({c for c in header if header.count(c) > 1})
-        if duplicates:
-            raise RunFileError(
-                f"{path}: header (file line {header_line}) repeats column(s) {duplicates}",
-                line=header_line,
-                column=duplicates[0],
-            )
-        for group, columns in _GROUPS.items():
-            present = [c for c in columns if c in header]
-            if present and len(present) != len(columns):
-                absent = [c for c in columns if c not in header]
-                lacks = "lacks" if group == "z_gripper_valve" else "lacks column(s)"
-                raise RunFileError(
-                    f"{path}: header (file line {header_line}) has {present} but {lacks}"
-                    f" {absent}; give {_GROUP_WHAT[group]} all or none",
-                    line=header_line,
-                    column=absent[0],
-                )
+        header_line, lines = self._read_preamble()
+        header = [c.strip() for c in next(csv.reader([lines[0]]))]
+        self.header, self.header_line = header, header_line
+        self._check_groups()
         self.sources = tuple(
-            source
-            for source, columns in SOURCE_COLUMNS.items()
+            name
+            for name, columns in SOURCE_COLUMNS.items()
             if all(c in header for c in ("t", *columns))
         )
-        self.header, self.header_line = header, header_line
         if source is not None and "t" in header:
             self.require(source)
         if not self.sources:
@@ -516,9 +307,9 @@ class RunStream:
             shown = ",".join(header)
             shown = shown if len(shown) <= 80 and shown.isprintable() else repr(shown[:80])
             raise RunFileError(
-                f"{path}: header (file line {header_line}) lacks column(s) {missing}; required:"
-                f" t and the columns of one sensing source: {_sources_help()}; the header"
-                f" reads {shown}",
+                f"{self.path}: header (file line {header_line}) lacks column(s) {missing};"
+                f" required: t and the columns of one sensing source: {_sources_help()}; the"
+                f" header reads {shown}",
                 line=header_line,
                 column=missing[0],
             )
@@ -530,12 +321,61 @@ class RunStream:
         self.has_z = OPTIONAL_COLUMNS[0] in wanted
         self.columns = ("t",) + (("theta",) if "theta" in wanted else ())
         self._slices: dict[str, slice] = {}
-        for group, columns in _GROUPS.items():
+        for group, columns in GROUPS.items():
             if columns[0] in wanted:
                 self._slices[group] = slice(len(self.columns), len(self.columns) + len(columns))
                 self.columns += columns
         self._index = [header.index(c) for c in self.columns]
-        self._pending: tuple[int, list[str]] | None = (header_line + 1, lines[k + 1 :])
+        self._pending: tuple[int, list[str]] | None = (header_line + 1, lines[1:])
+
+    def _read_preamble(self) -> tuple[int, list[str]]:
+        """Read the ``#`` comments (into :attr:`comments`) and blank lines before the header:
+        the header's file line, and the lines of its block from it on."""
+        comments: list[str] = []
+        while True:
+            block = self._read_block()
+            if block is None:
+                raise RunFileError(
+                    f"run file {self.path} is empty: expected a header line "
+                    f"{','.join(REQUIRED_COLUMNS)}[,{','.join(OPTIONAL_COLUMNS)}] and data rows"
+                )
+            first, lines = block
+            for k, text in enumerate(lines):
+                body = text.lstrip()
+                if body and not body.startswith("#"):
+                    self.comments = tuple(comments)
+                    return first + k, lines[k:]
+                if body:
+                    body = body[1:]
+                    comments.append(body[1:] if body.startswith(" ") else body)
+                    if len(comments) > MAX_COMMENT_LINES:
+                        raise RunFileError(
+                            f"{self.path}: more than {MAX_COMMENT_LINES} comment lines before"
+                            " the header: not a run file",
+                            line=first + k,
+                        )
+
+    def _check_groups(self) -> None:
+        """Refuse a header with a repeated column, or with part of a group of columns."""
+        header, line = self.header, self.header_line
+        duplicates = sorted({c for c in header if header.count(c) > 1})
+        if duplicates:
+            raise RunFileError(
+                f"{self.path}: header (file line {line}) repeats column(s) {duplicates}",
+                line=line,
+                column=duplicates[0],
+            )
+        for group, columns in GROUPS.items():
+            present = [c for c in columns if c in header]
+            if present and len(present) != len(columns):
+                absent = [c for c in columns if c not in header]
+                lacks = "lacks" if group == "z_gripper_valve" else "lacks column(s)"
+                raise RunFileError(
+                    f"{self.path}: header (file line {line}) has {present} but {lacks}"
+                    f" {absent}; give {_GROUP_WHAT[group]} all or none",
+                    line=line,
+                    column=absent[0],
+                )
 
     # -- rows ----------------------------------------------------------------------------
     def _parse_slow(self, first: int, lines: list[str]) -> tuple[list[list[float]], list[int]]:
@@ -625,7 +465,7 @@ class RunStream:
                 line=int(numbers[-1]),
             )
         groups = {
-            name: table[:, self._slices[name]] if name in self._slices else None for name in _GROUPS
+            name: table[:, self._slices[name]] if name in self._slices else None for name in GROUPS
         }
         chunk = RunChunk(
             start=self._samples,
@@ -636,7 +476,6 @@ class RunStream:
         )
         self._samples += table.shape[0]
         self._last_t = float(table[-1, 0])
-        self._last_line = int(numbers[-1])
         return chunk
 
     def __iter__(self) -> Iterator[RunChunk]:
@@ -709,7 +548,7 @@ def write_run(path: str | Path, record: RunRecord) -> None:
     blocks = [record.t[:, None], record.theta[:, None], record.force_valve, record.tau_valve]
     for name in ("z_gripper_valve", "q_joints", "tau_joints", "wrench_wrist"):
         if getattr(record, name) is not None:
-            columns += _GROUPS[name]
+            columns += GROUPS[name]
             blocks.append(getattr(record, name))
     table = np.hstack(blocks).tolist()  # Python floats: repr is the shortest exact form
     with open(path, "w", newline="", encoding="utf-8") as handle:

@@ -18,7 +18,7 @@ from numpy.typing import NDArray
 from align_ctrl.configure import robot_kinematics
 from align_ctrl.model import ValveContact, gripper_frame
 from align_ctrl.observers import LoopObserver
-from align_ctrl.runfile import RunRecord
+from align_ctrl.runfile_format import RunRecord
 
 __all__ = ["MAX_SAMPLES", "MINI40_SI_20_1_NOISE", "RunFileRecorder", "SensorNoise", "simulate_run"]
 

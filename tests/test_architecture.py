@@ -228,7 +228,6 @@ OVERSIZED_MODULES: dict[str, int] = {
     "sim/study/reduced.py": 827,
     "sim/bench/envelope.py": 807,
     "sim/bench/closed_loop.py": 764,
-    "align_ctrl/runfile.py": 719,
     "sim/commands/sim.py": 604,
 }
 LONG_FUNCTIONS: dict[str, int] = {
@@ -236,7 +235,6 @@ LONG_FUNCTIONS: dict[str, int] = {
     "align_ctrl/cli/calibrate.py::_run_kinematics": 98,
     "align_ctrl/ft_calibration.py::fit_ft_calibration": 89,
     "align_ctrl/tool_load.py::fit_tool_load": 89,
-    "align_ctrl/runfile.py::RunStream._read_header": 86,
     "align_ctrl/commissioning.py::identify": 84,
     "align_ctrl/metrics.py::draw_closed_loop": 82,
     "align_ctrl/figures.py::draw_torque_ellipses": 78,

@@ -1,0 +1,166 @@
+"""The run file's columns and the records it holds (format: docs/analysis.md, "Run file").
+
+:class:`RunRecord` is one valve turn in memory, :class:`RunChunk` consecutive samples as
+:class:`align_ctrl.runfile.RunStream` reads them; both check their arrays, and both raise
+:class:`RunFileError`, whose message names the data row, the file line and the column.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+__all__ = [
+    "GROUPS",
+    "JOINT_POSITION_COLUMNS",
+    "JOINT_TORQUE_COLUMNS",
+    "OPTIONAL_COLUMNS",
+    "REQUIRED_COLUMNS",
+    "SOURCE_COLUMNS",
+    "WRIST_WRENCH_COLUMNS",
+    "RunChunk",
+    "RunFileError",
+    "RunRecord",
+]
+
+REQUIRED_COLUMNS = ("t", "theta", "fx", "fy", "fz", "tx", "ty", "tz")  # a valve recording's
+OPTIONAL_COLUMNS = ("zgx", "zgy", "zgz")
+JOINT_POSITION_COLUMNS = tuple(f"q{i}" for i in range(1, 8))
+JOINT_TORQUE_COLUMNS = tuple(f"tau{i}" for i in range(1, 8))
+WRIST_WRENCH_COLUMNS = ("wfx", "wfy", "wfz", "wtx", "wty", "wtz")
+# What each sensing source ([sensing] source) reads, ``t`` aside.
+SOURCE_COLUMNS = {
+    "valve": REQUIRED_COLUMNS[1:],
+    "wrist": JOINT_POSITION_COLUMNS + WRIST_WRENCH_COLUMNS,
+    "joints": JOINT_POSITION_COLUMNS + JOINT_TORQUE_COLUMNS,
+}
+# The record's arrays (after t, theta) and their columns: each group is all or none, in the
+# order a row is parsed and written.
+GROUPS = {
+    "force_valve": ("fx", "fy", "fz"),
+    "tau_valve": ("tx", "ty", "tz"),
+    "z_gripper_valve": OPTIONAL_COLUMNS,
+    "q_joints": JOINT_POSITION_COLUMNS,
+    "tau_joints": JOINT_TORQUE_COLUMNS,
+    "wrench_wrist": WRIST_WRENCH_COLUMNS,
+}
+
+
+class RunFileError(ValueError):
+    """A run file (or record) is malformed; the message names the row, line and column.
+
+    Attributes ``row`` (1-based data row), ``line`` (1-based file line) and ``column`` are
+    ``None`` when the problem is not tied to one of them (e.g. an empty file).
+    """
+
+    def __init__(
+        self,
+        message: str,
+        row: int | None = None,
+        line: int | None = None,
+        column: str | None = None,
+    ) -> None:
+        super().__init__(message)
+        self.row = row
+        self.line = line
+        self.column = column
+
+
+def _frozen_array(name: str, value: ArrayLike, shape_tail: tuple[int, ...]) -> NDArray:
+    arr = np.array(value, dtype=float)  # a copy: the record owns its data
+    if arr.ndim != 1 + len(shape_tail) or arr.shape[1:] != shape_tail:
+        wanted = "(N,)" if not shape_tail else f"(N, {shape_tail[0]})"
+        raise RunFileError(f"RunRecord.{name} must have shape {wanted}; got {arr.shape}")
+    if not np.all(np.isfinite(arr)):
+        index = int(np.flatnonzero(~np.isfinite(arr).reshape(arr.shape[0], -1).all(axis=1))[0])
+        raise RunFileError(
+            f"RunRecord.{name} has a non-finite value at sample {index}; repair or drop it",
+            row=index + 1,
+        )
+    arr.setflags(write=False)
+    return arr
+
+
+@dataclass(frozen=True, eq=False)
+class RunRecord:
+    """One valve turn, sample by sample (read-only arrays, SI units, frames in the names).
+
+    Attributes:
+        t: Sample times, s, shape (N,), strictly increasing.
+        theta: Gripper contact parameter θ (eq. 4), rad, unwrapped, shape (N,).
+        force_valve: Force f_V in {V}, N, shape (N, 3).
+        tau_valve: Torque τ_V about p_V in {V}, N·m, shape (N, 3).
+        z_gripper_valve: Gripper axis z_G in {V} (unit vectors), shape (N, 3), or ``None``
+            when the recording has no kinematics.
+        comments: Free-text lines kept from (and written to) the file's ``#`` preamble.
+        q_joints: The arm's joint positions, rad, shape (N, 7), or ``None``.
+        tau_joints: The joint torques as the arm reports them, N·m, shape (N, 7), or ``None``.
+        wrench_wrist: The wrist F/T sample (f N, then τ N·m about the flange; wrist-sensor
+            axes; untared), shape (N, 6), or ``None``.
+    """
+
+    t: NDArray[np.float64]
+    theta: NDArray[np.float64]
+    force_valve: NDArray[np.float64]
+    tau_valve: NDArray[np.float64]
+    z_gripper_valve: NDArray[np.float64] | None = None
+    comments: tuple[str, ...] = field(default=())
+    q_joints: NDArray[np.float64] | None = None
+    tau_joints: NDArray[np.float64] | None = None
+    wrench_wrist: NDArray[np.float64] | None = None
+
+    def __post_init__(self) -> None:
+        set_ = object.__setattr__
+        set_(self, "t", _frozen_array("t", self.t, ()))
+        n = self.t.shape[0]
+        for name, tail in (("theta", ()), ("force_valve", (3,)), ("tau_valve", (3,))):
+            set_(self, name, _frozen_array(name, getattr(self, name), tail))
+        optional = (("z_gripper_valve", 3), ("q_joints", 7), ("tau_joints", 7), ("wrench_wrist", 6))
+        for name, width in optional:
+            if getattr(self, name) is not None:
+                set_(self, name, _frozen_array(name, getattr(self, name), (width,)))
+        for name in ("theta", "force_valve", "tau_valve", *(name for name, _ in optional)):
+            value = getattr(self, name)
+            if value is not None and value.shape[0] != n:
+                raise RunFileError(
+                    f"RunRecord.{name} has {value.shape[0]} samples but t has {n}; "
+                    "all arrays must have one row per sample"
+                )
+        comments = tuple(str(c) for c in self.comments)
+        for c in comments:
+            if c.splitlines() not in ([], [c]):  # also \x85, \u2028, … end a line
+                raise RunFileError(f"RunRecord.comments: one line per entry; got {c!r}")
+        set_(self, "comments", comments)
+
+    @property
+    def samples(self) -> int:
+        """Number of samples N."""
+        return int(self.t.shape[0])
+
+
+@dataclass(frozen=True, eq=False)
+class RunChunk:
+    """Consecutive samples of a run file, as :class:`RunStream` yields them (SI units).
+
+    ``start`` is the 0-based index of the first sample in the file; ``lines`` the 1-based
+    file line of every sample; the other arrays are those of :class:`RunRecord`, ``None``
+    for the columns the file does not have (``theta``, ``force_valve``, ``tau_valve`` too:
+    a wrist or joint-torque recording need not have them).
+    """
+
+    start: int
+    t: NDArray[np.float64]
+    theta: NDArray[np.float64] | None
+    force_valve: NDArray[np.float64] | None
+    tau_valve: NDArray[np.float64] | None
+    z_gripper_valve: NDArray[np.float64] | None
+    lines: NDArray[np.int64]
+    q_joints: NDArray[np.float64] | None = None
+    tau_joints: NDArray[np.float64] | None = None
+    wrench_wrist: NDArray[np.float64] | None = None
+
+    @property
+    def samples(self) -> int:
+        return int(self.t.shape[0])

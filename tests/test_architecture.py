@@ -231,7 +231,6 @@ OVERSIZED_MODULES: dict[str, int] = {
     "sim/commands/sim.py": 604,
 }
 LONG_FUNCTIONS: dict[str, int] = {
-    "align_ctrl/cli/run.py::_run": 109,
     "align_ctrl/cli/calibrate.py::_run_kinematics": 98,
     "align_ctrl/ft_calibration.py::fit_ft_calibration": 89,
     "align_ctrl/tool_load.py::fit_tool_load": 89,

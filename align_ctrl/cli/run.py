@@ -84,33 +84,43 @@ def _sigterm_as_interrupt():
         signal.signal(signal.SIGTERM, previous)
 
 
-def _run(args: argparse.Namespace) -> int:
-    from align_ctrl.assembly import assemble, open_devices, simulated_arm
-    from align_ctrl.cli.commission import preflight
-    from align_ctrl.cli.wiring import check_commissioning
-    from align_ctrl.deadlines import runner_settings
-    from align_ctrl.metrics import TurnMoments
-    from align_ctrl.realtime import limit_numerical_threads
+def open_run_log(stack: contextlib.ExitStack, path, config, controller: str, force: bool):
+    """The run log of ``--log`` at ``path``, the configuration on ``/config``, closed by
+    ``stack``. A new file is written in place, flushed as it goes (a crash keeps it); one that
+    replaces an old file (``--force``) is renamed over it once complete."""
     from align_ctrl.runlog import open_closed_loop_log
 
-    def flag_keys(base) -> dict:
-        keys = {}
-        if args.controller is not None:
-            keys["controller.mode"] = ("--controller", args.controller)
-        if args.seed is not None:
-            keys["world.seed"] = ("--seed", args.seed)
-        return keys
+    tmp = stack.enter_context(atomic_path(path, force=force, in_place_if_new=True))
+    dump = {"config": config.model_dump(mode="json"), "controller": controller}
+    log = open_closed_loop_log(tmp, config=dump)
+    stack.callback(log.close)
+    return log
+
+
+def _flag_keys(args: argparse.Namespace) -> dict:
+    keys = {}
+    if args.controller is not None:
+        keys["controller.mode"] = ("--controller", args.controller)
+    if args.seed is not None:
+        keys["world.seed"] = ("--seed", args.seed)
+    return keys
+
+
+def _run(args: argparse.Namespace) -> int:
+    from align_ctrl.assembly import open_devices, simulated_arm
+    from align_ctrl.cli.commission import preflight
+    from align_ctrl.cli.wiring import check_commissioning
+    from align_ctrl.realtime import limit_numerical_threads
 
     # --log before anything else: exists without --force, the --config file itself, or an
     # unwritable folder is a clean error before the configuration's devices are touched.
+    inputs = [("--config", args.config)]
     log_path = (
-        output_path(
-            args.log, "--log", {".mcap"}, force=args.force, inputs=[("--config", args.config)]
-        )
+        output_path(args.log, "--log", {".mcap"}, force=args.force, inputs=inputs)
         if args.log
         else None
     )
-    effective = load_effective(args, flag_keys)
+    effective = load_effective(args, lambda base: _flag_keys(args))
     config = effective.config
     if args.dry_run and not (math.isfinite(args.dry_run_s) and 0 < args.dry_run_s <= 600):
         raise UsageError(f"--dry-run-s {args.dry_run_s}: give seconds in (0, 600]")
@@ -123,65 +133,23 @@ def _run(args: argparse.Namespace) -> int:
         # Before the pipeline forks the estimator's refit worker, which inherits the limit.
         limit_numerical_threads()
     devices = open_devices(config)
-    log = None
-    loop = None
-    outputs = contextlib.ExitStack()
     try:
+        refused = None
         if not args.dry_run:  # a dry run streams and never moves
             check_commissioning(config, devices)
             # Before every turn: the sensing as the record found it (a few seconds in the grasp).
             refused = preflight(config, devices)
-            if refused is not None:
-                code, message = refused
-                if args.json:
-                    print(json.dumps(_preflight_summary(config, effective, message)))
-                print(f"align-ctrl run: {message}", file=sys.stderr)
-                return code
-        devices.start_sensor()
-        loop = assemble(config, devices)
-        turn = None
-        if args.dry_run:
-            duration = args.dry_run_s
-        else:  # a turn: it ends when done, or at the time limit (a stop that says so)
-            turn = config.runner.turns * 2.0 * math.pi
-            nominal = turn / abs(config.controller.turn_rate_rad_s)
-            duration = config.runner.max_turn_time_factor * nominal
-        settings = runner_settings(config, realtime=not args.lockstep)
-        world = devices.world
-        moments = TurnMoments(settings.dt, truth=None if world is None else world.truth)
-        if log_path is not None:
-            # A new log is written in place, flushed as it goes (a crash keeps it); one that
-            # replaces an old file (--force) is renamed over it once complete.
-            tmp = outputs.enter_context(
-                atomic_path(log_path, force=args.force, in_place_if_new=True)
-            )
-            log = open_closed_loop_log(
-                tmp,
-                config={
-                    "config": config.model_dump(mode="json"),
-                    "controller": config.controller.mode,
-                },
-            )
-        if not args.dry_run:
-            loop.arm.start_servoing()
-        result = loop.run(
-            duration,
-            settings,
-            observers=[moments],
-            log=log,
-            move=not args.dry_run,
-            turn_rad=turn,
-        )
+        if refused is None:
+            result, loop, moments = _drive(args, config, devices, log_path)
     finally:
-        try:
-            if log is not None:
-                log.close()
-        finally:
-            outputs.close()  # the log in its place (also after a stop or an error)
-            if loop is not None:
-                loop.close()
-            devices.close()
-    summary = _summary(config, args, result, loop.supervisor, loop.sensor, moments, effective)
+        devices.close()
+    if refused is not None:
+        code, message = refused
+        if args.json:
+            print(json.dumps(_summary(config, args, effective, refused=message)))
+        print(f"align-ctrl run: {message}", file=sys.stderr)
+        return code
+    summary = _summary(config, args, effective, result, loop, moments)
     if args.json:
         print(json.dumps(summary, allow_nan=False, default=str))
         if summary["stopped"]:
@@ -195,18 +163,46 @@ def _run(args: argparse.Namespace) -> int:
     return EXIT_OK if not summary["stopped"] else EXIT_STOPPED
 
 
-def _summary(config, args, result, supervisor, sensor, moments, effective) -> dict:
-    """The run's report (keys: docs/closed_loop.md, "Reports"); every time in it is s since
-    the run's first tick."""
-    stats = getattr(sensor, "stats", None)
-    stopped = result.stop_reason is not None
-    # The loop's events and what the supervisor noted without stopping (e.g. an estimator
-    # alarm in a baseline run), in time order.
-    notices = [(result.since_start(t), "warning", text) for t, text in supervisor.notices]
-    events = [(t if math.isfinite(t) else None, level, text) for t, level, text in result.events]
-    if notices:
-        events = sorted([*events, *notices], key=lambda e: -1e300 if e[0] is None else e[0])
-    figures = moments.report()
+def _drive(args: argparse.Namespace, config, devices, log_path):
+    """The loop on the open devices: a dry run's stream, or the turn, which ends when done or
+    at the time limit (a stop that says so). Returns (result, loop, moments)."""
+    from align_ctrl.assembly import assemble
+    from align_ctrl.deadlines import runner_settings
+    from align_ctrl.metrics import TurnMoments
+
+    with contextlib.ExitStack() as stack:
+        devices.start_sensor()
+        loop = assemble(config, devices)
+        stack.callback(loop.close)
+        turn = None if args.dry_run else config.runner.turns * 2.0 * math.pi
+        if args.dry_run:
+            duration = args.dry_run_s
+        else:
+            nominal = turn / abs(config.controller.turn_rate_rad_s)
+            duration = config.runner.max_turn_time_factor * nominal
+        settings = runner_settings(config, realtime=not args.lockstep)
+        world = devices.world
+        moments = TurnMoments(settings.dt, truth=None if world is None else world.truth)
+        log = None
+        if log_path is not None:
+            log = open_run_log(stack, log_path, config, config.controller.mode, args.force)
+        if not args.dry_run:
+            loop.arm.start_servoing()
+        move = not args.dry_run
+        result = loop.run(
+            duration, settings, observers=[moments], log=log, move=move, turn_rad=turn
+        )
+    return result, loop, moments
+
+
+def _summary(config, args, effective, result=None, loop=None, moments=None, refused=None):
+    """The run's report (keys: docs/closed_loop.md, "Reports"; times in s since the run's first
+    tick). A run that ended in its pre-flight probe (``refused``: the message) has no
+    ``result``: every figure of the turn that never ran is None."""
+    ran = result is not None
+    stopped = not ran or result.stop_reason is not None
+    figures = moments.report() if ran else {}
+    stats = getattr(loop.sensor, "stats", None) if ran else None
     return {
         "mode": "dry-run" if args.dry_run else "run",
         "arm": config.hardware.arm,
@@ -214,42 +210,31 @@ def _summary(config, args, result, supervisor, sensor, moments, effective) -> di
         "sensor_emulated": config.hardware.emulate_sensor,
         "overrides": effective.describe_flags(),
         "stopped": stopped,
-        "stop_reason": result.stop_reason,
-        "stop_time_s": result.stop_time_s if stopped else None,
+        "stop_reason": result.stop_reason if ran else refused,
+        **({} if ran else {"stopped_in": "pre-flight"}),
+        "stop_time_s": result.stop_time_s if ran and stopped else None,
         "turn_completed": None if args.dry_run else not stopped,
-        "ticks": result.ticks,
-        "control_ticks": result.control_ticks,
-        "stop_ticks": result.stop_ticks,
-        "timing": result.timing_report(),
-        "realtime": result.realtime,
-        "watchdog": result.watchdog,
-        "end_of_turn": figures["end_of_turn"],
-        "at_rest": figures["at_rest"],
+        "ticks": result.ticks if ran else None,
+        "control_ticks": result.control_ticks if ran else None,
+        "stop_ticks": result.stop_ticks if ran else None,
+        "timing": result.timing_report() if ran else None,
+        "realtime": result.realtime if ran else None,
+        "watchdog": result.watchdog if ran else None,
+        "end_of_turn": figures.get("end_of_turn"),
+        "at_rest": figures.get("at_rest"),
         "sensor_stats": vars(stats) if stats is not None else None,
-        "events": [f"t = {_time(t)} s [{level}] {text}" for t, level, text in events],
+        "events": _events(result, loop.supervisor) if ran else [],
     }
 
 
-def _preflight_summary(config, effective, message: str) -> dict:
-    """The report of a run that ended in its pre-flight probe (refused, or stopped by the
-    supervisor) before the turn: the keys of :func:`_summary`, null where the turn never ran."""
-    return {
-        "mode": "run",
-        "arm": config.hardware.arm,
-        "sensor": config.hardware.sensor,
-        "sensor_emulated": config.hardware.emulate_sensor,
-        "overrides": effective.describe_flags(),
-        "stopped": True,
-        "stop_reason": message,
-        "stopped_in": "pre-flight",
-        "stop_time_s": None,
-        "turn_completed": False,
-        **dict.fromkeys(
-            ("ticks", "control_ticks", "stop_ticks", "timing", "realtime", "watchdog"), None
-        ),
-        **dict.fromkeys(("end_of_turn", "at_rest", "sensor_stats"), None),
-        "events": [],
-    }
+def _events(result, supervisor) -> list[str]:
+    """The loop's events and what the supervisor noted without stopping (e.g. an estimator
+    alarm in a baseline run), in time order."""
+    notices = [(result.since_start(t), "warning", text) for t, text in supervisor.notices]
+    events = [(t if math.isfinite(t) else None, level, text) for t, level, text in result.events]
+    if notices:
+        events = sorted([*events, *notices], key=lambda e: -1e300 if e[0] is None else e[0])
+    return [f"t = {_time(t)} s [{level}] {text}" for t, level, text in events]
 
 
 def _time(t_s: float | None) -> str:

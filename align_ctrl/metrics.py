@@ -59,6 +59,7 @@ __all__ = [
     "closed_loop_metrics",
     "convergence_time",
     "draw_closed_loop",
+    "fmt_or_na",
     "measured_lateral_force",
     "timing_line",
     "truth_figures",
@@ -453,6 +454,11 @@ class TurnMoments(LoopObserver):
         if end is not None and end_of_turn_truth is not None:
             end["truth"] = end_of_turn_truth
         return {"end_of_turn": end, "at_rest": self.at_rest}
+
+
+def fmt_or_na(value: Any, spec: str) -> str:
+    """``value`` formatted with ``spec`` for the reports' text, "n/a" when None."""
+    return "n/a" if value is None else format(value, spec)
 
 
 def timing_line(timing: dict[str, Any]) -> str:

@@ -228,7 +228,6 @@ OVERSIZED_MODULES: dict[str, int] = {
     "sim/study/reduced.py": 827,
     "sim/bench/envelope.py": 807,
     "sim/bench/closed_loop.py": 764,
-    "sim/commands/sim.py": 604,
 }
 LONG_FUNCTIONS: dict[str, int] = {
     "align_ctrl/cli/calibrate.py::_run_kinematics": 98,

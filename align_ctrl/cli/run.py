@@ -241,10 +241,6 @@ def _time(t_s: float | None) -> str:
     return "?" if t_s is None else f"{t_s:.3f}"
 
 
-def _fmt(value, spec: str) -> str:
-    return "n/a" if value is None else format(value, spec)
-
-
 def _at(s: dict) -> str:
     """When the supervisor stopped, for the messages."""
     return "an unknown time" if s["stop_time_s"] is None else f"t = {s['stop_time_s']:.3f} s"
@@ -268,19 +264,21 @@ def _realtime_line(granted: dict) -> str:
 
 
 def _moment_line(name: str, m: dict | None) -> str:
+    from align_ctrl.metrics import fmt_or_na
+
     if m is None:
         return f"  {name}: no such tick"
     measured, truth = m["measured"], m["truth"]
     ready = " (ready)" if measured["estimate_ready"] else " (not ready)"
     line = (
         f"  {name} (t = {_time(m['t_s'])} s): measured lateral force"
-        f" {_fmt(measured['lateral_force_N'], '.3f')} N, estimate |n|"
-        f" {_fmt(measured['misalignment_estimate_deg'], '.4f')}°{ready}"
+        f" {fmt_or_na(measured['lateral_force_N'], '.3f')} N, estimate |n|"
+        f" {fmt_or_na(measured['misalignment_estimate_deg'], '.4f')}°{ready}"
     )
     if truth is not None:
         line += (
-            f"; sim truth: misalignment {_fmt(truth['misalignment_deg'], '.4f')}°, lateral"
-            f" force {_fmt(truth['lateral_force_N'], '.3f')} N"
+            f"; sim truth: misalignment {fmt_or_na(truth['misalignment_deg'], '.4f')}°, lateral"
+            f" force {fmt_or_na(truth['lateral_force_N'], '.3f')} N"
         )
     return line
 

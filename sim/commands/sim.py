@@ -41,6 +41,7 @@ from align_ctrl.cli.common import (
 )
 from align_ctrl.config import MODES, SENSING_SOURCES
 from align_ctrl.configure import robot_kinematics
+from align_ctrl.metrics import fmt_or_na
 
 CHOICES = (*MODES, "all")
 VIEW_SYNC_EVERY_TICKS = 20  # --view: the viewer follows the simulation every 20 ms (1 kHz)
@@ -335,10 +336,6 @@ def _write_run_file(recorder, path: Path, force: bool) -> None:
         write_run(tmp, record)
 
 
-def _fmt(value, spec) -> str:
-    return "n/a" if value is None else format(value, spec)
-
-
 def _stop_fields(outcome, metrics: dict, turns_planned: float) -> dict:
     """Whether the run completed its turn, and if not, when and why the supervisor stopped
     it (turns: of the valve, measured, up to the stop)."""
@@ -355,7 +352,7 @@ def _stop_fields(outcome, metrics: dict, turns_planned: float) -> dict:
 
 def _stop_line(m: dict) -> str:
     return (
-        f"{'':>12}stopped at t = {_fmt(m['stop_time_s'], '.3f')} s after"
+        f"{'':>12}stopped at t = {fmt_or_na(m['stop_time_s'], '.3f')} s after"
         f" {m['turns_completed']:.2f} turn (of {m['turns_planned']:g}): {m['stop_reason']};"
         " the end-of-turn figures are those at the stop, not after the full turn"
     )
@@ -370,7 +367,7 @@ def _measured(moment: dict | None, key: str) -> float | None:
 
 
 def _summary(name: str, m: dict) -> str:
-    fmt, end = _fmt, m["end_of_turn"]
+    fmt, end = fmt_or_na, m["end_of_turn"]
     return (
         f"{name:>10}: misalignment {fmt(m['misalignment_initial_deg'], '.3f')}° →"
         f" {fmt(_truth(end, 'misalignment_deg'), '.4f')}°, lateral force"
@@ -385,7 +382,7 @@ def _summary(name: str, m: dict) -> str:
 
 
 def _rest_line(m: dict) -> str:
-    rest, fmt = m["at_rest"], _fmt
+    rest, fmt = m["at_rest"], fmt_or_na
     when = "n/a" if rest is None else fmt(rest["t_s"], ".3f")
     return (
         f"{'':>12}at rest (t = {when} s): misalignment"
@@ -453,16 +450,87 @@ def _flag_keys(args: argparse.Namespace, base) -> dict[str, tuple[str, object]]:
     return keys
 
 
-def run(args: argparse.Namespace) -> int:
-    from align_ctrl.metrics import (
-        TurnMoments,
-        closed_loop_metrics,
-        draw_closed_loop,
-        timing_line,
-        truth_figures,
+def _each(path: Path | str | None, names: tuple[str, ...]) -> list[Path | None]:
+    """Each controller's file of an output (None for each when the output was not asked)."""
+    return [None] * len(names) if path is None else _per_controller_paths(Path(path), names)
+
+
+def _run_one(args, effective, name: str, log_path, snapshot_path, run_file, limits):
+    """One controller's run, its outputs written: (its report, its record)."""
+    from align_ctrl.cli.run import open_run_log
+    from align_ctrl.metrics import TurnMoments, closed_loop_metrics, truth_figures
+    from sim.closed_loop import run_closed_loop, to_record
+
+    config = effective.config
+    with contextlib.ExitStack() as stack:
+        pictures = None
+        if snapshot_path is not None or args.view:
+            pictures = _Pictures(snapshot_path is not None, args.view)
+            stack.callback(pictures.close)
+        log = None
+        if log_path is not None:
+            log = open_run_log(stack, log_path, config, name, args.force)
+        run_config = config.overlay({"controller.mode": name})
+        # The end of the turn's truth is the record's last row (the last control tick).
+        moments = TurnMoments(run_config.runner.dt, truth_each_control_tick=False)
+        on_world, recorder = _on_world(pictures, run_file, run_config, moments)
+        outcome = run_closed_loop(run_config, log=log, on_world=on_world)
+        if snapshot_path is not None:
+            pictures.write(snapshot_path, args.force)
+        if recorder:
+            _write_run_file(recorder[0], run_file, args.force)
+    record = to_record(outcome, limits.lower_limits, limits.upper_limits)
+    metrics = closed_loop_metrics(record, name, wall_s=outcome.wall_s)
+    # The record's "final" figures are the truth at the end of the turn: reported there,
+    # once, next to what was measured then and at rest.
+    end_truth = truth_figures(
+        metrics.pop("misalignment_final_deg"), metrics.pop("lateral_force_final_N")
     )
-    from align_ctrl.runlog import open_closed_loop_log
-    from sim.closed_loop import run_closed_loop, sensor_transport, to_record
+    metrics = {
+        "controller": metrics.pop("controller"),
+        **_stop_fields(outcome, metrics, config.runner.turns),
+        **metrics,
+        **moments.report(end_of_turn_truth=end_truth),
+        "timing": outcome.loop.timing_report(),
+        "events": outcome.events,
+        "overrides": effective.describe_flags(),
+    }
+    return metrics, record
+
+
+def _print_text(args, config, effective, transport: str, results: dict, written: list) -> None:
+    """The runs as text: the set-up, each controller's lines, and the files written."""
+    from align_ctrl.metrics import timing_line
+
+    w = config.world
+    offset_mm = tuple(round(v * 1e3, 6) for v in w.offset)
+    source = args.config or "embedded defaults"
+    print(
+        f"closed-loop turn ({source}): {w.misalignment_deg}° at"
+        f" {w.misalignment_direction_deg}°, offset {offset_mm} mm, {config.runner.turns}"
+        f" turn(s), seed {w.seed}, {config.world.engine} world,"
+        f" {config.sensing.source} F/T via {transport}"
+    )
+    for line in effective.describe_flags():
+        print(f"  {line}")
+    for name, m in results.items():
+        print(_summary(name, m))
+        print(_rest_line(m))
+        print(f"{'':>12}timing: " + timing_line(m["timing"]))
+        events = m["events"][:-1] if m["stopped"] else m["events"]  # the stop: below
+        for event in events[:3]:
+            print(f"{'':>12}{event}")
+        if len(events) > 3:
+            print(f"{'':>12}… {len(events) - 3} more event(s) in --json")
+        if m["stopped"]:
+            print(_stop_line(m))
+    for line in written:
+        print(line)
+
+
+def run(args: argparse.Namespace) -> int:
+    from align_ctrl.metrics import draw_closed_loop
+    from sim.closed_loop import sensor_transport
 
     _check_numbers(args)
     plot, log_path, snapshot = _outputs(args)
@@ -486,115 +554,38 @@ def run(args: argparse.Namespace) -> int:
         raise UsageError(str(error)) from None
     names = MODES if args.controller == "all" else (config.controller.mode,)
     limits = robot_kinematics(config)  # joint limits are the same on every model
-    results, records = {}, {}
-    log_paths = (
-        _per_controller_paths(log_path, names) if log_path is not None else [None] * len(names)
-    )
-    snapshots = (
-        _per_controller_paths(snapshot, names) if snapshot is not None else [None] * len(names)
-    )
-    run_files = (
-        _per_controller_paths(Path(args.run_file), names)
-        if args.run_file is not None
-        else [None] * len(names)
-    )
-    for name, path, snapshot_path, run_file in zip(
-        names, log_paths, snapshots, run_files, strict=True
-    ):
-        with contextlib.ExitStack() as stack:
-            pictures = None
-            if snapshot_path is not None or args.view:
-                pictures = _Pictures(snapshot_path is not None, args.view)
-                stack.callback(pictures.close)
-            log = None
-            if path is not None:
-                # A new log is written in place (flushed as it goes, a kill keeps it); one that
-                # replaces an old file (--force) is renamed over it once complete.
-                tmp = stack.enter_context(atomic_path(path, force=args.force, in_place_if_new=True))
-                log = open_closed_loop_log(
-                    tmp, config={"config": config.model_dump(mode="json"), "controller": name}
-                )
-                stack.callback(log.close)
-            run_config = config.overlay({"controller.mode": name})
-            # The end of the turn's truth is the record's last row (the last control tick).
-            moments = TurnMoments(run_config.runner.dt, truth_each_control_tick=False)
-            on_world, recorder = _on_world(pictures, run_file, run_config, moments)
-            outcome = run_closed_loop(run_config, log=log, on_world=on_world)
-            if snapshot_path is not None:
-                pictures.write(snapshot_path, args.force)
-            if recorder:
-                _write_run_file(recorder[0], run_file, args.force)
-        record = to_record(outcome, limits.lower_limits, limits.upper_limits)
-        metrics = closed_loop_metrics(record, name, wall_s=outcome.wall_s)
-        # The record's "final" figures are the truth at the end of the turn: reported there,
-        # once, next to what was measured then and at rest.
-        end_truth = truth_figures(
-            metrics.pop("misalignment_final_deg"), metrics.pop("lateral_force_final_N")
-        )
-        metrics = {
-            "controller": metrics.pop("controller"),
-            **_stop_fields(outcome, metrics, config.runner.turns),
-            **metrics,
-            **moments.report(end_of_turn_truth=end_truth),
-            "timing": outcome.loop.timing_report(),
-        }
-        metrics["events"] = outcome.events
-        metrics["overrides"] = effective.describe_flags()
-        results[name], records[name] = metrics, record
-        if (outcome.stop_reason or "").startswith("interrupted"):
+    results, records, interrupted = {}, {}, None
+    log_paths, snapshots = _each(log_path, names), _each(snapshot, names)
+    run_files = _each(args.run_file, names)
+    for name, *paths in zip(names, log_paths, snapshots, run_files, strict=True):
+        results[name], records[name] = _run_one(args, effective, name, *paths, limits)
+        if (results[name]["stop_reason"] or "").startswith("interrupted"):
             # Ctrl-C ends the command, not just this controller's run: report what ran.
-            names = names[: names.index(name) + 1]
-            interrupted = outcome.stop_reason
+            interrupted = results[name]["stop_reason"]
             break
-    else:
-        interrupted = None
-    stopped = [name for name in names if results[name]["stopped"]]
+    stopped = [name for name, m in results.items() if m["stopped"]]
     if plot is not None:
         with atomic_path(plot, force=args.force) as tmp:
             draw_closed_loop(records, tmp)
     if args.json:
-        body = results[names[0]] if len(names) == 1 else results
+        body = next(iter(results.values())) if len(results) == 1 else results
         print(json.dumps(body, allow_nan=False))
         for name in stopped:  # stdout is the JSON; say it where a person reads it too
             m = results[name]
             print(
                 f"align-ctrl sim: the supervisor stopped the {name} run at t ="
-                f" {_fmt(m['stop_time_s'], '.3f')} s: {m['stop_reason']}",
+                f" {fmt_or_na(m['stop_time_s'], '.3f')} s: {m['stop_reason']}",
                 file=sys.stderr,
             )
     else:
-        w = config.world
-        offset_mm = tuple(round(v * 1e3, 6) for v in w.offset)
-        source = args.config or "embedded defaults"
-        print(
-            f"closed-loop turn ({source}): {w.misalignment_deg}° at"
-            f" {w.misalignment_direction_deg}°, offset {offset_mm} mm, {config.runner.turns}"
-            f" turn(s), seed {w.seed}, {config.world.engine} world,"
-            f" {config.sensing.source} F/T via {transport}"
-        )
-        for line in effective.describe_flags():
-            print(f"  {line}")
-        for name in names:
-            m = results[name]
-            print(_summary(name, m))
-            print(_rest_line(m))
-            print(f"{'':>12}timing: " + timing_line(m["timing"]))
-            events = m["events"][:-1] if m["stopped"] else m["events"]  # the stop: below
-            for event in events[:3]:
-                print(f"{'':>12}{event}")
-            if len(events) > 3:
-                print(f"{'':>12}… {len(events) - 3} more event(s) in --json")
-            if m["stopped"]:
-                print(_stop_line(m))
-        if plot is not None:
-            print(f"wrote {plot}")
+        written = [f"wrote {plot}"] if plot is not None else []
         if log_path is not None:
-            print(f"wrote run log(s) next to {log_path}")
+            written.append(f"wrote run log(s) next to {log_path}")
         if args.run_file is not None:
-            print(f"wrote run file(s) {', '.join(str(path) for path in run_files)}")
+            written.append(f"wrote run file(s) {', '.join(str(path) for path in run_files)}")
         if snapshot is not None:
-            written = ", ".join(str(path) for path in snapshots)
-            print(f"wrote snapshot(s) {written}")
+            written.append(f"wrote snapshot(s) {', '.join(str(path) for path in snapshots)}")
+        _print_text(args, config, effective, transport, results, written)
     if interrupted:
         print(
             f"align-ctrl sim: {interrupted}; the runs not started were skipped",

@@ -126,17 +126,31 @@ def draw_torque_ellipses(
     The n arrows are drawn at the origin, scaled by 2 k r_G r_V (N·m per unit of n): at that
     scale an arrow is as long as its loop's first-order diameter.
     """
-    scale = model.K
     fig = new_figure(15.0, 4.8)
     ax_fig3, ax_full, ax_time = fig.subplots(1, 3)
+    _draw_fig3(ax_fig3, model, half_turn)
+    _draw_full_turn(ax_full, model, full_turn)
+    alpha, tau = full_turn.alpha, full_turn.tau_valve
+    turns = (alpha - alpha[0]) / (2.0 * np.pi)
+    for i, name in enumerate(("τ_x", "τ_y", "τ_z")):
+        ax_time.plot(turns, tau[:, i], label=name)
+    ax_time.set_xlabel("valve rotation (turns)")
+    ax_time.set_ylabel("torque (N·m)")
+    ax_time.set_title("two torque periods per turn (frequency ratio 2);\nτ_z = −n·τ_xy is O(|n|²)")
+    ax_time.legend(fontsize=8)
+    ax_time.grid(alpha=0.3)
+    fig.savefig(path, dpi=110)
 
+
+def _draw_fig3(ax, model: ValveContact, half_turn: Sequence[TorqueLoop]) -> None:
+    """The paper's Fig. 3: the half-turn loops e_i, each with its n arrow."""
     colors = [f"C{i % 10}" for i in range(len(half_turn))]
     for loop, color in zip(half_turn, colors, strict=True):
         tau = loop.tau_valve
-        ax_fig3.plot(tau[:, 0], tau[:, 1], color=color, lw=1.8)
+        ax.plot(tau[:, 0], tau[:, 1], color=color, lw=1.8)
         far = int(np.argmax(np.hypot(tau[:, 0], tau[:, 1])))
         outward = tau[far, :2] / np.hypot(tau[far, 0], tau[far, 1])
-        ax_fig3.annotate(
+        ax.annotate(
             f"${loop.label[0]}_{{{loop.label[1:]}}}$",
             xy=(tau[far, 0], tau[far, 1]),
             xytext=(12 * outward[0] - 5, 12 * outward[1] + 3),
@@ -148,51 +162,43 @@ def draw_torque_ellipses(
         zip(half_turn, colors, strict=True), key=lambda lc: -np.hypot(lc[0].n1, lc[0].n2)
     )
     for rank, (loop, color) in enumerate(by_length):
-        _draw_n_arrow(ax_fig3, loop.n1, loop.n2, scale, color, lw=1.2 + 0.4 * rank)
-    ax_fig3.set_title(
+        _draw_n_arrow(ax, loop.n1, loop.n2, model.K, color, lw=1.2 + 0.4 * rank)
+    ax.set_title(
         "Fig. 3: half turn α ∈ [−π/2, π/2], n1 = 0, n2 varied\narrows: (n1, n2) × 2k r_G r_V"
     )
-    ax_fig3.set_xlabel("τ_x (N·m)")
-    ax_fig3.set_ylabel("τ_y (N·m)")
-    ax_fig3.axhline(0.0, color="0.8", lw=0.6, zorder=0)
-    ax_fig3.axvline(0.0, color="0.8", lw=0.6, zorder=0)
-    ax_fig3.set_aspect("equal", adjustable="datalim")
-    ax_fig3.legend(
+    ax.set_xlabel("τ_x (N·m)")
+    ax.set_ylabel("τ_y (N·m)")
+    ax.axhline(0.0, color="0.8", lw=0.6, zorder=0)
+    ax.axvline(0.0, color="0.8", lw=0.6, zorder=0)
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.legend(
         [f"${lp.label[0]}_{{{lp.label[1:]}}}$: n2 = {lp.n2:+.3f}" for lp in half_turn],
         fontsize=8,
         loc="upper left",
     )
 
-    # Full turn: the two half turns are drawn in different styles on top of each other.
+
+def _draw_full_turn(ax, model: ValveContact, full_turn: TorqueLoop) -> None:
+    """A full turn: the two half turns drawn in different styles on top of each other."""
     alpha, tau = full_turn.alpha, full_turn.tau_valve
     first = alpha < alpha[0] + np.pi
-    ax_full.plot(tau[first, 0], tau[first, 1], color="C0", lw=5, alpha=0.35, label="1st half turn")
-    ax_full.plot(tau[~first, 0], tau[~first, 1], "--", color="C3", lw=1.5, label="2nd half turn")
+    ax.plot(tau[first, 0], tau[first, 1], color="C0", lw=5, alpha=0.35, label="1st half turn")
+    ax.plot(tau[~first, 0], tau[~first, 1], "--", color="C3", lw=1.5, label="2nd half turn")
     # Checkpoints a quarter of a half turn apart; α₀ and α₀ + π land on the same point.
     marks = alpha[0] + np.array([0.0, 0.25, 0.5, 0.75]) * np.pi
     _, tau_marks = model.wrench(marks, full_turn.n1, full_turn.n2)
     for frac, point in zip(("(0, π)", "π/4", "π/2", "3π/4"), tau_marks, strict=True):
-        ax_full.plot(point[0], point[1], "ko", ms=4)
-        ax_full.annotate(f"α₀ + {frac}", xy=point[:2], xytext=(4, 4), textcoords="offset points")
-    _draw_n_arrow(ax_full, full_turn.n1, full_turn.n2, scale, "k")
-    ax_full.set_title(
+        ax.plot(point[0], point[1], "ko", ms=4)
+        ax.annotate(f"α₀ + {frac}", xy=point[:2], xytext=(4, 4), textcoords="offset points")
+    _draw_n_arrow(ax, full_turn.n1, full_turn.n2, model.K, "k")
+    ax.set_title(
         f"full turn from α₀ = −π, n = ({full_turn.n1:+.3f}, {full_turn.n2:+.3f}): one loop per"
         "\nhalf turn, the second retraces the first exactly (τ(α+π) = τ(α))"
     )
-    ax_full.set_xlabel("τ_x (N·m)")
-    ax_full.set_ylabel("τ_y (N·m)")
-    ax_full.set_aspect("equal", adjustable="datalim")
-    ax_full.legend(fontsize=8, loc="best")
-
-    turns = (alpha - alpha[0]) / (2.0 * np.pi)
-    for i, name in enumerate(("τ_x", "τ_y", "τ_z")):
-        ax_time.plot(turns, tau[:, i], label=name)
-    ax_time.set_xlabel("valve rotation (turns)")
-    ax_time.set_ylabel("torque (N·m)")
-    ax_time.set_title("two torque periods per turn (frequency ratio 2);\nτ_z = −n·τ_xy is O(|n|²)")
-    ax_time.legend(fontsize=8)
-    ax_time.grid(alpha=0.3)
-    fig.savefig(path, dpi=110)
+    ax.set_xlabel("τ_x (N·m)")
+    ax.set_ylabel("τ_y (N·m)")
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.legend(fontsize=8, loc="best")
 
 
 def draw_theta_star(

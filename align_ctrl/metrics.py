@@ -513,49 +513,14 @@ def draw_closed_loop(
     if not items:
         raise ValueError("draw_closed_loop needs at least one record")
     fig = new_figure(13.0, 9.0)
-    (ax_mis, ax_force), (ax_tau, ax_loop) = fig.subplots(2, 2)
+    (ax_mis, ax_force), (ax_tau, ax_loop) = axes = fig.subplots(2, 2)
     for i, (name, rec) in enumerate(items):
-        color = f"C{i % 10}"
-        s = _stride(rec.ticks)
-        t = rec.t[::s] - rec.t[0]
-        ax_mis.plot(t, np.maximum(rec.misalignment_deg[::s], 1e-6), color=color, label=name)
-        ax_force.plot(t, rec.lateral_force_N[::s], color=color, label=name)
-        ax_tau.plot(t, rec.torque_xy_Nm[::s], color=color, lw=0.8, label=name)
-        first, last = _turn_slices(rec.valve_progress_rad())
-        tau = rec.tau_valve
-        label = "first turn" if last is not None else "whole run (< 2 turns)"
-        ss = _stride(first.stop - first.start)
-        ax_loop.plot(
-            tau[first, 0][::ss],
-            tau[first, 1][::ss],
-            color=color,
-            lw=0.9,
-            alpha=0.45,
-            label=f"{name}: {label}",
-        )
-        if last is not None:
-            ss = _stride(last.stop - last.start)
-            ax_loop.plot(
-                tau[last, 0][::ss],
-                tau[last, 1][::ss],
-                color=color,
-                lw=1.8,
-                label=f"{name}: last turn",
-            )
-        if rec.supervisor_stops:
-            reason = rec.supervisor_stops[0]
-            reason = reason if len(reason) <= 60 else reason[:57] + "..."
-            t_stop = float(rec.t[-1] - rec.t[0])
-            stop = {"color": color, "marker": "X", "ms": 9, "ls": "none"}
-            label = f"{name} stopped at t = {t_stop:.3f} s: {reason}"
-            ax_mis.plot(t_stop, max(rec.misalignment_deg[-1], 1e-6), label=label, **stop)
-            ax_force.plot(t_stop, rec.lateral_force_N[-1], **stop)
-            ax_tau.plot(t_stop, rec.torque_xy_Nm[-1], **stop)
-            ax_loop.plot(tau[-1, 0], tau[-1, 1], **stop)
-    ax_mis.axhline(math.degrees(tilt_tolerance_rad), color="0.4", ls=":", lw=1.0)
+        _draw_run(axes, name, rec, f"C{i % 10}")
+    tolerance_deg = math.degrees(tilt_tolerance_rad)
+    ax_mis.axhline(tolerance_deg, color="0.4", ls=":", lw=1.0)
     ax_mis.annotate(
-        f"{math.degrees(tilt_tolerance_rad):g}° (converged)",
-        xy=(0.99, math.degrees(tilt_tolerance_rad)),
+        f"{tolerance_deg:g}° (converged)",
+        xy=(0.99, tolerance_deg),
         xycoords=("axes fraction", "data"),
         ha="right",
         va="bottom",
@@ -563,21 +528,51 @@ def draw_closed_loop(
         color="0.4",
     )
     ax_mis.set_yscale("log")
-    ax_mis.set_title("true misalignment atan|n|")
-    ax_mis.set_ylabel("misalignment (deg)")
-    ax_force.set_title("lateral contact force")
-    ax_force.set_ylabel("|f_lateral| (N)")
-    ax_tau.set_title("torque under the valve")
-    ax_tau.set_ylabel("|τ_xy| (N·m)")
+    ax_mis.set(title="true misalignment atan|n|", ylabel="misalignment (deg)")
+    ax_force.set(title="lateral contact force", ylabel="|f_lateral| (N)")
+    ax_tau.set(title="torque under the valve", ylabel="|τ_xy| (N·m)")
     for ax in (ax_mis, ax_force, ax_tau):
         ax.set_xlabel("time (s)")
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8, loc="best")
-    ax_loop.set_title("τ_x–τ_y loops: first turn (faint) vs last turn (bold)")
-    ax_loop.set_xlabel("τ_x (N·m)")
-    ax_loop.set_ylabel("τ_y (N·m)")
+    ax_loop.set(
+        title="τ_x–τ_y loops: first turn (faint) vs last turn (bold)",
+        xlabel="τ_x (N·m)",
+        ylabel="τ_y (N·m)",
+    )
     ax_loop.axhline(0.0, color="0.8", lw=0.6, zorder=0)
     ax_loop.axvline(0.0, color="0.8", lw=0.6, zorder=0)
     ax_loop.set_aspect("equal", adjustable="datalim")
     ax_loop.legend(fontsize=7, loc="best")
     fig.savefig(path, dpi=110)
+
+
+def _draw_run(axes, name: str, rec: ClosedLoopRecord, color: str) -> None:
+    """One controller's curves on the four panels of :func:`draw_closed_loop`."""
+    (ax_mis, ax_force), (ax_tau, ax_loop) = axes
+    s = _stride(rec.ticks)
+    t = rec.t[::s] - rec.t[0]
+    ax_mis.plot(t, np.maximum(rec.misalignment_deg[::s], 1e-6), color=color, label=name)
+    ax_force.plot(t, rec.lateral_force_N[::s], color=color, label=name)
+    ax_tau.plot(t, rec.torque_xy_Nm[::s], color=color, lw=0.8, label=name)
+    first, last = _turn_slices(rec.valve_progress_rad())
+    tau = rec.tau_valve
+    whole = "first turn" if last is not None else "whole run (< 2 turns)"
+    for turn, style, label in (
+        (first, {"lw": 0.9, "alpha": 0.45}, whole),
+        (last, {"lw": 1.8}, "last turn"),
+    ):
+        if turn is not None:
+            ss = _stride(turn.stop - turn.start)
+            xy = tau[turn, 0][::ss], tau[turn, 1][::ss]
+            ax_loop.plot(*xy, color=color, **style, label=f"{name}: {label}")
+    if rec.supervisor_stops:
+        reason = rec.supervisor_stops[0]
+        reason = reason if len(reason) <= 60 else reason[:57] + "..."
+        t_stop = float(rec.t[-1] - rec.t[0])
+        stop = {"color": color, "marker": "X", "ms": 9, "ls": "none"}
+        label = f"{name} stopped at t = {t_stop:.3f} s: {reason}"
+        ax_mis.plot(t_stop, max(rec.misalignment_deg[-1], 1e-6), label=label, **stop)
+        ax_force.plot(t_stop, rec.lateral_force_N[-1], **stop)
+        ax_tau.plot(t_stop, rec.torque_xy_Nm[-1], **stop)
+        ax_loop.plot(tau[-1, 0], tau[-1, 1], **stop)

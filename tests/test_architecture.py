@@ -234,8 +234,6 @@ LONG_FUNCTIONS: dict[str, int] = {
     "align_ctrl/ft_calibration.py::fit_ft_calibration": 89,
     "align_ctrl/tool_load.py::fit_tool_load": 89,
     "align_ctrl/commissioning.py::identify": 84,
-    "align_ctrl/metrics.py::draw_closed_loop": 82,
-    "align_ctrl/figures.py::draw_torque_ellipses": 78,
     "align_ctrl/ft_calibration.py::_parse_ft_csv": 73,
     "align_ctrl/commissioning.py::load_record": 70,
     "align_ctrl/commissioning.py::check_against_record": 69,

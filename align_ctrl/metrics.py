@@ -23,16 +23,9 @@ Definitions (α is the valve angle, unwrapped; |τ_xy| = hypot(τ_x, τ_y) under
   the end of the turn, or of the run when the supervisor stopped it (the caller reports which;
   ``align-ctrl sim`` does).
 
-Two named moments, the same in ``sim`` and ``run`` (:class:`TurnMoments`): the **end of the
-turn**, the last control tick before the smooth stop began (a run stopped before any control
-tick: the tick its stop began at), and **at rest**, the last tick, once the stop has brought
-the references to rest. At each: the time in s since the run's first tick; what was
-measured — the lateral force (:func:`measured_lateral_force` of the mean f_x, f_y of the F/T
-samples of the last ``MEASURED_FORCE_WINDOW_S``: the mean before the magnitude, so that the
-sensor's noise averages out instead of adding its own magnitude) and the estimator's
-misalignment — and, where
-the world knows it, the truth (misalignment atan|n_true|, lateral force |f_xy| of the true
-contact force in the valve frame).
+Two named moments, the same in ``sim`` and ``run`` (:class:`TurnMoments`; docs/closed_loop.md,
+"Reports"): the **end of the turn**, the last control tick before the smooth stop began, and
+**at rest**, the last tick; at each, what was measured and, where the world knows it, the truth.
 """
 
 from __future__ import annotations
@@ -72,6 +65,16 @@ SETTLE_FRACTION = 0.1  # share of the run's duration over which the settled torq
 # motion the mean describes (at rest: none; at the end of a turn: a slow lateral correction).
 MEASURED_FORCE_WINDOW_S = 0.05
 _PLOT_POINTS = 20_000  # most points drawn per curve (decimated by a stride above that)
+# A record's float arrays over the ticks, each with the shape of one tick's value (besides
+# these: q, (J,), and qp_ok, bool).
+_TICK_SHAPES = {
+    "t": (),
+    "n_true": (2,),
+    "tilt_true_rad": (),
+    "lateral_force_N": (),
+    "tau_valve": (3,),
+    "theta_valve": (),
+}
 
 
 def _column(name: str, value: ArrayLike, n: int | None, tail: tuple[int, ...], dtype) -> NDArray:
@@ -120,14 +123,8 @@ class ClosedLoopRecord:
         if np.any(np.diff(t) < 0):
             raise ValueError("ClosedLoopRecord.t must be non-decreasing")
         n = t.size
-        set_(self, "t", t)
-        set_(self, "n_true", _column("n_true", self.n_true, n, (2,), float))
-        set_(self, "tilt_true_rad", _column("tilt_true_rad", self.tilt_true_rad, n, (), float))
-        set_(
-            self, "lateral_force_N", _column("lateral_force_N", self.lateral_force_N, n, (), float)
-        )
-        set_(self, "tau_valve", _column("tau_valve", self.tau_valve, n, (3,), float))
-        set_(self, "theta_valve", _column("theta_valve", self.theta_valve, n, (), float))
+        for name, tail in _TICK_SHAPES.items():
+            set_(self, name, _column(name, getattr(self, name), n, tail, float))
         q = np.asarray(self.q, dtype=float)
         if q.ndim != 2 or len(q) != n:
             raise ValueError(f"ClosedLoopRecord.q must have shape ({n}, J); got {q.shape}")
@@ -178,16 +175,9 @@ class ClosedLoopRecorder:
         joints = self.q_lower.size
         capacity = max(int(capacity), 16)
         self._n = 0
-        self._arrays: dict[str, NDArray] = {
-            "t": np.empty(capacity),
-            "n_true": np.empty((capacity, 2)),
-            "tilt_true_rad": np.empty(capacity),
-            "lateral_force_N": np.empty(capacity),
-            "tau_valve": np.empty((capacity, 3)),
-            "theta_valve": np.empty(capacity),
-            "q": np.empty((capacity, joints)),
-            "qp_ok": np.empty(capacity, dtype=bool),
-        }
+        self._arrays = {name: np.empty((capacity, *tail)) for name, tail in _TICK_SHAPES.items()}
+        self._arrays["q"] = np.empty((capacity, joints))
+        self._arrays["qp_ok"] = np.empty(capacity, dtype=bool)
         self._stops: list[str] = []
 
     def __len__(self) -> int:

@@ -18,7 +18,8 @@ from numpy.typing import NDArray
 from align_ctrl.configure import robot_kinematics
 from align_ctrl.model import ValveContact, gripper_frame
 from align_ctrl.observers import LoopObserver
-from align_ctrl.runfile_format import RunRecord
+from align_ctrl.runfile import MIN_ROWS
+from align_ctrl.runfile_format import GROUPS, RunRecord
 
 __all__ = ["MAX_SAMPLES", "MINI40_SI_20_1_NOISE", "RunFileRecorder", "SensorNoise", "simulate_run"]
 
@@ -154,7 +155,7 @@ def simulate_run(
             f"{samples} samples (turns {turns}, speed {speed_rad_s} rad/s, rate {rate_hz} Hz)"
             f" exceed {MAX_SAMPLES}; lower the rate or the number of turns"
         )
-    if samples < 8:
+    if samples < MIN_ROWS:
         raise ValueError(f"only {samples} samples: raise rate_hz or turns")
     t = np.arange(samples) / rate_hz
 
@@ -211,8 +212,8 @@ class RunFileRecorder(LoopObserver):
     in the sensing frame (the controller's tool frame at the first row): ``n_sensing`` =
     x, y of ``R_base_sensingᵀ R_base_valve (n1, n2, 0)``.
 
-    Build it with the world (``on_world`` of :func:`sim.closed_loop.run_closed_loop`), then
-    :meth:`write` the file after the run.
+    Build it with the world (``on_world`` of :func:`sim.closed_loop.run_closed_loop`); after
+    the run, :meth:`record` is the run file's record.
     """
 
     name = "run file"
@@ -231,8 +232,7 @@ class RunFileRecorder(LoopObserver):
         self.kinematics = robot_kinematics(config)
         self.R_base_valve_sensor = belief_R_base_sensor(config, world.R_base_sensor_nominal)
         self.R_base_sensing: NDArray | None = None
-        sign = 1.0 if config.controller.turn_rate_rad_s > 0 else -1.0
-        self._direction = sign
+        self._direction = 1.0 if config.controller.turn_rate_rad_s > 0 else -1.0
         self._rows: list[list[float]] = []
         self._n_valve: list[NDArray] = []
         self._n_sensing: list[NDArray] = []
@@ -274,6 +274,7 @@ class RunFileRecorder(LoopObserver):
         z = self.R_base_valve_sensor.T @ R_tool[:, 2]
         valve = plant.wrench_sample().wrench_sensor
         wrist = plant.wrist_sample().wrench_sensor
+        # The columns in the order of GROUPS, after t and theta (record() cuts them there).
         self._rows.append([state.t, theta_valve, *valve, *z, *state.q, *state.tau, *wrist])
         n = plant.truth().n
         self._n_valve.append(n)
@@ -284,9 +285,10 @@ class RunFileRecorder(LoopObserver):
         """The recorded rows as a :class:`RunRecord` (truth in its comments)."""
         import json
 
-        if len(self._rows) < 8:
+        if len(self._rows) < MIN_ROWS:
             raise ValueError(
-                f"the run recorded {len(self._rows)} control ticks; a run file needs at least 8"
+                f"the run recorded {len(self._rows)} control ticks; a run file needs at least"
+                f" {MIN_ROWS}"
             )
         table = np.array(self._rows)
         n_valve, n_sensing = np.array(self._n_valve), np.array(self._n_sensing)
@@ -314,14 +316,7 @@ class RunFileRecorder(LoopObserver):
             " the sensing frame (the controller's tool frame at the first row), its x, y",
             "truth: " + json.dumps(truth),
         )
-        return RunRecord(
-            t=table[:, 0],
-            theta=table[:, 1],
-            force_valve=table[:, 2:5],
-            tau_valve=table[:, 5:8],
-            z_gripper_valve=table[:, 8:11],
-            q_joints=table[:, 11:18],
-            tau_joints=table[:, 18:25],
-            wrench_wrist=table[:, 25:31],
-            comments=comments,
-        )
+        arrays, at = {}, 2
+        for name, columns in GROUPS.items():
+            arrays[name], at = table[:, at : at + len(columns)], at + len(columns)
+        return RunRecord(t=table[:, 0], theta=table[:, 1], comments=comments, **arrays)

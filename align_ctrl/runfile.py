@@ -72,28 +72,23 @@ def _sources_help() -> str:
     )
 
 
-def _where(path: Path, row: int, line: int) -> str:
-    return f"{path}: data row {row} (file line {line})"
+def _row_error(path: Path, row: int, line: int, column: str | None, what: str, shown=None):
+    """The error of data row ``row`` (file line ``line``), at ``column`` (named as ``shown``,
+    default ``column 'NAME'``; None: the whole row)."""
+    where = f"{path}: data row {row} (file line {line})"
+    if column is not None:
+        where += f", {shown or f'column {column!r}'}"
+    return RunFileError(f"{where}: {what}", row=row, line=line, column=column)
 
 
 def _parse_cell(path: Path, text: str, row: int, line: int, column: str) -> float:
     try:
         value = float(text)
     except ValueError:
-        raise RunFileError(
-            f"{_where(path, row, line)}, column {column!r}: {text.strip()!r} is not a number",
-            row=row,
-            line=line,
-            column=column,
-        ) from None
+        raise _row_error(path, row, line, column, f"{text.strip()!r} is not a number") from None
     if not math.isfinite(value):
-        raise RunFileError(
-            f"{_where(path, row, line)}, column {column!r}: {text.strip()!r} is not finite;"
-            " repair or remove the sample",
-            row=row,
-            line=line,
-            column=column,
-        )
+        what = f"{text.strip()!r} is not finite; repair or remove the sample"
+        raise _row_error(path, row, line, column, what)
     return value
 
 
@@ -389,12 +384,8 @@ class RunStream:
                 continue
             row, line = self._samples + len(values) + 1, first + reader.line_num - 1
             if len(cells) != width:
-                raise RunFileError(
-                    f"{_where(self.path, row, line)}: {len(cells)} cells but the header has"
-                    f" {width} columns",
-                    row=row,
-                    line=line,
-                )
+                what = f"{len(cells)} cells but the header has {width} columns"
+                raise _row_error(self.path, row, line, None, what)
             values.append(
                 [
                     _parse_cell(self.path, cells[i], row, line, c)
@@ -423,37 +414,30 @@ class RunStream:
         return table, numbers
 
     def _check(self, table: NDArray, numbers: NDArray) -> None:
-        path = self.path
+        """Refuse a ``t`` that does not increase, or a z_G that is not a unit vector."""
         t = table[:, 0]
         last = -math.inf if self._last_t is None else self._last_t
         previous = np.concatenate([[last], t[:-1]])
         bad = np.flatnonzero(~(t > previous))
         if bad.size:
             k = int(bad[0])
-            row, line = self._samples + k + 1, int(numbers[k])
-            raise RunFileError(
-                f"{_where(path, row, line)}, column 't': t = {float(t[k])!r} s is not greater"
-                f" than the previous row's {float(previous[k])!r} s; t must be strictly"
-                " increasing",
-                row=row,
-                line=line,
-                column="t",
+            what = (
+                f"t = {float(t[k])!r} s is not greater than the previous row's"
+                f" {float(previous[k])!r} s; t must be strictly increasing"
             )
+            raise _row_error(self.path, self._samples + k + 1, int(numbers[k]), "t", what)
         if self.has_z:
             z = table[:, self._slices["z_gripper_valve"]]
-            norm_error = np.abs(np.linalg.norm(z, axis=1) - 1.0)
-            bad = np.flatnonzero(~(norm_error <= UNIT_NORM_TOLERANCE))
+            bad = np.flatnonzero(~(np.abs(np.linalg.norm(z, axis=1) - 1.0) <= UNIT_NORM_TOLERANCE))
             if bad.size:
                 k = int(bad[0])
-                row, line = self._samples + k + 1, int(numbers[k])
-                raise RunFileError(
-                    f"{_where(path, row, line)}, columns 'zgx', 'zgy', 'zgz': |z_G| ="
-                    f" {np.linalg.norm(z[k]):.6g}, but z_G must be a unit vector in {{V}}"
-                    f" (within {UNIT_NORM_TOLERANCE:g})",
-                    row=row,
-                    line=line,
-                    column="zgx",
+                what = (
+                    f"|z_G| = {np.linalg.norm(z[k]):.6g}, but z_G must be a unit vector in {{V}}"
+                    f" (within {UNIT_NORM_TOLERANCE:g})"
                 )
+                shown = "columns 'zgx', 'zgy', 'zgz'"
+                row, line = self._samples + k + 1, int(numbers[k])
+                raise _row_error(self.path, row, line, "zgx", what, shown)
 
     def _chunk(self, table: NDArray, numbers: NDArray) -> RunChunk:
         self._check(table, numbers)

@@ -174,10 +174,10 @@ def _drive(args: argparse.Namespace, config, devices, log_path):
         devices.start_sensor()
         loop = assemble(config, devices)
         stack.callback(loop.close)
-        turn = None if args.dry_run else config.runner.turns * 2.0 * math.pi
         if args.dry_run:
-            duration = args.dry_run_s
+            turn, duration = None, args.dry_run_s
         else:
+            turn = config.runner.turns * 2.0 * math.pi
             nominal = turn / abs(config.controller.turn_rate_rad_s)
             duration = config.runner.max_turn_time_factor * nominal
         settings = runner_settings(config, realtime=not args.lockstep)

@@ -1,5 +1,6 @@
 """Run log (MCAP): schemas, round trip, NaN → null, and what survives a killed writer."""
 
+import inspect
 import json
 import math
 import os
@@ -13,7 +14,13 @@ import numpy as np
 import pytest
 from mcap.reader import make_reader
 
-from align_ctrl.runlog import RunLogWriter, open_closed_loop_log, read_run_log, repair_run_log
+from align_ctrl.runlog import (
+    ClosedLoopLogWriter,
+    RunLogWriter,
+    open_closed_loop_log,
+    read_run_log,
+    repair_run_log,
+)
 from align_ctrl.runlog_schemas import CLOSED_LOOP_TOPICS, CONFIG_SCHEMA, CONFIG_TOPIC, EVENT_SCHEMA
 
 REPO = Path(__file__).resolve().parents[1]
@@ -85,6 +92,15 @@ def test_predefined_schemas_are_json_schema_objects(topic):
         _check_property(topic, name, prop)
     assert CONFIG_SCHEMA["type"] == "object"
     assert CONFIG_SCHEMA["properties"] == {}
+
+
+@pytest.mark.parametrize("topic", sorted(set(CLOSED_LOOP_TOPICS) - {"/event"}))
+def test_each_topic_method_takes_its_schema_fields_in_order(topic):
+    """The writer's method of a topic fills the schema's fields in order: the names of its
+    arguments are those fields, so a reordered schema cannot mislabel a value."""
+    method = getattr(ClosedLoopLogWriter, topic.strip("/"))
+    arguments = list(inspect.signature(method).parameters)[2:]  # after self, t_s
+    assert arguments == list(CLOSED_LOOP_TOPICS[topic]["properties"])[1:]  # after t
 
 
 def _write_one_of_each(log, t: float) -> None:

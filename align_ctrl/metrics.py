@@ -23,16 +23,9 @@ Definitions (α is the valve angle, unwrapped; |τ_xy| = hypot(τ_x, τ_y) under
   the end of the turn, or of the run when the supervisor stopped it (the caller reports which;
   ``align-ctrl sim`` does).
 
-Two named moments, the same in ``sim`` and ``run`` (:class:`TurnMoments`): the **end of the
-turn**, the last control tick before the smooth stop began (a run stopped before any control
-tick: the tick its stop began at), and **at rest**, the last tick, once the stop has brought
-the references to rest. At each: the time in s since the run's first tick; what was
-measured — the lateral force (:func:`measured_lateral_force` of the mean f_x, f_y of the F/T
-samples of the last ``MEASURED_FORCE_WINDOW_S``: the mean before the magnitude, so that the
-sensor's noise averages out instead of adding its own magnitude) and the estimator's
-misalignment — and, where
-the world knows it, the truth (misalignment atan|n_true|, lateral force |f_xy| of the true
-contact force in the valve frame).
+Two named moments, the same in ``sim`` and ``run`` (:class:`TurnMoments`; docs/closed_loop.md,
+"Reports"): the **end of the turn**, the last control tick before the smooth stop began, and
+**at rest**, the last tick; at each, what was measured and, where the world knows it, the truth.
 """
 
 from __future__ import annotations
@@ -59,6 +52,7 @@ __all__ = [
     "closed_loop_metrics",
     "convergence_time",
     "draw_closed_loop",
+    "fmt_or_na",
     "measured_lateral_force",
     "timing_line",
     "truth_figures",
@@ -71,6 +65,16 @@ SETTLE_FRACTION = 0.1  # share of the run's duration over which the settled torq
 # motion the mean describes (at rest: none; at the end of a turn: a slow lateral correction).
 MEASURED_FORCE_WINDOW_S = 0.05
 _PLOT_POINTS = 20_000  # most points drawn per curve (decimated by a stride above that)
+# A record's float arrays over the ticks, each with the shape of one tick's value (besides
+# these: q, (J,), and qp_ok, bool).
+_TICK_SHAPES = {
+    "t": (),
+    "n_true": (2,),
+    "tilt_true_rad": (),
+    "lateral_force_N": (),
+    "tau_valve": (3,),
+    "theta_valve": (),
+}
 
 
 def _column(name: str, value: ArrayLike, n: int | None, tail: tuple[int, ...], dtype) -> NDArray:
@@ -119,14 +123,8 @@ class ClosedLoopRecord:
         if np.any(np.diff(t) < 0):
             raise ValueError("ClosedLoopRecord.t must be non-decreasing")
         n = t.size
-        set_(self, "t", t)
-        set_(self, "n_true", _column("n_true", self.n_true, n, (2,), float))
-        set_(self, "tilt_true_rad", _column("tilt_true_rad", self.tilt_true_rad, n, (), float))
-        set_(
-            self, "lateral_force_N", _column("lateral_force_N", self.lateral_force_N, n, (), float)
-        )
-        set_(self, "tau_valve", _column("tau_valve", self.tau_valve, n, (3,), float))
-        set_(self, "theta_valve", _column("theta_valve", self.theta_valve, n, (), float))
+        for name, tail in _TICK_SHAPES.items():
+            set_(self, name, _column(name, getattr(self, name), n, tail, float))
         q = np.asarray(self.q, dtype=float)
         if q.ndim != 2 or len(q) != n:
             raise ValueError(f"ClosedLoopRecord.q must have shape ({n}, J); got {q.shape}")
@@ -177,16 +175,9 @@ class ClosedLoopRecorder:
         joints = self.q_lower.size
         capacity = max(int(capacity), 16)
         self._n = 0
-        self._arrays: dict[str, NDArray] = {
-            "t": np.empty(capacity),
-            "n_true": np.empty((capacity, 2)),
-            "tilt_true_rad": np.empty(capacity),
-            "lateral_force_N": np.empty(capacity),
-            "tau_valve": np.empty((capacity, 3)),
-            "theta_valve": np.empty(capacity),
-            "q": np.empty((capacity, joints)),
-            "qp_ok": np.empty(capacity, dtype=bool),
-        }
+        self._arrays = {name: np.empty((capacity, *tail)) for name, tail in _TICK_SHAPES.items()}
+        self._arrays["q"] = np.empty((capacity, joints))
+        self._arrays["qp_ok"] = np.empty(capacity, dtype=bool)
         self._stops: list[str] = []
 
     def __len__(self) -> int:
@@ -455,6 +446,11 @@ class TurnMoments(LoopObserver):
         return {"end_of_turn": end, "at_rest": self.at_rest}
 
 
+def fmt_or_na(value: Any, spec: str) -> str:
+    """``value`` formatted with ``spec`` for the reports' text, "n/a" when None."""
+    return "n/a" if value is None else format(value, spec)
+
+
 def timing_line(timing: dict[str, Any]) -> str:
     """One line of a run's ``timing`` (the summary's JSON field), for ``sim`` and ``run``:
     lockstep has no deadlines; real time names the misses, the longest run and the lateness."""
@@ -507,49 +503,14 @@ def draw_closed_loop(
     if not items:
         raise ValueError("draw_closed_loop needs at least one record")
     fig = new_figure(13.0, 9.0)
-    (ax_mis, ax_force), (ax_tau, ax_loop) = fig.subplots(2, 2)
+    (ax_mis, ax_force), (ax_tau, ax_loop) = axes = fig.subplots(2, 2)
     for i, (name, rec) in enumerate(items):
-        color = f"C{i % 10}"
-        s = _stride(rec.ticks)
-        t = rec.t[::s] - rec.t[0]
-        ax_mis.plot(t, np.maximum(rec.misalignment_deg[::s], 1e-6), color=color, label=name)
-        ax_force.plot(t, rec.lateral_force_N[::s], color=color, label=name)
-        ax_tau.plot(t, rec.torque_xy_Nm[::s], color=color, lw=0.8, label=name)
-        first, last = _turn_slices(rec.valve_progress_rad())
-        tau = rec.tau_valve
-        label = "first turn" if last is not None else "whole run (< 2 turns)"
-        ss = _stride(first.stop - first.start)
-        ax_loop.plot(
-            tau[first, 0][::ss],
-            tau[first, 1][::ss],
-            color=color,
-            lw=0.9,
-            alpha=0.45,
-            label=f"{name}: {label}",
-        )
-        if last is not None:
-            ss = _stride(last.stop - last.start)
-            ax_loop.plot(
-                tau[last, 0][::ss],
-                tau[last, 1][::ss],
-                color=color,
-                lw=1.8,
-                label=f"{name}: last turn",
-            )
-        if rec.supervisor_stops:
-            reason = rec.supervisor_stops[0]
-            reason = reason if len(reason) <= 60 else reason[:57] + "..."
-            t_stop = float(rec.t[-1] - rec.t[0])
-            stop = {"color": color, "marker": "X", "ms": 9, "ls": "none"}
-            label = f"{name} stopped at t = {t_stop:.3f} s: {reason}"
-            ax_mis.plot(t_stop, max(rec.misalignment_deg[-1], 1e-6), label=label, **stop)
-            ax_force.plot(t_stop, rec.lateral_force_N[-1], **stop)
-            ax_tau.plot(t_stop, rec.torque_xy_Nm[-1], **stop)
-            ax_loop.plot(tau[-1, 0], tau[-1, 1], **stop)
-    ax_mis.axhline(math.degrees(tilt_tolerance_rad), color="0.4", ls=":", lw=1.0)
+        _draw_run(axes, name, rec, f"C{i % 10}")
+    tolerance_deg = math.degrees(tilt_tolerance_rad)
+    ax_mis.axhline(tolerance_deg, color="0.4", ls=":", lw=1.0)
     ax_mis.annotate(
-        f"{math.degrees(tilt_tolerance_rad):g}° (converged)",
-        xy=(0.99, math.degrees(tilt_tolerance_rad)),
+        f"{tolerance_deg:g}° (converged)",
+        xy=(0.99, tolerance_deg),
         xycoords=("axes fraction", "data"),
         ha="right",
         va="bottom",
@@ -557,21 +518,51 @@ def draw_closed_loop(
         color="0.4",
     )
     ax_mis.set_yscale("log")
-    ax_mis.set_title("true misalignment atan|n|")
-    ax_mis.set_ylabel("misalignment (deg)")
-    ax_force.set_title("lateral contact force")
-    ax_force.set_ylabel("|f_lateral| (N)")
-    ax_tau.set_title("torque under the valve")
-    ax_tau.set_ylabel("|τ_xy| (N·m)")
+    ax_mis.set(title="true misalignment atan|n|", ylabel="misalignment (deg)")
+    ax_force.set(title="lateral contact force", ylabel="|f_lateral| (N)")
+    ax_tau.set(title="torque under the valve", ylabel="|τ_xy| (N·m)")
     for ax in (ax_mis, ax_force, ax_tau):
         ax.set_xlabel("time (s)")
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8, loc="best")
-    ax_loop.set_title("τ_x–τ_y loops: first turn (faint) vs last turn (bold)")
-    ax_loop.set_xlabel("τ_x (N·m)")
-    ax_loop.set_ylabel("τ_y (N·m)")
+    ax_loop.set(
+        title="τ_x–τ_y loops: first turn (faint) vs last turn (bold)",
+        xlabel="τ_x (N·m)",
+        ylabel="τ_y (N·m)",
+    )
     ax_loop.axhline(0.0, color="0.8", lw=0.6, zorder=0)
     ax_loop.axvline(0.0, color="0.8", lw=0.6, zorder=0)
     ax_loop.set_aspect("equal", adjustable="datalim")
     ax_loop.legend(fontsize=7, loc="best")
     fig.savefig(path, dpi=110)
+
+
+def _draw_run(axes, name: str, rec: ClosedLoopRecord, color: str) -> None:
+    """One controller's curves on the four panels of :func:`draw_closed_loop`."""
+    (ax_mis, ax_force), (ax_tau, ax_loop) = axes
+    s = _stride(rec.ticks)
+    t = rec.t[::s] - rec.t[0]
+    ax_mis.plot(t, np.maximum(rec.misalignment_deg[::s], 1e-6), color=color, label=name)
+    ax_force.plot(t, rec.lateral_force_N[::s], color=color, label=name)
+    ax_tau.plot(t, rec.torque_xy_Nm[::s], color=color, lw=0.8, label=name)
+    first, last = _turn_slices(rec.valve_progress_rad())
+    tau = rec.tau_valve
+    whole = "first turn" if last is not None else "whole run (< 2 turns)"
+    for turn, style, label in (
+        (first, {"lw": 0.9, "alpha": 0.45}, whole),
+        (last, {"lw": 1.8}, "last turn"),
+    ):
+        if turn is not None:
+            ss = _stride(turn.stop - turn.start)
+            xy = tau[turn, 0][::ss], tau[turn, 1][::ss]
+            ax_loop.plot(*xy, color=color, **style, label=f"{name}: {label}")
+    if rec.supervisor_stops:
+        reason = rec.supervisor_stops[0]
+        reason = reason if len(reason) <= 60 else reason[:57] + "..."
+        t_stop = float(rec.t[-1] - rec.t[0])
+        stop = {"color": color, "marker": "X", "ms": 9, "ls": "none"}
+        label = f"{name} stopped at t = {t_stop:.3f} s: {reason}"
+        ax_mis.plot(t_stop, max(rec.misalignment_deg[-1], 1e-6), label=label, **stop)
+        ax_force.plot(t_stop, rec.lateral_force_N[-1], **stop)
+        ax_tau.plot(t_stop, rec.torque_xy_Nm[-1], **stop)
+        ax_loop.plot(tau[-1, 0], tau[-1, 1], **stop)

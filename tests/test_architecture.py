@@ -229,16 +229,8 @@ MAX_FUNCTION_LINES = 60
 OVERSIZED_MODULES: dict[str, int] = {
     "sim/study/runner.py": 1023,
     "sim/study/reduced.py": 827,
-    "align_ctrl/runlog.py": 768,
-    "align_ctrl/runfile.py": 719,
-    "sim/commands/sim.py": 604,
 }
-LONG_FUNCTIONS: dict[str, int] = {
-    "align_ctrl/cli/run.py::_run": 109,
-    "align_ctrl/runfile.py::RunStream._read_header": 86,
-    "align_ctrl/metrics.py::draw_closed_loop": 82,
-    "align_ctrl/figures.py::draw_torque_ellipses": 78,
-}
+LONG_FUNCTIONS: dict[str, int] = {}
 
 
 def _module_lines() -> dict[str, int]:

@@ -174,9 +174,9 @@ class RunLogObserver(LoopObserver):
     (``/tick``, ``/wrench``, ``/estimate``, ``/event``) and flushes it at the end.
 
     Times are seconds since the run started: the loop time less that of the first tick (a
-    real arm's stamps are the host clock). ``pipeline``: the loop's, for the references and
-    estimate of the stop ticks. A failed write stops the loop smoothly (``"log write failed:
-    ..."``); what was written stays."""
+    real arm's stamps are the host clock). ``pipeline``: the loop's, for the references of the
+    stop ticks (:meth:`AlignmentPipeline.snapshot`). A failed write stops the loop smoothly
+    (``"log write failed: ..."``); what was written stays."""
 
     name = "log write"
 
@@ -209,16 +209,16 @@ class RunLogObserver(LoopObserver):
 def _log_tick(log, t0, state, reading, result, pipeline, cost_us) -> None:
     t = state.t - t0
     if result is not None:
-        command, out, estimate = result.command, result.output, result.estimate
-        ok, status = out.ok, out.status
-    else:
-        command = JointCommand(t=t, q=pipeline.smoother.q, dq=pipeline.smoother.dq)
-        estimate = pipeline.estimator.latest()
-        ok, status = False, "stopping"
-    log.tick(t, state.q, state.dq, command.q, command.dq, ok, status, cost_us)
+        q_ref, dq_ref = result.command.q, result.command.dq
+        ok, status = result.output.ok, result.output.status
+    else:  # a stop tick: the references Ruckig is at
+        now = pipeline.snapshot()
+        q_ref, dq_ref, ok, status = now.q_ref, now.dq_ref, False, "stopping"
+    log.tick(t, state.q, state.dq, q_ref, dq_ref, ok, status, cost_us)
     if reading is not None:
         log.wrench(reading.t - t0, reading.wrench_sensor, reading.sequence, reading.valid)
     if result is not None:
+        estimate = result.estimate
         std = np.sqrt(np.clip(np.diag(estimate.n_cov), 0.0, None))
         log.estimate(
             t,

@@ -3,19 +3,9 @@
 :class:`AlignmentPipeline` is what every loop runs, whatever drives it (the in-process plant,
 the device emulators, the real arm and sensor): ``update(state, reading)`` takes the joint
 state and the newest F/T sample (or None) and returns the joint references to send. It holds
-the estimator, the QP admittance controller and the Ruckig smoother and nothing else; time
-comes from the inputs (``JointState.t``), so the same tick runs in simulated and wall time.
-
-Four modes, so baselines run in the same code:
-
-* ``estimator``: tilt toward the valve axis estimated by the tangency estimator, shift the
-  grasp to cancel the lateral force;
-* ``admittance``: tilt rate ∝ low-pass-filtered measured torque (the ros2
-  ``admittance_controller`` style), same force admittance;
-* ``adaptive``: the adaptive axis-estimation peer of Karayiannidis et al. (T-RO 2016,
-  :mod:`align_ctrl.adaptive`): turn about an axis estimate ẑ adapted from the measured motion,
-  comply with the torque ⊥ ẑ, tilt the gripper onto ẑ; same force admittance;
-* ``open-loop``: the paper's experiment, turn only.
+the estimator, the policy of ``[controller] mode`` (:mod:`align_ctrl.modes`), the QP admittance
+controller and the Ruckig smoother; time comes from the inputs (``JointState.t``), so the same
+tick runs in simulated and wall time.
 
 Frames: ``R_base_sensor`` maps sensor-frame vectors to the base frame (the controller's
 belief of the mounting, which may be wrong); joint values rad, rad/s.
@@ -29,7 +19,6 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from align_ctrl.adaptive import AdaptiveAxis, AdaptiveSettings
 from align_ctrl.controller import (
     ControllerInput,
     ControllerOutput,
@@ -44,27 +33,19 @@ from align_ctrl.estimator import (
 )
 from align_ctrl.kinematics import Gen3Kinematics
 from align_ctrl.model import ValveContact
+from align_ctrl.modes import TorqueGovernor, mode_policy
 from align_ctrl.signals import JointCommand, JointState, WrenchReading
 from align_ctrl.smoothing import RuckigSmoother
-from align_ctrl.tilt import tilt_rate, tilt_rotation_vector
 
 __all__ = [
-    "ESTIMATE_MODES",
-    "MODES",
     "AlignmentPipeline",
     "PipelineSettings",
+    "PipelineState",
     "TickHealth",
     "TickResult",
     "gripper_angle",
     "ruckig_smoother",
 ]
-
-MODES = ("estimator", "admittance", "adaptive", "open-loop")
-
-
-# The ``[controller] mode``s whose commands depend on the estimator's estimate (the others run
-# the estimator alongside, for the record, and never act on it).
-ESTIMATE_MODES = frozenset({"estimator"})
 
 
 @dataclass(frozen=True)
@@ -73,8 +54,8 @@ class PipelineSettings:
     :func:`align_ctrl.build.build_pipeline`; no defaults here).
 
     Attributes:
-        mode: ``estimator``, ``admittance``, ``adaptive`` or ``open-loop`` (see the module
-            docstring).
+        mode: ``estimator``, ``admittance``, ``adaptive`` or ``open-loop``
+            (:mod:`align_ctrl.modes`).
         dt: Control period, s (Ruckig's step).
         velocity_fraction: Ruckig velocity limit as a fraction of the joint velocity limits.
         max_acceleration: Ruckig acceleration limit, rad/s² (all joints).
@@ -111,8 +92,6 @@ class PipelineSettings:
     turn_torque_band_Nm: float
 
     def __post_init__(self) -> None:
-        if self.mode not in MODES:
-            raise ValueError(f"PipelineSettings.mode must be one of {', '.join(MODES)}")
         for name in ("dt", "velocity_fraction", "max_acceleration", "max_jerk"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0):
@@ -144,6 +123,17 @@ class TickHealth:
     alarm_reason: str
     total_tilt_rad: float  # the gripper axis's tilt from the start (a turn about it is none)
     total_shift_m: float  # the tool origin's shift from the start
+
+
+@dataclass(frozen=True)
+class PipelineState:
+    """What the pipeline holds between ticks (:meth:`AlignmentPipeline.snapshot`): for whoever
+    records a tick it did not run, e.g. a stop tick."""
+
+    q_ref: NDArray[np.float64]  # the references Ruckig is at, rad
+    dq_ref: NDArray[np.float64]  # rad/s
+    estimate: MisalignmentEstimate  # the newest
+    refits_in_worker: int  # estimator refits its worker process solved (speed only)
 
 
 @dataclass(frozen=True)
@@ -198,7 +188,7 @@ def gripper_angle(R_base_sensor: NDArray, R_base_tool: NDArray) -> float:
 
 
 class AlignmentPipeline:
-    """Estimator + QP admittance controller + Ruckig, one ``update()`` per control tick.
+    """Estimator + mode policy + QP admittance controller + Ruckig, one ``update()`` per tick.
 
     Args:
         kinematics: The controller's (calibrated) model of the arm.
@@ -232,38 +222,21 @@ class AlignmentPipeline:
         self.controller = QPAdmittanceController(kinematics, self.controller_settings, q_start)
         self.smoother = ruckig_smoother(kinematics, s)
         self.smoother.reset(q_start)
+        self.governor = TorqueGovernor(
+            s.turn_torque_limit_Nm, s.turn_torque_band_Nm, self.R_base_sensor
+        )
+        self.policy = mode_policy(s, controller_settings, kinematics, q_start, self.governor)
         self._theta_prev: float | None = None
         self._theta = 0.0
-        self._torque_lp = np.zeros(3)  # admittance baseline: filtered torque, base axes, N·m
-        self._turn_scale = 1.0  # the torque governor's fraction of the turn rate
-        self._torque_sensor = (0.0, 0.0, 0.0)  # the last valid sample's torque, sensor axes
-        self._t_lp: float | None = None  # time of the last sample the low-pass took, s
         self._force_lp: NDArray[np.float64] | None = None  # lateral law's force, base axes, N
         self._t_force: float | None = None  # time of the last sample the force low-pass took
-        # The adaptive peer: its axis estimate ẑ (starting at the gripper axis, the sensing
-        # frame's prior) and torque integral, and the alignment rate it commanded last tick
-        # (rad/s, base axes: taken out of the measured motion before the adaptive law).
-        self.adaptive: AdaptiveAxis | None = None
-        self._omega_align = np.zeros(3)
-        if s.mode == "adaptive":
-            z_start = kinematics.tool_pose(np.asarray(q_start, dtype=float)).rotation[:, 2]
-            self.adaptive = AdaptiveAxis(
-                z_start,
-                AdaptiveSettings(
-                    s.adaptive_torque_gain,
-                    s.adaptive_torque_integral_gain,
-                    s.adaptive_axis_gain,
-                    controller_settings.max_tilt_rate_rad_s,
-                ),
-            )
         self.last: TickResult | None = None
 
     # -- the three stages of a tick (timed separately by the benchmarks) ----------------------
 
     def sense(self, state: JointState, reading: WrenchReading | None):
-        """Forward kinematics, θ, and the estimator's update with a valid ``reading``.
-
-        Returns what :meth:`decide` needs: ``(tool, force_base, estimate)``."""
+        """Forward kinematics, θ, the policy's and the estimator's update with a valid
+        ``reading``. Returns what :meth:`decide` needs: ``(tool, force_base, estimate)``."""
         pose, J = self.kinematics.tool_pose_and_jacobian(state.q)
         R = pose.rotation
         theta = gripper_angle(self.R_base_sensor, R)
@@ -272,40 +245,22 @@ class AlignmentPipeline:
         else:
             self._theta += math.remainder(theta - self._theta_prev, 2.0 * math.pi)
         self._theta_prev = theta
-        if self.adaptive is not None:
-            # The adaptive law on the tool's executed angular velocity (measured joints through
-            # the controller's kinematics), less what the controller chose to command besides
-            # the turn and the compliance: the alignment onto ẑ and the lateral law's rotation
-            # (neither is the valve's constraint; NaN after a QP fallback: the law skips it).
-            omega_base = J[3:] @ np.asarray(state.dq, dtype=float) - self._omega_align
-            if self.last is not None:
-                omega_base = omega_base - self.last.output.diagnostics.omega_lateral_base
-            turn_rate = self.controller_settings.turn_rate_rad_s * self._turn_scale
-            self.adaptive.update_axis(state.t, omega_base, turn_rate)
+        policy = self.policy
+        last = None if self.last is None else self.last.output
+        policy.sense(state.t, J, state.dq, self._turn_rate(), last)
         force_base = None
         if reading is not None and reading.valid:
             wrench = reading.wrench_sensor
-            z_g = R[:, 2]
-            self.estimator.update(WrenchSample(reading.t, wrench, self._theta, z_g))
-            s = self.settings
-            if s.mode != "open-loop":  # (the paper's experiment turns regardless)
-                _, _, _, tx, ty, tz = wrench.tolist()
-                peak = max(abs(tx), abs(ty), abs(tz))
-                self._turn_scale = min(
-                    max((s.turn_torque_limit_Nm - peak) / s.turn_torque_band_Nm, 0.0), 1.0
-                )
-                self._torque_sensor = (tx, ty, tz)  # rotated only when the correction acts
-            if s.mode == "admittance":
-                # First-order low-pass on the samples' own spacing (a sensor slower than the
-                # loop must not stretch the time constant); one period for the first sample.
-                gap = s.dt if self._t_lp is None else reading.t - self._t_lp
-                self._t_lp = reading.t
-                step = min(max(gap, 0.0) / s.admittance_filter_s, 1.0)
-                self._torque_lp += step * (self.R_base_sensor @ wrench[3:] - self._torque_lp)
-            elif self.adaptive is not None:
-                self.adaptive.add_torque(reading.t, self.R_base_sensor @ wrench[3:])
+            self.estimator.update(WrenchSample(reading.t, wrench, self._theta, R[:, 2]))
+            if policy.governed:
+                self.governor.sample(wrench)
+            policy.sample(reading.t, wrench[3:])
             force_base = self._filter_force(reading.t, self.R_base_sensor @ wrench[:3])
         return (R, pose.translation, J), force_base, self.estimator.latest()
+
+    def _turn_rate(self) -> float:
+        """The turn rate the governor lets through now, rad/s."""
+        return self.controller_settings.turn_rate_rad_s * self.governor.scale
 
     def _filter_force(self, t: float, force_base: NDArray[np.float64]) -> NDArray[np.float64]:
         """First-order low-pass of the force on the samples' own spacing (the first sample
@@ -322,48 +277,19 @@ class AlignmentPipeline:
     def decide(self, t: float, q: NDArray[np.float64], sensed) -> ControllerOutput:
         """The QP's joint velocity command from what :meth:`sense` returned."""
         tool, force_base, estimate = sensed
-        mode = self.settings.mode
-        valve_axis = tilt_rate_base = None
-        if mode == "estimator":
-            if estimate.ready and estimate.valve_axis_base is not None:
-                valve_axis = estimate.valve_axis_base
-            elif self._turn_scale < 1.0:  # governed before ready: the coarse correction
-                # (on the torque now, not the baseline's 1 s low-pass: it must act while the
-                # turn waits)
-                torque_base = self.R_base_sensor @ np.array(self._torque_sensor)
-                tilt_rate_base = self.settings.admittance_gain * torque_base
-        elif mode == "admittance":
-            # Tilt rate ∝ filtered torque (the torque loop's mean is K|n|/2 along z_G × z_V),
-            # handed to the QP as the demanded tilt rate: the controller keeps its part ⊥ z_G
-            # and clips it to max_tilt_rate (its tilt law, with gain 1).
-            tilt_rate_base = self.settings.admittance_gain * self._torque_lp
-        elif mode == "adaptive":
-            tilt_rate_base = self._adaptive_rate(tool[0][:, 2])
-        else:
-            force_base = None
+        policy = self.policy
+        valve_axis, tilt_rate_base = policy.demand(tool[0][:, 2], estimate, self._turn_rate())
         return self.controller.update(
             ControllerInput(
                 t=t,
                 q=q,
                 valve_axis_base=valve_axis,
-                force_valve_base=force_base,
+                force_valve_base=force_base if policy.lateral else None,
                 tool=tool,
                 tilt_rate_base=tilt_rate_base,
-                turn_rate_scale=self._turn_scale,
+                turn_rate_scale=self.governor.scale,
             )
         )
-
-    def _adaptive_rate(self, z_g: NDArray[np.float64]) -> NDArray[np.float64]:
-        """The adaptive peer's demanded tilt rate (rad/s, base axes): the part ⊥ z_G of
-        ``ω_d ẑ`` (the turn task gives the rest: the tool turns about ẑ), the tilt law toward
-        ẑ (the alignment the paper does not need) and the compliance ω_c."""
-        c = self.controller_settings
-        z_hat = self.adaptive.z_hat_base
-        cone = (c.turn_rate_rad_s * self._turn_scale) * (z_hat - float(z_hat @ z_g) * z_g)
-        rotation = tuple(tilt_rotation_vector(z_g, z_hat).tolist())
-        self._omega_align = tilt_rate(rotation, c.tilt_gain_per_s, c.max_tilt_rate_rad_s)
-        torque_base = self.R_base_sensor @ np.array(self._torque_sensor)
-        return cone + self._omega_align + self.adaptive.compliance(torque_base)
 
     def smooth(self, t: float, output: ControllerOutput) -> JointCommand:
         """Ruckig's jerk-limited references toward the QP's velocity (the only thing sent)."""
@@ -385,6 +311,13 @@ class AlignmentPipeline:
         q_ref, dq_ref, _ = self.smoother.stop_step()
         return JointCommand(t=t, q=q_ref, dq=dq_ref)
 
+    def snapshot(self) -> PipelineState:
+        """The references and the estimate as they are now (no tick runs)."""
+        estimator, smoother = self.estimator, self.smoother
+        return PipelineState(
+            smoother.q, smoother.dq, estimator.latest(), estimator.refits_in_worker
+        )
+
     @property
     def stopped(self) -> bool:
         """True once the references are at rest."""
@@ -393,7 +326,7 @@ class AlignmentPipeline:
     @property
     def uses_estimate(self) -> bool:
         """True when the commands act on the estimate (its alarm must then stop the run)."""
-        return self.settings.mode in ESTIMATE_MODES
+        return self.policy.uses_estimate
 
     def close(self) -> None:
         """Release what the pipeline holds outside this process (the estimator's refit

@@ -1,13 +1,8 @@
 """The closed loop on the simulated world: read → estimate → QP → Ruckig → write → step.
 
 One run = one configuration: the world (``[world]``: misalignment, offset, valve, sensor
-errors) and the controller (``[controller] mode``, its beliefs and tuning). Modes:
-
-* ``estimator``: the QP admittance controller tilts toward the valve axis estimated by the
-  tangency estimator and shifts the grasp to cancel the lateral force;
-* ``admittance``: the same QP, but the tilt rate is proportional to the low-pass-filtered
-  measured torque (the ros2 ``admittance_controller`` style), with the same force admittance;
-* ``open-loop``: the paper's experiment — turn only.
+errors) and the controller (``[controller] mode``, :mod:`align_ctrl.modes`; its beliefs and
+tuning).
 
 The controller sees what a real one would: joint readings, the F/T samples, its own
 (calibrated, possibly wrong) model and the nominal sensor mounting. The world's truth is
@@ -256,7 +251,7 @@ class TurnRecorder(LoopObserver):
         """The tick a run stopped at before its first control tick (no controller result)."""
         truth_q = self.plant.truth().q
         q_ref = truth_q if record.command is None else record.command.q
-        estimate = None if self.pipeline is None else self.pipeline.estimator.latest()
+        estimate = None if self.pipeline is None else self.pipeline.snapshot().estimate
         if estimate is None:
             self._write_row(False, True, q_ref, np.full(2, np.nan))
         else:
@@ -347,7 +342,7 @@ def run_closed_loop(
         stop_reason=loop.stop_reason,
         stop_time_s=stop_time_s,
         loop=loop,
-        refits_in_worker=pipeline.estimator.refits_in_worker,
+        refits_in_worker=pipeline.snapshot().refits_in_worker,
     )
 
 

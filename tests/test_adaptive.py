@@ -120,13 +120,13 @@ def test_the_pipeline_adapts_its_axis_from_the_measured_joint_velocities():
     np.testing.assert_allclose(J[3:] @ dq, turn_rate * z_true, atol=1e-12)
     pipeline = build_pipeline(config, pose.rotation, q)
     try:
-        np.testing.assert_allclose(pipeline.adaptive.z_hat_base, z_g, atol=1e-15)
+        np.testing.assert_allclose(pipeline.policy.axis.z_hat_base, z_g, atol=1e-15)
         dt = config.runner.dt
         n = 1000
         for k in range(n + 1):
             pipeline.sense(JointState(k * dt, q, dq, np.zeros(7)), None)
         expected = 2.0 * math.atan(math.tan(phi0 / 2.0) * math.exp(-gamma * turn_rate**2 * n * dt))
-        assert _angle(pipeline.adaptive.z_hat_base, z_true) == pytest.approx(expected, rel=2e-3)
+        assert _angle(pipeline.policy.axis.z_hat_base, z_true) == pytest.approx(expected, rel=2e-3)
     finally:
         pipeline.close()
 
@@ -143,8 +143,8 @@ def test_the_adaptive_mode_commands_the_compliance_the_turn_about_the_estimate_a
     try:
         z_g = pose.rotation[:, 2]
         z_hat = _unit(z_g + 0.01 * pose.rotation[:, 1])
-        pipeline.adaptive.z_hat_base = z_hat
-        pipeline._torque_sensor = (0.2, -0.1, 0.3)  # sensor axes = the tool's at the start
+        pipeline.policy.axis.z_hat_base = z_hat
+        pipeline.governor.torque_sensor = (0.2, -0.1, 0.3)  # sensor axes = the tool's at the start
         captured = {}
         original = pipeline.controller.update
 

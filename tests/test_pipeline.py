@@ -63,7 +63,7 @@ def test_the_torque_governor_slows_the_turn_linearly_over_its_band(torque_Nm, sc
     c = config.controller
     assert (c.turn_torque_limit_Nm, c.turn_torque_band_Nm) == (3.4, 0.8)  # the cases' premise
     _sense(pipeline, 0, [0.0, 0.0, 0.0, 0.1, torque_Nm, 0.0])
-    assert pipeline._turn_scale == pytest.approx(scale, abs=1e-12)
+    assert pipeline.governor.scale == pytest.approx(scale, abs=1e-12)
     pipeline.close()
 
 

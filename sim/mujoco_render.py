@@ -10,7 +10,7 @@ any OpenGL, rendering needs a back end, and MuJoCo picks that back end **once**,
 before it builds the world): without a display it chooses EGL, which renders on a headless
 machine (CI, a robot's computer over ssh); with a display MuJoCo's own default (GLFW) stays.
 
-What is drawn is the model of :func:`sim.mujoco_world.build_mjcf` as it is: the arm, the
+What is drawn is the model of :func:`sim.mjcf.build_mjcf` as it is: the arm, the
 gripper, the valve on its mount, and the two visual axes (``gripper_axis`` blue,
 ``valve_axis`` red), both thickened in the picture only, the gripper's more, so that where
 they coincide (an aligned grasp) the blue one is still seen around the red one.

@@ -36,287 +36,64 @@ the spring plant's (noise, bias, gain, counts, range, latency).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 
 import numpy as np
-import pinocchio as pin
 from numpy.typing import ArrayLike, NDArray
 
 from align_ctrl.config import AlignConfig
-from align_ctrl.configure import kinematic_calibration, world_kinematics
-from align_ctrl.gen3 import END_EFFECTOR, GEN3_INERTIALS, JOINTS
+from align_ctrl.gen3 import JOINTS
 from align_ctrl.signals import JointState, WrenchReading
-from sim.plant import (
-    JointTorqueModel,
-    JointTorqueSettings,
-    PlantTruth,
-    SensorModel,
-    SensorSettings,
-    place_valve,
-    truth_at,
-)
-from sim.world import PlantWorld, sensor_settings
+from sim.mjcf import MujocoSettings
+from sim.plant import JointTorqueModel, PlantTruth, SensorModel, truth_at
+from sim.world import PlantWorld, mujoco_settings
 
-__all__ = [
-    "MujocoPlant",
-    "MujocoSettings",
-    "MujocoWorld",
-    "build_contact_mjcf",
-    "build_mjcf",
-    "valve_pose",
-]
-
-_LINKS = tuple(GEN3_INERTIALS)[1:]  # the child link of joint_1 … joint_7
-
-
-def _mat_to_quat(R: NDArray) -> tuple[float, float, float, float]:
-    """Unit quaternion (w, x, y, z) of a rotation matrix (MuJoCo's order)."""
-    import mujoco
-
-    q = np.zeros(4)
-    mujoco.mju_mat2Quat(q, np.ascontiguousarray(R, dtype=float).ravel())
-    return tuple(q.tolist())
-
-
-def _f(values) -> str:
-    return " ".join(repr(float(v)) for v in values)
-
-
-def valve_pose(config: AlignConfig) -> tuple[NDArray, NDArray]:
-    """``(R_base_valve, p_base_valve)`` of ``[world]``: placed as the spring plant places it
-    (:func:`sim.plant.place_valve` on the true kinematics at the start posture)."""
-    w = config.world
-    robot = world_kinematics(w)
-    return place_valve(robot, np.radians(w.q_start_deg), w.misalignment, w.offset)
-
-
-def _pad_offsets(m) -> list[tuple[float, float, float]]:
-    """Per-finger spring points (radial 0, across u, along the axis w) and their share of k."""
-    if m.contact_model == "springs":
-        return [(0.0, 0.0, 1.0)]
-    n = m.pad_points
-    us = np.linspace(-m.pad_width_m / 2, m.pad_width_m / 2, n)
-    ws = np.linspace(-m.pad_depth_m / 2, m.pad_depth_m / 2, n)
-    return [(float(u), float(w), 1.0 / (n * n)) for u in us for w in ws]
-
-
-def _finger_sites_xml(config: AlignConfig, tool: NDArray, indent: str) -> list[str]:
-    """The finger sites, ``tool`` being the tool frame's origin in the body holding them."""
-    c, pads = config.world.contact, _pad_offsets(config.world.mujoco)
-    out = []
-    for sign, name in ((1.0, "p"), (-1.0, "m")):
-        for j, (u, depth, _) in enumerate(pads):
-            g = tool + np.array([sign * c.r_gripper, sign * u, depth])
-            out.append(f'{indent}<site name="finger_{name}{j}" pos="{_f(g)}" size="0.002"/>')
-    return out
-
-
-def _valve_xml(config: AlignConfig, R_base_valve: NDArray, p_base_valve: NDArray) -> list[str]:
-    """The valve: its mount (the F/T's site, valve frame) and the turning part on its bearing,
-    with the rim sites the springs hold."""
-    w, m = config.world, config.world.mujoco
-    c, pads = w.contact, _pad_offsets(m)
-    rims = []
-    for sign, name in ((1.0, "p"), (-1.0, "m")):
-        for j, (u, depth, _) in enumerate(pads):
-            point = np.array([sign * c.r_valve, sign * u, depth])
-            rims.append(f'        <site name="rim_{name}{j}" pos="{_f(point)}" size="0.002"/>')
-    v, inertia = w.valve, m.valve_inertia_kgm2
-    return [
-        f'    <body name="valve_mount" pos="{_f(p_base_valve)}"'
-        f' quat="{_f(_mat_to_quat(R_base_valve))}">',
-        '      <site name="valve_ft" pos="0 0 0" size="0.004"/>',
-        '      <geom type="cylinder" size="0.012 0.06" pos="0 0 -0.07" rgba="0.5 0.5 0.5 1"/>',
-        '      <geom name="valve_axis" type="cylinder" size="0.0015" fromto="0 0 -0.1 0 0 0.18"'
-        ' rgba="0.9 0.15 0.1 1"/>',
-        '      <body name="valve">',
-        f'        <joint name="valve_hinge" axis="0 0 1" damping="{v.viscous_Nms!r}"'
-        f' frictionloss="{v.coulomb_Nm!r}"/>',
-        f'        <inertial pos="0 0 0" mass="{m.valve_mass_kg!r}"'
-        f' diaginertia="{_f((inertia / 2, inertia / 2, inertia))}"/>',
-        f'        <geom type="cylinder" size="{c.r_valve!r} 0.004" rgba="0.75 0.2 0.15 0.6"/>',
-        f'        <geom type="box" size="{c.r_valve!r} 0.008 0.012" rgba="0.75 0.2 0.15 1"/>',
-        *rims,
-        "      </body>",
-        "    </body>",
-    ]
-
-
-def _tendons_xml(config: AlignConfig) -> list[str]:
-    """The contact springs: zero-rest-length spatial tendons, finger site to rim site."""
-    c, m = config.world.contact, config.world.mujoco
-    out = []
-    for name in ("p", "m"):
-        for j, (_, _, share) in enumerate(_pad_offsets(m)):
-            out.append(
-                f'    <spatial name="spring_{name}{j}" stiffness="{c.k * share!r}"'
-                f' damping="{m.contact_damping_Ns_per_m * share!r}" springlength="0"'
-                ' width="0.0008" rgba="0.1 0.7 0.2 1">'
-                f'<site site="finger_{name}{j}"/><site site="rim_{name}{j}"/></spatial>'
-            )
-    return out
-
-
-def _header_xml(config: AlignConfig, model: str) -> list[str]:
-    m = config.world.mujoco
-    return [
-        f'<mujoco model="{model}">',
-        '  <compiler angle="radian" autolimits="true"/>',
-        f'  <option timestep="{m.timestep_s!r}" gravity="{_f(m.gravity_m_s2)}"'
-        ' integrator="implicitfast"/>',
-        '  <visual><global offwidth="800" offheight="600"/></visual>',
-        '  <default><geom contype="0" conaffinity="0" mass="0"/></default>',
-        "  <worldbody>",
-        '    <light pos="0.5 -1 2" dir="-0.3 0.6 -1" diffuse="0.8 0.8 0.8"/>',
-    ]
-
-
-_VALVE_SENSORS = [
-    '    <force name="valve_force" site="valve_ft"/>',
-    '    <torque name="valve_torque" site="valve_ft"/>',
-]
-
-
-def build_contact_mjcf(config: AlignConfig) -> str:
-    """The grasp alone: the valve of :func:`build_mjcf` at the origin (valve frame = world)
-    and a ``mocap`` gripper body (its frame the tool frame) carrying the same finger sites and
-    springs: for checking the contact against the paper's model with the gripper pose set."""
-    lines = _header_xml(config, "align_ctrl_grasp")
-    lines += ['    <body name="gripper" mocap="true">']
-    lines += _finger_sites_xml(config, np.zeros(3), "      ")
-    lines += ["    </body>"]
-    lines += _valve_xml(config, np.eye(3), np.zeros(3))
-    lines += ["  </worldbody>", "  <tendon>", *_tendons_xml(config), "  </tendon>"]
-    lines += ["  <sensor>", *_VALVE_SENSORS, "  </sensor>", "</mujoco>"]
-    return "\n".join(lines)
-
-
-def build_mjcf(config: AlignConfig) -> str:
-    """The MJCF of ``config.world`` (engine mujoco): the model is data, built here from the
-    project's Gen3 description and ``[world]``; nothing copied from any other model."""
-    w, m = config.world, config.world.mujoco
-    cal = kinematic_calibration(w.calibration)
-    dl, dq = np.asarray(cal.dl), np.asarray(cal.dq)
-    kj = math.degrees(w.joint_stiffness_Nm_per_deg)  # N·m/rad
-    R_bv, p_bv = valve_pose(config)
-    c = w.contact
-    tool = np.asarray(w.tool_offset)
-    grey = 'rgba="0.55 0.58 0.62 1"'
-    lines = _header_xml(config, "align_ctrl_gen3_valve")
-    lines += [
-        '    <geom name="floor" type="plane" size="1.5 1.5 0.01" rgba="0.9 0.9 0.88 1"/>',
-    ]
-    mass, com, (ixx, iyy, izz, ixy, ixz, iyz) = GEN3_INERTIALS["base_link"]
-    lines += [
-        '    <body name="base_link" pos="0 0 0">',
-        f'      <inertial pos="{_f(com)}" mass="{mass!r}"'
-        f' fullinertia="{_f((ixx, iyy, izz, ixy, ixz, iyz))}"/>',
-        f'      <geom type="cylinder" size="0.05 0.078" pos="0 0 0.078" {grey}/>',
-    ]
-    indent = "      "
-    for i, (spec, link) in enumerate(zip(JOINTS, _LINKS, strict=True)):
-        pos = np.add(spec.xyz, dl[i])
-        # T_origin · Rz(δq): qpos = the reading
-        R = pin.rpy.rpyToMatrix(*spec.rpy) @ pin.rpy.rpyToMatrix(0.0, 0.0, float(dq[i]))
-        mass, com, inertia = GEN3_INERTIALS[link]
-        lines += [
-            f'{indent}<body name="{link}" pos="{_f(pos)}" quat="{_f(_mat_to_quat(R))}"'
-            ' gravcomp="1">',
-            f'{indent}  <joint name="{spec.name}" axis="0 0 1" actuatorgravcomp="true"/>',
-            f'{indent}  <inertial pos="{_f(com)}" mass="{mass!r}" fullinertia="{_f(inertia)}"/>',
-            f'{indent}  <geom type="sphere" size="0.045" pos="{_f(com)}" {grey}/>',
-        ]
-        indent += "  "
-    # end_effector_link with the gripper welded to it: the wrist F/T sits between them.
-    ee_pos = np.add(END_EFFECTOR.xyz, dl[len(JOINTS)])
-    ee_R = pin.rpy.rpyToMatrix(*END_EFFECTOR.rpy)
-    finger, e_z = np.array([c.r_gripper, 0.0, 0.0]), np.array([0.0, 0.0, 1.0])
-    sites = _finger_sites_xml(config, tool, indent + "  ")
-    lines += [
-        f'{indent}<body name="gripper" pos="{_f(ee_pos)}" quat="{_f(_mat_to_quat(ee_R))}"'
-        ' gravcomp="1">',
-        f'{indent}  <inertial pos="{_f(m.gripper_com_m)}" mass="{m.gripper_mass_kg!r}"'
-        f' diaginertia="{_f(m.gripper_inertia_kgm2)}"/>',
-        f'{indent}  <site name="wrist_ft" pos="0 0 0" size="0.004"/>',
-        f'{indent}  <site name="tool" pos="{_f(tool)}" size="0.004" rgba="0.1 0.3 0.9 1"/>',
-        f'{indent}  <geom type="box" size="0.03 0.045 0.04" pos="0 0 0.045"'
-        ' rgba="0.15 0.15 0.15 1"/>',
-        f'{indent}  <geom type="box" size="0.006 0.011 0.02" pos="{_f(tool + finger)}"'
-        ' rgba="0.2 0.2 0.2 1"/>',
-        f'{indent}  <geom type="box" size="0.006 0.011 0.02"'
-        f' pos="{_f(tool - finger)}" rgba="0.2 0.2 0.2 1"/>',
-        # The gripper axis z_G, drawn (visual only).
-        f'{indent}  <geom name="gripper_axis" type="cylinder" size="0.0015"'
-        f' fromto="{_f(tool - 0.08 * e_z)} {_f(tool + 0.10 * e_z)}" rgba="0.1 0.3 0.95 1"/>',
-        *sites,
-        f"{indent}</body>",
-    ]
-    for _ in JOINTS:
-        indent = indent[:-2]
-        lines.append(f"{indent}</body>")
-    lines.append("    </body>")
-    # The valve: its mount (the F/T's site, valve frame) and the turning part on its bearing.
-    lines += _valve_xml(config, R_bv, p_bv)
-    lines += [
-        "  </worldbody>",
-        "  <tendon>",
-    ]
-    lines += _tendons_xml(config)
-    lines += ["  </tendon>", "  <actuator>"]
-    for spec in JOINTS:
-        lines.append(
-            f'    <general name="servo_{spec.name}" joint="{spec.name}" gainprm="1"'
-            f' biastype="affine" biasprm="0 {-kj!r} 0"/>'
-        )
-    lines += ["  </actuator>", "  <sensor>"]
-    lines += [
-        *_VALVE_SENSORS,
-        '    <force name="wrist_force" site="wrist_ft"/>',
-        '    <torque name="wrist_torque" site="wrist_ft"/>',
-    ]
-    lines += [
-        f'    <jointactuatorfrc name="tau_{spec.name}" joint="{spec.name}"/>' for spec in JOINTS
-    ]
-    lines += ["  </sensor>", "</mujoco>"]
-    return "\n".join(line for line in lines if line)
-
-
-@dataclass(frozen=True)
-class MujocoSettings:
-    """What a :class:`MujocoPlant` was built from (everything of the world is in ``mjcf``)."""
-
-    dt: float
-    mjcf: str
-    substeps: int
-    settle_s: float
-    servo_damping_Nms: tuple[float, ...]
-    sensor: SensorSettings
-    seed: int
+__all__ = ["MujocoPlant", "MujocoWorld"]
 
 
 class MujocoPlant:
-    """The MuJoCo model of :func:`build_mjcf` stepped one control period per :meth:`tick`, with
-    the spring plant's driver-facing surface (:class:`sim.world.PlantWorld`)."""
+    """The MuJoCo model of :class:`sim.mjcf.MujocoSettings` stepped one control period per
+    :meth:`tick`, with the spring plant's driver-facing surface (:class:`sim.world.PlantWorld`).
+    """
 
-    def __init__(self, config: AlignConfig) -> None:
+    def __init__(self, settings: MujocoSettings) -> None:
         import mujoco
 
         self._mj = mujoco
-        self.config = config
-        w, m = config.world, config.world.mujoco
-        self.dt = config.runner.dt
-        substeps = self.dt / m.timestep_s
-        if abs(substeps - round(substeps)) > 1e-9 or round(substeps) < 1:
-            raise ValueError(
-                f"world.mujoco.timestep_s = {m.timestep_s} does not divide the control period"
-                f" runner.dt = {self.dt} s into whole steps. Fix: a timestep of dt/n, e.g."
-                f" {self.dt / max(1, math.ceil(substeps))!r}"
-            )
-        self._substeps = round(substeps)
-        self.mjcf = build_mjcf(config)
-        self.model = mujoco.MjModel.from_xml_string(self.mjcf)
+        self.settings = s = settings
+        self.dt = s.dt
+        self.model = mujoco.MjModel.from_xml_string(s.mjcf)
         self.data = mujoco.MjData(self.model)
         model, data = self.model, self.data
+        self._find_model_parts()
+        self.q_cmd = np.array(s.q_start)
+        data.qpos[self._arm_qpos] = self.q_cmd
+        self.dq_cmd = np.zeros(7)
+        mujoco.mj_forward(model, data)
+        self._damp_servos()
+        self.R_base_valve = data.xmat[self._valve_body].reshape(3, 3).copy()
+        self.p_base_valve = data.xpos[self._valve_body].copy()
+        # Tare the valve sensor: the weight of the turning part (its centre of mass is on the
+        # axis at the sensor's origin, so it adds a force only), in valve axes.
+        g = np.asarray(s.gravity_m_s2)
+        self._tare_force = self.R_base_valve.T @ (model.body_subtreemass[self._valve_body] * g)
+        # The arm settles in the grasp under the start command, then the clock starts.
+        for _ in range(s.settle_steps):
+            mujoco.mj_step(model, data)
+        self._t0 = data.time
+        self.t = 0.0
+        self._rng = np.random.default_rng(s.seed)
+        self.sensor_model = SensorModel(s.sensor, self.dt, self._rng)
+        self.R_base_sensor_true = self.R_base_valve @ self.sensor_model.R_valve_sensor
+        self._sequence = 0
+        rng = np.random.default_rng([s.seed, 2])
+        self.joint_torque_model = JointTorqueModel(s.joint_torque, self.dt, rng)
+        self.wrist_sensor_model: SensorModel | None = None  # started by start_wrist_sensor()
+        self._emit()
+
+    def _find_model_parts(self) -> None:
+        """The indices of the joints, sites, sensors and springs in the compiled model, and
+        the springs' constants (read once: contact_wrench's floats)."""
+        model = self.model
         self._arm_qpos = np.array([model.jnt_qposadr[model.joint(s.name).id] for s in JOINTS])
         self._arm_dof = np.array([model.jnt_dofadr[model.joint(s.name).id] for s in JOINTS])
         self._valve_qpos = model.jnt_qposadr[model.joint("valve_hinge").id]
@@ -326,63 +103,16 @@ class MujocoPlant:
         self._valve_force, self._valve_torque = adr["valve_force"], adr["valve_torque"]
         self._wrist = model.sensor("wrist_force").adr[0], model.sensor("wrist_torque").adr[0]
         self._joint_tau = np.array([model.sensor(f"tau_{s.name}").adr[0] for s in JOINTS])
-        pads = len(_pad_offsets(m))
+        pads = model.ntendon // 2  # every tendon is a contact spring, half on each finger
         names = [f"{side}{j}" for side in ("p", "m") for j in range(pads)]
         self._finger_sites = np.array([model.site(f"finger_{n}").id for n in names])
         self._rim_sites = np.array([model.site(f"rim_{n}").id for n in names])
         self._tendons = np.array([model.tendon(f"spring_{n}").id for n in names])
         self._spring_sites = np.concatenate([self._rim_sites, self._finger_sites])
-        # The springs' constants, read once from the compiled model (contact_wrench's floats).
         self._tendon_stiffness = model.tendon_stiffness[self._tendons].copy()
         self._tendon_damping = model.tendon_damping[self._tendons].copy()
         self._tendon_stiffness_closed = self._tendon_stiffness.copy()  # set_grasp's "closed"
         self._tendon_damping_closed = self._tendon_damping.copy()
-        self.q_cmd = np.radians(w.q_start_deg)
-        data.qpos[self._arm_qpos] = self.q_cmd
-        self.dq_cmd = np.zeros(7)
-        mujoco.mj_forward(model, data)
-        self._damp_servos()
-        self.R_base_valve = data.xmat[self._valve_body].reshape(3, 3).copy()
-        self.p_base_valve = data.xpos[self._valve_body].copy()
-        # Tare the valve sensor: the weight of the turning part (its centre of mass is on the
-        # axis at the sensor's origin, so it adds a force only), in valve axes.
-        g = np.asarray(m.gravity_m_s2)
-        self._tare_force = self.R_base_valve.T @ (model.body_subtreemass[self._valve_body] * g)
-        # The arm settles in the grasp under the start command, then the clock starts.
-        for _ in range(round(m.settle_s / m.timestep_s)):
-            mujoco.mj_step(model, data)
-        self._t0 = data.time
-        self.t = 0.0
-        self._rng = np.random.default_rng(w.seed)
-        sensor = sensor_settings(config)
-        self.sensor_model = SensorModel(sensor, self.dt, self._rng)
-        self.R_base_sensor_true = self.R_base_valve @ self.sensor_model.R_valve_sensor
-        self._sequence = 0
-        jt = w.joint_torque
-        self.joint_torque_settings = JointTorqueSettings(
-            jt.noise_Nm,
-            tuple(jt.offset_Nm),
-            tuple(jt.drift_Nm_per_s),
-            tuple(jt.gain),
-            jt.latency_s,
-        )
-        self.joint_torque_model = JointTorqueModel(
-            self.joint_torque_settings,
-            self.dt,
-            np.random.default_rng([w.seed, 2]),
-        )
-        self.wrist_sensor_model: SensorModel | None = None  # started by start_wrist_sensor()
-        self.wrist_sensor_settings: SensorSettings | None = None
-        self.settings = MujocoSettings(
-            self.dt,
-            self.mjcf,
-            self._substeps,
-            m.settle_s,
-            tuple(self.servo_damping_Nms.tolist()),
-            sensor,
-            w.seed,
-        )
-        self._emit()
 
     def _damp_servos(self) -> None:
         """Each servo's velocity gain c_i = 2 ζ √(K_j M_ii), M the arm's joint-space inertia
@@ -391,8 +121,7 @@ class MujocoPlant:
         model, data, mj = self.model, self.data, self._mj
         M = np.zeros((model.nv, model.nv))
         mj.mj_fullM(model, data, M)
-        kj = math.degrees(self.config.world.joint_stiffness_Nm_per_deg)
-        zeta = self.config.world.mujoco.joint_damping_ratio
+        kj, zeta = self.settings.joint_stiffness_Nm_per_rad, self.settings.joint_damping_ratio
         for i, dof in enumerate(self._arm_dof):
             model.actuator_biasprm[i, 2] = -2.0 * zeta * math.sqrt(kj * M[dof, dof])
         self.servo_damping_Nms = -model.actuator_biasprm[:7, 2].copy()
@@ -412,7 +141,7 @@ class MujocoPlant:
         """Advance one control period under the latest command, then sample."""
         mj, model, data = self._mj, self.model, self.data
         self._set_servo_inputs()
-        for _ in range(self._substeps):
+        for _ in range(self.settings.substeps):
             mj.mj_step(model, data)
         self.t = data.time - self._t0
         self._sequence += 1
@@ -454,9 +183,8 @@ class MujocoPlant:
         """Sample the wrist F/T of ``[world.wrist_sensor]`` from now on (its own noise stream,
         seeded from ``world.seed``; a world nobody reads it in does not pay for it)."""
         if self.wrist_sensor_model is None:
-            rng = np.random.default_rng([self.config.world.seed, 1])
-            self.wrist_sensor_settings = settings = sensor_settings(self.config, "wrist")
-            self.wrist_sensor_model = SensorModel(settings, self.dt, rng)
+            rng = np.random.default_rng([self.settings.seed, 1])
+            self.wrist_sensor_model = SensorModel(self.settings.wrist_sensor, self.dt, rng)
             self.wrist_sensor_model.emit(self.t, *self.wrist_wrench())
 
     def wrist_sample(self) -> WrenchReading:
@@ -555,7 +283,7 @@ class MujocoWorld(PlantWorld):
     name = "mujoco"
 
     def __init__(self, config: AlignConfig) -> None:
-        super().__init__(config, MujocoPlant(config))
+        super().__init__(MujocoPlant(mujoco_settings(config)))
 
     def set_grasp(self, closed: bool) -> None:
         """Open or close the gripper on the valve (:meth:`MujocoPlant.set_grasp`)."""

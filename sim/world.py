@@ -2,7 +2,11 @@
 
 :func:`build_world` is the one way to make it (``sim``, studies, tunes, benchmarks and tests
 call it; ``run`` with the sim drivers finds the same class by name, the ``align_ctrl.worlds``
-entry point named by ``[world] engine``, and calls ``World(config)``). The world is the
+entry point named by ``[world] engine``, and calls ``World(config)``). Every world is
+configured the same way: its plant takes a settings object built here, once, from the
+configuration (:func:`plant_settings` for the ``paper`` world's :class:`sim.plant.SpringPlant`,
+:func:`mujoco_settings` for the ``mujoco`` world's :class:`sim.mujoco_world.MujocoPlant`;
+:func:`sensor_settings` for their F/T sensors). The world is the
 truth: the controller's beliefs (``[contact]``, ``[robot]``, ``[hardware] sensor_rpy_deg``)
 never enter it, and it never reads them, so a belief that differs from the world is always an
 explicit difference between two sections of one file.
@@ -24,7 +28,9 @@ from align_ctrl.configure import kinematic_calibration, valve_contact
 from align_ctrl.sensing import reading_sign
 from align_ctrl.signals import WrenchReading
 from hw.interfaces import WrenchSensor
+from sim.mjcf import MujocoSettings, build_mjcf
 from sim.plant import (
+    JointTorqueSettings,
     PlantSettings,
     PlantTruth,
     SensorSettings,
@@ -33,7 +39,14 @@ from sim.plant import (
     SpringPlant,
 )
 
-__all__ = ["PaperWorld", "PlantWorld", "build_world", "plant_settings", "sensor_settings"]
+__all__ = [
+    "PaperWorld",
+    "PlantWorld",
+    "build_world",
+    "mujoco_settings",
+    "plant_settings",
+    "sensor_settings",
+]
 
 
 def _rpy_deg(rpy_deg) -> NDArray[np.float64]:
@@ -86,10 +99,33 @@ def plant_settings(config: AlignConfig) -> PlantSettings:
     )
 
 
-# A sensor transport: world -> (driver, hook run after every world step, close).
-SensorTransport = Callable[
-    ["PaperWorld"], tuple[WrenchSensor, Callable[[], None], Callable[[], None]]
-]
+def mujoco_settings(config: AlignConfig) -> MujocoSettings:
+    """The MuJoCo world of ``[world]`` (engine mujoco), stepped once per control period."""
+    w, m, dt = config.world, config.world.mujoco, config.runner.dt
+    substeps = dt / m.timestep_s
+    if abs(substeps - round(substeps)) > 1e-9 or round(substeps) < 1:
+        raise ValueError(
+            f"world.mujoco.timestep_s = {m.timestep_s} does not divide the control period"
+            f" runner.dt = {dt} s into whole steps. Fix: a timestep of dt/n, e.g."
+            f" {dt / max(1, math.ceil(substeps))!r}"
+        )
+    jt = w.joint_torque
+    return MujocoSettings(
+        dt=dt,
+        mjcf=build_mjcf(config),
+        substeps=round(substeps),
+        settle_steps=round(m.settle_s / m.timestep_s),
+        q_start=tuple(np.radians(w.q_start_deg).tolist()),
+        joint_stiffness_Nm_per_rad=math.degrees(w.joint_stiffness_Nm_per_deg),
+        joint_damping_ratio=m.joint_damping_ratio,
+        gravity_m_s2=tuple(m.gravity_m_s2),
+        sensor=sensor_settings(config),
+        wrist_sensor=sensor_settings(config, "wrist"),
+        joint_torque=JointTorqueSettings(
+            jt.noise_Nm, tuple(jt.offset_Nm), tuple(jt.drift_Nm_per_s), tuple(jt.gain), jt.latency_s
+        ),
+        seed=w.seed,
+    )
 
 
 class PlantWorld:
@@ -107,8 +143,7 @@ class PlantWorld:
 
     name = ""
 
-    def __init__(self, config: AlignConfig, plant: Any) -> None:
-        self.config = config
+    def __init__(self, plant: Any) -> None:
         self.plant = plant
         self.arm = SimArm(plant)
         self._hooks: list[Callable[[], None]] = []
@@ -189,7 +224,7 @@ class PaperWorld(PlantWorld):
     name = "paper"
 
     def __init__(self, config: AlignConfig) -> None:
-        super().__init__(config, SpringPlant(plant_settings(config)))
+        super().__init__(SpringPlant(plant_settings(config)))
 
 
 def build_world(config: AlignConfig) -> PlantWorld:

@@ -7,11 +7,12 @@ import numpy as np
 
 from align_ctrl.config import AlignConfig
 from sim.mujoco_world import MujocoPlant
+from sim.world import mujoco_settings
 
 
 def held_still(config: AlignConfig, seconds: float = 1.5) -> MujocoPlant:
     """The MuJoCo world of ``config`` held at its start command until it is at rest."""
-    plant = MujocoPlant(config.overlay({"world.mujoco.settle_s": seconds}))
+    plant = MujocoPlant(mujoco_settings(config.overlay({"world.mujoco.settle_s": seconds})))
     assert np.abs(plant.data.qvel).max() < 1e-4  # at rest: static equilibrium holds
     return plant
 

@@ -25,7 +25,9 @@ from align_ctrl.config import AlignConfig  # noqa: E402
 from align_ctrl.configure import valve_contact, world_kinematics  # noqa: E402
 from align_ctrl.kinematics import Gen3Kinematics  # noqa: E402
 from align_ctrl.model import gripper_frame  # noqa: E402
-from sim.mujoco_world import MujocoPlant, build_contact_mjcf  # noqa: E402
+from sim.mjcf import build_contact_mjcf  # noqa: E402
+from sim.mujoco_world import MujocoPlant  # noqa: E402
+from sim.world import mujoco_settings  # noqa: E402
 
 BASE = AlignConfig().overlay(
     {"world.engine": "mujoco", "world.valve.viscous_Nms": 0.05, "world.valve.coulomb_Nm": 0.0}
@@ -103,7 +105,7 @@ def test_pad_contact_is_not_the_papers_torque_loop():
 def test_the_arm_is_the_true_kinematics():
     """The MuJoCo arm's tool site equals Pinocchio's tool frame on the true calibration
     (nominal + the world's δq/δl) at random joint positions."""
-    plant = MujocoPlant(BASE.overlay({"world.mujoco.settle_s": 0.0}))
+    plant = MujocoPlant(mujoco_settings(BASE.overlay({"world.mujoco.settle_s": 0.0})))
     w = BASE.world
     robot = world_kinematics(w)
     data = mujoco.MjData(plant.model)
@@ -161,9 +163,8 @@ def test_true_contact_wrench_is_the_springs_and_what_the_valve_sensor_reads(cont
     arithmetic on the same springs (valve frame, moments about the valve centre), and, at rest,
     against the tared F/T under the valve: the hinge passes τ_z to the valve alone, so only
     f and τ_xy must agree there."""
-    plant = MujocoPlant(
-        BASE.overlay({"world.mujoco.contact_model": contact_model, "world.mujoco.settle_s": 1.5})
-    )
+    overlay = {"world.mujoco.contact_model": contact_model, "world.mujoco.settle_s": 1.5}
+    plant = MujocoPlant(mujoco_settings(BASE.overlay(overlay)))
     _, c_v, f = springs_on_gripper(plant)
     R = plant.R_base_valve
     force_ref = R.T @ f.sum(axis=0)
@@ -204,7 +205,7 @@ def test_joint_torques_are_gravity_plus_the_contact_through_the_jacobian():
     import pinocchio as pin
 
     from align_ctrl.gen3 import GEN3_INERTIALS
-    from sim.mujoco_world import _LINKS
+    from sim.mjcf import _LINKS
 
     plant = held_still(BASE)
     w = BASE.world

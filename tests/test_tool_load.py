@@ -21,6 +21,7 @@ from align_ctrl.tool_load import ToolLoadError, fit_tool_load
 pytest.importorskip("mujoco")
 
 from sim.mujoco_world import MujocoPlant
+from sim.world import mujoco_settings
 
 GRIPPER = {"world.mujoco.gripper_mass_kg": 1.1, "world.mujoco.gripper_com_m": [0.004, -0.003, 0.07]}
 FREE = AlignConfig().overlay(
@@ -49,7 +50,7 @@ def _poses(config: AlignConfig, samples: int = 0):
     sign = sensor_convention(config, "wrist")["sign"]
     R, W = [], []
     for q in POSES_DEG:
-        plant = MujocoPlant(config.overlay({"world.q_start_deg": list(q)}))
+        plant = MujocoPlant(mujoco_settings(config.overlay({"world.q_start_deg": list(q)})))
         body = plant.model.body("gripper").id
         R.append(plant.data.xmat[body].reshape(3, 3).copy())
         if samples == 0:

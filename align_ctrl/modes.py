@@ -1,21 +1,11 @@
-"""The ``[controller] mode``s as policies: what each adds to the tick of
-:class:`align_ctrl.pipeline.AlignmentPipeline`, so baselines run in the same code.
+"""The ``[controller] mode``s as policies, so the baselines run in the same tick as the method.
 
-* ``estimator`` (:class:`EstimatorMode`): tilt toward the valve axis estimated by the tangency
-  estimator; before it is ready, while the torque governor slows the turn, by the torque
-  admittance (the measured torque is the part of the misalignment the grasp sees now);
-* ``admittance`` (:class:`AdmittanceMode`): tilt rate ∝ low-pass-filtered measured torque (the
-  ros2 ``admittance_controller`` style);
-* ``adaptive`` (:class:`AdaptiveMode`): the adaptive axis-estimation peer of Karayiannidis et
-  al. (:mod:`align_ctrl.adaptive`): turn about an axis estimate ẑ adapted from the measured
-  motion, comply with the torque ⊥ ẑ, tilt the gripper onto ẑ;
-* ``open-loop`` (:class:`OpenLoopMode`): the paper's experiment, turn only.
-
-A policy is chosen once (:func:`mode_policy`) and owns its state. Each tick the pipeline calls
-:meth:`ModePolicy.sense` with the measured motion, :meth:`ModePolicy.sample` with each valid
-torque sample and :meth:`ModePolicy.demand` for its piece of the controller's input: the valve
-axis or the demanded tilt rate (the controller's tilt law turns either into the tilt,
-:mod:`align_ctrl.tilt`). Base axes, SI units.
+:func:`mode_policy` chooses one, once; it owns its state. Each tick
+:class:`align_ctrl.pipeline.AlignmentPipeline` calls its :meth:`~ModePolicy.sense` with the
+measured motion, :meth:`~ModePolicy.sample` with each valid torque sample and
+:meth:`~ModePolicy.demand` for its piece of the controller's input: the valve axis or a demanded
+tilt rate, which the controller's tilt law (:mod:`align_ctrl.tilt`) turns into the tilt.
+Base axes, SI units.
 """
 
 from __future__ import annotations
@@ -88,7 +78,7 @@ class ModePolicy:
 
 
 class OpenLoopMode(ModePolicy):
-    """``open-loop``: turn only, at the full rate (the paper's experiment turns regardless)."""
+    """``open-loop``: the paper's experiment, turn only, at the full rate."""
 
     governed = False
     lateral = False
@@ -113,9 +103,9 @@ class EstimatorMode(ModePolicy):
 
 
 class AdmittanceMode(ModePolicy):
-    """``admittance``: the demanded tilt rate ``gain`` × the torque low-passed with
-    ``filter_s`` on the samples' own spacing (a sensor slower than the loop must not stretch
-    the time constant; the first sample counts one period ``dt``)."""
+    """``admittance``, the ros2 ``admittance_controller`` style: the demanded tilt rate
+    ``gain`` × the torque low-passed with ``filter_s`` on the samples' own spacing (a sensor
+    slower than the loop must not stretch the time constant; the first sample counts ``dt``)."""
 
     def __init__(self, R_base_sensor: Vector, gain: float, filter_s: float, dt: float) -> None:
         self.R_base_sensor, self.gain, self.filter_s, self.dt = R_base_sensor, gain, filter_s, dt
@@ -135,18 +125,16 @@ class AdmittanceMode(ModePolicy):
 
 
 class AdaptiveMode(ModePolicy):
-    """``adaptive``: the demanded tilt rate is the part ⊥ z_G of ``ω_d ẑ`` (the turn task
-    gives the rest: the tool turns about ẑ), the tilt law toward ẑ (the alignment the paper
-    does not need) and the compliance ω_c (``axis``: ẑ and the torque integral)."""
+    """``adaptive``, the peer of Karayiannidis et al. (:mod:`align_ctrl.adaptive`): turn about
+    an estimate ẑ (``axis``, with the torque integral) adapted from the measured motion. The
+    demanded tilt rate is the part ⊥ z_G of ``ω_d ẑ`` (the turn task gives the rest: the tool
+    turns about ẑ), the tilt law toward ẑ (the alignment the paper does not need) and the
+    compliance ω_c."""
 
     def __init__(
-        self,
-        axis: AdaptiveAxis,
-        governor: TorqueGovernor,
-        R_base_sensor: Vector,
-        controller: ControllerSettings,
+        self, axis: AdaptiveAxis, governor: TorqueGovernor, controller: ControllerSettings
     ) -> None:
-        self.axis, self.governor, self.R_base_sensor = axis, governor, R_base_sensor
+        self.axis, self.governor, self.R_base_sensor = axis, governor, governor.R_base_sensor
         self.tilt_gain = controller.tilt_gain_per_s
         self.max_tilt_rate = controller.max_tilt_rate_rad_s
         self._omega_align = np.zeros(3)  # the alignment rate commanded last tick, rad/s
@@ -181,11 +169,13 @@ def mode_policy(
 ) -> ModePolicy:
     """The policy of ``settings.mode`` (an :class:`align_ctrl.pipeline.PipelineSettings`) for
     the arm of ``kinematics`` at ``q_start`` (rad), the governor's sensor mounting."""
-    s, R_base_sensor = settings, governor.R_base_sensor
+    s = settings
     if s.mode == "estimator":
         return EstimatorMode(governor, s.admittance_gain)
     if s.mode == "admittance":
-        return AdmittanceMode(R_base_sensor, s.admittance_gain, s.admittance_filter_s, s.dt)
+        return AdmittanceMode(
+            governor.R_base_sensor, s.admittance_gain, s.admittance_filter_s, s.dt
+        )
     if s.mode == "adaptive":
         # ẑ starts at the gripper axis, the sensing frame's prior (docs/sensing.md).
         z_start = kinematics.tool_pose(np.asarray(q_start, dtype=float)).rotation[:, 2]
@@ -195,7 +185,7 @@ def mode_policy(
             s.adaptive_axis_gain,
             controller.max_tilt_rate_rad_s,
         )
-        return AdaptiveMode(AdaptiveAxis(z_start, gains), governor, R_base_sensor, controller)
+        return AdaptiveMode(AdaptiveAxis(z_start, gains), governor, controller)
     if s.mode == "open-loop":
         return OpenLoopMode()
     raise ValueError(f"unknown controller mode {s.mode!r}")

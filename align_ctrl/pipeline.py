@@ -50,32 +50,10 @@ __all__ = [
 
 @dataclass(frozen=True)
 class PipelineSettings:
-    """How the tick turns measurements into references (built from the configuration by
-    :func:`align_ctrl.build.build_pipeline`; no defaults here).
-
-    Attributes:
-        mode: ``estimator``, ``admittance``, ``adaptive`` or ``open-loop``
-            (:mod:`align_ctrl.modes`).
-        dt: Control period, s (Ruckig's step).
-        velocity_fraction: Ruckig velocity limit as a fraction of the joint velocity limits.
-        max_acceleration: Ruckig acceleration limit, rad/s² (all joints).
-        max_jerk: Ruckig jerk limit, rad/s³ (all joints).
-        admittance_gain: Torque-admittance baseline: tilt rate per filtered torque, rad/s/(N·m).
-        admittance_filter_s: Its low-pass time constant on the torque, s.
-        force_filter_s: Low-pass time constant on the force the lateral law acts on, s (on a
-            compliant arm the law's gain is raised by the arm's compliance, so the sensor's
-            white force noise would be fed to the joints and, through them, tilt the gripper).
-        adaptive_torque_gain: Adaptive peer: α, compliance rate per torque ⊥ ẑ, rad/s/(N·m).
-        adaptive_torque_integral_gain: Its β, rate per torque time integral, rad/s/(N·m·s).
-        adaptive_axis_gain: Its γ, the adaptive law's gain, s/rad² (rate γ ω_d² toward a
-            constrained axis).
-        turn_torque_limit_Nm: The torque governor: the turn stops while a torque axis of the
-            sensor reads above this, N·m ...
-        turn_torque_band_Nm: ... and slows linearly over this band below it, N·m. While it
-            slows the turn and the estimate is not ready yet, the estimator mode tilts by the
-            torque admittance (a coarse first correction: the measured torque is the part of
-            the misalignment the grasp sees now), so the torque comes back into range.
-    """
+    """How the tick turns measurements into references: ``mode`` and the gains of
+    ``[controller]`` (same names; their units and meaning: the schema), the Ruckig limits of
+    ``[smoothing]``, ``dt`` the period of ``[runner] rate_hz``, s (built by
+    :func:`align_ctrl.build.pipeline_settings`)."""
 
     mode: str
     dt: float

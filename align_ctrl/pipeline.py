@@ -208,7 +208,7 @@ class AlignmentPipeline:
         self._theta = 0.0
         self._force_lp: NDArray[np.float64] | None = None  # lateral law's force, base axes, N
         self._t_force: float | None = None  # time of the last sample the force low-pass took
-        self.last: TickResult | None = None
+        self._last_output: ControllerOutput | None = None  # the previous tick's, for the policy
 
     # -- the three stages of a tick (timed separately by the benchmarks) ----------------------
 
@@ -224,8 +224,7 @@ class AlignmentPipeline:
             self._theta += math.remainder(theta - self._theta_prev, 2.0 * math.pi)
         self._theta_prev = theta
         policy = self.policy
-        last = None if self.last is None else self.last.output
-        policy.sense(state.t, J, state.dq, self._turn_rate(), last)
+        policy.sense(state.t, J, state.dq, self._turn_rate(), self._last_output)
         force_base = None
         if reading is not None and reading.valid:
             wrench = reading.wrench_sensor
@@ -280,8 +279,9 @@ class AlignmentPipeline:
         """One control tick at ``state.t``: the references to write and what led to them."""
         sensed = self.sense(state, reading)
         output = self.decide(state.t, state.q, sensed)
-        self.last = TickResult(self.smooth(state.t, output), output, sensed[2], self._theta)
-        return self.last
+        command = self.smooth(state.t, output)
+        self._last_output = output
+        return TickResult(command, output, sensed[2], self._theta)
 
     def stop_step(self, t: float) -> JointCommand:
         """One tick of a smooth stop: Ruckig from the current reference to zero velocity

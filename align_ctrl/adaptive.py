@@ -37,29 +37,14 @@ __all__ = ["AdaptiveAxis", "AdaptiveSettings", "adapt_axis", "compliance_rate"]
 
 @dataclass(frozen=True)
 class AdaptiveSettings:
-    """The gains of the adaptive peer (defaults: ``[controller] adaptive_*`` only).
-
-    Attributes:
-        torque_gain: α, the compliance's rate per torque ⊥ ẑ, rad/s per N·m.
-        torque_integral_gain: β, its rate per time integral of that torque, rad/s per N·m·s.
-        axis_gain: γ of the adaptive law ``dẑ/dt = γ ω_d P(ẑ) ω``, s/rad² (the estimate's
-            rate toward a constrained rotation axis is γ ω_d²).
-        max_rate_rad_s: Bound on the integral part β ∫τ dt, rad/s (no wind-up beyond what the
-            controller's tilt clip would pass anyway).
-    """
+    """The gains of the adaptive peer: α, β, γ of the laws above (``[controller] adaptive_*``,
+    units and bounds in the schema) and ``max_rate_rad_s``, the bound on β ∫τ dt (no wind-up
+    beyond what the controller's tilt clip would pass anyway)."""
 
     torque_gain: float
     torque_integral_gain: float
     axis_gain: float
     max_rate_rad_s: float
-
-    def __post_init__(self) -> None:
-        for name in ("torque_gain", "torque_integral_gain", "axis_gain"):
-            value = getattr(self, name)
-            if not (math.isfinite(value) and value >= 0):
-                raise ValueError(f"AdaptiveSettings.{name} must be finite and >= 0; got {value}")
-        if not (math.isfinite(self.max_rate_rad_s) and self.max_rate_rad_s > 0):
-            raise ValueError("AdaptiveSettings.max_rate_rad_s must be finite and > 0")
 
 
 def _perp(v: NDArray[np.float64], z: NDArray[np.float64]) -> NDArray[np.float64]:

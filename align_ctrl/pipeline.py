@@ -70,24 +70,9 @@ class PipelineSettings:
     turn_torque_band_Nm: float
 
     def __post_init__(self) -> None:
-        for name in ("dt", "velocity_fraction", "max_acceleration", "max_jerk"):
-            value = getattr(self, name)
-            if not (math.isfinite(value) and value > 0):
-                raise ValueError(f"PipelineSettings.{name} must be finite and > 0; got {value}")
-        if not (math.isfinite(self.admittance_gain) and self.admittance_gain >= 0):
-            raise ValueError("PipelineSettings.admittance_gain must be finite and >= 0")
-        if not self.admittance_filter_s > 0:
-            raise ValueError("PipelineSettings.admittance_filter_s must be > 0 s")
-        if not (math.isfinite(self.force_filter_s) and self.force_filter_s >= 0):
-            raise ValueError("PipelineSettings.force_filter_s must be finite and >= 0 s")
-        for name in ("adaptive_torque_gain", "adaptive_torque_integral_gain", "adaptive_axis_gain"):
-            value = getattr(self, name)
-            if not (math.isfinite(value) and value >= 0):
-                raise ValueError(f"PipelineSettings.{name} must be finite and >= 0; got {value}")
-        if not (0 < self.turn_torque_band_Nm <= self.turn_torque_limit_Nm < math.inf):
-            raise ValueError(
-                "PipelineSettings: need 0 < turn_torque_band_Nm <= turn_torque_limit_Nm < inf"
-            )
+        # The one check the schema does not make (its bounds hold each key alone).
+        if not self.turn_torque_band_Nm <= self.turn_torque_limit_Nm:
+            raise ValueError("PipelineSettings: need turn_torque_band_Nm <= turn_torque_limit_Nm")
 
 
 @dataclass(frozen=True)

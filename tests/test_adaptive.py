@@ -9,7 +9,6 @@ turn; written for the angle φ between them, ``dφ/dt = −γ ω_d² sin φ``, s
 
 from __future__ import annotations
 
-import dataclasses
 import math
 
 import numpy as np
@@ -169,12 +168,12 @@ def test_the_adaptive_mode_commands_the_compliance_the_turn_about_the_estimate_a
         pipeline.close()
 
 
-def test_adaptive_gains_are_validated_in_the_schema_and_the_settings():
-    with pytest.raises(ConfigError, match="adaptive_axis_gain"):
-        parse_config({"controller": {"adaptive_axis_gain": -1.0}})
-    base = pipeline_settings(_adaptive_config())
-    assert base.mode == "adaptive"
-    with pytest.raises(ValueError, match="adaptive_torque_gain"):
-        dataclasses.replace(base, adaptive_torque_gain=math.nan)
-    with pytest.raises(ValueError, match="axis_gain"):
-        AdaptiveSettings(0.1, 0.0, -1.0, 0.1)
+@pytest.mark.parametrize(
+    "key", ["adaptive_axis_gain", "adaptive_torque_gain", "adaptive_torque_integral_gain"]
+)
+@pytest.mark.parametrize("value", [-1.0, math.nan])
+def test_adaptive_gains_are_validated_in_the_schema(key, value):
+    """The schema refuses them (PipelineSettings and AdaptiveSettings do not check them twice)."""
+    with pytest.raises(ConfigError, match=key):
+        parse_config({"controller": {key: value}})
+    assert pipeline_settings(_adaptive_config()).mode == "adaptive"

@@ -231,6 +231,16 @@ class ControllerConfig(Strict):
             )
         return value
 
+    @model_validator(mode="after")
+    def _band_within_limit(self) -> ControllerConfig:
+        if not self.turn_torque_band_Nm <= self.turn_torque_limit_Nm:
+            raise ValueError(
+                f"turn_torque_band_Nm = {self.turn_torque_band_Nm} must not exceed"
+                f" turn_torque_limit_Nm = {self.turn_torque_limit_Nm} (the turn slows over the"
+                " band below the limit). Fix: lower the band or raise the limit"
+            )
+        return self
+
 
 class SmoothingConfig(Strict):
     """Ruckig limits on the joint references (:mod:`align_ctrl.smoothing`)."""

@@ -69,11 +69,6 @@ class PipelineSettings:
     turn_torque_limit_Nm: float
     turn_torque_band_Nm: float
 
-    def __post_init__(self) -> None:
-        # The one check the schema does not make (its bounds hold each key alone).
-        if not self.turn_torque_band_Nm <= self.turn_torque_limit_Nm:
-            raise ValueError("PipelineSettings: need turn_torque_band_Nm <= turn_torque_limit_Nm")
-
 
 @dataclass(frozen=True)
 class TickHealth:

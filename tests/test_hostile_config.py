@@ -448,6 +448,11 @@ def test_physical_bounds_of_an_unknown_key():
             "estimator.forgetting_time_s",
             id="forgetting-nan",
         ),
+        pytest.param(
+            {"controller.turn_torque_band_Nm": 3.0, "controller.turn_torque_limit_Nm": 2.0},
+            "must not exceed turn_torque_limit_Nm",
+            id="governor-band-above-limit",
+        ),
     ],
 )
 def test_overlay_refuses(overrides, field):

@@ -9,49 +9,171 @@ Two tables (docs/sensing.md):
   ``joints`` (the seven joint torques with ``[world.joint_torque]``'s noise, offsets and
   drift, ``joint_turns`` turns). Per row: final misalignment, final lateral force,
   convergence time (0.1°), stopped or not and why.
-* **the torque admittance from the wrist**: the same wrist runs with ``controller.mode =
-  "admittance"``, its gain the best of ``admittance_gains`` (smallest final misalignment at
-  the first direction), beside the estimator: the issue asks the estimator to converge at least
-  twice as fast as it and to end no worse.
-* **the adaptive peer from the wrist**: the same wrist runs with ``controller.mode =
-  "adaptive"`` (Karayiannidis et al. 2016, :mod:`align_ctrl.adaptive`), its gains
-  ``(adaptive_torque_gain, adaptive_torque_integral_gain, adaptive_axis_gain)`` the best of
-  ``adaptive_gains``, chosen as the admittance's (smallest final misalignment at the first
-  direction among completed runs). The summary says per direction whether the estimator
-  converges at least twice as fast as the better of the two baselines and ends no worse.
+* **the baselines from the wrist**: the same wrist runs with ``controller.mode =
+  "admittance"`` (the torque admittance, its one gain) and ``"adaptive"`` (Karayiannidis et al.
+  2016, :mod:`align_ctrl.adaptive`: α and γ, β = 0), each at the gains :func:`bracket_search`
+  picks on its doubling grid by :func:`tuning_score` over :data:`TUNING_CASES`, then in every
+  direction for ``baseline_turns`` turns, beside the estimator: figures at the end of turn 1
+  and of the last turn. The summary says per direction whether the estimator converges at
+  least twice as fast as the better baseline and ends no worse (at turn 1, the estimator's
+  one turn).
 * **joint-torque sweep**: the ``joints`` source at the first direction, final misalignment
   after ``joint_turns`` turns for every joint-torque noise σ × drift factor (× the
   configuration's ``drift_Nm_per_s``), so a user can read what their arm's sensors allow.
 
-Every run is :func:`sim.bench.envelope.run_point` (one :func:`sim.closed_loop.run_closed_loop`
-of the overlaid configuration) on a process pool.
+Every run is one :func:`sim.closed_loop.run_closed_loop` of the overlaid configuration
+(:func:`sim.bench.envelope.run_point`; the baselines' :func:`turn_figures`) on a process pool.
 """
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
+import numpy as np
+
 from align_ctrl.config import AlignConfig
+from align_ctrl.metrics import convergence_time
 from sim.bench.envelope import run_point, usable_cpus
 from sim.bench.estimator import machine_info
+from sim.closed_loop import run_closed_loop
 from sim.study.runner import open_executor
 
 DIRECTIONS_DEG = (0.0, 45.0, 90.0, 135.0, 180.0, 225.0, 270.0, 315.0)
 NOISES_NM = (0.01, 0.03, 0.05, 0.1, 0.3)
 DRIFT_FACTORS = (0.0, 1.0, 5.0)
-ADMITTANCE_GAINS = (0.005, 0.01, 0.02, 0.04, 0.08)
-# (α rad/s/(N·m), β rad/s/(N·m·s), γ s/rad²) of the adaptive peer: α and γ over a factor 8
-# each, doubling, around the compliance that holds the grasp's tilt (α K ≈ ω_d) and an
-# estimate rate γ ω_d² of 0.2-1.6/s; β = 0 (the integral did not help at 0°:
-# docs/controller.md).
-ADAPTIVE_GAINS = tuple((a, 0.0, g) for a in (0.5, 1.0, 2.0, 4.0) for g in (0.5, 1.0, 2.0, 4.0))
-_ADAPTIVE_KEYS = (
-    "controller.adaptive_torque_gain",
-    "controller.adaptive_torque_integral_gain",
-    "controller.adaptive_axis_gain",
+ADMITTANCE_GAINS = tuple(0.005 * 2.0**i for i in range(6))  # 0.005 .. 0.16 rad/s per N·m
+# The adaptive peer's grid, doubling: α (rad/s per N·m) and γ (s/rad²); β = 0 (the integral
+# did not help: docs/controller.md).
+ADAPTIVE_ALPHAS = tuple(2.0**i for i in range(-5, 4))  # 1/32 .. 8
+ADAPTIVE_GAMMAS = tuple(2.0**i for i in range(-2, 6))  # 1/4 .. 32
+# Where each baseline's search starts (grid indices): the points a coarse look found best,
+# and the other basins it probes first (the peer's small α, which converges with the valve F/T).
+ADMITTANCE_PROBES = ((3,),)  # 0.04
+ADAPTIVE_PROBES = ((6, 3), (3, 3))  # (α 2, γ 2), (α 1/4, γ 2)
+# The runs that score one grid point: (direction °, world.seed), one turn each.
+TUNING_CASES = ((0.0, 0), (90.0, 1))
+_ADAPTIVE_KEYS = ("controller.adaptive_torque_gain", "controller.adaptive_axis_gain")
+
+
+def bracket_search(
+    axes: tuple[tuple[float, ...], ...],
+    probes: tuple[tuple[int, ...], ...],
+    score: Callable[[tuple[float, ...]], float],
+) -> tuple[tuple[int, ...], dict[tuple[int, ...], float]]:
+    """The best grid point (indices into ``axes``) of a search that brackets it, and every
+    score it took (by indices). Each probe is scored; from the best, every neighbour one step
+    along each axis is scored and the search moves to a better one until none is, so the best
+    point's neighbours are all scored and no better (it is interior unless it is on the grid's
+    edge). ``score`` takes the point's values; lower is better."""
+    scores: dict[tuple[int, ...], float] = {}
+
+    def scored(point: tuple[int, ...]) -> float:
+        if point not in scores:
+            scores[point] = score(tuple(axis[i] for axis, i in zip(axes, point, strict=True)))
+        return scores[point]
+
+    best = min(probes, key=scored)
+    while True:
+        neighbours = [
+            (*best[:k], best[k] + step, *best[k + 1 :])
+            for k in range(len(axes))
+            for step in (-1, 1)
+            if 0 <= best[k] + step < len(axes[k])
+        ]
+        better = min(neighbours, key=scored, default=best)
+        if not scored(better) < scored(best):
+            return best, scores
+        best = better
+
+
+def turn_figures(base: AlignConfig, overrides: dict[str, Any]) -> dict[str, Any]:
+    """One run of ``base`` with ``overrides``: ``{"status", "reason", "wall_s", "turns"}``,
+    per whole turn k the misalignment at its end (``final_deg``), its maximum over turn k's
+    last half turn (``max_last_half_deg``) and the convergence time (0.1°) of the run cut at
+    turn k's end. Never raises an ``Exception``: a run that cannot run has no turns."""
+    start = time.perf_counter()
+    out: dict[str, Any] = {"status": "error", "reason": None, "turns": []}
+    try:
+        run = run_closed_loop(base.overlay(overrides))
+    except Exception as error:
+        out["reason"], out["wall_s"] = f"{type(error).__name__}: {error}", 0.0
+        return out
+    out["status"] = "completed" if run.stop_reason is None else "stopped"
+    out["reason"] = run.stop_reason
+    alpha = np.unwrap(run.alpha)
+    reached = np.maximum.accumulate(np.abs(alpha - alpha[0])) / (2.0 * math.pi)  # turns
+    tilt_deg = np.degrees(run.tilt_true_rad)
+    n_turns = round(float(reached[-1]))  # a run of k turns ends a hair short of k
+    for k in range(1, n_turns + 1):
+        end = reached.size if k == n_turns else int(np.searchsorted(reached, k)) + 1
+        last_half = reached[:end] > k - 0.5
+        out["turns"].append(
+            {
+                "final_deg": float(tilt_deg[end - 1]),
+                "max_last_half_deg": float(np.max(tilt_deg[:end][last_half])),
+                "convergence_time_s": convergence_time(run.t[:end], run.tilt_true_rad[:end]),
+            }
+        )
+    out["wall_s"] = time.perf_counter() - start
+    return out
+
+
+def tuning_score(runs: list[dict[str, Any]]) -> float:
+    """The criterion a baseline's gains are chosen by, lower is better: the mean over
+    :data:`TUNING_CASES` of the maximum misalignment over the last half of the first turn
+    (°); a run that did not complete its turn scores infinity."""
+    if any(r["status"] != "completed" or not r["turns"] for r in runs):
+        return math.inf
+    return float(np.mean([r["turns"][0]["max_last_half_deg"] for r in runs]))
+
+
+@dataclass(frozen=True)
+class Baseline:
+    """A wrist baseline of the bench: its controller mode, the keys of the gains it is tuned
+    over and their grid (one axis per key), the points its search starts from (grid indices)
+    and the keys it fixes."""
+
+    name: str
+    title: str
+    unit: str
+    mode: str
+    keys: tuple[str, ...]
+    axes: tuple[tuple[float, ...], ...]
+    probes: tuple[tuple[int, ...], ...]
+    fixed: tuple[tuple[str, float], ...] = ()
+
+    def overrides(self, values: tuple[float, ...]) -> dict[str, Any]:
+        return {
+            "controller.mode": self.mode,
+            **dict(self.fixed),
+            **dict(zip(self.keys, values, strict=True)),
+        }
+
+
+BASELINES = (
+    Baseline(
+        "admittance",
+        "torque admittance",
+        "rad/s per N·m",
+        "admittance",
+        ("controller.admittance_gain",),
+        (ADMITTANCE_GAINS,),
+        ADMITTANCE_PROBES,
+    ),
+    Baseline(
+        "adaptive",
+        "adaptive axis estimation (Karayiannidis et al. 2016)",
+        "α rad/s per N·m, γ s/rad²",
+        "adaptive",
+        _ADAPTIVE_KEYS,
+        (ADAPTIVE_ALPHAS, ADAPTIVE_GAMMAS),
+        ADAPTIVE_PROBES,
+        (("controller.adaptive_torque_integral_gain", 0.0),),
+    ),
 )
 
 
@@ -67,8 +189,9 @@ class SensingBenchConfig:
     wrist_mass_error: float = 0.05
     wrist_com_error_m: float = 0.005
     joint_turns: float = 2.0
-    admittance_gains: tuple[float, ...] = ADMITTANCE_GAINS
-    adaptive_gains: tuple[tuple[float, float, float], ...] = ADAPTIVE_GAINS
+    baselines: tuple[Baseline, ...] = BASELINES
+    tuning_cases: tuple[tuple[float, int], ...] = TUNING_CASES
+    baseline_turns: float = 3.0
     workers: int | None = None
 
 
@@ -112,83 +235,24 @@ def _tasks(config: SensingBenchConfig) -> list[tuple[str, dict[str, Any], dict[s
 def run_sensing_benchmark(
     config: SensingBenchConfig, progress: Callable[[str], None] | None = None
 ) -> dict[str, Any]:
-    """Every run of the grid; returns ``{"machine", "grid", "sources", "sweep", "wall_s"}``."""
+    """Every run of the grid; returns ``{"machine", "grid", "sources", "sweep", "baselines",
+    "wall_s"}``."""
     start = time.perf_counter()
+    say = progress or (lambda text: None)
     base = config.base.overlay({"world.engine": "mujoco"})
     tasks = _tasks(config)
     results: dict[str, list] = {"sources": [], "sweep": []}
     workers = min(config.workers if config.workers is not None else usable_cpus(), usable_cpus())
-    d0 = config.directions_deg[0]
-    # The two wrist baselines: (name, their overrides, the gain grid as override dicts).
-    baselines = {
-        "admittance": (
-            {**_source_overrides(config, "wrist"), "controller.mode": "admittance"},
-            [{"controller.admittance_gain": g} for g in config.admittance_gains],
-        ),
-        "adaptive": (
-            {**_source_overrides(config, "wrist"), "controller.mode": "adaptive"},
-            [dict(zip(_ADAPTIVE_KEYS, gains, strict=True)) for gains in config.adaptive_gains],
-        ),
-    }
-    n_tuning = sum(len(grid) for _, grid in baselines.values())
-    for name in baselines:
-        results[f"{name}_tuning"], results[name] = [], []
-    with open_executor(workers, None, len(tasks) + n_tuning) as (pool, where):
-        if progress:
-            progress(
-                f"bench sensing: {len(tasks)} + {n_tuning} + {len(baselines)} ×"
-                f" {len(config.directions_deg)} runs on {where}"
-            )
+    with open_executor(workers, None, len(tasks)) as (pool, where):
+        say(f"bench sensing: {len(tasks)} runs, then the baselines' searches, on {where}")
         futures = [(table, labels, pool.submit(run_point, base, o)) for table, labels, o in tasks]
-        for name, (wrist, grid) in baselines.items():
-            futures += [
-                (
-                    f"{name}_tuning",
-                    {"gain": _gain_label(gains)},
-                    pool.submit(
-                        run_point, base, {**wrist, **gains, "world.misalignment_direction_deg": d0}
-                    ),
-                )
-                for gains in grid
-            ]
         for i, (table, labels, future) in enumerate(futures, start=1):
             outcome = future.result()
             results[table].append({**labels, **outcome})
-            if progress:
-                final = (outcome.get("metrics") or {}).get("misalignment_final_deg")
-                text = "n/a" if final is None else f"{final:.5f}°"
-                progress(f"[{i}] {table} {labels}: {outcome['status']}, final {text}")
-        later = []
-        for name, (wrist, grid) in baselines.items():
-            completed = [
-                (gains, r)
-                for gains, r in zip(grid, results[f"{name}_tuning"], strict=True)
-                if r["status"] == "completed" and r.get("metrics")
-            ]
-            best = min(
-                completed,
-                key=lambda pair: pair[1]["metrics"]["misalignment_final_deg"],
-                default=None,
-            )
-            if best is None:
-                continue
-            gains = best[0]
-            later += [
-                (
-                    name,
-                    d,
-                    _gain_label(gains),
-                    pool.submit(
-                        run_point, base, {**wrist, **gains, "world.misalignment_direction_deg": d}
-                    ),
-                )
-                for d in config.directions_deg
-            ]
-        for name, d, gain, future in later:
-            outcome = future.result()
-            results[name].append({"direction_deg": d, "gain": gain, **outcome})
-            if progress:
-                progress(f"{name} (wrist, gain {gain}) {d}°: {outcome['status']}")
+            final = _metric(outcome, "misalignment_final_deg")
+            text = "n/a" if final is None else f"{final:.5f}°"
+            say(f"[{i}] {table} {labels}: {outcome['status']}, final {text}")
+        baselines = [_tune_and_run(pool, base, config, b, say) for b in config.baselines]
     return {
         "machine": machine_info(),
         "grid": {
@@ -198,20 +262,76 @@ def run_sensing_benchmark(
             "wrist_mass_error": config.wrist_mass_error,
             "wrist_com_error_m": config.wrist_com_error_m,
             "joint_turns": config.joint_turns,
-            "admittance_gains": list(config.admittance_gains),
-            "adaptive_gains": [list(g) for g in config.adaptive_gains],
+            "tuning_cases": [list(c) for c in config.tuning_cases],
+            "baseline_turns": config.baseline_turns,
             "joint_torque_default": base.world.joint_torque.model_dump(mode="json"),
         },
         **results,
+        "baselines": baselines,
         "wall_s": time.perf_counter() - start,
     }
 
 
-def _gain_label(gains: dict[str, float]) -> float | list[float]:
-    """A run's gain as the report shows it: the admittance's one number, the adaptive peer's
-    [α, β, γ]."""
-    values = list(gains.values())
-    return values[0] if len(values) == 1 else values
+def _tune_and_run(
+    pool, base: AlignConfig, config: SensingBenchConfig, b: Baseline, say: Callable[[str], None]
+) -> dict[str, Any]:
+    """One baseline: its gains by :func:`bracket_search` (each point's cases in parallel), then
+    those gains in every direction for ``baseline_turns`` turns."""
+    wrist = _source_overrides(config, "wrist")
+
+    def score(values: tuple[float, ...]) -> float:
+        futures = [
+            pool.submit(
+                turn_figures,
+                base,
+                {
+                    **wrist,
+                    **b.overrides(values),
+                    "world.misalignment_direction_deg": d,
+                    "world.seed": seed,
+                },
+            )
+            for d, seed in config.tuning_cases
+        ]
+        value = tuning_score([f.result() for f in futures])
+        say(f"{b.name} tuning {list(values)}: score {value:.4f}°")
+        return value
+
+    best, scores = bracket_search(b.axes, b.probes, score)
+    gains = tuple(axis[i] for axis, i in zip(b.axes, best, strict=True))
+    futures = [
+        (
+            d,
+            pool.submit(
+                turn_figures,
+                base,
+                {
+                    **wrist,
+                    **b.overrides(gains),
+                    "runner.turns": config.baseline_turns,
+                    "world.misalignment_direction_deg": d,
+                },
+            ),
+        )
+        for d in config.directions_deg
+    ]
+    directions = []
+    for d, future in futures:
+        directions.append({"direction_deg": d, **future.result()})
+        say(f"{b.name} (wrist, gains {list(gains)}) {d:g}°: {directions[-1]['status']}")
+    return {
+        "name": b.name,
+        "title": b.title,
+        "unit": b.unit,
+        "axes": [list(axis) for axis in b.axes],
+        "gains": list(gains),
+        "interior": all(0 < i < len(axis) - 1 for axis, i in zip(b.axes, best, strict=True)),
+        "scores": [
+            [*(axis[i] for axis, i in zip(b.axes, point, strict=True)), value]
+            for point, value in sorted(scores.items())
+        ],
+        "directions": directions,
+    }
 
 
 def _cell(value: float | None, spec: str) -> str:
@@ -240,7 +360,7 @@ def format_report(result: dict[str, Any]) -> str:
     ]
     for row in result["sources"]:
         lines.append(_source_line(row))
-    lines += ["", _baseline_lines(result)]
+    lines += ["", baseline_report(result["baselines"], g["tuning_cases"], result["sources"])]
     lines += ["", "  worst final per source:"]
     for source in ("valve", "wrist", "joints"):
         finals = [
@@ -280,60 +400,71 @@ def _source_line(row: dict[str, Any]) -> str:
     )
 
 
-def _baseline_lines(result: dict[str, Any]) -> str:
-    """The wrist baselines (each with its best gains) beside the wrist estimator, per
-    direction, and the issue's verdict against the better of the two."""
-    g = result["grid"]
-    rows = {name: {r["direction_deg"]: r for r in result.get(name) or []} for name in _BASELINES}
-    estimator = {r["direction_deg"]: r for r in result["sources"] if r["source"] == "wrist"}
-    lines = []
-    for name, (title, unit, grid_key) in _BASELINES.items():
-        first = next(iter(rows[name].values()), None)
-        if first is None:
-            lines.append(f"  {title} from the wrist: no gain of the grid completed a turn")
-        else:
-            lines.append(
-                f"  {title} from the wrist: gain {first['gain']} {unit}, the best of"
-                f" {g.get(grid_key)} at {first['direction_deg']:g}°"
-            )
+def _turn(row: dict[str, Any] | None, k: int) -> dict[str, Any]:
+    """Figures at the end of turn ``k`` (1-based; -1 the last) of a :func:`turn_figures` row."""
+    turns = (row or {}).get("turns") or []
+    return turns[k - 1 if k > 0 else k] if len(turns) >= abs(k) else {}
+
+
+def baseline_report(
+    baselines: list[dict[str, Any]],
+    cases: list[list[float]],
+    sources: list[dict[str, Any]] | None = None,
+) -> str:
+    """The baselines' searches (every scored point), then each at its gains per direction at
+    turn 1 and at its last turn, beside the wrist estimator of ``sources`` if given, and the
+    issue's verdict against the better baseline at turn 1."""
+    where = ", ".join(f"{d:g}° seed {seed:g}" for d, seed in cases)
+    lines = [
+        "  the baselines from the wrist, each at the point of its doubling grid with the lowest"
+        f" score: the mean over ({where}) of the maximum misalignment (°) over the last half"
+        " of the first turn (inf: a run stopped)",
+    ]
+    for b in baselines:
+        edge = "interior" if b["interior"] else "ON THE GRID'S EDGE"
+        lines.append(f"  {b['title']}: gains {b['gains']} ({b['unit']}), {edge} of {b['axes']}")
+        lines += [f"    {point[:-1]}: {point[-1]:.4f}" for point in b["scores"]]
+    estimator = {r["direction_deg"]: r for r in sources or [] if r["source"] == "wrist"}
+    header = f"  {'dir °':>6s}"
+    for b in baselines:
+        n = max(len(r.get("turns") or []) for r in b["directions"])
+        for label in (f"{b['name'][:3]} t1 final°", f"t{n} final°"):
+            header += f" | {label:>13s} {'conv s':>6s} {'max½°':>7s}"
     lines.append(
-        f"  {'dir °':>6s} {'adm final °':>12s} {'adm conv s':>11s} {'adp final °':>12s}"
-        f" {'adp conv s':>11s} {'est final °':>12s} {'est conv s':>11s}"
-        "  est ≥ 2× faster than the better baseline, no worse"
+        f"{header} | {'est final°':>10s} {'conv s':>6s} | est ≥ 2× faster than the better, no worse"
     )
-    for d in g["directions_deg"]:
+    for i, d in enumerate(row["direction_deg"] for row in baselines[0]["directions"]):
+        cells, finals, convs, ran = f"  {d:6.0f}", [], [], True
+        for b in baselines:
+            row = b["directions"][i]
+            for k in (1, -1):
+                t = _turn(row, k)
+                cells += (
+                    f" | {_cell(t.get('final_deg'), '.4f'):>13s}"
+                    f" {_cell(t.get('convergence_time_s'), '.2f'):>6s}"
+                    f" {_cell(t.get('max_last_half_deg'), '.4f'):>7s}"
+                )
+            first = _turn(row, 1)
+            ran = ran and row["status"] == "completed" and bool(first)
+            finals += [first["final_deg"]] if first else []
+            convs += [first["convergence_time_s"]] if first.get("convergence_time_s") else []
         e = estimator.get(d, {})
         e_final, e_conv = _metric(e, "misalignment_final_deg"), _metric(e, "convergence_time_s")
-        cells, finals, convs, ran = [], [], [], True
-        for name in _BASELINES:
-            r = rows[name].get(d)
-            final = None if r is None else _metric(r, "misalignment_final_deg")
-            conv = None if r is None else _metric(r, "convergence_time_s")
-            if r is None or r["status"] != "completed" or final is None:
-                ran = ran and r is not None and final is not None
-            if final is not None:
-                finals.append(final)
-            if conv is not None:
-                convs.append(conv)
-            cells.append(f" {_cell(final, '.5f'):>12s} {_cell(conv, '.2f'):>11s}")
         ok = None
         if ran and finals and None not in (e_final, e_conv):
             faster = not convs or 2.0 * e_conv <= min(convs)  # neither converged: faster
             ok = faster and e_final <= min(finals)
         verdict = "n/a" if ok is None else ("yes" if ok else "NO")
         lines.append(
-            f"  {d:6.0f}{''.join(cells)} {_cell(e_final, '.5f'):>12s}"
-            f" {_cell(e_conv, '.2f'):>11s}  {verdict}"
+            f"{cells} | {_cell(e_final, '.5f'):>10s} {_cell(e_conv, '.2f'):>6s} | {verdict}"
+        )
+    for b in baselines:
+        by = {
+            k: sum(_turn(r, k).get("convergence_time_s") is not None for r in b["directions"])
+            for k in (1, -1)
+        }
+        lines.append(
+            f"  {b['title']}: converged (0.1°, to the end of the turn) in {by[1]} of"
+            f" {len(b['directions'])} directions by turn 1, {by[-1]} by its last turn"
         )
     return "\n".join(lines)
-
-
-# The wrist baselines of the table: (title, the unit of its gain, the grid's key).
-_BASELINES = {
-    "admittance": ("torque admittance", "rad/s per N·m", "admittance_gains"),
-    "adaptive": (
-        "adaptive axis estimation (Karayiannidis et al. 2016)",
-        "[α rad/s per N·m, β rad/s per N·m·s, γ s/rad²]",
-        "adaptive_gains",
-    ),
-}

@@ -582,7 +582,7 @@ class ControllerConfig(_Strict):
         1.0, gt=0, description="s, admittance baseline: torque low-pass time constant"
     )
     adaptive_torque_gain: float = Field(
-        2.0,
+        4.0,
         ge=0,
         le=10.0,
         description="rad/s per N·m, adaptive baseline (Karayiannidis et al. 2016): α, the"

@@ -82,3 +82,36 @@ def test_turn_figures_reads_each_turn_of_the_run(monkeypatch):
     assert last["final_deg"] == pytest.approx(0.05)
     assert last["max_last_half_deg"] == pytest.approx(0.05)
     assert last["convergence_time_s"] == pytest.approx(30.0 * 1.45 / 2.9995, abs=0.002)
+
+
+def test_the_adaptive_peer_at_its_default_gains_wanders_as_documented():
+    """The schema's default gains are the ones the bench's search picked (docs/benchmarks.md,
+    "The baselines tuned"), and its first tuning case there (wrist F/T with the tool-load
+    error, MuJoCo, 0°, seed 0, one turn) reproduces within 2×: the maximum misalignment over
+    the last half of the turn 2.40°, never below 0.1° to the end. A peer that converged, or
+    one that diverged, fails; so do defaults other than the selected ones."""
+    pytest.importorskip("mujoco")
+    from align_ctrl.config import AlignConfig
+
+    config = sensing.SensingBenchConfig(base=AlignConfig().overlay({"world.engine": "mujoco"}))
+    c = config.base.controller
+    selected = (4.0, 0.0, 2.0)
+    assert (
+        c.adaptive_torque_gain,
+        c.adaptive_torque_integral_gain,
+        c.adaptive_axis_gain,
+    ) == selected
+    direction, seed = sensing.TUNING_CASES[0]
+    out = turn_figures(
+        config.base,
+        {
+            **sensing.source_overrides(config, "wrist"),
+            "controller.mode": "adaptive",
+            "world.misalignment_direction_deg": direction,
+            "world.seed": seed,
+        },
+    )
+    assert out["status"] == "completed"
+    (turn,) = out["turns"]
+    assert 2.40 / 2.0 <= turn["max_last_half_deg"] <= 2.0 * 2.40
+    assert turn["convergence_time_s"] is None

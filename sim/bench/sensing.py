@@ -195,7 +195,8 @@ class SensingBenchConfig:
     workers: int | None = None
 
 
-def _source_overrides(config: SensingBenchConfig, source: str) -> dict[str, Any]:
+def source_overrides(config: SensingBenchConfig, source: str) -> dict[str, Any]:
+    """The overrides of a ``[sensing]`` source's runs (the wrist's with its tool-load error)."""
     s = config.base.sensing
     if source == "wrist":
         com = list(s.tool_com_m)
@@ -216,14 +217,14 @@ def _tasks(config: SensingBenchConfig) -> list[tuple[str, dict[str, Any], dict[s
     for source in ("valve", "wrist", "joints"):
         for d in config.directions_deg:
             labels = {"source": source, "direction_deg": d}
-            overrides = {**_source_overrides(config, source), "world.misalignment_direction_deg": d}
+            overrides = {**source_overrides(config, source), "world.misalignment_direction_deg": d}
             out.append(("sources", labels, overrides))
     drift = config.base.world.joint_torque.drift_Nm_per_s
     for sigma in config.noises_Nm:
         for factor in config.drift_factors:
             labels = {"noise_Nm": sigma, "drift_factor": factor}
             overrides = {
-                **_source_overrides(config, "joints"),
+                **source_overrides(config, "joints"),
                 "world.misalignment_direction_deg": config.directions_deg[0],
                 "world.joint_torque.noise_Nm": sigma,
                 "world.joint_torque.drift_Nm_per_s": [factor * v for v in drift],
@@ -277,7 +278,7 @@ def _tune_and_run(
 ) -> dict[str, Any]:
     """One baseline: its gains by :func:`bracket_search` (each point's cases in parallel), then
     those gains in every direction for ``baseline_turns`` turns."""
-    wrist = _source_overrides(config, "wrist")
+    wrist = source_overrides(config, "wrist")
 
     def score(values: tuple[float, ...]) -> float:
         futures = [

@@ -407,6 +407,9 @@ def _turn(row: dict[str, Any] | None, k: int) -> dict[str, Any]:
     return turns[k - 1 if k > 0 else k] if len(turns) >= abs(k) else {}
 
 
+_VERDICT = "est ≥ 2× faster than the better, no worse"
+
+
 def baseline_report(
     baselines: list[dict[str, Any]],
     cases: list[list[float]],
@@ -431,41 +434,45 @@ def baseline_report(
         n = max(len(r.get("turns") or []) for r in b["directions"])
         for label in (f"{b['name'][:3]} t1 final°", f"t{n} final°"):
             header += f" | {label:>13s} {'conv s':>6s} {'max½°':>7s}"
-    lines.append(
-        f"{header} | {'est final°':>10s} {'conv s':>6s} | est ≥ 2× faster than the better, no worse"
-    )
+    lines.append(f"{header} | {'est final°':>10s} {'conv s':>6s} | {_VERDICT}")
     for i, d in enumerate(row["direction_deg"] for row in baselines[0]["directions"]):
-        cells, finals, convs, ran = f"  {d:6.0f}", [], [], True
-        for b in baselines:
-            row = b["directions"][i]
-            for k in (1, -1):
-                t = _turn(row, k)
-                cells += (
-                    f" | {_cell(t.get('final_deg'), '.4f'):>13s}"
-                    f" {_cell(t.get('convergence_time_s'), '.2f'):>6s}"
-                    f" {_cell(t.get('max_last_half_deg'), '.4f'):>7s}"
-                )
-            first = _turn(row, 1)
-            ran = ran and row["status"] == "completed" and bool(first)
-            finals += [first["final_deg"]] if first else []
-            convs += [first["convergence_time_s"]] if first.get("convergence_time_s") else []
-        e = estimator.get(d, {})
-        e_final, e_conv = _metric(e, "misalignment_final_deg"), _metric(e, "convergence_time_s")
-        ok = None
-        if ran and finals and None not in (e_final, e_conv):
-            faster = not convs or 2.0 * e_conv <= min(convs)  # neither converged: faster
-            ok = faster and e_final <= min(finals)
-        verdict = "n/a" if ok is None else ("yes" if ok else "NO")
-        lines.append(
-            f"{cells} | {_cell(e_final, '.5f'):>10s} {_cell(e_conv, '.2f'):>6s} | {verdict}"
-        )
+        lines.append(_direction_line(d, [b["directions"][i] for b in baselines], estimator.get(d)))
     for b in baselines:
+        done = [r for r in b["directions"] if r.get("turns")]
         by = {
-            k: sum(_turn(r, k).get("convergence_time_s") is not None for r in b["directions"])
-            for k in (1, -1)
+            k: sum(_turn(r, k).get("convergence_time_s") is not None for r in done) for k in (1, -1)
         }
         lines.append(
-            f"  {b['title']}: converged (0.1°, to the end of the turn) in {by[1]} of"
-            f" {len(b['directions'])} directions by turn 1, {by[-1]} by its last turn"
+            f"  {b['title']}: converged (0.1°, to the end of the turn) in {by[1]} of the"
+            f" {len(done)} directions run by turn 1, {by[-1]} by its last turn"
         )
     return "\n".join(lines)
+
+
+def _direction_line(d: float, rows: list[dict[str, Any]], e: dict[str, Any] | None) -> str:
+    """One direction: each baseline's row at turn 1 and its last turn, the estimator's, and
+    whether the estimator converged at least twice as fast as the better baseline (at turn 1)
+    and ended no worse."""
+    cells, finals, convs, ran = f"  {d:6.0f}", [], [], True
+    for row in rows:
+        for k in (1, -1):
+            t = _turn(row, k)
+            cells += (
+                f" | {_cell(t.get('final_deg'), '.4f'):>13s}"
+                f" {_cell(t.get('convergence_time_s'), '.2f'):>6s}"
+                f" {_cell(t.get('max_last_half_deg'), '.4f'):>7s}"
+            )
+        first = _turn(row, 1)
+        ran = ran and row["status"] == "completed" and bool(first)
+        finals += [first["final_deg"]] if first else []
+        convs += [first["convergence_time_s"]] if first.get("convergence_time_s") else []
+    e_final, e_conv = (
+        _metric(e or {}, "misalignment_final_deg"),
+        _metric(e or {}, "convergence_time_s"),
+    )
+    ok = None
+    if ran and finals and None not in (e_final, e_conv):
+        faster = not convs or 2.0 * e_conv <= min(convs)  # neither converged: faster
+        ok = faster and e_final <= min(finals)
+    verdict = "n/a" if ok is None else ("yes" if ok else "NO")
+    return f"{cells} | {_cell(e_final, '.5f'):>10s} {_cell(e_conv, '.2f'):>6s} | {verdict}"

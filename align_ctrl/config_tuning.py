@@ -178,7 +178,7 @@ class ControllerConfig(Strict):
     """rad/s per N·m, admittance baseline: tilt rate per filtered torque"""
     admittance_filter_s: float = Field(1.0, gt=0)
     """s, admittance baseline: torque low-pass time constant"""
-    adaptive_torque_gain: float = Field(2.0, ge=0, le=10.0)
+    adaptive_torque_gain: float = Field(4.0, ge=0, le=10.0)
     """rad/s per N·m, adaptive baseline (Karayiannidis et al. 2016): α, the compliance's tilt
     rate per measured torque ⊥ the axis estimate (default: the best of a grid over α and γ on
     the bench's sensing, docs/controller.md)"""

@@ -221,7 +221,6 @@ MAX_FUNCTION_LINES = 60
 # that fits, or one that grew, fails too).
 OVERSIZED_MODULES: dict[str, int] = {
     "align_ctrl/config.py": 1811,
-    "sim/study/runner.py": 1023,
     "align_ctrl/ft_calibration.py": 1003,
     "align_ctrl/commissioning.py": 965,
     "sim/bench/estimator.py": 927,

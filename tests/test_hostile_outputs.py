@@ -414,7 +414,7 @@ def test_workers_are_bounded_by_the_machine():
 
 
 def test_read_results_keeps_a_whole_unterminated_row_and_drops_a_torn_one(study_folder, tmp_path):
-    from sim.study.runner import read_results
+    from sim.study.output import read_results
 
     data = (study_folder / "results.csv").read_bytes()
     path = tmp_path / "results.csv"

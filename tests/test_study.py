@@ -27,18 +27,17 @@ from align_ctrl.config import ConfigError, load_config
 from align_ctrl.configure import loop_estimator_settings
 from align_ctrl.metrics import closed_loop_metrics
 from sim.study import runner
-from sim.study.params import base_point, complete_point, point_config, point_overrides
-from sim.study.report import pareto_front, write_report
-from sim.study.runner import (
+from sim.study.output import (
     COLUMNS,
     METRIC_COLUMNS,
     TIMING_COLUMNS,
     StudyError,
     StudyInputError,
-    evaluate_full,
     read_results,
-    run_study,
 )
+from sim.study.params import base_point, complete_point, point_config, point_overrides
+from sim.study.report import pareto_front, write_report
+from sim.study.runner import evaluate_full, run_study
 from sim.study.spec import (
     PARAMETER_NAMES,
     base_config,
@@ -101,7 +100,7 @@ def clean_run(tmp_path_factory):
         ({"study": {}}, ["study.name", "Field required", "add it"]),
         (
             {"study": {"name": "x"}, "grid": {"tilt_gain_per_s": [-1.0]}},
-            ["grid.tilt_gain_per_s", "> 0"],
+            ["grid.tilt_gain_per_s", "controller.tilt_gain_per_s", "physical bounds (0,"],
         ),
         (
             {"study": {"name": "x"}, "grid": {"tilt_gain_per_s": 3.0}},

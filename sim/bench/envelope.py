@@ -190,7 +190,7 @@ class EnvelopeConfig:
         return Point(misalignment_deg, self.directions_deg[0], self.offsets_m[0], k)
 
     def describe(self) -> dict[str, Any]:
-        from sim.study.runner import base_changes
+        from sim.study.output import base_changes
 
         return {
             "misalignments_deg": list(self.misalignments_deg),

@@ -48,7 +48,8 @@ def add_scheduler_arguments(parser) -> None:
 def scheduler_arguments(args: argparse.Namespace) -> tuple[str | None, object]:
     """(--scheduler, its distributed Security or None), checked: tcp:// or tls://, the TLS
     files with tls:// only and all three of them, each readable; --workers excluded."""
-    from sim.study.runner import StudyInputError, dask_security
+    from sim.study.output import StudyInputError
+    from sim.study.runner import dask_security
 
     tls_given = [
         flag
@@ -162,8 +163,8 @@ def add_parser(sub) -> None:
 
 
 def _report(results_dir: str) -> int:
+    from sim.study.output import StudyInputError
     from sim.study.report import write_report
-    from sim.study.runner import StudyInputError
 
     folder = Path(results_dir)
     if folder.is_file() and folder.suffix == ".csv":  # the results.csv itself is fine too
@@ -190,7 +191,8 @@ def _report(results_dir: str) -> int:
 def run(args: argparse.Namespace) -> int:
     if args.study_action == "report":
         return _report(args.results_dir)
-    from sim.study.runner import StudyError, StudyInputError, base_changes, run_study
+    from sim.study.output import StudyError, StudyInputError, base_changes
+    from sim.study.runner import run_study
 
     if not args.config:
         raise UsageError(

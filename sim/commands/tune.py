@@ -52,7 +52,7 @@ def add_parser(sub) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from sim.study.runner import StudyInputError
+    from sim.study.output import StudyInputError
     from sim.study.tune import tune
 
     if not 1 <= args.trials <= 100_000:

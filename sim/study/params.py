@@ -17,8 +17,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any
 
-from align_ctrl.config import AlignConfig
-from align_ctrl.configure import loop_estimator_settings, robot_kinematics
+from align_ctrl.config import AlignConfig, bound_problem, physical_bounds
+from align_ctrl.configure import loop_estimator_settings
 
 __all__ = [
     "CONTROLLER_MODES",
@@ -28,7 +28,6 @@ __all__ = [
     "Parameter",
     "base_point",
     "complete_point",
-    "full_point_metrics",
     "point_config",
     "point_overrides",
 ]
@@ -51,10 +50,11 @@ def _get(config: AlignConfig, key: str) -> Any:
 
 @dataclass(frozen=True)
 class Parameter:
-    """One study parameter: ``value = scale × config[key][index] / config[relative_to]``."""
+    """One study parameter: ``value = scale × config[key][index] / config[relative_to]``.
+
+    What ``key`` means, its unit and its bounds are the configuration schema's."""
 
     key: str  # dotted configuration key
-    description: str  # what it is, unit last
     index: int | None = None  # the component of a vector key
     scale: float = 1.0  # study unit per configuration unit (1e3: mm for m)
     relative_to: str | None = None  # a ratio: the key it is relative to
@@ -87,68 +87,44 @@ class Parameter:
             vector = overrides.setdefault(self.key, list(_get(base, self.key)))
             vector[self.index] = value
 
+    def low_problem(self, value: float) -> str | None:
+        """Why ``value`` (study unit) is below the schema's lower bound of ``key``, or None. A
+        ratio is left to the check of the whole configuration (:func:`point_config`)."""
+        if self.relative_to is not None:
+            return None
+        schema_key = self.key.replace(_LOOP_ESTIMATOR, "estimator.", 1)
+        if value / self.scale > physical_bounds(schema_key)[0]:
+            return None
+        return bound_problem(schema_key, value / self.scale)
+
 
 GAINS: dict[str, Parameter] = {
-    "tilt_gain_per_s": Parameter(
-        "controller.tilt_gain_per_s",
-        "tilt admittance: tilt rate per rad of estimated misalignment, 1/s",
-    ),
-    "max_tilt_rate_deg_s": Parameter(
-        "controller.max_tilt_rate_deg_s", "bound on the tilt rate, deg/s"
-    ),
-    "force_gain_m_per_Ns": Parameter(
-        "controller.force_gain_m_per_Ns", "lateral force admittance, (m/s)/N"
-    ),
-    "forgetting_time_s": Parameter(
-        "closed_loop.estimator.forgetting_time_s", "estimator forgetting time constant, s"
-    ),
-    "ready_min_turns": Parameter(
-        "closed_loop.estimator.ready_min_turns",
-        "turns of data before the estimate drives the tilt",
-    ),
-    "admittance_gain": Parameter(
-        "controller.admittance_gain",
-        "torque-admittance baseline: tilt rate per filtered N·m, rad/s",
-    ),
-    "admittance_filter_s": Parameter(
-        "controller.admittance_filter_s", "torque-admittance baseline: low-pass time constant, s"
-    ),
-    "max_acceleration_rad_s2": Parameter(
-        "smoothing.max_acceleration_rad_s2", "Ruckig joint acceleration limit, rad/s²"
-    ),
-    "max_jerk_rad_s3": Parameter("smoothing.max_jerk_rad_s3", "Ruckig joint jerk limit, rad/s³"),
+    "tilt_gain_per_s": Parameter("controller.tilt_gain_per_s"),
+    "max_tilt_rate_deg_s": Parameter("controller.max_tilt_rate_deg_s"),
+    "force_gain_m_per_Ns": Parameter("controller.force_gain_m_per_Ns"),
+    "forgetting_time_s": Parameter("closed_loop.estimator.forgetting_time_s"),
+    "ready_min_turns": Parameter("closed_loop.estimator.ready_min_turns"),
+    "admittance_gain": Parameter("controller.admittance_gain"),
+    "admittance_filter_s": Parameter("controller.admittance_filter_s"),
+    "max_acceleration_rad_s2": Parameter("smoothing.max_acceleration_rad_s2"),
+    "max_jerk_rad_s3": Parameter("smoothing.max_jerk_rad_s3"),
 }
 
 SCENARIO: dict[str, Parameter] = {
-    "misalignment_deg": Parameter(
-        "world.misalignment_deg", "geometric tilt between gripper and valve axes, deg"
-    ),
-    "direction_deg": Parameter(
-        "world.misalignment_direction_deg", "direction of the tilt in the valve frame, deg"
-    ),
-    "offset_x_mm": Parameter(
-        "world.offset", "gripper centre offset in the valve frame, x, mm", index=0, scale=1e3
-    ),
-    "offset_y_mm": Parameter(
-        "world.offset", "gripper centre offset in the valve frame, y, mm", index=1, scale=1e3
-    ),
-    "k_factor": Parameter(
-        "contact.k",
-        "controller's belief of the contact stiffness / the world's",
-        relative_to="world.contact.k",
-    ),
-    "torque_bias_x_Nm": Parameter("world.sensor.bias", "untared F/T torque bias, x, N·m", index=3),
-    "torque_bias_y_Nm": Parameter("world.sensor.bias", "untared F/T torque bias, y, N·m", index=4),
-    "coulomb_Nm": Parameter("world.valve.coulomb_Nm", "valve bearing Coulomb friction, N·m"),
-    "seed": Parameter("world.seed", "noise seed"),
+    "misalignment_deg": Parameter("world.misalignment_deg"),
+    "direction_deg": Parameter("world.misalignment_direction_deg"),
+    "offset_x_mm": Parameter("world.offset", index=0, scale=1e3),
+    "offset_y_mm": Parameter("world.offset", index=1, scale=1e3),
+    # The controller's belief of the contact stiffness over the world's.
+    "k_factor": Parameter("contact.k", relative_to="world.contact.k"),
+    "torque_bias_x_Nm": Parameter("world.sensor.bias", index=3),
+    "torque_bias_y_Nm": Parameter("world.sensor.bias", index=4),
+    "coulomb_Nm": Parameter("world.valve.coulomb_Nm"),
+    "seed": Parameter("world.seed"),
 }
 
 # Every parameter, in the column order of results (controller, gains, scenario).
-PARAMETERS: dict[str, Parameter] = {
-    "controller": Parameter("controller.mode", f"controller: {' or '.join(CONTROLLER_MODES)}"),
-    **GAINS,
-    **SCENARIO,
-}
+PARAMETERS: dict[str, Parameter] = {"controller": Parameter("controller.mode"), **GAINS, **SCENARIO}
 
 
 def base_point(base: AlignConfig) -> dict[str, Any]:
@@ -200,19 +176,3 @@ def point_config(
     (validated as a whole: a :class:`align_ctrl.config.ConfigError` names a bad key;
     ``defaults``: :func:`base_point` of ``base``, when the caller has it)."""
     return base.overlay(point_overrides(point, base, defaults))
-
-
-def full_point_metrics(point: dict[str, Any], turns: float, base: AlignConfig) -> dict[str, Any]:
-    """Run ``point`` on ``base`` on the full-stack closed loop (sim/closed_loop.py) for
-    ``turns``; the metrics of :func:`align_ctrl.metrics.closed_loop_metrics` plus
-    ``stop_reason``."""
-    from align_ctrl.metrics import closed_loop_metrics
-    from sim.closed_loop import run_closed_loop, to_record
-
-    config = point_config(point, base).overlay({"runner.turns": float(turns)})
-    run = run_closed_loop(config)
-    limits = robot_kinematics(config)  # joint limits are the same on every model
-    record = to_record(run, limits.lower_limits, limits.upper_limits)
-    metrics = closed_loop_metrics(record, config.controller.mode, run.wall_s)
-    metrics["stop_reason"] = run.stop_reason
-    return metrics

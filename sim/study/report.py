@@ -1,6 +1,6 @@
 """The report of a gain study: best gains, Pareto front, heatmaps and gain effects.
 
-Everything is computed from ``results.csv`` alone (:func:`sim.study.runner.read_results`), so a
+Everything is computed from ``results.csv`` alone (:func:`sim.study.output.read_results`), so a
 report can be redrawn at any time, also from the partial results of a study still running.
 
 Definitions used throughout:
@@ -30,8 +30,8 @@ import numpy as np
 
 from align_ctrl.cli.common import write_atomic
 from align_ctrl.figures import new_figure
+from sim.study.output import STUDY_NAME, read_manifest, read_results
 from sim.study.params import GAINS
-from sim.study.runner import STUDY_NAME, read_manifest, read_results
 from sim.study.spec import GAIN_NAMES, SCENARIO_NAMES
 
 __all__ = ["FRONTS", "OBJECTIVES", "GainSet", "gain_sets", "pareto_front", "write_report"]

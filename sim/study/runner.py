@@ -1,46 +1,24 @@
 """Run a gain study: points in chunks on local processes or a Dask cluster, streamed to CSV.
 
-Output folder (``out_dir``):
-
-* ``study.json`` — the study's name, its :func:`~sim.study.spec.spec_hash` (path, turns, the
-  base configuration's digest and the set of point ids), the validated spec and the keys in
-  which the base configuration differs from the embedded defaults. A rerun into the same
-  folder checks the hash and refuses results of a different study — also of the same study
-  file on another base configuration (another ``[study] config`` or ``--set``).
-* ``base_config.toml`` — the whole base configuration the points are overlays on, as a
-  configuration file (``align-ctrl config show --config OUT/base_config.toml``).
-* ``results.csv`` — one row per finished point, columns :data:`COLUMNS`: ``point_id``, every
-  parameter (:data:`~sim.study.spec.PARAMETER_NAMES`), the metrics (:data:`METRIC_COLUMNS`;
-  ``None`` is an empty cell), ``path``, ``wall_s`` (s of wall clock spent on the point: its
-  share of its chunk's evaluation) and ``error`` (empty, or the exception a point raised).
-
-Crash safety: the file is append-only. Each finished chunk's rows go out in one ``write``,
-then ``flush`` and ``os.fsync``, so a kill (or power loss) loses only the chunks in flight and
-can at worst leave one torn last line, which the next run drops (it is a chunk that had not
-been recorded). Rows already in the file are never rewritten.
+What a run leaves in its output folder, and how it survives a kill: :mod:`sim.study.output`.
 
 Resume: a rerun skips the points that already have a row without ``error``; points that raised
-are retried (their new row follows the old one and :func:`read_results` keeps the last). A
-row is only ever reused for the same simulation: point ids fold in the base configuration's
-digest, and the spec hash refuses a folder written on another base.
+are retried (their new row follows the old one). A row is only ever reused for the same
+simulation: point ids fold in the base configuration's digest, and the spec hash refuses a
+folder written on another base.
 
 Reproducibility: every point is seeded by its own parameters (``seed`` is one of them) and
 chunks are cut from the whole study in a fixed order (``chunk_size`` points each, whatever is
 already done), so every run evaluates the same batches: results do not depend on the
 executor, the worker count or on being resumed. Only the timing columns
-(:data:`TIMING_COLUMNS`) differ between runs. Changing ``chunk_size`` changes the batches;
-the reduced path then agrees to rounding (about 1e-16 relative), not bit for bit.
+(:data:`~sim.study.output.TIMING_COLUMNS`) differ between runs. Changing ``chunk_size``
+changes the batches; the reduced path then agrees to rounding, not bit for bit.
 """
 
 from __future__ import annotations
 
 import contextlib
-import csv
-import io
-import json
-import math
 import multiprocessing
-import numbers
 import os
 import pickle
 import sys
@@ -48,90 +26,40 @@ import time
 from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import Executor, Future, ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field
-from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any, TextIO
 
-from align_ctrl.config import AlignConfig, flatten
-from align_ctrl.config_toml import to_toml
-from sim.study.spec import (
-    PARAMETER_NAMES,
-    StudySpec,
-    base_config,
-    config_digest,
-    expand_points,
-    spec_hash,
+from align_ctrl.config import AlignConfig
+from align_ctrl.configure import robot_kinematics
+from sim.study.output import (
+    METRIC_COLUMNS,
+    RESULTS_NAME,
+    ResultsFile,
+    StudyError,
+    StudyInputError,
+    locked_output,
+    prepare_folder,
+    result_row,
 )
+from sim.study.params import point_config
+from sim.study.spec import StudySpec, base_config, expand_points, spec_hash
 
 __all__ = [
-    "COLUMNS",
-    "METRIC_COLUMNS",
-    "TIMING_COLUMNS",
+    "TLS_FLAGS",
     "Evaluate",
-    "StudyError",
-    "StudyInputError",
     "StudyRun",
     "dask_security",
     "default_evaluate",
     "evaluate_full",
     "evaluate_reduced",
-    "read_manifest",
-    "read_results",
+    "open_executor",
     "run_study",
 ]
-
-# The keys of align_ctrl.metrics.closed_loop_metrics, less "controller" (a parameter column)
-# and "wall_s" (the runner measures its own, below), plus the run's stop reason.
-METRIC_COLUMNS: tuple[str, ...] = (
-    "ticks",
-    "duration_s",
-    "real_time_factor",
-    "turns",
-    "misalignment_initial_deg",
-    "misalignment_final_deg",
-    "convergence_time_s",
-    "tilt_tolerance_deg",
-    "lateral_force_final_N",
-    "lateral_force_peak_N",
-    "peak_torque_Nm",
-    "torque_rms_first_half_turn_Nm",
-    "torque_rms_last_half_turn_Nm",
-    "settled_torque_Nm",
-    "joint_limit_violations",
-    "qp_failures",
-    "supervisor_stops",
-    "stop_reason",
-)
-COLUMNS: tuple[str, ...] = (
-    "point_id",
-    *PARAMETER_NAMES,
-    *METRIC_COLUMNS,
-    "path",
-    "wall_s",
-    "error",
-)
-TIMING_COLUMNS: tuple[str, ...] = ("wall_s", "real_time_factor")  # differ from run to run
-_STR_COLUMNS = {"point_id", "controller", "stop_reason", "path", "error"}
-_INT_COLUMNS = {"seed", "ticks", "joint_limit_violations", "qp_failures", "supervisor_stops"}
-
-RESULTS_NAME = "results.csv"
-STUDY_NAME = "study.json"
-BASE_CONFIG_NAME = "base_config.toml"
-LOCK_NAME = ".lock"
 
 # evaluate(points, turns, base) -> one metrics dict per point, in order. points are complete
 # parameter dicts (no point_id); turns is the number of valve turns per episode; base is the
 # configuration the points are overlays on (sim.study.params.point_config).
 Evaluate = Callable[[Sequence[dict[str, Any]], float, AlignConfig], list[dict[str, Any]]]
-
-
-class StudyError(RuntimeError):
-    """A study could not run to the end; the message says why and what to do."""
-
-
-class StudyInputError(StudyError):
-    """What was asked cannot be done: another study's folder, a missing optional package,
-    an unreachable scheduler; the message names the input and the fix."""
 
 
 @dataclass(frozen=True)
@@ -155,10 +83,21 @@ class StudyRun:
 def evaluate_full(
     points: Sequence[dict[str, Any]], turns: float, base: AlignConfig
 ) -> list[dict[str, Any]]:
-    """Each point on the full-stack simulation (sim/closed_loop.py), one after the other."""
-    from sim.study.params import full_point_metrics
+    """Each point on the full-stack closed loop (sim/closed_loop.py) for ``turns``, one after
+    the other: the metrics of :func:`align_ctrl.metrics.closed_loop_metrics`, ``stop_reason``
+    and ``path``."""
+    from align_ctrl.metrics import closed_loop_metrics
+    from sim.closed_loop import run_closed_loop, to_record
 
-    return [{**full_point_metrics(p, turns, base), "path": "full"} for p in points]
+    out = []
+    for point in points:
+        config = point_config(point, base).overlay({"runner.turns": float(turns)})
+        run = run_closed_loop(config)
+        limits = robot_kinematics(config)  # joint limits are the same on every model
+        record = to_record(run, limits.lower_limits, limits.upper_limits)
+        metrics = closed_loop_metrics(record, config.controller.mode, run.wall_s)
+        out.append({**metrics, "stop_reason": run.stop_reason, "path": "full"})
+    return out
 
 
 def evaluate_reduced(
@@ -250,237 +189,6 @@ def _run_chunk(
         else:
             out.append((pid, metrics, "", time.perf_counter() - start))
     return out
-
-
-# --------------------------------------------------------------------------- CSV
-
-
-def _cell(value: Any) -> str:
-    """One CSV cell: exact float repr, plain ints, '' for None, one-line strings."""
-    if value is None:
-        return ""
-    if isinstance(value, str):
-        return value.replace("\r", " ").replace("\n", " ")  # "\n" only ever ends a row
-    if isinstance(value, bool) or type(value).__name__ == "bool_":
-        return str(int(value))
-    if isinstance(value, numbers.Integral):
-        return str(int(value))
-    if isinstance(value, numbers.Real):
-        return repr(float(value))  # numpy scalars too; repr round-trips exactly
-    return str(value).replace("\r", " ").replace("\n", " ")
-
-
-def _parse(name: str, text: str) -> Any:
-    """One cell of column ``name``; ValueError when it is not of the column's type."""
-    if text == "":
-        return None
-    if name in _STR_COLUMNS:
-        return text
-    if name in _INT_COLUMNS:
-        return int(text)
-    if name in COLUMNS:
-        return float(text)
-    try:  # a column this version does not write: kept as it is when it is not a number
-        return float(text)
-    except ValueError:
-        return text
-
-
-def _split_complete(data: bytes) -> tuple[bytes, bytes]:
-    """(complete lines, torn tail): a tail without its newline is a write cut short."""
-    cut = data.rfind(b"\n") + 1
-    return data[:cut], data[cut:]
-
-
-_FIX_LINE = (
-    " Fix: delete that line (its point is then recomputed on the next run), or give another"
-    " --out folder."
-)
-
-
-def _decode(data: bytes, source: Path) -> str:
-    try:
-        return data.decode("utf-8")
-    except UnicodeDecodeError as error:
-        line_no = data.count(b"\n", 0, error.start) + 1
-        raise StudyInputError(
-            f"{source}, line {line_no}: not UTF-8 text (byte {data[error.start]:#04x}); the"
-            f" file was damaged or written by another program.{_FIX_LINE}"
-        ) from None
-
-
-def _typed_row(header: list[str], cells: list[str], source: Path, line_no: int) -> dict:
-    if len(cells) != len(header):
-        raise StudyInputError(
-            f"{source}, line {line_no}: {len(cells)} fields where the header has"
-            f" {len(header)}; the file was edited or written by another program.{_FIX_LINE}"
-        )
-    row = {}
-    for name, cell in zip(header, cells, strict=True):
-        try:
-            row[name] = _parse(name, cell)
-        except ValueError:
-            kind = "an integer" if name in _INT_COLUMNS else "a number"
-            raise StudyInputError(
-                f"{source}, line {line_no}, column {name}: {cell[:40]!r} is not {kind}; the"
-                f" file was edited or written by another program.{_FIX_LINE}"
-            ) from None
-    return row
-
-
-def _parse_csv(data: bytes, source: Path) -> tuple[list[str], list[dict[str, Any]]]:
-    text = _decode(data, source)
-    reader = csv.reader(io.StringIO(text, newline=""), strict=True)
-    rows: list[dict[str, Any]] = []
-    try:
-        header = next(reader, [])
-        for cells in reader:
-            rows.append(_typed_row(header, cells, source, reader.line_num))
-    except csv.Error as error:
-        raise StudyInputError(
-            f"{source}, line {reader.line_num}: not a CSV row ({error}).{_FIX_LINE}"
-        ) from None
-    return header, rows
-
-
-def _header(complete: bytes, source: Path) -> list[str]:
-    """The header row of a results file's complete lines ([] if there is none)."""
-    first = complete.split(b"\n", 1)[0]
-    try:
-        return next(csv.reader([_decode(first, source)], strict=True), [])
-    except csv.Error:
-        return []
-
-
-def _whole_row(tail: bytes, header: list[str], source: Path) -> bool:
-    """Whether ``tail`` (the file's last line, without its newline) is a whole row: all its
-    fields, each of its column's type (a write cut short has fewer, or a cut number)."""
-    if not header:
-        return False
-    try:
-        rows = list(csv.reader(io.StringIO(tail.decode("utf-8"), newline=""), strict=True))
-        if len(rows) != 1:
-            return False
-        _typed_row(header, rows[0], source, 0)
-    except (UnicodeDecodeError, csv.Error, StudyInputError):
-        return False
-    return True
-
-
-def _results_file(path: Path) -> None:
-    """``path`` must be a regular file (a folder or a device named results.csv is refused)."""
-    if path.is_symlink() or (path.exists() and not path.is_file()):
-        raise StudyInputError(
-            f"{path} is not a regular file (a folder, a link or a device); a study writes its"
-            f" rows there. Fix: move it away, or give another --out folder."
-        )
-
-
-def read_results(results_csv: str | Path) -> list[dict[str, Any]]:
-    """The rows of a results.csv as typed dicts (None for empty cells), one per point.
-
-    A torn last line (a write cut off by a kill) is ignored, unless it is a whole row that
-    only lacks its newline; when a point has several rows (it failed, then was retried) the
-    last one is kept. A damaged file (a line of other fields, a cell not of its column's type,
-    bytes that are not UTF-8) raises :class:`StudyInputError` naming the file and the line.
-    """
-    path = Path(results_csv)
-    _results_file(path)
-    try:
-        data = path.read_bytes()
-    except OSError as error:
-        raise StudyInputError(f"{path}: cannot be read ({error.strerror or error})") from None
-    complete, torn = _split_complete(data)
-    if torn and _whole_row(torn, _header(complete, path), path):
-        complete += torn + b"\n"
-    header, rows = _parse_csv(complete, path)
-    if header and "point_id" not in header:
-        raise StudyInputError(
-            f"{path} is not the results of a study: its columns ({', '.join(header[:4])}"
-            f"{', …' if len(header) > 4 else ''}) lack point_id. Fix: give the --out folder of"
-            " a study."
-        )
-    latest: dict[str, dict[str, Any]] = {}
-    for row in rows:
-        latest.pop(row.get("point_id"), None)  # re-insert: the order is that of the last rows
-        latest[row.get("point_id")] = row
-    return list(latest.values())
-
-
-def _write_atomic(path: Path, data: bytes) -> None:
-    """A new temporary file (O_EXCL, never through a link) renamed onto ``path``."""
-    from align_ctrl.cli.common import write_atomic
-
-    write_atomic(path, data)
-
-
-class _ResultsFile:
-    """The append-only results.csv of one run (created with its header if missing)."""
-
-    def __init__(self, path: Path, echo: Callable[[str], None]) -> None:
-        self.path = path
-        header_line = _rows_to_bytes([list(COLUMNS)])
-        _results_file(path)
-        if not path.exists() or path.stat().st_size == 0:
-            _write_atomic(path, header_line)  # atomic: the header is never half there
-        data = path.read_bytes()
-        complete, torn = _split_complete(data)
-        if torn and _whole_row(torn, _header(complete, path), path):
-            # A whole row that only lacks its newline (the file was cut just before it, or
-            # edited by hand): it is kept, and its newline added before anything is appended.
-            with open(path, "ab") as handle:
-                handle.write(b"\n")
-                handle.flush()
-                os.fsync(handle.fileno())
-            complete, torn = complete + torn + b"\n", b""
-            echo(f"added the missing newline at the end of {path} (its last row is kept)")
-        if torn:
-            # The last chunk's write was cut off by a kill: those points were not recorded
-            # (the chunk is recomputed); everything before the tail is whole rows.
-            with open(path, "r+b") as handle:
-                handle.truncate(len(complete))
-                handle.flush()
-                os.fsync(handle.fileno())
-            echo(f"dropped a truncated last line of {path} ({len(torn)} bytes cut off by a kill)")
-        header, rows = _parse_csv(complete, path)
-        if not header:
-            _write_atomic(path, header_line)
-            header = list(COLUMNS)
-        if tuple(header) != COLUMNS:
-            raise StudyInputError(
-                f"{path} has other columns than this version writes ({len(header)} vs"
-                f" {len(COLUMNS)}). Fix: give another --out folder (the old results stay"
-                " readable by `align-ctrl study report`)."
-            )
-        latest = {row["point_id"]: row for row in rows}
-        self.done = {pid for pid, row in latest.items() if not row["error"]}
-        self.failed_before = {pid for pid, row in latest.items() if row["error"]}
-        self._handle = open(path, "ab")  # noqa: SIM115 (kept open for the whole run)
-
-    def append(self, rows: list[list[str]]) -> None:
-        # One write for the chunk, then onto the disk: a kill after this loses nothing.
-        self._handle.write(_rows_to_bytes(rows))
-        self._handle.flush()
-        os.fsync(self._handle.fileno())
-
-    def close(self) -> None:
-        self._handle.close()
-
-
-def _rows_to_bytes(rows: list[list[str]]) -> bytes:
-    buffer = io.StringIO()
-    csv.writer(buffer, lineterminator="\n").writerows(rows)
-    return buffer.getvalue().encode("utf-8")
-
-
-def _row(point: dict[str, Any], metrics: dict | None, error: str, wall: float, path: str) -> list:
-    values: dict[str, Any] = {name: point[name] for name in PARAMETER_NAMES}
-    values["point_id"] = point["point_id"]
-    if metrics is not None:
-        values.update({key: metrics[key] for key in METRIC_COLUMNS})
-        path = metrics.get("path") or path
-    values.update(path=path, wall_s=wall, error=error)
-    return [_cell(values.get(name)) for name in COLUMNS]
 
 
 # --------------------------------------------------------------------------- progress
@@ -581,6 +289,19 @@ def _completed(futures: list[Future], executor: Executor) -> Iterator[Future]:
         yield from as_completed(futures)
 
 
+def _distributed() -> Any:
+    """The optional ``distributed`` package (with its ``security`` module), or the fix."""
+    try:
+        import distributed
+        import distributed.security
+    except ImportError:
+        raise StudyInputError(
+            "a Dask scheduler needs the optional 'distributed' package. Fix:"
+            ' pip install "align-ctrl[study]" (or run on local processes: leave out --scheduler)'
+        ) from None
+    return distributed
+
+
 # The TLS files of a Dask scheduler, as the command line names them.
 TLS_FLAGS = {"ca_file": "--tls-ca-file", "cert": "--tls-cert", "key": "--tls-key"}
 
@@ -610,14 +331,7 @@ def dask_security(
                 f"{TLS_FLAGS[name]} {str(value)!r}: cannot be read ({error.strerror or error});"
                 " give the PEM file"
             ) from None
-    try:
-        from distributed.security import Security
-    except ImportError:
-        raise StudyInputError(
-            "a Dask scheduler needs the optional 'distributed' package. Fix:"
-            ' pip install "align-ctrl[study]" (or run on local processes: leave out --scheduler)'
-        ) from None
-    return Security(
+    return _distributed().security.Security(
         tls_ca_file=str(ca_file),
         tls_client_cert=str(cert),
         tls_client_key=str(key),
@@ -630,13 +344,7 @@ def _dask_executor(scheduler: Any, security: Any = None) -> Iterator[tuple[Execu
     """A Dask executor on ``scheduler``. Dask sends pickled code to its workers, so a
     scheduler must be on a trusted network, or reached over ``tls://`` with ``security``
     (:func:`dask_security`), which is then required."""
-    try:
-        import distributed
-    except ImportError:
-        raise StudyInputError(
-            "a Dask scheduler needs the optional 'distributed' package. Fix:"
-            ' pip install "align-ctrl[study]" (or run on local processes: leave out --scheduler)'
-        ) from None
+    distributed = _distributed()
     own_client = True
     if isinstance(scheduler, str):
         tls = scheduler.startswith("tls://")
@@ -681,6 +389,8 @@ def _dask_executor(scheduler: Any, security: Any = None) -> Iterator[tuple[Execu
 def open_executor(
     workers: int | None, scheduler: Any, chunks: int, security: Any = None
 ) -> Iterator[tuple[Executor, str]]:
+    """(executor, its name): Dask on ``scheduler``, this process (``workers`` = 0), or a pool
+    of ``workers`` spawned processes (default: one per CPU), at most one per chunk."""
     if scheduler is not None:
         with _dask_executor(scheduler, security) as pair:
             yield pair
@@ -697,165 +407,6 @@ def open_executor(
     context = multiprocessing.get_context("spawn")
     with ProcessPoolExecutor(max_workers=n, mp_context=context) as pool:
         yield pool, f"{n} local process{'es' if n > 1 else ''} (spawn)"
-
-
-# --------------------------------------------------------------------------- the study
-
-
-@contextlib.contextmanager
-def locked_output(out_dir: Path) -> Iterator[None]:
-    """One run at a time per folder: two would compute the same points twice."""
-    try:
-        import fcntl
-    except ImportError:  # not POSIX: no lock (documented limitation)
-        yield
-        return
-    try:
-        handle = open(out_dir / LOCK_NAME, "a+")  # noqa: SIM115 (closed below)
-    except OSError as error:
-        raise StudyInputError(
-            f"{out_dir / LOCK_NAME} cannot be opened ({error.strerror or error}); the folder"
-            " was changed by another program. Fix: give another --out folder."
-        ) from None
-    with handle:
-        try:
-            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            raise StudyInputError(
-                f"another `align-ctrl study` is writing to {out_dir}; wait for it to finish"
-                " (a killed run releases the folder at once), or give another --out folder"
-            ) from None
-        try:
-            yield
-        finally:
-            fcntl.flock(handle, fcntl.LOCK_UN)
-
-
-def _json_safe(value: Any) -> Any:
-    """``value`` with non-finite floats as strings ("inf"): study.json stays standard JSON."""
-    if isinstance(value, float) and not math.isfinite(value):
-        return repr(value)
-    if isinstance(value, list | tuple):
-        return [_json_safe(item) for item in value]
-    return value
-
-
-def base_changes(base: AlignConfig) -> dict[str, Any]:
-    """The keys (dotted) in which ``base`` differs from the embedded defaults, with their
-    values: how a study's base configuration is recorded and reported."""
-    from align_ctrl.config import load_config
-
-    defaults = dict(flatten(load_config().model_dump(mode="json")))
-    return {
-        key: _json_safe(value)
-        for key, value in flatten(base.model_dump(mode="json"))
-        if key not in defaults or defaults[key] != value
-    }
-
-
-def _base_difference(recorded: dict[str, Any], base: AlignConfig) -> str:
-    """Why a recorded study's base configuration is not ``base``, or "" if it is the same."""
-    old = recorded.get("base_config")
-    if not isinstance(old, dict) or old.get("digest") == config_digest(base):
-        return ""
-    before, now = old.get("changes", {}), base_changes(base)
-    keys = sorted(k for k in set(before) | set(now) if before.get(k) != now.get(k))
-    listed = ", ".join(keys[:6]) + (", …" if len(keys) > 6 else "")
-    return f" Its base configuration differs in {listed or 'the embedded defaults'}."
-
-
-def read_manifest(study_json: Path) -> dict[str, Any]:
-    """The study.json of a results folder; StudyInputError naming the file when it is not one
-    (a folder, not UTF-8, not JSON, no spec hash)."""
-    fix = " Fix: give another --out folder, or restore the file."
-    if study_json.is_symlink() or not study_json.is_file():
-        raise StudyInputError(f"{study_json} is not a regular file (a folder or a link).{fix}")
-    try:
-        recorded = json.loads(study_json.read_bytes().decode("utf-8"))
-    except (OSError, ValueError) as error:  # UnicodeDecodeError, JSONDecodeError
-        reason = error.strerror if isinstance(error, OSError) else str(error)[:120]
-        raise StudyInputError(
-            f"{study_json} is unreadable ({reason}); it was edited or cut short.{fix}"
-        ) from None
-    if not isinstance(recorded, dict) or not isinstance(recorded.get("spec_hash"), str):
-        raise StudyInputError(
-            f"{study_json} is not the manifest of a study (no spec_hash); it was edited or"
-            f" written by another program.{fix}"
-        )
-    return recorded
-
-
-# What a study leaves in its folder before study.json exists (a run killed while starting).
-_STARTING = {LOCK_NAME, BASE_CONFIG_NAME}
-
-
-def _foreign_entries(out_dir: Path, base_toml: bytes) -> list[str]:
-    """Entries of a folder without study.json that this study would not have written, sorted
-    (a base_config.toml counts as its own only with exactly this base's text)."""
-    names = []
-    for entry in out_dir.iterdir():
-        name = entry.name
-        if name == LOCK_NAME or (name.startswith(".") and ".tmp" in name):
-            continue  # the lock, or a temporary file of an interrupted atomic write
-        if name == BASE_CONFIG_NAME and entry.is_file() and not entry.is_symlink():
-            with contextlib.suppress(OSError):
-                if entry.read_bytes() == base_toml:
-                    continue
-        names.append(name)
-    return sorted(names)
-
-
-def _check_study_json(
-    out_dir: Path, spec: StudySpec, base: AlignConfig, digest: str, total: int
-) -> None:
-    study_json, results = out_dir / STUDY_NAME, out_dir / RESULTS_NAME
-    if study_json.exists() or study_json.is_symlink():
-        recorded = read_manifest(study_json)
-        old = recorded["spec_hash"]
-        if old != digest:
-            raise StudyInputError(
-                f"{out_dir} holds results of a different study ({recorded.get('name')!r},"
-                f" spec hash {old[:12]}; this one is {spec.study.name!r}, {digest[:12]}):"
-                " other points, path, turns or base configuration."
-                f"{_base_difference(recorded, base)} Fix: give another --out folder, or delete"
-                f" {out_dir} to start this study over."
-            )
-        return
-    if results.exists() or results.is_symlink():
-        raise StudyInputError(
-            f"{results} exists without {STUDY_NAME}, so it cannot be checked against this"
-            " study. Fix: give another --out folder."
-        )
-    base_toml = to_toml(base).encode("utf-8")
-    foreign = _foreign_entries(out_dir, base_toml)
-    if foreign:
-        listed = ", ".join(foreign[:4]) + (", …" if len(foreign) > 4 else "")
-        raise StudyInputError(
-            f"--out {str(out_dir)!r} is not a study folder (no {STUDY_NAME}) and holds other"
-            f" files ({listed}); a study writes summary.md, results.csv and more there and"
-            " would replace them. Fix: give a new or empty --out folder."
-        )
-    from align_ctrl import __version__
-
-    # The base configuration first: a folder with study.json always has its base beside it.
-    _write_atomic(out_dir / BASE_CONFIG_NAME, base_toml)
-    body = {
-        "format": 2,
-        "name": spec.study.name,
-        "spec_hash": digest,
-        "path": spec.study.path,
-        "turns": spec.study.turns,
-        "points": total,
-        "created": datetime.now(UTC).isoformat(timespec="seconds"),
-        "align_ctrl_version": __version__,
-        "spec": spec.model_dump(mode="json"),
-        "base_config": {
-            "digest": config_digest(base),
-            "file": BASE_CONFIG_NAME,
-            "changes": base_changes(base),  # from the embedded defaults
-        },
-    }
-    _write_atomic(study_json, (json.dumps(body, indent=2) + "\n").encode("utf-8"))
 
 
 def _chunks(items: list, size: int) -> list[list]:
@@ -934,8 +485,8 @@ def run_study(
             ) from None
     out_dir.mkdir(parents=True, exist_ok=True)  # only once the study can run at all
     with locked_output(out_dir):
-        _check_study_json(out_dir, spec, base, digest, len(points))
-        results = _ResultsFile(out_dir / RESULTS_NAME, say)
+        prepare_folder(out_dir, spec, base, digest, len(points))
+        results = ResultsFile(out_dir / RESULTS_NAME, say)
         try:
             todo = [p for p in points if p["point_id"] not in results.done]
             skipped = len(points) - len(todo)
@@ -949,9 +500,7 @@ def run_study(
                 for chunk in _chunks(points, spec.study.points_per_chunk)
             ]
             chunks = [chunk for chunk in chunks if chunk]
-            by_id = {p["point_id"]: p for p in todo}
             failures: list[str] = []
-            computed = 0
             executor_name = "none (nothing to do)"
             if chunks:
                 with open_executor(workers, scheduler, len(chunks), security) as (
@@ -967,26 +516,8 @@ def run_study(
                     bar = _Progress(
                         spec.study.name, len(points), skipped, progress, stream or sys.stderr
                     )
-                    futures = [
-                        executor.submit(_run_chunk, evaluate, spec.study.turns, base, chunk)
-                        for chunk in chunks
-                    ]
                     try:
-                        for future in _completed(futures, executor):
-                            rows = []
-                            for pid, metrics, error, wall in _result(future):
-                                rows.append(_row(by_id[pid], metrics, error, wall, spec.study.path))
-                                if error:
-                                    failures.append(f"{pid}: {error}")
-                            results.append(rows)
-                            computed += len(rows)
-                            bar.advance(len(rows))
-                    except BaseException:
-                        for future in futures:
-                            future.cancel()  # nothing new starts; finished rows are on disk
-                        if isinstance(executor, ProcessPoolExecutor):
-                            executor.shutdown(wait=False, cancel_futures=True)
-                        raise
+                        failures = _compute(executor, chunks, evaluate, spec, base, results, bar)
                     finally:
                         bar.close()
         finally:
@@ -996,12 +527,46 @@ def run_study(
         results_csv=out_dir / RESULTS_NAME,
         total=len(points),
         skipped=skipped,
-        computed=computed,
+        computed=len(todo),
         failed=len(failures),
         wall_s=time.monotonic() - started,
         executor=executor_name,
         failures=tuple(failures),
     )
+
+
+def _compute(
+    executor: Executor,
+    chunks: list[list[dict[str, Any]]],
+    evaluate: Evaluate,
+    spec: StudySpec,
+    base: AlignConfig,
+    results: ResultsFile,
+    bar: _Progress,
+) -> list[str]:
+    """Evaluate ``chunks`` on ``executor``, each finished chunk's rows appended to
+    ``results`` at once; returns the failures, "point_id: error"."""
+    by_id = {p["point_id"]: p for chunk in chunks for p in chunk}
+    futures = [
+        executor.submit(_run_chunk, evaluate, spec.study.turns, base, chunk) for chunk in chunks
+    ]
+    failures = []
+    try:
+        for future in _completed(futures, executor):
+            rows = []
+            for pid, metrics, error, wall in _result(future):
+                rows.append(result_row(by_id[pid], metrics, error, wall, spec.study.path))
+                if error:
+                    failures.append(f"{pid}: {error}")
+            results.append(rows)
+            bar.advance(len(rows))
+    except BaseException:
+        for future in futures:
+            future.cancel()  # nothing new starts; finished rows are on disk
+        if isinstance(executor, ProcessPoolExecutor):
+            executor.shutdown(wait=False, cancel_futures=True)
+        raise
+    return failures
 
 
 def _result(future: Future) -> list:

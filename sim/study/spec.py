@@ -95,25 +95,6 @@ MAX_POINTS = 1_000_000  # more than this is almost surely a typo in a grid
 MAX_POINT_TURNS = 1_000_000
 DEFAULT_CHUNK_SIZE = {"reduced": 100, "full": 1}
 
-# Physical domains of the numeric parameters (those not listed are any finite number).
-_POSITIVE = {
-    "tilt_gain_per_s",
-    "max_tilt_rate_deg_s",
-    "forgetting_time_s",
-    "admittance_filter_s",
-    "max_acceleration_rad_s2",
-    "max_jerk_rad_s3",
-    "k_factor",
-}
-_NON_NEGATIVE = {
-    "force_gain_m_per_Ns",
-    "ready_min_turns",
-    "admittance_gain",
-    "misalignment_deg",
-    "coulomb_Nm",
-    "seed",
-}
-
 
 def _suggest(name: str, known: tuple[str, ...]) -> str:
     close = difflib.get_close_matches(name, known, n=1)
@@ -137,15 +118,10 @@ def _check_value(table: str, name: str, value: Any) -> Any:
         return int(value)
     if not math.isfinite(value):
         raise ValueError(f"{where}: {value!r}: must be a finite number")
-    if name in _POSITIVE and not value > 0:
-        raise ValueError(f"{where}: {value!r}: must be > 0 ({_describe_parameter(name)})")
-    if name in _NON_NEGATIVE and value < 0:
-        raise ValueError(f"{where}: {value!r}: must be >= 0 ({_describe_parameter(name)})")
+    problem = PARAMETERS[name].low_problem(value)
+    if problem:
+        raise ValueError(f"{where}: {problem}")
     return float(value) + 0.0  # + 0.0: -0.0 → 0.0, so both hash alike
-
-
-def _describe_parameter(name: str) -> str:
-    return PARAMETERS[name].description
 
 
 def _check_names(table: str, names: list[str], allowed: tuple[str, ...]) -> None:
@@ -266,10 +242,9 @@ class RandomSection(_Strict):
             raise ValueError("random.controller: a controller is not a range; list it in [grid]")
         _check_names("random", list(value), tuple(GAINS))
         for name, rng in value.items():
-            if name in _POSITIVE and not rng.low > 0:
-                raise ValueError(f"random.{name}.low: must be > 0 ({_describe_parameter(name)})")
-            if name in _NON_NEGATIVE and rng.low < 0:
-                raise ValueError(f"random.{name}.low: must be >= 0 ({_describe_parameter(name)})")
+            problem = PARAMETERS[name].low_problem(rng.low)
+            if problem:
+                raise ValueError(f"random.{name}.low: {problem}")
         return value
 
 

@@ -38,14 +38,8 @@ import numpy as np
 
 from align_ctrl.cli.common import write_atomic
 from align_ctrl.config import AlignConfig
-from sim.study.runner import (
-    LOCK_NAME,
-    StudyInputError,
-    base_changes,
-    default_evaluate,
-    locked_output,
-    open_executor,
-)
+from sim.study.output import LOCK_NAME, StudyInputError, base_changes, locked_output
+from sim.study.runner import default_evaluate, open_executor
 from sim.study.spec import (
     StudySpec,
     base_config,

@@ -1,0 +1,482 @@
+"""The output folder of a study: its manifest, its base configuration and its results.
+
+* ``study.json`` — the study's name, its :func:`~sim.study.spec.spec_hash` (path, turns, the
+  base configuration's digest and the set of point ids), the validated spec and the keys in
+  which the base configuration differs from the embedded defaults. A rerun into the same
+  folder checks the hash and refuses results of a different study — also of the same study
+  file on another base configuration (another ``[study] config`` or ``--set``).
+* ``base_config.toml`` — the whole base configuration the points are overlays on, as a
+  configuration file (``align-ctrl config show --config OUT/base_config.toml``).
+* ``results.csv`` — one row per finished point, columns :data:`COLUMNS`: ``point_id``, every
+  parameter (:data:`~sim.study.spec.PARAMETER_NAMES`), the metrics (:data:`METRIC_COLUMNS`;
+  ``None`` is an empty cell), ``path``, ``wall_s`` (s of wall clock spent on the point: its
+  share of its chunk's evaluation) and ``error`` (empty, or the exception a point raised).
+
+Crash safety: the file is append-only. Each finished chunk's rows go out in one ``write``,
+then ``flush`` and ``os.fsync``, so a kill (or power loss) loses only the chunks in flight and
+can at worst leave one torn last line, which the next run drops (it is a chunk that had not
+been recorded). Rows already in the file are never rewritten; when a point has several rows
+(it failed, then was retried) the last one counts.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import csv
+import io
+import json
+import math
+import numbers
+import os
+from collections.abc import Callable, Iterator
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any
+
+from align_ctrl.cli.common import write_atomic
+from align_ctrl.config import AlignConfig, flatten, load_config
+from align_ctrl.config_toml import to_toml
+from sim.study.spec import PARAMETER_NAMES, StudySpec, config_digest
+
+__all__ = [
+    "BASE_CONFIG_NAME",
+    "COLUMNS",
+    "LOCK_NAME",
+    "METRIC_COLUMNS",
+    "RESULTS_NAME",
+    "STUDY_NAME",
+    "TIMING_COLUMNS",
+    "ResultsFile",
+    "StudyError",
+    "StudyInputError",
+    "base_changes",
+    "listed",
+    "locked_output",
+    "prepare_folder",
+    "read_manifest",
+    "read_results",
+    "result_row",
+]
+
+# The keys of align_ctrl.metrics.closed_loop_metrics, less "controller" (a parameter column)
+# and "wall_s" (the runner measures its own, below), plus the run's stop reason.
+METRIC_COLUMNS: tuple[str, ...] = (
+    "ticks",
+    "duration_s",
+    "real_time_factor",
+    "turns",
+    "misalignment_initial_deg",
+    "misalignment_final_deg",
+    "convergence_time_s",
+    "tilt_tolerance_deg",
+    "lateral_force_final_N",
+    "lateral_force_peak_N",
+    "peak_torque_Nm",
+    "torque_rms_first_half_turn_Nm",
+    "torque_rms_last_half_turn_Nm",
+    "settled_torque_Nm",
+    "joint_limit_violations",
+    "qp_failures",
+    "supervisor_stops",
+    "stop_reason",
+)
+COLUMNS: tuple[str, ...] = (
+    "point_id",
+    *PARAMETER_NAMES,
+    *METRIC_COLUMNS,
+    "path",
+    "wall_s",
+    "error",
+)
+TIMING_COLUMNS: tuple[str, ...] = ("wall_s", "real_time_factor")  # differ from run to run
+_STR_COLUMNS = {"point_id", "controller", "stop_reason", "path", "error"}
+_INT_COLUMNS = {"seed", "ticks", "joint_limit_violations", "qp_failures", "supervisor_stops"}
+
+RESULTS_NAME = "results.csv"
+STUDY_NAME = "study.json"
+BASE_CONFIG_NAME = "base_config.toml"
+LOCK_NAME = ".lock"
+
+
+def listed(items: list[str], most: int) -> str:
+    """The first ``most`` of ``items``, comma-separated, with "…" when there are more."""
+    return ", ".join(items[:most]) + (", …" if len(items) > most else "")
+
+
+class StudyError(RuntimeError):
+    """A study could not run to the end; the message says why and what to do."""
+
+
+class StudyInputError(StudyError):
+    """What was asked cannot be done: another study's folder, a missing optional package,
+    an unreachable scheduler; the message names the input and the fix."""
+
+
+# --------------------------------------------------------------------------- results.csv
+
+
+def _cell(value: Any) -> str:
+    """One CSV cell: exact float repr, plain ints, '' for None, one-line strings."""
+    if value is None:
+        return ""
+    if isinstance(value, str):
+        return value.replace("\r", " ").replace("\n", " ")  # "\n" only ever ends a row
+    if isinstance(value, bool) or type(value).__name__ == "bool_":
+        return str(int(value))
+    if isinstance(value, numbers.Integral):
+        return str(int(value))
+    if isinstance(value, numbers.Real):
+        return repr(float(value))  # numpy scalars too; repr round-trips exactly
+    return str(value).replace("\r", " ").replace("\n", " ")
+
+
+def _parse(name: str, text: str) -> Any:
+    """One cell of column ``name``; ValueError when it is not of the column's type."""
+    if text == "":
+        return None
+    if name in _STR_COLUMNS:
+        return text
+    if name in _INT_COLUMNS:
+        return int(text)
+    if name in COLUMNS:
+        return float(text)
+    try:  # a column this version does not write: kept as it is when it is not a number
+        return float(text)
+    except ValueError:
+        return text
+
+
+_FIX_LINE = (
+    " Fix: delete that line (its point is then recomputed on the next run), or give another"
+    " --out folder."
+)
+
+
+def _decode(data: bytes, source: Path) -> str:
+    try:
+        return data.decode("utf-8")
+    except UnicodeDecodeError as error:
+        line_no = data.count(b"\n", 0, error.start) + 1
+        raise StudyInputError(
+            f"{source}, line {line_no}: not UTF-8 text (byte {data[error.start]:#04x}); the"
+            f" file was damaged or written by another program.{_FIX_LINE}"
+        ) from None
+
+
+def _typed_row(header: list[str], cells: list[str], source: Path, line_no: int) -> dict:
+    if len(cells) != len(header):
+        raise StudyInputError(
+            f"{source}, line {line_no}: {len(cells)} fields where the header has"
+            f" {len(header)}; the file was edited or written by another program.{_FIX_LINE}"
+        )
+    row = {}
+    for name, cell in zip(header, cells, strict=True):
+        try:
+            row[name] = _parse(name, cell)
+        except ValueError:
+            kind = "an integer" if name in _INT_COLUMNS else "a number"
+            raise StudyInputError(
+                f"{source}, line {line_no}, column {name}: {cell[:40]!r} is not {kind}; the"
+                f" file was edited or written by another program.{_FIX_LINE}"
+            ) from None
+    return row
+
+
+def _parse_csv(data: bytes, source: Path) -> tuple[list[str], list[dict[str, Any]]]:
+    text = _decode(data, source)
+    reader = csv.reader(io.StringIO(text, newline=""), strict=True)
+    rows: list[dict[str, Any]] = []
+    try:
+        header = next(reader, [])
+        for cells in reader:
+            rows.append(_typed_row(header, cells, source, reader.line_num))
+    except csv.Error as error:
+        raise StudyInputError(
+            f"{source}, line {reader.line_num}: not a CSV row ({error}).{_FIX_LINE}"
+        ) from None
+    return header, rows
+
+
+def _split(data: bytes, source: Path) -> tuple[bytes, bytes, bool]:
+    """(complete lines, the last line when it lacks its newline, whether that line is a whole
+    row): a tail that is not a whole row (fewer fields, a cut number) is a write cut short."""
+    cut = data.rfind(b"\n") + 1
+    complete, tail = data[:cut], data[cut:]
+    if not tail:
+        return complete, tail, False
+    try:
+        first = complete.split(b"\n", 1)[0].decode("utf-8")
+        header = next(csv.reader([first], strict=True), [])
+        rows = list(csv.reader(io.StringIO(tail.decode("utf-8"), newline=""), strict=True))
+        if not header or len(rows) != 1:
+            return complete, tail, False
+        _typed_row(header, rows[0], source, 0)
+    except (UnicodeDecodeError, csv.Error, StudyInputError):
+        return complete, tail, False
+    return complete, tail, True
+
+
+def _results_file(path: Path) -> None:
+    """``path`` must be a regular file (a folder or a device named results.csv is refused)."""
+    if path.is_symlink() or (path.exists() and not path.is_file()):
+        raise StudyInputError(
+            f"{path} is not a regular file (a folder, a link or a device); a study writes its"
+            f" rows there. Fix: move it away, or give another --out folder."
+        )
+
+
+def read_results(results_csv: str | Path) -> list[dict[str, Any]]:
+    """The rows of a results.csv as typed dicts (None for empty cells), one per point.
+
+    A torn last line (a write cut off by a kill) is ignored, unless it is a whole row that
+    only lacks its newline; when a point has several rows (it failed, then was retried) the
+    last one is kept. A damaged file (a line of other fields, a cell not of its column's type,
+    bytes that are not UTF-8) raises :class:`StudyInputError` naming the file and the line.
+    """
+    path = Path(results_csv)
+    _results_file(path)
+    try:
+        data = path.read_bytes()
+    except OSError as error:
+        raise StudyInputError(f"{path}: cannot be read ({error.strerror or error})") from None
+    complete, torn, whole = _split(data, path)
+    if whole:
+        complete += torn + b"\n"
+    header, rows = _parse_csv(complete, path)
+    if header and "point_id" not in header:
+        raise StudyInputError(
+            f"{path} is not the results of a study: its columns ({listed(header, 4)}) lack"
+            " point_id. Fix: give the --out folder of a study."
+        )
+    latest: dict[str, dict[str, Any]] = {}
+    for row in rows:
+        latest.pop(row.get("point_id"), None)  # re-insert: the order is that of the last rows
+        latest[row.get("point_id")] = row
+    return list(latest.values())
+
+
+class ResultsFile:
+    """The append-only results.csv of one run (created with its header if missing)."""
+
+    def __init__(self, path: Path, echo: Callable[[str], None]) -> None:
+        self.path = path
+        header_line = _rows_to_bytes([list(COLUMNS)])
+        _results_file(path)
+        if not path.exists() or path.stat().st_size == 0:
+            write_atomic(path, header_line)  # atomic: the header is never half there
+        data = path.read_bytes()
+        complete, torn, whole = _split(data, path)
+        if whole:
+            # A whole row that only lacks its newline (the file was cut just before it, or
+            # edited by hand): it is kept, and its newline added before anything is appended.
+            with open(path, "ab") as handle:
+                _write_synced(handle, b"\n")
+            complete, torn = complete + torn + b"\n", b""
+            echo(f"added the missing newline at the end of {path} (its last row is kept)")
+        if torn:
+            # The last chunk's write was cut off by a kill: those points were not recorded
+            # (the chunk is recomputed); everything before the tail is whole rows.
+            with open(path, "r+b") as handle:
+                handle.truncate(len(complete))
+                _write_synced(handle, b"")
+            echo(f"dropped a truncated last line of {path} ({len(torn)} bytes cut off by a kill)")
+        header, rows = _parse_csv(complete, path)
+        if not header:
+            write_atomic(path, header_line)
+            header = list(COLUMNS)
+        if tuple(header) != COLUMNS:
+            raise StudyInputError(
+                f"{path} has other columns than this version writes ({len(header)} vs"
+                f" {len(COLUMNS)}). Fix: give another --out folder (the old results stay"
+                " readable by `align-ctrl study report`)."
+            )
+        latest = {row["point_id"]: row for row in rows}
+        self.done = {pid for pid, row in latest.items() if not row["error"]}
+        self.failed_before = {pid for pid, row in latest.items() if row["error"]}
+        self._handle = open(path, "ab")  # noqa: SIM115 (kept open for the whole run)
+
+    def append(self, rows: list[list[str]]) -> None:
+        # One write for the chunk, then onto the disk: a kill after this loses nothing.
+        _write_synced(self._handle, _rows_to_bytes(rows))
+
+    def close(self) -> None:
+        self._handle.close()
+
+
+def _write_synced(handle: Any, data: bytes) -> None:
+    handle.write(data)
+    handle.flush()
+    os.fsync(handle.fileno())
+
+
+def _rows_to_bytes(rows: list[list[str]]) -> bytes:
+    buffer = io.StringIO()
+    csv.writer(buffer, lineterminator="\n").writerows(rows)
+    return buffer.getvalue().encode("utf-8")
+
+
+def result_row(
+    point: dict[str, Any], metrics: dict | None, error: str, wall: float, path: str
+) -> list[str]:
+    """The CSV cells of ``point``'s row: its metrics (None: it raised ``error``), ``path``
+    unless the metrics name theirs, and its ``wall`` clock, s."""
+    values: dict[str, Any] = {name: point[name] for name in PARAMETER_NAMES}
+    values["point_id"] = point["point_id"]
+    if metrics is not None:
+        values.update({key: metrics[key] for key in METRIC_COLUMNS})
+        path = metrics.get("path") or path
+    values.update(path=path, wall_s=wall, error=error)
+    return [_cell(values.get(name)) for name in COLUMNS]
+
+
+# --------------------------------------------------------------------------- the folder
+
+
+@contextlib.contextmanager
+def locked_output(out_dir: Path) -> Iterator[None]:
+    """One run at a time per folder: two would compute the same points twice."""
+    try:
+        import fcntl
+    except ImportError:  # not POSIX: no lock (documented limitation)
+        yield
+        return
+    try:
+        handle = open(out_dir / LOCK_NAME, "a+")  # noqa: SIM115 (closed below)
+    except OSError as error:
+        raise StudyInputError(
+            f"{out_dir / LOCK_NAME} cannot be opened ({error.strerror or error}); the folder"
+            " was changed by another program. Fix: give another --out folder."
+        ) from None
+    with handle:
+        try:
+            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            raise StudyInputError(
+                f"another `align-ctrl study` is writing to {out_dir}; wait for it to finish"
+                " (a killed run releases the folder at once), or give another --out folder"
+            ) from None
+        try:
+            yield
+        finally:
+            fcntl.flock(handle, fcntl.LOCK_UN)
+
+
+def _json_safe(value: Any) -> Any:
+    """``value`` with non-finite floats as strings ("inf"): study.json stays standard JSON."""
+    if isinstance(value, float) and not math.isfinite(value):
+        return repr(value)
+    if isinstance(value, list | tuple):
+        return [_json_safe(item) for item in value]
+    return value
+
+
+def base_changes(base: AlignConfig) -> dict[str, Any]:
+    """The keys (dotted) in which ``base`` differs from the embedded defaults, with their
+    values: how a study's base configuration is recorded and reported."""
+    defaults = dict(flatten(load_config().model_dump(mode="json")))
+    return {
+        key: _json_safe(value)
+        for key, value in flatten(base.model_dump(mode="json"))
+        if key not in defaults or defaults[key] != value
+    }
+
+
+def _base_difference(recorded: dict[str, Any], base: AlignConfig) -> str:
+    """Why a recorded study's base configuration is not ``base``, or "" if it is the same."""
+    old = recorded.get("base_config")
+    if not isinstance(old, dict) or old.get("digest") == config_digest(base):
+        return ""
+    before, now = old.get("changes", {}), base_changes(base)
+    keys = sorted(k for k in set(before) | set(now) if before.get(k) != now.get(k))
+    return f" Its base configuration differs in {listed(keys, 6) or 'the embedded defaults'}."
+
+
+def read_manifest(study_json: Path) -> dict[str, Any]:
+    """The study.json of a results folder; StudyInputError naming the file when it is not one
+    (a folder, not UTF-8, not JSON, no spec hash)."""
+    fix = " Fix: give another --out folder, or restore the file."
+    if study_json.is_symlink() or not study_json.is_file():
+        raise StudyInputError(f"{study_json} is not a regular file (a folder or a link).{fix}")
+    try:
+        recorded = json.loads(study_json.read_bytes().decode("utf-8"))
+    except (OSError, ValueError) as error:  # UnicodeDecodeError, JSONDecodeError
+        reason = error.strerror if isinstance(error, OSError) else str(error)[:120]
+        raise StudyInputError(
+            f"{study_json} is unreadable ({reason}); it was edited or cut short.{fix}"
+        ) from None
+    if not isinstance(recorded, dict) or not isinstance(recorded.get("spec_hash"), str):
+        raise StudyInputError(
+            f"{study_json} is not the manifest of a study (no spec_hash); it was edited or"
+            f" written by another program.{fix}"
+        )
+    return recorded
+
+
+def _foreign_entries(out_dir: Path, base_toml: bytes) -> list[str]:
+    """Entries of a folder without study.json that this study would not have written, sorted
+    (a base_config.toml counts as its own only with exactly this base's text)."""
+    names = []
+    for entry in out_dir.iterdir():
+        name = entry.name
+        if name == LOCK_NAME or (name.startswith(".") and ".tmp" in name):
+            continue  # the lock, or a temporary file of an interrupted atomic write
+        if name == BASE_CONFIG_NAME and entry.is_file() and not entry.is_symlink():
+            with contextlib.suppress(OSError):
+                if entry.read_bytes() == base_toml:
+                    continue
+        names.append(name)
+    return sorted(names)
+
+
+def prepare_folder(
+    out_dir: Path, spec: StudySpec, base: AlignConfig, digest: str, total: int
+) -> None:
+    """Check that ``out_dir`` holds this study (spec hash ``digest``) or nothing of another;
+    a new folder gets the base configuration and the manifest of ``total`` points."""
+    study_json, results = out_dir / STUDY_NAME, out_dir / RESULTS_NAME
+    if study_json.exists() or study_json.is_symlink():
+        recorded = read_manifest(study_json)
+        old = recorded["spec_hash"]
+        if old != digest:
+            raise StudyInputError(
+                f"{out_dir} holds results of a different study ({recorded.get('name')!r},"
+                f" spec hash {old[:12]}; this one is {spec.study.name!r}, {digest[:12]}):"
+                " other points, path, turns or base configuration."
+                f"{_base_difference(recorded, base)} Fix: give another --out folder, or delete"
+                f" {out_dir} to start this study over."
+            )
+        return
+    if results.exists() or results.is_symlink():
+        raise StudyInputError(
+            f"{results} exists without {STUDY_NAME}, so it cannot be checked against this"
+            " study. Fix: give another --out folder."
+        )
+    base_toml = to_toml(base).encode("utf-8")
+    foreign = _foreign_entries(out_dir, base_toml)
+    if foreign:
+        raise StudyInputError(
+            f"--out {str(out_dir)!r} is not a study folder (no {STUDY_NAME}) and holds other"
+            f" files ({listed(foreign, 4)}); a study writes summary.md, results.csv and more"
+            " there and would replace them. Fix: give a new or empty --out folder."
+        )
+    from align_ctrl import __version__
+
+    # The base configuration first: a folder with study.json always has its base beside it.
+    write_atomic(out_dir / BASE_CONFIG_NAME, base_toml)
+    body = {
+        "format": 2,
+        "name": spec.study.name,
+        "spec_hash": digest,
+        "path": spec.study.path,
+        "turns": spec.study.turns,
+        "points": total,
+        "created": datetime.now(UTC).isoformat(timespec="seconds"),
+        "align_ctrl_version": __version__,
+        "spec": spec.model_dump(mode="json"),
+        "base_config": {
+            "digest": config_digest(base),
+            "file": BASE_CONFIG_NAME,
+            "changes": base_changes(base),  # from the embedded defaults
+        },
+    }
+    write_atomic(study_json, (json.dumps(body, indent=2) + "\n").encode("utf-8"))

@@ -224,7 +224,6 @@ OVERSIZED_MODULES: dict[str, int] = {
     "align_ctrl/ft_calibration.py": 1003,
     "align_ctrl/commissioning.py": 965,
     "sim/bench/estimator.py": 927,
-    "sim/study/reduced.py": 827,
     "sim/bench/envelope.py": 807,
     "sim/bench/closed_loop.py": 764,
     "align_ctrl/runlog.py": 768,

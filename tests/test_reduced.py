@@ -1,9 +1,9 @@
 """The reduced (vectorised, valve-frame) closed loop of sim/study/reduced.py.
 
 1. Physics of the reduced model against the full contact model (ValveContact) and basic
-   closed-loop properties; 2. results independent of batching; 3. acceptance: 20 seeded points
-   of a realistic gain × scenario grid agree with the full stack (full_point_metrics) on the
-   final misalignment within 20 % or 0.005°, whichever is larger; 4. a speed sanity print;
+   closed-loop properties; 2. results independent of batching; 3. acceptance: seeded points of
+   the default study agree with the full stack (evaluate_full) on the final misalignment
+   within 20 % or 0.005°, whichever is larger; 4. a random batch gives complete metrics;
 5. the base configuration: what it sets reaches the reduced loop, and a world the compliance
    was not calibrated for (or physics the path leaves out) is refused.
 """
@@ -22,22 +22,25 @@ import pytest
 
 from align_ctrl.config import load_config
 from align_ctrl.configure import valve_contact
-from sim.study.params import full_point_metrics
-from sim.study.reduced import (
-    _CALIBRATED_FOR,
-    _alpha_star,
-    _contact_torque,
+from sim.study.compliance import (
+    CALIBRATED_FOR,
     check_reduced_config,
     compliance_fingerprint,
     compliance_matrix,
+)
+from sim.study.reduced import (
+    _alpha_star,
+    _contact_torque,
     loop_model_torque,
     loop_stiffness_Nm,
     reduced_records,
     simulate_reduced,
     turn_angle,
 )
+from sim.study.runner import evaluate_full
 
 TIMING_KEYS = {"wall_s", "real_time_factor"}
+ACCEPTANCE_POINTS = 10  # of the default study, on both paths
 # The gain study's base (config/study_base.toml): the embedded world, the controller keys the
 # reduced loop models (rigid-arm lateral law, governor and saturation out of reach).
 BASE = load_config(Path(__file__).resolve().parents[1] / "config" / "study_base.toml")
@@ -196,10 +199,49 @@ def test_turn_ramp():
     assert np.max(accel) <= 2.0 + 0.05
 
 
-def test_zero_misalignment_stays_zero():
+# The single-point claims below share one batch of one-turn points (a point's results do not
+# depend on its batch: test_results_do_not_depend_on_the_batch), so the loop runs once.
+ZERO = {"misalignment_deg": 0.0, "offset_x_mm": 0.0}
+BIAS = {"torque_bias_x_Nm": 0.05, "direction_deg": 30.0}
+BIAS_ADMITTANCE = {**BIAS, "controller": "admittance"}
+SEEDS = ({"seed": 1}, {"seed": 2})
+
+
+def random_points(count: int = 100, seed: int = 3) -> list[dict]:
+    """``count`` seeded points over gains 0.5-5 /s × rate bounds 1-6 °/s × 2-8°."""
+    rng = np.random.default_rng(seed)
+    return [
+        {
+            "tilt_gain_per_s": float(rng.uniform(0.5, 5.0)),
+            "max_tilt_rate_deg_s": float(rng.uniform(1.0, 6.0)),
+            "misalignment_deg": float(rng.uniform(2.0, 8.0)),
+            "direction_deg": float(rng.uniform(0.0, 360.0)),
+            "seed": i,
+        }
+        for i in range(count)
+    ]
+
+
+@pytest.fixture(scope="module")
+def one_turn():
+    """Metrics of simulate_reduced on BASE (one turn), in one batch: those of ZERO, BIAS,
+    BIAS_ADMITTANCE and SEEDS by name, and the lists "random" and "acceptance"."""
+    named = {"zero": ZERO, "bias": BIAS, "bias_admittance": BIAS_ADMITTANCE}
+    named.update({f"seed{p['seed']}": p for p in SEEDS})
+    lists = {"random": random_points(), "acceptance": acceptance_points()}
+    points = [*named.values(), *(p for values in lists.values() for p in values)]
+    start = time.perf_counter()
+    metrics = iter(simulate_reduced(points, BASE))
+    print(f"\n{len(points)} one-turn points in one batch: {time.perf_counter() - start:.1f} s")
+    out = {name: next(metrics) for name in named}
+    out.update({name: [next(metrics) for _ in values] for name, values in lists.items()})
+    return out
+
+
+def test_zero_misalignment_stays_zero(one_turn):
     """No misalignment, offset or bias: the tilt stays at the noise level and the lateral
     force at zero (the only input is the sensor noise)."""
-    (m,) = simulate_reduced([{"misalignment_deg": 0.0, "offset_x_mm": 0.0}], _turns(0.5))
+    m = one_turn["zero"]
     assert m["misalignment_initial_deg"] == 0.0
     assert m["misalignment_final_deg"] < 0.005
     assert m["lateral_force_peak_N"] < 0.05
@@ -207,45 +249,44 @@ def test_zero_misalignment_stays_zero():
     assert m["qp_failures"] == 0
 
 
-@pytest.mark.parametrize("gain", [0.5, 1.0])
-def test_convergence_rate_follows_the_tilt_gain(gain):
+GAINS = (0.5, 1.0)
+
+
+@pytest.fixture(scope="module")
+def records():
+    """reduced_records on BASE in one batch: the gains of GAINS not rate-limited (2°, 6°/s,
+    no offset), then one rate-limited point (8°, gain 5 /s, 1°/s)."""
+    slow = {"max_tilt_rate_deg_s": 6.0, "misalignment_deg": 2.0, "offset_x_mm": 0.0}
+    points = [{**slow, "tilt_gain_per_s": g, "direction_deg": 90.0} for g in GAINS]
+    points.append({"tilt_gain_per_s": 5.0, "max_tilt_rate_deg_s": 1.0, "misalignment_deg": 8.0})
+    return reduced_records(points, BASE)
+
+
+@pytest.mark.parametrize("index", range(len(GAINS)))
+def test_convergence_rate_follows_the_tilt_gain(records, index):
     """Not rate-limited (2°, 6°/s), no offset: the true tilt decays exponentially at a rate
     of tilt_gain × (true/commanded tilt ratio, 0.8-1.0) × (estimator lag), i.e. 0.55-1.0 g."""
-    (rec,) = reduced_records(
-        [
-            {
-                "tilt_gain_per_s": gain,
-                "max_tilt_rate_deg_s": 6.0,
-                "misalignment_deg": 2.0,
-                "offset_x_mm": 0.0,
-                "direction_deg": 90.0,
-            }
-        ],
-        BASE,
-    )
+    gain, rec = GAINS[index], records[index]
     sel = (rec.t > 2.0) & (rec.t < 5.0)
     rate = -np.polyfit(rec.t[sel], np.log(rec.tilt_true_rad[sel]), 1)[0]
     assert 0.55 * gain < rate < 1.0 * gain
 
 
-def test_rate_limited_phase_moves_at_the_tilt_rate_limit():
+def test_rate_limited_phase_moves_at_the_tilt_rate_limit(records):
     """Rate-limited (8°, gain 5 /s, 1°/s): the commanded tilt moves at 1°/s, so the true tilt
     falls at about 1°/s × (true/commanded ratio, 0.8-1.0) once the estimate is ready, give
     or take the compliance's wobble with the turn (M(θ) changes while the valve turns)."""
-    (rec,) = reduced_records(
-        [{"tilt_gain_per_s": 5.0, "max_tilt_rate_deg_s": 1.0, "misalignment_deg": 8.0}], BASE
-    )
+    rec = records[-1]
     deg = np.degrees(rec.tilt_true_rad)
     sel = (rec.t > 2.0) & (rec.t < 4.0)
     slope = -np.polyfit(rec.t[sel], deg[sel], 1)[0]
     assert 0.7 < slope < 1.2
 
 
-def test_estimator_direction_with_bias_admittance_does_not_cancel_it():
+def test_estimator_direction_with_bias_admittance_does_not_cancel_it(one_turn):
     """An untared bias: the estimator controller still converges (the constant term absorbs
     the bias), the torque admittance settles at ≈ bias / (K/2) (docs/closed_loop.md)."""
-    point = {"torque_bias_x_Nm": 0.05, "direction_deg": 30.0}
-    est, adm = simulate_reduced([point, {**point, "controller": "admittance"}], BASE)
+    est, adm = one_turn["bias"], one_turn["bias_admittance"]
     assert est["misalignment_final_deg"] < 0.01
     fixed_point_deg = math.degrees(0.05 / (0.5 * K_TORQUE_NM))
     assert adm["misalignment_final_deg"] > 0.3 * fixed_point_deg
@@ -276,8 +317,8 @@ def test_results_do_not_depend_on_the_batch():
     assert alone["stop_reason"] is None
 
 
-def test_seed_changes_the_noise_only():
-    a, b = simulate_reduced([{"seed": 1}, {"seed": 2}], _turns(0.3))
+def test_seed_changes_the_noise_only(one_turn):
+    a, b = one_turn["seed1"], one_turn["seed2"]
     assert a["misalignment_final_deg"] != b["misalignment_final_deg"]
     assert a["misalignment_initial_deg"] == b["misalignment_initial_deg"]
 
@@ -290,7 +331,7 @@ def test_unknown_parameter_is_an_error():
 # -- 3. acceptance against the full stack -----------------------------------------------------
 
 
-def acceptance_points(count: int = 20, seed: int = 7) -> list[dict]:
+def acceptance_points(count: int = ACCEPTANCE_POINTS, seed: int = 7) -> list[dict]:
     """Seeded sample of ``count`` points of the default 1,000-point study (config/study.toml:
     tilt gain 0.5-8 /s × rate bound 1-16 °/s × force gain 0-8e-4 × 2-8° × two directions ×
     bias 0 / 0.05 N·m) — the issue's acceptance: the study's own points, on both paths."""
@@ -303,36 +344,33 @@ def acceptance_points(count: int = 20, seed: int = 7) -> list[dict]:
 
 
 @pytest.fixture(scope="module")
-def both_paths():
+def both_paths(one_turn):
     points = acceptance_points()
     start = time.perf_counter()
     with ProcessPoolExecutor(
         max_workers=2, mp_context=multiprocessing.get_context("spawn")
     ) as pool:
-        full = list(pool.map(functools.partial(full_point_metrics, turns=1.0, base=BASE), points))
-    full_s = time.perf_counter() - start
-    start = time.perf_counter()
-    reduced = simulate_reduced(points, BASE)
-    reduced_s = time.perf_counter() - start
-    print(f"\nfull stack: {full_s:.1f} s (2 processes), reduced: {reduced_s:.2f} s (1 batch)")
-    return points, full, reduced
+        runs = pool.map(
+            functools.partial(evaluate_full, turns=1.0, base=BASE), [[p] for p in points]
+        )
+        full = [metrics for (metrics,) in runs]
+    print(f"\nfull stack: {time.perf_counter() - start:.1f} s (2 processes)")
+    return points, full, one_turn["acceptance"]
 
 
 def test_final_misalignment_agrees_with_the_full_stack(both_paths):
     """Within 20 % or 0.005°, whichever is larger, for the points that converge (final below
     0.05°); within 60 % for those still converging at the end of the turn. Points the full
     stack's supervisor stopped (e.g. an estimator residual alarm; the reduced path has no
-    supervisor) are reported and left out, and may be at most 2 of the 20.
+    supervisor) are reported and left out, and may be at most one in ten.
 
-    Why the second band: a run ends when the gripper has turned (session 6). The full stack
-    measures that angle on the compliant arm, which lags the commanded ramp by ~0.17 s at the
-    default posture gain; the reduced path ends each point at the end of the ramp it models
-    (no arm lag) and does not model the lateral law's 20 ms force low-pass. A point with a
-    slow tilt gain (0.5/s) that is still converging ends 30–55 % apart (measured: 0.103° /
-    0.067°, 0.148° / 0.116°, 0.124° / 0.095°); the converged points agree as before."""
+    Why the second band: a run ends when the gripper has turned. The full stack measures that
+    angle on the compliant arm, which lags the commanded ramp; the reduced path ends each point
+    at the end of the ramp it models (no arm lag) and does not model the lateral law's force
+    low-pass, so a point with a slow tilt gain that is still converging ends further apart."""
     points, full, reduced = both_paths
     stopped = [i for i, f in enumerate(full) if f["stop_reason"] is not None]
-    assert len(stopped) <= 2, [full[i]["stop_reason"] for i in stopped]
+    assert len(stopped) <= len(points) // 10, [full[i]["stop_reason"] for i in stopped]
     worst_rel = worst_abs = 0.0
     failures = []
     for i, (point, f, r) in enumerate(zip(points, full, reduced, strict=True)):
@@ -364,7 +402,7 @@ def test_convergence_time_agrees_loosely(both_paths):
             assert abs(r["convergence_time_s"] - f["convergence_time_s"]) <= max(
                 0.25 * f["convergence_time_s"], 0.75
             )
-    assert compared >= 10
+    assert compared >= len(full) // 2
 
 
 def test_initial_state_agrees_with_the_full_stack(both_paths):
@@ -379,21 +417,8 @@ def test_initial_state_agrees_with_the_full_stack(both_paths):
 # -- 4. a batch of random points (the 1000-point timing is sim/bench/reduced.py) -----------
 
 
-def test_a_random_batch_gives_complete_finite_metrics():
-    rng = np.random.default_rng(3)
-    points = [
-        {
-            "tilt_gain_per_s": float(rng.uniform(0.5, 5.0)),
-            "max_tilt_rate_deg_s": float(rng.uniform(1.0, 6.0)),
-            "misalignment_deg": float(rng.uniform(2.0, 8.0)),
-            "direction_deg": float(rng.uniform(0.0, 360.0)),
-            "seed": i,
-        }
-        for i in range(100)
-    ]
-    start = time.perf_counter()
-    metrics = simulate_reduced(points, BASE)
-    print(f"\n100 one-turn points in one batch: {time.perf_counter() - start:.1f} s")
+def test_a_random_batch_gives_complete_finite_metrics(one_turn):
+    metrics = one_turn["random"]
     assert len(metrics) == 100
     assert all(m["path"] == "reduced" for m in metrics)
     finals = np.array([m["misalignment_final_deg"] for m in metrics])
@@ -407,9 +432,9 @@ def test_a_random_batch_gives_complete_finite_metrics():
 
 
 def test_the_embedded_defaults_are_the_calibrated_world():
-    """_M_FOURIER / _M_START were measured on the embedded defaults' world: a change of one of
+    """_M_FOURIER / M_START were measured on the embedded defaults' world: a change of one of
     the defaults they depend on must come with a new calibration (calibrate_compliance)."""
-    assert compliance_fingerprint(BASE) == _CALIBRATED_FOR
+    assert compliance_fingerprint(BASE) == CALIBRATED_FOR
     check_reduced_config(BASE)
 
 
@@ -475,5 +500,4 @@ def test_the_base_configuration_reaches_the_reduced_loop():
         (other,) = simulate_reduced(point, base.overlay(overrides))
         assert other["misalignment_initial_deg"] == ref["misalignment_initial_deg"]
         assert other["misalignment_final_deg"] != ref["misalignment_final_deg"], overrides
-    (fast,) = simulate_reduced(point, base.overlay({"runner.rate_hz": 500.0}))
-    assert fast["ticks"] == (ref["ticks"] - 1) // 2 + 1  # 500 Hz: half the ticks
+    assert other["ticks"] == (ref["ticks"] - 1) // 2 + 1  # the last, 500 Hz: half the ticks

@@ -117,7 +117,8 @@ def default_evaluate(path: str, base: AlignConfig | None = None) -> Evaluate:
     if path != "reduced":
         raise StudyInputError(f"unknown path {path!r}; use 'reduced' or 'full'")
     try:
-        from sim.study.reduced import check_reduced_config
+        from sim.study.compliance import check_reduced_config
+        from sim.study.reduced import simulate_reduced  # noqa: F401 (the path must import)
     except ImportError as error:
         raise StudyInputError(
             f"path = 'reduced' needs sim/study/reduced.py with simulate_reduced(points, base),"

@@ -1,0 +1,280 @@
+"""The arm's compliance M(θ) the reduced loop (:mod:`sim.study.reduced`) stands on.
+
+The true pose of the tool relative to the valve is ``x_true = M(θ) x_cmd`` (rows and columns
+the slopes n1, n2 and the lateral offset d1, d2, m), with a 4 × 4 ratio ``M(θ)`` that depends
+on the turn angle θ: the contact's stiff directions turn with the fingers, the arm's stay put,
+and the arm's posture moves a little with the turn, so M has harmonics of θ, not only of 2θ.
+The contact springs resist rotation about the axis across the finger line, not about the
+finger line; a commanded offset goes almost all into the arm (the joints are much softer than
+the two contact springs). At the plant's first solve the commanded pose jumps to the deflected
+one, ``x_cmd(0) = M_start x_geo``.
+
+``_M_FOURIER`` and ``M_START`` are calibrated data of one world: that of the embedded
+defaults, driven at the default turn rate with the default posture task. The keys they depend
+on (:data:`COMPLIANCE_KEYS`) are fingerprinted in :data:`CALIBRATED_FOR`, and
+:func:`check_reduced_config` refuses a configuration whose values differ, or whose physics the
+reduced loop leaves out. :func:`calibrate_compliance` re-derives them: it builds the world of a
+configuration (:func:`sim.world.build_world`) and drives it without a controller through one
+turn at the controller's turn rate, the joint references following a rigid-arm differential IK
+that keeps the commanded tool origin and axis fixed (plus the posture task of
+``[controller]``), for the 8 geometric set-ups ±tan 5° on n1, n2 and ±5 mm on d1, d2. Central
+differences give the columns of ``M(θ)`` (every 10th tick, after 0.1 s of settling), fitted by
+least squares with harmonics of θ up to 4; ``M_START`` is the same difference at the plant's
+first solve. How well it predicts the full stack: docs/study.md.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from align_ctrl.config import AlignConfig, load_config
+
+__all__ = [
+    "CALIBRATED_FOR",
+    "COMPLIANCE_KEYS",
+    "M_START",
+    "calibrate_compliance",
+    "check_reduced_config",
+    "compliance_fingerprint",
+    "compliance_matrix",
+]
+
+_HARMONICS = 4  # of θ in M(θ)
+
+# The configuration keys the calibrated compliance depends on: the arm and contact it was
+# measured on, and how calibrate_compliance drove them (turn rate, posture task).
+COMPLIANCE_KEYS: tuple[str, ...] = (
+    "world.engine",
+    "world.contact",
+    "world.joint_stiffness_Nm_per_deg",
+    "world.calibration",
+    "world.q_start_deg",
+    "world.tool_offset",
+    "world.newton_iterations",
+    "controller.turn_rate_rad_s",
+    "controller.posture_gain_per_s",
+    "controller.posture_joints",
+)
+
+# fmt: off
+# M(θ) = Σ_h _M_FOURIER[h] · basis_h(θ), basis = (1, cos θ, sin θ, …, cos 4θ, sin 4θ); rows and
+# columns (n1, n2, d1 [m], d2 [m]); from calibrate_compliance() (see the module docstring).
+_M_FOURIER = np.array(
+    [[[0.914655, -0.000802188, -1.76839, 0.0715401],
+      [-0.000735522, 0.896055, 0.016538, -1.85788],
+      [-0.00151135, 1.39392e-05, 0.00516671, -0.000249326],
+      [6.1301e-05, -0.00159377, -0.000253409, 0.0057192]],
+     [[0.000531805, 4.64299e-06, 0.000769349, -0.0117838],
+      [-0.000816566, 0.000188661, -0.0020995, 0.00268838],
+      [-2.8418e-06, -1.0466e-06, 2.25319e-06, 4.85322e-05],
+      [-1.62835e-05, -1.15016e-05, 4.85414e-05, 3.84045e-05]],
+     [[9.32236e-07, 0.000530075, -0.00102945, -0.0206611],
+      [0.000182875, -0.000615042, -0.00405777, 0.000198112],
+      [-1.30052e-06, -4.08413e-06, 1.59823e-08, 5.61796e-05],
+      [-1.17993e-05, -5.70464e-06, 5.61876e-05, 3.13726e-06]],
+     [[-0.086949, 0.000967446, 0.167438, -0.0117311],
+      [-0.00074705, 0.103836, 0.00263479, -0.214308],
+      [-0.00153527, -1.25571e-05, 0.00299398, -8.3325e-05],
+      [5.89199e-05, 0.0015771, -8.337e-05, -0.00328706]],
+     [[-0.000670806, -0.0842201, 0.000646682, 0.163454],
+      [-0.104969, -0.000708814, 0.200778, -0.00534552],
+      [1.78471e-05, -0.00150898, -6.23567e-05, 0.00319195],
+      [-0.00162937, 6.14508e-05, 0.00319184, -0.000276135]],
+     [[-5.85199e-05, 5.00375e-05, -0.000104785, -0.000637573],
+      [-8.92041e-05, 6.27367e-05, -0.00028808, -0.000835836],
+      [1.51056e-06, 1.25099e-06, -6.02034e-06, 8.8174e-06],
+      [-5.88628e-06, 5.27939e-06, 8.82188e-06, -2.18706e-05]],
+     [[6.65333e-05, 4.64773e-05, 0.00062558, -0.00758048],
+      [0.000416406, -0.000128063, -0.00276806, 0.00169697],
+      [-1.10202e-06, 5.68136e-07, 1.59982e-06, 4.36355e-05],
+      [-1.79215e-05, -4.35678e-06, 4.36471e-05, 6.39542e-06]],
+     [[-0.00163293, -0.000140305, 0.00188315, 0.000154684],
+      [8.47643e-06, 0.000320266, -7.67798e-06, -0.00249603],
+      [-2.37526e-05, -1.45062e-06, 2.84206e-05, 5.45891e-06],
+      [-2.2382e-06, 1.15608e-05, 5.44705e-06, -4.73954e-05]],
+     [[0.000188992, -0.000318809, -5.94073e-06, -0.00376139],
+      [-0.00127559, -3.22573e-05, -0.000238619, 0.000840087],
+      [1.60862e-06, -7.21836e-06, -6.55203e-06, 6.5825e-05],
+      [-3.85751e-05, -2.76672e-06, 6.62639e-05, -7.04167e-07]]]
+)
+M_START = np.array(
+    [[0.828504, 0.0, -1.58374, 0.00197537],
+     [0.00137904, 1, -0.000991879, -2.06928],
+     [-0.00309249, 0.0, 0.00838101, -2.59834e-05],
+     [3.71672e-06, 0.0, -2.60066e-05, 0.0023111]]
+)
+# fmt: on
+# compliance_fingerprint() of the configuration _M_FOURIER and M_START were calibrated on (the
+# embedded defaults): key -> digest of its value. Recalibrate and replace both together.
+CALIBRATED_FOR: dict[str, str] = {
+    "world.engine": "9d53f79e7113d46c",
+    "world.contact": "a53b97401b8bb496",
+    "world.joint_stiffness_Nm_per_deg": "d2cbad71ff333de6",
+    "world.calibration": "ddc33420d9f4bd2a",
+    "world.q_start_deg": "2fd32e64d92f57d5",
+    "world.tool_offset": "fd545ecd5464142d",
+    "world.newton_iterations": "6b86b273ff34fce1",
+    "controller.turn_rate_rad_s": "5e86a90eda5a4b2d",
+    "controller.posture_gain_per_s": "d2cbad71ff333de6",
+    "controller.posture_joints": "61362f7bc7c10e93",
+}
+
+
+def _value_at(data: dict[str, Any], key: str) -> Any:
+    for part in key.split("."):
+        data = data[part]
+    return data
+
+
+def _digest(value: Any) -> str:
+    text = json.dumps(value, sort_keys=True, separators=(",", ":"))
+    return hashlib.sha256(text.encode("utf-8")).hexdigest()[:16]
+
+
+def compliance_fingerprint(config: AlignConfig) -> dict[str, str]:
+    """Digest of each of :data:`COMPLIANCE_KEYS` in ``config``: equal to ``CALIBRATED_FOR``
+    when the calibrated compliance holds for its world."""
+    data = config.model_dump(mode="json")
+    return {key: _digest(_value_at(data, key)) for key in COMPLIANCE_KEYS}
+
+
+def _uncalibrated(config: AlignConfig) -> list[str]:
+    """The compliance keys in which ``config`` is not the calibrated world, each with its
+    value and (when the embedded defaults are still that world) the calibrated one."""
+    mine, defaults = compliance_fingerprint(config), load_config()
+    default_ok = compliance_fingerprint(defaults) == CALIBRATED_FOR
+    data, default_data = config.model_dump(mode="json"), defaults.model_dump(mode="json")
+    out = []
+    for key in COMPLIANCE_KEYS:
+        if mine[key] != CALIBRATED_FOR.get(key):
+            was = f" (calibrated: {_value_at(default_data, key)!r})" if default_ok else ""
+            out.append(f"{key} = {_value_at(data, key)!r}{was}")
+    return out
+
+
+def _unmodelled(config: AlignConfig) -> list[str]:
+    """What ``config`` asks of the physics that this module leaves out (it assumes none).
+
+    Known gap: the reduced loop models the controller with the rigid-arm lateral
+    law and without the torque governor or the sensor's saturation; it does not refuse the
+    embedded defaults for that yet. config/study_base.toml sets the keys where they match
+    (tests/test_reduced.py checks the agreement there); use path = "full" for the defaults."""
+    w, out = config.world, []
+    if any(w.sensor.mount_rpy_deg):
+        out.append(f"world.sensor.mount_rpy_deg = {list(w.sensor.mount_rpy_deg)} (a tilted sensor)")
+    if w.sensor.latency_s != 0.0:
+        out.append(f"world.sensor.latency_s = {w.sensor.latency_s} (sensor latency)")
+    if w.valve.viscous_Nms != 0.0:
+        out.append(f"world.valve.viscous_Nms = {w.valve.viscous_Nms} (viscous friction)")
+    if w.offset[2] != 0.0:
+        out.append(f"world.offset[2] = {w.offset[2]} (an offset along the valve axis)")
+    if config.robot.calibration != w.calibration or config.robot.tool_offset != w.tool_offset:
+        out.append(
+            "robot.calibration/tool_offset differ from the world's (a kinematic model error)"
+        )
+    if config.hardware.sensor_rpy_deg is not None:
+        out.append("hardware.sensor_rpy_deg is set (a believed sensor mounting)")
+    return out
+
+
+def check_reduced_config(config: AlignConfig) -> None:
+    """Raise ValueError, naming the keys and the fix, when the reduced loop cannot stand for
+    the full stack on ``config``: a world other than the one its compliance was calibrated
+    on, or physics it leaves out (the module docstring)."""
+    problems = []
+    uncalibrated = _uncalibrated(config)
+    if uncalibrated:
+        problems.append(
+            "its arm compliance M(θ) is calibrated for another world and drive: "
+            + "; ".join(uncalibrated)
+        )
+    unmodelled = _unmodelled(config)
+    if unmodelled:
+        problems.append("it does not model " + "; ".join(unmodelled))
+    if problems:
+        raise ValueError(
+            "the reduced path (sim/study/reduced.py) cannot simulate this configuration: "
+            + ". Also, ".join(problems)
+            + '. Fix: set path = "full" in [study] (the full stack simulates every key), or'
+            " keep those keys at their calibrated values."
+        )
+
+
+def _basis(theta: NDArray[np.float64], harmonics: int = _HARMONICS) -> NDArray[np.float64]:
+    """(…, 2H+1): 1, cos θ, sin θ, …, cos Hθ, sin Hθ."""
+    cols = [np.ones_like(theta)]
+    for h in range(1, harmonics + 1):
+        cols += [np.cos(h * theta), np.sin(h * theta)]
+    return np.stack(cols, axis=-1)
+
+
+def compliance_matrix(theta: NDArray[np.float64] | float) -> NDArray[np.float64]:
+    """M(θ): true (n1, n2, p1, p2) = M(θ) @ commanded (n1, n2, d1, d2); shape θ.shape + (4, 4)."""
+    return np.einsum("...h,hij->...ij", _basis(np.asarray(theta, dtype=float)), _M_FOURIER)
+
+
+def calibrate_compliance(config: AlignConfig, harmonics: int = _HARMONICS, every: int = 10):
+    """Re-derive ``(_M_FOURIER, M_START)`` for the world of ``config`` (see the module
+    docstring; the module's arrays are those of the embedded defaults). Returns arrays
+    of shapes (2H+1, 4, 4) and (4, 4). After recalibrating for a new default world, paste
+    them and :func:`compliance_fingerprint` of the configuration into this module."""
+    from sim.world import build_world
+
+    a = math.tan(math.radians(5.0))
+    b = 0.005
+    c = config.controller
+    dt = config.runner.dt
+    ticks = round(2.0 * math.pi / abs(c.turn_rate_rad_s) / dt)
+    # The QP's posture task: the joints it pulls, to the start posture, at its gain.
+    posture = c.posture_gain_per_s * np.array(c.posture_joints, dtype=float)
+
+    def run(x: tuple[float, float, float, float]) -> tuple[NDArray, NDArray]:
+        n_deg = math.degrees(math.atan(math.hypot(x[0], x[1])))
+        direction_deg = math.degrees(math.atan2(x[1], x[0]))
+        offset = [x[2], x[3], config.world.offset[2]]
+        world = build_world(
+            config.overlay(
+                {
+                    "world.misalignment_deg": n_deg,
+                    "world.misalignment_direction_deg": direction_deg,
+                    "world.offset": offset,
+                }
+            )
+        )
+        plant = world.plant
+        q_start = np.array(plant.settings.q_start)
+        q = q_start.copy()
+        out, times = [], []
+        for k in range(ticks + 1):
+            if k % every == 0:
+                tr = plant.truth()
+                out.append([*tr.n, *tr.offset_m[:2]])
+                times.append(k * dt)
+            pose, J = plant.robot.tool_pose_and_jacobian(q)
+            twist = np.concatenate([np.zeros(3), c.turn_rate_rad_s * pose.rotation[:, 2]])
+            J_pinv = np.linalg.pinv(J)
+            null = np.eye(7) - J_pinv @ J
+            q = q + dt * (J_pinv @ twist + null @ (posture * (q_start - q)))
+            plant.command(q)
+            world.step()
+        return np.array(times), np.array(out)
+
+    columns = []
+    for i, step in enumerate((a, a, b, b)):
+        e = np.zeros(4)
+        e[i] = step
+        t, plus = run(tuple(e))
+        _, minus = run(tuple(-e))
+        columns.append((plus - minus) / (2.0 * step))
+    M = np.stack(columns, axis=-1)  # (T, 4, 4)
+    theta = c.turn_rate_rad_s * t
+    keep = t >= 0.1
+    B = _basis(theta[keep], harmonics)
+    coeffs, *_ = np.linalg.lstsq(B, M[keep].reshape(int(keep.sum()), 16), rcond=None)
+    return coeffs.reshape(2 * harmonics + 1, 4, 4), M[0]

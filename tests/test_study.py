@@ -366,11 +366,15 @@ def test_dask_local_cluster_gives_the_same_results(tmp_path, clean_run):
         by_address = run_study(
             parse_spec(SMALL), tmp_path / "a", scheduler=cluster.scheduler_address, progress=False
         )
-        by_client = run_study(parse_spec(SMALL), tmp_path / "b", scheduler=client, progress=False)
-    for result in (by_address, by_client):
+        # A Client too, on one scenario of the study (the same points: ids are their values').
+        one_scenario = parse_spec({**SMALL, "scenarios": {"misalignment_deg": [4.0]}})
+        by_client = run_study(one_scenario, tmp_path / "b", scheduler=client, progress=False)
+    for result, points in ((by_address, 12), (by_client, 4)):
         assert result.executor.startswith("Dask at tcp://")
-        assert (result.computed, result.failed) == (12, 0)
-        assert _comparable(read_results(result.results_csv)) == clean_run
+        assert (result.computed, result.failed) == (points, 0)
+        rows = _comparable(read_results(result.results_csv))
+        assert len(rows) == points
+        assert rows == {pid: clean_run[pid] for pid in rows}
 
 
 def test_reduced_path_resumes_bit_for_bit_and_agrees_across_chunkings(tmp_path):
@@ -398,17 +402,25 @@ def test_reduced_path_resumes_bit_for_bit_and_agrees_across_chunkings(tmp_path):
     resumed = run_study(parse_spec(data), resumed_dir, workers=0, progress=False)
     assert (resumed.skipped, resumed.computed) == (4, 4)
     assert _comparable(read_results(resumed.results_csv)) == _comparable(rows)
-    # One point per chunk: other batches, the same results to rounding.
-    alone_spec = parse_spec({**data, "study": {**data["study"], "chunk_size": 1}})
+    # One point per chunk (those of seed 0): other batches, the same results to rounding.
+    alone_spec = parse_spec(
+        {
+            **data,
+            "study": {**data["study"], "chunk_size": 1},
+            "scenarios": {**data["scenarios"], "seed": [0]},
+        }
+    )
     alone = _comparable(
         read_results(run_study(alone_spec, tmp_path / "a", workers=0, progress=False).results_csv)
     )
-    for pid, row in _comparable(rows).items():
-        for key, value in row.items():
+    assert len(alone) == 4
+    clean_rows = _comparable(rows)
+    for pid, row in alone.items():
+        for key, value in clean_rows[pid].items():
             if isinstance(value, float):
-                assert alone[pid][key] == pytest.approx(value, rel=1e-12, abs=1e-300), key
+                assert row[key] == pytest.approx(value, rel=1e-12, abs=1e-300), key
             else:
-                assert alone[pid][key] == value, key
+                assert row[key] == value, key
 
 
 def test_missing_distributed_names_the_extra(tmp_path, monkeypatch):

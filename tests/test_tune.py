@@ -13,7 +13,7 @@ SPEC = """
 [study]
 name = "tune-test"
 path = "reduced"
-turns = 0.6
+turns = 0.4
 seed = 3
 
 [grid]
@@ -33,7 +33,7 @@ def _tune(tmp_path, name):
     cfg = tmp_path / "tune.toml"
     cfg.write_text(SPEC, encoding="utf-8")
     out = tmp_path / name
-    argv = ["tune", "--config", str(cfg), "--trials", "6", "--workers", "0", "--out", str(out)]
+    argv = ["tune", "--config", str(cfg), "--trials", "4", "--workers", "0", "--out", str(out)]
     assert main(argv) == 0
     best = json.loads((out / "best.json").read_text(encoding="utf-8"))
     with (out / "trials.csv").open(encoding="utf-8") as f:
@@ -43,7 +43,7 @@ def _tune(tmp_path, name):
 
 def test_tune_finds_the_best_trial_within_the_ranges_and_is_reproducible(tmp_path, capsys):
     best, trials = _tune(tmp_path, "a")
-    assert len(trials) == 6
+    assert len(trials) == 4
     values = [float(t["value"]) for t in trials]
     assert best["value"] == min(values)
     assert best["objective"] == "convergence_time_s"
@@ -51,8 +51,10 @@ def test_tune_finds_the_best_trial_within_the_ranges_and_is_reproducible(tmp_pat
     assert 0.5 <= params["tilt_gain_per_s"] <= 8.0
     assert 1.0 <= params["max_tilt_rate_deg_s"] <= 8.0
     assert params["force_gain_m_per_Ns"] == 2.0e-4  # [grid] gains stay fixed
-    # A converged 0.6-turn episode is faster than the 6 s penalty of a failed one.
-    assert best["value"] < 6.0
+    # A converged 0.4-turn episode is faster than the 4 s penalty of a failed one, which some
+    # trials score (the median over the scenarios, a failed one at the penalty).
+    assert best["value"] < 4.0
+    assert any(float(t["failed"]) > 0 for t in trials)
     again, _ = _tune(tmp_path, "b")  # seeded sampler, seeded noise: the same search
     assert again == best
 

@@ -110,12 +110,13 @@ def add_base_set_argument(parser) -> None:
 
 
 def _describe_base(spec, args: argparse.Namespace, changed: dict) -> str:
+    from sim.study.output import listed
+
     source = spec.study.config or "the embedded defaults"
     if args.overrides:
         source += f" with {len(args.overrides)} --set"
     keys = sorted(changed)
-    listed = ", ".join(keys[:8]) + (", …" if len(keys) > 8 else "")
-    differs = f"; differs from the embedded defaults in {listed}" if keys else ""
+    differs = f"; differs from the embedded defaults in {listed(keys, 8)}" if keys else ""
     return f"base configuration: {source}{differs}"
 
 

@@ -38,7 +38,7 @@ import numpy as np
 
 from align_ctrl.cli.common import write_atomic
 from align_ctrl.config import AlignConfig
-from sim.study.output import LOCK_NAME, StudyInputError, base_changes, locked_output
+from sim.study.output import LOCK_NAME, StudyInputError, base_changes, listed, locked_output
 from sim.study.runner import default_evaluate, open_executor
 from sim.study.spec import (
     StudySpec,
@@ -78,8 +78,17 @@ def trial_value(results: list[dict[str, Any]], objective: str, penalty: float) -
     return float(np.median(values))
 
 
-def _evaluate_trial(evaluate, points, turns, base):
-    return evaluate(points, turns, base)
+def _fixed_gains(spec: StudySpec) -> dict[str, Any]:
+    """The [grid] gains, one value each: tune keeps them fixed."""
+    fixed = {}
+    for name, values in spec.grid.items():
+        if len(values) != 1:
+            raise StudyInputError(
+                f"grid.{name}: tune keeps [grid] gains fixed; give one value, or move it to"
+                " [random] as a range"
+            )
+        fixed[name] = values[0]
+    return fixed
 
 
 def _tuning_key(spec: StudySpec, objective: str, penalty: float, fixed: dict, base) -> str:
@@ -116,11 +125,10 @@ def _check_folder(out: Path) -> None:
         e.name for e in out.iterdir() if e.name != LOCK_NAME and not e.name.startswith(".")
     )
     if foreign:
-        listed = ", ".join(foreign[:4]) + (", …" if len(foreign) > 4 else "")
         raise StudyInputError(
             f"--out {str(out)!r} is not a tuning folder (no {JOURNAL_NAME}) and holds other"
-            f" files ({listed}); tune would replace {TRIALS_NAME} and {BEST_NAME}. Fix: give a"
-            " new or empty --out folder."
+            f" files ({listed(foreign, 4)}); tune would replace {TRIALS_NAME} and {BEST_NAME}."
+            " Fix: give a new or empty --out folder."
         )
 
 
@@ -174,14 +182,7 @@ def tune(
             "tune searches the [random] ranges of the study file; add e.g. [random] n = 1 and"
             " tilt_gain_per_s = {low = 0.5, high = 8, log = true}"
         )
-    fixed = {}
-    for name, values in spec.grid.items():
-        if len(values) != 1:
-            raise StudyInputError(
-                f"grid.{name}: tune keeps [grid] gains fixed; give one value, or move it to"
-                " [random] as a range"
-            )
-        fixed[name] = values[0]
+    fixed = _fixed_gains(spec)
     base = base_config(spec) if base is None else base
     check_values(spec, base)
     seed = study_seed(spec, base)
@@ -230,7 +231,7 @@ def tune(
                     points = [
                         {**fixed, **gains, **s, "seed": s.get("seed", seed)} for s in scenarios
                     ]
-                    futures.append(executor.submit(_evaluate_trial, evaluate, points, turns, base))
+                    futures.append(executor.submit(evaluate, points, turns, base))
                 for trial, future in zip(batch, futures, strict=True):
                     results = future.result()
                     value = trial_value(results, objective, penalty)

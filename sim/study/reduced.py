@@ -358,20 +358,7 @@ class _Estimator:
         p[:, 0] += p[:, 2] * dn[:, 0]
         p[:, 1] += p[:, 2] * dn[:, 1]
         self.n_ref = self.n_filt.copy()
-        self.p, cov_n = _refit(
-            p,
-            self.lam,
-            self.eta,
-            self.yy,
-            self.weight,
-            self.count,
-            self.dn_square_sum,
-            self.prior_mean,
-            self.prior_std,
-            self.gate,
-            self.K0,
-            self.settings,
-        )
+        cov_n = self._fit()
         n0 = self.p[:, :2] / self.p[:, 2:3]
         turns_seen = (self.theta_max - self.theta_min) / (2.0 * math.pi)
         norm = np.hypot(n0[:, 0], n0[:, 1])
@@ -381,6 +368,61 @@ class _Estimator:
         ok &= np.sqrt(var) / np.maximum(norm, 1e-300) < self.settings.ready_direction_std_rad
         self.ready |= ok
         self.n_hat_ref = n0 - self.n_ref
+
+    def _fit(self) -> NDArray:
+        """One batched refit of p = (m1, m2, K, b_x, b_y) to the statistics with the loop's
+        estimator settings; returns the 2 × 2 covariance of n0 = m/K per point."""
+        p, lam, eta, es = self.p, self.lam, self.eta, self.settings
+        P = p.shape[0]
+        nb = 9
+        # Noise from the free fit (model-free), as the full estimator.
+        dof = 2.0 * self.weight - 2.0 * nb
+        noise = np.full(P, es.torque_noise_Nm)
+        enough = dof > 20
+        if np.any(enough):
+            ridge = 1e-12 * np.maximum(np.trace(lam, axis1=1, axis2=2), 1.0)
+            free = np.linalg.solve(lam + ridge[:, None, None] * np.eye(nb), eta)
+            ssr = np.maximum(self.yy - np.sum(free * eta, axis=(1, 2)), 0.0)
+            fitted = np.maximum(np.sqrt(ssr / np.maximum(dof, 1.0)), 1e-9)
+            noise = np.where(enough, fitted, noise)
+        # Objective Σ_axes (cᵀΛc − 2 cᵀη)/σ² + |(p − μ)/s|² with c = A p.
+        A = _A  # (9, 2, 5)
+        normal = np.einsum("bap,kbj,jaq->kpq", A, lam, A) / noise[:, None, None] ** 2
+        rhs = np.einsum("bap,kba->kp", A, eta) / noise[:, None] ** 2
+        normal = normal + np.eye(5) / self.prior_std[:, :, None] ** 2 * np.eye(5)
+        rhs = rhs + self.prior_mean / self.prior_std**2
+        learning = np.sqrt(self.dn_square_sum / self.count) > self.gate
+        # Not learning K: K stays at its current value (its only information is its prior).
+        fixed = ~learning
+        if np.any(fixed):
+            K_now = p[:, 2]
+            coupling = normal[:, :, 2] * K_now[:, None]
+            rhs = np.where(fixed[:, None], rhs - coupling, rhs)
+            nf = normal.copy()
+            nf[:, 2, :] = 0.0
+            nf[:, :, 2] = 0.0
+            nf[:, 2, 2] = 1.0
+            normal = np.where(fixed[:, None, None], nf, normal)
+            rhs[:, 2] = np.where(fixed, K_now, rhs[:, 2])
+        target = np.linalg.solve(normal, rhs[:, :, None])[:, :, 0]
+        for _ in range(int(es.gauss_newton_iterations)):
+            step = target - p
+            shrink = np.maximum.reduce(
+                [
+                    np.hypot(step[:, 0], step[:, 1]) / (0.02 * p[:, 2]),
+                    np.abs(step[:, 2]) / (0.2 * p[:, 2]),
+                    np.ones(P),
+                ]
+            )
+            p = p + step / shrink[:, None]
+            p[:, 2] = np.maximum(p[:, 2], 0.1 * self.K0)
+        cov = np.linalg.inv(normal)
+        K = p[:, 2]
+        J = np.zeros((P, 2, 3))
+        J[:, 0, 0] = J[:, 1, 1] = 1.0 / K
+        J[:, :, 2] = -p[:, :2] / K[:, None] ** 2
+        self.p = p
+        return J @ cov[:, :3, :3] @ J.transpose(0, 2, 1)
 
 
 class _Controller:
@@ -508,58 +550,3 @@ def reduced_records(
             )
         )
     return records
-
-
-def _refit(p, lam, eta, yy, weight, count, dn_square_sum, prior_mean, prior_std, gate, K0, es):
-    """One batched refit of p = (m1, m2, K, b_x, b_y) to the statistics with the loop's
-    estimator settings ``es``; returns p and the 2 × 2 covariance of n0 = m/K per point."""
-    P = p.shape[0]
-    nb = 9
-    # Noise from the free fit (model-free), as the full estimator.
-    dof = 2.0 * weight - 2.0 * nb
-    noise = np.full(P, es.torque_noise_Nm)
-    enough = dof > 20
-    if np.any(enough):
-        ridge = 1e-12 * np.maximum(np.trace(lam, axis1=1, axis2=2), 1.0)
-        free = np.linalg.solve(lam + ridge[:, None, None] * np.eye(nb), eta)
-        ssr = np.maximum(yy - np.sum(free * eta, axis=(1, 2)), 0.0)
-        fitted = np.maximum(np.sqrt(ssr / np.maximum(dof, 1.0)), 1e-9)
-        noise = np.where(enough, fitted, noise)
-    # Objective Σ_axes (cᵀΛc − 2 cᵀη)/σ² + |(p − μ)/s|² with c = A p.
-    A = _A  # (9, 2, 5)
-    normal = np.einsum("bap,kbj,jaq->kpq", A, lam, A) / noise[:, None, None] ** 2
-    rhs = np.einsum("bap,kba->kp", A, eta) / noise[:, None] ** 2
-    normal = normal + np.eye(5) / prior_std[:, :, None] ** 2 * np.eye(5)
-    rhs = rhs + prior_mean / prior_std**2
-    learning = np.sqrt(dn_square_sum / count) > gate
-    # Not learning K: K stays at its current value (its only information is its prior).
-    fixed = ~learning
-    if np.any(fixed):
-        K_now = p[:, 2]
-        coupling = normal[:, :, 2] * K_now[:, None]
-        rhs = np.where(fixed[:, None], rhs - coupling, rhs)
-        nf = normal.copy()
-        nf[:, 2, :] = 0.0
-        nf[:, :, 2] = 0.0
-        nf[:, 2, 2] = 1.0
-        normal = np.where(fixed[:, None, None], nf, normal)
-        rhs[:, 2] = np.where(fixed, K_now, rhs[:, 2])
-    target = np.linalg.solve(normal, rhs[:, :, None])[:, :, 0]
-    for _ in range(int(es.gauss_newton_iterations)):
-        step = target - p
-        shrink = np.maximum.reduce(
-            [
-                np.hypot(step[:, 0], step[:, 1]) / (0.02 * p[:, 2]),
-                np.abs(step[:, 2]) / (0.2 * p[:, 2]),
-                np.ones(P),
-            ]
-        )
-        p = p + step / shrink[:, None]
-        p[:, 2] = np.maximum(p[:, 2], 0.1 * K0)
-    cov = np.linalg.inv(normal)
-    K = p[:, 2]
-    J = np.zeros((P, 2, 3))
-    J[:, 0, 0] = J[:, 1, 1] = 1.0 / K
-    J[:, :, 2] = -p[:, :2] / K[:, None] ** 2
-    cov_n = J @ cov[:, :3, :3] @ J.transpose(0, 2, 1)
-    return p, cov_n

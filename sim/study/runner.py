@@ -403,8 +403,8 @@ def open_executor(
     # spawn, not fork: the parent may already hold threads (BLAS/OSQP pools, a Dask client,
     # the progress output) and forking a threaded process can deadlock a child on a lock that
     # was held at the fork; spawn also behaves the same on Linux, macOS and Windows and does
-    # not change with Python 3.14's new default. Its cost, importing numpy/pinocchio once per
-    # worker (~1-2 s), is paid once per study.
+    # not change with Python 3.14's new default. Its cost, the imports of each worker, is paid
+    # once per study.
     context = multiprocessing.get_context("spawn")
     with ProcessPoolExecutor(max_workers=n, mp_context=context) as pool:
         yield pool, f"{n} local process{'es' if n > 1 else ''} (spawn)"

@@ -89,9 +89,7 @@ SCENARIO_NAMES: tuple[str, ...] = tuple(SCENARIO)
 # Column order of the parameters everywhere (CSV, reports): controller, gains, scenario.
 PARAMETER_NAMES: tuple[str, ...] = (*GAIN_NAMES, *SCENARIO_NAMES)
 MAX_POINTS = 1_000_000  # more than this is almost surely a typo in a grid
-# Simulated valve turns of a whole study (points × turns per episode): 1e6 one-turn points is
-# about 6 h on the reduced path of a 2-core machine (and months on the full path); more is
-# a typo, not a study.
+# Simulated valve turns of a whole study (points × turns per episode): more is a typo.
 MAX_POINT_TURNS = 1_000_000
 DEFAULT_CHUNK_SIZE = {"reduced": 100, "full": 1}
 

@@ -1,11 +1,11 @@
-"""Gain studies (issue 7): spec validation, point ids, kill-and-resume, Dask, the report, CLI.
+"""Gain studies: spec validation, point ids, kill-and-resume, Dask, the report, CLI.
 
-The infrastructure runs on the full-stack path with tiny episodes (turns = 0.02, ~0.1 s per
-point). Points are overlays on a base configuration (the embedded defaults unless a study
-names another); tests at the end check that the base reaches the points, their ids and the
-guard of a results folder. The kill test runs a small driver in a subprocess whose evaluate
-function records each point it starts (the documented ``evaluate`` hook around the real
-full-path evaluation), so the test can tell which points each run computed.
+The infrastructure runs on the full-stack path with tiny episodes (turns = 0.02). Points are
+overlays on a base configuration (the embedded defaults unless a study names another); tests
+at the end check that the base reaches the points, their ids and the guard of a results
+folder. The kill test runs a small driver in a subprocess whose evaluate function records
+each point it starts (the documented ``evaluate`` hook around the real full-path
+evaluation), so the test can tell which points each run computed.
 """
 
 from __future__ import annotations

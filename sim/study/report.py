@@ -300,6 +300,102 @@ def _draw_effects(rows: list[dict[str, Any]], gains: list[str], path: Path) -> N
     fig.savefig(path, dpi=110)
 
 
+def _best_gains(
+    tier: list[GainSet], shown: Sequence[str], out_dir: Path, written: list[Path]
+) -> list[str]:
+    """The summary's best gains per objective among ``tier``; writes best_gains.csv."""
+    share = tier[0].share_good
+    md = [
+        "## Best gains per objective",
+        "",
+        f"Among the {len(tier)} gain set(s) with the highest share of good points"
+        f" ({100 * share:.0f} % of their scenarios); value = median over those scenarios,"
+        " worst = maximum.",
+        "",
+        "| objective | gains | median | worst | good / points |",
+        "| --- | --- | --- | --- | --- |",
+    ]
+    best_rows = []
+    for title, metric, unit in OBJECTIVES:
+        scored = [s for s in tier if s.median(metric) is not None]
+        if not scored:
+            md.append(f"| {title} | n/a | n/a | n/a | |")
+            continue
+        best = min(scored, key=lambda s: s.median(metric))
+        med, worst = best.median(metric), best.worst(metric)
+        md.append(
+            f"| {title} | {_gains_text(best.gains, shown)} | {_fmt(med)} {unit} |"
+            f" {_fmt(worst)} {unit} | {len(best.good)} / {len(best.rows)} |"
+        )
+        best_rows.append(
+            [title, metric, med, worst, len(best.good), len(best.rows)]
+            + [best.gains[g] for g in GAIN_NAMES]
+        )
+    path = out_dir / "best_gains.csv"
+    header = ["objective", "metric", "median", "worst", "good", "points", *GAIN_NAMES]
+    _write_csv(path, header, best_rows)
+    written.append(path)
+    return md
+
+
+def _front(
+    tier: list[GainSet],
+    front_of: tuple[str, str, str],
+    shown: Sequence[str],
+    name: str,
+    out_dir: Path,
+    written: list[Path],
+) -> list[str]:
+    """The summary's Pareto front of one of :data:`FRONTS` over the tier's gain sets that
+    have both medians; writes its CSV and figure.
+
+    Convergence time against the peak torque (in the valve-turning set-up the peak is the
+    grasp transient, before the controller acts, so it hardly depends on the gains) and
+    against the torque RMS over the first half turn (the torque the correction lets the
+    valve see while it converges: the trade-off the gains do move)."""
+    metric, label, stem = front_of
+    candidates = [
+        s
+        for s in tier
+        if s.median("convergence_time_s") is not None and s.median(metric) is not None
+    ]
+    coords = [(s.median("convergence_time_s"), s.median(metric)) for s in candidates]
+    front = pareto_front(coords)
+    path = out_dir / f"{stem}.csv"
+    _write_csv(
+        path,
+        ["rank", "convergence_time_s", metric, "good", "points", *GAIN_NAMES],
+        [
+            [k, *coords[i], len(candidates[i].good), len(candidates[i].rows)]
+            + [candidates[i].gains[g] for g in GAIN_NAMES]
+            for k, i in enumerate(front, start=1)
+        ],
+    )
+    written.append(path)
+    path = out_dir / f"{stem}.png"
+    title = f"{name}: convergence time vs {label} ({len(front)} on the front)"
+    _draw_pareto(coords, front, path, title, label)
+    written.append(path)
+    md = [
+        "",
+        f"## Pareto front: convergence time vs {label}",
+        "",
+        "Gain sets of the same tier that no other is both faster and gentler than"
+        " (medians over scenarios), fastest first.",
+        "",
+        f"| # | convergence time (s) | {label} (N·m) | gains |",
+        "| --- | --- | --- | --- |",
+    ]
+    for k, i in enumerate(front, start=1):
+        c = candidates[i]
+        md.append(
+            f"| {k} | {_fmt(c.median('convergence_time_s'))} |"
+            f" {_fmt(c.median(metric))} | {_gains_text(c.gains, shown)} |"
+        )
+    md.append("")
+    return md
+
+
 def write_report(results_csv: str | Path, out_dir: str | Path) -> list[Path]:
     """Write the study report next to the results; returns the files written.
 
@@ -352,83 +448,9 @@ def write_report(results_csv: str | Path, out_dir: str | Path) -> list[Path]:
     tier = _robust_tier(sets)
     shown = varied_gains or list(GAIN_NAMES)
     if tier:
-        share = tier[0].share_good
-        md += [
-            "## Best gains per objective",
-            "",
-            f"Among the {len(tier)} gain set(s) with the highest share of good points"
-            f" ({100 * share:.0f} % of their scenarios); value = median over those scenarios,"
-            " worst = maximum.",
-            "",
-            "| objective | gains | median | worst | good / points |",
-            "| --- | --- | --- | --- | --- |",
-        ]
-        best_rows = []
-        for title, metric, unit in OBJECTIVES:
-            scored = [s for s in tier if s.median(metric) is not None]
-            if not scored:
-                md.append(f"| {title} | n/a | n/a | n/a | |")
-                continue
-            best = min(scored, key=lambda s: s.median(metric))
-            med, worst = best.median(metric), best.worst(metric)
-            md.append(
-                f"| {title} | {_gains_text(best.gains, shown)} | {_fmt(med)} {unit} |"
-                f" {_fmt(worst)} {unit} | {len(best.good)} / {len(best.rows)} |"
-            )
-            best_rows.append(
-                [title, metric, med, worst, len(best.good), len(best.rows)]
-                + [best.gains[g] for g in GAIN_NAMES]
-            )
-        path = out_dir / "best_gains.csv"
-        header = ["objective", "metric", "median", "worst", "good", "points", *GAIN_NAMES]
-        _write_csv(path, header, best_rows)
-        written.append(path)
-
-        # Fronts over the tier's gain sets that have both medians: convergence time against the
-        # peak torque (what the issue asks for; in the valve-turning set-up the peak is the
-        # grasp transient, before the controller acts, so it hardly depends on the gains) and
-        # against the torque RMS over the first half turn (the torque the correction lets the
-        # valve see while it converges: the trade-off the gains do move).
-        for metric, label, stem in FRONTS:
-            candidates = [
-                s
-                for s in tier
-                if s.median("convergence_time_s") is not None and s.median(metric) is not None
-            ]
-            coords = [(s.median("convergence_time_s"), s.median(metric)) for s in candidates]
-            front = pareto_front(coords)
-            path = out_dir / f"{stem}.csv"
-            _write_csv(
-                path,
-                ["rank", "convergence_time_s", metric, "good", "points", *GAIN_NAMES],
-                [
-                    [k, *coords[i], len(candidates[i].good), len(candidates[i].rows)]
-                    + [candidates[i].gains[g] for g in GAIN_NAMES]
-                    for k, i in enumerate(front, start=1)
-                ],
-            )
-            written.append(path)
-            path = out_dir / f"{stem}.png"
-            title = f"{name}: convergence time vs {label} ({len(front)} on the front)"
-            _draw_pareto(coords, front, path, title, label)
-            written.append(path)
-            md += [
-                "",
-                f"## Pareto front: convergence time vs {label}",
-                "",
-                "Gain sets of the same tier that no other is both faster and gentler than"
-                " (medians over scenarios), fastest first.",
-                "",
-                f"| # | convergence time (s) | {label} (N·m) | gains |",
-                "| --- | --- | --- | --- |",
-            ]
-            for k, i in enumerate(front, start=1):
-                c = candidates[i]
-                md.append(
-                    f"| {k} | {_fmt(c.median('convergence_time_s'))} |"
-                    f" {_fmt(c.median(metric))} | {_gains_text(c.gains, shown)} |"
-                )
-            md.append("")
+        md += _best_gains(tier, shown, out_dir, written)
+        for front in FRONTS:
+            md += _front(tier, front, shown, name, out_dir, written)
     else:
         md += [
             "No point converged without a supervisor stop: no best gains and no Pareto front"

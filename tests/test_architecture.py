@@ -224,13 +224,6 @@ def test_no_private_name_is_used_across_modules():
 
 MAX_MODULE_LINES = 600
 MAX_FUNCTION_LINES = 60
-# Not yet split, each named with its size when listed: the list may only shrink (a listed module
-# that fits, or one that grew, fails too).
-OVERSIZED_MODULES: dict[str, int] = {
-    "sim/study/runner.py": 1023,
-    "sim/study/reduced.py": 827,
-}
-LONG_FUNCTIONS: dict[str, int] = {}
 
 
 def _module_lines() -> dict[str, int]:
@@ -259,20 +252,10 @@ def _function_lines() -> dict[str, int]:
 
 
 def test_no_module_is_over_600_lines():
-    sizes = _module_lines()
-    over = {m: n for m, n in sizes.items() if n > MAX_MODULE_LINES and m not in OVERSIZED_MODULES}
+    over = {m: n for m, n in _module_lines().items() if n > MAX_MODULE_LINES}
     assert over == {}, "split these modules"
-    grown = {m: (sizes.get(m), n) for m, n in OVERSIZED_MODULES.items() if sizes.get(m, 0) > n}
-    assert grown == {}, "a module not yet split may not grow: (now, listed)"
-    fits = [m for m in OVERSIZED_MODULES if sizes.get(m, 0) <= MAX_MODULE_LINES]
-    assert fits == [], "these fit now: take them off OVERSIZED_MODULES"
 
 
 def test_no_function_is_over_60_lines():
-    sizes = _function_lines()
-    over = {f: n for f, n in sizes.items() if n > MAX_FUNCTION_LINES and f not in LONG_FUNCTIONS}
+    over = {f: n for f, n in _function_lines().items() if n > MAX_FUNCTION_LINES}
     assert over == {}, "split these functions"
-    grown = {f: (sizes.get(f), n) for f, n in LONG_FUNCTIONS.items() if sizes.get(f, 0) > n}
-    assert grown == {}, "a function not yet split may not grow: (now, listed)"
-    fits = [f for f in LONG_FUNCTIONS if sizes.get(f, 0) <= MAX_FUNCTION_LINES]
-    assert fits == [], "these fit now: take them off LONG_FUNCTIONS"

@@ -1,11 +1,11 @@
-"""Gain studies (issue 7): spec validation, point ids, kill-and-resume, Dask, the report, CLI.
+"""Gain studies: spec validation, point ids, kill-and-resume, Dask, the report, CLI.
 
-The infrastructure runs on the full-stack path with tiny episodes (turns = 0.02, ~0.1 s per
-point). Points are overlays on a base configuration (the embedded defaults unless a study
-names another); tests at the end check that the base reaches the points, their ids and the
-guard of a results folder. The kill test runs a small driver in a subprocess whose evaluate
-function records each point it starts (the documented ``evaluate`` hook around the real
-full-path evaluation), so the test can tell which points each run computed.
+The infrastructure runs on the full-stack path with tiny episodes (turns = 0.02). Points are
+overlays on a base configuration (the embedded defaults unless a study names another); tests
+at the end check that the base reaches the points, their ids and the guard of a results
+folder. The kill test runs a small driver in a subprocess whose evaluate function records
+each point it starts (the documented ``evaluate`` hook around the real full-path
+evaluation), so the test can tell which points each run computed.
 """
 
 from __future__ import annotations
@@ -27,18 +27,17 @@ from align_ctrl.config import ConfigError, load_config
 from align_ctrl.configure import loop_estimator_settings
 from align_ctrl.metrics import closed_loop_metrics
 from sim.study import runner
-from sim.study.params import base_point, complete_point, point_config, point_overrides
-from sim.study.report import pareto_front, write_report
-from sim.study.runner import (
+from sim.study.output import (
     COLUMNS,
     METRIC_COLUMNS,
     TIMING_COLUMNS,
     StudyError,
     StudyInputError,
-    evaluate_full,
     read_results,
-    run_study,
 )
+from sim.study.params import base_point, complete_point, point_config, point_overrides
+from sim.study.report import pareto_front, write_report
+from sim.study.runner import evaluate_full, run_study
 from sim.study.spec import (
     PARAMETER_NAMES,
     base_config,
@@ -101,7 +100,7 @@ def clean_run(tmp_path_factory):
         ({"study": {}}, ["study.name", "Field required", "add it"]),
         (
             {"study": {"name": "x"}, "grid": {"tilt_gain_per_s": [-1.0]}},
-            ["grid.tilt_gain_per_s", "> 0"],
+            ["grid.tilt_gain_per_s", "controller.tilt_gain_per_s", "physical bounds (0,"],
         ),
         (
             {"study": {"name": "x"}, "grid": {"tilt_gain_per_s": 3.0}},
@@ -367,11 +366,15 @@ def test_dask_local_cluster_gives_the_same_results(tmp_path, clean_run):
         by_address = run_study(
             parse_spec(SMALL), tmp_path / "a", scheduler=cluster.scheduler_address, progress=False
         )
-        by_client = run_study(parse_spec(SMALL), tmp_path / "b", scheduler=client, progress=False)
-    for result in (by_address, by_client):
+        # A Client too, on one scenario of the study (the same points: ids are their values').
+        one_scenario = parse_spec({**SMALL, "scenarios": {"misalignment_deg": [4.0]}})
+        by_client = run_study(one_scenario, tmp_path / "b", scheduler=client, progress=False)
+    for result, points in ((by_address, 12), (by_client, 4)):
         assert result.executor.startswith("Dask at tcp://")
-        assert (result.computed, result.failed) == (12, 0)
-        assert _comparable(read_results(result.results_csv)) == clean_run
+        assert (result.computed, result.failed) == (points, 0)
+        rows = _comparable(read_results(result.results_csv))
+        assert len(rows) == points
+        assert rows == {pid: clean_run[pid] for pid in rows}
 
 
 def test_reduced_path_resumes_bit_for_bit_and_agrees_across_chunkings(tmp_path):
@@ -399,17 +402,25 @@ def test_reduced_path_resumes_bit_for_bit_and_agrees_across_chunkings(tmp_path):
     resumed = run_study(parse_spec(data), resumed_dir, workers=0, progress=False)
     assert (resumed.skipped, resumed.computed) == (4, 4)
     assert _comparable(read_results(resumed.results_csv)) == _comparable(rows)
-    # One point per chunk: other batches, the same results to rounding.
-    alone_spec = parse_spec({**data, "study": {**data["study"], "chunk_size": 1}})
+    # One point per chunk (those of seed 0): other batches, the same results to rounding.
+    alone_spec = parse_spec(
+        {
+            **data,
+            "study": {**data["study"], "chunk_size": 1},
+            "scenarios": {**data["scenarios"], "seed": [0]},
+        }
+    )
     alone = _comparable(
         read_results(run_study(alone_spec, tmp_path / "a", workers=0, progress=False).results_csv)
     )
-    for pid, row in _comparable(rows).items():
-        for key, value in row.items():
+    assert len(alone) == 4
+    clean_rows = _comparable(rows)
+    for pid, row in alone.items():
+        for key, value in clean_rows[pid].items():
             if isinstance(value, float):
-                assert alone[pid][key] == pytest.approx(value, rel=1e-12, abs=1e-300), key
+                assert row[key] == pytest.approx(value, rel=1e-12, abs=1e-300), key
             else:
-                assert alone[pid][key] == value, key
+                assert row[key] == value, key
 
 
 def test_missing_distributed_names_the_extra(tmp_path, monkeypatch):

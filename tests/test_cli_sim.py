@@ -67,20 +67,20 @@ def _completed(metrics, turns):
 
 
 def test_the_documented_turn(capsys):
-    """One default turn gives what README.md and docs/closed_loop.md say: 3.693° → 0.0032°,
-    lateral force 0.035 N, converged (0.1°) at 3.43 s, last half turn 0.0042 N·m. The margins
-    fail the torque admittance (→ 0.071°, 0.116 N, 6.66 s, 0.134 N·m), let alone a controller
-    that ignores the estimate."""
+    """One default turn gives what README.md prints (3.693° → 0.0004°, lateral force 0.001 N,
+    converged (0.1°) at 1.98 s, last half turn 0.0001 N·m), each within 2× (the run is
+    deterministic). The torque admittance (0.0695°, 0.017 N, 9.21 s, 0.11 N·m in the README)
+    fails every one of these limits."""
     assert main(["sim", "--json"]) == 0
     m = json.loads(capsys.readouterr().out)
     _completed(m, 1.0)
     assert 10_001 < m["ticks"] < 10_001 + 600  # ends on the gripper's turn: + Ruckig's ramp-up
     assert m["misalignment_initial_deg"] == pytest.approx(3.693, abs=0.005)
-    assert m["end_of_turn"]["truth"]["misalignment_deg"] < 0.006
-    assert m["end_of_turn"]["truth"]["lateral_force_N"] < 0.06
-    assert m["convergence_time_s"] < 3.9  # None (never converged) fails too
+    assert m["end_of_turn"]["truth"]["misalignment_deg"] < 0.0008
+    assert m["end_of_turn"]["truth"]["lateral_force_N"] < 0.002
+    assert m["convergence_time_s"] < 2.5  # None (never converged) fails too
     assert m["torque_rms_first_half_turn_Nm"] < 1.1  # open loop: 1.475
-    assert m["torque_rms_last_half_turn_Nm"] < 0.01
+    assert m["torque_rms_last_half_turn_Nm"] < 0.0002
     assert m["joint_limit_violations"] == 0
     assert m["qp_failures"] == 0
     assert m["events"] == []

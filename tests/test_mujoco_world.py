@@ -2,10 +2,11 @@
 
 * its arm is the true kinematics (Pinocchio's nominal + Table II model), to machine precision;
 * with the two-spring contact and no friction, its static equilibrium is the paper's model
-  (:class:`align_ctrl.model.ValveContact`): the valve angle the free valve settles at for a
-  gripper held at angle θ is α*(θ), and the tared F/T under the valve reads the model's wrench,
-  within 1e-4 relative, on random (n1, n2, θ, offset) over the full circle; gravity on (the
-  valve's weight is tared, which this checks as well);
+  (:class:`align_ctrl.model.ValveContact`) to machine precision (docs/mujoco.md): the valve
+  angle the free valve settles at for a gripper held at angle θ is α*(θ) within 1e-12 relative
+  to α − θ, and the tared F/T under the valve reads the model's wrench within 1e-14 relative,
+  on random (n1, n2, θ, offset) over the full circle; gravity on (the valve's weight is tared,
+  which this checks as well);
 * a plausibly wrong contact fails it: the pad contact (springs spread over each pad) is off
   the paper's torque by far more than the tolerance.
 """
@@ -71,22 +72,21 @@ def _cases(n: int, seed: int = 3):
         yield n1, n2, theta, offset
 
 
+@pytest.mark.parametrize("timestep_s", [0.001, 0.0005])  # the default step, and half of it
 @pytest.mark.parametrize("case", list(range(20)))
-def test_two_spring_equilibrium_is_the_papers_model(case):
+def test_two_spring_equilibrium_is_the_papers_model(case, timestep_s):
     n1, n2, theta, offset = list(_cases(20))[case]
-    config = BASE.overlay({"world.offset": offset.tolist()})
+    config = BASE.overlay({"world.offset": offset.tolist(), "world.mujoco.timestep_s": timestep_s})
     alpha, f, tau = _settled_grasp(config, n1, n2, theta, offset)
     contact = valve_contact(config.world.contact, tuple(offset))
     alpha_model = float(contact.alpha_star(theta, n1, n2))
     f_model, tau_model = contact.wrench_at(alpha_model, theta, n1, n2)
-    assert (
-        abs(math.remainder(alpha - alpha_model, 2 * math.pi))
-        < 1e-4 * max(abs(alpha_model - theta), 1e-3) + 1e-7
-    )
+    alpha_error = abs(math.remainder(alpha - alpha_model, 2 * math.pi))
+    assert alpha_error < 1e-12 * max(abs(alpha_model - theta), 1e-3)
     wrench, wrench_model = np.concatenate([f, tau]), np.concatenate([f_model, tau_model])
     scale = np.array([1.0] * 3 + [1.0 / contact.r_valve] * 3)  # torques as forces at the rim
     error = np.linalg.norm((wrench - wrench_model) * scale)
-    assert error <= 1e-4 * np.linalg.norm(wrench_model * scale)
+    assert error <= 1e-14 * np.linalg.norm(wrench_model * scale)
 
 
 def test_pad_contact_is_not_the_papers_torque_loop():

@@ -13,7 +13,7 @@ from align_ctrl.cli import main
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 
 
-def test_version_and_help_from_the_installed_script():
+def test_version_from_the_installed_script():
     out = subprocess.run(
         [sys.executable, "-m", "align_ctrl.cli", "--version"],
         capture_output=True,
@@ -22,11 +22,13 @@ def test_version_and_help_from_the_installed_script():
     )
     assert out.stdout.strip() == f"align-ctrl {__version__}"
     assert __version__ != "0.0.0+unknown"
-    helped = subprocess.run(
-        [sys.executable, "-m", "align_ctrl.cli", "--help"], capture_output=True, text=True
-    )
-    assert helped.returncode == 0
-    assert "figure" in helped.stdout
+
+
+def test_help_lists_the_commands(capsys):
+    with pytest.raises(SystemExit) as exited:
+        main(["--help"])
+    assert exited.value.code == 0
+    assert "figure" in capsys.readouterr().out
 
 
 def test_no_command_prints_usage_and_fails(capsys):

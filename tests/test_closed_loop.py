@@ -1,12 +1,10 @@
-"""The closed loop on the spring-model world (issue 5): convergence, baselines, robustness.
+"""The closed loop on the spring-model world: convergence in every direction, the grasp shift,
+the estimator against the baselines (each run is one valve turn, 10 000 ticks of estimator +
+QP + Ruckig + plant).
 
-Each run simulates one valve turn (10 s, 10 000 ticks of estimator + QP + Ruckig + plant), so
-these are the slowest tests of the suite (≈ 5 s per run).
-
-Limits: about twice what the runs give (measured for issue 13: the values in each docstring),
-never looser than docs/closed_loop.md and the README: final tilt, lateral force (0.1 N),
-convergence (tilt below 0.1° for good; 3.43 s at 0° in the README), the torque
-over the last half turn (from ≈ 1 N·m over the first), a completed turn, no alarm or stop.
+Limits: the figures docs/closed_loop.md and the README state, each held within 2×: final tilt,
+lateral force, convergence (tilt below 0.1°), the torque over the last half turn (from ≈ 1 N·m
+over the first), a completed turn, no alarm or stop.
 """
 
 import pytest
@@ -16,21 +14,17 @@ from closed_loop_runs import metrics, world
 @pytest.mark.parametrize("direction_deg", range(0, 360, 45))
 def test_one_turn_removes_a_5_degree_misalignment_in_every_direction(direction_deg):
     """5° geometric misalignment (the compliant arm settles to 3.7–5.0° on contact) and a
-    5 mm lateral offset: after one turn the tilt is below 0.01° and the lateral force below
-    0.1 N, with no limit violation.
-
-    Measured over the 8 directions: final 0.0007–0.0051°, converged at 3.09–4.32 s, lateral
-    force 0.007–0.081 N, |τ_xy| RMS over the last half turn 0.004–0.012 N·m, the valve turned
-    0.947–0.966 turn; with the code of 10:50: 0.0015–0.0035°, 1.84–2.37 s, 0.004–0.005 N,
-    0.0011–0.0013 N·m, 0.948–0.965 turn."""
+    5 mm lateral offset: after one turn the tilt is below 0.0008° and the lateral force below
+    0.002 N (2× docs/closed_loop.md's worst: 0.0004°, 0.001 N), converged within 3 s, the
+    torque over the last half turn below 0.0003 N·m, with no limit violation."""
     m, run = metrics(world(direction_deg))
     assert m["misalignment_initial_deg"] > 3.0
-    assert m["misalignment_final_deg"] < 0.01
+    assert m["misalignment_final_deg"] < 0.0008
     assert m["convergence_time_s"] is not None
-    assert m["convergence_time_s"] < 6.0
-    assert m["lateral_force_final_N"] < 0.1  # from ≈ 5 N at the grasp
-    assert m["torque_rms_last_half_turn_Nm"] < 0.025
-    assert m["turns"] > 0.9
+    assert m["convergence_time_s"] < 3.0
+    assert m["lateral_force_final_N"] < 0.002  # from ≈ 5 N at the grasp
+    assert m["torque_rms_last_half_turn_Nm"] < 0.0003
+    assert m["turns"] > 0.99
     assert m["joint_limit_violations"] == 0
     assert m["qp_failures"] == 0
     assert run.stop_reason is None

@@ -4,7 +4,7 @@ The plant's F/T samples are sent as RDT datagrams over loopback UDP (counts per 
 TCP READCALINFO) or as CAN frames on a python-can virtual bus, decoded by hw.netft_udp /
 hw.netft_can, and fed to the same loop.
 
-What "the same as in process" is, measured (issue 13):
+What "the same as in process" is, measured:
 
 * Per sample, the driver hands the loop the plant's sample rounded to the wire's counts. RDT
   carries 1e-6 N and N·m per count (1e6 counts per unit), far finer than the plant's counts
@@ -124,6 +124,6 @@ def test_turn_through_the_emulator_matches_in_process(in_process, transport, dir
     final = math.degrees(run.tilt_true_rad[-1])
     expected = math.degrees(reference.tilt_true_rad[-1])
     assert abs(final - expected) < 1e-3
-    # The targets of issue 5 (tests/test_closed_loop.py), through the real drivers too.
+    # The one-turn acceptance (tilt 0.01°, lateral force 0.1 N), through the real drivers too.
     assert final < 0.01
     assert run.lateral_force_N[-1] < 0.1

@@ -33,22 +33,19 @@ def test_one_turn_removes_a_5_degree_misalignment_in_every_direction(direction_d
 
 def test_the_grasp_shift_removes_the_lateral_force():
     """The same turn with the grasp shift switched off (force gain ≈ 0) for comparison: the
-    0.1 N limit alone cannot tell, since the tilt alone leaves 0.06–0.12 N. Measured
-    (code of 10:50): 0.005 N with the shift against 0.118 N without; with the tilt gain
-    halved, 0.0046 N against 0.013 N."""
+    tilt alone leaves ~0.12 N of lateral force, the shift takes out all but a hundredth of it
+    (docs/closed_loop.md: 0.0008 N against 0.119 N, held to 50×)."""
     with_shift, _ = metrics(world(0.0))
     without, _ = metrics(world(0.0, **{"controller.force_gain_m_per_Ns": 1e-9}))
-    assert with_shift["lateral_force_final_N"] < 0.5 * without["lateral_force_final_N"]
+    assert without["lateral_force_final_N"] > 0.06
+    assert with_shift["lateral_force_final_N"] * 50 < without["lateral_force_final_N"]
 
 
 def test_estimator_beats_the_baselines_with_an_untared_bias():
     """Same scenario, same code: open loop (the paper's experiment), the torque-admittance
-    baseline at its best gain of a small grid, and the estimator controller.
-
-    Measured: estimator 0.0046° (lateral 0.050 N, converged at 4.15 s), best admittance
-    (0.02) 0.1546° (33.6×), open loop 3.83° (831×); with the code of 10:50: estimator
-    0.0024° (2.08 s, 0.005 N), best admittance 0.0521° (21.7×: 8 % above the limit of 20×),
-    open loop 3.83° (1590×)."""
+    baseline at its best gain of a small grid, and the estimator controller. The ratios
+    docs/closed_loop.md states (≈ 530× the best admittance's final tilt, ≈ 10 000× the open
+    loop's) held within 2×."""
     scenario = world(30.0, **{"world.sensor.bias": [0.0, 0.0, 0.0, 0.05, -0.03, 0.0]})
     estimator, _ = metrics(scenario, "estimator")
     open_loop, _ = metrics(scenario, "open-loop")
@@ -59,11 +56,11 @@ def test_estimator_beats_the_baselines_with_an_untared_bias():
         ),
         key=lambda m: m["misalignment_final_deg"],
     )
-    assert estimator["misalignment_final_deg"] < 0.01
-    assert estimator["lateral_force_final_N"] < 0.1
+    assert estimator["misalignment_final_deg"] < 0.0008
+    assert estimator["lateral_force_final_N"] < 0.002
     assert estimator["convergence_time_s"] is not None
-    assert estimator["convergence_time_s"] < 6.0
-    assert estimator["misalignment_final_deg"] * 20 < admittance["misalignment_final_deg"]
-    assert estimator["misalignment_final_deg"] * 400 < open_loop["misalignment_final_deg"]
+    assert estimator["convergence_time_s"] < 3.0
+    assert estimator["misalignment_final_deg"] * 250 < admittance["misalignment_final_deg"]
+    assert estimator["misalignment_final_deg"] * 5000 < open_loop["misalignment_final_deg"]
     assert estimator["peak_torque_Nm"] <= open_loop["peak_torque_Nm"] + 1e-9
     assert open_loop["misalignment_final_deg"] > 0.9 * open_loop["misalignment_initial_deg"]

@@ -7,14 +7,14 @@
   gripper from the wrist sensor's reading (the gripper's weight removed), and misses it by the
   weight's wrench when the tool load is wrong (so the weight is really removed);
 * the closed loop on the MuJoCo world with the wrist sensor and a wrong tool load (5 % mass,
-  5 mm centre of mass: issue 16's acceptance) ends within 0.01° in 4 directions, no alarm
-  (the 8 of the acceptance table: ``align-ctrl bench sensing``);
+  5 mm centre of mass) ends within 2× of the documented 0.0011° in the 8 directions, no
+  alarm; the turn harmonic is what takes out the load error that turns with the gripper;
 * the joint torques of the MuJoCo world at rest (MuJoCo's own dynamics) minus
   :class:`JointGravity` (Pinocchio, the published inertials and the tool load the controller
   believes) give the springs' wrench at the tool through Jᵀ, and miss it by the gripper's
   weight when the tool load is left out;
 * the closed loop from the joint torques (noise 0.05 N·m, offsets and drift of
-  ``[world.joint_torque]``) ends within 0.05° after two turns;
+  ``[world.joint_torque]``) ends within 2× of the documented 0.0144° after two turns;
 * a world without a wrist sensor refuses ``sensing.source = "wrist"`` with the key and the fix.
 """
 
@@ -37,6 +37,7 @@ from align_ctrl.sensing import (
 
 mujoco = pytest.importorskip("mujoco")
 
+from closed_loop_runs import metrics  # noqa: E402
 from mujoco_springs import held_still, springs_on_gripper  # noqa: E402
 
 BASE = AlignConfig().overlay({"world.engine": "mujoco"})
@@ -130,50 +131,66 @@ def test_a_world_without_a_wrist_sensor_refuses_wrist_sensing():
         prepare_closed_loop(AlignConfig().overlay({"sensing.source": "wrist"}))
 
 
-# -- the closed loop from the wrist ----------------------------------------------------------
+# -- the closed loop from the wrist and the joints ------------------------------------------
 
-
-def _turn(config: AlignConfig):
-    """One closed-loop run of ``config`` (truth every 10th tick): (run, its metrics)."""
-    from align_ctrl.metrics import closed_loop_metrics
-    from sim.closed_loop import run_closed_loop, to_record
-
-    run = run_closed_loop(config, record_every=10)
-    kin = robot_kinematics(config)
-    record = to_record(run, kin.lower_limits, kin.upper_limits)
-    return run, closed_loop_metrics(record, "estimator")
-
-
-# Issue 16: a tool mass 5 % off and its centre of mass 5 mm off, in turn along each axis.
-_LOAD_ERRORS = [
-    (1.05, (0.005, 0.0, 0.055)),
+# The tool load the controller believes, wrong by 5 % in mass and 5 mm in its centre of mass
+# along one axis (the default believes 0.925 kg at (0, 0, 0.055) m); index 1 is the error of
+# ``align-ctrl bench sensing`` (+5 %, +5 mm along x).
+LOAD_ERRORS = [
     (0.95, (0.0, 0.005, 0.060)),
+    (1.05, (0.005, 0.0, 0.055)),
     (1.05, (-0.005, 0.0, 0.050)),
     (0.95, (0.0, -0.005, 0.055)),
 ]
 
 
-@pytest.mark.parametrize("direction_deg", range(0, 360, 90))  # 8 directions: bench sensing
-def test_wrist_sensing_aligns_within_0_01_deg_with_a_wrong_tool_load(direction_deg):
-    """README scenario on the MuJoCo world (gravity on, the gripper hanging on the wrist
-    sensor), the controller's tool load wrong. Measured (session 8, the turn harmonic fitted:
-    ``estimator.turn_harmonic = "auto"``): 0.00036–0.00114° final, converged at 2.8–3.9 s
-    (without the harmonic: 0.0018–0.0055°, 1.9–2.3 s); the lateral force ends at ~0.45 N, the
-    mass error's weight (the lateral law zeroes the force it believes)."""
-    mass_factor, com = _LOAD_ERRORS[(direction_deg // 90) % len(_LOAD_ERRORS)]
-    config = BASE.overlay(
+def wrist_config(direction_deg: float, **keys) -> AlignConfig:
+    """The README scenario on the MuJoCo world, sensed at the wrist, the tool load believed
+    with error ``LOAD_ERRORS[direction // 45 % 4]`` (each error in two opposite-ish
+    directions; the bench's error at 45° and 225°), and ``keys`` changed."""
+    mass_factor, com = LOAD_ERRORS[int(direction_deg) // 45 % len(LOAD_ERRORS)]
+    return BASE.overlay(
         {
             "sensing.source": "wrist",
             "sensing.tool_mass_kg": mass_factor * BASE.world.mujoco.gripper_mass_kg,
             "sensing.tool_com_m": list(com),
             "world.misalignment_direction_deg": direction_deg,
+            **keys,
         }
     )
-    run, m = _turn(config)
+
+
+def joints_config(direction_deg: float) -> AlignConfig:
+    """The README scenario on the MuJoCo world, sensed by the seven joint torques with the
+    world's default noise (0.05 N·m), offsets (±0.5 N·m) and drift, two turns."""
+    return BASE.overlay(
+        {
+            "sensing.source": "joints",
+            "runner.turns": 2.0,
+            "world.misalignment_direction_deg": direction_deg,
+        }
+    )
+
+
+# 0°'s samples go through the real Net F/T UDP driver and its emulator (the same adapter on top).
+WRIST_TRANSPORTS = {0: "netft-udp"}
+
+
+@pytest.mark.parametrize("direction_deg", range(0, 360, 45))
+def test_wrist_sensing_aligns_within_0_0022_deg_in_8_directions_with_a_wrong_tool_load(
+    direction_deg,
+):
+    """README scenario on the MuJoCo world (gravity on, the gripper hanging on the wrist
+    sensor), the controller's tool load 5 % / 5 mm wrong: the final tilt within 2× of the
+    documented 0.0011° (docs/sensing.md), converged within 5 s, the lateral force within
+    0.05 N of the mass error's weight (the lateral law zeroes the force it believes)."""
+    config = wrist_config(direction_deg)
+    mass_factor = config.sensing.tool_mass_kg / BASE.world.mujoco.gripper_mass_kg
+    m, run = metrics(config, transport=WRIST_TRANSPORTS.get(direction_deg))
     assert run.stop_reason is None, run.stop_reason
     assert not any("alarm" in event for event in run.events), run.events
     assert m["misalignment_initial_deg"] > 3.5
-    assert m["misalignment_final_deg"] < 0.003
+    assert m["misalignment_final_deg"] < 0.0022
     assert m["convergence_time_s"] is not None
     assert m["convergence_time_s"] < 5.0
     assert m["turns"] > 0.99
@@ -181,59 +198,38 @@ def test_wrist_sensing_aligns_within_0_01_deg_with_a_wrong_tool_load(direction_d
     assert m["lateral_force_final_N"] < weight_error + 0.05
 
 
-@pytest.mark.parametrize("direction_deg", [0, 180])  # 8 directions: bench sensing
-def test_joint_torque_sensing_aligns_within_0_05_deg_in_two_turns(direction_deg):
-    """README scenario on the MuJoCo world, the contact wrench from the seven joint torques
-    with the world's default noise (0.05 N·m), offsets (±0.5 N·m) and drift. Measured
-    (session 8, 0°): 0.0146° after two turns, converged at 4.69 s; the lateral force ends at
-    ~4 N: the offsets' force at the tool, which the lateral law takes for the contact's."""
-    config = BASE.overlay(
-        {
-            "sensing.source": "joints",
-            "runner.turns": 2.0,
-            "world.misalignment_direction_deg": direction_deg,
-        }
-    )
-    run, m = _turn(config)
+@pytest.mark.parametrize("direction_deg", [0, 180])
+def test_joint_torque_sensing_aligns_within_0_029_deg_in_two_turns(direction_deg):
+    """The joint-torque scenario (:func:`joints_config`): within 2× of the documented
+    0.0144° (the worst of ``bench sensing``'s 8 directions, at 0°) after two turns; the
+    lateral force ends at ~4 N, the offsets' force at the tool, which the lateral law takes
+    for the contact's."""
+    m, run = metrics(joints_config(direction_deg))
     assert run.stop_reason is None, run.stop_reason
     assert not any("alarm" in event for event in run.events), run.events
     assert m["turns"] > 1.99
-    assert m["misalignment_final_deg"] < 0.05
+    assert m["misalignment_final_deg"] < 0.029
     assert m["convergence_time_s"] is not None
     assert m["convergence_time_s"] < 8.0
 
 
 def test_the_turn_harmonic_takes_out_what_turns_with_the_gripper():
     """A centre of mass believed 5 mm off leaves a moment that turns with the gripper (the first
-    harmonic of θ). Fitted as a nuisance it no longer leaks into the loop's estimate: measured
-    at 225° with the tool 5 % heavier and 5 mm off along x, 0.00078° with it, 0.00657° without."""
+    harmonic of θ). Fitted as a nuisance (the default ``auto`` fits it for a wrist sensor) it no
+    longer leaks into the loop's estimate: at 225° with the bench's load error, the final tilt
+    is within 2× of the 0.00047° docs/sensing.md gives and a fifth of what it is without the
+    fit (0.0053°)."""
+    from align_ctrl.configure import loop_estimator_settings
+
+    with_fit = wrist_config(225.0)
+    assert loop_estimator_settings(with_fit).turn_harmonic
     finals = {}
-    for mode in ("on", "off"):
-        config = BASE.overlay(
-            {
-                "sensing.source": "wrist",
-                "sensing.tool_mass_kg": 1.05 * BASE.world.mujoco.gripper_mass_kg,
-                "sensing.tool_com_m": [0.005, 0.0, 0.055],
-                "world.misalignment_direction_deg": 225.0,
-                "estimator.turn_harmonic": mode,
-            }
-        )
-        run, m = _turn(config)
+    for name, config in (
+        ("on", with_fit),
+        ("off", wrist_config(225.0, **{"estimator.turn_harmonic": "off"})),
+    ):
+        m, run = metrics(config)
         assert run.stop_reason is None, run.stop_reason
-        finals[mode] = m["misalignment_final_deg"]
-    assert finals["on"] < 0.002
-    assert finals["off"] > 2.0 * finals["on"]
-
-
-def test_wrist_sensing_through_the_net_ft_udp_emulator():
-    """The wrist sensor's samples through the real Net F/T UDP driver and its emulator (the
-    same adapter on top): measured 0.0006° after one turn, exact tool load."""
-    from align_ctrl.metrics import closed_loop_metrics
-    from sim.closed_loop import run_closed_loop, to_record
-
-    config = BASE.overlay({"sensing.source": "wrist"})
-    run = run_closed_loop(config, transport="netft-udp", record_every=10)
-    kin = robot_kinematics(config)
-    m = closed_loop_metrics(to_record(run, kin.lower_limits, kin.upper_limits), "estimator")
-    assert run.stop_reason is None, run.stop_reason
-    assert m["misalignment_final_deg"] < 0.003
+        finals[name] = m["misalignment_final_deg"]
+    assert finals["on"] < 0.001
+    assert finals["off"] > 5.0 * finals["on"]

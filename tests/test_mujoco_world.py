@@ -118,11 +118,10 @@ def test_the_arm_is_the_true_kinematics():
         np.testing.assert_allclose(data.site_xmat[site].reshape(3, 3), pose.rotation, atol=1e-12)
 
 
-# The closed loop on the MuJoCo world with the default configuration (docs/mujoco.md). Measured
-# in 8 directions (springs): final 0.00021–0.00049°, lateral 0.0027–0.0126 N, converged (0.1°)
-# at 1.86–2.30 s; pads: 0.00026–0.00055°, 0.0027–0.0125 N, 1.85–3.94 s. Without the lateral
-# law's rotation term (docs/controller.md, "The shift's rotation") this world oscillated and
-# ended 0.3–0.7° off.
+# The closed loop on the MuJoCo world with the default configuration (docs/mujoco.md): the
+# README states ≤ 0.00055° and ≤ 0.013 N over 8 directions and both contacts, converged (0.1°)
+# by 3.94 s; three of those runs are held within 2× of it. Without the lateral law's rotation
+# term (docs/controller.md, "The shift's rotation") this world oscillated and ended 0.3–0.7° off.
 MUJOCO_LOOP = BASE.overlay({"world.valve.viscous_Nms": 0.0})
 
 
@@ -147,7 +146,7 @@ def test_closed_loop_on_the_mujoco_world_converges(contact_model, direction_deg)
     assert m["joint_limit_violations"] == 0
     assert m["misalignment_initial_deg"] > 3.5
     assert m["misalignment_final_deg"] < 0.001
-    assert m["lateral_force_final_N"] < 0.03
+    assert m["lateral_force_final_N"] < 0.026
     assert m["convergence_time_s"] is not None
     assert m["convergence_time_s"] < 4.5
 

@@ -16,10 +16,10 @@ What "the same as in process" is, measured:
   up to 1 mN off.
 * A run whose samples are the plant's bit for bit is the in-process run bit for bit (CAN with
   the default resolutions). Otherwise the last-bit or sub-count differences flip a count of
-  the plant's own quantisation now and then (the first after 17-45 ticks by UDP), and from
-  there the two runs are two noise-level trajectories of the same loop: the final tilts
-  (≈ 0.002°) differ by up to a third. So those runs are checked tick for tick for the same
-  ticks, readiness and QP outcome, and for a trajectory within a noise-level envelope of the
+  the plant's own quantisation now and then, and from there the two runs are two noise-level
+  trajectories of the same loop (with today's defaults the UDP runs stay within 2e-10 rad of
+  tilt of the in-process ones). So those runs are checked tick for tick for the same ticks,
+  readiness and QP outcome, and for a trajectory within a noise-level envelope of the
   in-process one.
 """
 
@@ -124,6 +124,6 @@ def test_turn_through_the_emulator_matches_in_process(in_process, transport, dir
     final = math.degrees(run.tilt_true_rad[-1])
     expected = math.degrees(reference.tilt_true_rad[-1])
     assert abs(final - expected) < 1e-3
-    # The one-turn acceptance (tilt 0.01°, lateral force 0.1 N), through the real drivers too.
-    assert final < 0.01
-    assert run.lateral_force_N[-1] < 0.1
+    # The one-turn limits of tests/test_closed_loop.py, through the real drivers too.
+    assert final < 0.0008
+    assert run.lateral_force_N[-1] < 0.002

@@ -2,10 +2,11 @@
 
 * its arm is the true kinematics (Pinocchio's nominal + Table II model), to machine precision;
 * with the two-spring contact and no friction, its static equilibrium is the paper's model
-  (:class:`align_ctrl.model.ValveContact`): the valve angle the free valve settles at for a
-  gripper held at angle θ is α*(θ), and the tared F/T under the valve reads the model's wrench,
-  within 1e-4 relative, on random (n1, n2, θ, offset) over the full circle; gravity on (the
-  valve's weight is tared, which this checks as well);
+  (:class:`align_ctrl.model.ValveContact`) to machine precision (docs/mujoco.md): the valve
+  angle the free valve settles at for a gripper held at angle θ is α*(θ) within 1e-12 relative
+  to α − θ, and the tared F/T under the valve reads the model's wrench within 1e-14 relative,
+  on random (n1, n2, θ, offset) over the full circle; gravity on (the valve's weight is tared,
+  which this checks as well);
 * a plausibly wrong contact fails it: the pad contact (springs spread over each pad) is off
   the paper's torque by far more than the tolerance.
 """
@@ -73,22 +74,21 @@ def _cases(n: int, seed: int = 3):
         yield n1, n2, theta, offset
 
 
+@pytest.mark.parametrize("timestep_s", [0.001, 0.0005])  # the default step, and half of it
 @pytest.mark.parametrize("case", list(range(20)))
-def test_two_spring_equilibrium_is_the_papers_model(case):
+def test_two_spring_equilibrium_is_the_papers_model(case, timestep_s):
     n1, n2, theta, offset = list(_cases(20))[case]
-    config = BASE.overlay({"world.offset": offset.tolist()})
+    config = BASE.overlay({"world.offset": offset.tolist(), "world.mujoco.timestep_s": timestep_s})
     alpha, f, tau = _settled_grasp(config, n1, n2, theta, offset)
     contact = valve_contact(config.world.contact, tuple(offset))
     alpha_model = float(contact.alpha_star(theta, n1, n2))
     f_model, tau_model = contact.wrench_at(alpha_model, theta, n1, n2)
-    assert (
-        abs(math.remainder(alpha - alpha_model, 2 * math.pi))
-        < 1e-4 * max(abs(alpha_model - theta), 1e-3) + 1e-7
-    )
+    alpha_error = abs(math.remainder(alpha - alpha_model, 2 * math.pi))
+    assert alpha_error < 1e-12 * max(abs(alpha_model - theta), 1e-3)
     wrench, wrench_model = np.concatenate([f, tau]), np.concatenate([f_model, tau_model])
     scale = np.array([1.0] * 3 + [1.0 / contact.r_valve] * 3)  # torques as forces at the rim
     error = np.linalg.norm((wrench - wrench_model) * scale)
-    assert error <= 1e-4 * np.linalg.norm(wrench_model * scale)
+    assert error <= 1e-14 * np.linalg.norm(wrench_model * scale)
 
 
 def test_pad_contact_is_not_the_papers_torque_loop():
@@ -120,11 +120,10 @@ def test_the_arm_is_the_true_kinematics():
         np.testing.assert_allclose(data.site_xmat[site].reshape(3, 3), pose.rotation, atol=1e-12)
 
 
-# The closed loop on the MuJoCo world with the default configuration (docs/mujoco.md). Measured
-# in 8 directions (springs): final 0.00021–0.00049°, lateral 0.0027–0.0126 N, converged (0.1°)
-# at 1.86–2.30 s; pads: 0.00026–0.00055°, 0.0027–0.0125 N, 1.85–3.94 s. Without the lateral
-# law's rotation term (docs/controller.md, "The shift's rotation") this world oscillated and
-# ended 0.3–0.7° off.
+# The closed loop on the MuJoCo world with the default configuration (docs/mujoco.md): the
+# README states ≤ 0.00055° and ≤ 0.013 N over 8 directions and both contacts, converged (0.1°)
+# by 3.94 s; three of those runs are held within 2× of it. Without the lateral law's rotation
+# term (docs/controller.md, "The shift's rotation") this world oscillated and ended 0.3–0.7° off.
 MUJOCO_LOOP = BASE.overlay({"world.valve.viscous_Nms": 0.0})
 
 
@@ -149,7 +148,7 @@ def test_closed_loop_on_the_mujoco_world_converges(contact_model, direction_deg)
     assert m["joint_limit_violations"] == 0
     assert m["misalignment_initial_deg"] > 3.5
     assert m["misalignment_final_deg"] < 0.001
-    assert m["lateral_force_final_N"] < 0.03
+    assert m["lateral_force_final_N"] < 0.026
     assert m["convergence_time_s"] is not None
     assert m["convergence_time_s"] < 4.5
 

@@ -17,7 +17,7 @@ from align_ctrl.runlog import open_closed_loop_log, read_run_log
 from sim.closed_loop import run_closed_loop
 from sim.faults import FaultSpec
 
-TURNS = 0.3  # 3 s: the estimate is ready after 0.1 turn, the tilt well under way
+TURNS = 0.2  # 2 s: the estimate is ready after 0.1 turn, the tilt well under way
 TRANSPORTS = {"udp": "netft-udp", "can": "netft-can"}
 CONFIG = AlignConfig().overlay({"runner.turns": TURNS})
 

@@ -19,11 +19,12 @@ from align_ctrl.config import AlignConfig, ConfigError
 from align_ctrl.configure import (
     controller_settings,
     loop_estimator_settings,
+    pipeline_settings,
     robot_kinematics,
     supervisor_settings,
     valve_contact,
 )
-from align_ctrl.pipeline import AlignmentPipeline, PipelineSettings
+from align_ctrl.pipeline import AlignmentPipeline
 from align_ctrl.sensing import (
     ArmStateTap,
     JointGravity,
@@ -43,30 +44,8 @@ __all__ = [
     "build_supervisor",
     "check_sensing_source",
     "convention_sensor",
-    "pipeline_settings",
     "sensor_convention",
 ]
-
-
-def pipeline_settings(config: AlignConfig) -> PipelineSettings:
-    """The tick's settings: ``[controller] mode`` and baseline knobs, ``[smoothing]``, the
-    period of ``[runner] rate_hz``."""
-    c, sm = config.controller, config.smoothing
-    return PipelineSettings(
-        mode=c.mode,
-        dt=config.runner.dt,
-        velocity_fraction=sm.velocity_fraction,
-        max_acceleration=sm.max_acceleration_rad_s2,
-        max_jerk=sm.max_jerk_rad_s3,
-        admittance_gain=c.admittance_gain,
-        admittance_filter_s=c.admittance_filter_s,
-        force_filter_s=c.force_filter_s,
-        adaptive_torque_gain=c.adaptive_torque_gain,
-        adaptive_torque_integral_gain=c.adaptive_torque_integral_gain,
-        adaptive_axis_gain=c.adaptive_axis_gain,
-        turn_torque_limit_Nm=c.turn_torque_limit_Nm,
-        turn_torque_band_Nm=c.turn_torque_band_Nm,
-    )
 
 
 def belief_R_base_sensor(

@@ -23,6 +23,7 @@ from align_ctrl.controller import ControllerSettings
 from align_ctrl.estimator import EstimatorSettings
 from align_ctrl.kinematics import Gen3Kinematics, KinematicCalibration
 from align_ctrl.model import ValveContact
+from align_ctrl.pipeline import PipelineSettings
 from align_ctrl.probe import ProbeSettings
 from align_ctrl.supervisor import SupervisorSettings
 
@@ -32,6 +33,7 @@ __all__ = [
     "kinematic_calibration",
     "load_kinematic_calibration",
     "loop_estimator_settings",
+    "pipeline_settings",
     "probe_settings",
     "robot_kinematics",
     "supervisor_settings",
@@ -127,3 +129,24 @@ def probe_settings(config: AlignConfig) -> ProbeSettings:
     for name in ("tilt", "frame_tolerance", "free_tilt", "free_turn"):
         values[f"{name}_rad"] = math.radians(values.pop(f"{name}_deg"))
     return ProbeSettings(**values)
+
+
+def pipeline_settings(config: AlignConfig) -> PipelineSettings:
+    """The tick's settings: ``[controller] mode`` and baseline knobs, ``[smoothing]``, the
+    period of ``[runner] rate_hz``."""
+    c, sm = config.controller, config.smoothing
+    return PipelineSettings(
+        mode=c.mode,
+        dt=config.runner.dt,
+        velocity_fraction=sm.velocity_fraction,
+        max_acceleration=sm.max_acceleration_rad_s2,
+        max_jerk=sm.max_jerk_rad_s3,
+        admittance_gain=c.admittance_gain,
+        admittance_filter_s=c.admittance_filter_s,
+        force_filter_s=c.force_filter_s,
+        adaptive_torque_gain=c.adaptive_torque_gain,
+        adaptive_torque_integral_gain=c.adaptive_torque_integral_gain,
+        adaptive_axis_gain=c.adaptive_axis_gain,
+        turn_torque_limit_Nm=c.turn_torque_limit_Nm,
+        turn_torque_band_Nm=c.turn_torque_band_Nm,
+    )

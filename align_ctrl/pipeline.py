@@ -53,7 +53,7 @@ class PipelineSettings:
     """How the tick turns measurements into references: ``mode`` and the gains of
     ``[controller]`` (same names; their units and meaning: the schema), the Ruckig limits of
     ``[smoothing]``, ``dt`` the period of ``[runner] rate_hz``, s (built by
-    :func:`align_ctrl.build.pipeline_settings`)."""
+    :func:`align_ctrl.configure.pipeline_settings`)."""
 
     mode: str
     dt: float

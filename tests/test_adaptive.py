@@ -15,9 +15,9 @@ import numpy as np
 import pytest
 
 from align_ctrl.adaptive import AdaptiveAxis, AdaptiveSettings, adapt_axis, compliance_rate
-from align_ctrl.build import build_pipeline, pipeline_settings
+from align_ctrl.build import build_pipeline
 from align_ctrl.config import AlignConfig, ConfigError, parse_config
-from align_ctrl.configure import controller_settings, robot_kinematics
+from align_ctrl.configure import controller_settings, pipeline_settings, robot_kinematics
 from align_ctrl.gen3 import HOME_Q
 from align_ctrl.signals import JointState
 

@@ -102,7 +102,8 @@ class _Probe:
         hold_s), default [commissioning]'s) and run it under the supervisor: the
         :class:`ProbeRun` with its measurements; a stop raises :class:`_ProbeStopped`."""
         from align_ctrl.assembly import Loop
-        from align_ctrl.build import build_supervisor, pipeline_settings
+        from align_ctrl.build import build_supervisor
+        from align_ctrl.configure import pipeline_settings
         from align_ctrl.pipeline import ruckig_smoother
         from align_ctrl.probe import ProbeRun
 

@@ -324,19 +324,40 @@ def commissioned(lab: Lab) -> Commissioned:
         # Without it, the loop and the stand-in arm share two cores with the other test worker
         # as ordinary processes: the deadline rules would stop the turn, as they should.
         pytest.skip(f"the real-time robot path needs SCHED_FIFO on shared CI cores: {why}")
-    cfg = lab.write("robot.toml", lab.config(WORLD, commissioning=False))
-    with WorldServer(cfg, lab.dir, lab.ports, "ab") as server:
-        commission = align_ctrl(
-            ["commission", "--config", cfg.name, "--out", "rec.json"], lab.dir, COMMISSION_TIMEOUT_S
-        )
-        run = None
-        if commission.returncode == 0 and (lab.dir / "rec.json").exists():
-            lab.write("robot.toml", lab.config(WORLD, commissioning=True))
-            run = align_ctrl(["run", "--config", cfg.name, "--json"], lab.dir, RUN_TIMEOUT_S)
+    rates = [RATE_HZ, RATE_HZ / 2, RATE_HZ / 4]
+    for i, rate in enumerate(rates):
+        runner = {"rate_hz": rate}
+        cfg = lab.write("robot.toml", lab.config(WORLD, commissioning=False, runner=runner))
+        with WorldServer(cfg, lab.dir, lab.ports, f"ab{i}") as server:
+            commission = align_ctrl(
+                ["commission", "--config", cfg.name, "--out", "rec.json"],
+                lab.dir,
+                COMMISSION_TIMEOUT_S,
+            )
+            if commission_deadline_stop(commission) and rate != rates[-1]:
+                # The host did not keep the rate: a safe stop that wrote nothing; next rate.
+                assert not (lab.dir / "rec.json").exists(), commission.report()
+                print(f"at {rate:g} Hz the deadline rules stopped the commissioning safely")
+                continue
+            run = None
+            if commission.returncode == 0 and (lab.dir / "rec.json").exists():
+                lab.write("robot.toml", lab.config(WORLD, commissioning=True, runner=runner))
+                run = align_ctrl(["run", "--config", cfg.name, "--json"], lab.dir, RUN_TIMEOUT_S)
+        break
     truth, log = server.truth, server.log()
     if run is not None and deadline_stop(run):
         run, truth, log = run_at_a_kept_rate(lab, WORLD, WORLD, "ab", RUN_TIMEOUT_S, first=run)
     return Commissioned(commission, run, truth, log)
+
+
+def commission_deadline_stop(commission: Result) -> bool:
+    """Whether ``commission`` is the supervisor's stop on the deadline rules (exit 3, nothing
+    written)."""
+    return (
+        commission.returncode == 3
+        and "does not keep" in commission.stderr
+        and "nothing was written" in commission.stderr
+    )
 
 
 def deadline_stop(run: Result) -> bool:

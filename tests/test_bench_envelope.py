@@ -181,9 +181,10 @@ def test_bad_grid_values_are_usage_errors(flag, value, message):
         _run(["bench", "envelope", f"{flag}={value}", "--workers", "0"])
 
 
-# The envelope's claim (docs/benchmarks.md, "The envelope, session 8"): at k×1, ×0.6 and ×1.4
-# every row that servoed ends within these two figures. The rows held here are the hardest of
-# that table: where the worst final misalignment and the worst lateral force were measured.
+# The envelope's claim (docs/benchmarks.md, the envelope with k believed at 1×, 0.6× and
+# 1.4×): every row that servoed ends within these two figures. The rows held here are the
+# hardest of that table: where the worst final misalignment and the worst lateral force were
+# measured.
 DOCUMENTED_WORST_FINAL_DEG = 0.00068
 DOCUMENTED_WORST_LATERAL_N = 0.0039
 HARDEST_ROWS = [

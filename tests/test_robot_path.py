@@ -56,6 +56,7 @@ WORLD = {"engine": "mujoco"}
 pytestmark = pytest.mark.realtime
 
 RATE_HZ = float(os.environ.get("ALIGN_CTRL_ROBOT_PATH_RATE_HZ", "500"))
+RATES_HZ = (RATE_HZ, RATE_HZ / 2, RATE_HZ / 4)  # tried in turn where the host misses deadlines
 REMOUNTED = {"engine": "mujoco", "sensor": {"mount_rpy_deg": [0.0, 0.0, 90.0]}}
 
 
@@ -274,12 +275,13 @@ class Lab:
         # which misses most 1 kHz deadlines: the deadline rules would (rightly) stop the turn.
         # The path under test (drivers, protocols, commissioning, pre-flight, the turn) is the
         # same at either rate; what the loop made of its deadlines is in each run's `timing`.
+        runner = {"rate_hz": RATE_HZ, **(runner or {})}
         data["runner"] = {
-            "rate_hz": RATE_HZ,
             "max_consecutive_misses": 10,  # the most the schema allows, and
             "max_miss_fraction": 0.5,  # (the cold first ticks of a process miss most)
-            "watchdog_s": 0.05,
-            **(runner or {}),
+            # 25 periods at 500 Hz; the same number of periods at a lower rate (at most 0.2 s)
+            "watchdog_s": min(0.2, 25.0 / runner["rate_hz"]),
+            **runner,
         }
         parse_config(data, source="the robot-path test")  # a typo fails here, not in a child
         return data
@@ -314,6 +316,7 @@ class Commissioned:
     run: Result | None
     truth: dict[str, Any] | None
     server_log: str
+    rate_hz: float  # the rate the host kept: the later runs start there
 
 
 @pytest.fixture(scope="module")
@@ -324,8 +327,7 @@ def commissioned(lab: Lab) -> Commissioned:
         # Without it, the loop and the stand-in arm share two cores with the other test worker
         # as ordinary processes: the deadline rules would stop the turn, as they should.
         pytest.skip(f"the real-time robot path needs SCHED_FIFO on shared CI cores: {why}")
-    rates = [RATE_HZ, RATE_HZ / 2, RATE_HZ / 4]
-    for i, rate in enumerate(rates):
+    for i, rate in enumerate(RATES_HZ):
         runner = {"rate_hz": rate}
         cfg = lab.write("robot.toml", lab.config(WORLD, commissioning=False, runner=runner))
         with WorldServer(cfg, lab.dir, lab.ports, f"ab{i}") as server:
@@ -334,7 +336,7 @@ def commissioned(lab: Lab) -> Commissioned:
                 lab.dir,
                 COMMISSION_TIMEOUT_S,
             )
-            if commission_deadline_stop(commission) and rate != rates[-1]:
+            if commission_deadline_stop(commission) and rate != RATES_HZ[-1]:
                 # The host did not keep the rate: a safe stop that wrote nothing; next rate.
                 assert not (lab.dir / "rec.json").exists(), commission.report()
                 print(f"at {rate:g} Hz the deadline rules stopped the commissioning safely")
@@ -345,9 +347,11 @@ def commissioned(lab: Lab) -> Commissioned:
                 run = align_ctrl(["run", "--config", cfg.name, "--json"], lab.dir, RUN_TIMEOUT_S)
         break
     truth, log = server.truth, server.log()
-    if run is not None and deadline_stop(run):
-        run, truth, log = run_at_a_kept_rate(lab, WORLD, WORLD, "ab", RUN_TIMEOUT_S, first=run)
-    return Commissioned(commission, run, truth, log)
+    if run is not None and deadline_stop(run) and rate != RATES_HZ[-1]:
+        run, truth, log, rate = run_at_a_kept_rate(
+            lab, WORLD, WORLD, "ab", RUN_TIMEOUT_S, start_rate=rate, first=run
+        )
+    return Commissioned(commission, run, truth, log, rate)
 
 
 def commission_deadline_stop(commission: Result) -> bool:
@@ -390,16 +394,18 @@ def run_at_a_kept_rate(
     tag: str,
     timeout_s: float,
     runner: dict | None = None,
+    start_rate: float = RATE_HZ,
     first: Result | None = None,
-) -> tuple[Result, dict[str, Any] | None, str]:
-    """``run`` at RATE_HZ, then, each time the deadline rules stop it (checked to be a safe
-    stop), at half the rate on a fresh world server, down to a quarter: the path under test
-    is the same at any rate (the world steps one control period per Refresh); what a host
-    keeps is not. Returns the last run, its world's truth and the server's log."""
-    rates = [RATE_HZ, RATE_HZ / 2, RATE_HZ / 4]
+) -> tuple[Result, dict[str, Any] | None, str, float]:
+    """``run`` at ``start_rate`` (one of RATES_HZ), then, each time the deadline rules stop it
+    (checked to be a safe stop), at half the rate on a fresh world server, down to a quarter
+    of RATE_HZ: the path under test is the same at any rate (the world steps one control
+    period per Refresh); what a host keeps is not. ``first`` is a run already made at
+    ``start_rate``. Returns the last run, its world's truth, the server's log and its rate."""
+    rates = [rate for rate in RATES_HZ if rate <= start_rate]
     if first is not None:
         assert_a_safe_deadline_stop(first)
-        print(f"at {rates[0]:g} Hz the deadline rules stopped the run safely; next rate")
+        print(f"at {start_rate:g} Hz the deadline rules stopped the run safely; next rate")
         rates = rates[1:]
     for i, rate in enumerate(rates):
         settings = {**(runner or {}), "rate_hz": rate}
@@ -409,7 +415,7 @@ def run_at_a_kept_rate(
             run = align_ctrl(["run", "--config", cfg.name, "--json"], lab.dir, timeout_s)
         if not deadline_stop(run) or rate == rates[-1]:
             print(f"the run at {rate:g} Hz")
-            return run, server.truth, server.log()
+            return run, server.truth, server.log(), rate
         assert_a_safe_deadline_stop(run)
         print(f"at {rate:g} Hz the deadline rules stopped the run safely; next rate")
     raise AssertionError("unreachable: the last rate returns")
@@ -582,7 +588,9 @@ def test_c_remounted_sensor_is_refused_before_the_turn(
     """The sensor turned 90° about z after commissioning: the same configuration and record
     must not turn the valve (run re-probes the grasp before turning)."""
     _needs_record(lab, commissioned)
-    run, truth, log = run_at_a_kept_rate(lab, WORLD, REMOUNTED, "c", RUN_TIMEOUT_S)
+    run, truth, log, _ = run_at_a_kept_rate(
+        lab, WORLD, REMOUNTED, "c", RUN_TIMEOUT_S, start_rate=commissioned.rate_hz
+    )
     print(run.report())
     assert truth is not None, f"the world server wrote no truth\n{log}"
     print(_truth_line(truth))
@@ -601,7 +609,9 @@ def test_d_run_pinned_at_sched_fifo(lab: Lab, commissioned: Commissioned) -> Non
         pytest.skip(why)
     _needs_record(lab, commissioned)
     runner = {"cpu": 0, "sched_fifo_priority": 80}
-    run, truth, log = run_at_a_kept_rate(lab, WORLD, WORLD, "d", RT_RUN_BOUND_S, runner=runner)
+    run, truth, log, _ = run_at_a_kept_rate(
+        lab, WORLD, WORLD, "d", RT_RUN_BOUND_S, runner=runner, start_rate=commissioned.rate_hz
+    )
     print(run.report())
     assert truth is not None, f"the world server wrote no truth\n{log}"
     print(_truth_line(truth))

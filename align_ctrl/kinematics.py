@@ -1,21 +1,11 @@
 """Nominal and calibrated Gen3 kinematics in Pinocchio: tool pose, Jacobian, gripper axis.
 
-Calibration model (paper eq. 17, ``FK_{l+δl}(q + δq)``)
-------------------------------------------------------
-* ``δq`` (7 values, rad) is added to the joint readings: the model is evaluated at ``q + δq``.
-* ``δl`` (8 × 3 values, m) is added to the translation of the fixed origins of joints 1-7 and
-  of ``end_effector_link``. Each ``δl_i`` is expressed in the frame in which that origin's
-  ``xyz`` is written, i.e. the **parent link frame** of joint ``i`` (the base for joint 1,
-  ``bracelet_link`` = link 7 for the end effector), before the joint rotation. Orientations
-  of the origins are not changed.
-
-With this convention the component of ``δl_{i+1}`` along joint ``i``'s axis (z of link ``i``)
-does exactly what the component of ``δl_i`` along the same axis does (a translation along a
-rotation axis commutes with the rotation), so seven combinations are redundant;
-:mod:`align_ctrl.kinematic_calibration` finds and reports them from the data.
-
-Frames: ``base`` (``base_link``) is the world of the Pinocchio model; vectors returned here are
-in the base frame unless a name says otherwise.
+Calibration model (paper eq. 17, ``FK_{l+δl}(q + δq)``): ``δq`` (7, rad) is added to the joint
+readings; ``δl`` (8 × 3, m) to the translations of the fixed origins of joints 1-7 and of
+``end_effector_link``, each in its parent link frame (where that origin's ``xyz`` is written),
+orientations unchanged. Seven combinations are redundant (a translation along a joint axis
+commutes with its rotation); :mod:`align_ctrl.kinematic_calibration` reports them. Vectors are
+in the base frame (``base_link``) unless a name says otherwise.
 """
 
 from __future__ import annotations
@@ -70,11 +60,8 @@ def _as_array(name: str, value: ArrayLike, shape: tuple[int, ...]) -> NDArray[np
 
 @dataclass(frozen=True)
 class KinematicCalibration:
-    """Joint offsets δq (rad) and origin offsets δl (m) of paper Table II / eq. (17).
-
-    ``dq[i]`` belongs to joint ``i+1``; ``dl[i]`` to the origin of joint ``i+1`` for
-    ``i < 7`` and to the end effector for ``i = 7``, each in its parent link frame.
-    """
+    """Joint offsets δq (rad, joints 1..7) and origin offsets δl (m, joints 1..7 and the end
+    effector, parent frames) of paper Table II / eq. (17)."""
 
     dq: NDArray[np.float64] = field(default_factory=lambda: np.zeros(N_JOINTS))
     dl: NDArray[np.float64] = field(default_factory=lambda: np.zeros((N_ORIGINS, 3)))
@@ -104,17 +91,13 @@ class KinematicCalibration:
         return cls(dq=v[:N_JOINTS], dl=v[N_JOINTS:].reshape(N_ORIGINS, 3))
 
 
-# The paper's Table II (align_ctrl.constants): the "true" robot of the simulations.
+# The paper's Table II: the "true" robot of the simulations.
 PAPER_TABLE2 = KinematicCalibration(dq=PAPER_TABLE2_DQ, dl=PAPER_TABLE2_DL)
 
 
 def build_model(dl: ArrayLike, tool_offset: ArrayLike = TOOL_OFFSET_2F85) -> pin.Model:
-    """Pinocchio model of the arm with origin offsets ``dl`` (8 × 3, m) applied.
-
-    Frames: ``joint_1`` … ``joint_7``, ``end_effector_link`` and ``tool_frame`` (the point
-    between the fingers, ``tool_offset`` from ``end_effector_link`` along its axes, m).
-    Continuous joints get infinite position limits.
-    """
+    """Pinocchio model of the arm with origin offsets ``dl`` (8 × 3, m): frames ``joint_1`` …
+    ``joint_7``, ``end_effector_link`` and ``tool_frame`` (``tool_offset`` from it, m)."""
     dl = _as_array("dl", dl, (N_ORIGINS, 3))
     tool = _as_array("tool_offset", tool_offset, (3,))
     model = pin.Model()
@@ -146,12 +129,9 @@ def build_model(dl: ArrayLike, tool_offset: ArrayLike = TOOL_OFFSET_2F85) -> pin
 
 
 class Gen3Kinematics:
-    """Forward kinematics of the Gen3 tool frame, nominal or calibrated.
-
-    ``Gen3Kinematics()`` is the nominal model; ``Gen3Kinematics(calibration)`` is
-    ``FK_{l+δl}(q + δq)``. Joint positions ``q`` are the robot's readings in rad (7,).
-    Holds a Pinocchio ``Data`` workspace, so one instance must not be shared between threads.
-    """
+    """Forward kinematics of the Gen3 tool frame, nominal (no calibration) or
+    ``FK_{l+δl}(q + δq)``, at the joint readings ``q`` (7, rad). Holds a Pinocchio ``Data``
+    workspace: not to be shared between threads."""
 
     def __init__(
         self,
@@ -165,8 +145,6 @@ class Gen3Kinematics:
         self.tool_frame_id = self.model.getFrameId("tool_frame")
         self.end_effector_frame_id = self.model.getFrameId(END_EFFECTOR.name)
         self._dq = np.array(self.calibration.dq)
-
-    # -- limits ----------------------------------------------------------------------------
 
     @property
     def lower_limits(self) -> NDArray[np.float64]:
@@ -188,12 +166,8 @@ class Gen3Kinematics:
         """True for the joints without position limits (1, 3, 5, 7)."""
         return np.array([spec.continuous for spec in JOINTS])
 
-    # -- kinematics ------------------------------------------------------------------------
-
     def _q_model(self, q: ArrayLike) -> NDArray[np.float64]:
-        # Fast path for what the 1 kHz loop passes (a float64 (7,) array): one dot product
-        # tests finiteness (a NaN or ±inf anywhere makes it non-finite; joint angles cannot
-        # overflow it). Anything else goes through the full check.
+        # Fast path for the loop's float64 (7,) array: one dot product tests finiteness.
         if (
             type(q) is np.ndarray
             and q.dtype == np.float64
@@ -218,11 +192,8 @@ class Gen3Kinematics:
         return pin.SE3(pin.updateFramePlacement(self.model, self.data, self.tool_frame_id))
 
     def tool_jacobian(self, q: ArrayLike) -> NDArray[np.float64]:
-        """Jacobian (6, 7) of the tool frame: rows ``[v; ω]`` of the tool origin, base axes.
-
-        Pinocchio's LOCAL_WORLD_ALIGNED convention: linear velocity of the tool-frame origin
-        (m/s per rad/s) and angular velocity (rad/s per rad/s), both in base-frame axes.
-        """
+        """Jacobian (6, 7) of the tool frame, rows ``[v; ω]`` of its origin in base axes
+        (Pinocchio's LOCAL_WORLD_ALIGNED)."""
         return pin.computeFrameJacobian(
             self.model,
             self.data,

@@ -1,44 +1,17 @@
-"""The control loop: read → update → write, at the configured rate from Python — on the robot,
-in the simulation and in the benchmarks alike.
+"""The control loop: read → update → write → observe, then ``world_step``, at the configured
+rate — on the robot, in the simulation and in the benchmarks alike.
 
-:func:`run_control_loop` drives any arm and wrench sensor that have what :class:`LoopArm` and
-:class:`LoopSensor` state (the :class:`hw.interfaces.Arm` / :class:`hw.interfaces.WrenchSensor`
-drivers; this package never imports ``hw``) with an
-:class:`align_ctrl.pipeline.AlignmentPipeline` under an :class:`align_ctrl.supervisor.Supervisor`.
-Each tick has explicit phases:
+Real time (``RunnerSettings.realtime``): ticks on the absolute deadlines of
+:class:`align_ctrl.deadlines.DeadlineClock`, the OS set-up of :mod:`align_ctrl.realtime`, the
+collector frozen, SIGINT/SIGTERM and missed deadlines handled as smooth stops, and a watchdog
+thread that takes the arm out of servoing when a tick hangs. Lockstep: no sleeping; the
+caller's ``world_step`` advances the world one period per tick (deterministic, as fast as it goes).
 
-1. **read**: the arm's joint state and the newest F/T sample (failed reads, a frozen state
-   and the drivers' ``faulted`` flags trip the supervisor);
-2. **update**: the supervisor's checks and :meth:`AlignmentPipeline.update` — or, once
-   tripped, :meth:`AlignmentPipeline.stop_step`;
-3. **write**: ``arm.write`` of this tick's references;
-4. **observe**: each :class:`align_ctrl.observers.LoopObserver` gets the tick's record (the
-   run log, a caller's recording, the timing: built in, last);
-
-then, in lockstep, ``world_step``. Two clocks:
-
-* **real time** (``RunnerSettings.realtime=True``): ticks on the absolute deadlines of
-  :class:`align_ctrl.deadlines.DeadlineClock`, so lateness never accumulates; missed deadlines
-  warn, or stop the turn smoothly (:class:`align_ctrl.deadlines.DeadlinePolicy`). The thread
-  asks the OS for what it permits (:mod:`align_ctrl.realtime`), ``gc.freeze()`` after set-up
-  (the collector off during the loop, collected once afterwards), SIGINT and SIGTERM trip the
-  supervisor, and a watchdog thread takes the arm out of servoing when a tick hangs. What was
-  granted is reported (``LoopResult.realtime``).
-* **lockstep** (``realtime=False``): no sleeping; after each write and the observers the
-  caller's ``world_step`` advances the world (the simulated plant, the device emulators) by
-  one period. Deterministic, and as fast as the machine goes (CI, gain studies); no deadline,
-  no watchdog, the interpreter's own signal handling (Ctrl-C still stops smoothly).
-
-Faults never raise out of the loop: a driver or controller exception, a driver's fault flag,
-a supervisor trip, a failing world step, a failing observer (e.g. a log write), missed
-deadlines or a signal all switch the loop to the smooth stop (Ruckig to zero velocity), which
-runs until the references are at rest; then the arm is deactivated and the reason is
-returned, given to the observers (``on_event``, ``on_end``: the log is flushed). The watchdog
-is the exception: it has already taken the arm out of servoing, so the loop ends at once.
-
-Times: the loop's own time is the arm state's stamp (the simulated clock, or the host clock a
-real driver stamps its feedback with); every time the loop reports (``LoopResult.events``,
-``stop_time_s``, the run log) is seconds since the run's first tick.
+Faults never raise out of the loop: an exception, a driver's fault flag, a supervisor trip, a
+failing world step or observer, missed deadlines or a signal switch it to the smooth stop
+(Ruckig to zero velocity) until the references rest; then the arm is deactivated and the reason
+returned. The watchdog alone ends the loop at once. Reported times are seconds since the run's
+first tick (the loop's clock is the arm state's stamp).
 """
 
 from __future__ import annotations
@@ -74,9 +47,7 @@ from align_ctrl.supervisor import Supervisor
 __all__ = ["LoopArm", "LoopSensor", "run_control_loop"]
 
 
-# -- what the loop needs from its devices -------------------------------------------------------
-# align_ctrl never imports hw (hw implements these; tests/test_interfaces.py checks that every
-# registered driver satisfies them), so the loop states its needs as protocols.
+# What the loop needs from its devices (hw implements these; align_ctrl never imports hw).
 
 
 @runtime_checkable
@@ -84,9 +55,7 @@ class LoopArm(Protocol):
     """What :func:`run_control_loop` calls on an arm (:class:`hw.interfaces.Arm` has it)."""
 
     @property
-    def faulted(self) -> bool:
-        """A fault latched by the driver (watchdog, refused command): stop."""
-        ...
+    def faulted(self) -> bool: ...
 
     @property
     def fault_reason(self) -> str: ...
@@ -95,16 +64,12 @@ class LoopArm(Protocol):
 
     def write(self, command: JointCommand) -> None: ...
 
-    def deactivate(self) -> None:
-        """Leave servoing; the loop calls it once, at the end (the watchdog, from its own
-        thread, when the loop hangs)."""
-        ...
+    def deactivate(self) -> None: ...
 
 
 @runtime_checkable
 class LoopSensor(Protocol):
-    """What :func:`run_control_loop` calls on a wrench sensor
-    (:class:`hw.interfaces.WrenchSensor` has it)."""
+    """What :func:`run_control_loop` calls on a wrench sensor (``hw.interfaces.WrenchSensor``)."""
 
     @property
     def faulted(self) -> bool: ...
@@ -129,21 +94,11 @@ def run_control_loop(
     move: bool = True,
     turn_rad: float | None = None,
 ) -> LoopResult:
-    """Run the loop for ``duration_s`` of loop time (then stop smoothly), or until the supervisor
-    trips. With ``turn_rad`` the run is a turn: it ends (``completed``) once the gripper angle θ of
-    the controller's ticks has moved ``turn_rad`` from its first value, and ``duration_s`` is then
-    the longest the turn may take — reaching it first trips the supervisor with a ``time limit``
-    stop that says how far the turn got (the torque governor may slow a turn; a turn cut short is
-    never reported as completed). ``arm`` and ``sensor`` must be active (servoing / streaming) when
-    called; this function deactivates the arm at the end. Each tick: read, update, write, the
-    ``observers`` (timing is built in), then ``world_step`` (lockstep: as fast as it goes; real
-    time: a simulation paced by the wall clock, as the runner benchmark uses).
-
-    ``log``: shorthand for a first observer ``RunLogObserver(log, pipeline)`` (an open
-    :class:`align_ctrl.runlog.ClosedLoopLogWriter`). ``move=False`` (dry run) streams, checks
-    and observes but writes no command; its missed deadlines only warn and no watchdog runs
-    (the arm is not servoing).
-    """
+    """Run for ``duration_s`` of loop time (then stop smoothly) or until the supervisor trips, on
+    an active arm and sensor; the arm is deactivated at the end. With ``turn_rad`` the run ends
+    (``completed``) once θ has moved that far, and ``duration_s`` is the longest the turn may
+    take (a ``time limit`` stop). ``log``: a first ``RunLogObserver(log, pipeline)``;
+    ``move=False`` (dry run): no command written, missed deadlines only warn, no watchdog."""
     if log is not None:
         observers = (RunLogObserver(log, pipeline), *observers)
     loop = _ControlLoop(arm, sensor, pipeline, supervisor, duration_s, settings, world_step, move)
@@ -163,9 +118,7 @@ class _ControlLoop:
         self.n_control = max(round(duration_s / dt), 0)
         self.n_stop_max = max(round(settings.max_stop_s / dt), 1)
         self.capacity = self.n_control + self.n_stop_max + 1
-        # A driver that lost its link keeps returning its last state (it never raises from
-        # read/write); its stamp stops moving. Counted on the loop's own ticks, since every
-        # time check of the supervisor uses that stamp.
+        # A driver that lost its link returns its last state: its stamp stops moving.
         self.stale_ticks = max(1, math.ceil(supervisor.settings.sensor_timeout_s / dt))
         self.frozen_ticks = 0  # ticks in a row whose arm state carried the same time stamp
         self.t_state_prev = math.nan
@@ -181,19 +134,14 @@ class _ControlLoop:
         self.events: list[tuple[float, str, str]] = []
         self.observers: tuple[LoopObserver, ...] = ()
         self.timing: TimingObserver | None = None  # the built-in last observer, set by `run`
-        # Real time only (the policy sees no miss in lockstep): the deadline policy, the
-        # watchdog and the lock it shares with the arm calls, the signal handlers.
         self.policy = DeadlinePolicy(settings)
         self.arm_lock = threading.Lock()
         self.watchdog: Watchdog | None = None
         self.signals: Signals | None = None
         self._watchdog_noticed = False
-        # This tick's working values, reset at its start.
         self.reading: WrenchReading | None = None
         self.result: TickResult | None = None
         self.command: JointCommand | None = None  # set once per tick: never a second Ruckig step
-
-    # -- the run ----------------------------------------------------------------------------------
 
     def run(self, observers: Sequence[LoopObserver]) -> LoopResult:
         self.timing = TimingObserver(self.capacity)
@@ -217,8 +165,8 @@ class _ControlLoop:
         return result
 
     def _start(self, allowed: set[int]) -> dict[str, Any]:
-        """Real time: the OS's set-up, the signal handlers and the watchdog; the collector
-        frozen. Returns what was granted (``LoopResult.realtime``)."""
+        """Real time: OS set-up, signal handlers, watchdog; the collector frozen. Returns what
+        was granted."""
         settings = self.settings
         granted: dict[str, Any] = {}
         if settings.realtime:
@@ -246,9 +194,7 @@ class _ControlLoop:
         """Tick until the stop is done (or the capacity is used up); returns how many ran."""
         k = 0
         while k < self.capacity:
-            # Ctrl-C anywhere in a tick trips the supervisor; the following ticks then run
-            # the stop like any other (timed, logged, counted). Further Ctrl-Cs change
-            # nothing: the first reason is kept and the stop goes on to rest.
+            # Ctrl-C trips the supervisor; later ticks run the stop (the first reason is kept).
             try:
                 lateness, missed, served = clock.wait() if clock is not None else (0.0, 0, k)
                 self._tick(k, lateness, missed, served)
@@ -351,11 +297,8 @@ class _ControlLoop:
             self.supervisor.trip(self.t_now, f"interrupted ({how})")
             self._event("warning", "interrupted: smooth stop")
 
-    # -- deadlines and the watchdog ---------------------------------------------------------------
-
     def _deadlines_missed(self, k: int, missed: int, served: int, lateness: float) -> None:
-        """This tick follows ``missed`` missed deadlines: the policy's stop while servoing;
-        otherwise its warning (a dry run, the stop under way, or misses within the limits)."""
+        """The policy's stop for ``missed`` deadlines while servoing, else its warning."""
         why_not = None
         if not self.move:
             why_not = "a dry run sends no command"
@@ -374,8 +317,7 @@ class _ControlLoop:
         return self.watchdog.call(name, call, *args)
 
     def _notice_watchdog(self) -> None:
-        """The watchdog fired: its reason is the run's (unless another came first), said once;
-        the stop step that follows only moves the references (no arm call is made)."""
+        """The watchdog fired: its reason is the run's (unless another came first), said once."""
         watchdog = self.watchdog
         if watchdog is None or not watchdog.fired or self._watchdog_noticed:
             return
@@ -388,11 +330,9 @@ class _ControlLoop:
         else:  # a stop was under way: the watchdog cut it short
             self._event("error", reason)
 
-    # -- the phases of a tick ---------------------------------------------------------------------
-
     def _read(self) -> None:
-        """The arm's state and the newest F/T sample; what cannot be trusted trips the
-        supervisor (a failed read, a frozen state, a driver's fault flag)."""
+        """The arm's state and the newest F/T sample; a failed read, a frozen state or a fault
+        flag trips the supervisor."""
         arm, supervisor = self.arm, self.supervisor
         try:
             state = self._arm_call("arm.read", arm.read)
@@ -503,8 +443,6 @@ class _ControlLoop:
                 self.world_step()
             except Exception as error:  # the simulated world or an emulator broke
                 self.supervisor.trip(self.t_now, f"world step failed: {error_text(error)}")
-
-    # -- events -----------------------------------------------------------------------------------
 
     def _event(self, level: str, text: str) -> None:
         """An event at the loop time of now; kept as s since the run started."""

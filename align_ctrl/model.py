@@ -1,34 +1,15 @@
-"""Quasi-static two-spring contact model of a two-finger grasp on a circular valve.
+"""Quasi-static two-spring contact model of a two-finger grasp on a circular valve: paper Sec. II
+(eqs. 1-11), vectorised over the valve contact parameter ``alpha`` (broadcast over ``n1``, ``n2``).
 
-This is Sec. II of the paper (eqs. 1-11), written so that every quantity is vectorised over
-the valve contact parameter ``alpha`` (and broadcast over ``n1``, ``n2``).
+Everything is in the valve frame {V} of eq. (1) (origin p_V at the valve centre, z_V along its
+axis; m, rad, N, N·m about p_V). ``(n1, n2)`` sets the gripper axis ``z_G ∝ (n1, n2, 1)`` (eq. 2);
+``offset`` is p_G. The paper's signs are kept: ``f± = k (c_V± − c_G±)`` and
+``τ_V = c_V+ × f+ + c_V− × f−`` are the reaction the valve exerts on the gripper.
 
-Frames, units and signs
------------------------
-* Everything is expressed in the valve frame {V} of eq. (1): origin ``p_V`` at the valve
-  centre, ``z_V`` along the valve axis. Lengths in m, angles in rad, forces in N, torques in
-  N·m about ``p_V``.
-* The misalignment ``(n1, n2)`` sets the gripper axis ``z_G ∝ (n1, n2, 1)`` (eq. 2): ``|n|`` is
-  the tangent of the tilt angle between ``z_G`` and ``z_V`` and ``(n1, n2)/|n|`` its direction.
-* ``offset`` is ``p_G`` of eq. (2): the gripper centre in {V}.
-* The paper's sign convention is kept: ``f± = k (c_V± − c_G±)`` (eqs. 9-10) and
-  ``τ_V = c_V+ × f+ + c_V− × f−``. With zero-rest-length springs the force the springs put on
-  the valve is ``k (c_G − c_V) = −f``, so ``f`` and ``τ_V`` are the *reaction* the valve
-  exerts on the gripper (equivalently: the wrench the valve support has to provide). Both are
-  generalised forces of the strain energy: ``∂E/∂(valve rotation about ω) = ω·τ_V`` and
-  ``∂E/∂(valve translation along e) = e·f_V`` (checked by finite differences in the tests).
-
-What we found when checking the paper (details in docs/model.md)
------------------------------------------------------------------
-The strain energy reduces to ``E = k (|u − v|² + |p_G|²)`` with ``u = r_G (cosθ x_G + sinθ y_G)``
-and ``v = c_V+(α)``, so ``θ*`` maximises ``u·v``: ``θ*`` is the direction of the projection of
-the valve contact onto the gripper plane, unique modulo 2π for every finite ``(n1, n2)``.
-In components, ``tan θ* = b tan α / ((1 + n2²) − n1 n2 tan α)`` with ``b = sqrt(1 + n1² + n2²)``.
-The equation printed in the paper, ``atan2(−n1 n2 + b tan α, 1 + n2²)``, has the ``−n1 n2``
-term in the wrong place (it agrees only when ``n1 n2 = 0``, e.g. Fig. 3 with ``n1 = 0``), and
-its ``tan α`` form picks the energy *maximum* (θ* + π) whenever ``|α| > π/2``. This module
-uses the projection form, valid over the full rotation; it is kept as
-:func:`theta_star_printed` only for comparison.
+θ* is computed as the direction of the valve contact projected onto the gripper plane, valid
+over the full rotation; the paper's printed equation misplaces a term and picks the energy
+maximum for ``|α| > π/2`` (docs/model.md §1), and is kept as :func:`theta_star_printed` only for
+comparison.
 """
 
 from __future__ import annotations
@@ -56,7 +37,7 @@ def wrap_angle(angle: ArrayLike) -> NDArray[np.float64]:
 
 
 def _finite(name: str, value: ArrayLike) -> NDArray[np.float64]:
-    """Return ``value`` as a float array, or raise a ValueError naming the bad argument."""
+    """``value`` as a float array, or a ValueError naming the bad argument."""
     arr = np.asarray(value, dtype=float)
     if not np.all(np.isfinite(arr)):
         bad = np.flatnonzero(~np.isfinite(arr.ravel()))
@@ -73,12 +54,8 @@ def _valve_direction(alpha: NDArray[np.float64]) -> NDArray[np.float64]:
 
 
 def gripper_frame(n1: ArrayLike, n2: ArrayLike) -> NDArray[np.float64]:
-    """Rotation ``R_valve_gripper`` of eqs. (2)-(3): columns are x_G, y_G, z_G in {V}.
-
-    ``z_G = (n1, n2, 1)/|·|``, ``y_G = z_G × x_V / |·|``, ``x_G = y_G × z_G``. The cross product
-    never vanishes for finite ``n`` because ``z_G`` always has a positive z component.
-    Shape: ``broadcast(n1, n2).shape + (3, 3)``.
-    """
+    """Rotation ``R_valve_gripper`` of eqs. (2)-(3): columns x_G, y_G, z_G in {V}
+    (``y_G ∝ z_G × x_V``, never zero since z_G's z component is positive); ``(..., 3, 3)``."""
     n1a = _finite("n1", n1)
     n2a = _finite("n2", n2)
     n1a, n2a = np.broadcast_arrays(n1a, n2a)
@@ -91,11 +68,8 @@ def gripper_frame(n1: ArrayLike, n2: ArrayLike) -> NDArray[np.float64]:
 
 
 def theta_star_printed(alpha: ArrayLike, n1: ArrayLike, n2: ArrayLike) -> NDArray[np.float64]:
-    """θ*(α) exactly as printed in the paper (Sec. II-B), for comparison only.
-
-    Wrong when ``n1 n2 ≠ 0`` and, for any ``n``, when ``|α| > π/2`` (see the module docstring).
-    Use :meth:`ValveContact.theta_star`.
-    """
+    """θ*(α) as printed in the paper (Sec. II-B), for comparison only: wrong when ``n1 n2 ≠ 0``
+    or ``|α| > π/2``; use :meth:`ValveContact.theta_star`."""
     a = _finite("alpha", alpha)
     n1a = _finite("n1", n1)
     n2a = _finite("n2", n2)
@@ -105,17 +79,9 @@ def theta_star_printed(alpha: ArrayLike, n1: ArrayLike, n2: ArrayLike) -> NDArra
 
 @dataclass(frozen=True)
 class ValveContact:
-    """Two linear springs between the finger pads and a circular valve (paper Sec. II).
-
-    Every field is required: the paper's values (its Fig. 3) are defaults of the configuration
-    only, ``valve_contact(AlignConfig().contact)`` (:mod:`align_ctrl.configure`, ``[contact]``).
-
-    Attributes:
-        k: Stiffness of each contact spring, N/m.
-        r_gripper: Radius r_G of the finger contact circle about the gripper axis, m.
-        r_valve: Radius r_V of the valve at the contacts, m.
-        offset: Gripper centre p_G = (d1, d2, d3) in the valve frame {V}, m.
-    """
+    """Two linear springs between the finger pads and a circular valve (paper Sec. II): spring
+    stiffness ``k`` (N/m), radii ``r_gripper`` and ``r_valve`` (m), gripper centre ``offset``
+    p_G in {V} (m). The defaults are the configuration's (``[contact]``)."""
 
     k: float
     r_gripper: float
@@ -159,13 +125,6 @@ class ValveContact:
         the first-order diameter of the torque loop (docs/model.md §4)."""
         return self.lateral_stiffness * self.r_gripper * self.r_valve
 
-    @property
-    def p_gripper_valve(self) -> NDArray[np.float64]:
-        """p_G, the gripper centre in {V}, m (a fresh array)."""
-        return np.array(self.offset)
-
-    # -- kinematics (eqs. 4-7) ---------------------------------------------------------------
-
     def valve_contacts(self, alpha: ArrayLike) -> tuple[NDArray, NDArray]:
         """Valve contact points ``(c_V+, c_V−)`` in {V}, m (eqs. 6-7); ``alpha.shape+(3,)``."""
         c_plus = self.r_valve * _valve_direction(_finite("alpha", alpha))
@@ -178,10 +137,8 @@ class ValveContact:
         th = _finite("theta", theta)
         R = gripper_frame(n1, n2)
         radial = np.cos(th)[..., None] * R[..., :, 0] + np.sin(th)[..., None] * R[..., :, 1]
-        p_g = self.p_gripper_valve
+        p_g = np.array(self.offset)
         return self.r_gripper * radial + p_g, -self.r_gripper * radial + p_g
-
-    # -- energy and equilibria (Sec. II-B) ----------------------------------------------------
 
     def energy(
         self, alpha: ArrayLike, theta: ArrayLike, n1: ArrayLike, n2: ArrayLike
@@ -196,13 +153,8 @@ class ValveContact:
         )
 
     def theta_star(self, alpha: ArrayLike, n1: ArrayLike, n2: ArrayLike) -> NDArray[np.float64]:
-        """Gripper contact parameter θ*(α) that minimises E over θ (∂E/∂θ = 0, eq. 8), rad.
-
-        Valid over the full rotation and any finite ``(n1, n2)``. The branch returned lies in
-        ``(α − π, α + π]``; for ``|n| ≤ 1`` (45° tilt) ``|θ* − α| < 0.35 rad`` (≈ |n|²/2 for
-        small tilts), so θ* is continuous (unwrapped) in α and ``θ*(α + π) = θ*(α) + π``.
-        Independent of k, the radii and the offset p_G.
-        """
+        """θ*(α) minimising E over θ (eq. 8), rad, in ``(α − π, α + π]``: continuous in α, and
+        independent of k, the radii and p_G."""
         a = _finite("alpha", alpha)
         R = gripper_frame(n1, n2)
         v_hat = _valve_direction(a)
@@ -216,12 +168,8 @@ class ValveContact:
     def alpha_for_theta(
         self, theta: ArrayLike, n1: ArrayLike, n2: ArrayLike, max_iterations: int = 50
     ) -> NDArray[np.float64]:
-        """The valve angle α whose equilibrium is the gripper reading θ: θ*(α) = θ, rad.
-
-        The inverse of :meth:`theta_star`, by the fixed point α ← α + (θ − θ*(α)); θ* − α is
-        small and smooth, so the contraction factor is O(|n|²) and a few iterations reach
-        machine precision for the tilts of interest.
-        """
+        """α with θ*(α) = θ, rad: the inverse of :meth:`theta_star` by the fixed point
+        α ← α + (θ − θ*(α)) (contraction O(|n|²))."""
         th = _finite("theta", theta)
         alpha = th.copy()
         for _ in range(max_iterations):
@@ -232,13 +180,8 @@ class ValveContact:
         return alpha
 
     def alpha_star(self, theta: ArrayLike, n1: ArrayLike, n2: ArrayLike) -> NDArray[np.float64]:
-        """Valve angle α*(θ) that minimises E over α (∂E/∂α = 0), rad.
-
-        The other quasi-static reading of the same model: the gripper is position-controlled
-        and the valve turns freely on its bearing, so the torque about z_V vanishes exactly
-        (``τ_z = 0``) instead of the torque about z_G. The two readings give the same τ_x, τ_y
-        to first order in |n| (see docs/model.md). Branch nearest ``theta``.
-        """
+        """α*(θ) minimising E over α, rad (branch nearest θ): the valve turning freely on its
+        bearing (τ_z = 0 about z_V); the same τ_x, τ_y as θ* to first order (docs/model.md)."""
         th = _finite("theta", theta)
         R = gripper_frame(n1, n2)
         radial = np.cos(th)[..., None] * R[..., :, 0] + np.sin(th)[..., None] * R[..., :, 1]
@@ -246,17 +189,11 @@ class ValveContact:
         ct, st = np.cos(th), np.sin(th)
         return th + np.arctan2(uy * ct - ux * st, ux * ct + uy * st)
 
-    # -- forces and torques (Sec. II-C) -------------------------------------------------------
-
     def wrench_at(
         self, alpha: ArrayLike, theta: ArrayLike, n1: ArrayLike, n2: ArrayLike
     ) -> tuple[NDArray, NDArray]:
-        """``(force_valve, tau_valve)`` for any contact pair (α, θ), eqs. (9)-(11).
-
-        Force in N and torque in N·m about p_V, both in {V}, with the paper's signs
-        (``f± = k (c_V± − c_G±)``). Use this when something other than the quasi-static
-        equilibrium (friction, a commanded θ) fixes the contact.
-        """
+        """``(force_valve, tau_valve)`` (N, N·m about p_V, in {V}) of any contact pair (α, θ),
+        eqs. (9)-(11): for contacts fixed by something other than the equilibrium."""
         cv_p, cv_m = self.valve_contacts(alpha)
         cg_p, cg_m = self.gripper_contacts(theta, n1, n2)
         f_plus = self.k * (cv_p - cg_p)
@@ -266,9 +203,5 @@ class ValveContact:
         return force_valve, tau_valve
 
     def wrench(self, alpha: ArrayLike, n1: ArrayLike, n2: ArrayLike) -> tuple[NDArray, NDArray]:
-        """``(force_valve, tau_valve)`` at the quasi-static equilibrium θ*(α).
-
-        Shapes ``broadcast(alpha, n1, n2).shape + (3,)``; e.g. ``(len(alpha), 3)`` for a 1-D
-        ``alpha`` and scalar ``n1``, ``n2``. N and N·m about p_V, in {V}.
-        """
+        """``(force_valve, tau_valve)`` at the equilibrium θ*(α), shape ``broadcast + (3,)``."""
         return self.wrench_at(alpha, self.theta_star(alpha, n1, n2), n1, n2)

@@ -1,28 +1,11 @@
 """Real-time set-up for the loop thread, and what guards it from outside.
 
-:func:`realtime_setup` asks for what the OS permits and falls back quietly: numerical
-libraries single-threaded (:func:`limit_numerical_threads`), timer slack (``prctl``),
-``SCHED_FIFO`` priority, CPU affinity (:func:`restore_scheduler` undoes the last two).
-:class:`Signals` turns SIGINT and SIGTERM into a smooth stop; :class:`Watchdog` is a thread
-that takes the arm out of servoing from outside the loop when no tick has completed for
-``watchdog_s``.
-
-What the loop thread runs, and what bounds it (nothing on it may wait without a bound, or a
-loop at SCHED_FIFO on a pinned CPU hangs with the arm servoing):
-
-* the drivers' ``read``/``write``: the Kortex ``Refresh`` has its timeout, the F/T drivers
-  return the newest sample without waiting; a call that blocks anyway is the watchdog's to
-  cut off;
-* the controller's tick: Pinocchio, a QP with an iteration cap (``[controller]``), Ruckig —
-  fixed-size work;
-* the estimator: O(1) per sample, and every ``solve_interval`` samples one refit — a fixed
-  number of Gauss–Newton iterations on fixed-size matrices (its LAPACK calls single-threaded:
-  :func:`limit_numerical_threads`), in small pieces or in the refit worker. A worker late at
-  the publication sample is waited for a bounded time, then the loop solves that refit
-  itself: a few periods, once per ``solve_interval``, fewer misses in a row than
-  ``max_consecutive_misses`` allows;
-* the observers: the run log's writes go to the OS's page cache and it flushes periodically;
-  a disk that stalls shows as deadline misses and, past ``watchdog_s``, as the watchdog.
+:func:`realtime_setup` asks for what the OS permits and falls back quietly (single-threaded
+numerical libraries, timer slack, ``SCHED_FIFO``, CPU affinity); :class:`Signals` turns SIGINT
+and SIGTERM into a smooth stop; :class:`Watchdog` takes the arm out of servoing when no tick has
+completed for ``watchdog_s``. Nothing on the loop thread may wait without a bound (drivers'
+timeouts, a capped QP, fixed-size refits with single-threaded LAPACK), or a loop at SCHED_FIFO on
+a pinned CPU hangs with the arm servoing; what still blocks is the watchdog's to cut off.
 """
 
 from __future__ import annotations
@@ -52,8 +35,7 @@ __all__ = [
 _PR_SET_TIMERSLACK = 29  # linux/prctl.h
 # The variables BLAS and OpenMP read when a process loads them (OpenBLAS, OpenMP, MKL).
 _THREAD_VARIABLES = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
-# How long the watchdog waits for an arm call in progress to return before it deactivates the
-# arm anyway: longer than the 3 ms a Kortex Refresh may take (its timeout).
+# The watchdog's wait for an arm call in progress: longer than a Kortex Refresh's 3 ms timeout.
 _WATCHDOG_LOCK_WAIT_S = 0.005
 
 
@@ -66,16 +48,13 @@ _limited_pools: dict[str, dict[str, Any]] = {}  # library file → what it was b
 
 
 def limit_numerical_threads() -> dict[str, Any]:
-    """Run BLAS and OpenMP single-threaded in this process from now on, and in its children.
+    """Run BLAS and OpenMP single-threaded in this process and its children; returns what was
+    limited (idempotent; ``threads_before``: as first seen).
 
-    Why: a numerical library's worker thread inherits the loop thread's CPU and SCHED_FIFO
-    priority; a call that waits for it (``numpy.linalg.eigh`` in a refit) then never returns —
-    the loop thread spins on the CPU the worker needs. Now: ``threadpoolctl`` limits every
-    pool loaded so far to one thread, for good; a forked child (the estimator's refit worker)
-    inherits the limit, so call this before the pipeline forks it. Later: the environment
-    variables make a child that starts a new interpreter load them single-threaded (a forked
-    child has numpy loaded already: the variables do nothing there). Idempotent; returns
-    what was limited (``threads_before``: as first seen)."""
+    A library's worker thread inherits the loop's CPU and SCHED_FIFO priority, so a call that
+    waits for it never returns. ``threadpoolctl`` limits the pools loaded so far (a forked
+    refit worker inherits that: call this before forking); the environment variables cover a
+    child that starts a new interpreter."""
     for name in _THREAD_VARIABLES:
         os.environ[name] = "1"
     report: dict[str, Any] = {"environment": {name: "1" for name in _THREAD_VARIABLES}}
@@ -149,28 +128,15 @@ def allowed_cpus() -> set[int]:
 
 
 class Watchdog:
-    """A thread outside the loop that takes the arm out of servoing when the loop has not
-    completed a tick for ``timeout_s``, and says why (``reason``; the loop ends its run with
-    it when it gets control back).
+    """A thread that takes the arm out of servoing when the loop has completed no tick for
+    ``timeout_s`` (polled every ``timeout_s / 4``), and says why (``reason``, also on stderr).
 
-    Where it runs, so that it can run while the loop spins at SCHED_FIFO on its CPU (a thread
-    of lower priority on that CPU never does): with the loop pinned and another CPU allowed,
-    on the other CPUs (it never disturbs the loop's); and when the loop has SCHED_FIFO, at one
-    priority above it — on a CPU of its own it is then never preempted by ordinary load while
-    it holds the interpreter lock the loop waits for, and on a single CPU it preempts the
-    spinning loop. Without SCHED_FIFO both share the CPUs as ordinary threads. It polls every
-    ``timeout_s / 4``.
-
-    Thread safety with the driver: the loop makes every arm call holding ``lock``; the
-    watchdog takes it (waiting up to ``_WATCHDOG_LOCK_WAIT_S``), marks itself fired — the
-    loop makes no arm call after that — and calls ``deactivate``. Residual risks: if an arm
-    call does not return within that wait (the hang being cut off), ``deactivate`` runs
-    concurrently with it, on a driver not written for two threads (Kortex: SetServoingMode on
-    the TCP session while the Refresh is pending on the UDP one). It is a Python thread: it
-    needs the interpreter lock, which the loop releases in blocking calls and sleeps and hands
-    over every switch interval (5 ms) otherwise; a C call that holds it longer delays the
-    watchdog by as much. A loop that never returns leaves the process hanging with the arm out
-    of servoing; the reason is printed on stderr at once."""
+    So that it runs while the loop spins at SCHED_FIFO, it runs on the CPUs other than a pinned
+    loop's and one priority above the loop's. The loop makes every arm call holding ``lock``;
+    the watchdog takes it (waiting up to ``_WATCHDOG_LOCK_WAIT_S``), marks itself fired (no arm
+    call follows) and deactivates; an arm call that does not return in that wait runs on
+    concurrently with ``deactivate``. As a Python thread it needs the interpreter lock, so a C
+    call that holds it delays the watchdog by as much."""
 
     def __init__(
         self, arm, lock: threading.Lock, timeout_s: float, granted: dict, allowed: set[int]
@@ -214,7 +180,7 @@ class Watchdog:
         self._thread.join(1.0)
 
     def _place(self) -> None:
-        """Where this thread runs (see the class docstring); what it got, or why not."""
+        """Where this thread runs (the class docstring says why); what it got, or why not."""
         loop_cpu, allowed = self._granted.get("cpu"), self._allowed
         others = allowed - {loop_cpu} if loop_cpu is not None else set()
         placement: dict[str, Any] = {"cpus": sorted(allowed) or None, "scheduler": "SCHED_OTHER"}
@@ -278,10 +244,8 @@ class Watchdog:
 
 
 class Signals:
-    """SIGINT and SIGTERM handlers for a real-time run: each sets a flag the loop turns into a
-    smooth stop at the start of its next tick ("interrupted (Ctrl-C)", "interrupted
-    (SIGTERM)"); the previous handlers are restored afterwards. Only the main thread can
-    install them; elsewhere nothing is installed (and ``installed`` says so)."""
+    """SIGINT and SIGTERM handlers (main thread only; ``installed`` says): each sets the flag the
+    loop turns into a smooth stop on its next tick; ``restore`` puts the previous ones back."""
 
     def __init__(self) -> None:
         self.names = {signal.SIGINT: "Ctrl-C", signal.SIGTERM: "SIGTERM"}

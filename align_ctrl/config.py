@@ -1,19 +1,11 @@
 """Validated configuration: pydantic models over TOML, the one place every default, bound,
-unit and meaning is written, each once: a key's line holds its default and bounds, its
-attribute docstring (the key's pydantic description) its unit and meaning.
+unit and meaning is written, once (a key's attribute docstring: its unit, then its meaning).
 
-The sections say what the controller believes (``config_beliefs``: ``[contact]``,
-``[robot]``, ``[sensing]``), how it is tuned (``config_tuning``), how a turn is run on a
-machine (``config_operation``: ``[commissioning]``, ``[runner]``, ``[hardware]``) and what the
-simulator simulates (``config_world``: ``[world]``, which the real robot ignores). Each
-docstring starts with the key's unit (``-``: none); units are SI unless the name says
-(``*_deg``). ``config/default.toml`` is generated from the schema (``align-ctrl config show
---toml``; a test keeps them equal).
-
-This module holds the whole (:class:`AlignConfig`), its errors and bounds, and the reading of
-files and overrides. These modules are leaves: they import the shared constants, the Gen3's
-published numbers and the driver registry, no runtime module (:mod:`align_ctrl.configure`
-builds the runtime Settings from them).
+The sections: what the controller believes (``config_beliefs``), how it is tuned
+(``config_tuning``), how a turn is run on a machine (``config_operation``) and what the
+simulator simulates (``config_world``). This module holds the whole (:class:`AlignConfig`), its
+errors and bounds, and the reading of files and overrides; none of them imports a runtime
+module (:mod:`align_ctrl.configure` builds the runtime Settings).
 """
 
 from __future__ import annotations
@@ -62,6 +54,7 @@ __all__ = [
     "bound_problem",
     "config_sources",
     "flatten",
+    "interval",
     "load_config",
     "parse_config",
     "parse_override",
@@ -72,11 +65,8 @@ __all__ = [
 
 
 class AlignConfig(Strict):
-    """The whole configuration: the controller's beliefs and tuning, and the simulated world.
-
-    Sections are built on first use (``default_factory``), not when this module is imported:
-    checking ``[hardware]`` asks the registry about the named drivers.
-    """
+    """The whole configuration: the controller's beliefs and tuning, and the simulated world
+    (sections built on first use: checking ``[hardware]`` asks the registry)."""
 
     contact: ContactConfig = Field(default_factory=ContactConfig)
     robot: RobotConfig = Field(default_factory=RobotConfig)
@@ -103,9 +93,7 @@ class AlignConfig(Strict):
 
     @model_validator(mode="after")
     def _saturation_stop_on_real_arms(self) -> AlignConfig:
-        # The wrench limits may be looser than the sensor's range (the configuration cannot
-        # know a real sensor's): the saturation stop covers the rest, so it stays on with a
-        # real arm (docs/configuration.md, "Physical bounds").
+        # The saturation stop covers what the wrench limits cannot know of a real sensor's range.
         if not self.supervisor.stop_on_saturation and not registry.simulated(
             "arm", self.hardware.arm
         ):
@@ -160,12 +148,10 @@ def _describe(error: ValidationError, source: str) -> str:
             hint = " Fix: remove it or check its spelling against config/default.toml."
         elif item["type"] in _BOUND_ERRORS:
             try:
-                interval = _interval(loc)
+                bounds = interval(loc)
             except KeyError:  # a driver option's bound
-                interval = "its bounds"
-            hint = (
-                f" Fix: a value in {interval}; docs/configuration.md, 'Physical bounds', says why."
-            )
+                bounds = "its bounds"
+            hint = f" Fix: a value in {bounds}; docs/configuration.md, 'Physical bounds', says why."
         elif "Fix:" in message:
             hint = ""
         else:
@@ -233,19 +219,15 @@ def _bounds(key: str) -> tuple[float, float, bool, bool]:
 
 
 def physical_bounds(key: str) -> tuple[float, float]:
-    """``(low, high)`` of a numeric key (dotted, e.g. ``"world.misalignment_deg"``; each
-    component of a vector key), in the key's unit, read from the schema's own bounds
-    (``-inf``/``inf``: none on that side; whether a bound is inclusive: :func:`bound_problem`).
-    A ``KeyError`` names a key the schema does not have. Checks that involve two keys
-    (r_G/r_V, the offset inside the rim, a bias inside the sensor's range) are the model's:
-    validate a whole configuration for those (``AlignConfig.overlay``)."""
+    """``(low, high)`` of a numeric dotted key (each component of a vector key) in its unit, from
+    the schema (``±inf``: none; ``KeyError``: no such key). Checks of two keys together need a
+    whole configuration (``AlignConfig.overlay``)."""
     return _bounds(key)[:2]
 
 
 def bound_problem(key: str, value: float) -> str | None:
-    """Why ``value`` is outside the schema's bounds of ``key`` (``None``: it is inside, or
-    ``key`` has none): for callers that vary a key over a range (study and tune ranges) and
-    want to refuse a range before running it. Exclusive bounds (``gt``/``lt``) are honoured."""
+    """Why ``value`` is outside the schema's bounds of ``key`` (exclusive ones honoured), or
+    ``None``: to refuse a study's or tune's range before running it."""
     low, high, exclusive_low, exclusive_high = _bounds(key)
     if isinstance(value, bool) or not isinstance(value, int | float) or math.isnan(value):
         return f"{key} must be a number, not {value!r}"
@@ -253,14 +235,14 @@ def bound_problem(key: str, value: float) -> str | None:
     above = value >= high if exclusive_high else value > high
     if below or above:
         return (
-            f"{key} = {value!r} is outside its physical bounds {_interval(key)}"
+            f"{key} = {value!r} is outside its physical bounds {interval(key)}"
             " (docs/configuration.md, 'Physical bounds')"
         )
     return None
 
 
-def _interval(key: str) -> str:
-    """``"(0, 0.2]"``: the bounds of ``key`` as an interval."""
+def interval(key: str) -> str:
+    """``"(0, 0.2]"``: the bounds of ``key`` as an interval (``KeyError``: no such key)."""
     low, high, exclusive_low, exclusive_high = _bounds(key)
     left, right = "(" if exclusive_low else "[", ")" if exclusive_high else "]"
     return f"{left}{low:g}, {high:g}{right}"
@@ -275,13 +257,9 @@ MAX_NESTING = 8  # tables and arrays nested at most this deep (the schema needs 
 def read_toml(
     path: Path, kind: str = "configuration file", template: str = "config/default.toml"
 ) -> dict[str, Any]:
-    """The table of a TOML file; a :class:`ConfigError` that says what to fix if it is
-    missing, unreadable or not TOML (``kind`` and ``template`` name the file in the messages).
-
-    Whatever the file is, this ends: at most :data:`MAX_FILE_BYTES` are read (``/dev/zero``
-    is "larger than 1 MiB", not 2.4 GB of memory), the text must be UTF-8 (a BOM is
-    accepted), and tables and arrays nest at most :data:`MAX_NESTING` deep.
-    """
+    """The table of a TOML file, or a :class:`ConfigError` that says what to fix (``kind`` and
+    ``template`` name the file). Whatever the file, this ends: at most :data:`MAX_FILE_BYTES`
+    are read, UTF-8 (a BOM accepted), nested at most :data:`MAX_NESTING` deep."""
     path = Path(path)
     fix = f"Fix: pass a TOML file ({template} is a template)."
     try:
@@ -332,8 +310,7 @@ def read_toml(
 
 
 def _at_line(text: str, error: tomllib.TOMLDecodeError) -> str:
-    """``"; line 3 reads 'k = 2.0'"``: the line a TOML error points at (a duplicate key's
-    message names no key)."""
+    """``"; line 3 reads 'k = 2.0'"``: the line a TOML error points at."""
     found = re.search(r"at line (\d+)", str(error))
     lines = text.splitlines()
     if found is None or not 1 <= int(found.group(1)) <= len(lines):
@@ -344,8 +321,8 @@ def _at_line(text: str, error: tomllib.TOMLDecodeError) -> str:
 
 
 def _too_deep(data: Any) -> str | None:
-    """The dotted path of the first value nested deeper than :data:`MAX_NESTING` (tables
-    and arrays both count), walked without recursion; ``None`` if there is none."""
+    """The dotted path of the first value nested deeper than :data:`MAX_NESTING`, or ``None``
+    (walked without recursion)."""
     stack: list[tuple[Any, str, int]] = [(data, "", 0)]
     while stack:
         node, where, depth = stack.pop()
@@ -360,9 +337,7 @@ def _too_deep(data: Any) -> str | None:
 
 
 def read_kinematic_calibration(path: str | Path) -> KinematicCalibrationConfig:
-    """The ``[robot.calibration]`` table of a TOML file (as ``calibrate`` writes it),
-    validated (:func:`align_ctrl.configure.load_kinematic_calibration` gives its
-    ``KinematicCalibration``)."""
+    """The ``[robot.calibration]`` table of a TOML file (as ``calibrate`` writes it), validated."""
     path = Path(path)
     data = read_toml(
         path,
@@ -384,8 +359,7 @@ def read_kinematic_calibration(path: str | Path) -> KinematicCalibrationConfig:
 
 
 def parse_override(text: str) -> tuple[str, Any]:
-    """``"section.key=value"`` → (dotted key, value); the value is read as TOML (numbers,
-    booleans, arrays, quoted strings), a bare word as a string."""
+    """``"section.key=value"`` → (dotted key, value read as TOML; a bare word: a string)."""
     key, sep, raw = text.partition("=")
     key = key.strip()
     if not sep or not key:
@@ -433,8 +407,7 @@ def _file_data(path: Path) -> dict[str, Any]:
     data = read_toml(path)
     robot = data.get("robot")
     calib_file = robot.get("calibration_file") if isinstance(robot, dict) else None
-    # A calibration file is read here, so a loaded configuration carries it inline (with a
-    # calibration table too, RobotConfig refuses the two).
+    # A calibration file is read here: a loaded configuration carries it inline.
     if isinstance(calib_file, str) and "calibration" not in robot:
         calib_path = Path(calib_file)
         if not calib_path.is_absolute():
@@ -450,11 +423,8 @@ def load_config(
     path: str | Path | None = None, overrides: Mapping[str, Any] | None = None
 ) -> AlignConfig:
     """The configuration of a TOML file (``None``: the embedded defaults) with ``overrides``
-    (dotted keys → values, from the command line) on top; validated as a whole.
-
-    A ``robot.calibration_file`` is resolved relative to the configuration file, read and
-    validated here, so a loaded configuration always carries its calibration inline.
-    """
+    (dotted keys → values) on top, validated as a whole; a ``robot.calibration_file``
+    (relative to the file) is read in."""
     data: dict[str, Any] = {} if path is None else _file_data(Path(path))
     source = "the embedded defaults" if path is None else str(path)
     if overrides:

@@ -40,10 +40,7 @@ class SpringsConfig(Strict):
 
     @model_validator(mode="after")
     def _a_grasp(self) -> SpringsConfig:
-        # The springs have zero rest length: at the grasp each is stretched radially by
-        # |r_G - r_V| (the pads' compression, 2 mm in the paper). Radii apart by more than a
-        # factor RADIUS_RATIO_MAX are no grasp of that valve (fingers closing on air or
-        # unable to close around the rim), and the model's torques mean nothing.
+        # Radii apart by more than RADIUS_RATIO_MAX are no grasp of that valve.
         ratio = max(self.r_gripper, self.r_valve) / min(self.r_gripper, self.r_valve)
         if ratio > RADIUS_RATIO_MAX:
             raise ValueError(
@@ -69,8 +66,7 @@ class ContactConfig(SpringsConfig):
 
 
 def check_offset_on_the_valve(key: str, offset: Any, springs: SpringsConfig) -> None:
-    """A grasp whose gripper centre is off the axis by more than the smaller radius has a
-    finger off the valve's rim: not a grasp the model describes."""
+    """Refuse a gripper centre off the axis by the smaller radius or more (a finger off the rim)."""
     lateral = math.hypot(offset[0], offset[1])
     radius = min(springs.r_gripper, springs.r_valve)
     if lateral >= radius:
@@ -111,7 +107,6 @@ class KinematicCalibrationConfig(Strict):
 
     @model_validator(mode="after")
     def _plausible(self) -> KinematicCalibrationConfig:
-        # |δq| <= 5°, |δl| <= 20 mm: align_ctrl.constants.MAX_ABS_* (docs/kinematics.md)
         problem = calibration_bound_problem(self.dq, self.dl)
         if problem is not None:
             raise PydanticCustomError("implausible_calibration", "{problem}", {"problem": problem})
@@ -131,13 +126,13 @@ class RobotConfig(Strict):
     tool_offset: Vector3 = TOOL_OFFSET_2F85
     """m, tool frame (centre between the fingers) in end_effector_link (2F-85)"""
     calibration: KinematicCalibrationConfig = Field(default_factory=paper_table2)
-    """-, δq/δl the controller believes (default: the paper's Table II; all zeros: the nominal
-    model; your robot: `align-ctrl calibrate kinematics`)"""
+    """-, δq/δl the controller believes (default: the paper's Table II; zeros: nominal; your
+    robot: `align-ctrl calibrate kinematics`)"""
     calibration_file: str | None = None
     """-, TOML file with a [robot.calibration] table, relative to this file"""
     joint_stiffness_Nm_per_deg: float = Field(0.5, gt=0, le=1e9)
-    """N·m/deg, the stiffness of every joint the controller believes (Gen3 low-compliance mode,
-    paper III-A; 1e9: a rigid arm); scales the lateral force law"""
+    """N·m/deg, every joint's stiffness the controller believes (Gen3 low-compliance mode,
+    paper III-A; 1e9: rigid); scales the lateral force law"""
 
     @model_validator(mode="after")
     def _one_source(self) -> RobotConfig:
@@ -150,32 +145,24 @@ class RobotConfig(Strict):
 
 class SensingConfig(Strict):
     """Where the controller measures the reaction wrench (docs/sensing.md), and what it
-    believes of the tool between that sensor and the contact. ``valve``: the F/T under the
-    valve (the paper's set-up); ``wrist``: an F/T between bracelet and gripper, the tool's
-    weight removed and the wrench taken to the grasp; ``joints``: the seven joint torques,
-    the arm's and the tool's gravity removed and the wrench at the grasp fitted to the rest."""
+    believes of the tool between that sensor and the contact."""
 
     source: Literal[SENSING_SOURCES] = "valve"  # type: ignore[valid-type]
     """-, valve: the F/T under the valve; wrist: the F/T between bracelet and gripper (the
-    tool's weight removed: tool_mass_kg, tool_com_m); joints: the Gen3's joint torques (gravity
-    of the published inertials and the tool load removed)"""
+    tool's weight removed); joints: the Gen3's joint torques (gravity removed)"""
     tool_mass_kg: float = Field(0.925, gt=0, le=20)
-    """kg, the tool's mass (the wrist sensor's load; part of the joints' gravity): the gripper
-    (Robotiq 2F-85 datasheet: 925 g)"""
+    """kg, the tool's mass (the wrist sensor's load; Robotiq 2F-85 datasheet: 925 g)"""
     tool_com_m: Vector3 = (0.0, 0.0, 0.055)
-    """m, its centre of mass in end_effector_link (assumed on the axis, about half the 2F-85's
-    0.12 m: no published figure found)"""
+    """m, its centre of mass in end_effector_link (assumed: on the axis, half its length)"""
     gravity_m_s2: Vector3 = (0.0, 0.0, -9.81)
     """m/s², gravity in the robot's base frame (upright base)"""
     wrist_sensor_rpy_deg: Vector3 = (0.0, 0.0, 0.0)
     """deg, the wrist sensor frame in end_effector_link (roll, pitch, yaw; fixed axes x-y-z)"""
     wrist_sensor_reports: Reports = reports_field("the wrist F/T")
     wrist_sensor_tool_side: Literal["gripper", "bracelet"] = "gripper"
-    """-, which way the wrist F/T's tool side faces: gripper (the normal mounting: mounting side
-    on the bracelet) or bracelet (upside down)"""
+    """-, which way the wrist F/T's tool side faces: gripper (normal) or bracelet (upside down)"""
     joint_torque_offsets_Nm: PerJoint = (0.0,) * 7
-    """N·m, the joint torque sensors' offsets the controller removes (joints 1..7; measured by
-    `align-ctrl commission`; zeros: none known)"""
+    """N·m, the joint torque offsets the controller removes (from `align-ctrl commission`)"""
     component_bounds: ClassVar = {
         "tool_com_m": (-0.5, 0.5),
         "gravity_m_s2": (-20.0, 20.0),

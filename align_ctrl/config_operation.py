@@ -25,15 +25,13 @@ class CommissioningConfig(Strict):
     docs/commissioning.md) and how far ``run`` lets a configuration be from its record."""
 
     file: str | None = None
-    """-, the commissioning record `run` checks the configuration against (written by
-    `align-ctrl commission --out`); required with a real arm; none: no check (simulation)"""
+    """-, the record of `align-ctrl commission --out` that `run` checks the configuration
+    against; required with a real arm; none: no check (simulation)"""
     shift_m: float = Field(0.002, gt=0, le=0.005)
     """m, each probe shift of the reference along the sensing frame's x, y, z (the compliant arm
-    yields to the springs, so the tool moves far less than this and the force changes clearly
-    but little; at most 5 mm)"""
+    moves the tool far less)"""
     tilt_deg: float = Field(0.5, gt=0, le=2.0)
-    """deg, each probe tilt about its x and y (a torque well above the noise; at most 2: the
-    SI-80-4's 4 N·m holds the 5° loop plus 1°)"""
+    """deg, each probe tilt about its x and y (a torque well above the noise, within range)"""
     move_s: float = Field(0.3, ge=0.05, le=5.0)
     """s, each move between probe poses"""
     settle_s: float = Field(0.3, ge=0, le=5.0)
@@ -41,32 +39,26 @@ class CommissioningConfig(Strict):
     hold_s: float = Field(0.5, ge=0.01, le=10.0)
     """s, averaging at each probe pose"""
     preflight_settle_s: float = Field(0.2, ge=0.05, le=5.0)
-    """s, still before averaging at each pose of run's pre-flight probe (the reduced grasp probe
-    before every turn; its moves take move_s)"""
+    """s, still before averaging at each pose of run's pre-flight probe (before every turn)"""
     preflight_hold_s: float = Field(0.2, ge=0.05, le=10.0)
     """s, averaging at each pose of the pre-flight probe"""
     free_tilt_deg: float = Field(4.0, gt=0, le=45.0)
-    """deg, the free probe's ±steps of joint 6 (with joint 7's, the tool's weight through three
-    directions of the sensor; the tool's swing on joint 6's lever stays within [supervisor]
-    max_total_shift_m; at most 45)"""
+    """deg, the free probe's ±steps of joint 6 (with joint 7's, the tool's weight in three
+    sensor directions; its swing within [supervisor] max_total_shift_m)"""
     free_turn_deg: float = Field(90.0, gt=0, le=180.0)
-    """deg, the free probe's ±steps of joint 7 (at most 180)"""
+    """deg, the free probe's ±steps of joint 7"""
     free_move_s: float = Field(2.0, ge=0.5, le=20.0)
     """s, each move between free poses (90° of joint 7 in 2 s: 1.5 rad/s peak)"""
     frame_tolerance_deg: float = Field(2.0, gt=0, le=10.0)
-    """deg, how far the believed sensor frame may be from the one found (at most 10: the
-    estimator's direction error grows with it)"""
+    """deg, how far the believed sensor frame may be from the one found"""
     stiffness_tolerance: float = Field(0.1, gt=0, le=0.4)
-    """-, how far the believed K may be from the one found, a fraction (at most 0.4: the
-    envelope the estimator was shown to hold, docs/benchmarks.md)"""
+    """-, how far the believed K may be from the one found, a fraction (docs/benchmarks.md)"""
     tool_mass_tolerance: float = Field(0.05, gt=0, le=0.2)
-    """-, how far [sensing] tool_mass_kg may be from the mass found, a fraction (5 %: the
-    wrist's acceptance case; at most 0.2)"""
+    """-, how far [sensing] tool_mass_kg may be from the mass found, a fraction"""
     tool_com_tolerance_m: float = Field(0.005, gt=0, le=0.02)
-    """m, how far [sensing] tool_com_m may be from the centre of mass found (at most 0.02)"""
+    """m, how far [sensing] tool_com_m may be from the centre of mass found"""
     joint_offset_tolerance_Nm: float = Field(0.1, gt=0, le=0.5)
-    """N·m, how far each of [sensing] joint_torque_offsets_Nm may be from the offsets found (at
-    most 0.5: the offsets' own size)"""
+    """N·m, how far each of [sensing] joint_torque_offsets_Nm may be from the offsets found"""
 
 
 def _cpu_list(cpus: list[int]) -> str:
@@ -85,7 +77,7 @@ class RunnerConfig(Strict):
     """How the control loop keeps time (:mod:`align_ctrl.loop`)."""
 
     rate_hz: float = Field(1000.0, ge=100, le=4000)
-    """Hz, control rate (100 Hz-4 kHz; Gen3: 1 kHz)"""
+    """Hz, control rate (Gen3: 1 kHz)"""
     turns: float = Field(1.0, gt=0, le=20)
     """turns, of the valve per run"""
     spin_s: float = Field(8.0e-4, ge=0)
@@ -101,28 +93,22 @@ class RunnerConfig(Strict):
     max_stop_s: float = Field(5.0, gt=0, le=60.0)
     """s, longest smooth stop"""
     max_turn_time_factor: float = Field(2.0, ge=1.0, le=10.0)
-    """-, longest a turn may take, × its nominal time (turns / turn rate); the torque governor
-    slows a turn near the sensor's range, and a turn not done by then is a 'time limit' stop"""
-    # Deadlines (real time only; docs/hardware.md, "Deadlines and the watchdog"). A deadline is
-    # missed when no tick starts within one period of it: the arm gets no new command then.
-    # The Gen3 facts: ../shared/reference/kinova_gen3.md sections 3 and 5.
+    """-, longest a turn may take, × its nominal time (turns / turn rate): then a 'time limit'
+    stop"""
+    # Deadlines (real time only; docs/hardware.md, "Deadlines and the watchdog"): missed when no
+    # tick starts within one period of it.
     max_consecutive_misses: int = Field(3, ge=1, le=10)
-    """-, deadlines missed in a row that stop the turn smoothly (fewer warn): the Gen3 wants a
-    command every 1 ms in low-level servoing and Kinova's cyclic example gives a Refresh 3 ms,
-    so 2 in a row (a command 3 ms old) are tolerated (at most 10)"""
+    """-, deadlines missed in a row that stop the turn smoothly (fewer warn; 3: a command at most
+    3 ms old, a Refresh's timeout)"""
     max_miss_fraction: float = Field(0.2, gt=0, le=0.5)
-    """-, more than this share of the deadlines of the last miss_window_s missed stops the turn
-    smoothly: Kinova's maintainer finds a command rate of 800 Hz noticeable and 500 Hz audible,
-    so 0.2 (800 commands/s) is tolerated and 0.5 is the most that may be set"""
+    """-, more than this share of the last miss_window_s's deadlines missed stops the turn
+    smoothly (0.2: 800 commands/s, noticeable on a Gen3; 0.5: audible)"""
     miss_window_s: float = Field(0.5, ge=0.01, le=1.0)
-    """s, the window of max_miss_fraction: 500 deadlines at 1 kHz, long enough to measure a
-    command rate (the first cold ticks of a start are not one), short enough to stop a low one
-    within half a second (at most 1 s: a longer one hides a burst)"""
+    """s, the window of max_miss_fraction (long enough to measure a command rate, short enough
+    to stop a low one soon)"""
     watchdog_s: float = Field(0.02, ge=0.005, le=0.2)
-    """s, no tick completed for this long: a watchdog thread takes the arm out of servoing
-    (deactivate) from outside the loop and the run stops saying so; past the deadline rule a
-    running loop applies, and past 5 Refresh calls over Kinova's 3 ms timeout (the kortex
-    driver's own fault) (at most 0.2)"""
+    """s, no tick completed for this long: a watchdog thread takes the arm out of servoing from
+    outside the loop (past the deadline rule and the kortex driver's own fault)"""
 
     @field_validator("cpu")
     @classmethod
@@ -167,14 +153,8 @@ class RunnerConfig(Strict):
 
 
 class HardwareConfig(Strict):
-    """Which drivers the loop talks to, and their options (passed through).
-
-    A driver is a name registered under the entry-point group ``align_ctrl.arms`` or
-    ``align_ctrl.sensors`` (:mod:`align_ctrl.registry`; the descriptions below name the
-    built-in ones). Its options are checked here, against the driver's ``Options`` model, so
-    a misspelt or mistyped option is an error of the file, not of the device. Whether a
-    driver is simulated (``simulated`` on its class) decides what needs what: a simulated
-    sensor measures a simulated world, an emulated one is fed by it."""
+    """Which drivers the loop talks to (names registered in :mod:`align_ctrl.registry`), and
+    their options, checked against the driver's ``Options`` model when the file is loaded."""
 
     # Documentation only: the names accepted are those registered (registry.names).
     arm: str = "sim"
@@ -188,14 +168,12 @@ class HardwareConfig(Strict):
     emulate_sensor: bool = False
     """-, sim arm only: serve the world's F/T through a device emulator"""
     sensor_rpy_deg: Vector3 | None = None
-    """deg, the controller's belief of the sensor frame in the base frame (roll, pitch, yaw;
-    fixed axes x-y-z); required with a real sensor; none with the sim: the simulated set-up's
-    nominal mounting (the valve frame)"""
+    """deg, the sensor frame the controller believes in the base frame (roll, pitch, yaw; fixed
+    axes x-y-z); required with a real sensor; none with the sim: its nominal mounting"""
     sensor_reports: Reports = reports_field("the F/T under the valve")
     sensor_tool_side: Literal["valve", "ground"] = "valve"
     """-, which way the valve F/T's tool side (ATI: the tool adapter plate) faces: valve (the
-    normal mounting: mounting side on the fixture) or ground (upside down; its frame in
-    sensor_rpy_deg is then the upturned one)"""
+    normal mounting) or ground (upside down; sensor_rpy_deg is then the upturned frame)"""
 
     @field_validator("arm", "sensor")
     @classmethod
@@ -234,10 +212,9 @@ class HardwareConfig(Strict):
         return None
 
     def _option_problems(self, kind: Literal["arm", "sensor"]) -> list[dict[str, Any]]:
-        """``{kind}_options`` checked against the driver's ``Options`` model (unknown options
-        refused even where the model would ignore them), as errors at
-        ``hardware.{kind}_options.KEY``. Behind a device emulator the world gives the
-        connection (host, ports, bus), so options it would give may be missing here."""
+        """``{kind}_options`` checked against the driver's ``Options`` (unknown ones refused),
+        as errors at ``hardware.{kind}_options.KEY``; behind a device emulator the world gives
+        the connection, so missing options are not errors."""
         name, options = getattr(self, kind), getattr(self, f"{kind}_options")
         model = registry.options_model(kind, name)  # none: a RegistryError names the driver
         strict = type(model.__name__, (model,), {"model_config": ConfigDict(extra="forbid")})

@@ -10,7 +10,7 @@ from typing import Any
 
 from pydantic import BaseModel
 
-from align_ctrl.config import AlignConfig, EstimatorConfig
+from align_ctrl.config import AlignConfig, EstimatorConfig, interval
 
 __all__ = ["to_toml"]
 
@@ -62,7 +62,7 @@ def _toml_section(model: BaseModel, name: str, lines: list[str]) -> None:
         if isinstance(value, BaseModel | dict):
             later.append((key, value, comment))
         else:
-            lines.append(_toml_line(key, value, comment))
+            lines.append(_toml_line(key, value, comment + _bounds_note(f"{name}.{key}")))
     for key, value, comment in later:
         if isinstance(value, BaseModel):
             _toml_section(value, f"{name}.{key}", lines)
@@ -72,6 +72,15 @@ def _toml_section(model: BaseModel, name: str, lines: list[str]) -> None:
             for sub, item in value.items():
                 doc = keys_of.model_fields[sub].description if keys_of else "-, driver option"
                 lines.append(_toml_line(sub, item, doc))
+
+
+def _bounds_note(key: str) -> str:
+    """``" (bounds (0, 0.2])"``: the schema's bounds of a key with an upper one, for its comment."""
+    try:
+        text = interval(key)
+    except KeyError:
+        return ""
+    return "" if text.endswith("inf]") else f" (bounds {text})"
 
 
 # Tables of free keys whose keys are those of a model (their comments come from it).

@@ -31,13 +31,10 @@ class EstimatorConfig(Strict):
     k_learning_min_tilt_rad: float = Field(0.0, ge=0)
     """rad, ... and > this RMS tilt (closed loop: above the wobble)"""
     k_learning_after_ready: bool = False
-    """-, count tilt for learning k only once the estimate is ready (closed loop: nothing tilts
-    the gripper before, so earlier tilt is the arm's compliance)"""
+    """-, learn k from tilt only once the estimate is ready (before: the arm's compliance)"""
     turn_harmonic: Literal["auto", "on", "off"] = "auto"
-    """-, fit the first harmonic of the turn angle as a nuisance (what turns with the gripper: a
-    tool-load error seen by a wrist sensor); auto: on with [sensing] source = wrist (in the
-    loop, and offline for a wrist recording), off otherwise (the valve sensor does not turn;
-    with the joints' noise the 4 extra parameters keep the estimate from ever being ready)"""
+    """-, fit the turn angle's first harmonic as a nuisance (a wrist sensor's tool-load error);
+    auto: on with [sensing] source = wrist (loop and recording), off otherwise"""
     tilt_filter_s: float = Field(0.05, gt=0)
     """s, low-pass time constant on z_G before forming Δn"""
     # inf ("never") only here: elsewhere it would switch a check off or break the maths.
@@ -64,8 +61,7 @@ class EstimatorConfig(Strict):
     residual_floor_Nm: float = Field(0.02, gt=0)
     """N·m, ... or this floor, whichever is larger ..."""
     residual_loop_fraction: float = Field(0.05, ge=0)
-    """-, ... or this fraction of the loop's recent peak |τ_xy| (the model's error grows with
-    the loop)"""
+    """-, ... or this fraction of the loop's recent peak |τ_xy| (the model's error grows)"""
 
     @model_validator(mode="after")
     def _consistent(self) -> EstimatorConfig:
@@ -79,10 +75,8 @@ class EstimatorConfig(Strict):
 
 
 def _closed_loop_overrides() -> dict[str, Any]:
-    # Follow the current misalignment (forgetting) while the controller tilts; learn k only
-    # from the controller's own tilts (after ready, above the wobble); form Δn from a z_G
-    # low-pass short against the tilt rate (its lag times K is a residual); refit on the
-    # second core.
+    # Forget while the controller tilts, learn k from its own tilts only, a short z_G low-pass
+    # (its lag times K is a residual), refits on the second core.
     return {
         "forgetting_time_s": 1.0,
         "residual_floor_Nm": 0.05,
@@ -115,39 +109,32 @@ class ControllerConfig(Strict):
     """The QP admittance controller (:mod:`align_ctrl.controller`, docs/controller.md)."""
 
     mode: Literal[MODES] = "estimator"  # type: ignore[valid-type]
-    """-, estimator: tilt to the estimated axis; admittance: tilt rate ∝ filtered torque
-    (baseline); adaptive: the adaptive axis estimate of Karayiannidis et al. 2016 (baseline,
-    adaptive_*); open-loop: turn only (the paper's experiment)"""
+    """-, estimator: tilt to the estimated axis; admittance (baseline): tilt rate ∝ filtered
+    torque; adaptive (baseline, adaptive_*): Karayiannidis et al. 2016; open-loop: turn only"""
     turn_rate_rad_s: float = 2.0 * math.pi / 10.0
     """rad/s, about the gripper axis (sign = direction; 2π/10: 10 s per turn)"""
     tilt_gain_per_s: float = Field(12.0, gt=0, le=200.0)
     """1/s, tilt rate per rad of estimated misalignment"""
     tilt_integral_gain_per_s2: float = Field(0.0, ge=0, le=400.0)
-    """1/s², integral action of the tilt law (0: proportional only); it removes the steady tilt
-    a compliant arm's lateral motion leaves, but overshoots when that motion ends and, with the
-    estimate's lag, destabilises the loop: off by default (docs/controller.md)"""
+    """1/s², integral action of the tilt law (0: proportional only; docs/controller.md says
+    why it is off)"""
     tilt_integral_zone_deg: float = Field(0.5, ge=0, le=5.0)
-    """deg, the integral runs only while the tilt error is below this (no wind-up in the first
-    correction)"""
+    """deg, the integral runs only while the tilt error is below this (no wind-up)"""
     max_tilt_rate_deg_s: float = Field(8.0, gt=0, le=100.0)
     """deg/s, bound on the tilt rate (Gen3 limit: 100)"""
     max_total_tilt_deg: float = Field(17.0, gt=0, le=30.0)
-    """deg, largest tilt from the start (the envelope is 0-15°; at most 30)"""
+    """deg, largest tilt from the start (the envelope is 0-15°)"""
     force_gain_m_per_Ns: float = Field(2.0e-4, ge=0)
     """(m/s)/N, lateral force admittance"""
     force_filter_s: float = Field(0.02, ge=0, le=0.5)
-    """s, low-pass on the force the lateral law acts on (the compliant arm's compensation raises
-    the law's gain, so unfiltered the sensor's force noise would tilt the gripper)"""
+    """s, low-pass on the force the lateral law acts on (against the sensor's force noise)"""
     max_lateral_speed_m_s: float = Field(0.015, gt=0, le=0.5)
-    """m/s, bound on the commanded lateral correction speed (Gen3: 0.5); the compliant arm
-    absorbs most of it in its joints, so a lower bound lets the correction outlast the turn and
-    a higher one tilts the gripper with its motion: the default lies between
-    (docs/controller.md)"""
+    """m/s, bound on the commanded lateral correction speed (Gen3: 0.5; the default's trade-off:
+    docs/controller.md)"""
     max_total_shift_m: float = Field(0.02, gt=0, le=0.05)
-    """m, largest shift from the start (at most 0.05)"""
+    """m, largest shift from the start"""
     posture_gain_per_s: float = Field(0.5, ge=0, le=5.0)
-    """1/s, null-space pull to the start posture (it holds the redundancy against kinematic
-    model errors; too weak, the arm's self-motion drifts into the tilt: docs/controller.md)"""
+    """1/s, null-space pull to the start posture (holds the redundancy: docs/controller.md)"""
     posture_joints: tuple[bool, bool, bool, bool, bool, bool, bool] = Field(
         (True, True, True, True, True, True, False)
     )
@@ -179,22 +166,17 @@ class ControllerConfig(Strict):
     admittance_filter_s: float = Field(1.0, gt=0)
     """s, admittance baseline: torque low-pass time constant"""
     adaptive_torque_gain: float = Field(4.0, ge=0, le=10.0)
-    """rad/s per N·m, adaptive baseline (Karayiannidis et al. 2016): α, the compliance's tilt
-    rate per measured torque ⊥ the axis estimate (default: the best of a grid over α and γ on
-    the bench's sensing, docs/controller.md)"""
+    """rad/s per N·m, adaptive baseline: α, tilt rate per measured torque ⊥ the axis estimate
+    (default: the best of a grid over α and γ, docs/controller.md)"""
     adaptive_torque_integral_gain: float = Field(0.0, ge=0, le=100.0)
-    """rad/s per N·m·s, adaptive baseline: β, the compliance's rate per time integral of that
-    torque (0: off, the integral ended the turn farther from the axis; docs/controller.md)"""
+    """rad/s per N·m·s, adaptive baseline: β, rate per time integral of that torque (0: off)"""
     adaptive_axis_gain: float = Field(2.0, ge=0, le=1000.0)
-    """s/rad², adaptive baseline: γ of the adaptive law dẑ/dt = γ ω_d P(ẑ) ω (the estimate nears
-    a constrained rotation axis at the rate γ ω_d²; default: the best with α, see
-    adaptive_torque_gain)"""
+    """s/rad², adaptive baseline: γ of dẑ/dt = γ ω_d P(ẑ) ω (default: the best with α)"""
     turn_torque_limit_Nm: float = Field(3.4, gt=0)
-    """N·m, the turn stops while a sensor torque axis reads above this (inside the sensor's
-    range: 4 N·m for a Mini40 SI-80-4) ..."""
+    """N·m, the turn stops while a sensor torque axis reads above this (Mini40 SI-80-4: 4) ..."""
     turn_torque_band_Nm: float = Field(0.8, gt=0)
-    """N·m, ... and slows linearly over this band below it; before the estimate is ready the
-    estimator mode then tilts by the torque admittance (coarse correction)"""
+    """N·m, ... and slows linearly over this band below it (meanwhile, before the estimate is
+    ready, the estimator mode tilts by the torque admittance)"""
 
     @field_validator("turn_rate_rad_s")
     @classmethod
@@ -248,31 +230,29 @@ class SmoothingConfig(Strict):
     velocity_fraction: float = Field(0.5, gt=0, le=1)
     """-, of the joint v_max"""
     max_acceleration_rad_s2: float = Field(2.0, gt=0, le=50.0)
-    """rad/s², all joints (a limit, not a switch: at most 50)"""
+    """rad/s², all joints (a limit, not a switch)"""
     max_jerk_rad_s3: float = Field(20.0, gt=0, le=5000.0)
-    """rad/s³, all joints (at most 5000)"""
+    """rad/s³, all joints"""
 
 
 class SupervisorConfig(Strict):
     """Stop thresholds of the safety supervisor (:mod:`align_ctrl.supervisor`)."""
 
-    # Upper bounds: a limit beyond them switches its check off (docs/configuration.md,
-    # "Physical bounds").
+    # Upper bounds: a limit beyond them switches its check off (docs/configuration.md).
     sensor_timeout_s: float = Field(0.05, gt=0, le=0.2)
-    """s, without a valid F/T sample (at most 0.2)"""
+    """s, without a valid F/T sample"""
     invalid_samples_to_stop: int = Field(5, ge=1, le=200)
     """-, F/T samples with an error status in a row"""
     stop_on_saturation: bool = True
     """-, stop on the first saturated F/T sample (off: simulated arm only)"""
     max_force_N: float = Field(250.0, gt=0, le=1000.0)
-    """N, |f| at the sensor (far above a grasp's forces on the compliant Gen3; at most 1000:
-    Axia80 Fz 900 N)"""
+    """N, |f| at the sensor (far above a grasp's forces; Axia80 Fz: 900 N)"""
     max_torque_Nm: float = Field(8.0, gt=0, le=40.0)
-    """N·m, |τ| at the sensor (at most 40: Axia80, 20 per axis)"""
+    """N·m, |τ| at the sensor (Axia80: 20 per axis)"""
     max_total_tilt_deg: float = Field(20.0, gt=0, le=30.0)
-    """deg, from the start pose (the QP keeps [controller]'s; at most 30)"""
+    """deg, from the start pose (the QP keeps [controller]'s)"""
     max_total_shift_m: float = Field(0.03, gt=0, le=0.05)
-    """m, from the start pose (the QP keeps [controller]'s; at most 0.05)"""
+    """m, from the start pose (the QP keeps [controller]'s)"""
     stop_on_estimator_alarm: bool = True
     """-, stop when the estimator's residual alarm fires"""
     qp_failures_to_stop: int = Field(3, ge=1, le=100)
@@ -280,4 +260,4 @@ class SupervisorConfig(Strict):
     joint_limit_margin_deg: float = Field(1.0, ge=0, le=30.0)
     """deg, stop this close to a joint limit"""
     startup_grace_s: float = Field(0.1, ge=0, le=1.0)
-    """s, before the staleness check starts (at most 1)"""
+    """s, before the staleness check starts"""

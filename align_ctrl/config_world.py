@@ -51,12 +51,11 @@ class _TransducerConfig(Strict):
     torque_resolution_Nm: float = Field(1.0 / 2000.0, gt=0)
     """N·m, one count"""
     latency_s: float = Field(0.0, ge=0, le=0.1)
-    """s, from the contact to the sample (at most 0.1)"""
+    """s, from the contact to the sample"""
     reports: Reports = reports_field("the simulated sensor")
     flipped: bool = False
-    """-, mounted upside down (tool side away from the load): its frame is turned half a turn
-    about x and the load reaches its tool side with the opposite sign; a controller that
-    believes the normal mounting sees a mirror (commissioning must catch it)"""
+    """-, mounted upside down: its frame turned half a turn about x, the load on its tool side
+    of the opposite sign (a mirror to a controller that believes the normal mounting)"""
     range: Wrench = (80.0, 80.0, 240.0, 4.0, 4.0, 4.0)
     """N and N·m, calibrated range per axis [fx, fy, fz, tx, ty, tz] (SI-20-1: 20, 20, 60, 1, 1,
     1; SI-40-2: 40, 40, 120, 2, 2, 2); beyond it a sample saturates"""
@@ -85,32 +84,27 @@ class _TransducerConfig(Strict):
 
 
 class WorldSensorConfig(_TransducerConfig):
-    """The simulated F/T sensor under the valve (defaults: ATI Mini40 SI-80-4, the Mini40
-    calibration whose 4 N·m covers the paper's loop at 5°; its noise ~1.5 counts,
-    docs/reference: ati_ft.md)."""
+    """The simulated F/T sensor under the valve (defaults: ATI Mini40 SI-80-4, whose 4 N·m
+    covers the paper's loop at 5°; docs/reference: ati_ft.md)."""
 
     mount_rpy_deg: Vector3 = (0.0, 0.0, 0.0)
-    """deg, the sensor frame in the valve frame (roll, pitch, yaw; fixed axes x-y-z); the
-    controller believes the nominal mounting (0, 0, 0)"""
+    """deg, the sensor frame in the valve frame (roll, pitch, yaw; fixed axes x-y-z)"""
 
 
 class WorldWristSensorConfig(_TransducerConfig):
     """The simulated F/T sensor between the Gen3's bracelet and the gripper (MuJoCo world):
     it reads the force and moment the bracelet exerts on the gripper, about the flange
-    (end_effector_link's origin), untared: the contact and the gripper's weight. Defaults:
-    the same Mini40 SI-80-4 as under the valve (an assumption: moved to the wrist, its 4 N·m
-    holds the loop at 5° plus the gripper's ~0.5 N·m; docs/sensing.md)."""
+    (end_effector_link's origin), untared. Defaults: the valve's Mini40 SI-80-4, assumed
+    (docs/sensing.md)."""
 
     mount_rpy_deg: Vector3 = (0.0, 0.0, 0.0)
-    """deg, the sensor frame in end_effector_link (roll, pitch, yaw; fixed axes x-y-z); the
-    controller believes [sensing] wrist_sensor_rpy_deg"""
+    """deg, the sensor frame in end_effector_link (roll, pitch, yaw; fixed axes x-y-z)"""
 
 
 class WorldJointTorqueConfig(Strict):
     """The Gen3's joint torque sensors in the simulated world (MuJoCo world): each joint reports
     gain × (its actuator torque) + offset + drift × t + white noise, delayed by the latency.
-    Kinova publishes no noise or drift figure: the defaults are assumptions (offsets that
-    drift over minutes, as users report of the external-wrench estimates; docs/reference:
+    The defaults are assumptions: Kinova publishes no such figure (docs/reference:
     kinova_gen3.md §4-5)."""
 
     noise_Nm: float = Field(0.05, ge=0, le=5)
@@ -122,7 +116,7 @@ class WorldJointTorqueConfig(Strict):
     gain: PerJoint = (1.0,) * 7
     """-, per-joint gain error of the readings"""
     latency_s: float = Field(0.0, ge=0, le=0.1)
-    """s, from the joint to the reading (at most 0.1)"""
+    """s, from the joint to the reading"""
     component_bounds: ClassVar = {
         "offset_Nm": (-10.0, 10.0),
         "drift_Nm_per_s": (-0.1, 0.1),
@@ -135,12 +129,11 @@ class MujocoWorldConfig(Strict):
     (arm, calibration, joint stiffness, contact springs, valve bearing, sensor)."""
 
     timestep_s: float = Field(1.0e-3, gt=0, le=1.0e-3)
-    """s, MuJoCo's step; a whole number of steps make one control period (runner.dt); the stiff
-    contact's fastest mode (the valve on its springs, r_V √(2k/I)) needs ≤ 1 ms"""
+    """s, MuJoCo's step; a whole number of steps make one control period (the stiff contact's
+    fastest mode, r_V √(2k/I), needs ≤ 1 ms)"""
     contact_model: Literal["springs", "pads"] = "springs"
-    """-, springs: the paper's two zero-length springs (tendons); pads: each finger a pad of
-    pad_points × pad_points springs over its width and depth, the same total stiffness (a
-    contact the estimator does not assume)"""
+    """-, springs: the paper's two zero-length springs; pads: each finger a pad of pad_points ×
+    pad_points springs, the same total stiffness (a contact the estimator does not assume)"""
     pad_width_m: float = Field(0.02, gt=0, le=0.05)
     """m, pad extent across the finger (tool y axis)"""
     pad_depth_m: float = Field(0.01, gt=0, le=0.05)
@@ -150,9 +143,8 @@ class MujocoWorldConfig(Strict):
     contact_damping_Ns_per_m: float = Field(20.0, ge=0, le=1.0e4)
     """N·s/m, damping of each contact spring (in parallel)"""
     joint_damping_ratio: float = Field(1.0, gt=0, le=10.0)
-    """-, each joint servo's damping as a fraction of critical for its stiffness
-    (world.joint_stiffness_Nm_per_deg) and the arm's inertia about it at the start posture: c_i
-    = 2 ζ √(K_j M_ii)"""
+    """-, each joint servo's damping as a fraction of critical at the start posture:
+    c_i = 2 ζ √(K_j M_ii)"""
     gravity_m_s2: Vector3 = (0.0, 0.0, -9.81)
     """m/s², gravity in the base frame"""
     valve_mass_kg: float = Field(0.5, gt=0, le=50)
@@ -162,10 +154,9 @@ class MujocoWorldConfig(Strict):
     gripper_mass_kg: float = Field(0.925, gt=0, le=5)
     """kg, Robotiq 2F-85 (its datasheet: 925 g)"""
     gripper_com_m: Vector3 = (0.0, 0.0, 0.055)
-    """m, gripper centre of mass in end_effector_link (assumed on the axis, about half its 0.12
-    m length: no published figure found)"""
+    """m, gripper centre of mass in end_effector_link (assumed: on the axis, half its length)"""
     gripper_inertia_kgm2: Vector3 = (1.2e-3, 1.2e-3, 6e-4)
-    """kg·m², gripper principal inertias about its centre of mass, axes of end_effector_link
+    """kg·m², gripper principal inertias about its centre of mass, end_effector_link axes
     (assumed: a 0.925 kg body about 0.09 × 0.08 × 0.12 m)"""
     settle_s: float = Field(0.3, ge=0, le=5)
     """s, the arm settles in the grasp before the clock starts"""
@@ -175,9 +166,8 @@ class WorldConfig(Strict):
     """What the simulator simulates: the truth the controller must find, never reads."""
 
     engine: Literal["paper", "mujoco"] = "paper"
-    """-, the physics: paper (quasi-static compliant Gen3 + two springs, no gravity; the
-    estimator's own model) or mujoco (the same arm and grasp as rigid bodies with gravity and
-    dynamics in MuJoCo, springs or pad contact: [world.mujoco])"""
+    """-, the physics: paper (quasi-static compliant Gen3 + two springs, no gravity: the
+    estimator's own model) or mujoco (rigid bodies, gravity and dynamics: [world.mujoco])"""
     misalignment_deg: float = Field(5.0, ge=0, le=15)
     """deg, tilt between gripper and valve axes at the start"""
     misalignment_direction_deg: float = Field(0.0, ge=-360, le=360)

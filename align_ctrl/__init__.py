@@ -1,9 +1,5 @@
-"""align-ctrl: self-aligning valve turning from reaction torques.
-
-``align_ctrl`` holds the science and the controller (contact model, estimator, QP admittance
-controller). It never imports the hardware drivers (``hw``) or the simulated plant (``sim``);
-the command-line interface wires them together.
-"""
+"""align-ctrl: self-aligning valve turning from reaction torques (the science and the controller;
+never the drivers in ``hw`` or the simulated plant in ``sim``)."""
 
 from importlib.metadata import PackageNotFoundError, version
 

@@ -1,15 +1,11 @@
 """The one assembly of a closed loop from an :class:`AlignConfig`: devices (drivers, or a
 simulated world and its sensor), sensing, controller and supervisor.
 
-``sim``, ``run``, ``commission``, the benches and the tests build their loop here, so a loop
-is put together one way. Drivers and worlds are found by name (:mod:`align_ctrl.registry`:
-the entry-point groups ``align_ctrl.arms``, ``align_ctrl.sensors`` and ``align_ctrl.worlds``),
-so this module imports neither ``hw`` nor ``sim``. An arm whose class says ``simulated = True``
-lives in the world of ``[world] engine``: the world is built first and gives the arm and the
-sensor path, in process or, with ``hardware.emulate_sensor``, through the device emulator of a
-protocol driver (the plant's F/T samples then travel over loopback UDP or a python-can virtual
-bus, byte for byte as from the real box). Other drivers are created from their ``[hardware]``
-options.
+Drivers and worlds are found by name (:mod:`align_ctrl.registry`), so this module imports
+neither ``hw`` nor ``sim``. A simulated arm lives in the world of ``[world] engine``, which gives
+the arm and the sensor path: in process or, with ``hardware.emulate_sensor``, through a protocol
+driver's device emulator (byte for byte as from the real box). Other drivers are created from
+their ``[hardware]`` options.
 """
 
 from __future__ import annotations
@@ -48,17 +44,12 @@ class World(Protocol):
         driver_options: dict | None = None,
         location: str = "valve",
     ) -> tuple[Any, Callable[[], None]]:
-        """Its F/T sensor at ``location`` through ``transport`` (a sensor driver's name) and how
-        to close it."""
+        """Its F/T sensor at ``location`` through ``transport`` (a driver name), and its closer."""
         ...
 
-    def step(self) -> None:
-        """Advance one control period."""
-        ...
+    def step(self) -> None: ...  # one control period
 
-    def truth(self) -> Any:
-        """What really happened (tilt_rad, force_valve_N, ...), for the summary only."""
-        ...
+    def truth(self) -> Any: ...  # what really happened, for the summary only
 
 
 @dataclass
@@ -92,11 +83,9 @@ def simulated_arm(config: AlignConfig) -> bool:
 def open_devices(
     config: AlignConfig, *, transport: str | None = None, faults: Any = None
 ) -> Devices:
-    """Create the configured drivers (nothing is started), in their world when the arm is
-    simulated. ``transport`` (simulated arm only): the sensor driver the world's F/T samples
-    go through, instead of what ``[hardware]`` names; ``faults``: the device emulator's
-    injected faults. Raises DriverError, or ConfigError naming the options a driver rejects
-    (the checks that need all of them, or the bus: the configuration checked each one)."""
+    """Create the configured drivers (nothing started), in their world when the arm is simulated
+    (``transport``: the sensor driver its F/T goes through instead; ``faults``: the emulator's).
+    Raises DriverError, or ConfigError naming the options a driver rejects."""
     if simulated_arm(config):
         return _world_devices(config, transport, faults)
     hw = config.hardware
@@ -112,8 +101,7 @@ def open_devices(
 
 
 def _world_devices(config: AlignConfig, transport: str | None, faults: Any) -> Devices:
-    """The world of ``[world] engine``: its arm, its sensor (in process, through a device
-    emulator, or a real sensor driver), stepped once per tick."""
+    """The world of ``[world] engine``: its arm and sensor, stepped once per tick."""
     hw = config.hardware
     world: World = registry.load("world", config.world.engine)(config)
     try:
@@ -125,8 +113,6 @@ def _world_devices(config: AlignConfig, transport: str | None, faults: Any) -> D
         if transport is not None or in_world:
             transport = transport or hw.sensor
             with _options_of("sensor", transport):
-                # Through a device emulator the real driver runs, with the options of
-                # [hardware] (bind address, timeouts, ...: validated against its Options).
                 options = None if transport == "sim" else dict(hw.sensor_options) or None
                 sensor, close = world.sensor(
                     transport, faults=faults, driver_options=options, location=config.sensing.source
@@ -148,8 +134,7 @@ def _driver(kind: str, name: str, options: Mapping[str, Any]) -> Any:
 
 @contextlib.contextmanager
 def _options_of(kind: str, name: str) -> Iterator[None]:
-    """A driver that rejects its options (ValueError) is an error of the configuration: the
-    one place that says so."""
+    """A driver rejecting its options (ValueError) is an error of the configuration."""
     try:
         yield
     except ConfigError:
@@ -162,8 +147,8 @@ def _options_of(kind: str, name: str) -> Iterator[None]:
 
 @dataclass
 class Loop:
-    """One assembled loop: the devices, the arm and sensor as the loop drives them for
-    ``[sensing] source``, the controller and its supervisor (nothing runs yet)."""
+    """One assembled loop (nothing runs yet): the devices, the arm and sensor the loop drives for
+    ``[sensing] source``, the controller and its supervisor."""
 
     devices: Devices
     arm: LoopArm  # the devices' arm, tapped for its state by wrist and joint sensing
@@ -172,8 +157,7 @@ class Loop:
     supervisor: Supervisor
 
     def run(self, duration_s: float, settings: RunnerSettings, **options: Any) -> LoopResult:
-        """:func:`align_ctrl.loop.run_control_loop` on these parts (the world stepped once
-        per tick when there is one); ``options``: its keyword arguments."""
+        """:func:`align_ctrl.loop.run_control_loop` on these parts (``options``: its keywords)."""
         return run_control_loop(
             self.arm,
             self.sensor,
@@ -194,23 +178,19 @@ class Loop:
 
 
 def assemble(config: AlignConfig, devices: Devices) -> Loop:
-    """The loop on ``devices``: the sensing of ``[sensing] source``
-    (:func:`align_ctrl.build.build_sensing`: the wrist F/T's samples turned into the contact
-    wrench at the grasp), the controller starting from the arm's current joints and its
-    supervisor. Nothing moves and nothing is started (a stream the caller started before
-    stays so). On an error the devices are released."""
+    """The loop on ``devices``: the sensing of ``[sensing] source``, the controller from the
+    arm's current joints, its supervisor; nothing moves or starts. On an error the devices are
+    released."""
+    pipeline = None
     try:
         arm, sensor, R_base_sensor = build_sensing(
             config, devices.arm, devices.sensor, devices.R_base_sensor_nominal
         )
         pipeline = build_pipeline(config, R_base_sensor, arm.read().q)
-    except BaseException:
-        devices.close()
-        raise
-    try:
         supervisor = build_supervisor(config, pipeline, sensor.describe)
     except BaseException:
-        pipeline.close()
+        if pipeline is not None:
+            pipeline.close()
         devices.close()
         raise
     return Loop(devices, arm, sensor, pipeline, supervisor)

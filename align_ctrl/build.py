@@ -1,9 +1,5 @@
-"""One way to build each part of the loop from the configuration.
-
-Every command (``sim``, ``run``, ``study``, ``tune``, ``bench``) and every test builds the
-controller through these functions, so a key of the configuration means the same thing
-everywhere and no part carries a default of its own.
-"""
+"""One way to build each part of the loop from the configuration: every command and test builds
+the controller here, so a key means the same everywhere and no part has a default of its own."""
 
 from __future__ import annotations
 
@@ -51,8 +47,8 @@ __all__ = [
 def belief_R_base_sensor(
     config: AlignConfig, nominal: NDArray[np.float64] | None = None
 ) -> NDArray[np.float64]:
-    """The sensor mounting the controller believes (sensor axes → base axes):
-    ``[hardware] sensor_rpy_deg`` when given, else the simulated set-up's ``nominal`` one."""
+    """The sensor mounting the controller believes (sensor → base axes): ``[hardware]
+    sensor_rpy_deg``, else the simulated set-up's ``nominal`` one."""
     rpy = config.hardware.sensor_rpy_deg
     if rpy is not None:
         return np.array(pin.rpy.rpyToMatrix(*(math.radians(v) for v in rpy)))
@@ -65,15 +61,13 @@ def belief_R_base_sensor(
 
 
 def belief_R_ee_wrist(config: AlignConfig) -> NDArray[np.float64]:
-    """The wrist sensor mounting the controller believes (sensor axes → end_effector_link
-    axes): ``[sensing] wrist_sensor_rpy_deg``."""
+    """The believed wrist sensor mounting (sensor → end_effector_link axes)."""
     return np.array(pin.rpy.rpyToMatrix(*np.radians(config.sensing.wrist_sensor_rpy_deg)))
 
 
 def sensor_convention(config: AlignConfig, source: str | None = None) -> dict[str, Any]:
-    """How the configuration says the F/T of ``source`` (default ``[sensing] source``; valve
-    or wrist) reports and faces: ``{"reports_key", "reports", "tool_side_key", "tool_side",
-    "normal", "sign"}`` (``sign`` of :func:`align_ctrl.sensing.reading_sign`)."""
+    """How the F/T of ``source`` (valve or wrist; default ``[sensing] source``) reports and
+    faces: its keys and values, the normal facing and the ``sign`` of ``reading_sign``."""
     source = source or config.sensing.source
     if source == "valve":
         hw = config.hardware
@@ -96,14 +90,12 @@ def sensor_convention(config: AlignConfig, source: str | None = None) -> dict[st
 
 
 def convention_sensor(config: AlignConfig, driver: Any, source: str | None = None) -> Any:
-    """The F/T ``driver`` of ``source`` with its samples in the controller's convention (the
-    one conversion: :func:`sensor_convention`)."""
+    """The F/T ``driver`` of ``source`` with its samples in the controller's convention."""
     return SignedSensor(driver, sensor_convention(config, source)["sign"])
 
 
 def check_sensing_source(config: AlignConfig, world_name: str, locations: Sequence[str]) -> None:
-    """Refuse ``[sensing] source`` on a simulated world that cannot serve it (``locations``:
-    the world's ``sensor_locations``), with the key and the fix."""
+    """Refuse a ``[sensing] source`` that the world's sensor ``locations`` cannot serve."""
     source = config.sensing.source
     if source not in locations:
         raise ConfigError(
@@ -116,13 +108,9 @@ def check_sensing_source(config: AlignConfig, world_name: str, locations: Sequen
 def build_sensing(
     config: AlignConfig, arm: Any, sensor: Any, R_base_sensor_nominal: NDArray[np.float64] | None
 ) -> tuple[Any, Any, NDArray[np.float64]]:
-    """The loop's arm, the loop's sensor and the sensing frame for ``[sensing] source``
-    (:mod:`align_ctrl.sensing`), from the drivers that measure: ``sensor`` is the valve F/T's
-    driver (``valve``), the wrist F/T's (``wrist``) or None (``joints``: the torques come with
-    the arm's state). ``valve``: the drivers as they are, the frame of
-    :func:`belief_R_base_sensor`; ``wrist`` / ``joints``: the arm tapped for its state, the
-    measurement turned into the contact wrench at the grasp, the frame the tool frame at the
-    arm's current joints (read here, before anything moves)."""
+    """The loop's arm, sensor and sensing frame for ``[sensing] source`` (``sensor``: the valve
+    or wrist F/T's driver, None for joints). Wrist and joints: the arm tapped for its state, the
+    contact wrench at the grasp, in the tool frame at the arm's current joints."""
     sensing = config.sensing
     if sensing.source == "valve":
         sensor = convention_sensor(config, sensor)
@@ -145,9 +133,7 @@ def build_sensing(
 def build_pipeline(
     config: AlignConfig, R_base_sensor: NDArray[np.float64], q_start: NDArray[np.float64]
 ) -> AlignmentPipeline:
-    """The controller the configuration describes (its beliefs: ``[contact]``, ``[robot]``;
-    its tuning: ``[estimator]`` + ``[closed_loop.estimator]``, ``[controller]``,
-    ``[smoothing]``), starting at the measured joints ``q_start`` (rad)."""
+    """The controller the configuration describes, starting at the measured joints ``q_start``."""
     return AlignmentPipeline(
         robot_kinematics(config),
         valve_contact(config.contact),
@@ -162,11 +148,8 @@ def build_pipeline(
 def build_supervisor(
     config: AlignConfig, tick: Any, describe_sensor: Callable[[int], str] | None = None
 ) -> Supervisor:
-    """The safety supervisor of ``[supervisor]`` for the loop's ``tick`` (an
-    :class:`AlignmentPipeline` or a commissioning probe): its arm model's limits, and the
-    estimator's alarm stops only a tick that ``uses_estimate`` (the ``estimator`` mode; the
-    open-loop and admittance baselines and the probes are stopped by the checks that concern
-    them)."""
+    """The ``[supervisor]`` of the loop's ``tick`` (a pipeline or a probe): its arm model's
+    limits; the estimator's alarm stops only a tick that ``uses_estimate``."""
     kin = tick.kinematics
     return Supervisor(
         supervisor_settings(config),

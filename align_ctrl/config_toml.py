@@ -1,6 +1,5 @@
-"""The configuration as a commented TOML file (``align-ctrl config show --toml``, and
-``config/default.toml``, which a test keeps equal to the defaults written by :func:`to_toml`):
-each key with its value and its schema description as the comment."""
+"""The configuration as a commented TOML file (``align-ctrl config show --toml`` and
+``config/default.toml``): each key with its value, and its description and bounds as comment."""
 
 from __future__ import annotations
 

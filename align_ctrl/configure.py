@@ -1,15 +1,12 @@
-"""From the validated configuration to what the runtime modules take: their Settings, the
-contact model, the kinematic calibration and the arm models.
-
-:mod:`align_ctrl.config` is the schema (every default, bound, unit and meaning) and imports
-no runtime module; each conversion from it to a runtime object is written here, once.
-"""
+"""From the validated configuration to what the runtime modules take (Settings, the contact
+model, the calibration, the arm models): each conversion written once."""
 
 from __future__ import annotations
 
 import dataclasses
 import math
 from pathlib import Path
+from typing import Any
 
 from align_ctrl.config import (
     AlignConfig,
@@ -45,8 +42,8 @@ __all__ = [
 def valve_contact(
     springs: SpringsConfig, offset: tuple[float, float, float] | None = None
 ) -> ValveContact:
-    """The :class:`ValveContact` of ``springs`` (``[contact]`` or ``[world.contact]``) with
-    the gripper centre at ``offset`` (m; ``None``: the section's own ``offset`` key)."""
+    """The :class:`ValveContact` of ``springs`` with the gripper centre at ``offset`` (m;
+    ``None``: the section's own)."""
     where = springs.offset if offset is None else offset  # type: ignore[attr-defined]
     return ValveContact(
         k=springs.k, r_gripper=springs.r_gripper, r_valve=springs.r_valve, offset=tuple(where)
@@ -85,26 +82,22 @@ def _estimator(section: EstimatorConfig, sensing_source: str | None) -> Estimato
 
 
 def estimator_settings(config: AlignConfig, sensing_source: str | None = None) -> EstimatorSettings:
-    """``[estimator]`` as an offline fit uses it; ``sensing_source`` (the recording's
-    ``[sensing] source``) decides ``turn_harmonic = "auto"`` (None: the valve sensor)."""
+    """``[estimator]`` for an offline fit; the recording's ``sensing_source`` decides
+    ``turn_harmonic = "auto"``."""
     return _estimator(config.estimator, sensing_source)
 
 
 def loop_estimator_settings(config: AlignConfig) -> EstimatorSettings:
-    """``[estimator]`` with the ``[closed_loop.estimator]`` overrides, as the loop uses it
-    (``turn_harmonic = "auto"`` decided by ``[sensing] source``)."""
+    """``[estimator]`` with the ``[closed_loop.estimator]`` overrides, as the loop uses it."""
     return _estimator(config.loop_estimator(), config.sensing.source)
 
 
 def controller_settings(config: AlignConfig) -> ControllerSettings:
-    """``[controller]`` (its keys of the same name, angles in radians) with the beliefs it uses
-    from ``[robot]`` (joint stiffness, for the arm's compliance) and ``[contact]`` (k, for the
-    lateral stiffness 2k)."""
+    """``[controller]`` (angles in radians) with the arm's compliance from ``[robot]`` and the
+    lateral stiffness 2k from ``[contact]``."""
     c = config.controller
-    names = {f.name for f in dataclasses.fields(ControllerSettings)}
-    same = {key: value for key, value in c.model_dump().items() if key in names}
     return ControllerSettings(
-        **same,
+        **_same_names(c, ControllerSettings),
         tilt_integral_zone_rad=math.radians(c.tilt_integral_zone_deg),
         max_tilt_rate_rad_s=math.radians(c.max_tilt_rate_deg_s),
         max_total_tilt_rad=math.radians(c.max_total_tilt_deg),
@@ -122,8 +115,7 @@ def supervisor_settings(config: AlignConfig) -> SupervisorSettings:
 
 
 def probe_settings(config: AlignConfig) -> ProbeSettings:
-    """``[commissioning]``'s probe (its ``file`` is the record ``run`` checks, not the
-    probe's), angles in radians."""
+    """``[commissioning]``'s probe (without ``file``), angles in radians."""
     values = config.commissioning.model_dump()
     values.pop("file")
     for name in ("tilt", "frame_tolerance", "free_tilt", "free_turn"):
@@ -132,21 +124,18 @@ def probe_settings(config: AlignConfig) -> ProbeSettings:
 
 
 def pipeline_settings(config: AlignConfig) -> PipelineSettings:
-    """The tick's settings: ``[controller] mode`` and baseline knobs, ``[smoothing]``, the
-    period of ``[runner] rate_hz``."""
-    c, sm = config.controller, config.smoothing
+    """The tick's settings: ``[controller]`` mode and baselines, ``[smoothing]``, the period."""
+    sm = config.smoothing
     return PipelineSettings(
-        mode=c.mode,
+        **_same_names(config.controller, PipelineSettings),
         dt=config.runner.dt,
         velocity_fraction=sm.velocity_fraction,
         max_acceleration=sm.max_acceleration_rad_s2,
         max_jerk=sm.max_jerk_rad_s3,
-        admittance_gain=c.admittance_gain,
-        admittance_filter_s=c.admittance_filter_s,
-        force_filter_s=c.force_filter_s,
-        adaptive_torque_gain=c.adaptive_torque_gain,
-        adaptive_torque_integral_gain=c.adaptive_torque_integral_gain,
-        adaptive_axis_gain=c.adaptive_axis_gain,
-        turn_torque_limit_Nm=c.turn_torque_limit_Nm,
-        turn_torque_band_Nm=c.turn_torque_band_Nm,
     )
+
+
+def _same_names(section: Any, settings: type) -> dict[str, Any]:
+    """The keys of ``section`` that ``settings`` (a dataclass) has a field of the same name for."""
+    names = {f.name for f in dataclasses.fields(settings)}
+    return {key: value for key, value in section.model_dump().items() if key in names}

@@ -1,9 +1,5 @@
-"""Names and numbers the schema (:mod:`align_ctrl.config`) shares with the runtime modules.
-
-Standard library only, so the schema imports this (and :mod:`align_ctrl.gen3`'s published
-numbers) and no runtime module; :mod:`align_ctrl.kinematics` and :mod:`align_ctrl.sensing`
-re-export what is theirs.
-"""
+"""Names and numbers the schema (:mod:`align_ctrl.config`) shares with the runtime modules
+(standard library only, so the schema imports no runtime module)."""
 
 from __future__ import annotations
 
@@ -46,19 +42,15 @@ PAPER_TABLE2_DL = (
     (0.0023, 0.0005, 0.0),
 )
 
-# Plausible size of a Gen3's calibration (docs/kinematics.md, "Plausible bounds"). Physical
-# constants, not tunables: they leave 7× / 5× the paper's Table II. A joint offset beyond 5°
-# is a wrong zero, a reading in the wrong unit or a mis-registered tracker, not a
-# manufacturing tolerance (the actuators' own following-error alarm is 5°); an origin 20 mm
-# off on links of 6-21 cm is a different arm or a tool mounted elsewhere.
+# Plausible size of a Gen3's calibration: physical constants, not tunables (docs/kinematics.md,
+# "Plausible bounds", says why).
 MAX_ABS_DQ_RAD = math.radians(5.0)
 MAX_ABS_DL_M = 0.020
 
 
 def calibration_bound_problem(dq: Iterable[float], dl: Iterable[Iterable[float]]) -> str | None:
-    """Why ``dq`` (7, rad) / ``dl`` (8 × 3, m) are not a plausible Gen3 calibration, naming
-    the first key beyond :data:`MAX_ABS_DQ_RAD` / :data:`MAX_ABS_DL_M` (``dq[4]``,
-    ``dl[6].y``: 1-based joint, ``ee`` the end effector); None when they are plausible."""
+    """Why ``dq`` (7, rad) / ``dl`` (8 × 3, m) are not a plausible Gen3 calibration, naming the
+    first key beyond the bounds (``dq[4]``, ``dl[ee].y``); None when they are plausible."""
     for i, value in enumerate(float(v) for v in dq):
         if not abs(value) <= MAX_ABS_DQ_RAD:  # NaN fails too
             return (

@@ -324,10 +324,7 @@ class _ControlLoop:
         self._watchdog_noticed = True
         reason = watchdog.reason or "watchdog"
         self.supervisor.trip_after_completion(self.t_now, reason)
-        if not self.stop_started:
-            self.stop_started = True
-            self._event("error", f"stopping: {reason}")
-        else:  # a stop was under way: the watchdog cut it short
+        if not self._begin_stop("error", reason):  # a stop was under way: cut short
             self._event("error", reason)
 
     def _read(self) -> None:
@@ -377,10 +374,8 @@ class _ControlLoop:
             self._measure_turn(self.result.theta_rad)
             supervisor.check_result(self.t_now, self.result)
         if supervisor.tripped:
-            if not self.stop_started:
-                self.stop_started = True
-                level = "info" if supervisor.reason == "completed" else "error"
-                self._event(level, f"stopping: {supervisor.reason}")
+            level = "info" if supervisor.reason == "completed" else "error"
+            self._begin_stop(level, supervisor.reason)
             if self.command is None:  # the stop starts on a tick Ruckig has not stepped yet
                 self._stop_step()
 
@@ -421,9 +416,15 @@ class _ControlLoop:
                 self._stop_step()
             if self.move:  # resend this tick's reference, never step twice
                 self._arm_call("arm.write", self.arm.write, self.command)
-        if not self.stop_started:
-            self.stop_started = True
-            self._event("error", f"stopping: {self.supervisor.reason}")
+        self._begin_stop("error", self.supervisor.reason)
+
+    def _begin_stop(self, level: str, reason: str | None) -> bool:
+        """Say that the stop starts, once; False if it had started already."""
+        if self.stop_started:
+            return False
+        self.stop_started = True
+        self._event(level, f"stopping: {reason}")
+        return True
 
     def _stop_step(self) -> None:
         self.command = self.pipeline.stop_step(self.t_now)

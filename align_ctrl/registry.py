@@ -1,26 +1,11 @@
 """Drivers, worlds and commands by name: one registry, filled from entry points.
 
-python-can's idiom: a package that provides an arm or sensor driver, a simulated world or a
-command declares it under an entry-point group in its ``pyproject.toml``; this module finds it
-by name and imports it only when asked. So ``align_ctrl`` reaches ``hw`` and ``sim`` without
-importing them (the dependency arrows run one way: ``align_ctrl`` ← ``hw`` ← ``sim``), and a
-third-party driver plugs in without a change here.
-
-=================  ======================================================  =====================
-kind               entry-point group                                       the object
-=================  ======================================================  =====================
-``arm``            ``align_ctrl.arms``                                     an Arm driver class
-``sensor``         ``align_ctrl.sensors``                                  a WrenchSensor class
-``world``          ``align_ctrl.worlds``                                   ``World(config)``
-``command``        ``align_ctrl.commands``                                 a module with
-                                                                           ``add_parser(sub)``
-=================  ======================================================  =====================
-
-A driver class also says what the configuration may give it and whether it is simulated:
-``Options``, a pydantic model of the keyword options it takes from ``[hardware] arm_options``
-/ ``sensor_options`` (checked when the configuration is loaded, :func:`options_model`), and
-``simulated``: true for a driver that lives in a simulated world (``World(config).arm`` and
-``World(config).sensor(...)`` make it, :func:`simulated`).
+As in python-can, a package declares an arm or sensor driver (``align_ctrl.arms``,
+``align_ctrl.sensors``: its class), a simulated world (``align_ctrl.worlds``: ``World(config)``)
+or a command (``align_ctrl.commands``: a module with ``add_parser(sub)``) under an entry-point
+group; this module finds it by name and imports it only when asked, so ``align_ctrl`` reaches
+``hw`` and ``sim`` without importing them. A driver class has ``Options`` (a pydantic model of
+its ``[hardware]`` options, :func:`options_model`) and ``simulated`` (:func:`simulated`).
 """
 
 from __future__ import annotations
@@ -46,10 +31,8 @@ _NOUNS = {"arm": "arm driver", "sensor": "sensor driver", "world": "world", "com
 
 
 class RegistryError(LookupError, ValueError):
-    """No entry of that kind has that name; the message lists the known ones and the fix.
-
-    Also a ValueError: the name is a bad value of the configuration or the command line, and
-    pydantic reports a ValueError raised in a validator as that field's error."""
+    """No entry of that kind has that name; the message lists the known ones and the fix (a
+    ValueError too: pydantic reports it as the field's error)."""
 
 
 @cache
@@ -69,7 +52,6 @@ def check(kind: str, name: str) -> str:
     :class:`RegistryError` listing the registered names."""
     entries = _entries(kind)
     if name not in entries:
-        # No entry at all: the groups come from installed metadata, so nothing is installed.
         known = ", ".join(sorted(entries)) or "none registered (is align-ctrl installed?)"
         close = difflib.get_close_matches(name, list(entries), n=1)
         hint = f" Did you mean {close[0]!r}?" if close else ""
@@ -96,9 +78,8 @@ def load(kind: str, name: str) -> Any:
 
 
 def options_model(kind: str, name: str) -> type[BaseModel]:
-    """The pydantic model of the options the driver registered as ``name`` takes (its class
-    attribute ``Options``); a :class:`RegistryError` if it has none, so that its options are
-    checked when the configuration is loaded, never as a ``TypeError`` when it is built."""
+    """The driver's ``Options`` model (a :class:`RegistryError` if it has none: options are
+    checked when the configuration is loaded, never when the driver is built)."""
     from pydantic import BaseModel
 
     driver = load(kind, name)
@@ -113,6 +94,5 @@ def options_model(kind: str, name: str) -> type[BaseModel]:
 
 
 def simulated(kind: str, name: str) -> bool:
-    """True when the driver registered as ``name`` lives in a simulated world (its class says
-    ``simulated = True``): the world is built first, and it makes the driver."""
+    """True when the driver lives in a simulated world (its class says ``simulated = True``)."""
     return bool(getattr(load(kind, name), "simulated", False))

@@ -1,8 +1,5 @@
-"""Plain data passed between the hardware layer and the controller (no behaviour).
-
-Defined here, not in ``hw``, so that the controller can use them without importing the
-hardware layer (dependencies flow ``align_ctrl`` ← ``hw`` ← ``sim``).
-"""
+"""Plain data passed between the hardware layer and the controller, here so that the controller
+never imports ``hw``."""
 
 from __future__ import annotations
 
@@ -36,11 +33,9 @@ class JointCommand:
 
 @dataclass(frozen=True)
 class WrenchReading:
-    """One F/T sample: ``wrench_sensor`` = (fx, fy, fz, tx, ty, tz) in the sensor frame (N,
-    N·m) at time ``t`` (s, the host clock of the loop when the sample was received), with the
-    device's sequence number and raw status word. ``valid`` is False when the status word
-    flags an error (such a sample must not be used); ``saturated`` is True when the device
-    reports transducer saturation (then ``valid`` is False too: never clipped quietly)."""
+    """One F/T sample: ``wrench_sensor`` (fx, fy, fz, tx, ty, tz; N, N·m, sensor frame) received
+    at host time ``t`` (s), with the device's sequence number and status word; ``valid`` False:
+    not to be used (also when ``saturated``)."""
 
     t: float
     sequence: int

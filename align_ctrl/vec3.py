@@ -1,8 +1,5 @@
-"""Float arithmetic on 3-vectors as tuples, for the controller's per-tick work.
-
-The targets of a tick are a few dozen operations on 3-vectors, where each NumPy call costs
-about ten times the arithmetic.
-"""
+"""Float arithmetic on 3-vectors as tuples, for the controller's per-tick work (where each NumPy
+call costs about ten times the arithmetic)."""
 
 from __future__ import annotations
 

@@ -105,16 +105,8 @@ def build_model(dl: ArrayLike, tool_offset: ArrayLike = TOOL_OFFSET_2F85) -> pin
     parent = 0
     for spec, offset in zip(JOINTS, dl[:N_JOINTS], strict=True):
         placement = pin.SE3(pin.rpy.rpyToMatrix(*spec.rpy), np.add(spec.xyz, offset))
-        parent = model.addJoint(
-            parent,
-            pin.JointModelRZ(),
-            placement,
-            spec.name,
-            np.array([spec.effort]),
-            np.array([spec.velocity]),
-            np.array([spec.lower]),
-            np.array([spec.upper]),
-        )
+        limits = (np.array([v]) for v in (spec.effort, spec.velocity, spec.lower, spec.upper))
+        parent = model.addJoint(parent, pin.JointModelRZ(), placement, spec.name, *limits)
         model.appendBodyToJoint(parent, pin.Inertia.Zero(), pin.SE3.Identity())
         last_frame = model.addJointFrame(parent, -1)
     ee_placement = pin.SE3(
@@ -219,8 +211,3 @@ class Gen3Kinematics:
         """Poses ``T_base_joint_i`` of the joint frames after rotation (i = 1..7)."""
         pin.forwardKinematics(self.model, self.data, self._q_model(q))
         return [pin.SE3(self.data.oMi[j]) for j in range(1, N_JOINTS + 1)]
-
-
-def fixed_axis_xyz_euler(R: NDArray) -> NDArray[np.float64]:
-    """Fixed-axis X-Y-Z Euler angles (rad) with ``R = Rz(c) · Ry(b) · Rx(a)``."""
-    return np.array(pin.rpy.matrixToRpy(np.asarray(R)))

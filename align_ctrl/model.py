@@ -48,6 +48,14 @@ def _finite(name: str, value: ArrayLike) -> NDArray[np.float64]:
     return arr
 
 
+def _number(value: object) -> float:
+    """``float(value)``, NaN for what is not a number (the caller's check then names it)."""
+    try:
+        return float(value)  # type: ignore[arg-type]
+    except (TypeError, ValueError):
+        return math.nan
+
+
 def _valve_direction(alpha: NDArray[np.float64]) -> NDArray[np.float64]:
     """Unit vector from p_V to c_V+(α), in {V}: cos α x_V + sin α y_V (eq. 6 divided by r_V)."""
     return np.stack([np.cos(alpha), np.sin(alpha), np.zeros_like(alpha)], axis=-1)
@@ -89,24 +97,18 @@ class ValveContact:
     offset: tuple[float, float, float]
 
     def __post_init__(self) -> None:
-        for name in ("k", "r_gripper", "r_valve"):
+        for name, unit in (("k", "N/m"), ("r_gripper", "m"), ("r_valve", "m")):
             value = getattr(self, name)
-            try:
-                as_float = float(value)
-            except (TypeError, ValueError):
-                raise ValueError(f"ValveContact.{name} must be a number; got {value!r}") from None
-            if not math.isfinite(as_float) or as_float <= 0.0:
-                unit = "N/m" if name == "k" else "m"
+            as_float = _number(value)
+            if not as_float > 0.0 or not math.isfinite(as_float):  # NaN fails too
                 raise ValueError(
                     f"ValveContact.{name} must be a finite number > 0 ({unit}); got {value!r}"
                 )
             object.__setattr__(self, name, as_float)
         try:
-            offset = tuple(float(c) for c in self.offset)
-        except (TypeError, ValueError):
-            raise ValueError(
-                f"ValveContact.offset must be three numbers (d1, d2, d3) in m; got {self.offset!r}"
-            ) from None
+            offset = tuple(_number(c) for c in self.offset)
+        except TypeError:  # not a sequence
+            offset = ()
         if len(offset) != 3 or not all(math.isfinite(c) for c in offset):
             raise ValueError(
                 f"ValveContact.offset must be three finite numbers (d1, d2, d3) in m;"

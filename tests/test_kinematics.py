@@ -11,7 +11,7 @@ from hypothesis import strategies as st
 
 from align_ctrl.configure import load_kinematic_calibration
 from align_ctrl.gen3 import HOME_Q, JOINTS, RETRACT_Q
-from align_ctrl.kinematics import Gen3Kinematics, KinematicCalibration, fixed_axis_xyz_euler
+from align_ctrl.kinematics import Gen3Kinematics, KinematicCalibration
 from sim.poses import random_configurations
 
 TABLE2 = Path(__file__).resolve().parents[1] / "config" / "calibration_table2.toml"
@@ -45,7 +45,7 @@ def test_nominal_fk_matches_published_vectors(nominal, q, frame, position, euler
 def test_zero_pose_is_the_arm_straight_up(nominal):
     R = nominal.frame_pose(np.zeros(7), "end_effector_link").rotation
     np.testing.assert_allclose(R, np.eye(3), atol=1e-12)
-    np.testing.assert_allclose(fixed_axis_xyz_euler(R), 0.0, atol=1e-12)
+    np.testing.assert_allclose(pin.rpy.matrixToRpy(R), 0.0, atol=1e-12)
     # Height: sum of the joint offsets along the vertical chain, a length check by hand.
     assert nominal.frame_pose(np.zeros(7), "end_effector_link").translation[2] == pytest.approx(
         0.15643 + 0.12838 + 0.21038 + 0.21038 + 0.20843 + 0.10593 + 0.10593 + 0.061525, abs=1e-9

@@ -446,13 +446,9 @@ def config_sources(
     flag_keys = set(overrides or {})
 
     def origin(key: str) -> str:
-        def covered(keys: set[str]) -> bool:
-            return any(key == k or key.startswith(k + ".") or k.startswith(key + ".") for k in keys)
-
-        if covered(flag_keys):
-            return "flag"
-        if covered(file_keys):
-            return "file"
+        for name, keys in (("flag", flag_keys), ("file", file_keys)):
+            if any(key == k or key.startswith(k + ".") or k.startswith(key + ".") for k in keys):
+                return name
         return "default"
 
     return [(key, value, origin(key)) for key, value in flatten(config.model_dump())]

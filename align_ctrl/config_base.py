@@ -30,8 +30,7 @@ _COMPONENTS = {3: " [x, y, z]", 6: " [fx, fy, fz, tx, ty, tz]", 7: " (joints 1..
 
 
 def reports_field(whose: str) -> Any:
-    """The key of how ``whose`` signs its samples (:data:`align_ctrl.sensing.SENSOR_REPORTS`):
-    ATI's documented convention by default."""
+    """The key of how ``whose`` signs its samples (default: ATI's documented convention)."""
     return Field(
         SENSOR_REPORTS[0],
         description=f"-, how {whose} signs its samples: applied_to_tool_side (ATI's documented"
@@ -45,10 +44,8 @@ class ConfigError(ValueError):
 
 
 def _type_problem(annotation: Any, value: Any, shape: str) -> str | None:
-    """Why ``value`` is not of the key's type, read strictly (``None``: it is): a boolean or
-    a string is not a number (pydantic's lax mode made ``k = true`` 1.0 N/m), a fraction is
-    not a count; an int is a float. Vectors are checked for their length (``shape`` names
-    their components and unit), then item by item."""
+    """Why ``value`` is not of the key's type read strictly (no boolean or string as a number, no
+    fraction as a count; vectors by length, then item by item), or ``None``."""
     if annotation is bool:
         return None if isinstance(value, bool) else f"must be true or false, not {value!r}"
     if annotation in (float, int):
@@ -101,8 +98,7 @@ class Strict(BaseModel):
             if field.description:
                 field.description = " ".join(field.description.split())
 
-    # Inclusive bounds on every component of a vector key (Field's ge/le bound scalars only):
-    # {field name: (low, high)}, in the key's unit; read by physical_bounds too.
+    # Inclusive bounds on every component of a vector key: {field name: (low, high)}.
     component_bounds: typing.ClassVar[dict[str, tuple[float, float]]] = {}
 
     @field_validator("*", mode="before")

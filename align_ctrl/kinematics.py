@@ -67,12 +67,10 @@ class KinematicCalibration:
     dl: NDArray[np.float64] = field(default_factory=lambda: np.zeros((N_ORIGINS, 3)))
 
     def __post_init__(self) -> None:
-        dq = _as_array("KinematicCalibration.dq", self.dq, (N_JOINTS,))
-        dl = _as_array("KinematicCalibration.dl", self.dl, (N_ORIGINS, 3))
-        dq.setflags(write=False)
-        dl.setflags(write=False)
-        object.__setattr__(self, "dq", dq)
-        object.__setattr__(self, "dl", dl)
+        for name, shape in (("dq", (N_JOINTS,)), ("dl", (N_ORIGINS, 3))):
+            array = _as_array(f"KinematicCalibration.{name}", getattr(self, name), shape)
+            array.setflags(write=False)
+            object.__setattr__(self, name, array)
 
     def __eq__(self, other: object) -> bool:
         if not isinstance(other, KinematicCalibration):

@@ -252,9 +252,8 @@ class _ControlLoop:
         t_stop = self.supervisor.tripped_at
         if t_stop is None or not math.isfinite(t_stop):
             t_stop = self.t_now
-        if math.isfinite(t_stop) and math.isfinite(self.t_start):
-            return t_stop - self.t_start
-        return None
+        since = t_stop - self.t_start
+        return since if math.isfinite(since) else None
 
     def _tick(self, k: int, lateness: float, missed: int, served: int) -> None:
         started = time.perf_counter()

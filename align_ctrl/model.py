@@ -148,11 +148,8 @@ class ValveContact:
         """Strain energy E(α, θ) of the two springs, J."""
         cv_p, cv_m = self.valve_contacts(alpha)
         cg_p, cg_m = self.gripper_contacts(theta, n1, n2)
-        return (
-            0.5
-            * self.k
-            * (np.sum((cg_p - cv_p) ** 2, axis=-1) + np.sum((cg_m - cv_m) ** 2, axis=-1))
-        )
+        stretch2 = np.sum((cg_p - cv_p) ** 2, axis=-1) + np.sum((cg_m - cv_m) ** 2, axis=-1)
+        return 0.5 * self.k * stretch2
 
     def theta_star(self, alpha: ArrayLike, n1: ArrayLike, n2: ArrayLike) -> NDArray[np.float64]:
         """θ*(α) minimising E over θ (eq. 8), rad, in ``(α − π, α + π]``: continuous in α, and

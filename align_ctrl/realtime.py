@@ -48,13 +48,10 @@ _limited_pools: dict[str, dict[str, Any]] = {}  # library file → what it was b
 
 
 def limit_numerical_threads() -> dict[str, Any]:
-    """Run BLAS and OpenMP single-threaded in this process and its children; returns what was
-    limited (idempotent; ``threads_before``: as first seen).
-
-    A library's worker thread inherits the loop's CPU and SCHED_FIFO priority, so a call that
-    waits for it never returns. ``threadpoolctl`` limits the pools loaded so far (a forked
-    refit worker inherits that: call this before forking); the environment variables cover a
-    child that starts a new interpreter."""
+    """Run BLAS and OpenMP single-threaded in this process and its children (a library's worker
+    inherits the loop's CPU and priority, so waiting for it never returns); idempotent, returns
+    what was limited. Call it before forking the refit worker: the environment variables only
+    reach a child that starts a new interpreter."""
     for name in _THREAD_VARIABLES:
         os.environ[name] = "1"
     report: dict[str, Any] = {"environment": {name: "1" for name in _THREAD_VARIABLES}}
@@ -131,12 +128,10 @@ class Watchdog:
     """A thread that takes the arm out of servoing when the loop has completed no tick for
     ``timeout_s`` (polled every ``timeout_s / 4``), and says why (``reason``, also on stderr).
 
-    So that it runs while the loop spins at SCHED_FIFO, it runs on the CPUs other than a pinned
-    loop's and one priority above the loop's. The loop makes every arm call holding ``lock``;
-    the watchdog takes it (waiting up to ``_WATCHDOG_LOCK_WAIT_S``), marks itself fired (no arm
-    call follows) and deactivates; an arm call that does not return in that wait runs on
-    concurrently with ``deactivate``. As a Python thread it needs the interpreter lock, so a C
-    call that holds it delays the watchdog by as much."""
+    It runs off a pinned loop's CPU and one SCHED_FIFO priority above it, so that it runs while
+    the loop spins. It takes ``lock`` (held by every arm call of the loop; waiting at most
+    ``_WATCHDOG_LOCK_WAIT_S``, then deactivating concurrently), marks itself fired (no arm call
+    follows) and deactivates. A C call holding the interpreter lock delays it by as much."""
 
     def __init__(
         self, arm, lock: threading.Lock, timeout_s: float, granted: dict, allowed: set[int]

@@ -184,13 +184,7 @@ class Gen3Kinematics:
     def tool_jacobian(self, q: ArrayLike) -> NDArray[np.float64]:
         """Jacobian (6, 7) of the tool frame, rows ``[v; ω]`` of its origin in base axes
         (Pinocchio's LOCAL_WORLD_ALIGNED)."""
-        return pin.computeFrameJacobian(
-            self.model,
-            self.data,
-            self._q_model(q),
-            self.tool_frame_id,
-            pin.ReferenceFrame.LOCAL_WORLD_ALIGNED,
-        )
+        return self.tool_pose_and_jacobian(q)[1]
 
     def tool_pose_and_jacobian(self, q: ArrayLike) -> tuple[pin.SE3, NDArray[np.float64]]:
         """:meth:`tool_pose` and :meth:`tool_jacobian` from one forward-kinematics pass."""

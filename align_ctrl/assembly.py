@@ -30,8 +30,7 @@ __all__ = ["Devices", "Loop", "World", "assemble", "open_devices", "simulated_ar
 
 
 class World(Protocol):
-    """What the assembly asks of a simulated world, ``registry.load("world", engine)(config)``
-    (:class:`sim.world.PaperWorld` is the ``paper`` one)."""
+    """What the assembly asks of a simulated world, ``registry.load("world", engine)(config)``."""
 
     arm: Any  # its simulated Arm driver
     R_base_sensor_nominal: np.ndarray  # the mounting the controller is told by default
@@ -178,9 +177,7 @@ class Loop:
 
 
 def assemble(config: AlignConfig, devices: Devices) -> Loop:
-    """The loop on ``devices``: the sensing of ``[sensing] source``, the controller from the
-    arm's current joints, its supervisor; nothing moves or starts. On an error the devices are
-    released."""
+    """The loop on ``devices`` (nothing moves or starts; on an error the devices are released)."""
     pipeline = None
     try:
         arm, sensor, R_base_sensor = build_sensing(

@@ -148,8 +148,7 @@ def build_pipeline(
 def build_supervisor(
     config: AlignConfig, tick: Any, describe_sensor: Callable[[int], str] | None = None
 ) -> Supervisor:
-    """The ``[supervisor]`` of the loop's ``tick`` (a pipeline or a probe): its arm model's
-    limits; the estimator's alarm stops only a tick that ``uses_estimate``."""
+    """The ``[supervisor]`` of the loop's ``tick`` (a pipeline or a probe) and its arm's limits."""
     kin = tick.kinematics
     return Supervisor(
         supervisor_settings(config),

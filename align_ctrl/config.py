@@ -65,8 +65,7 @@ __all__ = [
 
 
 class AlignConfig(Strict):
-    """The whole configuration: the controller's beliefs and tuning, and the simulated world
-    (sections built on first use: checking ``[hardware]`` asks the registry)."""
+    """The whole configuration (sections built on first use: ``[hardware]`` asks the registry)."""
 
     contact: ContactConfig = Field(default_factory=ContactConfig)
     robot: RobotConfig = Field(default_factory=RobotConfig)
@@ -109,8 +108,7 @@ class AlignConfig(Strict):
         return EstimatorConfig(**{**self.estimator.model_dump(), **self.closed_loop.estimator})
 
     def overlay(self, overrides: Mapping[str, Any]) -> AlignConfig:
-        """This configuration with dotted keys replaced (``{"controller.tilt_gain_per_s": 2}``),
-        validated as a whole (a :class:`ConfigError` names a bad key)."""
+        """This configuration with dotted keys replaced, validated as a whole."""
         data = self.model_dump()
         for key, value in overrides.items():
             _set_dotted(data, key, value)
@@ -173,8 +171,7 @@ def _short_repr(value: Any, limit: int = 80) -> str:
 
 
 def _field_of(key: str) -> tuple[type[BaseModel], str]:
-    """The model and field name of a dotted key (``closed_loop.estimator.X``: [estimator]'s);
-    a ``KeyError`` names a key the schema does not have."""
+    """The model and field name of a dotted key (``KeyError``: the schema has no such key)."""
     model: type[BaseModel] = AlignConfig
     parts = key.split(".")
     if parts[:2] == ["closed_loop", "estimator"] and len(parts) == 3:
@@ -321,8 +318,7 @@ def _at_line(text: str, error: tomllib.TOMLDecodeError) -> str:
 
 
 def _too_deep(data: Any) -> str | None:
-    """The dotted path of the first value nested deeper than :data:`MAX_NESTING`, or ``None``
-    (walked without recursion)."""
+    """The dotted path of the first value nested deeper than :data:`MAX_NESTING`, or ``None``."""
     stack: list[tuple[Any, str, int]] = [(data, "", 0)]
     while stack:
         node, where, depth = stack.pop()
@@ -439,8 +435,7 @@ def load_config(
 def config_sources(
     path: str | Path | None = None, overrides: Mapping[str, Any] | None = None
 ) -> list[tuple[str, Any, str]]:
-    """(dotted key, effective value, where it came from: ``default``, ``file`` or ``flag``)
-    for every key of the effective configuration, in schema order."""
+    """(dotted key, effective value, ``default``/``file``/``flag``) of every key."""
     config = load_config(path, overrides)
     file_keys = set() if path is None else {key for key, _ in flatten(_file_data(Path(path)))}
     flag_keys = set(overrides or {})

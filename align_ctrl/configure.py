@@ -42,8 +42,7 @@ __all__ = [
 def valve_contact(
     springs: SpringsConfig, offset: tuple[float, float, float] | None = None
 ) -> ValveContact:
-    """The :class:`ValveContact` of ``springs`` with the gripper centre at ``offset`` (m;
-    ``None``: the section's own)."""
+    """The :class:`ValveContact` of ``springs``, gripper centre at ``offset`` (None: its own)."""
     where = springs.offset if offset is None else offset  # type: ignore[attr-defined]
     return ValveContact(
         k=springs.k, r_gripper=springs.r_gripper, r_valve=springs.r_valve, offset=tuple(where)
@@ -82,8 +81,7 @@ def _estimator(section: EstimatorConfig, sensing_source: str | None) -> Estimato
 
 
 def estimator_settings(config: AlignConfig, sensing_source: str | None = None) -> EstimatorSettings:
-    """``[estimator]`` for an offline fit; the recording's ``sensing_source`` decides
-    ``turn_harmonic = "auto"``."""
+    """``[estimator]`` for an offline fit of a recording made with ``sensing_source``."""
     return _estimator(config.estimator, sensing_source)
 
 

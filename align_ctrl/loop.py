@@ -165,8 +165,7 @@ class _ControlLoop:
         return result
 
     def _start(self, allowed: set[int]) -> dict[str, Any]:
-        """Real time: OS set-up, signal handlers, watchdog; the collector frozen. Returns what
-        was granted."""
+        """Real time: OS set-up, signals, watchdog, gc frozen; returns what was granted."""
         settings = self.settings
         granted: dict[str, Any] = {}
         if settings.realtime:

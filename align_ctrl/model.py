@@ -123,8 +123,7 @@ class ValveContact:
 
     @property
     def K(self) -> float:
-        """K = 2 k r_G r_V, N·m/rad: the reaction torque per unit of misalignment n (small n),
-        the first-order diameter of the torque loop (docs/model.md §4)."""
+        """K = 2 k r_G r_V, N·m/rad: reaction torque per unit of misalignment (docs/model.md §4)."""
         return self.lateral_stiffness * self.r_gripper * self.r_valve
 
     def valve_contacts(self, alpha: ArrayLike) -> tuple[NDArray, NDArray]:

@@ -79,8 +79,7 @@ def limit_numerical_threads() -> dict[str, Any]:
 
 
 def realtime_setup(settings: RunnerSettings) -> dict[str, Any]:
-    """Ask the OS for what a 1 kHz loop wants, for the calling thread; never raise. Returns
-    what was granted (``numerical_threads``: :func:`limit_numerical_threads`)."""
+    """What a 1 kHz loop wants, asked of the OS for this thread (never raises): what it granted."""
     granted: dict[str, Any] = {
         "numerical_threads": limit_numerical_threads(),
         "sched_fifo": False,

@@ -48,8 +48,7 @@ def names(kind: str) -> tuple[str, ...]:
 
 
 def check(kind: str, name: str) -> str:
-    """``name`` if it is registered for ``kind`` (nothing is imported), else a
-    :class:`RegistryError` listing the registered names."""
+    """``name`` if it is registered for ``kind`` (nothing imported), else a RegistryError."""
     entries = _entries(kind)
     if name not in entries:
         known = ", ".join(sorted(entries)) or "none registered (is align-ctrl installed?)"
@@ -64,8 +63,7 @@ def check(kind: str, name: str) -> str:
 
 @cache
 def load(kind: str, name: str) -> Any:
-    """The object registered as ``name`` for ``kind`` (imported on first use); one that
-    cannot be imported is a :class:`RegistryError` that says so (not a traceback)."""
+    """The object registered as ``name`` for ``kind``, imported (or a RegistryError saying why)."""
     entry = _entries(kind)[check(kind, name)]
     try:
         return entry.load()

@@ -18,7 +18,8 @@ _HEADER = """\
 # align_ctrl/config_*.py by `align-ctrl config show --toml`; a test keeps them equal).
 # Copy this file, edit what you need and pass it with --config FILE; `align-ctrl config show
 # --config FILE` tells where each value comes from. Each comment starts with the key's unit
-# (- for none). Units are SI (m, N, N·m, rad, s) unless a key ends in _deg.
+# (- for none) and ends with its bounds when it has an upper one. Units are SI (m, N, N·m, rad,
+# s) unless a key ends in _deg.
 """
 
 

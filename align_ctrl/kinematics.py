@@ -1,21 +1,11 @@
 """Nominal and calibrated Gen3 kinematics in Pinocchio: tool pose, Jacobian, gripper axis.
 
-Calibration model (paper eq. 17, ``FK_{l+δl}(q + δq)``)
-------------------------------------------------------
-* ``δq`` (7 values, rad) is added to the joint readings: the model is evaluated at ``q + δq``.
-* ``δl`` (8 × 3 values, m) is added to the translation of the fixed origins of joints 1-7 and
-  of ``end_effector_link``. Each ``δl_i`` is expressed in the frame in which that origin's
-  ``xyz`` is written, i.e. the **parent link frame** of joint ``i`` (the base for joint 1,
-  ``bracelet_link`` = link 7 for the end effector), before the joint rotation. Orientations
-  of the origins are not changed.
-
-With this convention the component of ``δl_{i+1}`` along joint ``i``'s axis (z of link ``i``)
-does exactly what the component of ``δl_i`` along the same axis does (a translation along a
-rotation axis commutes with the rotation), so seven combinations are redundant;
-:mod:`align_ctrl.kinematic_calibration` finds and reports them from the data.
-
-Frames: ``base`` (``base_link``) is the world of the Pinocchio model; vectors returned here are
-in the base frame unless a name says otherwise.
+Calibration model (paper eq. 17, ``FK_{l+δl}(q + δq)``): ``δq`` (7, rad) is added to the joint
+readings; ``δl`` (8 × 3, m) to the translations of the fixed origins of joints 1-7 and of
+``end_effector_link``, each in its parent link frame (where that origin's ``xyz`` is written),
+orientations unchanged. Seven combinations are redundant (a translation along a joint axis
+commutes with its rotation); :mod:`align_ctrl.kinematic_calibration` reports them. Vectors are
+in the base frame (``base_link``) unless a name says otherwise.
 """
 
 from __future__ import annotations
@@ -70,22 +60,17 @@ def _as_array(name: str, value: ArrayLike, shape: tuple[int, ...]) -> NDArray[np
 
 @dataclass(frozen=True)
 class KinematicCalibration:
-    """Joint offsets δq (rad) and origin offsets δl (m) of paper Table II / eq. (17).
-
-    ``dq[i]`` belongs to joint ``i+1``; ``dl[i]`` to the origin of joint ``i+1`` for
-    ``i < 7`` and to the end effector for ``i = 7``, each in its parent link frame.
-    """
+    """Joint offsets δq (rad, joints 1..7) and origin offsets δl (m, joints 1..7 and the end
+    effector, parent frames) of paper Table II / eq. (17)."""
 
     dq: NDArray[np.float64] = field(default_factory=lambda: np.zeros(N_JOINTS))
     dl: NDArray[np.float64] = field(default_factory=lambda: np.zeros((N_ORIGINS, 3)))
 
     def __post_init__(self) -> None:
-        dq = _as_array("KinematicCalibration.dq", self.dq, (N_JOINTS,))
-        dl = _as_array("KinematicCalibration.dl", self.dl, (N_ORIGINS, 3))
-        dq.setflags(write=False)
-        dl.setflags(write=False)
-        object.__setattr__(self, "dq", dq)
-        object.__setattr__(self, "dl", dl)
+        for name, shape in (("dq", (N_JOINTS,)), ("dl", (N_ORIGINS, 3))):
+            array = _as_array(f"KinematicCalibration.{name}", getattr(self, name), shape)
+            array.setflags(write=False)
+            object.__setattr__(self, name, array)
 
     def __eq__(self, other: object) -> bool:
         if not isinstance(other, KinematicCalibration):
@@ -104,17 +89,13 @@ class KinematicCalibration:
         return cls(dq=v[:N_JOINTS], dl=v[N_JOINTS:].reshape(N_ORIGINS, 3))
 
 
-# The paper's Table II (align_ctrl.constants): the "true" robot of the simulations.
+# The paper's Table II: the "true" robot of the simulations.
 PAPER_TABLE2 = KinematicCalibration(dq=PAPER_TABLE2_DQ, dl=PAPER_TABLE2_DL)
 
 
 def build_model(dl: ArrayLike, tool_offset: ArrayLike = TOOL_OFFSET_2F85) -> pin.Model:
-    """Pinocchio model of the arm with origin offsets ``dl`` (8 × 3, m) applied.
-
-    Frames: ``joint_1`` … ``joint_7``, ``end_effector_link`` and ``tool_frame`` (the point
-    between the fingers, ``tool_offset`` from ``end_effector_link`` along its axes, m).
-    Continuous joints get infinite position limits.
-    """
+    """Pinocchio model of the arm with origin offsets ``dl`` (8 × 3, m): frames ``joint_1`` …
+    ``joint_7``, ``end_effector_link`` and ``tool_frame`` (``tool_offset`` from it, m)."""
     dl = _as_array("dl", dl, (N_ORIGINS, 3))
     tool = _as_array("tool_offset", tool_offset, (3,))
     model = pin.Model()
@@ -122,16 +103,8 @@ def build_model(dl: ArrayLike, tool_offset: ArrayLike = TOOL_OFFSET_2F85) -> pin
     parent = 0
     for spec, offset in zip(JOINTS, dl[:N_JOINTS], strict=True):
         placement = pin.SE3(pin.rpy.rpyToMatrix(*spec.rpy), np.add(spec.xyz, offset))
-        parent = model.addJoint(
-            parent,
-            pin.JointModelRZ(),
-            placement,
-            spec.name,
-            np.array([spec.effort]),
-            np.array([spec.velocity]),
-            np.array([spec.lower]),
-            np.array([spec.upper]),
-        )
+        limits = (np.array([v]) for v in (spec.effort, spec.velocity, spec.lower, spec.upper))
+        parent = model.addJoint(parent, pin.JointModelRZ(), placement, spec.name, *limits)
         model.appendBodyToJoint(parent, pin.Inertia.Zero(), pin.SE3.Identity())
         last_frame = model.addJointFrame(parent, -1)
     ee_placement = pin.SE3(
@@ -146,12 +119,9 @@ def build_model(dl: ArrayLike, tool_offset: ArrayLike = TOOL_OFFSET_2F85) -> pin
 
 
 class Gen3Kinematics:
-    """Forward kinematics of the Gen3 tool frame, nominal or calibrated.
-
-    ``Gen3Kinematics()`` is the nominal model; ``Gen3Kinematics(calibration)`` is
-    ``FK_{l+δl}(q + δq)``. Joint positions ``q`` are the robot's readings in rad (7,).
-    Holds a Pinocchio ``Data`` workspace, so one instance must not be shared between threads.
-    """
+    """Forward kinematics of the Gen3 tool frame, nominal (no calibration) or
+    ``FK_{l+δl}(q + δq)``, at the joint readings ``q`` (7, rad). Holds a Pinocchio ``Data``
+    workspace: not to be shared between threads."""
 
     def __init__(
         self,
@@ -165,8 +135,6 @@ class Gen3Kinematics:
         self.tool_frame_id = self.model.getFrameId("tool_frame")
         self.end_effector_frame_id = self.model.getFrameId(END_EFFECTOR.name)
         self._dq = np.array(self.calibration.dq)
-
-    # -- limits ----------------------------------------------------------------------------
 
     @property
     def lower_limits(self) -> NDArray[np.float64]:
@@ -188,12 +156,8 @@ class Gen3Kinematics:
         """True for the joints without position limits (1, 3, 5, 7)."""
         return np.array([spec.continuous for spec in JOINTS])
 
-    # -- kinematics ------------------------------------------------------------------------
-
     def _q_model(self, q: ArrayLike) -> NDArray[np.float64]:
-        # Fast path for what the 1 kHz loop passes (a float64 (7,) array): one dot product
-        # tests finiteness (a NaN or ±inf anywhere makes it non-finite; joint angles cannot
-        # overflow it). Anything else goes through the full check.
+        # Fast path for the loop's float64 (7,) array: one dot product tests finiteness.
         if (
             type(q) is np.ndarray
             and q.dtype == np.float64
@@ -218,18 +182,9 @@ class Gen3Kinematics:
         return pin.SE3(pin.updateFramePlacement(self.model, self.data, self.tool_frame_id))
 
     def tool_jacobian(self, q: ArrayLike) -> NDArray[np.float64]:
-        """Jacobian (6, 7) of the tool frame: rows ``[v; ω]`` of the tool origin, base axes.
-
-        Pinocchio's LOCAL_WORLD_ALIGNED convention: linear velocity of the tool-frame origin
-        (m/s per rad/s) and angular velocity (rad/s per rad/s), both in base-frame axes.
-        """
-        return pin.computeFrameJacobian(
-            self.model,
-            self.data,
-            self._q_model(q),
-            self.tool_frame_id,
-            pin.ReferenceFrame.LOCAL_WORLD_ALIGNED,
-        )
+        """Jacobian (6, 7) of the tool frame, rows ``[v; ω]`` of its origin in base axes
+        (Pinocchio's LOCAL_WORLD_ALIGNED)."""
+        return self.tool_pose_and_jacobian(q)[1]
 
     def tool_pose_and_jacobian(self, q: ArrayLike) -> tuple[pin.SE3, NDArray[np.float64]]:
         """:meth:`tool_pose` and :meth:`tool_jacobian` from one forward-kinematics pass."""
@@ -248,8 +203,3 @@ class Gen3Kinematics:
         """Poses ``T_base_joint_i`` of the joint frames after rotation (i = 1..7)."""
         pin.forwardKinematics(self.model, self.data, self._q_model(q))
         return [pin.SE3(self.data.oMi[j]) for j in range(1, N_JOINTS + 1)]
-
-
-def fixed_axis_xyz_euler(R: NDArray) -> NDArray[np.float64]:
-    """Fixed-axis X-Y-Z Euler angles (rad) with ``R = Rz(c) · Ry(b) · Rx(a)``."""
-    return np.array(pin.rpy.matrixToRpy(np.asarray(R)))

@@ -1,16 +1,10 @@
 """QP admittance controller: turn the valve, tilt and shift the gripper to cancel misalignment.
 
 One tick maps the measured joints ``q`` (rad), the estimated valve axis and the measured contact
-force to a joint velocity command ``dq`` (rad/s) by solving a small QP in ``dq``
-(:mod:`align_ctrl.qp`) summed from a list of tasks (:mod:`align_ctrl.tasks`) and a list of
-limits (:mod:`align_ctrl.limits`), each of which computes its own target or bounds from the
-tick. :func:`default_tasks` and :func:`default_limits` build the lists the settings describe;
-another list (a task added, say) needs no change here or in the composer.
-
-Solving is :mod:`align_ctrl.qp_backend`'s job: ``"osqp"`` (one persistent, warm-started
-workspace) or ``"qpsolvers:<name>"`` for comparisons, both on the composed QP.
-:meth:`QPAdmittanceController.update` never raises on bad data or solver failure: it returns
-``ok=False``, a zero velocity and the reason.
+force to a joint velocity command ``dq`` (rad/s) by solving a QP in ``dq`` (:mod:`align_ctrl.qp`)
+summed from tasks (:mod:`align_ctrl.tasks`) and limits (:mod:`align_ctrl.limits`), solved by
+:mod:`align_ctrl.qp_backend`. :meth:`QPAdmittanceController.update` never raises on bad data or
+solver failure: it returns ``ok=False``, a zero velocity and the reason.
 """
 
 from __future__ import annotations
@@ -103,6 +97,14 @@ def _vector(name: str, value: ArrayLike | None, size: int) -> NDArray[np.float64
     return arr
 
 
+_INPUT_VECTORS = (
+    ("q", N_JOINTS),
+    ("valve_axis_base", 3),
+    ("force_valve_base", 3),
+    ("tilt_rate_base", 3),
+)
+
+
 @dataclass(frozen=True)
 class ControllerInput:
     """One tick of controller input. Shapes are checked here; values (NaN) in ``update``.
@@ -110,27 +112,19 @@ class ControllerInput:
     Attributes:
         t: Time, s.
         q: Measured joint positions, rad (7,).
-        valve_axis_base: Estimated valve axis z_V in base axes (3,), normalised by the
-            controller; same sense as z_G (a vector against z_G is read as the same line
-            flipped). ``None``: no tilt correction (the tilt is held).
+        valve_axis_base: Estimated valve axis z_V, base axes (3,), any length, either sense.
+            ``None``: no tilt correction (the tilt is held).
         force_valve_base: Contact force f_V in the paper's convention (3,), N, base axes:
-            ``f_V = Σ k (c_V − c_G) = −2 k p_G`` (docs/model.md §3-4), i.e. it points from the
-            gripper centre towards the valve centre. The grasp centre is moved along
-            ``+P⊥ f_V``, so ``d p_G/dt = −2 k k_f P⊥ p_G``: the lateral offset and force decay
-            at the rate 2 k k_f (4 1/s at the defaults). A sensor reading with the opposite
-            sign must be negated by the caller. ``None``: no lateral correction.
+            ``f_V = −2 k p_G`` (docs/model.md §3-4), from the gripper centre towards the valve
+            centre; the grasp centre moves along ``+P⊥ f_V``. ``None``: no lateral correction.
         turn: Turn the valve (False: hold the rotation about z_G).
         tool: ``(R_base_tool, p_base_tool, J_tool)`` already computed at ``q`` with the
-            controller's own kinematics (:meth:`Gen3Kinematics.tool_pose_and_jacobian`:
-            rotation (3, 3), position (3,) m, LOCAL_WORLD_ALIGNED Jacobian (6, 7)), so a loop
-            that needs the pose anyway does not pay for forward kinematics twice. ``None``:
-            the controller computes them. Not checked against ``q``: the caller's promise.
-        tilt_rate_base: A demanded tilt angular velocity (3,), rad/s, base axes, instead of a
-            valve axis: the tilt task's target is its component ⊥ z_G, norm-clipped to
-            ``max_tilt_rate_rad_s`` (a baseline that computes its own tilt rate, e.g. the
-            torque admittance of :mod:`align_ctrl.pipeline`). Not with ``valve_axis_base``.
-        turn_rate_scale: Fraction of ``turn_rate_rad_s`` to turn at, in [0, 1] (the
-            pipeline's torque governor slows the turn while the sensor nears its range).
+            controller's kinematics (LOCAL_WORLD_ALIGNED Jacobian (6, 7)), so that forward
+            kinematics runs once a tick; not checked against ``q``. ``None``: computed here.
+        tilt_rate_base: A demanded tilt rate (3,), rad/s, base axes, instead of a valve axis:
+            its part ⊥ z_G, clipped, is the tilt task's target (the baselines).
+        turn_rate_scale: Fraction of ``turn_rate_rad_s`` to turn at, in [0, 1] (the torque
+            governor).
     """
 
     t: float
@@ -147,19 +141,9 @@ class ControllerInput:
             raise ValueError(
                 f"ControllerInput.turn_rate_scale must be in [0, 1]; got {self.turn_rate_scale!r}"
             )
-        object.__setattr__(self, "q", _vector("q", self.q, N_JOINTS))
-        object.__setattr__(
-            self, "valve_axis_base", _vector("valve_axis_base", self.valve_axis_base, 3)
-        )
-        object.__setattr__(
-            self, "force_valve_base", _vector("force_valve_base", self.force_valve_base, 3)
-        )
-        if self.tilt_rate_base is None:
-            return
-        object.__setattr__(
-            self, "tilt_rate_base", _vector("tilt_rate_base", self.tilt_rate_base, 3)
-        )
-        if self.valve_axis_base is not None:
+        for name, size in _INPUT_VECTORS:
+            object.__setattr__(self, name, _vector(name, getattr(self, name), size))
+        if self.tilt_rate_base is not None and self.valve_axis_base is not None:
             raise ValueError(
                 "ControllerInput: give valve_axis_base (the tilt law chases it) or "
                 "tilt_rate_base (a demanded tilt rate), not both"
@@ -172,14 +156,11 @@ class ControllerDiagnostics:
 
     Attributes:
         tilt_error_rad: Angle between z_G and the valve axis, rad (NaN without an axis).
-        omega_tilt_base: Commanded (desired) tilt angular velocity, rad/s, base axes.
-        v_lateral_base: Commanded (desired) lateral velocity of the grasp centre, m/s.
-        omega_lateral_base: The lateral law's rotation, rad/s (⊥ z_G): what cancels the
-            rotation its shift would give the gripper on the compliant arm (zero on a rigid
-            arm); the tilt task's target is ``omega_tilt_base + omega_lateral_base``.
+        omega_tilt_base: Commanded tilt angular velocity, rad/s, base axes.
+        v_lateral_base: Commanded lateral velocity of the grasp centre, m/s.
+        omega_lateral_base: The lateral law's rotation, rad/s (⊥ z_G; zero on a rigid arm).
         total_tilt_rad: Angle between z_G and its start value, rad.
         total_shift_m: Distance of the tool origin from its start position, m.
-        active_constraints: Names of the constraint rows at a bound in the solution.
         iterations: Solver iterations (−1 when the backend does not report them).
         solve_time_s: Solver time, s (backend-reported).
     """
@@ -272,16 +253,9 @@ def default_limits(
 
 
 class QPAdmittanceController:
-    """The admittance QP of :mod:`align_ctrl.qp` over ``tasks`` and ``limits``, one solve per
-    :meth:`update`.
-
-    ``tasks`` / ``limits``: the pieces (default: :func:`default_tasks`,
-    :func:`default_limits`); stateful, so one list per controller. State beyond the pieces
-    and the solver workspace: the start pose (``q_start``, z_G and the tool origin there) and
-    :attr:`last_output`. The diagnostics report what the tilt and translation tasks' laws and
-    the total tilt and shift limits computed (NaN for those not in the lists). One instance
-    per thread (it owns the kinematics workspace and the solver).
-    """
+    """The admittance QP over ``tasks`` and ``limits`` (default: :func:`default_tasks`,
+    :func:`default_limits`; stateful, one list per controller), one solve per :meth:`update`.
+    One instance per thread (it owns the kinematics workspace and the solver)."""
 
     def __init__(
         self,
@@ -358,20 +332,17 @@ class QPAdmittanceController:
             inp.force_valve_base,
             inp.tilt_rate_base,
         )
-        # A NaN or ±inf anywhere in a vector makes its squared norm non-finite: one dot product
-        # per vector.
-        if not math.isfinite(q @ q):
-            return self._fallback(inp, "non-finite input: q")
-        if axis is not None:
-            axis_sq = axis @ axis
-            if not math.isfinite(axis_sq):
-                return self._fallback(inp, "non-finite input: valve_axis_base")
-            if not math.sqrt(axis_sq) > MIN_AXIS_NORM:
-                return self._fallback(inp, "invalid input: valve_axis_base has zero length")
-        if force is not None and not math.isfinite(force @ force):
-            return self._fallback(inp, "non-finite input: force_valve_base")
-        if demand is not None and not math.isfinite(demand @ demand):
-            return self._fallback(inp, "non-finite input: tilt_rate_base")
+        # A NaN or ±inf anywhere in a vector makes its squared norm non-finite.
+        for name, vector in (
+            ("q", q),
+            ("valve_axis_base", axis),
+            ("force_valve_base", force),
+            ("tilt_rate_base", demand),
+        ):
+            if vector is not None and not math.isfinite(vector @ vector):
+                return self._fallback(inp, f"non-finite input: {name}")
+        if axis is not None and not math.sqrt(axis @ axis) > MIN_AXIS_NORM:
+            return self._fallback(inp, "invalid input: valve_axis_base has zero length")
         if not math.isfinite(inp.t):
             return self._fallback(inp, "non-finite input: t")
         if inp.tool is None:

@@ -1,27 +1,18 @@
 """Closed-loop metrics of one valve-turning run, and the side-by-side summary plot.
 
-A run is a :class:`ClosedLoopRecord`: numpy arrays over the control ticks, built cheaply
-inside the loop by a :class:`ClosedLoopRecorder` (preallocated arrays that grow by doubling).
+A run is a :class:`ClosedLoopRecord` (numpy arrays over the control ticks);
 :func:`closed_loop_metrics` reduces it to a JSON-ready dict (SI units, angles in ``*_deg``
-keys only) and :func:`draw_closed_loop` draws several controllers' runs in one figure.
+keys only). Definitions (α the valve angle, unwrapped; |τ_xy| = hypot(τ_x, τ_y) under the valve):
 
-Definitions (α is the valve angle, unwrapped; |τ_xy| = hypot(τ_x, τ_y) under the valve):
-
-* misalignment = atan|n_true|; ``convergence_time_s`` is the first time after which the true
-  tilt stays below ``tilt_tolerance_rad`` (0.1°) to the end of the run, ``None`` if it never
-  does (or is above it at the end).
-* the first half turn is every tick before α first gets π away from its start; the last half
-  turn every tick after α was last π short of its end. Torque RMS over them is a mean over
-  ticks; ``None`` if the valve turned less than half a turn.
-* ``settled_torque_Nm`` is the RMS of |τ_xy| over the last ``settle_fraction`` (10 %) of the
-  run's duration.
-* ``joint_limit_violations`` counts ticks where any joint with finite limits is outside them;
-  continuous joints have limits ±inf and never count.
-* ``supervisor_stops`` counts the record's ``supervisor_stops`` (the run's supervisor stop,
-  if any). The record holds the control ticks, so its "final" figures
-  (``misalignment_final_deg``, ``lateral_force_final_N``) are those of the last control tick:
-  the end of the turn, or of the run when the supervisor stopped it (the caller reports which;
-  ``align-ctrl sim`` does).
+* misalignment = atan|n_true|; ``convergence_time_s``: the first time after which the true tilt
+  stays below ``tilt_tolerance_rad`` to the end of the run (``None`` if it never does).
+* the first half turn is every tick before α first gets π from its start, the last half turn
+  every tick after α was last π short of its end; torque RMS over them is ``None`` if the valve
+  turned less than half a turn. ``settled_torque_Nm``: RMS of |τ_xy| over the last
+  ``settle_fraction`` of the run's duration.
+* ``joint_limit_violations``: ticks where a joint with finite limits is outside them.
+* the "final" figures are those of the last control tick: the end of the turn, or of the run
+  when the supervisor stopped it (``supervisor_stops`` counts those stops).
 
 Two named moments, the same in ``sim`` and ``run`` (:class:`TurnMoments`; docs/closed_loop.md,
 "Reports"): the **end of the turn**, the last control tick before the smooth stop began, and
@@ -47,7 +38,6 @@ __all__ = [
     "SETTLE_FRACTION",
     "TILT_TOLERANCE_RAD",
     "ClosedLoopRecord",
-    "ClosedLoopRecorder",
     "TurnMoments",
     "closed_loop_metrics",
     "convergence_time",
@@ -60,13 +50,11 @@ __all__ = [
 
 TILT_TOLERANCE_RAD = math.radians(0.1)  # "aligned": true tilt below this, rad
 SETTLE_FRACTION = 0.1  # share of the run's duration over which the settled torque is taken
-# The measured lateral force at a moment is the mean over the F/T samples of this long before
-# it, s: 50 samples at 1 kHz, so the sensor's noise averages out, over a span short next to the
-# motion the mean describes (at rest: none; at the end of a turn: a slow lateral correction).
+# The measured lateral force at a moment is the mean of the F/T samples this long before it, s:
+# long enough to average the noise out, short next to the motion the mean describes.
 MEASURED_FORCE_WINDOW_S = 0.05
 _PLOT_POINTS = 20_000  # most points drawn per curve (decimated by a stride above that)
-# A record's float arrays over the ticks, each with the shape of one tick's value (besides
-# these: q, (J,), and qp_ok, bool).
+# A record's float arrays over the ticks, each with the shape of one tick's value.
 _TICK_SHAPES = {
     "t": (),
     "n_true": (2,),
@@ -160,81 +148,6 @@ class ClosedLoopRecord:
         return direction * (alpha - alpha[0])
 
 
-class ClosedLoopRecorder:
-    """Collects a :class:`ClosedLoopRecord` tick by tick, cheaply (a few µs per tick).
-
-    Arrays are preallocated for ``capacity`` ticks and doubled when full; nothing is kept per
-    tick but numbers. ``append(**tick)`` takes a per-tick dict with the keyword names below.
-    """
-
-    def __init__(self, q_lower: ArrayLike, q_upper: ArrayLike, capacity: int = 4096) -> None:
-        self.q_lower = np.array(q_lower, dtype=float)
-        self.q_upper = np.array(q_upper, dtype=float)
-        if self.q_lower.ndim != 1 or self.q_lower.shape != self.q_upper.shape:
-            raise ValueError("q_lower and q_upper must be 1-D arrays of the same length")
-        joints = self.q_lower.size
-        capacity = max(int(capacity), 16)
-        self._n = 0
-        self._arrays = {name: np.empty((capacity, *tail)) for name, tail in _TICK_SHAPES.items()}
-        self._arrays["q"] = np.empty((capacity, joints))
-        self._arrays["qp_ok"] = np.empty(capacity, dtype=bool)
-        self._stops: list[str] = []
-
-    def __len__(self) -> int:
-        return self._n
-
-    def _grow(self) -> None:
-        for name, old in self._arrays.items():
-            new = np.empty((2 * len(old), *old.shape[1:]), dtype=old.dtype)
-            new[: self._n] = old[: self._n]
-            self._arrays[name] = new
-
-    def append(
-        self,
-        *,
-        t: float,
-        n_true: ArrayLike,
-        lateral_force_N: float,
-        tau_valve: ArrayLike,
-        theta_valve: float,
-        q: ArrayLike,
-        qp_ok: bool = True,
-        tilt_true_rad: float | None = None,
-    ) -> None:
-        """Add one tick (units as in :class:`ClosedLoopRecord`); ``tilt_true_rad`` defaults
-        to atan|n_true|."""
-        i = self._n
-        arrays = self._arrays
-        if i == len(arrays["t"]):
-            self._grow()
-        arrays["t"][i] = t
-        arrays["n_true"][i] = n_true
-        if tilt_true_rad is None:
-            tilt_true_rad = math.atan(math.hypot(n_true[0], n_true[1]))
-        arrays["tilt_true_rad"][i] = tilt_true_rad
-        arrays["lateral_force_N"][i] = lateral_force_N
-        arrays["tau_valve"][i] = tau_valve
-        arrays["theta_valve"][i] = theta_valve
-        arrays["q"][i] = q
-        arrays["qp_ok"][i] = qp_ok
-        self._n = i + 1
-
-    def supervisor_stop(self, reason: str) -> None:
-        """Record that the supervisor stopped the run (or a phase of it), and why."""
-        self._stops.append(str(reason))
-
-    def finish(self) -> ClosedLoopRecord:
-        """The record so far (copies; the recorder can keep appending)."""
-        n = self._n
-        data = {name: arr[:n].copy() for name, arr in self._arrays.items()}
-        return ClosedLoopRecord(
-            **data,
-            q_lower=self.q_lower.copy(),
-            q_upper=self.q_upper.copy(),
-            supervisor_stops=tuple(self._stops),
-        )
-
-
 def _finite(value: float) -> float | None:
     value = float(value)
     return value if math.isfinite(value) else None
@@ -318,9 +231,8 @@ def closed_loop_metrics(
 
 
 def measured_lateral_force(wrench_sensor: ArrayLike) -> float:
-    """The contact force perpendicular to the believed valve axis, N: hypot(f_x, f_y) of a
-    loop reading, or of a mean of readings (the contact wrench in the sensing frame, whose z
-    is that axis)."""
+    """The contact force ⊥ the believed valve axis (z of the sensing frame), N: hypot(f_x, f_y)
+    of a reading or of a mean of readings."""
     fx, fy = np.asarray(wrench_sensor, dtype=float)[:2].tolist()
     return math.hypot(fx, fy)
 
@@ -334,23 +246,19 @@ def truth_figures(misalignment_deg: float, lateral_force_N: float) -> dict[str, 
 
 
 def _truth_of(truth) -> dict[str, float | None]:
-    """:func:`truth_figures` of a world's ``truth()`` (``tilt_rad``, ``force_valve_N``)."""
-    fx, fy = np.asarray(truth.force_valve_N, dtype=float)[:2].tolist()
-    return truth_figures(math.degrees(truth.tilt_rad), math.hypot(fx, fy))
+    """:func:`truth_figures` of a world's ``truth()``."""
+    lateral = measured_lateral_force(truth.force_valve_N)
+    return truth_figures(math.degrees(truth.tilt_rad), lateral)
 
 
 class TurnMoments(LoopObserver):
-    """The run's figures at its two named moments (the module docstring): ``end_of_turn`` and
-    ``at_rest``, each ``{t_s, tick, measured: {lateral_force_N, misalignment_estimate_deg,
-    estimate_ready}, truth: {misalignment_deg, lateral_force_N} | None}`` (:meth:`report`).
+    """The run's figures at its two named moments (module docstring), ``end_of_turn`` and
+    ``at_rest`` (:meth:`report`), each ``{t_s, tick, measured, truth}``.
 
-    The estimate is the estimator's newest at a control tick (the stop ticks do not run the
-    estimator: at rest it is still the end of the turn's); None before the first one.
-    ``dt``: the control period, s. ``truth``: the world's ``truth()`` where there is a world
-    (None with a real arm); called at every control tick — the end of the turn is known only
-    once the stop has begun — unless ``truth_each_control_tick`` is False: then
-    :meth:`report` takes the end of the turn's truth from the caller (``sim`` has it in its
-    record). Cheap per tick: running sums of f_x and f_y over the window."""
+    The estimate is the newest of a control tick (at rest still the end of the turn's).
+    ``dt``: the control period, s. ``truth``: the world's ``truth()`` (None with a real arm),
+    called at every control tick (the end of the turn is known only once the stop has begun)
+    unless ``truth_each_control_tick`` is False: :meth:`report` then takes it from the caller."""
 
     name = "moments"
 
@@ -377,7 +285,7 @@ class TurnMoments(LoopObserver):
         self.at_rest: dict[str, Any] | None = None
 
     def _window_mean(self, reading) -> float | None:
-        """The lateral force of the window's mean f_x, f_y, after this tick's sample."""
+        """The lateral force of the window's mean f_x, f_y (running sums), after this tick's."""
         i = self._slot
         if self._valid[i]:
             fx, fy = self._fxy[i].tolist()
@@ -430,12 +338,10 @@ class TurnMoments(LoopObserver):
             self.end_of_turn = moment
 
     def on_end(self, result: LoopResult) -> None:
-        if self._last is None:
-            return
-        moment = self._moment(self._last, self._last_lateral)
-        if self.truth is not None:
-            moment["truth"] = _truth_of(self.truth())
-        self.at_rest = moment
+        if self._last is not None:
+            self.at_rest = self._moment(self._last, self._last_lateral)
+            if self.truth is not None:
+                self.at_rest["truth"] = _truth_of(self.truth())
 
     def report(self, end_of_turn_truth: dict[str, Any] | None = None) -> dict[str, Any]:
         """``{"end_of_turn": …, "at_rest": …}`` (None where the run had no such tick);
@@ -452,8 +358,7 @@ def fmt_or_na(value: Any, spec: str) -> str:
 
 
 def timing_line(timing: dict[str, Any]) -> str:
-    """One line of a run's ``timing`` (the summary's JSON field), for ``sim`` and ``run``:
-    lockstep has no deadlines; real time names the misses, the longest run and the lateness."""
+    """One line of a run's ``timing`` (the summary's JSON field), for ``sim`` and ``run``."""
 
     def us(stats: dict[str, Any] | None) -> str:
         if stats is None:

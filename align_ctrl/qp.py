@@ -3,19 +3,15 @@
     minimise   Σ_tasks w ‖C_task dq − v_task‖²    (C = S J for the tool-twist tasks)
     subject to l ≤ A dq ≤ u,   A = [I; C_limits]
 
-A task is a cost term ``w ‖C dq − v‖²`` (QP piece ``H = w CᵀC``, ``g = −w Cᵀ v``; the
-objective is halved throughout, as OSQP minimises ``½ xᵀ P x + qᵀ x``); a limit gives rows
-``l ≤ C dq ≤ u``. Each piece computes its own target or bounds from the :class:`Tick` and
-returns its rows; :class:`QPComposer` puts any list of them together, the one place that does.
+A task is a cost term ``w ‖C dq − v‖²`` (``H = w CᵀC``, ``g = −w Cᵀ v``: the objective is
+halved, as OSQP's); a limit gives rows ``l ≤ C dq ≤ u``. Each piece computes its own target or
+bounds from the :class:`Tick`; :class:`QPComposer` puts any list of them together.
 
-Twist pieces act on the tool twist ``[v; ω] = J dq`` (J in base axes, LOCAL_WORLD_ALIGNED):
-they give their rows as directions d of the linear part (``part = LINEAR``: rows ``dᵀ J_v``)
-or the angular part (``ANGULAR``: ``dᵀ J_ω``), one flat tuple (3 floats per row), with their
-targets or bounds: a few floats, so the composer makes all their rows with one product
-``S J``. Joint pieces act on dq and write their rows (7 columns) and targets or bounds into
-views of the composer's workspace: ``prepare`` once (the parts that never change), ``fill``
-every tick. ``residual`` / ``qp_objective`` / ``rows`` give any piece as fresh arrays in joint
-space, for inspection and tests.
+Twist pieces act on the tool twist ``[v; ω] = J dq`` (base axes, LOCAL_WORLD_ALIGNED) and give
+directions d of its linear or angular part (rows ``dᵀ J_v`` or ``dᵀ J_ω``, 3 floats a row, flat)
+with their targets or bounds. Joint pieces write their rows (7 columns) and targets or bounds
+into views of the composer's workspace: ``prepare`` once, ``fill`` every tick. ``residual`` /
+``qp_objective`` / ``rows`` give any piece as fresh arrays, for inspection and tests.
 """
 
 from __future__ import annotations
@@ -63,10 +59,9 @@ class ToolState(NamedTuple):
 
 
 class Tick(NamedTuple):
-    """What every piece of one tick reads: time ``t`` (s), the kinematics ``state``, the
-    tool's ``x`` and ``z`` (= z_G) axes as floats, and the inputs of
-    :class:`align_ctrl.controller.ControllerInput` (``valve_axis``, ``force``, ``tilt_rate``:
-    checked arrays or None; ``turn``, ``turn_rate_scale``). Build it with :meth:`at`."""
+    """What every piece of one tick reads: ``t`` (s), ``state``, the tool's ``x`` and ``z``
+    (= z_G) axes as floats, and the checked inputs of
+    :class:`align_ctrl.controller.ControllerInput`."""
 
     t: float
     state: ToolState
@@ -95,13 +90,9 @@ class Tick(NamedTuple):
 
 
 def fast_tool_kinematics(kinematics: Gen3Kinematics, checks: tuple[NDArray[np.float64], ...]):
-    """``q -> (J, R_base_tool, p_base_tool)`` at the measured ``q``.
-
-    :meth:`Gen3Kinematics.tool_pose_and_jacobian` without re-validating ``q`` and without
-    copying the pose: the same Pinocchio calls on the kinematics' public ``model``, ``data``,
-    ``tool_frame_id`` and ``calibration.dq``. Checked against the public method (bit for bit,
-    at the postures ``checks``); the public method if anything differs.
-    """
+    """``q -> (J, R_base_tool, p_base_tool)``: :meth:`Gen3Kinematics.tool_pose_and_jacobian`
+    without re-validating ``q`` or copying the pose, checked bit for bit against it at the
+    postures ``checks`` (the public method if anything differs)."""
     kin = kinematics
 
     def public(q):
@@ -227,20 +218,13 @@ class TwistLimit:
 
 
 class QPComposer:
-    """The QP of the module docstring from any list of tasks and limits.
+    """The QP of the module docstring from :class:`TwistTask` and :class:`JointTask` objects
+    and limits: one :class:`BoxLimit` (A's first 7 rows) and :class:`TwistLimit` objects.
 
-    Args:
-        tasks: :class:`TwistTask` and :class:`JointTask` objects, any order.
-        limits: One :class:`BoxLimit` (A's first 7 rows, wherever it is in the list) and
-            :class:`TwistLimit` objects (A's remaining rows, in this order).
-
-    One workspace ``K`` (rows × 8) holds every row of the problem, column 7 = −target: the
-    twist pieces' rows first (twist tasks, then limits), all from one product ``S J`` with
-    ``S`` holding their directions in its linear or angular half, then the joint tasks' rows.
-    With the row weights ``w`` (0 on the limit rows), ``Kᵀ (w K[:, :7])`` = ``[H; gᵀ]`` is
-    Σ_tasks (H, g) of :meth:`Task.qp_objective` in one product; ``C`` (A = [I; C]) is the
-    limits' block of K. S, the targets and the bounds are views of one flat buffer, so the
-    floats the twist pieces give land in it with one ``put``.
+    One workspace ``K`` (rows × 8, column 7 = −target) holds every row: the twist pieces' (one
+    product ``S J``), then the joint tasks'. With the row weights ``w`` (0 on the limit rows),
+    ``Kᵀ (w K[:, :7]) = [H; gᵀ]``; ``C`` is the limits' block of K. S, the targets and the
+    bounds are views of one flat buffer, filled by one ``put`` of the twist pieces' floats.
     """
 
     def __init__(self, tasks: list[Task], limits: list[BoxLimit | TwistLimit]) -> None:
@@ -291,8 +275,7 @@ class QPComposer:
         self._upper = self._data[offsets[3] : offsets[4]]
         self._bounds = self._data[offsets[2] :]  # lower and upper, one copy for diagnostics
         self._m = m
-        # In the order compose() lists them: the directions (3 entries of S's linear or
-        # angular half each), the tasks' targets, the limits' lower bounds, their upper bounds.
+        # In compose()'s order: the directions, the tasks' targets, the lower, the upper bounds.
         pieces = [*self._twist_tasks, *self._twist_limits]
         parts = [p.part for p in pieces for _ in range(p.n_rows)]
         in_S = [
@@ -314,10 +297,7 @@ class QPComposer:
 
     def compose(self, tick: Tick) -> QPData:
         """This tick's QP. The arrays are the composer's buffers: valid until the next call."""
-        floats: list[float] = []  # the directions' entries, then targets, lower, upper
-        targets: list[float] = []
-        lower: list[float] = []
-        upper: list[float] = []
+        floats, targets, lower, upper = [], [], [], []  # floats: the directions, then the rest
         for task in self._twist_tasks:
             directions, t = task.directions(tick)
             floats += directions
@@ -327,10 +307,7 @@ class QPComposer:
             floats += directions
             lower += lo
             upper += up
-        floats += targets
-        floats += lower
-        floats += upper
-        self._data.put(self._put_index, floats)  # the method: no np.put wrapper
+        self._data.put(self._put_index, floats + targets + lower + upper)
         for task, rows, target in self._joint_slots:
             task.fill(tick, rows, target)
         self.box.fill(tick, *self.box_bounds)

@@ -1,24 +1,14 @@
-"""Solving the controller's QP: one interface, OSQP's private fast path only where verified.
+"""Solving the controller's QP (:class:`QPData`, one a tick): the backend of :func:`make_backend`.
 
-:class:`align_ctrl.controller.QPAdmittanceController` composes one dense QP per tick
-(:class:`QPData`) from its tasks and limits and hands it to the backend :func:`make_backend`
-built for it. Every per-tick speed trick of the solver side lives here:
-
-* ``"osqp"`` — :class:`OsqpBackend`: one persistent :class:`osqp.OSQP` workspace with a fixed
-  sparsity pattern (P's dense upper triangle; A = [I; C] with C dense), warm-started. Each
-  tick P's values are gathered into a preallocated CSC data array through an index map
-  precomputed at construction, C's are copied into A's (column j of A holds [1, C[:, j]] in
-  CSC order) and the bounds are clipped to ±OSQP_INFTY into preallocated buffers. On the
-  osqp releases in :data:`VERIFIED_OSQP_VERSIONS` the workspace's extension object
-  (``OSQP._solver``) is called directly: ``update_data_vec``, ``update_data_mat`` and
-  ``solve`` are what the public ``OSQP.update`` / ``OSQP.solve`` call, minus their Python
-  wrappers (the bound clipping done here already, a derivative cache this controller never
-  uses, a namespace copy of every info field): ~20 µs a tick on the 2-vCPU dev VM. On any
-  other release, or if a private call fails with a signature error, the public
-  ``OSQP.update`` / ``OSQP.solve`` are used: the same data, the same iterations, slower.
+* ``"osqp"`` — :class:`OsqpBackend`: one persistent, warm-started :class:`osqp.OSQP` workspace
+  with a fixed sparsity pattern (P's dense upper triangle; A = [I; C], C dense), refilled in
+  place each tick through index maps built once. On the releases in
+  :data:`VERIFIED_OSQP_VERSIONS` the workspace's extension object (``OSQP._solver``) is called
+  directly: what the public ``OSQP.update`` / ``OSQP.solve`` call, minus their Python wrappers.
+  Elsewhere, or if a private call fails with a signature error, the public API: same data,
+  same iterations, slower.
 * ``"qpsolvers:<name>"`` — :class:`QpsolversBackend`: :func:`qpsolvers.solve_problem` on the
-  same data (the box rows as ``lb``/``ub``, the others as ``G x ≤ h``), a new problem every
-  tick; for side-by-side checks, not for 1 kHz.
+  same data (box rows as ``lb``/``ub``, the others as ``G x ≤ h``), for side-by-side checks.
 """
 
 from __future__ import annotations
@@ -52,13 +42,10 @@ _OSQP_INFTY_DEFAULT = 1e30  # OSQP's "infinite" bound, if the release does not e
 
 
 class QPData(NamedTuple):
-    """``minimise ½ xᵀ H x + gᵀ x  subject to  lower ≤ A x ≤ upper,  A = [I; C]``.
+    """``minimise ½ xᵀ H x + gᵀ x  subject to  lower ≤ [I; C] x ≤ upper`` (±inf: no bound).
 
-    ``H`` (n, n) symmetric (only its upper triangle is read), ``g`` (n,), ``C`` (k, n) the
-    general rows (dense) under the box rows ``I`` on x, ``lower``/``upper`` (n + k,): the box's
-    bounds first; ±inf for no bound. Backends read the arrays during ``solve`` only (the
-    controller reuses its buffers).
-    """
+    ``H`` (n, n) symmetric (its upper triangle is read), ``C`` (k, n) dense. Backends read the
+    arrays during ``solve`` only (the controller reuses its buffers)."""
 
     H: NDArray[np.float64]
     g: NDArray[np.float64]
@@ -95,23 +82,10 @@ def _csc_pattern(mask: NDArray[np.bool_]) -> tuple[NDArray, NDArray, NDArray]:
     return rows, indptr, rows * mask.shape[1] + cols
 
 
-def _sparse(values: NDArray[np.float64], rows, indptr, shape) -> sp.csc_matrix:
-    # Built from (data, indices, indptr): entries that are 0 now stay in the pattern.
-    return sp.csc_matrix((values, rows, indptr), shape=shape)
-
-
 class OsqpBackend:
-    """One persistent OSQP workspace for QPs of a fixed shape and pattern (module docstring).
-
-    Args:
-        qp: The first QP (sets up the workspace; every entry of P's upper triangle and of C
-            is in the pattern, zeros included).
-        eps: Absolute and relative tolerance.
-        max_iter: Iteration cap (bounds the worst-case tick).
-        polishing: OSQP's solution polishing.
-        osqp_version: The release to decide the fast path on (default ``osqp.__version__``;
-            tests pass others).
-    """
+    """One persistent OSQP workspace for QPs shaped like ``qp`` (module docstring): ``eps``
+    absolute and relative tolerance, ``max_iter`` the iteration cap, ``osqp_version`` the
+    release to decide the fast path on (default ``osqp.__version__``)."""
 
     def __init__(
         self,
@@ -137,9 +111,10 @@ class OsqpBackend:
             raise AssertionError("OsqpBackend: unexpected CSC order of A = [I; C]")
         self._osqp = osqp.OSQP()
         self._osqp.setup(
-            _sparse(self._Px.copy(), P_rows, P_ptr, (n, n)),
+            # Built from (data, indices, indptr): entries that are 0 now stay in the pattern.
+            sp.csc_matrix((self._Px.copy(), P_rows, P_ptr), shape=(n, n)),
             np.array(qp.g, dtype=float),
-            _sparse(self._Ax.copy(), A_rows, A_ptr, (m, n)),
+            sp.csc_matrix((self._Ax.copy(), A_rows, A_ptr), shape=(m, n)),
             np.array(qp.lower, dtype=float),
             np.array(qp.upper, dtype=float),
             verbose=False,
@@ -156,8 +131,7 @@ class OsqpBackend:
             self.infinity = _OSQP_INFTY_DEFAULT
         self._lower = np.empty(m)  # bounds clipped to ±infinity, as OSQP.update would
         self._upper = np.empty(m)
-        # The clip limits as arrays: a ufunc call with an array is ~2× cheaper than with a
-        # Python float it must convert first.
+        # The clip limits as arrays: cheaper in a ufunc than a float it must convert.
         self._neg_infinity = np.full(m, -self.infinity)
         self._infinity = np.full(m, self.infinity)
         self.osqp_version = osqp.__version__ if osqp_version is None else osqp_version
@@ -188,14 +162,11 @@ class OsqpBackend:
             ext = self._ext
             if ext is not None:
                 try:
-                    # What OSQP.update calls, in its order (the vectors, then the matrices'
-                    # values), positionally in the verified signatures (q, l, u) and (P_x,
-                    # P_i, A_x, A_i) (keywords cost ~1 µs); nonzero = an OSQP error code.
+                    # What OSQP.update calls, in its order, positionally in the verified
+                    # signatures (q, l, u) and (P_x, P_i, A_x, A_i); nonzero: an error code.
                     code = ext.update_data_vec(qp.g, lower, upper)
                     code = code or ext.update_data_mat(self._Px, None, self._Ax, None)
-                except (TypeError, AttributeError):
-                    # Private signatures other than the verified ones: the public API from
-                    # now on (this tick included).
+                except (TypeError, AttributeError):  # other signatures: the public API
                     self._ext = ext = None
                 else:
                     if code:
@@ -238,12 +209,7 @@ class QpsolversBackend:
         self._sparse = solver in qpsolvers.sparse_solvers  # hand them CSC (no conversion warning)
         self._kwargs: dict[str, Any] = {}
         if solver == "osqp":
-            self._kwargs = {
-                "eps_abs": eps,
-                "eps_rel": eps,
-                "max_iter": max_iter,
-                "polishing": polishing,
-            }
+            self._kwargs = dict(eps_abs=eps, eps_rel=eps, max_iter=max_iter, polishing=polishing)
         self._x_prev: NDArray[np.float64] | None = None
 
     def solve(self, qp: QPData) -> QPSolution:

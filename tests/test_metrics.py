@@ -1,4 +1,4 @@
-"""Closed-loop metrics on synthetic runs with known answers, the recorder, and the plot."""
+"""Closed-loop metrics on synthetic runs with known answers, and the plot."""
 
 import json
 import math
@@ -9,7 +9,6 @@ import pytest
 from align_ctrl.metrics import (
     TILT_TOLERANCE_RAD,
     ClosedLoopRecord,
-    ClosedLoopRecorder,
     closed_loop_metrics,
     draw_closed_loop,
 )
@@ -150,29 +149,15 @@ def test_joint_limit_violations_ignore_continuous_joints():
     assert m["qp_failures"] == 3
 
 
-def test_recorder_grows_and_matches_the_direct_record():
+def test_record_counts_qp_failures_and_supervisor_stops():
     run = synthetic_run(duration_s=2.0)
-    recorder = ClosedLoopRecorder(Q_LOWER, Q_UPPER, capacity=16)  # forces several doublings
-    for i in range(run["t"].size):
-        tick = {key: run[key][i] for key in ("t", "n_true", "lateral_force_N", "tau_valve")}
-        tick |= {"theta_valve": run["theta_valve"][i], "q": run["q"][i], "qp_ok": i % 100 != 7}
-        if i % 2:
-            tick["tilt_true_rad"] = run["tilt_true_rad"][i]  # else derived: atan|n_true|
-        recorder.append(**tick)
-    recorder.supervisor_stop("torque limit 2.0 N·m exceeded")
-    record = recorder.finish()
-    assert len(recorder) == record.ticks == run["t"].size
-    direct = ClosedLoopRecord(**run)
-    for name in ("t", "n_true", "lateral_force_N", "tau_valve", "theta_valve", "q"):
-        np.testing.assert_array_equal(getattr(record, name), getattr(direct, name))
-    np.testing.assert_allclose(record.tilt_true_rad, direct.tilt_true_rad, rtol=1e-12)
+    run["qp_ok"] = np.arange(run["t"].size) % 100 != 7
+    record = ClosedLoopRecord(**run, supervisor_stops=("torque limit 2.0 N·m exceeded",))
+    assert record.ticks == run["t"].size
     assert record.supervisor_stops == ("torque limit 2.0 N·m exceeded",)
     m = closed_loop_metrics(record, "rec")
     assert m["qp_failures"] == 20
     assert m["supervisor_stops"] == 1
-    more = {"t": 3.0, "n_true": [0, 0], "lateral_force_N": 0, "tau_valve": [0, 0, 0]}
-    recorder.append(**more, theta_valve=0.0, q=[0.0] * 7)
-    assert record.ticks == run["t"].size  # finish() copied
 
 
 def test_record_checks_shapes():

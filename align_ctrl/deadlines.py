@@ -13,7 +13,7 @@ from __future__ import annotations
 import math
 import time
 from collections import deque
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 
 import numpy as np
 
@@ -54,35 +54,16 @@ class RunnerSettings:
 
 def runner_settings(config, realtime: bool) -> RunnerSettings:
     """The loop's clock from ``[runner]`` of an :class:`align_ctrl.config.AlignConfig`;
-    ``realtime`` is the command's choice (``run``: wall clock; ``sim``, ``--lockstep``: the
-    world's steps)."""
-    rc = config.runner
-    return RunnerSettings(
-        rate_hz=rc.rate_hz,
-        realtime=realtime,
-        spin_s=rc.spin_s,
-        sched_fifo_priority=rc.sched_fifo_priority,
-        cpu=rc.cpu,
-        freeze_gc=rc.freeze_gc,
-        timer_slack_ns=rc.timer_slack_ns,
-        max_stop_s=rc.max_stop_s,
-        max_consecutive_misses=rc.max_consecutive_misses,
-        max_miss_fraction=rc.max_miss_fraction,
-        miss_window_s=rc.miss_window_s,
-        watchdog_s=rc.watchdog_s,
-    )
+    ``realtime`` is the command's choice (``run``: wall clock; ``sim``: the world's steps)."""
+    keys = [f.name for f in fields(RunnerSettings) if f.name != "realtime"]
+    return RunnerSettings(realtime=realtime, **{k: getattr(config.runner, k) for k in keys})
 
 
 def stats_us(values: np.ndarray) -> dict[str, float]:
     """Median, p99 and max of durations ``values`` (s), in µs (NaN when there are none)."""
-    if values.size == 0:
-        return {"median_us": math.nan, "p99_us": math.nan, "max_us": math.nan}
     us = 1e6 * values
-    return {
-        "median_us": float(np.median(us)),
-        "p99_us": float(np.percentile(us, 99)),
-        "max_us": float(us.max()),
-    }
+    figures = (np.median(us), np.percentile(us, 99), us.max()) if us.size else (math.nan,) * 3
+    return dict(zip(("median_us", "p99_us", "max_us"), map(float, figures), strict=True))
 
 
 def finite_or_none(value: float) -> float | None:
@@ -91,11 +72,8 @@ def finite_or_none(value: float) -> float | None:
 
 
 class DeadlineClock:
-    """Absolute deadlines ``t0 + k·dt`` on ``time.monotonic``: sleep, then spin.
-
-    The schedule starts when the first tick has ended (``t0`` = then − dt, so the second tick
-    is on time): the first tick sets things up (the first QP, cold caches) before the first
-    command, so its cost is not a gap between two commands."""
+    """Absolute deadlines ``t0 + k·dt`` on ``time.monotonic``: sleep, then spin. The schedule
+    starts when the first tick (set-up, cold caches) has ended, so its cost is no gap."""
 
     def __init__(self, dt: float, spin_s: float) -> None:
         self.dt, self.spin_s = dt, spin_s
@@ -104,9 +82,7 @@ class DeadlineClock:
 
     def wait(self) -> tuple[float, int, int]:
         """Wait for the next deadline. Returns the lateness (s), the deadlines missed before
-        this tick (none started within a period of them), and the index of the deadline the
-        tick serves (the last one passed; the clock skips the missed ones instead of
-        bursting to catch up)."""
+        this tick, and the index of the deadline the tick serves (the last one passed)."""
         if self.k <= 1:  # the first tick now; the second when the first has ended
             self.t0 = time.monotonic() - self.k * self.dt
             self.k += 1
@@ -125,10 +101,8 @@ class DeadlineClock:
 
 
 class DeadlinePolicy:
-    """Counts missed deadlines and decides, per tick that follows misses: go on (warn), or
-    stop — ``max_consecutive_misses`` in a row, or more than ``max_miss_fraction`` of the
-    deadlines of the sliding window of ``miss_window_s`` (deadlines, not ticks: a stall of M
-    periods is M misses)."""
+    """Counts missed deadlines (a stall of M periods is M misses) and decides, per tick that
+    follows misses, whether to warn or stop (module docstring)."""
 
     def __init__(self, settings: RunnerSettings) -> None:
         self.settings = settings
@@ -144,10 +118,9 @@ class DeadlinePolicy:
     def judge(
         self, k: int, missed: int, served: int, lateness_s: float, why_not_a_stop: str | None
     ) -> tuple[str | None, str | None]:
-        """Tick ``k`` follows ``missed`` missed deadlines (see :meth:`observe`). Returns the
-        reason to stop, or else a warning to give: at most one per window and
-        ``_MAX_DEADLINE_WARNINGS`` in all. ``why_not_a_stop``: None when a stop would act,
-        else why it would not (a dry run, the stop under way): a reason is then only said."""
+        """Tick ``k`` follows ``missed`` missed deadlines. Returns the reason to stop, or else a
+        warning (at most one per window, ``_MAX_DEADLINE_WARNINGS`` in all). ``why_not_a_stop``:
+        why a stop would not act (a dry run, the stop under way), else None."""
         reason = self.observe(missed, served, lateness_s)
         if reason is not None and why_not_a_stop is None:
             return reason, None

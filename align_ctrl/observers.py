@@ -18,24 +18,22 @@ from align_ctrl.signals import JointCommand, JointState, WrenchReading
 __all__ = ["LoopObserver", "LoopResult", "RunLogObserver", "TickRecord", "TimingObserver"]
 
 
+def _finite_stats(values: np.ndarray) -> dict[str, float | None]:
+    return {k: finite_or_none(v) for k, v in stats_us(values).items()}
+
+
 @dataclass
 class LoopResult:
     """How a run ended and how well it kept time.
 
-    ``stop_reason``: None when the run completed its duration, else the supervisor's reason.
-    ``stop_time_s``: when the supervisor tripped, s since the run started (None when it
-    completed, or when no tick had a time). ``t_start``, ``t_end``: the loop time (the arm
-    state's stamp) of the first and the last tick, s.
-    ``lateness_s``: per tick, start time minus its deadline (real time; zeros in lockstep).
-    ``compute_s``: per tick, wall time from read to the end of the observers (write, logging,
-    recording; not the world step).
-    ``deadline_misses``: deadlines no tick started within one period of (real time): the arm
-    got no new command for them; ``late_ticks``: the ticks that started that late, each after
-    a run of misses; ``longest_miss_run``: the longest such run.
-    ``realtime``: what :func:`align_ctrl.realtime.realtime_setup` obtained (with the watchdog
-    and the signals).
-    ``events``: ``(t_s, level, text)``, t_s in s since the run started.
-    ``watchdog``: what the watchdog did (None: it did not fire, or there was none).
+    ``stop_reason``: None when the run completed, else the supervisor's reason; ``stop_time_s``:
+    when it tripped, s since the start. ``t_start``, ``t_end``: loop time (the arm state's stamp)
+    of the first and last tick, s. Per tick: ``lateness_s``, start minus deadline (zeros in
+    lockstep), and ``compute_s``, wall time from read to the end of the observers.
+    ``deadline_misses``: deadlines no tick started within one period of; ``late_ticks``: the
+    ticks after such runs; ``longest_miss_run``. ``realtime``: what
+    :func:`align_ctrl.realtime.realtime_setup` obtained; ``events``: ``(t_s, level, text)``
+    since the start; ``watchdog``: what the watchdog did (None: it did not fire).
     """
 
     ticks: int
@@ -75,10 +73,8 @@ class LoopResult:
         }
 
     def timing_report(self) -> dict[str, Any]:
-        """The run's timing as ``run`` and ``sim`` report it (keys: docs/closed_loop.md,
-        "Timing"); ``deadlines`` = the loop's ticks + ``deadline_misses``. In lockstep there
-        are no deadlines: their figures are None."""
-        compute = stats_us(self.compute_s)
+        """The run's timing as ``run`` and ``sim`` report it (docs/closed_loop.md, "Timing");
+        in lockstep there are no deadlines: their figures are None."""
         out: dict[str, Any] = {
             "clock": "real time" if self.realtime_clock else "lockstep",
             "rate_hz": self.rate_hz,
@@ -88,7 +84,7 @@ class LoopResult:
             "longest_miss_run": None,
             "late_ticks": None,
             "lateness_us": None,
-            "compute_us": {k: finite_or_none(v) for k, v in compute.items()},
+            "compute_us": _finite_stats(self.compute_s),
         }
         if self.realtime_clock:
             deadlines = self.ticks + self.deadline_misses
@@ -98,7 +94,7 @@ class LoopResult:
                 deadline_miss_fraction=self.deadline_misses / deadlines if deadlines else None,
                 longest_miss_run=self.longest_miss_run,
                 late_ticks=self.late_ticks,
-                lateness_us={k: finite_or_none(v) for k, v in stats_us(self.lateness_s).items()},
+                lateness_us=_finite_stats(self.lateness_s),
             )
         return out
 
@@ -107,14 +103,10 @@ class LoopResult:
 class TickRecord:
     """One tick as the observers see it, after the write phase (read it, do not change it).
 
-    ``k``: tick index from 0; ``t``: loop time, s (the arm state's stamp; NaN before the
-    first state); ``state``: the arm's joint state (None only while the arm never delivered
-    one); ``reading``: the newest F/T sample (None: nothing new); ``result``: the controller's
-    tick (None while stopping, or when it did not run); ``command``: this tick's references
-    (None if none could be made); ``stopping``: the smooth stop is under way;
-    ``lateness_s``: start − deadline (0 in lockstep); ``started_s``:
-    :func:`time.perf_counter` at the start of the read phase (an observer's
-    ``perf_counter() − started_s`` is the tick's cost so far, itself included).
+    ``t``: loop time, s (NaN before the first state); ``reading``: the newest F/T sample (None:
+    nothing new); ``result``: the controller's tick (None while stopping or when it did not
+    run); ``command``: the references (None if none could be made); ``lateness_s``: start −
+    deadline; ``started_s``: :func:`time.perf_counter` at the start of the read phase.
     """
 
     k: int
@@ -129,34 +121,28 @@ class TickRecord:
 
 
 class LoopObserver:
-    """Watches :func:`align_ctrl.loop.run_control_loop`; override what you need (every method
-    is a no-op).
+    """Watches :func:`align_ctrl.loop.run_control_loop`; override what you need.
 
-    ``on_tick`` runs once per tick after the write, in the order the observers were given,
-    inside the tick (its time counts as compute time: keep it short); ``on_event`` for each
-    event of the run (``level`` info / warning / error; e.g. ``"stopping: <reason>"``);
-    ``on_end`` once with the result, after servoing ended. An observer whose ``on_tick``
-    raises is detached and the loop stops smoothly with ``"<name> failed: <error>"``;
-    exceptions from ``on_event`` and ``on_end`` are ignored (the run is over or stopping).
+    ``on_tick`` runs inside each tick after the write (its time is compute time); an observer
+    whose ``on_tick`` raises is detached and the loop stops smoothly with ``"<name> failed:
+    <error>"``. Exceptions from ``on_event`` and ``on_end`` are ignored.
     """
 
     name = "observer"  # how a failure of this observer reads in the stop reason
 
     def on_tick(self, record: TickRecord) -> None:
-        """One tick happened (see :class:`TickRecord`)."""
+        """One tick happened."""
 
     def on_event(self, t: float, level: str, text: str) -> None:
-        """Something happened at loop time ``t`` (s)."""
+        """Something happened at loop time ``t`` (s); ``level`` info / warning / error."""
 
     def on_end(self, result: LoopResult) -> None:
         """The run ended (servoing has stopped)."""
 
 
 class TimingObserver(LoopObserver):
-    """Per tick lateness and compute time (s), preallocated for ``capacity`` ticks.
-
-    The loop always runs one, last, so that ``compute`` covers read → write and every other
-    observer (logging, recording) — what a tick costs the control period."""
+    """Per tick lateness and compute time (s), for ``capacity`` ticks; the loop runs one, last,
+    so that ``compute`` covers read → write and every other observer."""
 
     name = "timing"
 
@@ -170,13 +156,9 @@ class TimingObserver(LoopObserver):
 
 
 class RunLogObserver(LoopObserver):
-    """Writes every tick and event to an open :class:`align_ctrl.runlog.ClosedLoopLogWriter`
-    (``/tick``, ``/wrench``, ``/estimate``, ``/event``) and flushes it at the end.
-
-    Times are seconds since the run started: the loop time less that of the first tick (a
-    real arm's stamps are the host clock). ``pipeline``: the loop's, for the references of the
-    stop ticks (:meth:`AlignmentPipeline.snapshot`). A failed write stops the loop smoothly
-    (``"log write failed: ..."``); what was written stays."""
+    """Writes every tick and event to an open :class:`align_ctrl.runlog.ClosedLoopLogWriter`,
+    times in s since the first tick; ``pipeline`` gives the stop ticks' references. A failed
+    write stops the loop smoothly (``"log write failed: ..."``)."""
 
     name = "log write"
 
@@ -189,15 +171,7 @@ class RunLogObserver(LoopObserver):
             if math.isnan(self.t0):
                 self.t0 = record.state.t
             cost_us = 1e6 * (time.perf_counter() - record.started_s)
-            _log_tick(
-                self.log,
-                self.t0,
-                record.state,
-                record.reading,
-                record.result,
-                self.pipeline,
-                cost_us,
-            )
+            _log_tick(self.log, self.t0, record, self.pipeline, cost_us)
 
     def on_event(self, t: float, level: str, text: str) -> None:
         self.log.event(t - self.t0 if math.isfinite(self.t0) else t, level, text)
@@ -206,7 +180,8 @@ class RunLogObserver(LoopObserver):
         self.log.flush()
 
 
-def _log_tick(log, t0, state, reading, result, pipeline, cost_us) -> None:
+def _log_tick(log, t0, record: TickRecord, pipeline, cost_us) -> None:
+    state, reading, result = record.state, record.reading, record.result
     t = state.t - t0
     if result is not None:
         q_ref, dq_ref = result.command.q, result.command.dq

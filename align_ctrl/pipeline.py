@@ -1,14 +1,9 @@
 """One control tick, as a function of the measured state: sense → estimate → QP → Ruckig.
 
-:class:`AlignmentPipeline` is what every loop runs, whatever drives it (the in-process plant,
-the device emulators, the real arm and sensor): ``update(state, reading)`` takes the joint
-state and the newest F/T sample (or None) and returns the joint references to send. It holds
-the estimator, the policy of ``[controller] mode`` (:mod:`align_ctrl.modes`), the QP admittance
-controller and the Ruckig smoother; time comes from the inputs (``JointState.t``), so the same
-tick runs in simulated and wall time.
-
-Frames: ``R_base_sensor`` maps sensor-frame vectors to the base frame (the controller's
-belief of the mounting, which may be wrong); joint values rad, rad/s.
+:class:`AlignmentPipeline` is what every loop runs, whatever drives it (plant, emulators, the
+real arm): ``update(state, reading)`` takes the joint state and the newest F/T sample (or None)
+and returns the joint references to send. Time comes from the inputs, so the same tick runs in
+simulated and wall time. ``R_base_sensor``: the believed sensor mounting (sensor → base axes).
 """
 
 from __future__ import annotations
@@ -50,10 +45,8 @@ __all__ = [
 
 @dataclass(frozen=True)
 class PipelineSettings:
-    """How the tick turns measurements into references: ``mode`` and the gains of
-    ``[controller]`` (same names; their units and meaning: the schema), the Ruckig limits of
-    ``[smoothing]``, ``dt`` the period of ``[runner] rate_hz``, s (built by
-    :func:`align_ctrl.configure.pipeline_settings`)."""
+    """``mode`` and the gains of ``[controller]``, the limits of ``[smoothing]`` (same names;
+    meaning and units: the schema), ``dt`` the period of ``[runner] rate_hz``, s."""
 
     mode: str
     dt: float
@@ -72,8 +65,7 @@ class PipelineSettings:
 
 @dataclass(frozen=True)
 class TickHealth:
-    """What the supervisor checks of a tick after it ran (any tick the loop runs: a turn's,
-    a commissioning probe's)."""
+    """What the supervisor checks of a tick after it ran (a turn's, a probe's)."""
 
     qp_ok: bool  # False: the QP failed and the command is the safe zero
     qp_status: str  # why, when it failed
@@ -85,8 +77,7 @@ class TickHealth:
 
 @dataclass(frozen=True)
 class PipelineState:
-    """What the pipeline holds between ticks (:meth:`AlignmentPipeline.snapshot`): for whoever
-    records a tick it did not run, e.g. a stop tick."""
+    """What the pipeline holds between ticks, for whoever records a tick it did not run."""
 
     q_ref: NDArray[np.float64]  # the references Ruckig is at, rad
     dq_ref: NDArray[np.float64]  # rad/s
@@ -105,38 +96,22 @@ class TickResult:
 
     @property
     def health(self) -> TickHealth:
-        out, estimate = self.output, self.estimate
-        diag = out.diagnostics
-        return TickHealth(
-            out.ok,
-            out.status,
-            estimate.alarm,
-            estimate.alarm_reason,
-            diag.total_tilt_rad,
-            diag.total_shift_m,
-        )
+        out, estimate, diag = self.output, self.estimate, self.output.diagnostics
+        alarm = estimate.alarm, estimate.alarm_reason
+        return TickHealth(out.ok, out.status, *alarm, diag.total_tilt_rad, diag.total_shift_m)
 
 
 def ruckig_smoother(kinematics: Gen3Kinematics, settings: PipelineSettings) -> RuckigSmoother:
-    """The jerk-limited smoother of ``settings`` (its limits, ``dt``) for ``kinematics``' arm:
-    the one every tick (a turn's, a probe's) stops through."""
+    """The jerk-limited smoother of ``settings`` for ``kinematics``' arm (every tick stops
+    through it)."""
     s = settings
-    return RuckigSmoother(
-        n_dof=7,
-        dt=s.dt,
-        max_velocity=s.velocity_fraction * kinematics.velocity_limits,
-        max_acceleration=np.full(7, s.max_acceleration),
-        max_jerk=np.full(7, s.max_jerk),
-    )
+    v_max = s.velocity_fraction * kinematics.velocity_limits
+    return RuckigSmoother(7, s.dt, v_max, s.max_acceleration, s.max_jerk)
 
 
 def gripper_angle(R_base_sensor: NDArray, R_base_tool: NDArray) -> float:
-    """θ of eq. (4): the finger line x_tool measured from x_G of eq. (3), about z_G, rad.
-
-    With y_G ∝ z_G × x_V = (0, z_z, −z_y) and x_G = y_G × z_G, in sensor (= valve) axes,
-    written out in floats (this runs every tick; numpy's cross and norm cost more than the
-    arithmetic).
-    """
+    """θ of eq. (4): the finger line x_tool measured from x_G of eq. (3), about z_G, rad
+    (y_G ∝ z_G × x_V, x_G = y_G × z_G in sensor (= valve) axes, in floats)."""
     # x_tool and z_tool in sensor axes: one product, then Python floats.
     (tx, zx), (ty, zy), (tz, zz) = (R_base_sensor.T @ R_base_tool[:, ::2]).tolist()
     norm = math.hypot(zz, zy)
@@ -146,17 +121,9 @@ def gripper_angle(R_base_sensor: NDArray, R_base_tool: NDArray) -> float:
 
 
 class AlignmentPipeline:
-    """Estimator + mode policy + QP admittance controller + Ruckig, one ``update()`` per tick.
-
-    Args:
-        kinematics: The controller's (calibrated) model of the arm.
-        contact: The controller's belief of the contact (k, radii) for the estimator.
-        R_base_sensor: Believed sensor mounting (3, 3): sensor axes → base axes.
-        q_start: Measured joint positions at the start, rad (7,).
-        settings, controller_settings, estimator_settings: See their classes.
-
-    :func:`align_ctrl.build.build_pipeline` makes one from the configuration.
-    """
+    """Estimator + mode policy + QP admittance controller + Ruckig, one ``update()`` per tick,
+    from the controller's beliefs (``kinematics``, ``contact``, ``R_base_sensor``) and the
+    measured ``q_start`` (rad); :func:`align_ctrl.build.build_pipeline` makes one."""
 
     def __init__(
         self,
@@ -190,8 +157,6 @@ class AlignmentPipeline:
         self._t_force: float | None = None  # time of the last sample the force low-pass took
         self._last_output: ControllerOutput | None = None  # the previous tick's, for the policy
 
-    # -- the three stages of a tick (timed separately by the benchmarks) ----------------------
-
     def sense(self, state: JointState, reading: WrenchReading | None):
         """Forward kinematics, θ, the policy's and the estimator's update with a valid
         ``reading``. Returns what :meth:`decide` needs: ``(tool, force_base, estimate)``."""
@@ -220,8 +185,7 @@ class AlignmentPipeline:
         return self.controller_settings.turn_rate_rad_s * self.governor.scale
 
     def _filter_force(self, t: float, force_base: NDArray[np.float64]) -> NDArray[np.float64]:
-        """First-order low-pass of the force on the samples' own spacing (the first sample
-        passes as it is; a time constant of 0 passes every sample)."""
+        """First-order low-pass of the force on the samples' own spacing."""
         tau = self.settings.force_filter_s
         if self._force_lp is None or tau == 0.0:
             self._force_lp = force_base
@@ -253,8 +217,6 @@ class AlignmentPipeline:
         q_ref, dq_ref, _ = self.smoother.step(output.dq)
         return JointCommand(t=t, q=q_ref, dq=dq_ref)
 
-    # -- the tick --------------------------------------------------------------------------
-
     def update(self, state: JointState, reading: WrenchReading | None) -> TickResult:
         """One control tick at ``state.t``: the references to write and what led to them."""
         sensed = self.sense(state, reading)
@@ -264,8 +226,7 @@ class AlignmentPipeline:
         return TickResult(command, output, sensed[2], self._theta)
 
     def stop_step(self, t: float) -> JointCommand:
-        """One tick of a smooth stop: Ruckig from the current reference to zero velocity
-        within the acceleration and jerk limits (never a jump). Needs no measurement."""
+        """One tick of a smooth stop (Ruckig to zero velocity); needs no measurement."""
         q_ref, dq_ref, _ = self.smoother.stop_step()
         return JointCommand(t=t, q=q_ref, dq=dq_ref)
 
@@ -287,6 +248,5 @@ class AlignmentPipeline:
         return self.policy.uses_estimate
 
     def close(self) -> None:
-        """Release what the pipeline holds outside this process (the estimator's refit
-        worker); idempotent, and the pipeline's state stays readable."""
+        """Release the estimator's refit worker; idempotent, the state stays readable."""
         self.estimator.close()

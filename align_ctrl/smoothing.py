@@ -1,20 +1,12 @@
 """Jerk-limited joint references from the controller's velocity commands (Ruckig).
 
-The QP controller (:mod:`align_ctrl.controller`) outputs a joint velocity target every tick;
-the arm is only ever sent the output of :class:`RuckigSmoother`: a position, velocity and
-acceleration reference that tracks the target with bounded velocity, acceleration and jerk
-(Ruckig's velocity control interface, re-planned each tick from the current reference state).
-
-The limits (rad, s) come from ``[smoothing]`` of the configuration, through
-:func:`align_ctrl.build.build_pipeline`: velocity = ``velocity_fraction`` × the Gen3 joint
-limits, ``max_acceleration_rad_s2``, ``max_jerk_rad_s3`` (defaults 0.5, 2 rad/s², 20 rad/s³:
-from rest to 0.7 rad/s in ≈ 0.45 s, a full stop the same).
-
-Ruckig's velocity interface does not itself enforce ``max_velocity``, so targets are clipped
-to ±``max_velocity`` here (reported by :attr:`RuckigSmoother.target_clipped`). A non-finite
-target or a Ruckig error never raises from :meth:`~RuckigSmoother.step`: the smoother replans
-towards zero velocity (and, should that fail too, brakes with its own jerk-limited profile) and
-reports the reason in :attr:`~RuckigSmoother.status`.
+The arm is only ever sent the output of :class:`RuckigSmoother`: position, velocity and
+acceleration references that track the controller's velocity target within velocity,
+acceleration and jerk limits (``[smoothing]``; Ruckig's velocity interface, re-planned each
+tick). That interface does not enforce ``max_velocity``, so targets are clipped here
+(:attr:`RuckigSmoother.target_clipped`). A non-finite target or a Ruckig error never raises
+from :meth:`~RuckigSmoother.step`: the smoother replans towards zero velocity (else brakes with
+its own jerk-limited profile) and says why in :attr:`~RuckigSmoother.status`.
 """
 
 from __future__ import annotations
@@ -44,17 +36,8 @@ def _limit(name: str, raw: ArrayLike, n_dof: int) -> NDArray:
 
 
 class RuckigSmoother:
-    """Velocity-target follower with velocity, acceleration and jerk limits, one ``dt`` a step.
-
-    Args:
-        n_dof: Number of joints.
-        dt: Control period, s.
-        max_velocity: rad/s, scalar or (n_dof,).
-        max_acceleration: rad/s², scalar or (n_dof,).
-        max_jerk: rad/s³, scalar or (n_dof,).
-
-    Call :meth:`reset` with the measured joints before the first :meth:`step`.
-    """
+    """Velocity-target follower, one ``dt`` (s) a step, for ``n_dof`` joints; the limits (rad/s,
+    rad/s², rad/s³) are scalars or (n_dof,). :meth:`reset` before the first :meth:`step`."""
 
     def __init__(
         self,
@@ -89,8 +72,6 @@ class RuckigSmoother:
         self.target_clipped = False
         self.error_count = 0
 
-    # -- state -----------------------------------------------------------------------------
-
     @property
     def q(self) -> NDArray[np.float64]:
         """Current position reference, rad."""
@@ -101,11 +82,6 @@ class RuckigSmoother:
     def dq(self) -> NDArray[np.float64]:
         """Current velocity reference, rad/s."""
         return self._dq.copy()
-
-    @property
-    def ddq(self) -> NDArray[np.float64]:
-        """Current acceleration reference, rad/s²."""
-        return self._ddq.copy()
 
     @property
     def is_stopped(self) -> bool:
@@ -129,16 +105,11 @@ class RuckigSmoother:
         self.status = "reset"
         self.target_clipped = False
 
-    # -- stepping --------------------------------------------------------------------------
-
     def step(self, dq_target: ArrayLike) -> tuple[NDArray, NDArray, NDArray]:
-        """Advance one ``dt`` towards the joint velocity target (rad/s).
-
-        Returns ``(q_ref, dq_ref, ddq_ref)`` (rad, rad/s, rad/s²), the only thing to send to
-        the arm. Never raises after :meth:`reset` (faults: see the module docstring).
-        """
+        """Advance one ``dt`` towards the joint velocity target (rad/s): ``(q_ref, dq_ref,
+        ddq_ref)`` (rad, rad/s, rad/s²). Never raises after :meth:`reset`."""
         self._require_reset()
-        # Plain floats: this runs every tick, and NumPy's per-call cost dwarfs 7 comparisons.
+        # Plain floats: NumPy's per-call cost dwarfs 7 comparisons.
         try:
             target = np.asarray(dq_target, dtype=float)
             values = target.tolist() if target.shape == (self.n_dof,) else None
@@ -157,8 +128,6 @@ class RuckigSmoother:
     def stop_step(self) -> tuple[NDArray, NDArray, NDArray]:
         """One ``dt`` of a smooth, limit-respecting stop (target velocity zero)."""
         return self.step(np.zeros(self.n_dof))
-
-    # -- internals -------------------------------------------------------------------------
 
     def _require_reset(self) -> None:
         if self._q is None:
@@ -201,10 +170,9 @@ class RuckigSmoother:
         self.status = f"{reason}; ruckig stop failed too ({error}): local brake"
         dt, j, a_max = self.dt, self.max_jerk, self.max_acceleration
         v, a = self._dq, self._ddq
-        # Jerk-limited velocity regulator towards 0: aim at the velocity reached if a ramped to
-        # zero (v + a|a|/2j'), follow the braking curve a² = 2 j' |v| with j' = j/4 so that the
-        # jerk-limited acceleration can track it in discrete time, snap to rest when within one
-        # step of it (|a| ≤ j dt: the snap respects the jerk limit).
+        # Jerk-limited regulator towards 0: aim at the velocity reached if a ramped to zero,
+        # follow the braking curve a² = 2 j' |v| (j' = j/4: trackable in discrete time), snap
+        # to rest within one step of it (|a| ≤ j dt: the snap respects the jerk limit).
         j_curve = 0.25 * j
         v_stop = v + a * np.abs(a) / (2.0 * j_curve)
         a_goal = -np.sign(v_stop) * np.minimum(a_max, np.sqrt(2.0 * j_curve * np.abs(v_stop)))

@@ -1,26 +1,13 @@
 """Safety supervisor: decides, every tick, whether the loop may go on or must stop smoothly.
 
-It sits between the controller and the arm. Each tick the loop hands it the measured state,
-the newest F/T reading (or None) and, when the controller ran, its tick result; it answers
-with ``None`` (go on) or the reason to stop. The loop then sends only
-:meth:`AlignmentPipeline.stop_step` references (Ruckig to zero velocity, never a jump) until
-the arm is at rest. Once tripped it stays tripped: the first reason is kept.
-
-Checks (thresholds in :class:`SupervisorSettings`, SI units):
-
-* sensor data stale (no valid sample for ``sensor_timeout_s``) or invalid (the device's status
-  word flags an error on ``invalid_samples_to_stop`` samples in a row), or saturated;
-* wrench above ``max_force_N`` / ``max_torque_Nm`` (norms in the sensor frame);
-* total tilt or shift beyond the allowed correction (plus a margin: the QP keeps them below
-  the limit, so reaching it means something else moved the arm);
-* estimator residual alarm (the model no longer explains the data) — only when the
-  controller uses the estimate (``estimate_in_use``: ``[controller] mode = "estimator"``); for
-  the baselines, which run the estimator alongside but never act on it, the first alarm is
-  kept in :attr:`Supervisor.notices` instead (it is worth knowing, not a reason to stop);
-* QP failure on ``qp_failures_to_stop`` ticks in a row (each failure already commands zero
-  velocity through Ruckig);
-* a position-limited joint within ``joint_limit_margin_rad`` of its limit;
-* non-finite joint readings.
+Each tick it gets the measured state, the newest F/T reading (or None) and the controller's
+tick result, and answers ``None`` (go on) or the reason to stop; the loop then sends only
+:meth:`AlignmentPipeline.stop_step` references until the arm is at rest. Once tripped it stays
+tripped (the first reason is kept). It stops on: stale, invalid or saturated sensor data; a
+wrench above its limits; total tilt or shift beyond the allowed correction (the QP keeps them
+below: reaching it means something else moved the arm); the estimator's alarm, when the
+controller uses the estimate (else the first alarm is a notice); repeated QP failures; a joint
+near its limit; non-finite joint readings. Thresholds: :class:`SupervisorSettings`, SI units.
 """
 
 from __future__ import annotations
@@ -56,16 +43,10 @@ class SupervisorSettings:
 class Supervisor:
     """Per-tick safety checks; ``reason`` holds why it tripped (None while all is well).
 
-    Args:
-        settings: Thresholds.
-        q_lower, q_upper: Joint position limits, rad (7,) (±inf for continuous joints).
-        describe_status: Optional ``status word → text`` of the sensor driver, for reasons.
-        estimate_in_use: The controller acts on the estimator's estimate (mode
-            ``estimator``). When False (the open-loop and admittance baselines) the
-            estimator's alarm never stops the run; it is noted in ``notices``.
-
-    ``notices``: ``(t, text)`` of what was seen and did not stop the run (the first estimator
-    alarm that did not stop it), in time order.
+    ``q_lower``, ``q_upper``: joint limits, rad (±inf: continuous); ``describe_status``: the
+    sensor driver's ``status word → text``; ``estimate_in_use``: the controller acts on the
+    estimate (else its alarm is only noted). ``notices``: ``(t, text)`` of what did not stop
+    the run.
     """
 
     def __init__(
@@ -79,7 +60,6 @@ class Supervisor:
     ) -> None:
         self.settings = settings
         self.estimate_in_use = bool(estimate_in_use)
-        # Whether an estimator alarm stops the run, and if not, why (for the notice).
         self.stops_on_estimator_alarm = settings.stop_on_estimator_alarm and self.estimate_in_use
         self._alarm_ignored_because = (
             "the controller does not use the estimate"
@@ -116,15 +96,13 @@ class Supervisor:
         return self.reason
 
     def trip_after_completion(self, t: float, reason: str) -> str:
-        """As :meth:`trip`, but a fault that cuts short the stop of a completed run (the
-        loop's watchdog) replaces ``"completed"``: that run did not end as one should."""
+        """As :meth:`trip`, but replacing ``"completed"`` (a fault cut its stop short)."""
         if self.reason == "completed":
             self.reason, self.tripped_at = reason, t
         return self.trip(t, reason)
 
     def _trip_wrench(self, t: float, reason: str) -> str:
-        """A wrench check's stop; on the first sample, before any motion was commanded, it is
-        a refusal to start, with the fix (the grasp, not the controller, is out of range)."""
+        """A wrench check's stop; on the first sample, a refusal to start, with the fix."""
         if self._t_valid_seen or self._t_first is None or t > self._t_first:
             return self.trip(t, reason)
         return self.trip(
@@ -193,8 +171,7 @@ class Supervisor:
         return None
 
     def check_result(self, t: float, result) -> str | None:
-        """After the tick ran (its ``health``, :class:`align_ctrl.pipeline.TickHealth`): QP
-        health, estimator alarm, total correction."""
+        """After the tick ran (its :class:`align_ctrl.pipeline.TickHealth`)."""
         if self.reason is not None:
             return self.reason
         s, health = self.settings, result.health
@@ -211,13 +188,9 @@ class Supervisor:
                 return self.trip(t, f"estimator alarm: {health.alarm_reason}")
             if not self._alarm_noted:
                 self._alarm_noted = True
-                self.notices.append(
-                    (
-                        t,
-                        f"estimator alarm, not a stop ({self._alarm_ignored_because}):"
-                        f" {health.alarm_reason}",
-                    )
-                )
+                why = self._alarm_ignored_because
+                text = f"estimator alarm, not a stop ({why}): {health.alarm_reason}"
+                self.notices.append((t, text))
         if health.total_tilt_rad > s.max_total_tilt_rad:
             return self.trip(
                 t,

@@ -1,27 +1,18 @@
 """The adaptive axis-estimation peer: Karayiannidis et al. (IEEE T-RO 2016), rotational part.
 
 Karayiannidis, Smith, Viña, Ögren and Kragic, "An Adaptive Control Approach for Opening Doors
-and Drawers under Uncertainties" (T-RO 32(1), 2016) turn a grasped mechanism about an unknown
-axis with a velocity-controlled arm and an end-effector F/T sensor. Their rotational law, in
-this project's signs (the torque is the contact's on the gripper, base axes):
+and Drawers under Uncertainties" (T-RO 32(1), 2016); their rotational law, in this project's
+signs (the torque is the contact's on the gripper, base axes):
 
     ω_ref = ω_d ẑ + ω_c                                  (turn about the estimate, comply)
     ω_c   = P(ẑ) (α τ + β ∫ P(ẑ) τ dt)                   (torque ⊥ ẑ regulated to zero)
     dẑ/dt = γ ω_d P(ẑ) ω,   then ẑ ← ẑ / |ẑ|             (the adaptive law)
 
-``P(ẑ) = I − ẑ ẑᵀ``; ``ω`` the tool's measured angular velocity. A velocity-controlled arm
-executes ``ω_ref``, so ``P(ẑ) ω = ω_c``: the estimate moves the way the compliance had to
-move the tool, and where the mechanism constrains the motion to its axis ``z`` (``ω = ω_d z``)
-``d(ẑ·z)/dt = γ ω_d² (1 − (ẑ·z)²) ≥ 0``: the estimate converges to the axis whatever the
-sign of ω_d (the paper's convergence claim; ``tests/test_adaptive.py`` checks it).
-
-What is adapted for the valve (docs/controller.md, "The adaptive peer"): the grasp is at the
-valve centre, so the paper's translational part (radial direction, distance to the axis) is
-not needed and the lateral force law of the other modes is kept; the paper has no alignment
-goal, so the gripper axis z_G is also tilted onto ẑ by the controller's tilt law, and that
-commanded alignment rate is taken out of the measured motion before the adaptive law sees it
-(it is the controller's own choice, not the mechanism's constraint). Everything here is SI:
-rad, rad/s, N·m, base axes.
+``P(ẑ) = I − ẑ ẑᵀ``, ``ω`` the tool's measured angular velocity. Where the mechanism constrains
+the motion to its axis z, ``d(ẑ·z)/dt = γ ω_d² (1 − (ẑ·z)²) ≥ 0``: ẑ converges to the axis.
+For the valve (docs/controller.md, "The adaptive peer") the translational part is replaced by
+the lateral force law, and z_G is also tilted onto ẑ, that commanded rate being taken out of
+the motion the law sees. SI units: rad, rad/s, N·m, base axes.
 """
 
 from __future__ import annotations
@@ -37,9 +28,8 @@ __all__ = ["AdaptiveAxis", "AdaptiveSettings", "adapt_axis", "compliance_rate"]
 
 @dataclass(frozen=True)
 class AdaptiveSettings:
-    """The gains of the adaptive peer: α, β, γ of the laws above (``[controller] adaptive_*``,
-    units and bounds in the schema) and ``max_rate_rad_s``, the bound on β ∫τ dt (no wind-up
-    beyond what the controller's tilt clip would pass anyway)."""
+    """α, β, γ of the laws above (``[controller] adaptive_*``) and ``max_rate_rad_s``, the bound
+    on β ∫τ dt (no wind-up beyond what the tilt clip would pass)."""
 
     torque_gain: float
     torque_integral_gain: float
@@ -59,10 +49,7 @@ def adapt_axis(
     axis_gain: float,
     dt: float,
 ) -> NDArray[np.float64]:
-    """One explicit-Euler step of the adaptive law, normalised:
-    ``ẑ ← normalise(ẑ + γ ω_d dt P(ẑ) ω)``. ``omega_base``: the angular velocity the update
-    acts on, rad/s (the measured motion less what the controller commanded on purpose);
-    returns the new unit estimate (base axes)."""
+    """One explicit-Euler step of the adaptive law: ``normalise(ẑ + γ ω_d dt P(ẑ) ω)``."""
     step = (axis_gain * turn_rate_rad_s * dt) * _perp(omega_base, z_hat_base)
     z = z_hat_base + step
     return z / math.sqrt(float(z @ z))
@@ -74,20 +61,14 @@ def compliance_rate(
     z_hat_base: NDArray[np.float64],
     settings: AdaptiveSettings,
 ) -> NDArray[np.float64]:
-    """``ω_c = P(ẑ)(α τ + β ∫τ)``, rad/s: the compliance of the torque ⊥ ẑ (its sign: a tilt
-    rate along the contact's torque on the gripper yields to it)."""
+    """``ω_c = P(ẑ)(α τ + β ∫τ)``, rad/s: yield to the torque ⊥ ẑ."""
     demand = settings.torque_gain * torque_base + settings.torque_integral_gain * integral_base
     return _perp(demand, z_hat_base)
 
 
 class AdaptiveAxis:
-    """The peer's state: the axis estimate ẑ and the torque integral, both base axes.
-
-    Args:
-        z_hat_base: The initial estimate (normalised here): the gripper axis at the start,
-            the same prior as the sensing frame's (docs/sensing.md).
-        settings: :class:`AdaptiveSettings`.
-    """
+    """The peer's state: the axis estimate ẑ (from ``z_hat_base``, normalised) and the torque
+    integral, both base axes."""
 
     def __init__(self, z_hat_base: NDArray[np.float64], settings: AdaptiveSettings) -> None:
         z = np.array(z_hat_base, dtype=float)
@@ -101,8 +82,7 @@ class AdaptiveAxis:
         self._t_axis: float | None = None  # time of the last axis update, s
 
     def add_torque(self, t: float, torque_base: NDArray[np.float64]) -> None:
-        """Integrate a torque sample (N·m, base axes) over the samples' own spacing (the
-        first sample adds nothing); the integral is bounded so that β |∫τ| ≤ max_rate."""
+        """Integrate a torque sample (N·m) over the samples' spacing; β |∫τ| ≤ max_rate."""
         s = self.settings
         if self._t_torque is not None and s.torque_integral_gain > 0.0:
             gap = min(max(t - self._t_torque, 0.0), 0.1)  # a stalled clock adds nothing wild
@@ -123,8 +103,7 @@ class AdaptiveAxis:
     def update_axis(
         self, t: float, omega_base: NDArray[np.float64], turn_rate_rad_s: float
     ) -> NDArray[np.float64]:
-        """The adaptive law over the time since the last call (none on the first), with
-        ``omega_base`` the motion it acts on (rad/s) and ω_d the turn rate demanded (rad/s)."""
+        """The adaptive law over the time since the last call, on the motion ``omega_base``."""
         if self._t_axis is not None and math.isfinite(float(omega_base @ omega_base)):
             dt = min(max(t - self._t_axis, 0.0), 0.1)
             self.z_hat_base = adapt_axis(

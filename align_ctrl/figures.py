@@ -25,6 +25,7 @@ __all__ = [
     "draw_theta_star",
     "draw_torque_ellipses",
     "new_figure",
+    "tau_plane",
     "torque_loops",
     "write_loops_csv",
 ]
@@ -68,16 +69,9 @@ def torque_loops(
     loops = []
     for i, (n1, n2) in enumerate(n_values, start=1):
         force, tau = model.wrench(alpha, n1, n2)
+        theta = model.theta_star(alpha, n1, n2)
         loops.append(
-            TorqueLoop(
-                label=f"{label_prefix}{i}",
-                n1=float(n1),
-                n2=float(n2),
-                alpha=alpha,
-                theta_star=model.theta_star(alpha, n1, n2),
-                tau_valve=tau,
-                force_valve=force,
-            )
+            TorqueLoop(f"{label_prefix}{i}", float(n1), float(n2), alpha, theta, tau, force)
         )
     return loops
 
@@ -107,6 +101,14 @@ def new_figure(width_in: float, height_in: float):
     return fig
 
 
+def tau_plane(ax, title: str) -> None:
+    """``ax`` as the τ_x–τ_y plane: titled, labelled, equal axes, faint zero lines."""
+    ax.set(title=title, xlabel="τ_x (N·m)", ylabel="τ_y (N·m)")
+    ax.axhline(0.0, color="0.8", lw=0.6, zorder=0)
+    ax.axvline(0.0, color="0.8", lw=0.6, zorder=0)
+    ax.set_aspect("equal", adjustable="datalim")
+
+
 def _draw_n_arrow(ax, n1: float, n2: float, scale: float, color, lw: float = 1.6) -> None:
     tip = (scale * n1, scale * n2)
     ax.annotate(
@@ -121,11 +123,8 @@ def draw_torque_ellipses(
     full_turn: TorqueLoop,
     path: str | Path,
 ) -> None:
-    """Draw Fig. 3 (half-turn loops e_i with their n vectors) and the full-turn double loop.
-
-    The n arrows are drawn at the origin, scaled by 2 k r_G r_V (N·m per unit of n): at that
-    scale an arrow is as long as its loop's first-order diameter.
-    """
+    """Draw Fig. 3 (half-turn loops e_i with their n vectors) and the full-turn double loop;
+    the n arrows are scaled by 2 k r_G r_V (then as long as their loop's first-order diameter)."""
     fig = new_figure(15.0, 4.8)
     ax_fig3, ax_full, ax_time = fig.subplots(1, 3)
     _draw_fig3(ax_fig3, model, half_turn)
@@ -134,9 +133,11 @@ def draw_torque_ellipses(
     turns = (alpha - alpha[0]) / (2.0 * np.pi)
     for i, name in enumerate(("τ_x", "τ_y", "τ_z")):
         ax_time.plot(turns, tau[:, i], label=name)
-    ax_time.set_xlabel("valve rotation (turns)")
-    ax_time.set_ylabel("torque (N·m)")
-    ax_time.set_title("two torque periods per turn (frequency ratio 2);\nτ_z = −n·τ_xy is O(|n|²)")
+    ax_time.set(
+        title="two torque periods per turn (frequency ratio 2);\nτ_z = −n·τ_xy is O(|n|²)",
+        xlabel="valve rotation (turns)",
+        ylabel="torque (N·m)",
+    )
     ax_time.legend(fontsize=8)
     ax_time.grid(alpha=0.3)
     fig.savefig(path, dpi=110)
@@ -163,14 +164,9 @@ def _draw_fig3(ax, model: ValveContact, half_turn: Sequence[TorqueLoop]) -> None
     )
     for rank, (loop, color) in enumerate(by_length):
         _draw_n_arrow(ax, loop.n1, loop.n2, model.K, color, lw=1.2 + 0.4 * rank)
-    ax.set_title(
-        "Fig. 3: half turn α ∈ [−π/2, π/2], n1 = 0, n2 varied\narrows: (n1, n2) × 2k r_G r_V"
+    tau_plane(
+        ax, "Fig. 3: half turn α ∈ [−π/2, π/2], n1 = 0, n2 varied\narrows: (n1, n2) × 2k r_G r_V"
     )
-    ax.set_xlabel("τ_x (N·m)")
-    ax.set_ylabel("τ_y (N·m)")
-    ax.axhline(0.0, color="0.8", lw=0.6, zorder=0)
-    ax.axvline(0.0, color="0.8", lw=0.6, zorder=0)
-    ax.set_aspect("equal", adjustable="datalim")
     ax.legend(
         [f"${lp.label[0]}_{{{lp.label[1:]}}}$: n2 = {lp.n2:+.3f}" for lp in half_turn],
         fontsize=8,
@@ -191,13 +187,11 @@ def _draw_full_turn(ax, model: ValveContact, full_turn: TorqueLoop) -> None:
         ax.plot(point[0], point[1], "ko", ms=4)
         ax.annotate(f"α₀ + {frac}", xy=point[:2], xytext=(4, 4), textcoords="offset points")
     _draw_n_arrow(ax, full_turn.n1, full_turn.n2, model.K, "k")
-    ax.set_title(
+    tau_plane(
+        ax,
         f"full turn from α₀ = −π, n = ({full_turn.n1:+.3f}, {full_turn.n2:+.3f}): one loop per"
-        "\nhalf turn, the second retraces the first exactly (τ(α+π) = τ(α))"
+        "\nhalf turn, the second retraces the first exactly (τ(α+π) = τ(α))",
     )
-    ax.set_xlabel("τ_x (N·m)")
-    ax.set_ylabel("τ_y (N·m)")
-    ax.set_aspect("equal", adjustable="datalim")
     ax.legend(fontsize=8, loc="best")
 
 
@@ -215,14 +209,13 @@ def draw_theta_star(
         label = f"n = ({n1:+.2f}, {n2:+.2f})"
         ax_ok.plot(alpha, th - alpha, color=f"C{i}", label=label)
         ax_err.plot(alpha, np.maximum(np.abs(err), 1e-17), color=f"C{i}", label=label)
-    ax_ok.set_title("equilibrium θ*(α) − α (minimiser of E)")
-    ax_ok.set_xlabel("α (rad)")
-    ax_ok.set_ylabel("rad")
-    ax_ok.legend(fontsize=8)
-    ax_err.set_yscale("log")
-    ax_err.set_ylim(1e-17, 10)
-    ax_err.set_title("|printed eq. − θ*|: wrong branch for |α| > π/2,\noff by O(n1 n2) inside")
-    ax_err.set_xlabel("α (rad)")
-    ax_err.set_ylabel("rad")
-    ax_err.legend(fontsize=8)
+    ax_ok.set(title="equilibrium θ*(α) − α (minimiser of E)")
+    ax_err.set(
+        title="|printed eq. − θ*|: wrong branch for |α| > π/2,\noff by O(n1 n2) inside",
+        yscale="log",
+        ylim=(1e-17, 10),
+    )
+    for ax in (ax_ok, ax_err):
+        ax.set(xlabel="α (rad)", ylabel="rad")
+        ax.legend(fontsize=8)
     fig.savefig(path, dpi=110)

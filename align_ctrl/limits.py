@@ -25,12 +25,8 @@ _UNBOUNDED = ((0.0, 0.0, 0.0), (-math.inf,), (math.inf,))  # a zero row, no boun
 
 
 class JointVelocityLimit(BoxLimit):
-    """Joint velocity bounds with the position limits folded in over a horizon T (7 rows).
-
-    ``max(−s v_max, (q_min − q)/T) ≤ dq ≤ min(s v_max, (q_max − q)/T)`` for the limited joints
-    (2, 4, 6); ``±s v_max`` for the continuous ones. The position parts are clipped to include
-    zero, so a reading just past a limit forbids going further without making the QP infeasible.
-    """
+    """Joint velocity bounds with the position limits folded in over a horizon T (7 rows); the
+    position parts include zero, so a reading just past a limit keeps the QP feasible."""
 
     def __init__(self, kinematics: Gen3Kinematics, velocity_scale: float, horizon_s: float):
         self.v_max = velocity_scale * kinematics.velocity_limits  # rad/s
@@ -44,12 +40,10 @@ class JointVelocityLimit(BoxLimit):
         ]
 
     def prepare(self, lower: NDArray[np.float64], upper: NDArray[np.float64]) -> None:
-        """The continuous joints' bounds, which never change."""
         lower[:] = -self.v_max
         upper[:] = self.v_max
 
     def fill(self, tick, lower, upper) -> None:
-        """The position-limited joints' bounds at ``tick.state.q``."""
         q, T = tick.state.q.tolist(), self.horizon_s
         for i, q_min, q_max, v_max in self._position_limited:  # 3 joints: floats beat arrays
             upper[i] = min(v_max, max((q_max - q[i]) / T, 0.0))
@@ -57,12 +51,8 @@ class JointVelocityLimit(BoxLimit):
 
 
 class TiltRateLimit(TwistLimit):
-    """``|e_iᵀ ω| ≤ max_tilt_rate`` for the two axes ``e_i`` ⊥ z_G of the tilt law (2 rows,
-    rad/s).
-
-    ``e_1`` is along the demanded ω_tilt, so the bound is exact in the demanded direction (and
-    at most √2 × max_tilt_rate diagonally).
-    """
+    """``|e_iᵀ ω| ≤ max_tilt_rate`` (2 rows, rad/s) about the tilt law's axes: exact along the
+    demanded ω_tilt, at most √2 × max_tilt_rate diagonally."""
 
     n_rows = 2
     names = ("tilt_rate", "tilt_rate")
@@ -78,11 +68,8 @@ class TiltRateLimit(TwistLimit):
 
 
 class TotalTiltLimit(TwistLimit):
-    """``d/dt ∠(z_G, z_G,start) = âᵀ ω ≤ max(0, (max_total_tilt − ∠)/T)`` (1 row, rad/s).
-
-    ``â = z_G,start × z_G / |…|``; a rotation about ``â`` increases the angle. Inactive (zero
-    row, infinite bound) while z_G is at its start value.
-    """
+    """``âᵀ ω ≤ max(0, (max_total_tilt − ∠)/T)``, ``â = z_G,start × z_G / |…|`` (1 row, rad/s;
+    inactive while z_G is at its start value)."""
 
     n_rows = 1
     names = ("total_tilt",)
@@ -106,7 +93,7 @@ class TotalTiltLimit(TwistLimit):
 
 
 class TotalShiftLimit(TwistLimit):
-    """``d/dt |p − p_start| = êᵀ v ≤ max(0, (max_total_shift − |Δp|)/T)`` (1 row, m/s)."""
+    """``êᵀ v ≤ max(0, (max_total_shift − |Δp|)/T)``, ``ê = Δp / |Δp|`` (1 row, m/s)."""
 
     part = LINEAR
     n_rows = 1

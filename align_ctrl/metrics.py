@@ -30,7 +30,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from align_ctrl.figures import new_figure
+from align_ctrl.figures import new_figure, tau_plane
 from align_ctrl.observers import LoopObserver, LoopResult, TickRecord
 
 __all__ = [
@@ -430,14 +430,7 @@ def draw_closed_loop(
         ax.set_xlabel("time (s)")
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8, loc="best")
-    ax_loop.set(
-        title="τ_x–τ_y loops: first turn (faint) vs last turn (bold)",
-        xlabel="τ_x (N·m)",
-        ylabel="τ_y (N·m)",
-    )
-    ax_loop.axhline(0.0, color="0.8", lw=0.6, zorder=0)
-    ax_loop.axvline(0.0, color="0.8", lw=0.6, zorder=0)
-    ax_loop.set_aspect("equal", adjustable="datalim")
+    tau_plane(ax_loop, "τ_x–τ_y loops: first turn (faint) vs last turn (bold)")
     ax_loop.legend(fontsize=7, loc="best")
     fig.savefig(path, dpi=110)
 

@@ -1,11 +1,9 @@
 """The ``[controller] mode``s as policies, so the baselines run in the same tick as the method.
 
-:func:`mode_policy` chooses one, once; it owns its state. Each tick
-:class:`align_ctrl.pipeline.AlignmentPipeline` calls its :meth:`~ModePolicy.sense` with the
-measured motion, :meth:`~ModePolicy.sample` with each valid torque sample and
-:meth:`~ModePolicy.demand` for its piece of the controller's input: the valve axis or a demanded
-tilt rate, which the controller's tilt law (:mod:`align_ctrl.tilt`) turns into the tilt.
-Base axes, SI units.
+Each tick :class:`align_ctrl.pipeline.AlignmentPipeline` calls the policy's
+:meth:`~ModePolicy.sense` with the measured motion, :meth:`~ModePolicy.sample` with each valid
+torque sample and :meth:`~ModePolicy.demand` for the valve axis or a demanded tilt rate. Base
+axes, SI units.
 """
 
 from __future__ import annotations
@@ -55,19 +53,17 @@ class TorqueGovernor:
 
 
 class ModePolicy:
-    """A mode's part of the tick; this base adds nothing (every hook is a no-op).
-
-    ``uses_estimate``: its commands act on the estimate (the estimator's alarm must then stop
-    the run); ``governed``: the torque governor slows its turn; ``lateral``: the lateral force
-    law acts."""
+    """A mode's part of the tick (every hook a no-op here). ``uses_estimate``: its commands act
+    on the estimate; ``governed``: the torque governor slows its turn; ``lateral``: the lateral
+    force law acts."""
 
     uses_estimate = False
     governed = True
     lateral = True
 
     def sense(self, t: float, J: Vector, dq, turn_rate: float, last: ControllerOutput | None):
-        """The tick's tool Jacobian (the controller's kinematics) and measured joint
-        velocities (rad/s), the turn rate now (rad/s), the previous tick's controller output."""
+        """The tick's tool Jacobian, measured joint velocities and turn rate (rad/s), and the
+        previous tick's controller output."""
 
     def sample(self, t: float, torque_sensor: Vector) -> None:
         """A valid sample's torque, sensor axes, N·m."""
@@ -85,9 +81,8 @@ class OpenLoopMode(ModePolicy):
 
 
 class EstimatorMode(ModePolicy):
-    """``estimator``: the estimated valve axis once ready; before, while the governor slows
-    the turn, ``admittance_gain`` × the torque now (not the baseline's low-pass: it must act
-    while the turn waits)."""
+    """``estimator``: the estimated valve axis once ready; before, while the governor slows the
+    turn, ``admittance_gain`` × the torque now (unfiltered: it must act while the turn waits)."""
 
     uses_estimate = True
 
@@ -103,9 +98,8 @@ class EstimatorMode(ModePolicy):
 
 
 class AdmittanceMode(ModePolicy):
-    """``admittance``, the ros2 ``admittance_controller`` style: the demanded tilt rate
-    ``gain`` × the torque low-passed with ``filter_s`` on the samples' own spacing (a sensor
-    slower than the loop must not stretch the time constant; the first sample counts ``dt``)."""
+    """``admittance`` (ros2 ``admittance_controller`` style): the tilt rate ``gain`` × the torque
+    low-passed with ``filter_s`` on the samples' own spacing (the first sample counts ``dt``)."""
 
     def __init__(self, R_base_sensor: Vector, gain: float, filter_s: float, dt: float) -> None:
         self.R_base_sensor, self.gain, self.filter_s, self.dt = R_base_sensor, gain, filter_s, dt
@@ -119,17 +113,13 @@ class AdmittanceMode(ModePolicy):
         self.torque_lp += step * (self.R_base_sensor @ torque_sensor - self.torque_lp)
 
     def demand(self, z_g, estimate, turn_rate) -> Demand:
-        # The torque loop's mean is K|n|/2 along z_G × z_V; the controller keeps the part ⊥ z_G
-        # and clips it (its tilt law, with gain 1).
         return None, self.gain * self.torque_lp
 
 
 class AdaptiveMode(ModePolicy):
-    """``adaptive``, the peer of Karayiannidis et al. (:mod:`align_ctrl.adaptive`): turn about
-    an estimate ẑ (``axis``, with the torque integral) adapted from the measured motion. The
-    demanded tilt rate is the part ⊥ z_G of ``ω_d ẑ`` (the turn task gives the rest: the tool
-    turns about ẑ), the tilt law toward ẑ (the alignment the paper does not need) and the
-    compliance ω_c."""
+    """``adaptive`` (:mod:`align_ctrl.adaptive`): turn about the adapted estimate ẑ. The tilt
+    rate is the part ⊥ z_G of ``ω_d ẑ`` (the turn task gives the rest), the tilt law toward ẑ
+    and the compliance ω_c."""
 
     def __init__(
         self, axis: AdaptiveAxis, governor: TorqueGovernor, controller: ControllerSettings
@@ -140,9 +130,8 @@ class AdaptiveMode(ModePolicy):
         self._omega_align = np.zeros(3)  # the alignment rate commanded last tick, rad/s
 
     def sense(self, t, J, dq, turn_rate, last) -> None:
-        # The adaptive law on the executed motion less what the controller chose to command
-        # besides the turn and the compliance: the alignment onto ẑ and the lateral law's
-        # rotation (neither is the valve's constraint; NaN after a QP fallback: the law skips).
+        # The executed motion less what the controller chose besides the turn and compliance:
+        # the alignment onto ẑ and the lateral law's rotation (NaN after a fallback: skipped).
         omega_base = J[3:] @ np.asarray(dq, dtype=float) - self._omega_align
         if last is not None:
             omega_base = omega_base - last.diagnostics.omega_lateral_base
@@ -167,8 +156,7 @@ def mode_policy(
     q_start: Vector,
     governor: TorqueGovernor,
 ) -> ModePolicy:
-    """The policy of ``settings.mode`` (an :class:`align_ctrl.pipeline.PipelineSettings`) for
-    the arm of ``kinematics`` at ``q_start`` (rad), the governor's sensor mounting."""
+    """The policy of ``settings.mode`` (:class:`align_ctrl.pipeline.PipelineSettings`)."""
     s = settings
     if s.mode == "estimator":
         return EstimatorMode(governor, s.admittance_gain)

@@ -11,8 +11,7 @@
   ``N`` of ``J``, so it never competes with the tasks above.
 * :class:`DampingTask`     Tikhonov ``λ ‖dq‖²``.
 
-Sign of the lateral force: see :class:`align_ctrl.controller.ControllerInput` and
-docs/controller.md.
+Sign of the lateral force: :class:`align_ctrl.controller.ControllerInput`.
 """
 
 from __future__ import annotations
@@ -36,19 +35,12 @@ _ZERO = (0.0, 0.0, 0.0)
 class LateralLaw:
     """The lateral force law on the compliant arm; :meth:`at` evaluates it once per tick.
 
-    ``[v_lateral; ω_lateral] = k P⊥ ([I; 0] + C6[:, :3] K_c) P⊥ f_V`` with ``C6 = J K_j⁻¹ Jᵀ``
-    the arm's compliance at the tool, i.e. ``v = k P⊥ (I + K_c J_v K_j⁻¹ J_vᵀ) P⊥ f_V`` and
-    ``ω = k K_c P⊥ J_ω K_j⁻¹ J_vᵀ P⊥ f_V``, ``k = k_f`` clipped so that ``|v| ≤ max_speed``
-    (ω scaled with it); zero without a force.
-
-    Why: quasi-statically a commanded tool twist ``u`` moves the grasp by
-    ``(I + C6 K6)⁻¹ u`` (the joints give way to the grasp's stiffness K6), so ``u =
-    (I + C6 K6) [v_d; 0]`` realises the pure shift ``v_d = k_f P⊥ f_V``. Only the grasp's
-    translational stiffness K_c enters (the shift's column of K6). Without the ω part, the
-    force the compensated shift builds bends the joints and rotates the gripper, which the
-    tilt law then fights: on the arm with inertia that lateral-tilt loop oscillates
-    (docs/controller.md). The rotation about z_G is left out: the grasp does not resist it
-    (the valve turns), so it changes nothing but the turn angle.
+    ``v = k P⊥ (I + K_c J_v K_j⁻¹ J_vᵀ) P⊥ f_V`` and ``ω = k K_c P⊥ J_ω K_j⁻¹ J_vᵀ P⊥ f_V``
+    (``K_j⁻¹`` the joint compliance, ``K_c`` the grasp's lateral stiffness), ``k = k_f`` clipped
+    so that ``|v| ≤ max_speed``; zero without a force. Quasi-statically the commanded twist
+    ``(I + C6 K6) [v_d; 0]`` realises the pure shift ``v_d = k_f P⊥ f_V`` on the compliant arm;
+    without the ω part the shift's force rotates the gripper and the tilt law fights it
+    (docs/controller.md). The rotation about z_G is left out: the grasp does not resist it.
     """
 
     def __init__(
@@ -80,8 +72,7 @@ class LateralLaw:
         f0, f1, f2 = f0 - fz * z0, f1 - fz * z1, f2 - fz * z2  # P⊥ f_V
         w0 = w1 = w2 = 0.0
         if self.joint_compliance > 0.0:
-            # The series compliance: the arm's share of a commanded shift must be made up,
-            # and the rotation that share would give the gripper cancelled.
+            # The arm's share of a commanded shift made up, the rotation it would give cancelled.
             scale = self.contact_stiffness * self.joint_compliance
             g0, g1, g2, w0, w1, w2 = (J @ (J[:3].T @ np.array((f0, f1, f2)))).tolist()
             f0, f1, f2 = f0 + scale * g0, f1 + scale * g1, f2 + scale * g2
@@ -145,13 +136,9 @@ class TranslationTask(TwistTask):
 
 
 class PostureTask(JointTask):
-    """``w ‖N (dq − dq_posture)‖²`` with ``N = I − Jᵀ (J Jᵀ + εI)⁻¹ J``, rad/s.
-
-    ``dq_posture = k_p (q_start − q)`` per joint (``gains`` k_p, 1/s; 0 for the joints not
-    pulled; ``continuous`` joints' errors wrapped to [−π, π)). ``N`` projects onto the
-    (damped) null space of the full tool Jacobian, so the posture only uses motions that the
-    turn, tilt and translation tasks do not see (rows N, targets N dq_posture).
-    """
+    """``w ‖N (dq − dq_posture)‖²``, ``N = I − Jᵀ (J Jᵀ + εI)⁻¹ J`` the damped null space of J
+    (motions the other tasks do not see); ``dq_posture = k_p (q_start − q)`` (``gains`` k_p,
+    1/s, 0: not pulled; ``continuous`` joints' errors wrapped to [−π, π))."""
 
     n_rows = N_JOINTS
 

@@ -18,11 +18,7 @@ from align_ctrl.vec3 import MIN_AXIS_NORM, TINY, Vec3, perp, rotation_vector
 
 
 def tilt_rotation_vector(z_gripper_base: ArrayLike, z_valve_base: ArrayLike) -> NDArray[np.float64]:
-    """Rotation vector (rad, base axes) that takes z_G onto z_V: angle γ along z_G × z_V.
-
-    Both inputs are unit vectors. Rotating the tool with ω ∥ this vector moves z_G towards z_V
-    (``dz_G/dt = ω × z_G``).
-    """
+    """Rotation vector (rad, base axes) that takes unit z_G onto unit z_V: γ along z_G × z_V."""
     z = tuple(np.asarray(z_gripper_base, dtype=float).tolist())
     v = tuple(np.asarray(z_valve_base, dtype=float).tolist())
     return np.array(rotation_vector(z, v))
@@ -31,19 +27,15 @@ def tilt_rotation_vector(z_gripper_base: ArrayLike, z_valve_base: ArrayLike) -> 
 def tilt_rate(
     rotation_error: ArrayLike, gain: ArrayLike, max_rate: ArrayLike
 ) -> NDArray[np.float64]:
-    """The tilt law: angular velocity ``ω = gain · error``, its norm clipped to ``max_rate``.
+    """The tilt law: ``ω = gain · error`` (rad/s), its norm clipped to ``max_rate``.
 
-    ``error`` is what the tilt should cancel, (..., d) with d = 2 or 3: the rotation vector
-    from z_G to the valve axis (rad, :func:`tilt_rotation_vector`; ``gain`` in 1/s, so the
-    error decays as ``exp(−gain t)`` until the clip binds and at ``max_rate`` before), or for
-    the torque-admittance baseline the torque ⊥ z_G (N·m; ``gain`` in rad/(s·N·m)).
-    ``gain`` (>= 0) and ``max_rate`` (rad/s, > 0) are scalars or arrays of the leading shape,
-    so batches of points ((N, 3) or (N, 2)) go through in one call. Returns ω, (..., d), rad/s.
+    ``error`` (..., d), d = 2 or 3: the rotation vector to the valve axis (rad; ``gain`` 1/s) or
+    the torque ⊥ z_G (N·m, the admittance baseline). ``gain`` and ``max_rate`` are scalars or
+    arrays of the leading shape, so batches go through in one call.
     """
     single = type(rotation_error) is tuple or np.ndim(rotation_error) == 1
     if single and type(gain) is float and type(max_rate) is float:
-        # One vector (the 1 kHz tick): the same law in float arithmetic (cheaper than NumPy
-        # at this size).
+        # One vector (the 1 kHz tick): the same law in floats, cheaper than NumPy at this size.
         values = tuple(rotation_error)
         norm = abs(gain) * math.hypot(*values)  # |gain · error|
         k = gain * max_rate / norm if norm > max_rate else gain
@@ -57,10 +49,9 @@ def tilt_rate(
 
 
 class TiltDemand(NamedTuple):
-    """The tilt law's result for one tick (base axes): ``omega`` ω_tilt (rad/s, ⊥ z_G),
-    ``e_perp`` = (e_1, e_2) an orthonormal basis of the plane ⊥ z_G (e_1 along ω_tilt when it
-    is not zero, else the tool's x axis; e_2 = z_G × e_1), ``error_rad`` = ∠(z_G, z_V) (NaN
-    without a valve axis)."""
+    """The tilt law's result for one tick (base axes): ω_tilt (rad/s, ⊥ z_G), ``e_perp`` =
+    (e_1, e_2) ⊥ z_G (e_1 along ω_tilt, else the tool's x; e_2 = z_G × e_1), ``error_rad`` =
+    ∠(z_G, z_V) (NaN without a valve axis)."""
 
     omega: Vec3
     e_perp: tuple[Vec3, Vec3]
@@ -68,13 +59,10 @@ class TiltDemand(NamedTuple):
 
 
 class TiltLaw:
-    """The PI tilt law with its integral; :meth:`at` evaluates it once per tick.
+    """The PI tilt law; :meth:`at` evaluates it once per :class:`align_ctrl.qp.Tick`.
 
-    ``tick`` is a :class:`align_ctrl.qp.Tick`: ``t``, the tool axes ``x``, ``z`` and either
-    ``valve_axis`` (any nonzero length, either sense) or ``tilt_rate`` (a demanded rate: its
-    part ⊥ z_G, clipped) or neither. Each new tick first adds the previous tick's rotation
-    vector to the integral (rectangle rule over the time since), or resets it: outside the
-    zone, without a valve axis, or with ``integral_gain == 0``.
+    Each new tick first adds the previous tick's rotation vector to the integral (rectangle
+    rule), or resets it: outside the zone, without a valve axis, or with ``integral_gain == 0``.
     """
 
     def __init__(
@@ -82,8 +70,8 @@ class TiltLaw:
     ) -> None:
         self.gain, self.integral_gain = gain, integral_gain
         self.integral_zone_rad, self.max_rate = integral_zone_rad, max_rate
-        # k_i ∫ γ â dt (rad/s, None: not running), the time of the tick that last added to
-        # it, and the last tick's rotation vector γ â (rad; None outside the zone).
+        # k_i ∫ γ â dt (rad/s; None: not running), when it was last added to, and the last
+        # tick's rotation vector γ â (rad; None outside the zone).
         self._integral: Vec3 | None = None
         self._t_integral = math.nan
         self._rotation: Vec3 | None = None

@@ -118,10 +118,7 @@ def _draw_n_arrow(ax, n1: float, n2: float, scale: float, color, lw: float = 1.6
 
 
 def draw_torque_ellipses(
-    model: ValveContact,
-    half_turn: Sequence[TorqueLoop],
-    full_turn: TorqueLoop,
-    path: str | Path,
+    model: ValveContact, half_turn: Sequence[TorqueLoop], full_turn: TorqueLoop, path: str | Path
 ) -> None:
     """Draw Fig. 3 (half-turn loops e_i with their n vectors) and the full-turn double loop;
     the n arrows are scaled by 2 k r_G r_V (then as long as their loop's first-order diameter)."""

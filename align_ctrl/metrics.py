@@ -157,17 +157,15 @@ def _rms(values: NDArray) -> float | None:
     return _finite(np.sqrt(np.mean(np.square(values)))) if values.size else None
 
 
-def _half_turn_masks(progress: NDArray) -> tuple[NDArray, NDArray] | None:
-    """Ticks of the first and of the last half turn, or None below half a turn."""
+def _first_and_last(progress: NDArray, span: float) -> tuple[slice, slice] | None:
+    """Ticks before ``progress`` (rad) first reaches ``span`` and after it was last ``span``
+    short of its end; None if it never reaches ``span``."""
     end = progress[-1]
-    if not end >= math.pi:
+    if not end >= span:
         return None
-    n = progress.size
-    first_reach = int(np.argmax(progress >= math.pi))  # exists: progress[-1] >= π
-    first = np.arange(n) < first_reach
-    short = np.flatnonzero(progress <= end - math.pi)  # contains index 0 (progress[0] = 0)
-    last = np.arange(n) > short[-1]
-    return first, last
+    first = int(np.argmax(progress >= span))
+    last = int(np.flatnonzero(progress <= end - span)[-1]) + 1  # progress[0] = 0 is among them
+    return slice(0, first), slice(last, progress.size)
 
 
 def convergence_time(
@@ -200,7 +198,7 @@ def closed_loop_metrics(
     torque_xy = record.torque_xy_Nm
     misalignment = record.misalignment_deg
     progress = record.valve_progress_rad()
-    masks = _half_turn_masks(progress)
+    masks = _first_and_last(progress, math.pi)
     duration = float(t[-1] - t[0])
     settled = t >= t[-1] - settle_fraction * duration
     limited = np.isfinite(record.q_lower) | np.isfinite(record.q_upper)
@@ -383,27 +381,15 @@ def _stride(n: int) -> int:
     return max(1, -(-n // _PLOT_POINTS))
 
 
-def _turn_slices(progress: NDArray) -> tuple[slice, slice | None]:
-    """Ticks of the first full turn and of the last one (None if under two turns)."""
-    n = progress.size
-    end = progress[-1]
-    first_end = int(np.argmax(progress >= 2.0 * math.pi)) if end >= 2.0 * math.pi else n
-    if end < 4.0 * math.pi:  # the two turns would overlap
-        return slice(0, first_end), None
-    start_last = int(np.flatnonzero(progress <= end - 2.0 * math.pi)[-1]) + 1
-    return slice(0, first_end), slice(start_last, n)
-
-
 def draw_closed_loop(
     records: Mapping[str, ClosedLoopRecord] | Sequence[tuple[str, ClosedLoopRecord]],
     path: str | Path,
     *,
     tilt_tolerance_rad: float = TILT_TOLERANCE_RAD,
 ) -> None:
-    """Side-by-side summary of controllers: misalignment (deg, log) vs time, lateral force vs
-    time, |τ_xy| vs time, and the τ_x–τ_y loops of the first and the last turn. A record with
-    a supervisor stop ends in a cross, labelled with the stop's time and reason (a run
-    stopped at its first tick is that cross alone)."""
+    """Side-by-side summary of controllers: misalignment (deg, log), lateral force and |τ_xy|
+    vs time, and the τ_x–τ_y loops of the first and the last turn. A supervisor stop ends its
+    run in a cross, labelled with the stop's time and reason."""
     items = list(records.items()) if isinstance(records, Mapping) else list(records)
     if not items:
         raise ValueError("draw_closed_loop needs at least one record")
@@ -413,17 +399,11 @@ def draw_closed_loop(
         _draw_run(axes, name, rec, f"C{i % 10}")
     tolerance_deg = math.degrees(tilt_tolerance_rad)
     ax_mis.axhline(tolerance_deg, color="0.4", ls=":", lw=1.0)
+    where = {"xy": (0.99, tolerance_deg), "xycoords": ("axes fraction", "data")}
     ax_mis.annotate(
-        f"{tolerance_deg:g}° (converged)",
-        xy=(0.99, tolerance_deg),
-        xycoords=("axes fraction", "data"),
-        ha="right",
-        va="bottom",
-        fontsize=8,
-        color="0.4",
+        f"{tolerance_deg:g}° (converged)", **where, ha="right", va="bottom", fontsize=8, color="0.4"
     )
-    ax_mis.set_yscale("log")
-    ax_mis.set(title="true misalignment atan|n|", ylabel="misalignment (deg)")
+    ax_mis.set(title="true misalignment atan|n|", ylabel="misalignment (deg)", yscale="log")
     ax_force.set(title="lateral contact force", ylabel="|f_lateral| (N)")
     ax_tau.set(title="torque under the valve", ylabel="|τ_xy| (N·m)")
     for ax in (ax_mis, ax_force, ax_tau):
@@ -443,7 +423,10 @@ def _draw_run(axes, name: str, rec: ClosedLoopRecord, color: str) -> None:
     ax_mis.plot(t, np.maximum(rec.misalignment_deg[::s], 1e-6), color=color, label=name)
     ax_force.plot(t, rec.lateral_force_N[::s], color=color, label=name)
     ax_tau.plot(t, rec.torque_xy_Nm[::s], color=color, lw=0.8, label=name)
-    first, last = _turn_slices(rec.valve_progress_rad())
+    progress = rec.valve_progress_rad()
+    first, last = _first_and_last(progress, 2.0 * math.pi) or (slice(0, rec.ticks), None)
+    if not progress[-1] >= 4.0 * math.pi:  # the first and the last turn would overlap
+        last = None
     tau = rec.tau_valve
     whole = "first turn" if last is not None else "whole run (< 2 turns)"
     for turn, style, label in (

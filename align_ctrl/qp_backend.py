@@ -249,12 +249,7 @@ class QpsolversBackend:
 
 
 def make_backend(
-    name: str,
-    qp: QPData,
-    *,
-    eps: float,
-    max_iter: int,
-    polishing: bool,
+    name: str, qp: QPData, *, eps: float, max_iter: int, polishing: bool
 ) -> OsqpBackend | QpsolversBackend:
     """The backend ``name`` (``"osqp"`` or ``"qpsolvers:<solver>"``) for QPs shaped like ``qp``."""
     if name == "osqp":

@@ -44,11 +44,7 @@ class LateralLaw:
     """
 
     def __init__(
-        self,
-        force_gain: float,
-        joint_compliance: float,
-        contact_stiffness: float,
-        max_speed: float,
+        self, force_gain: float, joint_compliance: float, contact_stiffness: float, max_speed: float
     ) -> None:
         self.force_gain, self.joint_compliance = force_gain, joint_compliance
         self.contact_stiffness, self.max_speed = contact_stiffness, max_speed

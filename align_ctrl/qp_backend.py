@@ -74,6 +74,14 @@ def osqp_fast_path_verified(version: str) -> bool:
     return version in VERIFIED_OSQP_VERSIONS
 
 
+def _osqp_settings(eps: float, max_iter: int, polishing: bool) -> dict[str, Any]:
+    return {"eps_abs": eps, "eps_rel": eps, "max_iter": max_iter, "polishing": polishing}
+
+
+def _failure(error: Exception) -> QPSolution:
+    return QPSolution(None, f"QP solver exception: {type(error).__name__}: {error}", -1, math.nan)
+
+
 def _csc_pattern(mask: NDArray[np.bool_]) -> tuple[NDArray, NDArray, NDArray]:
     """CSC ``(indices, indptr)`` of the entries of ``mask`` and, in CSC data order, the flat
     (row-major) index of each entry in a dense C-contiguous matrix of ``mask``'s shape."""
@@ -117,11 +125,8 @@ class OsqpBackend:
             sp.csc_matrix((self._Ax.copy(), A_rows, A_ptr), shape=(m, n)),
             np.array(qp.lower, dtype=float),
             np.array(qp.upper, dtype=float),
+            **_osqp_settings(eps, max_iter, polishing),
             verbose=False,
-            eps_abs=eps,
-            eps_rel=eps,
-            max_iter=max_iter,
-            polishing=polishing,
             warm_starting=True,
             check_termination=5,
         )
@@ -140,11 +145,8 @@ class OsqpBackend:
         usable = ext is not None and all(callable(getattr(ext, f, None)) for f in private)
         self._ext = ext if usable and osqp_fast_path_verified(self.osqp_version) else None
         # Older public solve() has no raise_error; the 1.x one warns when it is not given.
-        self._solve_kwargs = (
-            {"raise_error": False}
-            if "raise_error" in inspect.signature(self._osqp.solve).parameters
-            else {}
-        )
+        raise_error = "raise_error" in inspect.signature(self._osqp.solve).parameters
+        self._solve_kwargs = {"raise_error": False} if raise_error else {}
 
     @property
     def fast_path(self) -> bool:
@@ -178,9 +180,7 @@ class OsqpBackend:
                 result = self._osqp.solve(**self._solve_kwargs)
                 info, x = result.info, result.x
         except Exception as error:
-            return QPSolution(
-                None, f"QP solver exception: {type(error).__name__}: {error}", -1, math.nan
-            )
+            return _failure(error)
         solved = info.status_val == _OSQP_SOLVED
         return QPSolution(
             x, "solved" if solved else f"QP {info.status}", int(info.iter), float(info.solve_time)
@@ -207,9 +207,7 @@ class QpsolversBackend:
             )
         self.solver = solver
         self._sparse = solver in qpsolvers.sparse_solvers  # hand them CSC (no conversion warning)
-        self._kwargs: dict[str, Any] = {}
-        if solver == "osqp":
-            self._kwargs = dict(eps_abs=eps, eps_rel=eps, max_iter=max_iter, polishing=polishing)
+        self._kwargs = _osqp_settings(eps, max_iter, polishing) if solver == "osqp" else {}
         self._x_prev: NDArray[np.float64] | None = None
 
     def solve(self, qp: QPData) -> QPSolution:
@@ -234,9 +232,7 @@ class QpsolversBackend:
                     problem, solver=self.solver, initvals=initvals, **self._kwargs
                 )
         except Exception as error:
-            return QPSolution(
-                None, f"QP solver exception: {type(error).__name__}: {error}", -1, math.nan
-            )
+            return _failure(error)
         if not solution.found:
             return QPSolution(None, f"QP not solved by {self.solver}", -1, math.nan)
         self._x_prev = np.array(solution.x)

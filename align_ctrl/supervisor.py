@@ -81,7 +81,6 @@ class Supervisor:
         self.tripped_at: float | None = None
         self._t_first: float | None = None
         self._t_last_valid: float | None = None
-        self._t_valid_seen = False  # a valid sample passed the checks
         self._invalid_run = 0
         self._qp_fail_run = 0
 
@@ -103,7 +102,7 @@ class Supervisor:
 
     def _trip_wrench(self, t: float, reason: str) -> str:
         """A wrench check's stop; on the first sample, a refusal to start, with the fix."""
-        if self._t_valid_seen or self._t_first is None or t > self._t_first:
+        if self._t_last_valid is not None or self._t_first is None or t > self._t_first:
             return self.trip(t, reason)
         return self.trip(
             t,
@@ -118,56 +117,48 @@ class Supervisor:
         """Before the controller runs: joint readings and sensor data."""
         if self.reason is not None:
             return self.reason
-        s, t = self.settings, state.t
+        s, t, q = self.settings, state.t, state.q
         if self._t_first is None:
             self._t_first = t
-        q = state.q
         if not math.isfinite(t) or not math.isfinite(float(q @ q)):
             return self.trip(t, "non-finite joint state from the arm")
-        if self._limited:
-            values = q.tolist()  # floats: 3 comparisons are cheaper than 3 array operations
-            for i, low, high in self._limited:
-                if not low <= values[i] <= high:
-                    margin = math.degrees(s.joint_limit_margin_rad)
-                    return self.trip(t, f"joint {i + 1} within {margin:.1f}° of its limit")
-        if reading is not None:
-            if reading.saturated and s.stop_on_saturation:
-                return self._trip_wrench(
-                    t, f"F/T sensor saturated ({self._describe(reading.status)})"
-                )
-            if not reading.valid:
-                self._invalid_run += 1
-                if self._invalid_run >= s.invalid_samples_to_stop:
-                    return self.trip(
-                        t,
-                        f"F/T sensor reports errors on {self._invalid_run} samples in a row "
-                        f"({self._describe(reading.status)})",
-                    )
-            else:
-                self._invalid_run = 0
-                fx, fy, fz, tx, ty, tz = reading.wrench_sensor.tolist()
-                force = math.sqrt(fx * fx + fy * fy + fz * fz)
-                torque = math.sqrt(tx * tx + ty * ty + tz * tz)
-                if not (math.isfinite(force) and math.isfinite(torque)):
-                    return self.trip(t, "F/T sample not finite")
-                if force > s.max_force_N:
-                    return self._trip_wrench(
-                        t, f"force {force:.1f} N above the limit {s.max_force_N} N"
-                    )
-                if torque > s.max_torque_Nm:
-                    return self._trip_wrench(
-                        t, f"torque {torque:.2f} N·m above the limit {s.max_torque_Nm} N·m"
-                    )
-                self._t_last_valid = t
-                self._t_valid_seen = True
+        values = q.tolist()  # floats: 3 comparisons are cheaper than 3 array operations
+        for i, low, high in self._limited:
+            if not low <= values[i] <= high:
+                margin = math.degrees(s.joint_limit_margin_rad)
+                return self.trip(t, f"joint {i + 1} within {margin:.1f}° of its limit")
+        if reading is not None and (reason := self._check_reading(t, reading)) is not None:
+            return reason
         if t - self._t_first >= s.startup_grace_s:
             last = self._t_first if self._t_last_valid is None else self._t_last_valid
             if t - last > s.sensor_timeout_s:
-                return self.trip(
-                    t,
-                    f"F/T data stale: no valid sample for {1e3 * (t - last):.0f} ms "
-                    f"(limit {1e3 * s.sensor_timeout_s:.0f} ms)",
-                )
+                stale, limit = 1e3 * (t - last), 1e3 * s.sensor_timeout_s
+                text = f"F/T data stale: no valid sample for {stale:.0f} ms (limit {limit:.0f} ms)"
+                return self.trip(t, text)
+        return None
+
+    def _check_reading(self, t: float, reading: WrenchReading) -> str | None:
+        s = self.settings
+        if reading.saturated and s.stop_on_saturation:
+            return self._trip_wrench(t, f"F/T sensor saturated ({self._describe(reading.status)})")
+        if not reading.valid:
+            self._invalid_run += 1
+            if self._invalid_run >= s.invalid_samples_to_stop:
+                n, status = self._invalid_run, self._describe(reading.status)
+                return self.trip(t, f"F/T sensor reports errors on {n} samples in a row ({status})")
+            return None
+        self._invalid_run = 0
+        fx, fy, fz, tx, ty, tz = reading.wrench_sensor.tolist()
+        force = math.sqrt(fx * fx + fy * fy + fz * fz)
+        torque = math.sqrt(tx * tx + ty * ty + tz * tz)
+        if not (math.isfinite(force) and math.isfinite(torque)):
+            return self.trip(t, "F/T sample not finite")
+        if force > s.max_force_N:
+            return self._trip_wrench(t, f"force {force:.1f} N above the limit {s.max_force_N} N")
+        if torque > s.max_torque_Nm:
+            limit = s.max_torque_Nm
+            return self._trip_wrench(t, f"torque {torque:.2f} N·m above the limit {limit} N·m")
+        self._t_last_valid = t
         return None
 
     def check_result(self, t: float, result) -> str | None:
@@ -180,9 +171,8 @@ class Supervisor:
         else:
             self._qp_fail_run += 1
             if self._qp_fail_run >= s.qp_failures_to_stop:
-                return self.trip(
-                    t, f"QP failed on {self._qp_fail_run} ticks in a row: {health.qp_status}"
-                )
+                n, status = self._qp_fail_run, health.qp_status
+                return self.trip(t, f"QP failed on {n} ticks in a row: {status}")
         if health.estimator_alarm:
             if self.stops_on_estimator_alarm:
                 return self.trip(t, f"estimator alarm: {health.alarm_reason}")
@@ -191,16 +181,10 @@ class Supervisor:
                 why = self._alarm_ignored_because
                 text = f"estimator alarm, not a stop ({why}): {health.alarm_reason}"
                 self.notices.append((t, text))
+        tilt, tilt_max = math.degrees(health.total_tilt_rad), math.degrees(s.max_total_tilt_rad)
         if health.total_tilt_rad > s.max_total_tilt_rad:
-            return self.trip(
-                t,
-                f"tilt {math.degrees(health.total_tilt_rad):.2f}° beyond the allowed "
-                f"{math.degrees(s.max_total_tilt_rad):.2f}°",
-            )
+            return self.trip(t, f"tilt {tilt:.2f}° beyond the allowed {tilt_max:.2f}°")
+        shift, shift_max = 1e3 * health.total_shift_m, 1e3 * s.max_total_shift_m
         if health.total_shift_m > s.max_total_shift_m:
-            return self.trip(
-                t,
-                f"shift {1e3 * health.total_shift_m:.1f} mm beyond the allowed "
-                f"{1e3 * s.max_total_shift_m:.1f} mm",
-            )
+            return self.trip(t, f"shift {shift:.1f} mm beyond the allowed {shift_max:.1f} mm")
         return None

@@ -97,12 +97,7 @@ def _vector(name: str, value: ArrayLike | None, size: int) -> NDArray[np.float64
     return arr
 
 
-_INPUT_VECTORS = (
-    ("q", N_JOINTS),
-    ("valve_axis_base", 3),
-    ("force_valve_base", 3),
-    ("tilt_rate_base", 3),
-)
+_INPUT_VECTORS = {"q": N_JOINTS, "valve_axis_base": 3, "force_valve_base": 3, "tilt_rate_base": 3}
 
 
 @dataclass(frozen=True)
@@ -141,7 +136,7 @@ class ControllerInput:
             raise ValueError(
                 f"ControllerInput.turn_rate_scale must be in [0, 1]; got {self.turn_rate_scale!r}"
             )
-        for name, size in _INPUT_VECTORS:
+        for name, size in _INPUT_VECTORS.items():
             object.__setattr__(self, name, _vector(name, getattr(self, name), size))
         if self.tilt_rate_base is not None and self.valve_axis_base is not None:
             raise ValueError(
@@ -315,32 +310,18 @@ class QPAdmittanceController:
         with contextlib.suppress(Exception):  # a failed solve must not seed the next one
             self.backend.reset_warm_start()
         t = float(inp.t) if isinstance(inp, ControllerInput) else math.nan
-        return ControllerOutput(
-            t=t,
-            dq=np.zeros(N_JOINTS),
-            ok=False,
-            status=reason,
-            diagnostics=diagnostics or ControllerDiagnostics(),
-        )
+        diagnostics = diagnostics or ControllerDiagnostics()
+        return ControllerOutput(t, np.zeros(N_JOINTS), False, reason, diagnostics)
 
     def _update(self, inp: ControllerInput) -> ControllerOutput:
         if not isinstance(inp, ControllerInput):
             return self._fallback(inp, f"invalid input type {type(inp).__name__}")
-        q, axis, force, demand = (
-            inp.q,
-            inp.valve_axis_base,
-            inp.force_valve_base,
-            inp.tilt_rate_base,
-        )
         # A NaN or ±inf anywhere in a vector makes its squared norm non-finite.
-        for name, vector in (
-            ("q", q),
-            ("valve_axis_base", axis),
-            ("force_valve_base", force),
-            ("tilt_rate_base", demand),
-        ):
+        for name in _INPUT_VECTORS:
+            vector = getattr(inp, name)
             if vector is not None and not math.isfinite(vector @ vector):
                 return self._fallback(inp, f"non-finite input: {name}")
+        q, axis, force, demand = (getattr(inp, name) for name in _INPUT_VECTORS)
         if axis is not None and not math.sqrt(axis @ axis) > MIN_AXIS_NORM:
             return self._fallback(inp, "invalid input: valve_axis_base has zero length")
         if not math.isfinite(inp.t):
@@ -392,13 +373,8 @@ class QPAdmittanceController:
         np.minimum(dq, box_upper, out=dq)  # = np.clip
         # A dq (the identity rows' is dq) and the bounds, copied: the buffers are reused.
         lower, upper = self.composer.bounds_copy()
-        activity = (
-            self.composer.row_names,
-            (dq, qp.C @ dq),
-            lower,
-            upper,
-            10.0 * self.settings.solver_eps,
-        )
+        tolerance = 10.0 * self.settings.solver_eps
+        activity = (self.composer.row_names, (dq, qp.C @ dq), lower, upper, tolerance)
         return ControllerOutput(
             float(inp.t), dq, True, "solved", self._diagnostics(tick, solution, activity)
         )

@@ -75,28 +75,21 @@ class LoopResult:
     def timing_report(self) -> dict[str, Any]:
         """The run's timing as ``run`` and ``sim`` report it (docs/closed_loop.md, "Timing");
         in lockstep there are no deadlines: their figures are None."""
-        out: dict[str, Any] = {
+        deadlines = self.ticks + self.deadline_misses
+        deadline_figures = {
+            "deadlines": deadlines,
+            "deadline_misses": self.deadline_misses,
+            "deadline_miss_fraction": self.deadline_misses / deadlines if deadlines else None,
+            "longest_miss_run": self.longest_miss_run,
+            "late_ticks": self.late_ticks,
+            "lateness_us": _finite_stats(self.lateness_s),
+        }
+        return {
             "clock": "real time" if self.realtime_clock else "lockstep",
             "rate_hz": self.rate_hz,
-            "deadlines": None,
-            "deadline_misses": None,
-            "deadline_miss_fraction": None,
-            "longest_miss_run": None,
-            "late_ticks": None,
-            "lateness_us": None,
+            **{k: v if self.realtime_clock else None for k, v in deadline_figures.items()},
             "compute_us": _finite_stats(self.compute_s),
         }
-        if self.realtime_clock:
-            deadlines = self.ticks + self.deadline_misses
-            out.update(
-                deadlines=deadlines,
-                deadline_misses=self.deadline_misses,
-                deadline_miss_fraction=self.deadline_misses / deadlines if deadlines else None,
-                longest_miss_run=self.longest_miss_run,
-                late_ticks=self.late_ticks,
-                lateness_us=_finite_stats(self.lateness_s),
-            )
-        return out
 
 
 @dataclass(slots=True)
@@ -193,15 +186,7 @@ def _log_tick(log, t0, record: TickRecord, pipeline, cost_us) -> None:
     if reading is not None:
         log.wrench(reading.t - t0, reading.wrench_sensor, reading.sequence, reading.valid)
     if result is not None:
-        estimate = result.estimate
-        std = np.sqrt(np.clip(np.diag(estimate.n_cov), 0.0, None))
-        log.estimate(
-            t,
-            estimate.n_valve,
-            std,
-            estimate.ready,
-            estimate.alarm,
-            estimate.alarm_reason,
-            estimate.bias_torque_xy_Nm,
-            estimate.valve_axis_base,
-        )
+        e = result.estimate
+        std = np.sqrt(np.clip(np.diag(e.n_cov), 0.0, None))
+        alarm = e.alarm, e.alarm_reason
+        log.estimate(t, e.n_valve, std, e.ready, *alarm, e.bias_torque_xy_Nm, e.valve_axis_base)

@@ -48,6 +48,9 @@ def tilt_rate(
     return demand * np.minimum(1.0, max_rate / np.maximum(norm, TINY))
 
 
+_NO_TILT = np.zeros(3)
+
+
 class TiltDemand(NamedTuple):
     """The tilt law's result for one tick (base axes): ω_tilt (rad/s, ⊥ z_G), ``e_perp`` =
     (e_1, e_2) ⊥ z_G (e_1 along ω_tilt, else the tool's x; e_2 = z_G × e_1), ``error_rad`` =
@@ -122,15 +125,10 @@ class TiltLaw:
                 i0, i1, i2 = perp(integral, z)
                 omega = tilt_rate((g * r0 + i0, g * r1 + i1, g * r2 + i2), 1.0, self.max_rate)
         else:
-            omega = None
-            self._rotation = None
-        e0, e1, e2 = tick.x  # e_1: along ω_tilt, else the tool's x axis
-        if omega is None:
-            omega_tilt = (0.0, 0.0, 0.0)
-        else:
-            w0, w1, w2 = omega_tilt = tuple(omega.tolist())
-            norm = math.sqrt(w0 * w0 + w1 * w1 + w2 * w2)
-            if norm > MIN_AXIS_NORM:
-                e0, e1, e2 = w0 / norm, w1 / norm, w2 / norm
+            omega, self._rotation = _NO_TILT, None
+        w0, w1, w2 = omega_tilt = tuple(omega.tolist())
+        norm = math.sqrt(w0 * w0 + w1 * w1 + w2 * w2)
+        # e_1: along ω_tilt, else the tool's x axis
+        e0, e1, e2 = (w0 / norm, w1 / norm, w2 / norm) if norm > MIN_AXIS_NORM else tick.x
         e_perp = ((e0, e1, e2), (z1 * e2 - z2 * e1, z2 * e0 - z0 * e2, z0 * e1 - z1 * e0))
         return TiltDemand(omega_tilt, e_perp, error)

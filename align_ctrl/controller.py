@@ -191,11 +191,8 @@ class ControllerDiagnostics:
 
 @dataclass(frozen=True)
 class ControllerOutput:
-    """One tick of output: joint velocity command ``dq`` (rad/s, (7,)) at time ``t`` (s).
-
-    ``ok`` False means ``dq`` is the safe zero command and ``status`` says why; otherwise
-    ``status == "solved"``.
-    """
+    """One tick of output: joint velocity command ``dq`` (rad/s, (7,)) at ``t`` (s); ``ok``
+    False: ``dq`` is the safe zero and ``status`` says why (else ``"solved"``)."""
 
     t: float
     dq: NDArray[np.float64]

@@ -187,11 +187,8 @@ def closed_loop_metrics(
     tilt_tolerance_rad: float = TILT_TOLERANCE_RAD,
     settle_fraction: float = SETTLE_FRACTION,
 ) -> dict[str, Any]:
-    """JSON-ready metrics of one run (definitions in the module docstring).
-
-    ``wall_s`` is the wall-clock time the run took, s, measured by the caller. Undefined
-    values (no convergence, less than half a turn) are ``None``, never NaN.
-    """
+    """JSON-ready metrics of one run (module docstring); ``wall_s``: the run's wall-clock
+    time, s. Undefined values are ``None``, never NaN."""
     if not 0.0 < settle_fraction <= 1.0:
         raise ValueError(f"settle_fraction must be in (0, 1]; got {settle_fraction}")
     t = record.t

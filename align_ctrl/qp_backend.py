@@ -42,10 +42,8 @@ _OSQP_INFTY_DEFAULT = 1e30  # OSQP's "infinite" bound, if the release does not e
 
 
 class QPData(NamedTuple):
-    """``minimise ½ xᵀ H x + gᵀ x  subject to  lower ≤ [I; C] x ≤ upper`` (±inf: no bound).
-
-    ``H`` (n, n) symmetric (its upper triangle is read), ``C`` (k, n) dense. Backends read the
-    arrays during ``solve`` only (the controller reuses its buffers)."""
+    """``minimise ½ xᵀ H x + gᵀ x  subject to  lower ≤ [I; C] x ≤ upper`` (±inf: no bound),
+    ``H`` symmetric (its upper triangle is read); read during ``solve`` only (buffers reused)."""
 
     H: NDArray[np.float64]
     g: NDArray[np.float64]
@@ -192,10 +190,7 @@ class OsqpBackend:
 
 
 class QpsolversBackend:
-    """:func:`qpsolvers.solve_problem` with ``solver``, warm-started from the last solution.
-
-    Raises ValueError at construction if ``solver`` is not installed.
-    """
+    """:func:`qpsolvers.solve_problem` with ``solver`` (installed), warm-started."""
 
     def __init__(self, solver: str, *, eps: float, max_iter: int, polishing: bool) -> None:
         import qpsolvers

@@ -68,15 +68,14 @@ class Supervisor:
         )
         self.notices: list[tuple[float, str]] = []
         self._alarm_noted = False
-        self.q_lower = None if q_lower is None else np.asarray(q_lower, dtype=float)
-        self.q_upper = None if q_upper is None else np.asarray(q_upper, dtype=float)
         self._describe = describe_status or (lambda status: f"status 0x{status:08x}")
-        margin = self.settings.joint_limit_margin_rad
-        self._limited: list[tuple[int, float, float]] = []  # (joint index, low, high), rad
-        if self.q_lower is not None and self.q_upper is not None:
-            for i, (low, high) in enumerate(zip(self.q_lower, self.q_upper, strict=True)):
-                if math.isfinite(low) or math.isfinite(high):
-                    self._limited.append((i, float(low) + margin, float(high) - margin))
+        margin = settings.joint_limit_margin_rad
+        limits = [] if q_lower is None or q_upper is None else zip(q_lower, q_upper, strict=True)
+        self._limited = [  # (joint index, low, high), rad, of the position-limited joints
+            (i, float(low) + margin, float(high) - margin)
+            for i, (low, high) in enumerate(limits)
+            if math.isfinite(low) or math.isfinite(high)
+        ]
         self.reason: str | None = None
         self.tripped_at: float | None = None
         self._t_first: float | None = None

@@ -27,12 +27,9 @@ def tilt_rotation_vector(z_gripper_base: ArrayLike, z_valve_base: ArrayLike) -> 
 def tilt_rate(
     rotation_error: ArrayLike, gain: ArrayLike, max_rate: ArrayLike
 ) -> NDArray[np.float64]:
-    """The tilt law: ``ω = gain · error`` (rad/s), its norm clipped to ``max_rate``.
-
-    ``error`` (..., d), d = 2 or 3: the rotation vector to the valve axis (rad; ``gain`` 1/s) or
-    the torque ⊥ z_G (N·m, the admittance baseline). ``gain`` and ``max_rate`` are scalars or
-    arrays of the leading shape, so batches go through in one call.
-    """
+    """The tilt law: ``ω = gain · error`` (rad/s), its norm clipped to ``max_rate``. ``error``
+    (..., d), d = 2 or 3: the rotation vector to the valve axis (rad; ``gain`` 1/s) or the
+    torque ⊥ z_G (N·m); ``gain`` and ``max_rate``: scalars or arrays of the leading shape."""
     single = type(rotation_error) is tuple or np.ndim(rotation_error) == 1
     if single and type(gain) is float and type(max_rate) is float:
         # One vector (the 1 kHz tick): the same law in floats, cheaper than NumPy at this size.
@@ -62,11 +59,9 @@ class TiltDemand(NamedTuple):
 
 
 class TiltLaw:
-    """The PI tilt law; :meth:`at` evaluates it once per :class:`align_ctrl.qp.Tick`.
-
-    Each new tick first adds the previous tick's rotation vector to the integral (rectangle
-    rule), or resets it: outside the zone, without a valve axis, or with ``integral_gain == 0``.
-    """
+    """The PI tilt law, evaluated once per :class:`align_ctrl.qp.Tick`; each tick first adds
+    the previous tick's rotation vector to the integral, or resets it (outside the zone,
+    without a valve axis, or with ``integral_gain == 0``)."""
 
     def __init__(
         self, gain: float, integral_gain: float, integral_zone_rad: float, max_rate: float

@@ -86,9 +86,7 @@ class RuckigSmoother:
     @property
     def is_stopped(self) -> bool:
         """True when the reference is at rest (|dq| and |ddq| ≤ 1e-9)."""
-        return bool(
-            np.all(np.abs(self._dq) <= _STOPPED_TOL) and np.all(np.abs(self._ddq) <= _STOPPED_TOL)
-        )
+        return bool(max(np.abs(self._dq).max(), np.abs(self._ddq).max()) <= _STOPPED_TOL)
 
     def reset(self, q: ArrayLike, dq: ArrayLike | None = None) -> None:
         """Start from measured positions ``q`` (rad) and velocities ``dq`` (rad/s, default 0),

@@ -1,27 +1,18 @@
 """Closed-loop metrics of one valve-turning run, and the side-by-side summary plot.
 
-A run is a :class:`ClosedLoopRecord`: numpy arrays over the control ticks, built cheaply
-inside the loop by a :class:`ClosedLoopRecorder` (preallocated arrays that grow by doubling).
+A run is a :class:`ClosedLoopRecord` (numpy arrays over the control ticks);
 :func:`closed_loop_metrics` reduces it to a JSON-ready dict (SI units, angles in ``*_deg``
-keys only) and :func:`draw_closed_loop` draws several controllers' runs in one figure.
+keys only). Definitions (α the valve angle, unwrapped; |τ_xy| = hypot(τ_x, τ_y) under the valve):
 
-Definitions (α is the valve angle, unwrapped; |τ_xy| = hypot(τ_x, τ_y) under the valve):
-
-* misalignment = atan|n_true|; ``convergence_time_s`` is the first time after which the true
-  tilt stays below ``tilt_tolerance_rad`` (0.1°) to the end of the run, ``None`` if it never
-  does (or is above it at the end).
-* the first half turn is every tick before α first gets π away from its start; the last half
-  turn every tick after α was last π short of its end. Torque RMS over them is a mean over
-  ticks; ``None`` if the valve turned less than half a turn.
-* ``settled_torque_Nm`` is the RMS of |τ_xy| over the last ``settle_fraction`` (10 %) of the
-  run's duration.
-* ``joint_limit_violations`` counts ticks where any joint with finite limits is outside them;
-  continuous joints have limits ±inf and never count.
-* ``supervisor_stops`` counts the record's ``supervisor_stops`` (the run's supervisor stop,
-  if any). The record holds the control ticks, so its "final" figures
-  (``misalignment_final_deg``, ``lateral_force_final_N``) are those of the last control tick:
-  the end of the turn, or of the run when the supervisor stopped it (the caller reports which;
-  ``align-ctrl sim`` does).
+* misalignment = atan|n_true|; ``convergence_time_s``: the first time after which the true tilt
+  stays below ``tilt_tolerance_rad`` to the end of the run (``None`` if it never does).
+* the first half turn is every tick before α first gets π from its start, the last half turn
+  every tick after α was last π short of its end; torque RMS over them is ``None`` if the valve
+  turned less than half a turn. ``settled_torque_Nm``: RMS of |τ_xy| over the last
+  ``settle_fraction`` of the run's duration.
+* ``joint_limit_violations``: ticks where a joint with finite limits is outside them.
+* the "final" figures are those of the last control tick: the end of the turn, or of the run
+  when the supervisor stopped it (``supervisor_stops`` counts those stops).
 
 Two named moments, the same in ``sim`` and ``run`` (:class:`TurnMoments`; docs/closed_loop.md,
 "Reports"): the **end of the turn**, the last control tick before the smooth stop began, and
@@ -39,7 +30,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from align_ctrl.figures import new_figure
+from align_ctrl.figures import new_figure, tau_plane
 from align_ctrl.observers import LoopObserver, LoopResult, TickRecord
 
 __all__ = [
@@ -47,7 +38,6 @@ __all__ = [
     "SETTLE_FRACTION",
     "TILT_TOLERANCE_RAD",
     "ClosedLoopRecord",
-    "ClosedLoopRecorder",
     "TurnMoments",
     "closed_loop_metrics",
     "convergence_time",
@@ -60,13 +50,11 @@ __all__ = [
 
 TILT_TOLERANCE_RAD = math.radians(0.1)  # "aligned": true tilt below this, rad
 SETTLE_FRACTION = 0.1  # share of the run's duration over which the settled torque is taken
-# The measured lateral force at a moment is the mean over the F/T samples of this long before
-# it, s: 50 samples at 1 kHz, so the sensor's noise averages out, over a span short next to the
-# motion the mean describes (at rest: none; at the end of a turn: a slow lateral correction).
+# The measured lateral force at a moment is the mean of the F/T samples this long before it, s:
+# long enough to average the noise out, short next to the motion the mean describes.
 MEASURED_FORCE_WINDOW_S = 0.05
 _PLOT_POINTS = 20_000  # most points drawn per curve (decimated by a stride above that)
-# A record's float arrays over the ticks, each with the shape of one tick's value (besides
-# these: q, (J,), and qp_ok, bool).
+# A record's float arrays over the ticks, each with the shape of one tick's value.
 _TICK_SHAPES = {
     "t": (),
     "n_true": (2,),
@@ -160,81 +148,6 @@ class ClosedLoopRecord:
         return direction * (alpha - alpha[0])
 
 
-class ClosedLoopRecorder:
-    """Collects a :class:`ClosedLoopRecord` tick by tick, cheaply (a few µs per tick).
-
-    Arrays are preallocated for ``capacity`` ticks and doubled when full; nothing is kept per
-    tick but numbers. ``append(**tick)`` takes a per-tick dict with the keyword names below.
-    """
-
-    def __init__(self, q_lower: ArrayLike, q_upper: ArrayLike, capacity: int = 4096) -> None:
-        self.q_lower = np.array(q_lower, dtype=float)
-        self.q_upper = np.array(q_upper, dtype=float)
-        if self.q_lower.ndim != 1 or self.q_lower.shape != self.q_upper.shape:
-            raise ValueError("q_lower and q_upper must be 1-D arrays of the same length")
-        joints = self.q_lower.size
-        capacity = max(int(capacity), 16)
-        self._n = 0
-        self._arrays = {name: np.empty((capacity, *tail)) for name, tail in _TICK_SHAPES.items()}
-        self._arrays["q"] = np.empty((capacity, joints))
-        self._arrays["qp_ok"] = np.empty(capacity, dtype=bool)
-        self._stops: list[str] = []
-
-    def __len__(self) -> int:
-        return self._n
-
-    def _grow(self) -> None:
-        for name, old in self._arrays.items():
-            new = np.empty((2 * len(old), *old.shape[1:]), dtype=old.dtype)
-            new[: self._n] = old[: self._n]
-            self._arrays[name] = new
-
-    def append(
-        self,
-        *,
-        t: float,
-        n_true: ArrayLike,
-        lateral_force_N: float,
-        tau_valve: ArrayLike,
-        theta_valve: float,
-        q: ArrayLike,
-        qp_ok: bool = True,
-        tilt_true_rad: float | None = None,
-    ) -> None:
-        """Add one tick (units as in :class:`ClosedLoopRecord`); ``tilt_true_rad`` defaults
-        to atan|n_true|."""
-        i = self._n
-        arrays = self._arrays
-        if i == len(arrays["t"]):
-            self._grow()
-        arrays["t"][i] = t
-        arrays["n_true"][i] = n_true
-        if tilt_true_rad is None:
-            tilt_true_rad = math.atan(math.hypot(n_true[0], n_true[1]))
-        arrays["tilt_true_rad"][i] = tilt_true_rad
-        arrays["lateral_force_N"][i] = lateral_force_N
-        arrays["tau_valve"][i] = tau_valve
-        arrays["theta_valve"][i] = theta_valve
-        arrays["q"][i] = q
-        arrays["qp_ok"][i] = qp_ok
-        self._n = i + 1
-
-    def supervisor_stop(self, reason: str) -> None:
-        """Record that the supervisor stopped the run (or a phase of it), and why."""
-        self._stops.append(str(reason))
-
-    def finish(self) -> ClosedLoopRecord:
-        """The record so far (copies; the recorder can keep appending)."""
-        n = self._n
-        data = {name: arr[:n].copy() for name, arr in self._arrays.items()}
-        return ClosedLoopRecord(
-            **data,
-            q_lower=self.q_lower.copy(),
-            q_upper=self.q_upper.copy(),
-            supervisor_stops=tuple(self._stops),
-        )
-
-
 def _finite(value: float) -> float | None:
     value = float(value)
     return value if math.isfinite(value) else None
@@ -244,17 +157,15 @@ def _rms(values: NDArray) -> float | None:
     return _finite(np.sqrt(np.mean(np.square(values)))) if values.size else None
 
 
-def _half_turn_masks(progress: NDArray) -> tuple[NDArray, NDArray] | None:
-    """Ticks of the first and of the last half turn, or None below half a turn."""
+def _first_and_last(progress: NDArray, span: float) -> tuple[slice, slice] | None:
+    """Ticks before ``progress`` (rad) first reaches ``span`` and after it was last ``span``
+    short of its end; None if it never reaches ``span``."""
     end = progress[-1]
-    if not end >= math.pi:
+    if not end >= span:
         return None
-    n = progress.size
-    first_reach = int(np.argmax(progress >= math.pi))  # exists: progress[-1] >= π
-    first = np.arange(n) < first_reach
-    short = np.flatnonzero(progress <= end - math.pi)  # contains index 0 (progress[0] = 0)
-    last = np.arange(n) > short[-1]
-    return first, last
+    first = int(np.argmax(progress >= span))
+    last = int(np.flatnonzero(progress <= end - span)[-1]) + 1  # progress[0] = 0 is among them
+    return slice(0, first), slice(last, progress.size)
 
 
 def convergence_time(
@@ -276,18 +187,15 @@ def closed_loop_metrics(
     tilt_tolerance_rad: float = TILT_TOLERANCE_RAD,
     settle_fraction: float = SETTLE_FRACTION,
 ) -> dict[str, Any]:
-    """JSON-ready metrics of one run (definitions in the module docstring).
-
-    ``wall_s`` is the wall-clock time the run took, s, measured by the caller. Undefined
-    values (no convergence, less than half a turn) are ``None``, never NaN.
-    """
+    """JSON-ready metrics of one run (module docstring); ``wall_s``: the run's wall-clock
+    time, s. Undefined values are ``None``, never NaN."""
     if not 0.0 < settle_fraction <= 1.0:
         raise ValueError(f"settle_fraction must be in (0, 1]; got {settle_fraction}")
     t = record.t
     torque_xy = record.torque_xy_Nm
     misalignment = record.misalignment_deg
     progress = record.valve_progress_rad()
-    masks = _half_turn_masks(progress)
+    masks = _first_and_last(progress, math.pi)
     duration = float(t[-1] - t[0])
     settled = t >= t[-1] - settle_fraction * duration
     limited = np.isfinite(record.q_lower) | np.isfinite(record.q_upper)
@@ -318,9 +226,8 @@ def closed_loop_metrics(
 
 
 def measured_lateral_force(wrench_sensor: ArrayLike) -> float:
-    """The contact force perpendicular to the believed valve axis, N: hypot(f_x, f_y) of a
-    loop reading, or of a mean of readings (the contact wrench in the sensing frame, whose z
-    is that axis)."""
+    """The contact force ⊥ the believed valve axis (z of the sensing frame), N: hypot(f_x, f_y)
+    of a reading or of a mean of readings."""
     fx, fy = np.asarray(wrench_sensor, dtype=float)[:2].tolist()
     return math.hypot(fx, fy)
 
@@ -334,23 +241,19 @@ def truth_figures(misalignment_deg: float, lateral_force_N: float) -> dict[str, 
 
 
 def _truth_of(truth) -> dict[str, float | None]:
-    """:func:`truth_figures` of a world's ``truth()`` (``tilt_rad``, ``force_valve_N``)."""
-    fx, fy = np.asarray(truth.force_valve_N, dtype=float)[:2].tolist()
-    return truth_figures(math.degrees(truth.tilt_rad), math.hypot(fx, fy))
+    """:func:`truth_figures` of a world's ``truth()``."""
+    lateral = measured_lateral_force(truth.force_valve_N)
+    return truth_figures(math.degrees(truth.tilt_rad), lateral)
 
 
 class TurnMoments(LoopObserver):
-    """The run's figures at its two named moments (the module docstring): ``end_of_turn`` and
-    ``at_rest``, each ``{t_s, tick, measured: {lateral_force_N, misalignment_estimate_deg,
-    estimate_ready}, truth: {misalignment_deg, lateral_force_N} | None}`` (:meth:`report`).
+    """The run's figures at its two named moments (module docstring), ``end_of_turn`` and
+    ``at_rest`` (:meth:`report`), each ``{t_s, tick, measured, truth}``.
 
-    The estimate is the estimator's newest at a control tick (the stop ticks do not run the
-    estimator: at rest it is still the end of the turn's); None before the first one.
-    ``dt``: the control period, s. ``truth``: the world's ``truth()`` where there is a world
-    (None with a real arm); called at every control tick — the end of the turn is known only
-    once the stop has begun — unless ``truth_each_control_tick`` is False: then
-    :meth:`report` takes the end of the turn's truth from the caller (``sim`` has it in its
-    record). Cheap per tick: running sums of f_x and f_y over the window."""
+    The estimate is the newest of a control tick (at rest still the end of the turn's).
+    ``dt``: the control period, s. ``truth``: the world's ``truth()`` (None with a real arm),
+    called at every control tick (the end of the turn is known only once the stop has begun)
+    unless ``truth_each_control_tick`` is False: :meth:`report` then takes it from the caller."""
 
     name = "moments"
 
@@ -377,7 +280,7 @@ class TurnMoments(LoopObserver):
         self.at_rest: dict[str, Any] | None = None
 
     def _window_mean(self, reading) -> float | None:
-        """The lateral force of the window's mean f_x, f_y, after this tick's sample."""
+        """The lateral force of the window's mean f_x, f_y (running sums), after this tick's."""
         i = self._slot
         if self._valid[i]:
             fx, fy = self._fxy[i].tolist()
@@ -430,12 +333,10 @@ class TurnMoments(LoopObserver):
             self.end_of_turn = moment
 
     def on_end(self, result: LoopResult) -> None:
-        if self._last is None:
-            return
-        moment = self._moment(self._last, self._last_lateral)
-        if self.truth is not None:
-            moment["truth"] = _truth_of(self.truth())
-        self.at_rest = moment
+        if self._last is not None:
+            self.at_rest = self._moment(self._last, self._last_lateral)
+            if self.truth is not None:
+                self.at_rest["truth"] = _truth_of(self.truth())
 
     def report(self, end_of_turn_truth: dict[str, Any] | None = None) -> dict[str, Any]:
         """``{"end_of_turn": …, "at_rest": …}`` (None where the run had no such tick);
@@ -452,8 +353,7 @@ def fmt_or_na(value: Any, spec: str) -> str:
 
 
 def timing_line(timing: dict[str, Any]) -> str:
-    """One line of a run's ``timing`` (the summary's JSON field), for ``sim`` and ``run``:
-    lockstep has no deadlines; real time names the misses, the longest run and the lateness."""
+    """One line of a run's ``timing`` (the summary's JSON field), for ``sim`` and ``run``."""
 
     def us(stats: dict[str, Any] | None) -> str:
         if stats is None:
@@ -478,27 +378,15 @@ def _stride(n: int) -> int:
     return max(1, -(-n // _PLOT_POINTS))
 
 
-def _turn_slices(progress: NDArray) -> tuple[slice, slice | None]:
-    """Ticks of the first full turn and of the last one (None if under two turns)."""
-    n = progress.size
-    end = progress[-1]
-    first_end = int(np.argmax(progress >= 2.0 * math.pi)) if end >= 2.0 * math.pi else n
-    if end < 4.0 * math.pi:  # the two turns would overlap
-        return slice(0, first_end), None
-    start_last = int(np.flatnonzero(progress <= end - 2.0 * math.pi)[-1]) + 1
-    return slice(0, first_end), slice(start_last, n)
-
-
 def draw_closed_loop(
     records: Mapping[str, ClosedLoopRecord] | Sequence[tuple[str, ClosedLoopRecord]],
     path: str | Path,
     *,
     tilt_tolerance_rad: float = TILT_TOLERANCE_RAD,
 ) -> None:
-    """Side-by-side summary of controllers: misalignment (deg, log) vs time, lateral force vs
-    time, |τ_xy| vs time, and the τ_x–τ_y loops of the first and the last turn. A record with
-    a supervisor stop ends in a cross, labelled with the stop's time and reason (a run
-    stopped at its first tick is that cross alone)."""
+    """Side-by-side summary of controllers: misalignment (deg, log), lateral force and |τ_xy|
+    vs time, and the τ_x–τ_y loops of the first and the last turn. A supervisor stop ends its
+    run in a cross, labelled with the stop's time and reason."""
     items = list(records.items()) if isinstance(records, Mapping) else list(records)
     if not items:
         raise ValueError("draw_closed_loop needs at least one record")
@@ -508,31 +396,18 @@ def draw_closed_loop(
         _draw_run(axes, name, rec, f"C{i % 10}")
     tolerance_deg = math.degrees(tilt_tolerance_rad)
     ax_mis.axhline(tolerance_deg, color="0.4", ls=":", lw=1.0)
+    where = {"xy": (0.99, tolerance_deg), "xycoords": ("axes fraction", "data")}
     ax_mis.annotate(
-        f"{tolerance_deg:g}° (converged)",
-        xy=(0.99, tolerance_deg),
-        xycoords=("axes fraction", "data"),
-        ha="right",
-        va="bottom",
-        fontsize=8,
-        color="0.4",
+        f"{tolerance_deg:g}° (converged)", **where, ha="right", va="bottom", fontsize=8, color="0.4"
     )
-    ax_mis.set_yscale("log")
-    ax_mis.set(title="true misalignment atan|n|", ylabel="misalignment (deg)")
+    ax_mis.set(title="true misalignment atan|n|", ylabel="misalignment (deg)", yscale="log")
     ax_force.set(title="lateral contact force", ylabel="|f_lateral| (N)")
     ax_tau.set(title="torque under the valve", ylabel="|τ_xy| (N·m)")
     for ax in (ax_mis, ax_force, ax_tau):
         ax.set_xlabel("time (s)")
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8, loc="best")
-    ax_loop.set(
-        title="τ_x–τ_y loops: first turn (faint) vs last turn (bold)",
-        xlabel="τ_x (N·m)",
-        ylabel="τ_y (N·m)",
-    )
-    ax_loop.axhline(0.0, color="0.8", lw=0.6, zorder=0)
-    ax_loop.axvline(0.0, color="0.8", lw=0.6, zorder=0)
-    ax_loop.set_aspect("equal", adjustable="datalim")
+    tau_plane(ax_loop, "τ_x–τ_y loops: first turn (faint) vs last turn (bold)")
     ax_loop.legend(fontsize=7, loc="best")
     fig.savefig(path, dpi=110)
 
@@ -545,7 +420,10 @@ def _draw_run(axes, name: str, rec: ClosedLoopRecord, color: str) -> None:
     ax_mis.plot(t, np.maximum(rec.misalignment_deg[::s], 1e-6), color=color, label=name)
     ax_force.plot(t, rec.lateral_force_N[::s], color=color, label=name)
     ax_tau.plot(t, rec.torque_xy_Nm[::s], color=color, lw=0.8, label=name)
-    first, last = _turn_slices(rec.valve_progress_rad())
+    progress = rec.valve_progress_rad()
+    first, last = _first_and_last(progress, 2.0 * math.pi) or (slice(0, rec.ticks), None)
+    if not progress[-1] >= 4.0 * math.pi:  # the first and the last turn would overlap
+        last = None
     tau = rec.tau_valve
     whole = "first turn" if last is not None else "whole run (< 2 turns)"
     for turn, style, label in (

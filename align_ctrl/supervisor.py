@@ -1,26 +1,13 @@
 """Safety supervisor: decides, every tick, whether the loop may go on or must stop smoothly.
 
-It sits between the controller and the arm. Each tick the loop hands it the measured state,
-the newest F/T reading (or None) and, when the controller ran, its tick result; it answers
-with ``None`` (go on) or the reason to stop. The loop then sends only
-:meth:`AlignmentPipeline.stop_step` references (Ruckig to zero velocity, never a jump) until
-the arm is at rest. Once tripped it stays tripped: the first reason is kept.
-
-Checks (thresholds in :class:`SupervisorSettings`, SI units):
-
-* sensor data stale (no valid sample for ``sensor_timeout_s``) or invalid (the device's status
-  word flags an error on ``invalid_samples_to_stop`` samples in a row), or saturated;
-* wrench above ``max_force_N`` / ``max_torque_Nm`` (norms in the sensor frame);
-* total tilt or shift beyond the allowed correction (plus a margin: the QP keeps them below
-  the limit, so reaching it means something else moved the arm);
-* estimator residual alarm (the model no longer explains the data) — only when the
-  controller uses the estimate (``estimate_in_use``: ``[controller] mode = "estimator"``); for
-  the baselines, which run the estimator alongside but never act on it, the first alarm is
-  kept in :attr:`Supervisor.notices` instead (it is worth knowing, not a reason to stop);
-* QP failure on ``qp_failures_to_stop`` ticks in a row (each failure already commands zero
-  velocity through Ruckig);
-* a position-limited joint within ``joint_limit_margin_rad`` of its limit;
-* non-finite joint readings.
+Each tick it gets the measured state, the newest F/T reading (or None) and the controller's
+tick result, and answers ``None`` (go on) or the reason to stop; the loop then sends only
+:meth:`AlignmentPipeline.stop_step` references until the arm is at rest. Once tripped it stays
+tripped (the first reason is kept). It stops on: stale, invalid or saturated sensor data; a
+wrench above its limits; total tilt or shift beyond the allowed correction (the QP keeps them
+below: reaching it means something else moved the arm); the estimator's alarm, when the
+controller uses the estimate (else the first alarm is a notice); repeated QP failures; a joint
+near its limit; non-finite joint readings. Thresholds: :class:`SupervisorSettings`, SI units.
 """
 
 from __future__ import annotations
@@ -56,16 +43,10 @@ class SupervisorSettings:
 class Supervisor:
     """Per-tick safety checks; ``reason`` holds why it tripped (None while all is well).
 
-    Args:
-        settings: Thresholds.
-        q_lower, q_upper: Joint position limits, rad (7,) (±inf for continuous joints).
-        describe_status: Optional ``status word → text`` of the sensor driver, for reasons.
-        estimate_in_use: The controller acts on the estimator's estimate (mode
-            ``estimator``). When False (the open-loop and admittance baselines) the
-            estimator's alarm never stops the run; it is noted in ``notices``.
-
-    ``notices``: ``(t, text)`` of what was seen and did not stop the run (the first estimator
-    alarm that did not stop it), in time order.
+    ``q_lower``, ``q_upper``: joint limits, rad (±inf: continuous); ``describe_status``: the
+    sensor driver's ``status word → text``; ``estimate_in_use``: the controller acts on the
+    estimate (else its alarm is only noted). ``notices``: ``(t, text)`` of what did not stop
+    the run.
     """
 
     def __init__(
@@ -79,7 +60,6 @@ class Supervisor:
     ) -> None:
         self.settings = settings
         self.estimate_in_use = bool(estimate_in_use)
-        # Whether an estimator alarm stops the run, and if not, why (for the notice).
         self.stops_on_estimator_alarm = settings.stop_on_estimator_alarm and self.estimate_in_use
         self._alarm_ignored_because = (
             "the controller does not use the estimate"
@@ -88,20 +68,18 @@ class Supervisor:
         )
         self.notices: list[tuple[float, str]] = []
         self._alarm_noted = False
-        self.q_lower = None if q_lower is None else np.asarray(q_lower, dtype=float)
-        self.q_upper = None if q_upper is None else np.asarray(q_upper, dtype=float)
         self._describe = describe_status or (lambda status: f"status 0x{status:08x}")
-        margin = self.settings.joint_limit_margin_rad
-        self._limited: list[tuple[int, float, float]] = []  # (joint index, low, high), rad
-        if self.q_lower is not None and self.q_upper is not None:
-            for i, (low, high) in enumerate(zip(self.q_lower, self.q_upper, strict=True)):
-                if math.isfinite(low) or math.isfinite(high):
-                    self._limited.append((i, float(low) + margin, float(high) - margin))
+        margin = settings.joint_limit_margin_rad
+        limits = [] if q_lower is None or q_upper is None else zip(q_lower, q_upper, strict=True)
+        self._limited = [  # (joint index, low, high), rad, of the position-limited joints
+            (i, float(low) + margin, float(high) - margin)
+            for i, (low, high) in enumerate(limits)
+            if math.isfinite(low) or math.isfinite(high)
+        ]
         self.reason: str | None = None
         self.tripped_at: float | None = None
         self._t_first: float | None = None
         self._t_last_valid: float | None = None
-        self._t_valid_seen = False  # a valid sample passed the checks
         self._invalid_run = 0
         self._qp_fail_run = 0
 
@@ -116,16 +94,14 @@ class Supervisor:
         return self.reason
 
     def trip_after_completion(self, t: float, reason: str) -> str:
-        """As :meth:`trip`, but a fault that cuts short the stop of a completed run (the
-        loop's watchdog) replaces ``"completed"``: that run did not end as one should."""
+        """As :meth:`trip`, but replacing ``"completed"`` (a fault cut its stop short)."""
         if self.reason == "completed":
             self.reason, self.tripped_at = reason, t
         return self.trip(t, reason)
 
     def _trip_wrench(self, t: float, reason: str) -> str:
-        """A wrench check's stop; on the first sample, before any motion was commanded, it is
-        a refusal to start, with the fix (the grasp, not the controller, is out of range)."""
-        if self._t_valid_seen or self._t_first is None or t > self._t_first:
+        """A wrench check's stop; on the first sample, a refusal to start, with the fix."""
+        if self._t_last_valid is not None or self._t_first is None or t > self._t_first:
             return self.trip(t, reason)
         return self.trip(
             t,
@@ -140,61 +116,52 @@ class Supervisor:
         """Before the controller runs: joint readings and sensor data."""
         if self.reason is not None:
             return self.reason
-        s, t = self.settings, state.t
+        s, t, q = self.settings, state.t, state.q
         if self._t_first is None:
             self._t_first = t
-        q = state.q
         if not math.isfinite(t) or not math.isfinite(float(q @ q)):
             return self.trip(t, "non-finite joint state from the arm")
-        if self._limited:
-            values = q.tolist()  # floats: 3 comparisons are cheaper than 3 array operations
-            for i, low, high in self._limited:
-                if not low <= values[i] <= high:
-                    margin = math.degrees(s.joint_limit_margin_rad)
-                    return self.trip(t, f"joint {i + 1} within {margin:.1f}° of its limit")
-        if reading is not None:
-            if reading.saturated and s.stop_on_saturation:
-                return self._trip_wrench(
-                    t, f"F/T sensor saturated ({self._describe(reading.status)})"
-                )
-            if not reading.valid:
-                self._invalid_run += 1
-                if self._invalid_run >= s.invalid_samples_to_stop:
-                    return self.trip(
-                        t,
-                        f"F/T sensor reports errors on {self._invalid_run} samples in a row "
-                        f"({self._describe(reading.status)})",
-                    )
-            else:
-                self._invalid_run = 0
-                fx, fy, fz, tx, ty, tz = reading.wrench_sensor.tolist()
-                force = math.sqrt(fx * fx + fy * fy + fz * fz)
-                torque = math.sqrt(tx * tx + ty * ty + tz * tz)
-                if not (math.isfinite(force) and math.isfinite(torque)):
-                    return self.trip(t, "F/T sample not finite")
-                if force > s.max_force_N:
-                    return self._trip_wrench(
-                        t, f"force {force:.1f} N above the limit {s.max_force_N} N"
-                    )
-                if torque > s.max_torque_Nm:
-                    return self._trip_wrench(
-                        t, f"torque {torque:.2f} N·m above the limit {s.max_torque_Nm} N·m"
-                    )
-                self._t_last_valid = t
-                self._t_valid_seen = True
+        values = q.tolist()  # floats: 3 comparisons are cheaper than 3 array operations
+        for i, low, high in self._limited:
+            if not low <= values[i] <= high:
+                margin = math.degrees(s.joint_limit_margin_rad)
+                return self.trip(t, f"joint {i + 1} within {margin:.1f}° of its limit")
+        if reading is not None and (reason := self._check_reading(t, reading)) is not None:
+            return reason
         if t - self._t_first >= s.startup_grace_s:
             last = self._t_first if self._t_last_valid is None else self._t_last_valid
             if t - last > s.sensor_timeout_s:
-                return self.trip(
-                    t,
-                    f"F/T data stale: no valid sample for {1e3 * (t - last):.0f} ms "
-                    f"(limit {1e3 * s.sensor_timeout_s:.0f} ms)",
-                )
+                stale, limit = 1e3 * (t - last), 1e3 * s.sensor_timeout_s
+                text = f"F/T data stale: no valid sample for {stale:.0f} ms (limit {limit:.0f} ms)"
+                return self.trip(t, text)
+        return None
+
+    def _check_reading(self, t: float, reading: WrenchReading) -> str | None:
+        s = self.settings
+        if reading.saturated and s.stop_on_saturation:
+            return self._trip_wrench(t, f"F/T sensor saturated ({self._describe(reading.status)})")
+        if not reading.valid:
+            self._invalid_run += 1
+            if self._invalid_run >= s.invalid_samples_to_stop:
+                n, status = self._invalid_run, self._describe(reading.status)
+                return self.trip(t, f"F/T sensor reports errors on {n} samples in a row ({status})")
+            return None
+        self._invalid_run = 0
+        fx, fy, fz, tx, ty, tz = reading.wrench_sensor.tolist()
+        force = math.sqrt(fx * fx + fy * fy + fz * fz)
+        torque = math.sqrt(tx * tx + ty * ty + tz * tz)
+        if not (math.isfinite(force) and math.isfinite(torque)):
+            return self.trip(t, "F/T sample not finite")
+        if force > s.max_force_N:
+            return self._trip_wrench(t, f"force {force:.1f} N above the limit {s.max_force_N} N")
+        if torque > s.max_torque_Nm:
+            limit = s.max_torque_Nm
+            return self._trip_wrench(t, f"torque {torque:.2f} N·m above the limit {limit} N·m")
+        self._t_last_valid = t
         return None
 
     def check_result(self, t: float, result) -> str | None:
-        """After the tick ran (its ``health``, :class:`align_ctrl.pipeline.TickHealth`): QP
-        health, estimator alarm, total correction."""
+        """After the tick ran (its :class:`align_ctrl.pipeline.TickHealth`)."""
         if self.reason is not None:
             return self.reason
         s, health = self.settings, result.health
@@ -203,31 +170,20 @@ class Supervisor:
         else:
             self._qp_fail_run += 1
             if self._qp_fail_run >= s.qp_failures_to_stop:
-                return self.trip(
-                    t, f"QP failed on {self._qp_fail_run} ticks in a row: {health.qp_status}"
-                )
+                n, status = self._qp_fail_run, health.qp_status
+                return self.trip(t, f"QP failed on {n} ticks in a row: {status}")
         if health.estimator_alarm:
             if self.stops_on_estimator_alarm:
                 return self.trip(t, f"estimator alarm: {health.alarm_reason}")
             if not self._alarm_noted:
                 self._alarm_noted = True
-                self.notices.append(
-                    (
-                        t,
-                        f"estimator alarm, not a stop ({self._alarm_ignored_because}):"
-                        f" {health.alarm_reason}",
-                    )
-                )
+                why = self._alarm_ignored_because
+                text = f"estimator alarm, not a stop ({why}): {health.alarm_reason}"
+                self.notices.append((t, text))
+        tilt, tilt_max = math.degrees(health.total_tilt_rad), math.degrees(s.max_total_tilt_rad)
         if health.total_tilt_rad > s.max_total_tilt_rad:
-            return self.trip(
-                t,
-                f"tilt {math.degrees(health.total_tilt_rad):.2f}° beyond the allowed "
-                f"{math.degrees(s.max_total_tilt_rad):.2f}°",
-            )
+            return self.trip(t, f"tilt {tilt:.2f}° beyond the allowed {tilt_max:.2f}°")
+        shift, shift_max = 1e3 * health.total_shift_m, 1e3 * s.max_total_shift_m
         if health.total_shift_m > s.max_total_shift_m:
-            return self.trip(
-                t,
-                f"shift {1e3 * health.total_shift_m:.1f} mm beyond the allowed "
-                f"{1e3 * s.max_total_shift_m:.1f} mm",
-            )
+            return self.trip(t, f"shift {shift:.1f} mm beyond the allowed {shift_max:.1f} mm")
         return None

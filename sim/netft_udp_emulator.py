@@ -1,47 +1,34 @@
 """An ATI Net F/T box on loopback, speaking the real RDT (UDP), TCP and HTTP protocols.
 
-The emulator takes SI wrench samples (N, N·m, sensor frame) from ``source`` — typically
-``SimWrenchSensor(plant).read`` — turns them into counts with its configured counts per unit
-and units, and serves them the way the device does:
+SI samples from ``source`` (N, N·m, sensor frame; e.g. ``SimWrenchSensor(plant).read``) become
+counts and are served as the device serves them:
 
-* **RDT** (UDP, ephemeral port by default): start real-time (0x0002) / buffered (0x0003) with
-  sample_count 0 (until the next command) or N, stop (0x0000), bias (0x0042: software tare at
-  the current load), reset latch (0x0041: clears status bit 16). Records go to the address and
-  port that sent the start (or to the extended request's address). rdt_sequence starts at 1
-  for every start and wraps at 2^32; ft_sequence counts internal samples, is never reset by a
-  request, and may start near 2^32 (``initial_ft_sequence``) so tests can cross its wrap.
-* **TCP READCALINFO** (ephemeral port): the 24-byte answer with 1-based unit codes.
-* **HTTP** ``GET /netftapi2.xml`` (only when ``http_port`` is not None): cfgcpf, cfgcpt,
-  scfgfu, scfgtu, plus a few informative tags.
+* **RDT** (UDP): start real-time (0x0002) / buffered (0x0003) for sample_count N (0: until
+  the next command), stop (0x0000), bias (0x0042: software tare), reset latch (0x0041: clears
+  status bit 16). Records go to the sender of the start (or the extended request's address).
+  rdt_sequence restarts at 1 per start and wraps at 2^32; ft_sequence counts internal samples,
+  is never reset by a request and may start near 2^32 (``initial_ft_sequence``).
+* **TCP READCALINFO**: the 24-byte answer with 1-based unit codes.
+* **HTTP** ``GET /netftapi2.xml`` (when ``http_port`` is not None): cfgcpf, cfgcpt, scfgfu,
+  scfgtu and a few informative tags.
 
-Two ways to run:
+Lockstep: :meth:`NetFTUDPEmulator.publish` once per plant tick handles waiting commands, pulls
+one sample and sends it (loopback UDP delivers before ``sendto`` returns on Linux).
+Free-running: :meth:`run_in_background` publishes from a thread at a fixed rate. In both, a
+listener thread answers commands as they arrive, since the driver's ``start()`` blocks until
+data flows: a start is answered at once with the current sample. ``publish()`` drains pending
+commands first under the same lock, so lockstep runs are deterministic.
 
-* **Lockstep** — call :meth:`NetFTUDPEmulator.publish` once per plant tick: it handles the
-  client commands already waiting, pulls one sample from ``source`` and sends it. Loopback UDP
-  delivers before ``sendto`` returns on Linux, so the driver's next ``read()`` sees it.
-* **Free-running** — :meth:`run_in_background` calls ``publish()`` from a thread at a fixed
-  rate (for timeouts, drain-to-newest under load...).
+Faults (:class:`sim.faults.FaultSpec`; per record, transport faults per datagram): loss,
+reorder (sent after the next one), duplicate, stale (the datagram ``stale_age`` back is re-sent
+instead; the current sequence number is lost), status_error, saturation (status bit 17, 30 on
+an Axia, + summary bit, counts at the limit), garbage (an extra datagram: random bytes of a
+length not a multiple of 36, or 36 bytes with an rdt_sequence half the number space away),
+silence (records produced, sequence numbers used, nothing sent). ``bus_error`` does not apply.
 
-In both modes a listener thread answers commands as they arrive, because the driver's
-``start()`` blocks until data flows: on a start the emulator immediately sends one record with
-the current sample (pulling a first one from ``source`` if it has none yet; in lockstep use the
-caller is then blocked in ``start()``, so that pull does not race the plant). ``publish()``
-also drains pending commands first, under the same lock, so a command sent just before it is
-always handled before the next sample: lockstep runs are deterministic.
-
-Faults (:class:`sim.faults.FaultSpec`, per record; transport faults per datagram): loss,
-reorder (held back and sent after the next one), duplicate, stale (the datagram sent
-``stale_age`` datagrams earlier is re-sent instead of the current one, whose sequence number
-is thereby lost), status_error (``status_error_word`` OR-ed in), saturation (status bit 17,
-or 30 on an Axia, + summary bit, counts at the range limit), garbage (an extra datagram:
-random bytes of a length that is not a multiple of 36, or 36 bytes whose rdt_sequence is half
-the number space away), silence (records are produced, and their sequence numbers used, but
-nothing is sent: a pulled cable). ``bus_error`` does not apply to UDP. ``injected`` counts
-what was done.
-
-Inferred protocol details are options: ``command_ends_stream`` (a bias or latch reset ends the
-stream, as the manual's "a new command supersedes the earlier ones" suggests, default True) and
-``buffer_size`` (records per buffered datagram, the device's ``comrdtbsiz``, 1..40).
+Inferred details are options: ``command_ends_stream`` (a bias or latch reset ends the stream:
+"a new command supersedes the earlier ones", default True) and ``buffer_size`` (records per
+buffered datagram, the device's ``comrdtbsiz``, 1..40).
 """
 
 from __future__ import annotations
@@ -58,27 +45,8 @@ from collections.abc import Callable, Sequence
 import numpy as np
 
 from align_ctrl.signals import WrenchReading
-from hw.netft_protocol import (
-    RDT_RECORD_SIZE,
-    SEQUENCE_MODULUS,
-    STREAM_COMMANDS,
-    CalInfo,
-    ProtocolError,
-    RDTCommand,
-    RDTRecord,
-    RDTRequest,
-    TCPCommand,
-    decode_rdt_request,
-    decode_tcp_command,
-    encode_calinfo_response,
-    encode_rdt_record,
-    force_unit_code,
-    force_unit_name,
-    force_unit_to_newton,
-    torque_unit_code,
-    torque_unit_name,
-    torque_unit_to_newton_metre,
-)
+from hw import netft_protocol as proto
+from hw.netft_protocol import RDT_RECORD_SIZE, SEQUENCE_MODULUS, RDTCommand, RDTRequest
 from sim.faults import FaultInjector, FaultSpec
 
 __all__ = ["NetFTUDPEmulator"]
@@ -86,24 +54,22 @@ __all__ = ["NetFTUDPEmulator"]
 _I32_MAX = (1 << 31) - 1
 # Status bits, from the manuals (docs/references.md), not from the driver's tables:
 _SUMMARY_BIT = 1 << 31
-_MONITOR_LATCHED_BIT = 1 << 16
-_WARNING_WORD = _SUMMARY_BIT | _MONITOR_LATCHED_BIT  # 0x80010000: only the latch
-# What an out-of-range load sets: bit 17 on a Net F/T; bit 30 "F/T out of range" on an
-# Ethernet Axia (its example word for it: 0xC0000000).
+_WARNING_WORD = _SUMMARY_BIT | 1 << 16  # 0x80010000: only the monitor latch
+# An out-of-range load sets bit 17 on a Net F/T, bit 30 "F/T out of range" on an Ethernet
+# Axia (its example word: 0xC0000000).
 _SATURATION_BITS = {"netft": 1 << 17, "axia": 1 << 30}
 _LISTEN_POLL_S = 0.02  # how quickly the listener thread notices close()
 _HISTORY = 4096  # datagrams kept for the stale fault (a larger stale_age never fires)
 
 
 class NetFTUDPEmulator:
-    """A Net F/T device on ``host`` (loopback by default); ports in ``rdt_port``,
-    ``tcp_port``, ``http_port`` (None when that server is off).
+    """A Net F/T device on ``host``; ports in ``rdt_port``, ``tcp_port``, ``http_port`` (None
+    when that server is off).
 
     ``counts_per_force`` / ``counts_per_torque``: counts per one ``force_unit`` /
-    ``torque_unit`` (integers, as READCALINFO carries them). ``range_si``: per-axis
-    saturation limits (N, N·m; default: only the 32-bit count range). ``device``: "netft"
-    (saturation sets status bit 17) or "axia" (an Ethernet Axia: bit 30, "F/T out of range").
-    ``clock``: emulator time (s) for the silence window, measured from construction."""
+    ``torque_unit`` (integers, as READCALINFO carries them). ``range_si``: per-axis saturation
+    limits (N, N·m; default: the 32-bit count range). ``device``: "netft" or "axia" (which
+    saturation bit). ``clock``: emulator time (s) for the silence window."""
 
     def __init__(
         self,
@@ -135,30 +101,34 @@ class NetFTUDPEmulator:
                 raise ValueError(f"{name} must be an integer in 1..2^32-1; got {value!r}")
         if device not in _SATURATION_BITS:
             raise ValueError(f"device must be one of {sorted(_SATURATION_BITS)}; got {device!r}")
-        self.device = device
-        self._saturation_bit = _SATURATION_BITS[device]
         if not 1 <= buffer_size <= 40:
             raise ValueError(f"buffer_size is 1..40 records per datagram; got {buffer_size}")
+        self.device = device
+        self._saturation_bit = _SATURATION_BITS[device]
         self.source = source
         self.faults = FaultInjector(faults)
         self.counts_per_force = counts_per_force
         self.counts_per_torque = counts_per_torque
-        self.force_unit = force_unit_name(force_unit)
-        self.torque_unit = torque_unit_name(torque_unit)
+        self.force_unit = proto.force_unit_name(force_unit)
+        self.torque_unit = proto.torque_unit_name(torque_unit)
         self.buffer_size = buffer_size
         self.command_ends_stream = command_ends_stream
         self.ft_sequence_step = ft_sequence_step
         self.clock = clock
-        f_scale = counts_per_force / force_unit_to_newton(force_unit)
-        t_scale = counts_per_torque / torque_unit_to_newton_metre(torque_unit)
+        f_scale = counts_per_force / proto.force_unit_to_newton(force_unit)
+        t_scale = counts_per_torque / proto.torque_unit_to_newton_metre(torque_unit)
         self._counts_per_si = np.array([f_scale] * 3 + [t_scale] * 3)  # counts per N, N·m
-        self._limit = self._count_limits(range_si)
+        self._limit = np.full(6, _I32_MAX, dtype=np.int64)
+        if range_si is not None:
+            r = np.asarray(range_si, dtype=float)
+            if r.shape != (6,) or not np.all(r > 0):
+                raise ValueError(f"range_si must be 6 positive limits (N, N·m); got {range_si!r}")
+            self._limit = np.minimum(np.rint(r * self._counts_per_si), _I32_MAX).astype(np.int64)
 
         self.injected: Counter[str] = Counter()
         self.commands: list[RDTRequest] = []  # every request handled, in order
         self.records_sent = 0
         self.datagrams_sent = 0
-        self.bad_requests = 0
 
         self._lock = threading.RLock()
         self._t0 = clock()
@@ -190,21 +160,11 @@ class NetFTUDPEmulator:
         self.http_port = self._serve(_XMLHandler, _HTTPServer, http_port)
         self._spawn(self._listen, "netft-emulator-commands")
 
-    # -- configuration helpers -----------------------------------------------------------------
-
-    def _count_limits(self, range_si: Sequence[float] | None) -> np.ndarray:
-        if range_si is None:
-            return np.full(6, _I32_MAX, dtype=np.int64)
-        r = np.asarray(range_si, dtype=float)
-        if r.shape != (6,) or not np.all(r > 0):
-            raise ValueError(f"range_si must be 6 positive limits (N, N·m); got {range_si!r}")
-        return np.minimum(np.rint(r * self._counts_per_si), _I32_MAX).astype(np.int64)
-
-    def calinfo(self) -> CalInfo:
+    def calinfo(self) -> proto.CalInfo:
         """What READCALINFO answers."""
-        return CalInfo(
-            force_unit_code(self.force_unit),
-            torque_unit_code(self.torque_unit),
+        return proto.CalInfo(
+            proto.force_unit_code(self.force_unit),
+            proto.torque_unit_code(self.torque_unit),
             self.counts_per_force,
             self.counts_per_torque,
         )
@@ -212,7 +172,7 @@ class NetFTUDPEmulator:
     def netftapi2_xml(self) -> str:
         """What ``GET /netftapi2.xml`` answers (the tags drivers read, not the full page)."""
         with self._lock:
-            status = self._status_base()
+            status = _WARNING_WORD if self._latched else 0
         return (
             '<?xml version="1.0" encoding="utf-8"?>\n<netft>\n'
             "<prodname>Net F/T emulator</prodname>\n"
@@ -319,15 +279,11 @@ class NetFTUDPEmulator:
     # -- the device ----------------------------------------------------------------------------
 
     def publish(self) -> int:
-        """Lockstep step: handle pending commands, take one sample, send it if streaming.
-
-        If ``source`` has nothing new the device re-samples the same load (a real sensor
-        keeps sampling). Returns the number of records produced (0 or 1)."""
+        """Lockstep step: handle pending commands, take one sample (the same load again if
+        ``source`` has nothing new), send it if streaming. Returns the records produced."""
         with self._lock:
             self._poll_commands()
-            if not self._sample():
-                return 0
-            return self._produce()
+            return self._produce() if self._sample() else 0
 
     def _sample(self) -> bool:
         reading = self.source()
@@ -344,15 +300,12 @@ class NetFTUDPEmulator:
         while True:
             try:
                 data, addr = self._rdt_sock.recvfrom(64)
-            except (BlockingIOError, InterruptedError):
+            except OSError:  # nothing waiting (BlockingIOError), or closed
                 return
-            except OSError:
-                return  # closed
             try:
-                request = decode_rdt_request(data)
-            except ProtocolError:
-                self.bad_requests += 1  # a real box ignores what it cannot parse
-                continue
+                request = proto.decode_rdt_request(data)
+            except proto.ProtocolError:
+                continue  # a real box ignores what it cannot parse
             if self._to_lose > 0:
                 self._to_lose -= 1
                 self.injected["command_lost"] += 1
@@ -362,7 +315,7 @@ class NetFTUDPEmulator:
     def _handle(self, request: RDTRequest, addr: tuple[str, int]) -> None:
         self.commands.append(request)
         command = request.command
-        if command in STREAM_COMMANDS:
+        if command in proto.STREAM_COMMANDS:
             self._begin(request, addr)
             return
         if command == RDTCommand.STOP:
@@ -398,9 +351,6 @@ class NetFTUDPEmulator:
         self._client = None
         self._held = None
 
-    def _status_base(self) -> int:
-        return _WARNING_WORD if self._latched else 0
-
     def _produce(self) -> int:
         """One record from the current load (with per-record faults) into the outgoing batch."""
         if self._mode is None:
@@ -417,23 +367,28 @@ class NetFTUDPEmulator:
 
     def _record(self) -> bytes:
         raw, limit = self._raw, self._limit
-        status = self._status_base()
-        # Out of range: beyond the configured range, or the transducer says so (the source's
-        # saturated flag, e.g. the simulated sensor beyond its calibrated range).
+        status = _WARNING_WORD if self._latched else 0
+        # Out of range: beyond the configured range, or the transducer (the source) says so.
         saturated = bool(np.any(np.abs(raw) > limit)) or self._transducer_saturated
         counts = np.clip(raw, -limit, limit)
-        if self.faults.happens("saturation"):
-            self.injected["saturation"] += 1
+        if self._inject("saturation"):
             counts = np.where(raw < 0, -limit, limit)
             saturated = True
         if saturated:
             status |= _SUMMARY_BIT | self._saturation_bit
-        if self.faults.happens("status_error"):
-            self.injected["status_error"] += 1
+        if self._inject("status_error"):
             status |= self.faults.spec.status_error_word
         counts = np.clip(counts - self._bias, -_I32_MAX - 1, _I32_MAX)
         self._rdt = (self._rdt + 1) % SEQUENCE_MODULUS
-        return encode_rdt_record(RDTRecord(self._rdt, self._ft, status, tuple(counts.tolist())))
+        record = proto.RDTRecord(self._rdt, self._ft, status, tuple(counts.tolist()))
+        return proto.encode_rdt_record(record)
+
+    def _inject(self, name: str) -> bool:
+        """Whether fault ``name`` happens now (counted in ``injected`` when it does)."""
+        happens = self.faults.happens(name)
+        if happens:
+            self.injected[name] += 1
+        return happens
 
     def _flush(self) -> None:
         if self._batch:
@@ -442,29 +397,24 @@ class NetFTUDPEmulator:
 
     def _transmit(self, payload: bytes) -> None:
         """Send one datagram through the transport faults."""
-        faults, injected = self.faults, self.injected
-        if faults.silent(self.clock() - self._t0):
-            injected["silence"] += 1
+        if self.faults.silent(self.clock() - self._t0):
+            self.injected["silence"] += 1
             return
-        if faults.happens("garbage"):
-            injected["garbage"] += 1
+        if self._inject("garbage"):
             self._send(self._garbage())
-        if faults.happens("loss"):
-            injected["loss"] += 1
+        if self._inject("loss"):
             return
-        age = faults.spec.stale_age
-        if faults.happens("stale") and len(self._history) >= age:
-            injected["stale"] += 1
+        age = self.faults.spec.stale_age
+        if self.faults.happens("stale") and len(self._history) >= age:
+            self.injected["stale"] += 1
             self._send(self._history[-age])
             return
-        if self._held is None and faults.happens("reorder"):
-            injected["reorder"] += 1
+        if self._held is None and self._inject("reorder"):
             self._held = payload
             return
         self._send(payload)
         self._history.append(payload)
-        if faults.happens("duplicate"):
-            injected["duplicate"] += 1
+        if self._inject("duplicate"):
             self._send(payload)
         if self._held is not None:
             self._send(self._held)
@@ -507,7 +457,6 @@ class _CalInfoHandler(socketserver.BaseRequestHandler):
     """TCP port: answers READCALINFO; other 20-byte commands are read and ignored."""
 
     def handle(self) -> None:
-        emulator: NetFTUDPEmulator = self.server.emulator
         self.request.settimeout(1.0)
         while True:
             data = b""
@@ -519,8 +468,9 @@ class _CalInfoHandler(socketserver.BaseRequestHandler):
                     data += chunk
             except OSError:
                 return
-            if decode_tcp_command(data) == TCPCommand.READCALINFO:
-                self.request.sendall(encode_calinfo_response(emulator.calinfo()))
+            if proto.decode_tcp_command(data) == proto.TCPCommand.READCALINFO:
+                calinfo = self.server.emulator.calinfo()
+                self.request.sendall(proto.encode_calinfo_response(calinfo))
 
 
 class _XMLHandler(http.server.BaseHTTPRequestHandler):

@@ -1,54 +1,38 @@
 """A Net F/T box on a python-can bus: answers the CAN protocol of :mod:`hw.netft_can`.
 
-The emulator listens on its own bus object (e.g. ``can.Bus(interface="virtual",
-channel=<unique name>)``; every virtual bus on that channel in this process sees its frames)
-for one-byte commands on ``base_id`` and answers them the way the box does:
+The emulator listens on its own bus object (e.g. ``can.Bus(interface="virtual", channel=...)``)
+for one-byte commands on ``base_id`` and answers as the box does:
 
 * REQUEST SHORT (0x02): frames ``base+5`` (Fx, Tx, Fy, Ty) and ``base+6`` (Fz, Tz, status,
   sample number), 16-bit little-endian, standard 11-bit IDs, DLC 8;
-* REQUEST LONG (``long_opcode``, [I] default 0x01): four frames on ``base + long_reply_offsets``
-  with (Fx, Tx), (Fy, Ty), (Fz, Tz) as i32 and (status, sample) as u32, little-endian;
-* BIAS (0x04): a software tare: the newest sample becomes the zero;
-* CLEAR LATCH (``clear_latch_opcode``, [U] default 0x08): clears the monitor-latch bit of the
-  persistent status word :attr:`NetFTCANEmulator.status`.
+* REQUEST LONG (``long_opcode``, [I] 0x01): four frames on ``base + long_reply_offsets`` with
+  (Fx, Tx), (Fy, Ty), (Fz, Tz) as i32 and (status, sample) as u32, little-endian;
+* BIAS (0x04): a software tare at the newest sample;
+* CLEAR LATCH (``clear_latch_opcode``, [U] 0x08): clears the monitor-latch bit of
+  :attr:`NetFTCANEmulator.status`.
 
-The frames are packed here with :mod:`struct` on purpose, independently of the driver's
-decoder, so the tests compare two implementations of the byte layout.
+The frames are packed here with :mod:`struct`, independently of the driver's decoder, so the
+tests compare two implementations of the byte layout. Each non-None sample of ``source()``
+advances the sample number (16 bits on the wire in short mode, 32 in long); counts are
+``counts_per_force`` / ``counts_per_torque`` per N and N·m (short values also divided by
+``short_scale_factors``); a value that does not fit its field is clamped and flagged saturated
+(status bits 31 and 17), never wrapped.
 
-Samples come from ``source()`` (the newest SI sample since the last call, or None, e.g.
-``SimWrenchSensor(plant).read``): each non-None sample advances the sample number (16 bits on
-the wire in short mode, 32 in long) and is converted to counts with ``counts_per_force`` /
-``counts_per_torque`` (counts per N and per N·m; short values also divided by
-``short_scale_factors``). A value that does not fit its field is clamped to the field's limit
-and flagged as saturated (status bits 31 and 17), never wrapped.
+Lockstep: :meth:`NetFTCANEmulator.service` pulls the newest sample and answers every waiting
+request. Threaded: :meth:`~NetFTCANEmulator.start` / :meth:`~NetFTCANEmulator.stop` answer each
+request as it arrives. Since the driver's ``start()`` blocks until one request is answered, a
+*start-up responder* thread (``startup_responder=True``) answers until it has sent one
+complete reply set, and stops at the first ``service()`` / ``start()`` / ``close()``. Its
+answers are exempt from the random faults (not from silence), so a seeded run is reproducible.
 
-Two ways to run:
-
-* lockstep: :meth:`NetFTCANEmulator.service` pulls the newest sample and answers every request
-  waiting on the bus, now (deterministic; a closed-loop test calls it once per plant tick);
-* threaded: :meth:`NetFTCANEmulator.start` / :meth:`NetFTCANEmulator.stop` run a thread that
-  answers each request as it arrives, pulling the source first (free-running tests).
-
-The driver's ``start()`` blocks until one request is answered, before any ``service()`` call
-can happen. So that lockstep use needs no thread juggling, a *start-up responder* thread
-(``startup_responder=True``, the default) answers commands from construction until it has
-sent one complete reply set, and is stopped by the first ``service()`` / ``start()`` /
-``close()`` in any case. The driver's start-up check sends nothing after its answer, so the
-hand-over to lockstep is deterministic. Its answers are exempt from the random faults (not from
-silence): the fault draws then begin with the first lockstep request whatever the start-up
-timing, and a seeded run is reproducible.
-
-Faults (:class:`sim.faults.FaultSpec`, drawn per request answered): ``loss`` (no answer, or one
-frame of the set missing; see ``loss_mode``), ``reorder`` (the set is held back and sent, frame
-order reversed, after the next set), ``duplicate`` (the set is sent twice), ``stale`` (the
-sample ``stale_age`` samples back is sent with its old number), ``status_error`` (``status |=
-status_error_word``), ``saturation`` (bits 31 and 17 set, counts at the field limit),
-``garbage`` (1–2 frames of random bytes with a wrong DLC on the reply IDs instead of the set;
-a DLC-8 frame of random bytes would be indistinguishable from data, and CAN's CRC makes it
-unlikely on a real bus), ``bus_error`` (an error frame instead of the set), ``silence_*`` (every
-command ignored in that window of emulator time: by default the time of the newest sample,
-i.e. plant time when fed by the plant). :attr:`NetFTCANEmulator.injected` counts
-what was injected, so tests can compare it with the driver's counters.
+Faults (:class:`sim.faults.FaultSpec`, per request answered): ``loss`` (no answer, or one
+frame missing: ``loss_mode``), ``reorder`` (the set sent, reversed, after the next set),
+``duplicate``, ``stale`` (the sample ``stale_age`` back, with its old number),
+``status_error``, ``saturation`` (bits 31 and 17, counts at the limit), ``garbage`` (1-2
+frames of random bytes with a wrong DLC on the reply IDs: a DLC-8 frame would pass for data,
+and CAN's CRC makes it unlikely), ``bus_error`` (an error frame instead), ``silence_*`` (every
+command ignored in that window of emulator time: by default the newest sample's time).
+:attr:`~NetFTCANEmulator.injected` counts what was injected.
 """
 
 from __future__ import annotations
@@ -68,9 +52,8 @@ from sim.faults import FaultInjector, FaultSpec
 __all__ = ["NetFTCANEmulator"]
 
 # The box's CAN protocol as the Net F/T manual (section 15; docs/references.md) gives it, written
-# here and not imported from the driver (hw/netft_can.py): the tests compare two readings of the
-# manual, so a wrong guess on either side shows. [V] read in the manual, [I] inferred (Table 15.1
-# was not retrieved), [U] a guess.
+# here and not imported from the driver (hw/netft_can.py), so a wrong guess on either side shows.
+# [V] read in the manual, [I] inferred (Table 15.1 was not retrieved), [U] a guess.
 OPCODE_REQUEST_SHORT = 0x02  # [V] Table 15.2: one byte to ID base
 OPCODE_BIAS = 0x04  # [V] zeros F/T at the current load
 OPCODE_REQUEST_LONG = 0x01  # [I]
@@ -90,25 +73,16 @@ _LOSS_MODES = ("either", "set", "frame")
 
 
 class NetFTCANEmulator:
-    """Emulated Net F/T CAN interface on ``bus`` (see the module docstring).
+    """Emulated Net F/T CAN interface on ``bus`` (the emulator's own bus object).
 
-    Args:
-        bus: the emulator's own python-can bus (not shared with the driver's bus object).
-        source: newest SI sample (N, N·m, sensor frame) since the last call, or None.
-        base_id: 11-bit base address (the DIP switches).
-        counts_per_force, counts_per_torque: counts per N and per N·m (32-bit values).
-        short_scale_factors: the 16-bit values are 32-bit counts / these (Fx..Tz order).
-            Default 1, as the driver's, so that equal options on both sides agree; with
-            1e6 counts/N that leaves the 16-bit values only ±32.8 mN: pass real factors.
-        status_is_upper_half: which half of the 32-bit status a short reply carries.
-        long_opcode, long_reply_offsets, clear_latch_opcode, bias_opcode: as the driver.
-        faults: what to inject (default none); ``loss_mode`` picks what a loss is: the whole
-            set (``"set"``), one frame of it (``"frame"``) or either at random (``"either"``).
-        initial_sample_number: sample number before the first sample (to test the wrap).
-        clock: emulator time in s for the silence window (default: ``t`` of the newest sample
-            from ``source``, 0 before the first one).
-        startup_responder: answer from a thread until the first complete answer (see the
-            module docstring); False for tests that drive every frame by hand.
+    ``source``: newest SI sample (N, N·m, sensor frame) since the last call, or None.
+    ``base_id``: the 11-bit base address (DIP switches). ``short_scale_factors``: 16-bit values
+    are 32-bit counts / these (Fx..Tz); default 1, as the driver's, which leaves only ±32.8 mN
+    at 1e6 counts/N: pass real factors. ``status_is_upper_half``: which half of the status a
+    short reply carries. ``loss_mode``: a loss drops the whole set (``"set"``), one frame
+    (``"frame"``) or either at random. ``initial_sample_number``: to test the wrap. ``clock``:
+    emulator time (s) for the silence window (default: ``t`` of the newest sample).
+    ``startup_responder``: False for tests that drive every frame by hand.
     """
 
     def __init__(
@@ -157,10 +131,8 @@ class NetFTCANEmulator:
         self._newest_t = 0.0
         self._clock = clock if clock is not None else (lambda: self._newest_t)
 
-        #: Persistent 32-bit status word (faults add bits per reply on top of it).
-        self.status = 0
-        #: Tare subtracted from every sample (N, N·m), set by BIAS.
-        self.bias_si = np.zeros(6)
+        self.status = 0  # persistent 32-bit status word (faults add bits per reply)
+        self.bias_si = np.zeros(6)  # tare subtracted from every sample (N, N·m), set by BIAS
         self.sample_number = initial_sample_number
         self._newest: NDArray[np.float64] = np.zeros(6)
         self._newest_saturated = False  # the source's flag: the transducer beyond its range
@@ -168,10 +140,7 @@ class NetFTCANEmulator:
             [(self.sample_number, self._newest)], maxlen=self.injector.spec.stale_age + 1
         )
         self._held: list[can.Message] | None = None
-        #: What was done: requests, sets sent, biases, latch clears, ignored frames...
-        self.counts: Counter[str] = Counter()
-        #: What was injected: loss_set, loss_frame, reorder, duplicate, stale, status_error,
-        #: saturation, garbage, garbage_frames, bus_error, silenced.
+        self.counts: Counter[str] = Counter()  # requests, sets, bias, clear_latch, ignored...
         self.injected: Counter[str] = Counter()
         self._lock = threading.Lock()
         self._thread: threading.Thread | None = None
@@ -179,8 +148,6 @@ class NetFTCANEmulator:
         self._startup = False
         if startup_responder:
             self._spawn(startup=True)
-
-    # -- running ----------------------------------------------------------------------------------
 
     def set_faults(self, faults: FaultSpec | None) -> None:
         """Replace the fault spec (e.g. none, to let a test settle); reseeds the draws."""
@@ -190,8 +157,7 @@ class NetFTCANEmulator:
             self._history = deque(self._history, maxlen=stale_age + 1)
 
     def service(self) -> int:
-        """Lockstep: pull the newest sample, then answer every command waiting on the bus.
-        Returns the number of frames read. Not allowed while the threaded mode runs."""
+        """Lockstep: pull the newest sample, answer every waiting command; the frames read."""
         if self.running and not self._startup:
             raise RuntimeError("service() is for lockstep use; stop() the emulator thread first")
         self.stop()  # the start-up responder, if still waiting
@@ -223,7 +189,7 @@ class NetFTCANEmulator:
         self._thread.start()
 
     def stop(self) -> None:
-        """Stop the thread (frames not yet read stay queued for :meth:`service`)."""
+        """Stop the thread (unread frames stay queued for :meth:`service`)."""
         self._stop.set()
         if self._thread is not None:
             self._thread.join(timeout=2.0)
@@ -242,8 +208,7 @@ class NetFTCANEmulator:
     def _run(self, startup: bool) -> None:
         while not self._stop.is_set():
             try:
-                # A short wait so stop() is noticed quickly; frames wake it at once.
-                msg = self.bus.recv(timeout=0.005)
+                msg = self.bus.recv(timeout=0.005)  # stop() is noticed quickly
             except can.CanError:
                 return  # bus shut down under us
             if msg is None:
@@ -253,8 +218,6 @@ class NetFTCANEmulator:
                 answered = self._handle(msg, faults=not startup)
             if startup and answered:
                 return  # the driver's start-up check is done: lockstep from here on
-
-    # -- device behaviour -------------------------------------------------------------------------
 
     def _pull(self) -> None:
         reading = self.source()
@@ -302,21 +265,18 @@ class NetFTCANEmulator:
         """Send the reply set (with faults drawn from ``inj``); True if it went out whole."""
         self.counts["requests"] += 1
         ids = self.short_ids if mode == "short" else self.long_ids
-        if inj.happens("bus_error"):
-            self.injected["bus_error"] += 1
+        if self._inject(inj, "bus_error"):
             self._send([can.Message(is_error_frame=True, is_extended_id=False)])
             return False
-        if inj.happens("garbage"):
-            self.injected["garbage"] += 1
-            frames = []
-            for _ in range(inj.randint(1, 3)):
-                frames.append(
-                    can.Message(
-                        arbitration_id=ids[inj.randint(0, len(ids))],
-                        is_extended_id=False,
-                        data=inj.random_bytes(inj.randint(0, 8)),  # DLC 0..7: never 8
-                    )
+        if self._inject(inj, "garbage"):
+            frames = [
+                can.Message(
+                    arbitration_id=ids[inj.randint(0, len(ids))],
+                    is_extended_id=False,
+                    data=inj.random_bytes(inj.randint(0, 8)),  # DLC 0..7: never 8
                 )
+                for _ in range(inj.randint(1, 3))
+            ]
             self.injected["garbage_frames"] += len(frames)
             self._send(frames)
             return False
@@ -325,13 +285,9 @@ class NetFTCANEmulator:
             self.injected["stale"] += 1
             number, wrench = self._history[-1 - inj.spec.stale_age]
         status = self.status
-        if inj.happens("status_error"):
-            self.injected["status_error"] += 1
+        if self._inject(inj, "status_error"):
             status |= inj.spec.status_error_word
-        saturate = inj.happens("saturation")
-        if saturate:
-            self.injected["saturation"] += 1
-        saturate = saturate or self._newest_saturated
+        saturate = self._inject(inj, "saturation") or self._newest_saturated
         frames = self._frames(mode, ids, wrench - self.bias_si, status, number, saturate)
         whole = True
         if inj.happens("loss"):
@@ -345,8 +301,7 @@ class NetFTCANEmulator:
                 self.injected["loss_frame"] += 1
                 del frames[inj.randint(0, len(frames))]
             whole = False
-        if frames and inj.happens("duplicate"):
-            self.injected["duplicate"] += 1
+        if frames and self._inject(inj, "duplicate"):
             frames = frames + frames
         if frames and inj.happens("reorder") and self._held is None:
             self.injected["reorder"] += 1
@@ -359,14 +314,15 @@ class NetFTCANEmulator:
         self._send(frames)
         return whole and bool(frames)
 
+    def _inject(self, inj: FaultInjector, name: str) -> bool:
+        """Whether fault ``name`` happens now (counted in ``injected`` when it does)."""
+        happens = inj.happens(name)
+        if happens:
+            self.injected[name] += 1
+        return happens
+
     def _frames(
-        self,
-        mode: str,
-        ids: tuple[int, ...],
-        wrench: NDArray[np.float64],
-        status: int,
-        number: int,
-        saturate: bool,
+        self, mode: str, ids: tuple[int, ...], wrench: NDArray, status: int, number: int, saturate
     ) -> list[can.Message]:
         """The reply set for SI ``wrench`` (Fx..Tz), 32-bit ``status`` and sample ``number``."""
         low, high = _I16 if mode == "short" else _I32

@@ -1,28 +1,21 @@
 """Spring-model plant: a compliant Gen3 grasping a valve, behind the ``hw`` interfaces.
 
-Physics (quasi-static, solved every tick):
+Quasi-static physics, solved every tick (paper Sec. II, III-A):
 
-* **Arm.** The *true* kinematics are the nominal Gen3 plus the true calibration offsets
-  (default: the paper's Table II); the controller's model is close but not the same. Each
-  joint is a torsional spring of stiffness K_j about the commanded position (the Gen3's
-  low-compliance mode, K = 0.5 N·m/deg, paper Sec. III-A), so the joints settle where
-  ``K_j (q − q_cmd) = −∂E/∂q``.
-* **Contact.** The two finger pads, at ±r_G along the tool's x axis from the tool centre, are
-  joined to the valve contacts at ±r_V (angle α in the valve plane) by springs k (paper
-  Sec. II): ``E = ½ k Σ |c_G± − c_V±|²``.
-* **Valve.** Turns on its bearing about z_V; quasi-static with optional Coulomb friction
-  (up to ``coulomb_Nm`` of the spring torque about the axis is held by the bearing) and
-  viscous friction (implicit, ``viscous_Nms``).
-* **Sensor.** Under the valve, in the valve frame: the paper's reaction wrench
-  (``f± = k (c_V± − c_G±)``, moments about the valve centre), times a per-axis gain error,
-  plus bias and white noise, quantised to the counts of the Mini40 SI-20-1, delayed by the
-  latency.
+* **Arm.** True kinematics = nominal Gen3 + the true calibration offsets; each joint a
+  torsional spring K_j (K = 0.5 N·m/deg, low-compliance mode) about its command, so the
+  joints settle where ``K_j (q − q_cmd) = −∂E/∂q``.
+* **Contact.** Finger pads at ±r_G along x_tool joined to valve contacts at ±r_V (angle α)
+  by springs k: ``E = ½ k Σ |c_G± − c_V±|²``.
+* **Valve.** Turns about z_V with optional Coulomb (``coulomb_Nm``) and viscous
+  (``viscous_Nms``, implicit) bearing friction.
+* **Sensor.** Under the valve: ``f± = k (c_V± − c_G±)``, moments about the valve centre, with
+  gain error, bias, white noise, the Mini40 SI-20-1's counts and latency.
 
-Unknowns q (7) and α are found together by Gauss–Newton, warm-started from the previous tick
-(one iteration per tick tracks the equilibrium to far below the sensor resolution because
-the commanded motion per tick is tiny; a test checks it against a fully converged solve).
-The controller sees only ``read()`` of the arm and the
-sensor; the truth is available to the evaluation through :meth:`SpringPlant.truth`.
+q (7) and α are found by Gauss–Newton warm-started from the previous tick (one iteration per
+tick tracks the equilibrium far below the sensor resolution; a test checks it against a fully
+converged solve). The controller sees only the drivers; :meth:`SpringPlant.truth` is for
+evaluation.
 """
 
 from __future__ import annotations
@@ -59,14 +52,9 @@ _NOISE_BLOCK = 1024  # sensor samples of noise drawn at once
 
 @dataclass(frozen=True)
 class SensorSettings:
-    """F/T sensor model (N and N·m); built from ``[world.sensor]`` (no defaults here).
-
-    ``R_valve_sensor`` is the sensor frame in the valve frame (the mounting); samples are in
-    sensor axes: ``wrench_sensor = sign · R_valve_sensorᵀ · wrench_valve`` per force/torque
-    triple, ``wrench_valve`` in the paper's sign (on the gripper) and ``sign`` how the sensor
-    signs what it reports (:func:`align_ctrl.sensing.reading_sign` of ``[world.sensor]
-    reports`` and ``flipped``).
-    """
+    """F/T sensor model (N, N·m) of ``[world.sensor]``. Samples are in sensor axes:
+    ``sign · R_valve_sensorᵀ · wrench_valve`` per triple (``R_valve_sensor``: the mounting;
+    ``sign``: :func:`align_ctrl.sensing.reading_sign`)."""
 
     force_noise_N: float
     torque_noise_Nm: float
@@ -82,9 +70,8 @@ class SensorSettings:
 
 @dataclass(frozen=True)
 class PlantSettings:
-    """Everything the plant needs; SI units; built from ``[world]`` (no defaults here).
-    ``misalignment`` is (n1, n2) of the valve seen from the gripper at the start pose;
-    ``offset_m`` the gripper centre in the valve frame; ``dt`` the control period."""
+    """What the plant needs, SI, from ``[world]``: ``misalignment`` (n1, n2) and ``offset_m``
+    (gripper centre in {V}) at the start pose; ``dt`` the control period."""
 
     dt: float
     q_start: tuple[float, ...]
@@ -125,8 +112,8 @@ def truth_at(
     alpha_rad: float,
     q: NDArray,
 ) -> PlantTruth:
-    """The truth of a world state (every world's): n is the valve axis seen from the tool
-    frame, z_valve = R_base_valveᵀ z_tool, n = (z_x, z_y) / z_z; p_G the tool origin in {V}."""
+    """The truth of a world state: n = (z_x, z_y) / z_z of z_tool in {V}; offset the tool
+    origin in {V}."""
     z_valve = R_base_valve.T @ R_base_tool[:, 2]
     n = z_valve[:2] / z_valve[2]
     force, tau = wrench_valve
@@ -148,9 +135,8 @@ def place_valve(
     misalignment: tuple[float, float],
     offset_m: ArrayLike,
 ) -> tuple[NDArray, NDArray]:
-    """``(R_base_valve, p_base_valve)`` such that at ``q_start`` on ``robot`` (the true arm)
-    the gripper sees the valve axis at ``misalignment`` (n1, n2) and its centre at
-    ``offset_m`` in {V}, with θ0 = 0: R_base_valve = R_base_tool · R_valve_gripperᵀ."""
+    """``(R_base_valve, p_base_valve)`` that give, at ``q_start`` on the true arm, the
+    gripper's ``misalignment`` (n1, n2) and ``offset_m`` in {V} with θ0 = 0."""
     pose = robot.tool_pose(np.asarray(q_start, dtype=float))
     R_base_valve = pose.rotation @ gripper_frame(*misalignment).T
     p_base_valve = pose.translation - R_base_valve @ np.asarray(offset_m, dtype=float)
@@ -158,8 +144,7 @@ def place_valve(
 
 
 def _cross(a: NDArray, b: NDArray) -> NDArray:
-    """3-vector cross product in floats (np.cross costs ~10 µs of axis handling per call,
-    indexing NumPy scalars ~1 µs more than this)."""
+    """3-vector cross product in floats (np.cross's axis handling costs more here)."""
     (a0, a1, a2), (b0, b1, b2) = a.tolist(), b.tolist()
     return np.array((a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0))
 
@@ -169,10 +154,8 @@ def _skew(v: NDArray) -> NDArray:
 
 
 class SensorModel:
-    """The F/T sensor of :class:`SensorSettings` fed with the true contact wrench (valve frame):
-    counts = round((sign · gain · wrench_sensor + bias + noise) / resolution), delayed by the
-    latency, saturated beyond the range. Shared by every world (the spring plant, the MuJoCo
-    world), so the same settings give the same sensor whatever the physics."""
+    """The F/T sensor of :class:`SensorSettings` (every world's): counts = round((sign · gain ·
+    wrench_sensor + bias + noise) / resolution), delayed, saturated beyond the range."""
 
     def __init__(self, sensor: SensorSettings, dt: float, rng: np.random.Generator) -> None:
         self._rng = rng
@@ -196,12 +179,10 @@ class SensorModel:
         self._pending: deque[tuple[float, NDArray]] = deque(maxlen=latency_ticks + 1)
 
     def emit(self, t: float, force_valve: NDArray, tau_valve: NDArray) -> None:
-        """Take the sample of time ``t`` from the true wrench (N, N·m about the valve centre,
-        valve frame, the paper's sign)."""
+        """Sample at ``t`` the true wrench (N, N·m about the valve centre, {V}, paper sign)."""
         force, tau = force_valve, tau_valve
         if self._noise_row == _NOISE_BLOCK:
-            # Noise for the next ticks in one draw (the same stream as one draw per tick),
-            # with the bias, in counts.
+            # Noise (and bias) in counts for the next ticks in one draw: the same stream.
             draw = self._rng.standard_normal((_NOISE_BLOCK, 6))
             self._offset_counts = (draw * self._noise + self._bias) / self._resolution
             self._noise_row = 0
@@ -216,9 +197,8 @@ class SensorModel:
         self._pending.append((t, counts * self._resolution))
 
     def sample(self, sequence: int) -> WrenchReading:
-        """The oldest kept sample (it is ``latency`` old). Beyond the calibrated range on
-        any axis it is saturated: clipped to the range, flagged, not valid (as a Net F/T
-        reports its transducer out of range)."""
+        """The oldest kept sample (``latency`` old); beyond the range on any axis clipped,
+        flagged saturated and not valid (as a Net F/T reports it)."""
         t, wrench = self._pending[0]
         over = np.abs(wrench) > self._range
         if over.any():
@@ -234,8 +214,7 @@ class SensorModel:
 
 @dataclass(frozen=True)
 class JointTorqueSettings:
-    """Joint torque sensors (N·m per joint); built from ``[world.joint_torque]`` (no defaults
-    here)."""
+    """Joint torque sensors (N·m per joint) of ``[world.joint_torque]``."""
 
     noise_Nm: float
     offset_Nm: tuple[float, ...]
@@ -245,8 +224,7 @@ class JointTorqueSettings:
 
 
 class JointTorqueModel:
-    """The joint torque readings of :class:`JointTorqueSettings` from the true actuator
-    torques: gain · τ + offset + drift · t + white noise, delayed by the latency."""
+    """Joint torque readings: gain · τ + offset + drift · t + white noise, delayed."""
 
     def __init__(self, settings: JointTorqueSettings, dt: float, rng: np.random.Generator):
         self._rng = rng
@@ -258,7 +236,6 @@ class JointTorqueModel:
         self._pending: deque[NDArray] = deque(maxlen=round(settings.latency_s / dt) + 1)
 
     def emit(self, t: float, tau: NDArray) -> None:
-        """Take the reading of time ``t`` (s) from the true actuator torques (N·m)."""
         if self._noise_row == _NOISE_BLOCK:  # noise for the next ticks in one draw
             self._draws = self._rng.standard_normal((_NOISE_BLOCK, len(self._gain)))
             self._noise_row = 0
@@ -267,7 +244,6 @@ class JointTorqueModel:
         self._pending.append(self._gain * tau + self._offset + self._drift * t + noise)
 
     def sample(self) -> NDArray:
-        """The oldest kept reading (it is ``latency`` old), N·m."""
         return self._pending[0].copy()
 
 
@@ -309,19 +285,14 @@ class SpringPlant:
         self._lin: tuple | None = None  # the Newton system from _linearise, for _settle
         self._linearise(self.q, self.alpha)
         self._settle()
-        self._emit()
+        self.sensor_model.emit(self.t, *self._wrench())
 
-    # -- physics -----------------------------------------------------------------------------
-
-    # The two finger pads sit at c_G± = p ± r_G x_tool and the valve contacts at
-    # c_V± = p_V ± r_V r̂(α) (base frame). With d = p − p_V and e = r_G x_tool − r_V r̂ the gaps
-    # are c_G± − c_V± = d ± e, so every sum over the two springs collapses: the ± cross terms
-    # cancel. Written that way the Newton step below needs half the array operations of the
-    # contact-by-contact form (tests/test_plant.py checks the resulting physics).
+    # With d = p − p_V and e = r_G x_tool − r_V r̂(α) the gaps are c_G± − c_V± = d ± e: every
+    # sum over the two springs collapses (the ± cross terms cancel), halving the array work.
 
     def _pose_and_jacobian(self, q: NDArray) -> tuple[NDArray, NDArray, NDArray]:
-        """``(R_base_tool, p_base_tool, J_tool)`` of the true arm at ``q``, computed once per
-        state: :meth:`truth` between two ticks and the next tick's Newton step share it."""
+        """``(R_base_tool, p_base_tool, J_tool)`` at ``q``, once per state (shared by
+        :meth:`truth` and the next Newton step)."""
         cached = self._fk
         if cached is not None and cached[0] is q:
             return cached[1], cached[2], cached[3]
@@ -330,14 +301,10 @@ class SpringPlant:
         self._fk = (q, R, p, jac)
         return R, p, jac
 
-    # One quasi-static Newton step of E(q, α) = Σ ½k|c_G± − c_V±|² + ½K_j|q_cmd − q|² per
-    # tick, in two halves: _linearise (everything that does not need the command: forward
-    # kinematics, the Hessian and its LU factors) and _settle (the command term of the
-    # gradient, the triangular solves, the contact update).
-    #
-    # With G = [J_v; r_G S] (6 × 7, S = d(x_tool)/dq up to sign) every q-block of the Hessian
-    # and gradient is one product Gᵀ [G | b_grad | b_α]: Hess_qq = 2k GᵀG + K_j I,
-    # ∇_q E = 2k Gᵀ [d; −e] − K_j (q_cmd − q) and Hess_qα = 2k r_V Gᵀ [0; t̂].
+    # One Newton step of E(q, α) = Σ ½k|c_G± − c_V±|² + ½K_j|q_cmd − q|² per tick: _linearise
+    # (all that does not need the command: FK, Hessian, LU) then _settle (command, solves).
+    # With G = [J_v; r_G S] every q-block is one product Gᵀ [G | [d; −e] | [0; t̂]]:
+    # Hess_qq = 2k GᵀG + K_j I, ∇_q E = 2k Gᵀ [d; −e] − K_j (q_cmd − q), Hess_qα = 2k r_V Gᵀ [0; t̂].
 
     def _linearise(self, q: NDArray, alpha: float) -> None:
         """The Newton system at ``(q, α)`` without its command term (stored in ``_lin``)."""
@@ -394,9 +361,7 @@ class SpringPlant:
             q = q + dq
             alpha = alpha + da
         self._lin = None
-        # d, e and r̂ at the new state, to first order in the (tiny) Newton step: saves the
-        # forward-kinematics pass that the sensor sample would otherwise need. (G dq stacks
-        # J_v dq and r_G S dq.)
+        # d, e and r̂ at the new state to first order in the tiny step (saves an FK pass).
         Gdq = G @ dq
         self._d = d + Gdq[:3]
         self._e = e - Gdq[3:] - (r_v * da) * tangent
@@ -404,19 +369,13 @@ class SpringPlant:
         self.q, self.alpha = q, alpha
 
     def _wrench(self) -> tuple[NDArray, NDArray]:
-        """Paper sign: f± = k (c_V± − c_G±) = −k (d ± e); moments about the valve centre:
-        Σ f = −2k d, τ = r_V r̂ × (f+ − f−) = −2k r_V r̂ × e. Valve frame. Computed once per
-        tick (the sensor sample and the truth share it)."""
+        """Paper sign, {V}, once per tick: Σ f = −2k d, τ = r_V r̂ × (f+ − f−) = −2k r_V r̂ × e."""
         if self._contact_wrench is None:
             self._contact_wrench = (
                 self._force_map @ self._d,
                 self._torque_map @ _cross(self._radial, self._e),
             )
         return self._contact_wrench
-
-    def _emit(self) -> None:
-        """The sensor's sample of the current state."""
-        self.sensor_model.emit(self.t, *self._wrench())
 
     def tick(self) -> None:
         """Advance one ``dt``: settle the arm and valve under the latest command, sample."""
@@ -426,14 +385,11 @@ class SpringPlant:
         self._linearise(self.q, self.alpha)
         self._settle()
         self._contact_wrench = None
-        self._emit()
+        self.sensor_model.emit(self.t, *self._wrench())
         self._sequence += 1
-
-    # -- what the drivers see ----------------------------------------------------------------
 
     @property
     def dt(self) -> float:
-        """The control period, s (one :meth:`tick`)."""
         return self.settings.dt
 
     def joint_state(self) -> JointState:
@@ -442,43 +398,32 @@ class SpringPlant:
         return JointState(t=self.t, q=self.q.copy(), dq=dq, tau=tau)
 
     def wrench_sample(self) -> WrenchReading:
-        """The sensor's oldest kept sample (:meth:`SensorModel.sample`)."""
         return self.sensor_model.sample(self._sequence)
 
     def command(self, q_ref: ArrayLike, dq_ref: ArrayLike | None = None) -> None:
-        """The joint references (rad); the velocity reference is not used: a quasi-static
-        arm settles at the commanded position every tick."""
+        """The joint references (rad); ``dq_ref`` is unused: the arm is quasi-static."""
         q_ref = np.asarray(q_ref, dtype=float)
         if q_ref.shape != (7,) or not math.isfinite(float(q_ref @ q_ref)):
             raise ValueError("the joint reference must be 7 finite positions (rad)")
         self.q_cmd = q_ref
 
-    # -- truth (evaluation only) -------------------------------------------------------------
-
     def truth(self) -> PlantTruth:
         R, p, _ = self._pose_and_jacobian(self.q)  # the next tick's Newton step reuses it
-        # The contact wrench at the settled state: the contacts of the last solve (exact to
-        # first order in its Newton step, < 1e-9 m here), as the sensor model uses them.
         return truth_at(
             self.t, self.R_base_valve, self.p_base_valve, R, p, self._wrench(), self.alpha, self.q
         )
 
     @property
     def R_base_sensor(self) -> NDArray[np.float64]:
-        """The sensor's nominal orientation in the base frame: the valve frame, as the set-up
-        is designed (what a controller is told; the true mounting is
-        ``R_base_sensor_true``)."""
+        """The sensor's nominal orientation (the valve frame); the true one is
+        ``R_base_sensor_true``."""
         return self.R_base_valve.copy()
 
 
 class SimArm(Arm):
-    """The plant's arm through the :class:`hw.interfaces.Arm` interface (``sim``).
-
-    Nothing to connect (configuring does nothing); ``write()`` moves the plant only while
-    active; ``read()`` works in every state. ``servoing`` mirrors the active state as a
-    plain flag because ``write()`` tests it every tick. Simulated: the world of ``[world]``
-    makes it around its plant (``world.arm``), and it takes no options (the world is
-    configured in ``[world]``)."""
+    """The plant's arm as an :class:`hw.interfaces.Arm` (``sim``; made by the world, no
+    options): ``write()`` moves the plant only while active (``servoing``, a plain flag for
+    the per-tick test); ``read()`` works in every state."""
 
     simulated = True
 
@@ -501,11 +446,8 @@ class SimArm(Arm):
 
 
 class SimWrenchSensor(WrenchSensor):
-    """The plant's F/T sensor through the :class:`hw.interfaces.WrenchSensor` interface.
-
-    Streams (``read()`` returns samples) only while active; its status words are plain
-    (the base class's ``describe``). ``streaming`` mirrors the active state as a flag.
-    Simulated: the world makes it (``world.sensor("sim")``); no options."""
+    """The plant's F/T sensor as a :class:`hw.interfaces.WrenchSensor` (made by the world, no
+    options): ``read()`` returns new samples only while active (``streaming``)."""
 
     simulated = True
 

@@ -1,18 +1,13 @@
-"""``align-ctrl sim``: the main job — a closed-loop self-aligning turn on the simulated world (the
+"""``align-ctrl sim``: the main job, a closed-loop self-aligning turn on the simulated world (the
 paper's spring model, or MuJoCo with ``--world mujoco``).
 
-Every run says whether it completed its turn: the JSON of a run carries ``stopped``,
-``stop_reason``, ``stop_time_s``, ``turn_completed``, ``turns_planned`` and
-``turns_completed`` next to the metrics, and the figures of the two moments ``run`` reports
-too (:class:`align_ctrl.metrics.TurnMoments`): ``end_of_turn`` (the last control tick: at the
-stop when the supervisor stopped the run) and ``at_rest`` (after the smooth stop), measured
-and true; ``timing`` is the loop's (lockstep: no deadlines). Times are s since the run's first
-tick (the simulated clock starts there). Exit code 3 (``EXIT_STOPPED``) when the supervisor
-stopped any run, 0 when every run completed its turn.
-
-``--snapshot FILE.png`` (MuJoCo world) writes the grasp as rendered off-screen at the start and
-at the end of the turn, side by side; ``--view`` shows the run in MuJoCo's viewer (a display is
-needed). Both are refused before the run when they cannot work (paper world, no display).
+Every run's JSON says whether it completed its turn (``stopped``, ``stop_reason``,
+``stop_time_s``, ``turn_completed``, ``turns_planned``, ``turns_completed``) next to the
+metrics and the two moments of :class:`align_ctrl.metrics.TurnMoments` (``end_of_turn``: the
+last control tick, or the stop; ``at_rest``: after the smooth stop), measured and true;
+``timing`` is the loop's. Times are s since the run's first tick. Exit code 3
+(``EXIT_STOPPED``) when the supervisor stopped any run, 0 when every run completed.
+``--snapshot`` and ``--view`` (MuJoCo world) are refused before the run when they cannot work.
 """
 
 from __future__ import annotations
@@ -167,42 +162,27 @@ def add_parser(sub) -> None:
 
 
 PLOT_SUFFIXES = {".png", ".pdf", ".svg"}
-# Flags that take plain numbers: each must be finite (NaN or inf would reach the simulation).
-_FLOAT_FLAGS = (
-    "misalignment_deg",
-    "misalignment_direction_deg",
-    "offset_mm",
-    "turns",
-    "torque_bias_nm",
-    "sensor_yaw_error_deg",
-    "k_factor",
-    "latency_ms",
-    "admittance_gain",
-)
 
 
 def _check_numbers(args: argparse.Namespace) -> None:
-    for name in _FLOAT_FLAGS:
-        value = getattr(args, name)
-        flag = "--" + name.replace("_", "-")
+    """Every number flag must be finite (NaN or inf would reach the simulation)."""
+    for name, value in vars(args).items():
         for item in value if isinstance(value, list) else [value]:
-            if item is not None:
-                finite(item, flag)
+            if isinstance(item, float):
+                finite(item, "--" + name.replace("_", "-"))
     check_seed(args.seed)
 
 
 def _per_controller_paths(log_path: Path, names: tuple[str, ...]) -> list[Path]:
-    """The run log (or snapshot) of each controller: the file itself, or
-    NAME-<controller>.SUFFIX."""
+    """Each controller's file of an output: the file itself, or NAME-<controller>.SUFFIX."""
     if len(names) == 1:
         return [log_path]
     return [log_path.with_name(f"{log_path.stem}-{name}{log_path.suffix}") for name in names]
 
 
 def _outputs(args: argparse.Namespace) -> tuple[Path | None, Path | None, Path | None]:
-    """--plot, --log and --snapshot, checked before anything runs (exists without --force,
-    same file as --config or as another output, unwritable folder: a clean error naming the
-    flag)."""
+    """--plot, --log, --run-file and --snapshot, checked before anything runs (a clean error
+    naming the flag)."""
     inputs = [("--config", args.config)]
     plot = (
         output_path(args.plot, "--plot", PLOT_SUFFIXES, force=args.force, inputs=inputs)
@@ -211,8 +191,6 @@ def _outputs(args: argparse.Namespace) -> tuple[Path | None, Path | None, Path |
     )
 
     def per_controller(value, flag, suffixes):
-        """The output ``value`` and, with ``--controller all``, each controller's file, all
-        checked now: ``(path, the paths written)``."""
         path = output_path(value, flag, suffixes, force=args.force, inputs=inputs)
         if args.controller != "all":
             return path, [path]
@@ -238,9 +216,8 @@ def _outputs(args: argparse.Namespace) -> tuple[Path | None, Path | None, Path |
 
 
 def _check_pictures(args: argparse.Namespace, engine: str) -> None:
-    """Refuse --snapshot and --view before the run when they cannot work: both show the
-    MuJoCo world (the paper's has no bodies to draw), --view needs a display, and the
-    snapshot needs an off-screen OpenGL back end (tried now, not after a turn)."""
+    """Refuse --snapshot and --view now when they cannot work: both need the MuJoCo world,
+    --view a display and --snapshot an off-screen OpenGL back end (tried now)."""
     if args.view:
         from sim.mujoco_render import has_display
 
@@ -262,11 +239,8 @@ def _check_pictures(args: argparse.Namespace, engine: str) -> None:
 
 
 class _Pictures:
-    """--snapshot and --view for one run, attached to the world once it is built
-    (:func:`sim.closed_loop.run_closed_loop`'s ``on_world``): the start frame is rendered
-    then, before the loop; the end frame after the run (:meth:`write`), i.e. once the smooth
-    stop after the turn has brought the arm to rest (its label says so: the frame shows the
-    run's ``at_rest`` moment, not its ``end_of_turn``)."""
+    """--snapshot and --view of one run, attached to the built world: the start frame before
+    the loop, the end frame after the smooth stop (:meth:`write`: the ``at_rest`` moment)."""
 
     def __init__(self, snapshot: bool, view: bool) -> None:
         self.snapshot, self.view = snapshot, view
@@ -288,7 +262,6 @@ class _Pictures:
         return observers
 
     def write(self, path: Path, force: bool) -> None:
-        """The end frame next to the start one, as ``path`` (written atomically)."""
         from sim.mujoco_render import write_side_by_side
 
         end = self.snapshotter.capture()
@@ -303,9 +276,8 @@ class _Pictures:
 
 
 def _on_world(pictures, run_file: Path | None, config, moments):
-    """``on_world`` of the run: the two moments' observer (``moments``: it gets the world's
-    truth for the figures at rest), the pictures' observers and, with ``--run-file``, the
-    recorder (:class:`sim.runfile.RunFileRecorder`, returned in the list once built)."""
+    """``on_world`` of the run: the moments' observer (given the world's truth), the pictures'
+    and, with ``--run-file``, the recorder (put in the returned list once built)."""
     recorder: list = []
 
     def on_world(world) -> list:
@@ -337,8 +309,7 @@ def _write_run_file(recorder, path: Path, force: bool) -> None:
 
 
 def _stop_fields(outcome, metrics: dict, turns_planned: float) -> dict:
-    """Whether the run completed its turn, and if not, when and why the supervisor stopped
-    it (turns: of the valve, measured, up to the stop)."""
+    """Whether the run completed its turn; if not, when and why the supervisor stopped it."""
     stopped = outcome.stop_reason is not None
     return {
         "stopped": stopped,
@@ -392,6 +363,16 @@ def _rest_line(m: dict) -> str:
     )
 
 
+# Flags that set one key as given: (attribute, key).
+_PLAIN_FLAGS = (
+    ("misalignment_direction_deg", "world.misalignment_direction_deg"),
+    ("seed", "world.seed"),
+    ("world", "world.engine"),
+    ("sensing", "sensing.source"),
+    ("admittance_gain", "controller.admittance_gain"),
+)
+
+
 def _flag_keys(args: argparse.Namespace, base) -> dict[str, tuple[str, object]]:
     """The keys the given flags set, computed against the configuration without them."""
     w = base.world
@@ -400,24 +381,23 @@ def _flag_keys(args: argparse.Namespace, base) -> dict[str, tuple[str, object]]:
     def put(key: str, flag: str, value: object) -> None:
         keys[key] = (flag, value)
 
+    def check(ok: bool, flag: str, value: object, wanted: str) -> None:
+        if not ok:
+            raise UsageError(f"{flag} {value}: {wanted}")
+
+    for name, key in _PLAIN_FLAGS:
+        if getattr(args, name) is not None:
+            put(key, "--" + name.replace("_", "-"), getattr(args, name))
     if args.misalignment_deg is not None:
-        if not (0 <= args.misalignment_deg <= 15):
-            raise UsageError(f"--misalignment-deg {args.misalignment_deg}: use 0 to 15 degrees")
-        put("world.misalignment_deg", "--misalignment-deg", args.misalignment_deg)
-    if args.misalignment_direction_deg is not None:
-        put(
-            "world.misalignment_direction_deg",
-            "--misalignment-direction-deg",
-            args.misalignment_direction_deg,
-        )
+        value = args.misalignment_deg
+        check(0 <= value <= 15, "--misalignment-deg", value, "use 0 to 15 degrees")
+        put("world.misalignment_deg", "--misalignment-deg", value)
     if args.offset_mm is not None:
         put("world.offset", "--offset-mm", [v * 1e-3 for v in args.offset_mm])
     if args.turns is not None:
-        if not (math.isfinite(args.turns) and 0 < args.turns <= 20):
-            raise UsageError(f"--turns {args.turns}: give a number of turns in (0, 20]")
+        ok = math.isfinite(args.turns) and 0 < args.turns <= 20
+        check(ok, "--turns", args.turns, "give a number of turns in (0, 20]")
         put("runner.turns", "--turns", args.turns)
-    if args.seed is not None:
-        put("world.seed", "--seed", args.seed)
     if args.controller not in (None, "all"):
         put("controller.mode", "--controller", args.controller)
     if args.torque_bias_nm is not None:
@@ -427,23 +407,17 @@ def _flag_keys(args: argparse.Namespace, base) -> dict[str, tuple[str, object]]:
         rpy = [roll, pitch, -args.sensor_yaw_error_deg]
         put("world.sensor.mount_rpy_deg", "--sensor-yaw-error-deg", rpy)
     if args.k_factor is not None:
-        if not (math.isfinite(args.k_factor) and args.k_factor > 0):
-            raise UsageError(f"--k-factor {args.k_factor}: must be a number > 0")
+        ok = math.isfinite(args.k_factor) and args.k_factor > 0
+        check(ok, "--k-factor", args.k_factor, "must be a number > 0")
         put("contact.k", "--k-factor", args.k_factor * w.contact.k)
-    if args.world is not None:
-        put("world.engine", "--world", args.world)
-    if args.sensing is not None:
-        put("sensing.source", "--sensing", args.sensing)
     if args.calibration == "exact":
         put("robot.calibration", "--calibration", w.calibration.model_dump())
     elif args.calibration == "nominal":
         put("robot.calibration", "--calibration", {"dq": [0.0] * 7, "dl": [[0.0] * 3] * 8})
     if args.latency_ms is not None:
-        if not (math.isfinite(args.latency_ms) and args.latency_ms >= 0):
-            raise UsageError(f"--latency-ms {args.latency_ms}: must be >= 0")
+        ok = math.isfinite(args.latency_ms) and args.latency_ms >= 0
+        check(ok, "--latency-ms", args.latency_ms, "must be >= 0")
         put("world.sensor.latency_s", "--latency-ms", args.latency_ms * 1e-3)
-    if args.admittance_gain is not None:
-        put("controller.admittance_gain", "--admittance-gain", args.admittance_gain)
     if args.sensor is not None:
         put("hardware.sensor", "--sensor", args.sensor)
         put("hardware.emulate_sensor", "--sensor", args.sensor != "sim")
@@ -451,7 +425,6 @@ def _flag_keys(args: argparse.Namespace, base) -> dict[str, tuple[str, object]]:
 
 
 def _each(path: Path | str | None, names: tuple[str, ...]) -> list[Path | None]:
-    """Each controller's file of an output (None for each when the output was not asked)."""
     return [None] * len(names) if path is None else _per_controller_paths(Path(path), names)
 
 
@@ -481,8 +454,7 @@ def _run_one(args, effective, name: str, log_path, snapshot_path, run_file, limi
             _write_run_file(recorder[0], run_file, args.force)
     record = to_record(outcome, limits.lower_limits, limits.upper_limits)
     metrics = closed_loop_metrics(record, name, wall_s=outcome.wall_s)
-    # The record's "final" figures are the truth at the end of the turn: reported there,
-    # once, next to what was measured then and at rest.
+    # The record's "final" figures are the end of the turn's truth: reported there, once.
     end_truth = truth_figures(
         metrics.pop("misalignment_final_deg"), metrics.pop("lateral_force_final_N")
     )
@@ -538,8 +510,6 @@ def run(args: argparse.Namespace) -> int:
         from sim.mujoco_render import prefer_headless_gl
 
         prefer_headless_gl()  # before anything imports mujoco: MuJoCo reads it once
-    # The world and the controller both come from the one configuration; each flag sets one
-    # of its keys (and the run says so).
     effective = load_effective(args, lambda base: _flag_keys(args, base))
     config = effective.config
     _check_pictures(args, config.world.engine)

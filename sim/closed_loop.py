@@ -1,12 +1,9 @@
 """The closed loop on the simulated world: read → estimate → QP → Ruckig → write → step.
 
-One run = one configuration: the world (``[world]``: misalignment, offset, valve, sensor
-errors) and the controller (``[controller] mode``, :mod:`align_ctrl.modes`; its beliefs and
-tuning).
-
-The controller sees what a real one would: joint readings, the F/T samples, its own
-(calibrated, possibly wrong) model and the nominal sensor mounting. The world's truth is
-recorded next to it, for the evaluation only.
+One run = one configuration: the world (``[world]``) and the controller (``[controller]
+mode``, :mod:`align_ctrl.modes`). The controller sees what a real one would (joint readings,
+F/T samples, its own model and the nominal sensor mounting); the world's truth is recorded
+next to it, for the evaluation only.
 """
 
 from __future__ import annotations
@@ -40,14 +37,9 @@ __all__ = [
 
 @dataclass
 class ClosedLoopRun:
-    """Per-tick arrays of one run plus its wall time (s).
-
-    The arrays hold the control ticks; a run the supervisor stopped before its first control
-    tick holds the one tick it stopped at instead (the truth then, the stop's reference, the
-    estimate as it was; ``qp_ok`` True: no QP ran, none failed), so that every run has its
-    figures. ``stop_reason`` / ``stop_time_s``: the supervisor's reason and the loop time (s)
-    it tripped at, both None when the turn completed.
-    """
+    """Per-control-tick arrays of one run and its wall time (s). A run stopped before its
+    first control tick holds the tick it stopped at (``qp_ok`` True: no QP ran), so every run
+    has its figures. ``stop_reason`` / ``stop_time_s``: None when the turn completed."""
 
     controller: str
     t: NDArray[np.float64]
@@ -64,8 +56,8 @@ class ClosedLoopRun:
     qp_ok: NDArray[np.bool_]
     wall_s: float
     events: list[str] = field(default_factory=list)
-    stop_reason: str | None = None  # the supervisor's, None when the turn completed
-    stop_time_s: float | None = None  # when the supervisor tripped, s; None when completed
+    stop_reason: str | None = None
+    stop_time_s: float | None = None  # when the supervisor tripped, loop time (s)
     loop: Any = None  # align_ctrl.observers.LoopResult: timing, events
     refits_in_worker: int = 0  # estimator refits solved by its worker process (speed only)
 
@@ -73,17 +65,17 @@ class ClosedLoopRun:
 # The recorded row: scalars first, then the vectors, in the order record() writes them.
 _RECORD: dict[str, int | slice] = {
     "t": 0,
-    "tilt": 1,
-    "lat": 2,
+    "tilt_true_rad": 1,
+    "lateral_force_N": 2,
     "alpha": 3,
-    "ready": 4,
-    "ok": 5,
+    "estimate_ready": 4,
+    "qp_ok": 5,
     "n_true": slice(6, 8),
-    "offset": slice(8, 11),
-    "tau": slice(11, 14),
+    "offset_m": slice(8, 11),
+    "tau_valve": slice(11, 14),
     "q": slice(14, 21),
     "q_ref": slice(21, 28),
-    "n_est": slice(28, 30),
+    "n_estimate": slice(28, 30),
 }
 _RECORD_WIDTH = 30
 
@@ -95,8 +87,8 @@ def turn_ticks(config: AlignConfig) -> int:
 
 
 def turn_limit_ticks(config: AlignConfig) -> int:
-    """The most control ticks a turn may take: ``[runner] max_turn_time_factor`` × its
-    nominal :func:`turn_ticks` (the torque governor slows a turn near the sensor's range)."""
+    """The most control ticks a turn may take: ``max_turn_time_factor`` × :func:`turn_ticks`
+    (the torque governor slows a turn near the sensor's range)."""
     return math.ceil(config.runner.max_turn_time_factor * turn_ticks(config))
 
 
@@ -107,10 +99,8 @@ def turn_rad(config: AlignConfig) -> float:
 
 @dataclass
 class ClosedLoopParts:
-    """One closed-loop run as built from the configuration (nothing runs yet): the assembled
-    loop (:func:`align_ctrl.assembly.assemble`: the world, its sensor as the loop reads it,
-    the controller, its supervisor), the loop's clock, the most control ticks the turn may
-    take and the rotation that completes it."""
+    """One closed-loop run as built (nothing runs yet): the assembled loop
+    (:func:`align_ctrl.assembly.assemble`), its clock, the turn's tick limit and rotation."""
 
     loop: Loop
     loop_settings: RunnerSettings
@@ -142,8 +132,8 @@ class ClosedLoopParts:
 
 
 def sensor_transport(config: AlignConfig) -> str:
-    """How the simulated world's F/T samples reach the loop, from ``[hardware]``: in process
-    (``sensor = "sim"``) or through the device emulator of ``sensor`` (``emulate_sensor``)."""
+    """How the world's F/T samples reach the loop (``[hardware] sensor``): in process
+    (``sim``) or through that device's emulator (``emulate_sensor``)."""
     hw = config.hardware
     simulated_sensor = registry.simulated("sensor", hw.sensor)
     if not registry.simulated("arm", hw.arm) or not (simulated_sensor or hw.emulate_sensor):
@@ -158,10 +148,8 @@ def sensor_transport(config: AlignConfig) -> str:
 def prepare_closed_loop(
     config: AlignConfig, *, transport: str | None = None, faults: Any = None
 ) -> ClosedLoopParts:
-    """The loop of ``config`` on its simulated world (:mod:`align_ctrl.assembly`, as `run`
-    builds it) — what `align-ctrl sim`, the studies and the benchmarks share. ``transport``
-    (default: the one ``[hardware]`` names, :func:`sensor_transport`); ``faults``: the device
-    emulator's."""
+    """The loop of ``config`` on its simulated world, built as `run` builds it (shared by
+    `sim`, the studies and the benchmarks); ``faults``: the device emulator's."""
     if transport is None:
         transport = sensor_transport(config)
     devices = open_devices(config, transport=transport, faults=faults)
@@ -171,14 +159,10 @@ def prepare_closed_loop(
 
 
 class TurnRecorder(LoopObserver):
-    """The loop's recording observer: the control ticks of a turn, the world's truth next to
-    the controller's signals, as rows of ``_RECORD`` every ``record_every`` ticks (``rows``
-    at most), and the notable events; with ``log`` (an open run log), also the truth of
-    every tick, the stop included (``/truth``). A stop before the first control tick is
-    recorded as one row, the tick it stopped at (see :class:`ClosedLoopRun`).
-
-    ``supervisor``: the loop's, for its notices (what did not stop the run, e.g. an estimator
-    alarm in a baseline run); ``pipeline``: the loop's, for the estimate at such a stop."""
+    """Records the control ticks of a turn (truth next to the controller's signals, rows of
+    ``_RECORD`` every ``record_every`` ticks) and the notable events (the ``supervisor``'s
+    notices among them); with ``log``, the truth of every tick too. ``pipeline`` gives the
+    estimate at a stop before the first control tick."""
 
     name = "recording"
 
@@ -189,8 +173,7 @@ class TurnRecorder(LoopObserver):
         self._wrist_wrench = getattr(plant, "wrist_wrench", None)  # worlds with a wrist F/T
         self.supervisor, self.pipeline = supervisor, pipeline
         self._notices_seen = 0
-        # One float row per recorded tick (one write per tick instead of twelve): columns of
-        # _RECORD, booleans as 0.0 / 1.0.
+        # One float row per recorded tick (columns of _RECORD, booleans as 0.0 / 1.0).
         self.table = np.zeros((rows, _RECORD_WIDTH))
         self.row = 0
         self.events: list[str] = []
@@ -203,8 +186,6 @@ class TurnRecorder(LoopObserver):
         if self.log is not None:
             truth = plant.truth()
             self.log.truth(truth.t, truth.n, truth.tilt_rad, truth.offset_m, truth.alpha_rad)
-            # What the robot senses itself (joint torques; the wrist F/T where the world has
-            # one), for sensing away from the valve.
             wrist = self._wrist_wrench
             wrench = None if wrist is None else np.concatenate(wrist())
             self.log.sensing(truth.t, record.state.tau, wrench)
@@ -248,7 +229,6 @@ class TurnRecorder(LoopObserver):
         self.row += 1
 
     def _stop_row(self, record: TickRecord) -> None:
-        """The tick a run stopped at before its first control tick (no controller result)."""
         truth_q = self.plant.truth().q
         q_ref = truth_q if record.command is None else record.command.q
         estimate = None if self.pipeline is None else self.pipeline.snapshot().estimate
@@ -258,7 +238,6 @@ class TurnRecorder(LoopObserver):
             self._write_row(estimate.ready, True, q_ref, estimate.n_valve)
 
     def columns(self) -> dict[str, NDArray[np.float64]]:
-        """The recorded rows, one array per name of ``_RECORD``."""
         return {name: self.table[: self.row, cols].copy() for name, cols in _RECORD.items()}
 
 
@@ -272,33 +251,21 @@ def run_closed_loop(
     loop_settings: RunnerSettings | None = None,
     on_world: Callable[[Any], Sequence[LoopObserver]] | None = None,
 ) -> ClosedLoopRun:
-    """Run one closed-loop turn of ``config``; returns the recorded arrays (truth, signals).
+    """Run one closed-loop turn of ``config`` in lockstep with the world; the recorded arrays.
 
-    ``transport``: how the F/T samples reach the loop (default: what ``[hardware]`` says, see
-    :func:`sensor_transport`; ``sim``: in process; ``netft-udp`` /
-    ``netft-can``: through the device emulator and the real driver, with optional
-    :class:`sim.faults.FaultSpec` ``faults``). ``log``: an open
-    :class:`align_ctrl.runlog.ClosedLoopLogWriter` that receives every tick. The loop is
-    :func:`align_ctrl.loop.run_control_loop` in lockstep with the world (``loop_settings``
-    replaces the one of ``[runner]``, e.g. for the benchmarks), under the safety supervisor;
-    after the turn it stops smoothly (not recorded: the arrays hold the control ticks; the
-    log holds everything). ``on_world``: called once with the built world before the loop
-    starts (e.g. `sim --snapshot` renders the start); the observers it returns watch the loop
-    after the recording (e.g. `sim --view`'s viewer).
-    """
+    ``transport`` / ``faults``: as :func:`prepare_closed_loop`. ``log``: an open
+    :class:`align_ctrl.runlog.ClosedLoopLogWriter` (every tick, the smooth stop included).
+    ``loop_settings`` replaces ``[runner]``'s. ``on_world(world)`` is called before the loop;
+    the observers it returns watch the loop after the recording (e.g. `sim --view`)."""
     controller = config.controller.mode
     parts = prepare_closed_loop(config, transport=transport, faults=faults)
     world, pipeline, supervisor = parts.world, parts.pipeline, parts.supervisor
     plant, dt = world.plant, world.dt
     try:
         ticks = parts.ticks
+        rows = ticks // record_every + 1
         recorder = TurnRecorder(
-            plant,
-            ticks // record_every + 1,
-            record_every,
-            log,
-            supervisor=supervisor,
-            pipeline=pipeline,
+            plant, rows, record_every, log, supervisor=supervisor, pipeline=pipeline
         )
         observers = [recorder] if log is None else [RunLogObserver(log, pipeline), recorder]
         if on_world is not None:
@@ -323,20 +290,11 @@ def run_closed_loop(
         stop_time_s = float(stop_time_s)
         events.append(f"t = {stop_time_s:.3f} s: supervisor stop: {loop.stop_reason}")
     column = recorder.columns()
+    for name in ("estimate_ready", "qp_ok"):
+        column[name] = column[name] != 0.0
     return ClosedLoopRun(
         controller=controller,
-        t=column["t"],
-        n_true=column["n_true"],
-        tilt_true_rad=column["tilt"],
-        lateral_force_N=column["lat"],
-        offset_m=column["offset"],
-        tau_valve=column["tau"],
-        alpha=column["alpha"],
-        q=column["q"],
-        q_ref=column["q_ref"],
-        n_estimate=column["n_est"],
-        estimate_ready=column["ready"] != 0.0,
-        qp_ok=column["ok"] != 0.0,
+        **column,
         wall_s=loop.wall_s,
         events=events,
         stop_reason=loop.stop_reason,
@@ -347,8 +305,7 @@ def run_closed_loop(
 
 
 def to_record(run: ClosedLoopRun, q_lower: NDArray, q_upper: NDArray):
-    """The run as an :class:`align_ctrl.metrics.ClosedLoopRecord` (for metrics and plots;
-    a supervisor stop is its ``supervisor_stops``)."""
+    """The run as an :class:`align_ctrl.metrics.ClosedLoopRecord` (metrics and plots)."""
     from align_ctrl.metrics import ClosedLoopRecord
 
     return ClosedLoopRecord(

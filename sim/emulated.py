@@ -1,13 +1,10 @@
 """The plant's F/T sensor behind a device emulator: the real drivers, the real protocols.
 
-Each factory returns ``sensor_factory(plant, sample=None) -> (driver, hook, close)`` for
-:func:`sim.closed_loop.run_closed_loop` (and the CLI's ``hardware.emulate_sensor``): the
-emulator is fed by the plant's sensor samples (:class:`sim.plant.SimWrenchSensor`; ``sample``:
-which of the plant's sensors, default the one under the valve), ``hook``
-runs once per plant tick (the emulator sends that tick's sample: a UDP datagram on loopback,
-or the CAN replies to the request pending on a python-can virtual bus), and the driver
-(:class:`hw.netft_udp.NetFTUDP` / :class:`hw.netft_can.NetFTCAN`) decodes it byte for byte
-with the loop's clock (plant time), exactly as it would the real box's.
+Each factory returns ``sensor_factory(plant, sample=None) -> (driver, hook, close)``: the
+emulator is fed by the plant's samples (``sample``: which sensor, default the valve's),
+``hook`` runs once per plant tick (the emulator sends that tick's sample: a UDP datagram on
+loopback, or the CAN replies on a python-can virtual bus), and the driver decodes it byte for
+byte with the loop's clock (plant time), as it would the real box's.
 """
 
 from __future__ import annotations
@@ -28,8 +25,7 @@ _UDP_CONNECTION = ("host", "rdt_port", "tcp_port")
 
 
 def _emulator_connects(driver_options: dict[str, Any] | None) -> dict[str, Any]:
-    """``driver_options`` without a connection of their own (a clear error if they name one,
-    rather than the driver's duplicate keyword)."""
+    """``driver_options``, refused if they name a connection (not a duplicate keyword)."""
     options = dict(driver_options or {})
     clash = sorted(set(options) & set(_UDP_CONNECTION))
     if clash:
@@ -55,8 +51,7 @@ def udp_emulated_sensor(
         own_options = _emulator_connects(driver_options)  # before any socket is opened
         source = SimWrenchSensor(plant, sample)
         source.start()
-        # Emulator time = plant time, so timed faults (silence) fall on the same simulated
-        # instant however fast the machine runs the lockstep loop.
+        # Emulator time = plant time: timed faults (silence) fall on the same simulated instant.
         options = {"clock": lambda: plant.t, **(emulator_options or {})}
         emulator = NetFTUDPEmulator(source.read, faults=faults, **options)
         try:
@@ -80,10 +75,8 @@ def can_emulated_sensor(
     driver_options: dict[str, Any] | None = None,
     emulator_options: dict[str, Any] | None = None,
 ) -> Callable[..., tuple[Any, Callable[[], None], Callable[[], None]]]:
-    """Net F/T over CAN on a python-can ``virtual`` bus (one unique channel per run).
-
-    The counts per unit, base id and mode are given to both sides (the CAN protocol does not
-    carry them; on the real box they come from its web page / TCP READCALINFO)."""
+    """Net F/T over CAN on a python-can ``virtual`` bus (one channel per run). The counts per
+    unit and base id are given to both sides: the CAN protocol does not carry them."""
 
     def factory(plant: SpringPlant, sample: Callable[[], WrenchReading] | None = None):
         import can
@@ -91,9 +84,8 @@ def can_emulated_sensor(
         from hw.netft_can import NetFTCAN
         from sim.netft_can_emulator import NetFTCANEmulator
 
-        # With 1e6 counts per unit, 16-bit short values need scale factors (value = counts ×
-        # scale / CPF): 2000 for forces (2 mN steps, ±65 N: covers the Mini40 SI-20-1's
-        # ±60 N Fz) and 125 for torques (1/8000 N·m steps, the sensor's resolution, ±4.1 N·m).
+        # 16-bit short values at 1e6 counts per unit: 2000 for forces (2 mN steps, ±65 N, the
+        # Mini40's ±60 N Fz) and 125 for torques (1/8000 N·m steps, its resolution, ±4.1 N·m).
         shared = {
             "counts_per_force": 1_000_000.0,
             "counts_per_torque": 1_000_000.0,

@@ -1,8 +1,6 @@
-"""The MuJoCo world's model as data: the MJCF of ``[world]`` (engine mujoco) and the settings a
-:class:`sim.mujoco_world.MujocoPlant` is built from (:func:`sim.world.mujoco_settings`).
-
-The model is built here from the project's Gen3 description (:mod:`align_ctrl.gen3`: the
-chain, Kinova's published inertials) and ``[world]``; nothing is copied from any other model.
+"""The MuJoCo world's model as data: the MJCF of ``[world]`` (engine mujoco), built here from the
+project's Gen3 description (:mod:`align_ctrl.gen3`) and ``[world]``, nothing copied from any
+other model, and the settings a :class:`sim.mujoco_world.MujocoPlant` is built from.
 """
 
 from __future__ import annotations
@@ -24,13 +22,9 @@ __all__ = ["MujocoSettings", "build_contact_mjcf", "build_mjcf", "valve_pose"]
 
 @dataclass(frozen=True)
 class MujocoSettings:
-    """What a :class:`sim.mujoco_world.MujocoPlant` is built from (the bodies, joints, servos,
-    contact and valve are in ``mjcf``); SI units, no defaults here.
-
-    ``substeps``: MuJoCo steps per control period ``dt``; ``settle_steps``: steps the arm
-    settles in the grasp before the clock starts; ``q_start``: the start command, rad;
-    ``joint_damping_ratio``: ζ of the joint servos' velocity gains; ``gravity_m_s2``: for the
-    valve sensor's tare; ``sensor``, ``wrist_sensor``, ``joint_torque``: the sensor models."""
+    """What a :class:`sim.mujoco_world.MujocoPlant` is built from (SI): ``substeps`` MuJoCo
+    steps per ``dt``, ``settle_steps`` before the clock starts, ``joint_damping_ratio`` ζ of
+    the servos, ``gravity_m_s2`` for the valve sensor's tare."""
 
     dt: float
     mjcf: str
@@ -63,8 +57,7 @@ def _f(values) -> str:
 
 
 def valve_pose(config: AlignConfig) -> tuple[NDArray, NDArray]:
-    """``(R_base_valve, p_base_valve)`` of ``[world]``: placed as the spring plant places it
-    (:func:`sim.plant.place_valve` on the true kinematics at the start posture)."""
+    """``(R_base_valve, p_base_valve)`` of ``[world]``, as the spring plant places it."""
     w = config.world
     robot = world_kinematics(w)
     return place_valve(robot, np.radians(w.q_start_deg), w.misalignment, w.offset)
@@ -92,8 +85,7 @@ def _finger_sites_xml(config: AlignConfig, tool: NDArray, indent: str) -> list[s
 
 
 def _valve_xml(config: AlignConfig, R_base_valve: NDArray, p_base_valve: NDArray) -> list[str]:
-    """The valve: its mount (the F/T's site, valve frame) and the turning part on its bearing,
-    with the rim sites the springs hold."""
+    """The valve: its mount (the F/T's site) and the turning part with the rim sites."""
     w, m = config.world, config.world.mujoco
     c, pads = w.contact, _pad_offsets(m)
     rims = []
@@ -158,9 +150,8 @@ _VALVE_SENSORS = [
 
 
 def build_contact_mjcf(config: AlignConfig) -> str:
-    """The grasp alone: the valve of :func:`build_mjcf` at the origin (valve frame = world)
-    and a ``mocap`` gripper body (its frame the tool frame) carrying the same finger sites and
-    springs: for checking the contact against the paper's model with the gripper pose set."""
+    """The grasp alone: the valve at the origin and a ``mocap`` gripper (the tool frame) with
+    the same sites and springs, to check the contact against the paper's model."""
     lines = _header_xml(config, "align_ctrl_grasp")
     lines += ['    <body name="gripper" mocap="true">']
     lines += _finger_sites_xml(config, np.zeros(3), "      ")
@@ -172,8 +163,7 @@ def build_contact_mjcf(config: AlignConfig) -> str:
 
 
 def build_mjcf(config: AlignConfig) -> str:
-    """The MJCF of ``config.world`` (engine mujoco): the model is data, built here from the
-    project's Gen3 description and ``[world]``; nothing copied from any other model."""
+    """The MJCF of ``config.world`` (engine mujoco)."""
     w, m = config.world, config.world.mujoco
     cal = kinematic_calibration(w.calibration)
     dl, dq = np.asarray(cal.dl), np.asarray(cal.dq)
@@ -183,9 +173,7 @@ def build_mjcf(config: AlignConfig) -> str:
     tool = np.asarray(w.tool_offset)
     grey = 'rgba="0.55 0.58 0.62 1"'
     lines = _header_xml(config, "align_ctrl_gen3_valve")
-    lines += [
-        '    <geom name="floor" type="plane" size="1.5 1.5 0.01" rgba="0.9 0.9 0.88 1"/>',
-    ]
+    lines.append('    <geom name="floor" type="plane" size="1.5 1.5 0.01" rgba="0.9 0.9 0.88 1"/>')
     mass, com, (ixx, iyy, izz, ixy, ixz, iyz) = GEN3_INERTIALS["base_link"]
     lines += [
         '    <body name="base_link" pos="0 0 0">',
@@ -235,25 +223,16 @@ def build_mjcf(config: AlignConfig) -> str:
         indent = indent[:-2]
         lines.append(f"{indent}</body>")
     lines.append("    </body>")
-    # The valve: its mount (the F/T's site, valve frame) and the turning part on its bearing.
     lines += _valve_xml(config, R_bv, p_bv)
-    lines += [
-        "  </worldbody>",
-        "  <tendon>",
-    ]
-    lines += _tendons_xml(config)
-    lines += ["  </tendon>", "  <actuator>"]
+    lines += ["  </worldbody>", "  <tendon>", *_tendons_xml(config), "  </tendon>", "  <actuator>"]
     for spec in JOINTS:
         lines.append(
             f'    <general name="servo_{spec.name}" joint="{spec.name}" gainprm="1"'
             f' biastype="affine" biasprm="0 {-kj!r} 0"/>'
         )
-    lines += ["  </actuator>", "  <sensor>"]
-    lines += [
-        *_VALVE_SENSORS,
-        '    <force name="wrist_force" site="wrist_ft"/>',
-        '    <torque name="wrist_torque" site="wrist_ft"/>',
-    ]
+    lines += ["  </actuator>", "  <sensor>", *_VALVE_SENSORS]
+    lines += ['    <force name="wrist_force" site="wrist_ft"/>']
+    lines += ['    <torque name="wrist_torque" site="wrist_ft"/>']
     lines += [
         f'    <jointactuatorfrc name="tau_{spec.name}" joint="{spec.name}"/>' for spec in JOINTS
     ]

@@ -1,19 +1,11 @@
-"""Pictures of the MuJoCo world (``world.engine = "mujoco"``): an off-screen snapshot of the
-grasp at the start and at the end of a turn, and MuJoCo's live viewer during it — for
-``align-ctrl sim --snapshot FILE.png`` and ``--view``.
+"""Pictures of the MuJoCo world: an off-screen snapshot of the grasp at the start and at the end
+of a turn, and MuJoCo's live viewer during it (``align-ctrl sim --snapshot`` and ``--view``).
 
-Why a module of its own, imported only when a picture is asked for: the physics runs without
-any OpenGL, rendering needs a back end, and MuJoCo picks that back end **once**, from the
-``MUJOCO_GL`` environment variable, when ``mujoco`` is first imported in the process.
-:func:`prefer_headless_gl` must therefore run before anything imports mujoco (this module and
-:mod:`sim.mujoco_world` import it lazily, inside functions, so that the sim command can call it
-before it builds the world): without a display it chooses EGL, which renders on a headless
-machine (CI, a robot's computer over ssh); with a display MuJoCo's own default (GLFW) stays.
-
-What is drawn is the model of :func:`sim.mjcf.build_mjcf` as it is: the arm, the
-gripper, the valve on its mount, and the two visual axes (``gripper_axis`` blue,
-``valve_axis`` red), both thickened in the picture only, the gripper's more, so that where
-they coincide (an aligned grasp) the blue one is still seen around the red one.
+A module of its own, imported only when a picture is asked for: MuJoCo picks its OpenGL back
+end once, from ``MUJOCO_GL``, at its first import, so :func:`prefer_headless_gl` must run
+before anything imports mujoco (without a display it chooses EGL; with one, GLFW stays). The
+picture thickens the two visual axes (``gripper_axis`` blue more than ``valve_axis`` red), so
+that where they coincide the blue one is still seen around the red one.
 """
 
 from __future__ import annotations
@@ -51,8 +43,7 @@ NO_GL_FIX = (
     " MUJOCO_GL=osmesa (libosmesa6)"
 )
 
-# The free camera: looking at the valve mount (the grasp) from the arm's side, slightly from
-# above, far enough that the arm's last links, the gripper, the valve and both axes fit.
+# The free camera: at the valve mount from the arm's side, slightly above; the grasp fits.
 CAMERA_DISTANCE_M = 0.45
 CAMERA_AZIMUTH_DEG = 135.0
 CAMERA_ELEVATION_DEG = -20.0
@@ -64,8 +55,7 @@ TITLE_BAND_PX = 40  # above the two views, for their labels
 SNAPSHOT_WIDTH_PX = 2 * VIEW_WIDTH_PX
 SNAPSHOT_HEIGHT_PX = VIEW_HEIGHT_PX + TITLE_BAND_PX
 _DPI = 100
-# Picture-only thickening of the axes (their radius in the model is 1.5 mm: a hairline at
-# 0.45 m); the gripper's more than the valve's so that it shows around it when they coincide.
+# Picture-only thickening of the axes (1.5 mm in the model: a hairline at 0.45 m).
 _AXIS_SCALE = {"gripper_axis": 2.2, "valve_axis": 1.3}
 
 
@@ -79,9 +69,8 @@ def has_display() -> bool:
 
 
 def prefer_headless_gl() -> None:
-    """Choose EGL for MuJoCo's rendering when ``MUJOCO_GL`` is unset and there is no display
-    (MuJoCo's default, GLFW, needs a display). Call it before the first ``import mujoco`` of
-    the process: MuJoCo reads the variable once, at that import."""
+    """Choose EGL when ``MUJOCO_GL`` is unset and there is no display (GLFW needs one); call
+    it before the process's first ``import mujoco``."""
     if not os.environ.get("MUJOCO_GL") and not has_display():
         os.environ["MUJOCO_GL"] = "egl"
 
@@ -94,8 +83,8 @@ def _first_line(text: object) -> str:
 def _unavailable(
     error: BaseException, caught: Sequence[warnings.WarningMessage] = ()
 ) -> RenderUnavailable:
-    """The one-line error of a back end that does not work, with its first warning (GLFW
-    says why it failed only as a warning, e.g. the missing display)."""
+    """The one-line error of a back end that does not work, with its first warning (where
+    GLFW says why)."""
     backend = os.environ.get("MUJOCO_GL") or "glfw (MuJoCo's default)"
     reason = f"{type(error).__name__}: {_first_line(error)}"
     if caught:
@@ -107,8 +96,7 @@ def _unavailable(
 
 
 def _renderer(model: Any, height_px: int, width_px: int) -> Any:
-    """A ``mujoco.Renderer``, or :class:`RenderUnavailable` when no back end works (a missing
-    library, no display for GLFW, an invalid ``MUJOCO_GL``: each raises something else)."""
+    """A ``mujoco.Renderer``, or :class:`RenderUnavailable` when no back end works."""
     prefer_headless_gl()
     with warnings.catch_warnings(record=True) as caught:  # into the message, not on stderr
         warnings.simplefilter("always")
@@ -121,8 +109,7 @@ def _renderer(model: Any, height_px: int, width_px: int) -> Any:
 
 
 def check_offscreen_gl() -> None:
-    """Fail now, before a run, if off-screen rendering does not work here: render one tiny
-    empty model (:class:`RenderUnavailable` otherwise)."""
+    """:class:`RenderUnavailable` now, before a run, if a tiny empty model cannot render."""
     prefer_headless_gl()
     try:
         import mujoco
@@ -142,8 +129,7 @@ def check_offscreen_gl() -> None:
 
 @dataclass(frozen=True)
 class Frame:
-    """One rendered view: the image (H × W × 3, uint8) and the truth it shows (loop time, s;
-    misalignment, deg; valve angle, rad)."""
+    """One rendered view (H × W × 3, uint8) and the truth it shows."""
 
     image: NDArray[np.uint8]
     t_s: float
@@ -152,9 +138,8 @@ class Frame:
 
 
 class Snapshotter:
-    """Renders the grasp of a :class:`sim.mujoco_world.MujocoPlant` from the free camera of
-    this module (``CAMERA_*``), one :class:`Frame` per :meth:`capture`; holds one off-screen
-    GL context until :meth:`close`."""
+    """Renders the grasp of a :class:`sim.mujoco_world.MujocoPlant` from the ``CAMERA_*``
+    view, one :class:`Frame` per :meth:`capture`; one GL context until :meth:`close`."""
 
     def __init__(self, plant: Any) -> None:
         self.plant = plant
@@ -172,7 +157,6 @@ class Snapshotter:
         self._axis_scale = {plant.model.geom(name).id: s for name, s in _AXIS_SCALE.items()}
 
     def render(self) -> NDArray[np.uint8]:
-        """The scene now, as an image (H × W × 3, uint8)."""
         mj, renderer = self._mj, self._renderer
         try:
             renderer.update_scene(self.plant.data, camera=self.camera)
@@ -188,7 +172,6 @@ class Snapshotter:
             raise _unavailable(error) from None
 
     def capture(self) -> Frame:
-        """The scene now, with the truth it shows (for the label)."""
         truth = self.plant.truth()
         return Frame(
             self.render(), float(truth.t), math.degrees(truth.tilt_rad), float(truth.alpha_rad)
@@ -207,9 +190,8 @@ def _label(name: str, frame: Frame) -> str:
 
 
 def write_side_by_side(views: Sequence[tuple[str, Frame]], path: str | os.PathLike) -> None:
-    """Write the views (``(name, frame)``, e.g. start and end) side by side under their
-    labels as one PNG of exactly ``SNAPSHOT_WIDTH_PX`` × ``SNAPSHOT_HEIGHT_PX`` for two views
-    (Agg canvas, no pyplot: no display, no global figure state)."""
+    """The ``(name, frame)`` views side by side under their labels as one PNG (two views:
+    ``SNAPSHOT_WIDTH_PX`` × ``SNAPSHOT_HEIGHT_PX``; Agg canvas, no pyplot)."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
@@ -243,10 +225,8 @@ def write_side_by_side(views: Sequence[tuple[str, Frame]], path: str | os.PathLi
 
 
 class ViewerSync(LoopObserver):
-    """MuJoCo's passive viewer on the plant during the run: opened at once (it needs a
-    display), synced with the simulation every ``every_ticks`` control ticks (not every tick:
-    a sync copies the scene and would slow the 1 kHz loop for a picture at 1 kHz that no one
-    sees), closed at the end of the run. Closing its window does not stop the run."""
+    """MuJoCo's passive viewer during the run, synced every ``every_ticks`` control ticks (a
+    sync copies the scene: every tick would slow the loop); closing it does not stop the run."""
 
     name = "viewer"
 
@@ -255,8 +235,7 @@ class ViewerSync(LoopObserver):
         import mujoco.viewer
 
         self.every_ticks = max(1, int(every_ticks))
-        # The viewer ends the whole process (exit 1, no Python error) when GLFW cannot start
-        # on the display; start it here first, where a failure is a clean error.
+        # The viewer ends the process when GLFW cannot start: start it first, for a clean error.
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")
             started = glfw.init()
@@ -282,8 +261,7 @@ class ViewerSync(LoopObserver):
         self.close()
 
     def close(self) -> None:
-        """Close the viewer's window (once: the run's end and the command's clean-up both
-        call it)."""
+        """Close the viewer's window (once; the run's end and the clean-up both call it)."""
         if self.handle is not None:
             self.handle.close()
             self.handle = None

@@ -1,36 +1,23 @@
 """The MuJoCo world: the same Gen3, grasp and valve as rigid bodies with gravity and dynamics.
 
-A world the estimator did not write. :class:`sim.plant.SpringPlant` is the estimator's own
-quasi-static two-spring model; here MuJoCo's engine integrates the equations of motion of
+A world the estimator did not write (:class:`sim.plant.SpringPlant` is its own quasi-static
+model). The MJCF of :mod:`sim.mjcf` holds:
 
-* **the arm**: the Gen3 chain of :mod:`align_ctrl.gen3` with the *true* calibration
-  (nominal + ``[world.calibration]``, the paper's Table II: each origin offset δl in the
-  body's position, each joint offset δq folded into the body's orientation, so a joint's
-  ``qpos`` is the robot's reading), Kinova's published link masses, centres of mass and
-  inertias (ros2_kortex ``gen3_macro.xacro``, in ../shared/reference/kinova_gen3.md), and a
-  Robotiq 2F-85 as one rigid body (``[world.mujoco] gripper_mass_kg``, ``gripper_com_m``);
-* **the joint servos** as the Gen3 runs them in low-level servoing: a position servo per
-  joint of stiffness ``world.joint_stiffness_Nm_per_deg`` (the paper's low-compliance mode,
-  the spring plant's K_j) and damping ``joint_damping_Nms_per_rad``, which holds the arm's
-  and the gripper's weight (the servo's integral action, modelled as MuJoCo's actuator
-  gravity compensation: the joint torque sensors see it, the posture does not sag);
-* **the valve** on its bearing: a hinge with inertia, viscous friction (``damping``) and
-  Coulomb friction (``frictionloss``, MuJoCo's dry-friction constraint: it holds the valve
-  until the torque exceeds it, so breakaway equals the Coulomb level), at the pose that gives
-  the configured misalignment and offset at the start (as the spring plant places it);
-* **the contact**: ``springs`` — the paper's two springs as zero-rest-length spatial tendons
-  between finger and rim sites (stiffness k, a little damping); ``pads`` — each finger a
-  square grid of springs over the pad's width and depth, each k/N², paired with points on the
-  handle: the same total stiffness, but the pads also resist rotation, so the torque loop is
-  no longer the paper's.
+* **the arm**: the Gen3 chain with the *true* calibration (δl in each body's position, δq
+  folded into its orientation, so ``qpos`` is the robot's reading), Kinova's published link
+  inertials (ros2_kortex ``gen3_macro.xacro``) and a Robotiq 2F-85 as one rigid body;
+* **the joint servos** of low-level servoing: stiffness ``joint_stiffness_Nm_per_deg`` (the
+  spring plant's K_j), damped, holding the weight (the servo's integral action as MuJoCo's
+  actuator gravity compensation: the torque sensors see it, the posture does not sag);
+* **the valve** on a hinge with inertia, viscous (``damping``) and Coulomb (``frictionloss``:
+  breakaway equals the Coulomb level) friction, placed as the spring plant places it;
+* **the contact**: ``springs``, the paper's two springs as zero-rest-length tendons; or
+  ``pads``, a grid of N² springs of k/N² per finger, which also resists rotation.
 
-Sensors are declared on sites where they are on the set-up: the F/T under the valve (the
-valve mount's site; MuJoCo reports the force the mount exerts on the valve, which in static
-equilibrium is the paper's sign, f = Σ k (c_V − c_G); the valve's weight is tared), an F/T
-between the bracelet and the gripper (``wrist_ft``) and the seven joint torques (the
-actuator torque including the gravity it holds, what Kortex's ``ActuatorFeedback.torque``
-reports). The valve sensor's samples go through the same :class:`sim.plant.SensorModel` as
-the spring plant's (noise, bias, gain, counts, range, latency).
+Sensors: the F/T under the valve (the mount's force on the valve, in static equilibrium the
+paper's sign; the valve's weight tared), a wrist F/T (``wrist_ft``) and the seven actuator
+torques (with the gravity they hold, as Kortex reports). The valve sensor's samples go through
+the spring plant's :class:`sim.plant.SensorModel`.
 """
 
 from __future__ import annotations
@@ -51,9 +38,8 @@ __all__ = ["MujocoPlant", "MujocoWorld"]
 
 
 class MujocoPlant:
-    """The MuJoCo model of :class:`sim.mjcf.MujocoSettings` stepped one control period per
-    :meth:`tick`, with the spring plant's driver-facing surface (:class:`sim.world.PlantWorld`).
-    """
+    """The MuJoCo model of :class:`sim.mjcf.MujocoSettings`, one control period per
+    :meth:`tick`, with the spring plant's driver-facing surface."""
 
     def __init__(self, settings: MujocoSettings) -> None:
         import mujoco
@@ -72,8 +58,8 @@ class MujocoPlant:
         self._damp_servos()
         self.R_base_valve = data.xmat[self._valve_body].reshape(3, 3).copy()
         self.p_base_valve = data.xpos[self._valve_body].copy()
-        # Tare the valve sensor: the weight of the turning part (its centre of mass is on the
-        # axis at the sensor's origin, so it adds a force only), in valve axes.
+        # Tare the valve sensor: the turning part's weight (its centre of mass on the axis at
+        # the sensor's origin: a force only), in valve axes.
         g = np.asarray(s.gravity_m_s2)
         self._tare_force = self.R_base_valve.T @ (model.body_subtreemass[self._valve_body] * g)
         # The arm settles in the grasp under the start command, then the clock starts.
@@ -91,8 +77,7 @@ class MujocoPlant:
         self._emit()
 
     def _find_model_parts(self) -> None:
-        """The indices of the joints, sites, sensors and springs in the compiled model, and
-        the springs' constants (read once: contact_wrench's floats)."""
+        """Indices of the joints, sites, sensors and springs, and the springs' constants."""
         model = self.model
         self._arm_qpos = np.array([model.jnt_qposadr[model.joint(s.name).id] for s in JOINTS])
         self._arm_dof = np.array([model.jnt_dofadr[model.joint(s.name).id] for s in JOINTS])
@@ -115,9 +100,8 @@ class MujocoPlant:
         self._tendon_damping_closed = self._tendon_damping.copy()
 
     def _damp_servos(self) -> None:
-        """Each servo's velocity gain c_i = 2 ζ √(K_j M_ii), M the arm's joint-space inertia
-        at the start posture (a servo tuned on its own joint: no slow ringing of the compliant
-        arm that the controller would have to fight)."""
+        """Each servo's velocity gain c_i = 2 ζ √(K_j M_ii) at the start posture (tuned on its
+        own joint: no slow ringing the controller would have to fight)."""
         model, data, mj = self.model, self.data, self._mj
         M = np.zeros((model.nv, model.nv))
         mj.mj_fullM(model, data, M)
@@ -129,16 +113,11 @@ class MujocoPlant:
         self._set_servo_inputs()
 
     def _set_servo_inputs(self) -> None:
-        """The servo law τ = K_j (q_cmd − q) + c (dq_cmd − dq) as MuJoCo's affine actuator:
-        ctrl = K_j q_cmd + c dq_cmd, bias = −K_j q − c dq. A servo damps the velocity *error*
-        (a damper on the absolute velocity would drag every moving joint behind its
-        reference by c·dq/K_j: 0.3 s of lag on the big joints)."""
+        """τ = K_j (q_cmd − q) + c (dq_cmd − dq) as an affine actuator: ctrl = K_j q_cmd +
+        c dq_cmd. It damps the velocity *error* (damping dq would lag each joint by c·dq/K_j)."""
         self.data.ctrl[:] = self._kj * self.q_cmd + self.servo_damping_Nms * self.dq_cmd
 
-    # -- physics -----------------------------------------------------------------------------
-
     def tick(self) -> None:
-        """Advance one control period under the latest command, then sample."""
         mj, model, data = self._mj, self.model, self.data
         self._set_servo_inputs()
         for _ in range(self.settings.substeps):
@@ -148,10 +127,8 @@ class MujocoPlant:
         self._emit()
 
     def set_grasp(self, closed: bool) -> None:
-        """Close the grasp (the springs as built) or open it (every spring's stiffness and
-        damping zero: the gripper opened and backed off the rim, nothing touches the tool),
-        e.g. for commissioning's free poses. Reopening at the joints it was closed at gives the
-        same grasp back."""
+        """Close the grasp (the springs as built) or open it (every spring zero: nothing
+        touches the tool), e.g. for commissioning's free poses."""
         model, tendons = self.model, self._tendons
         model.tendon_stiffness[tendons] = self._tendon_stiffness_closed * closed
         model.tendon_damping[tendons] = self._tendon_damping_closed * closed
@@ -159,16 +136,14 @@ class MujocoPlant:
         self._tendon_damping = model.tendon_damping[tendons].copy()
 
     def valve_wrench(self) -> tuple[NDArray, NDArray]:
-        """The F/T under the valve, tared (valve frame; N, N·m about the valve centre; the
-        paper's sign): MuJoCo's force of the mount on the valve plus the valve's weight."""
+        """The F/T under the valve, tared ({V}; N, N·m about the valve centre; paper sign)."""
         s = self.data.sensordata
         i, j = self._valve_force, self._valve_torque
         return s[i : i + 3] + self._tare_force, s[j : j + 3].copy()
 
     def wrist_wrench(self) -> tuple[NDArray, NDArray]:
-        """The F/T between bracelet and gripper, untared (gripper frame = end_effector_link;
-        N, N·m about its origin): the force the bracelet exerts on the gripper (the contact
-        and the gripper's weight)."""
+        """The F/T between bracelet and gripper, untared (end_effector_link; N, N·m about its
+        origin): the bracelet's force on the gripper."""
         s = self.data.sensordata
         i, j = self._wrist
         return s[i : i + 3].copy(), s[j : j + 3].copy()
@@ -180,24 +155,19 @@ class MujocoPlant:
             self.wrist_sensor_model.emit(self.t, *self.wrist_wrench())
 
     def start_wrist_sensor(self) -> None:
-        """Sample the wrist F/T of ``[world.wrist_sensor]`` from now on (its own noise stream,
-        seeded from ``world.seed``; a world nobody reads it in does not pay for it)."""
+        """Sample the wrist F/T of ``[world.wrist_sensor]`` from now on (its own noise)."""
         if self.wrist_sensor_model is None:
             rng = np.random.default_rng([self.settings.seed, 1])
             self.wrist_sensor_model = SensorModel(self.settings.wrist_sensor, self.dt, rng)
             self.wrist_sensor_model.emit(self.t, *self.wrist_wrench())
 
     def wrist_sample(self) -> WrenchReading:
-        """The wrist sensor's oldest kept sample (:meth:`start_wrist_sensor` first)."""
         if self.wrist_sensor_model is None:
             raise RuntimeError("the wrist F/T is not started: call start_wrist_sensor()")
         return self.wrist_sensor_model.sample(self._sequence)
 
-    # -- what the drivers see ----------------------------------------------------------------
-
     def joint_state(self) -> JointState:
-        """What the arm reports: positions, velocities and the joint torque sensors' readings
-        (``[world.joint_torque]``: gain, offset, drift, noise, latency on the actuator torque)."""
+        """Positions, velocities and the joint torque sensors' readings."""
         d = self.data
         return JointState(
             t=self.t,
@@ -214,7 +184,6 @@ class MujocoPlant:
         return self.sensor_model.sample(self._sequence)
 
     def command(self, q_ref: ArrayLike, dq_ref: ArrayLike | None = None) -> None:
-        """The servos' references: positions (rad) and velocities (rad/s; none: 0)."""
         q_ref = np.asarray(q_ref, dtype=float)
         if q_ref.shape != (7,) or not math.isfinite(float(q_ref @ q_ref)):
             raise ValueError("the joint reference must be 7 finite positions (rad)")
@@ -223,15 +192,10 @@ class MujocoPlant:
             raise ValueError("the joint velocity reference must be 7 finite values (rad/s)")
         self.q_cmd, self.dq_cmd = q_ref, dq
 
-    # -- truth (evaluation only) -------------------------------------------------------------
-
     def contact_wrench(self) -> tuple[NDArray, NDArray]:
-        """The springs' wrench on the gripper (paper sign: f = Σ forces on the gripper), moments
-        of those forces at the rim points about the valve centre; valve frame; N, N·m.
-
-        In Python floats over the springs (np.cross, np.linalg.norm and the column operations
-        on the springs × 3 arrays cost 35-50 µs of array handling here, more than the physics
-        step; this runs on every recorded tick)."""
+        """The springs' wrench on the gripper (paper sign), moments at the rim points about the
+        valve centre; {V}; N, N·m. In Python floats: array handling would cost more than the
+        physics step, and this runs on every recorded tick."""
         d, tendons = self.data, self._tendons
         sites = d.site_xpos[self._spring_sites].tolist()  # rims, then fingers
         n = len(tendons)
@@ -265,15 +229,9 @@ class MujocoPlant:
             d.qpos[self._arm_qpos],
         )
 
-    def tool_pose(self) -> tuple[NDArray, NDArray]:
-        """``(R_base_tool, p_base_tool)`` of the true tool site now."""
-        d = self.data
-        return d.site_xmat[self._tool].reshape(3, 3).copy(), d.site_xpos[self._tool].copy()
-
     @property
     def R_base_sensor(self) -> NDArray[np.float64]:
-        """The sensor's nominal orientation in the base frame: the valve frame (what a
-        controller is told; the true mounting is ``R_base_sensor_true``)."""
+        """The nominal mounting (the valve frame); the true one is ``R_base_sensor_true``."""
         return self.R_base_valve.copy()
 
 
@@ -286,5 +244,4 @@ class MujocoWorld(PlantWorld):
         super().__init__(MujocoPlant(mujoco_settings(config)))
 
     def set_grasp(self, closed: bool) -> None:
-        """Open or close the gripper on the valve (:meth:`MujocoPlant.set_grasp`)."""
         self.plant.set_grasp(closed)

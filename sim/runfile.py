@@ -1,10 +1,5 @@
-"""Simulated run files: a valve turn recorded from the two-spring contact model.
-
-The valve contact angle α advances at the gripper speed; the gripper reads the equilibrium
-θ = θ*(α) of :class:`align_ctrl.model.ValveContact`; the F/T sensor under the valve reads the
-model wrench plus bias and Gaussian noise; the robot reports the constant gripper axis z_G of
-eq. (2), optionally with small angular noise. The result is an
-:class:`align_ctrl.runfile.RunRecord`, written with :func:`align_ctrl.runfile.write_run`.
+"""Simulated run files: a valve turn recorded from the two-spring contact model
+(:func:`simulate_run`), or from a closed-loop run on the simulated world (:class:`RunFileRecorder`).
 """
 
 from __future__ import annotations
@@ -104,28 +99,13 @@ def simulate_run(
     ripple_hz: float = 0.23,
     sign: float = 1.0,
 ) -> RunRecord:
-    """A valve turn of the contact model, as the sensors would record it.
-
-    Args:
-        n1, n2: True misalignment (eq. 2), dimensionless.
-        turns: Valve turns; the sign sets the direction (θ increases for ``turns > 0``). The
-            gripper's turns differ by |θ* − α| / 2π at the ends, less than |n|²/(4π), and the
-            run ends at the sample nearest to the requested angle (within half a sample).
-        speed_rad_s: Mean valve speed |dα/dt|, rad/s (> 0). Paper: one turn per 10 s.
-        rate_hz: Sample rate, Hz.
-        noise: F/T noise per axis (``None``: noiseless). Default: Mini40 SI-20-1-like.
-        seed: Seed of the numpy Generator for every random draw.
-        model: Contact model, the simulated truth (the paper's values:
-            ``valve_contact(AlignConfig().contact)``); required, keyword only.
-        theta0: Gripper reading θ at t = 0, rad (the valve starts where θ*(α0) = θ0).
-        force_bias, torque_bias: Constant sensor offsets in {V}, N and N·m.
-        z_noise_rad: Angular noise of the reported z_G, rad (std per tilt axis).
-        speed_ripple: Relative speed modulation a in [0, 1): dα/dt = ω (1 + a sin 2π f t).
-        ripple_hz: Modulation frequency f, Hz.
-        sign: How the sensor signs its samples (:func:`align_ctrl.sensing.reading_sign`:
-            −1 for an ATI sensor mounted the normal way); 1 records the controller's
-            convention, the contact model's wrench on the gripper.
-    """
+    """A valve turn of the contact ``model`` (the truth) at misalignment (n1, n2) of eq. (2):
+    the gripper reads θ = θ*(α) (θ0 at t = 0), the F/T under the valve the model wrench plus
+    bias (N, N·m in {V}) and ``noise`` (None: noiseless), the robot the constant z_G of eq. (2)
+    with ``z_noise_rad`` of angular noise. ``turns`` of the valve, signed; the mean speed
+    |dα/dt| is ``speed_rad_s``, modulated as ω (1 + ``speed_ripple`` sin 2π ``ripple_hz`` t).
+    ``sign``: how the sensor signs its samples (:func:`align_ctrl.sensing.reading_sign`;
+    1: the contact model's wrench on the gripper)."""
     if not isinstance(model, ValveContact):
         raise TypeError(f"model must be a ValveContact; got {type(model).__name__}")
     for name, value in (("n1", n1), ("n2", n2), ("turns", turns), ("theta0", theta0)):
@@ -142,10 +122,8 @@ def simulate_run(
         raise ValueError(f"sign must be +1 or -1; got {sign!r}")
     if not (math.isfinite(z_noise_rad) and z_noise_rad >= 0.0):
         raise ValueError(f"z_noise_rad must be a finite number >= 0; got {z_noise_rad!r}")
-    force_bias_v, torque_bias_v = (
-        _three("force_bias", force_bias),
-        _three("torque_bias", torque_bias),
-    )
+    force_bias_v = _three("force_bias", force_bias)
+    torque_bias_v = _three("torque_bias", torque_bias)
 
     direction = 1.0 if turns > 0 else -1.0
     duration = _duration(abs(turns) * 2.0 * math.pi, speed_rad_s, speed_ripple, ripple_hz)
@@ -192,29 +170,17 @@ def simulate_run(
 
 
 class RunFileRecorder(LoopObserver):
-    """A loop observer that records a closed-loop run on the simulated world as a run file
-    (``align-ctrl sim --run-file``): every control tick (the smooth stop after the turn left
-    out: a run file is one contact phase), with the columns of all three sensing sources, so
-    that one recording can be analysed as any of them:
+    """Records a closed-loop run as a run file (``align-ctrl sim --run-file``): every control
+    tick (not the smooth stop: a run file is one contact phase) with the columns of all three
+    sensing sources, so one recording can be analysed as any of them: ``q1..q7``,
+    ``tau1..tau7`` (``[world.joint_torque]``), the wrist F/T ``wfx..wtz`` (untared, moments
+    about the flange) and the valve F/T ``fx..tz`` with ``theta`` and ``zg`` through the
+    controller's kinematics and believed mounting, as the pipeline computes them.
 
-    * ``t`` and the arm's reading: ``q1`` … ``q7`` (rad) and ``tau1`` … ``tau7`` (N·m, the
-      joint torque sensors of ``[world.joint_torque]``: gain, offsets, drift, noise);
-    * the wrist F/T's sample (``[world.wrist_sensor]``: noise, bias, counts, untared):
-      ``wfx`` … ``wtz``, wrist-sensor axes, moments about the flange;
-    * the valve F/T's sample (``[world.sensor]``): ``fx`` … ``tz`` in the sensor frame, with
-      ``theta`` and ``zgx`` … ``zgz`` from q1 … q7 through the controller's kinematics and its
-      believed sensor mounting, as the pipeline computes them.
-
-    A tick at which θ did not advance (the turn's start, the arm settling) is left out, in
-    either frame (valve, sensing), so θ is strictly monotonic as a run file needs; the number
-    is in the comments. The comments also carry the truth, as JSON after ``truth:``: the
-    world's misalignment, the plant's n in {V} (mean over the rows) and that vector expressed
-    in the sensing frame (the controller's tool frame at the first row): ``n_sensing`` =
-    x, y of ``R_base_sensingᵀ R_base_valve (n1, n2, 0)``.
-
-    Build it with the world (``on_world`` of :func:`sim.closed_loop.run_closed_loop`); after
-    the run, :meth:`record` is the run file's record.
-    """
+    Ticks where θ did not advance in either frame are left out (θ must be strictly monotonic)
+    and counted in the comments, which also carry the truth as JSON after ``truth:``:
+    ``n_sensing`` = x, y of ``R_base_sensingᵀ R_base_valve (n1, n2, 0)``, the sensing frame
+    being the controller's tool frame at the first row."""
 
     name = "run file"
 
@@ -241,7 +207,6 @@ class RunFileRecorder(LoopObserver):
         self.skipped = 0
 
     def _angles(self, R_tool: NDArray) -> tuple[float, float]:
-        """θ in the valve sensor's frame and in the sensing frame, unwrapped."""
         from align_ctrl.pipeline import gripper_angle
 
         out = []
@@ -282,7 +247,6 @@ class RunFileRecorder(LoopObserver):
         self._n_sensing.append(n3[:2])
 
     def record(self) -> RunRecord:
-        """The recorded rows as a :class:`RunRecord` (truth in its comments)."""
         import json
 
         if len(self._rows) < MIN_ROWS:

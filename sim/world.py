@@ -1,15 +1,11 @@
 """The simulated world the configuration's ``[world]`` describes, behind the ``hw`` interfaces.
 
-:func:`build_world` is the one way to make it (``sim``, studies, tunes, benchmarks and tests
-call it; ``run`` with the sim drivers finds the same class by name, the ``align_ctrl.worlds``
-entry point named by ``[world] engine``, and calls ``World(config)``). Every world is
-configured the same way: its plant takes a settings object built here, once, from the
-configuration (:func:`plant_settings` for the ``paper`` world's :class:`sim.plant.SpringPlant`,
-:func:`mujoco_settings` for the ``mujoco`` world's :class:`sim.mujoco_world.MujocoPlant`;
-:func:`sensor_settings` for their F/T sensors). The world is the
+:func:`build_world` is the one way to make it (``run`` with the sim drivers finds the same
+class by name: the ``align_ctrl.worlds`` entry point named by ``[world] engine``). Each world's
+plant takes a settings object built here, once, from the configuration. The world is the
 truth: the controller's beliefs (``[contact]``, ``[robot]``, ``[hardware] sensor_rpy_deg``)
-never enter it, and it never reads them, so a belief that differs from the world is always an
-explicit difference between two sections of one file.
+never enter it, so a belief that differs from the world is an explicit difference between two
+sections of one file.
 """
 
 from __future__ import annotations
@@ -61,9 +57,8 @@ def _mounting(ws) -> np.ndarray:
 
 
 def sensor_settings(config: AlignConfig, location: str = "valve") -> SensorSettings:
-    """The F/T sensor of ``[world.sensor]`` (under the valve, every world's; mounting in the
-    valve frame) or, ``location = "wrist"``, of ``[world.wrist_sensor]`` (between bracelet and
-    gripper; mounting in end_effector_link)."""
+    """The F/T sensor of ``[world.sensor]`` (under the valve, mounting in {V}) or of
+    ``[world.wrist_sensor]`` (``location="wrist"``; mounting in end_effector_link)."""
     ws = {"valve": config.world.sensor, "wrist": config.world.wrist_sensor}[location]
     return SensorSettings(
         force_noise_N=ws.force_noise_N,
@@ -129,17 +124,11 @@ def mujoco_settings(config: AlignConfig) -> MujocoSettings:
 
 
 class PlantWorld:
-    """A simulated world around a plant, what every world gives the assembly
-    (``align_ctrl/assembly.py``): ``arm`` is its :class:`hw.interfaces.Arm` (the ``sim`` arm
-    driver); :meth:`sensor` gives its F/T sensor under the valve, in process or through a
-    device emulator; :meth:`step` advances it one control period (and runs the sensor
-    transports' hooks); :attr:`R_base_sensor_nominal` is the mounting the controller is told by
-    default; :meth:`truth` is for evaluation only.
-
-    The plant is anything with the spring plant's driver-facing surface: ``t``, ``dt``,
-    ``tick()``, ``command(q)``, ``joint_state()``, ``wrench_sample()``, ``truth()`` and
-    ``R_base_sensor`` (:class:`sim.plant.SpringPlant`, :class:`sim.mujoco_world.MujocoPlant`).
-    """
+    """A simulated world around a plant, as the assembly uses it: ``arm`` (the ``sim`` arm
+    driver), :meth:`sensor`, :meth:`step` (one control period, then the sensor transports'
+    hooks) and :meth:`truth` (evaluation only). The plant has the spring plant's surface:
+    ``t``, ``dt``, ``tick()``, ``command(q)``, ``joint_state()``, ``wrench_sample()``,
+    ``truth()``, ``R_base_sensor``."""
 
     name = ""
 
@@ -154,8 +143,8 @@ class PlantWorld:
 
     @property
     def R_base_sensor_nominal(self) -> NDArray[np.float64]:
-        """The sensor mounting as the set-up is designed (the valve frame): what the
-        controller is told when ``[hardware] sensor_rpy_deg`` is not given."""
+        """The designed mounting (the valve frame): the controller's unless
+        ``[hardware] sensor_rpy_deg`` says otherwise."""
         return self.plant.R_base_sensor
 
     def sensor(
@@ -165,11 +154,10 @@ class PlantWorld:
         driver_options: dict | None = None,
         location: str = "valve",
     ) -> tuple[WrenchSensor, Callable[[], None]]:
-        """The world's F/T sensor at ``location`` (``valve``: under the valve; ``wrist``:
-        between bracelet and gripper, in worlds that have one): ``sim`` (read in process) or
-        ``netft-udp`` / ``netft-can`` (the plant's samples through the device emulator and the
-        real driver, with optional :class:`sim.faults.FaultSpec` ``faults``). Returns (driver,
-        close); the emulator's per-step hook is registered with :meth:`step`."""
+        """The world's F/T sensor at ``location`` (``valve`` or ``wrist``) over ``transport``:
+        ``sim`` (in process) or ``netft-udp`` / ``netft-can`` (the device emulator and the real
+        driver, with optional ``faults``). Returns (driver, close); the emulator's hook runs in
+        :meth:`step`."""
         sample = self._sample_function(location)
         if transport == "sim":
             if faults is not None:
@@ -190,8 +178,7 @@ class PlantWorld:
 
     @property
     def sensor_locations(self) -> tuple[str, ...]:
-        """What this world can sense with (``[sensing] source``): the F/T under the valve, and
-        where its plant has them the wrist F/T and joint torques with gravity in them."""
+        """The ``[sensing] source`` values this world supports."""
         if hasattr(self.plant, "start_wrist_sensor"):
             return ("valve", "wrist", "joints")
         return ("valve",)
@@ -208,7 +195,6 @@ class PlantWorld:
         return self.plant.wrench_sample
 
     def step(self) -> None:
-        """Advance one control period (the plant settles under the newest command)."""
         self.plant.tick()
         for hook in self._hooks:
             hook()
@@ -218,8 +204,7 @@ class PlantWorld:
 
 
 class PaperWorld(PlantWorld):
-    """The paper's quasi-static world: a compliant Gen3 holding the valve through two springs
-    (:class:`sim.plant.SpringPlant`), registered as the world ``paper``."""
+    """The paper's quasi-static world (:class:`sim.plant.SpringPlant`), the world ``paper``."""
 
     name = "paper"
 
@@ -228,6 +213,5 @@ class PaperWorld(PlantWorld):
 
 
 def build_world(config: AlignConfig) -> PlantWorld:
-    """The world of ``config.world``: its ``engine`` names the physics, an entry of the
-    ``align_ctrl.worlds`` group (one table for the commands and the wiring)."""
+    """The world of ``config.world``: ``engine`` names an entry of ``align_ctrl.worlds``."""
     return registry.load("world", config.world.engine)(config)

@@ -1,9 +1,5 @@
-"""Faults a device emulator can inject into what it sends, shared by the UDP and CAN emulators.
-
-Each rate is a probability per outgoing sample (datagram or reply set), drawn from the
-emulator's own seeded generator so a run is reproducible. ``silence_after_s`` /
-``silence_for_s`` make the device stop answering for a while (cable pulled, box rebooting).
-"""
+"""Faults the UDP and CAN device emulators inject into what they send, drawn per outgoing
+sample (datagram or reply set) from the emulator's own seeded generator: reproducible."""
 
 from __future__ import annotations
 
@@ -16,17 +12,11 @@ __all__ = ["FaultInjector", "FaultSpec"]
 
 @dataclass(frozen=True)
 class FaultSpec:
-    """What goes wrong and how often (rates are probabilities in [0, 1] per sample).
-
-    loss: the sample is not sent. reorder: it is held back and sent after the next one.
-    duplicate: it is sent twice. stale: an old sample (the one ``stale_age`` samples back)
-    is re-sent instead, with its old sequence number. status_error: the status word carries
-    a serious error bit (``status_error_word``). saturation: the status word flags transducer
-    saturation and the counts sit at the range limit. garbage: a packet of random bytes (wrong
-    length or wrong header; never NaN: counts are integers on the wire). bus_error: (CAN) an
-    error frame is sent instead. silence_after_s / silence_for_s: no output at all in
-    [after, after + for) s of emulator time (``inf`` after: never).
-    """
+    """What goes wrong and how often (probabilities in [0, 1] per sample): loss, reorder (sent
+    after the next one), duplicate, stale (the sample ``stale_age`` back re-sent with its old
+    sequence number), status_error (``status_error_word``), saturation (flagged, counts at the
+    limit), garbage (random bytes: wrong length or header), bus_error (CAN: an error frame);
+    no output at all in [silence_after_s, + silence_for_s) of emulator time (cable pulled)."""
 
     loss: float = 0.0
     reorder: float = 0.0

@@ -1,9 +1,6 @@
-"""Synthetic calibration data: measured tool poses of a robot whose true kinematics differ.
-
-The "true" robot is the Gen3 with a known :class:`KinematicCalibration`; the measurement is
-its tool pose with Gaussian noise (position in m, orientation as a random small rotation of
-the given standard deviation per axis, rad). Joint configurations are drawn uniformly within
-the joint limits (continuous joints within ±π), shrunk by ``margin`` from each limit.
+"""Synthetic calibration data: tool poses of a Gen3 with a known :class:`KinematicCalibration`,
+with Gaussian noise (position, m; a small random rotation, rad per axis), at configurations
+drawn uniformly within the joint limits (continuous joints ±π) less ``margin``.
 """
 
 from __future__ import annotations

@@ -1,12 +1,9 @@
 """Streams of a valve turn for the estimator: tilt motion, friction, slip and contact loss.
 
-The gripper turns at a constant speed; its axis may tilt at a constant rate (so the
-misalignment drifts by a known amount, as when the controller corrects it); the valve bearing
-may have Coulomb friction, which makes the gripper lead the frictionless equilibrium by
-φ = τ_f / K (K = 2 k r_G r_V, the torsional stiffness of the grasp about the axis); the fingers
-may slip on the valve by an angle at a given time; the contact may be lost; the reported
-gripper axis may carry white noise. The valve frame is
-the robot base frame here (``R_base_sensor = I``), so the reported z_G is in both.
+The gripper turns at constant speed; its axis may tilt at a constant rate; Coulomb friction
+makes the gripper lead the frictionless equilibrium by φ = τ_f / K (K: the grasp's torsional
+stiffness); the fingers may slip, the contact may be lost, the reported axis may be noisy.
+The valve frame is the base frame here (``R_base_sensor = I``).
 """
 
 from __future__ import annotations
@@ -24,9 +21,8 @@ __all__ = ["TurnStream", "simulate_turn"]
 
 @dataclass(frozen=True)
 class TurnStream:
-    """Samples of a simulated turn. Arrays over time: t (s), theta (rad), wrench_sensor (N, 6)
-    in {V} (N, N·m), z_gripper_base (N, 3), n_true (N, 2) the true misalignment; and the
-    constant torque_bias_Nm (3,) that was added."""
+    """Samples of a simulated turn over time (wrench_sensor in {V}, N and N·m) and the
+    constant torque bias that was added."""
 
     t: NDArray[np.float64]
     theta: NDArray[np.float64]
@@ -55,11 +51,7 @@ def simulate_turn(
     contact_lost_at_s: float | None = None,
     z_noise_rad: float = 0.0,
 ) -> TurnStream:
-    """Simulate ``turns`` of the gripper from θ0 at ``speed_rad_s`` (sign sets direction).
-
-    ``model`` is the contact model, the simulated truth (required, keyword only; the paper's
-    values are ``align_ctrl.configure.valve_contact(AlignConfig().contact)``).
-    """
+    """``turns`` of the gripper from θ0 at ``speed_rad_s`` (signed) on the contact ``model``."""
     if not isinstance(model, ValveContact):
         raise TypeError(f"model must be a ValveContact; got {type(model).__name__}")
     if not (math.isfinite(turns) and turns > 0 and speed_rad_s != 0 and rate_hz > 0):

@@ -26,17 +26,13 @@ MAX_LIST = 64
 MAX_SEEDS = 10_000
 
 
-def _add_json(parser) -> None:
-    parser.add_argument(
-        "--json",
-        action="store_true",
-        help="print the JSON result to stdout (the table then goes to stderr)",
-    )
-
-
 def _add_out_dir(parser, files: str) -> None:
     parser.add_argument("--out-dir", help=f"write {files} into this directory")
     add_force_argument(parser, "the files in --out-dir")
+
+
+def _add_workers(parser, help: str) -> None:
+    parser.add_argument("--workers", type=int, default=None, help=help)
 
 
 def add_parser(sub) -> None:
@@ -47,23 +43,24 @@ def add_parser(sub) -> None:
         description="the benchmarks, each against its bounds or targets (docs/benchmarks.md)",
     )
     names = bench.add_subparsers(dest="name", metavar="NAME", required=True)
-    _add_estimator(names)
-    _add_controller(names)
-    _add_sim(names)
-    _add_runner(names)
-    _add_envelope(names)
-    _add_sensing(names)
 
+    def benchmark(name: str, handler, help: str, description: str):
+        parser = names.add_parser(name, help=help, description=description)
+        parser.add_argument(
+            "--json",
+            action="store_true",
+            help="print the JSON result to stdout (the table then goes to stderr)",
+        )
+        parser.set_defaults(handler=handler)
+        return parser
 
-def _add_estimator(names) -> None:
-    estimator = names.add_parser(
+    estimator = benchmark(
         "estimator",
-        help="the estimator against a circle fit, the kinematic average and the CRLB",
-        description=(
-            "the online estimator against a θ-blind circle fit, the mean kinematic ñ(z_G) and"
-            " the Cramér–Rao bound on simulated turns, a z_G-noise sweep and the cost per"
-            " update (docs/benchmarks.md)"
-        ),
+        run,
+        "the estimator against a circle fit, the kinematic average and the CRLB",
+        "the online estimator against a θ-blind circle fit, the mean kinematic ñ(z_G) and the"
+        " Cramér–Rao bound on simulated turns, a z_G-noise sweep and the cost per update"
+        " (docs/benchmarks.md)",
     )
     estimator.add_argument(
         "--quick", action="store_true", help="one seed, shorter timing stream (~15 s)"
@@ -75,18 +72,13 @@ def _add_estimator(names) -> None:
         default=None,
         help="random seeds, each with 8 directions (default 8, or 1 with --quick)",
     )
-    _add_json(estimator)
-    estimator.set_defaults(handler=run)
 
-
-def _add_controller(names) -> None:
-    controller = names.add_parser(
+    controller = benchmark(
         "controller",
-        help="cost of estimator, QP controller and Ruckig per 1 kHz tick, per QP backend",
-        description=(
-            "one closed loop of `align-ctrl sim` per QP backend, in lockstep on the spring plant;"
-            " each piece of the tick timed: median, p90, p99, max in µs (docs/benchmarks.md)"
-        ),
+        run_controller,
+        "cost of estimator, QP controller and Ruckig per 1 kHz tick, per QP backend",
+        "one closed loop of `align-ctrl sim` per QP backend, in lockstep on the spring plant;"
+        " each piece of the tick timed: median, p90, p99, max in µs (docs/benchmarks.md)",
     )
     controller.add_argument(
         "--ticks",
@@ -95,20 +87,15 @@ def _add_controller(names) -> None:
         help="ticks counted per backend, after 200 warm-up ticks (default 10000 = 10 s)",
     )
     _add_out_dir(controller, "controller_benchmark.json (summary) and .csv (every tick)")
-    _add_json(controller)
-    controller.set_defaults(handler=run_controller)
 
-
-def _add_sim(names) -> None:
-    sim = names.add_parser(
+    sim = benchmark(
         "sim",
-        help="real-time factor of the closed-loop simulation per world (with/without recording,"
+        run_sim,
+        "real-time factor of the closed-loop simulation per world (with/without recording,"
         " MCAP log), world-step and controller-tick cost",
-        description=(
-            "the real-time factor of `align-ctrl sim` as shipped and with one change at a time,"
-            " on each world of --worlds, and the world step and controller tick per world"
-            " (docs/benchmarks.md)"
-        ),
+        "the real-time factor of `align-ctrl sim` as shipped and with one change at a time, on"
+        " each world of --worlds, and the world step and controller tick per world"
+        " (docs/benchmarks.md)",
     )
     sim.add_argument(
         "--worlds",
@@ -128,18 +115,13 @@ def _add_sim(names) -> None:
         default=3,
         help="rounds over all variants; the report gives medians (default 3)",
     )
-    _add_json(sim)
-    sim.set_defaults(handler=run_sim)
 
-
-def _add_runner(names) -> None:
-    runner = names.add_parser(
+    runner = benchmark(
         "runner",
-        help="deadline misses and lateness of the real-time 1 kHz runner, alone and under load",
-        description=(
-            "the closed loop with the sim drivers in real time for --seconds, alone and under"
-            " load: deadline misses, lateness and compute time (docs/benchmarks.md)"
-        ),
+        run_runner,
+        "deadline misses and lateness of the real-time 1 kHz runner, alone and under load",
+        "the closed loop with the sim drivers in real time for --seconds, alone and under"
+        " load: deadline misses, lateness and compute time (docs/benchmarks.md)",
     )
     runner.add_argument("--seconds", type=float, default=60.0, help="per condition (60)")
     runner.add_argument(
@@ -148,19 +130,14 @@ def _add_runner(names) -> None:
         default="both",
         help="which conditions to run (default both)",
     )
-    _add_json(runner)
-    runner.set_defaults(handler=run_runner)
 
-
-def _add_envelope(names) -> None:
-    envelope = names.add_parser(
+    envelope = benchmark(
         "envelope",
-        help="estimator vs best-tuned admittance over misalignment × direction × offset × k",
-        description=(
-            "one turn of the estimator controller and one of the best-tuned torque admittance at"
-            " every point of the grid, with the verdicts per row; the exit code is 0 whatever"
-            " the verdicts (docs/benchmarks.md)"
-        ),
+        run_envelope,
+        "estimator vs best-tuned admittance over misalignment × direction × offset × k",
+        "one turn of the estimator controller and one of the best-tuned torque admittance at"
+        " every point of the grid, with the verdicts per row; the exit code is 0 whatever the"
+        " verdicts (docs/benchmarks.md)",
     )
     add_config_arguments(envelope, "the base configuration every point is an overlay on")
     envelope.add_argument(
@@ -193,27 +170,20 @@ def _add_envelope(names) -> None:
         help="smoke test: 5° and 12° × 1 direction × the offset (-4, 3, -1.5) mm, gains"
         " 0.01,0.04 (6 runs); the options above still override it",
     )
-    envelope.add_argument(
-        "--workers",
-        type=int,
-        default=None,
-        help="processes running points at a time (default: one per usable CPU, never more;"
+    _add_workers(
+        envelope,
+        "processes running points at a time (default: one per usable CPU, never more;"
         " 0: in this process)",
     )
     _add_out_dir(envelope, "envelope_benchmark.json and .csv")
-    _add_json(envelope)
-    envelope.set_defaults(handler=run_envelope)
 
-
-def _add_sensing(names) -> None:
-    sensing = names.add_parser(
+    sensing = benchmark(
         "sensing",
-        help="the closed loop from the valve F/T, the wrist F/T and the joint torques (MuJoCo)",
-        description=(
-            "the closed loop on the MuJoCo world from each [sensing] source, the wrist's"
-            " baselines beside it, and the joints source over joint-torque noise × drift; the"
-            " exit code is 0 whatever the figures (docs/sensing.md)"
-        ),
+        run_sensing,
+        "the closed loop from the valve F/T, the wrist F/T and the joint torques (MuJoCo)",
+        "the closed loop on the MuJoCo world from each [sensing] source, the wrist's baselines"
+        " beside it, and the joints source over joint-torque noise × drift; the exit code is 0"
+        " whatever the figures (docs/sensing.md)",
     )
     add_config_arguments(sensing, "the base configuration every run is an overlay on")
     sensing.add_argument(
@@ -229,14 +199,9 @@ def _add_sensing(names) -> None:
         "--drift-factors",
         help="comma-separated factors on [world.joint_torque] drift_Nm_per_s (default 0,1,5)",
     )
-    sensing.add_argument(
-        "--workers",
-        type=int,
-        default=None,
-        help="processes running at a time (default: one per usable CPU; 0: in this process)",
+    _add_workers(
+        sensing, "processes running at a time (default: one per usable CPU; 0: in this process)"
     )
-    _add_json(sensing)
-    sensing.set_defaults(handler=run_sensing)
 
 
 def _progress(line: str) -> None:
@@ -244,8 +209,8 @@ def _progress(line: str) -> None:
 
 
 def _out_dir(args: argparse.Namespace, paths) -> Path | None:
-    """--out-dir checked before the benchmark runs: a folder that can be written (created),
-    without the benchmark's files ``paths(folder)`` unless --force."""
+    """--out-dir checked before the benchmark runs: writable, without the benchmark's files
+    ``paths(folder)`` unless --force."""
     if args.out_dir is None:
         return None
     out_dir = output_folder(args.out_dir, "--out-dir")
@@ -259,8 +224,7 @@ def _out_dir(args: argparse.Namespace, paths) -> Path | None:
 
 
 def _finish(args, text: str, result: dict, out_dir=None, write=None, **dumps) -> int:
-    """The report on stdout (on stderr with --json, which puts the JSON result on stdout),
-    the files ``write(result, out_dir)`` wrote; exit code 0."""
+    """The report on stdout (stderr with --json, the JSON on stdout) and the files written."""
     report = sys.stderr if args.json else sys.stdout
     print(text, file=report)
     if out_dir is not None:
@@ -323,9 +287,8 @@ def run_sim(args: argparse.Namespace) -> int:
 
 
 def _worlds(value: str) -> tuple[str, ...]:
-    """--worlds checked before anything runs: registered worlds (``[world] engine``), each
-    once, and MuJoCo importable if asked for (else a usage error, not an ImportError from
-    inside the first run)."""
+    """--worlds checked before anything runs: registered worlds, each once, and MuJoCo
+    importable if asked for."""
     from align_ctrl import registry
 
     known = registry.names("world")
@@ -414,11 +377,11 @@ def _workers(args: argparse.Namespace) -> None:
         raise UsageError(f"--workers {args.workers}: give 0 (this process) or more")
 
 
-def _grid(args: argparse.Namespace, names: tuple[tuple[str, str, str], ...]) -> dict:
-    """The list options given, parsed: {key: values} for each (attribute, flag, key)."""
+def _grid(args: argparse.Namespace, names) -> dict:
+    """The list options given, parsed: {key: values} for each (attribute, key)."""
     grid = {}
-    for name, flag, key in names:
-        values = _floats(getattr(args, name), flag)
+    for name, key in names:
+        values = _floats(getattr(args, name), "--" + name.replace("_", "-"))
         if values is not None:
             grid[key] = values
     return grid
@@ -436,7 +399,7 @@ def run_envelope(args: argparse.Namespace) -> int:
         raise UsageError(str(error)) from None
     grid = envelope.quick_grid() if args.quick else {}
     names = ("misalignments_deg", "directions_deg", "k_factors", "admittance_gains")
-    grid |= _grid(args, tuple((n, "--" + n.replace("_", "-"), n) for n in names))
+    grid |= _grid(args, [(n, n) for n in names])
     offsets = _offsets(args.offsets_mm, base)
     if offsets is not None:
         grid["offsets_m"] = offsets
@@ -466,14 +429,8 @@ def run_sensing(args: argparse.Namespace) -> int:
 
     _workers(args)
     base = load_effective(args).config
-    grid = _grid(
-        args,
-        (
-            ("directions_deg", "--directions-deg", "directions_deg"),
-            ("noises_nm", "--noises-nm", "noises_Nm"),
-            ("drift_factors", "--drift-factors", "drift_factors"),
-        ),
-    )
+    names = ("directions_deg", "noises_nm", "drift_factors")
+    grid = _grid(args, zip(names, ("directions_deg", "noises_Nm", "drift_factors"), strict=True))
     if any(not 0 <= v <= 5 for v in grid.get("noises_Nm", ())):
         raise UsageError(f"--noises-nm {args.noises_nm}: each std in 0 to 5 N·m")
     if any(not 0 <= v <= 50 for v in grid.get("drift_factors", ())):

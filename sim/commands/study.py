@@ -1,10 +1,8 @@
 """``align-ctrl study``: a controller gain study (gains × scenarios), then its report.
 
-``align-ctrl study --config study.toml`` computes every point not yet in the output folder
-(resumable: rerun the same command after a kill) and writes the report;
-``align-ctrl study report DIR`` redraws the report of a results folder (also a partial one).
-The points are overlays on the study's base configuration (``[study] config`` in the study
-file, ``--set KEY=VALUE`` on top); ``--config`` is the study file, not a configuration.
+``study --config study.toml`` computes every point not yet in the output folder (resumable)
+and writes the report; ``study report DIR`` redraws it. ``--config`` is the study file; the
+points are overlays on its base configuration (``[study] config``, ``--set`` on top).
 """
 
 from __future__ import annotations
@@ -51,15 +49,8 @@ def scheduler_arguments(args: argparse.Namespace) -> tuple[str | None, object]:
     from sim.study.output import StudyInputError
     from sim.study.runner import dask_security
 
-    tls_given = [
-        flag
-        for flag, value in (
-            ("--tls-ca-file", args.tls_ca_file),
-            ("--tls-cert", args.tls_cert),
-            ("--tls-key", args.tls_key),
-        )
-        if value is not None
-    ]
+    tls = ("tls_ca_file", "tls_cert", "tls_key")
+    tls_given = ["--" + n.replace("_", "-") for n in tls if getattr(args, n) is not None]
     if args.scheduler is None:
         if tls_given:
             raise UsageError(
@@ -92,15 +83,13 @@ def scheduler_arguments(args: argparse.Namespace) -> tuple[str | None, object]:
 
 
 def study_folder(value: str | None, default: Path) -> Path:
-    """``--out`` (or ``default``): a folder that can be written, checked before any work."""
     if value is None:
         return output_folder(str(default), f"--out (default {str(default)!r})")
     return output_folder(value, "--out")
 
 
 def add_base_set_argument(parser) -> None:
-    """``--set KEY=VALUE`` on the base configuration of a study file (``--config`` of study and
-    tune names the study file, so only the overrides are taken from the common arguments)."""
+    """``--set KEY=VALUE`` on the base configuration of a study file."""
     add_set_argument(
         parser,
         "override one key of the base configuration the points are overlays on, e.g."
@@ -121,7 +110,6 @@ def _describe_base(spec, args: argparse.Namespace, changed: dict) -> str:
 
 
 def load_study(args: argparse.Namespace):
-    """(spec, base configuration) of ``--config`` with ``--set``; ConfigError says the fix."""
     from sim.study.spec import base_config, load_spec
 
     spec = load_spec(args.config)  # ConfigError: exit 2 with the field and the fix
@@ -168,10 +156,9 @@ def _report(results_dir: str) -> int:
     from sim.study.report import write_report
 
     folder = Path(results_dir)
+    csv_path = folder / "results.csv"
     if folder.is_file() and folder.suffix == ".csv":  # the results.csv itself is fine too
         folder, csv_path = folder.parent, folder
-    else:
-        csv_path = folder / "results.csv"
     if not csv_path.exists():
         raise UsageError(
             f"RESULTS_DIR {results_dir!r} has no results.csv; give the --out folder of a study"

@@ -14,9 +14,8 @@ from align_ctrl.cli.common import (
 )
 
 DEFAULT_MISALIGNMENT = (0.0, 0.02)  # n2 varied as in the paper; 1.15° of tilt
-# Limits of the command line (not parameters of the model): a run file of more samples than
-# this (about 1 GB of text) or more turns cannot be meant; the sample rate of a real F/T
-# stream is at most a few kHz (Net F/T: 7 kHz).
+# Limits of the command line: more samples (about 1 GB of text) or turns cannot be meant; a
+# real F/T stream is at most a few kHz (Net F/T: 7 kHz).
 MAX_SAMPLES = 5_000_000
 MAX_TURNS = 10_000
 MAX_RATE_HZ = 100_000.0
@@ -79,8 +78,7 @@ def _misalignment(args: argparse.Namespace) -> tuple[float, float]:
             )
         if not math.isfinite(direction_deg):
             raise UsageError(f"--misalignment-deg … {direction_deg}: the direction must be finite")
-        size = math.tan(math.radians(magnitude_deg))
-        direction = math.radians(direction_deg)
+        size, direction = math.tan(math.radians(magnitude_deg)), math.radians(direction_deg)
         return size * math.cos(direction), size * math.sin(direction)
     n1, n2 = args.misalignment if args.misalignment is not None else DEFAULT_MISALIGNMENT
     if not (math.isfinite(n1) and math.isfinite(n2)) or math.hypot(n1, n2) >= math.sqrt(3.0):
@@ -123,9 +121,7 @@ def run(args: argparse.Namespace) -> int:
         args.out, "--out", {".csv"}, force=args.force, inputs=[("--config", args.config)]
     )
     config = load_config(args.config)
-    model = valve_contact(config.contact)
     sensor = config.world.sensor  # the recording is of the world's sensor: signed as it signs
-    sign = reading_sign(sensor.reports, not sensor.flipped)
     try:
         record = simulate_run(
             n1,
@@ -135,9 +131,9 @@ def run(args: argparse.Namespace) -> int:
             rate_hz=args.rate_hz,
             noise=MINI40_SI_20_1_NOISE.scaled(args.noise_scale),
             seed=args.seed,
-            model=model,
+            model=valve_contact(config.contact),
             theta0=math.radians(args.theta0_deg),
-            sign=sign,
+            sign=reading_sign(sensor.reports, not sensor.flipped),
         )
     except ValueError as error:
         raise UsageError(str(error)) from None

@@ -107,25 +107,10 @@ class ClosedLoopParts:
     ticks: int
     turn_rad: float
 
-    @property
-    def world(self) -> Any:
-        return self.loop.devices.world
-
-    @property
-    def arm(self) -> Any:  # the world's arm as the loop drives it (tapped by wrist sensing)
-        return self.loop.arm
-
-    @property
-    def sensor(self) -> Any:
-        return self.loop.sensor
-
-    @property
-    def pipeline(self) -> Any:
-        return self.loop.pipeline
-
-    @property
-    def supervisor(self) -> Any:
-        return self.loop.supervisor
+    def __post_init__(self) -> None:
+        loop = self.loop  # its arm is the world's as the loop drives it (tapped by wrist sensing)
+        self.world, self.arm, self.sensor = loop.devices.world, loop.arm, loop.sensor
+        self.pipeline, self.supervisor = loop.pipeline, loop.supervisor
 
     def close(self) -> None:
         self.loop.close()

@@ -7,5 +7,3 @@ try:
     __version__ = version("align-ctrl")
 except PackageNotFoundError:  # running from a source tree that was never installed
     __version__ = "0.0.0+unknown"
-
-__all__ = ["__version__"]

@@ -23,8 +23,6 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-__all__ = ["AdaptiveAxis", "AdaptiveSettings", "adapt_axis", "compliance_rate"]
-
 
 @dataclass(frozen=True)
 class AdaptiveSettings:

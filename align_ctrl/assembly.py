@@ -26,8 +26,6 @@ from align_ctrl.observers import LoopResult
 from align_ctrl.pipeline import AlignmentPipeline
 from align_ctrl.supervisor import Supervisor
 
-__all__ = ["Devices", "Loop", "World", "assemble", "open_devices", "simulated_arm"]
-
 
 class World(Protocol):
     """What the assembly asks of a simulated world, ``registry.load("world", engine)(config)``."""

@@ -32,17 +32,6 @@ from align_ctrl.sensing import (
 )
 from align_ctrl.supervisor import Supervisor
 
-__all__ = [
-    "belief_R_base_sensor",
-    "belief_R_ee_wrist",
-    "build_pipeline",
-    "build_sensing",
-    "build_supervisor",
-    "check_sensing_source",
-    "convention_sensor",
-    "sensor_convention",
-]
-
 
 def belief_R_base_sensor(
     config: AlignConfig, nominal: NDArray[np.float64] | None = None

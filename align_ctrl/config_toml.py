@@ -11,8 +11,6 @@ from pydantic import BaseModel
 
 from align_ctrl.config import AlignConfig, EstimatorConfig, interval
 
-__all__ = ["to_toml"]
-
 _HEADER = """\
 # align-ctrl configuration: the embedded defaults, spelled out (generated from the schema in
 # align_ctrl/config_*.py by `align-ctrl config show --toml`; a test keeps them equal).

@@ -24,20 +24,6 @@ from align_ctrl.pipeline import PipelineSettings
 from align_ctrl.probe import ProbeSettings
 from align_ctrl.supervisor import SupervisorSettings
 
-__all__ = [
-    "controller_settings",
-    "estimator_settings",
-    "kinematic_calibration",
-    "load_kinematic_calibration",
-    "loop_estimator_settings",
-    "pipeline_settings",
-    "probe_settings",
-    "robot_kinematics",
-    "supervisor_settings",
-    "valve_contact",
-    "world_kinematics",
-]
-
 
 def valve_contact(
     springs: SpringsConfig, offset: tuple[float, float, float] | None = None

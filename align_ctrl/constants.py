@@ -8,18 +8,6 @@ from collections.abc import Iterable
 
 from align_ctrl.gen3 import JOINTS
 
-__all__ = [
-    "MAX_ABS_DL_M",
-    "MAX_ABS_DQ_RAD",
-    "N_JOINTS",
-    "N_ORIGINS",
-    "ORIGIN_LABELS",
-    "PAPER_TABLE2_DL",
-    "PAPER_TABLE2_DQ",
-    "SENSOR_REPORTS",
-    "calibration_bound_problem",
-]
-
 N_JOINTS = len(JOINTS)
 N_ORIGINS = N_JOINTS + 1  # joints 1-7 and the end effector
 ORIGIN_LABELS = (*(str(i) for i in range(1, N_JOINTS + 1)), "ee")

@@ -39,16 +39,6 @@ from align_ctrl.tasks import (
 from align_ctrl.tilt import TiltLaw
 from align_ctrl.vec3 import MIN_AXIS_NORM
 
-__all__ = [
-    "ControllerDiagnostics",
-    "ControllerInput",
-    "ControllerOutput",
-    "ControllerSettings",
-    "QPAdmittanceController",
-    "default_limits",
-    "default_tasks",
-]
-
 
 @dataclass(frozen=True)
 class ControllerSettings:

@@ -17,15 +17,6 @@ from dataclasses import dataclass, fields
 
 import numpy as np
 
-__all__ = [
-    "DeadlineClock",
-    "DeadlinePolicy",
-    "RunnerSettings",
-    "finite_or_none",
-    "runner_settings",
-    "stats_us",
-]
-
 _MAX_DEADLINE_WARNINGS = 10  # then one line saying that further ones are left out
 
 

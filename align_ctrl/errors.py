@@ -3,8 +3,6 @@ without importing ``hw`` (:mod:`hw.interfaces` re-exports them)."""
 
 from __future__ import annotations
 
-__all__ = ["DriverError"]
-
 
 class DriverError(RuntimeError):
     """A driver cannot talk to its device (missing package, no reply, refused mode...); raised

@@ -17,19 +17,6 @@ from numpy.typing import NDArray
 
 from align_ctrl.model import ValveContact, theta_star_printed
 
-__all__ = [
-    "FIG3_N1",
-    "FIG3_N2_VALUES",
-    "FULL_TURN_N",
-    "TorqueLoop",
-    "draw_theta_star",
-    "draw_torque_ellipses",
-    "new_figure",
-    "tau_plane",
-    "torque_loops",
-    "write_loops_csv",
-]
-
 # The paper varies n2 with n1 = 0 (Fig. 3) but does not print the values; these span the
 # small-misalignment range it discusses (±1.1° to ±3.4° of tilt).
 FIG3_N1 = 0.0

@@ -12,17 +12,6 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-__all__ = [
-    "END_EFFECTOR",
-    "GEN3_INERTIALS",
-    "HOME_Q",
-    "JOINTS",
-    "RETRACT_Q",
-    "TOOL_OFFSET_2F85",
-    "JointSpec",
-    "OriginSpec",
-]
-
 _PI = math.pi
 _HALF_PI = math.pi / 2
 

@@ -44,9 +44,6 @@ from align_ctrl.realtime import (
 from align_ctrl.signals import JointCommand, JointState, WrenchReading
 from align_ctrl.supervisor import Supervisor
 
-__all__ = ["LoopArm", "LoopSensor", "run_control_loop"]
-
-
 # What the loop needs from its devices (hw implements these; align_ctrl never imports hw).
 
 

@@ -33,21 +33,6 @@ from numpy.typing import ArrayLike, NDArray
 from align_ctrl.figures import new_figure, tau_plane
 from align_ctrl.observers import LoopObserver, LoopResult, TickRecord
 
-__all__ = [
-    "MEASURED_FORCE_WINDOW_S",
-    "SETTLE_FRACTION",
-    "TILT_TOLERANCE_RAD",
-    "ClosedLoopRecord",
-    "TurnMoments",
-    "closed_loop_metrics",
-    "convergence_time",
-    "draw_closed_loop",
-    "fmt_or_na",
-    "measured_lateral_force",
-    "timing_line",
-    "truth_figures",
-]
-
 TILT_TOLERANCE_RAD = math.radians(0.1)  # "aligned": true tilt below this, rad
 SETTLE_FRACTION = 0.1  # share of the run's duration over which the settled torque is taken
 # The measured lateral force at a moment is the mean of the F/T samples this long before it, s:

@@ -20,13 +20,6 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-__all__ = [
-    "ValveContact",
-    "gripper_frame",
-    "theta_star_printed",
-    "wrap_angle",
-]
-
 _X_V = np.array([1.0, 0.0, 0.0])  # x_V of eq. (1), the reference for y_G in eq. (3)
 
 

@@ -17,16 +17,6 @@ from align_ctrl.estimator import MisalignmentEstimate
 from align_ctrl.kinematics import Gen3Kinematics
 from align_ctrl.tilt import tilt_rate, tilt_rotation_vector
 
-__all__ = [
-    "AdaptiveMode",
-    "AdmittanceMode",
-    "EstimatorMode",
-    "ModePolicy",
-    "OpenLoopMode",
-    "TorqueGovernor",
-    "mode_policy",
-]
-
 Vector = NDArray[np.float64]
 Demand = tuple[Vector | None, Vector | None]  # (valve axis, demanded tilt rate)
 

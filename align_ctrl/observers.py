@@ -15,8 +15,6 @@ from align_ctrl.deadlines import finite_or_none, stats_us
 from align_ctrl.pipeline import AlignmentPipeline, TickResult
 from align_ctrl.signals import JointCommand, JointState, WrenchReading
 
-__all__ = ["LoopObserver", "LoopResult", "RunLogObserver", "TickRecord", "TimingObserver"]
-
 
 def _finite_stats(values: np.ndarray) -> dict[str, float | None]:
     return {k: finite_or_none(v) for k, v in stats_us(values).items()}

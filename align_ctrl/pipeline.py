@@ -32,16 +32,6 @@ from align_ctrl.modes import TorqueGovernor, mode_policy
 from align_ctrl.signals import JointCommand, JointState, WrenchReading
 from align_ctrl.smoothing import RuckigSmoother
 
-__all__ = [
-    "AlignmentPipeline",
-    "PipelineSettings",
-    "PipelineState",
-    "TickHealth",
-    "TickResult",
-    "gripper_angle",
-    "ruckig_smoother",
-]
-
 
 @dataclass(frozen=True)
 class PipelineSettings:

@@ -23,16 +23,6 @@ import osqp
 import scipy.sparse as sp
 from numpy.typing import NDArray
 
-__all__ = [
-    "VERIFIED_OSQP_VERSIONS",
-    "OsqpBackend",
-    "QPData",
-    "QPSolution",
-    "QpsolversBackend",
-    "make_backend",
-    "osqp_fast_path_verified",
-]
-
 # Releases whose private extension calls were checked against the public API (same P, q, A,
 # l, u handed over, same solutions bit for bit: tests/test_controller.py). Add a release only
 # after running those tests on it.

@@ -21,17 +21,6 @@ from typing import Any
 
 from align_ctrl.deadlines import RunnerSettings
 
-__all__ = [
-    "Signals",
-    "Watchdog",
-    "allowed_cpus",
-    "error_text",
-    "limit_numerical_threads",
-    "realtime_setup",
-    "restore_scheduler",
-]
-
-
 _PR_SET_TIMERSLACK = 29  # linux/prctl.h
 # The variables BLAS and OpenMP read when a process loads them (OpenBLAS, OpenMP, MKL).
 _THREAD_VARIABLES = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")

@@ -18,7 +18,6 @@ from typing import TYPE_CHECKING, Any
 if TYPE_CHECKING:  # pydantic is imported when asked (the CLI starts without it)
     from pydantic import BaseModel
 
-__all__ = ["GROUPS", "RegistryError", "check", "load", "names", "options_model", "simulated"]
 
 GROUPS = {
     "arm": "align_ctrl.arms",

@@ -8,8 +8,6 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-__all__ = ["JointCommand", "JointState", "WrenchReading"]
-
 
 @dataclass(frozen=True)
 class JointState:

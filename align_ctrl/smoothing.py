@@ -17,8 +17,6 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from ruckig import ControlInterface, InputParameter, OutputParameter, Result, Ruckig
 
-__all__ = ["RuckigSmoother"]
-
 _RUCKIG_OK = (Result.Working, Result.Finished)
 _STOPPED_TOL = 1e-9  # rad/s and rad/s²
 

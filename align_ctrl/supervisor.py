@@ -19,8 +19,6 @@ import numpy as np
 
 from align_ctrl.signals import JointState, WrenchReading
 
-__all__ = ["Supervisor", "SupervisorSettings"]
-
 
 @dataclass(frozen=True)
 class SupervisorSettings:

@@ -22,18 +22,6 @@ from align_ctrl.config import AlignConfig
 from align_ctrl.deadlines import RunnerSettings, runner_settings
 from align_ctrl.observers import LoopObserver, RunLogObserver, TickRecord
 
-__all__ = [
-    "ClosedLoopParts",
-    "ClosedLoopRun",
-    "prepare_closed_loop",
-    "run_closed_loop",
-    "sensor_transport",
-    "to_record",
-    "turn_limit_ticks",
-    "turn_rad",
-    "turn_ticks",
-]
-
 
 @dataclass
 class ClosedLoopRun:

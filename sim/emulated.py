@@ -17,8 +17,6 @@ from align_ctrl.signals import WrenchReading
 from sim.faults import FaultSpec
 from sim.plant import SimWrenchSensor, SpringPlant
 
-__all__ = ["can_emulated_sensor", "udp_emulated_sensor"]
-
 _channels = itertools.count()
 # Options that say where a real sensor is: behind an emulator the emulator says it.
 _UDP_CONNECTION = ("host", "rdt_port", "tcp_port")

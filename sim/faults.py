@@ -7,8 +7,6 @@ from dataclasses import dataclass, fields
 
 import numpy as np
 
-__all__ = ["FaultInjector", "FaultSpec"]
-
 
 @dataclass(frozen=True)
 class FaultSpec:

@@ -17,8 +17,6 @@ from align_ctrl.configure import kinematic_calibration, world_kinematics
 from align_ctrl.gen3 import END_EFFECTOR, GEN3_INERTIALS, JOINTS
 from sim.plant import JointTorqueSettings, SensorSettings, place_valve
 
-__all__ = ["MujocoSettings", "build_contact_mjcf", "build_mjcf", "valve_pose"]
-
 
 @dataclass(frozen=True)
 class MujocoSettings:

@@ -23,20 +23,6 @@ from numpy.typing import NDArray
 
 from align_ctrl.observers import LoopObserver, TickRecord
 
-__all__ = [
-    "NO_GL_FIX",
-    "SNAPSHOT_HEIGHT_PX",
-    "SNAPSHOT_WIDTH_PX",
-    "Frame",
-    "RenderUnavailable",
-    "Snapshotter",
-    "ViewerSync",
-    "check_offscreen_gl",
-    "has_display",
-    "prefer_headless_gl",
-    "write_side_by_side",
-]
-
 # What to do when no OpenGL back end works: the one message every failure ends with.
 NO_GL_FIX = (
     "set MUJOCO_GL=egl (Debian: apt-get install libegl1 libegl-mesa0 libgl1-mesa-dri) or"

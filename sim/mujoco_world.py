@@ -34,8 +34,6 @@ from sim.mjcf import MujocoSettings
 from sim.plant import JointTorqueModel, PlantTruth, SensorModel, truth_at
 from sim.world import PlantWorld, mujoco_settings
 
-__all__ = ["MujocoPlant", "MujocoWorld"]
-
 
 class MujocoPlant:
     """The MuJoCo model of :class:`sim.mjcf.MujocoSettings`, one control period per

@@ -49,8 +49,6 @@ from numpy.typing import NDArray
 from align_ctrl.signals import WrenchReading
 from sim.faults import FaultInjector, FaultSpec
 
-__all__ = ["NetFTCANEmulator"]
-
 # The box's CAN protocol as the Net F/T manual (section 15; docs/references.md) gives it, written
 # here and not imported from the driver (hw/netft_can.py), so a wrong guess on either side shows.
 # [V] read in the manual, [I] inferred (Table 15.1 was not retrieved), [U] a guess.

@@ -49,8 +49,6 @@ from hw import netft_protocol as proto
 from hw.netft_protocol import RDT_RECORD_SIZE, SEQUENCE_MODULUS, RDTCommand, RDTRequest
 from sim.faults import FaultInjector, FaultSpec
 
-__all__ = ["NetFTUDPEmulator"]
-
 _I32_MAX = (1 << 31) - 1
 # Status bits, from the manuals (docs/references.md), not from the driver's tables:
 _SUMMARY_BIT = 1 << 31

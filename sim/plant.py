@@ -35,18 +35,6 @@ from align_ctrl.model import ValveContact, gripper_frame
 from align_ctrl.signals import JointCommand, JointState, WrenchReading
 from hw.interfaces import Arm, SensorStats, WrenchSensor
 
-__all__ = [
-    "PlantSettings",
-    "PlantTruth",
-    "SensorModel",
-    "SensorSettings",
-    "SimArm",
-    "SimWrenchSensor",
-    "SpringPlant",
-    "place_valve",
-    "truth_at",
-]
-
 _NOISE_BLOCK = 1024  # sensor samples of noise drawn at once
 
 

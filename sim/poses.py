@@ -15,8 +15,6 @@ from align_ctrl.gen3 import TOOL_OFFSET_2F85
 from align_ctrl.kinematic_calibration import PoseData
 from align_ctrl.kinematics import Gen3Kinematics, KinematicCalibration
 
-__all__ = ["random_configurations", "simulate_pose_measurements"]
-
 
 def random_configurations(n: int, rng: np.random.Generator, margin: float = 0.1) -> np.ndarray:
     """``n`` joint configurations (rad), uniform inside the limits less ``margin``."""

@@ -16,8 +16,6 @@ from align_ctrl.observers import LoopObserver
 from align_ctrl.runfile import MIN_ROWS
 from align_ctrl.runfile_format import GROUPS, RunRecord
 
-__all__ = ["MAX_SAMPLES", "MINI40_SI_20_1_NOISE", "RunFileRecorder", "SensorNoise", "simulate_run"]
-
 MAX_SAMPLES = 5_000_000  # a guard against typos in turns / rate, not a physical limit
 
 

@@ -16,8 +16,6 @@ from numpy.typing import NDArray
 
 from align_ctrl.model import ValveContact, gripper_frame
 
-__all__ = ["TurnStream", "simulate_turn"]
-
 
 @dataclass(frozen=True)
 class TurnStream:

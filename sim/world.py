@@ -35,15 +35,6 @@ from sim.plant import (
     SpringPlant,
 )
 
-__all__ = [
-    "PaperWorld",
-    "PlantWorld",
-    "build_world",
-    "mujoco_settings",
-    "plant_settings",
-    "sensor_settings",
-]
-
 
 def _rpy_deg(rpy_deg) -> NDArray[np.float64]:
     return pin.rpy.rpyToMatrix(*(math.radians(v) for v in rpy_deg))

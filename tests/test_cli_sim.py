@@ -119,7 +119,7 @@ def test_sim_json_plot_and_log(tmp_path, capsys):
 
 
 def test_sim_side_by_side_baselines(capsys):
-    assert main(["sim", "--turns", "0.3", "--controller", "all"]) == 0
+    assert main(["sim", "--turns", "0.1", "--controller", "all"]) == 0
     out = capsys.readouterr().out
     for name in ("estimator:", "admittance:", "adaptive:", "open-loop:"):
         assert name in out
@@ -243,8 +243,8 @@ def test_sim_rejects_bad_arguments_by_name(tmp_path, monkeypatch, capsys, argv, 
     assert needle in capsys.readouterr().err
 
 
-def _sim_json(capsys, *argv):
-    assert main(["sim", "--turns", "0.3", "--json", *argv]) == 0
+def _sim_json(capsys, *argv, turns="0.3"):
+    assert main(["sim", "--turns", turns, "--json", *argv]) == 0
     return json.loads(capsys.readouterr().out)
 
 
@@ -265,8 +265,9 @@ def test_the_world_of_the_file_is_the_world_simulated(tmp_path, capsys):
 
 
 def test_flags_set_keys_and_say_so(capsys):
-    metrics = _sim_json(capsys, "--k-factor", "1.4", "--seed", "3")
+    # A tenth of a turn: the claim is that the two spellings give the same run, not its end.
+    metrics = _sim_json(capsys, "--k-factor", "1.4", "--seed", "3", turns="0.1")
     assert "--k-factor sets contact.k = 14000.0" in metrics["overrides"]
     assert "--seed sets world.seed = 3" in metrics["overrides"]
-    same = _sim_json(capsys, "--set", "contact.k=14000.0", "--set", "world.seed=3")
+    same = _sim_json(capsys, "--set", "contact.k=14000.0", "--set", "world.seed=3", turns="0.1")
     assert same["end_of_turn"] == metrics["end_of_turn"]

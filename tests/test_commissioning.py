@@ -21,6 +21,9 @@ from align_ctrl.cli.wiring import check_commissioning
 from align_ctrl.commissioning import predicted_change
 from align_ctrl.config import AlignConfig, ConfigError, load_config
 
+# A run that is accepted only has to show it turns: the checks come before the first tick.
+SHORT_TURN = "runner.turns=0.1"
+
 
 def _rpy(values) -> np.ndarray:
     return np.array(pin.rpy.rpyToMatrix(*np.radians(values)))
@@ -217,7 +220,8 @@ def test_run_checks_the_sensing_before_the_turn_and_refuses_a_remounted_sensor(t
     assert float(moved.group(1)) == pytest.approx(90.0, abs=1.0)
     assert "K = " not in err  # only what changed is named
     assert "commission again" in err
-    assert main(["run", "--lockstep", "--json", "--set", file]) == 0
+    # Unmoved, it passes the pre-flight and turns (a tenth of a turn shows it as well as one).
+    assert main(["run", "--lockstep", "--json", "--set", file, "--set", SHORT_TURN]) == 0
 
 
 def test_k_is_identified_within_5_percent_and_run_takes_the_fixed_value(tmp_path, capsys):
@@ -247,6 +251,8 @@ def test_k_is_identified_within_5_percent_and_run_takes_the_fixed_value(tmp_path
         file,
         "--set",
         f"contact.k={fix}",
+        "--set",
+        SHORT_TURN,
     ]
     assert main(argv) == 0
     summary = json.loads(capsys.readouterr().out)

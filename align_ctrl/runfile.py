@@ -1,11 +1,8 @@
-"""Run files: one recorded (or simulated) valve turn as CSV (docs/analysis.md, "Run file").
+"""Run files: one valve turn as CSV (format: docs/analysis.md, "Run file").
 
-``#`` comment lines, a header row, then one row per sample, columns in any order: ``t`` (s,
-strictly increasing) and the columns of at least one sensing source (:data:`SOURCE_COLUMNS`),
-each group of columns all or none; any other column is ignored. :class:`RunStream` (and
-:func:`read_run`) checks everything and raises :class:`RunFileError`, whose message names the
-data row (1-based, header excluded), the file line and the column. :func:`write_run` writes
-every float in its shortest exact (``repr``) form, so a round trip is exact.
+:class:`RunStream` and :func:`read_run` check everything and raise :class:`RunFileError`
+naming the data row (1-based), the file line and the column; :func:`write_run` writes floats
+in their shortest exact form, so a round trip is exact.
 """
 
 from __future__ import annotations
@@ -30,18 +27,6 @@ from align_ctrl.runfile_format import (
     RunRecord,
 )
 
-__all__ = [
-    "CHUNK_ROWS",
-    "MAX_FILE_BYTES",
-    "MAX_LINE_BYTES",
-    "MAX_SAMPLES",
-    "MIN_ROWS",
-    "UNIT_NORM_TOLERANCE",
-    "RunStream",
-    "read_run",
-    "write_run",
-]
-
 _GROUP_WHAT = {
     "force_valve": "the valve F/T columns",
     "tau_valve": "the valve F/T columns",
@@ -62,19 +47,14 @@ CHUNK_ROWS = 65_536  # samples per RunChunk (RunStream)
 _BLOCK_BYTES = 4 * 2**20
 _BOM = b"\xef\xbb\xbf"  # UTF-8 byte order mark (Excel writes one)
 _MCAP_MAGIC = b"\x89MCAP"
-
-
-def _sources_help() -> str:
-    """What each sensing source needs, for the messages."""
-    return (
-        "valve: theta, fx, fy, fz, tx, ty, tz (optional: zgx, zgy, zgz);"
-        " wrist: q1 … q7, wfx, wfy, wfz, wtx, wty, wtz; joints: q1 … q7, tau1 … tau7"
-    )
+SOURCES_HELP = (  # what each sensing source needs, for the messages
+    "valve: theta, fx, fy, fz, tx, ty, tz (optional: zgx, zgy, zgz);"
+    " wrist: q1 … q7, wfx, wfy, wfz, wtx, wty, wtz; joints: q1 … q7, tau1 … tau7"
+)
 
 
 def _row_error(path: Path, row: int, line: int, column: str | None, what: str, shown=None):
-    """The error of data row ``row`` (file line ``line``), at ``column`` (named as ``shown``,
-    default ``column 'NAME'``; None: the whole row)."""
+    """The error at data row ``row``, file line ``line`` and ``column`` (None: the whole row)."""
     where = f"{path}: data row {row} (file line {line})"
     if column is not None:
         where += f", {shown or f'column {column!r}'}"
@@ -93,7 +73,7 @@ def _parse_cell(path: Path, text: str, row: int, line: int, column: str) -> floa
 
 
 def _describe_mcap(head: bytes) -> str:
-    """What an MCAP file is, from its header record (library string), for the error."""
+    """What an MCAP file is, from its header record's library string."""
     from align_ctrl.runlog import LIBRARY
 
     # magic (8), opcode 0x01, record length (8), profile (uint32 length + bytes), library (same)
@@ -114,19 +94,12 @@ def _describe_mcap(head: bytes) -> str:
 
 
 class RunStream:
-    """A run file read chunk by chunk, in memory bounded by the chunk (format: module
-    docstring). The header is read and checked on construction; iterating yields
-    :class:`RunChunk` objects of at most ``chunk_rows`` samples, with every check of
-    :func:`read_run` (also across chunks). ``progress(bytes_read, size_bytes)`` is called
-    after every block read. Use as a context manager (or call :meth:`close`).
-    ``source`` (``[sensing] source``) names the columns the reader needs (:meth:`require`,
-    checked with the header) and reads only those (a chunk's other arrays are None); None:
-    every known column present, of any source (:attr:`sources` says which are complete).
+    """A run file read as :class:`RunChunk` s of at most ``chunk_rows`` samples, in memory
+    bounded by the chunk; the header is checked on construction (a context manager).
 
-    Raises:
-        RunFileError: on construction for a missing, unreadable, oversized, binary or
-            header-less file; while iterating for a bad row (named by row, line and column),
-            more than :data:`MAX_SAMPLES` samples, or fewer than :data:`MIN_ROWS`.
+    ``progress(bytes_read, size_bytes)`` is called after every block. ``source`` (``[sensing]
+    source``) is required of the header and only its columns are read; None: every known
+    column present (:attr:`sources` says which sources are complete).
     """
 
     def __init__(
@@ -150,8 +123,6 @@ class RunStream:
             raise RunFileError(f"cannot read run file {path}: {error.strerror or error}") from None
         try:
             info = os.fstat(self._handle.fileno())
-            if stat.S_ISDIR(info.st_mode):
-                raise RunFileError(f"run file {path} is a directory; give a run file (.csv)")
             self.size_bytes = int(info.st_size) if stat.S_ISREG(info.st_mode) else 0
             if self.size_bytes > MAX_FILE_BYTES:
                 raise RunFileError(
@@ -172,7 +143,6 @@ class RunStream:
             self.close()
             raise
 
-    # -- context manager -----------------------------------------------------------------
     def __enter__(self) -> RunStream:
         return self
 
@@ -184,12 +154,10 @@ class RunStream:
 
     @property
     def samples(self) -> int:
-        """Samples yielded so far (all of them once the iteration ended)."""
         return self._samples
 
     def require(self, source: str) -> None:
-        """Refuse a file without the columns ``source`` (``[sensing] source``) reads, naming
-        them, the sources the file can be read as, and the fix."""
+        """Refuse a file without the columns ``source`` reads, naming them and the fix."""
         if source not in SOURCE_COLUMNS:
             raise RunFileError(
                 f"unknown sensing source {source!r}; one of {', '.join(SOURCE_COLUMNS)}"
@@ -209,10 +177,10 @@ class RunStream:
                 f"this file has the columns of sensing.source ="
                 f" {' / '.join(repr(s) for s in self.sources)}. Fix: analyse it as that"
                 f" (--sensing {self.sources[0]}, or [sensing] source in --config), or record"
-                f" the missing columns ({_sources_help()})"
+                f" the missing columns ({SOURCES_HELP})"
             )
         else:
-            fix = f"nor has it the columns of another source. Fix: record {_sources_help()}"
+            fix = f"nor has it the columns of another source. Fix: record {SOURCES_HELP}"
         raise RunFileError(
             f"{self.path}: sensing.source = {source!r} reads {why}, but the header (file line"
             f" {self.header_line}) lacks column(s) {shown}; {fix}",
@@ -220,7 +188,6 @@ class RunStream:
             column=missing[0],
         )
 
-    # -- blocks of lines -----------------------------------------------------------------
     def _read_block(self) -> tuple[int, list[str]] | None:
         """The next whole lines (first file line, decoded lines), or None at the end."""
         while True:
@@ -303,7 +270,7 @@ class RunStream:
             shown = shown if len(shown) <= 80 and shown.isprintable() else repr(shown[:80])
             raise RunFileError(
                 f"{self.path}: header (file line {header_line}) lacks column(s) {missing};"
-                f" required: t and the columns of one sensing source: {_sources_help()}; the"
+                f" required: t and the columns of one sensing source: {SOURCES_HELP}; the"
                 f" header reads {shown}",
                 line=header_line,
                 column=missing[0],
@@ -324,8 +291,8 @@ class RunStream:
         self._pending: tuple[int, list[str]] | None = (header_line + 1, lines[1:])
 
     def _read_preamble(self) -> tuple[int, list[str]]:
-        """Read the ``#`` comments (into :attr:`comments`) and blank lines before the header:
-        the header's file line, and the lines of its block from it on."""
+        """Read the ``#`` comments (into :attr:`comments`) before the header: the header's
+        file line and the lines of its block from it on."""
         comments: list[str] = []
         while True:
             block = self._read_block()
@@ -372,7 +339,6 @@ class RunStream:
                     column=absent[0],
                 )
 
-    # -- rows ----------------------------------------------------------------------------
     def _parse_slow(self, first: int, lines: list[str]) -> tuple[list[list[float]], list[int]]:
         """Cell by cell, to name the first bad one exactly (the fast path's fallback)."""
         values: list[list[float]] = []
@@ -494,36 +460,17 @@ class RunStream:
 
 
 def read_run(path: str | Path) -> RunRecord:
-    """Read and validate a whole run file (format in the module docstring) into memory.
-
-    Built on :class:`RunStream`; for files of any size, iterate a :class:`RunStream` instead.
-
-    Raises:
-        RunFileError: the file is missing, empty, lacks a column, has a non-numeric or
-            non-finite cell, a non-increasing ``t``, a z_G that is not a unit vector (within
-            :data:`UNIT_NORM_TOLERANCE`), or fewer than :data:`MIN_ROWS` data rows.
-    """
+    """Read and check a whole valve recording into memory (large files: :class:`RunStream`)."""
     with RunStream(path) as stream:  # every column: a RunRecord keeps them all
-        stream.require("valve")  # ... and is a valve recording
+        stream.require("valve")
         chunks = list(stream)
-        comments = stream.comments
-
-    def joined(name: str) -> NDArray | None:
-        if getattr(chunks[0], name) is None:
-            return None
-        return np.concatenate([getattr(c, name) for c in chunks])
-
-    return RunRecord(
-        t=joined("t"),
-        theta=joined("theta"),
-        force_valve=joined("force_valve"),
-        tau_valve=joined("tau_valve"),
-        z_gripper_valve=joined("z_gripper_valve"),
-        comments=comments,
-        q_joints=joined("q_joints"),
-        tau_joints=joined("tau_joints"),
-        wrench_wrist=joined("wrench_wrist"),
-    )
+    arrays = {
+        name: None
+        if getattr(chunks[0], name) is None
+        else np.concatenate([getattr(c, name) for c in chunks])
+        for name in ("t", "theta", *GROUPS)
+    }
+    return RunRecord(**arrays, comments=stream.comments)
 
 
 def write_run(path: str | Path, record: RunRecord) -> None:

@@ -1,9 +1,5 @@
-"""The run file's columns and the records it holds (format: docs/analysis.md, "Run file").
-
-:class:`RunRecord` is one valve turn in memory, :class:`RunChunk` consecutive samples as
-:class:`align_ctrl.runfile.RunStream` reads them; both check their arrays, and both raise
-:class:`RunFileError`, whose message names the data row, the file line and the column.
-"""
+"""The run file's columns and records (format: docs/analysis.md, "Run file"): a whole turn
+(:class:`RunRecord`, checked) or consecutive samples (:class:`RunChunk`)."""
 
 from __future__ import annotations
 
@@ -12,60 +8,33 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-__all__ = [
-    "GROUPS",
-    "JOINT_POSITION_COLUMNS",
-    "JOINT_TORQUE_COLUMNS",
-    "OPTIONAL_COLUMNS",
-    "REQUIRED_COLUMNS",
-    "SOURCE_COLUMNS",
-    "WRIST_WRENCH_COLUMNS",
-    "RunChunk",
-    "RunFileError",
-    "RunRecord",
-]
-
 REQUIRED_COLUMNS = ("t", "theta", "fx", "fy", "fz", "tx", "ty", "tz")  # a valve recording's
 OPTIONAL_COLUMNS = ("zgx", "zgy", "zgz")
-JOINT_POSITION_COLUMNS = tuple(f"q{i}" for i in range(1, 8))
-JOINT_TORQUE_COLUMNS = tuple(f"tau{i}" for i in range(1, 8))
-WRIST_WRENCH_COLUMNS = ("wfx", "wfy", "wfz", "wtx", "wty", "wtz")
-# What each sensing source ([sensing] source) reads, ``t`` aside.
-SOURCE_COLUMNS = {
-    "valve": REQUIRED_COLUMNS[1:],
-    "wrist": JOINT_POSITION_COLUMNS + WRIST_WRENCH_COLUMNS,
-    "joints": JOINT_POSITION_COLUMNS + JOINT_TORQUE_COLUMNS,
-}
 # The record's arrays (after t, theta) and their columns: each group is all or none, in the
 # order a row is parsed and written.
 GROUPS = {
     "force_valve": ("fx", "fy", "fz"),
     "tau_valve": ("tx", "ty", "tz"),
     "z_gripper_valve": OPTIONAL_COLUMNS,
-    "q_joints": JOINT_POSITION_COLUMNS,
-    "tau_joints": JOINT_TORQUE_COLUMNS,
-    "wrench_wrist": WRIST_WRENCH_COLUMNS,
+    "q_joints": tuple(f"q{i}" for i in range(1, 8)),
+    "tau_joints": tuple(f"tau{i}" for i in range(1, 8)),
+    "wrench_wrist": ("wfx", "wfy", "wfz", "wtx", "wty", "wtz"),
+}
+# What each sensing source ([sensing] source) reads, ``t`` aside.
+SOURCE_COLUMNS = {
+    "valve": REQUIRED_COLUMNS[1:],
+    "wrist": GROUPS["q_joints"] + GROUPS["wrench_wrist"],
+    "joints": GROUPS["q_joints"] + GROUPS["tau_joints"],
 }
 
 
 class RunFileError(ValueError):
-    """A run file (or record) is malformed; the message names the row, line and column.
+    """A malformed run file or record; ``row`` (1-based data row), ``line`` (1-based file
+    line) and ``column`` are None when the problem is tied to none of them."""
 
-    Attributes ``row`` (1-based data row), ``line`` (1-based file line) and ``column`` are
-    ``None`` when the problem is not tied to one of them (e.g. an empty file).
-    """
-
-    def __init__(
-        self,
-        message: str,
-        row: int | None = None,
-        line: int | None = None,
-        column: str | None = None,
-    ) -> None:
+    def __init__(self, message: str, row=None, line=None, column: str | None = None) -> None:
         super().__init__(message)
-        self.row = row
-        self.line = line
-        self.column = column
+        self.row, self.line, self.column = row, line, column
 
 
 def _frozen_array(name: str, value: ArrayLike, shape_tail: tuple[int, ...]) -> NDArray:
@@ -136,19 +105,14 @@ class RunRecord:
 
     @property
     def samples(self) -> int:
-        """Number of samples N."""
         return int(self.t.shape[0])
 
 
 @dataclass(frozen=True, eq=False)
 class RunChunk:
-    """Consecutive samples of a run file, as :class:`RunStream` yields them (SI units).
-
-    ``start`` is the 0-based index of the first sample in the file; ``lines`` the 1-based
-    file line of every sample; the other arrays are those of :class:`RunRecord`, ``None``
-    for the columns the file does not have (``theta``, ``force_valve``, ``tau_valve`` too:
-    a wrist or joint-torque recording need not have them).
-    """
+    """Consecutive samples as :class:`RunStream` yields them: ``start`` (0-based index of
+    the first), ``lines`` (1-based file lines), and :class:`RunRecord`'s arrays, None for
+    columns the file lacks (``theta`` and the valve wrench too)."""
 
     start: int
     t: NDArray[np.float64]

@@ -1,12 +1,10 @@
 """Per-tick run log of the closed loop: MCAP with JSON-Schema channels (docs/runlog.md).
 
-One file per run; each topic is a channel of UTF-8 JSON objects described by a JSON Schema,
-logged at its time ``t_s`` (s since the run's first tick) in integer nanoseconds, so Foxglove
-and the ``mcap`` CLI open the files directly. JSON has no NaN or infinity: every non-finite
-float is written as ``null`` (the schemas still say ``"number"``: Foxglove accepts one type per
-field), and :meth:`RunLog.column` turns it back into NaN. The writer flushes every
-``flush_interval_s`` of log time, so a killed process leaves a file readable up to its last
-flush; :func:`read_run_log` reads such a file by a linear scan (``complete=False``).
+Each topic is a channel of JSON objects logged at ``t_s`` (s since the run's first tick), so
+Foxglove and the ``mcap`` CLI open the files. JSON has no NaN: non-finite floats are written as
+``null`` and :meth:`RunLog.column` turns them back into NaN. The writer flushes every
+``flush_interval_s`` of log time; :func:`read_run_log` reads a killed writer's file up to its
+last flush by a linear scan (``complete=False``).
 """
 
 from __future__ import annotations
@@ -35,33 +33,19 @@ from align_ctrl.runlog_schemas import (
     log_message,
 )
 
-__all__ = [
-    "DEFAULT_CHUNK_SIZE",
-    "DEFAULT_FLUSH_INTERVAL_S",
-    "LIBRARY",
-    "ClosedLoopLogWriter",
-    "RunLog",
-    "RunLogWriter",
-    "encode_message",
-    "open_closed_loop_log",
-    "read_run_log",
-    "repair_run_log",
-]
-
 DEFAULT_CHUNK_SIZE = 64 * 1024  # bytes of uncompressed messages before a chunk is closed
 DEFAULT_FLUSH_INTERVAL_S = 0.1  # s of log time between forced flushes
 LIBRARY = "align-ctrl runlog"  # the MCAP header's library: what wrote the file
 _MAGIC = b"\x89MCAP0\r\n"  # first and last 8 bytes of every finished MCAP file
-_COMPRESSION = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4}
-_COMPRESSION["none"] = CompressionType.NONE
-
-
-# --------------------------------------------------------------------------------------------
-# JSON encoding
+_COMPRESSION = {
+    "zstd": CompressionType.ZSTD,
+    "lz4": CompressionType.LZ4,
+    "none": CompressionType.NONE,
+}
 
 
 def _json_default(value: Any) -> Any:
-    """Called by the encoder for objects JSON does not know: numpy arrays and scalars."""
+    """numpy arrays and scalars (and mappings) for the encoder."""
     if isinstance(value, np.ndarray):
         return value.tolist()
     if isinstance(value, np.generic):
@@ -72,7 +56,7 @@ def _json_default(value: Any) -> Any:
 
 
 def _finite_or_none(value: Any) -> Any:
-    """A copy of ``value`` with numpy converted and every non-finite float replaced by None."""
+    """``value`` with numpy converted and every non-finite float replaced by None."""
     if isinstance(value, float):  # includes np.float64
         return value if math.isfinite(value) else None
     if isinstance(value, Mapping):
@@ -86,7 +70,6 @@ def _finite_or_none(value: Any) -> Any:
     return value
 
 
-# One encoder for every message: json.dumps(..., allow_nan=False) without rebuilding it.
 _ENCODER = json.JSONEncoder(allow_nan=False, separators=(",", ":"), default=_json_default)
 
 
@@ -98,10 +81,6 @@ def encode_message(message: Mapping[str, Any]) -> tuple[bytes, bool]:
         return _ENCODER.encode(_finite_or_none(message)).encode(), True
 
 
-# --------------------------------------------------------------------------------------------
-# Writer
-
-
 @dataclass(slots=True)
 class _Channel:
     id: int
@@ -110,18 +89,12 @@ class _Channel:
 
 
 class RunLogWriter:
-    """Writes one run as MCAP: JSON messages on JSON-Schema channels, crash-safe to ~0.1 s.
+    """Writes one run as MCAP (``path`` overwritten); not thread-safe.
 
-    Args:
-        path: Output file (overwritten).
-        chunk_size: Uncompressed bytes after which the open chunk is closed, whatever the time.
-        flush_interval_s: Log time, s, after which the open chunk is closed and the file
-            flushed to the OS: the most a killed process loses (plus one message period).
-        fsync: Also ``os.fsync`` at every flush (survives power loss; costs a disk round trip).
-        compression: ``"zstd"`` (default), ``"lz4"`` or ``"none"``, per chunk.
-
-    Use as a context manager, or call :meth:`close`: only a closed file has the summary and
-    index that seeking readers (and Foxglove's fast open) need. Not thread-safe.
+    ``chunk_size``: uncompressed bytes per chunk; ``flush_interval_s``: log time between
+    flushes to the OS, the most a killed process loses; ``fsync``: also at every flush (survives
+    power loss); ``compression``: zstd, lz4 or none. Only a closed file (:meth:`close`, or the
+    context manager) has the summary and index that seeking readers need.
     """
 
     def __init__(
@@ -156,7 +129,6 @@ class RunLogWriter:
         self._config_written = False
         self.message_count = 0
 
-    # -- context manager ---------------------------------------------------------------------
     def __enter__(self) -> RunLogWriter:
         return self
 
@@ -178,12 +150,8 @@ class RunLogWriter:
         return self._mcap
 
     def register(self, topic: str, schema_name: str, json_schema: Mapping[str, Any]) -> int:
-        """Declare ``topic`` with a JSON Schema object; returns the MCAP channel id.
-
-        The schema must have ``"type": "object"`` and a ``"properties"`` object (Foxglove
-        needs both). Topics may share a schema: the same ``schema_name`` with the same content
-        is stored once; the same name with other content is an error.
-        """
+        """Declare ``topic`` with a JSON Schema object (Foxglove needs ``type`` and
+        ``properties``); a schema name is stored once. Returns the MCAP channel id."""
         writer = self._writer()
         if topic in self._channels:
             raise ValueError(f"topic {topic!r} is already registered")
@@ -206,11 +174,7 @@ class RunLogWriter:
         return channel_id
 
     def write(self, topic: str, t_s: float, message: Mapping[str, Any]) -> None:
-        """Log ``message`` (a JSON-able dict) on ``topic`` at log time ``t_s`` (s, ≥ 0).
-
-        numpy arrays/scalars are converted; NaN and ±inf become ``null``. Flushes the file
-        when ``flush_interval_s`` of log time has passed since the last flush.
-        """
+        """Log ``message`` (JSON-able; NaN becomes ``null``) on ``topic`` at ``t_s`` (s, ≥ 0)."""
         writer, channel = self._writer(), self._channels.get(topic)
         if channel is None:
             raise KeyError(f"topic {topic!r} is not registered; call register() first")
@@ -237,8 +201,7 @@ class RunLogWriter:
         self._config_written = True
 
     def flush(self) -> None:
-        """Close the open chunk and hand everything written so far to the OS (and the disk
-        with ``fsync``). Called automatically every ``flush_interval_s`` of log time."""
+        """Close the open chunk and hand the file to the OS (and the disk with ``fsync``)."""
         self._writer().flush()
         if self.fsync:
             os.fsync(self._file.fileno())
@@ -258,13 +221,8 @@ class RunLogWriter:
             self._file.close()
 
 
-# --------------------------------------------------------------------------------------------
-# The closed loop's log
-
-
 def _coercion(prop: Mapping[str, Any]) -> Any:
-    """How a field of the schema ``prop`` is logged: booleans, strings and integers as such, a
-    vector given as ``None`` (unknown) as NaNs, hence ``null``s; a number as given."""
+    """How a field of schema ``prop`` is logged: a vector given as None as NaNs (``null``)."""
     if prop["type"] == "array":
         size = prop["maxItems"]
         return lambda value: [math.nan] * size if value is None else value
@@ -289,32 +247,27 @@ class ClosedLoopLogWriter(RunLogWriter):
             message[name] = value if coerce is None else coerce(value)
         self.write(topic, t_s, message)
 
+    # One method per topic, its arguments the schema's fields (descriptions there).
     def tick(self, t_s, q, dq, q_ref, dq_ref, qp_ok, qp_status, tick_cost_us) -> None:
-        """``/tick``: joint state and reference, the QP's outcome, the tick's cost."""
         self._put("/tick", t_s, q, dq, q_ref, dq_ref, qp_ok, qp_status, tick_cost_us)
 
     def wrench(self, t_s, wrench_sensor, sequence, valid) -> None:
-        """``/wrench``: one F/T sample in the sensor frame."""
         self._put("/wrench", t_s, wrench_sensor, sequence, valid)
 
     def estimate(
         self, t_s, n_valve, n_std, ready, alarm, alarm_reason, torque_bias, valve_axis_base
     ) -> None:
-        """``/estimate``: the estimator's output."""
         fields = (n_valve, n_std, ready, alarm, alarm_reason, torque_bias, valve_axis_base)
         self._put("/estimate", t_s, *fields)
 
     def truth(self, t_s, n_true, tilt_true_rad, lateral_offset_m, alpha_rad) -> None:
-        """``/truth``: the simulated plant's truth."""
         self._put("/truth", t_s, n_true, tilt_true_rad, lateral_offset_m, alpha_rad)
 
     def sensing(self, t_s, tau_joints_Nm, wrist_wrench_gripper) -> None:
-        """``/sensing``: the arm's joint torques and the wrist F/T (``None`` without one)."""
         self._put("/sensing", t_s, tau_joints_Nm, wrist_wrench_gripper)
 
     def event(self, t_s: float, level: str, text: str) -> None:
-        """``/event``: a supervisor decision or stop reason, as a ``foxglove.Log`` message;
-        ``level`` in :data:`EVENT_LEVELS`."""
+        """``/event``: a supervisor decision or stop reason, as a ``foxglove.Log`` message."""
         if level not in EVENT_LEVELS:
             raise ValueError(f"event level must be one of {EVENT_LEVELS}; got {level!r}")
         self.write("/event", t_s, log_message(t_s, level, text))
@@ -323,28 +276,19 @@ class ClosedLoopLogWriter(RunLogWriter):
 def open_closed_loop_log(
     path: str | Path, config: Mapping[str, Any] | None = None, **kwargs: Any
 ) -> ClosedLoopLogWriter:
-    """A run log with the closed loop's topics registered; ``config`` (any JSON-able dict,
-    e.g. ``AlignConfig.model_dump(mode="json")``) is written once on ``/config`` at t = 0.
-    ``kwargs`` go to :class:`RunLogWriter`."""
+    """A :class:`ClosedLoopLogWriter` with ``config`` (JSON-able) on ``/config`` at t = 0."""
     log = ClosedLoopLogWriter(path, **kwargs)
     if config is not None:
         log.write_config(config)
     return log
 
 
-# --------------------------------------------------------------------------------------------
-# Reader
-
-
 class RunLog(dict[str, list[tuple[float, Any]]]):
     """Messages by topic: ``log[topic] = [(t_s, message_dict), ...]`` in file order.
 
-    Attributes:
-        complete: The file was finished by :meth:`RunLogWriter.close` (summary and footer
-            present) and read with the seeking reader.
-        stop_reason: Why reading stopped early (``None`` when complete): the first broken or
-            missing record of a truncated file.
-        schemas: The JSON Schema of each topic (``schema_names``: its MCAP schema name).
+    ``complete``: the file was finished and read with the seeking reader; ``stop_reason``:
+    else, where and why reading stopped; ``schemas`` / ``schema_names``: each topic's JSON
+    Schema and its MCAP name.
     """
 
     def __init__(self, complete: bool, stop_reason: str | None = None) -> None:
@@ -356,12 +300,10 @@ class RunLog(dict[str, list[tuple[float, Any]]]):
 
     @property
     def config(self) -> dict[str, Any] | None:
-        """The message on ``/config``, if one was logged."""
         messages = self.get(CONFIG_TOPIC)
         return messages[0][1] if messages else None
 
     def times(self, topic: str) -> np.ndarray:
-        """Log times of ``topic``, s, shape (N,)."""
         return np.array([t for t, _ in self.get(topic, ())], dtype=float)
 
     def column(self, topic: str, key: str) -> np.ndarray:
@@ -435,13 +377,8 @@ def _read_linear(handle: Any, size: int, reason: str | None) -> RunLog:
 
 
 def read_run_log(path: str | Path) -> RunLog:
-    """Read a run log, finished or not.
-
-    A finished file is read with the seeking reader (summary, CRCs checked). A truncated or
-    unfinished one — a killed writer, a full disk — is read by a linear scan that stops cleanly
-    at the first broken record; ``complete`` is then False and ``stop_reason`` says where and
-    why. Messages of a topic keep their file order (which is log-time order for this writer).
-    """
+    """Read a run log: a finished file with the seeking reader (CRCs checked), a truncated one
+    (a killed writer, a full disk) by a linear scan up to its first broken record."""
     path = Path(path)
     with path.open("rb") as handle:
         size = os.fstat(handle.fileno()).st_size
@@ -456,13 +393,9 @@ def read_run_log(path: str | Path) -> RunLog:
 
 
 def repair_run_log(source: str | Path, destination: str | Path, **kwargs: Any) -> RunLog:
-    """Rewrite what :func:`read_run_log` recovers from ``source`` as a finished file.
-
-    The result has a summary and index again (fast seeking, no "unindexed" warnings in
-    viewers); messages are written in log-time order, schemas and topics unchanged. When
-    ``source`` was incomplete, a warning on ``/event`` records the repair and the reason the
-    scan stopped. Returns the log that was read.
-    """
+    """Rewrite what :func:`read_run_log` recovers from ``source`` as a finished file (summary
+    and index again), in log-time order; a repair of an incomplete file is noted on
+    ``/event``. Returns the log that was read."""
     log = read_run_log(source)
     if Path(destination).resolve() == Path(source).resolve():
         raise ValueError("repair_run_log writes a new file; give a different destination")

@@ -1,33 +1,13 @@
-"""The run log's topics (docs/runlog.md): the closed loop's JSON Schemas, and its events as
-Foxglove's ``foxglove.Log`` messages (written by :func:`log_message`, read as :class:`LogEvent`).
-
-The schemas follow what Foxglove's JSON-Schema reader accepts: ``"type": "object"``, a
-``properties`` object, one type per field (NaN is written as ``null`` but declared
-``"number"``), typed array items.
+"""The run log's topics (docs/runlog.md): the closed loop's JSON Schemas, as Foxglove's reader
+accepts them (one type per field: NaN is written as ``null`` but declared ``"number"``), and
+its events as ``foxglove.Log`` messages (:func:`log_message`, read back as :class:`LogEvent`).
 """
 
 from __future__ import annotations
 
 from typing import Any
 
-__all__ = [
-    "CLOSED_LOOP_TOPICS",
-    "CONFIG_SCHEMA",
-    "CONFIG_TOPIC",
-    "EVENT_LEVELS",
-    "EVENT_SCHEMA",
-    "EVENT_SCHEMA_NAME",
-    "LOG_LEVELS",
-    "NS_PER_S",
-    "LogEvent",
-    "log_message",
-]
-
 NS_PER_S = 1_000_000_000
-
-
-def _number(description: str) -> dict[str, Any]:
-    return {"type": "number", "description": description}
 
 
 def _vector(size: int, description: str) -> dict[str, Any]:
@@ -55,6 +35,10 @@ def _object(title: str, description: str, properties: dict[str, Any]) -> dict[st
 
 def _typed(kind: str, description: str) -> dict[str, Any]:
     return {"type": kind, "description": description}
+
+
+def _number(description: str) -> dict[str, Any]:
+    return _typed("number", description)
 
 
 _T = _number("time, s (the message's log time in seconds)")
@@ -176,8 +160,7 @@ CONFIG_SCHEMA = {
 
 
 def log_message(t_s: float, level: str, text: str) -> dict[str, Any]:
-    """The ``foxglove.Log`` message of an event at ``t_s`` (s, >= 0) of ``level`` (a name of
-    :data:`LOG_LEVELS`)."""
+    """The ``foxglove.Log`` message of an event at ``t_s`` (s, >= 0) of ``level``."""
     if level not in LOG_LEVELS:
         raise ValueError(f"event level must be one of {tuple(LOG_LEVELS)}; got {level!r}")
     sec, nsec = divmod(round(t_s * NS_PER_S), NS_PER_S)
@@ -192,9 +175,8 @@ def log_message(t_s: float, level: str, text: str) -> dict[str, Any]:
 
 
 class LogEvent(dict):
-    """A ``foxglove.Log`` message as read back: the file's fields, plus read-only aliases
-    for readers of the former ``align_ctrl.Event`` (``m["t"]`` in s, ``m["text"]``, and
-    ``m["level_name"]``) that are not stored (nor written back by :func:`repair_run_log`)."""
+    """A ``foxglove.Log`` message as read back, with the unstored aliases ``m["t"]`` (s),
+    ``m["text"]`` and ``m["level_name"]`` for readers of the former ``align_ctrl.Event``."""
 
     def __missing__(self, key: str) -> Any:
         if key == "t":

@@ -19,11 +19,7 @@ def draw_analysis(
     model: ValveContact,
 ) -> None:
     """Two panels: the τ_x–τ_y loops with n̂ at the origin (Fig. 6), τ and θ vs t (Fig. 7).
-
-    The n̂ arrow is scaled by 2 k r_G r_V of ``model`` (N·m per unit of n), so that it is as
-    long as the first-order loop diameter (``valve_contact(config.contact)``; no default here).
-    Checkpoints come from ``result``.
-    """
+    The n̂ arrow is scaled by ``model``'s 2 k r_G r_V: as long as the first-order loop diameter."""
     from align_ctrl.figures import new_figure
 
     fig = new_figure(12.0, 4.8)

@@ -1,8 +1,5 @@
-"""The kinematic misalignment ñ from the gripper axis z_G (paper eqs. 12-15).
-
-Why the plain ratio and not the printed ``sgn(z_z)`` form: the :mod:`align_ctrl.analysis`
-docstring.
-"""
+"""The kinematic misalignment ñ from the gripper axis z_G (paper eqs. 12-15; why the plain
+ratio and not the printed ``sgn(z_z)`` form: docs/analysis.md)."""
 
 from __future__ import annotations
 
@@ -26,22 +23,10 @@ def _z_array(z_gripper_valve: ArrayLike) -> NDArray[np.float64]:
     return z
 
 
-def n_tilde_from_z_gripper(z_gripper_valve: ArrayLike) -> NDArray[np.float64]:
-    """Per-sample misalignment ñ = (z_x/z_z, z_y/z_z) from the gripper axis z_G in {V}.
-
-    Eq. (2) inverted; the same for ``z_G`` and ``−z_G`` (one axis line), see the package
-    docstring for why the paper's ``sgn(z_z)`` factor is left out. ``z_G`` need not be
-    normalised. Shape ``z.shape[:-1] + (2,)``, dimensionless (tangent of the tilt).
-
-    Raises:
-        AnalysisError: a sample is tilted more than :data:`MAX_TILT_RAD` from z_V, which
-            means z_G is not expressed in the valve frame.
-    """
-    return n_tilde_from(z_gripper_valve, 0)
-
-
-def n_tilde_from(z_gripper_valve: ArrayLike, start: int) -> NDArray[np.float64]:
-    """:func:`n_tilde_from_z_gripper`; errors name the sample as ``start`` + its index."""
+def n_tilde_from_z_gripper(z_gripper_valve: ArrayLike, start: int = 0) -> NDArray[np.float64]:
+    """Per-sample ñ = (z_x/z_z, z_y/z_z) from the gripper axis z_G in {V} (eq. 2 inverted; any
+    length, either sign), shape ``z.shape[:-1] + (2,)``. A sample tilted more than
+    :data:`MAX_TILT_RAD` (z_G not in {V}) is an error naming it as ``start`` + its index."""
     z = _z_array(z_gripper_valve)
     norm = np.linalg.norm(z, axis=-1)
     cos_tilt = np.abs(z[..., 2]) / np.where(norm > 0.0, norm, 1.0)
@@ -57,9 +42,6 @@ def n_tilde_from(z_gripper_valve: ArrayLike, start: int) -> NDArray[np.float64]:
 
 
 def n_tilde_printed(z_gripper_valve: ArrayLike) -> NDArray[np.float64]:
-    """Eqs. (14)-(15) as printed, ``sgn(z_z) (z_x, z_y)/z_z``; for comparison only.
-
-    Equal to :func:`n_tilde_from_z_gripper` when ``z_z > 0``, its negative when ``z_z < 0``.
-    """
+    """Eqs. (14)-(15) as printed, ``sgn(z_z) (z_x, z_y)/z_z`` (for comparison only)."""
     z = _z_array(z_gripper_valve)
     return np.sign(z[..., 2:3]) * z[..., :2] / z[..., 2:3]

@@ -18,47 +18,26 @@ MAX_JOINT_TORQUE_NM = 200.0
 JOINT_LIMIT_MARGIN_RAD = 0.1
 
 
-class _ReplayArm:
-    """The arm :func:`~align_ctrl.build.build_sensing` wraps, replaying a recording: it
-    reports the row :class:`SensingReplay` is converting."""
+class _Replayed:
+    """An arm or wrist F/T driver for :func:`~align_ctrl.build.build_sensing` that reads the
+    row :class:`SensingReplay` is converting."""
 
     faulted = False
     fault_reason = ""
 
     def __init__(self) -> None:
-        self.state: JointState | None = None
+        self.value: JointState | WrenchReading | None = None
 
-    def read(self) -> JointState | None:
-        return self.state
-
-
-class _ReplayWrist:
-    """The wrist F/T driver :func:`~align_ctrl.build.build_sensing` wraps, replaying a
-    recording: its sample is the row :class:`SensingReplay` is converting."""
-
-    def __init__(self) -> None:
-        self.reading: WrenchReading | None = None
-
-    def read(self) -> WrenchReading | None:
-        return self.reading
+    def read(self) -> JointState | WrenchReading | None:
+        return self.value
 
 
 class SensingReplay:
-    """A wrist or joint-torque recording turned into what the controller's estimator sees:
-    the contact wrench on the gripper in the sensing frame, θ and z_G, sample by sample.
-
-    One code path with the controller: the loop sensor of
-    :func:`align_ctrl.build.build_sensing` (:class:`~align_ctrl.sensing.WristContactSensor`
-    or :class:`~align_ctrl.sensing.JointTorqueSensor`, with ``[robot]``'s calibrated
-    kinematics and ``[sensing]``'s tool load and wrist mounting) converts each row, fed by
-    replayed devices; θ is :func:`align_ctrl.pipeline.gripper_angle` unwrapped as the
-    pipeline does, z_G the tool's z axis, both in the sensing frame.
-
-    The sensing frame is the tool frame at the first sample (``build_sensing`` reads the
-    arm's joints once, before anything moves: here the first row's): ``R_base_sensing`` maps
-    its axes to the base frame, known after the first :meth:`convert`. The wrench is the
-    paper's (the springs' forces on the gripper; moments about the tool origin, which are
-    those about the valve centre in the model, docs/sensing.md).
+    """A wrist or joint-torque recording turned into what the estimator sees, by the
+    controller's own loop sensor (:func:`align_ctrl.build.build_sensing`) fed replayed
+    devices: the contact wrench, θ (:func:`align_ctrl.pipeline.gripper_angle`, unwrapped) and
+    z_G, in the sensing frame: the tool frame at the first sample (``R_base_sensing``, known
+    after the first :meth:`convert`; docs/sensing.md).
     """
 
     def __init__(self, config: Any) -> None:
@@ -67,7 +46,7 @@ class SensingReplay:
             raise ValueError(f"SensingReplay converts wrist or joints recordings, not {source!r}")
         self.config, self.source = config, source
         self.kinematics = robot_kinematics(config)
-        self._arm, self._wrist = _ReplayArm(), _ReplayWrist()
+        self._arm, self._wrist = _Replayed(), _Replayed()
         self._tap: Any = None
         self._sensor: Any = None
         self.R_base_sensing: NDArray[np.float64] | None = None
@@ -75,8 +54,7 @@ class SensingReplay:
         self._theta_prev: float | None = None
 
     def _check(self, chunk: Any) -> None:
-        """Joint positions beyond their limits (degrees?) and torques no Gen3 joint holds
-        (N·mm?): errors naming the row, the file line and the column."""
+        """Refuse joints beyond their limits (degrees?) and torques no Gen3 joint holds (N·mm?)."""
         lines = getattr(chunk, "lines", None)
         start = chunk.start
 
@@ -111,11 +89,8 @@ class SensingReplay:
                 )
 
     def convert(self, chunk: Any) -> dict[str, Any]:
-        """The keyword arguments of :meth:`TurnAnalysis.add` for the next chunk (a
-        :class:`~align_ctrl.runfile.RunChunk` or :class:`~align_ctrl.runfile.RunRecord` with
-        ``q_joints`` and ``wrench_wrist`` or ``tau_joints``): ``theta``, ``force_valve``
-        and ``tau_valve`` (the contact wrench), ``z_gripper_valve`` (z_G), all in the
-        sensing frame."""
+        """The keyword arguments of :meth:`TurnAnalysis.add` for the next chunk (with
+        ``q_joints`` and ``wrench_wrist`` or ``tau_joints``), in the sensing frame."""
         from align_ctrl.build import build_sensing
         from align_ctrl.pipeline import gripper_angle
 
@@ -131,9 +106,9 @@ class SensingReplay:
         kinematics, arm = self.kinematics, self._arm
         for i in range(m):
             ti = float(t[i])
-            arm.state = JointState(ti, q[i], still, tau[i])
+            arm.value = JointState(ti, q[i], still, tau[i])
             if wrist is not None:
-                self._wrist.reading = WrenchReading(ti, i, wrist[i])
+                self._wrist.value = WrenchReading(ti, i, wrist[i])
             if self._sensor is None:
                 self._tap, self._sensor, R = build_sensing(
                     self.config, arm, None if joints else self._wrist, None

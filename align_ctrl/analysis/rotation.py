@@ -1,7 +1,4 @@
-"""The turn's rotation and its torque's dominant frequency, in θ (the order) and in time.
-
-Why order analysis: the :mod:`align_ctrl.analysis` docstring.
-"""
+"""The torque's dominant frequency, in θ (the order) and in time (method: docs/analysis.md)."""
 
 from __future__ import annotations
 
@@ -21,26 +18,6 @@ _ZERO_PAD = 8  # spectrum length / samples for the coarse peak search
 _GOLDEN_STEPS = 60
 
 
-def rotation_direction(theta: ArrayLike, t: ArrayLike | None = None) -> int:
-    """+1 or −1 if θ is strictly monotonic, else raise :class:`AnalysisError` naming the sample."""
-    th = np.asarray(theta, dtype=float)
-    if th.size < 2:
-        raise AnalysisError("theta needs at least 2 samples")
-    steps = np.diff(th)
-    direction = 1 if th[-1] >= th[0] else -1
-    bad = np.flatnonzero(direction * steps <= 0.0)
-    if bad.size:
-        k = int(bad[0]) + 1
-        when = f", t = {float(np.asarray(t)[k]):.6g} s" if t is not None else ""
-        raise AnalysisError(
-            f"data row {k + 1} (sample {k}{when}), column 'theta': θ is not strictly"
-            f" monotonic, it {'goes back' if direction * steps[k - 1] < 0 else 'stands still'}"
-            f" (Δθ = {steps[k - 1]:.3g} rad) during a turn of the other sense; trim the file to"
-            " one direction of rotation"
-        )
-    return direction
-
-
 def _sinusoid_power(x: NDArray, y: NDArray, freq: float) -> float:
     """Power of ``y`` (N, C) explained by a constant plus a sinusoid of ``freq`` in ``x``."""
     phase = 2.0 * math.pi * freq * x
@@ -50,13 +27,9 @@ def _sinusoid_power(x: NDArray, y: NDArray, freq: float) -> float:
 
 
 def dominant_frequency(x: ArrayLike, y: ArrayLike, min_frequency: float | None = None) -> float:
-    """Dominant frequency of ``y`` sampled on the uniform grid ``x`` (cycles per unit of x).
-
-    ``y`` is (N,) or (N, C); the channels' powers add (τ_x and τ_y together). Zero-padded
-    periodogram for the peak, then a golden-section search of the least-squares sinusoid power
-    within ±2 padded bins. ``min_frequency`` (default: one cycle over the record) keeps the
-    search away from the mean and slow drift.
-    """
+    """Dominant frequency of ``y`` (N,) or (N, C), channels' powers added, on the uniform grid
+    ``x`` (cycles per unit of x); ``min_frequency`` (default: one cycle over the record) keeps
+    the search away from the mean and slow drift."""
     x = np.asarray(x, dtype=float)
     y = np.asarray(y, dtype=float)
     if y.ndim == 1:
@@ -95,15 +68,12 @@ def dominant_frequency(x: ArrayLike, y: ArrayLike, min_frequency: float | None =
 
 
 def frequency_ratio(theta: ArrayLike, tau_xy_valve: ArrayLike) -> float:
-    """Dominant order of τ_x, τ_y in the θ domain: torque cycles per gripper turn.
-
-    ``theta`` (rad, strictly monotonic) and ``tau_xy_valve`` (N, 2) in N·m; the mean is
-    removed. Independent of the speed profile and of whether the turns are whole.
-    """
+    """Dominant order of τ_x, τ_y (N, 2) in θ (rad, strictly monotonic): torque cycles per
+    turn, whatever the speed profile and whether the turns are whole."""
     th = np.asarray(theta, dtype=float)
-    tau = np.asarray(tau_xy_valve, dtype=float)
-    direction = rotation_direction(th)
-    return order_in_theta(direction * (th - th[0]), tau)
+    if th.size < 2 or not np.all(np.sign(th[-1] - th[0]) * np.diff(th) > 0.0):
+        raise AnalysisError("theta must be strictly monotonic; trim it to one direction of turn")
+    return order_in_theta(np.abs(th - th[0]), np.asarray(tau_xy_valve, dtype=float))
 
 
 def order_in_theta(progress: NDArray, tau: NDArray) -> float:

@@ -1,5 +1,5 @@
-"""The analysis of one valve turn, streamed: :class:`TurnAnalysis` adds chunk after chunk in
-memory bounded by the analysis, :func:`analyze_run` analyses a whole record."""
+"""The analysis of one valve turn: :class:`TurnAnalysis` chunk by chunk, :func:`analyze_run`
+for a whole record."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from align_ctrl.analysis.errors import AnalysisError, where_sample
-from align_ctrl.analysis.kinematic import n_tilde_from
+from align_ctrl.analysis.kinematic import n_tilde_from_z_gripper
 from align_ctrl.analysis.rotation import (
     CHECKPOINT_LABELS,
     CHECKPOINT_OFFSETS_RAD,
@@ -82,13 +82,9 @@ class BlockMeans:
 
 
 class TurnAnalysis:
-    """:func:`analyze_run` chunk by chunk: memory bounded by the analysis, not the run.
-
-    Feed consecutive samples with :meth:`add` (a :class:`~align_ctrl.runfile.RunChunk` or
-    arrays), then call :meth:`result`. Sums, checkpoints and the torque estimator see every
-    sample; the frequency analysis and the figure (:meth:`reduced_record`) use at most
-    ``2 × REDUCED_SAMPLES`` block means (every sample when the run has no more than that).
-    """
+    """:func:`analyze_run` chunk by chunk (:meth:`add`, then :meth:`result`), in memory bounded
+    by the analysis: sums, checkpoints and the torque estimator see every sample, the frequency
+    analysis and the figure at most ``2 × REDUCED_SAMPLES`` block means."""
 
     def __init__(
         self,
@@ -98,11 +94,9 @@ class TurnAnalysis:
         kinematic: bool = True,
         torque_columns: tuple[str, ...] = ("tx", "ty", "tz"),
     ) -> None:
-        """``kinematic``: z_G is in the valve frame, so eqs. (14)-(15) give the misalignment
-        (False: z_G is in a sensing frame fixed to the gripper's start, where they would give
-        the gripper's tilt from its start; z_G then reaches the torque estimator only).
-        ``torque_columns``: the file's columns the torque came from, for the unit messages
-        (a wrist or joint recording's torque is computed from other columns)."""
+        """``kinematic``: z_G is in the valve frame, so it gives the misalignment (False: in
+        the sensing frame, z_G reaches the torque estimator only). ``torque_columns``: the
+        file's columns the torque came from, for the unit messages."""
         self.model, self.settings = model, settings
         self.kinematic, self.torque_columns = kinematic, tuple(torque_columns)
         self.samples = 0
@@ -125,8 +119,6 @@ class TurnAnalysis:
         self._spacing: list[tuple[float, int]] = []  # (median Δt of a chunk, its steps)
         self._gap = (-math.inf, 0, None)  # largest Δt, its sample, file line
         self._marks: list[dict[str, Any] | None] = [None] * len(CHECKPOINT_OFFSETS_RAD)
-
-    # -- adding samples ------------------------------------------------------------------------
 
     def add(
         self,
@@ -179,8 +171,7 @@ class TurnAnalysis:
         self.samples += m
 
     def _with_last(self, t: NDArray, theta: NDArray, start: int) -> tuple[NDArray, NDArray, int]:
-        """``t`` and ``theta`` after the previous chunk's last sample (if any), and the sample
-        number of their first entry."""
+        """``t`` and ``theta`` after the previous chunk's last sample, and the first's number."""
         if self._last is None:
             return t, theta, start
         t_all = np.concatenate([[self._last[0]], t])
@@ -222,8 +213,8 @@ class TurnAnalysis:
             self._gap = (float(dt[j]), k, line_of(k))
 
     def _add_n_tilde(self, z: NDArray, start: int, dt: NDArray) -> None:
-        """The kinematic misalignment: trapezoidal time integral and (shifted) moments of ñ."""
-        n_tilde = n_tilde_from(z, start).reshape(-1, 2)
+        """Trapezoidal time integral and (shifted) moments of the kinematic ñ."""
+        n_tilde = n_tilde_from_z_gripper(z, start).reshape(-1, 2)
         if self._n_shift is None:
             self._n_shift = n_tilde[0].copy()
         shifted = n_tilde - self._n_shift
@@ -246,8 +237,7 @@ class TurnAnalysis:
             self._tau_max, self._tau_max_at = float(norm[j]), (start + j, line_of(start + j))
 
     def _add_marks(self, t_all: NDArray, th_all: NDArray, tau: NDArray, base: int) -> None:
-        """Checkpoints (Fig. 7) reached in this chunk, interpolated between the samples that
-        bracket each target."""
+        """Checkpoints (Fig. 7) reached in this chunk, interpolated between their samples."""
         progress = self._direction * (th_all - self._first[1])
         tx_all, ty_all = tau[:, 0], tau[:, 1]
         if self._last is not None:
@@ -266,8 +256,6 @@ class TurnAnalysis:
                     for values in (tx_all, ty_all)
                 ],
             }
-
-    # -- the result ----------------------------------------------------------------------------
 
     def reduced_record(self) -> RunRecord:
         """The run as at most ``2 × REDUCED_SAMPLES`` block means (for the figure)."""
@@ -320,8 +308,7 @@ class TurnAnalysis:
     def _frequencies(
         self, n_turns: float, rows: NDArray, warnings: list[str]
     ) -> tuple[float | None, float | None]:
-        """The torque's order in θ and its frequency in time (None below
-        :data:`MIN_TURNS_FOR_FREQUENCY`, with a warning)."""
+        """The torque's order in θ and its frequency in time (None, warned, if too few turns)."""
         if abs(n_turns) < MIN_TURNS_FOR_FREQUENCY:
             warnings.append(
                 f"only {abs(n_turns):.3f} turns: frequency_ratio and torque_frequency_hz need at"
@@ -332,8 +319,8 @@ class TurnAnalysis:
         return order_in_theta(progress, rows[:, 5:7]), torque_frequency_hz(rows[:, 0], rows[:, 5:7])
 
     def _kinematic(self, duration: float, warnings: list[str]) -> tuple:
-        """n̂ (the time average of ñ), the spread of ñ, the tilt in degrees and the loop size
-        the contact model predicts at n̂; all None, with a warning, without valve-frame z_G."""
+        """n̂ (time average of ñ), its spread, the tilt in degrees and the model's loop size at
+        n̂; all None, with a warning, without valve-frame z_G."""
         if self._has_z and self.kinematic:
             n = self.samples
             n_vec = self._n_weighted / duration
@@ -376,8 +363,7 @@ class TurnAnalysis:
         return marks
 
     def _data_warnings(self, result: dict[str, Any], ratio: float | None, rows) -> list[str]:
-        """Likely unit mistakes and joined recordings; non-finite values of ``result`` set to
-        None, with a warning naming them."""
+        """Likely unit mistakes and joined recordings; non-finite results set to None, warned."""
         probe = ratio
         if probe is None and rows.shape[0] >= 8:  # θ in turns spans < 1/(2π) of the turns
             try:
@@ -406,7 +392,7 @@ class TurnAnalysis:
         return found
 
     def _spacing_median(self) -> float:
-        """The median sample spacing, from the chunks' medians weighted by their steps."""
+        """The chunks' median sample spacings' median, weighted by their steps."""
         medians = sorted(self._spacing)
         total, half = sum(c for _, c in medians), 0
         for value, count in medians:
@@ -419,17 +405,10 @@ class TurnAnalysis:
 def analyze_run(
     record: RunRecord, model: ValveContact, settings: EstimatorSettings
 ) -> dict[str, Any]:
-    """Analyse one valve turn; a JSON-serialisable dict (keys in docs/analysis.md).
-
-    ``model`` (``valve_contact(config.contact)``) supplies the torque scale for the predicted loop
-    size and the estimator's model; ``settings`` (``estimator_settings(config)``) tune the
-    torque estimate. Neither has a default here. Keys that cannot be computed are ``None``
-    and a line in ``warnings`` says why; likely unit mistakes are in ``data_warnings``.
-    Raises :class:`AnalysisError` for fewer than 8 samples, a ``t`` that does not increase or
-    a θ that is not strictly monotonic. For files of any size see :class:`TurnAnalysis`.
+    """Analyse one valve turn: a JSON-ready dict (keys: docs/analysis.md); uncomputable keys
+    are None with a line in ``warnings``, likely unit mistakes in ``data_warnings``.
+    ``model``: ``valve_contact(config.contact)``; ``settings``: ``estimator_settings(config)``.
     """
-    if record.samples < 8:
-        raise AnalysisError(f"a run needs at least 8 samples; this one has {record.samples}")
     analysis = TurnAnalysis(model, settings)
     analysis.add(record)
     return analysis.result()

@@ -18,13 +18,9 @@ def floats(values: ArrayLike) -> list[float]:
 
 
 class TorqueFeed:
-    """The online :class:`~align_ctrl.estimator.TangencyEstimator` fed sample by sample,
-    chunk after chunk (O(1) memory); :meth:`result` is its estimate as the analysis reports it.
-
-    A valve recording's z_G is in the valve frame, which then stands in for the base frame
-    (``R_base_sensor = I``). ``turns_to_ready`` is the gripper rotation (turns) after which
-    the estimate first reported ``ready``, checked at every refit.
-    """
+    """The online :class:`~align_ctrl.estimator.TangencyEstimator` fed chunk after chunk (the
+    recording's frame stands in for the base frame); ``turns_to_ready``: the rotation, turns,
+    after which a refit first reported ``ready``."""
 
     def __init__(self, model: ValveContact, settings: EstimatorSettings) -> None:
         self.estimator = TangencyEstimator(settings, model=model)
@@ -33,7 +29,7 @@ class TorqueFeed:
         self.theta0: float | None = None
 
     def add(self, start, t, theta, force, tau, z) -> None:
-        """Samples ``start``, ``start + 1``, … (arrays of the chunk; ``z`` may be None)."""
+        """Samples ``start``, ``start + 1``, … (``z`` may be None)."""
         estimator, every = self.estimator, self.every
         if self.theta0 is None and len(theta):
             self.theta0 = float(theta[0])

@@ -26,9 +26,16 @@ _TIME_UNITS = (("ms", 1e-3), ("µs", 1e-6), ("ns", 1e-9))
 LineOf = Callable[[int], "int | None"]
 
 
+def _time_unit(spacing: float, span: float = 0.0) -> tuple[str, float] | None:
+    """The unit (name, factor to s) a sample spacing ``spacing`` (and ``span``) would be in."""
+    for name, factor in _TIME_UNITS:
+        if spacing * factor <= MAX_SAMPLE_SPACING_S / 10.0 and span * factor <= MAX_DURATION_S:
+            return name, factor
+    return None
+
+
 def check_magnitudes(start: int, t0: float, t, theta, force, tau, line_of: LineOf) -> None:
-    """Raise :class:`AnalysisError` for values no valve turn can have (``t0``: the run's first
-    time), before they overflow the arithmetic; the message names the row and the column."""
+    """Refuse values no valve turn has (``t0``: the run's first time), naming row and column."""
     _check_duration(start, t0, t, line_of)
     for name, values, bound, unit in (
         ("theta", theta[:, None], MAX_THETA_RAD, "rad"),
@@ -58,15 +65,12 @@ def _check_duration(start: int, t0: float, t: NDArray, line_of: LineOf) -> None:
     k = start + int(far[0])
     steps = np.diff(t[: int(far[0]) + 1])
     spacing = float(np.median(steps)) if steps.size else math.nan
-    guess = next(
-        (
-            f"; it looks like {name}: convert t to s (× {factor:g})"
-            for name, factor in _TIME_UNITS
-            if spacing * factor <= MAX_SAMPLE_SPACING_S / 10.0
-            and span[int(far[0])] * factor <= MAX_DURATION_S
-        ),
-        f"; convert t to seconds (samples are {spacing:.3g} apart: scaled by"
-        f" ~{spacing / 1e-3:.0e} if sampled at 1 kHz)",
+    unit = _time_unit(spacing, span[int(far[0])])
+    guess = (
+        f"; it looks like {unit[0]}: convert t to s (× {unit[1]:g})"
+        if unit is not None
+        else f"; convert t to seconds (samples are {spacing:.3g} apart: scaled by"
+        f" ~{spacing / 1e-3:.0e} if sampled at 1 kHz)"
     )
     raise AnalysisError(
         f"{where_sample(k, line=line_of(k))}, column 't': t = {float(t[k - start]):.6g}"
@@ -80,14 +84,7 @@ def time_warnings(dt: float, gap: tuple[float, int, int | None]) -> list[str]:
     that joins two recordings."""
     found = []
     if dt > MAX_SAMPLE_SPACING_S:
-        unit = next(
-            (
-                (name, factor)
-                for name, factor in _TIME_UNITS
-                if dt * factor <= MAX_SAMPLE_SPACING_S / 10.0
-            ),
-            None,
-        )
+        unit = _time_unit(dt)
         fix = (
             f"it looks like {unit[0]}: convert t to s (× {unit[1]:g})"
             if unit is not None

@@ -1,13 +1,7 @@
-"""Command-line interface: ``align-ctrl <command> ...``.
-
-Each command lives in its own module with ``add_parser(subparsers)`` and a ``run(args) ->
-int`` handler. The commands of this package need only ``align_ctrl``; those that need the
-simulated world (``sim``, ``study``, ``tune``, ``bench``, ``synth-run``, ``synth-poses``) live
-in ``sim/commands`` and are found by name through the entry-point group
-``align_ctrl.commands`` (:mod:`align_ctrl.registry`), so this package imports neither ``hw``
-nor ``sim``. Errors in user input end with a one-line message naming the bad argument and exit
-code 2; the exit codes are those of :mod:`align_ctrl.cli.common` (``EXIT_*``; README.md).
-"""
+"""Command-line interface: ``align-ctrl <command> ...``, one module per command with
+``add_parser(subparsers)`` and a ``run(args) -> int`` handler. Commands that need the simulated
+world live in ``sim/commands``, found by name (:mod:`align_ctrl.registry`); exit codes:
+:mod:`align_ctrl.cli.common`."""
 
 from __future__ import annotations
 
@@ -53,8 +47,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _plugin(name: str):
-    """A plugged-in command module; one that cannot be imported becomes a command that says
-    why (the other commands keep working)."""
+    """A plugged-in command module, or one that says why it cannot be imported."""
     try:
         return registry.load("command", name)
     except Exception as error:  # a broken plugin must not take the whole CLI down

@@ -1,10 +1,5 @@
-"""``align-ctrl analyze FILE``: misalignment, frequency ratio and checkpoints of a run file.
-
-The file is read as ``[sensing] source`` says (``--sensing``, ``--config``, ``--set``, read as
-every command reads them): ``valve``, the paper's recording (θ and the F/T under the valve, in
-{V}); ``wrist`` / ``joints``, the joint positions and the wrist F/T or the joint torques, turned
-into the contact wrench in the sensing frame (the tool frame at the first sample) by the
-controller's own loop sensors (:class:`align_ctrl.analysis.SensingReplay`)."""
+"""``align-ctrl analyze FILE``: misalignment, frequency ratio and checkpoints of a run file, read
+as ``[sensing] source`` says (wrist and joints: :class:`align_ctrl.analysis.SensingReplay`)."""
 
 from __future__ import annotations
 
@@ -62,7 +57,7 @@ def add_parser(sub) -> None:
 
 
 def _f(value, fmt: str) -> str:
-    """``format(value, fmt)``; ``n/a`` for a value the analysis could not compute (None)."""
+    """``format(value, fmt)``; ``n/a`` for None."""
     return "n/a" if value is None else format(value, fmt)
 
 
@@ -131,8 +126,8 @@ def summary(path: str, result: dict) -> str:
 
 
 class _Progress:
-    """``analyze: read 40 of 200 MB (20 %)`` on stderr, for files of PROGRESS_MIN_BYTES
-    or more: in place on a terminal, every 10 % otherwise."""
+    """``analyze: read 40 of 200 MB (20 %)`` on stderr for large files: in place on a
+    terminal, every 10 % otherwise."""
 
     def __init__(self, path: str, size: int) -> None:
         self.path, self.size = path, size

@@ -1,12 +1,5 @@
-"""``align-ctrl calibrate {kinematics,ft} …``: identify calibrations from recorded data.
-
-Outputs are never lost: ``--out`` may not be one of the command's inputs, an
-existing ``--out`` is kept unless ``--force`` is given, and the file is written to a new
-temporary file in the same folder (created exclusively: a symlink is never followed) that is
-renamed over ``--out`` only once the calibration passed every check (:class:`Output`). An
-unwritable ``--out`` is refused before the fit runs; Ctrl-C ends the command with exit 130
-and writes nothing.
-"""
+"""``align-ctrl calibrate {kinematics,ft} …``: identify calibrations from recorded data;
+``--out`` is written only once the calibration passed every check (:class:`Output`)."""
 
 from __future__ import annotations
 
@@ -88,7 +81,7 @@ def _run_kinematics(args: argparse.Namespace) -> int:
 
 
 def _fit_kinematics(args: argparse.Namespace, tool_offset):
-    """The pose data of ``--data`` and the checked fit; any refusal is a UsageError."""
+    """The pose data of ``--data`` and the checked fit."""
     import numpy as np
 
     from align_ctrl.kinematic_calibration import (

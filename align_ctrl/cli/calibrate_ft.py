@@ -1,9 +1,5 @@
-"""``align-ctrl calibrate ft …``: bias and gain of the F/T sensor from a recorded CSV (App. B).
-
-Registered under the ``calibrate`` umbrella command by :func:`add_subparser`; the data format
-and the method are described in ``docs/ft_calibration.md`` and
-:mod:`align_ctrl.ft_calibration`.
-"""
+"""``align-ctrl calibrate ft …``: bias and gain of the F/T sensor from a recorded CSV (App. B;
+docs/ft_calibration.md)."""
 
 from __future__ import annotations
 
@@ -19,7 +15,6 @@ if TYPE_CHECKING:
 
 
 def add_subparser(calibrate_sub) -> None:
-    """Add the ``ft`` parser to the ``calibrate`` command's subparsers."""
     ft = calibrate_sub.add_parser(
         "ft",
         help="bias and gain of the F/T sensor from recorded readings",
@@ -95,7 +90,7 @@ def _value(value: float, std: float, digits: int) -> str:
 
 
 def summary_lines(calibration: FTCalibration) -> list[str]:
-    """Human-readable summary: rows used, bias and gain ± standard error per axis, residuals."""
+    """Rows used, bias and gain ± standard error per axis, residuals."""
     c = calibration
     lines = [
         f"rows: {c.rows_none} no-load, {c.rows_known} known load, "

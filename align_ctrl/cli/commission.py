@@ -1,10 +1,6 @@
-"""``align-ctrl commission``: probe the grasp before the turn, write what was found.
-
-The drivers are the configuration's (a simulated world, or the robot and its sensors), wired as
-``run`` wires them; the probe (:mod:`align_ctrl.commissioning`) runs in the same control loop,
-under the same supervisor. The record is JSON (``--out``, or ``[commissioning] file``); ``run``
-refuses a configuration that contradicts it.
-"""
+"""``align-ctrl commission``: probe the tool and the grasp before the turn, in ``run``'s control
+loop and supervisor (:mod:`align_ctrl.commissioning`), and write the JSON record ``run`` checks
+the configuration against."""
 
 from __future__ import annotations
 
@@ -75,8 +71,7 @@ def _believed_mount(config, devices, kinematics, q):
 
 
 def _free_config(config, free):
-    """The configuration with the tool load (and the joint offsets) the free phase found: the
-    grasp phase measures the contact through them."""
+    """The configuration with the free phase's tool load and joint offsets (for the grasp)."""
     keys = {}
     if free.tool_mass_kg is not None:
         keys["sensing.tool_mass_kg"] = free.tool_mass_kg
@@ -87,8 +82,7 @@ def _free_config(config, free):
 
 
 class _Probe:
-    """Runs one probe in the control loop on the devices (the arm's lifecycle each time), as
-    the loop of :mod:`align_ctrl.assembly` with the probe as its tick."""
+    """Runs one probe as the tick of :mod:`align_ctrl.assembly`'s loop on the devices."""
 
     def __init__(self, config, devices, kinematics):
         from align_ctrl.assembly import simulated_arm
@@ -98,9 +92,8 @@ class _Probe:
         self.runner = runner_settings(config, realtime=not simulated_arm(config))
 
     def run(self, phase, arm, sensor, R_sensing, q0, targets, move_s, timing=None):
-        """Build the probe through ``targets`` (``move_s`` per move; ``timing``: (settle_s,
-        hold_s), default [commissioning]'s) and run it under the supervisor: the
-        :class:`ProbeRun` with its measurements; a stop raises :class:`_ProbeStopped`."""
+        """The :class:`ProbeRun` through ``targets`` (``timing``: (settle_s, hold_s), default
+        [commissioning]'s) after its run under the supervisor; a stop raises _ProbeStopped."""
         from align_ctrl.assembly import Loop
         from align_ctrl.build import build_supervisor
         from align_ctrl.configure import pipeline_settings
@@ -129,11 +122,9 @@ class _ProbeStopped(Exception):
 
 
 def preflight(config, devices) -> tuple[int, str] | None:
-    """``run``'s check before every turn on a commissioned configuration: the reduced grasp
-    probe (:func:`align_ctrl.probe.preflight_poses`, a few seconds) compared with the
-    record of ``[commissioning] file``. None when nothing changed, else ``(exit code,
-    message)``: EXIT_FAILED naming what changed and the fix (the valve has not turned), or
-    EXIT_STOPPED when the supervisor stopped the probe. The arm is left out of servoing."""
+    """``run``'s check before every turn: the reduced grasp probe against ``[commissioning]
+    file``'s record. None when nothing changed, else ``(exit code, message)``: EXIT_FAILED
+    naming what changed and the fix, or EXIT_STOPPED when the supervisor stopped the probe."""
     from align_ctrl.commissioning_record import load_record, preflight_problems
     from align_ctrl.configure import probe_settings, robot_kinematics
     from align_ctrl.probe import CommissioningError
@@ -214,7 +205,7 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _phases(phase: str, config) -> list[str]:
-    """The phases ``--phase`` asks for, in the order they run; one that cannot run is refused."""
+    """The phases ``--phase`` asks for, in their order; one that cannot run is refused."""
     from align_ctrl.assembly import simulated_arm
 
     source = config.sensing.source
@@ -271,9 +262,8 @@ def _free_phase(args, config, devices, kinematics, probes, settings, q0):
 
 
 def _grasp_phase(current, config, devices, kinematics, probes, settings, q0, preflight=False):
-    """The grasp probe through ``current`` (the configuration with what the free phase found),
-    its frame judged against ``config``'s beliefs: a CommissioningResult. ``preflight``: the
-    reduced probe of ``run`` (:func:`align_ctrl.probe.preflight_poses`, its timing)."""
+    """The grasp probe through ``current`` (with what the free phase found), judged against
+    ``config``'s beliefs; ``preflight``: ``run``'s reduced probe and timing."""
     from align_ctrl.build import build_sensing, sensor_convention
     from align_ctrl.commissioning import identify
     from align_ctrl.configure import valve_contact
@@ -329,15 +319,8 @@ def _print(record: dict, out) -> None:
     grasp = record["grasp"]
     if grasp is not None:
         rpy = grasp["mount_rpy_deg"]
-        found = (
-            ""
-            if rpy is None
-            else (
-                f"; mounting found {grasp['mount_key']} = ["
-                + ", ".join(f"{v:.3f}" for v in rpy)
-                + "]"
-            )
-        )
+        shown = "" if rpy is None else ", ".join(f"{v:.3f}" for v in rpy)
+        found = "" if rpy is None else f"; mounting found {grasp['mount_key']} = [{shown}]"
         kind = "MIRRORED" if grasp["mirrored"] else "a rotation"
         print(f"  frame: {kind}, {grasp['frame_angle_deg']:.3f}° from the belief{found}")
         b = grasp["believed"]

@@ -45,8 +45,7 @@ def _same_file(a: Path, b: Path) -> bool:
 
 
 def _probe_folder(folder: Path, flag: str, value: str) -> None:
-    """Create ``folder`` (and its parents) and check that a file can be made in it, now, before
-    any work starts; a UsageError naming ``flag`` otherwise."""
+    """Create ``folder`` and make a file in it now, before any work: a UsageError otherwise."""
     for parent in (folder, *folder.parents):
         if parent.exists() or parent.is_symlink():
             if not parent.is_dir():
@@ -76,16 +75,11 @@ def output_path(
     force: bool | None = None,
     inputs: Iterable[tuple[str, str | os.PathLike | None]] = (),
 ) -> Path:
-    """Check an output file name before any work starts; returns it as a Path.
+    """Check an output file name before any work starts (suffix, not a directory, a writable
+    folder, never one of ``inputs``: ``(flag, path)`` pairs); returns it as a Path.
 
-    The name must end in one of ``suffixes`` and must not be a directory; its folder is created
-    and a file is made and removed in it (so an output under /proc, in a read-only folder or
-    below a regular file fails now, naming ``flag``, not after a simulation). ``inputs``
-    (``(flag, path)`` pairs, e.g. ``("--config", args.config)``) may not be the same file: an
-    output never replaces an input, even with ``--force``. ``force``: the command's ``--force``;
-    False refuses an existing output (a symlink too, even a dangling one: it is never written
-    through). ``None`` is for commands without ``--force`` yet (no check of existence). Write
-    the output with :func:`atomic_path` or :func:`write_atomic`.
+    ``force``: the command's ``--force``; False refuses an existing output (a symlink too: it
+    is never written through), None does not check. Write it with :func:`atomic_path`.
     """
     if not value or not str(value).strip():
         raise UsageError(f"{flag}: the file name is empty; give a file name")
@@ -119,8 +113,7 @@ def output_path(
 
 
 def output_folder(value: str, flag: str) -> Path:
-    """Check an output folder before any work starts (not a file, below no file, writable;
-    created if missing): a UsageError naming ``flag`` otherwise."""
+    """Check (and create) an output folder before any work starts."""
     if not value or not str(value).strip():
         raise UsageError(f"{flag}: the folder name is empty; give a folder")
     path = Path(value)
@@ -131,8 +124,7 @@ def output_folder(value: str, flag: str) -> Path:
 
 
 def _reserve(folder: Path, stem: str, suffix: str) -> Path:
-    """A new, empty file in ``folder`` created with O_EXCL and O_NOFOLLOW (never an existing
-    file, never through a symbolic link)."""
+    """A new, empty file in ``folder`` (O_EXCL, O_NOFOLLOW: never an existing file or link)."""
     flags = os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_NOFOLLOW", 0)
     flags |= getattr(os, "O_CLOEXEC", 0)
     for _ in range(100):
@@ -166,8 +158,8 @@ class _Appeared(UsageError):
 
 
 def _commit(tmp: Path, path: Path, force: bool) -> None:
-    """Move the finished ``tmp`` onto ``path``: atomically; without ``force`` never over a
-    file that appeared meanwhile (a hard link fails on an existing name)."""
+    """Move ``tmp`` onto ``path`` atomically; without ``force`` never over a file that appeared
+    meanwhile (a hard link fails on an existing name)."""
     with contextlib.suppress(OSError), open(tmp, "rb+") as handle:
         os.fsync(handle.fileno())
     if force:
@@ -190,15 +182,10 @@ def _commit(tmp: Path, path: Path, force: bool) -> None:
 def atomic_path(
     path: str | os.PathLike, *, force: bool = True, in_place_if_new: bool = False
 ) -> Iterator[Path]:
-    """A path to write an output to; on success it becomes ``path`` in one step.
-
-    The writer writes a new temporary file in the same folder (created with O_EXCL and
-    O_NOFOLLOW, keeping the suffix so that e.g. matplotlib picks the format), which is then
-    renamed onto ``path``: an existing output stays whole until the new one is complete, and
-    a failure leaves it untouched (the temporary file is removed). ``force=False`` never
-    replaces a file that appeared meanwhile. ``in_place_if_new``: when ``path`` does not exist
-    it is itself created (O_EXCL, O_NOFOLLOW) and written in place, so a run log flushed as it
-    goes survives a kill; it is kept on failure too (it holds what was recorded)."""
+    """A temporary path (same folder and suffix) that becomes ``path`` in one step on success:
+    an existing output stays whole until then, and a failure leaves it untouched.
+    ``force=False`` never replaces a file that appeared meanwhile. ``in_place_if_new``: a new
+    ``path`` is written in place (a run log flushed as it goes survives a kill) and kept."""
     path = Path(path)
     if in_place_if_new and not (path.exists() or path.is_symlink()):
         flags = os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_NOFOLLOW", 0)
@@ -240,18 +227,10 @@ def finite(
 ) -> float:
     """``value`` of ``flag`` if finite and within [low, high]; a UsageError naming the flag."""
     ok = isinstance(value, int | float) and math.isfinite(value)
-    if ok and low is not None and value < low:
-        ok = False
-    if ok and high is not None and value > high:
-        ok = False
-    if not ok:
-        span = ""
-        if low is not None and high is not None:
-            span = f" in [{low:g}, {high:g}]"
-        elif low is not None:
-            span = f" >= {low:g}"
-        elif high is not None:
-            span = f" <= {high:g}"
+    if not (ok and (low is None or value >= low) and (high is None or value <= high)):
+        span = f" >= {low:g}" if low is not None else ""
+        span = f" <= {high:g}" if high is not None else span
+        span = f" in [{low:g}, {high:g}]" if low is not None and high is not None else span
         raise UsageError(f"{flag} {value!r}: give {what}, finite{span}")
     return value
 

@@ -1,12 +1,6 @@
-"""``align-ctrl doctor``: check a host before its first real run on the arm.
-
-One line per check (``PASS`` / ``WARN`` / ``FAIL`` / ``SKIP``, its name, what was measured and,
-for WARN and FAIL, the fix), or one JSON object with ``--json``: timer jitter at 1 kHz,
-SCHED_FIFO, memory locking, CPU governor, isolated CPUs, BLAS threads, UDP receive buffer,
-kortex_api and, when the configuration names a real Net F/T sensor, its stream. Drivers are
-found by name (:mod:`align_ctrl.registry`), never imported. Exit code 0 when no check failed
-(WARN and SKIP do not fail), 1 when any failed, 2 for bad arguments or configuration.
-"""
+"""``align-ctrl doctor``: check a host before its first real run on the arm, one line per check
+(PASS / WARN / FAIL / SKIP, what was measured, the fix) or one JSON object. Drivers are found by
+name (:mod:`align_ctrl.registry`), never imported."""
 
 from __future__ import annotations
 
@@ -59,26 +53,15 @@ NETFT_FIX = (
 class Thresholds:
     """Where the checks draw their lines, and why.
 
-    Timer: the Gen3's low-level servoing expects a command every 1 ms (``period_s``) and
-    Kinova's Python example gives each Refresh call a 3 ms timeout (the kortex driver's
-    ``refresh_timeout_ms``). So p99 within half a period (``p99_pass_us``) with no tick as late
-    as that timeout is PASS; a tick as late as the Refresh timeout (``max_warn_us``) is WARN:
-    it would cost a late Refresh; more than ``fail_fraction`` of the deadlines missed (no
-    tick started within one period of them: the arm got no new command) is FAIL: the loop
-    cannot hold 1 kHz. ``spin_s``: sleep until this long before each deadline, then spin;
-    short, so that the measurement shows the timer's own wake-up latency (the loop's longer
-    spin hides some of it).
-
-    Memory locking (``memlock_min``): room to lock a process that holds numpy, Pinocchio and
-    OSQP, with some to spare.
-
-    UDP receive buffer: an RDT datagram carries 36 bytes, 7000 a second out of the box
-    (~0.25 MB/s), but the kernel charges each one its whole buffer against the socket (under
-    1 KiB on loopback, a few KiB from some NICs). The driver asks for no SO_RCVBUF, so its
-    socket gets ``rmem_default``: Linux's stock 212992 queues tens of milliseconds of the
-    stream, several times the 3 ms Refresh timeout after which the arm has faulted anyway;
-    less is a host that was shrunk. ``rmem_max`` caps what a program asks for with SO_RCVBUF
-    (a capture tool, another driver): below the stock size, less than a plain socket gets."""
+    Timer: the Gen3 expects a command every 1 ms (``period_s``) and Kinova's example gives each
+    Refresh a 3 ms timeout: p99 within half a period is PASS, a tick as late as that timeout
+    (``max_warn_us``) WARN, more than ``fail_fraction`` of the deadlines missed (the arm got no
+    new command) FAIL. ``spin_s``: a short final spin, so that the timer's own wake-up latency
+    shows. ``memlock_min``: room to lock numpy, Pinocchio and OSQP. UDP: the Net F/T driver's
+    socket gets ``rmem_default`` (it asks for no SO_RCVBUF); Linux's stock 212992 queues tens of
+    ms of the stream (the kernel charges each datagram its whole buffer), several times the
+    Refresh timeout; less is a shrunk host, and ``rmem_max`` below it caps what a program may
+    ask for."""
 
     period_s: float = 1e-3
     spin_s: float = 1e-4
@@ -95,8 +78,7 @@ LIMITS = Thresholds()
 
 @dataclass
 class Check:
-    """One check's result: ``status`` PASS / WARN / FAIL / SKIP; ``fix`` for WARN and FAIL;
-    ``values``: what was measured, as numbers (in --json)."""
+    """One check's result; ``fix`` for WARN and FAIL, ``values`` the measurements (--json)."""
 
     name: str
     status: str
@@ -128,7 +110,6 @@ def add_parser(sub) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    """Run every check and print them; exit code 1 when any FAILed, else 0."""
     if not (math.isfinite(args.seconds) and 0 < args.seconds <= 60):
         raise UsageError(f"--seconds {args.seconds!r}: give finite seconds in (0, 60]")
     config = load_effective(args).config
@@ -147,8 +128,7 @@ def run(args: argparse.Namespace) -> int:
 
 @contextlib.contextmanager
 def _sched_fifo(priority: int):
-    """SCHED_FIFO at ``priority`` inside, if permitted: yields None, or why not. The policy
-    from before (normally SCHED_OTHER) is restored on the way out."""
+    """SCHED_FIFO at ``priority`` inside if permitted (yields None, or why not), undone after."""
     try:
         before = os.sched_getscheduler(0), os.sched_getparam(0)
         os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
@@ -163,8 +143,7 @@ def _sched_fifo(priority: int):
 
 
 def check_jitter(seconds: float, priority: int) -> Check:
-    """Absolute 1 ms deadlines for ``seconds`` under SCHED_FIFO if permitted, judged by
-    :func:`judge_jitter`."""
+    """Absolute 1 ms deadlines for ``seconds``, under SCHED_FIFO if permitted."""
     deadlines = max(1, round(seconds / LIMITS.period_s))
     with _sched_fifo(priority) as refused:
         lateness, missed = _measure(deadlines)
@@ -173,10 +152,8 @@ def check_jitter(seconds: float, priority: int) -> Check:
 
 
 def _measure(deadlines: int) -> tuple[np.ndarray, int]:
-    """Ticks at ``t0 + k·period`` on ``time.monotonic`` as the loop keeps them (sleep until
-    ``spin_s`` before, then spin; a late tick skips the deadlines already gone), the collector
-    off as in the loop: each tick's lateness (s) and the deadlines missed (no tick started
-    within one period of them)."""
+    """Ticks at ``t0 + k·period`` kept as the loop keeps them (sleep, spin, skip the deadlines
+    gone; no garbage collector): each tick's lateness (s) and the deadlines missed."""
     period, spin = LIMITS.period_s, LIMITS.spin_s
     lateness, n, k, missed = np.empty(deadlines), 0, 0, 0
     collecting = gc.isenabled()
@@ -278,9 +255,8 @@ def _cpus(cpus: set[int]) -> str:
 
 
 def check_isolated(config) -> Check:
-    """CPUs kept free of other work (sysfs ``isolated``, ``isolcpus`` / ``nohz_full`` on the
-    kernel command line), and whether ``[runner] cpu`` is one of them and one this process
-    may run on."""
+    """Isolated CPUs (sysfs, ``isolcpus`` / ``nohz_full``), and whether ``[runner] cpu`` is one
+    and one this process may run on."""
     isolated, nohz = _cpu_list(_read(CPU / "isolated") or ""), set()
     for token in (_read(Path("/proc/cmdline")) or "").split(" -- ")[0].split():
         key, _, value = token.partition("=")
@@ -303,11 +279,9 @@ def check_isolated(config) -> Check:
 
 
 def check_blas() -> Check:
-    """BLAS/OpenMP thread pools (threadpoolctl) once numpy and scipy.linalg are loaded.
-
-    A BLAS worker thread inherits the loop's pinned CPU and SCHED_FIFO priority: on that CPU
-    it can never run while the loop holds it, and the loop then spins in a multi-threaded
-    call such as numpy.linalg.eigh waiting for it. The control process needs one thread."""
+    """BLAS/OpenMP thread pools once numpy and scipy.linalg are loaded: a worker inherits the
+    loop's CPU and priority, never runs while the loop holds it, and the loop then waits for
+    it in a call such as numpy.linalg.eigh. The control process needs one thread."""
     import scipy.linalg  # noqa: F401  (the controller's LAPACK, a pool of its own)
     from threadpoolctl import threadpool_info
 
@@ -363,8 +337,7 @@ def _kortex_hint() -> str:
 
 
 def check_netft(config) -> Check:
-    """The configured Net F/T driver, as ``run`` makes it: start it, read for
-    :data:`NETFT_READ_S`, count the samples and the flagged ones, close it."""
+    """The configured Net F/T driver as ``run`` makes it: its samples over :data:`NETFT_READ_S`."""
     hw, name = config.hardware, "Net F/T stream"
     if hw.sensor not in ("netft-udp", "netft-can") or hw.emulate_sensor:
         why = f"sensor {hw.sensor!r}" + (" through its emulator" if hw.emulate_sensor else "")

@@ -1,7 +1,5 @@
-"""What the calibration commands share (``calibrate kinematics``, ``calibrate ft``,
-``synth-poses``): an output that nothing already recorded is lost to, the inputs it may not
-replace, and Ctrl-C as a one-line message (its own module: ``calibrate`` adds ``calibrate ft``'s
-parser, so the helpers cannot live in either without an import cycle)."""
+"""What the calibration commands share: an output nothing recorded is lost to, the inputs it
+may not replace, and Ctrl-C as a one-line message."""
 
 from __future__ import annotations
 
@@ -14,17 +12,11 @@ from pathlib import Path
 
 from align_ctrl.cli.common import EXIT_INTERRUPTED, UsageError
 
-__all__ = ["Output", "config_inputs", "interruptible"]
-
 
 class Output:
-    """An output file that nothing already recorded is lost to (module docstring).
-
-    Checks ``value`` (suffix, not a directory, not one of ``inputs``, not existing unless
-    ``force``) and creates the temporary file next to it at once, so an unwritable place is an
-    error before any work; :meth:`commit` writes and renames, :meth:`discard` removes the
-    temporary file (a no-op after :meth:`commit`).
-    """
+    """An output file, checked (suffix, not a directory, not an input, not existing unless
+    ``force``) and its temporary file made at once, before any work; :meth:`commit` writes
+    and renames, :meth:`discard` removes the temporary file."""
 
     def __init__(
         self,
@@ -91,7 +83,6 @@ class Output:
 
 
 def _same_file(a: Path, b: Path) -> bool:
-    """Whether ``a`` and ``b`` name the same file (through symlinks and relative paths)."""
     try:
         if a.exists() and b.exists():
             return os.path.samefile(a, b)

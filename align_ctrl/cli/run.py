@@ -1,14 +1,7 @@
-"""``align-ctrl run --config FILE``: the closed loop on the drivers the configuration names.
-
-Real time (absolute 1 kHz deadlines, SCHED_FIFO when permitted) under the safety supervisor,
-the deadline policy and the watchdog of ``[runner]`` (:mod:`align_ctrl.loop`); SIGINT and
-SIGTERM end in a smooth stop (before the loop, in the devices' orderly close). ``--dry-run``
-starts the sensor stream and reads the arm, runs estimator and checks for a while, and writes
-no command (servoing is never entered): a hardware check before moving. Exit code 3
-(``EXIT_STOPPED``) when the supervisor stopped the run, 0 when it completed. The summary's
-times are seconds since the run's first tick; its figures are taken at two named moments,
-the end of the turn and at rest (:class:`align_ctrl.metrics.TurnMoments`).
-"""
+"""``align-ctrl run --config FILE``: the closed loop on the drivers the configuration names, in
+real time under the supervisor, deadline rules and watchdog of ``[runner]``; ``--dry-run``
+streams and checks without ever entering servoing. The summary's figures are taken at the end
+of the turn and at rest (:class:`align_ctrl.metrics.TurnMoments`)."""
 
 from __future__ import annotations
 
@@ -67,9 +60,8 @@ def run(args: argparse.Namespace) -> int:
 
 @contextlib.contextmanager
 def _sigterm_as_interrupt():
-    """SIGTERM outside the loop raises KeyboardInterrupt as Ctrl-C does, so the devices are
-    closed in order (the arm deactivated) instead of the process dying with the arm servoing;
-    inside the loop its own handlers turn both into a smooth stop."""
+    """SIGTERM outside the loop as Ctrl-C, so that the devices are closed in order (the arm
+    deactivated) instead of the process dying with the arm servoing."""
     if threading.current_thread() is not threading.main_thread():
         yield
         return
@@ -85,9 +77,8 @@ def _sigterm_as_interrupt():
 
 
 def open_run_log(stack: contextlib.ExitStack, path, config, controller: str, force: bool):
-    """The run log of ``--log`` at ``path``, the configuration on ``/config``, closed by
-    ``stack``. A new file is written in place, flushed as it goes (a crash keeps it); one that
-    replaces an old file (``--force``) is renamed over it once complete."""
+    """The run log of ``--log``, closed by ``stack``: a new file is written in place (a crash
+    keeps it), one that replaces an old file is renamed over it once complete."""
     from align_ctrl.runlog import open_closed_loop_log
 
     tmp = stack.enter_context(atomic_path(path, force=force, in_place_if_new=True))
@@ -164,8 +155,7 @@ def _run(args: argparse.Namespace) -> int:
 
 
 def _drive(args: argparse.Namespace, config, devices, log_path):
-    """The loop on the open devices: a dry run's stream, or the turn, which ends when done or
-    at the time limit (a stop that says so). Returns (result, loop, moments)."""
+    """The loop on the open devices, a dry run's stream or the turn: (result, loop, moments)."""
     from align_ctrl.assembly import assemble
     from align_ctrl.deadlines import runner_settings
     from align_ctrl.metrics import TurnMoments
@@ -196,9 +186,8 @@ def _drive(args: argparse.Namespace, config, devices, log_path):
 
 
 def _summary(config, args, effective, result=None, loop=None, moments=None, refused=None):
-    """The run's report (keys: docs/closed_loop.md, "Reports"; times in s since the run's first
-    tick). A run that ended in its pre-flight probe (``refused``: the message) has no
-    ``result``: every figure of the turn that never ran is None."""
+    """The run's report (keys: docs/closed_loop.md, "Reports"); ``refused`` (the pre-flight's
+    message): no ``result``, every figure of the turn is None."""
     ran = result is not None
     stopped = not ran or result.stop_reason is not None
     figures = moments.report() if ran else {}
@@ -228,8 +217,7 @@ def _summary(config, args, effective, result=None, loop=None, moments=None, refu
 
 
 def _events(result, supervisor) -> list[str]:
-    """The loop's events and what the supervisor noted without stopping (e.g. an estimator
-    alarm in a baseline run), in time order."""
+    """The loop's events and the supervisor's notices, in time order."""
     notices = [(result.since_start(t), "warning", text) for t, text in supervisor.notices]
     events = [(t if math.isfinite(t) else None, level, text) for t, level, text in result.events]
     if notices:
@@ -242,7 +230,6 @@ def _time(t_s: float | None) -> str:
 
 
 def _at(s: dict) -> str:
-    """When the supervisor stopped, for the messages."""
     return "an unknown time" if s["stop_time_s"] is None else f"t = {s['stop_time_s']:.3f} s"
 
 

@@ -12,9 +12,8 @@ from align_ctrl.probe import CommissioningError
 
 
 def check_commissioning(config: AlignConfig, devices: Devices) -> None:
-    """Refuse to close the loop on a configuration that contradicts the last commissioning
-    (``[commissioning] file``, written by ``align-ctrl commission``), or on a real arm without
-    one: a ConfigError naming each mismatch, the value found and the fix."""
+    """A ConfigError naming each mismatch with ``[commissioning] file`` and the fix, or the
+    missing record of a real arm."""
     path = config.commissioning.file
     if path is None:
         if simulated_arm(config):

@@ -70,12 +70,9 @@ def _run_kinematics(args: argparse.Namespace) -> int:
         args.force,
         {"--data": args.data, **config_inputs(args.config)},
     )
-    try:
-        data, result = _fit_kinematics(args, config.robot.tool_offset)
-        _print_kinematics(data, result)
-        out.commit(_kinematics_toml(args.data, data, result))
-    finally:
-        out.discard()
+    data, result = _fit_kinematics(args, config.robot.tool_offset)
+    _print_kinematics(data, result)
+    out.commit(_kinematics_toml(args.data, data, result))
     print(f"wrote {out.path}")
     return 0
 

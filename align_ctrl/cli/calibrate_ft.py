@@ -65,18 +65,15 @@ def _run(args: argparse.Namespace) -> int:
         {"--data": args.data, **config_inputs(args.config)},
     )
     try:
-        try:
-            samples = ft_calibration.read_ft_csv(data)  # its errors start with the file name
-        except ft_calibration.FTCalibrationError as error:
-            raise UsageError(f"--data {error}; nothing written") from None
-        try:
-            ft_calibration.check_physical(samples, config.world.sensor.range)
-            calibration = ft_calibration.fit_ft_calibration(samples)
-        except ft_calibration.FTCalibrationError as error:
-            raise UsageError(f"--data {data}: {error}; nothing written") from None
-        out.commit(calibration.to_toml())
-    finally:
-        out.discard()
+        samples = ft_calibration.read_ft_csv(data)  # its errors start with the file name
+    except ft_calibration.FTCalibrationError as error:
+        raise UsageError(f"--data {error}; nothing written") from None
+    try:
+        ft_calibration.check_physical(samples, config.world.sensor.range)
+        calibration = ft_calibration.fit_ft_calibration(samples)
+    except ft_calibration.FTCalibrationError as error:
+        raise UsageError(f"--data {data}: {error}; nothing written") from None
+    out.commit(calibration.to_toml())
     print(f"F/T calibration from {data}")
     for line in summary_lines(calibration):
         print(f"  {line}")

@@ -321,13 +321,6 @@ class RunLog(dict[str, list[tuple[float, Any]]]):
         self.setdefault(topic, []).append((log_time_ns / NS_PER_S, message))
 
 
-def _has_footer_magic(handle: Any, size: int) -> bool:
-    if size < 2 * len(_MAGIC):
-        return False
-    handle.seek(size - len(_MAGIC))
-    return handle.read(len(_MAGIC)) == _MAGIC
-
-
 def _is_json_schema(schema: Any) -> bool:
     return schema is not None and schema.encoding == "jsonschema"
 
@@ -383,7 +376,8 @@ def read_run_log(path: str | Path) -> RunLog:
     with path.open("rb") as handle:
         size = os.fstat(handle.fileno()).st_size
         reason = None
-        if _has_footer_magic(handle, size):
+        handle.seek(max(size - len(_MAGIC), 0))
+        if size >= 2 * len(_MAGIC) and handle.read(len(_MAGIC)) == _MAGIC:
             try:
                 handle.seek(0)
                 return _read_seeking(handle)

@@ -163,19 +163,14 @@ TORQUE_COLUMNS = {
 }
 
 
-def _flag_keys(args: argparse.Namespace, base) -> dict[str, tuple[str, object]]:
-    sensing = getattr(args, "sensing", None)  # (a Namespace built by hand may lack it)
-    return {} if sensing is None else {"sensing.source": ("--sensing", sensing)}
-
-
 def run(args: argparse.Namespace) -> int:
-    import numpy as np
-
     from align_ctrl.analysis import AnalysisError, SensingReplay, TurnAnalysis, draw_analysis
     from align_ctrl.build import sensor_convention
     from align_ctrl.runfile import RunFileError, RunStream
 
-    config = load_effective(args, lambda base: _flag_keys(args, base)).config
+    sensing = getattr(args, "sensing", None)  # (a Namespace built by hand may lack it)
+    flags = {} if sensing is None else {"sensing.source": ("--sensing", sensing)}
+    config = load_effective(args, lambda base: flags).config
     source = config.sensing.source
     model = valve_contact(config.contact)
     plot = output_path(args.plot, "--plot", PLOT_SUFFIXES) if args.plot else None
@@ -193,26 +188,22 @@ def run(args: argparse.Namespace) -> int:
             replay = None if source == "valve" else SensingReplay(config)
             # The valve columns as the sensor reported them, in the controller's sign.
             sign = sensor_convention(config, "valve")["sign"]
-            for chunk in stream:
-                if replay is None:
-                    analysis.add(
-                        t=chunk.t,
-                        theta=chunk.theta,
-                        force_valve=sign * np.asarray(chunk.force_valve, dtype=float),
-                        tau_valve=sign * np.asarray(chunk.tau_valve, dtype=float),
-                        z_gripper_valve=chunk.z_gripper_valve,
-                        lines=getattr(chunk, "lines", None),
-                    )
-                else:
-                    analysis.add(**replay.convert(chunk))
+            for c in stream:
+                if replay is not None:
+                    analysis.add(**replay.convert(c))
+                    continue
+                wrench = {"force_valve": sign * c.force_valve, "tau_valve": sign * c.tau_valve}
+                analysis.add(
+                    t=c.t, theta=c.theta, z_gripper_valve=c.z_gripper_valve, **wrench, lines=c.lines
+                )
         result = analysis.result()
-    except (RunFileError, AnalysisError) as error:
+    except RunFileError as error:
+        raise UsageError(str(error)) from None
+    except AnalysisError as error:
+        raise UsageError(f"{args.file}: {error}") from None
+    finally:
         if progress is not None:
             progress.end()
-        raise UsageError(
-            str(error) if isinstance(error, RunFileError) else f"{args.file}: {error}"
-        ) from None
-    progress.end()
     sensing = {"sensing_source": source, "frame": FRAMES["valve" if replay is None else "sensing"]}
     if replay is not None:
         sensing["R_base_sensing"] = replay.R_base_sensing.tolist()

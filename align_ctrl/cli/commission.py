@@ -189,9 +189,15 @@ def run(args: argparse.Namespace) -> int:
             else:
                 grasp = _grasp_phase(current, config, devices, kinematics, probes, settings, q0)
     except _ProbeStopped as stop:
-        return _stopped(stop.phase, stop.reason)
+        print(
+            f"align-ctrl commission: the supervisor stopped the {stop.phase} probe:"
+            f" {stop.reason}; nothing was written",
+            file=sys.stderr,
+        )
+        return EXIT_STOPPED
     except CommissioningError as error:
-        return _failed(error)
+        print(f"align-ctrl commission: {error}; nothing was written", file=sys.stderr)
+        return EXIT_FAILED
     finally:
         devices.close()
     record = build_record(config.sensing.source, grasp, free, settings, config.sensing)
@@ -287,20 +293,6 @@ def _grasp_phase(current, config, devices, kinematics, probes, settings, q0, pre
     source = current.sensing.source
     convention = None if source == "joints" else sensor_convention(config)
     return identify(probe, source, contact, mount, key, R_base_ee, convention)
-
-
-def _stopped(phase: str, reason: str) -> int:
-    print(
-        f"align-ctrl commission: the supervisor stopped the {phase} probe: {reason}; nothing"
-        " was written",
-        file=sys.stderr,
-    )
-    return EXIT_STOPPED
-
-
-def _failed(error: Exception) -> int:
-    print(f"align-ctrl commission: {error}; nothing was written", file=sys.stderr)
-    return EXIT_FAILED
 
 
 def _print(record: dict, out) -> None:

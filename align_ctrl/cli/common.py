@@ -8,7 +8,9 @@ import os
 import secrets
 import tempfile
 from collections.abc import Iterable, Iterator
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 # Exit codes of `align-ctrl` (README.md, "Exit codes"; every command keeps to them).
 EXIT_OK = 0  # done: the command did what was asked (sim/run: every turn completed)
@@ -298,12 +300,12 @@ def set_overrides(args) -> dict:
     return dict(parse_override(text) for text in getattr(args, "overrides", []) or [])
 
 
+@dataclass
 class Effective:
     """The configuration a command runs, with the keys its flags changed (to say so)."""
 
-    def __init__(self, config, flags: dict[str, tuple[str, object]]) -> None:
-        self.config = config
-        self.flags = flags  # dotted key -> (flag, value)
+    config: Any
+    flags: dict[str, tuple[str, object]]  # dotted key -> (flag, value)
 
     def describe_flags(self) -> list[str]:
         return [f"{flag} sets {key} = {value!r}" for key, (flag, value) in self.flags.items()]

@@ -117,10 +117,8 @@ def run(args: argparse.Namespace) -> int:
             )
         return 0
 
-    if args.name == "theta-star":
-        n_values = [(0.0, 0.2), (0.1, 0.2), (0.3, -0.3)]
-        with atomic_path(out, force=args.force) as tmp:
-            figures.draw_theta_star(model, n_values, args.samples, tmp)
-        print(f"wrote {out}")
-        return 0
-    raise UsageError(f"unknown figure {args.name!r}")  # argparse's choices prevent this
+    n_values = [(0.0, 0.2), (0.1, 0.2), (0.3, -0.3)]  # theta-star
+    with atomic_path(out, force=args.force) as tmp:
+        figures.draw_theta_star(model, n_values, args.samples, tmp)
+    print(f"wrote {out}")
+    return 0

@@ -89,12 +89,11 @@ def open_run_log(stack: contextlib.ExitStack, path, config, controller: str, for
 
 
 def _flag_keys(args: argparse.Namespace) -> dict:
-    keys = {}
-    if args.controller is not None:
-        keys["controller.mode"] = ("--controller", args.controller)
-    if args.seed is not None:
-        keys["world.seed"] = ("--seed", args.seed)
-    return keys
+    flags = {
+        "controller.mode": ("--controller", args.controller),
+        "world.seed": ("--seed", args.seed),
+    }
+    return {key: flag for key, flag in flags.items() if flag[1] is not None}
 
 
 def _run(args: argparse.Namespace) -> int:
@@ -106,11 +105,9 @@ def _run(args: argparse.Namespace) -> int:
     # --log before anything else: exists without --force, the --config file itself, or an
     # unwritable folder is a clean error before the configuration's devices are touched.
     inputs = [("--config", args.config)]
-    log_path = (
-        output_path(args.log, "--log", {".mcap"}, force=args.force, inputs=inputs)
-        if args.log
-        else None
-    )
+    log_path = None
+    if args.log:
+        log_path = output_path(args.log, "--log", {".mcap"}, force=args.force, inputs=inputs)
     effective = load_effective(args, lambda base: _flag_keys(args))
     config = effective.config
     if args.dry_run and not (math.isfinite(args.dry_run_s) and 0 < args.dry_run_s <= 600):
@@ -192,6 +189,7 @@ def _summary(config, args, effective, result=None, loop=None, moments=None, refu
     stopped = not ran or result.stop_reason is not None
     figures = moments.report() if ran else {}
     stats = getattr(loop.sensor, "stats", None) if ran else None
+    counts = ("ticks", "control_ticks", "stop_ticks")
     return {
         "mode": "dry-run" if args.dry_run else "run",
         "arm": config.hardware.arm,
@@ -203,12 +201,9 @@ def _summary(config, args, effective, result=None, loop=None, moments=None, refu
         **({} if ran else {"stopped_in": "pre-flight"}),
         "stop_time_s": result.stop_time_s if ran and stopped else None,
         "turn_completed": None if args.dry_run else not stopped,
-        "ticks": result.ticks if ran else None,
-        "control_ticks": result.control_ticks if ran else None,
-        "stop_ticks": result.stop_ticks if ran else None,
+        **{key: getattr(result, key) if ran else None for key in counts},
         "timing": result.timing_report() if ran else None,
-        "realtime": result.realtime if ran else None,
-        "watchdog": result.watchdog if ran else None,
+        **{key: getattr(result, key) if ran else None for key in ("realtime", "watchdog")},
         "end_of_turn": figures.get("end_of_turn"),
         "at_rest": figures.get("at_rest"),
         "sensor_stats": vars(stats) if stats is not None else None,

@@ -315,8 +315,11 @@ class TurnAnalysis:
                 f" least {MIN_TURNS_FOR_FREQUENCY:g}"
             )
             return None, None
-        progress = self._direction * (rows[:, 1] - rows[0, 1])
-        return order_in_theta(progress, rows[:, 5:7]), torque_frequency_hz(rows[:, 0], rows[:, 5:7])
+        return self._order(rows), torque_frequency_hz(rows[:, 0], rows[:, 5:7])
+
+    def _order(self, rows: NDArray) -> float:
+        """The torque's order in θ over the reduced ``rows``."""
+        return order_in_theta(self._direction * (rows[:, 1] - rows[0, 1]), rows[:, 5:7])
 
     def _kinematic(self, duration: float, warnings: list[str]) -> tuple:
         """n̂ (time average of ñ), its spread, the tilt in degrees and the model's loop size at
@@ -347,28 +350,24 @@ class TurnAnalysis:
 
     def _checkpoints(self, theta0: float) -> list[dict[str, Any]]:
         """Where θ reaches θ0 + {0, π/4, π/2, 3π/4, π}; None entries for targets not reached."""
-        marks = []
-        for label, offset, mark in zip(
-            CHECKPOINT_LABELS, CHECKPOINT_OFFSETS_RAD, self._marks, strict=True
-        ):
-            entry: dict[str, Any] = {
+        unreached = dict.fromkeys(("index", "t_s", "tau_xy_Nm"))
+        marks = zip(CHECKPOINT_LABELS, CHECKPOINT_OFFSETS_RAD, self._marks, strict=True)
+        return [
+            {
                 "label": label,
                 "offset_rad": offset,
                 "theta_rad": float(theta0 + self._direction * offset),
-                "index": None,
-                "t_s": None,
-                "tau_xy_Nm": None,
             }
-            marks.append({**entry, **(mark or {})})
-        return marks
+            | (mark or unreached)
+            for label, offset, mark in marks
+        ]
 
     def _data_warnings(self, result: dict[str, Any], ratio: float | None, rows) -> list[str]:
         """Likely unit mistakes and joined recordings; non-finite results set to None, warned."""
         probe = ratio
         if probe is None and rows.shape[0] >= 8:  # θ in turns spans < 1/(2π) of the turns
             try:
-                progress = self._direction * (rows[:, 1] - rows[0, 1])
-                probe = order_in_theta(progress, rows[:, 5:7])
+                probe = self._order(rows)
             except AnalysisError:
                 probe = None
         found = [
@@ -393,13 +392,10 @@ class TurnAnalysis:
 
     def _spacing_median(self) -> float:
         """The chunks' median sample spacings' median, weighted by their steps."""
-        medians = sorted(self._spacing)
-        total, half = sum(c for _, c in medians), 0
-        for value, count in medians:
-            half += count
-            if 2 * half >= total:
-                return value
-        return math.nan
+        if not self._spacing:
+            return math.nan
+        values, counts = np.array(sorted(self._spacing)).T
+        return float(values[np.searchsorted(2 * np.cumsum(counts), counts.sum())])
 
 
 def analyze_run(

@@ -135,7 +135,7 @@ class RunStream:
             self._next_line = 1  # 1-based file line of the next line handed out
             self._eof = False
             self._first_block = True
-            self._samples = 0
+            self.samples = 0  # yielded so far
             self._last_t: float | None = None
             self._done = False
             self._read_header(source)
@@ -151,10 +151,6 @@ class RunStream:
 
     def close(self) -> None:
         self._handle.close()
-
-    @property
-    def samples(self) -> int:
-        return self._samples
 
     def require(self, source: str) -> None:
         """Refuse a file without the columns ``source`` reads, naming them and the fix."""
@@ -348,7 +344,7 @@ class RunStream:
         for cells in reader:
             if not cells or all(not c.strip() for c in cells):
                 continue
-            row, line = self._samples + len(values) + 1, first + reader.line_num - 1
+            row, line = self.samples + len(values) + 1, first + reader.line_num - 1
             if len(cells) != width:
                 what = f"{len(cells)} cells but the header has {width} columns"
                 raise _row_error(self.path, row, line, None, what)
@@ -391,7 +387,7 @@ class RunStream:
                 f"t = {float(t[k])!r} s is not greater than the previous row's"
                 f" {float(previous[k])!r} s; t must be strictly increasing"
             )
-            raise _row_error(self.path, self._samples + k + 1, int(numbers[k]), "t", what)
+            raise _row_error(self.path, self.samples + k + 1, int(numbers[k]), "t", what)
         if self.has_z:
             z = table[:, self._slices["z_gripper_valve"]]
             bad = np.flatnonzero(~(np.abs(np.linalg.norm(z, axis=1) - 1.0) <= UNIT_NORM_TOLERANCE))
@@ -402,12 +398,12 @@ class RunStream:
                     f" (within {UNIT_NORM_TOLERANCE:g})"
                 )
                 shown = "columns 'zgx', 'zgy', 'zgz'"
-                row, line = self._samples + k + 1, int(numbers[k])
+                row, line = self.samples + k + 1, int(numbers[k])
                 raise _row_error(self.path, row, line, "zgx", what, shown)
 
     def _chunk(self, table: NDArray, numbers: NDArray) -> RunChunk:
         self._check(table, numbers)
-        if self._samples + table.shape[0] > MAX_SAMPLES:
+        if self.samples + table.shape[0] > MAX_SAMPLES:
             raise RunFileError(
                 f"{self.path}: more than {MAX_SAMPLES:,} samples (file line"
                 f" {int(numbers[-1])}): not one contact phase; split the file into runs"
@@ -418,13 +414,13 @@ class RunStream:
             name: table[:, self._slices[name]] if name in self._slices else None for name in GROUPS
         }
         chunk = RunChunk(
-            start=self._samples,
+            start=self.samples,
             t=table[:, 0],
             theta=table[:, 1] if "theta" in self.columns else None,
             lines=numbers,
             **groups,
         )
-        self._samples += table.shape[0]
+        self.samples += table.shape[0]
         self._last_t = float(table[-1, 0])
         return chunk
 
@@ -451,11 +447,11 @@ class RunStream:
                 tables, numbers, held = [table[n:]], [lines[n:]], table.shape[0] - n
         if held:
             yield self._chunk(np.concatenate(tables), np.concatenate(numbers))
-        if self._samples < MIN_ROWS:
+        if self.samples < MIN_ROWS:
             raise RunFileError(
-                f"{self.path}: only {self._samples} data row(s) after the header; a run needs at"
+                f"{self.path}: only {self.samples} data row(s) after the header; a run needs at"
                 f" least {MIN_ROWS} samples",
-                row=self._samples or None,
+                row=self.samples or None,
             )
 
 

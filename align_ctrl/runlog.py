@@ -37,11 +37,7 @@ DEFAULT_CHUNK_SIZE = 64 * 1024  # bytes of uncompressed messages before a chunk 
 DEFAULT_FLUSH_INTERVAL_S = 0.1  # s of log time between forced flushes
 LIBRARY = "align-ctrl runlog"  # the MCAP header's library: what wrote the file
 _MAGIC = b"\x89MCAP0\r\n"  # first and last 8 bytes of every finished MCAP file
-_COMPRESSION = {
-    "zstd": CompressionType.ZSTD,
-    "lz4": CompressionType.LZ4,
-    "none": CompressionType.NONE,
-}
+_COMPRESSION = {name: getattr(CompressionType, name.upper()) for name in ("zstd", "lz4", "none")}
 
 
 def _json_default(value: Any) -> Any:
@@ -63,10 +59,8 @@ def _finite_or_none(value: Any) -> Any:
         return {key: _finite_or_none(item) for key, item in value.items()}
     if isinstance(value, list | tuple):
         return [_finite_or_none(item) for item in value]
-    if isinstance(value, np.ndarray):
-        return _finite_or_none(value.tolist())
-    if isinstance(value, np.generic):
-        return _finite_or_none(value.item())
+    if isinstance(value, np.ndarray | np.generic):
+        return _finite_or_none(_json_default(value))
     return value
 
 

@@ -41,6 +41,7 @@ def _number(description: str) -> dict[str, Any]:
     return _typed("number", description)
 
 
+_RANGE_NS = {"minimum": 0, "maximum": NS_PER_S - 1}
 _T = _number("time, s (the message's log time in seconds)")
 _NULL = " null where the value was NaN or infinite."
 # Events are Foxglove's foxglove.Log messages (docs.foxglove.dev, "Log" message schema), so
@@ -59,12 +60,7 @@ EVENT_SCHEMA = _object(
             "description": "time of the event: whole seconds and nanoseconds (the log time)",
             "properties": {
                 "sec": {"type": "integer", "minimum": 0, "description": "s"},
-                "nsec": {
-                    "type": "integer",
-                    "minimum": 0,
-                    "maximum": 999_999_999,
-                    "description": "ns, below one second",
-                },
+                "nsec": _typed("integer", "ns, below one second") | _RANGE_NS,
             },
             "required": ["sec", "nsec"],
         },

@@ -8,37 +8,12 @@ the frequency ratio is found by order analysis in θ: docs/analysis.md.
 
 from align_ctrl.analysis.errors import AnalysisError
 from align_ctrl.analysis.figure import draw_analysis
-from align_ctrl.analysis.kinematic import MAX_TILT_RAD, n_tilde_from_z_gripper, n_tilde_printed
-from align_ctrl.analysis.replay import JOINT_LIMIT_MARGIN_RAD, MAX_JOINT_TORQUE_NM, SensingReplay
-from align_ctrl.analysis.rotation import (
-    CHECKPOINT_LABELS,
-    CHECKPOINT_OFFSETS_RAD,
-    MIN_TURNS_FOR_FREQUENCY,
-    frequency_ratio,
-    torque_frequency_hz,
-)
-from align_ctrl.analysis.stream import REDUCED_SAMPLES, TurnAnalysis, analyze_run
-from align_ctrl.analysis.units import (
-    GAP_FACTOR,
-    MAX_DURATION_S,
-    MAX_SAMPLE_SPACING_S,
-    MAX_THETA_RAD,
-    MAX_WRENCH,
-)
+from align_ctrl.analysis.kinematic import n_tilde_from_z_gripper, n_tilde_printed
+from align_ctrl.analysis.replay import SensingReplay
+from align_ctrl.analysis.rotation import frequency_ratio, torque_frequency_hz
+from align_ctrl.analysis.stream import TurnAnalysis, analyze_run
 
 __all__ = [
-    "CHECKPOINT_LABELS",
-    "CHECKPOINT_OFFSETS_RAD",
-    "GAP_FACTOR",
-    "JOINT_LIMIT_MARGIN_RAD",
-    "MAX_DURATION_S",
-    "MAX_JOINT_TORQUE_NM",
-    "MAX_SAMPLE_SPACING_S",
-    "MAX_THETA_RAD",
-    "MAX_TILT_RAD",
-    "MAX_WRENCH",
-    "MIN_TURNS_FOR_FREQUENCY",
-    "REDUCED_SAMPLES",
     "AnalysisError",
     "SensingReplay",
     "TurnAnalysis",

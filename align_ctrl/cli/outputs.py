@@ -30,9 +30,6 @@ class Output:
                 " nothing was written. Fix: give a file in a writable folder"
             ) from None
 
-    def discard(self) -> None:
-        """Nothing to remove: only :meth:`commit` writes (for callers that still call it)."""
-
 
 @contextlib.contextmanager
 def interruptible(command: str) -> Iterator[dict[str, int]]:

@@ -56,19 +56,16 @@ def run(args: argparse.Namespace) -> int:
     truth = load_kinematic_calibration(args.truth) if args.truth else PAPER_TABLE2
     inputs = {"--config": args.config, "--truth": args.truth}
     out = Output(args.out, "--out", {".csv"}, args.force, inputs)
-    try:
-        data = simulate_pose_measurements(
-            truth,
-            n_poses=args.poses,
-            sigma_position_m=args.sigma_position_mm * 1e-3,
-            sigma_rotation_rad=math.radians(args.sigma_rotation_deg),
-            seed=args.seed,
-            tool_offset=config.robot.tool_offset,
-        )
-        text = io.StringIO()
-        write_pose_csv(text, data)
-        out.commit(text.getvalue())
-    finally:
-        out.discard()
+    data = simulate_pose_measurements(
+        truth,
+        n_poses=args.poses,
+        sigma_position_m=args.sigma_position_mm * 1e-3,
+        sigma_rotation_rad=math.radians(args.sigma_rotation_deg),
+        seed=args.seed,
+        tool_offset=config.robot.tool_offset,
+    )
+    text = io.StringIO()
+    write_pose_csv(text, data)
+    out.commit(text.getvalue())
     print(f"wrote {out.path}: {args.poses} poses")
     return 0

@@ -1,50 +1,13 @@
-"""Online misalignment estimator from the reaction torque loop (the paper's future work).
+"""Online misalignment estimator from the reaction torque loop (docs/estimator.md).
 
-The paper observes that the τ_x-τ_y loop is tangent to n at the zero-torque point, that its
-size grows with |n| and that it repeats every half turn. With a sensor bias the origin of the
-loop is unknown, so this estimator fits the whole loop instead of one tangent: the loop's
-orientation gives the direction of n (the loop lies on the side of n rotated by −90°), its
-size gives K|n| with K = 2 k r_G r_V.
-
-How it stays O(1) per sample and still exact
---------------------------------------------
-For a constant misalignment the torque is an exactly π-periodic function of the gripper angle
-θ (docs/model.md), so τ_x(θ), τ_y(θ) lie in the span of ``1, cos 2hθ, sin 2hθ`` (h ≤ H); the
-harmonics fall off like |n|^(2h), so a few reach the sensor noise. While the controller tilts
-the gripper the misalignment moves by a known Δn(t) (from the calibrated FK); its first-order
-effect ``K φ(θ) Δn`` adds six regressors. Each sample therefore updates the *sufficient
-statistics* of a linear least-squares problem — ``Λ = Σ h hᵀ``, ``η = Σ h y``, ``Σ |y|²`` —
-in constant time, whatever the sample count or the turn coverage.
-
-The physical parameters ``p = (m1, m2, K, b_x, b_y)`` (``m = K n0`` the loop's first-order
-amplitude, b the untared torque bias) are then fitted by Gauss–Newton to those statistics:
-the sum of squared residuals of the raw data for any model inside the span is
-``Σ|y|² − 2 cᵀη + cᵀΛc``, so the fit is the exact nonlinear least-squares fit of the contact
-model to every sample, at a cost that depends on H only. It runs every ``solve_interval``
-samples (and on demand), not every tick, in pieces here or in a worker process, without
-either changing a bit of it.
-
-K is informed only by the gripper's own tilt motion (the Δn regressors) and by its prior,
-never by the fine shape of the loop: the shape terms use the current K but do not vote on it,
-so a model-structure error in the loop shape cannot make a wrong magnitude look certain. And
-only by tilt motion well above the noise of the reported z_G (``k_learning_snr``): noise in a
-regressor pulls its coefficient towards zero, so a still arm with a jittery z_G would otherwise
-"learn" K ≈ 0. Without tilt motion ``k_observable`` stays false and the magnitude carries the
-prior's uncertainty. The direction depends on K only through the θ reference (x_G of eq. 3
-depends on |n|), an O(|n|²) effect that is propagated into the reported covariance.
-
-Friction in the valve bearing makes the valve lag the frictionless equilibrium by
-φ ≈ τ_friction / K. A lag shifts the phase of the 2θ harmonic exactly as a rotation of n by φ
-does, and with an untared bias nothing else in τ_x, τ_y tells them apart, so φ is not fitted:
-friction rotates the direction by about φ in the sense of rotation, which the tests bound.
-
-The parts
----------
-:class:`TangencyEstimator` composes them, each owning its state:
-:mod:`~align_ctrl.estimator_statistics` (what is accumulated from the samples, and the
-gripper's tilt), :mod:`~align_ctrl.estimator_fit` (from the statistics to the estimate),
-:mod:`~align_ctrl.estimator_monitor` (the residual alarm) and
-:mod:`~align_ctrl.refit_worker` (when and where a refit runs).
+The τ_x-τ_y loop is π-periodic in the gripper angle θ, so each sample updates the sufficient
+statistics of a linear least-squares problem in the span of ``1, cos 2hθ, sin 2hθ`` (plus the
+first-order regressors of the gripper's own tilt Δn) in O(1); a Gauss–Newton refit of
+``p = (m = K n0, K, b_x, b_y)`` to those statistics is then the exact nonlinear fit of the
+contact model to every sample. K is learnt only from tilt motion above the z_G noise
+(``k_learning_snr``), never from the loop shape. The parts, each owning its state:
+:mod:`~align_ctrl.estimator_statistics`, :mod:`~align_ctrl.estimator_fit`,
+:mod:`~align_ctrl.estimator_monitor` and :mod:`~align_ctrl.refit_worker`.
 
 Frames: wrench and n in the sensor/valve frame {V}; ``z_gripper_base`` and the valve axis in
 the robot base frame; ``R_base_sensor`` is the nominal mounting of the sensor.
@@ -107,15 +70,8 @@ def _parse(sample: WrenchSample) -> tuple[list[float], float, float, list[float]
 
 @dataclass(frozen=True)
 class WrenchSample:
-    """One input sample.
-
-    Attributes:
-        t: Time, s.
-        wrench_sensor: (fx, fy, fz, tx, ty, tz) in the sensor/valve frame, N and N·m.
-        theta: Gripper contact angle θ (eq. 4), rad, unwrapped.
-        z_gripper_base: Gripper axis from the calibrated FK, base frame (unit), or None when
-            the arm does not report it (then Δn = 0).
-    """
+    """One input sample: time (s), the wrench (fx..tz, N and N·m, {V}), the unwrapped contact
+    angle θ (eq. 4, rad) and the gripper axis from the calibrated FK (base, unit; None: Δn = 0)."""
 
     t: float
     wrench_sensor: ArrayLike
@@ -125,13 +81,9 @@ class WrenchSample:
 
 @dataclass(frozen=True)
 class MisalignmentEstimate:
-    """Output of :meth:`TangencyEstimator.estimate`.
-
-    ``n_valve`` is the current misalignment (n1, n2) in {V} (after the gripper's own tilt since
-    the reference), ``n_cov`` its 2 × 2 covariance; ``n_reference_valve`` the misalignment at
-    the first sample. ``torque_scale_Nm`` is K = 2 k r_G r_V with its std. ``valve_axis_base``
-    is the estimated valve axis in the base frame (None without z_G input).
-    """
+    """Output of :meth:`TangencyEstimator.estimate`: ``n_valve`` the current misalignment in {V}
+    (after the gripper's own tilt since the reference ``n_reference_valve``), ``n_cov`` its
+    covariance, ``torque_scale_Nm`` K; ``valve_axis_base`` None without z_G input."""
 
     t: float
     samples: int
@@ -167,14 +119,9 @@ class MisalignmentEstimate:
 
 
 class TangencyEstimator:
-    """Streaming estimator of the gripper-valve misalignment.
-
-    ``update(sample)`` costs O(1); ``estimate()`` returns the latest fit (refitting first if
-    new samples arrived since). Faults never raise out of ``update``: an invalid sample or a
-    residual alarm sets ``alarm`` with a reason and freezes the statistics until ``reset()``.
-    ``settings`` and ``model`` have no default here (:mod:`align_ctrl.configure`'s
-    ``estimator_settings(config)`` and ``valve_contact(config.contact)`` have them).
-    """
+    """Streaming estimator of the gripper-valve misalignment: ``update`` costs O(1) and never
+    raises (an invalid sample or a residual alarm sets ``alarm`` and freezes the statistics
+    until ``reset()``); ``estimate()`` refits first when samples arrived since."""
 
     def __init__(
         self,
@@ -204,7 +151,6 @@ class TangencyEstimator:
         self.tilt = TiltTracker(R, s.tilt_filter_s, s.forgetting_time_s)
         self.fit = FitState(loop, s)
         self.monitor = ResidualMonitor(s)
-        # Forked now (with the fit's constants), not at the first refit: see RefitScheduler.
         self.refits = RefitScheduler(
             loop.fit,
             loop.n_basis,
@@ -219,12 +165,10 @@ class TangencyEstimator:
 
     @property
     def refit_in_worker(self) -> bool:
-        """True when refits are solved in the worker process (``refit_worker``)."""
         return self.refits.in_worker
 
     @property
     def refits_in_worker(self) -> int:
-        """How many refits the worker solved (the others ran in process)."""
         return self.refits.refits_in_worker
 
     def close(self) -> None:
@@ -243,8 +187,6 @@ class TangencyEstimator:
         if not self._alarm:
             self._alarm = True
             self._alarm_reason = reason
-
-    # -- per-sample work (O(1)) ------------------------------------------------------------
 
     def update(self, sample: WrenchSample) -> None:
         """Add one sample. Never raises for bad data: it raises the alarm instead."""
@@ -282,16 +224,9 @@ class TangencyEstimator:
         self._raise_alarm(self.monitor.diagnose(elapsed, *verdict))
         return True
 
-    # -- refit (cost depends on H only) -------------------------------------------------------
-
     def _refit(self) -> Generator[None, None, None]:
-        """One refit as a generator, one piece per ``yield`` (see :class:`RefitScheduler`).
-
-        The first piece folds the statistics in, re-anchors Δn (keeping |Δn| — and the
-        first-order error of the Δn terms — small while the arm tilts) and states the
-        :class:`RefitProblem` as of now; the scheduler solves it and hands the result back at
-        the publication sample, whatever ran it. Only the last piece publishes.
-        """
+        """One refit, one piece per ``yield``: the first folds the statistics in, re-anchors Δn
+        (keeping its first-order error small) and states the problem; only the last publishes."""
         self.statistics.flush()
         moved = self.tilt.reanchor()
         if moved is not None:
@@ -307,12 +242,8 @@ class TangencyEstimator:
         ready_now = self.fit.publish(result, self.statistics.turns)
         self.monitor.set_noise(self.fit.noise)
         if ready_now and self.settings.k_learning_after_ready:
-            # Tilt activity counts from here: before the estimate is ready nothing acts on
-            # it, so any tilt so far is the arm's own compliance answering the loop torque,
-            # a motion proportional to the torque, which cannot tell K from the loop shape.
+            # Tilt so far is the arm's compliance answering the loop torque: no information on K.
             self.tilt.restart_origin()
-
-    # -- output ------------------------------------------------------------------------------
 
     def estimate(self) -> MisalignmentEstimate:
         """The current estimate (refits first when samples arrived since the last fit)."""
@@ -321,8 +252,7 @@ class TangencyEstimator:
         return self._build_estimate()
 
     def latest(self) -> MisalignmentEstimate:
-        """The estimate of the last periodic refit, without refitting: what a 1 kHz loop reads
-        every tick (the refit itself runs every ``solve_interval`` samples inside update)."""
+        """The estimate of the last periodic refit, without refitting (a 1 kHz loop's read)."""
         stamp = (self.fit.solves, self._alarm)
         if self._latest is None or self._latest_stamp != stamp:
             self._latest = self._build_estimate()

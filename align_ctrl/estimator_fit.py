@@ -1,10 +1,5 @@
-"""From the sufficient statistics to the estimate: the loop's model and its fit.
-
-:class:`LoopFit` is the refit's math: the exact loop-shape model of the contact (its Fourier
-coefficients in the span of the regressors) and the Gauss–Newton fit of a
-:class:`~align_ctrl.refit_worker.RefitProblem` to the statistics, from constants fixed at
-construction only. :class:`FitState` is the published fit the estimator reads between
-refits (parameters, covariance, coefficients, noise) and the ready latch.
+"""From the sufficient statistics to the estimate: :class:`LoopFit`, the refit's math (the
+exact loop-shape model and its Gauss–Newton fit), and :class:`FitState`, the published fit.
 
 p = (m1, m2, K, b_x, b_y) (and, with the turn harmonic, 4 more): ``m = K n0`` the loop's
 first-order amplitude, b the untared torque bias, all N·m in the sensor/valve frame {V}.
@@ -28,8 +23,7 @@ __all__ = ["FitState", "LoopFit"]
 
 
 class LoopFit:
-    """The refit's math, from constants fixed at construction only: the refit worker (a copy
-    forked with them) and the loop solve a problem the same way."""
+    """The refit's math, from constants fixed at construction only (the worker forks a copy)."""
 
     def __init__(self, model: ValveContact, settings: EstimatorSettings) -> None:
         self.H = int(settings.harmonics)
@@ -76,14 +70,9 @@ class LoopFit:
         return self.shape_coeffs_many(np.array([[n1, n2]]))[0]
 
     def shape_coeffs_many(self, n: NDArray[np.float64]) -> NDArray[np.float64]:
-        """:meth:`shape_coeffs` for each row of ``n`` (k × 2) at once: (k, 2H+1, 2).
-
-        Written out from eqs. (2)-(11) for speed (the tests check it against
-        :class:`ValveContact`): θ*(α) as the projection of the valve contact onto the gripper
-        plane, α(θ) by fixed point, and τ = û × ĉ (the moment 2k u × v for 2 k r_G r_V = 1).
-        The rows share every array operation: a refit's model and its finite-difference
-        Jacobian cost about one evaluation instead of three.
-        """
+        """:meth:`shape_coeffs` for each row of ``n`` (k × 2) at once: (k, 2H+1, 2). Eqs.
+        (2)-(11) written out for speed (tested against :class:`ValveContact`): θ*(α) the
+        projection of the valve contact onto the gripper plane, α(θ) by fixed point, τ = û × ĉ."""
         n1, n2 = n[:, 0:1], n[:, 1:2]
         a = np.sqrt(1.0 + n2 * n2)
         b = np.sqrt(1.0 + n1 * n1 + n2 * n2)
@@ -108,13 +97,9 @@ class LoopFit:
         learning_k: bool,
         dk: float | None = None,
     ) -> tuple[NDArray, NDArray, NDArray | None]:
-        """Model coefficients (basis × 2) at ``p``, their Jacobian (basis × 2 × 5) and, with
-        ``dk``, the coefficients with the shape evaluated at K + dk (else None).
-
-        The loop shape is evaluated at ``n0 = m / shape_scale`` (K's current value): K enters
-        through the Δn regressors (only when ``learning_k``) and its prior (see the module
-        docstring).
-        """
+        """Model coefficients (basis × 2) at ``p``, their Jacobian (basis × 2 × p) and, with
+        ``dk``, the coefficients with the shape at K + dk. The shape is evaluated at
+        ``n0 = m / shape_scale``; K votes only through the Δn rows (``learning_k``)."""
         m1, m2, K = p[0], p[1], p[2]
         coeffs = np.zeros((self.n_basis, 2))
         jac = np.zeros((self.n_basis, 2, p.size))
@@ -137,11 +122,8 @@ class LoopFit:
             coeffs[-2] = p[5:7]
             coeffs[-1] = p[7:9]
             jac[-2, 0, 5] = jac[-2, 1, 6] = jac[-1, 0, 7] = jac[-1, 1, 8] = 1.0
-        # First-order effect of Δn (valve frame) about the reference n0, all harmonics: the
-        # loop's sensitivity K ∂S/∂n at n0 (= ∂coeffs/∂m, the shape's Jacobian above; the
-        # sensitivity at n = 0 alone would miss O(K |n0| |Δn|) of 4θ terms). Only K votes
-        # through these rows (learning_k); the second derivatives (Δn · S'') are left out of
-        # the Jacobian, not of the model, so the fixed point stays exact.
+        # Δn rows: the loop's sensitivity K ∂S/∂n at n0 (the shape's Jacobian above); Δn · S''
+        # is left out of the Jacobian, not of the model, so the fixed point stays exact.
         for j in (0, 1):
             rows = slice(base * (1 + j), base * (2 + j))
             coeffs[rows] = K * jac[:base, :, j]
@@ -152,15 +134,11 @@ class LoopFit:
             coeffs_k = coeffs.copy()
             coeffs_k[:base] = (shape_scale + dk) * shapes[3]
             coeffs_k[0] += p[3:5]
-            if self.turn_harmonic:
-                coeffs_k[-2] = p[5:7]
-                coeffs_k[-1] = p[7:9]
         return coeffs, jac, coeffs_k
 
     def fit(self, problem: RefitProblem) -> Generator[None, None, RefitResult]:
-        """The noise estimate, Gauss–Newton from the warm start on the whitened data, then the
-        covariance; a generator with :attr:`pieces` ``yield`` (one between two pieces).
-        Reads only ``problem`` and this object's constants."""
+        """The noise, Gauss–Newton from the warm start on the whitened data, the covariance: a
+        generator with :attr:`pieces` ``yield``, reading only ``problem`` and the constants."""
         lam, eta, yy, weight = problem.gram, problem.moments, problem.sum_squares, problem.weight
         p, noise, learning_k = problem.start, problem.noise_Nm, problem.learning_k
         # Model-free noise estimate: residual of the free fit in the span of the basis.
@@ -170,8 +148,7 @@ class LoopFit:
             free = np.linalg.solve(lam + ridge, eta)
             ssr = max(yy - float(np.sum(free * eta)), 0.0)
             noise = max(math.sqrt(ssr / dof), 1e-9)
-        # Whitened data: |L c − w|² = cᵀΛc − 2 cᵀη + const with Λ = Lᵀ L (an eigen-factor, so
-        # the rank-deficient Λ of a partial turn is fine).
+        # Whitened: |L c − w|² = cᵀΛc − 2 cᵀη + const, Λ = Lᵀ L (eigen-factor: any rank).
         evals, evecs = np.linalg.eigh(lam)
         keep = evals > 1e-12 * max(float(evals.max()), 1e-300)
         root = np.sqrt(evals[keep])
@@ -188,8 +165,7 @@ class LoopFit:
             J = np.vstack([j_data, np.diag(1.0 / prior_std)])
             normal = J.T @ J
             step = np.linalg.solve(normal, -J.T @ r)
-            # Trust region: at most 0.02 of misalignment and 20 % of K per iteration, so one
-            # refit on poorly informative data cannot throw the warm start far away.
+            # Trust region: at most 0.02 of misalignment and 20 % of K per iteration.
             shrink = max(
                 float(np.hypot(step[0], step[1])) / (0.02 * p[2]),
                 abs(step[2]) / (0.2 * p[2]),
@@ -200,9 +176,8 @@ class LoopFit:
             p[2] = max(p[2], 0.1 * self.K0)
         covariance = np.linalg.inv(normal)
         yield
-        # The loop shape was evaluated at |n| = |m| / K with K uncertain: propagate that too.
-        # Implicit function theorem: dp/dK_shape = −(JᵀJ)⁻¹ Jᵀ ∂r/∂K_shape; the shape path is
-        # then perfectly correlated with K, so the full covariance is (I + g e_Kᵀ) P (…)ᵀ.
+        # The shape's K is uncertain too: dp/dK_shape = −(JᵀJ)⁻¹ Jᵀ ∂r/∂K_shape, perfectly
+        # correlated with K, so the covariance is (I + g e_Kᵀ) P (…)ᵀ.
         dk = 1e-6 * p[2]
         coeffs, jac, coeffs_k = self.model(p, p[2], learning_k, dk)
         yield
@@ -215,17 +190,13 @@ class LoopFit:
 
 
 class FitState:
-    """The published fit, which the estimator reads between refits: p, its covariance, the
-    fitted coefficients and noise, K's std, the k-learning gate of the last refit, and the
-    ready latch (once the loop has been seen well enough the estimate stays usable as
-    n → 0: a relative direction std must grow as |n| shrinks; reset() unlatches it)."""
+    """The published fit the estimator reads between refits, and the ready latch (the estimate
+    stays usable as n → 0, where a relative direction std must grow; reset() unlatches it)."""
 
     def __init__(self, loop_fit: LoopFit, settings: EstimatorSettings) -> None:
         self.loop_fit = loop_fit
         self.settings = settings
-        # K may be learnt from tilt motion only well above the noise of the reported z_G, and
-        # above the arm's own wobble at the loop's frequency (its compliance answering the
-        # loop torque: nearly collinear with the loop harmonics, no information on K).
+        # K is learnt only from tilt well above the z_G noise and the arm's own wobble.
         self.k_gate_rad = max(
             settings.k_learning_snr * settings.tilt_noise_rad, settings.k_learning_min_tilt_rad
         )
@@ -248,9 +219,7 @@ class FitState:
         return sum(map(operator.mul, h, c[0])), sum(map(operator.mul, h, c[1]))
 
     def problem(self, statistics: SufficientStatistics, tilt_rms: float) -> RefitProblem:
-        """The refit's problem as of now, warm-started here; decides the k-learning gate
-        (which the estimate reports). The problem copies Λ and η: flushes update them in
-        place while it runs."""
+        """The refit's problem as of now, warm-started here; decides the k-learning gate."""
         self.learning_k = tilt_rms > self.k_gate_rad
         return RefitProblem(
             gram=statistics.gram,
@@ -263,9 +232,8 @@ class FitState:
         )
 
     def reanchor(self, d1: float, d2: float) -> None:
-        """The misalignment at a reference moved by Δn = d is n0 + d (m += K d); the
-        coefficients follow (h'ᵀc' = hᵀc, c' = M⁻ᵀ c), so the residual monitor stays
-        consistent while a spread refit runs with the new reference."""
+        """The reference moved by Δn = d: m += K d, and the coefficients follow (c' = M⁻ᵀ c) so
+        the residual monitor stays consistent."""
         self.p[0] += self.p[2] * d1
         self.p[1] += self.p[2] * d2
         i = b = self.loop_fit.n_base

@@ -1,13 +1,5 @@
-"""The estimator's residual monitor: the alarm on samples the fitted model does not explain.
-
-Once the estimate is ready, each sample's residual against the published model goes into a
-moving window of ``residual_window`` samples. The alarm goes off when the window's RMS
-residual exceeds the limit (the noise, a floor, or a fraction of the loop's recent peak,
-plus what K's uncertainty allows), or when τ_z steps by more than the limit between two
-blocks of the window (a slip of the fingers shows first about the valve axis: the springs
-then hold K × the slip angle while τ_xy moves by a few per cent). The reason names the
-likely cause with the numbers that decided it. Torques in the sensor/valve frame {V}, N·m.
-"""
+"""The estimator's residual monitor: the alarm on samples the fitted model does not explain
+(docs/estimator.md, "Residual monitor"). Torques in the sensor/valve frame {V}, N·m."""
 
 from __future__ import annotations
 
@@ -45,8 +37,7 @@ class ResidualMonitor:
         self._noise_limit = max(s.residual_alarm_sigma * noise_Nm, s.residual_floor_Nm)
 
     def hold_peak(self, size: float, t: float, t_prev: float) -> None:
-        """Peak hold of the loop's size |τ_xy − b|, decaying with the forgetting time: the
-        data the fit is made of (the limit scales with it)."""
+        """Peak hold of the loop's size |τ_xy − b|, decaying with the forgetting time."""
         tau = self.settings.forgetting_time_s
         if math.isfinite(tau) and math.isfinite(t_prev):
             self.loop_peak *= math.exp(-max(t - t_prev, 0.0) / tau)
@@ -54,13 +45,9 @@ class ResidualMonitor:
             self.loop_peak = size
 
     def limit(self, count: int, k_std: float, tilt: TiltTracker) -> float:
-        """The limit now, N·m: the noise, the floor or a fraction of the loop, plus what K's
-        uncertainty allows. A K off by δK mispredicts the torque of a tilt Δn by
-        δK |∂S/∂n| |Δn| (|∂S/∂n| ≤ 0.5 at n = 0). The fit absorbs that error over the tilts
-        it was made of, but not for a tilt away from them: the allowance is 3 σ_K × 0.5 × the
-        RMS distance of the current tilt from the fit's tilts (large right after readiness,
-        when the controller starts to tilt). Once K is learnt from the tilt, σ_K — and this
-        term — shrink."""
+        """The limit now, N·m: the noise, the floor or a fraction of the loop, plus 3 σ_K × 0.5
+        (a K off by δK mispredicts a tilt Δn by δK |∂S/∂n| |Δn|, |∂S/∂n| ≤ 0.5) × the RMS
+        distance of the current tilt from the tilts the fit was made of."""
         limit = (
             max(self._noise_limit, self.settings.residual_loop_fraction * self.loop_peak)
             + 1.5 * k_std * tilt.distance()
@@ -70,9 +57,8 @@ class ResidualMonitor:
         return limit
 
     def hold(self, count: int, k_std: float, tilt: TiltTracker) -> None:
-        """A new model replaces the one the window was filled against: keep the current limit
-        until the window has turned over (a refit that learns K shrinks σ_K — and the limit
-        — at once, while the window still shows the old K's misfit)."""
+        """A new model replaces the window's: keep the current limit until the window has turned
+        over (it still shows the old model's misfit)."""
         if self.filled:
             self._held_limit = self.limit(count, k_std, tilt)
             self._held_until = count + self.size
@@ -86,8 +72,7 @@ class ResidualMonitor:
         k_std: float,
         tilt: TiltTracker,
     ) -> tuple[float, float, float] | None:
-        """Add sample ``count``'s residual, the model's loop |τ_xy − b| and τ_z; (RMS, limit,
-        τ_z step) when they raise the alarm, else None."""
+        """Add a sample's residual, loop and τ_z; (RMS, limit, τ_z step) on alarm, else None."""
         rx, ry = residual
         slot = count % self.size
         square = 0.5 * (rx * rx + ry * ry)
@@ -102,17 +87,15 @@ class ResidualMonitor:
             return None
         rms = math.sqrt(max(self._sum, 0.0) / self.size)
         limit = self.limit(count, k_std, tilt)
-        # Against the previous block of samples: τ_z itself follows the loop slowly, with
-        # O(K |n|²); a slip is a step.
+        # Against the previous block: τ_z follows the loop slowly; a slip is a step.
         tz_step = self._tz_sum / self.size - self._tz_block_mean
         if rms > limit or abs(tz_step) > limit:
             return rms, limit, tz_step
         return None
 
     def diagnose(self, elapsed_s: float, rms: float, limit: float, tz_step: float) -> str:
-        """The alarm's reason from what the window measured, with the numbers that decided it:
-        a step about the valve axis (the fingers slipped), the loop torque gone (contact
-        loss), a steady offset in τ_xy (a jump of the sensor's bias) or a scatter."""
+        """The alarm's reason, with its numbers: finger slip, contact loss, a steady offset, or
+        scatter."""
         n = self.size
         head = (
             f"model mismatch {elapsed_s:.3f} s after the estimator's first sample:"

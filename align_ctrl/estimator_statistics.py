@@ -1,15 +1,9 @@
 """What :class:`~align_ctrl.estimator.TangencyEstimator` accumulates from its samples.
 
-:class:`SufficientStatistics` holds the linear least-squares problem of the loop in the span
-of its regressors (``Λ = Σ h hᵀ``, ``η = Σ h y``, ``Σ |y|²``, with optional exponential
-forgetting), so that a sample costs O(1) whatever the sample count. Forgetting lets the
-estimate follow the *current* misalignment in closed loop, so frame errors (sensor yaw,
-calibration) only rotate the correction and cannot move its fixed point. :class:`TiltTracker`
-forms the gripper's own tilt Δn since the reference axis (the first-order regressors; z_G is
-low-passed first to keep the FK's jitter out of Δn) and the tilt activity that decides
-whether K may be learnt from it.
-
-Frames: torques and n in the sensor/valve frame {V}; ``z_gripper_base`` in the base frame.
+:class:`SufficientStatistics`: ``Λ = Σ h hᵀ``, ``η = Σ h y``, ``Σ |y|²`` with optional
+forgetting (so the estimate follows the *current* misalignment in closed loop).
+:class:`TiltTracker`: the gripper's own tilt Δn from the low-passed z_G, and the tilt activity
+that decides whether K may be learnt. Torques and n in {V}; ``z_gripper_base`` in the base.
 """
 
 from __future__ import annotations
@@ -19,7 +13,7 @@ import math
 import numpy as np
 from numpy.typing import NDArray
 
-__all__ = ["SufficientStatistics", "TiltTracker", "regressors", "slope_change"]
+__all__ = ["SufficientStatistics", "TiltTracker", "regressors"]
 
 
 def regressors(theta: float, dn1: float, dn2: float, harmonics: int, turn: bool) -> list[float]:
@@ -38,18 +32,12 @@ def regressors(theta: float, dn1: float, dn2: float, harmonics: int, turn: bool)
 
 def slope_change(z, ref) -> tuple[float, float]:
     """Change of n = (z_x/z_z, z_y/z_z) (eq. 2) from axis ``ref`` to axis ``z``, same frame."""
-    return (
-        float(z[0] / z[2] - ref[0] / ref[2]),
-        float(z[1] / z[2] - ref[1] / ref[2]),
-    )
+    return float(z[0] / z[2] - ref[0] / ref[2]), float(z[1] / z[2] - ref[1] / ref[2])
 
 
 class SufficientStatistics:
-    """Λ, η and Σ|y|² of the samples so far, the sample count, time and θ coverage.
-
-    Rows are buffered and folded in by one matrix product every ``batch`` samples (or on
-    :meth:`flush`); with a finite ``forgetting_time_s`` the statistics decay between flushes.
-    """
+    """Λ, η and Σ|y|², the sample count, time and θ coverage; rows are folded in by one matrix
+    product every ``batch`` samples (or on :meth:`flush`), decaying with the forgetting."""
 
     batch = 32
 
@@ -129,13 +117,9 @@ class SufficientStatistics:
 
 
 class TiltTracker:
-    """The gripper's tilt from the reported axis z_G: the low-passed axis, Δn since the
-    reference axis, and the tilt activity since the origin (the k-learning gate, and the
-    residual monitor's allowance for an error in K).
-
-    Float arithmetic on the 3-vectors: a NumPy call per 3-vector would cost more than the
-    rest of a sample; the low-pass is the same operation per component as the array form.
-    """
+    """The gripper's tilt from z_G: the low-passed axis, Δn since the reference axis, and the
+    tilt activity since the origin. Float arithmetic: a NumPy call per 3-vector costs more
+    than the rest of a sample."""
 
     def __init__(self, R_base_sensor: NDArray, tilt_filter_s: float, forgetting_time_s: float):
         self.R_base_sensor = R_base_sensor
@@ -179,8 +163,8 @@ class TiltTracker:
         return slope_change(self._filtered_sensor, self._ref_sensor)
 
     def accept(self, dn: tuple[float, float], count: bool, t_prev: float, t: float) -> None:
-        """The sample of Δn ``dn`` went into the statistics; with ``count``, its tilt from
-        the origin counts as tilt activity (over the data the fit weighs: same forgetting)."""
+        """The sample of Δn ``dn`` went in; with ``count`` its tilt from the origin counts as
+        tilt activity (with the statistics' forgetting)."""
         self.dn = dn
         if not count:
             return
@@ -204,8 +188,7 @@ class TiltTracker:
         return math.sqrt(self._square_sum / max(self._samples, 1))
 
     def distance(self) -> float:
-        """RMS distance of the current tilt from the counted tilts: E|a_now − a|² is their
-        spread² plus |a_now − mean|², from the same moments."""
+        """RMS distance of the current tilt from the counted tilts (spread² + |a_now − mean|²)."""
         m1, m2, mm = self._moments
         if self._origin_sensor is not None:  # set with the first filtered tilt
             a1, a2 = slope_change(self._filtered_sensor, self._origin_sensor)
@@ -221,8 +204,7 @@ class TiltTracker:
             self._moments = (0.0, 0.0, 0.0)
 
     def reanchor(self) -> tuple[float, float] | None:
-        """Move the reference to the current (filtered) axis; the Δn it moved by (None when
-        there is nothing to move)."""
+        """Move the reference to the current filtered axis; the Δn it moved by, or None."""
         if self._ref_sensor is None:
             return None
         d1, d2 = self.dn
@@ -234,8 +216,7 @@ class TiltTracker:
         return d1, d2
 
     def valve_axis_base(self, n0: NDArray) -> NDArray[np.float64] | None:
-        """z_V = b z_G − n1 x_V − n2 y_V at the reference (eq. 2 solved for z_V), base frame;
-        None without z_G input."""
+        """z_V = b z_G − n1 x_V − n2 y_V at the reference (eq. 2), base frame; None without z_G."""
         if self.ref_base is None:
             return None
         x_v, y_v = self.R_base_sensor[:, 0], self.R_base_sensor[:, 1]

@@ -1,37 +1,10 @@
 """Bias and gain of the F/T sensor (paper Appendix B, eqs. 18-20), identified from data.
 
-Measurement model
------------------
-Every axis of the sensor, forces and torques alike, is an affine map of the true load, in the
-sensor frame {S}::
-
-    raw_j = gain_j · true_j + bias_j          j ∈ (fx, fy, fz, tx, ty, tz)
-    true  = diag(gain)⁻¹ (raw − bias)         (what :meth:`FTCalibration.apply` computes)
-
-Forces in N, torques in N·m, gains dimensionless (1 = the factory calibration is right).
-
-One model for both halves of the wrench. The paper writes forces as eq. 18,
-``f_CAL = diag⁻¹(c) (f_i − f_0)``, which is this model with ``c = gain_force`` and
-``f_0 = bias_force``; and torques as eq. 19, ``τ_CAL = τ_0 + diag(g) τ_i``, the same per-axis
-affine map parametrised from the other side: ``g = 1 / gain_torque`` and
-``τ_0 = −bias_torque / gain_torque`` (:meth:`FTCalibration.torque_paper_form`).
-
-The paper's identification equation is wrong as printed: it sets
-``Σ_j ((f_ij − f_0j)/c_j)²`` (N²) equal to ``‖f_i‖`` (N) — a squared left side against an
-unsquared right side — and puts the *measured* force on the right, whose norm carries the very
-bias and gain errors being identified, so nothing on the right is a reference. The constraint
-a load of known magnitude gives is ``Σ_j ((f_ij − f_0j)/c_j)² = ‖f_true,i‖²``: the raw readings
-lie on an axis-aligned ellipsoid centred on the bias, with semi-axes ``gain · ‖f_true,i‖``.
-
-Data (:class:`FTSamples`, read from CSV by :func:`read_ft_csv`), one label per row:
-
-* ``none`` — static, no load: ``raw = bias`` (+ noise) on all six axes;
-* ``known`` — a known reference wrench ``wrench_ref``: ``raw = gain ⊙ wrench_ref + bias``;
-* ``magnitude`` — only the force magnitude ``f_ref_norm`` (N) is known, e.g. a known mass hung
-  at an unknown orientation: the ellipsoid constraint above, force axes only.
-
-The fit is :mod:`align_ctrl.ft_least_squares`'s (method and identifiability); the data are
-:mod:`align_ctrl.ft_samples`'s.
+Per axis, sensor frame {S}: ``raw_j = gain_j · true_j + bias_j`` (N, N·m; gains dimensionless),
+one model for eqs. 18 and 19 (docs/ft_calibration.md, "Model"). A load of known magnitude puts
+the raw forces on an ellipsoid, ``Σ_j ((f_ij − f_0j)/c_j)² = ‖f_true,i‖²`` (the paper's equation
+as printed is wrong: "What is wrong in the paper's identification equation"). The rows' data
+are :mod:`align_ctrl.ft_samples`'s, the fit :mod:`align_ctrl.ft_least_squares`'s.
 """
 
 from __future__ import annotations
@@ -97,16 +70,9 @@ def _parameter_slot(name: str) -> tuple[str, int]:
 
 @dataclass(frozen=True)
 class FTCalibration:
-    """Per-axis bias and gain of the F/T sensor, sensor frame: ``raw = gain ⊙ true + bias``.
-
-    ``bias_force`` (3,) N, ``gain_force`` (3,) -, ``bias_torque`` (3,) N·m, ``gain_torque`` (3,)
-    -, each with a standard error ``*_std`` in the same unit: NaN for the parameters named in
-    ``not_identifiable`` (e.g. ``"gain_fx"``), which the data did not determine (their values
-    are nominal, bias 0 and gain 1, moved at most along what the data did determine).
-    ``residual_rms_force`` (N) and ``residual_rms_torque`` (N·m) summarise the fit (NaN when no
-    row constrained that half); ``rows_none``, ``rows_known``, ``rows_magnitude`` count the rows
-    used. Validated on construction; errors name the field.
-    """
+    """Per-axis bias (N, N·m) and gain of the F/T sensor, ``raw = gain ⊙ true + bias``, with
+    standard errors (NaN for the parameters in ``not_identifiable``), the residual rms per half
+    (NaN without rows) and the rows used. Validated on construction; errors name the field."""
 
     bias_force: NDArray[np.float64]
     gain_force: NDArray[np.float64]
@@ -192,9 +158,7 @@ class FTCalibration:
         return np.concatenate([self.gain_force, self.gain_torque])
 
     def apply(self, wrench_raw: ArrayLike) -> NDArray[np.float64]:
-        """Calibrated wrench ``(raw − bias) / gain``: (..., 6) → (..., 6), N and N·m, {S}.
-
-        NaN readings stay NaN (no check, so it can run in the control loop)."""
+        """Calibrated wrench ``(raw − bias) / gain``, (..., 6), {S}; NaN stays NaN (no check)."""
         raw = np.asarray(wrench_raw, dtype=float)
         if raw.shape[-1:] != (6,):
             raise ValueError(f"wrench_raw must have shape (..., 6); got {raw.shape}")
@@ -231,8 +195,7 @@ class FTCalibration:
 
     @classmethod
     def from_toml(cls, text: str, source: str = "<string>") -> FTCalibration:
-        """Parse and validate TOML text holding an ``[ft_calibration]`` table (other tables are
-        ignored, so one file can carry several calibrations)."""
+        """Parse and validate TOML text's ``[ft_calibration]`` table (other tables are ignored)."""
         try:
             data = tomllib.loads(text)
         except tomllib.TOMLDecodeError as error:
@@ -295,12 +258,8 @@ def load_ft_calibration(path: str | Path) -> FTCalibration:
 
 
 def fit_ft_calibration(samples: FTSamples, *, noise_factor: float = NOISE_FACTOR) -> FTCalibration:
-    """Identify per-axis bias and gain from ``samples`` (:mod:`align_ctrl.ft_least_squares`).
-
-    ``noise_factor`` sets the identifiability test (a parameter direction must change the
-    residuals by more than this many noise levels per row). Raises
-    :class:`FTCalibrationError` when there are too few rows for a standard error.
-    """
+    """Identify per-axis bias and gain from ``samples``; ``noise_factor``: the identifiability
+    test's threshold in noise levels per row (:mod:`align_ctrl.ft_least_squares`)."""
     if not (math.isfinite(noise_factor) and noise_factor >= 0.0):
         raise FTCalibrationError(f"noise_factor = {noise_factor}: must be finite and >= 0")
     check_limits(  # so that no square overflows: LAPACK may never return from one

@@ -1,37 +1,16 @@
-"""The least squares of the F/T calibration (:func:`align_ctrl.ft_calibration.fit_ft_calibration`).
+"""The least squares of the F/T calibration (docs/ft_calibration.md, "Fit, standard errors,
+identifiability").
 
-Method
-------
-Least squares on residuals in N (N·m for torques). Rows ``none`` and ``known`` give the linear
-residual ``raw_j − (gain_j ref_j + bias_j)`` per axis (``ref = 0`` on ``none`` rows), so
-without ``magnitude`` rows every axis is an independent two-parameter linear fit, and with only
-``none`` rows the bias is the mean of the static range. ``magnitude`` rows give
-``‖diag(gain)⁻¹ (raw − bias)‖ − f_ref_norm``, the square root of the ellipsoid constraint, so
-that the residual is in N and its noise does not grow with the load; they couple the three
-force axes into one six-parameter fit. All fits are Gauss–Newton with a backtracking line
-search (numpy only; linear fits converge in one step), started from the static-range mean, from
-nominal, and from an algebraic ellipsoid fit; the first of these wins unless a later one fits
-clearly better. Residual groups (each axis's ``none`` rows, each axis's ``known`` rows, the
-``magnitude`` rows) get their own noise level, estimated by a first unweighted fit; the final
-fit weights by it. Standard errors come from the residuals, ``s² (JᵀWJ)⁻¹`` with ``s²`` the
-weighted residual variance on ``N − rank`` degrees of freedom: exact for the linear fits,
-first-order (asymptotic) for the ellipsoid fit.
-
-Identifiability
----------------
-Data can leave parameters undetermined: no ``known`` load on an axis leaves its gain free;
-loads in a single orientation leave the lateral gains (and, without a static range, the
-biases) free. With parameters in comparable units (bias divided by the median load magnitude,
-gain as is), a direction in parameter space counts as *determined* when a unit step along it
-changes the residuals, per row, by more than ``noise_factor`` (3) times the noise of the
-noisiest group. Rows are averaged within each group first, so a long static range cannot hide
-a weak load design, and the test is noise-aware: noise alone cannot make a degenerate design
-look determined. Every Gauss–Newton step stays in the determined directions, so undetermined
-ones never absorb noise: they keep their nominal value (bias 0, gain 1), moved only by what the
-data did determine (e.g. one combination of gains when all loads share one orientation). A
-parameter that undetermined directions could bias by more than its standard error (for
-deviations from nominal up to 0.1 in the scaled units) is listed in ``not_identifiable`` with a
-NaN standard error; treat its value as unknown.
+Residuals in N (N·m): ``raw_j − (gain_j ref_j + bias_j)`` on ``none`` / ``known`` rows, an
+independent linear fit per axis; ``‖diag(gain)⁻¹ (raw − bias)‖ − f_ref_norm`` on ``magnitude``
+rows, which couple the force axes into one six-parameter fit. Gauss–Newton with backtracking
+from the static-range mean, nominal and an algebraic ellipsoid fit (the first wins unless a
+later one fits clearly better), weighted by each residual group's noise from a first
+unweighted fit; standard errors ``s² (JᵀWJ)⁻¹`` on ``N − rank`` degrees of freedom. A
+direction of the scaled parameters (bias / median load, gain) is *determined* when a unit step
+changes the group-averaged residuals per row by more than ``noise_factor`` × the noisiest
+group's noise; steps stay in the determined directions, and a parameter the others could bias
+by its standard error is ``not_identifiable`` with a NaN standard error.
 """
 
 from __future__ import annotations
@@ -59,11 +38,8 @@ Model = Callable[[NDArray[np.float64]], tuple[NDArray[np.float64], NDArray[np.fl
 
 @dataclass
 class Problem:
-    """A least-squares problem: residuals ``r(p)`` (in N or N·m) with Jacobian ``∂r/∂p``.
-
-    ``groups`` labels each residual with its noise group; ``scale`` puts the parameters in
-    comparable units for the identifiability test; ``starts`` are tried in order of preference.
-    """
+    """Residuals ``r(p)`` (N or N·m) with Jacobian: ``groups`` labels each residual's noise
+    group, ``scale`` gives comparable units, ``starts`` are tried in order of preference."""
 
     label: str
     half: str  # "force" or "torque": the residual rms it counts in
@@ -89,12 +65,8 @@ def _cost(r: NDArray[np.float64], w: NDArray[np.float64]) -> float:
 
 
 def _determined(problem: Problem, J: NDArray[np.float64], threshold: float) -> NDArray[np.float64]:
-    """Orthonormal basis (scaled parameters, columns) of the directions the data determine.
-
-    Information per row, averaged within each residual group and summed over groups, of the
-    scaled Jacobian; a direction counts when its eigenvalue exceeds ``threshold`` (N² or
-    (N·m)²: the squared residual change per row for a unit step) and 1e-14 of the largest.
-    """
+    """Orthonormal basis (scaled parameters, columns) of the directions the data determine:
+    eigenvectors of the group-averaged information above ``threshold`` (N², (N·m)²)."""
     Js = J * problem.scale
     info = np.zeros((Js.shape[1], Js.shape[1]))
     for group in np.unique(problem.groups):
@@ -114,13 +86,9 @@ def _gauss_newton(
     threshold: float | None,
     deadline: float,
 ) -> tuple[NDArray[np.float64], bool]:
-    """Minimise ``Σ w r²`` by Gauss–Newton with backtracking; returns (p, converged).
-
-    With a ``threshold``, every step stays in the span of the directions the data determine
-    at the current point (:func:`_determined`), so undetermined directions never absorb noise.
-    Bounded: :data:`_MAX_ITERATIONS` steps of at most 40 halvings, and ``deadline``
-    (``time.monotonic()``); residuals that overflow are an error, never handed to LAPACK.
-    """
+    """Minimise ``Σ w r²`` by Gauss–Newton with backtracking; (p, converged). With a
+    ``threshold`` steps stay in :func:`_determined`'s span. Bounded by :data:`_MAX_ITERATIONS`
+    and ``deadline``; residuals that overflow are an error, never handed to LAPACK."""
     sw = np.sqrt(w)
     r, J = problem.model(p)
     cost = _cost(r, w)
@@ -164,12 +132,9 @@ def _gauss_newton(
 def _noise(
     r: NDArray[np.float64], groups: NDArray[np.int64], n_par: int, apart: frozenset[int]
 ) -> tuple[NDArray[np.float64], float]:
-    """Weights ``1/σ²`` per residual group and the largest ``σ``, from fitted residuals.
-
-    ``σ_g² = RSS_g / n_g · N / (N − p)``. Groups whose variances agree within a factor of 3 share
-    one pooled value (estimated weights would only add noise to the standard errors), and so do
-    groups of fewer than 5 rows; the groups in ``apart`` always keep their own.
-    """
+    """Weights ``1/σ²`` per residual group and the largest ``σ`` (``σ_g² = RSS_g / n_g · N /
+    (N − p)``); groups within a factor 3 of each other, or of fewer than 5 rows, share a
+    pooled value; those in ``apart`` keep their own."""
     dof = r.size - n_par
     correction = r.size / dof if dof > 0 else 1.0
     pooled = float(np.mean(r * r)) * correction
@@ -204,15 +169,9 @@ def _noise(
 
 
 def _solve(problem: Problem, noise_factor: float, deadline: float) -> Solution:
-    """Fit in the determined subspace; standard errors from the residuals (module docstring).
-
-    Unconstrained fits from every start give each residual group's noise level (their
-    residuals are the noise even where undetermined parameters run off); weighted fits from
-    every start, restricted to the determined directions, follow, and the earliest start wins
-    unless another fits clearly better (weighted cost lower by more than ``noise_factor²``).
-    Parameters the undetermined directions could bias by a standard error (for deviations up
-    to ``_PRIOR_DEVIATION``) get a NaN standard error.
-    """
+    """Unconstrained fits give the noise levels; weighted fits in the determined subspace from
+    every start follow (module docstring); parameters the undetermined directions could bias by
+    a standard error (deviations up to ``_PRIOR_DEVIATION``) get a NaN standard error."""
     n_par = len(problem.names)
     ones = np.ones(problem.groups.size)
     loose = [
@@ -293,12 +252,9 @@ def force_joint(
     f_norm: NDArray[np.float64],
     load_scale: float,
 ) -> Problem:
-    """The three force axes together: linear rows plus the magnitude (ellipsoid) rows.
-
-    Parameters ``[bias_fx, bias_fy, bias_fz, gain_fx, gain_fy, gain_fz]``. Magnitude residual
-    ``‖y‖ − |f|`` with ``y = (raw − bias)/gain``: ``∂/∂bias_j = −y_j/(gain_j ‖y‖)``,
-    ``∂/∂gain_j = −y_j²/(gain_j ‖y‖)``.
-    """
+    """The force axes together, p = (bias_f…, gain_f…): linear rows plus magnitude rows
+    ``‖y‖ − |f|``, ``y = (raw − bias)/gain`` (∂/∂bias_j = −y_j/(gain_j ‖y‖), ∂/∂gain_j = y_j ×
+    that)."""
     n_lin, n_mag = raw_lin.shape[0], raw_mag.shape[0]
 
     def model(p: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
@@ -340,9 +296,8 @@ def force_joint(
 def _ellipsoid_start(
     raw: NDArray[np.float64], f_norm: NDArray[np.float64]
 ) -> NDArray[np.float64] | None:
-    """Algebraic fit ``Σ a_j x_j² + c_j x_j + d = |f|²`` (linear in a, c, d), as a start.
-
-    ``a_j = 1/gain_j²`` and ``c_j = −2 bias_j/gain_j²``; None when it gives no ellipsoid."""
+    """Start from the linear fit ``Σ a_j x_j² + c_j x_j + d = |f|²`` (``a_j = 1/gain_j²``,
+    ``c_j = −2 bias_j/gain_j²``); None when it gives no ellipsoid."""
     if raw.shape[0] < 7:
         return None
     with np.errstate(over="ignore"):

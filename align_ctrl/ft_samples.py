@@ -1,9 +1,6 @@
-"""The data of an F/T calibration: raw readings and what is known about the load, per row.
-
-:class:`FTSamples` holds them, validated; :func:`read_ft_csv` reads them from a recording and
-:func:`check_physical` refuses readings no sensor of the configured range can give. The model
-and the fit are :mod:`align_ctrl.ft_calibration`'s.
-"""
+"""The data of an F/T calibration (:class:`FTSamples`): raw readings and what is known about
+the load, per row, read from a recording (:func:`read_ft_csv`) and refused where no sensor of
+the configured range can give them (:func:`check_physical`)."""
 
 from __future__ import annotations
 
@@ -71,17 +68,10 @@ def first_bad(
 
 @dataclass(frozen=True)
 class FTSamples:
-    """Raw F/T readings with what is known about the load, one row per sample.
-
-    ``wrench_raw`` (n, 6): raw readings ``fx, fy, fz`` (N), ``tx, ty, tz`` (N·m), sensor frame.
-    ``load`` (n,): ``"none"``, ``"known"`` or ``"magnitude"`` per row.
-    ``wrench_ref`` (n, 6): the true wrench (N, N·m, sensor frame) on ``known`` rows, NaN
-    elsewhere; may be omitted when there are no ``known`` rows.
-    ``f_ref_norm`` (n,): the true force magnitude (N) on ``magnitude`` rows, NaN elsewhere.
-    ``t`` (n,): optional sample times (s); kept for the record, not used by the fit.
-
-    Validated on construction; errors name the 1-based row and the column.
-    """
+    """Raw readings ``wrench_raw`` (n, 6; N, N·m, sensor frame) with a ``load`` label per row
+    (none, known, magnitude), the true wrench on ``known`` rows and the true force magnitude
+    (N) on ``magnitude`` rows (NaN elsewhere), and optional times (s, not used by the fit).
+    Validated on construction; errors name the 1-based row and the column."""
 
     wrench_raw: NDArray[np.float64]
     load: tuple[str, ...]
@@ -132,8 +122,7 @@ class FTSamples:
 
 
 def _check_cells(raw, labels, kind, ref, norm, t) -> None:
-    """Every cell as its row's label needs it: finite readings, a known label, the references
-    the label needs and no others (``labels`` as given, ``kind`` normalised)."""
+    """Finite readings, a known label, and the references each row's label needs and no others."""
     known, magnitude = kind == "known", kind == "magnitude"
     first_bad(~np.isfinite(raw), AXES, raw, "raw reading is empty or not finite")
     if t is not None:
@@ -166,10 +155,8 @@ def _check_cells(raw, labels, kind, ref, norm, t) -> None:
 
 
 def read_ft_csv(path: str | Path) -> FTSamples:
-    """Read :class:`FTSamples` from a CSV with a header row: ``fx … tz`` and ``load`` required,
-    ``t`` optional, ``fx_ref … tz_ref`` for ``known`` rows and ``f_ref_norm`` for ``magnitude``
-    rows (cells that do not apply stay empty). Errors name the file, the 1-based data row and
-    the column; a file over :data:`MAX_FILE_BYTES` is refused before reading."""
+    """Read :class:`FTSamples` from a CSV of :data:`CSV_COLUMNS` (``fx … tz`` and ``load``
+    required; cells that do not apply stay empty; docs/ft_calibration.md, "CSV input")."""
     path = Path(path)
     with FT_FILE.reader(path) as reader:
         header = _read_header(path, reader)
@@ -202,8 +189,7 @@ def _read_header(path: Path, reader: Iterator[list[str]]) -> list[str]:
 def _read_columns(
     path: Path, reader: Iterator[list[str]], header: list[str]
 ) -> tuple[dict[str, NDArray[np.float64]], list[str]]:
-    """The numeric columns (NaN for an empty cell) and the load labels, parsed as they are read
-    (8 bytes per number in memory)."""
+    """The numeric columns (NaN for an empty cell) and the load labels, parsed as read."""
     index = {name: k for k, name in enumerate(header)}
     columns = {name: typed_array("d") for name in header if name != "load"}
     load: list[str] = []
@@ -259,14 +245,8 @@ def _samples(path: Path, values: dict[str, NDArray[np.float64]], load: list[str]
 def check_physical(
     samples: FTSamples, sensor_range: ArrayLike, factor: float = OVERLOAD_FACTOR
 ) -> None:
-    """Refuse readings no sensor of ``sensor_range`` can give (before fitting).
-
-    ``sensor_range`` (6,): the calibrated range per axis ``fx … tz`` (N, N·m; the
-    configuration's ``[world.sensor] range``). A raw reading or a reference wrench beyond
-    ``factor`` times the range of its axis, or an ``f_ref_norm`` beyond ``factor`` times the
-    largest force range, is not physical (the transducer breaks first: a unit error, a
-    corrupt file). Errors name the 1-based row and the column.
-    """
+    """Refuse readings beyond ``factor`` × ``sensor_range`` (6,; N, N·m, ``[world.sensor]
+    range``) of their axis: the transducer breaks first (a unit error, a corrupt file)."""
     span = np.asarray(sensor_range, dtype=float)
     if span.shape != (6,) or not np.all(np.isfinite(span) & (span > 0)):
         raise FTCalibrationError(f"sensor range {sensor_range!r}: needs 6 finite values > 0")
@@ -281,8 +261,7 @@ def check_physical(
 
 
 def check_limits(samples: FTSamples, limit: NDArray[np.float64], problem: str) -> None:
-    """Raise for the first raw / reference cell beyond ``limit`` (6,), or an ``f_ref_norm``
-    beyond the largest force limit, naming its row and column."""
+    """Raise for the first raw / reference cell beyond ``limit`` (6,), naming row and column."""
     with np.errstate(invalid="ignore"):
         first_bad(np.abs(samples.wrench_raw) > limit, AXES, samples.wrench_raw, problem)
         first_bad(np.abs(samples.wrench_ref) > limit, REF_COLUMNS, samples.wrench_ref, problem)

@@ -1,29 +1,14 @@
-"""Kinematic re-calibration of the Gen3 (paper Appendix A) from measured tool poses.
+"""Kinematic re-calibration of the Gen3 (paper Appendix A) from measured tool poses
+(docs/kinematics.md, "Re-calibration").
 
-Data: joint readings ``q`` (rad) and the tool pose measured externally (motion capture or a
-tracker registered to the robot base), ``p_base_tool`` (m) and ``R_base_tool``. Unknowns: the
-31 parameters of :class:`~align_ctrl.kinematics.KinematicCalibration` (δq: 7, δl: 8 × 3).
-
-Method: weighted nonlinear least squares, Levenberg–Marquardt, on the residuals
-``[(p_meas − p(x))/σ_p ; log(R_meas R(x)ᵀ)/σ_R]`` with the analytic identification Jacobian
-(joint columns ``[ω_i × (p − o_i); ω_i]``, origin-offset columns ``[R_parent_i; 0]``).
-
-Identifiability: before fitting, the column-normalised Jacobian is examined by SVD. Parameters
-whose removal does not lower the rank are fixed at their prior (zero, the nominal value) and
-reported as not identifiable, scanning from the tool back to the base so that the kept set
-is the one closest to the base. For the Gen3 with full pose data this finds the seven exact
-redundancies of the δl convention (an offset along a joint axis can sit on either side of the
-joint); with poorly exciting data it also finds the directions the data cannot see.
-
-Plausibility (docs/kinematics.md, "What is refused"): :func:`check_pose_data` refuses, before
-fitting, data that cannot be a Gen3's (too few or identical poses, joint readings beyond the
-limits, positions beyond the arm's reach, e.g. in mm, orientations further from the nominal
-model than seven 5° joint offsets can turn, e.g. quaternions in w-x-y-z order);
-:func:`check_calibration_result` refuses, after fitting, a fit that did not converge, a rank
-below the Gen3's 24 identifiable parameters, residuals beyond :data:`MAX_RESIDUAL_RMS_POSITION_M`
-/ :data:`MAX_RESIDUAL_RMS_ROTATION_RAD` and an estimate beyond the plausible |δq| / |δl|
-(:func:`align_ctrl.kinematics.calibration_bound_problem`). Both raise
-:class:`CalibrationRejected` with what is wrong and the fix.
+Data: joint readings ``q`` (rad) and externally measured tool poses (base frame, m). Unknowns:
+the 31 parameters of :class:`~align_ctrl.kinematics.KinematicCalibration`. Levenberg–Marquardt
+on ``[(p_meas − p(x))/σ_p ; log(R_meas R(x)ᵀ)/σ_R]`` with the analytic Jacobian; parameters
+whose removal does not lower the column-normalised Jacobian's rank are fixed at zero and
+reported as not identifiable, scanning from the tool back to the base (for full pose data: the
+seven redundancies of the δl convention). :func:`check_pose_data` and
+:func:`check_calibration_result` raise :class:`CalibrationRejected` before and after the fit
+for what cannot be a Gen3's ("What is refused").
 """
 
 from __future__ import annotations
@@ -65,13 +50,11 @@ __all__ = [
 
 N_PARAMETERS = len(PARAMETER_NAMES)
 
-# What a Gen3 calibration can be (docs/kinematics.md, "What is refused"); physical constants of
-# the arm and of the method, not tunables.
+# What a Gen3 calibration can be ("What is refused"): constants of the arm and method.
 IDENTIFIABLE_PARAMETERS = N_PARAMETERS - N_JOINTS  # 24: 31 less the seven axis redundancies
 MIN_POSES = -(-2 * IDENTIFIABLE_PARAMETERS // 6)  # 8: twice as many residuals as parameters
-# A fitted model whose residuals exceed these does not describe the data: a Gen3 is repeatable
-# to ~0.1 mm and a tracker or motion capture measures to 0.1-0.5 mm, 0.05-0.2°; ten times the
-# worst of those leaves room for compliance under gravity, not for a unit or convention error.
+# Ten times the worst of the Gen3's repeatability and a tracker's accuracy (0.5 mm, 0.2°)
+# leaves room for compliance under gravity, not for a unit or convention error.
 MAX_RESIDUAL_RMS_POSITION_M = 0.002
 MAX_RESIDUAL_RMS_ROTATION_RAD = math.radians(0.5)
 _JOINT_LIMIT_MARGIN_RAD = 0.1  # readings this far past a limit are not a Gen3's
@@ -84,11 +67,8 @@ class CalibrationRejected(ValueError):
 
 
 def identification_jacobian(kinematics: Gen3Kinematics, q: ArrayLike) -> NDArray[np.float64]:
-    """∂(tool pose)/∂(calibration parameters), (6, 31): rows ``[δp; δφ]`` in base axes.
-
-    ``δφ`` is the small rotation (rad) with ``R(x + dx) ≈ exp(δφ) R(x)``. Columns follow
-    :data:`~align_ctrl.kinematics.PARAMETER_NAMES`.
-    """
+    """∂(tool pose)/∂(calibration parameters), (6, 31): rows ``[δp; δφ]`` in base axes
+    (``R(x + dx) ≈ exp(δφ) R(x)``), columns in :data:`~align_ctrl.kinematics.PARAMETER_NAMES`."""
     frames = kinematics.joint_frames(q)
     pose = kinematics.tool_pose(q)
     p = pose.translation
@@ -108,12 +88,9 @@ def identification_jacobian(kinematics: Gen3Kinematics, q: ArrayLike) -> NDArray
 
 @dataclass(frozen=True)
 class CalibrationResult:
-    """Outcome of :func:`identify_calibration`.
-
-    ``calibration`` holds the estimate, with the parameters that are not identifiable left at
-    their prior. ``std`` is the standard error of each parameter (rad or m; NaN where not
-    identifiable). ``singular_values`` are those of the column-normalised weighted Jacobian.
-    """
+    """Outcome of :func:`identify_calibration`: the estimate (unidentifiable parameters at
+    their prior), standard errors (rad, m; NaN where not identifiable), the singular values of
+    the column-normalised weighted Jacobian and the fit's statistics."""
 
     calibration: KinematicCalibration
     std: NDArray[np.float64]
@@ -183,41 +160,33 @@ def identify_calibration(
     rank_tol: float = 1e-7,
     max_iterations: int = 30,
 ) -> CalibrationResult:
-    """Estimate δq and δl from measured tool poses (Levenberg–Marquardt).
-
-    ``sigma_*`` are the measurement noise levels used to weigh position against rotation;
-    the reported standard errors are rescaled by the a-posteriori variance factor, so they
-    stay honest if the stated noise is off. ``rank_tol`` is the relative singular-value
-    threshold under which a direction counts as not identifiable.
-    """
+    """Estimate δq and δl from measured tool poses. ``sigma_*`` weigh position against rotation
+    (the standard errors are rescaled by the a-posteriori variance factor); ``rank_tol`` is the
+    relative singular value below which a direction is not identifiable."""
     if sigma_position_m <= 0 or sigma_rotation_rad <= 0:
         raise ValueError("sigma_position_m and sigma_rotation_rad must be > 0")
     tool = np.asarray(tool_offset, dtype=float)
     sigma = (sigma_position_m, sigma_rotation_rad)
     x = (prior or KinematicCalibration()).to_vector().copy()
-    residual, jac = _residuals_and_jacobian(x, data, tool, *sigma)
+
+    def evaluate(v: NDArray) -> tuple[NDArray, NDArray]:
+        return _residuals_and_jacobian(v, data, tool, *sigma)
+
+    residual, jac = evaluate(x)
     keep, singular, rank = _select_identifiable(jac, rank_tol)
     if 6 * len(data.q) <= rank:
         raise ValueError(
             f"{len(data.q)} poses give {6 * len(data.q)} residuals for {rank} identifiable"
             " parameters; record more poses"
         )
-
-    x, residual, jac, iterations, converged = _levenberg_marquardt(
-        x,
-        residual,
-        jac,
-        keep,
-        lambda v: _residuals_and_jacobian(v, data, tool, *sigma),
-        max_iterations,
-    )
+    fit = _levenberg_marquardt(x, residual, jac, keep, evaluate, max_iterations)
+    x, residual, jac, iterations, converged = fit
     return _calibration_result(x, residual, jac, keep, singular, rank, sigma, iterations, converged)
 
 
 def _levenberg_marquardt(x, residual, jac, keep, evaluate, max_iterations: int):
-    """Minimise |residual|² over the ``keep`` parameters from ``x``; ``evaluate(x)`` gives the
-    residuals and their Jacobian. Returns x, residual, jac, the iterations and whether the
-    fit converged (no descent left, or steps and cost drops below the tolerances)."""
+    """Minimise |residual|² over the ``keep`` parameters from ``x`` (``evaluate(x)``: residuals
+    and Jacobian); x, residual, jac, the iterations and whether it converged."""
     cost = float(residual @ residual)
     damping = 1e-3
     converged = False
@@ -256,8 +225,7 @@ def _levenberg_marquardt(x, residual, jac, keep, evaluate, max_iterations: int):
 def _calibration_result(
     x, residual, jac, keep, singular, rank, sigma, iterations, converged
 ) -> CalibrationResult:
-    """The fit at ``x`` with standard errors rescaled by the a-posteriori variance factor and
-    the residuals' RMS in m and rad (``sigma``: the position and rotation noise levels)."""
+    """The fit at ``x``: standard errors by the a-posteriori variance factor, RMS in m and rad."""
     sigma_position_m, sigma_rotation_rad = sigma
     cost = float(residual @ residual)
     jk = jac[:, keep]
@@ -281,14 +249,9 @@ def _calibration_result(
     )
 
 
-# --------------------------------------------------------------------------------------------
-# Plausibility: what cannot be a Gen3's calibration (docs/kinematics.md, "What is refused")
-
-
 def reach_bound_m(tool_offset: ArrayLike = TOOL_OFFSET_2F85) -> float:
-    """Upper bound on |p_base_tool| (m) for any joint readings of a Gen3 whose origins are off
-    by at most :data:`~align_ctrl.kinematics.MAX_ABS_DL_M` each: the sum of the link lengths,
-    the tool offset and the offsets (triangle inequality)."""
+    """Upper bound on |p_base_tool| (m): the link lengths, the tool offset and the largest
+    origin offsets (triangle inequality)."""
     links = sum(math.hypot(*spec.xyz) for spec in (*JOINTS, END_EFFECTOR))
     tool = float(np.linalg.norm(np.asarray(tool_offset, dtype=float)))
     return links + tool + N_ORIGINS * math.sqrt(3.0) * MAX_ABS_DL_M
@@ -309,14 +272,9 @@ MAX_POSES = 5000  # more cannot be meant: each LM step factorises a 6 × poses �
 
 
 def check_pose_data(data: PoseData, tool_offset: ArrayLike = TOOL_OFFSET_2F85) -> None:
-    """Refuse pose data that cannot identify a Gen3's calibration (before fitting).
-
-    Raises :class:`CalibrationRejected`: fewer than :data:`MIN_POSES` poses or distinct joint
-    configurations; joint readings beyond a joint's limit (continuous joints: two turns), e.g.
-    in degrees; tool positions beyond :func:`reach_bound_m`, e.g. in mm; orientations further
-    from the nominal model than 7 × 5° (all |δq| at their bound), e.g. quaternions in w-x-y-z
-    order. Rows in messages are 1-based data rows.
-    """
+    """Refuse pose data that cannot identify a Gen3's calibration: too few poses or distinct
+    configurations, joints beyond their limits (degrees), positions beyond reach (mm), or
+    orientations beyond 7 joint offsets of the nominal model (w-x-y-z quaternions)."""
     n = len(data.q)
     _check_pose_count(n)
     _check_distinct_poses(data, n)
@@ -348,11 +306,8 @@ def _check_distinct_poses(data: PoseData, n: int) -> None:
     with np.errstate(over="ignore", invalid="ignore"):
         distinct = len(np.unique(np.round(data.q / _SAME_Q_RAD), axis=0))
     if distinct < MIN_POSES:
-        what = (
-            "all the same joint readings"
-            if distinct == 1
-            else (f"only {distinct} different joint configurations")
-        )
+        what = f"only {distinct} different joint configurations"
+        what = "all the same joint readings" if distinct == 1 else what
         raise CalibrationRejected(
             f"degenerate poses: the {n} poses have {what}; the fit needs at"
             f" least {MIN_POSES} different ones to identify the {IDENTIFIABLE_PARAMETERS}"
@@ -370,11 +325,8 @@ def _check_joint_ranges(data: PoseData, kin: Gen3Kinematics) -> None:
         row, joint = divmod(int(np.argmax(bad.ravel())), N_JOINTS)
         value = float(data.q[row, joint])
         degrees = bool(np.all(np.abs(np.radians(data.q)) <= upper + _JOINT_LIMIT_MARGIN_RAD))
-        hint = (
-            "joint readings look like degrees: convert q1..q7 to rad"
-            if degrees
-            else ("q1..q7 are the joint readings in rad")
-        )
+        hint = "q1..q7 are the joint readings in rad"
+        hint = "joint readings look like degrees: convert q1..q7 to rad" if degrees else hint
         raise CalibrationRejected(
             f"data row {row + 1}, column q{joint + 1}: {value:.6g} rad is beyond joint"
             f" {joint + 1}'s range (±{upper[joint]:.3g} rad, {_JOINT_LIMIT_MARGIN_RAD} rad"
@@ -440,14 +392,8 @@ def _check_orientations(data: PoseData, kin: Gen3Kinematics) -> None:
 
 
 def check_calibration_result(result: CalibrationResult, data: PoseData) -> None:
-    """Refuse a fit that is not a calibration (after :func:`identify_calibration`).
-
-    Raises :class:`CalibrationRejected` when the fit did not converge, the identification
-    Jacobian's rank is below :data:`IDENTIFIABLE_PARAMETERS` (degenerate poses), the residual
-    rms exceeds :data:`MAX_RESIDUAL_RMS_POSITION_M` or :data:`MAX_RESIDUAL_RMS_ROTATION_RAD`,
-    or the estimate is beyond the plausible |δq| / |δl| of
-    :func:`~align_ctrl.kinematics.calibration_bound_problem`.
-    """
+    """Refuse a fit that is not a calibration: a rank below :data:`IDENTIFIABLE_PARAMETERS`,
+    no convergence, residuals beyond the ``MAX_RESIDUAL_RMS_*`` or an implausible estimate."""
     if result.rank < IDENTIFIABLE_PARAMETERS:
         raise CalibrationRejected(
             f"degenerate poses: the rank of the identification Jacobian is {result.rank}, so"
@@ -463,15 +409,10 @@ def check_calibration_result(result: CalibrationResult, data: PoseData) -> None:
             f" {math.degrees(result.residual_rms_rotation_rad):.4g}°). Fix: check the units"
             " (q in rad, p in m) and the quaternion order (qx, qy, qz, qw)"
         )
+    rotation = result.residual_rms_rotation_rad
     for name, value, bound, unit, scale in (
         ("position", result.residual_rms_position_m, MAX_RESIDUAL_RMS_POSITION_M, "mm", 1e3),
-        (
-            "rotation",
-            result.residual_rms_rotation_rad,
-            MAX_RESIDUAL_RMS_ROTATION_RAD,
-            "°",
-            180.0 / math.pi,
-        ),
+        ("rotation", rotation, MAX_RESIDUAL_RMS_ROTATION_RAD, "°", 180.0 / math.pi),
     ):
         if not value <= bound:
             raise CalibrationRejected(

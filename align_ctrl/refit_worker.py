@@ -1,25 +1,11 @@
-"""Where and when the estimator's refits run, so that neither changes a bit of a result.
+"""Where and when the estimator's refits run, so that neither changes a bit of a result
+(docs/estimator.md, "Where the refit runs").
 
-A refit of :class:`~align_ctrl.estimator.TangencyEstimator` is a :class:`RefitProblem` (the
-sufficient statistics and the warm start as of the sample it starts at) that a *fit
-function* turns into a :class:`RefitResult`. The fit function is a generator that yields
-between pieces of a small fraction of a millisecond, so a 1 kHz loop can run one piece per
-sample. :class:`RefitScheduler` starts a refit every ``solve_interval`` samples (all of it
-at once, or spread over the following samples). It knows nothing of the fit's math; it
-decides where the pieces run:
-
-* in process, one piece per sample; or
-* in a worker process forked on another core (:func:`refit_worker_available`), handed the
-  problem through shared memory and woken through a pipe, asleep otherwise.
-
-Either way :class:`RefitScheduler` hands the result back a fixed number of samples after the
-start (``publish_samples``, at least the number of pieces). A worker that is late at that
-sample gets ``patience_s``, then the loop solves the problem itself; a worker that died is
-noticed and not used again. The fit reads only its problem and constants, so the
-same problem gives the same result bit for bit wherever it ran.
-
-Frames and units of the problem and result are those of the estimator: torques in the
-sensor/valve frame {V}, N·m; n dimensionless, in {V}.
+A *fit function* turns a :class:`RefitProblem` into a :class:`RefitResult`, yielding between
+pieces small enough for one per 1 kHz sample. :class:`RefitScheduler` runs the pieces in
+process or hands the problem to a forked worker (shared memory, woken through a pipe), and
+publishes the result a fixed number of samples after the start whatever ran it; a late worker
+gets ``patience_s``, a dead one is not used again. Torques in {V}, N·m.
 """
 
 from __future__ import annotations
@@ -50,6 +36,12 @@ __all__ = [
 ]
 
 
+def _convert(item: object, **conversions: Callable) -> None:
+    """Replace the named fields of a frozen dataclass by their conversions."""
+    for name, convert in conversions.items():
+        object.__setattr__(item, name, convert(getattr(item, name)))
+
+
 def _owned(values: ArrayLike) -> NDArray[np.float64]:
     """A read-only float64 copy: a problem or result must not change after it is stated."""
     array = np.array(values, dtype=np.float64)
@@ -59,23 +51,9 @@ def _owned(values: ArrayLike) -> NDArray[np.float64]:
 
 @dataclass(frozen=True)
 class RefitProblem:
-    """What a refit needs, as of the sample it started at (copied, read-only).
-
-    ``b`` below is the number of regressors: 2H + 1 loop harmonics, then the six first-order
-    Δn regressors (see :mod:`align_ctrl.estimator`); the parameters are
-    ``p = (m1, m2, K, b_x, b_y)``: ``m = K n0`` the loop's first-order amplitude in {V}, K =
-    2 k r_G r_V, b the untared torque bias in {V}, all in N·m.
-
-    Attributes:
-        gram: Λ = Σ h hᵀ over the samples (with forgetting), b × b; h is dimensionless.
-        moments: η = Σ h yᵀ, b × 2, N·m; y = (τ_x, τ_y) of each sample in {V}.
-        sum_squares: Σ |y|², N²·m².
-        weight: Number of samples in the statistics (fractional with forgetting).
-        start: The warm start p (5,), N·m.
-        noise_Nm: Torque noise std per axis used when too few samples exist for the
-            model-free estimate, N·m.
-        learning_k: Whether the Δn regressors may inform K (the tilt gate was passed).
-    """
+    """What a refit needs as of its start sample (copied, read-only): Λ (b × b), η (b × 2,
+    N·m), Σ|y|², the (fractional) sample weight, the warm start p (N·m), the noise used when
+    too few samples exist for the model-free estimate, and whether Δn may inform K."""
 
     gram: NDArray[np.float64]
     moments: NDArray[np.float64]
@@ -87,13 +65,8 @@ class RefitProblem:
 
     def __post_init__(self) -> None:
         # Copies: the estimator folds new samples into Λ, η in place while a refit runs.
-        object.__setattr__(self, "gram", _owned(self.gram))
-        object.__setattr__(self, "moments", _owned(self.moments))
-        object.__setattr__(self, "start", _owned(self.start))
-        object.__setattr__(self, "sum_squares", float(self.sum_squares))
-        object.__setattr__(self, "weight", float(self.weight))
-        object.__setattr__(self, "noise_Nm", float(self.noise_Nm))
-        object.__setattr__(self, "learning_k", bool(self.learning_k))
+        _convert(self, gram=_owned, moments=_owned, start=_owned, sum_squares=float)
+        _convert(self, weight=float, noise_Nm=float, learning_k=bool)
         b = self.gram.shape[0]
         if self.gram.shape != (b, b) or self.moments.shape != (b, 2) or self.start.ndim != 1:
             raise ValueError("RefitProblem: gram must be b × b, moments b × 2, start a vector")
@@ -101,15 +74,8 @@ class RefitProblem:
 
 @dataclass(frozen=True)
 class RefitResult:
-    """A solved refit (read-only arrays), in the layout of :class:`RefitProblem`.
-
-    Attributes:
-        parameters: Fitted p = (m1, m2, K, b_x, b_y), N·m; m and b in {V}.
-        covariance: Covariance of p (5 × 5), N²·m², including K's effect on the loop shape.
-        coefficients: The fitted model's coefficients on the b regressors (b × 2), N·m;
-            columns τ_x, τ_y in {V}. The residual monitor compares samples against them.
-        noise_Nm: Torque noise std per axis, N·m (model-free where enough samples exist).
-    """
+    """A solved refit (read-only): p (N·m), its covariance (with K's effect on the loop
+    shape), the model's coefficients on the b regressors (b × 2, N·m) and the noise (N·m)."""
 
     parameters: NDArray[np.float64]
     covariance: NDArray[np.float64]
@@ -117,10 +83,7 @@ class RefitResult:
     noise_Nm: float
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "parameters", _owned(self.parameters))
-        object.__setattr__(self, "covariance", _owned(self.covariance))
-        object.__setattr__(self, "coefficients", _owned(self.coefficients))
-        object.__setattr__(self, "noise_Nm", float(self.noise_Nm))
+        _convert(self, parameters=_owned, covariance=_owned, coefficients=_owned, noise_Nm=float)
         n = self.parameters.size
         if self.covariance.shape != (n, n) or self.coefficients.ndim != 2:
             raise ValueError("RefitResult: covariance must be n × n, coefficients b × 2")
@@ -151,21 +114,16 @@ def refit_worker_available() -> bool:
     return x86 and hasattr(os, "fork") and cpus >= 2
 
 
-# -- the shared block ---------------------------------------------------------------------
-#
-# float64 slots: a stop flag, the problem's ticket, the problem, the result's ticket, the
-# result (an ok flag, then the result's fields). Each ticket is written after its data and
-# the reader waits for the ticket, then reads: an order x86-64 keeps (total store order);
-# elsewhere the worker is not offered. The loop hands over a problem only after it has read
-# the previous result, and waits only for the newest ticket, so a result torn by a newer
-# problem is never read.
+# The shared block, float64 slots: a stop flag, the problem's ticket, the problem, the
+# result's ticket, an ok flag and the result. Each ticket is written after its data and read
+# before it: an order x86-64 keeps (total store order; elsewhere no worker is offered). The
+# loop waits only for the newest ticket, so a result torn by a newer problem is never read.
 
 _STOP, _PROBLEM_SEQ, _PROBLEM = 0, 1, 2
 
 
 class _Codec:
-    """float64 slots for one of the dataclasses above, its arrays of fixed shapes (fields in
-    declaration order, scalars in one slot each)."""
+    """float64 slots for a dataclass's fields in order (arrays of fixed shapes, scalars one)."""
 
     def __init__(self, cls: type, shapes: dict[str, tuple[int, ...]]) -> None:
         self._cls = cls
@@ -238,14 +196,9 @@ def _refit_server(shared: mmap.mmap, layout: _Layout, fit: FitFunction, wake_fd:
 
 
 class _RefitWorker:
-    """A forked process that solves refit problems on its own core, handed over through
-    shared memory (a pipe's pickling and wake-ups cost more than the fit on a busy 1 kHz
-    loop).
-
-    A bare ``os.fork``: the child runs only :func:`_refit_server` and ``os._exit``s, never
-    the parent's code (no ``multiprocessing`` start-up, which flushes files whose locks
-    another thread might hold at the fork; the server takes no Python lock).
-    """
+    """A forked process that solves refit problems on its own core through shared memory.
+    A bare ``os.fork``: the child runs only :func:`_refit_server` and ``os._exit``s (no
+    ``multiprocessing`` start-up, which may meet a lock another thread held at the fork)."""
 
     def __init__(self, fit: FitFunction, n_basis: int, n_parameters: int) -> None:
         self._layout = layout = _Layout(n_basis, n_parameters)
@@ -254,8 +207,7 @@ class _RefitWorker:
         self._view = memoryview(self._shared).cast("d")
         wake_read, self._wake = os.pipe()
         with warnings.catch_warnings():
-            # Python ≥ 3.12 warns about forking a threaded process; the child runs no code
-            # that could meet a lock held by another thread (see the class docstring).
+            # Python ≥ 3.12 warns about forking a threaded process (see the class docstring).
             warnings.simplefilter("ignore", DeprecationWarning)
             pid = os.fork()
         if pid == 0:  # the child
@@ -333,8 +285,7 @@ class _RefitWorker:
             os.write(self._wake, b"!")
         with contextlib.suppress(OSError):
             os.close(self._wake)
-        # The child exits within a wake-up (or a fit) of the flag; yield rather than sleep (a
-        # short sleep can last many times its length on a VM).
+        # Yield rather than sleep: a short sleep can last many times its length on a VM.
         deadline = time.monotonic() + 2.0
         while not self._exited():
             if time.monotonic() > deadline:
@@ -345,35 +296,14 @@ class _RefitWorker:
             os.sched_yield()
 
 
-# -- the scheduler --------------------------------------------------------------------------
-
-
 class RefitScheduler:
-    """When and where refits run: one every ``interval`` samples, solved in process or in a
-    worker, each published at the same sample whatever ran it.
-
-    Args:
-        fit: The fit function (see :data:`FitFunction`); it yields exactly ``pieces`` times.
-        n_basis, n_parameters: Sizes of the problems (b and the length of p), for the
-            shared block.
-        pieces: The number of ``yield`` in ``fit``.
-        publish_samples: Samples from a refit's start to its result (fewer than ``pieces``:
-            ``pieces``). A worker needs a few milliseconds of wall time from its sleep; the
-            loop never waits for it when this leaves that much slack.
-        use_worker: Fork a worker now (where :func:`refit_worker_available`): the fork costs
-            milliseconds, which a 1 kHz loop must not pay mid-run. The child holds the
-            constants ``fit`` reads as of now.
-        interval: Samples between the starts of two refits.
-        spread: Spread each refit over the samples after its start (one piece per sample)
-            instead of running all of it in the sample that starts it. Without a worker
-            where one was asked for, refits are spread in process all the same, so the
-            publication sample, and with it every result, does not depend on the machine.
+    """One refit every ``interval`` samples of ``fit`` (which yields ``pieces`` times), published
+    ``max(publish_samples, pieces)`` samples after its start. ``use_worker`` forks the worker
+    now (a fork mid-run costs a 1 kHz loop milliseconds); ``spread`` runs one piece per sample,
+    and so does a worker asked for but not available, so results never depend on the machine.
     """
 
-    # The longest the loop waits for a late worker before solving the problem itself, s:
-    # about as long as the wait it saves (a late worker is one whose core the hypervisor
-    # took away for tens of ms).
-    patience_s = 1e-3
+    patience_s = 1e-3  # the longest wait for a late worker before solving in process, s
 
     def __init__(
         self,
@@ -411,8 +341,7 @@ class RefitScheduler:
 
     def sample(self, refit: Callable[[], Generator[None, None, None]]) -> None:
         """Count one sample: the next piece of the refit in progress, and every ``interval``
-        samples a new refit, ``refit()``, a generator whose first piece states the problem
-        (:meth:`solve`) and whose end publishes it."""
+        samples a new ``refit()`` (its first piece states the problem, its end publishes)."""
         self._since += 1
         self.dirty = True
         if self._refit is not None and next(self._refit, _DONE) is _DONE:
@@ -439,9 +368,7 @@ class RefitScheduler:
             self._refit = None
 
     def solve(self, problem: RefitProblem) -> Generator[None, None, RefitResult]:
-        """One refit as a generator: the caller advances it once per sample from the start
-        (the first piece runs at the start); it returns the result ``publish_samples``
-        samples later, whatever ran it."""
+        """One refit, advanced once per sample; returns the result at the publication sample."""
         worker = self._worker if self.in_worker else None
         if worker is None:
             result = yield from self._fit(problem)

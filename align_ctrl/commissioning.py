@@ -1,33 +1,13 @@
-"""Commissioning: probe the grasp before the turn and identify what the controller believes.
+"""Commissioning: what the grasp and free probes identify (docs/commissioning.md).
 
-``align-ctrl commission`` (docs/commissioning.md) holds the gripper in the grasp and moves it
-by small deliberate shifts (±``shift_m`` along the sensing frame's x, y, z) and tilts
-(±``tilt_deg`` about its x and y, through the tool origin), holding still at each pose and
-averaging the contact wrench the loop's sensor reports (``[sensing] source``: the valve F/T,
-the wrist F/T with the tool's weight removed, or the joint torques). The paper's spring model,
-linearised about the grasp, predicts the change of that wrench (base axes) for a measured
-change of the tool pose:
-
-* a shift ``δp`` pulls both springs by ``δp``: ``δf = −2 k δp`` and no moment (the rim points
-  are symmetric about the centre);
-* a tilt ``δφ`` through the grasp centre moves the finger points by ``δφ × c_G``:
-  ``δτ = −K (δφ − (δφ·d) d − (δφ·z) z)`` with ``K = 2 k r_G r_V``, ``d`` the finger line and
-  ``z`` the valve axis (a tilt about the finger line moves no spring to first order; a turn
-  about the axis turns the free valve with it), and no force.
-
-The measured changes are the predicted ones through an unknown 3 × 3 orthogonal map ``T``
-(what the sensor's believed frame gets wrong) and two scales (``k`` and ``K`` as they are):
-``δw_measured = s T δw_predicted``. ``T`` is the orthogonal Procrustes solution over the force
-columns of the shifts and the torque columns of the tilts; it is *not* forced to be a rotation,
-so a sensor whose samples have the opposite sign of the convention the configuration gives it
-(``[hardware] sensor_reports`` / ``sensor_tool_side``: mounted the other way up, or a driver
-that reports the other sign; ``det T = −1``) shows as such instead of being hidden by the
-estimator's positive K. The scales are the least-squares ratios of each set of columns.
-
-The poses and the run of a probe are :mod:`align_ctrl.probe`'s; the record, what ``run`` checks
-against it and the findings' messages are :mod:`align_ctrl.commissioning_record`'s. None imports
-``hw`` or ``sim``: the probe runs in :func:`align_ctrl.loop.run_control_loop` on whatever arm
-and sensor the wiring gives.
+The paper's spring model, linearised about the grasp, predicts the change of the contact
+wrench (base axes) for a probe move: a shift ``δp`` gives ``δf = −2 k δp`` and no moment; a
+tilt ``δφ`` through the grasp centre gives ``δτ = −K (δφ − (δφ·d) d − (δφ·z) z)`` (``d`` the
+finger line, ``z`` the valve axis) and no force. Measured changes are ``s T`` times the
+predicted ones: ``T`` orthogonal (Procrustes, not forced to be a rotation, so a sensor of the
+opposite sign shows as ``det T = −1``), ``s`` the least-squares ratios that give k and K as
+they are. The probe's run is :mod:`align_ctrl.probe`'s, the record
+:mod:`align_ctrl.commissioning_record`'s; none imports ``hw`` or ``sim``.
 """
 
 from __future__ import annotations
@@ -51,9 +31,7 @@ __all__ = ["identify", "identify_free", "predicted_change"]
 def predicted_change(
     kind: str, delta: NDArray, contact: ValveContact, d_base: NDArray, z_base: NDArray
 ) -> NDArray[np.float64]:
-    """The wrench change (f, τ) in base axes the linearised spring model of ``contact``
-    predicts for a shift ``delta`` (m) or a tilt ``delta`` (rotation vector, rad): module
-    docstring."""
+    """The predicted wrench change (f, τ), base axes, for a shift (m) or tilt (rad) ``delta``."""
     if kind == "shift":
         return np.concatenate([-contact.lateral_stiffness * delta, np.zeros(3)])
     in_plane = delta - (delta @ d_base) * d_base - (delta @ z_base) * z_base
@@ -61,8 +39,7 @@ def predicted_change(
 
 
 def _orthogonal_fit(pred: NDArray, meas: NDArray) -> NDArray[np.float64]:
-    """``T`` orthogonal (rotation or reflection) minimising Σ |meas_j − s T pred_j|² over
-    columns (3 × N each): U Vᵀ of the SVD of meas predᵀ."""
+    """``T`` orthogonal minimising Σ |meas_j − s T pred_j|²: U Vᵀ of the SVD of meas predᵀ."""
     U, _, Vt = np.linalg.svd(meas @ pred.T)
     return U @ Vt
 
@@ -70,8 +47,7 @@ def _orthogonal_fit(pred: NDArray, meas: NDArray) -> NDArray[np.float64]:
 def _columns(
     probe: ProbeRun, rows: list[dict[str, Any]], contact: ValveContact
 ) -> tuple[NDArray, NDArray, list[str]]:
-    """The predicted and the measured wrench change (3 × N each, base axes) of each ± pair of
-    the probe (force of a shift, torque of a tilt), and the kind of each column."""
+    """Predicted and measured wrench changes (3 × N, base axes) of each ± pair, and each kind."""
     kin = probe.kinematics
     R_S = probe.R_base_sensing
     by_name = {row["pose"].name: row for row in rows}
@@ -108,21 +84,13 @@ def identify(
     R_base_ee: NDArray | None = None,
     convention: dict[str, Any] | None = None,
 ) -> CommissioningResult:
-    """Fit the module docstring's model to the probe's measurements.
-
-    ``contact``: the believed contact (its k and K are scaled by the fit).
-    ``R_base_mount_believed``: the believed sensor mounting in base axes (valve:
-    :func:`align_ctrl.build.belief_R_base_sensor`; wrist: R_base_ee · R_ee_wrist at the start); None
-    for the joint torques. ``R_base_ee`` (wrist): end_effector_link at the start, to give the found
-    mounting in end_effector_link axes. ``convention``: how the sensor was believed to report
-    (:func:`align_ctrl.build.sensor_convention`; None for the joints)."""
+    """Fit the module docstring's model to the probe. ``R_base_mount_believed``: the believed
+    mounting in base axes (None for the joints); ``R_base_ee`` (wrist) gives the found mounting
+    in end_effector_link axes; ``convention``: how the sensor was believed to report."""
     rows = probe.measurements()
     pred, meas, kinds = _columns(probe, rows, contact)
-    # The frame comes from the shifts alone: f = −2 k p_G holds exactly at any misalignment,
-    # while the tilts' torque couples to it at O(|n|) (a 5° misalignment turns a tilt's torque
-    # by ~3°). The shift columns count as measured, in N: the compliant arm executes the three
-    # axes' shifts unequally, and the errors of a few mN (the tool's small rotations under a
-    # weight removed in a wrong frame) weigh on the weakest column least so.
+    # The frame from the shifts alone (f = −2 k p_G holds at any misalignment; a tilt's torque
+    # couples to it at O(|n|)), their columns as measured, in N.
     scale = np.linalg.norm(pred, axis=0)
     weights = np.array([1.0 if c == "shift" else 0.0 for c in kinds])
     T = _orthogonal_fit(pred * weights, meas * weights)
@@ -139,8 +107,7 @@ def identify(
     residual = float(np.linalg.norm((meas - s * mapped) * unit) / np.linalg.norm(pred * unit))
     mount_rpy = None
     if R_base_mount_believed is not None and not mirrored:
-        # The believed path maps a reading to base axes by M_believed; the sensor reads by
-        # M_trueᵀ: measured = M_believed M_trueᵀ truth = T truth, so M_true = Tᵀ M_believed.
+        # measured = M_believed M_trueᵀ truth = T truth, so M_true = Tᵀ M_believed.
         M_true = T.T @ R_base_mount_believed
         local = M_true if R_base_ee is None else R_base_ee.T @ M_true
         mount_rpy = tuple(float(math.degrees(v)) for v in pin.rpy.matrixToRpy(local))
@@ -167,14 +134,9 @@ def identify_free(
     load: ToolLoad,
     R_ee_wrist: NDArray | None,
 ) -> FreeResult:
-    """The tool load (wrist) or the joint offsets (joints) from the free probe (nothing
-    touching the tool). ``load``: the believed tool load; ``R_ee_wrist``: the believed wrist
-    sensor mounting (wrist).
-
-    * wrist: :func:`align_ctrl.tool_load.fit_tool_load` on the raw wrist readings (the loop's
-      sensor in this phase), the centre of mass turned into end_effector_link axes;
-    * joints: ``o = mean(τ − g(q))`` over the poses, ``g`` the gravity model the controller
-      removes (:class:`align_ctrl.sensing.JointGravity`, with the believed tool load)."""
+    """From the free probe: the tool load (wrist, :func:`align_ctrl.tool_load.fit_tool_load`,
+    centre of mass in end_effector_link axes) or the joint offsets ``mean(τ − g(q))`` (joints,
+    ``g`` the believed gravity model)."""
     rows = probe.measurements()
     kin = probe.kinematics
     if source == "wrist":
@@ -188,34 +150,15 @@ def identify_free(
             raise CommissioningError(f"the free probe's tool load: {error}") from None
         com = R_ee_wrist @ np.asarray(fit.com_m)
         com_std = np.abs(R_ee_wrist) @ np.asarray(fit.com_std_m)
-        return FreeResult(
-            source,
-            fit.mass_kg,
-            fit.mass_std_kg,
-            tuple(com.tolist()),
-            tuple(com_std.tolist()),
-            None,
-            None,
-            float(fit.force_residual_N),
-            rows,
-        )
-    # Joints: the offsets, each the mean over the poses of the torque the believed gravity
-    # model (arm and tool) does not explain. The tool load is not fitted here: joints 1-5 hardly
-    # move in a probe the supervisor's shift limit allows, and there a tool mass and an offset
-    # are the same constant; a load error then stays in the offsets, as a constant at the turn's
-    # posture, where the turn (joint 7, with the tool's centre of mass near its axis) keeps it.
+        mass = (fit.mass_kg, fit.mass_std_kg, tuple(com.tolist()), tuple(com_std.tolist()))
+        return FreeResult(source, *mass, None, None, float(fit.force_residual_N), rows)
+    # The tool load is not fitted from the joints: joints 1-5 hardly move in the probe, so a
+    # load error stays in the offsets, a constant at the turn's posture.
     gravity = JointGravity(kin, load)
     residual = np.array([r["tau"] - gravity.torques(r["q"]) for r in rows])
     offsets = residual.mean(axis=0)
     spread = residual.std(axis=0, ddof=1) if len(rows) > 1 else np.zeros(7)
+    std = tuple((spread / math.sqrt(len(rows))).tolist())
     return FreeResult(
-        source,
-        None,
-        None,
-        None,
-        None,
-        tuple(offsets.tolist()),
-        tuple((spread / math.sqrt(len(rows))).tolist()),
-        float(np.max(spread)),
-        rows,
+        source, *[None] * 4, tuple(offsets.tolist()), std, float(np.max(spread)), rows
     )

@@ -1,10 +1,5 @@
-"""The commissioning record (JSON) and what ``run`` checks against it.
-
-What the record holds is physical (the sensor's mounting as found, K, k, the tool load or the
-joint offsets), not the beliefs it was measured with: :func:`check_against_record` compares a
-configuration with it, and :func:`preflight_problems` a pre-flight probe, each naming the key,
-the value found and the fix.
-"""
+"""The commissioning record (JSON: what was found, not the beliefs it was measured with) and
+what ``run`` checks against it, each finding naming the key, the value found and the fix."""
 
 from __future__ import annotations
 
@@ -19,6 +14,7 @@ import numpy as np
 import pinocchio as pin
 from numpy.typing import NDArray
 
+from align_ctrl.constants import SENSOR_REPORTS
 from align_ctrl.model import ValveContact
 from align_ctrl.probe import CommissioningError, ProbeSettings
 
@@ -39,11 +35,9 @@ MOUNT_KEYS = {"valve": "hardware.sensor_rpy_deg", "wrist": "sensing.wrist_sensor
 
 @dataclass(frozen=True)
 class CommissioningResult:
-    """What the grasp probe found (physical, base axes unless named): ``T_base`` the map from
-    the predicted to the measured wrench change, its angle (of the rotation part, rad) and
-    whether it mirrors (det −1); the found sensor mounting (``None`` for the joint torques and
-    for a mirror); ``k`` (N/m) and ``K`` (N·m/rad) as measured, with the beliefs beside them;
-    the residual of the fit relative to the predicted columns."""
+    """What the grasp probe found (base axes): ``T_base`` from the predicted to the measured
+    wrench change, its angle (rad), whether it mirrors, the found mounting (None for the joints
+    and a mirror), k and K as measured and believed, and the fit's relative residual."""
 
     source: str
     T_base: NDArray[np.float64]
@@ -77,8 +71,7 @@ class CommissioningResult:
         return problems
 
     def notes(self, settings: ProbeSettings) -> list[str]:
-        """What the probe measured that no key of the configuration sets: the joint torques'
-        wrench turned from the kinematics' prediction (a diagnosis, not a mismatch)."""
+        """What no key sets: the joint torques' wrench turned from the prediction (a diagnosis)."""
         if self.mount_key is not None or self.mirrored:
             return []
         if self.angle_rad <= settings.frame_tolerance_rad:
@@ -136,11 +129,9 @@ def _pose_rows(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
 
 @dataclass(frozen=True)
 class FreeResult:
-    """What the free probe found: the tool load (mass kg, centre of mass in end_effector_link,
-    m, with standard errors; from the wrist F/T, ``source`` wrist) or the joint torque sensors'
-    offsets (N·m, joints 1..7, with standard errors; ``source`` joints); None where not
-    measured. ``residual``: the wrist fit's force residual (N), or the joints' largest spread
-    over the poses (N·m)."""
+    """What the free probe found, with standard errors: the tool load (wrist: kg, m in
+    end_effector_link) or the joint offsets (joints: N·m); None where not measured.
+    ``residual``: the wrist fit's force residual (N) or the joints' largest spread (N·m)."""
 
     source: str
     tool_mass_kg: float | None
@@ -168,8 +159,8 @@ class FreeResult:
 
 
 def _free_problems(free: dict[str, Any], sensing: Any, settings: Any, head: str) -> list[str]:
-    """``[sensing]``'s tool load and joint offsets against a record's ``free`` section.
-    ``settings``: anything with the tolerances (ProbeSettings, or ``[commissioning]``)."""
+    """``[sensing]``'s tool load and joint offsets against a ``free`` section (``settings``:
+    ProbeSettings or ``[commissioning]``)."""
     problems = []
     prefix = f"{head} found: " if head else ""
     mass = free["tool_mass_kg"]
@@ -210,12 +201,8 @@ def _mirror_message(source: str, convention: dict[str, Any] | None) -> str:
             " wrong. Fix: the arm driver's torque sign (docs/kortex.md), then commission again"
         )
     c = convention
-    other_side = {"valve": "ground", "ground": "valve", "gripper": "bracelet"}
-    other_side["bracelet"] = "gripper"
-    other_reports = {
-        "applied_to_tool_side": "exerted_by_tool_side",
-        "exerted_by_tool_side": "applied_to_tool_side",
-    }
+    other_side = dict(valve="ground", ground="valve", gripper="bracelet", bracelet="gripper")
+    other_reports = dict(zip(SENSOR_REPORTS, reversed(SENSOR_REPORTS), strict=True))
     return (
         "the sensor's samples have the opposite sign of the convention configured for it"
         f" ({c['reports_key']} = {c['reports']!r}, {c['tool_side_key']} = {c['tool_side']!r};"
@@ -233,10 +220,8 @@ def _mirror_message(source: str, convention: dict[str, Any] | None) -> str:
 def preflight_problems(
     result: CommissioningResult, record: dict[str, Any], tolerances: Any, path: str
 ) -> list[str]:
-    """What the pre-flight probe (``result``, of :func:`preflight_poses`) found changed since
-    the commissioning ``record``: a mirror, the sensor frame beyond ``frame_tolerance_deg`` of
-    the recorded mounting, K beyond ``stiffness_tolerance`` of the recorded K (``tolerances``:
-    the ``[commissioning]`` section). Each names what changed and the fix (empty: unchanged)."""
+    """What the pre-flight probe found changed since the ``record`` (a mirror, the frame, K;
+    ``tolerances``: ``[commissioning]``), each with the fix; empty: unchanged."""
     when = record.get("created_utc", "?")
     head = f"since the commissioning of {when} ({path})"
     fix = "Fix: commission again (align-ctrl commission --config FILE --out RECORD)"
@@ -280,8 +265,7 @@ def build_record(
     settings: ProbeSettings,
     sensing: Any,
 ) -> dict[str, Any]:
-    """The JSON record ``run`` checks: the phases measured and the findings against the
-    beliefs they ran with (``sensing``: the ``[sensing]`` section)."""
+    """The JSON record ``run`` checks: the phases and the findings against their beliefs."""
     findings = []
     if free is not None:
         findings += free.verdict(settings, sensing)
@@ -299,8 +283,7 @@ def build_record(
 
 
 def load_record(path: str | Path) -> dict[str, Any]:
-    """Read a commissioning record; a missing, unreadable or foreign file is a
-    CommissioningError naming the file and the fix."""
+    """Read a commissioning record; a bad file is a CommissioningError naming it and the fix."""
     path = Path(path)
     name = f"commissioning.file {str(path)!r}"
     fix = f"Fix: align-ctrl commission --config FILE --out {path}"
@@ -323,7 +306,7 @@ def load_record(path: str | Path) -> dict[str, Any]:
 
 
 def _invalid_field(record: dict[str, Any]) -> str | None:
-    """The first field the checks read that is missing or not valid (None: all are valid)."""
+    """The first field the checks read that is missing or not valid, or None."""
     if not isinstance(record.get("source"), str):
         return "source"
     grasp, free = record.get("grasp"), record.get("free")
@@ -392,16 +375,10 @@ def check_against_record(
     path: str,
     convention: dict[str, Any] | None = None,
 ) -> list[str]:
-    """The ways ``config`` (an AlignConfig) and its believed ``contact`` contradict the
-    commissioning ``record``: each a message naming the key, the value found and the fix
-    (empty: it agrees).
-
-    ``R_mount_believed``: the sensor mounting the configuration gives, as the record's mounting
-    is expressed: the valve sensor's in the base frame (:func:`align_ctrl.build.
-    belief_R_base_sensor`, the world's nominal when ``hardware.sensor_rpy_deg`` is unset), the
-    wrist sensor's in end_effector_link (:func:`align_ctrl.build.belief_R_ee_wrist`); None for
-    the joint torques. ``convention``: how the configuration says the sensor reports
-    (:func:`align_ctrl.build.sensor_convention`; None for the joint torques)."""
+    """The ways ``config`` and its ``contact`` contradict the ``record``, each naming the key,
+    the value found and the fix. ``R_mount_believed``: the configured mounting as the record
+    expresses it (valve: base frame; wrist: end_effector_link; None for the joints);
+    ``convention``: how the configuration says the sensor reports."""
     c = config.commissioning
     head = f"the commissioning of {record.get('created_utc', '?')} ({path})"
     source = config.sensing.source

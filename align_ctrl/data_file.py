@@ -1,10 +1,6 @@
-"""Reading a recorded CSV without trusting it: the one guard of the calibration data files.
-
-A data file (the pose file of :mod:`align_ctrl.pose_file`, the F/T recording of
-:mod:`align_ctrl.ft_samples`) must be a regular file of at most a size, UTF-8 text and CSV with
-one cell per header column in every row; anything else is the reader's own error class, naming
-the file (and the 1-based data row) and the fix.
-"""
+"""Reading a recorded CSV without trusting it: the one guard of the calibration data files (a
+regular file of at most a size, UTF-8 CSV, one cell per header column), refusing with the
+reader's own error class, naming the file (and the data row) and the fix."""
 
 from __future__ import annotations
 
@@ -19,13 +15,9 @@ __all__ = ["DataFile"]
 
 @dataclass(frozen=True)
 class DataFile:
-    """How one kind of data file is refused.
-
-    ``error``: the exception raised; ``label``: what precedes the path (e.g. ``"pose file "``);
-    ``fix``: what follows a refusal of the file (e.g. ``". Fix: pass the recorded CSV"``);
-    ``max_bytes`` and ``too_big`` (after "more than the N MiB"): the size limit and why;
-    ``row``: what a data row is called; ``row_fix``: how to repair a row of the wrong length.
-    """
+    """How one kind of data file is refused: ``label`` precedes the path, ``fix`` follows a
+    refusal of the file, ``too_big`` follows "more than the N MiB", ``row`` names a data row
+    and ``row_fix`` says how to repair one of the wrong length."""
 
     error: type[ValueError]
     label: str
@@ -37,8 +29,7 @@ class DataFile:
 
     @contextmanager
     def reader(self, path: Path) -> Iterator[Iterator[list[str]]]:
-        """The file's CSV records, read as the body iterates them; every failure to read
-        (inside the body too) becomes :attr:`error`."""
+        """The file's CSV records; every failure to read (inside the body too) is :attr:`error`."""
         name = f"{self.label}{path}"
         try:
             if path.is_dir():
@@ -65,8 +56,7 @@ class DataFile:
             raise self.error(f"cannot read {name}: {error.strerror or error}") from None
 
     def check_row(self, path: Path, row: int, record: list[str], columns: int) -> None:
-        """Refuse data row ``row`` (1-based; the header is line 1) unless it has ``columns``
-        cells."""
+        """Refuse data row ``row`` (1-based; header: line 1) unless it has ``columns`` cells."""
         if len(record) != columns:
             what = "is empty" if not record else f"has {len(record)} cells"
             raise self.error(

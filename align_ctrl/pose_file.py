@@ -1,9 +1,5 @@
-"""The pose file of a kinematic calibration: joint readings and measured tool poses.
-
-A CSV with columns ``q1..q7`` (rad), ``px, py, pz`` (m) and ``qx, qy, qz, qw`` (R_base_tool,
-scalar last), read into :class:`PoseData` with errors that name the row and column;
-:mod:`align_ctrl.kinematic_calibration` fits and checks it.
-"""
+"""The pose file of a kinematic calibration: a CSV of ``q1..q7`` (rad), ``px, py, pz`` (m) and
+``qx, qy, qz, qw`` (R_base_tool, scalar last), read into :class:`PoseData`."""
 
 from __future__ import annotations
 
@@ -52,10 +48,7 @@ POSE_FILE = DataFile(
 
 @dataclass(frozen=True)
 class PoseData:
-    """Joint readings and measured tool poses, base frame.
-
-    ``q`` (N, 7) rad; ``p_base_tool`` (N, 3) m; ``R_base_tool`` (N, 3, 3).
-    """
+    """Joint readings ``q`` (N, 7; rad) and measured tool poses (N, 3; m and N, 3, 3), base."""
 
     q: NDArray[np.float64]
     p_base_tool: NDArray[np.float64]
@@ -74,9 +67,7 @@ class PoseData:
 
 
 def read_pose_csv(path: str | Path) -> PoseData:
-    """Read a pose file: columns ``q1..q7`` (rad), ``px, py, pz`` (m, tool position in the
-    base frame), ``qx, qy, qz, qw`` (unit quaternion of R_base_tool, scalar last). Other
-    columns are ignored. Errors name the file, the 1-based data row and the column."""
+    """Read a pose file (other columns ignored); errors name the file, data row and column."""
     path = Path(path)
     with POSE_FILE.reader(path) as reader:
         records = list(reader)
@@ -143,17 +134,11 @@ def _pose_row(
 
 
 def write_pose_csv(path: str | Path | io.TextIOBase, data: PoseData) -> None:
-    """Write :class:`PoseData` in the format :func:`read_pose_csv` reads (to a path or an
-    open text stream)."""
-    if isinstance(path, io.TextIOBase):
-        _write_pose_rows(path, data)
-        return
-    with open(path, "w", newline="", encoding="utf-8") as handle:
-        _write_pose_rows(handle, data)
-
-
-def _write_pose_rows(handle, data: PoseData) -> None:
-    writer = csv.writer(handle)
+    """Write :class:`PoseData` as :func:`read_pose_csv` reads it (to a path or a text stream)."""
+    if not isinstance(path, io.TextIOBase):
+        with open(path, "w", newline="", encoding="utf-8") as handle:
+            return write_pose_csv(handle, data)
+    writer = csv.writer(path)
     writer.writerow(POSE_CSV_COLUMNS)
     for q, p, R in zip(data.q, data.p_base_tool, data.R_base_tool, strict=True):
         quat = pin.Quaternion(np.asarray(R))

@@ -1,9 +1,6 @@
-"""The commissioning probe: its poses, their joint targets, and the run that holds and measures.
-
-A probe (:func:`probe_poses`, :func:`preflight_poses`, :func:`free_poses`) is a list of small
-deliberate moves from the start pose; :class:`ProbeRun` runs them as the control loop's tick and
-averages what the loop's sensor, the joints and their torques report at each. What the
-measurements mean is :mod:`align_ctrl.commissioning`'s.
+"""The commissioning probe: its poses (small deliberate moves from the start), their joint
+targets, and :class:`ProbeRun`, which runs them as the control loop's tick and averages what
+the sensor, the joints and their torques report at each (meaning: :mod:`~align_ctrl.commissioning`).
 """
 
 from __future__ import annotations
@@ -44,8 +41,7 @@ class CommissioningError(ValueError):
 
 @dataclass(frozen=True)
 class ProbeSettings:
-    """The probe: ``[commissioning]`` of the schema (:mod:`align_ctrl.config`), angles in
-    radians."""
+    """The probe: ``[commissioning]`` of the schema, angles in radians."""
 
     shift_m: float
     tilt_rad: float
@@ -84,19 +80,16 @@ class ProbePose:
 
 
 def probe_poses() -> list[ProbePose]:
-    """The sequence: ± shifts along x, y, z, ± tilts about x, y, then back at rest. Each pair
-    is differenced (+ minus −), which cancels the wrench at rest, the sensor's bias and, to
-    first order, a drift."""
+    """± shifts along x, y, z, ± tilts about x, y, then rest; each pair is differenced, which
+    cancels the wrench at rest, the bias and, to first order, a drift."""
     poses = [ProbePose("shift", a, s) for a in range(3) for s in (1, -1)]
     poses += [ProbePose("tilt", a, s) for a in range(2) for s in (1, -1)]
     return [*poses, ProbePose("rest", 0, 0)]
 
 
 def preflight_poses(finger_line_sensing: NDArray) -> list[ProbePose]:
-    """``run``'s pre-flight before every turn, the grasp probe reduced to what a remounted or
-    moved sensor changes: ± shifts along x, y, z (the frame, a mirror, k) and ± a tilt about
-    the one of x, y farther from the finger line (``finger_line_sensing``, the tool's x axis in
-    the sensing frame: a tilt about it moves no spring), for K; then back at rest."""
+    """``run``'s pre-flight: ± shifts (the frame, a mirror, k) and ± a tilt about the one of x,
+    y farther from the finger line (sensing frame; a tilt about it moves no spring), then rest."""
     d = np.asarray(finger_line_sensing, dtype=float)
     axis = 0 if abs(d[0]) < abs(d[1]) else 1
     poses = [ProbePose("shift", a, s) for a in range(3) for s in (1, -1)]
@@ -123,9 +116,8 @@ def solve_ik(
     p_target: NDArray,
     iterations: int = 30,
 ) -> NDArray[np.float64]:
-    """Joint positions (rad) that put the tool at ``(R_target, p_target)`` (base), from
-    ``q_start`` by Gauss–Newton on the calibrated kinematics (minimum joint motion in the
-    redundancy). Raises CommissioningError when it does not reach 1e-9 m / 1e-9 rad."""
+    """Joints (rad) that put the tool at ``(R_target, p_target)`` (base), by Gauss–Newton from
+    ``q_start`` (minimum joint motion); CommissioningError unless within 1e-9 m / rad."""
     q = np.array(q_start, dtype=float)
     for _ in range(iterations):
         pose, J = kinematics.tool_pose_and_jacobian(q)
@@ -146,8 +138,7 @@ def grasp_targets(
     settings: ProbeSettings,
     poses: list[ProbePose] | None = None,
 ) -> list[tuple[ProbePose, NDArray]]:
-    """The grasp probe's joint targets (``poses``, default :func:`probe_poses`, by inverse
-    kinematics)."""
+    """The grasp probe's joint targets (``poses``, default :func:`probe_poses`)."""
     start = kinematics.tool_pose(q_start)
     R0, p0 = start.rotation.copy(), start.translation.copy()
     targets, q = [], np.array(q_start, dtype=float)
@@ -159,10 +150,8 @@ def grasp_targets(
 
 
 def free_poses() -> list[ProbePose]:
-    """The free-tool probe: the start, joint 6 by ±``free_tilt`` and joint 7 by ±``free_turn``,
-    and the start again: gravity through three directions of the tool. Joint 7 turns the tool
-    about its own axis (its origin stays); joint 6 swings it on a ~0.29 m lever, so its step
-    stays small (the supervisor's total shift)."""
+    """The free probe: rest, joint 6 by ±``free_tilt``, joint 7 by ±``free_turn``, rest: gravity
+    through three directions of the tool (joint 6's lever keeps its step small)."""
     poses = [ProbePose("rest", 0, 0)]
     poses += [ProbePose("joint", j, s) for j in (5, 6) for s in (1, -1)]
     return [*poses, ProbePose("rest", 0, 0)]
@@ -203,8 +192,7 @@ class _Hold:
 
 @dataclass(frozen=True)
 class ProbeTick:
-    """What one probe tick produced, as the control loop reads a tick's result: the
-    references, the supervisor's :class:`TickHealth` (no QP, no estimator) and no turn."""
+    """One probe tick's result, as the loop reads it: references, health, no turn."""
 
     command: JointCommand
     health: TickHealth
@@ -212,19 +200,10 @@ class ProbeTick:
 
 
 class ProbeRun:
-    """A probe as the control loop's tick (``update`` / ``stop_step`` / ``stopped`` /
-    ``close``, like :class:`align_ctrl.pipeline.AlignmentPipeline`), so it runs under the same
-    supervisor, clock and smooth stop as a turn: it moves through ``targets`` (joint positions,
-    a quintic from rest to rest over ``move_s``), waits ``settle_s`` at each and averages what
-    it measures over ``hold_s`` (the loop's sensor reading, the joints and their torques).
-
-    Args:
-        kinematics: The controller's (calibrated) arm model.
-        q_start: Measured joints at the start, rad.
-        R_base_sensing: The sensing frame the loop's sensor reports in (sensor axes → base).
-        targets: ``(ProbePose, q_target)`` in order (:func:`grasp_targets`, :func:`free_targets`).
-        move_s, settle_s, hold_s: The timing, s.
-        smoother: A Ruckig smoother for the smooth stop (reset here to the probe's references).
+    """A probe as the control loop's tick (the interface of
+    :class:`align_ctrl.pipeline.AlignmentPipeline`, so it runs under the same supervisor and
+    smooth stop as a turn): through ``targets`` by a quintic over ``move_s``, waiting
+    ``settle_s`` at each and averaging over ``hold_s``. ``R_base_sensing``: sensor axes → base.
     """
 
     def __init__(
@@ -253,7 +232,6 @@ class ProbeRun:
         self._smoother = smoother
         self._stopping = False
 
-    # -- the loop's side ---------------------------------------------------------------------
     uses_estimate = False  # a probe runs no estimator: no estimator alarm can stop it
 
     def update(self, state: JointState, reading: WrenchReading | None) -> ProbeTick:
@@ -279,8 +257,7 @@ class ProbeRun:
                 hold.wrench_sq += reading.wrench_sensor**2
                 hold.samples += 1
         pose = self.kinematics.tool_pose(state.q)
-        # As the QP's diagnostics count them: the tilt of the gripper axis (a turn about it is
-        # no tilt) and the shift of the tool origin, both from the start.
+        # As the QP's diagnostics count them: gripper-axis tilt and tool shift from the start.
         cos_tilt = float(pose.rotation[:, 2] @ self.R0[:, 2])
         tilt = math.acos(min(max(cos_tilt, -1.0), 1.0))
         shift = float(np.linalg.norm(pose.translation - self.p0))
@@ -301,8 +278,6 @@ class ProbeRun:
 
     def close(self) -> None:
         """Nothing outside this process (the loop's interface)."""
-
-    # -- what it measured ---------------------------------------------------------------------
 
     def measurements(self) -> list[dict[str, Any]]:
         """Per pose: the mean wrench (sensing frame), its standard error, the mean joints."""

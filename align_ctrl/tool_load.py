@@ -1,19 +1,12 @@
 """The tool load on a wrist F/T sensor, identified from static poses (docs/sensing.md).
 
-With nothing touching the tool, a wrist sensor held still in pose ``i`` reads the tool's
-weight and its own offsets. With ``u_i = R_base_sensor,iᵀ g`` gravity in sensor axes (known
-from the arm's kinematics), the tool's mass ``m`` and centre of mass ``c`` (sensor frame, m;
-the sensor origin at the flange), the bracelet holds the tool against its weight ``m u_i``::
+With gravity ``u_i = R_base_sensor,iᵀ g`` in sensor axes, mass ``m``, centre of mass ``c``
+(sensor frame, m) and offsets, a still, untouched wrist sensor reads::
 
-    F_i = −m u_i + f_0                         (N)
-    M_i = −c × (m u_i) + τ_0 = [u_i]× (m c) + τ_0    (N·m, about the sensor origin)
+    F_i = −m u_i + f_0,    M_i = [u_i]× (m c) + τ_0    (N, N·m about the sensor origin)
 
-Both are linear in ``x = (m, f_0, m c, τ_0)`` (10 unknowns): the standard tool-load
-identification, solved here by least squares with the force and the moment rows weighted by
-their own residual noise (a first unweighted fit estimates it). ``[u]×`` has rank 2, so the
-moments need gravity in at least two directions of the sensor frame, and the offsets a third
-pose; :func:`fit_tool_load` refuses poses that leave a parameter undetermined, and reports
-each parameter's standard error from the residuals.
+linear in ``x = (m, f_0, m c, τ_0)``: least squares with force and moment rows weighted by
+their own residual noise. ``[u]×`` has rank 2, so three gravity directions are needed.
 """
 
 from __future__ import annotations
@@ -26,12 +19,8 @@ from numpy.typing import ArrayLike, NDArray
 
 __all__ = ["ToolLoadError", "ToolLoadFit", "fit_tool_load"]
 
-# The design must resolve every parameter: the smallest singular value of the scaled design
-# over the largest, below this, is a degenerate set of poses.
-_MIN_CONDITION = 1e-3
-# Gravity directions closer than this (rad) count as the same pose for the count of distinct
-# orientations (three needed).
-_SAME_DIRECTION_RAD = math.radians(5.0)
+_MIN_CONDITION = 1e-3  # smallest / largest singular value of the scaled design, at least
+_SAME_DIRECTION_RAD = math.radians(5.0)  # gravity directions this close count as one pose
 
 
 class ToolLoadError(ValueError):
@@ -40,16 +29,8 @@ class ToolLoadError(ValueError):
 
 @dataclass(frozen=True)
 class ToolLoadFit:
-    """The identified tool load, sensor frame; standard errors from the residuals.
-
-    Attributes:
-        mass_kg, mass_std_kg: The tool's mass.
-        com_m, com_std_m: Its centre of mass, sensor frame, m (3,).
-        force_offset_N, torque_offset_Nm: The sensor's offsets f_0, τ_0 (3,) each.
-        force_residual_N, torque_residual_Nm: RMS residual per axis of the force and the moment
-            rows (the readings' noise, and any contact or model error).
-        poses: Number of poses used.
-    """
+    """The identified tool load, sensor frame, standard errors from the residuals; the
+    sensor's offsets f_0, τ_0 and the RMS residual per axis of the force and moment rows."""
 
     mass_kg: float
     mass_std_kg: float
@@ -69,17 +50,9 @@ def _cross_matrix(u: NDArray[np.float64]) -> NDArray[np.float64]:
 def fit_tool_load(
     R_base_sensor: ArrayLike, wrench_sensor: ArrayLike, gravity_base: ArrayLike
 ) -> ToolLoadFit:
-    """The tool load from ``N`` static poses without contact.
-
-    Args:
-        R_base_sensor: (N, 3, 3): the sensor's orientation in each pose (sensor axes → base).
-        wrench_sensor: (N, 6): the readings (fx, fy, fz, tx, ty, tz), N and N·m, sensor axes.
-        gravity_base: (3,): gravity in the base frame, m/s².
-
-    Raises:
-        ToolLoadError: shapes, non-finite values, fewer than 3 distinct gravity directions in
-            the sensor frame, or a design that leaves a parameter undetermined.
-    """
+    """The tool load from N static poses without contact: ``R_base_sensor`` (N, 3, 3),
+    ``wrench_sensor`` (N, 6; N, N·m, sensor axes), ``gravity_base`` (3,; m/s²). ToolLoadError
+    for bad shapes or values, or poses that leave a parameter undetermined."""
     u, W, g_norm = _gravity_in_sensor(R_base_sensor, wrench_sensor, gravity_base)
     n = len(u)
     A, scale = _design(u, g_norm)
@@ -104,7 +77,7 @@ def fit_tool_load(
             " check the sensor's mounting and that nothing touches the tool"
         )
     com = x[4:7] / mass
-    # Standard error of c = (m c)/m, first order: J = [−c/m, I/m] over (m, m c).
+    # c = (m c)/m to first order: J = [−c/m, I/m] over (m, m c).
     J = np.hstack([-com[:, None] / mass, np.eye(3) / mass])
     idx = [0, 4, 5, 6]
     com_cov = J @ cov[np.ix_(idx, idx)] @ J.T
@@ -150,8 +123,7 @@ def _gravity_in_sensor(
 
 
 def _design(u: NDArray[np.float64], g_norm: float) -> tuple[NDArray, NDArray]:
-    """The design of ``x = (m, f_0, m c, τ_0)`` in comparable units (mass × g is a force,
-    m c × g a moment), and those units; refused when it leaves a parameter undetermined."""
+    """The design of ``x`` in comparable units (× |g|), and the units; refused if degenerate."""
     n = len(u)
     A = np.zeros((6 * n, 10))
     for i in range(n):

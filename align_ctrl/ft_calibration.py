@@ -17,12 +17,13 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import ConfigDict, Field, ValidationError, create_model
 
 from align_ctrl.ft_least_squares import NOISE_FACTOR, axis_problems, solve_all
 from align_ctrl.ft_samples import (
     AXES,
     FORCE_AXES,
+    LOAD_KINDS,
     FTCalibrationError,
     FTSamples,
     check_limits,
@@ -51,6 +52,8 @@ _VECTOR_FIELDS = tuple(  # bias_force, gain_force, bias_torque, gain_torque, the
     for half in ("force", "torque")
     for kind in ("bias", "gain")
 )
+_ROW_FIELDS = ("rows_none", "rows_known", "rows_magnitude")
+_SCALAR_FIELDS = ("residual_rms_force", "residual_rms_torque", *_ROW_FIELDS)
 _TOML_HEADER = """\
 # F/T sensor calibration written by align-ctrl (docs/ft_calibration.md).
 # Per axis, sensor frame: raw = gain * true + bias, so true = (raw - bias) / gain.
@@ -130,7 +133,7 @@ class FTCalibration:
                     f"{slot}_std[{k}] = {std}: must be a finite standard error >= 0, or list "
                     f"{name} in not_identifiable"
                 )
-        for name in ("rows_none", "rows_known", "rows_magnitude"):
+        for name in _ROW_FIELDS:
             count = getattr(self, name)
             if isinstance(count, bool) or int(count) != count or count < 0:
                 raise FTCalibrationError(f"{name} = {count!r}: must be a whole number >= 0")
@@ -164,13 +167,6 @@ class FTCalibration:
             raise ValueError(f"wrench_raw must have shape (..., 6); got {raw.shape}")
         return (raw - self.bias) / self.gain
 
-    def predict_raw(self, wrench_true: ArrayLike) -> NDArray[np.float64]:
-        """What the sensor reads under ``wrench_true``: ``gain ⊙ true + bias``, (..., 6)."""
-        true = np.asarray(wrench_true, dtype=float)
-        if true.shape[-1:] != (6,):
-            raise ValueError(f"wrench_true must have shape (..., 6); got {true.shape}")
-        return self.gain * true + self.bias
-
     def torque_paper_form(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         """``(τ_0, g)`` of the paper's eq. 19, ``τ_CAL = τ_0 + diag(g) τ_raw`` (N·m, -)."""
         g = 1.0 / self.gain_torque
@@ -183,14 +179,8 @@ class FTCalibration:
         table: dict[str, Any] = {
             name: [float(v) for v in getattr(self, name)] for name in _VECTOR_FIELDS
         }
-        table |= {
-            "residual_rms_force": self.residual_rms_force,
-            "residual_rms_torque": self.residual_rms_torque,
-            "rows_none": self.rows_none,
-            "rows_known": self.rows_known,
-            "rows_magnitude": self.rows_magnitude,
-            "not_identifiable": list(self.not_identifiable),
-        }
+        table |= {name: getattr(self, name) for name in _SCALAR_FIELDS}
+        table["not_identifiable"] = list(self.not_identifiable)
         return _TOML_HEADER + tomli_w.dumps({"ft_calibration": table})
 
     @classmethod
@@ -222,25 +212,15 @@ class FTCalibration:
             ) from None
 
 
-class _CalibrationTable(BaseModel):
-    """Shape and types of the ``[ft_calibration]`` table; values are checked by the dataclass."""
-
-    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=True)
-
-    bias_force: tuple[float, float, float]
-    gain_force: tuple[float, float, float]
-    bias_torque: tuple[float, float, float]
-    gain_torque: tuple[float, float, float]
-    bias_force_std: tuple[float, float, float]
-    gain_force_std: tuple[float, float, float]
-    bias_torque_std: tuple[float, float, float]
-    gain_torque_std: tuple[float, float, float]
-    residual_rms_force: float
-    residual_rms_torque: float
-    rows_none: int = Field(ge=0)
-    rows_known: int = Field(ge=0)
-    rows_magnitude: int = Field(ge=0)
-    not_identifiable: tuple[str, ...]
+# Shape and types of the ``[ft_calibration]`` table; values are checked by the dataclass.
+_CalibrationTable = create_model(
+    "_CalibrationTable",
+    __config__=ConfigDict(extra="forbid", frozen=True, allow_inf_nan=True),
+    **{name: (tuple[float, float, float], ...) for name in _VECTOR_FIELDS},
+    **{name: (float, ...) for name in _SCALAR_FIELDS if name not in _ROW_FIELDS},
+    **{name: (int, Field(ge=0)) for name in _ROW_FIELDS},
+    not_identifiable=(tuple[str, ...], ...),
+)
 
 
 def load_ft_calibration(path: str | Path) -> FTCalibration:
@@ -283,19 +263,13 @@ def fit_ft_calibration(samples: FTSamples, *, noise_factor: float = NOISE_FACTOR
         r = np.concatenate(parts) if parts else np.empty(0)
         return float(np.sqrt(np.mean(r**2))) if r.size else math.nan
 
+    vectors = {}  # p and std in PARAMETER_NAMES order: bias force, torque, gain force, torque
+    for k, name in enumerate(("bias_force", "bias_torque", "gain_force", "gain_torque")):
+        vectors[name], vectors[f"{name}_std"] = p[3 * k : 3 * k + 3], std[3 * k : 3 * k + 3]
     return FTCalibration(
-        bias_force=p[0:3],
-        bias_torque=p[3:6],
-        gain_force=p[6:9],
-        gain_torque=p[9:12],
-        bias_force_std=std[0:3],
-        bias_torque_std=std[3:6],
-        gain_force_std=std[6:9],
-        gain_torque_std=std[9:12],
+        **vectors,
         residual_rms_force=rms(residuals["force"]),
         residual_rms_torque=rms(residuals["torque"]),
-        rows_none=int(samples.rows("none").sum()),
-        rows_known=int(samples.rows("known").sum()),
-        rows_magnitude=int(samples.rows("magnitude").sum()),
+        **{f"rows_{kind}": int(samples.rows(kind).sum()) for kind in LOAD_KINDS},
         not_identifiable=tuple(name for name in PARAMETER_NAMES if name in held),
     )

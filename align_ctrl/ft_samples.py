@@ -7,7 +7,7 @@ from __future__ import annotations
 import math
 from array import array as typed_array
 from collections.abc import Iterator, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from pathlib import Path
 
 import numpy as np
@@ -80,16 +80,12 @@ class FTSamples:
     t: NDArray[np.float64] | None = None
 
     def __post_init__(self) -> None:
-        raw, load, ref, norm, t = self._arrays()
+        values = raw, load, ref, norm, t = self._arrays()
         _check_cells(raw, self.load, np.array(load), ref, norm, t)
-        for array in (raw, ref, norm, t):
-            if array is not None:
-                array.flags.writeable = False
-        object.__setattr__(self, "wrench_raw", raw)
-        object.__setattr__(self, "load", load)
-        object.__setattr__(self, "wrench_ref", ref)
-        object.__setattr__(self, "f_ref_norm", norm)
-        object.__setattr__(self, "t", t)
+        for name, value in zip((f.name for f in fields(self)), values, strict=True):
+            if isinstance(value, np.ndarray):
+                value.flags.writeable = False
+            object.__setattr__(self, name, value)
 
     def _arrays(self) -> tuple:
         """The fields as float arrays of the right shapes (raw, load, ref, norm, t)."""
@@ -131,27 +127,16 @@ def _check_cells(raw, labels, kind, ref, norm, t) -> None:
     if not valid.all():
         i = int(np.argmin(valid))
         raise _cell(i + 1, "load", f"unknown label {labels[i]!r}; use none, known or magnitude")
-    first_bad(
-        known[:, None] & ~np.isfinite(ref),
-        REF_COLUMNS,
-        ref,
-        "needed for load = known, but empty or not finite",
-    )
-    first_bad(
-        ~known[:, None] & ~np.isnan(ref), REF_COLUMNS, ref, "must be empty unless load = known"
-    )
-    first_bad(
-        (magnitude & ~(np.isfinite(norm) & (norm > 0.0)))[:, None],
-        ("f_ref_norm",),
-        norm[:, None],
-        "needed for load = magnitude: a finite force magnitude > 0 N",
-    )
-    first_bad(
-        (~magnitude & ~np.isnan(norm))[:, None],
-        ("f_ref_norm",),
-        norm[:, None],
-        "must be empty unless load = magnitude",
-    )
+    known, magnitude, norms, N = known[:, None], magnitude[:, None], norm[:, None], ("f_ref_norm",)
+    need_ref, empty = "needed for load = known, but empty or not finite", "must be empty unless"
+    need_norm = "needed for load = magnitude: a finite force magnitude > 0 N"
+    for bad, columns, values, problem in (
+        (known & ~np.isfinite(ref), REF_COLUMNS, ref, need_ref),
+        (~known & ~np.isnan(ref), REF_COLUMNS, ref, f"{empty} load = known"),
+        (magnitude & ~(np.isfinite(norms) & (norms > 0.0)), N, norms, need_norm),
+        (~magnitude & ~np.isnan(norms), N, norms, f"{empty} load = magnitude"),
+    ):
+        first_bad(bad, columns, values, problem)
 
 
 def read_ft_csv(path: str | Path) -> FTSamples:
@@ -265,9 +250,5 @@ def check_limits(samples: FTSamples, limit: NDArray[np.float64], problem: str) -
     with np.errstate(invalid="ignore"):
         first_bad(np.abs(samples.wrench_raw) > limit, AXES, samples.wrench_raw, problem)
         first_bad(np.abs(samples.wrench_ref) > limit, REF_COLUMNS, samples.wrench_ref, problem)
-        first_bad(
-            (samples.f_ref_norm > float(np.max(limit[:3])))[:, None],
-            ("f_ref_norm",),
-            samples.f_ref_norm[:, None],
-            problem,
-        )
+        norm = samples.f_ref_norm[:, None]
+        first_bad(norm > float(np.max(limit[:3])), ("f_ref_norm",), norm, problem)

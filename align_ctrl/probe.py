@@ -79,11 +79,11 @@ class ProbePose:
         return f"{self.kind} {sign}{AXES[self.axis]}"
 
 
-def probe_poses() -> list[ProbePose]:
-    """± shifts along x, y, z, ± tilts about x, y, then rest; each pair is differenced, which
-    cancels the wrench at rest, the bias and, to first order, a drift."""
+def probe_poses(tilt_axes: tuple[int, ...] = (0, 1)) -> list[ProbePose]:
+    """± shifts along x, y, z, ± tilts about ``tilt_axes``, then rest; each pair is differenced,
+    which cancels the wrench at rest, the bias and, to first order, a drift."""
     poses = [ProbePose("shift", a, s) for a in range(3) for s in (1, -1)]
-    poses += [ProbePose("tilt", a, s) for a in range(2) for s in (1, -1)]
+    poses += [ProbePose("tilt", a, s) for a in tilt_axes for s in (1, -1)]
     return [*poses, ProbePose("rest", 0, 0)]
 
 
@@ -91,10 +91,7 @@ def preflight_poses(finger_line_sensing: NDArray) -> list[ProbePose]:
     """``run``'s pre-flight: ± shifts (the frame, a mirror, k) and ± a tilt about the one of x,
     y farther from the finger line (sensing frame; a tilt about it moves no spring), then rest."""
     d = np.asarray(finger_line_sensing, dtype=float)
-    axis = 0 if abs(d[0]) < abs(d[1]) else 1
-    poses = [ProbePose("shift", a, s) for a in range(3) for s in (1, -1)]
-    poses += [ProbePose("tilt", axis, s) for s in (1, -1)]
-    return [*poses, ProbePose("rest", 0, 0)]
+    return probe_poses((0 if abs(d[0]) < abs(d[1]) else 1,))
 
 
 def _target(

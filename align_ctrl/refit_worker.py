@@ -137,12 +137,8 @@ class _Codec:
         self.size = start
 
     def write(self, out: NDArray[np.float64], item: RefitProblem | RefitResult) -> None:
-        for name, start, stop, shape in self._slots:
-            value = getattr(item, name)
-            if shape is None:
-                out[start] = value
-            else:
-                out[start:stop] = value.ravel()
+        for name, start, stop, _ in self._slots:
+            out[start:stop] = np.ravel(getattr(item, name))
 
     def read(self, data: NDArray[np.float64]) -> RefitProblem | RefitResult:
         """The item in ``data`` (the dataclass copies the arrays, converts the scalars)."""

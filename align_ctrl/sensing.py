@@ -238,15 +238,10 @@ class JointTorqueSensor:
     def describe(self, status: int) -> str:
         return f"joint-torque sample status 0x{status:08x}"
 
-    def configure(self) -> None: ...
+    def configure(self) -> None:
+        """Nothing: the lifecycle is the arm's."""
 
-    def activate(self) -> None: ...
-
-    def deactivate(self) -> None: ...
-
-    def start(self) -> None: ...
-
-    def close(self) -> None: ...
+    activate = deactivate = start = close = configure
 
     def read(self) -> WrenchReading | None:
         state = self._arm.last_state

@@ -284,7 +284,6 @@ def test_apply_inverts_the_measurement_model_in_both_paper_forms(bias, gain, wre
     cal = calibration(bias, gain)
     raw = gain * true + bias  # the measurement model, written out
     np.testing.assert_allclose(cal.apply(raw), true, rtol=1e-12, atol=1e-11)
-    np.testing.assert_allclose(cal.apply(cal.predict_raw(true)), true, rtol=1e-12, atol=1e-11)
     # eq. 18: f = diag(c)⁻¹ (f_raw − f_0) with c = gain_force, f_0 = bias_force
     f_cal = (raw[:, :3] - cal.bias_force) / cal.gain_force
     np.testing.assert_allclose(f_cal, true[:, :3], rtol=1e-12, atol=1e-11)

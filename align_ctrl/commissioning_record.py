@@ -59,7 +59,11 @@ class CommissioningResult:
         if self.mirrored:
             problems.append(_mirror_message(self.source, self.convention))
         elif self.angle_rad > settings.frame_tolerance_rad and self.mount_key is not None:
-            problems.append(self._frame_message())
+            rpy = ", ".join(f"{v:.3f}" for v in self.mount_rpy_deg)
+            problems.append(
+                f"the sensor's frame is {math.degrees(self.angle_rad):.2f}° from the believed"
+                f" {self.mount_key}. Fix: {self.mount_key} = [{rpy}]"
+            )
         ratio = self.K_found_Nm_per_rad / self.K_believed_Nm_per_rad
         if abs(ratio - 1.0) > settings.stiffness_tolerance:
             problems.append(
@@ -72,9 +76,8 @@ class CommissioningResult:
 
     def notes(self, settings: ProbeSettings) -> list[str]:
         """What no key sets: the joint torques' wrench turned from the prediction (a diagnosis)."""
-        if self.mount_key is not None or self.mirrored:
-            return []
-        if self.angle_rad <= settings.frame_tolerance_rad:
+        within = self.angle_rad <= settings.frame_tolerance_rad
+        if self.mount_key is not None or self.mirrored or within:
             return []
         return [
             f"the joint torques' wrench is turned {math.degrees(self.angle_rad):.2f}° from the"
@@ -82,14 +85,6 @@ class CommissioningResult:
             " with the free phase), or the arm model or the torques' order or sign is wrong."
             " Check [sensing], [robot] and the arm driver's torque sign"
         ]
-
-    def _frame_message(self) -> str:
-        angle = math.degrees(self.angle_rad)
-        rpy = ", ".join(f"{v:.3f}" for v in self.mount_rpy_deg)
-        return (
-            f"the sensor's frame is {angle:.2f}° from the believed {self.mount_key}. Fix:"
-            f" {self.mount_key} = [{rpy}]"
-        )
 
     def section(self) -> dict[str, Any]:
         """The record's ``grasp`` section (units in the names)."""

@@ -92,8 +92,7 @@ def contact_from_wrist(
 
         f = −F_b − W,    m_tool = −M_b − c × W − p_tool × f
     """
-    F_b = R_ee_wrist @ wrench_wrist[:3]
-    M_b = R_ee_wrist @ wrench_wrist[3:]
+    F_b, M_b = R_ee_wrist @ wrench_wrist[:3], R_ee_wrist @ wrench_wrist[3:]
     weight = load.mass_kg * (R_base_ee.T @ np.asarray(load.gravity_base_m_s2, dtype=float))
     f = -F_b - weight
     m_tool = (
@@ -110,9 +109,8 @@ class ArmStateTap:
         self.last_state: JointState | None = None
 
     def read(self) -> JointState:
-        state = self._arm.read()
-        self.last_state = state
-        return state
+        self.last_state = self._arm.read()
+        return self.last_state
 
     def __getattr__(self, name: str) -> Any:
         return getattr(self._arm, name)

@@ -39,9 +39,7 @@ class LoopFit:
         m_std = settings.misalignment_prior_std * self.K0
         b_std = settings.bias_prior_std_Nm
         k_std = settings.torque_scale_rel_std * self.K0
-        self._prior_std = (m_std, m_std, k_std, b_std, b_std) + (
-            (b_std,) * 4 if self.turn_harmonic else ()
-        )
+        self._prior_std = (m_std, m_std, k_std) + (b_std,) * (self.n_parameters - 3)
         # Grid in θ over one period [0, π) for the model's Fourier coefficients (exact for
         # harmonics below M/2; M = 4H + 4 leaves a margin against aliasing).
         m = 4 * self.H + 4
@@ -249,10 +247,9 @@ class FitState:
         self.noise = result.noise_Nm
         self.k_std = math.sqrt(max(float(self.P[2, 2]), 0.0))
         self.solves += 1
-        if self.ready or not self.is_ready(turns):
-            return False
-        self.ready = True
-        return True
+        became_ready = not self.ready and self.is_ready(turns)
+        self.ready = self.ready or became_ready
+        return became_ready
 
     def _set_coeffs(self, coeffs: NDArray[np.float64]) -> None:
         self.coeffs = coeffs  # and as lists, for the per-sample float arithmetic

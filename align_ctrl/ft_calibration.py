@@ -1,37 +1,10 @@
 """Bias and gain of the F/T sensor (paper Appendix B, eqs. 18-20), identified from data.
 
-Measurement model
------------------
-Every axis of the sensor, forces and torques alike, is an affine map of the true load, in the
-sensor frame {S}::
-
-    raw_j = gain_j · true_j + bias_j          j ∈ (fx, fy, fz, tx, ty, tz)
-    true  = diag(gain)⁻¹ (raw − bias)         (what :meth:`FTCalibration.apply` computes)
-
-Forces in N, torques in N·m, gains dimensionless (1 = the factory calibration is right).
-
-One model for both halves of the wrench. The paper writes forces as eq. 18,
-``f_CAL = diag⁻¹(c) (f_i − f_0)``, which is this model with ``c = gain_force`` and
-``f_0 = bias_force``; and torques as eq. 19, ``τ_CAL = τ_0 + diag(g) τ_i``, the same per-axis
-affine map parametrised from the other side: ``g = 1 / gain_torque`` and
-``τ_0 = −bias_torque / gain_torque`` (:meth:`FTCalibration.torque_paper_form`).
-
-The paper's identification equation is wrong as printed: it sets
-``Σ_j ((f_ij − f_0j)/c_j)²`` (N²) equal to ``‖f_i‖`` (N) — a squared left side against an
-unsquared right side — and puts the *measured* force on the right, whose norm carries the very
-bias and gain errors being identified, so nothing on the right is a reference. The constraint
-a load of known magnitude gives is ``Σ_j ((f_ij − f_0j)/c_j)² = ‖f_true,i‖²``: the raw readings
-lie on an axis-aligned ellipsoid centred on the bias, with semi-axes ``gain · ‖f_true,i‖``.
-
-Data (:class:`FTSamples`, read from CSV by :func:`read_ft_csv`), one label per row:
-
-* ``none`` — static, no load: ``raw = bias`` (+ noise) on all six axes;
-* ``known`` — a known reference wrench ``wrench_ref``: ``raw = gain ⊙ wrench_ref + bias``;
-* ``magnitude`` — only the force magnitude ``f_ref_norm`` (N) is known, e.g. a known mass hung
-  at an unknown orientation: the ellipsoid constraint above, force axes only.
-
-The fit is :mod:`align_ctrl.ft_least_squares`'s (method and identifiability); the data are
-:mod:`align_ctrl.ft_samples`'s.
+Per axis, sensor frame {S}: ``raw_j = gain_j · true_j + bias_j`` (N, N·m; gains dimensionless),
+one model for eqs. 18 and 19 (docs/ft_calibration.md, "Model"). A load of known magnitude puts
+the raw forces on an ellipsoid, ``Σ_j ((f_ij − f_0j)/c_j)² = ‖f_true,i‖²`` (the paper's equation
+as printed is wrong: "What is wrong in the paper's identification equation"). The rows' data
+are :mod:`align_ctrl.ft_samples`'s, the fit :mod:`align_ctrl.ft_least_squares`'s.
 """
 
 from __future__ import annotations
@@ -44,12 +17,13 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import ConfigDict, Field, ValidationError, create_model
 
 from align_ctrl.ft_least_squares import NOISE_FACTOR, axis_problems, solve_all
 from align_ctrl.ft_samples import (
     AXES,
     FORCE_AXES,
+    LOAD_KINDS,
     FTCalibrationError,
     FTSamples,
     check_limits,
@@ -78,6 +52,8 @@ _VECTOR_FIELDS = tuple(  # bias_force, gain_force, bias_torque, gain_torque, the
     for half in ("force", "torque")
     for kind in ("bias", "gain")
 )
+_ROW_FIELDS = ("rows_none", "rows_known", "rows_magnitude")
+_SCALAR_FIELDS = ("residual_rms_force", "residual_rms_torque", *_ROW_FIELDS)
 _TOML_HEADER = """\
 # F/T sensor calibration written by align-ctrl (docs/ft_calibration.md).
 # Per axis, sensor frame: raw = gain * true + bias, so true = (raw - bias) / gain.
@@ -97,16 +73,9 @@ def _parameter_slot(name: str) -> tuple[str, int]:
 
 @dataclass(frozen=True)
 class FTCalibration:
-    """Per-axis bias and gain of the F/T sensor, sensor frame: ``raw = gain ⊙ true + bias``.
-
-    ``bias_force`` (3,) N, ``gain_force`` (3,) -, ``bias_torque`` (3,) N·m, ``gain_torque`` (3,)
-    -, each with a standard error ``*_std`` in the same unit: NaN for the parameters named in
-    ``not_identifiable`` (e.g. ``"gain_fx"``), which the data did not determine (their values
-    are nominal, bias 0 and gain 1, moved at most along what the data did determine).
-    ``residual_rms_force`` (N) and ``residual_rms_torque`` (N·m) summarise the fit (NaN when no
-    row constrained that half); ``rows_none``, ``rows_known``, ``rows_magnitude`` count the rows
-    used. Validated on construction; errors name the field.
-    """
+    """Per-axis bias (N, N·m) and gain of the F/T sensor, ``raw = gain ⊙ true + bias``, with
+    standard errors (NaN for the parameters in ``not_identifiable``), the residual rms per half
+    (NaN without rows) and the rows used. Validated on construction; errors name the field."""
 
     bias_force: NDArray[np.float64]
     gain_force: NDArray[np.float64]
@@ -164,7 +133,7 @@ class FTCalibration:
                     f"{slot}_std[{k}] = {std}: must be a finite standard error >= 0, or list "
                     f"{name} in not_identifiable"
                 )
-        for name in ("rows_none", "rows_known", "rows_magnitude"):
+        for name in _ROW_FIELDS:
             count = getattr(self, name)
             if isinstance(count, bool) or int(count) != count or count < 0:
                 raise FTCalibrationError(f"{name} = {count!r}: must be a whole number >= 0")
@@ -192,20 +161,11 @@ class FTCalibration:
         return np.concatenate([self.gain_force, self.gain_torque])
 
     def apply(self, wrench_raw: ArrayLike) -> NDArray[np.float64]:
-        """Calibrated wrench ``(raw − bias) / gain``: (..., 6) → (..., 6), N and N·m, {S}.
-
-        NaN readings stay NaN (no check, so it can run in the control loop)."""
+        """Calibrated wrench ``(raw − bias) / gain``, (..., 6), {S}; NaN stays NaN (no check)."""
         raw = np.asarray(wrench_raw, dtype=float)
         if raw.shape[-1:] != (6,):
             raise ValueError(f"wrench_raw must have shape (..., 6); got {raw.shape}")
         return (raw - self.bias) / self.gain
-
-    def predict_raw(self, wrench_true: ArrayLike) -> NDArray[np.float64]:
-        """What the sensor reads under ``wrench_true``: ``gain ⊙ true + bias``, (..., 6)."""
-        true = np.asarray(wrench_true, dtype=float)
-        if true.shape[-1:] != (6,):
-            raise ValueError(f"wrench_true must have shape (..., 6); got {true.shape}")
-        return self.gain * true + self.bias
 
     def torque_paper_form(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         """``(τ_0, g)`` of the paper's eq. 19, ``τ_CAL = τ_0 + diag(g) τ_raw`` (N·m, -)."""
@@ -219,20 +179,13 @@ class FTCalibration:
         table: dict[str, Any] = {
             name: [float(v) for v in getattr(self, name)] for name in _VECTOR_FIELDS
         }
-        table |= {
-            "residual_rms_force": self.residual_rms_force,
-            "residual_rms_torque": self.residual_rms_torque,
-            "rows_none": self.rows_none,
-            "rows_known": self.rows_known,
-            "rows_magnitude": self.rows_magnitude,
-            "not_identifiable": list(self.not_identifiable),
-        }
+        table |= {name: getattr(self, name) for name in _SCALAR_FIELDS}
+        table["not_identifiable"] = list(self.not_identifiable)
         return _TOML_HEADER + tomli_w.dumps({"ft_calibration": table})
 
     @classmethod
     def from_toml(cls, text: str, source: str = "<string>") -> FTCalibration:
-        """Parse and validate TOML text holding an ``[ft_calibration]`` table (other tables are
-        ignored, so one file can carry several calibrations)."""
+        """Parse and validate TOML text's ``[ft_calibration]`` table (other tables are ignored)."""
         try:
             data = tomllib.loads(text)
         except tomllib.TOMLDecodeError as error:
@@ -259,25 +212,15 @@ class FTCalibration:
             ) from None
 
 
-class _CalibrationTable(BaseModel):
-    """Shape and types of the ``[ft_calibration]`` table; values are checked by the dataclass."""
-
-    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=True)
-
-    bias_force: tuple[float, float, float]
-    gain_force: tuple[float, float, float]
-    bias_torque: tuple[float, float, float]
-    gain_torque: tuple[float, float, float]
-    bias_force_std: tuple[float, float, float]
-    gain_force_std: tuple[float, float, float]
-    bias_torque_std: tuple[float, float, float]
-    gain_torque_std: tuple[float, float, float]
-    residual_rms_force: float
-    residual_rms_torque: float
-    rows_none: int = Field(ge=0)
-    rows_known: int = Field(ge=0)
-    rows_magnitude: int = Field(ge=0)
-    not_identifiable: tuple[str, ...]
+# Shape and types of the ``[ft_calibration]`` table; values are checked by the dataclass.
+_CalibrationTable = create_model(
+    "_CalibrationTable",
+    __config__=ConfigDict(extra="forbid", frozen=True, allow_inf_nan=True),
+    **{name: (tuple[float, float, float], ...) for name in _VECTOR_FIELDS},
+    **{name: (float, ...) for name in _SCALAR_FIELDS if name not in _ROW_FIELDS},
+    **{name: (int, Field(ge=0)) for name in _ROW_FIELDS},
+    not_identifiable=(tuple[str, ...], ...),
+)
 
 
 def load_ft_calibration(path: str | Path) -> FTCalibration:
@@ -295,12 +238,8 @@ def load_ft_calibration(path: str | Path) -> FTCalibration:
 
 
 def fit_ft_calibration(samples: FTSamples, *, noise_factor: float = NOISE_FACTOR) -> FTCalibration:
-    """Identify per-axis bias and gain from ``samples`` (:mod:`align_ctrl.ft_least_squares`).
-
-    ``noise_factor`` sets the identifiability test (a parameter direction must change the
-    residuals by more than this many noise levels per row). Raises
-    :class:`FTCalibrationError` when there are too few rows for a standard error.
-    """
+    """Identify per-axis bias and gain from ``samples``; ``noise_factor``: the identifiability
+    test's threshold in noise levels per row (:mod:`align_ctrl.ft_least_squares`)."""
     if not (math.isfinite(noise_factor) and noise_factor >= 0.0):
         raise FTCalibrationError(f"noise_factor = {noise_factor}: must be finite and >= 0")
     check_limits(  # so that no square overflows: LAPACK may never return from one
@@ -324,19 +263,13 @@ def fit_ft_calibration(samples: FTSamples, *, noise_factor: float = NOISE_FACTOR
         r = np.concatenate(parts) if parts else np.empty(0)
         return float(np.sqrt(np.mean(r**2))) if r.size else math.nan
 
+    vectors = {}  # p and std in PARAMETER_NAMES order: bias force, torque, gain force, torque
+    for k, name in enumerate(("bias_force", "bias_torque", "gain_force", "gain_torque")):
+        vectors[name], vectors[f"{name}_std"] = p[3 * k : 3 * k + 3], std[3 * k : 3 * k + 3]
     return FTCalibration(
-        bias_force=p[0:3],
-        bias_torque=p[3:6],
-        gain_force=p[6:9],
-        gain_torque=p[9:12],
-        bias_force_std=std[0:3],
-        bias_torque_std=std[3:6],
-        gain_force_std=std[6:9],
-        gain_torque_std=std[9:12],
+        **vectors,
         residual_rms_force=rms(residuals["force"]),
         residual_rms_torque=rms(residuals["torque"]),
-        rows_none=int(samples.rows("none").sum()),
-        rows_known=int(samples.rows("known").sum()),
-        rows_magnitude=int(samples.rows("magnitude").sum()),
+        **{f"rows_{kind}": int(samples.rows(kind).sum()) for kind in LOAD_KINDS},
         not_identifiable=tuple(name for name in PARAMETER_NAMES if name in held),
     )

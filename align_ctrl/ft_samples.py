@@ -1,16 +1,13 @@
-"""The data of an F/T calibration: raw readings and what is known about the load, per row.
-
-:class:`FTSamples` holds them, validated; :func:`read_ft_csv` reads them from a recording and
-:func:`check_physical` refuses readings no sensor of the configured range can give. The model
-and the fit are :mod:`align_ctrl.ft_calibration`'s.
-"""
+"""The data of an F/T calibration (:class:`FTSamples`): raw readings and what is known about
+the load, per row, read from a recording (:func:`read_ft_csv`) and refused where no sensor of
+the configured range can give them (:func:`check_physical`)."""
 
 from __future__ import annotations
 
 import math
 from array import array as typed_array
 from collections.abc import Iterator, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from pathlib import Path
 
 import numpy as np
@@ -71,17 +68,10 @@ def first_bad(
 
 @dataclass(frozen=True)
 class FTSamples:
-    """Raw F/T readings with what is known about the load, one row per sample.
-
-    ``wrench_raw`` (n, 6): raw readings ``fx, fy, fz`` (N), ``tx, ty, tz`` (N·m), sensor frame.
-    ``load`` (n,): ``"none"``, ``"known"`` or ``"magnitude"`` per row.
-    ``wrench_ref`` (n, 6): the true wrench (N, N·m, sensor frame) on ``known`` rows, NaN
-    elsewhere; may be omitted when there are no ``known`` rows.
-    ``f_ref_norm`` (n,): the true force magnitude (N) on ``magnitude`` rows, NaN elsewhere.
-    ``t`` (n,): optional sample times (s); kept for the record, not used by the fit.
-
-    Validated on construction; errors name the 1-based row and the column.
-    """
+    """Raw readings ``wrench_raw`` (n, 6; N, N·m, sensor frame) with a ``load`` label per row
+    (none, known, magnitude), the true wrench on ``known`` rows and the true force magnitude
+    (N) on ``magnitude`` rows (NaN elsewhere), and optional times (s, not used by the fit).
+    Validated on construction; errors name the 1-based row and the column."""
 
     wrench_raw: NDArray[np.float64]
     load: tuple[str, ...]
@@ -90,16 +80,12 @@ class FTSamples:
     t: NDArray[np.float64] | None = None
 
     def __post_init__(self) -> None:
-        raw, load, ref, norm, t = self._arrays()
+        values = raw, load, ref, norm, t = self._arrays()
         _check_cells(raw, self.load, np.array(load), ref, norm, t)
-        for array in (raw, ref, norm, t):
-            if array is not None:
-                array.flags.writeable = False
-        object.__setattr__(self, "wrench_raw", raw)
-        object.__setattr__(self, "load", load)
-        object.__setattr__(self, "wrench_ref", ref)
-        object.__setattr__(self, "f_ref_norm", norm)
-        object.__setattr__(self, "t", t)
+        for name, value in zip((f.name for f in fields(self)), values, strict=True):
+            if isinstance(value, np.ndarray):
+                value.flags.writeable = False
+            object.__setattr__(self, name, value)
 
     def _arrays(self) -> tuple:
         """The fields as float arrays of the right shapes (raw, load, ref, norm, t)."""
@@ -132,8 +118,7 @@ class FTSamples:
 
 
 def _check_cells(raw, labels, kind, ref, norm, t) -> None:
-    """Every cell as its row's label needs it: finite readings, a known label, the references
-    the label needs and no others (``labels`` as given, ``kind`` normalised)."""
+    """Finite readings, a known label, and the references each row's label needs and no others."""
     known, magnitude = kind == "known", kind == "magnitude"
     first_bad(~np.isfinite(raw), AXES, raw, "raw reading is empty or not finite")
     if t is not None:
@@ -142,34 +127,21 @@ def _check_cells(raw, labels, kind, ref, norm, t) -> None:
     if not valid.all():
         i = int(np.argmin(valid))
         raise _cell(i + 1, "load", f"unknown label {labels[i]!r}; use none, known or magnitude")
-    first_bad(
-        known[:, None] & ~np.isfinite(ref),
-        REF_COLUMNS,
-        ref,
-        "needed for load = known, but empty or not finite",
-    )
-    first_bad(
-        ~known[:, None] & ~np.isnan(ref), REF_COLUMNS, ref, "must be empty unless load = known"
-    )
-    first_bad(
-        (magnitude & ~(np.isfinite(norm) & (norm > 0.0)))[:, None],
-        ("f_ref_norm",),
-        norm[:, None],
-        "needed for load = magnitude: a finite force magnitude > 0 N",
-    )
-    first_bad(
-        (~magnitude & ~np.isnan(norm))[:, None],
-        ("f_ref_norm",),
-        norm[:, None],
-        "must be empty unless load = magnitude",
-    )
+    known, magnitude, norms, N = known[:, None], magnitude[:, None], norm[:, None], ("f_ref_norm",)
+    need_ref, empty = "needed for load = known, but empty or not finite", "must be empty unless"
+    need_norm = "needed for load = magnitude: a finite force magnitude > 0 N"
+    for bad, columns, values, problem in (
+        (known & ~np.isfinite(ref), REF_COLUMNS, ref, need_ref),
+        (~known & ~np.isnan(ref), REF_COLUMNS, ref, f"{empty} load = known"),
+        (magnitude & ~(np.isfinite(norms) & (norms > 0.0)), N, norms, need_norm),
+        (~magnitude & ~np.isnan(norms), N, norms, f"{empty} load = magnitude"),
+    ):
+        first_bad(bad, columns, values, problem)
 
 
 def read_ft_csv(path: str | Path) -> FTSamples:
-    """Read :class:`FTSamples` from a CSV with a header row: ``fx … tz`` and ``load`` required,
-    ``t`` optional, ``fx_ref … tz_ref`` for ``known`` rows and ``f_ref_norm`` for ``magnitude``
-    rows (cells that do not apply stay empty). Errors name the file, the 1-based data row and
-    the column; a file over :data:`MAX_FILE_BYTES` is refused before reading."""
+    """Read :class:`FTSamples` from a CSV of :data:`CSV_COLUMNS` (``fx … tz`` and ``load``
+    required; cells that do not apply stay empty; docs/ft_calibration.md, "CSV input")."""
     path = Path(path)
     with FT_FILE.reader(path) as reader:
         header = _read_header(path, reader)
@@ -202,8 +174,7 @@ def _read_header(path: Path, reader: Iterator[list[str]]) -> list[str]:
 def _read_columns(
     path: Path, reader: Iterator[list[str]], header: list[str]
 ) -> tuple[dict[str, NDArray[np.float64]], list[str]]:
-    """The numeric columns (NaN for an empty cell) and the load labels, parsed as they are read
-    (8 bytes per number in memory)."""
+    """The numeric columns (NaN for an empty cell) and the load labels, parsed as read."""
     index = {name: k for k, name in enumerate(header)}
     columns = {name: typed_array("d") for name in header if name != "load"}
     load: list[str] = []
@@ -259,14 +230,8 @@ def _samples(path: Path, values: dict[str, NDArray[np.float64]], load: list[str]
 def check_physical(
     samples: FTSamples, sensor_range: ArrayLike, factor: float = OVERLOAD_FACTOR
 ) -> None:
-    """Refuse readings no sensor of ``sensor_range`` can give (before fitting).
-
-    ``sensor_range`` (6,): the calibrated range per axis ``fx … tz`` (N, N·m; the
-    configuration's ``[world.sensor] range``). A raw reading or a reference wrench beyond
-    ``factor`` times the range of its axis, or an ``f_ref_norm`` beyond ``factor`` times the
-    largest force range, is not physical (the transducer breaks first: a unit error, a
-    corrupt file). Errors name the 1-based row and the column.
-    """
+    """Refuse readings beyond ``factor`` × ``sensor_range`` (6,; N, N·m, ``[world.sensor]
+    range``) of their axis: the transducer breaks first (a unit error, a corrupt file)."""
     span = np.asarray(sensor_range, dtype=float)
     if span.shape != (6,) or not np.all(np.isfinite(span) & (span > 0)):
         raise FTCalibrationError(f"sensor range {sensor_range!r}: needs 6 finite values > 0")
@@ -281,14 +246,9 @@ def check_physical(
 
 
 def check_limits(samples: FTSamples, limit: NDArray[np.float64], problem: str) -> None:
-    """Raise for the first raw / reference cell beyond ``limit`` (6,), or an ``f_ref_norm``
-    beyond the largest force limit, naming its row and column."""
+    """Raise for the first raw / reference cell beyond ``limit`` (6,), naming row and column."""
     with np.errstate(invalid="ignore"):
         first_bad(np.abs(samples.wrench_raw) > limit, AXES, samples.wrench_raw, problem)
         first_bad(np.abs(samples.wrench_ref) > limit, REF_COLUMNS, samples.wrench_ref, problem)
-        first_bad(
-            (samples.f_ref_norm > float(np.max(limit[:3])))[:, None],
-            ("f_ref_norm",),
-            samples.f_ref_norm[:, None],
-            problem,
-        )
+        norm = samples.f_ref_norm[:, None]
+        first_bad(norm > float(np.max(limit[:3])), ("f_ref_norm",), norm, problem)

@@ -25,8 +25,6 @@ from align_ctrl.probe import CommissioningError, ProbePose, ProbeRun
 from align_ctrl.sensing import JointGravity, ToolLoad
 from align_ctrl.tool_load import ToolLoadError, fit_tool_load
 
-__all__ = ["identify", "identify_free", "predicted_change"]
-
 
 def predicted_change(
     kind: str, delta: NDArray, contact: ValveContact, d_base: NDArray, z_base: NDArray

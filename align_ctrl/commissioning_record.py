@@ -18,16 +18,6 @@ from align_ctrl.constants import SENSOR_REPORTS
 from align_ctrl.model import ValveContact
 from align_ctrl.probe import CommissioningError, ProbeSettings
 
-__all__ = [
-    "RECORD_SCHEMA",
-    "CommissioningResult",
-    "FreeResult",
-    "build_record",
-    "check_against_record",
-    "load_record",
-    "preflight_problems",
-]
-
 RECORD_SCHEMA = "align-ctrl/commissioning/2"
 # The configuration key of each sensor's mounting (the joint torques have none).
 MOUNT_KEYS = {"valve": "hardware.sensor_rpy_deg", "wrist": "sensing.wrist_sensor_rpy_deg"}

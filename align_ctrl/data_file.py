@@ -10,8 +10,6 @@ from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
-__all__ = ["DataFile"]
-
 
 @dataclass(frozen=True)
 class DataFile:

@@ -19,8 +19,6 @@ from align_ctrl.estimator_statistics import SufficientStatistics
 from align_ctrl.model import ValveContact
 from align_ctrl.refit_worker import RefitProblem, RefitResult
 
-__all__ = ["FitState", "LoopFit"]
-
 
 class LoopFit:
     """The refit's math, from constants fixed at construction only (the worker forks a copy)."""

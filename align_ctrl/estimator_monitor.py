@@ -8,8 +8,6 @@ import math
 from align_ctrl.estimator_settings import EstimatorSettings
 from align_ctrl.estimator_statistics import TiltTracker
 
-__all__ = ["ResidualMonitor"]
-
 
 class ResidualMonitor:
     """The moving window of residuals, the loop's peak hold, and the alarm's limit."""

@@ -13,8 +13,6 @@ import math
 import numpy as np
 from numpy.typing import NDArray
 
-__all__ = ["SufficientStatistics", "TiltTracker", "regressors"]
-
 
 def regressors(theta: float, dn1: float, dn2: float, harmonics: int, turn: bool) -> list[float]:
     """Basis at θ: h = (1, cos 2hθ, sin 2hθ; h = 1..H), then h × Δn1, h × Δn2, and with the

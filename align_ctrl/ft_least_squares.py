@@ -25,8 +25,6 @@ from numpy.typing import NDArray
 
 from align_ctrl.ft_samples import AXES, FORCE_AXES, FTCalibrationError, FTSamples
 
-__all__ = ["MAX_FIT_SECONDS", "NOISE_FACTOR", "Problem", "Solution", "axis_problems", "solve_all"]
-
 NOISE_FACTOR = 3.0  # identifiability threshold, in residual rms per row (see module docstring)
 MAX_FIT_SECONDS = 60.0  # every fit ends by then (docs/ft_calibration.md, "What is refused")
 _PRIOR_DEVIATION = 0.1  # plausible |deviation| from nominal, scaled units (10 % load, gain 0.1)

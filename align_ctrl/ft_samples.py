@@ -15,17 +15,6 @@ from numpy.typing import ArrayLike, NDArray
 
 from align_ctrl.data_file import DataFile
 
-__all__ = [
-    "AXES",
-    "CSV_COLUMNS",
-    "LOAD_KINDS",
-    "FTCalibrationError",
-    "FTSamples",
-    "check_limits",
-    "check_physical",
-    "read_ft_csv",
-]
-
 FORCE_AXES = ("fx", "fy", "fz")
 TORQUE_AXES = ("tx", "ty", "tz")
 AXES = FORCE_AXES + TORQUE_AXES

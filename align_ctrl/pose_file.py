@@ -16,15 +16,6 @@ from numpy.typing import NDArray
 from align_ctrl.data_file import DataFile
 from align_ctrl.kinematics import N_JOINTS
 
-__all__ = [
-    "MAX_POSE_FILE_BYTES",
-    "POSE_CSV_COLUMNS",
-    "PoseData",
-    "PoseFileError",
-    "read_pose_csv",
-    "write_pose_csv",
-]
-
 POSE_CSV_COLUMNS = (*(f"q{i}" for i in range(1, N_JOINTS + 1)), "px", "py", "pz")
 POSE_CSV_COLUMNS += ("qx", "qy", "qz", "qw")
 MAX_POSE_FILE_BYTES = 64 * 2**20  # ~250,000 poses; a calibration records tens to hundreds

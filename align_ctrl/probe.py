@@ -18,20 +18,6 @@ from align_ctrl.pipeline import TickHealth
 from align_ctrl.signals import JointCommand, JointState, WrenchReading
 from align_ctrl.smoothing import RuckigSmoother
 
-__all__ = [
-    "CommissioningError",
-    "ProbePose",
-    "ProbeRun",
-    "ProbeSettings",
-    "ProbeTick",
-    "free_poses",
-    "free_targets",
-    "grasp_targets",
-    "preflight_poses",
-    "probe_poses",
-    "solve_ik",
-]
-
 AXES = ("x", "y", "z")
 
 

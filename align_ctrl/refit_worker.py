@@ -26,15 +26,6 @@ from typing import TypeVar
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-__all__ = [
-    "FitFunction",
-    "RefitProblem",
-    "RefitResult",
-    "RefitScheduler",
-    "refit_worker_available",
-    "run_to_end",
-]
-
 
 def _convert(item: object, **conversions: Callable) -> None:
     """Replace the named fields of a frozen dataclass by their conversions."""

@@ -26,19 +26,6 @@ from align_ctrl.gen3 import GEN3_INERTIALS
 from align_ctrl.kinematics import Gen3Kinematics
 from align_ctrl.signals import JointState, WrenchReading
 
-__all__ = [
-    "SENSOR_REPORTS",
-    "ArmStateTap",
-    "JointGravity",
-    "JointTorqueSensor",
-    "SignedSensor",
-    "ToolLoad",
-    "WristContactSensor",
-    "contact_from_joint_torques",
-    "contact_from_wrist",
-    "reading_sign",
-]
-
 
 def reading_sign(reports: str, tool_side_toward_load: bool) -> float:
     """``s`` in ``wrench the controller uses = s · wrench the sensor reports`` for a sensor

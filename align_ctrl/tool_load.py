@@ -17,8 +17,6 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-__all__ = ["ToolLoadError", "ToolLoadFit", "fit_tool_load"]
-
 _MIN_CONDITION = 1e-3  # smallest / largest singular value of the scaled design, at least
 _SAME_DIRECTION_RAD = math.radians(5.0)  # gravity directions this close count as one pose
 

@@ -1,66 +1,23 @@
-"""ATI Net F/T (and Ethernet Axia) driver over UDP Raw Data Transfer (RDT).
+"""ATI Net F/T (and Ethernet Axia) driver over UDP Raw Data Transfer (RDT); docs/hardware.md.
 
-Start-up (blocking, outside the control loop; ``start()`` does both steps):
+``configure()`` reads the counts per unit from the sensor (TCP READCALINFO, HTTP
+``/netftapi2.xml``) or takes them by hand; ``activate()`` sends the start request (0x0002, or
+0x0003 buffered) on a fresh socket and re-sends it ``start_retries`` times until data arrives.
+Every (re)start uses a new socket: the device streams to whoever sent the latest command, so
+records of an old stream go to a closed port. :meth:`NetFTUDP.read` never blocks: it drains
+the socket, accounts for each record's rdt_sequence and returns the newest record in N and N·m
+(sensor frame), stamped with ``clock()`` when its datagram was taken.
 
-1. ``configure()``: counts per unit are read from the sensor, never assumed: TCP READCALINFO
-   (``tcp_port``, 49151 by default), HTTP ``GET /netftapi2.xml`` (``http_port``), or given by hand
-   (``calibration_source="manual"``).
-2. ``activate()``: a fresh UDP socket sends the start request (0x0002 real-time, or 0x0003
-   buffered, sample count 0 = until the next command) and waits for the first datagram; the
-   request is re-sent ``start_retries`` times, ``start_retry_interval_s`` apart, because UDP
-   may lose it. ``deactivate()`` sends stop; ``cleanup()`` / ``close()`` release the socket.
+The socket is connected to the sensor's (host, rdt_port), so the kernel drops other senders;
+a record from the sensor's address may run ahead of the newest only by what the sensor can have
+produced since (``max_rate_hz``, ``sequence_slack``). RDT has no authentication: a forger on
+the sensor's address with a plausible sequence cannot be told apart (docs/hardware.md, "What
+the Net F/T protocol cannot protect against").
 
-In the loop, :meth:`NetFTUDP.read` never blocks: it drains every pending datagram, splits each
-into 36-byte records (buffered mode packs several), accounts for the rdt_sequence of each
-(lost, duplicate, reordered, malformed) and returns the newest record not returned before, in
-SI units (N, N·m) in the sensor frame, stamped with ``clock()`` when its datagram was taken
-from the socket (for a buffered datagram all its records share that time).
-
-Status words are never hidden: a sample whose status is serious (anything but 0 and exactly
-0x80010000) is still returned, with ``valid=False`` (and ``saturated=True`` when bit 17 is
-set; on an Ethernet Axia, ``device="axia"``, bit 30 or 27) so that the loop and the safety
-supervisor decide; with ``deliver_invalid=False`` (the default) its wrench is NaN so that it
-cannot be used by accident, with ``deliver_invalid=True`` it carries the converted counts
-unchanged (never clipped), e.g. for logging.
-
-Timeouts are counted **once per silence episode**: when no new record has arrived for longer
-than ``receive_timeout_s``, ``stats.timeouts`` goes up by one and stays until data flows again
-(:attr:`NetFTUDP.silent` tells whether an episode is ongoing). That counts dropouts rather
-than control ticks.
-
-Every (re)start — ``activate()``, :meth:`bias`, :meth:`reset_latch` — uses a new UDP socket.
-The device streams to the address and port that sent the latest command, so records of the
-previous stream still in flight go to the old, closed port and cannot be mistaken for the
-new stream, whose rdt_sequence starts again at 1.
-
-Who may talk to the driver: the UDP socket is bound to the local interface that reaches the
-sensor (``bind_address``, or the kernel's route to ``host`` when unset) and connected to the
-sensor's (host, rdt_port), so the kernel drops every datagram from another address or port
-(a forger's on another port never reaches the driver; they show in the kernel's UDP
-"NoPorts" counter, not here). A record that does come from the sensor's address and port is
-still checked: its rdt_sequence may run ahead of the newest only by what the sensor can have
-produced since (``max_rate_hz`` × the time elapsed, plus ``sequence_slack`` records), so a
-forged or corrupt jump-ahead record is dropped and counted (``stats.implausible``) and the
-genuine records after it are still taken; the driver follows a new numbering only after
-``resync_records`` consecutive records that continue each other. The protocol has no
-authentication: a forger who can send from the sensor's address and port with a plausible
-sequence number cannot be told from the sensor (docs/hardware.md, "What the Net F/T protocol
-cannot protect against").
-
-Start-up waits are bounded (the options have upper bounds: each timeout <= 30 s, at most 100
-start retries, the whole start <= 60 s) and Ctrl-C during them ends the start with
-:class:`StartInterrupted` (a :class:`DriverError` and a :class:`KeyboardInterrupt`).
-
-Protocol details that the reference marks inferred or unverified, and that are therefore
-options or stated here: the device is assumed to send its records from its RDT port (the
-socket is connected to it); that a bias or latch-reset command ends the stream (inferred
-from "a new command supersedes every earlier one") is handled by always restarting the stream
-afterwards, which is harmless if it did not end; the plausibility limits for rdt_sequence
-jumps (``max_rate_hz``, ``sequence_slack``, ``max_sequence_jump``, ``resync_records``) and the
-sequence window (``sequence_window``) are options; so is the start code (``start_command``:
-Net F/T and most drivers use 0x0002 for Axia too, one rebadged Axia manual lists 0x0001) and
-the status table (``device``: the Ethernet Axia's bit 30 is "F/T out of range", a Net F/T's
-a CPU/RAM error).
+Inferred, hence options or stated here: records come from the RDT port; a bias or latch
+reset may end the stream (always restarted afterwards); the rdt_sequence plausibility limits;
+the start code (``start_command``: one rebadged Axia manual lists 0x0001); the status table
+(``device``: the Ethernet Axia's bit 30 is "F/T out of range", a Net F/T's a CPU/RAM error).
 """
 
 from __future__ import annotations
@@ -87,7 +44,6 @@ from hw.netft_protocol import (
     CalInfo,
     ProtocolError,
     RDTCommand,
-    RDTRecord,
     StartInterrupted,
     TCPCommand,
     decode_calinfo_response,
@@ -108,20 +64,14 @@ _RECV_BUFFER = 65_536  # larger than any UDP payload, so no datagram is ever tru
 
 @dataclass
 class NetFTStats(NetFTCounters):
-    """:class:`NetFTCounters` plus the RDT specifics.
-
-    ``received`` counts every record parsed (a buffered datagram holds several), including
-    duplicates. ``lost`` is the number of rdt_sequence numbers skipped and not (yet) received:
-    a record that arrives late, within the sequence window, is counted ``reordered`` and no
-    longer lost. ``malformed``: datagrams whose length is not a whole number of records.
-    ``implausible``: records whose rdt_sequence jumps further than the sensor can have
-    produced in the time elapsed (or than ``max_sequence_jump``): forged, or random bytes that
-    happen to be 36 long; dropped without disturbing the stream. ``resyncs``: times the driver
-    followed a new numbering after ``resync_records`` consistent records.
-    ``ft_sequence_backwards``: the device's internal sample counter went back (reboot);
-    ``ft_sequence_stalls``: two new records with the same internal sample number (device not
-    sampling); ``foreign`` stays 0 unless the kernel fails to drop other senders' datagrams
-    (the socket is connected to the sensor); ``restarts``: streams started."""
+    """:class:`NetFTCounters` plus the RDT specifics. ``received`` counts every record (a
+    buffered datagram holds several), duplicates included; a late record within the window
+    moves from ``lost`` to ``reordered``; ``malformed``: datagrams not a whole number of
+    records; ``implausible``: records jumping further ahead than the sensor can have produced
+    (dropped, the stream untouched); ``resyncs``: new numberings followed after
+    ``resync_records`` consistent records; ``ft_sequence_backwards`` / ``ft_sequence_stalls``:
+    the internal sample counter went back (reboot) / stood still; ``foreign``: other senders'
+    datagrams the kernel let through (0 on a connected socket); ``restarts``: streams started."""
 
     implausible: int = 0
     resyncs: int = 0
@@ -142,47 +92,23 @@ class _DeviceDescribe:
 
 
 class NetFTUDP(WrenchSensor):
-    """Net F/T over UDP RDT; readings in N and N·m in the sensor frame.
-
-    Options (keyword-only; :class:`NetFTUDPOptions` holds their defaults and checks):
-    ``host`` (sensor IP or name); ``rdt_port`` (UDP); ``tcp_port`` (READCALINFO);
-    ``http_port``; ``bind_address`` (this computer's address on the sensor's link; none: the
-    route's); ``device`` ("netft" or "axia": the status table); ``calibration_source``
-    ("tcp", "http" or "manual", the latter with ``counts_per_force``, ``counts_per_torque``
-    per ``force_unit`` / ``torque_unit``); ``calibration_timeout_s`` (TCP/HTTP answer, s);
-    ``receive_timeout_s`` (silence that counts as a timeout, s); ``start_retries`` and
-    ``start_retry_interval_s`` (start is sent 1 + retries times, waiting that long for data
-    after each); ``deliver_invalid`` (keep the counts of samples with a serious status
-    instead of NaN); ``buffered`` (0x0003 instead of 0x0002); ``start_command`` (override the
-    start code, e.g. 0x0001 for an Axia whose manual lists it; default 0x0002 / 0x0003);
-    ``max_rate_hz`` and ``sequence_slack`` (the plausible rdt_sequence jump for the time
-    elapsed), ``sequence_window``, ``max_sequence_jump`` and ``resync_records`` (records).
-    Not from configuration: ``clock`` (time source for ``WrenchReading.t``, s)."""
+    """Net F/T over UDP RDT; readings in N and N·m in the sensor frame. Options:
+    :class:`NetFTUDPOptions`; not from configuration: ``clock`` (s, stamps and timeouts)."""
 
     Options = NetFTUDPOptions
 
     def __init__(self, *, clock: Callable[[], float] = time.monotonic, **options: Any) -> None:
-        o = self._options = NetFTUDPOptions(**options)
-        self.host = o.host
-        self.rdt_port, self.tcp_port, self.http_port = o.rdt_port, o.tcp_port, o.http_port
-        self.bind_address = o.bind_address
+        o = self._o = NetFTUDPOptions(**options)
+        self.host, self.rdt_port = o.host, o.rdt_port
+        self.tcp_port, self.http_port = o.tcp_port, o.http_port
         self.device = o.device
-        self.calibration_source = o.calibration_source
         self._manual = manual_calibration(o)
-        self.calibration_timeout_s = o.calibration_timeout_s
-        self.receive_timeout_s = o.receive_timeout_s
-        self.start_retries = o.start_retries
-        self.start_retry_interval_s = o.start_retry_interval_s
         if not callable(clock):
             raise ValueError("clock must be a callable returning seconds, e.g. time.monotonic")
         self.clock = clock
-        self.deliver_invalid = o.deliver_invalid
-        self.buffered = o.buffered
         default_start = RDTCommand.BUFFERED if o.buffered else RDTCommand.REALTIME
         self.start_command = default_start if o.start_command is None else o.start_command
         self._tracker = sequence_tracker(o)
-        self._max_rate_hz = o.max_rate_hz
-        self._slack = o.sequence_slack
         self.stats = NetFTStats()
         self.calibration: Calibration | None = None
         self._sock: socket.socket | None = None
@@ -192,35 +118,27 @@ class NetFTUDP(WrenchSensor):
         self._scale = np.zeros(6)
         self._last_ft: int | None = None
         self._silence = SilenceWatch(o.receive_timeout_s)
-        # Plausibility in time: the newest record arrived after _newest_ref_t (the time the
-        # socket was last seen empty before it), so it was produced no earlier than that.
-        self._empty_t = 0.0  # when the socket was last drained empty
-        self._newest_ref_t = 0.0
+        # The newest record was produced no earlier than _newest_ref_t: the last time the
+        # socket was drained empty (_empty_t) before it arrived.
+        self._empty_t = self._newest_ref_t = 0.0
         self._refusals = 0  # 'port unreachable' reports heard during a start
 
     # -- lifecycle (hw.interfaces.Driver) -------------------------------------------------------
 
     def on_configure(self) -> None:
-        """Resolve the host and read the calibration (counts per unit).
-
-        Raises :class:`DriverError` if the host does not resolve or the sensor does not
-        answer the calibration request (:class:`StartInterrupted` on Ctrl-C)."""
+        """Resolve the host and read the calibration (counts per unit)."""
         with self._interruptible("resolving the host and reading the calibration"):
             self._ip = self._resolve()
             self.calibration = self._read_calibration()
         self._scale = self.calibration.si_per_count
 
     def on_activate(self) -> None:
-        """Start streaming on a new socket and wait for the first datagram (fresh counters).
-
-        Raises :class:`DriverError` if no RDT data arrives after all start attempts
-        (:class:`StartInterrupted` on Ctrl-C)."""
+        """Start streaming on a new socket and wait for the first datagram (fresh counters)."""
         self.stats = NetFTStats()
         self._start_stream()
 
     def on_deactivate(self) -> None:
-        """Send stop (0x0000); the device does not acknowledge it. Raises DriverError if the
-        datagram cannot be sent (network down)."""
+        """Send stop (0x0000); the device does not acknowledge it."""
         self._streaming = False  # read() returns nothing from here on, whatever the network
         if self._sock is not None:
             self._send(RDTCommand.STOP)
@@ -235,11 +153,8 @@ class NetFTUDP(WrenchSensor):
     describe = _DeviceDescribe()
 
     def bias(self) -> None:
-        """Software tare at the current load (0x0042), then restart the stream.
-
-        The device has no acknowledgement; the bias shows in the samples that follow. Blocks
-        until the restarted stream delivers (as ``activate()``). Do not use it to hide drift,
-        saturation or a wrong calibration."""
+        """Software tare at the current load (0x0042, not acknowledged), then restart the
+        stream and wait for it. Not a way to hide drift, saturation or a wrong calibration."""
         self._command_then_restart(RDTCommand.BIAS)
 
     def reset_latch(self) -> None:
@@ -288,12 +203,12 @@ class NetFTUDP(WrenchSensor):
             ) from None
 
     def _source_address(self) -> tuple[str, int] | None:
-        return None if self.bind_address is None else (self.bind_address, 0)
+        return None if self._o.bind_address is None else (self._o.bind_address, 0)
 
     def _read_calibration(self) -> Calibration:
         if self._manual is not None:
             return self._manual
-        if self.calibration_source == "tcp":
+        if self._o.calibration_source == "tcp":
             return Calibration.from_calinfo(self._read_calinfo())
         return self._read_netftapi2()
 
@@ -302,7 +217,7 @@ class NetFTUDP(WrenchSensor):
         try:
             with socket.create_connection(
                 (self._ip, self.tcp_port),
-                timeout=self.calibration_timeout_s,
+                timeout=self._o.calibration_timeout_s,
                 source_address=self._source_address(),
             ) as conn:
                 conn.sendall(encode_tcp_command(TCPCommand.READCALINFO))
@@ -311,7 +226,7 @@ class NetFTUDP(WrenchSensor):
         except (OSError, ProtocolError) as exc:
             raise DriverError(
                 f"Net F/T at {where} did not answer READCALINFO ({exc}) within "
-                f"{self.calibration_timeout_s:g} s; check host and that TCP port "
+                f"{self._o.calibration_timeout_s:g} s; check host and that TCP port "
                 f"{self.tcp_port} (tcp_port) is reachable{self._bound_hint(exc)}, or use "
                 "calibration_source='http' or 'manual'"
             ) from None
@@ -321,7 +236,7 @@ class NetFTUDP(WrenchSensor):
         conn = http.client.HTTPConnection(
             self._ip,
             self.http_port,
-            timeout=self.calibration_timeout_s,
+            timeout=self._o.calibration_timeout_s,
             source_address=self._source_address(),
         )
         try:
@@ -341,9 +256,9 @@ class NetFTUDP(WrenchSensor):
             conn.close()
 
     def _bound_hint(self, exc: BaseException) -> str:
-        if self.bind_address is not None and getattr(exc, "errno", None) == errno.EADDRNOTAVAIL:
+        if self._o.bind_address is not None and getattr(exc, "errno", None) == errno.EADDRNOTAVAIL:
             return (
-                f" (bind_address {self.bind_address} is not an address of this computer: give"
+                f" (bind_address {self._o.bind_address} is not an address of this computer: give"
                 " the address of the interface on the sensor's link, or leave it out)"
             )
         return ""
@@ -358,14 +273,13 @@ class NetFTUDP(WrenchSensor):
                 self._send(before)
             self._streaming = False  # until the new stream is seen to flow
             refused = 0
-            for _ in range(1 + self.start_retries):
+            for _ in range(1 + self._o.start_retries):
                 refused += not self._send(self.start_command)
                 if self._wait_for_data():
                     break
-                refused += self._take_refusal()
+                refused, self._refusals = refused + self._refusals, 0
             else:
                 self._send(RDTCommand.STOP)
-                attempts = 1 + self.start_retries
                 why = (
                     f"; the host answered 'port unreachable' {refused} times: nothing listens "
                     f"on UDP port {self.rdt_port} there (check rdt_port and that RDT is enabled)"
@@ -373,8 +287,9 @@ class NetFTUDP(WrenchSensor):
                     else ""
                 )
                 raise DriverError(
-                    f"no RDT data from {self._ip}:{self.rdt_port} (rdt_port) after {attempts} "
-                    f"start requests ({self.start_retry_interval_s:g} s apart: start_retries, "
+                    f"no RDT data from {self._ip}:{self.rdt_port} (rdt_port) after "
+                    f"{1 + self._o.start_retries} start requests "
+                    f"({self._o.start_retry_interval_s:g} s apart: start_retries, "
                     f"start_retry_interval_s){why}; check that RDT is enabled, that a firewall "
                     "lets UDP from the sensor reach this host, and that no other client holds "
                     "the stream"
@@ -389,7 +304,7 @@ class NetFTUDP(WrenchSensor):
     def _wait_for_data(self) -> bool:
         """Wait up to one retry interval for a datagram; True when one is queued (a pending
         'port unreachable' report also wakes select: it is not data)."""
-        deadline = time.monotonic() + self.start_retry_interval_s
+        deadline = time.monotonic() + self._o.start_retry_interval_s
         while (left := deadline - time.monotonic()) > 0:
             readable, _, _ = select.select([self._sock], [], [], left)
             if not readable:
@@ -405,10 +320,6 @@ class NetFTUDP(WrenchSensor):
                 return False
         return False
 
-    def _take_refusal(self) -> int:
-        refusals, self._refusals = self._refusals, 0
-        return refusals
-
     def _new_socket(self) -> None:
         if self._sock is not None:
             self._sock.close()
@@ -416,21 +327,15 @@ class NetFTUDP(WrenchSensor):
         self._refusals = 0
         sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         try:
-            sock.bind((self.bind_address or "", 0))
+            sock.bind((self._o.bind_address or "", 0))
             # Connected: the kernel delivers only the sensor's datagrams (its address and RDT
             # port) and, without bind_address, picks the interface of the route to it.
             sock.connect((self._ip, self.rdt_port))
         except OSError as exc:
             sock.close()
-            if self.bind_address is not None and exc.errno == errno.EADDRNOTAVAIL:
-                raise DriverError(
-                    f"cannot bind to bind_address {self.bind_address}: not an address of this "
-                    "computer; give the address of the interface on the sensor's link (ip "
-                    "addr), or leave bind_address out to let the route choose"
-                ) from None
             raise DriverError(
                 f"cannot open a UDP socket to {self._ip}:{self.rdt_port} (rdt_port) from "
-                f"{self.bind_address or 'the routed interface'}: {exc}"
+                f"{self._o.bind_address or 'the routed interface'}: {exc}{self._bound_hint(exc)}"
             ) from None
         sock.setblocking(False)
         self._sock = sock
@@ -478,9 +383,7 @@ class NetFTUDP(WrenchSensor):
             except (BlockingIOError, InterruptedError):
                 emptied = True
                 break
-            except OSError:
-                # ICMP errors (e.g. port unreachable) surface here on a connected socket; the
-                # silence they cause is reported through the timeout counter instead.
+            except OSError:  # an ICMP error (port unreachable): shows as silence, timeouts
                 break
             if ip != self._ip or port != self.rdt_port:  # the kernel drops these: belt and braces
                 self.stats.foreign += 1
@@ -505,14 +408,23 @@ class NetFTUDP(WrenchSensor):
             self.stats.received += 1
             if self._accept(record.rdt_sequence, t, empty_before):
                 self._check_ft_sequence(record.ft_sequence)
-                newest = self._reading(record, t)
+                newest = status_reading(
+                    record.counts,
+                    record.status,
+                    t=t,
+                    sequence=record.rdt_sequence,
+                    si_per_count=self._scale,
+                    stats=self.stats,
+                    deliver_invalid=self._o.deliver_invalid,
+                    device=self.device,
+                )
         return newest
 
     def _plausible_ahead(self, t: float) -> int:
         """The largest rdt_sequence jump the sensor can have made by ``t``: its records since
         the newest one was produced (no earlier than the socket was last empty before it)."""
         elapsed = max(0.0, t - self._newest_ref_t)
-        return self._slack + math.ceil(min(elapsed, 1e6) * self._max_rate_hz)
+        return self._o.sequence_slack + math.ceil(min(elapsed, 1e6) * self._o.max_rate_hz)
 
     def _accept(self, sequence: int, t: float, empty_before: float) -> bool:
         """Sequence accounting; True for a record newer than all seen in this stream."""
@@ -541,18 +453,6 @@ class NetFTUDP(WrenchSensor):
             elif step == 0:
                 self.stats.ft_sequence_stalls += 1
         self._last_ft = ft_sequence
-
-    def _reading(self, record: RDTRecord, t: float) -> WrenchReading:
-        return status_reading(
-            record.counts,
-            record.status,
-            t=t,
-            sequence=record.rdt_sequence,
-            si_per_count=self._scale,
-            stats=self.stats,
-            deliver_invalid=self.deliver_invalid,
-            device=self.device,
-        )
 
 
 def _recv_exactly(conn: socket.socket, size: int) -> bytes:

@@ -1,75 +1,29 @@
 """ATI Net F/T over CAN bus (the box's basic, non-DeviceNet protocol), with python-can.
 
-Protocol: :mod:`hw.netft_can_protocol` (ATI Net F/T manual 9620-05-NET FT, section 15).
+Protocol: :mod:`hw.netft_can_protocol` (ATI Net F/T manual 9620-05-NET FT, section 15). Not
+documented, hence options (check them on the hardware or a bus capture): ``base_id`` [U]
+(always set it to match the DIP switches); REQUEST LONG's opcode and reply ID offsets [I];
+``clear_latch_opcode`` (cut off in the source) [U]; ``status_is_upper_half``, which half of
+the 32-bit status word the short reply's 16 bits are [U] (with the lower half the summary and
+saturation bits are invisible); ``short_scale_factors``, value = counts × factor / CPF (CPT)
+as in TCP READFT [I]. ``counts_per_force`` / ``counts_per_torque`` (per N and per N·m) are
+required: the CAN protocol does not carry them (read ``cfgcpf`` / ``cfgcpt`` from the box's
+``/netftapi2.xml`` or TCP READCALINFO; convert if the box is configured in lbf, lbf·in).
 
-What is not documented, and therefore an option here (check on the hardware or a bus capture):
+One request is outstanding at a time, pipelined over the control ticks: :meth:`NetFTCAN.read`
+never blocks; it drains the frames received, assembles the outstanding request's reply set
+(in any order, one 8-byte frame per reply ID), turns a complete set into a reading stamped
+with ``clock()`` and only then sends the next request, so a reading lags by about one tick.
+A request not answered within ``reply_timeout_s`` is given up (``lost`` without any reply
+frame, ``malformed`` with a part missing) and re-sent, which aborts the box's transmission.
+(In short mode only the second frame carries the sample number, so a set made of two
+answers' halves cannot be detected.) The sample number (16 bits short, 32 long) is unwrapped
+into an unbounded ``sequence``; equal or older ones are dropped as duplicate or reordered;
+gaps are not loss (the box numbers its own samples, not requests); after a silence the count
+is re-anchored. Bus trouble is counted (``bus_errors``), never raised from ``read()``.
 
-* ``base_id`` — the factory base address is not documented [U]. This driver's default is
-  :data:`DEFAULT_BASE_ID` = ``0x000`` (our assumption that all DIP switches off give base 0);
-  always set it to match the switches.
-* REQUEST LONG [I]: the opcode (``long_opcode``, default ``0x01``) and the four reply ID
-  offsets (``long_reply_offsets``, default ``base+1..+4`` carrying (Fx, Tx), (Fy, Ty),
-  (Fz, Tz), (status, sample) as i32) are inferred, not read in the manual.
-* ``clear_latch_opcode`` — the byte was cut off in the source; ``0x08`` is a guess [U].
-* ``status_is_upper_half`` — the short reply's 16-bit status is one half of the 32-bit status
-  word; which half is not stated [U]. Default: the upper half (as the TCP interface sends).
-  The driver puts the 16 bits back in their place, so ``WrenchReading.status`` is always a
-  32-bit word with the other half zero. With the lower half the error-summary (bit 31) and
-  saturation (bit 17) bits are invisible, so saturation cannot be detected in short mode.
-* ``short_scale_factors`` — the 16-bit values probably need the six READCALINFO scale factors,
-  as TCP READFT does: value = counts × scale_factor / CPF (CPT) [I]. Default 1 each.
-* ``counts_per_force`` / ``counts_per_torque`` are required: the CAN protocol does not report
-  them. Read ``cfgcpf`` / ``cfgcpt`` from the box's ``/netftapi2.xml`` page, or TCP READCALINFO
-  (port 49151). They are counts per *configured* unit; this driver wants counts per N and per
-  N·m, so either configure the box for N and N·m or convert (e.g. counts/lbf ÷ 4.448222 =
-  counts/N; counts/(lbf·in) ÷ 0.1129848 = counts/(N·m)).
-
-Exchange design (one request outstanding at a time, pipelined over the control ticks):
-
-* :meth:`NetFTCAN.read` never blocks. It drains every frame already received, assembles the
-  reply frames of the outstanding request (in any order; a set is complete when each reply ID
-  has delivered one 8-byte frame), and turns a complete set into a :class:`WrenchReading`
-  stamped with ``clock()`` at receipt. Only then does it send the next request, whose answer
-  is read on the next tick: the reading lags the device by about one tick but ``read()``
-  never waits for the bus.
-* If the outstanding request has not been answered completely within ``reply_timeout_s``, it
-  is given up and a new request is sent (which aborts whatever the box was still sending).
-  A given-up request with no reply frames at all counts as ``lost``; one whose set was missing
-  a part counts as ``malformed``. Stale partial sets are dropped whenever a new request goes
-  out, and a second frame for an already filled reply ID drops the partial set it would have
-  completed. (In short mode only the second frame carries the sample number, so a set whose
-  two halves come from two different answers cannot be detected; it needs one lost frame in
-  each of two answers to the same request.)
-* Sequence: the device's sample number (16 bits in short mode, 32 in long) is unwrapped into
-  an unbounded ``WrenchReading.sequence`` (``sequence mod 2**bits`` is the wire value) with
-  the signed modular difference, so the wrap and reordering are both handled. A sample equal
-  to the newest seen counts as a duplicate, an older one as reordered; both are dropped.
-  Sample-number gaps are *not* counted as lost: the box numbers its internal samples, which
-  run at its own rate, not per request. After a receive timeout the count is re-anchored on
-  the next sample (the box may have rebooted, or moved on by more than half the range).
-* Status (classified by :mod:`hw.netft_protocol`): a sample is ``valid`` only when its 32-bit
-  status is 0 or exactly 0x80010000 (only the latched monitor condition, a warning); anything
-  else is serious and counts as ``invalid``. ``saturated`` is bit 17 (transducer saturation or
-  A/D error); saturated samples are never valid. Invalid samples are still returned, flagged
-  and never clipped; their wrench is NaN unless ``deliver_invalid=True`` (then the converted
-  counts, e.g. for logging), as in :mod:`hw.netft_udp`.
-* Transport trouble is counted, never raised from ``read()``: error frames and
-  ``can.CanError`` / ``OSError`` on send or receive increment :attr:`NetFTCAN.bus_errors`;
-  all counters live in :attr:`NetFTCAN.stats` (:class:`NetFTCANStats`). ``received`` counts
-  every complete reply set decoded, duplicates included. ``timeouts`` counts silence
-  *episodes* (as :mod:`hw.netft_udp` does): it goes up by one when nothing new has arrived for
-  longer than ``receive_timeout_s`` and not again until data flows (:attr:`NetFTCAN.silent`).
-* Lifecycle (:class:`hw.interfaces.Driver`; ``start()`` does the first two): ``configure()``
-  opens the bus (unless one was passed in); ``activate()`` drains old frames and sends
-  requests until one complete answer arrives, up to ``start_attempts`` tries within
-  ``start_timeout_s`` of real time (:func:`time.monotonic`, whatever ``clock`` is), else it
-  raises :class:`DriverError` (the bus stays open: try again, or ``cleanup()``; ``start()``
-  releases a bus it opened itself). That answer proves the link and is kept: the first
-  ``read()`` after activation returns it and sends the first streaming request.
-  ``deactivate()`` stops requesting; ``cleanup()`` / ``close()`` shut down a bus the driver
-  opened. Every start-up wait is bounded by the options' checks (``start_timeout_s`` <= 30 s,
-  ``start_attempts`` <= 100, ``reply_timeout_s`` <= 1 s) and Ctrl-C during one ends the start
-  with :class:`hw.netft_protocol.StartInterrupted` (a DriverError and a KeyboardInterrupt).
+``activate()`` is a bounded link check (``start_attempts`` requests within ``start_timeout_s``
+of real time, whatever ``clock`` is); the answer that proves the link is the first reading.
 """
 
 from __future__ import annotations
@@ -136,35 +90,10 @@ class NetFTCANStats(NetFTCounters):
 
 
 class NetFTCAN(WrenchSensor):
-    """ATI Net F/T over CAN (see the module docstring for the protocol and the exchange).
-
-    Readings: ``wrench_sensor`` = (Fx, Fy, Fz, Tx, Ty, Tz) in N and N·m in the sensor frame
-    (the box's tool transform applied, if one is configured on it); ``t`` in s of ``clock``
-    when the answer was drained; ``sequence`` the unwrapped device sample number; ``status``
-    the 32-bit status word.
-
-    Options (keyword only; :class:`NetFTCANOptions` holds their defaults and checks):
-        interface, channel, bitrate: open a python-can bus ``can.Bus(interface=..., channel=...,
-            bitrate=...)`` on ``start()`` (socketcan, pcan, kvaser, virtual, ...); bitrate in
-            bit/s, None to keep the interface's setting.
-        base_id: 11-bit base address (DIP switches); default :data:`DEFAULT_BASE_ID` [U].
-        mode: ``"short"`` (2 frames, 16-bit values) or ``"long"`` (4 frames, 32-bit values).
-        long_opcode, long_reply_offsets: REQUEST LONG opcode and its four reply ID offsets [I].
-        bias_opcode, clear_latch_opcode: the one-byte BIAS and CLEAR LATCH commands.
-        counts_per_force, counts_per_torque: counts per N and per N·m (required).
-        short_scale_factors: six factors for the 16-bit values (Fx..Tz order) [I].
-        status_is_upper_half: which half of the status word a short reply carries [U].
-        reply_timeout_s: how long (s of ``clock``) a request may stay unanswered before it is
-            given up and re-sent.
-        receive_timeout_s: how long (s) without a new sample before a timeout is counted.
-        deliver_invalid: keep the converted counts of invalid samples (default: NaN wrench).
-        start_timeout_s, start_attempts: the bounded link check of ``start()`` (real time).
-
-    Not from configuration:
-        bus: an existing ``can.BusABC`` instead of interface/channel/bitrate (shared, or a
-            virtual bus in tests); it is never shut down by this driver.
-        clock: time source for stamps and timeouts (s), default :func:`time.monotonic`.
-    """
+    """ATI Net F/T over CAN; readings (Fx, Fy, Fz, Tx, Ty, Tz) in N and N·m in the sensor
+    frame, ``sequence`` the unwrapped sample number, ``status`` the 32-bit word. Options:
+    :class:`NetFTCANOptions`. Not from configuration: ``bus``, an existing ``can.BusABC``
+    instead of interface/channel/bitrate (never shut down by the driver), and ``clock`` (s)."""
 
     Options = NetFTCANOptions
 
@@ -176,46 +105,23 @@ class NetFTCAN(WrenchSensor):
         **options: Any,
     ) -> None:
         given = {"bus": bus is not None}  # a given bus needs no interface and channel
-        o = self._options = NetFTCANOptions.model_validate(options, context=given)
+        o = self._o = NetFTCANOptions.model_validate(options, context=given)
         self._check_transport(bus, o)
-        self._interface, self._channel, self._bitrate = o.interface, o.channel, o.bitrate
-        self._bus: can.BusABC | None = bus
-        self._owns_bus = bus is None
-
-        # -- protocol ---------------------------------------------------------------------------
-        self.mode = o.mode
-        self._long_opcode = o.long_opcode
-        self._bias_opcode = o.bias_opcode
-        self._clear_latch_opcode = o.clear_latch_opcode
-        self.base_id = o.base_id
+        if not callable(clock):
+            raise ValueError(f"clock must be a callable returning seconds; got {clock!r}")
+        self._bus, self._owns_bus, self._clock = bus, bus is None, clock
+        self.mode, self.base_id = o.mode, o.base_id
         self.reply_ids = tuple(o.base_id + offset for offset in o.reply_offsets)
         self._slot_of = {can_id: i for i, can_id in enumerate(self.reply_ids)}
         self._request_opcode = OPCODE_REQUEST_SHORT if o.mode == "short" else o.long_opcode
-
-        # -- units (required by the options model) -------------------------------------------
-        cpf, cpt = o.counts_per_force, o.counts_per_torque
-        self.status_is_upper_half = o.status_is_upper_half
-        per_count = np.array([1.0 / cpf] * 3 + [1.0 / cpt] * 3)
-        if o.mode == "short":
-            # READFT-style: value = counts × scaleFactor / CPF (CPT).
+        per_count = np.array([1.0 / o.counts_per_force] * 3 + [1.0 / o.counts_per_torque] * 3)
+        if o.mode == "short":  # READFT-style: value = counts × scaleFactor / CPF (CPT)
             per_count = per_count * np.asarray(o.short_scale_factors, dtype=float)
         self.si_per_count: NDArray[np.float64] = per_count
-        self.counts_per_force, self.counts_per_torque = cpf, cpt
-
-        # -- timing -----------------------------------------------------------------------------
-        self._reply_timeout_s = o.reply_timeout_s
-        self._start_timeout_s = o.start_timeout_s
-        self._start_attempts = o.start_attempts
-        self.deliver_invalid = o.deliver_invalid
-        if not callable(clock):
-            raise ValueError(f"clock must be a callable returning seconds; got {clock!r}")
-        self._clock = clock
-
-        # -- state ------------------------------------------------------------------------------
         self.stats = NetFTCANStats()
         self._unwrapper = SampleNumberUnwrapper(16 if o.mode == "short" else 32)
         self._streaming = False
-        self._first: WrenchReading | None = None  # the answer start() got, for read()
+        self._first: WrenchReading | None = None  # the answer the link check got, for read()
         self._slots: list[bytes | None] = [None] * len(self.reply_ids)
         self._request_sent_at: float | None = None  # clock() of the outstanding request
         self._answered_badly = False  # a malformed frame already accounted for the request
@@ -223,8 +129,8 @@ class NetFTCAN(WrenchSensor):
 
     @staticmethod
     def _check_transport(bus: Any, options: NetFTCANOptions) -> None:
-        """A given bus, or the interface and channel to open one (never both; the options
-        model requires interface and channel when no bus is given)."""
+        """A given bus excludes interface, channel and bitrate (the options model requires
+        the first two when none is given)."""
         if bus is None:
             return
         if not isinstance(bus, can.BusABC):
@@ -235,18 +141,9 @@ class NetFTCAN(WrenchSensor):
                 "(configure the bus you pass in, or pass interface/channel instead)"
             )
 
-    # -- public API ------------------------------------------------------------------------------
-
-    bus = read_only(
-        "_bus",
-        """The python-can bus in use (None before ``configure()`` or after ``cleanup()`` /
-        ``close()`` when the driver opened it itself).""",
-    )
+    bus = read_only("_bus", "The python-can bus in use (None while the driver has none open).")
     streaming = read_only("_streaming", "True while active (requests go out).")
-    bus_errors = read_only(
-        "stats.bus_errors",
-        "Error frames seen plus sends/receives the bus refused (same as stats.bus_errors).",
-    )
+    bus_errors = read_only("stats.bus_errors", "Error frames and refused sends/receives.")
     silent = read_only("_silence.silent", SilenceWatch.SILENT)
 
     @staticmethod
@@ -266,10 +163,8 @@ class NetFTCAN(WrenchSensor):
             ) from None
 
     def on_activate(self) -> None:
-        """Check that the box answers, and enter streaming (fresh counters).
-
-        Raises :class:`DriverError` if no complete answer arrives within ``start_timeout_s``
-        (after ``start_attempts`` requests); the bus stays open."""
+        """Check that the box answers, and enter streaming (fresh counters); on failure the
+        bus stays open."""
         self.stats = NetFTCANStats()
         self._unwrapper.reanchor()
         self._silence.reset(None)
@@ -283,10 +178,12 @@ class NetFTCAN(WrenchSensor):
             ) from None
 
     def _link_check(self) -> None:
-        self._drain_discard()
+        for _ in range(_MAX_FRAMES_PER_READ):  # drop what was received before the check
+            if self._recv(0.0) is None:
+                break
         self._reset_exchange()
-        per_attempt = self._start_timeout_s / self._start_attempts
-        for _ in range(self._start_attempts):
+        per_attempt = self._o.start_timeout_s / self._o.start_attempts
+        for _ in range(self._o.start_attempts):
             attempt_end = time.monotonic() + per_attempt
             if not self._send(self._request_opcode):
                 time.sleep(min(per_attempt, 0.01))  # bus refused the frame; do not spin
@@ -297,9 +194,7 @@ class NetFTCAN(WrenchSensor):
                     break
                 raw = self._on_frame(msg)
                 if raw is not None:
-                    # The answer that proves the link is also the first sample: the first
-                    # read() returns it (unless a newer one has arrived by then), so a loop
-                    # has data on its first tick, as with any streaming sensor.
+                    # The first read() returns it unless a newer one has arrived by then.
                     self._first = self._accept(raw, self._clock())
                     self._reset_exchange()
                     self._streaming = True
@@ -308,7 +203,7 @@ class NetFTCAN(WrenchSensor):
         where = self._describe_bus()
         raise DriverError(
             f"the Net F/T did not answer on {where} (base_id 0x{self.base_id:03X}, {self.mode} "
-            f"mode, {self._start_attempts} requests in {self._start_timeout_s:g} s): check "
+            f"mode, {self._o.start_attempts} requests in {self._o.start_timeout_s:g} s): check "
             f"base_id and the bit rate against the DIP switches, that 'CAN Bus' is selected on "
             f"the box's Communications web page, power on the Pwr/CAN connector, and the bus "
             f"termination"
@@ -322,13 +217,15 @@ class NetFTCAN(WrenchSensor):
 
     def on_cleanup(self) -> None:
         """Shut the bus down if this driver opened it (a given bus is left open)."""
-        self._streaming = False
-        self._first = None
-        self._release_bus()
+        self.on_deactivate()
+        if self._owns_bus and self._bus is not None:
+            try:
+                self._bus.shutdown()
+            finally:
+                self._bus = None
 
     def read(self) -> WrenchReading | None:
-        """The newest new sample since the last call, or None (never blocks, never raises for
-        bus trouble: see the module docstring)."""
+        """The newest new sample since the last call, or None; never blocks, never raises."""
         if not self._streaming or self._bus is None:
             return None
         now = self._clock()
@@ -344,7 +241,7 @@ class NetFTCAN(WrenchSensor):
                     newest = reading  # accepted samples only ever get newer
         if self._request_sent_at is None:
             self._send_request(now)
-        elif now - self._request_sent_at >= self._reply_timeout_s:
+        elif now - self._request_sent_at >= self._o.reply_timeout_s:
             if not any(self._slots) and not self._answered_badly:
                 self.stats.lost += 1
             self._send_request(now)  # drops (and counts) a partial set
@@ -356,14 +253,14 @@ class NetFTCAN(WrenchSensor):
         return newest
 
     def bias(self) -> None:
-        """Send BIAS: the box zeroes F/T at the current load. (If a reply is being sent it may
-        be aborted; the reply timeout then re-requests.) Raises DriverError when not open."""
-        self._command(self._bias_opcode, "bias")
+        """Send BIAS: the box zeroes F/T at the current load (a reply being sent may be
+        aborted; the reply timeout then re-requests)."""
+        self._command(self._o.bias_opcode, "bias")
 
     def clear_latch(self) -> None:
         """Send CLEAR THRESHOLD LATCH (opcode ``clear_latch_opcode``, a guess [U]): clears the
         latched monitor condition (status bit 16)."""
-        self._command(self._clear_latch_opcode, "clear_latch")
+        self._command(self._o.clear_latch_opcode, "clear_latch")
 
     reset_latch = clear_latch  # the name hw.netft_udp uses for the same command
 
@@ -410,7 +307,7 @@ class NetFTCAN(WrenchSensor):
             self.stats.reordered += 1
             return None
         status = raw.status
-        if self.mode == "short" and self.status_is_upper_half:
+        if self.mode == "short" and self._o.status_is_upper_half:
             status <<= 16
         self._silence.arrived(now)
         return status_reading(
@@ -420,7 +317,7 @@ class NetFTCAN(WrenchSensor):
             sequence=sequence,
             si_per_count=self.si_per_count,
             stats=self.stats,
-            deliver_invalid=self.deliver_invalid,
+            deliver_invalid=self._o.deliver_invalid,
         )
 
     def _send_request(self, now: float) -> None:
@@ -469,17 +366,12 @@ class NetFTCAN(WrenchSensor):
             self.stats.bus_errors += 1
             return None
 
-    def _drain_discard(self) -> None:
-        for _ in range(_MAX_FRAMES_PER_READ):
-            if self._recv(0.0) is None:
-                return
-
     def _open_bus(self) -> None:
         if self._bus is not None:
             return
-        kwargs: dict[str, Any] = {"interface": self._interface, "channel": self._channel}
-        if self._bitrate is not None:
-            kwargs["bitrate"] = self._bitrate
+        kwargs: dict[str, Any] = {"interface": self._o.interface, "channel": self._o.channel}
+        if self._o.bitrate is not None:
+            kwargs["bitrate"] = self._o.bitrate
         try:
             self._bus = can.Bus(**kwargs)
         except (can.CanError, OSError, ValueError, ImportError) as exc:
@@ -488,14 +380,7 @@ class NetFTCAN(WrenchSensor):
                 f"present and up, and its python-can backend installed?)"
             ) from exc
 
-    def _release_bus(self) -> None:
-        if self._owns_bus and self._bus is not None:
-            try:
-                self._bus.shutdown()
-            finally:
-                self._bus = None
-
     def _describe_bus(self) -> str:
         if self._owns_bus:
-            return f"interface={self._interface!r} channel={self._channel!r}"
+            return f"interface={self._o.interface!r} channel={self._o.channel!r}"
         return f"the given bus ({getattr(self._bus, 'channel_info', 'unknown channel')})"

@@ -1,17 +1,11 @@
 """Kinova Gen3 driver: Kortex API low-level servoing (BaseCyclic ``Refresh`` at 1 kHz over UDP).
 
-Registered as the ``kortex`` arm driver. ``kortex_api`` (Kinova's pure-Python wheel, not on
-PyPI) is an optional dependency, imported when a :class:`KortexArm` is constructed; without it
-the constructor raises :class:`~hw.interfaces.DriverError` with the install steps
-(:data:`INSTALL_HINT`, also in ``docs/kortex.md``).
-
-Inside the project everything is SI and radians, joint 1 first. Degrees exist only at the API
-boundary, in names ending ``_deg``: the API takes and reports actuator positions in degrees in
-[0, 360) and velocities in deg/s; torques are N·m on both sides. The unit, wrap and unwrap
-rules are the small pure functions at the top of this module, testable without the API.
-
-Written against Kinova's Python examples and API reference only; tested against a fake
-``kortex_api`` (``tests/test_kortex.py``), never on a real arm.
+Registered as the ``kortex`` arm driver; ``kortex_api`` (Kinova's wheel, not on PyPI) is
+imported when a :class:`KortexArm` is constructed (:data:`INSTALL_HINT`, docs/kortex.md).
+Inside the project everything is SI and radians, joint 1 first; degrees exist only at the API
+boundary, in names ending ``_deg``: the API takes and reports positions in degrees in
+[0, 360) and velocities in deg/s; torques are N·m on both sides. Written against Kinova's
+Python examples and API reference; tested against a fake ``kortex_api``, not on a real arm.
 """
 
 from __future__ import annotations
@@ -19,7 +13,7 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from types import SimpleNamespace
 from typing import Any
 
 import numpy as np
@@ -38,10 +32,8 @@ __all__ = [
     "N_JOINTS",
     "KortexArm",
     "KortexOptions",
-    "deg_to_rad",
     "joint_positions_rad",
     "next_sequence",
-    "rad_to_deg",
     "unwrap_rad",
     "wrap_deg_360",
     "wrap_rad_pi",
@@ -81,16 +73,6 @@ _TWO_PI = 2.0 * math.pi
 # --------------------------------------------------------------------------- pure unit logic
 
 
-def rad_to_deg(angle_rad: ArrayLike) -> NDArray[np.float64]:
-    """Radians (or rad/s) to degrees (or deg/s), elementwise."""
-    return np.rad2deg(np.asarray(angle_rad, dtype=np.float64))
-
-
-def deg_to_rad(angle_deg: ArrayLike) -> NDArray[np.float64]:
-    """Degrees (or deg/s) to radians (or rad/s), elementwise."""
-    return np.deg2rad(np.asarray(angle_deg, dtype=np.float64))
-
-
 def wrap_deg_360(angle_deg: ArrayLike) -> NDArray[np.float64]:
     """Angle in degrees mapped into [0, 360), the range the Kortex API uses for positions.
 
@@ -125,7 +107,7 @@ def joint_positions_rad(
     7) are unwrapped against ``previous_rad``, the previous result, so they may leave ±π and
     stay continuous across the 0/360 seam; without a previous value (first sample) they map
     into (-π, π] too."""
-    measured_rad = wrap_rad_pi(deg_to_rad(measured_deg))
+    measured_rad = wrap_rad_pi(np.deg2rad(measured_deg))
     if previous_rad is None:
         return measured_rad
     unwrapped = unwrap_rad(measured_rad, previous_rad)
@@ -140,24 +122,9 @@ def next_sequence(sequence: int) -> int:
 # --------------------------------------------------------------------------- the API, lazily
 
 
-@dataclass(frozen=True)
-class _KortexApi:
-    """The ``kortex_api`` names the driver uses, resolved once at construction."""
-
-    TCPTransport: Any
-    UDPTransport: Any
-    RouterClient: Any
-    RouterClientSendOptions: Any
-    SessionManager: Any
-    BaseClient: Any
-    BaseCyclicClient: Any
-    Base_pb2: Any
-    BaseCyclic_pb2: Any
-    Session_pb2: Any
-
-
-def _import_kortex_api() -> _KortexApi:
-    """Import ``kortex_api``; any failure (missing, protobuf mismatch...) -> DriverError."""
+def _import_kortex_api() -> Any:
+    """The ``kortex_api`` names the driver uses, as attributes; any failure (missing,
+    protobuf mismatch...) -> DriverError."""
     try:
         from kortex_api.autogen.client_stubs.BaseClientRpc import BaseClient
         from kortex_api.autogen.client_stubs.BaseCyclicClientRpc import BaseCyclicClient
@@ -171,7 +138,7 @@ def _import_kortex_api() -> _KortexApi:
             f"the kortex driver cannot import kortex_api ({type(exc).__name__}: {exc}). "
             + INSTALL_HINT
         ) from exc
-    return _KortexApi(
+    return SimpleNamespace(
         TCPTransport=TCPTransport,
         UDPTransport=UDPTransport,
         RouterClient=RouterClient,
@@ -191,54 +158,19 @@ def _import_kortex_api() -> _KortexApi:
 class KortexArm(Arm):
     """Kinova Gen3 7-DoF in low-level servoing, one BaseCyclic ``Refresh`` per control tick.
 
-    Options (keyword only; :class:`KortexOptions` holds their defaults and checks, and a
-    ``ValueError`` names the option and the fix):
-
-    ``ip``
-        the arm's address (the Gen3 default ``"192.168.1.10"``).
-    ``username``, ``password``
-        session credentials (factory default ``"admin"`` / ``"admin"``).
-    ``tcp_port``, ``udp_port``
-        TCP port for the Base service (sessions, mode changes) and UDP port for BaseCyclic at
-        1 kHz (the Gen3 serves them on 10000 and 10001).
-    ``session_inactivity_timeout_ms``, ``connection_inactivity_timeout_ms``
-        session timeouts (ms) sent in ``CreateSessionInfo`` (defaults as in Kinova's Python
-        examples).
-    ``refresh_timeout_ms``
-        timeout of one ``Refresh`` call (ms, ``RouterClientSendOptions.timeout_ms``; default
-        as in Kinova's cyclic torque example). A reply taking longer by ``clock`` counts as late.
-    ``max_consecutive_timeouts``
-        watchdog: this many failed or late ``Refresh`` calls in a row latch :attr:`faulted`.
-    ``torque_sign``
-        +1 (default) reports ``ActuatorFeedback.torque`` as the API gives it; -1 flips it (see
-        docs/kortex.md on the sign of the measured torque).
-
-    Not from configuration: ``clock``, the time source for :attr:`JointState.t` and the
-    late-reply check (s, default :func:`time.monotonic`).
-
-    Lifecycle (:class:`hw.interfaces.Driver`): construction imports ``kortex_api`` (fast, no
-    network); ``configure()`` (:meth:`connect`; also done by the first :meth:`read`) opens the
-    TCP and UDP sessions; ``activate()`` enters LOW_LEVEL_SERVOING; then per tick
-    :meth:`write` and :meth:`read`; ``deactivate()`` returns to SINGLE_LEVEL_SERVOING (the arm
-    holds); ``cleanup()`` / ``close()`` end the sessions. ``start_servoing()`` /
-    ``stop_servoing()`` are the base class's aliases.
-
-    ``write()`` never raises for a communication problem: failures are counted, the watchdog
-    latches :attr:`faulted` / :attr:`fault_reason`, and the loop polls them every tick.
+    Options: :class:`KortexOptions`; not from configuration: ``clock``, the time source for
+    :attr:`JointState.t` and the late-reply check (s). Construction imports ``kortex_api`` (no
+    network); ``configure()`` opens the TCP (Base) and UDP (BaseCyclic) sessions;
+    ``activate()`` enters LOW_LEVEL_SERVOING; ``deactivate()`` returns to
+    SINGLE_LEVEL_SERVOING (the arm holds); ``cleanup()`` / ``close()`` end the sessions.
+    ``write()`` never raises for a communication problem: failures are counted and the
+    watchdog latches :attr:`faulted`, which the loop polls every tick.
     """
 
     Options = KortexOptions
 
     def __init__(self, *, clock: Callable[[], float] = time.monotonic, **options: Any) -> None:
-        o = self._options = KortexOptions(**options)
-        self._ip = o.ip
-        self._session_username, self._session_password = o.username, o.password
-        self._tcp_port, self._udp_port = o.tcp_port, o.udp_port
-        self._session_timeout_ms = o.session_inactivity_timeout_ms
-        self._connection_timeout_ms = o.connection_inactivity_timeout_ms
-        self._refresh_timeout_ms = o.refresh_timeout_ms
-        self._max_consecutive = o.max_consecutive_timeouts
-        self._torque_sign = o.torque_sign
+        self._o = KortexOptions(**options)
         if not callable(clock):
             raise ValueError(
                 f"kortex option clock={clock!r} is invalid: give a callable returning seconds, "
@@ -248,58 +180,30 @@ class KortexArm(Arm):
         self._api = _import_kortex_api()
 
         self._tcp: Any = None
-        self._udp: Any = None
-        self._tcp_session: Any = None
-        self._udp_session: Any = None
-        self._base: Any = None
-        self._base_cyclic: Any = None
-        self._send_options: Any = None
-        self._command: Any = None
+        self._udp = self._tcp_session = self._udp_session = self._tcp
+        self._base = self._base_cyclic = self._send_options = self._command = self._tcp
         self._connected = False
         self._servoing = False  # the active state as a flag: write() and read() test it per tick
-
-        self._frame_id = 0
         self._q_rad: NDArray[np.float64] | None = None  # unwrapped positions, newest feedback
         self._state: JointState | None = None
-        self._consecutive_failures = 0
-        self._refresh_timeouts = 0
-        self._late_replies = 0
-        self._commands_sent = 0
+        self._frame_id = self._consecutive_failures = self._refresh_timeouts = 0
+        self._late_replies = self._commands_sent = 0
         self.router_errors: list[str] = []
         """Errors the API's routers reported through their error callback (newest last)."""
 
-    # ------------------------------------------------------------------ status
-    # faulted / fault_reason (the base class's): the watchdog or a refused reference latches
-    # them until the next activate(); the loop's supervisor then stops.
-
-    refresh_timeouts = read_only(
-        "_refresh_timeouts",
-        "``Refresh`` calls that raised (timeouts and any other API error) since start.",
-    )
-    late_replies = read_only(
-        "_late_replies",
-        "``Refresh`` calls that returned, but later than ``refresh_timeout_ms`` by ``clock``.",
-    )
-    commands_sent = read_only(
-        "_commands_sent",
-        """``Refresh`` calls made since activation (its first frame included), whether or not
-        they were answered.""",
-    )
-    consecutive_failures = read_only(
-        "_consecutive_failures",
-        "Failed or late ``Refresh`` calls in a row right now (the watchdog's count).",
-    )
+    # Counters since activation; the watchdog's faults are the base class's faulted flag.
+    refresh_timeouts = read_only("_refresh_timeouts", "``Refresh`` calls that raised.")
+    late_replies = read_only("_late_replies", "Replies later than ``refresh_timeout_ms``.")
+    commands_sent = read_only("_commands_sent", "``Refresh`` calls made, answered or not.")
+    consecutive_failures = read_only("_consecutive_failures", "The watchdog's count.")
     frame_id = read_only("_frame_id", "``frame_id`` of the last command sent (16-bit sequence).")
     connected = read_only("_connected", "True while the TCP and UDP sessions are open.")
-    servoing = read_only(
-        "_servoing", "True while active (between ``activate()`` and ``deactivate()``)."
-    )
+    servoing = read_only("_servoing", "True while active.")
 
     # ------------------------------------------------------------------ connection
 
     def connect(self) -> None:
-        """``configure()`` unless already configured (idempotent; also while servoing).
-        Raises DriverError if the arm does not answer or refuses the session, or was closed."""
+        """``configure()`` unless already configured (idempotent; also while servoing)."""
         if self.state not in (LifecycleState.INACTIVE, LifecycleState.ACTIVE):
             self.configure()
 
@@ -309,13 +213,13 @@ class KortexArm(Arm):
         try:
             self._tcp = api.TCPTransport()
             tcp_router = api.RouterClient(self._tcp, self._on_router_error)
-            self._tcp.connect(self._ip, self._tcp_port)
+            self._tcp.connect(self._o.ip, self._o.tcp_port)
             self._tcp_session = api.SessionManager(tcp_router)
             self._tcp_session.CreateSession(self._session_info())
 
             self._udp = api.UDPTransport()
             udp_router = api.RouterClient(self._udp, self._on_router_error)
-            self._udp.connect(self._ip, self._udp_port)
+            self._udp.connect(self._o.ip, self._o.udp_port)
             self._udp_session = api.SessionManager(udp_router)
             self._udp_session.CreateSession(self._session_info())
 
@@ -324,13 +228,13 @@ class KortexArm(Arm):
             options = api.RouterClientSendOptions()
             options.andForget = False
             options.delay_ms = 0
-            options.timeout_ms = self._refresh_timeout_ms
+            options.timeout_ms = self._o.refresh_timeout_ms
             self._send_options = options
         except Exception as exc:
             self._release()
             raise DriverError(
-                f"cannot connect to the Gen3 at {self._ip} (TCP {self._tcp_port}, UDP "
-                f"{self._udp_port}) as {self._session_username!r}: "
+                f"cannot connect to the Gen3 at {self._o.ip} (TCP {self._o.tcp_port}, UDP "
+                f"{self._o.udp_port}) as {self._o.username!r}: "
                 f"{type(exc).__name__}: {exc}. Check the cable, that this host has a static "
                 "address on the arm's subnet (e.g. 192.168.1.11/24), and the credentials."
             ) from exc
@@ -338,10 +242,10 @@ class KortexArm(Arm):
 
     def _session_info(self) -> Any:
         info = self._api.Session_pb2.CreateSessionInfo()
-        info.username = self._session_username
-        info.password = self._session_password
-        info.session_inactivity_timeout = self._session_timeout_ms
-        info.connection_inactivity_timeout = self._connection_timeout_ms
+        info.username = self._o.username
+        info.password = self._o.password
+        info.session_inactivity_timeout = self._o.session_inactivity_timeout_ms
+        info.connection_inactivity_timeout = self._o.connection_inactivity_timeout_ms
         return info
 
     def _on_router_error(self, *error: object) -> None:
@@ -351,26 +255,9 @@ class KortexArm(Arm):
     # ------------------------------------------------------------------ servoing
 
     def on_activate(self) -> None:
-        """Pre-fill the command with the measured positions, enter LOW_LEVEL_SERVOING and
-        send that first frame.
-
-        Pre-filling means the first frame commands exactly where the arm is, so nothing jumps
-        and the following-error safety is armed from the first tick. Resets the counters (the
-        base class clears the latched fault). Raises DriverError if the feedback cannot be
-        read, does not have 7 actuators, or the mode change is refused."""
-        try:
-            feedback = self._base_cyclic.RefreshFeedback()
-        except Exception as exc:
-            raise DriverError(
-                f"cannot read the Gen3's cyclic feedback before servoing: {type(exc).__name__}: "
-                f"{exc}"
-            ) from exc
-        if len(feedback.actuators) != N_JOINTS:
-            raise DriverError(
-                f"the arm reports {len(feedback.actuators)} actuators, the kortex driver drives "
-                f"a {N_JOINTS}-DoF Gen3"
-            )
-
+        """Pre-fill the command with the measured positions (the first frame commands where
+        the arm is: nothing jumps), reset the counters, enter LOW_LEVEL_SERVOING and send it."""
+        feedback = self._read_feedback(" before servoing")
         command = self._api.BaseCyclic_pb2.Command()
         for measured in feedback.actuators:
             actuator = command.actuators.add()
@@ -381,17 +268,13 @@ class KortexArm(Arm):
         self._command = command
         self._consecutive_failures = self._refresh_timeouts = 0
         self._late_replies = self._commands_sent = 0
-        self._receive(feedback, self._clock())
-
         self._set_servoing_mode("LOW_LEVEL_SERVOING")
         self._servoing = True
         self._refresh()
 
     def on_deactivate(self) -> None:
-        """Back to SINGLE_LEVEL_SERVOING: the arm's own controller holds the position.
-
-        Raises DriverError if the mode change is refused (the driver is then in the error
-        state: the arm may still be in low-level servoing)."""
+        """Back to SINGLE_LEVEL_SERVOING: the arm's own controller holds the position (if
+        refused, the driver is in the error state: the arm may still be in low level)."""
         self._servoing = False  # no write() goes out from here on, whatever the arm answers
         self._set_servoing_mode("SINGLE_LEVEL_SERVOING")
 
@@ -408,16 +291,9 @@ class KortexArm(Arm):
     # ------------------------------------------------------------------ per tick
 
     def write(self, command: JointCommand) -> None:
-        """Send this tick's references: one BaseCyclic ``Refresh``.
-
-        ``command.q`` (rad, continuous, joint order) goes out as ``position`` in degrees wrapped
-        to [0, 360); ``command.dq`` (rad/s) as ``velocity`` in deg/s. ``frame_id`` and every
-        ``command_id`` take the next 16-bit sequence number. The reply is kept for
-        :meth:`read`. A timeout or API error is counted, never raised; so is a reply later than
-        ``refresh_timeout_ms``. A non-finite reference is not sent: the last positions are sent
-        again with zero velocity and the fault is latched.
-
-        Raises ValueError for arrays that are not (7,) and DriverError if not active."""
+        """Send this tick's references (``q`` in degrees wrapped to [0, 360), ``dq`` in deg/s)
+        in one BaseCyclic ``Refresh``; its reply is kept for :meth:`read`. A non-finite
+        reference is not sent: the last positions go again with zero velocity, fault latched."""
         if not self._servoing:
             raise DriverError(
                 f"KortexArm.write() in state {self.state.value}: call activate() (or "
@@ -432,8 +308,8 @@ class KortexArm(Arm):
             )
         actuators = self._command.actuators
         if np.all(np.isfinite(q_rad)) and np.all(np.isfinite(dq_rad)):
-            position_deg = wrap_deg_360(rad_to_deg(q_rad))
-            velocity_deg = rad_to_deg(dq_rad)
+            position_deg = wrap_deg_360(np.rad2deg(q_rad))
+            velocity_deg = np.rad2deg(dq_rad)
             for i in range(N_JOINTS):
                 actuators[i].position = float(position_deg[i])
                 actuators[i].velocity = float(velocity_deg[i])
@@ -447,25 +323,30 @@ class KortexArm(Arm):
         """The state from the newest feedback: ``q`` (rad; continuous joints unwrapped since
         start, limited ones in (-π, π]), ``dq`` (rad/s), ``tau`` (N·m, times ``torque_sign``),
         ``t`` = ``clock()`` when that feedback arrived (so a stale state shows its age).
-
-        While not active (a dry run, or before ``activate()``) each call connects if needed and
-        reads the feedback itself with ``RefreshFeedback`` (allowed in single-level servoing;
-        it commands nothing). Raises DriverError when that read fails (the loop turns it into
-        a stop)."""
+        While not active (a dry run) each call connects if needed and reads the feedback with
+        ``RefreshFeedback``, which commands nothing."""
         if not self._servoing:
             self.connect()
-            try:
-                feedback = self._base_cyclic.RefreshFeedback()
-            except Exception as exc:
-                raise DriverError(
-                    f"cannot read the Gen3's cyclic feedback: {type(exc).__name__}: {exc}"
-                ) from exc
-            if len(feedback.actuators) != N_JOINTS:
-                raise DriverError(f"the arm reports {len(feedback.actuators)} actuators")
-            self._receive(feedback, self._clock())
+            self._read_feedback("")
         if self._state is None:
             raise DriverError("KortexArm.read(): no feedback yet")
         return self._state
+
+    def _read_feedback(self, when: str) -> Any:
+        """``RefreshFeedback``, checked (DriverError) and taken as the newest state."""
+        try:
+            feedback = self._base_cyclic.RefreshFeedback()
+        except Exception as exc:
+            raise DriverError(
+                f"cannot read the Gen3's cyclic feedback{when}: {type(exc).__name__}: {exc}"
+            ) from exc
+        if len(feedback.actuators) != N_JOINTS:
+            raise DriverError(
+                f"the arm reports {len(feedback.actuators)} actuators, the kortex driver drives "
+                f"a {N_JOINTS}-DoF Gen3"
+            )
+        self._receive(feedback, self._clock())
+        return feedback
 
     def _refresh(self) -> None:
         """One ``Refresh`` with the current command; never raises."""
@@ -488,10 +369,10 @@ class KortexArm(Arm):
             return
         self._receive(feedback, received_at)
         elapsed_ms = (received_at - sent_at) * 1e3
-        if elapsed_ms > self._refresh_timeout_ms:
+        if elapsed_ms > self._o.refresh_timeout_ms:
             self._late_replies += 1
             self._count_failure(
-                f"Refresh answered after {elapsed_ms:.1f} ms > {self._refresh_timeout_ms} ms"
+                f"Refresh answered after {elapsed_ms:.1f} ms > {self._o.refresh_timeout_ms} ms"
             )
         else:
             self._consecutive_failures = 0
@@ -504,24 +385,22 @@ class KortexArm(Arm):
         q_rad = joint_positions_rad(position_deg, self._q_rad)
         self._q_rad = q_rad.copy()
         self._state = JointState(
-            t=received_at, q=q_rad, dq=deg_to_rad(velocity_deg), tau=self._torque_sign * torque_Nm
+            t=received_at, q=q_rad, dq=np.deg2rad(velocity_deg), tau=self._o.torque_sign * torque_Nm
         )
 
     def _count_failure(self, what: str) -> None:
         self._consecutive_failures += 1
-        if self._consecutive_failures >= self._max_consecutive:
+        if self._consecutive_failures >= self._o.max_consecutive_timeouts:
             self._latch_fault(
                 f"{self._consecutive_failures} failed or late BaseCyclic Refresh calls in a row "
-                f"(max_consecutive_timeouts={self._max_consecutive}); last: {what}"
+                f"(max_consecutive_timeouts={self._o.max_consecutive_timeouts}); last: {what}"
             )
 
     # ------------------------------------------------------------------ teardown
-    # close() (the base class's): leave low-level servoing if still in it, then on_cleanup;
-    # every step is tried and a DriverError afterwards lists the ones that failed.
 
     def on_cleanup(self) -> None:
-        """Close both sessions and disconnect both transports (those that exist); every step
-        is tried, DriverError afterwards lists the ones that failed."""
+        """Close the sessions and disconnect the transports that exist; every step is tried,
+        DriverError afterwards lists the ones that failed."""
         errors = self._release()
         if errors:
             raise DriverError("releasing the Gen3 connection: " + "; ".join(errors))
@@ -529,24 +408,21 @@ class KortexArm(Arm):
     def _release(self) -> list[str]:
         """Close sessions and transports that exist; return what failed."""
         errors: list[str] = []
-        for name in ("_udp_session", "_tcp_session"):
-            session = getattr(self, name)
-            if session is not None:
-                try:
+        for name in ("_udp_session", "_tcp_session", "_udp", "_tcp"):  # sessions first
+            handle, session = getattr(self, name), name.endswith("session")
+            if handle is None:
+                continue
+            method = "CloseSession" if session else "disconnect"
+            try:
+                if session:
                     options = self._api.RouterClientSendOptions()
                     options.timeout_ms = 1000
-                    session.CloseSession(options)
-                except Exception as exc:
-                    errors.append(f"{name[1:]}.CloseSession: {type(exc).__name__}: {exc}")
-                setattr(self, name, None)
-        for name in ("_udp", "_tcp"):
-            transport = getattr(self, name)
-            if transport is not None:
-                try:
-                    transport.disconnect()
-                except Exception as exc:
-                    errors.append(f"{name[1:]}.disconnect: {type(exc).__name__}: {exc}")
-                setattr(self, name, None)
+                    handle.CloseSession(options)
+                else:
+                    handle.disconnect()
+            except Exception as exc:
+                errors.append(f"{name[1:]}.{method}: {type(exc).__name__}: {exc}")
+            setattr(self, name, None)
         self._base = self._base_cyclic = None
         self._connected = False
         return errors

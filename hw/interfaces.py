@@ -1,14 +1,10 @@
 """Hardware interfaces: what every arm and every wrench sensor driver implements.
 
-In the spirit of ros2_control, reading and writing are separate calls that the loop makes
-once per tick (``read()`` → controller update → ``write()``), and every driver goes through
-the same checked lifecycle (:class:`LifecycleState`: configure → activate → deactivate →
-cleanup, an error state, close) with its fault flag and status-word text in the interface
-(:attr:`Driver.faulted`, :meth:`Driver.describe`); in the spirit of python-can's
-``BusABC``, drivers are classes found by name (the entry-point groups ``align_ctrl.arms`` and
-``align_ctrl.sensors``, :mod:`align_ctrl.registry`) and created from configuration, each
-declaring the options it takes (:class:`DriverOptions`), so the same loop runs on the real
-devices and on the simulated plant (``sim``).
+As in ros2_control, the loop calls ``read()`` → controller update → ``write()`` once per
+tick, and every driver goes through one checked lifecycle (:class:`LifecycleState`) with its
+fault flag and status-word text in the interface. As with python-can's ``BusABC``, drivers are
+classes found by name (:mod:`align_ctrl.registry`) and created from configuration, each
+declaring its options (:class:`DriverOptions`), so one loop runs on devices and in ``sim``.
 """
 
 from __future__ import annotations
@@ -47,16 +43,11 @@ __all__ = [
 class DriverOptions(BaseModel):
     """The keyword options a driver takes from configuration, with their defaults and checks.
 
-    A driver subclasses it as its ``Options`` (this empty base: it takes none). The
-    configuration validates ``[hardware] arm_options`` / ``sensor_options`` against the named
-    driver's model when it is loaded, and the driver validates its keywords with the same
-    model when it is created, so each option has one default and one check. Arguments that do
-    not come from configuration (a clock, an injected bus, the simulated plant) stay plain
-    constructor keywords.
-
-    Strict: a value of the wrong type (``rdt_port = "49152"``, ``buffered = 1``) is an error,
-    not converted, because a driver that silently reads a quoted number or a 1 as true hides
-    a typo in a file that talks to a device. Integers are accepted where a float belongs."""
+    A driver subclasses it as its ``Options``; the configuration validates ``[hardware]
+    arm_options`` / ``sensor_options`` with it when loaded, and the driver when created, so
+    each option has one default and one check. Strict: a value of the wrong type
+    (``rdt_port = "49152"``, ``buffered = 1``) is an error, not converted, because it hides a
+    typo in a file that talks to a device. Integers are accepted where a float belongs."""
 
     model_config = ConfigDict(extra="forbid", frozen=True, strict=True)
 
@@ -101,11 +92,8 @@ class SensorStats:
 
 class LifecycleState(StrEnum):
     """Where a driver is in its lifecycle (ros2_control's hardware-component states).
-
-    ``unconfigured``: created, nothing opened; ``inactive``: connected and ready (sockets,
-    sessions, calibration), the device does nothing on our behalf; ``active``: streaming /
-    servoing, ``read()`` and ``write()`` are live; ``error``: a transition failed in a way
-    that leaves the device in an unknown mode; ``finalized``: closed for good."""
+    ``inactive``: connected and ready, the device does nothing on our behalf; ``active``:
+    streaming / servoing; ``error``: a transition left the device in an unknown mode."""
 
     UNCONFIGURED = "unconfigured"
     INACTIVE = "inactive"
@@ -141,24 +129,18 @@ class Driver(ABC):
     """What every device driver shares: the lifecycle, the fault flag, status words.
 
     Lifecycle, checked (an illegal request raises :class:`DriverError` naming the state and
-    what to call first; asking for the state a driver is already in does nothing)::
+    what to call first; asking for the current state does nothing)::
 
         unconfigured --configure()--> inactive --activate()--> active
         active --deactivate()--> inactive --cleanup()--> unconfigured
         error --recover()--> unconfigured           any --close()--> finalized
 
-    Drivers implement the ``on_*`` callbacks; the public methods do the checking. A
-    callback that raises :class:`DriverError` means the device refused and the driver is
-    where it was (e.g. no data after the start request: still ``inactive``, try again),
-    except for ``deactivate`` and ``cleanup``, whose failure leaves the device's mode
-    unknown: ``error``.
-    Any other exception from a callback is a fault of unknown extent: ``error``, re-raised
-    as :class:`DriverError`. ``deactivate()`` is allowed in every state (a no-op unless
-    active) because stopping is the safe direction and clean-up paths must be able to ask
-    for it unconditionally.
-
-    Faults found while running (a watchdog, a refused command) do not change the state, so
-    that the control loop can still send its smooth stop; the driver latches them
+    Drivers implement the ``on_*`` callbacks. One that raises :class:`DriverError` means the
+    device refused and the driver stays where it was, except in ``deactivate`` and
+    ``cleanup``, whose failure leaves the device's mode unknown: ``error``; any other exception
+    means ``error`` too, re-raised as :class:`DriverError`. ``deactivate()`` is allowed in
+    every state (stopping is the safe direction). Faults found while running do not change
+    the state, so the loop can still send its smooth stop: the driver latches them
     (:meth:`_latch_fault`) and the loop polls :attr:`faulted` every tick.
     """
 
@@ -283,7 +265,7 @@ class Driver(ABC):
     # -- callbacks (drivers override) --------------------------------------------------------
 
     def on_configure(self) -> None:  # noqa: B027 - optional, no-op by default
-        """Connect / open / read calibration. Raise DriverError saying what to check."""
+        """Connect, open, read calibration; raise DriverError saying what to check."""
 
     @abstractmethod
     def on_activate(self) -> None:
@@ -297,11 +279,9 @@ class Driver(ABC):
         """Release what ``on_configure`` opened. Also used to recover from the error state,
         so it must be safe on a half-open driver."""
 
-    # -- the pre-lifecycle names ---------------------------------------------------------------
-
     def _bring_up(self) -> None:
         """configure() if needed, then activate(); all or nothing: if this call configured
-        and the activation fails, it cleans up again (as the old one-shot start calls did)."""
+        and the activation fails, it cleans up again."""
         configured_here = self._lifecycle is LifecycleState.UNCONFIGURED
         if configured_here:
             self.configure()
@@ -321,14 +301,10 @@ class Driver(ABC):
 
 
 class Arm(Driver):
-    """A 7-DoF arm streaming joint references at the control rate.
-
-    Joint order is the robot's (joint 1 first), units rad, rad/s, N·m. ``read()`` and
-    ``write()`` are called once per tick from the control loop and must not block longer
-    than a fraction of the tick; everything slow (connecting, mode changes) happens in the
-    lifecycle transitions: ``configure()`` connects, ``activate()`` enters the mode in which
-    ``write()`` moves the arm, ``deactivate()`` leaves it (the arm holds). ``read()`` works
-    whenever the driver is configured (a dry run reads without activating)."""
+    """A 7-DoF arm streaming joint references at the control rate; joint 1 first, rad, rad/s,
+    N·m. ``read()`` and ``write()`` must not block longer than a fraction of the tick
+    (connecting and mode changes are transitions); ``write()`` moves the arm only while
+    active, ``read()`` works whenever configured (a dry run reads without activating)."""
 
     @abstractmethod
     def read(self) -> JointState:
@@ -339,24 +315,17 @@ class Arm(Driver):
         """Send joint position + velocity references for this tick."""
 
     def start_servoing(self) -> None:
-        """Thin alias of the pre-lifecycle interface: ``configure()`` if needed, then
-        ``activate()`` (all or nothing)."""
+        """``configure()`` if needed, then ``activate()`` (all or nothing)."""
         self._bring_up()
 
     def stop_servoing(self) -> None:
-        """Thin alias of the pre-lifecycle interface: ``deactivate()``."""
         self.deactivate()
 
 
 class WrenchSensor(Driver):
-    """A six-axis force/torque sensor.
-
-    ``read()`` is called once per control tick and never blocks for long: it drains whatever
-    arrived and returns the newest sample, so lag never builds up. Readings are in SI units
-    in the sensor frame (``WrenchReading.wrench_sensor``), converted with the device's own
-    counts-per-unit, and stamped with the driver's clock (``clock`` option, default
-    :func:`time.monotonic`). ``activate()`` starts the stream, ``deactivate()`` stops it;
-    :meth:`describe` explains the device's status words."""
+    """A six-axis force/torque sensor. ``read()``, once per tick, never blocks for long: it
+    drains what arrived and returns the newest sample (SI units, sensor frame, converted with
+    the device's own counts per unit, stamped with the driver's ``clock``)."""
 
     stats: SensorStats
 
@@ -368,17 +337,14 @@ class WrenchSensor(Driver):
         """Tare the sensor (devices that cannot leave this as a no-op)."""
 
     def start(self) -> None:
-        """Thin alias of the pre-lifecycle interface: ``configure()`` if needed, then
-        ``activate()`` (all or nothing)."""
+        """``configure()`` if needed, then ``activate()`` (all or nothing)."""
         self._bring_up()
 
     def stop(self) -> None:
-        """Thin alias of the pre-lifecycle interface: ``deactivate()``."""
         self.deactivate()
 
 
-# Drivers by name: thin wrappers over align_ctrl.registry (the entry-point groups
-# align_ctrl.arms / align_ctrl.sensors), kept for scripts and the docs' examples.
+# Drivers by name, over align_ctrl.registry (entry points align_ctrl.arms / align_ctrl.sensors).
 
 
 def arm_drivers() -> tuple[str, ...]:
@@ -392,8 +358,7 @@ def wrench_sensor_drivers() -> tuple[str, ...]:
 
 
 def create_arm(name: str, **options: Any) -> Arm:
-    """Instantiate the arm driver registered as ``name`` (a :class:`~align_ctrl.registry.
-    RegistryError`, also a ValueError, lists the registered ones)."""
+    """Instantiate the arm driver registered as ``name`` (a ValueError lists the others)."""
     return registry.load("arm", name)(**options)
 
 

@@ -12,12 +12,6 @@ from hw.interfaces import DriverOptions, checks
 __all__ = ["KortexOptions"]
 
 
-def _check_int(name: str, value: object, lo: int, hi: int, fix: str) -> int:
-    if isinstance(value, bool) or not isinstance(value, int) or not lo <= value <= hi:
-        raise ValueError(f"kortex option {name}={value!r} is invalid: {fix}")
-    return value
-
-
 def _check_ip(name: str, ip: object) -> str:
     try:
         if not isinstance(ip, str):
@@ -33,23 +27,24 @@ def _check_ip(name: str, ip: object) -> str:
 
 _PORTS = "an integer port in 1..65535"
 _MS = "a positive integer number of milliseconds"
+_REFRESH = f"{_MS} up to 1000 (one Refresh per 1 ms tick; Kinova's example uses 3)"
+_IN_A_ROW = "a positive integer count of failed Refresh calls in a row"
 # option -> (lowest, highest, what to give): the integer options and their fixes.
 _INT_RANGES = {
     "tcp_port": (1, 65535, f"{_PORTS} (default 10000)"),
     "udp_port": (1, 65535, f"{_PORTS} (default 10001)"),
     "session_inactivity_timeout_ms": (1, 2**31 - 1, _MS),
     "connection_inactivity_timeout_ms": (1, 2**31 - 1, _MS),
-    "refresh_timeout_ms": (
-        1,
-        1000,
-        f"{_MS} up to 1000 (one Refresh per 1 ms tick; Kinova's example uses 3)",
-    ),
-    "max_consecutive_timeouts": (
-        1,
-        1_000_000,
-        "a positive integer count of failed Refresh calls in a row",
-    ),
+    "refresh_timeout_ms": (1, 1000, _REFRESH),
+    "max_consecutive_timeouts": (1, 1_000_000, _IN_A_ROW),
 }
+
+
+def _check_in_range(name: str, value: object) -> int:
+    lo, hi, fix = _INT_RANGES[name]
+    if isinstance(value, bool) or not isinstance(value, int) or not lo <= value <= hi:
+        raise ValueError(f"kortex option {name}={value!r} is invalid: {fix}")
+    return value
 
 
 def _check_username(name: str, value: object) -> str:
@@ -65,10 +60,6 @@ def _check_password(name: str, value: object) -> str:
     if not isinstance(value, str):
         raise ValueError("kortex option password is invalid: give it as a string")
     return value
-
-
-def _check_in_range(name: str, value: object) -> int:
-    return _check_int(name, value, *_INT_RANGES[name])
 
 
 def _check_torque_sign(name: str, value: object) -> float:

@@ -49,52 +49,6 @@ from numpy.typing import ArrayLike, NDArray
 
 from align_ctrl.errors import DriverError
 
-__all__ = [
-    "AXIA_SATURATION_BITS",
-    "AXIA_STATUS_BITS",
-    "CALINFO_RESPONSE",
-    "DEVICES",
-    "FORCE_UNITS",
-    "RDT_HEADER",
-    "RDT_RECORD",
-    "RDT_RECORD_SIZE",
-    "RDT_REQUEST",
-    "SATURATION_BIT",
-    "SEQUENCE_MODULUS",
-    "STATUS_BITS",
-    "STATUS_WARNING_WORD",
-    "TCP_COMMAND_SIZE",
-    "TORQUE_UNITS",
-    "CalInfo",
-    "Calibration",
-    "ProtocolError",
-    "RDTCommand",
-    "RDTRecord",
-    "RDTRequest",
-    "StartInterrupted",
-    "StatusClass",
-    "TCPCommand",
-    "classify_status",
-    "decode_calinfo_response",
-    "decode_rdt_records",
-    "decode_rdt_request",
-    "decode_status",
-    "decode_tcp_command",
-    "encode_calinfo_response",
-    "encode_rdt_record",
-    "encode_rdt_request",
-    "encode_tcp_command",
-    "force_unit_code",
-    "force_unit_name",
-    "force_unit_to_newton",
-    "is_saturated",
-    "parse_netftapi2",
-    "status_reason",
-    "torque_unit_code",
-    "torque_unit_name",
-    "torque_unit_to_newton_metre",
-]
-
 
 class ProtocolError(ValueError):
     """Bytes that are not a valid message of this protocol (length, header, unit code...)."""
@@ -215,10 +169,7 @@ def decode_rdt_records(data: bytes | bytearray | memoryview) -> list[RDTRecord]:
     size = len(data)
     if size == 0 or size % RDT_RECORD_SIZE:
         raise ProtocolError(f"RDT datagram length must be a positive multiple of 36; got {size}")
-    records = []
-    for values in RDT_RECORD.iter_unpack(data):
-        records.append(RDTRecord(values[0], values[1], values[2], values[3:]))
-    return records
+    return [RDTRecord(v[0], v[1], v[2], v[3:]) for v in RDT_RECORD.iter_unpack(data)]
 
 
 # --- TCP interface (port 49151) ----------------------------------------------------------------
@@ -308,23 +259,12 @@ TORQUE_UNITS: dict[int, tuple[str, float]] = {
 # Spellings seen in netftapi2.xml and calibration files, after _normalise_unit.
 _FORCE_ALIASES = {"lbf": 1, "lb": 1, "n": 2, "klbf": 3, "kn": 4, "kgf": 5, "kg": 5, "g": 6, "gf": 6}
 _TORQUE_ALIASES = {
-    "lbf-in": 1,
-    "lbfin": 1,
-    "lb-in": 1,
-    "in-lb": 1,
-    "lbf-ft": 2,
-    "lbfft": 2,
-    "lb-ft": 2,
-    "ft-lb": 2,
-    "n-m": 3,
-    "nm": 3,
-    "n-mm": 4,
-    "nmm": 4,
-    "kg-cm": 5,
-    "kgf-cm": 5,
-    "kgcm": 5,
-    "kn-m": 6,
-    "knm": 6,
+    **dict.fromkeys(("lbf-in", "lbfin", "lb-in", "in-lb"), 1),
+    **dict.fromkeys(("lbf-ft", "lbfft", "lb-ft", "ft-lb"), 2),
+    **dict.fromkeys(("n-m", "nm"), 3),
+    **dict.fromkeys(("n-mm", "nmm"), 4),
+    **dict.fromkeys(("kg-cm", "kgf-cm", "kgcm"), 5),
+    **dict.fromkeys(("kn-m", "knm"), 6),
 }
 
 

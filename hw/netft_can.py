@@ -41,13 +41,7 @@ from align_ctrl.signals import WrenchReading
 from hw.interfaces import DriverError, WrenchSensor, read_only
 from hw.netft_can_options import NetFTCANOptions
 from hw.netft_can_protocol import (
-    DEFAULT_BASE_ID,
-    LONG_REPLY_OFFSETS,
-    OPCODE_BIAS,
-    OPCODE_CLEAR_LATCH,
-    OPCODE_REQUEST_LONG,
     OPCODE_REQUEST_SHORT,
-    SHORT_REPLY_OFFSETS,
     RawSample,
     SampleNumberUnwrapper,
     decode_long_reply,
@@ -56,22 +50,7 @@ from hw.netft_can_protocol import (
 from hw.netft_common import NetFTCounters, SilenceWatch, status_reading
 from hw.netft_protocol import StartInterrupted, status_reason
 
-__all__ = [
-    "DEFAULT_BASE_ID",
-    "LONG_REPLY_OFFSETS",
-    "OPCODE_BIAS",
-    "OPCODE_CLEAR_LATCH",
-    "OPCODE_REQUEST_LONG",
-    "OPCODE_REQUEST_SHORT",
-    "SHORT_REPLY_OFFSETS",
-    "NetFTCAN",
-    "NetFTCANOptions",
-    "NetFTCANStats",
-    "RawSample",
-    "SampleNumberUnwrapper",
-    "decode_long_reply",
-    "decode_short_reply",
-]
+__all__ = ["NetFTCAN", "NetFTCANOptions", "NetFTCANStats"]
 
 
 # A send must not stall the control tick; a full transmit queue is a bus error, not a wait.

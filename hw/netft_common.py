@@ -1,9 +1,6 @@
-"""What the two Net F/T drivers (:mod:`hw.netft_udp`, :mod:`hw.netft_can`) share.
-
-The status word → reading rule, the counters both keep, the silence episodes behind
-``stats.timeouts`` and the checks of the options both take, written once so that the two
-transports cannot drift apart on what a sample means.
-"""
+"""What the two Net F/T drivers (:mod:`hw.netft_udp`, :mod:`hw.netft_can`) share, so that
+they cannot drift apart on what a sample means: the status word → reading rule, the counters,
+the silence episodes behind ``stats.timeouts`` and the option checks."""
 
 from __future__ import annotations
 
@@ -84,14 +81,11 @@ class SilenceWatch:
         self.reset(None)
 
     def reset(self, last_new_t: float | None) -> None:
-        """A new stream: no episode, the last new sample at ``last_new_t`` (None: no timeout
-        until the first one)."""
+        """No episode, the last new sample at ``last_new_t`` (None: none before the first)."""
         self.silent = False
         self.last_new_t = last_new_t
 
-    def arrived(self, t: float) -> None:
-        self.silent = False
-        self.last_new_t = t
+    arrived = reset  # a new sample at t ends any episode
 
     def nothing_new(self, now: float, stats: SensorStats) -> bool:
         """Nothing new at ``now``; True when that begins an episode (``stats.timeouts`` +1)."""
@@ -103,8 +97,6 @@ class SilenceWatch:
 
 
 # -- option checks (pydantic "before" validators call these) -----------------------------------
-
-
 def require_flag(name: str, value: object) -> bool:
     if not isinstance(value, bool):
         raise ValueError(f"{name} must be True or False; got {value!r}")

@@ -7,8 +7,8 @@ sockets here. Every multi-byte field on the wire is big-endian with no padding.
   "until the next command"). The extended form (command | 0x8000, then IPv4 address and port,
   14 bytes) sends the stream to another address, e.g. a multicast group.
 * **RDT record**: ``>III6i`` = rdt_sequence, ft_sequence, status, Fx..Tz counts (36 bytes).
-  A datagram carries one record in real-time mode and N records in buffered mode, so a
-  datagram is split into ``len // 36`` records and any other length is rejected.
+  A datagram carries one record in real-time mode and N in buffered mode; a length that is
+  not a multiple of 36 is rejected whole (inferred: a partial record means broken framing).
 * **TCP READCALINFO** (port 49151): a 20-byte command (code 1, zeros) answered by 24 bytes
   ``>HBBII6H`` = 0x1234, force unit code, torque unit code, counts per force, counts per
   torque, six scale factors (those only matter for the 16-bit TCP READFT samples).
@@ -24,13 +24,8 @@ sockets here. Every multi-byte field on the wire is big-endian with no padding.
   usage beyond 105 % of the calibrated range, held for 32 samples) and bit 27 "gage out of
   range", both saturation; on a Net F/T bit 30 is a CPU/RAM error. Classification follows
   netft-cpp for both: 0 is healthy, exactly 0x80010000 (summary + latched monitor condition
-  only) is a warning, anything else is serious.
-
-Inferred or unverified details: the status-bit names come from a third-party decoder, so
-they live in one table (:data:`STATUS_BITS`) that can be corrected in one place. The rule
-"split into len/36 records, reject any other length" is inferred from the buffered format
-and deliberately not optional: a partial record means the framing is broken, so none of the
-datagram is trusted. rdt_sequence accounting is in :mod:`hw.netft_sequence`.
+  only) is a warning, anything else is serious. The bit names live in one table
+  (:data:`STATUS_BITS`), to be corrected in one place.
 """
 
 from __future__ import annotations
@@ -162,10 +157,8 @@ def encode_rdt_record(record: RDTRecord) -> bytes:
 
 
 def decode_rdt_records(data: bytes | bytearray | memoryview) -> list[RDTRecord]:
-    """Split a datagram into its records (1 in real-time mode, N in buffered mode).
-
-    Raises :class:`ProtocolError` for an empty datagram or a length that is not a multiple
-    of 36 bytes: a partial record means framing was lost, so none of it is trusted."""
+    """Split a datagram into its records; :class:`ProtocolError` for an empty one or a length
+    that is not a multiple of 36 bytes."""
     size = len(data)
     if size == 0 or size % RDT_RECORD_SIZE:
         raise ProtocolError(f"RDT datagram length must be a positive multiple of 36; got {size}")

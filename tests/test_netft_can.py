@@ -26,9 +26,9 @@ from hw.interfaces import (
     create_wrench_sensor,
     wrench_sensor_drivers,
 )
-from hw.netft_can import (
+from hw.netft_can import NetFTCAN
+from hw.netft_can_protocol import (
     DEFAULT_BASE_ID,
-    NetFTCAN,
     SampleNumberUnwrapper,
     decode_long_reply,
     decode_short_reply,
@@ -902,7 +902,7 @@ def test_the_emulator_takes_its_opcodes_and_reply_ids_from_the_manual_not_the_dr
     import ast
     import inspect
 
-    import hw.netft_can as driver
+    import hw.netft_can_protocol as driver
     import sim.netft_can_emulator as emulator
 
     tree = ast.parse(inspect.getsource(emulator))

@@ -38,7 +38,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from align_ctrl.signals import WrenchReading
-from hw.interfaces import DriverError, WrenchSensor, read_only
+from hw.interfaces import DriverError, read_only
 from hw.netft_can_options import NetFTCANOptions
 from hw.netft_can_protocol import (
     OPCODE_REQUEST_SHORT,
@@ -47,7 +47,7 @@ from hw.netft_can_protocol import (
     decode_long_reply,
     decode_short_reply,
 )
-from hw.netft_common import NetFTCounters, SilenceWatch, status_reading
+from hw.netft_common import NetFTCounters, NetFTSensor
 from hw.netft_protocol import StartInterrupted, status_reason
 
 __all__ = ["NetFTCAN", "NetFTCANOptions", "NetFTCANStats"]
@@ -68,7 +68,7 @@ class NetFTCANStats(NetFTCounters):
     requests: int = 0
 
 
-class NetFTCAN(WrenchSensor):
+class NetFTCAN(NetFTSensor):
     """ATI Net F/T over CAN; readings (Fx, Fy, Fz, Tx, Ty, Tz) in N and N·m in the sensor
     frame, ``sequence`` the unwrapped sample number, ``status`` the 32-bit word. Options:
     :class:`NetFTCANOptions`. Not from configuration: ``bus``, an existing ``can.BusABC``
@@ -86,9 +86,8 @@ class NetFTCAN(WrenchSensor):
         given = {"bus": bus is not None}  # a given bus needs no interface and channel
         o = self._o = NetFTCANOptions.model_validate(options, context=given)
         self._check_transport(bus, o)
-        if not callable(clock):
-            raise ValueError(f"clock must be a callable returning seconds; got {clock!r}")
-        self._bus, self._owns_bus, self._clock = bus, bus is None, clock
+        super().__init__(clock, o.receive_timeout_s, o.deliver_invalid)
+        self._bus, self._owns_bus = bus, bus is None
         self.mode, self.base_id = o.mode, o.base_id
         self.reply_ids = tuple(o.base_id + offset for offset in o.reply_offsets)
         self._slot_of = {can_id: i for i, can_id in enumerate(self.reply_ids)}
@@ -104,7 +103,6 @@ class NetFTCAN(WrenchSensor):
         self._slots: list[bytes | None] = [None] * len(self.reply_ids)
         self._request_sent_at: float | None = None  # clock() of the outstanding request
         self._answered_badly = False  # a malformed frame already accounted for the request
-        self._silence = SilenceWatch(o.receive_timeout_s)
 
     @staticmethod
     def _check_transport(bus: Any, options: NetFTCANOptions) -> None:
@@ -123,7 +121,6 @@ class NetFTCAN(WrenchSensor):
     bus = read_only("_bus", "The python-can bus in use (None while the driver has none open).")
     streaming = read_only("_streaming", "True while active (requests go out).")
     bus_errors = read_only("stats.bus_errors", "Error frames and refused sends/receives.")
-    silent = read_only("_silence.silent", SilenceWatch.SILENT)
 
     @staticmethod
     def describe(status: int) -> str:
@@ -174,7 +171,7 @@ class NetFTCAN(WrenchSensor):
                 raw = self._on_frame(msg)
                 if raw is not None:
                     # The first read() returns it unless a newer one has arrived by then.
-                    self._first = self._accept(raw, self._clock())
+                    self._first = self._accept(raw, self.clock())
                     self._reset_exchange()
                     self._streaming = True
                     return
@@ -207,7 +204,7 @@ class NetFTCAN(WrenchSensor):
         """The newest new sample since the last call, or None; never blocks, never raises."""
         if not self._streaming or self._bus is None:
             return None
-        now = self._clock()
+        now = self.clock()
         newest: WrenchReading | None = None
         for _ in range(_MAX_FRAMES_PER_READ):
             msg = self._recv(0.0)
@@ -289,15 +286,7 @@ class NetFTCAN(WrenchSensor):
         if self.mode == "short" and self._o.status_is_upper_half:
             status <<= 16
         self._silence.arrived(now)
-        return status_reading(
-            raw.counts,
-            status,
-            t=now,
-            sequence=sequence,
-            si_per_count=self.si_per_count,
-            stats=self.stats,
-            deliver_invalid=self._o.deliver_invalid,
-        )
+        return self._reading(raw.counts, status, now, sequence)
 
     def _send_request(self, now: float) -> None:
         if any(self._slots):

@@ -6,23 +6,24 @@ from __future__ import annotations
 
 import math
 import numbers
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
 
 from align_ctrl.signals import WrenchReading
-from hw.interfaces import SensorStats
+from hw.interfaces import SensorStats, WrenchSensor, read_only
 from hw.netft_protocol import StatusClass, classify_status, is_saturated
 
 __all__ = [
     "NetFTCounters",
+    "NetFTSensor",
     "SilenceWatch",
     "require_flag",
     "require_int",
     "require_positive",
     "require_seconds",
-    "status_reading",
 ]
 
 
@@ -33,40 +34,6 @@ class NetFTCounters(SensorStats):
 
     saturated: int = 0
     foreign: int = 0
-
-
-def status_reading(
-    counts: tuple[int, ...],
-    status: int,
-    *,
-    t: float,
-    sequence: int,
-    si_per_count: NDArray[np.float64],
-    stats: NetFTCounters,
-    deliver_invalid: bool,
-    device: str = "netft",
-) -> WrenchReading:
-    """One sample as a reading, its status word never hidden: serious (anything but 0 and
-    exactly 0x80010000) means ``valid=False`` and, unless ``deliver_invalid``, a NaN wrench so
-    that it cannot be used by accident; otherwise the converted counts, never clipped."""
-    serious = classify_status(status) is StatusClass.SERIOUS
-    saturated = is_saturated(status, device)
-    if status:
-        stats.last_status = status
-    stats.invalid += serious
-    stats.saturated += saturated
-    if serious and not deliver_invalid:
-        wrench = np.full(6, np.nan)
-    else:
-        wrench = np.asarray(counts, dtype=float) * si_per_count
-    return WrenchReading(
-        t=t,
-        sequence=sequence,
-        wrench_sensor=wrench,
-        status=status,
-        valid=not serious,
-        saturated=saturated,
-    )
 
 
 class SilenceWatch:
@@ -94,6 +61,49 @@ class SilenceWatch:
         stats.timeouts += 1
         self.silent = True
         return True
+
+
+class NetFTSensor(WrenchSensor):
+    """What both Net F/T drivers share: the clock (s), the silence episodes behind
+    ``stats.timeouts`` and the status word → reading rule."""
+
+    device = "netft"  # the status table
+    si_per_count: NDArray[np.float64]
+    stats: NetFTCounters
+    silent = read_only("_silence.silent", SilenceWatch.SILENT)
+
+    def __init__(self, clock: Callable[[], float], receive_timeout_s: float, deliver_invalid: bool):
+        if not callable(clock):
+            raise ValueError(f"clock must be a callable returning seconds; got {clock!r}")
+        self.clock = clock
+        self.deliver_invalid = deliver_invalid
+        self._silence = SilenceWatch(receive_timeout_s)
+
+    def _reading(
+        self, counts: tuple[int, ...], status: int, t: float, sequence: int
+    ) -> WrenchReading:
+        """One sample as a reading, its status word never hidden: serious (anything but 0 and
+        exactly 0x80010000) means ``valid=False`` and, unless ``deliver_invalid``, a NaN
+        wrench so that it cannot be used by accident; otherwise the converted counts, never
+        clipped."""
+        serious = classify_status(status) is StatusClass.SERIOUS
+        saturated = is_saturated(status, self.device)
+        if status:
+            self.stats.last_status = status
+        self.stats.invalid += serious
+        self.stats.saturated += saturated
+        if serious and not self.deliver_invalid:
+            wrench = np.full(6, np.nan)
+        else:
+            wrench = np.asarray(counts, dtype=float) * self.si_per_count
+        return WrenchReading(
+            t=t,
+            sequence=sequence,
+            wrench_sensor=wrench,
+            status=status,
+            valid=not serious,
+            saturated=saturated,
+        )
 
 
 # -- option checks (pydantic "before" validators call these) -----------------------------------

@@ -37,8 +37,8 @@ from typing import Any
 import numpy as np
 
 from align_ctrl.signals import WrenchReading
-from hw.interfaces import DriverError, LifecycleState, WrenchSensor, read_only
-from hw.netft_common import NetFTCounters, SilenceWatch, status_reading
+from hw.interfaces import DriverError, LifecycleState
+from hw.netft_common import NetFTCounters, NetFTSensor
 from hw.netft_protocol import (
     Calibration,
     CalInfo,
@@ -91,7 +91,7 @@ class _DeviceDescribe:
         return functools.partial(status_reason, device=device)
 
 
-class NetFTUDP(WrenchSensor):
+class NetFTUDP(NetFTSensor):
     """Net F/T over UDP RDT; readings in N and N·m in the sensor frame. Options:
     :class:`NetFTUDPOptions`; not from configuration: ``clock`` (s, stamps and timeouts)."""
 
@@ -103,9 +103,7 @@ class NetFTUDP(WrenchSensor):
         self.tcp_port, self.http_port = o.tcp_port, o.http_port
         self.device = o.device
         self._manual = manual_calibration(o)
-        if not callable(clock):
-            raise ValueError("clock must be a callable returning seconds, e.g. time.monotonic")
-        self.clock = clock
+        super().__init__(clock, o.receive_timeout_s, o.deliver_invalid)
         default_start = RDTCommand.BUFFERED if o.buffered else RDTCommand.REALTIME
         self.start_command = default_start if o.start_command is None else o.start_command
         self._tracker = sequence_tracker(o)
@@ -115,9 +113,8 @@ class NetFTUDP(WrenchSensor):
         self._ip: str | None = None
         self._streaming = False
         self._buf = bytearray(_RECV_BUFFER)
-        self._scale = np.zeros(6)
+        self.si_per_count = np.zeros(6)
         self._last_ft: int | None = None
-        self._silence = SilenceWatch(o.receive_timeout_s)
         # The newest record was produced no earlier than _newest_ref_t: the last time the
         # socket was drained empty (_empty_t) before it arrived.
         self._empty_t = self._newest_ref_t = 0.0
@@ -130,7 +127,7 @@ class NetFTUDP(WrenchSensor):
         with self._interruptible("resolving the host and reading the calibration"):
             self._ip = self._resolve()
             self.calibration = self._read_calibration()
-        self._scale = self.calibration.si_per_count
+        self.si_per_count = self.calibration.si_per_count
 
     def on_activate(self) -> None:
         """Start streaming on a new socket and wait for the first datagram (fresh counters)."""
@@ -173,8 +170,6 @@ class NetFTUDP(WrenchSensor):
         except DriverError as error:  # active without a stream: say so to whoever polls
             self._latch_fault(f"the stream did not restart after {command.name}: {error}")
             raise
-
-    silent = read_only("_silence.silent", SilenceWatch.SILENT)
 
     @contextlib.contextmanager
     def _interruptible(self, what: str) -> Iterator[None]:
@@ -408,16 +403,7 @@ class NetFTUDP(WrenchSensor):
             self.stats.received += 1
             if self._accept(record.rdt_sequence, t, empty_before):
                 self._check_ft_sequence(record.ft_sequence)
-                newest = status_reading(
-                    record.counts,
-                    record.status,
-                    t=t,
-                    sequence=record.rdt_sequence,
-                    si_per_count=self._scale,
-                    stats=self.stats,
-                    deliver_invalid=self._o.deliver_invalid,
-                    device=self.device,
-                )
+                newest = self._reading(record.counts, record.status, t, record.rdt_sequence)
         return newest
 
     def _plausible_ahead(self, t: float) -> int:

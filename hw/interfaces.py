@@ -23,22 +23,6 @@ from align_ctrl import registry
 from align_ctrl.errors import DriverError
 from align_ctrl.signals import JointCommand, JointState, WrenchReading
 
-__all__ = [
-    "Arm",
-    "Driver",
-    "DriverError",
-    "DriverOptions",
-    "LifecycleState",
-    "SensorStats",
-    "WrenchSensor",
-    "arm_drivers",
-    "checks",
-    "create_arm",
-    "create_wrench_sensor",
-    "read_only",
-    "wrench_sensor_drivers",
-]
-
 
 class DriverOptions(BaseModel):
     """The keyword options a driver takes from configuration, with their defaults and checks.

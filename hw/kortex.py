@@ -24,21 +24,6 @@ from align_ctrl.signals import JointCommand, JointState
 from hw.interfaces import Arm, DriverError, LifecycleState, read_only
 from hw.kortex_options import KortexOptions
 
-__all__ = [
-    "CONTINUOUS_JOINTS",
-    "INSTALL_HINT",
-    "KORTEX_WHEEL",
-    "KORTEX_WHEEL_URL",
-    "N_JOINTS",
-    "KortexArm",
-    "KortexOptions",
-    "joint_positions_rad",
-    "next_sequence",
-    "unwrap_rad",
-    "wrap_deg_360",
-    "wrap_rad_pi",
-]
-
 N_JOINTS = len(JOINTS)
 """Actuators of the Gen3 7-DoF; API index ``i`` (``Command.actuators[i]``,
 ``Feedback.actuators[i]``) is joint ``i + 1``, the same order as :class:`JointState`."""

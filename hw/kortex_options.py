@@ -9,8 +9,6 @@ from pydantic import ConfigDict, Field, model_validator
 
 from hw.interfaces import DriverOptions, checks
 
-__all__ = ["KortexOptions"]
-
 
 def _check_ip(name: str, ip: object) -> str:
     try:

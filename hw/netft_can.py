@@ -50,9 +50,6 @@ from hw.netft_can_protocol import (
 from hw.netft_common import NetFTCounters, NetFTSensor
 from hw.netft_protocol import StartInterrupted, status_reason
 
-__all__ = ["NetFTCAN", "NetFTCANOptions", "NetFTCANStats"]
-
-
 # A send must not stall the control tick; a full transmit queue is a bus error, not a wait.
 _SEND_TIMEOUT_S = 0.001
 # Bound on the frames one read() drains, so a babbling node cannot hold the loop forever.

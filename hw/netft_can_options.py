@@ -22,8 +22,6 @@ from hw.netft_can_protocol import (
 )
 from hw.netft_common import require_flag, require_int, require_positive, require_seconds
 
-__all__ = ["NetFTCANOptions"]
-
 
 def _check_opcode(name: str, value: Any) -> int:
     if isinstance(value, bool) or not isinstance(value, int) or not 0 <= value <= 0xFF:

@@ -23,21 +23,6 @@ import struct
 from collections.abc import Sequence
 from typing import NamedTuple
 
-__all__ = [
-    "DEFAULT_BASE_ID",
-    "LONG_REPLY_OFFSETS",
-    "MAX_STANDARD_ID",
-    "OPCODE_BIAS",
-    "OPCODE_CLEAR_LATCH",
-    "OPCODE_REQUEST_LONG",
-    "OPCODE_REQUEST_SHORT",
-    "SHORT_REPLY_OFFSETS",
-    "RawSample",
-    "SampleNumberUnwrapper",
-    "decode_long_reply",
-    "decode_short_reply",
-]
-
 MAX_STANDARD_ID = 0x7FF
 DEFAULT_BASE_ID = 0x000  # [U] not documented; our assumption: all DIP switches off
 OPCODE_REQUEST_SHORT = 0x02  # [V]

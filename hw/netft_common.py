@@ -16,16 +16,6 @@ from align_ctrl.signals import WrenchReading
 from hw.interfaces import SensorStats, WrenchSensor, read_only
 from hw.netft_protocol import StatusClass, classify_status, is_saturated
 
-__all__ = [
-    "NetFTCounters",
-    "NetFTSensor",
-    "SilenceWatch",
-    "require_flag",
-    "require_int",
-    "require_positive",
-    "require_seconds",
-]
-
 
 @dataclass
 class NetFTCounters(SensorStats):

@@ -1,8 +1,5 @@
-"""rdt_sequence accounting of one RDT stream: loss, duplicates, late and implausible records.
-
-The plausibility limit and window of :class:`SequenceTracker` (``max_jump``, ``window``) are
-constructor arguments: the protocol does not state them.
-"""
+"""rdt_sequence accounting of one RDT stream: loss, duplicates, late and implausible records
+(the plausibility limits and the window are arguments: the protocol does not state them)."""
 
 from __future__ import annotations
 
@@ -10,8 +7,6 @@ import enum
 from typing import NamedTuple
 
 from hw.netft_protocol import SEQUENCE_MODULUS
-
-__all__ = ["Arrival", "SequenceTracker", "SequenceVerdict", "sequence_difference"]
 
 
 def sequence_difference(newer: int, older: int) -> int:
@@ -41,14 +36,12 @@ class SequenceVerdict(NamedTuple):
 class SequenceTracker:
     """Classifies rdt_sequence numbers of one stream as they arrive (loss, duplicates, order).
 
-    Remembers which of the last ``window`` sequence numbers arrived (a bit mask, as in an
-    anti-replay window), so a late record can be told from a duplicate. A jump ahead beyond
-    what the caller says is plausible (``observe(sequence, max_ahead)``: the records the
-    sensor can have produced in the time elapsed) or beyond ``max_jump`` either way is
-    IMPLAUSIBLE: forged, or random bytes that happen to be 36 long. It changes nothing, so the
-    genuine records after it are still taken. Only ``resync_records`` consecutive implausible
-    records that continue each other (steps of 1..``resync_step``, no plausible record in
-    between) make the tracker jump to their numbering (the stream really moved on)."""
+    Remembers which of the last ``window`` numbers arrived (a bit mask, as in an anti-replay
+    window), so a late record can be told from a duplicate. A jump ahead beyond ``max_ahead``
+    (what the sensor can have produced since) or beyond ``max_jump`` either way is IMPLAUSIBLE
+    (forged, or random bytes 36 long) and changes nothing. Only ``resync_records`` consecutive
+    implausible records continuing each other (steps of 1..``resync_step``) make the tracker
+    follow their numbering."""
 
     def __init__(
         self, *, last: int = 0, window: int, max_jump: int, resync_records: int, resync_step: int

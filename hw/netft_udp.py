@@ -56,8 +56,6 @@ from hw.netft_protocol import (
 from hw.netft_sequence import Arrival, sequence_difference
 from hw.netft_udp_options import NetFTUDPOptions, manual_calibration, sequence_tracker
 
-__all__ = ["NetFTStats", "NetFTUDP", "NetFTUDPOptions", "StartInterrupted"]
-
 _MAX_DATAGRAMS_PER_READ = 10_000  # bounds one read() under a flood; the rest waits
 _RECV_BUFFER = 65_536  # larger than any UDP payload, so no datagram is ever truncated
 

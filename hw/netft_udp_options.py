@@ -4,6 +4,7 @@ hand-given calibration and the rdt_sequence tracker)."""
 
 from __future__ import annotations
 
+import functools
 import ipaddress
 import math
 import re
@@ -15,8 +16,6 @@ from hw.interfaces import DriverOptions, checks
 from hw.netft_common import require_flag, require_int, require_seconds
 from hw.netft_protocol import Calibration, RDTCommand
 from hw.netft_sequence import SequenceTracker
-
-__all__ = ["NetFTUDPOptions", "manual_calibration", "sequence_tracker"]
 
 # Physical bounds of the options (not defaults: those are in NetFTUDPOptions alone).
 _MAX_WAIT_S = 30.0  # any one start-up wait or timeout
@@ -124,8 +123,7 @@ def _require_integer(name: str, value: object) -> int:
     return require_int(name, value, *_INTEGERS[name])
 
 
-def _require_wait(name: str, value: object) -> float:
-    return require_seconds(name, value, _MAX_WAIT_S)
+_require_wait = functools.partial(require_seconds, upper=_MAX_WAIT_S)
 
 
 # option -> its check (name, value) -> value.

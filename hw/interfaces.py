@@ -197,9 +197,7 @@ class Driver(ABC):
         if state is LifecycleState.FINALIZED:
             return
         errors = []
-        steps = []
-        if state is LifecycleState.ACTIVE:
-            steps.append(self.on_deactivate)
+        steps = [self.on_deactivate] if state is LifecycleState.ACTIVE else []
         if state is not LifecycleState.UNCONFIGURED:
             steps.append(self.on_cleanup)
         for step in steps:
@@ -329,16 +327,6 @@ class WrenchSensor(Driver):
 
 
 # Drivers by name, over align_ctrl.registry (entry points align_ctrl.arms / align_ctrl.sensors).
-
-
-def arm_drivers() -> tuple[str, ...]:
-    """Names of the arm drivers registered (nothing is imported)."""
-    return registry.names("arm")
-
-
-def wrench_sensor_drivers() -> tuple[str, ...]:
-    """Names of the wrench-sensor drivers registered (nothing is imported)."""
-    return registry.names("sensor")
 
 
 def create_arm(name: str, **options: Any) -> Arm:

@@ -48,7 +48,7 @@ from hw.netft_can_protocol import (
     decode_short_reply,
 )
 from hw.netft_common import NetFTCounters, NetFTSensor
-from hw.netft_protocol import StartInterrupted, status_reason
+from hw.netft_protocol import StartInterrupted
 
 # A send must not stall the control tick; a full transmit queue is a bus error, not a wait.
 _SEND_TIMEOUT_S = 0.001
@@ -118,11 +118,6 @@ class NetFTCAN(NetFTSensor):
     bus = read_only("_bus", "The python-can bus in use (None while the driver has none open).")
     streaming = read_only("_streaming", "True while active (requests go out).")
     bus_errors = read_only("stats.bus_errors", "Error frames and refused sends/receives.")
-
-    @staticmethod
-    def describe(status: int) -> str:
-        """One line on a 32-bit status word, for operators and the supervisor's reasons."""
-        return status_reason(status)
 
     # -- lifecycle (hw.interfaces.Driver) ---------------------------------------------------------
 

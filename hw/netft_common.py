@@ -4,6 +4,7 @@ the silence episodes behind ``stats.timeouts`` and the option checks."""
 
 from __future__ import annotations
 
+import functools
 import math
 import numbers
 from collections.abc import Callable
@@ -14,7 +15,7 @@ from numpy.typing import NDArray
 
 from align_ctrl.signals import WrenchReading
 from hw.interfaces import SensorStats, WrenchSensor, read_only
-from hw.netft_protocol import StatusClass, classify_status, is_saturated
+from hw.netft_protocol import StatusClass, classify_status, is_saturated, status_reason
 
 
 @dataclass
@@ -53,6 +54,15 @@ class SilenceWatch:
         return True
 
 
+class _DeviceDescribe:
+    """``describe(status) -> str``: one line on a 32-bit status word, for operators and the
+    supervisor's reasons, in the table of the driver's ``device`` (on the class: its default,
+    so ``NetFTUDP.describe(word)`` works without a driver)."""
+
+    def __get__(self, driver: NetFTSensor | None, owner: type) -> Callable[[int], str]:
+        return functools.partial(status_reason, device=(owner if driver is None else driver).device)
+
+
 class NetFTSensor(WrenchSensor):
     """What both Net F/T drivers share: the clock (s), the silence episodes behind
     ``stats.timeouts`` and the status word → reading rule."""
@@ -61,6 +71,7 @@ class NetFTSensor(WrenchSensor):
     si_per_count: NDArray[np.float64]
     stats: NetFTCounters
     silent = read_only("_silence.silent", SilenceWatch.SILENT)
+    describe = _DeviceDescribe()
 
     def __init__(self, clock: Callable[[], float], receive_timeout_s: float, deliver_invalid: bool):
         if not callable(clock):

@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import contextlib
 import errno
-import functools
 import http.client
 import math
 import select
@@ -51,7 +50,6 @@ from hw.netft_protocol import (
     encode_rdt_request,
     encode_tcp_command,
     parse_netftapi2,
-    status_reason,
 )
 from hw.netft_sequence import Arrival, sequence_difference
 from hw.netft_udp_options import NetFTUDPOptions, manual_calibration, sequence_tracker
@@ -76,17 +74,6 @@ class NetFTStats(NetFTCounters):
     ft_sequence_backwards: int = 0
     ft_sequence_stalls: int = 0
     restarts: int = 0
-
-
-class _DeviceDescribe:
-    """``describe(status) -> str``: one line on a 32-bit status word, for operators and the
-    supervisor's reasons, in the table of the driver's ``device`` (on the class: the default
-    device's, so ``NetFTUDP.describe(word)`` works without a driver)."""
-
-    def __get__(self, driver: NetFTUDP | None, owner: type) -> Callable[[int], str]:
-        default = NetFTUDPOptions.model_fields["device"].default
-        device = default if driver is None else driver.device
-        return functools.partial(status_reason, device=device)
 
 
 class NetFTUDP(NetFTSensor):
@@ -144,8 +131,6 @@ class NetFTUDP(NetFTSensor):
             self._sock.close()
             self._sock = None
         self._streaming = False
-
-    describe = _DeviceDescribe()
 
     def bias(self) -> None:
         """Software tare at the current load (0x0042, not acknowledged), then restart the

@@ -19,9 +19,10 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from align_ctrl import registry
 from align_ctrl.gen3 import JOINTS
 from align_ctrl.signals import JointCommand
-from hw.interfaces import DriverError, LifecycleState, arm_drivers, create_arm
+from hw.interfaces import DriverError, LifecycleState, create_arm
 from hw.kortex import (
     CONTINUOUS_JOINTS,
     KORTEX_WHEEL,
@@ -443,7 +444,7 @@ def test_invalid_option_names_itself(api, option, value):
 
 
 def test_registered_under_kortex(api):
-    assert "kortex" in arm_drivers()
+    assert "kortex" in registry.names("arm")
     assert isinstance(create_arm("kortex", ip="10.0.0.7"), KortexArm)
 
 

@@ -18,13 +18,13 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
+from align_ctrl import registry
 from align_ctrl.config import AlignConfig
 from align_ctrl.signals import WrenchReading
 from hw.interfaces import (
     DriverError,
     LifecycleState,
     create_wrench_sensor,
-    wrench_sensor_drivers,
 )
 from hw.netft_can import NetFTCAN
 from hw.netft_can_protocol import (
@@ -713,7 +713,7 @@ def test_a_failed_activation_keeps_the_bus_open_until_cleanup(buses, channel):
 
 
 def test_owned_bus_is_shut_down_by_close_and_given_bus_is_not(buses, channel):
-    assert "netft-can" in wrench_sensor_drivers()
+    assert "netft-can" in registry.names("sensor")
     emu = NetFTCANEmulator(buses(), constant_source([1.0] * 6), short_scale_factors=SHORT_SF)
     kw = {"counts_per_force": CPF, "counts_per_torque": CPT, "short_scale_factors": SHORT_SF}
     owned = create_wrench_sensor("netft-can", interface="virtual", channel=channel, **kw)

@@ -17,6 +17,7 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
+from align_ctrl import registry
 from align_ctrl.config import AlignConfig
 from align_ctrl.configure import supervisor_settings
 from align_ctrl.signals import WrenchReading
@@ -24,7 +25,6 @@ from hw.interfaces import (
     DriverError,
     LifecycleState,
     create_wrench_sensor,
-    wrench_sensor_drivers,
 )
 from hw.netft_protocol import (
     SEQUENCE_MODULUS,
@@ -399,7 +399,7 @@ def one_count(cal: Calibration) -> np.ndarray:
 
 
 def test_driver_is_registered():
-    assert "netft-udp" in wrench_sensor_drivers()
+    assert "netft-udp" in registry.names("sensor")
     assert isinstance(create_wrench_sensor("netft-udp", host="192.0.2.1"), NetFTUDP)
 
 

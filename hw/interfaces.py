@@ -110,22 +110,18 @@ def _what(error: BaseException) -> str:
 
 
 class Driver(ABC):
-    """What every device driver shares: the lifecycle, the fault flag, status words.
-
-    Lifecycle, checked (an illegal request raises :class:`DriverError` naming the state and
-    what to call first; asking for the current state does nothing)::
+    """What every device driver shares: the checked lifecycle (docs/hardware.md, "Lifecycle"),
+    the fault flag and status words::
 
         unconfigured --configure()--> inactive --activate()--> active
         active --deactivate()--> inactive --cleanup()--> unconfigured
         error --recover()--> unconfigured           any --close()--> finalized
 
-    Drivers implement the ``on_*`` callbacks. One that raises :class:`DriverError` means the
-    device refused and the driver stays where it was, except in ``deactivate`` and
-    ``cleanup``, whose failure leaves the device's mode unknown: ``error``; any other exception
-    means ``error`` too, re-raised as :class:`DriverError`. ``deactivate()`` is allowed in
-    every state (stopping is the safe direction). Faults found while running do not change
-    the state, so the loop can still send its smooth stop: the driver latches them
-    (:meth:`_latch_fault`) and the loop polls :attr:`faulted` every tick.
+    Drivers implement the ``on_*`` callbacks. A :class:`DriverError` from one means the device
+    refused and the driver stays where it was, except from ``deactivate`` and ``cleanup``
+    (the device's mode is unknown: ``error``); any other exception also means ``error``.
+    Faults found while running do not change the state, so the loop can still send its smooth
+    stop: the driver latches them (:meth:`_latch_fault`) and the loop polls :attr:`faulted`.
     """
 
     Options: ClassVar[type[DriverOptions]] = DriverOptions

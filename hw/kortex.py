@@ -196,19 +196,8 @@ class KortexArm(Arm):
         """Open the TCP (Base: sessions, servoing mode) and UDP (BaseCyclic) sessions."""
         api = self._api
         try:
-            self._tcp = api.TCPTransport()
-            tcp_router = api.RouterClient(self._tcp, self._on_router_error)
-            self._tcp.connect(self._o.ip, self._o.tcp_port)
-            self._tcp_session = api.SessionManager(tcp_router)
-            self._tcp_session.CreateSession(self._session_info())
-
-            self._udp = api.UDPTransport()
-            udp_router = api.RouterClient(self._udp, self._on_router_error)
-            self._udp.connect(self._o.ip, self._o.udp_port)
-            self._udp_session = api.SessionManager(udp_router)
-            self._udp_session.CreateSession(self._session_info())
-
-            self._base = api.BaseClient(tcp_router)
+            self._base = api.BaseClient(self._open("tcp", api.TCPTransport, self._o.tcp_port))
+            udp_router = self._open("udp", api.UDPTransport, self._o.udp_port)
             self._base_cyclic = api.BaseCyclicClient(udp_router)
             options = api.RouterClientSendOptions()
             options.andForget = False
@@ -225,13 +214,21 @@ class KortexArm(Arm):
             ) from exc
         self._connected = True
 
-    def _session_info(self) -> Any:
+    def _open(self, kind: str, transport_type: Any, port: int) -> Any:
+        """Connect the ``kind`` ("tcp" or "udp") transport, open a session on it (each kept as
+        soon as it exists, for the release) and return its router."""
+        transport = transport_type()
+        setattr(self, f"_{kind}", transport)
+        router = self._api.RouterClient(transport, self._on_router_error)
+        transport.connect(self._o.ip, port)
+        session = self._api.SessionManager(router)
+        setattr(self, f"_{kind}_session", session)
         info = self._api.Session_pb2.CreateSessionInfo()
-        info.username = self._o.username
-        info.password = self._o.password
+        info.username, info.password = self._o.username, self._o.password
         info.session_inactivity_timeout = self._o.session_inactivity_timeout_ms
         info.connection_inactivity_timeout = self._o.connection_inactivity_timeout_ms
-        return info
+        session.CreateSession(info)
+        return router
 
     def _on_router_error(self, *error: object) -> None:
         """RouterClient error callback: record, never raise (it runs in the API's thread)."""

@@ -1,14 +1,10 @@
 """ATI Net F/T over CAN bus (the box's basic, non-DeviceNet protocol), with python-can.
 
-Protocol: :mod:`hw.netft_can_protocol` (ATI Net F/T manual 9620-05-NET FT, section 15). Not
-documented, hence options (check them on the hardware or a bus capture): ``base_id`` [U]
-(always set it to match the DIP switches); REQUEST LONG's opcode and reply ID offsets [I];
-``clear_latch_opcode`` (cut off in the source) [U]; ``status_is_upper_half``, which half of
-the 32-bit status word the short reply's 16 bits are [U] (with the lower half the summary and
-saturation bits are invisible); ``short_scale_factors``, value = counts × factor / CPF (CPT)
-as in TCP READFT [I]. ``counts_per_force`` / ``counts_per_torque`` (per N and per N·m) are
-required: the CAN protocol does not carry them (read ``cfgcpf`` / ``cfgcpt`` from the box's
-``/netftapi2.xml`` or TCP READCALINFO; convert if the box is configured in lbf, lbf·in).
+Protocol: :mod:`hw.netft_can_protocol` (ATI Net F/T manual 9620-05-NET FT, section 15); what
+it leaves undocumented ([U], [I]) is an option, to check on the hardware or a bus capture.
+``status_is_upper_half`` says which half of the 32-bit status word the short reply's 16 bits
+are (with the lower half the summary and saturation bits are invisible). The counts per N and
+per N·m are required: the CAN protocol does not carry them.
 
 One request is outstanding at a time, pipelined over the control ticks: :meth:`NetFTCAN.read`
 never blocks; it drains the frames received, assembles the outstanding request's reply set
@@ -21,9 +17,7 @@ answers' halves cannot be detected.) The sample number (16 bits short, 32 long) 
 into an unbounded ``sequence``; equal or older ones are dropped as duplicate or reordered;
 gaps are not loss (the box numbers its own samples, not requests); after a silence the count
 is re-anchored. Bus trouble is counted (``bus_errors``), never raised from ``read()``.
-
-``activate()`` is a bounded link check (``start_attempts`` requests within ``start_timeout_s``
-of real time, whatever ``clock`` is); the answer that proves the link is the first reading.
+``activate()`` is a bounded link check whose answer is the first reading.
 """
 
 from __future__ import annotations

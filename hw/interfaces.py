@@ -133,8 +133,6 @@ class Driver(ABC):
     _lifecycle: LifecycleState = LifecycleState.UNCONFIGURED
     _fault: str | None = None
 
-    # -- state -------------------------------------------------------------------------------
-
     @property
     def state(self) -> LifecycleState:
         return self._lifecycle
@@ -159,8 +157,6 @@ class Driver(ABC):
         """One line on a device status word, for operators and the supervisor's reasons.
         Devices with documented bits say what they mean; the default shows the word."""
         return f"status 0x{status:08x}"
-
-    # -- transitions -------------------------------------------------------------------------
 
     def configure(self) -> None:
         """unconfigured → inactive: connect, open sockets or buses, read calibration."""
@@ -239,8 +235,6 @@ class Driver(ABC):
         if state is LifecycleState.ERROR:
             return f"{where} ({self.fault_reason}): call recover(), then configure(); or close()"
         return f"{where}: {_FIX[(name, state)]}"
-
-    # -- callbacks (drivers override) --------------------------------------------------------
 
     def on_configure(self) -> None:  # noqa: B027 - optional, no-op by default
         """Connect, open, read calibration; raise DriverError saying what to check."""

@@ -55,14 +55,9 @@ _FULL_TURN_DEG = 360.0
 _TWO_PI = 2.0 * math.pi
 
 
-# --------------------------------------------------------------------------- pure unit logic
-
-
 def wrap_deg_360(angle_deg: ArrayLike) -> NDArray[np.float64]:
-    """Angle in degrees mapped into [0, 360), the range the Kortex API uses for positions.
-
-    ``np.mod`` of a tiny negative angle rounds to exactly 360.0; that value is mapped to 0 so
-    the result is strictly below 360."""
+    """Angle in degrees mapped into [0, 360), the range the Kortex API uses for positions
+    (``np.mod`` of a tiny negative angle rounds to exactly 360.0: mapped to 0)."""
     wrapped = np.mod(np.asarray(angle_deg, dtype=np.float64), _FULL_TURN_DEG)
     return np.where(wrapped >= _FULL_TURN_DEG, 0.0, wrapped)
 
@@ -74,9 +69,8 @@ def wrap_rad_pi(angle_rad: ArrayLike) -> NDArray[np.float64]:
 
 
 def unwrap_rad(measured_rad: ArrayLike, previous_rad: ArrayLike) -> NDArray[np.float64]:
-    """The angle equal to ``measured_rad`` modulo 2π that is nearest ``previous_rad`` (rad).
-
-    Continuous as long as the joint moved less than π (180°) between the two samples."""
+    """The angle equal to ``measured_rad`` modulo 2π that is nearest ``previous_rad`` (rad):
+    continuous as long as the joint moved less than π between the two samples."""
     previous = np.asarray(previous_rad, dtype=np.float64)
     return previous + wrap_rad_pi(np.asarray(measured_rad, dtype=np.float64) - previous)
 
@@ -86,12 +80,9 @@ def joint_positions_rad(
     previous_rad: ArrayLike | None,
     continuous: ArrayLike = CONTINUOUS_JOINTS,
 ) -> NDArray[np.float64]:
-    """Joint positions (rad, joint order) from the API's positions ``measured_deg`` in [0, 360).
-
-    Limited joints (``continuous`` False: 2, 4, 6) map into (-π, π]. Continuous joints (1, 3, 5,
-    7) are unwrapped against ``previous_rad``, the previous result, so they may leave ±π and
-    stay continuous across the 0/360 seam; without a previous value (first sample) they map
-    into (-π, π] too."""
+    """Joint positions (rad, joint order) from the API's positions ``measured_deg`` in [0, 360):
+    limited joints (2, 4, 6) in (-π, π]; continuous ones (1, 3, 5, 7) unwrapped against
+    ``previous_rad``, the previous result, so they stay continuous across the 0/360 seam."""
     measured_rad = wrap_rad_pi(np.deg2rad(measured_deg))
     if previous_rad is None:
         return measured_rad
@@ -102,9 +93,6 @@ def joint_positions_rad(
 def next_sequence(sequence: int) -> int:
     """The next ``frame_id`` / ``command_id`` sequence number: +1, wrapping 65535 -> 0."""
     return (sequence + 1) & SEQUENCE_MASK
-
-
-# --------------------------------------------------------------------------- the API, lazily
 
 
 def _import_kortex_api() -> Any:
@@ -135,9 +123,6 @@ def _import_kortex_api() -> Any:
         BaseCyclic_pb2=BaseCyclic_pb2,
         Session_pb2=Session_pb2,
     )
-
-
-# --------------------------------------------------------------------------- the driver
 
 
 class KortexArm(Arm):
@@ -184,8 +169,6 @@ class KortexArm(Arm):
     frame_id = read_only("_frame_id", "``frame_id`` of the last command sent (16-bit sequence).")
     connected = read_only("_connected", "True while the TCP and UDP sessions are open.")
     servoing = read_only("_servoing", "True while active.")
-
-    # ------------------------------------------------------------------ connection
 
     def connect(self) -> None:
         """``configure()`` unless already configured (idempotent; also while servoing)."""
@@ -234,8 +217,6 @@ class KortexArm(Arm):
         """RouterClient error callback: record, never raise (it runs in the API's thread)."""
         self.router_errors.append(" ".join(str(e) for e in error))
 
-    # ------------------------------------------------------------------ servoing
-
     def on_activate(self) -> None:
         """Pre-fill the command with the measured positions (the first frame commands where
         the arm is: nothing jumps), reset the counters, enter LOW_LEVEL_SERVOING and send it."""
@@ -269,8 +250,6 @@ class KortexArm(Arm):
             raise DriverError(
                 f"the Gen3 refused SetServoingMode({mode}): {type(exc).__name__}: {exc}"
             ) from exc
-
-    # ------------------------------------------------------------------ per tick
 
     def write(self, command: JointCommand) -> None:
         """Send this tick's references (``q`` in degrees wrapped to [0, 360), ``dq`` in deg/s)
@@ -377,8 +356,6 @@ class KortexArm(Arm):
                 f"{self._consecutive_failures} failed or late BaseCyclic Refresh calls in a row "
                 f"(max_consecutive_timeouts={self._o.max_consecutive_timeouts}); last: {what}"
             )
-
-    # ------------------------------------------------------------------ teardown
 
     def on_cleanup(self) -> None:
         """Close the sessions and disconnect the transports that exist; every step is tried,

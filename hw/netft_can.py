@@ -113,8 +113,6 @@ class NetFTCAN(NetFTSensor):
     streaming = read_only("_streaming", "True while active (requests go out).")
     bus_errors = read_only("stats.bus_errors", "Error frames and refused sends/receives.")
 
-    # -- lifecycle (hw.interfaces.Driver) ---------------------------------------------------------
-
     def on_configure(self) -> None:
         """Open the bus unless one was given. Raises :class:`DriverError` if it cannot."""
         try:
@@ -226,8 +224,6 @@ class NetFTCAN(NetFTSensor):
 
     reset_latch = clear_latch  # the name hw.netft_udp uses for the same command
 
-    # -- frames ------------------------------------------------------------------------------------
-
     def _on_frame(self, msg: can.Message) -> RawSample | None:
         """Account for one received frame; the decoded set when it completes one."""
         if msg.is_error_frame:
@@ -297,8 +293,6 @@ class NetFTCAN(NetFTSensor):
                 f"{what}(): the CAN bus refused the frame (ID 0x{self.base_id:03X}, "
                 f"opcode 0x{opcode:02X}); see bus_errors and the bus state"
             )
-
-    # -- bus ---------------------------------------------------------------------------------------
 
     def _send(self, opcode: int) -> bool:
         assert self._bus is not None

@@ -196,11 +196,8 @@ class NetFTCANOptions(DriverOptions):
 
     @model_validator(mode="after")
     def _together(self) -> NetFTCANOptions:
-        opcodes = {
-            "long_opcode": self.long_opcode,
-            "bias_opcode": self.bias_opcode,
-            "clear_latch_opcode": self.clear_latch_opcode,
-        }
+        names = ("long_opcode", "bias_opcode", "clear_latch_opcode")
+        opcodes = {name: getattr(self, name) for name in names}
         if len(set(opcodes.values()) | {OPCODE_REQUEST_SHORT}) != len(opcodes) + 1:
             raise ValueError(
                 f"long_opcode, bias_opcode and clear_latch_opcode must differ from each other "

@@ -148,12 +148,7 @@ def encode_rdt_record(record: RDTRecord) -> bytes:
     counts = tuple(int(c) for c in record.counts)
     if len(counts) != 6 or not all(_I32_MIN <= c <= _I32_MAX for c in counts):
         raise ValueError(f"a record needs 6 counts in the signed 32-bit range; got {counts}")
-    return RDT_RECORD.pack(
-        record.rdt_sequence % SEQUENCE_MODULUS,
-        record.ft_sequence % SEQUENCE_MODULUS,
-        record.status % SEQUENCE_MODULUS,
-        *counts,
-    )
+    return RDT_RECORD.pack(*(field % SEQUENCE_MODULUS for field in record[:3]), *counts)
 
 
 def decode_rdt_records(data: bytes | bytearray | memoryview) -> list[RDTRecord]:
@@ -203,14 +198,7 @@ def decode_tcp_command(data: bytes) -> int:
 
 
 def encode_calinfo_response(info: CalInfo) -> bytes:
-    return CALINFO_RESPONSE.pack(
-        RDT_HEADER,
-        info.force_unit_code,
-        info.torque_unit_code,
-        info.counts_per_force,
-        info.counts_per_torque,
-        *info.scale_factors,
-    )
+    return CALINFO_RESPONSE.pack(RDT_HEADER, *info[:4], *info.scale_factors)  # field order
 
 
 def decode_calinfo_response(data: bytes) -> CalInfo:

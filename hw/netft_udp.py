@@ -105,8 +105,6 @@ class NetFTUDP(NetFTSensor):
         self._empty_t = self._newest_ref_t = 0.0
         self._refusals = 0  # 'port unreachable' reports heard during a start
 
-    # -- lifecycle (hw.interfaces.Driver) -------------------------------------------------------
-
     def on_configure(self) -> None:
         """Resolve the host and read the calibration (counts per unit)."""
         with self._interruptible("resolving the host and reading the calibration"):
@@ -168,8 +166,6 @@ class NetFTUDP(NetFTSensor):
                 f"interrupted (Ctrl-C) while {what} for the Net F/T at {self.host} "
                 f"(rdt_port {self.rdt_port}); nothing was started"
             ) from None
-
-    # -- calibration ---------------------------------------------------------------------------
 
     def _resolve(self) -> str:
         try:
@@ -240,8 +236,6 @@ class NetFTUDP(NetFTSensor):
                 " the address of the interface on the sensor's link, or leave it out)"
             )
         return ""
-
-    # -- streaming -----------------------------------------------------------------------------
 
     def _start_stream(self, before: RDTCommand | None = None) -> None:
         with self._interruptible("waiting for the first RDT data"):
@@ -336,8 +330,6 @@ class NetFTUDP(NetFTSensor):
                     f"cannot send RDT command {command:#06x} to {self._ip}:{self.rdt_port}: {exc}"
                 ) from None
         return False
-
-    # -- reading -------------------------------------------------------------------------------
 
     def read(self) -> WrenchReading | None:
         """The newest sample not returned before (N, N·m, sensor frame), or None. Never blocks."""

@@ -144,9 +144,8 @@ def manual_calibration(options: NetFTUDPOptions) -> Calibration | None:
     """The hand-given counts per unit (``calibration_source="manual"``), else None; raises
     ValueError when the calibration options do not fit the source."""
     source = options.calibration_source
-    given = {"counts_per_force": options.counts_per_force}
-    given |= {"counts_per_torque": options.counts_per_torque}
-    given |= {"force_unit": options.force_unit, "torque_unit": options.torque_unit}
+    names = ("counts_per_force", "counts_per_torque", "force_unit", "torque_unit")
+    given = {name: getattr(options, name) for name in names}
     if source != "manual":
         extra = [k for k, v in given.items() if v is not None]
         if extra:

@@ -175,9 +175,7 @@ class NetFTCANOptions(DriverOptions):
         (1.0,) * 6, description="-, six factors of the 16-bit values, Fx..Tz [I]"
     )
     status_is_upper_half: bool = Field(True, description="-, short status half [U]")
-    reply_timeout_s: float = Field(
-        0.005, description="s, a request's answer, then re-sent (at most 1)"
-    )
+    reply_timeout_s: float = Field(0.005, description="s, answer wait, then re-sent (at most 1)")
     receive_timeout_s: float = Field(
         0.1, description="s, silence that counts as a timeout (at most 30)"
     )

@@ -195,7 +195,8 @@ class NetFTUDP(NetFTSensor):
                 source_address=self._source_address(),
             ) as conn:
                 conn.sendall(encode_tcp_command(TCPCommand.READCALINFO))
-                reply = _recv_exactly(conn, 24)
+                with conn.makefile("rb") as stream:  # reads until 24 bytes, EOF or timeout
+                    reply = stream.read(24)
             return decode_calinfo_response(reply)
         except (OSError, ProtocolError) as exc:
             raise DriverError(
@@ -414,15 +415,3 @@ class NetFTUDP(NetFTSensor):
             elif step == 0:
                 self.stats.ft_sequence_stalls += 1
         self._last_ft = ft_sequence
-
-
-def _recv_exactly(conn: socket.socket, size: int) -> bytes:
-    """Read exactly ``size`` bytes from a TCP stream (which may split a reply)."""
-    chunks, remaining = [], size
-    while remaining:
-        chunk = conn.recv(remaining)
-        if not chunk:
-            raise ProtocolError(f"connection closed after {size - remaining} of {size} bytes")
-        chunks.append(chunk)
-        remaining -= len(chunk)
-    return b"".join(chunks)

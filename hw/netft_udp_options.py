@@ -206,9 +206,7 @@ class NetFTUDPOptions(DriverOptions):
     counts_per_torque: float | None = Field(None, description="counts per torque_unit (manual)")
     force_unit: str | None = Field(None, description="-, e.g. N or lbf (manual)")
     torque_unit: str | None = Field(None, description="-, e.g. N-m or lbf-in (manual)")
-    calibration_timeout_s: float = Field(
-        1.0, description="s, wait for the TCP/HTTP answer (at most 30)"
-    )
+    calibration_timeout_s: float = Field(1.0, description="s, TCP/HTTP answer wait (at most 30)")
     receive_timeout_s: float = Field(
         0.1, description="s, silence that counts as a timeout (at most 30)"
     )
@@ -229,9 +227,7 @@ class NetFTUDPOptions(DriverOptions):
     )
     sequence_window: int = Field(1024, description="records, window for late records")
     max_sequence_jump: int = Field(1 << 20, description="records, largest plausible jump")
-    resync_records: int = Field(
-        8, description="-, consecutive consistent records that make the driver follow a jump"
-    )
+    resync_records: int = Field(8, description="-, consistent records in a row to follow a jump")
 
     _checked = checks(_CHECKS)
 

@@ -38,8 +38,7 @@ class DriverOptions(BaseModel):
 
 def checks(table: Mapping[str, Callable[[str, Any], Any]]) -> Any:
     """One pydantic "before" validator for the fields of ``table``: each value becomes
-    ``table[field](field, value)``, which raises ValueError saying what to give. An options
-    model's table of fields and their checks is then its whole per-field validation."""
+    ``table[field](field, value)``, which raises ValueError saying what to give."""
 
     def check(cls: type, value: Any, info: ValidationInfo) -> Any:
         return table[info.field_name](info.field_name, value)
@@ -48,21 +47,19 @@ def checks(table: Mapping[str, Callable[[str, Any], Any]]) -> Any:
 
 
 def read_only(attribute: str, doc: str = "") -> property:
-    """A property returning ``self.<attribute>`` (a dotted path may reach into a member): a
-    driver's counters and flags, readable without a getter written for each."""
+    """A property returning ``self.<attribute>`` (a dotted path may reach into a member)."""
     return property(operator.attrgetter(attribute), doc=doc)
 
 
 @dataclass
 class SensorStats:
-    """Transport and device counters of a wrench-sensor driver since ``activate()``.
-
-    ``received``: datagrams/frames parsed into samples; ``lost``: gaps in the device
-    sequence; ``duplicates`` and ``reordered``: samples older than or equal to the newest
-    seen (dropped); ``malformed``: packets that did not parse (wrong length, bad header);
-    ``invalid``: samples whose status word flags an error; ``timeouts``: reads that found
-    nothing new for longer than the driver's receive timeout; ``last_status``: the last
-    nonzero status word (latched for diagnostics)."""
+    """Transport and device counters of a wrench-sensor driver since ``activate()``:
+    ``received``: datagrams/frames parsed into samples; ``lost``: gaps in the device sequence;
+    ``duplicates`` and ``reordered``: samples older than or equal to the newest seen (dropped);
+    ``malformed``: packets that did not parse (wrong length, bad header); ``invalid``: samples
+    whose status word flags an error; ``timeouts``: reads that found nothing new for longer than
+    the driver's receive timeout; ``last_status``: the last nonzero status word (latched for
+    diagnostics)."""
 
     received: int = 0
     lost: int = 0

@@ -158,8 +158,7 @@ class KortexArm(Arm):
         self._state: JointState | None = None
         self._frame_id = self._consecutive_failures = self._refresh_timeouts = 0
         self._late_replies = self._commands_sent = 0
-        self.router_errors: list[str] = []
-        """Errors the API's routers reported through their error callback (newest last)."""
+        self.router_errors: list[str] = []  # what the API's routers reported, newest last
 
     # Counters since activation; the watchdog's faults are the base class's faulted flag.
     refresh_timeouts = read_only("_refresh_timeouts", "``Refresh`` calls that raised.")
@@ -339,10 +338,9 @@ class KortexArm(Arm):
             self._consecutive_failures = 0
 
     def _receive(self, feedback: Any, received_at: float) -> None:
-        actuators = feedback.actuators
-        position_deg = np.array([a.position for a in actuators], dtype=np.float64)
-        velocity_deg = np.array([a.velocity for a in actuators], dtype=np.float64)
-        torque_Nm = np.array([a.torque for a in actuators], dtype=np.float64)
+        position_deg, velocity_deg, torque_Nm = np.array(
+            [(a.position, a.velocity, a.torque) for a in feedback.actuators], dtype=np.float64
+        ).T
         q_rad = joint_positions_rad(position_deg, self._q_rad)
         self._q_rad = q_rad.copy()
         self._state = JointState(

@@ -44,10 +44,8 @@ from hw.netft_can_protocol import (
 from hw.netft_common import NetFTCounters, NetFTSensor
 from hw.netft_protocol import StartInterrupted
 
-# A send must not stall the control tick; a full transmit queue is a bus error, not a wait.
-_SEND_TIMEOUT_S = 0.001
-# Bound on the frames one read() drains, so a babbling node cannot hold the loop forever.
-_MAX_FRAMES_PER_READ = 512
+_SEND_TIMEOUT_S = 0.001  # a full transmit queue is a bus error, not a wait in the tick
+_MAX_FRAMES_PER_READ = 512  # so a babbling node cannot hold the loop forever
 
 
 @dataclass

@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import functools
 from typing import Any, Literal
 
 import can
@@ -107,8 +108,7 @@ def _check_seconds(name: str, value: Any) -> float:
     return require_seconds(name, value, _MAX_REPLY_S if name == "reply_timeout_s" else _MAX_WAIT_S)
 
 
-def _check_attempts(name: str, value: Any) -> int:
-    return require_int(name, value, 1, _MAX_ATTEMPTS, "requests")
+_check_attempts = functools.partial(require_int, low=1, high=_MAX_ATTEMPTS, what="requests")
 
 
 # option -> its check (name, value) -> value.

@@ -43,9 +43,8 @@ class RawSample(NamedTuple):
 
 
 def decode_short_reply(frame1: bytes, frame2: bytes) -> RawSample:
-    """Decode a REQUEST SHORT answer: ``frame1`` (ID base+5) = Fx, Tx, Fy, Ty and ``frame2``
-    (ID base+6) = Fz, Tz, status, sample; each field a 16-bit little-endian integer (forces
-    and torques signed; status and sample number read as unsigned bit patterns)."""
+    """Decode a REQUEST SHORT answer (frames base+5 and base+6); forces and torques signed,
+    status and sample number read as unsigned bit patterns."""
     fx, tx, fy, ty = struct.unpack("<4h", frame1)
     fz, tz, status, sample = struct.unpack("<2h2H", frame2)
     return RawSample((fx, fy, fz, tx, ty, tz), status, sample)
@@ -56,9 +55,7 @@ def decode_long_reply(frames: Sequence[bytes]) -> RawSample:
     signed 32-bit little-endian, then (status, sample) as unsigned 32-bit little-endian."""
     if len(frames) != 4:
         raise ValueError(f"a long reply has 4 frames; got {len(frames)}")
-    fx, tx = struct.unpack("<2i", frames[0])
-    fy, ty = struct.unpack("<2i", frames[1])
-    fz, tz = struct.unpack("<2i", frames[2])
+    fx, tx, fy, ty, fz, tz = struct.unpack("<6i", b"".join(frames[:3]))
     status, sample = struct.unpack("<2I", frames[3])
     return RawSample((fx, fy, fz, tx, ty, tz), status, sample)
 

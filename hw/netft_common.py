@@ -32,8 +32,6 @@ class SilenceWatch:
     ``timeout_s`` the count goes up by one and not again until data flows (dropouts, not
     control ticks)."""
 
-    SILENT = "True while a timeout episode is ongoing (nothing new for > receive_timeout_s)."
-
     def __init__(self, timeout_s: float) -> None:
         self.timeout_s = timeout_s
         self.reset(None)
@@ -70,7 +68,7 @@ class NetFTSensor(WrenchSensor):
     device = "netft"  # the status table
     si_per_count: NDArray[np.float64]
     stats: NetFTCounters
-    silent = read_only("_silence.silent", SilenceWatch.SILENT)
+    silent = read_only("_silence.silent", "True while a timeout episode is ongoing.")
     describe = _DeviceDescribe()
 
     def __init__(self, clock: Callable[[], float], receive_timeout_s: float, deliver_invalid: bool):

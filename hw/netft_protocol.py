@@ -100,11 +100,6 @@ class RDTRecord(NamedTuple):
     counts: tuple[int, int, int, int, int, int]
 
 
-def _check_u32(name: str, value: int) -> None:
-    if not 0 <= value <= _U32_MAX:
-        raise ValueError(f"{name} must fit in an unsigned 32-bit field; got {value}")
-
-
 def encode_rdt_request(
     command: int, sample_count: int = 0, *, address: str | None = None, port: int | None = None
 ) -> bytes:
@@ -114,7 +109,8 @@ def encode_rdt_request(
         raise ValueError(
             f"RDT command must be in 0..0x7FFF (0x8000 is the extended flag); got {command:#x}"
         )
-    _check_u32("sample_count", sample_count)
+    if not 0 <= sample_count <= _U32_MAX:
+        raise ValueError(f"sample_count must fit in an unsigned 32-bit field; got {sample_count}")
     if (address is None) != (port is None):
         raise ValueError("an extended RDT request needs both address and port")
     if address is None:
@@ -299,8 +295,7 @@ def torque_unit_to_newton_metre(unit: str | int) -> float:
 
 @dataclass(frozen=True)
 class Calibration:
-    """How counts become SI: force [N] = counts / cpf × N-per-force-unit, likewise torque.
-
+    """How counts become SI: force [N] = counts / cpf × N-per-force-unit, likewise torque;
     ``counts_per_force``/``counts_per_torque`` are counts per one *device* unit (the unit the
     sensor is configured to report), which is why they must be read from the sensor."""
 

@@ -294,9 +294,7 @@ class NetFTUDP(NetFTSensor):
         return False
 
     def _new_socket(self) -> None:
-        if self._sock is not None:
-            self._sock.close()
-            self._sock = None
+        self.on_cleanup()  # the previous socket
         self._refusals = 0
         sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         try:

@@ -1,6 +1,5 @@
 """The options of :class:`hw.netft_udp.NetFTUDP` (``[hardware] sensor_options`` with
-``netft-udp``): their defaults, bounds and checks, and the two objects built from them (the
-hand-given calibration and the rdt_sequence tracker)."""
+``netft-udp``): defaults, bounds, checks, and the calibration and tracker built from them."""
 
 from __future__ import annotations
 

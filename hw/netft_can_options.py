@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import functools
 from typing import Any, Literal
 
 import can
@@ -21,8 +22,6 @@ from hw.netft_can_protocol import (
     SHORT_REPLY_OFFSETS,
 )
 from hw.netft_common import require_flag, require_int, require_positive, require_seconds
-
-__all__ = ["NetFTCANOptions"]
 
 
 def _check_opcode(name: str, value: Any) -> int:
@@ -109,8 +108,7 @@ def _check_seconds(name: str, value: Any) -> float:
     return require_seconds(name, value, _MAX_REPLY_S if name == "reply_timeout_s" else _MAX_WAIT_S)
 
 
-def _check_attempts(name: str, value: Any) -> int:
-    return require_int(name, value, 1, _MAX_ATTEMPTS, "requests")
+_check_attempts = functools.partial(require_int, low=1, high=_MAX_ATTEMPTS, what="requests")
 
 
 # option -> its check (name, value) -> value.
@@ -177,9 +175,7 @@ class NetFTCANOptions(DriverOptions):
         (1.0,) * 6, description="-, six factors of the 16-bit values, Fx..Tz [I]"
     )
     status_is_upper_half: bool = Field(True, description="-, short status half [U]")
-    reply_timeout_s: float = Field(
-        0.005, description="s, a request's answer, then re-sent (at most 1)"
-    )
+    reply_timeout_s: float = Field(0.005, description="s, answer wait, then re-sent (at most 1)")
     receive_timeout_s: float = Field(
         0.1, description="s, silence that counts as a timeout (at most 30)"
     )
@@ -198,11 +194,8 @@ class NetFTCANOptions(DriverOptions):
 
     @model_validator(mode="after")
     def _together(self) -> NetFTCANOptions:
-        opcodes = {
-            "long_opcode": self.long_opcode,
-            "bias_opcode": self.bias_opcode,
-            "clear_latch_opcode": self.clear_latch_opcode,
-        }
+        names = ("long_opcode", "bias_opcode", "clear_latch_opcode")
+        opcodes = {name: getattr(self, name) for name in names}
         if len(set(opcodes.values()) | {OPCODE_REQUEST_SHORT}) != len(opcodes) + 1:
             raise ValueError(
                 f"long_opcode, bias_opcode and clear_latch_opcode must differ from each other "

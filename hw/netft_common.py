@@ -1,32 +1,21 @@
-"""What the two Net F/T drivers (:mod:`hw.netft_udp`, :mod:`hw.netft_can`) share.
-
-The status word → reading rule, the counters both keep, the silence episodes behind
-``stats.timeouts`` and the checks of the options both take, written once so that the two
-transports cannot drift apart on what a sample means.
-"""
+"""What the two Net F/T drivers (:mod:`hw.netft_udp`, :mod:`hw.netft_can`) share, so that
+they cannot drift apart on what a sample means: the status word → reading rule, the counters,
+the silence episodes behind ``stats.timeouts`` and the option checks."""
 
 from __future__ import annotations
 
+import functools
 import math
 import numbers
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
 
 from align_ctrl.signals import WrenchReading
-from hw.interfaces import SensorStats
-from hw.netft_protocol import StatusClass, classify_status, is_saturated
-
-__all__ = [
-    "NetFTCounters",
-    "SilenceWatch",
-    "require_flag",
-    "require_int",
-    "require_positive",
-    "require_seconds",
-    "status_reading",
-]
+from hw.interfaces import SensorStats, WrenchSensor, read_only
+from hw.netft_protocol import StatusClass, classify_status, is_saturated, status_reason
 
 
 @dataclass
@@ -38,60 +27,21 @@ class NetFTCounters(SensorStats):
     foreign: int = 0
 
 
-def status_reading(
-    counts: tuple[int, ...],
-    status: int,
-    *,
-    t: float,
-    sequence: int,
-    si_per_count: NDArray[np.float64],
-    stats: NetFTCounters,
-    deliver_invalid: bool,
-    device: str = "netft",
-) -> WrenchReading:
-    """One sample as a reading, its status word never hidden: serious (anything but 0 and
-    exactly 0x80010000) means ``valid=False`` and, unless ``deliver_invalid``, a NaN wrench so
-    that it cannot be used by accident; otherwise the converted counts, never clipped."""
-    serious = classify_status(status) is StatusClass.SERIOUS
-    saturated = is_saturated(status, device)
-    if status:
-        stats.last_status = status
-    stats.invalid += serious
-    stats.saturated += saturated
-    if serious and not deliver_invalid:
-        wrench = np.full(6, np.nan)
-    else:
-        wrench = np.asarray(counts, dtype=float) * si_per_count
-    return WrenchReading(
-        t=t,
-        sequence=sequence,
-        wrench_sensor=wrench,
-        status=status,
-        valid=not serious,
-        saturated=saturated,
-    )
-
-
 class SilenceWatch:
     """Counts timeouts once per silence episode: when nothing new has arrived for longer than
     ``timeout_s`` the count goes up by one and not again until data flows (dropouts, not
     control ticks)."""
-
-    SILENT = "True while a timeout episode is ongoing (nothing new for > receive_timeout_s)."
 
     def __init__(self, timeout_s: float) -> None:
         self.timeout_s = timeout_s
         self.reset(None)
 
     def reset(self, last_new_t: float | None) -> None:
-        """A new stream: no episode, the last new sample at ``last_new_t`` (None: no timeout
-        until the first one)."""
+        """No episode, the last new sample at ``last_new_t`` (None: none before the first)."""
         self.silent = False
         self.last_new_t = last_new_t
 
-    def arrived(self, t: float) -> None:
-        self.silent = False
-        self.last_new_t = t
+    arrived = reset  # a new sample at t ends any episode
 
     def nothing_new(self, now: float, stats: SensorStats) -> bool:
         """Nothing new at ``now``; True when that begins an episode (``stats.timeouts`` +1)."""
@@ -102,9 +52,60 @@ class SilenceWatch:
         return True
 
 
+class _DeviceDescribe:
+    """``describe(status) -> str``: one line on a 32-bit status word, for operators and the
+    supervisor's reasons, in the table of the driver's ``device`` (on the class: its default,
+    so ``NetFTUDP.describe(word)`` works without a driver)."""
+
+    def __get__(self, driver: NetFTSensor | None, owner: type) -> Callable[[int], str]:
+        return functools.partial(status_reason, device=(owner if driver is None else driver).device)
+
+
+class NetFTSensor(WrenchSensor):
+    """What both Net F/T drivers share: the clock (s), the silence episodes behind
+    ``stats.timeouts`` and the status word → reading rule."""
+
+    device = "netft"  # the status table
+    si_per_count: NDArray[np.float64]
+    stats: NetFTCounters
+    silent = read_only("_silence.silent", "True while a timeout episode is ongoing.")
+    describe = _DeviceDescribe()
+
+    def __init__(self, clock: Callable[[], float], receive_timeout_s: float, deliver_invalid: bool):
+        if not callable(clock):
+            raise ValueError(f"clock must be a callable returning seconds; got {clock!r}")
+        self.clock = clock
+        self.deliver_invalid = deliver_invalid
+        self._silence = SilenceWatch(receive_timeout_s)
+
+    def _reading(
+        self, counts: tuple[int, ...], status: int, t: float, sequence: int
+    ) -> WrenchReading:
+        """One sample as a reading, its status word never hidden: serious (anything but 0 and
+        exactly 0x80010000) means ``valid=False`` and, unless ``deliver_invalid``, a NaN
+        wrench so that it cannot be used by accident; otherwise the converted counts, never
+        clipped."""
+        serious = classify_status(status) is StatusClass.SERIOUS
+        saturated = is_saturated(status, self.device)
+        if status:
+            self.stats.last_status = status
+        self.stats.invalid += serious
+        self.stats.saturated += saturated
+        if serious and not self.deliver_invalid:
+            wrench = np.full(6, np.nan)
+        else:
+            wrench = np.asarray(counts, dtype=float) * self.si_per_count
+        return WrenchReading(
+            t=t,
+            sequence=sequence,
+            wrench_sensor=wrench,
+            status=status,
+            valid=not serious,
+            saturated=saturated,
+        )
+
+
 # -- option checks (pydantic "before" validators call these) -----------------------------------
-
-
 def require_flag(name: str, value: object) -> bool:
     if not isinstance(value, bool):
         raise ValueError(f"{name} must be True or False; got {value!r}")

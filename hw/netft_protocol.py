@@ -7,8 +7,8 @@ sockets here. Every multi-byte field on the wire is big-endian with no padding.
   "until the next command"). The extended form (command | 0x8000, then IPv4 address and port,
   14 bytes) sends the stream to another address, e.g. a multicast group.
 * **RDT record**: ``>III6i`` = rdt_sequence, ft_sequence, status, Fx..Tz counts (36 bytes).
-  A datagram carries one record in real-time mode and N records in buffered mode, so a
-  datagram is split into ``len // 36`` records and any other length is rejected.
+  A datagram carries one record in real-time mode and N in buffered mode; a length that is
+  not a multiple of 36 is rejected whole (inferred: a partial record means broken framing).
 * **TCP READCALINFO** (port 49151): a 20-byte command (code 1, zeros) answered by 24 bytes
   ``>HBBII6H`` = 0x1234, force unit code, torque unit code, counts per force, counts per
   torque, six scale factors (those only matter for the 16-bit TCP READFT samples).
@@ -24,13 +24,8 @@ sockets here. Every multi-byte field on the wire is big-endian with no padding.
   usage beyond 105 % of the calibrated range, held for 32 samples) and bit 27 "gage out of
   range", both saturation; on a Net F/T bit 30 is a CPU/RAM error. Classification follows
   netft-cpp for both: 0 is healthy, exactly 0x80010000 (summary + latched monitor condition
-  only) is a warning, anything else is serious.
-
-Inferred or unverified details: the status-bit names come from a third-party decoder, so
-they live in one table (:data:`STATUS_BITS`) that can be corrected in one place. The rule
-"split into len/36 records, reject any other length" is inferred from the buffered format
-and deliberately not optional: a partial record means the framing is broken, so none of the
-datagram is trusted. rdt_sequence accounting is in :mod:`hw.netft_sequence`.
+  only) is a warning, anything else is serious. The bit names live in one table
+  (:data:`STATUS_BITS`), to be corrected in one place.
 """
 
 from __future__ import annotations
@@ -48,52 +43,6 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from align_ctrl.errors import DriverError
-
-__all__ = [
-    "AXIA_SATURATION_BITS",
-    "AXIA_STATUS_BITS",
-    "CALINFO_RESPONSE",
-    "DEVICES",
-    "FORCE_UNITS",
-    "RDT_HEADER",
-    "RDT_RECORD",
-    "RDT_RECORD_SIZE",
-    "RDT_REQUEST",
-    "SATURATION_BIT",
-    "SEQUENCE_MODULUS",
-    "STATUS_BITS",
-    "STATUS_WARNING_WORD",
-    "TCP_COMMAND_SIZE",
-    "TORQUE_UNITS",
-    "CalInfo",
-    "Calibration",
-    "ProtocolError",
-    "RDTCommand",
-    "RDTRecord",
-    "RDTRequest",
-    "StartInterrupted",
-    "StatusClass",
-    "TCPCommand",
-    "classify_status",
-    "decode_calinfo_response",
-    "decode_rdt_records",
-    "decode_rdt_request",
-    "decode_status",
-    "decode_tcp_command",
-    "encode_calinfo_response",
-    "encode_rdt_record",
-    "encode_rdt_request",
-    "encode_tcp_command",
-    "force_unit_code",
-    "force_unit_name",
-    "force_unit_to_newton",
-    "is_saturated",
-    "parse_netftapi2",
-    "status_reason",
-    "torque_unit_code",
-    "torque_unit_name",
-    "torque_unit_to_newton_metre",
-]
 
 
 class ProtocolError(ValueError):
@@ -151,11 +100,6 @@ class RDTRecord(NamedTuple):
     counts: tuple[int, int, int, int, int, int]
 
 
-def _check_u32(name: str, value: int) -> None:
-    if not 0 <= value <= _U32_MAX:
-        raise ValueError(f"{name} must fit in an unsigned 32-bit field; got {value}")
-
-
 def encode_rdt_request(
     command: int, sample_count: int = 0, *, address: str | None = None, port: int | None = None
 ) -> bytes:
@@ -165,7 +109,8 @@ def encode_rdt_request(
         raise ValueError(
             f"RDT command must be in 0..0x7FFF (0x8000 is the extended flag); got {command:#x}"
         )
-    _check_u32("sample_count", sample_count)
+    if not 0 <= sample_count <= _U32_MAX:
+        raise ValueError(f"sample_count must fit in an unsigned 32-bit field; got {sample_count}")
     if (address is None) != (port is None):
         raise ValueError("an extended RDT request needs both address and port")
     if address is None:
@@ -199,26 +144,16 @@ def encode_rdt_record(record: RDTRecord) -> bytes:
     counts = tuple(int(c) for c in record.counts)
     if len(counts) != 6 or not all(_I32_MIN <= c <= _I32_MAX for c in counts):
         raise ValueError(f"a record needs 6 counts in the signed 32-bit range; got {counts}")
-    return RDT_RECORD.pack(
-        record.rdt_sequence % SEQUENCE_MODULUS,
-        record.ft_sequence % SEQUENCE_MODULUS,
-        record.status % SEQUENCE_MODULUS,
-        *counts,
-    )
+    return RDT_RECORD.pack(*(field % SEQUENCE_MODULUS for field in record[:3]), *counts)
 
 
 def decode_rdt_records(data: bytes | bytearray | memoryview) -> list[RDTRecord]:
-    """Split a datagram into its records (1 in real-time mode, N in buffered mode).
-
-    Raises :class:`ProtocolError` for an empty datagram or a length that is not a multiple
-    of 36 bytes: a partial record means framing was lost, so none of it is trusted."""
+    """Split a datagram into its records; :class:`ProtocolError` for an empty one or a length
+    that is not a multiple of 36 bytes."""
     size = len(data)
     if size == 0 or size % RDT_RECORD_SIZE:
         raise ProtocolError(f"RDT datagram length must be a positive multiple of 36; got {size}")
-    records = []
-    for values in RDT_RECORD.iter_unpack(data):
-        records.append(RDTRecord(values[0], values[1], values[2], values[3:]))
-    return records
+    return [RDTRecord(v[0], v[1], v[2], v[3:]) for v in RDT_RECORD.iter_unpack(data)]
 
 
 # --- TCP interface (port 49151) ----------------------------------------------------------------
@@ -259,14 +194,7 @@ def decode_tcp_command(data: bytes) -> int:
 
 
 def encode_calinfo_response(info: CalInfo) -> bytes:
-    return CALINFO_RESPONSE.pack(
-        RDT_HEADER,
-        info.force_unit_code,
-        info.torque_unit_code,
-        info.counts_per_force,
-        info.counts_per_torque,
-        *info.scale_factors,
-    )
+    return CALINFO_RESPONSE.pack(RDT_HEADER, *info[:4], *info.scale_factors)  # field order
 
 
 def decode_calinfo_response(data: bytes) -> CalInfo:
@@ -308,23 +236,12 @@ TORQUE_UNITS: dict[int, tuple[str, float]] = {
 # Spellings seen in netftapi2.xml and calibration files, after _normalise_unit.
 _FORCE_ALIASES = {"lbf": 1, "lb": 1, "n": 2, "klbf": 3, "kn": 4, "kgf": 5, "kg": 5, "g": 6, "gf": 6}
 _TORQUE_ALIASES = {
-    "lbf-in": 1,
-    "lbfin": 1,
-    "lb-in": 1,
-    "in-lb": 1,
-    "lbf-ft": 2,
-    "lbfft": 2,
-    "lb-ft": 2,
-    "ft-lb": 2,
-    "n-m": 3,
-    "nm": 3,
-    "n-mm": 4,
-    "nmm": 4,
-    "kg-cm": 5,
-    "kgf-cm": 5,
-    "kgcm": 5,
-    "kn-m": 6,
-    "knm": 6,
+    **dict.fromkeys(("lbf-in", "lbfin", "lb-in", "in-lb"), 1),
+    **dict.fromkeys(("lbf-ft", "lbfft", "lb-ft", "ft-lb"), 2),
+    **dict.fromkeys(("n-m", "nm"), 3),
+    **dict.fromkeys(("n-mm", "nmm"), 4),
+    **dict.fromkeys(("kg-cm", "kgf-cm", "kgcm"), 5),
+    **dict.fromkeys(("kn-m", "knm"), 6),
 }
 
 
@@ -378,8 +295,7 @@ def torque_unit_to_newton_metre(unit: str | int) -> float:
 
 @dataclass(frozen=True)
 class Calibration:
-    """How counts become SI: force [N] = counts / cpf × N-per-force-unit, likewise torque.
-
+    """How counts become SI: force [N] = counts / cpf × N-per-force-unit, likewise torque;
     ``counts_per_force``/``counts_per_torque`` are counts per one *device* unit (the unit the
     sensor is configured to report), which is why they must be read from the sensor."""
 

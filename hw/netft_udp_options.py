@@ -1,9 +1,9 @@
 """The options of :class:`hw.netft_udp.NetFTUDP` (``[hardware] sensor_options`` with
-``netft-udp``): their defaults, bounds and checks, and the two objects built from them (the
-hand-given calibration and the rdt_sequence tracker)."""
+``netft-udp``): defaults, bounds, checks, and the calibration and tracker built from them."""
 
 from __future__ import annotations
 
+import functools
 import ipaddress
 import math
 import re
@@ -15,8 +15,6 @@ from hw.interfaces import DriverOptions, checks
 from hw.netft_common import require_flag, require_int, require_seconds
 from hw.netft_protocol import Calibration, RDTCommand
 from hw.netft_sequence import SequenceTracker
-
-__all__ = ["NetFTUDPOptions", "manual_calibration", "sequence_tracker"]
 
 # Physical bounds of the options (not defaults: those are in NetFTUDPOptions alone).
 _MAX_WAIT_S = 30.0  # any one start-up wait or timeout
@@ -124,8 +122,7 @@ def _require_integer(name: str, value: object) -> int:
     return require_int(name, value, *_INTEGERS[name])
 
 
-def _require_wait(name: str, value: object) -> float:
-    return require_seconds(name, value, _MAX_WAIT_S)
+_require_wait = functools.partial(require_seconds, upper=_MAX_WAIT_S)
 
 
 # option -> its check (name, value) -> value.
@@ -146,9 +143,8 @@ def manual_calibration(options: NetFTUDPOptions) -> Calibration | None:
     """The hand-given counts per unit (``calibration_source="manual"``), else None; raises
     ValueError when the calibration options do not fit the source."""
     source = options.calibration_source
-    given = {"counts_per_force": options.counts_per_force}
-    given |= {"counts_per_torque": options.counts_per_torque}
-    given |= {"force_unit": options.force_unit, "torque_unit": options.torque_unit}
+    names = ("counts_per_force", "counts_per_torque", "force_unit", "torque_unit")
+    given = {name: getattr(options, name) for name in names}
     if source != "manual":
         extra = [k for k, v in given.items() if v is not None]
         if extra:
@@ -209,9 +205,7 @@ class NetFTUDPOptions(DriverOptions):
     counts_per_torque: float | None = Field(None, description="counts per torque_unit (manual)")
     force_unit: str | None = Field(None, description="-, e.g. N or lbf (manual)")
     torque_unit: str | None = Field(None, description="-, e.g. N-m or lbf-in (manual)")
-    calibration_timeout_s: float = Field(
-        1.0, description="s, wait for the TCP/HTTP answer (at most 30)"
-    )
+    calibration_timeout_s: float = Field(1.0, description="s, TCP/HTTP answer wait (at most 30)")
     receive_timeout_s: float = Field(
         0.1, description="s, silence that counts as a timeout (at most 30)"
     )
@@ -232,9 +226,7 @@ class NetFTUDPOptions(DriverOptions):
     )
     sequence_window: int = Field(1024, description="records, window for late records")
     max_sequence_jump: int = Field(1 << 20, description="records, largest plausible jump")
-    resync_records: int = Field(
-        8, description="-, consecutive consistent records that make the driver follow a jump"
-    )
+    resync_records: int = Field(8, description="-, consistent records in a row to follow a jump")
 
     _checked = checks(_CHECKS)
 

@@ -13,7 +13,7 @@ from hostile_cli import assert_clean_error, run_cli, snapshot
 from align_ctrl.cli.common import EXIT_USAGE
 from align_ctrl.kinematic_calibration import MAX_POSES
 from sim.study.runner import StudyInputError
-from sim.study.tune import _check_journal, _check_outputs
+from sim.study.tune import check_journal, check_outputs
 
 # (key, value): a value that would make a limit meaningless or the loop impossible
 SWITCHES = {
@@ -79,7 +79,7 @@ def test_a_damaged_tuning_journal_is_refused_and_left_as_it_is(tmp_path, damage)
     journal.write_bytes(good.encode() + damage.encode("utf-8", "surrogateescape"))
     before = journal.read_bytes()
     with pytest.raises(StudyInputError, match=r"optuna.journal, line 2: not a journal record"):
-        _check_journal(journal)
+        check_journal(journal)
     assert journal.read_bytes() == before
 
 
@@ -87,14 +87,14 @@ def test_a_valid_journal_passes(tmp_path):
     journal = tmp_path / "optuna.journal"
     records = [{"op_code": 0, "worker_id": "w"}, {"op_code": 4, "worker_id": "w", "trial_id": 0}]
     journal.write_text("".join(json.dumps(r) + "\n" for r in records), encoding="utf-8")
-    assert _check_journal(journal) is None
+    assert check_journal(journal) is None
 
 
 @pytest.mark.parametrize("name", ["trials.csv", "best.json"])
 def test_a_folder_where_tune_writes_a_file_is_refused_before_the_trials(tmp_path, name):
     (tmp_path / name).mkdir()
     with pytest.raises(StudyInputError, match=rf"{name} is not a regular file"):
-        _check_outputs(tmp_path)
+        check_outputs(tmp_path)
 
 
 BENCH_LISTS = {

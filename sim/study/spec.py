@@ -1,42 +1,14 @@
 """What a gain study computes: a :class:`StudySpec` read from TOML, expanded into points.
 
-A study file has four tables (``config/study.toml`` is the commented template)::
-
-    [study]
-    name = "tilt-gains"     # names the default output folder, studies/<name>
-    path = "reduced"        # "reduced": sim/study/reduced.py, vectorised; "full": the full stack
-    turns = 1.0             # valve turns per episode (10 s each)
-    seed = 0                # seeds [random] sampling; the noise seed unless [scenarios] sets it
-    chunk_size = 100        # points per task (default: 100 reduced, 1 full)
-    config = "lab.toml"     # the base configuration, relative to this file (default: embedded)
-
-    [grid]                  # gains: cartesian product of the listed values
-    tilt_gain_per_s = [1.0, 3.0]
-    controller = ["estimator"]
-
-    [random]                # gains: n seeded samples, crossed with the [grid] product
-    n = 50
-    force_gain_m_per_Ns = {low = 5e-5, high = 8e-4, log = true}
-
-    [scenarios]             # the world: cartesian product, crossed with every gain set
-    misalignment_deg = [2.0, 8.0]
-
-Gains are the names of :data:`sim.study.params.GAINS` plus ``controller``; scenario parameters
-are :data:`sim.study.params.SCENARIO`; each is a key of the configuration. A point is an
-overlay on the study's *base configuration* (:func:`base_config`: ``[study] config`` and the
-command line's ``--set`` on top of the embedded defaults): parameters a study does not list
-keep the base configuration's values, and every key that is no study parameter (the
-controller's posture gain, the sensor noise, …) is the base's.
-
-Every point is *complete* (all parameters, the base's values filled in) and carries a
-``point_id``: the first 16 hex digits of the SHA-256 of its parameters as canonical JSON
-(sorted names, floats by ``repr``) together with the digest of the whole base configuration
-(:func:`config_digest`). It depends on the values only — not on the order of the tables, on
-``1`` vs ``1.0``, on the machine or on the run — so a rerun recognises the points it already
-has. Any change of the base configuration (a ``--set``, another ``[study] config``, or a new
-embedded default) changes every id, which is right: they are different simulations. The
-spec hash that guards a results folder (:func:`spec_hash`) holds the base digest too, so a
-rerun with another base configuration into the same folder is refused, not resumed.
+A study file has the tables ``[study]`` (name, path, turns, seed, chunk_size, config),
+``[grid]`` (gains: cartesian product), ``[random]`` (``n`` seeded samples of gain ranges,
+crossed with the grid) and ``[scenarios]`` (the world: a product crossed with every gain set);
+``config/study.toml`` is the commented template. Parameters are :mod:`sim.study.params`, each
+a configuration key; a point is an overlay on the base configuration (:func:`base_config`),
+completed with the base's values. A point's ``point_id`` hashes its canonical parameters with
+the digest of the whole base configuration, so it depends on the values only and a rerun
+recognises the points it has; another base gives other ids, and the spec hash that guards a
+results folder refuses it.
 """
 
 from __future__ import annotations
@@ -100,7 +72,7 @@ def _suggest(name: str, known: tuple[str, ...]) -> str:
 
 
 def _check_value(table: str, name: str, value: Any) -> Any:
-    """One value of parameter ``name`` under ``[table]``, normalised; ValueError says the fix."""
+    """One value of ``name`` under ``[table]``, normalised; ValueError says the fix."""
     where = f"{table}.{name}"
     if name == "controller":
         if value not in CONTROLLER_MODES:
@@ -119,7 +91,7 @@ def _check_value(table: str, name: str, value: Any) -> Any:
     problem = PARAMETERS[name].low_problem(value)
     if problem:
         raise ValueError(f"{where}: {problem}")
-    return float(value) + 0.0  # + 0.0: -0.0 → 0.0, so both hash alike
+    return _real(value)
 
 
 def _check_names(table: str, names: list[str], allowed: tuple[str, ...]) -> None:
@@ -156,7 +128,6 @@ def _check_table(table: str, values: dict[str, Any], allowed: tuple[str, ...]) -
 
 
 class _Strict(BaseModel):
-    # strict: no str → number coercion (an int is still accepted where a float is expected)
     model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False, strict=True)
 
 
@@ -224,7 +195,7 @@ class RandomSection(_Strict):
     @model_validator(mode="before")
     @classmethod
     def _split(cls, data: Any) -> Any:
-        # In TOML the ranges sit next to n ([random] n = 50, tilt_gain_per_s = {...}).
+        # In TOML the ranges sit next to n.
         if isinstance(data, dict) and "ranges" not in data:
             data = dict(data)
             n = data.pop("n", None)
@@ -295,20 +266,20 @@ class StudySpec(_Strict):
         return n * math.prod(len(v) for v in self.scenarios.values())
 
 
+_FIXES = {
+    "extra_forbidden": " Fix: remove it or check its spelling against config/study.toml.",
+    "missing": " Fix: add it (see config/study.toml).",
+    "value_error": "",  # our own messages already say what to do
+}
+
+
 def _describe(error: ValidationError, source: str) -> str:
     lines = [f"invalid study specification in {source}:"]
     for item in error.errors():
         loc = [str(part) for part in item["loc"] if part != "ranges"]
         where = ".".join(loc) or "(top level)"
         message = item["msg"].removeprefix("Value error, ")
-        if item["type"] == "extra_forbidden":
-            fix = " Fix: remove it or check its spelling against config/study.toml."
-        elif item["type"] == "missing":
-            fix = " Fix: add it (see config/study.toml)."
-        elif item["type"] == "value_error":
-            fix = ""  # our own messages already say what to do
-        else:
-            fix = " Fix: see the commented value in config/study.toml."
+        fix = _FIXES.get(item["type"], " Fix: see the commented value in config/study.toml.")
         got = f" (got {item['input']!r})" if item["type"] not in ("missing", "value_error") else ""
         if message.startswith(("grid.", "random.", "scenarios.")):
             lines.append(f"  {message}{got}.{fix}")  # the message names the field itself
@@ -318,7 +289,7 @@ def _describe(error: ValidationError, source: str) -> str:
 
 
 def parse_spec(data: dict[str, Any], source: str = "<dict>") -> StudySpec:
-    """Validate a mapping (as read from TOML); :class:`ConfigError` names each bad field."""
+    """Validate a mapping read from TOML; :class:`ConfigError` names each bad field."""
     try:
         return StudySpec.model_validate(data)
     except ValidationError as error:
@@ -337,10 +308,8 @@ def base_config(
     study_file: str | Path | None = None,
     overrides: dict[str, Any] | None = None,
 ) -> AlignConfig:
-    """The base configuration of a study: ``[study] config`` (relative to the folder of
-    ``study_file``; without one, to the current directory) or the embedded defaults, with
-    ``overrides`` (dotted keys, e.g. from ``--set``) on top. A :class:`ConfigError` names the
-    file or key and the fix."""
+    """``[study] config`` (relative to ``study_file``'s folder, else the current directory) or
+    the embedded defaults, with ``overrides`` (dotted keys, ``--set``) on top."""
     path: Path | None = None
     if spec.study.config is not None:
         path = Path(spec.study.config)
@@ -356,58 +325,43 @@ def base_config(
 
 
 def config_digest(config: AlignConfig) -> str:
-    """SHA-256 (hex) of the whole configuration as canonical JSON (sorted keys; inf as
-    ``Infinity``): what point ids and the spec hash fold in."""
+    """SHA-256 (hex) of the whole configuration as canonical JSON: folded into point ids."""
     text = json.dumps(config.model_dump(mode="json"), sort_keys=True, separators=(",", ":"))
     return hashlib.sha256(text.encode("utf-8")).hexdigest()
 
 
 def study_seed(spec: StudySpec, base: AlignConfig) -> int:
-    """The seed of ``[random]`` and the noise seed of the points that do not list one:
-    ``[study] seed``, or else the base configuration's ``world.seed``."""
+    """``[study] seed``, else the base's ``world.seed``: seeds [random] and unlisted noise."""
     return spec.study.seed if spec.study.seed is not None else base.world.seed
 
 
 def _canonical(point: dict[str, Any], base: AlignConfig, defaults: dict[str, Any]) -> dict:
-    """``point`` completed from ``base`` (whose :func:`~sim.study.params.base_point` is
-    ``defaults``) and normalised (floats, int seed, str controller)."""
+    """``point`` completed from ``base`` (``defaults``: its base_point) and normalised."""
     full = complete_point(point, base, defaults)
-    out: dict[str, Any] = {}
-    for name in PARAMETER_NAMES:
-        value = full[name]
-        if name == "controller":
-            out[name] = str(value)
-        elif name == "seed":
-            out[name] = int(value)
-        else:
-            out[name] = float(value) + 0.0
-    return out
+    kinds = {"controller": str, "seed": int}
+    return {name: kinds.get(name, _real)(full[name]) for name in PARAMETER_NAMES}
+
+
+def _real(value: Any) -> float:
+    return float(value) + 0.0  # + 0.0: -0.0 → 0.0, so both hash alike
 
 
 def _hash_point(params: dict[str, Any], base_digest: str) -> str:
     body = [base_digest, sorted(params.items())]
-    # allow_nan: a base may never forget (forgetting_time_s = inf, written "Infinity").
     text = json.dumps(body, separators=(",", ":"))
     return hashlib.sha256(text.encode("utf-8")).hexdigest()[:16]
 
 
 def point_id(point: dict[str, Any], base: AlignConfig) -> str:
-    """Stable id of a point on ``base``: 16 hex digits of SHA-256 over its completed
-    parameters and :func:`config_digest` of ``base`` (so another base configuration gives
-    other ids: other simulations).
-
-    A ``point_id`` key in ``point`` is ignored, so the id of an expanded point is its own.
-    """
+    """16 hex digits of SHA-256 over the completed parameters and ``base``'s digest; a
+    ``point_id`` key in ``point`` is ignored."""
     params = _canonical({k: v for k, v in point.items() if k != "point_id"}, base, base_point(base))
     return _hash_point(params, config_digest(base))
 
 
 def _uniform(seed: int, name: str, index: int) -> float:
-    """A number in [0, 1) fixed by (seed, name, index) alone.
-
-    Drawn from a hash rather than a numpy Generator, so the samples are the same on every
-    numpy version and machine, and a larger ``n`` keeps the first samples unchanged.
-    """
+    """A number in [0, 1) fixed by (seed, name, index): from a hash, so samples do not change
+    with numpy, the machine or a larger ``n``."""
     digest = hashlib.sha256(f"align-ctrl-study/{seed}/{name}/{index}".encode()).digest()
     return int.from_bytes(digest[:7], "big") / float(1 << 56)
 
@@ -434,7 +388,7 @@ def grid_product(table: dict[str, list[Any]]) -> list[dict[str, Any]]:
 
 
 def _check_in_schema(where: str, point: dict[str, Any], base: AlignConfig) -> None:
-    """``point`` on ``base`` must be a valid configuration (e.g. misalignment_deg <= 15)."""
+    """``point`` on ``base`` must be a valid configuration."""
     try:
         point_config(point, base)
     except ConfigError as error:
@@ -445,8 +399,8 @@ def _check_in_schema(where: str, point: dict[str, Any], base: AlignConfig) -> No
 
 
 def check_values(spec: StudySpec, base: AlignConfig) -> None:
-    """Every listed value (and every [random] bound) against the configuration schema, once:
-    a value out of its key's range is a bad study file, not a failed point."""
+    """Every listed value and [random] bound against the configuration schema, once: a bad
+    value is a bad study file, not a failed point."""
     for table, values in (("grid", spec.grid), ("scenarios", spec.scenarios)):
         for name, items in values.items():
             for item in items:
@@ -458,15 +412,10 @@ def check_values(spec: StudySpec, base: AlignConfig) -> None:
 
 
 def expand_points(spec: StudySpec, base: AlignConfig) -> list[dict[str, Any]]:
-    """All points of the study on ``base``, gain sets outermost, each ``{"point_id", <every
-    parameter>}``.
+    """All points on ``base``, gain sets outermost, each ``{"point_id", <every parameter>}``.
 
-    Gain sets are the [grid] product, each crossed with the [random] samples; each gain set is
-    crossed with the [scenarios] product. Without ``seed`` in [scenarios] every point gets
-    :func:`study_seed` as its noise seed (common random numbers: gain sets are compared on the
-    same noise). Parameters the study does not list take ``base``'s values. Raises
-    :class:`ConfigError` if a value is outside its configuration key's range or two points
-    coincide.
+    Without ``seed`` in [scenarios] every point gets :func:`study_seed` (common random numbers).
+    Raises :class:`ConfigError` for a value outside its key's range or two equal points.
     """
     check_values(spec, base)
     seed = study_seed(spec, base)
@@ -494,14 +443,9 @@ def expand_points(spec: StudySpec, base: AlignConfig) -> list[dict[str, Any]]:
 def spec_hash(
     spec: StudySpec, base: AlignConfig, points: list[dict[str, Any]] | None = None
 ) -> str:
-    """What the results of a study depend on: its path, turns, base configuration
-    (:func:`config_digest`) and set of point ids (``points``: those of
-    :func:`expand_points`, when the caller has them).
-
-    ``name``, ``chunk_size`` and the spelling of the base (which file, which ``--set``) do not
-    change any result and are left out; reordering values in a table does not change the set
-    of points either.
-    """
+    """Hash of what a study's results depend on: path, turns, base digest, the set of point
+    ids (``points``: from :func:`expand_points`, if the caller has them); not name or
+    chunk_size."""
     points = expand_points(spec, base) if points is None else points
     body = {
         "path": spec.study.path,

@@ -1,28 +1,18 @@
 """Gain tuning with Optuna against one objective, on the study machinery (``align-ctrl tune``).
 
-The search space is the study file's ``[random]`` ranges (gains; ``log = true`` searches
-log-uniformly), the fixed gains its ``[grid]`` (one value each), the scenarios its
-``[scenarios]`` product. A *trial* is one gain set run on every scenario (one chunk, evaluated
-by the study's path: the vectorised reduced model or the full stack); its value is the median
-of ``objective`` over the scenarios, with a scenario that did not converge (or was stopped by
-the supervisor) scored as ``penalty`` — so "fast but fragile" gains lose. Trials run ``workers``
-at a time through the same executor as the studies (spawned local processes or a Dask
-cluster), with Optuna's ask/tell interface and a seeded TPE sampler, so a run is reproducible.
-``optuna`` is an optional dependency (``pip install "align-ctrl[tune]"``).
+The search space is the study file's ``[random]`` ranges, the fixed gains its ``[grid]`` (one
+value each), the scenarios its ``[scenarios]`` product. A trial is one gain set run on every
+scenario by the study's path; its value is the median of ``objective`` over the scenarios, a
+scenario that did not converge (or was stopped) scoring ``penalty``, so fragile gains lose.
+Trials run ``workers`` at a time on the studies' executor with Optuna's ask/tell and a seeded
+TPE sampler. ``optuna`` is optional (``pip install "align-ctrl[tune]"``).
 
-Resumable: the trials live in Optuna's own storage, a journal file in the output folder
-(``optuna.journal``, opened with ``load_if_exists=True``), and ``trials.csv`` is rewritten
-(atomically) from it after each batch, so a rerun of the same command continues where the
-last one stopped (``--trials`` is the total) instead of starting over; trials that were
-running when it was killed are marked failed and run again as new ones. The storage records
-what it tunes (a key over the search space, the scenarios, the objective and the base), and
-a folder of another tuning, or one that holds other files and no journal, is refused. The
-sampler of a resumed run is seeded with the study seed plus the number of trials already
-done: a resumed tuning is reproducible, but not the same search as one run without a break.
-
-Like a study point, a trial is an overlay on a base configuration (``base``: the study file's
-``[study] config`` and ``--set``; see :mod:`sim.study.params`): the gains it samples, the
-fixed ones and the scenario's parameters replace their keys, every other key is the base's.
+Resumable: the trials live in a journal file in the output folder and ``trials.csv`` is
+rewritten from it after each batch, so a rerun continues (``--trials`` is the total); trials
+left running by a kill are marked failed. The journal records a key of what it tunes, so a
+folder of another tuning is refused. A resumed sampler is seeded with the study seed plus the
+trials done: reproducible, but not the same search as an unbroken run. A trial is an overlay
+on the base configuration, as a study point (:mod:`sim.study.params`).
 """
 
 from __future__ import annotations
@@ -49,7 +39,7 @@ from sim.study.spec import (
     study_seed,
 )
 
-__all__ = ["JOURNAL_NAME", "MINIMISED", "TRIALS_NAME", "tune"]
+__all__ = ["JOURNAL_NAME", "MINIMISED", "TRIALS_NAME", "check_journal", "check_outputs", "tune"]
 
 JOURNAL_NAME = "optuna.journal"  # Optuna's storage: every trial, the source of trials.csv
 TRIALS_NAME = "trials.csv"
@@ -92,8 +82,7 @@ def _fixed_gains(spec: StudySpec) -> dict[str, Any]:
 
 
 def _tuning_key(spec: StudySpec, objective: str, penalty: float, fixed: dict, base) -> str:
-    """What a tuning's trials depend on: search space, fixed gains, scenarios, path, turns,
-    objective, penalty, base configuration and seed."""
+    """What a tuning's trials depend on, hashed."""
     body = {
         "ranges": {k: v.model_dump() for k, v in sorted(spec.random.ranges.items())},
         "fixed": fixed,
@@ -118,8 +107,8 @@ def _check_folder(out: Path) -> None:
                 f"{journal} is not a regular file (a folder or a link). Fix: give another --out"
                 " folder."
             )
-        _check_outputs(out)
-        _check_journal(journal)
+        check_outputs(out)
+        check_journal(journal)
         return
     foreign = sorted(
         e.name for e in out.iterdir() if e.name != LOCK_NAME and not e.name.startswith(".")
@@ -160,15 +149,9 @@ def tune(
     base: AlignConfig | None = None,
     security: Any = None,
 ) -> dict[str, Any]:
-    """Run ``trials`` Optuna trials on ``base`` (default: :func:`sim.study.spec.base_config`
-    of ``spec``); writes ``trials.csv`` and ``best.json`` in ``out_dir``.
-
-    Resumes the tuning in ``out_dir`` (module docstring); ``trials`` is the total.
-    ``security``: for a ``tls://`` scheduler (:func:`sim.study.runner.dask_security`).
-
-    ``penalty``: what a failed scenario scores (default: the episode's duration for
-    ``convergence_time_s``, infinity for the other objectives).
-    """
+    """Run (or resume) ``trials`` trials in total on ``base``; writes ``trials.csv`` and
+    ``best.json`` in ``out_dir``. ``penalty``: a failed scenario's score (default: the
+    episode's duration for ``convergence_time_s``, else infinity); ``security``: for tls://."""
     try:
         import optuna
     except ImportError:
@@ -189,8 +172,6 @@ def tune(
     scenarios = grid_product(spec.scenarios) or [{}]
     turns = float(spec.study.turns)
     if penalty is None:
-        # A failed scenario scores as if it had taken the whole episode: turns at the base's
-        # turn rate.
         turn_s = 2.0 * math.pi / abs(base.controller.turn_rate_rad_s)
         penalty = turns * turn_s if objective == "convergence_time_s" else math.inf
     evaluate = default_evaluate(spec.study.path, base)
@@ -210,8 +191,7 @@ def tune(
             executor,
             where,
         ):
-            # As many trials in flight as the executor has workers (TPE then proposes each
-            # batch from all the trials told so far).
+            # As many trials in flight as the executor has workers.
             if scheduler is not None:
                 width = 4
             else:
@@ -238,7 +218,6 @@ def tune(
                     trial.set_user_attr("failed", sum(_failed(m) for m in results))
                     study.tell(trial, value)
                     done += 1
-                # Every finished trial is in the journal; trials.csv is its readable copy.
                 _write_trials(trials_csv, study, names)
                 best = study.best_trial
                 echo(
@@ -259,9 +238,8 @@ def tune(
     return best
 
 
-def _check_outputs(out: Path) -> None:
-    """The files tune rewrites must be files (a folder named trials.csv would fail after the
-    trials ran)."""
+def check_outputs(out: Path) -> None:
+    """The files tune rewrites must be regular files, checked before the trials run."""
     for name in (TRIALS_NAME, BEST_NAME):
         path = out / name
         if (path.exists() or path.is_symlink()) and (path.is_symlink() or not path.is_file()):
@@ -271,7 +249,7 @@ def _check_outputs(out: Path) -> None:
             )
 
 
-def _check_journal(journal: Path) -> None:
+def check_journal(journal: Path) -> None:
     """Every line of Optuna's journal is one JSON record; a damaged line is refused before
     Optuna reads (it raises mid-run) or appends to it (nothing is added to a damaged file)."""
     with open(journal, "rb") as handle:
@@ -281,15 +259,12 @@ def _check_journal(journal: Path) -> None:
             try:
                 record = json.loads(line)
             except ValueError:
+                record = None
+            if not isinstance(record, dict):
                 raise StudyInputError(
                     f"{journal}, line {number}: not a journal record (damaged, cut short or"
                     " written by another program). Fix: restore the file, or give another --out"
                     " folder; nothing was added to it."
-                ) from None
-            if not isinstance(record, dict):
-                raise StudyInputError(
-                    f"{journal}, line {number}: not a journal record. Fix: restore the file, or"
-                    " give another --out folder; nothing was added to it."
                 )
 
 

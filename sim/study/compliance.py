@@ -1,26 +1,17 @@
 """The arm's compliance M(θ) the reduced loop (:mod:`sim.study.reduced`) stands on.
 
-The true pose of the tool relative to the valve is ``x_true = M(θ) x_cmd`` (rows and columns
-the slopes n1, n2 and the lateral offset d1, d2, m), with a 4 × 4 ratio ``M(θ)`` that depends
-on the turn angle θ: the contact's stiff directions turn with the fingers, the arm's stay put,
-and the arm's posture moves a little with the turn, so M has harmonics of θ, not only of 2θ.
-The contact springs resist rotation about the axis across the finger line, not about the
-finger line; a commanded offset goes almost all into the arm (the joints are much softer than
-the two contact springs). At the plant's first solve the commanded pose jumps to the deflected
-one, ``x_cmd(0) = M_start x_geo``.
+``x_true = M(θ) x_cmd`` over the slopes n1, n2 and the lateral offset d1, d2 (m). M has
+harmonics of θ: the contact's stiff directions turn with the fingers, the arm's stay put and
+its posture moves a little with the turn; a commanded offset goes almost all into the arm.
+At the plant's first solve the commanded pose jumps to ``x_cmd(0) = M_START x_geo``.
 
-``_M_FOURIER`` and ``M_START`` are calibrated data of one world: that of the embedded
-defaults, driven at the default turn rate with the default posture task. The keys they depend
-on (:data:`COMPLIANCE_KEYS`) are fingerprinted in :data:`CALIBRATED_FOR`, and
-:func:`check_reduced_config` refuses a configuration whose values differ, or whose physics the
-reduced loop leaves out. :func:`calibrate_compliance` re-derives them: it builds the world of a
-configuration (:func:`sim.world.build_world`) and drives it without a controller through one
-turn at the controller's turn rate, the joint references following a rigid-arm differential IK
-that keeps the commanded tool origin and axis fixed (plus the posture task of
-``[controller]``), for the 8 geometric set-ups ±tan 5° on n1, n2 and ±5 mm on d1, d2. Central
-differences give the columns of ``M(θ)`` (every 10th tick, after 0.1 s of settling), fitted by
-least squares with harmonics of θ up to 4; ``M_START`` is the same difference at the plant's
-first solve. How well it predicts the full stack: docs/study.md.
+``_M_FOURIER`` and ``M_START`` are calibrated data of the embedded defaults' world; the keys
+they depend on are fingerprinted in :data:`CALIBRATED_FOR`, and :func:`check_reduced_config`
+refuses a configuration that differs or asks for physics the reduced loop leaves out.
+:func:`calibrate_compliance` re-derives them: one turn without a controller on
+:func:`sim.world.build_world`, a rigid-arm differential IK (plus the posture task) holding the
+tool, for ±tan 5° on n1, n2 and ±5 mm on d1, d2; central differences every 10th tick after
+0.1 s, fitted with harmonics of θ up to 4.
 """
 
 from __future__ import annotations
@@ -47,8 +38,7 @@ __all__ = [
 
 _HARMONICS = 4  # of θ in M(θ)
 
-# The configuration keys the calibrated compliance depends on: the arm and contact it was
-# measured on, and how calibrate_compliance drove them (turn rate, posture task).
+# The keys the calibrated compliance depends on: the arm, the contact and how it was driven.
 COMPLIANCE_KEYS: tuple[str, ...] = (
     "world.engine",
     "world.contact",
@@ -64,7 +54,7 @@ COMPLIANCE_KEYS: tuple[str, ...] = (
 
 # fmt: off
 # M(θ) = Σ_h _M_FOURIER[h] · basis_h(θ), basis = (1, cos θ, sin θ, …, cos 4θ, sin 4θ); rows and
-# columns (n1, n2, d1 [m], d2 [m]); from calibrate_compliance() (see the module docstring).
+# columns (n1, n2, d1 [m], d2 [m]); from calibrate_compliance().
 _M_FOURIER = np.array(
     [[[0.914655, -0.000802188, -1.76839, 0.0715401],
       [-0.000735522, 0.896055, 0.016538, -1.85788],
@@ -110,8 +100,7 @@ M_START = np.array(
      [3.71672e-06, 0.0, -2.60066e-05, 0.0023111]]
 )
 # fmt: on
-# compliance_fingerprint() of the configuration _M_FOURIER and M_START were calibrated on (the
-# embedded defaults): key -> digest of its value. Recalibrate and replace both together.
+# compliance_fingerprint() of the embedded defaults _M_FOURIER and M_START were calibrated on.
 CALIBRATED_FOR: dict[str, str] = {
     "world.engine": "9d53f79e7113d46c",
     "world.contact": "a53b97401b8bb496",
@@ -138,15 +127,13 @@ def _digest(value: Any) -> str:
 
 
 def compliance_fingerprint(config: AlignConfig) -> dict[str, str]:
-    """Digest of each of :data:`COMPLIANCE_KEYS` in ``config``: equal to ``CALIBRATED_FOR``
-    when the calibrated compliance holds for its world."""
+    """Digest of each of :data:`COMPLIANCE_KEYS` in ``config``."""
     data = config.model_dump(mode="json")
     return {key: _digest(_value_at(data, key)) for key in COMPLIANCE_KEYS}
 
 
 def _uncalibrated(config: AlignConfig) -> list[str]:
-    """The compliance keys in which ``config`` is not the calibrated world, each with its
-    value and (when the embedded defaults are still that world) the calibrated one."""
+    """The compliance keys in which ``config`` is not the calibrated world, with the values."""
     mine, defaults = compliance_fingerprint(config), load_config()
     default_ok = compliance_fingerprint(defaults) == CALIBRATED_FOR
     data, default_data = config.model_dump(mode="json"), defaults.model_dump(mode="json")
@@ -159,12 +146,10 @@ def _uncalibrated(config: AlignConfig) -> list[str]:
 
 
 def _unmodelled(config: AlignConfig) -> list[str]:
-    """What ``config`` asks of the physics that this module leaves out (it assumes none).
+    """What ``config`` asks of the physics that the reduced loop leaves out.
 
-    Known gap: the reduced loop models the controller with the rigid-arm lateral
-    law and without the torque governor or the sensor's saturation; it does not refuse the
-    embedded defaults for that yet. config/study_base.toml sets the keys where they match
-    (tests/test_reduced.py checks the agreement there); use path = "full" for the defaults."""
+    Known gap: it has no torque governor or sensor saturation and the rigid-arm lateral law,
+    yet does not refuse the defaults for that; config/study_base.toml matches them."""
     w, out = config.world, []
     if any(w.sensor.mount_rpy_deg):
         out.append(f"world.sensor.mount_rpy_deg = {list(w.sensor.mount_rpy_deg)} (a tilted sensor)")
@@ -184,9 +169,8 @@ def _unmodelled(config: AlignConfig) -> list[str]:
 
 
 def check_reduced_config(config: AlignConfig) -> None:
-    """Raise ValueError, naming the keys and the fix, when the reduced loop cannot stand for
-    the full stack on ``config``: a world other than the one its compliance was calibrated
-    on, or physics it leaves out (the module docstring)."""
+    """ValueError naming the keys and the fix when the reduced loop cannot stand for the full
+    stack on ``config``."""
     problems = []
     uncalibrated = _uncalibrated(config)
     if uncalibrated:
@@ -220,10 +204,8 @@ def compliance_matrix(theta: NDArray[np.float64] | float) -> NDArray[np.float64]
 
 
 def calibrate_compliance(config: AlignConfig, harmonics: int = _HARMONICS, every: int = 10):
-    """Re-derive ``(_M_FOURIER, M_START)`` for the world of ``config`` (see the module
-    docstring; the module's arrays are those of the embedded defaults). Returns arrays
-    of shapes (2H+1, 4, 4) and (4, 4). After recalibrating for a new default world, paste
-    them and :func:`compliance_fingerprint` of the configuration into this module."""
+    """``(_M_FOURIER, M_START)`` for the world of ``config``, (2H+1, 4, 4) and (4, 4); for a
+    new default world paste them and its :func:`compliance_fingerprint` here."""
     from sim.world import build_world
 
     a = math.tan(math.radians(5.0))
@@ -231,7 +213,6 @@ def calibrate_compliance(config: AlignConfig, harmonics: int = _HARMONICS, every
     c = config.controller
     dt = config.runner.dt
     ticks = round(2.0 * math.pi / abs(c.turn_rate_rad_s) / dt)
-    # The QP's posture task: the joints it pulls, to the start posture, at its gain.
     posture = c.posture_gain_per_s * np.array(c.posture_joints, dtype=float)
 
     def run(x: tuple[float, float, float, float]) -> tuple[NDArray, NDArray]:

@@ -1,22 +1,15 @@
 """The output folder of a study: its manifest, its base configuration and its results.
 
-* ``study.json`` — the study's name, its :func:`~sim.study.spec.spec_hash` (path, turns, the
-  base configuration's digest and the set of point ids), the validated spec and the keys in
-  which the base configuration differs from the embedded defaults. A rerun into the same
-  folder checks the hash and refuses results of a different study — also of the same study
-  file on another base configuration (another ``[study] config`` or ``--set``).
-* ``base_config.toml`` — the whole base configuration the points are overlays on, as a
-  configuration file (``align-ctrl config show --config OUT/base_config.toml``).
-* ``results.csv`` — one row per finished point, columns :data:`COLUMNS`: ``point_id``, every
-  parameter (:data:`~sim.study.spec.PARAMETER_NAMES`), the metrics (:data:`METRIC_COLUMNS`;
-  ``None`` is an empty cell), ``path``, ``wall_s`` (s of wall clock spent on the point: its
-  share of its chunk's evaluation) and ``error`` (empty, or the exception a point raised).
+* ``study.json``: name, :func:`~sim.study.spec.spec_hash`, the validated spec and the keys in
+  which the base differs from the embedded defaults; a rerun checks the hash and refuses a
+  different study (also the same file on another base).
+* ``base_config.toml``: the whole base configuration, as a configuration file.
+* ``results.csv``: one row per finished point, :data:`COLUMNS` (``None`` an empty cell;
+  ``wall_s`` the point's share of its chunk; ``error`` empty or what the point raised).
 
-Crash safety: the file is append-only. Each finished chunk's rows go out in one ``write``,
-then ``flush`` and ``os.fsync``, so a kill (or power loss) loses only the chunks in flight and
-can at worst leave one torn last line, which the next run drops (it is a chunk that had not
-been recorded). Rows already in the file are never rewritten; when a point has several rows
-(it failed, then was retried) the last one counts.
+Crash safety: results.csv is append-only; each chunk's rows go out in one write, then flush
+and fsync, so a kill loses only the chunks in flight and at worst leaves a torn last line,
+which the next run drops. When a point has several rows (failed, then retried) the last counts.
 """
 
 from __future__ import annotations
@@ -58,8 +51,8 @@ __all__ = [
     "result_row",
 ]
 
-# The keys of align_ctrl.metrics.closed_loop_metrics, less "controller" (a parameter column)
-# and "wall_s" (the runner measures its own, below), plus the run's stop reason.
+# closed_loop_metrics' keys less "controller" (a parameter) and "wall_s" (the runner's), plus
+# the stop reason.
 METRIC_COLUMNS: tuple[str, ...] = (
     "ticks",
     "duration_s",
@@ -108,8 +101,7 @@ class StudyError(RuntimeError):
 
 
 class StudyInputError(StudyError):
-    """What was asked cannot be done: another study's folder, a missing optional package,
-    an unreachable scheduler; the message names the input and the fix."""
+    """What was asked cannot be done; the message names the input and the fix."""
 
 
 # --------------------------------------------------------------------------- results.csv
@@ -198,8 +190,8 @@ def _parse_csv(data: bytes, source: Path) -> tuple[list[str], list[dict[str, Any
 
 
 def _split(data: bytes, source: Path) -> tuple[bytes, bytes, bool]:
-    """(complete lines, the last line when it lacks its newline, whether that line is a whole
-    row): a tail that is not a whole row (fewer fields, a cut number) is a write cut short."""
+    """(complete lines, the last line when it lacks its newline, whether that is a whole row
+    rather than a write cut short)."""
     cut = data.rfind(b"\n") + 1
     complete, tail = data[:cut], data[cut:]
     if not tail:
@@ -217,7 +209,7 @@ def _split(data: bytes, source: Path) -> tuple[bytes, bytes, bool]:
 
 
 def _results_file(path: Path) -> None:
-    """``path`` must be a regular file (a folder or a device named results.csv is refused)."""
+    """``path`` must be a regular file."""
     if path.is_symlink() or (path.exists() and not path.is_file()):
         raise StudyInputError(
             f"{path} is not a regular file (a folder, a link or a device); a study writes its"
@@ -226,13 +218,8 @@ def _results_file(path: Path) -> None:
 
 
 def read_results(results_csv: str | Path) -> list[dict[str, Any]]:
-    """The rows of a results.csv as typed dicts (None for empty cells), one per point.
-
-    A torn last line (a write cut off by a kill) is ignored, unless it is a whole row that
-    only lacks its newline; when a point has several rows (it failed, then was retried) the
-    last one is kept. A damaged file (a line of other fields, a cell not of its column's type,
-    bytes that are not UTF-8) raises :class:`StudyInputError` naming the file and the line.
-    """
+    """The rows of a results.csv as typed dicts, the last one per point; a torn last line is
+    ignored. A damaged file raises :class:`StudyInputError` naming the file and the line."""
     path = Path(results_csv)
     _results_file(path)
     try:
@@ -267,15 +254,13 @@ class ResultsFile:
         data = path.read_bytes()
         complete, torn, whole = _split(data, path)
         if whole:
-            # A whole row that only lacks its newline (the file was cut just before it, or
-            # edited by hand): it is kept, and its newline added before anything is appended.
+            # A whole row that only lacks its newline: kept, its newline added.
             with open(path, "ab") as handle:
                 _write_synced(handle, b"\n")
             complete, torn = complete + torn + b"\n", b""
             echo(f"added the missing newline at the end of {path} (its last row is kept)")
         if torn:
-            # The last chunk's write was cut off by a kill: those points were not recorded
-            # (the chunk is recomputed); everything before the tail is whole rows.
+            # The last chunk's write was cut off by a kill: that chunk is recomputed.
             with open(path, "r+b") as handle:
                 handle.truncate(len(complete))
                 _write_synced(handle, b"")
@@ -296,7 +281,6 @@ class ResultsFile:
         self._handle = open(path, "ab")  # noqa: SIM115 (kept open for the whole run)
 
     def append(self, rows: list[list[str]]) -> None:
-        # One write for the chunk, then onto the disk: a kill after this loses nothing.
         _write_synced(self._handle, _rows_to_bytes(rows))
 
     def close(self) -> None:
@@ -318,8 +302,7 @@ def _rows_to_bytes(rows: list[list[str]]) -> bytes:
 def result_row(
     point: dict[str, Any], metrics: dict | None, error: str, wall: float, path: str
 ) -> list[str]:
-    """The CSV cells of ``point``'s row: its metrics (None: it raised ``error``), ``path``
-    unless the metrics name theirs, and its ``wall`` clock, s."""
+    """The CSV cells of ``point``'s row (``metrics`` None: it raised ``error``)."""
     values: dict[str, Any] = {name: point[name] for name in PARAMETER_NAMES}
     values["point_id"] = point["point_id"]
     if metrics is not None:
@@ -362,7 +345,7 @@ def locked_output(out_dir: Path) -> Iterator[None]:
 
 
 def _json_safe(value: Any) -> Any:
-    """``value`` with non-finite floats as strings ("inf"): study.json stays standard JSON."""
+    """``value`` with non-finite floats as strings, so study.json stays standard JSON."""
     if isinstance(value, float) and not math.isfinite(value):
         return repr(value)
     if isinstance(value, list | tuple):
@@ -371,8 +354,7 @@ def _json_safe(value: Any) -> Any:
 
 
 def base_changes(base: AlignConfig) -> dict[str, Any]:
-    """The keys (dotted) in which ``base`` differs from the embedded defaults, with their
-    values: how a study's base configuration is recorded and reported."""
+    """The dotted keys in which ``base`` differs from the embedded defaults, with values."""
     defaults = dict(flatten(load_config().model_dump(mode="json")))
     return {
         key: _json_safe(value)
@@ -392,8 +374,7 @@ def _base_difference(recorded: dict[str, Any], base: AlignConfig) -> str:
 
 
 def read_manifest(study_json: Path) -> dict[str, Any]:
-    """The study.json of a results folder; StudyInputError naming the file when it is not one
-    (a folder, not UTF-8, not JSON, no spec hash)."""
+    """The study.json of a results folder; StudyInputError naming the file if it is not one."""
     fix = " Fix: give another --out folder, or restore the file."
     if study_json.is_symlink() or not study_json.is_file():
         raise StudyInputError(f"{study_json} is not a regular file (a folder or a link).{fix}")
@@ -413,8 +394,7 @@ def read_manifest(study_json: Path) -> dict[str, Any]:
 
 
 def _foreign_entries(out_dir: Path, base_toml: bytes) -> list[str]:
-    """Entries of a folder without study.json that this study would not have written, sorted
-    (a base_config.toml counts as its own only with exactly this base's text)."""
+    """Entries of a folder without study.json that this study would not have written."""
     names = []
     for entry in out_dir.iterdir():
         name = entry.name
@@ -431,8 +411,8 @@ def _foreign_entries(out_dir: Path, base_toml: bytes) -> list[str]:
 def prepare_folder(
     out_dir: Path, spec: StudySpec, base: AlignConfig, digest: str, total: int
 ) -> None:
-    """Check that ``out_dir`` holds this study (spec hash ``digest``) or nothing of another;
-    a new folder gets the base configuration and the manifest of ``total`` points."""
+    """Check that ``out_dir`` holds this study or nothing of another; a new folder gets the
+    base configuration and the manifest."""
     study_json, results = out_dir / STUDY_NAME, out_dir / RESULTS_NAME
     if study_json.exists() or study_json.is_symlink():
         recorded = read_manifest(study_json)

@@ -1,15 +1,10 @@
 """The parameters a gain study varies: names over keys of the configuration, both ways.
 
-A *point* is a flat dict ``{name: value}`` over the names below, in the study's units (in the
-names: SI, degrees only in ``*_deg``, millimetres in ``*_mm``). Each name is a key of the one
-configuration (:class:`align_ctrl.config.AlignConfig`) with its conversion, so a point is an
-*overlay* on a base configuration: :func:`point_config` is the configuration a point
-simulates, :func:`complete_point` fills the names a point leaves out from the base. No
-default lives here: a name a study does not set takes the base configuration's value, and the
-base is the embedded defaults unless the study names another (``[study] config``, ``--set``).
-
-Gains are the controller's knobs; scenario names describe the simulated world (``[world]``)
-and the controller's beliefs about it (``k_factor``).
+A point is a flat dict ``{name: value}`` in the study's units (SI; degrees only in ``*_deg``,
+millimetres in ``*_mm``). Each name is a configuration key with its conversion, so a point is
+an overlay on a base configuration (:func:`point_config`); a name a point leaves out takes
+the base's value (:func:`complete_point`). No default lives here. Gains are the controller's
+knobs; scenario names describe the world and the controller's beliefs about it.
 """
 
 from __future__ import annotations
@@ -37,9 +32,8 @@ _LOOP_ESTIMATOR = "closed_loop.estimator."
 
 
 def _get(config: AlignConfig, key: str) -> Any:
-    """The value of dotted ``key`` in ``config``; a ``closed_loop.estimator.*`` key is the
-    estimator value the loop runs with ([estimator] with the [closed_loop.estimator]
-    overrides), whether or not the override table holds it."""
+    """The value of dotted ``key``; a ``closed_loop.estimator.*`` key is the value the loop
+    runs with ([estimator] under the [closed_loop.estimator] overrides)."""
     if key.startswith(_LOOP_ESTIMATOR):
         return getattr(loop_estimator_settings(config), key.removeprefix(_LOOP_ESTIMATOR))
     node: Any = config
@@ -50,9 +44,7 @@ def _get(config: AlignConfig, key: str) -> Any:
 
 @dataclass(frozen=True)
 class Parameter:
-    """One study parameter: ``value = scale × config[key][index] / config[relative_to]``.
-
-    What ``key`` means, its unit and its bounds are the configuration schema's."""
+    """One study parameter: ``value = scale × config[key][index] / config[relative_to]``."""
 
     key: str  # dotted configuration key
     index: int | None = None  # the component of a vector key
@@ -71,10 +63,8 @@ class Parameter:
     def write(
         self, value: Any, base: AlignConfig, overrides: dict[str, Any], current: Any = None
     ) -> None:
-        """Add the override that gives this parameter ``value`` on top of ``base`` (whose own
-        value is ``current``, when the caller has read it); none when ``base`` already has it
-        (a round trip through the conversion would perturb the base's exact value in its last
-        bit)."""
+        """Add the override that gives this parameter ``value`` on ``base`` (``current``: its
+        value there, if read); none when equal, as a round trip would perturb the last bit."""
         if value == (self.read(base) if current is None else current):
             return
         if self.scale != 1.0:
@@ -88,8 +78,8 @@ class Parameter:
             vector[self.index] = value
 
     def low_problem(self, value: float) -> str | None:
-        """Why ``value`` (study unit) is below the schema's lower bound of ``key``, or None. A
-        ratio is left to the check of the whole configuration (:func:`point_config`)."""
+        """Why ``value`` (study unit) is below the schema's bound of ``key``, or None (a ratio
+        is left to :func:`point_config`)."""
         if self.relative_to is not None:
             return None
         schema_key = self.key.replace(_LOOP_ESTIMATOR, "estimator.", 1)
@@ -149,17 +139,15 @@ def _completed(point: dict[str, Any], defaults: dict[str, Any]) -> dict[str, Any
 def complete_point(
     point: dict[str, Any], base: AlignConfig, defaults: dict[str, Any] | None = None
 ) -> dict[str, Any]:
-    """``point`` with every missing parameter at its value in ``base``; unknown names are an
-    error. ``defaults``: :func:`base_point` of ``base``, when the caller has it already (it
-    completes many points against one base)."""
+    """``point`` with every missing parameter at its value in ``base`` (``defaults``: its
+    :func:`base_point`, if the caller has it); unknown names are an error."""
     return _completed(point, base_point(base) if defaults is None else defaults)
 
 
 def point_overrides(
     point: dict[str, Any], base: AlignConfig, defaults: dict[str, Any] | None = None
 ) -> dict[str, Any]:
-    """The dotted configuration keys ``point`` changes in ``base``, with their values
-    (``defaults``: :func:`base_point` of ``base``, when the caller has it)."""
+    """The dotted configuration keys ``point`` changes in ``base``, with their values."""
     params = {k: v for k, v in point.items() if k != "point_id"}
     defaults = base_point(base) if defaults is None else defaults
     _completed(params, defaults)  # unknown names, a controller of no study: errors
@@ -172,7 +160,5 @@ def point_overrides(
 def point_config(
     point: dict[str, Any], base: AlignConfig, defaults: dict[str, Any] | None = None
 ) -> AlignConfig:
-    """The configuration ``point`` simulates: ``base`` with the point's parameters on top
-    (validated as a whole: a :class:`align_ctrl.config.ConfigError` names a bad key;
-    ``defaults``: :func:`base_point` of ``base``, when the caller has it)."""
+    """The configuration ``point`` simulates, validated as a whole (ConfigError names a key)."""
     return base.overlay(point_overrides(point, base, defaults))

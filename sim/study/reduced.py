@@ -1,72 +1,41 @@
 """Reduced closed loop: many study points at once, in the valve frame, in numpy.
 
-:func:`simulate_reduced` runs a batch of study points (dicts over the names of
-:mod:`sim.study.params`) on one base configuration tick by tick: the Python loop runs over the
-ticks, every operation inside it over all points at once; no Pinocchio, OSQP or Ruckig. Each
-point is the configuration :func:`sim.study.params.point_config` makes of it, as on the full
-path, and everything used here is read from those configurations. The only data of its own is
-the arm's compliance (:mod:`sim.study.compliance`), calibrated for one world;
-:func:`~sim.study.compliance.check_reduced_config` refuses a configuration it does not hold
-for, or whose physics this module leaves out.
+:func:`simulate_reduced` runs a batch of points on one base configuration tick by tick, each
+operation over all points at once; no Pinocchio, OSQP or Ruckig. Everything is read from each
+point's configuration (:func:`sim.study.params.point_config`) except the arm's compliance
+(:mod:`sim.study.compliance`), calibrated for one world and checked by
+:func:`~sim.study.compliance.check_reduced_config`.
 
-What is modelled (per point, all vectors in the valve frame {V}, SI units)
---------------------------------------------------------------------------
-State: the *commanded* pose of the tool relative to the valve, ``x_cmd = (n_cmd, d_cmd)``:
-``n_cmd`` the misalignment slopes (n1, n2) of eq. (2) the commanded joint positions would give
-on a rigid arm, ``d_cmd`` the commanded lateral offset (x, y) of the grasp centre, m.
+Model, per point, in the valve frame {V}, SI units. State: the commanded pose ``x_cmd =
+(n_cmd, d_cmd)``: the misalignment slopes (n1, n2) of eq. (2) on a rigid arm and the lateral
+offset (x, y) of the grasp centre, m.
 
-* **Arm compliance**: the true pose is ``x_true = M(θ) x_cmd``
-  (:func:`~sim.study.compliance.compliance_matrix`).
-* **Start.** The full stack starts its references at the joint positions the plant reports
-  after its first solve, so the commanded pose starts at that deflected pose,
-  ``x_cmd(0) = M_start x_geo`` (``x_geo``: the scenario's misalignment and offset); the record
-  at t = 0 is that state, as the full stack's first record.
-* **Turn.** θ(t) follows a jerk-limited ramp (``max_acceleration_rad_s2``, ``max_jerk_rad_s3``,
-  what Ruckig does to the turning joint) up to the controller's ``turn_rate_rad_s``.
-  The valve is free on its bearing: α = α*(θ) (∂E/∂α = 0, :meth:`ValveContact.alpha_star`),
-  minus a Coulomb lag ``min(coulomb_Nm / K, α*)`` (the bearing holds up to ``coulomb_Nm``
-  of the spring torque, whose stiffness about z_V is K = 2 k r_G r_V).
-* **Sensor** (``[world.sensor]``). τ = 2 k u × v (docs/model.md §4; u the finger radial vector
-  of the true pose at θ, v = c_V+(α)), times the per-axis gain, + bias + white noise,
-  quantised; the force ``f = −2 k p_true`` (x, y) likewise, as the plant's sensor does. Noise
-  is drawn per point from ``numpy.random.default_rng(seed)`` in fixed chunks of ticks, so a
-  point's run does not depend on the batch it is in.
-* **Estimator** (the tangency estimator, linearised): per tick, O(1) sufficient statistics
-  ``Λ = Σ h hᵀ``, ``η = Σ h τ_xyᵀ`` of the basis ``h = [1, cos2θ, sin2θ] ⊗ [1, Δn1, Δn2]``
-  (Δn = low-passed (``tilt_filter_s``) gripper slope minus the slope at the last refit),
-  forgotten with ``forgetting_time_s``. Every ``solve_interval`` ticks: re-anchor Δn (the
-  exact linear transform of Λ, η), estimate the noise from the free fit, and fit
-  ``p = (m1, m2, K, b_x, b_y)`` to the statistics with the loop's estimator priors by one
-  batched 5 × 5 linear solve, applied as trust-region-limited Gauss–Newton steps as
-  :class:`align_ctrl.estimator.TangencyEstimator` does. The first-order loop model
-  (docs/model.md §4, :func:`loop_model_torque`)::
+* Compliance: ``x_true = M(θ) x_cmd`` (:func:`~sim.study.compliance.compliance_matrix`); the
+  start is the deflected pose of the plant's first solve, ``x_cmd(0) = M_start x_geo``.
+* Turn: θ(t) is a jerk-limited ramp up to ``turn_rate_rad_s`` (what Ruckig does). The valve
+  is free, α = α*(θ), minus a Coulomb lag ``min(coulomb_Nm / K, α*)``, K = 2 k r_G r_V.
+* Sensor: τ = 2 k u × v (docs/model.md §4) and ``f = −2 k p_true``, times the gain, + bias
+  + noise, quantised; noise per point from ``default_rng(seed)`` in fixed chunks of ticks,
+  so a point's run does not depend on its batch.
+* Estimator, linearised: forgotten statistics ``Λ = Σ h hᵀ``, ``η = Σ h τ_xyᵀ`` of ``h =
+  [1, cos2θ, sin2θ] ⊗ [1, Δn1, Δn2]`` (Δn: low-passed slope minus the slope at the last
+  refit). Every ``solve_interval`` ticks: re-anchor Δn, estimate the noise from the free fit,
+  and fit ``p = (m1, m2, K, b_x, b_y)`` with the estimator's priors by a batched 5 × 5 solve
+  and trust-region Gauss–Newton steps, as :class:`align_ctrl.estimator.TangencyEstimator`.
+  The first-order loop model (:func:`loop_model_torque`), n = m/K + Δn::
 
       τ_x = b_x + (K/2) (n2 − n2 cos2θ + n1 sin2θ),  τ_y = b_y − (K/2) (n1 + n1 cos2θ + n2 sin2θ)
 
-  with n = m/K + Δn: the 2θ harmonic gives n, the constant absorbs the bias. K starts at the
-  controller's belief 2 k r_G r_V (``[contact]``) and is fitted only once the RMS tilt since
-  the start exceeds the full estimator's gate. Ready (latched) when the data span
-  ``ready_min_turns`` and the direction std is below ``ready_direction_std_rad``.
-* **Controller.** ``estimator``: once ready, ``dn_cmd/dt = −clip(tilt_gain · atan|n̂| · n̂/|n̂|,
-  max_tilt_rate)`` with n̂ = (m/K at the last refit) + (true slope now − slope then): the
-  rotation from the measured gripper axis to the estimated valve axis the QP's tilt task
-  chases. ``admittance``: the measured torque is low-passed (``admittance_filter_s``);
-  ``ω = admittance_gain · (τ_lp − (τ_lp·z_G) z_G)``, norm-clipped to ``max_tilt_rate``, and
+  K starts at the controller's belief and is fitted once the RMS tilt passes the estimator's
+  gate; ready latches on ``ready_min_turns`` and ``ready_direction_std_rad``.
+* Controller: ``estimator``: once ready, ``dn_cmd/dt = −clip(tilt_gain · atan|n̂| · n̂/|n̂|,
+  max_tilt_rate)``; ``admittance``: ``ω = admittance_gain · (τ_lp ⊥ z_G)``, clipped,
   ``dn_cmd/dt = (ω_y, −ω_x)``. Both: ``dd_cmd/dt = clip(force_gain · f_xy,
-  max_lateral_speed_m_s)`` (the QP's lateral force admittance; f = −2 k p, so the offset
-  decays).
+  max_lateral_speed_m_s)``.
 
-What is not modelled
---------------------
-No joint space: no QP (no joint, total-tilt or total-shift limits, no posture task beyond its
-share in the calibrated compliance, no solver failures), no Ruckig on the tilt and shift, no
-supervisor, no estimator residual alarm; hence ``joint_limit_violations``, ``qp_failures`` and
-``supervisor_stops`` are 0 by construction and ``q`` is an (N, 0) array. The controller knows
-the arm's kinematics and the sensor's mounting exactly, the sensor has no latency and the
-valve no viscous friction. Tilt kinematics and the loop shape are first order in the slopes
-(errors second order in |n|, which vanish as the loop drives n → 0); the sensor z force and
-the offset along z_V are not modelled. How well it agrees with the full stack, and its cost:
-docs/study.md.
+Not modelled (so joint-limit, QP and supervisor counts are 0 and ``q`` is (N, 0)): joint
+space, the QP, Ruckig on tilt and shift, the supervisor, sensor latency and mounting errors,
+viscous friction, second-order terms in |n|. Agreement with the full stack: docs/study.md.
 """
 
 from __future__ import annotations
@@ -104,8 +73,7 @@ def loop_stiffness_Nm(springs: SpringsConfig) -> float:
 
 
 def _turn_end_ticks(base: AlignConfig, accel: NDArray, jerk: NDArray) -> NDArray[np.int64]:
-    """Per point, the first tick at which :func:`turn_angle` reaches ``[runner] turns`` (the
-    full stack's loop ends there: :func:`align_ctrl.loop.run_control_loop` with ``turn_rad``)."""
+    """Per point, the first tick at which :func:`turn_angle` reaches ``[runner] turns``."""
     target = abs(base.runner.turns) * 2.0 * math.pi
     rate, dt = abs(base.controller.turn_rate_rad_s), base.runner.dt
     nominal = turn_ticks(base)
@@ -120,8 +88,7 @@ def _turn_end_ticks(base: AlignConfig, accel: NDArray, jerk: NDArray) -> NDArray
 def turn_angle(
     t: NDArray[np.float64] | float, rate: float, accel: NDArray | float, jerk: NDArray | float
 ) -> NDArray[np.float64]:
-    """θ(t), rad, of a jerk-limited velocity ramp from rest to ``rate`` (rad/s) with the
-    acceleration and jerk limits (rad/s², rad/s³) broadcast over points."""
+    """θ(t), rad, of a jerk-limited ramp from rest to ``rate`` (rad/s); limits per point."""
     t = np.asarray(t, dtype=float)
     a = np.asarray(accel, dtype=float)
     j = np.asarray(jerk, dtype=float)
@@ -170,8 +137,7 @@ def _alpha_star(theta: NDArray, n1: NDArray, n2: NDArray) -> NDArray:
 
 
 def _contact_torque(theta: NDArray, alpha: NDArray, n1: NDArray, n2: NDArray, K: float):
-    """τ_V = 2 k u × v (N·m, {V}) for gripper angle θ, valve angle α, slopes n, with
-    K = 2 k r_G r_V of the contact (:func:`loop_stiffness_Nm`)."""
+    """τ_V = 2 k u × v (N·m, {V}) for gripper angle θ, valve angle α, slopes n."""
     (x0, x1, x2), (y1, y2), _ = _gripper_axes(n1, n2)
     ct, st = np.cos(theta), np.sin(theta)
     u = (ct * x0, ct * x1 + st * y1, ct * x2 + st * y2)
@@ -180,8 +146,7 @@ def _contact_torque(theta: NDArray, alpha: NDArray, n1: NDArray, n2: NDArray, K:
 
 
 def loop_model_torque(theta: NDArray, n1: NDArray, n2: NDArray, K: float):
-    """First-order loop (τ_x, τ_y) of the estimator's model for K = 2 k r_G r_V (N·m), no
-    bias: see the module docstring."""
+    """(τ_x, τ_y) of the first-order loop model, no bias (the module docstring)."""
     c2, s2 = np.cos(2.0 * theta), np.sin(2.0 * theta)
     return 0.5 * K * (n2 - n2 * c2 + n1 * s2), -0.5 * K * (n1 + n1 * c2 + n2 * s2)
 
@@ -200,8 +165,7 @@ _A[8, 1, 2] = -0.5  # Δn2 sin2θ → τ_y
 
 
 def _point_arrays(points: Sequence[dict], base: AlignConfig) -> dict[str, Any]:
-    """What differs between the points, one array entry per point, read from the
-    configuration each point simulates (:func:`sim.study.params.point_config`)."""
+    """What differs between the points, one entry per point, from each one's configuration."""
     defaults = base_point(base)
     configs = [point_config(p, base, defaults) for p in points]
     loop_estimators = [loop_estimator_settings(c) for c in configs]
@@ -233,16 +197,10 @@ def _point_arrays(points: Sequence[dict], base: AlignConfig) -> dict[str, Any]:
 def simulate_reduced(
     points: Sequence[dict[str, Any]], base: AlignConfig, record_every: int = 10
 ) -> list[dict[str, Any]]:
-    """Run ``points`` (dicts over :mod:`sim.study.params`, overlays on ``base``) on the
-    reduced closed loop for ``base``'s ``runner.turns``.
-
-    Returns one dict per point: the keys of :func:`align_ctrl.metrics.closed_loop_metrics`
-    (from records decimated by ``record_every``; ``wall_s`` is the batch's wall time divided
-    equally among its points), plus ``"stop_reason": None`` and ``"path": "reduced"``.
-    Deterministic per point: the same point gives the same metrics (timing keys aside)
-    whatever batch it is run in. Raises ValueError when ``base`` is a configuration this path
-    cannot simulate (:func:`check_reduced_config`) or a point is not a valid one.
-    """
+    """``points`` (overlays on ``base``) on the reduced loop for ``runner.turns``: per point
+    the keys of :func:`align_ctrl.metrics.closed_loop_metrics` (``wall_s``: the batch's share),
+    ``stop_reason`` None and ``path`` "reduced". Deterministic per point whatever its batch;
+    ValueError for a base this path cannot simulate or an invalid point."""
     if not points:
         return []
     check_reduced_config(base)  # before building the points: the clearer error first
@@ -262,10 +220,8 @@ def simulate_reduced(
 def _measure(
     tau: NDArray, p_true: NDArray, w: NDArray, bias: NDArray, k_true: float, base: AlignConfig
 ) -> tuple[NDArray, NDArray]:
-    """The sensor's (τ, f_xy) of true torque ``tau`` (P, 3) and grasp offset ``p_true``
-    (P, 2; the springs of stiffness ``k_true`` push back with f = −2 k p) with
-    standard-normal draws ``w`` (P, 5) and per-point ``bias`` (P, 6): the counts of
-    gain · wrench + bias + noise, as the plant's sensor (``[world.sensor]``)."""
+    """The sensor's (τ, f_xy) of true torque ``tau`` (P, 3) and offset ``p_true`` (P, 2), with
+    standard-normal draws ``w`` (P, 5) and ``bias`` (P, 6), as the plant's sensor."""
     s = base.world.sensor
     gain = np.asarray(s.gain, dtype=float)
     tau_meas = gain[3:] * tau + bias[:, 3:] + s.torque_noise_Nm * w[:, :3]
@@ -277,9 +233,8 @@ def _measure(
 
 
 class _Estimator:
-    """The linearised tangency estimator of every point (the module docstring): its
-    sufficient statistics, fit and ready latch; :attr:`n_hat_ref` is what it tells the
-    controller, n̂ − n_true (m/K at the last refit, less the slope then)."""
+    """The linearised tangency estimator of every point; :attr:`n_hat_ref` is what it tells
+    the controller, n̂ − n_true (m/K at the last refit, less the slope then)."""
 
     def __init__(self, a: dict[str, Any], base: AlignConfig) -> None:
         es = self.settings = loop_estimator_settings(base)
@@ -317,8 +272,7 @@ class _Estimator:
         self.count = 0  # samples so far
 
     def update(self, theta: float, n_true: NDArray, y: NDArray) -> None:
-        """One sample: gripper angle ``theta``, true slopes ``n_true`` (P, 2), measured
-        torque ``y`` (P, 2); a refit every ``solve_interval`` samples."""
+        """One sample: angle ``theta``, true slopes ``n_true`` and measured torque ``y`` (P, 2)."""
         P = len(y)
         if self.n_filt is None:
             self.n_filt = n_true.copy()
@@ -345,8 +299,7 @@ class _Estimator:
             self._refit(dn)
 
     def _refit(self, dn: NDArray) -> None:
-        """Re-anchor Δn at the current filtered slope (h' = T h; Λ' = T Λ Tᵀ, η' = T η),
-        refit, and latch ready where the data span enough turns and the direction is sure."""
+        """Re-anchor Δn (Λ' = T Λ Tᵀ, η' = T η), refit, and latch ready."""
         P = len(dn)
         T = np.broadcast_to(np.eye(9), (P, 9, 9)).copy()
         for i in range(3):
@@ -370,8 +323,7 @@ class _Estimator:
         self.n_hat_ref = n0 - self.n_ref
 
     def _fit(self) -> NDArray:
-        """One batched refit of p = (m1, m2, K, b_x, b_y) to the statistics with the loop's
-        estimator settings; returns the 2 × 2 covariance of n0 = m/K per point."""
+        """One batched refit of p; returns the 2 × 2 covariance of n0 = m/K per point."""
         p, lam, eta, es = self.p, self.lam, self.eta, self.settings
         P = p.shape[0]
         nb = 9
@@ -426,8 +378,7 @@ class _Estimator:
 
 
 class _Controller:
-    """The tilt and lateral laws of every point (the module docstring): the estimator's
-    tilt, or the torque admittance's, and the lateral force admittance."""
+    """The tilt (estimator or admittance) and lateral laws of every point."""
 
     def __init__(self, a: dict[str, Any], base: AlignConfig) -> None:
         dt = base.runner.dt
@@ -472,9 +423,8 @@ def reduced_records(
     *,
     arrays: dict[str, Any] | None = None,
 ) -> list[ClosedLoopRecord]:
-    """The per-point :class:`ClosedLoopRecord` of the reduced loop on ``base`` (truth every
-    ``record_every`` ticks; ``q`` is (N, 0): no joints), as :func:`simulate_reduced` uses
-    (``arrays``: its :func:`_point_arrays`, when it has them)."""
+    """The per-point :class:`ClosedLoopRecord` of the reduced loop (truth every
+    ``record_every`` ticks; ``arrays``: the point arrays, when the caller has them)."""
     if not points:
         return []
     if record_every < 1:
@@ -486,9 +436,8 @@ def reduced_records(
     turn_rate = base.controller.turn_rate_rad_s
     k_true = base.world.contact.k
     K_true = loop_stiffness_Nm(base.world.contact)
-    # As the full stack, a point's run ends when its gripper has turned [runner] turns (the
-    # ramp of turn_angle delays that); the loop runs to the latest end, and each point's
-    # record stops at its own (what happens after it is not recorded for it).
+    # A point's record ends when its gripper has turned [runner] turns; the loop runs to the
+    # latest end.
     accel, jerk = a["max_acceleration_rad_s2"], a["max_jerk_rad_s3"]
     end_ticks = _turn_end_ticks(base, accel, jerk)
     ticks = int(end_ticks.max())

@@ -1,19 +1,10 @@
-"""The report of a gain study: best gains, Pareto front, heatmaps and gain effects.
+"""The report of a gain study: best gains, Pareto fronts, heatmaps and gain effects.
 
-Everything is computed from ``results.csv`` alone (:func:`sim.study.output.read_results`), so a
-report can be redrawn at any time, also from the partial results of a study still running.
-
-Definitions used throughout:
-
-* a *gain set* is one combination of the gain columns (``controller`` and
-  :data:`sim.study.params.GAINS`); its points are its scenarios;
-* a point is *good* when it has no ``error``, converged (``convergence_time_s`` is set: the
-  true tilt stayed below 0.1° to the end) and had no supervisor stop;
-* a gain set's value of a metric is the median over its good points; its *worst* is the
-  maximum over them;
-* gain sets are compared within the *robust tier*: those with the highest share of good points
-  (all of them, when any gain set converged in every scenario). A gain set that is fast in one
-  scenario but fails in the others never wins.
+Computed from ``results.csv`` alone, so it can be redrawn at any time, also mid-study. A gain
+set is one combination of the gain columns, its points its scenarios; a point is good with no
+error, converged (the tilt stayed below 0.1° to the end) and no supervisor stop. A gain set's
+value is the median over its good points, its worst the maximum. Gain sets are compared in
+the robust tier, those with the highest share of good points, so fast-but-fragile never wins.
 """
 
 from __future__ import annotations
@@ -94,11 +85,8 @@ def _sort_key(key: tuple) -> tuple:
 
 
 def gain_sets(rows: list[dict[str, Any]]) -> list[GainSet]:
-    """Rows grouped by their gain columns, sorted by the gain values.
-
-    Sorted, so that the report (ties included: the first sorted gain set wins) does not
-    depend on the order in which rows reached the file.
-    """
+    """Rows grouped by their gain columns, sorted by the gain values (so the report, ties
+    included, does not depend on the order of the rows)."""
     groups: dict[tuple, list[dict[str, Any]]] = {}
     for row in rows:
         groups.setdefault(tuple(row.get(g) for g in GAIN_NAMES), []).append(row)
@@ -114,10 +102,8 @@ def _robust_tier(sets: list[GainSet]) -> list[GainSet]:
 
 
 def pareto_front(points: Sequence[tuple[float, float]]) -> list[int]:
-    """Indices of the non-dominated points when both coordinates are minimised (by x).
-
-    Of several identical points only the first is kept.
-    """
+    """Indices of the non-dominated points, both coordinates minimised, by x (of identical
+    points the first)."""
     order = sorted(range(len(points)), key=lambda i: (points[i][0], points[i][1], i))
     front, best_y = [], math.inf
     for i in order:
@@ -346,13 +332,9 @@ def _front(
     out_dir: Path,
     written: list[Path],
 ) -> list[str]:
-    """The summary's Pareto front of one of :data:`FRONTS` over the tier's gain sets that
-    have both medians; writes its CSV and figure.
-
-    Convergence time against the peak torque (in the valve-turning set-up the peak is the
-    grasp transient, before the controller acts, so it hardly depends on the gains) and
-    against the torque RMS over the first half turn (the torque the correction lets the
-    valve see while it converges: the trade-off the gains do move)."""
+    """The summary's Pareto front of one of :data:`FRONTS` over the tier; writes its CSV and
+    figure. (The peak torque is the grasp transient, hardly moved by the gains; the first
+    half turn's torque RMS is the trade-off they do move.)"""
     metric, label, stem = front_of
     candidates = [
         s
@@ -397,14 +379,8 @@ def _front(
 
 
 def write_report(results_csv: str | Path, out_dir: str | Path) -> list[Path]:
-    """Write the study report next to the results; returns the files written.
-
-    Files: ``summary.md`` (always), ``best_gains.csv``, ``pareto_front.csv`` and
-    ``pareto_front.png`` (when any point is good), ``heatmap_misalignment_final.png`` and
-    ``heatmap_convergence_time.png`` (when two or more numeric gains vary) and
-    ``gain_effects.png`` (when any numeric gain varies). ``summary.md`` says why a file is
-    missing.
-    """
+    """Write the study report into ``out_dir``; the files written (``summary.md`` says why
+    one is missing)."""
     results_csv, out_dir = Path(results_csv), Path(out_dir)
     if not (results_csv.exists() or results_csv.is_symlink()):
         raise FileNotFoundError(f"{results_csv} does not exist; run the study first")

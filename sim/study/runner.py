@@ -1,18 +1,9 @@
 """Run a gain study: points in chunks on local processes or a Dask cluster, streamed to CSV.
 
-What a run leaves in its output folder, and how it survives a kill: :mod:`sim.study.output`.
-
-Resume: a rerun skips the points that already have a row without ``error``; points that raised
-are retried (their new row follows the old one). A row is only ever reused for the same
-simulation: point ids fold in the base configuration's digest, and the spec hash refuses a
-folder written on another base.
-
-Reproducibility: every point is seeded by its own parameters (``seed`` is one of them) and
-chunks are cut from the whole study in a fixed order (``chunk_size`` points each, whatever is
-already done), so every run evaluates the same batches: results do not depend on the
-executor, the worker count or on being resumed. Only the timing columns
-(:data:`~sim.study.output.TIMING_COLUMNS`) differ between runs. Changing ``chunk_size``
-changes the batches; the reduced path then agrees to rounding, not bit for bit.
+The output folder and how it survives a kill: :mod:`sim.study.output`. A rerun skips the
+points that have a row without ``error`` and retries those that raised. Chunks are cut from
+the whole study in a fixed order, so every run evaluates the same batches and results do not
+depend on the executor, the worker count or a resume; only the timing columns differ.
 """
 
 from __future__ import annotations
@@ -56,9 +47,8 @@ __all__ = [
     "run_study",
 ]
 
-# evaluate(points, turns, base) -> one metrics dict per point, in order. points are complete
-# parameter dicts (no point_id); turns is the number of valve turns per episode; base is the
-# configuration the points are overlays on (sim.study.params.point_config).
+# evaluate(points, turns, base) -> one metrics dict per point, in order (points: complete
+# parameter dicts without point_id, overlays on base; turns: valve turns per episode).
 Evaluate = Callable[[Sequence[dict[str, Any]], float, AlignConfig], list[dict[str, Any]]]
 
 
@@ -83,9 +73,7 @@ class StudyRun:
 def evaluate_full(
     points: Sequence[dict[str, Any]], turns: float, base: AlignConfig
 ) -> list[dict[str, Any]]:
-    """Each point on the full-stack closed loop (sim/closed_loop.py) for ``turns``, one after
-    the other: the metrics of :func:`align_ctrl.metrics.closed_loop_metrics`, ``stop_reason``
-    and ``path``."""
+    """Each point on the full-stack closed loop, one after the other."""
     from align_ctrl.metrics import closed_loop_metrics
     from sim.closed_loop import run_closed_loop, to_record
 
@@ -110,8 +98,8 @@ def evaluate_reduced(
 
 
 def default_evaluate(path: str, base: AlignConfig | None = None) -> Evaluate:
-    """The evaluation function of ``path``; checks here, in the parent, that it imports and
-    (reduced path) that it models ``base``, so a study it cannot run fails before it starts."""
+    """The evaluation function of ``path``, checked here (it imports; the reduced path models
+    ``base``), so a study it cannot run fails before it starts."""
     if path == "full":
         return evaluate_full
     if path != "reduced":
@@ -161,11 +149,8 @@ def _check_result(result: Any, n: int) -> list[dict[str, Any]]:
 def _run_chunk(
     evaluate: Evaluate, turns: float, base: AlignConfig, chunk: Sequence[dict[str, Any]]
 ) -> list[tuple[str, dict[str, Any] | None, str, float]]:
-    """Evaluate one chunk (in a worker): ``(point_id, metrics or None, error, wall_s)`` each.
-
-    The chunk is evaluated as one call (the reduced path vectorises over it). If that raises,
-    its points are retried one by one, so one failing point costs only its own row.
-    """
+    """One chunk in a worker: ``(point_id, metrics or None, error, wall_s)`` each. If the
+    batched call raises, its points are retried one by one, so a failing point costs one row."""
     params = [{k: v for k, v in p.items() if k != "point_id"} for p in chunk]
     ids = [p["point_id"] for p in chunk]
     start = time.perf_counter()
@@ -259,8 +244,8 @@ def _clock(seconds: float) -> str:
 
 
 class _InlineExecutor(Executor):
-    """Runs each task in this process (workers=0: debugging, profiling), lazily: a task runs
-    when its future is waited for, so each chunk is written before the next one starts."""
+    """workers=0: each task in this process, run when its future is waited for, so each chunk
+    is written before the next one starts."""
 
     def submit(self, fn, /, *args, **kwargs):
         return _LazyFuture(fn, args, kwargs)
@@ -283,7 +268,7 @@ class _LazyFuture(Future):
 
 
 def _completed(futures: list[Future], executor: Executor) -> Iterator[Future]:
-    """Futures as they finish (in order for the inline executor, whose tasks are lazy)."""
+    """Futures as they finish (in order for the lazy inline executor)."""
     if isinstance(executor, _InlineExecutor):
         yield from futures
     else:
@@ -310,10 +295,8 @@ TLS_FLAGS = {"ca_file": "--tls-ca-file", "cert": "--tls-cert", "key": "--tls-key
 def dask_security(
     ca_file: str | os.PathLike | None, cert: str | os.PathLike | None, key: str | os.PathLike | None
 ) -> Any:
-    """A ``distributed.security.Security`` for a ``tls://`` scheduler, from the user's files:
-    the CA certificate that signed the scheduler's, this client's certificate and its private
-    key (PEM). Encryption is required (no fall-back to plain TCP). StudyInputError names the
-    flag of a missing or unreadable file."""
+    """A ``distributed.security.Security`` for a ``tls://`` scheduler from PEM files (the CA,
+    this client's certificate and key), encryption required; the error names the flag."""
     files = {"ca_file": ca_file, "cert": cert, "key": key}
     missing = [TLS_FLAGS[name] for name, value in files.items() if not value]
     if missing:
@@ -342,9 +325,8 @@ def dask_security(
 
 @contextlib.contextmanager
 def _dask_executor(scheduler: Any, security: Any = None) -> Iterator[tuple[Executor, str]]:
-    """A Dask executor on ``scheduler``. Dask sends pickled code to its workers, so a
-    scheduler must be on a trusted network, or reached over ``tls://`` with ``security``
-    (:func:`dask_security`), which is then required."""
+    """A Dask executor on ``scheduler``. Dask sends pickled code: a scheduler must be on a
+    trusted network, or reached over ``tls://`` with ``security``."""
     distributed = _distributed()
     own_client = True
     if isinstance(scheduler, str):
@@ -378,8 +360,7 @@ def _dask_executor(scheduler: Any, security: Any = None) -> Iterator[tuple[Execu
             f" cluster; got {type(scheduler).__name__}"
         )
     try:
-        # pure=False: two chunks with equal arguments are still two tasks (Dask would merge
-        # them otherwise); the executor is a concurrent.futures.Executor like the local pool.
+        # pure=False: two chunks with equal arguments are still two tasks.
         yield client.get_executor(pure=False), f"Dask at {client.scheduler.address}"
     finally:
         if own_client:
@@ -400,11 +381,8 @@ def open_executor(
         yield _InlineExecutor(), "this process"
         return
     n = max(1, min(workers or os.cpu_count() or 1, chunks))
-    # spawn, not fork: the parent may already hold threads (BLAS/OSQP pools, a Dask client,
-    # the progress output) and forking a threaded process can deadlock a child on a lock that
-    # was held at the fork; spawn also behaves the same on Linux, macOS and Windows and does
-    # not change with Python 3.14's new default. Its cost, the imports of each worker, is paid
-    # once per study.
+    # spawn, not fork: forking a parent that holds threads (BLAS/OSQP pools, a Dask client)
+    # can deadlock a child; spawn behaves the same on every OS.
     context = multiprocessing.get_context("spawn")
     with ProcessPoolExecutor(max_workers=n, mp_context=context) as pool:
         yield pool, f"{n} local process{'es' if n > 1 else ''} (spawn)"
@@ -429,45 +407,17 @@ def run_study(
 ) -> StudyRun:
     """Compute every point of ``spec`` not yet in ``out_dir/results.csv``; resumable.
 
-    Args:
-        spec: The study (:func:`sim.study.spec.load_spec`).
-        out_dir: Output folder; created if missing. Rerun with the same spec to resume.
-        workers: Local worker processes (default: the CPU count, at most one per chunk);
-            0 runs the chunks in this process. Ignored with ``scheduler``.
-        scheduler: ``"tcp://HOST:PORT"`` or ``"tls://HOST:PORT"`` of a Dask scheduler, or a
-            ``distributed.Client`` or cluster object (e.g. a ``LocalCluster``); needs the
-            optional ``distributed``. Dask runs pickled code: a ``tcp://`` scheduler must be on
-            a trusted network.
-        progress: Draw a progress bar on ``stream`` (stderr) when it is a terminal.
-        evaluate: ``evaluate(points, turns, base) -> [metrics]``, replacing the path's
-            evaluation (:func:`default_evaluate`): the hook for test doubles and other models.
-            It must be a module-level function to reach worker processes (pickled by
-            reference).
-        base: The configuration the points are overlays on (every key a point does not set;
-            see :mod:`sim.study.params`). Default: :func:`sim.study.spec.base_config` of
-            ``spec`` — its ``[study] config`` relative to the current directory, or the
-            embedded defaults. The CLI passes the one of the study file with ``--set``.
-        echo: Called with one-line status messages (start, dropped torn line); default none.
-        stream: Where the progress bar goes (default ``sys.stderr``).
-        security: For a ``tls://`` scheduler (required there): a
-            ``distributed.security.Security``, e.g. :func:`dask_security`.
+    ``workers``: local spawned processes (default one per CPU; 0: this process), ignored with
+    ``scheduler`` (a Dask address, ``distributed.Client`` or cluster; ``security`` for
+    tls://). ``evaluate`` replaces the path's evaluation (a module-level function, to reach
+    workers); ``base`` defaults to :func:`sim.study.spec.base_config` of ``spec``; ``echo``
+    gets status lines and ``stream`` the progress bar. Spawned workers import the caller's
+    main module: call this under ``if __name__ == "__main__":``.
 
-    Local workers are *spawned*: a script that calls this must do so under
-    ``if __name__ == "__main__":`` (each worker imports the script's main module).
-
-    Returns:
-        A :class:`StudyRun`. Points whose evaluation raised get a row with ``error`` set and
-        are counted in ``failed``; they are retried by the next run.
-
-    Raises:
-        StudyInputError: another study's results in ``out_dir``, another run writing to it,
-            missing ``distributed`` or ``sim.study.reduced``, a base configuration the reduced path
-            does not model, an unreachable scheduler, an ``evaluate`` that cannot reach the
-            workers. Nothing is computed.
-        ConfigError: a base configuration file that cannot be read, or a study value that
-            is outside its configuration key's range. Nothing is computed.
-        StudyError: a worker that died, or an ``evaluate`` that broke its contract; the
-            finished rows are kept: rerun to resume.
+    Failed points get a row with ``error`` and are retried by the next run. Raises
+    StudyInputError or ConfigError before computing anything (another study's folder, a busy
+    folder, missing extras, an unreachable scheduler, a bad value), StudyError when a worker
+    died or ``evaluate`` broke its contract (the finished rows are kept: rerun to resume).
     """
     say = echo or (lambda _message: None)
     started = time.monotonic()
@@ -492,10 +442,8 @@ def run_study(
             todo = [p for p in points if p["point_id"] not in results.done]
             skipped = len(points) - len(todo)
             retried = sum(p["point_id"] in results.failed_before for p in todo)
-            # Chunk boundaries are fixed on the whole study, not on what is left: a resumed
-            # run evaluates the same batches as a clean one. (A vectorised path may differ in
-            # the last bit between batches of other sizes or members; a chunk is written as
-            # one piece, so normally it is all there or all missing.)
+            # Chunks are cut from the whole study, not from what is left: a resumed run
+            # evaluates the same batches as a clean one.
             chunks = [
                 [p for p in chunk if p["point_id"] not in results.done]
                 for chunk in _chunks(points, spec.study.points_per_chunk)
@@ -545,8 +493,7 @@ def _compute(
     results: ResultsFile,
     bar: _Progress,
 ) -> list[str]:
-    """Evaluate ``chunks`` on ``executor``, each finished chunk's rows appended to
-    ``results`` at once; returns the failures, "point_id: error"."""
+    """Evaluate ``chunks``, appending each finished chunk's rows; the failures, "id: error"."""
     by_id = {p["point_id"]: p for chunk in chunks for p in chunk}
     futures = [
         executor.submit(_run_chunk, evaluate, spec.study.turns, base, chunk) for chunk in chunks

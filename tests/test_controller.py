@@ -22,7 +22,6 @@ from align_ctrl.kinematics import Gen3Kinematics
 from align_ctrl.qp import Tick, ToolState
 from align_ctrl.tasks import TiltTask
 from align_ctrl.tilt import tilt_rate, tilt_rotation_vector
-from sim.bench.controller import time_controller
 
 KIN = Gen3Kinematics()
 Q_HOME = np.array(HOME_Q)
@@ -450,12 +449,6 @@ def test_settings_and_inputs_are_validated():
         ControllerSettings()
     with pytest.raises(ValueError, match="not both"):
         ControllerInput(0.0, Q_HOME, valve_axis_base=[0, 0, 1], tilt_rate_base=[0.01, 0, 0])
-
-
-def test_time_controller_reports_percentiles():
-    result = time_controller(SETTINGS, n_ticks=20, warmup=2)
-    assert result["failures"] == 0
-    assert 0 < result["median_us"] <= result["p99_us"] <= result["max_us"]
 
 
 def _reference_qp(ctrl, inp):

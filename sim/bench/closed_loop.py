@@ -1,11 +1,9 @@
 """Cost of the 1 kHz control tick inside the closed loop (``align-ctrl bench controller``).
 
-One :class:`TimedLoop` per controller backend, built as :func:`sim.closed_loop.run_closed_loop`
-builds its ``"estimator"`` controller, so every piece sees the inputs of a real turn. The loops
-take turns in blocks of ticks; each tick is cut into pieces timed with ``perf_counter_ns``
-(:data:`PIECES`: sense, decide, smooth, their sum the tick, the drivers' I/O, the plant, the QP
-solve its backend reports). Warm-up ticks are not counted; the garbage collector stays enabled,
-as in a real run (docs/benchmarks.md).
+One :class:`TimedLoop` per controller backend, built as the closed loop builds its
+``"estimator"`` controller; the loops take turns in blocks of ticks, each tick cut into the
+:data:`PIECES` timed with ``perf_counter_ns``. Warm-up ticks are not counted; the garbage
+collector stays enabled, as in a real run (docs/benchmarks.md).
 """
 
 from __future__ import annotations
@@ -72,19 +70,11 @@ def bench_config(config) -> dict[str, Any]:
 
 @dataclass(frozen=True)
 class ControllerBenchConfig:
-    """What ``bench controller`` runs.
+    """What ``bench controller`` runs (``config``: mode forced to estimator, each backend)."""
 
-    Attributes:
-        ticks: Ticks counted per backend (after the warm-up), 1 ms each.
-        warmup_ticks: Ticks run first and not counted (first solves, estimator start-up).
-        backends: Controller backends; empty: ``"osqp"`` and every importable qpsolvers one.
-        config: The world and the controller (``[controller] mode`` is forced to
-            ``estimator``, ``backend`` to each of ``backends``).
-    """
-
-    ticks: int = 10_000
+    ticks: int = 10_000  # counted per backend, after the warm-up
     warmup_ticks: int = 200
-    backends: tuple[str, ...] = ()
+    backends: tuple[str, ...] = ()  # empty: "osqp" and every importable qpsolvers one
     config: AlignConfig = field(default_factory=AlignConfig)
 
     def __post_init__(self) -> None:
@@ -94,9 +84,7 @@ class ControllerBenchConfig:
 
 
 class TimedLoop:
-    """One closed loop of :func:`run_closed_loop` (``"estimator"`` controller), tick by tick,
-    with each piece of the tick timed. Same assembly as there (in-process sensor); truth is
-    read only at the end (it is not part of the loop)."""
+    """The closed loop's assembly (``"estimator"`` controller), tick by tick, each piece timed."""
 
     def __init__(self, config: AlignConfig, backend: str) -> None:
         config = config.overlay({"controller.mode": "estimator", "controller.backend": backend})
@@ -147,14 +135,12 @@ class TimedLoop:
         )
 
     def close(self) -> None:
-        """Stop the estimator's refit worker (a benchmark that builds loops over and over
-        must not leave one process per loop behind), release the world's devices."""
+        """Stop the estimator's refit worker and release the world's devices."""
         self.loop.close()
 
 
 def _backend_result(loop: TimedLoop, r: np.ndarray) -> tuple[dict[str, Any], dict[str, list]]:
-    """One backend's statistics and its per-tick samples (µs) from the counted rows of
-    :meth:`TimedLoop.step`."""
+    """One backend's statistics and per-tick samples (µs) from :meth:`TimedLoop.step` rows."""
     est, ctl, smo, glue, plant = (r[:, i] / 1e3 for i in range(5))
     tick = est + ctl + smo
     series = {
@@ -190,11 +176,8 @@ def _backend_result(loop: TimedLoop, r: np.ndarray) -> tuple[dict[str, Any], dic
 def run_controller_benchmark(
     config: ControllerBenchConfig | None = None, progress: Callable[[str], None] | None = None
 ) -> dict[str, Any]:
-    """Run one closed loop per backend in lockstep; per-piece statistics, a JSON-ready dict.
-
-    ``result["samples"][backend][piece]`` holds the counted per-tick values in µs (``qp_solve``
-    NaN where the backend reports none, ``iterations`` −1 likewise).
-    """
+    """One closed loop per backend in lockstep, JSON-ready; ``result["samples"][backend]
+    [piece]``: the per-tick µs (NaN / −1 where the backend reports none)."""
     config = ControllerBenchConfig() if config is None else config
     say = progress if progress is not None else (lambda _message: None)
     started = time.perf_counter()
@@ -202,9 +185,8 @@ def run_controller_benchmark(
     total = config.warmup_ticks + config.ticks
     raw = {backend: np.zeros((total, 7)) for backend in loops}
     report_every = max(total // 4, 1)
-    # Backends take turns in blocks of BLOCK_TICKS ticks: close enough in time to share the
-    # machine's state, far enough apart that one loop's working set does not evict the
-    # other's from the caches every tick.
+    # Blocks: close enough in time to share the machine's state, long enough that one loop
+    # does not evict the other's caches every tick.
     done = 0
     for first in range(0, total, BLOCK_TICKS):
         block = range(first, min(first + BLOCK_TICKS, total))
@@ -305,8 +287,7 @@ def output_paths(out_dir: str | Path) -> list[Path]:
 
 
 def write_controller_outputs(result: dict[str, Any], out_dir: str | Path) -> list[Path]:
-    """Write ``controller_benchmark.json`` (summary, no samples) and ``.csv`` (one row per
-    counted tick and backend, µs) into ``out_dir`` (created); their paths."""
+    """``controller_benchmark.json`` (no samples) and ``.csv`` (a row per tick and backend)."""
     json_path, csv_path = output_paths(out_dir)
     write_json(json_path, {k: v for k, v in result.items() if k != "samples"})
     columns = (*PIECES, "iterations")

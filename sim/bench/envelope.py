@@ -1,14 +1,11 @@
 """The envelope benchmark (``align-ctrl bench envelope``): the estimator controller against the
 best-tuned torque admittance over misalignment × direction × grasp offset × k belief.
 
-A run is the base configuration with a point's keys on top (:func:`point_overrides`), one
-:func:`sim.closed_loop.run_closed_loop` reduced by :func:`align_ctrl.metrics.closed_loop_metrics`
-(:func:`run_point`). The admittance's gain is tuned per misalignment at the tuning point (first
-direction and offset): the smallest final misalignment among the runs that completed. A run is
-``completed``, ``stopped`` (by the supervisor), ``refused`` (a ``ValueError`` or an
-``align_ctrl.errors`` error before the loop started, or the supervisor's first-sample wrench
-stop) or ``error`` (anything else): a row, never a crash. Runs go to the studies' process pool,
-``workers`` at a time (0: in this process). Grid, verdicts and results: docs/benchmarks.md.
+A run is the base configuration with a point's keys on top, one closed loop reduced to its
+metrics (:func:`run_point`); the admittance's gain is tuned per misalignment at the tuning
+point. A run is ``completed``, ``stopped`` (by the supervisor), ``refused`` (before servoing)
+or ``error``: a row, never a crash. Runs go to the studies' process pool (0 workers: this
+process). Grid, verdicts and results: docs/benchmarks.md.
 """
 
 from __future__ import annotations
@@ -16,6 +13,7 @@ from __future__ import annotations
 import math
 import time
 import traceback
+from collections import Counter
 from collections.abc import Callable, Sequence
 from concurrent.futures import FIRST_COMPLETED, Executor, Future, wait
 from dataclasses import dataclass
@@ -51,8 +49,7 @@ __all__ = [
 ]
 
 DEFAULT_MISALIGNMENTS_DEG = (0.0, 0.3, 2.0, 5.0, 7.5, 10.0, 12.0, 15.0)
-# Four directions 90° apart, turned by an odd 10° so that none lies on an axis of the valve
-# frame (along which the default 5 mm offset and the sensor axes lie).
+# 90° apart, turned 10° so that none lies on an axis of the valve frame (offset, sensor axes).
 DEFAULT_DIRECTIONS_DEG = (10.0, 100.0, 190.0, 280.0)
 SECOND_OFFSET_M = (-0.004, 0.003, -0.0015)  # a grasp offset off every axis, m
 DEFAULT_K_FACTORS = (1.0,)
@@ -74,7 +71,7 @@ _REFUSAL_MODULE = "align_ctrl.errors"
 
 
 def default_offsets(base: AlignConfig) -> tuple[tuple[float, float, float], ...]:
-    """The base configuration's ``world.offset`` and :data:`SECOND_OFFSET_M` (once if equal), m."""
+    """The base's ``world.offset`` and :data:`SECOND_OFFSET_M` (once if equal), m."""
     own = tuple(float(v) for v in base.world.offset)
     if all(math.isclose(a, b, abs_tol=1e-12) for a, b in zip(own, SECOND_OFFSET_M, strict=True)):
         return (own,)
@@ -236,9 +233,7 @@ def _raised_in_loop(error: BaseException) -> bool:
 
 
 def _is_refusal(error: BaseException) -> bool:
-    """A check that refuses the configuration before servoing: a ``ValueError`` (a
-    :class:`align_ctrl.config.ConfigError` among them) or an ``align_ctrl.errors`` error,
-    raised before the control loop started."""
+    """A ``ValueError`` or an ``align_ctrl.errors`` error raised before the control loop."""
     kinds = type(error).__mro__
     refusal = isinstance(error, ValueError) or any(k.__module__ == _REFUSAL_MODULE for k in kinds)
     return refusal and not _raised_in_loop(error)
@@ -259,8 +254,7 @@ KEPT_METRICS = (
 )
 
 
-# How the supervisor words a wrench stop on the first sample, before any motion was commanded
-# (align_ctrl.supervisor): a refusal to start, not a stopped run.
+# The supervisor's wording of a wrench stop on the first sample: a refusal, not a stopped run.
 REFUSED_PREFIX = "refused before servoing"
 
 
@@ -275,9 +269,8 @@ def _error_outcome(error: BaseException, wall_s: float) -> dict[str, Any]:
 
 
 def run_point(base: AlignConfig, overrides: dict[str, Any]) -> dict[str, Any]:
-    """One run of ``base`` with ``overrides``; never raises an ``Exception``: the outcome is
-    ``{"status", "reason", "metrics" (the kept keys of closed_loop_metrics, or None),
-    "events", "wall_s"}``."""
+    """One run of ``base`` with ``overrides``: ``{"status", "reason", "metrics" (the kept
+    keys, or None), "events", "wall_s"}``; never raises an ``Exception``."""
     start = time.perf_counter()
     try:
         config = base.overlay(overrides)
@@ -289,8 +282,7 @@ def run_point(base: AlignConfig, overrides: dict[str, Any]) -> dict[str, Any]:
         return {**_error_outcome(error, wall_s), "traceback": traceback.format_exc(limit=-8)}
     reason = run.stop_reason
     if (reason or "").startswith("interrupted"):
-        # Ctrl-C stopped this run smoothly; it ends the benchmark too (a run cut short must
-        # not be judged, nor pick the admittance's gain).
+        # Ctrl-C stopped this run smoothly; it ends the benchmark too (a cut run is not judged).
         raise KeyboardInterrupt
     status = "completed" if reason is None else "stopped"
     if reason is not None and reason.startswith(REFUSED_PREFIX):
@@ -347,8 +339,7 @@ def _choose_gain(
 
 
 def _verdicts(est: dict[str, Any], adm: dict[str, Any]) -> dict[str, bool | None]:
-    """True / False, or None where it cannot be judged (a refused estimator run; no
-    convergence to beat)."""
+    """True / False, or None where it cannot be judged."""
     if est["status"] == "refused":
         return {key: (True if key == "completed" else None) for key in VERDICTS}
     final, lateral = figure(est), figure(est, "lateral_force_final_N")
@@ -397,8 +388,7 @@ def _executor(workers: int, total: int):
 
 
 def _tuning_entry(point: Point, runs: dict[float, dict[str, Any]], chosen: tuple) -> dict:
-    """The record of one misalignment's gain tuning: every gain's outcome (``runs`` in the
-    grid's order) and the choice."""
+    """One misalignment's gain tuning: every gain's outcome and the choice."""
     return {
         "misalignment_deg": point.misalignment_deg,
         "point": point.describe(),
@@ -517,8 +507,7 @@ def _summary(rows: list[dict[str, Any]]) -> dict[str, Any]:
         }
 
     def worst(key: str) -> dict[str, Any] | None:
-        # Over the runs that servoed: a start refused before servoing keeps its initial
-        # figures, which say nothing of the controller.
+        # Over the runs that servoed: a refused start says nothing of the controller.
         judged = [
             (r["estimator"]["metrics"][key], r)
             for r in rows
@@ -532,9 +521,7 @@ def _summary(rows: list[dict[str, Any]]) -> dict[str, Any]:
             "at": {k: r[k] for k in ("misalignment_deg", "direction_deg", "offset_mm", "k_factor")},
         }
 
-    statuses: dict[str, int] = {}
-    for r in rows:
-        statuses[r["estimator"]["status"]] = statuses.get(r["estimator"]["status"], 0) + 1
+    statuses = dict(Counter(r["estimator"]["status"] for r in rows))
     return {
         "rows": len(rows),
         "counts": counts,

@@ -219,8 +219,7 @@ def _csv_row(r: dict[str, Any]) -> dict[str, Any]:
 
 
 def write_outputs(result: dict[str, Any], out_dir: str | Path, force: bool = False) -> list[Path]:
-    """Write ``envelope_benchmark.json`` (the whole result) and ``.csv`` (one row per point)
-    into ``out_dir`` (created); refuses to overwrite an existing file unless ``force``."""
+    """Write the JSON and CSV into ``out_dir``; an existing file only with ``force``."""
     paths = output_paths(out_dir)
     existing = [p for p in paths if p.exists()]
     if existing and not force:

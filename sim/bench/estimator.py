@@ -50,46 +50,25 @@ def _paper_contact() -> ValveContact:
 
 @dataclass(frozen=True)
 class BenchConfig:
-    """What the benchmark runs; SI units except the ``*_deg`` fields.
+    """What the benchmark runs; SI units except the ``*_deg`` fields."""
 
-    Attributes:
-        seeds: Random seeds; each gives ``directions`` trials.
-        directions: Directions of n per seed, evenly spread, offset at random per seed.
-        fractions: Fractions of a turn at which every method is evaluated (ascending).
-        tilt_deg: True tilt between gripper and valve axes, deg (|n| = tan of it).
-        torque_noise_Nm: White torque noise std per axis, N·m.
-        torque_bias_Nm: Magnitude of the untared torque bias (horizontal, random direction), N·m.
-        rate_hz: Sample rate, Hz.
-        turn_period_s: Time for one gripper turn, s.
-        k_known_rel_std: ``torque_scale_rel_std`` given to the estimator when k is "known".
-        calibration_error_deg: Constant rotation of the reported z_G about a random horizontal
-            axis, deg.
-        z_noise_deg: White noise on the reported z_G (per tangential axis), deg.
-        z_noise_sweep_deg: z_G noise levels fed to the estimator in the sensitivity sweep, deg.
-        z_noise_sweep_trials: Trials (the first ones) used by the sweep.
-        timing_samples: Length of the stream whose ``update()`` calls are timed.
-        refit_repeats: ``estimate()`` refits timed (one new sample before each).
-        circle_fit_repeats: Batch circle fits of one turn of points timed.
-        base_seed: Root of every random stream.
-    """
-
-    seeds: int = 8
+    seeds: int = 8  # each gives ``directions`` trials, evenly spread, offset at random
     directions: int = 8
-    fractions: tuple[float, ...] = (0.05, 0.1, 0.25, 0.5, 1.0)
-    tilt_deg: float = 5.0
-    torque_noise_Nm: float = 2.5e-4
-    torque_bias_Nm: float = 0.05
+    fractions: tuple[float, ...] = (0.05, 0.1, 0.25, 0.5, 1.0)  # of a turn, where all evaluate
+    tilt_deg: float = 5.0  # true tilt between gripper and valve axes (|n| = tan of it)
+    torque_noise_Nm: float = 2.5e-4  # white, per axis
+    torque_bias_Nm: float = 0.05  # untared, horizontal, in a random direction
     rate_hz: float = 1000.0
     turn_period_s: float = 10.0
-    k_known_rel_std: float = 0.01
-    calibration_error_deg: float = 0.3
-    z_noise_deg: float = 0.05
-    z_noise_sweep_deg: tuple[float, ...] = (0.0, 1e-4, 1e-3, 0.05)
-    z_noise_sweep_trials: int = 8
-    timing_samples: int = 20_000
-    refit_repeats: int = 200
-    circle_fit_repeats: int = 50
-    base_seed: int = 20_261_212
+    k_known_rel_std: float = 0.01  # torque_scale_rel_std of the estimator when k is "known"
+    calibration_error_deg: float = 0.3  # reported z_G turned about a random horizontal axis
+    z_noise_deg: float = 0.05  # white noise on the reported z_G, per tangential axis
+    z_noise_sweep_deg: tuple[float, ...] = (0.0, 1e-4, 1e-3, 0.05)  # the sensitivity sweep
+    z_noise_sweep_trials: int = 8  # the first trials, used by the sweep
+    timing_samples: int = 20_000  # update() calls timed
+    refit_repeats: int = 200  # estimate() refits timed, one new sample before each
+    circle_fit_repeats: int = 50  # batch circle fits of one turn timed
+    base_seed: int = 20_261_212  # root of every random stream
 
     def __post_init__(self) -> None:
         for name in ("seeds", "directions", "timing_samples", "refit_repeats"):
@@ -182,11 +161,8 @@ def _feed(
     indices: Sequence[int],
     model: ValveContact,
 ) -> list[MisalignmentEstimate]:
-    """Feed samples 0..indices[-1] one by one; ``estimate()`` at each index in ``indices``.
-
-    ``z_rows`` is None (no z_G), one row (a constant z_G) or one row per sample; ``model`` is
-    the contact model the estimator believes.
-    """
+    """Feed samples 0..indices[-1]; ``estimate()`` at each of ``indices``. ``z_rows``: None,
+    one constant row or one per sample; ``model``: the contact the estimator believes."""
     est = TangencyEstimator(settings=settings, model=model)
     update = est.update
     t, wrench, theta = stream["t"], stream["wrench"], stream["theta"]
@@ -271,8 +247,7 @@ def _run_trial(config: BenchConfig, trial: Trial) -> dict[str, Any]:
     known, default = _settings(config)
     a_known = _errors(_feed(lists, z_calibrated, known, idx, model), trial)
     a_default = _errors(_feed(lists, z_calibrated, default, idx, model), trial)
-    # Prior-consistent run: the plant's k drawn from the estimator's k prior (which believes
-    # the paper's k).
+    # Prior-consistent run: the plant's k drawn from the estimator's k prior.
     drawn = replace(model, k=model.k * trial.k_scale)
     lists_drawn = _as_lists(_stream(config, trial, drawn))
     a_drawn = _errors(_feed(lists_drawn, z_calibrated, known, idx, model), trial)
@@ -354,8 +329,7 @@ def _z_noise_sweep(config: BenchConfig, trials: Sequence[Trial]) -> list[dict[st
 
 
 def _timing_stream(config: BenchConfig, model: ValveContact):
-    """A stream long enough for the timed calls and one turn; its samples as the estimator
-    takes them."""
+    """A stream long enough for the timed calls and one turn, and its samples."""
     magnitude = math.tan(math.radians(config.tilt_deg))
     total = max(config.timing_samples + config.refit_repeats, config.samples_per_turn + 1)
     stream = simulate_turn(

@@ -6,6 +6,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+from align_ctrl.figures import new_figure
 from sim.bench.report import report_header, write_csv, write_json
 
 __all__ = ["OUTPUT_STEM", "format_report", "output_paths", "write_outputs"]
@@ -124,19 +125,10 @@ def format_report(result: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
-def _new_figure(width_in: float, height_in: float):
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-
-    fig = Figure(figsize=(width_in, height_in), layout="constrained")
-    FigureCanvasAgg(fig)
-    return fig
-
-
 def _draw(result: dict[str, Any], path: Path) -> None:
     rows = result["summary"]
     x = [r["fraction_of_turn"] for r in rows]
-    fig = _new_figure(11.0, 4.2)
+    fig = new_figure(11.0, 4.2)
     ax_dir, ax_mag = fig.subplots(1, 2)
     series = (
         ("a_dir_err_rms_deg", "(a) estimator, rms error", "C0", "-o"),

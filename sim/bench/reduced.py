@@ -17,6 +17,7 @@ import sys
 import time
 from concurrent.futures import ProcessPoolExecutor
 from typing import Any
+from unittest import mock
 
 import numpy as np
 
@@ -63,31 +64,21 @@ def _run_batch(points: list[dict[str, Any]]) -> tuple[float, int]:
 
 
 def bench_reduced(points: int = 1000, processes: int = 2, seed: int = 0) -> dict[str, Any]:
-    """Time ``points`` one-turn points on the reduced path in ``processes`` equal batches
-    (spawned processes); prints and returns the result (times in s)."""
+    """Time ``points`` one-turn points in ``processes`` spawned batches; prints and returns."""
     if points < 1 or processes < 1:
         raise ValueError("points and processes must be >= 1")
     work = bench_points(points, seed)
     size = math.ceil(points / processes)
     batches = [work[i : i + size] for i in range(0, points, size)]
-    # One BLAS thread per worker (the batched 5 × 5 and 9 × 9 solves gain nothing from more,
-    # and two workers on two cores would otherwise oversubscribe them); the spawned workers
-    # inherit the environment, the parent's is restored afterwards.
-    saved = {name: os.environ.get(name) for name in _THREAD_VARIABLES}
-    os.environ.update(dict.fromkeys(_THREAD_VARIABLES, "1"))
-    try:
+    # One BLAS thread per worker (small solves gain nothing, and would oversubscribe the
+    # cores); the spawned workers inherit the environment, restored afterwards.
+    with mock.patch.dict(os.environ, dict.fromkeys(_THREAD_VARIABLES, "1")):
         start = time.perf_counter()
         with ProcessPoolExecutor(
             max_workers=processes, mp_context=multiprocessing.get_context("spawn")
         ) as pool:
             results = list(pool.map(_run_batch, batches))
         total = time.perf_counter() - start
-    finally:
-        for name, value in saved.items():
-            if value is None:
-                os.environ.pop(name, None)
-            else:
-                os.environ[name] = value
     batch_s = [wall for wall, _ in results]
     result = {
         "points": points,

@@ -22,11 +22,8 @@ __all__ = [
 
 
 def circle_fit_kasa(points_xy: ArrayLike) -> tuple[NDArray[np.float64], float]:
-    """Kåsa's algebraic circle fit: least squares of x² + y² = 2a x + 2b y + c.
-
-    ``points_xy`` (N, 2), N ≥ 3, in any unit; returns the centre (2,) and radius in that unit.
-    The points are centred and scaled first, so the normal equations stay well conditioned.
-    """
+    """Kåsa's algebraic circle fit of ``points_xy`` (N ≥ 3, 2): (centre, radius), least squares
+    of x² + y² = 2a x + 2b y + c on centred, scaled points (well conditioned)."""
     p = np.asarray(points_xy, dtype=float)
     if p.ndim != 2 or p.shape[1] != 2 or p.shape[0] < 3:
         raise ValueError(f"points_xy must have shape (N >= 3, 2); got {p.shape}")
@@ -42,11 +39,8 @@ def circle_fit_kasa(points_xy: ArrayLike) -> tuple[NDArray[np.float64], float]:
 
 
 def circle_fit_misalignment(tau_xy_Nm: ArrayLike, torque_scale_Nm: float) -> NDArray[np.float64]:
-    """n from the circle through the τ_x–τ_y points (θ-blind, bias ignored), dimensionless.
-
-    First-order model: the loop is a circle of diameter K|n| through the origin centred on
-    (K/2)·(n rotated by −90°), so n = (2/K)·(centre rotated by +90°) = (2/K)(−c_y, c_x).
-    """
+    """n from the circle through the τ_x–τ_y points (θ-blind, bias ignored): to first order
+    the loop is centred on (K/2)·(n turned −90°), so n = (2/K)(−c_y, c_x)."""
     centre, _ = circle_fit_kasa(tau_xy_Nm)
     return (2.0 / torque_scale_Nm) * np.array([-centre[1], centre[0]])
 
@@ -54,12 +48,8 @@ def circle_fit_misalignment(tau_xy_Nm: ArrayLike, torque_scale_Nm: float) -> NDA
 def tau_xy_at_theta(
     model: ValveContact, theta: ArrayLike, n1: float, n2: float
 ) -> NDArray[np.float64]:
-    """τ_x, τ_y (N·m, {V}) of the exact model at the gripper angles ``theta`` (rad), shape (N, 2).
-
-    The valve angle is solved from θ = θ*(α) by the same fixed point as the simulator (the
-    contraction factor is O(|n|²)), so this is the noise-free sample stream of
-    :func:`sim.turning.simulate_turn` without friction.
-    """
+    """τ_x, τ_y (N·m, {V}) of the exact model at gripper angles ``theta``, (N, 2): the
+    noise-free, frictionless stream of :func:`sim.turning.simulate_turn` (same fixed point)."""
     th = np.asarray(theta, dtype=float)
     alpha = th.copy()
     for _ in range(8):
@@ -74,11 +64,8 @@ def crlb_direction_std(
     torque_noise_Nm: float,
     indices: Sequence[int],
 ) -> NDArray[np.float64]:
-    """Cramér–Rao bound on the std of the direction of n (rad) from samples 0..i, i in indices.
-
-    Parameters (n1, n2, b_x, b_y) with K known; white noise ``torque_noise_Nm`` per axis on
-    τ_x, τ_y; Gᵢ by central differences of :func:`tau_xy_at_theta` (step 1e-6 in n).
-    """
+    """Cramér–Rao bound on the std of n's direction (rad) from samples 0..i, i in ``indices``:
+    parameters (n1, n2, b_x, b_y), K known, white τ_x, τ_y noise; Gᵢ by central differences."""
     th = np.asarray(theta, dtype=float)
     n = np.asarray(n_valve, dtype=float)
     G = np.zeros((th.size, 2, 4))
@@ -116,9 +103,8 @@ def reported_z_gripper(
     noise_rad: float,
     rng: np.random.Generator,
 ) -> NDArray[np.float64]:
-    """The robot's reported z_G (unit, base frame): the true one rotated by a constant
-    calibration error about ``calibration_axis_base``, plus white noise of ``noise_rad`` per
-    tangential axis (isotropic Gaussian added, then normalised)."""
+    """The robot's reported z_G (unit, base frame): the true one turned by a constant
+    calibration error about ``calibration_axis_base``, plus white noise, normalised."""
     z = (
         np.asarray(z_true_base, dtype=float)
         @ _rotation(calibration_axis_base, calibration_error_rad).T

@@ -60,9 +60,8 @@ def _cpu_name() -> str | None:
 
 
 def machine_info(mujoco: bool = False) -> dict[str, Any]:
-    """Platform, CPU, Python, the versions of :data:`LIBRARIES` and the solvers qpsolvers can
-    use here. ``mujoco``: also ``mujoco.__version__`` (what a run on the MuJoCo world depends
-    on; ``None`` if it cannot be imported)."""
+    """Platform, CPU, Python, the versions of :data:`LIBRARIES` (and MuJoCo's with ``mujoco``)
+    and the solvers qpsolvers can use here."""
     versions: dict[str, str | None] = {}
     for dist in LIBRARIES:
         try:
@@ -114,8 +113,7 @@ def met(ok: bool) -> str:
 
 
 def timing_stats(values_us: ArrayLike) -> dict[str, float] | None:
-    """Calls, median, p90, p99, max and mean of durations in µs (non-finite values dropped;
-    ``None`` when none is left)."""
+    """Calls, median, p90, p99, max and mean of durations in µs (finite ones; None if none)."""
     us = np.asarray(values_us, dtype=float)
     us = us[np.isfinite(us)]
     if us.size == 0:

@@ -1,11 +1,9 @@
 """How well the real-time runner keeps 1 kHz from Python (``align-ctrl bench runner``).
 
-The closed loop of ``align-ctrl sim`` (:func:`sim.closed_loop.prepare_closed_loop`) run by
-:func:`align_ctrl.loop.run_control_loop` in *real time* (absolute deadlines, sleep then spin,
-``gc.freeze()``, SCHED_FIFO when permitted), alone and with one busy process per CPU, each with
-two spins before the deadline side by side. The plant steps inside the period, after each
-tick's write. Reported per condition: deadline misses, late ticks, lateness and compute time
-(median / p99 / max, µs) and what the OS granted (docs/benchmarks.md).
+The closed loop of ``align-ctrl sim`` run in real time (absolute deadlines, sleep then spin,
+``gc.freeze()``, SCHED_FIFO when permitted), alone and with one busy process per CPU, at two
+spins before the deadline. Per condition: deadline misses, late ticks, lateness and compute
+time (median / p99 / max, µs) and what the OS granted (docs/benchmarks.md).
 """
 
 from __future__ import annotations

@@ -1,28 +1,12 @@
 """``align-ctrl bench sensing``: the closed loop from each sensing source, on the MuJoCo world.
 
-Two tables (docs/sensing.md):
-
-* **sources**: the README scenario (the configuration's world: 5° at each direction, its grasp
-  offset) in every direction, once per source of ``[sensing]``: ``valve`` (the F/T under the
-  valve, one turn), ``wrist`` (the F/T at the wrist with the controller's tool load wrong by
-  ``wrist_mass_error`` in mass and ``wrist_com_error_m`` along the tool's x axis, one turn),
-  ``joints`` (the seven joint torques with ``[world.joint_torque]``'s noise, offsets and
-  drift, ``joint_turns`` turns). Per row: final misalignment, final lateral force,
-  convergence time (0.1°), stopped or not and why.
-* **the baselines from the wrist**: the same wrist runs with ``controller.mode =
-  "admittance"`` (the torque admittance, its one gain) and ``"adaptive"`` (Karayiannidis et al.
-  2016, :mod:`align_ctrl.adaptive`: α and γ, β = 0), each at the gains :func:`bracket_search`
-  picks on its doubling grid by :func:`tuning_score` over :data:`TUNING_CASES`, then in every
-  direction for ``baseline_turns`` turns, beside the estimator: figures at the end of turn 1
-  and of the last turn. The summary says per direction whether the estimator converges at
-  least twice as fast as the better baseline and ends no worse (at turn 1, the estimator's
-  one turn).
-* **joint-torque sweep**: the ``joints`` source at the first direction, final misalignment
-  after ``joint_turns`` turns for every joint-torque noise σ × drift factor (× the
-  configuration's ``drift_Nm_per_s``), so a user can read what their arm's sensors allow.
-
-Every run is one :func:`sim.closed_loop.run_closed_loop` of the overlaid configuration
-(:func:`sim.bench.envelope.run_point`; the baselines' :func:`turn_figures`) on a process pool.
+Three tables (docs/sensing.md): the configuration's scenario in every direction once per
+``[sensing]`` source (``valve``; ``wrist`` with the tool load wrong by ``wrist_mass_error`` and
+``wrist_com_error_m``; ``joints`` for ``joint_turns``); the wrist baselines, the torque
+admittance and the adaptive peer (Karayiannidis et al. 2016, β = 0), each at the gains
+:func:`bracket_search` picks by :func:`tuning_score`, run for ``baseline_turns`` beside the
+estimator; and a joint-torque noise σ × drift factor sweep. Every run is one closed loop of
+the overlaid configuration on a process pool.
 """
 
 from __future__ import annotations
@@ -46,12 +30,10 @@ DIRECTIONS_DEG = (0.0, 45.0, 90.0, 135.0, 180.0, 225.0, 270.0, 315.0)
 NOISES_NM = (0.01, 0.03, 0.05, 0.1, 0.3)
 DRIFT_FACTORS = (0.0, 1.0, 5.0)
 ADMITTANCE_GAINS = tuple(0.005 * 2.0**i for i in range(6))  # 0.005 .. 0.16 rad/s per N·m
-# The adaptive peer's grid, doubling: α (rad/s per N·m) and γ (s/rad²); β = 0 (the integral
-# did not help: docs/controller.md).
+# The adaptive peer's doubling grid: α (rad/s per N·m) and γ (s/rad²); β = 0 (docs/controller.md).
 ADAPTIVE_ALPHAS = tuple(2.0**i for i in range(-5, 4))  # 1/32 .. 8
 ADAPTIVE_GAMMAS = tuple(2.0**i for i in range(-2, 6))  # 1/4 .. 32
-# Where each baseline's search starts (grid indices): the points a coarse look found best,
-# and the other basins it probes first (the peer's small α, which converges with the valve F/T).
+# Where each baseline's search starts (grid indices): the basins a coarse look found.
 ADMITTANCE_PROBES = ((3,),)  # 0.04
 ADAPTIVE_PROBES = ((6, 3), (3, 3))  # (α 2, γ 2), (α 1/4, γ 2)
 # The runs that score one grid point: (direction °, world.seed), one turn each.
@@ -64,11 +46,9 @@ def bracket_search(
     probes: tuple[tuple[int, ...], ...],
     score: Callable[[tuple[float, ...]], float],
 ) -> tuple[tuple[int, ...], dict[tuple[int, ...], float]]:
-    """The best grid point (indices into ``axes``) of a search that brackets it, and every
-    score it took (by indices). Each probe is scored; from the best, every neighbour one step
-    along each axis is scored and the search moves to a better one until none is, so the best
-    point's neighbours are all scored and no better (it is interior unless it is on the grid's
-    edge). ``score`` takes the point's values; lower is better."""
+    """The best grid point (indices into ``axes``) and every score taken (by indices): from
+    the best probe, move to a better neighbour one step along an axis until none is, so the
+    best point's neighbours are all scored and no better. ``score``: of values, lower wins."""
     scores: dict[tuple[int, ...], float] = {}
 
     def scored(point: tuple[int, ...]) -> float:
@@ -91,10 +71,9 @@ def bracket_search(
 
 
 def turn_figures(base: AlignConfig, overrides: dict[str, Any]) -> dict[str, Any]:
-    """One run of ``base`` with ``overrides``: ``{"status", "reason", "wall_s", "turns"}``,
-    per whole turn k the misalignment at its end (``final_deg``), its maximum over turn k's
-    last half turn (``max_last_half_deg``) and the convergence time (0.1°) of the run cut at
-    turn k's end. Never raises an ``Exception``: a run that cannot run has no turns."""
+    """One run: ``{"status", "reason", "wall_s", "turns"}``, per whole turn its final and
+    last-half-turn maximum misalignment and the convergence time of the run cut there. Never
+    raises an ``Exception``: a run that cannot run has no turns."""
     start = time.perf_counter()
     out: dict[str, Any] = {"status": "error", "reason": None, "turns": []}
     try:
@@ -123,9 +102,8 @@ def turn_figures(base: AlignConfig, overrides: dict[str, Any]) -> dict[str, Any]
 
 
 def tuning_score(runs: list[dict[str, Any]]) -> float:
-    """The criterion a baseline's gains are chosen by, lower is better: the mean over
-    :data:`TUNING_CASES` of the maximum misalignment over the last half of the first turn
-    (°); a run that did not complete its turn scores infinity."""
+    """Mean over the tuning cases of the maximum misalignment over the first turn's last
+    half, °; a run that did not complete scores infinity."""
     if any(r["status"] != "completed" or not r["turns"] for r in runs):
         return math.inf
     return float(np.mean([r["turns"][0]["max_last_half_deg"] for r in runs]))
@@ -133,9 +111,8 @@ def tuning_score(runs: list[dict[str, Any]]) -> float:
 
 @dataclass(frozen=True)
 class Baseline:
-    """A wrist baseline of the bench: its controller mode, the keys of the gains it is tuned
-    over and their grid (one axis per key), the points its search starts from (grid indices)
-    and the keys it fixes."""
+    """A wrist baseline: its mode, its tuned keys with one grid axis each, the search's start
+    points (grid indices) and the keys it fixes."""
 
     name: str
     title: str
@@ -179,8 +156,7 @@ BASELINES = (
 
 @dataclass(frozen=True)
 class SensingBenchConfig:
-    """The grid (module docstring); ``base`` is the configuration every run overlays (its world
-    engine is set to MuJoCo: the only world with a wrist sensor and gravity)."""
+    """The grid; ``base``: what every run overlays (on MuJoCo: the world with gravity)."""
 
     base: AlignConfig
     directions_deg: tuple[float, ...] = DIRECTIONS_DEG
@@ -236,8 +212,7 @@ def _tasks(config: SensingBenchConfig) -> list[tuple[str, dict[str, Any], dict[s
 def run_sensing_benchmark(
     config: SensingBenchConfig, progress: Callable[[str], None] | None = None
 ) -> dict[str, Any]:
-    """Every run of the grid; returns ``{"machine", "grid", "sources", "sweep", "baselines",
-    "wall_s"}``."""
+    """Every run of the grid, JSON-ready."""
     start = time.perf_counter()
     say = progress or (lambda text: None)
     base = config.base.overlay({"world.engine": "mujoco"})
@@ -276,46 +251,23 @@ def run_sensing_benchmark(
 def _tune_and_run(
     pool, base: AlignConfig, config: SensingBenchConfig, b: Baseline, say: Callable[[str], None]
 ) -> dict[str, Any]:
-    """One baseline: its gains by :func:`bracket_search` (each point's cases in parallel), then
-    those gains in every direction for ``baseline_turns`` turns."""
+    """One baseline: its gains by :func:`bracket_search`, then in every direction."""
     wrist = source_overrides(config, "wrist")
 
+    def submit(values: tuple[float, ...], d: float, **keys: Any):
+        keys = {**wrist, **b.overrides(values), "world.misalignment_direction_deg": d, **keys}
+        return pool.submit(turn_figures, base, keys)
+
     def score(values: tuple[float, ...]) -> float:
-        futures = [
-            pool.submit(
-                turn_figures,
-                base,
-                {
-                    **wrist,
-                    **b.overrides(values),
-                    "world.misalignment_direction_deg": d,
-                    "world.seed": seed,
-                },
-            )
-            for d, seed in config.tuning_cases
-        ]
+        futures = [submit(values, d, **{"world.seed": seed}) for d, seed in config.tuning_cases]
         value = tuning_score([f.result() for f in futures])
         say(f"{b.name} tuning {list(values)}: score {value:.4f}°")
         return value
 
     best, scores = bracket_search(b.axes, b.probes, score)
     gains = tuple(axis[i] for axis, i in zip(b.axes, best, strict=True))
-    futures = [
-        (
-            d,
-            pool.submit(
-                turn_figures,
-                base,
-                {
-                    **wrist,
-                    **b.overrides(gains),
-                    "runner.turns": config.baseline_turns,
-                    "world.misalignment_direction_deg": d,
-                },
-            ),
-        )
-        for d in config.directions_deg
-    ]
+    turns = {"runner.turns": config.baseline_turns}
+    futures = [(d, submit(gains, d, **turns)) for d in config.directions_deg]
     directions = []
     for d, future in futures:
         directions.append({"direction_deg": d, **future.result()})
@@ -415,9 +367,8 @@ def baseline_report(
     cases: list[list[float]],
     sources: list[dict[str, Any]] | None = None,
 ) -> str:
-    """The baselines' searches (every scored point), then each at its gains per direction at
-    turn 1 and at its last turn, beside the wrist estimator of ``sources`` if given, and the
-    issue's verdict against the better baseline at turn 1."""
+    """The baselines' searches, then each per direction at turn 1 and its last turn beside the
+    wrist estimator of ``sources`` (if given), with the verdict against the better one."""
     where = ", ".join(f"{d:g}° seed {seed:g}" for d, seed in cases)
     lines = [
         "  the baselines from the wrist, each at the point of its doubling grid with the lowest"
@@ -450,9 +401,7 @@ def baseline_report(
 
 
 def _direction_line(d: float, rows: list[dict[str, Any]], e: dict[str, Any] | None) -> str:
-    """One direction: each baseline's row at turn 1 and its last turn, the estimator's, and
-    whether the estimator converged at least twice as fast as the better baseline (at turn 1)
-    and ended no worse."""
+    """One direction: the baselines at turn 1 and their last turn, the estimator, the verdict."""
     cells, finals, convs, ran = f"  {d:6.0f}", [], [], True
     for row in rows:
         for k in (1, -1):

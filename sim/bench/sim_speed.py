@@ -1,13 +1,10 @@
 """Real-time factor of the closed-loop simulation (``align-ctrl bench sim``).
 
-:func:`run_closed_loop` as ``align-ctrl sim`` runs it, and with one thing changed at a time (the
-refit in process, sparse truth recording, an MCAP log), on each world of ``worlds``, round robin
-so every variant and world sees the same stretches of machine time; medians over the rounds.
-"loop" is the loop's own wall time, "total" also counts building the loop (and the log's file).
-The full-stack loop does not time its world step, so each round also steps a
-:class:`~sim.bench.closed_loop.TimedLoop` per world for as many ticks: the world step, the
-controller tick, and the ratio of the MuJoCo step to the quasi-static plant tick. The load
-average before and after says how noisy the machine was (docs/benchmarks.md).
+:func:`run_closed_loop` as ``align-ctrl sim`` runs it and with one thing changed at a time, on
+each world, round robin so every variant and world sees the same stretches of machine time;
+medians over the rounds ("loop": the loop's wall time, "total": also building it). The loop
+does not time its world step, so each round also steps a
+:class:`~sim.bench.closed_loop.TimedLoop` per world (docs/benchmarks.md).
 """
 
 from __future__ import annotations
@@ -42,19 +39,15 @@ __all__ = [
 ]
 
 TARGET_SIM_REAL_TIME_FACTOR = 5.0  # the issue's target for the full-stack simulation
-# The issue's target for the MuJoCo world: its step at most this fraction of the quasi-static
-# plant's tick (medians, same machine, same run).
+# The MuJoCo world step at most this fraction of the quasi-static plant's tick (medians).
 TARGET_WORLD_STEP_RATIO = 0.25
 SIM_WORLDS = ("paper", "mujoco")  # bench sim's default: both worlds, side by side
 
 
 @dataclass(frozen=True)
 class SimBenchConfig:
-    """What ``bench sim`` runs: ``turns`` of the default scenario per variant and world (10 s
-    each), every variant on every world of ``worlds`` (``[world] engine`` names), ``repeats``
-    times, round robin (a shared machine's speed drifts over minutes: each variant and world
-    sees the same stretches of it; the medians are compared). Each round also times the
-    world step and the controller tick tick by tick, per world, after
+    """What ``bench sim`` runs: ``turns`` of the default scenario per variant and world
+    (``[world] engine`` names), ``repeats`` rounds; the timed loop after
     ``timing_warmup_ticks`` uncounted ticks."""
 
     turns: float = 1.0
@@ -67,12 +60,9 @@ class SimBenchConfig:
     def __post_init__(self) -> None:
         if not (math.isfinite(self.turns) and self.turns > 0):
             raise ValueError("SimBenchConfig.turns must be > 0")
-        if int(self.sparse_record_every) < 1:
-            raise ValueError("SimBenchConfig.sparse_record_every must be >= 1")
-        if int(self.repeats) < 1:
-            raise ValueError("SimBenchConfig.repeats must be >= 1")
-        if int(self.timing_warmup_ticks) < 0:
-            raise ValueError("SimBenchConfig.timing_warmup_ticks must be >= 0")
+        for name, low in (("sparse_record_every", 1), ("repeats", 1), ("timing_warmup_ticks", 0)):
+            if int(getattr(self, name)) < low:
+                raise ValueError(f"SimBenchConfig.{name} must be >= {low}")
         worlds = tuple(self.worlds)
         if not worlds or len(set(worlds)) != len(worlds):
             raise ValueError("SimBenchConfig.worlds: at least one world, each once")
@@ -119,8 +109,7 @@ def _sim_run(config: AlignConfig, variant: _SimVariant, tmp: Path) -> dict[str, 
         if log is not None:
             log.close()
     total, cpu = time.perf_counter() - t0, time.process_time() - cpu0
-    # The control ticks come first; the smooth stop's ticks (cheap, up to max_stop_s of them)
-    # would weigh on the median of a short run.
+    # The control ticks only: the smooth stop's cheap ticks would weigh on a short run.
     compute_us = 1e6 * np.asarray(run.loop.compute_s[: run.loop.control_ticks])
     ticks = max(int(run.loop.ticks), 1)
     return {
@@ -131,8 +120,7 @@ def _sim_run(config: AlignConfig, variant: _SimVariant, tmp: Path) -> dict[str, 
         "qp_failures": int(np.sum(~run.qp_ok)),
         "tilt_end_deg": math.degrees(float(run.tilt_true_rad[-1])),
         "refits_in_worker": run.refits_in_worker,
-        # The loop's own compute per control tick (read → write → observers), and what the
-        # loop's wall time holds beyond its compute, per tick (world step, loop bookkeeping).
+        # The loop's compute per control tick, and its wall time beyond that per tick.
         "compute_median_us": float(np.median(compute_us)) if compute_us.size else math.nan,
         "compute_p99_us": float(np.percentile(compute_us, 99)) if compute_us.size else math.nan,
         "outside_compute_mean_us": 1e6 * (run.wall_s - float(np.sum(run.loop.compute_s))) / ticks,
@@ -141,9 +129,7 @@ def _sim_run(config: AlignConfig, variant: _SimVariant, tmp: Path) -> dict[str, 
 
 def _timed_ticks_us(config: AlignConfig, ticks: int, warmup_ticks: int) -> NDArray[np.float64]:
     """``(ticks, 2)``: µs of the world step and of the controller tick (sense + decide +
-    smooth) per counted tick of :class:`TimedLoop` on ``config``'s world, after ``warmup_ticks``
-    uncounted ones. The full-stack run cannot time its world step (the loop does not), so the
-    same closed loop is stepped here piece by piece."""
+    smooth) per tick of :class:`TimedLoop` on ``config``'s world, after ``warmup_ticks``."""
     loop = TimedLoop(config, config.controller.backend)
     try:
         for _ in range(warmup_ticks):
@@ -159,7 +145,7 @@ def _timed_ticks_us(config: AlignConfig, ticks: int, warmup_ticks: int) -> NDArr
 
 
 def _load_average() -> list[float] | None:
-    """1, 5 and 15 min load averages (runnable processes; ``None`` where the OS has none)."""
+    """1, 5 and 15 min load averages (``None`` where the OS has none)."""
     try:
         return [float(v) for v in os.getloadavg()]
     except (AttributeError, OSError):
@@ -202,8 +188,7 @@ def _variant_row(
 
 
 def _tick_timing(rounds: list[NDArray[np.float64]], warmup_ticks: int) -> dict[str, Any]:
-    """Statistics of the timed loop of one world: pooled over the rounds, and each round's
-    medians (their spread is the machine's noise)."""
+    """The timed loop of one world: pooled over the rounds, and each round's medians."""
     pooled = np.concatenate(rounds)
     return {
         "ticks_per_round": int(rounds[0].shape[0]),
@@ -234,10 +219,8 @@ def _world_step_ratio(worlds: dict[str, Any]) -> dict[str, Any] | None:
 def run_sim_benchmark(
     config: SimBenchConfig | None = None, progress: Callable[[str], None] | None = None
 ) -> dict[str, Any]:
-    """Real-time factor of :func:`run_closed_loop` as shipped, and with one thing changed at
-    a time (the refit in process, sparse recording, an MCAP log), on every world of
-    ``config.worlds``; the world-step and controller-tick cost per world; medians over
-    repeats. ``result["worlds"][name]`` holds one world's ``variants`` and ``timing``."""
+    """Every variant on every world and the per-tick costs, JSON-ready;
+    ``result["worlds"][name]`` holds one world's ``variants`` and ``timing``."""
     config = SimBenchConfig() if config is None else config
     say = progress if progress is not None else (lambda _message: None)
     started = time.perf_counter()
@@ -245,7 +228,7 @@ def run_sim_benchmark(
     base = config.config.overlay({"runner.turns": config.turns})
     scenarios = {world: base.overlay({"world.engine": world}) for world in config.worlds}
     variants = sim_variants(config)
-    # run_closed_loop runs ticks + 1 world steps of dt for this many ticks:
+    # run_closed_loop runs ticks + 1 world steps of dt:
     dt = base.runner.dt
     ticks = turn_ticks(base)
     simulated = (ticks + 1) * dt
@@ -301,9 +284,7 @@ def _spread(values: Sequence[float]) -> str:
 
 
 def format_sim_report(result: dict[str, Any]) -> str:
-    """Machine header and load, one row per variant and world (median real-time factors, the
-    worlds of a variant next to each other), the per-tick costs per world, their ratio, the
-    target verdicts."""
+    """Machine and load, a row per variant and world, the per-tick costs, the verdicts."""
     cfg = result["config"]
     worlds = result["worlds"]
     m = result["machine"]

@@ -111,15 +111,11 @@ def _cell(value: Any) -> str:
     """One CSV cell: exact float repr, plain ints, '' for None, one-line strings."""
     if value is None:
         return ""
-    if isinstance(value, str):
-        return value.replace("\r", " ").replace("\n", " ")  # "\n" only ever ends a row
-    if isinstance(value, bool) or type(value).__name__ == "bool_":
-        return str(int(value))
-    if isinstance(value, numbers.Integral):
+    if isinstance(value, numbers.Integral) or type(value).__name__ == "bool_":
         return str(int(value))
     if isinstance(value, numbers.Real):
         return repr(float(value))  # numpy scalars too; repr round-trips exactly
-    return str(value).replace("\r", " ").replace("\n", " ")
+    return str(value).replace("\r", " ").replace("\n", " ")  # "\n" only ever ends a row
 
 
 def _parse(name: str, text: str) -> Any:

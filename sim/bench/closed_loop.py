@@ -123,16 +123,8 @@ class TimedLoop:
         if sensed[2].ready and self.estimate_ready_tick is None:
             self.estimate_ready_tick = self.ticks
         self.ticks += 1
-        diag = out.diagnostics
-        return (
-            t2 - t1,
-            t3 - t2,
-            t4 - t3,
-            (t1 - t0) + (t5 - t4),
-            t6 - t5,
-            diag.solve_time_s,
-            diag.iterations,
-        )
+        d = out.diagnostics
+        return t2 - t1, t3 - t2, t4 - t3, t1 - t0 + t5 - t4, t6 - t5, d.solve_time_s, d.iterations
 
     def close(self) -> None:
         """Stop the estimator's refit worker and release the world's devices."""
@@ -143,15 +135,7 @@ def _backend_result(loop: TimedLoop, r: np.ndarray) -> tuple[dict[str, Any], dic
     """One backend's statistics and per-tick samples (µs) from :meth:`TimedLoop.step` rows."""
     est, ctl, smo, glue, plant = (r[:, i] / 1e3 for i in range(5))
     tick = est + ctl + smo
-    series = {
-        "estimator": est,
-        "controller": ctl,
-        "smoother": smo,
-        "tick": tick,
-        "glue": glue,
-        "plant": plant,
-        "qp_solve": r[:, 5] * 1e6,
-    }
+    series = dict(zip(PIECES, (est, ctl, smo, tick, glue, plant, r[:, 5] * 1e6), strict=True))
     iterations = r[:, 6]
     reported = iterations[iterations >= 0]
     truth = loop.plant.truth()

@@ -243,17 +243,8 @@ class _Estimator:
         K0 = self.K0 = a["belief_K_Nm"]  # the controller's belief, 2 k r_G r_V of [contact]
         zeros = np.zeros(P)
         self.prior_mean = np.stack([zeros, zeros, K0, zeros, zeros], axis=1)
-        bias_std = np.full(P, es.bias_prior_std_Nm)
-        self.prior_std = np.stack(
-            [
-                es.misalignment_prior_std * K0,
-                es.misalignment_prior_std * K0,
-                es.torque_scale_rel_std * K0,
-                bias_std,
-                bias_std,
-            ],
-            axis=1,
-        )
+        m_std, b_std = es.misalignment_prior_std * K0, np.full(P, es.bias_prior_std_Nm)
+        self.prior_std = np.stack([m_std, m_std, es.torque_scale_rel_std * K0, b_std, b_std], 1)
         self.p = self.prior_mean.copy()
         self.lam = np.zeros((P, 9, 9))
         self.eta = np.zeros((P, 9, 2))
@@ -359,13 +350,8 @@ class _Estimator:
         target = np.linalg.solve(normal, rhs[:, :, None])[:, :, 0]
         for _ in range(int(es.gauss_newton_iterations)):
             step = target - p
-            shrink = np.maximum.reduce(
-                [
-                    np.hypot(step[:, 0], step[:, 1]) / (0.02 * p[:, 2]),
-                    np.abs(step[:, 2]) / (0.2 * p[:, 2]),
-                    np.ones(P),
-                ]
-            )
+            tilt_step = np.hypot(step[:, 0], step[:, 1]) / (0.02 * p[:, 2])
+            shrink = np.maximum(np.maximum(tilt_step, np.abs(step[:, 2]) / (0.2 * p[:, 2])), 1.0)
             p = p + step / shrink[:, None]
             p[:, 2] = np.maximum(p[:, 2], 0.1 * self.K0)
         cov = np.linalg.inv(normal)

@@ -134,27 +134,16 @@ class _Strict(BaseModel):
 class StudySection(_Strict):
     """``[study]``: what runs, where it is simulated, and how it is split into tasks."""
 
-    name: str = Field(min_length=1, max_length=80, description="study name (folder-safe)")
-    path: Literal["reduced", "full"] = Field(
-        "reduced",
-        description='"reduced": sim/study/reduced.py (vectorised); "full": sim/closed_loop.py',
-    )
-    turns: float = Field(1.0, gt=0, le=20, description="valve turns per episode (10 s each)")
-    seed: int | None = Field(
-        None,
-        ge=0,
-        description="seeds [random]; the noise seed of every point unless [scenarios] sets"
-        " seed (None: the base configuration's world.seed, for both)",
-    )
-    chunk_size: int | None = Field(
-        None, ge=1, le=100_000, description="points per task (None: 100 reduced, 1 full)"
-    )
-    config: str | None = Field(
-        None,
-        min_length=1,
-        description="base configuration TOML file, relative to the study file (None: the"
-        " embedded defaults)",
-    )
+    name: str = Field(min_length=1, max_length=80)  # folder-safe
+    # "reduced": sim/study/reduced.py (vectorised); "full": sim/closed_loop.py
+    path: Literal["reduced", "full"] = "reduced"
+    turns: float = Field(1.0, gt=0, le=20)  # valve turns per episode (10 s each)
+    # Seeds [random], and the noise of every point unless [scenarios] sets seed (None: the
+    # base configuration's world.seed, for both).
+    seed: int | None = Field(None, ge=0)
+    chunk_size: int | None = Field(None, ge=1, le=100_000)  # points per task (None: 100 / 1)
+    # The base configuration TOML file, relative to the study file (None: embedded defaults).
+    config: str | None = Field(None, min_length=1)
 
     @field_validator("name")
     @classmethod
@@ -189,8 +178,8 @@ class Range(_Strict):
 class RandomSection(_Strict):
     """``[random]``: ``n`` seeded samples over per-parameter ranges (gains only)."""
 
-    n: int = Field(ge=1, le=MAX_POINTS, description="number of samples")
-    ranges: dict[str, Range] = Field(description="gain -> {low, high, log}")
+    n: int = Field(ge=1, le=MAX_POINTS)  # number of samples
+    ranges: dict[str, Range]  # gain -> {low, high, log}
 
     @model_validator(mode="before")
     @classmethod
@@ -221,11 +210,9 @@ class StudySpec(_Strict):
     """A whole study: ``[study]``, gain sets from ``[grid]`` × ``[random]``, × ``[scenarios]``."""
 
     study: StudySection
-    grid: dict[str, list[Any]] = Field(default_factory=dict, description="gain -> values")
+    grid: dict[str, list[Any]] = Field(default_factory=dict)  # gain -> values
     random: RandomSection | None = None
-    scenarios: dict[str, list[Any]] = Field(
-        default_factory=dict, description="scenario parameter -> values"
-    )
+    scenarios: dict[str, list[Any]] = Field(default_factory=dict)  # scenario parameter -> values
 
     @field_validator("grid")
     @classmethod

@@ -29,19 +29,6 @@ from sim.bench.report import (
     write_json,
 )
 
-__all__ = [
-    "PIECES",
-    "TARGET_TICK_MEDIAN_US",
-    "ControllerBenchConfig",
-    "TimedLoop",
-    "available_backends",
-    "bench_config",
-    "format_controller_report",
-    "output_paths",
-    "run_controller_benchmark",
-    "write_controller_outputs",
-]
-
 OUTPUT_STEM = "controller_benchmark"
 TARGET_TICK_MEDIAN_US = 150.0  # the target for the median tick cost
 DEADLINE_US = 1000.0  # one 1 kHz period

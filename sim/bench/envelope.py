@@ -25,29 +25,6 @@ from align_ctrl.metrics import TILT_TOLERANCE_RAD, closed_loop_metrics
 from sim.bench.report import machine_info, usable_cpus
 from sim.closed_loop import run_closed_loop, to_record
 
-__all__ = [
-    "DEFAULT_ADMITTANCE_GAINS",
-    "DEFAULT_DIRECTIONS_DEG",
-    "DEFAULT_K_FACTORS",
-    "DEFAULT_MISALIGNMENTS_DEG",
-    "KEPT_METRICS",
-    "SECOND_OFFSET_M",
-    "TARGET_FINAL_DEG",
-    "TARGET_LATERAL_N",
-    "TARGET_SPEEDUP",
-    "VERDICTS",
-    "EnvelopeConfig",
-    "Point",
-    "default_offsets",
-    "figure",
-    "point_overrides",
-    "point_text",
-    "quick_grid",
-    "run_envelope",
-    "run_point",
-    "usable_cpus",
-]
-
 DEFAULT_MISALIGNMENTS_DEG = (0.0, 0.3, 2.0, 5.0, 7.5, 10.0, 12.0, 15.0)
 # 90° apart, turned 10° so that none lies on an axis of the valve frame (offset, sensor axes).
 DEFAULT_DIRECTIONS_DEG = (10.0, 100.0, 190.0, 280.0)

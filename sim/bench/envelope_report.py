@@ -17,8 +17,6 @@ from sim.bench.envelope import (
 )
 from sim.bench.report import report_header, write_csv, write_json
 
-__all__ = ["CSV_RUN_KEYS", "OUTPUT_STEM", "format_report", "output_paths", "write_outputs"]
-
 OUTPUT_STEM = "envelope_benchmark"
 
 

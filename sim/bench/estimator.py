@@ -40,8 +40,6 @@ from sim.bench.reference_methods import (
 from sim.bench.report import machine_info, timing_stats
 from sim.turning import simulate_turn
 
-__all__ = ["BenchConfig", "Trial", "full_config", "make_trials", "quick_config", "run_benchmark"]
-
 
 def _paper_contact() -> ValveContact:
     """The paper's contact model: the configuration's ``[contact]`` defaults (Fig. 3)."""

@@ -9,8 +9,6 @@ from typing import Any
 from align_ctrl.figures import new_figure
 from sim.bench.report import report_header, write_csv, write_json
 
-__all__ = ["OUTPUT_STEM", "format_report", "output_paths", "write_outputs"]
-
 OUTPUT_STEM = "estimator_benchmark"
 
 _TABLE = (

@@ -23,8 +23,6 @@ import numpy as np
 
 from sim.bench.report import machine_info
 
-__all__ = ["bench_points", "bench_reduced"]
-
 _THREAD_VARIABLES = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
 
 

@@ -12,14 +12,6 @@ from numpy.typing import ArrayLike, NDArray
 
 from align_ctrl.model import ValveContact
 
-__all__ = [
-    "circle_fit_kasa",
-    "circle_fit_misalignment",
-    "crlb_direction_std",
-    "reported_z_gripper",
-    "tau_xy_at_theta",
-]
-
 
 def circle_fit_kasa(points_xy: ArrayLike) -> tuple[NDArray[np.float64], float]:
     """Kåsa's algebraic circle fit of ``points_xy`` (N ≥ 3, 2): (centre, radius), least squares

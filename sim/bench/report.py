@@ -15,17 +15,6 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike
 
-__all__ = [
-    "LIBRARIES",
-    "machine_info",
-    "met",
-    "report_header",
-    "timing_stats",
-    "usable_cpus",
-    "write_csv",
-    "write_json",
-]
-
 # The distributions whose versions a result records (None where not installed).
 LIBRARIES = (
     "align-ctrl",

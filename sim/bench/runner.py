@@ -16,8 +16,6 @@ from typing import Any
 
 from sim.bench.report import machine_info, report_header
 
-__all__ = ["RunnerBenchConfig", "format_runner_report", "run_runner_benchmark"]
-
 
 @dataclass(frozen=True)
 class RunnerBenchConfig:

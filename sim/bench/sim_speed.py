@@ -28,16 +28,6 @@ from sim.bench.closed_loop import TimedLoop, bench_config
 from sim.bench.report import machine_info, met, report_header, timing_stats
 from sim.closed_loop import run_closed_loop, turn_ticks
 
-__all__ = [
-    "SIM_WORLDS",
-    "TARGET_SIM_REAL_TIME_FACTOR",
-    "TARGET_WORLD_STEP_RATIO",
-    "SimBenchConfig",
-    "format_sim_report",
-    "run_sim_benchmark",
-    "sim_variants",
-]
-
 TARGET_SIM_REAL_TIME_FACTOR = 5.0  # the target for the full-stack simulation
 # The MuJoCo world step at most this fraction of the quasi-static plant's tick (medians).
 TARGET_WORLD_STEP_RATIO = 0.25

@@ -26,16 +26,6 @@ from numpy.typing import NDArray
 
 from align_ctrl.config import AlignConfig, load_config
 
-__all__ = [
-    "CALIBRATED_FOR",
-    "COMPLIANCE_KEYS",
-    "M_START",
-    "calibrate_compliance",
-    "check_reduced_config",
-    "compliance_fingerprint",
-    "compliance_matrix",
-]
-
 _HARMONICS = 4  # of θ in M(θ)
 
 # The keys the calibrated compliance depends on: the arm, the contact and how it was driven.

@@ -31,26 +31,6 @@ from align_ctrl.config import AlignConfig, flatten, load_config
 from align_ctrl.config_toml import to_toml
 from sim.study.spec import PARAMETER_NAMES, StudySpec, config_digest
 
-__all__ = [
-    "BASE_CONFIG_NAME",
-    "COLUMNS",
-    "LOCK_NAME",
-    "METRIC_COLUMNS",
-    "RESULTS_NAME",
-    "STUDY_NAME",
-    "TIMING_COLUMNS",
-    "ResultsFile",
-    "StudyError",
-    "StudyInputError",
-    "base_changes",
-    "listed",
-    "locked_output",
-    "prepare_folder",
-    "read_manifest",
-    "read_results",
-    "result_row",
-]
-
 # closed_loop_metrics' keys less "controller" (a parameter) and "wall_s" (the runner's), plus
 # the stop reason.
 METRIC_COLUMNS: tuple[str, ...] = (

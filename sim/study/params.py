@@ -15,18 +15,6 @@ from typing import Any
 from align_ctrl.config import AlignConfig, bound_problem, physical_bounds
 from align_ctrl.configure import loop_estimator_settings
 
-__all__ = [
-    "CONTROLLER_MODES",
-    "GAINS",
-    "PARAMETERS",
-    "SCENARIO",
-    "Parameter",
-    "base_point",
-    "complete_point",
-    "point_config",
-    "point_overrides",
-]
-
 CONTROLLER_MODES = ("estimator", "admittance")
 _LOOP_ESTIMATOR = "closed_loop.estimator."
 

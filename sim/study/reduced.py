@@ -56,14 +56,6 @@ from sim.closed_loop import turn_ticks
 from sim.study.compliance import M_START, check_reduced_config, compliance_matrix
 from sim.study.params import base_point, point_config
 
-__all__ = [
-    "loop_model_torque",
-    "loop_stiffness_Nm",
-    "reduced_records",
-    "simulate_reduced",
-    "turn_angle",
-]
-
 _NOISE_CHUNK = 1000  # ticks of noise drawn at once per point (fixed: batching-independent)
 
 

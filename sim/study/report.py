@@ -25,8 +25,6 @@ from sim.study.output import STUDY_NAME, read_manifest, read_results
 from sim.study.params import GAINS
 from sim.study.spec import GAIN_NAMES, SCENARIO_NAMES
 
-__all__ = ["FRONTS", "OBJECTIVES", "GainSet", "gain_sets", "pareto_front", "write_report"]
-
 # (metric, label, file stem) of each Pareto front against the convergence time.
 FRONTS = (
     ("peak_torque_Nm", "peak torque", "pareto_front"),

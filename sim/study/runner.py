@@ -35,18 +35,6 @@ from sim.study.output import (
 from sim.study.params import point_config
 from sim.study.spec import StudySpec, base_config, expand_points, spec_hash
 
-__all__ = [
-    "TLS_FLAGS",
-    "Evaluate",
-    "StudyRun",
-    "dask_security",
-    "default_evaluate",
-    "evaluate_full",
-    "evaluate_reduced",
-    "open_executor",
-    "run_study",
-]
-
 # evaluate(points, turns, base) -> one metrics dict per point, in order (points: complete
 # parameter dicts without point_id, overlays on base; turns: valve turns per episode).
 Evaluate = Callable[[Sequence[dict[str, Any]], float, AlignConfig], list[dict[str, Any]]]

@@ -35,27 +35,6 @@ from sim.study.params import (
     point_config,
 )
 
-__all__ = [
-    "GAIN_NAMES",
-    "MAX_POINTS",
-    "MAX_POINT_TURNS",
-    "PARAMETER_NAMES",
-    "SCENARIO_NAMES",
-    "RandomSection",
-    "Range",
-    "StudySection",
-    "StudySpec",
-    "base_config",
-    "check_values",
-    "config_digest",
-    "expand_points",
-    "load_spec",
-    "parse_spec",
-    "point_id",
-    "spec_hash",
-    "study_seed",
-]
-
 GAIN_NAMES: tuple[str, ...] = ("controller", *GAINS)
 SCENARIO_NAMES: tuple[str, ...] = tuple(SCENARIO)
 # Column order of the parameters everywhere (CSV, reports): controller, gains, scenario.

@@ -39,8 +39,6 @@ from sim.study.spec import (
     study_seed,
 )
 
-__all__ = ["JOURNAL_NAME", "MINIMISED", "TRIALS_NAME", "check_journal", "check_outputs", "tune"]
-
 JOURNAL_NAME = "optuna.journal"  # Optuna's storage: every trial, the source of trials.csv
 TRIALS_NAME = "trials.csv"
 BEST_NAME = "best.json"

@@ -26,6 +26,8 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from align_ctrl.cli.common import write_atomic
 from align_ctrl.config import AlignConfig, flatten, load_config
 from align_ctrl.config_toml import to_toml
@@ -91,7 +93,7 @@ def _cell(value: Any) -> str:
     """One CSV cell: exact float repr, plain ints, '' for None, one-line strings."""
     if value is None:
         return ""
-    if isinstance(value, numbers.Integral) or type(value).__name__ == "bool_":
+    if isinstance(value, (numbers.Integral, np.bool_)):
         return str(int(value))
     if isinstance(value, numbers.Real):
         return repr(float(value))  # numpy scalars too; repr round-trips exactly

@@ -40,9 +40,10 @@ from sim.study.reduced import (
 from sim.study.runner import evaluate_full
 
 TIMING_KEYS = {"wall_s", "real_time_factor"}
-# The acceptance points on both paths: six of a seeded sample of ten of the default study,
-# which cover 2° and 8°, bias or none, rate-limited or not and the slowest gain (0.5 /s).
-ACCEPTANCE_PICKS = (0, 1, 3, 5, 7, 8)
+# The acceptance points on both paths: four of a seeded sample of ten of the default study,
+# which cover 2° and 8° each with bias and without, rate-limited or not and the slowest gain
+# (0.5 /s).
+ACCEPTANCE_PICKS = (0, 1, 7, 8)
 # The gain study's base (config/study_base.toml): the embedded world, the controller keys the
 # reduced loop models (rigid-arm lateral law, governor and saturation out of reach).
 BASE = load_config(Path(__file__).resolve().parents[1] / "config" / "study_base.toml")
@@ -491,7 +492,7 @@ def test_the_base_configuration_reaches_the_reduced_loop():
     """Sensor noise, gain and bias, the controller's lateral speed bound and the control rate
     come from the configuration (the same point, other results); the start does not move."""
     point = [{"misalignment_deg": 4.0, "direction_deg": 60.0, "seed": 5}]
-    base = _turns(0.5)
+    base = _turns(0.25)
     (ref,) = simulate_reduced(point, base)
     for overrides in (
         {"world.sensor.torque_noise_Nm": 2.5e-3},

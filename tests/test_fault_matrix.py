@@ -54,12 +54,26 @@ def _run(transport, spec, tmp_path):
     return run, read_run_log(path)
 
 
-# Every fault on both transports, but CAN error frames on UDP (there is no such thing).
+# Where a fault's two rates have the same outcome, the easier one (the milder that continues,
+# the denser that stops) runs on one transport (they alternate): the other rate already takes
+# that fault through both drivers' decoding.
+MILD_ON = {
+    "duplicate 5 %": "udp",
+    "garbage 5 %": "can",
+    "loss 5 %": "udp",
+    "reorder 5 %": "can",
+    "saturation 1 %": "udp",
+    "stale 2 %": "can",
+}
+
+# Every fault on both transports (the rates of MILD_ON on one), but CAN error frames on
+# UDP (there is no such thing).
 MATRIX = [
     (transport, case)
     for transport in sorted(TRANSPORTS)
     for case in sorted(CASES)
     if not (transport == "udp" and CASES[case][0].bus_error > 0)
+    and MILD_ON.get(case, transport) == transport
 ]
 
 

@@ -198,13 +198,12 @@ def test_wrist_sensing_aligns_within_0_0022_deg_in_8_directions_with_a_wrong_too
     assert m["lateral_force_final_N"] < weight_error + 0.05
 
 
-@pytest.mark.parametrize("direction_deg", [0, 180])
-def test_joint_torque_sensing_aligns_within_0_029_deg_in_two_turns(direction_deg):
-    """The joint-torque scenario (:func:`joints_config`): within 2× of the documented
-    0.0144° (the worst of ``bench sensing``'s 8 directions, at 0°) after two turns; the
+def test_joint_torque_sensing_aligns_within_0_029_deg_in_two_turns():
+    """The joint-torque scenario (:func:`joints_config`) at 0°, the worst of ``bench
+    sensing``'s 8 directions: within 2× of the documented 0.0144° after two turns; the
     lateral force ends at ~4 N, the offsets' force at the tool, which the lateral law takes
     for the contact's."""
-    m, run = metrics(joints_config(direction_deg))
+    m, run = metrics(joints_config(0.0))
     assert run.stop_reason is None, run.stop_reason
     assert not any("alarm" in event for event in run.events), run.events
     assert m["turns"] > 1.99

@@ -311,8 +311,8 @@ def test_results_do_not_depend_on_the_batch():
         for i in range(50)
     ]
     index = 17
-    alone = simulate_reduced([batch[index]], _turns(0.3))[0]
-    together = simulate_reduced(batch, _turns(0.3))[index]
+    alone = simulate_reduced([batch[index]], _turns(0.15))[0]
+    together = simulate_reduced(batch, _turns(0.15))[index]
     for key in alone:
         if key not in TIMING_KEYS:
             assert alone[key] == together[key], key

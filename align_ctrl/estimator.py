@@ -22,7 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from align_ctrl.estimator_fit import FitState, LoopFit
+from align_ctrl.estimator_fit import FitState, LoopFit, direction_and_magnitude_std
 from align_ctrl.estimator_monitor import ResidualMonitor
 from align_ctrl.estimator_settings import EstimatorSettings
 from align_ctrl.estimator_statistics import SufficientStatistics, TiltTracker, regressors
@@ -263,14 +263,7 @@ class TangencyEstimator:
         fit, statistics = self.fit, self.statistics
         n0, cov = fit.n_and_cov()
         n_now = n0 + np.array(self.tilt.dn)
-        norm = float(np.hypot(*n_now))
-        if norm > 0:
-            u = n_now / norm
-            perp = np.array([-u[1], u[0]])
-            direction_std = math.sqrt(max(float(perp @ cov @ perp), 0.0)) / norm
-            magnitude_std = math.sqrt(max(float(u @ cov @ u), 0.0))
-        else:
-            direction_std, magnitude_std = math.pi, math.sqrt(max(float(np.trace(cov)), 0.0))
+        direction_std, magnitude_std = direction_and_magnitude_std(n_now, cov)
         k_std = math.sqrt(max(float(fit.P[2, 2]), 0.0))
         prior_k_std = self.settings.torque_scale_rel_std * self.loop_fit.K0
         return MisalignmentEstimate(

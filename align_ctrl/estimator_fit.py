@@ -265,9 +265,18 @@ class FitState:
         if turns < self.settings.ready_min_turns:
             return False
         n0, cov = self.n_and_cov()
-        norm = float(np.hypot(*n0))
-        if norm == 0.0:
-            return False
-        perp = np.array([-n0[1], n0[0]]) / norm
-        variance = max(float(perp @ cov @ perp), 0.0)
-        return math.sqrt(variance) / norm < self.settings.ready_direction_std_rad
+        direction_std, _ = direction_and_magnitude_std(n0, cov)
+        return bool(np.hypot(*n0) > 0) and direction_std < self.settings.ready_direction_std_rad
+
+
+def direction_and_magnitude_std(n: NDArray, cov: NDArray) -> tuple[float, float]:
+    """The std of the misalignment ``n``'s direction (rad; π at n = 0) and of its magnitude,
+    from its 2 × 2 covariance ``cov``."""
+    norm = float(np.hypot(*n))
+    if norm == 0.0:
+        return math.pi, math.sqrt(max(float(np.trace(cov)), 0.0))
+    u = n / norm
+    perp = np.array([-u[1], u[0]])
+    return math.sqrt(max(float(perp @ cov @ perp), 0.0)) / norm, math.sqrt(
+        max(float(u @ cov @ u), 0.0)
+    )

@@ -9,7 +9,7 @@ from datetime import UTC, datetime
 from pathlib import Path
 
 from align_ctrl.cli.common import UsageError
-from align_ctrl.cli.outputs import Output, config_inputs, interruptible
+from align_ctrl.cli.outputs import add_data_arguments, calibration_output, interruptible
 
 
 def add_parser(sub) -> None:
@@ -28,16 +28,14 @@ def add_parser(sub) -> None:
             "tool position in the base frame), qx,qy,qz,qw (tool orientation quaternion)."
         ),
     )
-    kin.add_argument("--data", required=True, help="pose CSV (see docs/kinematics.md)")
-    kin.add_argument("--out", required=True, help="calibration TOML to write (never an input)")
-    kin.add_argument("--force", action="store_true", help="replace --out if it exists")
+    add_data_arguments(kin, "pose CSV (see docs/kinematics.md)")
     kin.add_argument("--config", help="TOML configuration (tool offset)")
     kin.add_argument("--sigma-position-mm", type=float, default=0.1, help="pose noise, mm")
     kin.add_argument("--sigma-rotation-deg", type=float, default=0.05, help="pose noise, deg")
     kin.add_argument(
         "--rank-tol", type=float, default=1e-7, help="relative singular-value threshold"
     )
-    kin.set_defaults(handler=run_kinematics)
+    kin.set_defaults(handler=interruptible("calibrate kinematics", run_kinematics))
 
     from align_ctrl.cli import calibrate_ft
 
@@ -45,12 +43,6 @@ def add_parser(sub) -> None:
 
 
 def run_kinematics(args: argparse.Namespace) -> int:
-    with interruptible("calibrate kinematics") as state:
-        return _run_kinematics(args)
-    return state["code"]
-
-
-def _run_kinematics(args: argparse.Namespace) -> int:
     from align_ctrl.config import load_config
 
     for flag, value in (
@@ -63,13 +55,7 @@ def _run_kinematics(args: argparse.Namespace) -> int:
     if not args.rank_tol < 1:
         raise UsageError(f"--rank-tol {args.rank_tol}: must be below 1 (a relative threshold)")
     config = load_config(args.config)
-    out = Output(
-        args.out,
-        "--out",
-        {".toml"},
-        args.force,
-        {"--data": args.data, **config_inputs(args.config)},
-    )
+    out = calibration_output(args)
     data, result = _fit_kinematics(args, config.robot.tool_offset)
     _print_kinematics(data, result)
     out.commit(_kinematics_toml(args.data, data, result))

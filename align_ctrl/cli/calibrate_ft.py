@@ -9,6 +9,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 from align_ctrl.cli.common import UsageError, add_config_arguments, set_overrides
+from align_ctrl.cli.outputs import add_data_arguments, calibration_output, interruptible
 
 if TYPE_CHECKING:
     from align_ctrl.ft_calibration import FTCalibration
@@ -27,43 +28,22 @@ def add_subparser(calibrate_sub) -> None:
             "docs/ft_calibration.md."
         ),
     )
-    ft.add_argument(
-        "--data",
-        required=True,
-        help="CSV: fx,fy,fz (N), tx,ty,tz (N·m), load, and the reference columns it needs",
+    add_data_arguments(
+        ft, "CSV: fx,fy,fz (N), tx,ty,tz (N·m), load, and the reference columns it needs"
     )
-    ft.add_argument(
-        "--out", required=True, help="calibration file to write (.toml; never the input)"
-    )
-    ft.add_argument("--force", action="store_true", help="replace --out if it exists")
     add_config_arguments(parser=ft, what="the sensor's range ([world.sensor] range)")
-    ft.set_defaults(handler=run)
+    ft.set_defaults(handler=interruptible("calibrate ft", run))
 
 
 def run(args: argparse.Namespace) -> int:
-    from align_ctrl.cli.outputs import interruptible
-
-    with interruptible("calibrate ft") as state:
-        return _run(args)
-    return state["code"]
-
-
-def _run(args: argparse.Namespace) -> int:
     from align_ctrl import ft_calibration
-    from align_ctrl.cli.outputs import Output, config_inputs
     from align_ctrl.config import load_config
 
     config = load_config(args.config, set_overrides(args))
     data = Path(args.data)
     if not data.exists():
         raise UsageError(f"--data {args.data!r}: no such file; give the recorded CSV")
-    out = Output(
-        args.out,
-        "--out",
-        {".toml"},
-        args.force,
-        {"--data": args.data, **config_inputs(args.config)},
-    )
+    out = calibration_output(args)
     try:
         samples = ft_calibration.read_ft_csv(data)  # its errors start with the file name
     except ft_calibration.FTCalibrationError as error:

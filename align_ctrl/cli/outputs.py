@@ -3,10 +3,10 @@ may not replace, and Ctrl-C as a one-line message."""
 
 from __future__ import annotations
 
-import contextlib
+import argparse
 import os
 import sys
-from collections.abc import Iterator
+from collections.abc import Callable
 from pathlib import Path
 
 from align_ctrl.cli.common import EXIT_INTERRUPTED, UsageError, output_path, write_atomic
@@ -31,15 +31,31 @@ class Output:
             ) from None
 
 
-@contextlib.contextmanager
-def interruptible(command: str) -> Iterator[dict[str, int]]:
-    """Turn Ctrl-C into a one-line message and exit 130 (``state["code"]``)."""
-    state = {"code": 0}
-    try:
-        yield state
-    except KeyboardInterrupt:
-        print(f"align-ctrl {command}: interrupted (Ctrl-C); nothing written", file=sys.stderr)
-        state["code"] = EXIT_INTERRUPTED
+def interruptible(command: str, body: Callable[[argparse.Namespace], int]):
+    """``body`` as a handler that turns Ctrl-C into a one-line message and exit 130."""
+
+    def handler(args: argparse.Namespace) -> int:
+        try:
+            return body(args)
+        except KeyboardInterrupt:
+            print(f"align-ctrl {command}: interrupted (Ctrl-C); nothing written", file=sys.stderr)
+            return EXIT_INTERRUPTED
+
+    return handler
+
+
+def add_data_arguments(parser: argparse.ArgumentParser, data_help: str) -> None:
+    """``--data`` (the recording), ``--out`` (the calibration TOML) and ``--force``."""
+    parser.add_argument("--data", required=True, help=data_help)
+    parser.add_argument("--out", required=True, help="calibration TOML to write (never an input)")
+    parser.add_argument("--force", action="store_true", help="replace --out if it exists")
+
+
+def calibration_output(args: argparse.Namespace) -> Output:
+    """``--out`` (.toml), checked before any work: never ``--data``, ``--config`` or the
+    calibration file ``--config`` names."""
+    inputs = {"--data": args.data, **config_inputs(args.config)}
+    return Output(args.out, "--out", {".toml"}, args.force, inputs)
 
 
 def config_inputs(config_file: str | None) -> dict[str, str | os.PathLike | None]:

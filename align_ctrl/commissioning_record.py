@@ -49,10 +49,9 @@ class CommissioningResult:
         if self.mirrored:
             problems.append(_mirror_message(self.source, self.convention))
         elif self.angle_rad > settings.frame_tolerance_rad and self.mount_key is not None:
-            rpy = ", ".join(f"{v:.3f}" for v in self.mount_rpy_deg)
             problems.append(
                 f"the sensor's frame is {math.degrees(self.angle_rad):.2f}° from the believed"
-                f" {self.mount_key}. Fix: {self.mount_key} = [{rpy}]"
+                f" {self.mount_key}. Fix: {self.mount_key} = [{_listed(self.mount_rpy_deg)}]"
             )
         ratio = self.K_found_Nm_per_rad / self.K_believed_Nm_per_rad
         if abs(ratio - 1.0) > settings.stiffness_tolerance:
@@ -158,22 +157,20 @@ def _free_problems(free: dict[str, Any], sensing: Any, settings: Any, head: str)
     com = np.asarray(free["tool_com_m"] or np.nan, dtype=float)
     apart = float(np.linalg.norm(np.asarray(sensing.tool_com_m, dtype=float) - com))
     if free["tool_com_m"] is not None and apart > settings.tool_com_tolerance_m:
-        shown = ", ".join(f"{v:.4f}" for v in com)
         problems.append(
             f"{prefix}sensing.tool_com_m is {1e3 * apart:.1f} mm from the tool's centre of mass"
             f" (tolerance {1e3 * settings.tool_com_tolerance_m:g} mm). Fix: sensing.tool_com_m ="
-            f" [{shown}]"
+            f" [{_listed(com, '.4f')}]"
         )
     offsets = free.get("joint_offsets_Nm")
     if offsets is not None:
         believed = np.asarray(sensing.joint_torque_offsets_Nm, dtype=float)
         worst = float(np.max(np.abs(believed - np.asarray(offsets, dtype=float))))
         if worst > settings.joint_offset_tolerance_Nm:
-            shown = ", ".join(f"{v:.3f}" for v in offsets)
             problems.append(
                 f"{prefix}sensing.joint_torque_offsets_Nm is up to {worst:.3f} N·m from the"
                 f" offsets measured (tolerance {settings.joint_offset_tolerance_Nm:g} N·m). Fix:"
-                f" sensing.joint_torque_offsets_Nm = [{shown}]"
+                f" sensing.joint_torque_offsets_Nm = [{_listed(offsets)}]"
             )
     return problems
 
@@ -219,16 +216,13 @@ def preflight_problems(
         )
     recorded = grasp.get("mount_rpy_deg")
     if not result.mirrored and recorded is not None and result.mount_rpy_deg is not None:
-        R_found = np.array(pin.rpy.rpyToMatrix(*np.radians(result.mount_rpy_deg)))
-        R_recorded = np.array(pin.rpy.rpyToMatrix(*np.radians(recorded)))
-        apart = math.degrees(_angle_between(R_found, R_recorded))
+        apart = _degrees_apart(result.mount_rpy_deg, _rotation(recorded))
         if apart > tolerances.frame_tolerance_deg:
-            now = ", ".join(f"{v:.3f}" for v in result.mount_rpy_deg)
-            then = ", ".join(f"{v:.3f}" for v in recorded)
             problems.append(
                 f"the sensor frame moved {apart:.2f}° {head} (tolerance"
-                f" {tolerances.frame_tolerance_deg:g}°): {result.mount_key} is now [{now}],"
-                f" recorded [{then}]; the sensor was remounted or turned. {fix}"
+                f" {tolerances.frame_tolerance_deg:g}°): {result.mount_key} is now"
+                f" [{_listed(result.mount_rpy_deg)}], recorded [{_listed(recorded)}]; the sensor"
+                f" was remounted or turned. {fix}"
             )
     K_recorded = grasp.get("K_Nm_per_rad")
     if K_recorded:
@@ -333,8 +327,17 @@ def _finite_number(value: Any) -> bool:
     return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
 
 
-def _angle_between(R_a: NDArray, R_b: NDArray) -> float:
-    return float(np.linalg.norm(pin.log3(R_a.T @ R_b)))
+def _rotation(rpy_deg) -> NDArray:
+    return np.array(pin.rpy.rpyToMatrix(*np.radians(rpy_deg)))
+
+
+def _degrees_apart(rpy_deg, R: NDArray) -> float:
+    """The angle (deg) from the rotation of roll, pitch, yaw ``rpy_deg`` (deg) to ``R``."""
+    return math.degrees(float(np.linalg.norm(pin.log3(_rotation(rpy_deg).T @ R))))
+
+
+def _listed(values, spec: str = ".3f") -> str:
+    return ", ".join(format(v, spec) for v in values)
 
 
 def _convention_problems(
@@ -384,13 +387,11 @@ def check_against_record(
     key = MOUNT_KEYS.get(source)
     rpy = grasp.get("mount_rpy_deg")
     if not grasp["mirrored"] and rpy is not None and R_mount_believed is not None and key:
-        found = np.array(pin.rpy.rpyToMatrix(*np.radians(rpy)))
-        apart = math.degrees(_angle_between(found, R_mount_believed))
+        apart = _degrees_apart(rpy, R_mount_believed)
         if apart > c.frame_tolerance_deg:
-            shown = ", ".join(f"{v:.3f}" for v in rpy)
             problems.append(
                 f"{key} is {apart:.2f}° from the mounting {head} found. Fix: {key} ="
-                f" [{shown}], or commission again"
+                f" [{_listed(rpy)}], or commission again"
             )
     ratio = contact.K / grasp["K_Nm_per_rad"]
     if abs(ratio - 1.0) > c.stiffness_tolerance:

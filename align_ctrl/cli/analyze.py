@@ -18,6 +18,7 @@ from align_ctrl.cli.common import (
 )
 from align_ctrl.config import SENSING_SOURCES
 from align_ctrl.configure import estimator_settings, valve_contact
+from align_ctrl.metrics import fmt_or_na as _f
 
 PLOT_SUFFIXES = {".png", ".pdf", ".svg"}
 PROGRESS_MIN_BYTES = 20_000_000  # files this large show their progress on stderr
@@ -54,11 +55,6 @@ def add_parser(sub) -> None:
     )
     add_config_arguments(cmd, "the controller's beliefs ([contact], [robot], [sensing])")
     cmd.set_defaults(handler=run)
-
-
-def _f(value, fmt: str) -> str:
-    """``format(value, fmt)``; ``n/a`` for None."""
-    return "n/a" if value is None else format(value, fmt)
 
 
 def _vector(values, fmt: str = "+.6f") -> str:

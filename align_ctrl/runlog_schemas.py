@@ -145,14 +145,11 @@ CLOSED_LOOP_TOPICS: dict[str, dict[str, Any]] = {
     "/event": EVENT_SCHEMA,
 }
 CONFIG_TOPIC = "/config"
-CONFIG_SCHEMA = {
-    "$schema": "https://json-schema.org/draft/2020-12/schema",
-    "title": "align_ctrl.Config",
-    "description": "The run configuration, written once (any JSON object; SI units inside).",
-    "type": "object",
-    "properties": {},
-    "additionalProperties": True,
-}
+CONFIG_SCHEMA = _object(
+    "align_ctrl.Config",
+    "The run configuration, written once (any JSON object; SI units inside).",
+    {},
+)
 
 
 def log_message(t_s: float, level: str, text: str) -> dict[str, Any]:

@@ -59,14 +59,15 @@ def add_parser(sub) -> None:
 def _believed_mount(config, devices, kinematics, q):
     """``(R_base_mount, key, R_base_ee)`` the configuration believes for the sensor."""
     from align_ctrl.build import belief_R_base_sensor, belief_R_ee_wrist
+    from align_ctrl.commissioning_record import MOUNT_KEYS
 
     source = config.sensing.source
     if source == "valve":
         R = belief_R_base_sensor(config, devices.R_base_sensor_nominal)
-        return R, "hardware.sensor_rpy_deg", None
+        return R, MOUNT_KEYS[source], None
     if source == "wrist":
         R_base_ee = kinematics.frame_pose(q, "end_effector_link").rotation.copy()
-        return R_base_ee @ belief_R_ee_wrist(config), "sensing.wrist_sensor_rpy_deg", R_base_ee
+        return R_base_ee @ belief_R_ee_wrist(config), MOUNT_KEYS[source], R_base_ee
     return None, None, None
 
 
@@ -159,7 +160,7 @@ def preflight(config, devices) -> tuple[int, str] | None:
 
 def run(args: argparse.Namespace) -> int:
     from align_ctrl.assembly import open_devices
-    from align_ctrl.commissioning_record import build_record
+    from align_ctrl.commissioning_record import MOUNT_KEYS, build_record
     from align_ctrl.configure import probe_settings, robot_kinematics
     from align_ctrl.probe import CommissioningError
 
@@ -181,7 +182,7 @@ def run(args: argparse.Namespace) -> int:
         for phase in phases:
             current = config if free is None else _free_config(config, free)
             wrist_found = grasp is not None and grasp.mount_rpy_deg is not None
-            if wrist_found and grasp.mount_key == "sensing.wrist_sensor_rpy_deg":
+            if wrist_found and grasp.mount_key == MOUNT_KEYS["wrist"]:
                 current = current.overlay({grasp.mount_key: list(grasp.mount_rpy_deg)})
             q0 = devices.arm.read().q
             if phase == "free":

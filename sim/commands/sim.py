@@ -173,46 +173,34 @@ def _check_numbers(args: argparse.Namespace) -> None:
     check_seed(args.seed)
 
 
-def _per_controller_paths(log_path: Path, names: tuple[str, ...]) -> list[Path]:
-    """Each controller's file of an output: the file itself, or NAME-<controller>.SUFFIX."""
-    if len(names) == 1:
-        return [log_path]
-    return [log_path.with_name(f"{log_path.stem}-{name}{log_path.suffix}") for name in names]
-
-
-def _outputs(args: argparse.Namespace) -> tuple[Path | None, Path | None, Path | None]:
-    """--plot, --log, --run-file and --snapshot, checked before anything runs (a clean error
-    naming the flag)."""
+def _outputs(args: argparse.Namespace) -> tuple[Path | None, dict[str, list[Path | None]]]:
+    """--plot, and each controller's --log, --run-file and --snapshot file (the file itself, or
+    NAME-<controller>.SUFFIX with --controller all), checked before anything runs (a clean
+    error naming the flag)."""
     inputs = [("--config", args.config)]
-    plot = (
-        output_path(args.plot, "--plot", PLOT_SUFFIXES, force=args.force, inputs=inputs)
-        if args.plot is not None
-        else None
-    )
-
-    def per_controller(value, flag, suffixes):
-        path = output_path(value, flag, suffixes, force=args.force, inputs=inputs)
-        if args.controller != "all":
-            return path, [path]
-        paths = _per_controller_paths(path, MODES)
-        for each in paths:
-            output_path(str(each), flag, suffixes, force=args.force, inputs=inputs)
-        return path, paths
-
-    log_path = None
-    if args.log is not None:
-        log_path, _ = per_controller(args.log, "--log", {".mcap"})
-    if args.run_file is not None:
-        per_controller(args.run_file, "--run-file", {".csv"})
-    snapshot = None
-    if args.snapshot is not None:
-        snapshot, paths = per_controller(args.snapshot, "--snapshot", {".png"})
-        for path in paths:
-            if plot is not None and path.resolve() == plot.resolve():
-                raise UsageError(
-                    f"--snapshot {str(path)!r} is also the --plot file; give each its own name"
-                )
-    return plot, log_path, snapshot
+    plot = None
+    if args.plot is not None:
+        plot = output_path(args.plot, "--plot", PLOT_SUFFIXES, force=args.force, inputs=inputs)
+    names = MODES if args.controller == "all" else ("",)
+    files: dict[str, list[Path | None]] = {}
+    for name, suffix in (("log", ".mcap"), ("run_file", ".csv"), ("snapshot", ".png")):
+        value, flag = getattr(args, name), "--" + name.replace("_", "-")
+        files[name] = [None] * len(names)
+        if value is None:
+            continue
+        path = output_path(value, flag, {suffix}, force=args.force, inputs=inputs)
+        if len(names) > 1:
+            files[name] = [path.with_name(f"{path.stem}-{n}{path.suffix}") for n in names]
+            for each in files[name]:
+                output_path(str(each), flag, {suffix}, force=args.force, inputs=inputs)
+        else:
+            files[name] = [path]
+    for path in files["snapshot"]:
+        if path is not None and plot is not None and path.resolve() == plot.resolve():
+            raise UsageError(
+                f"--snapshot {str(path)!r} is also the --plot file; give each its own name"
+            )
+    return plot, files
 
 
 def _check_pictures(args: argparse.Namespace, engine: str) -> None:
@@ -363,69 +351,71 @@ def _rest_line(m: dict) -> str:
     )
 
 
-# Flags that set one key as given: (attribute, key).
-_PLAIN_FLAGS = (
-    ("misalignment_direction_deg", "world.misalignment_direction_deg"),
-    ("seed", "world.seed"),
-    ("world", "world.engine"),
-    ("sensing", "sensing.source"),
-    ("admittance_gain", "controller.admittance_gain"),
+# Flags that set one key: (attribute, key, None or (the value's check, what to give instead),
+# None or the key's value from the flag's and the configuration's world).
+_FLAGS = (
+    (
+        "misalignment_deg",
+        "world.misalignment_deg",
+        (lambda v: 0 <= v <= 15, "use 0 to 15 degrees"),
+        None,
+    ),
+    ("misalignment_direction_deg", "world.misalignment_direction_deg", None, None),
+    ("offset_mm", "world.offset", None, lambda v, w: [x * 1e-3 for x in v]),
+    (
+        "turns",
+        "runner.turns",
+        (lambda v: math.isfinite(v) and 0 < v <= 20, "give a number of turns in (0, 20]"),
+        None,
+    ),
+    ("world", "world.engine", None, None),
+    ("sensing", "sensing.source", None, None),
+    ("seed", "world.seed", None, None),
+    ("torque_bias_nm", "world.sensor.bias", None, lambda v, w: [*w.sensor.bias[:3], *v]),
+    (
+        "sensor_yaw_error_deg",
+        "world.sensor.mount_rpy_deg",
+        None,
+        lambda v, w: [*w.sensor.mount_rpy_deg[:2], -v],
+    ),
+    (
+        "k_factor",
+        "contact.k",
+        (lambda v: math.isfinite(v) and v > 0, "must be a number > 0"),
+        lambda v, w: v * w.contact.k,
+    ),
+    (
+        "latency_ms",
+        "world.sensor.latency_s",
+        (lambda v: math.isfinite(v) and v >= 0, "must be >= 0"),
+        lambda v, w: v * 1e-3,
+    ),
+    ("admittance_gain", "controller.admittance_gain", None, None),
 )
+_NOMINAL_CALIBRATION = {"dq": [0.0] * 7, "dl": [[0.0] * 3] * 8}
 
 
 def _flag_keys(args: argparse.Namespace, base) -> dict[str, tuple[str, object]]:
     """The keys the given flags set, computed against the configuration without them."""
     w = base.world
     keys: dict[str, tuple[str, object]] = {}
-
-    def put(key: str, flag: str, value: object) -> None:
-        keys[key] = (flag, value)
-
-    def check(ok: bool, flag: str, value: object, wanted: str) -> None:
-        if not ok:
-            raise UsageError(f"{flag} {value}: {wanted}")
-
-    for name, key in _PLAIN_FLAGS:
-        if getattr(args, name) is not None:
-            put(key, "--" + name.replace("_", "-"), getattr(args, name))
-    if args.misalignment_deg is not None:
-        value = args.misalignment_deg
-        check(0 <= value <= 15, "--misalignment-deg", value, "use 0 to 15 degrees")
-        put("world.misalignment_deg", "--misalignment-deg", value)
-    if args.offset_mm is not None:
-        put("world.offset", "--offset-mm", [v * 1e-3 for v in args.offset_mm])
-    if args.turns is not None:
-        ok = math.isfinite(args.turns) and 0 < args.turns <= 20
-        check(ok, "--turns", args.turns, "give a number of turns in (0, 20]")
-        put("runner.turns", "--turns", args.turns)
+    for name, key, check, to_key in _FLAGS:
+        value, flag = getattr(args, name), "--" + name.replace("_", "-")
+        if value is None:
+            continue
+        if check is not None and not check[0](value):
+            raise UsageError(f"{flag} {value}: {check[1]}")
+        keys[key] = (flag, value if to_key is None else to_key(value, w))
     if args.controller not in (None, "all"):
-        put("controller.mode", "--controller", args.controller)
-    if args.torque_bias_nm is not None:
-        put("world.sensor.bias", "--torque-bias-nm", [*w.sensor.bias[:3], *args.torque_bias_nm])
-    if args.sensor_yaw_error_deg is not None:
-        roll, pitch, _ = w.sensor.mount_rpy_deg
-        rpy = [roll, pitch, -args.sensor_yaw_error_deg]
-        put("world.sensor.mount_rpy_deg", "--sensor-yaw-error-deg", rpy)
-    if args.k_factor is not None:
-        ok = math.isfinite(args.k_factor) and args.k_factor > 0
-        check(ok, "--k-factor", args.k_factor, "must be a number > 0")
-        put("contact.k", "--k-factor", args.k_factor * w.contact.k)
-    if args.calibration == "exact":
-        put("robot.calibration", "--calibration", w.calibration.model_dump())
-    elif args.calibration == "nominal":
-        put("robot.calibration", "--calibration", {"dq": [0.0] * 7, "dl": [[0.0] * 3] * 8})
-    if args.latency_ms is not None:
-        ok = math.isfinite(args.latency_ms) and args.latency_ms >= 0
-        check(ok, "--latency-ms", args.latency_ms, "must be >= 0")
-        put("world.sensor.latency_s", "--latency-ms", args.latency_ms * 1e-3)
+        keys["controller.mode"] = ("--controller", args.controller)
+    if args.calibration is not None:
+        exact = args.calibration == "exact"
+        calibration = w.calibration.model_dump() if exact else _NOMINAL_CALIBRATION
+        keys["robot.calibration"] = ("--calibration", calibration)
     if args.sensor is not None:
-        put("hardware.sensor", "--sensor", args.sensor)
-        put("hardware.emulate_sensor", "--sensor", args.sensor != "sim")
+        keys["hardware.sensor"] = ("--sensor", args.sensor)
+        keys["hardware.emulate_sensor"] = ("--sensor", args.sensor != "sim")
     return keys
-
-
-def _each(path: Path | str | None, names: tuple[str, ...]) -> list[Path | None]:
-    return [None] * len(names) if path is None else _per_controller_paths(Path(path), names)
 
 
 def _run_one(args, effective, name: str, log_path, snapshot_path, run_file, limits):
@@ -505,7 +495,7 @@ def run(args: argparse.Namespace) -> int:
     from sim.closed_loop import sensor_transport
 
     _check_numbers(args)
-    plot, log_path, snapshot = _outputs(args)
+    plot, files = _outputs(args)
     if args.snapshot is not None or args.view:
         from sim.mujoco_render import prefer_headless_gl
 
@@ -525,9 +515,8 @@ def run(args: argparse.Namespace) -> int:
     names = MODES if args.controller == "all" else (config.controller.mode,)
     limits = robot_kinematics(config)  # joint limits are the same on every model
     results, records, interrupted = {}, {}, None
-    log_paths, snapshots = _each(log_path, names), _each(snapshot, names)
-    run_files = _each(args.run_file, names)
-    for name, *paths in zip(names, log_paths, snapshots, run_files, strict=True):
+    runs = zip(names, files["log"], files["snapshot"], files["run_file"], strict=True)
+    for name, *paths in runs:
         results[name], records[name] = _run_one(args, effective, name, *paths, limits)
         if (results[name]["stop_reason"] or "").startswith("interrupted"):
             # Ctrl-C ends the command, not just this controller's run: report what ran.
@@ -549,12 +538,11 @@ def run(args: argparse.Namespace) -> int:
             )
     else:
         written = [f"wrote {plot}"] if plot is not None else []
-        if log_path is not None:
-            written.append(f"wrote run log(s) next to {log_path}")
-        if args.run_file is not None:
-            written.append(f"wrote run file(s) {', '.join(str(path) for path in run_files)}")
-        if snapshot is not None:
-            written.append(f"wrote snapshot(s) {', '.join(str(path) for path in snapshots)}")
+        if args.log is not None:
+            written.append(f"wrote run log(s) next to {Path(args.log)}")
+        for name, what in (("run_file", "run file(s)"), ("snapshot", "snapshot(s)")):
+            if getattr(args, name) is not None:
+                written.append(f"wrote {what} {', '.join(str(path) for path in files[name])}")
         _print_text(args, config, effective, transport, results, written)
     if interrupted:
         print(

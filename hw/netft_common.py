@@ -105,7 +105,6 @@ class NetFTSensor(WrenchSensor):
         )
 
 
-# -- option checks (pydantic "before" validators call these) -----------------------------------
 def require_flag(name: str, value: object) -> bool:
     if not isinstance(value, bool):
         raise ValueError(f"{name} must be True or False; got {value!r}")

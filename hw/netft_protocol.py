@@ -55,7 +55,6 @@ class StartInterrupted(DriverError, KeyboardInterrupt):
     :class:`KeyboardInterrupt`, so that a script's Ctrl-C handling still sees it."""
 
 
-# --- RDT (UDP) ---------------------------------------------------------------------------------
 
 RDT_HEADER = 0x1234
 RDT_REQUEST = struct.Struct(">HHI")
@@ -156,7 +155,6 @@ def decode_rdt_records(data: bytes | bytearray | memoryview) -> list[RDTRecord]:
     return [RDTRecord(v[0], v[1], v[2], v[3:]) for v in RDT_RECORD.iter_unpack(data)]
 
 
-# --- TCP interface (port 49151) ----------------------------------------------------------------
 
 TCP_COMMAND_SIZE = 20
 CALINFO_RESPONSE = struct.Struct(">HBBII6H")  # 24 bytes
@@ -211,7 +209,6 @@ def decode_calinfo_response(data: bytes) -> CalInfo:
     return CalInfo(fu, tu, cpf, cpt, tuple(scale))
 
 
-# --- Units -------------------------------------------------------------------------------------
 
 _LBF_N = 4.4482216152605
 _G_N = 9.80665
@@ -371,7 +368,6 @@ def parse_netftapi2(xml_text: str | bytes) -> Calibration:
     )
 
 
-# --- Status word -------------------------------------------------------------------------------
 
 # bit -> (short name, meaning). Upper half and bit meanings as decoded by netft-cpp's tests.
 STATUS_BITS: dict[int, tuple[str, str]] = {

@@ -31,7 +31,7 @@ from align_ctrl.config import AlignConfig
 from align_ctrl.gen3 import JOINTS
 from align_ctrl.signals import JointState, WrenchReading
 from sim.mjcf import MujocoSettings
-from sim.plant import JointTorqueModel, PlantTruth, SensorModel, truth_at
+from sim.plant import JointTorqueModel, PlantTruth, SensorModel, seven_finite, truth_at
 from sim.world import PlantWorld, mujoco_settings
 
 
@@ -182,13 +182,10 @@ class MujocoPlant:
         return self.sensor_model.sample(self._sequence)
 
     def command(self, q_ref: ArrayLike, dq_ref: ArrayLike | None = None) -> None:
-        q_ref = np.asarray(q_ref, dtype=float)
-        if q_ref.shape != (7,) or not math.isfinite(float(q_ref @ q_ref)):
-            raise ValueError("the joint reference must be 7 finite positions (rad)")
-        dq = np.zeros(7) if dq_ref is None else np.asarray(dq_ref, dtype=float)
-        if dq.shape != (7,) or not math.isfinite(float(dq @ dq)):
-            raise ValueError("the joint velocity reference must be 7 finite values (rad/s)")
-        self.q_cmd, self.dq_cmd = q_ref, dq
+        q = seven_finite(q_ref, "the joint reference must be 7 finite positions (rad)")
+        velocity_error = "the joint velocity reference must be 7 finite values (rad/s)"
+        dq = np.zeros(7) if dq_ref is None else seven_finite(dq_ref, velocity_error)
+        self.q_cmd, self.dq_cmd = q, dq
 
     def contact_wrench(self) -> tuple[NDArray, NDArray]:
         """The springs' wrench on the gripper (paper sign), moments at the rim points about the

@@ -180,7 +180,6 @@ class NetFTUDPEmulator:
             f"<runstat>0x{status:08X}</runstat>\n</netft>\n"
         )
 
-    # -- servers and threads -------------------------------------------------------------------
 
     def _serve(self, handler, server_cls, port: int | None) -> int | None:
         if port is None:
@@ -250,7 +249,6 @@ class NetFTUDPEmulator:
     def __exit__(self, *exc_info: object) -> None:
         self.close()
 
-    # -- state visible to tests ----------------------------------------------------------------
 
     @property
     def streaming(self) -> bool:
@@ -274,7 +272,6 @@ class NetFTUDPEmulator:
         with self._lock:
             self._latched = True
 
-    # -- the device ----------------------------------------------------------------------------
 
     def publish(self) -> int:
         """Lockstep step: handle pending commands, take one sample (the same load again if

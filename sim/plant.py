@@ -235,6 +235,14 @@ class JointTorqueModel:
         return self._pending[0].copy()
 
 
+def seven_finite(values: ArrayLike, error: str) -> NDArray:
+    """``values`` as 7 finite floats (a joint vector), else ValueError(``error``)."""
+    array = np.asarray(values, dtype=float)
+    if array.shape != (7,) or not math.isfinite(float(array @ array)):
+        raise ValueError(error)
+    return array
+
+
 class SpringPlant:
     """The simulated world: advance it with :meth:`tick`; read it through the drivers."""
 
@@ -390,10 +398,7 @@ class SpringPlant:
 
     def command(self, q_ref: ArrayLike, dq_ref: ArrayLike | None = None) -> None:
         """The joint references (rad); ``dq_ref`` is unused: the arm is quasi-static."""
-        q_ref = np.asarray(q_ref, dtype=float)
-        if q_ref.shape != (7,) or not math.isfinite(float(q_ref @ q_ref)):
-            raise ValueError("the joint reference must be 7 finite positions (rad)")
-        self.q_cmd = q_ref
+        self.q_cmd = seven_finite(q_ref, "the joint reference must be 7 finite positions (rad)")
 
     def truth(self) -> PlantTruth:
         R, p, _ = self._pose_and_jacobian(self.q)  # the next tick's Newton step reuses it

@@ -32,15 +32,12 @@ def add_scheduler_arguments(parser) -> None:
         ' "align-ctrl[study]"). Dask runs pickled code: tcp:// only on a trusted network;'
         " otherwise tls://HOST:PORT with --tls-ca-file, --tls-cert and --tls-key",
     )
-    parser.add_argument(
-        "--tls-ca-file", metavar="FILE", help="tls:// scheduler: the CA certificate (PEM)"
-    )
-    parser.add_argument(
-        "--tls-cert", metavar="FILE", help="tls:// scheduler: this client's certificate (PEM)"
-    )
-    parser.add_argument(
-        "--tls-key", metavar="FILE", help="tls:// scheduler: this client's private key (PEM)"
-    )
+    for flag, what in (
+        ("--tls-ca-file", "the CA certificate"),
+        ("--tls-cert", "this client's certificate"),
+        ("--tls-key", "this client's private key"),
+    ):
+        parser.add_argument(flag, metavar="FILE", help=f"tls:// scheduler: {what} (PEM)")
 
 
 def scheduler_arguments(args: argparse.Namespace) -> tuple[str | None, object]:

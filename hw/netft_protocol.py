@@ -55,7 +55,6 @@ class StartInterrupted(DriverError, KeyboardInterrupt):
     :class:`KeyboardInterrupt`, so that a script's Ctrl-C handling still sees it."""
 
 
-
 RDT_HEADER = 0x1234
 RDT_REQUEST = struct.Struct(">HHI")
 RDT_EXTENDED_TAIL = struct.Struct(">4sH")  # IPv4 address, port
@@ -155,7 +154,6 @@ def decode_rdt_records(data: bytes | bytearray | memoryview) -> list[RDTRecord]:
     return [RDTRecord(v[0], v[1], v[2], v[3:]) for v in RDT_RECORD.iter_unpack(data)]
 
 
-
 TCP_COMMAND_SIZE = 20
 CALINFO_RESPONSE = struct.Struct(">HBBII6H")  # 24 bytes
 
@@ -207,7 +205,6 @@ def decode_calinfo_response(data: bytes) -> CalInfo:
     if cpf == 0 or cpt == 0:
         raise ProtocolError(f"counts per unit must be positive; got cpf={cpf}, cpt={cpt}")
     return CalInfo(fu, tu, cpf, cpt, tuple(scale))
-
 
 
 _LBF_N = 4.4482216152605
@@ -366,7 +363,6 @@ def parse_netftapi2(xml_text: str | bytes) -> Calibration:
         torque_unit_name(_single_text(root, "scfgtu")),
         source="http",
     )
-
 
 
 # bit -> (short name, meaning). Upper half and bit meanings as decoded by netft-cpp's tests.

@@ -180,7 +180,6 @@ class NetFTUDPEmulator:
             f"<runstat>0x{status:08X}</runstat>\n</netft>\n"
         )
 
-
     def _serve(self, handler, server_cls, port: int | None) -> int | None:
         if port is None:
             return None
@@ -249,7 +248,6 @@ class NetFTUDPEmulator:
     def __exit__(self, *exc_info: object) -> None:
         self.close()
 
-
     @property
     def streaming(self) -> bool:
         return self._mode is not None
@@ -271,7 +269,6 @@ class NetFTUDPEmulator:
         """Latch a monitor condition (bit 16): status 0x80010000 until a 0x0041 arrives."""
         with self._lock:
             self._latched = True
-
 
     def publish(self) -> int:
         """Lockstep step: handle pending commands, take one sample (the same load again if

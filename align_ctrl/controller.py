@@ -203,12 +203,8 @@ def default_tasks(
         s.tilt_integral_zone_rad,
         s.max_tilt_rate_rad_s,
     )
-    lateral = LateralLaw(
-        s.force_gain_m_per_Ns,
-        s.arm_joint_compliance_rad_per_Nm,
-        s.contact_lateral_stiffness_N_per_m,
-        s.max_lateral_speed_m_s,
-    )
+    compliance, stiffness = s.arm_joint_compliance_rad_per_Nm, s.contact_lateral_stiffness_N_per_m
+    lateral = LateralLaw(s.force_gain_m_per_Ns, compliance, stiffness, s.max_lateral_speed_m_s)
     posture_gains = s.posture_gain_per_s * np.array(s.posture_joints, dtype=float)
     return [
         TurnTask(s.weight_turn, s.turn_rate_rad_s),
@@ -337,8 +333,8 @@ class QPAdmittanceController:
             np.array(omega_tilt),
             np.array(v_lateral),
             np.array(omega_lateral),
-            math.nan if tilt_limit is None else tilt_limit.angle_rad,  # as measured by compose
-            math.nan if shift_limit is None else shift_limit.distance_m,
+            math.nan if tilt_limit is None else tilt_limit.amount,  # as measured by compose
+            math.nan if shift_limit is None else shift_limit.amount,
             solution.iterations,
             solution.solve_time_s,
             activity,

@@ -67,50 +67,48 @@ class TiltRateLimit(TwistLimit):
         return e1 + e2, self._lower, self._upper
 
 
-class TotalTiltLimit(TwistLimit):
-    """``âᵀ ω ≤ max(0, (max_total_tilt − ∠)/T)``, ``â = z_G,start × z_G / |…|`` (1 row, rad/s;
-    inactive while z_G is at its start value)."""
+class _FromStartLimit(TwistLimit):
+    """``âᵀ x ≤ max(0, (maximum − amount)/T)`` along the unit ``â`` away from the start (1 row;
+    inactive at the start); ``amount``: the last call's, for the controller's diagnostics."""
 
     n_rows = 1
+
+    def __init__(self, start_base: NDArray[np.float64], maximum: float, horizon_s: float):
+        self.start = tuple(np.asarray(start_base, dtype=float).tolist())
+        self.maximum = maximum
+        self.horizon_s = horizon_s
+        self.amount = math.nan
+
+    def row(self, a0: float, a1: float, a2: float, norm: float):
+        """The row along ``(a0, a1, a2) / norm``, none while ``norm`` is about zero."""
+        if norm < MIN_AXIS_NORM:
+            return _UNBOUNDED
+        upper = max(0.0, (self.maximum - self.amount) / self.horizon_s)
+        return (a0 / norm, a1 / norm, a2 / norm), (-math.inf,), (upper,)
+
+
+class TotalTiltLimit(_FromStartLimit):
+    """``âᵀ ω ≤ max(0, (max_total_tilt − ∠)/T)``, ``â = z_G,start × z_G / |…|`` (rad/s; amount:
+    ∠, rad)."""
+
     names = ("total_tilt",)
 
-    def __init__(self, z_start_base: NDArray[np.float64], max_rad: float, horizon_s: float):
-        self.z_start_base = np.array(z_start_base)
-        self._z_start = tuple(self.z_start_base.tolist())
-        self.max_rad = max_rad
-        self.horizon_s = horizon_s
-        self.angle_rad = math.nan  # ∠ at the last call (the controller's diagnostics)
-
     def directions(self, tick):
-        (z0, z1, z2), (s0, s1, s2) = tick.z, self._z_start
+        (z0, z1, z2), (s0, s1, s2) = tick.z, self.start
         a0, a1, a2 = s1 * z2 - s2 * z1, s2 * z0 - s0 * z2, s0 * z1 - s1 * z0  # z_start × z_G
         s = math.sqrt(a0 * a0 + a1 * a1 + a2 * a2)
-        self.angle_rad = angle = math.atan2(s, z0 * s0 + z1 * s1 + z2 * s2)
-        if s < MIN_AXIS_NORM:
-            return _UNBOUNDED
-        upper = max(0.0, (self.max_rad - angle) / self.horizon_s)
-        return (a0 / s, a1 / s, a2 / s), (-math.inf,), (upper,)
+        self.amount = math.atan2(s, z0 * s0 + z1 * s1 + z2 * s2)
+        return self.row(a0, a1, a2, s)
 
 
-class TotalShiftLimit(TwistLimit):
-    """``êᵀ v ≤ max(0, (max_total_shift − |Δp|)/T)``, ``ê = Δp / |Δp|`` (1 row, m/s)."""
+class TotalShiftLimit(_FromStartLimit):
+    """``êᵀ v ≤ max(0, (max_total_shift − |Δp|)/T)``, ``ê = Δp / |Δp|`` (m/s; amount: |Δp|, m)."""
 
     part = LINEAR
-    n_rows = 1
     names = ("total_shift",)
 
-    def __init__(self, p_start_base: NDArray[np.float64], max_m: float, horizon_s: float):
-        self.p_start_base = np.array(p_start_base)
-        self._p_start = tuple(self.p_start_base.tolist())
-        self.max_m = max_m
-        self.horizon_s = horizon_s
-        self.distance_m = math.nan  # |Δp| at the last call (the controller's diagnostics)
-
     def directions(self, tick):
-        (p0, p1, p2), (s0, s1, s2) = tick.state.p_base_tool.tolist(), self._p_start
+        (p0, p1, p2), (s0, s1, s2) = tick.state.p_base_tool.tolist(), self.start
         d0, d1, d2 = p0 - s0, p1 - s1, p2 - s2
-        self.distance_m = d = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
-        if d < MIN_AXIS_NORM:
-            return _UNBOUNDED
-        upper = max(0.0, (self.max_m - d) / self.horizon_s)
-        return (d0 / d, d1 / d, d2 / d), (-math.inf,), (upper,)
+        self.amount = d = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
+        return self.row(d0, d1, d2, d)

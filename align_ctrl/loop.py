@@ -265,19 +265,8 @@ class _ControlLoop:
             self._write()
         except Exception as error:  # a bug in a piece: the stop path must still run
             self._stop_after(error)
-        self._observe(
-            TickRecord(
-                k,
-                self.t_now,
-                self.state,
-                self.reading,
-                self.result,
-                self.command,
-                self.stop_started,
-                lateness,
-                started,
-            )
-        )
+        tick = (k, self.t_now, self.state, self.reading, self.result, self.command)
+        self._observe(TickRecord(*tick, self.stop_started, lateness, started))
 
     def _finished(self) -> bool:
         if self.watchdog is not None and self.watchdog.fired:
@@ -377,22 +366,19 @@ class _ControlLoop:
     def _check_end(self, k: int) -> None:
         """The normal end (stop smoothly too): the turn done, or the duration over."""
         turn = self.turn_rad
-        if turn is not None and self.turned_rad >= turn:
+        if k >= self.n_control if turn is None else self.turned_rad >= turn:
             self.supervisor.trip(self.t_now, "completed")
         elif k >= self.n_control:
-            if turn is None:
-                self.supervisor.trip(self.t_now, "completed")
-            else:
-                done, planned = self.turned_rad / (2 * math.pi), turn / (2 * math.pi)
-                self.supervisor.trip(
-                    self.t_now,
-                    f"time limit: the turn reached {done:.3f} of {planned:g} turn in"
-                    f" {self.n_control * self.settings.dt:.3g} s, the longest a turn may take"
-                    " ([runner] max_turn_time_factor × its nominal time); the torque governor"
-                    " slowed it near the sensor's range: fix: reduce the misalignment before"
-                    " the run, or raise [controller] turn_torque_limit_Nm with a sensor of a"
-                    " larger range",
-                )
+            done, planned = self.turned_rad / (2 * math.pi), turn / (2 * math.pi)
+            self.supervisor.trip(
+                self.t_now,
+                f"time limit: the turn reached {done:.3f} of {planned:g} turn in"
+                f" {self.n_control * self.settings.dt:.3g} s, the longest a turn may take"
+                " ([runner] max_turn_time_factor × its nominal time); the torque governor"
+                " slowed it near the sensor's range: fix: reduce the misalignment before"
+                " the run, or raise [controller] turn_torque_limit_Nm with a sensor of a"
+                " larger range",
+            )
 
     def _measure_turn(self, theta_rad: float) -> None:
         if self.theta_start is None:
@@ -409,8 +395,7 @@ class _ControlLoop:
         with contextlib.suppress(Exception):
             if self.command is None:
                 self._stop_step()
-            if self.move:  # resend this tick's reference, never step twice
-                self._arm_call("arm.write", self.arm.write, self.command)
+            self._write()  # resend this tick's reference, never step twice
         self._begin_stop("error", self.supervisor.reason)
 
     def _begin_stop(self, level: str, reason: str | None) -> bool:

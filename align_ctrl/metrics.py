@@ -343,10 +343,7 @@ def timing_line(timing: dict[str, Any]) -> str:
     def us(stats: dict[str, Any] | None) -> str:
         if stats is None:
             return "n/a"
-        return "/".join(
-            "n/a" if stats[k] is None else f"{stats[k]:.0f}"
-            for k in ("median_us", "p99_us", "max_us")
-        )
+        return "/".join(fmt_or_na(stats[k], ".0f") for k in ("median_us", "p99_us", "max_us"))
 
     cost = f"compute median/p99/max {us(timing['compute_us'])} µs"
     if timing["clock"] == "lockstep":

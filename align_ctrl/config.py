@@ -110,8 +110,7 @@ class AlignConfig(Strict):
     def overlay(self, overrides: Mapping[str, Any]) -> AlignConfig:
         """This configuration with dotted keys replaced, validated as a whole."""
         data = self.model_dump()
-        for key, value in overrides.items():
-            _set_dotted(data, key, value)
+        _set_dotted(data, overrides)
         return parse_config(data, source="overrides")
 
 
@@ -123,16 +122,17 @@ def parse_config(data: dict[str, Any], source: str = "<dict>") -> AlignConfig:
         raise ConfigError(_describe(error, source)) from None
 
 
-def _set_dotted(data: dict[str, Any], key: str, value: Any) -> None:
-    """Set ``data[a][b][c] = value`` for the dotted ``key`` "a.b.c", making the tables."""
-    parts = key.split(".")
-    node = data
-    for part in parts[:-1]:
-        child = node.setdefault(part, {})
-        if not isinstance(child, dict):
-            raise ConfigError(f"override {key}: {part} is a value, not a section")
-        node = child
-    node[parts[-1]] = value
+def _set_dotted(data: dict[str, Any], overrides: Mapping[str, Any]) -> None:
+    """Set ``data[a][b][c] = value`` for each dotted key "a.b.c" of ``overrides``, making the
+    tables."""
+    for key, value in overrides.items():
+        *sections, name = key.split(".")
+        node = data
+        for part in sections:
+            node = node.setdefault(part, {})
+            if not isinstance(node, dict):
+                raise ConfigError(f"override {key}: {part} is a value, not a section")
+        node[name] = value
 
 
 def _describe(error: ValidationError, source: str) -> str:
@@ -425,8 +425,7 @@ def load_config(
     source = "the embedded defaults" if path is None else str(path)
     if overrides:
         flags: dict[str, Any] = {}
-        for key, value in overrides.items():
-            _set_dotted(flags, key, value)
+        _set_dotted(flags, overrides)
         data = _merge(data, flags)
         source += " with the command-line overrides"
     return parse_config(data, source=source)

@@ -155,16 +155,8 @@ class Loop:
 
     def run(self, duration_s: float, settings: RunnerSettings, **options: Any) -> LoopResult:
         """:func:`align_ctrl.loop.run_control_loop` on these parts (``options``: its keywords)."""
-        return run_control_loop(
-            self.arm,
-            self.sensor,
-            self.pipeline,
-            self.supervisor,
-            duration_s=duration_s,
-            settings=settings,
-            world_step=self.devices.world_step,
-            **options,
-        )
+        parts = (self.arm, self.sensor, self.pipeline, self.supervisor)
+        return run_control_loop(*parts, duration_s, settings, self.devices.world_step, **options)
 
     def close(self) -> None:
         """Stop the estimator's refit worker, then release the devices."""

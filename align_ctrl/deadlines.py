@@ -58,7 +58,8 @@ def stats_us(values: np.ndarray) -> dict[str, float]:
 
 
 def finite_or_none(value: float) -> float | None:
-    """A figure for JSON: None when it is not finite."""
+    """A figure for JSON, as a float: None when it is not finite."""
+    value = float(value)
     return value if math.isfinite(value) else None
 
 

@@ -30,6 +30,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from align_ctrl.deadlines import finite_or_none
 from align_ctrl.figures import new_figure, tau_plane
 from align_ctrl.observers import LoopObserver, LoopResult, TickRecord
 
@@ -133,13 +134,8 @@ class ClosedLoopRecord:
         return direction * (alpha - alpha[0])
 
 
-def _finite(value: float) -> float | None:
-    value = float(value)
-    return value if math.isfinite(value) else None
-
-
 def _rms(values: NDArray) -> float | None:
-    return _finite(np.sqrt(np.mean(np.square(values)))) if values.size else None
+    return finite_or_none(np.sqrt(np.mean(np.square(values)))) if values.size else None
 
 
 def _first_and_last(progress: NDArray, span: float) -> tuple[slice, slice] | None:
@@ -186,7 +182,7 @@ def closed_loop_metrics(
     limited = np.isfinite(record.q_lower) | np.isfinite(record.q_upper)
     q = record.q[:, limited]
     outside = (q < record.q_lower[limited]) | (q > record.q_upper[limited])
-    wall = None if wall_s is None else _finite(wall_s)
+    wall = None if wall_s is None else finite_or_none(wall_s)
     return {
         "controller": str(controller_name),
         "ticks": record.ticks,
@@ -194,13 +190,13 @@ def closed_loop_metrics(
         "wall_s": wall,
         "real_time_factor": (duration / wall) if wall else None,
         "turns": float(progress[-1] / (2.0 * math.pi)),
-        "misalignment_initial_deg": _finite(misalignment[0]),
-        "misalignment_final_deg": _finite(misalignment[-1]),
+        "misalignment_initial_deg": finite_or_none(misalignment[0]),
+        "misalignment_final_deg": finite_or_none(misalignment[-1]),
         "convergence_time_s": convergence_time(t, record.tilt_true_rad, tilt_tolerance_rad),
         "tilt_tolerance_deg": math.degrees(tilt_tolerance_rad),
-        "lateral_force_final_N": _finite(record.lateral_force_N[-1]),
-        "lateral_force_peak_N": _finite(np.nanmax(record.lateral_force_N)),
-        "peak_torque_Nm": _finite(np.nanmax(torque_xy)),
+        "lateral_force_final_N": finite_or_none(record.lateral_force_N[-1]),
+        "lateral_force_peak_N": finite_or_none(np.nanmax(record.lateral_force_N)),
+        "peak_torque_Nm": finite_or_none(np.nanmax(torque_xy)),
         "torque_rms_first_half_turn_Nm": None if masks is None else _rms(torque_xy[masks[0]]),
         "torque_rms_last_half_turn_Nm": None if masks is None else _rms(torque_xy[masks[1]]),
         "settled_torque_Nm": _rms(torque_xy[settled]),
@@ -220,8 +216,8 @@ def measured_lateral_force(wrench_sensor: ArrayLike) -> float:
 def truth_figures(misalignment_deg: float, lateral_force_N: float) -> dict[str, float | None]:
     """The world's truth at a moment, as the reports name it (units in the keys)."""
     return {
-        "misalignment_deg": _finite(misalignment_deg),
-        "lateral_force_N": _finite(lateral_force_N),
+        "misalignment_deg": finite_or_none(misalignment_deg),
+        "lateral_force_N": finite_or_none(lateral_force_N),
     }
 
 
@@ -289,14 +285,14 @@ class TurnMoments(LoopObserver):
     def _moment(self, record: TickRecord, lateral: float | None) -> dict[str, Any]:
         estimate, n_deg, ready = self._estimate, None, None
         if estimate is not None:
-            n_deg = _finite(math.degrees(math.atan(float(np.hypot(*estimate.n_valve)))))
+            n_deg = finite_or_none(math.degrees(math.atan(float(np.hypot(*estimate.n_valve)))))
             ready = bool(estimate.ready)
         t_s = record.t - self._t0 if math.isfinite(self._t0) else math.nan
         return {
-            "t_s": _finite(t_s),
+            "t_s": finite_or_none(t_s),
             "tick": record.k,
             "measured": {
-                "lateral_force_N": None if lateral is None else _finite(lateral),
+                "lateral_force_N": None if lateral is None else finite_or_none(lateral),
                 "misalignment_estimate_deg": n_deg,
                 "estimate_ready": ready,
             },

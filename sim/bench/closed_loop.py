@@ -52,9 +52,6 @@ def bench_config(config) -> dict[str, Any]:
     return out
 
 
-# -- controller benchmark ------------------------------------------------------------------------
-
-
 @dataclass(frozen=True)
 class ControllerBenchConfig:
     """What ``bench controller`` runs (``config``: mode forced to estimator, each backend)."""

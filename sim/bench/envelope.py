@@ -24,6 +24,7 @@ from align_ctrl.configure import robot_kinematics
 from align_ctrl.metrics import TILT_TOLERANCE_RAD, closed_loop_metrics
 from sim.bench.report import machine_info, usable_cpus
 from sim.closed_loop import run_closed_loop, to_record
+from sim.study.output import one_line
 
 DEFAULT_MISALIGNMENTS_DEG = (0.0, 0.3, 2.0, 5.0, 7.5, 10.0, 12.0, 15.0)
 # 90° apart, turned 10° so that none lies on an axis of the valve frame (offset, sensor axes).
@@ -189,13 +190,6 @@ def point_overrides(
     return keys
 
 
-# -- one run (in a worker) ---------------------------------------------------------------------
-
-
-def _one_line(error: BaseException) -> str:
-    return f"{type(error).__name__}: {error}".replace("\r", " ").replace("\n", " ")[:500]
-
-
 def _raised_in_loop(error: BaseException) -> bool:
     """Whether ``error`` came out of the control loop (``align_ctrl.loop.run_control_loop``)."""
     tb = error.__traceback__
@@ -238,7 +232,7 @@ REFUSED_PREFIX = "refused before servoing"
 def _error_outcome(error: BaseException, wall_s: float) -> dict[str, Any]:
     return {
         "status": "error",
-        "reason": _one_line(error),
+        "reason": one_line(error),
         "metrics": None,
         "events": [],
         "wall_s": wall_s,
@@ -272,12 +266,9 @@ def run_point(base: AlignConfig, overrides: dict[str, Any]) -> dict[str, Any]:
             metrics = closed_loop_metrics(record, config.controller.mode, wall_s=run.wall_s)
             out["metrics"] = {key: metrics[key] for key in KEPT_METRICS}
         except Exception as error:
-            out["status"], out["reason"] = "error", f"metrics: {_one_line(error)}"
+            out["status"], out["reason"] = "error", f"metrics: {one_line(error)}"
     out["wall_s"] = time.perf_counter() - start
     return out
-
-
-# -- the grid ----------------------------------------------------------------------------------
 
 
 class _NowExecutor(Executor):

@@ -15,13 +15,9 @@ from sim.bench.envelope import (
     figure,
     point_text,
 )
-from sim.bench.report import report_header, write_csv, write_json
+from sim.bench.report import num, report_header, write_csv, write_json
 
 OUTPUT_STEM = "envelope_benchmark"
-
-
-def _num(value: float | None, spec: str) -> str:
-    return "n/a" if value is None else format(value, spec)
 
 
 def _short(text: str | None, width: int) -> str:
@@ -46,8 +42,8 @@ _STOP_WIDTH = 30
 
 def _run_cells(o: dict[str, Any]) -> str:
     return (
-        f"{_num(figure(o), '.5f'):>9} {_num(figure(o, 'lateral_force_final_N'), '.4f'):>7}"
-        f" {_num(figure(o, 'convergence_time_s'), '.2f'):>6}"
+        f"{num(figure(o), '.5f'):>9} {num(figure(o, 'lateral_force_final_N'), '.4f'):>7}"
+        f" {num(figure(o, 'convergence_time_s'), '.2f'):>6}"
         f"  {_stop_cell(o, _STOP_WIDTH):<{_STOP_WIDTH}}"
     )
 
@@ -93,9 +89,9 @@ def _tuning_lines(tuning: list[dict[str, Any]]) -> list[str]:
         runs = ", ".join(
             f"{r['gain']:g}: "
             + (
-                _num(r["final_deg"], ".5f") + "°"
+                num(r["final_deg"], ".5f") + "°"
                 if r["status"] == "completed"
-                else f"{r['status']} {_num(r['final_deg'], '.5f')}°"
+                else f"{r['status']} {num(r['final_deg'], '.5f')}°"
             )
             for r in t["runs"]
         )
@@ -143,18 +139,18 @@ def _fail_lines(rows: list[dict[str, Any]]) -> list[str]:
         if v["completed"] is False:
             why.append(f"estimator did not complete ({e['status']}: {e.get('reason')})")
         if v["final"] is False:
-            why.append(f"final {_num(figure(e), '.5f')}° > {TARGET_FINAL_DEG:g}°")
+            why.append(f"final {num(figure(e), '.5f')}° > {TARGET_FINAL_DEG:g}°")
         if v["lateral"] is False:
             lat = figure(e, "lateral_force_final_N")
-            why.append(f"lateral {_num(lat, '.4f')} N > {TARGET_LATERAL_N:g} N")
+            why.append(f"lateral {num(lat, '.4f')} N > {TARGET_LATERAL_N:g} N")
         completed = e["status"] == "completed"
         if v["not_worse"] is False and completed:
             why.append(
-                f"final {_num(figure(e), '.5f')}° worse than admittance"
-                f" {_num(figure(a), '.5f')}° ({a['status']})"
+                f"final {num(figure(e), '.5f')}° worse than admittance"
+                f" {num(figure(a), '.5f')}° ({a['status']})"
             )
         t_est = figure(e, "convergence_time_s")
-        t_adm = _num(figure(a, "convergence_time_s"), ".2f")
+        t_adm = num(figure(a, "convergence_time_s"), ".2f")
         if v["faster"] is False and completed and t_est is None:
             why.append(f"did not converge (0.1°); admittance {t_adm} s ({a['status']})")
         elif v["faster"] is False and completed:
@@ -186,8 +182,6 @@ def _summary_lines(s: dict[str, Any]) -> list[str]:
     lines.append("  every row passes" if s["all_passed"] else "  FAIL: not every row passes")
     return lines
 
-
-# -- files -------------------------------------------------------------------------------------
 
 CSV_RUN_KEYS = ("status", "reason", *KEPT_METRICS, "wall_s")  # per run, "est_" / "adm_"
 

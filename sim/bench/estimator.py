@@ -149,9 +149,6 @@ def make_trials(config: BenchConfig) -> list[Trial]:
     return trials
 
 
-# -- method (a) ----------------------------------------------------------------------------------
-
-
 def _feed(
     stream: dict[str, list],
     z_rows: Sequence | None,
@@ -323,9 +320,6 @@ def _z_noise_sweep(config: BenchConfig, trials: Sequence[Trial]) -> list[dict[st
     return rows
 
 
-# -- cost -------------------------------------------------------------------------------------
-
-
 def _timing_stream(config: BenchConfig, model: ValveContact):
     """A stream long enough for the timed calls and one turn, and its samples."""
     magnitude = math.tan(math.radians(config.tilt_deg))
@@ -403,9 +397,6 @@ def _time_costs(config: BenchConfig) -> dict[str, Any]:
         "gc_enabled": gc.isenabled(),
         "input": "WrenchSample of Python floats with z_gripper_base, default settings",
     }
-
-
-# -- summary ----------------------------------------------------------------------------------
 
 
 def _median_abs_deg(values_rad: NDArray) -> float:

@@ -128,7 +128,7 @@ def _draw(result: dict[str, Any], path: Path) -> None:
     x = [r["fraction_of_turn"] for r in rows]
     fig = new_figure(11.0, 4.2)
     ax_dir, ax_mag = fig.subplots(1, 2)
-    series = (
+    direction = (
         ("a_dir_err_rms_deg", "(a) estimator, rms error", "C0", "-o"),
         ("a_dir_err_median_deg", "(a) estimator, median |error|", "C0", "--."),
         ("a_dir_std_reported_median_deg", "(a) estimator, reported std", "C0", ":"),
@@ -136,22 +136,21 @@ def _draw(result: dict[str, Any], path: Path) -> None:
         ("c_dir_err_median_deg", "(c) mean ñ(z_G), kinematic", "C2", "-^"),
         ("crlb_dir_std_rms_deg", "(d) Cramér–Rao bound (rms std)", "k", "--"),
     )
-    for key, label, color, style in series:
-        ax_dir.plot(x, [r[key] for r in rows], style, color=color, label=label)
-    ax_dir.set_title("direction of n")
-    ax_dir.set_ylabel("direction error (deg)")
-    mag = (
+    magnitude = (
         ("a_mag_err_median_pct", "(a) k known, median |error|", "C0", "-o"),
         ("a_mag_std_reported_median_pct", "(a) k known, reported std", "C0", ":"),
         ("a_default_mag_std_reported_median_pct", "(a) default k prior, reported std", "C3", ":"),
         ("b_mag_err_median_pct", "(b) circle fit", "C1", "-s"),
         ("c_mag_err_median_pct", "(c) mean ñ(z_G)", "C2", "-^"),
     )
-    for key, label, color, style in mag:
-        ax_mag.plot(x, [max(r[key], 1e-12) for r in rows], style, color=color, label=label)
-    ax_mag.set_title("magnitude |n|")
-    ax_mag.set_ylabel("relative magnitude error (%)")
-    for ax in (ax_dir, ax_mag):
+    for ax, series, floor, title, ylabel in (
+        (ax_dir, direction, 0.0, "direction of n", "direction error (deg)"),
+        (ax_mag, magnitude, 1e-12, "magnitude |n|", "relative magnitude error (%)"),
+    ):
+        for key, label, color, style in series:
+            ax.plot(x, [max(r[key], floor) for r in rows], style, color=color, label=label)
+        ax.set_title(title)
+        ax.set_ylabel(ylabel)
         ax.set_xscale("log")
         ax.set_yscale("log")
         ax.set_xticks(x, [f"{v:g}" for v in x])

@@ -22,7 +22,7 @@ import numpy as np
 from align_ctrl.config import AlignConfig
 from align_ctrl.metrics import convergence_time
 from sim.bench.envelope import run_point, usable_cpus
-from sim.bench.estimator import machine_info
+from sim.bench.report import machine_info, num
 from sim.closed_loop import run_closed_loop
 from sim.study.runner import open_executor
 
@@ -287,10 +287,6 @@ def _tune_and_run(
     }
 
 
-def _cell(value: float | None, spec: str) -> str:
-    return "n/a" if value is None else format(value, spec)
-
-
 def _metric(row: dict[str, Any], key: str) -> float | None:
     return (row.get("metrics") or {}).get(key)
 
@@ -320,7 +316,7 @@ def format_report(result: dict[str, Any]) -> str:
             _metric(r, "misalignment_final_deg") for r in result["sources"] if r["source"] == source
         ]
         finals = [f for f in finals if f is not None]
-        worst = _cell(max(finals) if finals else None, ".5f")
+        worst = num(max(finals) if finals else None, ".5f")
         lines.append(f"    {source}: {worst}° over {len(finals)} completed runs")
     lines += [
         "",
@@ -335,7 +331,7 @@ def format_report(result: dict[str, Any]) -> str:
                 r for r in result["sweep"] if r["noise_Nm"] == sigma and r["drift_factor"] == factor
             )
             value = _metric(row, "misalignment_final_deg")
-            text = _cell(value, ".5f") if row["status"] == "completed" else row["status"]
+            text = num(value, ".5f") if row["status"] == "completed" else row["status"]
             cells.append(f"{text:>13s}")
         lines.append(f"  {sigma:<8g}" + "".join(cells))
     lines += ["", f"benchmark wall time {result['wall_s']:.1f} s"]
@@ -346,10 +342,10 @@ def _source_line(row: dict[str, Any]) -> str:
     stop = "" if row["status"] == "completed" else f"{row['status']}: {row.get('reason')}"
     return (
         f"  {row['source']:8s} {row['direction_deg']:6.0f}"
-        f" {_cell(_metric(row, 'misalignment_final_deg'), '.5f'):>9s}"
-        f" {_cell(_metric(row, 'lateral_force_final_N'), '.4f'):>10s}"
-        f" {_cell(_metric(row, 'convergence_time_s'), '.2f'):>7s}"
-        f" {_cell(_metric(row, 'turns'), '.3f'):>6s}  {stop}"
+        f" {num(_metric(row, 'misalignment_final_deg'), '.5f'):>9s}"
+        f" {num(_metric(row, 'lateral_force_final_N'), '.4f'):>10s}"
+        f" {num(_metric(row, 'convergence_time_s'), '.2f'):>7s}"
+        f" {num(_metric(row, 'turns'), '.3f'):>6s}  {stop}"
     )
 
 
@@ -407,9 +403,9 @@ def _direction_line(d: float, rows: list[dict[str, Any]], e: dict[str, Any] | No
         for k in (1, -1):
             t = _turn(row, k)
             cells += (
-                f" | {_cell(t.get('final_deg'), '.4f'):>13s}"
-                f" {_cell(t.get('convergence_time_s'), '.2f'):>6s}"
-                f" {_cell(t.get('max_last_half_deg'), '.4f'):>7s}"
+                f" | {num(t.get('final_deg'), '.4f'):>13s}"
+                f" {num(t.get('convergence_time_s'), '.2f'):>6s}"
+                f" {num(t.get('max_last_half_deg'), '.4f'):>7s}"
             )
         first = _turn(row, 1)
         ran = ran and row["status"] == "completed" and bool(first)
@@ -424,4 +420,4 @@ def _direction_line(d: float, rows: list[dict[str, Any]], e: dict[str, Any] | No
         faster = not convs or 2.0 * e_conv <= min(convs)  # neither converged: faster
         ok = faster and e_final <= min(finals)
     verdict = "n/a" if ok is None else ("yes" if ok else "NO")
-    return f"{cells} | {_cell(e_final, '.5f'):>10s} {_cell(e_conv, '.2f'):>6s} | {verdict}"
+    return f"{cells} | {num(e_final, '.5f'):>10s} {num(e_conv, '.2f'):>6s} | {verdict}"

@@ -146,10 +146,12 @@ def _variant_row(
     variant: _SimVariant, done: list[dict[str, Any]], ticks: int, simulated: float
 ) -> dict[str, Any]:
     """One variant on one world: medians over the rounds, the spread, the verdict."""
-    loop = float(np.median([r["loop_wall_s"] for r in done]))
-    total = float(np.median([r["total_wall_s"] for r in done]))
+
+    def median(key: str) -> float:
+        return float(np.median([r[key] for r in done]))
+
+    loop, total, cpu = median("loop_wall_s"), median("total_wall_s"), median("total_cpu_s")
     rtfs = [simulated / r["total_wall_s"] for r in done]
-    cpu = float(np.median([r["total_cpu_s"] for r in done]))
     return {
         "variant": variant.name,
         "record_every": variant.record_every,
@@ -167,12 +169,9 @@ def _variant_row(
         "rtf_total_max": max(rtfs),
         "total_cpu_s": cpu,
         "rtf_cpu": simulated / cpu,
-        "compute_median_us": float(np.median([r["compute_median_us"] for r in done])),
-        "compute_p99_us": float(np.median([r["compute_p99_us"] for r in done])),
-        "outside_compute_mean_us": float(np.median([r["outside_compute_mean_us"] for r in done])),
-        "log_bytes": done[-1]["log_bytes"],
-        "qp_failures": done[-1]["qp_failures"],
-        "tilt_end_deg": done[-1]["tilt_end_deg"],
+        **{k: median(k) for k in ("compute_median_us", "compute_p99_us")},
+        "outside_compute_mean_us": median("outside_compute_mean_us"),
+        **{k: done[-1][k] for k in ("log_bytes", "qp_failures", "tilt_end_deg")},
         "meets_rtf_target": bool(simulated / total >= TARGET_SIM_REAL_TIME_FACTOR),
     }
 

@@ -86,7 +86,9 @@ class StudyInputError(StudyError):
     """What was asked cannot be done; the message names the input and the fix."""
 
 
-# --------------------------------------------------------------------------- results.csv
+def one_line(error: BaseException) -> str:
+    """An exception as one line (its type and message, at most 500 characters)."""
+    return f"{type(error).__name__}: {error}".replace("\r", " ").replace("\n", " ")[:500]
 
 
 def _cell(value: Any) -> str:
@@ -288,9 +290,6 @@ def result_row(
         path = metrics.get("path") or path
     values.update(path=path, wall_s=wall, error=error)
     return [_cell(values.get(name)) for name in COLUMNS]
-
-
-# --------------------------------------------------------------------------- the folder
 
 
 @contextlib.contextmanager

@@ -29,6 +29,7 @@ from sim.study.output import (
     StudyError,
     StudyInputError,
     locked_output,
+    one_line,
     prepare_folder,
     result_row,
 )
@@ -53,9 +54,6 @@ class StudyRun:
     wall_s: float
     executor: str
     failures: tuple[str, ...] = field(default=())  # "point_id: error" of this run's failures
-
-
-# --------------------------------------------------------------------------- evaluation
 
 
 def evaluate_full(
@@ -109,10 +107,6 @@ def default_evaluate(path: str, base: AlignConfig | None = None) -> Evaluate:
     return evaluate_reduced
 
 
-def _one_line(error: BaseException) -> str:
-    return f"{type(error).__name__}: {error}".replace("\r", " ").replace("\n", " ")[:500]
-
-
 def _check_result(result: Any, n: int) -> list[dict[str, Any]]:
     """The contract of an evaluate function; a breach is a bug, so it stops the study."""
     if not isinstance(result, list | tuple) or len(result) != n:
@@ -146,7 +140,7 @@ def _run_chunk(
         results = evaluate(params, turns, base)
     except Exception as error:
         if len(chunk) == 1:
-            return [(ids[0], None, _one_line(error), time.perf_counter() - start)]
+            return [(ids[0], None, one_line(error), time.perf_counter() - start)]
     else:
         results = _check_result(results, len(chunk))
         share = (time.perf_counter() - start) / len(chunk)
@@ -159,13 +153,10 @@ def _run_chunk(
         except StudyError:
             raise
         except Exception as error:
-            out.append((pid, None, _one_line(error), time.perf_counter() - start))
+            out.append((pid, None, one_line(error), time.perf_counter() - start))
         else:
             out.append((pid, metrics, "", time.perf_counter() - start))
     return out
-
-
-# --------------------------------------------------------------------------- progress
 
 
 class _Progress:
@@ -226,9 +217,6 @@ def _clock(seconds: float) -> str:
     hours, rest = divmod(round(seconds), 3600)
     minutes = f"{rest // 60:02d}:{rest % 60:02d}"
     return f"{hours}:{minutes}" if hours else minutes
-
-
-# --------------------------------------------------------------------------- executors
 
 
 class _InlineExecutor(Executor):
@@ -519,6 +507,6 @@ def _result(future: Future) -> list:
                 " are kept. Fix: rerun the same command to resume."
             ) from error
         raise StudyError(
-            f"a chunk could not be run ({_one_line(error)}); the finished rows are kept."
+            f"a chunk could not be run ({one_line(error)}); the finished rows are kept."
             " Fix: see the error, then rerun the same command to resume."
         ) from error

@@ -290,10 +290,15 @@ def base_config(
         raise ConfigError(f"{where} (the base configuration, {path}): {error}") from None
 
 
+def _sha256(body: Any) -> str:
+    """SHA-256 (hex) of ``body`` as compact JSON, keys sorted."""
+    text = json.dumps(body, separators=(",", ":"), sort_keys=True)
+    return hashlib.sha256(text.encode("utf-8")).hexdigest()
+
+
 def config_digest(config: AlignConfig) -> str:
     """SHA-256 (hex) of the whole configuration as canonical JSON: folded into point ids."""
-    text = json.dumps(config.model_dump(mode="json"), sort_keys=True, separators=(",", ":"))
-    return hashlib.sha256(text.encode("utf-8")).hexdigest()
+    return _sha256(config.model_dump(mode="json"))
 
 
 def study_seed(spec: StudySpec, base: AlignConfig) -> int:
@@ -313,9 +318,7 @@ def _real(value: Any) -> float:
 
 
 def _hash_point(params: dict[str, Any], base_digest: str) -> str:
-    body = [base_digest, sorted(params.items())]
-    text = json.dumps(body, separators=(",", ":"))
-    return hashlib.sha256(text.encode("utf-8")).hexdigest()[:16]
+    return _sha256([base_digest, sorted(params.items())])[:16]
 
 
 def point_id(point: dict[str, Any], base: AlignConfig) -> str:
@@ -419,5 +422,4 @@ def spec_hash(
         "base_config": config_digest(base),
         "point_ids": sorted(p["point_id"] for p in points),
     }
-    text = json.dumps(body, separators=(",", ":"), sort_keys=True)
-    return hashlib.sha256(text.encode("utf-8")).hexdigest()
+    return _sha256(body)

@@ -411,10 +411,8 @@ def _direction_line(d: float, rows: list[dict[str, Any]], e: dict[str, Any] | No
         ran = ran and row["status"] == "completed" and bool(first)
         finals += [first["final_deg"]] if first else []
         convs += [first["convergence_time_s"]] if first.get("convergence_time_s") else []
-    e_final, e_conv = (
-        _metric(e or {}, "misalignment_final_deg"),
-        _metric(e or {}, "convergence_time_s"),
-    )
+    e_final = _metric(e or {}, "misalignment_final_deg")
+    e_conv = _metric(e or {}, "convergence_time_s")
     ok = None
     if ran and finals and None not in (e_final, e_conv):
         faster = not convs or 2.0 * e_conv <= min(convs)  # neither converged: faster

@@ -16,8 +16,6 @@ tool, for ±tan 5° on n1, n2 and ±5 mm on d1, d2; central differences every 10
 
 from __future__ import annotations
 
-import hashlib
-import json
 import math
 from typing import Any
 
@@ -25,6 +23,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from align_ctrl.config import AlignConfig, load_config
+from sim.study.spec import json_sha256
 
 _HARMONICS = 4  # of θ in M(θ)
 
@@ -111,15 +110,10 @@ def _value_at(data: dict[str, Any], key: str) -> Any:
     return data
 
 
-def _digest(value: Any) -> str:
-    text = json.dumps(value, sort_keys=True, separators=(",", ":"))
-    return hashlib.sha256(text.encode("utf-8")).hexdigest()[:16]
-
-
 def compliance_fingerprint(config: AlignConfig) -> dict[str, str]:
     """Digest of each of :data:`COMPLIANCE_KEYS` in ``config``."""
     data = config.model_dump(mode="json")
-    return {key: _digest(_value_at(data, key)) for key in COMPLIANCE_KEYS}
+    return {key: json_sha256(_value_at(data, key))[:16] for key in COMPLIANCE_KEYS}
 
 
 def _uncalibrated(config: AlignConfig) -> list[str]:

@@ -290,15 +290,15 @@ def base_config(
         raise ConfigError(f"{where} (the base configuration, {path}): {error}") from None
 
 
-def _sha256(body: Any) -> str:
-    """SHA-256 (hex) of ``body`` as compact JSON, keys sorted."""
-    text = json.dumps(body, separators=(",", ":"), sort_keys=True)
+def json_sha256(body: Any, default: Any = None) -> str:
+    """SHA-256 (hex) of ``body`` as compact JSON, keys sorted (``default``: as json.dumps)."""
+    text = json.dumps(body, separators=(",", ":"), sort_keys=True, default=default)
     return hashlib.sha256(text.encode("utf-8")).hexdigest()
 
 
 def config_digest(config: AlignConfig) -> str:
     """SHA-256 (hex) of the whole configuration as canonical JSON: folded into point ids."""
-    return _sha256(config.model_dump(mode="json"))
+    return json_sha256(config.model_dump(mode="json"))
 
 
 def study_seed(spec: StudySpec, base: AlignConfig) -> int:
@@ -318,7 +318,7 @@ def _real(value: Any) -> float:
 
 
 def _hash_point(params: dict[str, Any], base_digest: str) -> str:
-    return _sha256([base_digest, sorted(params.items())])[:16]
+    return json_sha256([base_digest, sorted(params.items())])[:16]
 
 
 def point_id(point: dict[str, Any], base: AlignConfig) -> str:
@@ -422,4 +422,4 @@ def spec_hash(
         "base_config": config_digest(base),
         "point_ids": sorted(p["point_id"] for p in points),
     }
-    return _sha256(body)
+    return json_sha256(body)

@@ -17,7 +17,6 @@ on the base configuration, as a study point (:mod:`sim.study.params`).
 
 from __future__ import annotations
 
-import hashlib
 import json
 import math
 import os
@@ -36,6 +35,7 @@ from sim.study.spec import (
     check_values,
     config_digest,
     grid_product,
+    json_sha256,
     study_seed,
 )
 
@@ -92,8 +92,7 @@ def _tuning_key(spec: StudySpec, objective: str, penalty: float, fixed: dict, ba
         "base": config_digest(base),
         "seed": study_seed(spec, base),
     }
-    text = json.dumps(body, sort_keys=True, separators=(",", ":"), default=repr)
-    return hashlib.sha256(text.encode("utf-8")).hexdigest()
+    return json_sha256(body, default=repr)
 
 
 def _check_folder(out: Path) -> None:

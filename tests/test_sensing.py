@@ -177,7 +177,7 @@ WRIST_TRANSPORTS = {0: "netft-udp"}
 
 
 @pytest.mark.parametrize("direction_deg", range(0, 360, 45))
-def test_wrist_sensing_aligns_within_0_0022_deg_in_8_directions_with_a_wrong_tool_load(
+def test_wrist_sensing_aligns_within_twice_the_documented_figure_in_8_directions(
     direction_deg,
 ):
     """README scenario on the MuJoCo world (gravity on, the gripper hanging on the wrist
@@ -198,7 +198,7 @@ def test_wrist_sensing_aligns_within_0_0022_deg_in_8_directions_with_a_wrong_too
     assert m["lateral_force_final_N"] < weight_error + 0.05
 
 
-def test_joint_torque_sensing_aligns_within_0_029_deg_in_two_turns():
+def test_joint_torque_sensing_aligns_within_twice_the_documented_figure_in_two_turns():
     """The joint-torque scenario (:func:`joints_config`) at 0°, the worst of ``bench
     sensing``'s 8 directions: within 2× of the documented 0.0144° after two turns; the
     lateral force ends at ~4 N, the offsets' force at the tool, which the lateral law takes

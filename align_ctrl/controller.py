@@ -304,7 +304,12 @@ class QPAdmittanceController:
             vector = getattr(inp, name)
             if vector is not None and not math.isfinite(vector @ vector):
                 return self._fallback(inp, f"non-finite input: {name}")
-        q, axis, force, demand = (getattr(inp, name) for name in _INPUT_VECTORS)
+        q, axis, force, demand = (
+            inp.q,
+            inp.valve_axis_base,
+            inp.force_valve_base,
+            inp.tilt_rate_base,
+        )
         if axis is not None and not math.sqrt(axis @ axis) > MIN_AXIS_NORM:
             return self._fallback(inp, "invalid input: valve_axis_base has zero length")
         if not math.isfinite(inp.t):

@@ -366,7 +366,8 @@ class _ControlLoop:
     def _check_end(self, k: int) -> None:
         """The normal end (stop smoothly too): the turn done, or the duration over."""
         turn = self.turn_rad
-        if k >= self.n_control if turn is None else self.turned_rad >= turn:
+        finished = k >= self.n_control if turn is None else self.turned_rad >= turn
+        if finished:
             self.supervisor.trip(self.t_now, "completed")
         elif k >= self.n_control:
             done, planned = self.turned_rad / (2 * math.pi), turn / (2 * math.pi)

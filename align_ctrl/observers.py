@@ -186,5 +186,13 @@ def _log_tick(log, t0, record: TickRecord, pipeline, cost_us) -> None:
     if result is not None:
         e = result.estimate
         std = np.sqrt(np.clip(np.diag(e.n_cov), 0.0, None))
-        alarm = e.alarm, e.alarm_reason
-        log.estimate(t, e.n_valve, std, e.ready, *alarm, e.bias_torque_xy_Nm, e.valve_axis_base)
+        log.estimate(
+            t,
+            e.n_valve,
+            std,
+            e.ready,
+            e.alarm,
+            e.alarm_reason,
+            e.bias_torque_xy_Nm,
+            e.valve_axis_base,
+        )

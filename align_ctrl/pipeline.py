@@ -87,8 +87,14 @@ class TickResult:
     @property
     def health(self) -> TickHealth:
         out, estimate, diag = self.output, self.estimate, self.output.diagnostics
-        alarm = estimate.alarm, estimate.alarm_reason
-        return TickHealth(out.ok, out.status, *alarm, diag.total_tilt_rad, diag.total_shift_m)
+        return TickHealth(
+            out.ok,
+            out.status,
+            estimate.alarm,
+            estimate.alarm_reason,
+            diag.total_tilt_rad,
+            diag.total_shift_m,
+        )
 
 
 def ruckig_smoother(kinematics: Gen3Kinematics, settings: PipelineSettings) -> RuckigSmoother:

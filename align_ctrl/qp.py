@@ -307,7 +307,10 @@ class QPComposer:
             floats += directions
             lower += lo
             upper += up
-        self._data.put(self._put_index, floats + targets + lower + upper)
+        floats += targets
+        floats += lower
+        floats += upper
+        self._data.put(self._put_index, floats)
         for task, rows, target in self._joint_slots:
             task.fill(tick, rows, target)
         self.box.fill(tick, *self.box_bounds)

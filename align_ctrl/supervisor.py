@@ -178,10 +178,10 @@ class Supervisor:
                 why = self._alarm_ignored_because
                 text = f"estimator alarm, not a stop ({why}): {health.alarm_reason}"
                 self.notices.append((t, text))
-        tilt, tilt_max = math.degrees(health.total_tilt_rad), math.degrees(s.max_total_tilt_rad)
         if health.total_tilt_rad > s.max_total_tilt_rad:
+            tilt, tilt_max = math.degrees(health.total_tilt_rad), math.degrees(s.max_total_tilt_rad)
             return self.trip(t, f"tilt {tilt:.2f}° beyond the allowed {tilt_max:.2f}°")
-        shift, shift_max = 1e3 * health.total_shift_m, 1e3 * s.max_total_shift_m
         if health.total_shift_m > s.max_total_shift_m:
+            shift, shift_max = 1e3 * health.total_shift_m, 1e3 * s.max_total_shift_m
             return self.trip(t, f"shift {shift:.1f} mm beyond the allowed {shift_max:.1f} mm")
         return None

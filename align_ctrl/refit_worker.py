@@ -128,8 +128,12 @@ class _Codec:
         self.size = start
 
     def write(self, out: NDArray[np.float64], item: RefitProblem | RefitResult) -> None:
-        for name, start, stop, _ in self._slots:
-            out[start:stop] = np.ravel(getattr(item, name))
+        for name, start, stop, shape in self._slots:
+            value = getattr(item, name)
+            if shape:
+                out[start:stop] = np.ravel(value)
+            else:
+                out[start] = value
 
     def read(self, data: NDArray[np.float64]) -> RefitProblem | RefitResult:
         """The item in ``data`` (the dataclass copies the arrays, converts the scalars)."""
@@ -194,7 +198,8 @@ class _RefitWorker:
         self._view = memoryview(self._shared).cast("d")
         wake_read, self._wake = os.pipe()
         with warnings.catch_warnings():
-            # Python ≥ 3.12 warns about forking a threaded process (see the class docstring).
+            # Python ≥ 3.12 warns about forking a threaded process; the child runs no code that
+            # could meet a lock held by another thread.
             warnings.simplefilter("ignore", DeprecationWarning)
             pid = os.fork()
         if pid == 0:  # the child

@@ -150,8 +150,8 @@ class KortexArm(Arm):
         self._api = _import_kortex_api()
 
         self._tcp: Any = None
-        self._udp = self._tcp_session = self._udp_session = self._tcp
-        self._base = self._base_cyclic = self._send_options = self._command = self._tcp
+        self._udp = self._tcp_session = self._udp_session = None
+        self._base = self._base_cyclic = self._send_options = self._command = None
         self._connected = False
         self._servoing = False  # the active state as a flag: write() and read() test it per tick
         self._q_rad: NDArray[np.float64] | None = None  # unwrapped positions, newest feedback

@@ -119,7 +119,7 @@ def test_sim_json_plot_and_log(tmp_path, capsys):
 
 
 def test_sim_side_by_side_baselines(capsys):
-    assert main(["sim", "--turns", "0.1", "--controller", "all"]) == 0
+    assert main(["sim", "--turns", "0.3", "--controller", "all"]) == 0
     out = capsys.readouterr().out
     for name in ("estimator:", "admittance:", "adaptive:", "open-loop:"):
         assert name in out

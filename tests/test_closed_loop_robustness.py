@@ -48,7 +48,7 @@ def test_a_wrong_k_belief_right_after_readiness_raises_no_false_alarm():
     the torque of that tilt by a steady 0.1 N·m, which an alarm whose K allowance is sized on
     the tilt spread of the fit's data (near zero then) takes for a model mismatch. The
     allowance measures the tilt's distance from the fit's data: no alarm, and the turn ends
-    within 2× of what it gives (0.00034°, 0.0005 N; docs/benchmarks.md rounds them)."""
+    within 2× of what it gives (docs/benchmarks.md)."""
     config = world(280.0, **{"world.misalignment_deg": 0.3, "world.offset": [0.005, 0.0, 0.0]})
     m, run = metrics(config, **{"contact.k": 0.6 * DEFAULT.world.contact.k})
     assert run.stop_reason is None

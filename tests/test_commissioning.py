@@ -292,7 +292,7 @@ def test_the_wrist_tool_load_and_frame_are_identified_on_the_mujoco_world(tmp_pa
     ]
     assert all(f"Fix: {f.split('=')[0]} =" in err for f in fixes)
     argv += [x for item in fixes for x in ("--set", item)]
-    # 0.6 turn: past the convergence (within 5 s, docs/sensing.md), the tilt ~0.002° by then.
+    # 0.6 turn: past the convergence (within 5 s, docs/sensing.md).
     assert main([*argv, "--json", "--set", "runner.turns=0.6"]) == 0
     summary = json.loads(capsys.readouterr().out)
     assert not summary["stopped"]

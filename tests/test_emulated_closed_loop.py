@@ -17,8 +17,7 @@ What "the same as in process" is, measured:
 * A run whose samples are the plant's bit for bit is the in-process run bit for bit (CAN with
   the default resolutions). Otherwise the last-bit or sub-count differences flip a count of
   the plant's own quantisation now and then, and from there the two runs are two noise-level
-  trajectories of the same loop (with today's defaults the UDP runs stay within 2e-10 rad of
-  tilt of the in-process ones). So those runs are checked tick for tick for the same ticks,
+  trajectories of the same loop. So those runs are checked tick for tick for the same ticks,
   readiness and QP outcome, and for a trajectory within a noise-level envelope of the
   in-process one.
 """

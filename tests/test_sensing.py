@@ -134,7 +134,7 @@ def test_a_world_without_a_wrist_sensor_refuses_wrist_sensing():
 # -- the closed loop from the wrist and the joints ------------------------------------------
 
 # The tool load the controller believes, wrong by 5 % in mass and 5 mm in its centre of mass
-# along one axis (the default believes 0.925 kg at (0, 0, 0.055) m); index 1 is the error of
+# along one axis (of the default [sensing] tool load); index 1 is the error of
 # ``align-ctrl bench sensing`` (+5 %, +5 mm along x).
 LOAD_ERRORS = [
     (0.95, (0.0, 0.005, 0.060)),

@@ -7,7 +7,7 @@ import math
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from align_ctrl.analysis.errors import AnalysisError
+from align_ctrl.analysis.errors import AnalysisError, where_sample
 
 # Paper Fig. 7: θ = θ0 + {0, π/4, π/2, 3π/4, π}; τ(θ0 + π) = τ(θ0) closes the first loop.
 CHECKPOINT_OFFSETS_RAD = (0.0, 0.25 * math.pi, 0.5 * math.pi, 0.75 * math.pi, math.pi)
@@ -71,8 +71,16 @@ def frequency_ratio(theta: ArrayLike, tau_xy_valve: ArrayLike) -> float:
     """Dominant order of τ_x, τ_y (N, 2) in θ (rad, strictly monotonic): torque cycles per
     turn, whatever the speed profile and whether the turns are whole."""
     th = np.asarray(theta, dtype=float)
-    if th.size < 2 or not np.all(np.sign(th[-1] - th[0]) * np.diff(th) > 0.0):
-        raise AnalysisError("theta must be strictly monotonic; trim it to one direction of turn")
+    if th.size < 2:
+        raise AnalysisError("theta needs at least 2 samples")
+    steps = np.diff(th)
+    bad = np.flatnonzero((1.0 if th[-1] >= th[0] else -1.0) * steps <= 0.0)
+    if bad.size:
+        k = int(bad[0]) + 1
+        raise AnalysisError(
+            f"{where_sample(k)}, column 'theta': θ is not strictly monotonic"
+            f" (Δθ = {steps[k - 1]:.3g} rad); trim it to one direction of turn"
+        )
     return order_in_theta(np.abs(th - th[0]), np.asarray(tau_xy_valve, dtype=float))
 
 

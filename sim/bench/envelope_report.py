@@ -6,6 +6,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
+from align_ctrl.metrics import fmt_or_na as num
 from sim.bench.envelope import (
     KEPT_METRICS,
     TARGET_FINAL_DEG,
@@ -15,7 +16,7 @@ from sim.bench.envelope import (
     figure,
     point_text,
 )
-from sim.bench.report import num, report_header, write_csv, write_json
+from sim.bench.report import report_header, write_csv, write_json
 
 OUTPUT_STEM = "envelope_benchmark"
 

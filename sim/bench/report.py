@@ -96,11 +96,6 @@ def report_header(title: str, machine: dict[str, Any]) -> list[str]:
     ]
 
 
-def num(value: float | None, spec: str) -> str:
-    """``value`` formatted with ``spec``, or "n/a" when there is none."""
-    return "n/a" if value is None else format(value, spec)
-
-
 def met(ok: bool) -> str:
     """A target's verdict, as the reports print it."""
     return "MET" if ok else "NOT MET"

@@ -21,8 +21,9 @@ import numpy as np
 
 from align_ctrl.config import AlignConfig
 from align_ctrl.metrics import convergence_time
-from sim.bench.envelope import run_point, usable_cpus
-from sim.bench.report import machine_info, num
+from align_ctrl.metrics import fmt_or_na as num
+from sim.bench.envelope import run_point
+from sim.bench.report import machine_info, usable_cpus
 from sim.closed_loop import run_closed_loop
 from sim.study.runner import open_executor
 

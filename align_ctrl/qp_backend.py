@@ -124,6 +124,7 @@ class OsqpBackend:
             self.infinity = _OSQP_INFTY_DEFAULT
         self._lower = np.empty(m)  # bounds clipped to ±infinity, as OSQP.update would
         self._upper = np.empty(m)
+        self._g = np.zeros(n)
         # The clip limits as arrays: cheaper in a ufunc than a float it must convert.
         self._neg_infinity = np.full(m, -self.infinity)
         self._infinity = np.full(m, self.infinity)
@@ -141,32 +142,40 @@ class OsqpBackend:
         """True while the private extension calls are in use."""
         return self._ext is not None
 
+    def load(self, qp: QPData) -> None:
+        """Copy ``qp`` (same shape and pattern) into the workspace's buffers (not yet OSQP's)."""
+        qp.H.take(self._P_index, out=self._Px)  # the method: no np.take wrapper
+        self._Ax_C[...] = qp.C.T
+        np.maximum(qp.lower, self._neg_infinity, out=self._lower)
+        np.minimum(qp.upper, self._infinity, out=self._upper)
+        self._g = qp.g
+
+    def run(self) -> tuple[Any, NDArray[np.float64]]:
+        """Hand the loaded buffers to OSQP and solve, warm-started: the compiled calls alone
+        (``(info, x)``; raises on a solver error)."""
+        ext = self._ext
+        if ext is not None:
+            try:
+                # What OSQP.update calls, in its order, positionally in the verified
+                # signatures (q, l, u) and (P_x, P_i, A_x, A_i); nonzero: an error code.
+                code = ext.update_data_vec(self._g, self._lower, self._upper)
+                code = code or ext.update_data_mat(self._Px, None, self._Ax, None)
+            except (TypeError, AttributeError):  # other signatures: the public API
+                self._ext = None
+            else:
+                if code:
+                    raise RuntimeError(f"OSQP update failed with code {code}")
+                ext.solve()  # its solution and info objects are its own (no copies)
+                return ext.info, ext.solution.x
+        self._osqp.update(Px=self._Px, Ax=self._Ax, q=self._g, l=self._lower, u=self._upper)
+        result = self._osqp.solve(**self._solve_kwargs)
+        return result.info, result.x
+
     def solve(self, qp: QPData) -> QPSolution:
-        """Update the workspace with ``qp`` (same shape and pattern) and solve, warm-started.
-        Never raises: a solver error is a status."""
+        """:meth:`load` and :meth:`run`. Never raises: a solver error is a status."""
         try:
-            qp.H.take(self._P_index, out=self._Px)  # the method: no np.take wrapper (~1 µs)
-            self._Ax_C[...] = qp.C.T
-            lower = np.maximum(qp.lower, self._neg_infinity, out=self._lower)
-            upper = np.minimum(qp.upper, self._infinity, out=self._upper)
-            ext = self._ext
-            if ext is not None:
-                try:
-                    # What OSQP.update calls, in its order, positionally in the verified
-                    # signatures (q, l, u) and (P_x, P_i, A_x, A_i); nonzero: an error code.
-                    code = ext.update_data_vec(qp.g, lower, upper)
-                    code = code or ext.update_data_mat(self._Px, None, self._Ax, None)
-                except (TypeError, AttributeError):  # other signatures: the public API
-                    self._ext = ext = None
-                else:
-                    if code:
-                        raise RuntimeError(f"OSQP update failed with code {code}")
-                    ext.solve()  # its solution and info objects are its own (no copies)
-                    info, x = ext.info, ext.solution.x
-            if ext is None:  # not verified, or the private update just failed
-                self._osqp.update(Px=self._Px, Ax=self._Ax, q=qp.g, l=lower, u=upper)
-                result = self._osqp.solve(**self._solve_kwargs)
-                info, x = result.info, result.x
+            self.load(qp)
+            info, x = self.run()
         except Exception as error:
             return _failure(error)
         solved = info.status_val == _OSQP_SOLVED

@@ -82,6 +82,11 @@ class RuckigSmoother:
         return self._dq.copy()
 
     @property
+    def ddq(self) -> NDArray[np.float64]:
+        """Current acceleration reference, rad/s²."""
+        return self._ddq.copy()
+
+    @property
     def is_stopped(self) -> bool:
         """True when the reference is at rest (|dq| and |ddq| ≤ 1e-9)."""
         return bool(max(np.abs(self._dq).max(), np.abs(self._ddq).max()) <= _STOPPED_TOL)

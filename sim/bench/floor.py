@@ -1,0 +1,78 @@
+"""The floor of a control tick: the compiled library calls it cannot avoid, timed alone.
+
+Per tick of the benchmark's loop, on that tick's data: Pinocchio's forward kinematics and
+tool-frame Jacobian at ``q`` (the controller's model, a ``Data`` of its own), one warm-started
+OSQP solve of the tick's QP (a second workspace of the same pattern; the buffers are loaded
+before the clock starts) and one 7-DoF Ruckig update from the smoother's reference towards
+the tick's velocity command (input and output objects of its own). What the tick costs above
+their sum is Python around them (docs/benchmarks.md).
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pinocchio as pin
+from ruckig import ControlInterface, InputParameter, OutputParameter, Ruckig
+
+from align_ctrl.pipeline import AlignmentPipeline
+from align_ctrl.qp_backend import OsqpBackend
+
+FLOOR_PIECES = ("floor_fk", "floor_qp", "floor_ruckig", "floor")
+
+
+class LibraryFloor:
+    """The compiled calls of ``pipeline``'s tick, on copies of its model, QP and limits."""
+
+    def __init__(self, pipeline: AlignmentPipeline) -> None:
+        kinematics, controller, smoother = (
+            pipeline.kinematics,
+            pipeline.controller,
+            pipeline.smoother,
+        )
+        self._model = kinematics.model
+        self._data = kinematics.model.createData()
+        self._frame = kinematics.tool_frame_id
+        self._dq_offset = np.array(kinematics.calibration.dq, dtype=float)
+        s = controller.settings
+        self._qp = controller.composer.qp  # the composer's buffers: this tick's QP after decide
+        self.qp = OsqpBackend(
+            self._qp, eps=s.solver_eps, max_iter=s.solver_max_iter, polishing=s.osqp_polishing
+        )
+        self._smoother = smoother
+        n = smoother.n_dof
+        self._otg = Ruckig(n, smoother.dt)
+        self._inp, self._out = InputParameter(n), OutputParameter(n)
+        self._inp.control_interface = ControlInterface.Velocity
+        self._inp.max_velocity = smoother.max_velocity.tolist()
+        self._inp.max_acceleration = smoother.max_acceleration.tolist()
+        self._inp.max_jerk = smoother.max_jerk.tolist()
+        self._inp.target_acceleration = [0.0] * n
+        self.jacobian: np.ndarray | None = None  # the last tick's, for checks
+        self.x: np.ndarray | None = None  # the last QP solution, for checks
+
+    def step(self, q: np.ndarray, dq_command: np.ndarray) -> tuple[int, int, int]:
+        """ns of the kinematics, the QP solve and the Ruckig update for a tick at ``q`` (rad)
+        whose QP the controller has just composed and whose command is ``dq_command``."""
+        clock, model, data, frame = time.perf_counter_ns, self._model, self._data, self._frame
+        q_model = q + self._dq_offset
+        t0 = clock()
+        pin.computeJointJacobians(model, data, q_model)
+        pin.updateFramePlacement(model, data, frame)
+        jacobian = pin.getFrameJacobian(model, data, frame, pin.ReferenceFrame.LOCAL_WORLD_ALIGNED)
+        t1 = clock()
+        self.qp.load(self._qp)
+        t2 = clock()
+        _, x = self.qp.run()
+        t3 = clock()
+        inp, smoother = self._inp, self._smoother
+        inp.current_position = smoother.q.tolist()
+        inp.current_velocity = smoother.dq.tolist()
+        inp.current_acceleration = smoother.ddq.tolist()
+        inp.target_velocity = dq_command.tolist()
+        t4 = clock()
+        self._otg.update(inp, self._out)
+        t5 = clock()
+        self.jacobian, self.x = jacobian, x
+        return t1 - t0, t3 - t2, t5 - t4

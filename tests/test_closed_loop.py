@@ -34,11 +34,11 @@ def test_one_turn_removes_a_5_degree_misalignment_in_every_direction(direction_d
 def test_the_grasp_shift_removes_the_lateral_force():
     """The same turn with the grasp shift switched off (force gain ≈ 0) for comparison: the
     tilt alone leaves ~0.12 N of lateral force, the shift takes out all but a hundredth of it
-    (docs/closed_loop.md: 0.0008 N against 0.119 N, held to 50×)."""
+    (docs/closed_loop.md: 0.0008 N against 0.119 N, ≈ 150×, held within 2×: 75×)."""
     with_shift, _ = metrics(world(0.0))
     without, _ = metrics(world(0.0, **{"controller.force_gain_m_per_Ns": 1e-9}))
     assert without["lateral_force_final_N"] > 0.06
-    assert with_shift["lateral_force_final_N"] * 50 < without["lateral_force_final_N"]
+    assert with_shift["lateral_force_final_N"] * 75 < without["lateral_force_final_N"]
 
 
 def test_estimator_beats_the_baselines_with_an_untared_bias():

@@ -51,21 +51,18 @@ SEQUENCE_MASK = 0xFFFF
 SERVO_ENABLE = 0x1
 """``ActuatorCyclic.CommandFlags.SERVO_ENABLE``, the flag Kinova's low-level examples set."""
 
-_FULL_TURN_DEG = 360.0
-_TWO_PI = 2.0 * math.pi
-
 
 def wrap_deg_360(angle_deg: ArrayLike) -> NDArray[np.float64]:
     """Angle in degrees mapped into [0, 360), the range the Kortex API uses for positions
     (``np.mod`` of a tiny negative angle rounds to exactly 360.0: mapped to 0)."""
-    wrapped = np.mod(np.asarray(angle_deg, dtype=np.float64), _FULL_TURN_DEG)
-    return np.where(wrapped >= _FULL_TURN_DEG, 0.0, wrapped)
+    wrapped = np.mod(np.asarray(angle_deg, dtype=np.float64), 360.0)
+    return np.where(wrapped >= 360.0, 0.0, wrapped)
 
 
 def wrap_rad_pi(angle_rad: ArrayLike) -> NDArray[np.float64]:
     """Angle in radians mapped into (-π, π]."""
-    wrapped = math.pi - np.mod(math.pi - np.asarray(angle_rad, dtype=np.float64), _TWO_PI)
-    return np.where(wrapped <= -math.pi, wrapped + _TWO_PI, wrapped)
+    wrapped = math.pi - np.mod(math.pi - np.asarray(angle_rad, dtype=np.float64), math.tau)
+    return np.where(wrapped <= -math.pi, wrapped + math.tau, wrapped)
 
 
 def unwrap_rad(measured_rad: ArrayLike, previous_rad: ArrayLike) -> NDArray[np.float64]:

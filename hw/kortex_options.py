@@ -4,76 +4,59 @@ their defaults, bounds and checks; a ``ValueError`` names the option and the fix
 from __future__ import annotations
 
 import ipaddress
+from collections.abc import Callable
 
 from pydantic import ConfigDict, Field, model_validator
 
 from hw.interfaces import DriverOptions, checks
 
 
-def _check_ip(name: str, ip: object) -> str:
+def _is_ip(value: object) -> bool:
     try:
-        if not isinstance(ip, str):
-            raise ValueError(ip)
-        ipaddress.ip_address(ip)
+        return isinstance(value, str) and ipaddress.ip_address(value) is not None
     except ValueError:
-        raise ValueError(
-            f"kortex option ip={ip!r} is invalid: give the arm's IP address as a string, "
-            "e.g. '192.168.1.10' (the Gen3 default)"
-        ) from None
-    return str(ip)
+        return False
+
+
+def _int_in(lo: int, hi: int) -> Callable[[object], bool]:
+    return lambda v: not isinstance(v, bool) and isinstance(v, int) and lo <= v <= hi
 
 
 _PORTS = "an integer port in 1..65535"
 _MS = "a positive integer number of milliseconds"
-_REFRESH = f"{_MS} up to 1000 (one Refresh per 1 ms tick; Kinova's example uses 3)"
-_IN_A_ROW = "a positive integer count of failed Refresh calls in a row"
-# option -> (lowest, highest, what to give): the integer options and their fixes.
-_INT_RANGES = {
-    "tcp_port": (1, 65535, f"{_PORTS} (default 10000)"),
-    "udp_port": (1, 65535, f"{_PORTS} (default 10001)"),
-    "session_inactivity_timeout_ms": (1, 2**31 - 1, _MS),
-    "connection_inactivity_timeout_ms": (1, 2**31 - 1, _MS),
-    "refresh_timeout_ms": (1, 1000, _REFRESH),
-    "max_consecutive_timeouts": (1, 1_000_000, _IN_A_ROW),
+# option -> (is the value valid, what to give instead)
+_RULES: dict[str, tuple[Callable[[object], bool], str]] = {
+    "ip": (
+        _is_ip,
+        "give the arm's IP address as a string, e.g. '192.168.1.10' (the Gen3 default)",
+    ),
+    "username": (
+        lambda v: isinstance(v, str) and bool(v),
+        "give the arm's user name as a non-empty string (factory default 'admin')",
+    ),
+    "password": (lambda v: isinstance(v, str), "give it as a string"),
+    "tcp_port": (_int_in(1, 65535), f"{_PORTS} (default 10000)"),
+    "udp_port": (_int_in(1, 65535), f"{_PORTS} (default 10001)"),
+    "session_inactivity_timeout_ms": (_int_in(1, 2**31 - 1), _MS),
+    "connection_inactivity_timeout_ms": (_int_in(1, 2**31 - 1), _MS),
+    "refresh_timeout_ms": (
+        _int_in(1, 1000),
+        f"{_MS} up to 1000 (one Refresh per 1 ms tick; Kinova's example uses 3)",
+    ),
+    "max_consecutive_timeouts": (
+        _int_in(1, 1_000_000),
+        "a positive integer count of failed Refresh calls in a row",
+    ),
+    "torque_sign": (lambda v: not isinstance(v, bool) and v in (1, -1), "use +1 or -1"),
 }
 
 
-def _check_in_range(name: str, value: object) -> int:
-    lo, hi, fix = _INT_RANGES[name]
-    if isinstance(value, bool) or not isinstance(value, int) or not lo <= value <= hi:
-        raise ValueError(f"kortex option {name}={value!r} is invalid: {fix}")
-    return value
-
-
-def _check_username(name: str, value: object) -> str:
-    if not isinstance(value, str) or not value:
-        raise ValueError(
-            f"kortex option username={value!r} is invalid: give the arm's user name "
-            "as a non-empty string (factory default 'admin')"
-        )
-    return value
-
-
-def _check_password(name: str, value: object) -> str:
-    if not isinstance(value, str):
-        raise ValueError("kortex option password is invalid: give it as a string")
-    return value
-
-
-def _check_torque_sign(name: str, value: object) -> float:
-    if isinstance(value, bool) or value not in (1, -1):
-        raise ValueError(f"kortex option torque_sign={value!r} is invalid: use +1 or -1")
-    return float(value)
-
-
-# option -> its check (name, value) -> value.
-_CHECKS = {
-    "ip": _check_ip,
-    "username": _check_username,
-    "password": _check_password,
-    **dict.fromkeys(_INT_RANGES, _check_in_range),
-    "torque_sign": _check_torque_sign,
-}
+def _check(name: str, value: object) -> object:
+    valid, fix = _RULES[name]
+    if not valid(value):
+        shown = "" if name == "password" else f"={value!r}"  # a password is never echoed
+        raise ValueError(f"kortex option {name}{shown} is invalid: {fix}")
+    return float(value) if name == "torque_sign" else value
 
 
 class KortexOptions(DriverOptions):
@@ -92,7 +75,7 @@ class KortexOptions(DriverOptions):
     max_consecutive_timeouts: int = Field(5, description="-, failed Refresh in a row: fault")
     torque_sign: float = Field(1.0, description="-, +1 or -1 on ActuatorFeedback.torque")
 
-    _checked = checks(_CHECKS)
+    _checked = checks(dict.fromkeys(_RULES, _check))
 
     @model_validator(mode="after")
     def _distinct_ports(self) -> KortexOptions:

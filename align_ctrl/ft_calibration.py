@@ -64,13 +64,6 @@ _TOML_HEADER = """\
 """
 
 
-def _parameter_slot(name: str) -> tuple[str, int]:
-    """``"gain_ty"`` → (``"gain_torque"``, 1)."""
-    kind, axis = name.split("_")
-    half = "force" if axis in FORCE_AXES else "torque"
-    return f"{kind}_{half}", AXES.index(axis) % 3
-
-
 @dataclass(frozen=True)
 class FTCalibration:
     """Per-axis bias (N, N·m) and gain of the F/T sensor, ``raw = gain ⊙ true + bias``, with
@@ -113,8 +106,10 @@ class FTCalibration:
             raise FTCalibrationError("not_identifiable: a parameter is listed twice")
         object.__setattr__(self, "not_identifiable", held)
 
-        for name in PARAMETER_NAMES:
-            slot, k = _parameter_slot(name)
+        for name in PARAMETER_NAMES:  # "gain_ty" is gain_torque[1]
+            kind, axis = name.split("_")
+            slot = f"{kind}_{'force' if axis in FORCE_AXES else 'torque'}"
+            k = AXES.index(axis) % 3
             value, std = getattr(self, slot)[k], getattr(self, f"{slot}_std")[k]
             where = f"{slot}[{k}] ({name})"
             if not math.isfinite(value):
@@ -242,11 +237,10 @@ def fit_ft_calibration(samples: FTSamples, *, noise_factor: float = NOISE_FACTOR
     test's threshold in noise levels per row (:mod:`align_ctrl.ft_least_squares`)."""
     if not (math.isfinite(noise_factor) and noise_factor >= 0.0):
         raise FTCalibrationError(f"noise_factor = {noise_factor}: must be finite and >= 0")
-    check_limits(  # so that no square overflows: LAPACK may never return from one
-        samples,
-        np.full(6, _NUMERIC_LIMIT),
-        f"beyond {_NUMERIC_LIMIT:g} (N, N·m), more than any F/T sensor reads. Fix: check the"
-        " units and the file",
+    beyond = f"beyond {_NUMERIC_LIMIT:g} (N, N·m), more than any F/T sensor reads"
+    # so that no square overflows: LAPACK may never return from one
+    check_limits(
+        samples, np.full(6, _NUMERIC_LIMIT), f"{beyond}. Fix: check the units and the file"
     )
     problems, held = axis_problems(samples)
     p = np.array([0.0] * 6 + [1.0] * 6)  # PARAMETER_NAMES order
@@ -259,17 +253,17 @@ def fit_ft_calibration(samples: FTSamples, *, noise_factor: float = NOISE_FACTOR
         held += solution.not_identifiable
         residuals[problem.half].append(solution.residual)
 
-    def rms(parts: list[NDArray[np.float64]]) -> float:
-        r = np.concatenate(parts) if parts else np.empty(0)
-        return float(np.sqrt(np.mean(r**2))) if r.size else math.nan
-
     vectors = {}  # p and std in PARAMETER_NAMES order: bias force, torque, gain force, torque
     for k, name in enumerate(("bias_force", "bias_torque", "gain_force", "gain_torque")):
         vectors[name], vectors[f"{name}_std"] = p[3 * k : 3 * k + 3], std[3 * k : 3 * k + 3]
     return FTCalibration(
         **vectors,
-        residual_rms_force=rms(residuals["force"]),
-        residual_rms_torque=rms(residuals["torque"]),
+        **{f"residual_rms_{half}": _rms(parts) for half, parts in residuals.items()},
         **{f"rows_{kind}": int(samples.rows(kind).sum()) for kind in LOAD_KINDS},
         not_identifiable=tuple(name for name in PARAMETER_NAMES if name in held),
     )
+
+
+def _rms(parts: list[NDArray[np.float64]]) -> float:
+    r = np.concatenate(parts) if parts else np.empty(0)
+    return float(np.sqrt(np.mean(r**2))) if r.size else math.nan

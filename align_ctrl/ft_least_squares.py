@@ -31,7 +31,9 @@ _PRIOR_DEVIATION = 0.1  # plausible |deviation| from nominal, scaled units (10 %
 _MIN_GROUP_ROWS = 5  # smaller residual groups use the pooled noise level
 _MAX_ITERATIONS = 100
 
-Model = Callable[[NDArray[np.float64]], tuple[NDArray[np.float64], NDArray[np.float64]]]
+Array = NDArray[np.float64]
+Ints = NDArray[np.int64]
+Model = Callable[[Array], tuple[Array, Array]]
 
 
 @dataclass
@@ -43,26 +45,26 @@ class Problem:
     half: str  # "force" or "torque": the residual rms it counts in
     names: tuple[str, ...]
     model: Model
-    groups: NDArray[np.int64]
-    scale: NDArray[np.float64]
-    starts: list[NDArray[np.float64]]
+    groups: Ints
+    scale: Array
+    starts: list[Array]
     apart: frozenset[int] = frozenset()  # groups that never share a pooled noise level
 
 
 @dataclass
 class Solution:
-    p: NDArray[np.float64]
-    std: NDArray[np.float64]
-    residual: NDArray[np.float64]
+    p: Array
+    std: Array
+    residual: Array
     not_identifiable: tuple[str, ...]
 
 
-def _cost(r: NDArray[np.float64], w: NDArray[np.float64]) -> float:
+def _cost(r: Array, w: Array) -> float:
     value = float(np.sum(w * r * r))
     return value if math.isfinite(value) else math.inf
 
 
-def _determined(problem: Problem, J: NDArray[np.float64], threshold: float) -> NDArray[np.float64]:
+def _determined(problem: Problem, J: Array, threshold: float) -> Array:
     """Orthonormal basis (scaled parameters, columns) of the directions the data determine:
     eigenvectors of the group-averaged information above ``threshold`` (N², (N·m)²)."""
     Js = J * problem.scale
@@ -78,12 +80,8 @@ def _determined(problem: Problem, J: NDArray[np.float64], threshold: float) -> N
 
 
 def _gauss_newton(
-    problem: Problem,
-    p: NDArray[np.float64],
-    w: NDArray[np.float64],
-    threshold: float | None,
-    deadline: float,
-) -> tuple[NDArray[np.float64], bool]:
+    problem: Problem, p: Array, w: Array, threshold: float | None, deadline: float
+) -> tuple[Array, bool]:
     """Minimise ``Σ w r²`` by Gauss–Newton with backtracking; (p, converged). With a
     ``threshold`` steps stay in :func:`_determined`'s span. Bounded by :data:`_MAX_ITERATIONS`
     and ``deadline``; residuals that overflow are an error, never handed to LAPACK."""
@@ -127,9 +125,7 @@ def _gauss_newton(
     return p, False
 
 
-def _noise(
-    r: NDArray[np.float64], groups: NDArray[np.int64], n_par: int, apart: frozenset[int]
-) -> tuple[NDArray[np.float64], float]:
+def _noise(r: Array, groups: Ints, n_par: int, apart: frozenset[int]) -> tuple[Array, float]:
     """Weights ``1/σ²`` per residual group and the largest ``σ`` (``σ_g² = RSS_g / n_g · N /
     (N − p)``); groups within a factor 3 of each other, or of fewer than 5 rows, share a
     pooled value; those in ``apart`` keep their own."""
@@ -212,22 +208,16 @@ def _solve(problem: Problem, noise_factor: float, deadline: float) -> Solution:
     return Solution(p, std, r, held_names)
 
 
-def load_scale(values: NDArray[np.float64]) -> float:
+def load_scale(values: Array) -> float:
     """Median load magnitude (N or N·m) over loaded rows; 1 when there is none."""
     values = values[np.isfinite(values) & (values > 0.0)]
     return float(np.median(values)) if values.size else 1.0
 
 
-def linear_axis(
-    axis: str,
-    raw: NDArray[np.float64],
-    ref: NDArray[np.float64],
-    kind: NDArray[np.int64],
-    load_scale: float,
-) -> Problem:
+def linear_axis(axis: str, raw: Array, ref: Array, kind: Ints, load_scale: float) -> Problem:
     """``raw = gain · ref + bias`` on one axis (``ref = 0`` on no-load rows)."""
 
-    def model(p: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    def model(p: Array) -> tuple[Array, Array]:
         r = raw - (p[1] * ref + p[0])
         return r, np.column_stack([-np.ones_like(ref), -ref])
 
@@ -243,19 +233,14 @@ def linear_axis(
 
 
 def force_joint(
-    raw_lin: NDArray[np.float64],
-    ref_lin: NDArray[np.float64],
-    kind_lin: NDArray[np.int64],
-    raw_mag: NDArray[np.float64],
-    f_norm: NDArray[np.float64],
-    load_scale: float,
+    raw_lin: Array, ref_lin: Array, kind_lin: Ints, raw_mag: Array, f_norm: Array, load_scale: float
 ) -> Problem:
     """The force axes together, p = (bias_f…, gain_f…): linear rows plus magnitude rows
     ``‖y‖ − |f|``, ``y = (raw − bias)/gain`` (∂/∂bias_j = −y_j/(gain_j ‖y‖), ∂/∂gain_j = y_j ×
     that)."""
     n_lin, n_mag = raw_lin.shape[0], raw_mag.shape[0]
 
-    def model(p: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    def model(p: Array) -> tuple[Array, Array]:
         bias, gain = p[:3], p[3:]
         J = np.zeros((3 * n_lin + n_mag, 6))
         r_lin = raw_lin - (gain * ref_lin + bias)
@@ -271,8 +256,7 @@ def force_joint(
         return np.concatenate([r_lin.T.ravel(), norm - f_norm]), J
 
     groups = np.concatenate([kind_lin + 2 * j for j in range(3)] + [np.full(n_mag, 6)])
-    nominal = np.array([0.0, 0.0, 0.0, 1.0, 1.0, 1.0])
-    starts = [nominal]
+    starts = [np.array([0.0, 0.0, 0.0, 1.0, 1.0, 1.0])]  # nominal
     none_rows = raw_lin[kind_lin == 0]
     if none_rows.shape[0]:  # the static range already gives the biases: start there
         starts.insert(0, np.concatenate([none_rows.mean(axis=0), np.ones(3)]))
@@ -291,9 +275,7 @@ def force_joint(
     )
 
 
-def _ellipsoid_start(
-    raw: NDArray[np.float64], f_norm: NDArray[np.float64]
-) -> NDArray[np.float64] | None:
+def _ellipsoid_start(raw: Array, f_norm: Array) -> Array | None:
     """Start from the linear fit ``Σ a_j x_j² + c_j x_j + d = |f|²`` (``a_j = 1/gain_j²``,
     ``c_j = −2 bias_j/gain_j²``); None when it gives no ellipsoid."""
     if raw.shape[0] < 7:
@@ -320,22 +302,13 @@ def axis_problems(samples: FTSamples) -> tuple[list[Problem], list[str]]:
     linear = none | known
     raw, ref = samples.wrench_raw, np.where(known[:, None], samples.wrench_ref, 0.0)
     kind = known[linear].astype(np.int64)  # group 0: no-load rows, 1: known-load rows
-    force_scale = load_scale(
-        np.concatenate([np.linalg.norm(ref[known, :3], axis=1), samples.f_ref_norm[magnitude]])
-    )
+    f_norm = samples.f_ref_norm[magnitude]
+    force_scale = load_scale(np.concatenate([np.linalg.norm(ref[known, :3], axis=1), f_norm]))
     torque_scale = load_scale(np.linalg.norm(ref[known, 3:], axis=1))
     problems, held = [], []
     if magnitude.any():
-        problems.append(
-            force_joint(
-                raw[linear, :3],
-                ref[linear, :3],
-                kind,
-                raw[magnitude, :3],
-                samples.f_ref_norm[magnitude],
-                force_scale,
-            )
-        )
+        lin = (raw[linear, :3], ref[linear, :3], kind)
+        problems.append(force_joint(*lin, raw[magnitude, :3], f_norm, force_scale))
     for j, axis in enumerate(AXES):
         force = axis in FORCE_AXES
         if force and magnitude.any():

@@ -109,20 +109,18 @@ class CalibrationResult:
 
 
 def _residuals_and_jacobian(
-    x: NDArray, data: PoseData, tool_offset: NDArray, sigma_p: float, sigma_r: float
+    x: NDArray, data: PoseData, tool_offset: NDArray, sigma: NDArray
 ) -> tuple[NDArray, NDArray]:
+    """Residuals ``[δp; δφ]`` per pose and their Jacobian, each row divided by its ``sigma``."""
     kin = Gen3Kinematics(KinematicCalibration.from_vector(x), tool_offset=tool_offset)
     n = len(data.q)
     residual = np.empty(6 * n)
     jac = np.empty((6 * n, N_PARAMETERS))
     for s in range(n):
-        pose = kin.tool_pose(data.q[s])
-        residual[6 * s : 6 * s + 3] = (data.p_base_tool[s] - pose.translation) / sigma_p
+        pose, rows = kin.tool_pose(data.q[s]), slice(6 * s, 6 * s + 6)
         rot = pin.log3(data.R_base_tool[s] @ pose.rotation.T)
-        residual[6 * s + 3 : 6 * s + 6] = rot / sigma_r
-        model_jac = identification_jacobian(kin, data.q[s])
-        jac[6 * s : 6 * s + 3] = -model_jac[:3] / sigma_p
-        jac[6 * s + 3 : 6 * s + 6] = -model_jac[3:] / sigma_r
+        residual[rows] = np.concatenate([data.p_base_tool[s] - pose.translation, rot]) / sigma
+        jac[rows] = -identification_jacobian(kin, data.q[s]) / sigma[:, None]
     return residual, jac
 
 
@@ -166,11 +164,11 @@ def identify_calibration(
     if sigma_position_m <= 0 or sigma_rotation_rad <= 0:
         raise ValueError("sigma_position_m and sigma_rotation_rad must be > 0")
     tool = np.asarray(tool_offset, dtype=float)
-    sigma = (sigma_position_m, sigma_rotation_rad)
+    sigma = np.repeat([sigma_position_m, sigma_rotation_rad], 3)
     x = (prior or KinematicCalibration()).to_vector().copy()
 
     def evaluate(v: NDArray) -> tuple[NDArray, NDArray]:
-        return _residuals_and_jacobian(v, data, tool, *sigma)
+        return _residuals_and_jacobian(v, data, tool, sigma)
 
     residual, jac = evaluate(x)
     keep, singular, rank = _select_identifiable(jac, rank_tol)
@@ -181,7 +179,24 @@ def identify_calibration(
         )
     fit = _levenberg_marquardt(x, residual, jac, keep, evaluate, max_iterations)
     x, residual, jac, iterations, converged = fit
-    return _calibration_result(x, residual, jac, keep, singular, rank, sigma, iterations, converged)
+    # Standard errors by the a-posteriori variance factor; RMS in m and rad.
+    jk = jac[:, keep]
+    variance_factor = float(residual @ residual) / (residual.size - int(keep.sum()))
+    std = np.full(N_PARAMETERS, np.nan)
+    std[keep] = np.sqrt(np.diag(np.linalg.pinv(jk.T @ jk) * variance_factor))
+    res = residual.reshape(-1, 6)
+    return CalibrationResult(
+        calibration=KinematicCalibration.from_vector(x),
+        std=std,
+        identifiable=keep,
+        singular_values=singular,
+        rank=rank,
+        residual_rms_position_m=float(np.sqrt(np.mean(res[:, :3] ** 2)) * sigma_position_m),
+        residual_rms_rotation_rad=float(np.sqrt(np.mean(res[:, 3:] ** 2)) * sigma_rotation_rad),
+        variance_factor=variance_factor,
+        iterations=iterations,
+        converged=converged,
+    )
 
 
 def _levenberg_marquardt(x, residual, jac, keep, evaluate, max_iterations: int):
@@ -220,41 +235,6 @@ def _levenberg_marquardt(x, residual, jac, keep, evaluate, max_iterations: int):
             converged = True
             break
     return x, residual, jac, iterations, converged
-
-
-def _calibration_result(
-    x, residual, jac, keep, singular, rank, sigma, iterations, converged
-) -> CalibrationResult:
-    """The fit at ``x``: standard errors by the a-posteriori variance factor, RMS in m and rad."""
-    sigma_position_m, sigma_rotation_rad = sigma
-    cost = float(residual @ residual)
-    jk = jac[:, keep]
-    dof = residual.size - int(keep.sum())
-    variance_factor = cost / dof
-    covariance = np.linalg.pinv(jk.T @ jk) * variance_factor
-    std = np.full(N_PARAMETERS, np.nan)
-    std[keep] = np.sqrt(np.diag(covariance))
-    res = residual.reshape(-1, 6)
-    return CalibrationResult(
-        calibration=KinematicCalibration.from_vector(x),
-        std=std,
-        identifiable=keep,
-        singular_values=singular,
-        rank=rank,
-        residual_rms_position_m=float(np.sqrt(np.mean(res[:, :3] ** 2)) * sigma_position_m),
-        residual_rms_rotation_rad=float(np.sqrt(np.mean(res[:, 3:] ** 2)) * sigma_rotation_rad),
-        variance_factor=float(variance_factor),
-        iterations=iterations,
-        converged=converged,
-    )
-
-
-def reach_bound_m(tool_offset: ArrayLike = TOOL_OFFSET_2F85) -> float:
-    """Upper bound on |p_base_tool| (m): the link lengths, the tool offset and the largest
-    origin offsets (triangle inequality)."""
-    links = sum(math.hypot(*spec.xyz) for spec in (*JOINTS, END_EFFECTOR))
-    tool = float(np.linalg.norm(np.asarray(tool_offset, dtype=float)))
-    return links + tool + N_ORIGINS * math.sqrt(3.0) * MAX_ABS_DL_M
 
 
 def _joint_spread_note(q: NDArray[np.float64], threshold_rad: float = math.radians(10.0)) -> str:
@@ -335,8 +315,11 @@ def _check_joint_ranges(data: PoseData, kin: Gen3Kinematics) -> None:
 
 
 def _check_reach(data: PoseData, tool_offset: ArrayLike, n: int) -> None:
-    """Every tool position within :func:`reach_bound_m` (mm and cm recognised)."""
-    reach = reach_bound_m(tool_offset)
+    """Every tool position within a Gen3's reach (mm and cm recognised)."""
+    # Upper bound on |p_base_tool| (triangle inequality): links, tool, largest origin offsets.
+    links = sum(math.hypot(*spec.xyz) for spec in (*JOINTS, END_EFFECTOR))
+    tool = float(np.linalg.norm(np.asarray(tool_offset, dtype=float)))
+    reach = links + tool + N_ORIGINS * math.sqrt(3.0) * MAX_ABS_DL_M
     with np.errstate(over="ignore"):
         distance = np.linalg.norm(data.p_base_tool, axis=1)
     far = np.flatnonzero(distance > reach)

@@ -41,10 +41,6 @@ class ToolLoadFit:
     poses: int
 
 
-def _cross_matrix(u: NDArray[np.float64]) -> NDArray[np.float64]:
-    return np.array([[0.0, -u[2], u[1]], [u[2], 0.0, -u[0]], [-u[1], u[0], 0.0]])
-
-
 def fit_tool_load(
     R_base_sensor: ArrayLike, wrench_sensor: ArrayLike, gravity_base: ArrayLike
 ) -> ToolLoadFit:
@@ -123,12 +119,11 @@ def _gravity_in_sensor(
 def _design(u: NDArray[np.float64], g_norm: float) -> tuple[NDArray, NDArray]:
     """The design of ``x`` in comparable units (× |g|), and the units; refused if degenerate."""
     n = len(u)
-    A = np.zeros((6 * n, 10))
-    for i in range(n):
-        A[6 * i : 6 * i + 3, 0] = -u[i]
-        A[6 * i : 6 * i + 3, 1:4] = np.eye(3)
-        A[6 * i + 3 : 6 * i + 6, 4:7] = _cross_matrix(u[i])
-        A[6 * i + 3 : 6 * i + 6, 7:10] = np.eye(3)
+    A = np.zeros((n, 6, 10))  # per pose: force rows (m, f_0), moment rows (m c, τ_0)
+    A[:, :3, 0] = -u
+    A[:, :3, 1:4] = A[:, 3:, 7:10] = np.eye(3)
+    A[:, 3:, 4:7] = np.cross(u[:, None, :], np.eye(3)).transpose(0, 2, 1)  # [u]×
+    A = A.reshape(6 * n, 10)
     scale = np.array([g_norm] + [1.0] * 3 + [g_norm] * 3 + [1.0] * 3)
     singular = np.linalg.svd(A * scale, compute_uv=False)
     if singular[-1] < _MIN_CONDITION * singular[0]:

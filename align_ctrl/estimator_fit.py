@@ -1,8 +1,9 @@
 """From the sufficient statistics to the estimate: :class:`LoopFit`, the refit's math (the
 exact loop-shape model and its Gauss–Newton fit), and :class:`FitState`, the published fit.
 
-p = (m1, m2, K, b_x, b_y) (and, with the turn harmonic, 4 more): ``m = K n0`` the loop's
-first-order amplitude, b the untared torque bias, all N·m in the sensor/valve frame {V}.
+p = (m1, m2, K, b_x, b_y) and, with the turn harmonic, (c_x, c_y, s_x, s_y), the cos θ and sin θ
+coefficients of τ_x, τ_y: ``m = K n0`` the loop's first-order amplitude, b the untared torque
+bias, all N·m in the sensor/valve frame {V}.
 """
 
 from __future__ import annotations
@@ -29,8 +30,6 @@ class LoopFit:
         # Then the same basis × Δn1, × Δn2; with the turn harmonic, cos θ and sin θ last.
         self.turn_harmonic = bool(settings.turn_harmonic)
         self.n_basis = 3 * self.n_base + (2 if self.turn_harmonic else 0)
-        # p = (m1, m2, K, b_x, b_y) and, with the turn harmonic, (c_x, c_y, s_x, s_y): the
-        # cos θ and sin θ coefficients of τ_x, τ_y.
         self.n_parameters = 9 if self.turn_harmonic else 5
         self.K0 = model.K
         self._iterations = int(settings.gauss_newton_iterations)
@@ -61,14 +60,11 @@ class LoopFit:
         """The prior std of p, a new array (N·m)."""
         return np.array(self._prior_std)
 
-    def shape_coeffs(self, n1: float, n2: float) -> NDArray[np.float64]:
-        """Fourier coefficients ((2H+1) × 2) of τ_xy(θ) for K = 1 and misalignment n."""
-        return self.shape_coeffs_many(np.array([[n1, n2]]))[0]
-
-    def shape_coeffs_many(self, n: NDArray[np.float64]) -> NDArray[np.float64]:
-        """:meth:`shape_coeffs` for each row of ``n`` (k × 2) at once: (k, 2H+1, 2). Eqs.
-        (2)-(11) written out for speed (tested against :class:`ValveContact`): θ*(α) the
-        projection of the valve contact onto the gripper plane, α(θ) by fixed point, τ = û × ĉ."""
+    def shape_coeffs(self, n: NDArray[np.float64]) -> NDArray[np.float64]:
+        """Fourier coefficients (k, 2H+1, 2) of τ_xy(θ) for K = 1 and each misalignment row of
+        ``n`` (k × 2). Eqs. (2)-(11) written out for speed (tested against :class:`ValveContact`):
+        θ*(α) the projection of the valve contact onto the gripper plane, α(θ) by fixed point,
+        τ = û × ĉ."""
         n1, n2 = n[:, 0:1], n[:, 1:2]
         a = np.sqrt(1.0 + n2 * n2)
         b = np.sqrt(1.0 + n1 * n1 + n2 * n2)
@@ -87,31 +83,27 @@ class LoopFit:
         return self._grid_to_coeffs @ tau
 
     def model(
-        self,
-        p: NDArray,
-        shape_scale: float,
-        learning_k: bool,
-        dk: float | None = None,
+        self, p: NDArray, learning_k: bool, dk: float | None = None
     ) -> tuple[NDArray, NDArray, NDArray | None]:
         """Model coefficients (basis × 2) at ``p``, their Jacobian (basis × 2 × p) and, with
         ``dk``, the coefficients with the shape at K + dk. The shape is evaluated at
-        ``n0 = m / shape_scale``; K votes only through the Δn rows (``learning_k``)."""
+        ``n0 = m / K``; K votes only through the Δn rows (``learning_k``)."""
         m1, m2, K = p[0], p[1], p[2]
         coeffs = np.zeros((self.n_basis, 2))
         jac = np.zeros((self.n_basis, 2, p.size))
-        steps = [1e-6 * max(abs(p[j]), 1e-3 * shape_scale) for j in (0, 1)]
+        steps = [1e-6 * max(abs(p[j]), 1e-3 * K) for j in (0, 1)]
         points = [(m1, m2), (m1 + steps[0], m2), (m1, m2 + steps[1])]
-        scales = [shape_scale] * 3
+        scales = [K] * 3
         if dk is not None:
             points.append((m1, m2))
-            scales.append(shape_scale + dk)
+            scales.append(K + dk)
         scales = np.array(scales)[:, None]
-        shapes = self.shape_coeffs_many(np.array(points) / scales)
+        shapes = self.shape_coeffs(np.array(points) / scales)
         shape = shapes[0]
         base = self.n_base
-        coeffs[:base] = shape_scale * shape
+        coeffs[:base] = K * shape
         for j in (0, 1):
-            jac[:base, :, j] = shape_scale * (shapes[1 + j] - shape) / steps[j]
+            jac[:base, :, j] = K * (shapes[1 + j] - shape) / steps[j]
         coeffs[0] += p[3:5]
         jac[0, 0, 3] = jac[0, 1, 4] = 1.0
         if self.turn_harmonic:  # the nuisance harmonic: linear, its own rows
@@ -128,7 +120,7 @@ class LoopFit:
         coeffs_k = None
         if dk is not None:
             coeffs_k = coeffs.copy()
-            coeffs_k[:base] = (shape_scale + dk) * shapes[3]
+            coeffs_k[:base] = (K + dk) * shapes[3]
             coeffs_k[0] += p[3:5]
         return coeffs, jac, coeffs_k
 
@@ -153,7 +145,7 @@ class LoopFit:
         prior_mean, prior_std = self.prior_mean(), self.prior_std()
         yield  # from here on only L, w, p and the priors are read
         for _ in range(self._iterations):
-            coeffs, jac, _ = self.model(p, p[2], learning_k)
+            coeffs, jac, _ = self.model(p, learning_k)
             yield
             r_data = (L @ coeffs - w).ravel() / noise
             j_data = np.einsum("kb,bap->kap", L, jac).reshape(-1, p.size) / noise
@@ -175,7 +167,7 @@ class LoopFit:
         # The shape's K is uncertain too: dp/dK_shape = −(JᵀJ)⁻¹ Jᵀ ∂r/∂K_shape, perfectly
         # correlated with K, so the covariance is (I + g e_Kᵀ) P (…)ᵀ.
         dk = 1e-6 * p[2]
-        coeffs, jac, coeffs_k = self.model(p, p[2], learning_k, dk)
+        coeffs, jac, coeffs_k = self.model(p, learning_k, dk)
         yield
         dr = (L @ (coeffs_k - coeffs)).ravel() / (noise * dk)
         j_data = np.einsum("kb,bap->kap", L, jac).reshape(-1, p.size) / noise
@@ -276,7 +268,5 @@ def direction_and_magnitude_std(n: NDArray, cov: NDArray) -> tuple[float, float]
     if norm == 0.0:
         return math.pi, math.sqrt(max(float(np.trace(cov)), 0.0))
     u = n / norm
-    perp = np.array([-u[1], u[0]])
-    return math.sqrt(max(float(perp @ cov @ perp), 0.0)) / norm, math.sqrt(
-        max(float(u @ cov @ u), 0.0)
-    )
+    across, along = (math.sqrt(max(float(v @ cov @ v), 0.0)) for v in (np.array([-u[1], u[0]]), u))
+    return across / norm, along

@@ -1,16 +1,13 @@
 """The least squares of the F/T calibration (docs/ft_calibration.md, "Fit, standard errors,
 identifiability").
 
-Residuals in N (N·m): ``raw_j − (gain_j ref_j + bias_j)`` on ``none`` / ``known`` rows, an
-independent linear fit per axis; ``‖diag(gain)⁻¹ (raw − bias)‖ − f_ref_norm`` on ``magnitude``
-rows, which couple the force axes into one six-parameter fit. Gauss–Newton with backtracking
-from the static-range mean, nominal and an algebraic ellipsoid fit (the first wins unless a
-later one fits clearly better), weighted by each residual group's noise from a first
-unweighted fit; standard errors ``s² (JᵀWJ)⁻¹`` on ``N − rank`` degrees of freedom. A
-direction of the scaled parameters (bias / median load, gain) is *determined* when a unit step
-changes the group-averaged residuals per row by more than ``noise_factor`` × the noisiest
-group's noise; steps stay in the determined directions, and a parameter the others could bias
-by its standard error is ``not_identifiable`` with a NaN standard error.
+``none`` / ``known`` rows give a linear fit per axis, ``raw_j − (gain_j ref_j + bias_j)``;
+``magnitude`` rows, ``‖diag(gain)⁻¹ (raw − bias)‖ − f_ref_norm``, couple the force axes into
+one fit. Gauss–Newton with backtracking from each start, weighted by each residual group's
+noise from a first unweighted fit; standard errors ``s² (JᵀWJ)⁻¹``. Steps stay in the
+directions of the scaled parameters (bias / median load, gain) that the data *determine* (a unit
+step changes the residuals per row by more than ``noise_factor`` noise levels); a parameter the
+others could bias by its standard error is ``not_identifiable``, with a NaN standard error.
 """
 
 from __future__ import annotations

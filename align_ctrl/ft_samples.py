@@ -47,7 +47,7 @@ def _cell(row: int, column: str, problem: str) -> FTCalibrationError:
 
 
 def first_bad(
-    bad: NDArray[np.bool_], columns: Sequence[str], values: NDArray[np.float64], problem: str
+    bad: NDArray[np.bool_], columns: Sequence[str], values: NDArray, problem: str
 ) -> None:
     """Raise for the first True cell of ``bad`` (n, k), in reading order, naming row and column."""
     if bad.any():
@@ -92,13 +92,11 @@ class FTSamples:
         ref = np.full((n, 6), np.nan) if self.wrench_ref is None else np.array(self.wrench_ref)
         norm = np.full(n, np.nan) if self.f_ref_norm is None else np.array(self.f_ref_norm)
         ref, norm = ref.astype(float), norm.astype(float)
-        if ref.shape != (n, 6):
-            raise FTCalibrationError(f"wrench_ref must have shape ({n}, 6); got {ref.shape}")
-        if norm.shape != (n,):
-            raise FTCalibrationError(f"f_ref_norm must have shape ({n},); got {norm.shape}")
         t = None if self.t is None else np.array(self.t, dtype=float)
-        if t is not None and t.shape != (n,):
-            raise FTCalibrationError(f"t must have shape ({n},); got {t.shape}")
+        shapes = {"wrench_ref": (ref, (n, 6)), "f_ref_norm": (norm, (n,)), "t": (t, (n,))}
+        for name, (value, shape) in shapes.items():
+            if value is not None and value.shape != shape:
+                raise FTCalibrationError(f"{name} must have shape {shape}; got {value.shape}")
         return raw, load, ref, norm, t
 
     def rows(self, kind: str) -> NDArray[np.bool_]:
@@ -108,7 +106,6 @@ class FTSamples:
 
 def _check_cells(raw, labels, kind, ref, norm, t) -> None:
     """Finite readings, a known label, and the references each row's label needs and no others."""
-    known, magnitude = kind == "known", kind == "magnitude"
     first_bad(~np.isfinite(raw), AXES, raw, "raw reading is empty or not finite")
     if t is not None:
         first_bad(~np.isfinite(t)[:, None], ("t",), t[:, None], "time is not finite")
@@ -116,7 +113,8 @@ def _check_cells(raw, labels, kind, ref, norm, t) -> None:
     if not valid.all():
         i = int(np.argmin(valid))
         raise _cell(i + 1, "load", f"unknown label {labels[i]!r}; use none, known or magnitude")
-    known, magnitude, norms, N = known[:, None], magnitude[:, None], norm[:, None], ("f_ref_norm",)
+    known, magnitude = (kind == "known")[:, None], (kind == "magnitude")[:, None]
+    norms, N = norm[:, None], ("f_ref_norm",)
     need_ref, empty = "needed for load = known, but empty or not finite", "must be empty unless"
     need_norm = "needed for load = magnitude: a finite force magnitude > 0 N"
     for bad, columns, values, problem in (
@@ -192,8 +190,7 @@ def _samples(path: Path, values: dict[str, NDArray[np.float64]], load: list[str]
     if not load:
         raise FTCalibrationError(f"{path} has a header but no data rows")
     labels = [label.strip().lower() for label in load]
-    needs = {"known": REF_COLUMNS, "magnitude": ("f_ref_norm",)}
-    for kind, needed in needs.items():
+    for kind, needed in (("known", REF_COLUMNS), ("magnitude", ("f_ref_norm",))):
         for name in needed:
             if kind in labels and name not in values:
                 raise FTCalibrationError(

@@ -1,14 +1,8 @@
-"""Kinematic re-calibration of the Gen3 (paper Appendix A) from measured tool poses
-(docs/kinematics.md, "Re-calibration").
-
-Data: joint readings ``q`` (rad) and externally measured tool poses (base frame, m). Unknowns:
-the 31 parameters of :class:`~align_ctrl.kinematics.KinematicCalibration`. Levenberg–Marquardt
-on ``[(p_meas − p(x))/σ_p ; log(R_meas R(x)ᵀ)/σ_R]`` with the analytic Jacobian; parameters
-whose removal does not lower the column-normalised Jacobian's rank are fixed at zero and
-reported as not identifiable, scanning from the tool back to the base (for full pose data: the
-seven redundancies of the δl convention). :func:`check_pose_data` and
-:func:`check_calibration_result` raise :class:`CalibrationRejected` before and after the fit
-for what cannot be a Gen3's ("What is refused").
+"""Kinematic re-calibration of the Gen3 (paper Appendix A) from joint readings and externally
+measured tool poses: Levenberg–Marquardt over the 31 parameters of
+:class:`~align_ctrl.kinematics.KinematicCalibration`, those the data do not identify fixed at
+zero (docs/kinematics.md, "Re-calibration"). :func:`check_pose_data` and
+:func:`check_calibration_result` refuse what cannot be a Gen3's ("What is refused").
 """
 
 from __future__ import annotations
@@ -125,24 +119,19 @@ def _residuals_and_jacobian(
 
 
 def _select_identifiable(jac: NDArray, rank_tol: float) -> tuple[NDArray, NDArray, int]:
+    """The columns to fit (a mask), the column-normalised Jacobian's singular values, its rank."""
     scale = np.linalg.norm(jac, axis=0)
     scale[scale == 0.0] = 1.0
     normalised = jac / scale
     singular = np.linalg.svd(normalised, compute_uv=False)
-
-    def rank_of(columns: list[int]) -> int:
-        if not columns:
-            return 0
-        s = np.linalg.svd(normalised[:, columns], compute_uv=False)
-        return int(np.sum(s > rank_tol * singular[0]))
-
-    full_rank = int(np.sum(singular > rank_tol * singular[0]))
+    tol = rank_tol * singular[0]
+    full_rank = int(np.sum(singular > tol))
     keep = list(range(N_PARAMETERS))
     for p in reversed(range(N_PARAMETERS)):  # from the tool back to the base
         if len(keep) == full_rank:
             break
         trial = [c for c in keep if c != p]
-        if rank_of(trial) == full_rank:
+        if np.linalg.matrix_rank(normalised[:, trial], tol) == full_rank:
             keep = trial
     mask = np.zeros(N_PARAMETERS, dtype=bool)
     mask[keep] = True

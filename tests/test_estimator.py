@@ -272,7 +272,7 @@ def test_internal_loop_model_matches_the_contact_model():
     """The estimator's fast Fourier model of the loop equals ValveContact over a period."""
     estimator = TangencyEstimator(DEFAULTS, model=PAPER)
     n = (0.06, -0.11)
-    coeffs = estimator.loop_fit.shape_coeffs(*n)
+    coeffs = estimator.loop_fit.shape_coeffs(np.array([n]))[0]
     model = ValveContact(k=0.5, r_gripper=1.0, r_valve=1.0, offset=(0.0, 0.0, 0.0))
     alpha = np.linspace(0, math.pi, 200)
     theta = model.theta_star(alpha, *n)

@@ -83,13 +83,11 @@ def identification_jacobian(kinematics: Gen3Kinematics, q: ArrayLike) -> NDArray
 @dataclass(frozen=True)
 class CalibrationResult:
     """Outcome of :func:`identify_calibration`: the estimate (unidentifiable parameters at
-    their prior), standard errors (rad, m; NaN where not identifiable), the singular values of
-    the column-normalised weighted Jacobian and the fit's statistics."""
+    their prior), standard errors (rad, m; NaN where not identifiable) and the fit's statistics."""
 
     calibration: KinematicCalibration
     std: NDArray[np.float64]
     identifiable: NDArray[np.bool_]
-    singular_values: NDArray[np.float64]
     rank: int
     residual_rms_position_m: float
     residual_rms_rotation_rad: float
@@ -118,8 +116,8 @@ def _residuals_and_jacobian(
     return residual, jac
 
 
-def _select_identifiable(jac: NDArray, rank_tol: float) -> tuple[NDArray, NDArray, int]:
-    """The columns to fit (a mask), the column-normalised Jacobian's singular values, its rank."""
+def _select_identifiable(jac: NDArray, rank_tol: float) -> tuple[NDArray, int]:
+    """The columns to fit (a mask) and the rank of the column-normalised Jacobian."""
     scale = np.linalg.norm(jac, axis=0)
     scale[scale == 0.0] = 1.0
     normalised = jac / scale
@@ -135,7 +133,7 @@ def _select_identifiable(jac: NDArray, rank_tol: float) -> tuple[NDArray, NDArra
             keep = trial
     mask = np.zeros(N_PARAMETERS, dtype=bool)
     mask[keep] = True
-    return mask, singular, full_rank
+    return mask, full_rank
 
 
 def identify_calibration(
@@ -160,7 +158,7 @@ def identify_calibration(
         return _residuals_and_jacobian(v, data, tool, sigma)
 
     residual, jac = evaluate(x)
-    keep, singular, rank = _select_identifiable(jac, rank_tol)
+    keep, rank = _select_identifiable(jac, rank_tol)
     if 6 * len(data.q) <= rank:
         raise ValueError(
             f"{len(data.q)} poses give {6 * len(data.q)} residuals for {rank} identifiable"
@@ -178,7 +176,6 @@ def identify_calibration(
         calibration=KinematicCalibration.from_vector(x),
         std=std,
         identifiable=keep,
-        singular_values=singular,
         rank=rank,
         residual_rms_position_m=float(np.sqrt(np.mean(res[:, :3] ** 2)) * sigma_position_m),
         residual_rms_rotation_rad=float(np.sqrt(np.mean(res[:, 3:] ** 2)) * sigma_rotation_rad),
@@ -193,13 +190,10 @@ def _levenberg_marquardt(x, residual, jac, keep, evaluate, max_iterations: int):
     and Jacobian); x, residual, jac, the iterations and whether it converged."""
     cost = float(residual @ residual)
     damping = 1e-3
-    converged = False
-    iterations = 0
-    for iterations in range(1, max_iterations + 1):  # noqa: B007 - reported below
+    for iterations in range(1, max_iterations + 1):
         jk = jac[:, keep]
         normal = jk.T @ jk
         gradient = jk.T @ residual
-        improved = False
         for _ in range(20):
             try:
                 step = np.linalg.solve(normal + damping * np.diag(np.diag(normal)), -gradient)
@@ -211,19 +205,16 @@ def _levenberg_marquardt(x, residual, jac, keep, evaluate, max_iterations: int):
             r_trial, j_trial = evaluate(trial)
             c_trial = float(r_trial @ r_trial)
             if math.isfinite(c_trial) and c_trial <= cost:
-                improved = True
                 break
             damping *= 10.0
-        if not improved:
-            converged = True  # no descent direction left at this noise level
-            break
+        else:  # no descent direction left at this noise level: converged
+            return x, residual, jac, iterations, True
         relative_drop = (cost - c_trial) / max(cost, 1e-300)
         x, residual, jac, cost = trial, r_trial, j_trial, c_trial
         damping = max(damping / 10.0, 1e-12)
         if relative_drop < 1e-10 or np.max(np.abs(step)) < 1e-12:
-            converged = True
-            break
-    return x, residual, jac, iterations, converged
+            return x, residual, jac, iterations, True
+    return x, residual, jac, max_iterations, False
 
 
 def _joint_spread_note(q: NDArray[np.float64], threshold_rad: float = math.radians(10.0)) -> str:

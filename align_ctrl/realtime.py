@@ -131,9 +131,7 @@ class Watchdog:
         self.record: dict[str, Any] | None = None
         self.placement: dict[str, Any] = {}
         self.in_call = ""  # the arm call the loop is in ("" outside), for the reason
-        self._beat = time.monotonic()
-        self._done = threading.Event()
-        self._ready = threading.Event()
+        self._done, self._ready = threading.Event(), threading.Event()
         self._thread = threading.Thread(target=self._run, name="align-ctrl watchdog", daemon=True)
 
     def start(self) -> dict[str, Any]:

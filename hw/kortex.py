@@ -127,11 +127,9 @@ class KortexArm(Arm):
 
     Options: :class:`KortexOptions`; not from configuration: ``clock``, the time source for
     :attr:`JointState.t` and the late-reply check (s). Construction imports ``kortex_api`` (no
-    network); ``configure()`` opens the TCP (Base) and UDP (BaseCyclic) sessions;
-    ``activate()`` enters LOW_LEVEL_SERVOING; ``deactivate()`` returns to
-    SINGLE_LEVEL_SERVOING (the arm holds); ``cleanup()`` / ``close()`` end the sessions.
-    ``write()`` never raises for a communication problem: failures are counted and the
-    watchdog latches :attr:`faulted`, which the loop polls every tick.
+    network; the ``on_*`` steps say what each transition does). ``write()`` never raises for a
+    communication problem: failures are counted and the watchdog latches :attr:`faulted`,
+    which the loop polls every tick.
     """
 
     Options = KortexOptions

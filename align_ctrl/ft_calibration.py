@@ -133,11 +133,9 @@ class FTCalibration:
             if isinstance(count, bool) or int(count) != count or count < 0:
                 raise FTCalibrationError(f"{name} = {count!r}: must be a whole number >= 0")
             object.__setattr__(self, name, int(count))
-        counts = {
-            "residual_rms_force": self.rows_none + self.rows_known + self.rows_magnitude,
-            "residual_rms_torque": self.rows_none + self.rows_known,
-        }
-        for name, rows in counts.items():
+        linear = self.rows_none + self.rows_known  # torques have no magnitude rows
+        for half, rows in (("force", linear + self.rows_magnitude), ("torque", linear)):
+            name = f"residual_rms_{half}"
             rms = float(getattr(self, name))
             if rows == 0 and not math.isnan(rms):
                 raise FTCalibrationError(f"{name} = {rms}: must be nan when no rows were used")

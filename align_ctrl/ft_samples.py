@@ -128,12 +128,35 @@ def _check_cells(raw, labels, kind, ref, norm, t) -> None:
 
 def read_ft_csv(path: str | Path) -> FTSamples:
     """Read :class:`FTSamples` from a CSV of :data:`CSV_COLUMNS` (``fx … tz`` and ``load``
-    required; cells that do not apply stay empty; docs/ft_calibration.md, "CSV input")."""
+    required; cells that do not apply stay empty; docs/ft_calibration.md, "CSV input"); a
+    label's missing reference column is named."""
     path = Path(path)
     with FT_FILE.reader(path) as reader:
-        header = _read_header(path, reader)
-        values, load = _read_columns(path, reader, header)
-    return _samples(path, values, load)
+        values, load = _read_columns(path, reader, _read_header(path, reader))
+    if not load:
+        raise FTCalibrationError(f"{path} has a header but no data rows")
+    labels = [label.strip().lower() for label in load]
+    for kind, needed in (("known", REF_COLUMNS), ("magnitude", ("f_ref_norm",))):
+        for name in needed:
+            if kind in labels and name not in values:
+                raise FTCalibrationError(
+                    f"{path}: row {labels.index(kind) + 1}, column {name}: the column is missing,"
+                    f" and load = {kind} rows need it. Fix: add the column"
+                )
+    ref = None
+    if any(name in values for name in REF_COLUMNS):
+        n = len(load)
+        ref = np.column_stack([values.get(name, np.full(n, np.nan)) for name in REF_COLUMNS])
+    try:
+        return FTSamples(
+            wrench_raw=np.column_stack([values[axis] for axis in AXES]),
+            load=tuple(load),
+            wrench_ref=ref,
+            f_ref_norm=values.get("f_ref_norm"),
+            t=values.get("t"),
+        )
+    except FTCalibrationError as error:
+        raise FTCalibrationError(f"{path}: {error}") from None
 
 
 def _read_header(path: Path, reader: Iterator[list[str]]) -> list[str]:
@@ -183,34 +206,6 @@ def _read_columns(
                 ) from None
     values = {name: np.frombuffer(column, dtype=float).copy() for name, column in columns.items()}
     return values, load
-
-
-def _samples(path: Path, values: dict[str, NDArray[np.float64]], load: list[str]) -> FTSamples:
-    """The samples of the columns read; a label's missing reference column is named."""
-    if not load:
-        raise FTCalibrationError(f"{path} has a header but no data rows")
-    labels = [label.strip().lower() for label in load]
-    for kind, needed in (("known", REF_COLUMNS), ("magnitude", ("f_ref_norm",))):
-        for name in needed:
-            if kind in labels and name not in values:
-                raise FTCalibrationError(
-                    f"{path}: row {labels.index(kind) + 1}, column {name}: the column is missing,"
-                    f" and load = {kind} rows need it. Fix: add the column"
-                )
-    ref = None
-    if any(name in values for name in REF_COLUMNS):
-        n = len(load)
-        ref = np.column_stack([values.get(name, np.full(n, np.nan)) for name in REF_COLUMNS])
-    try:
-        return FTSamples(
-            wrench_raw=np.column_stack([values[axis] for axis in AXES]),
-            load=tuple(load),
-            wrench_ref=ref,
-            f_ref_norm=values.get("f_ref_norm"),
-            t=values.get("t"),
-        )
-    except FTCalibrationError as error:
-        raise FTCalibrationError(f"{path}: {error}") from None
 
 
 def check_physical(

@@ -64,8 +64,7 @@ def identification_jacobian(kinematics: Gen3Kinematics, q: ArrayLike) -> NDArray
     """∂(tool pose)/∂(calibration parameters), (6, 31): rows ``[δp; δφ]`` in base axes
     (``R(x + dx) ≈ exp(δφ) R(x)``), columns in :data:`~align_ctrl.kinematics.PARAMETER_NAMES`."""
     frames = kinematics.joint_frames(q)
-    pose = kinematics.tool_pose(q)
-    p = pose.translation
+    p = kinematics.tool_pose(q).translation
     jac = np.zeros((6, N_PARAMETERS))
     for i, frame in enumerate(frames):
         axis = frame.rotation[:, 2]
@@ -73,21 +72,20 @@ def identification_jacobian(kinematics: Gen3Kinematics, q: ArrayLike) -> NDArray
         jac[3:, i] = axis
     # Origin offsets: joint i's origin is written in the frame of link i-1 (the base for i=1),
     # the end effector's in link 7; a shift there moves the tool rigidly.
-    parents = [np.eye(3)] + [frame.rotation for frame in frames]
-    for k in range(N_ORIGINS):
-        col = N_JOINTS + 3 * k
-        jac[:3, col : col + 3] = parents[k]
+    jac[:3, N_JOINTS:] = np.hstack([np.eye(3)] + [frame.rotation for frame in frames])
     return jac
 
 
 @dataclass(frozen=True)
 class CalibrationResult:
     """Outcome of :func:`identify_calibration`: the estimate (unidentifiable parameters at
-    their prior), standard errors (rad, m; NaN where not identifiable) and the fit's statistics."""
+    their prior), standard errors (rad, m; NaN where not identifiable), the singular values of
+    the column-normalised weighted Jacobian and the fit's statistics."""
 
     calibration: KinematicCalibration
     std: NDArray[np.float64]
     identifiable: NDArray[np.bool_]
+    singular_values: NDArray[np.float64]
     rank: int
     residual_rms_position_m: float
     residual_rms_rotation_rad: float
@@ -116,8 +114,8 @@ def _residuals_and_jacobian(
     return residual, jac
 
 
-def _select_identifiable(jac: NDArray, rank_tol: float) -> tuple[NDArray, int]:
-    """The columns to fit (a mask) and the rank of the column-normalised Jacobian."""
+def _select_identifiable(jac: NDArray, rank_tol: float) -> tuple[NDArray, NDArray, int]:
+    """The columns to fit (a mask), the column-normalised Jacobian's singular values, its rank."""
     scale = np.linalg.norm(jac, axis=0)
     scale[scale == 0.0] = 1.0
     normalised = jac / scale
@@ -133,7 +131,7 @@ def _select_identifiable(jac: NDArray, rank_tol: float) -> tuple[NDArray, int]:
             keep = trial
     mask = np.zeros(N_PARAMETERS, dtype=bool)
     mask[keep] = True
-    return mask, full_rank
+    return mask, singular, full_rank
 
 
 def identify_calibration(
@@ -158,7 +156,7 @@ def identify_calibration(
         return _residuals_and_jacobian(v, data, tool, sigma)
 
     residual, jac = evaluate(x)
-    keep, rank = _select_identifiable(jac, rank_tol)
+    keep, singular, rank = _select_identifiable(jac, rank_tol)
     if 6 * len(data.q) <= rank:
         raise ValueError(
             f"{len(data.q)} poses give {6 * len(data.q)} residuals for {rank} identifiable"
@@ -176,6 +174,7 @@ def identify_calibration(
         calibration=KinematicCalibration.from_vector(x),
         std=std,
         identifiable=keep,
+        singular_values=singular,
         rank=rank,
         residual_rms_position_m=float(np.sqrt(np.mean(res[:, :3] ** 2)) * sigma_position_m),
         residual_rms_rotation_rad=float(np.sqrt(np.mean(res[:, 3:] ** 2)) * sigma_rotation_rad),
@@ -245,7 +244,6 @@ def check_pose_data(data: PoseData, tool_offset: ArrayLike = TOOL_OFFSET_2F85) -
 
 
 def _check_pose_count(n: int) -> None:
-    """Between :data:`MIN_POSES` and :data:`MAX_POSES` poses."""
     if n > MAX_POSES:
         raise CalibrationRejected(
             f"too many poses: {n} (at most {MAX_POSES}: the fit's Jacobian is 6 × poses × 31 and"
@@ -262,7 +260,6 @@ def _check_pose_count(n: int) -> None:
 
 
 def _check_distinct_poses(data: PoseData, n: int) -> None:
-    """At least :data:`MIN_POSES` different joint configurations."""
     with np.errstate(over="ignore", invalid="ignore"):
         distinct = len(np.unique(np.round(data.q / _SAME_Q_RAD), axis=0))
     if distinct < MIN_POSES:
@@ -322,9 +319,6 @@ def _check_reach(data: PoseData, tool_offset: ArrayLike, n: int) -> None:
 
 
 def _check_orientations(data: PoseData, kin: Gen3Kinematics) -> None:
-    """The measured orientations within 7 × the |δq| bound of the nominal model (w-x-y-z
-    quaternions recognised)."""
-
     def rotation_gap(rotations: NDArray[np.float64]) -> float:
         gaps = [
             np.linalg.norm(pin.log3(R @ kin.tool_pose(q).rotation.T))

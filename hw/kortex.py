@@ -254,8 +254,7 @@ class KortexArm(Arm):
                 f"KortexArm.write() in state {self.state.value}: call activate() (or "
                 "start_servoing()) first; writes are only sent while servoing"
             )
-        q_rad = np.asarray(command.q, dtype=np.float64)
-        dq_rad = np.asarray(command.dq, dtype=np.float64)
+        q_rad, dq_rad = (np.asarray(v, dtype=np.float64) for v in (command.q, command.dq))
         if q_rad.shape != (N_JOINTS,) or dq_rad.shape != (N_JOINTS,):
             raise ValueError(
                 f"JointCommand q and dq must have shape ({N_JOINTS},), got {q_rad.shape} and "

@@ -27,21 +27,11 @@ from align_ctrl.ft_samples import (
     FTCalibrationError,
     FTSamples,
     check_limits,
-    check_physical,
-    read_ft_csv,
 )
 
-__all__ = [
-    "AXES",
-    "PARAMETER_NAMES",
-    "FTCalibration",
-    "FTCalibrationError",
-    "FTSamples",
-    "check_physical",
-    "fit_ft_calibration",
-    "load_ft_calibration",
-    "read_ft_csv",
-]
+# Re-exported: reading and checking the data belong to the F/T calibration's API.
+from align_ctrl.ft_samples import check_physical as check_physical
+from align_ctrl.ft_samples import read_ft_csv as read_ft_csv
 
 PARAMETER_NAMES = tuple(f"bias_{axis}" for axis in AXES) + tuple(f"gain_{axis}" for axis in AXES)
 _NUMERIC_LIMIT = 1e9  # N, N·m: no F/T sensor reads this (the largest ATI models: ~1e4 N)
@@ -169,9 +159,7 @@ class FTCalibration:
         """The ``[ft_calibration]`` table as TOML text (written with ``tomli_w``)."""
         import tomli_w
 
-        table: dict[str, Any] = {
-            name: [float(v) for v in getattr(self, name)] for name in _VECTOR_FIELDS
-        }
+        table: dict[str, Any] = {name: getattr(self, name).tolist() for name in _VECTOR_FIELDS}
         table |= {name: getattr(self, name) for name in _SCALAR_FIELDS}
         table["not_identifiable"] = list(self.not_identifiable)
         return _TOML_HEADER + tomli_w.dumps({"ft_calibration": table})

@@ -25,22 +25,8 @@ from align_ctrl.kinematics import (
     KinematicCalibration,
     calibration_bound_problem,
 )
-from align_ctrl.pose_file import PoseData, write_pose_csv
-
-__all__ = [
-    "IDENTIFIABLE_PARAMETERS",
-    "MAX_RESIDUAL_RMS_POSITION_M",
-    "MAX_RESIDUAL_RMS_ROTATION_RAD",
-    "MIN_POSES",
-    "CalibrationRejected",
-    "CalibrationResult",
-    "PoseData",
-    "check_calibration_result",
-    "check_pose_data",
-    "identification_jacobian",
-    "identify_calibration",
-    "write_pose_csv",
-]
+from align_ctrl.pose_file import PoseData
+from align_ctrl.pose_file import write_pose_csv as write_pose_csv  # re-exported with PoseData
 
 N_PARAMETERS = len(PARAMETER_NAMES)
 

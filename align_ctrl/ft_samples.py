@@ -42,17 +42,15 @@ FT_FILE = DataFile(
 )
 
 
-def _cell(row: int, column: str, problem: str) -> FTCalibrationError:
-    return FTCalibrationError(f"row {row}, column {column}: {problem}")
-
-
 def first_bad(
     bad: NDArray[np.bool_], columns: Sequence[str], values: NDArray, problem: str
 ) -> None:
     """Raise for the first True cell of ``bad`` (n, k), in reading order, naming row and column."""
     if bad.any():
         i, j = divmod(int(np.argmax(bad.ravel())), bad.shape[1])
-        raise _cell(i + 1, columns[j], f"{problem} (got {values[i, j]})")
+        raise FTCalibrationError(
+            f"row {i + 1}, column {columns[j]}: {problem} (got {values[i, j]})"
+        )
 
 
 @dataclass(frozen=True)
@@ -69,15 +67,6 @@ class FTSamples:
     t: NDArray[np.float64] | None = None
 
     def __post_init__(self) -> None:
-        values = raw, load, ref, norm, t = self._arrays()
-        _check_cells(raw, self.load, np.array(load), ref, norm, t)
-        for name, value in zip((f.name for f in fields(self)), values, strict=True):
-            if isinstance(value, np.ndarray):
-                value.flags.writeable = False
-            object.__setattr__(self, name, value)
-
-    def _arrays(self) -> tuple:
-        """The fields as float arrays of the right shapes (raw, load, ref, norm, t)."""
         raw = np.array(self.wrench_raw, dtype=float)
         if raw.ndim != 2 or raw.shape[1] != 6:
             raise FTCalibrationError(
@@ -97,7 +86,12 @@ class FTSamples:
         for name, (value, shape) in shapes.items():
             if value is not None and value.shape != shape:
                 raise FTCalibrationError(f"{name} must have shape {shape}; got {value.shape}")
-        return raw, load, ref, norm, t
+        _check_cells(raw, self.load, np.array(load), ref, norm, t)
+        values = (raw, load, ref, norm, t)
+        for name, value in zip((f.name for f in fields(self)), values, strict=True):
+            if isinstance(value, np.ndarray):
+                value.flags.writeable = False
+            object.__setattr__(self, name, value)
 
     def rows(self, kind: str) -> NDArray[np.bool_]:
         """Mask of the rows with load label ``kind``."""
@@ -112,7 +106,9 @@ def _check_cells(raw, labels, kind, ref, norm, t) -> None:
     valid = np.isin(kind, LOAD_KINDS)
     if not valid.all():
         i = int(np.argmin(valid))
-        raise _cell(i + 1, "load", f"unknown label {labels[i]!r}; use none, known or magnitude")
+        raise FTCalibrationError(
+            f"row {i + 1}, column load: unknown label {labels[i]!r}; use none, known or magnitude"
+        )
     known, magnitude = (kind == "known")[:, None], (kind == "magnitude")[:, None]
     norms, N = norm[:, None], ("f_ref_norm",)
     need_ref, empty = "needed for load = known, but empty or not finite", "must be empty unless"

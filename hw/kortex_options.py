@@ -24,29 +24,21 @@ def _int_in(lo: int, hi: int) -> Callable[[object], bool]:
 
 _PORTS = "an integer port in 1..65535"
 _MS = "a positive integer number of milliseconds"
+_IP = "give the arm's IP address as a string, e.g. '192.168.1.10' (the Gen3 default)"
+_USER = "give the arm's user name as a non-empty string (factory default 'admin')"
+_REFRESH = f"{_MS} up to 1000 (one Refresh per 1 ms tick; Kinova's example uses 3)"
+_IN_A_ROW = "a positive integer count of failed Refresh calls in a row"
 # option -> (is the value valid, what to give instead)
 _RULES: dict[str, tuple[Callable[[object], bool], str]] = {
-    "ip": (
-        _is_ip,
-        "give the arm's IP address as a string, e.g. '192.168.1.10' (the Gen3 default)",
-    ),
-    "username": (
-        lambda v: isinstance(v, str) and bool(v),
-        "give the arm's user name as a non-empty string (factory default 'admin')",
-    ),
+    "ip": (_is_ip, _IP),
+    "username": (lambda v: isinstance(v, str) and bool(v), _USER),
     "password": (lambda v: isinstance(v, str), "give it as a string"),
     "tcp_port": (_int_in(1, 65535), f"{_PORTS} (default 10000)"),
     "udp_port": (_int_in(1, 65535), f"{_PORTS} (default 10001)"),
     "session_inactivity_timeout_ms": (_int_in(1, 2**31 - 1), _MS),
     "connection_inactivity_timeout_ms": (_int_in(1, 2**31 - 1), _MS),
-    "refresh_timeout_ms": (
-        _int_in(1, 1000),
-        f"{_MS} up to 1000 (one Refresh per 1 ms tick; Kinova's example uses 3)",
-    ),
-    "max_consecutive_timeouts": (
-        _int_in(1, 1_000_000),
-        "a positive integer count of failed Refresh calls in a row",
-    ),
+    "refresh_timeout_ms": (_int_in(1, 1000), _REFRESH),
+    "max_consecutive_timeouts": (_int_in(1, 1_000_000), _IN_A_ROW),
     "torque_sign": (lambda v: not isinstance(v, bool) and v in (1, -1), "use +1 or -1"),
 }
 

@@ -222,8 +222,7 @@ class FitState:
     def reanchor(self, d1: float, d2: float) -> None:
         """The reference moved by Δn = d: m += K d, and the coefficients follow (c' = M⁻ᵀ c) so
         the residual monitor stays consistent."""
-        self.p[0] += self.p[2] * d1
-        self.p[1] += self.p[2] * d2
+        self.p[:2] += self.p[2] * np.array([d1, d2])
         i = b = self.loop_fit.n_base
         c = self.coeffs.copy()
         c[0:b] += d1 * c[i : i + b] + d2 * c[i + b : i + 2 * b]

@@ -136,9 +136,8 @@ def _noise(r: Array, groups: Ints, n_par: int, apart: frozenset[int]) -> tuple[A
     clusters = [[m for m in masks if m.sum() < _MIN_GROUP_ROWS]]  # pooled value
     shared: list[NDArray[np.bool_]] = []  # current run of similar groups
     floor = 0.0
-    for m in sorted(
-        (m for m in masks if m.sum() >= _MIN_GROUP_ROWS), key=lambda m: float(np.mean(r[m] ** 2))
-    ):
+    large = [m for m in masks if m.sum() >= _MIN_GROUP_ROWS]
+    for m in sorted(large, key=lambda m: float(np.mean(r[m] ** 2))):
         variance = float(np.mean(r[m] ** 2))
         if int(groups[m][0]) in apart:
             clusters.append([m])

@@ -80,13 +80,11 @@ def realtime_setup(settings: RunnerSettings) -> dict[str, Any]:
             libc = ctypes.CDLL(None, use_errno=True)
             if libc.prctl(_PR_SET_TIMERSLACK, int(settings.timer_slack_ns), 0, 0, 0) == 0:
                 granted["timer_slack_ns"] = int(settings.timer_slack_ns)
-    if settings.sched_fifo_priority is not None and hasattr(os, "sched_setscheduler"):
+    priority = settings.sched_fifo_priority
+    if priority is not None and hasattr(os, "sched_setscheduler"):
         try:
-            os.sched_setscheduler(
-                0, os.SCHED_FIFO, os.sched_param(int(settings.sched_fifo_priority))
-            )
-            granted["sched_fifo"] = True
-            granted["priority"] = int(settings.sched_fifo_priority)
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(int(priority)))
+            granted["sched_fifo"], granted["priority"] = True, int(priority)
         except (OSError, ValueError) as error:  # not permitted here: run without it
             granted["sched_fifo_error"] = str(error)
     if settings.cpu is not None and hasattr(os, "sched_setaffinity"):

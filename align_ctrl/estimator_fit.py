@@ -36,7 +36,10 @@ class LoopFit:
         m_std = settings.misalignment_prior_std * self.K0
         b_std = settings.bias_prior_std_Nm
         k_std = settings.torque_scale_rel_std * self.K0
-        self._prior_std = (m_std, m_std, k_std) + (b_std,) * (self.n_parameters - 3)
+        # The prior of p (N·m): no misalignment or bias, K = 2 k r_G r_V; read-only.
+        self.prior_mean = np.array([0.0, 0.0, self.K0] + [0.0] * (self.n_parameters - 3))
+        self.prior_std = np.array((m_std, m_std, k_std) + (b_std,) * (self.n_parameters - 3))
+        self.prior_mean.flags.writeable = self.prior_std.flags.writeable = False
         # Grid in θ over one period [0, π) for the model's Fourier coefficients (exact for
         # harmonics below M/2; M = 4H + 4 leaves a margin against aliasing).
         m = 4 * self.H + 4
@@ -51,14 +54,6 @@ class LoopFit:
     def pieces(self) -> int:
         """The number of ``yield`` in :meth:`fit`."""
         return self._iterations + 3
-
-    def prior_mean(self) -> NDArray[np.float64]:
-        """The prior mean of p, a new array: no misalignment or bias, K = 2 k r_G r_V."""
-        return np.array([0.0, 0.0, self.K0] + [0.0] * (self.n_parameters - 3))
-
-    def prior_std(self) -> NDArray[np.float64]:
-        """The prior std of p, a new array (N·m)."""
-        return np.array(self._prior_std)
 
     def shape_coeffs(self, n: NDArray[np.float64]) -> NDArray[np.float64]:
         """Fourier coefficients (k, 2H+1, 2) of τ_xy(θ) for K = 1 and each misalignment row of
@@ -142,7 +137,7 @@ class LoopFit:
         root = np.sqrt(evals[keep])
         L = evecs[:, keep].T * root[:, None]
         w = (evecs[:, keep].T @ eta) / root[:, None]
-        prior_mean, prior_std = self.prior_mean(), self.prior_std()
+        prior_mean, prior_std = self.prior_mean, self.prior_std
         yield  # from here on only L, w, p and the priors are read
         for _ in range(self._iterations):
             coeffs, jac, _ = self.model(p, learning_k)
@@ -192,11 +187,11 @@ class FitState:
 
     def reset(self) -> None:
         fit, b = self.loop_fit, self.loop_fit.n_basis
-        self.p = fit.prior_mean()
-        self.P = np.diag(fit.prior_std() ** 2)
+        self.p = fit.prior_mean.copy()  # writable: reanchor moves m in place
+        self.P = np.diag(fit.prior_std**2)
         self._set_coeffs(np.zeros((b, 2)))
         self.noise = self.settings.torque_noise_Nm
-        self.k_std = fit.prior_std()[2]
+        self.k_std = fit.prior_std[2]
         self.learning_k = False
         self.ready = False
         self.solves = 0  # refits published (or skipped for too few samples)

@@ -223,9 +223,11 @@ def fit_ft_calibration(samples: FTSamples, *, noise_factor: float = NOISE_FACTOR
     test's threshold in noise levels per row (:mod:`align_ctrl.ft_least_squares`)."""
     if not (math.isfinite(noise_factor) and noise_factor >= 0.0):
         raise FTCalibrationError(f"noise_factor = {noise_factor}: must be finite and >= 0")
-    beyond = f"beyond {_NUMERIC_LIMIT:g} (N, N·m), more than any F/T sensor reads. Fix: check"
+    beyond = f"beyond {_NUMERIC_LIMIT:g} (N, N·m), more than any F/T sensor reads"
     # so that no square overflows: LAPACK may never return from one
-    check_limits(samples, np.full(6, _NUMERIC_LIMIT), f"{beyond} the units and the file")
+    check_limits(
+        samples, np.full(6, _NUMERIC_LIMIT), f"{beyond}. Fix: check the units and the file"
+    )
     problems, held = axis_problems(samples)
     p = np.array([0.0] * 6 + [1.0] * 6)  # PARAMETER_NAMES order
     std = np.full(12, np.nan)

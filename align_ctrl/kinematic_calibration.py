@@ -203,14 +203,9 @@ def _levenberg_marquardt(x, residual, jac, keep, evaluate, max_iterations: int):
 
 
 def _joint_spread_note(q: NDArray[np.float64], threshold_rad: float = math.radians(10.0)) -> str:
-    spread = q.max(axis=0) - q.min(axis=0)
-    still = [str(j + 1) for j in range(q.shape[1]) if spread[j] < threshold_rad]
-    if not still:
-        return ""
-    return (
-        f"; joint(s) {', '.join(still)} move by less than {math.degrees(threshold_rad):g}° over"
-        " the poses"
-    )
+    still = ", ".join(str(j + 1) for j in np.flatnonzero(np.ptp(q, axis=0) < threshold_rad))
+    degrees = math.degrees(threshold_rad)
+    return f"; joint(s) {still} move by less than {degrees:g}° over the poses" if still else ""
 
 
 MAX_POSES = 5000  # more cannot be meant: each LM step factorises a 6 × poses × 31 Jacobian

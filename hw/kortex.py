@@ -221,8 +221,7 @@ class KortexArm(Arm):
             actuator.flags = SERVO_ENABLE
             actuator.position = measured.position  # degrees, as measured: no jump
             actuator.velocity = 0.0
-        command.frame_id = self._frame_id
-        self._command = command
+        self._command = command  # frame_id and command_id are set by each _refresh
         self._consecutive_failures = self._refresh_timeouts = 0
         self._late_replies = self._commands_sent = 0
         self._set_servoing_mode("LOW_LEVEL_SERVOING")

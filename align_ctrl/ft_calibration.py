@@ -27,21 +27,11 @@ from align_ctrl.ft_samples import (
     FTCalibrationError,
     FTSamples,
     check_limits,
-    check_physical,
-    read_ft_csv,
 )
 
-__all__ = [
-    "AXES",
-    "PARAMETER_NAMES",
-    "FTCalibration",
-    "FTCalibrationError",
-    "FTSamples",
-    "check_physical",
-    "fit_ft_calibration",
-    "load_ft_calibration",
-    "read_ft_csv",
-]
+# Re-exported: reading and checking the data belong to the F/T calibration's API.
+from align_ctrl.ft_samples import check_physical as check_physical
+from align_ctrl.ft_samples import read_ft_csv as read_ft_csv
 
 PARAMETER_NAMES = tuple(f"bias_{axis}" for axis in AXES) + tuple(f"gain_{axis}" for axis in AXES)
 _NUMERIC_LIMIT = 1e9  # N, N·m: no F/T sensor reads this (the largest ATI models: ~1e4 N)
@@ -62,13 +52,6 @@ _TOML_HEADER = """\
 # determine (nominal bias 0 / gain 1, or one combination fitted): treat them as unknown.
 # residual_rms_force in N, residual_rms_torque in N·m (nan: no rows); rows_* count data rows.
 """
-
-
-def _parameter_slot(name: str) -> tuple[str, int]:
-    """``"gain_ty"`` → (``"gain_torque"``, 1)."""
-    kind, axis = name.split("_")
-    half = "force" if axis in FORCE_AXES else "torque"
-    return f"{kind}_{half}", AXES.index(axis) % 3
 
 
 @dataclass(frozen=True)
@@ -113,8 +96,10 @@ class FTCalibration:
             raise FTCalibrationError("not_identifiable: a parameter is listed twice")
         object.__setattr__(self, "not_identifiable", held)
 
-        for name in PARAMETER_NAMES:
-            slot, k = _parameter_slot(name)
+        for name in PARAMETER_NAMES:  # "gain_ty" is gain_torque[1]
+            kind, axis = name.split("_")
+            slot = f"{kind}_{'force' if axis in FORCE_AXES else 'torque'}"
+            k = AXES.index(axis) % 3
             value, std = getattr(self, slot)[k], getattr(self, f"{slot}_std")[k]
             where = f"{slot}[{k}] ({name})"
             if not math.isfinite(value):
@@ -138,11 +123,9 @@ class FTCalibration:
             if isinstance(count, bool) or int(count) != count or count < 0:
                 raise FTCalibrationError(f"{name} = {count!r}: must be a whole number >= 0")
             object.__setattr__(self, name, int(count))
-        counts = {
-            "residual_rms_force": self.rows_none + self.rows_known + self.rows_magnitude,
-            "residual_rms_torque": self.rows_none + self.rows_known,
-        }
-        for name, rows in counts.items():
+        linear = self.rows_none + self.rows_known  # torques have no magnitude rows
+        for half, rows in (("force", linear + self.rows_magnitude), ("torque", linear)):
+            name = f"residual_rms_{half}"
             rms = float(getattr(self, name))
             if rows == 0 and not math.isnan(rms):
                 raise FTCalibrationError(f"{name} = {rms}: must be nan when no rows were used")
@@ -176,9 +159,7 @@ class FTCalibration:
         """The ``[ft_calibration]`` table as TOML text (written with ``tomli_w``)."""
         import tomli_w
 
-        table: dict[str, Any] = {
-            name: [float(v) for v in getattr(self, name)] for name in _VECTOR_FIELDS
-        }
+        table: dict[str, Any] = {name: getattr(self, name).tolist() for name in _VECTOR_FIELDS}
         table |= {name: getattr(self, name) for name in _SCALAR_FIELDS}
         table["not_identifiable"] = list(self.not_identifiable)
         return _TOML_HEADER + tomli_w.dumps({"ft_calibration": table})
@@ -242,11 +223,10 @@ def fit_ft_calibration(samples: FTSamples, *, noise_factor: float = NOISE_FACTOR
     test's threshold in noise levels per row (:mod:`align_ctrl.ft_least_squares`)."""
     if not (math.isfinite(noise_factor) and noise_factor >= 0.0):
         raise FTCalibrationError(f"noise_factor = {noise_factor}: must be finite and >= 0")
-    check_limits(  # so that no square overflows: LAPACK may never return from one
-        samples,
-        np.full(6, _NUMERIC_LIMIT),
-        f"beyond {_NUMERIC_LIMIT:g} (N, N·m), more than any F/T sensor reads. Fix: check the"
-        " units and the file",
+    beyond = f"beyond {_NUMERIC_LIMIT:g} (N, N·m), more than any F/T sensor reads"
+    # so that no square overflows: LAPACK may never return from one
+    check_limits(
+        samples, np.full(6, _NUMERIC_LIMIT), f"{beyond}. Fix: check the units and the file"
     )
     problems, held = axis_problems(samples)
     p = np.array([0.0] * 6 + [1.0] * 6)  # PARAMETER_NAMES order
@@ -259,17 +239,17 @@ def fit_ft_calibration(samples: FTSamples, *, noise_factor: float = NOISE_FACTOR
         held += solution.not_identifiable
         residuals[problem.half].append(solution.residual)
 
-    def rms(parts: list[NDArray[np.float64]]) -> float:
-        r = np.concatenate(parts) if parts else np.empty(0)
-        return float(np.sqrt(np.mean(r**2))) if r.size else math.nan
-
     vectors = {}  # p and std in PARAMETER_NAMES order: bias force, torque, gain force, torque
     for k, name in enumerate(("bias_force", "bias_torque", "gain_force", "gain_torque")):
         vectors[name], vectors[f"{name}_std"] = p[3 * k : 3 * k + 3], std[3 * k : 3 * k + 3]
     return FTCalibration(
         **vectors,
-        residual_rms_force=rms(residuals["force"]),
-        residual_rms_torque=rms(residuals["torque"]),
+        **{f"residual_rms_{half}": _rms(parts) for half, parts in residuals.items()},
         **{f"rows_{kind}": int(samples.rows(kind).sum()) for kind in LOAD_KINDS},
         not_identifiable=tuple(name for name in PARAMETER_NAMES if name in held),
     )
+
+
+def _rms(parts: list[NDArray[np.float64]]) -> float:
+    r = np.concatenate(parts) if parts else np.empty(0)
+    return float(np.sqrt(np.mean(r**2))) if r.size else math.nan

@@ -42,17 +42,15 @@ FT_FILE = DataFile(
 )
 
 
-def _cell(row: int, column: str, problem: str) -> FTCalibrationError:
-    return FTCalibrationError(f"row {row}, column {column}: {problem}")
-
-
 def first_bad(
-    bad: NDArray[np.bool_], columns: Sequence[str], values: NDArray[np.float64], problem: str
+    bad: NDArray[np.bool_], columns: Sequence[str], values: NDArray, problem: str
 ) -> None:
     """Raise for the first True cell of ``bad`` (n, k), in reading order, naming row and column."""
     if bad.any():
         i, j = divmod(int(np.argmax(bad.ravel())), bad.shape[1])
-        raise _cell(i + 1, columns[j], f"{problem} (got {values[i, j]})")
+        raise FTCalibrationError(
+            f"row {i + 1}, column {columns[j]}: {problem} (got {values[i, j]})"
+        )
 
 
 @dataclass(frozen=True)
@@ -69,15 +67,6 @@ class FTSamples:
     t: NDArray[np.float64] | None = None
 
     def __post_init__(self) -> None:
-        values = raw, load, ref, norm, t = self._arrays()
-        _check_cells(raw, self.load, np.array(load), ref, norm, t)
-        for name, value in zip((f.name for f in fields(self)), values, strict=True):
-            if isinstance(value, np.ndarray):
-                value.flags.writeable = False
-            object.__setattr__(self, name, value)
-
-    def _arrays(self) -> tuple:
-        """The fields as float arrays of the right shapes (raw, load, ref, norm, t)."""
         raw = np.array(self.wrench_raw, dtype=float)
         if raw.ndim != 2 or raw.shape[1] != 6:
             raise FTCalibrationError(
@@ -92,14 +81,17 @@ class FTSamples:
         ref = np.full((n, 6), np.nan) if self.wrench_ref is None else np.array(self.wrench_ref)
         norm = np.full(n, np.nan) if self.f_ref_norm is None else np.array(self.f_ref_norm)
         ref, norm = ref.astype(float), norm.astype(float)
-        if ref.shape != (n, 6):
-            raise FTCalibrationError(f"wrench_ref must have shape ({n}, 6); got {ref.shape}")
-        if norm.shape != (n,):
-            raise FTCalibrationError(f"f_ref_norm must have shape ({n},); got {norm.shape}")
         t = None if self.t is None else np.array(self.t, dtype=float)
-        if t is not None and t.shape != (n,):
-            raise FTCalibrationError(f"t must have shape ({n},); got {t.shape}")
-        return raw, load, ref, norm, t
+        shapes = {"wrench_ref": (ref, (n, 6)), "f_ref_norm": (norm, (n,)), "t": (t, (n,))}
+        for name, (value, shape) in shapes.items():
+            if value is not None and value.shape != shape:
+                raise FTCalibrationError(f"{name} must have shape {shape}; got {value.shape}")
+        _check_cells(raw, self.load, np.array(load), ref, norm, t)
+        values = (raw, load, ref, norm, t)
+        for name, value in zip((f.name for f in fields(self)), values, strict=True):
+            if isinstance(value, np.ndarray):
+                value.flags.writeable = False
+            object.__setattr__(self, name, value)
 
     def rows(self, kind: str) -> NDArray[np.bool_]:
         """Mask of the rows with load label ``kind``."""
@@ -108,15 +100,17 @@ class FTSamples:
 
 def _check_cells(raw, labels, kind, ref, norm, t) -> None:
     """Finite readings, a known label, and the references each row's label needs and no others."""
-    known, magnitude = kind == "known", kind == "magnitude"
     first_bad(~np.isfinite(raw), AXES, raw, "raw reading is empty or not finite")
     if t is not None:
         first_bad(~np.isfinite(t)[:, None], ("t",), t[:, None], "time is not finite")
     valid = np.isin(kind, LOAD_KINDS)
     if not valid.all():
         i = int(np.argmin(valid))
-        raise _cell(i + 1, "load", f"unknown label {labels[i]!r}; use none, known or magnitude")
-    known, magnitude, norms, N = known[:, None], magnitude[:, None], norm[:, None], ("f_ref_norm",)
+        raise FTCalibrationError(
+            f"row {i + 1}, column load: unknown label {labels[i]!r}; use none, known or magnitude"
+        )
+    known, magnitude = (kind == "known")[:, None], (kind == "magnitude")[:, None]
+    norms, N = norm[:, None], ("f_ref_norm",)
     need_ref, empty = "needed for load = known, but empty or not finite", "must be empty unless"
     need_norm = "needed for load = magnitude: a finite force magnitude > 0 N"
     for bad, columns, values, problem in (
@@ -130,12 +124,35 @@ def _check_cells(raw, labels, kind, ref, norm, t) -> None:
 
 def read_ft_csv(path: str | Path) -> FTSamples:
     """Read :class:`FTSamples` from a CSV of :data:`CSV_COLUMNS` (``fx … tz`` and ``load``
-    required; cells that do not apply stay empty; docs/ft_calibration.md, "CSV input")."""
+    required; cells that do not apply stay empty; docs/ft_calibration.md, "CSV input"); a
+    label's missing reference column is named."""
     path = Path(path)
     with FT_FILE.reader(path) as reader:
-        header = _read_header(path, reader)
-        values, load = _read_columns(path, reader, header)
-    return _samples(path, values, load)
+        values, load = _read_columns(path, reader, _read_header(path, reader))
+    if not load:
+        raise FTCalibrationError(f"{path} has a header but no data rows")
+    labels = [label.strip().lower() for label in load]
+    for kind, needed in (("known", REF_COLUMNS), ("magnitude", ("f_ref_norm",))):
+        for name in needed:
+            if kind in labels and name not in values:
+                raise FTCalibrationError(
+                    f"{path}: row {labels.index(kind) + 1}, column {name}: the column is missing,"
+                    f" and load = {kind} rows need it. Fix: add the column"
+                )
+    ref = None
+    if any(name in values for name in REF_COLUMNS):
+        n = len(load)
+        ref = np.column_stack([values.get(name, np.full(n, np.nan)) for name in REF_COLUMNS])
+    try:
+        return FTSamples(
+            wrench_raw=np.column_stack([values[axis] for axis in AXES]),
+            load=tuple(load),
+            wrench_ref=ref,
+            f_ref_norm=values.get("f_ref_norm"),
+            t=values.get("t"),
+        )
+    except FTCalibrationError as error:
+        raise FTCalibrationError(f"{path}: {error}") from None
 
 
 def _read_header(path: Path, reader: Iterator[list[str]]) -> list[str]:
@@ -185,35 +202,6 @@ def _read_columns(
                 ) from None
     values = {name: np.frombuffer(column, dtype=float).copy() for name, column in columns.items()}
     return values, load
-
-
-def _samples(path: Path, values: dict[str, NDArray[np.float64]], load: list[str]) -> FTSamples:
-    """The samples of the columns read; a label's missing reference column is named."""
-    if not load:
-        raise FTCalibrationError(f"{path} has a header but no data rows")
-    labels = [label.strip().lower() for label in load]
-    needs = {"known": REF_COLUMNS, "magnitude": ("f_ref_norm",)}
-    for kind, needed in needs.items():
-        for name in needed:
-            if kind in labels and name not in values:
-                raise FTCalibrationError(
-                    f"{path}: row {labels.index(kind) + 1}, column {name}: the column is missing,"
-                    f" and load = {kind} rows need it. Fix: add the column"
-                )
-    ref = None
-    if any(name in values for name in REF_COLUMNS):
-        n = len(load)
-        ref = np.column_stack([values.get(name, np.full(n, np.nan)) for name in REF_COLUMNS])
-    try:
-        return FTSamples(
-            wrench_raw=np.column_stack([values[axis] for axis in AXES]),
-            load=tuple(load),
-            wrench_ref=ref,
-            f_ref_norm=values.get("f_ref_norm"),
-            t=values.get("t"),
-        )
-    except FTCalibrationError as error:
-        raise FTCalibrationError(f"{path}: {error}") from None
 
 
 def check_physical(

@@ -1,14 +1,8 @@
-"""Kinematic re-calibration of the Gen3 (paper Appendix A) from measured tool poses
-(docs/kinematics.md, "Re-calibration").
-
-Data: joint readings ``q`` (rad) and externally measured tool poses (base frame, m). Unknowns:
-the 31 parameters of :class:`~align_ctrl.kinematics.KinematicCalibration`. Levenberg–Marquardt
-on ``[(p_meas − p(x))/σ_p ; log(R_meas R(x)ᵀ)/σ_R]`` with the analytic Jacobian; parameters
-whose removal does not lower the column-normalised Jacobian's rank are fixed at zero and
-reported as not identifiable, scanning from the tool back to the base (for full pose data: the
-seven redundancies of the δl convention). :func:`check_pose_data` and
-:func:`check_calibration_result` raise :class:`CalibrationRejected` before and after the fit
-for what cannot be a Gen3's ("What is refused").
+"""Kinematic re-calibration of the Gen3 (paper Appendix A) from joint readings and externally
+measured tool poses: Levenberg–Marquardt over the 31 parameters of
+:class:`~align_ctrl.kinematics.KinematicCalibration`, those the data do not identify fixed at
+zero (docs/kinematics.md, "Re-calibration"). :func:`check_pose_data` and
+:func:`check_calibration_result` refuse what cannot be a Gen3's ("What is refused").
 """
 
 from __future__ import annotations
@@ -31,22 +25,8 @@ from align_ctrl.kinematics import (
     KinematicCalibration,
     calibration_bound_problem,
 )
-from align_ctrl.pose_file import PoseData, write_pose_csv
-
-__all__ = [
-    "IDENTIFIABLE_PARAMETERS",
-    "MAX_RESIDUAL_RMS_POSITION_M",
-    "MAX_RESIDUAL_RMS_ROTATION_RAD",
-    "MIN_POSES",
-    "CalibrationRejected",
-    "CalibrationResult",
-    "PoseData",
-    "check_calibration_result",
-    "check_pose_data",
-    "identification_jacobian",
-    "identify_calibration",
-    "write_pose_csv",
-]
+from align_ctrl.pose_file import PoseData
+from align_ctrl.pose_file import write_pose_csv as write_pose_csv  # re-exported with PoseData
 
 N_PARAMETERS = len(PARAMETER_NAMES)
 
@@ -70,8 +50,7 @@ def identification_jacobian(kinematics: Gen3Kinematics, q: ArrayLike) -> NDArray
     """∂(tool pose)/∂(calibration parameters), (6, 31): rows ``[δp; δφ]`` in base axes
     (``R(x + dx) ≈ exp(δφ) R(x)``), columns in :data:`~align_ctrl.kinematics.PARAMETER_NAMES`."""
     frames = kinematics.joint_frames(q)
-    pose = kinematics.tool_pose(q)
-    p = pose.translation
+    p = kinematics.tool_pose(q).translation
     jac = np.zeros((6, N_PARAMETERS))
     for i, frame in enumerate(frames):
         axis = frame.rotation[:, 2]
@@ -79,10 +58,7 @@ def identification_jacobian(kinematics: Gen3Kinematics, q: ArrayLike) -> NDArray
         jac[3:, i] = axis
     # Origin offsets: joint i's origin is written in the frame of link i-1 (the base for i=1),
     # the end effector's in link 7; a shift there moves the tool rigidly.
-    parents = [np.eye(3)] + [frame.rotation for frame in frames]
-    for k in range(N_ORIGINS):
-        col = N_JOINTS + 3 * k
-        jac[:3, col : col + 3] = parents[k]
+    jac[:3, N_JOINTS:] = np.hstack([np.eye(3)] + [frame.rotation for frame in frames])
     return jac
 
 
@@ -109,42 +85,35 @@ class CalibrationResult:
 
 
 def _residuals_and_jacobian(
-    x: NDArray, data: PoseData, tool_offset: NDArray, sigma_p: float, sigma_r: float
+    x: NDArray, data: PoseData, tool_offset: NDArray, sigma: NDArray
 ) -> tuple[NDArray, NDArray]:
+    """Residuals ``[δp; δφ]`` per pose and their Jacobian, each row divided by its ``sigma``."""
     kin = Gen3Kinematics(KinematicCalibration.from_vector(x), tool_offset=tool_offset)
     n = len(data.q)
     residual = np.empty(6 * n)
     jac = np.empty((6 * n, N_PARAMETERS))
     for s in range(n):
-        pose = kin.tool_pose(data.q[s])
-        residual[6 * s : 6 * s + 3] = (data.p_base_tool[s] - pose.translation) / sigma_p
+        pose, rows = kin.tool_pose(data.q[s]), slice(6 * s, 6 * s + 6)
         rot = pin.log3(data.R_base_tool[s] @ pose.rotation.T)
-        residual[6 * s + 3 : 6 * s + 6] = rot / sigma_r
-        model_jac = identification_jacobian(kin, data.q[s])
-        jac[6 * s : 6 * s + 3] = -model_jac[:3] / sigma_p
-        jac[6 * s + 3 : 6 * s + 6] = -model_jac[3:] / sigma_r
+        residual[rows] = np.concatenate([data.p_base_tool[s] - pose.translation, rot]) / sigma
+        jac[rows] = -identification_jacobian(kin, data.q[s]) / sigma[:, None]
     return residual, jac
 
 
 def _select_identifiable(jac: NDArray, rank_tol: float) -> tuple[NDArray, NDArray, int]:
+    """The columns to fit (a mask), the column-normalised Jacobian's singular values, its rank."""
     scale = np.linalg.norm(jac, axis=0)
     scale[scale == 0.0] = 1.0
     normalised = jac / scale
     singular = np.linalg.svd(normalised, compute_uv=False)
-
-    def rank_of(columns: list[int]) -> int:
-        if not columns:
-            return 0
-        s = np.linalg.svd(normalised[:, columns], compute_uv=False)
-        return int(np.sum(s > rank_tol * singular[0]))
-
-    full_rank = int(np.sum(singular > rank_tol * singular[0]))
+    tol = rank_tol * singular[0]
+    full_rank = int(np.sum(singular > tol))
     keep = list(range(N_PARAMETERS))
     for p in reversed(range(N_PARAMETERS)):  # from the tool back to the base
         if len(keep) == full_rank:
             break
         trial = [c for c in keep if c != p]
-        if rank_of(trial) == full_rank:
+        if np.linalg.matrix_rank(normalised[:, trial], tol) == full_rank:
             keep = trial
     mask = np.zeros(N_PARAMETERS, dtype=bool)
     mask[keep] = True
@@ -166,11 +135,11 @@ def identify_calibration(
     if sigma_position_m <= 0 or sigma_rotation_rad <= 0:
         raise ValueError("sigma_position_m and sigma_rotation_rad must be > 0")
     tool = np.asarray(tool_offset, dtype=float)
-    sigma = (sigma_position_m, sigma_rotation_rad)
+    sigma = np.repeat([sigma_position_m, sigma_rotation_rad], 3)
     x = (prior or KinematicCalibration()).to_vector().copy()
 
     def evaluate(v: NDArray) -> tuple[NDArray, NDArray]:
-        return _residuals_and_jacobian(v, data, tool, *sigma)
+        return _residuals_and_jacobian(v, data, tool, sigma)
 
     residual, jac = evaluate(x)
     keep, singular, rank = _select_identifiable(jac, rank_tol)
@@ -181,7 +150,24 @@ def identify_calibration(
         )
     fit = _levenberg_marquardt(x, residual, jac, keep, evaluate, max_iterations)
     x, residual, jac, iterations, converged = fit
-    return _calibration_result(x, residual, jac, keep, singular, rank, sigma, iterations, converged)
+    # Standard errors by the a-posteriori variance factor; RMS in m and rad.
+    jk = jac[:, keep]
+    variance_factor = float(residual @ residual) / (residual.size - int(keep.sum()))
+    std = np.full(N_PARAMETERS, np.nan)
+    std[keep] = np.sqrt(np.diag(np.linalg.pinv(jk.T @ jk) * variance_factor))
+    res = residual.reshape(-1, 6)
+    return CalibrationResult(
+        calibration=KinematicCalibration.from_vector(x),
+        std=std,
+        identifiable=keep,
+        singular_values=singular,
+        rank=rank,
+        residual_rms_position_m=float(np.sqrt(np.mean(res[:, :3] ** 2)) * sigma_position_m),
+        residual_rms_rotation_rad=float(np.sqrt(np.mean(res[:, 3:] ** 2)) * sigma_rotation_rad),
+        variance_factor=variance_factor,
+        iterations=iterations,
+        converged=converged,
+    )
 
 
 def _levenberg_marquardt(x, residual, jac, keep, evaluate, max_iterations: int):
@@ -189,13 +175,10 @@ def _levenberg_marquardt(x, residual, jac, keep, evaluate, max_iterations: int):
     and Jacobian); x, residual, jac, the iterations and whether it converged."""
     cost = float(residual @ residual)
     damping = 1e-3
-    converged = False
-    iterations = 0
-    for iterations in range(1, max_iterations + 1):  # noqa: B007 - reported below
+    for iterations in range(1, max_iterations + 1):
         jk = jac[:, keep]
         normal = jk.T @ jk
         gradient = jk.T @ residual
-        improved = False
         for _ in range(20):
             try:
                 step = np.linalg.solve(normal + damping * np.diag(np.diag(normal)), -gradient)
@@ -207,65 +190,22 @@ def _levenberg_marquardt(x, residual, jac, keep, evaluate, max_iterations: int):
             r_trial, j_trial = evaluate(trial)
             c_trial = float(r_trial @ r_trial)
             if math.isfinite(c_trial) and c_trial <= cost:
-                improved = True
                 break
             damping *= 10.0
-        if not improved:
-            converged = True  # no descent direction left at this noise level
-            break
+        else:  # no descent direction left at this noise level: converged
+            return x, residual, jac, iterations, True
         relative_drop = (cost - c_trial) / max(cost, 1e-300)
         x, residual, jac, cost = trial, r_trial, j_trial, c_trial
         damping = max(damping / 10.0, 1e-12)
         if relative_drop < 1e-10 or np.max(np.abs(step)) < 1e-12:
-            converged = True
-            break
-    return x, residual, jac, iterations, converged
-
-
-def _calibration_result(
-    x, residual, jac, keep, singular, rank, sigma, iterations, converged
-) -> CalibrationResult:
-    """The fit at ``x``: standard errors by the a-posteriori variance factor, RMS in m and rad."""
-    sigma_position_m, sigma_rotation_rad = sigma
-    cost = float(residual @ residual)
-    jk = jac[:, keep]
-    dof = residual.size - int(keep.sum())
-    variance_factor = cost / dof
-    covariance = np.linalg.pinv(jk.T @ jk) * variance_factor
-    std = np.full(N_PARAMETERS, np.nan)
-    std[keep] = np.sqrt(np.diag(covariance))
-    res = residual.reshape(-1, 6)
-    return CalibrationResult(
-        calibration=KinematicCalibration.from_vector(x),
-        std=std,
-        identifiable=keep,
-        singular_values=singular,
-        rank=rank,
-        residual_rms_position_m=float(np.sqrt(np.mean(res[:, :3] ** 2)) * sigma_position_m),
-        residual_rms_rotation_rad=float(np.sqrt(np.mean(res[:, 3:] ** 2)) * sigma_rotation_rad),
-        variance_factor=float(variance_factor),
-        iterations=iterations,
-        converged=converged,
-    )
-
-
-def reach_bound_m(tool_offset: ArrayLike = TOOL_OFFSET_2F85) -> float:
-    """Upper bound on |p_base_tool| (m): the link lengths, the tool offset and the largest
-    origin offsets (triangle inequality)."""
-    links = sum(math.hypot(*spec.xyz) for spec in (*JOINTS, END_EFFECTOR))
-    tool = float(np.linalg.norm(np.asarray(tool_offset, dtype=float)))
-    return links + tool + N_ORIGINS * math.sqrt(3.0) * MAX_ABS_DL_M
+            return x, residual, jac, iterations, True
+    return x, residual, jac, max_iterations, False
 
 
 def _joint_spread_note(q: NDArray[np.float64], threshold_rad: float = math.radians(10.0)) -> str:
-    spread = q.max(axis=0) - q.min(axis=0)
-    still = [str(j + 1) for j in range(q.shape[1]) if spread[j] < threshold_rad]
-    if not still:
-        return ""
-    return (
-        f"; joint(s) {', '.join(still)} move by less than {math.degrees(threshold_rad):g}° over"
-        " the poses"
-    )
+    still = ", ".join(str(j + 1) for j in np.flatnonzero(np.ptp(q, axis=0) < threshold_rad))
+    degrees = math.degrees(threshold_rad)
+    return f"; joint(s) {still} move by less than {degrees:g}° over the poses" if still else ""
 
 
 MAX_POSES = 5000  # more cannot be meant: each LM step factorises a 6 × poses × 31 Jacobian
@@ -285,7 +225,6 @@ def check_pose_data(data: PoseData, tool_offset: ArrayLike = TOOL_OFFSET_2F85) -
 
 
 def _check_pose_count(n: int) -> None:
-    """Between :data:`MIN_POSES` and :data:`MAX_POSES` poses."""
     if n > MAX_POSES:
         raise CalibrationRejected(
             f"too many poses: {n} (at most {MAX_POSES}: the fit's Jacobian is 6 × poses × 31 and"
@@ -302,7 +241,6 @@ def _check_pose_count(n: int) -> None:
 
 
 def _check_distinct_poses(data: PoseData, n: int) -> None:
-    """At least :data:`MIN_POSES` different joint configurations."""
     with np.errstate(over="ignore", invalid="ignore"):
         distinct = len(np.unique(np.round(data.q / _SAME_Q_RAD), axis=0))
     if distinct < MIN_POSES:
@@ -335,8 +273,11 @@ def _check_joint_ranges(data: PoseData, kin: Gen3Kinematics) -> None:
 
 
 def _check_reach(data: PoseData, tool_offset: ArrayLike, n: int) -> None:
-    """Every tool position within :func:`reach_bound_m` (mm and cm recognised)."""
-    reach = reach_bound_m(tool_offset)
+    """Every tool position within a Gen3's reach (mm and cm recognised)."""
+    # Upper bound on |p_base_tool| (triangle inequality): links, tool, largest origin offsets.
+    links = sum(math.hypot(*spec.xyz) for spec in (*JOINTS, END_EFFECTOR))
+    tool = float(np.linalg.norm(np.asarray(tool_offset, dtype=float)))
+    reach = links + tool + N_ORIGINS * math.sqrt(3.0) * MAX_ABS_DL_M
     with np.errstate(over="ignore"):
         distance = np.linalg.norm(data.p_base_tool, axis=1)
     far = np.flatnonzero(distance > reach)
@@ -359,9 +300,6 @@ def _check_reach(data: PoseData, tool_offset: ArrayLike, n: int) -> None:
 
 
 def _check_orientations(data: PoseData, kin: Gen3Kinematics) -> None:
-    """The measured orientations within 7 × the |δq| bound of the nominal model (w-x-y-z
-    quaternions recognised)."""
-
     def rotation_gap(rotations: NDArray[np.float64]) -> float:
         gaps = [
             np.linalg.norm(pin.log3(R @ kin.tool_pose(q).rotation.T))

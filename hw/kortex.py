@@ -51,21 +51,18 @@ SEQUENCE_MASK = 0xFFFF
 SERVO_ENABLE = 0x1
 """``ActuatorCyclic.CommandFlags.SERVO_ENABLE``, the flag Kinova's low-level examples set."""
 
-_FULL_TURN_DEG = 360.0
-_TWO_PI = 2.0 * math.pi
-
 
 def wrap_deg_360(angle_deg: ArrayLike) -> NDArray[np.float64]:
     """Angle in degrees mapped into [0, 360), the range the Kortex API uses for positions
     (``np.mod`` of a tiny negative angle rounds to exactly 360.0: mapped to 0)."""
-    wrapped = np.mod(np.asarray(angle_deg, dtype=np.float64), _FULL_TURN_DEG)
-    return np.where(wrapped >= _FULL_TURN_DEG, 0.0, wrapped)
+    wrapped = np.mod(np.asarray(angle_deg, dtype=np.float64), 360.0)
+    return np.where(wrapped >= 360.0, 0.0, wrapped)
 
 
 def wrap_rad_pi(angle_rad: ArrayLike) -> NDArray[np.float64]:
     """Angle in radians mapped into (-π, π]."""
-    wrapped = math.pi - np.mod(math.pi - np.asarray(angle_rad, dtype=np.float64), _TWO_PI)
-    return np.where(wrapped <= -math.pi, wrapped + _TWO_PI, wrapped)
+    wrapped = math.pi - np.mod(math.pi - np.asarray(angle_rad, dtype=np.float64), math.tau)
+    return np.where(wrapped <= -math.pi, wrapped + math.tau, wrapped)
 
 
 def unwrap_rad(measured_rad: ArrayLike, previous_rad: ArrayLike) -> NDArray[np.float64]:
@@ -130,11 +127,9 @@ class KortexArm(Arm):
 
     Options: :class:`KortexOptions`; not from configuration: ``clock``, the time source for
     :attr:`JointState.t` and the late-reply check (s). Construction imports ``kortex_api`` (no
-    network); ``configure()`` opens the TCP (Base) and UDP (BaseCyclic) sessions;
-    ``activate()`` enters LOW_LEVEL_SERVOING; ``deactivate()`` returns to
-    SINGLE_LEVEL_SERVOING (the arm holds); ``cleanup()`` / ``close()`` end the sessions.
-    ``write()`` never raises for a communication problem: failures are counted and the
-    watchdog latches :attr:`faulted`, which the loop polls every tick.
+    network; the ``on_*`` steps say what each transition does). ``write()`` never raises for a
+    communication problem: failures are counted and the watchdog latches :attr:`faulted`,
+    which the loop polls every tick.
     """
 
     Options = KortexOptions
@@ -226,8 +221,7 @@ class KortexArm(Arm):
             actuator.flags = SERVO_ENABLE
             actuator.position = measured.position  # degrees, as measured: no jump
             actuator.velocity = 0.0
-        command.frame_id = self._frame_id
-        self._command = command
+        self._command = command  # frame_id and command_id are set by each _refresh
         self._consecutive_failures = self._refresh_timeouts = 0
         self._late_replies = self._commands_sent = 0
         self._set_servoing_mode("LOW_LEVEL_SERVOING")
@@ -259,8 +253,7 @@ class KortexArm(Arm):
                 f"KortexArm.write() in state {self.state.value}: call activate() (or "
                 "start_servoing()) first; writes are only sent while servoing"
             )
-        q_rad = np.asarray(command.q, dtype=np.float64)
-        dq_rad = np.asarray(command.dq, dtype=np.float64)
+        q_rad, dq_rad = (np.asarray(v, dtype=np.float64) for v in (command.q, command.dq))
         if q_rad.shape != (N_JOINTS,) or dq_rad.shape != (N_JOINTS,):
             raise ValueError(
                 f"JointCommand q and dq must have shape ({N_JOINTS},), got {q_rad.shape} and "

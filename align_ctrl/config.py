@@ -2,10 +2,9 @@
 unit and meaning is written, once (a key's attribute docstring: its unit, then its meaning).
 
 The sections: what the controller believes (``config_beliefs``), how it is tuned
-(``config_tuning``), how a turn is run on a machine (``config_operation``) and what the
-simulator simulates (``config_world``). This module holds the whole (:class:`AlignConfig`), its
-errors and bounds, and the reading of files and overrides; none of them imports a runtime
-module (:mod:`align_ctrl.configure` builds the runtime Settings).
+(``config_tuning``), how a turn is run (``config_operation``), what the simulator simulates
+(``config_world``). Here: the whole (:class:`AlignConfig`), its errors and bounds, the reading
+of files and overrides; no runtime module (:mod:`align_ctrl.configure` builds the Settings).
 """
 
 from __future__ import annotations
@@ -19,7 +18,6 @@ from collections.abc import Iterator, Mapping
 from pathlib import Path
 from typing import Any
 
-import annotated_types
 from pydantic import BaseModel, Field, ValidationError, model_validator
 
 from align_ctrl import registry
@@ -93,11 +91,10 @@ class AlignConfig(Strict):
     @model_validator(mode="after")
     def _saturation_stop_on_real_arms(self) -> AlignConfig:
         # The saturation stop covers what the wrench limits cannot know of a real sensor's range.
-        if not self.supervisor.stop_on_saturation and not registry.simulated(
-            "arm", self.hardware.arm
-        ):
+        arm = self.hardware.arm
+        if not self.supervisor.stop_on_saturation and not registry.simulated("arm", arm):
             raise ValueError(
-                f"supervisor.stop_on_saturation = false with the real arm {self.hardware.arm!r}"
+                f"supervisor.stop_on_saturation = false with the real arm {arm!r}"
                 " switches off the stop on saturated F/T samples (their values are garbage)."
                 " Fix: remove it (it may be off in simulation only)"
             )
@@ -123,8 +120,7 @@ def parse_config(data: dict[str, Any], source: str = "<dict>") -> AlignConfig:
 
 
 def _set_dotted(data: dict[str, Any], overrides: Mapping[str, Any]) -> None:
-    """Set ``data[a][b][c] = value`` for each dotted key "a.b.c" of ``overrides``, making the
-    tables."""
+    """Set ``data[a][b][c] = value`` for each dotted key "a.b.c" of ``overrides``."""
     for key, value in overrides.items():
         *sections, name = key.split(".")
         node = data
@@ -172,27 +168,22 @@ def _short_repr(value: Any, limit: int = 80) -> str:
 
 def _field_of(key: str) -> tuple[type[BaseModel], str]:
     """The model and field name of a dotted key (``KeyError``: the schema has no such key)."""
-    model: type[BaseModel] = AlignConfig
-    parts = key.split(".")
-    if parts[:2] == ["closed_loop", "estimator"] and len(parts) == 3:
-        model, parts = EstimatorConfig, parts[2:]
-    for index, part in enumerate(parts):
+    model: Any = AlignConfig
+    *sections, name = key.split(".")
+    if sections == ["closed_loop", "estimator"]:
+        model, sections = EstimatorConfig, []
+    for part in sections:
         info = model.model_fields.get(part)
-        if info is None:
+        model = info and info.annotation
+        if not (isinstance(model, type) and issubclass(model, BaseModel)):
             raise KeyError(key)
-        if index == len(parts) - 1:
-            return model, part
-        annotation = info.annotation
-        if not (isinstance(annotation, type) and issubclass(annotation, BaseModel)):
-            raise KeyError(key)
-        model = annotation
-    raise KeyError(key)
+    if name not in model.model_fields:
+        raise KeyError(key)
+    return model, name
 
 
 # Bounds a validator keeps (not a Field's ge/le): dotted key -> (low, high).
-_VALIDATOR_BOUNDS = {
-    "controller.turn_rate_rad_s": (-TURN_RATE_MAX_RAD_S, TURN_RATE_MAX_RAD_S),
-}
+_VALIDATOR_BOUNDS = {"controller.turn_rate_rad_s": (-TURN_RATE_MAX_RAD_S, TURN_RATE_MAX_RAD_S)}
 
 
 def _bounds(key: str) -> tuple[float, float, bool, bool]:
@@ -204,15 +195,10 @@ def _bounds(key: str) -> tuple[float, float, bool, bool]:
     if name in components:
         low, high = components[name]
         return (float(low), float(high), False, False)
-    low, high, exclusive_low, exclusive_high = -math.inf, math.inf, False, False
-    for item in model.model_fields[name].metadata:
-        if isinstance(item, annotated_types.Ge | annotated_types.Gt):
-            exclusive_low = isinstance(item, annotated_types.Gt)
-            low = float(item.gt if exclusive_low else item.ge)
-        elif isinstance(item, annotated_types.Le | annotated_types.Lt):
-            exclusive_high = isinstance(item, annotated_types.Lt)
-            high = float(item.lt if exclusive_high else item.le)
-    return (low, high, exclusive_low, exclusive_high)
+    meta = model.model_fields[name].metadata  # annotated_types' Gt, Ge, Lt, Le
+    b = {k: float(getattr(m, k)) for m in meta for k in ("gt", "ge", "lt", "le") if hasattr(m, k)}
+    low, high = b.get("gt", b.get("ge", -math.inf)), b.get("lt", b.get("le", math.inf))
+    return (low, high, "gt" in b, "lt" in b)
 
 
 def physical_bounds(key: str) -> tuple[float, float]:
@@ -334,22 +320,19 @@ def _too_deep(data: Any) -> str | None:
 
 def read_kinematic_calibration(path: str | Path) -> KinematicCalibrationConfig:
     """The ``[robot.calibration]`` table of a TOML file (as ``calibrate`` writes it), validated."""
-    path = Path(path)
-    data = read_toml(
-        path,
-        kind="calibration file (robot.calibration_file)",
-        template="config/calibration_table2.toml",
-    )
+    path, template = Path(path), "config/calibration_table2.toml"
+    data = read_toml(path, "calibration file (robot.calibration_file)", template)
     table = data.get("robot", {}).get("calibration")
     if table is None:
         raise ConfigError(
             f"{path} has no [robot.calibration] table. Fix: write it with"
-            " `align-ctrl calibrate kinematics` or copy config/calibration_table2.toml."
+            f" `align-ctrl calibrate kinematics` or copy {template}."
         )
-    known = set(KinematicCalibrationConfig.model_fields)
-    core = {key: value for key, value in table.items() if key in known}
+    fields = KinematicCalibrationConfig.model_fields
     try:
-        return KinematicCalibrationConfig.model_validate(core)
+        return KinematicCalibrationConfig.model_validate(
+            {key: value for key, value in table.items() if key in fields}
+        )
     except ValidationError as error:
         raise ConfigError(_describe(error, f"{path} [robot.calibration]")) from None
 

@@ -58,12 +58,24 @@ def world_kinematics(world: WorldConfig) -> Gen3Kinematics:
     )
 
 
+def _si(section: Any, **dump: Any) -> dict[str, Any]:
+    """The keys and values of ``section``, angles in radians (a key's ``_deg`` read ``_rad``)."""
+    values = section.model_dump(**dump)
+    for key in [key for key in values if "_deg" in key]:
+        values[key.replace("_deg", "_rad")] = math.radians(values.pop(key))
+    return values
+
+
+def _same_names(values: dict[str, Any], settings: type) -> dict[str, Any]:
+    """The ``values`` that ``settings`` (a dataclass) has a field of the same name for."""
+    names = {f.name for f in dataclasses.fields(settings)}
+    return {key: value for key, value in values.items() if key in names}
+
+
 def _estimator(section: EstimatorConfig, sensing_source: str | None) -> EstimatorSettings:
-    values = section.model_dump()
-    values["ready_direction_std_rad"] = math.radians(values.pop("ready_direction_std_deg"))
-    mode = values.pop("turn_harmonic")
-    values["turn_harmonic"] = mode == "on" or (mode == "auto" and sensing_source == "wrist")
-    return EstimatorSettings(**values)
+    mode = section.turn_harmonic
+    on = mode == "on" or (mode == "auto" and sensing_source == "wrist")
+    return EstimatorSettings(**{**_si(section), "turn_harmonic": on})
 
 
 def estimator_settings(config: AlignConfig, sensing_source: str | None = None) -> EstimatorSettings:
@@ -79,12 +91,8 @@ def loop_estimator_settings(config: AlignConfig) -> EstimatorSettings:
 def controller_settings(config: AlignConfig) -> ControllerSettings:
     """``[controller]`` (angles in radians) with the arm's compliance from ``[robot]`` and the
     lateral stiffness 2k from ``[contact]``."""
-    c = config.controller
     return ControllerSettings(
-        **_same_names(c, ControllerSettings),
-        tilt_integral_zone_rad=math.radians(c.tilt_integral_zone_deg),
-        max_tilt_rate_rad_s=math.radians(c.max_tilt_rate_deg_s),
-        max_total_tilt_rad=math.radians(c.max_total_tilt_deg),
+        **_same_names(_si(config.controller), ControllerSettings),
         arm_joint_compliance_rad_per_Nm=math.radians(1.0) / config.robot.joint_stiffness_Nm_per_deg,
         contact_lateral_stiffness_N_per_m=valve_contact(config.contact).lateral_stiffness,
     )
@@ -92,34 +100,20 @@ def controller_settings(config: AlignConfig) -> ControllerSettings:
 
 def supervisor_settings(config: AlignConfig) -> SupervisorSettings:
     """``[supervisor]``, angles in radians."""
-    values = config.supervisor.model_dump()
-    values["max_total_tilt_rad"] = math.radians(values.pop("max_total_tilt_deg"))
-    values["joint_limit_margin_rad"] = math.radians(values.pop("joint_limit_margin_deg"))
-    return SupervisorSettings(**values)
+    return SupervisorSettings(**_si(config.supervisor))
 
 
 def probe_settings(config: AlignConfig) -> ProbeSettings:
     """``[commissioning]``'s probe (without ``file``), angles in radians."""
-    values = config.commissioning.model_dump()
-    values.pop("file")
-    for name in ("tilt", "frame_tolerance", "free_tilt", "free_turn"):
-        values[f"{name}_rad"] = math.radians(values.pop(f"{name}_deg"))
-    return ProbeSettings(**values)
+    return ProbeSettings(**_si(config.commissioning, exclude={"file"}))
 
 
 def pipeline_settings(config: AlignConfig) -> PipelineSettings:
     """The tick's settings: ``[controller]`` mode and baselines, ``[smoothing]``, the period."""
     sm = config.smoothing
     return PipelineSettings(
-        **_same_names(config.controller, PipelineSettings),
+        **_same_names({**config.controller.model_dump(), **sm.model_dump()}, PipelineSettings),
         dt=config.runner.dt,
-        velocity_fraction=sm.velocity_fraction,
         max_acceleration=sm.max_acceleration_rad_s2,
         max_jerk=sm.max_jerk_rad_s3,
     )
-
-
-def _same_names(section: Any, settings: type) -> dict[str, Any]:
-    """The keys of ``section`` that ``settings`` (a dataclass) has a field of the same name for."""
-    names = {f.name for f in dataclasses.fields(settings)}
-    return {key: value for key, value in section.model_dump().items() if key in names}

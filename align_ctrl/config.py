@@ -21,14 +21,16 @@ from typing import Any
 from pydantic import BaseModel, Field, ValidationError, model_validator
 
 from align_ctrl import registry
-from align_ctrl.config_base import MODES, SENSING_SOURCES, TURN_RATE_MAX_RAD_S, ConfigError, Strict
+from align_ctrl.config_base import MODES as MODES  # re-exported (X as X), as below
+from align_ctrl.config_base import SENSING_SOURCES as SENSING_SOURCES
+from align_ctrl.config_base import TURN_RATE_MAX_RAD_S, ConfigError, Strict
 from align_ctrl.config_beliefs import (
     ContactConfig,
     KinematicCalibrationConfig,
     RobotConfig,
     SensingConfig,
-    SpringsConfig,
 )
+from align_ctrl.config_beliefs import SpringsConfig as SpringsConfig
 from align_ctrl.config_operation import CommissioningConfig, HardwareConfig, RunnerConfig
 from align_ctrl.config_tuning import (
     ClosedLoopConfig,
@@ -37,29 +39,7 @@ from align_ctrl.config_tuning import (
     SmoothingConfig,
     SupervisorConfig,
 )
-from align_ctrl.config_world import WorldConfig
-
-__all__ = [
-    "MAX_FILE_BYTES",
-    "MODES",
-    "SENSING_SOURCES",
-    "AlignConfig",
-    "ConfigError",
-    "EstimatorConfig",
-    "KinematicCalibrationConfig",
-    "SpringsConfig",
-    "WorldConfig",
-    "bound_problem",
-    "config_sources",
-    "flatten",
-    "interval",
-    "load_config",
-    "parse_config",
-    "parse_override",
-    "physical_bounds",
-    "read_kinematic_calibration",
-    "read_toml",
-]
+from align_ctrl.config_world import WorldConfig as WorldConfig
 
 
 class AlignConfig(Strict):

@@ -80,18 +80,6 @@ def preflight_poses(finger_line_sensing: NDArray) -> list[ProbePose]:
     return probe_poses((0 if abs(d[0]) < abs(d[1]) else 1,))
 
 
-def _target(
-    pose: ProbePose, settings: ProbeSettings, R0: NDArray, p0: NDArray, R_base_sensing: NDArray
-) -> tuple[NDArray, NDArray]:
-    """The tool pose ``(R_base_tool, p_base_tool)`` of a probe pose."""
-    if pose.kind == "rest":
-        return R0, p0
-    axis = R_base_sensing[:, pose.axis]
-    if pose.kind == "shift":
-        return R0, p0 + pose.sign * settings.shift_m * axis
-    return pin.exp3(pose.sign * settings.tilt_rad * axis) @ R0, p0
-
-
 def solve_ik(
     kinematics: Gen3Kinematics,
     q_start: NDArray,
@@ -123,10 +111,14 @@ def grasp_targets(
 ) -> list[tuple[ProbePose, NDArray]]:
     """The grasp probe's joint targets (``poses``, default :func:`probe_poses`)."""
     start = kinematics.tool_pose(q_start)
-    R0, p0 = start.rotation.copy(), start.translation.copy()
     targets, q = [], np.array(q_start, dtype=float)
     for pose in probe_poses() if poses is None else poses:
-        R, p = _target(pose, settings, R0, p0, np.asarray(R_base_sensing, dtype=float))
+        R, p = start.rotation.copy(), start.translation.copy()
+        step = pose.sign * np.asarray(R_base_sensing, dtype=float)[:, pose.axis]
+        if pose.kind == "shift":
+            p += settings.shift_m * step
+        elif pose.kind == "tilt":
+            R = pin.exp3(settings.tilt_rad * step) @ R
         q = solve_ik(kinematics, q, R, p)
         targets.append((pose, q))
     return targets

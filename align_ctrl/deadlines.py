@@ -1,5 +1,5 @@
-"""The loop's clock: its settings (``[runner]``), the absolute deadlines it ticks on in real
-time, the rules that stop a run whose deadlines are missed, and the timing statistics.
+"""The loop's clock: its settings (``[runner]``), its absolute deadlines in real time, the
+rules that stop a run whose deadlines are missed, and the timing statistics.
 
 A deadline is *missed* when no tick starts within one period of it (the arm gets no new
 command then): a tick that starts ``L`` late misses ``floor(L/dt)`` deadlines in a row, and
@@ -22,8 +22,7 @@ _MAX_DEADLINE_WARNINGS = 10  # then one line saying that further ones are left o
 
 @dataclass(frozen=True)
 class RunnerSettings:
-    """How the loop keeps time: ``[runner]`` of the schema (:mod:`align_ctrl.config`), and
-    ``realtime``: absolute wall-clock deadlines (True) or lockstep with ``world_step``."""
+    """``[runner]`` of the schema and ``realtime``: wall-clock deadlines, or lockstep (False)."""
 
     rate_hz: float
     realtime: bool
@@ -44,8 +43,7 @@ class RunnerSettings:
 
 
 def runner_settings(config, realtime: bool) -> RunnerSettings:
-    """The loop's clock from ``[runner]`` of an :class:`align_ctrl.config.AlignConfig`;
-    ``realtime`` is the command's choice (``run``: wall clock; ``sim``: the world's steps)."""
+    """``[runner]`` of an ``AlignConfig``; ``realtime``: the command's (``run``: wall clock)."""
     keys = [f.name for f in fields(RunnerSettings) if f.name != "realtime"]
     return RunnerSettings(realtime=realtime, **{k: getattr(config.runner, k) for k in keys})
 
@@ -102,8 +100,7 @@ class DeadlinePolicy:
         self.misses = 0
         self.late_ticks = 0
         self.longest_run = 0
-        self._recent: deque[tuple[int, int]] = deque()  # (first missed deadline, how many)
-        self._in_recent = 0
+        self._recent: deque[int] = deque()  # the missed deadlines within the window
         self._warnings = 0
         self._last_warning_k = -(10**9)
 
@@ -143,14 +140,11 @@ class DeadlinePolicy:
         self.misses += missed
         self.late_ticks += 1
         self.longest_run = max(self.longest_run, missed)
-        self._recent.append((served - missed, missed))
-        self._in_recent += missed
         start = served - self.window + 1  # the window: deadlines start … served
-        while self._recent and self._recent[0][0] + self._recent[0][1] <= start:
-            self._in_recent -= self._recent.popleft()[1]
-        in_window = self._in_recent
-        if self._recent:  # the oldest run may begin before the window
-            in_window -= max(0, start - self._recent[0][0])
+        self._recent.extend(range(max(served - missed, start), served))
+        while self._recent and self._recent[0] < start:
+            self._recent.popleft()
+        in_window = len(self._recent)
         fix = (
             f" This host does not keep the {s.rate_hz:g} Hz deadlines. Fix: give the loop a CPU"
             " of its own with SCHED_FIFO ([runner] cpu, sched_fifo_priority; docs/hardware.md)"

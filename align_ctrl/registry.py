@@ -3,9 +3,8 @@
 As in python-can, a package declares an arm or sensor driver (``align_ctrl.arms``,
 ``align_ctrl.sensors``: its class), a simulated world (``align_ctrl.worlds``: ``World(config)``)
 or a command (``align_ctrl.commands``: a module with ``add_parser(sub)``) under an entry-point
-group; this module finds it by name and imports it only when asked, so ``align_ctrl`` reaches
-``hw`` and ``sim`` without importing them. A driver class has ``Options`` (a pydantic model of
-its ``[hardware]`` options, :func:`options_model`) and ``simulated`` (:func:`simulated`).
+group, imported only when asked by name (so ``align_ctrl`` reaches ``hw`` and ``sim`` without
+importing them). A driver class has ``Options`` (its ``[hardware]`` options) and ``simulated``.
 """
 
 from __future__ import annotations
@@ -19,12 +18,7 @@ if TYPE_CHECKING:  # pydantic is imported when asked (the CLI starts without it)
     from pydantic import BaseModel
 
 
-GROUPS = {
-    "arm": "align_ctrl.arms",
-    "sensor": "align_ctrl.sensors",
-    "world": "align_ctrl.worlds",
-    "command": "align_ctrl.commands",
-}
+GROUPS = {kind: f"align_ctrl.{kind}s" for kind in ("arm", "sensor", "world", "command")}
 # What the messages call an entry of each kind.
 _NOUNS = {"arm": "arm driver", "sensor": "sensor driver", "world": "world", "command": "command"}
 
@@ -75,8 +69,7 @@ def load(kind: str, name: str) -> Any:
 
 
 def options_model(kind: str, name: str) -> type[BaseModel]:
-    """The driver's ``Options`` model (a :class:`RegistryError` if it has none: options are
-    checked when the configuration is loaded, never when the driver is built)."""
+    """The driver's ``Options`` model (checked when the configuration is loaded, not built)."""
     from pydantic import BaseModel
 
     driver = load(kind, name)

@@ -184,9 +184,8 @@ class HardwareConfig(Strict):
     def _consistent(self) -> HardwareConfig:
         # One error with every problem: the options of both drivers and how they fit.
         problems = self._option_problems("arm") + self._option_problems("sensor")
-        reason = self._inconsistency()
-        if reason:
-            problems.append(self._problem((), "value_error", reason, self.model_dump()))
+        if reason := self._inconsistency():
+            problems.append(_problem((), "value_error", reason, self.model_dump()))
         if problems:
             raise ValidationError.from_exception_data(type(self).__name__, problems)
         return self
@@ -223,33 +222,30 @@ class HardwareConfig(Strict):
         except ValidationError as error:
             partial = kind == "sensor" and self.emulate_sensor
             items = [e for e in error.errors() if not (partial and e["type"] == "missing")]
-            return [self._option_problem(kind, name, model, item) for item in items]
+            return [_option_problem(kind, name, model.model_fields, item) for item in items]
         except Exception as error:  # a driver's own check that raised, say, a TypeError
             reason = f"{type(error).__name__}: {error}"
             message = f"the {kind} driver {name!r} could not check its options ({reason})"
-            return [self._problem((f"{kind}_options",), "value_error", message, options)]
+            return [_problem((f"{kind}_options",), "value_error", message, options)]
         return []
 
-    @staticmethod
-    def _option_problem(kind: str, name: str, model: Any, item: Any) -> dict[str, Any]:
-        message, fields = item["msg"], model.model_fields
-        if item["type"] == "missing" and item["loc"][0] in fields:
-            what = fields[item["loc"][0]].description or "no default"
-            message = f"required by the {kind} driver {name!r} ({what})"
-        if item["type"] == "extra_forbidden":
-            message = (
-                f"not an option of the {kind} driver {name!r}; its options: {', '.join(fields)}"
-            )
-            if not fields:
-                where = " (the simulated world is configured in [world])"
-                message = f"the {kind} driver {name!r} takes no options" + (
-                    where if registry.simulated(kind, name) else ""
-                )
-        loc = (f"{kind}_options", *item["loc"])
-        return HardwareConfig._problem(loc, item["type"], message, item["input"])
 
-    @staticmethod
-    def _problem(loc: tuple, kind: str, message: str, value: Any) -> dict[str, Any]:
-        """One error for :meth:`ValidationError.from_exception_data` (the message as given)."""
-        error = PydanticCustomError(kind, "{message}", {"message": message})
-        return {"type": error, "loc": loc, "input": value}
+def _option_problem(kind: str, name: str, fields: dict[str, Any], item: Any) -> dict[str, Any]:
+    """A driver's error on its options, said in the configuration's terms."""
+    message, driver, loc = item["msg"], f"the {kind} driver {name!r}", item["loc"]
+    if item["type"] == "missing" and loc[0] in fields:
+        message = f"required by {driver} ({fields[loc[0]].description or 'no default'})"
+    if item["type"] == "extra_forbidden" and fields:
+        message = f"not an option of {driver}; its options: {', '.join(fields)}"
+    elif item["type"] == "extra_forbidden":
+        world = registry.simulated(kind, name)
+        message = f"{driver} takes no options" + (
+            " (the simulated world is configured in [world])" if world else ""
+        )
+    return _problem((f"{kind}_options", *loc), item["type"], message, item["input"])
+
+
+def _problem(loc: tuple, kind: str, message: str, value: Any) -> dict[str, Any]:
+    """One error for :meth:`ValidationError.from_exception_data` (the message as given)."""
+    error = PydanticCustomError(kind, "{message}", {"message": message})
+    return {"type": error, "loc": loc, "input": value}

@@ -48,8 +48,7 @@ def adapt_axis(
     dt: float,
 ) -> NDArray[np.float64]:
     """One explicit-Euler step of the adaptive law: ``normalise(ẑ + γ ω_d dt P(ẑ) ω)``."""
-    step = (axis_gain * turn_rate_rad_s * dt) * _perp(omega_base, z_hat_base)
-    z = z_hat_base + step
+    z = z_hat_base + (axis_gain * turn_rate_rad_s * dt) * _perp(omega_base, z_hat_base)
     return z / math.sqrt(float(z @ z))
 
 
@@ -65,16 +64,12 @@ def compliance_rate(
 
 
 class AdaptiveAxis:
-    """The peer's state: the axis estimate ẑ (from ``z_hat_base``, normalised) and the torque
-    integral, both base axes."""
+    """The peer's state: the axis estimate ẑ (from the tool axis ``z_hat_base``, normalised) and
+    the torque integral, both base axes."""
 
     def __init__(self, z_hat_base: NDArray[np.float64], settings: AdaptiveSettings) -> None:
-        z = np.array(z_hat_base, dtype=float)
-        norm = math.sqrt(float(z @ z))
-        if not (math.isfinite(norm) and norm > 0):
-            raise ValueError("AdaptiveAxis: the initial axis must be a finite nonzero 3-vector")
         self.settings = settings
-        self.z_hat_base = z / norm
+        self.z_hat_base = np.array(z_hat_base, dtype=float) / np.linalg.norm(z_hat_base)
         self.torque_integral_base = np.zeros(3)  # ∫ P(ẑ) τ dt, N·m·s
         self._t_torque: float | None = None  # time of the last torque sample, s
         self._t_axis: float | None = None  # time of the last axis update, s

@@ -10,9 +10,7 @@ of files and overrides; no runtime module (:mod:`align_ctrl.configure` builds th
 from __future__ import annotations
 
 import math
-import os
 import re
-import stat
 import tomllib
 from collections.abc import Iterator, Mapping
 from pathlib import Path
@@ -182,9 +180,8 @@ def _bounds(key: str) -> tuple[float, float, bool, bool]:
 
 
 def physical_bounds(key: str) -> tuple[float, float]:
-    """``(low, high)`` of a numeric dotted key (each component of a vector key) in its unit, from
-    the schema (``±inf``: none; ``KeyError``: no such key). Checks of two keys together need a
-    whole configuration (``AlignConfig.overlay``)."""
+    """``(low, high)`` of a numeric dotted key (or of each component of a vector key) in its
+    unit (``±inf``: none; ``KeyError``: no such key); two keys together: ``AlignConfig.overlay``."""
     return _bounds(key)[:2]
 
 
@@ -226,9 +223,7 @@ def read_toml(
     path = Path(path)
     fix = f"Fix: pass a TOML file ({template} is a template)."
     try:
-        with open(path, "rb") as file:
-            if stat.S_ISDIR(os.fstat(file.fileno()).st_mode):
-                raise IsADirectoryError(path)
+        with open(path, "rb") as file:  # a directory: IsADirectoryError (CPython checks)
             raw = file.read(MAX_FILE_BYTES + 1)
     except FileNotFoundError:
         raise ConfigError(f"{kind} {path} does not exist. {fix}") from None
@@ -368,13 +363,9 @@ def _file_data(path: Path) -> dict[str, Any]:
     calib_file = robot.get("calibration_file") if isinstance(robot, dict) else None
     # A calibration file is read here: a loaded configuration carries it inline.
     if isinstance(calib_file, str) and "calibration" not in robot:
-        calib_path = Path(calib_file)
-        if not calib_path.is_absolute():
-            calib_path = path.parent / calib_path
-        calibration = read_kinematic_calibration(calib_path)
+        calibration = read_kinematic_calibration(path.parent / calib_file)  # absolute: itself
         robot = {k: v for k, v in robot.items() if k != "calibration_file"}
-        robot["calibration"] = calibration.model_dump()
-        data = {**data, "robot": robot}
+        data = {**data, "robot": {**robot, "calibration": calibration.model_dump()}}
     return data
 
 
@@ -382,8 +373,7 @@ def load_config(
     path: str | Path | None = None, overrides: Mapping[str, Any] | None = None
 ) -> AlignConfig:
     """The configuration of a TOML file (``None``: the embedded defaults) with ``overrides``
-    (dotted keys → values) on top, validated as a whole; a ``robot.calibration_file``
-    (relative to the file) is read in."""
+    (dotted keys → values) on top, validated as a whole; a ``robot.calibration_file`` read in."""
     data: dict[str, Any] = {} if path is None else _file_data(Path(path))
     source = "the embedded defaults" if path is None else str(path)
     if overrides:

@@ -115,9 +115,7 @@ class KinematicCalibrationConfig(Strict):
 
 def paper_table2() -> KinematicCalibrationConfig:
     """The paper's Table II: the default calibration of the arm and of the controller."""
-    return KinematicCalibrationConfig(
-        dq=list(PAPER_TABLE2_DQ), dl=[list(row) for row in PAPER_TABLE2_DL]
-    )
+    return KinematicCalibrationConfig(dq=list(PAPER_TABLE2_DQ), dl=list(map(list, PAPER_TABLE2_DL)))
 
 
 class RobotConfig(Strict):

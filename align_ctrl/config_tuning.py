@@ -74,25 +74,24 @@ class EstimatorConfig(Strict):
         return self
 
 
-def _closed_loop_overrides() -> dict[str, Any]:
-    # Forget while the controller tilts, learn k from its own tilts only, a short z_G low-pass
-    # (its lag times K is a residual), refits on the second core.
-    return {
-        "forgetting_time_s": 1.0,
-        "residual_floor_Nm": 0.05,
-        "k_learning_min_tilt_rad": 0.003,
-        "k_learning_after_ready": True,
-        "tilt_filter_s": 0.002,
-        "ready_min_turns": 0.1,
-        "refit_worker": True,
-        "refit_publish_samples": 20,
-    }
+# Forget while the controller tilts, learn k from its own tilts only, a short z_G low-pass (its
+# lag times K is a residual), refits on the second core.
+_CLOSED_LOOP_OVERRIDES = {
+    "forgetting_time_s": 1.0,
+    "residual_floor_Nm": 0.05,
+    "k_learning_min_tilt_rad": 0.003,
+    "k_learning_after_ready": True,
+    "tilt_filter_s": 0.002,
+    "ready_min_turns": 0.1,
+    "refit_worker": True,
+    "refit_publish_samples": 20,
+}
 
 
 class ClosedLoopConfig(Strict):
     """What changes in the estimator when it runs inside the loop (keys of [estimator])."""
 
-    estimator: dict[str, Any] = Field(default_factory=_closed_loop_overrides)
+    estimator: dict[str, Any] = Field(default_factory=lambda: dict(_CLOSED_LOOP_OVERRIDES))
     """-, overrides of [estimator] keys while the loop runs"""
 
     @field_validator("estimator")

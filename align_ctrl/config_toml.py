@@ -3,10 +3,10 @@
 
 from __future__ import annotations
 
-import math
 import textwrap
 from typing import Any
 
+import tomli_w
 from pydantic import BaseModel
 
 from align_ctrl.config import AlignConfig, EstimatorConfig, interval
@@ -22,22 +22,12 @@ _HEADER = """\
 
 
 def _toml_value(value: Any) -> str:
-    if isinstance(value, bool):
-        return "true" if value else "false"
-    if isinstance(value, float):
-        if math.isinf(value):
-            return "inf" if value > 0 else "-inf"
-        return repr(value)
-    if isinstance(value, int):
-        return str(value)
-    if isinstance(value, str):
-        return '"' + value.replace("\\", "\\\\").replace('"', '\\"') + '"'
     if isinstance(value, list | tuple):
         items = [_toml_value(item) for item in value]
         if value and isinstance(value[0], list | tuple):  # a table of rows: one row a line
             return "[\n" + "".join(f"    {item},\n" for item in items) + "]"
         return "[" + ", ".join(items) + "]"
-    raise TypeError(f"no TOML form for {value!r}")
+    return tomli_w.dumps({"v": value}).removeprefix("v = ").removesuffix("\n")  # a scalar
 
 
 def _toml_line(key: str, value: Any, comment: str) -> str:

@@ -97,9 +97,8 @@ def check_sensing_source(config: AlignConfig, world_name: str, locations: Sequen
 def build_sensing(
     config: AlignConfig, arm: Any, sensor: Any, R_base_sensor_nominal: NDArray[np.float64] | None
 ) -> tuple[Any, Any, NDArray[np.float64]]:
-    """The loop's arm, sensor and sensing frame for ``[sensing] source`` (``sensor``: the valve
-    or wrist F/T's driver, None for joints). Wrist and joints: the arm tapped for its state, the
-    contact wrench at the grasp, in the tool frame at the arm's current joints."""
+    """The loop's arm, sensor and sensing frame for ``[sensing] source`` (``sensor``: the F/T's
+    driver, None for joints); wrist, joints: the contact wrench in the tool frame at the start."""
     sensing = config.sensing
     if sensing.source == "valve":
         sensor = convention_sensor(config, sensor)
@@ -138,11 +137,6 @@ def build_supervisor(
     config: AlignConfig, tick: Any, describe_sensor: Callable[[int], str] | None = None
 ) -> Supervisor:
     """The ``[supervisor]`` of the loop's ``tick`` (a pipeline or a probe) and its arm's limits."""
-    kin = tick.kinematics
-    return Supervisor(
-        supervisor_settings(config),
-        kin.lower_limits,
-        kin.upper_limits,
-        describe_sensor,
-        estimate_in_use=tick.uses_estimate,
-    )
+    limits = tick.kinematics.lower_limits, tick.kinematics.upper_limits
+    settings = supervisor_settings(config)
+    return Supervisor(settings, *limits, describe_sensor, estimate_in_use=tick.uses_estimate)

@@ -253,16 +253,13 @@ def read_toml(
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as error:
         raise ConfigError(f"{path} is not valid TOML: {error}{_at_line(text, error)}") from None
-    except RecursionError:
-        raise ConfigError(
-            f"{path}: tables or arrays nested too deeply to read (at most {MAX_NESTING}"
-            " levels; no key of the schema nests more than 5). Fix: flatten them."
-        ) from None
-    where = _too_deep(data)
+    except RecursionError:  # nested too deeply for the parser itself
+        data = None
+    where = "its tables or arrays" if data is None else _too_deep(data)
     if where is not None:
         raise ConfigError(
-            f"{path}: {where} is nested deeper than {MAX_NESTING} levels; no key of the schema"
-            " is. Fix: remove it or check it against config/default.toml."
+            f"{path}: {where} nested deeper than {MAX_NESTING} levels (no key of the schema"
+            " is). Fix: remove it or check it against config/default.toml."
         )
     return data
 

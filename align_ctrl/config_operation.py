@@ -211,9 +211,8 @@ class HardwareConfig(Strict):
         return None
 
     def _option_problems(self, kind: Literal["arm", "sensor"]) -> list[dict[str, Any]]:
-        """``{kind}_options`` checked against the driver's ``Options`` (unknown ones refused),
-        as errors at ``hardware.{kind}_options.KEY``; behind a device emulator the world gives
-        the connection, so missing options are not errors."""
+        """``{kind}_options`` checked against the driver's ``Options`` (unknown ones refused);
+        behind a device emulator the world gives the connection: missing options are no error."""
         name, options = getattr(self, kind), getattr(self, f"{kind}_options")
         model = registry.options_model(kind, name)  # none: a RegistryError names the driver
         strict = type(model.__name__, (model,), {"model_config": ConfigDict(extra="forbid")})

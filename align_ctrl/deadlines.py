@@ -107,9 +107,8 @@ class DeadlinePolicy:
     def judge(
         self, k: int, missed: int, served: int, lateness_s: float, why_not_a_stop: str | None
     ) -> tuple[str | None, str | None]:
-        """Tick ``k`` follows ``missed`` missed deadlines. Returns the reason to stop, or else a
-        warning (at most one per window, ``_MAX_DEADLINE_WARNINGS`` in all). ``why_not_a_stop``:
-        why a stop would not act (a dry run, the stop under way), else None."""
+        """(reason to stop, else a warning: one per window at most) after ``missed`` deadlines;
+        ``why_not_a_stop``: why a stop would not act (a dry run, the stop under way), or None."""
         reason = self.observe(missed, served, lateness_s)
         if reason is not None and why_not_a_stop is None:
             return reason, None

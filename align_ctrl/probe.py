@@ -175,11 +175,9 @@ class ProbeTick:
 
 
 class ProbeRun:
-    """A probe as the control loop's tick (the interface of
-    :class:`align_ctrl.pipeline.AlignmentPipeline`, so it runs under the same supervisor and
-    smooth stop as a turn): through ``targets`` by a quintic over ``move_s``, waiting
-    ``settle_s`` at each and averaging over ``hold_s``. ``R_base_sensing``: sensor axes → base.
-    """
+    """A probe as the loop's tick (an ``AlignmentPipeline``'s interface: a turn's supervisor and
+    smooth stop): through ``targets`` by a quintic over ``move_s``, still ``settle_s`` at each,
+    averaging over ``hold_s``. ``R_base_sensing``: sensor axes → base."""
 
     def __init__(
         self,

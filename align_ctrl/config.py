@@ -313,13 +313,9 @@ def parse_override(text: str) -> tuple[str, Any]:
     """``"section.key=value"`` → (dotted key, value read as TOML; a bare word: a string)."""
     key, sep, raw = text.partition("=")
     key = key.strip()
-    if not sep or not key:
-        raise ConfigError(f"--set {text!r}: write KEY=VALUE, e.g. controller.tilt_gain_per_s=2.5")
-    if not all(part.strip() for part in key.split(".")):
-        raise ConfigError(
-            f"--set {text!r}: the key {key!r} has an empty part. Fix: SECTION.KEY=VALUE, e.g."
-            " controller.tilt_gain_per_s=2.5"
-        )
+    if not sep or not all(part.strip() for part in key.split(".")):  # "" has an empty part
+        example = "e.g. controller.tilt_gain_per_s=2.5"
+        raise ConfigError(f"--set {text!r}: write SECTION.KEY=VALUE, no empty part, {example}")
     try:
         value = tomllib.loads(f"v = {raw.strip()}")["v"]
     except tomllib.TOMLDecodeError:

@@ -35,6 +35,9 @@ class ValveBearingConfig(Strict):
     """N·m·s, viscous friction"""
 
 
+_WRENCH_AXES = ("fx", "fy", "fz", "tx", "ty", "tz")
+
+
 class _TransducerConfig(Strict):
     """A simulated six-axis F/T transducer: noise, bias, gain, counts, latency and range."""
 
@@ -71,15 +74,12 @@ class _TransducerConfig(Strict):
 
     @model_validator(mode="after")
     def _bias_within_range(self) -> _TransducerConfig:
-        pairs = enumerate(zip(self.bias, self.range, strict=True))
-        beyond = [i for i, (bias, range_) in pairs if abs(bias) > range_]
-        if beyond:
-            axis = ("fx", "fy", "fz", "tx", "ty", "tz")[beyond[0]]
-            raise ValueError(
-                f"bias {axis} = {self.bias[beyond[0]]} is beyond that axis's range"
-                f" {self.range[beyond[0]]} (N, N·m): the axis would read saturated. Fix: a bias"
-                " within the range"
-            )
+        for axis, bias, range_ in zip(_WRENCH_AXES, self.bias, self.range, strict=True):
+            if abs(bias) > range_:
+                raise ValueError(
+                    f"bias {axis} = {bias} is beyond that axis's range {range_} (N, N·m): the"
+                    " axis would read saturated. Fix: a bias within the range"
+                )
         return self
 
 

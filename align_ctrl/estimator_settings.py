@@ -7,8 +7,7 @@ from dataclasses import dataclass
 
 @dataclass(frozen=True)
 class EstimatorSettings:
-    """Tuning of the estimator, SI units: each field's meaning, default and bound are those
-    of the ``[estimator]`` schema, :class:`align_ctrl.config.EstimatorConfig`."""
+    """Tuning of the estimator, SI units: meaning, default, bound: ``[estimator]`` of the schema."""
 
     harmonics: int
     torque_noise_Nm: float

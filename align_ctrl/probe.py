@@ -142,8 +142,7 @@ def free_targets(
         if pose.kind == "joint":
             step = settings.free_turn_rad if pose.axis == 6 else settings.free_tilt_rad
             q[pose.axis] += pose.sign * step
-        low, high = kinematics.lower_limits, kinematics.upper_limits
-        if np.any(q < low) or np.any(q > high):
+        if np.any((q < kinematics.lower_limits) | (q > kinematics.upper_limits)):
             raise CommissioningError(
                 f"the free probe's pose {pose.name!r} is beyond joint {pose.axis + 1}'s limit."
                 " Fix: start from a posture with room on joints 5-7, or lower [commissioning]"
@@ -191,7 +190,7 @@ class ProbeRun:
         smoother: RuckigSmoother,
     ) -> None:
         self.kinematics = kinematics
-        self.move_s, self.settle_s, self.hold_s = move_s, settle_s, hold_s
+        self.move_s, self.settle_s = move_s, settle_s
         self.R_base_sensing = np.array(R_base_sensing, dtype=float)
         self.q_start = np.array(q_start, dtype=float)
         start = kinematics.tool_pose(self.q_start)
@@ -264,14 +263,8 @@ class ProbeRun:
                 )
             mean = hold.wrench_sum / hold.samples
             var = np.maximum(hold.wrench_sq / hold.samples - mean**2, 0.0)
-            rows.append(
-                {
-                    "pose": hold.pose,
-                    "wrench_sensing": mean,
-                    "wrench_std_error": np.sqrt(var / hold.samples),
-                    "q": hold.q_sum / hold.states,
-                    "tau": hold.tau_sum / hold.states,
-                    "samples": hold.samples,
-                }
-            )
+            row = {"pose": hold.pose, "wrench_sensing": mean, "samples": hold.samples}
+            row["wrench_std_error"] = np.sqrt(var / hold.samples)
+            row["q"], row["tau"] = hold.q_sum / hold.states, hold.tau_sum / hold.states
+            rows.append(row)
         return rows

@@ -93,8 +93,7 @@ class RunnerConfig(Strict):
     max_stop_s: float = Field(5.0, gt=0, le=60.0)
     """s, longest smooth stop"""
     max_turn_time_factor: float = Field(2.0, ge=1.0, le=10.0)
-    """-, longest a turn may take, × its nominal time (turns / turn rate): then a 'time limit'
-    stop"""
+    """-, longest a turn may take, × its nominal time (turns / turn rate): a 'time limit' stop"""
     # Deadlines (real time only; docs/hardware.md, "Deadlines and the watchdog"): missed when no
     # tick starts within one period of it.
     max_consecutive_misses: int = Field(3, ge=1, le=10)

@@ -115,8 +115,7 @@ class ControllerConfig(Strict):
     tilt_gain_per_s: float = Field(12.0, gt=0, le=200.0)
     """1/s, tilt rate per rad of estimated misalignment"""
     tilt_integral_gain_per_s2: float = Field(0.0, ge=0, le=400.0)
-    """1/s², integral action of the tilt law (0: proportional only; docs/controller.md says
-    why it is off)"""
+    """1/s², integral action of the tilt law (0: proportional only; why: docs/controller.md)"""
     tilt_integral_zone_deg: float = Field(0.5, ge=0, le=5.0)
     """deg, the integral runs only while the tilt error is below this (no wind-up)"""
     max_tilt_rate_deg_s: float = Field(8.0, gt=0, le=100.0)
@@ -128,8 +127,7 @@ class ControllerConfig(Strict):
     force_filter_s: float = Field(0.02, ge=0, le=0.5)
     """s, low-pass on the force the lateral law acts on (against the sensor's force noise)"""
     max_lateral_speed_m_s: float = Field(0.015, gt=0, le=0.5)
-    """m/s, bound on the commanded lateral correction speed (Gen3: 0.5; the default's trade-off:
-    docs/controller.md)"""
+    """m/s, bound on the commanded lateral correction speed (Gen3: 0.5; why: docs/controller.md)"""
     max_total_shift_m: float = Field(0.02, gt=0, le=0.05)
     """m, largest shift from the start"""
     posture_gain_per_s: float = Field(0.5, ge=0, le=5.0)

@@ -143,8 +143,7 @@ class MujocoWorldConfig(Strict):
     contact_damping_Ns_per_m: float = Field(20.0, ge=0, le=1.0e4)
     """N·s/m, damping of each contact spring (in parallel)"""
     joint_damping_ratio: float = Field(1.0, gt=0, le=10.0)
-    """-, each joint servo's damping as a fraction of critical at the start posture:
-    c_i = 2 ζ √(K_j M_ii)"""
+    """-, each joint servo's damping, a fraction of critical at the start: c_i = 2 ζ √(K_j M_ii)"""
     gravity_m_s2: Vector3 = (0.0, 0.0, -9.81)
     """m/s², gravity in the base frame"""
     valve_mass_kg: float = Field(0.5, gt=0, le=50)

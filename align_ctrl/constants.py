@@ -39,14 +39,14 @@ MAX_ABS_DL_M = 0.020
 def calibration_bound_problem(dq: Iterable[float], dl: Iterable[Iterable[float]]) -> str | None:
     """Why ``dq`` (7, rad) / ``dl`` (8 × 3, m) are not a plausible Gen3 calibration, naming the
     first key beyond the bounds (``dq[4]``, ``dl[ee].y``); None when they are plausible."""
+    again = "recalibrate with `align-ctrl calibrate kinematics`"
     for i, value in enumerate(float(v) for v in dq):
         if not abs(value) <= MAX_ABS_DQ_RAD:  # NaN fails too
             return (
                 f"dq[{i + 1}] (joint {i + 1}) = {value:.6g} rad ({math.degrees(value):.3g}°) is"
                 f" beyond the plausible |δq| <= {math.degrees(MAX_ABS_DQ_RAD):g}°"
                 f" ({MAX_ABS_DQ_RAD:.4f} rad) of a Gen3 (Table II: 0.7° at most). Fix: dq is in"
-                " rad, added to the joint readings; recalibrate with"
-                " `align-ctrl calibrate kinematics`"
+                f" rad, added to the joint readings; {again}"
             )
     for k, row in enumerate(dl):
         label = ORIGIN_LABELS[k] if k < len(ORIGIN_LABELS) else str(k + 1)
@@ -55,7 +55,6 @@ def calibration_bound_problem(dq: Iterable[float], dl: Iterable[Iterable[float]]
                 return (
                     f"dl[{label}].{axis} = {value:.6g} m ({value * 1e3:.4g} mm) is beyond the"
                     f" plausible |δl| <= {MAX_ABS_DL_M * 1e3:g} mm of a Gen3 (Table II: 3.7 mm at"
-                    " most). Fix: dl is in m, not mm; recalibrate with"
-                    " `align-ctrl calibrate kinematics`"
+                    f" most). Fix: dl is in m, not mm; {again}"
                 )
     return None

@@ -115,10 +115,9 @@ def _describe(error: ValidationError, source: str) -> str:
     for item in error.errors():
         loc = ".".join(str(part) for part in item["loc"]) or "(top level)"
         message = item["msg"].removeprefix("Value error, ")
-        got = _short_repr(item.get("input"))
         if item["type"] == "extra_forbidden":
             hint = " Fix: remove it or check its spelling against config/default.toml."
-        elif item["type"] in _BOUND_ERRORS:
+        elif item["type"].startswith(("greater_than", "less_than")):  # a bound
             try:
                 bounds = interval(loc)
             except KeyError:  # a driver option's bound
@@ -128,11 +127,8 @@ def _describe(error: ValidationError, source: str) -> str:
             hint = ""
         else:
             hint = " Fix: see the commented value in config/default.toml."
-        lines.append(f"  {loc}: {message} (got {got}).{hint}")
+        lines.append(f"  {loc}: {message} (got {_short_repr(item.get('input'))}).{hint}")
     return "\n".join(lines)
-
-
-_BOUND_ERRORS = {"greater_than", "greater_than_equal", "less_than", "less_than_equal"}
 
 
 def _short_repr(value: Any, limit: int = 80) -> str:
@@ -160,15 +156,11 @@ def _field_of(key: str) -> tuple[type[BaseModel], str]:
     return model, name
 
 
-# Bounds a validator keeps (not a Field's ge/le): dotted key -> (low, high).
-_VALIDATOR_BOUNDS = {"controller.turn_rate_rad_s": (-TURN_RATE_MAX_RAD_S, TURN_RATE_MAX_RAD_S)}
-
-
 def _bounds(key: str) -> tuple[float, float, bool, bool]:
     """(low, high, low excluded, high excluded) of ``key``, from the schema."""
     model, name = _field_of(key)
-    if key in _VALIDATOR_BOUNDS:
-        return (*_VALIDATOR_BOUNDS[key], False, False)
+    if key == "controller.turn_rate_rad_s":  # its validator's bound (a Field's: ge/le, below)
+        return (-TURN_RATE_MAX_RAD_S, TURN_RATE_MAX_RAD_S, False, False)
     components = getattr(model, "component_bounds", {})
     if name in components:
         low, high = components[name]

@@ -35,9 +35,6 @@ class ValveBearingConfig(Strict):
     """N·m·s, viscous friction"""
 
 
-_WRENCH_AXES = ("fx", "fy", "fz", "tx", "ty", "tz")
-
-
 class _TransducerConfig(Strict):
     """A simulated six-axis F/T transducer: noise, bias, gain, counts, latency and range."""
 
@@ -74,7 +71,8 @@ class _TransducerConfig(Strict):
 
     @model_validator(mode="after")
     def _bias_within_range(self) -> _TransducerConfig:
-        for axis, bias, range_ in zip(_WRENCH_AXES, self.bias, self.range, strict=True):
+        axes = ("fx", "fy", "fz", "tx", "ty", "tz")
+        for axis, bias, range_ in zip(axes, self.bias, self.range, strict=True):
             if abs(bias) > range_:
                 raise ValueError(
                     f"bias {axis} = {bias} is beyond that axis's range {range_} (N, N·m): the"

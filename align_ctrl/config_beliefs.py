@@ -61,17 +61,17 @@ class ContactConfig(SpringsConfig):
 
     @model_validator(mode="after")
     def _offset_on_the_valve(self) -> ContactConfig:
-        check_offset_on_the_valve("offset", self.offset, self)
+        check_offset_on_the_valve(self.offset, self)
         return self
 
 
-def check_offset_on_the_valve(key: str, offset: Any, springs: SpringsConfig) -> None:
+def check_offset_on_the_valve(offset: Any, springs: SpringsConfig) -> None:
     """Refuse a gripper centre off the axis by the smaller radius or more (a finger off the rim)."""
     lateral = math.hypot(offset[0], offset[1])
     radius = min(springs.r_gripper, springs.r_valve)
     if lateral >= radius:
         raise ValueError(
-            f"{key} is {1e3 * lateral:.3g} mm off the valve axis, not less than the radius"
+            f"offset is {1e3 * lateral:.3g} mm off the valve axis, not less than the radius"
             f" {1e3 * radius:.3g} mm (min of r_gripper, r_valve): a finger is off the rim."
             " Fix: give the offset in metres"
         )

@@ -202,7 +202,7 @@ class WorldConfig(Strict):
 
     @model_validator(mode="after")
     def _offset_on_the_valve(self) -> WorldConfig:
-        check_offset_on_the_valve("offset", self.offset, self.contact)
+        check_offset_on_the_valve(self.offset, self.contact)
         return self
 
     @property

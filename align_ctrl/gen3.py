@@ -12,8 +12,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-_PI = math.pi
-_HALF_PI = math.pi / 2
+_PI, _HALF_PI, _INF = math.pi, math.pi / 2, math.inf
 
 
 @dataclass(frozen=True)
@@ -42,7 +41,6 @@ class JointSpec(OriginSpec):
 _BIG_V, _SMALL_V = 1.3963, 1.2218  # rad/s: 80°/s (joints 1-4) and 70°/s (joints 5-7)
 _BIG_E, _SMALL_E = 39.0, 9.0  # N·m, URDF effort limits
 
-_INF = math.inf
 # Joints 1..7: origin xyz (m) and rpy (rad), lower and upper limit (rad), velocity, effort.
 _JOINT_TABLE = (
     ((0.0, 0.0, 0.15643), (_PI, 0.0, 0.0), -_INF, _INF, _BIG_V, _BIG_E),

@@ -81,16 +81,12 @@ def preflight_poses(finger_line_sensing: NDArray) -> list[ProbePose]:
 
 
 def solve_ik(
-    kinematics: Gen3Kinematics,
-    q_start: NDArray,
-    R_target: NDArray,
-    p_target: NDArray,
-    iterations: int = 30,
+    kinematics: Gen3Kinematics, q_start: NDArray, R_target: NDArray, p_target: NDArray
 ) -> NDArray[np.float64]:
     """Joints (rad) that put the tool at ``(R_target, p_target)`` (base), by Gauss–Newton from
     ``q_start`` (minimum joint motion); CommissioningError unless within 1e-9 m / rad."""
     q = np.array(q_start, dtype=float)
-    for _ in range(iterations):
+    for _ in range(30):
         pose, J = kinematics.tool_pose_and_jacobian(q)
         error = np.concatenate([p_target - pose.translation, pin.log3(R_target @ pose.rotation.T)])
         if float(np.max(np.abs(error))) < 1e-9:

@@ -64,10 +64,7 @@ def _toml_section(model: BaseModel, name: str, lines: list[str]) -> None:
 
 def _bounds_note(key: str) -> str:
     """``" (bounds (0, 0.2])"``: the schema's bounds of a key with an upper one, for its comment."""
-    try:
-        text = interval(key)
-    except KeyError:
-        return ""
+    text = interval(key)  # every key written has a field in the schema
     return "" if text.endswith("inf]") else f" (bounds {text})"
 
 

@@ -196,12 +196,8 @@ class ControllerConfig(Strict):
         prefix, sep, solver = value.partition(":")
         if prefix != "qpsolvers" or not sep or not solver:
             raise ValueError('must be "osqp" or "qpsolvers:<solver name>"')
-        try:
-            import qpsolvers
-        except ImportError:
-            raise ValueError(
-                'qpsolvers is not installed. Fix: python3 -m pip install qpsolvers, or use "osqp"'
-            ) from None
+        import qpsolvers  # a dependency of the package, as osqp
+
         if solver not in qpsolvers.available_solvers:
             installed = ", ".join(f'"qpsolvers:{name}"' for name in qpsolvers.available_solvers)
             raise ValueError(

@@ -33,11 +33,8 @@ def _toml_value(value: Any) -> str:
 def _toml_line(key: str, value: Any, comment: str) -> str:
     if value is None:
         return f"# {key} = ...".ljust(32) + f"  # {comment} (not set)"
-    text = f"{key} = {_toml_value(value)}"
-    first, *rest = text.split("\n")
-    if rest:  # a multi-line array: the comment goes after its opening bracket
-        return "\n".join([first.ljust(32) + f"  # {comment}", *rest])
-    return text.ljust(32) + f"  # {comment}"
+    first, *rest = f"{key} = {_toml_value(value)}".split("\n")  # rest: a multi-line array's
+    return "\n".join([first.ljust(32) + f"  # {comment}", *rest])
 
 
 def _toml_section(model: BaseModel, name: str, lines: list[str]) -> None:
@@ -50,7 +47,9 @@ def _toml_section(model: BaseModel, name: str, lines: list[str]) -> None:
         if isinstance(value, BaseModel | dict):
             later.append((key, value, comment))
         else:
-            lines.append(_toml_line(key, value, comment + _bounds_note(f"{name}.{key}")))
+            bounds = interval(f"{name}.{key}")  # with an upper one, in the comment
+            note = "" if bounds.endswith("inf]") else f" (bounds {bounds})"
+            lines.append(_toml_line(key, value, comment + note))
     for key, value, comment in later:
         if isinstance(value, BaseModel):
             _toml_section(value, f"{name}.{key}", lines)
@@ -60,12 +59,6 @@ def _toml_section(model: BaseModel, name: str, lines: list[str]) -> None:
             for sub, item in value.items():
                 doc = keys_of.model_fields[sub].description if keys_of else "-, driver option"
                 lines.append(_toml_line(sub, item, doc))
-
-
-def _bounds_note(key: str) -> str:
-    """``" (bounds (0, 0.2])"``: the schema's bounds of a key with an upper one, for its comment."""
-    text = interval(key)  # every key written has a field in the schema
-    return "" if text.endswith("inf]") else f" (bounds {text})"
 
 
 # Tables of free keys whose keys are those of a model (their comments come from it).

@@ -84,9 +84,7 @@ class AlignConfig(Strict):
 
     def overlay(self, overrides: Mapping[str, Any]) -> AlignConfig:
         """This configuration with dotted keys replaced, validated as a whole."""
-        data = self.model_dump()
-        _set_dotted(data, overrides)
-        return parse_config(data, source="overrides")
+        return parse_config(_set_dotted(self.model_dump(), overrides), source="overrides")
 
 
 def parse_config(data: dict[str, Any], source: str = "<dict>") -> AlignConfig:
@@ -97,8 +95,8 @@ def parse_config(data: dict[str, Any], source: str = "<dict>") -> AlignConfig:
         raise ConfigError(_describe(error, source)) from None
 
 
-def _set_dotted(data: dict[str, Any], overrides: Mapping[str, Any]) -> None:
-    """Set ``data[a][b][c] = value`` for each dotted key "a.b.c" of ``overrides``."""
+def _set_dotted(data: dict[str, Any], overrides: Mapping[str, Any]) -> dict[str, Any]:
+    """``data`` with ``data[a][b][c] = value`` for each dotted key "a.b.c" of ``overrides``."""
     for key, value in overrides.items():
         *sections, name = key.split(".")
         node = data
@@ -107,6 +105,7 @@ def _set_dotted(data: dict[str, Any], overrides: Mapping[str, Any]) -> None:
             if not isinstance(node, dict):
                 raise ConfigError(f"override {key}: {part} is a value, not a section")
         node[name] = value
+    return data
 
 
 def _describe(error: ValidationError, source: str) -> str:
@@ -362,9 +361,7 @@ def load_config(
     data: dict[str, Any] = {} if path is None else _file_data(Path(path))
     source = "the embedded defaults" if path is None else str(path)
     if overrides:
-        flags: dict[str, Any] = {}
-        _set_dotted(flags, overrides)
-        data = _merge(data, flags)
+        data = _merge(data, _set_dotted({}, overrides))
         source += " with the command-line overrides"
     return parse_config(data, source=source)
 

@@ -120,20 +120,14 @@ def grasp_targets(
     return targets
 
 
-def free_poses() -> list[ProbePose]:
-    """The free probe: rest, joint 6 by ±``free_tilt``, joint 7 by ±``free_turn``, rest: gravity
-    through three directions of the tool (joint 6's lever keeps its step small)."""
-    poses = [ProbePose("rest", 0, 0)]
-    poses += [ProbePose("joint", j, s) for j in (5, 6) for s in (1, -1)]
-    return [*poses, ProbePose("rest", 0, 0)]
-
-
 def free_targets(
     kinematics: Gen3Kinematics, q_start: NDArray, settings: ProbeSettings
 ) -> list[tuple[ProbePose, NDArray]]:
-    """The free probe's joint targets; a target beyond a joint limit is a CommissioningError."""
-    targets = []
-    for pose in free_poses():
+    """The free probe's joint targets (a CommissioningError beyond a joint limit): rest, joint 6
+    by ±``free_tilt``, joint 7 by ±``free_turn``, rest: gravity through three directions of the
+    tool (joint 6's lever keeps its step small)."""
+    rest, targets = ProbePose("rest", 0, 0), []
+    for pose in [rest, *(ProbePose("joint", j, s) for j in (5, 6) for s in (1, -1)), rest]:
         q = np.array(q_start, dtype=float)
         if pose.kind == "joint":
             step = settings.free_turn_rad if pose.axis == 6 else settings.free_tilt_rad

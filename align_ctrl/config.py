@@ -291,11 +291,9 @@ def read_kinematic_calibration(path: str | Path) -> KinematicCalibrationConfig:
             f"{path} has no [robot.calibration] table. Fix: write it with"
             f" `align-ctrl calibrate kinematics` or copy {template}."
         )
-    fields = KinematicCalibrationConfig.model_fields
+    core = {k: v for k, v in table.items() if k in KinematicCalibrationConfig.model_fields}
     try:
-        return KinematicCalibrationConfig.model_validate(
-            {key: value for key, value in table.items() if key in fields}
-        )
+        return KinematicCalibrationConfig.model_validate(core)
     except ValidationError as error:
         raise ConfigError(_describe(error, f"{path} [robot.calibration]")) from None
 
@@ -324,10 +322,8 @@ def parse_override(text: str) -> tuple[str, Any]:
 def _merge(base: dict[str, Any], top: Mapping[str, Any]) -> dict[str, Any]:
     out = dict(base)
     for key, value in top.items():
-        if isinstance(value, Mapping) and isinstance(out.get(key), dict):
-            out[key] = _merge(out[key], value)
-        else:
-            out[key] = value
+        both_tables = isinstance(value, Mapping) and isinstance(out.get(key), dict)
+        out[key] = _merge(out[key], value) if both_tables else value
     return out
 
 

@@ -97,12 +97,9 @@ class DeadlinePolicy:
     def __init__(self, settings: RunnerSettings) -> None:
         self.settings = settings
         self.window = max(1, round(settings.miss_window_s * settings.rate_hz))
-        self.misses = 0
-        self.late_ticks = 0
-        self.longest_run = 0
+        self.misses = self.late_ticks = self.longest_run = 0
         self._recent: deque[int] = deque()  # the missed deadlines within the window
-        self._warnings = 0
-        self._last_warning_k = -(10**9)
+        self._warnings, self._last_warning_k = 0, -(10**9)
 
     def judge(
         self, k: int, missed: int, served: int, lateness_s: float, why_not_a_stop: str | None

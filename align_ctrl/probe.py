@@ -189,10 +189,8 @@ class ProbeRun:
         self.segment_s = move_s + settle_s + hold_s
         self.duration_s = len(self.holds) * self.segment_s
         self._t0: float | None = None
-        self._q_ref = self.q_start.copy()
-        self._dq_ref = np.zeros(7)
-        self._smoother = smoother
-        self._stopping = False
+        self._q_ref, self._dq_ref = self.q_start.copy(), np.zeros(7)
+        self._smoother, self._stopping = smoother, False
 
     uses_estimate = False  # a probe runs no estimator: no estimator alarm can stop it
 

@@ -123,16 +123,12 @@ class RunnerConfig(Strict):
         return value
 
     @model_validator(mode="after")
-    def _spin_within_a_period(self) -> RunnerConfig:
-        if not self.spin_s < 1.0 / self.rate_hz:
+    def _times_fit_the_period(self) -> RunnerConfig:
+        if not self.spin_s < self.dt:
             raise ValueError(
                 f"spin_s = {self.spin_s} s must be shorter than one period (1/rate_hz ="
-                f" {1.0 / self.rate_hz:.6g} s): lower spin_s or rate_hz"
+                f" {self.dt:.6g} s): lower spin_s or rate_hz"
             )
-        return self
-
-    @model_validator(mode="after")
-    def _watchdog_after_the_deadline_rule(self) -> RunnerConfig:
         # A watchdog that fires before max_consecutive_misses could stop a slow loop smoothly
         # would replace the smooth stop by an abrupt one.
         periods = self.max_consecutive_misses + 1

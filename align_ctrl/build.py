@@ -111,11 +111,10 @@ def build_sensing(
         gravity = JointGravity(kinematics, load)
         offsets = np.asarray(sensing.joint_torque_offsets_Nm, dtype=float)
         sensor = JointTorqueSensor(tap, kinematics, gravity, R_base_sensor, offsets)
-        return tap, sensor, R_base_sensor
-    R_ee_wrist = belief_R_ee_wrist(config)
-    sensor = convention_sensor(config, sensor)
-    contact = WristContactSensor(sensor, tap, kinematics, load, R_ee_wrist, R_base_sensor)
-    return tap, contact, R_base_sensor
+    else:
+        signed, R_ee_wrist = convention_sensor(config, sensor), belief_R_ee_wrist(config)
+        sensor = WristContactSensor(signed, tap, kinematics, load, R_ee_wrist, R_base_sensor)
+    return tap, sensor, R_base_sensor
 
 
 def build_pipeline(

@@ -18,8 +18,6 @@ from align_ctrl.pipeline import TickHealth
 from align_ctrl.signals import JointCommand, JointState, WrenchReading
 from align_ctrl.smoothing import RuckigSmoother
 
-AXES = ("x", "y", "z")
-
 
 class CommissioningError(ValueError):
     """The probe's data cannot commission the sensing (the message names what and the fix)."""
@@ -62,7 +60,7 @@ class ProbePose:
         sign = "+" if self.sign > 0 else "-"
         if self.kind == "joint":
             return f"joint {self.axis + 1} {sign}"
-        return f"{self.kind} {sign}{AXES[self.axis]}"
+        return f"{self.kind} {sign}{'xyz'[self.axis]}"
 
 
 def probe_poses(tilt_axes: tuple[int, ...] = (0, 1)) -> list[ProbePose]:

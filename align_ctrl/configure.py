@@ -30,9 +30,7 @@ def valve_contact(
 ) -> ValveContact:
     """The :class:`ValveContact` of ``springs``, gripper centre at ``offset`` (None: its own)."""
     where = springs.offset if offset is None else offset  # type: ignore[attr-defined]
-    return ValveContact(
-        k=springs.k, r_gripper=springs.r_gripper, r_valve=springs.r_valve, offset=tuple(where)
-    )
+    return ValveContact(springs.k, springs.r_gripper, springs.r_valve, tuple(where))
 
 
 def kinematic_calibration(section: KinematicCalibrationConfig) -> KinematicCalibration:
@@ -53,9 +51,7 @@ def robot_kinematics(config: AlignConfig) -> Gen3Kinematics:
 
 def world_kinematics(world: WorldConfig) -> Gen3Kinematics:
     """The simulated arm's true model (``[world]`` calibration and tool offset)."""
-    return Gen3Kinematics(
-        kinematic_calibration(world.calibration), tool_offset=tuple(world.tool_offset)
-    )
+    return Gen3Kinematics(kinematic_calibration(world.calibration), tuple(world.tool_offset))
 
 
 def _si(section: Any, **dump: Any) -> dict[str, Any]:

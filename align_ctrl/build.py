@@ -38,8 +38,7 @@ def belief_R_base_sensor(
 ) -> NDArray[np.float64]:
     """The sensor mounting the controller believes (sensor → base axes): ``[hardware]
     sensor_rpy_deg``, else the simulated set-up's ``nominal`` one."""
-    rpy = config.hardware.sensor_rpy_deg
-    if rpy is not None:
+    if (rpy := config.hardware.sensor_rpy_deg) is not None:
         return np.array(pin.rpy.rpyToMatrix(*(math.radians(v) for v in rpy)))
     if nominal is None:
         raise ValueError(

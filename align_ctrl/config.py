@@ -246,8 +246,7 @@ def read_toml(
         raise ConfigError(f"{path} is not valid TOML: {error}{_at_line(text, error)}") from None
     except RecursionError:  # nested too deeply for the parser itself
         data = None
-    where = "its tables or arrays" if data is None else _too_deep(data)
-    if where is not None:
+    if (where := "its tables or arrays" if data is None else _too_deep(data)) is not None:
         raise ConfigError(
             f"{path}: {where} nested deeper than {MAX_NESTING} levels (no key of the schema"
             " is). Fix: remove it or check it against config/default.toml."
@@ -285,8 +284,7 @@ def read_kinematic_calibration(path: str | Path) -> KinematicCalibrationConfig:
     """The ``[robot.calibration]`` table of a TOML file (as ``calibrate`` writes it), validated."""
     path, template = Path(path), "config/calibration_table2.toml"
     data = read_toml(path, "calibration file (robot.calibration_file)", template)
-    table = data.get("robot", {}).get("calibration")
-    if table is None:
+    if (table := data.get("robot", {}).get("calibration")) is None:
         raise ConfigError(
             f"{path} has no [robot.calibration] table. Fix: write it with"
             f" `align-ctrl calibrate kinematics` or copy {template}."

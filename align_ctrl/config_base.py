@@ -67,8 +67,7 @@ def _type_problem(annotation: Any, value: Any, shape: str) -> str | None:
         if not repeated and len(value) != len(args):
             return f"needs exactly {len(args)} values{shape}, not {len(value)}"
         for index, item in enumerate(value):
-            problem = _type_problem(args[0] if repeated else args[index], item, "")
-            if problem:
+            if problem := _type_problem(args[0] if repeated else args[index], item, ""):
                 return f"item {index + 1}: {problem}"
     return None
 
@@ -106,8 +105,7 @@ class Strict(BaseModel):
     def _strict_types(cls, value: Any, info: ValidationInfo) -> Any:
         field = cls.model_fields[info.field_name]
         shape = _shape(info.field_name, field.annotation, field.description)
-        problem = _type_problem(field.annotation, value, shape)
-        if problem:
+        if problem := _type_problem(field.annotation, value, shape):
             raise ValueError(problem)
         return value
 
@@ -117,8 +115,7 @@ class Strict(BaseModel):
         bounds = cls.component_bounds.get(info.field_name)
         if bounds is not None and isinstance(value, tuple | list):
             low, high = bounds
-            outside = [v for v in value if not low <= v <= high]
-            if outside:
+            if outside := [v for v in value if not low <= v <= high]:
                 raise ValueError(
                     f"every component must be within [{low:g}, {high:g}] (the key's unit);"
                     f" {outside[0]!r} is not"

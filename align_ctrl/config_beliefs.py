@@ -82,9 +82,7 @@ class KinematicCalibrationConfig(Strict):
 
     dq: list[float] = Field(default_factory=lambda: [0.0] * N_JOINTS)
     """rad, added to the readings of joints 1..7"""
-    dl: list[list[float]] = Field(
-        default_factory=lambda: [[0.0, 0.0, 0.0] for _ in range(N_ORIGINS)]
-    )
+    dl: list[list[float]] = Field(default_factory=lambda: [[0.0] * 3 for _ in range(N_ORIGINS)])
     """m, added to the origins of joints 1..7 and the end effector, parent frame"""
 
     @field_validator("dq")
@@ -107,8 +105,7 @@ class KinematicCalibrationConfig(Strict):
 
     @model_validator(mode="after")
     def _plausible(self) -> KinematicCalibrationConfig:
-        problem = calibration_bound_problem(self.dq, self.dl)
-        if problem is not None:
+        if (problem := calibration_bound_problem(self.dq, self.dl)) is not None:
             raise PydanticCustomError("implausible_calibration", "{problem}", {"problem": problem})
         return self
 

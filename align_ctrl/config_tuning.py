@@ -97,8 +97,7 @@ class ClosedLoopConfig(Strict):
     @field_validator("estimator")
     @classmethod
     def _known_keys(cls, value: dict[str, Any]) -> dict[str, Any]:
-        unknown = sorted(set(value) - set(EstimatorConfig.model_fields))
-        if unknown:
+        if unknown := sorted(set(value) - set(EstimatorConfig.model_fields)):
             raise ValueError(f"unknown [estimator] keys {unknown}")
         EstimatorConfig(**value)  # each value valid on its own
         return value

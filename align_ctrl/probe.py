@@ -177,8 +177,7 @@ class ProbeRun:
         hold_s: float,
         smoother: RuckigSmoother,
     ) -> None:
-        self.kinematics = kinematics
-        self.move_s, self.settle_s = move_s, settle_s
+        self.kinematics, self.move_s, self.settle_s = kinematics, move_s, settle_s
         self.R_base_sensing = np.array(R_base_sensing, dtype=float)
         self.q_start = np.array(q_start, dtype=float)
         start = kinematics.tool_pose(self.q_start)

@@ -246,9 +246,9 @@ def read_toml(
         raise ConfigError(f"{path} is not valid TOML: {error}{_at_line(text, error)}") from None
     except RecursionError:  # nested too deeply for the parser itself
         data = None
-    if (where := "its tables or arrays" if data is None else _too_deep(data)) is not None:
+    if (where := "a value" if data is None else _too_deep(data)) is not None:
         raise ConfigError(
-            f"{path}: {where} nested deeper than {MAX_NESTING} levels (no key of the schema"
+            f"{path}: {where} is nested deeper than {MAX_NESTING} levels (no key of the schema"
             " is). Fix: remove it or check it against config/default.toml."
         )
     return data

@@ -99,8 +99,7 @@ class AdaptiveAxis:
         """The adaptive law over the time since the last call, on the motion ``omega_base``."""
         if self._t_axis is not None and math.isfinite(float(omega_base @ omega_base)):
             dt = min(max(t - self._t_axis, 0.0), 0.1)
-            self.z_hat_base = adapt_axis(
-                self.z_hat_base, omega_base, turn_rate_rad_s, self.settings.axis_gain, dt
-            )
+            gain = self.settings.axis_gain
+            self.z_hat_base = adapt_axis(self.z_hat_base, omega_base, turn_rate_rad_s, gain, dt)
         self._t_axis = t
         return self.z_hat_base

@@ -120,15 +120,9 @@ def build_pipeline(
     config: AlignConfig, R_base_sensor: NDArray[np.float64], q_start: NDArray[np.float64]
 ) -> AlignmentPipeline:
     """The controller the configuration describes, starting at the measured joints ``q_start``."""
-    return AlignmentPipeline(
-        robot_kinematics(config),
-        valve_contact(config.contact),
-        R_base_sensor,
-        q_start,
-        pipeline_settings(config),
-        controller_settings(config),
-        loop_estimator_settings(config),
-    )
+    models = robot_kinematics(config), valve_contact(config.contact), R_base_sensor, q_start
+    pipeline, controller = pipeline_settings(config), controller_settings(config)
+    return AlignmentPipeline(*models, pipeline, controller, loop_estimator_settings(config))
 
 
 def build_supervisor(

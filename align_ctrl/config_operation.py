@@ -232,10 +232,8 @@ def _option_problem(kind: str, name: str, fields: dict[str, Any], item: Any) -> 
     if item["type"] == "extra_forbidden" and fields:
         message = f"not an option of {driver}; its options: {', '.join(fields)}"
     elif item["type"] == "extra_forbidden":
-        world = registry.simulated(kind, name)
-        message = f"{driver} takes no options" + (
-            " (the simulated world is configured in [world])" if world else ""
-        )
+        where = " (the simulated world is configured in [world])"
+        message = f"{driver} takes no options" + (where if registry.simulated(kind, name) else "")
     return _problem((f"{kind}_options", *loc), item["type"], message, item["input"])
 
 

@@ -131,9 +131,7 @@ class ControllerConfig(Strict):
     """m, largest shift from the start"""
     posture_gain_per_s: float = Field(0.5, ge=0, le=5.0)
     """1/s, null-space pull to the start posture (holds the redundancy: docs/controller.md)"""
-    posture_joints: tuple[bool, bool, bool, bool, bool, bool, bool] = Field(
-        (True, True, True, True, True, True, False)
-    )
+    posture_joints: tuple[bool, bool, bool, bool, bool, bool, bool] = (True,) * 6 + (False,)
     """-, joints the posture task pulls (joint 7 turns the valve: left free)"""
     position_limit_horizon_s: float = Field(0.1, gt=0)
     """s, horizon T of position bounds: dx/dt <= (x_max - x)/T"""

@@ -208,9 +208,8 @@ MAX_NESTING = 8  # tables and arrays nested at most this deep (the schema needs 
 def read_toml(
     path: Path, kind: str = "configuration file", template: str = "config/default.toml"
 ) -> dict[str, Any]:
-    """The table of a TOML file, or a :class:`ConfigError` that says what to fix (``kind`` and
-    ``template`` name the file). Whatever the file, this ends: at most :data:`MAX_FILE_BYTES`
-    are read, UTF-8 (a BOM accepted), nested at most :data:`MAX_NESTING` deep."""
+    """The table of a TOML file, or a :class:`ConfigError` saying what to fix (``kind``,
+    ``template``: the file's names); it ends on any file: :data:`MAX_FILE_BYTES` read at most."""
     path = Path(path)
     fix = f"Fix: pass a TOML file ({template} is a template)."
     try:

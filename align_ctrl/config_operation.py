@@ -63,13 +63,9 @@ class CommissioningConfig(Strict):
 
 def _cpu_list(cpus: list[int]) -> str:
     """``[0, 1, 2, 5]`` → ``"CPUs 0-2, 5"``."""
-    runs: list[list[int]] = []
-    for cpu in cpus:
-        if runs and cpu == runs[-1][-1] + 1:
-            runs[-1].append(cpu)
-        else:
-            runs.append([cpu])
-    parts = [str(r[0]) if len(r) == 1 else f"{r[0]}-{r[-1]}" for r in runs]
+    have = set(cpus)  # sorted: the n-th run starts at the n-th start and ends at the n-th end
+    starts, ends = [c for c in cpus if c - 1 not in have], [c for c in cpus if c + 1 not in have]
+    parts = [str(a) if a == b else f"{a}-{b}" for a, b in zip(starts, ends, strict=True)]
     return ("CPU " if len(cpus) == 1 else "CPUs ") + ", ".join(parts)
 
 

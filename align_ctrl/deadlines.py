@@ -1,12 +1,8 @@
 """The loop's clock: its settings (``[runner]``), its absolute deadlines in real time, the
-rules that stop a run whose deadlines are missed, and the timing statistics.
-
-A deadline is *missed* when no tick starts within one period of it (the arm gets no new
-command then): a tick that starts ``L`` late misses ``floor(L/dt)`` deadlines in a row, and
-the clock skips ahead to the next future deadline instead of bursting. :class:`DeadlinePolicy`
-warns of misses and stops the turn smoothly after ``max_consecutive_misses`` in a row, or more
-than ``max_miss_fraction`` of the deadlines of the last ``miss_window_s`` (a dry run only warns).
-"""
+rules that stop a run whose deadlines are missed (docs/hardware.md, "Deadlines and the
+watchdog") and the timing statistics. A deadline is *missed* when no tick starts within one
+period of it (the arm gets no new command then): a tick ``L`` late misses ``floor(L/dt)`` in a
+row, and the clock skips ahead to the next future deadline instead of bursting."""
 
 from __future__ import annotations
 
@@ -92,7 +88,8 @@ class DeadlineClock:
 
 class DeadlinePolicy:
     """Counts missed deadlines (a stall of M periods is M misses) and decides, per tick that
-    follows misses, whether to warn or stop (module docstring)."""
+    follows misses, whether to warn or to stop the turn smoothly: after ``max_consecutive_misses``
+    in a row, or above ``max_miss_fraction`` of the last ``miss_window_s`` (a dry run: warns)."""
 
     def __init__(self, settings: RunnerSettings) -> None:
         self.settings = settings

@@ -1,5 +1,4 @@
-"""What the simulator simulates (``[world]``): the truth the controller must find. The real
-robot ignores it."""
+"""What the simulator simulates (``[world]``, a real robot ignores it): the truth to find."""
 
 from __future__ import annotations
 

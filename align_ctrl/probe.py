@@ -1,7 +1,6 @@
 """The commissioning probe: its poses (small deliberate moves from the start), their joint
-targets, and :class:`ProbeRun`, which runs them as the control loop's tick and averages what
-the sensor, the joints and their torques report at each (meaning: :mod:`~align_ctrl.commissioning`).
-"""
+targets, and :class:`ProbeRun`, which runs them as the loop's tick and averages what the
+sensor, the joints and their torques report at each (meaning: :mod:`align_ctrl.commissioning`)."""
 
 from __future__ import annotations
 

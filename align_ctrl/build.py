@@ -38,8 +38,7 @@ def belief_R_base_sensor(
 ) -> NDArray[np.float64]:
     """The sensor mounting the controller believes (sensor → base axes): ``[hardware]
     sensor_rpy_deg``, else the simulated set-up's ``nominal`` one."""
-    rpy = config.hardware.sensor_rpy_deg
-    if rpy is not None:
+    if (rpy := config.hardware.sensor_rpy_deg) is not None:
         return np.array(pin.rpy.rpyToMatrix(*(math.radians(v) for v in rpy)))
     if nominal is None:
         raise ValueError(
@@ -97,9 +96,8 @@ def check_sensing_source(config: AlignConfig, world_name: str, locations: Sequen
 def build_sensing(
     config: AlignConfig, arm: Any, sensor: Any, R_base_sensor_nominal: NDArray[np.float64] | None
 ) -> tuple[Any, Any, NDArray[np.float64]]:
-    """The loop's arm, sensor and sensing frame for ``[sensing] source`` (``sensor``: the valve
-    or wrist F/T's driver, None for joints). Wrist and joints: the arm tapped for its state, the
-    contact wrench at the grasp, in the tool frame at the arm's current joints."""
+    """The loop's arm, sensor and sensing frame for ``[sensing] source`` (``sensor``: the F/T's
+    driver, None for joints); wrist, joints: the contact wrench in the tool frame at the start."""
     sensing = config.sensing
     if sensing.source == "valve":
         sensor = convention_sensor(config, sensor)
@@ -112,37 +110,25 @@ def build_sensing(
         gravity = JointGravity(kinematics, load)
         offsets = np.asarray(sensing.joint_torque_offsets_Nm, dtype=float)
         sensor = JointTorqueSensor(tap, kinematics, gravity, R_base_sensor, offsets)
-        return tap, sensor, R_base_sensor
-    R_ee_wrist = belief_R_ee_wrist(config)
-    sensor = convention_sensor(config, sensor)
-    contact = WristContactSensor(sensor, tap, kinematics, load, R_ee_wrist, R_base_sensor)
-    return tap, contact, R_base_sensor
+    else:
+        signed, R_ee_wrist = convention_sensor(config, sensor), belief_R_ee_wrist(config)
+        sensor = WristContactSensor(signed, tap, kinematics, load, R_ee_wrist, R_base_sensor)
+    return tap, sensor, R_base_sensor
 
 
 def build_pipeline(
     config: AlignConfig, R_base_sensor: NDArray[np.float64], q_start: NDArray[np.float64]
 ) -> AlignmentPipeline:
     """The controller the configuration describes, starting at the measured joints ``q_start``."""
-    return AlignmentPipeline(
-        robot_kinematics(config),
-        valve_contact(config.contact),
-        R_base_sensor,
-        q_start,
-        pipeline_settings(config),
-        controller_settings(config),
-        loop_estimator_settings(config),
-    )
+    models = robot_kinematics(config), valve_contact(config.contact), R_base_sensor, q_start
+    pipeline, controller = pipeline_settings(config), controller_settings(config)
+    return AlignmentPipeline(*models, pipeline, controller, loop_estimator_settings(config))
 
 
 def build_supervisor(
     config: AlignConfig, tick: Any, describe_sensor: Callable[[int], str] | None = None
 ) -> Supervisor:
     """The ``[supervisor]`` of the loop's ``tick`` (a pipeline or a probe) and its arm's limits."""
-    kin = tick.kinematics
-    return Supervisor(
-        supervisor_settings(config),
-        kin.lower_limits,
-        kin.upper_limits,
-        describe_sensor,
-        estimate_in_use=tick.uses_estimate,
-    )
+    limits = tick.kinematics.lower_limits, tick.kinematics.upper_limits
+    settings = supervisor_settings(config)
+    return Supervisor(settings, *limits, describe_sensor, estimate_in_use=tick.uses_estimate)

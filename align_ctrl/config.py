@@ -2,35 +2,33 @@
 unit and meaning is written, once (a key's attribute docstring: its unit, then its meaning).
 
 The sections: what the controller believes (``config_beliefs``), how it is tuned
-(``config_tuning``), how a turn is run on a machine (``config_operation``) and what the
-simulator simulates (``config_world``). This module holds the whole (:class:`AlignConfig`), its
-errors and bounds, and the reading of files and overrides; none of them imports a runtime
-module (:mod:`align_ctrl.configure` builds the runtime Settings).
+(``config_tuning``), how a turn is run (``config_operation``), what the simulator simulates
+(``config_world``). Here: the whole (:class:`AlignConfig`), its errors and bounds, the reading
+of files and overrides; no runtime module (:mod:`align_ctrl.configure` builds the Settings).
 """
 
 from __future__ import annotations
 
 import math
-import os
 import re
-import stat
 import tomllib
 from collections.abc import Iterator, Mapping
 from pathlib import Path
 from typing import Any
 
-import annotated_types
 from pydantic import BaseModel, Field, ValidationError, model_validator
 
 from align_ctrl import registry
-from align_ctrl.config_base import MODES, SENSING_SOURCES, TURN_RATE_MAX_RAD_S, ConfigError, Strict
+from align_ctrl.config_base import MODES as MODES  # re-exported (X as X), as below
+from align_ctrl.config_base import SENSING_SOURCES as SENSING_SOURCES
+from align_ctrl.config_base import TURN_RATE_MAX_RAD_S, ConfigError, Strict
 from align_ctrl.config_beliefs import (
     ContactConfig,
     KinematicCalibrationConfig,
     RobotConfig,
     SensingConfig,
-    SpringsConfig,
 )
+from align_ctrl.config_beliefs import SpringsConfig as SpringsConfig
 from align_ctrl.config_operation import CommissioningConfig, HardwareConfig, RunnerConfig
 from align_ctrl.config_tuning import (
     ClosedLoopConfig,
@@ -39,29 +37,7 @@ from align_ctrl.config_tuning import (
     SmoothingConfig,
     SupervisorConfig,
 )
-from align_ctrl.config_world import WorldConfig
-
-__all__ = [
-    "MAX_FILE_BYTES",
-    "MODES",
-    "SENSING_SOURCES",
-    "AlignConfig",
-    "ConfigError",
-    "EstimatorConfig",
-    "KinematicCalibrationConfig",
-    "SpringsConfig",
-    "WorldConfig",
-    "bound_problem",
-    "config_sources",
-    "flatten",
-    "interval",
-    "load_config",
-    "parse_config",
-    "parse_override",
-    "physical_bounds",
-    "read_kinematic_calibration",
-    "read_toml",
-]
+from align_ctrl.config_world import WorldConfig as WorldConfig
 
 
 class AlignConfig(Strict):
@@ -93,11 +69,10 @@ class AlignConfig(Strict):
     @model_validator(mode="after")
     def _saturation_stop_on_real_arms(self) -> AlignConfig:
         # The saturation stop covers what the wrench limits cannot know of a real sensor's range.
-        if not self.supervisor.stop_on_saturation and not registry.simulated(
-            "arm", self.hardware.arm
-        ):
+        arm = self.hardware.arm
+        if not self.supervisor.stop_on_saturation and not registry.simulated("arm", arm):
             raise ValueError(
-                f"supervisor.stop_on_saturation = false with the real arm {self.hardware.arm!r}"
+                f"supervisor.stop_on_saturation = false with the real arm {arm!r}"
                 " switches off the stop on saturated F/T samples (their values are garbage)."
                 " Fix: remove it (it may be off in simulation only)"
             )
@@ -109,9 +84,7 @@ class AlignConfig(Strict):
 
     def overlay(self, overrides: Mapping[str, Any]) -> AlignConfig:
         """This configuration with dotted keys replaced, validated as a whole."""
-        data = self.model_dump()
-        _set_dotted(data, overrides)
-        return parse_config(data, source="overrides")
+        return parse_config(_set_dotted(self.model_dump(), overrides), source="overrides")
 
 
 def parse_config(data: dict[str, Any], source: str = "<dict>") -> AlignConfig:
@@ -122,9 +95,8 @@ def parse_config(data: dict[str, Any], source: str = "<dict>") -> AlignConfig:
         raise ConfigError(_describe(error, source)) from None
 
 
-def _set_dotted(data: dict[str, Any], overrides: Mapping[str, Any]) -> None:
-    """Set ``data[a][b][c] = value`` for each dotted key "a.b.c" of ``overrides``, making the
-    tables."""
+def _set_dotted(data: dict[str, Any], overrides: Mapping[str, Any]) -> dict[str, Any]:
+    """``data`` with ``data[a][b][c] = value`` for each dotted key "a.b.c" of ``overrides``."""
     for key, value in overrides.items():
         *sections, name = key.split(".")
         node = data
@@ -133,6 +105,7 @@ def _set_dotted(data: dict[str, Any], overrides: Mapping[str, Any]) -> None:
             if not isinstance(node, dict):
                 raise ConfigError(f"override {key}: {part} is a value, not a section")
         node[name] = value
+    return data
 
 
 def _describe(error: ValidationError, source: str) -> str:
@@ -141,10 +114,9 @@ def _describe(error: ValidationError, source: str) -> str:
     for item in error.errors():
         loc = ".".join(str(part) for part in item["loc"]) or "(top level)"
         message = item["msg"].removeprefix("Value error, ")
-        got = _short_repr(item.get("input"))
         if item["type"] == "extra_forbidden":
             hint = " Fix: remove it or check its spelling against config/default.toml."
-        elif item["type"] in _BOUND_ERRORS:
+        elif item["type"].startswith(("greater_than", "less_than")):  # a bound
             try:
                 bounds = interval(loc)
             except KeyError:  # a driver option's bound
@@ -154,11 +126,8 @@ def _describe(error: ValidationError, source: str) -> str:
             hint = ""
         else:
             hint = " Fix: see the commented value in config/default.toml."
-        lines.append(f"  {loc}: {message} (got {got}).{hint}")
+        lines.append(f"  {loc}: {message} (got {_short_repr(item.get('input'))}).{hint}")
     return "\n".join(lines)
-
-
-_BOUND_ERRORS = {"greater_than", "greater_than_equal", "less_than", "less_than_equal"}
 
 
 def _short_repr(value: Any, limit: int = 80) -> str:
@@ -172,53 +141,38 @@ def _short_repr(value: Any, limit: int = 80) -> str:
 
 def _field_of(key: str) -> tuple[type[BaseModel], str]:
     """The model and field name of a dotted key (``KeyError``: the schema has no such key)."""
-    model: type[BaseModel] = AlignConfig
-    parts = key.split(".")
-    if parts[:2] == ["closed_loop", "estimator"] and len(parts) == 3:
-        model, parts = EstimatorConfig, parts[2:]
-    for index, part in enumerate(parts):
+    model: Any = AlignConfig
+    *sections, name = key.split(".")
+    if sections == ["closed_loop", "estimator"]:
+        model, sections = EstimatorConfig, []
+    for part in sections:
         info = model.model_fields.get(part)
-        if info is None:
+        model = info and info.annotation
+        if not (isinstance(model, type) and issubclass(model, BaseModel)):
             raise KeyError(key)
-        if index == len(parts) - 1:
-            return model, part
-        annotation = info.annotation
-        if not (isinstance(annotation, type) and issubclass(annotation, BaseModel)):
-            raise KeyError(key)
-        model = annotation
-    raise KeyError(key)
-
-
-# Bounds a validator keeps (not a Field's ge/le): dotted key -> (low, high).
-_VALIDATOR_BOUNDS = {
-    "controller.turn_rate_rad_s": (-TURN_RATE_MAX_RAD_S, TURN_RATE_MAX_RAD_S),
-}
+    if name not in model.model_fields:
+        raise KeyError(key)
+    return model, name
 
 
 def _bounds(key: str) -> tuple[float, float, bool, bool]:
     """(low, high, low excluded, high excluded) of ``key``, from the schema."""
     model, name = _field_of(key)
-    if key in _VALIDATOR_BOUNDS:
-        return (*_VALIDATOR_BOUNDS[key], False, False)
+    if key == "controller.turn_rate_rad_s":  # its validator's bound (a Field's: ge/le, below)
+        return (-TURN_RATE_MAX_RAD_S, TURN_RATE_MAX_RAD_S, False, False)
     components = getattr(model, "component_bounds", {})
     if name in components:
         low, high = components[name]
         return (float(low), float(high), False, False)
-    low, high, exclusive_low, exclusive_high = -math.inf, math.inf, False, False
-    for item in model.model_fields[name].metadata:
-        if isinstance(item, annotated_types.Ge | annotated_types.Gt):
-            exclusive_low = isinstance(item, annotated_types.Gt)
-            low = float(item.gt if exclusive_low else item.ge)
-        elif isinstance(item, annotated_types.Le | annotated_types.Lt):
-            exclusive_high = isinstance(item, annotated_types.Lt)
-            high = float(item.lt if exclusive_high else item.le)
-    return (low, high, exclusive_low, exclusive_high)
+    meta = model.model_fields[name].metadata  # annotated_types' Gt, Ge, Lt, Le
+    b = {k: float(getattr(m, k)) for m in meta for k in ("gt", "ge", "lt", "le") if hasattr(m, k)}
+    low, high = b.get("gt", b.get("ge", -math.inf)), b.get("lt", b.get("le", math.inf))
+    return (low, high, "gt" in b, "lt" in b)
 
 
 def physical_bounds(key: str) -> tuple[float, float]:
-    """``(low, high)`` of a numeric dotted key (each component of a vector key) in its unit, from
-    the schema (``±inf``: none; ``KeyError``: no such key). Checks of two keys together need a
-    whole configuration (``AlignConfig.overlay``)."""
+    """``(low, high)`` of a numeric dotted key (or of each component of a vector key) in its
+    unit (``±inf``: none; ``KeyError``: no such key); two keys together: ``AlignConfig.overlay``."""
     return _bounds(key)[:2]
 
 
@@ -254,15 +208,12 @@ MAX_NESTING = 8  # tables and arrays nested at most this deep (the schema needs 
 def read_toml(
     path: Path, kind: str = "configuration file", template: str = "config/default.toml"
 ) -> dict[str, Any]:
-    """The table of a TOML file, or a :class:`ConfigError` that says what to fix (``kind`` and
-    ``template`` name the file). Whatever the file, this ends: at most :data:`MAX_FILE_BYTES`
-    are read, UTF-8 (a BOM accepted), nested at most :data:`MAX_NESTING` deep."""
+    """The table of a TOML file, or a :class:`ConfigError` saying what to fix (``kind``,
+    ``template``: the file's names); it ends on any file: :data:`MAX_FILE_BYTES` read at most."""
     path = Path(path)
     fix = f"Fix: pass a TOML file ({template} is a template)."
     try:
-        with open(path, "rb") as file:
-            if stat.S_ISDIR(os.fstat(file.fileno()).st_mode):
-                raise IsADirectoryError(path)
+        with open(path, "rb") as file:  # a directory: IsADirectoryError (CPython checks)
             raw = file.read(MAX_FILE_BYTES + 1)
     except FileNotFoundError:
         raise ConfigError(f"{kind} {path} does not exist. {fix}") from None
@@ -292,16 +243,12 @@ def read_toml(
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as error:
         raise ConfigError(f"{path} is not valid TOML: {error}{_at_line(text, error)}") from None
-    except RecursionError:
+    except RecursionError:  # nested too deeply for the parser itself
+        data = None
+    if (where := "a value" if data is None else _too_deep(data)) is not None:
         raise ConfigError(
-            f"{path}: tables or arrays nested too deeply to read (at most {MAX_NESTING}"
-            " levels; no key of the schema nests more than 5). Fix: flatten them."
-        ) from None
-    where = _too_deep(data)
-    if where is not None:
-        raise ConfigError(
-            f"{path}: {where} is nested deeper than {MAX_NESTING} levels; no key of the schema"
-            " is. Fix: remove it or check it against config/default.toml."
+            f"{path}: {where} is nested deeper than {MAX_NESTING} levels (no key of the schema"
+            " is). Fix: remove it or check it against config/default.toml."
         )
     return data
 
@@ -334,20 +281,14 @@ def _too_deep(data: Any) -> str | None:
 
 def read_kinematic_calibration(path: str | Path) -> KinematicCalibrationConfig:
     """The ``[robot.calibration]`` table of a TOML file (as ``calibrate`` writes it), validated."""
-    path = Path(path)
-    data = read_toml(
-        path,
-        kind="calibration file (robot.calibration_file)",
-        template="config/calibration_table2.toml",
-    )
-    table = data.get("robot", {}).get("calibration")
-    if table is None:
+    path, template = Path(path), "config/calibration_table2.toml"
+    data = read_toml(path, "calibration file (robot.calibration_file)", template)
+    if (table := data.get("robot", {}).get("calibration")) is None:
         raise ConfigError(
             f"{path} has no [robot.calibration] table. Fix: write it with"
-            " `align-ctrl calibrate kinematics` or copy config/calibration_table2.toml."
+            f" `align-ctrl calibrate kinematics` or copy {template}."
         )
-    known = set(KinematicCalibrationConfig.model_fields)
-    core = {key: value for key, value in table.items() if key in known}
+    core = {k: v for k, v in table.items() if k in KinematicCalibrationConfig.model_fields}
     try:
         return KinematicCalibrationConfig.model_validate(core)
     except ValidationError as error:
@@ -358,13 +299,9 @@ def parse_override(text: str) -> tuple[str, Any]:
     """``"section.key=value"`` → (dotted key, value read as TOML; a bare word: a string)."""
     key, sep, raw = text.partition("=")
     key = key.strip()
-    if not sep or not key:
-        raise ConfigError(f"--set {text!r}: write KEY=VALUE, e.g. controller.tilt_gain_per_s=2.5")
-    if not all(part.strip() for part in key.split(".")):
-        raise ConfigError(
-            f"--set {text!r}: the key {key!r} has an empty part. Fix: SECTION.KEY=VALUE, e.g."
-            " controller.tilt_gain_per_s=2.5"
-        )
+    if not sep or not all(part.strip() for part in key.split(".")):  # "" has an empty part
+        example = "e.g. controller.tilt_gain_per_s=2.5"
+        raise ConfigError(f"--set {text!r}: write SECTION.KEY=VALUE, no empty part, {example}")
     try:
         value = tomllib.loads(f"v = {raw.strip()}")["v"]
     except tomllib.TOMLDecodeError:
@@ -382,10 +319,8 @@ def parse_override(text: str) -> tuple[str, Any]:
 def _merge(base: dict[str, Any], top: Mapping[str, Any]) -> dict[str, Any]:
     out = dict(base)
     for key, value in top.items():
-        if isinstance(value, Mapping) and isinstance(out.get(key), dict):
-            out[key] = _merge(out[key], value)
-        else:
-            out[key] = value
+        both_tables = isinstance(value, Mapping) and isinstance(out.get(key), dict)
+        out[key] = _merge(out[key], value) if both_tables else value
     return out
 
 
@@ -405,13 +340,9 @@ def _file_data(path: Path) -> dict[str, Any]:
     calib_file = robot.get("calibration_file") if isinstance(robot, dict) else None
     # A calibration file is read here: a loaded configuration carries it inline.
     if isinstance(calib_file, str) and "calibration" not in robot:
-        calib_path = Path(calib_file)
-        if not calib_path.is_absolute():
-            calib_path = path.parent / calib_path
-        calibration = read_kinematic_calibration(calib_path)
+        calibration = read_kinematic_calibration(path.parent / calib_file)  # absolute: itself
         robot = {k: v for k, v in robot.items() if k != "calibration_file"}
-        robot["calibration"] = calibration.model_dump()
-        data = {**data, "robot": robot}
+        data = {**data, "robot": {**robot, "calibration": calibration.model_dump()}}
     return data
 
 
@@ -419,14 +350,11 @@ def load_config(
     path: str | Path | None = None, overrides: Mapping[str, Any] | None = None
 ) -> AlignConfig:
     """The configuration of a TOML file (``None``: the embedded defaults) with ``overrides``
-    (dotted keys → values) on top, validated as a whole; a ``robot.calibration_file``
-    (relative to the file) is read in."""
+    (dotted keys → values) on top, validated as a whole; a ``robot.calibration_file`` read in."""
     data: dict[str, Any] = {} if path is None else _file_data(Path(path))
     source = "the embedded defaults" if path is None else str(path)
     if overrides:
-        flags: dict[str, Any] = {}
-        _set_dotted(flags, overrides)
-        data = _merge(data, flags)
+        data = _merge(data, _set_dotted({}, overrides))
         source += " with the command-line overrides"
     return parse_config(data, source=source)
 

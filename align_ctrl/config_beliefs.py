@@ -61,17 +61,17 @@ class ContactConfig(SpringsConfig):
 
     @model_validator(mode="after")
     def _offset_on_the_valve(self) -> ContactConfig:
-        check_offset_on_the_valve("offset", self.offset, self)
+        check_offset_on_the_valve(self.offset, self)
         return self
 
 
-def check_offset_on_the_valve(key: str, offset: Any, springs: SpringsConfig) -> None:
+def check_offset_on_the_valve(offset: Any, springs: SpringsConfig) -> None:
     """Refuse a gripper centre off the axis by the smaller radius or more (a finger off the rim)."""
     lateral = math.hypot(offset[0], offset[1])
     radius = min(springs.r_gripper, springs.r_valve)
     if lateral >= radius:
         raise ValueError(
-            f"{key} is {1e3 * lateral:.3g} mm off the valve axis, not less than the radius"
+            f"offset is {1e3 * lateral:.3g} mm off the valve axis, not less than the radius"
             f" {1e3 * radius:.3g} mm (min of r_gripper, r_valve): a finger is off the rim."
             " Fix: give the offset in metres"
         )
@@ -82,9 +82,7 @@ class KinematicCalibrationConfig(Strict):
 
     dq: list[float] = Field(default_factory=lambda: [0.0] * N_JOINTS)
     """rad, added to the readings of joints 1..7"""
-    dl: list[list[float]] = Field(
-        default_factory=lambda: [[0.0, 0.0, 0.0] for _ in range(N_ORIGINS)]
-    )
+    dl: list[list[float]] = Field(default_factory=lambda: [[0.0] * 3 for _ in range(N_ORIGINS)])
     """m, added to the origins of joints 1..7 and the end effector, parent frame"""
 
     @field_validator("dq")
@@ -107,17 +105,14 @@ class KinematicCalibrationConfig(Strict):
 
     @model_validator(mode="after")
     def _plausible(self) -> KinematicCalibrationConfig:
-        problem = calibration_bound_problem(self.dq, self.dl)
-        if problem is not None:
+        if (problem := calibration_bound_problem(self.dq, self.dl)) is not None:
             raise PydanticCustomError("implausible_calibration", "{problem}", {"problem": problem})
         return self
 
 
 def paper_table2() -> KinematicCalibrationConfig:
     """The paper's Table II: the default calibration of the arm and of the controller."""
-    return KinematicCalibrationConfig(
-        dq=list(PAPER_TABLE2_DQ), dl=[list(row) for row in PAPER_TABLE2_DL]
-    )
+    return KinematicCalibrationConfig(dq=list(PAPER_TABLE2_DQ), dl=list(map(list, PAPER_TABLE2_DL)))
 
 
 class RobotConfig(Strict):

@@ -63,13 +63,9 @@ class CommissioningConfig(Strict):
 
 def _cpu_list(cpus: list[int]) -> str:
     """``[0, 1, 2, 5]`` → ``"CPUs 0-2, 5"``."""
-    runs: list[list[int]] = []
-    for cpu in cpus:
-        if runs and cpu == runs[-1][-1] + 1:
-            runs[-1].append(cpu)
-        else:
-            runs.append([cpu])
-    parts = [str(r[0]) if len(r) == 1 else f"{r[0]}-{r[-1]}" for r in runs]
+    have = set(cpus)  # sorted: the n-th run starts at the n-th start and ends at the n-th end
+    starts, ends = [c for c in cpus if c - 1 not in have], [c for c in cpus if c + 1 not in have]
+    parts = [str(a) if a == b else f"{a}-{b}" for a, b in zip(starts, ends, strict=True)]
     return ("CPU " if len(cpus) == 1 else "CPUs ") + ", ".join(parts)
 
 
@@ -93,8 +89,7 @@ class RunnerConfig(Strict):
     max_stop_s: float = Field(5.0, gt=0, le=60.0)
     """s, longest smooth stop"""
     max_turn_time_factor: float = Field(2.0, ge=1.0, le=10.0)
-    """-, longest a turn may take, × its nominal time (turns / turn rate): then a 'time limit'
-    stop"""
+    """-, longest a turn may take, × its nominal time (turns / turn rate): a 'time limit' stop"""
     # Deadlines (real time only; docs/hardware.md, "Deadlines and the watchdog"): missed when no
     # tick starts within one period of it.
     max_consecutive_misses: int = Field(3, ge=1, le=10)
@@ -124,16 +119,12 @@ class RunnerConfig(Strict):
         return value
 
     @model_validator(mode="after")
-    def _spin_within_a_period(self) -> RunnerConfig:
-        if not self.spin_s < 1.0 / self.rate_hz:
+    def _times_fit_the_period(self) -> RunnerConfig:
+        if not self.spin_s < self.dt:
             raise ValueError(
                 f"spin_s = {self.spin_s} s must be shorter than one period (1/rate_hz ="
-                f" {1.0 / self.rate_hz:.6g} s): lower spin_s or rate_hz"
+                f" {self.dt:.6g} s): lower spin_s or rate_hz"
             )
-        return self
-
-    @model_validator(mode="after")
-    def _watchdog_after_the_deadline_rule(self) -> RunnerConfig:
         # A watchdog that fires before max_consecutive_misses could stop a slow loop smoothly
         # would replace the smooth stop by an abrupt one.
         periods = self.max_consecutive_misses + 1
@@ -184,9 +175,8 @@ class HardwareConfig(Strict):
     def _consistent(self) -> HardwareConfig:
         # One error with every problem: the options of both drivers and how they fit.
         problems = self._option_problems("arm") + self._option_problems("sensor")
-        reason = self._inconsistency()
-        if reason:
-            problems.append(self._problem((), "value_error", reason, self.model_dump()))
+        if reason := self._inconsistency():
+            problems.append(_problem((), "value_error", reason, self.model_dump()))
         if problems:
             raise ValidationError.from_exception_data(type(self).__name__, problems)
         return self
@@ -212,9 +202,8 @@ class HardwareConfig(Strict):
         return None
 
     def _option_problems(self, kind: Literal["arm", "sensor"]) -> list[dict[str, Any]]:
-        """``{kind}_options`` checked against the driver's ``Options`` (unknown ones refused),
-        as errors at ``hardware.{kind}_options.KEY``; behind a device emulator the world gives
-        the connection, so missing options are not errors."""
+        """``{kind}_options`` checked against the driver's ``Options`` (unknown ones refused);
+        behind a device emulator the world gives the connection: missing options are no error."""
         name, options = getattr(self, kind), getattr(self, f"{kind}_options")
         model = registry.options_model(kind, name)  # none: a RegistryError names the driver
         strict = type(model.__name__, (model,), {"model_config": ConfigDict(extra="forbid")})
@@ -223,33 +212,28 @@ class HardwareConfig(Strict):
         except ValidationError as error:
             partial = kind == "sensor" and self.emulate_sensor
             items = [e for e in error.errors() if not (partial and e["type"] == "missing")]
-            return [self._option_problem(kind, name, model, item) for item in items]
+            return [_option_problem(kind, name, model.model_fields, item) for item in items]
         except Exception as error:  # a driver's own check that raised, say, a TypeError
             reason = f"{type(error).__name__}: {error}"
             message = f"the {kind} driver {name!r} could not check its options ({reason})"
-            return [self._problem((f"{kind}_options",), "value_error", message, options)]
+            return [_problem((f"{kind}_options",), "value_error", message, options)]
         return []
 
-    @staticmethod
-    def _option_problem(kind: str, name: str, model: Any, item: Any) -> dict[str, Any]:
-        message, fields = item["msg"], model.model_fields
-        if item["type"] == "missing" and item["loc"][0] in fields:
-            what = fields[item["loc"][0]].description or "no default"
-            message = f"required by the {kind} driver {name!r} ({what})"
-        if item["type"] == "extra_forbidden":
-            message = (
-                f"not an option of the {kind} driver {name!r}; its options: {', '.join(fields)}"
-            )
-            if not fields:
-                where = " (the simulated world is configured in [world])"
-                message = f"the {kind} driver {name!r} takes no options" + (
-                    where if registry.simulated(kind, name) else ""
-                )
-        loc = (f"{kind}_options", *item["loc"])
-        return HardwareConfig._problem(loc, item["type"], message, item["input"])
 
-    @staticmethod
-    def _problem(loc: tuple, kind: str, message: str, value: Any) -> dict[str, Any]:
-        """One error for :meth:`ValidationError.from_exception_data` (the message as given)."""
-        error = PydanticCustomError(kind, "{message}", {"message": message})
-        return {"type": error, "loc": loc, "input": value}
+def _option_problem(kind: str, name: str, fields: dict[str, Any], item: Any) -> dict[str, Any]:
+    """A driver's error on its options, said in the configuration's terms."""
+    message, driver, loc = item["msg"], f"the {kind} driver {name!r}", item["loc"]
+    if item["type"] == "missing" and loc[0] in fields:
+        message = f"required by {driver} ({fields[loc[0]].description or 'no default'})"
+    if item["type"] == "extra_forbidden" and fields:
+        message = f"not an option of {driver}; its options: {', '.join(fields)}"
+    elif item["type"] == "extra_forbidden":
+        where = " (the simulated world is configured in [world])"
+        message = f"{driver} takes no options" + (where if registry.simulated(kind, name) else "")
+    return _problem((f"{kind}_options", *loc), item["type"], message, item["input"])
+
+
+def _problem(loc: tuple, kind: str, message: str, value: Any) -> dict[str, Any]:
+    """One error for :meth:`ValidationError.from_exception_data` (the message as given)."""
+    error = PydanticCustomError(kind, "{message}", {"message": message})
+    return {"type": error, "loc": loc, "input": value}

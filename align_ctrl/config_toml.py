@@ -3,10 +3,10 @@
 
 from __future__ import annotations
 
-import math
 import textwrap
 from typing import Any
 
+import tomli_w
 from pydantic import BaseModel
 
 from align_ctrl.config import AlignConfig, EstimatorConfig, interval
@@ -22,32 +22,19 @@ _HEADER = """\
 
 
 def _toml_value(value: Any) -> str:
-    if isinstance(value, bool):
-        return "true" if value else "false"
-    if isinstance(value, float):
-        if math.isinf(value):
-            return "inf" if value > 0 else "-inf"
-        return repr(value)
-    if isinstance(value, int):
-        return str(value)
-    if isinstance(value, str):
-        return '"' + value.replace("\\", "\\\\").replace('"', '\\"') + '"'
     if isinstance(value, list | tuple):
         items = [_toml_value(item) for item in value]
         if value and isinstance(value[0], list | tuple):  # a table of rows: one row a line
             return "[\n" + "".join(f"    {item},\n" for item in items) + "]"
         return "[" + ", ".join(items) + "]"
-    raise TypeError(f"no TOML form for {value!r}")
+    return tomli_w.dumps({"v": value}).removeprefix("v = ").removesuffix("\n")  # a scalar
 
 
 def _toml_line(key: str, value: Any, comment: str) -> str:
     if value is None:
         return f"# {key} = ...".ljust(32) + f"  # {comment} (not set)"
-    text = f"{key} = {_toml_value(value)}"
-    first, *rest = text.split("\n")
-    if rest:  # a multi-line array: the comment goes after its opening bracket
-        return "\n".join([first.ljust(32) + f"  # {comment}", *rest])
-    return text.ljust(32) + f"  # {comment}"
+    first, *rest = f"{key} = {_toml_value(value)}".split("\n")  # rest: a multi-line array's
+    return "\n".join([first.ljust(32) + f"  # {comment}", *rest])
 
 
 def _toml_section(model: BaseModel, name: str, lines: list[str]) -> None:
@@ -60,7 +47,9 @@ def _toml_section(model: BaseModel, name: str, lines: list[str]) -> None:
         if isinstance(value, BaseModel | dict):
             later.append((key, value, comment))
         else:
-            lines.append(_toml_line(key, value, comment + _bounds_note(f"{name}.{key}")))
+            bounds = interval(f"{name}.{key}")  # with an upper one, in the comment
+            note = "" if bounds.endswith("inf]") else f" (bounds {bounds})"
+            lines.append(_toml_line(key, value, comment + note))
     for key, value, comment in later:
         if isinstance(value, BaseModel):
             _toml_section(value, f"{name}.{key}", lines)
@@ -70,15 +59,6 @@ def _toml_section(model: BaseModel, name: str, lines: list[str]) -> None:
             for sub, item in value.items():
                 doc = keys_of.model_fields[sub].description if keys_of else "-, driver option"
                 lines.append(_toml_line(sub, item, doc))
-
-
-def _bounds_note(key: str) -> str:
-    """``" (bounds (0, 0.2])"``: the schema's bounds of a key with an upper one, for its comment."""
-    try:
-        text = interval(key)
-    except KeyError:
-        return ""
-    return "" if text.endswith("inf]") else f" (bounds {text})"
 
 
 # Tables of free keys whose keys are those of a model (their comments come from it).

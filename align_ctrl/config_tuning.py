@@ -74,32 +74,30 @@ class EstimatorConfig(Strict):
         return self
 
 
-def _closed_loop_overrides() -> dict[str, Any]:
-    # Forget while the controller tilts, learn k from its own tilts only, a short z_G low-pass
-    # (its lag times K is a residual), refits on the second core.
-    return {
-        "forgetting_time_s": 1.0,
-        "residual_floor_Nm": 0.05,
-        "k_learning_min_tilt_rad": 0.003,
-        "k_learning_after_ready": True,
-        "tilt_filter_s": 0.002,
-        "ready_min_turns": 0.1,
-        "refit_worker": True,
-        "refit_publish_samples": 20,
-    }
+# Forget while the controller tilts, learn k from its own tilts only, a short z_G low-pass (its
+# lag times K is a residual), refits on the second core.
+_CLOSED_LOOP_OVERRIDES = {
+    "forgetting_time_s": 1.0,
+    "residual_floor_Nm": 0.05,
+    "k_learning_min_tilt_rad": 0.003,
+    "k_learning_after_ready": True,
+    "tilt_filter_s": 0.002,
+    "ready_min_turns": 0.1,
+    "refit_worker": True,
+    "refit_publish_samples": 20,
+}
 
 
 class ClosedLoopConfig(Strict):
     """What changes in the estimator when it runs inside the loop (keys of [estimator])."""
 
-    estimator: dict[str, Any] = Field(default_factory=_closed_loop_overrides)
+    estimator: dict[str, Any] = Field(default_factory=lambda: dict(_CLOSED_LOOP_OVERRIDES))
     """-, overrides of [estimator] keys while the loop runs"""
 
     @field_validator("estimator")
     @classmethod
     def _known_keys(cls, value: dict[str, Any]) -> dict[str, Any]:
-        unknown = sorted(set(value) - set(EstimatorConfig.model_fields))
-        if unknown:
+        if unknown := sorted(set(value) - set(EstimatorConfig.model_fields)):
             raise ValueError(f"unknown [estimator] keys {unknown}")
         EstimatorConfig(**value)  # each value valid on its own
         return value
@@ -116,8 +114,7 @@ class ControllerConfig(Strict):
     tilt_gain_per_s: float = Field(12.0, gt=0, le=200.0)
     """1/s, tilt rate per rad of estimated misalignment"""
     tilt_integral_gain_per_s2: float = Field(0.0, ge=0, le=400.0)
-    """1/s², integral action of the tilt law (0: proportional only; docs/controller.md says
-    why it is off)"""
+    """1/s², integral action of the tilt law (0: proportional only; why: docs/controller.md)"""
     tilt_integral_zone_deg: float = Field(0.5, ge=0, le=5.0)
     """deg, the integral runs only while the tilt error is below this (no wind-up)"""
     max_tilt_rate_deg_s: float = Field(8.0, gt=0, le=100.0)
@@ -129,15 +126,12 @@ class ControllerConfig(Strict):
     force_filter_s: float = Field(0.02, ge=0, le=0.5)
     """s, low-pass on the force the lateral law acts on (against the sensor's force noise)"""
     max_lateral_speed_m_s: float = Field(0.015, gt=0, le=0.5)
-    """m/s, bound on the commanded lateral correction speed (Gen3: 0.5; the default's trade-off:
-    docs/controller.md)"""
+    """m/s, bound on the commanded lateral correction speed (Gen3: 0.5; why: docs/controller.md)"""
     max_total_shift_m: float = Field(0.02, gt=0, le=0.05)
     """m, largest shift from the start"""
     posture_gain_per_s: float = Field(0.5, ge=0, le=5.0)
     """1/s, null-space pull to the start posture (holds the redundancy: docs/controller.md)"""
-    posture_joints: tuple[bool, bool, bool, bool, bool, bool, bool] = Field(
-        (True, True, True, True, True, True, False)
-    )
+    posture_joints: tuple[bool, bool, bool, bool, bool, bool, bool] = (True,) * 6 + (False,)
     """-, joints the posture task pulls (joint 7 turns the valve: left free)"""
     position_limit_horizon_s: float = Field(0.1, gt=0)
     """s, horizon T of position bounds: dx/dt <= (x_max - x)/T"""
@@ -199,12 +193,8 @@ class ControllerConfig(Strict):
         prefix, sep, solver = value.partition(":")
         if prefix != "qpsolvers" or not sep or not solver:
             raise ValueError('must be "osqp" or "qpsolvers:<solver name>"')
-        try:
-            import qpsolvers
-        except ImportError:
-            raise ValueError(
-                'qpsolvers is not installed. Fix: python3 -m pip install qpsolvers, or use "osqp"'
-            ) from None
+        import qpsolvers  # a dependency of the package, as osqp
+
         if solver not in qpsolvers.available_solvers:
             installed = ", ".join(f'"qpsolvers:{name}"' for name in qpsolvers.available_solvers)
             raise ValueError(

@@ -1,5 +1,4 @@
-"""What the simulator simulates (``[world]``): the truth the controller must find. The real
-robot ignores it."""
+"""What the simulator simulates (``[world]``, a real robot ignores it): the truth to find."""
 
 from __future__ import annotations
 
@@ -71,15 +70,13 @@ class _TransducerConfig(Strict):
 
     @model_validator(mode="after")
     def _bias_within_range(self) -> _TransducerConfig:
-        pairs = enumerate(zip(self.bias, self.range, strict=True))
-        beyond = [i for i, (bias, range_) in pairs if abs(bias) > range_]
-        if beyond:
-            axis = ("fx", "fy", "fz", "tx", "ty", "tz")[beyond[0]]
-            raise ValueError(
-                f"bias {axis} = {self.bias[beyond[0]]} is beyond that axis's range"
-                f" {self.range[beyond[0]]} (N, N·m): the axis would read saturated. Fix: a bias"
-                " within the range"
-            )
+        axes = ("fx", "fy", "fz", "tx", "ty", "tz")
+        for axis, bias, range_ in zip(axes, self.bias, self.range, strict=True):
+            if abs(bias) > range_:
+                raise ValueError(
+                    f"bias {axis} = {bias} is beyond that axis's range {range_} (N, N·m): the"
+                    " axis would read saturated. Fix: a bias within the range"
+                )
         return self
 
 
@@ -143,8 +140,7 @@ class MujocoWorldConfig(Strict):
     contact_damping_Ns_per_m: float = Field(20.0, ge=0, le=1.0e4)
     """N·s/m, damping of each contact spring (in parallel)"""
     joint_damping_ratio: float = Field(1.0, gt=0, le=10.0)
-    """-, each joint servo's damping as a fraction of critical at the start posture:
-    c_i = 2 ζ √(K_j M_ii)"""
+    """-, each joint servo's damping, a fraction of critical at the start: c_i = 2 ζ √(K_j M_ii)"""
     gravity_m_s2: Vector3 = (0.0, 0.0, -9.81)
     """m/s², gravity in the base frame"""
     valve_mass_kg: float = Field(0.5, gt=0, le=50)
@@ -205,7 +201,7 @@ class WorldConfig(Strict):
 
     @model_validator(mode="after")
     def _offset_on_the_valve(self) -> WorldConfig:
-        check_offset_on_the_valve("offset", self.offset, self.contact)
+        check_offset_on_the_valve(self.offset, self.contact)
         return self
 
     @property

@@ -1,7 +1,6 @@
 """The commissioning probe: its poses (small deliberate moves from the start), their joint
-targets, and :class:`ProbeRun`, which runs them as the control loop's tick and averages what
-the sensor, the joints and their torques report at each (meaning: :mod:`~align_ctrl.commissioning`).
-"""
+targets, and :class:`ProbeRun`, which runs them as the loop's tick and averages what the
+sensor, the joints and their torques report at each (meaning: :mod:`align_ctrl.commissioning`)."""
 
 from __future__ import annotations
 
@@ -17,8 +16,6 @@ from align_ctrl.kinematics import Gen3Kinematics
 from align_ctrl.pipeline import TickHealth
 from align_ctrl.signals import JointCommand, JointState, WrenchReading
 from align_ctrl.smoothing import RuckigSmoother
-
-AXES = ("x", "y", "z")
 
 
 class CommissioningError(ValueError):
@@ -62,7 +59,7 @@ class ProbePose:
         sign = "+" if self.sign > 0 else "-"
         if self.kind == "joint":
             return f"joint {self.axis + 1} {sign}"
-        return f"{self.kind} {sign}{AXES[self.axis]}"
+        return f"{self.kind} {sign}{'xyz'[self.axis]}"
 
 
 def probe_poses(tilt_axes: tuple[int, ...] = (0, 1)) -> list[ProbePose]:
@@ -80,29 +77,13 @@ def preflight_poses(finger_line_sensing: NDArray) -> list[ProbePose]:
     return probe_poses((0 if abs(d[0]) < abs(d[1]) else 1,))
 
 
-def _target(
-    pose: ProbePose, settings: ProbeSettings, R0: NDArray, p0: NDArray, R_base_sensing: NDArray
-) -> tuple[NDArray, NDArray]:
-    """The tool pose ``(R_base_tool, p_base_tool)`` of a probe pose."""
-    if pose.kind == "rest":
-        return R0, p0
-    axis = R_base_sensing[:, pose.axis]
-    if pose.kind == "shift":
-        return R0, p0 + pose.sign * settings.shift_m * axis
-    return pin.exp3(pose.sign * settings.tilt_rad * axis) @ R0, p0
-
-
 def solve_ik(
-    kinematics: Gen3Kinematics,
-    q_start: NDArray,
-    R_target: NDArray,
-    p_target: NDArray,
-    iterations: int = 30,
+    kinematics: Gen3Kinematics, q_start: NDArray, R_target: NDArray, p_target: NDArray
 ) -> NDArray[np.float64]:
     """Joints (rad) that put the tool at ``(R_target, p_target)`` (base), by Gauss–Newton from
     ``q_start`` (minimum joint motion); CommissioningError unless within 1e-9 m / rad."""
     q = np.array(q_start, dtype=float)
-    for _ in range(iterations):
+    for _ in range(30):
         pose, J = kinematics.tool_pose_and_jacobian(q)
         error = np.concatenate([p_target - pose.translation, pin.log3(R_target @ pose.rotation.T)])
         if float(np.max(np.abs(error))) < 1e-9:
@@ -123,35 +104,32 @@ def grasp_targets(
 ) -> list[tuple[ProbePose, NDArray]]:
     """The grasp probe's joint targets (``poses``, default :func:`probe_poses`)."""
     start = kinematics.tool_pose(q_start)
-    R0, p0 = start.rotation.copy(), start.translation.copy()
     targets, q = [], np.array(q_start, dtype=float)
     for pose in probe_poses() if poses is None else poses:
-        R, p = _target(pose, settings, R0, p0, np.asarray(R_base_sensing, dtype=float))
+        R, p = start.rotation.copy(), start.translation.copy()
+        step = pose.sign * np.asarray(R_base_sensing, dtype=float)[:, pose.axis]
+        if pose.kind == "shift":
+            p += settings.shift_m * step
+        elif pose.kind == "tilt":
+            R = pin.exp3(settings.tilt_rad * step) @ R
         q = solve_ik(kinematics, q, R, p)
         targets.append((pose, q))
     return targets
 
 
-def free_poses() -> list[ProbePose]:
-    """The free probe: rest, joint 6 by ±``free_tilt``, joint 7 by ±``free_turn``, rest: gravity
-    through three directions of the tool (joint 6's lever keeps its step small)."""
-    poses = [ProbePose("rest", 0, 0)]
-    poses += [ProbePose("joint", j, s) for j in (5, 6) for s in (1, -1)]
-    return [*poses, ProbePose("rest", 0, 0)]
-
-
 def free_targets(
     kinematics: Gen3Kinematics, q_start: NDArray, settings: ProbeSettings
 ) -> list[tuple[ProbePose, NDArray]]:
-    """The free probe's joint targets; a target beyond a joint limit is a CommissioningError."""
-    targets = []
-    for pose in free_poses():
+    """The free probe's joint targets (a CommissioningError beyond a joint limit): rest, joint 6
+    by ±``free_tilt``, joint 7 by ±``free_turn``, rest: gravity through three directions of the
+    tool (joint 6's lever keeps its step small)."""
+    rest, targets = ProbePose("rest", 0, 0), []
+    for pose in [rest, *(ProbePose("joint", j, s) for j in (5, 6) for s in (1, -1)), rest]:
         q = np.array(q_start, dtype=float)
         if pose.kind == "joint":
             step = settings.free_turn_rad if pose.axis == 6 else settings.free_tilt_rad
             q[pose.axis] += pose.sign * step
-        low, high = kinematics.lower_limits, kinematics.upper_limits
-        if np.any(q < low) or np.any(q > high):
+        if np.any((q < kinematics.lower_limits) | (q > kinematics.upper_limits)):
             raise CommissioningError(
                 f"the free probe's pose {pose.name!r} is beyond joint {pose.axis + 1}'s limit."
                 " Fix: start from a posture with room on joints 5-7, or lower [commissioning]"
@@ -183,11 +161,9 @@ class ProbeTick:
 
 
 class ProbeRun:
-    """A probe as the control loop's tick (the interface of
-    :class:`align_ctrl.pipeline.AlignmentPipeline`, so it runs under the same supervisor and
-    smooth stop as a turn): through ``targets`` by a quintic over ``move_s``, waiting
-    ``settle_s`` at each and averaging over ``hold_s``. ``R_base_sensing``: sensor axes → base.
-    """
+    """A probe as the loop's tick (an ``AlignmentPipeline``'s interface: a turn's supervisor and
+    smooth stop): through ``targets`` by a quintic over ``move_s``, still ``settle_s`` at each,
+    averaging over ``hold_s``. ``R_base_sensing``: sensor axes → base."""
 
     def __init__(
         self,
@@ -200,8 +176,7 @@ class ProbeRun:
         hold_s: float,
         smoother: RuckigSmoother,
     ) -> None:
-        self.kinematics = kinematics
-        self.move_s, self.settle_s, self.hold_s = move_s, settle_s, hold_s
+        self.kinematics, self.move_s, self.settle_s = kinematics, move_s, settle_s
         self.R_base_sensing = np.array(R_base_sensing, dtype=float)
         self.q_start = np.array(q_start, dtype=float)
         start = kinematics.tool_pose(self.q_start)
@@ -210,10 +185,8 @@ class ProbeRun:
         self.segment_s = move_s + settle_s + hold_s
         self.duration_s = len(self.holds) * self.segment_s
         self._t0: float | None = None
-        self._q_ref = self.q_start.copy()
-        self._dq_ref = np.zeros(7)
-        self._smoother = smoother
-        self._stopping = False
+        self._q_ref, self._dq_ref = self.q_start.copy(), np.zeros(7)
+        self._smoother, self._stopping = smoother, False
 
     uses_estimate = False  # a probe runs no estimator: no estimator alarm can stop it
 
@@ -274,14 +247,8 @@ class ProbeRun:
                 )
             mean = hold.wrench_sum / hold.samples
             var = np.maximum(hold.wrench_sq / hold.samples - mean**2, 0.0)
-            rows.append(
-                {
-                    "pose": hold.pose,
-                    "wrench_sensing": mean,
-                    "wrench_std_error": np.sqrt(var / hold.samples),
-                    "q": hold.q_sum / hold.states,
-                    "tau": hold.tau_sum / hold.states,
-                    "samples": hold.samples,
-                }
-            )
+            row = {"pose": hold.pose, "wrench_sensing": mean, "samples": hold.samples}
+            row["wrench_std_error"] = np.sqrt(var / hold.samples)
+            row["q"], row["tau"] = hold.q_sum / hold.states, hold.tau_sum / hold.states
+            rows.append(row)
         return rows

@@ -21,6 +21,7 @@ import numpy as np
 from align_ctrl.assembly import assemble, open_devices
 from align_ctrl.config import AlignConfig
 from sim.bench.report import (
+    bench_files,
     machine_info,
     met,
     report_header,
@@ -29,7 +30,6 @@ from sim.bench.report import (
     write_json,
 )
 
-OUTPUT_STEM = "controller_benchmark"
 TARGET_TICK_MEDIAN_US = 150.0  # the issue's target for the median tick cost
 DEADLINE_US = 1000.0  # one 1 kHz period
 BLOCK_TICKS = 500  # backends alternate in blocks of this many ticks
@@ -164,11 +164,7 @@ def run_controller_benchmark(
         done += len(block)
         if done % report_every < BLOCK_TICKS or done == total:
             say(f"  ticks {done}/{total} ({time.perf_counter() - started:.1f} s)")
-    per_backend, samples = {}, {}
-    for backend, loop in loops.items():
-        per_backend[backend], samples[backend] = _backend_result(
-            loop, raw[backend][config.warmup_ticks :]
-        )
+    counted = {b: _backend_result(loop, raw[b][config.warmup_ticks :]) for b, loop in loops.items()}
     return {
         "benchmark": "controller",
         "config": bench_config(config),
@@ -176,8 +172,8 @@ def run_controller_benchmark(
         "gc_enabled": gc.isenabled(),
         "deadline_us": DEADLINE_US,
         "target_tick_median_us": TARGET_TICK_MEDIAN_US,
-        "backends": per_backend,
-        "samples": samples,
+        "backends": {backend: stats for backend, (stats, _) in counted.items()},
+        "samples": {backend: per_tick for backend, (_, per_tick) in counted.items()},
         "wall_time_s": time.perf_counter() - started,
     }
 
@@ -206,21 +202,19 @@ def format_controller_report(result: dict[str, Any]) -> str:
     )
     lines.append(f"times in µs (perf_counter_ns); gc enabled: {result['gc_enabled']}")
     width = max(len(label) for label in _PIECE_LABELS.values())
+    columns = (("median", 8), ("p90", 8), ("p99", 8), ("max", 9), ("mean", 8))
     for backend, b in result["backends"].items():
-        lines += ["", f"backend {backend}:"]
-        lines.append(
-            f"  {'piece':<{width}}  {'median':>8}  {'p90':>8}  {'p99':>8}  {'max':>9}  {'mean':>8}"
-        )
+        header = "".join(f"  {name:>{w}}" for name, w in columns)
+        lines += ["", f"backend {backend}:", f"  {'piece':<{width}}{header}"]
         for piece in PIECES:
             s = b["stats"][piece]
-            label = _PIECE_LABELS[piece]
-            if s is None:
-                lines.append(f"  {label:<{width}}  (not reported by this backend)")
-                continue
-            lines.append(
-                f"  {label:<{width}}  {s['median_us']:>8.1f}  {s['p90_us']:>8.1f}"
-                f"  {s['p99_us']:>8.1f}  {s['max_us']:>9.1f}  {s['mean_us']:>8.1f}"
+            cells = (
+                "".join(f"  {s[name + '_us']:>{w}.1f}" for name, w in columns)
+                if s is not None
+                else ""
             )
+            cells = cells or "  (not reported by this backend)"
+            lines.append(f"  {_PIECE_LABELS[piece]:<{width}}{cells}")
         iters = (
             f"QP iterations median {b['qp_iterations_median']:g}, max {b['qp_iterations_max']}"
             if b["qp_iterations_median"] is not None
@@ -249,9 +243,8 @@ def format_controller_report(result: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
-def output_paths(out_dir: str | Path) -> list[Path]:
-    """The files :func:`write_controller_outputs` writes into ``out_dir``."""
-    return [Path(out_dir) / f"{OUTPUT_STEM}{suffix}" for suffix in (".json", ".csv")]
+# The files :func:`write_controller_outputs` writes into a folder.
+output_paths = bench_files("controller_benchmark")
 
 
 def write_controller_outputs(result: dict[str, Any], out_dir: str | Path) -> list[Path]:

@@ -16,13 +16,15 @@ import traceback
 from collections import Counter
 from collections.abc import Callable, Sequence
 from concurrent.futures import FIRST_COMPLETED, Executor, Future, wait
+from contextlib import nullcontext
 from dataclasses import dataclass
 from typing import Any
 
+from align_ctrl.cli.common import usable_cpus
 from align_ctrl.config import AlignConfig
 from align_ctrl.configure import robot_kinematics
 from align_ctrl.metrics import TILT_TOLERANCE_RAD, closed_loop_metrics
-from sim.bench.report import machine_info, usable_cpus
+from sim.bench.report import machine_info
 from sim.closed_loop import run_closed_loop, to_record
 from sim.study.output import one_line
 
@@ -190,24 +192,17 @@ def point_overrides(
     return keys
 
 
-def _raised_in_loop(error: BaseException) -> bool:
-    """Whether ``error`` came out of the control loop (``align_ctrl.loop.run_control_loop``)."""
-    tb = error.__traceback__
-    while tb is not None:
-        code = tb.tb_frame.f_code
-        if code.co_name == "run_control_loop" and tb.tb_frame.f_globals.get("__name__") == (
-            "align_ctrl.loop"
-        ):
-            return True
-        tb = tb.tb_next
-    return False
-
-
 def _is_refusal(error: BaseException) -> bool:
-    """A ``ValueError`` or an ``align_ctrl.errors`` error raised before the control loop."""
+    """A ``ValueError`` or an ``align_ctrl.errors`` error raised before the control loop (not
+    out of ``align_ctrl.loop.run_control_loop``)."""
     kinds = type(error).__mro__
-    refusal = isinstance(error, ValueError) or any(k.__module__ == _REFUSAL_MODULE for k in kinds)
-    return refusal and not _raised_in_loop(error)
+    if not (isinstance(error, ValueError) or any(k.__module__ == _REFUSAL_MODULE for k in kinds)):
+        return False
+    return not any(
+        frame.f_code.co_name == "run_control_loop"
+        and frame.f_globals.get("__name__") == "align_ctrl.loop"
+        for frame, _ in traceback.walk_tb(error.__traceback__)
+    )
 
 
 # The figures of closed_loop_metrics a row keeps.
@@ -229,14 +224,9 @@ KEPT_METRICS = (
 REFUSED_PREFIX = "refused before servoing"
 
 
-def _error_outcome(error: BaseException, wall_s: float) -> dict[str, Any]:
-    return {
-        "status": "error",
-        "reason": one_line(error),
-        "metrics": None,
-        "events": [],
-        "wall_s": wall_s,
-    }
+def _error_outcome(error: BaseException, wall_s: float, status: str = "error") -> dict[str, Any]:
+    reason = str(error) if status == "refused" else one_line(error)
+    return {"status": status, "reason": reason, "metrics": None, "events": [], "wall_s": wall_s}
 
 
 def run_point(base: AlignConfig, overrides: dict[str, Any]) -> dict[str, Any]:
@@ -249,7 +239,7 @@ def run_point(base: AlignConfig, overrides: dict[str, Any]) -> dict[str, Any]:
     except Exception as error:
         wall_s = time.perf_counter() - start
         if _is_refusal(error):
-            return {**_error_outcome(error, wall_s), "status": "refused", "reason": str(error)}
+            return _error_outcome(error, wall_s, "refused")
         return {**_error_outcome(error, wall_s), "traceback": traceback.format_exc(limit=-8)}
     reason = run.stop_reason
     if (reason or "").startswith("interrupted"):
@@ -272,7 +262,8 @@ def run_point(base: AlignConfig, overrides: dict[str, Any]) -> dict[str, Any]:
 
 
 class _NowExecutor(Executor):
-    """workers=0: each run in this process, when it is submitted."""
+    """workers=0: each run in this process, when it is submitted (the studies' inline executor
+    runs a task only when its result is asked for, which ``wait`` never does)."""
 
     def submit(self, fn, /, *args, **kwargs):
         future: Future = Future()
@@ -336,23 +327,11 @@ def _verdicts(est: dict[str, Any], adm: dict[str, Any]) -> dict[str, bool | None
 
 def _progress_text(kind: str, point: Point, gain: float | None, o: dict[str, Any]) -> str:
     what = "estimator" if kind == "est" else f"admittance {gain:g}"
-    if kind == "tune":
-        what = f"tuning: admittance {gain:g}"
+    what = f"tuning: {what}" if kind == "tune" else what
     final = figure(o)
     text = f", final {final:.5f}°" if final is not None else ""
     reason = f" ({o['reason']})" if o.get("reason") else ""
     return f"{what}, {point.label()}: {o['status']}{reason}{text}, {o['wall_s']:.1f} s"
-
-
-def _executor(workers: int, total: int):
-    """(executor, where) as a context: the studies' process pool, or this process for 0."""
-    if workers == 0:
-        from contextlib import nullcontext
-
-        return nullcontext((_NowExecutor(), "this process"))
-    from sim.study.runner import open_executor
-
-    return open_executor(workers, None, total)
 
 
 def _tuning_entry(point: Point, runs: dict[float, dict[str, Any]], chosen: tuple) -> dict:
@@ -372,91 +351,76 @@ def _tuning_entry(point: Point, runs: dict[float, dict[str, Any]], chosen: tuple
 def run_envelope(
     config: EnvelopeConfig, progress: Callable[[str], None] | None = None
 ) -> dict[str, Any]:
-    """Run the grid; the JSON-ready result (rows, tuning, summary, machine)."""
+    """Run the grid; the JSON-ready result (rows, tuning, summary, machine). Every gain runs at
+    a misalignment's tuning point first; its chosen gain then runs at that misalignment's other
+    points (its tuning run is reused at the tuning point)."""
     say = progress or (lambda line: None)
     start = time.perf_counter()
-    base = config.base
-    points = config.points()
-    misalignments = config.misalignments_deg
-    gains = config.admittance_gains
+    base, points, gains = config.base, config.points(), config.admittance_gains
     fallback = float(base.controller.admittance_gain)
-    tuning_points = {m: config.tuning_point(m) for m in misalignments}
-    tune_runs: dict[float, dict[float, dict[str, Any]]] = {m: {} for m in misalignments}
-    est: dict[int, dict[str, Any]] = {}
-    adm: dict[int, dict[str, Any]] = {}
+    tuning_points = {m: config.tuning_point(m) for m in config.misalignments_deg}
+    # By (kind, misalignment for "tune" or point index, gain): every finished run.
+    outcomes: dict[tuple, dict[str, Any]] = {}
     chosen: dict[float, tuple[float, str, dict[str, Any] | None]] = {}
-    total = len(misalignments) * len(gains) + 2 * len(points)
+    total = len(tuning_points) * len(gains) + 2 * len(points)
     total -= sum(1 for p in points if p == tuning_points[p.misalignment_deg])  # reused
-    done = 0
     requested = usable_cpus() if config.workers is None else config.workers
-    workers = min(requested, usable_cpus())
+    from sim.study.runner import open_executor
 
-    def tasks():
-        for m in misalignments:
-            for g in gains:
-                yield ("tune", m, g), point_overrides(tuning_points[m], base, "admittance", g)
-        for i, p in enumerate(points):
-            yield ("est", i, None), point_overrides(p, base, "estimator")
-
-    def admittance_tasks(m: float):
-        gain, _, outcome = chosen[m]
-        for i, p in enumerate(points):
-            if p.misalignment_deg != m:
-                continue
-            if p == tuning_points[m] and outcome is not None and gain in tune_runs[m]:
-                adm[i] = {**outcome, "gain": gain}
-                continue
-            yield ("adm", i, gain), point_overrides(p, base, "admittance", gain)
-
-    with _executor(workers, total) as (executor, where):
+    pool = (
+        nullcontext((_NowExecutor(), "this process"))
+        if requested == 0
+        else open_executor(min(requested, usable_cpus()), None, total)
+    )
+    with pool as (executor, where):
         say(f"bench envelope: {total} runs on {where}")
         pending: dict[Future, tuple] = {}
-        for key, overrides in tasks():
+
+        def submit(key: tuple, point: Point, mode: str, gain: float | None = None) -> None:
+            overrides = point_overrides(point, base, mode, gain)
             pending[executor.submit(run_point, base, overrides)] = key
+
+        for m, p in tuning_points.items():
+            for g in gains:
+                submit(("tune", m, g), p, "admittance", g)
+        for i, p in enumerate(points):
+            submit(("est", i, None), p, "estimator")
         while pending:
             finished, _ = wait(list(pending), return_when=FIRST_COMPLETED)
             for future in finished:
-                kind, index, gain = pending.pop(future)
+                key = kind, index, gain = pending.pop(future)
                 try:
-                    outcome = future.result()
+                    outcomes[key] = outcome = future.result()
                 except Exception as error:  # the worker died (BrokenProcessPool, ...)
-                    outcome = _error_outcome(error, 0.0)
-                done += 1
-                if kind == "tune":
-                    point = tuning_points[index]
-                    tune_runs[index][gain] = outcome
-                elif kind == "est":
-                    point = points[index]
-                    est[index] = outcome
-                else:
-                    point = points[index]
-                    adm[index] = {**outcome, "gain": gain}
+                    outcomes[key] = outcome = _error_outcome(error, 0.0)
+                point = tuning_points[index] if kind == "tune" else points[index]
                 elapsed = time.perf_counter() - start
                 text = _progress_text(kind, point, gain, outcome)
-                say(f"[{done}/{total} {elapsed / 60:.1f} min] {text}")
-                if kind == "tune" and len(tune_runs[index]) == len(gains):
-                    m = index
-                    runs = [(g, tune_runs[m][g]) for g in gains]
-                    chosen[m] = _choose_gain(runs, fallback)
-                    say(f"admittance gain for {m:g}°: {chosen[m][0]:g} ({chosen[m][1]})")
-                    extra = list(admittance_tasks(m))
-                    if chosen[m][2] is None:
-                        total += 1  # the tuning point is not reused
-                    for key, overrides in extra:
-                        pending[executor.submit(run_point, base, overrides)] = key
+                say(f"[{len(outcomes)}/{total} {elapsed / 60:.1f} min] {text}")
+                if kind != "tune" or any(("tune", index, g) not in outcomes for g in gains):
+                    continue
+                m = index
+                chosen[m] = _choose_gain([(g, outcomes["tune", m, g]) for g in gains], fallback)
+                gain, why, tuned = chosen[m]
+                say(f"admittance gain for {m:g}°: {gain:g} ({why})")
+                total += tuned is None  # the tuning point is not reused
+                for i, p in enumerate(points):
+                    if p.misalignment_deg == m and (tuned is None or p != tuning_points[m]):
+                        submit(("adm", i, gain), p, "admittance", gain)
     rows = []
     for i, p in enumerate(points):
-        e, a = est[i], adm[i]
+        gain, _, tuned = chosen[p.misalignment_deg]
+        e, a = outcomes["est", i, None], {**outcomes.get(("adm", i, gain), tuned), "gain": gain}
         rows.append({**p.describe(), "estimator": e, "admittance": a, "verdicts": _verdicts(e, a)})
     tuning = [
-        _tuning_entry(tuning_points[m], {g: tune_runs[m][g] for g in gains}, chosen[m])
-        for m in misalignments
+        _tuning_entry(p, {g: outcomes["tune", m, g] for g in gains}, chosen[m])
+        for m, p in tuning_points.items()
     ]
     return {
         "config": config.describe(),
         "machine": machine_info(),
         "executor": where,
-        "runs": done,
+        "runs": len(outcomes),
         "tuning": tuning,
         "rows": rows,
         "summary": _summary(rows),

@@ -16,9 +16,7 @@ from sim.bench.envelope import (
     figure,
     point_text,
 )
-from sim.bench.report import report_header, write_csv, write_json
-
-OUTPUT_STEM = "envelope_benchmark"
+from sim.bench.report import bench_files, report_header, write_csv, write_json
 
 
 def _short(text: str | None, width: int) -> str:
@@ -88,12 +86,8 @@ def _tuning_lines(tuning: list[dict[str, Any]]) -> list[str]:
     lines = ["admittance gain per misalignment (rad/s per N·m), final misalignment per gain"]
     for t in tuning:
         runs = ", ".join(
-            f"{r['gain']:g}: "
-            + (
-                num(r["final_deg"], ".5f") + "°"
-                if r["status"] == "completed"
-                else f"{r['status']} {num(r['final_deg'], '.5f')}°"
-            )
+            f"{r['gain']:g}: {'' if r['status'] == 'completed' else r['status'] + ' '}"
+            f"{num(r['final_deg'], '.5f')}°"
             for r in t["runs"]
         )
         lines.append(
@@ -187,21 +181,10 @@ def _summary_lines(s: dict[str, Any]) -> list[str]:
 CSV_RUN_KEYS = ("status", "reason", *KEPT_METRICS, "wall_s")  # per run, "est_" / "adm_"
 
 
-def output_paths(out_dir: str | Path) -> list[Path]:
-    """The files :func:`write_outputs` writes into ``out_dir``."""
-    return [Path(out_dir) / f"{OUTPUT_STEM}{suffix}" for suffix in (".json", ".csv")]
-
-
 def _csv_row(r: dict[str, Any]) -> dict[str, Any]:
-    row: dict[str, Any] = {
-        "misalignment_deg": r["misalignment_deg"],
-        "direction_deg": r["direction_deg"],
-        "offset_x_mm": r["offset_mm"][0],
-        "offset_y_mm": r["offset_mm"][1],
-        "offset_z_mm": r["offset_mm"][2],
-        "k_factor": r["k_factor"],
-        "admittance_gain": r["admittance"]["gain"],
-    }
+    row = {key: r[key] for key in ("misalignment_deg", "direction_deg")}
+    row |= {f"offset_{axis}_mm": v for axis, v in zip("xyz", r["offset_mm"], strict=True)}
+    row |= {"k_factor": r["k_factor"], "admittance_gain": r["admittance"]["gain"]}
     for prefix, o in (("est", r["estimator"]), ("adm", r["admittance"])):
         metrics = o.get("metrics") or {}
         for key in CSV_RUN_KEYS:
@@ -209,6 +192,10 @@ def _csv_row(r: dict[str, Any]) -> dict[str, Any]:
     for key, value in r["verdicts"].items():
         row[f"ok_{key}"] = "" if value is None else value
     return row
+
+
+# The files :func:`write_outputs` writes into a folder.
+output_paths = bench_files("envelope_benchmark")
 
 
 def write_outputs(result: dict[str, Any], out_dir: str | Path, force: bool = False) -> list[Path]:

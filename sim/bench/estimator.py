@@ -174,11 +174,9 @@ def _feed(
 
 
 def _errors(estimates: Sequence[MisalignmentEstimate], trial: Trial) -> dict[str, list[float]]:
-    magnitude = math.hypot(*trial.n_valve)
+    magnitude, beta = math.hypot(*trial.n_valve), trial.direction_rad
     return {
-        "dir_err_rad": [
-            float(wrap_angle(e.direction_rad - trial.direction_rad)) for e in estimates
-        ],
+        "dir_err_rad": [float(wrap_angle(e.direction_rad - beta)) for e in estimates],
         "dir_std_rad": [e.direction_std_rad for e in estimates],
         "mag_err_rel": [e.magnitude / magnitude - 1.0 for e in estimates],
         "mag_std_rel": [e.magnitude_std / magnitude for e in estimates],
@@ -189,11 +187,9 @@ def _errors(estimates: Sequence[MisalignmentEstimate], trial: Trial) -> dict[str
 
 
 def _vector_errors(n_hat: NDArray, trial: Trial) -> dict[str, list[float]]:
-    magnitude = math.hypot(*trial.n_valve)
+    magnitude, beta = math.hypot(*trial.n_valve), trial.direction_rad
     return {
-        "dir_err_rad": [
-            float(wrap_angle(math.atan2(v[1], v[0]) - trial.direction_rad)) for v in n_hat
-        ],
+        "dir_err_rad": [float(wrap_angle(math.atan2(v[1], v[0]) - beta)) for v in n_hat],
         "mag_err_rel": [float(np.hypot(*v)) / magnitude - 1.0 for v in n_hat],
     }
 
@@ -250,13 +246,9 @@ def _run_trial(config: BenchConfig, trial: Trial) -> dict[str, Any]:
     tau_xy = stream.wrench_sensor[:, 3:5]
     b = _vector_errors(np.array([circle_fit_misalignment(tau_xy[: i + 1], K) for i in idx]), trial)
 
-    z_reported = reported_z_gripper(
-        stream.z_gripper_base,
-        trial.calibration_axis_base,
-        cal_rad,
-        math.radians(config.z_noise_deg),
-        rng,
-    )
+    z_noise_rad = math.radians(config.z_noise_deg)
+    axis = trial.calibration_axis_base
+    z_reported = reported_z_gripper(stream.z_gripper_base, axis, cal_rad, z_noise_rad, rng)
     n_tilde_sum = np.cumsum(n_tilde_from_z_gripper(z_reported), axis=0)
     c = _vector_errors(np.array([n_tilde_sum[i] / (i + 1) for i in idx]), trial)
 
@@ -279,45 +271,33 @@ def _z_noise_sweep(config: BenchConfig, trials: Sequence[Trial]) -> list[dict[st
     cal_rad = math.radians(config.calibration_error_deg)
     rows = []
     for level_deg in config.z_noise_sweep_deg:
+        z_noise_rad = math.radians(level_deg)
         for name, settings in zip(("k_known", "k_default"), _settings(config), strict=True):
             errs, raised = [], []
             for trial in trials:
                 stream = _stream(config, trial, model)
                 rng = np.random.default_rng([config.base_seed, trial.noise_seed, 2])
-                z = reported_z_gripper(
-                    stream.z_gripper_base,
-                    trial.calibration_axis_base,
-                    cal_rad,
-                    math.radians(level_deg),
-                    rng,
-                ).tolist()
+                axis, z_true = trial.calibration_axis_base, stream.z_gripper_base
+                z = reported_z_gripper(z_true, axis, cal_rad, z_noise_rad, rng).tolist()
                 try:
                     errs.append(_errors(_feed(_as_lists(stream), z, settings, idx, model), trial))
                 except Exception as error:  # update() promises not to raise; record it if it does
                     raised.append(f"{type(error).__name__}: {error}")
-            K = model.K
-
-            def median(values: list[float]) -> float | None:
-                return float(np.median(values)) if values else None
-
-            rows.append(
-                {
-                    "z_noise_deg": level_deg,
-                    "settings": name,
-                    "trials": len(trials),
-                    "dir_err_median_deg": median(
-                        [math.degrees(abs(e["dir_err_rad"][0])) for e in errs]
-                    ),
-                    "mag_err_median_pct": median([100.0 * abs(e["mag_err_rel"][0]) for e in errs]),
-                    "torque_scale_ratio_median": median(
-                        [e["torque_scale_Nm"][0] / K for e in errs]
-                    ),
-                    "alarm_fraction": len([e for e in errs if e["alarm"][0]]) / len(trials),
-                    "raised_fraction": len(raised) / len(trials),
-                    "raised": sorted(set(raised)),
-                }
+            last = [{key: values[0] for key, values in e.items()} for e in errs]
+            row = {"z_noise_deg": level_deg, "settings": name, "trials": len(trials)}
+            row["dir_err_median_deg"] = _median([math.degrees(abs(e["dir_err_rad"])) for e in last])
+            row["mag_err_median_pct"] = _median([100.0 * abs(e["mag_err_rel"]) for e in last])
+            row["torque_scale_ratio_median"] = _median(
+                [e["torque_scale_Nm"] / model.K for e in last]
             )
+            row["alarm_fraction"] = sum(e["alarm"] for e in last) / len(trials)
+            row["raised_fraction"] = len(raised) / len(trials)
+            rows.append({**row, "raised": sorted(set(raised))})
     return rows
+
+
+def _median(values: list[float]) -> float | None:
+    return float(np.median(values)) if values else None
 
 
 def _timing_stream(config: BenchConfig, model: ValveContact):
@@ -335,17 +315,9 @@ def _timing_stream(config: BenchConfig, model: ValveContact):
         theta0=1.0,
         torque_bias_Nm=(config.torque_bias_Nm, 0.0, 0.0),
     )
-    samples = [
-        WrenchSample(t, w, th, z)
-        for t, w, th, z in zip(
-            stream.t.tolist(),
-            stream.wrench_sensor.tolist(),
-            stream.theta.tolist(),
-            stream.z_gripper_base.tolist(),
-            strict=True,
-        )
-    ]
-    return stream, samples
+    columns = (stream.t, stream.wrench_sensor, stream.theta, stream.z_gripper_base)
+    rows = zip(*(c.tolist() for c in columns), strict=True)
+    return stream, [WrenchSample(*row) for row in rows]
 
 
 def _time_costs(config: BenchConfig) -> dict[str, Any]:
@@ -389,11 +361,8 @@ def _time_costs(config: BenchConfig) -> dict[str, Any]:
         "update_without_refit": timing_stats(durations[~refit_tick] / 1e3),
         "update_with_refit": timing_stats(durations[refit_tick] / 1e3),
         "solve_interval": settings.solve_interval,
-        "estimate_refit": timing_stats(np.asarray(refits, dtype=float) / 1e3),
-        "circle_fit_batch": {
-            **timing_stats(np.asarray(fits, dtype=float) / 1e3),
-            "points": len(tau_turn),
-        },
+        "estimate_refit": timing_stats(refits / 1e3),
+        "circle_fit_batch": {**timing_stats(fits / 1e3), "points": len(tau_turn)},
         "gc_enabled": gc.isenabled(),
         "input": "WrenchSample of Python floats with z_gripper_base, default settings",
     }
@@ -415,53 +384,44 @@ def _rms(values: NDArray) -> float:
     return float(np.sqrt(np.mean(np.square(values))))
 
 
-def _summarise(config: BenchConfig, per_trial: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
-    """One row per fraction of a turn: the medians and RMS over the trials."""
-    rows = []
-    for k, fraction in enumerate(config.fractions):
+def _summary_row(config: BenchConfig, per_trial: Sequence[dict[str, Any]], k: int) -> dict:
+    """The medians and RMS over the trials at the ``k``-th fraction of a turn."""
 
-        def col(method: str, key: str, k: int = k) -> NDArray:
-            return np.array([t[method][key][k] for t in per_trial], dtype=float)
+    def col(method: str, key: str) -> NDArray:
+        return np.array([t[method][key][k] for t in per_trial], dtype=float)
 
-        crlb = np.array([t["crlb_dir_std_rad"][k] for t in per_trial])
-        a_err, a_std = col("a_k_known", "dir_err_rad"), col("a_k_known", "dir_std_rad")
-        d_err, d_std = col("a_k_drawn", "dir_err_rad"), col("a_k_drawn", "dir_std_rad")
-        d_mag_z = col("a_k_drawn", "mag_err_rel") / col("a_k_drawn", "mag_std_rel")
-        alarms = sum(col(m, "alarm").sum() for m in ("a_k_known", "a_k_default", "a_k_drawn"))
-        rows.append(
-            {
-                "fraction_of_turn": fraction,
-                "samples": config.checkpoint_indices[k] + 1,
-                "a_dir_err_median_deg": _median_abs_deg(a_err),
-                "a_dir_err_rms_deg": math.degrees(_rms(a_err)),
-                "b_dir_err_median_deg": _median_abs_deg(col("b_circle", "dir_err_rad")),
-                "c_dir_err_median_deg": _median_abs_deg(col("c_kinematic", "dir_err_rad")),
-                "crlb_dir_std_rms_deg": math.degrees(_rms(crlb)),
-                "a_rms_over_crlb": _rms(a_err) / _rms(crlb),
-                "a_dir_std_reported_median_deg": _median_deg(a_std),
-                "a_z_rms": _rms(a_err / a_std),
-                "a_mag_err_median_pct": _median_abs_pct(col("a_k_known", "mag_err_rel")),
-                "a_mag_std_reported_median_pct": _median_abs_pct(col("a_k_known", "mag_std_rel")),
-                "a_default_dir_err_median_deg": _median_abs_deg(col("a_k_default", "dir_err_rad")),
-                "a_default_dir_std_reported_median_deg": _median_deg(
-                    col("a_k_default", "dir_std_rad")
-                ),
-                "a_default_mag_err_median_pct": _median_abs_pct(col("a_k_default", "mag_err_rel")),
-                "a_default_mag_std_reported_median_pct": _median_abs_pct(
-                    col("a_k_default", "mag_std_rel")
-                ),
-                "a_drawn_dir_err_rms_deg": math.degrees(_rms(d_err)),
-                "a_drawn_dir_std_reported_median_deg": _median_deg(d_std),
-                "a_drawn_z_rms": _rms(d_err / d_std),
-                "a_drawn_z_within_2": float(np.mean(np.abs(d_err / d_std) <= 2.0)),
-                "a_drawn_mag_z_rms": _rms(d_mag_z),
-                "b_mag_err_median_pct": _median_abs_pct(col("b_circle", "mag_err_rel")),
-                "c_mag_err_median_pct": _median_abs_pct(col("c_kinematic", "mag_err_rel")),
-                "a_ready_fraction": float(np.mean(col("a_k_known", "ready"))),
-                "a_alarms": int(alarms),
-            }
-        )
-    return rows
+    crlb = np.array([t["crlb_dir_std_rad"][k] for t in per_trial])
+    a_err, a_std = col("a_k_known", "dir_err_rad"), col("a_k_known", "dir_std_rad")
+    d_err, d_std = col("a_k_drawn", "dir_err_rad"), col("a_k_drawn", "dir_std_rad")
+    d_mag_z = col("a_k_drawn", "mag_err_rel") / col("a_k_drawn", "mag_std_rel")
+    alarms = sum(col(m, "alarm").sum() for m in ("a_k_known", "a_k_default", "a_k_drawn"))
+    return {
+        "fraction_of_turn": config.fractions[k],
+        "samples": config.checkpoint_indices[k] + 1,
+        "a_dir_err_median_deg": _median_abs_deg(a_err),
+        "a_dir_err_rms_deg": math.degrees(_rms(a_err)),
+        "b_dir_err_median_deg": _median_abs_deg(col("b_circle", "dir_err_rad")),
+        "c_dir_err_median_deg": _median_abs_deg(col("c_kinematic", "dir_err_rad")),
+        "crlb_dir_std_rms_deg": math.degrees(_rms(crlb)),
+        "a_rms_over_crlb": _rms(a_err) / _rms(crlb),
+        "a_dir_std_reported_median_deg": _median_deg(a_std),
+        "a_z_rms": _rms(a_err / a_std),
+        "a_mag_err_median_pct": _median_abs_pct(col("a_k_known", "mag_err_rel")),
+        "a_mag_std_reported_median_pct": _median_abs_pct(col("a_k_known", "mag_std_rel")),
+        "a_default_dir_err_median_deg": _median_abs_deg(col("a_k_default", "dir_err_rad")),
+        "a_default_dir_std_reported_median_deg": _median_deg(col("a_k_default", "dir_std_rad")),
+        "a_default_mag_err_median_pct": _median_abs_pct(col("a_k_default", "mag_err_rel")),
+        "a_default_mag_std_reported_median_pct": _median_abs_pct(col("a_k_default", "mag_std_rel")),
+        "a_drawn_dir_err_rms_deg": math.degrees(_rms(d_err)),
+        "a_drawn_dir_std_reported_median_deg": _median_deg(d_std),
+        "a_drawn_z_rms": _rms(d_err / d_std),
+        "a_drawn_z_within_2": float(np.mean(np.abs(d_err / d_std) <= 2.0)),
+        "a_drawn_mag_z_rms": _rms(d_mag_z),
+        "b_mag_err_median_pct": _median_abs_pct(col("b_circle", "mag_err_rel")),
+        "c_mag_err_median_pct": _median_abs_pct(col("c_kinematic", "mag_err_rel")),
+        "a_ready_fraction": float(np.mean(col("a_k_known", "ready"))),
+        "a_alarms": int(alarms),
+    }
 
 
 def run_benchmark(
@@ -488,7 +448,7 @@ def run_benchmark(
         "torque_scale_Nm": model.K,
         "machine": machine_info(),
         "trials": len(trials),
-        "summary": _summarise(config, per_trial),
+        "summary": [_summary_row(config, per_trial, k) for k in range(len(config.fractions))],
         "z_noise_sweep": sweep,
         "timing": timing,
         "per_trial": per_trial,

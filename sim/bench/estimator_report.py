@@ -7,9 +7,7 @@ from pathlib import Path
 from typing import Any
 
 from align_ctrl.figures import new_figure
-from sim.bench.report import report_header, write_csv, write_json
-
-OUTPUT_STEM = "estimator_benchmark"
+from sim.bench.report import bench_files, report_header, write_csv, write_json
 
 _TABLE = (
     ("turn", "fraction_of_turn", "{:>5.2f}"),
@@ -165,9 +163,8 @@ def _draw(result: dict[str, Any], path: Path) -> None:
     fig.savefig(path, dpi=110)
 
 
-def output_paths(out_dir: str | Path) -> list[Path]:
-    """The files :func:`write_outputs` writes into ``out_dir``."""
-    return [Path(out_dir) / f"{OUTPUT_STEM}{suffix}" for suffix in (".json", ".csv", ".png")]
+# The files :func:`write_outputs` writes into a folder.
+output_paths = bench_files("estimator_benchmark", (".json", ".csv", ".png"))
 
 
 def write_outputs(result: dict[str, Any], out_dir: str | Path) -> list[Path]:

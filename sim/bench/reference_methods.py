@@ -62,22 +62,16 @@ def crlb_direction_std(
     n = np.asarray(n_valve, dtype=float)
     G = np.zeros((th.size, 2, 4))
     step = 1e-6
-    for j in range(2):
-        d = np.zeros(2)
-        d[j] = step
-        plus = tau_xy_at_theta(model, th, *(n + d))
-        minus = tau_xy_at_theta(model, th, *(n - d))
+    for j, d in enumerate(step * np.eye(2)):
+        plus, minus = tau_xy_at_theta(model, th, *(n + d)), tau_xy_at_theta(model, th, *(n - d))
         G[:, :, j] = (plus - minus) / (2.0 * step)
     G[:, 0, 2] = G[:, 1, 3] = 1.0
     info = np.cumsum(np.einsum("nap,naq->npq", G, G), axis=0)[list(indices)]
     info /= torque_noise_Nm**2
     norm = float(np.hypot(*n))
     perp = np.array([-n[1], n[0]]) / norm
-    out = []
-    for J in info:
-        cov_n = np.linalg.inv(J)[:2, :2]
-        out.append(math.sqrt(float(perp @ cov_n @ perp)) / norm)
-    return np.array(out)
+    covariances = (np.linalg.inv(J)[:2, :2] for J in info)
+    return np.array([math.sqrt(float(perp @ cov @ perp)) / norm for cov in covariances])
 
 
 def _rotation(axis: ArrayLike, angle_rad: float) -> NDArray[np.float64]:
@@ -97,10 +91,8 @@ def reported_z_gripper(
 ) -> NDArray[np.float64]:
     """The robot's reported z_G (unit, base frame): the true one turned by a constant
     calibration error about ``calibration_axis_base``, plus white noise, normalised."""
-    z = (
-        np.asarray(z_true_base, dtype=float)
-        @ _rotation(calibration_axis_base, calibration_error_rad).T
-    )
+    rotation = _rotation(calibration_axis_base, calibration_error_rad)
+    z = np.asarray(z_true_base, dtype=float) @ rotation.T
     if noise_rad > 0:
         z = z + noise_rad * rng.standard_normal(z.shape)
     return z / np.linalg.norm(z, axis=-1, keepdims=True)

@@ -15,6 +15,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike
 
+from align_ctrl.cli.common import usable_cpus
+
 # The distributions whose versions a result records (None where not installed).
 LIBRARIES = (
     "align-ctrl",
@@ -29,14 +31,6 @@ LIBRARIES = (
 )
 
 
-def usable_cpus() -> int:
-    """CPUs this process may run on."""
-    try:
-        return max(1, len(os.sched_getaffinity(0)))
-    except AttributeError:  # not Linux
-        return max(1, os.cpu_count() or 1)
-
-
 def _cpu_name() -> str | None:
     try:
         with open("/proc/cpuinfo", encoding="utf-8") as handle:
@@ -48,22 +42,17 @@ def _cpu_name() -> str | None:
     return platform.processor() or None
 
 
+def _version(dist: str) -> str | None:
+    try:
+        return metadata.version(dist)
+    except metadata.PackageNotFoundError:
+        return None
+
+
 def machine_info(mujoco: bool = False) -> dict[str, Any]:
     """Platform, CPU, Python, the versions of :data:`LIBRARIES` (and MuJoCo's with ``mujoco``)
     and the solvers qpsolvers can use here."""
-    versions: dict[str, str | None] = {}
-    for dist in LIBRARIES:
-        try:
-            versions[dist] = metadata.version(dist)
-        except metadata.PackageNotFoundError:
-            versions[dist] = None
-    if mujoco:
-        try:
-            import mujoco as engine
-
-            versions["mujoco"] = str(engine.__version__)
-        except ImportError:
-            versions["mujoco"] = None
+    versions = {dist: _version(dist) for dist in LIBRARIES + ("mujoco",) * mujoco}
     try:
         import qpsolvers
 
@@ -116,6 +105,11 @@ def timing_stats(values_us: ArrayLike) -> dict[str, float] | None:
         "max_us": float(us.max()),
         "mean_us": float(us.mean()),
     }
+
+
+def bench_files(stem: str, suffixes: tuple[str, ...] = (".json", ".csv")):
+    """``paths(out_dir)``: the files ``stem`` + each of ``suffixes`` in ``out_dir``."""
+    return lambda out_dir: [Path(out_dir) / f"{stem}{suffix}" for suffix in suffixes]
 
 
 def write_json(path: Path, data: Any, allow_nan: bool = True) -> Path:

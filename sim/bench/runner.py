@@ -74,21 +74,17 @@ def run_runner_benchmark(config: RunnerBenchConfig | None = None, progress=None)
         for spin in config.spins_s:
             key = f"{condition}, spin {1e3 * spin:g} ms"
             say(f"  {key}: {config.seconds:g} s at 1 kHz ...")
-            burners: list[mp.Process] = []
-            if condition == "cpu load":
-                n = config.load_processes or mp.cpu_count()
-                stop_at = time.monotonic() + config.seconds + 10.0
-                ctx = mp.get_context("spawn")
-                burners = [
-                    ctx.Process(target=_burn, args=(stop_at,), daemon=True) for _ in range(n)
-                ]
-                for b in burners:
-                    b.start()
+            n = (config.load_processes or mp.cpu_count()) if condition == "cpu load" else 0
+            stop_at = time.monotonic() + config.seconds + 10.0
+            spawn = mp.get_context("spawn")
+            burners = [spawn.Process(target=_burn, args=(stop_at,), daemon=True) for _ in range(n)]
+            for b in burners:
+                b.start()
+            if burners:
                 time.sleep(0.5)  # let them get going
             try:
-                results[key] = _one_run(config.seconds, spin)
-                results[key]["load_processes"] = len(burners)
-                results[key]["spin_s"] = spin
+                run = _one_run(config.seconds, spin)
+                results[key] = run | {"load_processes": n, "spin_s": spin}
             finally:
                 for b in burners:
                     b.terminate()

@@ -19,11 +19,12 @@ from typing import Any
 
 import numpy as np
 
+from align_ctrl.cli.common import usable_cpus
 from align_ctrl.config import AlignConfig
 from align_ctrl.metrics import convergence_time
 from align_ctrl.metrics import fmt_or_na as num
 from sim.bench.envelope import run_point
-from sim.bench.report import machine_info, usable_cpus
+from sim.bench.report import machine_info
 from sim.closed_loop import run_closed_loop
 from sim.study.runner import open_executor
 
@@ -308,15 +309,12 @@ def format_report(result: dict[str, Any]) -> str:
         f"  {'source':8s} {'dir °':>6s} {'final °':>9s} {'lateral N':>10s} {'conv s':>7s}"
         f" {'turns':>6s}  stop",
     ]
-    for row in result["sources"]:
-        lines.append(_source_line(row))
+    lines += [_source_line(row) for row in result["sources"]]
     lines += ["", baseline_report(result["baselines"], g["tuning_cases"], result["sources"])]
     lines += ["", "  worst final per source:"]
     for source in ("valve", "wrist", "joints"):
-        finals = [
-            _metric(r, "misalignment_final_deg") for r in result["sources"] if r["source"] == source
-        ]
-        finals = [f for f in finals if f is not None]
+        rows = [r for r in result["sources"] if r["source"] == source]
+        finals = [f for r in rows if (f := _metric(r, "misalignment_final_deg")) is not None]
         worst = num(max(finals) if finals else None, ".5f")
         lines.append(f"    {source}: {worst}° over {len(finals)} completed runs")
     lines += [
@@ -325,16 +323,13 @@ def format_report(result: dict[str, Any]) -> str:
         f" {g['directions_deg'][0]:g}°, noise σ × drift factor (× the default drift)",
         "  σ N·m   " + "".join(f"{'drift ×' + format(f, 'g'):>13s}" for f in g["drift_factors"]),
     ]
+    sweep = {(r["noise_Nm"], r["drift_factor"]): r for r in reversed(result["sweep"])}
     for sigma in g["noises_Nm"]:
-        cells = []
-        for factor in g["drift_factors"]:
-            row = next(
-                r for r in result["sweep"] if r["noise_Nm"] == sigma and r["drift_factor"] == factor
-            )
+        cells = ""
+        for row in (sweep[sigma, factor] for factor in g["drift_factors"]):
             value = _metric(row, "misalignment_final_deg")
-            text = num(value, ".5f") if row["status"] == "completed" else row["status"]
-            cells.append(f"{text:>13s}")
-        lines.append(f"  {sigma:<8g}" + "".join(cells))
+            cells += f"{num(value, '.5f') if row['status'] == 'completed' else row['status']:>13s}"
+        lines.append(f"  {sigma:<8g}{cells}")
     lines += ["", f"benchmark wall time {result['wall_s']:.1f} s"]
     return "\n".join(lines)
 

@@ -15,6 +15,7 @@ import os
 import tempfile
 import time
 from collections.abc import Callable, Sequence
+from contextlib import nullcontext
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -80,24 +81,16 @@ def sim_variants(config: SimBenchConfig) -> tuple[_SimVariant, ...]:
 def _sim_run(config: AlignConfig, variant: _SimVariant, tmp: Path) -> dict[str, Any]:
     from align_ctrl.runlog import open_closed_loop_log
 
-    log = None
     log_path = tmp / "run.mcap"
-    config = config.overlay(
-        {
-            "controller.mode": "estimator",
-            "closed_loop.estimator.refit_worker": variant.refit_worker,
-        }
-    )
+    worker = {"closed_loop.estimator.refit_worker": variant.refit_worker}
+    config = config.overlay({"controller.mode": "estimator", **worker})
     t0, cpu0 = time.perf_counter(), time.process_time()
+    log = nullcontext()
     if variant.with_log:
-        log = open_closed_loop_log(
-            log_path, config={"config": config.model_dump(mode="json"), "controller": "estimator"}
-        )
-    try:
-        run = run_closed_loop(config, record_every=variant.record_every, log=log)
-    finally:
-        if log is not None:
-            log.close()
+        dump = {"config": config.model_dump(mode="json"), "controller": "estimator"}
+        log = open_closed_loop_log(log_path, config=dump)
+    with log as writer:
+        run = run_closed_loop(config, record_every=variant.record_every, log=writer)
     total, cpu = time.perf_counter() - t0, time.process_time() - cpu0
     # The control ticks only: the smooth stop's cheap ticks would weigh on a short run.
     compute_us = 1e6 * np.asarray(run.loop.compute_s[: run.loop.control_ticks])
@@ -194,8 +187,7 @@ def _world_step_ratio(worlds: dict[str, Any]) -> dict[str, Any] | None:
     """MuJoCo world step / quasi-static plant tick (median, p99), when both were measured."""
     if "mujoco" not in worlds or "paper" not in worlds:
         return None
-    mj = worlds["mujoco"]["timing"]["world_step"]
-    qs = worlds["paper"]["timing"]["world_step"]
+    mj, qs = (worlds[w]["timing"]["world_step"] for w in ("mujoco", "paper"))
     median = mj["median_us"] / qs["median_us"]
     return {
         "median": median,
@@ -217,10 +209,8 @@ def run_sim_benchmark(
     base = config.config.overlay({"runner.turns": config.turns})
     scenarios = {world: base.overlay({"world.engine": world}) for world in config.worlds}
     variants = sim_variants(config)
-    # run_closed_loop runs ticks + 1 world steps of dt:
-    dt = base.runner.dt
     ticks = turn_ticks(base)
-    simulated = (ticks + 1) * dt
+    simulated = (ticks + 1) * base.runner.dt  # run_closed_loop runs ticks + 1 world steps of dt
     warmup = int(config.timing_warmup_ticks)
     runs = {world: [[] for _ in variants] for world in config.worlds}
     timed: dict[str, list[NDArray[np.float64]]] = {world: [] for world in config.worlds}
@@ -241,11 +231,11 @@ def run_sim_benchmark(
                 say(f"  round {repeat + 1}: {world}: world step median {step:.1f} µs")
     worlds: dict[str, Any] = {}
     for world in config.worlds:
+        rows = zip(variants, runs[world], strict=True)
         worlds[world] = {
             "engine": world,
             "variants": [
-                _variant_row(variant, done, ticks + 1, simulated)
-                for variant, done in zip(variants, runs[world], strict=True)
+                _variant_row(variant, done, ticks + 1, simulated) for variant, done in rows
             ],
             "timing": _tick_timing(timed[world], warmup),
         }

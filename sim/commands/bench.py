@@ -18,6 +18,7 @@ from align_ctrl.cli.common import (
     add_force_argument,
     load_effective,
     output_folder,
+    usable_cpus,
 )
 
 # Limits of the command line, not parameters of a benchmark: no grid axis of the envelope has
@@ -192,6 +193,7 @@ def add_parser(sub) -> None:
     )
     sensing.add_argument(
         "--noises-nm",
+        dest="noises_Nm",
         help="comma-separated joint-torque noise stds to sweep, N·m (default"
         " 0.01,0.03,0.05,0.1,0.3)",
     )
@@ -204,8 +206,7 @@ def add_parser(sub) -> None:
     )
 
 
-def _progress(line: str) -> None:
-    print(line, file=sys.stderr)
+_progress = functools.partial(print, file=sys.stderr)
 
 
 def _out_dir(args: argparse.Namespace, paths) -> Path | None:
@@ -264,9 +265,8 @@ def run_controller(args: argparse.Namespace) -> int:
     result = closed_loop.run_controller_benchmark(config, progress=_progress)
     summary = {k: v for k, v in result.items() if k != "samples"}
     text = closed_loop.format_controller_report(result)
-    return _finish(
-        args, text, summary, out_dir, lambda _, d: closed_loop.write_controller_outputs(result, d)
-    )
+    write = functools.partial(closed_loop.write_controller_outputs, result)
+    return _finish(args, text, summary, out_dir, lambda _, folder: write(folder))
 
 
 def run_sim(args: argparse.Namespace) -> int:
@@ -378,12 +378,12 @@ def _workers(args: argparse.Namespace) -> None:
 
 
 def _grid(args: argparse.Namespace, names) -> dict:
-    """The list options given, parsed: {key: values} for each (attribute, key)."""
+    """The list options given, parsed: {name: values} for each attribute name."""
     grid = {}
-    for name, key in names:
-        values = _floats(getattr(args, name), "--" + name.replace("_", "-"))
+    for name in names:
+        values = _floats(getattr(args, name), "--" + name.replace("_", "-").lower())
         if values is not None:
-            grid[key] = values
+            grid[name] = values
     return grid
 
 
@@ -397,14 +397,13 @@ def run_envelope(args: argparse.Namespace) -> int:
         sensor_transport(base)
     except ValueError as error:
         raise UsageError(str(error)) from None
-    grid = envelope.quick_grid() if args.quick else {}
     names = ("misalignments_deg", "directions_deg", "k_factors", "admittance_gains")
-    grid |= _grid(args, [(n, n) for n in names])
+    grid = (envelope.quick_grid() if args.quick else {}) | _grid(args, names)
     offsets = _offsets(args.offsets_mm, base)
     if offsets is not None:
         grid["offsets_m"] = offsets
     workers = args.workers
-    cpus = envelope.usable_cpus()
+    cpus = usable_cpus()
     if workers is not None and workers > cpus:
         _progress(f"bench envelope: --workers {workers} > {cpus} usable CPUs; using {cpus}")
         workers = cpus
@@ -429,10 +428,9 @@ def run_sensing(args: argparse.Namespace) -> int:
 
     _workers(args)
     base = load_effective(args).config
-    names = ("directions_deg", "noises_nm", "drift_factors")
-    grid = _grid(args, zip(names, ("directions_deg", "noises_Nm", "drift_factors"), strict=True))
+    grid = _grid(args, ("directions_deg", "noises_Nm", "drift_factors"))
     if any(not 0 <= v <= 5 for v in grid.get("noises_Nm", ())):
-        raise UsageError(f"--noises-nm {args.noises_nm}: each std in 0 to 5 N·m")
+        raise UsageError(f"--noises-nm {args.noises_Nm}: each std in 0 to 5 N·m")
     if any(not 0 <= v <= 50 for v in grid.get("drift_factors", ())):
         raise UsageError(f"--drift-factors {args.drift_factors}: each factor in 0 to 50")
     config = sensing.SensingBenchConfig(base=base, workers=args.workers, **grid)

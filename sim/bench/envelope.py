@@ -28,12 +28,9 @@ from sim.bench.report import machine_info
 from sim.closed_loop import run_closed_loop, to_record
 from sim.study.output import one_line
 
-DEFAULT_MISALIGNMENTS_DEG = (0.0, 0.3, 2.0, 5.0, 7.5, 10.0, 12.0, 15.0)
 # 90° apart, turned 10° so that none lies on an axis of the valve frame (offset, sensor axes).
 DEFAULT_DIRECTIONS_DEG = (10.0, 100.0, 190.0, 280.0)
 SECOND_OFFSET_M = (-0.004, 0.003, -0.0015)  # a grasp offset off every axis, m
-DEFAULT_K_FACTORS = (1.0,)
-DEFAULT_ADMITTANCE_GAINS = (0.005, 0.01, 0.02, 0.04, 0.08)  # rad/s per N·m
 
 TARGET_FINAL_DEG = 0.005  # the estimator's final misalignment, deg
 TARGET_LATERAL_N = 0.05  # its final lateral force, N
@@ -74,11 +71,11 @@ class EnvelopeConfig:
     """What the benchmark runs: the base configuration and the grid (SI: offsets in m)."""
 
     base: AlignConfig
-    misalignments_deg: tuple[float, ...] = DEFAULT_MISALIGNMENTS_DEG
+    misalignments_deg: tuple[float, ...] = (0.0, 0.3, 2.0, 5.0, 7.5, 10.0, 12.0, 15.0)
     directions_deg: tuple[float, ...] = DEFAULT_DIRECTIONS_DEG
     offsets_m: tuple[tuple[float, float, float], ...] | None = None  # None: default_offsets
-    k_factors: tuple[float, ...] = DEFAULT_K_FACTORS
-    admittance_gains: tuple[float, ...] = DEFAULT_ADMITTANCE_GAINS
+    k_factors: tuple[float, ...] = (1.0,)
+    admittance_gains: tuple[float, ...] = (0.005, 0.01, 0.02, 0.04, 0.08)  # rad/s per N·m
     workers: int | None = None  # None: one per usable CPU; 0: in this process
 
     def __post_init__(self) -> None:
@@ -429,29 +426,22 @@ def run_envelope(
 
 
 def _summary(rows: list[dict[str, Any]]) -> dict[str, Any]:
-    counts = {}
-    for key in VERDICTS:
-        values = [r["verdicts"][key] for r in rows]
-        counts[key] = {
-            "passed": sum(v is True for v in values),
-            "failed": sum(v is False for v in values),
-            "not_applicable": sum(v is None for v in values),
-        }
+    tallies = {"passed": True, "failed": False, "not_applicable": None}
+    counts = {
+        key: {name: sum(r["verdicts"][key] is v for r in rows) for name, v in tallies.items()}
+        for key in VERDICTS
+    }
+    # The worst figures are over the runs that servoed: a refused start says nothing of the
+    # controller.
+    servoed = [r for r in rows if r["estimator"]["status"] != "refused"]
 
     def worst(key: str) -> dict[str, Any] | None:
-        # Over the runs that servoed: a refused start says nothing of the controller.
-        judged = [
-            (r["estimator"]["metrics"][key], r)
-            for r in rows
-            if r["estimator"]["status"] != "refused" and figure(r["estimator"], key) is not None
-        ]
+        judged = [r for r in servoed if figure(r["estimator"], key) is not None]
         if not judged:
             return None
-        value, r = max(judged, key=lambda pair: pair[0])
-        return {
-            "value": value,
-            "at": {k: r[k] for k in ("misalignment_deg", "direction_deg", "offset_mm", "k_factor")},
-        }
+        r = max(judged, key=lambda r: figure(r["estimator"], key))
+        at = {k: r[k] for k in ("misalignment_deg", "direction_deg", "offset_mm", "k_factor")}
+        return {"value": figure(r["estimator"], key), "at": at}
 
     statuses = dict(Counter(r["estimator"]["status"] for r in rows))
     return {

@@ -19,17 +19,13 @@ from sim.bench.envelope import (
 from sim.bench.report import bench_files, report_header, write_csv, write_json
 
 
-def _short(text: str | None, width: int) -> str:
-    text = text or ""
-    return text if len(text) <= width else text[: width - 1] + "…"
-
-
 def _stop_cell(o: dict[str, Any], width: int) -> str:
     status = o["status"]
     if status == "completed":
         return "no"
     prefix = {"stopped": "yes: ", "refused": "refused: ", "error": "error: "}.get(status, "")
-    return _short(prefix + (o.get("reason") or status), width)
+    text = prefix + (o.get("reason") or status)
+    return text if len(text) <= width else text[: width - 1] + "…"
 
 
 def _mark(value: bool | None) -> str:

@@ -129,6 +129,7 @@ def make_trials(config: BenchConfig) -> list[Trial]:
         for j in range(config.directions):
             beta = float(wrap_angle(2.0 * math.pi * (j + offset) / config.directions))
             bias_dir, axis_dir = rng.uniform(0.0, 2.0 * math.pi, size=2)
+            bias = config.torque_bias_Nm
             trials.append(
                 Trial(
                     index=len(trials),
@@ -136,11 +137,7 @@ def make_trials(config: BenchConfig) -> list[Trial]:
                     direction_rad=beta,
                     n_valve=(magnitude * math.cos(beta), magnitude * math.sin(beta)),
                     theta0_rad=float(rng.uniform(0.0, 2.0 * math.pi)),
-                    torque_bias_Nm=(
-                        config.torque_bias_Nm * math.cos(bias_dir),
-                        config.torque_bias_Nm * math.sin(bias_dir),
-                        0.0,
-                    ),
+                    torque_bias_Nm=(bias * math.cos(bias_dir), bias * math.sin(bias_dir), 0.0),
                     calibration_axis_base=(math.cos(axis_dir), math.sin(axis_dir), 0.0),
                     k_scale=1.0 + config.k_known_rel_std * float(rng.standard_normal()),
                     noise_seed=int(rng.integers(2**31)),
@@ -209,11 +206,9 @@ def _stream(config: BenchConfig, trial: Trial, model: ValveContact):
 
 
 def _as_lists(stream) -> dict[str, list]:
-    return {
-        "t": stream.t.tolist(),
-        "wrench": stream.wrench_sensor.tolist(),
-        "theta": stream.theta.tolist(),
-    }
+    return dict(
+        t=stream.t.tolist(), wrench=stream.wrench_sensor.tolist(), theta=stream.theta.tolist()
+    )
 
 
 def _settings(config: BenchConfig) -> tuple[EstimatorSettings, EstimatorSettings]:
@@ -231,9 +226,8 @@ def _run_trial(config: BenchConfig, trial: Trial) -> dict[str, Any]:
     lists = _as_lists(stream)
     rng = np.random.default_rng([config.base_seed, trial.noise_seed, 1])
     cal_rad = math.radians(config.calibration_error_deg)
-    z_calibrated = reported_z_gripper(
-        stream.z_gripper_base[0], trial.calibration_axis_base, cal_rad, 0.0, rng
-    ).tolist()
+    axis = trial.calibration_axis_base
+    z_calibrated = reported_z_gripper(stream.z_gripper_base[0], axis, cal_rad, 0.0, rng).tolist()
 
     known, default = _settings(config)
     a_known = _errors(_feed(lists, z_calibrated, known, idx, model), trial)
@@ -247,7 +241,6 @@ def _run_trial(config: BenchConfig, trial: Trial) -> dict[str, Any]:
     b = _vector_errors(np.array([circle_fit_misalignment(tau_xy[: i + 1], K) for i in idx]), trial)
 
     z_noise_rad = math.radians(config.z_noise_deg)
-    axis = trial.calibration_axis_base
     z_reported = reported_z_gripper(stream.z_gripper_base, axis, cal_rad, z_noise_rad, rng)
     n_tilde_sum = np.cumsum(n_tilde_from_z_gripper(z_reported), axis=0)
     c = _vector_errors(np.array([n_tilde_sum[i] / (i + 1) for i in idx]), trial)

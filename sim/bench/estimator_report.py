@@ -38,13 +38,11 @@ _TABLE_2 = (
 
 def _table(rows: Sequence[dict[str, Any]], columns) -> list[str]:
     widths = [max(len(title), len(fmt.format(0.0))) for title, _, fmt in columns]
-    lines = ["  ".join(title.rjust(w) for (title, _, _), w in zip(columns, widths, strict=True))]
-    for row in rows:
-        cells = [
-            fmt.format(row[key]).rjust(w) for (_, key, fmt), w in zip(columns, widths, strict=True)
-        ]
-        lines.append("  ".join(cells))
-    return lines
+    cols = list(zip(columns, widths, strict=True))
+    lines = ["  ".join(title.rjust(w) for (title, _, _), w in cols)]
+    return lines + [
+        "  ".join(fmt.format(row[k]).rjust(w) for (_, k, fmt), w in cols) for row in rows
+    ]
 
 
 def _timing_line(name: str, stats: dict[str, float] | None) -> str:
@@ -85,37 +83,27 @@ def format_report(result: dict[str, Any]) -> str:
             "  z noise deg  settings   trials  |Δβ| median deg  |mag| median %  K̂/K median"
             "  alarmed  raised",
         ]
+        medians = ("dir_err_median_deg", "mag_err_median_pct", "torque_scale_ratio_median")
         for row in result["z_noise_sweep"]:
-            cells = [
-                "—" if row[key] is None else f"{row[key]:{fmt}}"
-                for key, fmt in (
-                    ("dir_err_median_deg", ">15.3g"),
-                    ("mag_err_median_pct", ">14.3g"),
-                    ("torque_scale_ratio_median", ">11.3g"),
-                )
-            ]
+            d, m, k = ("—" if row[key] is None else format(row[key], ".3g") for key in medians)
             lines.append(
                 f"  {row['z_noise_deg']:>11.1e}  {row['settings']:<9}  {row['trials']:>6d}"
-                f"  {cells[0]:>15}  {cells[1]:>14}  {cells[2]:>11}"
+                f"  {d:>15}  {m:>14}  {k:>11}"
                 f"  {row['alarm_fraction']:>7.2f}  {row['raised_fraction']:>6.2f}"
             )
         raised = sorted({m for row in result["z_noise_sweep"] for m in row["raised"]})
         lines += [f"  update() raised: {m}" for m in raised]
     timing = result["timing"]
+    refit = f"(a) update() with refit (every {timing['solve_interval']}th)"
+    circle = f"(b) circle fit of {timing['circle_fit_batch']['points']} points (batch)"
     lines += [
         "",
         f"cost ({timing['input']}; gc enabled: {timing['gc_enabled']}):",
         _timing_line("(a) update(), every call", timing["update_all"]),
         _timing_line("(a) update() without refit", timing["update_without_refit"]),
-        _timing_line(
-            f"(a) update() with refit (every {timing['solve_interval']}th)",
-            timing["update_with_refit"],
-        ),
+        _timing_line(refit, timing["update_with_refit"]),
         _timing_line("(a) estimate() refit", timing["estimate_refit"]),
-        _timing_line(
-            f"(b) circle fit of {timing['circle_fit_batch']['points']} points (batch)",
-            timing["circle_fit_batch"],
-        ),
+        _timing_line(circle, timing["circle_fit_batch"]),
         f"benchmark wall time {result['wall_time_s']:.1f} s",
     ]
     return "\n".join(lines)
@@ -147,12 +135,9 @@ def _draw(result: dict[str, Any], path: Path) -> None:
     ):
         for key, label, color, style in series:
             ax.plot(x, [max(r[key], floor) for r in rows], style, color=color, label=label)
-        ax.set_title(title)
-        ax.set_ylabel(ylabel)
-        ax.set_xscale("log")
-        ax.set_yscale("log")
+        ax.set(title=title, xlabel="fraction of a turn seen", ylabel=ylabel)
+        ax.set(xscale="log", yscale="log")
         ax.set_xticks(x, [f"{v:g}" for v in x])
-        ax.set_xlabel("fraction of a turn seen")
         ax.grid(alpha=0.3, which="both")
         ax.legend(fontsize=7, loc="best")
     cfg = result["config"]

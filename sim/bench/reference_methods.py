@@ -13,27 +13,21 @@ from numpy.typing import ArrayLike, NDArray
 from align_ctrl.model import ValveContact
 
 
-def circle_fit_kasa(points_xy: ArrayLike) -> tuple[NDArray[np.float64], float]:
-    """Kåsa's algebraic circle fit of ``points_xy`` (N ≥ 3, 2): (centre, radius), least squares
-    of x² + y² = 2a x + 2b y + c on centred, scaled points (well conditioned)."""
-    p = np.asarray(points_xy, dtype=float)
+def circle_fit_misalignment(tau_xy_Nm: ArrayLike, torque_scale_Nm: float) -> NDArray[np.float64]:
+    """n from the circle through the τ_x–τ_y points (θ-blind, bias ignored): to first order
+    the loop is centred on (K/2)·(n turned −90°), so n = (2/K)(−c_y, c_x). The centre c is
+    Kåsa's algebraic fit: least squares of x² + y² = 2a x + 2b y + c on centred, scaled points
+    (well conditioned)."""
+    p = np.asarray(tau_xy_Nm, dtype=float)
     if p.ndim != 2 or p.shape[1] != 2 or p.shape[0] < 3:
-        raise ValueError(f"points_xy must have shape (N >= 3, 2); got {p.shape}")
+        raise ValueError(f"tau_xy_Nm must have shape (N >= 3, 2); got {p.shape}")
     mean = p.mean(axis=0)
     d = p - mean
     scale = math.sqrt(float(np.mean(np.sum(d * d, axis=1)))) or 1.0
     u = d / scale
     A = np.column_stack([u, np.ones(len(u))])
     sol = np.linalg.lstsq(A, np.sum(u * u, axis=1), rcond=None)[0]
-    centre_u = 0.5 * sol[:2]
-    radius_u = math.sqrt(max(float(sol[2] + centre_u @ centre_u), 0.0))
-    return mean + scale * centre_u, scale * radius_u
-
-
-def circle_fit_misalignment(tau_xy_Nm: ArrayLike, torque_scale_Nm: float) -> NDArray[np.float64]:
-    """n from the circle through the τ_x–τ_y points (θ-blind, bias ignored): to first order
-    the loop is centred on (K/2)·(n turned −90°), so n = (2/K)(−c_y, c_x)."""
-    centre, _ = circle_fit_kasa(tau_xy_Nm)
+    centre = mean + scale * (0.5 * sol[:2])
     return (2.0 / torque_scale_Nm) * np.array([-centre[1], centre[0]])
 
 

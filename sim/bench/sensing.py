@@ -28,9 +28,6 @@ from sim.bench.report import machine_info
 from sim.closed_loop import run_closed_loop
 from sim.study.runner import open_executor
 
-DIRECTIONS_DEG = (0.0, 45.0, 90.0, 135.0, 180.0, 225.0, 270.0, 315.0)
-NOISES_NM = (0.01, 0.03, 0.05, 0.1, 0.3)
-DRIFT_FACTORS = (0.0, 1.0, 5.0)
 ADMITTANCE_GAINS = tuple(0.005 * 2.0**i for i in range(6))  # 0.005 .. 0.16 rad/s per N·m
 # The adaptive peer's doubling grid: α (rad/s per N·m) and γ (s/rad²); β = 0 (docs/controller.md).
 ADAPTIVE_ALPHAS = tuple(2.0**i for i in range(-5, 4))  # 1/32 .. 8
@@ -161,9 +158,9 @@ class SensingBenchConfig:
     """The grid; ``base``: what every run overlays (on MuJoCo: the world with gravity)."""
 
     base: AlignConfig
-    directions_deg: tuple[float, ...] = DIRECTIONS_DEG
-    noises_Nm: tuple[float, ...] = NOISES_NM
-    drift_factors: tuple[float, ...] = DRIFT_FACTORS
+    directions_deg: tuple[float, ...] = (0.0, 45.0, 90.0, 135.0, 180.0, 225.0, 270.0, 315.0)
+    noises_Nm: tuple[float, ...] = (0.01, 0.03, 0.05, 0.1, 0.3)
+    drift_factors: tuple[float, ...] = (0.0, 1.0, 5.0)
     wrist_mass_error: float = 0.05
     wrist_com_error_m: float = 0.005
     joint_turns: float = 2.0

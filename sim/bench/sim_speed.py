@@ -32,7 +32,6 @@ from sim.closed_loop import run_closed_loop, turn_ticks
 TARGET_SIM_REAL_TIME_FACTOR = 5.0  # the target for the full-stack simulation
 # The MuJoCo world step at most this fraction of the quasi-static plant's tick (medians).
 TARGET_WORLD_STEP_RATIO = 0.25
-SIM_WORLDS = ("paper", "mujoco")  # bench sim's default: both worlds, side by side
 
 
 @dataclass(frozen=True)
@@ -44,7 +43,7 @@ class SimBenchConfig:
     turns: float = 1.0
     sparse_record_every: int = 10
     repeats: int = 3
-    worlds: tuple[str, ...] = SIM_WORLDS
+    worlds: tuple[str, ...] = ("paper", "mujoco")  # both, side by side
     timing_warmup_ticks: int = 200
     config: AlignConfig = field(default_factory=AlignConfig)
 

@@ -48,8 +48,7 @@ def available_backends() -> list[str]:
 def bench_config(config) -> dict[str, Any]:
     """A bench configuration as JSON-ready data (the AlignConfig as its model dump)."""
     out = {f.name: getattr(config, f.name) for f in fields(config) if f.name != "config"}
-    out["config"] = config.config.model_dump(mode="json")
-    return out
+    return out | {"config": config.config.model_dump(mode="json")}
 
 
 @dataclass(frozen=True)
@@ -208,12 +207,9 @@ def format_controller_report(result: dict[str, Any]) -> str:
         lines += ["", f"backend {backend}:", f"  {'piece':<{width}}{header}"]
         for piece in PIECES:
             s = b["stats"][piece]
-            cells = (
-                "".join(f"  {s[name + '_us']:>{w}.1f}" for name, w in columns)
-                if s is not None
-                else ""
-            )
-            cells = cells or "  (not reported by this backend)"
+            cells = "  (not reported by this backend)"
+            if s is not None:
+                cells = "".join(f"  {s[name + '_us']:>{w}.1f}" for name, w in columns)
             lines.append(f"  {_PIECE_LABELS[piece]:<{width}}{cells}")
         iters = (
             f"QP iterations median {b['qp_iterations_median']:g}, max {b['qp_iterations_max']}"
@@ -234,11 +230,8 @@ def format_controller_report(result: dict[str, Any]) -> str:
     lines.append("")
     target = result["target_tick_median_us"]
     for backend, b in result["backends"].items():
-        median = b["stats"]["tick"]["median_us"]
-        lines.append(
-            f"target tick median < {target:g} µs, {backend}: {median:.1f} µs"
-            f" → {met(b['meets_tick_target'])}"
-        )
+        median, verdict = b["stats"]["tick"]["median_us"], met(b["meets_tick_target"])
+        lines.append(f"target tick median < {target:g} µs, {backend}: {median:.1f} µs → {verdict}")
     lines.append(f"benchmark wall time {result['wall_time_s']:.1f} s")
     return "\n".join(lines)
 

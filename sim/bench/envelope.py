@@ -47,14 +47,6 @@ VERDICTS = {
 _REFUSAL_MODULE = "align_ctrl.errors"
 
 
-def default_offsets(base: AlignConfig) -> tuple[tuple[float, float, float], ...]:
-    """The base's ``world.offset`` and :data:`SECOND_OFFSET_M` (once if equal), m."""
-    own = tuple(float(v) for v in base.world.offset)
-    if all(math.isclose(a, b, abs_tol=1e-12) for a, b in zip(own, SECOND_OFFSET_M, strict=True)):
-        return (own,)
-    return (own, SECOND_OFFSET_M)
-
-
 def quick_grid() -> dict[str, tuple]:
     """``--quick``: 2 misalignments × 1 direction × the issue's offset, 2 admittance gains."""
     return {
@@ -73,13 +65,19 @@ class EnvelopeConfig:
     base: AlignConfig
     misalignments_deg: tuple[float, ...] = (0.0, 0.3, 2.0, 5.0, 7.5, 10.0, 12.0, 15.0)
     directions_deg: tuple[float, ...] = DEFAULT_DIRECTIONS_DEG
-    offsets_m: tuple[tuple[float, float, float], ...] | None = None  # None: default_offsets
+    # None: the base's world.offset and SECOND_OFFSET_M (once if equal)
+    offsets_m: tuple[tuple[float, float, float], ...] | None = None
     k_factors: tuple[float, ...] = (1.0,)
     admittance_gains: tuple[float, ...] = (0.005, 0.01, 0.02, 0.04, 0.08)  # rad/s per N·m
     workers: int | None = None  # None: one per usable CPU; 0: in this process
 
     def __post_init__(self) -> None:
-        offsets = default_offsets(self.base) if self.offsets_m is None else self.offsets_m
+        offsets = self.offsets_m
+        if offsets is None:
+            own = tuple(float(v) for v in self.base.world.offset)
+            pairs = zip(own, SECOND_OFFSET_M, strict=True)
+            same = all(math.isclose(a, b, abs_tol=1e-12) for a, b in pairs)
+            offsets = (own,) if same else (own, SECOND_OFFSET_M)
         grid = {"offsets_m": tuple(tuple(float(v) for v in o) for o in offsets)}
         for name in ("misalignments_deg", "directions_deg", "k_factors", "admittance_gains"):
             grid[name] = tuple(float(v) for v in getattr(self, name))

@@ -28,10 +28,8 @@ def _stop_cell(o: dict[str, Any], width: int) -> str:
     return text if len(text) <= width else text[: width - 1] + "…"
 
 
-def _mark(value: bool | None) -> str:
-    return "n/a" if value is None else ("ok" if value else "FAIL")
-
-
+# How the table marks a verdict.
+_MARKS = {True: "ok", False: "FAIL", None: "n/a"}
 _STOP_WIDTH = 30
 
 
@@ -112,7 +110,7 @@ def _table_lines(rows: list[dict[str, Any]]) -> list[str]:
     for r in rows:
         offset = "(" + ", ".join(f"{v:g}" for v in r["offset_mm"]) + ")"
         v = r["verdicts"]
-        marks = " ".join(f"{_mark(v[key]):>7}" for key in VERDICTS)
+        marks = " ".join(f"{_MARKS[v[key]]:>7}" for key in VERDICTS)
         lines.append(
             f"{r['misalignment_deg']:>5g} {r['direction_deg']:>5g} {offset:<18}"
             f" {r['k_factor']:>4g} | {_run_cells(r['estimator'])} |"

@@ -365,10 +365,6 @@ def _median_abs_deg(values_rad: NDArray) -> float:
     return math.degrees(float(np.median(np.abs(values_rad))))
 
 
-def _median_deg(values_rad: NDArray) -> float:
-    return math.degrees(float(np.median(values_rad)))
-
-
 def _median_abs_pct(values: NDArray) -> float:
     return 100.0 * float(np.median(np.abs(values)))
 
@@ -397,16 +393,16 @@ def _summary_row(config: BenchConfig, per_trial: Sequence[dict[str, Any]], k: in
         "c_dir_err_median_deg": _median_abs_deg(col("c_kinematic", "dir_err_rad")),
         "crlb_dir_std_rms_deg": math.degrees(_rms(crlb)),
         "a_rms_over_crlb": _rms(a_err) / _rms(crlb),
-        "a_dir_std_reported_median_deg": _median_deg(a_std),
+        "a_dir_std_reported_median_deg": _median_abs_deg(a_std),
         "a_z_rms": _rms(a_err / a_std),
         "a_mag_err_median_pct": _median_abs_pct(col("a_k_known", "mag_err_rel")),
         "a_mag_std_reported_median_pct": _median_abs_pct(col("a_k_known", "mag_std_rel")),
         "a_default_dir_err_median_deg": _median_abs_deg(col("a_k_default", "dir_err_rad")),
-        "a_default_dir_std_reported_median_deg": _median_deg(col("a_k_default", "dir_std_rad")),
+        "a_default_dir_std_reported_median_deg": _median_abs_deg(col("a_k_default", "dir_std_rad")),
         "a_default_mag_err_median_pct": _median_abs_pct(col("a_k_default", "mag_err_rel")),
         "a_default_mag_std_reported_median_pct": _median_abs_pct(col("a_k_default", "mag_std_rel")),
         "a_drawn_dir_err_rms_deg": math.degrees(_rms(d_err)),
-        "a_drawn_dir_std_reported_median_deg": _median_deg(d_std),
+        "a_drawn_dir_std_reported_median_deg": _median_abs_deg(d_std),
         "a_drawn_z_rms": _rms(d_err / d_std),
         "a_drawn_z_within_2": float(np.mean(np.abs(d_err / d_std) <= 2.0)),
         "a_drawn_mag_z_rms": _rms(d_mag_z),

@@ -23,7 +23,6 @@ class RunnerBenchConfig:
 
     seconds: float = 60.0
     conditions: tuple[str, ...] = ("alone", "cpu load")
-    load_processes: int | None = None  # default: one per CPU
     spins_s: tuple[float, ...] = (2.0e-4, 8.0e-4)  # busy-wait before each deadline, s
 
     def __post_init__(self) -> None:
@@ -74,7 +73,7 @@ def run_runner_benchmark(config: RunnerBenchConfig | None = None, progress=None)
         for spin in config.spins_s:
             key = f"{condition}, spin {1e3 * spin:g} ms"
             say(f"  {key}: {config.seconds:g} s at 1 kHz ...")
-            n = (config.load_processes or mp.cpu_count()) if condition == "cpu load" else 0
+            n = mp.cpu_count() if condition == "cpu load" else 0  # one load process per CPU
             stop_at = time.monotonic() + config.seconds + 10.0
             spawn = mp.get_context("spawn")
             burners = [spawn.Process(target=_burn, args=(stop_at,), daemon=True) for _ in range(n)]

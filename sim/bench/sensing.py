@@ -110,13 +110,12 @@ def tuning_score(runs: list[dict[str, Any]]) -> float:
 
 @dataclass(frozen=True)
 class Baseline:
-    """A wrist baseline: its mode, its tuned keys with one grid axis each, the search's start
-    points (grid indices) and the keys it fixes."""
+    """A wrist baseline: its controller mode, its tuned keys with one grid axis each, the
+    search's start points (grid indices) and the keys it fixes."""
 
-    name: str
+    name: str  # the controller.mode it runs
     title: str
     unit: str
-    mode: str
     keys: tuple[str, ...]
     axes: tuple[tuple[float, ...], ...]
     probes: tuple[tuple[int, ...], ...]
@@ -124,7 +123,7 @@ class Baseline:
 
     def overrides(self, values: tuple[float, ...]) -> dict[str, Any]:
         return {
-            "controller.mode": self.mode,
+            "controller.mode": self.name,
             **dict(self.fixed),
             **dict(zip(self.keys, values, strict=True)),
         }
@@ -135,7 +134,6 @@ BASELINES = (
         "admittance",
         "torque admittance",
         "rad/s per N·m",
-        "admittance",
         ("controller.admittance_gain",),
         (ADMITTANCE_GAINS,),
         ADMITTANCE_PROBES,
@@ -144,7 +142,6 @@ BASELINES = (
         "adaptive",
         "adaptive axis estimation (Karayiannidis et al. 2016)",
         "α rad/s per N·m, γ s/rad²",
-        "adaptive",
         _ADAPTIVE_KEYS,
         (ADAPTIVE_ALPHAS, ADAPTIVE_GAMMAS),
         ADAPTIVE_PROBES,
@@ -292,16 +289,15 @@ def _metric(row: dict[str, Any], key: str) -> float | None:
 
 def format_report(result: dict[str, Any]) -> str:
     g = result["grid"]
+    jt = g["joint_torque_default"]
     lines = [
         "sensing benchmark (MuJoCo world, gravity on): the configuration's scenario per"
         " direction, per [sensing] source",
         f"machine: {result['machine'].get('cpu')}, python {result['machine'].get('python')}",
         f"wrist: tool load believed {100 * g['wrist_mass_error']:+.0f} % in mass and"
         f" {1e3 * g['wrist_com_error_m']:+.0f} mm along x in its centre of mass, 1 turn; joints:"
-        f" {g['joint_turns']:g} turns, [world.joint_torque] noise"
-        f" {g['joint_torque_default']['noise_Nm']} N·m, offsets"
-        f" {g['joint_torque_default']['offset_Nm']} N·m, drift"
-        f" {g['joint_torque_default']['drift_Nm_per_s']} N·m/s",
+        f" {g['joint_turns']:g} turns, [world.joint_torque] noise {jt['noise_Nm']} N·m, offsets"
+        f" {jt['offset_Nm']} N·m, drift {jt['drift_Nm_per_s']} N·m/s",
         "",
         f"  {'source':8s} {'dir °':>6s} {'final °':>9s} {'lateral N':>10s} {'conv s':>7s}"
         f" {'turns':>6s}  stop",

@@ -293,7 +293,7 @@ def _worlds(value: str) -> tuple[str, ...]:
 
     known = registry.names("world")
     items = tuple(v.strip() for v in value.split(","))
-    if not items or any(not v for v in items):
+    if any(not v for v in items):
         raise UsageError(
             f"--worlds {value!r}: an empty item; give comma-separated worlds from"
             f" {', '.join(known)}, e.g. paper,mujoco"
@@ -334,14 +334,13 @@ def _floats(value: str | None, flag: str, unique: bool = True) -> tuple[float, .
     if value is None:
         return None
     items = value.replace(" ", "").split(",")
+    numbers = "give comma-separated numbers, e.g. 0,2.5,5"
     if any(not v for v in items):
-        raise UsageError(
-            f"{flag} {value!r}: an empty item; give comma-separated numbers, e.g. 0,2.5,5"
-        )
+        raise UsageError(f"{flag} {value!r}: an empty item; {numbers}")
     try:
         out = tuple(float(v) for v in items)
     except ValueError:
-        raise UsageError(f"{flag} {value!r}: give comma-separated numbers, e.g. 0,2.5,5") from None
+        raise UsageError(f"{flag} {value!r}: {numbers}") from None
     if not out or not all(math.isfinite(v) for v in out):
         raise UsageError(f"{flag} {value!r}: give at least one finite number")
     if unique and len(set(out)) != len(out):
@@ -379,12 +378,9 @@ def _workers(args: argparse.Namespace) -> None:
 
 def _grid(args: argparse.Namespace, names) -> dict:
     """The list options given, parsed: {name: values} for each attribute name."""
-    grid = {}
-    for name in names:
-        values = _floats(getattr(args, name), "--" + name.replace("_", "-").lower())
-        if values is not None:
-            grid[name] = values
-    return grid
+    flags = {name: "--" + name.replace("_", "-").lower() for name in names}
+    grid = {name: _floats(getattr(args, name), flag) for name, flag in flags.items()}
+    return {name: values for name, values in grid.items() if values is not None}
 
 
 def run_envelope(args: argparse.Namespace) -> int:

@@ -136,16 +136,14 @@ def _backend_result(loop: TimedLoop, r: np.ndarray) -> tuple[dict[str, Any], dic
         "meets_tick_target": bool(np.median(tick) < TARGET_TICK_MEDIAN_US),
     }
     per_tick = {name: values.tolist() for name, values in series.items()}
-    per_tick["iterations"] = iterations.astype(int).tolist()
-    return stats, per_tick
+    return stats, per_tick | {"iterations": iterations.astype(int).tolist()}
 
 
 def run_controller_benchmark(
-    config: ControllerBenchConfig | None = None, progress: Callable[[str], None] | None = None
+    config: ControllerBenchConfig, progress: Callable[[str], None] | None = None
 ) -> dict[str, Any]:
     """One closed loop per backend in lockstep, JSON-ready; ``result["samples"][backend]
     [piece]``: the per-tick µs (NaN / −1 where the backend reports none)."""
-    config = ControllerBenchConfig() if config is None else config
     say = progress if progress is not None else (lambda _message: None)
     started = time.perf_counter()
     loops = {backend: TimedLoop(config.config, backend) for backend in config.backends}
@@ -211,11 +209,9 @@ def format_controller_report(result: dict[str, Any]) -> str:
             if s is not None:
                 cells = "".join(f"  {s[name + '_us']:>{w}.1f}" for name, w in columns)
             lines.append(f"  {_PIECE_LABELS[piece]:<{width}}{cells}")
-        iters = (
-            f"QP iterations median {b['qp_iterations_median']:g}, max {b['qp_iterations_max']}"
-            if b["qp_iterations_median"] is not None
-            else "QP iterations not reported"
-        )
+        iters, median = "QP iterations not reported", b["qp_iterations_median"]
+        if median is not None:
+            iters = f"QP iterations median {median:g}, max {b['qp_iterations_max']}"
         over = 100 * b["tick_over_deadline_fraction"]
         lines.append(
             f"  ticks > {result['deadline_us']:g} µs: {over:.2f} %"

@@ -10,6 +10,7 @@ process). Grid, verdicts and results: docs/benchmarks.md.
 
 from __future__ import annotations
 
+import itertools
 import math
 import time
 import traceback
@@ -102,13 +103,8 @@ class EnvelopeConfig:
 
     def points(self) -> list[Point]:
         """Every point, misalignment slowest, then direction, offset, k factor."""
-        return [
-            Point(m, d, o, k)
-            for m in self.misalignments_deg
-            for d in self.directions_deg
-            for o in self.offsets_m
-            for k in self.k_factors
-        ]
+        grid = (self.misalignments_deg, self.directions_deg, self.offsets_m, self.k_factors)
+        return [Point(*values) for values in itertools.product(*grid)]
 
     def tuning_point(self, misalignment_deg: float) -> Point:
         """Where the admittance gains of ``misalignment_deg`` are compared."""

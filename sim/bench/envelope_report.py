@@ -183,9 +183,7 @@ def _csv_row(r: dict[str, Any]) -> dict[str, Any]:
         metrics = o.get("metrics") or {}
         for key in CSV_RUN_KEYS:
             row[f"{prefix}_{key}"] = o.get(key) if key in o else metrics.get(key)
-    for key, value in r["verdicts"].items():
-        row[f"ok_{key}"] = "" if value is None else value
-    return row
+    return row | {f"ok_{key}": "" if v is None else v for key, v in r["verdicts"].items()}
 
 
 # The files :func:`write_outputs` writes into a folder.

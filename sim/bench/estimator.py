@@ -414,10 +414,9 @@ def _summary_row(config: BenchConfig, per_trial: Sequence[dict[str, Any]], k: in
 
 
 def run_benchmark(
-    config: BenchConfig | None = None, progress: Callable[[str], None] | None = None
+    config: BenchConfig, progress: Callable[[str], None] | None = None
 ) -> dict[str, Any]:
     """Run every method on every trial, the z_G-noise sweep and the timing; a JSON-ready dict."""
-    config = full_config() if config is None else config
     say = progress if progress is not None else (lambda _message: None)
     started = time.perf_counter()
     trials = make_trials(config)

@@ -50,15 +50,15 @@ def bench_points(count: int, seed: int = 0) -> list[dict[str, Any]]:
     return points
 
 
-def _run_batch(points: list[dict[str, Any]]) -> tuple[float, int]:
-    """Worker: (wall time of simulate_reduced on ``points``, s; number of results)."""
+def _run_batch(points: list[dict[str, Any]]) -> float:
+    """Worker: the wall time of simulate_reduced on ``points``, s."""
     from align_ctrl.config import AlignConfig
     from sim.study.reduced import simulate_reduced
 
     base = AlignConfig().overlay({"runner.turns": 1.0})
     start = time.perf_counter()
-    metrics = simulate_reduced(points, base)
-    return time.perf_counter() - start, len(metrics)
+    simulate_reduced(points, base)
+    return time.perf_counter() - start
 
 
 def bench_reduced(points: int = 1000, processes: int = 2, seed: int = 0) -> dict[str, Any]:
@@ -71,13 +71,10 @@ def bench_reduced(points: int = 1000, processes: int = 2, seed: int = 0) -> dict
     # One BLAS thread per worker (small solves gain nothing, and would oversubscribe the
     # cores); the spawned workers inherit the environment, restored afterwards.
     with mock.patch.dict(os.environ, dict.fromkeys(_THREAD_VARIABLES, "1")):
-        start = time.perf_counter()
-        with ProcessPoolExecutor(
-            max_workers=processes, mp_context=multiprocessing.get_context("spawn")
-        ) as pool:
-            results = list(pool.map(_run_batch, batches))
+        start, spawn = time.perf_counter(), multiprocessing.get_context("spawn")
+        with ProcessPoolExecutor(max_workers=processes, mp_context=spawn) as pool:
+            batch_s = list(pool.map(_run_batch, batches))
         total = time.perf_counter() - start
-    batch_s = [wall for wall, _ in results]
     result = {
         "points": points,
         "processes": processes,
@@ -99,5 +96,4 @@ def bench_reduced(points: int = 1000, processes: int = 2, seed: int = 0) -> dict
 
 
 if __name__ == "__main__":
-    args = [int(a) for a in sys.argv[1:3]]
-    bench_reduced(*args)
+    bench_reduced(*(int(a) for a in sys.argv[1:3]))

@@ -55,17 +55,13 @@ def _one_run(seconds: float, spin_s: float) -> dict[str, Any]:
         result = parts.loop.run(seconds, settings)
     finally:
         parts.close()
-    summary = result.timing_summary()
-    summary["stop_reason"] = result.stop_reason
-    summary["realtime"] = result.realtime
-    deadlines = result.ticks + result.deadline_misses
-    summary["miss_fraction"] = result.deadline_misses / max(deadlines, 1)
-    return summary
+    deadlines = max(result.ticks + result.deadline_misses, 1)
+    summary = {"stop_reason": result.stop_reason, "realtime": result.realtime}
+    return result.timing_summary() | summary | {"miss_fraction": result.deadline_misses / deadlines}
 
 
-def run_runner_benchmark(config: RunnerBenchConfig | None = None, progress=None) -> dict:
+def run_runner_benchmark(config: RunnerBenchConfig, progress=None) -> dict:
     """Run each condition; a JSON-ready dict."""
-    config = config or RunnerBenchConfig()
     say = progress or (lambda _line: None)
     results: dict[str, Any] = {}
     started = time.perf_counter()

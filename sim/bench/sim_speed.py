@@ -3,8 +3,8 @@
 :func:`run_closed_loop` as ``align-ctrl sim`` runs it and with one thing changed at a time, on
 each world, round robin so every variant and world sees the same stretches of machine time;
 medians over the rounds ("loop": the loop's wall time, "total": also building it). The loop
-does not time its world step, so each round also steps a
-:class:`~sim.bench.closed_loop.TimedLoop` per world (docs/benchmarks.md).
+does not time its world step, so each round also steps a :class:`~sim.bench.closed_loop.TimedLoop`
+per world (docs/benchmarks.md).
 """
 
 from __future__ import annotations
@@ -119,8 +119,7 @@ def _timed_ticks_us(config: AlignConfig, ticks: int, warmup_ticks: int) -> NDArr
         out = np.empty((ticks, 2))
         for k in range(ticks):
             sense, decide, smooth, _io, world_step, _solve, _iterations = loop.step()
-            out[k, 0] = world_step / 1e3
-            out[k, 1] = (sense + decide + smooth) / 1e3
+            out[k] = world_step / 1e3, (sense + decide + smooth) / 1e3
     finally:
         loop.close()
     return out
@@ -197,11 +196,10 @@ def _world_step_ratio(worlds: dict[str, Any]) -> dict[str, Any] | None:
 
 
 def run_sim_benchmark(
-    config: SimBenchConfig | None = None, progress: Callable[[str], None] | None = None
+    config: SimBenchConfig, progress: Callable[[str], None] | None = None
 ) -> dict[str, Any]:
     """Every variant on every world and the per-tick costs, JSON-ready;
     ``result["worlds"][name]`` holds one world's ``variants`` and ``timing``."""
-    config = SimBenchConfig() if config is None else config
     say = progress if progress is not None else (lambda _message: None)
     started = time.perf_counter()
     load_before = _load_average()

@@ -215,11 +215,10 @@ def _out_dir(args: argparse.Namespace, paths) -> Path | None:
     if args.out_dir is None:
         return None
     out_dir = output_folder(args.out_dir, "--out-dir")
-    existing = [p for p in paths(out_dir) if p.exists()]
+    existing = ", ".join(str(p) for p in paths(out_dir) if p.exists())
     if existing and not args.force:
         raise UsageError(
-            f"--out-dir {args.out_dir!r}: {', '.join(map(str, existing))} exist(s); give another"
-            " directory or --force"
+            f"--out-dir {args.out_dir!r}: {existing} exist(s); give another directory or --force"
         )
     return out_dir
 
@@ -242,10 +241,8 @@ def run(args: argparse.Namespace) -> int:
 
     out_dir = _out_dir(args, estimator_report.output_paths)
     config = estimator.quick_config(args.seeds) if args.quick else estimator.full_config(args.seeds)
-    _progress(
-        f"bench estimator: {config.seeds * config.directions} trials"
-        f" ({'quick' if args.quick else 'full'} mode)"
-    )
+    mode = "quick" if args.quick else "full"
+    _progress(f"bench estimator: {config.seeds * config.directions} trials ({mode} mode)")
     result = estimator.run_benchmark(config, progress=_progress)
     text = estimator_report.format_report(result)
     return _finish(args, text, result, out_dir, estimator_report.write_outputs)

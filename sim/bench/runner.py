@@ -95,12 +95,10 @@ def run_runner_benchmark(config: RunnerBenchConfig, progress=None) -> dict:
 
 
 def format_runner_report(result: dict) -> str:
+    title = "runner benchmark: closed loop with sim drivers in real time, "
+    title += f"{result['seconds']:g} s per condition at 1 kHz"
     lines = [
-        *report_header(
-            f"runner benchmark: closed loop with sim drivers in real time, "
-            f"{result['seconds']:g} s per condition at 1 kHz",
-            result["machine"],
-        ),
+        *report_header(title, result["machine"]),
         "",
         f"  {'condition':<24} {'ticks':>7} {'misses':>7} {'late':>8}  "
         f"{'lateness med/p99/max µs':>24}  {'compute med/p99/max µs':>24}  SCHED_FIFO",

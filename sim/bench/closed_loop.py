@@ -232,7 +232,6 @@ def format_controller_report(result: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
-# The files :func:`write_controller_outputs` writes into a folder.
 output_paths = bench_files("controller_benchmark")
 
 

@@ -186,18 +186,15 @@ def _csv_row(r: dict[str, Any]) -> dict[str, Any]:
     return row | {f"ok_{key}": "" if v is None else v for key, v in r["verdicts"].items()}
 
 
-# The files :func:`write_outputs` writes into a folder.
 output_paths = bench_files("envelope_benchmark")
 
 
 def write_outputs(result: dict[str, Any], out_dir: str | Path, force: bool = False) -> list[Path]:
     """Write the JSON and CSV into ``out_dir``; an existing file only with ``force``."""
     paths = output_paths(out_dir)
-    existing = [p for p in paths if p.exists()]
+    existing = ", ".join(str(p) for p in paths if p.exists())
     if existing and not force:
-        raise FileExistsError(
-            f"{', '.join(map(str, existing))} exist(s); give another directory or --force"
-        )
+        raise FileExistsError(f"{existing} exist(s); give another directory or --force")
     write_json(paths[0], result, allow_nan=False)
     write_csv(paths[1], (_csv_row(r) for r in result["rows"]))
     return paths

@@ -39,10 +39,9 @@ _TABLE_2 = (
 def _table(rows: Sequence[dict[str, Any]], columns) -> list[str]:
     widths = [max(len(title), len(fmt.format(0.0))) for title, _, fmt in columns]
     cols = list(zip(columns, widths, strict=True))
-    lines = ["  ".join(title.rjust(w) for (title, _, _), w in cols)]
-    return lines + [
-        "  ".join(fmt.format(row[k]).rjust(w) for (_, k, fmt), w in cols) for row in rows
-    ]
+    header = "  ".join(title.rjust(w) for (title, _, _), w in cols)
+    body = ["  ".join(fmt.format(row[k]).rjust(w) for (_, k, fmt), w in cols) for row in rows]
+    return [header, *body]
 
 
 def _timing_line(name: str, stats: dict[str, float] | None) -> str:
@@ -148,7 +147,6 @@ def _draw(result: dict[str, Any], path: Path) -> None:
     fig.savefig(path, dpi=110)
 
 
-# The files :func:`write_outputs` writes into a folder.
 output_paths = bench_files("estimator_benchmark", (".json", ".csv", ".png"))
 
 

@@ -17,6 +17,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import qpsolvers
 
 from align_ctrl.assembly import assemble, open_devices
 from align_ctrl.config import AlignConfig
@@ -38,10 +39,6 @@ PIECES = ("estimator", "controller", "smoother", "tick", "glue", "plant", "qp_so
 
 def available_backends() -> list[str]:
     """``"osqp"`` (persistent workspace) and ``"qpsolvers:<name>"`` for every solver installed."""
-    try:
-        import qpsolvers
-    except ImportError:
-        return ["osqp"]
     return ["osqp", *(f"qpsolvers:{name}" for name in qpsolvers.available_solvers)]
 
 
@@ -152,13 +149,12 @@ def run_controller_benchmark(
     report_every = max(total // 4, 1)
     # Blocks: close enough in time to share the machine's state, long enough that one loop
     # does not evict the other's caches every tick.
-    done = 0
     for first in range(0, total, BLOCK_TICKS):
         block = range(first, min(first + BLOCK_TICKS, total))
         for backend, loop in loops.items():
             for k in block:
                 raw[backend][k] = loop.step()
-        done += len(block)
+        done = block.stop
         if done % report_every < BLOCK_TICKS or done == total:
             say(f"  ticks {done}/{total} ({time.perf_counter() - started:.1f} s)")
     counted = {b: _backend_result(loop, raw[b][config.warmup_ticks :]) for b, loop in loops.items()}
@@ -213,16 +209,14 @@ def format_controller_report(result: dict[str, Any]) -> str:
         if median is not None:
             iters = f"QP iterations median {median:g}, max {b['qp_iterations_max']}"
         over = 100 * b["tick_over_deadline_fraction"]
-        lines.append(
+        lines += [
             f"  ticks > {result['deadline_us']:g} µs: {over:.2f} %"
             f" (with glue {100 * b['tick_and_glue_over_deadline_fraction']:.2f} %); {iters};"
-            f" QP failures {b['qp_failures']}"
-        )
-        lines.append(
+            f" QP failures {b['qp_failures']}",
             f"  sanity: estimate ready at tick {b['estimate_ready_tick']}, true tilt"
             f" {b['tilt_start_deg']:.2f}° → {b['tilt_end_deg']:.3f}°, lateral force at the end"
-            f" {b['lateral_force_end_N']:.3f} N"
-        )
+            f" {b['lateral_force_end_N']:.3f} N",
+        ]
     lines.append("")
     target = result["target_tick_median_us"]
     for backend, b in result["backends"].items():

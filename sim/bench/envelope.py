@@ -267,9 +267,8 @@ class _NowExecutor(Executor):
 
 def figure(outcome: dict[str, Any] | None, key: str = "misalignment_final_deg") -> float | None:
     """One kept metric of a run's outcome; None when the run left none."""
-    if outcome is None or outcome.get("metrics") is None:
-        return None
-    return outcome["metrics"][key]
+    metrics = (outcome or {}).get("metrics")
+    return None if metrics is None else metrics[key]
 
 
 def _choose_gain(

@@ -56,11 +56,11 @@ def format_report(result: dict[str, Any]) -> str:
         f" seed {cfg['seed']}",
         result["machine"],
     )
-    lines.append(f"base configuration: changes from the embedded defaults: {changed}")
-    lines.append(
+    lines += [
+        f"base configuration: changes from the embedded defaults: {changed}",
         f"k factor: contact.k = factor × world.contact.k ({cfg['world_contact_k']:g} N/m);"
-        f" {result['runs']} runs on {result['executor']}"
-    )
+        f" {result['runs']} runs on {result['executor']}",
+    ]
     lines += ["", *_tuning_lines(result["tuning"]), "", *_table_lines(rows)]
     fails = _fail_lines(rows)
     notes = [

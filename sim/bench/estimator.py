@@ -429,11 +429,10 @@ def run_benchmark(
     sweep = _z_noise_sweep(config, trials[: config.z_noise_sweep_trials])
     say("  timing")
     timing = _time_costs(config)
-    model = _paper_contact()
     return {
         "benchmark": "estimator",
         "config": asdict(config),
-        "torque_scale_Nm": model.K,
+        "torque_scale_Nm": _paper_contact().K,
         "machine": machine_info(),
         "trials": len(trials),
         "summary": [_summary_row(config, per_trial, k) for k in range(len(config.fractions))],

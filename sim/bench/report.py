@@ -3,6 +3,7 @@ of a report and the JSON / CSV files."""
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import json
 import os
@@ -13,6 +14,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import qpsolvers
 from numpy.typing import ArrayLike
 
 from align_ctrl.cli.common import usable_cpus
@@ -32,13 +34,10 @@ LIBRARIES = (
 
 
 def _cpu_name() -> str | None:
-    try:
-        with open("/proc/cpuinfo", encoding="utf-8") as handle:
-            for line in handle:
-                if line.startswith("model name"):
-                    return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
+    with contextlib.suppress(OSError), open("/proc/cpuinfo", encoding="utf-8") as handle:
+        for line in handle:
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
     return platform.processor() or None
 
 
@@ -53,12 +52,6 @@ def machine_info(mujoco: bool = False) -> dict[str, Any]:
     """Platform, CPU, Python, the versions of :data:`LIBRARIES` (and MuJoCo's with ``mujoco``)
     and the solvers qpsolvers can use here."""
     versions = {dist: _version(dist) for dist in LIBRARIES + ("mujoco",) * mujoco}
-    try:
-        import qpsolvers
-
-        solvers = list(qpsolvers.available_solvers)
-    except ImportError:
-        solvers = []
     return {
         "platform": platform.platform(),
         "machine": platform.machine(),
@@ -67,7 +60,7 @@ def machine_info(mujoco: bool = False) -> dict[str, Any]:
         "cpu_usable": usable_cpus(),
         "python": f"{platform.python_implementation()} {platform.python_version()}",
         "versions": versions,
-        "qpsolvers_available": solvers,
+        "qpsolvers_available": list(qpsolvers.available_solvers),
     }
 
 

@@ -89,13 +89,12 @@ def turn_figures(base: AlignConfig, overrides: dict[str, Any]) -> dict[str, Any]
     for k in range(1, n_turns + 1):
         end = reached.size if k == n_turns else int(np.searchsorted(reached, k)) + 1
         last_half = reached[:end] > k - 0.5
-        out["turns"].append(
-            {
-                "final_deg": float(tilt_deg[end - 1]),
-                "max_last_half_deg": float(np.max(tilt_deg[:end][last_half])),
-                "convergence_time_s": convergence_time(run.t[:end], run.tilt_true_rad[:end]),
-            }
-        )
+        turn = {
+            "final_deg": float(tilt_deg[end - 1]),
+            "max_last_half_deg": float(np.max(tilt_deg[:end][last_half])),
+            "convergence_time_s": convergence_time(run.t[:end], run.tilt_true_rad[:end]),
+        }
+        out["turns"].append(turn)
     out["wall_s"] = time.perf_counter() - start
     return out
 
@@ -122,11 +121,8 @@ class Baseline:
     fixed: tuple[tuple[str, float], ...] = ()
 
     def overrides(self, values: tuple[float, ...]) -> dict[str, Any]:
-        return {
-            "controller.mode": self.name,
-            **dict(self.fixed),
-            **dict(zip(self.keys, values, strict=True)),
-        }
+        tuned = dict(zip(self.keys, values, strict=True))
+        return {"controller.mode": self.name, **dict(self.fixed), **tuned}
 
 
 BASELINES = (
@@ -173,11 +169,8 @@ def source_overrides(config: SensingBenchConfig, source: str) -> dict[str, Any]:
     if source == "wrist":
         com = list(s.tool_com_m)
         com[0] += config.wrist_com_error_m
-        return {
-            "sensing.source": "wrist",
-            "sensing.tool_mass_kg": (1.0 + config.wrist_mass_error) * s.tool_mass_kg,
-            "sensing.tool_com_m": com,
-        }
+        mass = (1.0 + config.wrist_mass_error) * s.tool_mass_kg
+        return {"sensing.source": "wrist", "sensing.tool_mass_kg": mass, "sensing.tool_com_m": com}
     if source == "joints":
         return {"sensing.source": "joints", "runner.turns": config.joint_turns}
     return {"sensing.source": "valve"}
@@ -188,20 +181,18 @@ def _tasks(config: SensingBenchConfig) -> list[tuple[str, dict[str, Any], dict[s
     out = []
     for source in ("valve", "wrist", "joints"):
         for d in config.directions_deg:
-            labels = {"source": source, "direction_deg": d}
             overrides = {**source_overrides(config, source), "world.misalignment_direction_deg": d}
-            out.append(("sources", labels, overrides))
+            out.append(("sources", {"source": source, "direction_deg": d}, overrides))
     drift = config.base.world.joint_torque.drift_Nm_per_s
     for sigma in config.noises_Nm:
         for factor in config.drift_factors:
-            labels = {"noise_Nm": sigma, "drift_factor": factor}
             overrides = {
                 **source_overrides(config, "joints"),
                 "world.misalignment_direction_deg": config.directions_deg[0],
                 "world.joint_torque.noise_Nm": sigma,
                 "world.joint_torque.drift_Nm_per_s": [factor * v for v in drift],
             }
-            out.append(("sweep", labels, overrides))
+            out.append(("sweep", {"noise_Nm": sigma, "drift_factor": factor}, overrides))
     return out
 
 

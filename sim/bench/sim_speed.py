@@ -270,16 +270,14 @@ def format_sim_report(result: dict[str, Any]) -> str:
         f" RTF = simulated s / wall s (median; min-max over the rounds)",
         m,
     )
-    lines.append(
+    lines += [
         f"gc enabled: {result['gc_enabled']}; refit worker available:"
         f" {result['refit_worker_available']}; RTF cpu = simulated s / CPU s of this process"
-        " (leaves out the time the VM's vCPU was taken away, and the worker's CPU)"
-    )
-    lines.append(
+        " (leaves out the time the VM's vCPU was taken away, and the worker's CPU)",
         f"machine load: load average 1/5/15 min {_loads(result['load_average_before'])} before,"
         f" {_loads(result['load_average_after'])} after, on {m['cpu_usable']} usable CPUs"
-        " (the min-max columns are the rounds' spread)"
-    )
+        " (the min-max columns are the rounds' spread)",
+    ]
     wname = max(len("world"), *(len(w) for w in worlds))
     lines += ["", *_rtf_lines(worlds, wname), "", *_tick_lines(worlds, wname)]
     ratio = result["world_step_ratio"]

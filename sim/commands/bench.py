@@ -347,13 +347,12 @@ def _floats(value: str | None, flag: str, unique: bool = True) -> tuple[float, .
     return out
 
 
-def _offsets(value: str | None, base) -> tuple[tuple[float, float, float], ...] | None:
+def _offsets(value: str | None, base) -> dict[str, tuple[tuple[float, float, float], ...]]:
+    """--offsets-mm as the grid's ``offsets_m`` (m), empty when not given."""
     if value is None:
-        return None
+        return {}
     out = []
-    for item in (v.strip() for v in value.split(";")):
-        if not item:
-            continue
+    for item in [v.strip() for v in value.split(";") if v.strip()]:
         if item == "config":
             out.append(tuple(float(v) for v in base.world.offset))
             continue
@@ -365,7 +364,7 @@ def _offsets(value: str | None, base) -> tuple[tuple[float, float, float], ...] 
         out.append(tuple(v * 1e-3 for v in mm))
     if not out:
         raise UsageError(f"--offsets-mm {value!r}: give at least one offset")
-    return tuple(out)
+    return {"offsets_m": tuple(out)}
 
 
 def _workers(args: argparse.Namespace) -> None:
@@ -392,9 +391,7 @@ def run_envelope(args: argparse.Namespace) -> int:
         raise UsageError(str(error)) from None
     names = ("misalignments_deg", "directions_deg", "k_factors", "admittance_gains")
     grid = (envelope.quick_grid() if args.quick else {}) | _grid(args, names)
-    offsets = _offsets(args.offsets_mm, base)
-    if offsets is not None:
-        grid["offsets_m"] = offsets
+    grid |= _offsets(args.offsets_mm, base)
     workers = args.workers
     cpus = usable_cpus()
     if workers is not None and workers > cpus:

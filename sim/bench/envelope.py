@@ -48,15 +48,14 @@ VERDICTS = {
 _REFUSAL_MODULE = "align_ctrl.errors"
 
 
-def quick_grid() -> dict[str, tuple]:
-    """``--quick``: 2 misalignments × 1 direction × the issue's offset, 2 admittance gains."""
-    return {
-        "misalignments_deg": (5.0, 12.0),
-        "directions_deg": DEFAULT_DIRECTIONS_DEG[:1],
-        "offsets_m": (SECOND_OFFSET_M,),
-        "k_factors": (1.0,),
-        "admittance_gains": (0.01, 0.04),
-    }
+# ``--quick``: 2 misalignments × 1 direction × the issue's offset, 2 admittance gains.
+QUICK_GRID = {
+    "misalignments_deg": (5.0, 12.0),
+    "directions_deg": DEFAULT_DIRECTIONS_DEG[:1],
+    "offsets_m": (SECOND_OFFSET_M,),
+    "k_factors": (1.0,),
+    "admittance_gains": (0.01, 0.04),
+}
 
 
 @dataclass(frozen=True)

@@ -48,7 +48,8 @@ def _paper_contact() -> ValveContact:
 
 @dataclass(frozen=True)
 class BenchConfig:
-    """What the benchmark runs; SI units except the ``*_deg`` fields."""
+    """What the benchmark runs (the defaults: the published table, docs/benchmarks.md); SI units
+    except the ``*_deg`` fields."""
 
     seeds: int = 8  # each gives ``directions`` trials, evenly spread, offset at random
     directions: int = 8
@@ -93,13 +94,8 @@ class BenchConfig:
         return [round(f * self.samples_per_turn) for f in self.fractions]
 
 
-def full_config(seeds: int | None = None) -> BenchConfig:
-    """The configuration of the published table (docs/benchmarks.md)."""
-    return BenchConfig() if seeds is None else BenchConfig(seeds=seeds)
-
-
 def quick_config(seeds: int | None = None) -> BenchConfig:
-    """A smaller run (one seed, a shorter timing stream, a two-trial sweep): ~15 s."""
+    """A smaller run: one seed, a shorter timing stream, a two-trial sweep."""
     config = BenchConfig(seeds=1, z_noise_sweep_trials=2, timing_samples=10_000)
     return config if seeds is None else replace(config, seeds=seeds)
 

@@ -240,7 +240,8 @@ def run(args: argparse.Namespace) -> int:
     from sim.bench import estimator, estimator_report
 
     out_dir = _out_dir(args, estimator_report.output_paths)
-    config = estimator.quick_config(args.seeds) if args.quick else estimator.full_config(args.seeds)
+    seeds = {} if args.seeds is None else {"seeds": args.seeds}
+    config = estimator.quick_config(args.seeds) if args.quick else estimator.BenchConfig(**seeds)
     mode = "quick" if args.quick else "full"
     _progress(f"bench estimator: {config.seeds * config.directions} trials ({mode} mode)")
     result = estimator.run_benchmark(config, progress=_progress)
@@ -390,7 +391,7 @@ def run_envelope(args: argparse.Namespace) -> int:
     except ValueError as error:
         raise UsageError(str(error)) from None
     names = ("misalignments_deg", "directions_deg", "k_factors", "admittance_gains")
-    grid = (envelope.quick_grid() if args.quick else {}) | _grid(args, names)
+    grid = (envelope.QUICK_GRID if args.quick else {}) | _grid(args, names)
     grid |= _offsets(args.offsets_mm, base)
     workers = args.workers
     cpus = usable_cpus()

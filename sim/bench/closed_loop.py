@@ -17,10 +17,12 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import qpsolvers
 
 from align_ctrl.assembly import assemble, open_devices
 from align_ctrl.config import AlignConfig
 from sim.bench.report import (
+    bench_files,
     machine_info,
     met,
     report_header,
@@ -29,7 +31,6 @@ from sim.bench.report import (
     write_json,
 )
 
-OUTPUT_STEM = "controller_benchmark"
 TARGET_TICK_MEDIAN_US = 150.0  # the issue's target for the median tick cost
 DEADLINE_US = 1000.0  # one 1 kHz period
 BLOCK_TICKS = 500  # backends alternate in blocks of this many ticks
@@ -38,18 +39,13 @@ PIECES = ("estimator", "controller", "smoother", "tick", "glue", "plant", "qp_so
 
 def available_backends() -> list[str]:
     """``"osqp"`` (persistent workspace) and ``"qpsolvers:<name>"`` for every solver installed."""
-    try:
-        import qpsolvers
-    except ImportError:
-        return ["osqp"]
     return ["osqp", *(f"qpsolvers:{name}" for name in qpsolvers.available_solvers)]
 
 
 def bench_config(config) -> dict[str, Any]:
     """A bench configuration as JSON-ready data (the AlignConfig as its model dump)."""
     out = {f.name: getattr(config, f.name) for f in fields(config) if f.name != "config"}
-    out["config"] = config.config.model_dump(mode="json")
-    return out
+    return out | {"config": config.config.model_dump(mode="json")}
 
 
 @dataclass(frozen=True)
@@ -137,16 +133,14 @@ def _backend_result(loop: TimedLoop, r: np.ndarray) -> tuple[dict[str, Any], dic
         "meets_tick_target": bool(np.median(tick) < TARGET_TICK_MEDIAN_US),
     }
     per_tick = {name: values.tolist() for name, values in series.items()}
-    per_tick["iterations"] = iterations.astype(int).tolist()
-    return stats, per_tick
+    return stats, per_tick | {"iterations": iterations.astype(int).tolist()}
 
 
 def run_controller_benchmark(
-    config: ControllerBenchConfig | None = None, progress: Callable[[str], None] | None = None
+    config: ControllerBenchConfig, progress: Callable[[str], None] | None = None
 ) -> dict[str, Any]:
     """One closed loop per backend in lockstep, JSON-ready; ``result["samples"][backend]
     [piece]``: the per-tick µs (NaN / −1 where the backend reports none)."""
-    config = ControllerBenchConfig() if config is None else config
     say = progress if progress is not None else (lambda _message: None)
     started = time.perf_counter()
     loops = {backend: TimedLoop(config.config, backend) for backend in config.backends}
@@ -155,20 +149,15 @@ def run_controller_benchmark(
     report_every = max(total // 4, 1)
     # Blocks: close enough in time to share the machine's state, long enough that one loop
     # does not evict the other's caches every tick.
-    done = 0
     for first in range(0, total, BLOCK_TICKS):
         block = range(first, min(first + BLOCK_TICKS, total))
         for backend, loop in loops.items():
             for k in block:
                 raw[backend][k] = loop.step()
-        done += len(block)
+        done = block.stop
         if done % report_every < BLOCK_TICKS or done == total:
             say(f"  ticks {done}/{total} ({time.perf_counter() - started:.1f} s)")
-    per_backend, samples = {}, {}
-    for backend, loop in loops.items():
-        per_backend[backend], samples[backend] = _backend_result(
-            loop, raw[backend][config.warmup_ticks :]
-        )
+    counted = {b: _backend_result(loop, raw[b][config.warmup_ticks :]) for b, loop in loops.items()}
     return {
         "benchmark": "controller",
         "config": bench_config(config),
@@ -176,8 +165,8 @@ def run_controller_benchmark(
         "gc_enabled": gc.isenabled(),
         "deadline_us": DEADLINE_US,
         "target_tick_median_us": TARGET_TICK_MEDIAN_US,
-        "backends": per_backend,
-        "samples": samples,
+        "backends": {backend: stats for backend, (stats, _) in counted.items()},
+        "samples": {backend: per_tick for backend, (_, per_tick) in counted.items()},
         "wall_time_s": time.perf_counter() - started,
     }
 
@@ -206,52 +195,38 @@ def format_controller_report(result: dict[str, Any]) -> str:
     )
     lines.append(f"times in µs (perf_counter_ns); gc enabled: {result['gc_enabled']}")
     width = max(len(label) for label in _PIECE_LABELS.values())
+    columns = (("median", 8), ("p90", 8), ("p99", 8), ("max", 9), ("mean", 8))
     for backend, b in result["backends"].items():
-        lines += ["", f"backend {backend}:"]
-        lines.append(
-            f"  {'piece':<{width}}  {'median':>8}  {'p90':>8}  {'p99':>8}  {'max':>9}  {'mean':>8}"
-        )
+        header = "".join(f"  {name:>{w}}" for name, w in columns)
+        lines += ["", f"backend {backend}:", f"  {'piece':<{width}}{header}"]
         for piece in PIECES:
             s = b["stats"][piece]
-            label = _PIECE_LABELS[piece]
-            if s is None:
-                lines.append(f"  {label:<{width}}  (not reported by this backend)")
-                continue
-            lines.append(
-                f"  {label:<{width}}  {s['median_us']:>8.1f}  {s['p90_us']:>8.1f}"
-                f"  {s['p99_us']:>8.1f}  {s['max_us']:>9.1f}  {s['mean_us']:>8.1f}"
-            )
-        iters = (
-            f"QP iterations median {b['qp_iterations_median']:g}, max {b['qp_iterations_max']}"
-            if b["qp_iterations_median"] is not None
-            else "QP iterations not reported"
-        )
+            cells = "  (not reported by this backend)"
+            if s is not None:
+                cells = "".join(f"  {s[name + '_us']:>{w}.1f}" for name, w in columns)
+            lines.append(f"  {_PIECE_LABELS[piece]:<{width}}{cells}")
+        iters, median = "QP iterations not reported", b["qp_iterations_median"]
+        if median is not None:
+            iters = f"QP iterations median {median:g}, max {b['qp_iterations_max']}"
         over = 100 * b["tick_over_deadline_fraction"]
-        lines.append(
+        lines += [
             f"  ticks > {result['deadline_us']:g} µs: {over:.2f} %"
             f" (with glue {100 * b['tick_and_glue_over_deadline_fraction']:.2f} %); {iters};"
-            f" QP failures {b['qp_failures']}"
-        )
-        lines.append(
+            f" QP failures {b['qp_failures']}",
             f"  sanity: estimate ready at tick {b['estimate_ready_tick']}, true tilt"
             f" {b['tilt_start_deg']:.2f}° → {b['tilt_end_deg']:.3f}°, lateral force at the end"
-            f" {b['lateral_force_end_N']:.3f} N"
-        )
+            f" {b['lateral_force_end_N']:.3f} N",
+        ]
     lines.append("")
     target = result["target_tick_median_us"]
     for backend, b in result["backends"].items():
-        median = b["stats"]["tick"]["median_us"]
-        lines.append(
-            f"target tick median < {target:g} µs, {backend}: {median:.1f} µs"
-            f" → {met(b['meets_tick_target'])}"
-        )
+        median, verdict = b["stats"]["tick"]["median_us"], met(b["meets_tick_target"])
+        lines.append(f"target tick median < {target:g} µs, {backend}: {median:.1f} µs → {verdict}")
     lines.append(f"benchmark wall time {result['wall_time_s']:.1f} s")
     return "\n".join(lines)
 
 
-def output_paths(out_dir: str | Path) -> list[Path]:
-    """The files :func:`write_controller_outputs` writes into ``out_dir``."""
-    return [Path(out_dir) / f"{OUTPUT_STEM}{suffix}" for suffix in (".json", ".csv")]
+output_paths = bench_files("controller_benchmark")
 
 
 def write_controller_outputs(result: dict[str, Any], out_dir: str | Path) -> list[Path]:

@@ -16,14 +16,7 @@ from sim.bench.envelope import (
     figure,
     point_text,
 )
-from sim.bench.report import report_header, write_csv, write_json
-
-OUTPUT_STEM = "envelope_benchmark"
-
-
-def _short(text: str | None, width: int) -> str:
-    text = text or ""
-    return text if len(text) <= width else text[: width - 1] + "…"
+from sim.bench.report import bench_files, report_header, write_csv, write_json
 
 
 def _stop_cell(o: dict[str, Any], width: int) -> str:
@@ -31,13 +24,12 @@ def _stop_cell(o: dict[str, Any], width: int) -> str:
     if status == "completed":
         return "no"
     prefix = {"stopped": "yes: ", "refused": "refused: ", "error": "error: "}.get(status, "")
-    return _short(prefix + (o.get("reason") or status), width)
+    text = prefix + (o.get("reason") or status)
+    return text if len(text) <= width else text[: width - 1] + "…"
 
 
-def _mark(value: bool | None) -> str:
-    return "n/a" if value is None else ("ok" if value else "FAIL")
-
-
+# How the table marks a verdict.
+_MARKS = {True: "ok", False: "FAIL", None: "n/a"}
 _STOP_WIDTH = 30
 
 
@@ -64,11 +56,11 @@ def format_report(result: dict[str, Any]) -> str:
         f" seed {cfg['seed']}",
         result["machine"],
     )
-    lines.append(f"base configuration: changes from the embedded defaults: {changed}")
-    lines.append(
+    lines += [
+        f"base configuration: changes from the embedded defaults: {changed}",
         f"k factor: contact.k = factor × world.contact.k ({cfg['world_contact_k']:g} N/m);"
-        f" {result['runs']} runs on {result['executor']}"
-    )
+        f" {result['runs']} runs on {result['executor']}",
+    ]
     lines += ["", *_tuning_lines(result["tuning"]), "", *_table_lines(rows)]
     fails = _fail_lines(rows)
     notes = [
@@ -88,12 +80,8 @@ def _tuning_lines(tuning: list[dict[str, Any]]) -> list[str]:
     lines = ["admittance gain per misalignment (rad/s per N·m), final misalignment per gain"]
     for t in tuning:
         runs = ", ".join(
-            f"{r['gain']:g}: "
-            + (
-                num(r["final_deg"], ".5f") + "°"
-                if r["status"] == "completed"
-                else f"{r['status']} {num(r['final_deg'], '.5f')}°"
-            )
+            f"{r['gain']:g}: {'' if r['status'] == 'completed' else r['status'] + ' '}"
+            f"{num(r['final_deg'], '.5f')}°"
             for r in t["runs"]
         )
         lines.append(
@@ -122,7 +110,7 @@ def _table_lines(rows: list[dict[str, Any]]) -> list[str]:
     for r in rows:
         offset = "(" + ", ".join(f"{v:g}" for v in r["offset_mm"]) + ")"
         v = r["verdicts"]
-        marks = " ".join(f"{_mark(v[key]):>7}" for key in VERDICTS)
+        marks = " ".join(f"{_MARKS[v[key]]:>7}" for key in VERDICTS)
         lines.append(
             f"{r['misalignment_deg']:>5g} {r['direction_deg']:>5g} {offset:<18}"
             f" {r['k_factor']:>4g} | {_run_cells(r['estimator'])} |"
@@ -187,38 +175,26 @@ def _summary_lines(s: dict[str, Any]) -> list[str]:
 CSV_RUN_KEYS = ("status", "reason", *KEPT_METRICS, "wall_s")  # per run, "est_" / "adm_"
 
 
-def output_paths(out_dir: str | Path) -> list[Path]:
-    """The files :func:`write_outputs` writes into ``out_dir``."""
-    return [Path(out_dir) / f"{OUTPUT_STEM}{suffix}" for suffix in (".json", ".csv")]
-
-
 def _csv_row(r: dict[str, Any]) -> dict[str, Any]:
-    row: dict[str, Any] = {
-        "misalignment_deg": r["misalignment_deg"],
-        "direction_deg": r["direction_deg"],
-        "offset_x_mm": r["offset_mm"][0],
-        "offset_y_mm": r["offset_mm"][1],
-        "offset_z_mm": r["offset_mm"][2],
-        "k_factor": r["k_factor"],
-        "admittance_gain": r["admittance"]["gain"],
-    }
+    row = {key: r[key] for key in ("misalignment_deg", "direction_deg")}
+    row |= {f"offset_{axis}_mm": v for axis, v in zip("xyz", r["offset_mm"], strict=True)}
+    row |= {"k_factor": r["k_factor"], "admittance_gain": r["admittance"]["gain"]}
     for prefix, o in (("est", r["estimator"]), ("adm", r["admittance"])):
         metrics = o.get("metrics") or {}
         for key in CSV_RUN_KEYS:
             row[f"{prefix}_{key}"] = o.get(key) if key in o else metrics.get(key)
-    for key, value in r["verdicts"].items():
-        row[f"ok_{key}"] = "" if value is None else value
-    return row
+    return row | {f"ok_{key}": "" if v is None else v for key, v in r["verdicts"].items()}
+
+
+output_paths = bench_files("envelope_benchmark")
 
 
 def write_outputs(result: dict[str, Any], out_dir: str | Path, force: bool = False) -> list[Path]:
     """Write the JSON and CSV into ``out_dir``; an existing file only with ``force``."""
     paths = output_paths(out_dir)
-    existing = [p for p in paths if p.exists()]
+    existing = ", ".join(str(p) for p in paths if p.exists())
     if existing and not force:
-        raise FileExistsError(
-            f"{', '.join(map(str, existing))} exist(s); give another directory or --force"
-        )
+        raise FileExistsError(f"{existing} exist(s); give another directory or --force")
     write_json(paths[0], result, allow_nan=False)
     write_csv(paths[1], (_csv_row(r) for r in result["rows"]))
     return paths

@@ -13,27 +13,21 @@ from numpy.typing import ArrayLike, NDArray
 from align_ctrl.model import ValveContact
 
 
-def circle_fit_kasa(points_xy: ArrayLike) -> tuple[NDArray[np.float64], float]:
-    """Kåsa's algebraic circle fit of ``points_xy`` (N ≥ 3, 2): (centre, radius), least squares
-    of x² + y² = 2a x + 2b y + c on centred, scaled points (well conditioned)."""
-    p = np.asarray(points_xy, dtype=float)
+def circle_fit_misalignment(tau_xy_Nm: ArrayLike, torque_scale_Nm: float) -> NDArray[np.float64]:
+    """n from the circle through the τ_x–τ_y points (θ-blind, bias ignored): to first order
+    the loop is centred on (K/2)·(n turned −90°), so n = (2/K)(−c_y, c_x). The centre c is
+    Kåsa's algebraic fit: least squares of x² + y² = 2a x + 2b y + c on centred, scaled points
+    (well conditioned)."""
+    p = np.asarray(tau_xy_Nm, dtype=float)
     if p.ndim != 2 or p.shape[1] != 2 or p.shape[0] < 3:
-        raise ValueError(f"points_xy must have shape (N >= 3, 2); got {p.shape}")
+        raise ValueError(f"tau_xy_Nm must have shape (N >= 3, 2); got {p.shape}")
     mean = p.mean(axis=0)
     d = p - mean
     scale = math.sqrt(float(np.mean(np.sum(d * d, axis=1)))) or 1.0
     u = d / scale
     A = np.column_stack([u, np.ones(len(u))])
     sol = np.linalg.lstsq(A, np.sum(u * u, axis=1), rcond=None)[0]
-    centre_u = 0.5 * sol[:2]
-    radius_u = math.sqrt(max(float(sol[2] + centre_u @ centre_u), 0.0))
-    return mean + scale * centre_u, scale * radius_u
-
-
-def circle_fit_misalignment(tau_xy_Nm: ArrayLike, torque_scale_Nm: float) -> NDArray[np.float64]:
-    """n from the circle through the τ_x–τ_y points (θ-blind, bias ignored): to first order
-    the loop is centred on (K/2)·(n turned −90°), so n = (2/K)(−c_y, c_x)."""
-    centre, _ = circle_fit_kasa(tau_xy_Nm)
+    centre = mean + scale * (0.5 * sol[:2])
     return (2.0 / torque_scale_Nm) * np.array([-centre[1], centre[0]])
 
 
@@ -62,22 +56,16 @@ def crlb_direction_std(
     n = np.asarray(n_valve, dtype=float)
     G = np.zeros((th.size, 2, 4))
     step = 1e-6
-    for j in range(2):
-        d = np.zeros(2)
-        d[j] = step
-        plus = tau_xy_at_theta(model, th, *(n + d))
-        minus = tau_xy_at_theta(model, th, *(n - d))
+    for j, d in enumerate(step * np.eye(2)):
+        plus, minus = tau_xy_at_theta(model, th, *(n + d)), tau_xy_at_theta(model, th, *(n - d))
         G[:, :, j] = (plus - minus) / (2.0 * step)
     G[:, 0, 2] = G[:, 1, 3] = 1.0
     info = np.cumsum(np.einsum("nap,naq->npq", G, G), axis=0)[list(indices)]
     info /= torque_noise_Nm**2
     norm = float(np.hypot(*n))
     perp = np.array([-n[1], n[0]]) / norm
-    out = []
-    for J in info:
-        cov_n = np.linalg.inv(J)[:2, :2]
-        out.append(math.sqrt(float(perp @ cov_n @ perp)) / norm)
-    return np.array(out)
+    covariances = (np.linalg.inv(J)[:2, :2] for J in info)
+    return np.array([math.sqrt(float(perp @ cov @ perp)) / norm for cov in covariances])
 
 
 def _rotation(axis: ArrayLike, angle_rad: float) -> NDArray[np.float64]:
@@ -97,10 +85,8 @@ def reported_z_gripper(
 ) -> NDArray[np.float64]:
     """The robot's reported z_G (unit, base frame): the true one turned by a constant
     calibration error about ``calibration_axis_base``, plus white noise, normalised."""
-    z = (
-        np.asarray(z_true_base, dtype=float)
-        @ _rotation(calibration_axis_base, calibration_error_rad).T
-    )
+    rotation = _rotation(calibration_axis_base, calibration_error_rad)
+    z = np.asarray(z_true_base, dtype=float) @ rotation.T
     if noise_rad > 0:
         z = z + noise_rad * rng.standard_normal(z.shape)
     return z / np.linalg.norm(z, axis=-1, keepdims=True)

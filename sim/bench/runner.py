@@ -23,7 +23,6 @@ class RunnerBenchConfig:
 
     seconds: float = 60.0
     conditions: tuple[str, ...] = ("alone", "cpu load")
-    load_processes: int | None = None  # default: one per CPU
     spins_s: tuple[float, ...] = (2.0e-4, 8.0e-4)  # busy-wait before each deadline, s
 
     def __post_init__(self) -> None:
@@ -56,17 +55,13 @@ def _one_run(seconds: float, spin_s: float) -> dict[str, Any]:
         result = parts.loop.run(seconds, settings)
     finally:
         parts.close()
-    summary = result.timing_summary()
-    summary["stop_reason"] = result.stop_reason
-    summary["realtime"] = result.realtime
-    deadlines = result.ticks + result.deadline_misses
-    summary["miss_fraction"] = result.deadline_misses / max(deadlines, 1)
-    return summary
+    deadlines = max(result.ticks + result.deadline_misses, 1)
+    summary = {"stop_reason": result.stop_reason, "realtime": result.realtime}
+    return result.timing_summary() | summary | {"miss_fraction": result.deadline_misses / deadlines}
 
 
-def run_runner_benchmark(config: RunnerBenchConfig | None = None, progress=None) -> dict:
+def run_runner_benchmark(config: RunnerBenchConfig, progress=None) -> dict:
     """Run each condition; a JSON-ready dict."""
-    config = config or RunnerBenchConfig()
     say = progress or (lambda _line: None)
     results: dict[str, Any] = {}
     started = time.perf_counter()
@@ -74,21 +69,17 @@ def run_runner_benchmark(config: RunnerBenchConfig | None = None, progress=None)
         for spin in config.spins_s:
             key = f"{condition}, spin {1e3 * spin:g} ms"
             say(f"  {key}: {config.seconds:g} s at 1 kHz ...")
-            burners: list[mp.Process] = []
-            if condition == "cpu load":
-                n = config.load_processes or mp.cpu_count()
-                stop_at = time.monotonic() + config.seconds + 10.0
-                ctx = mp.get_context("spawn")
-                burners = [
-                    ctx.Process(target=_burn, args=(stop_at,), daemon=True) for _ in range(n)
-                ]
-                for b in burners:
-                    b.start()
+            n = mp.cpu_count() if condition == "cpu load" else 0  # one load process per CPU
+            stop_at = time.monotonic() + config.seconds + 10.0
+            spawn = mp.get_context("spawn")
+            burners = [spawn.Process(target=_burn, args=(stop_at,), daemon=True) for _ in range(n)]
+            for b in burners:
+                b.start()
+            if burners:
                 time.sleep(0.5)  # let them get going
             try:
-                results[key] = _one_run(config.seconds, spin)
-                results[key]["load_processes"] = len(burners)
-                results[key]["spin_s"] = spin
+                run = _one_run(config.seconds, spin)
+                results[key] = run | {"load_processes": n, "spin_s": spin}
             finally:
                 for b in burners:
                     b.terminate()
@@ -104,12 +95,10 @@ def run_runner_benchmark(config: RunnerBenchConfig | None = None, progress=None)
 
 
 def format_runner_report(result: dict) -> str:
+    title = "runner benchmark: closed loop with sim drivers in real time, "
+    title += f"{result['seconds']:g} s per condition at 1 kHz"
     lines = [
-        *report_header(
-            f"runner benchmark: closed loop with sim drivers in real time, "
-            f"{result['seconds']:g} s per condition at 1 kHz",
-            result["machine"],
-        ),
+        *report_header(title, result["machine"]),
         "",
         f"  {'condition':<24} {'ticks':>7} {'misses':>7} {'late':>8}  "
         f"{'lateness med/p99/max µs':>24}  {'compute med/p99/max µs':>24}  SCHED_FIFO",

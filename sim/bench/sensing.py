@@ -19,17 +19,15 @@ from typing import Any
 
 import numpy as np
 
+from align_ctrl.cli.common import usable_cpus
 from align_ctrl.config import AlignConfig
 from align_ctrl.metrics import convergence_time
 from align_ctrl.metrics import fmt_or_na as num
 from sim.bench.envelope import run_point
-from sim.bench.report import machine_info, usable_cpus
+from sim.bench.report import machine_info
 from sim.closed_loop import run_closed_loop
 from sim.study.runner import open_executor
 
-DIRECTIONS_DEG = (0.0, 45.0, 90.0, 135.0, 180.0, 225.0, 270.0, 315.0)
-NOISES_NM = (0.01, 0.03, 0.05, 0.1, 0.3)
-DRIFT_FACTORS = (0.0, 1.0, 5.0)
 ADMITTANCE_GAINS = tuple(0.005 * 2.0**i for i in range(6))  # 0.005 .. 0.16 rad/s per N·m
 # The adaptive peer's doubling grid: α (rad/s per N·m) and γ (s/rad²); β = 0 (docs/controller.md).
 ADAPTIVE_ALPHAS = tuple(2.0**i for i in range(-5, 4))  # 1/32 .. 8
@@ -91,13 +89,12 @@ def turn_figures(base: AlignConfig, overrides: dict[str, Any]) -> dict[str, Any]
     for k in range(1, n_turns + 1):
         end = reached.size if k == n_turns else int(np.searchsorted(reached, k)) + 1
         last_half = reached[:end] > k - 0.5
-        out["turns"].append(
-            {
-                "final_deg": float(tilt_deg[end - 1]),
-                "max_last_half_deg": float(np.max(tilt_deg[:end][last_half])),
-                "convergence_time_s": convergence_time(run.t[:end], run.tilt_true_rad[:end]),
-            }
-        )
+        turn = {
+            "final_deg": float(tilt_deg[end - 1]),
+            "max_last_half_deg": float(np.max(tilt_deg[:end][last_half])),
+            "convergence_time_s": convergence_time(run.t[:end], run.tilt_true_rad[:end]),
+        }
+        out["turns"].append(turn)
     out["wall_s"] = time.perf_counter() - start
     return out
 
@@ -112,24 +109,20 @@ def tuning_score(runs: list[dict[str, Any]]) -> float:
 
 @dataclass(frozen=True)
 class Baseline:
-    """A wrist baseline: its mode, its tuned keys with one grid axis each, the search's start
-    points (grid indices) and the keys it fixes."""
+    """A wrist baseline: its controller mode, its tuned keys with one grid axis each, the
+    search's start points (grid indices) and the keys it fixes."""
 
-    name: str
+    name: str  # the controller.mode it runs
     title: str
     unit: str
-    mode: str
     keys: tuple[str, ...]
     axes: tuple[tuple[float, ...], ...]
     probes: tuple[tuple[int, ...], ...]
     fixed: tuple[tuple[str, float], ...] = ()
 
     def overrides(self, values: tuple[float, ...]) -> dict[str, Any]:
-        return {
-            "controller.mode": self.mode,
-            **dict(self.fixed),
-            **dict(zip(self.keys, values, strict=True)),
-        }
+        tuned = dict(zip(self.keys, values, strict=True))
+        return {"controller.mode": self.name, **dict(self.fixed), **tuned}
 
 
 BASELINES = (
@@ -137,7 +130,6 @@ BASELINES = (
         "admittance",
         "torque admittance",
         "rad/s per N·m",
-        "admittance",
         ("controller.admittance_gain",),
         (ADMITTANCE_GAINS,),
         ADMITTANCE_PROBES,
@@ -146,7 +138,6 @@ BASELINES = (
         "adaptive",
         "adaptive axis estimation (Karayiannidis et al. 2016)",
         "α rad/s per N·m, γ s/rad²",
-        "adaptive",
         _ADAPTIVE_KEYS,
         (ADAPTIVE_ALPHAS, ADAPTIVE_GAMMAS),
         ADAPTIVE_PROBES,
@@ -160,9 +151,9 @@ class SensingBenchConfig:
     """The grid; ``base``: what every run overlays (on MuJoCo: the world with gravity)."""
 
     base: AlignConfig
-    directions_deg: tuple[float, ...] = DIRECTIONS_DEG
-    noises_Nm: tuple[float, ...] = NOISES_NM
-    drift_factors: tuple[float, ...] = DRIFT_FACTORS
+    directions_deg: tuple[float, ...] = (0.0, 45.0, 90.0, 135.0, 180.0, 225.0, 270.0, 315.0)
+    noises_Nm: tuple[float, ...] = (0.01, 0.03, 0.05, 0.1, 0.3)
+    drift_factors: tuple[float, ...] = (0.0, 1.0, 5.0)
     wrist_mass_error: float = 0.05
     wrist_com_error_m: float = 0.005
     joint_turns: float = 2.0
@@ -178,11 +169,8 @@ def source_overrides(config: SensingBenchConfig, source: str) -> dict[str, Any]:
     if source == "wrist":
         com = list(s.tool_com_m)
         com[0] += config.wrist_com_error_m
-        return {
-            "sensing.source": "wrist",
-            "sensing.tool_mass_kg": (1.0 + config.wrist_mass_error) * s.tool_mass_kg,
-            "sensing.tool_com_m": com,
-        }
+        mass = (1.0 + config.wrist_mass_error) * s.tool_mass_kg
+        return {"sensing.source": "wrist", "sensing.tool_mass_kg": mass, "sensing.tool_com_m": com}
     if source == "joints":
         return {"sensing.source": "joints", "runner.turns": config.joint_turns}
     return {"sensing.source": "valve"}
@@ -193,20 +181,18 @@ def _tasks(config: SensingBenchConfig) -> list[tuple[str, dict[str, Any], dict[s
     out = []
     for source in ("valve", "wrist", "joints"):
         for d in config.directions_deg:
-            labels = {"source": source, "direction_deg": d}
             overrides = {**source_overrides(config, source), "world.misalignment_direction_deg": d}
-            out.append(("sources", labels, overrides))
+            out.append(("sources", {"source": source, "direction_deg": d}, overrides))
     drift = config.base.world.joint_torque.drift_Nm_per_s
     for sigma in config.noises_Nm:
         for factor in config.drift_factors:
-            labels = {"noise_Nm": sigma, "drift_factor": factor}
             overrides = {
                 **source_overrides(config, "joints"),
                 "world.misalignment_direction_deg": config.directions_deg[0],
                 "world.joint_torque.noise_Nm": sigma,
                 "world.joint_torque.drift_Nm_per_s": [factor * v for v in drift],
             }
-            out.append(("sweep", labels, overrides))
+            out.append(("sweep", {"noise_Nm": sigma, "drift_factor": factor}, overrides))
     return out
 
 
@@ -294,29 +280,25 @@ def _metric(row: dict[str, Any], key: str) -> float | None:
 
 def format_report(result: dict[str, Any]) -> str:
     g = result["grid"]
+    jt = g["joint_torque_default"]
     lines = [
         "sensing benchmark (MuJoCo world, gravity on): the configuration's scenario per"
         " direction, per [sensing] source",
         f"machine: {result['machine'].get('cpu')}, python {result['machine'].get('python')}",
         f"wrist: tool load believed {100 * g['wrist_mass_error']:+.0f} % in mass and"
         f" {1e3 * g['wrist_com_error_m']:+.0f} mm along x in its centre of mass, 1 turn; joints:"
-        f" {g['joint_turns']:g} turns, [world.joint_torque] noise"
-        f" {g['joint_torque_default']['noise_Nm']} N·m, offsets"
-        f" {g['joint_torque_default']['offset_Nm']} N·m, drift"
-        f" {g['joint_torque_default']['drift_Nm_per_s']} N·m/s",
+        f" {g['joint_turns']:g} turns, [world.joint_torque] noise {jt['noise_Nm']} N·m, offsets"
+        f" {jt['offset_Nm']} N·m, drift {jt['drift_Nm_per_s']} N·m/s",
         "",
         f"  {'source':8s} {'dir °':>6s} {'final °':>9s} {'lateral N':>10s} {'conv s':>7s}"
         f" {'turns':>6s}  stop",
     ]
-    for row in result["sources"]:
-        lines.append(_source_line(row))
+    lines += [_source_line(row) for row in result["sources"]]
     lines += ["", baseline_report(result["baselines"], g["tuning_cases"], result["sources"])]
     lines += ["", "  worst final per source:"]
     for source in ("valve", "wrist", "joints"):
-        finals = [
-            _metric(r, "misalignment_final_deg") for r in result["sources"] if r["source"] == source
-        ]
-        finals = [f for f in finals if f is not None]
+        rows = [r for r in result["sources"] if r["source"] == source]
+        finals = [f for r in rows if (f := _metric(r, "misalignment_final_deg")) is not None]
         worst = num(max(finals) if finals else None, ".5f")
         lines.append(f"    {source}: {worst}° over {len(finals)} completed runs")
     lines += [
@@ -325,16 +307,13 @@ def format_report(result: dict[str, Any]) -> str:
         f" {g['directions_deg'][0]:g}°, noise σ × drift factor (× the default drift)",
         "  σ N·m   " + "".join(f"{'drift ×' + format(f, 'g'):>13s}" for f in g["drift_factors"]),
     ]
+    sweep = {(r["noise_Nm"], r["drift_factor"]): r for r in reversed(result["sweep"])}
     for sigma in g["noises_Nm"]:
-        cells = []
-        for factor in g["drift_factors"]:
-            row = next(
-                r for r in result["sweep"] if r["noise_Nm"] == sigma and r["drift_factor"] == factor
-            )
+        cells = ""
+        for row in (sweep[sigma, factor] for factor in g["drift_factors"]):
             value = _metric(row, "misalignment_final_deg")
-            text = num(value, ".5f") if row["status"] == "completed" else row["status"]
-            cells.append(f"{text:>13s}")
-        lines.append(f"  {sigma:<8g}" + "".join(cells))
+            cells += f"{num(value, '.5f') if row['status'] == 'completed' else row['status']:>13s}"
+        lines.append(f"  {sigma:<8g}{cells}")
     lines += ["", f"benchmark wall time {result['wall_s']:.1f} s"]
     return "\n".join(lines)
 

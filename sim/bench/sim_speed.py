@@ -3,8 +3,8 @@
 :func:`run_closed_loop` as ``align-ctrl sim`` runs it and with one thing changed at a time, on
 each world, round robin so every variant and world sees the same stretches of machine time;
 medians over the rounds ("loop": the loop's wall time, "total": also building it). The loop
-does not time its world step, so each round also steps a
-:class:`~sim.bench.closed_loop.TimedLoop` per world (docs/benchmarks.md).
+does not time its world step, so each round also steps a :class:`~sim.bench.closed_loop.TimedLoop`
+per world (docs/benchmarks.md).
 """
 
 from __future__ import annotations
@@ -15,6 +15,7 @@ import os
 import tempfile
 import time
 from collections.abc import Callable, Sequence
+from contextlib import nullcontext
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -31,7 +32,6 @@ from sim.closed_loop import run_closed_loop, turn_ticks
 TARGET_SIM_REAL_TIME_FACTOR = 5.0  # the issue's target for the full-stack simulation
 # The MuJoCo world step at most this fraction of the quasi-static plant's tick (medians).
 TARGET_WORLD_STEP_RATIO = 0.25
-SIM_WORLDS = ("paper", "mujoco")  # bench sim's default: both worlds, side by side
 
 
 @dataclass(frozen=True)
@@ -43,7 +43,7 @@ class SimBenchConfig:
     turns: float = 1.0
     sparse_record_every: int = 10
     repeats: int = 3
-    worlds: tuple[str, ...] = SIM_WORLDS
+    worlds: tuple[str, ...] = ("paper", "mujoco")  # both, side by side
     timing_warmup_ticks: int = 200
     config: AlignConfig = field(default_factory=AlignConfig)
 
@@ -80,24 +80,16 @@ def sim_variants(config: SimBenchConfig) -> tuple[_SimVariant, ...]:
 def _sim_run(config: AlignConfig, variant: _SimVariant, tmp: Path) -> dict[str, Any]:
     from align_ctrl.runlog import open_closed_loop_log
 
-    log = None
     log_path = tmp / "run.mcap"
-    config = config.overlay(
-        {
-            "controller.mode": "estimator",
-            "closed_loop.estimator.refit_worker": variant.refit_worker,
-        }
-    )
+    worker = {"closed_loop.estimator.refit_worker": variant.refit_worker}
+    config = config.overlay({"controller.mode": "estimator", **worker})
     t0, cpu0 = time.perf_counter(), time.process_time()
+    log = nullcontext()
     if variant.with_log:
-        log = open_closed_loop_log(
-            log_path, config={"config": config.model_dump(mode="json"), "controller": "estimator"}
-        )
-    try:
-        run = run_closed_loop(config, record_every=variant.record_every, log=log)
-    finally:
-        if log is not None:
-            log.close()
+        dump = {"config": config.model_dump(mode="json"), "controller": "estimator"}
+        log = open_closed_loop_log(log_path, config=dump)
+    with log as writer:
+        run = run_closed_loop(config, record_every=variant.record_every, log=writer)
     total, cpu = time.perf_counter() - t0, time.process_time() - cpu0
     # The control ticks only: the smooth stop's cheap ticks would weigh on a short run.
     compute_us = 1e6 * np.asarray(run.loop.compute_s[: run.loop.control_ticks])
@@ -127,8 +119,7 @@ def _timed_ticks_us(config: AlignConfig, ticks: int, warmup_ticks: int) -> NDArr
         out = np.empty((ticks, 2))
         for k in range(ticks):
             sense, decide, smooth, _io, world_step, _solve, _iterations = loop.step()
-            out[k, 0] = world_step / 1e3
-            out[k, 1] = (sense + decide + smooth) / 1e3
+            out[k] = world_step / 1e3, (sense + decide + smooth) / 1e3
     finally:
         loop.close()
     return out
@@ -194,8 +185,7 @@ def _world_step_ratio(worlds: dict[str, Any]) -> dict[str, Any] | None:
     """MuJoCo world step / quasi-static plant tick (median, p99), when both were measured."""
     if "mujoco" not in worlds or "paper" not in worlds:
         return None
-    mj = worlds["mujoco"]["timing"]["world_step"]
-    qs = worlds["paper"]["timing"]["world_step"]
+    mj, qs = (worlds[w]["timing"]["world_step"] for w in ("mujoco", "paper"))
     median = mj["median_us"] / qs["median_us"]
     return {
         "median": median,
@@ -206,21 +196,18 @@ def _world_step_ratio(worlds: dict[str, Any]) -> dict[str, Any] | None:
 
 
 def run_sim_benchmark(
-    config: SimBenchConfig | None = None, progress: Callable[[str], None] | None = None
+    config: SimBenchConfig, progress: Callable[[str], None] | None = None
 ) -> dict[str, Any]:
     """Every variant on every world and the per-tick costs, JSON-ready;
     ``result["worlds"][name]`` holds one world's ``variants`` and ``timing``."""
-    config = SimBenchConfig() if config is None else config
     say = progress if progress is not None else (lambda _message: None)
     started = time.perf_counter()
     load_before = _load_average()
     base = config.config.overlay({"runner.turns": config.turns})
     scenarios = {world: base.overlay({"world.engine": world}) for world in config.worlds}
     variants = sim_variants(config)
-    # run_closed_loop runs ticks + 1 world steps of dt:
-    dt = base.runner.dt
     ticks = turn_ticks(base)
-    simulated = (ticks + 1) * dt
+    simulated = (ticks + 1) * base.runner.dt  # run_closed_loop runs ticks + 1 world steps of dt
     warmup = int(config.timing_warmup_ticks)
     runs = {world: [[] for _ in variants] for world in config.worlds}
     timed: dict[str, list[NDArray[np.float64]]] = {world: [] for world in config.worlds}
@@ -241,11 +228,11 @@ def run_sim_benchmark(
                 say(f"  round {repeat + 1}: {world}: world step median {step:.1f} µs")
     worlds: dict[str, Any] = {}
     for world in config.worlds:
+        rows = zip(variants, runs[world], strict=True)
         worlds[world] = {
             "engine": world,
             "variants": [
-                _variant_row(variant, done, ticks + 1, simulated)
-                for variant, done in zip(variants, runs[world], strict=True)
+                _variant_row(variant, done, ticks + 1, simulated) for variant, done in rows
             ],
             "timing": _tick_timing(timed[world], warmup),
         }
@@ -283,16 +270,14 @@ def format_sim_report(result: dict[str, Any]) -> str:
         f" RTF = simulated s / wall s (median; min-max over the rounds)",
         m,
     )
-    lines.append(
+    lines += [
         f"gc enabled: {result['gc_enabled']}; refit worker available:"
         f" {result['refit_worker_available']}; RTF cpu = simulated s / CPU s of this process"
-        " (leaves out the time the VM's vCPU was taken away, and the worker's CPU)"
-    )
-    lines.append(
+        " (leaves out the time the VM's vCPU was taken away, and the worker's CPU)",
         f"machine load: load average 1/5/15 min {_loads(result['load_average_before'])} before,"
         f" {_loads(result['load_average_after'])} after, on {m['cpu_usable']} usable CPUs"
-        " (the min-max columns are the rounds' spread)"
-    )
+        " (the min-max columns are the rounds' spread)",
+    ]
     wname = max(len("world"), *(len(w) for w in worlds))
     lines += ["", *_rtf_lines(worlds, wname), "", *_tick_lines(worlds, wname)]
     ratio = result["world_step_ratio"]

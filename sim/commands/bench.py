@@ -18,6 +18,7 @@ from align_ctrl.cli.common import (
     add_force_argument,
     load_effective,
     output_folder,
+    usable_cpus,
 )
 
 # Limits of the command line, not parameters of a benchmark: no grid axis of the envelope has
@@ -192,6 +193,7 @@ def add_parser(sub) -> None:
     )
     sensing.add_argument(
         "--noises-nm",
+        dest="noises_Nm",
         help="comma-separated joint-torque noise stds to sweep, N·m (default"
         " 0.01,0.03,0.05,0.1,0.3)",
     )
@@ -204,8 +206,7 @@ def add_parser(sub) -> None:
     )
 
 
-def _progress(line: str) -> None:
-    print(line, file=sys.stderr)
+_progress = functools.partial(print, file=sys.stderr)
 
 
 def _out_dir(args: argparse.Namespace, paths) -> Path | None:
@@ -214,11 +215,10 @@ def _out_dir(args: argparse.Namespace, paths) -> Path | None:
     if args.out_dir is None:
         return None
     out_dir = output_folder(args.out_dir, "--out-dir")
-    existing = [p for p in paths(out_dir) if p.exists()]
+    existing = ", ".join(str(p) for p in paths(out_dir) if p.exists())
     if existing and not args.force:
         raise UsageError(
-            f"--out-dir {args.out_dir!r}: {', '.join(map(str, existing))} exist(s); give another"
-            " directory or --force"
+            f"--out-dir {args.out_dir!r}: {existing} exist(s); give another directory or --force"
         )
     return out_dir
 
@@ -240,11 +240,10 @@ def run(args: argparse.Namespace) -> int:
     from sim.bench import estimator, estimator_report
 
     out_dir = _out_dir(args, estimator_report.output_paths)
-    config = estimator.quick_config(args.seeds) if args.quick else estimator.full_config(args.seeds)
-    _progress(
-        f"bench estimator: {config.seeds * config.directions} trials"
-        f" ({'quick' if args.quick else 'full'} mode)"
-    )
+    seeds = {} if args.seeds is None else {"seeds": args.seeds}
+    config = estimator.quick_config(args.seeds) if args.quick else estimator.BenchConfig(**seeds)
+    mode = "quick" if args.quick else "full"
+    _progress(f"bench estimator: {config.seeds * config.directions} trials ({mode} mode)")
     result = estimator.run_benchmark(config, progress=_progress)
     text = estimator_report.format_report(result)
     return _finish(args, text, result, out_dir, estimator_report.write_outputs)
@@ -264,9 +263,8 @@ def run_controller(args: argparse.Namespace) -> int:
     result = closed_loop.run_controller_benchmark(config, progress=_progress)
     summary = {k: v for k, v in result.items() if k != "samples"}
     text = closed_loop.format_controller_report(result)
-    return _finish(
-        args, text, summary, out_dir, lambda _, d: closed_loop.write_controller_outputs(result, d)
-    )
+    write = functools.partial(closed_loop.write_controller_outputs, result)
+    return _finish(args, text, summary, out_dir, lambda _, folder: write(folder))
 
 
 def run_sim(args: argparse.Namespace) -> int:
@@ -293,7 +291,7 @@ def _worlds(value: str) -> tuple[str, ...]:
 
     known = registry.names("world")
     items = tuple(v.strip() for v in value.split(","))
-    if not items or any(not v for v in items):
+    if any(not v for v in items):
         raise UsageError(
             f"--worlds {value!r}: an empty item; give comma-separated worlds from"
             f" {', '.join(known)}, e.g. paper,mujoco"
@@ -334,14 +332,13 @@ def _floats(value: str | None, flag: str, unique: bool = True) -> tuple[float, .
     if value is None:
         return None
     items = value.replace(" ", "").split(",")
+    numbers = "give comma-separated numbers, e.g. 0,2.5,5"
     if any(not v for v in items):
-        raise UsageError(
-            f"{flag} {value!r}: an empty item; give comma-separated numbers, e.g. 0,2.5,5"
-        )
+        raise UsageError(f"{flag} {value!r}: an empty item; {numbers}")
     try:
         out = tuple(float(v) for v in items)
     except ValueError:
-        raise UsageError(f"{flag} {value!r}: give comma-separated numbers, e.g. 0,2.5,5") from None
+        raise UsageError(f"{flag} {value!r}: {numbers}") from None
     if not out or not all(math.isfinite(v) for v in out):
         raise UsageError(f"{flag} {value!r}: give at least one finite number")
     if unique and len(set(out)) != len(out):
@@ -351,13 +348,12 @@ def _floats(value: str | None, flag: str, unique: bool = True) -> tuple[float, .
     return out
 
 
-def _offsets(value: str | None, base) -> tuple[tuple[float, float, float], ...] | None:
+def _offsets(value: str | None, base) -> dict[str, tuple[tuple[float, float, float], ...]]:
+    """--offsets-mm as the grid's ``offsets_m`` (m), empty when not given."""
     if value is None:
-        return None
+        return {}
     out = []
-    for item in (v.strip() for v in value.split(";")):
-        if not item:
-            continue
+    for item in [v.strip() for v in value.split(";") if v.strip()]:
         if item == "config":
             out.append(tuple(float(v) for v in base.world.offset))
             continue
@@ -369,7 +365,7 @@ def _offsets(value: str | None, base) -> tuple[tuple[float, float, float], ...] 
         out.append(tuple(v * 1e-3 for v in mm))
     if not out:
         raise UsageError(f"--offsets-mm {value!r}: give at least one offset")
-    return tuple(out)
+    return {"offsets_m": tuple(out)}
 
 
 def _workers(args: argparse.Namespace) -> None:
@@ -378,13 +374,10 @@ def _workers(args: argparse.Namespace) -> None:
 
 
 def _grid(args: argparse.Namespace, names) -> dict:
-    """The list options given, parsed: {key: values} for each (attribute, key)."""
-    grid = {}
-    for name, key in names:
-        values = _floats(getattr(args, name), "--" + name.replace("_", "-"))
-        if values is not None:
-            grid[key] = values
-    return grid
+    """The list options given, parsed: {name: values} for each attribute name."""
+    flags = {name: "--" + name.replace("_", "-").lower() for name in names}
+    grid = {name: _floats(getattr(args, name), flag) for name, flag in flags.items()}
+    return {name: values for name, values in grid.items() if values is not None}
 
 
 def run_envelope(args: argparse.Namespace) -> int:
@@ -397,14 +390,11 @@ def run_envelope(args: argparse.Namespace) -> int:
         sensor_transport(base)
     except ValueError as error:
         raise UsageError(str(error)) from None
-    grid = envelope.quick_grid() if args.quick else {}
     names = ("misalignments_deg", "directions_deg", "k_factors", "admittance_gains")
-    grid |= _grid(args, [(n, n) for n in names])
-    offsets = _offsets(args.offsets_mm, base)
-    if offsets is not None:
-        grid["offsets_m"] = offsets
+    grid = (envelope.QUICK_GRID if args.quick else {}) | _grid(args, names)
+    grid |= _offsets(args.offsets_mm, base)
     workers = args.workers
-    cpus = envelope.usable_cpus()
+    cpus = usable_cpus()
     if workers is not None and workers > cpus:
         _progress(f"bench envelope: --workers {workers} > {cpus} usable CPUs; using {cpus}")
         workers = cpus
@@ -429,10 +419,9 @@ def run_sensing(args: argparse.Namespace) -> int:
 
     _workers(args)
     base = load_effective(args).config
-    names = ("directions_deg", "noises_nm", "drift_factors")
-    grid = _grid(args, zip(names, ("directions_deg", "noises_Nm", "drift_factors"), strict=True))
+    grid = _grid(args, ("directions_deg", "noises_Nm", "drift_factors"))
     if any(not 0 <= v <= 5 for v in grid.get("noises_Nm", ())):
-        raise UsageError(f"--noises-nm {args.noises_nm}: each std in 0 to 5 N·m")
+        raise UsageError(f"--noises-nm {args.noises_Nm}: each std in 0 to 5 N·m")
     if any(not 0 <= v <= 50 for v in grid.get("drift_factors", ())):
         raise UsageError(f"--drift-factors {args.drift_factors}: each factor in 0 to 50")
     config = sensing.SensingBenchConfig(base=base, workers=args.workers, **grid)

@@ -126,6 +126,35 @@ def test_the_benchmarked_loop_is_the_closed_loop_of_run_closed_loop():
     np.testing.assert_allclose(loop.plant.q, reference.q[-1], rtol=0, atol=1e-12)
 
 
+def test_the_floor_times_the_tick_s_own_compiled_calls_on_its_own_data():
+    """The floor's Jacobian is the controller's, its QP solution the controller's (same QP,
+    same warm start, the same joint box), and a tick costs more than its floor; the report
+    keeps the ratios it is judged by."""
+    loop = bc.TimedLoop(AlignConfig(), "osqp")
+    try:
+        for _ in range(60):
+            loop.step()
+            floor, controller = loop.floor, loop.pipeline.controller
+            lower, upper = controller.composer.box_bounds
+            np.testing.assert_array_equal(np.clip(floor.x, lower, upper), controller.last_output.dq)
+            J = loop.pipeline.kinematics.tool_jacobian(floor.q)
+            np.testing.assert_array_equal(floor.jacobian, J)
+    finally:
+        loop.close()
+
+
+def test_controller_reports_the_tick_against_its_library_floor(controller_run):
+    for backend, b in controller_run["result"]["backends"].items():
+        floor, tick = b["stats"]["floor"], b["stats"]["tick"]
+        parts = [b["stats"][p]["mean_us"] for p in ("floor_fk", "floor_qp", "floor_ruckig")]
+        assert floor["mean_us"] == pytest.approx(sum(parts), rel=1e-9)
+        assert b["tick_over_floor"] == pytest.approx(tick["median_us"] / floor["median_us"])
+        assert b["tick_over_floor"] > 1.0, backend  # the tick makes these calls and more
+        assert b["meets_floor_target"] == (b["tick_over_floor"] <= bc.TARGET_OVER_FLOOR)
+        assert b["tick_p99_over_median"] == pytest.approx(tick["p99_us"] / tick["median_us"])
+        assert f"target tick median ≤ 3 × floor, {backend}:" in controller_run["stderr"]
+
+
 def test_sim_reports_the_shipped_run_and_one_change_at_a_time(sim_run):
     assert sim_run["code"] == 0
     result = sim_run["result"]

@@ -21,6 +21,7 @@ import qpsolvers
 
 from align_ctrl.assembly import assemble, open_devices
 from align_ctrl.config import AlignConfig
+from sim.bench.floor import FLOOR_PIECES, LibraryFloor
 from sim.bench.report import (
     bench_files,
     machine_info,
@@ -31,10 +32,12 @@ from sim.bench.report import (
     write_json,
 )
 
-TARGET_TICK_MEDIAN_US = 150.0  # the issue's target for the median tick cost
+TARGET_TICK_MEDIAN_US = 150.0  # the median tick cost aimed at
+TARGET_OVER_FLOOR = 3.0  # the median tick aimed at, in multiples of the library floor
+TARGET_P99_OVER_MEDIAN = 3.0  # the tick's p99 aimed at, in multiples of its median
 DEADLINE_US = 1000.0  # one 1 kHz period
 BLOCK_TICKS = 500  # backends alternate in blocks of this many ticks
-PIECES = ("estimator", "controller", "smoother", "tick", "glue", "plant", "qp_solve")
+PIECES = ("estimator", "controller", "smoother", "tick", "glue", "plant", "qp_solve", *FLOOR_PIECES)
 
 
 def available_backends() -> list[str]:
@@ -78,10 +81,12 @@ class TimedLoop:
         self.qp_failures = 0
         self.estimate_ready_tick: int | None = None
         self.ticks = 0
+        self.floor = LibraryFloor(self.pipeline)
 
-    def step(self) -> tuple[int, int, int, int, int, float, int]:
+    def step(self) -> tuple[float, ...]:
         """One tick: ns of (sense, decide, smooth, I/O, plant), the backend-reported QP solve
-        time (s, NaN if none) and its iterations (−1 if not reported)."""
+        time (s, NaN if none), its iterations (−1 if not reported), then ns of the library
+        floor's kinematics, QP solve and Ruckig update on the tick's data."""
         clock = time.perf_counter_ns
         pipeline = self.pipeline
         t0 = clock()
@@ -104,7 +109,9 @@ class TimedLoop:
             self.estimate_ready_tick = self.ticks
         self.ticks += 1
         d = out.diagnostics
-        return t2 - t1, t3 - t2, t4 - t3, t1 - t0 + t5 - t4, t6 - t5, d.solve_time_s, d.iterations
+        floor = self.floor.step(state.q, out.dq)
+        pieces = t2 - t1, t3 - t2, t4 - t3, t1 - t0 + t5 - t4, t6 - t5
+        return *pieces, d.solve_time_s, d.iterations, *floor
 
     def close(self) -> None:
         """Stop the estimator's refit worker and release the world's devices."""
@@ -115,7 +122,13 @@ def _backend_result(loop: TimedLoop, r: np.ndarray) -> tuple[dict[str, Any], dic
     """One backend's statistics and per-tick samples (µs) from :meth:`TimedLoop.step` rows."""
     est, ctl, smo, glue, plant = (r[:, i] / 1e3 for i in range(5))
     tick = est + ctl + smo
-    series = dict(zip(PIECES, (est, ctl, smo, tick, glue, plant, r[:, 5] * 1e6), strict=True))
+    fk, qp, ruckig = (r[:, i] / 1e3 for i in range(7, 10))
+    floor = fk + qp + ruckig
+    values = (est, ctl, smo, tick, glue, plant, r[:, 5] * 1e6, fk, qp, ruckig, floor)
+    series = dict(zip(PIECES, values, strict=True))
+    tick_median = float(np.median(tick))
+    over_floor = tick_median / float(np.median(floor))
+    p99_over_median = float(np.percentile(tick, 99)) / tick_median
     iterations = r[:, 6]
     reported = iterations[iterations >= 0]
     truth = loop.plant.truth()
@@ -130,7 +143,12 @@ def _backend_result(loop: TimedLoop, r: np.ndarray) -> tuple[dict[str, Any], dic
         "tilt_start_deg": loop.tilt_start_deg,
         "tilt_end_deg": math.degrees(truth.tilt_rad),
         "lateral_force_end_N": float(np.hypot(*truth.force_valve_N[:2])),
-        "meets_tick_target": bool(np.median(tick) < TARGET_TICK_MEDIAN_US),
+        "meets_tick_target": bool(tick_median < TARGET_TICK_MEDIAN_US),
+        "floor_osqp_extension": loop.floor.qp.fast_path,
+        "tick_over_floor": over_floor,
+        "tick_p99_over_median": p99_over_median,
+        "meets_floor_target": bool(over_floor <= TARGET_OVER_FLOOR),
+        "meets_p99_target": bool(p99_over_median <= TARGET_P99_OVER_MEDIAN),
     }
     per_tick = {name: values.tolist() for name, values in series.items()}
     return stats, per_tick | {"iterations": iterations.astype(int).tolist()}
@@ -145,7 +163,7 @@ def run_controller_benchmark(
     started = time.perf_counter()
     loops = {backend: TimedLoop(config.config, backend) for backend in config.backends}
     total = config.warmup_ticks + config.ticks
-    raw = {backend: np.zeros((total, 7)) for backend in loops}
+    raw = {backend: np.zeros((total, 10)) for backend in loops}
     report_every = max(total // 4, 1)
     # Blocks: close enough in time to share the machine's state, long enough that one loop
     # does not evict the other's caches every tick.
@@ -165,6 +183,8 @@ def run_controller_benchmark(
         "gc_enabled": gc.isenabled(),
         "deadline_us": DEADLINE_US,
         "target_tick_median_us": TARGET_TICK_MEDIAN_US,
+        "target_tick_over_floor": TARGET_OVER_FLOOR,
+        "target_tick_p99_over_median": TARGET_P99_OVER_MEDIAN,
         "backends": {backend: stats for backend, (stats, _) in counted.items()},
         "samples": {backend: per_tick for backend, (_, per_tick) in counted.items()},
         "wall_time_s": time.perf_counter() - started,
@@ -179,6 +199,10 @@ _PIECE_LABELS = {
     "glue": "I/O: read + write",
     "plant": "plant tick (sim only)",
     "qp_solve": "  of which QP solve",
+    "floor_fk": "floor: Pinocchio FK + J",
+    "floor_qp": "floor: one OSQP solve",
+    "floor_ruckig": "floor: one Ruckig update",
+    "floor": "floor = sum of the three",
 }
 
 
@@ -216,12 +240,25 @@ def format_controller_report(result: dict[str, Any]) -> str:
             f"  sanity: estimate ready at tick {b['estimate_ready_tick']}, true tilt"
             f" {b['tilt_start_deg']:.2f}° → {b['tilt_end_deg']:.3f}°, lateral force at the end"
             f" {b['lateral_force_end_N']:.3f} N",
+            f"  tick median / floor median = {b['tick_over_floor']:.2f}; tick p99 / median ="
+            f" {b['tick_p99_over_median']:.2f}; the floor's OSQP solve through"
+            f" {'its extension' if b['floor_osqp_extension'] else 'the public API'}",
         ]
     lines.append("")
     target = result["target_tick_median_us"]
     for backend, b in result["backends"].items():
         median, verdict = b["stats"]["tick"]["median_us"], met(b["meets_tick_target"])
         lines.append(f"target tick median < {target:g} µs, {backend}: {median:.1f} µs → {verdict}")
+        ratio, bound = b["tick_over_floor"], result["target_tick_over_floor"]
+        lines.append(
+            f"target tick median ≤ {bound:g} × floor, {backend}: {ratio:.2f} ×"
+            f" → {met(b['meets_floor_target'])}"
+        )
+        ratio, bound = b["tick_p99_over_median"], result["target_tick_p99_over_median"]
+        lines.append(
+            f"target tick p99 ≤ {bound:g} × median, {backend}: {ratio:.2f} ×"
+            f" → {met(b['meets_p99_target'])}"
+        )
     lines.append(f"benchmark wall time {result['wall_time_s']:.1f} s")
     return "\n".join(lines)
 

@@ -49,8 +49,9 @@ class LibraryFloor:
         self._inp.max_acceleration = smoother.max_acceleration.tolist()
         self._inp.max_jerk = smoother.max_jerk.tolist()
         self._inp.target_acceleration = [0.0] * n
-        self.jacobian: np.ndarray | None = None  # the last tick's, for checks
-        self.x: np.ndarray | None = None  # the last QP solution, for checks
+        self.q: np.ndarray | None = None  # the last tick's joints, Jacobian and QP solution
+        self.jacobian: np.ndarray | None = None
+        self.x: np.ndarray | None = None
 
     def step(self, q: np.ndarray, dq_command: np.ndarray) -> tuple[int, int, int]:
         """ns of the kinematics, the QP solve and the Ruckig update for a tick at ``q`` (rad)
@@ -74,5 +75,5 @@ class LibraryFloor:
         t4 = clock()
         self._otg.update(inp, self._out)
         t5 = clock()
-        self.jacobian, self.x = jacobian, x
+        self.q, self.jacobian, self.x = q, jacobian, x
         return t1 - t0, t3 - t2, t5 - t4

@@ -118,7 +118,7 @@ def _timed_ticks_us(config: AlignConfig, ticks: int, warmup_ticks: int) -> NDArr
             loop.step()
         out = np.empty((ticks, 2))
         for k in range(ticks):
-            sense, decide, smooth, _io, world_step, _solve, _iterations = loop.step()
+            sense, decide, smooth, _io, world_step = loop.step()[:5]
             out[k] = world_step / 1e3, (sense + decide + smooth) / 1e3
     finally:
         loop.close()

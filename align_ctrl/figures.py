@@ -19,12 +19,9 @@ from align_ctrl.model import ValveContact, theta_star_printed
 
 # The paper varies n2 with n1 = 0 (Fig. 3) but does not print the values; these span the
 # small-misalignment range it discusses (±1.1° to ±3.4° of tilt).
-FIG3_N1 = 0.0
 FIG3_N2_VALUES = (-0.06, -0.04, -0.02, 0.02, 0.04, 0.06)
 # An oblique misalignment for the full-turn panel, so the double loop is not axis-aligned.
 FULL_TURN_N = (0.03, -0.04)
-
-
 CSV_COLUMNS = ("curve", "n1", "n2", "alpha", "theta_star", "tau_x", "tau_y", "tau_z")
 CSV_COLUMNS += ("f_x", "f_y", "f_z")
 
@@ -47,7 +44,7 @@ def torque_loops(
     n_values: Sequence[tuple[float, float]],
     alpha_range: tuple[float, float],
     samples: int,
-    label_prefix: str = "e",
+    prefix: str = "e",
 ) -> list[TorqueLoop]:
     """Evaluate the model along ``alpha_range`` (rad) for each ``(n1, n2)``."""
     if samples < 3:
@@ -57,9 +54,7 @@ def torque_loops(
     for i, (n1, n2) in enumerate(n_values, start=1):
         force, tau = model.wrench(alpha, n1, n2)
         theta = model.theta_star(alpha, n1, n2)
-        loops.append(
-            TorqueLoop(f"{label_prefix}{i}", float(n1), float(n2), alpha, theta, tau, force)
-        )
+        loops.append(TorqueLoop(f"{prefix}{i}", float(n1), float(n2), alpha, theta, tau, force))
     return loops
 
 
@@ -69,13 +64,9 @@ def write_loops_csv(loops: Sequence[TorqueLoop], path: str | Path) -> None:
         writer = csv.writer(handle)
         writer.writerow(CSV_COLUMNS)
         for loop in loops:
-            for j in range(loop.alpha.size):
-                writer.writerow(
-                    [loop.label, repr(loop.n1), repr(loop.n2)]
-                    + [f"{loop.alpha[j]:.12g}", f"{loop.theta_star[j]:.12g}"]
-                    + [f"{x:.12g}" for x in loop.tau_valve[j]]
-                    + [f"{x:.12g}" for x in loop.force_valve[j]]
-                )
+            table = np.column_stack([loop.alpha, loop.theta_star, loop.tau_valve, loop.force_valve])
+            head = [loop.label, repr(loop.n1), repr(loop.n2)]
+            writer.writerows(head + [f"{x:.12g}" for x in row] for row in table)
 
 
 def new_figure(width_in: float, height_in: float):
@@ -96,12 +87,15 @@ def tau_plane(ax, title: str) -> None:
     ax.set_aspect("equal", adjustable="datalim")
 
 
-def _draw_n_arrow(ax, n1: float, n2: float, scale: float, color, lw: float = 1.6) -> None:
-    tip = (scale * n1, scale * n2)
+def draw_n_arrow(ax, n, scale: float, color, lw: float = 1.6, label: str | None = None) -> None:
+    """``n`` × ``scale`` as an arrow from the origin (with a legend entry if ``label``)."""
+    tip = (scale * n[0], scale * n[1])
     ax.annotate(
         "", xy=tip, xytext=(0.0, 0.0), arrowprops={"arrowstyle": "-|>", "color": color, "lw": lw}
     )
     ax.plot([0.0, tip[0]], [0.0, tip[1]], alpha=0.0)  # annotations do not extend the limits
+    if label is not None:
+        ax.plot([], [], color=color, lw=lw, label=label)
 
 
 def draw_torque_ellipses(
@@ -147,7 +141,7 @@ def _draw_fig3(ax, model: ValveContact, half_turn: Sequence[TorqueLoop]) -> None
         zip(half_turn, colors, strict=True), key=lambda lc: -np.hypot(lc[0].n1, lc[0].n2)
     )
     for rank, (loop, color) in enumerate(by_length):
-        _draw_n_arrow(ax, loop.n1, loop.n2, model.K, color, lw=1.2 + 0.4 * rank)
+        draw_n_arrow(ax, (loop.n1, loop.n2), model.K, color, lw=1.2 + 0.4 * rank)
     tau_plane(
         ax, "Fig. 3: half turn α ∈ [−π/2, π/2], n1 = 0, n2 varied\narrows: (n1, n2) × 2k r_G r_V"
     )
@@ -170,7 +164,7 @@ def _draw_full_turn(ax, model: ValveContact, full_turn: TorqueLoop) -> None:
     for frac, point in zip(("(0, π)", "π/4", "π/2", "3π/4"), tau_marks, strict=True):
         ax.plot(point[0], point[1], "ko", ms=4)
         ax.annotate(f"α₀ + {frac}", xy=point[:2], xytext=(4, 4), textcoords="offset points")
-    _draw_n_arrow(ax, full_turn.n1, full_turn.n2, model.K, "k")
+    draw_n_arrow(ax, (full_turn.n1, full_turn.n2), model.K, "k")
     tau_plane(
         ax,
         f"full turn from α₀ = −π, n = ({full_turn.n1:+.3f}, {full_turn.n2:+.3f}): one loop per"

@@ -109,8 +109,7 @@ def draw_torque_ellipses(
     _draw_full_turn(ax_full, model, full_turn)
     alpha, tau = full_turn.alpha, full_turn.tau_valve
     turns = (alpha - alpha[0]) / (2.0 * np.pi)
-    for i, name in enumerate(("τ_x", "τ_y", "τ_z")):
-        ax_time.plot(turns, tau[:, i], label=name)
+    ax_time.plot(turns, tau, label=["τ_x", "τ_y", "τ_z"])
     ax_time.set(
         title="two torque periods per turn (frequency ratio 2);\nτ_z = −n·τ_xy is O(|n|²)",
         xlabel="valve rotation (turns)",

@@ -5,11 +5,11 @@ A run is a :class:`ClosedLoopRecord` (numpy arrays over the control ticks);
 keys only). Definitions (α the valve angle, unwrapped; |τ_xy| = hypot(τ_x, τ_y) under the valve):
 
 * misalignment = atan|n_true|; ``convergence_time_s``: the first time after which the true tilt
-  stays below ``tilt_tolerance_rad`` to the end of the run (``None`` if it never does).
+  stays below :data:`TILT_TOLERANCE_RAD` to the end of the run (``None`` if it never does).
 * the first half turn is every tick before α first gets π from its start, the last half turn
   every tick after α was last π short of its end; torque RMS over them is ``None`` if the valve
   turned less than half a turn. ``settled_torque_Nm``: RMS of |τ_xy| over the last
-  ``settle_fraction`` of the run's duration.
+  :data:`SETTLE_FRACTION` of the run's duration.
 * ``joint_limit_violations``: ticks where a joint with finite limits is outside them.
 * the "final" figures are those of the last control tick: the end of the turn, or of the run
   when the supervisor stopped it (``supervisor_stops`` counts those stops).
@@ -22,7 +22,7 @@ Two named moments, the same in ``sim`` and ``run`` (:class:`TurnMoments`; docs/c
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -62,32 +62,19 @@ def _column(name: str, value: ArrayLike, n: int | None, tail: tuple[int, ...], d
 
 @dataclass(frozen=True)
 class ClosedLoopRecord:
-    """One closed-loop run, tick by tick (SI units, frames in the names).
+    """One closed-loop run, tick by tick (SI units, frames in the names; N ticks, J joints)."""
 
-    Attributes:
-        t: Tick times, s, shape (N,), non-decreasing.
-        n_true: True misalignment (n1, n2) in the valve frame {V}, shape (N, 2).
-        tilt_true_rad: True angle between gripper and valve axes, rad, shape (N,).
-        lateral_force_N: Magnitude of the lateral contact force (measured or true), N, (N,).
-        tau_valve: Torque measured under the valve in {V}, N·m, shape (N, 3).
-        theta_valve: Valve angle α, rad, shape (N,) (unwrapped here if it was wrapped).
-        q: Joint positions, rad, shape (N, J).
-        q_lower, q_upper: Joint limits, rad, shape (J,); ±inf for continuous joints.
-        qp_ok: The QP gave a usable solution at that tick, bool, shape (N,).
-        supervisor_stops: Reasons of the supervisor's stops, in order.
-    """
-
-    t: NDArray[np.float64]
-    n_true: NDArray[np.float64]
-    tilt_true_rad: NDArray[np.float64]
-    lateral_force_N: NDArray[np.float64]
-    tau_valve: NDArray[np.float64]
-    theta_valve: NDArray[np.float64]
-    q: NDArray[np.float64]
-    q_lower: NDArray[np.float64]
+    t: NDArray[np.float64]  # tick times, s, (N,), non-decreasing
+    n_true: NDArray[np.float64]  # true misalignment (n1, n2) in the valve frame {V}, (N, 2)
+    tilt_true_rad: NDArray[np.float64]  # true angle between gripper and valve axes, (N,)
+    lateral_force_N: NDArray[np.float64]  # |lateral contact force| (measured or true), (N,)
+    tau_valve: NDArray[np.float64]  # torque measured under the valve in {V}, N·m, (N, 3)
+    theta_valve: NDArray[np.float64]  # valve angle α, rad, (N,) (unwrapped here if wrapped)
+    q: NDArray[np.float64]  # joint positions, rad, (N, J)
+    q_lower: NDArray[np.float64]  # joint limits, rad, (J,); ±inf for continuous joints
     q_upper: NDArray[np.float64]
-    qp_ok: NDArray[np.bool_]
-    supervisor_stops: tuple[str, ...] = ()
+    qp_ok: NDArray[np.bool_]  # the QP gave a usable solution at that tick, (N,)
+    supervisor_stops: tuple[str, ...] = ()  # reasons of the supervisor's stops, in order
 
     def __post_init__(self) -> None:
         set_ = object.__setattr__
@@ -161,24 +148,17 @@ def convergence_time(
 
 
 def closed_loop_metrics(
-    record: ClosedLoopRecord,
-    controller_name: str,
-    wall_s: float | None = None,
-    *,
-    tilt_tolerance_rad: float = TILT_TOLERANCE_RAD,
-    settle_fraction: float = SETTLE_FRACTION,
+    record: ClosedLoopRecord, controller_name: str, wall_s: float | None = None
 ) -> dict[str, Any]:
     """JSON-ready metrics of one run (module docstring); ``wall_s``: the run's wall-clock
     time, s. Undefined values are ``None``, never NaN."""
-    if not 0.0 < settle_fraction <= 1.0:
-        raise ValueError(f"settle_fraction must be in (0, 1]; got {settle_fraction}")
     t = record.t
     torque_xy = record.torque_xy_Nm
     misalignment = record.misalignment_deg
     progress = record.valve_progress_rad()
     masks = _first_and_last(progress, math.pi)
     duration = float(t[-1] - t[0])
-    settled = t >= t[-1] - settle_fraction * duration
+    settled = t >= t[-1] - SETTLE_FRACTION * duration
     limited = np.isfinite(record.q_lower) | np.isfinite(record.q_upper)
     q = record.q[:, limited]
     outside = (q < record.q_lower[limited]) | (q > record.q_upper[limited])
@@ -192,8 +172,8 @@ def closed_loop_metrics(
         "turns": float(progress[-1] / (2.0 * math.pi)),
         "misalignment_initial_deg": finite_or_none(misalignment[0]),
         "misalignment_final_deg": finite_or_none(misalignment[-1]),
-        "convergence_time_s": convergence_time(t, record.tilt_true_rad, tilt_tolerance_rad),
-        "tilt_tolerance_deg": math.degrees(tilt_tolerance_rad),
+        "convergence_time_s": convergence_time(t, record.tilt_true_rad),
+        "tilt_tolerance_deg": math.degrees(TILT_TOLERANCE_RAD),
         "lateral_force_final_N": finite_or_none(record.lateral_force_N[-1]),
         "lateral_force_peak_N": finite_or_none(np.nanmax(record.lateral_force_N)),
         "peak_torque_Nm": finite_or_none(np.nanmax(torque_xy)),
@@ -250,9 +230,8 @@ class TurnMoments(LoopObserver):
         size = max(1, round(MEASURED_FORCE_WINDOW_S / dt))
         self._fxy = np.zeros((size, 2))  # per tick of the window: its sample's f_x, f_y
         self._valid = np.zeros(size, dtype=bool)
-        self._slot = 0
-        self._sum_x = self._sum_y = 0.0
-        self._count = 0
+        self._slot = self._count = 0
+        self._sum = np.zeros(2)
         self._t0 = math.nan
         self._estimate = None  # the newest of a control tick
         self._last: TickRecord | None = None
@@ -264,23 +243,16 @@ class TurnMoments(LoopObserver):
         """The lateral force of the window's mean f_x, f_y (running sums), after this tick's."""
         i = self._slot
         if self._valid[i]:
-            fx, fy = self._fxy[i].tolist()
-            self._sum_x -= fx
-            self._sum_y -= fy
+            self._sum -= self._fxy[i]
             self._count -= 1
-        self._valid[i] = False
-        if reading is not None and reading.valid:
-            fx, fy = reading.wrench_sensor[:2].tolist()
-            if math.isfinite(fx) and math.isfinite(fy):
-                self._fxy[i] = fx, fy
-                self._valid[i] = True
-                self._sum_x += fx
-                self._sum_y += fy
-                self._count += 1
+        fxy = None if reading is None or not reading.valid else reading.wrench_sensor[:2]
+        self._valid[i] = fxy is not None and bool(np.isfinite(fxy).all())
+        if self._valid[i]:
+            self._fxy[i] = fxy
+            self._sum += fxy
+            self._count += 1
         self._slot = (i + 1) % len(self._valid)
-        if not self._count:
-            return None
-        return measured_lateral_force((self._sum_x / self._count, self._sum_y / self._count))
+        return measured_lateral_force(self._sum / self._count) if self._count else None
 
     def _moment(self, record: TickRecord, lateral: float | None) -> dict[str, Any]:
         estimate, n_deg, ready = self._estimate, None, None
@@ -356,23 +328,17 @@ def _stride(n: int) -> int:
     return max(1, -(-n // _PLOT_POINTS))
 
 
-def draw_closed_loop(
-    records: Mapping[str, ClosedLoopRecord] | Sequence[tuple[str, ClosedLoopRecord]],
-    path: str | Path,
-    *,
-    tilt_tolerance_rad: float = TILT_TOLERANCE_RAD,
-) -> None:
+def draw_closed_loop(records: Mapping[str, ClosedLoopRecord], path: str | Path) -> None:
     """Side-by-side summary of controllers: misalignment (deg, log), lateral force and |τ_xy|
     vs time, and the τ_x–τ_y loops of the first and the last turn. A supervisor stop ends its
     run in a cross, labelled with the stop's time and reason."""
-    items = list(records.items()) if isinstance(records, Mapping) else list(records)
-    if not items:
+    if not records:
         raise ValueError("draw_closed_loop needs at least one record")
     fig = new_figure(13.0, 9.0)
     (ax_mis, ax_force), (ax_tau, ax_loop) = axes = fig.subplots(2, 2)
-    for i, (name, rec) in enumerate(items):
+    for i, (name, rec) in enumerate(records.items()):
         _draw_run(axes, name, rec, f"C{i % 10}")
-    tolerance_deg = math.degrees(tilt_tolerance_rad)
+    tolerance_deg = math.degrees(TILT_TOLERANCE_RAD)
     ax_mis.axhline(tolerance_deg, color="0.4", ls=":", lw=1.0)
     where = {"xy": (0.99, tolerance_deg), "xycoords": ("axes fraction", "data")}
     ax_mis.annotate(

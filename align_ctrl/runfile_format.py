@@ -54,45 +54,31 @@ def _frozen_array(name: str, value: ArrayLike, shape_tail: tuple[int, ...]) -> N
 
 @dataclass(frozen=True, eq=False)
 class RunRecord:
-    """One valve turn, sample by sample (read-only arrays, SI units, frames in the names).
+    """One valve turn, sample by sample (read-only arrays, SI units, frames in the names)."""
 
-    Attributes:
-        t: Sample times, s, shape (N,), strictly increasing.
-        theta: Gripper contact parameter θ (eq. 4), rad, unwrapped, shape (N,).
-        force_valve: Force f_V in {V}, N, shape (N, 3).
-        tau_valve: Torque τ_V about p_V in {V}, N·m, shape (N, 3).
-        z_gripper_valve: Gripper axis z_G in {V} (unit vectors), shape (N, 3), or ``None``
-            when the recording has no kinematics.
-        comments: Free-text lines kept from (and written to) the file's ``#`` preamble.
-        q_joints: The arm's joint positions, rad, shape (N, 7), or ``None``.
-        tau_joints: The joint torques as the arm reports them, N·m, shape (N, 7), or ``None``.
-        wrench_wrist: The wrist F/T sample (f N, then τ N·m about the flange; wrist-sensor
-            axes; untared), shape (N, 6), or ``None``.
-    """
-
-    t: NDArray[np.float64]
-    theta: NDArray[np.float64]
-    force_valve: NDArray[np.float64]
-    tau_valve: NDArray[np.float64]
+    t: NDArray[np.float64]  # sample times, s, (N,), strictly increasing
+    theta: NDArray[np.float64]  # gripper contact parameter θ (eq. 4), rad, unwrapped, (N,)
+    force_valve: NDArray[np.float64]  # force f_V in {V}, N, (N, 3)
+    tau_valve: NDArray[np.float64]  # torque τ_V about p_V in {V}, N·m, (N, 3)
+    # Gripper axis z_G in {V} (unit vectors), (N, 3); None: the recording has no kinematics.
     z_gripper_valve: NDArray[np.float64] | None = None
-    comments: tuple[str, ...] = field(default=())
-    q_joints: NDArray[np.float64] | None = None
-    tau_joints: NDArray[np.float64] | None = None
+    comments: tuple[str, ...] = field(default=())  # the file's ``#`` preamble, line by line
+    q_joints: NDArray[np.float64] | None = None  # the arm's joint positions, rad, (N, 7)
+    tau_joints: NDArray[np.float64] | None = None  # joint torques the arm reports, N·m, (N, 7)
+    # The wrist F/T (f N, then τ N·m about the flange; wrist-sensor axes; untared), (N, 6).
     wrench_wrist: NDArray[np.float64] | None = None
 
     def __post_init__(self) -> None:
         set_ = object.__setattr__
         set_(self, "t", _frozen_array("t", self.t, ()))
         n = self.t.shape[0]
-        for name, tail in (("theta", ()), ("force_valve", (3,)), ("tau_valve", (3,))):
-            set_(self, name, _frozen_array(name, getattr(self, name), tail))
-        optional = (("z_gripper_valve", 3), ("q_joints", 7), ("tau_joints", 7), ("wrench_wrist", 6))
-        for name, width in optional:
-            if getattr(self, name) is not None:
-                set_(self, name, _frozen_array(name, getattr(self, name), (width,)))
-        for name in ("theta", "force_valve", "tau_valve", *(name for name, _ in optional)):
-            value = getattr(self, name)
-            if value is not None and value.shape[0] != n:
+        for name in ("theta", *GROUPS):
+            if getattr(self, name) is None and name not in ("theta", "force_valve", "tau_valve"):
+                continue
+            tail = (len(GROUPS[name]),) if name in GROUPS else ()
+            value = _frozen_array(name, getattr(self, name), tail)
+            set_(self, name, value)
+            if value.shape[0] != n:
                 raise RunFileError(
                     f"RunRecord.{name} has {value.shape[0]} samples but t has {n}; "
                     "all arrays must have one row per sample"

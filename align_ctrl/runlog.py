@@ -37,7 +37,6 @@ DEFAULT_CHUNK_SIZE = 64 * 1024  # bytes of uncompressed messages before a chunk 
 DEFAULT_FLUSH_INTERVAL_S = 0.1  # s of log time between forced flushes
 LIBRARY = "align-ctrl runlog"  # the MCAP header's library: what wrote the file
 _MAGIC = b"\x89MCAP0\r\n"  # first and last 8 bytes of every finished MCAP file
-_COMPRESSION = {name: getattr(CompressionType, name.upper()) for name in ("zstd", "lz4", "none")}
 
 
 def _json_default(value: Any) -> Any:
@@ -67,14 +66,6 @@ def _finite_or_none(value: Any) -> Any:
 _ENCODER = json.JSONEncoder(allow_nan=False, separators=(",", ":"), default=_json_default)
 
 
-def encode_message(message: Mapping[str, Any]) -> tuple[bytes, bool]:
-    """UTF-8 JSON of ``message`` and whether a NaN/inf had to be replaced by ``null``."""
-    try:
-        return _ENCODER.encode(message).encode(), False
-    except ValueError:  # "Out of range float values are not JSON compliant"
-        return _ENCODER.encode(_finite_or_none(message)).encode(), True
-
-
 @dataclass(slots=True)
 class _Channel:
     id: int
@@ -85,10 +76,10 @@ class _Channel:
 class RunLogWriter:
     """Writes one run as MCAP (``path`` overwritten); not thread-safe.
 
-    ``chunk_size``: uncompressed bytes per chunk; ``flush_interval_s``: log time between
+    ``chunk_size``: uncompressed bytes per (zstd) chunk; ``flush_interval_s``: log time between
     flushes to the OS, the most a killed process loses; ``fsync``: also at every flush (survives
-    power loss); ``compression``: zstd, lz4 or none. Only a closed file (:meth:`close`, or the
-    context manager) has the summary and index that seeking readers need.
+    power loss). Only a closed file (:meth:`close`, or the context manager) has the summary and
+    index that seeking readers need.
     """
 
     def __init__(
@@ -98,22 +89,17 @@ class RunLogWriter:
         flush_interval_s: float = DEFAULT_FLUSH_INTERVAL_S,
         *,
         fsync: bool = False,
-        compression: str = "zstd",
     ) -> None:
         if chunk_size < 1:
             raise ValueError(f"chunk_size must be >= 1 byte; got {chunk_size}")
         if not flush_interval_s >= 0.0:
             raise ValueError(f"flush_interval_s must be >= 0 s; got {flush_interval_s}")
-        if compression not in _COMPRESSION:
-            raise ValueError(
-                f"compression must be one of {sorted(_COMPRESSION)}; got {compression!r}"
-            )
         self.path = Path(path)
         self.flush_interval_s = float(flush_interval_s)
         self.fsync = bool(fsync)
         self._file = open(self.path, "wb")  # noqa: SIM115 - closed by close()
         self._mcap: Writer | None = Writer(
-            self._file, chunk_size=chunk_size, compression=_COMPRESSION[compression]
+            self._file, chunk_size=chunk_size, compression=CompressionType.ZSTD
         )
         self._mcap.start(profile="", library=LIBRARY)
         self._channels: dict[str, _Channel] = {}
@@ -128,10 +114,6 @@ class RunLogWriter:
 
     def __exit__(self, *exc_info: object) -> None:
         self.close()
-
-    @property
-    def topics(self) -> tuple[str, ...]:
-        return tuple(self._channels)
 
     @property
     def nonfinite_messages(self) -> dict[str, int]:
@@ -149,9 +131,8 @@ class RunLogWriter:
         writer = self._writer()
         if topic in self._channels:
             raise ValueError(f"topic {topic!r} is already registered")
-        if json_schema.get("type") != "object" or not isinstance(
-            json_schema.get("properties"), Mapping
-        ):
+        properties = json_schema.get("properties")
+        if json_schema.get("type") != "object" or not isinstance(properties, Mapping):
             raise ValueError(
                 f"schema {schema_name!r} for {topic!r} must be a JSON Schema object with"
                 ' "type": "object" and a "properties" mapping'
@@ -175,8 +156,10 @@ class RunLogWriter:
         log_time = round(t_s * NS_PER_S)  # ValueError/OverflowError for NaN/inf
         if log_time < 0:
             raise ValueError(f"log time must be >= 0 s; got t_s = {t_s}")
-        data, replaced = encode_message(message)
-        if replaced:
+        try:
+            data = _ENCODER.encode(message).encode()
+        except ValueError:  # "Out of range float values are not JSON compliant"
+            data = _ENCODER.encode(_finite_or_none(message)).encode()
             channel.nonfinite += 1
         writer.add_message(channel.id, log_time, data, log_time, channel.sequence)
         channel.sequence += 1
@@ -391,14 +374,15 @@ def repair_run_log(source: str | Path, destination: str | Path, **kwargs: Any) -
         ((t_s, topic, message) for topic, messages in log.items() for t_s, message in messages),
         key=lambda item: item[0],
     )
+    topics = {**log.schemas, **log}
     with RunLogWriter(destination, **kwargs) as out:
-        for topic in {**log.schemas, **log}:
+        for topic in topics:
             schema = log.schemas.get(topic, {"type": "object", "properties": {}})
             out.register(topic, log.schema_names.get(topic, topic), schema)
         for t_s, topic, message in merged:
             out.write(topic, t_s, message)
         if not log.complete:
-            if "/event" not in out.topics:
+            if "/event" not in topics:
                 out.register("/event", EVENT_SCHEMA_NAME, EVENT_SCHEMA)
             last = merged[-1][0] if merged else 0.0
             text = f"run log repaired by align_ctrl.runlog: {log.stop_reason}"

@@ -58,8 +58,7 @@ def _label_checkpoints(ax, marks: list[dict], size: float) -> None:
 
 def _draw_time(ax, record: RunRecord, marks: list[dict], ratio: float | None) -> None:
     """Fig. 7: τ_x, τ_y and θ − θ0 against t, the checkpoints as vertical lines."""
-    for i, name in enumerate(("τ_x", "τ_y")):
-        ax.plot(record.t, record.tau_valve[:, i], color=f"C{i}", lw=0.8, label=name)
+    ax.plot(record.t, record.tau_valve[:, :2], lw=0.8, label=["τ_x", "τ_y"])  # C0, C1
     cycles = "" if ratio is None else f": {ratio:.3f} torque cycles per turn"
     ax.set(
         xlabel="t (s)", ylabel="torque (N·m)", title=f"τ vs t with the checkpoints (Fig. 7){cycles}"

@@ -26,10 +26,9 @@ def _sinusoid_power(x: NDArray, y: NDArray, freq: float) -> float:
     return float(np.sum((q.T @ y) ** 2))
 
 
-def dominant_frequency(x: ArrayLike, y: ArrayLike, min_frequency: float | None = None) -> float:
+def dominant_frequency(x: ArrayLike, y: ArrayLike) -> float:
     """Dominant frequency of ``y`` (N,) or (N, C), channels' powers added, on the uniform grid
-    ``x`` (cycles per unit of x); ``min_frequency`` (default: one cycle over the record) keeps
-    the search away from the mean and slow drift."""
+    ``x`` (cycles per unit of x), at least one cycle over the record (not the mean or drift)."""
     x = np.asarray(x, dtype=float)
     y = np.asarray(y, dtype=float)
     if y.ndim == 1:
@@ -44,7 +43,7 @@ def dominant_frequency(x: ArrayLike, y: ArrayLike, min_frequency: float | None =
     length = 1 << math.ceil(math.log2(_ZERO_PAD * x.size))
     power = np.sum(np.abs(np.fft.rfft(y, n=length, axis=0)) ** 2, axis=1)
     freqs = np.fft.rfftfreq(length, d=step)
-    floor = 1.0 / span if min_frequency is None else float(min_frequency)
+    floor = 1.0 / span
     allowed = freqs >= floor
     if not np.any(allowed):
         raise AnalysisError("the record is too short for any frequency above the floor")

@@ -104,7 +104,7 @@ class TurnAnalysis:
         self._reduced = BlockMeans(8, REDUCED_SAMPLES)
         self._direction: int | None = None
         self._first: tuple[float, float] | None = None  # t0, θ0
-        self._last: tuple[float, float, float, float] | None = None  # t, θ, τx, τy
+        self._last: NDArray | None = None  # the last sample's t, θ, τx, τy
         self._last_n: NDArray | None = None
         self._has_z: bool | None = None
         self._n_weighted = np.zeros(2)
@@ -154,7 +154,10 @@ class TurnAnalysis:
 
         t0 = self._first[0] if self._first is not None else float(t[0])
         check_magnitudes(start, t0, t, theta, force, tau, line_of)
-        t_all, th_all, base = self._with_last(t, theta, start)
+        rows, base = np.column_stack([t, theta, tau[:, :2]]), start  # base: rows[0]'s number
+        if self._last is not None:  # from the previous chunk's last sample on
+            rows, base = np.vstack([self._last, rows]), start - 1
+        t_all, th_all = rows[:, 0], rows[:, 1]
         dt = np.diff(t_all)
         self._check_order(t_all, th_all, dt, base, line_of)
         if self._first is None:
@@ -164,18 +167,11 @@ class TurnAnalysis:
             self._add_n_tilde(z, start, dt)
         self._add_wrench(force, tau, start, line_of)
         if self._direction is not None:
-            self._add_marks(t_all, th_all, tau, base)
-        self._last = (float(t[-1]), float(theta[-1]), float(tau[-1, 0]), float(tau[-1, 1]))
+            self._add_marks(rows, base)
+        self._last = rows[-1].copy()
         self._reduced.add(np.column_stack([t, theta, force, tau]))
         self._feed.add(start, t, theta, force, tau, z)
         self.samples += m
-
-    def _with_last(self, t: NDArray, theta: NDArray, start: int) -> tuple[NDArray, NDArray, int]:
-        """``t`` and ``theta`` after the previous chunk's last sample, and the first's number."""
-        if self._last is None:
-            return t, theta, start
-        t_all = np.concatenate([[self._last[0]], t])
-        return t_all, np.concatenate([[self._last[1]], theta]), start - 1
 
     def _check_order(self, t_all, th_all, dt, base: int, line_of) -> None:
         """t strictly increasing, θ strictly monotonic (the run's first step sets the sense)."""
@@ -236,13 +232,9 @@ class TurnAnalysis:
         if norm[j] > self._tau_max:
             self._tau_max, self._tau_max_at = float(norm[j]), (start + j, line_of(start + j))
 
-    def _add_marks(self, t_all: NDArray, th_all: NDArray, tau: NDArray, base: int) -> None:
-        """Checkpoints (Fig. 7) reached in this chunk, interpolated between their samples."""
-        progress = self._direction * (th_all - self._first[1])
-        tx_all, ty_all = tau[:, 0], tau[:, 1]
-        if self._last is not None:
-            tx_all = np.concatenate([[self._last[2]], tx_all])
-            ty_all = np.concatenate([[self._last[3]], ty_all])
+    def _add_marks(self, rows: NDArray, base: int) -> None:
+        """Checkpoints (Fig. 7) reached in ``rows`` (t, θ, τx, τy), interpolated between them."""
+        progress = self._direction * (rows[:, 1] - self._first[1])
         for i, offset in enumerate(CHECKPOINT_OFFSETS_RAD):
             if self._marks[i] is not None or not offset <= progress[-1]:
                 continue
@@ -250,10 +242,9 @@ class TurnAnalysis:
             around = slice(max(j - 1, 0), j + 1)
             self._marks[i] = {
                 "index": base + j,
-                "t_s": float(np.interp(offset, progress[around], t_all[around])),
+                "t_s": float(np.interp(offset, progress[around], rows[around, 0])),
                 "tau_xy_Nm": [
-                    float(np.interp(offset, progress[around], values[around]))
-                    for values in (tx_all, ty_all)
+                    float(np.interp(offset, progress[around], rows[around, c])) for c in (2, 3)
                 ],
             }
 
@@ -271,8 +262,8 @@ class TurnAnalysis:
             raise AnalysisError(f"a run needs at least 8 samples; this one has {n}")
         warnings: list[str] = []
         t0, theta0 = self._first
-        duration = self._last[0] - t0
-        n_turns = (self._last[1] - theta0) / (2.0 * math.pi)
+        duration = float(self._last[0]) - t0
+        n_turns = (float(self._last[1]) - theta0) / (2.0 * math.pi)
         rotation_hz = abs(n_turns) / duration
         rows = self._reduced.values()
         ratio, torque_hz = self._frequencies(n_turns, rows, warnings)
@@ -284,7 +275,7 @@ class TurnAnalysis:
             "samples": n,
             "duration_s": duration,
             "theta_start_rad": theta0,
-            "theta_end_rad": self._last[1],
+            "theta_end_rad": float(self._last[1]),
             "turns": n_turns,
             "rotation_frequency_hz": rotation_hz,
             "torque_frequency_hz": torque_hz,

@@ -26,29 +26,27 @@ _TIME_UNITS = (("ms", 1e-3), ("µs", 1e-6), ("ns", 1e-9))
 LineOf = Callable[[int], "int | None"]
 
 
-def _time_unit(spacing: float, span: float = 0.0) -> tuple[str, float] | None:
-    """The unit (name, factor to s) a sample spacing ``spacing`` (and ``span``) would be in."""
+def _time_unit(spacing: float, span: float = 0.0) -> str | None:
+    """The fix if a sample spacing ``spacing`` (and ``span``) looks like ms, µs or ns."""
     for name, factor in _TIME_UNITS:
         if spacing * factor <= MAX_SAMPLE_SPACING_S / 10.0 and span * factor <= MAX_DURATION_S:
-            return name, factor
+            return f"it looks like {name}: convert t to s (× {factor:g})"
     return None
 
 
 def check_magnitudes(start: int, t0: float, t, theta, force, tau, line_of: LineOf) -> None:
     """Refuse values no valve turn has (``t0``: the run's first time), naming row and column."""
     _check_duration(start, t0, t, line_of)
-    for name, values, bound, unit in (
-        ("theta", theta[:, None], MAX_THETA_RAD, "rad"),
-        ("fx", force, MAX_WRENCH, "N"),
-        ("tx", tau, MAX_WRENCH, "N·m"),
+    for columns, values, bound, unit in (
+        (("theta",), theta[:, None], MAX_THETA_RAD, "rad"),
+        (("fx", "fy", "fz"), force, MAX_WRENCH, "N"),
+        (("tx", "ty", "tz"), tau, MAX_WRENCH, "N·m"),
     ):
         bad = np.flatnonzero(~(np.abs(values) <= bound).all(axis=1))
         if bad.size:
             j = int(bad[0])
             col = int(np.flatnonzero(~(np.abs(values[j]) <= bound))[0])
-            column = {"fx": "fxyz", "tx": "txyz"}.get(name, name)
-            column = name if column == name else column[0] + column[1 + col]
-            k = start + j
+            column, k = columns[col], start + j
             raise AnalysisError(
                 f"{where_sample(k, line=line_of(k))}, column {column!r}:"
                 f" {float(values[j, col]):.6g} {unit} is not a physical value (beyond"
@@ -65,17 +63,14 @@ def _check_duration(start: int, t0: float, t: NDArray, line_of: LineOf) -> None:
     k = start + int(far[0])
     steps = np.diff(t[: int(far[0]) + 1])
     spacing = float(np.median(steps)) if steps.size else math.nan
-    unit = _time_unit(spacing, span[int(far[0])])
-    guess = (
-        f"; it looks like {unit[0]}: convert t to s (× {unit[1]:g})"
-        if unit is not None
-        else f"; convert t to seconds (samples are {spacing:.3g} apart: scaled by"
+    guess = _time_unit(spacing, span[int(far[0])]) or (
+        f"convert t to seconds (samples are {spacing:.3g} apart: scaled by"
         f" ~{spacing / 1e-3:.0e} if sampled at 1 kHz)"
     )
     raise AnalysisError(
         f"{where_sample(k, line=line_of(k))}, column 't': t = {float(t[k - start]):.6g}"
         f" is {float(span[k - start]):.3g} after the first sample, more than"
-        f" {MAX_DURATION_S:g} s: t is not in seconds (or the sample is corrupt){guess}"
+        f" {MAX_DURATION_S:g} s: t is not in seconds (or the sample is corrupt); {guess}"
     )
 
 
@@ -84,12 +79,7 @@ def time_warnings(dt: float, gap: tuple[float, int, int | None]) -> list[str]:
     that joins two recordings."""
     found = []
     if dt > MAX_SAMPLE_SPACING_S:
-        unit = _time_unit(dt)
-        fix = (
-            f"it looks like {unit[0]}: convert t to s (× {unit[1]:g})"
-            if unit is not None
-            else f"it looks scaled by ~{dt / 1e-3:.0e} (at 1 kHz): convert t to s"
-        )
+        fix = _time_unit(dt) or f"it looks scaled by ~{dt / 1e-3:.0e} (at 1 kHz): convert t to s"
         found.append(
             f"column 't' does not look like seconds: samples are {dt:.3g} s apart (median),"
             f" {1.0 / dt:.3g} Hz, slower than any F/T recording; {fix}"

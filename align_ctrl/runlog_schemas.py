@@ -11,13 +11,8 @@ NS_PER_S = 1_000_000_000
 
 
 def _vector(size: int, description: str) -> dict[str, Any]:
-    return {
-        "type": "array",
-        "items": {"type": "number"},
-        "minItems": size,
-        "maxItems": size,
-        "description": description,
-    }
+    vector = {"type": "array", "items": {"type": "number"}, "minItems": size, "maxItems": size}
+    return vector | {"description": description}
 
 
 def _object(title: str, description: str, properties: dict[str, Any]) -> dict[str, Any]:
@@ -178,6 +173,5 @@ class LogEvent(dict):
         if key == "text":
             return self["message"]
         if key == "level_name":
-            names = {v: k for k, v in LOG_LEVELS.items()}
-            return names.get(self.get("level"), "unknown")
+            return {v: k for k, v in LOG_LEVELS.items()}.get(self.get("level"), "unknown")
         raise KeyError(key)

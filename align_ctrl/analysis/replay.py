@@ -24,9 +24,7 @@ class _Replayed:
 
     faulted = False
     fault_reason = ""
-
-    def __init__(self) -> None:
-        self.value: JointState | WrenchReading | None = None
+    value: JointState | WrenchReading | None = None
 
     def read(self) -> JointState | WrenchReading | None:
         return self.value
@@ -37,8 +35,7 @@ class SensingReplay:
     controller's own loop sensor (:func:`align_ctrl.build.build_sensing`) fed replayed
     devices: the contact wrench, θ (:func:`align_ctrl.pipeline.gripper_angle`, unwrapped) and
     z_G, in the sensing frame: the tool frame at the first sample (``R_base_sensing``, known
-    after the first :meth:`convert`; docs/sensing.md).
-    """
+    after the first :meth:`convert`; docs/sensing.md)."""
 
     def __init__(self, config: Any) -> None:
         source = config.sensing.source
@@ -47,8 +44,7 @@ class SensingReplay:
         self.config, self.source = config, source
         self.kinematics = robot_kinematics(config)
         self._arm, self._wrist = _Replayed(), _Replayed()
-        self._tap: Any = None
-        self._sensor: Any = None
+        self._tap = self._sensor = None  # built at the first sample
         self.R_base_sensing: NDArray[np.float64] | None = None
         self._theta = 0.0
         self._theta_prev: float | None = None
@@ -56,11 +52,10 @@ class SensingReplay:
     def _check(self, chunk: Any) -> None:
         """Refuse joints beyond their limits (degrees?) and torques no Gen3 joint holds (N·mm?)."""
         lines = getattr(chunk, "lines", None)
-        start = chunk.start
 
         def where(j: int) -> str:
-            k = start + j
-            return where_sample(k, float(chunk.t[j]), None if lines is None else int(lines[j]))
+            line = None if lines is None else int(lines[j])
+            return where_sample(chunk.start + j, float(chunk.t[j]), line)
 
         q = chunk.q_joints
         lower, upper = self.kinematics.lower_limits, self.kinematics.upper_limits
@@ -68,11 +63,8 @@ class SensingReplay:
         if beyond.any():
             j, i = (int(v[0]) for v in np.nonzero(beyond))
             value, limit = float(q[j, i]), float(upper[i])
-            hint = (
-                "; it looks like degrees: convert q1 … q7 to rad (× π/180)"
-                if abs(math.radians(value)) <= limit
-                else ""
-            )
+            degrees = abs(math.radians(value)) <= limit
+            hint = "; it looks like degrees: convert q1 … q7 to rad (× π/180)" if degrees else ""
             raise AnalysisError(
                 f"{where(j)}, column 'q{i + 1}': {value:.6g} rad is beyond joint {i + 1}'s"
                 f" limit (±{limit:.3g} rad){hint}; q1 … q7 are the joint positions in rad"
@@ -121,18 +113,12 @@ class SensingReplay:
             wrench[i] = reading.wrench_sensor
             R_tool = kinematics.tool_pose(q[i]).rotation
             angle = gripper_angle(self.R_base_sensing, R_tool)
-            if self._theta_prev is None:
+            if self._theta_prev is None:  # θ unwrapped from the first sample's angle on
                 self._theta = angle
             else:
                 self._theta += math.remainder(angle - self._theta_prev, 2.0 * math.pi)
-            self._theta_prev = angle
-            theta[i] = self._theta
+            theta[i], self._theta_prev = self._theta, angle
             z[i] = self.R_base_sensing.T @ R_tool[:, 2]
-        return {
-            "t": t,
-            "theta": theta,
-            "force_valve": wrench[:, :3],
-            "tau_valve": wrench[:, 3:],
-            "z_gripper_valve": z,
-            "lines": getattr(chunk, "lines", None),
-        }
+        lines = getattr(chunk, "lines", None)
+        valve = {"force_valve": wrench[:, :3], "tau_valve": wrench[:, 3:], "z_gripper_valve": z}
+        return {"t": t, "theta": theta, **valve, "lines": lines}

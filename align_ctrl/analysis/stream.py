@@ -1,5 +1,4 @@
-"""The analysis of one valve turn: :class:`TurnAnalysis` chunk by chunk, :func:`analyze_run`
-for a whole record."""
+"""The analysis of one valve turn: chunk by chunk (:class:`TurnAnalysis`) or whole."""
 
 from __future__ import annotations
 
@@ -112,8 +111,7 @@ class TurnAnalysis:
         self._n_sum = np.zeros(2)
         self._n_square = np.zeros(2)
         self._tau_square = 0.0
-        self._tau_max = -math.inf
-        self._tau_max_at: tuple[int, int | None] = (0, None)
+        self._tau_max = (-math.inf, 0, None)  # largest |τ_xy|, its sample, file line
         self._force_sum = np.zeros(3)
         self._tau_sum = np.zeros(3)
         self._spacing: list[tuple[float, int]] = []  # (median Δt of a chunk, its steps)
@@ -229,8 +227,8 @@ class TurnAnalysis:
             self._force_sum += force.sum(axis=0)
             self._tau_sum += tau.sum(axis=0)
         j = int(np.argmax(norm))
-        if norm[j] > self._tau_max:
-            self._tau_max, self._tau_max_at = float(norm[j]), (start + j, line_of(start + j))
+        if norm[j] > self._tau_max[0]:
+            self._tau_max = (float(norm[j]), start + j, line_of(start + j))
 
     def _add_marks(self, rows: NDArray, base: int) -> None:
         """Checkpoints (Fig. 7) reached in ``rows`` (t, θ, τx, τy), interpolated between them."""
@@ -285,7 +283,7 @@ class TurnAnalysis:
             "n_hat_kinematic_std": n_std,
             "misalignment_kinematic_deg": misalignment,
             "tau_xy_rms_Nm": rms,
-            "tau_xy_max_Nm": self._tau_max,
+            "tau_xy_max_Nm": self._tau_max[0],
             "tau_xy_max_predicted_Nm": predicted_max,
             "force_valve_mean_N": floats(force_mean),
             "tau_valve_mean_Nm": floats(tau_mean),
@@ -343,12 +341,9 @@ class TurnAnalysis:
         """Where θ reaches θ0 + {0, π/4, π/2, 3π/4, π}; None entries for targets not reached."""
         unreached = dict.fromkeys(("index", "t_s", "tau_xy_Nm"))
         marks = zip(CHECKPOINT_LABELS, CHECKPOINT_OFFSETS_RAD, self._marks, strict=True)
+        sense = self._direction
         return [
-            {
-                "label": label,
-                "offset_rad": offset,
-                "theta_rad": float(theta0 + self._direction * offset),
-            }
+            {"label": label, "offset_rad": offset, "theta_rad": theta0 + sense * offset}
             | (mark or unreached)
             for label, offset, mark in marks
         ]
@@ -361,17 +356,11 @@ class TurnAnalysis:
                 probe = self._order(rows)
             except AnalysisError:
                 probe = None
+        predicted, noise = result["tau_xy_max_predicted_Nm"], self.settings.torque_noise_Nm
         found = [
             *time_warnings(self._spacing_median(), self._gap),
             *theta_warnings(probe, result["turns"]),
-            *torque_warnings(
-                self._tau_max,
-                self._tau_max_at,
-                self.torque_columns,
-                self.model.K,
-                result["tau_xy_max_predicted_Nm"],
-                self.settings.torque_noise_Nm,
-            ),
+            *torque_warnings(self._tau_max, self.torque_columns, self.model.K, predicted, noise),
         ]
         nonfinite = replace_nonfinite(result)
         if nonfinite:
@@ -393,9 +382,7 @@ def analyze_run(
     record: RunRecord, model: ValveContact, settings: EstimatorSettings
 ) -> dict[str, Any]:
     """Analyse one valve turn: a JSON-ready dict (keys: docs/analysis.md); uncomputable keys
-    are None with a line in ``warnings``, likely unit mistakes in ``data_warnings``.
-    ``model``: ``valve_contact(config.contact)``; ``settings``: ``estimator_settings(config)``.
-    """
+    are None with a line in ``warnings``, likely unit mistakes in ``data_warnings``."""
     analysis = TurnAnalysis(model, settings)
     analysis.add(record)
     return analysis.result()

@@ -38,11 +38,8 @@ class TorqueFeed:
         zs = [None] * len(times) if z is None else z.tolist()
         for i, (ti, wi, thi, zi) in enumerate(zip(times, wrench, thetas, zs, strict=True)):
             estimator.update(WrenchSample(ti, wi, thi, zi))
-            if (
-                self.turns_to_ready is None
-                and (start + i + 1) % every == 0
-                and estimator.estimate().ready
-            ):
+            due = self.turns_to_ready is None and (start + i + 1) % every == 0  # a refit
+            if due and estimator.estimate().ready:
                 self.turns_to_ready = abs(thi - self.theta0) / (2.0 * math.pi)
 
     def result(self) -> dict[str, Any]:

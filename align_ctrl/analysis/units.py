@@ -117,16 +117,15 @@ def theta_warnings(ratio: float | None, turns: float) -> list[str]:
 
 
 def torque_warnings(
-    peak: float,
-    at: tuple[int, int | None],
+    largest: tuple[float, int, int | None],
     columns: tuple[str, ...],
     ceiling: float,
     predicted: float | None,
     noise: float,
 ) -> list[str]:
-    """Torques in N·mm or corrupt: the largest |τ_xy| ``peak`` (at data sample, file line)
+    """Torques in N·mm or corrupt: the ``largest`` |τ_xy| (its value, data sample, file line)
     against the model's ``ceiling`` (N·m at any tilt) and the ``predicted`` loop size."""
-    k, line = at
+    peak, k, line = largest
     where = f" at data row {k + 1}" + ("" if line is None else f" (file line {line})")
     named = ", ".join(repr(c) for c in columns)
     nmm = f"columns {named} look like N·mm, not N·m: |τ_xy| reaches {peak:.4g}{where}"

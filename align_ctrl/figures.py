@@ -1,9 +1,6 @@
-"""Figures of the contact model: the paper's Fig. 3 and the full-turn double loop.
-
-Data and drawing are separate: :func:`torque_loops` computes the curves (also written as CSV),
-:func:`draw_torque_ellipses` draws them. matplotlib is used through its object API with the
-Agg canvas, so nothing here needs a display or touches pyplot's global state.
-"""
+"""Figures of the contact model (the paper's Fig. 3, the full-turn double loop): the curves
+(:func:`torque_loops`, also as CSV) apart from their drawing, on an Agg canvas without pyplot,
+so nothing here needs a display or touches pyplot's global state."""
 
 from __future__ import annotations
 
@@ -123,18 +120,14 @@ def draw_torque_ellipses(
 def _draw_fig3(ax, model: ValveContact, half_turn: Sequence[TorqueLoop]) -> None:
     """The paper's Fig. 3: the half-turn loops e_i, each with its n arrow."""
     colors = [f"C{i % 10}" for i in range(len(half_turn))]
-    for loop, color in zip(half_turn, colors, strict=True):
+    names = [f"${lp.label[0]}_{{{lp.label[1:]}}}$" for lp in half_turn]  # e1 → e₁
+    for loop, color, name in zip(half_turn, colors, names, strict=True):
         tau = loop.tau_valve
         ax.plot(tau[:, 0], tau[:, 1], color=color, lw=1.8)
-        far = int(np.argmax(np.hypot(tau[:, 0], tau[:, 1])))
-        outward = tau[far, :2] / np.hypot(tau[far, 0], tau[far, 1])
-        ax.annotate(
-            f"${loop.label[0]}_{{{loop.label[1:]}}}$",
-            xy=(tau[far, 0], tau[far, 1]),
-            xytext=(12 * outward[0] - 5, 12 * outward[1] + 3),
-            textcoords="offset points",
-            color=color,
-        )
+        far = tau[int(np.argmax(np.hypot(tau[:, 0], tau[:, 1]))), :2]
+        out = far / np.hypot(far[0], far[1])
+        where = {"xytext": (12 * out[0] - 5, 12 * out[1] + 3), "textcoords": "offset points"}
+        ax.annotate(name, xy=(far[0], far[1]), color=color, **where)
     # Longest arrows first so the shorter ones stay visible on top of them.
     by_length = sorted(
         zip(half_turn, colors, strict=True), key=lambda lc: -np.hypot(lc[0].n1, lc[0].n2)
@@ -144,11 +137,8 @@ def _draw_fig3(ax, model: ValveContact, half_turn: Sequence[TorqueLoop]) -> None
     tau_plane(
         ax, "Fig. 3: half turn α ∈ [−π/2, π/2], n1 = 0, n2 varied\narrows: (n1, n2) × 2k r_G r_V"
     )
-    ax.legend(
-        [f"${lp.label[0]}_{{{lp.label[1:]}}}$: n2 = {lp.n2:+.3f}" for lp in half_turn],
-        fontsize=8,
-        loc="upper left",
-    )
+    shown = [f"{name}: n2 = {lp.n2:+.3f}" for lp, name in zip(half_turn, names, strict=True)]
+    ax.legend(shown, fontsize=8, loc="upper left")
 
 
 def _draw_full_turn(ax, model: ValveContact, full_turn: TorqueLoop) -> None:

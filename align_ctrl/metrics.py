@@ -13,10 +13,6 @@ keys only). Definitions (α the valve angle, unwrapped; |τ_xy| = hypot(τ_x, τ
 * ``joint_limit_violations``: ticks where a joint with finite limits is outside them.
 * the "final" figures are those of the last control tick: the end of the turn, or of the run
   when the supervisor stopped it (``supervisor_stops`` counts those stops).
-
-Two named moments, the same in ``sim`` and ``run`` (:class:`TurnMoments`; docs/closed_loop.md,
-"Reports"): the **end of the turn**, the last control tick before the smooth stop began, and
-**at rest**, the last tick; at each, what was measured and, where the world knows it, the truth.
 """
 
 from __future__ import annotations
@@ -208,10 +204,11 @@ def _truth_of(truth) -> dict[str, float | None]:
 
 
 class TurnMoments(LoopObserver):
-    """The run's figures at its two named moments (module docstring), ``end_of_turn`` and
-    ``at_rest`` (:meth:`report`), each ``{t_s, tick, measured, truth}``.
-
-    The estimate is the newest of a control tick (at rest still the end of the turn's).
+    """What was measured and, where the world knows it, the truth, at the run's two named moments
+    (the same in ``sim`` and ``run``; docs/closed_loop.md, "Reports"): ``end_of_turn``, the last
+    control tick before the smooth stop began, and ``at_rest``, the last tick; each
+    ``{t_s, tick, measured, truth}`` (:meth:`report`). The estimate is the newest of a control
+    tick (at rest still the end of the turn's).
     ``dt``: the control period, s. ``truth``: the world's ``truth()`` (None with a real arm),
     called at every control tick (the end of the turn is known only once the stop has begun)
     unless ``truth_each_control_tick`` is False: :meth:`report` then takes it from the caller."""
@@ -359,11 +356,11 @@ def draw_closed_loop(records: Mapping[str, ClosedLoopRecord], path: str | Path) 
 def _draw_run(axes, name: str, rec: ClosedLoopRecord, color: str) -> None:
     """One controller's curves on the four panels of :func:`draw_closed_loop`."""
     (ax_mis, ax_force), (ax_tau, ax_loop) = axes
+    panels = (ax_mis, ax_force, ax_tau)
+    series = (np.maximum(rec.misalignment_deg, 1e-6), rec.lateral_force_N, rec.torque_xy_Nm)
     s = _stride(rec.ticks)
-    t = rec.t[::s] - rec.t[0]
-    ax_mis.plot(t, np.maximum(rec.misalignment_deg[::s], 1e-6), color=color, label=name)
-    ax_force.plot(t, rec.lateral_force_N[::s], color=color, label=name)
-    ax_tau.plot(t, rec.torque_xy_Nm[::s], color=color, lw=0.8, label=name)
+    for ax, values, lw in zip(panels, series, (1.5, 1.5, 0.8), strict=True):
+        ax.plot(rec.t[::s] - rec.t[0], values[::s], color=color, lw=lw, label=name)
     progress = rec.valve_progress_rad()
     first, last = _first_and_last(progress, 2.0 * math.pi) or (slice(0, rec.ticks), None)
     if not progress[-1] >= 4.0 * math.pi:  # the first and the last turn would overlap
@@ -384,7 +381,6 @@ def _draw_run(axes, name: str, rec: ClosedLoopRecord, color: str) -> None:
         t_stop = float(rec.t[-1] - rec.t[0])
         stop = {"color": color, "marker": "X", "ms": 9, "ls": "none"}
         label = f"{name} stopped at t = {t_stop:.3f} s: {reason}"
-        ax_mis.plot(t_stop, max(rec.misalignment_deg[-1], 1e-6), label=label, **stop)
-        ax_force.plot(t_stop, rec.lateral_force_N[-1], **stop)
-        ax_tau.plot(t_stop, rec.torque_xy_Nm[-1], **stop)
+        for ax, values in zip(panels, series, strict=True):
+            ax.plot(t_stop, values[-1], label=label if ax is ax_mis else "_nolegend_", **stop)
         ax_loop.plot(tau[-1, 0], tau[-1, 1], **stop)

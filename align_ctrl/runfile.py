@@ -1,9 +1,5 @@
-"""Run files: one valve turn as CSV (format: docs/analysis.md, "Run file").
-
-:class:`RunStream` and :func:`read_run` check everything and raise :class:`RunFileError`
-naming the data row (1-based), the file line and the column; :func:`write_run` writes floats
-in their shortest exact form, so a round trip is exact.
-"""
+"""Run files: one valve turn as CSV (format: docs/analysis.md, "Run file"), read and checked
+(errors name the data row, the file line and the column) and written exactly (shortest repr)."""
 
 from __future__ import annotations
 
@@ -97,22 +93,16 @@ class RunStream:
     """A run file read as :class:`RunChunk` s of at most ``chunk_rows`` samples, in memory
     bounded by the chunk; the header is checked on construction (a context manager).
 
-    ``progress(bytes_read, size_bytes)`` is called after every block. ``source`` (``[sensing]
-    source``) is required of the header and only its columns are read; None: every known
-    column present (:attr:`sources` says which sources are complete).
-    """
+    :attr:`progress`, if set, is called as ``progress(bytes_read, size_bytes)`` after every
+    block. ``source`` (``[sensing] source``) is required of the header and only its columns are
+    read; None: every known column present (:attr:`sources` says which sources are complete)."""
 
     def __init__(
-        self,
-        path: str | Path,
-        chunk_rows: int = CHUNK_ROWS,
-        progress: Callable[[int, int], None] | None = None,
-        *,
-        source: str | None = None,
+        self, path: str | Path, chunk_rows: int = CHUNK_ROWS, *, source: str | None = None
     ) -> None:
         self.path = path = Path(path)
         self.chunk_rows = max(1, int(chunk_rows))
-        self.progress = progress
+        self.progress: Callable[[int, int], None] | None = None
         try:
             self._handle = open(path, "rb")  # noqa: SIM115 - closed by close()
         except FileNotFoundError:
@@ -247,21 +237,13 @@ class RunStream:
         header = [c.strip() for c in next(csv.reader([lines[0]]))]
         self.header, self.header_line = header, header_line
         self._check_groups()
-        self.sources = tuple(
-            name
-            for name, columns in SOURCE_COLUMNS.items()
-            if all(c in header for c in ("t", *columns))
-        )
+        need = {name: ("t", *cols) for name, cols in SOURCE_COLUMNS.items()}
+        lacking = {name: [c for c in cols if c not in header] for name, cols in need.items()}
+        self.sources = tuple(name for name, lack in lacking.items() if not lack)
         if source is not None and "t" in header:
             self.require(source)
         if not self.sources:
-            missing = min(
-                (
-                    [c for c in ("t", *columns) if c not in header]
-                    for columns in SOURCE_COLUMNS.values()
-                ),
-                key=len,
-            )
+            missing = min(lacking.values(), key=len)
             shown = ",".join(header)
             shown = shown if len(shown) <= 80 and shown.isprintable() else repr(shown[:80])
             raise RunFileError(
@@ -460,22 +442,19 @@ def read_run(path: str | Path) -> RunRecord:
     with RunStream(path) as stream:  # every column: a RunRecord keeps them all
         stream.require("valve")
         chunks = list(stream)
-    arrays = {
-        name: None
-        if getattr(chunks[0], name) is None
-        else np.concatenate([getattr(c, name) for c in chunks])
-        for name in ("t", "theta", *GROUPS)
-    }
+    arrays = {}
+    for name in ("t", "theta", *GROUPS):
+        parts = [getattr(c, name) for c in chunks]
+        arrays[name] = None if parts[0] is None else np.concatenate(parts)
     return RunRecord(**arrays, comments=stream.comments)
 
 
 def write_run(path: str | Path, record: RunRecord) -> None:
     """Write ``record`` as a run file; floats in shortest exact form (``read_run`` inverts it)."""
-    columns = list(REQUIRED_COLUMNS)
-    blocks = [record.t[:, None], record.theta[:, None], record.force_valve, record.tau_valve]
-    for name in ("z_gripper_valve", "q_joints", "tau_joints", "wrench_wrist"):
+    columns, blocks = ["t", "theta"], [record.t[:, None], record.theta[:, None]]
+    for name, group in GROUPS.items():
         if getattr(record, name) is not None:
-            columns += GROUPS[name]
+            columns += group
             blocks.append(getattr(record, name))
     table = np.hstack(blocks).tolist()  # Python floats: repr is the shortest exact form
     with open(path, "w", newline="", encoding="utf-8") as handle:

@@ -1,11 +1,6 @@
-"""Per-tick run log of the closed loop: MCAP with JSON-Schema channels (docs/runlog.md).
-
-Each topic is a channel of JSON objects logged at ``t_s`` (s since the run's first tick), so
-Foxglove and the ``mcap`` CLI open the files. JSON has no NaN: non-finite floats are written as
-``null`` and :meth:`RunLog.column` turns them back into NaN. The writer flushes every
-``flush_interval_s`` of log time; :func:`read_run_log` reads a killed writer's file up to its
-last flush by a linear scan (``complete=False``).
-"""
+"""Per-tick run log of the closed loop: MCAP with JSON-Schema channels (docs/runlog.md), a
+topic's JSON objects logged at ``t_s`` (s since the run's first tick); NaN is written as ``null``
+and :meth:`RunLog.column` turns it back; a killed writer's file reads up to its last flush."""
 
 from __future__ import annotations
 
@@ -79,8 +74,7 @@ class RunLogWriter:
     ``chunk_size``: uncompressed bytes per (zstd) chunk; ``flush_interval_s``: log time between
     flushes to the OS, the most a killed process loses; ``fsync``: also at every flush (survives
     power loss). Only a closed file (:meth:`close`, or the context manager) has the summary and
-    index that seeking readers need.
-    """
+    index that seeking readers need."""
 
     def __init__(
         self,
@@ -265,8 +259,7 @@ class RunLog(dict[str, list[tuple[float, Any]]]):
 
     ``complete``: the file was finished and read with the seeking reader; ``stop_reason``:
     else, where and why reading stopped; ``schemas`` / ``schema_names``: each topic's JSON
-    Schema and its MCAP name.
-    """
+    Schema and its MCAP name."""
 
     def __init__(self, complete: bool, stop_reason: str | None = None) -> None:
         super().__init__()

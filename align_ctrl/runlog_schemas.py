@@ -36,7 +36,6 @@ def _number(description: str) -> dict[str, Any]:
     return _typed("number", description)
 
 
-_RANGE_NS = {"minimum": 0, "maximum": NS_PER_S - 1}
 _T = _number("time, s (the message's log time in seconds)")
 _NULL = " null where the value was NaN or infinite."
 # Events are Foxglove's foxglove.Log messages (docs.foxglove.dev, "Log" message schema), so
@@ -55,7 +54,8 @@ EVENT_SCHEMA = _object(
             "description": "time of the event: whole seconds and nanoseconds (the log time)",
             "properties": {
                 "sec": {"type": "integer", "minimum": 0, "description": "s"},
-                "nsec": _typed("integer", "ns, below one second") | _RANGE_NS,
+                "nsec": _typed("integer", "ns, below one second")
+                | {"minimum": 0, "maximum": NS_PER_S - 1},
             },
             "required": ["sec", "nsec"],
         },

@@ -1,10 +1,5 @@
-"""Analysis of a recorded valve turn (paper Sec. III-B, eqs. 12-15, Figs. 6-7; docs/analysis.md).
-
-Input is a :class:`~align_ctrl.runfile.RunRecord` of *one contact phase* (after the grasp,
-before the release); :func:`analyze_run` returns a JSON-ready dict, SI and radians except keys
-ending in ``_deg``. Why ñ is the plain ratio and not eqs. (14)-(15)'s ``sgn(z_z)`` form, and how
-the frequency ratio is found by order analysis in θ: docs/analysis.md.
-"""
+"""Analysis of a recorded valve turn, one contact phase (after the grasp, before the release):
+paper Sec. III-B, eqs. 12-15, Figs. 6-7; method and keys: docs/analysis.md."""
 
 from align_ctrl.analysis.errors import AnalysisError
 from align_ctrl.analysis.figure import draw_analysis

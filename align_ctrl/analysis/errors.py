@@ -9,7 +9,6 @@ class AnalysisError(ValueError):
 
 def where_sample(k: int, t: float | None = None, line: int | None = None) -> str:
     """``data row k+1 (sample k, t = …, file line …)``: a sample as error messages name it."""
-    when = ("" if t is None else f", t = {t:.6g} s") + (
-        "" if line is None else f", file line {line}"
-    )
+    when = "" if t is None else f", t = {t:.6g} s"
+    when += "" if line is None else f", file line {line}"
     return f"data row {k + 1} (sample {k}{when})"

@@ -40,10 +40,8 @@ class BlockMeans:
 
     def __init__(self, width: int, cap: int) -> None:
         self.cap, self.block = cap, 1
-        self.kept = np.empty((2 * cap, width))
-        self.count = 0
-        self.partial = np.zeros(width)
-        self.partial_n = 0
+        self.kept, self.partial = np.empty((2 * cap, width)), np.zeros(width)
+        self.count = self.partial_n = 0
 
     def _make_room(self) -> None:
         if self.count == 2 * self.cap:
@@ -108,12 +106,10 @@ class TurnAnalysis:
         self._has_z: bool | None = None
         self._n_weighted = np.zeros(2)
         self._n_shift: NDArray | None = None
-        self._n_sum = np.zeros(2)
-        self._n_square = np.zeros(2)
+        self._n_sum, self._n_square = np.zeros(2), np.zeros(2)
         self._tau_square = 0.0
         self._tau_max = (-math.inf, 0, None)  # largest |τ_xy|, its sample, file line
-        self._force_sum = np.zeros(3)
-        self._tau_sum = np.zeros(3)
+        self._force_sum, self._tau_sum = np.zeros(3), np.zeros(3)
         self._spacing: list[tuple[float, int]] = []  # (median Δt of a chunk, its steps)
         self._gap = (-math.inf, 0, None)  # largest Δt, its sample, file line
         self._marks: list[dict[str, Any] | None] = [None] * len(CHECKPOINT_OFFSETS_RAD)
@@ -294,9 +290,7 @@ class TurnAnalysis:
         result["data_warnings"] = self._data_warnings(result, ratio, rows)
         return result
 
-    def _frequencies(
-        self, n_turns: float, rows: NDArray, warnings: list[str]
-    ) -> tuple[float | None, float | None]:
+    def _frequencies(self, n_turns: float, rows: NDArray, warnings: list[str]) -> tuple:
         """The torque's order in θ and its frequency in time (None, warned, if too few turns)."""
         if abs(n_turns) < MIN_TURNS_FOR_FREQUENCY:
             warnings.append(
@@ -315,10 +309,8 @@ class TurnAnalysis:
         n̂; all None, with a warning, without valve-frame z_G."""
         if self._has_z and self.kinematic:
             n = self.samples
-            n_vec = self._n_weighted / duration
-            mean_shifted = self._n_sum / n
-            variance = np.maximum(self._n_square / n - mean_shifted**2, 0.0)
-            n_hat, n_std = floats(n_vec), floats(np.sqrt(variance))
+            variance = np.maximum(self._n_square / n - (self._n_sum / n) ** 2, 0.0)  # shifted
+            n_hat, n_std = floats(self._n_weighted / duration), floats(np.sqrt(variance))
             misalignment = {
                 "magnitude": math.degrees(math.atan(math.hypot(*n_hat))),
                 "direction": math.degrees(math.atan2(n_hat[1], n_hat[0])),

@@ -107,11 +107,8 @@ def draw_torque_ellipses(
     alpha, tau = full_turn.alpha, full_turn.tau_valve
     turns = (alpha - alpha[0]) / (2.0 * np.pi)
     ax_time.plot(turns, tau, label=["τ_x", "τ_y", "τ_z"])
-    ax_time.set(
-        title="two torque periods per turn (frequency ratio 2);\nτ_z = −n·τ_xy is O(|n|²)",
-        xlabel="valve rotation (turns)",
-        ylabel="torque (N·m)",
-    )
+    ax_time.set(xlabel="valve rotation (turns)", ylabel="torque (N·m)")
+    ax_time.set_title("two torque periods per turn (frequency ratio 2);\nτ_z = −n·τ_xy is O(|n|²)")
     ax_time.legend(fontsize=8)
     ax_time.grid(alpha=0.3)
     fig.savefig(path, dpi=110)
@@ -177,11 +174,8 @@ def draw_theta_star(
         ax_ok.plot(alpha, th - alpha, color=f"C{i}", label=label)
         ax_err.plot(alpha, np.maximum(np.abs(err), 1e-17), color=f"C{i}", label=label)
     ax_ok.set(title="equilibrium θ*(α) − α (minimiser of E)")
-    ax_err.set(
-        title="|printed eq. − θ*|: wrong branch for |α| > π/2,\noff by O(n1 n2) inside",
-        yscale="log",
-        ylim=(1e-17, 10),
-    )
+    ax_err.set_title("|printed eq. − θ*|: wrong branch for |α| > π/2,\noff by O(n1 n2) inside")
+    ax_err.set(yscale="log", ylim=(1e-17, 10))
     for ax in (ax_ok, ax_err):
         ax.set(xlabel="α (rad)", ylabel="rad")
         ax.legend(fontsize=8)

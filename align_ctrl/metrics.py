@@ -132,11 +132,9 @@ def _first_and_last(progress: NDArray, span: float) -> tuple[slice, slice] | Non
     return slice(0, first), slice(last, progress.size)
 
 
-def convergence_time(
-    t: NDArray, tilt_rad: NDArray, tolerance_rad: float = TILT_TOLERANCE_RAD
-) -> float | None:
-    """First time (s from the start) after which ``tilt_rad`` stays below ``tolerance_rad``."""
-    above = ~(tilt_rad < tolerance_rad)  # NaN counts as not converged
+def convergence_time(t: NDArray, tilt_rad: NDArray) -> float | None:
+    """First time (s from the start) after which ``tilt_rad`` stays below the tolerance."""
+    above = ~(tilt_rad < TILT_TOLERANCE_RAD)  # NaN counts as not converged
     if above[-1]:
         return None
     idx = int(np.flatnonzero(above)[-1]) + 1 if above.any() else 0
@@ -148,9 +146,7 @@ def closed_loop_metrics(
 ) -> dict[str, Any]:
     """JSON-ready metrics of one run (module docstring); ``wall_s``: the run's wall-clock
     time, s. Undefined values are ``None``, never NaN."""
-    t = record.t
-    torque_xy = record.torque_xy_Nm
-    misalignment = record.misalignment_deg
+    t, torque_xy, misalignment = record.t, record.torque_xy_Nm, record.misalignment_deg
     progress = record.valve_progress_rad()
     masks = _first_and_last(progress, math.pi)
     duration = float(t[-1] - t[0])
@@ -306,9 +302,8 @@ def timing_line(timing: dict[str, Any]) -> str:
     """One line of a run's ``timing`` (the summary's JSON field), for ``sim`` and ``run``."""
 
     def us(stats: dict[str, Any] | None) -> str:
-        if stats is None:
-            return "n/a"
-        return "/".join(fmt_or_na(stats[k], ".0f") for k in ("median_us", "p99_us", "max_us"))
+        keys = ("median_us", "p99_us", "max_us")
+        return "n/a" if stats is None else "/".join(fmt_or_na(stats[k], ".0f") for k in keys)
 
     cost = f"compute median/p99/max {us(timing['compute_us'])} µs"
     if timing["clock"] == "lockstep":

@@ -120,14 +120,11 @@ class RunStream:
                     f" {MAX_FILE_BYTES / 2**30:.0f} GiB one contact phase can take; split it"
                     " into contact phases (one per turn direction)"
                 )
-            self.bytes_read = 0
-            self._carry = b""
-            self._next_line = 1  # 1-based file line of the next line handed out
-            self._eof = False
+            self.bytes_read = self.samples = 0  # samples: yielded so far
+            self._carry, self._next_line = b"", 1  # the file line of the next line handed out
+            self._eof = self._done = False
             self._first_block = True
-            self.samples = 0  # yielded so far
             self._last_t: float | None = None
-            self._done = False
             self._read_header(source)
         except BaseException:
             self.close()
@@ -246,12 +243,10 @@ class RunStream:
             missing = min(lacking.values(), key=len)
             shown = ",".join(header)
             shown = shown if len(shown) <= 80 and shown.isprintable() else repr(shown[:80])
-            raise RunFileError(
-                f"{self.path}: header (file line {header_line}) lacks column(s) {missing};"
-                f" required: t and the columns of one sensing source: {SOURCES_HELP}; the"
-                f" header reads {shown}",
-                line=header_line,
-                column=missing[0],
+            raise self._header_error(
+                f"lacks column(s) {missing}; required: t and the columns of one sensing source:"
+                f" {SOURCES_HELP}; the header reads {shown}",
+                missing[0],
             )
         # With a source, only its columns are read (the others may hold anything).
         wanted = set(header) if source is None else set(SOURCE_COLUMNS[source])
@@ -297,25 +292,24 @@ class RunStream:
 
     def _check_groups(self) -> None:
         """Refuse a header with a repeated column, or with part of a group of columns."""
-        header, line = self.header, self.header_line
+        header = self.header
         duplicates = sorted({c for c in header if header.count(c) > 1})
         if duplicates:
-            raise RunFileError(
-                f"{self.path}: header (file line {line}) repeats column(s) {duplicates}",
-                line=line,
-                column=duplicates[0],
-            )
+            raise self._header_error(f"repeats column(s) {duplicates}", duplicates[0])
         for group, columns in GROUPS.items():
             present = [c for c in columns if c in header]
             if present and len(present) != len(columns):
                 absent = [c for c in columns if c not in header]
                 lacks = "lacks" if group == "z_gripper_valve" else "lacks column(s)"
-                raise RunFileError(
-                    f"{self.path}: header (file line {line}) has {present} but {lacks}"
-                    f" {absent}; give {_GROUP_WHAT[group]} all or none",
-                    line=line,
-                    column=absent[0],
-                )
+                what = f"has {present} but {lacks} {absent}; give {_GROUP_WHAT[group]} all or none"
+                raise self._header_error(what, absent[0])
+
+    def _header_error(self, what: str, column: str) -> RunFileError:
+        """The error in the header, at ``column``."""
+        line = self.header_line
+        return RunFileError(
+            f"{self.path}: header (file line {line}) {what}", line=line, column=column
+        )
 
     def _parse_slow(self, first: int, lines: list[str]) -> tuple[list[list[float]], list[int]]:
         """Cell by cell, to name the first bad one exactly (the fast path's fallback)."""
@@ -330,12 +324,8 @@ class RunStream:
             if len(cells) != width:
                 what = f"{len(cells)} cells but the header has {width} columns"
                 raise _row_error(self.path, row, line, None, what)
-            values.append(
-                [
-                    _parse_cell(self.path, cells[i], row, line, c)
-                    for i, c in zip(self._index, self.columns, strict=True)
-                ]
-            )
+            pairs = zip(self._index, self.columns, strict=True)
+            values.append([_parse_cell(self.path, cells[i], row, line, c) for i, c in pairs])
             numbers.append(line)
         return values, numbers
 
@@ -392,16 +382,10 @@ class RunStream:
                 " of one turn direction each",
                 line=int(numbers[-1]),
             )
-        groups = {
-            name: table[:, self._slices[name]] if name in self._slices else None for name in GROUPS
-        }
-        chunk = RunChunk(
-            start=self.samples,
-            t=table[:, 0],
-            theta=table[:, 1] if "theta" in self.columns else None,
-            lines=numbers,
-            **groups,
-        )
+        arrays = {name: table[:, cut] for name, cut in self._slices.items()}
+        if "theta" in self.columns:
+            arrays["theta"] = table[:, 1]
+        chunk = RunChunk(self.samples, table[:, 0], numbers, **arrays)
         self.samples += table.shape[0]
         self._last_t = float(table[-1, 0])
         return chunk

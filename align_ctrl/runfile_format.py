@@ -102,11 +102,11 @@ class RunChunk:
 
     start: int
     t: NDArray[np.float64]
-    theta: NDArray[np.float64] | None
-    force_valve: NDArray[np.float64] | None
-    tau_valve: NDArray[np.float64] | None
-    z_gripper_valve: NDArray[np.float64] | None
     lines: NDArray[np.int64]
+    theta: NDArray[np.float64] | None = None
+    force_valve: NDArray[np.float64] | None = None
+    tau_valve: NDArray[np.float64] | None = None
+    z_gripper_valve: NDArray[np.float64] | None = None
     q_joints: NDArray[np.float64] | None = None
     tau_joints: NDArray[np.float64] | None = None
     wrench_wrist: NDArray[np.float64] | None = None

@@ -7,6 +7,7 @@ from __future__ import annotations
 import json
 import math
 import os
+from collections import Counter
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -305,20 +306,17 @@ def _read_seeking(handle: Any) -> RunLog:
         schema = summary.schemas.get(channel.schema_id)
         if _is_json_schema(schema):
             log._add_schema(channel.topic, schema)
-    counts: dict[int, int] = {}
+    counts: Counter[int] = Counter()
     for _, channel, message in reader.iter_messages(log_time_order=False):
         log._add(channel.topic, message.log_time, message.data)
-        counts[channel.id] = counts.get(channel.id, 0) + 1
+        counts[channel.id] += 1
     # A damaged chunk or message index can make the seeking reader skip messages silently:
     # what it read must be what the summary's statistics say was written.
     stats = summary.statistics
-    if stats is not None:
-        for channel_id, expected in stats.channel_message_counts.items():
-            if counts.get(channel_id, 0) != expected:
-                topic = summary.channels[channel_id].topic
-                raise ValueError(
-                    f"{topic}: {counts.get(channel_id, 0)} messages readable of {expected}"
-                )
+    for channel_id, expected in ({} if stats is None else stats.channel_message_counts).items():
+        if counts[channel_id] != expected:
+            topic = summary.channels[channel_id].topic
+            raise ValueError(f"{topic}: {counts[channel_id]} messages readable of {expected}")
     return log
 
 

@@ -43,15 +43,12 @@ class BlockMeans:
         self.kept, self.partial = np.empty((2 * cap, width)), np.zeros(width)
         self.count = self.partial_n = 0
 
-    def _make_room(self) -> None:
-        if self.count == 2 * self.cap:
-            self.kept[: self.cap] = 0.5 * (self.kept[0::2] + self.kept[1::2])
-            self.count, self.block = self.cap, 2 * self.block
-
     def add(self, rows: NDArray) -> None:
         i, m = 0, rows.shape[0]
         while i < m:
-            self._make_room()
+            if self.count == 2 * self.cap:  # full: adjacent pairs merge, the block doubles
+                self.kept[: self.cap] = 0.5 * (self.kept[0::2] + self.kept[1::2])
+                self.count, self.block = self.cap, 2 * self.block
             if self.partial_n or m - i < self.block:
                 take = min(self.block - self.partial_n, m - i)
                 self.partial += rows[i : i + take].sum(axis=0)
@@ -60,8 +57,7 @@ class BlockMeans:
                 if self.partial_n == self.block:
                     self.kept[self.count] = self.partial / self.block
                     self.count += 1
-                    self.partial[:] = 0.0
-                    self.partial_n = 0
+                    self.partial[:], self.partial_n = 0.0, 0
                 continue
             blocks = min((m - i) // self.block, 2 * self.cap - self.count)
             piece = rows[i : i + blocks * self.block]
@@ -245,9 +241,7 @@ class TurnAnalysis:
     def reduced_record(self) -> RunRecord:
         """The run as at most ``2 × REDUCED_SAMPLES`` block means (for the figure)."""
         rows = self._reduced.values()
-        return RunRecord(
-            t=rows[:, 0], theta=rows[:, 1], force_valve=rows[:, 2:5], tau_valve=rows[:, 5:8]
-        )
+        return RunRecord(rows[:, 0], rows[:, 1], rows[:, 2:5], rows[:, 5:8])  # t, θ, f, τ
 
     def result(self) -> dict[str, Any]:
         """The analysis of everything added (keys in docs/analysis.md)."""

@@ -42,13 +42,11 @@ def check_magnitudes(start: int, t0: float, t, theta, force, tau, line_of: LineO
         (("fx", "fy", "fz"), force, MAX_WRENCH, "N"),
         (("tx", "ty", "tz"), tau, MAX_WRENCH, "N·m"),
     ):
-        bad = np.flatnonzero(~(np.abs(values) <= bound).all(axis=1))
+        bad = np.argwhere(~(np.abs(values) <= bound))  # NaN too
         if bad.size:
-            j = int(bad[0])
-            col = int(np.flatnonzero(~(np.abs(values[j]) <= bound))[0])
-            column, k = columns[col], start + j
+            j, col = (int(v) for v in bad[0])
             raise AnalysisError(
-                f"{where_sample(k, line=line_of(k))}, column {column!r}:"
+                f"{where_sample(start + j, line=line_of(start + j))}, column {columns[col]!r}:"
                 f" {float(values[j, col]):.6g} {unit} is not a physical value (beyond"
                 f" ±{bound:g} {unit}): a corrupt sample or a unit mistake; repair or remove it"
             )

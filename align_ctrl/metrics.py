@@ -89,7 +89,7 @@ class ClosedLoopRecord:
         joints = q.shape[1]
         lower = _column("q_lower", self.q_lower, joints, (), float)
         upper = _column("q_upper", self.q_upper, joints, (), float)
-        if np.any(lower > upper) or np.any(np.isnan(lower) | np.isnan(upper)):
+        if not np.all(lower <= upper):  # NaN too
             raise ValueError("joint limits must satisfy q_lower <= q_upper (±inf if continuous)")
         set_(self, "q_lower", lower)
         set_(self, "q_upper", upper)
@@ -102,12 +102,10 @@ class ClosedLoopRecord:
 
     @property
     def torque_xy_Nm(self) -> NDArray[np.float64]:
-        """|τ_xy| = hypot(τ_x, τ_y) in {V}, N·m, shape (N,)."""
         return np.hypot(self.tau_valve[:, 0], self.tau_valve[:, 1])
 
     @property
     def misalignment_deg(self) -> NDArray[np.float64]:
-        """atan|n_true| in degrees, shape (N,)."""
         return np.degrees(np.arctan(np.hypot(self.n_true[:, 0], self.n_true[:, 1])))
 
     def valve_progress_rad(self) -> NDArray[np.float64]:
@@ -179,8 +177,7 @@ def closed_loop_metrics(
 
 
 def measured_lateral_force(wrench_sensor: ArrayLike) -> float:
-    """The contact force ⊥ the believed valve axis (z of the sensing frame), N: hypot(f_x, f_y)
-    of a reading or of a mean of readings."""
+    """hypot(f_x, f_y) of a reading (or a mean): the force ⊥ the believed valve axis, N."""
     fx, fy = np.asarray(wrench_sensor, dtype=float)[:2].tolist()
     return math.hypot(fx, fy)
 

@@ -280,9 +280,8 @@ class RunStream:
                 if body and not body.startswith("#"):
                     self.comments = tuple(comments)
                     return first + k, lines[k:]
-                if body:
-                    body = body[1:]
-                    comments.append(body[1:] if body.startswith(" ") else body)
+                if body:  # "# text" or "#text": "text"
+                    comments.append(body[1:].removeprefix(" "))
                     if len(comments) > MAX_COMMENT_LINES:
                         raise RunFileError(
                             f"{self.path}: more than {MAX_COMMENT_LINES} comment lines before"
@@ -394,9 +393,7 @@ class RunStream:
         if self._done:
             raise RuntimeError(f"{self.path} was already read; open a new RunStream")
         self._done = True
-        tables: list[NDArray] = []
-        numbers: list[NDArray] = []
-        held = 0
+        tables, numbers, held = [], [], 0  # parsed rows not yet yielded
         while True:
             block = self._pending if self._pending is not None else self._read_block()
             self._pending = None

@@ -32,11 +32,7 @@ def _typed(kind: str, description: str) -> dict[str, Any]:
     return {"type": kind, "description": description}
 
 
-def _number(description: str) -> dict[str, Any]:
-    return _typed("number", description)
-
-
-_T = _number("time, s (the message's log time in seconds)")
+_T = _typed("number", "time, s (the message's log time in seconds)")
 _NULL = " null where the value was NaN or infinite."
 # Events are Foxglove's foxglove.Log messages (docs.foxglove.dev, "Log" message schema), so
 # Foxglove's Log panel shows them: the schema name must be exactly "foxglove.Log".
@@ -86,7 +82,7 @@ CLOSED_LOOP_TOPICS: dict[str, dict[str, Any]] = {
             "dq_ref": _vector(7, "joint velocity reference sent to the arm, rad/s"),
             "qp_ok": _typed("boolean", "the QP returned a usable solution"),
             "qp_status": _typed("string", "solver status text (e.g. 'solved')"),
-            "tick_cost_us": _number("compute time of this tick, µs (wall clock)"),
+            "tick_cost_us": _typed("number", "compute time of this tick, µs (wall clock)"),
         },
     ),
     "/wrench": _object(
@@ -119,9 +115,11 @@ CLOSED_LOOP_TOPICS: dict[str, dict[str, Any]] = {
         {
             "t": _T,
             "n_true": _vector(2, "true misalignment (n1, n2) in the valve frame {V}, 1"),
-            "tilt_true_rad": _number("true angle between gripper and valve axes, atan|n|, rad"),
+            "tilt_true_rad": _typed(
+                "number", "true angle between gripper and valve axes, atan|n|, rad"
+            ),
             "lateral_offset_m": _vector(3, "true gripper centre p_G in the valve frame {V}, m"),
-            "alpha_rad": _number("valve angle α, unwrapped, rad"),
+            "alpha_rad": _typed("number", "valve angle α, unwrapped, rad"),
         },
     ),
     "/sensing": _object(

@@ -1,4 +1,5 @@
-"""The analysis of one valve turn: chunk by chunk (:class:`TurnAnalysis`) or whole."""
+"""The analysis of one valve turn: chunk by chunk (:class:`TurnAnalysis`) or whole, with the
+torque-based misalignment of the controller's estimator run over the turn (:class:`TorqueFeed`)."""
 
 from __future__ import annotations
 
@@ -8,24 +9,11 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+import align_ctrl.analysis.rotation as rotation
+import align_ctrl.analysis.units as units
 from align_ctrl.analysis.errors import AnalysisError, where_sample
 from align_ctrl.analysis.kinematic import n_tilde_from_z_gripper
-from align_ctrl.analysis.rotation import (
-    CHECKPOINT_LABELS,
-    CHECKPOINT_OFFSETS_RAD,
-    MIN_TURNS_FOR_FREQUENCY,
-    order_in_theta,
-    torque_frequency_hz,
-)
-from align_ctrl.analysis.torque import TorqueFeed, floats
-from align_ctrl.analysis.units import (
-    check_magnitudes,
-    replace_nonfinite,
-    theta_warnings,
-    time_warnings,
-    torque_warnings,
-)
-from align_ctrl.estimator import EstimatorSettings
+from align_ctrl.estimator import EstimatorSettings, TangencyEstimator, WrenchSample
 from align_ctrl.model import ValveContact
 from align_ctrl.runfile import RunRecord
 
@@ -74,6 +62,62 @@ class BlockMeans:
         return out.copy()
 
 
+def floats(values: ArrayLike) -> list[float]:
+    """``values`` flattened to a JSON-ready list of floats."""
+    return [float(v) for v in np.asarray(values, dtype=float).ravel()]
+
+
+class TorqueFeed:
+    """The online :class:`~align_ctrl.estimator.TangencyEstimator` fed chunk after chunk (the
+    recording's frame stands in for the base frame); ``turns_to_ready``: the rotation, turns,
+    after which a refit first reported ``ready``."""
+
+    def __init__(self, model: ValveContact, settings: EstimatorSettings) -> None:
+        self.estimator = TangencyEstimator(settings, model=model)
+        self.every = self.estimator.settings.solve_interval
+        self.turns_to_ready: float | None = None
+        self.theta0: float | None = None
+
+    def add(self, start, t, theta, force, tau, z) -> None:
+        """Samples ``start``, ``start + 1``, … (``z`` may be None)."""
+        estimator, every = self.estimator, self.every
+        if self.theta0 is None and len(theta):
+            self.theta0 = float(theta[0])
+        wrench = np.hstack([force, tau]).tolist()
+        times, thetas = t.tolist(), theta.tolist()
+        zs = [None] * len(times) if z is None else z.tolist()
+        for i, (ti, wi, thi, zi) in enumerate(zip(times, wrench, thetas, zs, strict=True)):
+            estimator.update(WrenchSample(ti, wi, thi, zi))
+            due = self.turns_to_ready is None and (start + i + 1) % every == 0  # a refit
+            if due and estimator.estimate().ready:
+                self.turns_to_ready = abs(thi - self.theta0) / (2.0 * math.pi)
+
+    def result(self) -> dict[str, Any]:
+        """The ``*_torque*`` keys of the analysis (docs/analysis.md)."""
+        e = self.estimator.estimate()
+        std = np.sqrt(np.diag(e.n_cov))
+        return {
+            "n_hat_torque": floats(e.n_valve),
+            "n_hat_torque_std": floats(std),
+            "n_hat_torque_cov": [floats(row) for row in e.n_cov],
+            "misalignment_torque_deg": {
+                "magnitude": math.degrees(e.tilt_rad),
+                "direction": math.degrees(e.direction_rad),
+                "direction_std": math.degrees(e.direction_std_rad),
+            },
+            "torque_bias_Nm": floats(e.bias_torque_xy_Nm),
+            "torque_bias_std_Nm": floats(e.bias_torque_xy_std_Nm),
+            "torque_scale_Nm": e.torque_scale_Nm,
+            "torque_scale_std_Nm": e.torque_scale_std_Nm,
+            "k_observable": e.k_observable,
+            "torque_noise_std_Nm": e.noise_std_Nm,
+            "torque_estimate_ready": e.ready,
+            "turns_to_ready": self.turns_to_ready,
+            "residual_alarm": e.alarm,
+            "residual_alarm_reason": e.alarm_reason or None,
+        }
+
+
 class TurnAnalysis:
     """:func:`analyze_run` chunk by chunk (:meth:`add`, then :meth:`result`), in memory bounded
     by the analysis: sums, checkpoints and the torque estimator see every sample, the frequency
@@ -108,7 +152,7 @@ class TurnAnalysis:
         self._force_sum, self._tau_sum = np.zeros(3), np.zeros(3)
         self._spacing: list[tuple[float, int]] = []  # (median Δt of a chunk, its steps)
         self._gap = (-math.inf, 0, None)  # largest Δt, its sample, file line
-        self._marks: list[dict[str, Any] | None] = [None] * len(CHECKPOINT_OFFSETS_RAD)
+        self._marks: list[dict[str, Any] | None] = [None] * len(rotation.CHECKPOINT_OFFSETS_RAD)
 
     def add(
         self,
@@ -143,7 +187,7 @@ class TurnAnalysis:
             return None if lines is None else int(lines[k - start])
 
         t0 = self._first[0] if self._first is not None else float(t[0])
-        check_magnitudes(start, t0, t, theta, force, tau, line_of)
+        units.check_magnitudes(start, t0, t, theta, force, tau, line_of)
         rows, base = np.column_stack([t, theta, tau[:, :2]]), start  # base: rows[0]'s number
         if self._last is not None:  # from the previous chunk's last sample on
             rows, base = np.vstack([self._last, rows]), start - 1
@@ -225,7 +269,7 @@ class TurnAnalysis:
     def _add_marks(self, rows: NDArray, base: int) -> None:
         """Checkpoints (Fig. 7) reached in ``rows`` (t, θ, τx, τy), interpolated between them."""
         progress = self._direction * (rows[:, 1] - self._first[1])
-        for i, offset in enumerate(CHECKPOINT_OFFSETS_RAD):
+        for i, offset in enumerate(rotation.CHECKPOINT_OFFSETS_RAD):
             if self._marks[i] is not None or not offset <= progress[-1]:
                 continue
             j = int(np.searchsorted(progress, offset, side="left"))
@@ -286,17 +330,17 @@ class TurnAnalysis:
 
     def _frequencies(self, n_turns: float, rows: NDArray, warnings: list[str]) -> tuple:
         """The torque's order in θ and its frequency in time (None, warned, if too few turns)."""
-        if abs(n_turns) < MIN_TURNS_FOR_FREQUENCY:
+        if abs(n_turns) < rotation.MIN_TURNS_FOR_FREQUENCY:
             warnings.append(
                 f"only {abs(n_turns):.3f} turns: frequency_ratio and torque_frequency_hz need at"
-                f" least {MIN_TURNS_FOR_FREQUENCY:g}"
+                f" least {rotation.MIN_TURNS_FOR_FREQUENCY:g}"
             )
             return None, None
-        return self._order(rows), torque_frequency_hz(rows[:, 0], rows[:, 5:7])
+        return self._order(rows), rotation.torque_frequency_hz(rows[:, 0], rows[:, 5:7])
 
     def _order(self, rows: NDArray) -> float:
         """The torque's order in θ over the reduced ``rows``."""
-        return order_in_theta(self._direction * (rows[:, 1] - rows[0, 1]), rows[:, 5:7])
+        return rotation.order_in_theta(self._direction * (rows[:, 1] - rows[0, 1]), rows[:, 5:7])
 
     def _kinematic(self, duration: float, warnings: list[str]) -> tuple:
         """n̂ (time average of ñ), its spread, the tilt in degrees and the model's loop size at
@@ -326,7 +370,9 @@ class TurnAnalysis:
     def _checkpoints(self, theta0: float) -> list[dict[str, Any]]:
         """Where θ reaches θ0 + {0, π/4, π/2, 3π/4, π}; None entries for targets not reached."""
         unreached = dict.fromkeys(("index", "t_s", "tau_xy_Nm"))
-        marks = zip(CHECKPOINT_LABELS, CHECKPOINT_OFFSETS_RAD, self._marks, strict=True)
+        marks = zip(
+            rotation.CHECKPOINT_LABELS, rotation.CHECKPOINT_OFFSETS_RAD, self._marks, strict=True
+        )
         sense = self._direction
         return [
             {"label": label, "offset_rad": offset, "theta_rad": theta0 + sense * offset}
@@ -344,11 +390,13 @@ class TurnAnalysis:
                 probe = None
         predicted, noise = result["tau_xy_max_predicted_Nm"], self.settings.torque_noise_Nm
         found = [
-            *time_warnings(self._spacing_median(), self._gap),
-            *theta_warnings(probe, result["turns"]),
-            *torque_warnings(self._tau_max, self.torque_columns, self.model.K, predicted, noise),
+            *units.time_warnings(self._spacing_median(), self._gap),
+            *units.theta_warnings(probe, result["turns"]),
+            *units.torque_warnings(
+                self._tau_max, self.torque_columns, self.model.K, predicted, noise
+            ),
         ]
-        nonfinite = replace_nonfinite(result)
+        nonfinite = units.replace_nonfinite(result)
         if nonfinite:
             found.append(
                 f"{', '.join(nonfinite)} not finite (null in the result): the run has values"

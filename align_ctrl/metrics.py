@@ -86,9 +86,8 @@ class ClosedLoopRecord:
         if q.ndim != 2 or len(q) != n:
             raise ValueError(f"ClosedLoopRecord.q must have shape ({n}, J); got {q.shape}")
         set_(self, "q", q)
-        joints = q.shape[1]
-        lower = _column("q_lower", self.q_lower, joints, (), float)
-        upper = _column("q_upper", self.q_upper, joints, (), float)
+        lower = _column("q_lower", self.q_lower, q.shape[1], (), float)
+        upper = _column("q_upper", self.q_upper, q.shape[1], (), float)
         if not np.all(lower <= upper):  # NaN too
             raise ValueError("joint limits must satisfy q_lower <= q_upper (±inf if continuous)")
         set_(self, "q_lower", lower)
@@ -149,9 +148,7 @@ def closed_loop_metrics(
     masks = _first_and_last(progress, math.pi)
     duration = float(t[-1] - t[0])
     settled = t >= t[-1] - SETTLE_FRACTION * duration
-    limited = np.isfinite(record.q_lower) | np.isfinite(record.q_upper)
-    q = record.q[:, limited]
-    outside = (q < record.q_lower[limited]) | (q > record.q_upper[limited])
+    outside = (record.q < record.q_lower) | (record.q > record.q_upper)  # never for ±inf limits
     wall = None if wall_s is None else finite_or_none(wall_s)
     return {
         "controller": str(controller_name),

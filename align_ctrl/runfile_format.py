@@ -96,13 +96,12 @@ class RunRecord:
 
 @dataclass(frozen=True, eq=False)
 class RunChunk:
-    """Consecutive samples as :class:`RunStream` yields them: ``start`` (0-based index of
-    the first), ``lines`` (1-based file lines), and :class:`RunRecord`'s arrays, None for
-    columns the file lacks (``theta`` and the valve wrench too)."""
+    """Consecutive samples as :class:`RunStream` yields them: :class:`RunRecord`'s arrays, None
+    for columns the file lacks (``theta`` and the valve wrench too)."""
 
-    start: int
+    start: int  # 0-based index of the first sample
     t: NDArray[np.float64]
-    lines: NDArray[np.int64]
+    lines: NDArray[np.int64]  # 1-based file lines
     theta: NDArray[np.float64] | None = None
     force_valve: NDArray[np.float64] | None = None
     tau_valve: NDArray[np.float64] | None = None

@@ -99,8 +99,7 @@ class RunLogWriter:
         self._mcap.start(profile="", library=LIBRARY)
         self._channels: dict[str, _Channel] = {}
         self._schemas: dict[str, tuple[int, bytes]] = {}
-        self._last_flush_t = -math.inf
-        self._last_t = 0.0
+        self._last_flush_t, self._last_t = -math.inf, 0.0  # log times, s
         self._config_written = False
         self.message_count = 0
 
@@ -219,7 +218,6 @@ class ClosedLoopLogWriter(RunLogWriter):
             message[name] = value if coerce is None else coerce(value)
         self.write(topic, t_s, message)
 
-    # One method per topic, its arguments the schema's fields (descriptions there).
     def tick(self, t_s, q, dq, q_ref, dq_ref, qp_ok, qp_status, tick_cost_us) -> None:
         self._put("/tick", t_s, q, dq, q_ref, dq_ref, qp_ok, qp_status, tick_cost_us)
 
@@ -264,8 +262,7 @@ class RunLog(dict[str, list[tuple[float, Any]]]):
 
     def __init__(self, complete: bool, stop_reason: str | None = None) -> None:
         super().__init__()
-        self.complete = complete
-        self.stop_reason = stop_reason
+        self.complete, self.stop_reason = complete, stop_reason
         self.schemas: dict[str, dict[str, Any]] = {}
         self.schema_names: dict[str, str] = {}
 

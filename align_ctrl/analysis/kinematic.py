@@ -24,9 +24,8 @@ def _z_array(z_gripper_valve: ArrayLike) -> NDArray[np.float64]:
 
 
 def n_tilde_from_z_gripper(z_gripper_valve: ArrayLike, start: int = 0) -> NDArray[np.float64]:
-    """Per-sample ñ = (z_x/z_z, z_y/z_z) from the gripper axis z_G in {V} (eq. 2 inverted; any
-    length, either sign), shape ``z.shape[:-1] + (2,)``. A sample tilted more than
-    :data:`MAX_TILT_RAD` (z_G not in {V}) is an error naming it as ``start`` + its index."""
+    """Per-sample ñ = (z_x/z_z, z_y/z_z) from z_G in {V} (eq. 2 inverted; any length, either
+    sign); a sample tilted beyond :data:`MAX_TILT_RAD` is an error naming ``start`` + its index."""
     z = _z_array(z_gripper_valve)
     norm = np.linalg.norm(z, axis=-1)
     cos_tilt = np.abs(z[..., 2]) / np.where(norm > 0.0, norm, 1.0)

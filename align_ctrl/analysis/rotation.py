@@ -29,8 +29,7 @@ def _sinusoid_power(x: NDArray, y: NDArray, freq: float) -> float:
 def dominant_frequency(x: ArrayLike, y: ArrayLike) -> float:
     """Dominant frequency of ``y`` (N,) or (N, C), channels' powers added, on the uniform grid
     ``x`` (cycles per unit of x), at least one cycle over the record (not the mean or drift)."""
-    x = np.asarray(x, dtype=float)
-    y = np.asarray(y, dtype=float)
+    x, y = np.asarray(x, dtype=float), np.asarray(y, dtype=float)
     if y.ndim == 1:
         y = y[:, None]
     if x.ndim != 1 or y.shape[0] != x.size or x.size < 8:

@@ -170,8 +170,7 @@ class TurnAnalysis:
             t, theta = chunk.t, chunk.theta
             force_valve, tau_valve = chunk.force_valve, chunk.tau_valve
             z_gripper_valve, lines = chunk.z_gripper_valve, getattr(chunk, "lines", None)
-        t = np.asarray(t, dtype=float)
-        theta = np.asarray(theta, dtype=float)
+        t, theta = np.asarray(t, dtype=float), np.asarray(theta, dtype=float)
         force = np.asarray(force_valve, dtype=float).reshape(-1, 3)
         tau = np.asarray(tau_valve, dtype=float).reshape(-1, 3)
         z = None if z_gripper_valve is None else np.asarray(z_gripper_valve, dtype=float)

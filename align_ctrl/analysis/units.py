@@ -58,16 +58,16 @@ def _check_duration(start: int, t0: float, t: NDArray, line_of: LineOf) -> None:
     far = np.flatnonzero(~(span <= MAX_DURATION_S))
     if not far.size:
         return
-    k = start + int(far[0])
-    steps = np.diff(t[: int(far[0]) + 1])
+    j = int(far[0])
+    steps = np.diff(t[: j + 1])
     spacing = float(np.median(steps)) if steps.size else math.nan
-    guess = _time_unit(spacing, span[int(far[0])]) or (
+    guess = _time_unit(spacing, span[j]) or (
         f"convert t to seconds (samples are {spacing:.3g} apart: scaled by"
         f" ~{spacing / 1e-3:.0e} if sampled at 1 kHz)"
     )
     raise AnalysisError(
-        f"{where_sample(k, line=line_of(k))}, column 't': t = {float(t[k - start]):.6g}"
-        f" is {float(span[k - start]):.3g} after the first sample, more than"
+        f"{where_sample(start + j, line=line_of(start + j))}, column 't': t = {float(t[j]):.6g}"
+        f" is {float(span[j]):.3g} after the first sample, more than"
         f" {MAX_DURATION_S:g} s: t is not in seconds (or the sample is corrupt); {guess}"
     )
 

@@ -19,8 +19,7 @@ JOINT_LIMIT_MARGIN_RAD = 0.1
 
 
 class _Replayed:
-    """An arm or wrist F/T driver for :func:`~align_ctrl.build.build_sensing` that reads the
-    row :class:`SensingReplay` is converting."""
+    """A driver (arm or wrist F/T) for ``build_sensing`` reading the row being converted."""
 
     faulted = False
     fault_reason = ""

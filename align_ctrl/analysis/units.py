@@ -73,8 +73,7 @@ def _check_duration(start: int, t0: float, t: NDArray, line_of: LineOf) -> None:
 
 
 def time_warnings(dt: float, gap: tuple[float, int, int | None]) -> list[str]:
-    """``t`` not in seconds (median spacing ``dt``) or a ``gap`` (its Δt, data row, file line)
-    that joins two recordings."""
+    """``t`` not in seconds (median spacing ``dt``), or a ``gap`` (Δt, row, line) joining runs."""
     found = []
     if dt > MAX_SAMPLE_SPACING_S:
         fix = _time_unit(dt) or f"it looks scaled by ~{dt / 1e-3:.0e} (at 1 kHz): convert t to s"

@@ -1,9 +1,6 @@
-"""Figures of the contact model: the paper's Fig. 3 and the full-turn double loop.
-
-Data and drawing are separate: :func:`torque_loops` computes the curves (also written as CSV),
-:func:`draw_torque_ellipses` draws them. matplotlib is used through its object API with the
-Agg canvas, so nothing here needs a display or touches pyplot's global state.
-"""
+"""Figures of the contact model (the paper's Fig. 3, the full-turn double loop): the curves
+(:func:`torque_loops`, also as CSV) apart from their drawing, on an Agg canvas without pyplot,
+so nothing here needs a display or touches pyplot's global state."""
 
 from __future__ import annotations
 
@@ -19,12 +16,9 @@ from align_ctrl.model import ValveContact, theta_star_printed
 
 # The paper varies n2 with n1 = 0 (Fig. 3) but does not print the values; these span the
 # small-misalignment range it discusses (±1.1° to ±3.4° of tilt).
-FIG3_N1 = 0.0
 FIG3_N2_VALUES = (-0.06, -0.04, -0.02, 0.02, 0.04, 0.06)
 # An oblique misalignment for the full-turn panel, so the double loop is not axis-aligned.
 FULL_TURN_N = (0.03, -0.04)
-
-
 CSV_COLUMNS = ("curve", "n1", "n2", "alpha", "theta_star", "tau_x", "tau_y", "tau_z")
 CSV_COLUMNS += ("f_x", "f_y", "f_z")
 
@@ -47,7 +41,7 @@ def torque_loops(
     n_values: Sequence[tuple[float, float]],
     alpha_range: tuple[float, float],
     samples: int,
-    label_prefix: str = "e",
+    prefix: str = "e",
 ) -> list[TorqueLoop]:
     """Evaluate the model along ``alpha_range`` (rad) for each ``(n1, n2)``."""
     if samples < 3:
@@ -57,9 +51,7 @@ def torque_loops(
     for i, (n1, n2) in enumerate(n_values, start=1):
         force, tau = model.wrench(alpha, n1, n2)
         theta = model.theta_star(alpha, n1, n2)
-        loops.append(
-            TorqueLoop(f"{label_prefix}{i}", float(n1), float(n2), alpha, theta, tau, force)
-        )
+        loops.append(TorqueLoop(f"{prefix}{i}", float(n1), float(n2), alpha, theta, tau, force))
     return loops
 
 
@@ -69,13 +61,9 @@ def write_loops_csv(loops: Sequence[TorqueLoop], path: str | Path) -> None:
         writer = csv.writer(handle)
         writer.writerow(CSV_COLUMNS)
         for loop in loops:
-            for j in range(loop.alpha.size):
-                writer.writerow(
-                    [loop.label, repr(loop.n1), repr(loop.n2)]
-                    + [f"{loop.alpha[j]:.12g}", f"{loop.theta_star[j]:.12g}"]
-                    + [f"{x:.12g}" for x in loop.tau_valve[j]]
-                    + [f"{x:.12g}" for x in loop.force_valve[j]]
-                )
+            table = np.column_stack([loop.alpha, loop.theta_star, loop.tau_valve, loop.force_valve])
+            head = [loop.label, repr(loop.n1), repr(loop.n2)]
+            writer.writerows(head + [f"{x:.12g}" for x in row] for row in table)
 
 
 def new_figure(width_in: float, height_in: float):
@@ -96,12 +84,15 @@ def tau_plane(ax, title: str) -> None:
     ax.set_aspect("equal", adjustable="datalim")
 
 
-def _draw_n_arrow(ax, n1: float, n2: float, scale: float, color, lw: float = 1.6) -> None:
-    tip = (scale * n1, scale * n2)
+def draw_n_arrow(ax, n, scale: float, color, lw: float = 1.6, label: str | None = None) -> None:
+    """``n`` × ``scale`` as an arrow from the origin (with a legend entry if ``label``)."""
+    tip = (scale * n[0], scale * n[1])
     ax.annotate(
         "", xy=tip, xytext=(0.0, 0.0), arrowprops={"arrowstyle": "-|>", "color": color, "lw": lw}
     )
     ax.plot([0.0, tip[0]], [0.0, tip[1]], alpha=0.0)  # annotations do not extend the limits
+    if label is not None:
+        ax.plot([], [], color=color, lw=lw, label=label)
 
 
 def draw_torque_ellipses(
@@ -115,13 +106,9 @@ def draw_torque_ellipses(
     _draw_full_turn(ax_full, model, full_turn)
     alpha, tau = full_turn.alpha, full_turn.tau_valve
     turns = (alpha - alpha[0]) / (2.0 * np.pi)
-    for i, name in enumerate(("τ_x", "τ_y", "τ_z")):
-        ax_time.plot(turns, tau[:, i], label=name)
-    ax_time.set(
-        title="two torque periods per turn (frequency ratio 2);\nτ_z = −n·τ_xy is O(|n|²)",
-        xlabel="valve rotation (turns)",
-        ylabel="torque (N·m)",
-    )
+    ax_time.plot(turns, tau, label=["τ_x", "τ_y", "τ_z"])
+    ax_time.set(xlabel="valve rotation (turns)", ylabel="torque (N·m)")
+    ax_time.set_title("two torque periods per turn (frequency ratio 2);\nτ_z = −n·τ_xy is O(|n|²)")
     ax_time.legend(fontsize=8)
     ax_time.grid(alpha=0.3)
     fig.savefig(path, dpi=110)
@@ -130,32 +117,25 @@ def draw_torque_ellipses(
 def _draw_fig3(ax, model: ValveContact, half_turn: Sequence[TorqueLoop]) -> None:
     """The paper's Fig. 3: the half-turn loops e_i, each with its n arrow."""
     colors = [f"C{i % 10}" for i in range(len(half_turn))]
-    for loop, color in zip(half_turn, colors, strict=True):
+    names = [f"${lp.label[0]}_{{{lp.label[1:]}}}$" for lp in half_turn]  # e1 → e₁
+    for loop, color, name in zip(half_turn, colors, names, strict=True):
         tau = loop.tau_valve
         ax.plot(tau[:, 0], tau[:, 1], color=color, lw=1.8)
-        far = int(np.argmax(np.hypot(tau[:, 0], tau[:, 1])))
-        outward = tau[far, :2] / np.hypot(tau[far, 0], tau[far, 1])
-        ax.annotate(
-            f"${loop.label[0]}_{{{loop.label[1:]}}}$",
-            xy=(tau[far, 0], tau[far, 1]),
-            xytext=(12 * outward[0] - 5, 12 * outward[1] + 3),
-            textcoords="offset points",
-            color=color,
-        )
+        far = tau[int(np.argmax(np.hypot(tau[:, 0], tau[:, 1]))), :2]
+        out = far / np.hypot(far[0], far[1])
+        where = {"xytext": (12 * out[0] - 5, 12 * out[1] + 3), "textcoords": "offset points"}
+        ax.annotate(name, xy=(far[0], far[1]), color=color, **where)
     # Longest arrows first so the shorter ones stay visible on top of them.
     by_length = sorted(
         zip(half_turn, colors, strict=True), key=lambda lc: -np.hypot(lc[0].n1, lc[0].n2)
     )
     for rank, (loop, color) in enumerate(by_length):
-        _draw_n_arrow(ax, loop.n1, loop.n2, model.K, color, lw=1.2 + 0.4 * rank)
+        draw_n_arrow(ax, (loop.n1, loop.n2), model.K, color, lw=1.2 + 0.4 * rank)
     tau_plane(
         ax, "Fig. 3: half turn α ∈ [−π/2, π/2], n1 = 0, n2 varied\narrows: (n1, n2) × 2k r_G r_V"
     )
-    ax.legend(
-        [f"${lp.label[0]}_{{{lp.label[1:]}}}$: n2 = {lp.n2:+.3f}" for lp in half_turn],
-        fontsize=8,
-        loc="upper left",
-    )
+    shown = [f"{name}: n2 = {lp.n2:+.3f}" for lp, name in zip(half_turn, names, strict=True)]
+    ax.legend(shown, fontsize=8, loc="upper left")
 
 
 def _draw_full_turn(ax, model: ValveContact, full_turn: TorqueLoop) -> None:
@@ -170,7 +150,7 @@ def _draw_full_turn(ax, model: ValveContact, full_turn: TorqueLoop) -> None:
     for frac, point in zip(("(0, π)", "π/4", "π/2", "3π/4"), tau_marks, strict=True):
         ax.plot(point[0], point[1], "ko", ms=4)
         ax.annotate(f"α₀ + {frac}", xy=point[:2], xytext=(4, 4), textcoords="offset points")
-    _draw_n_arrow(ax, full_turn.n1, full_turn.n2, model.K, "k")
+    draw_n_arrow(ax, (full_turn.n1, full_turn.n2), model.K, "k")
     tau_plane(
         ax,
         f"full turn from α₀ = −π, n = ({full_turn.n1:+.3f}, {full_turn.n2:+.3f}): one loop per"
@@ -194,11 +174,8 @@ def draw_theta_star(
         ax_ok.plot(alpha, th - alpha, color=f"C{i}", label=label)
         ax_err.plot(alpha, np.maximum(np.abs(err), 1e-17), color=f"C{i}", label=label)
     ax_ok.set(title="equilibrium θ*(α) − α (minimiser of E)")
-    ax_err.set(
-        title="|printed eq. − θ*|: wrong branch for |α| > π/2,\noff by O(n1 n2) inside",
-        yscale="log",
-        ylim=(1e-17, 10),
-    )
+    ax_err.set_title("|printed eq. − θ*|: wrong branch for |α| > π/2,\noff by O(n1 n2) inside")
+    ax_err.set(yscale="log", ylim=(1e-17, 10))
     for ax in (ax_ok, ax_err):
         ax.set(xlabel="α (rad)", ylabel="rad")
         ax.legend(fontsize=8)

@@ -5,24 +5,20 @@ A run is a :class:`ClosedLoopRecord` (numpy arrays over the control ticks);
 keys only). Definitions (α the valve angle, unwrapped; |τ_xy| = hypot(τ_x, τ_y) under the valve):
 
 * misalignment = atan|n_true|; ``convergence_time_s``: the first time after which the true tilt
-  stays below ``tilt_tolerance_rad`` to the end of the run (``None`` if it never does).
+  stays below :data:`TILT_TOLERANCE_RAD` to the end of the run (``None`` if it never does).
 * the first half turn is every tick before α first gets π from its start, the last half turn
   every tick after α was last π short of its end; torque RMS over them is ``None`` if the valve
   turned less than half a turn. ``settled_torque_Nm``: RMS of |τ_xy| over the last
-  ``settle_fraction`` of the run's duration.
+  :data:`SETTLE_FRACTION` of the run's duration.
 * ``joint_limit_violations``: ticks where a joint with finite limits is outside them.
 * the "final" figures are those of the last control tick: the end of the turn, or of the run
   when the supervisor stopped it (``supervisor_stops`` counts those stops).
-
-Two named moments, the same in ``sim`` and ``run`` (:class:`TurnMoments`; docs/closed_loop.md,
-"Reports"): the **end of the turn**, the last control tick before the smooth stop began, and
-**at rest**, the last tick; at each, what was measured and, where the world knows it, the truth.
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -62,32 +58,19 @@ def _column(name: str, value: ArrayLike, n: int | None, tail: tuple[int, ...], d
 
 @dataclass(frozen=True)
 class ClosedLoopRecord:
-    """One closed-loop run, tick by tick (SI units, frames in the names).
+    """One closed-loop run, tick by tick (SI units, frames in the names; N ticks, J joints)."""
 
-    Attributes:
-        t: Tick times, s, shape (N,), non-decreasing.
-        n_true: True misalignment (n1, n2) in the valve frame {V}, shape (N, 2).
-        tilt_true_rad: True angle between gripper and valve axes, rad, shape (N,).
-        lateral_force_N: Magnitude of the lateral contact force (measured or true), N, (N,).
-        tau_valve: Torque measured under the valve in {V}, N·m, shape (N, 3).
-        theta_valve: Valve angle α, rad, shape (N,) (unwrapped here if it was wrapped).
-        q: Joint positions, rad, shape (N, J).
-        q_lower, q_upper: Joint limits, rad, shape (J,); ±inf for continuous joints.
-        qp_ok: The QP gave a usable solution at that tick, bool, shape (N,).
-        supervisor_stops: Reasons of the supervisor's stops, in order.
-    """
-
-    t: NDArray[np.float64]
-    n_true: NDArray[np.float64]
-    tilt_true_rad: NDArray[np.float64]
-    lateral_force_N: NDArray[np.float64]
-    tau_valve: NDArray[np.float64]
-    theta_valve: NDArray[np.float64]
-    q: NDArray[np.float64]
-    q_lower: NDArray[np.float64]
+    t: NDArray[np.float64]  # tick times, s, (N,), non-decreasing
+    n_true: NDArray[np.float64]  # true misalignment (n1, n2) in the valve frame {V}, (N, 2)
+    tilt_true_rad: NDArray[np.float64]  # true angle between gripper and valve axes, (N,)
+    lateral_force_N: NDArray[np.float64]  # |lateral contact force| (measured or true), (N,)
+    tau_valve: NDArray[np.float64]  # torque measured under the valve in {V}, N·m, (N, 3)
+    theta_valve: NDArray[np.float64]  # valve angle α, rad, (N,) (unwrapped here if wrapped)
+    q: NDArray[np.float64]  # joint positions, rad, (N, J)
+    q_lower: NDArray[np.float64]  # joint limits, rad, (J,); ±inf for continuous joints
     q_upper: NDArray[np.float64]
-    qp_ok: NDArray[np.bool_]
-    supervisor_stops: tuple[str, ...] = ()
+    qp_ok: NDArray[np.bool_]  # the QP gave a usable solution at that tick, (N,)
+    supervisor_stops: tuple[str, ...] = ()  # reasons of the supervisor's stops, in order
 
     def __post_init__(self) -> None:
         set_ = object.__setattr__
@@ -103,10 +86,9 @@ class ClosedLoopRecord:
         if q.ndim != 2 or len(q) != n:
             raise ValueError(f"ClosedLoopRecord.q must have shape ({n}, J); got {q.shape}")
         set_(self, "q", q)
-        joints = q.shape[1]
-        lower = _column("q_lower", self.q_lower, joints, (), float)
-        upper = _column("q_upper", self.q_upper, joints, (), float)
-        if np.any(lower > upper) or np.any(np.isnan(lower) | np.isnan(upper)):
+        lower = _column("q_lower", self.q_lower, q.shape[1], (), float)
+        upper = _column("q_upper", self.q_upper, q.shape[1], (), float)
+        if not np.all(lower <= upper):  # NaN too
             raise ValueError("joint limits must satisfy q_lower <= q_upper (±inf if continuous)")
         set_(self, "q_lower", lower)
         set_(self, "q_upper", upper)
@@ -119,12 +101,10 @@ class ClosedLoopRecord:
 
     @property
     def torque_xy_Nm(self) -> NDArray[np.float64]:
-        """|τ_xy| = hypot(τ_x, τ_y) in {V}, N·m, shape (N,)."""
         return np.hypot(self.tau_valve[:, 0], self.tau_valve[:, 1])
 
     @property
     def misalignment_deg(self) -> NDArray[np.float64]:
-        """atan|n_true| in degrees, shape (N,)."""
         return np.degrees(np.arctan(np.hypot(self.n_true[:, 0], self.n_true[:, 1])))
 
     def valve_progress_rad(self) -> NDArray[np.float64]:
@@ -149,11 +129,9 @@ def _first_and_last(progress: NDArray, span: float) -> tuple[slice, slice] | Non
     return slice(0, first), slice(last, progress.size)
 
 
-def convergence_time(
-    t: NDArray, tilt_rad: NDArray, tolerance_rad: float = TILT_TOLERANCE_RAD
-) -> float | None:
-    """First time (s from the start) after which ``tilt_rad`` stays below ``tolerance_rad``."""
-    above = ~(tilt_rad < tolerance_rad)  # NaN counts as not converged
+def convergence_time(t: NDArray, tilt_rad: NDArray) -> float | None:
+    """First time (s from the start) after which ``tilt_rad`` stays below the tolerance."""
+    above = ~(tilt_rad < TILT_TOLERANCE_RAD)  # NaN counts as not converged
     if above[-1]:
         return None
     idx = int(np.flatnonzero(above)[-1]) + 1 if above.any() else 0
@@ -161,27 +139,16 @@ def convergence_time(
 
 
 def closed_loop_metrics(
-    record: ClosedLoopRecord,
-    controller_name: str,
-    wall_s: float | None = None,
-    *,
-    tilt_tolerance_rad: float = TILT_TOLERANCE_RAD,
-    settle_fraction: float = SETTLE_FRACTION,
+    record: ClosedLoopRecord, controller_name: str, wall_s: float | None = None
 ) -> dict[str, Any]:
     """JSON-ready metrics of one run (module docstring); ``wall_s``: the run's wall-clock
     time, s. Undefined values are ``None``, never NaN."""
-    if not 0.0 < settle_fraction <= 1.0:
-        raise ValueError(f"settle_fraction must be in (0, 1]; got {settle_fraction}")
-    t = record.t
-    torque_xy = record.torque_xy_Nm
-    misalignment = record.misalignment_deg
+    t, torque_xy, misalignment = record.t, record.torque_xy_Nm, record.misalignment_deg
     progress = record.valve_progress_rad()
     masks = _first_and_last(progress, math.pi)
     duration = float(t[-1] - t[0])
-    settled = t >= t[-1] - settle_fraction * duration
-    limited = np.isfinite(record.q_lower) | np.isfinite(record.q_upper)
-    q = record.q[:, limited]
-    outside = (q < record.q_lower[limited]) | (q > record.q_upper[limited])
+    settled = t >= t[-1] - SETTLE_FRACTION * duration
+    outside = (record.q < record.q_lower) | (record.q > record.q_upper)  # never for ±inf limits
     wall = None if wall_s is None else finite_or_none(wall_s)
     return {
         "controller": str(controller_name),
@@ -192,8 +159,8 @@ def closed_loop_metrics(
         "turns": float(progress[-1] / (2.0 * math.pi)),
         "misalignment_initial_deg": finite_or_none(misalignment[0]),
         "misalignment_final_deg": finite_or_none(misalignment[-1]),
-        "convergence_time_s": convergence_time(t, record.tilt_true_rad, tilt_tolerance_rad),
-        "tilt_tolerance_deg": math.degrees(tilt_tolerance_rad),
+        "convergence_time_s": convergence_time(t, record.tilt_true_rad),
+        "tilt_tolerance_deg": math.degrees(TILT_TOLERANCE_RAD),
         "lateral_force_final_N": finite_or_none(record.lateral_force_N[-1]),
         "lateral_force_peak_N": finite_or_none(np.nanmax(record.lateral_force_N)),
         "peak_torque_Nm": finite_or_none(np.nanmax(torque_xy)),
@@ -207,8 +174,7 @@ def closed_loop_metrics(
 
 
 def measured_lateral_force(wrench_sensor: ArrayLike) -> float:
-    """The contact force ⊥ the believed valve axis (z of the sensing frame), N: hypot(f_x, f_y)
-    of a reading or of a mean of readings."""
+    """hypot(f_x, f_y) of a reading (or a mean): the force ⊥ the believed valve axis, N."""
     fx, fy = np.asarray(wrench_sensor, dtype=float)[:2].tolist()
     return math.hypot(fx, fy)
 
@@ -228,10 +194,11 @@ def _truth_of(truth) -> dict[str, float | None]:
 
 
 class TurnMoments(LoopObserver):
-    """The run's figures at its two named moments (module docstring), ``end_of_turn`` and
-    ``at_rest`` (:meth:`report`), each ``{t_s, tick, measured, truth}``.
-
-    The estimate is the newest of a control tick (at rest still the end of the turn's).
+    """What was measured and, where the world knows it, the truth, at the run's two named moments
+    (the same in ``sim`` and ``run``; docs/closed_loop.md, "Reports"): ``end_of_turn``, the last
+    control tick before the smooth stop began, and ``at_rest``, the last tick; each
+    ``{t_s, tick, measured, truth}`` (:meth:`report`). The estimate is the newest of a control
+    tick (at rest still the end of the turn's).
     ``dt``: the control period, s. ``truth``: the world's ``truth()`` (None with a real arm),
     called at every control tick (the end of the turn is known only once the stop has begun)
     unless ``truth_each_control_tick`` is False: :meth:`report` then takes it from the caller."""
@@ -250,9 +217,8 @@ class TurnMoments(LoopObserver):
         size = max(1, round(MEASURED_FORCE_WINDOW_S / dt))
         self._fxy = np.zeros((size, 2))  # per tick of the window: its sample's f_x, f_y
         self._valid = np.zeros(size, dtype=bool)
-        self._slot = 0
-        self._sum_x = self._sum_y = 0.0
-        self._count = 0
+        self._slot = self._count = 0
+        self._sum = np.zeros(2)
         self._t0 = math.nan
         self._estimate = None  # the newest of a control tick
         self._last: TickRecord | None = None
@@ -264,23 +230,16 @@ class TurnMoments(LoopObserver):
         """The lateral force of the window's mean f_x, f_y (running sums), after this tick's."""
         i = self._slot
         if self._valid[i]:
-            fx, fy = self._fxy[i].tolist()
-            self._sum_x -= fx
-            self._sum_y -= fy
+            self._sum -= self._fxy[i]
             self._count -= 1
-        self._valid[i] = False
-        if reading is not None and reading.valid:
-            fx, fy = reading.wrench_sensor[:2].tolist()
-            if math.isfinite(fx) and math.isfinite(fy):
-                self._fxy[i] = fx, fy
-                self._valid[i] = True
-                self._sum_x += fx
-                self._sum_y += fy
-                self._count += 1
+        fxy = None if reading is None or not reading.valid else reading.wrench_sensor[:2]
+        self._valid[i] = fxy is not None and bool(np.isfinite(fxy).all())
+        if self._valid[i]:
+            self._fxy[i] = fxy
+            self._sum += fxy
+            self._count += 1
         self._slot = (i + 1) % len(self._valid)
-        if not self._count:
-            return None
-        return measured_lateral_force((self._sum_x / self._count, self._sum_y / self._count))
+        return measured_lateral_force(self._sum / self._count) if self._count else None
 
     def _moment(self, record: TickRecord, lateral: float | None) -> dict[str, Any]:
         estimate, n_deg, ready = self._estimate, None, None
@@ -337,9 +296,8 @@ def timing_line(timing: dict[str, Any]) -> str:
     """One line of a run's ``timing`` (the summary's JSON field), for ``sim`` and ``run``."""
 
     def us(stats: dict[str, Any] | None) -> str:
-        if stats is None:
-            return "n/a"
-        return "/".join(fmt_or_na(stats[k], ".0f") for k in ("median_us", "p99_us", "max_us"))
+        keys = ("median_us", "p99_us", "max_us")
+        return "n/a" if stats is None else "/".join(fmt_or_na(stats[k], ".0f") for k in keys)
 
     cost = f"compute median/p99/max {us(timing['compute_us'])} µs"
     if timing["clock"] == "lockstep":
@@ -356,23 +314,17 @@ def _stride(n: int) -> int:
     return max(1, -(-n // _PLOT_POINTS))
 
 
-def draw_closed_loop(
-    records: Mapping[str, ClosedLoopRecord] | Sequence[tuple[str, ClosedLoopRecord]],
-    path: str | Path,
-    *,
-    tilt_tolerance_rad: float = TILT_TOLERANCE_RAD,
-) -> None:
+def draw_closed_loop(records: Mapping[str, ClosedLoopRecord], path: str | Path) -> None:
     """Side-by-side summary of controllers: misalignment (deg, log), lateral force and |τ_xy|
     vs time, and the τ_x–τ_y loops of the first and the last turn. A supervisor stop ends its
     run in a cross, labelled with the stop's time and reason."""
-    items = list(records.items()) if isinstance(records, Mapping) else list(records)
-    if not items:
+    if not records:
         raise ValueError("draw_closed_loop needs at least one record")
     fig = new_figure(13.0, 9.0)
     (ax_mis, ax_force), (ax_tau, ax_loop) = axes = fig.subplots(2, 2)
-    for i, (name, rec) in enumerate(items):
+    for i, (name, rec) in enumerate(records.items()):
         _draw_run(axes, name, rec, f"C{i % 10}")
-    tolerance_deg = math.degrees(tilt_tolerance_rad)
+    tolerance_deg = math.degrees(TILT_TOLERANCE_RAD)
     ax_mis.axhline(tolerance_deg, color="0.4", ls=":", lw=1.0)
     where = {"xy": (0.99, tolerance_deg), "xycoords": ("axes fraction", "data")}
     ax_mis.annotate(
@@ -393,11 +345,11 @@ def draw_closed_loop(
 def _draw_run(axes, name: str, rec: ClosedLoopRecord, color: str) -> None:
     """One controller's curves on the four panels of :func:`draw_closed_loop`."""
     (ax_mis, ax_force), (ax_tau, ax_loop) = axes
+    panels = (ax_mis, ax_force, ax_tau)
+    series = (np.maximum(rec.misalignment_deg, 1e-6), rec.lateral_force_N, rec.torque_xy_Nm)
     s = _stride(rec.ticks)
-    t = rec.t[::s] - rec.t[0]
-    ax_mis.plot(t, np.maximum(rec.misalignment_deg[::s], 1e-6), color=color, label=name)
-    ax_force.plot(t, rec.lateral_force_N[::s], color=color, label=name)
-    ax_tau.plot(t, rec.torque_xy_Nm[::s], color=color, lw=0.8, label=name)
+    for ax, values, lw in zip(panels, series, (1.5, 1.5, 0.8), strict=True):
+        ax.plot(rec.t[::s] - rec.t[0], values[::s], color=color, lw=lw, label=name)
     progress = rec.valve_progress_rad()
     first, last = _first_and_last(progress, 2.0 * math.pi) or (slice(0, rec.ticks), None)
     if not progress[-1] >= 4.0 * math.pi:  # the first and the last turn would overlap
@@ -418,7 +370,6 @@ def _draw_run(axes, name: str, rec: ClosedLoopRecord, color: str) -> None:
         t_stop = float(rec.t[-1] - rec.t[0])
         stop = {"color": color, "marker": "X", "ms": 9, "ls": "none"}
         label = f"{name} stopped at t = {t_stop:.3f} s: {reason}"
-        ax_mis.plot(t_stop, max(rec.misalignment_deg[-1], 1e-6), label=label, **stop)
-        ax_force.plot(t_stop, rec.lateral_force_N[-1], **stop)
-        ax_tau.plot(t_stop, rec.torque_xy_Nm[-1], **stop)
+        for ax, values in zip(panels, series, strict=True):
+            ax.plot(t_stop, values[-1], label=label if ax is ax_mis else "_nolegend_", **stop)
         ax_loop.plot(tau[-1, 0], tau[-1, 1], **stop)

@@ -1,9 +1,5 @@
-"""Run files: one valve turn as CSV (format: docs/analysis.md, "Run file").
-
-:class:`RunStream` and :func:`read_run` check everything and raise :class:`RunFileError`
-naming the data row (1-based), the file line and the column; :func:`write_run` writes floats
-in their shortest exact form, so a round trip is exact.
-"""
+"""Run files: one valve turn as CSV (format: docs/analysis.md, "Run file"), read and checked
+(errors name the data row, the file line and the column) and written exactly (shortest repr)."""
 
 from __future__ import annotations
 
@@ -97,22 +93,16 @@ class RunStream:
     """A run file read as :class:`RunChunk` s of at most ``chunk_rows`` samples, in memory
     bounded by the chunk; the header is checked on construction (a context manager).
 
-    ``progress(bytes_read, size_bytes)`` is called after every block. ``source`` (``[sensing]
-    source``) is required of the header and only its columns are read; None: every known
-    column present (:attr:`sources` says which sources are complete).
-    """
+    :attr:`progress`, if set, is called as ``progress(bytes_read, size_bytes)`` after every
+    block. ``source`` (``[sensing] source``) is required of the header and only its columns are
+    read; None: every known column present (:attr:`sources` says which sources are complete)."""
 
     def __init__(
-        self,
-        path: str | Path,
-        chunk_rows: int = CHUNK_ROWS,
-        progress: Callable[[int, int], None] | None = None,
-        *,
-        source: str | None = None,
+        self, path: str | Path, chunk_rows: int = CHUNK_ROWS, *, source: str | None = None
     ) -> None:
         self.path = path = Path(path)
         self.chunk_rows = max(1, int(chunk_rows))
-        self.progress = progress
+        self.progress: Callable[[int, int], None] | None = None
         try:
             self._handle = open(path, "rb")  # noqa: SIM115 - closed by close()
         except FileNotFoundError:
@@ -130,14 +120,11 @@ class RunStream:
                     f" {MAX_FILE_BYTES / 2**30:.0f} GiB one contact phase can take; split it"
                     " into contact phases (one per turn direction)"
                 )
-            self.bytes_read = 0
-            self._carry = b""
-            self._next_line = 1  # 1-based file line of the next line handed out
-            self._eof = False
+            self.bytes_read = self.samples = 0  # samples: yielded so far
+            self._carry, self._next_line = b"", 1  # the file line of the next line handed out
+            self._eof = self._done = False
             self._first_block = True
-            self.samples = 0  # yielded so far
             self._last_t: float | None = None
-            self._done = False
             self._read_header(source)
         except BaseException:
             self.close()
@@ -247,29 +234,19 @@ class RunStream:
         header = [c.strip() for c in next(csv.reader([lines[0]]))]
         self.header, self.header_line = header, header_line
         self._check_groups()
-        self.sources = tuple(
-            name
-            for name, columns in SOURCE_COLUMNS.items()
-            if all(c in header for c in ("t", *columns))
-        )
+        need = {name: ("t", *cols) for name, cols in SOURCE_COLUMNS.items()}
+        lacking = {name: [c for c in cols if c not in header] for name, cols in need.items()}
+        self.sources = tuple(name for name, lack in lacking.items() if not lack)
         if source is not None and "t" in header:
             self.require(source)
         if not self.sources:
-            missing = min(
-                (
-                    [c for c in ("t", *columns) if c not in header]
-                    for columns in SOURCE_COLUMNS.values()
-                ),
-                key=len,
-            )
+            missing = min(lacking.values(), key=len)
             shown = ",".join(header)
             shown = shown if len(shown) <= 80 and shown.isprintable() else repr(shown[:80])
-            raise RunFileError(
-                f"{self.path}: header (file line {header_line}) lacks column(s) {missing};"
-                f" required: t and the columns of one sensing source: {SOURCES_HELP}; the"
-                f" header reads {shown}",
-                line=header_line,
-                column=missing[0],
+            raise self._header_error(
+                f"lacks column(s) {missing}; required: t and the columns of one sensing source:"
+                f" {SOURCES_HELP}; the header reads {shown}",
+                missing[0],
             )
         # With a source, only its columns are read (the others may hold anything).
         wanted = set(header) if source is None else set(SOURCE_COLUMNS[source])
@@ -303,9 +280,8 @@ class RunStream:
                 if body and not body.startswith("#"):
                     self.comments = tuple(comments)
                     return first + k, lines[k:]
-                if body:
-                    body = body[1:]
-                    comments.append(body[1:] if body.startswith(" ") else body)
+                if body:  # "# text" or "#text": "text"
+                    comments.append(body[1:].removeprefix(" "))
                     if len(comments) > MAX_COMMENT_LINES:
                         raise RunFileError(
                             f"{self.path}: more than {MAX_COMMENT_LINES} comment lines before"
@@ -315,25 +291,24 @@ class RunStream:
 
     def _check_groups(self) -> None:
         """Refuse a header with a repeated column, or with part of a group of columns."""
-        header, line = self.header, self.header_line
+        header = self.header
         duplicates = sorted({c for c in header if header.count(c) > 1})
         if duplicates:
-            raise RunFileError(
-                f"{self.path}: header (file line {line}) repeats column(s) {duplicates}",
-                line=line,
-                column=duplicates[0],
-            )
+            raise self._header_error(f"repeats column(s) {duplicates}", duplicates[0])
         for group, columns in GROUPS.items():
             present = [c for c in columns if c in header]
             if present and len(present) != len(columns):
                 absent = [c for c in columns if c not in header]
                 lacks = "lacks" if group == "z_gripper_valve" else "lacks column(s)"
-                raise RunFileError(
-                    f"{self.path}: header (file line {line}) has {present} but {lacks}"
-                    f" {absent}; give {_GROUP_WHAT[group]} all or none",
-                    line=line,
-                    column=absent[0],
-                )
+                what = f"has {present} but {lacks} {absent}; give {_GROUP_WHAT[group]} all or none"
+                raise self._header_error(what, absent[0])
+
+    def _header_error(self, what: str, column: str) -> RunFileError:
+        """The error in the header, at ``column``."""
+        line = self.header_line
+        return RunFileError(
+            f"{self.path}: header (file line {line}) {what}", line=line, column=column
+        )
 
     def _parse_slow(self, first: int, lines: list[str]) -> tuple[list[list[float]], list[int]]:
         """Cell by cell, to name the first bad one exactly (the fast path's fallback)."""
@@ -348,12 +323,8 @@ class RunStream:
             if len(cells) != width:
                 what = f"{len(cells)} cells but the header has {width} columns"
                 raise _row_error(self.path, row, line, None, what)
-            values.append(
-                [
-                    _parse_cell(self.path, cells[i], row, line, c)
-                    for i, c in zip(self._index, self.columns, strict=True)
-                ]
-            )
+            pairs = zip(self._index, self.columns, strict=True)
+            values.append([_parse_cell(self.path, cells[i], row, line, c) for i, c in pairs])
             numbers.append(line)
         return values, numbers
 
@@ -410,16 +381,10 @@ class RunStream:
                 " of one turn direction each",
                 line=int(numbers[-1]),
             )
-        groups = {
-            name: table[:, self._slices[name]] if name in self._slices else None for name in GROUPS
-        }
-        chunk = RunChunk(
-            start=self.samples,
-            t=table[:, 0],
-            theta=table[:, 1] if "theta" in self.columns else None,
-            lines=numbers,
-            **groups,
-        )
+        arrays = {name: table[:, cut] for name, cut in self._slices.items()}
+        if "theta" in self.columns:
+            arrays["theta"] = table[:, 1]
+        chunk = RunChunk(self.samples, table[:, 0], numbers, **arrays)
         self.samples += table.shape[0]
         self._last_t = float(table[-1, 0])
         return chunk
@@ -428,9 +393,7 @@ class RunStream:
         if self._done:
             raise RuntimeError(f"{self.path} was already read; open a new RunStream")
         self._done = True
-        tables: list[NDArray] = []
-        numbers: list[NDArray] = []
-        held = 0
+        tables, numbers, held = [], [], 0  # parsed rows not yet yielded
         while True:
             block = self._pending if self._pending is not None else self._read_block()
             self._pending = None
@@ -460,22 +423,19 @@ def read_run(path: str | Path) -> RunRecord:
     with RunStream(path) as stream:  # every column: a RunRecord keeps them all
         stream.require("valve")
         chunks = list(stream)
-    arrays = {
-        name: None
-        if getattr(chunks[0], name) is None
-        else np.concatenate([getattr(c, name) for c in chunks])
-        for name in ("t", "theta", *GROUPS)
-    }
+    arrays = {}
+    for name in ("t", "theta", *GROUPS):
+        parts = [getattr(c, name) for c in chunks]
+        arrays[name] = None if parts[0] is None else np.concatenate(parts)
     return RunRecord(**arrays, comments=stream.comments)
 
 
 def write_run(path: str | Path, record: RunRecord) -> None:
     """Write ``record`` as a run file; floats in shortest exact form (``read_run`` inverts it)."""
-    columns = list(REQUIRED_COLUMNS)
-    blocks = [record.t[:, None], record.theta[:, None], record.force_valve, record.tau_valve]
-    for name in ("z_gripper_valve", "q_joints", "tau_joints", "wrench_wrist"):
+    columns, blocks = ["t", "theta"], [record.t[:, None], record.theta[:, None]]
+    for name, group in GROUPS.items():
         if getattr(record, name) is not None:
-            columns += GROUPS[name]
+            columns += group
             blocks.append(getattr(record, name))
     table = np.hstack(blocks).tolist()  # Python floats: repr is the shortest exact form
     with open(path, "w", newline="", encoding="utf-8") as handle:

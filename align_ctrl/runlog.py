@@ -1,17 +1,13 @@
-"""Per-tick run log of the closed loop: MCAP with JSON-Schema channels (docs/runlog.md).
-
-Each topic is a channel of JSON objects logged at ``t_s`` (s since the run's first tick), so
-Foxglove and the ``mcap`` CLI open the files. JSON has no NaN: non-finite floats are written as
-``null`` and :meth:`RunLog.column` turns them back into NaN. The writer flushes every
-``flush_interval_s`` of log time; :func:`read_run_log` reads a killed writer's file up to its
-last flush by a linear scan (``complete=False``).
-"""
+"""Per-tick run log of the closed loop: MCAP with JSON-Schema channels (docs/runlog.md), a
+topic's JSON objects logged at ``t_s`` (s since the run's first tick); NaN is written as ``null``
+and :meth:`RunLog.column` turns it back; a killed writer's file reads up to its last flush."""
 
 from __future__ import annotations
 
 import json
 import math
 import os
+from collections import Counter
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -37,7 +33,6 @@ DEFAULT_CHUNK_SIZE = 64 * 1024  # bytes of uncompressed messages before a chunk 
 DEFAULT_FLUSH_INTERVAL_S = 0.1  # s of log time between forced flushes
 LIBRARY = "align-ctrl runlog"  # the MCAP header's library: what wrote the file
 _MAGIC = b"\x89MCAP0\r\n"  # first and last 8 bytes of every finished MCAP file
-_COMPRESSION = {name: getattr(CompressionType, name.upper()) for name in ("zstd", "lz4", "none")}
 
 
 def _json_default(value: Any) -> Any:
@@ -67,14 +62,6 @@ def _finite_or_none(value: Any) -> Any:
 _ENCODER = json.JSONEncoder(allow_nan=False, separators=(",", ":"), default=_json_default)
 
 
-def encode_message(message: Mapping[str, Any]) -> tuple[bytes, bool]:
-    """UTF-8 JSON of ``message`` and whether a NaN/inf had to be replaced by ``null``."""
-    try:
-        return _ENCODER.encode(message).encode(), False
-    except ValueError:  # "Out of range float values are not JSON compliant"
-        return _ENCODER.encode(_finite_or_none(message)).encode(), True
-
-
 @dataclass(slots=True)
 class _Channel:
     id: int
@@ -85,11 +72,10 @@ class _Channel:
 class RunLogWriter:
     """Writes one run as MCAP (``path`` overwritten); not thread-safe.
 
-    ``chunk_size``: uncompressed bytes per chunk; ``flush_interval_s``: log time between
+    ``chunk_size``: uncompressed bytes per (zstd) chunk; ``flush_interval_s``: log time between
     flushes to the OS, the most a killed process loses; ``fsync``: also at every flush (survives
-    power loss); ``compression``: zstd, lz4 or none. Only a closed file (:meth:`close`, or the
-    context manager) has the summary and index that seeking readers need.
-    """
+    power loss). Only a closed file (:meth:`close`, or the context manager) has the summary and
+    index that seeking readers need."""
 
     def __init__(
         self,
@@ -98,28 +84,22 @@ class RunLogWriter:
         flush_interval_s: float = DEFAULT_FLUSH_INTERVAL_S,
         *,
         fsync: bool = False,
-        compression: str = "zstd",
     ) -> None:
         if chunk_size < 1:
             raise ValueError(f"chunk_size must be >= 1 byte; got {chunk_size}")
         if not flush_interval_s >= 0.0:
             raise ValueError(f"flush_interval_s must be >= 0 s; got {flush_interval_s}")
-        if compression not in _COMPRESSION:
-            raise ValueError(
-                f"compression must be one of {sorted(_COMPRESSION)}; got {compression!r}"
-            )
         self.path = Path(path)
         self.flush_interval_s = float(flush_interval_s)
         self.fsync = bool(fsync)
         self._file = open(self.path, "wb")  # noqa: SIM115 - closed by close()
         self._mcap: Writer | None = Writer(
-            self._file, chunk_size=chunk_size, compression=_COMPRESSION[compression]
+            self._file, chunk_size=chunk_size, compression=CompressionType.ZSTD
         )
         self._mcap.start(profile="", library=LIBRARY)
         self._channels: dict[str, _Channel] = {}
         self._schemas: dict[str, tuple[int, bytes]] = {}
-        self._last_flush_t = -math.inf
-        self._last_t = 0.0
+        self._last_flush_t, self._last_t = -math.inf, 0.0  # log times, s
         self._config_written = False
         self.message_count = 0
 
@@ -128,10 +108,6 @@ class RunLogWriter:
 
     def __exit__(self, *exc_info: object) -> None:
         self.close()
-
-    @property
-    def topics(self) -> tuple[str, ...]:
-        return tuple(self._channels)
 
     @property
     def nonfinite_messages(self) -> dict[str, int]:
@@ -149,9 +125,8 @@ class RunLogWriter:
         writer = self._writer()
         if topic in self._channels:
             raise ValueError(f"topic {topic!r} is already registered")
-        if json_schema.get("type") != "object" or not isinstance(
-            json_schema.get("properties"), Mapping
-        ):
+        properties = json_schema.get("properties")
+        if json_schema.get("type") != "object" or not isinstance(properties, Mapping):
             raise ValueError(
                 f"schema {schema_name!r} for {topic!r} must be a JSON Schema object with"
                 ' "type": "object" and a "properties" mapping'
@@ -175,8 +150,10 @@ class RunLogWriter:
         log_time = round(t_s * NS_PER_S)  # ValueError/OverflowError for NaN/inf
         if log_time < 0:
             raise ValueError(f"log time must be >= 0 s; got t_s = {t_s}")
-        data, replaced = encode_message(message)
-        if replaced:
+        try:
+            data = _ENCODER.encode(message).encode()
+        except ValueError:  # "Out of range float values are not JSON compliant"
+            data = _ENCODER.encode(_finite_or_none(message)).encode()
             channel.nonfinite += 1
         writer.add_message(channel.id, log_time, data, log_time, channel.sequence)
         channel.sequence += 1
@@ -241,7 +218,6 @@ class ClosedLoopLogWriter(RunLogWriter):
             message[name] = value if coerce is None else coerce(value)
         self.write(topic, t_s, message)
 
-    # One method per topic, its arguments the schema's fields (descriptions there).
     def tick(self, t_s, q, dq, q_ref, dq_ref, qp_ok, qp_status, tick_cost_us) -> None:
         self._put("/tick", t_s, q, dq, q_ref, dq_ref, qp_ok, qp_status, tick_cost_us)
 
@@ -282,13 +258,11 @@ class RunLog(dict[str, list[tuple[float, Any]]]):
 
     ``complete``: the file was finished and read with the seeking reader; ``stop_reason``:
     else, where and why reading stopped; ``schemas`` / ``schema_names``: each topic's JSON
-    Schema and its MCAP name.
-    """
+    Schema and its MCAP name."""
 
     def __init__(self, complete: bool, stop_reason: str | None = None) -> None:
         super().__init__()
-        self.complete = complete
-        self.stop_reason = stop_reason
+        self.complete, self.stop_reason = complete, stop_reason
         self.schemas: dict[str, dict[str, Any]] = {}
         self.schema_names: dict[str, str] = {}
 
@@ -329,20 +303,17 @@ def _read_seeking(handle: Any) -> RunLog:
         schema = summary.schemas.get(channel.schema_id)
         if _is_json_schema(schema):
             log._add_schema(channel.topic, schema)
-    counts: dict[int, int] = {}
+    counts: Counter[int] = Counter()
     for _, channel, message in reader.iter_messages(log_time_order=False):
         log._add(channel.topic, message.log_time, message.data)
-        counts[channel.id] = counts.get(channel.id, 0) + 1
+        counts[channel.id] += 1
     # A damaged chunk or message index can make the seeking reader skip messages silently:
     # what it read must be what the summary's statistics say was written.
     stats = summary.statistics
-    if stats is not None:
-        for channel_id, expected in stats.channel_message_counts.items():
-            if counts.get(channel_id, 0) != expected:
-                topic = summary.channels[channel_id].topic
-                raise ValueError(
-                    f"{topic}: {counts.get(channel_id, 0)} messages readable of {expected}"
-                )
+    for channel_id, expected in ({} if stats is None else stats.channel_message_counts).items():
+        if counts[channel_id] != expected:
+            topic = summary.channels[channel_id].topic
+            raise ValueError(f"{topic}: {counts[channel_id]} messages readable of {expected}")
     return log
 
 
@@ -391,14 +362,15 @@ def repair_run_log(source: str | Path, destination: str | Path, **kwargs: Any) -
         ((t_s, topic, message) for topic, messages in log.items() for t_s, message in messages),
         key=lambda item: item[0],
     )
+    topics = {**log.schemas, **log}
     with RunLogWriter(destination, **kwargs) as out:
-        for topic in {**log.schemas, **log}:
+        for topic in topics:
             schema = log.schemas.get(topic, {"type": "object", "properties": {}})
             out.register(topic, log.schema_names.get(topic, topic), schema)
         for t_s, topic, message in merged:
             out.write(topic, t_s, message)
         if not log.complete:
-            if "/event" not in out.topics:
+            if "/event" not in topics:
                 out.register("/event", EVENT_SCHEMA_NAME, EVENT_SCHEMA)
             last = merged[-1][0] if merged else 0.0
             text = f"run log repaired by align_ctrl.runlog: {log.stop_reason}"

@@ -1,5 +1,5 @@
-"""The analysis of one valve turn: :class:`TurnAnalysis` chunk by chunk, :func:`analyze_run`
-for a whole record."""
+"""The analysis of one valve turn: chunk by chunk (:class:`TurnAnalysis`) or whole, with the
+torque-based misalignment of the controller's estimator run over the turn (:class:`TorqueFeed`)."""
 
 from __future__ import annotations
 
@@ -9,24 +9,11 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+import align_ctrl.analysis.rotation as rotation
+import align_ctrl.analysis.units as units
 from align_ctrl.analysis.errors import AnalysisError, where_sample
 from align_ctrl.analysis.kinematic import n_tilde_from_z_gripper
-from align_ctrl.analysis.rotation import (
-    CHECKPOINT_LABELS,
-    CHECKPOINT_OFFSETS_RAD,
-    MIN_TURNS_FOR_FREQUENCY,
-    order_in_theta,
-    torque_frequency_hz,
-)
-from align_ctrl.analysis.torque import TorqueFeed, floats
-from align_ctrl.analysis.units import (
-    check_magnitudes,
-    replace_nonfinite,
-    theta_warnings,
-    time_warnings,
-    torque_warnings,
-)
-from align_ctrl.estimator import EstimatorSettings
+from align_ctrl.estimator import EstimatorSettings, TangencyEstimator, WrenchSample
 from align_ctrl.model import ValveContact
 from align_ctrl.runfile import RunRecord
 
@@ -41,20 +28,15 @@ class BlockMeans:
 
     def __init__(self, width: int, cap: int) -> None:
         self.cap, self.block = cap, 1
-        self.kept = np.empty((2 * cap, width))
-        self.count = 0
-        self.partial = np.zeros(width)
-        self.partial_n = 0
-
-    def _make_room(self) -> None:
-        if self.count == 2 * self.cap:
-            self.kept[: self.cap] = 0.5 * (self.kept[0::2] + self.kept[1::2])
-            self.count, self.block = self.cap, 2 * self.block
+        self.kept, self.partial = np.empty((2 * cap, width)), np.zeros(width)
+        self.count = self.partial_n = 0
 
     def add(self, rows: NDArray) -> None:
         i, m = 0, rows.shape[0]
         while i < m:
-            self._make_room()
+            if self.count == 2 * self.cap:  # full: adjacent pairs merge, the block doubles
+                self.kept[: self.cap] = 0.5 * (self.kept[0::2] + self.kept[1::2])
+                self.count, self.block = self.cap, 2 * self.block
             if self.partial_n or m - i < self.block:
                 take = min(self.block - self.partial_n, m - i)
                 self.partial += rows[i : i + take].sum(axis=0)
@@ -63,8 +45,7 @@ class BlockMeans:
                 if self.partial_n == self.block:
                     self.kept[self.count] = self.partial / self.block
                     self.count += 1
-                    self.partial[:] = 0.0
-                    self.partial_n = 0
+                    self.partial[:], self.partial_n = 0.0, 0
                 continue
             blocks = min((m - i) // self.block, 2 * self.cap - self.count)
             piece = rows[i : i + blocks * self.block]
@@ -79,6 +60,62 @@ class BlockMeans:
         if self.partial_n:
             out = np.vstack([out, self.partial[None, :] / self.partial_n])
         return out.copy()
+
+
+def floats(values: ArrayLike) -> list[float]:
+    """``values`` flattened to a JSON-ready list of floats."""
+    return [float(v) for v in np.asarray(values, dtype=float).ravel()]
+
+
+class TorqueFeed:
+    """The online :class:`~align_ctrl.estimator.TangencyEstimator` fed chunk after chunk (the
+    recording's frame stands in for the base frame); ``turns_to_ready``: the rotation, turns,
+    after which a refit first reported ``ready``."""
+
+    def __init__(self, model: ValveContact, settings: EstimatorSettings) -> None:
+        self.estimator = TangencyEstimator(settings, model=model)
+        self.every = self.estimator.settings.solve_interval
+        self.turns_to_ready: float | None = None
+        self.theta0: float | None = None
+
+    def add(self, start, t, theta, force, tau, z) -> None:
+        """Samples ``start``, ``start + 1``, … (``z`` may be None)."""
+        estimator, every = self.estimator, self.every
+        if self.theta0 is None and len(theta):
+            self.theta0 = float(theta[0])
+        wrench = np.hstack([force, tau]).tolist()
+        times, thetas = t.tolist(), theta.tolist()
+        zs = [None] * len(times) if z is None else z.tolist()
+        for i, (ti, wi, thi, zi) in enumerate(zip(times, wrench, thetas, zs, strict=True)):
+            estimator.update(WrenchSample(ti, wi, thi, zi))
+            due = self.turns_to_ready is None and (start + i + 1) % every == 0  # a refit
+            if due and estimator.estimate().ready:
+                self.turns_to_ready = abs(thi - self.theta0) / (2.0 * math.pi)
+
+    def result(self) -> dict[str, Any]:
+        """The ``*_torque*`` keys of the analysis (docs/analysis.md)."""
+        e = self.estimator.estimate()
+        std = np.sqrt(np.diag(e.n_cov))
+        return {
+            "n_hat_torque": floats(e.n_valve),
+            "n_hat_torque_std": floats(std),
+            "n_hat_torque_cov": [floats(row) for row in e.n_cov],
+            "misalignment_torque_deg": {
+                "magnitude": math.degrees(e.tilt_rad),
+                "direction": math.degrees(e.direction_rad),
+                "direction_std": math.degrees(e.direction_std_rad),
+            },
+            "torque_bias_Nm": floats(e.bias_torque_xy_Nm),
+            "torque_bias_std_Nm": floats(e.bias_torque_xy_std_Nm),
+            "torque_scale_Nm": e.torque_scale_Nm,
+            "torque_scale_std_Nm": e.torque_scale_std_Nm,
+            "k_observable": e.k_observable,
+            "torque_noise_std_Nm": e.noise_std_Nm,
+            "torque_estimate_ready": e.ready,
+            "turns_to_ready": self.turns_to_ready,
+            "residual_alarm": e.alarm,
+            "residual_alarm_reason": e.alarm_reason or None,
+        }
 
 
 class TurnAnalysis:
@@ -104,21 +141,18 @@ class TurnAnalysis:
         self._reduced = BlockMeans(8, REDUCED_SAMPLES)
         self._direction: int | None = None
         self._first: tuple[float, float] | None = None  # t0, θ0
-        self._last: tuple[float, float, float, float] | None = None  # t, θ, τx, τy
+        self._last: NDArray | None = None  # the last sample's t, θ, τx, τy
         self._last_n: NDArray | None = None
         self._has_z: bool | None = None
         self._n_weighted = np.zeros(2)
         self._n_shift: NDArray | None = None
-        self._n_sum = np.zeros(2)
-        self._n_square = np.zeros(2)
+        self._n_sum, self._n_square = np.zeros(2), np.zeros(2)
         self._tau_square = 0.0
-        self._tau_max = -math.inf
-        self._tau_max_at: tuple[int, int | None] = (0, None)
-        self._force_sum = np.zeros(3)
-        self._tau_sum = np.zeros(3)
+        self._tau_max = (-math.inf, 0, None)  # largest |τ_xy|, its sample, file line
+        self._force_sum, self._tau_sum = np.zeros(3), np.zeros(3)
         self._spacing: list[tuple[float, int]] = []  # (median Δt of a chunk, its steps)
         self._gap = (-math.inf, 0, None)  # largest Δt, its sample, file line
-        self._marks: list[dict[str, Any] | None] = [None] * len(CHECKPOINT_OFFSETS_RAD)
+        self._marks: list[dict[str, Any] | None] = [None] * len(rotation.CHECKPOINT_OFFSETS_RAD)
 
     def add(
         self,
@@ -136,8 +170,7 @@ class TurnAnalysis:
             t, theta = chunk.t, chunk.theta
             force_valve, tau_valve = chunk.force_valve, chunk.tau_valve
             z_gripper_valve, lines = chunk.z_gripper_valve, getattr(chunk, "lines", None)
-        t = np.asarray(t, dtype=float)
-        theta = np.asarray(theta, dtype=float)
+        t, theta = np.asarray(t, dtype=float), np.asarray(theta, dtype=float)
         force = np.asarray(force_valve, dtype=float).reshape(-1, 3)
         tau = np.asarray(tau_valve, dtype=float).reshape(-1, 3)
         z = None if z_gripper_valve is None else np.asarray(z_gripper_valve, dtype=float)
@@ -153,8 +186,11 @@ class TurnAnalysis:
             return None if lines is None else int(lines[k - start])
 
         t0 = self._first[0] if self._first is not None else float(t[0])
-        check_magnitudes(start, t0, t, theta, force, tau, line_of)
-        t_all, th_all, base = self._with_last(t, theta, start)
+        units.check_magnitudes(start, t0, t, theta, force, tau, line_of)
+        rows, base = np.column_stack([t, theta, tau[:, :2]]), start  # base: rows[0]'s number
+        if self._last is not None:  # from the previous chunk's last sample on
+            rows, base = np.vstack([self._last, rows]), start - 1
+        t_all, th_all = rows[:, 0], rows[:, 1]
         dt = np.diff(t_all)
         self._check_order(t_all, th_all, dt, base, line_of)
         if self._first is None:
@@ -164,18 +200,11 @@ class TurnAnalysis:
             self._add_n_tilde(z, start, dt)
         self._add_wrench(force, tau, start, line_of)
         if self._direction is not None:
-            self._add_marks(t_all, th_all, tau, base)
-        self._last = (float(t[-1]), float(theta[-1]), float(tau[-1, 0]), float(tau[-1, 1]))
+            self._add_marks(rows, base)
+        self._last = rows[-1].copy()
         self._reduced.add(np.column_stack([t, theta, force, tau]))
         self._feed.add(start, t, theta, force, tau, z)
         self.samples += m
-
-    def _with_last(self, t: NDArray, theta: NDArray, start: int) -> tuple[NDArray, NDArray, int]:
-        """``t`` and ``theta`` after the previous chunk's last sample, and the first's number."""
-        if self._last is None:
-            return t, theta, start
-        t_all = np.concatenate([[self._last[0]], t])
-        return t_all, np.concatenate([[self._last[1]], theta]), start - 1
 
     def _check_order(self, t_all, th_all, dt, base: int, line_of) -> None:
         """t strictly increasing, θ strictly monotonic (the run's first step sets the sense)."""
@@ -233,36 +262,29 @@ class TurnAnalysis:
             self._force_sum += force.sum(axis=0)
             self._tau_sum += tau.sum(axis=0)
         j = int(np.argmax(norm))
-        if norm[j] > self._tau_max:
-            self._tau_max, self._tau_max_at = float(norm[j]), (start + j, line_of(start + j))
+        if norm[j] > self._tau_max[0]:
+            self._tau_max = (float(norm[j]), start + j, line_of(start + j))
 
-    def _add_marks(self, t_all: NDArray, th_all: NDArray, tau: NDArray, base: int) -> None:
-        """Checkpoints (Fig. 7) reached in this chunk, interpolated between their samples."""
-        progress = self._direction * (th_all - self._first[1])
-        tx_all, ty_all = tau[:, 0], tau[:, 1]
-        if self._last is not None:
-            tx_all = np.concatenate([[self._last[2]], tx_all])
-            ty_all = np.concatenate([[self._last[3]], ty_all])
-        for i, offset in enumerate(CHECKPOINT_OFFSETS_RAD):
+    def _add_marks(self, rows: NDArray, base: int) -> None:
+        """Checkpoints (Fig. 7) reached in ``rows`` (t, θ, τx, τy), interpolated between them."""
+        progress = self._direction * (rows[:, 1] - self._first[1])
+        for i, offset in enumerate(rotation.CHECKPOINT_OFFSETS_RAD):
             if self._marks[i] is not None or not offset <= progress[-1]:
                 continue
             j = int(np.searchsorted(progress, offset, side="left"))
             around = slice(max(j - 1, 0), j + 1)
             self._marks[i] = {
                 "index": base + j,
-                "t_s": float(np.interp(offset, progress[around], t_all[around])),
+                "t_s": float(np.interp(offset, progress[around], rows[around, 0])),
                 "tau_xy_Nm": [
-                    float(np.interp(offset, progress[around], values[around]))
-                    for values in (tx_all, ty_all)
+                    float(np.interp(offset, progress[around], rows[around, c])) for c in (2, 3)
                 ],
             }
 
     def reduced_record(self) -> RunRecord:
         """The run as at most ``2 × REDUCED_SAMPLES`` block means (for the figure)."""
         rows = self._reduced.values()
-        return RunRecord(
-            t=rows[:, 0], theta=rows[:, 1], force_valve=rows[:, 2:5], tau_valve=rows[:, 5:8]
-        )
+        return RunRecord(rows[:, 0], rows[:, 1], rows[:, 2:5], rows[:, 5:8])  # t, θ, f, τ
 
     def result(self) -> dict[str, Any]:
         """The analysis of everything added (keys in docs/analysis.md)."""
@@ -271,8 +293,8 @@ class TurnAnalysis:
             raise AnalysisError(f"a run needs at least 8 samples; this one has {n}")
         warnings: list[str] = []
         t0, theta0 = self._first
-        duration = self._last[0] - t0
-        n_turns = (self._last[1] - theta0) / (2.0 * math.pi)
+        duration = float(self._last[0]) - t0
+        n_turns = (float(self._last[1]) - theta0) / (2.0 * math.pi)
         rotation_hz = abs(n_turns) / duration
         rows = self._reduced.values()
         ratio, torque_hz = self._frequencies(n_turns, rows, warnings)
@@ -284,7 +306,7 @@ class TurnAnalysis:
             "samples": n,
             "duration_s": duration,
             "theta_start_rad": theta0,
-            "theta_end_rad": self._last[1],
+            "theta_end_rad": float(self._last[1]),
             "turns": n_turns,
             "rotation_frequency_hz": rotation_hz,
             "torque_frequency_hz": torque_hz,
@@ -294,7 +316,7 @@ class TurnAnalysis:
             "n_hat_kinematic_std": n_std,
             "misalignment_kinematic_deg": misalignment,
             "tau_xy_rms_Nm": rms,
-            "tau_xy_max_Nm": self._tau_max,
+            "tau_xy_max_Nm": self._tau_max[0],
             "tau_xy_max_predicted_Nm": predicted_max,
             "force_valve_mean_N": floats(force_mean),
             "tau_valve_mean_Nm": floats(tau_mean),
@@ -305,31 +327,27 @@ class TurnAnalysis:
         result["data_warnings"] = self._data_warnings(result, ratio, rows)
         return result
 
-    def _frequencies(
-        self, n_turns: float, rows: NDArray, warnings: list[str]
-    ) -> tuple[float | None, float | None]:
+    def _frequencies(self, n_turns: float, rows: NDArray, warnings: list[str]) -> tuple:
         """The torque's order in θ and its frequency in time (None, warned, if too few turns)."""
-        if abs(n_turns) < MIN_TURNS_FOR_FREQUENCY:
+        if abs(n_turns) < rotation.MIN_TURNS_FOR_FREQUENCY:
             warnings.append(
                 f"only {abs(n_turns):.3f} turns: frequency_ratio and torque_frequency_hz need at"
-                f" least {MIN_TURNS_FOR_FREQUENCY:g}"
+                f" least {rotation.MIN_TURNS_FOR_FREQUENCY:g}"
             )
             return None, None
-        return self._order(rows), torque_frequency_hz(rows[:, 0], rows[:, 5:7])
+        return self._order(rows), rotation.torque_frequency_hz(rows[:, 0], rows[:, 5:7])
 
     def _order(self, rows: NDArray) -> float:
         """The torque's order in θ over the reduced ``rows``."""
-        return order_in_theta(self._direction * (rows[:, 1] - rows[0, 1]), rows[:, 5:7])
+        return rotation.order_in_theta(self._direction * (rows[:, 1] - rows[0, 1]), rows[:, 5:7])
 
     def _kinematic(self, duration: float, warnings: list[str]) -> tuple:
         """n̂ (time average of ñ), its spread, the tilt in degrees and the model's loop size at
         n̂; all None, with a warning, without valve-frame z_G."""
         if self._has_z and self.kinematic:
             n = self.samples
-            n_vec = self._n_weighted / duration
-            mean_shifted = self._n_sum / n
-            variance = np.maximum(self._n_square / n - mean_shifted**2, 0.0)
-            n_hat, n_std = floats(n_vec), floats(np.sqrt(variance))
+            variance = np.maximum(self._n_square / n - (self._n_sum / n) ** 2, 0.0)  # shifted
+            n_hat, n_std = floats(self._n_weighted / duration), floats(np.sqrt(variance))
             misalignment = {
                 "magnitude": math.degrees(math.atan(math.hypot(*n_hat))),
                 "direction": math.degrees(math.atan2(n_hat[1], n_hat[0])),
@@ -351,13 +369,12 @@ class TurnAnalysis:
     def _checkpoints(self, theta0: float) -> list[dict[str, Any]]:
         """Where θ reaches θ0 + {0, π/4, π/2, 3π/4, π}; None entries for targets not reached."""
         unreached = dict.fromkeys(("index", "t_s", "tau_xy_Nm"))
-        marks = zip(CHECKPOINT_LABELS, CHECKPOINT_OFFSETS_RAD, self._marks, strict=True)
+        marks = zip(
+            rotation.CHECKPOINT_LABELS, rotation.CHECKPOINT_OFFSETS_RAD, self._marks, strict=True
+        )
+        sense = self._direction
         return [
-            {
-                "label": label,
-                "offset_rad": offset,
-                "theta_rad": float(theta0 + self._direction * offset),
-            }
+            {"label": label, "offset_rad": offset, "theta_rad": theta0 + sense * offset}
             | (mark or unreached)
             for label, offset, mark in marks
         ]
@@ -370,19 +387,15 @@ class TurnAnalysis:
                 probe = self._order(rows)
             except AnalysisError:
                 probe = None
+        predicted, noise = result["tau_xy_max_predicted_Nm"], self.settings.torque_noise_Nm
         found = [
-            *time_warnings(self._spacing_median(), self._gap),
-            *theta_warnings(probe, result["turns"]),
-            *torque_warnings(
-                self._tau_max,
-                self._tau_max_at,
-                self.torque_columns,
-                self.model.K,
-                result["tau_xy_max_predicted_Nm"],
-                self.settings.torque_noise_Nm,
+            *units.time_warnings(self._spacing_median(), self._gap),
+            *units.theta_warnings(probe, result["turns"]),
+            *units.torque_warnings(
+                self._tau_max, self.torque_columns, self.model.K, predicted, noise
             ),
         ]
-        nonfinite = replace_nonfinite(result)
+        nonfinite = units.replace_nonfinite(result)
         if nonfinite:
             found.append(
                 f"{', '.join(nonfinite)} not finite (null in the result): the run has values"
@@ -402,9 +415,7 @@ def analyze_run(
     record: RunRecord, model: ValveContact, settings: EstimatorSettings
 ) -> dict[str, Any]:
     """Analyse one valve turn: a JSON-ready dict (keys: docs/analysis.md); uncomputable keys
-    are None with a line in ``warnings``, likely unit mistakes in ``data_warnings``.
-    ``model``: ``valve_contact(config.contact)``; ``settings``: ``estimator_settings(config)``.
-    """
+    are None with a line in ``warnings``, likely unit mistakes in ``data_warnings``."""
     analysis = TurnAnalysis(model, settings)
     analysis.add(record)
     return analysis.result()

@@ -169,23 +169,19 @@ def _parse_csv(data: bytes, source: Path) -> tuple[list[str], list[dict[str, Any
     return header, rows
 
 
-def _split(data: bytes, source: Path) -> tuple[bytes, bytes, bool]:
-    """(complete lines, the last line when it lacks its newline, whether that is a whole row
-    rather than a write cut short)."""
+def _split(data: bytes, source: Path) -> tuple[bytes, bytes]:
+    """(the complete rows, with the newline added to a whole last row that lacks it; the last
+    line if a write was cut short there, else b"")."""
     cut = data.rfind(b"\n") + 1
     complete, tail = data[:cut], data[cut:]
-    if not tail:
-        return complete, tail, False
-    try:
+    with contextlib.suppress(UnicodeDecodeError, csv.Error, StudyInputError):
         first = complete.split(b"\n", 1)[0].decode("utf-8")
         header = next(csv.reader([first], strict=True), [])
         rows = list(csv.reader(io.StringIO(tail.decode("utf-8"), newline=""), strict=True))
-        if not header or len(rows) != 1:
-            return complete, tail, False
-        _typed_row(header, rows[0], source, 0)
-    except (UnicodeDecodeError, csv.Error, StudyInputError):
-        return complete, tail, False
-    return complete, tail, True
+        if tail and header and len(rows) == 1:
+            _typed_row(header, rows[0], source, 0)
+            return complete + tail + b"\n", b""
+    return complete, tail
 
 
 def _results_file(path: Path) -> None:
@@ -206,10 +202,7 @@ def read_results(results_csv: str | Path) -> list[dict[str, Any]]:
         data = path.read_bytes()
     except OSError as error:
         raise StudyInputError(f"{path}: cannot be read ({error.strerror or error})") from None
-    complete, torn, whole = _split(data, path)
-    if whole:
-        complete += torn + b"\n"
-    header, rows = _parse_csv(complete, path)
+    header, rows = _parse_csv(_split(data, path)[0], path)
     if header and "point_id" not in header:
         raise StudyInputError(
             f"{path} is not the results of a study: its columns ({listed(header, 4)}) lack"
@@ -227,17 +220,15 @@ class ResultsFile:
 
     def __init__(self, path: Path, echo: Callable[[str], None]) -> None:
         self.path = path
-        header_line = _rows_to_bytes([list(COLUMNS)])
+        header_line = csv_bytes([list(COLUMNS)])
         _results_file(path)
         if not path.exists() or path.stat().st_size == 0:
             write_atomic(path, header_line)  # atomic: the header is never half there
         data = path.read_bytes()
-        complete, torn, whole = _split(data, path)
-        if whole:
-            # A whole row that only lacks its newline: kept, its newline added.
+        complete, torn = _split(data, path)
+        if len(complete) > len(data):  # a whole row that only lacks its newline: kept
             with open(path, "ab") as handle:
                 _write_synced(handle, b"\n")
-            complete, torn = complete + torn + b"\n", b""
             echo(f"added the missing newline at the end of {path} (its last row is kept)")
         if torn:
             # The last chunk's write was cut off by a kill: that chunk is recomputed.
@@ -260,8 +251,8 @@ class ResultsFile:
         self.failed_before = {pid for pid, row in latest.items() if row["error"]}
         self._handle = open(path, "ab")  # noqa: SIM115 (kept open for the whole run)
 
-    def append(self, rows: list[list[str]]) -> None:
-        _write_synced(self._handle, _rows_to_bytes(rows))
+    def append(self, rows: list[list[Any]]) -> None:
+        _write_synced(self._handle, csv_bytes(rows))
 
     def close(self) -> None:
         self._handle.close()
@@ -273,23 +264,24 @@ def _write_synced(handle: Any, data: bytes) -> None:
     os.fsync(handle.fileno())
 
 
-def _rows_to_bytes(rows: list[list[str]]) -> bytes:
+def csv_bytes(rows: list[list[Any]]) -> bytes:
+    """``rows`` as UTF-8 CSV, each cell as :func:`_cell` writes it."""
     buffer = io.StringIO()
-    csv.writer(buffer, lineterminator="\n").writerows(rows)
+    csv.writer(buffer, lineterminator="\n").writerows([_cell(v) for v in row] for row in rows)
     return buffer.getvalue().encode("utf-8")
 
 
 def result_row(
     point: dict[str, Any], metrics: dict | None, error: str, wall: float, path: str
-) -> list[str]:
-    """The CSV cells of ``point``'s row (``metrics`` None: it raised ``error``)."""
+) -> list[Any]:
+    """The values of ``point``'s row (``metrics`` None: it raised ``error``)."""
     values: dict[str, Any] = {name: point[name] for name in PARAMETER_NAMES}
     values["point_id"] = point["point_id"]
     if metrics is not None:
         values.update({key: metrics[key] for key in METRIC_COLUMNS})
         path = metrics.get("path") or path
     values.update(path=path, wall_s=wall, error=error)
-    return [_cell(values.get(name)) for name in COLUMNS]
+    return [values.get(name) for name in COLUMNS]
 
 
 @contextlib.contextmanager

@@ -9,8 +9,6 @@ the robust tier, those with the highest share of good points, so fast-but-fragil
 
 from __future__ import annotations
 
-import csv
-import io
 import itertools
 import math
 from collections.abc import Sequence
@@ -21,7 +19,7 @@ import numpy as np
 
 from align_ctrl.cli.common import write_atomic
 from align_ctrl.figures import new_figure
-from sim.study.output import STUDY_NAME, read_manifest, read_results
+from sim.study.output import STUDY_NAME, csv_bytes, read_manifest, read_results
 from sim.study.params import GAINS
 from sim.study.spec import GAIN_NAMES, SCENARIO_NAMES
 
@@ -140,17 +138,6 @@ def _levels(values: list[float]) -> tuple[np.ndarray, list[str], np.ndarray]:
     return index, labels, centres
 
 
-def _write_csv(path: Path, header: Sequence[str], rows: Sequence[Sequence[Any]]) -> None:
-    buffer = io.StringIO()
-    writer = csv.writer(buffer, lineterminator="\n")
-    writer.writerow(header)
-    for row in rows:
-        writer.writerow(
-            ["" if v is None else (repr(v) if isinstance(v, float) else v) for v in row]
-        )
-    write_atomic(path, buffer.getvalue())
-
-
 def _base_line(study: dict[str, Any]) -> str:
     """The summary's line on the base configuration the points are overlays on."""
     base = study.get("base_config")
@@ -197,15 +184,14 @@ def _heatmap(
     iy, ylabels, _ = _levels([r[gy] for r in used])
     value = np.full((len(ylabels), len(xlabels)), np.nan)
     share = np.zeros_like(value)
-    for j in range(len(ylabels)):
-        for i in range(len(xlabels)):
-            cell = [r for r, a, b in zip(used, ix, iy, strict=True) if a == i and b == j]
-            if not cell:
-                continue
-            good = [r for r in cell if _good(r)]
-            share[j, i] = len(good) / len(cell)
-            m = _median([r.get(metric) for r in (good if good_only else cell)])
-            value[j, i] = np.nan if m is None else m
+    for j, i in itertools.product(range(len(ylabels)), range(len(xlabels))):
+        cell = [r for r, a, b in zip(used, ix, iy, strict=True) if a == i and b == j]
+        if not cell:
+            continue
+        good = [r for r in cell if _good(r)]
+        share[j, i] = len(good) / len(cell)
+        m = _median([r.get(metric) for r in (good if good_only else cell)])
+        value[j, i] = np.nan if m is None else m
     fig = new_figure(1.8 + 0.75 * len(xlabels), 1.6 + 0.45 * len(ylabels))
     ax = fig.subplots()
     import matplotlib
@@ -221,22 +207,17 @@ def _heatmap(
         np.ma.masked_invalid(value), origin="lower", aspect="auto", cmap=cmap, norm=norm
     )
     fig.colorbar(image, ax=ax, label=metric)
-    if len(xlabels) * len(ylabels) <= 150:  # annotate: value and the share of good points
-        for j in range(len(ylabels)):
-            for i in range(len(xlabels)):
-                text = "–" if np.isnan(value[j, i]) else f"{value[j, i]:.3g}"
-                ax.text(
-                    i, j, f"{text}\n{100 * share[j, i]:.0f}%", ha="center", va="center", fontsize=6
-                )
+    if value.size <= 150:  # annotate: value and the share of good points
+        for (j, i), v in np.ndenumerate(value):
+            text = "–" if np.isnan(v) else f"{v:.3g}"
+            ax.text(i, j, f"{text}\n{100 * share[j, i]:.0f}%", ha="center", va="center", fontsize=6)
     ax.set_xticks(range(len(xlabels)), xlabels, rotation=45, ha="right", fontsize=7)
     ax.set_yticks(range(len(ylabels)), ylabels, fontsize=7)
     ax.set_xlabel(gx)
     ax.set_ylabel(gy)
     over = "good points" if good_only else "all points"
-    ax.set_title(
-        f"{metric}: median over scenarios and other gains ({over});\ncell: value, % good",
-        fontsize=9,
-    )
+    title = f"{metric}: median over scenarios and other gains ({over});\ncell: value, % good"
+    ax.set_title(title, fontsize=9)
     fig.savefig(path, dpi=110)
 
 
@@ -250,16 +231,17 @@ def _draw_effects(rows: list[dict[str, Any]], gains: list[str], path: Path) -> N
         positive = bool(np.all(centres > 0))
         log_x = positive and centres.max() / centres.min() >= 10
         for ax, (title, metric, unit) in zip(row_axes, OBJECTIVES, strict=True):
-            med, lo, hi, share = [], [], [], []
+            share, bands = [], []
             for k in range(len(labels)):
                 level = [r for r, i in zip(used, index, strict=True) if i == k]
                 good = [r for r in level if _good(r)]
                 share.append(len(good) / len(level) if level else np.nan)
                 pool = good if metric == "convergence_time_s" else level
                 arr = _finite([r.get(metric) for r in pool])
-                med.append(np.median(arr) if arr.size else np.nan)
-                lo.append(np.quantile(arr, 0.25) if arr.size else np.nan)
-                hi.append(np.quantile(arr, 0.75) if arr.size else np.nan)
+                bands.append(
+                    [np.median(arr), *np.quantile(arr, [0.25, 0.75])] if arr.size else [np.nan] * 3
+                )
+            med, lo, hi = np.array(bands).T
             ax.fill_between(centres, lo, hi, color="C0", alpha=0.2, lw=0)
             ax.plot(centres, med, "o-", color="C0", ms=3)
             if metric == "convergence_time_s":
@@ -284,22 +266,28 @@ def _draw_effects(rows: list[dict[str, Any]], gains: list[str], path: Path) -> N
     fig.savefig(path, dpi=110)
 
 
+def _csv_tail(s: GainSet) -> list[Any]:
+    """The last columns of a gain set's CSV row: good and all points, then the gains."""
+    return [len(s.good), len(s.rows), *(s.gains[g] for g in GAIN_NAMES)]
+
+
 def _best_gains(
     tier: list[GainSet], shown: Sequence[str], out_dir: Path, written: list[Path]
 ) -> list[str]:
     """The summary's best gains per objective among ``tier``; writes best_gains.csv."""
-    share = tier[0].share_good
     md = [
         "## Best gains per objective",
         "",
         f"Among the {len(tier)} gain set(s) with the highest share of good points"
-        f" ({100 * share:.0f} % of their scenarios); value = median over those scenarios,"
-        " worst = maximum.",
+        f" ({100 * tier[0].share_good:.0f} % of their scenarios); value = median over those"
+        " scenarios, worst = maximum.",
         "",
         "| objective | gains | median | worst | good / points |",
         "| --- | --- | --- | --- | --- |",
     ]
-    best_rows = []
+    rows: list[list[Any]] = [
+        ["objective", "metric", "median", "worst", "good", "points", *GAIN_NAMES]
+    ]
     for title, metric, unit in OBJECTIVES:
         scored = [s for s in tier if s.median(metric) is not None]
         if not scored:
@@ -311,14 +299,9 @@ def _best_gains(
             f"| {title} | {_gains_text(best.gains, shown)} | {_fmt(med)} {unit} |"
             f" {_fmt(worst)} {unit} | {len(best.good)} / {len(best.rows)} |"
         )
-        best_rows.append(
-            [title, metric, med, worst, len(best.good), len(best.rows)]
-            + [best.gains[g] for g in GAIN_NAMES]
-        )
-    path = out_dir / "best_gains.csv"
-    header = ["objective", "metric", "median", "worst", "good", "points", *GAIN_NAMES]
-    _write_csv(path, header, best_rows)
-    written.append(path)
+        rows.append([title, metric, med, worst, *_csv_tail(best)])
+    written.append(out_dir / "best_gains.csv")
+    write_atomic(written[-1], csv_bytes(rows))
     return md
 
 
@@ -334,28 +317,10 @@ def _front(
     figure. (The peak torque is the grasp transient, hardly moved by the gains; the first
     half turn's torque RMS is the trade-off they do move.)"""
     metric, label, stem = front_of
-    candidates = [
-        s
-        for s in tier
-        if s.median("convergence_time_s") is not None and s.median(metric) is not None
-    ]
-    coords = [(s.median("convergence_time_s"), s.median(metric)) for s in candidates]
+    pairs = [(s, (s.median("convergence_time_s"), s.median(metric))) for s in tier]
+    candidates = [s for s, xy in pairs if None not in xy]
+    coords = [xy for _, xy in pairs if None not in xy]
     front = pareto_front(coords)
-    path = out_dir / f"{stem}.csv"
-    _write_csv(
-        path,
-        ["rank", "convergence_time_s", metric, "good", "points", *GAIN_NAMES],
-        [
-            [k, *coords[i], len(candidates[i].good), len(candidates[i].rows)]
-            + [candidates[i].gains[g] for g in GAIN_NAMES]
-            for k, i in enumerate(front, start=1)
-        ],
-    )
-    written.append(path)
-    path = out_dir / f"{stem}.png"
-    title = f"{name}: convergence time vs {label} ({len(front)} on the front)"
-    _draw_pareto(coords, front, path, title, label)
-    written.append(path)
     md = [
         "",
         f"## Pareto front: convergence time vs {label}",
@@ -366,13 +331,61 @@ def _front(
         f"| # | convergence time (s) | {label} (N·m) | gains |",
         "| --- | --- | --- | --- |",
     ]
+    rows = [["rank", "convergence_time_s", metric, "good", "points", *GAIN_NAMES]]
     for k, i in enumerate(front, start=1):
-        c = candidates[i]
-        md.append(
-            f"| {k} | {_fmt(c.median('convergence_time_s'))} |"
-            f" {_fmt(c.median(metric))} | {_gains_text(c.gains, shown)} |"
-        )
-    md.append("")
+        (x, y), c = coords[i], candidates[i]
+        md.append(f"| {k} | {_fmt(x)} | {_fmt(y)} | {_gains_text(c.gains, shown)} |")
+        rows.append([k, x, y, *_csv_tail(c)])
+    written += [out_dir / f"{stem}.csv", out_dir / f"{stem}.png"]
+    write_atomic(written[-2], csv_bytes(rows))
+    title = f"{name}: convergence time vs {label} ({len(front)} on the front)"
+    _draw_pareto(coords, front, written[-1], title, label)
+    return [*md, ""]
+
+
+def _overview(rows: list[dict[str, Any]], study: dict[str, Any], sets: int) -> list[str]:
+    """The summary's list of what the study holds."""
+    varied_gains, varied_scen = _varied(rows, GAIN_NAMES), _varied(rows, SCENARIO_NAMES)
+    good = sum(_good(r) for r in rows)
+    errors = sum(bool(r.get("error")) for r in rows)
+    stops = sum(bool(r.get("supervisor_stops") or r.get("stop_reason")) for r in rows)
+    never = sum(1 for r in rows if not r.get("error") and r.get("convergence_time_s") is None)
+    expected = study.get("points")
+    return [
+        f"- points: {len(rows)}"
+        + (f" of {expected}" if expected else "")
+        + f" ({sets} gain sets; varied gains: {', '.join(varied_gains) or 'none'};"
+        f" varied scenario parameters: {', '.join(varied_scen) or 'none'})",
+        f"- path: {', '.join(sorted({str(r.get('path')) for r in rows}))}"
+        + (f", {study['turns']} turn(s) per episode" if "turns" in study else ""),
+        _base_line(study),
+        f"- good (converged to 0.1°, no supervisor stop, no error): {good}"
+        f" ({100 * good / len(rows):.1f} %); never converged: {never};"
+        f" supervisor stops: {stops}; errors: {errors}",
+        "",
+    ]
+
+
+def _figures(rows: list[dict[str, Any]], out_dir: Path, written: list[Path]) -> list[str]:
+    """The heatmaps over the two most-varied numeric gains and the gain effects."""
+    numeric = [g for g in _varied(rows, GAIN_NAMES) if g in GAINS]
+    md = []
+    if len(numeric) >= 2:
+        gx, gy = numeric[0], numeric[1]
+        for metric, good_only, file in (
+            ("misalignment_final_deg", False, "heatmap_misalignment_final.png"),
+            ("convergence_time_s", True, "heatmap_convergence_time.png"),
+        ):
+            written.append(out_dir / file)
+            _heatmap(rows, gx, gy, metric, good_only, written[-1])
+        md.append(f"Heatmaps over {gx} × {gy} (the two most-varied gains).")
+    else:
+        md.append("Heatmaps need two varied numeric gains; this study has fewer (not drawn).")
+    if numeric:
+        written.append(out_dir / "gain_effects.png")
+        _draw_effects(rows, numeric, written[-1])
+    else:
+        md.append("No numeric gain varies: gain_effects.png not drawn.")
     return md
 
 
@@ -384,74 +397,31 @@ def write_report(results_csv: str | Path, out_dir: str | Path) -> list[Path]:
         raise FileNotFoundError(f"{results_csv} does not exist; run the study first")
     out_dir.mkdir(parents=True, exist_ok=True)
     rows = read_results(results_csv)
-    study: dict[str, Any] = {}
     manifest = results_csv.parent / STUDY_NAME
-    if manifest.exists() or manifest.is_symlink():
-        study = read_manifest(manifest)  # StudyInputError naming the file if it is damaged
+    # read_manifest: StudyInputError naming the file if it is damaged
+    study = read_manifest(manifest) if manifest.exists() or manifest.is_symlink() else {}
     name = study.get("name", results_csv.parent.name)
     written: list[Path] = []
     md = [f"# Gain study `{name}`", ""]
     if not rows:
-        md.append("results.csv has no rows yet.")
-        summary = out_dir / "summary.md"
-        write_atomic(summary, "\n".join(md) + "\n")
-        return [summary]
-
-    sets = gain_sets(rows)
-    varied_gains = _varied(rows, GAIN_NAMES)
-    varied_scen = _varied(rows, SCENARIO_NAMES)
-    numeric_varied = [g for g in varied_gains if g in GAINS]
-    good = [r for r in rows if _good(r)]
-    errors = sum(bool(r.get("error")) for r in rows)
-    stops = sum(bool(r.get("supervisor_stops") or r.get("stop_reason")) for r in rows)
-    never = sum(1 for r in rows if not r.get("error") and r.get("convergence_time_s") is None)
-    expected = study.get("points")
-    md += [
-        f"- points: {len(rows)}"
-        + (f" of {expected}" if expected else "")
-        + f" ({len(sets)} gain sets; varied gains: {', '.join(varied_gains) or 'none'};"
-        f" varied scenario parameters: {', '.join(varied_scen) or 'none'})",
-        f"- path: {', '.join(sorted({str(r.get('path')) for r in rows}))}"
-        + (f", {study['turns']} turn(s) per episode" if "turns" in study else ""),
-        _base_line(study),
-        f"- good (converged to 0.1°, no supervisor stop, no error): {len(good)}"
-        f" ({100 * len(good) / len(rows):.1f} %); never converged: {never};"
-        f" supervisor stops: {stops}; errors: {errors}",
-        "",
-    ]
-    tier = _robust_tier(sets)
-    shown = varied_gains or list(GAIN_NAMES)
-    if tier:
-        md += _best_gains(tier, shown, out_dir, written)
-        for front in FRONTS:
-            md += _front(tier, front, shown, name, out_dir, written)
+        md += ["results.csv has no rows yet.", ""]
     else:
-        md += [
-            "No point converged without a supervisor stop: no best gains and no Pareto front"
-            " (best_gains.csv, pareto_front.* not written).",
-            "",
-        ]
-
-    if len(numeric_varied) >= 2:
-        gx, gy = numeric_varied[0], numeric_varied[1]
-        for metric, good_only, file in (
-            ("misalignment_final_deg", False, "heatmap_misalignment_final.png"),
-            ("convergence_time_s", True, "heatmap_convergence_time.png"),
-        ):
-            path = out_dir / file
-            _heatmap(rows, gx, gy, metric, good_only, path)
-            written.append(path)
-        md.append(f"Heatmaps over {gx} × {gy} (the two most-varied gains).")
-    else:
-        md.append("Heatmaps need two varied numeric gains; this study has fewer (not drawn).")
-    if numeric_varied:
-        path = out_dir / "gain_effects.png"
-        _draw_effects(rows, numeric_varied, path)
-        written.append(path)
-    else:
-        md.append("No numeric gain varies: gain_effects.png not drawn.")
-    md += ["", "## Files", "", *[f"- {p.name}" for p in written], "- summary.md", ""]
-    summary = out_dir / "summary.md"
-    write_atomic(summary, "\n".join(md))
-    written.append(summary)
+        sets = gain_sets(rows)
+        md += _overview(rows, study, len(sets))
+        tier = _robust_tier(sets)
+        shown = _varied(rows, GAIN_NAMES) or list(GAIN_NAMES)
+        if tier:
+            md += _best_gains(tier, shown, out_dir, written)
+            for front in FRONTS:
+                md += _front(tier, front, shown, name, out_dir, written)
+        else:
+            md += [
+                "No point converged without a supervisor stop: no best gains and no Pareto"
+                " front (best_gains.csv, pareto_front.* not written).",
+                "",
+            ]
+        md += _figures(rows, out_dir, written)
+        md += ["", "## Files", "", *[f"- {p.name}" for p in written], "- summary.md", ""]
+    written.append(out_dir / "summary.md")
+    write_atomic(written[-1], "\n".join(md))
     return written

@@ -83,13 +83,11 @@ def evaluate_reduced(
     return simulate_reduced(points, base.overlay({"runner.turns": float(turns)}))
 
 
-def default_evaluate(path: str, base: AlignConfig | None = None) -> Evaluate:
+def default_evaluate(path: str, base: AlignConfig) -> Evaluate:
     """The evaluation function of ``path``, checked here (it imports; the reduced path models
     ``base``), so a study it cannot run fails before it starts."""
     if path == "full":
         return evaluate_full
-    if path != "reduced":
-        raise StudyInputError(f"unknown path {path!r}; use 'reduced' or 'full'")
     try:
         from sim.study.compliance import check_reduced_config
         from sim.study.reduced import simulate_reduced  # noqa: F401 (the path must import)
@@ -99,11 +97,10 @@ def default_evaluate(path: str, base: AlignConfig | None = None) -> Evaluate:
             f" which cannot be imported here ({error}). Fix: install/finish sim/study/reduced.py,"
             ' or set path = "full" in [study] (the full stack, about 2-3 s per point per turn).'
         ) from None
-    if base is not None:
-        try:
-            check_reduced_config(base)
-        except ValueError as error:
-            raise StudyInputError(str(error)) from None
+    try:
+        check_reduced_config(base)
+    except ValueError as error:
+        raise StudyInputError(str(error)) from None
     return evaluate_reduced
 
 
@@ -128,6 +125,16 @@ def _check_result(result: Any, n: int) -> list[dict[str, Any]]:
     return list(result)
 
 
+def _timed(evaluate: Evaluate, params: list[dict], turns: float, base: AlignConfig) -> tuple:
+    """(metrics of ``params`` or None, the error, wall_s) of one call; a broken contract raises."""
+    start = time.perf_counter()
+    try:
+        results = evaluate(params, turns, base)
+    except Exception as error:
+        return None, one_line(error), time.perf_counter() - start
+    return _check_result(results, len(params)), "", time.perf_counter() - start
+
+
 def _run_chunk(
     evaluate: Evaluate, turns: float, base: AlignConfig, chunk: Sequence[dict[str, Any]]
 ) -> list[tuple[str, dict[str, Any] | None, str, float]]:
@@ -135,27 +142,15 @@ def _run_chunk(
     batched call raises, its points are retried one by one, so a failing point costs one row."""
     params = [{k: v for k, v in p.items() if k != "point_id"} for p in chunk]
     ids = [p["point_id"] for p in chunk]
-    start = time.perf_counter()
-    try:
-        results = evaluate(params, turns, base)
-    except Exception as error:
-        if len(chunk) == 1:
-            return [(ids[0], None, one_line(error), time.perf_counter() - start)]
-    else:
-        results = _check_result(results, len(chunk))
-        share = (time.perf_counter() - start) / len(chunk)
-        return [(pid, m, "", share) for pid, m in zip(ids, results, strict=True)]
+    results, error, wall = _timed(evaluate, params, turns, base)
+    if results is not None:
+        return [(pid, m, "", wall / len(chunk)) for pid, m in zip(ids, results, strict=True)]
+    if len(chunk) == 1:
+        return [(ids[0], None, error, wall)]
     out = []
     for pid, p in zip(ids, params, strict=True):
-        start = time.perf_counter()
-        try:
-            metrics = _check_result(evaluate([p], turns, base), 1)[0]
-        except StudyError:
-            raise
-        except Exception as error:
-            out.append((pid, None, one_line(error), time.perf_counter() - start))
-        else:
-            out.append((pid, metrics, "", time.perf_counter() - start))
+        results, error, wall = _timed(evaluate, [p], turns, base)
+        out.append((pid, None if results is None else results[0], error, wall))
     return out
 
 
@@ -163,13 +158,12 @@ class _Progress:
     """done/total, rate and ETA on one redrawn stderr line; silent when not a terminal."""
 
     def __init__(self, label: str, total: int, done: int, enabled: bool, stream: TextIO) -> None:
-        self.label, self.total, self.done = label, total, done
-        self.stream = stream
-        self.enabled = enabled and _isatty(stream)
-        self.start = time.monotonic()
-        self.computed = 0
-        self._last = 0.0
-        self._drawn = -1
+        self.label, self.total, self.done, self.stream = label, total, done, stream
+        try:
+            self.enabled = enabled and bool(stream.isatty())
+        except (AttributeError, ValueError):
+            self.enabled = False
+        self.start, self.computed, self._last, self._drawn = time.monotonic(), 0, 0.0, -1
         self.draw(force=True)
 
     def advance(self, n: int) -> None:
@@ -180,8 +174,7 @@ class _Progress:
     def text(self) -> str:
         elapsed = time.monotonic() - self.start
         rate = self.computed / elapsed if elapsed > 0 else 0.0
-        left = self.total - self.done
-        eta = _clock(left / rate) if rate > 0 else "--:--"
+        eta = _clock((self.total - self.done) / rate) if rate > 0 else "--:--"
         share = self.done / self.total if self.total else 1.0
         bar = "#" * int(24 * share)
         return (
@@ -193,8 +186,7 @@ class _Progress:
         now = time.monotonic()
         if not self.enabled or (not force and now - self._last < 0.2):
             return
-        self._last = now
-        self._drawn = self.done
+        self._last, self._drawn = now, self.done
         self.stream.write("\r" + self.text() + "\x1b[K")  # \x1b[K: clear the rest of the line
         self.stream.flush()
 
@@ -204,13 +196,6 @@ class _Progress:
                 self.draw(force=True)
             self.stream.write("\n")
             self.stream.flush()
-
-
-def _isatty(stream: TextIO) -> bool:
-    try:
-        return bool(stream.isatty())
-    except (AttributeError, ValueError):
-        return False
 
 
 def _clock(seconds: float) -> str:
@@ -282,9 +267,8 @@ def dask_security(
             " PEM files (docs/study.md, 'Dask: a trusted network, or TLS')"
         )
     for name, value in files.items():
-        path = Path(value)
         try:
-            with open(path, "rb") as handle:
+            with open(value, "rb") as handle:
                 handle.read(1)
         except OSError as error:
             raise StudyInputError(
@@ -364,8 +348,24 @@ def open_executor(
         yield pool, f"{n} local process{'es' if n > 1 else ''} (spawn)"
 
 
-def _chunks(items: list, size: int) -> list[list]:
-    return [items[i : i + size] for i in range(0, len(items), size)]
+def _check_picklable(evaluate: Evaluate) -> None:
+    try:
+        pickle.dumps(evaluate)
+    except (pickle.PicklingError, AttributeError, TypeError) as error:
+        raise StudyInputError(
+            f"evaluate {evaluate!r} cannot be sent to worker processes ({error}); make it a"
+            " module-level function, or run with workers=0"
+        ) from None
+
+
+def _chunks(points: list[dict], size: int, done: set[str]) -> list[list[dict]]:
+    """The points not ``done`` in chunks cut from the whole study, not from what is left, so a
+    resumed run evaluates the same batches as a clean one."""
+    chunks = [
+        [p for p in points[i : i + size] if p["point_id"] not in done]
+        for i in range(0, len(points), size)
+    ]
+    return [chunk for chunk in chunks if chunk]
 
 
 def run_study(
@@ -384,16 +384,12 @@ def run_study(
     """Compute every point of ``spec`` not yet in ``out_dir/results.csv``; resumable.
 
     ``workers``: local spawned processes (default one per CPU; 0: this process), ignored with
-    ``scheduler`` (a Dask address, ``distributed.Client`` or cluster; ``security`` for
-    tls://). ``evaluate`` replaces the path's evaluation (a module-level function, to reach
-    workers); ``base`` defaults to :func:`sim.study.spec.base_config` of ``spec``; ``echo``
-    gets status lines and ``stream`` the progress bar. Spawned workers import the caller's
-    main module: call this under ``if __name__ == "__main__":``.
-
-    Failed points get a row with ``error`` and are retried by the next run. Raises
-    StudyInputError or ConfigError before computing anything (another study's folder, a busy
-    folder, missing extras, an unreachable scheduler, a bad value), StudyError when a worker
-    died or ``evaluate`` broke its contract (the finished rows are kept: rerun to resume).
+    ``scheduler`` (a Dask address, Client or cluster; ``security`` for tls://). ``evaluate``
+    replaces the path's (module-level, to reach workers); ``echo`` gets status lines and
+    ``stream`` the progress bar. Spawned workers import the caller's main module: call this
+    under ``if __name__ == "__main__":``. Raises StudyInputError or ConfigError before
+    computing anything, StudyError when a worker died or ``evaluate`` broke its contract (the
+    finished rows are kept: rerun to resume).
     """
     say = echo or (lambda _message: None)
     started = time.monotonic()
@@ -403,56 +399,37 @@ def run_study(
     digest = spec_hash(spec, base, points)
     evaluate = evaluate or default_evaluate(spec.study.path, base)
     if scheduler is None and workers != 0:
-        try:
-            pickle.dumps(evaluate)
-        except (pickle.PicklingError, AttributeError, TypeError) as error:
-            raise StudyInputError(
-                f"evaluate {evaluate!r} cannot be sent to worker processes ({error}); make it a"
-                " module-level function, or run with workers=0"
-            ) from None
+        _check_picklable(evaluate)
     out_dir.mkdir(parents=True, exist_ok=True)  # only once the study can run at all
+    failures: list[str] = []
+    executor_name = "none (nothing to do)"
     with locked_output(out_dir):
         prepare_folder(out_dir, spec, base, digest, len(points))
-        results = ResultsFile(out_dir / RESULTS_NAME, say)
-        try:
-            todo = [p for p in points if p["point_id"] not in results.done]
-            skipped = len(points) - len(todo)
-            retried = sum(p["point_id"] in results.failed_before for p in todo)
-            # Chunks are cut from the whole study, not from what is left: a resumed run
-            # evaluates the same batches as a clean one.
-            chunks = [
-                [p for p in chunk if p["point_id"] not in results.done]
-                for chunk in _chunks(points, spec.study.points_per_chunk)
-            ]
-            chunks = [chunk for chunk in chunks if chunk]
-            failures: list[str] = []
-            executor_name = "none (nothing to do)"
+        with contextlib.closing(ResultsFile(out_dir / RESULTS_NAME, say)) as results:
+            chunks = _chunks(points, spec.study.points_per_chunk, results.done)
+            todo = sum(map(len, chunks))
+            skipped = len(points) - todo
             if chunks:
-                with open_executor(workers, scheduler, len(chunks), security) as (
-                    executor,
-                    executor_name,
-                ):
+                opened = open_executor(workers, scheduler, len(chunks), security)
+                with opened as (executor, executor_name):
+                    retried = sum(p["point_id"] in results.failed_before for c in chunks for p in c)
                     note = f", retrying {retried} that failed before" if retried else ""
                     say(
                         f"study {spec.study.name}: {len(points)} points, {skipped} already in"
-                        f" {results.path}{note}; computing {len(todo)} in {len(chunks)}"
+                        f" {results.path}{note}; computing {todo} in {len(chunks)}"
                         f" chunk(s) on {executor_name}"
                     )
                     bar = _Progress(
                         spec.study.name, len(points), skipped, progress, stream or sys.stderr
                     )
-                    try:
+                    with contextlib.closing(bar):
                         failures = _compute(executor, chunks, evaluate, spec, base, results, bar)
-                    finally:
-                        bar.close()
-        finally:
-            results.close()
     return StudyRun(
         out_dir=out_dir,
         results_csv=out_dir / RESULTS_NAME,
         total=len(points),
         skipped=skipped,
-        computed=len(todo),
+        computed=todo,
         failed=len(failures),
         wall_s=time.monotonic() - started,
         executor=executor_name,

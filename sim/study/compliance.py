@@ -27,20 +27,6 @@ from sim.study.spec import json_sha256
 
 _HARMONICS = 4  # of θ in M(θ)
 
-# The keys the calibrated compliance depends on: the arm, the contact and how it was driven.
-COMPLIANCE_KEYS: tuple[str, ...] = (
-    "world.engine",
-    "world.contact",
-    "world.joint_stiffness_Nm_per_deg",
-    "world.calibration",
-    "world.q_start_deg",
-    "world.tool_offset",
-    "world.newton_iterations",
-    "controller.turn_rate_rad_s",
-    "controller.posture_gain_per_s",
-    "controller.posture_joints",
-)
-
 # fmt: off
 # M(θ) = Σ_h _M_FOURIER[h] · basis_h(θ), basis = (1, cos θ, sin θ, …, cos 4θ, sin 4θ); rows and
 # columns (n1, n2, d1 [m], d2 [m]); from calibrate_compliance().
@@ -89,7 +75,8 @@ M_START = np.array(
      [3.71672e-06, 0.0, -2.60066e-05, 0.0023111]]
 )
 # fmt: on
-# compliance_fingerprint() of the embedded defaults _M_FOURIER and M_START were calibrated on.
+# The keys the calibrated compliance depends on (the arm, the contact and how it was driven),
+# with their compliance_fingerprint() in the embedded defaults _M_FOURIER and M_START fit.
 CALIBRATED_FOR: dict[str, str] = {
     "world.engine": "9d53f79e7113d46c",
     "world.contact": "a53b97401b8bb496",
@@ -102,6 +89,7 @@ CALIBRATED_FOR: dict[str, str] = {
     "controller.posture_gain_per_s": "d2cbad71ff333de6",
     "controller.posture_joints": "61362f7bc7c10e93",
 }
+COMPLIANCE_KEYS: tuple[str, ...] = tuple(CALIBRATED_FOR)
 
 
 def _value_at(data: dict[str, Any], key: str) -> Any:
@@ -123,7 +111,7 @@ def _uncalibrated(config: AlignConfig) -> list[str]:
     data, default_data = config.model_dump(mode="json"), defaults.model_dump(mode="json")
     out = []
     for key in COMPLIANCE_KEYS:
-        if mine[key] != CALIBRATED_FOR.get(key):
+        if mine[key] != CALIBRATED_FOR[key]:
             was = f" (calibrated: {_value_at(default_data, key)!r})" if default_ok else ""
             out.append(f"{key} = {_value_at(data, key)!r}{was}")
     return out
@@ -200,18 +188,12 @@ def calibrate_compliance(config: AlignConfig, harmonics: int = _HARMONICS, every
     posture = c.posture_gain_per_s * np.array(c.posture_joints, dtype=float)
 
     def run(x: tuple[float, float, float, float]) -> tuple[NDArray, NDArray]:
-        n_deg = math.degrees(math.atan(math.hypot(x[0], x[1])))
-        direction_deg = math.degrees(math.atan2(x[1], x[0]))
-        offset = [x[2], x[3], config.world.offset[2]]
-        world = build_world(
-            config.overlay(
-                {
-                    "world.misalignment_deg": n_deg,
-                    "world.misalignment_direction_deg": direction_deg,
-                    "world.offset": offset,
-                }
-            )
-        )
+        overrides = {
+            "world.misalignment_deg": math.degrees(math.atan(math.hypot(x[0], x[1]))),
+            "world.misalignment_direction_deg": math.degrees(math.atan2(x[1], x[0])),
+            "world.offset": [x[2], x[3], config.world.offset[2]],
+        }
+        world = build_world(config.overlay(overrides))
         plant = world.plant
         q_start = np.array(plant.settings.q_start)
         q = q_start.copy()

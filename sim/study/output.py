@@ -55,14 +55,7 @@ METRIC_COLUMNS: tuple[str, ...] = (
     "supervisor_stops",
     "stop_reason",
 )
-COLUMNS: tuple[str, ...] = (
-    "point_id",
-    *PARAMETER_NAMES,
-    *METRIC_COLUMNS,
-    "path",
-    "wall_s",
-    "error",
-)
+COLUMNS = ("point_id", *PARAMETER_NAMES, *METRIC_COLUMNS, "path", "wall_s", "error")
 TIMING_COLUMNS: tuple[str, ...] = ("wall_s", "real_time_factor")  # differ from run to run
 _STR_COLUMNS = {"point_id", "controller", "stop_reason", "path", "error"}
 _INT_COLUMNS = {"seed", "ticks", "joint_limit_violations", "qp_failures", "supervisor_stops"}
@@ -184,20 +177,20 @@ def _split(data: bytes, source: Path) -> tuple[bytes, bytes]:
     return complete, tail
 
 
-def _results_file(path: Path) -> None:
-    """``path`` must be a regular file."""
+def check_regular(path: Path, fix: str) -> None:
+    """StudyInputError when ``path`` is there but not a regular file; ``fix`` ends the message."""
     if path.is_symlink() or (path.exists() and not path.is_file()):
-        raise StudyInputError(
-            f"{path} is not a regular file (a folder, a link or a device); a study writes its"
-            f" rows there. Fix: move it away, or give another --out folder."
-        )
+        raise StudyInputError(f"{path} is not a regular file (a folder, a link or a device); {fix}")
+
+
+_FIX_RESULTS = "a study writes its rows there. Fix: move it away, or give another --out folder."
 
 
 def read_results(results_csv: str | Path) -> list[dict[str, Any]]:
     """The rows of a results.csv as typed dicts, the last one per point; a torn last line is
     ignored. A damaged file raises :class:`StudyInputError` naming the file and the line."""
     path = Path(results_csv)
-    _results_file(path)
+    check_regular(path, _FIX_RESULTS)
     try:
         data = path.read_bytes()
     except OSError as error:
@@ -221,7 +214,7 @@ class ResultsFile:
     def __init__(self, path: Path, echo: Callable[[str], None]) -> None:
         self.path = path
         header_line = csv_bytes([list(COLUMNS)])
-        _results_file(path)
+        check_regular(path, _FIX_RESULTS)
         if not path.exists() or path.stat().st_size == 0:
             write_atomic(path, header_line)  # atomic: the header is never half there
         data = path.read_bytes()
@@ -345,8 +338,7 @@ def _base_difference(recorded: dict[str, Any], base: AlignConfig) -> str:
 def read_manifest(study_json: Path) -> dict[str, Any]:
     """The study.json of a results folder; StudyInputError naming the file if it is not one."""
     fix = " Fix: give another --out folder, or restore the file."
-    if study_json.is_symlink() or not study_json.is_file():
-        raise StudyInputError(f"{study_json} is not a regular file (a folder or a link).{fix}")
+    check_regular(study_json, fix.lstrip())
     try:
         recorded = json.loads(study_json.read_bytes().decode("utf-8"))
     except (OSError, ValueError) as error:  # UnicodeDecodeError, JSONDecodeError

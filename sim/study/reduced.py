@@ -54,7 +54,7 @@ from align_ctrl.metrics import ClosedLoopRecord, closed_loop_metrics
 from align_ctrl.tilt import tilt_rate  # the QP controller's tilt law, batched
 from sim.closed_loop import turn_ticks
 from sim.study.compliance import M_START, check_reduced_config, compliance_matrix
-from sim.study.params import base_point, point_config
+from sim.study.params import GAINS, base_point, point_config
 
 _NOISE_CHUNK = 1000  # ticks of noise drawn at once per point (fixed: batching-independent)
 
@@ -160,21 +160,12 @@ def _point_arrays(points: Sequence[dict], base: AlignConfig) -> dict[str, Any]:
     """What differs between the points, one entry per point, from each one's configuration."""
     defaults = base_point(base)
     configs = [point_config(p, base, defaults) for p in points]
-    loop_estimators = [loop_estimator_settings(c) for c in configs]
 
     def column(values) -> NDArray[np.float64]:
         return np.array(list(values), dtype=float)
 
     return {
-        "tilt_gain_per_s": column(c.controller.tilt_gain_per_s for c in configs),
-        "max_tilt_rate_deg_s": column(c.controller.max_tilt_rate_deg_s for c in configs),
-        "force_gain_m_per_Ns": column(c.controller.force_gain_m_per_Ns for c in configs),
-        "admittance_gain": column(c.controller.admittance_gain for c in configs),
-        "admittance_filter_s": column(c.controller.admittance_filter_s for c in configs),
-        "max_acceleration_rad_s2": column(c.smoothing.max_acceleration_rad_s2 for c in configs),
-        "max_jerk_rad_s3": column(c.smoothing.max_jerk_rad_s3 for c in configs),
-        "forgetting_time_s": column(s.forgetting_time_s for s in loop_estimators),
-        "ready_min_turns": column(s.ready_min_turns for s in loop_estimators),
+        **{name: column(GAINS[name].read(c) for c in configs) for name in GAINS},
         "misalignment": column(c.world.misalignment for c in configs),  # (P, 2) slopes
         "offset_m": column(c.world.offset[:2] for c in configs),  # (P, 2)
         "belief_K_Nm": column(loop_stiffness_Nm(c.contact) for c in configs),
@@ -394,6 +385,42 @@ class _Controller:
         return np.concatenate([dn_cmd, v], axis=1)
 
 
+def _run_ticks(a: dict[str, Any], base: AlignConfig, ticks: int, record_every: int) -> list:
+    """The loop of every point to tick ``ticks``: ``(t, x_true, τ, α)`` every ``record_every``."""
+    P, dt = len(a["seed"]), base.runner.dt
+    turn_rate, k_true = base.controller.turn_rate_rad_s, base.world.contact.k
+    K_true = loop_stiffness_Nm(base.world.contact)
+    accel, jerk = a["max_acceleration_rad_s2"], a["max_jerk_rad_s3"]
+    x_cmd = np.concatenate([a["misalignment"], a["offset_m"]], axis=1) @ M_START.T
+    coulomb_lag = a["coulomb_Nm"] / K_true  # rad
+    rngs = [np.random.default_rng(seed) for seed in a["seed"]]
+    noise = np.zeros((P, 0, 5))
+    estimator, controller = _Estimator(a, base), _Controller(a, base)
+    recorded = []
+    for k in range(ticks + 1):
+        t = k * dt
+        theta = turn_angle(t, turn_rate, accel, jerk)
+        if k == 0:
+            x_true = x_cmd.copy()  # the full stack's first record: the plant's first solve
+        else:
+            x_true = np.einsum("pij,pj->pi", compliance_matrix(theta), x_cmd)
+        n1, n2 = x_true[:, 0], x_true[:, 1]
+        alpha_free = _alpha_star(theta, n1, n2)
+        alpha = alpha_free - np.minimum(coulomb_lag, np.maximum(alpha_free, 0.0))
+        tau = np.stack(_contact_torque(theta, alpha, n1, n2, K_true), axis=1)  # (P, 3) true
+        if k % record_every == 0:
+            recorded.append((t, x_true, tau, alpha))
+        if k == ticks:
+            break
+        j = k % _NOISE_CHUNK
+        if j == 0:
+            noise = np.stack([rng.standard_normal((_NOISE_CHUNK, 5)) for rng in rngs])
+        tau_meas, f_meas = _measure(tau, x_true[:, 2:], noise[:, j], a["bias"], k_true, base)
+        estimator.update(theta, x_true[:, :2], tau_meas[:, :2])
+        x_cmd = x_cmd + dt * controller.rate(x_true[:, :2], estimator, tau_meas, f_meas)
+    return recorded
+
+
 def reduced_records(
     points: Sequence[dict[str, Any]],
     base: AlignConfig,
@@ -409,58 +436,14 @@ def reduced_records(
         raise ValueError("record_every must be >= 1")
     check_reduced_config(base)
     a = _point_arrays(points, base) if arrays is None else arrays
-    P = len(points)
-    dt = base.runner.dt
-    turn_rate = base.controller.turn_rate_rad_s
-    k_true = base.world.contact.k
-    K_true = loop_stiffness_Nm(base.world.contact)
     # A point's record ends when its gripper has turned [runner] turns; the loop runs to the
     # latest end.
-    accel, jerk = a["max_acceleration_rad_s2"], a["max_jerk_rad_s3"]
-    end_ticks = _turn_end_ticks(base, accel, jerk)
-    ticks = int(end_ticks.max())
-    rows = ticks // record_every + 1
-
-    x_geo = np.concatenate([a["misalignment"], a["offset_m"]], axis=1)
-    x_cmd = x_geo @ M_START.T
-    coulomb_lag = a["coulomb_Nm"] / K_true  # rad
-    rngs = [np.random.default_rng(seed) for seed in a["seed"]]
-    noise = np.zeros((P, 0, 5))
-    estimator, controller = _Estimator(a, base), _Controller(a, base)
-    rec_t = np.zeros(rows)
-    rec_x = np.zeros((rows, P, 4))
-    rec_tau = np.zeros((rows, P, 3))
-    rec_alpha = np.zeros((rows, P))
-
-    row = 0
-    for k in range(ticks + 1):
-        t = k * dt
-        theta = turn_angle(t, turn_rate, accel, jerk)
-        if k == 0:
-            x_true = x_cmd.copy()  # the full stack's first record: the plant's first solve
-        else:
-            x_true = np.einsum("pij,pj->pi", compliance_matrix(theta), x_cmd)
-        n1, n2 = x_true[:, 0], x_true[:, 1]
-        alpha_free = _alpha_star(theta, n1, n2)
-        alpha = alpha_free - np.minimum(coulomb_lag, np.maximum(alpha_free, 0.0))
-        tau = np.stack(_contact_torque(theta, alpha, n1, n2, K_true), axis=1)  # (P, 3) true
-        if k % record_every == 0 and row < rows:
-            rec_t[row], rec_x[row], rec_tau[row], rec_alpha[row] = t, x_true, tau, alpha
-            row += 1
-        if k == ticks:
-            break
-        j = k % _NOISE_CHUNK
-        if j == 0:
-            noise = np.stack([rng.standard_normal((_NOISE_CHUNK, 5)) for rng in rngs])
-        tau_meas, f_meas = _measure(tau, x_true[:, 2:], noise[:, j], a["bias"], k_true, base)
-        estimator.update(theta, x_true[:, :2], tau_meas[:, :2])
-        x_cmd = x_cmd + dt * controller.rate(x_true[:, :2], estimator, tau_meas, f_meas)
-
-    lateral = 2.0 * k_true * np.hypot(rec_x[..., 2], rec_x[..., 3])
-    end_rows = end_ticks // record_every + 1
+    end_ticks = _turn_end_ticks(base, a["max_acceleration_rad_s2"], a["max_jerk_rad_s3"])
+    recorded = _run_ticks(a, base, int(end_ticks.max()), record_every)
+    rec_t, rec_x, rec_tau, rec_alpha = (np.array(column) for column in zip(*recorded, strict=True))
+    lateral = 2.0 * base.world.contact.k * np.hypot(rec_x[..., 2], rec_x[..., 3])
     records = []
-    for i in range(P):
-        end = min(int(end_rows[i]), row)
+    for i, end in enumerate(end_ticks // record_every + 1):
         n_i = rec_x[:end, i, :2]
         records.append(
             ClosedLoopRecord(

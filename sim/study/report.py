@@ -19,6 +19,7 @@ import numpy as np
 
 from align_ctrl.cli.common import write_atomic
 from align_ctrl.figures import new_figure
+from align_ctrl.metrics import fmt_or_na
 from sim.study.output import STUDY_NAME, csv_bytes, read_manifest, read_results
 from sim.study.params import GAINS
 from sim.study.spec import GAIN_NAMES, SCENARIO_NAMES
@@ -115,12 +116,8 @@ def _varied(rows: list[dict[str, Any]], names: Sequence[str]) -> list[str]:
     return sorted((n for n in names if counts[n] > 1), key=lambda n: -counts[n])
 
 
-def _fmt(value: Any, spec: str = ".4g") -> str:
-    if value is None:
-        return "n/a"
-    if isinstance(value, float):
-        return format(value, spec)
-    return str(value)
+def _fmt(value: Any) -> str:
+    return fmt_or_na(value, ".4g" if isinstance(value, float) else "")
 
 
 def _levels(values: list[float]) -> tuple[np.ndarray, list[str], np.ndarray]:

@@ -97,11 +97,9 @@ def _check_table(table: str, values: dict[str, Any], allowed: tuple[str, ...]) -
         if not items:
             raise ValueError(f"{table}.{name}: the list is empty; give at least one value")
         checked = [_check_value(table, name, item) for item in items]
-        seen = set()
-        for item in checked:
-            if item in seen:
-                raise ValueError(f"{table}.{name}: {item!r} is listed twice; list each value once")
-            seen.add(item)
+        twice = [item for i, item in enumerate(checked) if item in checked[:i]]
+        if twice:
+            raise ValueError(f"{table}.{name}: {twice[0]!r} is listed twice; list each value once")
         out[name] = checked
     return out
 
@@ -341,11 +339,9 @@ def _random_sets(section: RandomSection, seed: int) -> list[dict[str, float]]:
         sample = {}
         for name in sorted(section.ranges):
             rng = section.ranges[name]
-            u = _uniform(seed, name, i)
-            if rng.log:
-                value = math.exp(math.log(rng.low) + u * (math.log(rng.high) - math.log(rng.low)))
-            else:
-                value = rng.low + u * (rng.high - rng.low)
+            low, high = (math.log(rng.low), math.log(rng.high)) if rng.log else (rng.low, rng.high)
+            value = low + _uniform(seed, name, i) * (high - low)
+            value = math.exp(value) if rng.log else value
             sample[name] = float(f"{value:.10g}")  # 10 digits: readable CSV, exact round trip
         sets.append(sample)
     return sets

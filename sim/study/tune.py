@@ -27,7 +27,14 @@ import numpy as np
 
 from align_ctrl.cli.common import write_atomic
 from align_ctrl.config import AlignConfig
-from sim.study.output import LOCK_NAME, StudyInputError, base_changes, listed, locked_output
+from sim.study.output import (
+    LOCK_NAME,
+    StudyInputError,
+    base_changes,
+    check_regular,
+    listed,
+    locked_output,
+)
 from sim.study.runner import default_evaluate, open_executor
 from sim.study.spec import (
     StudySpec,
@@ -66,17 +73,29 @@ def trial_value(results: list[dict[str, Any]], objective: str, penalty: float) -
     return float(np.median(values))
 
 
-def _fixed_gains(spec: StudySpec) -> dict[str, Any]:
-    """The [grid] gains, one value each: tune keeps them fixed."""
-    fixed = {}
+def _fixed_gains(spec: StudySpec, objective: str) -> dict[str, Any]:
+    """The [grid] gains, one value each, that tune keeps fixed; the request checked."""
+    if objective not in MINIMISED:
+        raise StudyInputError(f"objective {objective!r}: use one of {', '.join(MINIMISED)}")
+    if spec.random is None:
+        raise StudyInputError(
+            "tune searches the [random] ranges of the study file; add e.g. [random] n = 1 and"
+            " tilt_gain_per_s = {low = 0.5, high = 8, log = true}"
+        )
     for name, values in spec.grid.items():
         if len(values) != 1:
             raise StudyInputError(
                 f"grid.{name}: tune keeps [grid] gains fixed; give one value, or move it to"
                 " [random] as a range"
             )
-        fixed[name] = values[0]
-    return fixed
+    return {name: values[0] for name, values in spec.grid.items()}
+
+
+def _trial_points(trial: Any, spec: StudySpec, fixed: dict, scenarios: list, seed: int) -> list:
+    """The points of one trial: the gains it suggests on every scenario."""
+    ranges = spec.random.ranges
+    gains = {n: trial.suggest_float(n, r.low, r.high, log=r.log) for n, r in ranges.items()}
+    return [{**fixed, **gains, **s, "seed": s.get("seed", seed)} for s in scenarios]
 
 
 def _tuning_key(spec: StudySpec, objective: str, penalty: float, fixed: dict, base) -> str:
@@ -97,13 +116,9 @@ def _tuning_key(spec: StudySpec, objective: str, penalty: float, fixed: dict, ba
 
 def _check_folder(out: Path) -> None:
     """A tuning folder: new, empty, or one with the journal (nothing else is overwritten)."""
-    if (out / JOURNAL_NAME).exists() or (out / JOURNAL_NAME).is_symlink():
-        journal = out / JOURNAL_NAME
-        if journal.is_symlink() or not journal.is_file():
-            raise StudyInputError(
-                f"{journal} is not a regular file (a folder or a link). Fix: give another --out"
-                " folder."
-            )
+    journal = out / JOURNAL_NAME
+    if journal.exists() or journal.is_symlink():
+        check_regular(journal, "Fix: give another --out folder.")
         check_outputs(out)
         check_journal(journal)
         return
@@ -118,15 +133,24 @@ def _check_folder(out: Path) -> None:
         )
 
 
-def _write_trials(path: Path, study, names: list[str]) -> None:
+def _optuna() -> Any:
+    try:
+        import optuna
+    except ImportError:
+        raise StudyInputError(
+            'align-ctrl tune needs optuna: pip install "align-ctrl[tune]" (or pip install optuna)'
+        ) from None
+    return optuna
+
+
+def _write_trials(path: Path, study: Any, spec: StudySpec) -> None:
     """trials.csv from the storage: one row per completed trial, by number."""
     import optuna
 
+    names = ["trial", "value", "failed", *spec.random.ranges]
     lines = [",".join(names)]
-    for t in sorted(
-        study.get_trials(deepcopy=False, states=(optuna.trial.TrialState.COMPLETE,)),
-        key=lambda t: t.number,
-    ):
+    complete = study.get_trials(deepcopy=False, states=(optuna.trial.TrialState.COMPLETE,))
+    for t in sorted(complete, key=lambda t: t.number):
         row = {"trial": t.number, "value": t.value, "failed": t.user_attrs.get("failed", 0)}
         row.update(t.params)
         lines.append(",".join(repr(row.get(n, "")) for n in names))
@@ -149,20 +173,8 @@ def tune(
     """Run (or resume) ``trials`` trials in total on ``base``; writes ``trials.csv`` and
     ``best.json`` in ``out_dir``. ``penalty``: a failed scenario's score (default: the
     episode's duration for ``convergence_time_s``, else infinity); ``security``: for tls://."""
-    try:
-        import optuna
-    except ImportError:
-        raise StudyInputError(
-            'align-ctrl tune needs optuna: pip install "align-ctrl[tune]" (or pip install optuna)'
-        ) from None
-    if objective not in MINIMISED:
-        raise StudyInputError(f"objective {objective!r}: use one of {', '.join(MINIMISED)}")
-    if spec.random is None:
-        raise StudyInputError(
-            "tune searches the [random] ranges of the study file; add e.g. [random] n = 1 and"
-            " tilt_gain_per_s = {low = 0.5, high = 8, log = true}"
-        )
-    fixed = _fixed_gains(spec)
+    optuna = _optuna()
+    fixed = _fixed_gains(spec, objective)
     base = base_config(spec) if base is None else base
     check_values(spec, base)
     seed = study_seed(spec, base)
@@ -175,47 +187,36 @@ def tune(
     optuna.logging.set_verbosity(optuna.logging.WARNING)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    names = ["trial", "value", "failed", *spec.random.ranges]
-    trials_csv = out / TRIALS_NAME
     key = _tuning_key(spec, objective, penalty, fixed, base)
     with locked_output(out):
         _check_folder(out)
         study, done = _open_study(optuna, out / JOURNAL_NAME, key, int(seed))
         if done:
             echo(f"tune: resuming {out / JOURNAL_NAME}: {done} trial(s) already done")
-        _write_trials(trials_csv, study, names)
-        with open_executor(workers, scheduler, max(1, trials - done), security) as (
-            executor,
-            where,
-        ):
+        _write_trials(out / TRIALS_NAME, study, spec)
+        opened = open_executor(workers, scheduler, max(1, trials - done), security)
+        with opened as (executor, where):
             # As many trials in flight as the executor has workers.
-            if scheduler is not None:
-                width = 4
-            else:
-                width = max(1, os.cpu_count() or 1) if workers is None else max(1, workers)
+            local = (os.cpu_count() or 1) if workers is None else workers
+            width = 4 if scheduler is not None else max(1, local)
             echo(
                 f"tune: {trials} trials × {len(scenarios)} scenarios on {where}, minimising"
                 f" {objective}"
             )
             while done < trials:
                 batch = [study.ask() for _ in range(min(width, trials - done))]
-                futures = []
-                for trial in batch:
-                    gains = {
-                        name: trial.suggest_float(name, r.low, r.high, log=r.log)
-                        for name, r in spec.random.ranges.items()
-                    }
-                    points = [
-                        {**fixed, **gains, **s, "seed": s.get("seed", seed)} for s in scenarios
-                    ]
-                    futures.append(executor.submit(evaluate, points, turns, base))
+                futures = [
+                    executor.submit(
+                        evaluate, _trial_points(t, spec, fixed, scenarios, seed), turns, base
+                    )
+                    for t in batch
+                ]
                 for trial, future in zip(batch, futures, strict=True):
                     results = future.result()
-                    value = trial_value(results, objective, penalty)
                     trial.set_user_attr("failed", sum(_failed(m) for m in results))
-                    study.tell(trial, value)
+                    study.tell(trial, trial_value(results, objective, penalty))
                     done += 1
-                _write_trials(trials_csv, study, names)
+                _write_trials(out / TRIALS_NAME, study, spec)
                 best = study.best_trial
                 echo(
                     f"  {done}/{trials} trials; best {objective} {best.value:.4g} with "
@@ -238,12 +239,7 @@ def tune(
 def check_outputs(out: Path) -> None:
     """The files tune rewrites must be regular files, checked before the trials run."""
     for name in (TRIALS_NAME, BEST_NAME):
-        path = out / name
-        if (path.exists() or path.is_symlink()) and (path.is_symlink() or not path.is_file()):
-            raise StudyInputError(
-                f"{path} is not a regular file (a folder or a link); tune rewrites it. Fix:"
-                " remove it, or give another --out folder."
-            )
+        check_regular(out / name, "tune rewrites it. Fix: remove it, or give another --out folder.")
 
 
 def check_journal(journal: Path) -> None:

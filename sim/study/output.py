@@ -117,17 +117,6 @@ _FIX_LINE = (
 )
 
 
-def _decode(data: bytes, source: Path) -> str:
-    try:
-        return data.decode("utf-8")
-    except UnicodeDecodeError as error:
-        line_no = data.count(b"\n", 0, error.start) + 1
-        raise StudyInputError(
-            f"{source}, line {line_no}: not UTF-8 text (byte {data[error.start]:#04x}); the"
-            f" file was damaged or written by another program.{_FIX_LINE}"
-        ) from None
-
-
 def _typed_row(header: list[str], cells: list[str], source: Path, line_no: int) -> dict:
     if len(cells) != len(header):
         raise StudyInputError(
@@ -148,13 +137,18 @@ def _typed_row(header: list[str], cells: list[str], source: Path, line_no: int) 
 
 
 def _parse_csv(data: bytes, source: Path) -> tuple[list[str], list[dict[str, Any]]]:
-    text = _decode(data, source)
+    try:
+        text = data.decode("utf-8")
+    except UnicodeDecodeError as error:
+        line_no = data.count(b"\n", 0, error.start) + 1
+        raise StudyInputError(
+            f"{source}, line {line_no}: not UTF-8 text (byte {data[error.start]:#04x}); the"
+            f" file was damaged or written by another program.{_FIX_LINE}"
+        ) from None
     reader = csv.reader(io.StringIO(text, newline=""), strict=True)
-    rows: list[dict[str, Any]] = []
     try:
         header = next(reader, [])
-        for cells in reader:
-            rows.append(_typed_row(header, cells, source, reader.line_num))
+        rows = [_typed_row(header, cells, source, reader.line_num) for cells in reader]
     except csv.Error as error:
         raise StudyInputError(
             f"{source}, line {reader.line_num}: not a CSV row ({error}).{_FIX_LINE}"

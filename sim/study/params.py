@@ -110,11 +110,15 @@ def base_point(base: AlignConfig) -> dict[str, Any]:
     return {name: parameter.read(base) for name, parameter in PARAMETERS.items()}
 
 
-def _completed(point: dict[str, Any], defaults: dict[str, Any]) -> dict[str, Any]:
+def complete_point(
+    point: dict[str, Any], base: AlignConfig, defaults: dict[str, Any] | None = None
+) -> dict[str, Any]:
+    """``point`` with every missing parameter at its value in ``base`` (``defaults``: its
+    :func:`base_point`, if the caller has it); unknown names are an error."""
     unknown = sorted(set(point) - set(PARAMETERS))
     if unknown:
         raise ValueError(f"unknown study parameter(s) {unknown}; known: {', '.join(PARAMETERS)}")
-    full = {**defaults, **point}
+    full = {**(base_point(base) if defaults is None else defaults), **point}
     if full["controller"] not in CONTROLLER_MODES:
         origin = "" if "controller" in point else " (the base configuration's controller.mode)"
         raise ValueError(
@@ -124,21 +128,13 @@ def _completed(point: dict[str, Any], defaults: dict[str, Any]) -> dict[str, Any
     return full
 
 
-def complete_point(
-    point: dict[str, Any], base: AlignConfig, defaults: dict[str, Any] | None = None
-) -> dict[str, Any]:
-    """``point`` with every missing parameter at its value in ``base`` (``defaults``: its
-    :func:`base_point`, if the caller has it); unknown names are an error."""
-    return _completed(point, base_point(base) if defaults is None else defaults)
-
-
 def point_overrides(
     point: dict[str, Any], base: AlignConfig, defaults: dict[str, Any] | None = None
 ) -> dict[str, Any]:
     """The dotted configuration keys ``point`` changes in ``base``, with their values."""
     params = {k: v for k, v in point.items() if k != "point_id"}
     defaults = base_point(base) if defaults is None else defaults
-    _completed(params, defaults)  # unknown names, a controller of no study: errors
+    complete_point(params, base, defaults)  # unknown names, a controller of no study: errors
     overrides: dict[str, Any] = {}
     for name, value in params.items():
         PARAMETERS[name].write(value, base, overrides, current=defaults[name])

@@ -288,7 +288,7 @@ def _dask_executor(scheduler: Any, security: Any = None) -> Iterator[tuple[Execu
     """A Dask executor on ``scheduler``. Dask sends pickled code: a scheduler must be on a
     trusted network, or reached over ``tls://`` with ``security``."""
     distributed = _distributed()
-    own_client = True
+    kwargs = {"security": security} if security is not None else {}
     if isinstance(scheduler, str):
         tls = scheduler.startswith("tls://")
         if tls and security is None:
@@ -301,7 +301,6 @@ def _dask_executor(scheduler: Any, security: Any = None) -> Iterator[tuple[Execu
                 f"TLS files were given but the scheduler {scheduler} is not tls://; write its"
                 " address as tls://HOST:PORT (or leave out the --tls-* flags)"
             )
-        kwargs = {"security": security} if security is not None else {}
         try:
             client = distributed.Client(scheduler, timeout="20s", **kwargs)
         except (OSError, TimeoutError, ValueError) as error:
@@ -311,9 +310,9 @@ def _dask_executor(scheduler: Any, security: Any = None) -> Iterator[tuple[Execu
                 " installed on each), or check the address (and, for tls://, the certificates)."
             ) from None
     elif isinstance(scheduler, distributed.Client):
-        client, own_client = scheduler, False
+        client = scheduler
     elif hasattr(scheduler, "scheduler_address"):  # a LocalCluster or another cluster object
-        client = distributed.Client(scheduler, **({"security": security} if security else {}))
+        client = distributed.Client(scheduler, **kwargs)
     else:
         raise StudyInputError(
             f"scheduler must be 'tcp://HOST:PORT', 'tls://HOST:PORT', a distributed.Client or a"
@@ -323,7 +322,7 @@ def _dask_executor(scheduler: Any, security: Any = None) -> Iterator[tuple[Execu
         # pure=False: two chunks with equal arguments are still two tasks.
         yield client.get_executor(pure=False), f"Dask at {client.scheduler.address}"
     finally:
-        if own_client:
+        if client is not scheduler:  # a Client given is the caller's to close
             client.close()
 
 

@@ -1,14 +1,9 @@
 """What a gain study computes: a :class:`StudySpec` read from TOML, expanded into points.
 
-A study file has the tables ``[study]`` (name, path, turns, seed, chunk_size, config),
-``[grid]`` (gains: cartesian product), ``[random]`` (``n`` seeded samples of gain ranges,
-crossed with the grid) and ``[scenarios]`` (the world: a product crossed with every gain set);
-``config/study.toml`` is the commented template. Parameters are :mod:`sim.study.params`, each
-a configuration key; a point is an overlay on the base configuration (:func:`base_config`),
-completed with the base's values. A point's ``point_id`` hashes its canonical parameters with
-the digest of the whole base configuration, so it depends on the values only and a rerun
-recognises the points it has; another base gives other ids, and the spec hash that guards a
-results folder refuses it.
+``config/study.toml`` is the commented template of a study file. A point is an overlay on
+the base configuration (:func:`base_config`) completed with the base's values; its
+``point_id`` hashes the values with the base's digest, so a rerun recognises the points it
+has and the spec hash that guards a results folder refuses another base.
 """
 
 from __future__ import annotations
@@ -45,11 +40,6 @@ MAX_POINT_TURNS = 1_000_000
 DEFAULT_CHUNK_SIZE = {"reduced": 100, "full": 1}
 
 
-def _suggest(name: str, known: tuple[str, ...]) -> str:
-    close = difflib.get_close_matches(name, known, n=1)
-    return f" Did you mean {close[0]!r}?" if close else ""
-
-
 def _check_value(table: str, name: str, value: Any) -> Any:
     """One value of ``name`` under ``[table]``, normalised; ValueError says the fix."""
     where = f"{table}.{name}"
@@ -81,9 +71,11 @@ def _check_names(table: str, names: list[str], allowed: tuple[str, ...]) -> None
             raise ValueError(f"{table}.{name} is a scenario parameter: move it to [scenarios]")
         if table == "scenarios" and name in GAIN_NAMES:
             raise ValueError(f"scenarios.{name} is a gain: move it to [grid] or [random]")
+        close = difflib.get_close_matches(name, allowed, n=1)
+        hint = f" Did you mean {close[0]!r}?" if close else ""
         raise ValueError(
-            f"{table}.{name}: unknown parameter.{_suggest(name, allowed)} Known here:"
-            f" {', '.join(allowed)} (sim/study/params.py)"
+            f"{table}.{name}: unknown parameter.{hint} Known here: {', '.join(allowed)}"
+            " (sim/study/params.py)"
         )
 
 
@@ -191,15 +183,11 @@ class StudySpec(_Strict):
     random: RandomSection | None = None
     scenarios: dict[str, list[Any]] = Field(default_factory=dict)  # scenario parameter -> values
 
-    @field_validator("grid")
+    @field_validator("grid", "scenarios")
     @classmethod
-    def _grid(cls, value: dict[str, list[Any]]) -> dict[str, list[Any]]:
-        return _check_table("grid", value, GAIN_NAMES)
-
-    @field_validator("scenarios")
-    @classmethod
-    def _scenarios(cls, value: dict[str, list[Any]]) -> dict[str, list[Any]]:
-        return _check_table("scenarios", value, SCENARIO_NAMES)
+    def _tables(cls, value: dict[str, list[Any]], info: Any) -> dict[str, list[Any]]:
+        allowed = GAIN_NAMES if info.field_name == "grid" else SCENARIO_NAMES
+        return _check_table(info.field_name, value, allowed)
 
     @model_validator(mode="after")
     def _consistent(self) -> StudySpec:

@@ -79,12 +79,6 @@ def scheduler_arguments(args: argparse.Namespace) -> tuple[str | None, object]:
     return args.scheduler, security
 
 
-def study_folder(value: str | None, default: Path) -> Path:
-    if value is None:
-        return output_folder(str(default), f"--out (default {str(default)!r})")
-    return output_folder(value, "--out")
-
-
 def add_base_set_argument(parser) -> None:
     """``--set KEY=VALUE`` on the base configuration of a study file."""
     add_set_argument(
@@ -106,11 +100,19 @@ def _describe_base(spec, args: argparse.Namespace, changed: dict) -> str:
     return f"base configuration: {source}{differs}"
 
 
-def load_study(args: argparse.Namespace):
+def study_inputs(args: argparse.Namespace, suffix: str = "") -> tuple:
+    """(spec, base, output folder, scheduler, security) of study and tune, checked; the folder
+    defaults to studies/<study name><suffix>."""
     from sim.study.spec import base_config, load_spec
 
+    check_workers(args.workers)
+    scheduler, security = scheduler_arguments(args)
     spec = load_spec(args.config)  # ConfigError: exit 2 with the field and the fix
-    return spec, base_config(spec, args.config, set_overrides(args))
+    base = base_config(spec, args.config, set_overrides(args))
+    default = str(Path("studies") / f"{spec.study.name}{suffix}")
+    flag = "--out" if args.out is not None else f"--out (default {default!r})"
+    out = output_folder(default if args.out is None else args.out, flag)
+    return spec, base, out, scheduler, security
 
 
 def add_parser(sub) -> None:
@@ -184,10 +186,7 @@ def run(args: argparse.Namespace) -> int:
             "--config is required: a study TOML file (config/study.toml is the default"
             " 1,000-point study); or redraw a report with `align-ctrl study report DIR`"
         )
-    check_workers(args.workers)
-    scheduler, security = scheduler_arguments(args)
-    spec, base = load_study(args)
-    out = study_folder(args.out, Path("studies") / spec.study.name)
+    spec, base, out, scheduler, security = study_inputs(args)
 
     def echo(message: str) -> None:
         print(message, file=sys.stderr, flush=True)

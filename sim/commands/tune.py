@@ -5,16 +5,9 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-from pathlib import Path
 
-from align_ctrl.cli.common import EXIT_INTERRUPTED, UsageError, check_workers
-from sim.commands.study import (
-    add_base_set_argument,
-    add_scheduler_arguments,
-    load_study,
-    scheduler_arguments,
-    study_folder,
-)
+from align_ctrl.cli.common import EXIT_INTERRUPTED, UsageError
+from sim.commands.study import add_base_set_argument, add_scheduler_arguments, study_inputs
 
 
 def add_parser(sub) -> None:
@@ -57,10 +50,7 @@ def run(args: argparse.Namespace) -> int:
 
     if not 1 <= args.trials <= 100_000:
         raise UsageError(f"--trials {args.trials}: give 1 to 100000")
-    check_workers(args.workers)
-    scheduler, security = scheduler_arguments(args)
-    spec, base = load_study(args)
-    out = study_folder(args.out, Path("studies") / f"{spec.study.name}-tune")
+    spec, base, out, scheduler, security = study_inputs(args, "-tune")
     try:
         best = tune(
             spec,

@@ -57,6 +57,7 @@ from sim.study.compliance import M_START, check_reduced_config, compliance_matri
 from sim.study.params import GAINS, base_point, point_config
 
 _NOISE_CHUNK = 1000  # ticks of noise drawn at once per point (fixed: batching-independent)
+_RECORD_EVERY = 10  # ticks between recorded rows
 
 
 def loop_stiffness_Nm(springs: SpringsConfig) -> float:
@@ -177,9 +178,7 @@ def _point_arrays(points: Sequence[dict], base: AlignConfig) -> dict[str, Any]:
     }
 
 
-def simulate_reduced(
-    points: Sequence[dict[str, Any]], base: AlignConfig, record_every: int = 10
-) -> list[dict[str, Any]]:
+def simulate_reduced(points: Sequence[dict[str, Any]], base: AlignConfig) -> list[dict[str, Any]]:
     """``points`` (overlays on ``base``) on the reduced loop for ``runner.turns``: per point
     the keys of :func:`align_ctrl.metrics.closed_loop_metrics` (``wall_s``: the batch's share),
     ``stop_reason`` None and ``path`` "reduced". Deterministic per point whatever its batch;
@@ -189,15 +188,12 @@ def simulate_reduced(
     check_reduced_config(base)  # before building the points: the clearer error first
     start_wall = time.perf_counter()
     a = _point_arrays(points, base)
-    records = reduced_records(points, base, record_every, arrays=a)
-    wall = time.perf_counter() - start_wall
-    out = []
-    for controller, record in zip(a["controller"], records, strict=True):
-        metrics = closed_loop_metrics(record, controller, wall / len(points))
-        metrics["stop_reason"] = None
-        metrics["path"] = "reduced"
-        out.append(metrics)
-    return out
+    records = reduced_records(points, base, arrays=a)
+    share = (time.perf_counter() - start_wall) / len(points)
+    return [
+        {**closed_loop_metrics(record, mode, share), "stop_reason": None, "path": "reduced"}
+        for mode, record in zip(a["controller"], records, strict=True)
+    ]
 
 
 def _measure(
@@ -385,8 +381,8 @@ class _Controller:
         return np.concatenate([dn_cmd, v], axis=1)
 
 
-def _run_ticks(a: dict[str, Any], base: AlignConfig, ticks: int, record_every: int) -> list:
-    """The loop of every point to tick ``ticks``: ``(t, x_true, τ, α)`` every ``record_every``."""
+def _run_ticks(a: dict[str, Any], base: AlignConfig, ticks: int) -> list:
+    """The loop of every point to tick ``ticks``: ``(t, x_true, τ, α)`` every _RECORD_EVERY."""
     P, dt = len(a["seed"]), base.runner.dt
     turn_rate, k_true = base.controller.turn_rate_rad_s, base.world.contact.k
     K_true = loop_stiffness_Nm(base.world.contact)
@@ -408,7 +404,7 @@ def _run_ticks(a: dict[str, Any], base: AlignConfig, ticks: int, record_every: i
         alpha_free = _alpha_star(theta, n1, n2)
         alpha = alpha_free - np.minimum(coulomb_lag, np.maximum(alpha_free, 0.0))
         tau = np.stack(_contact_torque(theta, alpha, n1, n2, K_true), axis=1)  # (P, 3) true
-        if k % record_every == 0:
+        if k % _RECORD_EVERY == 0:
             recorded.append((t, x_true, tau, alpha))
         if k == ticks:
             break
@@ -422,28 +418,22 @@ def _run_ticks(a: dict[str, Any], base: AlignConfig, ticks: int, record_every: i
 
 
 def reduced_records(
-    points: Sequence[dict[str, Any]],
-    base: AlignConfig,
-    record_every: int = 10,
-    *,
-    arrays: dict[str, Any] | None = None,
+    points: Sequence[dict[str, Any]], base: AlignConfig, *, arrays: dict[str, Any] | None = None
 ) -> list[ClosedLoopRecord]:
     """The per-point :class:`ClosedLoopRecord` of the reduced loop (truth every
-    ``record_every`` ticks; ``arrays``: the point arrays, when the caller has them)."""
+    ``_RECORD_EVERY`` ticks; ``arrays``: the point arrays, when the caller has them)."""
     if not points:
         return []
-    if record_every < 1:
-        raise ValueError("record_every must be >= 1")
     check_reduced_config(base)
     a = _point_arrays(points, base) if arrays is None else arrays
     # A point's record ends when its gripper has turned [runner] turns; the loop runs to the
     # latest end.
     end_ticks = _turn_end_ticks(base, a["max_acceleration_rad_s2"], a["max_jerk_rad_s3"])
-    recorded = _run_ticks(a, base, int(end_ticks.max()), record_every)
+    recorded = _run_ticks(a, base, int(end_ticks.max()))
     rec_t, rec_x, rec_tau, rec_alpha = (np.array(column) for column in zip(*recorded, strict=True))
     lateral = 2.0 * base.world.contact.k * np.hypot(rec_x[..., 2], rec_x[..., 3])
     records = []
-    for i, end in enumerate(end_ticks // record_every + 1):
+    for i, end in enumerate(end_ticks // _RECORD_EVERY + 1):
         n_i = rec_x[:end, i, :2]
         records.append(
             ClosedLoopRecord(

@@ -207,11 +207,8 @@ class ResultsFile:
 
     def __init__(self, path: Path, echo: Callable[[str], None]) -> None:
         self.path = path
-        header_line = csv_bytes([list(COLUMNS)])
         check_regular(path, _FIX_RESULTS)
-        if not path.exists() or path.stat().st_size == 0:
-            write_atomic(path, header_line)  # atomic: the header is never half there
-        data = path.read_bytes()
+        data = path.read_bytes() if path.exists() else b""
         complete, torn = _split(data, path)
         if len(complete) > len(data):  # a whole row that only lacks its newline: kept
             with open(path, "ab") as handle:
@@ -224,8 +221,8 @@ class ResultsFile:
                 _write_synced(handle, b"")
             echo(f"dropped a truncated last line of {path} ({len(torn)} bytes cut off by a kill)")
         header, rows = _parse_csv(complete, path)
-        if not header:
-            write_atomic(path, header_line)
+        if not header:  # a new or empty file; atomic: the header is never half there
+            write_atomic(path, csv_bytes([list(COLUMNS)]))
             header = list(COLUMNS)
         if tuple(header) != COLUMNS:
             raise StudyInputError(

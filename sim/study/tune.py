@@ -273,11 +273,10 @@ def _open_study(optuna, journal: Path, key: str, seed: int):
         try:
             study_id = storage.get_study_id_from_name(_STUDY_NAME)
         except KeyError:  # a new journal (or one cut short before its study was created)
-            study_id = None
-        trials = storage.get_all_trials(study_id, deepcopy=False) if study_id is not None else []
-        recorded = (
-            storage.get_study_user_attrs(study_id).get("key") if study_id is not None else None
-        )
+            trials, recorded = [], None
+        else:
+            trials = storage.get_all_trials(study_id, deepcopy=False)
+            recorded = storage.get_study_user_attrs(study_id).get("key")
     except Exception as error:  # a damaged journal: Optuna's own errors vary by version
         raise StudyInputError(
             f"{journal} cannot be read as an Optuna journal ({type(error).__name__}:"

@@ -2,16 +2,14 @@
 
 :func:`simulate_reduced` runs a batch of points on one base configuration tick by tick, each
 operation over all points at once; no Pinocchio, OSQP or Ruckig. Everything is read from each
-point's configuration (:func:`sim.study.params.point_config`) except the arm's compliance
-(:mod:`sim.study.compliance`), calibrated for one world and checked by
-:func:`~sim.study.compliance.check_reduced_config`.
+point's configuration except the arm's compliance (:mod:`sim.study.compliance`).
 
 Model, per point, in the valve frame {V}, SI units. State: the commanded pose ``x_cmd =
 (n_cmd, d_cmd)``: the misalignment slopes (n1, n2) of eq. (2) on a rigid arm and the lateral
 offset (x, y) of the grasp centre, m.
 
-* Compliance: ``x_true = M(θ) x_cmd`` (:func:`~sim.study.compliance.compliance_matrix`); the
-  start is the deflected pose of the plant's first solve, ``x_cmd(0) = M_start x_geo``.
+* Compliance: ``x_true = M(θ) x_cmd``; the start is the deflected pose of the plant's first
+  solve, ``x_cmd(0) = M_start x_geo``.
 * Turn: θ(t) is a jerk-limited ramp up to ``turn_rate_rad_s`` (what Ruckig does). The valve
   is free, α = α*(θ), minus a Coulomb lag ``min(coulomb_Nm / K, α*)``, K = 2 k r_G r_V.
 * Sensor: τ = 2 k u × v (docs/model.md §4) and ``f = −2 k p_true``, times the gain, + bias
@@ -225,16 +223,13 @@ class _Estimator:
         m_std, b_std = es.misalignment_prior_std * K0, np.full(P, es.bias_prior_std_Nm)
         self.prior_std = np.stack([m_std, m_std, es.torque_scale_rel_std * K0, b_std, b_std], 1)
         self.p = self.prior_mean.copy()
-        self.lam = np.zeros((P, 9, 9))
-        self.eta = np.zeros((P, 9, 2))
-        self.yy = np.zeros(P)
-        self.weight = np.zeros(P)  # forgotten sample count
+        self.lam, self.eta = np.zeros((P, 9, 9)), np.zeros((P, 9, 2))
+        self.yy, self.weight = np.zeros(P), np.zeros(P)  # weight: the forgotten sample count
         self.decay = np.exp(-dt / a["forgetting_time_s"])
         self.ready_min_turns = a["ready_min_turns"]
         self.n_filt = self.n_ref = self.n_origin = None
         self.dn_square_sum = np.zeros(P)
-        self.theta_min = np.full(P, np.inf)
-        self.theta_max = np.full(P, -np.inf)
+        self.theta_min, self.theta_max = np.full(P, np.inf), np.full(P, -np.inf)
         self.ready = np.zeros(P, dtype=bool)
         self.filter_step = min(dt / es.tilt_filter_s, 1.0)
         self.gate = max(es.k_learning_snr * es.tilt_noise_rad, es.k_learning_min_tilt_rad)
@@ -245,9 +240,7 @@ class _Estimator:
         """One sample: angle ``theta``, true slopes ``n_true`` and measured torque ``y`` (P, 2)."""
         P = len(y)
         if self.n_filt is None:
-            self.n_filt = n_true.copy()
-            self.n_ref = n_true.copy()
-            self.n_origin = n_true.copy()
+            self.n_filt, self.n_ref, self.n_origin = n_true.copy(), n_true.copy(), n_true.copy()
         else:
             self.n_filt = self.n_filt + self.filter_step * (n_true - self.n_filt)
         dn = self.n_filt - self.n_ref
@@ -277,9 +270,7 @@ class _Estimator:
             T[:, 6 + i, i] = -dn[:, 1]
         self.lam = T @ self.lam @ T.transpose(0, 2, 1)
         self.eta = T @ self.eta
-        p = self.p
-        p[:, 0] += p[:, 2] * dn[:, 0]
-        p[:, 1] += p[:, 2] * dn[:, 1]
+        self.p[:, :2] += self.p[:, 2:3] * dn
         self.n_ref = self.n_filt.copy()
         cov_n = self._fit()
         n0 = self.p[:, :2] / self.p[:, 2:3]
@@ -321,8 +312,7 @@ class _Estimator:
             coupling = normal[:, :, 2] * K_now[:, None]
             rhs = np.where(fixed[:, None], rhs - coupling, rhs)
             nf = normal.copy()
-            nf[:, 2, :] = 0.0
-            nf[:, :, 2] = 0.0
+            nf[:, 2, :] = nf[:, :, 2] = 0.0
             nf[:, 2, 2] = 1.0
             normal = np.where(fixed[:, None, None], nf, normal)
             rhs[:, 2] = np.where(fixed, K_now, rhs[:, 2])

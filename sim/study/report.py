@@ -164,9 +164,8 @@ def _draw_pareto(
     ax.scatter(fx, fy, s=30, color="C3", zorder=3, label="Pareto front")
     for k, (x, y) in enumerate(zip(fx, fy, strict=True), start=1):
         ax.annotate(str(k), (x, y), xytext=(4, 4), textcoords="offset points", fontsize=8)
-    ax.set_xlabel("convergence time (s), median over scenarios")
-    ax.set_ylabel(f"{label} (N·m), median over scenarios")
-    ax.set_title(title)
+    ylabel = f"{label} (N·m), median over scenarios"
+    ax.set(xlabel="convergence time (s), median over scenarios", ylabel=ylabel, title=title)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
     fig.savefig(path, dpi=110)
@@ -192,17 +191,14 @@ def _heatmap(
     fig = new_figure(1.8 + 0.75 * len(xlabels), 1.6 + 0.45 * len(ylabels))
     ax = fig.subplots()
     import matplotlib
+    from matplotlib.colors import LogNorm
 
     finite = value[np.isfinite(value)]
-    norm = None
-    if finite.size and finite.min() > 0 and finite.max() / finite.min() > 10:
-        from matplotlib.colors import LogNorm
-
-        norm = LogNorm(finite.min(), finite.max())  # misalignments span decades
+    decades = finite.size and finite.min() > 0 and finite.max() / finite.min() > 10
+    norm = LogNorm(finite.min(), finite.max()) if decades else None  # misalignments span decades
     cmap = matplotlib.colormaps["viridis"].with_extremes(bad="0.85")  # grey: no data
-    image = ax.imshow(
-        np.ma.masked_invalid(value), origin="lower", aspect="auto", cmap=cmap, norm=norm
-    )
+    masked = np.ma.masked_invalid(value)
+    image = ax.imshow(masked, origin="lower", aspect="auto", cmap=cmap, norm=norm)
     fig.colorbar(image, ax=ax, label=metric)
     if value.size <= 150:  # annotate: value and the share of good points
         for (j, i), v in np.ndenumerate(value):
@@ -210,8 +206,7 @@ def _heatmap(
             ax.text(i, j, f"{text}\n{100 * share[j, i]:.0f}%", ha="center", va="center", fontsize=6)
     ax.set_xticks(range(len(xlabels)), xlabels, rotation=45, ha="right", fontsize=7)
     ax.set_yticks(range(len(ylabels)), ylabels, fontsize=7)
-    ax.set_xlabel(gx)
-    ax.set_ylabel(gy)
+    ax.set(xlabel=gx, ylabel=gy)
     over = "good points" if good_only else "all points"
     title = f"{metric}: median over scenarios and other gains ({over});\ncell: value, % good"
     ax.set_title(title, fontsize=9)
@@ -225,8 +220,7 @@ def _draw_effects(rows: list[dict[str, Any]], gains: list[str], path: Path) -> N
     axes = np.atleast_2d(fig.subplots(len(gains), len(OBJECTIVES), squeeze=False))
     for row_axes, gain in zip(axes, gains, strict=True):
         index, labels, centres = _levels([r[gain] for r in used])
-        positive = bool(np.all(centres > 0))
-        log_x = positive and centres.max() / centres.min() >= 10
+        log_x = bool(np.all(centres > 0)) and centres.max() / centres.min() >= 10
         for ax, (title, metric, unit) in zip(row_axes, OBJECTIVES, strict=True):
             share, bands = [], []
             for k in range(len(labels)):

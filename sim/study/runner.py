@@ -16,7 +16,8 @@ import sys
 import time
 from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import Executor, Future, ProcessPoolExecutor, as_completed
-from dataclasses import dataclass, field
+from concurrent.futures.process import BrokenProcessPool
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, TextIO
 
@@ -53,7 +54,7 @@ class StudyRun:
     failed: int
     wall_s: float
     executor: str
-    failures: tuple[str, ...] = field(default=())  # "point_id: error" of this run's failures
+    failures: tuple[str, ...] = ()  # "point_id: error" of this run's failures
 
 
 def evaluate_full(
@@ -226,14 +227,6 @@ class _LazyFuture(Future):
             except BaseException as error:  # delivered through the future, like a pool
                 self.set_exception(error)
         return super().result(timeout)
-
-
-def _completed(futures: list[Future], executor: Executor) -> Iterator[Future]:
-    """Futures as they finish (in order for the lazy inline executor)."""
-    if isinstance(executor, _InlineExecutor):
-        yield from futures
-    else:
-        yield from as_completed(futures)
 
 
 def _distributed() -> Any:
@@ -452,7 +445,9 @@ def _compute(
     ]
     failures = []
     try:
-        for future in _completed(futures, executor):
+        # The lazy inline executor's futures in order (each runs when waited for).
+        inline = isinstance(executor, _InlineExecutor)
+        for future in futures if inline else as_completed(futures):
             rows = []
             for pid, metrics, error, wall in _result(future):
                 rows.append(result_row(by_id[pid], metrics, error, wall, spec.study.path))
@@ -474,14 +469,12 @@ def _result(future: Future) -> list:
         return future.result()
     except StudyError:
         raise
+    except BrokenProcessPool as error:
+        raise StudyError(
+            "a worker process died (killed, out of memory or crashed); the finished rows"
+            " are kept. Fix: rerun the same command to resume."
+        ) from error
     except Exception as error:
-        from concurrent.futures.process import BrokenProcessPool
-
-        if isinstance(error, BrokenProcessPool):
-            raise StudyError(
-                "a worker process died (killed, out of memory or crashed); the finished rows"
-                " are kept. Fix: rerun the same command to resume."
-            ) from error
         raise StudyError(
             f"a chunk could not be run ({one_line(error)}); the finished rows are kept."
             " Fix: see the error, then rerun the same command to resume."

@@ -1,18 +1,16 @@
 """Gain tuning with Optuna against one objective, on the study machinery (``align-ctrl tune``).
 
 The search space is the study file's ``[random]`` ranges, the fixed gains its ``[grid]`` (one
-value each), the scenarios its ``[scenarios]`` product. A trial is one gain set run on every
-scenario by the study's path; its value is the median of ``objective`` over the scenarios, a
-scenario that did not converge (or was stopped) scoring ``penalty``, so fragile gains lose.
-Trials run ``workers`` at a time on the studies' executor with Optuna's ask/tell and a seeded
-TPE sampler. ``optuna`` is optional (``pip install "align-ctrl[tune]"``).
+value each), the scenarios its ``[scenarios]`` product. A trial is one gain set (an overlay on
+the base configuration) run on every scenario by the study's path; its value is the median of
+``objective`` over the scenarios, a scenario that did not converge (or was stopped) scoring
+``penalty``, so fragile gains lose. Trials run ``workers`` at a time with Optuna's ask/tell
+and a seeded TPE sampler.
 
-Resumable: the trials live in a journal file in the output folder and ``trials.csv`` is
-rewritten from it after each batch, so a rerun continues (``--trials`` is the total); trials
-left running by a kill are marked failed. The journal records a key of what it tunes, so a
-folder of another tuning is refused. A resumed sampler is seeded with the study seed plus the
-trials done: reproducible, but not the same search as an unbroken run. A trial is an overlay
-on the base configuration, as a study point (:mod:`sim.study.params`).
+Resumable: the trials live in a journal in the output folder, keyed by what it tunes (another
+tuning's folder is refused), and ``trials.csv`` is rewritten from it after each batch; trials
+left running by a kill are marked failed. A resumed sampler is seeded with the study seed plus
+the trials done: reproducible, but not the same search as an unbroken run.
 """
 
 from __future__ import annotations

@@ -1,9 +1,8 @@
 """Controller gain studies: many closed-loop episodes over gains × scenarios.
 
-* :mod:`sim.study.params` — the parameters a study varies, each a key of the configuration;
-* :mod:`sim.study.spec` — a study file, expanded into points;
-* :mod:`sim.study.runner` — points in chunks on local processes or Dask, the full-stack path;
-* :mod:`sim.study.output` — the output folder: manifest, base configuration, results.csv;
-* :mod:`sim.study.reduced` and :mod:`sim.study.compliance` — the vectorised reduced path;
-* :mod:`sim.study.report` and :mod:`sim.study.tune` — the report; Optuna tuning.
+A study file (:mod:`~sim.study.spec`, over the parameters of :mod:`~sim.study.params`) is run
+in chunks (:mod:`~sim.study.runner`) into an output folder (:mod:`~sim.study.output`) on the
+full stack or the vectorised reduced loop (:mod:`~sim.study.reduced`, standing on
+:mod:`~sim.study.compliance`), then reported (:mod:`~sim.study.report`) or tuned with Optuna
+(:mod:`~sim.study.tune`).
 """

@@ -291,10 +291,7 @@ def locked_output(out_dir: Path) -> Iterator[None]:
                 f"another `align-ctrl study` is writing to {out_dir}; wait for it to finish"
                 " (a killed run releases the folder at once), or give another --out folder"
             ) from None
-        try:
-            yield
-        finally:
-            fcntl.flock(handle, fcntl.LOCK_UN)
+        yield  # closing the handle releases the lock
 
 
 def _json_safe(value: Any) -> Any:

@@ -16,6 +16,7 @@ from align_ctrl.config import AlignConfig, bound_problem, physical_bounds
 from align_ctrl.configure import loop_estimator_settings
 
 CONTROLLER_MODES = ("estimator", "admittance")
+Point = dict[str, Any]  # a study point: {parameter name: value}
 _LOOP_ESTIMATOR = "closed_loop.estimator."
 
 
@@ -110,9 +111,7 @@ def base_point(base: AlignConfig) -> dict[str, Any]:
     return {name: parameter.read(base) for name, parameter in PARAMETERS.items()}
 
 
-def complete_point(
-    point: dict[str, Any], base: AlignConfig, defaults: dict[str, Any] | None = None
-) -> dict[str, Any]:
+def complete_point(point: Point, base: AlignConfig, defaults: Point | None = None) -> Point:
     """``point`` with every missing parameter at its value in ``base`` (``defaults``: its
     :func:`base_point`, if the caller has it); unknown names are an error."""
     unknown = sorted(set(point) - set(PARAMETERS))
@@ -128,9 +127,7 @@ def complete_point(
     return full
 
 
-def point_overrides(
-    point: dict[str, Any], base: AlignConfig, defaults: dict[str, Any] | None = None
-) -> dict[str, Any]:
+def point_overrides(point: Point, base: AlignConfig, defaults: Point | None = None) -> dict:
     """The dotted configuration keys ``point`` changes in ``base``, with their values."""
     params = {k: v for k, v in point.items() if k != "point_id"}
     defaults = base_point(base) if defaults is None else defaults
@@ -141,8 +138,6 @@ def point_overrides(
     return overrides
 
 
-def point_config(
-    point: dict[str, Any], base: AlignConfig, defaults: dict[str, Any] | None = None
-) -> AlignConfig:
+def point_config(point: Point, base: AlignConfig, defaults: Point | None = None) -> AlignConfig:
     """The configuration ``point`` simulates, validated as a whole (ConfigError names a key)."""
     return base.overlay(point_overrides(point, base, defaults))

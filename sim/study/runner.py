@@ -34,7 +34,7 @@ from sim.study.output import (
     prepare_folder,
     result_row,
 )
-from sim.study.params import point_config
+from sim.study.params import Point, point_config
 from sim.study.spec import StudySpec, base_config, expand_points, spec_hash
 
 # evaluate(points, turns, base) -> one metrics dict per point, in order (points: complete
@@ -57,9 +57,7 @@ class StudyRun:
     failures: tuple[str, ...] = ()  # "point_id: error" of this run's failures
 
 
-def evaluate_full(
-    points: Sequence[dict[str, Any]], turns: float, base: AlignConfig
-) -> list[dict[str, Any]]:
+def evaluate_full(points: Sequence[Point], turns: float, base: AlignConfig) -> list[dict]:
     """Each point on the full-stack closed loop, one after the other."""
     from align_ctrl.metrics import closed_loop_metrics
     from sim.closed_loop import run_closed_loop, to_record
@@ -75,9 +73,7 @@ def evaluate_full(
     return out
 
 
-def evaluate_reduced(
-    points: Sequence[dict[str, Any]], turns: float, base: AlignConfig
-) -> list[dict[str, Any]]:
+def evaluate_reduced(points: Sequence[Point], turns: float, base: AlignConfig) -> list[dict]:
     """All points at once on the vectorised reduced model (sim/study/reduced.py)."""
     from sim.study.reduced import simulate_reduced  # lazy: only this path needs it
 

@@ -25,6 +25,7 @@ from sim.study.params import (
     GAINS,
     PARAMETERS,
     SCENARIO,
+    Point,
     base_point,
     complete_point,
     point_config,
@@ -228,15 +229,13 @@ _FIXES = {
 def _describe(error: ValidationError, source: str) -> str:
     lines = [f"invalid study specification in {source}:"]
     for item in error.errors():
-        loc = [str(part) for part in item["loc"] if part != "ranges"]
-        where = ".".join(loc) or "(top level)"
+        where = ".".join(str(part) for part in item["loc"] if part != "ranges") or "(top level)"
         message = item["msg"].removeprefix("Value error, ")
         fix = _FIXES.get(item["type"], " Fix: see the commented value in config/study.toml.")
         got = f" (got {item['input']!r})" if item["type"] not in ("missing", "value_error") else ""
-        if message.startswith(("grid.", "random.", "scenarios.")):
-            lines.append(f"  {message}{got}.{fix}")  # the message names the field itself
-        else:
-            lines.append(f"  {where}: {message}{got}.{fix}")
+        if not message.startswith(("grid.", "random.", "scenarios.")):  # else it names the field
+            message = f"{where}: {message}"
+        lines.append(f"  {message}{got}.{fix}")
     return "\n".join(lines)
 
 
@@ -251,14 +250,11 @@ def parse_spec(data: dict[str, Any], source: str = "<dict>") -> StudySpec:
 def load_spec(path: str | Path) -> StudySpec:
     """Read and validate a study TOML file."""
     path = Path(path)
-    data = read_toml(path, kind="study file", template="config/study.toml")
-    return parse_spec(data, str(path))
+    return parse_spec(read_toml(path, kind="study file", template="config/study.toml"), str(path))
 
 
 def base_config(
-    spec: StudySpec,
-    study_file: str | Path | None = None,
-    overrides: dict[str, Any] | None = None,
+    spec: StudySpec, study_file: str | Path | None = None, overrides: dict | None = None
 ) -> AlignConfig:
     """``[study] config`` (relative to ``study_file``'s folder, else the current directory) or
     the embedded defaults, with ``overrides`` (dotted keys, ``--set``) on top."""
@@ -393,9 +389,7 @@ def expand_points(spec: StudySpec, base: AlignConfig) -> list[dict[str, Any]]:
     return points
 
 
-def spec_hash(
-    spec: StudySpec, base: AlignConfig, points: list[dict[str, Any]] | None = None
-) -> str:
+def spec_hash(spec: StudySpec, base: AlignConfig, points: list[Point] | None = None) -> str:
     """Hash of what a study's results depend on: path, turns, base digest, the set of point
     ids (``points``: from :func:`expand_points`, if the caller has them); not name or
     chunk_size."""

@@ -8,11 +8,13 @@ points are overlays on its base configuration (``[study] config``, ``--set`` on 
 from __future__ import annotations
 
 import argparse
+import functools
 import re
 import sys
 from pathlib import Path
 
 from align_ctrl.cli.common import (
+    EXIT_INTERRUPTED,
     UsageError,
     add_set_argument,
     check_workers,
@@ -188,9 +190,7 @@ def run(args: argparse.Namespace) -> int:
         )
     spec, base, out, scheduler, security = study_inputs(args)
 
-    def echo(message: str) -> None:
-        print(message, file=sys.stderr, flush=True)
-
+    echo = functools.partial(print, file=sys.stderr, flush=True)
     echo(_describe_base(spec, args, base_changes(base)))
     try:
         result = run_study(
@@ -214,7 +214,7 @@ def run(args: argparse.Namespace) -> int:
             " Rerun the same command to resume.",
             file=sys.stderr,
         )
-        return 130
+        return EXIT_INTERRUPTED
     print(
         f"study {spec.study.name}: {result.total} points in {result.results_csv}"
         f" ({result.computed} computed, {result.skipped} already there, {result.failed} failed)"

@@ -161,12 +161,9 @@ def _split(data: bytes, source: Path) -> tuple[bytes, bytes]:
     line if a write was cut short there, else b"")."""
     cut = data.rfind(b"\n") + 1
     complete, tail = data[:cut], data[cut:]
-    with contextlib.suppress(UnicodeDecodeError, csv.Error, StudyInputError):
-        first = complete.split(b"\n", 1)[0].decode("utf-8")
-        header = next(csv.reader([first], strict=True), [])
-        rows = list(csv.reader(io.StringIO(tail.decode("utf-8"), newline=""), strict=True))
+    with contextlib.suppress(StudyInputError):  # the header line, then the tail as a row
+        header, rows = _parse_csv(complete.split(b"\n", 1)[0] + b"\n" + tail, source)
         if tail and header and len(rows) == 1:
-            _typed_row(header, rows[0], source, 0)
             return complete + tail + b"\n", b""
     return complete, tail
 

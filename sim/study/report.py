@@ -93,11 +93,6 @@ def gain_sets(rows: list[dict[str, Any]]) -> list[GainSet]:
     ]
 
 
-def _robust_tier(sets: list[GainSet]) -> list[GainSet]:
-    best = max((s.share_good for s in sets), default=0.0)
-    return [s for s in sets if best > 0 and s.share_good == best]
-
-
 def pareto_front(points: Sequence[tuple[float, float]]) -> list[int]:
     """Indices of the non-dominated points, both coordinates minimised, by x (of identical
     points the first)."""
@@ -143,9 +138,8 @@ def _base_line(study: dict[str, Any]) -> str:
     changes = base.get("changes") or {}
     shown = "; ".join(f"`{key} = {value!r}`" for key, value in sorted(changes.items()))
     where = f" ({base['file']})" if base.get("file") else ""
-    if not changes:
-        return f"- base configuration{where}: the embedded defaults"
-    return f"- base configuration{where}: the embedded defaults but {shown}"
+    but = f" but {shown}" if changes else ""
+    return f"- base configuration{where}: the embedded defaults{but}"
 
 
 def _gains_text(gains: dict[str, Any], names: Sequence[str]) -> str:
@@ -399,7 +393,8 @@ def write_report(results_csv: str | Path, out_dir: str | Path) -> list[Path]:
     else:
         sets = gain_sets(rows)
         md += _overview(rows, study, len(sets))
-        tier = _robust_tier(sets)
+        best = max(s.share_good for s in sets)  # the robust tier: the highest share of good
+        tier = [s for s in sets if best > 0 and s.share_good == best]
         shown = _varied(rows, GAIN_NAMES) or list(GAIN_NAMES)
         if tier:
             md += _best_gains(tier, shown, out_dir, written)

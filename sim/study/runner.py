@@ -168,23 +168,19 @@ class _Progress:
         self.computed += n
         self.draw(force=self.done >= self.total)
 
-    def text(self) -> str:
-        elapsed = time.monotonic() - self.start
-        rate = self.computed / elapsed if elapsed > 0 else 0.0
-        eta = _clock((self.total - self.done) / rate) if rate > 0 else "--:--"
-        share = self.done / self.total if self.total else 1.0
-        bar = "#" * int(24 * share)
-        return (
-            f"{self.label} {self.done}/{self.total} points [{bar:<24}] {100 * share:3.0f}%"
-            f" {rate:.2f} pts/s ETA {eta}"
-        )
-
     def draw(self, force: bool = False) -> None:
         now = time.monotonic()
         if not self.enabled or (not force and now - self._last < 0.2):
             return
         self._last, self._drawn = now, self.done
-        self.stream.write("\r" + self.text() + "\x1b[K")  # \x1b[K: clear the rest of the line
+        rate = self.computed / (now - self.start) if now > self.start else 0.0
+        eta = _clock((self.total - self.done) / rate) if rate > 0 else "--:--"
+        share = self.done / self.total if self.total else 1.0
+        bar = "#" * int(24 * share)
+        self.stream.write(  # \x1b[K: clear the rest of the line
+            f"\r{self.label} {self.done}/{self.total} points [{bar:<24}] {100 * share:3.0f}%"
+            f" {rate:.2f} pts/s ETA {eta}\x1b[K"
+        )
         self.stream.flush()
 
     def close(self) -> None:

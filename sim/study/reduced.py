@@ -80,9 +80,7 @@ def turn_angle(
     t: NDArray[np.float64] | float, rate: float, accel: NDArray | float, jerk: NDArray | float
 ) -> NDArray[np.float64]:
     """θ(t), rad, of a jerk-limited ramp from rest to ``rate`` (rad/s); limits per point."""
-    t = np.asarray(t, dtype=float)
-    a = np.asarray(accel, dtype=float)
-    j = np.asarray(jerk, dtype=float)
+    t, a, j = (np.asarray(x, dtype=float) for x in (t, accel, jerk))
     v = abs(rate)
     # Peak acceleration: a, or lower when the ramp never reaches it (v < a²/j).
     a_pk = np.minimum(a, np.sqrt(v * j))
@@ -95,8 +93,7 @@ def turn_angle(
     p2 = p1 + v1 * ta + 0.5 * a_pk * ta**2
     v2 = v1 + a_pk * ta
     p3 = p2 + v2 * tj + 0.5 * a_pk * tj**2 - j * tj**3 / 6.0
-    s = t - t2
-    u = t - t1
+    s, u = t - t2, t - t1
     theta = np.where(
         t < t1,
         j * t**3 / 6.0,
@@ -286,8 +283,7 @@ class _Estimator:
     def _fit(self) -> NDArray:
         """One batched refit of p; returns the 2 × 2 covariance of n0 = m/K per point."""
         p, lam, eta, es = self.p, self.lam, self.eta, self.settings
-        P = p.shape[0]
-        nb = 9
+        P, nb = p.shape[0], 9
         # Noise from the free fit (model-free), as the full estimator.
         dof = 2.0 * self.weight - 2.0 * nb
         noise = np.full(P, es.torque_noise_Nm)
@@ -299,14 +295,12 @@ class _Estimator:
             fitted = np.maximum(np.sqrt(ssr / np.maximum(dof, 1.0)), 1e-9)
             noise = np.where(enough, fitted, noise)
         # Objective Σ_axes (cᵀΛc − 2 cᵀη)/σ² + |(p − μ)/s|² with c = A p.
-        A = _A  # (9, 2, 5)
-        normal = np.einsum("bap,kbj,jaq->kpq", A, lam, A) / noise[:, None, None] ** 2
-        rhs = np.einsum("bap,kba->kp", A, eta) / noise[:, None] ** 2
+        normal = np.einsum("bap,kbj,jaq->kpq", _A, lam, _A) / noise[:, None, None] ** 2
+        rhs = np.einsum("bap,kba->kp", _A, eta) / noise[:, None] ** 2
         normal = normal + np.eye(5) / self.prior_std[:, :, None] ** 2 * np.eye(5)
         rhs = rhs + self.prior_mean / self.prior_std**2
-        learning = np.sqrt(self.dn_square_sum / self.count) > self.gate
         # Not learning K: K stays at its current value (its only information is its prior).
-        fixed = ~learning
+        fixed = ~(np.sqrt(self.dn_square_sum / self.count) > self.gate)
         if np.any(fixed):
             K_now = p[:, 2]
             coupling = normal[:, :, 2] * K_now[:, None]
@@ -338,8 +332,7 @@ class _Controller:
     def __init__(self, a: dict[str, Any], base: AlignConfig) -> None:
         dt = base.runner.dt
         self.gain, self.max_rate = a["tilt_gain_per_s"], np.radians(a["max_tilt_rate_deg_s"])
-        self.k_f = a["force_gain_m_per_Ns"]
-        self.admittance = a["admittance"]
+        self.k_f, self.admittance = a["force_gain_m_per_Ns"], a["admittance"]
         self.adm_gain, self.adm_step = a["admittance_gain"], dt / a["admittance_filter_s"]
         self.max_lateral_speed = base.controller.max_lateral_speed_m_s
         self.torque_lp = np.zeros((len(self.k_f), 3))
@@ -355,9 +348,7 @@ class _Controller:
         dn_est = -(estimator.ready[:, None] * tilt_rate(tilt_error, self.gain, self.max_rate))
         # Torque admittance: ω = tilt law on τ_lp ⊥ z_G (gain admittance_gain), dn/dt = (ω_y, −ω_x).
         self.torque_lp += self.adm_step[:, None] * (tau_meas - self.torque_lp)
-        n1, n2 = n_true[:, 0], n_true[:, 1]
-        zb = np.sqrt(1.0 + n1 * n1 + n2 * n2)
-        z = np.stack([n1 / zb, n2 / zb, 1.0 / zb], axis=1)
+        z = np.stack(_gripper_axes(n_true[:, 0], n_true[:, 1])[2], axis=1)
         torque_perp = self.torque_lp - np.sum(self.torque_lp * z, axis=1)[:, None] * z
         omega = tilt_rate(torque_perp, self.adm_gain, self.max_rate)
         dn_adm = np.stack([omega[:, 1], -omega[:, 0]], axis=1)

@@ -180,10 +180,8 @@ def calibrate_compliance(config: AlignConfig, harmonics: int = _HARMONICS, every
     new default world paste them and its :func:`compliance_fingerprint` here."""
     from sim.world import build_world
 
-    a = math.tan(math.radians(5.0))
-    b = 0.005
-    c = config.controller
-    dt = config.runner.dt
+    a, b = math.tan(math.radians(5.0)), 0.005  # the steps: tan 5° on n1, n2; 5 mm on d1, d2
+    c, dt = config.controller, config.runner.dt
     ticks = round(2.0 * math.pi / abs(c.turn_rate_rad_s) / dt)
     posture = c.posture_gain_per_s * np.array(c.posture_joints, dtype=float)
 
@@ -214,8 +212,7 @@ def calibrate_compliance(config: AlignConfig, harmonics: int = _HARMONICS, every
 
     columns = []
     for i, step in enumerate((a, a, b, b)):
-        e = np.zeros(4)
-        e[i] = step
+        e = step * np.eye(4)[i]
         t, plus = run(tuple(e))
         _, minus = run(tuple(-e))
         columns.append((plus - minus) / (2.0 * step))

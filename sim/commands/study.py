@@ -91,17 +91,6 @@ def add_base_set_argument(parser) -> None:
     )
 
 
-def _describe_base(spec, args: argparse.Namespace, changed: dict) -> str:
-    from sim.study.output import listed
-
-    source = spec.study.config or "the embedded defaults"
-    if args.overrides:
-        source += f" with {len(args.overrides)} --set"
-    keys = sorted(changed)
-    differs = f"; differs from the embedded defaults in {listed(keys, 8)}" if keys else ""
-    return f"base configuration: {source}{differs}"
-
-
 def study_inputs(args: argparse.Namespace, suffix: str = "") -> tuple:
     """(spec, base, output folder, scheduler, security) of study and tune, checked; the folder
     defaults to studies/<study name><suffix>."""
@@ -180,7 +169,7 @@ def _report(results_dir: str) -> int:
 def run(args: argparse.Namespace) -> int:
     if args.study_action == "report":
         return _report(args.results_dir)
-    from sim.study.output import StudyError, StudyInputError, base_changes
+    from sim.study.output import StudyError, StudyInputError, base_changes, listed
     from sim.study.runner import run_study
 
     if not args.config:
@@ -191,7 +180,11 @@ def run(args: argparse.Namespace) -> int:
     spec, base, out, scheduler, security = study_inputs(args)
 
     echo = functools.partial(print, file=sys.stderr, flush=True)
-    echo(_describe_base(spec, args, base_changes(base)))
+    source = spec.study.config or "the embedded defaults"
+    source += f" with {len(args.overrides)} --set" if args.overrides else ""
+    changed = sorted(base_changes(base))
+    differs = f"; differs from the embedded defaults in {listed(changed, 8)}" if changed else ""
+    echo(f"base configuration: {source}{differs}")
     try:
         result = run_study(
             spec,

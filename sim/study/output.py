@@ -28,6 +28,7 @@ from typing import Any
 
 import numpy as np
 
+from align_ctrl import __version__
 from align_ctrl.cli.common import write_atomic
 from align_ctrl.config import AlignConfig, flatten, load_config
 from align_ctrl.config_toml import to_toml
@@ -385,8 +386,6 @@ def prepare_folder(
             f" files ({listed(foreign, 4)}); a study writes summary.md, results.csv and more"
             " there and would replace them. Fix: give a new or empty --out folder."
         )
-    from align_ctrl import __version__
-
     # The base configuration first: a folder with study.json always has its base beside it.
     write_atomic(out_dir / BASE_CONFIG_NAME, base_toml)
     body = {

@@ -64,8 +64,7 @@ class GainSet:
     """One gain combination and the summary of its points (see the module docstring)."""
 
     def __init__(self, gains: dict[str, Any], rows: list[dict[str, Any]]) -> None:
-        self.gains = gains
-        self.rows = rows
+        self.gains, self.rows = gains, rows
         self.good = [r for r in rows if _good(r)]
         self.share_good = len(self.good) / len(rows)
 

@@ -120,9 +120,8 @@ def _check_folder(out: Path) -> None:
         check_outputs(out)
         check_journal(journal)
         return
-    foreign = sorted(
-        e.name for e in out.iterdir() if e.name != LOCK_NAME and not e.name.startswith(".")
-    )
+    names = (entry.name for entry in out.iterdir())
+    foreign = sorted(n for n in names if n != LOCK_NAME and not n.startswith("."))
     if foreign:
         raise StudyInputError(
             f"--out {str(out)!r} is not a tuning folder (no {JOURNAL_NAME}) and holds other"

@@ -253,12 +253,9 @@ def csv_bytes(rows: list[list[Any]]) -> bytes:
     return buffer.getvalue().encode("utf-8")
 
 
-def result_row(
-    point: dict[str, Any], metrics: dict | None, error: str, wall: float, path: str
-) -> list[Any]:
+def result_row(point: dict, metrics: dict | None, error: str, wall: float, path: str) -> list:
     """The values of ``point``'s row (``metrics`` None: it raised ``error``)."""
-    values: dict[str, Any] = {name: point[name] for name in PARAMETER_NAMES}
-    values["point_id"] = point["point_id"]
+    values = dict(point)  # its point_id and every parameter
     if metrics is not None:
         values.update({key: metrics[key] for key in METRIC_COLUMNS})
         path = metrics.get("path") or path

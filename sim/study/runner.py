@@ -9,6 +9,7 @@ depend on the executor, the worker count or a resume; only the timing columns di
 from __future__ import annotations
 
 import contextlib
+import functools
 import multiprocessing
 import os
 import pickle
@@ -133,22 +134,26 @@ def _timed(evaluate: Evaluate, params: list[dict], turns: float, base: AlignConf
 
 
 def _run_chunk(
-    evaluate: Evaluate, turns: float, base: AlignConfig, chunk: Sequence[dict[str, Any]]
-) -> list[tuple[str, dict[str, Any] | None, str, float]]:
-    """One chunk in a worker: ``(point_id, metrics or None, error, wall_s)`` each. If the
-    batched call raises, its points are retried one by one, so a failing point costs one row."""
+    evaluate: Evaluate, turns: float, base: AlignConfig, path: str, chunk: Sequence[Point]
+) -> list[tuple[list, str]]:
+    """One chunk in a worker: each point's row and its failure ("point_id: error", or ""). If
+    the batched call raises, its points are retried one by one, so a failing point costs one
+    row."""
     params = [{k: v for k, v in p.items() if k != "point_id"} for p in chunk]
-    ids = [p["point_id"] for p in chunk]
     results, error, wall = _timed(evaluate, params, turns, base)
     if results is not None:
-        return [(pid, m, "", wall / len(chunk)) for pid, m in zip(ids, results, strict=True)]
-    if len(chunk) == 1:
-        return [(ids[0], None, error, wall)]
-    out = []
-    for pid, p in zip(ids, params, strict=True):
-        results, error, wall = _timed(evaluate, [p], turns, base)
-        out.append((pid, None if results is None else results[0], error, wall))
-    return out
+        timed = [(m, "", wall / len(chunk)) for m in results]
+    elif len(chunk) == 1:
+        timed = [(None, error, wall)]
+    else:
+        timed = []
+        for p in params:
+            results, error, wall = _timed(evaluate, [p], turns, base)
+            timed.append((None if results is None else results[0], error, wall))
+    return [
+        (result_row(point, m, e, w, path), f"{point['point_id']}: {e}" if e else "")
+        for point, (m, e, w) in zip(chunk, timed, strict=True)
+    ]
 
 
 class _Progress:
@@ -384,6 +389,7 @@ def run_study(
     evaluate = evaluate or default_evaluate(spec.study.path, base)
     if scheduler is None and workers != 0:
         _check_picklable(evaluate)
+    task = functools.partial(_run_chunk, evaluate, spec.study.turns, base, spec.study.path)
     out_dir.mkdir(parents=True, exist_ok=True)  # only once the study can run at all
     failures: list[str] = []
     executor_name = "none (nothing to do)"
@@ -407,7 +413,7 @@ def run_study(
                         spec.study.name, len(points), skipped, progress, stream or sys.stderr
                     )
                     with contextlib.closing(bar):
-                        failures = _compute(executor, chunks, evaluate, spec, base, results, bar)
+                        failures = _compute(executor, chunks, task, results, bar)
     return StudyRun(
         out_dir=out_dir,
         results_csv=out_dir / RESULTS_NAME,
@@ -422,31 +428,19 @@ def run_study(
 
 
 def _compute(
-    executor: Executor,
-    chunks: list[list[dict[str, Any]]],
-    evaluate: Evaluate,
-    spec: StudySpec,
-    base: AlignConfig,
-    results: ResultsFile,
-    bar: _Progress,
+    executor: Executor, chunks: list[list[Point]], task: Callable, results: ResultsFile, bar: Any
 ) -> list[str]:
-    """Evaluate ``chunks``, appending each finished chunk's rows; the failures, "id: error"."""
-    by_id = {p["point_id"]: p for chunk in chunks for p in chunk}
-    futures = [
-        executor.submit(_run_chunk, evaluate, spec.study.turns, base, chunk) for chunk in chunks
-    ]
+    """``task`` on each chunk, appending each finished chunk's rows; the failures."""
+    futures = [executor.submit(task, chunk) for chunk in chunks]
     failures = []
     try:
         # The lazy inline executor's futures in order (each runs when waited for).
         inline = isinstance(executor, _InlineExecutor)
         for future in futures if inline else as_completed(futures):
-            rows = []
-            for pid, metrics, error, wall in _result(future):
-                rows.append(result_row(by_id[pid], metrics, error, wall, spec.study.path))
-                if error:
-                    failures.append(f"{pid}: {error}")
-            results.append(rows)
-            bar.advance(len(rows))
+            done = _result(future)
+            results.append([row for row, _ in done])
+            failures += [failure for _, failure in done if failure]
+            bar.advance(len(done))
     except BaseException:
         for future in futures:
             future.cancel()  # nothing new starts; finished rows are on disk

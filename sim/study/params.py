@@ -49,12 +49,10 @@ class Parameter:
             value = value / _get(config, self.relative_to)
         return value * self.scale if self.scale != 1.0 else value
 
-    def write(
-        self, value: Any, base: AlignConfig, overrides: dict[str, Any], current: Any = None
-    ) -> None:
-        """Add the override that gives this parameter ``value`` on ``base`` (``current``: its
-        value there, if read); none when equal, as a round trip would perturb the last bit."""
-        if value == (self.read(base) if current is None else current):
+    def write(self, value: Any, base: AlignConfig, overrides: dict, current: Any) -> None:
+        """Add the override that gives this parameter ``value`` on ``base``, where it is
+        ``current``; none when equal, as a round trip would perturb the last bit."""
+        if value == current:
             return
         if self.scale != 1.0:
             value = value / self.scale

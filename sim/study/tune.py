@@ -202,12 +202,8 @@ def tune(
             )
             while done < trials:
                 batch = [study.ask() for _ in range(min(width, trials - done))]
-                futures = [
-                    executor.submit(
-                        evaluate, _trial_points(t, spec, fixed, scenarios, seed), turns, base
-                    )
-                    for t in batch
-                ]
+                points = [_trial_points(t, spec, fixed, scenarios, seed) for t in batch]
+                futures = [executor.submit(evaluate, p, turns, base) for p in points]
                 for trial, future in zip(batch, futures, strict=True):
                     results = future.result()
                     trial.set_user_attr("failed", sum(_failed(m) for m in results))

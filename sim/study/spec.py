@@ -136,6 +136,12 @@ class Range(_Strict):
     high: float
     log: bool = False
 
+    def at(self, u: float) -> float:
+        """The value at ``u`` in [0, 1), to 10 digits: readable CSV, exact round trip."""
+        low, high = (math.log(self.low), math.log(self.high)) if self.log else (self.low, self.high)
+        value = low + u * (high - low)
+        return float(f"{math.exp(value) if self.log else value:.10g}")
+
     @model_validator(mode="after")
     def _ordered(self) -> Range:
         if not self.low < self.high:
@@ -318,17 +324,10 @@ def _uniform(seed: int, name: str, index: int) -> float:
 
 
 def _random_sets(section: RandomSection, seed: int) -> list[dict[str, float]]:
-    sets = []
-    for i in range(section.n):
-        sample = {}
-        for name in sorted(section.ranges):
-            rng = section.ranges[name]
-            low, high = (math.log(rng.low), math.log(rng.high)) if rng.log else (rng.low, rng.high)
-            value = low + _uniform(seed, name, i) * (high - low)
-            value = math.exp(value) if rng.log else value
-            sample[name] = float(f"{value:.10g}")  # 10 digits: readable CSV, exact round trip
-        sets.append(sample)
-    return sets
+    names = sorted(section.ranges)
+    return [
+        {n: section.ranges[n].at(_uniform(seed, n, i)) for n in names} for i in range(section.n)
+    ]
 
 
 def grid_product(table: dict[str, list[Any]]) -> list[dict[str, Any]]:
@@ -375,17 +374,16 @@ def expand_points(spec: StudySpec, base: AlignConfig) -> list[dict[str, Any]]:
         gain_sets = [{**g, **s} for g in gain_sets for s in samples]
     scenarios = grid_product(spec.scenarios)
     points, seen = [], {}
-    for gains in gain_sets:
-        for scenario in scenarios:
-            params = _canonical({"seed": seed, **gains, **scenario}, base, defaults)
-            pid = _hash_point(params, digest)
-            if pid in seen:
-                raise ConfigError(
-                    f"points {seen[pid]} and {len(points)} of the study are the same simulation"
-                    f" ({params}); remove the duplicate values"
-                )
-            seen[pid] = len(points)
-            points.append({"point_id": pid, **params})
+    for gains, scenario in itertools.product(gain_sets, scenarios):
+        params = _canonical({"seed": seed, **gains, **scenario}, base, defaults)
+        pid = _hash_point(params, digest)
+        if pid in seen:
+            raise ConfigError(
+                f"points {seen[pid]} and {len(points)} of the study are the same simulation"
+                f" ({params}); remove the duplicate values"
+            )
+        seen[pid] = len(points)
+        points.append({"point_id": pid, **params})
     return points
 
 

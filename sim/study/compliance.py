@@ -5,13 +5,11 @@ harmonics of θ: the contact's stiff directions turn with the fingers, the arm's
 its posture moves a little with the turn; a commanded offset goes almost all into the arm.
 At the plant's first solve the commanded pose jumps to ``x_cmd(0) = M_START x_geo``.
 
-``_M_FOURIER`` and ``M_START`` are calibrated data of the embedded defaults' world; the keys
-they depend on are fingerprinted in :data:`CALIBRATED_FOR`, and :func:`check_reduced_config`
-refuses a configuration that differs or asks for physics the reduced loop leaves out.
-:func:`calibrate_compliance` re-derives them: one turn without a controller on
-:func:`sim.world.build_world`, a rigid-arm differential IK (plus the posture task) holding the
-tool, for ±tan 5° on n1, n2 and ±5 mm on d1, d2; central differences every 10th tick after
-0.1 s, fitted with harmonics of θ up to 4.
+``_M_FOURIER`` and ``M_START`` are calibrated data of the embedded defaults' world, with the
+keys they depend on fingerprinted in :data:`CALIBRATED_FOR`; :func:`check_reduced_config`
+refuses a configuration that differs or asks for physics the reduced loop leaves out, and
+:func:`calibrate_compliance` re-derives them from central differences over one turn without a
+controller (a rigid-arm differential IK with the posture task holding the tool).
 """
 
 from __future__ import annotations
@@ -180,7 +178,7 @@ def calibrate_compliance(config: AlignConfig, harmonics: int = _HARMONICS, every
     new default world paste them and its :func:`compliance_fingerprint` here."""
     from sim.world import build_world
 
-    a, b = math.tan(math.radians(5.0)), 0.005  # the steps: tan 5° on n1, n2; 5 mm on d1, d2
+    a, b = math.tan(math.radians(5.0)), 0.005  # the steps on the slopes and the offsets (m)
     c, dt = config.controller, config.runner.dt
     ticks = round(2.0 * math.pi / abs(c.turn_rate_rad_s) / dt)
     posture = c.posture_gain_per_s * np.array(c.posture_joints, dtype=float)

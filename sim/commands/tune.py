@@ -33,12 +33,8 @@ def add_parser(sub) -> None:
         help="metric to minimise: convergence_time_s (default), misalignment_final_deg, "
         "torque_rms_first_half_turn_Nm, settled_torque_Nm, peak_torque_Nm",
     )
-    p.add_argument(
-        "--workers",
-        type=int,
-        default=None,
-        help="local processes (0: in process; at most 4 per usable CPU)",
-    )
+    workers_help = "local processes (0: in process; at most 4 per usable CPU)"
+    p.add_argument("--workers", type=int, help=workers_help)
     add_scheduler_arguments(p)
     p.add_argument("--out", help="output folder (default: studies/<name>-tune)")
     p.set_defaults(handler=run)

@@ -123,14 +123,16 @@ def _check_result(result: Any, n: int) -> list[dict[str, Any]]:
     return list(result)
 
 
-def _timed(evaluate: Evaluate, params: list[dict], turns: float, base: AlignConfig) -> tuple:
-    """(metrics of ``params`` or None, the error, wall_s) of one call; a broken contract raises."""
+def _timed(evaluate: Evaluate, params: list[dict], turns: float, base: AlignConfig) -> list:
+    """``(metrics or None, error, wall_s)`` of each of ``params`` from one call, its wall clock
+    shared; a broken contract raises."""
     start = time.perf_counter()
     try:
         results = evaluate(params, turns, base)
     except Exception as error:
-        return None, one_line(error), time.perf_counter() - start
-    return _check_result(results, len(params)), "", time.perf_counter() - start
+        return [(None, one_line(error), time.perf_counter() - start)] * len(params)
+    share = (time.perf_counter() - start) / len(params)
+    return [(metrics, "", share) for metrics in _check_result(results, len(params))]
 
 
 def _run_chunk(
@@ -140,16 +142,9 @@ def _run_chunk(
     the batched call raises, its points are retried one by one, so a failing point costs one
     row."""
     params = [{k: v for k, v in p.items() if k != "point_id"} for p in chunk]
-    results, error, wall = _timed(evaluate, params, turns, base)
-    if results is not None:
-        timed = [(m, "", wall / len(chunk)) for m in results]
-    elif len(chunk) == 1:
-        timed = [(None, error, wall)]
-    else:
-        timed = []
-        for p in params:
-            results, error, wall = _timed(evaluate, [p], turns, base)
-            timed.append((None if results is None else results[0], error, wall))
+    timed = _timed(evaluate, params, turns, base)
+    if len(chunk) > 1 and timed[0][0] is None:  # the batch raised: each point on its own
+        timed = [_timed(evaluate, [p], turns, base)[0] for p in params]
     return [
         (result_row(point, m, e, w, path), f"{point['point_id']}: {e}" if e else "")
         for point, (m, e, w) in zip(chunk, timed, strict=True)

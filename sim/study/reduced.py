@@ -221,11 +221,10 @@ class _Estimator:
         self.prior_std = np.stack([m_std, m_std, es.torque_scale_rel_std * K0, b_std, b_std], 1)
         self.p = self.prior_mean.copy()
         self.lam, self.eta = np.zeros((P, 9, 9)), np.zeros((P, 9, 2))
-        self.yy, self.weight = np.zeros(P), np.zeros(P)  # weight: the forgotten sample count
+        self.yy, self.weight, self.dn_square_sum = np.zeros(P), np.zeros(P), np.zeros(P)
         self.decay = np.exp(-dt / a["forgetting_time_s"])
         self.ready_min_turns = a["ready_min_turns"]
         self.n_filt = self.n_ref = self.n_origin = None
-        self.dn_square_sum = np.zeros(P)
         self.theta_min, self.theta_max = np.full(P, np.inf), np.full(P, -np.inf)
         self.ready = np.zeros(P, dtype=bool)
         self.filter_step = min(dt / es.tilt_filter_s, 1.0)
@@ -250,7 +249,7 @@ class _Estimator:
         self.eta *= decay[:, None, None]
         self.eta += h[:, :, None] * y[:, None, :]
         self.yy = decay * self.yy + np.sum(y * y, axis=1)
-        self.weight = decay * self.weight + 1.0
+        self.weight = decay * self.weight + 1.0  # the forgotten sample count
         self.dn_square_sum += np.sum((self.n_filt - self.n_origin) ** 2, axis=1)
         self.count += 1
         self.theta_min = np.minimum(self.theta_min, theta)

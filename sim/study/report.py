@@ -165,10 +165,10 @@ def _draw_pareto(
 
 
 def _heatmap(
-    rows: list[dict[str, Any]], gx: str, gy: str, metric: str, good_only: bool, path: Path
+    used: list[dict[str, Any]], gx: str, gy: str, metric: str, good_only: bool, path: Path
 ) -> None:
-    """Median of ``metric`` in each (gx, gy) cell, over the scenarios and the other gains."""
-    used = [r for r in rows if not r.get("error")]
+    """Median of ``metric`` in each (gx, gy) cell of the ``used`` rows (those without an
+    error), over the scenarios and the other gains."""
     ix, xlabels, _ = _levels([r[gx] for r in used])
     iy, ylabels, _ = _levels([r[gy] for r in used])
     value = np.full((len(ylabels), len(xlabels)), np.nan)
@@ -206,9 +206,9 @@ def _heatmap(
     fig.savefig(path, dpi=110)
 
 
-def _draw_effects(rows: list[dict[str, Any]], gains: list[str], path: Path) -> None:
-    """One row per gain: median (and 25–75 % band) of each objective against its value."""
-    used = [r for r in rows if not r.get("error")]
+def _draw_effects(used: list[dict[str, Any]], gains: list[str], path: Path) -> None:
+    """One row per gain: median (and 25–75 % band) of each objective against its value, over
+    the ``used`` rows."""
     fig = new_figure(3.4 * len(OBJECTIVES), 2.6 * len(gains))
     axes = np.atleast_2d(fig.subplots(len(gains), len(OBJECTIVES), squeeze=False))
     for row_axes, gain in zip(axes, gains, strict=True):
@@ -353,6 +353,7 @@ def _overview(rows: list[dict[str, Any]], study: dict[str, Any], sets: int) -> l
 def _figures(rows: list[dict[str, Any]], out_dir: Path, written: list[Path]) -> list[str]:
     """The heatmaps over the two most-varied numeric gains and the gain effects."""
     numeric = [g for g in _varied(rows, GAIN_NAMES) if g in GAINS]
+    used = [r for r in rows if not r.get("error")]
     md = []
     if len(numeric) >= 2:
         gx, gy = numeric[0], numeric[1]
@@ -361,13 +362,13 @@ def _figures(rows: list[dict[str, Any]], out_dir: Path, written: list[Path]) -> 
             ("convergence_time_s", True, "heatmap_convergence_time.png"),
         ):
             written.append(out_dir / file)
-            _heatmap(rows, gx, gy, metric, good_only, written[-1])
+            _heatmap(used, gx, gy, metric, good_only, written[-1])
         md.append(f"Heatmaps over {gx} × {gy} (the two most-varied gains).")
     else:
         md.append("Heatmaps need two varied numeric gains; this study has fewer (not drawn).")
     if numeric:
         written.append(out_dir / "gain_effects.png")
-        _draw_effects(rows, numeric, written[-1])
+        _draw_effects(used, numeric, written[-1])
     else:
         md.append("No numeric gain varies: gain_effects.png not drawn.")
     return md

@@ -182,8 +182,10 @@ def calibrate_compliance(config: AlignConfig, harmonics: int = _HARMONICS, every
     c, dt = config.controller, config.runner.dt
     ticks = round(2.0 * math.pi / abs(c.turn_rate_rad_s) / dt)
     posture = c.posture_gain_per_s * np.array(c.posture_joints, dtype=float)
+    t = np.arange(0, ticks + 1, every) * dt  # the times of the recorded ticks
 
-    def run(x: tuple[float, float, float, float]) -> tuple[NDArray, NDArray]:
+    def run(x: NDArray) -> NDArray:
+        """The true (n1, n2, d1, d2) every ``every`` ticks of a turn commanded at ``x``."""
         overrides = {
             "world.misalignment_deg": math.degrees(math.atan(math.hypot(x[0], x[1]))),
             "world.misalignment_direction_deg": math.degrees(math.atan2(x[1], x[0])),
@@ -193,12 +195,11 @@ def calibrate_compliance(config: AlignConfig, harmonics: int = _HARMONICS, every
         plant = world.plant
         q_start = np.array(plant.settings.q_start)
         q = q_start.copy()
-        out, times = [], []
+        out = []
         for k in range(ticks + 1):
             if k % every == 0:
                 tr = plant.truth()
                 out.append([*tr.n, *tr.offset_m[:2]])
-                times.append(k * dt)
             pose, J = plant.robot.tool_pose_and_jacobian(q)
             twist = np.concatenate([np.zeros(3), c.turn_rate_rad_s * pose.rotation[:, 2]])
             J_pinv = np.linalg.pinv(J)
@@ -206,15 +207,10 @@ def calibrate_compliance(config: AlignConfig, harmonics: int = _HARMONICS, every
             q = q + dt * (J_pinv @ twist + null @ (posture * (q_start - q)))
             plant.command(q)
             world.step()
-        return np.array(times), np.array(out)
+        return np.array(out)
 
-    columns = []
-    for i, step in enumerate((a, a, b, b)):
-        e = step * np.eye(4)[i]
-        t, plus = run(tuple(e))
-        _, minus = run(tuple(-e))
-        columns.append((plus - minus) / (2.0 * step))
-    M = np.stack(columns, axis=-1)  # (T, 4, 4)
+    steps = zip((a, a, b, b), np.eye(4), strict=True)  # central differences, one column each
+    M = np.stack([(run(s * e) - run(-s * e)) / (2.0 * s) for s, e in steps], axis=-1)  # (T, 4, 4)
     theta = c.turn_rate_rad_s * t
     keep = t >= 0.1
     B = _basis(theta[keep], harmonics)

@@ -98,18 +98,16 @@ def _cell(value: Any) -> str:
 
 def _parse(name: str, text: str) -> Any:
     """One cell of column ``name``; ValueError when it is not of the column's type."""
-    if text == "":
-        return None
-    if name in _STR_COLUMNS:
-        return text
+    if text == "" or name in _STR_COLUMNS:
+        return text or None
     if name in _INT_COLUMNS:
         return int(text)
-    if name in COLUMNS:
-        return float(text)
-    try:  # a column this version does not write: kept as it is when it is not a number
+    try:
         return float(text)
     except ValueError:
-        return text
+        if name in COLUMNS:
+            raise
+        return text  # a column this version does not write: kept as it is, not a number
 
 
 _FIX_LINE = (

@@ -383,7 +383,6 @@ def write_report(results_csv: str | Path, out_dir: str | Path) -> list[Path]:
     out_dir.mkdir(parents=True, exist_ok=True)
     rows = read_results(results_csv)
     manifest = results_csv.parent / STUDY_NAME
-    # read_manifest: StudyInputError naming the file if it is damaged
     study = read_manifest(manifest) if manifest.exists() or manifest.is_symlink() else {}
     name = study.get("name", results_csv.parent.name)
     written: list[Path] = []

@@ -92,8 +92,8 @@ def add_base_set_argument(parser) -> None:
 
 
 def study_inputs(args: argparse.Namespace, suffix: str = "") -> tuple:
-    """(spec, base, output folder, scheduler, security) of study and tune, checked; the folder
-    defaults to studies/<study name><suffix>."""
+    """(spec, base, output folder, the executor's keyword arguments) of study and tune,
+    checked; the folder defaults to studies/<study name><suffix>."""
     from sim.study.spec import base_config, load_spec
 
     check_workers(args.workers)
@@ -103,7 +103,7 @@ def study_inputs(args: argparse.Namespace, suffix: str = "") -> tuple:
     default = str(Path("studies") / f"{spec.study.name}{suffix}")
     flag = "--out" if args.out is not None else f"--out (default {default!r})"
     out = output_folder(default if args.out is None else args.out, flag)
-    return spec, base, out, scheduler, security
+    return spec, base, out, {"workers": args.workers, "scheduler": scheduler, "security": security}
 
 
 def add_parser(sub) -> None:
@@ -177,7 +177,7 @@ def run(args: argparse.Namespace) -> int:
             "--config is required: a study TOML file (config/study.toml is the default"
             " 1,000-point study); or redraw a report with `align-ctrl study report DIR`"
         )
-    spec, base, out, scheduler, security = study_inputs(args)
+    spec, base, out, executor = study_inputs(args)
 
     echo = functools.partial(print, file=sys.stderr, flush=True)
     source = spec.study.config or "the embedded defaults"
@@ -187,14 +187,7 @@ def run(args: argparse.Namespace) -> int:
     echo(f"base configuration: {source}{differs}")
     try:
         result = run_study(
-            spec,
-            out,
-            workers=args.workers,
-            scheduler=scheduler,
-            progress=not args.no_progress,
-            base=base,
-            echo=echo,
-            security=security,
+            spec, out, progress=not args.no_progress, base=base, echo=echo, **executor
         )
     except StudyInputError as error:
         raise UsageError(str(error)) from None

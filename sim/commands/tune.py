@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import sys
 
@@ -46,19 +47,10 @@ def run(args: argparse.Namespace) -> int:
 
     if not 1 <= args.trials <= 100_000:
         raise UsageError(f"--trials {args.trials}: give 1 to 100000")
-    spec, base, out, scheduler, security = study_inputs(args, "-tune")
+    spec, base, out, executor = study_inputs(args, "-tune")
+    echo = functools.partial(print, file=sys.stderr, flush=True)
     try:
-        best = tune(
-            spec,
-            args.objective,
-            args.trials,
-            out,
-            workers=args.workers,
-            scheduler=scheduler,
-            echo=lambda line: print(line, file=sys.stderr, flush=True),
-            base=base,
-            security=security,
-        )
+        best = tune(spec, args.objective, args.trials, out, echo=echo, base=base, **executor)
     except StudyInputError as error:
         raise UsageError(str(error)) from None
     except KeyboardInterrupt:

@@ -234,30 +234,26 @@ def _distributed() -> Any:
     return distributed
 
 
-# The TLS files of a Dask scheduler, as the command line names them.
-TLS_FLAGS = {"ca_file": "--tls-ca-file", "cert": "--tls-cert", "key": "--tls-key"}
-
-
 def dask_security(
     ca_file: str | os.PathLike | None, cert: str | os.PathLike | None, key: str | os.PathLike | None
 ) -> Any:
     """A ``distributed.security.Security`` for a ``tls://`` scheduler from PEM files (the CA,
     this client's certificate and key), encryption required; the error names the flag."""
-    files = {"ca_file": ca_file, "cert": cert, "key": key}
-    missing = [TLS_FLAGS[name] for name, value in files.items() if not value]
+    files = {"--tls-ca-file": ca_file, "--tls-cert": cert, "--tls-key": key}  # flag: file
+    missing = [flag for flag, value in files.items() if not value]
     if missing:
         raise StudyInputError(
             f"a tls:// scheduler needs {', '.join(missing)}: give the CA certificate"
             " (--tls-ca-file), this client's certificate (--tls-cert) and its key (--tls-key),"
             " PEM files (docs/study.md, 'Dask: a trusted network, or TLS')"
         )
-    for name, value in files.items():
+    for flag, value in files.items():
         try:
             with open(value, "rb") as handle:
                 handle.read(1)
         except OSError as error:
             raise StudyInputError(
-                f"{TLS_FLAGS[name]} {str(value)!r}: cannot be read ({error.strerror or error});"
+                f"{flag} {str(value)!r}: cannot be read ({error.strerror or error});"
                 " give the PEM file"
             ) from None
     return _distributed().security.Security(

@@ -9,6 +9,7 @@ knobs; scenario names describe the world and the controller's beliefs about it.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 from typing import Any
 
@@ -25,10 +26,7 @@ def _get(config: AlignConfig, key: str) -> Any:
     runs with ([estimator] under the [closed_loop.estimator] overrides)."""
     if key.startswith(_LOOP_ESTIMATOR):
         return getattr(loop_estimator_settings(config), key.removeprefix(_LOOP_ESTIMATOR))
-    node: Any = config
-    for part in key.split("."):
-        node = getattr(node, part)
-    return node
+    return functools.reduce(getattr, key.split("."), config)
 
 
 @dataclass(frozen=True)

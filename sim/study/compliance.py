@@ -142,14 +142,12 @@ def check_reduced_config(config: AlignConfig) -> None:
     """ValueError naming the keys and the fix when the reduced loop cannot stand for the full
     stack on ``config``."""
     problems = []
-    uncalibrated = _uncalibrated(config)
-    if uncalibrated:
+    if uncalibrated := _uncalibrated(config):
         problems.append(
             "its arm compliance M(θ) is calibrated for another world and drive: "
             + "; ".join(uncalibrated)
         )
-    unmodelled = _unmodelled(config)
-    if unmodelled:
+    if unmodelled := _unmodelled(config):
         problems.append("it does not model " + "; ".join(unmodelled))
     if problems:
         raise ValueError(

@@ -374,8 +374,7 @@ def prepare_folder(
             " study. Fix: give another --out folder."
         )
     base_toml = to_toml(base).encode("utf-8")
-    foreign = _foreign_entries(out_dir, base_toml)
-    if foreign:
+    if foreign := _foreign_entries(out_dir, base_toml):
         raise StudyInputError(
             f"--out {str(out_dir)!r} is not a study folder (no {STUDY_NAME}) and holds other"
             f" files ({listed(foreign, 4)}); a study writes summary.md, results.csv and more"

@@ -110,8 +110,7 @@ def base_point(base: AlignConfig) -> dict[str, Any]:
 def complete_point(point: Point, base: AlignConfig, defaults: Point | None = None) -> Point:
     """``point`` with every missing parameter at its value in ``base`` (``defaults``: its
     :func:`base_point`, if the caller has it); unknown names are an error."""
-    unknown = sorted(set(point) - set(PARAMETERS))
-    if unknown:
+    if unknown := sorted(set(point) - set(PARAMETERS)):
         raise ValueError(f"unknown study parameter(s) {unknown}; known: {', '.join(PARAMETERS)}")
     full = {**(base_point(base) if defaults is None else defaults), **point}
     if full["controller"] not in CONTROLLER_MODES:

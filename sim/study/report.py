@@ -42,12 +42,8 @@ _BINS = 8
 
 
 def _good(row: dict[str, Any]) -> bool:
-    return (
-        not row.get("error")
-        and row.get("convergence_time_s") is not None
-        and not row.get("supervisor_stops")
-        and not row.get("stop_reason")
-    )
+    failed = row.get("error") or row.get("supervisor_stops") or row.get("stop_reason")
+    return not failed and row.get("convergence_time_s") is not None
 
 
 def _finite(values: Sequence[Any]) -> np.ndarray:

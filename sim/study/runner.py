@@ -114,8 +114,7 @@ def _check_result(result: Any, n: int) -> list[dict[str, Any]]:
     for metrics in result:
         if not isinstance(metrics, dict):
             raise StudyError(f"evaluate returned a {type(metrics).__name__}, not a metrics dict")
-        missing = [key for key in METRIC_COLUMNS if key not in metrics]
-        if missing:
+        if missing := [key for key in METRIC_COLUMNS if key not in metrics]:
             raise StudyError(
                 f"evaluate's metrics lack the keys {missing} (see align_ctrl.metrics."
                 "closed_loop_metrics and sim/study/runner.py METRIC_COLUMNS); fix the evaluator"
@@ -240,8 +239,7 @@ def dask_security(
     """A ``distributed.security.Security`` for a ``tls://`` scheduler from PEM files (the CA,
     this client's certificate and key), encryption required; the error names the flag."""
     files = {"--tls-ca-file": ca_file, "--tls-cert": cert, "--tls-key": key}  # flag: file
-    missing = [flag for flag, value in files.items() if not value]
-    if missing:
+    if missing := [flag for flag, value in files.items() if not value]:
         raise StudyInputError(
             f"a tls:// scheduler needs {', '.join(missing)}: give the CA certificate"
             " (--tls-ca-file), this client's certificate (--tls-cert) and its key (--tls-key),"

@@ -58,8 +58,7 @@ def _check_value(table: str, name: str, value: Any) -> Any:
         return int(value)
     if not math.isfinite(value):
         raise ValueError(f"{where}: {value!r}: must be a finite number")
-    problem = PARAMETERS[name].low_problem(value)
-    if problem:
+    if problem := PARAMETERS[name].low_problem(value):
         raise ValueError(f"{where}: {problem}")
     return _real(value)
 
@@ -90,8 +89,7 @@ def _check_table(table: str, values: dict[str, Any], allowed: tuple[str, ...]) -
         if not items:
             raise ValueError(f"{table}.{name}: the list is empty; give at least one value")
         checked = [_check_value(table, name, item) for item in items]
-        twice = [item for i, item in enumerate(checked) if item in checked[:i]]
-        if twice:
+        if twice := [item for i, item in enumerate(checked) if item in checked[:i]]:
             raise ValueError(f"{table}.{name}: {twice[0]!r} is listed twice; list each value once")
         out[name] = checked
     return out
@@ -176,8 +174,7 @@ class RandomSection(_Strict):
             raise ValueError("random.controller: a controller is not a range; list it in [grid]")
         _check_names("random", list(value), tuple(GAINS))
         for name, rng in value.items():
-            problem = PARAMETERS[name].low_problem(rng.low)
-            if problem:
+            if problem := PARAMETERS[name].low_problem(rng.low):
                 raise ValueError(f"random.{name}.low: {problem}")
         return value
 
@@ -198,12 +195,11 @@ class StudySpec(_Strict):
 
     @model_validator(mode="after")
     def _consistent(self) -> StudySpec:
-        if self.random is not None:
-            both = sorted(set(self.grid) & set(self.random.ranges))
-            if both:
-                raise ValueError(
-                    f"grid.{both[0]} is also in [random]; keep each gain in one of the two tables"
-                )
+        ranges = self.random.ranges if self.random is not None else {}
+        if both := sorted(set(self.grid) & set(ranges)):
+            raise ValueError(
+                f"grid.{both[0]} is also in [random]; keep each gain in one of the two tables"
+            )
         n = self.count_points()
         if n > MAX_POINTS:
             raise ValueError(

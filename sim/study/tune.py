@@ -121,8 +121,7 @@ def _check_folder(out: Path) -> None:
         check_journal(journal)
         return
     names = (entry.name for entry in out.iterdir())
-    foreign = sorted(n for n in names if n != LOCK_NAME and not n.startswith("."))
-    if foreign:
+    if foreign := sorted(n for n in names if n != LOCK_NAME and not n.startswith(".")):
         raise StudyInputError(
             f"--out {str(out)!r} is not a tuning folder (no {JOURNAL_NAME}) and holds other"
             f" files ({listed(foreign, 4)}); tune would replace {TRIALS_NAME} and {BEST_NAME}."

@@ -191,11 +191,8 @@ def read_results(results_csv: str | Path) -> list[dict[str, Any]]:
             f"{path} is not the results of a study: its columns ({listed(header, 4)}) lack"
             " point_id. Fix: give the --out folder of a study."
         )
-    latest: dict[str, dict[str, Any]] = {}
-    for row in rows:
-        latest.pop(row.get("point_id"), None)  # re-insert: the order is that of the last rows
-        latest[row.get("point_id")] = row
-    return list(latest.values())
+    last = {row.get("point_id"): i for i, row in enumerate(rows)}  # each point's last row
+    return [rows[i] for i in sorted(last.values())]
 
 
 class ResultsFile:

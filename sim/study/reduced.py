@@ -200,8 +200,7 @@ def _measure(
     gain = np.asarray(s.gain, dtype=float)
     tau_meas = gain[3:] * tau + bias[:, 3:] + s.torque_noise_Nm * w[:, :3]
     tau_meas = s.torque_resolution_Nm * np.rint(tau_meas / s.torque_resolution_Nm)
-    force = gain[:2] * (-2.0 * k_true * p_true)
-    f_meas = force + bias[:, :2] + s.force_noise_N * w[:, 3:]
+    f_meas = gain[:2] * (-2.0 * k_true * p_true) + bias[:, :2] + s.force_noise_N * w[:, 3:]
     f_meas = s.force_resolution_N * np.rint(f_meas / s.force_resolution_N)
     return tau_meas, f_meas
 
@@ -353,11 +352,8 @@ class _Controller:
         dn_adm = np.stack([omega[:, 1], -omega[:, 0]], axis=1)
         dn_cmd = np.where(self.admittance[:, None], dn_adm, dn_est)
         v = self.k_f[:, None] * f_meas
-        vm = np.hypot(v[:, 0], v[:, 1])
-        limit = np.where(
-            vm > self.max_lateral_speed, self.max_lateral_speed / np.maximum(vm, 1e-300), 1.0
-        )
-        v *= limit[:, None]
+        vmax, vm = self.max_lateral_speed, np.hypot(v[:, 0], v[:, 1])
+        v *= np.where(vm > vmax, vmax / np.maximum(vm, 1e-300), 1.0)[:, None]
         return np.concatenate([dn_cmd, v], axis=1)
 
 

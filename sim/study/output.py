@@ -355,8 +355,7 @@ def prepare_folder(
     study_json, results = out_dir / STUDY_NAME, out_dir / RESULTS_NAME
     if study_json.exists() or study_json.is_symlink():
         recorded = read_manifest(study_json)
-        old = recorded["spec_hash"]
-        if old != digest:
+        if (old := recorded["spec_hash"]) != digest:
             raise StudyInputError(
                 f"{out_dir} holds results of a different study ({recorded.get('name')!r},"
                 f" spec hash {old[:12]}; this one is {spec.study.name!r}, {digest[:12]}):"

@@ -233,14 +233,13 @@ class _Estimator:
 
     def update(self, theta: float, n_true: NDArray, y: NDArray) -> None:
         """One sample: angle ``theta``, true slopes ``n_true`` and measured torque ``y`` (P, 2)."""
-        P = len(y)
         if self.n_filt is None:
             self.n_filt, self.n_ref, self.n_origin = n_true.copy(), n_true.copy(), n_true.copy()
         else:
             self.n_filt = self.n_filt + self.filter_step * (n_true - self.n_filt)
         dn = self.n_filt - self.n_ref
         c2, s2 = np.cos(2.0 * theta), np.sin(2.0 * theta)
-        basis = np.stack([np.ones(P), c2, s2], axis=1)
+        basis = np.stack([np.ones(len(y)), c2, s2], axis=1)
         h = np.concatenate([basis, basis * dn[:, :1], basis * dn[:, 1:]], axis=1)  # (P, 9)
         decay = self.decay
         self.lam *= decay[:, None, None]
@@ -258,8 +257,7 @@ class _Estimator:
 
     def _refit(self, dn: NDArray) -> None:
         """Re-anchor Δn (Λ' = T Λ Tᵀ, η' = T η), refit, and latch ready."""
-        P = len(dn)
-        T = np.broadcast_to(np.eye(9), (P, 9, 9)).copy()
+        T = np.broadcast_to(np.eye(9), (len(dn), 9, 9)).copy()
         for i in range(3):
             T[:, 3 + i, i] = -dn[:, 0]
             T[:, 6 + i, i] = -dn[:, 1]
@@ -335,15 +333,13 @@ class _Controller:
         self.max_lateral_speed = base.controller.max_lateral_speed_m_s
         self.torque_lp = np.zeros((len(self.k_f), 3))
 
-    def rate(
-        self, n_true: NDArray, estimator: _Estimator, tau_meas: NDArray, f_meas: NDArray
-    ) -> NDArray:
+    def rate(self, n_true: NDArray, est: _Estimator, tau_meas: NDArray, f_meas: NDArray) -> NDArray:
         """d x_cmd / dt, (P, 4): the commanded tilt and lateral rates."""
-        n_hat = n_true + estimator.n_hat_ref
+        n_hat = n_true + est.n_hat_ref
         mag = np.hypot(n_hat[:, 0], n_hat[:, 1])
         # The tilt to cancel, in slope space: angle atan|n̂| along n̂.
         tilt_error = (np.arctan(mag) / np.maximum(mag, 1e-300))[:, None] * n_hat
-        dn_est = -(estimator.ready[:, None] * tilt_rate(tilt_error, self.gain, self.max_rate))
+        dn_est = -(est.ready[:, None] * tilt_rate(tilt_error, self.gain, self.max_rate))
         # Torque admittance: ω = tilt law on τ_lp ⊥ z_G (gain admittance_gain), dn/dt = (ω_y, −ω_x).
         self.torque_lp += self.adm_step[:, None] * (tau_meas - self.torque_lp)
         z = np.stack(_gripper_axes(n_true[:, 0], n_true[:, 1])[2], axis=1)
@@ -359,14 +355,13 @@ class _Controller:
 
 def _run_ticks(a: dict[str, Any], base: AlignConfig, ticks: int) -> list:
     """The loop of every point to tick ``ticks``: ``(t, x_true, τ, α)`` every _RECORD_EVERY."""
-    P, dt = len(a["seed"]), base.runner.dt
+    dt = base.runner.dt
     turn_rate, k_true = base.controller.turn_rate_rad_s, base.world.contact.k
     K_true = loop_stiffness_Nm(base.world.contact)
     accel, jerk = a["max_acceleration_rad_s2"], a["max_jerk_rad_s3"]
     x_cmd = np.concatenate([a["misalignment"], a["offset_m"]], axis=1) @ M_START.T
     coulomb_lag = a["coulomb_Nm"] / K_true  # rad
     rngs = [np.random.default_rng(seed) for seed in a["seed"]]
-    noise = np.zeros((P, 0, 5))
     estimator, controller = _Estimator(a, base), _Controller(a, base)
     recorded = []
     for k in range(ticks + 1):
@@ -402,8 +397,7 @@ def reduced_records(
         return []
     check_reduced_config(base)
     a = _point_arrays(points, base) if arrays is None else arrays
-    # A point's record ends when its gripper has turned [runner] turns; the loop runs to the
-    # latest end.
+    # A point's record ends once its gripper has turned [runner] turns; the loop runs to the last.
     end_ticks = _turn_end_ticks(base, a["max_acceleration_rad_s2"], a["max_jerk_rad_s3"])
     recorded = _run_ticks(a, base, int(end_ticks.max()))
     rec_t, rec_x, rec_tau, rec_alpha = (np.array(column) for column in zip(*recorded, strict=True))

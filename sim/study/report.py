@@ -115,8 +115,7 @@ def _levels(values: list[float]) -> tuple[np.ndarray, list[str], np.ndarray]:
     arr = np.asarray(values, dtype=float)
     unique = np.unique(arr)
     if unique.size <= _MAX_CATEGORIES:
-        index = np.searchsorted(unique, arr)
-        return index, [f"{u:.3g}" for u in unique], unique
+        return np.searchsorted(unique, arr), [f"{u:.3g}" for u in unique], unique
     edges = np.unique(np.quantile(arr, np.linspace(0.0, 1.0, _BINS + 1)))
     index = np.clip(np.searchsorted(edges, arr, side="right") - 1, 0, edges.size - 2)
     labels = [f"{a:.3g}–{b:.3g}" for a, b in itertools.pairwise(edges)]
@@ -330,10 +329,9 @@ def _overview(rows: list[dict[str, Any]], study: dict[str, Any], sets: int) -> l
     errors = sum(bool(r.get("error")) for r in rows)
     stops = sum(bool(r.get("supervisor_stops") or r.get("stop_reason")) for r in rows)
     never = sum(1 for r in rows if not r.get("error") and r.get("convergence_time_s") is None)
-    expected = study.get("points")
     return [
         f"- points: {len(rows)}"
-        + (f" of {expected}" if expected else "")
+        + (f" of {study['points']}" if study.get("points") else "")
         + f" ({sets} gain sets; varied gains: {', '.join(varied_gains) or 'none'};"
         f" varied scenario parameters: {', '.join(varied_scen) or 'none'})",
         f"- path: {', '.join(sorted({str(r.get('path')) for r in rows}))}"

@@ -105,9 +105,8 @@ class StudySection(_Strict):
     name: str = Field(min_length=1, max_length=80)  # folder-safe
     # "reduced": sim/study/reduced.py (vectorised); "full": sim/closed_loop.py
     path: Literal["reduced", "full"] = "reduced"
-    turns: float = Field(1.0, gt=0, le=20)  # valve turns per episode (10 s each)
-    # Seeds [random], and the noise of every point unless [scenarios] sets seed (None: the
-    # base configuration's world.seed, for both).
+    turns: float = Field(1.0, gt=0, le=20)  # valve turns per episode
+    # Seeds [random] and every point's noise unless [scenarios] sets seed (None: world.seed).
     seed: int | None = Field(None, ge=0)
     chunk_size: int | None = Field(None, ge=1, le=100_000)  # points per task (None: 100 / 1)
     # The base configuration TOML file, relative to the study file (None: embedded defaults).

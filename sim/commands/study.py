@@ -8,11 +8,13 @@ points are overlays on its base configuration (``[study] config``, ``--set`` on 
 from __future__ import annotations
 
 import argparse
+import functools
 import re
 import sys
 from pathlib import Path
 
 from align_ctrl.cli.common import (
+    EXIT_INTERRUPTED,
     UsageError,
     add_set_argument,
     check_workers,
@@ -79,12 +81,6 @@ def scheduler_arguments(args: argparse.Namespace) -> tuple[str | None, object]:
     return args.scheduler, security
 
 
-def study_folder(value: str | None, default: Path) -> Path:
-    if value is None:
-        return output_folder(str(default), f"--out (default {str(default)!r})")
-    return output_folder(value, "--out")
-
-
 def add_base_set_argument(parser) -> None:
     """``--set KEY=VALUE`` on the base configuration of a study file."""
     add_set_argument(
@@ -95,22 +91,19 @@ def add_base_set_argument(parser) -> None:
     )
 
 
-def _describe_base(spec, args: argparse.Namespace, changed: dict) -> str:
-    from sim.study.output import listed
-
-    source = spec.study.config or "the embedded defaults"
-    if args.overrides:
-        source += f" with {len(args.overrides)} --set"
-    keys = sorted(changed)
-    differs = f"; differs from the embedded defaults in {listed(keys, 8)}" if keys else ""
-    return f"base configuration: {source}{differs}"
-
-
-def load_study(args: argparse.Namespace):
+def study_inputs(args: argparse.Namespace, suffix: str = "") -> tuple:
+    """(spec, base, output folder, the executor's keyword arguments) of study and tune,
+    checked; the folder defaults to studies/<study name><suffix>."""
     from sim.study.spec import base_config, load_spec
 
+    check_workers(args.workers)
+    scheduler, security = scheduler_arguments(args)
     spec = load_spec(args.config)  # ConfigError: exit 2 with the field and the fix
-    return spec, base_config(spec, args.config, set_overrides(args))
+    base = base_config(spec, args.config, set_overrides(args))
+    default = str(Path("studies") / f"{spec.study.name}{suffix}")
+    flag = "--out" if args.out is not None else f"--out (default {default!r})"
+    out = output_folder(default if args.out is None else args.out, flag)
+    return spec, base, out, {"workers": args.workers, "scheduler": scheduler, "security": security}
 
 
 def add_parser(sub) -> None:
@@ -176,7 +169,7 @@ def _report(results_dir: str) -> int:
 def run(args: argparse.Namespace) -> int:
     if args.study_action == "report":
         return _report(args.results_dir)
-    from sim.study.output import StudyError, StudyInputError, base_changes
+    from sim.study.output import StudyError, StudyInputError, base_changes, listed
     from sim.study.runner import run_study
 
     if not args.config:
@@ -184,25 +177,17 @@ def run(args: argparse.Namespace) -> int:
             "--config is required: a study TOML file (config/study.toml is the default"
             " 1,000-point study); or redraw a report with `align-ctrl study report DIR`"
         )
-    check_workers(args.workers)
-    scheduler, security = scheduler_arguments(args)
-    spec, base = load_study(args)
-    out = study_folder(args.out, Path("studies") / spec.study.name)
+    spec, base, out, executor = study_inputs(args)
 
-    def echo(message: str) -> None:
-        print(message, file=sys.stderr, flush=True)
-
-    echo(_describe_base(spec, args, base_changes(base)))
+    echo = functools.partial(print, file=sys.stderr, flush=True)
+    source = spec.study.config or "the embedded defaults"
+    source += f" with {len(args.overrides)} --set" if args.overrides else ""
+    changed = sorted(base_changes(base))
+    differs = f"; differs from the embedded defaults in {listed(changed, 8)}" if changed else ""
+    echo(f"base configuration: {source}{differs}")
     try:
         result = run_study(
-            spec,
-            out,
-            workers=args.workers,
-            scheduler=scheduler,
-            progress=not args.no_progress,
-            base=base,
-            echo=echo,
-            security=security,
+            spec, out, progress=not args.no_progress, base=base, echo=echo, **executor
         )
     except StudyInputError as error:
         raise UsageError(str(error)) from None
@@ -215,7 +200,7 @@ def run(args: argparse.Namespace) -> int:
             " Rerun the same command to resume.",
             file=sys.stderr,
         )
-        return 130
+        return EXIT_INTERRUPTED
     print(
         f"study {spec.study.name}: {result.total} points in {result.results_csv}"
         f" ({result.computed} computed, {result.skipped} already there, {result.failed} failed)"

@@ -3,18 +3,12 @@
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import sys
-from pathlib import Path
 
-from align_ctrl.cli.common import EXIT_INTERRUPTED, UsageError, check_workers
-from sim.commands.study import (
-    add_base_set_argument,
-    add_scheduler_arguments,
-    load_study,
-    scheduler_arguments,
-    study_folder,
-)
+from align_ctrl.cli.common import EXIT_INTERRUPTED, UsageError
+from sim.commands.study import add_base_set_argument, add_scheduler_arguments, study_inputs
 
 
 def add_parser(sub) -> None:
@@ -40,12 +34,8 @@ def add_parser(sub) -> None:
         help="metric to minimise: convergence_time_s (default), misalignment_final_deg, "
         "torque_rms_first_half_turn_Nm, settled_torque_Nm, peak_torque_Nm",
     )
-    p.add_argument(
-        "--workers",
-        type=int,
-        default=None,
-        help="local processes (0: in process; at most 4 per usable CPU)",
-    )
+    workers_help = "local processes (0: in process; at most 4 per usable CPU)"
+    p.add_argument("--workers", type=int, help=workers_help)
     add_scheduler_arguments(p)
     p.add_argument("--out", help="output folder (default: studies/<name>-tune)")
     p.set_defaults(handler=run)
@@ -57,22 +47,10 @@ def run(args: argparse.Namespace) -> int:
 
     if not 1 <= args.trials <= 100_000:
         raise UsageError(f"--trials {args.trials}: give 1 to 100000")
-    check_workers(args.workers)
-    scheduler, security = scheduler_arguments(args)
-    spec, base = load_study(args)
-    out = study_folder(args.out, Path("studies") / f"{spec.study.name}-tune")
+    spec, base, out, executor = study_inputs(args, "-tune")
+    echo = functools.partial(print, file=sys.stderr, flush=True)
     try:
-        best = tune(
-            spec,
-            args.objective,
-            args.trials,
-            out,
-            workers=args.workers,
-            scheduler=scheduler,
-            echo=lambda line: print(line, file=sys.stderr, flush=True),
-            base=base,
-            security=security,
-        )
+        best = tune(spec, args.objective, args.trials, out, echo=echo, base=base, **executor)
     except StudyInputError as error:
         raise UsageError(str(error)) from None
     except KeyboardInterrupt:

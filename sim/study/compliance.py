@@ -5,13 +5,11 @@ harmonics of θ: the contact's stiff directions turn with the fingers, the arm's
 its posture moves a little with the turn; a commanded offset goes almost all into the arm.
 At the plant's first solve the commanded pose jumps to ``x_cmd(0) = M_START x_geo``.
 
-``_M_FOURIER`` and ``M_START`` are calibrated data of the embedded defaults' world; the keys
-they depend on are fingerprinted in :data:`CALIBRATED_FOR`, and :func:`check_reduced_config`
-refuses a configuration that differs or asks for physics the reduced loop leaves out.
-:func:`calibrate_compliance` re-derives them: one turn without a controller on
-:func:`sim.world.build_world`, a rigid-arm differential IK (plus the posture task) holding the
-tool, for ±tan 5° on n1, n2 and ±5 mm on d1, d2; central differences every 10th tick after
-0.1 s, fitted with harmonics of θ up to 4.
+``_M_FOURIER`` and ``M_START`` are calibrated data of the embedded defaults' world, with the
+keys they depend on fingerprinted in :data:`CALIBRATED_FOR`; :func:`check_reduced_config`
+refuses a configuration that differs or asks for physics the reduced loop leaves out, and
+:func:`calibrate_compliance` re-derives them from central differences over one turn without a
+controller (a rigid-arm differential IK with the posture task holding the tool).
 """
 
 from __future__ import annotations
@@ -26,20 +24,6 @@ from align_ctrl.config import AlignConfig, load_config
 from sim.study.spec import json_sha256
 
 _HARMONICS = 4  # of θ in M(θ)
-
-# The keys the calibrated compliance depends on: the arm, the contact and how it was driven.
-COMPLIANCE_KEYS: tuple[str, ...] = (
-    "world.engine",
-    "world.contact",
-    "world.joint_stiffness_Nm_per_deg",
-    "world.calibration",
-    "world.q_start_deg",
-    "world.tool_offset",
-    "world.newton_iterations",
-    "controller.turn_rate_rad_s",
-    "controller.posture_gain_per_s",
-    "controller.posture_joints",
-)
 
 # fmt: off
 # M(θ) = Σ_h _M_FOURIER[h] · basis_h(θ), basis = (1, cos θ, sin θ, …, cos 4θ, sin 4θ); rows and
@@ -89,7 +73,8 @@ M_START = np.array(
      [3.71672e-06, 0.0, -2.60066e-05, 0.0023111]]
 )
 # fmt: on
-# compliance_fingerprint() of the embedded defaults _M_FOURIER and M_START were calibrated on.
+# The keys the calibrated compliance depends on (the arm, the contact and how it was driven),
+# with their compliance_fingerprint() in the embedded defaults _M_FOURIER and M_START fit.
 CALIBRATED_FOR: dict[str, str] = {
     "world.engine": "9d53f79e7113d46c",
     "world.contact": "a53b97401b8bb496",
@@ -102,6 +87,7 @@ CALIBRATED_FOR: dict[str, str] = {
     "controller.posture_gain_per_s": "d2cbad71ff333de6",
     "controller.posture_joints": "61362f7bc7c10e93",
 }
+COMPLIANCE_KEYS: tuple[str, ...] = tuple(CALIBRATED_FOR)
 
 
 def _value_at(data: dict[str, Any], key: str) -> Any:
@@ -123,7 +109,7 @@ def _uncalibrated(config: AlignConfig) -> list[str]:
     data, default_data = config.model_dump(mode="json"), defaults.model_dump(mode="json")
     out = []
     for key in COMPLIANCE_KEYS:
-        if mine[key] != CALIBRATED_FOR.get(key):
+        if mine[key] != CALIBRATED_FOR[key]:
             was = f" (calibrated: {_value_at(default_data, key)!r})" if default_ok else ""
             out.append(f"{key} = {_value_at(data, key)!r}{was}")
     return out
@@ -156,14 +142,12 @@ def check_reduced_config(config: AlignConfig) -> None:
     """ValueError naming the keys and the fix when the reduced loop cannot stand for the full
     stack on ``config``."""
     problems = []
-    uncalibrated = _uncalibrated(config)
-    if uncalibrated:
+    if uncalibrated := _uncalibrated(config):
         problems.append(
             "its arm compliance M(θ) is calibrated for another world and drive: "
             + "; ".join(uncalibrated)
         )
-    unmodelled = _unmodelled(config)
-    if unmodelled:
+    if unmodelled := _unmodelled(config):
         problems.append("it does not model " + "; ".join(unmodelled))
     if problems:
         raise ValueError(
@@ -192,35 +176,28 @@ def calibrate_compliance(config: AlignConfig, harmonics: int = _HARMONICS, every
     new default world paste them and its :func:`compliance_fingerprint` here."""
     from sim.world import build_world
 
-    a = math.tan(math.radians(5.0))
-    b = 0.005
-    c = config.controller
-    dt = config.runner.dt
+    a, b = math.tan(math.radians(5.0)), 0.005  # the steps on the slopes and the offsets (m)
+    c, dt = config.controller, config.runner.dt
     ticks = round(2.0 * math.pi / abs(c.turn_rate_rad_s) / dt)
     posture = c.posture_gain_per_s * np.array(c.posture_joints, dtype=float)
+    t = np.arange(0, ticks + 1, every) * dt  # the times of the recorded ticks
 
-    def run(x: tuple[float, float, float, float]) -> tuple[NDArray, NDArray]:
-        n_deg = math.degrees(math.atan(math.hypot(x[0], x[1])))
-        direction_deg = math.degrees(math.atan2(x[1], x[0]))
-        offset = [x[2], x[3], config.world.offset[2]]
-        world = build_world(
-            config.overlay(
-                {
-                    "world.misalignment_deg": n_deg,
-                    "world.misalignment_direction_deg": direction_deg,
-                    "world.offset": offset,
-                }
-            )
-        )
+    def run(x: NDArray) -> NDArray:
+        """The true (n1, n2, d1, d2) every ``every`` ticks of a turn commanded at ``x``."""
+        overrides = {
+            "world.misalignment_deg": math.degrees(math.atan(math.hypot(x[0], x[1]))),
+            "world.misalignment_direction_deg": math.degrees(math.atan2(x[1], x[0])),
+            "world.offset": [x[2], x[3], config.world.offset[2]],
+        }
+        world = build_world(config.overlay(overrides))
         plant = world.plant
         q_start = np.array(plant.settings.q_start)
         q = q_start.copy()
-        out, times = [], []
+        out = []
         for k in range(ticks + 1):
             if k % every == 0:
                 tr = plant.truth()
                 out.append([*tr.n, *tr.offset_m[:2]])
-                times.append(k * dt)
             pose, J = plant.robot.tool_pose_and_jacobian(q)
             twist = np.concatenate([np.zeros(3), c.turn_rate_rad_s * pose.rotation[:, 2]])
             J_pinv = np.linalg.pinv(J)
@@ -228,16 +205,10 @@ def calibrate_compliance(config: AlignConfig, harmonics: int = _HARMONICS, every
             q = q + dt * (J_pinv @ twist + null @ (posture * (q_start - q)))
             plant.command(q)
             world.step()
-        return np.array(times), np.array(out)
+        return np.array(out)
 
-    columns = []
-    for i, step in enumerate((a, a, b, b)):
-        e = np.zeros(4)
-        e[i] = step
-        t, plus = run(tuple(e))
-        _, minus = run(tuple(-e))
-        columns.append((plus - minus) / (2.0 * step))
-    M = np.stack(columns, axis=-1)  # (T, 4, 4)
+    steps = zip((a, a, b, b), np.eye(4), strict=True)  # central differences, one column each
+    M = np.stack([(run(s * e) - run(-s * e)) / (2.0 * s) for s, e in steps], axis=-1)  # (T, 4, 4)
     theta = c.turn_rate_rad_s * t
     keep = t >= 0.1
     B = _basis(theta[keep], harmonics)

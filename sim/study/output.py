@@ -28,6 +28,7 @@ from typing import Any
 
 import numpy as np
 
+from align_ctrl import __version__
 from align_ctrl.cli.common import write_atomic
 from align_ctrl.config import AlignConfig, flatten, load_config
 from align_ctrl.config_toml import to_toml
@@ -55,14 +56,7 @@ METRIC_COLUMNS: tuple[str, ...] = (
     "supervisor_stops",
     "stop_reason",
 )
-COLUMNS: tuple[str, ...] = (
-    "point_id",
-    *PARAMETER_NAMES,
-    *METRIC_COLUMNS,
-    "path",
-    "wall_s",
-    "error",
-)
+COLUMNS = ("point_id", *PARAMETER_NAMES, *METRIC_COLUMNS, "path", "wall_s", "error")
 TIMING_COLUMNS: tuple[str, ...] = ("wall_s", "real_time_factor")  # differ from run to run
 _STR_COLUMNS = {"point_id", "controller", "stop_reason", "path", "error"}
 _INT_COLUMNS = {"seed", "ticks", "joint_limit_violations", "qp_failures", "supervisor_stops"}
@@ -104,35 +98,22 @@ def _cell(value: Any) -> str:
 
 def _parse(name: str, text: str) -> Any:
     """One cell of column ``name``; ValueError when it is not of the column's type."""
-    if text == "":
-        return None
-    if name in _STR_COLUMNS:
-        return text
+    if text == "" or name in _STR_COLUMNS:
+        return text or None
     if name in _INT_COLUMNS:
         return int(text)
-    if name in COLUMNS:
-        return float(text)
-    try:  # a column this version does not write: kept as it is when it is not a number
+    try:
         return float(text)
     except ValueError:
-        return text
+        if name in COLUMNS:
+            raise
+        return text  # a column this version does not write: kept as it is, not a number
 
 
 _FIX_LINE = (
     " Fix: delete that line (its point is then recomputed on the next run), or give another"
     " --out folder."
 )
-
-
-def _decode(data: bytes, source: Path) -> str:
-    try:
-        return data.decode("utf-8")
-    except UnicodeDecodeError as error:
-        line_no = data.count(b"\n", 0, error.start) + 1
-        raise StudyInputError(
-            f"{source}, line {line_no}: not UTF-8 text (byte {data[error.start]:#04x}); the"
-            f" file was damaged or written by another program.{_FIX_LINE}"
-        ) from None
 
 
 def _typed_row(header: list[str], cells: list[str], source: Path, line_no: int) -> dict:
@@ -155,13 +136,18 @@ def _typed_row(header: list[str], cells: list[str], source: Path, line_no: int) 
 
 
 def _parse_csv(data: bytes, source: Path) -> tuple[list[str], list[dict[str, Any]]]:
-    text = _decode(data, source)
+    try:
+        text = data.decode("utf-8")
+    except UnicodeDecodeError as error:
+        line_no = data.count(b"\n", 0, error.start) + 1
+        raise StudyInputError(
+            f"{source}, line {line_no}: not UTF-8 text (byte {data[error.start]:#04x}); the"
+            f" file was damaged or written by another program.{_FIX_LINE}"
+        ) from None
     reader = csv.reader(io.StringIO(text, newline=""), strict=True)
-    rows: list[dict[str, Any]] = []
     try:
         header = next(reader, [])
-        for cells in reader:
-            rows.append(_typed_row(header, cells, source, reader.line_num))
+        rows = [_typed_row(header, cells, source, reader.line_num) for cells in reader]
     except csv.Error as error:
         raise StudyInputError(
             f"{source}, line {reader.line_num}: not a CSV row ({error}).{_FIX_LINE}"
@@ -169,57 +155,44 @@ def _parse_csv(data: bytes, source: Path) -> tuple[list[str], list[dict[str, Any
     return header, rows
 
 
-def _split(data: bytes, source: Path) -> tuple[bytes, bytes, bool]:
-    """(complete lines, the last line when it lacks its newline, whether that is a whole row
-    rather than a write cut short)."""
+def _split(data: bytes, source: Path) -> tuple[bytes, bytes]:
+    """(the complete rows, with the newline added to a whole last row that lacks it; the last
+    line if a write was cut short there, else b"")."""
     cut = data.rfind(b"\n") + 1
     complete, tail = data[:cut], data[cut:]
-    if not tail:
-        return complete, tail, False
-    try:
-        first = complete.split(b"\n", 1)[0].decode("utf-8")
-        header = next(csv.reader([first], strict=True), [])
-        rows = list(csv.reader(io.StringIO(tail.decode("utf-8"), newline=""), strict=True))
-        if not header or len(rows) != 1:
-            return complete, tail, False
-        _typed_row(header, rows[0], source, 0)
-    except (UnicodeDecodeError, csv.Error, StudyInputError):
-        return complete, tail, False
-    return complete, tail, True
+    with contextlib.suppress(StudyInputError):  # the header line, then the tail as a row
+        header, rows = _parse_csv(complete.split(b"\n", 1)[0] + b"\n" + tail, source)
+        if tail and header and len(rows) == 1:
+            return complete + tail + b"\n", b""
+    return complete, tail
 
 
-def _results_file(path: Path) -> None:
-    """``path`` must be a regular file."""
+def check_regular(path: Path, fix: str) -> None:
+    """StudyInputError when ``path`` is there but not a regular file; ``fix`` ends the message."""
     if path.is_symlink() or (path.exists() and not path.is_file()):
-        raise StudyInputError(
-            f"{path} is not a regular file (a folder, a link or a device); a study writes its"
-            f" rows there. Fix: move it away, or give another --out folder."
-        )
+        raise StudyInputError(f"{path} is not a regular file (a folder, a link or a device); {fix}")
+
+
+_FIX_RESULTS = "a study writes its rows there. Fix: move it away, or give another --out folder."
 
 
 def read_results(results_csv: str | Path) -> list[dict[str, Any]]:
     """The rows of a results.csv as typed dicts, the last one per point; a torn last line is
     ignored. A damaged file raises :class:`StudyInputError` naming the file and the line."""
     path = Path(results_csv)
-    _results_file(path)
+    check_regular(path, _FIX_RESULTS)
     try:
         data = path.read_bytes()
     except OSError as error:
         raise StudyInputError(f"{path}: cannot be read ({error.strerror or error})") from None
-    complete, torn, whole = _split(data, path)
-    if whole:
-        complete += torn + b"\n"
-    header, rows = _parse_csv(complete, path)
+    header, rows = _parse_csv(_split(data, path)[0], path)
     if header and "point_id" not in header:
         raise StudyInputError(
             f"{path} is not the results of a study: its columns ({listed(header, 4)}) lack"
             " point_id. Fix: give the --out folder of a study."
         )
-    latest: dict[str, dict[str, Any]] = {}
-    for row in rows:
-        latest.pop(row.get("point_id"), None)  # re-insert: the order is that of the last rows
-        latest[row.get("point_id")] = row
-    return list(latest.values())
+    last = {row.get("point_id"): i for i, row in enumerate(rows)}  # each point's last row
+    return [rows[i] for i in sorted(last.values())]
 
 
 class ResultsFile:
@@ -227,17 +200,12 @@ class ResultsFile:
 
     def __init__(self, path: Path, echo: Callable[[str], None]) -> None:
         self.path = path
-        header_line = _rows_to_bytes([list(COLUMNS)])
-        _results_file(path)
-        if not path.exists() or path.stat().st_size == 0:
-            write_atomic(path, header_line)  # atomic: the header is never half there
-        data = path.read_bytes()
-        complete, torn, whole = _split(data, path)
-        if whole:
-            # A whole row that only lacks its newline: kept, its newline added.
+        check_regular(path, _FIX_RESULTS)
+        data = path.read_bytes() if path.exists() else b""
+        complete, torn = _split(data, path)
+        if len(complete) > len(data):  # a whole row that only lacks its newline: kept
             with open(path, "ab") as handle:
                 _write_synced(handle, b"\n")
-            complete, torn = complete + torn + b"\n", b""
             echo(f"added the missing newline at the end of {path} (its last row is kept)")
         if torn:
             # The last chunk's write was cut off by a kill: that chunk is recomputed.
@@ -246,8 +214,8 @@ class ResultsFile:
                 _write_synced(handle, b"")
             echo(f"dropped a truncated last line of {path} ({len(torn)} bytes cut off by a kill)")
         header, rows = _parse_csv(complete, path)
-        if not header:
-            write_atomic(path, header_line)
+        if not header:  # a new or empty file; atomic: the header is never half there
+            write_atomic(path, csv_bytes([list(COLUMNS)]))
             header = list(COLUMNS)
         if tuple(header) != COLUMNS:
             raise StudyInputError(
@@ -260,8 +228,8 @@ class ResultsFile:
         self.failed_before = {pid for pid, row in latest.items() if row["error"]}
         self._handle = open(path, "ab")  # noqa: SIM115 (kept open for the whole run)
 
-    def append(self, rows: list[list[str]]) -> None:
-        _write_synced(self._handle, _rows_to_bytes(rows))
+    def append(self, rows: list[list[Any]]) -> None:
+        _write_synced(self._handle, csv_bytes(rows))
 
     def close(self) -> None:
         self._handle.close()
@@ -273,23 +241,21 @@ def _write_synced(handle: Any, data: bytes) -> None:
     os.fsync(handle.fileno())
 
 
-def _rows_to_bytes(rows: list[list[str]]) -> bytes:
+def csv_bytes(rows: list[list[Any]]) -> bytes:
+    """``rows`` as UTF-8 CSV, each cell as :func:`_cell` writes it."""
     buffer = io.StringIO()
-    csv.writer(buffer, lineterminator="\n").writerows(rows)
+    csv.writer(buffer, lineterminator="\n").writerows([_cell(v) for v in row] for row in rows)
     return buffer.getvalue().encode("utf-8")
 
 
-def result_row(
-    point: dict[str, Any], metrics: dict | None, error: str, wall: float, path: str
-) -> list[str]:
-    """The CSV cells of ``point``'s row (``metrics`` None: it raised ``error``)."""
-    values: dict[str, Any] = {name: point[name] for name in PARAMETER_NAMES}
-    values["point_id"] = point["point_id"]
+def result_row(point: dict, metrics: dict | None, error: str, wall: float, path: str) -> list:
+    """The values of ``point``'s row (``metrics`` None: it raised ``error``)."""
+    values = dict(point)  # its point_id and every parameter
     if metrics is not None:
         values.update({key: metrics[key] for key in METRIC_COLUMNS})
         path = metrics.get("path") or path
     values.update(path=path, wall_s=wall, error=error)
-    return [_cell(values.get(name)) for name in COLUMNS]
+    return [values.get(name) for name in COLUMNS]
 
 
 @contextlib.contextmanager
@@ -315,10 +281,7 @@ def locked_output(out_dir: Path) -> Iterator[None]:
                 f"another `align-ctrl study` is writing to {out_dir}; wait for it to finish"
                 " (a killed run releases the folder at once), or give another --out folder"
             ) from None
-        try:
-            yield
-        finally:
-            fcntl.flock(handle, fcntl.LOCK_UN)
+        yield  # closing the handle releases the lock
 
 
 def _json_safe(value: Any) -> Any:
@@ -353,8 +316,7 @@ def _base_difference(recorded: dict[str, Any], base: AlignConfig) -> str:
 def read_manifest(study_json: Path) -> dict[str, Any]:
     """The study.json of a results folder; StudyInputError naming the file if it is not one."""
     fix = " Fix: give another --out folder, or restore the file."
-    if study_json.is_symlink() or not study_json.is_file():
-        raise StudyInputError(f"{study_json} is not a regular file (a folder or a link).{fix}")
+    check_regular(study_json, fix.lstrip())
     try:
         recorded = json.loads(study_json.read_bytes().decode("utf-8"))
     except (OSError, ValueError) as error:  # UnicodeDecodeError, JSONDecodeError
@@ -393,8 +355,7 @@ def prepare_folder(
     study_json, results = out_dir / STUDY_NAME, out_dir / RESULTS_NAME
     if study_json.exists() or study_json.is_symlink():
         recorded = read_manifest(study_json)
-        old = recorded["spec_hash"]
-        if old != digest:
+        if (old := recorded["spec_hash"]) != digest:
             raise StudyInputError(
                 f"{out_dir} holds results of a different study ({recorded.get('name')!r},"
                 f" spec hash {old[:12]}; this one is {spec.study.name!r}, {digest[:12]}):"
@@ -409,15 +370,12 @@ def prepare_folder(
             " study. Fix: give another --out folder."
         )
     base_toml = to_toml(base).encode("utf-8")
-    foreign = _foreign_entries(out_dir, base_toml)
-    if foreign:
+    if foreign := _foreign_entries(out_dir, base_toml):
         raise StudyInputError(
             f"--out {str(out_dir)!r} is not a study folder (no {STUDY_NAME}) and holds other"
             f" files ({listed(foreign, 4)}); a study writes summary.md, results.csv and more"
             " there and would replace them. Fix: give a new or empty --out folder."
         )
-    from align_ctrl import __version__
-
     # The base configuration first: a folder with study.json always has its base beside it.
     write_atomic(out_dir / BASE_CONFIG_NAME, base_toml)
     body = {

@@ -9,6 +9,7 @@ knobs; scenario names describe the world and the controller's beliefs about it.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 from typing import Any
 
@@ -16,6 +17,7 @@ from align_ctrl.config import AlignConfig, bound_problem, physical_bounds
 from align_ctrl.configure import loop_estimator_settings
 
 CONTROLLER_MODES = ("estimator", "admittance")
+Point = dict[str, Any]  # a study point: {parameter name: value}
 _LOOP_ESTIMATOR = "closed_loop.estimator."
 
 
@@ -24,10 +26,7 @@ def _get(config: AlignConfig, key: str) -> Any:
     runs with ([estimator] under the [closed_loop.estimator] overrides)."""
     if key.startswith(_LOOP_ESTIMATOR):
         return getattr(loop_estimator_settings(config), key.removeprefix(_LOOP_ESTIMATOR))
-    node: Any = config
-    for part in key.split("."):
-        node = getattr(node, part)
-    return node
+    return functools.reduce(getattr, key.split("."), config)
 
 
 @dataclass(frozen=True)
@@ -48,12 +47,10 @@ class Parameter:
             value = value / _get(config, self.relative_to)
         return value * self.scale if self.scale != 1.0 else value
 
-    def write(
-        self, value: Any, base: AlignConfig, overrides: dict[str, Any], current: Any = None
-    ) -> None:
-        """Add the override that gives this parameter ``value`` on ``base`` (``current``: its
-        value there, if read); none when equal, as a round trip would perturb the last bit."""
-        if value == (self.read(base) if current is None else current):
+    def write(self, value: Any, base: AlignConfig, overrides: dict, current: Any) -> None:
+        """Add the override that gives this parameter ``value`` on ``base``, where it is
+        ``current``; none when equal, as a round trip would perturb the last bit."""
+        if value == current:
             return
         if self.scale != 1.0:
             value = value / self.scale
@@ -110,11 +107,12 @@ def base_point(base: AlignConfig) -> dict[str, Any]:
     return {name: parameter.read(base) for name, parameter in PARAMETERS.items()}
 
 
-def _completed(point: dict[str, Any], defaults: dict[str, Any]) -> dict[str, Any]:
-    unknown = sorted(set(point) - set(PARAMETERS))
-    if unknown:
+def complete_point(point: Point, base: AlignConfig, defaults: Point | None = None) -> Point:
+    """``point`` with every missing parameter at its value in ``base`` (``defaults``: its
+    :func:`base_point`, if the caller has it); unknown names are an error."""
+    if unknown := sorted(set(point) - set(PARAMETERS)):
         raise ValueError(f"unknown study parameter(s) {unknown}; known: {', '.join(PARAMETERS)}")
-    full = {**defaults, **point}
+    full = {**(base_point(base) if defaults is None else defaults), **point}
     if full["controller"] not in CONTROLLER_MODES:
         origin = "" if "controller" in point else " (the base configuration's controller.mode)"
         raise ValueError(
@@ -124,29 +122,17 @@ def _completed(point: dict[str, Any], defaults: dict[str, Any]) -> dict[str, Any
     return full
 
 
-def complete_point(
-    point: dict[str, Any], base: AlignConfig, defaults: dict[str, Any] | None = None
-) -> dict[str, Any]:
-    """``point`` with every missing parameter at its value in ``base`` (``defaults``: its
-    :func:`base_point`, if the caller has it); unknown names are an error."""
-    return _completed(point, base_point(base) if defaults is None else defaults)
-
-
-def point_overrides(
-    point: dict[str, Any], base: AlignConfig, defaults: dict[str, Any] | None = None
-) -> dict[str, Any]:
+def point_overrides(point: Point, base: AlignConfig, defaults: Point | None = None) -> dict:
     """The dotted configuration keys ``point`` changes in ``base``, with their values."""
     params = {k: v for k, v in point.items() if k != "point_id"}
     defaults = base_point(base) if defaults is None else defaults
-    _completed(params, defaults)  # unknown names, a controller of no study: errors
+    complete_point(params, base, defaults)  # unknown names, a controller of no study: errors
     overrides: dict[str, Any] = {}
     for name, value in params.items():
         PARAMETERS[name].write(value, base, overrides, current=defaults[name])
     return overrides
 
 
-def point_config(
-    point: dict[str, Any], base: AlignConfig, defaults: dict[str, Any] | None = None
-) -> AlignConfig:
+def point_config(point: Point, base: AlignConfig, defaults: Point | None = None) -> AlignConfig:
     """The configuration ``point`` simulates, validated as a whole (ConfigError names a key)."""
     return base.overlay(point_overrides(point, base, defaults))

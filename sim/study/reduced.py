@@ -2,16 +2,14 @@
 
 :func:`simulate_reduced` runs a batch of points on one base configuration tick by tick, each
 operation over all points at once; no Pinocchio, OSQP or Ruckig. Everything is read from each
-point's configuration (:func:`sim.study.params.point_config`) except the arm's compliance
-(:mod:`sim.study.compliance`), calibrated for one world and checked by
-:func:`~sim.study.compliance.check_reduced_config`.
+point's configuration except the arm's compliance (:mod:`sim.study.compliance`).
 
 Model, per point, in the valve frame {V}, SI units. State: the commanded pose ``x_cmd =
 (n_cmd, d_cmd)``: the misalignment slopes (n1, n2) of eq. (2) on a rigid arm and the lateral
 offset (x, y) of the grasp centre, m.
 
-* Compliance: ``x_true = M(θ) x_cmd`` (:func:`~sim.study.compliance.compliance_matrix`); the
-  start is the deflected pose of the plant's first solve, ``x_cmd(0) = M_start x_geo``.
+* Compliance: ``x_true = M(θ) x_cmd``; the start is the deflected pose of the plant's first
+  solve, ``x_cmd(0) = M_start x_geo``.
 * Turn: θ(t) is a jerk-limited ramp up to ``turn_rate_rad_s`` (what Ruckig does). The valve
   is free, α = α*(θ), minus a Coulomb lag ``min(coulomb_Nm / K, α*)``, K = 2 k r_G r_V.
 * Sensor: τ = 2 k u × v (docs/model.md §4) and ``f = −2 k p_true``, times the gain, + bias
@@ -54,9 +52,10 @@ from align_ctrl.metrics import ClosedLoopRecord, closed_loop_metrics
 from align_ctrl.tilt import tilt_rate  # the QP controller's tilt law, batched
 from sim.closed_loop import turn_ticks
 from sim.study.compliance import M_START, check_reduced_config, compliance_matrix
-from sim.study.params import base_point, point_config
+from sim.study.params import GAINS, base_point, point_config
 
 _NOISE_CHUNK = 1000  # ticks of noise drawn at once per point (fixed: batching-independent)
+_RECORD_EVERY = 10  # ticks between recorded rows
 
 
 def loop_stiffness_Nm(springs: SpringsConfig) -> float:
@@ -81,9 +80,7 @@ def turn_angle(
     t: NDArray[np.float64] | float, rate: float, accel: NDArray | float, jerk: NDArray | float
 ) -> NDArray[np.float64]:
     """θ(t), rad, of a jerk-limited ramp from rest to ``rate`` (rad/s); limits per point."""
-    t = np.asarray(t, dtype=float)
-    a = np.asarray(accel, dtype=float)
-    j = np.asarray(jerk, dtype=float)
+    t, a, j = (np.asarray(x, dtype=float) for x in (t, accel, jerk))
     v = abs(rate)
     # Peak acceleration: a, or lower when the ramp never reaches it (v < a²/j).
     a_pk = np.minimum(a, np.sqrt(v * j))
@@ -96,8 +93,7 @@ def turn_angle(
     p2 = p1 + v1 * ta + 0.5 * a_pk * ta**2
     v2 = v1 + a_pk * ta
     p3 = p2 + v2 * tj + 0.5 * a_pk * tj**2 - j * tj**3 / 6.0
-    s = t - t2
-    u = t - t1
+    s, u = t - t2, t - t1
     theta = np.where(
         t < t1,
         j * t**3 / 6.0,
@@ -160,21 +156,12 @@ def _point_arrays(points: Sequence[dict], base: AlignConfig) -> dict[str, Any]:
     """What differs between the points, one entry per point, from each one's configuration."""
     defaults = base_point(base)
     configs = [point_config(p, base, defaults) for p in points]
-    loop_estimators = [loop_estimator_settings(c) for c in configs]
 
     def column(values) -> NDArray[np.float64]:
         return np.array(list(values), dtype=float)
 
     return {
-        "tilt_gain_per_s": column(c.controller.tilt_gain_per_s for c in configs),
-        "max_tilt_rate_deg_s": column(c.controller.max_tilt_rate_deg_s for c in configs),
-        "force_gain_m_per_Ns": column(c.controller.force_gain_m_per_Ns for c in configs),
-        "admittance_gain": column(c.controller.admittance_gain for c in configs),
-        "admittance_filter_s": column(c.controller.admittance_filter_s for c in configs),
-        "max_acceleration_rad_s2": column(c.smoothing.max_acceleration_rad_s2 for c in configs),
-        "max_jerk_rad_s3": column(c.smoothing.max_jerk_rad_s3 for c in configs),
-        "forgetting_time_s": column(s.forgetting_time_s for s in loop_estimators),
-        "ready_min_turns": column(s.ready_min_turns for s in loop_estimators),
+        **{name: column(GAINS[name].read(c) for c in configs) for name in GAINS},
         "misalignment": column(c.world.misalignment for c in configs),  # (P, 2) slopes
         "offset_m": column(c.world.offset[:2] for c in configs),  # (P, 2)
         "belief_K_Nm": column(loop_stiffness_Nm(c.contact) for c in configs),
@@ -186,9 +173,7 @@ def _point_arrays(points: Sequence[dict], base: AlignConfig) -> dict[str, Any]:
     }
 
 
-def simulate_reduced(
-    points: Sequence[dict[str, Any]], base: AlignConfig, record_every: int = 10
-) -> list[dict[str, Any]]:
+def simulate_reduced(points: Sequence[dict[str, Any]], base: AlignConfig) -> list[dict[str, Any]]:
     """``points`` (overlays on ``base``) on the reduced loop for ``runner.turns``: per point
     the keys of :func:`align_ctrl.metrics.closed_loop_metrics` (``wall_s``: the batch's share),
     ``stop_reason`` None and ``path`` "reduced". Deterministic per point whatever its batch;
@@ -198,15 +183,12 @@ def simulate_reduced(
     check_reduced_config(base)  # before building the points: the clearer error first
     start_wall = time.perf_counter()
     a = _point_arrays(points, base)
-    records = reduced_records(points, base, record_every, arrays=a)
-    wall = time.perf_counter() - start_wall
-    out = []
-    for controller, record in zip(a["controller"], records, strict=True):
-        metrics = closed_loop_metrics(record, controller, wall / len(points))
-        metrics["stop_reason"] = None
-        metrics["path"] = "reduced"
-        out.append(metrics)
-    return out
+    records = reduced_records(points, base, arrays=a)
+    share = (time.perf_counter() - start_wall) / len(points)
+    return [
+        {**closed_loop_metrics(record, mode, share), "stop_reason": None, "path": "reduced"}
+        for mode, record in zip(a["controller"], records, strict=True)
+    ]
 
 
 def _measure(
@@ -218,8 +200,7 @@ def _measure(
     gain = np.asarray(s.gain, dtype=float)
     tau_meas = gain[3:] * tau + bias[:, 3:] + s.torque_noise_Nm * w[:, :3]
     tau_meas = s.torque_resolution_Nm * np.rint(tau_meas / s.torque_resolution_Nm)
-    force = gain[:2] * (-2.0 * k_true * p_true)
-    f_meas = force + bias[:, :2] + s.force_noise_N * w[:, 3:]
+    f_meas = gain[:2] * (-2.0 * k_true * p_true) + bias[:, :2] + s.force_noise_N * w[:, 3:]
     f_meas = s.force_resolution_N * np.rint(f_meas / s.force_resolution_N)
     return tau_meas, f_meas
 
@@ -238,16 +219,12 @@ class _Estimator:
         m_std, b_std = es.misalignment_prior_std * K0, np.full(P, es.bias_prior_std_Nm)
         self.prior_std = np.stack([m_std, m_std, es.torque_scale_rel_std * K0, b_std, b_std], 1)
         self.p = self.prior_mean.copy()
-        self.lam = np.zeros((P, 9, 9))
-        self.eta = np.zeros((P, 9, 2))
-        self.yy = np.zeros(P)
-        self.weight = np.zeros(P)  # forgotten sample count
+        self.lam, self.eta = np.zeros((P, 9, 9)), np.zeros((P, 9, 2))
+        self.yy, self.weight, self.dn_square_sum = np.zeros(P), np.zeros(P), np.zeros(P)
         self.decay = np.exp(-dt / a["forgetting_time_s"])
         self.ready_min_turns = a["ready_min_turns"]
         self.n_filt = self.n_ref = self.n_origin = None
-        self.dn_square_sum = np.zeros(P)
-        self.theta_min = np.full(P, np.inf)
-        self.theta_max = np.full(P, -np.inf)
+        self.theta_min, self.theta_max = np.full(P, np.inf), np.full(P, -np.inf)
         self.ready = np.zeros(P, dtype=bool)
         self.filter_step = min(dt / es.tilt_filter_s, 1.0)
         self.gate = max(es.k_learning_snr * es.tilt_noise_rad, es.k_learning_min_tilt_rad)
@@ -256,16 +233,13 @@ class _Estimator:
 
     def update(self, theta: float, n_true: NDArray, y: NDArray) -> None:
         """One sample: angle ``theta``, true slopes ``n_true`` and measured torque ``y`` (P, 2)."""
-        P = len(y)
         if self.n_filt is None:
-            self.n_filt = n_true.copy()
-            self.n_ref = n_true.copy()
-            self.n_origin = n_true.copy()
+            self.n_filt, self.n_ref, self.n_origin = n_true.copy(), n_true.copy(), n_true.copy()
         else:
             self.n_filt = self.n_filt + self.filter_step * (n_true - self.n_filt)
         dn = self.n_filt - self.n_ref
         c2, s2 = np.cos(2.0 * theta), np.sin(2.0 * theta)
-        basis = np.stack([np.ones(P), c2, s2], axis=1)
+        basis = np.stack([np.ones(len(y)), c2, s2], axis=1)
         h = np.concatenate([basis, basis * dn[:, :1], basis * dn[:, 1:]], axis=1)  # (P, 9)
         decay = self.decay
         self.lam *= decay[:, None, None]
@@ -273,7 +247,7 @@ class _Estimator:
         self.eta *= decay[:, None, None]
         self.eta += h[:, :, None] * y[:, None, :]
         self.yy = decay * self.yy + np.sum(y * y, axis=1)
-        self.weight = decay * self.weight + 1.0
+        self.weight = decay * self.weight + 1.0  # the forgotten sample count
         self.dn_square_sum += np.sum((self.n_filt - self.n_origin) ** 2, axis=1)
         self.count += 1
         self.theta_min = np.minimum(self.theta_min, theta)
@@ -283,16 +257,13 @@ class _Estimator:
 
     def _refit(self, dn: NDArray) -> None:
         """Re-anchor Δn (Λ' = T Λ Tᵀ, η' = T η), refit, and latch ready."""
-        P = len(dn)
-        T = np.broadcast_to(np.eye(9), (P, 9, 9)).copy()
+        T = np.broadcast_to(np.eye(9), (len(dn), 9, 9)).copy()
         for i in range(3):
             T[:, 3 + i, i] = -dn[:, 0]
             T[:, 6 + i, i] = -dn[:, 1]
         self.lam = T @ self.lam @ T.transpose(0, 2, 1)
         self.eta = T @ self.eta
-        p = self.p
-        p[:, 0] += p[:, 2] * dn[:, 0]
-        p[:, 1] += p[:, 2] * dn[:, 1]
+        self.p[:, :2] += self.p[:, 2:3] * dn
         self.n_ref = self.n_filt.copy()
         cov_n = self._fit()
         n0 = self.p[:, :2] / self.p[:, 2:3]
@@ -308,8 +279,7 @@ class _Estimator:
     def _fit(self) -> NDArray:
         """One batched refit of p; returns the 2 × 2 covariance of n0 = m/K per point."""
         p, lam, eta, es = self.p, self.lam, self.eta, self.settings
-        P = p.shape[0]
-        nb = 9
+        P, nb = p.shape[0], 9
         # Noise from the free fit (model-free), as the full estimator.
         dof = 2.0 * self.weight - 2.0 * nb
         noise = np.full(P, es.torque_noise_Nm)
@@ -321,21 +291,18 @@ class _Estimator:
             fitted = np.maximum(np.sqrt(ssr / np.maximum(dof, 1.0)), 1e-9)
             noise = np.where(enough, fitted, noise)
         # Objective Σ_axes (cᵀΛc − 2 cᵀη)/σ² + |(p − μ)/s|² with c = A p.
-        A = _A  # (9, 2, 5)
-        normal = np.einsum("bap,kbj,jaq->kpq", A, lam, A) / noise[:, None, None] ** 2
-        rhs = np.einsum("bap,kba->kp", A, eta) / noise[:, None] ** 2
+        normal = np.einsum("bap,kbj,jaq->kpq", _A, lam, _A) / noise[:, None, None] ** 2
+        rhs = np.einsum("bap,kba->kp", _A, eta) / noise[:, None] ** 2
         normal = normal + np.eye(5) / self.prior_std[:, :, None] ** 2 * np.eye(5)
         rhs = rhs + self.prior_mean / self.prior_std**2
-        learning = np.sqrt(self.dn_square_sum / self.count) > self.gate
         # Not learning K: K stays at its current value (its only information is its prior).
-        fixed = ~learning
+        fixed = ~(np.sqrt(self.dn_square_sum / self.count) > self.gate)
         if np.any(fixed):
             K_now = p[:, 2]
             coupling = normal[:, :, 2] * K_now[:, None]
             rhs = np.where(fixed[:, None], rhs - coupling, rhs)
             nf = normal.copy()
-            nf[:, 2, :] = 0.0
-            nf[:, :, 2] = 0.0
+            nf[:, 2, :] = nf[:, :, 2] = 0.0
             nf[:, 2, 2] = 1.0
             normal = np.where(fixed[:, None, None], nf, normal)
             rhs[:, 2] = np.where(fixed, K_now, rhs[:, 2])
@@ -361,78 +328,42 @@ class _Controller:
     def __init__(self, a: dict[str, Any], base: AlignConfig) -> None:
         dt = base.runner.dt
         self.gain, self.max_rate = a["tilt_gain_per_s"], np.radians(a["max_tilt_rate_deg_s"])
-        self.k_f = a["force_gain_m_per_Ns"]
-        self.admittance = a["admittance"]
+        self.k_f, self.admittance = a["force_gain_m_per_Ns"], a["admittance"]
         self.adm_gain, self.adm_step = a["admittance_gain"], dt / a["admittance_filter_s"]
         self.max_lateral_speed = base.controller.max_lateral_speed_m_s
         self.torque_lp = np.zeros((len(self.k_f), 3))
 
-    def rate(
-        self, n_true: NDArray, estimator: _Estimator, tau_meas: NDArray, f_meas: NDArray
-    ) -> NDArray:
+    def rate(self, n_true: NDArray, est: _Estimator, tau_meas: NDArray, f_meas: NDArray) -> NDArray:
         """d x_cmd / dt, (P, 4): the commanded tilt and lateral rates."""
-        n_hat = n_true + estimator.n_hat_ref
+        n_hat = n_true + est.n_hat_ref
         mag = np.hypot(n_hat[:, 0], n_hat[:, 1])
         # The tilt to cancel, in slope space: angle atan|n̂| along n̂.
         tilt_error = (np.arctan(mag) / np.maximum(mag, 1e-300))[:, None] * n_hat
-        dn_est = -(estimator.ready[:, None] * tilt_rate(tilt_error, self.gain, self.max_rate))
+        dn_est = -(est.ready[:, None] * tilt_rate(tilt_error, self.gain, self.max_rate))
         # Torque admittance: ω = tilt law on τ_lp ⊥ z_G (gain admittance_gain), dn/dt = (ω_y, −ω_x).
         self.torque_lp += self.adm_step[:, None] * (tau_meas - self.torque_lp)
-        n1, n2 = n_true[:, 0], n_true[:, 1]
-        zb = np.sqrt(1.0 + n1 * n1 + n2 * n2)
-        z = np.stack([n1 / zb, n2 / zb, 1.0 / zb], axis=1)
+        z = np.stack(_gripper_axes(n_true[:, 0], n_true[:, 1])[2], axis=1)
         torque_perp = self.torque_lp - np.sum(self.torque_lp * z, axis=1)[:, None] * z
         omega = tilt_rate(torque_perp, self.adm_gain, self.max_rate)
         dn_adm = np.stack([omega[:, 1], -omega[:, 0]], axis=1)
         dn_cmd = np.where(self.admittance[:, None], dn_adm, dn_est)
         v = self.k_f[:, None] * f_meas
-        vm = np.hypot(v[:, 0], v[:, 1])
-        limit = np.where(
-            vm > self.max_lateral_speed, self.max_lateral_speed / np.maximum(vm, 1e-300), 1.0
-        )
-        v *= limit[:, None]
+        vmax, vm = self.max_lateral_speed, np.hypot(v[:, 0], v[:, 1])
+        v *= np.where(vm > vmax, vmax / np.maximum(vm, 1e-300), 1.0)[:, None]
         return np.concatenate([dn_cmd, v], axis=1)
 
 
-def reduced_records(
-    points: Sequence[dict[str, Any]],
-    base: AlignConfig,
-    record_every: int = 10,
-    *,
-    arrays: dict[str, Any] | None = None,
-) -> list[ClosedLoopRecord]:
-    """The per-point :class:`ClosedLoopRecord` of the reduced loop (truth every
-    ``record_every`` ticks; ``arrays``: the point arrays, when the caller has them)."""
-    if not points:
-        return []
-    if record_every < 1:
-        raise ValueError("record_every must be >= 1")
-    check_reduced_config(base)
-    a = _point_arrays(points, base) if arrays is None else arrays
-    P = len(points)
+def _run_ticks(a: dict[str, Any], base: AlignConfig, ticks: int) -> list:
+    """The loop of every point to tick ``ticks``: ``(t, x_true, τ, α)`` every _RECORD_EVERY."""
     dt = base.runner.dt
-    turn_rate = base.controller.turn_rate_rad_s
-    k_true = base.world.contact.k
+    turn_rate, k_true = base.controller.turn_rate_rad_s, base.world.contact.k
     K_true = loop_stiffness_Nm(base.world.contact)
-    # A point's record ends when its gripper has turned [runner] turns; the loop runs to the
-    # latest end.
     accel, jerk = a["max_acceleration_rad_s2"], a["max_jerk_rad_s3"]
-    end_ticks = _turn_end_ticks(base, accel, jerk)
-    ticks = int(end_ticks.max())
-    rows = ticks // record_every + 1
-
-    x_geo = np.concatenate([a["misalignment"], a["offset_m"]], axis=1)
-    x_cmd = x_geo @ M_START.T
+    x_cmd = np.concatenate([a["misalignment"], a["offset_m"]], axis=1) @ M_START.T
     coulomb_lag = a["coulomb_Nm"] / K_true  # rad
     rngs = [np.random.default_rng(seed) for seed in a["seed"]]
-    noise = np.zeros((P, 0, 5))
     estimator, controller = _Estimator(a, base), _Controller(a, base)
-    rec_t = np.zeros(rows)
-    rec_x = np.zeros((rows, P, 4))
-    rec_tau = np.zeros((rows, P, 3))
-    rec_alpha = np.zeros((rows, P))
-
-    row = 0
+    recorded = []
     for k in range(ticks + 1):
         t = k * dt
         theta = turn_angle(t, turn_rate, accel, jerk)
@@ -444,9 +375,8 @@ def reduced_records(
         alpha_free = _alpha_star(theta, n1, n2)
         alpha = alpha_free - np.minimum(coulomb_lag, np.maximum(alpha_free, 0.0))
         tau = np.stack(_contact_torque(theta, alpha, n1, n2, K_true), axis=1)  # (P, 3) true
-        if k % record_every == 0 and row < rows:
-            rec_t[row], rec_x[row], rec_tau[row], rec_alpha[row] = t, x_true, tau, alpha
-            row += 1
+        if k % _RECORD_EVERY == 0:
+            recorded.append((t, x_true, tau, alpha))
         if k == ticks:
             break
         j = k % _NOISE_CHUNK
@@ -455,12 +385,25 @@ def reduced_records(
         tau_meas, f_meas = _measure(tau, x_true[:, 2:], noise[:, j], a["bias"], k_true, base)
         estimator.update(theta, x_true[:, :2], tau_meas[:, :2])
         x_cmd = x_cmd + dt * controller.rate(x_true[:, :2], estimator, tau_meas, f_meas)
+    return recorded
 
-    lateral = 2.0 * k_true * np.hypot(rec_x[..., 2], rec_x[..., 3])
-    end_rows = end_ticks // record_every + 1
+
+def reduced_records(
+    points: Sequence[dict[str, Any]], base: AlignConfig, *, arrays: dict[str, Any] | None = None
+) -> list[ClosedLoopRecord]:
+    """The per-point :class:`ClosedLoopRecord` of the reduced loop (truth every
+    ``_RECORD_EVERY`` ticks; ``arrays``: the point arrays, when the caller has them)."""
+    if not points:
+        return []
+    check_reduced_config(base)
+    a = _point_arrays(points, base) if arrays is None else arrays
+    # A point's record ends once its gripper has turned [runner] turns; the loop runs to the last.
+    end_ticks = _turn_end_ticks(base, a["max_acceleration_rad_s2"], a["max_jerk_rad_s3"])
+    recorded = _run_ticks(a, base, int(end_ticks.max()))
+    rec_t, rec_x, rec_tau, rec_alpha = (np.array(column) for column in zip(*recorded, strict=True))
+    lateral = 2.0 * base.world.contact.k * np.hypot(rec_x[..., 2], rec_x[..., 3])
     records = []
-    for i in range(P):
-        end = min(int(end_rows[i]), row)
+    for i, end in enumerate(end_ticks // _RECORD_EVERY + 1):
         n_i = rec_x[:end, i, :2]
         records.append(
             ClosedLoopRecord(

@@ -9,6 +9,7 @@ depend on the executor, the worker count or a resume; only the timing columns di
 from __future__ import annotations
 
 import contextlib
+import functools
 import multiprocessing
 import os
 import pickle
@@ -16,7 +17,8 @@ import sys
 import time
 from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import Executor, Future, ProcessPoolExecutor, as_completed
-from dataclasses import dataclass, field
+from concurrent.futures.process import BrokenProcessPool
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, TextIO
 
@@ -33,7 +35,7 @@ from sim.study.output import (
     prepare_folder,
     result_row,
 )
-from sim.study.params import point_config
+from sim.study.params import Point, point_config
 from sim.study.spec import StudySpec, base_config, expand_points, spec_hash
 
 # evaluate(points, turns, base) -> one metrics dict per point, in order (points: complete
@@ -53,12 +55,10 @@ class StudyRun:
     failed: int
     wall_s: float
     executor: str
-    failures: tuple[str, ...] = field(default=())  # "point_id: error" of this run's failures
+    failures: tuple[str, ...] = ()  # "point_id: error" of this run's failures
 
 
-def evaluate_full(
-    points: Sequence[dict[str, Any]], turns: float, base: AlignConfig
-) -> list[dict[str, Any]]:
+def evaluate_full(points: Sequence[Point], turns: float, base: AlignConfig) -> list[dict]:
     """Each point on the full-stack closed loop, one after the other."""
     from align_ctrl.metrics import closed_loop_metrics
     from sim.closed_loop import run_closed_loop, to_record
@@ -74,22 +74,18 @@ def evaluate_full(
     return out
 
 
-def evaluate_reduced(
-    points: Sequence[dict[str, Any]], turns: float, base: AlignConfig
-) -> list[dict[str, Any]]:
+def evaluate_reduced(points: Sequence[Point], turns: float, base: AlignConfig) -> list[dict]:
     """All points at once on the vectorised reduced model (sim/study/reduced.py)."""
     from sim.study.reduced import simulate_reduced  # lazy: only this path needs it
 
     return simulate_reduced(points, base.overlay({"runner.turns": float(turns)}))
 
 
-def default_evaluate(path: str, base: AlignConfig | None = None) -> Evaluate:
+def default_evaluate(path: str, base: AlignConfig) -> Evaluate:
     """The evaluation function of ``path``, checked here (it imports; the reduced path models
     ``base``), so a study it cannot run fails before it starts."""
     if path == "full":
         return evaluate_full
-    if path != "reduced":
-        raise StudyInputError(f"unknown path {path!r}; use 'reduced' or 'full'")
     try:
         from sim.study.compliance import check_reduced_config
         from sim.study.reduced import simulate_reduced  # noqa: F401 (the path must import)
@@ -99,11 +95,10 @@ def default_evaluate(path: str, base: AlignConfig | None = None) -> Evaluate:
             f" which cannot be imported here ({error}). Fix: install/finish sim/study/reduced.py,"
             ' or set path = "full" in [study] (the full stack, about 2-3 s per point per turn).'
         ) from None
-    if base is not None:
-        try:
-            check_reduced_config(base)
-        except ValueError as error:
-            raise StudyInputError(str(error)) from None
+    try:
+        check_reduced_config(base)
+    except ValueError as error:
+        raise StudyInputError(str(error)) from None
     return evaluate_reduced
 
 
@@ -119,8 +114,7 @@ def _check_result(result: Any, n: int) -> list[dict[str, Any]]:
     for metrics in result:
         if not isinstance(metrics, dict):
             raise StudyError(f"evaluate returned a {type(metrics).__name__}, not a metrics dict")
-        missing = [key for key in METRIC_COLUMNS if key not in metrics]
-        if missing:
+        if missing := [key for key in METRIC_COLUMNS if key not in metrics]:
             raise StudyError(
                 f"evaluate's metrics lack the keys {missing} (see align_ctrl.metrics."
                 "closed_loop_metrics and sim/study/runner.py METRIC_COLUMNS); fix the evaluator"
@@ -128,48 +122,44 @@ def _check_result(result: Any, n: int) -> list[dict[str, Any]]:
     return list(result)
 
 
-def _run_chunk(
-    evaluate: Evaluate, turns: float, base: AlignConfig, chunk: Sequence[dict[str, Any]]
-) -> list[tuple[str, dict[str, Any] | None, str, float]]:
-    """One chunk in a worker: ``(point_id, metrics or None, error, wall_s)`` each. If the
-    batched call raises, its points are retried one by one, so a failing point costs one row."""
-    params = [{k: v for k, v in p.items() if k != "point_id"} for p in chunk]
-    ids = [p["point_id"] for p in chunk]
+def _timed(evaluate: Evaluate, params: list[dict], turns: float, base: AlignConfig) -> list:
+    """``(metrics or None, error, wall_s)`` of each of ``params`` from one call, its wall clock
+    shared; a broken contract raises."""
     start = time.perf_counter()
     try:
         results = evaluate(params, turns, base)
     except Exception as error:
-        if len(chunk) == 1:
-            return [(ids[0], None, one_line(error), time.perf_counter() - start)]
-    else:
-        results = _check_result(results, len(chunk))
-        share = (time.perf_counter() - start) / len(chunk)
-        return [(pid, m, "", share) for pid, m in zip(ids, results, strict=True)]
-    out = []
-    for pid, p in zip(ids, params, strict=True):
-        start = time.perf_counter()
-        try:
-            metrics = _check_result(evaluate([p], turns, base), 1)[0]
-        except StudyError:
-            raise
-        except Exception as error:
-            out.append((pid, None, one_line(error), time.perf_counter() - start))
-        else:
-            out.append((pid, metrics, "", time.perf_counter() - start))
-    return out
+        return [(None, one_line(error), time.perf_counter() - start)] * len(params)
+    share = (time.perf_counter() - start) / len(params)
+    return [(metrics, "", share) for metrics in _check_result(results, len(params))]
+
+
+def _run_chunk(
+    evaluate: Evaluate, turns: float, base: AlignConfig, path: str, chunk: Sequence[Point]
+) -> list[tuple[list, str]]:
+    """One chunk in a worker: each point's row and its failure ("point_id: error", or ""). If
+    the batched call raises, its points are retried one by one, so a failing point costs one
+    row."""
+    params = [{k: v for k, v in p.items() if k != "point_id"} for p in chunk]
+    timed = _timed(evaluate, params, turns, base)
+    if len(chunk) > 1 and timed[0][0] is None:  # the batch raised: each point on its own
+        timed = [_timed(evaluate, [p], turns, base)[0] for p in params]
+    return [
+        (result_row(point, m, e, w, path), f"{point['point_id']}: {e}" if e else "")
+        for point, (m, e, w) in zip(chunk, timed, strict=True)
+    ]
 
 
 class _Progress:
     """done/total, rate and ETA on one redrawn stderr line; silent when not a terminal."""
 
     def __init__(self, label: str, total: int, done: int, enabled: bool, stream: TextIO) -> None:
-        self.label, self.total, self.done = label, total, done
-        self.stream = stream
-        self.enabled = enabled and _isatty(stream)
-        self.start = time.monotonic()
-        self.computed = 0
-        self._last = 0.0
-        self._drawn = -1
+        self.label, self.total, self.done, self.stream = label, total, done, stream
+        try:
+            self.enabled = enabled and bool(stream.isatty())
+        except (AttributeError, ValueError):
+            self.enabled = False
+        self.start, self.computed, self._last, self._drawn = time.monotonic(), 0, 0.0, -1
         self.draw(force=True)
 
     def advance(self, n: int) -> None:
@@ -177,25 +167,19 @@ class _Progress:
         self.computed += n
         self.draw(force=self.done >= self.total)
 
-    def text(self) -> str:
-        elapsed = time.monotonic() - self.start
-        rate = self.computed / elapsed if elapsed > 0 else 0.0
-        left = self.total - self.done
-        eta = _clock(left / rate) if rate > 0 else "--:--"
-        share = self.done / self.total if self.total else 1.0
-        bar = "#" * int(24 * share)
-        return (
-            f"{self.label} {self.done}/{self.total} points [{bar:<24}] {100 * share:3.0f}%"
-            f" {rate:.2f} pts/s ETA {eta}"
-        )
-
     def draw(self, force: bool = False) -> None:
         now = time.monotonic()
         if not self.enabled or (not force and now - self._last < 0.2):
             return
-        self._last = now
-        self._drawn = self.done
-        self.stream.write("\r" + self.text() + "\x1b[K")  # \x1b[K: clear the rest of the line
+        self._last, self._drawn = now, self.done
+        rate = self.computed / (now - self.start) if now > self.start else 0.0
+        eta = _clock((self.total - self.done) / rate) if rate > 0 else "--:--"
+        share = self.done / self.total if self.total else 1.0
+        bar = "#" * int(24 * share)
+        self.stream.write(  # \x1b[K: clear the rest of the line
+            f"\r{self.label} {self.done}/{self.total} points [{bar:<24}] {100 * share:3.0f}%"
+            f" {rate:.2f} pts/s ETA {eta}\x1b[K"
+        )
         self.stream.flush()
 
     def close(self) -> None:
@@ -204,13 +188,6 @@ class _Progress:
                 self.draw(force=True)
             self.stream.write("\n")
             self.stream.flush()
-
-
-def _isatty(stream: TextIO) -> bool:
-    try:
-        return bool(stream.isatty())
-    except (AttributeError, ValueError):
-        return False
 
 
 def _clock(seconds: float) -> str:
@@ -243,14 +220,6 @@ class _LazyFuture(Future):
         return super().result(timeout)
 
 
-def _completed(futures: list[Future], executor: Executor) -> Iterator[Future]:
-    """Futures as they finish (in order for the lazy inline executor)."""
-    if isinstance(executor, _InlineExecutor):
-        yield from futures
-    else:
-        yield from as_completed(futures)
-
-
 def _distributed() -> Any:
     """The optional ``distributed`` package (with its ``security`` module), or the fix."""
     try:
@@ -264,31 +233,25 @@ def _distributed() -> Any:
     return distributed
 
 
-# The TLS files of a Dask scheduler, as the command line names them.
-TLS_FLAGS = {"ca_file": "--tls-ca-file", "cert": "--tls-cert", "key": "--tls-key"}
-
-
 def dask_security(
     ca_file: str | os.PathLike | None, cert: str | os.PathLike | None, key: str | os.PathLike | None
 ) -> Any:
     """A ``distributed.security.Security`` for a ``tls://`` scheduler from PEM files (the CA,
     this client's certificate and key), encryption required; the error names the flag."""
-    files = {"ca_file": ca_file, "cert": cert, "key": key}
-    missing = [TLS_FLAGS[name] for name, value in files.items() if not value]
-    if missing:
+    files = {"--tls-ca-file": ca_file, "--tls-cert": cert, "--tls-key": key}  # flag: file
+    if missing := [flag for flag, value in files.items() if not value]:
         raise StudyInputError(
             f"a tls:// scheduler needs {', '.join(missing)}: give the CA certificate"
             " (--tls-ca-file), this client's certificate (--tls-cert) and its key (--tls-key),"
             " PEM files (docs/study.md, 'Dask: a trusted network, or TLS')"
         )
-    for name, value in files.items():
-        path = Path(value)
+    for flag, value in files.items():
         try:
-            with open(path, "rb") as handle:
+            with open(value, "rb") as handle:
                 handle.read(1)
         except OSError as error:
             raise StudyInputError(
-                f"{TLS_FLAGS[name]} {str(value)!r}: cannot be read ({error.strerror or error});"
+                f"{flag} {str(value)!r}: cannot be read ({error.strerror or error});"
                 " give the PEM file"
             ) from None
     return _distributed().security.Security(
@@ -304,7 +267,7 @@ def _dask_executor(scheduler: Any, security: Any = None) -> Iterator[tuple[Execu
     """A Dask executor on ``scheduler``. Dask sends pickled code: a scheduler must be on a
     trusted network, or reached over ``tls://`` with ``security``."""
     distributed = _distributed()
-    own_client = True
+    kwargs = {"security": security} if security is not None else {}
     if isinstance(scheduler, str):
         tls = scheduler.startswith("tls://")
         if tls and security is None:
@@ -317,7 +280,6 @@ def _dask_executor(scheduler: Any, security: Any = None) -> Iterator[tuple[Execu
                 f"TLS files were given but the scheduler {scheduler} is not tls://; write its"
                 " address as tls://HOST:PORT (or leave out the --tls-* flags)"
             )
-        kwargs = {"security": security} if security is not None else {}
         try:
             client = distributed.Client(scheduler, timeout="20s", **kwargs)
         except (OSError, TimeoutError, ValueError) as error:
@@ -327,9 +289,9 @@ def _dask_executor(scheduler: Any, security: Any = None) -> Iterator[tuple[Execu
                 " installed on each), or check the address (and, for tls://, the certificates)."
             ) from None
     elif isinstance(scheduler, distributed.Client):
-        client, own_client = scheduler, False
+        client = scheduler
     elif hasattr(scheduler, "scheduler_address"):  # a LocalCluster or another cluster object
-        client = distributed.Client(scheduler, **({"security": security} if security else {}))
+        client = distributed.Client(scheduler, **kwargs)
     else:
         raise StudyInputError(
             f"scheduler must be 'tcp://HOST:PORT', 'tls://HOST:PORT', a distributed.Client or a"
@@ -339,7 +301,7 @@ def _dask_executor(scheduler: Any, security: Any = None) -> Iterator[tuple[Execu
         # pure=False: two chunks with equal arguments are still two tasks.
         yield client.get_executor(pure=False), f"Dask at {client.scheduler.address}"
     finally:
-        if own_client:
+        if client is not scheduler:  # a Client given is the caller's to close
             client.close()
 
 
@@ -364,8 +326,24 @@ def open_executor(
         yield pool, f"{n} local process{'es' if n > 1 else ''} (spawn)"
 
 
-def _chunks(items: list, size: int) -> list[list]:
-    return [items[i : i + size] for i in range(0, len(items), size)]
+def _check_picklable(evaluate: Evaluate) -> None:
+    try:
+        pickle.dumps(evaluate)
+    except (pickle.PicklingError, AttributeError, TypeError) as error:
+        raise StudyInputError(
+            f"evaluate {evaluate!r} cannot be sent to worker processes ({error}); make it a"
+            " module-level function, or run with workers=0"
+        ) from None
+
+
+def _chunks(points: list[dict], size: int, done: set[str]) -> list[list[dict]]:
+    """The points not ``done`` in chunks cut from the whole study, not from what is left, so a
+    resumed run evaluates the same batches as a clean one."""
+    chunks = [
+        [p for p in points[i : i + size] if p["point_id"] not in done]
+        for i in range(0, len(points), size)
+    ]
+    return [chunk for chunk in chunks if chunk]
 
 
 def run_study(
@@ -384,16 +362,12 @@ def run_study(
     """Compute every point of ``spec`` not yet in ``out_dir/results.csv``; resumable.
 
     ``workers``: local spawned processes (default one per CPU; 0: this process), ignored with
-    ``scheduler`` (a Dask address, ``distributed.Client`` or cluster; ``security`` for
-    tls://). ``evaluate`` replaces the path's evaluation (a module-level function, to reach
-    workers); ``base`` defaults to :func:`sim.study.spec.base_config` of ``spec``; ``echo``
-    gets status lines and ``stream`` the progress bar. Spawned workers import the caller's
-    main module: call this under ``if __name__ == "__main__":``.
-
-    Failed points get a row with ``error`` and are retried by the next run. Raises
-    StudyInputError or ConfigError before computing anything (another study's folder, a busy
-    folder, missing extras, an unreachable scheduler, a bad value), StudyError when a worker
-    died or ``evaluate`` broke its contract (the finished rows are kept: rerun to resume).
+    ``scheduler`` (a Dask address, Client or cluster; ``security`` for tls://). ``evaluate``
+    replaces the path's (module-level, to reach workers); ``echo`` gets status lines and
+    ``stream`` the progress bar. Spawned workers import the caller's main module: call this
+    under ``if __name__ == "__main__":``. Raises StudyInputError or ConfigError before
+    computing anything, StudyError when a worker died or ``evaluate`` broke its contract (the
+    finished rows are kept: rerun to resume).
     """
     say = echo or (lambda _message: None)
     started = time.monotonic()
@@ -403,56 +377,38 @@ def run_study(
     digest = spec_hash(spec, base, points)
     evaluate = evaluate or default_evaluate(spec.study.path, base)
     if scheduler is None and workers != 0:
-        try:
-            pickle.dumps(evaluate)
-        except (pickle.PicklingError, AttributeError, TypeError) as error:
-            raise StudyInputError(
-                f"evaluate {evaluate!r} cannot be sent to worker processes ({error}); make it a"
-                " module-level function, or run with workers=0"
-            ) from None
+        _check_picklable(evaluate)
+    task = functools.partial(_run_chunk, evaluate, spec.study.turns, base, spec.study.path)
     out_dir.mkdir(parents=True, exist_ok=True)  # only once the study can run at all
+    failures: list[str] = []
+    executor_name = "none (nothing to do)"
     with locked_output(out_dir):
         prepare_folder(out_dir, spec, base, digest, len(points))
-        results = ResultsFile(out_dir / RESULTS_NAME, say)
-        try:
-            todo = [p for p in points if p["point_id"] not in results.done]
-            skipped = len(points) - len(todo)
-            retried = sum(p["point_id"] in results.failed_before for p in todo)
-            # Chunks are cut from the whole study, not from what is left: a resumed run
-            # evaluates the same batches as a clean one.
-            chunks = [
-                [p for p in chunk if p["point_id"] not in results.done]
-                for chunk in _chunks(points, spec.study.points_per_chunk)
-            ]
-            chunks = [chunk for chunk in chunks if chunk]
-            failures: list[str] = []
-            executor_name = "none (nothing to do)"
+        with contextlib.closing(ResultsFile(out_dir / RESULTS_NAME, say)) as results:
+            chunks = _chunks(points, spec.study.points_per_chunk, results.done)
+            todo = sum(map(len, chunks))
+            skipped = len(points) - todo
             if chunks:
-                with open_executor(workers, scheduler, len(chunks), security) as (
-                    executor,
-                    executor_name,
-                ):
+                opened = open_executor(workers, scheduler, len(chunks), security)
+                with opened as (executor, executor_name):
+                    retried = sum(p["point_id"] in results.failed_before for c in chunks for p in c)
                     note = f", retrying {retried} that failed before" if retried else ""
                     say(
                         f"study {spec.study.name}: {len(points)} points, {skipped} already in"
-                        f" {results.path}{note}; computing {len(todo)} in {len(chunks)}"
+                        f" {results.path}{note}; computing {todo} in {len(chunks)}"
                         f" chunk(s) on {executor_name}"
                     )
                     bar = _Progress(
                         spec.study.name, len(points), skipped, progress, stream or sys.stderr
                     )
-                    try:
-                        failures = _compute(executor, chunks, evaluate, spec, base, results, bar)
-                    finally:
-                        bar.close()
-        finally:
-            results.close()
+                    with contextlib.closing(bar):
+                        failures = _compute(executor, chunks, task, results, bar)
     return StudyRun(
         out_dir=out_dir,
         results_csv=out_dir / RESULTS_NAME,
         total=len(points),
         skipped=skipped,
-        computed=len(todo),
+        computed=todo,
         failed=len(failures),
         wall_s=time.monotonic() - started,
         executor=executor_name,
@@ -461,29 +417,19 @@ def run_study(
 
 
 def _compute(
-    executor: Executor,
-    chunks: list[list[dict[str, Any]]],
-    evaluate: Evaluate,
-    spec: StudySpec,
-    base: AlignConfig,
-    results: ResultsFile,
-    bar: _Progress,
+    executor: Executor, chunks: list[list[Point]], task: Callable, results: ResultsFile, bar: Any
 ) -> list[str]:
-    """Evaluate ``chunks``, appending each finished chunk's rows; the failures, "id: error"."""
-    by_id = {p["point_id"]: p for chunk in chunks for p in chunk}
-    futures = [
-        executor.submit(_run_chunk, evaluate, spec.study.turns, base, chunk) for chunk in chunks
-    ]
+    """``task`` on each chunk, appending each finished chunk's rows; the failures."""
+    futures = [executor.submit(task, chunk) for chunk in chunks]
     failures = []
     try:
-        for future in _completed(futures, executor):
-            rows = []
-            for pid, metrics, error, wall in _result(future):
-                rows.append(result_row(by_id[pid], metrics, error, wall, spec.study.path))
-                if error:
-                    failures.append(f"{pid}: {error}")
-            results.append(rows)
-            bar.advance(len(rows))
+        # The lazy inline executor's futures in order (each runs when waited for).
+        inline = isinstance(executor, _InlineExecutor)
+        for future in futures if inline else as_completed(futures):
+            done = _result(future)
+            results.append([row for row, _ in done])
+            failures += [failure for _, failure in done if failure]
+            bar.advance(len(done))
     except BaseException:
         for future in futures:
             future.cancel()  # nothing new starts; finished rows are on disk
@@ -498,14 +444,12 @@ def _result(future: Future) -> list:
         return future.result()
     except StudyError:
         raise
+    except BrokenProcessPool as error:
+        raise StudyError(
+            "a worker process died (killed, out of memory or crashed); the finished rows"
+            " are kept. Fix: rerun the same command to resume."
+        ) from error
     except Exception as error:
-        from concurrent.futures.process import BrokenProcessPool
-
-        if isinstance(error, BrokenProcessPool):
-            raise StudyError(
-                "a worker process died (killed, out of memory or crashed); the finished rows"
-                " are kept. Fix: rerun the same command to resume."
-            ) from error
         raise StudyError(
             f"a chunk could not be run ({one_line(error)}); the finished rows are kept."
             " Fix: see the error, then rerun the same command to resume."

@@ -1,14 +1,9 @@
 """What a gain study computes: a :class:`StudySpec` read from TOML, expanded into points.
 
-A study file has the tables ``[study]`` (name, path, turns, seed, chunk_size, config),
-``[grid]`` (gains: cartesian product), ``[random]`` (``n`` seeded samples of gain ranges,
-crossed with the grid) and ``[scenarios]`` (the world: a product crossed with every gain set);
-``config/study.toml`` is the commented template. Parameters are :mod:`sim.study.params`, each
-a configuration key; a point is an overlay on the base configuration (:func:`base_config`),
-completed with the base's values. A point's ``point_id`` hashes its canonical parameters with
-the digest of the whole base configuration, so it depends on the values only and a rerun
-recognises the points it has; another base gives other ids, and the spec hash that guards a
-results folder refuses it.
+``config/study.toml`` is the commented template of a study file. A point is an overlay on
+the base configuration (:func:`base_config`) completed with the base's values; its
+``point_id`` hashes the values with the base's digest, so a rerun recognises the points it
+has and the spec hash that guards a results folder refuses another base.
 """
 
 from __future__ import annotations
@@ -30,6 +25,7 @@ from sim.study.params import (
     GAINS,
     PARAMETERS,
     SCENARIO,
+    Point,
     base_point,
     complete_point,
     point_config,
@@ -43,11 +39,6 @@ MAX_POINTS = 1_000_000  # more than this is almost surely a typo in a grid
 # Simulated valve turns of a whole study (points × turns per episode): more is a typo.
 MAX_POINT_TURNS = 1_000_000
 DEFAULT_CHUNK_SIZE = {"reduced": 100, "full": 1}
-
-
-def _suggest(name: str, known: tuple[str, ...]) -> str:
-    close = difflib.get_close_matches(name, known, n=1)
-    return f" Did you mean {close[0]!r}?" if close else ""
 
 
 def _check_value(table: str, name: str, value: Any) -> Any:
@@ -67,8 +58,7 @@ def _check_value(table: str, name: str, value: Any) -> Any:
         return int(value)
     if not math.isfinite(value):
         raise ValueError(f"{where}: {value!r}: must be a finite number")
-    problem = PARAMETERS[name].low_problem(value)
-    if problem:
+    if problem := PARAMETERS[name].low_problem(value):
         raise ValueError(f"{where}: {problem}")
     return _real(value)
 
@@ -81,9 +71,11 @@ def _check_names(table: str, names: list[str], allowed: tuple[str, ...]) -> None
             raise ValueError(f"{table}.{name} is a scenario parameter: move it to [scenarios]")
         if table == "scenarios" and name in GAIN_NAMES:
             raise ValueError(f"scenarios.{name} is a gain: move it to [grid] or [random]")
+        close = difflib.get_close_matches(name, allowed, n=1)
+        hint = f" Did you mean {close[0]!r}?" if close else ""
         raise ValueError(
-            f"{table}.{name}: unknown parameter.{_suggest(name, allowed)} Known here:"
-            f" {', '.join(allowed)} (sim/study/params.py)"
+            f"{table}.{name}: unknown parameter.{hint} Known here: {', '.join(allowed)}"
+            " (sim/study/params.py)"
         )
 
 
@@ -97,11 +89,8 @@ def _check_table(table: str, values: dict[str, Any], allowed: tuple[str, ...]) -
         if not items:
             raise ValueError(f"{table}.{name}: the list is empty; give at least one value")
         checked = [_check_value(table, name, item) for item in items]
-        seen = set()
-        for item in checked:
-            if item in seen:
-                raise ValueError(f"{table}.{name}: {item!r} is listed twice; list each value once")
-            seen.add(item)
+        if twice := [item for i, item in enumerate(checked) if item in checked[:i]]:
+            raise ValueError(f"{table}.{name}: {twice[0]!r} is listed twice; list each value once")
         out[name] = checked
     return out
 
@@ -116,9 +105,8 @@ class StudySection(_Strict):
     name: str = Field(min_length=1, max_length=80)  # folder-safe
     # "reduced": sim/study/reduced.py (vectorised); "full": sim/closed_loop.py
     path: Literal["reduced", "full"] = "reduced"
-    turns: float = Field(1.0, gt=0, le=20)  # valve turns per episode (10 s each)
-    # Seeds [random], and the noise of every point unless [scenarios] sets seed (None: the
-    # base configuration's world.seed, for both).
+    turns: float = Field(1.0, gt=0, le=20)  # valve turns per episode
+    # Seeds [random] and every point's noise unless [scenarios] sets seed (None: world.seed).
     seed: int | None = Field(None, ge=0)
     chunk_size: int | None = Field(None, ge=1, le=100_000)  # points per task (None: 100 / 1)
     # The base configuration TOML file, relative to the study file (None: embedded defaults).
@@ -144,6 +132,12 @@ class Range(_Strict):
     low: float
     high: float
     log: bool = False
+
+    def at(self, u: float) -> float:
+        """The value at ``u`` in [0, 1), to 10 digits: readable CSV, exact round trip."""
+        low, high = (math.log(self.low), math.log(self.high)) if self.log else (self.low, self.high)
+        value = low + u * (high - low)
+        return float(f"{math.exp(value) if self.log else value:.10g}")
 
     @model_validator(mode="after")
     def _ordered(self) -> Range:
@@ -179,8 +173,7 @@ class RandomSection(_Strict):
             raise ValueError("random.controller: a controller is not a range; list it in [grid]")
         _check_names("random", list(value), tuple(GAINS))
         for name, rng in value.items():
-            problem = PARAMETERS[name].low_problem(rng.low)
-            if problem:
+            if problem := PARAMETERS[name].low_problem(rng.low):
                 raise ValueError(f"random.{name}.low: {problem}")
         return value
 
@@ -193,24 +186,19 @@ class StudySpec(_Strict):
     random: RandomSection | None = None
     scenarios: dict[str, list[Any]] = Field(default_factory=dict)  # scenario parameter -> values
 
-    @field_validator("grid")
+    @field_validator("grid", "scenarios")
     @classmethod
-    def _grid(cls, value: dict[str, list[Any]]) -> dict[str, list[Any]]:
-        return _check_table("grid", value, GAIN_NAMES)
-
-    @field_validator("scenarios")
-    @classmethod
-    def _scenarios(cls, value: dict[str, list[Any]]) -> dict[str, list[Any]]:
-        return _check_table("scenarios", value, SCENARIO_NAMES)
+    def _tables(cls, value: dict[str, list[Any]], info: Any) -> dict[str, list[Any]]:
+        allowed = GAIN_NAMES if info.field_name == "grid" else SCENARIO_NAMES
+        return _check_table(info.field_name, value, allowed)
 
     @model_validator(mode="after")
     def _consistent(self) -> StudySpec:
-        if self.random is not None:
-            both = sorted(set(self.grid) & set(self.random.ranges))
-            if both:
-                raise ValueError(
-                    f"grid.{both[0]} is also in [random]; keep each gain in one of the two tables"
-                )
+        ranges = self.random.ranges if self.random is not None else {}
+        if both := sorted(set(self.grid) & set(ranges)):
+            raise ValueError(
+                f"grid.{both[0]} is also in [random]; keep each gain in one of the two tables"
+            )
         n = self.count_points()
         if n > MAX_POINTS:
             raise ValueError(
@@ -242,15 +230,13 @@ _FIXES = {
 def _describe(error: ValidationError, source: str) -> str:
     lines = [f"invalid study specification in {source}:"]
     for item in error.errors():
-        loc = [str(part) for part in item["loc"] if part != "ranges"]
-        where = ".".join(loc) or "(top level)"
+        where = ".".join(str(part) for part in item["loc"] if part != "ranges") or "(top level)"
         message = item["msg"].removeprefix("Value error, ")
         fix = _FIXES.get(item["type"], " Fix: see the commented value in config/study.toml.")
         got = f" (got {item['input']!r})" if item["type"] not in ("missing", "value_error") else ""
-        if message.startswith(("grid.", "random.", "scenarios.")):
-            lines.append(f"  {message}{got}.{fix}")  # the message names the field itself
-        else:
-            lines.append(f"  {where}: {message}{got}.{fix}")
+        if not message.startswith(("grid.", "random.", "scenarios.")):  # else it names the field
+            message = f"{where}: {message}"
+        lines.append(f"  {message}{got}.{fix}")
     return "\n".join(lines)
 
 
@@ -265,14 +251,11 @@ def parse_spec(data: dict[str, Any], source: str = "<dict>") -> StudySpec:
 def load_spec(path: str | Path) -> StudySpec:
     """Read and validate a study TOML file."""
     path = Path(path)
-    data = read_toml(path, kind="study file", template="config/study.toml")
-    return parse_spec(data, str(path))
+    return parse_spec(read_toml(path, kind="study file", template="config/study.toml"), str(path))
 
 
 def base_config(
-    spec: StudySpec,
-    study_file: str | Path | None = None,
-    overrides: dict[str, Any] | None = None,
+    spec: StudySpec, study_file: str | Path | None = None, overrides: dict | None = None
 ) -> AlignConfig:
     """``[study] config`` (relative to ``study_file``'s folder, else the current directory) or
     the embedded defaults, with ``overrides`` (dotted keys, ``--set``) on top."""
@@ -336,19 +319,10 @@ def _uniform(seed: int, name: str, index: int) -> float:
 
 
 def _random_sets(section: RandomSection, seed: int) -> list[dict[str, float]]:
-    sets = []
-    for i in range(section.n):
-        sample = {}
-        for name in sorted(section.ranges):
-            rng = section.ranges[name]
-            u = _uniform(seed, name, i)
-            if rng.log:
-                value = math.exp(math.log(rng.low) + u * (math.log(rng.high) - math.log(rng.low)))
-            else:
-                value = rng.low + u * (rng.high - rng.low)
-            sample[name] = float(f"{value:.10g}")  # 10 digits: readable CSV, exact round trip
-        sets.append(sample)
-    return sets
+    names = sorted(section.ranges)
+    return [
+        {n: section.ranges[n].at(_uniform(seed, n, i)) for n in names} for i in range(section.n)
+    ]
 
 
 def grid_product(table: dict[str, list[Any]]) -> list[dict[str, Any]]:
@@ -395,23 +369,20 @@ def expand_points(spec: StudySpec, base: AlignConfig) -> list[dict[str, Any]]:
         gain_sets = [{**g, **s} for g in gain_sets for s in samples]
     scenarios = grid_product(spec.scenarios)
     points, seen = [], {}
-    for gains in gain_sets:
-        for scenario in scenarios:
-            params = _canonical({"seed": seed, **gains, **scenario}, base, defaults)
-            pid = _hash_point(params, digest)
-            if pid in seen:
-                raise ConfigError(
-                    f"points {seen[pid]} and {len(points)} of the study are the same simulation"
-                    f" ({params}); remove the duplicate values"
-                )
-            seen[pid] = len(points)
-            points.append({"point_id": pid, **params})
+    for gains, scenario in itertools.product(gain_sets, scenarios):
+        params = _canonical({"seed": seed, **gains, **scenario}, base, defaults)
+        pid = _hash_point(params, digest)
+        if pid in seen:
+            raise ConfigError(
+                f"points {seen[pid]} and {len(points)} of the study are the same simulation"
+                f" ({params}); remove the duplicate values"
+            )
+        seen[pid] = len(points)
+        points.append({"point_id": pid, **params})
     return points
 
 
-def spec_hash(
-    spec: StudySpec, base: AlignConfig, points: list[dict[str, Any]] | None = None
-) -> str:
+def spec_hash(spec: StudySpec, base: AlignConfig, points: list[Point] | None = None) -> str:
     """Hash of what a study's results depend on: path, turns, base digest, the set of point
     ids (``points``: from :func:`expand_points`, if the caller has them); not name or
     chunk_size."""

@@ -193,10 +193,11 @@ class RunLogWriter:
 
 
 def _coercion(prop: Mapping[str, Any]) -> Any:
-    """How a field of schema ``prop`` is logged: a vector given as None as NaNs (``null``)."""
+    """How a field of schema ``prop`` is logged: a vector given as None as ``null`` s (read
+    back as NaN; not counted as non-finite, and encoded once)."""
     if prop["type"] == "array":
         size = prop["maxItems"]
-        return lambda value: [math.nan] * size if value is None else value
+        return lambda value: [None] * size if value is None else value
     return {"boolean": bool, "string": str, "integer": int}.get(prop["type"])
 
 

@@ -175,8 +175,10 @@ def test_nan_and_inf_become_null(tmp_path):
 def test_unknown_vectors_are_logged_as_nulls(tmp_path):
     with open_closed_loop_log(tmp_path / "run.mcap") as log:
         log.estimate(0.0, [0.0, 0.0], None, False, True, "no z_G input", [0.0, 0.0], None)
+        assert log.nonfinite_messages["/estimate"] == 0  # unknown, not a measured NaN
+        log.estimate(0.001, [math.nan, 0.0], None, False, True, "", [0.0, 0.0], None)
         assert log.nonfinite_messages["/estimate"] == 1
-    ((_, message),) = read_run_log(tmp_path / "run.mcap")["/estimate"]
+    (_, message), _ = read_run_log(tmp_path / "run.mcap")["/estimate"]
     assert message["valve_axis_base"] == [None, None, None]
     assert message["n_std"] == [None, None]
     assert message["alarm_reason"] == "no z_G input"

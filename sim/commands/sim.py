@@ -7,7 +7,8 @@ metrics and the two moments of :class:`align_ctrl.metrics.TurnMoments` (``end_of
 last control tick, or the stop; ``at_rest``: after the smooth stop), measured and true;
 ``timing`` is the loop's. Times are s since the run's first tick. Exit code 3
 (``EXIT_STOPPED``) when the supervisor stopped any run, 0 when every run completed.
-``--snapshot`` and ``--view`` (MuJoCo world) are refused before the run when they cannot work.
+``--snapshot``, ``--view`` and ``--run-file`` (MuJoCo world) are refused before the run when
+they cannot work.
 """
 
 from __future__ import annotations
@@ -15,7 +16,6 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
-import math
 import sys
 from pathlib import Path
 
@@ -204,18 +204,22 @@ def _outputs(args: argparse.Namespace) -> tuple[Path | None, dict[str, list[Path
 
 
 def _check_pictures(args: argparse.Namespace, engine: str) -> None:
-    """Refuse --snapshot and --view now when they cannot work: both need the MuJoCo world,
-    --view a display and --snapshot an off-screen OpenGL back end (tried now)."""
+    """Refuse --snapshot, --view and --run-file now when they cannot work: all need the MuJoCo
+    world, --view a display and --snapshot an off-screen OpenGL back end (tried now)."""
     if args.view:
         from sim.mujoco_render import has_display
 
         if not has_display():
             raise UsageError("--view needs a display; use --snapshot FILE.png")
-    for flag, asked in (("--snapshot", args.snapshot is not None), ("--view", args.view)):
+    for flag, asked, what in (
+        ("--snapshot", args.snapshot is not None, "shows the MuJoCo world"),
+        ("--view", args.view, "shows the MuJoCo world"),
+        ("--run-file", args.run_file is not None, "records the wrist F/T and the joint torques"),
+    ):
         if asked and engine != "mujoco":
+            neither = ", which has neither" if flag == "--run-file" else ""
             raise UsageError(
-                f"{flag} shows the MuJoCo world; world.engine is {engine!r}. Fix: add"
-                " --world mujoco"
+                f"{flag} {what}; world.engine is {engine!r}{neither}. Fix: add --world mujoco"
             )
     if args.snapshot is not None:
         from sim.mujoco_render import RenderUnavailable, check_offscreen_gl
@@ -226,87 +230,64 @@ def _check_pictures(args: argparse.Namespace, engine: str) -> None:
             raise UsageError(f"--snapshot: {error}") from None
 
 
-class _Pictures:
-    """--snapshot and --view of one run, attached to the built world: the start frame before
-    the loop, the end frame after the smooth stop (:meth:`write`: the ``at_rest`` moment)."""
+class _RunOutputs:
+    """One run's --snapshot, --view and --run-file, attached to the built world with the
+    moments' observer (:meth:`on_world`): the start frame before the loop, the end frame and
+    the run file after the smooth stop (:meth:`write`: the ``at_rest`` moment)."""
 
-    def __init__(self, snapshot: bool, view: bool) -> None:
-        self.snapshot, self.view = snapshot, view
-        self.snapshotter = self.start = self.viewer = None
+    def __init__(self, snapshot: Path | None, view: bool, run_file: Path | None, config, moments):
+        self.snapshot, self.view, self.run_file = snapshot, view, run_file
+        self.config, self.moments = config, moments
+        self.snapshotter = self.start = self.viewer = self.recorder = None
 
-    def attach(self, world) -> list:
-        from sim.mujoco_render import RenderUnavailable, Snapshotter, ViewerSync
+    def on_world(self, world) -> list:
+        self.moments.truth = world.truth
+        observers = [self.moments]
+        if self.snapshot is not None or self.view:
+            from sim.mujoco_render import RenderUnavailable, Snapshotter, ViewerSync
 
-        observers = []
-        try:
-            if self.snapshot:
-                self.snapshotter = Snapshotter(world.plant)
-                self.start = self.snapshotter.capture()
-            if self.view:
-                self.viewer = ViewerSync(world.plant, every_ticks=VIEW_SYNC_EVERY_TICKS)
-                observers.append(self.viewer)
-        except RenderUnavailable as error:  # before the loop: nothing has moved
-            raise UsageError(str(error)) from None
-        return observers
-
-    def write(self, path: Path, force: bool) -> None:
-        from sim.mujoco_render import write_side_by_side
-
-        end = self.snapshotter.capture()
-        with atomic_path(path, force=force) as tmp:
-            write_side_by_side([("start", self.start), ("end (at rest)", end)], tmp)
-
-    def close(self) -> None:
-        if self.viewer is not None:
-            self.viewer.close()
-        if self.snapshotter is not None:
-            self.snapshotter.close()
-
-
-def _on_world(pictures, run_file: Path | None, config, moments):
-    """``on_world`` of the run: the moments' observer (given the world's truth), the pictures'
-    and, with ``--run-file``, the recorder (put in the returned list once built)."""
-    recorder: list = []
-
-    def on_world(world) -> list:
-        moments.truth = world.truth
-        observers = [moments]
-        if pictures is not None:
-            observers += pictures.attach(world)
-        if run_file is not None:
+            try:
+                if self.snapshot is not None:
+                    self.snapshotter = Snapshotter(world.plant)
+                    self.start = self.snapshotter.capture()
+                if self.view:
+                    self.viewer = ViewerSync(world.plant, every_ticks=VIEW_SYNC_EVERY_TICKS)
+                    observers.append(self.viewer)
+            except RenderUnavailable as error:  # before the loop: nothing has moved
+                raise UsageError(str(error)) from None
+        if self.run_file is not None:
             from sim.runfile import RunFileRecorder
 
-            recorder.append(RunFileRecorder(world, config))
-            observers.append(recorder[0])
+            self.recorder = RunFileRecorder(world, self.config)
+            observers.append(self.recorder)
         return observers
 
-    return on_world, recorder
+    def write(self, force: bool) -> None:
+        """The snapshot and the run file (atomically); a run too short for one is said so."""
+        from align_ctrl.runfile import write_run
 
+        if self.snapshot is not None:
+            from sim.mujoco_render import write_side_by_side
 
-def _write_run_file(recorder, path: Path, force: bool) -> None:
-    """The run file of ``--run-file`` (atomically); a run too short for one is said so."""
-    from align_ctrl.runfile import write_run
+            end = self.snapshotter.capture()
+            with atomic_path(self.snapshot, force=force) as tmp:
+                write_side_by_side([("start", self.start), ("end (at rest)", end)], tmp)
+        if self.recorder is None:
+            return
+        try:
+            record = self.recorder.record()
+        except ValueError as error:
+            print(
+                f"align-ctrl sim: --run-file {self.run_file} not written: {error}", file=sys.stderr
+            )
+            return
+        with atomic_path(self.run_file, force=force) as tmp:
+            write_run(tmp, record)
 
-    try:
-        record = recorder.record()
-    except ValueError as error:
-        print(f"align-ctrl sim: --run-file {path} not written: {error}", file=sys.stderr)
-        return
-    with atomic_path(path, force=force) as tmp:
-        write_run(tmp, record)
-
-
-def _stop_fields(outcome, metrics: dict, turns_planned: float) -> dict:
-    """Whether the run completed its turn; if not, when and why the supervisor stopped it."""
-    stopped = outcome.stop_reason is not None
-    return {
-        "stopped": stopped,
-        "stop_reason": outcome.stop_reason,
-        "stop_time_s": outcome.stop_time_s,
-        "turn_completed": not stopped,
-        "turns_planned": float(turns_planned),
-        "turns_completed": metrics["turns"],
-    }
+    def close(self) -> None:
+        for each in (self.viewer, self.snapshotter):
+            if each is not None:
+                each.close()
 
 
 def _stop_line(m: dict) -> str:
@@ -317,21 +298,19 @@ def _stop_line(m: dict) -> str:
     )
 
 
-def _truth(moment: dict | None, key: str) -> float | None:
-    return None if moment is None or moment["truth"] is None else moment["truth"][key]
-
-
-def _measured(moment: dict | None, key: str) -> float | None:
-    return None if moment is None else moment["measured"][key]
+def _at(moment: dict | None, part: str, key: str) -> float | None:
+    """A figure of a moment's ``truth`` or ``measured`` part, None where there is none."""
+    figures = None if moment is None else moment[part]
+    return None if figures is None else figures[key]
 
 
 def _summary(name: str, m: dict) -> str:
     fmt, end = fmt_or_na, m["end_of_turn"]
     return (
         f"{name:>10}: misalignment {fmt(m['misalignment_initial_deg'], '.3f')}° →"
-        f" {fmt(_truth(end, 'misalignment_deg'), '.4f')}°, lateral force"
-        f" {fmt(_truth(end, 'lateral_force_N'), '.3f')} N (measured"
-        f" {fmt(_measured(end, 'lateral_force_N'), '.3f')} N) at the end of the turn,"
+        f" {fmt(_at(end, 'truth', 'misalignment_deg'), '.4f')}°, lateral force"
+        f" {fmt(_at(end, 'truth', 'lateral_force_N'), '.3f')} N (measured"
+        f" {fmt(_at(end, 'measured', 'lateral_force_N'), '.3f')} N) at the end of the turn,"
         f" |τ_xy| rms first/last half turn {fmt(m['torque_rms_first_half_turn_Nm'], '.3f')}/"
         f"{fmt(m['torque_rms_last_half_turn_Nm'], '.4f')} N·m, peak"
         f" {fmt(m['peak_torque_Nm'], '.3f')} N·m, converged (0.1°) at"
@@ -345,53 +324,42 @@ def _rest_line(m: dict) -> str:
     when = "n/a" if rest is None else fmt(rest["t_s"], ".3f")
     return (
         f"{'':>12}at rest (t = {when} s): misalignment"
-        f" {fmt(_truth(rest, 'misalignment_deg'), '.4f')}°,"
-        f" lateral force {fmt(_truth(rest, 'lateral_force_N'), '.3f')} N (measured"
-        f" {fmt(_measured(rest, 'lateral_force_N'), '.3f')} N)"
+        f" {fmt(_at(rest, 'truth', 'misalignment_deg'), '.4f')}°,"
+        f" lateral force {fmt(_at(rest, 'truth', 'lateral_force_N'), '.3f')} N (measured"
+        f" {fmt(_at(rest, 'measured', 'lateral_force_N'), '.3f')} N)"
     )
 
 
-# Flags that set one key: (attribute, key, None or (the value's check, what to give instead),
-# None or the key's value from the flag's and the configuration's world).
-_FLAGS = (
-    (
-        "misalignment_deg",
-        "world.misalignment_deg",
-        (lambda v: 0 <= v <= 15, "use 0 to 15 degrees"),
-        None,
-    ),
-    ("misalignment_direction_deg", "world.misalignment_direction_deg", None, None),
-    ("offset_mm", "world.offset", None, lambda v, w: [x * 1e-3 for x in v]),
-    (
-        "turns",
-        "runner.turns",
-        (lambda v: math.isfinite(v) and 0 < v <= 20, "give a number of turns in (0, 20]"),
-        None,
-    ),
-    ("world", "world.engine", None, None),
-    ("sensing", "sensing.source", None, None),
-    ("seed", "world.seed", None, None),
-    ("torque_bias_nm", "world.sensor.bias", None, lambda v, w: [*w.sensor.bias[:3], *v]),
-    (
-        "sensor_yaw_error_deg",
-        "world.sensor.mount_rpy_deg",
-        None,
-        lambda v, w: [*w.sensor.mount_rpy_deg[:2], -v],
-    ),
-    (
-        "k_factor",
-        "contact.k",
-        (lambda v: math.isfinite(v) and v > 0, "must be a number > 0"),
-        lambda v, w: v * w.contact.k,
-    ),
-    (
-        "latency_ms",
-        "world.sensor.latency_s",
-        (lambda v: math.isfinite(v) and v >= 0, "must be >= 0"),
-        lambda v, w: v * 1e-3,
-    ),
-    ("admittance_gain", "controller.admittance_gain", None, None),
-)
+# The flags that set one key each (the argparse attribute: the key), with, for some, the
+# value's check (and what to give instead) and the key's value from the flag's and the
+# configuration's world. Every number is finite by then (_check_numbers).
+_KEYS = {
+    "misalignment_deg": "world.misalignment_deg",
+    "misalignment_direction_deg": "world.misalignment_direction_deg",
+    "offset_mm": "world.offset",
+    "turns": "runner.turns",
+    "world": "world.engine",
+    "sensing": "sensing.source",
+    "seed": "world.seed",
+    "torque_bias_nm": "world.sensor.bias",
+    "sensor_yaw_error_deg": "world.sensor.mount_rpy_deg",
+    "k_factor": "contact.k",
+    "latency_ms": "world.sensor.latency_s",
+    "admittance_gain": "controller.admittance_gain",
+}
+_CHECKS = {
+    "misalignment_deg": (lambda v: 0 <= v <= 15, "use 0 to 15 degrees"),
+    "turns": (lambda v: 0 < v <= 20, "give a number of turns in (0, 20]"),
+    "k_factor": (lambda v: v > 0, "must be a number > 0"),
+    "latency_ms": (lambda v: v >= 0, "must be >= 0"),
+}
+_TO_KEY = {
+    "offset_mm": lambda v, w: [x * 1e-3 for x in v],
+    "torque_bias_nm": lambda v, w: [*w.sensor.bias[:3], *v],
+    "sensor_yaw_error_deg": lambda v, w: [*w.sensor.mount_rpy_deg[:2], -v],
+    "k_factor": lambda v, w: v * w.contact.k,
+    "latency_ms": lambda v, w: v * 1e-3,
+}
 _NOMINAL_CALIBRATION = {"dq": [0.0] * 7, "dl": [[0.0] * 3] * 8}
 
 
@@ -399,13 +367,14 @@ def _flag_keys(args: argparse.Namespace, base) -> dict[str, tuple[str, object]]:
     """The keys the given flags set, computed against the configuration without them."""
     w = base.world
     keys: dict[str, tuple[str, object]] = {}
-    for name, key, check, to_key in _FLAGS:
+    for name, key in _KEYS.items():
         value, flag = getattr(args, name), "--" + name.replace("_", "-")
         if value is None:
             continue
-        if check is not None and not check[0](value):
-            raise UsageError(f"{flag} {value}: {check[1]}")
-        keys[key] = (flag, value if to_key is None else to_key(value, w))
+        check, what = _CHECKS.get(name, (None, None))
+        if check is not None and not check(value):
+            raise UsageError(f"{flag} {value}: {what}")
+        keys[key] = (flag, _TO_KEY[name](value, w) if name in _TO_KEY else value)
     if args.controller not in (None, "all"):
         keys["controller.mode"] = ("--controller", args.controller)
     if args.calibration is not None:
@@ -425,32 +394,32 @@ def _run_one(args, effective, name: str, log_path, snapshot_path, run_file, limi
     from sim.closed_loop import run_closed_loop, to_record
 
     config = effective.config
+    run_config = config.overlay({"controller.mode": name})
+    # The end of the turn's truth is the record's last row (the last control tick).
+    moments = TurnMoments(run_config.runner.dt, truth_each_control_tick=False)
+    outputs = _RunOutputs(snapshot_path, args.view, run_file, run_config, moments)
     with contextlib.ExitStack() as stack:
-        pictures = None
-        if snapshot_path is not None or args.view:
-            pictures = _Pictures(snapshot_path is not None, args.view)
-            stack.callback(pictures.close)
+        stack.callback(outputs.close)
         log = None
         if log_path is not None:
             log = open_run_log(stack, log_path, config, name, args.force)
-        run_config = config.overlay({"controller.mode": name})
-        # The end of the turn's truth is the record's last row (the last control tick).
-        moments = TurnMoments(run_config.runner.dt, truth_each_control_tick=False)
-        on_world, recorder = _on_world(pictures, run_file, run_config, moments)
-        outcome = run_closed_loop(run_config, log=log, on_world=on_world)
-        if snapshot_path is not None:
-            pictures.write(snapshot_path, args.force)
-        if recorder:
-            _write_run_file(recorder[0], run_file, args.force)
+        outcome = run_closed_loop(run_config, log=log, on_world=outputs.on_world)
+        outputs.write(args.force)
     record = to_record(outcome, limits.lower_limits, limits.upper_limits)
     metrics = closed_loop_metrics(record, name, wall_s=outcome.wall_s)
     # The record's "final" figures are the end of the turn's truth: reported there, once.
     end_truth = truth_figures(
         metrics.pop("misalignment_final_deg"), metrics.pop("lateral_force_final_N")
     )
+    stopped = outcome.stop_reason is not None  # if so, when and why the supervisor stopped it
     metrics = {
         "controller": metrics.pop("controller"),
-        **_stop_fields(outcome, metrics, config.runner.turns),
+        "stopped": stopped,
+        "stop_reason": outcome.stop_reason,
+        "stop_time_s": outcome.stop_time_s,
+        "turn_completed": not stopped,
+        "turns_planned": float(config.runner.turns),
+        "turns_completed": metrics["turns"],
         **metrics,
         **moments.report(end_of_turn_truth=end_truth),
         "timing": outcome.loop.timing_report(),
@@ -460,7 +429,7 @@ def _run_one(args, effective, name: str, log_path, snapshot_path, run_file, limi
     return metrics, record
 
 
-def _print_text(args, config, effective, transport: str, results: dict, written: list) -> None:
+def _print_text(args, config, effective, transport: str, results: dict, plot, files) -> None:
     """The runs as text: the set-up, each controller's lines, and the files written."""
     from align_ctrl.metrics import timing_line
 
@@ -486,8 +455,13 @@ def _print_text(args, config, effective, transport: str, results: dict, written:
             print(f"{'':>12}… {len(events) - 3} more event(s) in --json")
         if m["stopped"]:
             print(_stop_line(m))
-    for line in written:
-        print(line)
+    if plot is not None:
+        print(f"wrote {plot}")
+    if args.log is not None:
+        print(f"wrote run log(s) next to {Path(args.log)}")
+    for name, what in (("run_file", "run file(s)"), ("snapshot", "snapshot(s)")):
+        if getattr(args, name) is not None:
+            print(f"wrote {what} {', '.join(str(path) for path in files[name])}")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -503,11 +477,6 @@ def run(args: argparse.Namespace) -> int:
     effective = load_effective(args, lambda base: _flag_keys(args, base))
     config = effective.config
     _check_pictures(args, config.world.engine)
-    if args.run_file is not None and config.world.engine != "mujoco":
-        raise UsageError(
-            f"--run-file records the wrist F/T and the joint torques; world.engine is"
-            f" {config.world.engine!r}, which has neither. Fix: add --world mujoco"
-        )
     try:
         transport = sensor_transport(config)
     except ValueError as error:
@@ -537,17 +506,8 @@ def run(args: argparse.Namespace) -> int:
                 file=sys.stderr,
             )
     else:
-        written = [f"wrote {plot}"] if plot is not None else []
-        if args.log is not None:
-            written.append(f"wrote run log(s) next to {Path(args.log)}")
-        for name, what in (("run_file", "run file(s)"), ("snapshot", "snapshot(s)")):
-            if getattr(args, name) is not None:
-                written.append(f"wrote {what} {', '.join(str(path) for path in files[name])}")
-        _print_text(args, config, effective, transport, results, written)
+        _print_text(args, config, effective, transport, results, plot, files)
     if interrupted:
-        print(
-            f"align-ctrl sim: {interrupted}; the runs not started were skipped",
-            file=sys.stderr,
-        )
+        print(f"align-ctrl sim: {interrupted}; the runs not started were skipped", file=sys.stderr)
         return EXIT_INTERRUPTED
     return EXIT_STOPPED if stopped else EXIT_OK

@@ -71,26 +71,24 @@ def _pad_offsets(m) -> list[tuple[float, float, float]]:
     return [(float(u), float(w), 1.0 / (n * n)) for u in us for w in ws]
 
 
-def _finger_sites_xml(config: AlignConfig, tool: NDArray, indent: str) -> list[str]:
-    """The finger sites, ``tool`` being the tool frame's origin in the body holding them."""
+def _sites_xml(config: AlignConfig, kind: str, indent: str, tool: NDArray | None = None):
+    """The spring ends on both fingers (``kind`` finger, about the ``tool`` frame's origin in
+    the body holding them) or on the valve's rim (``kind`` rim)."""
     c, pads = config.world.contact, _pad_offsets(config.world.mujoco)
+    radius = c.r_gripper if kind == "finger" else c.r_valve
     out = []
     for sign, name in ((1.0, "p"), (-1.0, "m")):
         for j, (u, depth, _) in enumerate(pads):
-            g = tool + np.array([sign * c.r_gripper, sign * u, depth])
-            out.append(f'{indent}<site name="finger_{name}{j}" pos="{_f(g)}" size="0.002"/>')
+            point = np.array([sign * radius, sign * u, depth])
+            point = point if tool is None else tool + point
+            out.append(f'{indent}<site name="{kind}_{name}{j}" pos="{_f(point)}" size="0.002"/>')
     return out
 
 
 def _valve_xml(config: AlignConfig, R_base_valve: NDArray, p_base_valve: NDArray) -> list[str]:
     """The valve: its mount (the F/T's site) and the turning part with the rim sites."""
     w, m = config.world, config.world.mujoco
-    c, pads = w.contact, _pad_offsets(m)
-    rims = []
-    for sign, name in ((1.0, "p"), (-1.0, "m")):
-        for j, (u, depth, _) in enumerate(pads):
-            point = np.array([sign * c.r_valve, sign * u, depth])
-            rims.append(f'        <site name="rim_{name}{j}" pos="{_f(point)}" size="0.002"/>')
+    c = w.contact
     v, inertia = w.valve, m.valve_inertia_kgm2
     return [
         f'    <body name="valve_mount" pos="{_f(p_base_valve)}"'
@@ -106,7 +104,7 @@ def _valve_xml(config: AlignConfig, R_base_valve: NDArray, p_base_valve: NDArray
         f' diaginertia="{_f((inertia / 2, inertia / 2, inertia))}"/>',
         f'        <geom type="cylinder" size="{c.r_valve!r} 0.004" rgba="0.75 0.2 0.15 0.6"/>',
         f'        <geom type="box" size="{c.r_valve!r} 0.008 0.012" rgba="0.75 0.2 0.15 1"/>',
-        *rims,
+        *_sites_xml(config, "rim", "        "),
         "      </body>",
         "    </body>",
     ]
@@ -115,16 +113,14 @@ def _valve_xml(config: AlignConfig, R_base_valve: NDArray, p_base_valve: NDArray
 def _tendons_xml(config: AlignConfig) -> list[str]:
     """The contact springs: zero-rest-length spatial tendons, finger site to rim site."""
     c, m = config.world.contact, config.world.mujoco
-    out = []
-    for name in ("p", "m"):
-        for j, (_, _, share) in enumerate(_pad_offsets(m)):
-            out.append(
-                f'    <spatial name="spring_{name}{j}" stiffness="{c.k * share!r}"'
-                f' damping="{m.contact_damping_Ns_per_m * share!r}" springlength="0"'
-                ' width="0.0008" rgba="0.1 0.7 0.2 1">'
-                f'<site site="finger_{name}{j}"/><site site="rim_{name}{j}"/></spatial>'
-            )
-    return out
+    return [
+        f'    <spatial name="spring_{name}{j}" stiffness="{c.k * share!r}"'
+        f' damping="{m.contact_damping_Ns_per_m * share!r}" springlength="0"'
+        ' width="0.0008" rgba="0.1 0.7 0.2 1">'
+        f'<site site="finger_{name}{j}"/><site site="rim_{name}{j}"/></spatial>'
+        for name in ("p", "m")
+        for j, (_, _, share) in enumerate(_pad_offsets(m))
+    ]
 
 
 def _header_xml(config: AlignConfig, model: str) -> list[str]:
@@ -141,22 +137,23 @@ def _header_xml(config: AlignConfig, model: str) -> list[str]:
     ]
 
 
-_VALVE_SENSORS = [
-    '    <force name="valve_force" site="valve_ft"/>',
-    '    <torque name="valve_torque" site="valve_ft"/>',
-]
+def _ft_xml(name: str) -> list[str]:
+    """The force and torque sensors of the F/T site ``{name}_ft``."""
+    return [f'    <{kind} name="{name}_{kind}" site="{name}_ft"/>' for kind in ("force", "torque")]
 
 
 def build_contact_mjcf(config: AlignConfig) -> str:
     """The grasp alone: the valve at the origin and a ``mocap`` gripper (the tool frame) with
     the same sites and springs, to check the contact against the paper's model."""
-    lines = _header_xml(config, "align_ctrl_grasp")
-    lines += ['    <body name="gripper" mocap="true">']
-    lines += _finger_sites_xml(config, np.zeros(3), "      ")
-    lines += ["    </body>"]
-    lines += _valve_xml(config, np.eye(3), np.zeros(3))
-    lines += ["  </worldbody>", "  <tendon>", *_tendons_xml(config), "  </tendon>"]
-    lines += ["  <sensor>", *_VALVE_SENSORS, "  </sensor>", "</mujoco>"]
+    lines = [
+        *_header_xml(config, "align_ctrl_grasp"),
+        '    <body name="gripper" mocap="true">',
+        *_sites_xml(config, "finger", "      ", np.zeros(3)),
+        "    </body>",
+        *_valve_xml(config, np.eye(3), np.zeros(3)),
+        *("  </worldbody>", "  <tendon>", *_tendons_xml(config), "  </tendon>"),
+        *("  <sensor>", *_ft_xml("valve"), "  </sensor>", "</mujoco>"),
+    ]
     return "\n".join(lines)
 
 
@@ -166,17 +163,14 @@ def build_mjcf(config: AlignConfig) -> str:
     cal = kinematic_calibration(w.calibration)
     dl, dq = np.asarray(cal.dl), np.asarray(cal.dq)
     kj = math.degrees(w.joint_stiffness_Nm_per_deg)  # N·m/rad
-    R_bv, p_bv = valve_pose(config)
-    c = w.contact
     tool = np.asarray(w.tool_offset)
     grey = 'rgba="0.55 0.58 0.62 1"'
     lines = _header_xml(config, "align_ctrl_gen3_valve")
     lines.append('    <geom name="floor" type="plane" size="1.5 1.5 0.01" rgba="0.9 0.9 0.88 1"/>')
-    mass, com, (ixx, iyy, izz, ixy, ixz, iyz) = GEN3_INERTIALS["base_link"]
+    mass, com, inertia = GEN3_INERTIALS["base_link"]
     lines += [
         '    <body name="base_link" pos="0 0 0">',
-        f'      <inertial pos="{_f(com)}" mass="{mass!r}"'
-        f' fullinertia="{_f((ixx, iyy, izz, ixy, ixz, iyz))}"/>',
+        f'      <inertial pos="{_f(com)}" mass="{mass!r}" fullinertia="{_f(inertia)}"/>',
         f'      <geom type="cylinder" size="0.05 0.078" pos="0 0 0.078" {grey}/>',
     ]
     indent = "      "
@@ -196,8 +190,8 @@ def build_mjcf(config: AlignConfig) -> str:
     # end_effector_link with the gripper welded to it: the wrist F/T sits between them.
     ee_pos = np.add(END_EFFECTOR.xyz, dl[len(JOINTS)])
     ee_R = pin.rpy.rpyToMatrix(*END_EFFECTOR.rpy)
-    finger, e_z = np.array([c.r_gripper, 0.0, 0.0]), np.array([0.0, 0.0, 1.0])
-    sites = _finger_sites_xml(config, tool, indent + "  ")
+    finger, e_z = np.array([w.contact.r_gripper, 0.0, 0.0]), np.array([0.0, 0.0, 1.0])
+    sites = _sites_xml(config, "finger", indent + "  ", tool)
     lines += [
         f'{indent}<body name="gripper" pos="{_f(ee_pos)}" quat="{_f(_mat_to_quat(ee_R))}"'
         ' gravcomp="1">',
@@ -217,22 +211,15 @@ def build_mjcf(config: AlignConfig) -> str:
         *sites,
         f"{indent}</body>",
     ]
-    for _ in JOINTS:
-        indent = indent[:-2]
-        lines.append(f"{indent}</body>")
-    lines.append("    </body>")
-    lines += _valve_xml(config, R_bv, p_bv)
+    lines += [" " * n + "</body>" for n in range(len(indent) - 2, 2, -2)]  # the links, base_link
+    lines += _valve_xml(config, *valve_pose(config))
     lines += ["  </worldbody>", "  <tendon>", *_tendons_xml(config), "  </tendon>", "  <actuator>"]
     for spec in JOINTS:
         lines.append(
             f'    <general name="servo_{spec.name}" joint="{spec.name}" gainprm="1"'
             f' biastype="affine" biasprm="0 {-kj!r} 0"/>'
         )
-    lines += ["  </actuator>", "  <sensor>", *_VALVE_SENSORS]
-    lines += ['    <force name="wrist_force" site="wrist_ft"/>']
-    lines += ['    <torque name="wrist_torque" site="wrist_ft"/>']
-    lines += [
-        f'    <jointactuatorfrc name="tau_{spec.name}" joint="{spec.name}"/>' for spec in JOINTS
-    ]
+    lines += ["  </actuator>", "  <sensor>", *_ft_xml("valve"), *_ft_xml("wrist")]
+    lines += [f'    <jointactuatorfrc name="tau_{j.name}" joint="{j.name}"/>' for j in JOINTS]
     lines += ["  </sensor>", "</mujoco>"]
     return "\n".join(line for line in lines if line)

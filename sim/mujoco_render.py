@@ -132,47 +132,37 @@ class Snapshotter:
         self._renderer = _renderer(plant.model, VIEW_HEIGHT_PX, VIEW_WIDTH_PX)
         import mujoco
 
-        self._mj = mujoco
-        camera = mujoco.MjvCamera()
+        self._geom = mujoco.mjtObj.mjOBJ_GEOM
+        self.camera = camera = mujoco.MjvCamera()
         camera.type = mujoco.mjtCamera.mjCAMERA_FREE
         camera.lookat[:] = plant.p_base_valve
         camera.distance = CAMERA_DISTANCE_M
         camera.azimuth = CAMERA_AZIMUTH_DEG
         camera.elevation = CAMERA_ELEVATION_DEG
-        self.camera = camera
         self._axis_scale = {plant.model.geom(name).id: s for name, s in _AXIS_SCALE.items()}
 
-    def render(self) -> NDArray[np.uint8]:
-        mj, renderer = self._mj, self._renderer
+    def capture(self) -> Frame:
+        renderer = self._renderer
         try:
             renderer.update_scene(self.plant.data, camera=self.camera)
-            scene = renderer.scene
-            for i in range(scene.ngeom):
-                geom = scene.geoms[i]
+            for geom in renderer.scene.geoms[: renderer.scene.ngeom]:
                 scale = self._axis_scale.get(int(geom.objid))
-                if scale is not None and geom.objtype == mj.mjtObj.mjOBJ_GEOM:
+                if scale is not None and geom.objtype == self._geom:
                     geom.size[0] *= scale  # a cylinder's radius; its length is size[2]
                     geom.size[1] *= scale
-            return renderer.render().copy()
+            image = renderer.render().copy()
         except Exception as error:  # a context that was made but cannot draw
             raise _unavailable(error) from None
-
-    def capture(self) -> Frame:
         truth = self.plant.truth()
-        return Frame(
-            self.render(), float(truth.t), math.degrees(truth.tilt_rad), float(truth.alpha_rad)
-        )
+        return Frame(image, float(truth.t), math.degrees(truth.tilt_rad), float(truth.alpha_rad))
 
     def close(self) -> None:
         self._renderer.close()
 
 
-def _label(name: str, frame: Frame) -> str:
-    turns = frame.valve_angle_rad / (2.0 * math.pi)
-    return (
-        f"{name}: misalignment {frame.misalignment_deg:.3f}°"
-        f"   (t = {frame.t_s:.2f} s, valve {turns:+.3f} turn)"
-    )
+_LEGEND = "blue: gripper axis z_G   red: valve axis"
+_LEGEND_STYLE = {"fontsize": 9, "color": "black"}
+_LEGEND_BOX = {"facecolor": "white", "alpha": 0.75, "edgecolor": "none"}
 
 
 def write_side_by_side(views: Sequence[tuple[str, Frame]], path: str | os.PathLike) -> None:
@@ -181,32 +171,20 @@ def write_side_by_side(views: Sequence[tuple[str, Frame]], path: str | os.PathLi
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
-    width_px = VIEW_WIDTH_PX * len(views)
-    height_px = VIEW_HEIGHT_PX + TITLE_BAND_PX
+    width_px, height_px = VIEW_WIDTH_PX * len(views), SNAPSHOT_HEIGHT_PX
     figure = Figure(figsize=(width_px / _DPI, height_px / _DPI), dpi=_DPI, facecolor="white")
     FigureCanvasAgg(figure)
-    share = 1.0 / len(views)
+    share, label_y = 1.0 / len(views), 1.0 - 0.5 * TITLE_BAND_PX / height_px
     for i, (name, frame) in enumerate(views):
         axes = figure.add_axes((i * share, 0.0, share, VIEW_HEIGHT_PX / height_px))
         axes.imshow(frame.image, interpolation="nearest")
         axes.set_axis_off()
-        figure.text(
-            (i + 0.5) * share,
-            1.0 - 0.5 * TITLE_BAND_PX / height_px,
-            _label(name, frame),
-            ha="center",
-            va="center",
-            fontsize=12,
+        label = (
+            f"{name}: misalignment {frame.misalignment_deg:.3f}°   (t = {frame.t_s:.2f} s,"
+            f" valve {frame.valve_angle_rad / (2.0 * math.pi):+.3f} turn)"
         )
-        axes.text(
-            0.01,
-            0.015,
-            "blue: gripper axis z_G   red: valve axis",
-            transform=axes.transAxes,
-            fontsize=9,
-            color="black",
-            bbox={"facecolor": "white", "alpha": 0.75, "edgecolor": "none"},
-        )
+        figure.text((i + 0.5) * share, label_y, label, ha="center", va="center", fontsize=12)
+        axes.text(0.01, 0.015, _LEGEND, transform=axes.transAxes, bbox=_LEGEND_BOX, **_LEGEND_STYLE)
     figure.savefig(Path(path), format="png", dpi=_DPI)
 
 

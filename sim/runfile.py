@@ -16,22 +16,17 @@ from align_ctrl.observers import LoopObserver
 from align_ctrl.runfile import MIN_ROWS
 from align_ctrl.runfile_format import GROUPS, RunRecord
 
-MAX_SAMPLES = 5_000_000  # a guard against typos in turns / rate, not a physical limit
+# A guard against typos in turns / rate (more samples: about 1 GB of text), not a physical limit.
+MAX_SAMPLES = 5_000_000
+RIPPLE_HZ = 0.23  # the frequency of simulate_run's speed ripple
 
 
 @dataclass(frozen=True)
 class SensorNoise:
-    """Standard deviation of white Gaussian F/T noise per axis of {V}: N and N·m."""
+    """Standard deviation of white Gaussian F/T noise per axis of {V}: N and N·m (>= 0)."""
 
     force_std_N: tuple[float, float, float]
     torque_std_Nm: tuple[float, float, float]
-
-    def __post_init__(self) -> None:
-        for name in ("force_std_N", "torque_std_Nm"):
-            values = tuple(float(v) for v in getattr(self, name))
-            if len(values) != 3 or not all(math.isfinite(v) and v >= 0.0 for v in values):
-                raise ValueError(f"SensorNoise.{name} must be three finite values >= 0")
-            object.__setattr__(self, name, values)
 
     def scaled(self, factor: float) -> SensorNoise:
         """The same noise with every standard deviation multiplied by ``factor`` (>= 0)."""
@@ -57,22 +52,20 @@ def _three(name: str, value) -> NDArray[np.float64]:
     return arr
 
 
-def _valve_angle(
-    t: NDArray[np.float64], speed: float, ripple: float, ripple_hz: float
-) -> NDArray[np.float64]:
-    """∫ speed (1 + ripple sin(2π f t)) dt from 0, rad."""
+def _valve_angle(t: NDArray[np.float64], speed: float, ripple: float) -> NDArray[np.float64]:
+    """∫ speed (1 + ripple sin(2π RIPPLE_HZ t)) dt from 0, rad."""
     if ripple == 0.0:
         return speed * t
-    omega = 2.0 * math.pi * ripple_hz
+    omega = 2.0 * math.pi * RIPPLE_HZ
     return speed * (t + ripple * (1.0 - np.cos(omega * t)) / omega)
 
 
-def _duration(angle: float, speed: float, ripple: float, ripple_hz: float) -> float:
+def _duration(angle: float, speed: float, ripple: float) -> float:
     """Time at which the valve has turned ``angle`` rad (bisection; the angle is monotonic)."""
     lo, hi = 0.0, angle / (speed * (1.0 - ripple))
     for _ in range(200):
         mid = 0.5 * (lo + hi)
-        if _valve_angle(np.array(mid), speed, ripple, ripple_hz) < angle:
+        if _valve_angle(np.array(mid), speed, ripple) < angle:
             lo = mid
         else:
             hi = mid
@@ -94,37 +87,36 @@ def simulate_run(
     torque_bias: tuple[float, float, float] = (0.0, 0.0, 0.0),
     z_noise_rad: float = 0.0,
     speed_ripple: float = 0.0,
-    ripple_hz: float = 0.23,
     sign: float = 1.0,
 ) -> RunRecord:
     """A valve turn of the contact ``model`` (the truth) at misalignment (n1, n2) of eq. (2):
     the gripper reads θ = θ*(α) (θ0 at t = 0), the F/T under the valve the model wrench plus
     bias (N, N·m in {V}) and ``noise`` (None: noiseless), the robot the constant z_G of eq. (2)
     with ``z_noise_rad`` of angular noise. ``turns`` of the valve, signed; the mean speed
-    |dα/dt| is ``speed_rad_s``, modulated as ω (1 + ``speed_ripple`` sin 2π ``ripple_hz`` t).
+    |dα/dt| is ``speed_rad_s``, modulated as ω (1 + ``speed_ripple`` sin 2π ``RIPPLE_HZ`` t).
     ``sign``: how the sensor signs its samples (:func:`align_ctrl.sensing.reading_sign`;
     1: the contact model's wrench on the gripper)."""
     if not isinstance(model, ValveContact):
         raise TypeError(f"model must be a ValveContact; got {type(model).__name__}")
-    for name, value in (("n1", n1), ("n2", n2), ("turns", turns), ("theta0", theta0)):
-        if not math.isfinite(value):
-            raise ValueError(f"{name} must be finite; got {value!r}")
-    if turns == 0.0:
-        raise ValueError("turns must be nonzero (its sign is the direction of rotation)")
-    for name, value in (("speed_rad_s", speed_rad_s), ("rate_hz", rate_hz)):
-        if not (math.isfinite(value) and value > 0.0):
-            raise ValueError(f"{name} must be a finite number > 0; got {value!r}")
-    if not (0.0 <= speed_ripple < 1.0) or not (math.isfinite(ripple_hz) and ripple_hz > 0.0):
-        raise ValueError("speed_ripple must be in [0, 1) and ripple_hz > 0")
+    for name, value, ok, wanted in (
+        ("n1", n1, True, "finite"),
+        ("n2", n2, True, "finite"),
+        ("theta0", theta0, True, "finite"),
+        ("turns", turns, turns != 0.0, "nonzero (its sign is the direction of rotation)"),
+        ("speed_rad_s", speed_rad_s, speed_rad_s > 0.0, "a finite number > 0"),
+        ("rate_hz", rate_hz, rate_hz > 0.0, "a finite number > 0"),
+        ("z_noise_rad", z_noise_rad, z_noise_rad >= 0.0, "a finite number >= 0"),
+        ("speed_ripple", speed_ripple, 0.0 <= speed_ripple < 1.0, "in [0, 1)"),
+    ):
+        if not (ok and math.isfinite(value)):
+            raise ValueError(f"{name} must be {wanted}; got {value!r}")
     if sign not in (1.0, -1.0):
         raise ValueError(f"sign must be +1 or -1; got {sign!r}")
-    if not (math.isfinite(z_noise_rad) and z_noise_rad >= 0.0):
-        raise ValueError(f"z_noise_rad must be a finite number >= 0; got {z_noise_rad!r}")
     force_bias_v = _three("force_bias", force_bias)
     torque_bias_v = _three("torque_bias", torque_bias)
 
     direction = 1.0 if turns > 0 else -1.0
-    duration = _duration(abs(turns) * 2.0 * math.pi, speed_rad_s, speed_ripple, ripple_hz)
+    duration = _duration(abs(turns) * 2.0 * math.pi, speed_rad_s, speed_ripple)
     samples = round(duration * rate_hz) + 1
     if samples > MAX_SAMPLES:
         raise ValueError(
@@ -137,7 +129,7 @@ def simulate_run(
 
     # Valve angle at t = 0 such that the gripper reads θ0.
     alpha0 = float(model.alpha_for_theta(theta0, n1, n2))
-    alpha = alpha0 + direction * _valve_angle(t, speed_rad_s, speed_ripple, ripple_hz)
+    alpha = alpha0 + direction * _valve_angle(t, speed_rad_s, speed_ripple)
     theta = model.theta_star(alpha, n1, n2)
     force, tau = model.wrench(alpha, n1, n2)
 
@@ -198,26 +190,22 @@ class RunFileRecorder(LoopObserver):
         self.R_base_sensing: NDArray | None = None
         self._direction = 1.0 if config.controller.turn_rate_rad_s > 0 else -1.0
         self._rows: list[list[float]] = []
-        self._n_valve: list[NDArray] = []
-        self._n_sensing: list[NDArray] = []
         self._last: tuple[float, float] | None = None
-        self._unwrap = [0.0, 0.0, None, None]  # θ valve, θ sensing, previous raw angles
+        self._theta = [0.0, 0.0]  # θ unwrapped in the valve and the sensing frame
+        self._raw: list[float | None] = [None, None]  # the previous angles, wrapped
         self.skipped = 0
 
     def _angles(self, R_tool: NDArray) -> tuple[float, float]:
         from align_ctrl.pipeline import gripper_angle
 
-        out = []
         for i, R in enumerate((self.R_base_valve_sensor, self.R_base_sensing)):
             angle = gripper_angle(R, R_tool)
-            previous = self._unwrap[2 + i]
-            if previous is None:
-                self._unwrap[i] = angle
+            if self._raw[i] is None:
+                self._theta[i] = angle
             else:
-                self._unwrap[i] += math.remainder(angle - previous, 2.0 * math.pi)
-            self._unwrap[2 + i] = angle
-            out.append(self._unwrap[i])
-        return out[0], out[1]
+                self._theta[i] += math.remainder(angle - self._raw[i], 2.0 * math.pi)
+            self._raw[i] = angle
+        return self._theta[0], self._theta[1]
 
     def on_tick(self, record) -> None:
         if record.state is None or record.result is None or record.stopping:
@@ -237,12 +225,12 @@ class RunFileRecorder(LoopObserver):
         z = self.R_base_valve_sensor.T @ R_tool[:, 2]
         valve = plant.wrench_sample().wrench_sensor
         wrist = plant.wrist_sample().wrench_sensor
-        # The columns in the order of GROUPS, after t and theta (record() cuts them there).
-        self._rows.append([state.t, theta_valve, *valve, *z, *state.q, *state.tau, *wrist])
         n = plant.truth().n
-        self._n_valve.append(n)
         n3 = self.R_base_sensing.T @ (plant.R_base_valve @ np.array([n[0], n[1], 0.0]))
-        self._n_sensing.append(n3[:2])
+        # The columns in the order of GROUPS after t and theta, then the truth: n in {V} and
+        # in the sensing frame (record() cuts them there).
+        row = [state.t, theta_valve, *valve, *z, *state.q, *state.tau, *wrist, *n, *n3[:2]]
+        self._rows.append(row)
 
     def record(self) -> RunRecord:
         import json
@@ -253,7 +241,7 @@ class RunFileRecorder(LoopObserver):
                 f" {MIN_ROWS}"
             )
         table = np.array(self._rows)
-        n_valve, n_sensing = np.array(self._n_valve), np.array(self._n_sensing)
+        n_valve, n_sensing = table[:, -4:-2], table[:, -2:]
         w, c = self.config.world, self.config
         truth = {
             "world.misalignment_deg": w.misalignment_deg,

@@ -59,33 +59,24 @@ def simulate_turn(
     n = np.asarray(n_start, dtype=float) + np.outer(t, np.asarray(tilt_rate_per_s, dtype=float))
     n1, n2 = n[:, 0], n[:, 1]
 
-    stiffness = model.K
-    lead = math.copysign(friction_Nm / stiffness, speed_rad_s) if friction_Nm else 0.0
+    lead = math.copysign(friction_Nm / model.K, speed_rad_s) if friction_Nm else 0.0
     theta_cmd = theta0 + speed_rad_s * t
     # Valve angle whose equilibrium the gripper leads by `lead`: θ = θ*(α) + lead.
     alpha = model.alpha_for_theta(theta_cmd - lead, n1, n2)
-    slipped = np.zeros_like(t) if slip_at_s is None else np.where(t >= slip_at_s, slip_rad, 0.0)
-    alpha = alpha - slipped  # after a slip the fingers hold the valve Δ further back
+    if slip_at_s is not None:  # after a slip the fingers hold the valve Δ further back
+        alpha = alpha - np.where(t >= slip_at_s, slip_rad, 0.0)
     force, tau = model.wrench_at(alpha, theta_cmd, n1, n2)
 
     rng = np.random.default_rng(seed)
     if contact_lost_at_s is not None:
-        lost = t >= contact_lost_at_s
-        force[lost] = 0.0
-        tau[lost] = 0.0
+        force[t >= contact_lost_at_s] = tau[t >= contact_lost_at_s] = 0.0
+    bias = np.asarray(torque_bias_Nm, dtype=float)
     wrench = np.hstack([force, tau])
-    wrench[:, 3:] += np.asarray(torque_bias_Nm, dtype=float)
+    wrench[:, 3:] += bias
     wrench[:, :3] += force_noise_N * rng.standard_normal((t.size, 3))
     wrench[:, 3:] += torque_noise_Nm * rng.standard_normal((t.size, 3))
     z = gripper_frame(n1, n2)[..., :, 2]
     if z_noise_rad > 0.0:  # white noise of the reported axis (FK of noisy encoders)
         z = z + z_noise_rad * rng.standard_normal(z.shape)
         z /= np.linalg.norm(z, axis=1, keepdims=True)
-    return TurnStream(
-        t=t,
-        theta=theta_cmd,
-        wrench_sensor=wrench,
-        z_gripper_base=z,
-        n_true=n,
-        torque_bias_Nm=np.asarray(torque_bias_Nm, dtype=float),
-    )
+    return TurnStream(t, theta_cmd, wrench, z, n, bias)

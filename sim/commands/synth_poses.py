@@ -35,10 +35,7 @@ def run(args: argparse.Namespace) -> int:
     from align_ctrl.cli.outputs import Output
     from align_ctrl.config import load_config
     from align_ctrl.configure import load_kinematic_calibration
-    from align_ctrl.kinematic_calibration import (
-        MAX_POSES,  # what calibrate kinematics takes
-        write_pose_csv,
-    )
+    from align_ctrl.kinematic_calibration import MAX_POSES, write_pose_csv
     from align_ctrl.kinematics import PAPER_TABLE2
     from sim.poses import simulate_pose_measurements
 

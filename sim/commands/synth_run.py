@@ -14,9 +14,8 @@ from align_ctrl.cli.common import (
 )
 
 DEFAULT_MISALIGNMENT = (0.0, 0.02)  # n2 varied as in the paper; 1.15° of tilt
-# Limits of the command line: more samples (about 1 GB of text) or turns cannot be meant; a
-# real F/T stream is at most a few kHz (Net F/T: 7 kHz).
-MAX_SAMPLES = 5_000_000
+# Limits of the command line (and sim.runfile.MAX_SAMPLES): more turns cannot be meant; a real
+# F/T stream is at most a few kHz (Net F/T: 7 kHz).
 MAX_TURNS = 10_000
 MAX_RATE_HZ = 100_000.0
 
@@ -93,7 +92,7 @@ def run(args: argparse.Namespace) -> int:
     from align_ctrl.configure import valve_contact
     from align_ctrl.runfile import write_run
     from align_ctrl.sensing import reading_sign
-    from sim.runfile import MINI40_SI_20_1_NOISE, simulate_run
+    from sim.runfile import MAX_SAMPLES, MINI40_SI_20_1_NOISE, simulate_run
 
     n1, n2 = _misalignment(args)
     checks = (
@@ -117,9 +116,8 @@ def run(args: argparse.Namespace) -> int:
             f" {args.rate_hz:g} is {samples:.3g} samples (more than {MAX_SAMPLES:,}); give"
             " fewer turns, a higher speed or a lower rate"
         )
-    out = output_path(
-        args.out, "--out", {".csv"}, force=args.force, inputs=[("--config", args.config)]
-    )
+    inputs = [("--config", args.config)]
+    out = output_path(args.out, "--out", {".csv"}, force=args.force, inputs=inputs)
     config = load_config(args.config)
     sensor = config.world.sensor  # the recording is of the world's sensor: signed as it signs
     try:

@@ -29,10 +29,9 @@ NO_GL_FIX = (
     " MUJOCO_GL=osmesa (libosmesa6)"
 )
 
-# The free camera: at the valve mount from the arm's side, slightly above; the grasp fits.
-CAMERA_DISTANCE_M = 0.45
-CAMERA_AZIMUTH_DEG = 135.0
-CAMERA_ELEVATION_DEG = -20.0
+# The free camera: at the valve mount from the arm's side, slightly above; the grasp fits
+# (distance m, azimuth and elevation deg).
+CAMERA = {"distance": 0.45, "azimuth": 135.0, "elevation": -20.0}
 # One view, px (within the model's off-screen buffer, 800 × 600 in build_mjcf's <visual>).
 VIEW_WIDTH_PX = 640
 VIEW_HEIGHT_PX = 480
@@ -124,7 +123,7 @@ class Frame:
 
 
 class Snapshotter:
-    """Renders the grasp of a :class:`sim.mujoco_world.MujocoPlant` from the ``CAMERA_*``
+    """Renders the grasp of a :class:`sim.mujoco_world.MujocoPlant` from the ``CAMERA``
     view, one :class:`Frame` per :meth:`capture`; one GL context until :meth:`close`."""
 
     def __init__(self, plant: Any) -> None:
@@ -136,9 +135,8 @@ class Snapshotter:
         self.camera = camera = mujoco.MjvCamera()
         camera.type = mujoco.mjtCamera.mjCAMERA_FREE
         camera.lookat[:] = plant.p_base_valve
-        camera.distance = CAMERA_DISTANCE_M
-        camera.azimuth = CAMERA_AZIMUTH_DEG
-        camera.elevation = CAMERA_ELEVATION_DEG
+        for name, value in CAMERA.items():
+            setattr(camera, name, value)
         self._axis_scale = {plant.model.geom(name).id: s for name, s in _AXIS_SCALE.items()}
 
     def capture(self) -> Frame:

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import functools
 import json
 import sys
 from pathlib import Path
@@ -58,80 +59,8 @@ def add_parser(sub) -> None:
         epilog=EXIT_CODES_HELP,
     )
     add_config_arguments(p, "the world and the controller")
-    # Each flag below sets one key of the configuration (default: the configuration's value).
-    p.add_argument(
-        "--misalignment-deg", type=float, help="world.misalignment_deg: initial tilt, deg"
-    )
-    p.add_argument(
-        "--misalignment-direction-deg",
-        type=float,
-        help="world.misalignment_direction_deg: its direction in the valve frame, deg",
-    )
-    p.add_argument(
-        "--offset-mm",
-        type=float,
-        nargs=3,
-        metavar=("X", "Y", "Z"),
-        help="world.offset: gripper centre in the valve frame, mm",
-    )
-    p.add_argument("--turns", type=float, help="runner.turns: valve turns")
-    p.add_argument(
-        "--world",
-        choices=registry.names("world"),
-        help="world.engine: the simulated world's physics: paper (the quasi-static two-spring"
-        " model, the estimator's own) or mujoco (rigid bodies with gravity and dynamics)",
-    )
-    p.add_argument(
-        "--sensing",
-        choices=SENSING_SOURCES,
-        help="sensing.source: where the reaction wrench is measured: valve (the F/T under the"
-        " valve, the paper's set-up), wrist (an F/T between bracelet and gripper, the"
-        " gripper's weight removed) or joints (the seven joint torques, gravity removed);"
-        " wrist and joints need --world mujoco",
-    )
-    p.add_argument("--seed", type=int, help="world.seed: sensor noise seed")
-    p.add_argument(
-        "--controller",
-        choices=CHOICES,
-        help="controller.mode (all: estimator, admittance and open-loop in one run)",
-    )
-    p.add_argument(
-        "--torque-bias-nm",
-        type=float,
-        nargs=3,
-        metavar=("X", "Y", "Z"),
-        help="world.sensor.bias (torque part): untared sensor torque bias, N·m",
-    )
-    p.add_argument(
-        "--sensor-yaw-error-deg",
-        type=float,
-        help="world.sensor.mount_rpy_deg = (0, 0, -E): the controller's belief of the sensor"
-        " mounting is E deg off about the valve axis",
-    )
-    p.add_argument(
-        "--k-factor",
-        type=float,
-        help="contact.k = this × world.contact.k: the controller's belief of the stiffness",
-    )
-    p.add_argument(
-        "--calibration",
-        choices=("exact", "nominal"),
-        help="robot.calibration: the world's true calibration (exact) or all zeros (nominal)",
-    )
-    p.add_argument(
-        "--latency-ms", type=float, help="world.sensor.latency_s: F/T sensor latency, ms"
-    )
-    p.add_argument(
-        "--admittance-gain",
-        type=float,
-        help="controller.admittance_gain: baseline tilt rate per filtered torque, rad/s/(N·m)",
-    )
-    p.add_argument(
-        "--sensor",
-        choices=("sim", "netft-udp", "netft-can"),
-        help="hardware.sensor (+ emulate_sensor): how the F/T samples reach the loop: in"
-        " process, or through the Net F/T device emulator and the real driver",
-    )
+    for name, key, about, options in _key_flags():
+        p.add_argument("--" + name.replace("_", "-"), help=key + about, **options)
     p.add_argument("--json", action="store_true", help="print the metrics as JSON")
     p.add_argument("--plot", help="write misalignment/force/torque plots (.png, .pdf, .svg)")
     p.add_argument(
@@ -177,24 +106,17 @@ def _outputs(args: argparse.Namespace) -> tuple[Path | None, dict[str, list[Path
     """--plot, and each controller's --log, --run-file and --snapshot file (the file itself, or
     NAME-<controller>.SUFFIX with --controller all), checked before anything runs (a clean
     error naming the flag)."""
-    inputs = [("--config", args.config)]
-    plot = None
-    if args.plot is not None:
-        plot = output_path(args.plot, "--plot", PLOT_SUFFIXES, force=args.force, inputs=inputs)
+    check = functools.partial(output_path, force=args.force, inputs=[("--config", args.config)])
+    plot = None if args.plot is None else check(args.plot, "--plot", PLOT_SUFFIXES)
     names = MODES if args.controller == "all" else ("",)
     files: dict[str, list[Path | None]] = {}
     for name, suffix in (("log", ".mcap"), ("run_file", ".csv"), ("snapshot", ".png")):
         value, flag = getattr(args, name), "--" + name.replace("_", "-")
-        files[name] = [None] * len(names)
-        if value is None:
-            continue
-        path = output_path(value, flag, {suffix}, force=args.force, inputs=inputs)
-        if len(names) > 1:
-            files[name] = [path.with_name(f"{path.stem}-{n}{path.suffix}") for n in names]
-            for each in files[name]:
-                output_path(str(each), flag, {suffix}, force=args.force, inputs=inputs)
-        else:
-            files[name] = [path]
+        path = None if value is None else check(value, flag, {suffix})
+        files[name] = [path] * len(names)
+        if path is not None and len(names) > 1:
+            each = [path.with_name(f"{path.stem}-{n}{path.suffix}") for n in names]
+            files[name] = [check(str(one), flag, {suffix}) for one in each]
     for path in files["snapshot"]:
         if path is not None and plot is not None and path.resolve() == plot.resolve():
             raise UsageError(
@@ -330,23 +252,91 @@ def _rest_line(m: dict) -> str:
     )
 
 
-# The flags that set one key each (the argparse attribute: the key), with, for some, the
-# value's check (and what to give instead) and the key's value from the flag's and the
-# configuration's world. Every number is finite by then (_check_numbers).
-_KEYS = {
-    "misalignment_deg": "world.misalignment_deg",
-    "misalignment_direction_deg": "world.misalignment_direction_deg",
-    "offset_mm": "world.offset",
-    "turns": "runner.turns",
-    "world": "world.engine",
-    "sensing": "sensing.source",
-    "seed": "world.seed",
-    "torque_bias_nm": "world.sensor.bias",
-    "sensor_yaw_error_deg": "world.sensor.mount_rpy_deg",
-    "k_factor": "contact.k",
-    "latency_ms": "world.sensor.latency_s",
-    "admittance_gain": "controller.admittance_gain",
-}
+_NOMINAL = {"dq": [0.0] * 7, "dl": [[0.0] * 3] * 8}  # --calibration nominal
+_F = {"type": float}
+_XYZ = {"type": float, "nargs": 3, "metavar": ("X", "Y", "Z")}
+
+
+def _key_flags() -> tuple:
+    """The flags that set one key each (default: the configuration's value), in the order of
+    the help: argparse name, key, the rest of the help (after the key), argparse options."""
+    return (
+        ("misalignment_deg", "world.misalignment_deg", ": initial tilt, deg", _F),
+        (
+            "misalignment_direction_deg",
+            "world.misalignment_direction_deg",
+            ": its direction in the valve frame, deg",
+            _F,
+        ),
+        ("offset_mm", "world.offset", ": gripper centre in the valve frame, mm", _XYZ),
+        ("turns", "runner.turns", ": valve turns", _F),
+        (
+            "world",
+            "world.engine",
+            ": the simulated world's physics: paper (the quasi-static two-spring"
+            " model, the estimator's own) or mujoco (rigid bodies with gravity and dynamics)",
+            {"choices": registry.names("world")},
+        ),
+        (
+            "sensing",
+            "sensing.source",
+            ": where the reaction wrench is measured: valve (the F/T under the"
+            " valve, the paper's set-up), wrist (an F/T between bracelet and gripper, the"
+            " gripper's weight removed) or joints (the seven joint torques, gravity removed);"
+            " wrist and joints need --world mujoco",
+            {"choices": SENSING_SOURCES},
+        ),
+        ("seed", "world.seed", ": sensor noise seed", {"type": int}),
+        (
+            "controller",
+            "controller.mode",
+            " (all: estimator, admittance and open-loop in one run)",
+            {"choices": CHOICES},
+        ),
+        (
+            "torque_bias_nm",
+            "world.sensor.bias",
+            " (torque part): untared sensor torque bias, N·m",
+            _XYZ,
+        ),
+        (
+            "sensor_yaw_error_deg",
+            "world.sensor.mount_rpy_deg",
+            " = (0, 0, -E): the controller's belief of the sensor"
+            " mounting is E deg off about the valve axis",
+            _F,
+        ),
+        (
+            "k_factor",
+            "contact.k",
+            " = this × world.contact.k: the controller's belief of the stiffness",
+            _F,
+        ),
+        (
+            "calibration",
+            "robot.calibration",
+            ": the world's true calibration (exact) or all zeros (nominal)",
+            {"choices": ("exact", "nominal")},
+        ),
+        ("latency_ms", "world.sensor.latency_s", ": F/T sensor latency, ms", _F),
+        (
+            "admittance_gain",
+            "controller.admittance_gain",
+            ": baseline tilt rate per filtered torque, rad/s/(N·m)",
+            _F,
+        ),
+        (
+            "sensor",
+            "hardware.sensor",
+            " (+ emulate_sensor): how the F/T samples reach the loop: in"
+            " process, or through the Net F/T device emulator and the real driver",
+            {"choices": ("sim", "netft-udp", "netft-can")},
+        ),
+    )
+
+
+# The value's check (and what to give instead) of some flags, then the key's value from the
+# flag's and the configuration's world. Every number is finite by then (_check_numbers).
 _CHECKS = {
     "misalignment_deg": (lambda v: 0 <= v <= 15, "use 0 to 15 degrees"),
     "turns": (lambda v: 0 < v <= 20, "give a number of turns in (0, 20]"),
@@ -359,30 +349,23 @@ _TO_KEY = {
     "sensor_yaw_error_deg": lambda v, w: [*w.sensor.mount_rpy_deg[:2], -v],
     "k_factor": lambda v, w: v * w.contact.k,
     "latency_ms": lambda v, w: v * 1e-3,
+    "calibration": lambda v, w: w.calibration.model_dump() if v == "exact" else _NOMINAL,
 }
-_NOMINAL_CALIBRATION = {"dq": [0.0] * 7, "dl": [[0.0] * 3] * 8}
 
 
 def _flag_keys(args: argparse.Namespace, base) -> dict[str, tuple[str, object]]:
     """The keys the given flags set, computed against the configuration without them."""
-    w = base.world
     keys: dict[str, tuple[str, object]] = {}
-    for name, key in _KEYS.items():
+    last = ("controller", "calibration", "sensor")  # their keys after the others, as ever
+    for name, key, *_ in sorted(_key_flags(), key=lambda flag: flag[0] in last):
         value, flag = getattr(args, name), "--" + name.replace("_", "-")
-        if value is None:
+        if value is None or (name, value) == ("controller", "all"):
             continue
         check, what = _CHECKS.get(name, (None, None))
         if check is not None and not check(value):
             raise UsageError(f"{flag} {value}: {what}")
-        keys[key] = (flag, _TO_KEY[name](value, w) if name in _TO_KEY else value)
-    if args.controller not in (None, "all"):
-        keys["controller.mode"] = ("--controller", args.controller)
-    if args.calibration is not None:
-        exact = args.calibration == "exact"
-        calibration = w.calibration.model_dump() if exact else _NOMINAL_CALIBRATION
-        keys["robot.calibration"] = ("--calibration", calibration)
+        keys[key] = (flag, _TO_KEY[name](value, base.world) if name in _TO_KEY else value)
     if args.sensor is not None:
-        keys["hardware.sensor"] = ("--sensor", args.sensor)
         keys["hardware.emulate_sensor"] = ("--sensor", args.sensor != "sim")
     return keys
 

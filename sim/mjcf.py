@@ -57,8 +57,7 @@ def _f(values) -> str:
 def valve_pose(config: AlignConfig) -> tuple[NDArray, NDArray]:
     """``(R_base_valve, p_base_valve)`` of ``[world]``, as the spring plant places it."""
     w = config.world
-    robot = world_kinematics(w)
-    return place_valve(robot, np.radians(w.q_start_deg), w.misalignment, w.offset)
+    return place_valve(world_kinematics(w), np.radians(w.q_start_deg), w.misalignment, w.offset)
 
 
 def _pad_offsets(m) -> list[tuple[float, float, float]]:
@@ -191,7 +190,6 @@ def build_mjcf(config: AlignConfig) -> str:
     ee_pos = np.add(END_EFFECTOR.xyz, dl[len(JOINTS)])
     ee_R = pin.rpy.rpyToMatrix(*END_EFFECTOR.rpy)
     finger, e_z = np.array([w.contact.r_gripper, 0.0, 0.0]), np.array([0.0, 0.0, 1.0])
-    sites = _sites_xml(config, "finger", indent + "  ", tool)
     lines += [
         f'{indent}<body name="gripper" pos="{_f(ee_pos)}" quat="{_f(_mat_to_quat(ee_R))}"'
         ' gravcomp="1">',
@@ -208,17 +206,17 @@ def build_mjcf(config: AlignConfig) -> str:
         # The gripper axis z_G, drawn (visual only).
         f'{indent}  <geom name="gripper_axis" type="cylinder" size="0.0015"'
         f' fromto="{_f(tool - 0.08 * e_z)} {_f(tool + 0.10 * e_z)}" rgba="0.1 0.3 0.95 1"/>',
-        *sites,
+        *_sites_xml(config, "finger", indent + "  ", tool),
         f"{indent}</body>",
     ]
     lines += [" " * n + "</body>" for n in range(len(indent) - 2, 2, -2)]  # the links, base_link
     lines += _valve_xml(config, *valve_pose(config))
     lines += ["  </worldbody>", "  <tendon>", *_tendons_xml(config), "  </tendon>", "  <actuator>"]
-    for spec in JOINTS:
-        lines.append(
-            f'    <general name="servo_{spec.name}" joint="{spec.name}" gainprm="1"'
-            f' biastype="affine" biasprm="0 {-kj!r} 0"/>'
-        )
+    lines += [
+        f'    <general name="servo_{spec.name}" joint="{spec.name}" gainprm="1"'
+        f' biastype="affine" biasprm="0 {-kj!r} 0"/>'
+        for spec in JOINTS
+    ]
     lines += ["  </actuator>", "  <sensor>", *_ft_xml("valve"), *_ft_xml("wrist")]
     lines += [f'    <jointactuatorfrc name="tau_{j.name}" joint="{j.name}"/>' for j in JOINTS]
     lines += ["  </sensor>", "</mujoco>"]

@@ -61,13 +61,10 @@ def prefer_headless_gl() -> None:
 
 
 def _first_line(text: object) -> str:
-    lines = str(text).strip().splitlines()
-    return lines[0] if lines else ""
+    return (str(text).strip().splitlines() or [""])[0]
 
 
-def _unavailable(
-    error: BaseException, caught: Sequence[warnings.WarningMessage] = ()
-) -> RenderUnavailable:
+def _unavailable(error: BaseException, caught: Sequence = ()) -> RenderUnavailable:
     """The one-line error of a back end that does not work, with its first warning (where
     GLFW says why)."""
     backend = os.environ.get("MUJOCO_GL") or "glfw (MuJoCo's default)"

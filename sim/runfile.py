@@ -112,8 +112,7 @@ def simulate_run(
             raise ValueError(f"{name} must be {wanted}; got {value!r}")
     if sign not in (1.0, -1.0):
         raise ValueError(f"sign must be +1 or -1; got {sign!r}")
-    force_bias_v = _three("force_bias", force_bias)
-    torque_bias_v = _three("torque_bias", torque_bias)
+    biases = _three("force_bias", force_bias), _three("torque_bias", torque_bias)
 
     direction = 1.0 if turns > 0 else -1.0
     duration = _duration(abs(turns) * 2.0 * math.pi, speed_rad_s, speed_ripple)
@@ -149,14 +148,7 @@ def simulate_run(
         f"model: k={model.k!r}, r_gripper={model.r_gripper!r}, r_valve={model.r_valve!r},"
         f" offset={list(model.offset)!r}",
     )
-    return RunRecord(
-        t=t,
-        theta=theta,
-        force_valve=sign * force + force_bias_v,
-        tau_valve=sign * tau + torque_bias_v,
-        z_gripper_valve=z,
-        comments=comments,
-    )
+    return RunRecord(t, theta, sign * force + biases[0], sign * tau + biases[1], z, comments)
 
 
 class RunFileRecorder(LoopObserver):

@@ -39,7 +39,6 @@ from align_ctrl.config import MODES, SENSING_SOURCES
 from align_ctrl.configure import robot_kinematics
 from align_ctrl.metrics import fmt_or_na
 
-CHOICES = (*MODES, "all")
 VIEW_SYNC_EVERY_TICKS = 20  # --view: the viewer follows the simulation every 20 ms (1 kHz)
 
 
@@ -220,19 +219,22 @@ def _stop_line(m: dict) -> str:
     )
 
 
-def _at(moment: dict | None, part: str, key: str) -> float | None:
-    """A figure of a moment's ``truth`` or ``measured`` part, None where there is none."""
-    figures = None if moment is None else moment[part]
-    return None if figures is None else figures[key]
+def _figures(moment: dict | None) -> str:
+    """A moment's misalignment and lateral force (true, and measured), n/a where there is none."""
+    truth = {} if moment is None else moment["truth"] or {}
+    measured = {} if moment is None else moment["measured"] or {}
+    return (
+        f"{fmt_or_na(truth.get('misalignment_deg'), '.4f')}°, lateral force"
+        f" {fmt_or_na(truth.get('lateral_force_N'), '.3f')} N (measured"
+        f" {fmt_or_na(measured.get('lateral_force_N'), '.3f')} N)"
+    )
 
 
 def _summary(name: str, m: dict) -> str:
-    fmt, end = fmt_or_na, m["end_of_turn"]
+    fmt = fmt_or_na
     return (
         f"{name:>10}: misalignment {fmt(m['misalignment_initial_deg'], '.3f')}° →"
-        f" {fmt(_at(end, 'truth', 'misalignment_deg'), '.4f')}°, lateral force"
-        f" {fmt(_at(end, 'truth', 'lateral_force_N'), '.3f')} N (measured"
-        f" {fmt(_at(end, 'measured', 'lateral_force_N'), '.3f')} N) at the end of the turn,"
+        f" {_figures(m['end_of_turn'])} at the end of the turn,"
         f" |τ_xy| rms first/last half turn {fmt(m['torque_rms_first_half_turn_Nm'], '.3f')}/"
         f"{fmt(m['torque_rms_last_half_turn_Nm'], '.4f')} N·m, peak"
         f" {fmt(m['peak_torque_Nm'], '.3f')} N·m, converged (0.1°) at"
@@ -242,14 +244,9 @@ def _summary(name: str, m: dict) -> str:
 
 
 def _rest_line(m: dict) -> str:
-    rest, fmt = m["at_rest"], fmt_or_na
-    when = "n/a" if rest is None else fmt(rest["t_s"], ".3f")
-    return (
-        f"{'':>12}at rest (t = {when} s): misalignment"
-        f" {fmt(_at(rest, 'truth', 'misalignment_deg'), '.4f')}°,"
-        f" lateral force {fmt(_at(rest, 'truth', 'lateral_force_N'), '.3f')} N (measured"
-        f" {fmt(_at(rest, 'measured', 'lateral_force_N'), '.3f')} N)"
-    )
+    rest = m["at_rest"]
+    when = "n/a" if rest is None else fmt_or_na(rest["t_s"], ".3f")
+    return f"{'':>12}at rest (t = {when} s): misalignment {_figures(rest)}"
 
 
 _NOMINAL = {"dq": [0.0] * 7, "dl": [[0.0] * 3] * 8}  # --calibration nominal
@@ -291,7 +288,7 @@ def _key_flags() -> tuple:
             "controller",
             "controller.mode",
             " (all: estimator, admittance and open-loop in one run)",
-            {"choices": CHOICES},
+            {"choices": (*MODES, "all")},
         ),
         (
             "torque_bias_nm",

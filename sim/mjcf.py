@@ -38,9 +38,6 @@ class MujocoSettings:
     seed: int
 
 
-_LINKS = tuple(GEN3_INERTIALS)[1:]  # the child link of joint_1 … joint_7
-
-
 def _mat_to_quat(R: NDArray) -> tuple[float, float, float, float]:
     """Unit quaternion (w, x, y, z) of a rotation matrix (MuJoCo's order)."""
     import mujoco
@@ -173,7 +170,8 @@ def build_mjcf(config: AlignConfig) -> str:
         f'      <geom type="cylinder" size="0.05 0.078" pos="0 0 0.078" {grey}/>',
     ]
     indent = "      "
-    for i, (spec, link) in enumerate(zip(JOINTS, _LINKS, strict=True)):
+    links = tuple(GEN3_INERTIALS)[1:]  # the child link of joint_1 … joint_7
+    for i, (spec, link) in enumerate(zip(JOINTS, links, strict=True)):
         pos = np.add(spec.xyz, dl[i])
         # T_origin · Rz(δq): qpos = the reading
         R = pin.rpy.rpyToMatrix(*spec.rpy) @ pin.rpy.rpyToMatrix(0.0, 0.0, float(dq[i]))

@@ -58,7 +58,7 @@ def add_parser(sub) -> None:
         epilog=EXIT_CODES_HELP,
     )
     add_config_arguments(p, "the world and the controller")
-    for name, key, about, options in _key_flags():
+    for name, (key, about, options) in _key_flags().items():
         p.add_argument("--" + name.replace("_", "-"), help=key + about, **options)
     p.add_argument("--json", action="store_true", help="print the metrics as JSON")
     p.add_argument("--plot", help="write misalignment/force/torque plots (.png, .pdf, .svg)")
@@ -254,28 +254,25 @@ _F = {"type": float}
 _XYZ = {"type": float, "nargs": 3, "metavar": ("X", "Y", "Z")}
 
 
-def _key_flags() -> tuple:
+def _key_flags() -> dict:
     """The flags that set one key each (default: the configuration's value), in the order of
-    the help: argparse name, key, the rest of the help (after the key), argparse options."""
-    return (
-        ("misalignment_deg", "world.misalignment_deg", ": initial tilt, deg", _F),
-        (
-            "misalignment_direction_deg",
+    the help: argparse name: key, the rest of the help (after the key), argparse options."""
+    return {
+        "misalignment_deg": ("world.misalignment_deg", ": initial tilt, deg", _F),
+        "misalignment_direction_deg": (
             "world.misalignment_direction_deg",
             ": its direction in the valve frame, deg",
             _F,
         ),
-        ("offset_mm", "world.offset", ": gripper centre in the valve frame, mm", _XYZ),
-        ("turns", "runner.turns", ": valve turns", _F),
-        (
-            "world",
+        "offset_mm": ("world.offset", ": gripper centre in the valve frame, mm", _XYZ),
+        "turns": ("runner.turns", ": valve turns", _F),
+        "world": (
             "world.engine",
             ": the simulated world's physics: paper (the quasi-static two-spring"
             " model, the estimator's own) or mujoco (rigid bodies with gravity and dynamics)",
             {"choices": registry.names("world")},
         ),
-        (
-            "sensing",
+        "sensing": (
             "sensing.source",
             ": where the reaction wrench is measured: valve (the F/T under the"
             " valve, the paper's set-up), wrist (an F/T between bracelet and gripper, the"
@@ -283,53 +280,46 @@ def _key_flags() -> tuple:
             " wrist and joints need --world mujoco",
             {"choices": SENSING_SOURCES},
         ),
-        ("seed", "world.seed", ": sensor noise seed", {"type": int}),
-        (
-            "controller",
+        "seed": ("world.seed", ": sensor noise seed", {"type": int}),
+        "controller": (
             "controller.mode",
             " (all: estimator, admittance and open-loop in one run)",
             {"choices": (*MODES, "all")},
         ),
-        (
-            "torque_bias_nm",
+        "torque_bias_nm": (
             "world.sensor.bias",
             " (torque part): untared sensor torque bias, N·m",
             _XYZ,
         ),
-        (
-            "sensor_yaw_error_deg",
+        "sensor_yaw_error_deg": (
             "world.sensor.mount_rpy_deg",
             " = (0, 0, -E): the controller's belief of the sensor"
             " mounting is E deg off about the valve axis",
             _F,
         ),
-        (
-            "k_factor",
+        "k_factor": (
             "contact.k",
             " = this × world.contact.k: the controller's belief of the stiffness",
             _F,
         ),
-        (
-            "calibration",
+        "calibration": (
             "robot.calibration",
             ": the world's true calibration (exact) or all zeros (nominal)",
             {"choices": ("exact", "nominal")},
         ),
-        ("latency_ms", "world.sensor.latency_s", ": F/T sensor latency, ms", _F),
-        (
-            "admittance_gain",
+        "latency_ms": ("world.sensor.latency_s", ": F/T sensor latency, ms", _F),
+        "admittance_gain": (
             "controller.admittance_gain",
             ": baseline tilt rate per filtered torque, rad/s/(N·m)",
             _F,
         ),
-        (
-            "sensor",
+        "sensor": (
             "hardware.sensor",
             " (+ emulate_sensor): how the F/T samples reach the loop: in"
             " process, or through the Net F/T device emulator and the real driver",
             {"choices": ("sim", "netft-udp", "netft-can")},
         ),
-    )
+    }
 
 
 # The value's check (and what to give instead) of some flags, then the key's value from the
@@ -354,7 +344,7 @@ def _flag_keys(args: argparse.Namespace, base) -> dict[str, tuple[str, object]]:
     """The keys the given flags set, computed against the configuration without them."""
     keys: dict[str, tuple[str, object]] = {}
     last = ("controller", "calibration", "sensor")  # their keys after the others, as ever
-    for name, key, *_ in sorted(_key_flags(), key=lambda flag: flag[0] in last):
+    for name, (key, *_) in sorted(_key_flags().items(), key=lambda item: item[0] in last):
         value, flag = getattr(args, name), "--" + name.replace("_", "-")
         if value is None or (name, value) == ("controller", "all"):
             continue
@@ -464,8 +454,7 @@ def run(args: argparse.Namespace) -> int:
     names = MODES if args.controller == "all" else (config.controller.mode,)
     limits = robot_kinematics(config)  # joint limits are the same on every model
     results, records, interrupted = {}, {}, None
-    runs = zip(names, files["log"], files["snapshot"], files["run_file"], strict=True)
-    for name, *paths in runs:
+    for name, *paths in zip(names, files["log"], files["snapshot"], files["run_file"], strict=True):
         results[name], records[name] = _run_one(args, effective, name, *paths, limits)
         if (results[name]["stop_reason"] or "").startswith("interrupted"):
             # Ctrl-C ends the command, not just this controller's run: report what ran.

@@ -96,18 +96,15 @@ def run(args: argparse.Namespace) -> int:
 
     n1, n2 = _misalignment(args)
     checks = (
-        ("--turns", args.turns, args.turns != 0.0 and abs(args.turns) <= MAX_TURNS, "≠ 0"),
+        ("--turns", args.turns, 0 < abs(args.turns) <= MAX_TURNS, f"≠ 0, |turns| <= {MAX_TURNS}"),
         ("--speed-rad-s", args.speed_rad_s, args.speed_rad_s > 0.0, "> 0"),
-        ("--rate-hz", args.rate_hz, 0.0 < args.rate_hz <= MAX_RATE_HZ, "> 0"),
+        ("--rate-hz", args.rate_hz, 0.0 < args.rate_hz <= MAX_RATE_HZ, f"> 0, <= {MAX_RATE_HZ:g}"),
         ("--noise-scale", args.noise_scale, args.noise_scale >= 0.0, ">= 0"),
         ("--theta0-deg", args.theta0_deg, True, "finite"),
     )
-    limits = {"--turns": f", |turns| <= {MAX_TURNS}", "--rate-hz": f", <= {MAX_RATE_HZ:g}"}
     for flag, value, ok, wanted in checks:
         if not (ok and math.isfinite(value)):
-            raise UsageError(
-                f"{flag} {value:g}: must be a finite number {wanted}{limits.get(flag, '')}"
-            )
+            raise UsageError(f"{flag} {value:g}: must be a finite number {wanted}")
     check_seed(args.seed)
     samples = abs(args.turns) * 2.0 * math.pi / args.speed_rad_s * args.rate_hz
     if samples > MAX_SAMPLES:

@@ -54,8 +54,6 @@ def _three(name: str, value) -> NDArray[np.float64]:
 
 def _valve_angle(t: NDArray[np.float64], speed: float, ripple: float) -> NDArray[np.float64]:
     """∫ speed (1 + ripple sin(2π RIPPLE_HZ t)) dt from 0, rad."""
-    if ripple == 0.0:
-        return speed * t
     omega = 2.0 * math.pi * RIPPLE_HZ
     return speed * (t + ripple * (1.0 - np.cos(omega * t)) / omega)
 

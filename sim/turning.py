@@ -71,8 +71,7 @@ def simulate_turn(
     if contact_lost_at_s is not None:
         force[t >= contact_lost_at_s] = tau[t >= contact_lost_at_s] = 0.0
     bias = np.asarray(torque_bias_Nm, dtype=float)
-    wrench = np.hstack([force, tau])
-    wrench[:, 3:] += bias
+    wrench = np.hstack([force, tau + bias])
     wrench[:, :3] += force_noise_N * rng.standard_normal((t.size, 3))
     wrench[:, 3:] += torque_noise_Nm * rng.standard_normal((t.size, 3))
     z = gripper_frame(n1, n2)[..., :, 2]

@@ -211,14 +211,6 @@ class _RunOutputs:
                 each.close()
 
 
-def _stop_line(m: dict) -> str:
-    return (
-        f"{'':>12}stopped at t = {fmt_or_na(m['stop_time_s'], '.3f')} s after"
-        f" {m['turns_completed']:.2f} turn (of {m['turns_planned']:g}): {m['stop_reason']};"
-        " the end-of-turn figures are those at the stop, not after the full turn"
-    )
-
-
 def _figures(moment: dict | None) -> str:
     """A moment's misalignment and lateral force (true, and measured), n/a where there is none."""
     truth = {} if moment is None else moment["truth"] or {}
@@ -241,12 +233,6 @@ def _summary(name: str, m: dict) -> str:
         f" {fmt(m['convergence_time_s'], '.2f')} s, limit violations"
         f" {m['joint_limit_violations']}, {m['ticks']} ticks in {m['wall_s']:.1f} s"
     )
-
-
-def _rest_line(m: dict) -> str:
-    rest = m["at_rest"]
-    when = "n/a" if rest is None else fmt_or_na(rest["t_s"], ".3f")
-    return f"{'':>12}at rest (t = {when} s): misalignment {_figures(rest)}"
 
 
 _NOMINAL = {"dq": [0.0] * 7, "dl": [[0.0] * 3] * 8}  # --calibration nominal
@@ -416,7 +402,9 @@ def _print_text(args, config, effective, transport: str, results: dict, plot, fi
         print(f"  {line}")
     for name, m in results.items():
         print(_summary(name, m))
-        print(_rest_line(m))
+        rest = m["at_rest"]
+        when = "n/a" if rest is None else fmt_or_na(rest["t_s"], ".3f")
+        print(f"{'':>12}at rest (t = {when} s): misalignment {_figures(rest)}")
         print(f"{'':>12}timing: " + timing_line(m["timing"]))
         events = m["events"][:-1] if m["stopped"] else m["events"]  # the stop: below
         for event in events[:3]:
@@ -424,7 +412,11 @@ def _print_text(args, config, effective, transport: str, results: dict, plot, fi
         if len(events) > 3:
             print(f"{'':>12}… {len(events) - 3} more event(s) in --json")
         if m["stopped"]:
-            print(_stop_line(m))
+            print(
+                f"{'':>12}stopped at t = {fmt_or_na(m['stop_time_s'], '.3f')} s after"
+                f" {m['turns_completed']:.2f} turn (of {m['turns_planned']:g}): {m['stop_reason']};"
+                " the end-of-turn figures are those at the stop, not after the full turn"
+            )
     if plot is not None:
         print(f"wrote {plot}")
     if args.log is not None:

@@ -6,7 +6,7 @@ import argparse
 import io
 import math
 
-from align_ctrl.cli.common import UsageError
+from align_ctrl.cli.common import UsageError, check_seed
 
 
 def add_parser(sub) -> None:
@@ -47,8 +47,7 @@ def run(args: argparse.Namespace) -> int:
     ):
         if not (math.isfinite(value) and value >= 0):
             raise UsageError(f"{flag} {value}: must be a finite number >= 0")
-    if args.seed < 0:
-        raise UsageError(f"--seed {args.seed}: must be >= 0")
+    check_seed(args.seed)
     config = load_config(args.config)
     truth = load_kinematic_calibration(args.truth) if args.truth else PAPER_TABLE2
     inputs = {"--config": args.config, "--truth": args.truth}

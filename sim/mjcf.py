@@ -83,8 +83,7 @@ def _sites_xml(config: AlignConfig, kind: str, indent: str, tool: NDArray | None
 
 def _valve_xml(config: AlignConfig, R_base_valve: NDArray, p_base_valve: NDArray) -> list[str]:
     """The valve: its mount (the F/T's site) and the turning part with the rim sites."""
-    w, m = config.world, config.world.mujoco
-    c = w.contact
+    w, m, c = config.world, config.world.mujoco, config.world.contact
     v, inertia = w.valve, m.valve_inertia_kgm2
     return [
         f'    <body name="valve_mount" pos="{_f(p_base_valve)}"'

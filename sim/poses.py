@@ -36,8 +36,7 @@ def simulate_pose_measurements(
     rng = np.random.default_rng(seed)
     q = random_configurations(n_poses, rng)
     robot = Gen3Kinematics(truth, tool_offset=tool_offset)
-    positions = np.empty((n_poses, 3))
-    rotations = np.empty((n_poses, 3, 3))
+    positions, rotations = np.empty((n_poses, 3)), np.empty((n_poses, 3, 3))
     for i, qi in enumerate(q):
         pose = robot.tool_pose(qi)
         positions[i] = pose.translation + rng.normal(0.0, sigma_position_m, 3)

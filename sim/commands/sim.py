@@ -356,9 +356,7 @@ def _run_one(args, effective, name: str, log_path, snapshot_path, run_file, limi
     outputs = _RunOutputs(snapshot_path, args.view, run_file, run_config, moments)
     with contextlib.ExitStack() as stack:
         stack.callback(outputs.close)
-        log = None
-        if log_path is not None:
-            log = open_run_log(stack, log_path, config, name, args.force)
+        log = None if log_path is None else open_run_log(stack, log_path, config, name, args.force)
         outcome = run_closed_loop(run_config, log=log, on_world=outputs.on_world)
         outputs.write(args.force)
     record = to_record(outcome, limits.lower_limits, limits.upper_limits)

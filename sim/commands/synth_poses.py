@@ -41,10 +41,8 @@ def run(args: argparse.Namespace) -> int:
 
     if not 5 <= args.poses <= MAX_POSES:
         raise UsageError(f"--poses {args.poses}: use 5 to {MAX_POSES} poses")
-    for flag, value in (
-        ("--sigma-position-mm", args.sigma_position_mm),
-        ("--sigma-rotation-deg", args.sigma_rotation_deg),
-    ):
+    for name in ("sigma_position_mm", "sigma_rotation_deg"):
+        flag, value = "--" + name.replace("_", "-"), getattr(args, name)
         if not (math.isfinite(value) and value >= 0):
             raise UsageError(f"{flag} {value}: must be a finite number >= 0")
     check_seed(args.seed)

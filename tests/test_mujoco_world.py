@@ -204,13 +204,12 @@ def test_joint_torques_are_gravity_plus_the_contact_through_the_jacobian():
     import pinocchio as pin
 
     from align_ctrl.gen3 import GEN3_INERTIALS
-    from sim.mjcf import _LINKS
 
     plant = held_still(BASE)
     w = BASE.world
     robot = world_kinematics(w)
     model = robot.model.copy()
-    for j, link in enumerate(_LINKS, start=1):
+    for j, link in enumerate(tuple(GEN3_INERTIALS)[1:], start=1):  # joint_1's child link on
         mass, com, (ixx, iyy, izz, ixy, ixz, iyz) = GEN3_INERTIALS[link]
         inertia = np.array([[ixx, ixy, ixz], [ixy, iyy, iyz], [ixz, iyz, izz]])
         model.inertias[j] = pin.Inertia(mass, np.array(com), inertia)

@@ -209,7 +209,8 @@ def test_joint_torques_are_gravity_plus_the_contact_through_the_jacobian():
     w = BASE.world
     robot = world_kinematics(w)
     model = robot.model.copy()
-    for j, link in enumerate(tuple(GEN3_INERTIALS)[1:], start=1):  # joint_1's child link on
+    # GEN3_INERTIALS after base_link: the child link of joint_1 … joint_7.
+    for j, link in enumerate(tuple(GEN3_INERTIALS)[1:], start=1):
         mass, com, (ixx, iyy, izz, ixy, ixz, iyz) = GEN3_INERTIALS[link]
         inertia = np.array([[ixx, ixy, ixz], [ixy, iyy, iyz], [ixz, iyz, izz]])
         model.inertias[j] = pin.Inertia(mass, np.array(com), inertia)

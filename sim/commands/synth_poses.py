@@ -6,7 +6,7 @@ import argparse
 import io
 import math
 
-from align_ctrl.cli.common import UsageError
+from align_ctrl.cli.common import UsageError, check_seed
 
 
 def add_parser(sub) -> None:
@@ -35,23 +35,17 @@ def run(args: argparse.Namespace) -> int:
     from align_ctrl.cli.outputs import Output
     from align_ctrl.config import load_config
     from align_ctrl.configure import load_kinematic_calibration
-    from align_ctrl.kinematic_calibration import (
-        MAX_POSES,  # what calibrate kinematics takes
-        write_pose_csv,
-    )
+    from align_ctrl.kinematic_calibration import MAX_POSES, write_pose_csv
     from align_ctrl.kinematics import PAPER_TABLE2
     from sim.poses import simulate_pose_measurements
 
     if not 5 <= args.poses <= MAX_POSES:
         raise UsageError(f"--poses {args.poses}: use 5 to {MAX_POSES} poses")
-    for flag, value in (
-        ("--sigma-position-mm", args.sigma_position_mm),
-        ("--sigma-rotation-deg", args.sigma_rotation_deg),
-    ):
+    for name in ("sigma_position_mm", "sigma_rotation_deg"):
+        flag, value = "--" + name.replace("_", "-"), getattr(args, name)
         if not (math.isfinite(value) and value >= 0):
             raise UsageError(f"{flag} {value}: must be a finite number >= 0")
-    if args.seed < 0:
-        raise UsageError(f"--seed {args.seed}: must be >= 0")
+    check_seed(args.seed)
     config = load_config(args.config)
     truth = load_kinematic_calibration(args.truth) if args.truth else PAPER_TABLE2
     inputs = {"--config": args.config, "--truth": args.truth}

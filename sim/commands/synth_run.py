@@ -14,9 +14,8 @@ from align_ctrl.cli.common import (
 )
 
 DEFAULT_MISALIGNMENT = (0.0, 0.02)  # n2 varied as in the paper; 1.15° of tilt
-# Limits of the command line: more samples (about 1 GB of text) or turns cannot be meant; a
-# real F/T stream is at most a few kHz (Net F/T: 7 kHz).
-MAX_SAMPLES = 5_000_000
+# Limits of the command line (and sim.runfile.MAX_SAMPLES): more turns cannot be meant; a real
+# F/T stream is at most a few kHz (Net F/T: 7 kHz).
 MAX_TURNS = 10_000
 MAX_RATE_HZ = 100_000.0
 
@@ -93,22 +92,19 @@ def run(args: argparse.Namespace) -> int:
     from align_ctrl.configure import valve_contact
     from align_ctrl.runfile import write_run
     from align_ctrl.sensing import reading_sign
-    from sim.runfile import MINI40_SI_20_1_NOISE, simulate_run
+    from sim.runfile import MAX_SAMPLES, MINI40_SI_20_1_NOISE, simulate_run
 
     n1, n2 = _misalignment(args)
     checks = (
-        ("--turns", args.turns, args.turns != 0.0 and abs(args.turns) <= MAX_TURNS, "≠ 0"),
+        ("--turns", args.turns, 0 < abs(args.turns) <= MAX_TURNS, f"≠ 0, |turns| <= {MAX_TURNS}"),
         ("--speed-rad-s", args.speed_rad_s, args.speed_rad_s > 0.0, "> 0"),
-        ("--rate-hz", args.rate_hz, 0.0 < args.rate_hz <= MAX_RATE_HZ, "> 0"),
+        ("--rate-hz", args.rate_hz, 0.0 < args.rate_hz <= MAX_RATE_HZ, f"> 0, <= {MAX_RATE_HZ:g}"),
         ("--noise-scale", args.noise_scale, args.noise_scale >= 0.0, ">= 0"),
         ("--theta0-deg", args.theta0_deg, True, "finite"),
     )
-    limits = {"--turns": f", |turns| <= {MAX_TURNS}", "--rate-hz": f", <= {MAX_RATE_HZ:g}"}
     for flag, value, ok, wanted in checks:
         if not (ok and math.isfinite(value)):
-            raise UsageError(
-                f"{flag} {value:g}: must be a finite number {wanted}{limits.get(flag, '')}"
-            )
+            raise UsageError(f"{flag} {value:g}: must be a finite number {wanted}")
     check_seed(args.seed)
     samples = abs(args.turns) * 2.0 * math.pi / args.speed_rad_s * args.rate_hz
     if samples > MAX_SAMPLES:
@@ -117,9 +113,8 @@ def run(args: argparse.Namespace) -> int:
             f" {args.rate_hz:g} is {samples:.3g} samples (more than {MAX_SAMPLES:,}); give"
             " fewer turns, a higher speed or a lower rate"
         )
-    out = output_path(
-        args.out, "--out", {".csv"}, force=args.force, inputs=[("--config", args.config)]
-    )
+    inputs = [("--config", args.config)]
+    out = output_path(args.out, "--out", {".csv"}, force=args.force, inputs=inputs)
     config = load_config(args.config)
     sensor = config.world.sensor  # the recording is of the world's sensor: signed as it signs
     try:

@@ -56,21 +56,6 @@ def add_parser(sub) -> None:
     p.set_defaults(handler=run)
 
 
-def _believed_mount(config, devices, kinematics, q):
-    """``(R_base_mount, key, R_base_ee)`` the configuration believes for the sensor."""
-    from align_ctrl.build import belief_R_base_sensor, belief_R_ee_wrist
-    from align_ctrl.commissioning_record import MOUNT_KEYS
-
-    source = config.sensing.source
-    if source == "valve":
-        R = belief_R_base_sensor(config, devices.R_base_sensor_nominal)
-        return R, MOUNT_KEYS[source], None
-    if source == "wrist":
-        R_base_ee = kinematics.frame_pose(q, "end_effector_link").rotation.copy()
-        return R_base_ee @ belief_R_ee_wrist(config), MOUNT_KEYS[source], R_base_ee
-    return None, None, None
-
-
 def _free_config(config, free):
     """The configuration with the free phase's tool load and joint offsets (for the grasp)."""
     keys = {}
@@ -82,19 +67,26 @@ def _free_config(config, free):
     return config.overlay(keys)
 
 
-class _Probe:
-    """Runs one probe as the tick of :mod:`align_ctrl.assembly`'s loop on the devices."""
+class _ProbeStopped(Exception):
+    """The supervisor stopped a probe; ``args``: (phase, reason)."""
 
-    def __init__(self, config, devices, kinematics):
+
+class _Probes:
+    """The probes of one command on ``devices``, judged against ``config``'s beliefs; each runs
+    as the tick of :mod:`align_ctrl.assembly`'s loop under the supervisor."""
+
+    def __init__(self, config, devices=None) -> None:
         from align_ctrl.assembly import simulated_arm
+        from align_ctrl.configure import probe_settings, robot_kinematics
         from align_ctrl.deadlines import runner_settings
 
-        self.config, self.devices, self.kinematics = config, devices, kinematics
+        self.config, self.devices = config, devices
+        self.settings, self.kinematics = probe_settings(config), robot_kinematics(config)
         self.runner = runner_settings(config, realtime=not simulated_arm(config))
 
-    def run(self, phase, arm, sensor, R_sensing, q0, targets, move_s, timing=None):
+    def _run(self, phase, arm, sensor, R_sensing, q0, targets, move_s, timing=None):
         """The :class:`ProbeRun` through ``targets`` (``timing``: (settle_s, hold_s), default
-        [commissioning]'s) after its run under the supervisor; a stop raises _ProbeStopped."""
+        [commissioning]'s) after its run; a stop raises _ProbeStopped."""
         from align_ctrl.assembly import Loop
         from align_ctrl.build import build_supervisor
         from align_ctrl.configure import pipeline_settings
@@ -113,13 +105,74 @@ class _Probe:
             raise _ProbeStopped(phase, result.stop_reason)
         return probe
 
+    def free(self, current, q0, phase_flag: str):
+        """The free probe through ``current`` (the world opens its gripper for it)."""
+        from align_ctrl.build import belief_R_ee_wrist, build_sensing, convention_sensor
+        from align_ctrl.commissioning import identify_free
+        from align_ctrl.probe import CommissioningError, free_targets
+        from align_ctrl.sensing import ToolLoad
 
-class _ProbeStopped(Exception):
-    """The supervisor stopped a probe (``phase``, ``reason``)."""
+        devices, s = self.devices, current.sensing
+        set_grasp = getattr(devices.world, "set_grasp", None)
+        if devices.world is not None and set_grasp is None:
+            raise UsageError(
+                f"--phase {phase_flag}: the {current.world.engine} world cannot open its gripper."
+                " Fix: world.engine = 'mujoco', or --phase grasp"
+            )
+        arm, adapter, R_sensing = build_sensing(
+            current, devices.arm, devices.sensor, devices.R_base_sensor_nominal
+        )
+        # The wrist's readings as they are, in the controller's sign (the tool load is fitted
+        # to them).
+        wrist = s.source == "wrist"
+        loop_sensor = convention_sensor(current, devices.sensor) if wrist else adapter
+        try:
+            targets = free_targets(self.kinematics, q0, self.settings)
+        except CommissioningError as error:
+            raise UsageError(str(error)) from None
+        if set_grasp is not None:
+            set_grasp(False)
+        try:
+            move_s = self.settings.free_move_s
+            probe = self._run("free", arm, loop_sensor, R_sensing, q0, targets, move_s)
+        finally:
+            if set_grasp is not None:
+                set_grasp(True)
+        load = ToolLoad(s.tool_mass_kg, tuple(s.tool_com_m), tuple(s.gravity_m_s2))
+        return identify_free(probe, s.source, load, belief_R_ee_wrist(current))
 
-    def __init__(self, phase: str, reason: str) -> None:
-        super().__init__(reason)
-        self.phase, self.reason = phase, reason
+    def grasp(self, current, q0, preflight: bool = False):
+        """The grasp probe through ``current`` (with what the free phase found), judged against
+        the beliefs; ``preflight``: ``run``'s reduced probe and timing."""
+        from align_ctrl.build import build_sensing, sensor_convention
+        from align_ctrl.cli.wiring import believed_mount
+        from align_ctrl.commissioning import identify
+        from align_ctrl.commissioning_record import MOUNT_KEYS
+        from align_ctrl.configure import valve_contact
+        from align_ctrl.probe import CommissioningError, grasp_targets, preflight_poses
+
+        config, devices, kin, settings = self.config, self.devices, self.kinematics, self.settings
+        believed, mount, R_base_ee = config.sensing.source, believed_mount(config, devices), None
+        if believed == "wrist":  # the believed mounting in base axes
+            R_base_ee = kin.frame_pose(q0, "end_effector_link").rotation.copy()
+            mount = R_base_ee @ mount
+        arm, sensor, R_sensing = build_sensing(
+            current, devices.arm, devices.sensor, devices.R_base_sensor_nominal
+        )
+        poses, timing, phase = None, None, "grasp"
+        if preflight:
+            poses = preflight_poses(R_sensing.T @ kin.tool_pose(q0).rotation[:, 0])
+            timing = (settings.preflight_settle_s, settings.preflight_hold_s)
+            phase = "pre-flight"
+        try:
+            targets = grasp_targets(kin, q0, R_sensing, settings, poses)
+        except CommissioningError as error:
+            raise UsageError(str(error)) from None
+        probe = self._run(phase, arm, sensor, R_sensing, q0, targets, settings.move_s, timing)
+        source = current.sensing.source
+        convention = None if source == "joints" else sensor_convention(config)
+        contact, key = valve_contact(config.contact), MOUNT_KEYS.get(believed)
+        return identify(probe, source, contact, mount, key, R_base_ee, convention)
 
 
 def preflight(config, devices) -> tuple[int, str] | None:
@@ -127,7 +180,6 @@ def preflight(config, devices) -> tuple[int, str] | None:
     file``'s record. None when nothing changed, else ``(exit code, message)``: EXIT_FAILED
     naming what changed and the fix, or EXIT_STOPPED when the supervisor stopped the probe."""
     from align_ctrl.commissioning_record import load_record, preflight_problems
-    from align_ctrl.configure import probe_settings, robot_kinematics
     from align_ctrl.probe import CommissioningError
 
     path = config.commissioning.file
@@ -136,17 +188,12 @@ def preflight(config, devices) -> tuple[int, str] | None:
     record = load_record(path)
     if record.get("grasp") is None:
         return None  # a record of the free phase only: no grasp to compare with
-    kinematics = robot_kinematics(config)
-    settings = probe_settings(config)
+    probes = _Probes(config, devices)
     devices.start_sensor()
-    q0 = devices.arm.read().q
-    probes = _Probe(config, devices, kinematics)
     try:
-        found = _grasp_phase(
-            config, config, devices, kinematics, probes, settings, q0, preflight=True
-        )
+        found = probes.grasp(config, devices.arm.read().q, preflight=True)
     except _ProbeStopped as stop:
-        return EXIT_STOPPED, f"the supervisor stopped the pre-flight probe: {stop.reason}"
+        return EXIT_STOPPED, f"the supervisor stopped the pre-flight probe: {stop.args[1]}"
     except CommissioningError as error:
         return EXIT_FAILED, f"the pre-flight probe: {error}"
     problems = preflight_problems(found, record, config.commissioning, str(path))
@@ -161,24 +208,20 @@ def preflight(config, devices) -> tuple[int, str] | None:
 def run(args: argparse.Namespace) -> int:
     from align_ctrl.assembly import open_devices
     from align_ctrl.commissioning_record import MOUNT_KEYS, build_record
-    from align_ctrl.configure import probe_settings, robot_kinematics
     from align_ctrl.probe import CommissioningError
 
-    effective = load_effective(args)
-    config = effective.config
+    config = load_effective(args).config
     target = args.out or config.commissioning.file
     if target is None:
         raise UsageError("--out: give the record's file (.json), or set commissioning.file")
     flag = "--out" if args.out else "commissioning.file"
     out = output_path(target, flag, {".json"}, force=args.force, inputs=[("--config", args.config)])
     phases = _phases(args.phase, config)
-    settings = probe_settings(config)
-    kinematics = robot_kinematics(config)
-    devices = open_devices(config)
+    probes = _Probes(config)
+    probes.devices = devices = open_devices(config)
     free = grasp = None
     try:
         devices.start_sensor()
-        probes = _Probe(config, devices, kinematics)
         for phase in phases:
             current = config if free is None else _free_config(config, free)
             wrist_found = grasp is not None and grasp.mount_rpy_deg is not None
@@ -186,13 +229,14 @@ def run(args: argparse.Namespace) -> int:
                 current = current.overlay({grasp.mount_key: list(grasp.mount_rpy_deg)})
             q0 = devices.arm.read().q
             if phase == "free":
-                free = _free_phase(args, current, devices, kinematics, probes, settings, q0)
+                free = probes.free(current, q0, args.phase)
             else:
-                grasp = _grasp_phase(current, config, devices, kinematics, probes, settings, q0)
+                grasp = probes.grasp(current, q0)
     except _ProbeStopped as stop:
+        phase, reason = stop.args
         print(
-            f"align-ctrl commission: the supervisor stopped the {stop.phase} probe:"
-            f" {stop.reason}; nothing was written",
+            f"align-ctrl commission: the supervisor stopped the {phase} probe: {reason};"
+            " nothing was written",
             file=sys.stderr,
         )
         return EXIT_STOPPED
@@ -201,7 +245,7 @@ def run(args: argparse.Namespace) -> int:
         return EXIT_FAILED
     finally:
         devices.close()
-    record = build_record(config.sensing.source, grasp, free, settings, config.sensing)
+    record = build_record(config.sensing.source, grasp, free, probes.settings, config.sensing)
     with atomic_path(out, force=args.force) as tmp:
         tmp.write_text(json.dumps(record, indent=2, allow_nan=False) + "\n", encoding="utf-8")
     if args.json:
@@ -234,100 +278,34 @@ def _phases(phase: str, config) -> list[str]:
     return [p for p in order if phase in ("all", p) and (p == "grasp" or free_wanted)]
 
 
-def _free_phase(args, config, devices, kinematics, probes, settings, q0):
-    """The free probe (the world opens its gripper for it): a FreeResult."""
-    from align_ctrl.build import belief_R_ee_wrist, build_sensing, convention_sensor
-    from align_ctrl.commissioning import identify_free
-    from align_ctrl.probe import CommissioningError, free_targets
-    from align_ctrl.sensing import ToolLoad
-
-    source, s = config.sensing.source, config.sensing
-    set_grasp = getattr(devices.world, "set_grasp", None)
-    if devices.world is not None and set_grasp is None:
-        raise UsageError(
-            f"--phase {args.phase}: the {config.world.engine} world cannot open its gripper."
-            " Fix: world.engine = 'mujoco', or --phase grasp"
-        )
-    arm, adapter, R_sensing = build_sensing(
-        config, devices.arm, devices.sensor, devices.R_base_sensor_nominal
-    )
-    # The wrist's readings as they are, in the controller's sign (the tool load is fitted to them).
-    loop_sensor = convention_sensor(config, devices.sensor) if source == "wrist" else adapter
-    try:
-        targets = free_targets(kinematics, q0, settings)
-    except CommissioningError as error:
-        raise UsageError(str(error)) from None
-    if set_grasp is not None:
-        set_grasp(False)
-    try:
-        probe = probes.run("free", arm, loop_sensor, R_sensing, q0, targets, settings.free_move_s)
-    finally:
-        if set_grasp is not None:
-            set_grasp(True)
-    load = ToolLoad(s.tool_mass_kg, tuple(s.tool_com_m), tuple(s.gravity_m_s2))
-    return identify_free(probe, source, load, belief_R_ee_wrist(config))
-
-
-def _grasp_phase(current, config, devices, kinematics, probes, settings, q0, preflight=False):
-    """The grasp probe through ``current`` (with what the free phase found), judged against
-    ``config``'s beliefs; ``preflight``: ``run``'s reduced probe and timing."""
-    from align_ctrl.build import build_sensing, sensor_convention
-    from align_ctrl.commissioning import identify
-    from align_ctrl.configure import valve_contact
-    from align_ctrl.probe import CommissioningError, grasp_targets, preflight_poses
-
-    mount, key, R_base_ee = _believed_mount(config, devices, kinematics, q0)
-    arm, sensor, R_sensing = build_sensing(
-        current, devices.arm, devices.sensor, devices.R_base_sensor_nominal
-    )
-    poses, timing, phase = None, None, "grasp"
-    if preflight:
-        poses = preflight_poses(R_sensing.T @ kinematics.tool_pose(q0).rotation[:, 0])
-        timing = (settings.preflight_settle_s, settings.preflight_hold_s)
-        phase = "pre-flight"
-    try:
-        targets = grasp_targets(kinematics, q0, R_sensing, settings, poses)
-    except CommissioningError as error:
-        raise UsageError(str(error)) from None
-    probe = probes.run(phase, arm, sensor, R_sensing, q0, targets, settings.move_s, timing)
-    contact = valve_contact(config.contact)
-    source = current.sensing.source
-    convention = None if source == "joints" else sensor_convention(config)
-    return identify(probe, source, contact, mount, key, R_base_ee, convention)
-
-
 def _print(record: dict, out) -> None:
     print(f"commissioning ({record['source']} sensing) written to {out}")
-    free = record["free"]
-    if free is not None:
-        if free["tool_mass_kg"] is not None:
-            com = ", ".join(f"{1e3 * v:.2f}" for v in free["tool_com_m"])
-            print(
-                f"  tool load (from the {free['from']}): {free['tool_mass_kg']:.4f} ±"
-                f" {free['tool_mass_std_kg']:.4f} kg at ({com}) mm in end_effector_link"
-            )
-        if free["joint_offsets_Nm"] is not None:
-            shown = ", ".join(f"{v:+.3f}" for v in free["joint_offsets_Nm"])
-            print(f"  joint torque offsets: ({shown}) N·m")
-    grasp = record["grasp"]
+    free, grasp = record["free"], record["grasp"]
+    if free is not None and free["tool_mass_kg"] is not None:
+        com = ", ".join(f"{1e3 * v:.2f}" for v in free["tool_com_m"])
+        print(
+            f"  tool load (from the {free['from']}): {free['tool_mass_kg']:.4f} ±"
+            f" {free['tool_mass_std_kg']:.4f} kg at ({com}) mm in end_effector_link"
+        )
+    if free is not None and free["joint_offsets_Nm"] is not None:
+        shown = ", ".join(f"{v:+.3f}" for v in free["joint_offsets_Nm"])
+        print(f"  joint torque offsets: ({shown}) N·m")
     if grasp is not None:
-        rpy = grasp["mount_rpy_deg"]
+        rpy, b = grasp["mount_rpy_deg"], grasp["believed"]
         shown = "" if rpy is None else ", ".join(f"{v:.3f}" for v in rpy)
         found = "" if rpy is None else f"; mounting found {grasp['mount_key']} = [{shown}]"
         kind = "MIRRORED" if grasp["mirrored"] else "a rotation"
         print(f"  frame: {kind}, {grasp['frame_angle_deg']:.3f}° from the belief{found}")
-        b = grasp["believed"]
+        K, k = grasp["K_Nm_per_rad"], grasp["k_N_per_m"]
         print(
-            f"  K = {grasp['K_Nm_per_rad']:.4g} N·m/rad"
-            f" ({grasp['K_Nm_per_rad'] / b['K_Nm_per_rad']:.4f} × believed), k ="
-            f" {grasp['k_N_per_m']:.4g} N/m ({grasp['k_N_per_m'] / b['k_N_per_m']:.4f} ×"
-            f" believed), fit residual {grasp['fit_residual']:.3g}"
+            f"  K = {K:.4g} N·m/rad ({K / b['K_Nm_per_rad']:.4f} × believed), k = {k:.4g} N/m"
+            f" ({k / b['k_N_per_m']:.4f} × believed), fit residual {grasp['fit_residual']:.3g}"
         )
     for note in record["notes"]:
         print(f"  NOTE: {note}")
+    for finding in record["findings"]:
+        print(f"  DISAGREES: {finding}")
     if record["findings"]:
-        for finding in record["findings"]:
-            print(f"  DISAGREES: {finding}")
         print("  run refuses this configuration until it agrees with the record")
     else:
         print("  the configuration agrees with what was found")

@@ -7,7 +7,7 @@ import math
 import os
 import secrets
 import tempfile
-from collections.abc import Iterable, Iterator
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -34,9 +34,8 @@ class UsageError(Exception):
 
 def add_force_argument(parser, what: str = "the output file(s)") -> None:
     """``--force``: the one way to let a command replace an output that already exists."""
-    parser.add_argument(
-        "--force", action="store_true", help=f"overwrite {what} if they exist (default: refuse)"
-    )
+    help_text = f"overwrite {what} if they exist (default: refuse)"
+    parser.add_argument("--force", action="store_true", help=help_text)
 
 
 def _same_file(a: Path, b: Path) -> bool:
@@ -69,20 +68,11 @@ def _probe_folder(folder: Path, flag: str, value: str) -> None:
         ) from None
 
 
-def output_path(
-    value: str,
-    flag: str,
-    suffixes: set[str],
-    *,
-    force: bool | None = None,
-    inputs: Iterable[tuple[str, str | os.PathLike | None]] = (),
-) -> Path:
+def output_path(value: str, flag: str, suffixes: set[str], *, force=None, inputs=()) -> Path:
     """Check an output file name before any work starts (suffix, not a directory, a writable
     folder, never one of ``inputs``: ``(flag, path)`` pairs); returns it as a Path.
-
     ``force``: the command's ``--force``; False refuses an existing output (a symlink too: it
-    is never written through), None does not check. Write it with :func:`atomic_path`.
-    """
+    is never written through), None does not check. Write it with :func:`atomic_path`."""
     if not value or not str(value).strip():
         raise UsageError(f"{flag}: the file name is empty; give a file name")
     path = Path(value)
@@ -125,38 +115,22 @@ def output_folder(value: str, flag: str) -> Path:
     return path
 
 
+# A new, empty file: never an existing file or link.
+_NEW_FILE = os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_NOFOLLOW", 0)
+
+
 def _reserve(folder: Path, stem: str, suffix: str) -> Path:
-    """A new, empty file in ``folder`` (O_EXCL, O_NOFOLLOW: never an existing file or link)."""
-    flags = os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_NOFOLLOW", 0)
-    flags |= getattr(os, "O_CLOEXEC", 0)
+    """A new, empty temporary file in ``folder``."""
     for _ in range(100):
         candidate = folder / f".{stem}.{secrets.token_hex(4)}.tmp{suffix}"
-        try:
-            fd = os.open(candidate, flags, 0o666)
-        except FileExistsError:
-            continue
-        os.close(fd)
-        return candidate
+        with contextlib.suppress(FileExistsError):
+            os.close(os.open(candidate, _NEW_FILE | getattr(os, "O_CLOEXEC", 0), 0o666))
+            return candidate
     raise FileExistsError(f"cannot make a temporary file in {folder}")
-
-
-def _fsync_folder(folder: Path) -> None:
-    with contextlib.suppress(OSError):  # not every filesystem lets a folder be fsynced
-        fd = os.open(folder, os.O_RDONLY)
-        try:
-            os.fsync(fd)
-        finally:
-            os.close(fd)
 
 
 class _Appeared(UsageError):
     """The output appeared while the command ran; the new one was kept under another name."""
-
-    def __init__(self, path: Path, tmp: Path) -> None:
-        super().__init__(
-            f"{str(path)!r} appeared while this command ran; the new output is kept in"
-            f" {str(tmp)!r}. Rename it, or rerun with --force"
-        )
 
 
 def _commit(tmp: Path, path: Path, force: bool) -> None:
@@ -167,32 +141,38 @@ def _commit(tmp: Path, path: Path, force: bool) -> None:
     if force:
         os.replace(tmp, path)
     else:
+        appeared = _Appeared(
+            f"{str(path)!r} appeared while this command ran; the new output is kept in"
+            f" {str(tmp)!r}. Rename it, or rerun with --force"
+        )
         try:
             os.link(tmp, path, follow_symlinks=False)
         except FileExistsError:
-            raise _Appeared(path, tmp) from None
+            raise appeared from None
         except OSError:  # no hard links on this filesystem: the plain rename
             if path.exists() or path.is_symlink():
-                raise _Appeared(path, tmp) from None
+                raise appeared from None
             os.replace(tmp, path)
         else:
             os.unlink(tmp)
-    _fsync_folder(path.parent)
+    with contextlib.suppress(OSError):  # not every filesystem lets a folder be fsynced
+        fd = os.open(path.parent, os.O_RDONLY)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
 
 
 @contextlib.contextmanager
-def atomic_path(
-    path: str | os.PathLike, *, force: bool = True, in_place_if_new: bool = False
-) -> Iterator[Path]:
+def atomic_path(path, *, force: bool = True, in_place_if_new: bool = False) -> Iterator[Path]:
     """A temporary path (same folder and suffix) that becomes ``path`` in one step on success:
     an existing output stays whole until then, and a failure leaves it untouched.
     ``force=False`` never replaces a file that appeared meanwhile. ``in_place_if_new``: a new
     ``path`` is written in place (a run log flushed as it goes survives a kill) and kept."""
     path = Path(path)
     if in_place_if_new and not (path.exists() or path.is_symlink()):
-        flags = os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_NOFOLLOW", 0)
         try:
-            os.close(os.open(path, flags, 0o666))
+            os.close(os.open(path, _NEW_FILE, 0o666))
         except FileExistsError:
             pass  # appeared meanwhile: the temporary file below
         else:
@@ -219,14 +199,7 @@ def write_atomic(path: str | os.PathLike, data: bytes | str, *, force: bool = Tr
         os.fsync(handle.fileno())
 
 
-def finite(
-    value: float,
-    flag: str,
-    *,
-    low: float | None = None,
-    high: float | None = None,
-    what: str = "a number",
-) -> float:
+def finite(value: float, flag: str, *, low=None, high=None, what: str = "a number") -> float:
     """``value`` of ``flag`` if finite and within [low, high]; a UsageError naming the flag."""
     ok = isinstance(value, int | float) and math.isfinite(value)
     if not (ok and (low is None or value >= low) and (high is None or value <= high)):
@@ -283,10 +256,10 @@ def add_config_arguments(parser, what: str = "the configuration") -> None:
     add_set_argument(parser)
 
 
-def add_set_argument(
-    parser,
-    help_text: str = "override one key, e.g. --set world.contact.k=3000 (repeatable; TOML values)",
-) -> None:
+SET_HELP = "override one key, e.g. --set world.contact.k=3000 (repeatable; TOML values)"
+
+
+def add_set_argument(parser, help_text: str = SET_HELP) -> None:
     """``--set KEY=VALUE`` (repeatable), read by :func:`set_overrides`."""
     parser.add_argument(
         "--set", action="append", default=[], metavar="KEY=VALUE", dest="overrides", help=help_text
@@ -313,7 +286,6 @@ class Effective:
 
 def load_effective(args, flag_overrides=None) -> Effective:
     """Load ``--config`` with ``--set`` and the command's own flags on top.
-
     ``flag_overrides(base_config) -> {dotted key: (flag, value)}`` turns the flags that were
     given (and only those: their argparse default is None) into keys; it sees the
     configuration without them, so a flag can be relative to it (``--k-factor``)."""

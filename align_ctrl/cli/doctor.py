@@ -117,8 +117,8 @@ def run(args: argparse.Namespace) -> int:
     checks = [check_jitter(args.seconds, priority), check_sched_fifo(priority), check_memlock()]
     checks += [check_governor(), check_isolated(config), check_blas(), check_rmem()]
     checks += [check_kortex(config), check_netft(config)]
-    counts = {s.lower(): sum(c.status == s for c in checks) for s in ("PASS", "WARN", "FAIL")}
-    counts["skip"] = sum(c.status == "SKIP" for c in checks)
+    statuses = [c.status for c in checks]
+    counts = {k.lower(): statuses.count(k) for k in ("PASS", "WARN", "FAIL", "SKIP")}
     if args.json:
         print(json.dumps({"checks": [asdict(c) for c in checks], "summary": counts}))
     for c in checks if not args.json else ():

@@ -161,24 +161,22 @@ def _drive(args: argparse.Namespace, config, devices, log_path):
         devices.start_sensor()
         loop = assemble(config, devices)
         stack.callback(loop.close)
-        if args.dry_run:
-            turn, duration = None, args.dry_run_s
-        else:
+        move = not args.dry_run
+        if move:
             turn = config.runner.turns * 2.0 * math.pi
             nominal = turn / abs(config.controller.turn_rate_rad_s)
             duration = config.runner.max_turn_time_factor * nominal
-        settings = runner_settings(config, realtime=not args.lockstep)
+        else:
+            turn, duration = None, args.dry_run_s
+        clock = runner_settings(config, realtime=not args.lockstep)
         world = devices.world
-        moments = TurnMoments(settings.dt, truth=None if world is None else world.truth)
+        moments = TurnMoments(clock.dt, truth=None if world is None else world.truth)
         log = None
         if log_path is not None:
             log = open_run_log(stack, log_path, config, config.controller.mode, args.force)
-        if not args.dry_run:
+        if move:
             loop.arm.start_servoing()
-        move = not args.dry_run
-        result = loop.run(
-            duration, settings, observers=[moments], log=log, move=move, turn_rad=turn
-        )
+        result = loop.run(duration, clock, observers=[moments], log=log, move=move, turn_rad=turn)
     return result, loop, moments
 
 

@@ -11,6 +11,15 @@ from align_ctrl.configure import valve_contact
 from align_ctrl.probe import CommissioningError
 
 
+def believed_mount(config: AlignConfig, devices: Devices):
+    """The sensor's mounting ``config`` believes: the valve's in base axes, the wrist's in
+    end_effector_link axes, None for the joint torques."""
+    source = config.sensing.source
+    if source == "valve":
+        return belief_R_base_sensor(config, devices.R_base_sensor_nominal)
+    return belief_R_ee_wrist(config) if source == "wrist" else None
+
+
 def check_commissioning(config: AlignConfig, devices: Devices) -> None:
     """A ConfigError naming each mismatch with ``[commissioning] file`` and the fix, or the
     missing record of a real arm."""
@@ -27,13 +36,8 @@ def check_commissioning(config: AlignConfig, devices: Devices) -> None:
         record = load_record(path)
     except CommissioningError as error:
         raise ConfigError(str(error)) from None
-    mount = convention = None
-    if config.sensing.source == "valve":
-        mount = belief_R_base_sensor(config, devices.R_base_sensor_nominal)
-    elif config.sensing.source == "wrist":
-        mount = belief_R_ee_wrist(config)
-    if mount is not None:
-        convention = sensor_convention(config)
+    mount = believed_mount(config, devices)
+    convention = None if mount is None else sensor_convention(config)
     contact = valve_contact(config.contact)
     problems = check_against_record(config, contact, record, mount, path, convention)
     if problems:

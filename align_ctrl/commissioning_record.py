@@ -21,6 +21,7 @@ from align_ctrl.probe import CommissioningError, ProbeSettings
 RECORD_SCHEMA = "align-ctrl/commissioning/2"
 # The configuration key of each sensor's mounting (the joint torques have none).
 MOUNT_KEYS = {"valve": "hardware.sensor_rpy_deg", "wrist": "sensing.wrist_sensor_rpy_deg"}
+CONVENTION_KEYS = ("reports", "tool_side")  # what the record keeps of a sensor's convention
 
 
 @dataclass(frozen=True)
@@ -90,23 +91,21 @@ class CommissioningResult:
                 "K_Nm_per_rad": self.K_believed_Nm_per_rad,
             },
             "fit_residual": self.fit_residual,
-            "convention": None
-            if self.convention is None
-            else {key: self.convention[key] for key in ("reports", "tool_side")},
+            "convention": self.convention and {k: self.convention[k] for k in CONVENTION_KEYS},
             "poses": _pose_rows(self.poses),
         }
 
 
+# The record's name of each array of a probe's pose row (units in the names).
+_POSE_ARRAYS = {"wrench_sensing": "wrench_sensing", "wrench_std_error": "wrench_std_error"}
+_POSE_ARRAYS |= {"q_rad": "q", "tau_Nm": "tau"}
+
+
 def _pose_rows(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    arrays = _POSE_ARRAYS.items()
     return [
-        {
-            "pose": row["pose"].name,
-            "samples": row["samples"],
-            "wrench_sensing": row["wrench_sensing"].tolist(),
-            "wrench_std_error": row["wrench_std_error"].tolist(),
-            "q_rad": row["q"].tolist(),
-            "tau_Nm": row["tau"].tolist(),
-        }
+        {"pose": row["pose"].name, "samples": row["samples"]}
+        | {name: row[key].tolist() for name, key in arrays}
         for row in rows
     ]
 
@@ -245,11 +244,8 @@ def build_record(
     sensing: Any,
 ) -> dict[str, Any]:
     """The JSON record ``run`` checks: the phases and the findings against their beliefs."""
-    findings = []
-    if free is not None:
-        findings += free.verdict(settings, sensing)
-    if grasp is not None:
-        findings += grasp.verdict(settings)
+    findings = [] if free is None else free.verdict(settings, sensing)
+    findings += [] if grasp is None else grasp.verdict(settings)
     return {
         "schema": RECORD_SCHEMA,
         "created_utc": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),
@@ -299,7 +295,7 @@ def _invalid_field(record: dict[str, Any]) -> str | None:
         convention = grasp.get("convention")
         if convention is not None and not (
             isinstance(convention, dict)
-            and all(isinstance(convention.get(k), str) for k in ("reports", "tool_side"))
+            and all(isinstance(convention.get(k), str) for k in CONVENTION_KEYS)
         ):
             return "grasp.convention"
         rpy = grasp.get("mount_rpy_deg")
@@ -350,7 +346,7 @@ def _convention_problems(
         f"{convention[f'{key}_key']} = {convention[key]!r}, but {head} was made with"
         f" {recorded[key]!r} (the sign of every sample depends on it). Fix:"
         f" {convention[f'{key}_key']} = {recorded[key]!r}, or commission again"
-        for key in ("reports", "tool_side")
+        for key in CONVENTION_KEYS
         if recorded[key] != convention[key]
     ]
 

@@ -17,7 +17,7 @@ import pytest
 
 from align_ctrl.assembly import Devices, open_devices
 from align_ctrl.cli import main
-from align_ctrl.cli.wiring import check_commissioning
+from align_ctrl.cli.commission import check_commissioning
 from align_ctrl.commissioning import predicted_change
 from align_ctrl.config import AlignConfig, ConfigError, load_config
 

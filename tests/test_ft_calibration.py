@@ -16,7 +16,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from align_ctrl.cli.calibrate_ft import add_subparser
+from align_ctrl.cli.calibrate import add_ft_parser
 from align_ctrl.cli.common import UsageError
 from align_ctrl.ft_calibration import (
     AXES,
@@ -515,7 +515,7 @@ def test_empty_and_header_only_files(tmp_path):
 def parse(argv):
     parser = argparse.ArgumentParser()
     sub = parser.add_subparsers(dest="command")
-    add_subparser(sub.add_parser("calibrate").add_subparsers(dest="calibrate_command"))
+    add_ft_parser(sub.add_parser("calibrate").add_subparsers(dest="calibrate_command"))
     return parser.parse_args(argv)
 
 

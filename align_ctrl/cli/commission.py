@@ -1,6 +1,6 @@
 """``align-ctrl commission``: probe the tool and the grasp before the turn, in ``run``'s control
 loop and supervisor (:mod:`align_ctrl.commissioning`), and write the JSON record ``run`` checks
-the configuration against."""
+the configuration against (:func:`check_commissioning`, :func:`preflight`)."""
 
 from __future__ import annotations
 
@@ -145,7 +145,6 @@ class _Probes:
         """The grasp probe through ``current`` (with what the free phase found), judged against
         the beliefs; ``preflight``: ``run``'s reduced probe and timing."""
         from align_ctrl.build import build_sensing, sensor_convention
-        from align_ctrl.cli.wiring import believed_mount
         from align_ctrl.commissioning import identify
         from align_ctrl.commissioning_record import MOUNT_KEYS
         from align_ctrl.configure import valve_contact
@@ -173,6 +172,52 @@ class _Probes:
         convention = None if source == "joints" else sensor_convention(config)
         contact, key = valve_contact(config.contact), MOUNT_KEYS.get(believed)
         return identify(probe, source, contact, mount, key, R_base_ee, convention)
+
+
+def believed_mount(config, devices):
+    """The sensor's mounting ``config`` believes: the valve's in base axes, the wrist's in
+    end_effector_link axes, None for the joint torques."""
+    from align_ctrl.build import belief_R_base_sensor, belief_R_ee_wrist
+
+    source = config.sensing.source
+    if source == "valve":
+        return belief_R_base_sensor(config, devices.R_base_sensor_nominal)
+    return belief_R_ee_wrist(config) if source == "wrist" else None
+
+
+def check_commissioning(config, devices) -> None:
+    """``run``'s refusal to close the loop on a configuration its commissioning record
+    contradicts: a ConfigError naming each mismatch with ``[commissioning] file`` and the fix,
+    or the missing record of a real arm."""
+    from align_ctrl.assembly import simulated_arm
+    from align_ctrl.build import sensor_convention
+    from align_ctrl.commissioning_record import check_against_record, load_record
+    from align_ctrl.config import ConfigError
+    from align_ctrl.configure import valve_contact
+    from align_ctrl.probe import CommissioningError
+
+    path = config.commissioning.file
+    if path is None:
+        if simulated_arm(config):
+            return
+        raise ConfigError(
+            "commissioning.file is not set: a real arm closes the loop only on a configuration"
+            " checked against a commissioning record. Fix: align-ctrl commission --config FILE"
+            " --out commissioning.json, then set commissioning.file = 'commissioning.json'"
+        )
+    try:
+        record = load_record(path)
+    except CommissioningError as error:
+        raise ConfigError(str(error)) from None
+    mount = believed_mount(config, devices)
+    convention = None if mount is None else sensor_convention(config)
+    contact = valve_contact(config.contact)
+    problems = check_against_record(config, contact, record, mount, path, convention)
+    if problems:
+        raise ConfigError(
+            "run refuses to close the loop: the configuration contradicts the last"
+            " commissioning:\n  " + "\n  ".join(problems)
+        )
 
 
 def preflight(config, devices) -> tuple[int, str] | None:

@@ -5,18 +5,12 @@ from __future__ import annotations
 import argparse
 import math
 
-from align_ctrl.cli.common import (
-    UsageError,
-    add_force_argument,
-    atomic_path,
-    finite,
-    output_path,
-)
+from align_ctrl.cli.common import UsageError, add_force_argument, atomic_path, finite, output_path
 
 FIGURE_SUFFIXES = {".png", ".pdf", ".svg"}
 # Limits of the command line, not parameters of the model: a figure's curve needs no more
-# than this many samples per half turn (the default is 721; 1e9 took 18.7 GB before it was
-# refused), and a figure holds at most this many loops.
+# than this many samples per half turn (the default is 721; each sample costs memory), and a
+# figure holds at most this many loops.
 MAX_SAMPLES = 100_000
 MAX_LOOPS = 50
 # |n| below tan 60°: the contact model's small-angle regime is left far behind already.
@@ -41,14 +35,8 @@ def add_parser(sub) -> None:
     fig.add_argument(
         "--n2", type=float, nargs="+", help="n2 values for the Fig. 3 loops (default ±0.02..0.06)"
     )
-    fig.add_argument(
-        "--full-turn-n",
-        type=float,
-        nargs=2,
-        metavar=("N1", "N2"),
-        default=None,
-        help="misalignment of the full-turn panel (default 0.03 -0.04)",
-    )
+    full_help = "misalignment of the full-turn panel (default 0.03 -0.04)"
+    fig.add_argument("--full-turn-n", type=float, nargs=2, metavar=("N1", "N2"), help=full_help)
     fig.add_argument(
         "--samples", type=int, default=721, help=f"samples per half turn (16 to {MAX_SAMPLES})"
     )
@@ -80,45 +68,35 @@ def run(args: argparse.Namespace) -> int:
     _check_numbers(args)
     if args.csv and args.name != "torque-ellipses":
         raise UsageError("--csv is only available for torque-ellipses")
-    inputs = [("--config", args.config)]
-    out = output_path(args.out, "--out", FIGURE_SUFFIXES, force=args.force, inputs=inputs)
-    csv_path = (
-        output_path(args.csv, "--csv", {".csv"}, force=args.force, inputs=inputs)
-        if args.csv
-        else None
-    )
+    checks = {"force": args.force, "inputs": [("--config", args.config)]}
+    out = output_path(args.out, "--out", FIGURE_SUFFIXES, **checks)
+    csv_path = output_path(args.csv, "--csv", {".csv"}, **checks) if args.csv else None
     model = valve_contact(load_config(args.config).contact)
-    if args.full_turn_n is None:
-        args.full_turn_n = list(figures.FULL_TURN_N)
-
-    if args.name == "torque-ellipses":
-        import numpy as np
-
-        n2_values = args.n2 if args.n2 else figures.FIG3_N2_VALUES
-        half = figures.torque_loops(
-            model, [(args.n1, n2) for n2 in n2_values], (-np.pi / 2, np.pi / 2), args.samples
-        )
-        full = figures.torque_loops(
-            model, [tuple(args.full_turn_n)], (-np.pi, np.pi), 2 * args.samples, "full"
-        )[0]
+    if args.name == "theta-star":
+        n_values = [(0.0, 0.2), (0.1, 0.2), (0.3, -0.3)]
         with atomic_path(out, force=args.force) as tmp:
-            figures.draw_torque_ellipses(model, half, full, tmp)
-        if csv_path is not None:
-            with atomic_path(csv_path, force=args.force) as tmp:
-                figures.write_loops_csv([*half, full], tmp)
-        print(f"wrote {out}" + (f" and {csv_path}" if csv_path else ""))
-        scale = model.K
-        for loop in half:
-            diameter = float(np.max(np.hypot(loop.tau_valve[:, 0], loop.tau_valve[:, 1])))
-            print(
-                f"  {loop.label}: n = ({loop.n1:+.3f}, {loop.n2:+.3f})  loop diameter"
-                f" {diameter:.4f} N·m  = {diameter / (scale * np.hypot(loop.n1, loop.n2)):.5f}"
-                " × 2k r_G r_V |n|"
-            )
+            figures.draw_theta_star(model, n_values, args.samples, tmp)
+        print(f"wrote {out}")
         return 0
 
-    n_values = [(0.0, 0.2), (0.1, 0.2), (0.3, -0.3)]  # theta-star
+    import numpy as np
+
+    n2_values = args.n2 or figures.FIG3_N2_VALUES
+    loops = [(args.n1, n2) for n2 in n2_values]
+    half = figures.torque_loops(model, loops, (-np.pi / 2, np.pi / 2), args.samples)
+    full_n = tuple(args.full_turn_n or figures.FULL_TURN_N)
+    full = figures.torque_loops(model, [full_n], (-np.pi, np.pi), 2 * args.samples, "full")[0]
     with atomic_path(out, force=args.force) as tmp:
-        figures.draw_theta_star(model, n_values, args.samples, tmp)
-    print(f"wrote {out}")
+        figures.draw_torque_ellipses(model, half, full, tmp)
+    if csv_path is not None:
+        with atomic_path(csv_path, force=args.force) as tmp:
+            figures.write_loops_csv([*half, full], tmp)
+    print(f"wrote {out}" + (f" and {csv_path}" if csv_path else ""))
+    for loop in half:
+        diameter = float(np.max(np.hypot(loop.tau_valve[:, 0], loop.tau_valve[:, 1])))
+        print(
+            f"  {loop.label}: n = ({loop.n1:+.3f}, {loop.n2:+.3f})  loop diameter"
+            f" {diameter:.4f} N·m  = {diameter / (model.K * np.hypot(loop.n1, loop.n2)):.5f}"
+            " × 2k r_G r_V |n|"
+        )
     return 0

@@ -98,8 +98,7 @@ def _flag_keys(args: argparse.Namespace) -> dict:
 
 def _run(args: argparse.Namespace) -> int:
     from align_ctrl.assembly import open_devices, simulated_arm
-    from align_ctrl.cli.commission import preflight
-    from align_ctrl.cli.wiring import check_commissioning
+    from align_ctrl.cli.commission import check_commissioning, preflight
     from align_ctrl.realtime import limit_numerical_threads
 
     # --log before anything else: exists without --force, the --config file itself, or an

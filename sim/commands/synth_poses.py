@@ -32,7 +32,7 @@ def add_parser(sub) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from align_ctrl.cli.outputs import Output
+    from align_ctrl.cli.calibrate import Output
     from align_ctrl.config import load_config
     from align_ctrl.configure import load_kinematic_calibration
     from align_ctrl.kinematic_calibration import (

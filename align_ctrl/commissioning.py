@@ -36,20 +36,12 @@ def predicted_change(
     return np.concatenate([np.zeros(3), -contact.K * in_plane])
 
 
-def _orthogonal_fit(pred: NDArray, meas: NDArray) -> NDArray[np.float64]:
-    """``T`` orthogonal minimising Σ |meas_j − s T pred_j|²: U Vᵀ of the SVD of meas predᵀ."""
-    U, _, Vt = np.linalg.svd(meas @ pred.T)
-    return U @ Vt
-
-
 def _columns(
     probe: ProbeRun, rows: list[dict[str, Any]], contact: ValveContact
 ) -> tuple[NDArray, NDArray, list[str]]:
     """Predicted and measured wrench changes (3 × N, base axes) of each ± pair, and each kind."""
-    kin = probe.kinematics
-    R_S = probe.R_base_sensing
+    kin, R_S = probe.kinematics, probe.R_base_sensing
     by_name = {row["pose"].name: row for row in rows}
-    z_base = R_S[:, 2]
     pred_cols, meas_cols, kinds = [], [], []
     for kind in ("shift", "tilt"):
         for axis in range(3 if kind == "shift" else 2):
@@ -64,7 +56,7 @@ def _columns(
                 delta = pin.log3(pose_p.rotation @ pose_m.rotation.T)
             d_base = 0.5 * (pose_p.rotation[:, 0] + pose_m.rotation[:, 0])
             d_base /= np.linalg.norm(d_base)
-            predicted = predicted_change(kind, delta, contact, d_base, z_base)
+            predicted = predicted_change(kind, delta, contact, d_base, R_S[:, 2])
             measured = plus["wrench_sensing"] - minus["wrench_sensing"]
             part = slice(0, 3) if kind == "shift" else slice(3, 6)
             pred_cols.append(predicted[part])
@@ -74,15 +66,9 @@ def _columns(
 
 
 def identify(
-    probe: ProbeRun,
-    source: str,
-    contact: ValveContact,
-    R_base_mount_believed: NDArray | None,
-    mount_key: str | None,
-    R_base_ee: NDArray | None = None,
-    convention: dict[str, Any] | None = None,
+    probe: ProbeRun, source, contact, believed_mount, mount_key, R_base_ee=None, convention=None
 ) -> CommissioningResult:
-    """Fit the module docstring's model to the probe. ``R_base_mount_believed``: the believed
+    """Fit the module docstring's model to the probe. ``believed_mount``: the believed
     mounting in base axes (None for the joints); ``R_base_ee`` (wrist) gives the found mounting
     in end_effector_link axes; ``convention``: how the sensor was believed to report."""
     rows = probe.measurements()
@@ -91,10 +77,11 @@ def identify(
     # couples to it at O(|n|)), their columns as measured, in N.
     scale = np.linalg.norm(pred, axis=0)
     weights = np.array([1.0 if c == "shift" else 0.0 for c in kinds])
-    T = _orthogonal_fit(pred * weights, meas * weights)
+    # T orthogonal minimising Σ |meas_j − s T pred_j|²: U Vᵀ of the SVD of meas predᵀ.
+    U, _, Vt = np.linalg.svd((meas * weights) @ (pred * weights).T)
+    T = U @ Vt
     mirrored = bool(np.linalg.det(T) < 0.0)
-    proper = -T if mirrored else T
-    angle = float(np.linalg.norm(pin.log3(proper)))
+    angle = float(np.linalg.norm(pin.log3(-T if mirrored else T)))
     mapped = T @ pred
     ratios = {}
     for kind in ("shift", "tilt"):
@@ -104,9 +91,9 @@ def identify(
     unit = 1.0 / np.maximum(scale, 1e-300)  # the residual over every column, each alike
     residual = float(np.linalg.norm((meas - s * mapped) * unit) / np.linalg.norm(pred * unit))
     mount_rpy = None
-    if R_base_mount_believed is not None and not mirrored:
+    if believed_mount is not None and not mirrored:
         # measured = M_believed M_trueᵀ truth = T truth, so M_true = Tᵀ M_believed.
-        M_true = T.T @ R_base_mount_believed
+        M_true = T.T @ believed_mount
         local = M_true if R_base_ee is None else R_base_ee.T @ M_true
         mount_rpy = tuple(float(math.degrees(v)) for v in pin.rpy.matrixToRpy(local))
     return CommissioningResult(
@@ -126,12 +113,7 @@ def identify(
     )
 
 
-def identify_free(
-    probe: ProbeRun,
-    source: str,
-    load: ToolLoad,
-    R_ee_wrist: NDArray | None,
-) -> FreeResult:
+def identify_free(probe: ProbeRun, source: str, load: ToolLoad, R_ee_wrist) -> FreeResult:
     """From the free probe: the tool load (wrist, :func:`align_ctrl.tool_load.fit_tool_load`,
     centre of mass in end_effector_link axes) or the joint offsets ``mean(τ − g(q))`` (joints,
     ``g`` the believed gravity model)."""
@@ -154,9 +136,7 @@ def identify_free(
     # load error stays in the offsets, a constant at the turn's posture.
     gravity = JointGravity(kin, load)
     residual = np.array([r["tau"] - gravity.torques(r["q"]) for r in rows])
-    offsets = residual.mean(axis=0)
+    offsets = tuple(residual.mean(axis=0).tolist())
     spread = residual.std(axis=0, ddof=1) if len(rows) > 1 else np.zeros(7)
     std = tuple((spread / math.sqrt(len(rows))).tolist())
-    return FreeResult(
-        source, *[None] * 4, tuple(offsets.tolist()), std, float(np.max(spread)), rows
-    )
+    return FreeResult(source, *[None] * 4, offsets, std, float(np.max(spread)), rows)

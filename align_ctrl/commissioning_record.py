@@ -6,7 +6,7 @@ from __future__ import annotations
 import datetime as _dt
 import json
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any
 
@@ -15,7 +15,6 @@ import pinocchio as pin
 from numpy.typing import NDArray
 
 from align_ctrl.constants import SENSOR_REPORTS
-from align_ctrl.model import ValveContact
 from align_ctrl.probe import CommissioningError, ProbeSettings
 
 RECORD_SCHEMA = "align-ctrl/commissioning/2"
@@ -132,13 +131,8 @@ class FreeResult:
 
     def section(self) -> dict[str, Any]:
         """The record's ``free`` section."""
-        section: dict[str, Any] = {"from": self.source}
-        names = ("tool_mass_kg", "tool_mass_std_kg", "tool_com_m", "tool_com_std_m")
-        names += ("joint_offsets_Nm", "joint_offsets_std_Nm")
-        for name in names:  # the tuples as JSON lists
-            value = getattr(self, name)
-            section[name] = list(value) if isinstance(value, tuple) else value
-        return section | {"residual": self.residual, "poses": _pose_rows(self.poses)}
+        found = {f.name: getattr(self, f.name) for f in fields(self)[1:-1]}  # load to residual
+        return {"from": self.source, **found, "poses": _pose_rows(self.poses)}
 
 
 def _free_problems(free: dict[str, Any], sensing: Any, settings: Any, head: str) -> list[str]:
@@ -198,9 +192,7 @@ def _mirror_message(source: str, convention: dict[str, Any] | None) -> str:
     )
 
 
-def preflight_problems(
-    result: CommissioningResult, record: dict[str, Any], tolerances: Any, path: str
-) -> list[str]:
+def preflight_problems(result: CommissioningResult, record, tolerances, path: str) -> list[str]:
     """What the pre-flight probe found changed since the ``record`` (a mirror, the frame, K;
     ``tolerances``: ``[commissioning]``), each with the fix; empty: unchanged."""
     when = record.get("created_utc", "?")
@@ -236,13 +228,7 @@ def preflight_problems(
     return problems
 
 
-def build_record(
-    source: str,
-    grasp: CommissioningResult | None,
-    free: FreeResult | None,
-    settings: ProbeSettings,
-    sensing: Any,
-) -> dict[str, Any]:
+def build_record(source: str, grasp, free, settings: ProbeSettings, sensing) -> dict[str, Any]:
     """The JSON record ``run`` checks: the phases and the findings against their beliefs."""
     findings = [] if free is None else free.verdict(settings, sensing)
     findings += [] if grasp is None else grasp.verdict(settings)
@@ -336,9 +322,7 @@ def _listed(values, spec: str = ".3f") -> str:
     return ", ".join(format(v, spec) for v in values)
 
 
-def _convention_problems(
-    recorded: dict[str, str] | None, convention: dict[str, Any] | None, head: str
-) -> list[str]:
+def _convention_problems(recorded: dict | None, convention: dict | None, head: str) -> list[str]:
     """The sensor's sign convention as configured against the one the record was made with."""
     if convention is None or recorded is None:
         return []
@@ -351,14 +335,7 @@ def _convention_problems(
     ]
 
 
-def check_against_record(
-    config: Any,
-    contact: ValveContact,
-    record: dict[str, Any],
-    R_mount_believed: NDArray | None,
-    path: str,
-    convention: dict[str, Any] | None = None,
-) -> list[str]:
+def check_against_record(config, contact, record, R_mount_believed, path, convention=None) -> list:
     """The ways ``config`` and its ``contact`` contradict the ``record``, each naming the key,
     the value found and the fix. ``R_mount_believed``: the configured mounting as the record
     expresses it (valve: base frame; wrist: end_effector_link; None for the joints);

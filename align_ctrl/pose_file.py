@@ -18,7 +18,6 @@ from align_ctrl.kinematics import N_JOINTS
 
 POSE_CSV_COLUMNS = (*(f"q{i}" for i in range(1, N_JOINTS + 1)), "px", "py", "pz")
 POSE_CSV_COLUMNS += ("qx", "qy", "qz", "qw")
-MAX_POSE_FILE_BYTES = 64 * 2**20  # ~250,000 poses; a calibration records tens to hundreds
 
 
 class PoseFileError(ValueError):
@@ -29,7 +28,7 @@ POSE_FILE = DataFile(
     PoseFileError,
     label="pose file ",
     fix="; give the pose CSV",
-    max_bytes=MAX_POSE_FILE_BYTES,
+    max_bytes=64 * 2**20,
     too_big="a pose file can need (~250,000 poses). Fix: give the pose CSV (a calibration"
     " records tens to hundreds of poses)",
     row="data row",
@@ -63,10 +62,7 @@ def read_pose_csv(path: str | Path) -> PoseData:
     with POSE_FILE.reader(path) as reader:
         records = list(reader)
     header, columns = _pose_header(path, records)
-    rows = [
-        _pose_row(path, index, record, header, columns)
-        for index, record in enumerate(records[1:], start=1)
-    ]
+    rows = [_pose_row(path, i, record, header, columns) for i, record in enumerate(records[1:], 1)]
     if not rows:
         raise PoseFileError(f"{path} has a header but no data rows; record one row per pose")
     if len(rows) < 2:
@@ -132,7 +128,5 @@ def write_pose_csv(path: str | Path | io.TextIOBase, data: PoseData) -> None:
     writer = csv.writer(path)
     writer.writerow(POSE_CSV_COLUMNS)
     for q, p, R in zip(data.q, data.p_base_tool, data.R_base_tool, strict=True):
-        quat = pin.Quaternion(np.asarray(R))
-        quat.normalize()
-        coeffs = quat.coeffs()  # x, y, z, w
-        writer.writerow([repr(float(v)) for v in (*q, *p, *coeffs)])
+        xyzw = pin.Quaternion(np.asarray(R)).normalized().coeffs()
+        writer.writerow([repr(float(v)) for v in (*q, *p, *xyzw)])

@@ -19,6 +19,8 @@ from align_ctrl.cli.common import (
     EXIT_USAGE,
     UsageError,
 )
+from align_ctrl.config import ConfigError
+from align_ctrl.errors import DriverError
 
 COMMANDS = (run, config_cmd, figure, analyze, calibrate, commission, doctor)
 # Plugged-in commands listed first in this order (the main job first); others after, by name.
@@ -37,9 +39,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"align-ctrl {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     modules = {_name(module): module for module in COMMANDS}
-    for name in registry.names("command"):
-        if name not in modules:
-            modules[name] = _plugin(name)
+    modules |= {name: _plugin(name) for name in registry.names("command") if name not in modules}
     order = sorted(modules, key=lambda n: (_FIRST.index(n) if n in _FIRST else len(_FIRST), n))
     for name in order:
         modules[name].add_parser(sub)
@@ -81,9 +81,6 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.command is None:
         parser.print_help(sys.stderr)
         return EXIT_USAGE
-    from align_ctrl.config import ConfigError
-    from align_ctrl.errors import DriverError
-
     try:
         return args.handler(args)
     except (UsageError, ConfigError) as error:
@@ -96,8 +93,6 @@ def main(argv: Sequence[str] | None = None) -> int:
         sys.stderr.close()
         return EXIT_OK
     except KeyboardInterrupt:  # Ctrl-C outside a command's own handling: one line, no trace
-        print(
-            f"align-ctrl {args.command}: interrupted (Ctrl-C); what was written before is kept",
-            file=sys.stderr,
-        )
+        kept = "interrupted (Ctrl-C); what was written before is kept"
+        print(f"align-ctrl {args.command}: {kept}", file=sys.stderr)
         return EXIT_INTERRUPTED

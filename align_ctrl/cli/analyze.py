@@ -58,14 +58,11 @@ def add_parser(sub) -> None:
 
 
 def _vector(values, fmt: str = "+.6f") -> str:
-    if values is None:
-        return "n/a"
-    return "(" + ", ".join(_f(v, fmt) for v in values) + ")"
+    return "n/a" if values is None else "(" + ", ".join(_f(v, fmt) for v in values) + ")"
 
 
-def summary(path: str, result: dict) -> str:
-    """The human-readable report of one analysis ``result`` (see ``analyze_run``)."""
-    r = result
+def summary(path: str, r: dict) -> str:
+    """The human-readable report of one analysis result ``r`` (see ``analyze_run``)."""
     lines = [
         f"{path}: {r['samples']} samples over {_f(r['duration_s'], '.3f')} s,"
         f" {_f(r['turns'], '+.4f')} turns ({_f(r['rotation_frequency_hz'], '.4f')} Hz rotation)"
@@ -125,10 +122,8 @@ class _Progress:
     """``analyze: read 40 of 200 MB (20 %)`` on stderr for large files: in place on a
     terminal, every 10 % otherwise."""
 
-    def __init__(self, path: str, size: int) -> None:
-        self.path, self.size = path, size
-        self.tty = sys.stderr.isatty()
-        self.next_share = 0.1
+    def __init__(self, size: int) -> None:
+        self.tty, self.next_share = sys.stderr.isatty(), 0.1
         self.active = size >= PROGRESS_MIN_BYTES
 
     def __call__(self, done: int, size: int) -> None:
@@ -173,13 +168,10 @@ def run(args: argparse.Namespace) -> int:
     progress = replay = None
     try:
         with RunStream(args.file, source=source) as stream:
-            progress = _Progress(str(args.file), stream.size_bytes)
-            stream.progress = progress
+            progress = stream.progress = _Progress(stream.size_bytes)
+            settings, columns = estimator_settings(config, source), TORQUE_COLUMNS[source]
             analysis = TurnAnalysis(
-                model,
-                estimator_settings(config, source),
-                kinematic=source == "valve",
-                torque_columns=TORQUE_COLUMNS[source],
+                model, settings, kinematic=source == "valve", torque_columns=columns
             )
             replay = None if source == "valve" else SensingReplay(config)
             # The valve columns as the sensor reported them, in the controller's sign.

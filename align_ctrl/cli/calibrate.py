@@ -11,6 +11,11 @@ from collections.abc import Callable
 from datetime import UTC, datetime
 from pathlib import Path
 
+import numpy as np
+import tomli_w
+
+from align_ctrl import ft_calibration
+from align_ctrl import kinematic_calibration as kc
 from align_ctrl.cli.common import (
     EXIT_INTERRUPTED,
     UsageError,
@@ -19,6 +24,9 @@ from align_ctrl.cli.common import (
     set_overrides,
     write_atomic,
 )
+from align_ctrl.config import load_config, read_toml
+from align_ctrl.kinematics import PARAMETER_NAMES
+from align_ctrl.pose_file import PoseFileError, read_pose_csv
 
 
 class Output:
@@ -63,8 +71,6 @@ def add_data_arguments(parser: argparse.ArgumentParser, data_help: str) -> None:
 def calibration_output(args: argparse.Namespace) -> Output:
     """``--out`` (.toml), checked before any work: never ``--data``, ``--config`` or the
     calibration file ``--config`` names."""
-    from align_ctrl.config import read_toml
-
     inputs = {"--data": args.data, "--config": args.config}
     if args.config is not None:
         robot = read_toml(Path(args.config)).get("robot")
@@ -102,8 +108,6 @@ def add_parser(sub) -> None:
 
 
 def run_kinematics(args: argparse.Namespace) -> int:
-    from align_ctrl.config import load_config
-
     for flag, value in (
         ("--sigma-position-mm", args.sigma_position_mm),
         ("--sigma-rotation-deg", args.sigma_rotation_deg),
@@ -124,34 +128,23 @@ def run_kinematics(args: argparse.Namespace) -> int:
 
 def _fit_kinematics(args: argparse.Namespace, tool_offset):
     """The pose data of ``--data`` and the checked fit."""
-    import numpy as np
-
-    from align_ctrl.kinematic_calibration import (
-        check_calibration_result,
-        check_pose_data,
-        identify_calibration,
-    )
-    from align_ctrl.pose_file import PoseFileError, read_pose_csv
-
     try:
         data = read_pose_csv(args.data)
-        check_pose_data(data, tool_offset=tool_offset)
-        result = identify_calibration(
+        kc.check_pose_data(data, tool_offset=tool_offset)
+        result = kc.identify_calibration(
             data,
             tool_offset=tool_offset,
             sigma_position_m=args.sigma_position_mm * 1e-3,
             sigma_rotation_rad=math.radians(args.sigma_rotation_deg),
             rank_tol=args.rank_tol,
         )
-        check_calibration_result(result, data)
+        kc.check_calibration_result(result, data)
     except (PoseFileError, ValueError, np.linalg.LinAlgError) as error:
         raise UsageError(f"--data {args.data}: {error}; nothing written") from None
     return data, result
 
 
 def _print_kinematics(data, result) -> None:
-    from align_ctrl.kinematics import PARAMETER_NAMES
-
     print(
         f"{len(data.q)} poses, rank {result.rank} of {len(PARAMETER_NAMES)},"
         f" {result.iterations} iterations (converged)"
@@ -174,9 +167,6 @@ def _print_kinematics(data, result) -> None:
 
 def _kinematics_toml(data_path: str, data, result) -> str:
     """The calibration file: ``[robot.calibration]`` and a ``[calibration_report]``."""
-    import numpy as np
-    import tomli_w
-
     std = np.where(np.isnan(result.std), 0.0, result.std)
     document = {
         "robot": {
@@ -229,9 +219,6 @@ def add_ft_parser(calibrate_sub) -> None:
 
 
 def run_ft(args: argparse.Namespace) -> int:
-    from align_ctrl import ft_calibration
-    from align_ctrl.config import load_config
-
     config = load_config(args.config, set_overrides(args))
     data = Path(args.data)
     if not data.exists():

@@ -8,6 +8,15 @@ import argparse
 import json
 import sys
 
+from align_ctrl.assembly import Loop, open_devices, simulated_arm
+from align_ctrl.build import (
+    belief_R_base_sensor,
+    belief_R_ee_wrist,
+    build_sensing,
+    build_supervisor,
+    convention_sensor,
+    sensor_convention,
+)
 from align_ctrl.cli.common import (
     EXIT_CODES_HELP,
     EXIT_FAILED,
@@ -20,6 +29,26 @@ from align_ctrl.cli.common import (
     load_effective,
     output_path,
 )
+from align_ctrl.commissioning import identify, identify_free
+from align_ctrl.commissioning_record import (
+    MOUNT_KEYS,
+    build_record,
+    check_against_record,
+    load_record,
+    preflight_problems,
+)
+from align_ctrl.config import ConfigError
+from align_ctrl.configure import pipeline_settings, probe_settings, robot_kinematics, valve_contact
+from align_ctrl.deadlines import runner_settings
+from align_ctrl.pipeline import ruckig_smoother
+from align_ctrl.probe import (
+    CommissioningError,
+    ProbeRun,
+    free_targets,
+    grasp_targets,
+    preflight_poses,
+)
+from align_ctrl.sensing import ToolLoad
 
 
 def add_parser(sub) -> None:
@@ -76,10 +105,6 @@ class _Probes:
     as the tick of :mod:`align_ctrl.assembly`'s loop under the supervisor."""
 
     def __init__(self, config, devices=None) -> None:
-        from align_ctrl.assembly import simulated_arm
-        from align_ctrl.configure import probe_settings, robot_kinematics
-        from align_ctrl.deadlines import runner_settings
-
         self.config, self.devices = config, devices
         self.settings, self.kinematics = probe_settings(config), robot_kinematics(config)
         self.runner = runner_settings(config, realtime=not simulated_arm(config))
@@ -87,12 +112,6 @@ class _Probes:
     def _run(self, phase, arm, sensor, R_sensing, q0, targets, move_s, timing=None):
         """The :class:`ProbeRun` through ``targets`` (``timing``: (settle_s, hold_s), default
         [commissioning]'s) after its run; a stop raises _ProbeStopped."""
-        from align_ctrl.assembly import Loop
-        from align_ctrl.build import build_supervisor
-        from align_ctrl.configure import pipeline_settings
-        from align_ctrl.pipeline import ruckig_smoother
-        from align_ctrl.probe import ProbeRun
-
         config, kin, c = self.config, self.kinematics, self.config.commissioning
         smoother = ruckig_smoother(kin, pipeline_settings(config))
         settle_s, hold_s = timing or (c.settle_s, c.hold_s)
@@ -107,11 +126,6 @@ class _Probes:
 
     def free(self, current, q0, phase_flag: str):
         """The free probe through ``current`` (the world opens its gripper for it)."""
-        from align_ctrl.build import belief_R_ee_wrist, build_sensing, convention_sensor
-        from align_ctrl.commissioning import identify_free
-        from align_ctrl.probe import CommissioningError, free_targets
-        from align_ctrl.sensing import ToolLoad
-
         devices, s = self.devices, current.sensing
         set_grasp = getattr(devices.world, "set_grasp", None)
         if devices.world is not None and set_grasp is None:
@@ -144,12 +158,6 @@ class _Probes:
     def grasp(self, current, q0, preflight: bool = False):
         """The grasp probe through ``current`` (with what the free phase found), judged against
         the beliefs; ``preflight``: ``run``'s reduced probe and timing."""
-        from align_ctrl.build import build_sensing, sensor_convention
-        from align_ctrl.commissioning import identify
-        from align_ctrl.commissioning_record import MOUNT_KEYS
-        from align_ctrl.configure import valve_contact
-        from align_ctrl.probe import CommissioningError, grasp_targets, preflight_poses
-
         config, devices, kin, settings = self.config, self.devices, self.kinematics, self.settings
         believed, mount, R_base_ee = config.sensing.source, believed_mount(config, devices), None
         if believed == "wrist":  # the believed mounting in base axes
@@ -177,8 +185,6 @@ class _Probes:
 def believed_mount(config, devices):
     """The sensor's mounting ``config`` believes: the valve's in base axes, the wrist's in
     end_effector_link axes, None for the joint torques."""
-    from align_ctrl.build import belief_R_base_sensor, belief_R_ee_wrist
-
     source = config.sensing.source
     if source == "valve":
         return belief_R_base_sensor(config, devices.R_base_sensor_nominal)
@@ -189,13 +195,6 @@ def check_commissioning(config, devices) -> None:
     """``run``'s refusal to close the loop on a configuration its commissioning record
     contradicts: a ConfigError naming each mismatch with ``[commissioning] file`` and the fix,
     or the missing record of a real arm."""
-    from align_ctrl.assembly import simulated_arm
-    from align_ctrl.build import sensor_convention
-    from align_ctrl.commissioning_record import check_against_record, load_record
-    from align_ctrl.config import ConfigError
-    from align_ctrl.configure import valve_contact
-    from align_ctrl.probe import CommissioningError
-
     path = config.commissioning.file
     if path is None:
         if simulated_arm(config):
@@ -224,9 +223,6 @@ def preflight(config, devices) -> tuple[int, str] | None:
     """``run``'s check before every turn: the reduced grasp probe against ``[commissioning]
     file``'s record. None when nothing changed, else ``(exit code, message)``: EXIT_FAILED
     naming what changed and the fix, or EXIT_STOPPED when the supervisor stopped the probe."""
-    from align_ctrl.commissioning_record import load_record, preflight_problems
-    from align_ctrl.probe import CommissioningError
-
     path = config.commissioning.file
     if path is None:
         return None
@@ -251,10 +247,6 @@ def preflight(config, devices) -> tuple[int, str] | None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from align_ctrl.assembly import open_devices
-    from align_ctrl.commissioning_record import MOUNT_KEYS, build_record
-    from align_ctrl.probe import CommissioningError
-
     config = load_effective(args).config
     target = args.out or config.commissioning.file
     if target is None:
@@ -302,8 +294,6 @@ def run(args: argparse.Namespace) -> int:
 
 def _phases(phase: str, config) -> list[str]:
     """The phases ``--phase`` asks for, in their order; one that cannot run is refused."""
-    from align_ctrl.assembly import simulated_arm
-
     source = config.sensing.source
     free_wanted = phase in ("all", "free") and source != "valve"
     if phase == "free" and source == "valve":

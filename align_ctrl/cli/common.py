@@ -12,6 +12,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from align_ctrl.config import load_config, parse_override
+
 # Exit codes of `align-ctrl` (README.md, "Exit codes"; every command keeps to them).
 EXIT_OK = 0  # done: the command did what was asked (sim/run: every turn completed)
 EXIT_FAILED = 1  # failed: study points failed, or an unexpected error (with its traceback)
@@ -200,12 +202,11 @@ def write_atomic(path: str | os.PathLike, data: bytes | str, *, force: bool = Tr
 
 
 def finite(value: float, flag: str, *, low=None, high=None, what: str = "a number") -> float:
-    """``value`` of ``flag`` if finite and within [low, high]; a UsageError naming the flag."""
+    """``value`` of ``flag`` if finite (and in [low, high] when both are given); a UsageError
+    naming the flag otherwise."""
     ok = isinstance(value, int | float) and math.isfinite(value)
-    if not (ok and (low is None or value >= low) and (high is None or value <= high)):
-        span = f" >= {low:g}" if low is not None else ""
-        span = f" <= {high:g}" if high is not None else span
-        span = f" in [{low:g}, {high:g}]" if low is not None and high is not None else span
+    if not (ok and (low is None or low <= value <= high)):
+        span = "" if low is None else f" in [{low:g}, {high:g}]"
         raise UsageError(f"{flag} {value!r}: give {what}, finite{span}")
     return value
 
@@ -230,7 +231,7 @@ def usable_cpus() -> int:
 
 
 # More worker processes than this many per usable CPU only thrash (each holds numpy, pinocchio
-# and OSQP, ~150 MB): a limit of the command line, not a parameter of the controller.
+# and OSQP): a limit of the command line, not a parameter of the controller.
 WORKERS_PER_CPU = 4
 
 
@@ -268,8 +269,6 @@ def add_set_argument(parser, help_text: str = SET_HELP) -> None:
 
 def set_overrides(args) -> dict:
     """The ``--set`` overrides of ``args`` as {dotted key: value}."""
-    from align_ctrl.config import parse_override
-
     return dict(parse_override(text) for text in getattr(args, "overrides", []) or [])
 
 
@@ -289,8 +288,6 @@ def load_effective(args, flag_overrides=None) -> Effective:
     ``flag_overrides(base_config) -> {dotted key: (flag, value)}`` turns the flags that were
     given (and only those: their argparse default is None) into keys; it sees the
     configuration without them, so a flag can be relative to it (``--k-factor``)."""
-    from align_ctrl.config import load_config
-
     sets = set_overrides(args)
     base = load_config(args.config, sets)
     flags = flag_overrides(base) if flag_overrides is not None else {}

@@ -6,6 +6,8 @@ import argparse
 import json
 
 from align_ctrl.cli.common import add_config_arguments, set_overrides
+from align_ctrl.config import config_sources, load_config
+from align_ctrl.config_toml import to_toml
 
 
 def add_parser(sub) -> None:
@@ -34,9 +36,6 @@ def add_parser(sub) -> None:
 
 
 def _show(args: argparse.Namespace) -> int:
-    from align_ctrl.config import config_sources, load_config
-    from align_ctrl.config_toml import to_toml
-
     overrides = set_overrides(args)
     if args.toml:
         print(to_toml(load_config(args.config, overrides)), end="")
@@ -66,8 +65,6 @@ def _format(value) -> str:
 
 
 def _check(args: argparse.Namespace) -> int:
-    from align_ctrl.config import config_sources
-
     rows = config_sources(args.file)
     changed = [key for key, _, source in rows if source == "file"]
     print(f"{args.file}: valid; {len(changed)} of {len(rows)} keys set by the file")

@@ -27,6 +27,7 @@ from align_ctrl.cli.common import (
     add_config_arguments,
     load_effective,
 )
+from align_ctrl.deadlines import DeadlineClock
 from align_ctrl.errors import DriverError
 
 EPILOG = (
@@ -152,27 +153,20 @@ def check_jitter(seconds: float, priority: int) -> Check:
 
 
 def _measure(deadlines: int) -> tuple[np.ndarray, int]:
-    """Ticks at ``t0 + k·period`` kept as the loop keeps them (sleep, spin, skip the deadlines
-    gone; no garbage collector): each tick's lateness (s) and the deadlines missed."""
-    period, spin = LIMITS.period_s, LIMITS.spin_s
-    lateness, n, k, missed = np.empty(deadlines), 0, 0, 0
+    """Ticks on the loop's own clock (:class:`~align_ctrl.deadlines.DeadlineClock`; no garbage
+    collector) through ``deadlines`` periods: each tick's lateness (s) and the deadlines missed."""
+    clock, lateness, missed = DeadlineClock(LIMITS.period_s, LIMITS.spin_s), [], 0
     collecting = gc.isenabled()
     gc.disable()
     try:
-        t0 = time.monotonic()
-        while k < deadlines:
-            deadline = t0 + k * period
-            if (ahead := deadline - time.monotonic()) > spin:
-                time.sleep(ahead - spin)
-            while (now := time.monotonic()) < deadline:
-                pass
-            lateness[n] = now - deadline
-            skipped = int(lateness[n] / period) if lateness[n] > period else 0
-            missed, k, n = missed + skipped, k + skipped + 1, n + 1
+        while clock.k < deadlines:
+            late, skipped, _ = clock.wait()
+            lateness.append(late)
+            missed += skipped
     finally:
         if collecting:
             gc.enable()
-    return lateness[:n], missed
+    return np.array(lateness), missed
 
 
 def judge_jitter(lateness_s: np.ndarray, missed: int, deadlines: int, how: str) -> Check:

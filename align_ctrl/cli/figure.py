@@ -5,7 +5,12 @@ from __future__ import annotations
 import argparse
 import math
 
+import numpy as np
+
+from align_ctrl import figures
 from align_ctrl.cli.common import UsageError, add_force_argument, atomic_path, finite, output_path
+from align_ctrl.config import load_config
+from align_ctrl.configure import valve_contact
 
 FIGURE_SUFFIXES = {".png", ".pdf", ".svg"}
 # Limits of the command line, not parameters of the model: a figure's curve needs no more
@@ -61,10 +66,6 @@ def _check_numbers(args: argparse.Namespace) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from align_ctrl import figures
-    from align_ctrl.config import load_config
-    from align_ctrl.configure import valve_contact
-
     _check_numbers(args)
     if args.csv and args.name != "torque-ellipses":
         raise UsageError("--csv is only available for torque-ellipses")
@@ -78,8 +79,6 @@ def run(args: argparse.Namespace) -> int:
             figures.draw_theta_star(model, n_values, args.samples, tmp)
         print(f"wrote {out}")
         return 0
-
-    import numpy as np
 
     n2_values = args.n2 or figures.FIG3_N2_VALUES
     loops = [(args.n1, n2) for n2 in n2_values]

@@ -13,6 +13,8 @@ import signal
 import sys
 import threading
 
+from align_ctrl.assembly import assemble, open_devices, simulated_arm
+from align_ctrl.cli.commission import check_commissioning, preflight
 from align_ctrl.cli.common import (
     EXIT_CODES_HELP,
     EXIT_OK,
@@ -25,6 +27,9 @@ from align_ctrl.cli.common import (
     output_path,
 )
 from align_ctrl.config import MODES
+from align_ctrl.deadlines import runner_settings
+from align_ctrl.metrics import TurnMoments, fmt_or_na, timing_line
+from align_ctrl.realtime import limit_numerical_threads
 
 
 def add_parser(sub) -> None:
@@ -97,10 +102,6 @@ def _flag_keys(args: argparse.Namespace) -> dict:
 
 
 def _run(args: argparse.Namespace) -> int:
-    from align_ctrl.assembly import open_devices, simulated_arm
-    from align_ctrl.cli.commission import check_commissioning, preflight
-    from align_ctrl.realtime import limit_numerical_threads
-
     # --log before anything else: exists without --force, the --config file itself, or an
     # unwritable folder is a clean error before the configuration's devices are touched.
     inputs = [("--config", args.config)]
@@ -152,10 +153,6 @@ def _run(args: argparse.Namespace) -> int:
 
 def _drive(args: argparse.Namespace, config, devices, log_path):
     """The loop on the open devices, a dry run's stream or the turn: (result, loop, moments)."""
-    from align_ctrl.assembly import assemble
-    from align_ctrl.deadlines import runner_settings
-    from align_ctrl.metrics import TurnMoments
-
     with contextlib.ExitStack() as stack:
         devices.start_sensor()
         loop = assemble(config, devices)
@@ -232,19 +229,14 @@ def _realtime_line(granted: dict) -> str:
     if pools:
         limited = ", ".join(f"{p['library']} {p['threads_before']} → {p['threads']}" for p in pools)
         parts.append(f"BLAS/OpenMP threads {limited}")
-    watchdog = granted.get("watchdog")
-    if watchdog:
-        cpus = watchdog.get("cpus")
-        where = "any CPU" if not cpus else "CPUs " + ",".join(map(str, cpus))
-        parts.append(
-            f"watchdog {1e3 * watchdog['timeout_s']:g} ms on {where} ({watchdog['scheduler']})"
-        )
+    dog = granted.get("watchdog")
+    if dog:
+        where = "any CPU" if not dog.get("cpus") else "CPUs " + ",".join(map(str, dog["cpus"]))
+        parts.append(f"watchdog {1e3 * dog['timeout_s']:g} ms on {where} ({dog['scheduler']})")
     return ", ".join(parts)
 
 
 def _moment_line(name: str, m: dict | None) -> str:
-    from align_ctrl.metrics import fmt_or_na
-
     if m is None:
         return f"  {name}: no such tick"
     measured, truth = m["measured"], m["truth"]
@@ -263,8 +255,6 @@ def _moment_line(name: str, m: dict | None) -> str:
 
 
 def _print(s: dict) -> None:
-    from align_ctrl.metrics import timing_line
-
     emulated = " (device emulator)" if s["sensor_emulated"] else ""
     print(f"{s['mode']}: arm {s['arm']}, sensor {s['sensor']}{emulated}")
     for line in s["overrides"]:

@@ -268,37 +268,26 @@ def load_record(path: str | Path) -> dict[str, Any]:
 
 def _invalid_field(record: dict[str, Any]) -> str | None:
     """The first field the checks read that is missing or not valid, or None."""
-    if not isinstance(record.get("source"), str):
-        return "source"
     grasp, free = record.get("grasp"), record.get("free")
-    if grasp is None and free is None:
-        return "grasp"
-    if grasp is not None:
-        if not isinstance(grasp, dict) or not isinstance(grasp.get("mirrored"), bool):
-            return "grasp.mirrored"
-        if not _finite_number(grasp.get("K_Nm_per_rad")) or grasp["K_Nm_per_rad"] <= 0:
-            return "grasp.K_Nm_per_rad"
-        convention = grasp.get("convention")
-        if convention is not None and not (
-            isinstance(convention, dict)
-            and all(isinstance(convention.get(k), str) for k in CONVENTION_KEYS)
-        ):
-            return "grasp.convention"
-        rpy = grasp.get("mount_rpy_deg")
-        if rpy is not None and not _numbers(rpy, 3):
-            return "grasp.mount_rpy_deg"
-    if free is not None:
-        if not isinstance(free, dict):
-            return "free"
-        mass, com = free.get("tool_mass_kg"), free.get("tool_com_m")
-        if mass is not None and not (_finite_number(mass) and mass > 0):
-            return "free.tool_mass_kg"
-        if (com is None) != (mass is None) or (com is not None and not _numbers(com, 3)):
-            return "free.tool_com_m"
-        offsets = free.get("joint_offsets_Nm")
-        if offsets is not None and not _numbers(offsets, 7):
-            return "free.joint_offsets_Nm"
-    return None
+    g, f = (part if isinstance(part, dict) else {} for part in (grasp, free))
+    K, convention, rpy = g.get("K_Nm_per_rad"), g.get("convention"), g.get("mount_rpy_deg")
+    mass, com, offsets = f.get("tool_mass_kg"), f.get("tool_com_m"), f.get("joint_offsets_Nm")
+    named = isinstance(convention, dict) and all(
+        isinstance(convention.get(k), str) for k in CONVENTION_KEYS
+    )
+    valid = {  # in the order the checks read them
+        "source": isinstance(record.get("source"), str),
+        "grasp": grasp is not None or free is not None,
+        "grasp.mirrored": grasp is None or isinstance(g.get("mirrored"), bool),
+        "grasp.K_Nm_per_rad": grasp is None or (_finite_number(K) and K > 0),
+        "grasp.convention": convention is None or named,
+        "grasp.mount_rpy_deg": rpy is None or _numbers(rpy, 3),
+        "free": free is None or isinstance(free, dict),
+        "free.tool_mass_kg": mass is None or (_finite_number(mass) and mass > 0),
+        "free.tool_com_m": (com is None) == (mass is None) and (com is None or _numbers(com, 3)),
+        "free.joint_offsets_Nm": offsets is None or _numbers(offsets, 7),
+    }
+    return next((name for name, ok in valid.items() if not ok), None)
 
 
 def _numbers(value: Any, n: int) -> bool:

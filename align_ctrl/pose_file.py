@@ -61,8 +61,8 @@ def read_pose_csv(path: str | Path) -> PoseData:
     path = Path(path)
     with POSE_FILE.reader(path) as reader:
         records = list(reader)
-    header, columns = _pose_header(path, records)
-    rows = [_pose_row(path, i, record, header, columns) for i, record in enumerate(records[1:], 1)]
+    width, columns = _pose_header(path, records)
+    rows = [_pose_row(path, i, record, width, columns) for i, record in enumerate(records[1:], 1)]
     if not rows:
         raise PoseFileError(f"{path} has a header but no data rows; record one row per pose")
     if len(rows) < 2:
@@ -72,8 +72,8 @@ def read_pose_csv(path: str | Path) -> PoseData:
     return PoseData(q=data[:, :7], p_base_tool=data[:, 7:10], R_base_tool=rotations)
 
 
-def _pose_header(path: Path, records: list[list[str]]) -> tuple[list[str], list[int]]:
-    """The header's names and the index of each of :data:`POSE_CSV_COLUMNS` in it."""
+def _pose_header(path: Path, records: list[list[str]]) -> tuple[int, list[int]]:
+    """The header's width and the index of each of :data:`POSE_CSV_COLUMNS` in it."""
     if not records:
         raise PoseFileError(
             f"{path} is empty; it needs a header ({', '.join(POSE_CSV_COLUMNS)}) and one row"
@@ -89,14 +89,12 @@ def _pose_header(path: Path, records: list[list[str]]) -> tuple[list[str], list[
     doubled = [c for c in POSE_CSV_COLUMNS if header.count(c) > 1]
     if doubled:
         raise PoseFileError(f"{path}: column {doubled[0]} appears more than once in the header")
-    return header, [header.index(c) for c in POSE_CSV_COLUMNS]
+    return len(header), [header.index(c) for c in POSE_CSV_COLUMNS]
 
 
-def _pose_row(
-    path: Path, index: int, record: list[str], header: list[str], columns: list[int]
-) -> list[float]:
+def _pose_row(path: Path, index: int, record: list[str], width: int, columns: list[int]) -> list:
     """Data row ``index`` as q1..q7, px..pz and the normalised quaternion qx..qw."""
-    POSE_FILE.check_row(path, index, record, len(header))
+    POSE_FILE.check_row(path, index, record, width)
     values = []
     for column, k in zip(POSE_CSV_COLUMNS, columns, strict=True):
         cell = record[k].strip()

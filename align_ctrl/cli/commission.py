@@ -136,22 +136,19 @@ class _Probes:
         arm, adapter, R_sensing = build_sensing(
             current, devices.arm, devices.sensor, devices.R_base_sensor_nominal
         )
-        # The wrist's readings as they are, in the controller's sign (the tool load is fitted
-        # to them).
-        wrist = s.source == "wrist"
-        loop_sensor = convention_sensor(current, devices.sensor) if wrist else adapter
+        # The wrist's readings as they are (the controller's sign): the tool load is fitted to them.
+        loop_sensor = convention_sensor(current, devices.sensor) if s.source == "wrist" else adapter
         try:
             targets = free_targets(self.kinematics, q0, self.settings)
         except CommissioningError as error:
             raise UsageError(str(error)) from None
-        if set_grasp is not None:
-            set_grasp(False)
+        set_grasp = set_grasp or (lambda closed: None)  # a robot: the operator opened it
+        set_grasp(False)
         try:
             move_s = self.settings.free_move_s
             probe = self._run("free", arm, loop_sensor, R_sensing, q0, targets, move_s)
         finally:
-            if set_grasp is not None:
-                set_grasp(True)
+            set_grasp(True)
         load = ToolLoad(s.tool_mass_kg, tuple(s.tool_com_m), tuple(s.gravity_m_s2))
         return identify_free(probe, s.source, load, belief_R_ee_wrist(current))
 

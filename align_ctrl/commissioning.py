@@ -13,7 +13,6 @@ they are. The probe's run is :mod:`align_ctrl.probe`'s, the record
 from __future__ import annotations
 
 import math
-from typing import Any
 
 import numpy as np
 import pinocchio as pin
@@ -27,7 +26,7 @@ from align_ctrl.tool_load import ToolLoadError, fit_tool_load
 
 
 def predicted_change(
-    kind: str, delta: NDArray, contact: ValveContact, d_base: NDArray, z_base: NDArray
+    kind: str, delta, contact: ValveContact, d_base, z_base
 ) -> NDArray[np.float64]:
     """The predicted wrench change (f, τ), base axes, for a shift (m) or tilt (rad) ``delta``."""
     if kind == "shift":
@@ -36,9 +35,7 @@ def predicted_change(
     return np.concatenate([np.zeros(3), -contact.K * in_plane])
 
 
-def _columns(
-    probe: ProbeRun, rows: list[dict[str, Any]], contact: ValveContact
-) -> tuple[NDArray, NDArray, list[str]]:
+def _columns(probe: ProbeRun, rows: list, contact: ValveContact) -> tuple[NDArray, NDArray, list]:
     """Predicted and measured wrench changes (3 × N, base axes) of each ± pair, and each kind."""
     kin, R_S = probe.kinematics, probe.R_base_sensing
     by_name = {row["pose"].name: row for row in rows}

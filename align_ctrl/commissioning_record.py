@@ -125,10 +125,6 @@ class FreeResult:
     residual: float
     poses: list[dict[str, Any]]
 
-    def verdict(self, settings: ProbeSettings, sensing: Any) -> list[str]:
-        """The findings against the ``[sensing]`` beliefs the probe ran with."""
-        return _free_problems(self.section(), sensing, settings, "")
-
     def section(self) -> dict[str, Any]:
         """The record's ``free`` section."""
         found = {f.name: getattr(self, f.name) for f in fields(self)[1:-1]}  # load to residual
@@ -136,8 +132,7 @@ class FreeResult:
 
 
 def _free_problems(free: dict[str, Any], sensing: Any, settings: Any, head: str) -> list[str]:
-    """``[sensing]``'s tool load and joint offsets against a ``free`` section (``settings``:
-    ProbeSettings or ``[commissioning]``)."""
+    """``[sensing]``'s tool load and joint offsets against a ``free`` section of the record."""
     problems = []
     prefix = f"{head} found: " if head else ""
     mass = free["tool_mass_kg"]
@@ -195,16 +190,13 @@ def _mirror_message(source: str, convention: dict[str, Any] | None) -> str:
 def preflight_problems(result: CommissioningResult, record, tolerances, path: str) -> list[str]:
     """What the pre-flight probe found changed since the ``record`` (a mirror, the frame, K;
     ``tolerances``: ``[commissioning]``), each with the fix; empty: unchanged."""
-    when = record.get("created_utc", "?")
-    head = f"since the commissioning of {when} ({path})"
+    head = f"since the commissioning of {record.get('created_utc', '?')} ({path})"
     fix = "Fix: commission again (align-ctrl commission --config FILE --out RECORD)"
     grasp = record.get("grasp") or {}
     problems = []
     if result.mirrored:
-        problems.append(
-            f"the sensor reads mirrored now, {head}: "
-            + _mirror_message(result.source, result.convention)
-        )
+        mirror = _mirror_message(result.source, result.convention)
+        problems.append(f"the sensor reads mirrored now, {head}: {mirror}")
     recorded = grasp.get("mount_rpy_deg")
     if not result.mirrored and recorded is not None and result.mount_rpy_deg is not None:
         apart = _degrees_apart(result.mount_rpy_deg, _rotation(recorded))
@@ -215,8 +207,7 @@ def preflight_problems(result: CommissioningResult, record, tolerances, path: st
                 f" [{_listed(result.mount_rpy_deg)}], recorded [{_listed(recorded)}]; the sensor"
                 f" was remounted or turned. {fix}"
             )
-    K_recorded = grasp.get("K_Nm_per_rad")
-    if K_recorded:
+    if K_recorded := grasp.get("K_Nm_per_rad"):
         ratio = result.K_found_Nm_per_rad / K_recorded
         if abs(ratio - 1.0) > tolerances.stiffness_tolerance:
             problems.append(
@@ -230,7 +221,7 @@ def preflight_problems(result: CommissioningResult, record, tolerances, path: st
 
 def build_record(source: str, grasp, free, settings: ProbeSettings, sensing) -> dict[str, Any]:
     """The JSON record ``run`` checks: the phases and the findings against their beliefs."""
-    findings = [] if free is None else free.verdict(settings, sensing)
+    findings = [] if free is None else _free_problems(free.section(), sensing, settings, "")
     findings += [] if grasp is None else grasp.verdict(settings)
     return {
         "schema": RECORD_SCHEMA,
@@ -260,8 +251,7 @@ def load_record(path: str | Path) -> dict[str, Any]:
         raise CommissioningError(f"{name} is not JSON (line {error.lineno}). {fix}") from None
     if not isinstance(record, dict) or record.get("schema") != RECORD_SCHEMA:
         raise CommissioningError(f"{name} is not a commissioning record ({RECORD_SCHEMA}). {fix}")
-    bad = _invalid_field(record)
-    if bad is not None:
+    if (bad := _invalid_field(record)) is not None:
         raise CommissioningError(f"{name}: field {bad!r} is missing or not valid. {fix}")
     return record
 
@@ -340,8 +330,7 @@ def check_against_record(config, contact, record, R_mount_believed, path, conven
     problems = []
     if record.get("free") is not None:
         problems += _free_problems(record["free"], config.sensing, c, head)
-    grasp = record.get("grasp")
-    if grasp is None:
+    if (grasp := record.get("grasp")) is None:
         return problems
     problems += _convention_problems(grasp.get("convention"), convention, head)
     if grasp["mirrored"]:

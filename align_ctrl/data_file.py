@@ -34,8 +34,7 @@ class DataFile:
                 raise self.error(f"{name} is a directory{self.fix}")
             if path.exists() and not path.is_file():
                 raise self.error(f"{name} is not a regular file (a device or pipe){self.fix}")
-            size = path.stat().st_size
-            if size > self.max_bytes:
+            if (size := path.stat().st_size) > self.max_bytes:
                 raise self.error(
                     f"{name} has {size / 2**20:.0f} MiB, more than the"
                     f" {self.max_bytes // 2**20} MiB {self.too_big}"

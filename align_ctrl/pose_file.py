@@ -46,13 +46,9 @@ class PoseData:
 
     def __post_init__(self) -> None:
         n = len(self.q)
-        shapes = {
-            "q": (self.q.shape, (n, N_JOINTS)),
-            "p_base_tool": (self.p_base_tool.shape, (n, 3)),
-            "R_base_tool": (self.R_base_tool.shape, (n, 3, 3)),
-        }
-        for name, (got, want) in shapes.items():
-            if got != want:
+        shapes = {"q": (n, N_JOINTS), "p_base_tool": (n, 3), "R_base_tool": (n, 3, 3)}
+        for name, want in shapes.items():
+            if (got := getattr(self, name).shape) != want:
                 raise ValueError(f"PoseData.{name} must have shape {want}; got {got}")
 
 
@@ -80,14 +76,12 @@ def _pose_header(path: Path, records: list[list[str]]) -> tuple[int, list[int]]:
             " per pose"
         )
     header = [name.strip() for name in records[0]]
-    missing = [c for c in POSE_CSV_COLUMNS if c not in header]
-    if missing:
+    if missing := [c for c in POSE_CSV_COLUMNS if c not in header]:
         raise PoseFileError(
             f"{path}: missing column(s) {', '.join(missing)}; the header needs "
             f"{', '.join(POSE_CSV_COLUMNS)}"
         )
-    doubled = [c for c in POSE_CSV_COLUMNS if header.count(c) > 1]
-    if doubled:
+    if doubled := [c for c in POSE_CSV_COLUMNS if header.count(c) > 1]:
         raise PoseFileError(f"{path}: column {doubled[0]} appears more than once in the header")
     return len(header), [header.index(c) for c in POSE_CSV_COLUMNS]
 

@@ -38,7 +38,9 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--version", action="version", version=f"align-ctrl {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
-    modules = {_name(module): module for module in COMMANDS}
+    # The command a built-in module adds (``config_cmd`` adds ``config``).
+    names = (m.__name__.rpartition(".")[2].removesuffix("_cmd").replace("_", "-") for m in COMMANDS)
+    modules = dict(zip(names, COMMANDS, strict=True))
     modules |= {name: _plugin(name) for name in registry.names("command") if name not in modules}
     order = sorted(modules, key=lambda n: (_FIRST.index(n) if n in _FIRST else len(_FIRST), n))
     for name in order:
@@ -68,11 +70,6 @@ class _Broken:
             f"the command {self.name!r} cannot be loaded ({self.reason}). Fix: reinstall"
             " align-ctrl (python3 -m pip install -e .) or the package that provides it."
         )
-
-
-def _name(module) -> str:
-    """The command a built-in module adds (``config_cmd`` adds ``config``)."""
-    return module.__name__.rpartition(".")[2].removesuffix("_cmd").replace("_", "-")
 
 
 def main(argv: Sequence[str] | None = None) -> int:

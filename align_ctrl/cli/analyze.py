@@ -45,14 +45,13 @@ def add_parser(sub) -> None:
     cmd.add_argument("file", metavar="FILE", help="run file (.csv)")
     cmd.add_argument("--json", action="store_true", help="print one JSON object on stdout")
     cmd.add_argument("--plot", metavar="OUT", help="also draw Figs. 6-7 (.png, .pdf or .svg)")
-    cmd.add_argument(
-        "--sensing",
-        choices=SENSING_SOURCES,
-        help="sensing.source: which columns measured the reaction: valve (the F/T under the"
-        " valve: theta, fx..tz, in {V}), wrist (q1..q7 and the wrist F/T wfx..wtz, the tool"
-        " load of [sensing] removed) or joints (q1..q7 and tau1..tau7, gravity removed); n is"
-        " then reported in the sensing frame, the tool frame at the first sample",
+    sources = (
+        "sensing.source: which columns measured the reaction: valve (the F/T under the valve:"
+        " theta, fx..tz, in {V}), wrist (q1..q7 and the wrist F/T wfx..wtz, the tool load of"
+        " [sensing] removed) or joints (q1..q7 and tau1..tau7, gravity removed); n is then"
+        " reported in the sensing frame, the tool frame at the first sample"
     )
+    cmd.add_argument("--sensing", choices=SENSING_SOURCES, help=sources)
     add_config_arguments(cmd, "the controller's beliefs ([contact], [robot], [sensing])")
     cmd.set_defaults(handler=run)
 
@@ -127,10 +126,8 @@ class _Progress:
         self.active = size >= PROGRESS_MIN_BYTES
 
     def __call__(self, done: int, size: int) -> None:
-        if not self.active:
-            return
         share = done / size if size else 0.0
-        if not self.tty and share < self.next_share and done < size:
+        if not self.active or (not self.tty and share < self.next_share and done < size):
             return
         self.next_share = math.floor(share * 10.0 + 1.0) / 10.0
         text = f"analyze: read {done / 1e6:.0f} of {size / 1e6:.0f} MB ({100 * share:.0f} %)"

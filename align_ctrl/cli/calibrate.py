@@ -69,8 +69,7 @@ def add_data_arguments(parser: argparse.ArgumentParser, data_help: str) -> None:
 
 
 def calibration_output(args: argparse.Namespace) -> Output:
-    """``--out`` (.toml), checked before any work: never ``--data``, ``--config`` or the
-    calibration file ``--config`` names."""
+    """``--out`` (.toml), checked now: never ``--data``, ``--config`` or the file it names."""
     inputs = {"--data": args.data, "--config": args.config}
     if args.config is not None:
         robot = read_toml(Path(args.config)).get("robot")
@@ -108,11 +107,8 @@ def add_parser(sub) -> None:
 
 
 def run_kinematics(args: argparse.Namespace) -> int:
-    for flag, value in (
-        ("--sigma-position-mm", args.sigma_position_mm),
-        ("--sigma-rotation-deg", args.sigma_rotation_deg),
-        ("--rank-tol", args.rank_tol),
-    ):
+    for flag in ("--sigma-position-mm", "--sigma-rotation-deg", "--rank-tol"):
+        value = getattr(args, flag[2:].replace("-", "_"))
         if not (math.isfinite(value) and value > 0):
             raise UsageError(f"{flag} {value}: must be a positive number")
     if not args.rank_tol < 1:
@@ -154,10 +150,8 @@ def _print_kinematics(data, result) -> None:
         f" {math.degrees(result.residual_rms_rotation_rad):.4f} deg;"
         f" variance factor {result.variance_factor:.3f}"
     )
-    estimate = result.calibration.to_vector()
-    for name, value, std, ok in zip(
-        PARAMETER_NAMES, estimate, result.std, result.identifiable, strict=True
-    ):
+    columns = (PARAMETER_NAMES, result.calibration.to_vector(), result.std, result.identifiable)
+    for name, value, std, ok in zip(*columns, strict=True):
         unit = "rad" if name.startswith("dq") else "m"
         if ok:
             print(f"  {name:9s} {value:+.6f} ± {std:.6f} {unit}")
@@ -167,14 +161,9 @@ def _print_kinematics(data, result) -> None:
 
 def _kinematics_toml(data_path: str, data, result) -> str:
     """The calibration file: ``[robot.calibration]`` and a ``[calibration_report]``."""
-    std = np.where(np.isnan(result.std), 0.0, result.std)
+    std, cal = np.where(np.isnan(result.std), 0.0, result.std), result.calibration
     document = {
-        "robot": {
-            "calibration": {
-                "dq": result.calibration.dq.tolist(),
-                "dl": result.calibration.dl.tolist(),
-            }
-        },
+        "robot": {"calibration": {"dq": cal.dq.tolist(), "dl": cal.dl.tolist()}},
         "calibration_report": {
             "written": datetime.now(UTC).isoformat(timespec="seconds"),
             "data": str(Path(data_path)),

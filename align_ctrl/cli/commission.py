@@ -25,9 +25,9 @@ from align_ctrl.cli.common import (
     UsageError,
     add_config_arguments,
     add_force_argument,
-    atomic_path,
     load_effective,
     output_path,
+    write_atomic,
 )
 from align_ctrl.commissioning import identify, identify_free
 from align_ctrl.commissioning_record import (
@@ -73,13 +73,11 @@ def add_parser(sub) -> None:
     )
     add_config_arguments(p, "the drivers, the beliefs (and the world, with sim drivers)")
     p.add_argument("--out", help="the record to write (.json; default: [commissioning] file)")
-    p.add_argument(
-        "--phase",
-        choices=("all", "free", "grasp"),
-        default="all",
-        help="all (simulation: both; the joints' free phase first, the wrist's grasp phase"
-        " first), free (the tool touches nothing) or grasp",
+    phases = (
+        "all (simulation: both; the joints' free phase first, the wrist's grasp phase first),"
+        " free (the tool touches nothing) or grasp"
     )
+    p.add_argument("--phase", choices=("all", "free", "grasp"), default="all", help=phases)
     p.add_argument("--json", action="store_true", help="print the record as JSON")
     add_force_argument(p, "the record")
     p.set_defaults(handler=run)
@@ -110,8 +108,7 @@ class _Probes:
         self.runner = runner_settings(config, realtime=not simulated_arm(config))
 
     def _run(self, phase, arm, sensor, R_sensing, q0, targets, move_s, timing=None):
-        """The :class:`ProbeRun` through ``targets`` (``timing``: (settle_s, hold_s), default
-        [commissioning]'s) after its run; a stop raises _ProbeStopped."""
+        """The ProbeRun through ``targets`` once run (``timing``: (settle_s, hold_s)) or a stop."""
         config, kin, c = self.config, self.kinematics, self.config.commissioning
         smoother = ruckig_smoother(kin, pipeline_settings(config))
         settle_s, hold_s = timing or (c.settle_s, c.hold_s)
@@ -153,8 +150,7 @@ class _Probes:
         return identify_free(probe, s.source, load, belief_R_ee_wrist(current))
 
     def grasp(self, current, q0, preflight: bool = False):
-        """The grasp probe through ``current`` (with what the free phase found), judged against
-        the beliefs; ``preflight``: ``run``'s reduced probe and timing."""
+        """The grasp probe through ``current`` (``preflight``: ``run``'s reduced one)."""
         config, devices, kin, settings = self.config, self.devices, self.kinematics, self.settings
         believed, mount, R_base_ee = config.sensing.source, believed_mount(config, devices), None
         if believed == "wrist":  # the believed mounting in base axes
@@ -180,8 +176,7 @@ class _Probes:
 
 
 def believed_mount(config, devices):
-    """The sensor's mounting ``config`` believes: the valve's in base axes, the wrist's in
-    end_effector_link axes, None for the joint torques."""
+    """The mounting ``config`` believes (valve: in base axes; wrist: end_effector_link's)."""
     source = config.sensing.source
     if source == "valve":
         return belief_R_base_sensor(config, devices.R_base_sensor_nominal)
@@ -189,9 +184,8 @@ def believed_mount(config, devices):
 
 
 def check_commissioning(config, devices) -> None:
-    """``run``'s refusal to close the loop on a configuration its commissioning record
-    contradicts: a ConfigError naming each mismatch with ``[commissioning] file`` and the fix,
-    or the missing record of a real arm."""
+    """``run``'s check before the loop: a ConfigError naming each mismatch with ``[commissioning]
+    file`` and the fix, or the missing record of a real arm."""
     path = config.commissioning.file
     if path is None:
         if simulated_arm(config):
@@ -208,8 +202,7 @@ def check_commissioning(config, devices) -> None:
     mount = believed_mount(config, devices)
     convention = None if mount is None else sensor_convention(config)
     contact = valve_contact(config.contact)
-    problems = check_against_record(config, contact, record, mount, path, convention)
-    if problems:
+    if problems := check_against_record(config, contact, record, mount, path, convention):
         raise ConfigError(
             "run refuses to close the loop: the configuration contradicts the last"
             " commissioning:\n  " + "\n  ".join(problems)
@@ -234,8 +227,7 @@ def preflight(config, devices) -> tuple[int, str] | None:
         return EXIT_STOPPED, f"the supervisor stopped the pre-flight probe: {stop.args[1]}"
     except CommissioningError as error:
         return EXIT_FAILED, f"the pre-flight probe: {error}"
-    problems = preflight_problems(found, record, config.commissioning, str(path))
-    if not problems:
+    if not (problems := preflight_problems(found, record, config.commissioning, str(path))):
         return None
     return EXIT_FAILED, (
         "run refuses to turn: the pre-flight probe found the sensing changed:\n  "
@@ -267,12 +259,8 @@ def run(args: argparse.Namespace) -> int:
             else:
                 grasp = probes.grasp(current, q0)
     except _ProbeStopped as stop:
-        phase, reason = stop.args
-        print(
-            f"align-ctrl commission: the supervisor stopped the {phase} probe: {reason};"
-            " nothing was written",
-            file=sys.stderr,
-        )
+        stopped = "the supervisor stopped the {} probe: {}".format(*stop.args)
+        print(f"align-ctrl commission: {stopped}; nothing was written", file=sys.stderr)
         return EXIT_STOPPED
     except CommissioningError as error:
         print(f"align-ctrl commission: {error}; nothing was written", file=sys.stderr)
@@ -280,8 +268,7 @@ def run(args: argparse.Namespace) -> int:
     finally:
         devices.close()
     record = build_record(config.sensing.source, grasp, free, probes.settings, config.sensing)
-    with atomic_path(out, force=args.force) as tmp:
-        tmp.write_text(json.dumps(record, indent=2, allow_nan=False) + "\n", encoding="utf-8")
+    write_atomic(out, json.dumps(record, indent=2, allow_nan=False) + "\n", force=args.force)
     if args.json:
         print(json.dumps(record, allow_nan=False))
     else:

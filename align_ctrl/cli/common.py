@@ -41,22 +41,18 @@ def add_force_argument(parser, what: str = "the output file(s)") -> None:
 
 
 def _same_file(a: Path, b: Path) -> bool:
-    try:
+    with contextlib.suppress(OSError):
         return a.exists() and b.exists() and os.path.samefile(a, b)
-    except OSError:
-        return False
+    return False
 
 
 def _probe_folder(folder: Path, flag: str, value: str) -> None:
     """Create ``folder`` and make a file in it now, before any work: a UsageError otherwise."""
-    for parent in (folder, *folder.parents):
-        if parent.exists() or parent.is_symlink():
-            if not parent.is_dir():
-                raise UsageError(
-                    f"{flag} {value!r}: {str(parent)!r} is a file, not a folder; give a path in"
-                    " a folder"
-                )
-            break
+    parent = next(p for p in (folder, *folder.parents) if p.exists() or p.is_symlink())
+    if not parent.is_dir():
+        raise UsageError(
+            f"{flag} {value!r}: {str(parent)!r} is a file, not a folder; give a path in a folder"
+        )
     try:
         folder.mkdir(parents=True, exist_ok=True)
         fd, probe = tempfile.mkstemp(prefix=".align-ctrl-", suffix=".probe", dir=folder)
@@ -193,17 +189,14 @@ def atomic_path(path, *, force: bool = True, in_place_if_new: bool = False) -> I
 
 
 def write_atomic(path: str | os.PathLike, data: bytes | str, *, force: bool = True) -> None:
-    """Write ``data`` (str: UTF-8) to ``path`` through :func:`atomic_path`."""
+    """Write ``data`` (str: UTF-8) to ``path`` through :func:`atomic_path` (which syncs it)."""
     body = data.encode("utf-8") if isinstance(data, str) else data
     with atomic_path(path, force=force) as tmp, open(tmp, "wb") as handle:
         handle.write(body)
-        handle.flush()
-        os.fsync(handle.fileno())
 
 
 def finite(value: float, flag: str, *, low=None, high=None, what: str = "a number") -> float:
-    """``value`` of ``flag`` if finite (and in [low, high] when both are given); a UsageError
-    naming the flag otherwise."""
+    """``value`` of ``flag`` if finite (and in [low, high] given both), else a UsageError."""
     ok = isinstance(value, int | float) and math.isfinite(value)
     if not (ok and (low is None or low <= value <= high)):
         span = "" if low is None else f" in [{low:g}, {high:g}]"

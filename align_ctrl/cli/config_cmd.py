@@ -42,16 +42,14 @@ def _show(args: argparse.Namespace) -> int:
         return 0
     rows = config_sources(args.config, overrides)
     if args.json:
-        body = [{"key": k, "value": v, "source": s} for k, v, s in rows]
-        print(json.dumps(body, default=str))
+        print(json.dumps([{"key": k, "value": v, "source": s} for k, v, s in rows], default=str))
         return 0
     loop_keys = set(load_config(args.config, overrides).closed_loop.estimator)
     width = max(len(key) for key, _, _ in rows)
     for key, value, source in rows:
         section, _, name = key.partition(".")
-        note = ""
-        if section == "estimator" and name in loop_keys:
-            note = f"  (the loop uses closed_loop.estimator.{name})"
+        looped = section == "estimator" and name in loop_keys
+        note = f"  (the loop uses closed_loop.estimator.{name})" if looped else ""
         print(f"{key:<{width}}  {_format(value):<28}  {source}{note}")
     return 0
 

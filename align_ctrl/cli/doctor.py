@@ -153,8 +153,7 @@ def check_jitter(seconds: float, priority: int) -> Check:
 
 
 def _measure(deadlines: int) -> tuple[np.ndarray, int]:
-    """Ticks on the loop's own clock (:class:`~align_ctrl.deadlines.DeadlineClock`; no garbage
-    collector) through ``deadlines`` periods: each tick's lateness (s) and the deadlines missed."""
+    """Each tick's lateness (s) and the deadlines missed, on the loop's own clock (no GC)."""
     clock, lateness, missed = DeadlineClock(LIMITS.period_s, LIMITS.spin_s), [], 0
     collecting = gc.isenabled()
     gc.disable()
@@ -249,8 +248,7 @@ def _cpus(cpus: set[int]) -> str:
 
 
 def check_isolated(config) -> Check:
-    """Isolated CPUs (sysfs, ``isolcpus`` / ``nohz_full``), and whether ``[runner] cpu`` is one
-    and one this process may run on."""
+    """Isolated CPUs (sysfs, isolcpus, nohz_full): is ``[runner] cpu`` one, and one we may use?"""
     isolated, nohz = _cpu_list(_read(CPU / "isolated") or ""), set()
     for token in (_read(Path("/proc/cmdline")) or "").split(" -- ")[0].split():
         key, _, value = token.partition("=")

@@ -74,9 +74,8 @@ def run(args: argparse.Namespace) -> int:
     csv_path = output_path(args.csv, "--csv", {".csv"}, **checks) if args.csv else None
     model = valve_contact(load_config(args.config).contact)
     if args.name == "theta-star":
-        n_values = [(0.0, 0.2), (0.1, 0.2), (0.3, -0.3)]
         with atomic_path(out, force=args.force) as tmp:
-            figures.draw_theta_star(model, n_values, args.samples, tmp)
+            figures.draw_theta_star(model, [(0.0, 0.2), (0.1, 0.2), (0.3, -0.3)], args.samples, tmp)
         print(f"wrote {out}")
         return 0
 

@@ -58,11 +58,6 @@ def add_parser(sub) -> None:
     p.set_defaults(handler=run)
 
 
-def run(args: argparse.Namespace) -> int:
-    with _sigterm_as_interrupt():
-        return _run(args)
-
-
 @contextlib.contextmanager
 def _sigterm_as_interrupt():
     """SIGTERM outside the loop as Ctrl-C, so that the devices are closed in order (the arm
@@ -101,7 +96,8 @@ def _flag_keys(args: argparse.Namespace) -> dict:
     return {key: flag for key, flag in flags.items() if flag[1] is not None}
 
 
-def _run(args: argparse.Namespace) -> int:
+@_sigterm_as_interrupt()
+def run(args: argparse.Namespace) -> int:
     # --log before anything else: exists without --force, the --config file itself, or an
     # unwritable folder is a clean error before the configuration's devices are touched.
     inputs = [("--config", args.config)]
@@ -165,8 +161,7 @@ def _drive(args: argparse.Namespace, config, devices, log_path):
         else:
             turn, duration = None, args.dry_run_s
         clock = runner_settings(config, realtime=not args.lockstep)
-        world = devices.world
-        moments = TurnMoments(clock.dt, truth=None if world is None else world.truth)
+        moments = TurnMoments(clock.dt, truth=getattr(devices.world, "truth", None))
         log = None
         if log_path is not None:
             log = open_run_log(stack, log_path, config, config.controller.mode, args.force)
@@ -177,8 +172,7 @@ def _drive(args: argparse.Namespace, config, devices, log_path):
 
 
 def _summary(config, args, effective, result=None, loop=None, moments=None, refused=None):
-    """The run's report (keys: docs/closed_loop.md, "Reports"); ``refused`` (the pre-flight's
-    message): no ``result``, every figure of the turn is None."""
+    """The run's report (docs/closed_loop.md, "Reports"); ``refused``: the pre-flight's message."""
     ran = result is not None
     stopped = not ran or result.stop_reason is not None
     figures = moments.report() if ran else {}

@@ -48,8 +48,8 @@ def _same_file(a: Path, b: Path) -> bool:
 
 def _probe_folder(folder: Path, flag: str, value: str) -> None:
     """Create ``folder`` and make a file in it now, before any work: a UsageError otherwise."""
-    parent = next(p for p in (folder, *folder.parents) if p.exists() or p.is_symlink())
-    if not parent.is_dir():
+    parent = next((p for p in (folder, *folder.parents) if p.exists() or p.is_symlink()), None)
+    if parent is not None and not parent.is_dir():
         raise UsageError(
             f"{flag} {value!r}: {str(parent)!r} is a file, not a folder; give a path in a folder"
         )

@@ -6,7 +6,7 @@ from __future__ import annotations
 import datetime as _dt
 import json
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any
 
@@ -15,12 +15,12 @@ import pinocchio as pin
 from numpy.typing import NDArray
 
 from align_ctrl.constants import SENSOR_REPORTS
-from align_ctrl.model import ValveContact
 from align_ctrl.probe import CommissioningError, ProbeSettings
 
 RECORD_SCHEMA = "align-ctrl/commissioning/2"
 # The configuration key of each sensor's mounting (the joint torques have none).
 MOUNT_KEYS = {"valve": "hardware.sensor_rpy_deg", "wrist": "sensing.wrist_sensor_rpy_deg"}
+CONVENTION_KEYS = ("reports", "tool_side")  # what the record keeps of a sensor's convention
 
 
 @dataclass(frozen=True)
@@ -90,23 +90,21 @@ class CommissioningResult:
                 "K_Nm_per_rad": self.K_believed_Nm_per_rad,
             },
             "fit_residual": self.fit_residual,
-            "convention": None
-            if self.convention is None
-            else {key: self.convention[key] for key in ("reports", "tool_side")},
+            "convention": self.convention and {k: self.convention[k] for k in CONVENTION_KEYS},
             "poses": _pose_rows(self.poses),
         }
 
 
+# The record's name of each array of a probe's pose row (units in the names).
+_POSE_ARRAYS = {"wrench_sensing": "wrench_sensing", "wrench_std_error": "wrench_std_error"}
+_POSE_ARRAYS |= {"q_rad": "q", "tau_Nm": "tau"}
+
+
 def _pose_rows(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    arrays = _POSE_ARRAYS.items()
     return [
-        {
-            "pose": row["pose"].name,
-            "samples": row["samples"],
-            "wrench_sensing": row["wrench_sensing"].tolist(),
-            "wrench_std_error": row["wrench_std_error"].tolist(),
-            "q_rad": row["q"].tolist(),
-            "tau_Nm": row["tau"].tolist(),
-        }
+        {"pose": row["pose"].name, "samples": row["samples"]}
+        | {name: row[key].tolist() for name, key in arrays}
         for row in rows
     ]
 
@@ -127,24 +125,14 @@ class FreeResult:
     residual: float
     poses: list[dict[str, Any]]
 
-    def verdict(self, settings: ProbeSettings, sensing: Any) -> list[str]:
-        """The findings against the ``[sensing]`` beliefs the probe ran with."""
-        return _free_problems(self.section(), sensing, settings, "")
-
     def section(self) -> dict[str, Any]:
         """The record's ``free`` section."""
-        section: dict[str, Any] = {"from": self.source}
-        names = ("tool_mass_kg", "tool_mass_std_kg", "tool_com_m", "tool_com_std_m")
-        names += ("joint_offsets_Nm", "joint_offsets_std_Nm")
-        for name in names:  # the tuples as JSON lists
-            value = getattr(self, name)
-            section[name] = list(value) if isinstance(value, tuple) else value
-        return section | {"residual": self.residual, "poses": _pose_rows(self.poses)}
+        found = {f.name: getattr(self, f.name) for f in fields(self)[1:-1]}  # load to residual
+        return {"from": self.source, **found, "poses": _pose_rows(self.poses)}
 
 
 def _free_problems(free: dict[str, Any], sensing: Any, settings: Any, head: str) -> list[str]:
-    """``[sensing]``'s tool load and joint offsets against a ``free`` section (``settings``:
-    ProbeSettings or ``[commissioning]``)."""
+    """``[sensing]``'s tool load and joint offsets against a ``free`` section of the record."""
     problems = []
     prefix = f"{head} found: " if head else ""
     mass = free["tool_mass_kg"]
@@ -199,21 +187,16 @@ def _mirror_message(source: str, convention: dict[str, Any] | None) -> str:
     )
 
 
-def preflight_problems(
-    result: CommissioningResult, record: dict[str, Any], tolerances: Any, path: str
-) -> list[str]:
+def preflight_problems(result: CommissioningResult, record, tolerances, path: str) -> list[str]:
     """What the pre-flight probe found changed since the ``record`` (a mirror, the frame, K;
     ``tolerances``: ``[commissioning]``), each with the fix; empty: unchanged."""
-    when = record.get("created_utc", "?")
-    head = f"since the commissioning of {when} ({path})"
+    head = f"since the commissioning of {record.get('created_utc', '?')} ({path})"
     fix = "Fix: commission again (align-ctrl commission --config FILE --out RECORD)"
     grasp = record.get("grasp") or {}
     problems = []
     if result.mirrored:
-        problems.append(
-            f"the sensor reads mirrored now, {head}: "
-            + _mirror_message(result.source, result.convention)
-        )
+        mirror = _mirror_message(result.source, result.convention)
+        problems.append(f"the sensor reads mirrored now, {head}: {mirror}")
     recorded = grasp.get("mount_rpy_deg")
     if not result.mirrored and recorded is not None and result.mount_rpy_deg is not None:
         apart = _degrees_apart(result.mount_rpy_deg, _rotation(recorded))
@@ -224,8 +207,7 @@ def preflight_problems(
                 f" [{_listed(result.mount_rpy_deg)}], recorded [{_listed(recorded)}]; the sensor"
                 f" was remounted or turned. {fix}"
             )
-    K_recorded = grasp.get("K_Nm_per_rad")
-    if K_recorded:
+    if K_recorded := grasp.get("K_Nm_per_rad"):
         ratio = result.K_found_Nm_per_rad / K_recorded
         if abs(ratio - 1.0) > tolerances.stiffness_tolerance:
             problems.append(
@@ -237,19 +219,10 @@ def preflight_problems(
     return problems
 
 
-def build_record(
-    source: str,
-    grasp: CommissioningResult | None,
-    free: FreeResult | None,
-    settings: ProbeSettings,
-    sensing: Any,
-) -> dict[str, Any]:
+def build_record(source: str, grasp, free, settings: ProbeSettings, sensing) -> dict[str, Any]:
     """The JSON record ``run`` checks: the phases and the findings against their beliefs."""
-    findings = []
-    if free is not None:
-        findings += free.verdict(settings, sensing)
-    if grasp is not None:
-        findings += grasp.verdict(settings)
+    findings = [] if free is None else _free_problems(free.section(), sensing, settings, "")
+    findings += [] if grasp is None else grasp.verdict(settings)
     return {
         "schema": RECORD_SCHEMA,
         "created_utc": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),
@@ -278,45 +251,33 @@ def load_record(path: str | Path) -> dict[str, Any]:
         raise CommissioningError(f"{name} is not JSON (line {error.lineno}). {fix}") from None
     if not isinstance(record, dict) or record.get("schema") != RECORD_SCHEMA:
         raise CommissioningError(f"{name} is not a commissioning record ({RECORD_SCHEMA}). {fix}")
-    bad = _invalid_field(record)
-    if bad is not None:
+    if (bad := _invalid_field(record)) is not None:
         raise CommissioningError(f"{name}: field {bad!r} is missing or not valid. {fix}")
     return record
 
 
 def _invalid_field(record: dict[str, Any]) -> str | None:
     """The first field the checks read that is missing or not valid, or None."""
-    if not isinstance(record.get("source"), str):
-        return "source"
     grasp, free = record.get("grasp"), record.get("free")
-    if grasp is None and free is None:
-        return "grasp"
-    if grasp is not None:
-        if not isinstance(grasp, dict) or not isinstance(grasp.get("mirrored"), bool):
-            return "grasp.mirrored"
-        if not _finite_number(grasp.get("K_Nm_per_rad")) or grasp["K_Nm_per_rad"] <= 0:
-            return "grasp.K_Nm_per_rad"
-        convention = grasp.get("convention")
-        if convention is not None and not (
-            isinstance(convention, dict)
-            and all(isinstance(convention.get(k), str) for k in ("reports", "tool_side"))
-        ):
-            return "grasp.convention"
-        rpy = grasp.get("mount_rpy_deg")
-        if rpy is not None and not _numbers(rpy, 3):
-            return "grasp.mount_rpy_deg"
-    if free is not None:
-        if not isinstance(free, dict):
-            return "free"
-        mass, com = free.get("tool_mass_kg"), free.get("tool_com_m")
-        if mass is not None and not (_finite_number(mass) and mass > 0):
-            return "free.tool_mass_kg"
-        if (com is None) != (mass is None) or (com is not None and not _numbers(com, 3)):
-            return "free.tool_com_m"
-        offsets = free.get("joint_offsets_Nm")
-        if offsets is not None and not _numbers(offsets, 7):
-            return "free.joint_offsets_Nm"
-    return None
+    g, f = (part if isinstance(part, dict) else {} for part in (grasp, free))
+    K, convention, rpy = g.get("K_Nm_per_rad"), g.get("convention"), g.get("mount_rpy_deg")
+    mass, com, offsets = f.get("tool_mass_kg"), f.get("tool_com_m"), f.get("joint_offsets_Nm")
+    named = isinstance(convention, dict) and all(
+        isinstance(convention.get(k), str) for k in CONVENTION_KEYS
+    )
+    valid = {  # in the order the checks read them
+        "source": isinstance(record.get("source"), str),
+        "grasp": grasp is not None or free is not None,
+        "grasp.mirrored": grasp is None or isinstance(g.get("mirrored"), bool),
+        "grasp.K_Nm_per_rad": grasp is None or (_finite_number(K) and K > 0),
+        "grasp.convention": convention is None or named,
+        "grasp.mount_rpy_deg": rpy is None or _numbers(rpy, 3),
+        "free": free is None or isinstance(free, dict),
+        "free.tool_mass_kg": mass is None or (_finite_number(mass) and mass > 0),
+        "free.tool_com_m": (com is None) == (mass is None) and (com is None or _numbers(com, 3)),
+        "free.joint_offsets_Nm": offsets is None or _numbers(offsets, 7),
+    }
+    return next((name for name, ok in valid.items() if not ok), None)
 
 
 def _numbers(value: Any, n: int) -> bool:
@@ -340,9 +301,7 @@ def _listed(values, spec: str = ".3f") -> str:
     return ", ".join(format(v, spec) for v in values)
 
 
-def _convention_problems(
-    recorded: dict[str, str] | None, convention: dict[str, Any] | None, head: str
-) -> list[str]:
+def _convention_problems(recorded: dict | None, convention: dict | None, head: str) -> list[str]:
     """The sensor's sign convention as configured against the one the record was made with."""
     if convention is None or recorded is None:
         return []
@@ -350,19 +309,12 @@ def _convention_problems(
         f"{convention[f'{key}_key']} = {convention[key]!r}, but {head} was made with"
         f" {recorded[key]!r} (the sign of every sample depends on it). Fix:"
         f" {convention[f'{key}_key']} = {recorded[key]!r}, or commission again"
-        for key in ("reports", "tool_side")
+        for key in CONVENTION_KEYS
         if recorded[key] != convention[key]
     ]
 
 
-def check_against_record(
-    config: Any,
-    contact: ValveContact,
-    record: dict[str, Any],
-    R_mount_believed: NDArray | None,
-    path: str,
-    convention: dict[str, Any] | None = None,
-) -> list[str]:
+def check_against_record(config, contact, record, R_mount_believed, path, convention=None) -> list:
     """The ways ``config`` and its ``contact`` contradict the ``record``, each naming the key,
     the value found and the fix. ``R_mount_believed``: the configured mounting as the record
     expresses it (valve: base frame; wrist: end_effector_link; None for the joints);
@@ -378,8 +330,7 @@ def check_against_record(
     problems = []
     if record.get("free") is not None:
         problems += _free_problems(record["free"], config.sensing, c, head)
-    grasp = record.get("grasp")
-    if grasp is None:
+    if (grasp := record.get("grasp")) is None:
         return problems
     problems += _convention_problems(grasp.get("convention"), convention, head)
     if grasp["mirrored"]:

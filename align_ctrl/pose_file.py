@@ -18,7 +18,6 @@ from align_ctrl.kinematics import N_JOINTS
 
 POSE_CSV_COLUMNS = (*(f"q{i}" for i in range(1, N_JOINTS + 1)), "px", "py", "pz")
 POSE_CSV_COLUMNS += ("qx", "qy", "qz", "qw")
-MAX_POSE_FILE_BYTES = 64 * 2**20  # ~250,000 poses; a calibration records tens to hundreds
 
 
 class PoseFileError(ValueError):
@@ -29,7 +28,7 @@ POSE_FILE = DataFile(
     PoseFileError,
     label="pose file ",
     fix="; give the pose CSV",
-    max_bytes=MAX_POSE_FILE_BYTES,
+    max_bytes=64 * 2**20,
     too_big="a pose file can need (~250,000 poses). Fix: give the pose CSV (a calibration"
     " records tens to hundreds of poses)",
     row="data row",
@@ -47,13 +46,9 @@ class PoseData:
 
     def __post_init__(self) -> None:
         n = len(self.q)
-        shapes = {
-            "q": (self.q.shape, (n, N_JOINTS)),
-            "p_base_tool": (self.p_base_tool.shape, (n, 3)),
-            "R_base_tool": (self.R_base_tool.shape, (n, 3, 3)),
-        }
-        for name, (got, want) in shapes.items():
-            if got != want:
+        shapes = {"q": (n, N_JOINTS), "p_base_tool": (n, 3), "R_base_tool": (n, 3, 3)}
+        for name, want in shapes.items():
+            if (got := getattr(self, name).shape) != want:
                 raise ValueError(f"PoseData.{name} must have shape {want}; got {got}")
 
 
@@ -62,11 +57,8 @@ def read_pose_csv(path: str | Path) -> PoseData:
     path = Path(path)
     with POSE_FILE.reader(path) as reader:
         records = list(reader)
-    header, columns = _pose_header(path, records)
-    rows = [
-        _pose_row(path, index, record, header, columns)
-        for index, record in enumerate(records[1:], start=1)
-    ]
+    width, columns = _pose_header(path, records)
+    rows = [_pose_row(path, i, record, width, columns) for i, record in enumerate(records[1:], 1)]
     if not rows:
         raise PoseFileError(f"{path} has a header but no data rows; record one row per pose")
     if len(rows) < 2:
@@ -76,31 +68,27 @@ def read_pose_csv(path: str | Path) -> PoseData:
     return PoseData(q=data[:, :7], p_base_tool=data[:, 7:10], R_base_tool=rotations)
 
 
-def _pose_header(path: Path, records: list[list[str]]) -> tuple[list[str], list[int]]:
-    """The header's names and the index of each of :data:`POSE_CSV_COLUMNS` in it."""
+def _pose_header(path: Path, records: list[list[str]]) -> tuple[int, list[int]]:
+    """The header's width and the index of each of :data:`POSE_CSV_COLUMNS` in it."""
     if not records:
         raise PoseFileError(
             f"{path} is empty; it needs a header ({', '.join(POSE_CSV_COLUMNS)}) and one row"
             " per pose"
         )
     header = [name.strip() for name in records[0]]
-    missing = [c for c in POSE_CSV_COLUMNS if c not in header]
-    if missing:
+    if missing := [c for c in POSE_CSV_COLUMNS if c not in header]:
         raise PoseFileError(
             f"{path}: missing column(s) {', '.join(missing)}; the header needs "
             f"{', '.join(POSE_CSV_COLUMNS)}"
         )
-    doubled = [c for c in POSE_CSV_COLUMNS if header.count(c) > 1]
-    if doubled:
+    if doubled := [c for c in POSE_CSV_COLUMNS if header.count(c) > 1]:
         raise PoseFileError(f"{path}: column {doubled[0]} appears more than once in the header")
-    return header, [header.index(c) for c in POSE_CSV_COLUMNS]
+    return len(header), [header.index(c) for c in POSE_CSV_COLUMNS]
 
 
-def _pose_row(
-    path: Path, index: int, record: list[str], header: list[str], columns: list[int]
-) -> list[float]:
+def _pose_row(path: Path, index: int, record: list[str], width: int, columns: list[int]) -> list:
     """Data row ``index`` as q1..q7, px..pz and the normalised quaternion qx..qw."""
-    POSE_FILE.check_row(path, index, record, len(header))
+    POSE_FILE.check_row(path, index, record, width)
     values = []
     for column, k in zip(POSE_CSV_COLUMNS, columns, strict=True):
         cell = record[k].strip()
@@ -132,7 +120,5 @@ def write_pose_csv(path: str | Path | io.TextIOBase, data: PoseData) -> None:
     writer = csv.writer(path)
     writer.writerow(POSE_CSV_COLUMNS)
     for q, p, R in zip(data.q, data.p_base_tool, data.R_base_tool, strict=True):
-        quat = pin.Quaternion(np.asarray(R))
-        quat.normalize()
-        coeffs = quat.coeffs()  # x, y, z, w
-        writer.writerow([repr(float(v)) for v in (*q, *p, *coeffs)])
+        xyzw = pin.Quaternion(np.asarray(R)).normalized().coeffs()
+        writer.writerow([repr(float(v)) for v in (*q, *p, *xyzw)])

@@ -45,27 +45,23 @@ def add_parser(sub) -> None:
     cmd.add_argument("file", metavar="FILE", help="run file (.csv)")
     cmd.add_argument("--json", action="store_true", help="print one JSON object on stdout")
     cmd.add_argument("--plot", metavar="OUT", help="also draw Figs. 6-7 (.png, .pdf or .svg)")
-    cmd.add_argument(
-        "--sensing",
-        choices=SENSING_SOURCES,
-        help="sensing.source: which columns measured the reaction: valve (the F/T under the"
-        " valve: theta, fx..tz, in {V}), wrist (q1..q7 and the wrist F/T wfx..wtz, the tool"
-        " load of [sensing] removed) or joints (q1..q7 and tau1..tau7, gravity removed); n is"
-        " then reported in the sensing frame, the tool frame at the first sample",
+    sources = (
+        "sensing.source: which columns measured the reaction: valve (the F/T under the valve:"
+        " theta, fx..tz, in {V}), wrist (q1..q7 and the wrist F/T wfx..wtz, the tool load of"
+        " [sensing] removed) or joints (q1..q7 and tau1..tau7, gravity removed); n is then"
+        " reported in the sensing frame, the tool frame at the first sample"
     )
+    cmd.add_argument("--sensing", choices=SENSING_SOURCES, help=sources)
     add_config_arguments(cmd, "the controller's beliefs ([contact], [robot], [sensing])")
     cmd.set_defaults(handler=run)
 
 
 def _vector(values, fmt: str = "+.6f") -> str:
-    if values is None:
-        return "n/a"
-    return "(" + ", ".join(_f(v, fmt) for v in values) + ")"
+    return "n/a" if values is None else "(" + ", ".join(_f(v, fmt) for v in values) + ")"
 
 
-def summary(path: str, result: dict) -> str:
-    """The human-readable report of one analysis ``result`` (see ``analyze_run``)."""
-    r = result
+def summary(path: str, r: dict) -> str:
+    """The human-readable report of one analysis result ``r`` (see ``analyze_run``)."""
     lines = [
         f"{path}: {r['samples']} samples over {_f(r['duration_s'], '.3f')} s,"
         f" {_f(r['turns'], '+.4f')} turns ({_f(r['rotation_frequency_hz'], '.4f')} Hz rotation)"
@@ -125,17 +121,13 @@ class _Progress:
     """``analyze: read 40 of 200 MB (20 %)`` on stderr for large files: in place on a
     terminal, every 10 % otherwise."""
 
-    def __init__(self, path: str, size: int) -> None:
-        self.path, self.size = path, size
-        self.tty = sys.stderr.isatty()
-        self.next_share = 0.1
+    def __init__(self, size: int) -> None:
+        self.tty, self.next_share = sys.stderr.isatty(), 0.1
         self.active = size >= PROGRESS_MIN_BYTES
 
     def __call__(self, done: int, size: int) -> None:
-        if not self.active:
-            return
         share = done / size if size else 0.0
-        if not self.tty and share < self.next_share and done < size:
+        if not self.active or (not self.tty and share < self.next_share and done < size):
             return
         self.next_share = math.floor(share * 10.0 + 1.0) / 10.0
         text = f"analyze: read {done / 1e6:.0f} of {size / 1e6:.0f} MB ({100 * share:.0f} %)"
@@ -173,13 +165,10 @@ def run(args: argparse.Namespace) -> int:
     progress = replay = None
     try:
         with RunStream(args.file, source=source) as stream:
-            progress = _Progress(str(args.file), stream.size_bytes)
-            stream.progress = progress
+            progress = stream.progress = _Progress(stream.size_bytes)
+            settings, columns = estimator_settings(config, source), TORQUE_COLUMNS[source]
             analysis = TurnAnalysis(
-                model,
-                estimator_settings(config, source),
-                kinematic=source == "valve",
-                torque_columns=TORQUE_COLUMNS[source],
+                model, settings, kinematic=source == "valve", torque_columns=columns
             )
             replay = None if source == "valve" else SensingReplay(config)
             # The valve columns as the sensor reported them, in the controller's sign.

@@ -7,10 +7,12 @@ import math
 import os
 import secrets
 import tempfile
-from collections.abc import Iterable, Iterator
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
+
+from align_ctrl.config import load_config, parse_override
 
 # Exit codes of `align-ctrl` (README.md, "Exit codes"; every command keeps to them).
 EXIT_OK = 0  # done: the command did what was asked (sim/run: every turn completed)
@@ -34,28 +36,23 @@ class UsageError(Exception):
 
 def add_force_argument(parser, what: str = "the output file(s)") -> None:
     """``--force``: the one way to let a command replace an output that already exists."""
-    parser.add_argument(
-        "--force", action="store_true", help=f"overwrite {what} if they exist (default: refuse)"
-    )
+    help_text = f"overwrite {what} if they exist (default: refuse)"
+    parser.add_argument("--force", action="store_true", help=help_text)
 
 
 def _same_file(a: Path, b: Path) -> bool:
-    try:
+    with contextlib.suppress(OSError):
         return a.exists() and b.exists() and os.path.samefile(a, b)
-    except OSError:
-        return False
+    return False
 
 
 def _probe_folder(folder: Path, flag: str, value: str) -> None:
     """Create ``folder`` and make a file in it now, before any work: a UsageError otherwise."""
-    for parent in (folder, *folder.parents):
-        if parent.exists() or parent.is_symlink():
-            if not parent.is_dir():
-                raise UsageError(
-                    f"{flag} {value!r}: {str(parent)!r} is a file, not a folder; give a path in"
-                    " a folder"
-                )
-            break
+    parent = next((p for p in (folder, *folder.parents) if p.exists() or p.is_symlink()), None)
+    if parent is not None and not parent.is_dir():
+        raise UsageError(
+            f"{flag} {value!r}: {str(parent)!r} is a file, not a folder; give a path in a folder"
+        )
     try:
         folder.mkdir(parents=True, exist_ok=True)
         fd, probe = tempfile.mkstemp(prefix=".align-ctrl-", suffix=".probe", dir=folder)
@@ -69,20 +66,11 @@ def _probe_folder(folder: Path, flag: str, value: str) -> None:
         ) from None
 
 
-def output_path(
-    value: str,
-    flag: str,
-    suffixes: set[str],
-    *,
-    force: bool | None = None,
-    inputs: Iterable[tuple[str, str | os.PathLike | None]] = (),
-) -> Path:
+def output_path(value: str, flag: str, suffixes: set[str], *, force=None, inputs=()) -> Path:
     """Check an output file name before any work starts (suffix, not a directory, a writable
     folder, never one of ``inputs``: ``(flag, path)`` pairs); returns it as a Path.
-
     ``force``: the command's ``--force``; False refuses an existing output (a symlink too: it
-    is never written through), None does not check. Write it with :func:`atomic_path`.
-    """
+    is never written through), None does not check. Write it with :func:`atomic_path`."""
     if not value or not str(value).strip():
         raise UsageError(f"{flag}: the file name is empty; give a file name")
     path = Path(value)
@@ -125,38 +113,22 @@ def output_folder(value: str, flag: str) -> Path:
     return path
 
 
+# A new, empty file: never an existing file or link.
+_NEW_FILE = os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_NOFOLLOW", 0)
+
+
 def _reserve(folder: Path, stem: str, suffix: str) -> Path:
-    """A new, empty file in ``folder`` (O_EXCL, O_NOFOLLOW: never an existing file or link)."""
-    flags = os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_NOFOLLOW", 0)
-    flags |= getattr(os, "O_CLOEXEC", 0)
+    """A new, empty temporary file in ``folder``."""
     for _ in range(100):
         candidate = folder / f".{stem}.{secrets.token_hex(4)}.tmp{suffix}"
-        try:
-            fd = os.open(candidate, flags, 0o666)
-        except FileExistsError:
-            continue
-        os.close(fd)
-        return candidate
+        with contextlib.suppress(FileExistsError):
+            os.close(os.open(candidate, _NEW_FILE | getattr(os, "O_CLOEXEC", 0), 0o666))
+            return candidate
     raise FileExistsError(f"cannot make a temporary file in {folder}")
-
-
-def _fsync_folder(folder: Path) -> None:
-    with contextlib.suppress(OSError):  # not every filesystem lets a folder be fsynced
-        fd = os.open(folder, os.O_RDONLY)
-        try:
-            os.fsync(fd)
-        finally:
-            os.close(fd)
 
 
 class _Appeared(UsageError):
     """The output appeared while the command ran; the new one was kept under another name."""
-
-    def __init__(self, path: Path, tmp: Path) -> None:
-        super().__init__(
-            f"{str(path)!r} appeared while this command ran; the new output is kept in"
-            f" {str(tmp)!r}. Rename it, or rerun with --force"
-        )
 
 
 def _commit(tmp: Path, path: Path, force: bool) -> None:
@@ -167,32 +139,38 @@ def _commit(tmp: Path, path: Path, force: bool) -> None:
     if force:
         os.replace(tmp, path)
     else:
+        appeared = _Appeared(
+            f"{str(path)!r} appeared while this command ran; the new output is kept in"
+            f" {str(tmp)!r}. Rename it, or rerun with --force"
+        )
         try:
             os.link(tmp, path, follow_symlinks=False)
         except FileExistsError:
-            raise _Appeared(path, tmp) from None
+            raise appeared from None
         except OSError:  # no hard links on this filesystem: the plain rename
             if path.exists() or path.is_symlink():
-                raise _Appeared(path, tmp) from None
+                raise appeared from None
             os.replace(tmp, path)
         else:
             os.unlink(tmp)
-    _fsync_folder(path.parent)
+    with contextlib.suppress(OSError):  # not every filesystem lets a folder be fsynced
+        fd = os.open(path.parent, os.O_RDONLY)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
 
 
 @contextlib.contextmanager
-def atomic_path(
-    path: str | os.PathLike, *, force: bool = True, in_place_if_new: bool = False
-) -> Iterator[Path]:
+def atomic_path(path, *, force: bool = True, in_place_if_new: bool = False) -> Iterator[Path]:
     """A temporary path (same folder and suffix) that becomes ``path`` in one step on success:
     an existing output stays whole until then, and a failure leaves it untouched.
     ``force=False`` never replaces a file that appeared meanwhile. ``in_place_if_new``: a new
     ``path`` is written in place (a run log flushed as it goes survives a kill) and kept."""
     path = Path(path)
     if in_place_if_new and not (path.exists() or path.is_symlink()):
-        flags = os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_NOFOLLOW", 0)
         try:
-            os.close(os.open(path, flags, 0o666))
+            os.close(os.open(path, _NEW_FILE, 0o666))
         except FileExistsError:
             pass  # appeared meanwhile: the temporary file below
         else:
@@ -211,28 +189,17 @@ def atomic_path(
 
 
 def write_atomic(path: str | os.PathLike, data: bytes | str, *, force: bool = True) -> None:
-    """Write ``data`` (str: UTF-8) to ``path`` through :func:`atomic_path`."""
+    """Write ``data`` (str: UTF-8) to ``path`` through :func:`atomic_path` (which syncs it)."""
     body = data.encode("utf-8") if isinstance(data, str) else data
     with atomic_path(path, force=force) as tmp, open(tmp, "wb") as handle:
         handle.write(body)
-        handle.flush()
-        os.fsync(handle.fileno())
 
 
-def finite(
-    value: float,
-    flag: str,
-    *,
-    low: float | None = None,
-    high: float | None = None,
-    what: str = "a number",
-) -> float:
-    """``value`` of ``flag`` if finite and within [low, high]; a UsageError naming the flag."""
+def finite(value: float, flag: str, *, low=None, high=None, what: str = "a number") -> float:
+    """``value`` of ``flag`` if finite (and in [low, high] given both), else a UsageError."""
     ok = isinstance(value, int | float) and math.isfinite(value)
-    if not (ok and (low is None or value >= low) and (high is None or value <= high)):
-        span = f" >= {low:g}" if low is not None else ""
-        span = f" <= {high:g}" if high is not None else span
-        span = f" in [{low:g}, {high:g}]" if low is not None and high is not None else span
+    if not (ok and (low is None or low <= value <= high)):
+        span = "" if low is None else f" in [{low:g}, {high:g}]"
         raise UsageError(f"{flag} {value!r}: give {what}, finite{span}")
     return value
 
@@ -257,7 +224,7 @@ def usable_cpus() -> int:
 
 
 # More worker processes than this many per usable CPU only thrash (each holds numpy, pinocchio
-# and OSQP, ~150 MB): a limit of the command line, not a parameter of the controller.
+# and OSQP): a limit of the command line, not a parameter of the controller.
 WORKERS_PER_CPU = 4
 
 
@@ -283,10 +250,10 @@ def add_config_arguments(parser, what: str = "the configuration") -> None:
     add_set_argument(parser)
 
 
-def add_set_argument(
-    parser,
-    help_text: str = "override one key, e.g. --set world.contact.k=3000 (repeatable; TOML values)",
-) -> None:
+SET_HELP = "override one key, e.g. --set world.contact.k=3000 (repeatable; TOML values)"
+
+
+def add_set_argument(parser, help_text: str = SET_HELP) -> None:
     """``--set KEY=VALUE`` (repeatable), read by :func:`set_overrides`."""
     parser.add_argument(
         "--set", action="append", default=[], metavar="KEY=VALUE", dest="overrides", help=help_text
@@ -295,8 +262,6 @@ def add_set_argument(
 
 def set_overrides(args) -> dict:
     """The ``--set`` overrides of ``args`` as {dotted key: value}."""
-    from align_ctrl.config import parse_override
-
     return dict(parse_override(text) for text in getattr(args, "overrides", []) or [])
 
 
@@ -313,12 +278,9 @@ class Effective:
 
 def load_effective(args, flag_overrides=None) -> Effective:
     """Load ``--config`` with ``--set`` and the command's own flags on top.
-
     ``flag_overrides(base_config) -> {dotted key: (flag, value)}`` turns the flags that were
     given (and only those: their argparse default is None) into keys; it sees the
     configuration without them, so a flag can be relative to it (``--k-factor``)."""
-    from align_ctrl.config import load_config
-
     sets = set_overrides(args)
     base = load_config(args.config, sets)
     flags = flag_overrides(base) if flag_overrides is not None else {}

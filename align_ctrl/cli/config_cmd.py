@@ -6,6 +6,8 @@ import argparse
 import json
 
 from align_ctrl.cli.common import add_config_arguments, set_overrides
+from align_ctrl.config import config_sources, load_config
+from align_ctrl.config_toml import to_toml
 
 
 def add_parser(sub) -> None:
@@ -34,25 +36,20 @@ def add_parser(sub) -> None:
 
 
 def _show(args: argparse.Namespace) -> int:
-    from align_ctrl.config import config_sources, load_config
-    from align_ctrl.config_toml import to_toml
-
     overrides = set_overrides(args)
     if args.toml:
         print(to_toml(load_config(args.config, overrides)), end="")
         return 0
     rows = config_sources(args.config, overrides)
     if args.json:
-        body = [{"key": k, "value": v, "source": s} for k, v, s in rows]
-        print(json.dumps(body, default=str))
+        print(json.dumps([{"key": k, "value": v, "source": s} for k, v, s in rows], default=str))
         return 0
     loop_keys = set(load_config(args.config, overrides).closed_loop.estimator)
     width = max(len(key) for key, _, _ in rows)
     for key, value, source in rows:
         section, _, name = key.partition(".")
-        note = ""
-        if section == "estimator" and name in loop_keys:
-            note = f"  (the loop uses closed_loop.estimator.{name})"
+        looped = section == "estimator" and name in loop_keys
+        note = f"  (the loop uses closed_loop.estimator.{name})" if looped else ""
         print(f"{key:<{width}}  {_format(value):<28}  {source}{note}")
     return 0
 
@@ -66,8 +63,6 @@ def _format(value) -> str:
 
 
 def _check(args: argparse.Namespace) -> int:
-    from align_ctrl.config import config_sources
-
     rows = config_sources(args.file)
     changed = [key for key, _, source in rows if source == "file"]
     print(f"{args.file}: valid; {len(changed)} of {len(rows)} keys set by the file")

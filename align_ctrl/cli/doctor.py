@@ -27,6 +27,7 @@ from align_ctrl.cli.common import (
     add_config_arguments,
     load_effective,
 )
+from align_ctrl.deadlines import DeadlineClock
 from align_ctrl.errors import DriverError
 
 EPILOG = (
@@ -117,8 +118,8 @@ def run(args: argparse.Namespace) -> int:
     checks = [check_jitter(args.seconds, priority), check_sched_fifo(priority), check_memlock()]
     checks += [check_governor(), check_isolated(config), check_blas(), check_rmem()]
     checks += [check_kortex(config), check_netft(config)]
-    counts = {s.lower(): sum(c.status == s for c in checks) for s in ("PASS", "WARN", "FAIL")}
-    counts["skip"] = sum(c.status == "SKIP" for c in checks)
+    statuses = [c.status for c in checks]
+    counts = {k.lower(): statuses.count(k) for k in ("PASS", "WARN", "FAIL", "SKIP")}
     if args.json:
         print(json.dumps({"checks": [asdict(c) for c in checks], "summary": counts}))
     for c in checks if not args.json else ():
@@ -152,27 +153,19 @@ def check_jitter(seconds: float, priority: int) -> Check:
 
 
 def _measure(deadlines: int) -> tuple[np.ndarray, int]:
-    """Ticks at ``t0 + k·period`` kept as the loop keeps them (sleep, spin, skip the deadlines
-    gone; no garbage collector): each tick's lateness (s) and the deadlines missed."""
-    period, spin = LIMITS.period_s, LIMITS.spin_s
-    lateness, n, k, missed = np.empty(deadlines), 0, 0, 0
+    """Each tick's lateness (s) and the deadlines missed, on the loop's own clock (no GC)."""
+    clock, lateness, missed = DeadlineClock(LIMITS.period_s, LIMITS.spin_s), [], 0
     collecting = gc.isenabled()
     gc.disable()
     try:
-        t0 = time.monotonic()
-        while k < deadlines:
-            deadline = t0 + k * period
-            if (ahead := deadline - time.monotonic()) > spin:
-                time.sleep(ahead - spin)
-            while (now := time.monotonic()) < deadline:
-                pass
-            lateness[n] = now - deadline
-            skipped = int(lateness[n] / period) if lateness[n] > period else 0
-            missed, k, n = missed + skipped, k + skipped + 1, n + 1
+        while clock.k < deadlines:
+            late, skipped, _ = clock.wait()
+            lateness.append(late)
+            missed += skipped
     finally:
         if collecting:
             gc.enable()
-    return lateness[:n], missed
+    return np.array(lateness), missed
 
 
 def judge_jitter(lateness_s: np.ndarray, missed: int, deadlines: int, how: str) -> Check:
@@ -255,8 +248,7 @@ def _cpus(cpus: set[int]) -> str:
 
 
 def check_isolated(config) -> Check:
-    """Isolated CPUs (sysfs, ``isolcpus`` / ``nohz_full``), and whether ``[runner] cpu`` is one
-    and one this process may run on."""
+    """Isolated CPUs (sysfs, isolcpus, nohz_full): is ``[runner] cpu`` one, and one we may use?"""
     isolated, nohz = _cpu_list(_read(CPU / "isolated") or ""), set()
     for token in (_read(Path("/proc/cmdline")) or "").split(" -- ")[0].split():
         key, _, value = token.partition("=")

@@ -13,6 +13,8 @@ import signal
 import sys
 import threading
 
+from align_ctrl.assembly import assemble, open_devices, simulated_arm
+from align_ctrl.cli.commission import check_commissioning, preflight
 from align_ctrl.cli.common import (
     EXIT_CODES_HELP,
     EXIT_OK,
@@ -25,6 +27,9 @@ from align_ctrl.cli.common import (
     output_path,
 )
 from align_ctrl.config import MODES
+from align_ctrl.deadlines import runner_settings
+from align_ctrl.metrics import TurnMoments, fmt_or_na, timing_line
+from align_ctrl.realtime import limit_numerical_threads
 
 
 def add_parser(sub) -> None:
@@ -51,11 +56,6 @@ def add_parser(sub) -> None:
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     add_force_argument(p, "the --log file")
     p.set_defaults(handler=run)
-
-
-def run(args: argparse.Namespace) -> int:
-    with _sigterm_as_interrupt():
-        return _run(args)
 
 
 @contextlib.contextmanager
@@ -96,12 +96,8 @@ def _flag_keys(args: argparse.Namespace) -> dict:
     return {key: flag for key, flag in flags.items() if flag[1] is not None}
 
 
-def _run(args: argparse.Namespace) -> int:
-    from align_ctrl.assembly import open_devices, simulated_arm
-    from align_ctrl.cli.commission import preflight
-    from align_ctrl.cli.wiring import check_commissioning
-    from align_ctrl.realtime import limit_numerical_threads
-
+@_sigterm_as_interrupt()
+def run(args: argparse.Namespace) -> int:
     # --log before anything else: exists without --force, the --config file itself, or an
     # unwritable folder is a clean error before the configuration's devices are touched.
     inputs = [("--config", args.config)]
@@ -153,38 +149,30 @@ def _run(args: argparse.Namespace) -> int:
 
 def _drive(args: argparse.Namespace, config, devices, log_path):
     """The loop on the open devices, a dry run's stream or the turn: (result, loop, moments)."""
-    from align_ctrl.assembly import assemble
-    from align_ctrl.deadlines import runner_settings
-    from align_ctrl.metrics import TurnMoments
-
     with contextlib.ExitStack() as stack:
         devices.start_sensor()
         loop = assemble(config, devices)
         stack.callback(loop.close)
-        if args.dry_run:
-            turn, duration = None, args.dry_run_s
-        else:
+        move = not args.dry_run
+        if move:
             turn = config.runner.turns * 2.0 * math.pi
             nominal = turn / abs(config.controller.turn_rate_rad_s)
             duration = config.runner.max_turn_time_factor * nominal
-        settings = runner_settings(config, realtime=not args.lockstep)
-        world = devices.world
-        moments = TurnMoments(settings.dt, truth=None if world is None else world.truth)
+        else:
+            turn, duration = None, args.dry_run_s
+        clock = runner_settings(config, realtime=not args.lockstep)
+        moments = TurnMoments(clock.dt, truth=getattr(devices.world, "truth", None))
         log = None
         if log_path is not None:
             log = open_run_log(stack, log_path, config, config.controller.mode, args.force)
-        if not args.dry_run:
+        if move:
             loop.arm.start_servoing()
-        move = not args.dry_run
-        result = loop.run(
-            duration, settings, observers=[moments], log=log, move=move, turn_rad=turn
-        )
+        result = loop.run(duration, clock, observers=[moments], log=log, move=move, turn_rad=turn)
     return result, loop, moments
 
 
 def _summary(config, args, effective, result=None, loop=None, moments=None, refused=None):
-    """The run's report (keys: docs/closed_loop.md, "Reports"); ``refused`` (the pre-flight's
-    message): no ``result``, every figure of the turn is None."""
+    """The run's report (docs/closed_loop.md, "Reports"); ``refused``: the pre-flight's message."""
     ran = result is not None
     stopped = not ran or result.stop_reason is not None
     figures = moments.report() if ran else {}
@@ -235,19 +223,14 @@ def _realtime_line(granted: dict) -> str:
     if pools:
         limited = ", ".join(f"{p['library']} {p['threads_before']} → {p['threads']}" for p in pools)
         parts.append(f"BLAS/OpenMP threads {limited}")
-    watchdog = granted.get("watchdog")
-    if watchdog:
-        cpus = watchdog.get("cpus")
-        where = "any CPU" if not cpus else "CPUs " + ",".join(map(str, cpus))
-        parts.append(
-            f"watchdog {1e3 * watchdog['timeout_s']:g} ms on {where} ({watchdog['scheduler']})"
-        )
+    dog = granted.get("watchdog")
+    if dog:
+        where = "any CPU" if not dog.get("cpus") else "CPUs " + ",".join(map(str, dog["cpus"]))
+        parts.append(f"watchdog {1e3 * dog['timeout_s']:g} ms on {where} ({dog['scheduler']})")
     return ", ".join(parts)
 
 
 def _moment_line(name: str, m: dict | None) -> str:
-    from align_ctrl.metrics import fmt_or_na
-
     if m is None:
         return f"  {name}: no such tick"
     measured, truth = m["measured"], m["truth"]
@@ -266,8 +249,6 @@ def _moment_line(name: str, m: dict | None) -> str:
 
 
 def _print(s: dict) -> None:
-    from align_ctrl.metrics import timing_line
-
     emulated = " (device emulator)" if s["sensor_emulated"] else ""
     print(f"{s['mode']}: arm {s['arm']}, sensor {s['sensor']}{emulated}")
     for line in s["overrides"]:

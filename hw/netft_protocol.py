@@ -158,11 +158,7 @@ TCP_COMMAND_SIZE = 20
 CALINFO_RESPONSE = struct.Struct(">HBBII6H")  # 24 bytes
 
 
-class TCPCommand(enum.IntEnum):
-    READFT = 0
-    READCALINFO = 1
-    WRITETRANSFORM = 2
-    WRITETHRESHOLD = 3
+READCALINFO = 1  # TCP command code (READFT 0, WRITETRANSFORM 2, WRITETHRESHOLD 3)
 
 
 class CalInfo(NamedTuple):
@@ -175,7 +171,7 @@ class CalInfo(NamedTuple):
     scale_factors: tuple[int, int, int, int, int, int] = (1,) * 6
 
 
-def encode_tcp_command(command: int = TCPCommand.READCALINFO) -> bytes:
+def encode_tcp_command(command: int = READCALINFO) -> bytes:
     """A 20-byte TCP command with no arguments (code in byte 0, the rest zero)."""
     if not 0 <= command <= 0xFF:
         raise ValueError(f"TCP command code must fit in one byte; got {command}")
@@ -200,8 +196,8 @@ def decode_calinfo_response(data: bytes) -> CalInfo:
     header, fu, tu, cpf, cpt, *scale = CALINFO_RESPONSE.unpack(data)
     if header != RDT_HEADER:
         raise ProtocolError(f"READCALINFO response header must be 0x1234; got {header:#06x}")
-    force_unit_name(fu)  # validates the code
-    torque_unit_name(tu)
+    unit_code("force", fu)  # validates the codes
+    unit_code("torque", tu)
     if cpf == 0 or cpt == 0:
         raise ProtocolError(f"counts per unit must be positive; got cpf={cpf}, cpt={cpt}")
     return CalInfo(fu, tu, cpf, cpt, tuple(scale))
@@ -227,7 +223,7 @@ TORQUE_UNITS: dict[int, tuple[str, float]] = {
     5: ("kgf-cm", _G_N * 0.01),
     6: ("kN-m", 1000.0),
 }
-# Spellings seen in netftapi2.xml and calibration files, after _normalise_unit.
+# Spellings seen in netftapi2.xml and calibration files, normalised by unit_code.
 _FORCE_ALIASES = {"lbf": 1, "lb": 1, "n": 2, "klbf": 3, "kn": 4, "kgf": 5, "kg": 5, "g": 6, "gf": 6}
 _TORQUE_ALIASES = {
     **dict.fromkeys(("lbf-in", "lbfin", "lb-in", "in-lb"), 1),
@@ -239,19 +235,21 @@ _TORQUE_ALIASES = {
 }
 
 
-def _normalise_unit(name: str) -> str:
-    # Case and the separator vary between firmware versions (N-m, Nm, N·m, N m).
-    return re.sub(r"[\s·*.]+", "-", name.strip()).strip("-").lower()
+_UNITS = {"force": (FORCE_UNITS, _FORCE_ALIASES), "torque": (TORQUE_UNITS, _TORQUE_ALIASES)}
 
 
-def _unit_code(name: str | int, aliases: dict[str, int], table: dict, kind: str) -> int:
+def unit_code(kind: str, name: str | int) -> int:
+    """1-based TCP code of a ``kind`` ("force" or "torque") unit given by its name (any known
+    spelling) or its code."""
+    table, aliases = _UNITS[kind]
     if isinstance(name, int) and not isinstance(name, bool):
         if name not in table:
             raise ProtocolError(
                 f"unknown {kind} unit code {name}; 1-based codes are {sorted(table)}"
             )
         return name
-    key = _normalise_unit(str(name))
+    # Case and the separator vary between firmware versions (N-m, Nm, N·m, N m).
+    key = re.sub(r"[\s·*.]+", "-", str(name).strip()).strip("-").lower()
     code = aliases.get(key, aliases.get(key.replace("-", "")))
     if code is None:
         known = ", ".join(n for n, _ in table.values())
@@ -259,32 +257,14 @@ def _unit_code(name: str | int, aliases: dict[str, int], table: dict, kind: str)
     return code
 
 
-def force_unit_code(name: str | int) -> int:
-    """1-based TCP code of a force unit given its name (any known spelling) or code."""
-    return _unit_code(name, _FORCE_ALIASES, FORCE_UNITS, "force")
+def unit_name(kind: str, unit: str | int) -> str:
+    """The canonical spelling of a ``kind`` unit."""
+    return _UNITS[kind][0][unit_code(kind, unit)][0]
 
 
-def torque_unit_code(name: str | int) -> int:
-    """1-based TCP code of a torque unit given its name (any known spelling) or code."""
-    return _unit_code(name, _TORQUE_ALIASES, TORQUE_UNITS, "torque")
-
-
-def force_unit_name(unit: str | int) -> str:
-    return FORCE_UNITS[force_unit_code(unit)][0]
-
-
-def torque_unit_name(unit: str | int) -> str:
-    return TORQUE_UNITS[torque_unit_code(unit)][0]
-
-
-def force_unit_to_newton(unit: str | int) -> float:
-    """Newtons per one ``unit`` of force (e.g. 4.4482216152605 for lbf)."""
-    return FORCE_UNITS[force_unit_code(unit)][1]
-
-
-def torque_unit_to_newton_metre(unit: str | int) -> float:
-    """Newton-metres per one ``unit`` of torque (e.g. 0.112984829... for lbf-in)."""
-    return TORQUE_UNITS[torque_unit_code(unit)][1]
+def unit_to_si(kind: str, unit: str | int) -> float:
+    """N (force) or N·m (torque) per one ``unit``, e.g. 4.4482216152605 for lbf."""
+    return _UNITS[kind][0][unit_code(kind, unit)][1]
 
 
 @dataclass(frozen=True)
@@ -300,19 +280,19 @@ class Calibration:
     source: str = "manual"
 
     def __post_init__(self) -> None:
-        for name in ("counts_per_force", "counts_per_torque"):
-            value = getattr(self, name)
+        for kind in ("force", "torque"):
+            value = getattr(self, f"counts_per_{kind}")
             if not (math.isfinite(value) and value > 0):
-                raise ValueError(f"{name} must be a positive finite number; got {value}")
-        # Canonical spelling, and an early error for an unknown unit.
-        object.__setattr__(self, "force_unit", force_unit_name(self.force_unit))
-        object.__setattr__(self, "torque_unit", torque_unit_name(self.torque_unit))
+                raise ValueError(f"counts_per_{kind} must be a positive finite number; got {value}")
+            # Canonical spelling, and an early error for an unknown unit.
+            unit = f"{kind}_unit"
+            object.__setattr__(self, unit, unit_name(kind, getattr(self, unit)))
 
     @property
     def si_per_count(self) -> NDArray[np.float64]:
         """(6,) multipliers: N per count for Fx..Fz, N·m per count for Tx..Tz."""
-        f = force_unit_to_newton(self.force_unit) / self.counts_per_force
-        t = torque_unit_to_newton_metre(self.torque_unit) / self.counts_per_torque
+        f = unit_to_si("force", self.force_unit) / self.counts_per_force
+        t = unit_to_si("torque", self.torque_unit) / self.counts_per_torque
         return np.array([f, f, f, t, t, t])
 
     def to_si(self, counts: ArrayLike) -> NDArray[np.float64]:
@@ -324,8 +304,8 @@ class Calibration:
         return cls(
             info.counts_per_force,
             info.counts_per_torque,
-            force_unit_name(info.force_unit_code),
-            torque_unit_name(info.torque_unit_code),
+            unit_name("force", info.force_unit_code),
+            unit_name("torque", info.torque_unit_code),
             source="tcp",
         )
 
@@ -359,8 +339,8 @@ def parse_netftapi2(xml_text: str | bytes) -> Calibration:
     return Calibration(
         _positive_number(root, "cfgcpf"),
         _positive_number(root, "cfgcpt"),
-        force_unit_name(_single_text(root, "scfgfu")),
-        torque_unit_name(_single_text(root, "scfgtu")),
+        unit_name("force", _single_text(root, "scfgfu")),
+        unit_name("torque", _single_text(root, "scfgtu")),
         source="http",
     )
 
@@ -414,16 +394,13 @@ AXIA_STATUS_BITS: dict[int, tuple[str, str]] = {
     1: ("supply", "supply voltage out of range"),
     0: ("temperature", "temperature out of range"),
 }
-SATURATION_BIT = 1 << 17
-AXIA_SATURATION_BITS = (1 << 30) | (1 << 27)  # F/T out of range, gage out of range
-MONITOR_LATCHED_BIT = 1 << 16
-SUMMARY_ERROR_BIT = 1 << 31
-STATUS_WARNING_WORD = SUMMARY_ERROR_BIT | MONITOR_LATCHED_BIT  # 0x80010000
+STATUS_WARNING_WORD = 1 << 31 | 1 << 16  # 0x80010000: summary + latched monitor condition
 
-#: device -> (its status table, the bits that mean saturation).
+#: device -> (its status table, the bits that mean saturation: on an Axia F/T and gage out of
+#: range).
 DEVICES: dict[str, tuple[dict[int, tuple[str, str]], int]] = {
-    "netft": (STATUS_BITS, SATURATION_BIT),
-    "axia": (AXIA_STATUS_BITS, AXIA_SATURATION_BITS),
+    "netft": (STATUS_BITS, 1 << 17),
+    "axia": (AXIA_STATUS_BITS, 1 << 30 | 1 << 27),
 }
 
 

@@ -39,12 +39,12 @@ from align_ctrl.signals import WrenchReading
 from hw.interfaces import DriverError, LifecycleState
 from hw.netft_common import NetFTCounters, NetFTSensor
 from hw.netft_protocol import (
+    READCALINFO,
     Calibration,
     CalInfo,
     ProtocolError,
     RDTCommand,
     StartInterrupted,
-    TCPCommand,
     decode_calinfo_response,
     decode_rdt_records,
     encode_rdt_request,
@@ -194,7 +194,7 @@ class NetFTUDP(NetFTSensor):
                 timeout=self._o.calibration_timeout_s,
                 source_address=self._source_address(),
             ) as conn:
-                conn.sendall(encode_tcp_command(TCPCommand.READCALINFO))
+                conn.sendall(encode_tcp_command(READCALINFO))
                 with conn.makefile("rb") as stream:  # reads until 24 bytes, EOF or timeout
                     reply = stream.read(24)
             return decode_calinfo_response(reply)

@@ -107,14 +107,14 @@ class NetFTUDPEmulator:
         self.faults = FaultInjector(faults)
         self.counts_per_force = counts_per_force
         self.counts_per_torque = counts_per_torque
-        self.force_unit = proto.force_unit_name(force_unit)
-        self.torque_unit = proto.torque_unit_name(torque_unit)
+        self.force_unit = proto.unit_name("force", force_unit)
+        self.torque_unit = proto.unit_name("torque", torque_unit)
         self.buffer_size = buffer_size
         self.command_ends_stream = command_ends_stream
         self.ft_sequence_step = ft_sequence_step
         self.clock = clock
-        f_scale = counts_per_force / proto.force_unit_to_newton(force_unit)
-        t_scale = counts_per_torque / proto.torque_unit_to_newton_metre(torque_unit)
+        f_scale = counts_per_force / proto.unit_to_si("force", force_unit)
+        t_scale = counts_per_torque / proto.unit_to_si("torque", torque_unit)
         self._counts_per_si = np.array([f_scale] * 3 + [t_scale] * 3)  # counts per N, N·m
         self._limit = np.full(6, _I32_MAX, dtype=np.int64)
         if range_si is not None:
@@ -161,8 +161,8 @@ class NetFTUDPEmulator:
     def calinfo(self) -> proto.CalInfo:
         """What READCALINFO answers."""
         return proto.CalInfo(
-            proto.force_unit_code(self.force_unit),
-            proto.torque_unit_code(self.torque_unit),
+            proto.unit_code("force", self.force_unit),
+            proto.unit_code("torque", self.torque_unit),
             self.counts_per_force,
             self.counts_per_torque,
         )
@@ -460,7 +460,7 @@ class _CalInfoHandler(socketserver.BaseRequestHandler):
                     data += chunk
             except OSError:
                 return
-            if proto.decode_tcp_command(data) == proto.TCPCommand.READCALINFO:
+            if proto.decode_tcp_command(data) == proto.READCALINFO:
                 calinfo = self.server.emulator.calinfo()
                 self.request.sendall(proto.encode_calinfo_response(calinfo))
 

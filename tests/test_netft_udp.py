@@ -43,13 +43,11 @@ from hw.netft_protocol import (
     encode_rdt_record,
     encode_rdt_request,
     encode_tcp_command,
-    force_unit_code,
-    force_unit_to_newton,
     is_saturated,
     parse_netftapi2,
     status_reason,
-    torque_unit_code,
-    torque_unit_to_newton_metre,
+    unit_code,
+    unit_to_si,
 )
 from hw.netft_sequence import Arrival, SequenceTracker, sequence_difference
 from hw.netft_udp import NetFTUDP
@@ -157,19 +155,19 @@ def test_bad_readcalinfo_responses_are_rejected(reply):
 
 
 def test_unit_factors_to_si():
-    assert force_unit_to_newton("lbf") == LBF_N
-    assert torque_unit_to_newton_metre("lbf-in") == pytest.approx(LBF_IN_NM, abs=5e-10)
-    assert torque_unit_to_newton_metre("lbf-ft") == pytest.approx(12 * LBF_IN_NM, rel=1e-8)
-    assert force_unit_to_newton("klbf") == pytest.approx(1000 * LBF_N)
-    assert force_unit_to_newton("kgf") == 9.80665
-    assert force_unit_to_newton("g") == pytest.approx(9.80665e-3)
-    assert torque_unit_to_newton_metre("N-mm") == pytest.approx(1e-3)
-    assert torque_unit_to_newton_metre("kg-cm") == pytest.approx(9.80665e-2)
-    assert torque_unit_to_newton_metre("kN-m") == 1000.0
+    assert unit_to_si("force", "lbf") == LBF_N
+    assert unit_to_si("torque", "lbf-in") == pytest.approx(LBF_IN_NM, abs=5e-10)
+    assert unit_to_si("torque", "lbf-ft") == pytest.approx(12 * LBF_IN_NM, rel=1e-8)
+    assert unit_to_si("force", "klbf") == pytest.approx(1000 * LBF_N)
+    assert unit_to_si("force", "kgf") == 9.80665
+    assert unit_to_si("force", "g") == pytest.approx(9.80665e-3)
+    assert unit_to_si("torque", "N-mm") == pytest.approx(1e-3)
+    assert unit_to_si("torque", "kg-cm") == pytest.approx(9.80665e-2)
+    assert unit_to_si("torque", "kN-m") == 1000.0
 
 
 def test_unit_codes_are_one_based_and_spellings_agree():
-    assert [force_unit_code(u) for u in ("lbf", "N", "klbf", "kN", "kgf", "g")] == [
+    assert [unit_code("force", u) for u in ("lbf", "N", "klbf", "kN", "kgf", "g")] == [
         1,
         2,
         3,
@@ -178,13 +176,13 @@ def test_unit_codes_are_one_based_and_spellings_agree():
         6,
     ]
     names = ("lbf-in", "lbf-ft", "N-m", "N-mm", "kg-cm", "kN-m")
-    assert [torque_unit_code(u) for u in names] == [1, 2, 3, 4, 5, 6]
-    assert {torque_unit_code(u) for u in ("N-m", "Nm", "n m", "N·m", "N-M")} == {3}
-    assert {torque_unit_code(u) for u in ("N-mm", "Nmm")} == {4}
+    assert [unit_code("torque", u) for u in names] == [1, 2, 3, 4, 5, 6]
+    assert {unit_code("torque", u) for u in ("N-m", "Nm", "n m", "N·m", "N-M")} == {3}
+    assert {unit_code("torque", u) for u in ("N-mm", "Nmm")} == {4}
     with pytest.raises(ProtocolError, match="unknown force unit"):
-        force_unit_code("stone")
+        unit_code("force", "stone")
     with pytest.raises(ProtocolError, match="unit code 0"):
-        torque_unit_code(0)
+        unit_code("torque", 0)
 
 
 def test_calibration_converts_counts_to_si():

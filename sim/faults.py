@@ -3,6 +3,7 @@ sample (datagram or reply set) from the emulator's own seeded generator: reprodu
 
 from __future__ import annotations
 
+from collections import Counter
 from dataclasses import dataclass, fields
 
 import numpy as np
@@ -55,6 +56,13 @@ class FaultInjector:
         """True with probability ``spec.<name>`` (no draw when the rate is 0)."""
         rate = getattr(self.spec, name)
         return rate > 0.0 and bool(self._rng.random() < rate)
+
+    def fires(self, name: str, injected: Counter[str]) -> bool:
+        """:meth:`happens`, counted in ``injected`` (the emulator's counter) when it does."""
+        happens = self.happens(name)
+        if happens:
+            injected[name] += 1
+        return happens
 
     def silent(self, t_s: float) -> bool:
         """True while the device is silenced at emulator time ``t_s`` (s)."""

@@ -263,10 +263,10 @@ class NetFTCANEmulator:
         """Send the reply set (with faults drawn from ``inj``); True if it went out whole."""
         self.counts["requests"] += 1
         ids = self.short_ids if mode == "short" else self.long_ids
-        if self._inject(inj, "bus_error"):
+        if inj.fires("bus_error", self.injected):
             self._send([can.Message(is_error_frame=True, is_extended_id=False)])
             return False
-        if self._inject(inj, "garbage"):
+        if inj.fires("garbage", self.injected):
             frames = [
                 can.Message(
                     arbitration_id=ids[inj.randint(0, len(ids))],
@@ -283,9 +283,9 @@ class NetFTCANEmulator:
             self.injected["stale"] += 1
             number, wrench = self._history[-1 - inj.spec.stale_age]
         status = self.status
-        if self._inject(inj, "status_error"):
+        if inj.fires("status_error", self.injected):
             status |= inj.spec.status_error_word
-        saturate = self._inject(inj, "saturation") or self._newest_saturated
+        saturate = inj.fires("saturation", self.injected) or self._newest_saturated
         frames = self._frames(mode, ids, wrench - self.bias_si, status, number, saturate)
         whole = True
         if inj.happens("loss"):
@@ -299,7 +299,7 @@ class NetFTCANEmulator:
                 self.injected["loss_frame"] += 1
                 del frames[inj.randint(0, len(frames))]
             whole = False
-        if frames and self._inject(inj, "duplicate"):
+        if frames and inj.fires("duplicate", self.injected):
             frames = frames + frames
         if frames and inj.happens("reorder") and self._held is None:
             self.injected["reorder"] += 1
@@ -311,13 +311,6 @@ class NetFTCANEmulator:
             self.counts["sets"] += 1
         self._send(frames)
         return whole and bool(frames)
-
-    def _inject(self, inj: FaultInjector, name: str) -> bool:
-        """Whether fault ``name`` happens now (counted in ``injected`` when it does)."""
-        happens = inj.happens(name)
-        if happens:
-            self.injected[name] += 1
-        return happens
 
     def _frames(
         self, mode: str, ids: tuple[int, ...], wrench: NDArray, status: int, number: int, saturate

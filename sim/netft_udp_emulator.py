@@ -91,10 +91,8 @@ class NetFTUDPEmulator:
         device: str = "netft",
         clock: Callable[[], float] = time.monotonic,
     ) -> None:
-        for name, value in (
-            ("counts_per_force", counts_per_force),
-            ("counts_per_torque", counts_per_torque),
-        ):
+        counts = {"counts_per_force": counts_per_force, "counts_per_torque": counts_per_torque}
+        for name, value in counts.items():
             if not isinstance(value, int) or not 0 < value < SEQUENCE_MODULUS:
                 raise ValueError(f"{name} must be an integer in 1..2^32-1; got {value!r}")
         if device not in _SATURATION_BITS:
@@ -155,7 +153,7 @@ class NetFTUDPEmulator:
         self._publisher: threading.Thread | None = None
         self._publisher_stop = threading.Event()
         self.tcp_port = self._serve(_CalInfoHandler, _TCPServer, tcp_port)
-        self.http_port = self._serve(_XMLHandler, _HTTPServer, http_port)
+        self.http_port = self._serve(_XMLHandler, http.server.ThreadingHTTPServer, http_port)
         self._spawn(self._listen, "netft-emulator-commands")
 
     def calinfo(self) -> proto.CalInfo:
@@ -363,24 +361,17 @@ class NetFTUDPEmulator:
         # Out of range: beyond the configured range, or the transducer (the source) says so.
         saturated = bool(np.any(np.abs(raw) > limit)) or self._transducer_saturated
         counts = np.clip(raw, -limit, limit)
-        if self._inject("saturation"):
+        if self.faults.fires("saturation", self.injected):
             counts = np.where(raw < 0, -limit, limit)
             saturated = True
         if saturated:
             status |= _SUMMARY_BIT | self._saturation_bit
-        if self._inject("status_error"):
+        if self.faults.fires("status_error", self.injected):
             status |= self.faults.spec.status_error_word
         counts = np.clip(counts - self._bias, -_I32_MAX - 1, _I32_MAX)
         self._rdt = (self._rdt + 1) % SEQUENCE_MODULUS
         record = proto.RDTRecord(self._rdt, self._ft, status, tuple(counts.tolist()))
         return proto.encode_rdt_record(record)
-
-    def _inject(self, name: str) -> bool:
-        """Whether fault ``name`` happens now (counted in ``injected`` when it does)."""
-        happens = self.faults.happens(name)
-        if happens:
-            self.injected[name] += 1
-        return happens
 
     def _flush(self) -> None:
         if self._batch:
@@ -392,21 +383,21 @@ class NetFTUDPEmulator:
         if self.faults.silent(self.clock() - self._t0):
             self.injected["silence"] += 1
             return
-        if self._inject("garbage"):
+        if self.faults.fires("garbage", self.injected):
             self._send(self._garbage())
-        if self._inject("loss"):
+        if self.faults.fires("loss", self.injected):
             return
         age = self.faults.spec.stale_age
         if self.faults.happens("stale") and len(self._history) >= age:
             self.injected["stale"] += 1
             self._send(self._history[-age])
             return
-        if self._held is None and self._inject("reorder"):
+        if self._held is None and self.faults.fires("reorder", self.injected):
             self._held = payload
             return
         self._send(payload)
         self._history.append(payload)
-        if self._inject("duplicate"):
+        if self.faults.fires("duplicate", self.injected):
             self._send(payload)
         if self._held is not None:
             self._send(self._held)
@@ -441,28 +432,19 @@ class _TCPServer(socketserver.ThreadingTCPServer):
     daemon_threads = True
 
 
-class _HTTPServer(http.server.ThreadingHTTPServer):
-    daemon_threads = True
-
-
 class _CalInfoHandler(socketserver.BaseRequestHandler):
     """TCP port: answers READCALINFO; other 20-byte commands are read and ignored."""
 
     def handle(self) -> None:
         self.request.settimeout(1.0)
-        while True:
-            data = b""
-            try:
-                while len(data) < 20:
-                    chunk = self.request.recv(20 - len(data))
-                    if not chunk:
-                        return
-                    data += chunk
-            except OSError:
-                return
-            if proto.decode_tcp_command(data) == proto.READCALINFO:
-                calinfo = self.server.emulator.calinfo()
-                self.request.sendall(proto.encode_calinfo_response(calinfo))
+        try:
+            with self.request.makefile("rb") as commands:  # reads 20 bytes, EOF or timeout
+                while len(data := commands.read(20)) == 20:
+                    if proto.decode_tcp_command(data) == proto.READCALINFO:
+                        calinfo = self.server.emulator.calinfo()
+                        self.request.sendall(proto.encode_calinfo_response(calinfo))
+        except OSError:
+            return
 
 
 class _XMLHandler(http.server.BaseHTTPRequestHandler):

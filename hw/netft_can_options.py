@@ -3,7 +3,6 @@
 
 from __future__ import annotations
 
-import functools
 from typing import Any, Literal
 
 import can
@@ -23,11 +22,21 @@ from hw.netft_can_protocol import (
 )
 from hw.netft_common import require_flag, require_int, require_positive, require_seconds
 
-
-def _check_opcode(name: str, value: Any) -> int:
-    if isinstance(value, bool) or not isinstance(value, int) or not 0 <= value <= 0xFF:
-        raise ValueError(f"{name} must be a one-byte opcode 0..255 (e.g. 0x04); got {value!r}")
-    return value
+# Physical bounds of the options (not defaults: those are in NetFTCANOptions alone).
+_MAX_REPLY_S = 1.0  # a reply set takes well under a millisecond on the wire, even at 125 kbit/s
+_MAX_WAIT_S = 30.0  # any other timeout or start-up wait
+# option -> (lowest, highest, what it is), checked by one validator.
+_INTEGERS = {
+    "bitrate": (1, 1_000_000, "bit/s matching the box's DIP switches; none: the interface's"),
+    "base_id": (0, MAX_STANDARD_ID, "an 11-bit CAN ID"),
+    **dict.fromkeys(("long_opcode", "bias_opcode", "clear_latch_opcode"), (0, 0xFF, "one byte")),
+    "start_attempts": (1, 100, "requests"),
+}
+# Where the counts per unit are, for the messages: the CAN protocol does not carry them.
+_CPF_WHERE = (
+    "; the CAN protocol does not report it: read cfgcpf/cfgcpt from the box's "
+    "/netftapi2.xml page or TCP READCALINFO (counts per N and per N·m)"
+)
 
 
 def _check_interface(name: str, interface: Any) -> str | None:
@@ -39,15 +48,10 @@ def _check_interface(name: str, interface: Any) -> str | None:
     return interface
 
 
-def _check_bitrate(name: str, bitrate: Any) -> int | None:
-    if bitrate is not None and (
-        isinstance(bitrate, bool) or not isinstance(bitrate, int) or not 0 < bitrate <= 1_000_000
-    ):
-        raise ValueError(
-            f"bitrate must be None (keep the interface's setting) or an integer in "
-            f"(0, 1_000_000] bit/s matching the box's DIP switches; got {bitrate!r}"
-        )
-    return bitrate
+def _check_integer(name: str, value: Any) -> int | None:
+    if name == "bitrate" and value is None:
+        return None
+    return require_int(name, value, *_INTEGERS[name])
 
 
 def _check_reply_offsets(name: str, value: Any) -> tuple[int, ...]:
@@ -77,25 +81,6 @@ def _check_scale_factors(name: str, value: Any) -> tuple[float, ...]:
     )
 
 
-# Where the counts per unit are, for the messages: the CAN protocol does not carry them.
-_CPF_WHERE = (
-    "; the CAN protocol does not report it: read cfgcpf/cfgcpt from the box's "
-    "/netftapi2.xml page or TCP READCALINFO (counts per N and per N·m)"
-)
-
-
-# Physical bounds of the timing options (not defaults: those are in NetFTCANOptions alone).
-_MAX_REPLY_S = 1.0  # a reply set takes well under a millisecond on the wire, even at 125 kbit/s
-_MAX_WAIT_S = 30.0  # any other timeout or start-up wait
-_MAX_ATTEMPTS = 100
-
-
-def _check_base_id(name: str, value: Any) -> int:
-    if isinstance(value, bool) or not isinstance(value, int) or value < 0:
-        raise ValueError(f"base_id must be an 11-bit CAN ID (0..0x7FF); got {value!r}")
-    return value
-
-
 def _check_counts(name: str, value: Any) -> float:
     if value is None:
         message = f"{name} is required{_CPF_WHERE}"
@@ -108,21 +93,15 @@ def _check_seconds(name: str, value: Any) -> float:
     return require_seconds(name, value, _MAX_REPLY_S if name == "reply_timeout_s" else _MAX_WAIT_S)
 
 
-_check_attempts = functools.partial(require_int, low=1, high=_MAX_ATTEMPTS, what="requests")
-
-
 # option -> its check (name, value) -> value.
 _CHECKS = {
     "interface": _check_interface,
-    "bitrate": _check_bitrate,
-    "base_id": _check_base_id,
-    **dict.fromkeys(("long_opcode", "bias_opcode", "clear_latch_opcode"), _check_opcode),
+    **dict.fromkeys(_INTEGERS, _check_integer),
     "long_reply_offsets": _check_reply_offsets,
     **dict.fromkeys(("counts_per_force", "counts_per_torque"), _check_counts),
     "short_scale_factors": _check_scale_factors,
     **dict.fromkeys(("status_is_upper_half", "deliver_invalid"), require_flag),
     **dict.fromkeys(("reply_timeout_s", "receive_timeout_s", "start_timeout_s"), _check_seconds),
-    "start_attempts": _check_attempts,
 }
 
 # What a missing transport option is, for the messages (both optional when a bus is given).

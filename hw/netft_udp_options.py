@@ -19,20 +19,17 @@ from hw.netft_sequence import SequenceTracker
 # Physical bounds of the options (not defaults: those are in NetFTUDPOptions alone).
 _MAX_WAIT_S = 30.0  # any one start-up wait or timeout
 _MAX_START_S = 60.0  # the whole start: (1 + start_retries) × start_retry_interval_s
-_MAX_RETRIES = 100
 _MAX_RATE_HZ = 10_000.0  # Net F/T 7000 Hz, Ethernet Axia 7812 Hz
-_MAX_WINDOW = 16_384  # records; the window is a bit mask updated per record
-_MAX_SLACK = 4_096
-_MAX_RESYNC = 1_000
-_SEQUENCE_LIMIT = (1 << 31) - 1  # a larger jump is ambiguous in 32-bit sequence arithmetic
 _RESYNC_STEP = 64  # records between two consecutive records of a resync run (loss allowed)
 # option -> (lowest, highest, what it counts), checked by one validator.
 _INTEGERS = {
-    "start_retries": (0, _MAX_RETRIES, "0 = send start once"),
-    "sequence_slack": (1, _MAX_SLACK, "records"),
-    "sequence_window": (1, _MAX_WINDOW, "records"),
-    "max_sequence_jump": (1, _SEQUENCE_LIMIT, "records"),
-    "resync_records": (2, _MAX_RESYNC, "consistent records"),
+    "start_retries": (0, 100, "0 = send start once"),
+    "sequence_slack": (1, 4_096, "records"),
+    # The window is a bit mask updated per record.
+    "sequence_window": (1, 16_384, "records"),
+    # A larger jump is ambiguous in 32-bit sequence arithmetic.
+    "max_sequence_jump": (1, (1 << 31) - 1, "records"),
+    "resync_records": (2, 1_000, "consistent records"),
 }
 _HOST_LABEL = re.compile(r"^(?!-)[A-Za-z0-9-]{1,63}(?<!-)$")
 
@@ -82,15 +79,12 @@ def _require_bind_address(name: str, value: object) -> str | None:
         raise ValueError(f"bind_address {value!r} is not an IPv4 address: {fix}") from None
     if not isinstance(value, str):
         raise ValueError(f"bind_address must be a string such as '192.168.1.100': {fix}")
-    if address.is_unspecified or address.is_multicast or address == _BROADCAST:
+    if address.is_unspecified or address.is_multicast or str(address) == "255.255.255.255":
         raise ValueError(
             f"bind_address {value!r} is not one interface (it would listen on every interface"
             f" or a group): {fix}"
         )
     return str(address)
-
-
-_BROADCAST = ipaddress.IPv4Address("255.255.255.255")
 
 
 def _require_start_code(name: str, code: object) -> int | None:
@@ -122,16 +116,13 @@ def _require_integer(name: str, value: object) -> int:
     return require_int(name, value, *_INTEGERS[name])
 
 
-_require_wait = functools.partial(require_seconds, upper=_MAX_WAIT_S)
-
-
+_WAITS = ("calibration_timeout_s", "receive_timeout_s", "start_retry_interval_s")
 # option -> its check (name, value) -> value.
 _CHECKS = {
     "host": _require_host,
     **dict.fromkeys(("rdt_port", "tcp_port", "http_port"), _require_port),
     "bind_address": _require_bind_address,
-    **dict.fromkeys(("calibration_timeout_s", "receive_timeout_s"), _require_wait),
-    "start_retry_interval_s": _require_wait,
+    **dict.fromkeys(_WAITS, functools.partial(require_seconds, upper=_MAX_WAIT_S)),
     **dict.fromkeys(("deliver_invalid", "buffered"), require_flag),
     "start_command": _require_start_code,
     "max_rate_hz": _require_rate,

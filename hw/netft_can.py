@@ -42,7 +42,6 @@ from hw.netft_can_protocol import (
     decode_short_reply,
 )
 from hw.netft_common import NetFTCounters, NetFTSensor
-from hw.netft_protocol import StartInterrupted
 
 _SEND_TIMEOUT_S = 0.001  # a full transmit queue is a bus error, not a wait in the tick
 _MAX_FRAMES_PER_READ = 512  # so a babbling node cannot hold the loop forever
@@ -113,12 +112,8 @@ class NetFTCAN(NetFTSensor):
 
     def on_configure(self) -> None:
         """Open the bus unless one was given. Raises :class:`DriverError` if it cannot."""
-        try:
+        with self._interruptible(f"opening the CAN bus {self._describe_bus()}"):
             self._open_bus()
-        except KeyboardInterrupt:
-            raise StartInterrupted(
-                f"interrupted (Ctrl-C) while opening the CAN bus {self._describe_bus()}"
-            ) from None
 
     def on_activate(self) -> None:
         """Check that the box answers, and enter streaming (fresh counters); on failure the
@@ -126,14 +121,8 @@ class NetFTCAN(NetFTSensor):
         self.stats = NetFTCANStats()
         self._unwrapper.reanchor()
         self._silence.reset(None)
-        try:
+        with self._interruptible(f"checking the link to the Net F/T on {self._describe_bus()}"):
             self._link_check()
-        except KeyboardInterrupt:
-            self._reset_exchange()
-            raise StartInterrupted(
-                f"interrupted (Ctrl-C) during the link check of the Net F/T on "
-                f"{self._describe_bus()}; nothing was started"
-            ) from None
 
     def _link_check(self) -> None:
         for _ in range(_MAX_FRAMES_PER_READ):  # drop what was received before the check
@@ -279,6 +268,8 @@ class NetFTCAN(NetFTSensor):
         self._slots = [None] * len(self._slots)
         self._request_sent_at = None
         self._answered_badly = False
+
+    _abandon = _reset_exchange  # an interrupted link check leaves no request outstanding
 
     def _command(self, opcode: int, what: str) -> None:
         if self._bus is None:

@@ -4,10 +4,12 @@ the silence episodes behind ``stats.timeouts`` and the option checks."""
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import math
 import numbers
-from collections.abc import Callable
+from abc import abstractmethod
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 
 import numpy as np
@@ -15,7 +17,13 @@ from numpy.typing import NDArray
 
 from align_ctrl.signals import WrenchReading
 from hw.interfaces import SensorStats, WrenchSensor, read_only
-from hw.netft_protocol import StatusClass, classify_status, is_saturated, status_reason
+from hw.netft_protocol import (
+    StartInterrupted,
+    StatusClass,
+    classify_status,
+    is_saturated,
+    status_reason,
+)
 
 
 @dataclass
@@ -77,6 +85,22 @@ class NetFTSensor(WrenchSensor):
         self.clock = clock
         self.deliver_invalid = deliver_invalid
         self._silence = SilenceWatch(receive_timeout_s)
+
+    @contextlib.contextmanager
+    def _interruptible(self, what: str) -> Iterator[None]:
+        """Ctrl-C during a start-up wait: :meth:`_abandon` what it opened, and a one-line
+        :class:`StartInterrupted` saying what was interrupted."""
+        try:
+            yield
+        except KeyboardInterrupt:
+            self._abandon()
+            raise StartInterrupted(
+                f"interrupted (Ctrl-C) while {what}; nothing was started"
+            ) from None
+
+    @abstractmethod
+    def _abandon(self) -> None:
+        """Release what an interrupted start-up wait left half open."""
 
     def _reading(
         self, counts: tuple[int, ...], status: int, t: float, sequence: int

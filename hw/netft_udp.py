@@ -29,7 +29,7 @@ import math
 import select
 import socket
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -44,7 +44,6 @@ from hw.netft_protocol import (
     CalInfo,
     ProtocolError,
     RDTCommand,
-    StartInterrupted,
     decode_calinfo_response,
     decode_rdt_records,
     encode_rdt_request,
@@ -56,6 +55,12 @@ from hw.netft_udp_options import NetFTUDPOptions, manual_calibration, sequence_t
 
 _MAX_DATAGRAMS_PER_READ = 10_000  # bounds one read() under a flood; the rest waits
 _RECV_BUFFER = 65_536  # larger than any UDP payload, so no datagram is ever truncated
+# A record that is not new: the counter it goes to.
+_DROPPED = {
+    Arrival.DUPLICATE: "duplicates",
+    Arrival.REORDERED: "reordered",
+    Arrival.IMPLAUSIBLE: "implausible",
+}
 
 
 @dataclass
@@ -107,7 +112,7 @@ class NetFTUDP(NetFTSensor):
 
     def on_configure(self) -> None:
         """Resolve the host and read the calibration (counts per unit)."""
-        with self._interruptible("resolving the host and reading the calibration"):
+        with self._waiting("resolving the host and reading the calibration"):
             self._ip = self._resolve()
             self.calibration = self._read_calibration()
         self.si_per_count = self.calibration.si_per_count
@@ -152,20 +157,16 @@ class NetFTUDP(NetFTSensor):
             self._latch_fault(f"the stream did not restart after {command.name}: {error}")
             raise
 
-    @contextlib.contextmanager
-    def _interruptible(self, what: str) -> Iterator[None]:
-        """Ctrl-C during a start-up wait: a one-line :class:`StartInterrupted`."""
-        try:
-            yield
-        except KeyboardInterrupt:
-            if isinstance(self._sock, socket.socket) and not self._streaming:
-                with contextlib.suppress(OSError):
-                    self._sock.close()
-                self._sock = None
-            raise StartInterrupted(
-                f"interrupted (Ctrl-C) while {what} for the Net F/T at {self.host} "
-                f"(rdt_port {self.rdt_port}); nothing was started"
-            ) from None
+    def _abandon(self) -> None:
+        if isinstance(self._sock, socket.socket) and not self._streaming:
+            with contextlib.suppress(OSError):
+                self._sock.close()
+            self._sock = None
+
+    def _waiting(self, what: str) -> contextlib.AbstractContextManager[None]:
+        return self._interruptible(
+            f"{what} for the Net F/T at {self.host} (rdt_port {self.rdt_port})"
+        )
 
     def _resolve(self) -> str:
         try:
@@ -239,7 +240,7 @@ class NetFTUDP(NetFTSensor):
         return ""
 
     def _start_stream(self, before: RDTCommand | None = None) -> None:
-        with self._interruptible("waiting for the first RDT data"):
+        with self._waiting("waiting for the first RDT data"):
             self._new_socket()
             t_sent = self.clock()  # the new socket is empty: every record comes after this
             if before is not None:
@@ -395,14 +396,9 @@ class NetFTUDP(NetFTSensor):
             stats.resyncs += verdict.resynced
             self._newest_ref_t = empty_before
             return True
-        if verdict.arrival is Arrival.DUPLICATE:
-            stats.duplicates += 1
-        elif verdict.arrival is Arrival.REORDERED:
-            stats.reordered += 1
-            if verdict.recovered:
-                stats.lost -= 1  # it was counted lost when the gap appeared; it arrived late
-        else:
-            stats.implausible += 1
+        counter = _DROPPED[verdict.arrival]
+        setattr(stats, counter, getattr(stats, counter) + 1)
+        stats.lost -= verdict.recovered  # counted lost when the gap appeared; it arrived late
         return False
 
     def _check_ft_sequence(self, ft_sequence: int) -> None:

@@ -1,10 +1,9 @@
 """Hardware interfaces: what every arm and every wrench sensor driver implements.
 
-As in ros2_control, the loop calls ``read()`` → controller update → ``write()`` once per
-tick, and every driver goes through one checked lifecycle (:class:`LifecycleState`) with its
-fault flag and status-word text in the interface. As with python-can's ``BusABC``, drivers are
-classes found by name (:mod:`align_ctrl.registry`) and created from configuration, each
-declaring its options (:class:`DriverOptions`), so one loop runs on devices and in ``sim``.
+As in ros2_control, the loop calls ``read()`` → controller update → ``write()`` once per tick
+and every driver goes through one checked lifecycle; as with python-can's ``BusABC``, drivers
+are found by name (:mod:`align_ctrl.registry`) and declare their options, so one loop runs on
+devices and in ``sim``.
 """
 
 from __future__ import annotations
@@ -27,11 +26,9 @@ from align_ctrl.signals import JointCommand, JointState, WrenchReading
 class DriverOptions(BaseModel):
     """The keyword options a driver takes from configuration, with their defaults and checks.
 
-    A driver subclasses it as its ``Options``; the configuration validates ``[hardware]
-    arm_options`` / ``sensor_options`` with it when loaded, and the driver when created, so
-    each option has one default and one check. Strict: a value of the wrong type
-    (``rdt_port = "49152"``, ``buffered = 1``) is an error, not converted, because it hides a
-    typo in a file that talks to a device. Integers are accepted where a float belongs."""
+    A driver subclasses it as its ``Options``, validated when the configuration is loaded and
+    when the driver is created. Strict: a value of the wrong type (``rdt_port = "49152"``) is
+    an error, not converted, since it hides a typo in a file that talks to a device."""
 
     model_config = ConfigDict(extra="forbid", frozen=True, strict=True)
 
@@ -53,13 +50,11 @@ def read_only(attribute: str, doc: str = "") -> property:
 
 @dataclass
 class SensorStats:
-    """Transport and device counters of a wrench-sensor driver since ``activate()``:
-    ``received``: datagrams/frames parsed into samples; ``lost``: gaps in the device sequence;
-    ``duplicates`` and ``reordered``: samples older than or equal to the newest seen (dropped);
-    ``malformed``: packets that did not parse (wrong length, bad header); ``invalid``: samples
-    whose status word flags an error; ``timeouts``: reads that found nothing new for longer than
-    the driver's receive timeout; ``last_status``: the last nonzero status word (latched for
-    diagnostics)."""
+    """Counters of a wrench-sensor driver since ``activate()``. ``lost``: gaps in the device
+    sequence; ``duplicates``/``reordered``: samples not newer than the newest (dropped);
+    ``malformed``: packets that did not parse; ``invalid``: samples whose status flags an
+    error; ``timeouts``: silences longer than the receive timeout; ``last_status``: the last
+    nonzero status word."""
 
     received: int = 0
     lost: int = 0
@@ -72,9 +67,8 @@ class SensorStats:
 
 
 class LifecycleState(StrEnum):
-    """Where a driver is in its lifecycle (ros2_control's hardware-component states).
-    ``inactive``: connected and ready, the device does nothing on our behalf; ``active``:
-    streaming / servoing; ``error``: a transition left the device in an unknown mode."""
+    """ros2_control's hardware-component states. ``inactive``: connected, the device does
+    nothing on our behalf; ``active``: streaming / servoing; ``error``: unknown mode."""
 
     UNCONFIGURED = "unconfigured"
     INACTIVE = "inactive"
@@ -116,15 +110,12 @@ class Driver(ABC):
 
     Drivers implement the ``on_*`` callbacks. A :class:`DriverError` from one means the device
     refused and the driver stays where it was, except from ``deactivate`` and ``cleanup``
-    (the device's mode is unknown: ``error``); any other exception also means ``error``.
-    Faults found while running do not change the state, so the loop can still send its smooth
-    stop: the driver latches them (:meth:`_latch_fault`) and the loop polls :attr:`faulted`.
-    """
+    (then, as after any other exception, ``error``: the device's mode is unknown). Faults found
+    while running are latched (:meth:`_latch_fault`), not a state, so the loop can still stop
+    smoothly."""
 
-    Options: ClassVar[type[DriverOptions]] = DriverOptions
-    """The options this driver takes from configuration (the empty base: none)."""
-    simulated: ClassVar[bool] = False
-    """True for a driver of a simulated world: the world of ``[world] engine`` makes it."""
+    Options: ClassVar[type[DriverOptions]] = DriverOptions  # the empty base: none
+    simulated: ClassVar[bool] = False  # True: the world of ``[world] engine`` makes it
 
     # Class-level defaults: a subclass that does not call super().__init__() still works.
     _lifecycle: LifecycleState = LifecycleState.UNCONFIGURED
@@ -136,8 +127,7 @@ class Driver(ABC):
 
     @property
     def faulted(self) -> bool:
-        """True while a fault is latched (cleared by the next ``activate()``) or the driver is
-        in the error state; :attr:`fault_reason` says why. Cheap: polled every tick."""
+        """True while a fault is latched (until ``activate()``) or in the error state."""
         return self._fault is not None  # the error state always carries its reason here
 
     @property
@@ -151,8 +141,7 @@ class Driver(ABC):
             self._fault = reason or "unknown"
 
     def describe(self, status: int) -> str:
-        """One line on a device status word, for operators and the supervisor's reasons.
-        Devices with documented bits say what they mean; the default shows the word."""
+        """One line on a device status word, for operators and the supervisor's reasons."""
         return f"status 0x{status:08x}"
 
     def configure(self) -> None:
@@ -180,8 +169,8 @@ class Driver(ABC):
         self._fault = None
 
     def close(self) -> None:
-        """Any state → finalized: deactivate if active, release, and stay closed. Every step
-        is tried; a :class:`DriverError` afterwards lists the ones that failed. Idempotent."""
+        """Any state → finalized: deactivate if active and release, trying every step (a
+        :class:`DriverError` then lists those that failed). Idempotent."""
         state = self._lifecycle
         if state is LifecycleState.FINALIZED:
             return
@@ -245,12 +234,10 @@ class Driver(ABC):
         """Leave it; an arm holds its position under its own controller."""
 
     def on_cleanup(self) -> None:  # noqa: B027 - optional, no-op by default
-        """Release what ``on_configure`` opened. Also used to recover from the error state,
-        so it must be safe on a half-open driver."""
+        """Release what ``on_configure`` opened; also recovers, so safe on a half-open driver."""
 
     def _bring_up(self) -> None:
-        """configure() if needed, then activate(); all or nothing: if this call configured
-        and the activation fails, it cleans up again."""
+        """``configure()`` if needed, then ``activate()``; all or nothing."""
         configured_here = self._lifecycle is LifecycleState.UNCONFIGURED
         if configured_here:
             self.configure()
@@ -270,10 +257,9 @@ class Driver(ABC):
 
 
 class Arm(Driver):
-    """A 7-DoF arm streaming joint references at the control rate; joint 1 first, rad, rad/s,
-    N·m. ``read()`` and ``write()`` must not block longer than a fraction of the tick
-    (connecting and mode changes are transitions); ``write()`` moves the arm only while
-    active, ``read()`` works whenever configured (a dry run reads without activating)."""
+    """A 7-DoF arm streaming joint references at the control rate (joint 1 first, rad, rad/s,
+    N·m). ``read()`` and ``write()`` never block for long; ``write()`` moves the arm only
+    while active, ``read()`` works whenever configured (a dry run reads without activating)."""
 
     @abstractmethod
     def read(self) -> JointState:
@@ -283,18 +269,12 @@ class Arm(Driver):
     def write(self, command: JointCommand) -> None:
         """Send joint position + velocity references for this tick."""
 
-    def start_servoing(self) -> None:
-        """``configure()`` if needed, then ``activate()`` (all or nothing)."""
-        self._bring_up()
-
-    def stop_servoing(self) -> None:
-        self.deactivate()
+    start_servoing = Driver._bring_up
+    stop_servoing = Driver.deactivate
 
 
 class WrenchSensor(Driver):
-    """A six-axis force/torque sensor. ``read()``, once per tick, never blocks for long: it
-    drains what arrived and returns the newest sample (SI units, sensor frame, converted with
-    the device's own counts per unit, stamped with the driver's ``clock``)."""
+    """A six-axis force/torque sensor; ``read()``, once per tick, never blocks for long."""
 
     stats: SensorStats
 
@@ -303,24 +283,20 @@ class WrenchSensor(Driver):
         """The newest sample since the last call (older ones are dropped), or None if none."""
 
     def bias(self) -> None:  # optional capability: a no-op by default
-        """Tare the sensor (devices that cannot leave this as a no-op)."""
+        """Tare the sensor."""
 
-    def start(self) -> None:
-        """``configure()`` if needed, then ``activate()`` (all or nothing)."""
-        self._bring_up()
-
-    def stop(self) -> None:
-        self.deactivate()
+    start = Driver._bring_up
+    stop = Driver.deactivate
 
 
 # Drivers by name, over align_ctrl.registry (entry points align_ctrl.arms / align_ctrl.sensors).
 
 
 def create_arm(name: str, **options: Any) -> Arm:
-    """Instantiate the arm driver registered as ``name`` (a ValueError lists the others)."""
+    """The arm driver registered as ``name`` (a ValueError lists the others)."""
     return registry.load("arm", name)(**options)
 
 
 def create_wrench_sensor(name: str, **options: Any) -> WrenchSensor:
-    """Instantiate the wrench-sensor driver registered as ``name``."""
+    """The wrench-sensor driver registered as ``name``."""
     return registry.load("sensor", name)(**options)

@@ -114,15 +114,23 @@ class NetFTCANEmulator:
         self.bus = bus
         self.source = source
         self.base_id = base_id
-        self.short_ids = tuple(base_id + o for o in SHORT_REPLY_OFFSETS)
-        self.long_ids = tuple(base_id + o for o in long_reply_offsets)
         counts_per_unit = np.array([counts_per_force] * 3 + [counts_per_torque] * 3, float)
-        self._long_counts_per_si = counts_per_unit
-        self._short_counts_per_si = counts_per_unit / np.asarray(short_scale_factors, float)
+        # mode -> (reply IDs, counts per N or N·m, the range of one value)
+        self._modes = {
+            "short": (
+                tuple(base_id + o for o in SHORT_REPLY_OFFSETS),
+                counts_per_unit / np.asarray(short_scale_factors, float),
+                _I16,
+            ),
+            "long": (tuple(base_id + o for o in long_reply_offsets), counts_per_unit, _I32),
+        }
         self.status_is_upper_half = status_is_upper_half
-        self._long_opcode = long_opcode
-        self._bias_opcode = bias_opcode
-        self._clear_latch_opcode = clear_latch_opcode
+        self._opcodes = {  # on a clash the earlier command of the manual wins
+            clear_latch_opcode: "clear_latch",
+            bias_opcode: "bias",
+            long_opcode: "long",
+            OPCODE_REQUEST_SHORT: "short",
+        }
         self.loss_mode = loss_mode
         self.injector = FaultInjector(faults)
         self._no_faults = FaultInjector(None)
@@ -193,9 +201,7 @@ class NetFTCANEmulator:
             self._thread.join(timeout=2.0)
             self._thread = None
 
-    def close(self) -> None:
-        """Stop the thread; the bus belongs to the caller and is not shut down."""
-        self.stop()
+    close = stop  # the bus belongs to the caller: it is not shut down
 
     def __enter__(self) -> NetFTCANEmulator:
         return self
@@ -229,40 +235,29 @@ class NetFTCANEmulator:
 
     def _handle(self, msg: can.Message, faults: bool = True) -> bool:
         """Act on one frame; True when it was a request answered with a whole reply set."""
-        if (
-            msg.is_error_frame
-            or msg.is_extended_id
-            or msg.is_remote_frame
-            or msg.arbitration_id != self.base_id
-            or len(msg.data) < 1
-        ):
+        not_a_command = msg.is_error_frame or msg.is_extended_id or msg.is_remote_frame
+        if not_a_command or msg.arbitration_id != self.base_id or not msg.data:
             self.counts["ignored"] += 1
             return False
         if self.injector.silent(self._clock()):
             self.injected["silenced"] += 1
             return False
-        opcode = msg.data[0]
-        inj = self.injector if faults else self._no_faults
-        if opcode == OPCODE_REQUEST_SHORT:
-            return self._answer("short", inj)
-        if opcode == self._long_opcode:
-            return self._answer("long", inj)
-        if opcode == self._bias_opcode:
+        command = self._opcodes.get(msg.data[0], "ignored")
+        if command in self._modes:
+            return self._answer(command, self.injector if faults else self._no_faults)
+        self.counts[command] += 1
+        if command == "bias":
             self.bias_si = self._newest.copy()
-            self.counts["bias"] += 1
-        elif opcode == self._clear_latch_opcode:
+        elif command == "clear_latch":
             self.status &= ~MONITOR_LATCHED_BIT
             if self.status == SUMMARY_ERROR_BIT:
                 self.status = 0  # the latch was the only reason for the summary bit
-            self.counts["clear_latch"] += 1
-        else:
-            self.counts["ignored"] += 1
         return False
 
     def _answer(self, mode: str, inj: FaultInjector) -> bool:
         """Send the reply set (with faults drawn from ``inj``); True if it went out whole."""
         self.counts["requests"] += 1
-        ids = self.short_ids if mode == "short" else self.long_ids
+        ids = self._modes[mode][0]
         if inj.fires("bus_error", self.injected):
             self._send([can.Message(is_error_frame=True, is_extended_id=False)])
             return False
@@ -286,7 +281,7 @@ class NetFTCANEmulator:
         if inj.fires("status_error", self.injected):
             status |= inj.spec.status_error_word
         saturate = inj.fires("saturation", self.injected) or self._newest_saturated
-        frames = self._frames(mode, ids, wrench - self.bias_si, status, number, saturate)
+        frames = self._frames(mode, wrench - self.bias_si, status, number, saturate)
         whole = True
         if inj.happens("loss"):
             lose_set = self.loss_mode == "set" or (
@@ -313,11 +308,10 @@ class NetFTCANEmulator:
         return whole and bool(frames)
 
     def _frames(
-        self, mode: str, ids: tuple[int, ...], wrench: NDArray, status: int, number: int, saturate
+        self, mode: str, wrench: NDArray, status: int, number: int, saturate: bool
     ) -> list[can.Message]:
         """The reply set for SI ``wrench`` (Fx..Tz), 32-bit ``status`` and sample ``number``."""
-        low, high = _I16 if mode == "short" else _I32
-        per_si = self._short_counts_per_si if mode == "short" else self._long_counts_per_si
+        ids, per_si, (low, high) = self._modes[mode]
         exact = np.round(wrench * per_si)
         if saturate:
             # The transducer is at its range: counts pinned at the limit, with their sign.
@@ -333,12 +327,8 @@ class NetFTCANEmulator:
                 struct.pack("<2h2H", fz, tz, half & 0xFFFF, number & 0xFFFF),
             ]
         else:
-            payloads = [
-                struct.pack("<2i", fx, tx),
-                struct.pack("<2i", fy, ty),
-                struct.pack("<2i", fz, tz),
-                struct.pack("<2I", status & 0xFFFFFFFF, number & 0xFFFFFFFF),
-            ]
+            payloads = [struct.pack("<2i", *pair) for pair in ((fx, tx), (fy, ty), (fz, tz))]
+            payloads.append(struct.pack("<2I", status & 0xFFFFFFFF, number & 0xFFFFFFFF))
         return [
             can.Message(arbitration_id=can_id, is_extended_id=False, data=payload)
             for can_id, payload in zip(ids, payloads, strict=True)

@@ -1,23 +1,15 @@
 """ATI Net F/T over CAN bus (the box's basic, non-DeviceNet protocol), with python-can.
 
-Protocol: :mod:`hw.netft_can_protocol` (ATI Net F/T manual 9620-05-NET FT, section 15); what
-it leaves undocumented ([U], [I]) is an option, to check on the hardware or a bus capture.
+Protocol: :mod:`hw.netft_can_protocol`; what it leaves undocumented ([U], [I]) is an option.
 ``status_is_upper_half`` says which half of the 32-bit status word the short reply's 16 bits
-are (with the lower half the summary and saturation bits are invisible). The counts per N and
-per N·m are required: the CAN protocol does not carry them.
+are (with the lower half the summary and saturation bits are invisible).
 
-One request is outstanding at a time, pipelined over the control ticks: :meth:`NetFTCAN.read`
-never blocks; it drains the frames received, assembles the outstanding request's reply set
-(in any order, one 8-byte frame per reply ID), turns a complete set into a reading stamped
-with ``clock()`` and only then sends the next request, so a reading lags by about one tick.
-A request not answered within ``reply_timeout_s`` is given up (``lost`` without any reply
-frame, ``malformed`` with a part missing) and re-sent, which aborts the box's transmission.
-(In short mode only the second frame carries the sample number, so a set made of two
-answers' halves cannot be detected.) The sample number (16 bits short, 32 long) is unwrapped
-into an unbounded ``sequence``; equal or older ones are dropped as duplicate or reordered;
-gaps are not loss (the box numbers its own samples, not requests); after a silence the count
-is re-anchored. Bus trouble is counted (``bus_errors``), never raised from ``read()``.
-``activate()`` is a bounded link check whose answer is the first reading.
+One request is outstanding at a time, pipelined over the control ticks (a reading lags by
+about one tick). A request not answered within ``reply_timeout_s`` is given up (``lost``
+without any reply frame, ``malformed`` with a part missing) and re-sent, which aborts the
+box's transmission. (In short mode only the second frame carries the sample number, so a set
+made of two answers' halves cannot be detected.) Sample-number gaps are not loss (the box
+numbers its own samples, not requests); after a silence the numbering is re-anchored.
 """
 
 from __future__ import annotations
@@ -57,10 +49,9 @@ class NetFTCANStats(NetFTCounters):
 
 
 class NetFTCAN(NetFTSensor):
-    """ATI Net F/T over CAN; readings (Fx, Fy, Fz, Tx, Ty, Tz) in N and N·m in the sensor
-    frame, ``sequence`` the unwrapped sample number, ``status`` the 32-bit word. Options:
-    :class:`NetFTCANOptions`. Not from configuration: ``bus``, an existing ``can.BusABC``
-    instead of interface/channel/bitrate (never shut down by the driver), and ``clock`` (s)."""
+    """Net F/T over CAN; readings in N and N·m in the sensor frame, ``sequence`` the unwrapped
+    sample number. Not from configuration: ``clock`` (s) and ``bus``, a ``can.BusABC`` in place
+    of interface/channel/bitrate (never shut down by the driver)."""
 
     Options = NetFTCANOptions
 
@@ -94,8 +85,7 @@ class NetFTCAN(NetFTSensor):
 
     @staticmethod
     def _check_transport(bus: Any, options: NetFTCANOptions) -> None:
-        """A given bus excludes interface, channel and bitrate (the options model requires
-        the first two when none is given)."""
+        """A given bus excludes interface, channel and bitrate."""
         if bus is None:
             return
         if not isinstance(bus, can.BusABC):
@@ -111,13 +101,13 @@ class NetFTCAN(NetFTSensor):
     bus_errors = read_only("stats.bus_errors", "Error frames and refused sends/receives.")
 
     def on_configure(self) -> None:
-        """Open the bus unless one was given. Raises :class:`DriverError` if it cannot."""
+        """Open the bus unless one was given."""
         with self._interruptible(f"opening the CAN bus {self._describe_bus()}"):
             self._open_bus()
 
     def on_activate(self) -> None:
-        """Check that the box answers, and enter streaming (fresh counters); on failure the
-        bus stays open."""
+        """A bounded link check whose answer is the first reading; on failure the bus stays
+        open."""
         self.stats = NetFTCANStats()
         self._unwrapper.reanchor()
         self._silence.reset(None)
@@ -172,7 +162,8 @@ class NetFTCAN(NetFTSensor):
                 self._bus = None
 
     def read(self) -> WrenchReading | None:
-        """The newest new sample since the last call, or None; never blocks, never raises."""
+        """Collect the reply set, then send the next request; bus trouble is counted
+        (``bus_errors``), never raised."""
         if not self._streaming or self._bus is None:
             return None
         now = self.clock()
@@ -235,13 +226,9 @@ class NetFTCAN(NetFTSensor):
         if any(part is None for part in self._slots):
             return None
         parts: list[bytes] = self._slots  # type: ignore[assignment]  # all filled
-        self._slots = [None] * len(self._slots)
-        self._request_sent_at = None
-        self._answered_badly = False
+        self._reset_exchange()  # the request is answered
         self.stats.received += 1
-        if self.mode == "short":
-            return decode_short_reply(parts[0], parts[1])
-        return decode_long_reply(parts)
+        return decode_short_reply(*parts) if self.mode == "short" else decode_long_reply(parts)
 
     def _accept(self, raw: RawSample, now: float) -> WrenchReading | None:
         kind, sequence = self._unwrapper.classify(raw.sample)

@@ -1,18 +1,8 @@
 """ATI Net F/T (and Ethernet Axia) driver over UDP Raw Data Transfer (RDT); docs/hardware.md.
 
-``configure()`` reads the counts per unit from the sensor (TCP READCALINFO, HTTP
-``/netftapi2.xml``) or takes them by hand; ``activate()`` sends the start request (0x0002, or
-0x0003 buffered) on a fresh socket and re-sends it ``start_retries`` times until data arrives.
-Every (re)start uses a new socket: the device streams to whoever sent the latest command, so
-records of an old stream go to a closed port. :meth:`NetFTUDP.read` never blocks: it drains
-the socket, accounts for each record's rdt_sequence and returns the newest record in N and N·m
-(sensor frame), stamped with ``clock()`` when its datagram was taken.
-
-The socket is connected to the sensor's (host, rdt_port), so the kernel drops other senders;
-a record from the sensor's address may run ahead of the newest only by what the sensor can have
-produced since (``max_rate_hz``, ``sequence_slack``). RDT has no authentication: a forger on
-the sensor's address with a plausible sequence cannot be told apart (docs/hardware.md, "What
-the Net F/T protocol cannot protect against").
+Every (re)start uses a new socket, connected to the sensor's (host, rdt_port): the device
+streams to whoever sent the latest command, so records of an old stream go to a closed port,
+and the kernel drops other senders. :meth:`NetFTUDP.read` never blocks.
 
 Inferred, hence options or stated here: records come from the RDT port; a bias or latch
 reset may end the stream (always restarted afterwards); the rdt_sequence plausibility limits;
@@ -65,14 +55,11 @@ _DROPPED = {
 
 @dataclass
 class NetFTStats(NetFTCounters):
-    """:class:`NetFTCounters` plus the RDT specifics. ``received`` counts every record (a
-    buffered datagram holds several), duplicates included; a late record within the window
-    moves from ``lost`` to ``reordered``; ``malformed``: datagrams not a whole number of
-    records; ``implausible``: records jumping further ahead than the sensor can have produced
-    (dropped, the stream untouched); ``resyncs``: new numberings followed after
-    ``resync_records`` consistent records; ``ft_sequence_backwards`` / ``ft_sequence_stalls``:
-    the internal sample counter went back (reboot) / stood still; ``foreign``: other senders'
-    datagrams the kernel let through (0 on a connected socket); ``restarts``: streams started."""
+    """:class:`NetFTCounters` plus the RDT specifics. ``received`` counts every record,
+    duplicates included; ``implausible``: records further ahead than the sensor can have
+    produced (dropped); ``resyncs``: new numberings followed; ``ft_sequence_backwards`` /
+    ``ft_sequence_stalls``: the internal sample counter went back (reboot) / stood still;
+    ``restarts``: streams started."""
 
     implausible: int = 0
     resyncs: int = 0
@@ -82,8 +69,8 @@ class NetFTStats(NetFTCounters):
 
 
 class NetFTUDP(NetFTSensor):
-    """Net F/T over UDP RDT; readings in N and N·m in the sensor frame. Options:
-    :class:`NetFTUDPOptions`; not from configuration: ``clock`` (s, stamps and timeouts)."""
+    """Net F/T over UDP RDT; readings in N and N·m in the sensor frame, stamped with ``clock``
+    (s, not from configuration) when their datagram was taken."""
 
     Options = NetFTUDPOptions
 
@@ -111,25 +98,23 @@ class NetFTUDP(NetFTSensor):
         self._refusals = 0  # 'port unreachable' reports heard during a start
 
     def on_configure(self) -> None:
-        """Resolve the host and read the calibration (counts per unit)."""
         with self._waiting("resolving the host and reading the calibration"):
             self._ip = self._resolve()
             self.calibration = self._read_calibration()
         self.si_per_count = self.calibration.si_per_count
 
     def on_activate(self) -> None:
-        """Start streaming on a new socket and wait for the first datagram (fresh counters)."""
         self.stats = NetFTStats()
         self._start_stream()
 
     def on_deactivate(self) -> None:
-        """Send stop (0x0000); the device does not acknowledge it."""
+        """Send stop (0x0000, not acknowledged)."""
         self._streaming = False  # read() returns nothing from here on, whatever the network
         if self._sock is not None:
             self._send(RDTCommand.STOP)
 
     def on_cleanup(self) -> None:
-        """Release the socket (the calibration read stays readable)."""
+        """Release the socket (the calibration stays readable)."""
         if self._sock is not None:
             self._sock.close()
             self._sock = None
@@ -137,7 +122,7 @@ class NetFTUDP(NetFTSensor):
 
     def bias(self) -> None:
         """Software tare at the current load (0x0042, not acknowledged), then restart the
-        stream and wait for it. Not a way to hide drift, saturation or a wrong calibration."""
+        stream. Not a way to hide drift, saturation or a wrong calibration."""
         self._command_then_restart(RDTCommand.BIAS)
 
     def reset_latch(self) -> None:
@@ -332,7 +317,6 @@ class NetFTUDP(NetFTSensor):
         return False
 
     def read(self) -> WrenchReading | None:
-        """The newest sample not returned before (N, N·m, sensor frame), or None. Never blocks."""
         if not self._streaming or self._sock is None:
             return None
         newest = self._drain()

@@ -50,9 +50,8 @@ class ProtocolError(ValueError):
 
 
 class StartInterrupted(DriverError, KeyboardInterrupt):
-    """Ctrl-C during a Net F/T driver's start-up wait (calibration, start requests, link
-    check). A :class:`DriverError`, so that the command line reports it in one line, and a
-    :class:`KeyboardInterrupt`, so that a script's Ctrl-C handling still sees it."""
+    """Ctrl-C during a Net F/T driver's start-up wait: a :class:`DriverError`, so that the
+    command line reports it in one line, and a :class:`KeyboardInterrupt` for scripts."""
 
 
 RDT_HEADER = 0x1234
@@ -101,8 +100,8 @@ class RDTRecord(NamedTuple):
 def encode_rdt_request(
     command: int, sample_count: int = 0, *, address: str | None = None, port: int | None = None
 ) -> bytes:
-    """Encode an RDT request: 8 bytes, or 14 with ``address`` and ``port`` (extended form,
-    the 0x8000 flag is added here; the stream then goes to that IPv4 address and port)."""
+    """Encode an RDT request: 8 bytes, or 14 with ``address`` and ``port`` (the extended form:
+    the stream goes to that IPv4 address and port)."""
     if not 0 <= command <= 0x7FFF:
         raise ValueError(
             f"RDT command must be in 0..0x7FFF (0x8000 is the extended flag); got {command:#x}"
@@ -146,8 +145,7 @@ def encode_rdt_record(record: RDTRecord) -> bytes:
 
 
 def decode_rdt_records(data: bytes | bytearray | memoryview) -> list[RDTRecord]:
-    """Split a datagram into its records; :class:`ProtocolError` for an empty one or a length
-    that is not a multiple of 36 bytes."""
+    """Split a datagram into its records (:class:`ProtocolError` unless a whole number)."""
     size = len(data)
     if size == 0 or size % RDT_RECORD_SIZE:
         raise ProtocolError(f"RDT datagram length must be a positive multiple of 36; got {size}")
@@ -328,10 +326,8 @@ def _positive_number(root: ET.Element, tag: str) -> float:
 
 
 def parse_netftapi2(xml_text: str | bytes) -> Calibration:
-    """Counts per unit and units from the sensor's ``/netftapi2.xml`` page.
-
-    Requires ``cfgcpf``, ``cfgcpt``, ``scfgfu``, ``scfgtu`` exactly once each (anywhere in the
-    document); numbers may be decimal or exponent notation."""
+    """Counts per unit and units from the sensor's ``/netftapi2.xml`` page (``cfgcpf``,
+    ``cfgcpt``, ``scfgfu``, ``scfgtu`` exactly once each, anywhere in the document)."""
     try:
         root = ET.fromstring(xml_text)
     except ET.ParseError as exc:
@@ -396,8 +392,7 @@ AXIA_STATUS_BITS: dict[int, tuple[str, str]] = {
 }
 STATUS_WARNING_WORD = 1 << 31 | 1 << 16  # 0x80010000: summary + latched monitor condition
 
-#: device -> (its status table, the bits that mean saturation: on an Axia F/T and gage out of
-#: range).
+#: device -> (its status table, the bits that mean saturation).
 DEVICES: dict[str, tuple[dict[int, tuple[str, str]], int]] = {
     "netft": (STATUS_BITS, 1 << 17),
     "axia": (AXIA_STATUS_BITS, 1 << 30 | 1 << 27),
@@ -422,34 +417,27 @@ class StatusClass(enum.Enum):
     SERIOUS = "serious"
 
 
+_CLASSES = {0: StatusClass.HEALTHY, STATUS_WARNING_WORD: StatusClass.WARNING}
+
+
 def decode_status(status: int, device: str = "netft") -> tuple[str, ...]:
-    """Short names of the set bits, most significant first (``bitN`` for undocumented ones),
-    in ``device``'s table ("netft" or "axia")."""
+    """Short names of the set bits, most significant first (``bitN`` for undocumented ones)."""
     table, _ = _table(device)
     return tuple(table.get(bit, (f"bit{bit}", ""))[0] for bit in _set_bits(status))
 
 
 def classify_status(status: int) -> StatusClass:
-    """0 healthy; exactly 0x80010000 (only the latched monitor condition) a warning; else
-    serious, including 0x00010000 alone (a latch bit without the summary bit is abnormal)."""
-    status &= _U32_MAX
-    if status == 0:
-        return StatusClass.HEALTHY
-    if status == STATUS_WARNING_WORD:
-        return StatusClass.WARNING
-    return StatusClass.SERIOUS
+    """Serious includes 0x00010000 alone: a latch bit without the summary bit is abnormal."""
+    return _CLASSES.get(status & _U32_MAX, StatusClass.SERIOUS)
 
 
 def is_saturated(status: int, device: str = "netft") -> bool:
-    """The counts are beyond the transducer's range, so not trustworthy: bit 17 on a Net F/T
-    (saturation or A/D error), bit 30 (F/T out of range) or 27 (gage out of range) on an
-    Ethernet Axia."""
+    """The counts are beyond the transducer's range, so not trustworthy."""
     return bool(status & _table(device)[1])
 
 
 def status_reason(status: int, device: str = "netft") -> str:
-    """One line for an operator, e.g. ``"serious (0x80020000): summary: some error present;
-    transducer saturation or A/D error"``."""
+    """One line for an operator: the class, the word and the meaning of each bit set."""
     table, _ = _table(device)
     status &= _U32_MAX
     kind = classify_status(status)

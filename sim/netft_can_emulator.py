@@ -1,38 +1,29 @@
 """A Net F/T box on a python-can bus: answers the CAN protocol of :mod:`hw.netft_can`.
 
-The emulator listens on its own bus object (e.g. ``can.Bus(interface="virtual", channel=...)``)
-for one-byte commands on ``base_id`` and answers as the box does:
-
-* REQUEST SHORT (0x02): frames ``base+5`` (Fx, Tx, Fy, Ty) and ``base+6`` (Fz, Tz, status,
-  sample number), 16-bit little-endian, standard 11-bit IDs, DLC 8;
-* REQUEST LONG (``long_opcode``, [I] 0x01): four frames on ``base + long_reply_offsets`` with
-  (Fx, Tx), (Fy, Ty), (Fz, Tz) as i32 and (status, sample) as u32, little-endian;
-* BIAS (0x04): a software tare at the newest sample;
-* CLEAR LATCH (``clear_latch_opcode``, [U] 0x08): clears the monitor-latch bit of
-  :attr:`NetFTCANEmulator.status`.
+On its own bus object (e.g. ``can.Bus(interface="virtual", channel=...)``) the emulator takes
+one-byte commands on ``base_id``: REQUEST SHORT (0x02) → frames ``base+5`` (Fx, Tx, Fy, Ty)
+and ``base+6`` (Fz, Tz, status, sample number), 16-bit little-endian, DLC 8; REQUEST LONG
+(``long_opcode``, [I] 0x01) → four frames on ``base + long_reply_offsets``, (Fx, Tx), (Fy, Ty),
+(Fz, Tz) as i32 and (status, sample) as u32; BIAS (0x04) → a software tare at the newest
+sample; CLEAR LATCH (``clear_latch_opcode``, [U] 0x08) → the monitor-latch bit cleared.
 
 The frames are packed here with :mod:`struct`, independently of the driver's decoder, so the
 tests compare two implementations of the byte layout. Each non-None sample of ``source()``
-advances the sample number (16 bits on the wire in short mode, 32 in long); counts are
-``counts_per_force`` / ``counts_per_torque`` per N and N·m (short values also divided by
-``short_scale_factors``); a value that does not fit its field is clamped and flagged saturated
-(status bits 31 and 17), never wrapped.
+advances the sample number; a value that does not fit its field is clamped and flagged
+saturated (status bits 31 and 17), never wrapped.
 
 Lockstep: :meth:`NetFTCANEmulator.service` pulls the newest sample and answers every waiting
-request. Threaded: :meth:`~NetFTCANEmulator.start` / :meth:`~NetFTCANEmulator.stop` answer each
-request as it arrives. Since the driver's ``start()`` blocks until one request is answered, a
-*start-up responder* thread (``startup_responder=True``) answers until it has sent one
-complete reply set, and stops at the first ``service()`` / ``start()`` / ``close()``. Its
-answers are exempt from the random faults (not from silence), so a seeded run is reproducible.
+request; threaded: :meth:`~NetFTCANEmulator.start` / :meth:`~NetFTCANEmulator.stop`. Since the
+driver's ``start()`` blocks until one request is answered, a *start-up responder* thread
+answers until it has sent one complete reply set, and stops at the first ``service()`` /
+``start()`` / ``close()``; its answers are exempt from the random faults (not from silence),
+so a seeded run is reproducible.
 
-Faults (:class:`sim.faults.FaultSpec`, per request answered): ``loss`` (no answer, or one
-frame missing: ``loss_mode``), ``reorder`` (the set sent, reversed, after the next set),
-``duplicate``, ``stale`` (the sample ``stale_age`` back, with its old number),
-``status_error``, ``saturation`` (bits 31 and 17, counts at the limit), ``garbage`` (1-2
-frames of random bytes with a wrong DLC on the reply IDs: a DLC-8 frame would pass for data,
-and CAN's CRC makes it unlikely), ``bus_error`` (an error frame instead), ``silence_*`` (every
-command ignored in that window of emulator time: by default the newest sample's time).
-:attr:`~NetFTCANEmulator.injected` counts what was injected.
+Faults (:class:`sim.faults.FaultSpec`, per request answered): ``loss`` drops the answer or one
+frame (``loss_mode``), ``reorder`` sends the set reversed after the next one, ``stale`` the
+sample ``stale_age`` back with its old number, ``garbage`` 1-2 frames of random bytes with a
+wrong DLC (a DLC-8 frame would pass for data, and CAN's CRC makes it unlikely), ``bus_error``
+an error frame; in the silence window every command is ignored.
 """
 
 from __future__ import annotations
@@ -74,14 +65,10 @@ class NetFTCANEmulator:
     """Emulated Net F/T CAN interface on ``bus`` (the emulator's own bus object).
 
     ``source``: newest SI sample (N, N·m, sensor frame) since the last call, or None.
-    ``base_id``: the 11-bit base address (DIP switches). ``short_scale_factors``: 16-bit values
-    are 32-bit counts / these (Fx..Tz); default 1, as the driver's, which leaves only ±32.8 mN
-    at 1e6 counts/N: pass real factors. ``status_is_upper_half``: which half of the status a
-    short reply carries. ``loss_mode``: a loss drops the whole set (``"set"``), one frame
-    (``"frame"``) or either at random. ``initial_sample_number``: to test the wrap. ``clock``:
-    emulator time (s) for the silence window (default: ``t`` of the newest sample).
-    ``startup_responder``: False for tests that drive every frame by hand.
-    """
+    ``short_scale_factors``: 16-bit values are 32-bit counts / these (Fx..Tz); the default 1
+    leaves only a tiny range at 1e6 counts/N: pass real factors. ``loss_mode``: "set", "frame"
+    or "either" at random. ``clock``: emulator time (s) for the silence window (default: ``t``
+    of the newest sample). ``startup_responder``: False for tests that drive every frame."""
 
     def __init__(
         self,

@@ -1,34 +1,26 @@
 """An ATI Net F/T box on loopback, speaking the real RDT (UDP), TCP and HTTP protocols.
 
-SI samples from ``source`` (N, N·m, sensor frame; e.g. ``SimWrenchSensor(plant).read``) become
-counts and are served as the device serves them:
+SI samples from ``source`` (e.g. ``SimWrenchSensor(plant).read``) become counts, served as the
+device serves them: RDT start real-time (0x0002) / buffered (0x0003) for sample_count N (0:
+until the next command), stop, bias (a software tare), reset latch (clears status bit 16), to
+the sender of the start (or the extended request's address); rdt_sequence restarts at 1 per
+start, ft_sequence is never reset by a request and may start near 2^32. TCP READCALINFO, and
+``GET /netftapi2.xml`` when ``http_port`` is not None.
 
-* **RDT** (UDP): start real-time (0x0002) / buffered (0x0003) for sample_count N (0: until
-  the next command), stop (0x0000), bias (0x0042: software tare), reset latch (0x0041: clears
-  status bit 16). Records go to the sender of the start (or the extended request's address).
-  rdt_sequence restarts at 1 per start and wraps at 2^32; ft_sequence counts internal samples,
-  is never reset by a request and may start near 2^32 (``initial_ft_sequence``).
-* **TCP READCALINFO**: the 24-byte answer with 1-based unit codes.
-* **HTTP** ``GET /netftapi2.xml`` (when ``http_port`` is not None): cfgcpf, cfgcpt, scfgfu,
-  scfgtu and a few informative tags.
+Lockstep: :meth:`NetFTUDPEmulator.publish` once per plant tick handles waiting commands and
+sends one sample (loopback UDP delivers before ``sendto`` returns on Linux). A listener thread
+answers commands as they arrive, since the driver's ``start()`` blocks until data flows;
+``publish()`` drains them first under the same lock, so lockstep runs are deterministic.
+Free-running: :meth:`run_in_background`.
 
-Lockstep: :meth:`NetFTUDPEmulator.publish` once per plant tick handles waiting commands, pulls
-one sample and sends it (loopback UDP delivers before ``sendto`` returns on Linux).
-Free-running: :meth:`run_in_background` publishes from a thread at a fixed rate. In both, a
-listener thread answers commands as they arrive, since the driver's ``start()`` blocks until
-data flows: a start is answered at once with the current sample. ``publish()`` drains pending
-commands first under the same lock, so lockstep runs are deterministic.
-
-Faults (:class:`sim.faults.FaultSpec`; per record, transport faults per datagram): loss,
-reorder (sent after the next one), duplicate, stale (the datagram ``stale_age`` back is re-sent
-instead; the current sequence number is lost), status_error, saturation (status bit 17, 30 on
-an Axia, + summary bit, counts at the limit), garbage (an extra datagram: random bytes of a
-length not a multiple of 36, or 36 bytes with an rdt_sequence half the number space away),
-silence (records produced, sequence numbers used, nothing sent). ``bus_error`` does not apply.
+Faults (:class:`sim.faults.FaultSpec`; per record, transport faults per datagram): stale
+re-sends the datagram ``stale_age`` back instead (the current number is lost); saturation sets
+status bit 17 (30 on an Axia) + the summary bit, counts at the limit; garbage is an extra
+datagram of a length not a multiple of 36, or 36 bytes with an rdt_sequence half the number
+space away; silence produces records and uses their numbers but sends nothing.
 
 Inferred details are options: ``command_ends_stream`` (a bias or latch reset ends the stream:
-"a new command supersedes the earlier ones", default True) and ``buffer_size`` (records per
-buffered datagram, the device's ``comrdtbsiz``, 1..40).
+"a new command supersedes the earlier ones") and ``buffer_size`` (the device's ``comrdtbsiz``).
 """
 
 from __future__ import annotations
@@ -308,16 +300,14 @@ class NetFTUDPEmulator:
         if command in proto.STREAM_COMMANDS:
             self._begin(request, addr)
             return
-        if command == RDTCommand.STOP:
-            self._end()
-        elif command == RDTCommand.BIAS:
+        if command == RDTCommand.BIAS:
             if self._raw is not None:
                 self._bias = self._raw.copy()
         elif command == RDTCommand.RESET_LATCH:
             self._latched = False
-        else:
+        elif command != RDTCommand.STOP:
             return  # unknown codes are ignored, as by the device
-        if command != RDTCommand.STOP and self.command_ends_stream:
+        if command == RDTCommand.STOP or self.command_ends_stream:
             self._end()
 
     def _begin(self, request: RDTRequest, addr: tuple[str, int]) -> None:

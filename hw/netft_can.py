@@ -110,7 +110,7 @@ class NetFTCAN(NetFTSensor):
         open."""
         self.stats = NetFTCANStats()
         self._unwrapper.reanchor()
-        self._silence.reset(None)
+        self._heard(None)
         with self._interruptible(f"checking the link to the Net F/T on {self._describe_bus()}"):
             self._link_check()
 
@@ -186,7 +186,7 @@ class NetFTCAN(NetFTSensor):
         first, self._first = self._first, None
         if newest is None:
             newest = first
-        if newest is None and self._silence.nothing_new(now, self.stats):
+        if newest is None and self._nothing_new(now):
             self._unwrapper.reanchor()  # the box may have rebooted or moved on by half the range
         return newest
 
@@ -241,7 +241,7 @@ class NetFTCAN(NetFTSensor):
         status = raw.status
         if self.mode == "short" and self._o.status_is_upper_half:
             status <<= 16
-        self._silence.arrived(now)
+        self._heard(now)
         return self._reading(raw.counts, status, now, sequence)
 
     def _send_request(self, now: float) -> None:

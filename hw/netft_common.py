@@ -35,31 +35,6 @@ class NetFTCounters(SensorStats):
     foreign: int = 0
 
 
-class SilenceWatch:
-    """Counts timeouts once per silence episode: when nothing new has arrived for longer than
-    ``timeout_s`` the count goes up by one and not again until data flows (dropouts, not
-    control ticks)."""
-
-    def __init__(self, timeout_s: float) -> None:
-        self.timeout_s = timeout_s
-        self.reset(None)
-
-    def reset(self, last_new_t: float | None) -> None:
-        """No episode, the last new sample at ``last_new_t`` (None: none before the first)."""
-        self.silent = False
-        self.last_new_t = last_new_t
-
-    arrived = reset  # a new sample at t ends any episode
-
-    def nothing_new(self, now: float, stats: SensorStats) -> bool:
-        """Nothing new at ``now``; True when that begins an episode (``stats.timeouts`` +1)."""
-        if self.silent or self.last_new_t is None or now - self.last_new_t <= self.timeout_s:
-            return False
-        stats.timeouts += 1
-        self.silent = True
-        return True
-
-
 class _DeviceDescribe:
     """``describe(status) -> str``: one line on a 32-bit status word, for operators and the
     supervisor's reasons, in the table of the driver's ``device`` (on the class: its default,
@@ -71,12 +46,13 @@ class _DeviceDescribe:
 
 class NetFTSensor(WrenchSensor):
     """What both Net F/T drivers share: the clock (s), the silence episodes behind
-    ``stats.timeouts`` and the status word → reading rule."""
+    ``stats.timeouts`` (one per episode longer than the receive timeout: dropouts, not control
+    ticks) and the status word → reading rule."""
 
     device = "netft"  # the status table
     si_per_count: NDArray[np.float64]
     stats: NetFTCounters
-    silent = read_only("_silence.silent", "True while a timeout episode is ongoing.")
+    silent = read_only("_silent", "True while a timeout episode is ongoing.")
     describe = _DeviceDescribe()
 
     def __init__(self, clock: Callable[[], float], receive_timeout_s: float, deliver_invalid: bool):
@@ -84,7 +60,21 @@ class NetFTSensor(WrenchSensor):
             raise ValueError(f"clock must be a callable returning seconds; got {clock!r}")
         self.clock = clock
         self.deliver_invalid = deliver_invalid
-        self._silence = SilenceWatch(receive_timeout_s)
+        self._receive_timeout_s = receive_timeout_s
+        self._heard(None)
+
+    def _heard(self, t: float | None) -> None:
+        """A new sample at ``t`` (None: none yet) ends any silence episode."""
+        self._silent, self._last_new_t = False, t
+
+    def _nothing_new(self, now: float) -> bool:
+        """Nothing new at ``now``; True when that begins a silence episode."""
+        last = self._last_new_t
+        if self._silent or last is None or now - last <= self._receive_timeout_s:
+            return False
+        self.stats.timeouts += 1
+        self._silent = True
+        return True
 
     @contextlib.contextmanager
     def _interruptible(self, what: str) -> Iterator[None]:
@@ -105,10 +95,8 @@ class NetFTSensor(WrenchSensor):
     def _reading(
         self, counts: tuple[int, ...], status: int, t: float, sequence: int
     ) -> WrenchReading:
-        """One sample as a reading, its status word never hidden: serious (anything but 0 and
-        exactly 0x80010000) means ``valid=False`` and, unless ``deliver_invalid``, a NaN
-        wrench so that it cannot be used by accident; otherwise the converted counts, never
-        clipped."""
+        """One sample as a reading: a serious status means ``valid=False`` and, unless
+        ``deliver_invalid``, a NaN wrench so that it cannot be used by accident."""
         serious = classify_status(status) is StatusClass.SERIOUS
         saturated = is_saturated(status, self.device)
         if status:

@@ -256,7 +256,7 @@ class NetFTUDP(NetFTSensor):
         self._tracker.reset(0)  # a new request numbers its records from 1
         self._last_ft = None  # compare internal sample numbers within one stream only
         self._streaming = True
-        self._silence.reset(self.clock())
+        self._heard(self.clock())
         self._empty_t = self._newest_ref_t = t_sent
         self.stats.restarts += 1
 
@@ -321,9 +321,9 @@ class NetFTUDP(NetFTSensor):
             return None
         newest = self._drain()
         if newest is not None:
-            self._silence.arrived(newest.t)
+            self._heard(newest.t)
             return newest
-        self._silence.nothing_new(self.clock(), self.stats)
+        self._nothing_new(self.clock())
         return None
 
     def _drain(self) -> WrenchReading | None:

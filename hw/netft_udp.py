@@ -162,8 +162,10 @@ class NetFTUDP(NetFTSensor):
                 "give its IP address"
             ) from None
 
-    def _source_address(self) -> tuple[str, int] | None:
-        return None if self._o.bind_address is None else (self._o.bind_address, 0)
+    def _connection(self) -> dict[str, Any]:
+        """How the calibration reads connect: their timeout, from ``bind_address`` if given."""
+        bind = self._o.bind_address
+        return {"timeout": self._o.calibration_timeout_s, "source_address": bind and (bind, 0)}
 
     def _read_calibration(self) -> Calibration:
         if self._manual is not None:
@@ -173,20 +175,15 @@ class NetFTUDP(NetFTSensor):
         return self._read_netftapi2()
 
     def _read_calinfo(self) -> CalInfo:
-        where = f"{self._ip}:{self.tcp_port}"
         try:
-            with socket.create_connection(
-                (self._ip, self.tcp_port),
-                timeout=self._o.calibration_timeout_s,
-                source_address=self._source_address(),
-            ) as conn:
+            with socket.create_connection((self._ip, self.tcp_port), **self._connection()) as conn:
                 conn.sendall(encode_tcp_command(READCALINFO))
                 with conn.makefile("rb") as stream:  # reads until 24 bytes, EOF or timeout
                     reply = stream.read(24)
             return decode_calinfo_response(reply)
         except (OSError, ProtocolError) as exc:
             raise DriverError(
-                f"Net F/T at {where} did not answer READCALINFO ({exc}) within "
+                f"Net F/T at {self._ip}:{self.tcp_port} did not answer READCALINFO ({exc}) within "
                 f"{self._o.calibration_timeout_s:g} s; check host and that TCP port "
                 f"{self.tcp_port} (tcp_port) is reachable{self._bound_hint(exc)}, or use "
                 "calibration_source='http' or 'manual'"
@@ -194,12 +191,7 @@ class NetFTUDP(NetFTSensor):
 
     def _read_netftapi2(self) -> Calibration:
         url = f"http://{self._ip}:{self.http_port}/netftapi2.xml"
-        conn = http.client.HTTPConnection(
-            self._ip,
-            self.http_port,
-            timeout=self._o.calibration_timeout_s,
-            source_address=self._source_address(),
-        )
+        conn = http.client.HTTPConnection(self._ip, self.http_port, **self._connection())
         try:
             conn.request("GET", "/netftapi2.xml")
             reply = conn.getresponse()
@@ -388,8 +380,6 @@ class NetFTUDP(NetFTSensor):
     def _check_ft_sequence(self, ft_sequence: int) -> None:
         if self._last_ft is not None:
             step = sequence_difference(ft_sequence, self._last_ft)
-            if step < 0:
-                self.stats.ft_sequence_backwards += 1
-            elif step == 0:
-                self.stats.ft_sequence_stalls += 1
+            self.stats.ft_sequence_backwards += step < 0
+            self.stats.ft_sequence_stalls += step == 0
         self._last_ft = ft_sequence

@@ -37,11 +37,9 @@ class SequenceTracker:
     """Classifies rdt_sequence numbers of one stream as they arrive (loss, duplicates, order).
 
     Remembers which of the last ``window`` numbers arrived (a bit mask, as in an anti-replay
-    window), so a late record can be told from a duplicate. A jump ahead beyond ``max_ahead``
-    (what the sensor can have produced since) or beyond ``max_jump`` either way is IMPLAUSIBLE
-    (forged, or random bytes 36 long) and changes nothing. Only ``resync_records`` consecutive
-    implausible records continuing each other (steps of 1..``resync_step``) make the tracker
-    follow their numbering."""
+    window), so a late record can be told from a duplicate. A jump beyond ``max_ahead`` or
+    ``max_jump`` is IMPLAUSIBLE (forged, or random bytes) and changes nothing, until
+    ``resync_records`` such records in a row continue each other (steps of 1..``resync_step``)."""
 
     def __init__(
         self, *, last: int = 0, window: int, max_jump: int, resync_records: int, resync_step: int

@@ -54,12 +54,9 @@ _HISTORY = 4096  # datagrams kept for the stale fault (a larger stale_age never 
 
 class NetFTUDPEmulator:
     """A Net F/T device on ``host``; ports in ``rdt_port``, ``tcp_port``, ``http_port`` (None
-    when that server is off).
-
-    ``counts_per_force`` / ``counts_per_torque``: counts per one ``force_unit`` /
-    ``torque_unit`` (integers, as READCALINFO carries them). ``range_si``: per-axis saturation
-    limits (N, N·m; default: the 32-bit count range). ``device``: "netft" or "axia" (which
-    saturation bit). ``clock``: emulator time (s) for the silence window."""
+    when that server is off). ``counts_per_force`` / ``counts_per_torque`` are integers, as
+    READCALINFO carries them; ``range_si``: per-axis saturation limits (N, N·m; default: the
+    32-bit count range); ``clock``: emulator time (s) for the silence window."""
 
     def __init__(
         self,
@@ -327,9 +324,7 @@ class NetFTUDPEmulator:
 
     def _end(self) -> None:
         self._flush()
-        self._mode = None
-        self._client = None
-        self._held = None
+        self._mode = self._client = self._held = None
 
     def _produce(self) -> int:
         """One record from the current load (with per-record faults) into the outgoing batch."""

@@ -64,7 +64,13 @@ class NetFTCAN(NetFTSensor):
     ) -> None:
         given = {"bus": bus is not None}  # a given bus needs no interface and channel
         o = self._o = NetFTCANOptions.model_validate(options, context=given)
-        self._check_transport(bus, o)
+        if bus is not None and not isinstance(bus, can.BusABC):
+            raise ValueError(f"bus must be a can.BusABC (e.g. can.Bus(...)); got {bus!r}")
+        if bus is not None and (o.interface, o.channel, o.bitrate) != (None, None, None):
+            raise ValueError(
+                "bus was given, so interface, channel and bitrate must be left unset "
+                "(configure the bus you pass in, or pass interface/channel instead)"
+            )
         super().__init__(clock, o.receive_timeout_s, o.deliver_invalid)
         self._bus, self._owns_bus = bus, bus is None
         self.mode, self.base_id = o.mode, o.base_id
@@ -82,19 +88,6 @@ class NetFTCAN(NetFTSensor):
         self._slots: list[bytes | None] = [None] * len(self.reply_ids)
         self._request_sent_at: float | None = None  # clock() of the outstanding request
         self._answered_badly = False  # a malformed frame already accounted for the request
-
-    @staticmethod
-    def _check_transport(bus: Any, options: NetFTCANOptions) -> None:
-        """A given bus excludes interface, channel and bitrate."""
-        if bus is None:
-            return
-        if not isinstance(bus, can.BusABC):
-            raise ValueError(f"bus must be a can.BusABC (e.g. can.Bus(...)); got {bus!r}")
-        if (options.interface, options.channel, options.bitrate) != (None, None, None):
-            raise ValueError(
-                "bus was given, so interface, channel and bitrate must be left unset "
-                "(configure the bus you pass in, or pass interface/channel instead)"
-            )
 
     bus = read_only("_bus", "The python-can bus in use (None while the driver has none open).")
     streaming = read_only("_streaming", "True while active (requests go out).")

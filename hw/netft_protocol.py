@@ -40,7 +40,7 @@ from dataclasses import dataclass
 from typing import NamedTuple
 
 import numpy as np
-from numpy.typing import ArrayLike, NDArray
+from numpy.typing import NDArray
 
 from align_ctrl.errors import DriverError
 
@@ -292,10 +292,6 @@ class Calibration:
         f = unit_to_si("force", self.force_unit) / self.counts_per_force
         t = unit_to_si("torque", self.torque_unit) / self.counts_per_torque
         return np.array([f, f, f, t, t, t])
-
-    def to_si(self, counts: ArrayLike) -> NDArray[np.float64]:
-        """Counts (6,) → (fx, fy, fz [N], tx, ty, tz [N·m]) in the sensor frame."""
-        return np.asarray(counts, dtype=float) * self.si_per_count
 
     @classmethod
     def from_calinfo(cls, info: CalInfo) -> Calibration:

@@ -99,7 +99,14 @@ class NetFTUDP(NetFTSensor):
 
     def on_configure(self) -> None:
         with self._waiting("resolving the host and reading the calibration"):
-            self._ip = self._resolve()
+            try:
+                address = socket.getaddrinfo(self.host, None, socket.AF_INET, socket.SOCK_DGRAM)
+            except OSError as exc:
+                raise DriverError(
+                    f"cannot resolve the Net F/T host {self.host!r} ({exc}); check host, e.g. "
+                    "give its IP address"
+                ) from None
+            self._ip = address[0][4][0]
             self.calibration = self._read_calibration()
         self.si_per_count = self.calibration.si_per_count
 
@@ -152,15 +159,6 @@ class NetFTUDP(NetFTSensor):
         return self._interruptible(
             f"{what} for the Net F/T at {self.host} (rdt_port {self.rdt_port})"
         )
-
-    def _resolve(self) -> str:
-        try:
-            return socket.getaddrinfo(self.host, None, socket.AF_INET, socket.SOCK_DGRAM)[0][4][0]
-        except OSError as exc:
-            raise DriverError(
-                f"cannot resolve the Net F/T host {self.host!r} ({exc}); check host, e.g. "
-                "give its IP address"
-            ) from None
 
     def _connection(self) -> dict[str, Any]:
         """How the calibration reads connect: their timeout, from ``bind_address`` if given."""
@@ -334,27 +332,19 @@ class NetFTUDP(NetFTSensor):
             if ip != self._ip or port != self.rdt_port:  # the kernel drops these: belt and braces
                 self.stats.foreign += 1
                 continue
-            reading = self._parse_datagram(view[:size], self.clock(), empty_before)
-            if reading is not None:
-                newest = reading
+            t = self.clock()
+            try:
+                records = decode_rdt_records(view[:size])
+            except ProtocolError:
+                self.stats.malformed += 1
+                continue
+            for record in records:
+                self.stats.received += 1
+                if self._accept(record.rdt_sequence, t, empty_before):
+                    self._check_ft_sequence(record.ft_sequence)
+                    newest = self._reading(record.counts, record.status, t, record.rdt_sequence)
         if emptied:
             self._empty_t = self.clock()
-        return newest
-
-    def _parse_datagram(
-        self, data: memoryview, t: float, empty_before: float
-    ) -> WrenchReading | None:
-        try:
-            records = decode_rdt_records(data)
-        except ProtocolError:
-            self.stats.malformed += 1
-            return None
-        newest = None
-        for record in records:
-            self.stats.received += 1
-            if self._accept(record.rdt_sequence, t, empty_before):
-                self._check_ft_sequence(record.ft_sequence)
-                newest = self._reading(record.counts, record.status, t, record.rdt_sequence)
         return newest
 
     def _plausible_ahead(self, t: float) -> int:

@@ -187,7 +187,7 @@ def test_unit_codes_are_one_based_and_spellings_agree():
 
 def test_calibration_converts_counts_to_si():
     cal = Calibration(1_000_000, 1_000, "lbf", "lbf-in")
-    si = cal.to_si([1_000_000, -2_000_000, 0, 1_000, 0, -500])
+    si = np.array([1_000_000, -2_000_000, 0, 1_000, 0, -500]) * cal.si_per_count
     expected = [LBF_N, -2 * LBF_N, 0.0, LBF_IN_NM, 0.0, -0.5 * LBF_IN_NM]
     np.testing.assert_allclose(si, expected, rtol=1e-8)
     with pytest.raises(ValueError, match="counts_per_torque"):

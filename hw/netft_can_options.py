@@ -56,11 +56,8 @@ def _check_integer(name: str, value: Any) -> int | None:
 
 def _check_reply_offsets(name: str, value: Any) -> tuple[int, ...]:
     offsets = tuple(value) if isinstance(value, list | tuple) else ()
-    if (
-        len(offsets) != 4
-        or len(set(offsets)) != 4
-        or not all(isinstance(o, int) and 1 <= o <= MAX_STANDARD_ID for o in offsets)
-    ):
+    ids = all(isinstance(o, int) and 1 <= o <= MAX_STANDARD_ID for o in offsets)
+    if len(set(offsets)) != 4 or len(offsets) != 4 or not ids:
         raise ValueError(
             f"long_reply_offsets must be 4 distinct ID offsets in 1..0x7FF "
             f"(default (1, 2, 3, 4)); got {value!r}"

@@ -221,18 +221,13 @@ TORQUE_UNITS: dict[int, tuple[str, float]] = {
     5: ("kgf-cm", _G_N * 0.01),
     6: ("kN-m", 1000.0),
 }
-# Spellings seen in netftapi2.xml and calibration files, normalised by unit_code.
+# Spellings seen in netftapi2.xml and calibration files, without case and separators.
 _FORCE_ALIASES = {"lbf": 1, "lb": 1, "n": 2, "klbf": 3, "kn": 4, "kgf": 5, "kg": 5, "g": 6, "gf": 6}
-_TORQUE_ALIASES = {
-    **dict.fromkeys(("lbf-in", "lbfin", "lb-in", "in-lb"), 1),
-    **dict.fromkeys(("lbf-ft", "lbfft", "lb-ft", "ft-lb"), 2),
-    **dict.fromkeys(("n-m", "nm"), 3),
-    **dict.fromkeys(("n-mm", "nmm"), 4),
-    **dict.fromkeys(("kg-cm", "kgf-cm", "kgcm"), 5),
-    **dict.fromkeys(("kn-m", "knm"), 6),
-}
-
-
+_TORQUE_ALIASES = (
+    {"nm": 3, "nmm": 4, "kgcm": 5, "kgfcm": 5, "knm": 6}
+    | dict.fromkeys(("lbfin", "lbin", "inlb"), 1)
+    | dict.fromkeys(("lbfft", "lbft", "ftlb"), 2)
+)
 _UNITS = {"force": (FORCE_UNITS, _FORCE_ALIASES), "torque": (TORQUE_UNITS, _TORQUE_ALIASES)}
 
 
@@ -242,13 +237,10 @@ def unit_code(kind: str, name: str | int) -> int:
     table, aliases = _UNITS[kind]
     if isinstance(name, int) and not isinstance(name, bool):
         if name not in table:
-            raise ProtocolError(
-                f"unknown {kind} unit code {name}; 1-based codes are {sorted(table)}"
-            )
+            raise ProtocolError(f"unknown {kind} unit code {name}; 1-based codes: {sorted(table)}")
         return name
     # Case and the separator vary between firmware versions (N-m, Nm, N·m, N m).
-    key = re.sub(r"[\s·*.]+", "-", str(name).strip()).strip("-").lower()
-    code = aliases.get(key, aliases.get(key.replace("-", "")))
+    code = aliases.get(re.sub(r"[\s·*.-]+", "", str(name)).lower())
     if code is None:
         known = ", ".join(n for n, _ in table.values())
         raise ProtocolError(f"unknown {kind} unit {name!r}; known: {known}")

@@ -121,9 +121,7 @@ class Driver(ABC):
     _lifecycle: LifecycleState = LifecycleState.UNCONFIGURED
     _fault: str | None = None
 
-    @property
-    def state(self) -> LifecycleState:
-        return self._lifecycle
+    state = read_only("_lifecycle", "Where the driver is in its lifecycle.")
 
     @property
     def faulted(self) -> bool:

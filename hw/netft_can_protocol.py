@@ -84,9 +84,7 @@ class SampleNumberUnwrapper:
         if self.newest is None:
             self.newest = raw
             return self.NEW, raw
-        step = (raw - self.newest) % self._modulus
-        if step >= self._half:
-            step -= self._modulus
+        step = (raw - self.newest + self._half) % self._modulus - self._half  # signed
         sequence = self.newest + step
         if step > 0:
             self.newest = sequence

@@ -61,6 +61,10 @@ _I32 = (-(1 << 31), (1 << 31) - 1)
 _LOSS_MODES = ("either", "set", "frame")
 
 
+def _frame(can_id: int, data: bytes) -> can.Message:
+    return can.Message(arbitration_id=can_id, is_extended_id=False, data=data)
+
+
 class NetFTCANEmulator:
     """Emulated Net F/T CAN interface on ``bus`` (the emulator's own bus object).
 
@@ -146,8 +150,7 @@ class NetFTCANEmulator:
         """Replace the fault spec (e.g. none, to let a test settle); reseeds the draws."""
         with self._lock:
             self.injector = FaultInjector(faults)
-            stale_age = self.injector.spec.stale_age
-            self._history = deque(self._history, maxlen=stale_age + 1)
+            self._history = deque(self._history, maxlen=self.injector.spec.stale_age + 1)
 
     def service(self) -> int:
         """Lockstep: pull the newest sample, answer every waiting command; the frames read."""
@@ -249,12 +252,8 @@ class NetFTCANEmulator:
             self._send([can.Message(is_error_frame=True, is_extended_id=False)])
             return False
         if inj.fires("garbage", self.injected):
-            frames = [
-                can.Message(
-                    arbitration_id=ids[inj.randint(0, len(ids))],
-                    is_extended_id=False,
-                    data=inj.random_bytes(inj.randint(0, 8)),  # DLC 0..7: never 8
-                )
+            frames = [  # DLC 0..7: never 8
+                _frame(ids[inj.randint(0, len(ids))], inj.random_bytes(inj.randint(0, 8)))
                 for _ in range(inj.randint(1, 3))
             ]
             self.injected["garbage_frames"] += len(frames)
@@ -316,10 +315,7 @@ class NetFTCANEmulator:
         else:
             payloads = [struct.pack("<2i", *pair) for pair in ((fx, tx), (fy, ty), (fz, tz))]
             payloads.append(struct.pack("<2I", status & 0xFFFFFFFF, number & 0xFFFFFFFF))
-        return [
-            can.Message(arbitration_id=can_id, is_extended_id=False, data=payload)
-            for can_id, payload in zip(ids, payloads, strict=True)
-        ]
+        return [_frame(can_id, payload) for can_id, payload in zip(ids, payloads, strict=True)]
 
     def _send(self, frames: list[can.Message]) -> None:
         for msg in frames:

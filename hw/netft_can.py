@@ -170,11 +170,10 @@ class NetFTCAN(NetFTSensor):
                 reading = self._accept(raw, now)
                 if reading is not None:
                     newest = reading  # accepted samples only ever get newer
-        if self._request_sent_at is None:
-            self._send_request(now)
-        elif now - self._request_sent_at >= self._o.reply_timeout_s:
-            if not any(self._slots) and not self._answered_badly:
-                self.stats.lost += 1
+        sent = self._request_sent_at
+        if sent is None or now - sent >= self._o.reply_timeout_s:
+            if sent is not None and not any(self._slots) and not self._answered_badly:
+                self.stats.lost += 1  # timed out without any reply frame
             self._send_request(now)  # drops (and counts) a partial set
         first, self._first = self._first, None
         if newest is None:

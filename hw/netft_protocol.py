@@ -265,8 +265,8 @@ class Calibration:
 
     counts_per_force: float
     counts_per_torque: float
-    force_unit: str = "N"
-    torque_unit: str = "N-m"
+    force_unit: str | int = "N"  # any spelling or TCP code: kept as the canonical name
+    torque_unit: str | int = "N-m"
     source: str = "manual"
 
     def __post_init__(self) -> None:
@@ -287,13 +287,8 @@ class Calibration:
 
     @classmethod
     def from_calinfo(cls, info: CalInfo) -> Calibration:
-        return cls(
-            info.counts_per_force,
-            info.counts_per_torque,
-            unit_name("force", info.force_unit_code),
-            unit_name("torque", info.torque_unit_code),
-            source="tcp",
-        )
+        cpf, cpt = info.counts_per_force, info.counts_per_torque
+        return cls(cpf, cpt, info.force_unit_code, info.torque_unit_code, source="tcp")
 
 
 _NUMBER = re.compile(r"^[+-]?(\d+(\.\d*)?|\.\d+)([eE][+-]?\d+)?$")
@@ -323,8 +318,8 @@ def parse_netftapi2(xml_text: str | bytes) -> Calibration:
     return Calibration(
         _positive_number(root, "cfgcpf"),
         _positive_number(root, "cfgcpt"),
-        unit_name("force", _single_text(root, "scfgfu")),
-        unit_name("torque", _single_text(root, "scfgtu")),
+        _single_text(root, "scfgfu"),
+        _single_text(root, "scfgtu"),
         source="http",
     )
 

@@ -81,8 +81,8 @@ class NetFTUDP(NetFTSensor):
         self.device = o.device
         self._manual = manual_calibration(o)
         super().__init__(clock, o.receive_timeout_s, o.deliver_invalid)
-        default_start = RDTCommand.BUFFERED if o.buffered else RDTCommand.REALTIME
-        self.start_command = default_start if o.start_command is None else o.start_command
+        mode_start = RDTCommand.BUFFERED if o.buffered else RDTCommand.REALTIME
+        self.start_command = o.start_command or mode_start  # 0 is no start code: refused
         self._tracker = sequence_tracker(o)
         self.stats = NetFTStats()
         self.calibration: Calibration | None = None

@@ -152,9 +152,7 @@ class NetFTCANOptions(DriverOptions):
     )
     status_is_upper_half: bool = Field(True, description="-, short status half [U]")
     reply_timeout_s: float = Field(0.005, description="s, answer wait, then re-sent (at most 1)")
-    receive_timeout_s: float = Field(
-        0.1, description="s, silence that counts as a timeout (at most 30)"
-    )
+    receive_timeout_s: float = Field(0.1, description="s, silence taken as a timeout (at most 30)")
     start_timeout_s: float = Field(0.5, description="s, real time of the link check (at most 30)")
     start_attempts: int = Field(3, description="-, requests of the link check (1..100)")
     deliver_invalid: bool = Field(False, description="-, keep the counts of invalid samples")

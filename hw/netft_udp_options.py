@@ -156,9 +156,8 @@ def manual_calibration(options: NetFTUDPOptions) -> Calibration | None:
         raise ValueError(f"manual calibration: {exc}") from None
 
 
-def sequence_tracker(options: NetFTUDPOptions) -> SequenceTracker:
+def sequence_tracker(o: NetFTUDPOptions) -> SequenceTracker:
     """The rdt_sequence tracker the options describe; raises ValueError when they do not fit."""
-    o = options
     if o.max_sequence_jump < o.sequence_window:
         raise ValueError(
             f"max_sequence_jump ({o.max_sequence_jump}) must be >= sequence_window "
@@ -197,9 +196,7 @@ class NetFTUDPOptions(DriverOptions):
     force_unit: str | None = Field(None, description="-, e.g. N or lbf (manual)")
     torque_unit: str | None = Field(None, description="-, e.g. N-m or lbf-in (manual)")
     calibration_timeout_s: float = Field(1.0, description="s, TCP/HTTP answer wait (at most 30)")
-    receive_timeout_s: float = Field(
-        0.1, description="s, silence that counts as a timeout (at most 30)"
-    )
+    receive_timeout_s: float = Field(0.1, description="s, silence taken as a timeout (at most 30)")
     start_retries: int = Field(10, description="-, start requests re-sent if no data (0..100)")
     start_retry_interval_s: float = Field(
         0.1, description="s, wait for data after each (at most 30; the whole start 60)"
@@ -212,9 +209,7 @@ class NetFTUDPOptions(DriverOptions):
         description="Hz, the sensor's highest RDT rate (Net F/T 7000, Axia 7812): bounds the"
         " plausible rdt_sequence jump for the time elapsed",
     )
-    sequence_slack: int = Field(
-        64, description="records, plausible jump beyond max_rate_hz × the time elapsed"
-    )
+    sequence_slack: int = Field(64, description="records, plausible jump beyond max_rate_hz × time")
     sequence_window: int = Field(1024, description="records, window for late records")
     max_sequence_jump: int = Field(1 << 20, description="records, largest plausible jump")
     resync_records: int = Field(8, description="-, consistent records in a row to follow a jump")

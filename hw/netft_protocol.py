@@ -315,13 +315,9 @@ def parse_netftapi2(xml_text: str | bytes) -> Calibration:
         root = ET.fromstring(xml_text)
     except ET.ParseError as exc:
         raise ProtocolError(f"netftapi2.xml is not well-formed XML: {exc}") from None
-    return Calibration(
-        _positive_number(root, "cfgcpf"),
-        _positive_number(root, "cfgcpt"),
-        _single_text(root, "scfgfu"),
-        _single_text(root, "scfgtu"),
-        source="http",
-    )
+    counts = _positive_number(root, "cfgcpf"), _positive_number(root, "cfgcpt")
+    units = _single_text(root, "scfgfu"), _single_text(root, "scfgtu")
+    return Calibration(*counts, *units, source="http")
 
 
 # bit -> (short name, meaning). Upper half and bit meanings as decoded by netft-cpp's tests.

@@ -285,11 +285,9 @@ class NetFTCAN(NetFTSensor):
     def _open_bus(self) -> None:
         if self._bus is not None:
             return
-        kwargs: dict[str, Any] = {"interface": self._o.interface, "channel": self._o.channel}
-        if self._o.bitrate is not None:
-            kwargs["bitrate"] = self._o.bitrate
+        bitrate = {} if self._o.bitrate is None else {"bitrate": self._o.bitrate}
         try:
-            self._bus = can.Bus(**kwargs)
+            self._bus = can.Bus(interface=self._o.interface, channel=self._o.channel, **bitrate)
         except (can.CanError, OSError, ValueError, ImportError) as exc:
             raise DriverError(
                 f"cannot open the CAN bus {self._describe_bus()}: {exc} (is the interface "

@@ -16,14 +16,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from align_ctrl.signals import WrenchReading
+from hw import netft_protocol as proto
 from hw.interfaces import SensorStats, WrenchSensor, read_only
-from hw.netft_protocol import (
-    StartInterrupted,
-    StatusClass,
-    classify_status,
-    is_saturated,
-    status_reason,
-)
 
 
 @dataclass
@@ -41,7 +35,9 @@ class _DeviceDescribe:
     so ``NetFTUDP.describe(word)`` works without a driver)."""
 
     def __get__(self, driver: NetFTSensor | None, owner: type) -> Callable[[int], str]:
-        return functools.partial(status_reason, device=(owner if driver is None else driver).device)
+        return functools.partial(
+            proto.status_reason, device=(owner if driver is None else driver).device
+        )
 
 
 class NetFTSensor(WrenchSensor):
@@ -79,12 +75,12 @@ class NetFTSensor(WrenchSensor):
     @contextlib.contextmanager
     def _interruptible(self, what: str) -> Iterator[None]:
         """Ctrl-C during a start-up wait: :meth:`_abandon` what it opened, and a one-line
-        :class:`StartInterrupted` saying what was interrupted."""
+        :class:`~hw.netft_protocol.StartInterrupted` saying what was interrupted."""
         try:
             yield
         except KeyboardInterrupt:
             self._abandon()
-            raise StartInterrupted(
+            raise proto.StartInterrupted(
                 f"interrupted (Ctrl-C) while {what}; nothing was started"
             ) from None
 
@@ -97,8 +93,8 @@ class NetFTSensor(WrenchSensor):
     ) -> WrenchReading:
         """One sample as a reading: a serious status means ``valid=False`` and, unless
         ``deliver_invalid``, a NaN wrench so that it cannot be used by accident."""
-        serious = classify_status(status) is StatusClass.SERIOUS
-        saturated = is_saturated(status, self.device)
+        serious = proto.classify_status(status) is proto.StatusClass.SERIOUS
+        saturated = proto.is_saturated(status, self.device)
         if status:
             self.stats.last_status = status
         self.stats.invalid += serious

@@ -26,20 +26,10 @@ from typing import Any
 import numpy as np
 
 from align_ctrl.signals import WrenchReading
+from hw import netft_protocol as proto
 from hw.interfaces import DriverError, LifecycleState
 from hw.netft_common import NetFTCounters, NetFTSensor
-from hw.netft_protocol import (
-    READCALINFO,
-    Calibration,
-    CalInfo,
-    ProtocolError,
-    RDTCommand,
-    decode_calinfo_response,
-    decode_rdt_records,
-    encode_rdt_request,
-    encode_tcp_command,
-    parse_netftapi2,
-)
+from hw.netft_protocol import Calibration, RDTCommand
 from hw.netft_sequence import Arrival, sequence_difference
 from hw.netft_udp_options import NetFTUDPOptions, manual_calibration, sequence_tracker
 
@@ -172,14 +162,14 @@ class NetFTUDP(NetFTSensor):
             return Calibration.from_calinfo(self._read_calinfo())
         return self._read_netftapi2()
 
-    def _read_calinfo(self) -> CalInfo:
+    def _read_calinfo(self) -> proto.CalInfo:
         try:
             with socket.create_connection((self._ip, self.tcp_port), **self._connection()) as conn:
-                conn.sendall(encode_tcp_command(READCALINFO))
+                conn.sendall(proto.encode_tcp_command(proto.READCALINFO))
                 with conn.makefile("rb") as stream:  # reads until 24 bytes, EOF or timeout
                     reply = stream.read(24)
-            return decode_calinfo_response(reply)
-        except (OSError, ProtocolError) as exc:
+            return proto.decode_calinfo_response(reply)
+        except (OSError, proto.ProtocolError) as exc:
             raise DriverError(
                 f"Net F/T at {self._ip}:{self.tcp_port} did not answer READCALINFO ({exc}) within "
                 f"{self._o.calibration_timeout_s:g} s; check host and that TCP port "
@@ -195,9 +185,9 @@ class NetFTUDP(NetFTSensor):
             reply = conn.getresponse()
             body = reply.read()
             if reply.status != 200:
-                raise ProtocolError(f"HTTP {reply.status} {reply.reason}")
-            return parse_netftapi2(body)
-        except (OSError, http.client.HTTPException, ProtocolError) as exc:
+                raise proto.ProtocolError(f"HTTP {reply.status} {reply.reason}")
+            return proto.parse_netftapi2(body)
+        except (OSError, http.client.HTTPException, proto.ProtocolError) as exc:
             raise DriverError(
                 f"cannot read calibration from {url} ({exc or type(exc).__name__}); check host"
                 f" and that TCP port {self.http_port} (http_port) serves the sensor's web "
@@ -290,7 +280,7 @@ class NetFTUDP(NetFTSensor):
     def _send(self, command: int, sample_count: int = 0) -> bool:
         """Send one request; False when the sensor's host reported its RDT port unreachable
         (a connected socket hears of an earlier datagram's ICMP error on its next call)."""
-        payload = encode_rdt_request(command, sample_count)
+        payload = proto.encode_rdt_request(command, sample_count)
         for _ in range(2):  # a pending ICMP report fails one call; the next one sends
             try:
                 self._sock.send(payload)
@@ -334,8 +324,8 @@ class NetFTUDP(NetFTSensor):
                 continue
             t = self.clock()
             try:
-                records = decode_rdt_records(view[:size])
-            except ProtocolError:
+                records = proto.decode_rdt_records(view[:size])
+            except proto.ProtocolError:
                 self.stats.malformed += 1
                 continue
             for record in records:

@@ -1,23 +1,15 @@
 """ATI Net F/T over CAN bus (the box's basic, non-DeviceNet protocol), with python-can.
 
-Protocol: :mod:`hw.netft_can_protocol` (ATI Net F/T manual 9620-05-NET FT, section 15); what
-it leaves undocumented ([U], [I]) is an option, to check on the hardware or a bus capture.
+Protocol: :mod:`hw.netft_can_protocol`; what it leaves undocumented ([U], [I]) is an option.
 ``status_is_upper_half`` says which half of the 32-bit status word the short reply's 16 bits
-are (with the lower half the summary and saturation bits are invisible). The counts per N and
-per N·m are required: the CAN protocol does not carry them.
+are (with the lower half the summary and saturation bits are invisible).
 
-One request is outstanding at a time, pipelined over the control ticks: :meth:`NetFTCAN.read`
-never blocks; it drains the frames received, assembles the outstanding request's reply set
-(in any order, one 8-byte frame per reply ID), turns a complete set into a reading stamped
-with ``clock()`` and only then sends the next request, so a reading lags by about one tick.
-A request not answered within ``reply_timeout_s`` is given up (``lost`` without any reply
-frame, ``malformed`` with a part missing) and re-sent, which aborts the box's transmission.
-(In short mode only the second frame carries the sample number, so a set made of two
-answers' halves cannot be detected.) The sample number (16 bits short, 32 long) is unwrapped
-into an unbounded ``sequence``; equal or older ones are dropped as duplicate or reordered;
-gaps are not loss (the box numbers its own samples, not requests); after a silence the count
-is re-anchored. Bus trouble is counted (``bus_errors``), never raised from ``read()``.
-``activate()`` is a bounded link check whose answer is the first reading.
+One request is outstanding at a time, pipelined over the control ticks (a reading lags by
+about one tick). A request not answered within ``reply_timeout_s`` is given up (``lost``
+without any reply frame, ``malformed`` with a part missing) and re-sent, which aborts the
+box's transmission. (In short mode only the second frame carries the sample number, so a set
+made of two answers' halves cannot be detected.) Sample-number gaps are not loss (the box
+numbers its own samples, not requests); after a silence the numbering is re-anchored.
 """
 
 from __future__ import annotations
@@ -42,7 +34,6 @@ from hw.netft_can_protocol import (
     decode_short_reply,
 )
 from hw.netft_common import NetFTCounters, NetFTSensor
-from hw.netft_protocol import StartInterrupted
 
 _SEND_TIMEOUT_S = 0.001  # a full transmit queue is a bus error, not a wait in the tick
 _MAX_FRAMES_PER_READ = 512  # so a babbling node cannot hold the loop forever
@@ -58,10 +49,9 @@ class NetFTCANStats(NetFTCounters):
 
 
 class NetFTCAN(NetFTSensor):
-    """ATI Net F/T over CAN; readings (Fx, Fy, Fz, Tx, Ty, Tz) in N and N·m in the sensor
-    frame, ``sequence`` the unwrapped sample number, ``status`` the 32-bit word. Options:
-    :class:`NetFTCANOptions`. Not from configuration: ``bus``, an existing ``can.BusABC``
-    instead of interface/channel/bitrate (never shut down by the driver), and ``clock`` (s)."""
+    """Net F/T over CAN; readings in N and N·m in the sensor frame, ``sequence`` the unwrapped
+    sample number. Not from configuration: ``clock`` (s) and ``bus``, a ``can.BusABC`` in place
+    of interface/channel/bitrate (never shut down by the driver)."""
 
     Options = NetFTCANOptions
 
@@ -74,7 +64,13 @@ class NetFTCAN(NetFTSensor):
     ) -> None:
         given = {"bus": bus is not None}  # a given bus needs no interface and channel
         o = self._o = NetFTCANOptions.model_validate(options, context=given)
-        self._check_transport(bus, o)
+        if bus is not None and not isinstance(bus, can.BusABC):
+            raise ValueError(f"bus must be a can.BusABC (e.g. can.Bus(...)); got {bus!r}")
+        if bus is not None and (o.interface, o.channel, o.bitrate) != (None, None, None):
+            raise ValueError(
+                "bus was given, so interface, channel and bitrate must be left unset "
+                "(configure the bus you pass in, or pass interface/channel instead)"
+            )
         super().__init__(clock, o.receive_timeout_s, o.deliver_invalid)
         self._bus, self._owns_bus = bus, bus is None
         self.mode, self.base_id = o.mode, o.base_id
@@ -93,47 +89,23 @@ class NetFTCAN(NetFTSensor):
         self._request_sent_at: float | None = None  # clock() of the outstanding request
         self._answered_badly = False  # a malformed frame already accounted for the request
 
-    @staticmethod
-    def _check_transport(bus: Any, options: NetFTCANOptions) -> None:
-        """A given bus excludes interface, channel and bitrate (the options model requires
-        the first two when none is given)."""
-        if bus is None:
-            return
-        if not isinstance(bus, can.BusABC):
-            raise ValueError(f"bus must be a can.BusABC (e.g. can.Bus(...)); got {bus!r}")
-        if (options.interface, options.channel, options.bitrate) != (None, None, None):
-            raise ValueError(
-                "bus was given, so interface, channel and bitrate must be left unset "
-                "(configure the bus you pass in, or pass interface/channel instead)"
-            )
-
     bus = read_only("_bus", "The python-can bus in use (None while the driver has none open).")
     streaming = read_only("_streaming", "True while active (requests go out).")
     bus_errors = read_only("stats.bus_errors", "Error frames and refused sends/receives.")
 
     def on_configure(self) -> None:
-        """Open the bus unless one was given. Raises :class:`DriverError` if it cannot."""
-        try:
+        """Open the bus unless one was given."""
+        with self._interruptible(f"opening the CAN bus {self._describe_bus()}"):
             self._open_bus()
-        except KeyboardInterrupt:
-            raise StartInterrupted(
-                f"interrupted (Ctrl-C) while opening the CAN bus {self._describe_bus()}"
-            ) from None
 
     def on_activate(self) -> None:
-        """Check that the box answers, and enter streaming (fresh counters); on failure the
-        bus stays open."""
+        """A bounded link check whose answer is the first reading; on failure the bus stays
+        open."""
         self.stats = NetFTCANStats()
         self._unwrapper.reanchor()
-        self._silence.reset(None)
-        try:
+        self._heard(None)
+        with self._interruptible(f"checking the link to the Net F/T on {self._describe_bus()}"):
             self._link_check()
-        except KeyboardInterrupt:
-            self._reset_exchange()
-            raise StartInterrupted(
-                f"interrupted (Ctrl-C) during the link check of the Net F/T on "
-                f"{self._describe_bus()}; nothing was started"
-            ) from None
 
     def _link_check(self) -> None:
         for _ in range(_MAX_FRAMES_PER_READ):  # drop what was received before the check
@@ -183,7 +155,8 @@ class NetFTCAN(NetFTSensor):
                 self._bus = None
 
     def read(self) -> WrenchReading | None:
-        """The newest new sample since the last call, or None; never blocks, never raises."""
+        """Collect the reply set, then send the next request; bus trouble is counted
+        (``bus_errors``), never raised."""
         if not self._streaming or self._bus is None:
             return None
         now = self.clock()
@@ -197,16 +170,15 @@ class NetFTCAN(NetFTSensor):
                 reading = self._accept(raw, now)
                 if reading is not None:
                     newest = reading  # accepted samples only ever get newer
-        if self._request_sent_at is None:
-            self._send_request(now)
-        elif now - self._request_sent_at >= self._o.reply_timeout_s:
-            if not any(self._slots) and not self._answered_badly:
-                self.stats.lost += 1
+        sent = self._request_sent_at
+        if sent is None or now - sent >= self._o.reply_timeout_s:
+            if sent is not None and not any(self._slots) and not self._answered_badly:
+                self.stats.lost += 1  # timed out without any reply frame
             self._send_request(now)  # drops (and counts) a partial set
         first, self._first = self._first, None
         if newest is None:
             newest = first
-        if newest is None and self._silence.nothing_new(now, self.stats):
+        if newest is None and self._nothing_new(now):
             self._unwrapper.reanchor()  # the box may have rebooted or moved on by half the range
         return newest
 
@@ -246,13 +218,9 @@ class NetFTCAN(NetFTSensor):
         if any(part is None for part in self._slots):
             return None
         parts: list[bytes] = self._slots  # type: ignore[assignment]  # all filled
-        self._slots = [None] * len(self._slots)
-        self._request_sent_at = None
-        self._answered_badly = False
+        self._reset_exchange()  # the request is answered
         self.stats.received += 1
-        if self.mode == "short":
-            return decode_short_reply(parts[0], parts[1])
-        return decode_long_reply(parts)
+        return decode_short_reply(*parts) if self.mode == "short" else decode_long_reply(parts)
 
     def _accept(self, raw: RawSample, now: float) -> WrenchReading | None:
         kind, sequence = self._unwrapper.classify(raw.sample)
@@ -265,7 +233,7 @@ class NetFTCAN(NetFTSensor):
         status = raw.status
         if self.mode == "short" and self._o.status_is_upper_half:
             status <<= 16
-        self._silence.arrived(now)
+        self._heard(now)
         return self._reading(raw.counts, status, now, sequence)
 
     def _send_request(self, now: float) -> None:
@@ -279,6 +247,8 @@ class NetFTCAN(NetFTSensor):
         self._slots = [None] * len(self._slots)
         self._request_sent_at = None
         self._answered_badly = False
+
+    _abandon = _reset_exchange  # an interrupted link check leaves no request outstanding
 
     def _command(self, opcode: int, what: str) -> None:
         if self._bus is None:
@@ -315,11 +285,9 @@ class NetFTCAN(NetFTSensor):
     def _open_bus(self) -> None:
         if self._bus is not None:
             return
-        kwargs: dict[str, Any] = {"interface": self._o.interface, "channel": self._o.channel}
-        if self._o.bitrate is not None:
-            kwargs["bitrate"] = self._o.bitrate
+        bitrate = {} if self._o.bitrate is None else {"bitrate": self._o.bitrate}
         try:
-            self._bus = can.Bus(**kwargs)
+            self._bus = can.Bus(interface=self._o.interface, channel=self._o.channel, **bitrate)
         except (can.CanError, OSError, ValueError, ImportError) as exc:
             raise DriverError(
                 f"cannot open the CAN bus {self._describe_bus()}: {exc} (is the interface "

@@ -40,7 +40,7 @@ from dataclasses import dataclass
 from typing import NamedTuple
 
 import numpy as np
-from numpy.typing import ArrayLike, NDArray
+from numpy.typing import NDArray
 
 from align_ctrl.errors import DriverError
 
@@ -50,9 +50,8 @@ class ProtocolError(ValueError):
 
 
 class StartInterrupted(DriverError, KeyboardInterrupt):
-    """Ctrl-C during a Net F/T driver's start-up wait (calibration, start requests, link
-    check). A :class:`DriverError`, so that the command line reports it in one line, and a
-    :class:`KeyboardInterrupt`, so that a script's Ctrl-C handling still sees it."""
+    """Ctrl-C during a Net F/T driver's start-up wait: a :class:`DriverError`, so that the
+    command line reports it in one line, and a :class:`KeyboardInterrupt` for scripts."""
 
 
 RDT_HEADER = 0x1234
@@ -101,8 +100,8 @@ class RDTRecord(NamedTuple):
 def encode_rdt_request(
     command: int, sample_count: int = 0, *, address: str | None = None, port: int | None = None
 ) -> bytes:
-    """Encode an RDT request: 8 bytes, or 14 with ``address`` and ``port`` (extended form,
-    the 0x8000 flag is added here; the stream then goes to that IPv4 address and port)."""
+    """Encode an RDT request: 8 bytes, or 14 with ``address`` and ``port`` (the extended form:
+    the stream goes to that IPv4 address and port)."""
     if not 0 <= command <= 0x7FFF:
         raise ValueError(
             f"RDT command must be in 0..0x7FFF (0x8000 is the extended flag); got {command:#x}"
@@ -146,8 +145,7 @@ def encode_rdt_record(record: RDTRecord) -> bytes:
 
 
 def decode_rdt_records(data: bytes | bytearray | memoryview) -> list[RDTRecord]:
-    """Split a datagram into its records; :class:`ProtocolError` for an empty one or a length
-    that is not a multiple of 36 bytes."""
+    """Split a datagram into its records (:class:`ProtocolError` unless a whole number)."""
     size = len(data)
     if size == 0 or size % RDT_RECORD_SIZE:
         raise ProtocolError(f"RDT datagram length must be a positive multiple of 36; got {size}")
@@ -158,11 +156,7 @@ TCP_COMMAND_SIZE = 20
 CALINFO_RESPONSE = struct.Struct(">HBBII6H")  # 24 bytes
 
 
-class TCPCommand(enum.IntEnum):
-    READFT = 0
-    READCALINFO = 1
-    WRITETRANSFORM = 2
-    WRITETHRESHOLD = 3
+READCALINFO = 1  # TCP command code (READFT 0, WRITETRANSFORM 2, WRITETHRESHOLD 3)
 
 
 class CalInfo(NamedTuple):
@@ -175,7 +169,7 @@ class CalInfo(NamedTuple):
     scale_factors: tuple[int, int, int, int, int, int] = (1,) * 6
 
 
-def encode_tcp_command(command: int = TCPCommand.READCALINFO) -> bytes:
+def encode_tcp_command(command: int = READCALINFO) -> bytes:
     """A 20-byte TCP command with no arguments (code in byte 0, the rest zero)."""
     if not 0 <= command <= 0xFF:
         raise ValueError(f"TCP command code must fit in one byte; got {command}")
@@ -200,8 +194,8 @@ def decode_calinfo_response(data: bytes) -> CalInfo:
     header, fu, tu, cpf, cpt, *scale = CALINFO_RESPONSE.unpack(data)
     if header != RDT_HEADER:
         raise ProtocolError(f"READCALINFO response header must be 0x1234; got {header:#06x}")
-    force_unit_name(fu)  # validates the code
-    torque_unit_name(tu)
+    unit_code("force", fu)  # validates the codes
+    unit_code("torque", tu)
     if cpf == 0 or cpt == 0:
         raise ProtocolError(f"counts per unit must be positive; got cpf={cpf}, cpt={cpt}")
     return CalInfo(fu, tu, cpf, cpt, tuple(scale))
@@ -227,64 +221,40 @@ TORQUE_UNITS: dict[int, tuple[str, float]] = {
     5: ("kgf-cm", _G_N * 0.01),
     6: ("kN-m", 1000.0),
 }
-# Spellings seen in netftapi2.xml and calibration files, after _normalise_unit.
+# Spellings seen in netftapi2.xml and calibration files, without case and separators.
 _FORCE_ALIASES = {"lbf": 1, "lb": 1, "n": 2, "klbf": 3, "kn": 4, "kgf": 5, "kg": 5, "g": 6, "gf": 6}
-_TORQUE_ALIASES = {
-    **dict.fromkeys(("lbf-in", "lbfin", "lb-in", "in-lb"), 1),
-    **dict.fromkeys(("lbf-ft", "lbfft", "lb-ft", "ft-lb"), 2),
-    **dict.fromkeys(("n-m", "nm"), 3),
-    **dict.fromkeys(("n-mm", "nmm"), 4),
-    **dict.fromkeys(("kg-cm", "kgf-cm", "kgcm"), 5),
-    **dict.fromkeys(("kn-m", "knm"), 6),
-}
+_TORQUE_ALIASES = (
+    {"nm": 3, "nmm": 4, "kgcm": 5, "kgfcm": 5, "knm": 6}
+    | dict.fromkeys(("lbfin", "lbin", "inlb"), 1)
+    | dict.fromkeys(("lbfft", "lbft", "ftlb"), 2)
+)
+_UNITS = {"force": (FORCE_UNITS, _FORCE_ALIASES), "torque": (TORQUE_UNITS, _TORQUE_ALIASES)}
 
 
-def _normalise_unit(name: str) -> str:
-    # Case and the separator vary between firmware versions (N-m, Nm, N·m, N m).
-    return re.sub(r"[\s·*.]+", "-", name.strip()).strip("-").lower()
-
-
-def _unit_code(name: str | int, aliases: dict[str, int], table: dict, kind: str) -> int:
+def unit_code(kind: str, name: str | int) -> int:
+    """1-based TCP code of a ``kind`` ("force" or "torque") unit given by its name (any known
+    spelling) or its code."""
+    table, aliases = _UNITS[kind]
     if isinstance(name, int) and not isinstance(name, bool):
         if name not in table:
-            raise ProtocolError(
-                f"unknown {kind} unit code {name}; 1-based codes are {sorted(table)}"
-            )
+            raise ProtocolError(f"unknown {kind} unit code {name}; 1-based codes: {sorted(table)}")
         return name
-    key = _normalise_unit(str(name))
-    code = aliases.get(key, aliases.get(key.replace("-", "")))
+    # Case and the separator vary between firmware versions (N-m, Nm, N·m, N m).
+    code = aliases.get(re.sub(r"[\s·*.-]+", "", str(name)).lower())
     if code is None:
         known = ", ".join(n for n, _ in table.values())
         raise ProtocolError(f"unknown {kind} unit {name!r}; known: {known}")
     return code
 
 
-def force_unit_code(name: str | int) -> int:
-    """1-based TCP code of a force unit given its name (any known spelling) or code."""
-    return _unit_code(name, _FORCE_ALIASES, FORCE_UNITS, "force")
+def unit_name(kind: str, unit: str | int) -> str:
+    """The canonical spelling of a ``kind`` unit."""
+    return _UNITS[kind][0][unit_code(kind, unit)][0]
 
 
-def torque_unit_code(name: str | int) -> int:
-    """1-based TCP code of a torque unit given its name (any known spelling) or code."""
-    return _unit_code(name, _TORQUE_ALIASES, TORQUE_UNITS, "torque")
-
-
-def force_unit_name(unit: str | int) -> str:
-    return FORCE_UNITS[force_unit_code(unit)][0]
-
-
-def torque_unit_name(unit: str | int) -> str:
-    return TORQUE_UNITS[torque_unit_code(unit)][0]
-
-
-def force_unit_to_newton(unit: str | int) -> float:
-    """Newtons per one ``unit`` of force (e.g. 4.4482216152605 for lbf)."""
-    return FORCE_UNITS[force_unit_code(unit)][1]
-
-
-def torque_unit_to_newton_metre(unit: str | int) -> float:
-    """Newton-metres per one ``unit`` of torque (e.g. 0.112984829... for lbf-in)."""
-    return TORQUE_UNITS[torque_unit_code(unit)][1]
+def unit_to_si(kind: str, unit: str | int) -> float:
+    """N (force) or N·m (torque) per one ``unit``, e.g. 4.4482216152605 for lbf."""
+    return _UNITS[kind][0][unit_code(kind, unit)][1]
 
 
 @dataclass(frozen=True)
@@ -295,39 +265,30 @@ class Calibration:
 
     counts_per_force: float
     counts_per_torque: float
-    force_unit: str = "N"
-    torque_unit: str = "N-m"
+    force_unit: str | int = "N"  # any spelling or TCP code: kept as the canonical name
+    torque_unit: str | int = "N-m"
     source: str = "manual"
 
     def __post_init__(self) -> None:
-        for name in ("counts_per_force", "counts_per_torque"):
-            value = getattr(self, name)
+        for kind in ("force", "torque"):
+            value = getattr(self, f"counts_per_{kind}")
             if not (math.isfinite(value) and value > 0):
-                raise ValueError(f"{name} must be a positive finite number; got {value}")
-        # Canonical spelling, and an early error for an unknown unit.
-        object.__setattr__(self, "force_unit", force_unit_name(self.force_unit))
-        object.__setattr__(self, "torque_unit", torque_unit_name(self.torque_unit))
+                raise ValueError(f"counts_per_{kind} must be a positive finite number; got {value}")
+            # Canonical spelling, and an early error for an unknown unit.
+            unit = f"{kind}_unit"
+            object.__setattr__(self, unit, unit_name(kind, getattr(self, unit)))
 
     @property
     def si_per_count(self) -> NDArray[np.float64]:
         """(6,) multipliers: N per count for Fx..Fz, N·m per count for Tx..Tz."""
-        f = force_unit_to_newton(self.force_unit) / self.counts_per_force
-        t = torque_unit_to_newton_metre(self.torque_unit) / self.counts_per_torque
+        f = unit_to_si("force", self.force_unit) / self.counts_per_force
+        t = unit_to_si("torque", self.torque_unit) / self.counts_per_torque
         return np.array([f, f, f, t, t, t])
-
-    def to_si(self, counts: ArrayLike) -> NDArray[np.float64]:
-        """Counts (6,) → (fx, fy, fz [N], tx, ty, tz [N·m]) in the sensor frame."""
-        return np.asarray(counts, dtype=float) * self.si_per_count
 
     @classmethod
     def from_calinfo(cls, info: CalInfo) -> Calibration:
-        return cls(
-            info.counts_per_force,
-            info.counts_per_torque,
-            force_unit_name(info.force_unit_code),
-            torque_unit_name(info.torque_unit_code),
-            source="tcp",
-        )
+        cpf, cpt = info.counts_per_force, info.counts_per_torque
+        return cls(cpf, cpt, info.force_unit_code, info.torque_unit_code, source="tcp")
 
 
 _NUMBER = re.compile(r"^[+-]?(\d+(\.\d*)?|\.\d+)([eE][+-]?\d+)?$")
@@ -348,21 +309,15 @@ def _positive_number(root: ET.Element, tag: str) -> float:
 
 
 def parse_netftapi2(xml_text: str | bytes) -> Calibration:
-    """Counts per unit and units from the sensor's ``/netftapi2.xml`` page.
-
-    Requires ``cfgcpf``, ``cfgcpt``, ``scfgfu``, ``scfgtu`` exactly once each (anywhere in the
-    document); numbers may be decimal or exponent notation."""
+    """Counts per unit and units from the sensor's ``/netftapi2.xml`` page (``cfgcpf``,
+    ``cfgcpt``, ``scfgfu``, ``scfgtu`` exactly once each, anywhere in the document)."""
     try:
         root = ET.fromstring(xml_text)
     except ET.ParseError as exc:
         raise ProtocolError(f"netftapi2.xml is not well-formed XML: {exc}") from None
-    return Calibration(
-        _positive_number(root, "cfgcpf"),
-        _positive_number(root, "cfgcpt"),
-        force_unit_name(_single_text(root, "scfgfu")),
-        torque_unit_name(_single_text(root, "scfgtu")),
-        source="http",
-    )
+    counts = _positive_number(root, "cfgcpf"), _positive_number(root, "cfgcpt")
+    units = _single_text(root, "scfgfu"), _single_text(root, "scfgtu")
+    return Calibration(*counts, *units, source="http")
 
 
 # bit -> (short name, meaning). Upper half and bit meanings as decoded by netft-cpp's tests.
@@ -414,16 +369,12 @@ AXIA_STATUS_BITS: dict[int, tuple[str, str]] = {
     1: ("supply", "supply voltage out of range"),
     0: ("temperature", "temperature out of range"),
 }
-SATURATION_BIT = 1 << 17
-AXIA_SATURATION_BITS = (1 << 30) | (1 << 27)  # F/T out of range, gage out of range
-MONITOR_LATCHED_BIT = 1 << 16
-SUMMARY_ERROR_BIT = 1 << 31
-STATUS_WARNING_WORD = SUMMARY_ERROR_BIT | MONITOR_LATCHED_BIT  # 0x80010000
+STATUS_WARNING_WORD = 1 << 31 | 1 << 16  # 0x80010000: summary + latched monitor condition
 
 #: device -> (its status table, the bits that mean saturation).
 DEVICES: dict[str, tuple[dict[int, tuple[str, str]], int]] = {
-    "netft": (STATUS_BITS, SATURATION_BIT),
-    "axia": (AXIA_STATUS_BITS, AXIA_SATURATION_BITS),
+    "netft": (STATUS_BITS, 1 << 17),
+    "axia": (AXIA_STATUS_BITS, 1 << 30 | 1 << 27),
 }
 
 
@@ -445,34 +396,27 @@ class StatusClass(enum.Enum):
     SERIOUS = "serious"
 
 
+_CLASSES = {0: StatusClass.HEALTHY, STATUS_WARNING_WORD: StatusClass.WARNING}
+
+
 def decode_status(status: int, device: str = "netft") -> tuple[str, ...]:
-    """Short names of the set bits, most significant first (``bitN`` for undocumented ones),
-    in ``device``'s table ("netft" or "axia")."""
+    """Short names of the set bits, most significant first (``bitN`` for undocumented ones)."""
     table, _ = _table(device)
     return tuple(table.get(bit, (f"bit{bit}", ""))[0] for bit in _set_bits(status))
 
 
 def classify_status(status: int) -> StatusClass:
-    """0 healthy; exactly 0x80010000 (only the latched monitor condition) a warning; else
-    serious, including 0x00010000 alone (a latch bit without the summary bit is abnormal)."""
-    status &= _U32_MAX
-    if status == 0:
-        return StatusClass.HEALTHY
-    if status == STATUS_WARNING_WORD:
-        return StatusClass.WARNING
-    return StatusClass.SERIOUS
+    """Serious includes 0x00010000 alone: a latch bit without the summary bit is abnormal."""
+    return _CLASSES.get(status & _U32_MAX, StatusClass.SERIOUS)
 
 
 def is_saturated(status: int, device: str = "netft") -> bool:
-    """The counts are beyond the transducer's range, so not trustworthy: bit 17 on a Net F/T
-    (saturation or A/D error), bit 30 (F/T out of range) or 27 (gage out of range) on an
-    Ethernet Axia."""
+    """The counts are beyond the transducer's range, so not trustworthy."""
     return bool(status & _table(device)[1])
 
 
 def status_reason(status: int, device: str = "netft") -> str:
-    """One line for an operator, e.g. ``"serious (0x80020000): summary: some error present;
-    transducer saturation or A/D error"``."""
+    """One line for an operator: the class, the word and the meaning of each bit set."""
     table, _ = _table(device)
     status &= _U32_MAX
     kind = classify_status(status)

@@ -1,18 +1,8 @@
 """ATI Net F/T (and Ethernet Axia) driver over UDP Raw Data Transfer (RDT); docs/hardware.md.
 
-``configure()`` reads the counts per unit from the sensor (TCP READCALINFO, HTTP
-``/netftapi2.xml``) or takes them by hand; ``activate()`` sends the start request (0x0002, or
-0x0003 buffered) on a fresh socket and re-sends it ``start_retries`` times until data arrives.
-Every (re)start uses a new socket: the device streams to whoever sent the latest command, so
-records of an old stream go to a closed port. :meth:`NetFTUDP.read` never blocks: it drains
-the socket, accounts for each record's rdt_sequence and returns the newest record in N and N·m
-(sensor frame), stamped with ``clock()`` when its datagram was taken.
-
-The socket is connected to the sensor's (host, rdt_port), so the kernel drops other senders;
-a record from the sensor's address may run ahead of the newest only by what the sensor can have
-produced since (``max_rate_hz``, ``sequence_slack``). RDT has no authentication: a forger on
-the sensor's address with a plausible sequence cannot be told apart (docs/hardware.md, "What
-the Net F/T protocol cannot protect against").
+Every (re)start uses a new socket, connected to the sensor's (host, rdt_port): the device
+streams to whoever sent the latest command, so records of an old stream go to a closed port,
+and the kernel drops other senders. :meth:`NetFTUDP.read` never blocks.
 
 Inferred, hence options or stated here: records come from the RDT port; a bias or latch
 reset may end the stream (always restarted afterwards); the rdt_sequence plausibility limits;
@@ -29,45 +19,37 @@ import math
 import select
 import socket
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
 from align_ctrl.signals import WrenchReading
+from hw import netft_protocol as proto
 from hw.interfaces import DriverError, LifecycleState
 from hw.netft_common import NetFTCounters, NetFTSensor
-from hw.netft_protocol import (
-    Calibration,
-    CalInfo,
-    ProtocolError,
-    RDTCommand,
-    StartInterrupted,
-    TCPCommand,
-    decode_calinfo_response,
-    decode_rdt_records,
-    encode_rdt_request,
-    encode_tcp_command,
-    parse_netftapi2,
-)
+from hw.netft_protocol import Calibration, RDTCommand
 from hw.netft_sequence import Arrival, sequence_difference
 from hw.netft_udp_options import NetFTUDPOptions, manual_calibration, sequence_tracker
 
 _MAX_DATAGRAMS_PER_READ = 10_000  # bounds one read() under a flood; the rest waits
 _RECV_BUFFER = 65_536  # larger than any UDP payload, so no datagram is ever truncated
+# A record that is not new: the counter it goes to.
+_DROPPED = {
+    Arrival.DUPLICATE: "duplicates",
+    Arrival.REORDERED: "reordered",
+    Arrival.IMPLAUSIBLE: "implausible",
+}
 
 
 @dataclass
 class NetFTStats(NetFTCounters):
-    """:class:`NetFTCounters` plus the RDT specifics. ``received`` counts every record (a
-    buffered datagram holds several), duplicates included; a late record within the window
-    moves from ``lost`` to ``reordered``; ``malformed``: datagrams not a whole number of
-    records; ``implausible``: records jumping further ahead than the sensor can have produced
-    (dropped, the stream untouched); ``resyncs``: new numberings followed after
-    ``resync_records`` consistent records; ``ft_sequence_backwards`` / ``ft_sequence_stalls``:
-    the internal sample counter went back (reboot) / stood still; ``foreign``: other senders'
-    datagrams the kernel let through (0 on a connected socket); ``restarts``: streams started."""
+    """:class:`NetFTCounters` plus the RDT specifics. ``received`` counts every record,
+    duplicates included; ``implausible``: records further ahead than the sensor can have
+    produced (dropped); ``resyncs``: new numberings followed; ``ft_sequence_backwards`` /
+    ``ft_sequence_stalls``: the internal sample counter went back (reboot) / stood still;
+    ``restarts``: streams started."""
 
     implausible: int = 0
     resyncs: int = 0
@@ -77,8 +59,8 @@ class NetFTStats(NetFTCounters):
 
 
 class NetFTUDP(NetFTSensor):
-    """Net F/T over UDP RDT; readings in N and N·m in the sensor frame. Options:
-    :class:`NetFTUDPOptions`; not from configuration: ``clock`` (s, stamps and timeouts)."""
+    """Net F/T over UDP RDT; readings in N and N·m in the sensor frame, stamped with ``clock``
+    (s, not from configuration) when their datagram was taken."""
 
     Options = NetFTUDPOptions
 
@@ -89,8 +71,8 @@ class NetFTUDP(NetFTSensor):
         self.device = o.device
         self._manual = manual_calibration(o)
         super().__init__(clock, o.receive_timeout_s, o.deliver_invalid)
-        default_start = RDTCommand.BUFFERED if o.buffered else RDTCommand.REALTIME
-        self.start_command = default_start if o.start_command is None else o.start_command
+        mode_start = RDTCommand.BUFFERED if o.buffered else RDTCommand.REALTIME
+        self.start_command = o.start_command or mode_start  # 0 is no start code: refused
         self._tracker = sequence_tracker(o)
         self.stats = NetFTStats()
         self.calibration: Calibration | None = None
@@ -106,25 +88,30 @@ class NetFTUDP(NetFTSensor):
         self._refusals = 0  # 'port unreachable' reports heard during a start
 
     def on_configure(self) -> None:
-        """Resolve the host and read the calibration (counts per unit)."""
-        with self._interruptible("resolving the host and reading the calibration"):
-            self._ip = self._resolve()
+        with self._waiting("resolving the host and reading the calibration"):
+            try:
+                address = socket.getaddrinfo(self.host, None, socket.AF_INET, socket.SOCK_DGRAM)
+            except OSError as exc:
+                raise DriverError(
+                    f"cannot resolve the Net F/T host {self.host!r} ({exc}); check host, e.g. "
+                    "give its IP address"
+                ) from None
+            self._ip = address[0][4][0]
             self.calibration = self._read_calibration()
         self.si_per_count = self.calibration.si_per_count
 
     def on_activate(self) -> None:
-        """Start streaming on a new socket and wait for the first datagram (fresh counters)."""
         self.stats = NetFTStats()
         self._start_stream()
 
     def on_deactivate(self) -> None:
-        """Send stop (0x0000); the device does not acknowledge it."""
+        """Send stop (0x0000, not acknowledged)."""
         self._streaming = False  # read() returns nothing from here on, whatever the network
         if self._sock is not None:
             self._send(RDTCommand.STOP)
 
     def on_cleanup(self) -> None:
-        """Release the socket (the calibration read stays readable)."""
+        """Release the socket (the calibration stays readable)."""
         if self._sock is not None:
             self._sock.close()
             self._sock = None
@@ -132,7 +119,7 @@ class NetFTUDP(NetFTSensor):
 
     def bias(self) -> None:
         """Software tare at the current load (0x0042, not acknowledged), then restart the
-        stream and wait for it. Not a way to hide drift, saturation or a wrong calibration."""
+        stream. Not a way to hide drift, saturation or a wrong calibration."""
         self._command_then_restart(RDTCommand.BIAS)
 
     def reset_latch(self) -> None:
@@ -152,32 +139,21 @@ class NetFTUDP(NetFTSensor):
             self._latch_fault(f"the stream did not restart after {command.name}: {error}")
             raise
 
-    @contextlib.contextmanager
-    def _interruptible(self, what: str) -> Iterator[None]:
-        """Ctrl-C during a start-up wait: a one-line :class:`StartInterrupted`."""
-        try:
-            yield
-        except KeyboardInterrupt:
-            if isinstance(self._sock, socket.socket) and not self._streaming:
-                with contextlib.suppress(OSError):
-                    self._sock.close()
-                self._sock = None
-            raise StartInterrupted(
-                f"interrupted (Ctrl-C) while {what} for the Net F/T at {self.host} "
-                f"(rdt_port {self.rdt_port}); nothing was started"
-            ) from None
+    def _abandon(self) -> None:
+        if isinstance(self._sock, socket.socket) and not self._streaming:
+            with contextlib.suppress(OSError):
+                self._sock.close()
+            self._sock = None
 
-    def _resolve(self) -> str:
-        try:
-            return socket.getaddrinfo(self.host, None, socket.AF_INET, socket.SOCK_DGRAM)[0][4][0]
-        except OSError as exc:
-            raise DriverError(
-                f"cannot resolve the Net F/T host {self.host!r} ({exc}); check host, e.g. "
-                "give its IP address"
-            ) from None
+    def _waiting(self, what: str) -> contextlib.AbstractContextManager[None]:
+        return self._interruptible(
+            f"{what} for the Net F/T at {self.host} (rdt_port {self.rdt_port})"
+        )
 
-    def _source_address(self) -> tuple[str, int] | None:
-        return None if self._o.bind_address is None else (self._o.bind_address, 0)
+    def _connection(self) -> dict[str, Any]:
+        """How the calibration reads connect: their timeout, from ``bind_address`` if given."""
+        bind = self._o.bind_address
+        return {"timeout": self._o.calibration_timeout_s, "source_address": bind and (bind, 0)}
 
     def _read_calibration(self) -> Calibration:
         if self._manual is not None:
@@ -186,21 +162,16 @@ class NetFTUDP(NetFTSensor):
             return Calibration.from_calinfo(self._read_calinfo())
         return self._read_netftapi2()
 
-    def _read_calinfo(self) -> CalInfo:
-        where = f"{self._ip}:{self.tcp_port}"
+    def _read_calinfo(self) -> proto.CalInfo:
         try:
-            with socket.create_connection(
-                (self._ip, self.tcp_port),
-                timeout=self._o.calibration_timeout_s,
-                source_address=self._source_address(),
-            ) as conn:
-                conn.sendall(encode_tcp_command(TCPCommand.READCALINFO))
+            with socket.create_connection((self._ip, self.tcp_port), **self._connection()) as conn:
+                conn.sendall(proto.encode_tcp_command(proto.READCALINFO))
                 with conn.makefile("rb") as stream:  # reads until 24 bytes, EOF or timeout
                     reply = stream.read(24)
-            return decode_calinfo_response(reply)
-        except (OSError, ProtocolError) as exc:
+            return proto.decode_calinfo_response(reply)
+        except (OSError, proto.ProtocolError) as exc:
             raise DriverError(
-                f"Net F/T at {where} did not answer READCALINFO ({exc}) within "
+                f"Net F/T at {self._ip}:{self.tcp_port} did not answer READCALINFO ({exc}) within "
                 f"{self._o.calibration_timeout_s:g} s; check host and that TCP port "
                 f"{self.tcp_port} (tcp_port) is reachable{self._bound_hint(exc)}, or use "
                 "calibration_source='http' or 'manual'"
@@ -208,20 +179,15 @@ class NetFTUDP(NetFTSensor):
 
     def _read_netftapi2(self) -> Calibration:
         url = f"http://{self._ip}:{self.http_port}/netftapi2.xml"
-        conn = http.client.HTTPConnection(
-            self._ip,
-            self.http_port,
-            timeout=self._o.calibration_timeout_s,
-            source_address=self._source_address(),
-        )
+        conn = http.client.HTTPConnection(self._ip, self.http_port, **self._connection())
         try:
             conn.request("GET", "/netftapi2.xml")
             reply = conn.getresponse()
             body = reply.read()
             if reply.status != 200:
-                raise ProtocolError(f"HTTP {reply.status} {reply.reason}")
-            return parse_netftapi2(body)
-        except (OSError, http.client.HTTPException, ProtocolError) as exc:
+                raise proto.ProtocolError(f"HTTP {reply.status} {reply.reason}")
+            return proto.parse_netftapi2(body)
+        except (OSError, http.client.HTTPException, proto.ProtocolError) as exc:
             raise DriverError(
                 f"cannot read calibration from {url} ({exc or type(exc).__name__}); check host"
                 f" and that TCP port {self.http_port} (http_port) serves the sensor's web "
@@ -239,7 +205,7 @@ class NetFTUDP(NetFTSensor):
         return ""
 
     def _start_stream(self, before: RDTCommand | None = None) -> None:
-        with self._interruptible("waiting for the first RDT data"):
+        with self._waiting("waiting for the first RDT data"):
             self._new_socket()
             t_sent = self.clock()  # the new socket is empty: every record comes after this
             if before is not None:
@@ -270,7 +236,7 @@ class NetFTUDP(NetFTSensor):
         self._tracker.reset(0)  # a new request numbers its records from 1
         self._last_ft = None  # compare internal sample numbers within one stream only
         self._streaming = True
-        self._silence.reset(self.clock())
+        self._heard(self.clock())
         self._empty_t = self._newest_ref_t = t_sent
         self.stats.restarts += 1
 
@@ -314,7 +280,7 @@ class NetFTUDP(NetFTSensor):
     def _send(self, command: int, sample_count: int = 0) -> bool:
         """Send one request; False when the sensor's host reported its RDT port unreachable
         (a connected socket hears of an earlier datagram's ICMP error on its next call)."""
-        payload = encode_rdt_request(command, sample_count)
+        payload = proto.encode_rdt_request(command, sample_count)
         for _ in range(2):  # a pending ICMP report fails one call; the next one sends
             try:
                 self._sock.send(payload)
@@ -331,14 +297,13 @@ class NetFTUDP(NetFTSensor):
         return False
 
     def read(self) -> WrenchReading | None:
-        """The newest sample not returned before (N, N·m, sensor frame), or None. Never blocks."""
         if not self._streaming or self._sock is None:
             return None
         newest = self._drain()
         if newest is not None:
-            self._silence.arrived(newest.t)
+            self._heard(newest.t)
             return newest
-        self._silence.nothing_new(self.clock(), self.stats)
+        self._nothing_new(self.clock())
         return None
 
     def _drain(self) -> WrenchReading | None:
@@ -357,27 +322,19 @@ class NetFTUDP(NetFTSensor):
             if ip != self._ip or port != self.rdt_port:  # the kernel drops these: belt and braces
                 self.stats.foreign += 1
                 continue
-            reading = self._parse_datagram(view[:size], self.clock(), empty_before)
-            if reading is not None:
-                newest = reading
+            t = self.clock()
+            try:
+                records = proto.decode_rdt_records(view[:size])
+            except proto.ProtocolError:
+                self.stats.malformed += 1
+                continue
+            for record in records:
+                self.stats.received += 1
+                if self._accept(record.rdt_sequence, t, empty_before):
+                    self._check_ft_sequence(record.ft_sequence)
+                    newest = self._reading(record.counts, record.status, t, record.rdt_sequence)
         if emptied:
             self._empty_t = self.clock()
-        return newest
-
-    def _parse_datagram(
-        self, data: memoryview, t: float, empty_before: float
-    ) -> WrenchReading | None:
-        try:
-            records = decode_rdt_records(data)
-        except ProtocolError:
-            self.stats.malformed += 1
-            return None
-        newest = None
-        for record in records:
-            self.stats.received += 1
-            if self._accept(record.rdt_sequence, t, empty_before):
-                self._check_ft_sequence(record.ft_sequence)
-                newest = self._reading(record.counts, record.status, t, record.rdt_sequence)
         return newest
 
     def _plausible_ahead(self, t: float) -> int:
@@ -395,21 +352,14 @@ class NetFTUDP(NetFTSensor):
             stats.resyncs += verdict.resynced
             self._newest_ref_t = empty_before
             return True
-        if verdict.arrival is Arrival.DUPLICATE:
-            stats.duplicates += 1
-        elif verdict.arrival is Arrival.REORDERED:
-            stats.reordered += 1
-            if verdict.recovered:
-                stats.lost -= 1  # it was counted lost when the gap appeared; it arrived late
-        else:
-            stats.implausible += 1
+        counter = _DROPPED[verdict.arrival]
+        setattr(stats, counter, getattr(stats, counter) + 1)
+        stats.lost -= verdict.recovered  # counted lost when the gap appeared; it arrived late
         return False
 
     def _check_ft_sequence(self, ft_sequence: int) -> None:
         if self._last_ft is not None:
             step = sequence_difference(ft_sequence, self._last_ft)
-            if step < 0:
-                self.stats.ft_sequence_backwards += 1
-            elif step == 0:
-                self.stats.ft_sequence_stalls += 1
+            self.stats.ft_sequence_backwards += step < 0
+            self.stats.ft_sequence_stalls += step == 0
         self._last_ft = ft_sequence

@@ -1,38 +1,29 @@
 """A Net F/T box on a python-can bus: answers the CAN protocol of :mod:`hw.netft_can`.
 
-The emulator listens on its own bus object (e.g. ``can.Bus(interface="virtual", channel=...)``)
-for one-byte commands on ``base_id`` and answers as the box does:
-
-* REQUEST SHORT (0x02): frames ``base+5`` (Fx, Tx, Fy, Ty) and ``base+6`` (Fz, Tz, status,
-  sample number), 16-bit little-endian, standard 11-bit IDs, DLC 8;
-* REQUEST LONG (``long_opcode``, [I] 0x01): four frames on ``base + long_reply_offsets`` with
-  (Fx, Tx), (Fy, Ty), (Fz, Tz) as i32 and (status, sample) as u32, little-endian;
-* BIAS (0x04): a software tare at the newest sample;
-* CLEAR LATCH (``clear_latch_opcode``, [U] 0x08): clears the monitor-latch bit of
-  :attr:`NetFTCANEmulator.status`.
+On its own bus object (e.g. ``can.Bus(interface="virtual", channel=...)``) the emulator takes
+one-byte commands on ``base_id``: REQUEST SHORT (0x02) → frames ``base+5`` (Fx, Tx, Fy, Ty)
+and ``base+6`` (Fz, Tz, status, sample number), 16-bit little-endian, DLC 8; REQUEST LONG
+(``long_opcode``, [I] 0x01) → four frames on ``base + long_reply_offsets``, (Fx, Tx), (Fy, Ty),
+(Fz, Tz) as i32 and (status, sample) as u32; BIAS (0x04) → a software tare at the newest
+sample; CLEAR LATCH (``clear_latch_opcode``, [U] 0x08) → the monitor-latch bit cleared.
 
 The frames are packed here with :mod:`struct`, independently of the driver's decoder, so the
 tests compare two implementations of the byte layout. Each non-None sample of ``source()``
-advances the sample number (16 bits on the wire in short mode, 32 in long); counts are
-``counts_per_force`` / ``counts_per_torque`` per N and N·m (short values also divided by
-``short_scale_factors``); a value that does not fit its field is clamped and flagged saturated
-(status bits 31 and 17), never wrapped.
+advances the sample number; a value that does not fit its field is clamped and flagged
+saturated (status bits 31 and 17), never wrapped.
 
 Lockstep: :meth:`NetFTCANEmulator.service` pulls the newest sample and answers every waiting
-request. Threaded: :meth:`~NetFTCANEmulator.start` / :meth:`~NetFTCANEmulator.stop` answer each
-request as it arrives. Since the driver's ``start()`` blocks until one request is answered, a
-*start-up responder* thread (``startup_responder=True``) answers until it has sent one
-complete reply set, and stops at the first ``service()`` / ``start()`` / ``close()``. Its
-answers are exempt from the random faults (not from silence), so a seeded run is reproducible.
+request; threaded: :meth:`~NetFTCANEmulator.start` / :meth:`~NetFTCANEmulator.stop`. Since the
+driver's ``start()`` blocks until one request is answered, a *start-up responder* thread
+answers until it has sent one complete reply set, and stops at the first ``service()`` /
+``start()`` / ``close()``; its answers are exempt from the random faults (not from silence),
+so a seeded run is reproducible.
 
-Faults (:class:`sim.faults.FaultSpec`, per request answered): ``loss`` (no answer, or one
-frame missing: ``loss_mode``), ``reorder`` (the set sent, reversed, after the next set),
-``duplicate``, ``stale`` (the sample ``stale_age`` back, with its old number),
-``status_error``, ``saturation`` (bits 31 and 17, counts at the limit), ``garbage`` (1-2
-frames of random bytes with a wrong DLC on the reply IDs: a DLC-8 frame would pass for data,
-and CAN's CRC makes it unlikely), ``bus_error`` (an error frame instead), ``silence_*`` (every
-command ignored in that window of emulator time: by default the newest sample's time).
-:attr:`~NetFTCANEmulator.injected` counts what was injected.
+Faults (:class:`sim.faults.FaultSpec`, per request answered): ``loss`` drops the answer or one
+frame (``loss_mode``), ``reorder`` sends the set reversed after the next one, ``stale`` the
+sample ``stale_age`` back with its old number, ``garbage`` 1-2 frames of random bytes with a
+wrong DLC (a DLC-8 frame would pass for data, and CAN's CRC makes it unlikely), ``bus_error``
+an error frame; in the silence window every command is ignored.
 """
 
 from __future__ import annotations
@@ -70,18 +61,18 @@ _I32 = (-(1 << 31), (1 << 31) - 1)
 _LOSS_MODES = ("either", "set", "frame")
 
 
+def _frame(can_id: int, data: bytes) -> can.Message:
+    return can.Message(arbitration_id=can_id, is_extended_id=False, data=data)
+
+
 class NetFTCANEmulator:
     """Emulated Net F/T CAN interface on ``bus`` (the emulator's own bus object).
 
     ``source``: newest SI sample (N, N·m, sensor frame) since the last call, or None.
-    ``base_id``: the 11-bit base address (DIP switches). ``short_scale_factors``: 16-bit values
-    are 32-bit counts / these (Fx..Tz); default 1, as the driver's, which leaves only ±32.8 mN
-    at 1e6 counts/N: pass real factors. ``status_is_upper_half``: which half of the status a
-    short reply carries. ``loss_mode``: a loss drops the whole set (``"set"``), one frame
-    (``"frame"``) or either at random. ``initial_sample_number``: to test the wrap. ``clock``:
-    emulator time (s) for the silence window (default: ``t`` of the newest sample).
-    ``startup_responder``: False for tests that drive every frame by hand.
-    """
+    ``short_scale_factors``: 16-bit values are 32-bit counts / these (Fx..Tz); the default 1
+    leaves only a tiny range at 1e6 counts/N: pass real factors. ``loss_mode``: "set", "frame"
+    or "either" at random. ``clock``: emulator time (s) for the silence window (default: ``t``
+    of the newest sample). ``startup_responder``: False for tests that drive every frame."""
 
     def __init__(
         self,
@@ -114,15 +105,23 @@ class NetFTCANEmulator:
         self.bus = bus
         self.source = source
         self.base_id = base_id
-        self.short_ids = tuple(base_id + o for o in SHORT_REPLY_OFFSETS)
-        self.long_ids = tuple(base_id + o for o in long_reply_offsets)
         counts_per_unit = np.array([counts_per_force] * 3 + [counts_per_torque] * 3, float)
-        self._long_counts_per_si = counts_per_unit
-        self._short_counts_per_si = counts_per_unit / np.asarray(short_scale_factors, float)
+        # mode -> (reply IDs, counts per N or N·m, the range of one value)
+        self._modes = {
+            "short": (
+                tuple(base_id + o for o in SHORT_REPLY_OFFSETS),
+                counts_per_unit / np.asarray(short_scale_factors, float),
+                _I16,
+            ),
+            "long": (tuple(base_id + o for o in long_reply_offsets), counts_per_unit, _I32),
+        }
         self.status_is_upper_half = status_is_upper_half
-        self._long_opcode = long_opcode
-        self._bias_opcode = bias_opcode
-        self._clear_latch_opcode = clear_latch_opcode
+        self._opcodes = {  # on a clash the earlier command of the manual wins
+            clear_latch_opcode: "clear_latch",
+            bias_opcode: "bias",
+            long_opcode: "long",
+            OPCODE_REQUEST_SHORT: "short",
+        }
         self.loss_mode = loss_mode
         self.injector = FaultInjector(faults)
         self._no_faults = FaultInjector(None)
@@ -151,8 +150,7 @@ class NetFTCANEmulator:
         """Replace the fault spec (e.g. none, to let a test settle); reseeds the draws."""
         with self._lock:
             self.injector = FaultInjector(faults)
-            stale_age = self.injector.spec.stale_age
-            self._history = deque(self._history, maxlen=stale_age + 1)
+            self._history = deque(self._history, maxlen=self.injector.spec.stale_age + 1)
 
     def service(self) -> int:
         """Lockstep: pull the newest sample, answer every waiting command; the frames read."""
@@ -193,9 +191,7 @@ class NetFTCANEmulator:
             self._thread.join(timeout=2.0)
             self._thread = None
 
-    def close(self) -> None:
-        """Stop the thread; the bus belongs to the caller and is not shut down."""
-        self.stop()
+    close = stop  # the bus belongs to the caller: it is not shut down
 
     def __enter__(self) -> NetFTCANEmulator:
         return self
@@ -229,50 +225,35 @@ class NetFTCANEmulator:
 
     def _handle(self, msg: can.Message, faults: bool = True) -> bool:
         """Act on one frame; True when it was a request answered with a whole reply set."""
-        if (
-            msg.is_error_frame
-            or msg.is_extended_id
-            or msg.is_remote_frame
-            or msg.arbitration_id != self.base_id
-            or len(msg.data) < 1
-        ):
+        not_a_command = msg.is_error_frame or msg.is_extended_id or msg.is_remote_frame
+        if not_a_command or msg.arbitration_id != self.base_id or not msg.data:
             self.counts["ignored"] += 1
             return False
         if self.injector.silent(self._clock()):
             self.injected["silenced"] += 1
             return False
-        opcode = msg.data[0]
-        inj = self.injector if faults else self._no_faults
-        if opcode == OPCODE_REQUEST_SHORT:
-            return self._answer("short", inj)
-        if opcode == self._long_opcode:
-            return self._answer("long", inj)
-        if opcode == self._bias_opcode:
+        command = self._opcodes.get(msg.data[0], "ignored")
+        if command in self._modes:
+            return self._answer(command, self.injector if faults else self._no_faults)
+        self.counts[command] += 1
+        if command == "bias":
             self.bias_si = self._newest.copy()
-            self.counts["bias"] += 1
-        elif opcode == self._clear_latch_opcode:
+        elif command == "clear_latch":
             self.status &= ~MONITOR_LATCHED_BIT
             if self.status == SUMMARY_ERROR_BIT:
                 self.status = 0  # the latch was the only reason for the summary bit
-            self.counts["clear_latch"] += 1
-        else:
-            self.counts["ignored"] += 1
         return False
 
     def _answer(self, mode: str, inj: FaultInjector) -> bool:
         """Send the reply set (with faults drawn from ``inj``); True if it went out whole."""
         self.counts["requests"] += 1
-        ids = self.short_ids if mode == "short" else self.long_ids
-        if self._inject(inj, "bus_error"):
+        ids = self._modes[mode][0]
+        if inj.fires("bus_error", self.injected):
             self._send([can.Message(is_error_frame=True, is_extended_id=False)])
             return False
-        if self._inject(inj, "garbage"):
-            frames = [
-                can.Message(
-                    arbitration_id=ids[inj.randint(0, len(ids))],
-                    is_extended_id=False,
-                    data=inj.random_bytes(inj.randint(0, 8)),  # DLC 0..7: never 8
-                )
+        if inj.fires("garbage", self.injected):
+            frames = [  # DLC 0..7: never 8
+                _frame(ids[inj.randint(0, len(ids))], inj.random_bytes(inj.randint(0, 8)))
                 for _ in range(inj.randint(1, 3))
             ]
             self.injected["garbage_frames"] += len(frames)
@@ -283,10 +264,10 @@ class NetFTCANEmulator:
             self.injected["stale"] += 1
             number, wrench = self._history[-1 - inj.spec.stale_age]
         status = self.status
-        if self._inject(inj, "status_error"):
+        if inj.fires("status_error", self.injected):
             status |= inj.spec.status_error_word
-        saturate = self._inject(inj, "saturation") or self._newest_saturated
-        frames = self._frames(mode, ids, wrench - self.bias_si, status, number, saturate)
+        saturate = inj.fires("saturation", self.injected) or self._newest_saturated
+        frames = self._frames(mode, wrench - self.bias_si, status, number, saturate)
         whole = True
         if inj.happens("loss"):
             lose_set = self.loss_mode == "set" or (
@@ -299,7 +280,7 @@ class NetFTCANEmulator:
                 self.injected["loss_frame"] += 1
                 del frames[inj.randint(0, len(frames))]
             whole = False
-        if frames and self._inject(inj, "duplicate"):
+        if frames and inj.fires("duplicate", self.injected):
             frames = frames + frames
         if frames and inj.happens("reorder") and self._held is None:
             self.injected["reorder"] += 1
@@ -312,19 +293,11 @@ class NetFTCANEmulator:
         self._send(frames)
         return whole and bool(frames)
 
-    def _inject(self, inj: FaultInjector, name: str) -> bool:
-        """Whether fault ``name`` happens now (counted in ``injected`` when it does)."""
-        happens = inj.happens(name)
-        if happens:
-            self.injected[name] += 1
-        return happens
-
     def _frames(
-        self, mode: str, ids: tuple[int, ...], wrench: NDArray, status: int, number: int, saturate
+        self, mode: str, wrench: NDArray, status: int, number: int, saturate: bool
     ) -> list[can.Message]:
         """The reply set for SI ``wrench`` (Fx..Tz), 32-bit ``status`` and sample ``number``."""
-        low, high = _I16 if mode == "short" else _I32
-        per_si = self._short_counts_per_si if mode == "short" else self._long_counts_per_si
+        ids, per_si, (low, high) = self._modes[mode]
         exact = np.round(wrench * per_si)
         if saturate:
             # The transducer is at its range: counts pinned at the limit, with their sign.
@@ -340,16 +313,9 @@ class NetFTCANEmulator:
                 struct.pack("<2h2H", fz, tz, half & 0xFFFF, number & 0xFFFF),
             ]
         else:
-            payloads = [
-                struct.pack("<2i", fx, tx),
-                struct.pack("<2i", fy, ty),
-                struct.pack("<2i", fz, tz),
-                struct.pack("<2I", status & 0xFFFFFFFF, number & 0xFFFFFFFF),
-            ]
-        return [
-            can.Message(arbitration_id=can_id, is_extended_id=False, data=payload)
-            for can_id, payload in zip(ids, payloads, strict=True)
-        ]
+            payloads = [struct.pack("<2i", *pair) for pair in ((fx, tx), (fy, ty), (fz, tz))]
+            payloads.append(struct.pack("<2I", status & 0xFFFFFFFF, number & 0xFFFFFFFF))
+        return [_frame(can_id, payload) for can_id, payload in zip(ids, payloads, strict=True)]
 
     def _send(self, frames: list[can.Message]) -> None:
         for msg in frames:

@@ -1,34 +1,26 @@
 """An ATI Net F/T box on loopback, speaking the real RDT (UDP), TCP and HTTP protocols.
 
-SI samples from ``source`` (N, N·m, sensor frame; e.g. ``SimWrenchSensor(plant).read``) become
-counts and are served as the device serves them:
+SI samples from ``source`` (e.g. ``SimWrenchSensor(plant).read``) become counts, served as the
+device serves them: RDT start real-time (0x0002) / buffered (0x0003) for sample_count N (0:
+until the next command), stop, bias (a software tare), reset latch (clears status bit 16), to
+the sender of the start (or the extended request's address); rdt_sequence restarts at 1 per
+start, ft_sequence is never reset by a request and may start near 2^32. TCP READCALINFO, and
+``GET /netftapi2.xml`` when ``http_port`` is not None.
 
-* **RDT** (UDP): start real-time (0x0002) / buffered (0x0003) for sample_count N (0: until
-  the next command), stop (0x0000), bias (0x0042: software tare), reset latch (0x0041: clears
-  status bit 16). Records go to the sender of the start (or the extended request's address).
-  rdt_sequence restarts at 1 per start and wraps at 2^32; ft_sequence counts internal samples,
-  is never reset by a request and may start near 2^32 (``initial_ft_sequence``).
-* **TCP READCALINFO**: the 24-byte answer with 1-based unit codes.
-* **HTTP** ``GET /netftapi2.xml`` (when ``http_port`` is not None): cfgcpf, cfgcpt, scfgfu,
-  scfgtu and a few informative tags.
+Lockstep: :meth:`NetFTUDPEmulator.publish` once per plant tick handles waiting commands and
+sends one sample (loopback UDP delivers before ``sendto`` returns on Linux). A listener thread
+answers commands as they arrive, since the driver's ``start()`` blocks until data flows;
+``publish()`` drains them first under the same lock, so lockstep runs are deterministic.
+Free-running: :meth:`run_in_background`.
 
-Lockstep: :meth:`NetFTUDPEmulator.publish` once per plant tick handles waiting commands, pulls
-one sample and sends it (loopback UDP delivers before ``sendto`` returns on Linux).
-Free-running: :meth:`run_in_background` publishes from a thread at a fixed rate. In both, a
-listener thread answers commands as they arrive, since the driver's ``start()`` blocks until
-data flows: a start is answered at once with the current sample. ``publish()`` drains pending
-commands first under the same lock, so lockstep runs are deterministic.
-
-Faults (:class:`sim.faults.FaultSpec`; per record, transport faults per datagram): loss,
-reorder (sent after the next one), duplicate, stale (the datagram ``stale_age`` back is re-sent
-instead; the current sequence number is lost), status_error, saturation (status bit 17, 30 on
-an Axia, + summary bit, counts at the limit), garbage (an extra datagram: random bytes of a
-length not a multiple of 36, or 36 bytes with an rdt_sequence half the number space away),
-silence (records produced, sequence numbers used, nothing sent). ``bus_error`` does not apply.
+Faults (:class:`sim.faults.FaultSpec`; per record, transport faults per datagram): stale
+re-sends the datagram ``stale_age`` back instead (the current number is lost); saturation sets
+status bit 17 (30 on an Axia) + the summary bit, counts at the limit; garbage is an extra
+datagram of a length not a multiple of 36, or 36 bytes with an rdt_sequence half the number
+space away; silence produces records and uses their numbers but sends nothing.
 
 Inferred details are options: ``command_ends_stream`` (a bias or latch reset ends the stream:
-"a new command supersedes the earlier ones", default True) and ``buffer_size`` (records per
-buffered datagram, the device's ``comrdtbsiz``, 1..40).
+"a new command supersedes the earlier ones") and ``buffer_size`` (the device's ``comrdtbsiz``).
 """
 
 from __future__ import annotations
@@ -62,12 +54,9 @@ _HISTORY = 4096  # datagrams kept for the stale fault (a larger stale_age never 
 
 class NetFTUDPEmulator:
     """A Net F/T device on ``host``; ports in ``rdt_port``, ``tcp_port``, ``http_port`` (None
-    when that server is off).
-
-    ``counts_per_force`` / ``counts_per_torque``: counts per one ``force_unit`` /
-    ``torque_unit`` (integers, as READCALINFO carries them). ``range_si``: per-axis saturation
-    limits (N, N·m; default: the 32-bit count range). ``device``: "netft" or "axia" (which
-    saturation bit). ``clock``: emulator time (s) for the silence window."""
+    when that server is off). ``counts_per_force`` / ``counts_per_torque`` are integers, as
+    READCALINFO carries them; ``range_si``: per-axis saturation limits (N, N·m; default: the
+    32-bit count range); ``clock``: emulator time (s) for the silence window."""
 
     def __init__(
         self,
@@ -91,10 +80,8 @@ class NetFTUDPEmulator:
         device: str = "netft",
         clock: Callable[[], float] = time.monotonic,
     ) -> None:
-        for name, value in (
-            ("counts_per_force", counts_per_force),
-            ("counts_per_torque", counts_per_torque),
-        ):
+        counts = {"counts_per_force": counts_per_force, "counts_per_torque": counts_per_torque}
+        for name, value in counts.items():
             if not isinstance(value, int) or not 0 < value < SEQUENCE_MODULUS:
                 raise ValueError(f"{name} must be an integer in 1..2^32-1; got {value!r}")
         if device not in _SATURATION_BITS:
@@ -107,14 +94,14 @@ class NetFTUDPEmulator:
         self.faults = FaultInjector(faults)
         self.counts_per_force = counts_per_force
         self.counts_per_torque = counts_per_torque
-        self.force_unit = proto.force_unit_name(force_unit)
-        self.torque_unit = proto.torque_unit_name(torque_unit)
+        self.force_unit = proto.unit_name("force", force_unit)
+        self.torque_unit = proto.unit_name("torque", torque_unit)
         self.buffer_size = buffer_size
         self.command_ends_stream = command_ends_stream
         self.ft_sequence_step = ft_sequence_step
         self.clock = clock
-        f_scale = counts_per_force / proto.force_unit_to_newton(force_unit)
-        t_scale = counts_per_torque / proto.torque_unit_to_newton_metre(torque_unit)
+        f_scale = counts_per_force / proto.unit_to_si("force", force_unit)
+        t_scale = counts_per_torque / proto.unit_to_si("torque", torque_unit)
         self._counts_per_si = np.array([f_scale] * 3 + [t_scale] * 3)  # counts per N, N·m
         self._limit = np.full(6, _I32_MAX, dtype=np.int64)
         if range_si is not None:
@@ -155,14 +142,14 @@ class NetFTUDPEmulator:
         self._publisher: threading.Thread | None = None
         self._publisher_stop = threading.Event()
         self.tcp_port = self._serve(_CalInfoHandler, _TCPServer, tcp_port)
-        self.http_port = self._serve(_XMLHandler, _HTTPServer, http_port)
+        self.http_port = self._serve(_XMLHandler, http.server.ThreadingHTTPServer, http_port)
         self._spawn(self._listen, "netft-emulator-commands")
 
     def calinfo(self) -> proto.CalInfo:
         """What READCALINFO answers."""
         return proto.CalInfo(
-            proto.force_unit_code(self.force_unit),
-            proto.torque_unit_code(self.torque_unit),
+            proto.unit_code("force", self.force_unit),
+            proto.unit_code("torque", self.torque_unit),
             self.counts_per_force,
             self.counts_per_torque,
         )
@@ -310,16 +297,14 @@ class NetFTUDPEmulator:
         if command in proto.STREAM_COMMANDS:
             self._begin(request, addr)
             return
-        if command == RDTCommand.STOP:
-            self._end()
-        elif command == RDTCommand.BIAS:
+        if command == RDTCommand.BIAS:
             if self._raw is not None:
                 self._bias = self._raw.copy()
         elif command == RDTCommand.RESET_LATCH:
             self._latched = False
-        else:
+        elif command != RDTCommand.STOP:
             return  # unknown codes are ignored, as by the device
-        if command != RDTCommand.STOP and self.command_ends_stream:
+        if command == RDTCommand.STOP or self.command_ends_stream:
             self._end()
 
     def _begin(self, request: RDTRequest, addr: tuple[str, int]) -> None:
@@ -339,9 +324,7 @@ class NetFTUDPEmulator:
 
     def _end(self) -> None:
         self._flush()
-        self._mode = None
-        self._client = None
-        self._held = None
+        self._mode = self._client = self._held = None
 
     def _produce(self) -> int:
         """One record from the current load (with per-record faults) into the outgoing batch."""
@@ -363,24 +346,17 @@ class NetFTUDPEmulator:
         # Out of range: beyond the configured range, or the transducer (the source) says so.
         saturated = bool(np.any(np.abs(raw) > limit)) or self._transducer_saturated
         counts = np.clip(raw, -limit, limit)
-        if self._inject("saturation"):
+        if self.faults.fires("saturation", self.injected):
             counts = np.where(raw < 0, -limit, limit)
             saturated = True
         if saturated:
             status |= _SUMMARY_BIT | self._saturation_bit
-        if self._inject("status_error"):
+        if self.faults.fires("status_error", self.injected):
             status |= self.faults.spec.status_error_word
         counts = np.clip(counts - self._bias, -_I32_MAX - 1, _I32_MAX)
         self._rdt = (self._rdt + 1) % SEQUENCE_MODULUS
         record = proto.RDTRecord(self._rdt, self._ft, status, tuple(counts.tolist()))
         return proto.encode_rdt_record(record)
-
-    def _inject(self, name: str) -> bool:
-        """Whether fault ``name`` happens now (counted in ``injected`` when it does)."""
-        happens = self.faults.happens(name)
-        if happens:
-            self.injected[name] += 1
-        return happens
 
     def _flush(self) -> None:
         if self._batch:
@@ -392,21 +368,21 @@ class NetFTUDPEmulator:
         if self.faults.silent(self.clock() - self._t0):
             self.injected["silence"] += 1
             return
-        if self._inject("garbage"):
+        if self.faults.fires("garbage", self.injected):
             self._send(self._garbage())
-        if self._inject("loss"):
+        if self.faults.fires("loss", self.injected):
             return
         age = self.faults.spec.stale_age
         if self.faults.happens("stale") and len(self._history) >= age:
             self.injected["stale"] += 1
             self._send(self._history[-age])
             return
-        if self._held is None and self._inject("reorder"):
+        if self._held is None and self.faults.fires("reorder", self.injected):
             self._held = payload
             return
         self._send(payload)
         self._history.append(payload)
-        if self._inject("duplicate"):
+        if self.faults.fires("duplicate", self.injected):
             self._send(payload)
         if self._held is not None:
             self._send(self._held)
@@ -441,28 +417,19 @@ class _TCPServer(socketserver.ThreadingTCPServer):
     daemon_threads = True
 
 
-class _HTTPServer(http.server.ThreadingHTTPServer):
-    daemon_threads = True
-
-
 class _CalInfoHandler(socketserver.BaseRequestHandler):
     """TCP port: answers READCALINFO; other 20-byte commands are read and ignored."""
 
     def handle(self) -> None:
         self.request.settimeout(1.0)
-        while True:
-            data = b""
-            try:
-                while len(data) < 20:
-                    chunk = self.request.recv(20 - len(data))
-                    if not chunk:
-                        return
-                    data += chunk
-            except OSError:
-                return
-            if proto.decode_tcp_command(data) == proto.TCPCommand.READCALINFO:
-                calinfo = self.server.emulator.calinfo()
-                self.request.sendall(proto.encode_calinfo_response(calinfo))
+        try:
+            with self.request.makefile("rb") as commands:  # reads 20 bytes, EOF or timeout
+                while len(data := commands.read(20)) == 20:
+                    if proto.decode_tcp_command(data) == proto.READCALINFO:
+                        calinfo = self.server.emulator.calinfo()
+                        self.request.sendall(proto.encode_calinfo_response(calinfo))
+        except OSError:
+            return
 
 
 class _XMLHandler(http.server.BaseHTTPRequestHandler):

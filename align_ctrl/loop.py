@@ -99,7 +99,7 @@ def run_control_loop(
     if log is not None:
         observers = (RunLogObserver(log, pipeline), *observers)
     loop = _ControlLoop(arm, sensor, pipeline, supervisor, duration_s, settings, world_step, move)
-    loop.turn_rad = turn_rad
+    loop.turn_rad = turn_rad  # the turn that ends the run (None: the duration)
     return loop.run(observers)
 
 
@@ -123,14 +123,13 @@ class _ControlLoop:
         self.t_now = math.nan
         self.t_start = math.nan  # loop time of the first state: reported times count from it
         self.control_ticks = 0
-        self.turn_rad: float | None = None  # the turn that ends the run (None: the duration)
         self.theta_start: float | None = None  # θ of the first controller tick, rad
         self.turned_rad = 0.0  # |θ − θ_start| of the newest controller tick
         self.stop_k = 0
         self.stop_started = False
         self.events: list[tuple[float, str, str]] = []
-        self.observers: tuple[LoopObserver, ...] = ()
-        self.timing: TimingObserver | None = None  # the built-in last observer, set by `run`
+        self.timing = TimingObserver(self.capacity)  # the built-in last observer
+        self.observers: tuple[LoopObserver, ...] = (self.timing,)
         self.policy = DeadlinePolicy(settings)
         self.arm_lock = threading.Lock()
         self.watchdog: Watchdog | None = None
@@ -141,7 +140,6 @@ class _ControlLoop:
         self.command: JointCommand | None = None  # set once per tick: never a second Ruckig step
 
     def run(self, observers: Sequence[LoopObserver]) -> LoopResult:
-        self.timing = TimingObserver(self.capacity)
         self.observers = (*observers, self.timing)
         settings = self.settings
         allowed = allowed_cpus()  # before the loop thread pins itself
@@ -169,11 +167,8 @@ class _ControlLoop:
             granted = realtime_setup(settings)
             self.signals = Signals()
             self.signals.install()
-            granted["signals"] = (
-                "SIGINT, SIGTERM: smooth stop"
-                if self.signals.installed
-                else "not installed (not the main thread)"
-            )
+            no = "not installed (not the main thread)"
+            granted["signals"] = "SIGINT, SIGTERM: smooth stop" if self.signals.installed else no
             if self.move:  # a dry run never servoed: nothing to take out of servoing
                 self.watchdog = Watchdog(
                     self.arm, self.arm_lock, settings.watchdog_s, granted, allowed
@@ -283,10 +278,8 @@ class _ControlLoop:
 
     def _deadlines_missed(self, k: int, missed: int, served: int, lateness: float) -> None:
         """The policy's stop for ``missed`` deadlines while servoing, else its warning."""
-        why_not = None
-        if not self.move:
-            why_not = "a dry run sends no command"
-        elif self.stop_started:
+        why_not = "a dry run sends no command" if not self.move else None
+        if self.move and self.stop_started:
             why_not = "the stop is under way"
         reason, warning = self.policy.judge(k, missed, served, lateness, why_not)
         if reason is not None:
@@ -355,7 +348,9 @@ class _ControlLoop:
             self.result = self.pipeline.update(state, self.reading)
             self.command = self.result.command  # Ruckig-limited: sent even if a check trips now
             self.control_ticks += 1
-            self._measure_turn(self.result.theta_rad)
+            if self.theta_start is None:
+                self.theta_start = self.result.theta_rad
+            self.turned_rad = abs(self.result.theta_rad - self.theta_start)
             supervisor.check_result(self.t_now, self.result)
         if supervisor.tripped:
             level = "info" if supervisor.reason == "completed" else "error"
@@ -380,11 +375,6 @@ class _ControlLoop:
                 " the run, or raise [controller] turn_torque_limit_Nm with a sensor of a"
                 " larger range",
             )
-
-    def _measure_turn(self, theta_rad: float) -> None:
-        if self.theta_start is None:
-            self.theta_start = theta_rad
-        self.turned_rad = abs(theta_rad - self.theta_start)
 
     def _write(self) -> None:
         if self.move:

@@ -57,9 +57,7 @@ def _valve_direction(alpha: NDArray[np.float64]) -> NDArray[np.float64]:
 def gripper_frame(n1: ArrayLike, n2: ArrayLike) -> NDArray[np.float64]:
     """Rotation ``R_valve_gripper`` of eqs. (2)-(3): columns x_G, y_G, z_G in {V}
     (``y_G ∝ z_G × x_V``, never zero since z_G's z component is positive); ``(..., 3, 3)``."""
-    n1a = _finite("n1", n1)
-    n2a = _finite("n2", n2)
-    n1a, n2a = np.broadcast_arrays(n1a, n2a)
+    n1a, n2a = np.broadcast_arrays(_finite("n1", n1), _finite("n2", n2))
     z = np.stack([n1a, n2a, np.ones_like(n1a)], axis=-1)
     z /= np.linalg.norm(z, axis=-1, keepdims=True)
     y = np.cross(z, _X_V)

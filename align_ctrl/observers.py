@@ -158,41 +158,31 @@ class RunLogObserver(LoopObserver):
         self.t0 = math.nan  # loop time of the first tick with a state
 
     def on_tick(self, record: TickRecord) -> None:
-        if record.state is not None:
-            if math.isnan(self.t0):
-                self.t0 = record.state.t
-            cost_us = 1e6 * (time.perf_counter() - record.started_s)
-            _log_tick(self.log, self.t0, record, self.pipeline, cost_us)
+        state, reading, result = record.state, record.reading, record.result
+        if state is None:
+            return
+        if math.isnan(self.t0):
+            self.t0 = state.t
+        cost_us = 1e6 * (time.perf_counter() - record.started_s)
+        log, t0 = self.log, self.t0
+        t = state.t - t0
+        if result is not None:
+            q_ref, dq_ref = result.command.q, result.command.dq
+            ok, status = result.output.ok, result.output.status
+        else:  # a stop tick: the references Ruckig is at
+            now = self.pipeline.snapshot()
+            q_ref, dq_ref, ok, status = now.q_ref, now.dq_ref, False, "stopping"
+        log.tick(t, state.q, state.dq, q_ref, dq_ref, ok, status, cost_us)
+        if reading is not None:
+            log.wrench(reading.t - t0, reading.wrench_sensor, reading.sequence, reading.valid)
+        if result is not None:
+            e = result.estimate
+            std = np.sqrt(np.clip(np.diag(e.n_cov), 0.0, None))
+            bias, axis = e.bias_torque_xy_Nm, e.valve_axis_base
+            log.estimate(t, e.n_valve, std, e.ready, e.alarm, e.alarm_reason, bias, axis)
 
     def on_event(self, t: float, level: str, text: str) -> None:
         self.log.event(t - self.t0 if math.isfinite(self.t0) else t, level, text)
 
     def on_end(self, result: LoopResult) -> None:
         self.log.flush()
-
-
-def _log_tick(log, t0, record: TickRecord, pipeline, cost_us) -> None:
-    state, reading, result = record.state, record.reading, record.result
-    t = state.t - t0
-    if result is not None:
-        q_ref, dq_ref = result.command.q, result.command.dq
-        ok, status = result.output.ok, result.output.status
-    else:  # a stop tick: the references Ruckig is at
-        now = pipeline.snapshot()
-        q_ref, dq_ref, ok, status = now.q_ref, now.dq_ref, False, "stopping"
-    log.tick(t, state.q, state.dq, q_ref, dq_ref, ok, status, cost_us)
-    if reading is not None:
-        log.wrench(reading.t - t0, reading.wrench_sensor, reading.sequence, reading.valid)
-    if result is not None:
-        e = result.estimate
-        std = np.sqrt(np.clip(np.diag(e.n_cov), 0.0, None))
-        log.estimate(
-            t,
-            e.n_valve,
-            std,
-            e.ready,
-            e.alarm,
-            e.alarm_reason,
-            e.bias_torque_xy_Nm,
-            e.valve_axis_base,
-        )

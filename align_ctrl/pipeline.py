@@ -86,14 +86,9 @@ class TickResult:
 
     @property
     def health(self) -> TickHealth:
-        out, estimate, diag = self.output, self.estimate, self.output.diagnostics
+        out, e, diag = self.output, self.estimate, self.output.diagnostics
         return TickHealth(
-            out.ok,
-            out.status,
-            estimate.alarm,
-            estimate.alarm_reason,
-            diag.total_tilt_rad,
-            diag.total_shift_m,
+            out.ok, out.status, e.alarm, e.alarm_reason, diag.total_tilt_rad, diag.total_shift_m
         )
 
 
@@ -228,10 +223,8 @@ class AlignmentPipeline:
 
     def snapshot(self) -> PipelineState:
         """The references and the estimate as they are now (no tick runs)."""
-        estimator, smoother = self.estimator, self.smoother
-        return PipelineState(
-            smoother.q, smoother.dq, estimator.latest(), estimator.refits_in_worker
-        )
+        e, ruckig = self.estimator, self.smoother
+        return PipelineState(ruckig.q, ruckig.dq, e.latest(), e.refits_in_worker)
 
     @property
     def stopped(self) -> bool:

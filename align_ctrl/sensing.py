@@ -82,9 +82,8 @@ def contact_from_wrist(
     F_b, M_b = R_ee_wrist @ wrench_wrist[:3], R_ee_wrist @ wrench_wrist[3:]
     weight = load.mass_kg * (R_base_ee.T @ np.asarray(load.gravity_base_m_s2, dtype=float))
     f = -F_b - weight
-    m_tool = (
-        -M_b - np.cross(np.asarray(load.com_ee_m, dtype=float), weight) - np.cross(p_ee_tool, f)
-    )
+    com = np.asarray(load.com_ee_m, dtype=float)
+    m_tool = -M_b - np.cross(com, weight) - np.cross(p_ee_tool, f)
     return R_base_ee @ f, R_base_ee @ m_tool
 
 
@@ -117,19 +116,10 @@ class WristContactSensor:
         R_ee_wrist: NDArray[np.float64],
         R_base_sensor: NDArray[np.float64],
     ) -> None:
-        self._driver, self._arm, self._kinematics = driver, arm, kinematics
-        self._load = load
+        self._driver, self._arm, self._kinematics, self._load = driver, arm, kinematics, load
         self._R_ee_wrist = np.array(R_ee_wrist, dtype=float)
         self._R_sensor_base = np.array(R_base_sensor, dtype=float).T
         self._p_ee_tool = np.array(kinematics.tool_offset, dtype=float)
-
-    @property
-    def load(self) -> ToolLoad:
-        return self._load
-
-    @property
-    def R_ee_wrist(self) -> NDArray[np.float64]:
-        return self._R_ee_wrist.copy()
 
     def read(self) -> WrenchReading | None:
         reading = self._driver.read()
@@ -207,10 +197,6 @@ class JointTorqueSensor:
         self._last_t: float | None = None
         self._sequence = 0
         self.stats = JointTorqueStats()
-
-    @property
-    def offsets_Nm(self) -> NDArray[np.float64]:
-        return self._offsets.copy()
 
     @property
     def faulted(self) -> bool:

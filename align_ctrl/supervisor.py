@@ -59,11 +59,9 @@ class Supervisor:
         self.settings = settings
         self.estimate_in_use = bool(estimate_in_use)
         self.stops_on_estimator_alarm = settings.stop_on_estimator_alarm and self.estimate_in_use
-        self._alarm_ignored_because = (
-            "the controller does not use the estimate"
-            if not self.estimate_in_use
-            else "supervisor.stop_on_estimator_alarm is off"
-        )
+        self._alarm_ignored_because = "supervisor.stop_on_estimator_alarm is off"
+        if not self.estimate_in_use:
+            self._alarm_ignored_because = "the controller does not use the estimate"
         self.notices: list[tuple[float, str]] = []
         self._alarm_noted = False
         self._describe = describe_status or (lambda status: f"status 0x{status:08x}")
@@ -78,8 +76,7 @@ class Supervisor:
         self.tripped_at: float | None = None
         self._t_first: float | None = None
         self._t_last_valid: float | None = None
-        self._invalid_run = 0
-        self._qp_fail_run = 0
+        self._invalid_run = self._qp_fail_run = 0
 
     @property
     def tripped(self) -> bool:

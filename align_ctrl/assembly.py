@@ -1,11 +1,8 @@
-"""The one assembly of a closed loop from an :class:`AlignConfig`: devices (drivers, or a
-simulated world and its sensor), sensing, controller and supervisor.
-
-Drivers and worlds are found by name (:mod:`align_ctrl.registry`), so this module imports
-neither ``hw`` nor ``sim``. A simulated arm lives in the world of ``[world] engine``, which gives
-the arm and the sensor path: in process or, with ``hardware.emulate_sensor``, through a protocol
-driver's device emulator (byte for byte as from the real box). Other drivers are created from
-their ``[hardware]`` options.
+"""The one assembly of a closed loop from an :class:`AlignConfig`: devices, sensing,
+controller and supervisor. Drivers and worlds are found by name (:mod:`align_ctrl.registry`),
+so this module imports neither ``hw`` nor ``sim``; a simulated arm lives in the world of
+``[world] engine``, whose sensor is in process or, with ``hardware.emulate_sensor``, a protocol
+driver's device emulator (byte for byte as from the real box).
 """
 
 from __future__ import annotations

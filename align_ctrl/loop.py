@@ -1,17 +1,12 @@
 """The control loop: read → update → write → observe, then ``world_step``, at the configured
 rate — on the robot, in the simulation and in the benchmarks alike.
 
-Real time (``RunnerSettings.realtime``): ticks on the absolute deadlines of
-:class:`align_ctrl.deadlines.DeadlineClock`, the OS set-up of :mod:`align_ctrl.realtime`, the
-collector frozen, SIGINT/SIGTERM and missed deadlines handled as smooth stops, and a watchdog
-thread that takes the arm out of servoing when a tick hangs. Lockstep: no sleeping; the
-caller's ``world_step`` advances the world one period per tick (deterministic, as fast as it goes).
-
-Faults never raise out of the loop: an exception, a driver's fault flag, a supervisor trip, a
-failing world step or observer, missed deadlines or a signal switch it to the smooth stop
-(Ruckig to zero velocity) until the references rest; then the arm is deactivated and the reason
-returned. The watchdog alone ends the loop at once. Reported times are seconds since the run's
-first tick (the loop's clock is the arm state's stamp).
+Real time: absolute deadlines (:class:`align_ctrl.deadlines.DeadlineClock`), the OS set-up of
+:mod:`align_ctrl.realtime`, the collector frozen, and a watchdog thread that takes the arm out
+of servoing when a tick hangs. Lockstep: no sleeping; ``world_step`` advances one period a tick.
+Faults never raise out of the loop: every one (exception, fault flag, supervisor trip, failing
+world step or observer, missed deadlines, a signal) switches it to the smooth stop (Ruckig to
+zero velocity); the watchdog alone ends it at once. Times are s since the first tick.
 """
 
 from __future__ import annotations
@@ -120,8 +115,7 @@ class _ControlLoop:
         self.frozen_ticks = 0  # ticks in a row whose arm state carried the same time stamp
         self.t_state_prev = math.nan
         self.state: JointState | None = None  # the newest the arm delivered (kept on failure)
-        self.t_now = math.nan
-        self.t_start = math.nan  # loop time of the first state: reported times count from it
+        self.t_now = self.t_start = math.nan  # t_start: loop time of the first state
         self.control_ticks = 0
         self.theta_start: float | None = None  # θ of the first controller tick, rad
         self.turned_rad = 0.0  # |θ − θ_start| of the newest controller tick

@@ -185,11 +185,8 @@ class ValveContact:
         eqs. (9)-(11): for contacts fixed by something other than the equilibrium."""
         cv_p, cv_m = self.valve_contacts(alpha)
         cg_p, cg_m = self.gripper_contacts(theta, n1, n2)
-        f_plus = self.k * (cv_p - cg_p)
-        f_minus = self.k * (cv_m - cg_m)
-        force_valve = f_plus + f_minus
-        tau_valve = np.cross(cv_p, f_plus) + np.cross(cv_m, f_minus)
-        return force_valve, tau_valve
+        f_plus, f_minus = self.k * (cv_p - cg_p), self.k * (cv_m - cg_m)
+        return f_plus + f_minus, np.cross(cv_p, f_plus) + np.cross(cv_m, f_minus)
 
     def wrench(self, alpha: ArrayLike, n1: ArrayLike, n2: ArrayLike) -> tuple[NDArray, NDArray]:
         """``(force_valve, tau_valve)`` at the equilibrium θ*(α), shape ``broadcast + (3,)``."""

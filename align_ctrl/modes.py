@@ -1,9 +1,5 @@
-"""The ``[controller] mode``s as policies, so the baselines run in the same tick as the method.
-
-Each tick :class:`align_ctrl.pipeline.AlignmentPipeline` calls the policy's
-:meth:`~ModePolicy.sense` with the measured motion, :meth:`~ModePolicy.sample` with each valid
-torque sample and :meth:`~ModePolicy.demand` for the valve axis or a demanded tilt rate. Base
-axes, SI units.
+"""The ``[controller] mode``s as policies (:class:`ModePolicy`), so the baselines run in the
+same tick as the method. Base axes, SI units.
 """
 
 from __future__ import annotations
@@ -91,8 +87,9 @@ class AdmittanceMode(ModePolicy):
     """``admittance`` (ros2 ``admittance_controller`` style): the tilt rate ``gain`` × the torque
     low-passed with ``filter_s`` on the samples' own spacing (the first sample counts ``dt``)."""
 
-    def __init__(self, R_base_sensor: Vector, gain: float, filter_s: float, dt: float) -> None:
-        self.R_base_sensor, self.gain, self.filter_s, self.dt = R_base_sensor, gain, filter_s, dt
+    def __init__(self, governor: TorqueGovernor, gain: float, filter_s: float, dt: float) -> None:
+        self.R_base_sensor = governor.R_base_sensor
+        self.gain, self.filter_s, self.dt = gain, filter_s, dt
         self.torque_lp = np.zeros(3)  # base axes, N·m
         self._t_lp: float | None = None  # time of the last sample taken, s
 
@@ -151,19 +148,13 @@ def mode_policy(
     if s.mode == "estimator":
         return EstimatorMode(governor, s.admittance_gain)
     if s.mode == "admittance":
-        return AdmittanceMode(
-            governor.R_base_sensor, s.admittance_gain, s.admittance_filter_s, s.dt
-        )
+        return AdmittanceMode(governor, s.admittance_gain, s.admittance_filter_s, s.dt)
     if s.mode == "adaptive":
         # ẑ starts at the gripper axis, the sensing frame's prior (docs/sensing.md).
         z_start = kinematics.tool_pose(np.asarray(q_start, dtype=float)).rotation[:, 2]
-        gains = AdaptiveSettings(
-            s.adaptive_torque_gain,
-            s.adaptive_torque_integral_gain,
-            s.adaptive_axis_gain,
-            controller.max_tilt_rate_rad_s,
-        )
-        return AdaptiveMode(AdaptiveAxis(z_start, gains), governor, controller)
+        gains = (s.adaptive_torque_gain, s.adaptive_torque_integral_gain, s.adaptive_axis_gain)
+        axis = AdaptiveAxis(z_start, AdaptiveSettings(*gains, controller.max_tilt_rate_rad_s))
+        return AdaptiveMode(axis, governor, controller)
     if s.mode == "open-loop":
         return OpenLoopMode()
     raise ValueError(f"unknown controller mode {s.mode!r}")

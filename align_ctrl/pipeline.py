@@ -1,9 +1,8 @@
 """One control tick, as a function of the measured state: sense → estimate → QP → Ruckig.
 
 :class:`AlignmentPipeline` is what every loop runs, whatever drives it (plant, emulators, the
-real arm): ``update(state, reading)`` takes the joint state and the newest F/T sample (or None)
-and returns the joint references to send. Time comes from the inputs, so the same tick runs in
-simulated and wall time. ``R_base_sensor``: the believed sensor mounting (sensor → base axes).
+real arm). Time comes from the inputs, so the same tick runs in simulated and wall time.
+``R_base_sensor``: the believed sensor mounting (sensor → base axes).
 """
 
 from __future__ import annotations

@@ -1,13 +1,10 @@
-"""Safety supervisor: decides, every tick, whether the loop may go on or must stop smoothly.
+"""Safety supervisor: decides, every tick, whether the loop may go on or must stop smoothly
+(it answers None or the reason; once tripped it stays tripped, the first reason kept).
 
-Each tick it gets the measured state, the newest F/T reading (or None) and the controller's
-tick result, and answers ``None`` (go on) or the reason to stop; the loop then sends only
-:meth:`AlignmentPipeline.stop_step` references until the arm is at rest. Once tripped it stays
-tripped (the first reason is kept). It stops on: stale, invalid or saturated sensor data; a
-wrench above its limits; total tilt or shift beyond the allowed correction (the QP keeps them
-below: reaching it means something else moved the arm); the estimator's alarm, when the
-controller uses the estimate (else the first alarm is a notice); repeated QP failures; a joint
-near its limit; non-finite joint readings. Thresholds: :class:`SupervisorSettings`, SI units.
+It stops on stale, invalid or saturated sensor data; a wrench above its limits; tilt or shift
+beyond the allowed correction (the QP keeps them below: reaching it means something else moved
+the arm); the estimator's alarm when the controller uses the estimate; repeated QP failures; a
+joint near its limit; non-finite joint readings. Thresholds: :class:`SupervisorSettings`.
 """
 
 from __future__ import annotations

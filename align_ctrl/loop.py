@@ -116,10 +116,9 @@ class _ControlLoop:
         self.t_state_prev = math.nan
         self.state: JointState | None = None  # the newest the arm delivered (kept on failure)
         self.t_now = self.t_start = math.nan  # t_start: loop time of the first state
-        self.control_ticks = 0
+        self.control_ticks = self.stop_k = 0  # controller ticks; stop steps
         self.theta_start: float | None = None  # θ of the first controller tick, rad
         self.turned_rad = 0.0  # |θ − θ_start| of the newest controller tick
-        self.stop_k = 0
         self.stop_started = False
         self.events: list[tuple[float, str, str]] = []
         self.timing = TimingObserver(self.capacity)  # the built-in last observer

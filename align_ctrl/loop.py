@@ -1,17 +1,12 @@
 """The control loop: read → update → write → observe, then ``world_step``, at the configured
 rate — on the robot, in the simulation and in the benchmarks alike.
 
-Real time (``RunnerSettings.realtime``): ticks on the absolute deadlines of
-:class:`align_ctrl.deadlines.DeadlineClock`, the OS set-up of :mod:`align_ctrl.realtime`, the
-collector frozen, SIGINT/SIGTERM and missed deadlines handled as smooth stops, and a watchdog
-thread that takes the arm out of servoing when a tick hangs. Lockstep: no sleeping; the
-caller's ``world_step`` advances the world one period per tick (deterministic, as fast as it goes).
-
-Faults never raise out of the loop: an exception, a driver's fault flag, a supervisor trip, a
-failing world step or observer, missed deadlines or a signal switch it to the smooth stop
-(Ruckig to zero velocity) until the references rest; then the arm is deactivated and the reason
-returned. The watchdog alone ends the loop at once. Reported times are seconds since the run's
-first tick (the loop's clock is the arm state's stamp).
+Real time: absolute deadlines (:class:`align_ctrl.deadlines.DeadlineClock`), the OS set-up of
+:mod:`align_ctrl.realtime`, the collector frozen, and a watchdog thread that takes the arm out
+of servoing when a tick hangs. Lockstep: no sleeping; ``world_step`` advances one period a tick.
+Faults never raise out of the loop: every one (exception, fault flag, supervisor trip, failing
+world step or observer, missed deadlines, a signal) switches it to the smooth stop (Ruckig to
+zero velocity); the watchdog alone ends it at once. Times are s since the first tick.
 """
 
 from __future__ import annotations
@@ -99,7 +94,7 @@ def run_control_loop(
     if log is not None:
         observers = (RunLogObserver(log, pipeline), *observers)
     loop = _ControlLoop(arm, sensor, pipeline, supervisor, duration_s, settings, world_step, move)
-    loop.turn_rad = turn_rad
+    loop.turn_rad = turn_rad  # the turn that ends the run (None: the duration)
     return loop.run(observers)
 
 
@@ -120,17 +115,14 @@ class _ControlLoop:
         self.frozen_ticks = 0  # ticks in a row whose arm state carried the same time stamp
         self.t_state_prev = math.nan
         self.state: JointState | None = None  # the newest the arm delivered (kept on failure)
-        self.t_now = math.nan
-        self.t_start = math.nan  # loop time of the first state: reported times count from it
-        self.control_ticks = 0
-        self.turn_rad: float | None = None  # the turn that ends the run (None: the duration)
+        self.t_now = self.t_start = math.nan  # t_start: loop time of the first state
+        self.control_ticks = self.stop_k = 0  # controller ticks; stop steps
         self.theta_start: float | None = None  # θ of the first controller tick, rad
         self.turned_rad = 0.0  # |θ − θ_start| of the newest controller tick
-        self.stop_k = 0
         self.stop_started = False
         self.events: list[tuple[float, str, str]] = []
-        self.observers: tuple[LoopObserver, ...] = ()
-        self.timing: TimingObserver | None = None  # the built-in last observer, set by `run`
+        self.timing = TimingObserver(self.capacity)  # the built-in last observer
+        self.observers: tuple[LoopObserver, ...] = (self.timing,)
         self.policy = DeadlinePolicy(settings)
         self.arm_lock = threading.Lock()
         self.watchdog: Watchdog | None = None
@@ -141,7 +133,6 @@ class _ControlLoop:
         self.command: JointCommand | None = None  # set once per tick: never a second Ruckig step
 
     def run(self, observers: Sequence[LoopObserver]) -> LoopResult:
-        self.timing = TimingObserver(self.capacity)
         self.observers = (*observers, self.timing)
         settings = self.settings
         allowed = allowed_cpus()  # before the loop thread pins itself
@@ -169,11 +160,8 @@ class _ControlLoop:
             granted = realtime_setup(settings)
             self.signals = Signals()
             self.signals.install()
-            granted["signals"] = (
-                "SIGINT, SIGTERM: smooth stop"
-                if self.signals.installed
-                else "not installed (not the main thread)"
-            )
+            no = "not installed (not the main thread)"
+            granted["signals"] = "SIGINT, SIGTERM: smooth stop" if self.signals.installed else no
             if self.move:  # a dry run never servoed: nothing to take out of servoing
                 self.watchdog = Watchdog(
                     self.arm, self.arm_lock, settings.watchdog_s, granted, allowed
@@ -283,10 +271,8 @@ class _ControlLoop:
 
     def _deadlines_missed(self, k: int, missed: int, served: int, lateness: float) -> None:
         """The policy's stop for ``missed`` deadlines while servoing, else its warning."""
-        why_not = None
-        if not self.move:
-            why_not = "a dry run sends no command"
-        elif self.stop_started:
+        why_not = "a dry run sends no command" if not self.move else None
+        if self.move and self.stop_started:
             why_not = "the stop is under way"
         reason, warning = self.policy.judge(k, missed, served, lateness, why_not)
         if reason is not None:
@@ -355,7 +341,9 @@ class _ControlLoop:
             self.result = self.pipeline.update(state, self.reading)
             self.command = self.result.command  # Ruckig-limited: sent even if a check trips now
             self.control_ticks += 1
-            self._measure_turn(self.result.theta_rad)
+            if self.theta_start is None:
+                self.theta_start = self.result.theta_rad
+            self.turned_rad = abs(self.result.theta_rad - self.theta_start)
             supervisor.check_result(self.t_now, self.result)
         if supervisor.tripped:
             level = "info" if supervisor.reason == "completed" else "error"
@@ -380,11 +368,6 @@ class _ControlLoop:
                 " the run, or raise [controller] turn_torque_limit_Nm with a sensor of a"
                 " larger range",
             )
-
-    def _measure_turn(self, theta_rad: float) -> None:
-        if self.theta_start is None:
-            self.theta_start = theta_rad
-        self.turned_rad = abs(theta_rad - self.theta_start)
 
     def _write(self) -> None:
         if self.move:

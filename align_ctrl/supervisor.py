@@ -1,13 +1,10 @@
-"""Safety supervisor: decides, every tick, whether the loop may go on or must stop smoothly.
+"""Safety supervisor: decides, every tick, whether the loop may go on or must stop smoothly
+(it answers None or the reason; once tripped it stays tripped, the first reason kept).
 
-Each tick it gets the measured state, the newest F/T reading (or None) and the controller's
-tick result, and answers ``None`` (go on) or the reason to stop; the loop then sends only
-:meth:`AlignmentPipeline.stop_step` references until the arm is at rest. Once tripped it stays
-tripped (the first reason is kept). It stops on: stale, invalid or saturated sensor data; a
-wrench above its limits; total tilt or shift beyond the allowed correction (the QP keeps them
-below: reaching it means something else moved the arm); the estimator's alarm, when the
-controller uses the estimate (else the first alarm is a notice); repeated QP failures; a joint
-near its limit; non-finite joint readings. Thresholds: :class:`SupervisorSettings`, SI units.
+It stops on stale, invalid or saturated sensor data; a wrench above its limits; tilt or shift
+beyond the allowed correction (the QP keeps them below: reaching it means something else moved
+the arm); the estimator's alarm when the controller uses the estimate; repeated QP failures; a
+joint near its limit; non-finite joint readings. Thresholds: :class:`SupervisorSettings`.
 """
 
 from __future__ import annotations
@@ -59,11 +56,9 @@ class Supervisor:
         self.settings = settings
         self.estimate_in_use = bool(estimate_in_use)
         self.stops_on_estimator_alarm = settings.stop_on_estimator_alarm and self.estimate_in_use
-        self._alarm_ignored_because = (
-            "the controller does not use the estimate"
-            if not self.estimate_in_use
-            else "supervisor.stop_on_estimator_alarm is off"
-        )
+        self._alarm_ignored_because = "supervisor.stop_on_estimator_alarm is off"
+        if not self.estimate_in_use:
+            self._alarm_ignored_because = "the controller does not use the estimate"
         self.notices: list[tuple[float, str]] = []
         self._alarm_noted = False
         self._describe = describe_status or (lambda status: f"status 0x{status:08x}")
@@ -78,8 +73,7 @@ class Supervisor:
         self.tripped_at: float | None = None
         self._t_first: float | None = None
         self._t_last_valid: float | None = None
-        self._invalid_run = 0
-        self._qp_fail_run = 0
+        self._invalid_run = self._qp_fail_run = 0
 
     @property
     def tripped(self) -> bool:

@@ -82,9 +82,10 @@ class MujocoPlant:
         self._valve_qpos = model.jnt_qposadr[model.joint("valve_hinge").id]
         self._tool = model.site("tool").id
         self._valve_body = model.body("valve_mount").id
-        adr = {name: model.sensor(name).adr[0] for name in ("valve_force", "valve_torque")}
-        self._valve_force, self._valve_torque = adr["valve_force"], adr["valve_torque"]
-        self._wrist = model.sensor("wrist_force").adr[0], model.sensor("wrist_torque").adr[0]
+        self._valve, self._wrist = (
+            (model.sensor(f"{at}_force").adr[0], model.sensor(f"{at}_torque").adr[0])
+            for at in ("valve", "wrist")
+        )
         self._joint_tau = np.array([model.sensor(f"tau_{s.name}").adr[0] for s in JOINTS])
         pads = model.ntendon // 2  # every tendon is a contact spring, half on each finger
         names = [f"{side}{j}" for side in ("p", "m") for j in range(pads)]
@@ -92,10 +93,11 @@ class MujocoPlant:
         self._rim_sites = np.array([model.site(f"rim_{n}").id for n in names])
         self._tendons = np.array([model.tendon(f"spring_{n}").id for n in names])
         self._spring_sites = np.concatenate([self._rim_sites, self._finger_sites])
-        self._tendon_stiffness = model.tendon_stiffness[self._tendons].copy()
-        self._tendon_damping = model.tendon_damping[self._tendons].copy()
-        self._tendon_stiffness_closed = self._tendon_stiffness.copy()  # set_grasp's "closed"
-        self._tendon_damping_closed = self._tendon_damping.copy()
+        self._tendon_closed = (  # set_grasp's "closed"
+            model.tendon_stiffness[self._tendons].copy(),
+            model.tendon_damping[self._tendons].copy(),
+        )
+        self._tendon_stiffness, self._tendon_damping = (c.copy() for c in self._tendon_closed)
 
     def _damp_servos(self) -> None:
         """Each servo's velocity gain c_i = 2 ζ √(K_j M_ii) at the start posture (tuned on its
@@ -127,23 +129,19 @@ class MujocoPlant:
     def set_grasp(self, closed: bool) -> None:
         """Close the grasp (the springs as built) or open it (every spring zero: nothing
         touches the tool), e.g. for commissioning's free poses."""
-        model, tendons = self.model, self._tendons
-        model.tendon_stiffness[tendons] = self._tendon_stiffness_closed * closed
-        model.tendon_damping[tendons] = self._tendon_damping_closed * closed
-        self._tendon_stiffness = model.tendon_stiffness[tendons].copy()
-        self._tendon_damping = model.tendon_damping[tendons].copy()
+        stiffness, damping = (c * closed for c in self._tendon_closed)
+        self.model.tendon_stiffness[self._tendons] = self._tendon_stiffness = stiffness
+        self.model.tendon_damping[self._tendons] = self._tendon_damping = damping
 
     def valve_wrench(self) -> tuple[NDArray, NDArray]:
         """The F/T under the valve, tared ({V}; N, N·m about the valve centre; paper sign)."""
-        s = self.data.sensordata
-        i, j = self._valve_force, self._valve_torque
+        s, (i, j) = self.data.sensordata, self._valve
         return s[i : i + 3] + self._tare_force, s[j : j + 3].copy()
 
     def wrist_wrench(self) -> tuple[NDArray, NDArray]:
         """The F/T between bracelet and gripper, untared (end_effector_link; N, N·m about its
         origin): the bracelet's force on the gripper."""
-        s = self.data.sensordata
-        i, j = self._wrist
+        s, (i, j) = self.data.sensordata, self._wrist
         return s[i : i + 3].copy(), s[j : j + 3].copy()
 
     def _emit(self) -> None:
@@ -166,13 +164,8 @@ class MujocoPlant:
 
     def joint_state(self) -> JointState:
         """Positions, velocities and the joint torque sensors' readings."""
-        d = self.data
-        return JointState(
-            t=self.t,
-            q=d.qpos[self._arm_qpos].copy(),
-            dq=d.qvel[self._arm_dof].copy(),
-            tau=self.joint_torque_model.sample(),
-        )
+        q, dq = self.data.qpos[self._arm_qpos].copy(), self.data.qvel[self._arm_dof].copy()
+        return JointState(self.t, q, dq, self.joint_torque_model.sample())
 
     def joint_torques_true(self) -> NDArray:
         """The actuator torques themselves (N·m; the servo's, the gravity it holds included)."""
@@ -212,16 +205,9 @@ class MujocoPlant:
 
     def truth(self) -> PlantTruth:
         d, tool = self.data, self._tool
-        R_tool = d.site_xmat[tool].reshape(3, 3)
+        R_tool, alpha = d.site_xmat[tool].reshape(3, 3), float(d.qpos[self._valve_qpos])
         return truth_at(
-            self.t,
-            self.R_base_valve,
-            self.p_base_valve,
-            R_tool,
-            d.site_xpos[tool],
-            self.contact_wrench(),
-            float(d.qpos[self._valve_qpos]),
-            d.qpos[self._arm_qpos],
+            self, R_tool, d.site_xpos[tool], self.contact_wrench(), alpha, d.qpos[self._arm_qpos]
         )
 
     @property

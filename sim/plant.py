@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import math
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 
 import numpy as np
@@ -91,30 +91,21 @@ class PlantTruth:
 
 
 def truth_at(
-    t: float,
-    R_base_valve: NDArray,
-    p_base_valve: NDArray,
+    plant,
     R_base_tool: NDArray,
     p_base_tool: NDArray,
-    wrench_valve: tuple[NDArray, NDArray],
+    wrench_valve: tuple,
     alpha_rad: float,
     q: NDArray,
 ) -> PlantTruth:
-    """The truth of a world state: n = (z_x, z_y) / z_z of z_tool in {V}; offset the tool
-    origin in {V}."""
-    z_valve = R_base_valve.T @ R_base_tool[:, 2]
+    """The truth of ``plant`` (its ``t``, ``R_base_valve``, ``p_base_valve``) with the tool at
+    that pose: n = (z_x, z_y) / z_z of z_tool in {V}; offset the tool origin in {V}."""
+    R_valve_base = plant.R_base_valve.T
+    z_valve = R_valve_base @ R_base_tool[:, 2]
     n = z_valve[:2] / z_valve[2]
-    force, tau = wrench_valve
-    return PlantTruth(
-        t=t,
-        n=n,
-        tilt_rad=math.atan(math.hypot(*n.tolist())),
-        offset_m=R_base_valve.T @ (p_base_tool - p_base_valve),
-        force_valve_N=force,
-        tau_valve_Nm=tau,
-        alpha_rad=alpha_rad,
-        q=q.copy(),
-    )
+    offset = R_valve_base @ (p_base_tool - plant.p_base_valve)
+    tilt = math.atan(math.hypot(*n.tolist()))
+    return PlantTruth(plant.t, n, tilt, offset, *wrench_valve, alpha_rad, q.copy())
 
 
 def place_valve(
@@ -141,46 +132,41 @@ def _skew(v: NDArray) -> NDArray:
     return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
 
 
+def _noise_rows(rng: np.random.Generator, width: int, transform: Callable) -> Iterator[NDArray]:
+    """Rows of ``transform(standard normal draws)``, ``_NOISE_BLOCK`` ticks' worth per draw (the
+    same stream as one draw per tick, at a fraction of the cost); drawn at the first row."""
+    while True:
+        yield from transform(rng.standard_normal((_NOISE_BLOCK, width)))
+
+
 class SensorModel:
     """The F/T sensor of :class:`SensorSettings` (every world's): counts = round((sign · gain ·
     wrench_sensor + bias + noise) / resolution), delayed, saturated beyond the range."""
 
     def __init__(self, sensor: SensorSettings, dt: float, rng: np.random.Generator) -> None:
-        self._rng = rng
-        self._gain = np.asarray(sensor.gain, dtype=float)
-        self._bias = np.asarray(sensor.bias, dtype=float)
-        self._noise = np.array([sensor.force_noise_N] * 3 + [sensor.torque_noise_Nm] * 3)
-        self._resolution = np.array(
+        bias = np.asarray(sensor.bias, dtype=float)
+        noise = np.array([sensor.force_noise_N] * 3 + [sensor.torque_noise_Nm] * 3)
+        self._resolution = resolution = np.array(
             [sensor.force_resolution_N] * 3 + [sensor.torque_resolution_Nm] * 3
         )
+        # Noise and bias in counts.
+        self._offset_counts = _noise_rows(rng, 6, lambda draw: (draw * noise + bias) / resolution)
         self._wrench_buffer = np.zeros(6)
-        R_valve_sensor = np.array(sensor.R_valve_sensor, dtype=float)
-        self.R_valve_sensor = R_valve_sensor
+        self.R_valve_sensor = R = np.array(sensor.R_valve_sensor, dtype=float)
         # The usual mounting (sensor axes = valve axes) skips the rotation: same samples.
-        self._R_sensor_valve = (
-            None if np.array_equal(R_valve_sensor, np.eye(3)) else R_valve_sensor.T
-        )
-        self._gain_per_count = sensor.sign * self._gain / self._resolution
+        self._R_sensor_valve = None if np.array_equal(R, np.eye(3)) else R.T
+        self._gain_per_count = sensor.sign * np.asarray(sensor.gain, dtype=float) / resolution
         self._range = np.array(sensor.range, dtype=float)
-        self._noise_row = _NOISE_BLOCK  # draw at the first sample
-        latency_ticks = round(sensor.latency_s / dt)
-        self._pending: deque[tuple[float, NDArray]] = deque(maxlen=latency_ticks + 1)
+        self._pending: deque[tuple[float, NDArray]] = deque(maxlen=round(sensor.latency_s / dt) + 1)
 
-    def emit(self, t: float, force_valve: NDArray, tau_valve: NDArray) -> None:
+    def emit(self, t: float, force: NDArray, tau: NDArray) -> None:
         """Sample at ``t`` the true wrench (N, N·m about the valve centre, {V}, paper sign)."""
-        force, tau = force_valve, tau_valve
-        if self._noise_row == _NOISE_BLOCK:
-            # Noise (and bias) in counts for the next ticks in one draw: the same stream.
-            draw = self._rng.standard_normal((_NOISE_BLOCK, 6))
-            self._offset_counts = (draw * self._noise + self._bias) / self._resolution
-            self._noise_row = 0
-        counts = self._wrench_buffer  # [f; τ] without a concatenate
         if self._R_sensor_valve is not None:
             force, tau = self._R_sensor_valve @ force, self._R_sensor_valve @ tau
+        counts = self._wrench_buffer  # [f; τ] without a concatenate
         counts[:3], counts[3:] = force, tau
         np.multiply(counts, self._gain_per_count, out=counts)
-        counts += self._offset_counts[self._noise_row]
-        self._noise_row += 1
+        counts += next(self._offset_counts)
         np.rint(counts, out=counts)  # = np.round: counts of the sensor
         self._pending.append((t, counts * self._resolution))
 
@@ -188,16 +174,10 @@ class SensorModel:
         """The oldest kept sample (``latency`` old); beyond the range on any axis clipped,
         flagged saturated and not valid (as a Net F/T reports it)."""
         t, wrench = self._pending[0]
-        over = np.abs(wrench) > self._range
-        if over.any():
-            return WrenchReading(
-                t=t,
-                sequence=sequence,
-                wrench_sensor=np.clip(wrench, -self._range, self._range),
-                valid=False,
-                saturated=True,
-            )
-        return WrenchReading(t=t, sequence=sequence, wrench_sensor=wrench.copy())
+        if (np.abs(wrench) > self._range).any():
+            clipped = np.clip(wrench, -self._range, self._range)
+            return WrenchReading(t, sequence, clipped, valid=False, saturated=True)
+        return WrenchReading(t, sequence, wrench.copy())
 
 
 @dataclass(frozen=True)
@@ -215,21 +195,15 @@ class JointTorqueModel:
     """Joint torque readings: gain · τ + offset + drift · t + white noise, delayed."""
 
     def __init__(self, settings: JointTorqueSettings, dt: float, rng: np.random.Generator):
-        self._rng = rng
-        self._noise = settings.noise_Nm
         self._gain = np.asarray(settings.gain, dtype=float)
         self._offset = np.asarray(settings.offset_Nm, dtype=float)
         self._drift = np.asarray(settings.drift_Nm_per_s, dtype=float)
-        self._noise_row = _NOISE_BLOCK  # draw at the first reading
+        noise = settings.noise_Nm
+        self._noise = _noise_rows(rng, len(self._gain), lambda draw: draw * noise)
         self._pending: deque[NDArray] = deque(maxlen=round(settings.latency_s / dt) + 1)
 
     def emit(self, t: float, tau: NDArray) -> None:
-        if self._noise_row == _NOISE_BLOCK:  # noise for the next ticks in one draw
-            self._draws = self._rng.standard_normal((_NOISE_BLOCK, len(self._gain)))
-            self._noise_row = 0
-        noise = self._draws[self._noise_row] * self._noise
-        self._noise_row += 1
-        self._pending.append(self._gain * tau + self._offset + self._drift * t + noise)
+        self._pending.append(self._gain * tau + self._offset + self._drift * t + next(self._noise))
 
     def sample(self) -> NDArray:
         return self._pending[0].copy()
@@ -253,8 +227,7 @@ class SpringPlant:
         self._r_g = s.contact.r_gripper
         self._r_v = s.contact.r_valve
         self._kj = s.joint_stiffness_Nm_per_rad
-        self._rng = np.random.default_rng(s.seed)
-        self.t = 0.0
+        self.t, self.dt = 0.0, s.dt
         self.q_cmd = np.array(s.q_start, dtype=float)
         self.q = self.q_cmd.copy()
         self._q_prev = self.q.copy()
@@ -268,18 +241,16 @@ class SpringPlant:
         self._y_v = self.R_base_valve[:, 1].copy()
         self._A = np.zeros((8, 8))
         self._rhs = np.zeros(8)
-        self._W = np.zeros((6, 9))  # [G | [d; −e] | [0; t̂]], see _linearise
+        self._W = np.zeros((6, 9))  # [G | [d; −e] | [0; t̂]], see _newton_step
         self._fk: tuple | None = None  # (q, R, p, J) of the last forward kinematics
         self._contact_wrench: tuple[NDArray, NDArray] | None = None  # of the current state
         self._kj_eye = self._kj * np.eye(7)
-        self.sensor_model = SensorModel(s.sensor, s.dt, self._rng)
+        self.sensor_model = SensorModel(s.sensor, s.dt, np.random.default_rng(s.seed))
         self.R_base_sensor_true = self.R_base_valve @ self.sensor_model.R_valve_sensor
         # Contact wrench in valve axes from d and r̂ × e (see _wrench): constant maps.
         self._force_map = (-2.0 * self._k) * self.R_base_valve.T
         self._torque_map = (-2.0 * self._k * self._r_v) * self.R_base_valve.T
         self._sequence = 0
-        self._lin: tuple | None = None  # the Newton system from _linearise, for _settle
-        self._linearise(self.q, self.alpha)
         self._settle()
         self.sensor_model.emit(self.t, *self._wrench())
 
@@ -297,13 +268,13 @@ class SpringPlant:
         self._fk = (q, R, p, jac)
         return R, p, jac
 
-    # One Newton step of E(q, α) = Σ ½k|c_G± − c_V±|² + ½K_j|q_cmd − q|² per tick: _linearise
-    # (all that does not need the command: FK, Hessian, LU) then _settle (command, solves).
+    # Newton steps of E(q, α) = Σ ½k|c_G± − c_V±|² + ½K_j|q_cmd − q|² (one per tick suffices).
     # With G = [J_v; r_G S] every q-block is one product Gᵀ [G | [d; −e] | [0; t̂]]:
     # Hess_qq = 2k GᵀG + K_j I, ∇_q E = 2k Gᵀ [d; −e] − K_j (q_cmd − q), Hess_qα = 2k r_V Gᵀ [0; t̂].
 
-    def _linearise(self, q: NDArray, alpha: float) -> None:
-        """The Newton system at ``(q, α)`` without its command term (stored in ``_lin``)."""
+    def _newton_step(self, q: NDArray, alpha: float) -> tuple:
+        """``(dq, dα, d, e, r̂, t̂)``: the Newton step at ``(q, α)`` under ``q_cmd``, with the
+        gaps and valve directions at ``(q, α)``."""
         s = self.settings
         k, r_g, r_v = self._k, self._r_g, self._r_v
         A, W = self._A, self._W
@@ -334,33 +305,28 @@ class SpringPlant:
         # Coulomb: the bearing holds up to coulomb_Nm of the spring torque about z_V.
         r_a = g_a - max(-s.coulomb_Nm, min(s.coulomb_Nm, g_a))
         r_a += s.viscous_Nms * (alpha - self._alpha_prev) / s.dt
+        # −∂E/∂q = K_j (q_cmd − q) − 2k (J_vᵀd − r_G Sᵀe).
+        rhs = self._rhs
+        rhs[:7] = self._kj * (self.q_cmd - q) - (2.0 * k) * Q[:, 7]
+        rhs[7] = -r_a
         lu, piv, info = _dgetrf(A)  # LU of the Hessian (what np.linalg.solve factors)
-        # −∂E/∂q = K_j (q_cmd − q) − 2k (J_vᵀd − r_G Sᵀe): the second term is command-free.
-        spring_gradient = (2.0 * k) * Q[:, 7]
-        self._lin = (q, alpha, d, e, radial, tangent, lu, piv, info, spring_gradient, r_a)
+        if info == 0:
+            step, info = _dgetrs(lu, piv, rhs)
+        if info != 0:
+            step = np.linalg.solve(A, rhs)  # raises LinAlgError with numpy's message
+        return step[:7], float(step[7]), d, e, radial, tangent
 
     def _settle(self) -> None:
-        """Finish the Newton step(s) of this tick with the current command ``q_cmd``."""
-        rhs, G, r_v = self._rhs, self._W[:, :7], self._r_v
-        q, alpha = self._lin[0], self._lin[1]
-        for iteration in range(self.settings.newton_iterations):
-            if iteration:  # a further Newton step: linearise at the state it reached
-                self._linearise(q, alpha)
-            _, _, d, e, radial, tangent, lu, piv, info, spring_gradient, r_a = self._lin
-            rhs[:7] = self._kj * (self.q_cmd - q) - spring_gradient
-            rhs[7] = -r_a
-            if info == 0:
-                step, info = _dgetrs(lu, piv, rhs)
-            if info != 0:
-                step = np.linalg.solve(self._A, rhs)  # raises LinAlgError with numpy's message
-            dq, da = step[:7], float(step[7])
+        """Settle the arm and valve under the command ``q_cmd`` (the tick's Newton steps)."""
+        q, alpha = self.q, self.alpha
+        for _ in range(self.settings.newton_iterations):
+            dq, da, d, e, radial, tangent = self._newton_step(q, alpha)
             q = q + dq
             alpha = alpha + da
-        self._lin = None
         # d, e and r̂ at the new state to first order in the tiny step (saves an FK pass).
-        Gdq = G @ dq
+        Gdq = self._W[:, :7] @ dq
         self._d = d + Gdq[:3]
-        self._e = e - Gdq[3:] - (r_v * da) * tangent
+        self._e = e - Gdq[3:] - (self._r_v * da) * tangent
         self._radial = radial + da * tangent
         self.q, self.alpha = q, alpha
 
@@ -377,21 +343,15 @@ class SpringPlant:
         """Advance one ``dt``: settle the arm and valve under the latest command, sample."""
         self._q_prev = self.q.copy()
         self._alpha_prev = self.alpha
-        self.t += self.settings.dt
-        self._linearise(self.q, self.alpha)
+        self.t += self.dt
         self._settle()
         self._contact_wrench = None
         self.sensor_model.emit(self.t, *self._wrench())
         self._sequence += 1
 
-    @property
-    def dt(self) -> float:
-        return self.settings.dt
-
     def joint_state(self) -> JointState:
-        dq = (self.q - self._q_prev) / self.settings.dt
-        tau = self._kj * (self.q_cmd - self.q)
-        return JointState(t=self.t, q=self.q.copy(), dq=dq, tau=tau)
+        dq = (self.q - self._q_prev) / self.dt
+        return JointState(self.t, self.q.copy(), dq, self._kj * (self.q_cmd - self.q))
 
     def wrench_sample(self) -> WrenchReading:
         return self.sensor_model.sample(self._sequence)
@@ -402,9 +362,7 @@ class SpringPlant:
 
     def truth(self) -> PlantTruth:
         R, p, _ = self._pose_and_jacobian(self.q)  # the next tick's Newton step reuses it
-        return truth_at(
-            self.t, self.R_base_valve, self.p_base_valve, R, p, self._wrench(), self.alpha, self.q
-        )
+        return truth_at(self, R, p, self._wrench(), self.alpha, self.q)
 
     @property
     def R_base_sensor(self) -> NDArray[np.float64]:

@@ -68,21 +68,20 @@ _RECORD: dict[str, int | slice] = {
 _RECORD_WIDTH = 30
 
 
+def turn_rad(config: AlignConfig) -> float:
+    """The gripper rotation that completes ``[runner] turns``, rad."""
+    return abs(config.runner.turns) * 2.0 * math.pi
+
+
 def turn_ticks(config: AlignConfig) -> int:
     """Control ticks of ``[runner] turns`` at ``[controller] turn_rate_rad_s``."""
-    turn = abs(config.runner.turns) * 2.0 * math.pi / abs(config.controller.turn_rate_rad_s)
-    return round(turn / config.runner.dt)
+    return round(turn_rad(config) / abs(config.controller.turn_rate_rad_s) / config.runner.dt)
 
 
 def turn_limit_ticks(config: AlignConfig) -> int:
     """The most control ticks a turn may take: ``max_turn_time_factor`` × :func:`turn_ticks`
     (the torque governor slows a turn near the sensor's range)."""
     return math.ceil(config.runner.max_turn_time_factor * turn_ticks(config))
-
-
-def turn_rad(config: AlignConfig) -> float:
-    """The gripper rotation that completes ``[runner] turns``, rad."""
-    return abs(config.runner.turns) * 2.0 * math.pi
 
 
 @dataclass
@@ -132,19 +131,17 @@ def prepare_closed_loop(
 
 
 class TurnRecorder(LoopObserver):
-    """Records the control ticks of a turn (truth next to the controller's signals, rows of
-    ``_RECORD`` every ``record_every`` ticks) and the notable events (the ``supervisor``'s
-    notices among them); with ``log``, the truth of every tick too. ``pipeline`` gives the
-    estimate at a stop before the first control tick."""
+    """Records the control ticks of a turn of ``parts`` (truth next to the controller's
+    signals, rows of ``_RECORD`` every ``record_every`` ticks) and the notable events (the
+    supervisor's notices among them); with ``log``, the truth of every tick too."""
 
     name = "recording"
 
-    def __init__(
-        self, plant, rows: int, record_every: int, log=None, *, supervisor=None, pipeline=None
-    ) -> None:
-        self.plant, self.rows, self.record_every, self.log = plant, rows, record_every, log
-        self._wrist_wrench = getattr(plant, "wrist_wrench", None)  # worlds with a wrist F/T
-        self.supervisor, self.pipeline = supervisor, pipeline
+    def __init__(self, parts: ClosedLoopParts, rows: int, record_every: int, log=None) -> None:
+        self.plant, self.log = parts.world.plant, log
+        self.rows, self.record_every = rows, record_every
+        self._wrist_wrench = getattr(self.plant, "wrist_wrench", None)  # worlds with a wrist F/T
+        self.supervisor, self.pipeline = parts.supervisor, parts.pipeline
         self._notices_seen = 0
         # One float row per recorded tick (columns of _RECORD, booleans as 0.0 / 1.0).
         self.table = np.zeros((rows, _RECORD_WIDTH))
@@ -162,11 +159,10 @@ class TurnRecorder(LoopObserver):
             wrist = self._wrist_wrench
             wrench = None if wrist is None else np.concatenate(wrist())
             self.log.sensing(truth.t, record.state.tau, wrench)
-        supervisor = self.supervisor
-        if supervisor is not None and len(supervisor.notices) > self._notices_seen:
-            for t, text in supervisor.notices[self._notices_seen :]:
-                self.events.append(f"t = {t:.3f} s: {text}")
-            self._notices_seen = len(supervisor.notices)
+        notices = self.supervisor.notices
+        if len(notices) > self._notices_seen:
+            self.events += [f"t = {t:.3f} s: {text}" for t, text in notices[self._notices_seen :]]
+            self._notices_seen = len(notices)
         result = record.result
         if result is None:
             if self.row == 0 and record.stopping and self.rows > 0:
@@ -177,7 +173,7 @@ class TurnRecorder(LoopObserver):
         estimate, out = result.estimate, result.output
         if estimate.alarm and not self._alarm_reported:
             # A baseline's alarm that does not stop it arrives as the supervisor's notice.
-            if supervisor is None or supervisor.stops_on_estimator_alarm:
+            if self.supervisor.stops_on_estimator_alarm:
                 self.events.append(f"t = {plant.t:.3f} s: estimator alarm: {estimate.alarm_reason}")
             self._alarm_reported = True
         if not out.ok and len(self.events) < 50:
@@ -188,27 +184,15 @@ class TurnRecorder(LoopObserver):
     def _write_row(self, ready: bool, ok: bool, q_ref, n_estimate) -> None:
         truth = self.plant.truth()
         fx, fy, _ = truth.force_valve_N.tolist()
-        scalars = (
-            truth.t,
-            truth.tilt_rad,
-            math.hypot(fx, fy),
-            truth.alpha_rad,
-            float(ready),
-            float(ok),
-        )
-        self.table[self.row] = np.concatenate(
-            (scalars, truth.n, truth.offset_m, truth.tau_valve_Nm, truth.q, q_ref, n_estimate)
-        )
+        scalars = (truth.t, truth.tilt_rad, math.hypot(fx, fy), truth.alpha_rad, ready, ok)
+        vectors = (truth.n, truth.offset_m, truth.tau_valve_Nm, truth.q, q_ref, n_estimate)
+        self.table[self.row] = np.concatenate((scalars, *vectors))
         self.row += 1
 
     def _stop_row(self, record: TickRecord) -> None:
-        truth_q = self.plant.truth().q
-        q_ref = truth_q if record.command is None else record.command.q
-        estimate = None if self.pipeline is None else self.pipeline.snapshot().estimate
-        if estimate is None:
-            self._write_row(False, True, q_ref, np.full(2, np.nan))
-        else:
-            self._write_row(estimate.ready, True, q_ref, estimate.n_valve)
+        q_ref = self.plant.truth().q if record.command is None else record.command.q
+        estimate = self.pipeline.snapshot().estimate
+        self._write_row(estimate.ready, True, q_ref, estimate.n_valve)
 
     def columns(self) -> dict[str, NDArray[np.float64]]:
         return {name: self.table[: self.row, cols].copy() for name, cols in _RECORD.items()}
@@ -230,24 +214,17 @@ def run_closed_loop(
     :class:`align_ctrl.runlog.ClosedLoopLogWriter` (every tick, the smooth stop included).
     ``loop_settings`` replaces ``[runner]``'s. ``on_world(world)`` is called before the loop;
     the observers it returns watch the loop after the recording (e.g. `sim --view`)."""
-    controller = config.controller.mode
     parts = prepare_closed_loop(config, transport=transport, faults=faults)
-    world, pipeline, supervisor = parts.world, parts.pipeline, parts.supervisor
-    plant, dt = world.plant, world.dt
     try:
-        ticks = parts.ticks
-        rows = ticks // record_every + 1
-        recorder = TurnRecorder(
-            plant, rows, record_every, log, supervisor=supervisor, pipeline=pipeline
-        )
-        observers = [recorder] if log is None else [RunLogObserver(log, pipeline), recorder]
+        recorder = TurnRecorder(parts, parts.ticks // record_every + 1, record_every, log)
+        observers = [recorder] if log is None else [RunLogObserver(log, parts.pipeline), recorder]
         if on_world is not None:
-            observers += on_world(world)
+            observers += on_world(parts.world)
         for driver in (parts.arm, parts.sensor):
             driver.configure()
             driver.activate()
         loop = parts.loop.run(
-            (ticks + 1) * dt,
+            (parts.ticks + 1) * parts.world.dt,
             loop_settings or parts.loop_settings,
             turn_rad=parts.turn_rad,
             observers=observers,
@@ -257,23 +234,23 @@ def run_closed_loop(
     events = recorder.events[:50]  # then the stop, always kept
     stop_time_s = None
     if loop.stop_reason is not None:
-        stop_time_s = supervisor.tripped_at
-        if stop_time_s is None or not math.isfinite(stop_time_s):
-            stop_time_s = loop.t_end
-        stop_time_s = float(stop_time_s)
+        tripped = parts.supervisor.tripped_at
+        stop_time_s = float(
+            tripped if tripped is not None and math.isfinite(tripped) else loop.t_end
+        )
         events.append(f"t = {stop_time_s:.3f} s: supervisor stop: {loop.stop_reason}")
     column = recorder.columns()
     for name in ("estimate_ready", "qp_ok"):
         column[name] = column[name] != 0.0
     return ClosedLoopRun(
-        controller=controller,
+        controller=config.controller.mode,
         **column,
         wall_s=loop.wall_s,
         events=events,
         stop_reason=loop.stop_reason,
         stop_time_s=stop_time_s,
         loop=loop,
-        refits_in_worker=pipeline.snapshot().refits_in_worker,
+        refits_in_worker=parts.pipeline.snapshot().refits_in_worker,
     )
 
 

@@ -63,10 +63,8 @@ class MujocoPlant:
         # The arm settles in the grasp under the start command, then the clock starts.
         for _ in range(s.settle_steps):
             mujoco.mj_step(model, data)
-        self._t0 = data.time
-        self.t = 0.0
-        self._rng = np.random.default_rng(s.seed)
-        self.sensor_model = SensorModel(s.sensor, self.dt, self._rng)
+        self.t, self._t0 = 0.0, data.time
+        self.sensor_model = SensorModel(s.sensor, self.dt, np.random.default_rng(s.seed))
         self.R_base_sensor_true = self.R_base_valve @ self.sensor_model.R_valve_sensor
         self._sequence = 0
         rng = np.random.default_rng([s.seed, 2])
@@ -93,11 +91,10 @@ class MujocoPlant:
         self._rim_sites = np.array([model.site(f"rim_{n}").id for n in names])
         self._tendons = np.array([model.tendon(f"spring_{n}").id for n in names])
         self._spring_sites = np.concatenate([self._rim_sites, self._finger_sites])
-        self._tendon_closed = (  # set_grasp's "closed"
-            model.tendon_stiffness[self._tendons].copy(),
-            model.tendon_damping[self._tendons].copy(),
-        )
-        self._tendon_stiffness, self._tendon_damping = (c.copy() for c in self._tendon_closed)
+        # The springs' constants as built (set_grasp's "closed") and as they are now.
+        tendons = self._tendons
+        self._tendon_closed = model.tendon_stiffness[tendons], model.tendon_damping[tendons]
+        self._tendon_stiffness, self._tendon_damping = self._tendon_closed
 
     def _damp_servos(self) -> None:
         """Each servo's velocity gain c_i = 2 ζ √(K_j M_ii) at the start posture (tuned on its
@@ -205,10 +202,9 @@ class MujocoPlant:
 
     def truth(self) -> PlantTruth:
         d, tool = self.data, self._tool
-        R_tool, alpha = d.site_xmat[tool].reshape(3, 3), float(d.qpos[self._valve_qpos])
-        return truth_at(
-            self, R_tool, d.site_xpos[tool], self.contact_wrench(), alpha, d.qpos[self._arm_qpos]
-        )
+        R_tool, q = d.site_xmat[tool].reshape(3, 3), d.qpos[self._arm_qpos]
+        alpha = float(d.qpos[self._valve_qpos])
+        return truth_at(self, R_tool, d.site_xpos[tool], self.contact_wrench(), alpha, q)
 
     @property
     def R_base_sensor(self) -> NDArray[np.float64]:

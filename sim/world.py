@@ -10,6 +10,7 @@ sections of one file.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Callable
 from typing import Any
@@ -22,7 +23,6 @@ from align_ctrl import registry
 from align_ctrl.config import AlignConfig
 from align_ctrl.configure import kinematic_calibration, valve_contact
 from align_ctrl.sensing import reading_sign
-from align_ctrl.signals import WrenchReading
 from hw.interfaces import WrenchSensor
 from sim.mjcf import MujocoSettings, build_mjcf
 from sim.plant import (
@@ -36,33 +36,22 @@ from sim.plant import (
 )
 
 
-def _rpy_deg(rpy_deg) -> NDArray[np.float64]:
-    return pin.rpy.rpyToMatrix(*(math.radians(v) for v in rpy_deg))
-
-
-def _mounting(ws) -> np.ndarray:
-    """The sensor frame in its host's (``[world.*sensor] mount_rpy_deg``); a flipped sensor
-    (mounted upside down) is turned half a turn about its x axis."""
-    R = _rpy_deg(ws.mount_rpy_deg)
-    return R @ np.diag([1.0, -1.0, -1.0]) if ws.flipped else R
+def _from_section(settings_class: type, section: Any, **others: Any) -> Any:
+    """``settings_class`` with ``others``, every other field read from the configuration
+    ``section``'s key of the same name."""
+    names = [f.name for f in dataclasses.fields(settings_class) if f.name not in others]
+    return settings_class(**{name: getattr(section, name) for name in names}, **others)
 
 
 def sensor_settings(config: AlignConfig, location: str = "valve") -> SensorSettings:
     """The F/T sensor of ``[world.sensor]`` (under the valve, mounting in {V}) or of
     ``[world.wrist_sensor]`` (``location="wrist"``; mounting in end_effector_link)."""
     ws = {"valve": config.world.sensor, "wrist": config.world.wrist_sensor}[location]
-    return SensorSettings(
-        force_noise_N=ws.force_noise_N,
-        torque_noise_Nm=ws.torque_noise_Nm,
-        bias=tuple(ws.bias),
-        gain=tuple(ws.gain),
-        force_resolution_N=ws.force_resolution_N,
-        torque_resolution_Nm=ws.torque_resolution_Nm,
-        latency_s=ws.latency_s,
-        R_valve_sensor=tuple(map(tuple, _mounting(ws).tolist())),
-        sign=reading_sign(ws.reports, not ws.flipped),
-        range=tuple(ws.range),
-    )
+    R = pin.rpy.rpyToMatrix(*(math.radians(v) for v in ws.mount_rpy_deg))
+    if ws.flipped:  # mounted upside down: turned half a turn about its x axis
+        R = R @ np.diag([1.0, -1.0, -1.0])
+    mounting, sign = tuple(map(tuple, R.tolist())), reading_sign(ws.reports, not ws.flipped)
+    return _from_section(SensorSettings, ws, R_valve_sensor=mounting, sign=sign)
 
 
 def plant_settings(config: AlignConfig) -> PlantSettings:
@@ -95,7 +84,6 @@ def mujoco_settings(config: AlignConfig) -> MujocoSettings:
             f" runner.dt = {dt} s into whole steps. Fix: a timestep of dt/n, e.g."
             f" {dt / max(1, math.ceil(substeps))!r}"
         )
-    jt = w.joint_torque
     return MujocoSettings(
         dt=dt,
         mjcf=build_mjcf(config),
@@ -107,9 +95,7 @@ def mujoco_settings(config: AlignConfig) -> MujocoSettings:
         gravity_m_s2=tuple(m.gravity_m_s2),
         sensor=sensor_settings(config),
         wrist_sensor=sensor_settings(config, "wrist"),
-        joint_torque=JointTorqueSettings(
-            jt.noise_Nm, tuple(jt.offset_Nm), tuple(jt.drift_Nm_per_s), tuple(jt.gain), jt.latency_s
-        ),
+        joint_torque=_from_section(JointTorqueSettings, w.joint_torque),
         seed=w.seed,
     )
 
@@ -149,7 +135,15 @@ class PlantWorld:
         ``sim`` (in process) or ``netft-udp`` / ``netft-can`` (the device emulator and the real
         driver, with optional ``faults``). Returns (driver, close); the emulator's hook runs in
         :meth:`step`."""
-        sample = self._sample_function(location)
+        if location not in ("valve", "wrist") or location not in self.sensor_locations:
+            raise ValueError(
+                f"the {self.name} world has no {location} F/T sensor; it has:"
+                f" {', '.join(self.sensor_locations)}"
+            )
+        sample = self.plant.wrench_sample
+        if location == "wrist":
+            self.plant.start_wrist_sensor()
+            sample = self.plant.wrist_sample
         if transport == "sim":
             if faults is not None:
                 raise ValueError("fault injection needs a protocol transport (netft-udp/can)")
@@ -170,20 +164,8 @@ class PlantWorld:
     @property
     def sensor_locations(self) -> tuple[str, ...]:
         """The ``[sensing] source`` values this world supports."""
-        if hasattr(self.plant, "start_wrist_sensor"):
-            return ("valve", "wrist", "joints")
-        return ("valve",)
-
-    def _sample_function(self, location: str) -> Callable[[], WrenchReading]:
-        if location not in ("valve", "wrist") or location not in self.sensor_locations:
-            raise ValueError(
-                f"the {self.name} world has no {location} F/T sensor; it has:"
-                f" {', '.join(self.sensor_locations)}"
-            )
-        if location == "wrist":
-            self.plant.start_wrist_sensor()
-            return self.plant.wrist_sample
-        return self.plant.wrench_sample
+        wrist = hasattr(self.plant, "start_wrist_sensor")
+        return ("valve", "wrist", "joints") if wrist else ("valve",)
 
     def step(self) -> None:
         self.plant.tick()

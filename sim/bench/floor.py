@@ -26,11 +26,8 @@ class LibraryFloor:
     """The compiled calls of ``pipeline``'s tick, on copies of its model, QP and limits."""
 
     def __init__(self, pipeline: AlignmentPipeline) -> None:
-        kinematics, controller, smoother = (
-            pipeline.kinematics,
-            pipeline.controller,
-            pipeline.smoother,
-        )
+        kinematics, smoother = pipeline.kinematics, pipeline.smoother
+        controller = pipeline.controller
         self._model = kinematics.model
         self._data = kinematics.model.createData()
         self._frame = kinematics.tool_frame_id
@@ -43,15 +40,13 @@ class LibraryFloor:
         self._smoother = smoother
         n = smoother.n_dof
         self._otg = Ruckig(n, smoother.dt)
-        self._inp, self._out = InputParameter(n), OutputParameter(n)
-        self._inp.control_interface = ControlInterface.Velocity
-        self._inp.max_velocity = smoother.max_velocity.tolist()
-        self._inp.max_acceleration = smoother.max_acceleration.tolist()
-        self._inp.max_jerk = smoother.max_jerk.tolist()
-        self._inp.target_acceleration = [0.0] * n
-        self.q: np.ndarray | None = None  # the last tick's joints, Jacobian and QP solution
-        self.jacobian: np.ndarray | None = None
-        self.x: np.ndarray | None = None
+        inp, self._out = InputParameter(n), OutputParameter(n)
+        self._inp = inp
+        inp.control_interface = ControlInterface.Velocity
+        for limit in ("max_velocity", "max_acceleration", "max_jerk"):
+            setattr(inp, limit, getattr(smoother, limit).tolist())
+        inp.target_acceleration = [0.0] * n
+        self.q = self.jacobian = self.x = None  # the last tick's joints, Jacobian, QP solution
 
     def step(self, q: np.ndarray, dq_command: np.ndarray) -> tuple[int, int, int]:
         """ns of the kinematics, the QP solve and the Ruckig update for a tick at ``q`` (rad)

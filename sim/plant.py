@@ -94,7 +94,7 @@ def truth_at(
     plant,
     R_base_tool: NDArray,
     p_base_tool: NDArray,
-    wrench_valve: tuple,
+    wrench_valve: tuple[NDArray, NDArray],
     alpha_rad: float,
     q: NDArray,
 ) -> PlantTruth:

@@ -92,34 +92,25 @@ _INPUT_VECTORS = {"q": N_JOINTS, "valve_axis_base": 3, "force_valve_base": 3, "t
 
 @dataclass(frozen=True)
 class ControllerInput:
-    """One tick of controller input. Shapes are checked here; values (NaN) in ``update``.
+    """One tick of controller input, base axes. Shapes are checked here; values (NaN) in ``update``.
 
-    Attributes:
-        t: Time, s.
-        q: Measured joint positions, rad (7,).
-        valve_axis_base: Estimated valve axis z_V, base axes (3,), any length, either sense.
-            ``None``: no tilt correction (the tilt is held).
-        force_valve_base: Contact force f_V in the paper's convention (3,), N, base axes:
-            ``f_V = −2 k p_G`` (docs/model.md §3-4), from the gripper centre towards the valve
-            centre; the grasp centre moves along ``+P⊥ f_V``. ``None``: no lateral correction.
-        turn: Turn the valve (False: hold the rotation about z_G).
-        tool: ``(R_base_tool, p_base_tool, J_tool)`` already computed at ``q`` with the
-            controller's kinematics (LOCAL_WORLD_ALIGNED Jacobian (6, 7)), so that forward
-            kinematics runs once a tick; not checked against ``q``. ``None``: computed here.
-        tilt_rate_base: A demanded tilt rate (3,), rad/s, base axes, instead of a valve axis:
-            its part ⊥ z_G, clipped, is the tilt task's target (the baselines).
-        turn_rate_scale: Fraction of ``turn_rate_rad_s`` to turn at, in [0, 1] (the torque
-            governor).
+    ``force_valve_base`` is the contact force f_V in the paper's convention: ``f_V = −2 k p_G``
+    (docs/model.md §3-4), from the gripper centre towards the valve centre; the grasp centre
+    moves along ``+P⊥ f_V``. ``tool`` is ``(R_base_tool, p_base_tool, J_tool)`` already computed
+    at ``q`` with the controller's kinematics (LOCAL_WORLD_ALIGNED J (6, 7)), so that forward
+    kinematics runs once a tick; it is not checked against ``q``.
     """
 
-    t: float
-    q: ArrayLike
-    valve_axis_base: ArrayLike | None = None
-    force_valve_base: ArrayLike | None = None
-    turn: bool = True
+    t: float  # s
+    q: ArrayLike  # measured joint positions (7,), rad
+    valve_axis_base: ArrayLike | None = None  # estimated z_V (3,), any length or sense; None: hold
+    force_valve_base: ArrayLike | None = None  # f_V (3,), N; None: no lateral correction
+    turn: bool = True  # turn the valve (False: hold the rotation about z_G)
     tool: tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]] | None = None
+    # A demanded tilt rate (3,), rad/s, instead of a valve axis: its part ⊥ z_G, clipped, is the
+    # tilt task's target (the baselines).
     tilt_rate_base: ArrayLike | None = None
-    turn_rate_scale: float = 1.0
+    turn_rate_scale: float = 1.0  # fraction of turn_rate_rad_s, in [0, 1] (the torque governor)
 
     def __post_init__(self) -> None:
         if not (0.0 <= self.turn_rate_scale <= 1.0):
@@ -135,29 +126,23 @@ class ControllerInput:
             )
 
 
+def _nan3() -> NDArray[np.float64]:
+    return np.full(3, np.nan)
+
+
 @dataclass(frozen=True)
 class ControllerDiagnostics:
-    """What the controller computed this tick (NaN where it did not get that far).
+    """What the controller computed this tick (NaN where it did not get that far), base axes."""
 
-    Attributes:
-        tilt_error_rad: Angle between z_G and the valve axis, rad (NaN without an axis).
-        omega_tilt_base: Commanded tilt angular velocity, rad/s, base axes.
-        v_lateral_base: Commanded lateral velocity of the grasp centre, m/s.
-        omega_lateral_base: The lateral law's rotation, rad/s (⊥ z_G; zero on a rigid arm).
-        total_tilt_rad: Angle between z_G and its start value, rad.
-        total_shift_m: Distance of the tool origin from its start position, m.
-        iterations: Solver iterations (−1 when the backend does not report them).
-        solve_time_s: Solver time, s (backend-reported).
-    """
-
-    tilt_error_rad: float = math.nan
-    omega_tilt_base: NDArray[np.float64] = field(default_factory=lambda: np.full(3, np.nan))
-    v_lateral_base: NDArray[np.float64] = field(default_factory=lambda: np.full(3, np.nan))
-    omega_lateral_base: NDArray[np.float64] = field(default_factory=lambda: np.full(3, np.nan))
-    total_tilt_rad: float = math.nan
-    total_shift_m: float = math.nan
-    iterations: int = -1
-    solve_time_s: float = math.nan
+    tilt_error_rad: float = math.nan  # ∠(z_G, valve axis), NaN without an axis
+    omega_tilt_base: NDArray[np.float64] = field(default_factory=_nan3)  # commanded tilt, rad/s
+    v_lateral_base: NDArray[np.float64] = field(default_factory=_nan3)  # grasp centre's, m/s
+    # The lateral law's rotation, rad/s (⊥ z_G; zero on a rigid arm).
+    omega_lateral_base: NDArray[np.float64] = field(default_factory=_nan3)
+    total_tilt_rad: float = math.nan  # ∠(z_G, its start value)
+    total_shift_m: float = math.nan  # distance of the tool origin from its start position
+    iterations: int = -1  # solver iterations (−1 when the backend does not report them)
+    solve_time_s: float = math.nan  # backend-reported
     # (row names, (dq, C dq), lower, upper, tolerance) of the solved QP, A = [I; C]; the names
     # of the active rows are worked out only when asked for (the 1 kHz loop rarely does).
     activity: tuple | None = field(default=None, repr=False, compare=False)
@@ -191,18 +176,19 @@ class ControllerOutput:
     diagnostics: ControllerDiagnostics
 
 
+def _first(pieces: list, kind: type):
+    """The first of ``pieces`` that is a ``kind``, or None."""
+    return next((piece for piece in pieces if isinstance(piece, kind)), None)
+
+
 def default_tasks(
     settings: ControllerSettings, kinematics: Gen3Kinematics, q_start: NDArray[np.float64]
 ) -> list[Task]:
     """Turn, tilt, translation, posture (towards ``q_start``) and damping, as ``settings``
     describe them (the tilt and translation tasks share the lateral law)."""
     s = settings
-    tilt = TiltLaw(
-        s.tilt_gain_per_s,
-        s.tilt_integral_gain_per_s2,
-        s.tilt_integral_zone_rad,
-        s.max_tilt_rate_rad_s,
-    )
+    gains = s.tilt_gain_per_s, s.tilt_integral_gain_per_s2, s.tilt_integral_zone_rad
+    tilt = TiltLaw(*gains, s.max_tilt_rate_rad_s)
     compliance, stiffness = s.arm_joint_compliance_rad_per_Nm, s.contact_lateral_stiffness_N_per_m
     lateral = LateralLaw(s.force_gain_m_per_Ns, compliance, stiffness, s.max_lateral_speed_m_s)
     posture_gains = s.posture_gain_per_s * np.array(s.posture_joints, dtype=float)
@@ -222,9 +208,9 @@ def default_limits(
     one) and the total tilt and shift from ``start``, as ``settings`` describe them."""
     s, T = settings, settings.position_limit_horizon_s
     limits: list[BoxLimit | TwistLimit] = [JointVelocityLimit(kinematics, s.velocity_scale, T)]
-    law = next((t.law for t in tasks if isinstance(t, TiltTask)), None)
-    if law is not None:
-        limits.append(TiltRateLimit(s.max_tilt_rate_rad_s, law))
+    tilt = _first(tasks, TiltTask)
+    if tilt is not None:
+        limits.append(TiltRateLimit(s.max_tilt_rate_rad_s, tilt.law))
     limits.append(TotalTiltLimit(np.array(start.z_gripper_base), s.max_total_tilt_rad, T))
     limits.append(TotalShiftLimit(np.array(start.p_base_tool), s.max_total_shift_m, T))
     return limits
@@ -265,12 +251,8 @@ class QPAdmittanceController:
             limits = default_limits(s, kinematics, start, self.tasks)
         self.limits = list(limits)
         self.composer = QPComposer(self.tasks, self.limits)
-        self._reporters = (
-            next((t.law for t in self.tasks if isinstance(t, TiltTask)), None),
-            next((t.law for t in self.tasks if isinstance(t, TranslationTask)), None),
-            next((lim for lim in self.limits if isinstance(lim, TotalTiltLimit)), None),
-            next((lim for lim in self.limits if isinstance(lim, TotalShiftLimit)), None),
-        )
+        kinds = TiltTask, TranslationTask, TotalTiltLimit, TotalShiftLimit  # what is reported
+        self._reporters = [_first([*self.tasks, *self.limits], kind) for kind in kinds]
         self._tool_kinematics = fast_tool_kinematics(kinematics, (q0, q0 + 0.1))
         self.last_output: ControllerOutput | None = None
         qp = self.composer.compose(Tick.at(start, turn=False))
@@ -304,12 +286,7 @@ class QPAdmittanceController:
             vector = getattr(inp, name)
             if vector is not None and not math.isfinite(vector @ vector):
                 return self._fallback(inp, f"non-finite input: {name}")
-        q, axis, force, demand = (
-            inp.q,
-            inp.valve_axis_base,
-            inp.force_valve_base,
-            inp.tilt_rate_base,
-        )
+        q, axis = inp.q, inp.valve_axis_base
         if axis is not None and not math.sqrt(axis @ axis) > MIN_AXIS_NORM:
             return self._fallback(inp, "invalid input: valve_axis_base has zero length")
         if not math.isfinite(inp.t):
@@ -319,19 +296,20 @@ class QPAdmittanceController:
         else:
             R, p, J = inp.tool
             state = ToolState(q, J, R, p)
-        tick = Tick.at(state, inp.t, axis, force, demand, bool(inp.turn), inp.turn_rate_scale)
+        inputs = axis, inp.force_valve_base, inp.tilt_rate_base, bool(inp.turn), inp.turn_rate_scale
+        tick = Tick.at(state, inp.t, *inputs)
         qp = self.composer.compose(tick)
         return self._output(inp, self.backend.solve(qp), tick, qp)
 
     def _diagnostics(
         self, tick: Tick, solution: QPSolution, activity: tuple | None = None
     ) -> ControllerDiagnostics:
-        tilt_law, lateral_law, tilt_limit, shift_limit = self._reporters
+        tilt, translation, tilt_limit, shift_limit = self._reporters
         nan3 = (math.nan,) * 3
         omega_tilt, tilt_error = nan3, math.nan
-        if tilt_law is not None:
-            omega_tilt, _, tilt_error = tilt_law.at(tick)
-        v_lateral, omega_lateral = (nan3, nan3) if lateral_law is None else lateral_law.at(tick)
+        if tilt is not None:
+            omega_tilt, _, tilt_error = tilt.law.at(tick)
+        v_lateral, omega_lateral = (nan3, nan3) if translation is None else translation.law.at(tick)
         # Positional, in field order: this runs every tick.
         return ControllerDiagnostics(
             tilt_error,

@@ -110,9 +110,7 @@ def fast_tool_kinematics(kinematics: Gen3Kinematics, checks: tuple[NDArray[np.fl
             return pin.getFrameJacobian(model, data, frame, axes), pose.rotation, pose.translation
 
         for q in checks:
-            (J_f, R_f, p_f), (J_p, R_p, p_p) = fast(q), public(q)
-            same = np.array_equal(J_f, J_p) and np.array_equal(R_f, R_p)
-            if not (same and np.array_equal(p_f, p_p)):
+            if not all(map(np.array_equal, fast(q), public(q))):
                 return public
     except Exception:
         return public
@@ -237,7 +235,7 @@ class QPComposer:
         if len(boxes) != 1 or len(boxes) + len(twist_limits) != len(limits):
             raise TypeError("QPComposer: the limits must be one BoxLimit and TwistLimits")
         self.tasks, self.limits, self.box = tasks, limits, boxes[0]
-        self._twist_tasks, self._twist_limits = twist, twist_limits
+        self._twist_pieces = [*twist, *twist_limits]
         n_targets = sum(t.n_rows for t in twist)
         n_twist = n_targets + sum(limit.n_rows for limit in twist_limits)
         n_rows = n_twist + sum(t.n_rows for t in joint)
@@ -275,17 +273,16 @@ class QPComposer:
         self._upper = self._data[offsets[3] : offsets[4]]
         self._bounds = self._data[offsets[2] :]  # lower and upper, one copy for diagnostics
         self._m = m
-        # In compose()'s order: the directions, the tasks' targets, the lower, the upper bounds.
-        pieces = [*self._twist_tasks, *self._twist_limits]
-        parts = [p.part for p in pieces for _ in range(p.n_rows)]
-        in_S = [
-            6 * row + (0 if part == LINEAR else 3) + k
-            for row, part in enumerate(parts)
-            for k in range(3)
-        ]
-        bounds = np.arange(n, m, dtype=int)
-        targets = offsets[1] + np.arange(n_targets)
-        self._put_index = np.concatenate([in_S, targets, offsets[2] + bounds, offsets[3] + bounds])
+        # In compose()'s order, piece by piece: its directions, then its targets or its bounds
+        # (the tasks' rows come first in K; the limits' bounds follow the joint box's).
+        index, row, limit_row = [], 0, offsets[2:4] + n - n_targets
+        for piece in self._twist_pieces:
+            rows, column = range(row, row + piece.n_rows), 0 if piece.part == LINEAR else 3
+            index += [6 * r + column + k for r in rows for k in range(3)]
+            starts = [offsets[1]] if isinstance(piece, TwistTask) else limit_row.tolist()
+            index += [start + r for start in starts for r in rows]
+            row += piece.n_rows
+        self._put_index = np.array(index)
         self._K = np.zeros((n_rows, n + 1))
         self._WK = np.empty((n_rows, n))
         self._HG = np.empty((n + 1, n))  # [H; gᵀ]: H symmetric, g a contiguous row
@@ -297,19 +294,10 @@ class QPComposer:
 
     def compose(self, tick: Tick) -> QPData:
         """This tick's QP. The arrays are the composer's buffers: valid until the next call."""
-        floats, targets, lower, upper = [], [], [], []  # floats: the directions, then the rest
-        for task in self._twist_tasks:
-            directions, t = task.directions(tick)
-            floats += directions
-            targets += t
-        for limit in self._twist_limits:
-            directions, lo, up = limit.directions(tick)
-            floats += directions
-            lower += lo
-            upper += up
-        floats += targets
-        floats += lower
-        floats += upper
+        floats = []  # each twist piece's directions, then its targets or bounds
+        for piece in self._twist_pieces:
+            for values in piece.directions(tick):
+                floats += values
         self._data.put(self._put_index, floats)
         for task, rows, target in self._joint_slots:
             task.fill(tick, rows, target)

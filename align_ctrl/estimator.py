@@ -27,18 +27,11 @@ from align_ctrl.estimator_monitor import ResidualMonitor
 from align_ctrl.estimator_settings import EstimatorSettings
 from align_ctrl.estimator_statistics import SufficientStatistics, TiltTracker, regressors
 from align_ctrl.model import ValveContact
-from align_ctrl.refit_worker import (
-    RefitProblem,
-    RefitResult,
-    RefitScheduler,
-    refit_worker_available,
-)
+from align_ctrl.refit_worker import RefitScheduler, refit_worker_available
 
 __all__ = [
     "EstimatorSettings",
     "MisalignmentEstimate",
-    "RefitProblem",
-    "RefitResult",
     "TangencyEstimator",
     "WrenchSample",
     "refit_worker_available",
@@ -151,16 +144,7 @@ class TangencyEstimator:
         self.tilt = TiltTracker(R, s.tilt_filter_s, s.forgetting_time_s)
         self.fit = FitState(loop, s)
         self.monitor = ResidualMonitor(s)
-        self.refits = RefitScheduler(
-            loop.fit,
-            loop.n_basis,
-            loop.n_parameters,
-            pieces=loop.pieces,
-            publish_samples=s.refit_publish_samples,
-            use_worker=s.refit_worker,
-            interval=s.solve_interval,
-            spread=s.spread_refit,
-        )
+        self.refits = RefitScheduler(loop.fit, loop.n_basis, loop.n_parameters, loop.pieces, s)
         self.reset()
 
     @property

@@ -26,6 +26,8 @@ from typing import TypeVar
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from align_ctrl.estimator_settings import EstimatorSettings
+
 
 def _convert(item: object, **conversions: Callable) -> None:
     """Replace the named fields of a frozen dataclass by their conversions."""
@@ -118,30 +120,18 @@ class _Codec:
 
     def __init__(self, cls: type, shapes: dict[str, tuple[int, ...]]) -> None:
         self._cls = cls
-        self._slots: list[tuple[str, int, int, tuple[int, ...] | None]] = []
-        start = 0
-        for field in fields(cls):
-            shape = shapes.get(field.name)
-            stop = start + (math.prod(shape) if shape else 1)
-            self._slots.append((field.name, start, stop, shape))
-            start = stop
-        self.size = start
+        self._shapes = {field.name: shapes.get(field.name, ()) for field in fields(cls)}
+        self._stops = np.cumsum([math.prod(shape) for shape in self._shapes.values()])
+        self.size = int(self._stops[-1])
 
     def write(self, out: NDArray[np.float64], item: RefitProblem | RefitResult) -> None:
-        for name, start, stop, shape in self._slots:
-            value = getattr(item, name)
-            if shape:
-                out[start:stop] = np.ravel(value)
-            else:
-                out[start] = value
+        out[:] = np.concatenate([np.ravel(getattr(item, name)) for name in self._shapes])
 
     def read(self, data: NDArray[np.float64]) -> RefitProblem | RefitResult:
         """The item in ``data`` (the dataclass copies the arrays, converts the scalars)."""
-        values = {
-            name: data[start] if shape is None else data[start:stop].reshape(shape)
-            for name, start, stop, shape in self._slots
-        }
-        return self._cls(**values)
+        parts = np.split(data, self._stops[:-1])
+        values = zip(self._shapes.items(), parts, strict=True)
+        return self._cls(**{name: part.reshape(shape) for (name, shape), part in values})
 
 
 class _Layout:
@@ -289,33 +279,26 @@ class _RefitWorker:
 
 
 class RefitScheduler:
-    """One refit every ``interval`` samples of ``fit`` (which yields ``pieces`` times), published
-    ``max(publish_samples, pieces)`` samples after its start. ``use_worker`` forks the worker
-    now (a fork mid-run costs a 1 kHz loop milliseconds); ``spread`` runs one piece per sample,
-    and so does a worker asked for but not available, so results never depend on the machine.
+    """One refit every ``solve_interval`` samples of ``fit`` (which yields ``pieces`` times),
+    published ``max(refit_publish_samples, pieces)`` samples after its start (the settings
+    ``s``). ``refit_worker`` forks the worker now (a fork mid-run costs a 1 kHz loop
+    milliseconds); ``spread_refit`` runs one piece per sample, and so does a worker asked for
+    but not available, so results never depend on the machine.
     """
 
     patience_s = 1e-3  # the longest wait for a late worker before solving in process, s
 
     def __init__(
-        self,
-        fit: FitFunction,
-        n_basis: int,
-        n_parameters: int,
-        pieces: int,
-        publish_samples: int,
-        use_worker: bool,
-        interval: int,
-        spread: bool,
+        self, fit: FitFunction, n_basis: int, n_parameters: int, pieces: int, s: EstimatorSettings
     ) -> None:
         self._fit = fit
         self._pieces = int(pieces)
-        self._samples = max(int(publish_samples), self._pieces)
-        self.interval = interval
-        self.spread = spread or use_worker
+        self._samples = max(int(s.refit_publish_samples), self._pieces)
+        self.interval = s.solve_interval
+        self.spread = s.spread_refit or s.refit_worker
         self.refits_in_worker = 0  # refits the worker solved (the others ran in process)
         self._worker: _RefitWorker | None = None
-        if use_worker and refit_worker_available():
+        if s.refit_worker and refit_worker_available():
             self._worker = _RefitWorker(fit, n_basis, n_parameters)
             weakref.finalize(self, self._worker.close)
         self.reset()

@@ -58,6 +58,12 @@ def _as_array(name: str, value: ArrayLike, shape: tuple[int, ...]) -> NDArray[np
     return arr
 
 
+def _read_only(values: ArrayLike, dtype: type = float) -> NDArray:
+    array = np.array(values, dtype=dtype)
+    array.setflags(write=False)
+    return array
+
+
 @dataclass(frozen=True)
 class KinematicCalibration:
     """Joint offsets δq (rad, joints 1..7) and origin offsets δl (m, joints 1..7 and the end
@@ -69,8 +75,7 @@ class KinematicCalibration:
     def __post_init__(self) -> None:
         for name, shape in (("dq", (N_JOINTS,)), ("dl", (N_ORIGINS, 3))):
             array = _as_array(f"KinematicCalibration.{name}", getattr(self, name), shape)
-            array.setflags(write=False)
-            object.__setattr__(self, name, array)
+            object.__setattr__(self, name, _read_only(array))
 
     def __eq__(self, other: object) -> bool:
         if not isinstance(other, KinematicCalibration):
@@ -135,26 +140,12 @@ class Gen3Kinematics:
         self.tool_frame_id = self.model.getFrameId("tool_frame")
         self.end_effector_frame_id = self.model.getFrameId(END_EFFECTOR.name)
         self._dq = np.array(self.calibration.dq)
-
-    @property
-    def lower_limits(self) -> NDArray[np.float64]:
-        """Joint position lower limits, rad (−inf for continuous joints)."""
-        return np.array(self.model.lowerPositionLimit)
-
-    @property
-    def upper_limits(self) -> NDArray[np.float64]:
-        """Joint position upper limits, rad (+inf for continuous joints)."""
-        return np.array(self.model.upperPositionLimit)
-
-    @property
-    def velocity_limits(self) -> NDArray[np.float64]:
-        """Joint velocity limits, rad/s."""
-        return np.array(self.model.velocityLimit)
-
-    @property
-    def continuous(self) -> NDArray[np.bool_]:
-        """True for the joints without position limits (1, 3, 5, 7)."""
-        return np.array([spec.continuous for spec in JOINTS])
+        # Joint position limits (rad, ±inf for the continuous joints 1, 3, 5, 7), velocity limits
+        # (rad/s), and which joints are continuous; read-only.
+        model = self.model
+        limits = model.lowerPositionLimit, model.upperPositionLimit, model.velocityLimit
+        self.lower_limits, self.upper_limits, self.velocity_limits = map(_read_only, limits)
+        self.continuous = _read_only([spec.continuous for spec in JOINTS], dtype=bool)
 
     def _q_model(self, q: ArrayLike) -> NDArray[np.float64]:
         # Fast path for the loop's float64 (7,) array: one dot product tests finiteness.

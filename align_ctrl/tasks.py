@@ -25,7 +25,7 @@ from scipy.linalg.lapack import dgesv
 from align_ctrl.kinematics import N_JOINTS
 from align_ctrl.qp import LINEAR, JointTask, Tick, TwistTask
 from align_ctrl.tilt import TiltLaw
-from align_ctrl.vec3 import Vec3
+from align_ctrl.vec3 import Vec3, perp
 
 _NULLSPACE_DAMPING = 1e-8  # (m/s or rad/s)² per (rad/s)²: regularises N near singularities
 _E_XYZ = (1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0)  # the x, y, z directions, flat
@@ -63,19 +63,15 @@ class LateralLaw:
     ) -> tuple[Vec3, Vec3]:
         if force is None:
             return _ZERO, _ZERO
-        (f0, f1, f2), (z0, z1, z2) = force.tolist(), z
-        fz = f0 * z0 + f1 * z1 + f2 * z2
-        f0, f1, f2 = f0 - fz * z0, f1 - fz * z1, f2 - fz * z2  # P⊥ f_V
+        f0, f1, f2 = f = perp(force.tolist(), z)  # P⊥ f_V
         w0 = w1 = w2 = 0.0
         if self.joint_compliance > 0.0:
             # The arm's share of a commanded shift made up, the rotation it would give cancelled.
             scale = self.contact_stiffness * self.joint_compliance
-            g0, g1, g2, w0, w1, w2 = (J @ (J[:3].T @ np.array((f0, f1, f2)))).tolist()
-            f0, f1, f2 = f0 + scale * g0, f1 + scale * g1, f2 + scale * g2
-            fz = f0 * z0 + f1 * z1 + f2 * z2
-            f0, f1, f2 = f0 - fz * z0, f1 - fz * z1, f2 - fz * z2
-            wz = w0 * z0 + w1 * z1 + w2 * z2
-            w0, w1, w2 = scale * (w0 - wz * z0), scale * (w1 - wz * z1), scale * (w2 - wz * z2)
+            g0, g1, g2, w0, w1, w2 = (J @ (J[:3].T @ np.array(f))).tolist()
+            f0, f1, f2 = perp((f0 + scale * g0, f1 + scale * g1, f2 + scale * g2), z)
+            w0, w1, w2 = perp((w0, w1, w2), z)
+            w0, w1, w2 = scale * w0, scale * w1, scale * w2
         k = self.force_gain
         speed = k * math.sqrt(f0 * f0 + f1 * f1 + f2 * f2)
         if speed > self.max_speed:
@@ -140,13 +136,9 @@ class PostureTask(JointTask):
 
     def __init__(self, weight: float, q_start, gains, continuous) -> None:
         super().__init__(weight)
-        self._pulled = [  # (joint, q_start, gain, continuous) of the joints pulled
-            (i, q_start_i, gain, c)
-            for i, (q_start_i, gain, c) in enumerate(
-                zip(q_start.tolist(), gains.tolist(), continuous.tolist(), strict=True)
-            )
-            if gain != 0.0
-        ]
+        columns = q_start.tolist(), gains.tolist(), continuous.tolist()
+        joints = zip(range(N_JOINTS), *columns, strict=True)  # (joint, q_start, gain, continuous)
+        self._pulled = [joint for joint in joints if joint[2] != 0.0]
         self._I = np.eye(N_JOINTS)
         self._eps_I6 = _NULLSPACE_DAMPING * np.eye(6)
         self._M = np.empty((6, 6))

@@ -78,10 +78,7 @@ class SufficientStatistics:
         self._sum_squares_pending += tx * tx + ty * ty
         self.count += 1
         t_prev, self.t = self.t, t
-        if theta < self.theta_min:
-            self.theta_min = theta
-        if theta > self.theta_max:
-            self.theta_max = theta
+        self.theta_min, self.theta_max = min(self.theta_min, theta), max(self.theta_max, theta)
         return t_prev
 
     def flush(self) -> None:

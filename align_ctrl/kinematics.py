@@ -149,12 +149,8 @@ class Gen3Kinematics:
 
     def _q_model(self, q: ArrayLike) -> NDArray[np.float64]:
         # Fast path for the loop's float64 (7,) array: one dot product tests finiteness.
-        if (
-            type(q) is np.ndarray
-            and q.dtype == np.float64
-            and q.shape == (N_JOINTS,)
-            and math.isfinite(q @ q)
-        ):
+        fast = type(q) is np.ndarray and q.dtype == np.float64 and q.shape == (N_JOINTS,)
+        if fast and math.isfinite(q @ q):
             return q + self._dq
         return _as_array("q", q, (N_JOINTS,)) + self._dq
 

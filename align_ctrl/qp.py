@@ -27,6 +27,7 @@ from align_ctrl.qp_backend import QPData
 from align_ctrl.vec3 import Vec3
 
 ANGULAR, LINEAR = "angular", "linear"
+Floats = tuple[float, ...]
 
 
 class ToolState(NamedTuple):
@@ -67,26 +68,17 @@ class Tick(NamedTuple):
     state: ToolState
     x: Vec3
     z: Vec3
-    valve_axis: NDArray[np.float64] | None
-    force: NDArray[np.float64] | None
-    tilt_rate: NDArray[np.float64] | None
-    turn: bool
-    turn_rate_scale: float
+    valve_axis: NDArray[np.float64] | None = None
+    force: NDArray[np.float64] | None = None
+    tilt_rate: NDArray[np.float64] | None = None
+    turn: bool = True
+    turn_rate_scale: float = 1.0
 
     @classmethod
-    def at(
-        cls,
-        state: ToolState,
-        t: float = 0.0,
-        valve_axis: NDArray[np.float64] | None = None,
-        force: NDArray[np.float64] | None = None,
-        tilt_rate: NDArray[np.float64] | None = None,
-        turn: bool = True,
-        turn_rate_scale: float = 1.0,
-    ) -> Tick:
+    def at(cls, state: ToolState, t: float = 0.0, *inputs, **named_inputs) -> Tick:
+        """The tick at ``state``, its axes read from ``R_base_tool``; the inputs as the fields."""
         (x0, _, z0), (x1, _, z1), (x2, _, z2) = state.R_base_tool.tolist()
-        axes = (x0, x1, x2), (z0, z1, z2)
-        return cls(t, state, *axes, valve_axis, force, tilt_rate, turn, turn_rate_scale)
+        return cls(t, state, (x0, x1, x2), (z0, z1, z2), *inputs, **named_inputs)
 
 
 def fast_tool_kinematics(kinematics: Gen3Kinematics, checks: tuple[NDArray[np.float64], ...]):
@@ -124,8 +116,7 @@ def twist_rows(state: ToolState, part: str, directions) -> NDArray[np.float64]:
 
 
 class Task:
-    """A cost term ``w ‖C dq − v‖²`` of ``n_rows`` rows: a :class:`TwistTask` or a
-    :class:`JointTask`."""
+    """A cost term ``w ‖C dq − v‖²`` of ``n_rows`` rows (a TwistTask or a JointTask)."""
 
     n_rows = 0
 
@@ -148,7 +139,7 @@ class TwistTask(Task):
 
     part = ANGULAR
 
-    def directions(self, tick: Tick) -> tuple[tuple[float, ...], tuple[float, ...]]:
+    def directions(self, tick: Tick) -> tuple[Floats, Floats]:
         """This tick's directions d_i (n_rows of them, flat) and targets (rad/s or m/s)."""
         raise NotImplementedError
 
@@ -203,9 +194,7 @@ class TwistLimit:
     n_rows = 0
     names: tuple[str, ...] = ()
 
-    def directions(
-        self, tick: Tick
-    ) -> tuple[tuple[float, ...], tuple[float, ...], tuple[float, ...]]:
+    def directions(self, tick: Tick) -> tuple[Floats, Floats, Floats]:
         """This tick's directions d_i (flat) and bounds (lower, upper)."""
         raise NotImplementedError
 
@@ -268,9 +257,7 @@ class QPComposer:
         offsets = np.cumsum([0, 6 * n_twist, n_rows, m, m])
         self._data = np.zeros(offsets[-1])
         self._S = self._data[: offsets[1]].reshape(n_twist, 6)
-        self._target = self._data[offsets[1] : offsets[2]]
-        self._lower = self._data[offsets[2] : offsets[3]]
-        self._upper = self._data[offsets[3] : offsets[4]]
+        self._target, self._lower, self._upper = np.split(self._data, offsets[1:4])[1:]
         self._bounds = self._data[offsets[2] :]  # lower and upper, one copy for diagnostics
         self._m = m
         # In compose()'s order, piece by piece: its directions, then its targets or its bounds

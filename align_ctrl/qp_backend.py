@@ -92,8 +92,7 @@ class OsqpBackend:
         polishing: bool,
         osqp_version: str | None = None,
     ) -> None:
-        n, m = qp.H.shape[0], qp.H.shape[0] + qp.C.shape[0]
-        self.n, self.m = n, m
+        self.n, self.m = n, m = qp.H.shape[0], qp.H.shape[0] + qp.C.shape[0]
         P_rows, P_ptr, self._P_index = _csc_pattern(np.triu(np.ones((n, n), dtype=bool)))
         A = qp.A
         A_pattern = np.ones(A.shape, dtype=bool)
@@ -122,12 +121,10 @@ class OsqpBackend:
             self.infinity = float(self._osqp.constant("OSQP_INFTY"))
         except Exception:
             self.infinity = _OSQP_INFTY_DEFAULT
-        self._lower = np.empty(m)  # bounds clipped to ±infinity, as OSQP.update would
-        self._upper = np.empty(m)
+        self._lower, self._upper = np.empty(m), np.empty(m)  # clipped to ±infinity, as in update
         self._g = np.zeros(n)
         # The clip limits as arrays: cheaper in a ufunc than a float it must convert.
-        self._neg_infinity = np.full(m, -self.infinity)
-        self._infinity = np.full(m, self.infinity)
+        self._neg_infinity, self._infinity = np.full(m, -self.infinity), np.full(m, self.infinity)
         self.osqp_version = osqp.__version__ if osqp_version is None else osqp_version
         ext = getattr(self._osqp, "_solver", None)
         private = ("update_data_vec", "update_data_mat", "solve")
@@ -178,10 +175,8 @@ class OsqpBackend:
             info, x = self.run()
         except Exception as error:
             return _failure(error)
-        solved = info.status_val == _OSQP_SOLVED
-        return QPSolution(
-            x, "solved" if solved else f"QP {info.status}", int(info.iter), float(info.solve_time)
-        )
+        status = "solved" if info.status_val == _OSQP_SOLVED else f"QP {info.status}"
+        return QPSolution(x, status, int(info.iter), float(info.solve_time))
 
     def reset_warm_start(self) -> None:
         """Start the next solve from zero (a failed solve must not seed the next one)."""
@@ -242,9 +237,9 @@ def make_backend(
     name: str, qp: QPData, *, eps: float, max_iter: int, polishing: bool
 ) -> OsqpBackend | QpsolversBackend:
     """The backend ``name`` (``"osqp"`` or ``"qpsolvers:<solver>"``) for QPs shaped like ``qp``."""
+    settings = {"eps": eps, "max_iter": max_iter, "polishing": polishing}
     if name == "osqp":
-        return OsqpBackend(qp, eps=eps, max_iter=max_iter, polishing=polishing)
+        return OsqpBackend(qp, **settings)
     if name.startswith("qpsolvers:"):
-        solver = name.split(":", 1)[1]
-        return QpsolversBackend(solver, eps=eps, max_iter=max_iter, polishing=polishing)
+        return QpsolversBackend(name.split(":", 1)[1], **settings)
     raise ValueError(f'unknown QP backend {name!r}: "osqp" or "qpsolvers:<solver name>"')

@@ -204,10 +204,8 @@ class _RefitWorker:
             finally:
                 os._exit(code)
         os.close(wake_read)  # the child's copy stays open; ours would hide its EOF
-        self._pid = pid
-        self._ticket = 0
-        self.alive = True
-        self._closed = False
+        self._pid, self._ticket = pid, 0
+        self.alive, self._closed = True, False
 
     def _exited(self) -> bool:
         try:
@@ -241,16 +239,13 @@ class _RefitWorker:
                 late = time.perf_counter() > deadline
                 if (late or spins % 4096 == 0) and self._exited():
                     self.alive = False  # from now on the refits run in process
-                    return None
-                if late:
+                if late or not self.alive:
                     return None
         if not self.alive:
             return None
         layout = self._layout
         data = self._buf[layout.result_ok : layout.result_end].copy()
-        if data[0] != 1.0:
-            return None
-        return layout.result.read(data[1:])
+        return layout.result.read(data[1:]) if data[0] == 1.0 else None
 
     def kill(self) -> None:
         """Kill the child at once (tests: a worker that dies mid-run)."""
@@ -260,8 +255,7 @@ class _RefitWorker:
     def close(self) -> None:
         if self._closed:
             return
-        self._closed = True
-        self.alive = False
+        self._closed, self.alive = True, False
         self._view[_STOP] = 1.0
         with contextlib.suppress(OSError):
             os.write(self._wake, b"!")

@@ -51,21 +51,17 @@ class RuckigSmoother:
             raise ValueError(f"RuckigSmoother.dt must be a finite number > 0 (s); got {dt!r}")
         self.n_dof = n_dof
         self.dt = float(dt)
-        self.max_velocity = _limit("max_velocity", max_velocity, n_dof)
-        self.max_acceleration = _limit("max_acceleration", max_acceleration, n_dof)
-        self.max_jerk = _limit("max_jerk", max_jerk, n_dof)
         self._otg = Ruckig(n_dof, self.dt)
-        self._inp = InputParameter(n_dof)
-        self._out = OutputParameter(n_dof)
+        self._inp, self._out = InputParameter(n_dof), OutputParameter(n_dof)
+        names = "max_velocity", "max_acceleration", "max_jerk"  # rad/s, rad/s², rad/s³
+        for name, raw in zip(names, (max_velocity, max_acceleration, max_jerk), strict=True):
+            setattr(self, name, _limit(name, raw, n_dof))
+            setattr(self._inp, name, getattr(self, name).tolist())
         self._inp.control_interface = ControlInterface.Velocity
-        self._inp.max_velocity = self.max_velocity.tolist()
-        self._inp.max_acceleration = self.max_acceleration.tolist()
-        self._inp.max_jerk = self.max_jerk.tolist()
         self._inp.target_acceleration = [0.0] * n_dof
         self._v_max = self.max_velocity.tolist()
         self._q: NDArray[np.float64] | None = None
-        self._dq = np.zeros(n_dof)
-        self._ddq = np.zeros(n_dof)
+        self._dq, self._ddq = np.zeros(n_dof), np.zeros(n_dof)
         self.status = "not reset"
         self.target_clipped = False
         self.error_count = 0
@@ -145,12 +141,11 @@ class RuckigSmoother:
     def _ruckig_step(self, target: list[float] | NDArray[np.float64]) -> str | None:
         """Plan from the current reference to ``target`` and advance; an error text or None."""
         self._inp.target_velocity = target if isinstance(target, list) else target.tolist()
+        text = None
         try:
             result = self._otg.update(self._inp, self._out)
         except Exception as error:  # RuckigError on invalid input; never let it out
             result, text = None, f"{type(error).__name__}: {error}".strip()
-        else:
-            text = None
         if result not in _RUCKIG_OK:
             self.error_count += 1
             self._set_current()  # the input may hold a half-updated state

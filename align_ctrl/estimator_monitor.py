@@ -19,8 +19,7 @@ class ResidualMonitor:
 
     def reset(self) -> None:
         self._squares = [0.0] * self.size  # ½ |r|² per slot
-        self._sum = 0.0
-        self.filled = 0
+        self._sum, self.filled = 0.0, 0
         # Per slot: residual (rx, ry), the model's loop (px − bx, py − by), τ_z.
         self._samples = [(0.0, 0.0, 0.0, 0.0, 0.0)] * self.size
         self._tz_sum = 0.0
@@ -105,8 +104,7 @@ class ResidualMonitor:
                 f" {tz_step:+.4f} N·m within {n} samples"
             )
         # The samples that carry the mismatch (all of the window when none stands out).
-        outliers = [s for s in self._samples if math.hypot(s[0], s[1]) > limit]
-        outliers = outliers or self._samples
+        outliers = [s for s in self._samples if math.hypot(s[0], s[1]) > limit] or self._samples
         k = len(outliers)
         measured = math.sqrt(
             sum((px + rx) ** 2 + (py + ry) ** 2 for rx, ry, px, py, _ in outliers) / k
@@ -117,8 +115,7 @@ class ResidualMonitor:
                 f"{head}; contact loss: the loop torque |τ_xy − b| fell to {measured:.4f} N·m"
                 f" RMS where the model expects {model:.4f} N·m ({k} samples)"
             )
-        mean_rx = sum(s[0] for s in outliers) / k
-        mean_ry = sum(s[1] for s in outliers) / k
+        mean_rx, mean_ry = (sum(s[i] for s in outliers) / k for i in (0, 1))
         steady = math.hypot(mean_rx, mean_ry)
         spread = math.sqrt(max(sum(s[0] ** 2 + s[1] ** 2 for s in outliers) / k - steady**2, 0.0))
         if steady > 2.0 * spread:

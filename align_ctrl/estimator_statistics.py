@@ -56,9 +56,7 @@ class SufficientStatistics:
         self.theta_min, self.theta_max = math.inf, -math.inf
         self._rows = np.zeros((self.batch, b))
         self._values = np.zeros((self.batch, 2))
-        self._pending = 0
-        self._sum_squares_pending = 0.0
-        self._t_flush = math.nan
+        self._pending, self._sum_squares_pending, self._t_flush = 0, 0.0, math.nan
 
     @property
     def turns(self) -> float:
@@ -97,9 +95,7 @@ class SufficientStatistics:
             self.moments += H.T @ Y
             self.sum_squares += self._sum_squares_pending
             self.weight += k
-            self._sum_squares_pending = 0.0
-            self._pending = 0
-            self._t_flush = self.t
+            self._pending, self._sum_squares_pending, self._t_flush = 0, 0.0, self.t
 
     def reanchor(self, d1: float, d2: float) -> None:
         """Express the statistics in Δn' = Δn − d: h' = M h, so Λ' = M Λ Mᵀ and η' = M η."""
@@ -130,8 +126,7 @@ class TiltTracker:
         self._filtered_sensor: tuple[float, float, float] | None = None
         self._origin_sensor: tuple[float, float, float] | None = None
         self.dn = (0.0, 0.0)  # Δn of the last accepted sample
-        self._square_sum = 0.0
-        self._samples = 0
+        self._square_sum, self._samples = 0.0, 0
         self._moments = (0.0, 0.0, 0.0)  # forgetting means of a1, a2, |a|²
 
     def change(self, z, t: float, t_prev: float) -> tuple[float, float]:
@@ -164,7 +159,8 @@ class TiltTracker:
         if not count:
             return
         a1, a2 = slope_change(self._filtered_sensor, self._origin_sensor)
-        self._square_sum += a1 * a1 + a2 * a2
+        square = a1 * a1 + a2 * a2
+        self._square_sum += square
         self._samples += 1
         tau = self.forgetting_time_s
         if math.isfinite(tau) and math.isfinite(t_prev):
@@ -172,11 +168,7 @@ class TiltTracker:
         else:
             w = 1.0 / max(self._samples, 1)
         m1, m2, mm = self._moments
-        self._moments = (
-            m1 + w * (a1 - m1),
-            m2 + w * (a2 - m2),
-            mm + w * (a1 * a1 + a2 * a2 - mm),
-        )
+        self._moments = (m1 + w * (a1 - m1), m2 + w * (a2 - m2), mm + w * (square - mm))
 
     def rms(self) -> float:
         """RMS tilt from the origin over the counted samples, rad."""

@@ -30,14 +30,11 @@ class JointVelocityLimit(BoxLimit):
 
     def __init__(self, kinematics: Gen3Kinematics, velocity_scale: float, horizon_s: float):
         self.v_max = velocity_scale * kinematics.velocity_limits  # rad/s
-        self.q_min = kinematics.lower_limits  # rad, −inf for continuous joints
-        self.q_max = kinematics.upper_limits
+        self.q_min, self.q_max = kinematics.lower_limits, kinematics.upper_limits  # rad, ±inf
         self.horizon_s = horizon_s
-        self._position_limited = [
-            (i, float(self.q_min[i]), float(self.q_max[i]), float(self.v_max[i]))
-            for i in range(N_JOINTS)
-            if math.isfinite(self.q_min[i]) or math.isfinite(self.q_max[i])
-        ]
+        columns = self.q_min.tolist(), self.q_max.tolist(), self.v_max.tolist()
+        joints = zip(range(N_JOINTS), *columns, strict=True)  # (joint, q_min, q_max, v_max)
+        self._position_limited = [j for j in joints if math.isfinite(j[1]) or math.isfinite(j[2])]
 
     def prepare(self, lower: NDArray[np.float64], upper: NDArray[np.float64]) -> None:
         lower[:] = -self.v_max
@@ -75,9 +72,7 @@ class _FromStartLimit(TwistLimit):
 
     def __init__(self, start_base: NDArray[np.float64], maximum: float, horizon_s: float):
         self.start = tuple(np.asarray(start_base, dtype=float).tolist())
-        self.maximum = maximum
-        self.horizon_s = horizon_s
-        self.amount = math.nan
+        self.maximum, self.horizon_s, self.amount = maximum, horizon_s, math.nan
 
     def row(self, a0: float, a1: float, a2: float, norm: float):
         """The row along ``(a0, a1, a2) / norm``, none while ``norm`` is about zero."""

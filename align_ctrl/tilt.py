@@ -71,10 +71,8 @@ class TiltLaw:
         # k_i ∫ γ â dt (rad/s; None: not running), when it was last added to, and the last
         # tick's rotation vector γ â (rad; None outside the zone).
         self._integral: Vec3 | None = None
-        self._t_integral = math.nan
         self._rotation: Vec3 | None = None
-        self._tick = None
-        self._demand: TiltDemand | None = None
+        self._t_integral, self._tick, self._demand = math.nan, None, None
 
     def at(self, tick) -> TiltDemand:
         """This tick's demand (computed at the first call of the tick)."""

@@ -24,18 +24,11 @@ from numpy.typing import ArrayLike, NDArray
 
 from align_ctrl.estimator_fit import FitState, LoopFit, direction_and_magnitude_std
 from align_ctrl.estimator_monitor import ResidualMonitor
-from align_ctrl.estimator_settings import EstimatorSettings
+from align_ctrl.estimator_settings import EstimatorSettings as EstimatorSettings
 from align_ctrl.estimator_statistics import SufficientStatistics, TiltTracker, regressors
 from align_ctrl.model import ValveContact
-from align_ctrl.refit_worker import RefitScheduler, refit_worker_available
-
-__all__ = [
-    "EstimatorSettings",
-    "MisalignmentEstimate",
-    "TangencyEstimator",
-    "WrenchSample",
-    "refit_worker_available",
-]
+from align_ctrl.refit_worker import RefitScheduler
+from align_ctrl.refit_worker import refit_worker_available as refit_worker_available
 
 
 def _floats(values) -> list[float]:

@@ -17,28 +17,17 @@ import numpy as np
 import pinocchio as pin
 from numpy.typing import ArrayLike, NDArray
 
+from align_ctrl.constants import MAX_ABS_DL_M as MAX_ABS_DL_M
+from align_ctrl.constants import MAX_ABS_DQ_RAD as MAX_ABS_DQ_RAD
 from align_ctrl.constants import (
-    MAX_ABS_DL_M,
-    MAX_ABS_DQ_RAD,
     N_JOINTS,
     N_ORIGINS,
     ORIGIN_LABELS,
     PAPER_TABLE2_DL,
     PAPER_TABLE2_DQ,
-    calibration_bound_problem,
 )
+from align_ctrl.constants import calibration_bound_problem as calibration_bound_problem
 from align_ctrl.gen3 import END_EFFECTOR, JOINTS, TOOL_OFFSET_2F85
-
-__all__ = [
-    "MAX_ABS_DL_M",
-    "MAX_ABS_DQ_RAD",
-    "N_JOINTS",
-    "PAPER_TABLE2",
-    "PARAMETER_NAMES",
-    "Gen3Kinematics",
-    "KinematicCalibration",
-    "calibration_bound_problem",
-]
 
 PARAMETER_NAMES: tuple[str, ...] = tuple(
     [f"dq[{i}]" for i in range(1, N_JOINTS + 1)]
@@ -115,11 +104,10 @@ def build_model(dl: ArrayLike, tool_offset: ArrayLike = TOOL_OFFSET_2F85) -> pin
     ee_placement = pin.SE3(
         pin.rpy.rpyToMatrix(*END_EFFECTOR.rpy), np.add(END_EFFECTOR.xyz, dl[N_JOINTS])
     )
-    ee = model.addFrame(
-        pin.Frame(END_EFFECTOR.name, parent, last_frame, ee_placement, pin.FrameType.OP_FRAME)
-    )
+    op = pin.FrameType.OP_FRAME
+    ee = model.addFrame(pin.Frame(END_EFFECTOR.name, parent, last_frame, ee_placement, op))
     tool_placement = ee_placement * pin.SE3(np.eye(3), tool)
-    model.addFrame(pin.Frame("tool_frame", parent, ee, tool_placement, pin.FrameType.OP_FRAME))
+    model.addFrame(pin.Frame("tool_frame", parent, ee, tool_placement, op))
     return model
 
 
@@ -135,14 +123,13 @@ class Gen3Kinematics:
     ) -> None:
         self.calibration = calibration if calibration is not None else KinematicCalibration()
         self.tool_offset = _as_array("tool_offset", tool_offset, (3,))
-        self.model = build_model(self.calibration.dl, self.tool_offset)
-        self.data = self.model.createData()
-        self.tool_frame_id = self.model.getFrameId("tool_frame")
-        self.end_effector_frame_id = self.model.getFrameId(END_EFFECTOR.name)
+        self.model = model = build_model(self.calibration.dl, self.tool_offset)
+        self.data = model.createData()
+        self.tool_frame_id = model.getFrameId("tool_frame")
+        self.end_effector_frame_id = model.getFrameId(END_EFFECTOR.name)
         self._dq = np.array(self.calibration.dq)
         # Joint position limits (rad, ±inf for the continuous joints 1, 3, 5, 7), velocity limits
         # (rad/s), and which joints are continuous; read-only.
-        model = self.model
         limits = model.lowerPositionLimit, model.upperPositionLimit, model.velocityLimit
         self.lower_limits, self.upper_limits, self.velocity_limits = map(_read_only, limits)
         self.continuous = _read_only([spec.continuous for spec in JOINTS], dtype=bool)
@@ -175,12 +162,12 @@ class Gen3Kinematics:
 
     def tool_pose_and_jacobian(self, q: ArrayLike) -> tuple[pin.SE3, NDArray[np.float64]]:
         """:meth:`tool_pose` and :meth:`tool_jacobian` from one forward-kinematics pass."""
-        pin.computeJointJacobians(self.model, self.data, self._q_model(q))
-        pose = pin.SE3(pin.updateFramePlacement(self.model, self.data, self.tool_frame_id))
-        jac = pin.getFrameJacobian(
-            self.model, self.data, self.tool_frame_id, pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
+        model, data, frame = self.model, self.data, self.tool_frame_id
+        pin.computeJointJacobians(model, data, self._q_model(q))
+        pose = pin.SE3(pin.updateFramePlacement(model, data, frame))
+        return pose, pin.getFrameJacobian(
+            model, data, frame, pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
         )
-        return pose, jac
 
     def gripper_axis(self, q: ArrayLike) -> NDArray[np.float64]:
         """``z_G`` in the base frame: the tool frame's z axis (unit vector)."""

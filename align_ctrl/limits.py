@@ -55,8 +55,7 @@ class TiltRateLimit(TwistLimit):
     names = ("tilt_rate", "tilt_rate")
 
     def __init__(self, max_tilt_rate_rad_s: float, law: TiltLaw) -> None:
-        self.bound = float(max_tilt_rate_rad_s)
-        self.law = law
+        self.bound, self.law = float(max_tilt_rate_rad_s), law
         self._lower, self._upper = (-self.bound,) * 2, (self.bound,) * 2
 
     def directions(self, tick):

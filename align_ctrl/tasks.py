@@ -48,8 +48,7 @@ class LateralLaw:
     ) -> None:
         self.force_gain, self.joint_compliance = force_gain, joint_compliance
         self.contact_stiffness, self.max_speed = contact_stiffness, max_speed
-        self._tick = None
-        self._twist: tuple[Vec3, Vec3] = (_ZERO, _ZERO)
+        self._tick, self._twist = None, (_ZERO, _ZERO)
 
     def at(self, tick: Tick) -> tuple[Vec3, Vec3]:
         """``(v_lateral, ω_lateral)`` of this tick, m/s and rad/s, base axes."""
@@ -139,10 +138,8 @@ class PostureTask(JointTask):
         columns = q_start.tolist(), gains.tolist(), continuous.tolist()
         joints = zip(range(N_JOINTS), *columns, strict=True)  # (joint, q_start, gain, continuous)
         self._pulled = [joint for joint in joints if joint[2] != 0.0]
-        self._I = np.eye(N_JOINTS)
-        self._eps_I6 = _NULLSPACE_DAMPING * np.eye(6)
-        self._M = np.empty((6, 6))
-        self._JtX = np.empty((N_JOINTS, N_JOINTS))
+        self._I, self._eps_I6 = np.eye(N_JOINTS), _NULLSPACE_DAMPING * np.eye(6)
+        self._M, self._JtX = np.empty((6, 6)), np.empty((N_JOINTS, N_JOINTS))  # workspaces
 
     def velocity(self, q: NDArray[np.float64]) -> list[float]:
         """``dq_posture`` at ``q``, rad/s."""

@@ -162,8 +162,7 @@ class TangencyEstimator:
 
     def _raise_alarm(self, reason: str) -> None:
         if not self._alarm:
-            self._alarm = True
-            self._alarm_reason = reason
+            self._alarm, self._alarm_reason = True, reason
 
     def update(self, sample: WrenchSample) -> None:
         """Add one sample. Never raises for bad data: it raises the alarm instead."""

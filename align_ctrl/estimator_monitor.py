@@ -8,6 +8,8 @@ import math
 from align_ctrl.estimator_settings import EstimatorSettings
 from align_ctrl.estimator_statistics import TiltTracker
 
+Pair = tuple[float, float]
+
 
 class ResidualMonitor:
     """The moving window of residuals, the loop's peak hold, and the alarm's limit."""
@@ -61,13 +63,7 @@ class ResidualMonitor:
             self._held_until = count + self.size
 
     def check(
-        self,
-        count: int,
-        residual: tuple[float, float],
-        loop: tuple[float, float],
-        tz: float,
-        k_std: float,
-        tilt: TiltTracker,
+        self, count: int, residual: Pair, loop: Pair, tz: float, k_std: float, tilt: TiltTracker
     ) -> tuple[float, float, float] | None:
         """Add a sample's residual, loop and τ_z; (RMS, limit, τ_z step) on alarm, else None."""
         rx, ry = residual

@@ -40,8 +40,7 @@ class SufficientStatistics:
     batch = 32
 
     def __init__(self, n_basis: int, n_base: int, forgetting_time_s: float) -> None:
-        self.n_basis, self.n_base = n_basis, n_base
-        self.forgetting_time_s = forgetting_time_s
+        self.n_basis, self.n_base, self.forgetting_time_s = n_basis, n_base, forgetting_time_s
         self.reset()
 
     def reset(self) -> None:
@@ -115,8 +114,7 @@ class TiltTracker:
     def __init__(self, R_base_sensor: NDArray, tilt_filter_s: float, forgetting_time_s: float):
         self.R_base_sensor = R_base_sensor
         self._rows = R_base_sensor.T.tolist()  # sensor ← base, for the float arithmetic
-        self.tilt_filter_s = tilt_filter_s
-        self.forgetting_time_s = forgetting_time_s
+        self.tilt_filter_s, self.forgetting_time_s = tilt_filter_s, forgetting_time_s
         self.reset()
 
     def reset(self) -> None:

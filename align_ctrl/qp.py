@@ -81,11 +81,10 @@ class Tick(NamedTuple):
         return cls(t, state, (x0, x1, x2), (z0, z1, z2), *inputs, **named_inputs)
 
 
-def fast_tool_kinematics(kinematics: Gen3Kinematics, checks: tuple[NDArray[np.float64], ...]):
+def fast_tool_kinematics(kin: Gen3Kinematics, checks: tuple[NDArray[np.float64], ...]):
     """``q -> (J, R_base_tool, p_base_tool)``: :meth:`Gen3Kinematics.tool_pose_and_jacobian`
-    without re-validating ``q`` or copying the pose, checked bit for bit against it at the
-    postures ``checks`` (the public method if anything differs)."""
-    kin = kinematics
+    of ``kin`` without re-validating ``q`` or copying the pose, checked bit for bit against it
+    at the postures ``checks`` (the public method if anything differs)."""
 
     def public(q):
         pose, J = kin.tool_pose_and_jacobian(q)

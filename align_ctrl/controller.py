@@ -341,6 +341,5 @@ class QPAdmittanceController:
         lower, upper = self.composer.bounds_copy()
         tolerance = 10.0 * self.settings.solver_eps
         activity = (self.composer.row_names, (dq, qp.C @ dq), lower, upper, tolerance)
-        return ControllerOutput(
-            float(inp.t), dq, True, "solved", self._diagnostics(tick, solution, activity)
-        )
+        diagnostics = self._diagnostics(tick, solution, activity)
+        return ControllerOutput(float(inp.t), dq, True, "solved", diagnostics)

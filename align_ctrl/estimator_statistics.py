@@ -21,8 +21,7 @@ def regressors(theta: float, dn1: float, dn2: float, harmonics: int, turn: bool)
     h = [1.0]
     c, s = c2, s2
     for _ in range(harmonics):
-        h.append(c)
-        h.append(s)
+        h += (c, s)
         c, s = c * c2 - s * s2, s * c2 + c * s2
     row = [*h, *[dn1 * v for v in h], *[dn2 * v for v in h]]
     return [*row, math.cos(theta), math.sin(theta)] if turn else row

@@ -62,9 +62,7 @@ class RuckigSmoother:
         self._v_max = self.max_velocity.tolist()
         self._q: NDArray[np.float64] | None = None
         self._dq, self._ddq = np.zeros(n_dof), np.zeros(n_dof)
-        self.status = "not reset"
-        self.target_clipped = False
-        self.error_count = 0
+        self.status, self.target_clipped, self.error_count = "not reset", False, 0
 
     @property
     def q(self) -> NDArray[np.float64]:
@@ -99,8 +97,7 @@ class RuckigSmoother:
                 )
         self._q, self._dq, self._ddq = q_arr, dq_arr, np.zeros(self.n_dof)
         self._set_current()
-        self.status = "reset"
-        self.target_clipped = False
+        self.status, self.target_clipped = "reset", False
 
     def step(self, dq_target: ArrayLike) -> tuple[NDArray, NDArray, NDArray]:
         """Advance one ``dt`` towards the joint velocity target (rad/s): ``(q_ref, dq_ref,

@@ -103,9 +103,7 @@ class TiltTask(TwistTask):
         self.law, self.lateral = law, lateral
 
     def directions(self, tick):
-        tilt = self.law.at(tick)
-        e1, e2 = tilt.e_perp
-        w0, w1, w2 = tilt.omega
+        (w0, w1, w2), (e1, e2), _ = self.law.at(tick)
         l0, l1, l2 = self.lateral.at(tick)[1]
         w0, w1, w2 = w0 + l0, w1 + l1, w2 + l2
         targets = (e1[0] * w0 + e1[1] * w1 + e1[2] * w2, e2[0] * w0 + e2[1] * w1 + e2[2] * w2)

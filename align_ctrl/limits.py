@@ -30,7 +30,7 @@ class JointVelocityLimit(BoxLimit):
 
     def __init__(self, kinematics: Gen3Kinematics, velocity_scale: float, horizon_s: float):
         self.v_max = velocity_scale * kinematics.velocity_limits  # rad/s
-        self.q_min, self.q_max = kinematics.lower_limits, kinematics.upper_limits  # rad, ±inf
+        self.q_min, self.q_max = kinematics.lower_limits, kinematics.upper_limits  # rad, or ±inf
         self.horizon_s = horizon_s
         columns = self.q_min.tolist(), self.q_max.tolist(), self.v_max.tolist()
         joints = zip(range(N_JOINTS), *columns, strict=True)  # (joint, q_min, q_max, v_max)

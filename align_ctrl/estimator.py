@@ -24,25 +24,11 @@ from numpy.typing import ArrayLike, NDArray
 
 from align_ctrl.estimator_fit import FitState, LoopFit, direction_and_magnitude_std
 from align_ctrl.estimator_monitor import ResidualMonitor
-from align_ctrl.estimator_settings import EstimatorSettings
+from align_ctrl.estimator_settings import EstimatorSettings as EstimatorSettings
 from align_ctrl.estimator_statistics import SufficientStatistics, TiltTracker, regressors
 from align_ctrl.model import ValveContact
-from align_ctrl.refit_worker import (
-    RefitProblem,
-    RefitResult,
-    RefitScheduler,
-    refit_worker_available,
-)
-
-__all__ = [
-    "EstimatorSettings",
-    "MisalignmentEstimate",
-    "RefitProblem",
-    "RefitResult",
-    "TangencyEstimator",
-    "WrenchSample",
-    "refit_worker_available",
-]
+from align_ctrl.refit_worker import RefitScheduler
+from align_ctrl.refit_worker import refit_worker_available as refit_worker_available
 
 
 def _floats(values) -> list[float]:
@@ -151,16 +137,7 @@ class TangencyEstimator:
         self.tilt = TiltTracker(R, s.tilt_filter_s, s.forgetting_time_s)
         self.fit = FitState(loop, s)
         self.monitor = ResidualMonitor(s)
-        self.refits = RefitScheduler(
-            loop.fit,
-            loop.n_basis,
-            loop.n_parameters,
-            pieces=loop.pieces,
-            publish_samples=s.refit_publish_samples,
-            use_worker=s.refit_worker,
-            interval=s.solve_interval,
-            spread=s.spread_refit,
-        )
+        self.refits = RefitScheduler(loop.fit, loop.n_basis, loop.n_parameters, loop.pieces, s)
         self.reset()
 
     @property
@@ -185,8 +162,7 @@ class TangencyEstimator:
 
     def _raise_alarm(self, reason: str) -> None:
         if not self._alarm:
-            self._alarm = True
-            self._alarm_reason = reason
+            self._alarm, self._alarm_reason = True, reason
 
     def update(self, sample: WrenchSample) -> None:
         """Add one sample. Never raises for bad data: it raises the alarm instead."""

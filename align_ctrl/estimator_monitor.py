@@ -8,6 +8,8 @@ import math
 from align_ctrl.estimator_settings import EstimatorSettings
 from align_ctrl.estimator_statistics import TiltTracker
 
+Pair = tuple[float, float]
+
 
 class ResidualMonitor:
     """The moving window of residuals, the loop's peak hold, and the alarm's limit."""
@@ -19,8 +21,7 @@ class ResidualMonitor:
 
     def reset(self) -> None:
         self._squares = [0.0] * self.size  # ½ |r|² per slot
-        self._sum = 0.0
-        self.filled = 0
+        self._sum, self.filled = 0.0, 0
         # Per slot: residual (rx, ry), the model's loop (px − bx, py − by), τ_z.
         self._samples = [(0.0, 0.0, 0.0, 0.0, 0.0)] * self.size
         self._tz_sum = 0.0
@@ -62,13 +63,7 @@ class ResidualMonitor:
             self._held_until = count + self.size
 
     def check(
-        self,
-        count: int,
-        residual: tuple[float, float],
-        loop: tuple[float, float],
-        tz: float,
-        k_std: float,
-        tilt: TiltTracker,
+        self, count: int, residual: Pair, loop: Pair, tz: float, k_std: float, tilt: TiltTracker
     ) -> tuple[float, float, float] | None:
         """Add a sample's residual, loop and τ_z; (RMS, limit, τ_z step) on alarm, else None."""
         rx, ry = residual
@@ -105,8 +100,7 @@ class ResidualMonitor:
                 f" {tz_step:+.4f} N·m within {n} samples"
             )
         # The samples that carry the mismatch (all of the window when none stands out).
-        outliers = [s for s in self._samples if math.hypot(s[0], s[1]) > limit]
-        outliers = outliers or self._samples
+        outliers = [s for s in self._samples if math.hypot(s[0], s[1]) > limit] or self._samples
         k = len(outliers)
         measured = math.sqrt(
             sum((px + rx) ** 2 + (py + ry) ** 2 for rx, ry, px, py, _ in outliers) / k
@@ -117,8 +111,7 @@ class ResidualMonitor:
                 f"{head}; contact loss: the loop torque |τ_xy − b| fell to {measured:.4f} N·m"
                 f" RMS where the model expects {model:.4f} N·m ({k} samples)"
             )
-        mean_rx = sum(s[0] for s in outliers) / k
-        mean_ry = sum(s[1] for s in outliers) / k
+        mean_rx, mean_ry = (sum(s[i] for s in outliers) / k for i in (0, 1))
         steady = math.hypot(mean_rx, mean_ry)
         spread = math.sqrt(max(sum(s[0] ** 2 + s[1] ** 2 for s in outliers) / k - steady**2, 0.0))
         if steady > 2.0 * spread:

@@ -21,8 +21,7 @@ def regressors(theta: float, dn1: float, dn2: float, harmonics: int, turn: bool)
     h = [1.0]
     c, s = c2, s2
     for _ in range(harmonics):
-        h.append(c)
-        h.append(s)
+        h += (c, s)
         c, s = c * c2 - s * s2, s * c2 + c * s2
     row = [*h, *[dn1 * v for v in h], *[dn2 * v for v in h]]
     return [*row, math.cos(theta), math.sin(theta)] if turn else row
@@ -40,8 +39,7 @@ class SufficientStatistics:
     batch = 32
 
     def __init__(self, n_basis: int, n_base: int, forgetting_time_s: float) -> None:
-        self.n_basis, self.n_base = n_basis, n_base
-        self.forgetting_time_s = forgetting_time_s
+        self.n_basis, self.n_base, self.forgetting_time_s = n_basis, n_base, forgetting_time_s
         self.reset()
 
     def reset(self) -> None:
@@ -56,9 +54,7 @@ class SufficientStatistics:
         self.theta_min, self.theta_max = math.inf, -math.inf
         self._rows = np.zeros((self.batch, b))
         self._values = np.zeros((self.batch, 2))
-        self._pending = 0
-        self._sum_squares_pending = 0.0
-        self._t_flush = math.nan
+        self._pending, self._sum_squares_pending, self._t_flush = 0, 0.0, math.nan
 
     @property
     def turns(self) -> float:
@@ -78,10 +74,7 @@ class SufficientStatistics:
         self._sum_squares_pending += tx * tx + ty * ty
         self.count += 1
         t_prev, self.t = self.t, t
-        if theta < self.theta_min:
-            self.theta_min = theta
-        if theta > self.theta_max:
-            self.theta_max = theta
+        self.theta_min, self.theta_max = min(self.theta_min, theta), max(self.theta_max, theta)
         return t_prev
 
     def flush(self) -> None:
@@ -100,9 +93,7 @@ class SufficientStatistics:
             self.moments += H.T @ Y
             self.sum_squares += self._sum_squares_pending
             self.weight += k
-            self._sum_squares_pending = 0.0
-            self._pending = 0
-            self._t_flush = self.t
+            self._pending, self._sum_squares_pending, self._t_flush = 0, 0.0, self.t
 
     def reanchor(self, d1: float, d2: float) -> None:
         """Express the statistics in Δn' = Δn − d: h' = M h, so Λ' = M Λ Mᵀ and η' = M η."""
@@ -122,8 +113,7 @@ class TiltTracker:
     def __init__(self, R_base_sensor: NDArray, tilt_filter_s: float, forgetting_time_s: float):
         self.R_base_sensor = R_base_sensor
         self._rows = R_base_sensor.T.tolist()  # sensor ← base, for the float arithmetic
-        self.tilt_filter_s = tilt_filter_s
-        self.forgetting_time_s = forgetting_time_s
+        self.tilt_filter_s, self.forgetting_time_s = tilt_filter_s, forgetting_time_s
         self.reset()
 
     def reset(self) -> None:
@@ -133,8 +123,7 @@ class TiltTracker:
         self._filtered_sensor: tuple[float, float, float] | None = None
         self._origin_sensor: tuple[float, float, float] | None = None
         self.dn = (0.0, 0.0)  # Δn of the last accepted sample
-        self._square_sum = 0.0
-        self._samples = 0
+        self._square_sum, self._samples = 0.0, 0
         self._moments = (0.0, 0.0, 0.0)  # forgetting means of a1, a2, |a|²
 
     def change(self, z, t: float, t_prev: float) -> tuple[float, float]:
@@ -167,7 +156,8 @@ class TiltTracker:
         if not count:
             return
         a1, a2 = slope_change(self._filtered_sensor, self._origin_sensor)
-        self._square_sum += a1 * a1 + a2 * a2
+        square = a1 * a1 + a2 * a2
+        self._square_sum += square
         self._samples += 1
         tau = self.forgetting_time_s
         if math.isfinite(tau) and math.isfinite(t_prev):
@@ -175,11 +165,7 @@ class TiltTracker:
         else:
             w = 1.0 / max(self._samples, 1)
         m1, m2, mm = self._moments
-        self._moments = (
-            m1 + w * (a1 - m1),
-            m2 + w * (a2 - m2),
-            mm + w * (a1 * a1 + a2 * a2 - mm),
-        )
+        self._moments = (m1 + w * (a1 - m1), m2 + w * (a2 - m2), mm + w * (square - mm))
 
     def rms(self) -> float:
         """RMS tilt from the origin over the counted samples, rad."""

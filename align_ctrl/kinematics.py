@@ -17,28 +17,17 @@ import numpy as np
 import pinocchio as pin
 from numpy.typing import ArrayLike, NDArray
 
+from align_ctrl.constants import MAX_ABS_DL_M as MAX_ABS_DL_M
+from align_ctrl.constants import MAX_ABS_DQ_RAD as MAX_ABS_DQ_RAD
 from align_ctrl.constants import (
-    MAX_ABS_DL_M,
-    MAX_ABS_DQ_RAD,
     N_JOINTS,
     N_ORIGINS,
     ORIGIN_LABELS,
     PAPER_TABLE2_DL,
     PAPER_TABLE2_DQ,
-    calibration_bound_problem,
 )
+from align_ctrl.constants import calibration_bound_problem as calibration_bound_problem
 from align_ctrl.gen3 import END_EFFECTOR, JOINTS, TOOL_OFFSET_2F85
-
-__all__ = [
-    "MAX_ABS_DL_M",
-    "MAX_ABS_DQ_RAD",
-    "N_JOINTS",
-    "PAPER_TABLE2",
-    "PARAMETER_NAMES",
-    "Gen3Kinematics",
-    "KinematicCalibration",
-    "calibration_bound_problem",
-]
 
 PARAMETER_NAMES: tuple[str, ...] = tuple(
     [f"dq[{i}]" for i in range(1, N_JOINTS + 1)]
@@ -58,6 +47,12 @@ def _as_array(name: str, value: ArrayLike, shape: tuple[int, ...]) -> NDArray[np
     return arr
 
 
+def _read_only(values: ArrayLike, dtype: type = float) -> NDArray:
+    array = np.array(values, dtype=dtype)
+    array.setflags(write=False)
+    return array
+
+
 @dataclass(frozen=True)
 class KinematicCalibration:
     """Joint offsets δq (rad, joints 1..7) and origin offsets δl (m, joints 1..7 and the end
@@ -69,8 +64,7 @@ class KinematicCalibration:
     def __post_init__(self) -> None:
         for name, shape in (("dq", (N_JOINTS,)), ("dl", (N_ORIGINS, 3))):
             array = _as_array(f"KinematicCalibration.{name}", getattr(self, name), shape)
-            array.setflags(write=False)
-            object.__setattr__(self, name, array)
+            object.__setattr__(self, name, _read_only(array))
 
     def __eq__(self, other: object) -> bool:
         if not isinstance(other, KinematicCalibration):
@@ -110,11 +104,10 @@ def build_model(dl: ArrayLike, tool_offset: ArrayLike = TOOL_OFFSET_2F85) -> pin
     ee_placement = pin.SE3(
         pin.rpy.rpyToMatrix(*END_EFFECTOR.rpy), np.add(END_EFFECTOR.xyz, dl[N_JOINTS])
     )
-    ee = model.addFrame(
-        pin.Frame(END_EFFECTOR.name, parent, last_frame, ee_placement, pin.FrameType.OP_FRAME)
-    )
+    op = pin.FrameType.OP_FRAME
+    ee = model.addFrame(pin.Frame(END_EFFECTOR.name, parent, last_frame, ee_placement, op))
     tool_placement = ee_placement * pin.SE3(np.eye(3), tool)
-    model.addFrame(pin.Frame("tool_frame", parent, ee, tool_placement, pin.FrameType.OP_FRAME))
+    model.addFrame(pin.Frame("tool_frame", parent, ee, tool_placement, op))
     return model
 
 
@@ -130,40 +123,21 @@ class Gen3Kinematics:
     ) -> None:
         self.calibration = calibration if calibration is not None else KinematicCalibration()
         self.tool_offset = _as_array("tool_offset", tool_offset, (3,))
-        self.model = build_model(self.calibration.dl, self.tool_offset)
-        self.data = self.model.createData()
-        self.tool_frame_id = self.model.getFrameId("tool_frame")
-        self.end_effector_frame_id = self.model.getFrameId(END_EFFECTOR.name)
+        self.model = model = build_model(self.calibration.dl, self.tool_offset)
+        self.data = model.createData()
+        self.tool_frame_id = model.getFrameId("tool_frame")
+        self.end_effector_frame_id = model.getFrameId(END_EFFECTOR.name)
         self._dq = np.array(self.calibration.dq)
-
-    @property
-    def lower_limits(self) -> NDArray[np.float64]:
-        """Joint position lower limits, rad (−inf for continuous joints)."""
-        return np.array(self.model.lowerPositionLimit)
-
-    @property
-    def upper_limits(self) -> NDArray[np.float64]:
-        """Joint position upper limits, rad (+inf for continuous joints)."""
-        return np.array(self.model.upperPositionLimit)
-
-    @property
-    def velocity_limits(self) -> NDArray[np.float64]:
-        """Joint velocity limits, rad/s."""
-        return np.array(self.model.velocityLimit)
-
-    @property
-    def continuous(self) -> NDArray[np.bool_]:
-        """True for the joints without position limits (1, 3, 5, 7)."""
-        return np.array([spec.continuous for spec in JOINTS])
+        # Joint position limits (rad, ±inf for the continuous joints 1, 3, 5, 7), velocity limits
+        # (rad/s), and which joints are continuous; read-only.
+        limits = model.lowerPositionLimit, model.upperPositionLimit, model.velocityLimit
+        self.lower_limits, self.upper_limits, self.velocity_limits = map(_read_only, limits)
+        self.continuous = _read_only([spec.continuous for spec in JOINTS], dtype=bool)
 
     def _q_model(self, q: ArrayLike) -> NDArray[np.float64]:
         # Fast path for the loop's float64 (7,) array: one dot product tests finiteness.
-        if (
-            type(q) is np.ndarray
-            and q.dtype == np.float64
-            and q.shape == (N_JOINTS,)
-            and math.isfinite(q @ q)
-        ):
+        fast = type(q) is np.ndarray and q.dtype == np.float64 and q.shape == (N_JOINTS,)
+        if fast and math.isfinite(q @ q):
             return q + self._dq
         return _as_array("q", q, (N_JOINTS,)) + self._dq
 
@@ -188,12 +162,12 @@ class Gen3Kinematics:
 
     def tool_pose_and_jacobian(self, q: ArrayLike) -> tuple[pin.SE3, NDArray[np.float64]]:
         """:meth:`tool_pose` and :meth:`tool_jacobian` from one forward-kinematics pass."""
-        pin.computeJointJacobians(self.model, self.data, self._q_model(q))
-        pose = pin.SE3(pin.updateFramePlacement(self.model, self.data, self.tool_frame_id))
-        jac = pin.getFrameJacobian(
-            self.model, self.data, self.tool_frame_id, pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
+        model, data, frame = self.model, self.data, self.tool_frame_id
+        pin.computeJointJacobians(model, data, self._q_model(q))
+        pose = pin.SE3(pin.updateFramePlacement(model, data, frame))
+        return pose, pin.getFrameJacobian(
+            model, data, frame, pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
         )
-        return pose, jac
 
     def gripper_axis(self, q: ArrayLike) -> NDArray[np.float64]:
         """``z_G`` in the base frame: the tool frame's z axis (unit vector)."""

@@ -25,7 +25,7 @@ from scipy.linalg.lapack import dgesv
 from align_ctrl.kinematics import N_JOINTS
 from align_ctrl.qp import LINEAR, JointTask, Tick, TwistTask
 from align_ctrl.tilt import TiltLaw
-from align_ctrl.vec3 import Vec3
+from align_ctrl.vec3 import Vec3, perp
 
 _NULLSPACE_DAMPING = 1e-8  # (m/s or rad/s)² per (rad/s)²: regularises N near singularities
 _E_XYZ = (1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0)  # the x, y, z directions, flat
@@ -48,8 +48,7 @@ class LateralLaw:
     ) -> None:
         self.force_gain, self.joint_compliance = force_gain, joint_compliance
         self.contact_stiffness, self.max_speed = contact_stiffness, max_speed
-        self._tick = None
-        self._twist: tuple[Vec3, Vec3] = (_ZERO, _ZERO)
+        self._tick, self._twist = None, (_ZERO, _ZERO)
 
     def at(self, tick: Tick) -> tuple[Vec3, Vec3]:
         """``(v_lateral, ω_lateral)`` of this tick, m/s and rad/s, base axes."""
@@ -63,19 +62,15 @@ class LateralLaw:
     ) -> tuple[Vec3, Vec3]:
         if force is None:
             return _ZERO, _ZERO
-        (f0, f1, f2), (z0, z1, z2) = force.tolist(), z
-        fz = f0 * z0 + f1 * z1 + f2 * z2
-        f0, f1, f2 = f0 - fz * z0, f1 - fz * z1, f2 - fz * z2  # P⊥ f_V
+        f0, f1, f2 = f = perp(force.tolist(), z)  # P⊥ f_V
         w0 = w1 = w2 = 0.0
         if self.joint_compliance > 0.0:
             # The arm's share of a commanded shift made up, the rotation it would give cancelled.
             scale = self.contact_stiffness * self.joint_compliance
-            g0, g1, g2, w0, w1, w2 = (J @ (J[:3].T @ np.array((f0, f1, f2)))).tolist()
-            f0, f1, f2 = f0 + scale * g0, f1 + scale * g1, f2 + scale * g2
-            fz = f0 * z0 + f1 * z1 + f2 * z2
-            f0, f1, f2 = f0 - fz * z0, f1 - fz * z1, f2 - fz * z2
-            wz = w0 * z0 + w1 * z1 + w2 * z2
-            w0, w1, w2 = scale * (w0 - wz * z0), scale * (w1 - wz * z1), scale * (w2 - wz * z2)
+            g0, g1, g2, w0, w1, w2 = (J @ (J[:3].T @ np.array(f))).tolist()
+            f0, f1, f2 = perp((f0 + scale * g0, f1 + scale * g1, f2 + scale * g2), z)
+            w0, w1, w2 = perp((w0, w1, w2), z)
+            w0, w1, w2 = scale * w0, scale * w1, scale * w2
         k = self.force_gain
         speed = k * math.sqrt(f0 * f0 + f1 * f1 + f2 * f2)
         if speed > self.max_speed:
@@ -108,9 +103,7 @@ class TiltTask(TwistTask):
         self.law, self.lateral = law, lateral
 
     def directions(self, tick):
-        tilt = self.law.at(tick)
-        e1, e2 = tilt.e_perp
-        w0, w1, w2 = tilt.omega
+        (w0, w1, w2), (e1, e2), _ = self.law.at(tick)
         l0, l1, l2 = self.lateral.at(tick)[1]
         w0, w1, w2 = w0 + l0, w1 + l1, w2 + l2
         targets = (e1[0] * w0 + e1[1] * w1 + e1[2] * w2, e2[0] * w0 + e2[1] * w1 + e2[2] * w2)
@@ -140,17 +133,11 @@ class PostureTask(JointTask):
 
     def __init__(self, weight: float, q_start, gains, continuous) -> None:
         super().__init__(weight)
-        self._pulled = [  # (joint, q_start, gain, continuous) of the joints pulled
-            (i, q_start_i, gain, c)
-            for i, (q_start_i, gain, c) in enumerate(
-                zip(q_start.tolist(), gains.tolist(), continuous.tolist(), strict=True)
-            )
-            if gain != 0.0
-        ]
-        self._I = np.eye(N_JOINTS)
-        self._eps_I6 = _NULLSPACE_DAMPING * np.eye(6)
-        self._M = np.empty((6, 6))
-        self._JtX = np.empty((N_JOINTS, N_JOINTS))
+        columns = q_start.tolist(), gains.tolist(), continuous.tolist()
+        joints = zip(range(N_JOINTS), *columns, strict=True)  # (joint, q_start, gain, continuous)
+        self._pulled = [joint for joint in joints if joint[2] != 0.0]
+        self._I, self._eps_I6 = np.eye(N_JOINTS), _NULLSPACE_DAMPING * np.eye(6)
+        self._M, self._JtX = np.empty((6, 6)), np.empty((N_JOINTS, N_JOINTS))  # workspaces
 
     def velocity(self, q: NDArray[np.float64]) -> list[float]:
         """``dq_posture`` at ``q``, rad/s."""

@@ -121,6 +121,16 @@ class WristContactSensor:
         self._R_sensor_base = np.array(R_base_sensor, dtype=float).T
         self._p_ee_tool = np.array(kinematics.tool_offset, dtype=float)
 
+    @property
+    def load(self) -> ToolLoad:
+        """The tool load this sensor removes (``[sensing]``)."""
+        return self._load
+
+    @property
+    def R_ee_wrist(self) -> NDArray[np.float64]:
+        """The wrist sensor's mounting in the end-effector frame (``[sensing]``)."""
+        return self._R_ee_wrist.copy()
+
     def read(self) -> WrenchReading | None:
         reading = self._driver.read()
         state = self._arm.last_state
@@ -197,6 +207,11 @@ class JointTorqueSensor:
         self._last_t: float | None = None
         self._sequence = 0
         self.stats = JointTorqueStats()
+
+    @property
+    def offsets_Nm(self) -> NDArray[np.float64]:
+        """The joint-torque offsets this sensor removes (``[sensing]``), N·m."""
+        return self._offsets.copy()
 
     @property
     def faulted(self) -> bool:

@@ -69,7 +69,7 @@ class ControllerBenchConfig:
 class TimedLoop:
     """The closed loop's assembly (``"estimator"`` controller), tick by tick, each piece timed."""
 
-    def __init__(self, config: AlignConfig, backend: str) -> None:
+    def __init__(self, config: AlignConfig, backend: str, *, floor: bool = True) -> None:
         config = config.overlay({"controller.mode": "estimator", "controller.backend": backend})
         self.loop = loop = assemble(config, open_devices(config, transport="sim"))
         self.world = world = loop.devices.world
@@ -81,12 +81,12 @@ class TimedLoop:
         self.qp_failures = 0
         self.estimate_ready_tick: int | None = None
         self.ticks = 0
-        self.floor = LibraryFloor(self.pipeline)
+        self.floor = LibraryFloor(self.pipeline) if floor else None  # bench sim: not timed
 
     def step(self) -> tuple[float, ...]:
         """One tick: ns of (sense, decide, smooth, I/O, plant), the backend-reported QP solve
         time (s, NaN if none), its iterations (−1 if not reported), then ns of the library
-        floor's kinematics, QP solve and Ruckig update on the tick's data."""
+        floor's kinematics, QP solve and Ruckig update on the tick's data (zeros without one)."""
         clock = time.perf_counter_ns
         pipeline = self.pipeline
         t0 = clock()
@@ -109,7 +109,7 @@ class TimedLoop:
             self.estimate_ready_tick = self.ticks
         self.ticks += 1
         d = out.diagnostics
-        floor = self.floor.step(state.q, out.dq)
+        floor = (0, 0, 0) if self.floor is None else self.floor.step(state.q, out.dq)
         pieces = t2 - t1, t3 - t2, t4 - t3, t1 - t0 + t5 - t4, t6 - t5
         return *pieces, d.solve_time_s, d.iterations, *floor
 

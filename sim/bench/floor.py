@@ -1,7 +1,7 @@
 """The floor of a control tick: the compiled library calls it cannot avoid, timed alone.
 
 Per tick of the benchmark's loop, on that tick's data: Pinocchio's forward kinematics and
-tool-frame Jacobian at ``q`` (the controller's model, a ``Data`` of its own), one warm-started
+tool-frame Jacobian at ``q`` (the controller's own fast path, its model and data), one warm-started
 OSQP solve of the tick's QP (a second workspace of the same pattern; the buffers are loaded
 before the clock starts) and one 7-DoF Ruckig update from the smoother's reference towards
 the tick's velocity command (input and output objects of its own). What the tick costs above
@@ -13,25 +13,24 @@ from __future__ import annotations
 import time
 
 import numpy as np
-import pinocchio as pin
 from ruckig import ControlInterface, InputParameter, OutputParameter, Ruckig
 
 from align_ctrl.pipeline import AlignmentPipeline
+from align_ctrl.qp import fast_tool_kinematics
 from align_ctrl.qp_backend import OsqpBackend
 
 FLOOR_PIECES = ("floor_fk", "floor_qp", "floor_ruckig", "floor")
 
 
 class LibraryFloor:
-    """The compiled calls of ``pipeline``'s tick, on copies of its model, QP and limits."""
+    """The compiled calls of ``pipeline``'s tick: its kinematics, a copy of its QP workspace, a
+    Ruckig of the same limits."""
 
     def __init__(self, pipeline: AlignmentPipeline) -> None:
         kinematics, smoother = pipeline.kinematics, pipeline.smoother
         controller = pipeline.controller
-        self._model = kinematics.model
-        self._data = kinematics.model.createData()
-        self._frame = kinematics.tool_frame_id
-        self._dq_offset = np.array(kinematics.calibration.dq, dtype=float)
+        # The controller's own fast path (FK + Jacobian, checked against the public method).
+        self._kinematics = fast_tool_kinematics(kinematics, (controller.q_start,))
         s = controller.settings
         self._qp = controller.composer.qp  # the composer's buffers: this tick's QP after decide
         self.qp = OsqpBackend(
@@ -51,12 +50,9 @@ class LibraryFloor:
     def step(self, q: np.ndarray, dq_command: np.ndarray) -> tuple[int, int, int]:
         """ns of the kinematics, the QP solve and the Ruckig update for a tick at ``q`` (rad)
         whose QP the controller has just composed and whose command is ``dq_command``."""
-        clock, model, data, frame = time.perf_counter_ns, self._model, self._data, self._frame
-        q_model = q + self._dq_offset
+        clock = time.perf_counter_ns
         t0 = clock()
-        pin.computeJointJacobians(model, data, q_model)
-        pin.updateFramePlacement(model, data, frame)
-        jacobian = pin.getFrameJacobian(model, data, frame, pin.ReferenceFrame.LOCAL_WORLD_ALIGNED)
+        jacobian = self._kinematics(q)[0]
         t1 = clock()
         self.qp.load(self._qp)
         t2 = clock()

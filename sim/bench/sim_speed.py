@@ -112,7 +112,7 @@ def _sim_run(config: AlignConfig, variant: _SimVariant, tmp: Path) -> dict[str, 
 def _timed_ticks_us(config: AlignConfig, ticks: int, warmup_ticks: int) -> NDArray[np.float64]:
     """``(ticks, 2)``: µs of the world step and of the controller tick (sense + decide +
     smooth) per tick of :class:`TimedLoop` on ``config``'s world, after ``warmup_ticks``."""
-    loop = TimedLoop(config, config.controller.backend)
+    loop = TimedLoop(config, config.controller.backend, floor=False)
     try:
         for _ in range(warmup_ticks):
             loop.step()

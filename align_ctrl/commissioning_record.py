@@ -96,8 +96,12 @@ class CommissioningResult:
 
 
 # The record's name of each array of a probe's pose row (units in the names).
-_POSE_ARRAYS = {"wrench_sensing": "wrench_sensing", "wrench_std_error": "wrench_std_error"}
-_POSE_ARRAYS |= {"q_rad": "q", "tau_Nm": "tau"}
+_POSE_ARRAYS = {
+    "wrench_sensing": "wrench_sensing",
+    "wrench_std_error": "wrench_std_error",
+    "q_rad": "q",
+    "tau_Nm": "tau",
+}
 
 
 def _pose_rows(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
@@ -127,7 +131,8 @@ class FreeResult:
 
     def section(self) -> dict[str, Any]:
         """The record's ``free`` section."""
-        found = {f.name: getattr(self, f.name) for f in fields(self)[1:-1]}  # load to residual
+        found = {f.name: getattr(self, f.name) for f in fields(self)}
+        del found["source"], found["poses"]  # written as "from" and as rows
         return {"from": self.source, **found, "poses": _pose_rows(self.poses)}
 
 

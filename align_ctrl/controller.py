@@ -253,7 +253,7 @@ class QPAdmittanceController:
         self.composer = QPComposer(self.tasks, self.limits)
         kinds = TiltTask, TranslationTask, TotalTiltLimit, TotalShiftLimit  # what is reported
         self._reporters = [_first([*self.tasks, *self.limits], kind) for kind in kinds]
-        self._tool_kinematics = fast_tool_kinematics(kinematics, (q0, q0 + 0.1))
+        self.tool_kinematics = fast_tool_kinematics(kinematics, (q0, q0 + 0.1))  # q -> (J, R, p)
         self.last_output: ControllerOutput | None = None
         qp = self.composer.compose(Tick.at(start, turn=False))
         self.backend = make_backend(
@@ -292,7 +292,7 @@ class QPAdmittanceController:
         if not math.isfinite(inp.t):
             return self._fallback(inp, "non-finite input: t")
         if inp.tool is None:
-            state = ToolState(q, *self._tool_kinematics(q))
+            state = ToolState(q, *self.tool_kinematics(q))
         else:
             R, p, J = inp.tool
             state = ToolState(q, J, R, p)

@@ -87,8 +87,8 @@ class AdmittanceMode(ModePolicy):
     """``admittance`` (ros2 ``admittance_controller`` style): the tilt rate ``gain`` × the torque
     low-passed with ``filter_s`` on the samples' own spacing (the first sample counts ``dt``)."""
 
-    def __init__(self, governor: TorqueGovernor, gain: float, filter_s: float, dt: float) -> None:
-        self.R_base_sensor = governor.R_base_sensor
+    def __init__(self, R_base_sensor: NDArray, gain: float, filter_s: float, dt: float) -> None:
+        self.R_base_sensor = R_base_sensor
         self.gain, self.filter_s, self.dt = gain, filter_s, dt
         self.torque_lp = np.zeros(3)  # base axes, N·m
         self._t_lp: float | None = None  # time of the last sample taken, s
@@ -148,7 +148,9 @@ def mode_policy(
     if s.mode == "estimator":
         return EstimatorMode(governor, s.admittance_gain)
     if s.mode == "admittance":
-        return AdmittanceMode(governor, s.admittance_gain, s.admittance_filter_s, s.dt)
+        return AdmittanceMode(
+            governor.R_base_sensor, s.admittance_gain, s.admittance_filter_s, s.dt
+        )
     if s.mode == "adaptive":
         # ẑ starts at the gripper axis, the sensing frame's prior (docs/sensing.md).
         z_start = kinematics.tool_pose(np.asarray(q_start, dtype=float)).rotation[:, 2]

@@ -122,7 +122,7 @@ class OsqpBackend:
         except Exception:
             self.infinity = _OSQP_INFTY_DEFAULT
         self._lower, self._upper = np.empty(m), np.empty(m)  # clipped to ±infinity, as in update
-        self._g = np.zeros(n)
+        self._g = qp.g  # the linear term: referenced, not copied (load points it at each QP's)
         # The clip limits as arrays: cheaper in a ufunc than a float it must convert.
         self._neg_infinity, self._infinity = np.full(m, -self.infinity), np.full(m, self.infinity)
         self.osqp_version = osqp.__version__ if osqp_version is None else osqp_version
@@ -140,7 +140,8 @@ class OsqpBackend:
         return self._ext is not None
 
     def load(self, qp: QPData) -> None:
-        """Copy ``qp`` (same shape and pattern) into the workspace's buffers (not yet OSQP's)."""
+        """Copy ``qp`` (same shape and pattern) into the workspace's buffers, ``g`` by reference
+        (not yet OSQP's)."""
         qp.H.take(self._P_index, out=self._Px)  # the method: no np.take wrapper
         self._Ax_C[...] = qp.C.T
         np.maximum(qp.lower, self._neg_infinity, out=self._lower)

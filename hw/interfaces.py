@@ -28,7 +28,8 @@ class DriverOptions(BaseModel):
 
     A driver subclasses it as its ``Options``, validated when the configuration is loaded and
     when the driver is created. Strict: a value of the wrong type (``rdt_port = "49152"``) is
-    an error, not converted, since it hides a typo in a file that talks to a device."""
+    an error, not converted, since it hides a typo in a file that talks to a device. Integers
+    are accepted where a float belongs."""
 
     model_config = ConfigDict(extra="forbid", frozen=True, strict=True)
 
@@ -50,7 +51,8 @@ def read_only(attribute: str, doc: str = "") -> property:
 
 @dataclass
 class SensorStats:
-    """Counters of a wrench-sensor driver since ``activate()``. ``lost``: gaps in the device
+    """Counters of a wrench-sensor driver since ``activate()``. ``received``: datagrams or
+    frames parsed into samples; ``lost``: gaps in the device
     sequence; ``duplicates``/``reordered``: samples not newer than the newest (dropped);
     ``malformed``: packets that did not parse; ``invalid``: samples whose status flags an
     error; ``timeouts``: silences longer than the receive timeout; ``last_status``: the last
@@ -125,7 +127,8 @@ class Driver(ABC):
 
     @property
     def faulted(self) -> bool:
-        """True while a fault is latched (until ``activate()``) or in the error state."""
+        """True while a fault is latched (until ``activate()``) or in the error state. Cheap:
+        polled every tick."""
         return self._fault is not None  # the error state always carries its reason here
 
     @property
@@ -256,8 +259,9 @@ class Driver(ABC):
 
 class Arm(Driver):
     """A 7-DoF arm streaming joint references at the control rate (joint 1 first, rad, rad/s,
-    N·m). ``read()`` and ``write()`` never block for long; ``write()`` moves the arm only
-    while active, ``read()`` works whenever configured (a dry run reads without activating)."""
+    N·m). ``read()`` and ``write()`` must not block longer than a fraction of the tick
+    (connecting and mode changes are transitions); ``write()`` moves the arm only while active,
+    ``read()`` works whenever configured (a dry run reads without activating)."""
 
     @abstractmethod
     def read(self) -> JointState:
@@ -267,12 +271,18 @@ class Arm(Driver):
     def write(self, command: JointCommand) -> None:
         """Send joint position + velocity references for this tick."""
 
-    start_servoing = Driver._bring_up
-    stop_servoing = Driver.deactivate
+    def start_servoing(self) -> None:
+        """``configure()`` if needed, then ``activate()`` (all or nothing)."""
+        self._bring_up()
+
+    def stop_servoing(self) -> None:
+        self.deactivate()
 
 
 class WrenchSensor(Driver):
-    """A six-axis force/torque sensor; ``read()``, once per tick, never blocks for long."""
+    """A six-axis force/torque sensor. ``read()``, once per tick, never blocks for long: it
+    drains what arrived and returns the newest sample (SI units, sensor frame, converted with
+    the device's own counts per unit, stamped with the driver's ``clock``)."""
 
     stats: SensorStats
 
@@ -283,8 +293,12 @@ class WrenchSensor(Driver):
     def bias(self) -> None:  # optional capability: a no-op by default
         """Tare the sensor."""
 
-    start = Driver._bring_up
-    stop = Driver.deactivate
+    def start(self) -> None:
+        """``configure()`` if needed, then ``activate()`` (all or nothing)."""
+        self._bring_up()
+
+    def stop(self) -> None:
+        self.deactivate()
 
 
 # Drivers by name, over align_ctrl.registry (entry points align_ctrl.arms / align_ctrl.sensors).

@@ -373,8 +373,8 @@ STATUS_WARNING_WORD = 1 << 31 | 1 << 16  # 0x80010000: summary + latched monitor
 
 #: device -> (its status table, the bits that mean saturation).
 DEVICES: dict[str, tuple[dict[int, tuple[str, str]], int]] = {
-    "netft": (STATUS_BITS, 1 << 17),
-    "axia": (AXIA_STATUS_BITS, 1 << 30 | 1 << 27),
+    "netft": (STATUS_BITS, 1 << 17),  # transducer saturation or A/D error
+    "axia": (AXIA_STATUS_BITS, 1 << 30 | 1 << 27),  # F/T out of range, gage out of range
 }
 
 

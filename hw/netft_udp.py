@@ -72,7 +72,7 @@ class NetFTUDP(NetFTSensor):
         self._manual = manual_calibration(o)
         super().__init__(clock, o.receive_timeout_s, o.deliver_invalid)
         mode_start = RDTCommand.BUFFERED if o.buffered else RDTCommand.REALTIME
-        self.start_command = o.start_command or mode_start  # 0 is no start code: refused
+        self.start_command = mode_start if o.start_command is None else o.start_command
         self._tracker = sequence_tracker(o)
         self.stats = NetFTStats()
         self.calibration: Calibration | None = None

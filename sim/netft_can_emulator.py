@@ -116,7 +116,7 @@ class NetFTCANEmulator:
             "long": (tuple(base_id + o for o in long_reply_offsets), counts_per_unit, _I32),
         }
         self.status_is_upper_half = status_is_upper_half
-        self._opcodes = {  # on a clash the earlier command of the manual wins
+        self._opcodes = {  # later entries win a clash: short, then long, bias, clear latch
             clear_latch_opcode: "clear_latch",
             bias_opcode: "bias",
             long_opcode: "long",

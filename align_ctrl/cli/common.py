@@ -195,11 +195,11 @@ def write_atomic(path: str | os.PathLike, data: bytes | str, *, force: bool = Tr
         handle.write(body)
 
 
-def finite(value: float, flag: str, *, low=None, high=None, what: str = "a number") -> float:
-    """``value`` of ``flag`` if finite (and in [low, high] given both), else a UsageError."""
+def finite(value: float, flag: str, *, bounds=None, what: str = "a number") -> float:
+    """``value`` of ``flag`` if finite (and in ``bounds`` = (low, high)), else a UsageError."""
     ok = isinstance(value, int | float) and math.isfinite(value)
-    if not (ok and (low is None or low <= value <= high)):
-        span = "" if low is None else f" in [{low:g}, {high:g}]"
+    if not (ok and (bounds is None or bounds[0] <= value <= bounds[1])):
+        span = "" if bounds is None else f" in [{bounds[0]:g}, {bounds[1]:g}]"
         raise UsageError(f"{flag} {value!r}: give {what}, finite{span}")
     return value
 

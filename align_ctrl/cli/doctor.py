@@ -158,7 +158,9 @@ def _measure(deadlines: int) -> tuple[np.ndarray, int]:
     collecting = gc.isenabled()
     gc.disable()
     try:
-        while clock.k < deadlines:
+        clock.wait()  # the clock's first two ticks start it and wait for nothing: not measured
+        clock.wait()
+        while clock.k < deadlines + 2:
             late, skipped, _ = clock.wait()
             lateness.append(late)
             missed += skipped

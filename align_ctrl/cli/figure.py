@@ -56,13 +56,13 @@ def _check_numbers(args: argparse.Namespace) -> None:
             f"--samples {args.samples}: use 16 to {MAX_SAMPLES} samples per half turn"
             " (the default 721 draws smooth curves)"
         )
-    finite(args.n1, "--n1", low=-MAX_N, high=MAX_N, what="a misalignment component")
+    finite(args.n1, "--n1", bounds=(-MAX_N, MAX_N), what="a misalignment component")
     for value in args.n2 or ():
-        finite(value, "--n2", low=-MAX_N, high=MAX_N, what="misalignment components")
+        finite(value, "--n2", bounds=(-MAX_N, MAX_N), what="misalignment components")
     if args.n2 is not None and len(args.n2) > MAX_LOOPS:
         raise UsageError(f"--n2: {len(args.n2)} values; give at most {MAX_LOOPS} loops")
     for value in args.full_turn_n or ():
-        finite(value, "--full-turn-n", low=-MAX_N, high=MAX_N, what="a misalignment")
+        finite(value, "--full-turn-n", bounds=(-MAX_N, MAX_N), what="a misalignment")
 
 
 def run(args: argparse.Namespace) -> int:

@@ -16,7 +16,6 @@ import numpy as np
 from ruckig import ControlInterface, InputParameter, OutputParameter, Ruckig
 
 from align_ctrl.pipeline import AlignmentPipeline
-from align_ctrl.qp import fast_tool_kinematics
 from align_ctrl.qp_backend import OsqpBackend
 
 FLOOR_PIECES = ("floor_fk", "floor_qp", "floor_ruckig", "floor")
@@ -27,10 +26,8 @@ class LibraryFloor:
     Ruckig of the same limits."""
 
     def __init__(self, pipeline: AlignmentPipeline) -> None:
-        kinematics, smoother = pipeline.kinematics, pipeline.smoother
-        controller = pipeline.controller
-        # The controller's own fast path (FK + Jacobian, checked against the public method).
-        self._kinematics = fast_tool_kinematics(kinematics, (controller.q_start,))
+        smoother, controller = pipeline.smoother, pipeline.controller
+        self._kinematics = controller.tool_kinematics  # its FK + Jacobian fast path
         s = controller.settings
         self._qp = controller.composer.qp  # the composer's buffers: this tick's QP after decide
         self.qp = OsqpBackend(

@@ -51,7 +51,7 @@ def _version(dist: str) -> str | None:
 def machine_info(mujoco: bool = False) -> dict[str, Any]:
     """Platform, CPU, Python, the versions of :data:`LIBRARIES` (and MuJoCo's with ``mujoco``)
     and the solvers qpsolvers can use here."""
-    versions = {dist: _version(dist) for dist in LIBRARIES + ("mujoco",) * mujoco}
+    versions = {dist: _version(dist) for dist in LIBRARIES + (("mujoco",) if mujoco else ())}
     return {
         "platform": platform.platform(),
         "machine": platform.machine(),

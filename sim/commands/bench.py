@@ -206,7 +206,8 @@ def add_parser(sub) -> None:
     )
 
 
-_progress = functools.partial(print, file=sys.stderr)
+def _progress(line: str) -> None:
+    print(line, file=sys.stderr)  # looked up at each call: redirect_stderr applies
 
 
 def _out_dir(args: argparse.Namespace, paths) -> Path | None:
@@ -263,8 +264,8 @@ def run_controller(args: argparse.Namespace) -> int:
     result = closed_loop.run_controller_benchmark(config, progress=_progress)
     summary = {k: v for k, v in result.items() if k != "samples"}
     text = closed_loop.format_controller_report(result)
-    write = functools.partial(closed_loop.write_controller_outputs, result)
-    return _finish(args, text, summary, out_dir, lambda _, folder: write(folder))
+    write = closed_loop.write_controller_outputs
+    return _finish(args, text, summary, out_dir, lambda _, folder: write(result, folder))
 
 
 def run_sim(args: argparse.Namespace) -> int:

@@ -342,7 +342,9 @@ class _Controller:
         dn_est = -(est.ready[:, None] * tilt_rate(tilt_error, self.gain, self.max_rate))
         # Torque admittance: ω = tilt law on τ_lp ⊥ z_G (gain admittance_gain), dn/dt = (ω_y, −ω_x).
         self.torque_lp += self.adm_step[:, None] * (tau_meas - self.torque_lp)
-        z = np.stack(_gripper_axes(n_true[:, 0], n_true[:, 1])[2], axis=1)
+        n1, n2 = n_true[:, 0], n_true[:, 1]
+        zb = np.sqrt(1.0 + n1 * n1 + n2 * n2)
+        z = np.stack([n1 / zb, n2 / zb, 1.0 / zb], axis=1)  # z_G alone: x_G, y_G not needed
         torque_perp = self.torque_lp - np.sum(self.torque_lp * z, axis=1)[:, None] * z
         omega = tilt_rate(torque_perp, self.adm_gain, self.max_rate)
         dn_adm = np.stack([omega[:, 1], -omega[:, 0]], axis=1)
